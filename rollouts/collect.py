@@ -1,0 +1,163 @@
+"""Collect scripted-expert demonstrations into LIBERO-format HDF5 files.
+
+One file per (task, style), as LIBERO keeps one file per task. Episode i of a file uses seed
+`seed + i` for both the initial state and the expert's noise, so a file is reproducible.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterator
+
+import numpy as np
+
+from rollouts import tasks as T
+
+SUITE_EPISODES = 30          # per (task, style) in the default training suite
+SUITE_IMAGE_SIZE = 64        # the tiny VLA's input size; keeps the suite at a few hundred MB
+
+
+@dataclass(frozen=True)
+class CollectJob:
+    task: str
+    style: str
+    episodes: int
+    seed: int
+    out: Path
+    image_size: int = 128
+
+    def __post_init__(self) -> None:
+        T.parse_style(self.style, self.task)     # unknown task or style fails before any work
+
+    @property
+    def instruction(self) -> str:
+        return T.instruction_for(self.task, self.style)
+
+
+def suite_jobs(out_dir: Path, episodes: int = SUITE_EPISODES, seed: int = 0,
+               image_size: int = SUITE_IMAGE_SIZE) -> list[CollectJob]:
+    """The default training suite: every task at every speed, bowl tasks also at both heights."""
+    jobs = []
+    for index, task in enumerate(T.TASKS):
+        styles = ["", *T.SPEEDS] + (list(T.HEIGHTS) if T.get_task(task).has_height_style else [])
+        for style in styles:
+            name = f"{task}_{style or 'default'}.hdf5"
+            job_seed = seed + 10_000 * (len(jobs) + 1)   # distinct initial states per file
+            jobs.append(CollectJob(task, style, episodes, job_seed, out_dir / name, image_size))
+    return jobs
+
+
+def _episode_record(env, task: str, style: str, seed: int):
+    """Run one expert episode, recording LIBERO's per-step arrays (observation before each action)."""
+    from rollouts.datasets import EpisodeRecord
+    from rollouts.experts import run_expert
+
+    steps: dict[str, list] = {k: [] for k in ("states", "robot_states", "agent", "wrist", "eef", "grip", "joints")}
+
+    def record(obs, action):
+        steps["states"].append(env.get_sim_state())
+        steps["robot_states"].append(obs["robot_states"])
+        steps["agent"].append(obs["agentview_image"])
+        steps["wrist"].append(obs["robot0_eye_in_hand_image"])
+        steps["eef"].append(obs["robot0_eef_pos"])
+        steps["grip"].append(obs["robot0_gripper_qpos"])
+        steps["joints"].append(obs["robot0_joint_pos"])
+
+    result = run_expert(env, seed, on_step=record)
+    n = result.length
+    eef = np.array(steps["eef"])
+    ori = np.zeros((n, 3))                      # axis-angle of the world-aligned gripper frame
+    rewards = np.zeros(n)
+    dones = np.zeros(n, dtype=np.uint8)
+    rewards[-1], dones[-1] = float(result.success), 1
+    states = np.array(steps["states"])
+    return EpisodeRecord(
+        task=task, style=style, instruction=env.instruction, seed=seed, success=result.success,
+        actions=result.actions.astype(np.float64), states=states,
+        robot_states=np.array(steps["robot_states"]), rewards=rewards, dones=dones,
+        init_state=states[0].copy(), model_file=env.model_xml,
+        obs={"agentview_rgb": np.array(steps["agent"]), "eye_in_hand_rgb": np.array(steps["wrist"]),
+             "ee_pos": eef, "ee_ori": ori, "ee_states": np.concatenate([eef, ori], axis=1),
+             "gripper_states": np.array(steps["grip"]), "joint_states": np.array(steps["joints"])},
+    )
+
+
+def env_args_for(job: CollectJob) -> dict:
+    return {"type": 1, "env_name": "vla_steer/Tabletop-v0", "problem_name": job.task,
+            "env_kwargs": {"task": job.task, "style": job.style, "image_size": job.image_size,
+                           "control_freq": 20, "camera_names": ["agentview", "robot0_eye_in_hand"]}}
+
+
+def collect(job: CollectJob, progress: Callable[[], object] | None = None,
+            only_successes: bool = False) -> Path:
+    """Write `job.episodes` expert episodes to `job.out` (atomically)."""
+    from rollouts.datasets import write_demos
+    from rollouts.env import TabletopEnv
+
+    env = TabletopEnv(job.task, job.style, image_size=job.image_size)
+
+    def episodes() -> Iterator:
+        written, seed = 0, job.seed
+        while written < job.episodes:
+            record = _episode_record(env, job.task, job.style, seed)
+            seed += 1
+            if only_successes and not record.success:
+                continue
+            written += 1
+            yield record
+
+    try:
+        job.out.parent.mkdir(parents=True, exist_ok=True)
+        problem_info = {"problem_name": job.task, "domain_name": "vla_steer_tabletop",
+                        "language_instruction": job.instruction}
+        return write_demos(job.out, episodes(), env_args=env_args_for(job), problem_info=problem_info,
+                           progress=progress, provenance={"seed": job.seed, "style": job.style,
+                                                          "only_successes": only_successes})
+    finally:
+        env.close()
+
+
+def _collect_in_worker(job: CollectJob) -> tuple[str, int]:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    collect(job, only_successes=True)
+    return str(job.out), job.episodes
+
+
+def collect_suite(out_dir: Path, episodes: int = SUITE_EPISODES, seed: int = 0, workers: int = 2,
+                  image_size: int = SUITE_IMAGE_SIZE, quiet: bool = False) -> list[Path]:
+    """Collect the default suite with a process pool; files already complete are kept (resume)."""
+    from multiprocessing import get_context
+
+    from tqdm import tqdm
+
+    from rollouts.datasets import DatasetError, validate_demos
+
+    jobs = suite_jobs(Path(out_dir), episodes, seed, image_size)
+    todo = []
+    for job in jobs:
+        try:
+            if job.out.exists() and len(validate_demos(job.out)) == job.episodes:
+                continue                            # finished by an earlier run
+        except DatasetError:
+            pass                                    # unreadable: collect it again
+        todo.append(job)
+    bar = tqdm(total=sum(j.episodes for j in jobs), initial=sum(j.episodes for j in jobs if j not in todo),
+               desc="collect suite", unit="ep", disable=quiet)
+    with get_context("spawn").Pool(max(1, workers)) as pool:
+        for path, n in pool.imap_unordered(_collect_in_worker, todo):
+            bar.update(n)
+            bar.set_postfix_str(Path(path).name)
+    bar.close()
+    manifest = {"episodes_per_file": episodes, "seed": seed, "image_size": image_size,
+                "files": [{"file": j.out.name, "task": j.task, "style": j.style, "seed": j.seed,
+                           "instruction": j.instruction} for j in jobs]}
+    _write_json_atomic(Path(out_dir) / "suite.json", manifest)
+    return [j.out for j in jobs]
+
+
+def _write_json_atomic(path: Path, payload: dict) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(payload, indent=2))
+    tmp.replace(path)

@@ -1,0 +1,223 @@
+"""Scripted experts for every task, with speed and carrying-height styles.
+
+An expert is a sequence of phases (reach a point, grip, wait); each step it reads the simulator
+(privileged state, as a demonstrator would see the scene) and emits a LIBERO 7-D action that moves
+the gripper toward the phase's target at the style's speed. Small action noise and per-episode
+waypoint jitter keep demonstrations from being identical.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from rollouts import tasks as T
+from rollouts.env import MAX_SPEED, CONTROL_HZ, TabletopEnv
+
+STEP_METRES = MAX_SPEED / CONTROL_HZ      # displacement per step at |a| = 1
+SPEED_SCALE = {"slowly": 0.3, "": 0.6, "quickly": 1.0}
+GRIP_WAIT_STEPS = {"slowly": 10, "": 6, "quickly": 4}
+CARRY_HEIGHT = {"low": 0.07, "": 0.15, "high": 0.30}   # grip-site height while carrying the bowl
+OPEN, HALF_OPEN, CLOSED = -1.0, 0.0, 1.0
+
+# Geometry the experts rely on (metres / radians), matched to scenes/tabletop_kitchen.xml.
+HANDLE_ABOVE = 0.07
+KNOB_PUSH_RADIUS = 0.045
+KNOB_LEVER_Z = 0.055
+KNOB_BEHIND = 0.7          # angle between the finger and the lever while pushing
+KNOB_AHEAD = 0.35          # the push target leads the lever by this angle, so contact force stays up
+BOWL_GRASP_Z = 0.03
+BESIDE_OFFSET = 0.13
+
+
+Target = Callable[[TabletopEnv], np.ndarray]
+
+
+@dataclass
+class Phase:
+    name: str
+    target: Target | None          # None: hold still
+    gripper: float
+    until: Callable[[TabletopEnv, np.ndarray | None, int], bool]
+    frozen: bool = False           # evaluate the target once, on entering the phase
+    max_steps: int = 150
+
+
+def reached(tol: float):
+    return lambda env, target, steps: target is not None and np.linalg.norm(env.eef_pos() - target) < tol
+
+
+def waited(n: int):
+    return lambda env, target, steps: steps >= n
+
+
+class ScriptedExpert:
+    """Runs a task's phases in closed loop; `act(env)` returns the next 7-D action."""
+
+    def __init__(self, env: TabletopEnv, rng: np.random.Generator, noise: float = 0.04):
+        self.env, self.rng, self.noise = env, rng, noise
+        style = env.style
+        self.speed = SPEED_SCALE[style.speed] * rng.uniform(0.92, 1.05)
+        self.wait = GRIP_WAIT_STEPS[style.speed]
+        self.carry_z = CARRY_HEIGHT[style.height] + rng.uniform(-0.01, 0.01)
+        self.jitter = rng.uniform(-0.003, 0.003, size=3)
+        self.phases = PLANS[env.task.name](self)
+        self._index, self._steps, self._target = 0, 0, None
+        self._enter_phase()
+
+    @property
+    def phase(self) -> str:
+        return self.phases[self._index].name if self._index < len(self.phases) else "done"
+
+    def act(self) -> np.ndarray:
+        self._advance()
+        if self._index >= len(self.phases):
+            return np.array([0, 0, 0, 0, 0, 0, self.phases[-1].gripper], dtype=np.float64)
+        phase = self.phases[self._index]
+        target = self._current_target(phase)
+        move = np.zeros(3) if target is None else self._velocity_towards(target)
+        self._steps += 1
+        return np.concatenate([move, np.zeros(3), [phase.gripper]])
+
+    # ----- internals -----------------------------------------------------------------------
+    def _advance(self) -> None:
+        while self._index < len(self.phases):
+            phase = self.phases[self._index]
+            target = self._current_target(phase)
+            if phase.until(self.env, target, self._steps) or self._steps >= phase.max_steps:
+                self._index += 1
+                self._enter_phase()
+            else:
+                return
+
+    def _enter_phase(self) -> None:
+        self._steps = 0
+        if self._index < len(self.phases):
+            phase = self.phases[self._index]
+            self._target = phase.target(self.env) + self.jitter if phase.frozen and phase.target else None
+
+    def _current_target(self, phase: Phase) -> np.ndarray | None:
+        if phase.target is None:
+            return None
+        return self._target if phase.frozen else phase.target(self.env) + self.jitter
+
+    def _velocity_towards(self, target: np.ndarray) -> np.ndarray:
+        delta = target - self.env.eef_pos()
+        desired = delta / STEP_METRES * 0.7                  # proportional: slow down near the target
+        norm = np.linalg.norm(desired)
+        if norm > self.speed:
+            desired *= self.speed / norm
+        desired += self.rng.normal(0.0, self.noise * self.speed, size=3)
+        return np.clip(desired, -1.0, 1.0)
+
+
+# ----- plans -------------------------------------------------------------------------------
+def _above(point: np.ndarray, dz: float) -> np.ndarray:
+    return point + np.array([0.0, 0.0, dz])
+
+
+def _open_drawer(ex: ScriptedExpert) -> list[Phase]:
+    handle = lambda env: env.site_pos("handle_site")  # noqa: E731
+    return [
+        Phase("approach_handle", lambda env: _above(handle(env), HANDLE_ABOVE), HALF_OPEN, reached(0.012)),
+        Phase("lower_to_handle", handle, HALF_OPEN, reached(0.006)),
+        Phase("grip_handle", None, CLOSED, waited(ex.wait)),
+        Phase("pull", lambda env: handle(env) + [-0.05, 0.0, 0.0], CLOSED,
+              lambda env, target, steps: env.drawer_qpos() < T.DRAWER_OPEN_BELOW - 0.02, max_steps=200),
+        Phase("release", None, OPEN, waited(ex.wait)),
+        Phase("retreat", lambda env: _above(env.eef_pos(), 0.06), OPEN, reached(0.01), frozen=True),
+    ]
+
+
+def _close_drawer(ex: ScriptedExpert) -> list[Phase]:
+    in_front = lambda env: env.site_pos("handle_site") + [-0.045, 0.0, 0.0]  # noqa: E731
+    return [
+        Phase("approach_front", lambda env: _above(in_front(env), HANDLE_ABOVE), CLOSED, reached(0.012)),
+        Phase("lower_in_front", in_front, CLOSED, reached(0.006)),
+        Phase("push", lambda env: env.site_pos("handle_site") + [0.05, 0.0, 0.0], CLOSED,
+              lambda env, target, steps: env.drawer_qpos() > T.DRAWER_CLOSED_ABOVE + 0.005, max_steps=200),
+        Phase("retreat", lambda env: env.eef_pos() + [-0.05, 0.0, 0.05], CLOSED, reached(0.01), frozen=True),
+    ]
+
+
+def _knob_point(env: TabletopEnv, angle: float) -> np.ndarray:
+    centre = env.knob_center()
+    # The lever points along -x at angle 0 and rotates counter-clockwise seen from above.
+    return np.array([centre[0] - KNOB_PUSH_RADIUS * np.cos(angle),
+                     centre[1] - KNOB_PUSH_RADIUS * np.sin(angle), KNOB_LEVER_Z])
+
+
+def _turn_knob(ex: ScriptedExpert, direction: float, done: Callable[[TabletopEnv], bool]) -> list[Phase]:
+    behind = lambda env, extra=0.0: env.knob_qpos() - direction * (KNOB_BEHIND + extra)  # noqa: E731
+    start = lambda env: _knob_point(env, behind(env, 0.15))  # noqa: E731
+    return [
+        Phase("approach_knob", lambda env: _above(start(env), 0.07), CLOSED, reached(0.01)),
+        Phase("lower_beside_lever", start, CLOSED, reached(0.006)),
+        Phase("push_lever", lambda env: _knob_point(env, env.knob_qpos() + direction * KNOB_AHEAD),
+              CLOSED, lambda env, target, steps: done(env), max_steps=200),
+        Phase("retreat", lambda env: _above(env.eef_pos(), 0.07), CLOSED, reached(0.01), frozen=True),
+    ]
+
+
+def _stove_on(ex: ScriptedExpert) -> list[Phase]:
+    return _turn_knob(ex, +1.0, lambda env: env.knob_qpos() >= T.KNOB_ON_AT + 0.1)
+
+
+def _stove_off(ex: ScriptedExpert) -> list[Phase]:
+    return _turn_knob(ex, -1.0, lambda env: env.knob_qpos() < T.KNOB_OFF_BELOW - 0.08)
+
+
+def _move_bowl(ex: ScriptedExpert, goal: Target, place_z: float) -> list[Phase]:
+    bowl = lambda env: env.body_pos("bowl")  # noqa: E731
+    at_height = lambda point, z: np.array([point[0], point[1], z])  # noqa: E731
+    return [
+        Phase("approach_bowl", lambda env: at_height(bowl(env), 0.13), OPEN, reached(0.012)),
+        Phase("lower_to_bowl", lambda env: at_height(bowl(env), BOWL_GRASP_Z), OPEN, reached(0.005)),
+        Phase("grasp", None, CLOSED, waited(ex.wait)),
+        Phase("lift", lambda env: at_height(env.eef_pos(), ex.carry_z), CLOSED, reached(0.01), frozen=True),
+        Phase("carry", lambda env: at_height(goal(env), ex.carry_z), CLOSED, reached(0.008), frozen=True),
+        Phase("lower_to_place", lambda env: at_height(goal(env), place_z), CLOSED, reached(0.006), frozen=True),
+        Phase("release", None, OPEN, waited(ex.wait)),
+        Phase("retreat", lambda env: _above(env.eef_pos(), 0.08), OPEN, reached(0.01), frozen=True),
+    ]
+
+
+def _plate(env: TabletopEnv) -> np.ndarray:
+    return env.body_pos("plate")
+
+
+PLANS: dict[str, Callable[[ScriptedExpert], list[Phase]]] = {
+    "open_drawer": _open_drawer,
+    "close_drawer": _close_drawer,
+    "stove_on": _stove_on,
+    "stove_off": _stove_off,
+    "bowl_on_plate": lambda ex: _move_bowl(ex, _plate, 0.045),
+    "bowl_front_of_plate": lambda ex: _move_bowl(ex, lambda env: _plate(env) + [-BESIDE_OFFSET, 0, 0], 0.034),
+    "bowl_behind_plate": lambda ex: _move_bowl(ex, lambda env: _plate(env) + [BESIDE_OFFSET, 0, 0], 0.034),
+}
+
+
+@dataclass
+class EpisodeResult:
+    success: bool
+    length: int
+    actions: np.ndarray
+    eef_positions: np.ndarray     # (T+1, 3): before the first and after every action
+
+
+def run_expert(env: TabletopEnv, seed: int, on_step: Callable | None = None) -> EpisodeResult:
+    """One seeded expert episode; `on_step(obs, action)` is called before every env.step."""
+    obs, _ = env.reset(seed=seed)
+    expert = ScriptedExpert(env, np.random.default_rng([seed, 7]))
+    actions, positions, success = [], [env.eef_pos()], False
+    for _ in range(env.max_steps):
+        action = expert.act()
+        if on_step is not None:
+            on_step(obs, action)
+        obs, _, success, truncated, _ = env.step(action)
+        actions.append(action)
+        positions.append(env.eef_pos())
+        if success or truncated:
+            break
+    return EpisodeResult(bool(success), len(actions), np.array(actions), np.array(positions))

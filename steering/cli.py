@@ -1,0 +1,110 @@
+"""The `vla-steer` command. It only parses arguments and calls library functions.
+
+Heavy imports (torch, mujoco, h5py, sae_lens, matplotlib) happen inside each command so that
+`vla-steer --help` stays instant.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from steering.errors import VlaSteerError
+
+app = typer.Typer(
+    name="vla-steer",
+    help="Look inside Vision-Language-Action policies and steer them at inference time.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+
+@app.command("tasks")
+def tasks_command() -> None:
+    """List the embedded scene's tasks, their instructions and the style modifiers."""
+    from rollouts.tasks import describe_tasks
+
+    typer.echo(describe_tasks())
+
+
+@app.command("collect")
+def collect_command(
+    out: Path = typer.Option(..., "--out", help="HDF5 file (one task) or directory (--suite)."),
+    task: Optional[str] = typer.Option(None, "--task", help="Task name (see `vla-steer tasks`)."),
+    style: str = typer.Option("", "--style", help="slowly|quickly, and low|high for bowl tasks, e.g. 'quickly,high'."),
+    episodes: int = typer.Option(50, "--episodes", min=1),
+    seed: int = typer.Option(0, "--seed"),
+    suite: Optional[str] = typer.Option(None, "--suite", help="'default': every task and style, into --out/."),
+    image_size: Optional[int] = typer.Option(None, "--image-size", min=16, help="Camera resolution (default 128; suite 64)."),
+    workers: int = typer.Option(2, "--workers", min=1, help="Processes for --suite."),
+    quiet: bool = typer.Option(False, "--quiet"),
+) -> None:
+    """Collect scripted-expert demonstrations in LIBERO's HDF5 schema."""
+    from rollouts import collect as C
+    from steering.errors import UnknownNameError
+
+    if suite is not None:
+        if suite != "default":
+            raise UnknownNameError("suite", suite, ["default"])
+        size = image_size or C.SUITE_IMAGE_SIZE
+        eps = episodes if episodes != 50 else C.SUITE_EPISODES
+        paths = C.collect_suite(out, eps, seed, workers, size, quiet)
+        typer.echo(f"wrote {len(paths)} files to {out}/ (manifest: {out / 'suite.json'})")
+        return
+    if task is None:
+        from rollouts.tasks import TASKS
+
+        raise UnknownNameError("task (give --task NAME or --suite default)", "", sorted(TASKS))
+    from tqdm import tqdm
+
+    job = C.CollectJob(task, style, episodes, seed, out, image_size or 128)
+    with tqdm(total=episodes, desc=f"collect {task}", unit="ep", disable=quiet) as bar:
+        path = C.collect(job, progress=bar.update)
+    typer.echo(f"wrote {episodes} demos to {path}")
+
+
+@app.command("render-demo")
+def render_demo_command(
+    demos: Path = typer.Argument(..., help="LIBERO-format HDF5 file."),
+    out: Path = typer.Option(..., "--out", help="Output GIF."),
+    demo: str = typer.Option("0", "--demo", help="Demo index or name (demo_3)."),
+    camera: str = typer.Option("agentview_rgb", "--camera", help="agentview_rgb or eye_in_hand_rgb."),
+    fps: int = typer.Option(20, "--fps", min=1),
+    scale: int = typer.Option(2, "--scale", min=1),
+) -> None:
+    """Write a GIF of a stored episode."""
+    from rollouts.datasets import render_demo_gif
+
+    which: int | str = int(demo) if demo.lstrip("-").isdigit() else demo
+    path = render_demo_gif(demos, which, out, camera=camera, fps=fps, scale=scale)
+    typer.echo(f"wrote {path}")
+
+
+def main(argv: Optional[list[str]] = None) -> None:
+    """Entry point: user errors print one clear message and exit with code 2."""
+    try:
+        app(args=argv, standalone_mode=False)
+    except VlaSteerError as err:
+        typer.echo(f"error: {err}", err=True)
+        sys.exit(2)
+    except typer.Exit as exit_:
+        sys.exit(exit_.exit_code)
+    except KeyboardInterrupt:
+        typer.echo("interrupted", err=True)
+        sys.exit(130)
+    except Exception as err:  # click usage errors carry their own exit code
+        import click
+
+        if isinstance(err, click.exceptions.ClickException):
+            err.show()
+            sys.exit(err.exit_code)
+        if isinstance(err, click.exceptions.Abort):
+            sys.exit(1)
+        raise
+
+
+if __name__ == "__main__":
+    main()

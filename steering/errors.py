@@ -1,0 +1,22 @@
+"""Errors a user can cause. The CLI prints their message (no traceback) and exits with code 2."""
+from __future__ import annotations
+
+
+class VlaSteerError(Exception):
+    """Base class: the message names the file, key or value and what was expected."""
+
+
+class DatasetError(VlaSteerError):
+    """A demonstration file that is missing, unreadable or not in LIBERO's schema."""
+
+
+class UnknownNameError(VlaSteerError):
+    """An unknown task, style, preset or other name; the message lists the valid ones."""
+
+    def __init__(self, kind: str, value: str, valid: list[str] | tuple[str, ...]):
+        self.kind, self.value, self.valid = kind, value, list(valid)
+        super().__init__(f"unknown {kind} {value!r}; expected one of: {', '.join(self.valid)}")
+
+
+class ModelError(VlaSteerError):
+    """A model directory or module that lacks a file, a key or an expected layout."""

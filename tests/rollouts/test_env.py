@@ -1,0 +1,110 @@
+"""The tabletop env: LIBERO observations, exact state round-trips, seeded resets, task-valid starts."""
+import gymnasium as gym
+import mujoco
+import numpy as np
+import pytest
+
+from rollouts import tasks as T
+from rollouts.env import MAX_SPEED, TabletopEnv, scene_path
+
+
+@pytest.fixture
+def env():
+    e = TabletopEnv("open_drawer", image_size=32)
+    yield e
+    e.close()
+
+
+def test_gymnasium_make_and_libero_observation_names():
+    env = gym.make("vla_steer/Tabletop-v0", task="stove_on", image_size=48)
+    obs, info = env.reset(seed=3)
+    assert obs["agentview_image"].shape == (48, 48, 3) and obs["agentview_image"].dtype == np.uint8
+    assert obs["robot0_eye_in_hand_image"].shape == (48, 48, 3)
+    # robot_states is LIBERO's order: gripper qpos (2), eef pos (3), eef quat (4).
+    np.testing.assert_array_equal(obs["robot_states"][:2], obs["robot0_gripper_qpos"])
+    np.testing.assert_array_equal(obs["robot_states"][2:5], obs["robot0_eef_pos"])
+    np.testing.assert_array_equal(obs["robot_states"][5:], obs["robot0_eef_quat"])
+    assert info["instruction"] == "turn on the stove"
+    assert env.observation_space.contains(obs)
+    env.close()
+
+
+def test_sim_state_is_time_qpos_qvel_and_restores_exactly(env):
+    env.reset(seed=0)
+    for _ in range(5):
+        env.step(np.array([0.3, -0.2, -0.4, 0, 0, 0, 1.0]))
+    state = env.get_sim_state()
+    model = mujoco.MjModel.from_xml_path(str(scene_path()))  # widths from MuJoCo itself
+    assert state.shape == (1 + model.nq + model.nv,)
+    assert state[0] == pytest.approx(env.data.time)
+    np.testing.assert_array_equal(state[1:1 + model.nq], env.data.qpos)
+
+    actions = [np.array([0.5, 0.1, -0.2, 0, 0, 0, -1.0]), np.array([-0.2, 0.4, 0.3, 0, 0, 0, 0.5])] * 4
+    first = [env.step(a)[0]["robot0_eef_pos"] for a in actions]
+    after_first = env.get_sim_state()
+    env.set_sim_state(state)
+    second = [env.step(a)[0]["robot0_eef_pos"] for a in actions]
+    np.testing.assert_array_equal(np.array(first), np.array(second))
+    np.testing.assert_array_equal(after_first, env.get_sim_state())
+
+
+def test_seeded_reset_is_reproducible_and_varies_across_seeds(env):
+    a = env.reset(seed=11)[0]["agentview_image"], env.get_sim_state()
+    b = env.reset(seed=11)[0]["agentview_image"], env.get_sim_state()
+    c = env.reset(seed=12)[0]["agentview_image"], env.get_sim_state()
+    np.testing.assert_array_equal(a[1], b[1])
+    np.testing.assert_array_equal(a[0], b[0])
+    assert not np.allclose(a[1], c[1])
+
+
+@pytest.mark.parametrize("task", sorted(T.TASKS))
+def test_initial_states_make_each_task_meaningful(task):
+    env = TabletopEnv(task, render_images=False)
+    for seed in range(5):
+        env.reset(seed=seed)
+        assert not env.is_success(), f"{task} already solved at reset (seed {seed})"
+        if task == "close_drawer":
+            assert env.drawer_qpos() < T.DRAWER_OPEN_BELOW
+        if task == "stove_off":
+            assert env.knob_qpos() >= T.KNOB_ON_AT
+        bowl, plate = env.body_pos("bowl"), env.body_pos("plate")
+        assert np.hypot(*(bowl - plate)[:2]) > 0.1          # bowl starts off the plate
+        assert 0.0 < bowl[2] < 0.03                          # resting on the table
+
+
+def test_translation_is_a_velocity_and_rotation_dims_are_ignored(env):
+    env.reset(seed=0)
+    state = env.get_sim_state()
+    start = env.eef_pos()
+    for _ in range(10):
+        env.step(np.array([1.0, 0, 0, 0, 0, 0, -1]))
+    moved = env.eef_pos() - start
+    # 10 steps of 0.05 s at MAX_SPEED, less the actuator's short rise time.
+    assert 0.8 * 10 * 0.05 * MAX_SPEED < moved[0] <= 10 * 0.05 * MAX_SPEED * 1.01
+    env.set_sim_state(state)
+    for _ in range(10):
+        env.step(np.array([1.0, 0, 0, 1, -1, 1, -1]))
+    np.testing.assert_allclose(env.eef_pos() - start, moved, atol=1e-9)
+
+
+def test_gripper_sign_follows_libero(env):
+    env.reset(seed=0)
+    for _ in range(10):
+        env.step(np.array([0, 0, 0, 0, 0, 0, 1.0]))          # +1 closes
+    closed = env.gripper_qpos()
+    for _ in range(10):
+        env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))         # -1 opens
+    opened = env.gripper_qpos()
+    assert abs(closed[0]) < 0.005 and opened[0] > 0.035 and opened[1] < -0.035
+
+
+def test_burner_glows_only_when_stove_is_on():
+    env = TabletopEnv("stove_off", image_size=64)
+    env.reset(seed=0)
+    lit = env.render()
+    env.data.qpos[env._ids.knob_qpos] = 0.0
+    mujoco.mj_forward(env.model, env.data)
+    unlit = env.render()
+    red_excess = lambda img: int(((img[..., 0].astype(int) - img[..., 1]) > 120).sum())  # noqa: E731
+    assert red_excess(lit) > red_excess(unlit) + 10
+    env.close()
