@@ -5,7 +5,6 @@ One file per (task, style), as LIBERO keeps one file per task. Episode i of a fi
 """
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,6 +13,7 @@ from typing import Callable, Iterator
 import numpy as np
 
 from rollouts import tasks as T
+from steering.files import write_json_atomic
 
 SUITE_EPISODES = 30          # per (task, style) in the default training suite
 SUITE_IMAGE_SIZE = 64        # the tiny VLA's input size; keeps the suite at a few hundred MB
@@ -153,11 +153,5 @@ def collect_suite(out_dir: Path, episodes: int = SUITE_EPISODES, seed: int = 0, 
     manifest = {"episodes_per_file": episodes, "seed": seed, "image_size": image_size,
                 "files": [{"file": j.out.name, "task": j.task, "style": j.style, "seed": j.seed,
                            "instruction": j.instruction} for j in jobs]}
-    _write_json_atomic(Path(out_dir) / "suite.json", manifest)
+    write_json_atomic(Path(out_dir) / "suite.json", manifest)
     return [j.out for j in jobs]
-
-
-def _write_json_atomic(path: Path, payload: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(payload, indent=2))
-    tmp.replace(path)

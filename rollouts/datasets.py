@@ -18,10 +18,8 @@ from __future__ import annotations
 
 import json
 import operator
-import os
 import re
 from collections.abc import Callable, Iterable, Iterator, Mapping
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,7 +27,8 @@ from typing import Any
 import h5py
 import numpy as np
 
-from steering.errors import DatasetError, VlaSteerError
+from steering.errors import DatasetError
+from steering.files import atomic_path
 
 # --- schema constants: the exact LIBERO key sets ------------------------------------------------
 LIBERO_DATA_ATTRS: tuple[str, ...] = ("problem_info", "env_args", "bddl_file_content", "num_demos", "total")
@@ -94,22 +93,6 @@ def _toolkit_version() -> str:
         return version("vla-steer")
     except PackageNotFoundError:
         return "0+unknown"
-
-
-@contextmanager
-def _atomic_path(path: Path) -> Iterator[Path]:
-    """Yield a temp path beside ``path``; rename it over ``path`` only if the body completes.
-
-    Same directory so the rename is atomic; BaseException so Ctrl-C also cleans up.
-    """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 # --- write side ------------------------------------------------------------------------------
@@ -206,7 +189,7 @@ def write_demos(
     path = Path(path)
     if "language_instruction" not in problem_info:
         raise _error(path, "data", "problem_info", "expected a mapping with 'language_instruction'")
-    with _atomic_path(path) as tmp:
+    with atomic_path(path) as tmp:
         with h5py.File(tmp, "w", libver=_LIBVER) as f:
             data = f.create_group("data")
             total, seeds = 0, []
@@ -498,25 +481,12 @@ def validate_demos(path: Path | str) -> list[str]:
 # --- GIF -------------------------------------------------------------------------------------
 def render_demo_gif(path: Path | str, demo: str | int, out: Path | str, camera: str = "agentview_rgb",
                     fps: int = 20, scale: int = 2) -> Path:
-    """Write an animated GIF of a stored episode's frames (upright), atomically.
+    """Write an animated GIF of a stored episode's frames (upright), atomically."""
+    from rollouts.media import write_gif
 
-    Pillow merges identical consecutive frames into one longer frame, so timing is exact but the
-    GIF can have fewer frames than the episode when the scene is static.
-    """
-    from PIL import Image
-
-    if fps <= 0 or int(scale) != scale or scale < 1:
-        raise VlaSteerError(
-            f"render_demo_gif: expected fps > 0 and an integer scale >= 1, got fps={fps}, scale={scale}")
     with open_demos(path) as f:
         stored = f.demo(demo)
         frames = stored.images(camera, upright=True)
         if len(frames) == 0:
             raise stored._fail(f"obs/{camera}", "expected at least one frame, got none")
-    size = (frames.shape[2] * scale, frames.shape[1] * scale)
-    pil = [Image.fromarray(frame).resize(size, Image.Resampling.NEAREST) for frame in frames]
-    out = Path(out)
-    with _atomic_path(out) as tmp:
-        pil[0].save(tmp, format="GIF", save_all=True, append_images=pil[1:],
-                    duration=max(10, round(1000 / fps)), loop=0)
-    return out
+    return write_gif(frames, out, fps=fps, scale=scale)

@@ -77,6 +77,9 @@ class TabletopEnv(gym.Env):
         action = np.clip(np.asarray(action, dtype=np.float64).reshape(7), -1.0, 1.0)
         self._apply_action(action)
         mujoco.mj_step(self.model, self.data, nstep=PHYSICS_SUBSTEPS)
+        # mj_step leaves positions-derived quantities one substep stale; observations, rendering and
+        # success must all describe the state that get_sim_state() returns.
+        mujoco.mj_forward(self.model, self.data)
         self._steps += 1
         success = self.is_success()
         truncated = self._steps >= self.max_steps and not success

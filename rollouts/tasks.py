@@ -70,6 +70,7 @@ def get_task(name: str) -> Task:
 
 def parse_style(text: str | None, task: str | None = None) -> Style:
     """'quickly', 'slowly,high', '' or 'default' -> Style; height words only for bowl tasks."""
+    task_info = get_task(task) if task is not None else None
     words = [w.strip() for w in (text or "").replace("+", ",").split(",") if w.strip()]
     speed = height = ""
     for word in words:
@@ -81,7 +82,7 @@ def parse_style(text: str | None, task: str | None = None) -> Style:
             height = word
         else:
             raise UnknownNameError("style", word, ("default",) + STYLE_WORDS)
-    if height and task is not None and not get_task(task).has_height_style:
+    if height and task_info is not None and not task_info.has_height_style:
         raise UnknownNameError(f"style for task {task!r}", height, ("default",) + SPEEDS)
     return Style(speed, height)
 

@@ -83,27 +83,27 @@ def render_demo_command(
     typer.echo(f"wrote {path}")
 
 
+@app.command("inspect")
+def inspect_command(
+    model: Path = typer.Argument(..., help="Local model directory (tiny VLA, base LM or HF causal LM)."),
+) -> None:
+    """Print a model's layers, widths, vocabulary, action tokens and resolved module paths."""
+    from interp.adapters.inspect import inspect_model
+
+    typer.echo(inspect_model(model))
+
+
 def main(argv: Optional[list[str]] = None) -> None:
-    """Entry point: user errors print one clear message and exit with code 2."""
+    """Entry point: user errors print one clear message (no traceback) and exit with code 2.
+
+    Typer handles usage errors itself (exit 2) and Ctrl-C ("Aborted!", exit 1); our own errors
+    propagate out of it and are reported here.
+    """
     try:
-        app(args=argv, standalone_mode=False)
+        app(args=argv)
     except VlaSteerError as err:
         typer.echo(f"error: {err}", err=True)
         sys.exit(2)
-    except typer.Exit as exit_:
-        sys.exit(exit_.exit_code)
-    except KeyboardInterrupt:
-        typer.echo("interrupted", err=True)
-        sys.exit(130)
-    except Exception as err:  # click usage errors carry their own exit code
-        import click
-
-        if isinstance(err, click.exceptions.ClickException):
-            err.show()
-            sys.exit(err.exit_code)
-        if isinstance(err, click.exceptions.Abort):
-            sys.exit(1)
-        raise
 
 
 if __name__ == "__main__":

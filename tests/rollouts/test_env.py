@@ -108,3 +108,16 @@ def test_burner_glows_only_when_stove_is_on():
     red_excess = lambda img: int(((img[..., 0].astype(int) - img[..., 1]) > 120).sum())  # noqa: E731
     assert red_excess(lit) > red_excess(unlit) + 10
     env.close()
+
+
+def test_style_words_enter_the_instruction_and_bad_names_list_valid_ones():
+    from steering.errors import UnknownNameError
+
+    assert T.instruction_for("open_drawer", "quickly") == "open the top drawer of the cabinet quickly"
+    assert T.instruction_for("bowl_on_plate", "slowly,high") == "put the bowl on the plate slowly, lifting it high"
+    assert T.parse_style("default") == T.Style()
+    for bad, task in (("fast", "open_drawer"), ("high", "stove_on")):
+        with pytest.raises(UnknownNameError, match="expected one of"):
+            T.parse_style(bad, task)
+    with pytest.raises(UnknownNameError, match="open_drawer"):
+        TabletopEnv("open_the_door")

@@ -1,0 +1,206 @@
+"""Load an adapter from a local model directory and describe it (``vla-steer inspect MODEL``).
+
+Directories are matched against :data:`ADAPTER_LOADERS` in order, fallbacks last. A new model
+family registers here: add an entry (or call :func:`register_loader`) whose ``detect(path)``
+recognises its directories and whose ``load(path)`` returns a :class:`VLAAdapter`. Nothing is
+ever downloaded: every load is ``local_files_only``, weights must be safetensors (no pickles),
+and remote code runs only when the caller passes ``trust_remote_code=True``.
+"""
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from interp.adapters.base import VLAAdapter
+from steering.errors import ModelError
+
+#: The file whose presence marks a directory saved by the embedded tiny VLA.
+TINY_VLA_MARKER = "vla_steer_tiny_vla.json"
+#: The module that will hold the tiny VLA's adapter; it must define ``load(path) -> VLAAdapter``.
+TINY_VLA_MODULE = "interp.adapters.tiny_vla"
+SAFETENSORS_FILES = ("model.safetensors", "model.safetensors.index.json")
+TOKENIZER_FILES = ("tokenizer.json", "tokenizer_config.json", "tokenizer.model")
+
+
+@dataclass(frozen=True)
+class AdapterLoader:
+    """``detect(path)``: does this loader own the directory? ``load(path, **options)``: build the
+    adapter (options: ``trust_remote_code``). Fallback loaders are tried after all others."""
+
+    detect: Callable[[Path], bool]
+    load: Callable[..., VLAAdapter]
+    description: str
+    fallback: bool = False
+
+
+def read_config(path: Path) -> dict[str, Any]:
+    """``path/config.json`` as a dict; ModelError naming the file when missing or malformed."""
+    config_file = path / "config.json"
+    if not config_file.is_file():
+        raise ModelError(f"{config_file} is missing: a model directory needs config.json")
+    try:
+        config = json.loads(config_file.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ModelError(f"{config_file} is not valid JSON: {err}") from err
+    if not isinstance(config, dict):
+        raise ModelError(f"{config_file} holds a {type(config).__name__}; expected a JSON object")
+    return config
+
+
+def _config_field(path: Path, key: str) -> Any:
+    config_file = path / "config.json"
+    if not config_file.is_file():
+        return None
+    try:
+        return json.loads(config_file.read_text()).get(key)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
+        return None  # the fallback loader reports the malformed file
+
+
+# ---- loaders --------------------------------------------------------------------------------
+def _load_tiny_vla(path: Path, **options: Any) -> VLAAdapter:
+    if importlib.util.find_spec(TINY_VLA_MODULE) is None:
+        raise ModelError(f"{path} is a tiny-VLA directory ({TINY_VLA_MARKER}) but {TINY_VLA_MODULE} is not installed")
+    return importlib.import_module(TINY_VLA_MODULE).load(path)
+
+
+def _refuse_openvla(path: Path, **options: Any) -> VLAAdapter:
+    raise ModelError(
+        f"{path / 'config.json'} is an OpenVLA checkpoint (model_type 'openvla'): its remote code needs "
+        "transformers 4.40 and timm 0.9, so load it in that environment (trust_remote_code=True) and wrap "
+        "the module with interp.adapters.OpenVLAAdapter(model, processor.tokenizer, model.config.norm_stats[...])"
+    )
+
+
+def _refuse_lerobot(path: Path, **options: Any) -> VLAAdapter:
+    kind = _config_field(path, "type")
+    cls = "PI05Adapter" if kind == "pi05" else "SmolVLAAdapter"
+    raise ModelError(
+        f"{path / 'config.json'} is a lerobot {kind} policy: build it with lerobot (Python >= 3.12) and wrap "
+        f"the policy with interp.adapters.{cls}(policy, tokenizer)"
+    )
+
+
+def _hf_weights_file(path: Path) -> Path:
+    for name in SAFETENSORS_FILES:
+        if (path / name).is_file():
+            return path / name
+    pickled = [n for n in ("pytorch_model.bin", "pytorch_model.bin.index.json") if (path / n).is_file()]
+    note = f" ({pickled[0]} is a pickle and is not loaded)" if pickled else ""
+    raise ModelError(f"{path / SAFETENSORS_FILES[0]} is missing: no safetensors weights in {path}{note}")
+
+
+def _load_hf_causal_lm(path: Path, trust_remote_code: bool = False) -> VLAAdapter:
+    from transformers import AutoModelForCausalLM, AutoTokenizer
+    from transformers.models.auto.modeling_auto import MODEL_FOR_CAUSAL_LM_MAPPING_NAMES
+
+    from interp.adapters.hf_causal_lm import HFCausalLMAdapter
+
+    model_type = read_config(path).get("model_type")
+    if model_type not in MODEL_FOR_CAUSAL_LM_MAPPING_NAMES and not trust_remote_code:
+        raise ModelError(
+            f"{path / 'config.json'}: model_type {model_type!r} is not a causal LM transformers knows "
+            "(expected e.g. 'llama', 'gemma', 'qwen2', 'gpt2')"
+        )
+    _hf_weights_file(path)
+    try:
+        model = AutoModelForCausalLM.from_pretrained(
+            path, local_files_only=True, use_safetensors=True, trust_remote_code=trust_remote_code
+        )
+        tokenizer = None
+        if any((path / name).is_file() for name in TOKENIZER_FILES):
+            tokenizer = AutoTokenizer.from_pretrained(path, local_files_only=True, trust_remote_code=trust_remote_code)
+    except (OSError, ValueError, RuntimeError, KeyError) as err:
+        raise ModelError(f"cannot load the model in {path}: {err}") from err
+    return HFCausalLMAdapter(model.eval(), tokenizer)
+
+
+# Registry of directory loaders, tried in order (fallbacks last). The tiny VLA's entry is already
+# here: it dispatches to TINY_VLA_MODULE.load(path) once that module exists.
+ADAPTER_LOADERS: dict[str, AdapterLoader] = {
+    "tiny_vla": AdapterLoader(
+        lambda p: (p / TINY_VLA_MARKER).is_file(), _load_tiny_vla, f"directories holding {TINY_VLA_MARKER}"
+    ),
+    "openvla": AdapterLoader(
+        lambda p: _config_field(p, "model_type") == "openvla", _refuse_openvla, "OpenVLA checkpoints (explains)"
+    ),
+    "lerobot": AdapterLoader(
+        lambda p: _config_field(p, "type") in ("pi05", "smolvla"), _refuse_lerobot, "lerobot policies (explains)"
+    ),
+    "hf_causal_lm": AdapterLoader(
+        lambda p: True, _load_hf_causal_lm, "HF causal LM directories (config.json + safetensors)", fallback=True
+    ),
+}
+
+
+def register_loader(name: str, loader: AdapterLoader) -> None:
+    """Add or replace a loader; non-fallback loaders are tried before the HF fallback."""
+    ADAPTER_LOADERS[name] = loader
+
+
+def load_adapter(path: str | Path, trust_remote_code: bool = False) -> VLAAdapter:
+    """Build the adapter for a local model directory (never downloads)."""
+    path = Path(path)
+    if not path.exists():
+        raise ModelError(f"model directory not found: {path}")
+    if not path.is_dir():
+        raise ModelError(f"{path} is not a directory; expected a model directory with config.json")
+    ordered = sorted(ADAPTER_LOADERS.values(), key=lambda loader: loader.fallback)
+    loader = next(loader for loader in ordered if loader.detect(path))
+    return loader.load(path, trust_remote_code=True) if trust_remote_code else loader.load(path)
+
+
+# ---- description ----------------------------------------------------------------------------
+def _action_line(adapter: VLAAdapter) -> str:
+    ids = adapter.action_token_ids()
+    if not ids:
+        return "action tokens   none"
+    low, high = min(ids), max(ids)
+    return (
+        f"action tokens   {len(ids)}, ids {low}..{high} "
+        f"({adapter.describe_token(low)} .. {adapter.describe_token(high)})"
+    )
+
+
+def _group_lines(adapter: VLAAdapter) -> list[str]:
+    lines, paths = [], adapter.module_paths()
+    for name, group in adapter.layer_groups.items():
+        default = " (default)" if name == adapter.default_group else ""
+        lines.append(
+            f"layer group     {name}{default}: {group.n_layers} layers, d_model {group.d_model}, d_ffn {group.d_ffn}"
+        )
+        for key, value in paths.items():
+            owner, _, part = key.partition(".")
+            if owner == name and part:
+                lines.append(f"  {part:<12}  {value}")
+    return lines
+
+
+def describe_adapter(adapter: VLAAdapter) -> str:
+    """A human-readable summary of an adapter's structure and resolved paths."""
+    d_vocab, d_model = adapter.unembedding().shape
+    tokenizer = adapter.tokenizer
+    tok = f"tokenizer {len(tokenizer)} tokens" if tokenizer is not None else "no tokenizer"
+    paths = adapter.module_paths()
+    lines = [
+        f"model           {type(adapter.module).__name__} (adapter {adapter.name})",
+        f"vocabulary      {adapter.vocab_size} ids (unembedding {d_vocab} x {d_model}; {tok})",
+        _action_line(adapter),
+        *_group_lines(adapter),
+        f"decoder         {paths['decoder']}",
+        f"input embedding {paths['input_embedding']}",
+        f"unembedding     {paths['unembedding']}",
+    ]
+    return "\n".join(lines)
+
+
+def inspect_model(model: str | Path | VLAAdapter, trust_remote_code: bool = False) -> str:
+    """The text ``vla-steer inspect MODEL`` prints, for a directory or an adapter."""
+    if isinstance(model, VLAAdapter):
+        return describe_adapter(model)
+    adapter = load_adapter(model, trust_remote_code=trust_remote_code)
+    return f"source          {Path(model)}\n" + describe_adapter(adapter)
