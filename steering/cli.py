@@ -93,6 +93,36 @@ def inspect_command(
     typer.echo(inspect_model(model))
 
 
+@app.command("evaluate")
+def evaluate_command(
+    model: str = typer.Option(..., "--model", help="Model directory, or 'random' for the random-action baseline."),
+    task: str = typer.Option(..., "--task"),
+    style: str = typer.Option("", "--style"),
+    episodes: int = typer.Option(50, "--episodes", min=1),
+    seed: int = typer.Option(0, "--seed", help="Episode i starts from seed + i (paired across models)."),
+    out: Path = typer.Option(..., "--out", help="Run directory: episodes.jsonl, summary.json, gifs/."),
+    max_steps: int = typer.Option(400, "--max-steps", min=1),
+    gifs: int = typer.Option(0, "--gifs", min=0, help="Save GIFs of the first N episodes."),
+    quiet: bool = typer.Option(False, "--quiet"),
+) -> None:
+    """Run seeded closed-loop episodes of a policy; resumable (finished episodes are kept)."""
+    from rollouts.runner import EvalConfig, RandomPolicy, evaluate
+
+    config = EvalConfig(task, style, episodes, seed, max_steps, gifs=gifs)
+    if model == "random":
+        policy = RandomPolicy(seed)
+    else:
+        from interp.adapters.inspect import load_adapter
+
+        policy = load_adapter(Path(model))
+    summary = evaluate(policy, config, out, quiet=quiet)
+    low, high = summary["success_ci95"]
+    typer.echo(f"{task} {style or 'default'}: success {summary['successes']}/{summary['episodes'] - summary['errors']}"
+               f" = {summary['success_rate']:.0%} (95% CI {low:.0%}-{high:.0%}), errors {summary['errors']}, "
+               f"displacement/step {summary['displacement_per_step'] * 1000:.2f} mm, "
+               f"mean length {summary['length']:.0f} -> {out}/summary.json")
+
+
 def main(argv: Optional[list[str]] = None) -> None:
     """Entry point: user errors print one clear message (no traceback) and exit with code 2.
 
