@@ -28,7 +28,7 @@ import h5py
 import numpy as np
 
 from steering.errors import DatasetError
-from steering.files import atomic_path
+from steering.files import atomic_path, toolkit_version
 
 # --- schema constants: the exact LIBERO key sets ------------------------------------------------
 LIBERO_DATA_ATTRS: tuple[str, ...] = ("problem_info", "env_args", "bddl_file_content", "num_demos", "total")
@@ -84,15 +84,6 @@ def _json_default(obj: Any) -> Any:
     if isinstance(obj, Path):
         return str(obj)
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
-
-
-def _toolkit_version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("vla-steer")
-    except PackageNotFoundError:
-        return "0+unknown"
 
 
 # --- write side ------------------------------------------------------------------------------
@@ -202,7 +193,7 @@ def write_demos(
                     progress()
             if not seeds:
                 raise _error(path, "data", None, "expected at least one episode, the iterable yielded none")
-            version = _toolkit_version()
+            version = toolkit_version()
             data.attrs["problem_info"] = json.dumps(dict(problem_info), default=_json_default)
             data.attrs["env_args"] = json.dumps(dict(env_args), default=_json_default)
             data.attrs["bddl_file_content"] = bddl_file_content

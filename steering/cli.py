@@ -93,6 +93,29 @@ def inspect_command(
     typer.echo(inspect_model(model))
 
 
+@app.command("segment")
+def segment_command(
+    a: list[Path] = typer.Option(..., "--a", help="Demo file(s) of task A (LIBERO HDF5); repeat for several."),
+    b: list[Path] = typer.Option(..., "--b", help="Demo file(s) of task B."),
+    out: Path = typer.Option(..., "--out", help="Manifest JSON (a PNG figure is written beside it)."),
+    a_task: Optional[str] = typer.Option(None, "--a-task", help="Keep only this task's demos from --a files."),
+    b_task: Optional[str] = typer.Option(None, "--b-task", help="Keep only this task's demos from --b files."),
+    dim: Optional[int] = typer.Option(None, "--dim", help="Force this state column instead of selecting one."),
+    all_dims: bool = typer.Option(False, "--all-dims", help="The paper's rule over every state column."),
+    min_displacement: float = typer.Option(0.01, "--min-displacement"),
+    band: tuple[float, float] = typer.Option((0.05, 0.95), "--band", help="Progress fractions that open/close the band."),
+    buffer: int = typer.Option(3, "--buffer", min=0, help="Steps of padding around each band."),
+) -> None:
+    """Find the state dim that separates two tasks and cut each demo's progress band."""
+    from steering.contrastive import SegmentConfig, segment_files
+
+    config = SegmentConfig(min_displacement, tuple(band), buffer, force_dim=dim, all_dims=all_dims)
+    manifest = segment_files(a, b, out, a_task, b_task, config)
+    typer.echo(f"{manifest['a']} vs {manifest['b']}: state dim {manifest['dim']} = {manifest['dim_name']} "
+               f"(mean delta {manifest['mean_delta_a']:+.3f} vs {manifest['mean_delta_b']:+.3f}); "
+               f"{len(manifest['segments'])} segments -> {out}")
+
+
 @app.command("evaluate")
 def evaluate_command(
     model: str = typer.Option(..., "--model", help="Model directory, or 'random' for the random-action baseline."),

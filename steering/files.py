@@ -1,6 +1,7 @@
 """Atomic file writes: every artifact appears complete or not at all (DESIGN.md conventions)."""
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from contextlib import contextmanager
@@ -39,3 +40,27 @@ def _json_default(obj: Any) -> Any:
     if isinstance(obj, Path):
         return str(obj)
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def toolkit_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("vla-steer")
+    except PackageNotFoundError:
+        return "0+unknown"
+
+
+def file_sha256(path: Path | str) -> str:
+    """Content hash of a source file, for provenance records."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def provenance(sources: list[Path | str] | tuple = (), **extra: Any) -> dict[str, Any]:
+    """What every artifact records about how it was made: version, inputs' hashes, config, seed."""
+    return {"vla_steer_version": toolkit_version(),
+            "sources": {str(p): file_sha256(p) for p in sources}, **extra}
