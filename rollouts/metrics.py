@@ -72,3 +72,52 @@ def summarize(episodes: Sequence[dict], seed: int = 0) -> dict:
         summary[key] = float(np.mean(values)) if values else math.nan
         summary[f"{key}_ci95"] = bootstrap_mean_ci(values, seed)
     return summary
+
+
+# ----- paired comparisons between conditions (episode i of each condition shares its seed) --------
+def paired_comparison(treated: Sequence[float], control: Sequence[float], seed: int = 0,
+                      resamples: int = 2000) -> dict:
+    """Mean difference with a bootstrap interval over pairs, paired t and Wilcoxon p, Cohen's d_z."""
+    from scipy import stats
+
+    t, c = np.asarray(treated, dtype=np.float64), np.asarray(control, dtype=np.float64)
+    if t.shape != c.shape:
+        raise ValueError(f"paired samples must have equal length, got {len(t)} and {len(c)}")
+    diff = t - c
+    n = len(diff)
+    result = {"n": n, "mean_treated": _mean(t), "mean_control": _mean(c), "mean_difference": _mean(diff),
+              "relative_difference": _mean(diff) / _mean(c) if n and _mean(c) != 0 else math.nan,
+              "difference_ci95": bootstrap_mean_ci(diff, seed, resamples)}
+    sd = float(diff.std(ddof=1)) if n > 1 else 0.0
+    result["cohens_dz"] = _mean(diff) / sd if sd > 0 else (0.0 if _mean(diff) == 0 else math.inf)
+    if n > 1 and sd > 0:
+        result["p_paired_t"] = float(stats.ttest_rel(t, c).pvalue)
+        result["p_wilcoxon"] = float(stats.wilcoxon(diff).pvalue) if np.any(diff != 0) else 1.0
+    else:
+        result["p_paired_t"] = result["p_wilcoxon"] = 1.0 if _mean(diff) == 0 else 0.0
+    return result
+
+
+def mcnemar_exact(treated: Sequence[bool], control: Sequence[bool]) -> dict:
+    """Paired success: exact McNemar test on the discordant pairs."""
+    from scipy import stats
+
+    t, c = np.asarray(treated, dtype=bool), np.asarray(control, dtype=bool)
+    gained, lost = int((t & ~c).sum()), int((~t & c).sum())
+    p = float(stats.binomtest(gained, gained + lost, 0.5).pvalue) if gained + lost else 1.0
+    return {"n": len(t), "success_treated": float(t.mean()) if len(t) else math.nan,
+            "success_control": float(c.mean()) if len(c) else math.nan,
+            "gained": gained, "lost": lost, "p_mcnemar": p}
+
+
+def length_controlled_displacement(positions_a: np.ndarray, positions_b: np.ndarray) -> tuple[float, float]:
+    """Displacement per step of both episodes over their common length only.
+
+    A slower policy that runs longer accumulates more steps of slow motion; comparing the two over
+    the shorter episode's steps removes that length effect (the reproduction in anchors.md).
+    """
+    steps = min(len(positions_a), len(positions_b)) - 1
+    if steps < 1:
+        return 0.0, 0.0
+    per_step = lambda p: float(np.linalg.norm(np.diff(np.asarray(p)[:steps + 1], axis=0), axis=1).mean())  # noqa: E731
+    return per_step(positions_a), per_step(positions_b)
