@@ -17,12 +17,14 @@ $(STAMP): pyproject.toml | system-deps
 	$(BIN)/pip install -q -e '.[dev]'
 	touch $(STAMP)
 
-# Headless MuJoCo rendering needs EGL through Mesa (osmesa as the fallback).
+# Headless MuJoCo rendering needs EGL through Mesa (osmesa as the fallback); the report test
+# opens the HTML report in Debian's Chromium.
 system-deps:
-	@if ! ldconfig -p | grep -q 'libEGL_mesa.so.0' || ! ldconfig -p | grep -q 'libOSMesa.so'; then \
-		echo "installing system packages for headless rendering (EGL/OSMesa)"; \
+	@if ! ldconfig -p | grep -q 'libEGL_mesa.so.0' || ! ldconfig -p | grep -q 'libOSMesa.so' \
+			|| ! command -v chromium >/dev/null; then \
+		echo "installing system packages: Mesa EGL/OSMesa (headless rendering), chromium (report test)"; \
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
-			libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libosmesa6 >/dev/null; \
+			libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libosmesa6 chromium >/dev/null; \
 	fi
 
 demo: $(STAMP)

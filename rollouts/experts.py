@@ -221,3 +221,24 @@ def run_expert(env: TabletopEnv, seed: int, on_step: Callable | None = None) -> 
         if success or truncated:
             break
     return EpisodeResult(bool(success), len(actions), np.array(actions), np.array(positions))
+
+
+class ExpertPolicy:
+    """The scripted expert behind the policy interface: a privileged upper bound for experiments.
+
+    It reads the simulator, so the runner binds it to the env of each episode (`bind_env`).
+    """
+
+    name = "expert"
+
+    def __init__(self, image_size: int = 64):
+        self.image_size = image_size
+        self._expert: ScriptedExpert | None = None
+
+    def bind_env(self, env: TabletopEnv, seed: int) -> None:
+        self._expert = ScriptedExpert(env, np.random.default_rng([seed, 7]))
+
+    def act(self, observation: dict, instruction: str) -> np.ndarray:
+        if self._expert is None:
+            raise RuntimeError("ExpertPolicy.act called before bind_env: it needs the simulator")
+        return self._expert.act()

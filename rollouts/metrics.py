@@ -121,3 +121,54 @@ def length_controlled_displacement(positions_a: np.ndarray, positions_b: np.ndar
         return 0.0, 0.0
     per_step = lambda p: float(np.linalg.norm(np.diff(np.asarray(p)[:steps + 1], axis=0), axis=1).mean())  # noqa: E731
     return per_step(positions_a), per_step(positions_b)
+
+
+# ----- experiment summaries ---------------------------------------------------------------------
+def summarize_experiment(episodes: Sequence[dict], seed: int = 0) -> dict:
+    """Per-condition statistics, per-task breakdowns, and paired comparisons of every condition
+    against `unsteered` and against its matched random-neuron control (same alpha and size)."""
+    by_point: dict[str, list[dict]] = {}
+    for e in episodes:
+        by_point.setdefault(e["condition"], []).append(e)
+    conditions = {}
+    for point, eps in by_point.items():
+        tasks = sorted({e["task"] for e in eps})
+        conditions[point] = {"type": eps[0]["condition_type"], "params": eps[0]["params"],
+                             **summarize(eps, seed),
+                             "per_task": {t: summarize([e for e in eps if e["task"] == t], seed) for t in tasks}}
+    comparisons = []
+    for point, eps in by_point.items():
+        for baseline in _baselines(point, eps[0], by_point):
+            comparisons.append(_compare(point, baseline, eps, by_point[baseline], seed))
+    return {"conditions": conditions, "comparisons": comparisons}
+
+
+def _baselines(point: str, first: dict, by_point: dict[str, list[dict]]) -> list[str]:
+    out = []
+    if point != "unsteered" and "unsteered" in by_point:
+        out.append("unsteered")
+    if first["condition_type"] == "neurons":
+        wanted = {k: first["params"].get(k) for k in ("alpha", "size")}
+        for other, eps in by_point.items():
+            if eps[0]["condition_type"] == "random_neurons" and all(
+                    eps[0]["params"].get(k) == v for k, v in wanted.items()):
+                out.append(other)
+    return out
+
+
+def _compare(point: str, baseline: str, treated: list[dict], control: list[dict], seed: int) -> dict:
+    key = lambda e: (e["task"], e["style"], e["episode"])  # noqa: E731
+    control_by_key = {key(e): e for e in control if e.get("error") is None}
+    pairs = [(e, control_by_key[key(e)]) for e in treated if e.get("error") is None and key(e) in control_by_key]
+    disp = [(a["metrics"]["displacement_per_step"], b["metrics"]["displacement_per_step"]) for a, b in pairs]
+    controlled = [length_controlled_displacement(np.array(a["eef_positions"]), np.array(b["eef_positions"]))
+                  for a, b in pairs]
+    result = {"condition": point, "baseline": baseline, "pairs": len(pairs)}
+    if pairs:
+        result["displacement_per_step"] = paired_comparison(*zip(*disp), seed=seed)
+        result["displacement_length_controlled"] = paired_comparison(*zip(*controlled), seed=seed)
+        result["vertical_per_step"] = paired_comparison(
+            [a["metrics"]["displacement_z_per_step"] for a, _ in pairs],
+            [b["metrics"]["displacement_z_per_step"] for _, b in pairs], seed=seed)
+        result["success"] = mcnemar_exact([a["success"] for a, _ in pairs], [b["success"] for _, b in pairs])
+    return result

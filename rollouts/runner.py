@@ -1,8 +1,9 @@
 """Closed-loop evaluation: seeded episodes of any policy in the tabletop env.
 
 A policy is anything with `act(observation, instruction) -> 7-D action` (every adapter of
-`interp.adapters`, the random baseline below); an optional `reset()` is called before each
-episode and an optional `image_size` attribute sets the cameras' resolution. Episode i uses seed
+`interp.adapters`, the random baseline below, the scripted expert); an optional `reset()` is
+called before each episode, an optional `bind_env(env, seed)` after it (for policies that read
+the simulator), and an optional `image_size` attribute sets the cameras' resolution. Episode i uses seed
 `seed + i`, so two policies evaluated with the same seed start from the same states.
 
 Results stream into `episodes.jsonl` (one line per finished episode, flushed), so an interrupted
@@ -71,6 +72,8 @@ def run_episode(policy: Policy, env, seed: int, instruction: str, keep_frames: b
         if hasattr(policy, "reset"):
             policy.reset()
         obs, _ = env.reset(seed=seed)
+        if hasattr(policy, "bind_env"):          # privileged policies (the scripted expert)
+            policy.bind_env(env, seed)
         positions.append(env.eef_pos())
         for _ in range(env.max_steps):
             if keep_frames:

@@ -146,6 +146,38 @@ def evaluate_command(
                f"mean length {summary['length']:.0f} -> {out}/summary.json")
 
 
+experiment_app = typer.Typer(help="Steering experiments: conditions x tasks x paired seeds.", no_args_is_help=True)
+app.add_typer(experiment_app, name="experiment")
+
+
+@experiment_app.command("run")
+def experiment_run_command(
+    spec: Path = typer.Argument(..., help="Experiment spec (YAML)."),
+    out: Path = typer.Option(..., "--out", help="Run directory (episodes.jsonl, summary.json, gifs/)."),
+    workers: int = typer.Option(1, "--workers", min=1, help="Processes, each holding one model."),
+    quiet: bool = typer.Option(False, "--quiet"),
+) -> None:
+    """Run (or resume) an experiment; finished episodes are never repeated."""
+    from rollouts.experiment import load_spec, run_experiment
+
+    summary = run_experiment(load_spec(spec), out, workers=workers, quiet=quiet)
+    for point, s in summary["conditions"].items():
+        typer.echo(f"{point:<32} success {s['success_rate']:.0%}  displacement/step "
+                   f"{s['displacement_per_step'] * 1000:.2f} mm  ({s['episodes']} episodes, {s['errors']} crashed)")
+    typer.echo(f"-> {out}/summary.json; `vla-steer report {out}` for the HTML report")
+
+
+@app.command("report")
+def report_command(
+    run: Path = typer.Argument(..., help="Experiment run directory."),
+    out: Optional[Path] = typer.Option(None, "--out", help="HTML file (default RUN/report.html)."),
+) -> None:
+    """Write one self-contained HTML report of an experiment."""
+    from rollouts.report import build_report
+
+    typer.echo(f"wrote {build_report(run, out)}")
+
+
 def main(argv: Optional[list[str]] = None) -> None:
     """Entry point: user errors print one clear message (no traceback) and exit with code 2.
 

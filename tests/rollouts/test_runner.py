@@ -4,28 +4,9 @@ import json
 import numpy as np
 import pytest
 
-from rollouts.experts import ScriptedExpert
+from rollouts.experts import ExpertPolicy
 from rollouts.runner import EvalConfig, RandomPolicy, evaluate, read_episodes
 from steering.errors import VlaSteerError
-
-
-class ExpertPolicy:
-    """The scripted expert behind the policy interface (it peeks at the simulator it is bound to)."""
-
-    image_size = 32
-
-    def __init__(self):
-        self.env = None
-        self.expert = None
-        self.seed = 0
-
-    def reset(self):
-        self.expert = None
-
-    def act(self, observation, instruction):
-        if self.expert is None:
-            self.expert = ScriptedExpert(self.env, np.random.default_rng(self.seed))
-        return self.expert.act()
 
 
 class CrashingPolicy(RandomPolicy):
@@ -54,18 +35,8 @@ def test_random_policy_episodes_and_metrics_recomputed(tmp_path):
     assert json.loads((tmp_path / "summary.json").read_text())["episodes"] == 2
 
 
-def test_successful_policy_is_scored_as_success(tmp_path, monkeypatch):
-    import rollouts.env as env_module
-
-    policy = ExpertPolicy()
-    original = env_module.TabletopEnv.reset
-
-    def bind_and_reset(self, *, seed=None, options=None):       # let the expert see its scene
-        policy.env, policy.seed = self, seed
-        return original(self, seed=seed, options=options)
-
-    monkeypatch.setattr(env_module.TabletopEnv, "reset", bind_and_reset)
-    summary = evaluate(policy, EvalConfig("stove_on", episodes=3, seed=0), tmp_path, quiet=True)
+def test_successful_policy_is_scored_as_success(tmp_path):
+    summary = evaluate(ExpertPolicy(image_size=32), EvalConfig("stove_on", episodes=3, seed=0), tmp_path, quiet=True)
     assert summary["successes"] == 3 and summary["success_rate"] == 1.0
     low, high = summary["success_ci95"]
     assert 0.3 < low < 0.5 and high == 1.0                       # Wilson, not a degenerate [1, 1]

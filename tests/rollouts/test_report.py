@@ -1,0 +1,58 @@
+"""The HTML report opens in a real headless Chromium: every image loads, no console errors."""
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+import yaml
+
+from rollouts.experiment import load_spec, run_experiment
+from rollouts.report import build_report
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+# Set VLA_STEER_SCREENSHOT=path to keep the screenshot (the README's picture is made this way).
+SCREENSHOT = os.environ.get("VLA_STEER_SCREENSHOT")
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    root = tmp_path_factory.mktemp("report")
+    spec = {"name": "report-test", "model": "expert", "tasks": ["stove_on", "bowl_on_plate"], "episodes": 2,
+            "max_steps": 150, "gifs": 1, "image_size": 48,
+            "conditions": [{"name": "unsteered", "type": "unsteered"}]}
+    (root / "spec.yaml").write_text(yaml.safe_dump(spec))
+    run_experiment(load_spec(root / "spec.yaml"), root / "run", workers=1, quiet=True)
+    return build_report(root / "run")
+
+
+def test_report_is_self_contained(report):
+    text = report.read_text()
+    assert "<table>" in text and "data:image/png;base64," in text and "data:image/gif;base64," in text
+    assert "src='http" not in text and 'src="http' not in text       # nothing fetched from anywhere
+
+
+def test_report_renders_in_headless_chromium(report, tmp_path):
+    assert CHROMIUM, "Debian's chromium is required (make test installs it)"
+    from playwright.sync_api import sync_playwright
+
+    errors: list[str] = []
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=[
+            "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+            "--disable-background-networking", "--disable-component-update", "--disable-sync"])
+        page = browser.new_page(viewport={"width": 1280, "height": 900})
+        page.on("console", lambda msg: errors.append(msg.text) if msg.type == "error" else None)
+        page.on("pageerror", lambda exc: errors.append(str(exc)))
+        page.goto(report.as_uri())
+        page.wait_for_load_state("load")
+        images = page.evaluate("() => Array.from(document.images).map(i => [i.alt, i.complete, i.naturalWidth])")
+        assert len(images) >= 4
+        broken = [alt for alt, complete, width in images if not complete or width == 0]
+        assert not broken, f"images that did not load: {broken}"
+        assert page.locator("h1").inner_text().startswith("vla-steer experiment")
+        page.screenshot(path=str(tmp_path / "report.png"), full_page=False)
+        browser.close()
+    assert not errors, errors
+    assert (tmp_path / "report.png").stat().st_size > 10_000
+    if SCREENSHOT:
+        Path(SCREENSHOT).write_bytes((tmp_path / "report.png").read_bytes())
