@@ -233,9 +233,12 @@ def load_policy(model: str, seed: int = 0):
     return load_adapter(Path(model))
 
 
-def run_experiment(spec: ExperimentSpec, out_dir: Path | str, workers: int = 1, quiet: bool = False) -> dict:
-    """Run every pending episode; returns the summary (also written to summary.json)."""
+def run_experiment(spec: ExperimentSpec, out_dir: Path | str, workers: int = 1, quiet: bool = False,
+                   executor: str = "local", address: str | None = None) -> dict:
+    """Run every pending episode on the chosen executor; returns the summary (also summary.json)."""
     from tqdm import tqdm
+
+    from steering.executors import make_executor
 
     out_dir = Path(out_dir)
     _check_or_write_spec(out_dir, spec)
@@ -244,7 +247,8 @@ def run_experiment(spec: ExperimentSpec, out_dir: Path | str, workers: int = 1, 
     bar = tqdm(total=total, initial=total - len(todo), desc=f"experiment {spec.name}", unit="ep", disable=quiet)
     try:
         with open(out_dir / EPISODES_FILE, "a") as sink:
-            for record in _execute(spec, todo, workers):
+            runner = make_executor(executor, workers, address)
+            for record in runner.map_unordered(_init_worker, (spec,), _run_job, todo):
                 _save_gif(out_dir, record)
                 sink.write(json.dumps(record) + "\n")
                 sink.flush()
@@ -261,22 +265,6 @@ def write_summary(out_dir: Path | str) -> dict:
     summary = summarize_experiment(list(read_episodes(out_dir)))
     write_json_atomic(Path(out_dir) / "summary.json", summary)
     return summary
-
-
-def _execute(spec: ExperimentSpec, jobs: list[EpisodeJob], workers: int) -> Iterator[dict]:
-    if not jobs:
-        return
-    if workers <= 1:
-        _init_worker(spec)
-        try:
-            yield from map(_run_job, jobs)
-        finally:
-            _close_worker()
-        return
-    from multiprocessing import get_context
-
-    with get_context("spawn").Pool(workers, initializer=_init_worker, initargs=(spec,)) as pool:
-        yield from pool.imap_unordered(_run_job, jobs, chunksize=1)
 
 
 def _close_worker() -> None:

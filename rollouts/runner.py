@@ -37,8 +37,9 @@ class RandomPolicy:
     def __init__(self, seed: int = 0):
         self.seed, self.rng = seed, np.random.default_rng(seed)
 
-    def reset(self) -> None:
-        pass
+    def bind_env(self, env, seed: int) -> None:
+        # Reseed per episode: the same episode gets the same actions in any worker, in any order.
+        self.rng = np.random.default_rng([self.seed, seed])
 
     def act(self, observation: dict[str, np.ndarray], instruction: str) -> np.ndarray:
         return self.rng.uniform(-1.0, 1.0, size=7)

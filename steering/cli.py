@@ -154,13 +154,15 @@ app.add_typer(experiment_app, name="experiment")
 def experiment_run_command(
     spec: Path = typer.Argument(..., help="Experiment spec (YAML)."),
     out: Path = typer.Option(..., "--out", help="Run directory (episodes.jsonl, summary.json, gifs/)."),
-    workers: int = typer.Option(1, "--workers", min=1, help="Processes, each holding one model."),
+    workers: int = typer.Option(1, "--workers", min=1, help="Workers, each holding one model."),
+    executor: str = typer.Option("local", "--executor", help="local (process pool) or ray."),
+    address: Optional[str] = typer.Option(None, "--address", help="Ray cluster: 'auto' or host:port; none starts a local Ray."),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
     """Run (or resume) an experiment; finished episodes are never repeated."""
     from rollouts.experiment import load_spec, run_experiment
 
-    summary = run_experiment(load_spec(spec), out, workers=workers, quiet=quiet)
+    summary = run_experiment(load_spec(spec), out, workers=workers, quiet=quiet, executor=executor, address=address)
     for point, s in summary["conditions"].items():
         typer.echo(f"{point:<32} success {s['success_rate']:.0%}  displacement/step "
                    f"{s['displacement_per_step'] * 1000:.2f} mm  ({s['episodes']} episodes, {s['errors']} crashed)")

@@ -1,0 +1,83 @@
+"""Executors: the same spec and seed give identical episodes locally and on Ray, and a worker
+killed mid-episode has its episode rerun elsewhere with nothing finished repeated."""
+import json
+import os
+import signal
+
+import psutil
+import pytest
+
+from rollouts.experiment import _init_worker, _run_job, jobs_for, parse_spec, run_experiment
+from steering.executors import LocalExecutor, RayExecutor, make_executor
+from steering.errors import UnknownNameError
+
+SPEC = {"name": "exec", "model": "random", "tasks": ["stove_on", "open_drawer"], "episodes": 3, "seed": 5,
+        "max_steps": 40, "gifs": 0, "image_size": 32, "conditions": [{"name": "unsteered", "type": "unsteered"}]}
+
+
+def episodes_by_key(run_dir):
+    out = {}
+    for line in (run_dir / "episodes.jsonl").read_text().splitlines():
+        e = json.loads(line)
+        key = (e["condition"], e["task"], e["episode"])
+        assert key not in out, f"episode {key} recorded twice"
+        out[key] = (e["actions"], e["eef_positions"], e["success"])
+    return out
+
+
+@pytest.fixture(scope="module")
+def ray_session():
+    ray = pytest.importorskip("ray", reason="the [ray] extra is installed by make test")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    yield ray
+    ray.shutdown()
+
+
+def test_local_pool_and_ray_give_identical_episodes(tmp_path, ray_session):
+    spec = parse_spec(SPEC)
+    run_experiment(spec, tmp_path / "local", workers=2, quiet=True)
+    run_experiment(spec, tmp_path / "ray", workers=2, quiet=True, executor="ray")
+    local, on_ray = episodes_by_key(tmp_path / "local"), episodes_by_key(tmp_path / "ray")
+    assert len(local) == 6 and local == on_ray
+
+
+def _kill_one(processes):
+    victim = processes[0]
+    os.kill(victim.pid, signal.SIGKILL)
+    return victim.pid
+
+
+def _ray_workers():
+    return [p for p in psutil.process_iter(["cmdline"]) if "_RayWorker" in " ".join(p.info["cmdline"] or [])]
+
+
+def _pool_workers():
+    return [p for p in psutil.Process().children(recursive=True) if "spawn_main" in " ".join(p.cmdline())]
+
+
+@pytest.mark.parametrize("executor", ["local", "ray"])
+def test_a_worker_killed_mid_run_loses_nothing(executor, request):
+    if executor == "ray":
+        request.getfixturevalue("ray_session")
+    spec = parse_spec({**SPEC, "episodes": 4, "max_steps": 60})
+    jobs = jobs_for(spec)
+    runner = LocalExecutor(2) if executor == "local" else RayExecutor(2)
+    results, killed = [], None
+    for record in runner.map_unordered(_init_worker, (spec,), _run_job, jobs):
+        results.append(record)
+        if killed is None:
+            workers = _pool_workers() if executor == "local" else _ray_workers()
+            assert workers, "no worker process found to kill"
+            killed = _kill_one(workers)
+    keys = [(r["task"], r["episode"]) for r in results]
+    assert killed is not None and sorted(keys) == sorted((j.task, j.episode) for j in jobs)
+    assert len(set(keys)) == len(keys)
+    # The rerun episode is the same episode: compare with a fresh in-process run of every job.
+    expected = {(r["task"], r["episode"]): r["actions"]
+                for r in LocalExecutor(1).map_unordered(_init_worker, (spec,), _run_job, jobs)}
+    assert {(r["task"], r["episode"]): r["actions"] for r in results} == expected
+
+
+def test_unknown_executor_lists_the_valid_ones():
+    with pytest.raises(UnknownNameError, match="local, ray"):
+        make_executor("dask")
