@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml | system-deps
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q torch==2.13.0
-	$(BIN)/pip install -q -e '.[dev,ray]'
+	$(BIN)/pip install -q -e '.[dev,ray,libero]'
 	touch $(STAMP)
 
 # Headless MuJoCo rendering needs EGL through Mesa (osmesa as the fallback); the report test

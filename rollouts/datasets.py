@@ -8,7 +8,7 @@ tooling and real LIBERO files load here:
     data/demo_{i}             datasets: actions (T,7), states (T,1+nq+nv), robot_states (T,9),
                                         rewards (T,), dones (T,)
                               attrs: num_samples, model_file, init_state
-    data/demo_{i}/obs         agentview_rgb, eye_in_hand_rgb (T,H,W,3 uint8, rows flipped),
+    data/demo_{i}/obs         agentview_rgb, eye_in_hand_rgb (T,H,W,3 uint8, turned 180 degrees),
                               ee_pos, ee_ori, ee_states, gripper_states, joint_states
 
 Our own metadata lives only in attributes whose names start with ``vla_steer_``: LIBERO readers
@@ -143,8 +143,8 @@ def _write_demo(data: h5py.Group, index: int, rec: EpisodeRecord, arrays: dict[s
     grp.create_group("obs")
     for key, arr in arrays.items():
         if key.removeprefix("obs/") in LIBERO_IMAGE_KEYS:
-            # LIBERO stores frames upside down; one chunk per frame so readers can fetch a frame alone.
-            grp.create_dataset(key, data=np.ascontiguousarray(arr[:, ::-1]), chunks=(1, *arr.shape[1:]),
+            # LIBERO stores robosuite's raw renders (the upright frame turned 180 degrees); one chunk per frame so readers can fetch a frame alone.
+            grp.create_dataset(key, data=np.ascontiguousarray(arr[:, ::-1, ::-1]), chunks=(1, *arr.shape[1:]),
                                compression=compression)
         else:
             grp.create_dataset(key, data=arr)
@@ -338,14 +338,14 @@ class Demo:
         return ds
 
     def obs(self, key: str) -> np.ndarray:
-        """An observation array exactly as stored (images upside down, as LIBERO keeps them)."""
+        """An observation array exactly as stored (images turned 180 degrees, as LIBERO keeps them)."""
         return self._obs_dataset(key)[()]
 
     def images(self, camera: str = "agentview_rgb", upright: bool = True,
                frames: slice | None = None) -> np.ndarray:
         """(T,H,W,3) uint8 frames of ``camera``; ``frames`` reads only a slice (chunks are per frame)."""
         img = self._image_dataset(camera)[frames if frames is not None else slice(None)]
-        return np.ascontiguousarray(img[:, ::-1]) if upright else img
+        return np.ascontiguousarray(img[:, ::-1, ::-1]) if upright else img
 
     def validate(self) -> None:
         """Eager checks of everything a reader relies on, from metadata only (no image data read)."""

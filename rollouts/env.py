@@ -6,7 +6,7 @@ so a[3:6] are accepted and ignored; a[6] = -1 opens the jaws fully, +1 closes th
 The controller keeps no hidden state (velocity targets, finger targets come from the action), so
 `set_sim_state(get_sim_state())` restores the episode exactly, as with LIBERO's `states`.
 
-Images are returned upright; LIBERO's files store them upside down, which `rollouts.datasets`
+Images are returned upright; LIBERO's files store them turned 180 degrees, which `rollouts.datasets`
 handles on write and read.
 """
 from __future__ import annotations

@@ -99,8 +99,9 @@ def parse_spec(raw: Any, source: Path | str = "<spec>") -> ExperimentSpec:
             raise SpecError(f"{source}: missing key {key!r}")
     tasks = [raw["tasks"]] if isinstance(raw["tasks"], str) else list(raw["tasks"])
     styles = [s or "" for s in raw.get("styles", [""])]
-    for task, style in itertools.product(tasks, styles):
-        T.parse_style(style, task)
+    if raw.get("env", "tabletop") == "tabletop":
+        for task, style in itertools.product(tasks, styles):
+            T.parse_style(style, task)
     spec = ExperimentSpec(model=str(raw["model"]), tasks=tasks, conditions=list(raw["conditions"]),
                           env=raw.get("env", "tabletop"), styles=styles,
                           episodes=int(raw.get("episodes", 10)), seed=int(raw.get("seed", 0)),
@@ -196,14 +197,12 @@ def _run_job(job: EpisodeJob) -> dict:
 
 
 def _env_for(spec: ExperimentSpec, policy: Any, task: str, style: str):
-    from rollouts.env import TabletopEnv
+    from rollouts.runner import make_env
 
     key = (task, style)
     if key not in _WORKER["envs"]:
-        if spec.env != "tabletop":
-            raise SpecError(f"env {spec.env!r} is not available; valid: tabletop")
         size = spec.image_size or getattr(policy, "image_size", 128)
-        _WORKER["envs"][key] = TabletopEnv(task, style, image_size=size, max_steps=spec.max_steps)
+        _WORKER["envs"][key] = make_env(spec.env, task, style, size, spec.max_steps)
     return _WORKER["envs"][key]
 
 

@@ -51,16 +51,26 @@ class EvalConfig:
     style: str = ""
     episodes: int = 50
     seed: int = 0
-    max_steps: int = 400
+    max_steps: int | None = 400   # None: the env's own (LIBERO: per suite)
     image_size: int = 128
     gifs: int = 0                 # save a GIF of the first `gifs` episodes
+    env: str = "tabletop"         # or "libero:<suite>[:<task>]"
 
     def __post_init__(self) -> None:
-        T.parse_style(self.style, self.task)
+        if self.env == "tabletop":
+            T.parse_style(self.style, self.task)
 
-    @property
-    def instruction(self) -> str:
-        return T.instruction_for(self.task, self.style)
+
+def make_env(env: str, task: str, style: str = "", image_size: int = 128, max_steps: int | None = None):
+    """The embedded tabletop scene, or a real LIBERO task (optional extra)."""
+    if env == "tabletop":
+        from rollouts.env import DEFAULT_MAX_STEPS, TabletopEnv
+
+        return TabletopEnv(task, style, image_size=image_size, max_steps=max_steps or DEFAULT_MAX_STEPS)
+    from rollouts.libero import LiberoEnv, parse_env_name
+
+    suite, libero_task = parse_env_name(env, task)
+    return LiberoEnv(suite, libero_task, image_size=image_size, max_steps=max_steps)
 
 
 def run_episode(policy: Policy, env, seed: int, instruction: str, keep_frames: bool = False) -> dict[str, Any]:
@@ -106,27 +116,26 @@ def evaluate(policy: Policy, config: EvalConfig, out_dir: Path | str, quiet: boo
     """Run `config.episodes` episodes into out_dir (episodes.jsonl, summary.json, gifs/); resumable."""
     from tqdm import tqdm
 
-    from rollouts.env import TabletopEnv
     from rollouts.media import write_gif
 
     out_dir = Path(out_dir)
     _check_or_write_config(out_dir, config, policy)
     _drop_torn_tail(out_dir / EPISODES_FILE)
     done = {r["episode"]: r for r in read_episodes(out_dir)}
-    env = TabletopEnv(config.task, config.style, image_size=getattr(policy, "image_size", config.image_size),
-                      max_steps=config.max_steps)
+    env = make_env(config.env, config.task, config.style, getattr(policy, "image_size", config.image_size),
+                   config.max_steps)
     bar = tqdm(total=config.episodes, initial=len(done), desc=f"evaluate {config.task}", unit="ep", disable=quiet)
     try:
         with open(out_dir / EPISODES_FILE, "a") as sink:
             for i in range(config.episodes):
                 if i in done:
                     continue
-                record = run_episode(policy, env, config.seed + i, config.instruction, keep_frames=i < config.gifs)
+                record = run_episode(policy, env, config.seed + i, env.instruction, keep_frames=i < config.gifs)
                 frames = record.pop("_frames", None)
                 if frames:
                     write_gif(frames, out_dir / "gifs" / f"episode_{i:03d}.gif", fps=20, scale=2)
                 record = {"episode": i, "task": config.task, "style": config.style,
-                          "instruction": config.instruction, **record}
+                          "instruction": env.instruction, **record}
                 sink.write(json.dumps(record) + "\n")
                 sink.flush()
                 done[i] = record
@@ -136,7 +145,7 @@ def evaluate(policy: Policy, config: EvalConfig, out_dir: Path | str, quiet: boo
         bar.close()
         env.close()
     summary = summarize([done[i] for i in sorted(done)], seed=config.seed)
-    summary.update({"task": config.task, "style": config.style, "instruction": config.instruction})
+    summary.update({"task": config.task, "style": config.style, "env": config.env})
     write_json_atomic(out_dir / "summary.json", summary)
     return summary
 

@@ -118,27 +118,27 @@ def segment_command(
 
 @app.command("evaluate")
 def evaluate_command(
-    model: str = typer.Option(..., "--model", help="Model directory, or 'random' for the random-action baseline."),
-    task: str = typer.Option(..., "--task"),
+    model: str = typer.Option(..., "--model", help="Model directory, 'random' (the floor) or 'expert' (scripted)."),
+    task: Optional[str] = typer.Option(None, "--task", help="Tabletop task, or a LIBERO task name/index."),
     style: str = typer.Option("", "--style"),
     episodes: int = typer.Option(50, "--episodes", min=1),
     seed: int = typer.Option(0, "--seed", help="Episode i starts from seed + i (paired across models)."),
     out: Path = typer.Option(..., "--out", help="Run directory: episodes.jsonl, summary.json, gifs/."),
-    max_steps: int = typer.Option(400, "--max-steps", min=1),
+    max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1, help="Default: 400 (LIBERO: per suite)."),
     gifs: int = typer.Option(0, "--gifs", min=0, help="Save GIFs of the first N episodes."),
+    env: str = typer.Option("tabletop", "--env", help="tabletop, or libero:<suite>[:<task>] (the [libero] extra)."),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
     """Run seeded closed-loop episodes of a policy; resumable (finished episodes are kept)."""
-    from rollouts.runner import EvalConfig, RandomPolicy, evaluate
+    from rollouts.runner import EvalConfig, evaluate
 
-    config = EvalConfig(task, style, episodes, seed, max_steps, gifs=gifs)
-    if model == "random":
-        policy = RandomPolicy(seed)
-    else:
-        from interp.adapters.inspect import load_adapter
+    from rollouts.experiment import load_policy
 
-        policy = load_adapter(Path(model))
-    summary = evaluate(policy, config, out, quiet=quiet)
+    if task is None and env.count(":") < 2:
+        raise VlaSteerError("name the task: --task NAME (see `vla-steer tasks`), or --env libero:<suite>:<task>")
+    task = task or env.split(":", 2)[2]
+    config = EvalConfig(task, style, episodes, seed, max_steps, gifs=gifs, env=env)
+    summary = evaluate(load_policy(model, seed), config, out, quiet=quiet)
     low, high = summary["success_ci95"]
     typer.echo(f"{task} {style or 'default'}: success {summary['successes']}/{summary['episodes'] - summary['errors']}"
                f" = {summary['success_rate']:.0%} (95% CI {low:.0%}-{high:.0%}), errors {summary['errors']}, "
@@ -178,6 +178,248 @@ def report_command(
     from rollouts.report import build_report
 
     typer.echo(f"wrote {build_report(run, out)}")
+
+
+@app.command("activations")
+def activations_command(
+    model: Path = typer.Argument(..., help="Local model directory (tiny VLA, base LM or HF causal LM)."),
+    out: Path = typer.Option(..., "--out", help="Activation store (HDF5) to create or resume."),
+    layer: int = typer.Option(..., "--layer", help="Capture the residual stream after this block."),
+    demos: Optional[Path] = typer.Option(None, "--demos", help="LIBERO-format HDF5 file or directory of them."),
+    text: Optional[Path] = typer.Option(None, "--text", help="Text corpus, one sequence per line (text-only model)."),
+    positions: str = typer.Option("instruction", "--positions", help="all | last | kinds, e.g. 'instruction,image'."),
+    batch_size: int = typer.Option(8, "--batch-size", min=1, help="Frames per forward pass."),
+    stride: int = typer.Option(1, "--stride", min=1, help="Every N-th demo step."),
+    dtype: str = typer.Option("float16", "--dtype", help="float16 | float32."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Start a new store instead of resuming."),
+    quiet: bool = typer.Option(False, "--quiet"),
+) -> None:
+    """Capture residual-stream activations into an out-of-core store (resumable)."""
+    from tqdm import tqdm
+
+    from interp import activations as A
+    from interp.adapters.inspect import load_adapter
+
+    if (demos is None) == (text is None):
+        raise VlaSteerError("give exactly one of --demos PATH or --text FILE")
+    sources = A.demo_files(demos) if demos is not None else [text]
+    frames = A.demo_frames(demos, stride) if demos is not None else A.text_frames(text)
+    adapter = load_adapter(model)
+    record = A.collection_provenance(sources, model=str(model), layer=layer, positions=positions, stride=stride)
+    with tqdm(desc=f"activations L{layer}", unit="frame", disable=quiet) as bar:
+        result = A.collect_activations(adapter, frames, layer, positions, out, batch_size=batch_size, dtype=dtype,
+                                       model_name=str(model), provenance=record, overwrite=overwrite,
+                                       progress=lambda n: bar.update(n - bar.n))
+    typer.echo(f"{result.path}: {result.rows} rows x {adapter.d_model} ({result.new_rows} new from {result.frames} "
+               f"frames, {result.skipped_frames} frames already stored)")
+
+
+sae_app = typer.Typer(help="SAELens-format sparse autoencoders: pretrain, finetune, eval, sweep.", no_args_is_help=True)
+app.add_typer(sae_app, name="sae")
+
+
+@sae_app.command("pretrain")
+def sae_pretrain_command(
+    acts: Path = typer.Option(..., "--acts", help="Activation store of the base LM."),
+    out: Path = typer.Option(..., "--out", help="SAELens directory to write."),
+    d_sae: int = typer.Option(1024, "--d-sae", min=1),
+    architecture: str = typer.Option("standard", "--architecture", help="standard (ReLU + L1) | topk."),
+    k: int = typer.Option(32, "--k", min=1, help="Active latents for topk."),
+    l1: float = typer.Option(5.0, "--l1", help="L1 coefficient (standard)."),
+    lr: float = typer.Option(3e-4, "--lr"),
+    batch_size: int = typer.Option(256, "--batch-size", min=1),
+    epochs: int = typer.Option(10, "--epochs", min=1),
+    normalization: str = typer.Option("expected_average", "--normalization", help="expected_average | none."),
+    seed: int = typer.Option(0, "--seed"),
+    device: Optional[str] = typer.Option(None, "--device", help="cpu | cuda (default: cuda when present)."),
+) -> None:
+    """Stage 1: train an SAE on the base LM's residuals with sae-lens's SAETrainer."""
+    from sae.train import PretrainConfig, pretrain
+
+    config = PretrainConfig(d_sae=d_sae, architecture=architecture, k=k, l1_coefficient=l1, lr=lr,
+                            batch_size=batch_size, epochs=epochs, normalization=normalization, seed=seed, device=device)
+    typer.echo(f"wrote {pretrain(acts, out, config)}")
+
+
+def _finetune_config(lr: float, batch_size: int, l1: float, normalization: str, epochs: int, seed: int,
+                     amp: Optional[bool], device: Optional[str], checkpoint_every: int) -> object:
+    from sae.finetune import FinetuneConfig
+
+    return FinetuneConfig(lr=lr, batch_size=batch_size, l1_coefficient=l1, normalization=normalization,
+                          epochs=epochs, seed=seed, amp=amp, device=device, checkpoint_every=checkpoint_every)
+
+
+@sae_app.command("finetune")
+def sae_finetune_command(
+    sae: Path = typer.Option(..., "--sae", help="Base SAELens directory (stage 1, or e.g. Gemma Scope on disk)."),
+    acts: Path = typer.Option(..., "--acts", help="Activation store of the VLA."),
+    out: Path = typer.Option(..., "--out", help="SAELens directory to write."),
+    lr: float = typer.Option(1e-4, "--lr"),
+    batch_size: int = typer.Option(128, "--batch-size", min=1),
+    l1: float = typer.Option(3e-5, "--l1"),
+    normalization: str = typer.Option("none", "--normalization", help="none | l2 | expected_average."),
+    epochs: int = typer.Option(10, "--epochs", min=1),
+    seed: int = typer.Option(0, "--seed"),
+    amp: Optional[bool] = typer.Option(None, "--amp/--no-amp", help="bf16 autocast (default: on with CUDA)."),
+    device: Optional[str] = typer.Option(None, "--device"),
+    checkpoint_every: int = typer.Option(1000, "--checkpoint-every", min=0, help="Steps (0: epoch ends only)."),
+    resume: bool = typer.Option(True, "--resume/--no-resume", help="Continue from OUT.checkpoints if present."),
+    quiet: bool = typer.Option(False, "--quiet"),
+) -> None:
+    """Stage 2: fine-tune only the encoder (decoder frozen) on the VLA's residuals."""
+    from sae.finetune import finetune
+
+    config = _finetune_config(lr, batch_size, l1, normalization, epochs, seed, amp, device, checkpoint_every)
+    result = finetune(sae, acts, out, config, resume=resume, quiet=quiet)
+    last = result.history[-1] if result.history else {}
+    typer.echo(f"wrote {out} after {result.steps} steps (last mse {last.get('mse', float('nan')):.4g}, "
+               f"l0 {last.get('l0', float('nan')):.1f})")
+
+
+@sae_app.command("eval")
+def sae_eval_command(
+    sae: Path = typer.Option(..., "--sae", help="SAELens directory."),
+    acts: Path = typer.Option(..., "--acts", help="Activation store."),
+    out: Optional[Path] = typer.Option(None, "--out", help="JSON report (default: <sae>/eval.json)."),
+    max_rows: Optional[int] = typer.Option(None, "--max-rows", min=1),
+    pca: bool = typer.Option(True, "--pca/--no-pca", help="PCA baseline at the SAE's L0."),
+) -> None:
+    """Reconstruction and sparsity metrics of an SAE on a store, with a PCA baseline."""
+    from sae.metrics import evaluate, format_report
+
+    target = out or sae / "eval.json"
+    report = evaluate(sae, acts, out=target, max_rows=max_rows, pca=pca)
+    typer.echo(format_report(report))
+    typer.echo(f"wrote {target}")
+
+
+@sae_app.command("sweep")
+def sae_sweep_command(
+    sae: Path = typer.Option(..., "--sae", help="Base SAELens directory."),
+    acts: Path = typer.Option(..., "--acts", help="Activation store to fine-tune on."),
+    out: Path = typer.Option(..., "--out", help="Sweep directory (resumable)."),
+    lrs: str = typer.Option("3e-5,1e-4,3e-4", "--lrs"),
+    l1s: str = typer.Option("1e-5,3e-5,1e-4", "--l1s"),
+    norms: str = typer.Option("none,l2,expected_average", "--norms"),
+    epochs: int = typer.Option(1, "--epochs", min=1),
+    batch_size: int = typer.Option(128, "--batch-size", min=1),
+    seed: int = typer.Option(0, "--seed"),
+    eval_acts: Optional[Path] = typer.Option(None, "--eval-acts", help="Held-out store for the metrics."),
+    eval_max_rows: Optional[int] = typer.Option(None, "--eval-max-rows", min=1),
+    keep_saes: bool = typer.Option(False, "--keep-saes", help="Also save every point's SAE."),
+    quiet: bool = typer.Option(False, "--quiet"),
+) -> None:
+    """The paper's sweep: lr x L1 x normalisation; CSV + markdown table, loss curves, L0-MSE frontier."""
+    from sae.sweep import SweepConfig, run_sweep
+
+    def floats(text: str) -> tuple[float, ...]:
+        try:
+            return tuple(float(v) for v in text.split(","))
+        except ValueError:
+            raise VlaSteerError(f"expected comma-separated numbers, got {text!r}") from None
+
+    base = _finetune_config(1e-4, batch_size, 3e-5, "none", epochs, seed, None, None, 0)
+    config = SweepConfig(floats(lrs), floats(l1s), tuple(n.strip() for n in norms.split(",")), base,
+                         eval_max_rows, keep_saes)
+    result = run_sweep(sae, acts, out, config, eval_acts=eval_acts, quiet=quiet)
+    typer.echo(f"{len(result.ran)} points run, {len(result.skipped)} already done -> {result.files['markdown']}")
+
+
+@app.command("value-vectors")
+def value_vectors_command(
+    model: Path = typer.Argument(..., help="Local model directory."),
+    out: Path = typer.Option(..., "--out", help="Directory for top_tokens.jsonl/.txt, action_token_fraction.json/.png."),
+    top_k: int = typer.Option(10, "--top-k", min=1, help="Tokens kept per value vector."),
+    final_norm: bool = typer.Option(False, "--final-norm", help="Apply the model's final norm before projecting."),
+    layers: str = typer.Option("full", "--layers", help="full, early, late or explicit, e.g. '0-3,7'."),
+    quiet: bool = typer.Option(False, "--quiet"),
+) -> None:
+    """Project every FFN value vector onto the vocabulary; count the neurons dominated by action tokens."""
+    from tqdm import tqdm
+
+    from interp.adapters.inspect import load_adapter
+    from interp.token_space import layer_range
+    from interp.value_vectors import write_value_vector_report
+
+    adapter = load_adapter(model)
+    chosen = layer_range(layers, adapter.n_layers)
+    with tqdm(total=len(chosen), desc="value vectors", unit="layer", disable=quiet) as bar:
+        stats = write_value_vector_report(adapter, out, top_k, final_norm, chosen, source=model,
+                                          progress=lambda _layer: bar.update())
+    per_layer = ", ".join(f"L{row['layer']} {row['fraction']:.2f}" for row in stats["per_layer"])
+    typer.echo(f"wrote {out}/top_tokens.jsonl and top_tokens.txt; value vectors dominated by action tokens: "
+               f"{stats['overall_fraction']:.1%} overall ({per_layer}) -> {out}/action_token_fraction.json")
+
+
+@app.command("clusters")
+def clusters_command(
+    model: Path = typer.Argument(..., help="Local model directory."),
+    out: Path = typer.Option(..., "--out", help="Clusters YAML to write (the t-SNE figure goes beside it)."),
+    concept: Optional[str] = typer.Option(None, "--concept", help="A word, or comma-separated synonyms."),
+    method: str = typer.Option("knn", "--method", help="knn, kmeans or random."),
+    size: Optional[int] = typer.Option(None, "--size", min=1, help="Neurons (default 10; kmeans: whole cluster)."),
+    layers: str = typer.Option("full", "--layers", help="full, early, late or explicit, e.g. '0-3,7'."),
+    seed: int = typer.Option(0, "--seed"),
+    n_clusters: int = typer.Option(10, "--n-clusters", min=1, help="k-means clusters (the paper: 40 for pi0.5)."),
+    top_k: int = typer.Option(5, "--top-k", min=1, help="Tokens per neuron in its semantic embedding."),
+    final_norm: bool = typer.Option(False, "--final-norm", help="Project after the model's final norm."),
+    like: Optional[Path] = typer.Option(None, "--like", help="random: as many neurons per layer as this clusters file."),
+    top_tokens: Optional[Path] = typer.Option(None, "--top-tokens", help="Reuse a `value-vectors --out` directory."),
+    figure: bool = typer.Option(True, "--figure/--no-figure", help="Write the t-SNE figure (<out>.tsne.png)."),
+) -> None:
+    """Choose a concept's FFN neurons in token space (Häon et al.'s knn, k-means, or a random control)."""
+    from interp.adapters.inspect import load_adapter
+    from interp.token_space import cluster_summary, find_cluster, load_cluster, plot_tsne, save_cluster
+    from interp.value_vectors import read_top_tokens
+
+    adapter = load_adapter(model)
+    reference = load_cluster(like, adapter) if like is not None else None
+    top = read_top_tokens(top_tokens) if top_tokens is not None else None
+    size = size if size is not None or method == "kmeans" else 10
+    search = find_cluster(adapter, concept, method, size, layers, seed, top_k, n_clusters, final_norm,
+                          like=reference, top=top, source=model)
+    save_cluster(search.cluster, out)
+    typer.echo(cluster_summary(search.cluster))
+    if figure:
+        typer.echo(f"figure {plot_tsne(search, out.with_suffix('.tsne.png'), seed, n_clusters)}")
+    typer.echo(f"wrote {search.cluster.size} neurons to {out}")
+
+
+@app.command("probe-steer")
+def probe_steer_command(
+    model: Path = typer.Argument(..., help="Local model directory of a policy that acts."),
+    clusters: list[Path] = typer.Option(..., "--clusters", help="Clusters YAML (repeatable)."),
+    demos: Path = typer.Option(..., "--demos", help="LIBERO-format HDF5 of logged observations."),
+    out: Path = typer.Option(..., "--out", help="Directory for probe.json and probe.txt."),
+    alpha: list[float] = typer.Option([6.0], "--alpha", help="Override value (repeatable)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the random control clusters and the bootstrap."),
+    stride: int = typer.Option(1, "--stride", min=1, help="Use every N-th logged step."),
+    max_demos: Optional[int] = typer.Option(None, "--max-demos", min=1),
+    max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1, help="Steps read per demo."),
+    phase: str = typer.Option("every_step", "--phase", help="every_step (OpenVLA hook) or prefill (pi0-FAST)."),
+    positions: str = typer.Option("all", "--positions", help="all, last, instruction, image, state or action."),
+    dictionary: Optional[str] = typer.Option(None, "--dictionary", help="Dictionary name in a Häon-style file."),
+    random_control: bool = typer.Option(True, "--random/--no-random", help="Also steer a random cluster."),
+    quiet: bool = typer.Option(False, "--quiet"),
+) -> None:
+    """Open-loop steering probe: how predicted actions on logged observations shift under neuron overrides."""
+    from tqdm import tqdm
+
+    from interp.adapters.inspect import load_adapter
+    from interp.token_space import load_cluster
+    from steering.interventions import ProbeConfig, format_probe_table, probe_steer
+
+    adapter = load_adapter(model)
+    loaded = [load_cluster(path, adapter, dictionary) for path in clusters]
+    labels = [c.concept or path.stem for c, path in zip(loaded, clusters)]
+    if len(set(labels)) < len(labels):
+        labels = [path.stem for path in clusters]
+    config = ProbeConfig(alphas=alpha, seed=seed, stride=stride, max_demos=max_demos, max_steps=max_steps,
+                         positions=positions, phase=phase, random_control=random_control)
+    with tqdm(desc="probe", unit="act", disable=quiet) as bar:
+        report = probe_steer(adapter, list(zip(labels, loaded)), demos, out, config, progress=bar.update)
+    typer.echo(format_probe_table(report))
+    typer.echo(f"wrote {out}/probe.json and {out}/probe.txt")
 
 
 def main(argv: Optional[list[str]] = None) -> None:

@@ -114,8 +114,8 @@ def test_written_file_has_libero_schema_exactly(demo_path: Path, episodes: list[
             assert demo.attrs["vla_steer_style"] == rec.style and demo.attrs["vla_steer_seed"] == rec.seed
             for cam in LIBERO_IMAGE_KEYS:
                 stored = demo["obs"][cam]
-                # LIBERO's convention: rows flipped, i.e. stored == original[:, ::-1].
-                np.testing.assert_array_equal(stored[()], rec.obs[cam][:, ::-1])
+                # LIBERO's convention: robosuite's raw render, the upright image turned 180 degrees.
+                np.testing.assert_array_equal(stored[()], rec.obs[cam][:, ::-1, ::-1])
                 assert stored.chunks == (1, H, W, 3) and stored.compression == "lzf"
 
 
@@ -134,7 +134,7 @@ def test_reader_round_trip(demo_path: Path, episodes: list[EpisodeRecord]) -> No
             np.testing.assert_array_equal(demo.obs("ee_pos"), rec.obs["ee_pos"])
             for cam in LIBERO_IMAGE_KEYS:
                 np.testing.assert_array_equal(demo.images(cam), rec.obs[cam])
-                np.testing.assert_array_equal(demo.images(cam, upright=False), rec.obs[cam][:, ::-1])
+                np.testing.assert_array_equal(demo.images(cam, upright=False), rec.obs[cam][:, ::-1, ::-1])
             np.testing.assert_array_equal(demo.images(frames=slice(1, 3)), rec.obs["agentview_rgb"][1:3])
         assert f.demo("data/demo_1").name == f.demo(-2).name == "demo_1"
     assert validate_demos(demo_path) == ["demo_0", "demo_1", "demo_2"]
@@ -306,6 +306,6 @@ def test_render_demo_gif(tmp_path: Path, demo_path: Path, episodes: list[Episode
         first = np.asarray(gif.convert("RGB"))
     orig = episodes[1].obs["agentview_rgb"][0]
     err_upright = np.abs(first[::3, ::3].astype(int) - orig).mean()
-    err_flipped = np.abs(first[::3, ::3].astype(int) - orig[::-1]).mean()
+    err_flipped = np.abs(first[::3, ::3].astype(int) - orig[::-1, ::-1]).mean()
     assert err_upright < err_flipped
     assert [p.name for p in (tmp_path / "gifs").iterdir()] == ["demo_1.gif"]

@@ -63,10 +63,10 @@ def test_replaying_stored_states_reproduces_stored_images(collected):
             env.set_sim_state(states[t])
             np.testing.assert_array_equal(env.render_camera("agentview"), images[t])
             np.testing.assert_array_equal(env.render_camera("robot0_eye_in_hand"), wrist[t])
-        # And the raw file holds them upside down, as LIBERO does.
+        # And the raw file holds them turned 180 degrees, as LIBERO's robosuite renders do.
         with h5py.File(collected, "r") as f:
             raw = f["data/demo_1/obs/agentview_rgb"][0]
-        np.testing.assert_array_equal(raw[::-1], images[0])
+        np.testing.assert_array_equal(raw[::-1, ::-1], images[0])
     env.close()
 
 
