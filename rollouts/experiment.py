@@ -12,7 +12,7 @@ import itertools
 import json
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 from rollouts import tasks as T
 from rollouts.runner import EPISODES_FILE, read_episodes

@@ -15,7 +15,11 @@ structure
 positions
     ``build_inputs(instruction, observation)`` -> :class:`ModelInputs` (the decoder's input
     embeddings for one forward pass plus boolean masks over its token positions) and
-    ``forward(inputs)`` -> logits.
+    ``forward(inputs)`` -> logits. ``last_inputs`` is the ModelInputs built most recently and
+    ``decoder`` the module one forward pass runs through: :mod:`interp.hooks` reads both to tell
+    a prefill from a KV-cache decode step and to resolve named positions inside ``act()``. An
+    adapter whose ``act()`` does not go through ``build_inputs`` sets ``last_inputs`` itself
+    before its prefill.
 acting
     ``act(observation, instruction)`` -> ``np.ndarray`` of shape ``(7,)``, or a
     :class:`ModelError` saying what is needed where the model cannot act.
@@ -302,6 +306,7 @@ class VLAAdapter(ABC):
         self.module = module
         self.tokenizer = tokenizer
         self.action_codec: ActionTokenCodec | None = None
+        self.last_inputs: ModelInputs | None = None
         self._groups = {name: self._resolve_group(name, lay) for name, lay in self.LAYOUTS.items()}
         self._decoder_path, self._decoder = resolve_path(module, self.DECODER, "decoder stack")
         self._embedding_path, self._embedding = resolve_path(module, self.INPUT_EMBEDDING, "token embedding")
@@ -330,6 +335,11 @@ class VLAAdapter(ABC):
         if name not in self._groups:
             raise ModelError(f"{self.name} has no layer group {name!r}; it has {', '.join(self._groups)}")
         return self._groups[name]
+
+    @property
+    def decoder(self) -> nn.Module:
+        """The default group's decoder stack: one call is one forward pass (prefill or decode step)."""
+        return self._decoder
 
     @property
     def n_layers(self) -> int:
@@ -441,7 +451,8 @@ class VLAAdapter(ABC):
         masks = {kind: torch.tensor([k == kind for k in kinds]) for kind in POSITION_KINDS if kind in kinds}
         inputs_embeds = torch.cat(embeds, dim=1)
         ones = torch.ones(inputs_embeds.shape[:2], dtype=torch.long, device=inputs_embeds.device)
-        return ModelInputs(inputs_embeds, ones, torch.cat(ids, dim=1), masks)
+        self.last_inputs = ModelInputs(inputs_embeds, ones, torch.cat(ids, dim=1), masks)
+        return self.last_inputs
 
     def _logits(self, hidden: torch.Tensor) -> torch.Tensor:
         return hidden @ self._unembedding.weight.T.to(hidden.dtype)
