@@ -1,0 +1,431 @@
+"""Stage 2: fine-tune only the encoder of a pretrained SAE on a VLA's residuals.
+
+The pretrained dictionary is kept and remapped: ``W_dec`` and ``b_dec`` are frozen (and their
+content hash is checked unchanged at the end); every other parameter (``W_enc``, ``b_enc``, and a
+JumpReLU threshold where there is one) is trained with Adam (torch's fused kernel where it has one). The loss is sae-lens's own
+``training_forward_pass`` (squared error summed over dimensions, plus the architecture's sparsity
+term, for ``standard`` ``l1 * |f * ||W_dec|| |_1``), so this loop and ``sae_lens.SAETrainer`` optimise
+the same objective; what differs is the bookkeeping: epochs over an out-of-core store, safetensors +
+JSON checkpoints (no pickles) with exact resume, no per-step host syncs, AMP (bf16) on a GPU.
+
+Normalisation modes (``FinetuneConfig.normalization``); none rescales the frozen decoder:
+
+``none``              raw inputs (the paper's choice).
+``l2``                per token, ``x * sqrt(d_in) / |x|``; the reconstruction is scaled back per token.
+                      This is SAELens's ``constant_norm_rescale``, recorded in ``cfg.json`` and applied
+                      at run time by SAELens itself, so the saved SAE takes raw inputs.
+``expected_average``  one factor ``s = sqrt(d_in) / E|x|`` (Anthropic's scaling), estimated on the
+                      store; the loss is in the scaled space. sae-lens would fold ``s`` into
+                      ``W_dec`` at the end; here it is never folded: the output says
+                      ``expected_average_only_in`` and records ``s`` in ``activation_scaler.json``
+                      (:class:`sae.io.LoadedSAE` applies it).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import shutil
+from collections.abc import Callable
+from contextlib import nullcontext
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from steering.errors import ModelError, UnknownNameError
+
+if TYPE_CHECKING:
+    import torch
+
+    from interp.activations import ActivationStore
+    from sae.io import LoadedSAE
+
+#: Our mode -> the SAELens ``normalize_activations`` value the saved SAE carries.
+NORMALIZATIONS: dict[str, str] = {"none": "none", "l2": "constant_norm_rescale",
+                                  "expected_average": "expected_average_only_in"}
+FROZEN = ("W_dec", "b_dec")
+CHECKPOINT_FORMAT = "vla-steer-sae-finetune-checkpoint/1"
+#: Config fields a resumed run may change (everything else must match the checkpoint).
+RESUMABLE_CHANGES = ("epochs", "checkpoint_every", "log_every", "keep_checkpoints")
+
+
+@dataclass
+class FinetuneConfig:
+    """Encoder-only fine-tuning. Defaults are the paper's (appendix 8.3); ``amp`` / ``device``
+    None mean "on a GPU when there is one". ``checkpoint_every`` is in steps (0: epoch ends only)."""
+
+    lr: float = 1e-4
+    batch_size: int = 128
+    l1_coefficient: float = 3e-5
+    normalization: str = "none"
+    epochs: int = 10
+    seed: int = 0
+    adam_beta1: float = 0.9
+    adam_beta2: float = 0.999
+    max_grad_norm: float | None = 1.0
+    amp: bool | None = None
+    device: str | None = None
+    checkpoint_every: int = 1000
+    log_every: int = 50
+    dead_feature_window: int = 1000
+    buffer_rows: int | None = None
+    scale_estimate_rows: int | None = None  # None: every row (one extra pass, exact)
+    keep_checkpoints: bool = False
+
+    def validate(self) -> None:
+        if self.normalization not in NORMALIZATIONS:
+            raise UnknownNameError("normalization", self.normalization, list(NORMALIZATIONS))
+        for name in ("batch_size", "epochs", "log_every"):
+            if getattr(self, name) < 1:
+                raise ModelError(f"finetune {name} is {getattr(self, name)}; expected >= 1")
+        if not self.lr > 0:
+            raise ModelError(f"finetune lr is {self.lr}; expected > 0")
+
+
+@dataclass
+class FinetuneResult:
+    sae: Any                      # the trained sae_lens TrainingSAE
+    input_scale: float | None     # expected_average's factor (None otherwise)
+    history: list[dict[str, float]]
+    sparsity: Any                 # log10 firing frequency over the last epoch, [d_sae]
+    steps: int
+    provenance: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class _State:
+    """Everything that changes during training besides the weights and the optimiser."""
+
+    step: int = 0
+    epoch: int = 0
+    batch: int = 0                # batches done in the current epoch
+    history: list[dict[str, float]] = field(default_factory=list)
+
+
+def tensor_sha256(*tensors: torch.Tensor) -> str:
+    """Content hash of tensors' raw bytes (bit-identity check of the frozen decoder)."""
+    import torch
+
+    digest = hashlib.sha256()
+    for t in tensors:
+        digest.update(t.detach().cpu().contiguous().view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
+
+
+# --------------------------------------------------------------------------------------------
+# Setup
+# --------------------------------------------------------------------------------------------
+def prepare_sae(base: LoadedSAE, config: FinetuneConfig) -> list[str]:
+    """Freeze the decoder, set the normalisation mode; return the names of trained parameters."""
+    from sae.io import set_normalization
+
+    sae = base.sae
+    current, target = sae.cfg.normalize_activations, NORMALIZATIONS[config.normalization]
+    if current not in ("none", target):
+        raise ModelError(f"base SAE {base.path}: normalize_activations is {current!r}; stage 2 starts from an SAE "
+                         f"that takes raw inputs ('none') or already uses {target!r}")
+    if base.input_scale is not None:
+        raise ModelError(f"base SAE {base.path} records an input scale (activation_scaler.json); fold it into the "
+                         "weights before fine-tuning, or start from an SAE that takes raw inputs")
+    set_normalization(sae, target)
+    if hasattr(sae.cfg, "l1_coefficient"):  # so the saved training details say what was used
+        sae.cfg.l1_coefficient = config.l1_coefficient
+    for name in FROZEN:
+        getattr(sae, name).requires_grad_(False)
+    trained = [n for n, p in sae.named_parameters() if n not in FROZEN]
+    for name in trained:
+        getattr(sae, name).requires_grad_(True)
+    return trained
+
+
+def _adam(params: list[torch.Tensor], config: FinetuneConfig) -> torch.optim.Optimizer:
+    """Adam, fused where torch has a fused kernel for the device (the same update; on CPU about
+    4x faster than the per-tensor loop sae-lens's trainer uses, a tenth of a step at d=256)."""
+    import torch
+
+    betas = (config.adam_beta1, config.adam_beta2)
+    try:
+        return torch.optim.Adam(params, lr=config.lr, betas=betas, fused=True)
+    except (RuntimeError, ValueError):  # a device or dtype without the fused kernel
+        return torch.optim.Adam(params, lr=config.lr, betas=betas)
+
+
+def _input_scale(store: ActivationStore, config: FinetuneConfig) -> float | None:
+    if config.normalization != "expected_average":
+        return None
+    _, mean_norm = store.mean_and_norm(config.scale_estimate_rows)
+    return store.d_model ** 0.5 / mean_norm
+
+
+class _Trainer:
+    """The loop's state: optimiser, counters on the device, checkpoint I/O."""
+
+    def __init__(self, base: LoadedSAE, store: ActivationStore, config: FinetuneConfig, device: str):
+        import torch
+        from sae_lens.training.activation_scaler import ActivationScaler
+
+        from sae.io import sae_provenance
+
+        self.base, self.store, self.config, self.device = base, store, config, device
+        self.sae = base.sae.to(device)
+        self.trained = prepare_sae(base, config)
+        self.params = [getattr(self.sae, n) for n in self.trained]
+        self.optimizer = _adam(self.params, config)
+        self.scale = _input_scale(store, config)
+        self.scaler = ActivationScaler(scaling_factor=self.scale)
+        self.coefficients = self._coefficients()
+        d_sae = self.sae.cfg.d_sae
+        self.counters = {
+            "fired": torch.zeros(d_sae, device=device),          # firings in the current epoch
+            "last_epoch_fired": torch.zeros(d_sae, device=device),
+            "since_fired": torch.zeros(d_sae, device=device),    # steps since each feature fired
+            "window": torch.zeros(4, device=device, dtype=torch.float64),  # mse, l0, loss, batches
+        }
+        self.decoder_sha256 = tensor_sha256(*(getattr(self.sae, n) for n in FROZEN))
+        self.base_record, self.store_record = sae_provenance(base), store.fingerprint()
+        self._identity: dict[str, Any] | None = None
+        self.state = _State()
+        self.batches_per_epoch = math.ceil(store.n_rows / config.batch_size)
+        use_amp = config.amp if config.amp is not None else device.startswith("cuda")
+        self.autocast = torch.autocast("cuda", dtype=torch.bfloat16) if use_amp and device.startswith("cuda") else nullcontext()
+
+    def _coefficients(self) -> dict[str, float]:
+        """The architecture's loss coefficients; ``l1`` takes the configured value."""
+        coeffs = {}
+        for name, value in self.sae.get_coefficients().items():
+            coeffs[name] = float(value.value if hasattr(value, "value") else value)
+        if "l1" in coeffs:
+            coeffs["l1"] = self.config.l1_coefficient
+        return coeffs
+
+    # ---- one step ---------------------------------------------------------------------------
+    def step(self, batch: torch.Tensor) -> None:
+        import torch
+        from sae_lens.saes.sae import TrainStepInput
+
+        c = self.counters
+        dead = c["since_fired"] > self.config.dead_feature_window
+        with self.autocast:
+            out = self.sae.training_forward_pass(TrainStepInput(
+                sae_in=self.scaler(batch.to(self.device, non_blocking=True)), coefficients=self.coefficients,
+                dead_neuron_mask=dead, n_training_steps=self.state.step, is_logging_step=False))
+        out.loss.backward()
+        if self.config.max_grad_norm is not None:
+            torch.nn.utils.clip_grad_norm_(self.params, self.config.max_grad_norm)
+        self.optimizer.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        with torch.no_grad():  # device-side bookkeeping only: no host sync per step
+            fired = out.feature_acts > 0
+            c["fired"] += fired.sum(0)
+            c["since_fired"] += 1
+            c["since_fired"].masked_fill_(fired.any(0), 0)
+            c["window"] += torch.stack([out.losses["mse_loss"].detach().double(), fired.sum(-1).double().mean(),
+                                        out.loss.detach().double(), torch.ones((), device=self.device, dtype=torch.float64)])
+        self.state.step += 1
+        self.state.batch += 1
+
+    def log_window(self) -> dict[str, float] | None:
+        """Close the current logging window: append its means to the history (one host sync)."""
+        mse, l0, loss, n = self.counters["window"].tolist()
+        if n == 0:
+            return None
+        entry = {"step": self.state.step, "epoch": self.state.epoch, "mse": mse / n, "l0": l0 / n, "loss": loss / n}
+        self.state.history.append(entry)
+        self.counters["window"].zero_()
+        return entry
+
+    def end_epoch(self) -> None:
+        self.state.epoch += 1
+        self.state.batch = 0
+        self.counters["last_epoch_fired"].copy_(self.counters["fired"])
+        self.counters["fired"].zero_()
+
+    def sparsity(self) -> torch.Tensor:
+        """log10 firing frequency over the last finished epoch (sae-lens's sparsity file)."""
+        import torch
+
+        return torch.log10(self.counters["last_epoch_fired"].cpu() / self.store.n_rows + 1e-10)
+
+    def check_decoder(self) -> None:
+        now = tensor_sha256(*(getattr(self.sae, n) for n in FROZEN))
+        if now != self.decoder_sha256:
+            raise AssertionError(f"frozen decoder changed during fine-tuning ({self.decoder_sha256[:12]} -> {now[:12]})")
+
+    # ---- checkpoints ------------------------------------------------------------------------
+    def identity(self) -> dict[str, Any]:
+        """What a checkpoint must agree with to be resumed (computed once: it hashes files)."""
+        if self._identity is None:
+            fixed = {k: v for k, v in asdict(self.config).items() if k not in RESUMABLE_CHANGES}
+            # paths are left out: a moved store or SAE is still the same content
+            base = {k: v for k, v in self.base_record.items() if k != "path"}
+            store = {k: v for k, v in self.store_record.items() if k != "path"}
+            self._identity = json.loads(json.dumps(
+                {"config": fixed, "base_sae": base, "store": store, "decoder_sha256": self.decoder_sha256}))
+        return self._identity
+
+    def save_checkpoint(self, directory: Path) -> None:
+        from safetensors.torch import save_file
+
+        from sae.io import atomic_dir
+        from steering.files import write_json_atomic
+
+        name = f"step_{self.state.step:09d}"
+        opt = self.optimizer.state_dict()
+        optim_tensors = {f"{self.trained[i]}.{k}": v.detach().cpu().contiguous().clone()
+                         for i, st in opt["state"].items() for k, v in st.items()}
+        with atomic_dir(directory / name) as tmp:
+            save_file({n: getattr(self.sae, n).detach().cpu().contiguous() for n in self.trained},
+                      tmp / "trained.safetensors")
+            save_file(optim_tensors, tmp / "optimizer.safetensors")
+            save_file({k: v.detach().cpu().contiguous() for k, v in self.counters.items()}, tmp / "counters.safetensors")
+            write_json_atomic(tmp / "state.json", {
+                "format": CHECKPOINT_FORMAT, **asdict(self.state), "input_scale": self.scale,
+                "param_groups": opt["param_groups"], "identity": self.identity(),
+            })
+        write_json_atomic(directory / "latest.json", {"checkpoint": name, "step": self.state.step})
+        for old in directory.glob("step_*"):
+            if old.name != name:
+                shutil.rmtree(old, ignore_errors=True)
+
+    def load_checkpoint(self, directory: Path) -> bool:
+        """Resume from ``directory``'s latest checkpoint; False when there is none."""
+        import torch
+        from safetensors.torch import load_file
+
+        pointer = directory / "latest.json"
+        if not pointer.is_file():
+            return False
+        ckpt = directory / json.loads(pointer.read_text())["checkpoint"]
+        state = json.loads((ckpt / "state.json").read_text())
+        self._check_identity(ckpt, state)
+        trained = load_file(ckpt / "trained.safetensors", device=self.device)
+        with torch.no_grad():
+            for n in self.trained:
+                getattr(self.sae, n).copy_(trained[n])
+        tensors = load_file(ckpt / "optimizer.safetensors", device=self.device)
+        per_param: dict[int, dict[str, torch.Tensor]] = {}
+        for key, value in tensors.items():
+            name, _, slot = key.rpartition(".")
+            per_param.setdefault(self.trained.index(name), {})[slot] = value
+        self.optimizer.load_state_dict({"state": per_param, "param_groups": state["param_groups"]})
+        for k, v in load_file(ckpt / "counters.safetensors", device=self.device).items():
+            self.counters[k].copy_(v)
+        self.scale = state["input_scale"]
+        self.scaler.scaling_factor = self.scale
+        self.state = _State(state["step"], state["epoch"], state["batch"], state["history"])
+        return True
+
+    def _check_identity(self, ckpt: Path, state: dict[str, Any]) -> None:
+        if state.get("format") != CHECKPOINT_FORMAT:
+            raise ModelError(f"{ckpt / 'state.json'}: format {state.get('format')!r}; expected {CHECKPOINT_FORMAT!r}")
+        saved, now = state["identity"], self.identity()
+        for key in now:
+            if saved.get(key) != now[key]:
+                raise ModelError(f"{ckpt}: checkpoint was made with a different {key} ({_diff(saved.get(key), now[key])}); "
+                                 "remove the checkpoint directory or pass --no-resume to start over")
+
+
+def _diff(old: Any, new: Any) -> str:
+    if isinstance(old, dict) and isinstance(new, dict):
+        keys = sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+        return ", ".join(f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in keys[:3])
+    return f"{old!r} -> {new!r}"
+
+
+# --------------------------------------------------------------------------------------------
+# The loop
+# --------------------------------------------------------------------------------------------
+StepCallback = Callable[[int, dict[str, float] | None], object]
+
+
+def finetune_encoder(
+    base: LoadedSAE,
+    store: ActivationStore,
+    config: FinetuneConfig = FinetuneConfig(),
+    *,
+    checkpoint_dir: Path | str | None = None,
+    resume: bool = True,
+    quiet: bool = False,
+    callback: StepCallback | None = None,
+) -> FinetuneResult:
+    """Fine-tune ``base``'s encoder in place on ``store``; return the trained SAE and its logs.
+
+    With ``checkpoint_dir``, checkpoints are written every ``checkpoint_every`` steps and at each
+    epoch end, and (``resume``) a run restarts from the latest one, producing the same weights
+    as an uninterrupted run. ``callback(step, log_entry_or_None)`` runs after every step."""
+    from tqdm.auto import tqdm
+
+    from sae.train import resolve_device
+
+    config.validate()
+    store.require_rows()
+    base.require_store_width(store)
+    trainer = _Trainer(base, store, config, resolve_device(config.device))
+    ckpt_dir = Path(checkpoint_dir) if checkpoint_dir is not None else None
+    if ckpt_dir is not None and not resume:
+        shutil.rmtree(ckpt_dir, ignore_errors=True)
+    if ckpt_dir is not None and resume:
+        trainer.load_checkpoint(ckpt_dir)
+    total = config.epochs * trainer.batches_per_epoch
+    with tqdm(total=total, initial=min(trainer.state.step, total), desc="finetune SAE encoder", unit="batch",
+              disable=quiet) as bar:
+        while trainer.state.epoch < config.epochs:
+            _run_epoch(trainer, ckpt_dir, bar, callback)
+    trainer.check_decoder()
+    if ckpt_dir is not None and not config.keep_checkpoints:
+        shutil.rmtree(ckpt_dir, ignore_errors=True)
+    record = {"stage": "finetune", "config": asdict(config), "base_sae": trainer.base_record,
+              "store": trainer.store_record, "decoder_sha256": trainer.decoder_sha256, "input_scale": trainer.scale}
+    return FinetuneResult(trainer.sae, trainer.scale, trainer.state.history, trainer.sparsity(), trainer.state.step,
+                          record)
+
+
+def _run_epoch(trainer: _Trainer, ckpt_dir: Path | None, bar: Any, callback: StepCallback | None) -> None:
+    config, state = trainer.config, trainer.state
+    batches = trainer.store.iter_batches(config.batch_size, seed=config.seed, epoch=state.epoch,
+                                         start_batch=state.batch, buffer_rows=config.buffer_rows,
+                                         device=trainer.device)
+    for batch in batches:
+        trainer.step(batch)
+        entry = trainer.log_window() if state.step % config.log_every == 0 else None
+        if entry:
+            bar.set_postfix(mse=f"{entry['mse']:.4g}", l0=f"{entry['l0']:.1f}", epoch=state.epoch)
+        bar.update(1)
+        if ckpt_dir is not None and config.checkpoint_every and state.step % config.checkpoint_every == 0:
+            trainer.save_checkpoint(ckpt_dir)
+        if callback is not None:
+            callback(state.step, entry)
+    trainer.log_window()
+    trainer.end_epoch()
+    if ckpt_dir is not None:
+        trainer.save_checkpoint(ckpt_dir)
+
+
+def finetune(
+    sae_dir: Path | str,
+    acts: Path | str,
+    out: Path | str,
+    config: FinetuneConfig = FinetuneConfig(),
+    *,
+    checkpoint_dir: Path | str | None = None,
+    resume: bool = True,
+    quiet: bool = False,
+) -> FinetuneResult:
+    """Load the base SAE directory, fine-tune its encoder on the store ``acts``, save a SAELens
+    directory at ``out`` (checkpoints in ``out``'s sibling ``<name>.checkpoints`` by default)."""
+    from interp.activations import ActivationStore
+    from sae.io import load_sae, save_sae
+    from steering.files import provenance
+
+    config.validate()
+    out = Path(out)
+    base = load_sae(sae_dir, training=True)
+    with ActivationStore(acts) as store:
+        store.require_rows()
+        base.require_store_width(store)
+        ckpt = Path(checkpoint_dir) if checkpoint_dir is not None else out.with_name(out.name + ".checkpoints")
+        result = finetune_encoder(base, store, config, checkpoint_dir=ckpt, resume=resume, quiet=quiet)
+        record = provenance(seed=config.seed, steps=result.steps, history=result.history, **result.provenance)
+        save_sae(result.sae, out, sparsity=result.sparsity, input_scale=result.input_scale, provenance=record,
+                 model_name=str(store.attrs["model"]), hook_name=str(store.attrs["hook"]))
+    return result

@@ -1,0 +1,205 @@
+"""SAELens-format SAE directories: validate, load, save (atomically), and use with a store.
+
+A directory holds ``cfg.json``, ``sae_weights.safetensors`` and optionally
+``sparsity.safetensors`` (key ``sparsity``: log10 firing frequency), exactly what
+``sae_lens.SAE.load_from_disk`` reads. One addition, also SAELens's own convention for unfolded
+checkpoints: when ``cfg.json`` says ``normalize_activations: "expected_average_only_in"``, an
+``activation_scaler.json`` gives the factor inputs are multiplied by before encoding (the
+fine-tuned SAEs whose frozen decoder must not absorb the scale are saved this way).
+:class:`LoadedSAE` applies that factor, so ``reconstruct(x)`` is always in the input's space.
+
+``import sae_lens`` is slow (~4 s): it happens inside the functions that need it.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from steering.errors import ModelError
+
+if TYPE_CHECKING:
+    import torch
+    from sae_lens import SAE
+
+    from interp.activations import ActivationStore
+
+CFG_FILE = "cfg.json"
+WEIGHTS_FILE = "sae_weights.safetensors"
+SPARSITY_FILE = "sparsity.safetensors"
+SCALER_FILE = "activation_scaler.json"
+#: cfg.json metadata key under which vla-steer records provenance.
+PROVENANCE_KEY = "vla_steer"
+SCALED_MODE = "expected_average_only_in"
+
+
+class SAEFormatError(ModelError):
+    """A directory that is not a loadable SAELens SAE, or does not fit the data it is used on."""
+
+
+def known_architectures(training: bool = False) -> list[str]:
+    from sae_lens.registry import SAE_CLASS_REGISTRY, SAE_TRAINING_CLASS_REGISTRY
+
+    return sorted(SAE_TRAINING_CLASS_REGISTRY if training else SAE_CLASS_REGISTRY)
+
+
+def read_sae_config(path: Path | str, training: bool = False) -> dict[str, Any]:
+    """``cfg.json`` of an SAE directory, checked: present, a JSON object, a known architecture
+    (one with a training class when ``training``), integer widths, and the weights file."""
+    path = Path(path)
+    if not path.is_dir():
+        raise SAEFormatError(f"{path}: not a directory; expected a SAELens SAE directory ({CFG_FILE}, {WEIGHTS_FILE})")
+    cfg_file = path / CFG_FILE
+    if not cfg_file.is_file():
+        raise SAEFormatError(f"{cfg_file} is missing: a SAELens SAE directory needs {CFG_FILE} and {WEIGHTS_FILE}")
+    try:
+        cfg = json.loads(cfg_file.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise SAEFormatError(f"{cfg_file} is not valid JSON: {err}") from None
+    if not isinstance(cfg, dict):
+        raise SAEFormatError(f"{cfg_file} holds a {type(cfg).__name__}; expected a JSON object")
+    arch = cfg.get("architecture", "standard")  # pre-6.0 configs have none: SAELens treats them as standard
+    valid = known_architectures(training)
+    if arch not in valid:
+        what = "that sae-lens can train (fine-tune)" if training else "that sae-lens knows"
+        raise SAEFormatError(f"{cfg_file}: architecture {arch!r} is not one {what}; expected one of {', '.join(valid)}")
+    for key in ("d_in", "d_sae"):
+        if not isinstance(cfg.get(key), int) or cfg[key] < 1:
+            raise SAEFormatError(f"{cfg_file}: {key!r} is {cfg.get(key)!r}; expected a positive integer")
+    if not (path / WEIGHTS_FILE).is_file():
+        raise SAEFormatError(f"{path / WEIGHTS_FILE} is missing: the SAE's weights (safetensors)")
+    return cfg
+
+
+@dataclass
+class LoadedSAE:
+    """A SAELens SAE plus the input scale its directory records (None: inputs as they are)."""
+
+    sae: SAE
+    path: Path | None = None
+    input_scale: float | None = None
+
+    @property
+    def d_in(self) -> int:
+        return int(self.sae.cfg.d_in)
+
+    @property
+    def d_sae(self) -> int:
+        return int(self.sae.cfg.d_sae)
+
+    @property
+    def architecture(self) -> str:
+        return self.sae.cfg.architecture()
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        return self.sae.encode(x * self.input_scale if self.input_scale else x)
+
+    def reconstruct(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(x_hat, features)`` with ``x_hat`` in ``x``'s space (the recorded scale undone)."""
+        features = self.encode(x)
+        x_hat = self.sae.decode(features)
+        return (x_hat / self.input_scale if self.input_scale else x_hat), features
+
+    def require_store_width(self, store: ActivationStore) -> None:
+        store.require_width(self.d_in, f"the SAE in {self.path or 'memory'}")
+
+
+def load_sae(path: Path | str, *, training: bool = False, device: str = "cpu", dtype: str | None = None) -> LoadedSAE:
+    """Load a SAELens directory (inference class, or its ``*TrainingSAE`` when ``training``)."""
+    from sae_lens import SAE, TrainingSAE
+
+    path = Path(path)
+    cfg = read_sae_config(path, training)
+    cls = TrainingSAE if training else SAE
+    try:
+        sae = cls.load_from_disk(path, device=device, dtype=dtype)
+    except (OSError, ValueError, KeyError, RuntimeError, TypeError) as err:
+        raise SAEFormatError(f"{path}: cannot load as a SAELens {cfg.get('architecture', 'standard')} SAE: {err}") from None
+    return LoadedSAE(sae, path, _input_scale(path, cfg))
+
+
+def _input_scale(path: Path, cfg: Mapping[str, Any]) -> float | None:
+    if cfg.get("normalize_activations") != SCALED_MODE:
+        return None
+    scaler = path / SCALER_FILE
+    try:
+        factor = json.loads(scaler.read_text())["scaling_factor"]
+    except (OSError, ValueError, KeyError, TypeError):
+        factor = None
+    if not isinstance(factor, (int, float)) or factor <= 0:
+        raise SAEFormatError(f"{scaler}: missing or without a positive 'scaling_factor'; {CFG_FILE} says inputs are "
+                             f"scaled ({SCALED_MODE}), so the factor is needed")
+    return float(factor)
+
+
+def set_normalization(sae: SAE, mode: str) -> None:
+    """Switch a SAELens SAE's runtime input normalisation (``none``, ``constant_norm_rescale``,
+    ``expected_average_only_in``); weights are untouched."""
+    sae.cfg.normalize_activations = mode
+    sae._setup_activation_normalization()  # SAELens has no public setter; this rebuilds its in/out fns
+
+
+@contextmanager
+def atomic_dir(path: Path | str) -> Iterator[Path]:
+    """Yield a temp directory beside ``path``; it replaces ``path`` only if the body completes
+    (an existing directory stays intact until then)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        yield tmp
+        old = path.with_name(f".{path.name}.old-{os.getpid()}")
+        if path.exists():
+            os.replace(path, old)
+        os.replace(tmp, path)
+        shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def save_sae(sae: SAE, path: Path | str, *, sparsity: torch.Tensor | None = None, input_scale: float | None = None,
+             provenance: Mapping[str, Any] | None = None, model_name: str | None = None,
+             hook_name: str | None = None) -> Path:
+    """Write a SAELens directory atomically (a ``*TrainingSAE`` is saved in inference format).
+
+    ``provenance`` lands in ``cfg.json`` metadata under :data:`PROVENANCE_KEY`; ``input_scale``
+    sets ``normalize_activations`` to the scaled mode and writes ``activation_scaler.json``."""
+    from safetensors.torch import save_file
+    from sae_lens import TrainingSAE
+
+    from steering.files import write_json_atomic
+
+    meta = sae.cfg.metadata
+    if provenance is not None:
+        meta[PROVENANCE_KEY] = json.loads(json.dumps(dict(provenance), default=str))
+    if model_name is not None:
+        meta.model_name = model_name
+    if hook_name is not None:
+        meta.hook_name = hook_name
+    if input_scale is not None:
+        set_normalization(sae, SCALED_MODE)
+    with atomic_dir(path) as tmp:
+        (sae.save_inference_model if isinstance(sae, TrainingSAE) else sae.save_model)(tmp)
+        if sparsity is not None:
+            save_file({"sparsity": sparsity.detach().float().cpu().contiguous()}, tmp / SPARSITY_FILE)
+        if input_scale is not None:
+            write_json_atomic(tmp / SCALER_FILE, {"scaling_factor": float(input_scale), "has_whitening": False})
+    return Path(path)
+
+
+def sae_provenance(loaded: LoadedSAE) -> dict[str, Any]:
+    """How to identify an SAE input: its path, the weights' content hash, its architecture."""
+    from steering.files import file_sha256
+
+    record: dict[str, Any] = {"architecture": loaded.architecture, "d_in": loaded.d_in, "d_sae": loaded.d_sae}
+    if loaded.path is not None:
+        record.update(path=str(loaded.path), weights_sha256=file_sha256(loaded.path / WEIGHTS_FILE))
+    return record

@@ -1,0 +1,240 @@
+"""How good an SAE is on a store, a PCA baseline at matched dimension, and action fidelity.
+
+Reconstruction metrics stream over the store in file order (never all in memory), all in the
+input's space (a recorded input scale is undone by :class:`sae.io.LoadedSAE`):
+
+``mse``                        mean over tokens and dimensions of ``(x - x_hat)^2``
+``mse_per_token``              mean over tokens of ``|x - x_hat|^2`` (sae-lens's ``mse_loss``)
+``explained_variance``         ``1 - E|x - x_hat|^2 / E|x - E x|^2``
+``cosine``                     mean over tokens of ``cos(x, x_hat)``
+``l0``                         mean number of non-zero latents per token
+``dead_fraction``              latents that never fired on the evaluated rows
+``dense_fraction@p``           latents firing on more than a fraction ``p`` of tokens
+``shrinkage``                  mean over tokens of ``|x_hat| / |x|`` (< 1: the L1 penalty shrinks)
+``relative_reconstruction_bias``  ``E|x_hat|^2 / E[x . x_hat]`` (Wright & Sharkey's gamma; 1 unbiased)
+
+Action fidelity (the policy analogue of "CE loss recovered") splices the SAE reconstruction into
+block ``layer``'s output at the chosen positions, per token, during the prefill pass, and compares
+``adapter.act`` against the unmodified policy, and against zero- and mean-ablation of the same
+positions.
+"""
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    import torch
+
+    from interp.activations import ActivationStore, Frame
+    from interp.adapters.base import VLAAdapter
+    from sae.io import LoadedSAE
+
+DENSE_THRESHOLDS = (0.01, 0.1)
+
+
+@dataclass
+class _Sums:
+    """Float64 running sums; the variance is centred on a reference row (the first batch's
+    mean) so that large offsets do not cancel catastrophically."""
+
+    ref: np.ndarray
+    n: int = 0
+    err: float = 0.0
+    centred: np.ndarray | None = None
+    centred_sq: float = 0.0
+    cosine: float = 0.0
+    l0: float = 0.0
+    ratio: float = 0.0
+    hat_sq: float = 0.0
+    dot: float = 0.0
+    fired: np.ndarray | None = None
+
+    def add(self, x: np.ndarray, x_hat: np.ndarray, active: np.ndarray) -> None:
+        c = x - self.ref
+        x_norm, hat_norm = np.linalg.norm(x, axis=1), np.linalg.norm(x_hat, axis=1)
+        dot = (x * x_hat).sum(axis=1)
+        self.n += len(x)
+        self.err += float(((x - x_hat) ** 2).sum())
+        self.centred = c.sum(axis=0) + (0 if self.centred is None else self.centred)
+        self.centred_sq += float((c ** 2).sum())
+        self.cosine += float((dot / np.maximum(x_norm * hat_norm, 1e-12)).sum())
+        self.ratio += float((hat_norm / np.maximum(x_norm, 1e-12)).sum())
+        self.hat_sq += float((hat_norm ** 2).sum())
+        self.dot += float(dot.sum())
+        self.l0 += float(active.sum())
+        self.fired = active.sum(axis=0) + (0 if self.fired is None else self.fired)
+
+    def result(self, d: int, thresholds: Sequence[float]) -> dict[str, float]:
+        total_var = self.centred_sq - float((self.centred ** 2).sum()) / self.n
+        freq = self.fired / self.n
+        out = {
+            "rows": self.n, "mse": self.err / (self.n * d), "mse_per_token": self.err / self.n,
+            "explained_variance": 1.0 - self.err / total_var if total_var > 0 else float("nan"),
+            "cosine": self.cosine / self.n, "l0": self.l0 / self.n,
+            "dead_fraction": float((self.fired == 0).mean()),
+            "shrinkage": self.ratio / self.n,
+            "relative_reconstruction_bias": self.hat_sq / self.dot if self.dot else float("nan"),
+        }
+        out.update({f"dense_fraction@{p:g}": float((freq > p).mean()) for p in thresholds})
+        return out
+
+
+def evaluate_sae(sae: LoadedSAE, store: ActivationStore, *, batch_size: int = 4096, max_rows: int | None = None,
+                 dense_thresholds: Sequence[float] = DENSE_THRESHOLDS, device: str = "cpu") -> dict[str, float]:
+    """Reconstruction and sparsity metrics of ``sae`` over (the first ``max_rows`` of) ``store``."""
+    import torch
+
+    store.require_rows()
+    sae.require_store_width(store)
+    sums: _Sums | None = None
+    sae.sae.to(device).eval()
+    with torch.no_grad():
+        for _, block in store.iter_chunks(read_rows=batch_size, max_rows=max_rows):
+            x = block.astype(np.float32)
+            x_hat, feats = sae.reconstruct(torch.from_numpy(x).to(device))
+            sums = sums or _Sums(ref=x.astype(np.float64).mean(axis=0))
+            sums.add(x.astype(np.float64), x_hat.double().cpu().numpy(), (feats > 0).cpu().numpy())
+    return sums.result(store.d_model, dense_thresholds)
+
+
+def pca_baseline(store: ActivationStore, ks: Sequence[int], *, max_rows: int | None = None) -> dict[str, Any]:
+    """Fraction of the variance the top-``k`` principal components explain, for each ``k``:
+    what a dense linear code of that many dimensions achieves on the same rows."""
+    d = store.d_model
+    ref, n = None, 0
+    s1, s2 = np.zeros(d), np.zeros((d, d))
+    for _, block in store.iter_chunks(max_rows=max_rows):
+        x = block.astype(np.float64)
+        ref = x.mean(axis=0) if ref is None else ref
+        c = x - ref
+        s1 += c.sum(axis=0)
+        s2 += c.T @ c
+        n += len(x)
+    cov = s2 / n - np.outer(s1 / n, s1 / n)
+    eig = np.clip(np.linalg.eigvalsh(cov)[::-1], 0.0, None)
+    cumulative = np.cumsum(eig) / eig.sum()
+    return {"rows": n, "explained_variance": {int(k): float(cumulative[min(max(int(k), 1), d) - 1]) for k in ks}}
+
+
+def evaluate(sae_dir: Path | str, acts: Path | str, *, out: Path | str | None = None, max_rows: int | None = None,
+             batch_size: int = 4096, pca: bool = True) -> dict[str, Any]:
+    """``vla-steer sae eval``: metrics of an SAE directory on a store, plus the PCA baseline at the
+    SAE's L0 (rounded) and at powers of two; written as JSON to ``out`` when given."""
+    from interp.activations import ActivationStore
+    from sae.io import load_sae, sae_provenance
+    from steering.files import provenance, write_json_atomic
+
+    loaded = load_sae(sae_dir)
+    with ActivationStore(acts) as store:
+        loaded.require_store_width(store)
+        metrics = evaluate_sae(loaded, store, batch_size=batch_size, max_rows=max_rows)
+        report: dict[str, Any] = {"sae": sae_provenance(loaded), "store": store.fingerprint(), "metrics": metrics}
+        if pca:
+            matched = max(1, round(metrics["l0"]))
+            ks = sorted({matched, *(2 ** i for i in range(int(np.log2(store.d_model)) + 1))})
+            base = pca_baseline(store, ks, max_rows=max_rows)
+            report["pca"] = {**base, "matched_k": matched,
+                             "matched_explained_variance": base["explained_variance"][matched]}
+    report["provenance"] = provenance(max_rows=max_rows)
+    if out is not None:
+        write_json_atomic(out, report)
+    return report
+
+
+def format_report(report: dict[str, Any]) -> str:
+    """The eval report as aligned ``name value`` lines."""
+    lines = [f"{name:<30} {value:.6g}" if isinstance(value, float) else f"{name:<30} {value}"
+             for name, value in report["metrics"].items()]
+    if "pca" in report:
+        pca = report["pca"]
+        lines.append(f"{'pca explained variance @k=' + str(pca['matched_k']) + ' (L0)':<30} "
+                     f"{pca['matched_explained_variance']:.6g}")
+    return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------
+# Action fidelity
+# --------------------------------------------------------------------------------------------
+def _replacement(kind: str, sae: LoadedSAE | None, mean: torch.Tensor | None):
+    """``[n, d] -> [n, d]``: what the chosen positions' residuals become under one condition."""
+    import torch
+
+    if kind == "sae":
+        return lambda x: sae.reconstruct(x.float())[0].to(x.dtype)
+    if kind == "zero":
+        return torch.zeros_like
+    if kind == "mean":
+        return lambda x: mean.to(x.dtype).expand_as(x)
+    raise ValueError(kind)
+
+
+def act_with_splice(adapter: VLAAdapter, frame: Frame, layer: int, positions: str, replace: Any) -> np.ndarray:
+    """``adapter.act`` with block ``layer``'s output at ``positions`` replaced during the prefill
+    pass (the full-length forward; later single-token decode steps are left alone)."""
+    import torch
+
+    from interp.activations import block_output_hook, select_positions
+
+    inputs = adapter.build_inputs(frame.instruction, frame.observation)
+    idx, length = select_positions(inputs, positions), inputs.seq_len
+
+    def edit(hidden: torch.Tensor) -> torch.Tensor | None:
+        if hidden.shape[1] != length:
+            return None
+        new = hidden.clone()  # never modify the model's own tensor
+        new[:, idx] = replace(hidden[:, idx].reshape(-1, hidden.shape[-1])).reshape(new[:, idx].shape)
+        return new
+
+    with torch.no_grad(), block_output_hook(adapter, layer, edit):
+        return np.asarray(adapter.act(frame.observation, frame.instruction), dtype=np.float64)
+
+
+def residual_mean(adapter: VLAAdapter, frames: Sequence[Frame], layer: int, positions: str) -> torch.Tensor:
+    """Mean residual after block ``layer`` over the chosen positions of ``frames``."""
+    import torch
+
+    from interp.activations import block_residuals, select_positions
+
+    rows = []
+    for frame in frames:
+        inputs = adapter.build_inputs(frame.instruction, frame.observation)
+        rows.append(block_residuals(adapter, inputs, layer)[0, select_positions(inputs, positions)].float())
+    return torch.cat(rows).mean(0)
+
+
+def action_fidelity(adapter: VLAAdapter, sae: LoadedSAE, frames: Iterable[Frame], layer: int,
+                    positions: str = "instruction", *, mean: torch.Tensor | np.ndarray | None = None,
+                    atol: float = 1e-6) -> dict[str, Any]:
+    """Actions with the SAE reconstruction spliced in, against the unmodified policy, on logged
+    frames; zero- and mean-ablation of the same positions bracket it.
+
+    Per condition: ``mean_abs_error`` (mean over frames and action dimensions of ``|a - a_ref|``),
+    ``max_abs_error`` and ``agreement`` (fraction of frames whose action is within ``atol`` in every
+    dimension). ``recovered_vs_zero`` / ``recovered_vs_mean`` = ``1 - err_sae / err_ablation``
+    (1: the SAE is as good as the real residual; 0: no better than ablating). ``mean`` defaults to
+    the mean residual over these frames' positions."""
+    import torch
+
+    frames = list(frames)
+    if not frames:
+        from steering.errors import VlaSteerError
+
+        raise VlaSteerError("action_fidelity needs at least one frame (logged observation + instruction)")
+    mean_t = torch.as_tensor(mean, dtype=torch.float32) if mean is not None else residual_mean(adapter, frames, layer, positions)
+    reference = np.stack([np.asarray(adapter.act(f.observation, f.instruction), dtype=np.float64) for f in frames])
+    report: dict[str, Any] = {"frames": len(frames), "layer": layer, "positions": positions, "conditions": {}}
+    for kind in ("sae", "zero", "mean"):
+        replace = _replacement(kind, sae, mean_t)
+        actions = np.stack([act_with_splice(adapter, f, layer, positions, replace) for f in frames])
+        diff = np.abs(actions - reference)
+        report["conditions"][kind] = {"mean_abs_error": float(diff.mean()), "max_abs_error": float(diff.max()),
+                                      "agreement": float((diff <= atol).all(axis=1).mean())}
+    errors = {k: v["mean_abs_error"] for k, v in report["conditions"].items()}
+    for ablation in ("zero", "mean"):
+        report[f"recovered_vs_{ablation}"] = 1.0 - errors["sae"] / errors[ablation] if errors[ablation] else float("nan")
+    return report

@@ -1,0 +1,195 @@
+"""The paper's fine-tuning sweep (appendix 8.3): lr x L1 x normalisation, with a results table,
+loss curves and the L0-versus-MSE frontier. Resumable: a point whose ``result.json`` exists is
+skipped, and an interrupted point resumes from its checkpoint.
+
+Layout of ``out/``::
+
+    points/<name>/result.json     config, metrics (raw-space, comparable across normalisations), history
+    points/<name>/checkpoints/    while the point runs
+    points/<name>/sae/            the fine-tuned SAE (only with ``keep_saes``)
+    results.csv, results.md       one row per point; ``*`` marks the L0-MSE Pareto front
+    loss_curves.png, frontier.png
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from steering.errors import ModelError, UnknownNameError
+
+LRS = (3e-5, 1e-4, 3e-4)
+L1S = (1e-5, 3e-5, 1e-4)
+COLUMNS = ("name", "lr", "l1", "normalization", "mse", "explained_variance", "cosine", "l0", "dead_fraction",
+           "dense_fraction@0.1", "shrinkage", "final_loss", "pareto")
+
+
+@dataclass
+class SweepConfig:
+    """The grid and what each point shares (``base``: epochs, batch size, seed, ...)."""
+
+    lrs: tuple[float, ...] = LRS
+    l1s: tuple[float, ...] = L1S
+    normalizations: tuple[str, ...] = ("none", "l2", "expected_average")
+    base: Any = None              # a FinetuneConfig; None: FinetuneConfig(epochs=1)
+    eval_max_rows: int | None = None
+    keep_saes: bool = False
+
+    def finetune_configs(self) -> list[tuple[str, Any]]:
+        from sae.finetune import NORMALIZATIONS, FinetuneConfig
+
+        base = self.base or FinetuneConfig(epochs=1)
+        points = []
+        for norm in self.normalizations:
+            if norm not in NORMALIZATIONS:
+                raise UnknownNameError("normalization", norm, list(NORMALIZATIONS))
+            for lr in self.lrs:
+                for l1 in self.l1s:
+                    points.append((f"lr{lr:g}_l1{l1:g}_{norm}", replace(base, lr=lr, l1_coefficient=l1, normalization=norm)))
+        return points
+
+
+@dataclass
+class SweepResult:
+    rows: list[dict[str, Any]]
+    ran: list[str] = field(default_factory=list)
+    skipped: list[str] = field(default_factory=list)
+    files: dict[str, Path] = field(default_factory=dict)
+
+
+def run_point(name: str, config: Any, sae_dir: Path, store: Any, eval_store: Any, point_dir: Path,
+              sweep: SweepConfig, quiet: bool) -> dict[str, Any]:
+    """Fine-tune and evaluate one point; write its ``result.json`` last (the "finished" mark)."""
+    from sae.finetune import finetune_encoder
+    from sae.io import LoadedSAE, load_sae, save_sae
+    from sae.metrics import evaluate_sae
+    from steering.files import write_json_atomic
+
+    base = load_sae(sae_dir, training=True)
+    result = finetune_encoder(base, store, config, checkpoint_dir=point_dir / "checkpoints", quiet=quiet)
+    trained = LoadedSAE(result.sae, None, result.input_scale)
+    metrics = evaluate_sae(trained, eval_store, max_rows=sweep.eval_max_rows)
+    if sweep.keep_saes:
+        save_sae(result.sae, point_dir / "sae", sparsity=result.sparsity, input_scale=result.input_scale,
+                 provenance=result.provenance)
+    record = {"name": name, "config": asdict(config), "metrics": metrics, "history": result.history}
+    write_json_atomic(point_dir / "result.json", record)
+    return record
+
+
+def _finished(point_dir: Path, name: str, config: Any) -> dict[str, Any] | None:
+    """The point's saved result, if it finished with this same configuration."""
+    path = point_dir / "result.json"
+    if not path.is_file():
+        return None
+    record = json.loads(path.read_text())
+    if record.get("config") != json.loads(json.dumps(asdict(config))):
+        raise ModelError(f"{path}: point {name} finished with a different configuration; use another --out "
+                         "or delete that point's directory")
+    return record
+
+
+def run_sweep(sae_dir: Path | str, acts: Path | str, out: Path | str, config: SweepConfig = SweepConfig(), *,
+              eval_acts: Path | str | None = None, quiet: bool = False) -> SweepResult:
+    """Run every point of the grid (skipping finished ones), then write tables and figures."""
+    from interp.activations import ActivationStore
+    from sae.io import load_sae
+
+    out, sae_dir = Path(out), Path(sae_dir)
+    load_sae(sae_dir, training=True)  # validate the base SAE once, before any point starts
+    records, ran, skipped = [], [], []
+    with ActivationStore(acts) as store, ActivationStore(eval_acts or acts) as eval_store:
+        for name, point in config.finetune_configs():
+            point_dir = out / "points" / name
+            record = _finished(point_dir, name, point)
+            if record is None:
+                record = run_point(name, point, sae_dir, store, eval_store, point_dir, config, quiet)
+                ran.append(name)
+            else:
+                skipped.append(name)
+            records.append(record)
+    rows = table_rows(records)
+    files = write_tables(rows, out)
+    files.update(write_figures(records, rows, out))
+    return SweepResult(rows, ran, skipped, files)
+
+
+# --------------------------------------------------------------------------------------------
+# Tables and figures
+# --------------------------------------------------------------------------------------------
+def pareto_front(points: list[tuple[float, float]]) -> list[bool]:
+    """Which ``(l0, mse)`` points no other point beats in both (lower is better in both)."""
+    return [not any(o[0] <= p[0] and o[1] <= p[1] and o != p for o in points) for p in points]
+
+
+def table_rows(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    rows = []
+    for r in records:
+        m, c = r["metrics"], r["config"]
+        final = r["history"][-1]["loss"] if r["history"] else float("nan")
+        rows.append({"name": r["name"], "lr": c["lr"], "l1": c["l1_coefficient"], "normalization": c["normalization"],
+                     **{k: m.get(k, float("nan")) for k in COLUMNS[4:11]}, "final_loss": final})
+    front = pareto_front([(row["l0"], row["mse"]) for row in rows])
+    for row, on in zip(rows, front):
+        row["pareto"] = on
+    return rows
+
+
+def _fmt(value: Any) -> str:
+    return f"{value:.4g}" if isinstance(value, float) else ("*" if value is True else "" if value is False else str(value))
+
+
+def write_tables(rows: list[dict[str, Any]], out: Path) -> dict[str, Path]:
+    from steering.files import atomic_path
+
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=COLUMNS)
+    writer.writeheader()
+    writer.writerows(rows)
+    md = ["| " + " | ".join(COLUMNS[1:]) + " |", "|" + "---|" * (len(COLUMNS) - 1)]
+    md += ["| " + " | ".join(_fmt(row[c]) for c in COLUMNS[1:]) + " |" for row in rows]
+    paths = {"csv": out / "results.csv", "markdown": out / "results.md"}
+    for key, text in (("csv", buf.getvalue()), ("markdown", "\n".join(md) + "\n")):
+        with atomic_path(paths[key]) as tmp:
+            tmp.write_text(text)
+    return paths
+
+
+def write_figures(records: list[dict[str, Any]], rows: list[dict[str, Any]], out: Path) -> dict[str, Path]:
+    """Loss curves (MSE per logged step, one panel per normalisation) and the L0-MSE frontier."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from steering.files import atomic_path
+
+    norms = list(dict.fromkeys(r["config"]["normalization"] for r in records))
+    fig, axes = plt.subplots(1, len(norms), figsize=(5 * len(norms), 3.6), squeeze=False, sharey=True)
+    for ax, norm in zip(axes[0], norms):
+        for r in (r for r in records if r["config"]["normalization"] == norm):
+            h = r["history"]
+            ax.plot([e["step"] for e in h], [e["mse"] for e in h],
+                    label=f"lr {r['config']['lr']:g}, L1 {r['config']['l1_coefficient']:g}")
+        ax.set(title=f"normalization: {norm}", xlabel="step", yscale="log")
+        ax.legend(fontsize=6)
+    axes[0][0].set_ylabel("training MSE per token (the mode's loss space)")
+    frontier, ax = plt.subplots(figsize=(5.5, 4))
+    for norm in norms:
+        sub = [r for r in rows if r["normalization"] == norm]
+        ax.scatter([r["l0"] for r in sub], [r["mse"] for r in sub], label=norm)
+    front = sorted((r["l0"], r["mse"]) for r in rows if r["pareto"])
+    ax.plot(*zip(*front), "k--", lw=1, label="Pareto front")
+    ax.set(xlabel="L0 (active latents per token)", ylabel="MSE (per element, raw space)", yscale="log",
+           title="fine-tuned SAEs: sparsity vs reconstruction")
+    ax.legend(fontsize=7)
+    paths = {"loss_curves": out / "loss_curves.png", "frontier": out / "frontier.png"}
+    for key, figure in (("loss_curves", fig), ("frontier", frontier)):
+        figure.tight_layout()
+        with atomic_path(paths[key]) as tmp:
+            figure.savefig(tmp, dpi=120, format="png")
+        plt.close(figure)
+    return paths
