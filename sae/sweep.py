@@ -93,28 +93,63 @@ def _finished(point_dir: Path, name: str, config: Any) -> dict[str, Any] | None:
 
 
 def run_sweep(sae_dir: Path | str, acts: Path | str, out: Path | str, config: SweepConfig = SweepConfig(), *,
-              eval_acts: Path | str | None = None, quiet: bool = False) -> SweepResult:
-    """Run every point of the grid (skipping finished ones), then write tables and figures."""
-    from interp.activations import ActivationStore
+              eval_acts: Path | str | None = None, quiet: bool = False, executor: str = "local",
+              workers: int = 1, address: str | None = None) -> SweepResult:
+    """Run every point of the grid (skipping finished ones) on an executor, then tables and figures.
+
+    Each point writes only inside its own directory, so points can run on any worker (a process of
+    the local pool or a Ray actor) and a sweep resumes the same way whichever ran it.
+    """
     from sae.io import load_sae
+    from steering.executors import make_executor
 
     out, sae_dir = Path(out), Path(sae_dir)
     load_sae(sae_dir, training=True)  # validate the base SAE once, before any point starts
-    records, ran, skipped = [], [], []
-    with ActivationStore(acts) as store, ActivationStore(eval_acts or acts) as eval_store:
-        for name, point in config.finetune_configs():
-            point_dir = out / "points" / name
-            record = _finished(point_dir, name, point)
-            if record is None:
-                record = run_point(name, point, sae_dir, store, eval_store, point_dir, config, quiet)
-                ran.append(name)
-            else:
-                skipped.append(name)
-            records.append(record)
+    done, pending = {}, []
+    for name, point in config.finetune_configs():
+        record = _finished(out / "points" / name, name, point)
+        if record is None:
+            pending.append((name, point))
+        else:
+            done[name] = record
+    skipped = list(done)
+    worker_args = (str(sae_dir), str(acts), str(eval_acts or acts), str(out), config, quiet)
+    try:
+        for record in make_executor(executor, workers, address).map_unordered(
+                _init_sweep_worker, worker_args, _run_sweep_point, pending):
+            done[record["name"]] = record
+    finally:
+        _close_sweep_worker()          # a one-worker run opened the stores in this process
+    records = [done[name] for name, _ in config.finetune_configs()]
     rows = table_rows(records)
     files = write_tables(rows, out)
     files.update(write_figures(records, rows, out))
-    return SweepResult(rows, ran, skipped, files)
+    return SweepResult(rows, [name for name, _ in pending], skipped, files)
+
+
+_SWEEP_WORKER: dict[str, Any] = {}
+
+
+def _init_sweep_worker(sae_dir: str, acts: str, eval_acts: str, out: str, config: SweepConfig, quiet: bool) -> None:
+    """Open the stores once per worker (they are read-only here)."""
+    from interp.activations import ActivationStore
+
+    _SWEEP_WORKER.update(sae_dir=Path(sae_dir), store=ActivationStore(acts), eval_store=ActivationStore(eval_acts),
+                         out=Path(out), config=config, quiet=quiet)
+
+
+def _close_sweep_worker() -> None:
+    for key in ("store", "eval_store"):
+        if key in _SWEEP_WORKER:
+            _SWEEP_WORKER[key].close()
+    _SWEEP_WORKER.clear()
+
+
+def _run_sweep_point(item: tuple[str, Any]) -> dict[str, Any]:
+    name, point = item
+    w = _SWEEP_WORKER
+    return run_point(name, point, w["sae_dir"], w["store"], w["eval_store"], w["out"] / "points" / name,
+                     w["config"], w["quiet"])
 
 
 # --------------------------------------------------------------------------------------------

@@ -307,6 +307,9 @@ def sae_sweep_command(
     eval_acts: Optional[Path] = typer.Option(None, "--eval-acts", help="Held-out store for the metrics."),
     eval_max_rows: Optional[int] = typer.Option(None, "--eval-max-rows", min=1),
     keep_saes: bool = typer.Option(False, "--keep-saes", help="Also save every point's SAE."),
+    workers: int = typer.Option(1, "--workers", min=1),
+    executor: str = typer.Option("local", "--executor", help="local (process pool) or ray."),
+    address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address ('auto' or host:port)."),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
     """The paper's sweep: lr x L1 x normalisation; CSV + markdown table, loss curves, L0-MSE frontier."""
@@ -321,7 +324,8 @@ def sae_sweep_command(
     base = _finetune_config(1e-4, batch_size, 3e-5, "none", epochs, seed, None, None, 0)
     config = SweepConfig(floats(lrs), floats(l1s), tuple(n.strip() for n in norms.split(",")), base,
                          eval_max_rows, keep_saes)
-    result = run_sweep(sae, acts, out, config, eval_acts=eval_acts, quiet=quiet)
+    result = run_sweep(sae, acts, out, config, eval_acts=eval_acts, quiet=quiet, executor=executor,
+                       workers=workers, address=address)
     typer.echo(f"{len(result.ran)} points run, {len(result.skipped)} already done -> {result.files['markdown']}")
 
 
