@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import uuid
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
@@ -149,7 +150,8 @@ class ActivationStore:
 
     @property
     def chunk_rows(self) -> int:
-        return int(self._acts.chunks[0])
+        chunks = self._acts.chunks          # None for a merged (virtual) store: use its shards' grain
+        return int(chunks[0]) if chunks else int(self.attrs.get("chunk_rows", default_chunk_rows(self.d_model, str(self.dtype))))
 
     @property
     def tasks(self) -> list[str]:
@@ -600,18 +602,20 @@ def demo_files(path: Path | str) -> list[Path]:
     return [path]
 
 
-def demo_frames(path: Path | str, stride: int = 1) -> Iterator[Frame]:
+def demo_frames(path: Path | str, stride: int = 1, shard: tuple[int, int] | None = None) -> Iterator[Frame]:
     """Every ``stride``-th step of every demo, with env-named observations (upright images).
 
     Episode ids count demos in file order (sorted files, then demo order), so they are stable
-    across runs and a resumed collection skips exactly what was committed."""
+    across runs and a resumed collection skips exactly what was committed. ``shard=(k, n)`` keeps
+    the episodes with id % n == k (their images are never read by the other shards)."""
     from rollouts.datasets import open_demos
 
     episode = 0
     for file in demo_files(path):
         with open_demos(file) as demos:
             for demo in demos:
-                yield from _demo_steps(demo, episode, stride)
+                if shard is None or episode % shard[1] == shard[0]:
+                    yield from _demo_steps(demo, episode, stride)
                 episode += 1
 
 
@@ -627,7 +631,7 @@ def _demo_steps(demo: Any, episode: int, stride: int) -> Iterator[Frame]:
         yield Frame(episode, t, task, demo.instruction, obs)
 
 
-def text_frames(path: Path | str) -> Iterator[Frame]:
+def text_frames(path: Path | str, shard: tuple[int, int] | None = None) -> Iterator[Frame]:
     """One frame per non-empty line of a text corpus (episode = line number, step 0)."""
     path = Path(path)
     if not path.is_file():
@@ -635,7 +639,7 @@ def text_frames(path: Path | str) -> Iterator[Frame]:
     with open(path, encoding="utf-8") as f:
         for line_no, line in enumerate(f):
             text = line.strip()
-            if text:
+            if text and (shard is None or line_no % shard[1] == shard[0]):
                 yield Frame(line_no, 0, "text", text, None)
 
 
@@ -751,6 +755,7 @@ def collect_activations(
     chunk_rows: int | None = None,
     overwrite: bool = False,
     progress: Callable[[int], object] | None = None,
+    tasks: Sequence[str] = (),
 ) -> CollectResult:
     """Run ``adapter`` over ``frames`` and append the residuals after block ``layer`` at
     ``positions`` to the store ``out`` (created, or resumed: committed frames are skipped).
@@ -765,6 +770,8 @@ def collect_activations(
     adapter.block(layer)  # fail on a bad layer before any file is touched
     done = skipped = 0
     with ActivationWriter(out, spec, provenance=provenance, chunk_rows=chunk_rows, overwrite=overwrite) as writer:
+        for name in tasks:                  # fixed task ids, shared by every shard of a collection
+            writer.task_id(name)
         start_rows = writer.n_rows
         pending: dict[tuple, list[tuple[Frame, ModelInputs]]] = {}
         for frame in frames:
@@ -813,3 +820,125 @@ def collection_provenance(sources: Sequence[Path], **config: Any) -> dict[str, A
 
     return provenance(list(sources), config=config)
 
+
+
+# --------------------------------------------------------------------------------------------
+# Sharded collection: episodes split across workers, shard stores merged without a copy
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ShardJob:
+    """What every worker of a sharded collection needs; only the shard index differs."""
+
+    model: str
+    layer: int
+    positions: str
+    out: str
+    n_shards: int
+    demos: str | None = None
+    text: str | None = None
+    stride: int = 1
+    batch_size: int = 8
+    dtype: str = "float16"
+    tasks: tuple[str, ...] = ()
+    provenance_json: str = "{}"
+
+    def shard_path(self, k: int) -> Path:
+        out = Path(self.out)
+        return out.with_name(f"{out.stem}.shards") / f"shard-{k:03d}-of-{self.n_shards:03d}.h5"
+
+
+def source_tasks(sources: Sequence[Path], text: bool = False) -> list[str]:
+    """The task names of a collection, in a fixed order, so every shard numbers them alike."""
+    if text:
+        return ["text"]
+    from rollouts.datasets import open_demos
+
+    names: set[str] = set()
+    for path in sources:
+        with open_demos(path) as demos:
+            names.update(demo.task or demo.instruction for demo in demos)
+    return sorted(names)
+
+
+_SHARD_WORKER: dict[str, Any] = {}
+
+
+def _init_shard_worker(job: ShardJob) -> None:
+    from interp.adapters.inspect import load_adapter
+
+    _SHARD_WORKER.update(job=job, adapter=load_adapter(Path(job.model)))
+
+
+def _collect_shard(k: int) -> tuple[int, CollectResult]:
+    job, adapter = _SHARD_WORKER["job"], _SHARD_WORKER["adapter"]
+    frames = (demo_frames(job.demos, job.stride, shard=(k, job.n_shards)) if job.demos is not None
+              else text_frames(job.text, shard=(k, job.n_shards)))
+    result = collect_activations(adapter, frames, job.layer, job.positions, job.shard_path(k),
+                                 batch_size=job.batch_size, dtype=job.dtype, model_name=job.model,
+                                 provenance={**json.loads(job.provenance_json), "shard": [k, job.n_shards]},
+                                 tasks=job.tasks)
+    return k, result
+
+
+def collect_sharded(job: ShardJob, executor: str = "local", workers: int = 2, address: str | None = None,
+                    progress: Callable[[int], object] | None = None) -> Path:
+    """Collect ``job.n_shards`` shard stores in parallel (each resumable), then merge them.
+
+    A shard is a whole set of episodes (id % n_shards), so a worker that dies loses only its
+    uncommitted frames, and a rerun skips every committed one."""
+    from steering.executors import make_executor
+
+    paths = {}
+    for k, _ in make_executor(executor, workers, address).map_unordered(
+            _init_shard_worker, (job,), _collect_shard, range(job.n_shards)):
+        paths[k] = job.shard_path(k)
+        if progress:
+            progress(len(paths))
+    return merge_shards([paths[k] for k in sorted(paths)], Path(job.out))
+
+
+def merge_shards(shards: Sequence[Path], out: Path) -> Path:
+    """One store that reads as the concatenation of ``shards``, through HDF5 virtual datasets:
+    no row is copied (the shards stay where they are and must be kept beside it)."""
+    stores = [ActivationStore(p) for p in shards]
+    try:
+        first = stores[0]
+        for store in stores[1:]:
+            for key in ("d_model", "dtype", "model", "layer", "hook", "positions"):
+                if store.attrs[key] != first.attrs[key]:
+                    raise _error(store.path, key, f"shard has {store.attrs[key]!r} but {first.path} has "
+                                 f"{first.attrs[key]!r}; shards of one store must agree")
+            if store.tasks[:len(first.tasks)] != first.tasks[:len(store.tasks)]:
+                raise _error(store.path, "tasks", "task ids differ between shards; collect with a fixed task list")
+        tasks = max((s.tasks for s in stores), key=len)
+        total = sum(s.n_rows for s in stores)
+        with atomic_path(out) as tmp:
+            with h5py.File(tmp, "w", libver=_LIBVER) as f:
+                _virtual(f, ACTS, stores, (first.d_model,), first.dtype, out)
+                for field in INDEX_FIELDS:
+                    _virtual(f, f"index/{field}", stores, (), np.int32, out, f"index/{field}")
+                f.attrs.update({k: v for k, v in first._h5.attrs.items()})
+                f.attrs.update({"n_rows": total, "tasks": json.dumps(tasks), "store_id": uuid.uuid4().hex,
+                                "chunk_rows": first.chunk_rows,
+                                "provenance": json.dumps({"merged_from": [s.fingerprint() for s in stores]},
+                                                         default=str)})
+        return out
+    finally:
+        for store in stores:
+            store.close()
+
+
+def _virtual(f: h5py.File, name: str, stores: Sequence[ActivationStore], tail: tuple[int, ...], dtype: Any,
+             out: Path, source_name: str = ACTS) -> None:
+    total = sum(s.n_rows for s in stores)
+    layout = h5py.VirtualLayout(shape=(total, *tail), dtype=dtype)
+    start = 0
+    for store in stores:
+        n = store.n_rows
+        if n:
+            # Relative paths keep the merged file valid when the folder moves with its shards.
+            rel = os.path.relpath(store.path, out.parent)
+            source = h5py.VirtualSource(rel, source_name, shape=(store._h5[source_name].shape[0], *tail))
+            layout[start:start + n] = source[:n]
+        start += n
+    f.create_virtual_dataset(name, layout)

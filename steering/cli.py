@@ -192,9 +192,14 @@ def activations_command(
     stride: int = typer.Option(1, "--stride", min=1, help="Every N-th demo step."),
     dtype: str = typer.Option("float16", "--dtype", help="float16 | float32."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Start a new store instead of resuming."),
+    workers: int = typer.Option(1, "--workers", min=1, help="> 1: shard episodes across workers, then merge."),
+    executor: str = typer.Option("local", "--executor", help="local (process pool) or ray."),
+    address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address ('auto' or host:port)."),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
     """Capture residual-stream activations into an out-of-core store (resumable)."""
+    import json
+
     from tqdm import tqdm
 
     from interp import activations as A
@@ -203,9 +208,19 @@ def activations_command(
     if (demos is None) == (text is None):
         raise VlaSteerError("give exactly one of --demos PATH or --text FILE")
     sources = A.demo_files(demos) if demos is not None else [text]
+    record = A.collection_provenance(sources, model=str(model), layer=layer, positions=positions, stride=stride)
+    if workers > 1 or executor != "local":
+        job = A.ShardJob(str(model), layer, positions, str(out), workers, str(demos) if demos else None,
+                         str(text) if text else None, stride, batch_size, dtype, tuple(A.source_tasks(sources, text is not None)),
+                         json.dumps(record, default=str))
+        with tqdm(total=workers, desc=f"activations L{layer} shards", unit="shard", disable=quiet) as bar:
+            merged = A.collect_sharded(job, executor, workers, address, progress=lambda n: bar.update(n - bar.n))
+        with A.ActivationStore(merged) as store:
+            typer.echo(f"{merged}: {store.n_rows} rows x {store.d_model} from {workers} shards "
+                       f"({job.shard_path(0).parent}/)")
+        return
     frames = A.demo_frames(demos, stride) if demos is not None else A.text_frames(text)
     adapter = load_adapter(model)
-    record = A.collection_provenance(sources, model=str(model), layer=layer, positions=positions, stride=stride)
     with tqdm(desc=f"activations L{layer}", unit="frame", disable=quiet) as bar:
         result = A.collect_activations(adapter, frames, layer, positions, out, batch_size=batch_size, dtype=dtype,
                                        model_name=str(model), provenance=record, overwrite=overwrite,

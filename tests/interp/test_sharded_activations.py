@@ -1,0 +1,78 @@
+"""Sharded activation collection: two workers write shard stores, merged without copying rows,
+that read back as exactly the store one process writes."""
+import json
+import os
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from transformers import LlamaConfig, LlamaForCausalLM, PreTrainedTokenizerFast
+from tokenizers import Tokenizer, models, pre_tokenizers
+
+from interp.activations import ActivationStore, ShardJob, collect_activations, collect_sharded, text_frames
+from interp.adapters.inspect import load_adapter
+
+WORDS = "the robot opens closes drawer stove bowl plate quickly slowly up down front behind on off".split()
+
+
+@pytest.fixture(scope="module")
+def model_and_corpus(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sharded")
+    vocab = {w: i for i, w in enumerate(["<unk>", "<s>", "</s>", "<pad>", *WORDS])}
+    tok = Tokenizer(models.WordLevel(vocab, unk_token="<unk>"))
+    tok.pre_tokenizer = pre_tokenizers.Whitespace()
+    tokenizer = PreTrainedTokenizerFast(tokenizer_object=tok, unk_token="<unk>", bos_token="<s>",
+                                        eos_token="</s>", pad_token="<pad>")
+    torch.manual_seed(0)
+    config = LlamaConfig(vocab_size=len(vocab), hidden_size=32, intermediate_size=64, num_hidden_layers=2,
+                         num_attention_heads=2, num_key_value_heads=2, max_position_embeddings=64)
+    LlamaForCausalLM(config).save_pretrained(root / "lm")
+    tokenizer.save_pretrained(root / "lm")
+    rng = np.random.default_rng(0)
+    lines = [" ".join(rng.choice(WORDS, size=rng.integers(3, 8))) for _ in range(24)]
+    (root / "corpus.txt").write_text("\n".join(lines) + "\n")
+    return root
+
+
+def rows_by_key(store: ActivationStore) -> dict:
+    acts = store.read(0, store.n_rows)
+    keys = zip(store.index("episode"), store.index("position"))
+    return {(int(e), int(p)): acts[i] for i, (e, p) in enumerate(keys)}
+
+
+def test_two_shards_merge_into_the_single_process_store(model_and_corpus):
+    root = model_and_corpus
+    adapter = load_adapter(root / "lm")
+    single = collect_activations(adapter, text_frames(root / "corpus.txt"), 1, "all", root / "single.h5",
+                                 dtype="float32", tasks=("text",))
+    job = ShardJob(str(root / "lm"), 1, "all", str(root / "merged.h5"), n_shards=2, text=str(root / "corpus.txt"),
+                   dtype="float32", tasks=("text",))
+    merged = collect_sharded(job, executor="local", workers=2)
+    with ActivationStore(single.path) as a, ActivationStore(merged) as b:
+        assert b.n_rows == a.n_rows > 0 and b.tasks == a.tasks == ["text"]
+        ra, rb = rows_by_key(a), rows_by_key(b)
+        assert ra.keys() == rb.keys()
+        for key in ra:
+            np.testing.assert_allclose(rb[key], ra[key], rtol=1e-5, atol=1e-6)
+        # Every row exactly once, shuffled reads included.
+        seen = sum(len(batch) for batch in b.iter_batches(16, seed=1))
+        assert seen == b.n_rows
+    # The merged file holds references, not rows: it is far smaller than the shards it reads.
+    shard_bytes = sum(os.path.getsize(job.shard_path(k)) for k in range(2))
+    assert os.path.getsize(merged) < shard_bytes / 4
+    with h5py.File(merged, "r") as f:
+        assert f["activations"].is_virtual
+        assert json.loads(f.attrs["provenance"])["merged_from"][0]["n_rows"] > 0
+
+
+def test_a_shard_rerun_skips_committed_frames(model_and_corpus):
+    root = model_and_corpus
+    job = ShardJob(str(root / "lm"), 0, "last", str(root / "again.h5"), n_shards=2, text=str(root / "corpus.txt"),
+                   dtype="float32", tasks=("text",))
+    first = collect_sharded(job, workers=1)
+    with ActivationStore(first) as store:
+        rows = store.n_rows
+    second = collect_sharded(job, workers=1)
+    with ActivationStore(second) as store:
+        assert store.n_rows == rows == 24                      # one row ('last') per corpus line
