@@ -1,0 +1,302 @@
+"""Interventions as specs that :mod:`interp.hooks` applies, and the open-loop steering probe.
+
+``NeuronOverride(neurons, alpha)`` is Häon et al.'s steering: the chosen FFN neurons (flat indices,
+``layer * d_ffn + neuron``) are set to ``alpha`` at the input of ``down_proj``, at every position
+and every forward pass by default (their OpenVLA hook, which under KV-cache decoding also hits each
+action-token step); ``phase="prefill"`` is their pi0-FAST variant. ``VectorAdd`` adds a vector to
+an activation (the residual stream by default). A spec's ``apply(adapter)`` is a context manager;
+:func:`apply_interventions` composes several.
+
+The probe (:func:`probe_steer`) replays logged observations from a LIBERO-format file and compares
+the actions a policy predicts unsteered, steered by a cluster at each alpha, and steered by a
+random cluster with as many neurons per layer (seeded): mean |delta pos| per step (the norm of the
+action's translation part a[:3]), per-axis means, their paired differences from unsteered, and
+the action-bin histogram, with bootstrap 95 % intervals over steps.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from contextlib import nullcontext
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ContextManager, Protocol
+
+import numpy as np
+import torch
+
+from interp.adapters.base import ActionNormStats, VLAAdapter
+from interp.hooks import Phase, Positions, Site, add_vector, compose, override_neurons
+from interp.token_space import NeuronCluster, check_cluster_model, random_like
+from rollouts.metrics import bootstrap_mean_ci
+from steering.errors import VlaSteerError
+from steering.files import atomic_path, provenance, write_json_atomic
+
+AXES: tuple[str, ...] = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
+PROBE_JSON, PROBE_TEXT = "probe.json", "probe.txt"
+
+
+class Intervention(Protocol):
+    def apply(self, adapter: VLAAdapter) -> ContextManager[Any]: ...
+
+
+@dataclass(frozen=True)
+class NeuronOverride:
+    """Set FFN neurons (flat indices) to ``alpha`` at ``positions`` in passes of ``phase``."""
+
+    neurons: tuple[int, ...]
+    alpha: float
+    positions: Positions = "all"
+    phase: Phase = "every_step"
+    group: str | None = None
+
+    @classmethod
+    def from_cluster(cls, cluster: NeuronCluster, alpha: float, positions: Positions = "all",
+                     phase: Phase = "every_step", group: str | None = None) -> NeuronOverride:
+        return cls(tuple(cluster.flat_indices), float(alpha), positions, phase, group)
+
+    def by_layer(self, d_ffn: int) -> dict[int, list[int]]:
+        out: dict[int, list[int]] = {}
+        for flat in self.neurons:
+            layer, neuron = divmod(int(flat), d_ffn)
+            out.setdefault(layer, []).append(neuron)
+        return out
+
+    def apply(self, adapter: VLAAdapter) -> ContextManager[None]:
+        spec = adapter.group(self.group)
+        bad = [f for f in self.neurons if not 0 <= f < spec.n_layers * spec.d_ffn]
+        if bad:
+            raise VlaSteerError(f"neuron flat index {bad[0]} out of range: the model has {spec.n_layers} layers x "
+                                f"{spec.d_ffn} neurons")
+        return override_neurons(adapter, self.by_layer(spec.d_ffn), self.alpha, self.positions, self.phase, self.group)
+
+
+@dataclass(frozen=True)
+class VectorAdd:
+    """Add ``scale * vector`` to the activation at ``site`` of ``layer`` (default the residual stream)."""
+
+    layer: int
+    vector: torch.Tensor | Sequence[float]
+    scale: float = 1.0
+    site: str = "resid"
+    positions: Positions = "all"
+    phase: Phase = "every_step"
+    group: str | None = None
+
+    def apply(self, adapter: VLAAdapter) -> ContextManager[None]:
+        return add_vector(adapter, Site(self.site, self.layer, self.group), self.vector, self.scale,
+                          self.positions, self.phase)
+
+
+def apply_interventions(adapter: VLAAdapter, specs: Sequence[Intervention]) -> ContextManager[Any]:
+    """All ``specs`` at once (entered in order, removed together)."""
+    return compose(*(spec.apply(adapter) for spec in specs))
+
+
+# ---- observations from logged demos ---------------------------------------------------------
+@dataclass(frozen=True)
+class LoggedStep:
+    demo: str
+    step: int
+    instruction: str
+    observation: dict[str, np.ndarray]
+
+
+def demo_steps(path: Path | str, stride: int = 1, max_demos: int | None = None,
+               max_steps: int | None = None) -> list[LoggedStep]:
+    """Env-style observations (upright images, robot state) of every ``stride``-th step of the demos."""
+    from rollouts.datasets import open_demos
+
+    if stride < 1:
+        raise VlaSteerError(f"stride must be at least 1; got {stride}")
+    out: list[LoggedStep] = []
+    with open_demos(path) as demos:
+        for index, demo in enumerate(demos):
+            if max_demos is not None and index >= max_demos:
+                break
+            frames = slice(0, max_steps, stride)
+            agent = demo.images("agentview_rgb", upright=True, frames=frames)
+            wrist = demo.images("eye_in_hand_rgb", upright=True, frames=frames)
+            states = demo.robot_states[frames]
+            steps = range(len(demo))[frames]
+            out += [LoggedStep(demo.name, t, demo.instruction, _env_observation(agent[i], wrist[i], states[i]))
+                    for i, t in enumerate(steps)]
+    return out
+
+
+def _env_observation(agent: np.ndarray, wrist: np.ndarray, state: np.ndarray) -> dict[str, np.ndarray]:
+    """The env's observation names; robot_states = gripper qpos 2 + eef pos 3 + eef quat 4."""
+    state = np.asarray(state, dtype=np.float64)
+    return {"agentview_image": agent, "robot0_eye_in_hand_image": wrist, "robot_states": state,
+            "robot0_gripper_qpos": state[:2], "robot0_eef_pos": state[2:5], "robot0_eef_quat": state[5:9]}
+
+
+def predict_actions(adapter: VLAAdapter, steps: Sequence[LoggedStep], intervention: Intervention | None = None,
+                    progress: Callable[[], object] | None = None) -> np.ndarray:
+    """``[N, 7]``: ``adapter.act`` on each logged step, under ``intervention`` if given."""
+    actions = []
+    with intervention.apply(adapter) if intervention is not None else nullcontext(), torch.no_grad():
+        for step in steps:
+            actions.append(np.asarray(adapter.act(step.observation, step.instruction), dtype=np.float64))
+            if progress is not None:
+                progress()
+    return np.stack(actions)
+
+
+# ---- statistics -----------------------------------------------------------------------------
+def _mean_ci(values: np.ndarray, seed: int) -> dict[str, Any]:
+    low, high = bootstrap_mean_ci(values.tolist(), seed)
+    return {"mean": float(np.mean(values)), "ci95": [low, high]}
+
+
+def action_bins(adapter: VLAAdapter, actions: np.ndarray) -> np.ndarray | None:
+    """Action-bin token ids ``[N, 7]`` of predicted actions, re-encoded with the adapter's codec
+    (an ``action_tokens(actions)`` method where the adapter has one; else OpenVLA-style
+    ``action_codec`` + ``norm_stats``); None where the adapter has neither."""
+    encode = getattr(adapter, "action_tokens", None)
+    if callable(encode):
+        return np.asarray(encode(actions), dtype=np.int64)
+    stats = getattr(adapter, "norm_stats", None)
+    if adapter.action_codec is None or not isinstance(stats, ActionNormStats):
+        return None
+    return np.asarray(adapter.action_codec.encode(stats.normalize(actions)), dtype=np.int64)
+
+
+def _histogram(tokens: np.ndarray | None) -> dict[str, dict[int, int]] | None:
+    if tokens is None:
+        return None
+    out = {}
+    for dim, axis in enumerate(AXES[: tokens.shape[1]]):
+        ids, counts = np.unique(tokens[:, dim], return_counts=True)
+        out[axis] = {int(i): int(c) for i, c in zip(ids, counts)}
+    return out
+
+
+def _total_variation(a: np.ndarray, b: np.ndarray) -> float:
+    """Mean over action dims of the total-variation distance between two token distributions."""
+    distances = []
+    for dim in range(a.shape[1]):
+        ids = np.union1d(a[:, dim], b[:, dim])
+        pa = np.array([(a[:, dim] == i).mean() for i in ids])
+        pb = np.array([(b[:, dim] == i).mean() for i in ids])
+        distances.append(0.5 * float(np.abs(pa - pb).sum()))
+    return float(np.mean(distances))
+
+
+def condition_stats(actions: np.ndarray, seed: int, base: np.ndarray | None = None,
+                    tokens: np.ndarray | None = None, base_tokens: np.ndarray | None = None) -> dict[str, Any]:
+    """Translation norm and per-axis means (with bootstrap CIs); against ``base``, paired differences."""
+    norm = np.linalg.norm(actions[:, :3], axis=1)
+    stats: dict[str, Any] = {
+        "steps": int(len(actions)),
+        "delta_pos_norm": _mean_ci(norm, seed),
+        "per_axis": {axis: _mean_ci(actions[:, i], seed) for i, axis in enumerate(AXES[: actions.shape[1]])},
+        "token_histogram": _histogram(tokens),
+    }
+    if base is not None:
+        base_norm = np.linalg.norm(base[:, :3], axis=1)
+        stats["vs_unsteered"] = {
+            "delta_pos_norm_change": _mean_ci(norm - base_norm, seed),
+            "relative_change": float(norm.mean() / base_norm.mean() - 1.0) if base_norm.mean() > 0 else None,
+            "per_axis_change": {axis: _mean_ci(actions[:, i] - base[:, i], seed)
+                                for i, axis in enumerate(AXES[: actions.shape[1]])},
+            "changed_steps": float(np.mean(np.any(actions != base, axis=1))),
+            "token_tv_distance": _total_variation(tokens, base_tokens) if tokens is not None and base_tokens is not None else None,
+        }
+    return stats
+
+
+# ---- the probe ------------------------------------------------------------------------------
+@dataclass
+class ProbeConfig:
+    alphas: Sequence[float] = (6.0,)
+    seed: int = 0
+    stride: int = 1
+    max_demos: int | None = None
+    max_steps: int | None = None
+    positions: Positions = "all"
+    phase: Phase = "every_step"
+    random_control: bool = True
+
+
+@dataclass
+class _Condition:
+    name: str
+    cluster: str
+    alpha: float | None
+    intervention: Intervention | None
+    neurons: list[int] = field(default_factory=list)
+
+
+def _conditions(clusters: Sequence[tuple[str, NeuronCluster]], config: ProbeConfig) -> list[_Condition]:
+    conditions = [_Condition("unsteered", "-", None, None)]
+    for label, cluster in clusters:
+        control = random_like(cluster, config.seed) if config.random_control else None
+        for alpha in config.alphas:
+            conditions.append(_Condition(f"{label}@{alpha:g}", label, float(alpha), NeuronOverride.from_cluster(
+                cluster, alpha, config.positions, config.phase), cluster.flat_indices))
+            if control is not None:
+                conditions.append(_Condition(f"random({label})@{alpha:g}", f"random({label})", float(alpha),
+                                             NeuronOverride.from_cluster(control, alpha, config.positions, config.phase),
+                                             control.flat_indices))
+    return conditions
+
+
+def probe_steer(adapter: VLAAdapter, clusters: Sequence[tuple[str, NeuronCluster]], demos: Path | str,
+                out_dir: Path | str | None = None, config: ProbeConfig | None = None,
+                progress: Callable[[], object] | None = None) -> dict[str, Any]:
+    """Open-loop action shift of each (label, cluster) at each alpha, against unsteered and a random
+    cluster of the same per-layer sizes. Writes ``probe.json`` and ``probe.txt`` to ``out_dir``."""
+    config = config or ProbeConfig()
+    for label, cluster in clusters:
+        check_cluster_model(cluster, adapter, label)
+    steps = demo_steps(demos, config.stride, config.max_demos, config.max_steps)
+    if not steps:
+        raise VlaSteerError(f"{demos}: no logged steps to probe (check --max-demos / --max-steps)")
+    results: dict[str, Any] = {}
+    base = base_tokens = None
+    for condition in _conditions(clusters, config):
+        actions = predict_actions(adapter, steps, condition.intervention, progress)
+        tokens = action_bins(adapter, actions)
+        if condition.intervention is None:
+            base, base_tokens = actions, tokens
+        results[condition.name] = {"cluster": condition.cluster, "alpha": condition.alpha,
+                                   "neurons": condition.neurons,
+                                   **condition_stats(actions, config.seed, base if condition.intervention else None,
+                                                     tokens, base_tokens),
+                                   "actions": actions.round(6).tolist()}
+    report = {"demos": str(demos), "steps": len(steps), "logged_steps": [[s.demo, s.step] for s in steps],
+              "config": {**{k: v for k, v in vars(config).items() if k != "positions"},
+                         "positions": config.positions if isinstance(config.positions, str) else "explicit"},
+              "conditions": results,
+              "provenance": provenance([demos], config={"alphas": list(config.alphas), "seed": config.seed},
+                                       seed=config.seed)}
+    if out_dir is not None:
+        write_probe(report, out_dir)
+    return report
+
+
+def format_probe_table(report: Mapping[str, Any]) -> str:
+    """A short text table: one row per condition."""
+    header = (f"{'condition':<24} {'|dpos|/step':>12} {'95% CI':>21} {'vs unsteered':>13} {'95% CI':>21} "
+              f"{'rel':>7} {'changed':>8} {'tok TV':>7}")
+    lines = [f"open-loop probe on {report['steps']} logged steps of {report['demos']}", header]
+    for name, row in report["conditions"].items():
+        mean, (low, high) = row["delta_pos_norm"]["mean"], row["delta_pos_norm"]["ci95"]
+        line = f"{name:<24} {mean:>12.5f} [{low:>8.5f}, {high:>8.5f}]"
+        vs = row.get("vs_unsteered")
+        if vs:
+            change, (clow, chigh) = vs["delta_pos_norm_change"]["mean"], vs["delta_pos_norm_change"]["ci95"]
+            rel = f"{vs['relative_change']:+.1%}" if vs["relative_change"] is not None else "-"
+            tv = f"{vs['token_tv_distance']:.3f}" if vs["token_tv_distance"] is not None else "-"
+            line += f" {change:>+13.5f} [{clow:>+8.5f}, {chigh:>+8.5f}] {rel:>7} {vs['changed_steps']:>8.0%} {tv:>7}"
+        lines.append(line)
+    return "\n".join(lines)
+
+
+def write_probe(report: Mapping[str, Any], out_dir: Path | str) -> tuple[Path, Path]:
+    out_dir = Path(out_dir)
+    json_path = write_json_atomic(out_dir / PROBE_JSON, report)
+    text_path = out_dir / PROBE_TEXT
+    with atomic_path(text_path) as tmp:
+        tmp.write_text(format_probe_table(report) + "\n")
+    return json_path, text_path
