@@ -116,6 +116,67 @@ def segment_command(
                f"{len(manifest['segments'])} segments -> {out}")
 
 
+@app.command("vectors")
+def vectors_command(
+    model: Path = typer.Argument(..., help="Local model directory."),
+    manifest: Path = typer.Option(..., "--manifest", help="Segmentation manifest (vla-steer segment)."),
+    concept: str = typer.Option(..., "--concept", help="Name of the direction, e.g. 'open'."),
+    layer: int = typer.Option(..., "--layer"),
+    out: Path = typer.Option(..., "--out", help="vectors .safetensors file."),
+    positive: str = typer.Option("a", "--positive", help="Which side of the manifest is the concept: a or b."),
+    sae: list[str] = typer.Option([], "--sae", help="SAELens directory, optionally NAME=DIR; repeatable."),
+    clusters: Optional[Path] = typer.Option(None, "--clusters", help="Token-space cluster YAML (its value vectors)."),
+    positions: str = typer.Option("instruction", "--positions"),
+    stride: int = typer.Option(1, "--stride", min=1),
+) -> None:
+    """Mean-difference steering vectors (residual, PCA, SAE latent and decoded, cluster) from segments."""
+    import json
+
+    from interp.adapters.inspect import load_adapter
+    from interp.token_space import load_cluster
+    from sae.io import load_sae
+    from steering.files import provenance
+    from steering.vectors import compute_vectors, save_vectors
+
+    adapter = load_adapter(model)
+    saes = {}
+    for item in sae:
+        name, _, path = item.rpartition("=")
+        saes[name or Path(path).name] = load_sae(path)
+    cluster = load_cluster(clusters, adapter) if clusters else None
+    data = json.loads(Path(manifest).read_text())
+    vectors = compute_vectors(adapter, data, concept, layer, positive=positive, saes=saes, cluster=cluster,
+                              positions=positions, stride=stride)
+    sources = [manifest, *(Path(p.rpartition("=")[2]) / "cfg.json" for p in sae)] + ([clusters] if clusters else [])
+    save_vectors(vectors, out, provenance(sources, model=str(model), layer=layer, positions=positions))
+    for name, mv in vectors.methods.items():
+        typer.echo(f"{name:<20} {mv.space:<8} width {len(mv.direction):>5}  |v| {float((mv.direction ** 2).sum() ** 0.5):.3f}")
+    typer.echo(f"-> {out}")
+
+
+@app.command("entanglement")
+def entanglement_command(
+    vectors: Path = typer.Option(..., "--vectors", help="Directory of vectors files (or one file)."),
+    pairs: list[str] = typer.Option(..., "--pairs", help="concept:concept, repeatable (e.g. open:front)."),
+    out: Path = typer.Option(..., "--out", help="Directory for scores.json, scores.md and figures."),
+    bootstrap: int = typer.Option(1000, "--bootstrap", min=0),
+    null_samples: int = typer.Option(1000, "--null-samples", min=1),
+    seed: int = typer.Option(0, "--seed"),
+) -> None:
+    """E = |cos| between concept directions per method, with bootstrap intervals and nulls."""
+    from steering.entanglement import entanglement_table, format_scores
+
+    files = sorted(vectors.glob("*.safetensors")) if vectors.is_dir() else [vectors]
+    parsed = []
+    for pair in pairs:
+        if pair.count(":") != 1:
+            raise VlaSteerError(f"--pairs {pair!r}: expected concept:concept, e.g. open:front")
+        parsed.append(tuple(pair.split(":")))
+    table = entanglement_table(files, parsed, out, bootstrap, seed, null_samples)
+    typer.echo(format_scores(table["scores"]))
+    typer.echo(f"-> {out}/scores.json")
+
+
 @app.command("evaluate")
 def evaluate_command(
     model: str = typer.Option(..., "--model", help="Model directory, 'random' (the floor) or 'expert' (scripted)."),

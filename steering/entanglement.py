@@ -9,7 +9,8 @@ directions of the same space, and directions recomputed after shuffling the task
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from pathlib import Path
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -150,3 +151,44 @@ def plot_entanglement(scores: list[dict], out, title: str = "Entanglement |cos| 
         fig.savefig(tmp, format="png")
     plt.close(fig)
     return out
+
+
+def entanglement_table(files: Sequence[Path | str], pairs: Sequence[tuple[str, str]], out: Path | str,
+                       bootstrap: int = 1000, seed: int = 0, null_samples: int = 1000) -> dict:
+    """`vla-steer entanglement`: every pair x every method both concepts have; scores.json + figures."""
+    from steering.files import provenance, write_json_atomic
+    from steering.vectors import load_vectors
+
+    concepts = {}
+    for path in files:
+        vectors = load_vectors(path)
+        concepts[vectors.concept] = vectors
+    scores = []
+    for u_name, v_name in pairs:
+        for name in (u_name, v_name):
+            if name not in concepts:
+                raise EntanglementError(f"no vectors for concept {name!r}; the files hold {sorted(concepts)}")
+        u, v = concepts[u_name], concepts[v_name]
+        for method in sorted(set(u.methods) & set(v.methods)):
+            result = entanglement(u.methods[method].contrast(u_name, method), v.methods[method].contrast(v_name, method),
+                                  bootstrap, seed, null_samples)
+            scores.append({"method": method, "space": u.methods[method].space, **result})
+    out = Path(out)
+    table = {"scores": scores, "provenance": provenance(list(files), bootstrap=bootstrap, seed=seed)}
+    write_json_atomic(out / "scores.json", table)
+    for space in sorted({s["space"] for s in scores}):
+        subset = [s for s in scores if s["space"] == space]
+        plot_entanglement(subset, out / f"entanglement_{space}.png", f"Entanglement |cos| ({space} space)")
+    (out / "scores.md").write_text(format_scores(scores))
+    return table
+
+
+def format_scores(scores: list[dict]) -> str:
+    lines = ["| pair | method | space | E | 95% CI | null (shuffled labels) p95 | p | null (random) mean |",
+             "|---|---|---|---|---|---|---|---|"]
+    for s in scores:
+        ci = s["ci95"] or [float("nan")] * 2
+        lines.append(f"| {s['pair'][0]} / {s['pair'][1]} | {s['method']} | {s['space']} | {s['E']:.3f} | "
+                     f"[{ci[0]:.3f}, {ci[1]:.3f}] | {s['null_shuffled_labels']['p95']:.3f} | "
+                     f"{s['null_shuffled_labels']['p_value']:.3f} | {s['null_random']['mean']:.3f} |")
+    return "\n".join(lines) + "\n"

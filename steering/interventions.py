@@ -118,12 +118,12 @@ def demo_steps(path: Path | str, stride: int = 1, max_demos: int | None = None,
             wrist = demo.images("eye_in_hand_rgb", upright=True, frames=frames)
             states = demo.robot_states[frames]
             steps = range(len(demo))[frames]
-            out += [LoggedStep(demo.name, t, demo.instruction, _env_observation(agent[i], wrist[i], states[i]))
+            out += [LoggedStep(demo.name, t, demo.instruction, env_observation(agent[i], wrist[i], states[i]))
                     for i, t in enumerate(steps)]
     return out
 
 
-def _env_observation(agent: np.ndarray, wrist: np.ndarray, state: np.ndarray) -> dict[str, np.ndarray]:
+def env_observation(agent: np.ndarray, wrist: np.ndarray, state: np.ndarray) -> dict[str, np.ndarray]:
     """The env's observation names; robot_states = gripper qpos 2 + eef pos 3 + eef quat 4."""
     state = np.asarray(state, dtype=np.float64)
     return {"agentview_image": agent, "robot0_eye_in_hand_image": wrist, "robot_states": state,

@@ -1,0 +1,203 @@
+"""Steering vectors from contrastive segments, by several methods, kept with their samples.
+
+The frames inside each segment of a manifest (`steering.contrastive`) are run through the model;
+the residual stream after block L is captured at the chosen positions (instruction tokens by
+default) and averaged per frame, then per episode. With A the concept's task and B its opposite:
+
+  residual        mu_A - mu_B of the episode means (contrastive activation addition)
+  pca             the top principal component of the pooled episode means, signed toward A
+  sae:<name>      per SAE: the latent difference mu_A(z) - mu_B(z) (latent space, d_sae wide) and
+  sae:<name>:dec  the decoder row of the feature with the largest |delta z| (residual space)
+  cluster         the sum of a token-space cluster's value vectors: what its override injects
+
+Per-episode samples are saved with every sampled method, so `steering.entanglement` can bootstrap
+episodes and shuffle labels. Files are safetensors with JSON metadata.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from steering.entanglement import Contrast, decoded_top_feature, first_principal_component, mean_difference
+from steering.errors import VlaSteerError
+
+FORMAT = "vla-steer-vectors/1"
+
+
+class VectorsError(VlaSteerError):
+    """A manifest, vectors file or method that cannot be used as asked."""
+
+
+@dataclass
+class MethodVectors:
+    """One method's direction and, where it has them, the per-episode samples it came from."""
+
+    direction: np.ndarray
+    space: str                                  # "residual" or "latent"
+    samples_a: np.ndarray | None = None         # [n_a, width]
+    samples_b: np.ndarray | None = None
+    w_dec: np.ndarray | None = None             # decoded SAE feature: the decoder, to recompute it
+
+    def contrast(self, concept: str, method: str) -> Contrast:
+        if self.samples_a is None:
+            return Contrast(concept, np.zeros((1, len(self.direction))), np.zeros((1, len(self.direction))),
+                            fixed=self.direction)
+        fn = {"pca": first_principal_component}.get(method, mean_difference)
+        if self.w_dec is not None:
+            fn = decoded_top_feature(self.w_dec)
+        return Contrast(concept, self.samples_a, self.samples_b, direction_fn=fn)
+
+
+@dataclass
+class ConceptVectors:
+    concept: str
+    layer: int
+    methods: dict[str, MethodVectors] = field(default_factory=dict)
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+
+# ----- frames of the segments --------------------------------------------------------------------
+def segment_frames(manifest: Mapping[str, Any], stride: int = 1) -> dict[str, list[list[tuple[str, dict]]]]:
+    """{task label: [episode: [(instruction, observation) per frame]]} for the manifest's segments."""
+    from rollouts.datasets import open_demos
+    from steering.interventions import env_observation
+
+    out: dict[str, list[list[tuple[str, dict]]]] = {}
+    by_file: dict[str, list[dict]] = {}
+    for seg in manifest["segments"]:
+        by_file.setdefault(seg["file"], []).append(seg)
+    for file, segments in by_file.items():
+        if not Path(file).exists():
+            raise VectorsError(f"manifest segment file not found: {file}")
+        with open_demos(file) as demos:
+            for seg in segments:
+                demo = demos.demo(seg["demo"])
+                steps = slice(seg["start"], seg["end"] + 1, stride)
+                agent = demo.images("agentview_rgb", upright=True, frames=steps)
+                wrist = demo.images("eye_in_hand_rgb", upright=True, frames=steps)
+                states = demo.robot_states[steps]
+                frames = [(seg["instruction"], env_observation(agent[i], wrist[i], states[i])) for i in range(len(agent))]
+                out.setdefault(seg["label"], []).append(frames)
+    return out
+
+
+def episode_residuals(adapter, episodes: list[list[tuple[str, dict]]], layer: int,
+                      positions: str = "instruction", sae_list: Sequence = ()) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Per-episode mean residual [n_episodes, d] and, per SAE, per-episode mean latents [n, d_sae]."""
+    import torch
+
+    from interp.hooks import Site, capture
+
+    site = Site("resid", layer)
+    means, latents = [], [[] for _ in sae_list]
+    with torch.no_grad(), capture(adapter, [site], positions=positions, phase="prefill") as cap:
+        for frames in episodes:
+            per_frame, per_frame_z = [], [[] for _ in sae_list]
+            for instruction, observation in frames:
+                cap.clear()
+                adapter.forward(adapter.build_inputs(instruction, observation))
+                resid = cap.stack(site).float()                          # [positions, d]
+                per_frame.append(resid.mean(0))
+                for i, sae in enumerate(sae_list):
+                    per_frame_z[i].append(sae.encode(resid).float().mean(0))
+            means.append(torch.stack(per_frame).mean(0).numpy())
+            for i in range(len(sae_list)):
+                latents[i].append(torch.stack(per_frame_z[i]).mean(0).numpy())
+    return np.array(means), [np.array(z) for z in latents]
+
+
+def cluster_direction(adapter, cluster) -> np.ndarray:
+    """Sum of the cluster's value vectors (rows of down_proj.weight.T): the residual-space
+    direction its neurons write when they fire."""
+    total = None
+    d_ffn = adapter.d_ffn
+    for flat in cluster.flat_indices:
+        layer, neuron = divmod(int(flat), d_ffn)
+        row = adapter.value_vector_matrix(layer)[neuron].detach().float().numpy()
+        total = row if total is None else total + row
+    return total
+
+
+def compute_vectors(adapter, manifest: Mapping[str, Any], concept: str, layer: int, *, positive: str = "a",
+                    saes: Mapping[str, Any] | None = None, cluster=None, positions: str = "instruction",
+                    stride: int = 1) -> ConceptVectors:
+    """Every method's direction for `concept` (the manifest's side `positive`, 'a' or 'b')."""
+    if positive not in ("a", "b"):
+        raise VectorsError(f"positive side must be 'a' or 'b', got {positive!r}")
+    labels = (manifest["a"], manifest["b"]) if positive == "a" else (manifest["b"], manifest["a"])
+    frames = segment_frames(manifest, stride)
+    missing = [label for label in labels if label not in frames]
+    if missing:
+        raise VectorsError(f"manifest has no segments for {missing}; it contrasts {sorted(frames)}")
+    saes = dict(saes or {})
+    (res_a, z_a), (res_b, z_b) = (episode_residuals(adapter, frames[label], layer, positions, list(saes.values()))
+                                  for label in labels)
+    out = ConceptVectors(concept, layer, metadata={"positive_task": labels[0], "negative_task": labels[1],
+                                                   "positions": positions, "stride": stride})
+    out.methods["residual"] = MethodVectors(mean_difference(res_a, res_b), "residual", res_a, res_b)
+    out.methods["pca"] = MethodVectors(first_principal_component(res_a, res_b), "residual", res_a, res_b)
+    for i, (name, sae) in enumerate(saes.items()):
+        w_dec = sae.sae.W_dec.detach().float().numpy()
+        delta = mean_difference(z_a[i], z_b[i])
+        out.methods[f"sae:{name}"] = MethodVectors(delta, "latent", z_a[i], z_b[i])
+        out.methods[f"sae:{name}:dec"] = MethodVectors(decoded_top_feature(w_dec)(z_a[i], z_b[i]), "residual",
+                                                       z_a[i], z_b[i], w_dec)
+        out.metadata[f"sae:{name}:top_feature"] = int(np.argmax(np.abs(delta)))
+    if cluster is not None:
+        out.methods["cluster"] = MethodVectors(cluster_direction(adapter, cluster), "residual")
+        out.metadata["cluster"] = {"concept": cluster.concept, "size": len(cluster.flat_indices)}
+    return out
+
+
+# ----- files -----------------------------------------------------------------------------------------
+def save_vectors(vectors: ConceptVectors, path: Path | str, provenance: Mapping[str, Any] | None = None) -> Path:
+    from safetensors.numpy import save_file
+
+    from steering.files import atomic_path
+
+    tensors, methods = {}, {}
+    for name, mv in vectors.methods.items():
+        tensors[f"{name}/direction"] = np.ascontiguousarray(mv.direction, dtype=np.float32)
+        for key in ("samples_a", "samples_b", "w_dec"):
+            value = getattr(mv, key)
+            if value is not None:
+                tensors[f"{name}/{key}"] = np.ascontiguousarray(value, dtype=np.float32)
+        methods[name] = {"space": mv.space, "width": int(len(mv.direction))}
+    meta = {"format": FORMAT, "concept": vectors.concept, "layer": str(vectors.layer),
+            "methods": json.dumps(methods), "metadata": json.dumps(vectors.metadata, default=str),
+            "provenance": json.dumps(dict(provenance or {}), default=str)}
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata=meta)
+    return path
+
+
+def load_vectors(path: Path | str) -> ConceptVectors:
+    from safetensors import safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        raise VectorsError(f"vectors file not found: {path}")
+    try:
+        with safe_open(str(path), framework="numpy") as f:
+            meta = f.metadata() or {}
+            tensors = {key: f.get_tensor(key) for key in f.keys()}
+    except Exception as err:  # safetensors raises its own error types for a bad header
+        raise VectorsError(f"{path}: not a safetensors vectors file ({err})") from None
+    if meta.get("format") != FORMAT:
+        raise VectorsError(f"{path}: metadata 'format' is {meta.get('format')!r}; expected {FORMAT!r}")
+    out = ConceptVectors(meta["concept"], int(meta["layer"]), metadata=json.loads(meta.get("metadata", "{}")))
+    for name, info in json.loads(meta["methods"]).items():
+        out.methods[name] = MethodVectors(tensors[f"{name}/direction"].astype(np.float64), info["space"],
+                                          _maybe(tensors, f"{name}/samples_a"), _maybe(tensors, f"{name}/samples_b"),
+                                          _maybe(tensors, f"{name}/w_dec"))
+    return out
+
+
+def _maybe(tensors: Mapping[str, np.ndarray], key: str) -> np.ndarray | None:
+    value = tensors.get(key)
+    return None if value is None else value.astype(np.float64)
