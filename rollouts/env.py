@@ -12,6 +12,7 @@ handles on write and read.
 from __future__ import annotations
 
 import os
+import weakref
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -155,6 +156,8 @@ class TabletopEnv(gym.Env):
     def render_camera(self, camera: str) -> np.ndarray:
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
+            # Close the GL context at exit while EGL is still loaded (not in interpreter teardown).
+            weakref.finalize(self, self._renderer.close)
         self._update_burner_colour()
         self._renderer.update_scene(self.data, camera=camera)
         return self._renderer.render().copy()

@@ -1,0 +1,85 @@
+"""The embedded tiny VLA (and its base LM) behind the adapter protocol.
+
+The tiny VLA keeps OpenVLA's layout on purpose: `language_model.model.layers[i].mlp.down_proj`,
+`language_model.model.norm`, `language_model.lm_head`, action-bin tokens as the last 256 ids.
+Its inputs are built by the model itself (image tokens, `<s>` + instruction, a state token), so
+this adapter hands them over with their position masks and records them as `last_inputs` before
+every prefill, which is what `interp.hooks` needs to resolve named positions inside `act()`.
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from interp.adapters.base import GroupLayout, ModelInputs, Segment, VLAAdapter
+from steering.errors import ModelError
+
+
+class TinyVLAAdapter(VLAAdapter):
+    name = "tiny_vla"
+    LAYOUTS = {"language": GroupLayout(layers=("language_model.model.layers",), down_proj=("mlp.down_proj",),
+                                       final_norm=("language_model.model.norm",))}
+    DECODER = ("language_model.model",)
+    INPUT_EMBEDDING = ("language_model.model.embed_tokens",)
+    UNEMBEDDING = ("language_model.lm_head",)
+
+    def __init__(self, model: Any):
+        super().__init__(model, model.tokenizer)
+        self.model = model
+        self.image_size = int(model.config.image_size)   # the runner renders cameras at this size
+        self.norm_stats = model.norm_stats
+
+    # ---- tokens ------------------------------------------------------------------------------
+    def action_token_ids(self) -> list[int]:
+        return list(self.model.bins.token_ids)
+
+    def describe_token(self, token_id: int) -> str:
+        token_id = int(token_id)
+        bins = self.model.bins
+        if bins.is_action_id(token_id):
+            value = float(bins.decode(np.array([[token_id]]))[0, 0])
+            return f"<act bin {int(bins.value_to_bin(np.array([value]))[0])} = {value:+.3f}>"
+        return super().describe_token(token_id)
+
+    def action_tokens(self, actions: np.ndarray) -> np.ndarray:
+        """Raw 7-D actions -> the action-bin ids the model would emit for them (probe histograms)."""
+        return self.model.action_to_ids(np.asarray(actions, dtype=np.float64).reshape(-1, 7))
+
+    # ---- positions ---------------------------------------------------------------------------
+    def _segments(self, instruction: str, observation: Mapping[str, Any] | None) -> list[Segment]:
+        raise ModelError("the tiny VLA builds its own inputs; use build_inputs(instruction, observation)")
+
+    def build_inputs(self, instruction: str, observation: Mapping[str, Any] | None = None) -> ModelInputs:
+        if observation is None:
+            raise ModelError("the tiny VLA needs an observation (agentview_image, robot_states) with the instruction")
+        vla = self.model.build_inputs(observation, instruction)
+        inputs = ModelInputs(vla.inputs_embeds, vla.attention_mask, vla.input_ids,
+                             {k: v for k, v in vla.masks.items() if bool(v.any()) or k == "action"})
+        self.last_inputs = inputs
+        return inputs
+
+    # ---- acting ------------------------------------------------------------------------------
+    @torch.no_grad()
+    def act(self, observation: Mapping[str, Any], instruction: str) -> np.ndarray:
+        """One prefill over [image][<s> instruction][state], then 7 KV-cached action-token steps."""
+        inputs = self.build_inputs(instruction, observation)
+        ids = self.model.decode_action_ids(inputs.inputs_embeds, inputs.attention_mask)
+        return self.model.ids_to_action(ids.numpy())[0]
+
+
+def load(path: str | Path) -> VLAAdapter:
+    """The loader `interp.adapters.inspect.load_adapter` dispatches to for marked directories."""
+    from interp.adapters.hf_causal_lm import HFCausalLMAdapter
+    from interp.models.io import read_marker
+    from interp.models.tiny_vla import TinyVLA, load_base_lm
+
+    path = Path(path)
+    kind = read_marker(path)["kind"]
+    if kind == "base_lm":
+        model, tokenizer = load_base_lm(path)
+        return HFCausalLMAdapter(model, tokenizer)
+    return TinyVLAAdapter(TinyVLA.from_pretrained(path).eval())
