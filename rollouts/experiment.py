@@ -174,9 +174,20 @@ def _init_worker(spec: ExperimentSpec) -> None:
     import os
 
     os.environ.setdefault("MUJOCO_GL", "egl")
+    _one_torch_thread()
     _WORKER["spec"] = spec
     _WORKER["policy"] = load_policy(spec.resolve(spec.model), spec.seed)
     _WORKER["envs"] = {}
+
+
+def _one_torch_thread() -> None:
+    """Batch-1 policies gain nothing from intra-op threads, and several workers (plus MuJoCo's
+    renderer) oversubscribe the cores badly; one thread per worker is the fast setting."""
+    try:
+        import torch
+    except ImportError:
+        return
+    torch.set_num_threads(1)
 
 
 def _run_job(job: EpisodeJob) -> dict:

@@ -502,6 +502,21 @@ def probe_steer_command(
     typer.echo(f"wrote {out}/probe.json and {out}/probe.txt")
 
 
+@app.command("demo")
+def demo_command(
+    out: Path = typer.Option(Path("runs/demo"), "--out", help="Where every stage writes; reruns resume."),
+    quick: bool = typer.Option(False, "--quick", help="Fewer demos, epochs and episodes (about 3 minutes)."),
+    workers: int = typer.Option(2, "--workers", min=1),
+    model: Optional[Path] = typer.Option(None, "--model", help="Tiny-VLA directory (default: the shipped one)."),
+    base_lm: Optional[Path] = typer.Option(None, "--base-lm", help="Its base LM (default: the shipped one)."),
+    seed: int = typer.Option(0, "--seed"),
+) -> None:
+    """The whole method on the embedded defaults, ending in OUT/index.html."""
+    from steering.pipeline import DemoConfig, run_demo
+
+    run_demo(DemoConfig(out, quick, seed, workers, model, base_lm), echo=typer.echo)
+
+
 def main(argv: Optional[list[str]] = None) -> None:
     """Entry point: user errors print one clear message (no traceback) and exit with code 2.
 
