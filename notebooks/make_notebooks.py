@@ -17,6 +17,7 @@ WORK = Path(os.environ.get("VLA_STEER_NOTEBOOK_WORK", "notebook_runs")).resolve(
 WORK.mkdir(parents=True, exist_ok=True)
 from interp.models import checkpoint_path
 from interp.adapters.inspect import load_adapter, inspect_model
+from IPython.display import Image, display
 MODEL, BASE = checkpoint_path("tiny-vla-default"), checkpoint_path("base-lm")
 vla = load_adapter(MODEL)
 print(inspect_model(vla))'''
@@ -37,8 +38,7 @@ top = project_value_vectors(vla, top_k=10)
 stats = action_token_fraction(top, vla.action_token_ids())
 print("fraction of value vectors dominated by action tokens, per layer:", stats["per_layer"])
 plot_action_fraction(stats, WORK / "action_fraction.png", title="tiny VLA")'''),
-    ("code", '''from IPython.display import Image, display
-display(Image(filename=str(WORK / "action_fraction.png")))'''),
+    ("code", '''display(Image(filename=str(WORK / "action_fraction.png")))'''),
     ("md", "## Concept clusters\n\n`knn` is Häon's selection (the N neurons whose semantic embedding is closest "
            "to the concept's); `kmeans` picks the k-means cluster whose centroid is closest; `random` is the "
            "control every steering claim is judged against."),
