@@ -84,6 +84,13 @@ def _fmt_ci(value: float, ci: Any, scale: float = 1.0, digits: int = 2) -> str:
     return text
 
 
+def _success_text(s: dict) -> str:
+    if s["episodes"] == s["errors"]:
+        return "–"
+    low, high = s["success_ci95"]
+    return f"{s['success_rate']:.0%} <span class='ns'>[{low:.0%}, {high:.0%}]</span>"
+
+
 def _comparison_cell(comp: dict | None) -> str:
     if not comp or "displacement_per_step" not in comp:
         return "<td class='ns'>–</td>"
@@ -107,7 +114,7 @@ def _summary_table(summary: dict) -> str:
             length_ctrl["relative_difference"]) else "–")
         rows.append(
             f"<tr><td>{html.escape(point)}</td><td>{s['type']}</td>"
-            f"<td>{s['successes']}/{s['episodes'] - s['errors']} = {_fmt_ci(s['success_rate'], s['success_ci95'], 100, 0)}%</td>"
+            f"<td>{s['successes']}/{s['episodes'] - s['errors']} = {_success_text(s)}</td>"
             f"<td>{_fmt_ci(s['displacement_per_step'], s['displacement_per_step_ci95'], 1000)}</td>"
             f"{_comparison_cell(comps.get((point, 'unsteered')))}{_comparison_cell(comps.get((point, 'random')))}"
             f"<td>{lc}</td><td>{s['length']:.0f}</td><td>{s['errors']}</td></tr>")
