@@ -157,7 +157,7 @@ class TabletopEnv(gym.Env):
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
             # Close the GL context at exit while EGL is still loaded (not in interpreter teardown).
-            weakref.finalize(self, self._renderer.close)
+            weakref.finalize(self, _close_quietly, self._renderer)
         self._update_burner_colour()
         self._renderer.update_scene(self.data, camera=camera)
         return self._renderer.render().copy()
@@ -212,6 +212,14 @@ class TabletopEnv(gym.Env):
         self.data.qvel[:] = 0
         self.data.time = 0.0
         mujoco.mj_forward(self.model, self.data)
+
+
+def _close_quietly(renderer) -> None:
+    """At exit the EGL display may already be gone; the context dies with the process anyway."""
+    try:
+        renderer.close()
+    except Exception:  # noqa: BLE001 - nothing useful to report while the interpreter exits
+        pass
 
 
 # The gripper frame is world-aligned (no rotation joints): identity quaternion, robosuite's xyzw order.
