@@ -1,7 +1,6 @@
 """Loading adapters from local directories, `inspect_model`, and `vla-steer inspect`."""
 from __future__ import annotations
 
-import importlib.util
 import json
 import subprocess
 from pathlib import Path
@@ -12,7 +11,7 @@ from safetensors.torch import load_file
 
 from interp.adapters import HFCausalLMAdapter, OpenVLAAdapter
 from interp.adapters.inspect import (
-    ADAPTER_LOADERS, TINY_VLA_MODULE, AdapterLoader, inspect_model, load_adapter, register_loader,
+    ADAPTER_LOADERS, AdapterLoader, inspect_model, load_adapter, register_loader,
 )
 from steering.errors import ModelError
 
@@ -92,10 +91,9 @@ def test_registered_loaders_take_precedence(tmp_path, llama_dir) -> None:
         del ADAPTER_LOADERS["custom"]
 
 
-@pytest.mark.skipif(importlib.util.find_spec(TINY_VLA_MODULE) is not None, reason="tiny VLA adapter exists")
-def test_tiny_vla_marker_without_its_module(tmp_path) -> None:
+def test_tiny_vla_marker_with_no_kind_names_the_file(tmp_path) -> None:
     (tmp_path / "vla_steer_tiny_vla.json").write_text("{}")
-    with pytest.raises(ModelError, match=TINY_VLA_MODULE):
+    with pytest.raises(ModelError, match="vla_steer_tiny_vla.json.*kind"):
         load_adapter(tmp_path)
 
 
