@@ -1,0 +1,626 @@
+"""The embedded tiny VLA: a small HF Llama decoder that reads images, an instruction and the robot
+state in one token stream and emits OpenVLA-style action tokens.
+
+Token stream of one step (batch size 1; training pads the instruction segment, see below):
+
+    [image tokens: agentview grid (+ wrist grid)] [<s> instruction words] [state] [a1 .. a7]
+
+* Image tokens: per camera, a small CNN (with x/y coordinate input channels) and either learned
+  spatial-softmax keypoints (one token each: where, and the features there; the default) or a
+  ``sqrt(n) x sqrt(n)`` grid of patch tokens.
+* State token: ``robot_states`` (gripper qpos, eef pos, eef quat), standardised, through an MLP.
+* Action tokens: each of the 7 action dims is normalised to [-1, 1] with the demos' q01/q99
+  (gripper kept as is), discretised to 256 bins and emitted as one of the LAST 256 vocabulary ids
+  (OpenVLA's convention, see :mod:`interp.models.tokenizer`). Decoding is greedy over the action ids
+  only, one token at a time with the Llama KV cache.
+
+The decoder is a real ``transformers.LlamaForCausalLM`` at ``self.language_model`` so hooks address
+``language_model.model.layers[i].mlp.{gate_proj,up_proj,down_proj}`` and ``language_model.lm_head``
+exactly as in OpenVLA (untied LM head, as Llama-2).
+
+Padding: a batch of instructions of different lengths is right-padded inside the instruction
+segment; the attention mask hides the pads and ``position_ids`` skip them, so every real token
+gets the same position (and RoPE phase) as in an unpadded batch-1 forward.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from interp.models.io import MARKER_FILE, read_json, read_marker, require_files, write_json, write_marker
+from interp.models.tokenizer import ActionBins, InstructionEncoder, load_tokenizer
+from steering.errors import ModelError
+
+CONFIG_FILE, WEIGHTS_FILE = "config.json", "model.safetensors"
+NORM_STATS_FILE, ACTION_BINS_FILE = "norm_stats.json", "action_bins.json"
+TOKENIZER_FILE = "tokenizer.json"
+MODEL_FILES = (MARKER_FILE, CONFIG_FILE, WEIGHTS_FILE, TOKENIZER_FILE, ACTION_BINS_FILE, NORM_STATS_FILE)
+
+#: Camera name -> key of the env observation / of the LIBERO demo ``obs`` group.
+CAMERA_OBS_KEYS = {"agentview": "agentview_image", "eye_in_hand": "robot0_eye_in_hand_image"}
+CAMERA_DEMO_KEYS = {"agentview": "agentview_rgb", "eye_in_hand": "eye_in_hand_rgb"}
+STATE_KEY = "robot_states"
+POSITION_KINDS = ("image", "instruction", "state", "action")
+
+
+# ---- configuration ------------------------------------------------------------------------------
+@dataclass
+class TinyVLAConfig:
+    """Architecture of the tiny VLA (decoder sizes follow Llama's names in ``llama_config``)."""
+
+    vocab_size: int
+    pad_token_id: int = 0
+    bos_token_id: int = 1
+    eos_token_id: int = 2
+    d_model: int = 128
+    n_layers: int = 4
+    n_heads: int = 4
+    n_kv_heads: int = 4
+    d_ffn: int = 512
+    max_positions: int = 128
+    rope_theta: float = 10_000.0
+    image_size: int = 64
+    cameras: tuple[str, ...] = ("agentview", "eye_in_hand")
+    image_encoder: str = "keypoints"              # "keypoints" or "grid" (see the encoders below)
+    image_tokens: tuple[int, ...] = (16, 8)       # tokens per camera (grid: a square number)
+    patch_size: int = 4
+    encoder_channels: tuple[int, ...] = (32, 64)
+    state_dim: int = 9
+    state_fourier: int = 4                        # octaves of sin/cos features of the state (0 = none)
+    action_dim: int = 7
+    n_bins: int = 256
+
+    def __post_init__(self) -> None:
+        self.cameras, self.image_tokens = tuple(self.cameras), tuple(int(n) for n in self.image_tokens)
+        self.encoder_channels = tuple(int(c) for c in self.encoder_channels)
+        unknown = [c for c in self.cameras if c not in CAMERA_OBS_KEYS]
+        if unknown or not self.cameras:
+            raise ModelError(f"cameras {list(self.cameras)}: expected a non-empty subset of {list(CAMERA_OBS_KEYS)}")
+        if len(self.image_tokens) != len(self.cameras) or min(self.image_tokens) < 1:
+            raise ModelError(f"image_tokens {list(self.image_tokens)} needs one positive count per camera "
+                             f"{list(self.cameras)}")
+        if self.image_encoder not in ENCODERS:
+            raise ModelError(f"image_encoder {self.image_encoder!r}; expected one of {sorted(ENCODERS)}")
+        if self.image_size % self.patch_size:
+            raise ModelError(f"image_size {self.image_size} is not a multiple of patch_size {self.patch_size}")
+        if self.image_encoder == "grid":
+            for n in self.image_tokens:
+                _grid_stages(self.image_size // self.patch_size, n)
+        if self.d_model % self.n_heads or self.n_heads % self.n_kv_heads:
+            raise ModelError(f"d_model {self.d_model}, n_heads {self.n_heads}, n_kv_heads {self.n_kv_heads} "
+                             "must divide evenly")
+
+    @property
+    def n_image_tokens(self) -> int:
+        return sum(self.image_tokens)
+
+    def llama_config(self) -> Any:
+        from transformers import LlamaConfig
+
+        return LlamaConfig(
+            vocab_size=self.vocab_size, hidden_size=self.d_model, intermediate_size=self.d_ffn,
+            num_hidden_layers=self.n_layers, num_attention_heads=self.n_heads,
+            num_key_value_heads=self.n_kv_heads, max_position_embeddings=self.max_positions,
+            rope_theta=self.rope_theta, rms_norm_eps=1e-5, tie_word_embeddings=False,
+            pad_token_id=self.pad_token_id, bos_token_id=self.bos_token_id, eos_token_id=self.eos_token_id,
+            attention_dropout=0.0, attn_implementation="sdpa",
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        out = asdict(self)
+        for key in ("cameras", "image_tokens", "encoder_channels"):
+            out[key] = list(out[key])
+        return {"model_type": "tiny_vla", **out}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], source: str = CONFIG_FILE) -> TinyVLAConfig:
+        if data.get("model_type") != "tiny_vla":
+            raise ModelError(f"{source}: model_type {data.get('model_type')!r}; expected 'tiny_vla'")
+        names = {f.name for f in fields(cls)}
+        missing = sorted(n for n in ("vocab_size",) if n not in data)
+        if missing:
+            raise ModelError(f"{source}: missing keys {missing}")
+        try:
+            return cls(**{k: v for k, v in data.items() if k in names})
+        except (TypeError, ValueError) as err:
+            raise ModelError(f"{source}: inconsistent config: {err}") from err
+        except ModelError as err:
+            raise ModelError(f"{source}: {err}") from err
+
+
+# ---- normalisation statistics -----------------------------------------------------------------
+@dataclass
+class NormStats:
+    """Action q01/q99 (OpenVLA's scheme; ``action_mask`` False = passed through, the gripper) and
+    state mean/std, computed from the training demos."""
+
+    action_q01: np.ndarray
+    action_q99: np.ndarray
+    action_mask: np.ndarray
+    state_mean: np.ndarray
+    state_std: np.ndarray
+    source: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_arrays(cls, actions: np.ndarray, states: np.ndarray, gripper_dims: Sequence[int] = (6,),
+                    source: dict[str, Any] | None = None) -> NormStats:
+        mask = np.ones(actions.shape[1], dtype=bool)
+        mask[list(gripper_dims)] = False
+        std = states.std(axis=0)
+        return cls(np.quantile(actions, 0.01, axis=0), np.quantile(actions, 0.99, axis=0), mask,
+                   states.mean(axis=0), np.where(std > 1e-6, std, 1.0), dict(source or {}))
+
+    @classmethod
+    def identity(cls, action_dim: int, state_dim: int) -> NormStats:
+        return cls(-np.ones(action_dim), np.ones(action_dim), np.ones(action_dim, dtype=bool),
+                   np.zeros(state_dim), np.ones(state_dim))
+
+    def normalize_action(self, action: np.ndarray) -> np.ndarray:
+        span = np.where(self.action_q99 > self.action_q01, self.action_q99 - self.action_q01, 1.0)
+        scaled = np.clip(2.0 * (np.asarray(action) - self.action_q01) / span - 1.0, -1.0, 1.0)
+        return np.where(self.action_mask, scaled, np.clip(action, -1.0, 1.0))
+
+    def unnormalize_action(self, normalized: np.ndarray) -> np.ndarray:
+        scaled = 0.5 * (np.asarray(normalized) + 1.0) * (self.action_q99 - self.action_q01) + self.action_q01
+        return np.where(self.action_mask, scaled, normalized)
+
+    def normalize_state(self, state: np.ndarray) -> np.ndarray:
+        return (np.asarray(state) - self.state_mean) / self.state_std
+
+    def to_json(self) -> dict[str, Any]:
+        return {"action": {"q01": self.action_q01.tolist(), "q99": self.action_q99.tolist(),
+                           "mask": self.action_mask.tolist()},
+                "state": {"key": STATE_KEY, "mean": self.state_mean.tolist(), "std": self.state_std.tolist()},
+                "source": self.source}
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any], action_dim: int, state_dim: int,
+                  source: str = NORM_STATS_FILE) -> NormStats:
+        try:
+            act, st = data["action"], data["state"]
+            stats = cls(np.asarray(act["q01"], float), np.asarray(act["q99"], float),
+                        np.asarray(act["mask"], bool), np.asarray(st["mean"], float), np.asarray(st["std"], float),
+                        dict(data.get("source", {})))
+        except (KeyError, TypeError, ValueError) as err:
+            raise ModelError(f"{source}: expected action.q01/q99/mask and state.mean/std ({err!r})") from err
+        shapes = {"action": (stats.action_q01.shape, stats.action_q99.shape, stats.action_mask.shape),
+                  "state": (stats.state_mean.shape, stats.state_std.shape)}
+        if set(shapes["action"]) != {(action_dim,)} or set(shapes["state"]) != {(state_dim,)}:
+            raise ModelError(f"{source}: shapes {shapes} do not match config action_dim {action_dim}, "
+                             f"state_dim {state_dim}")
+        return stats
+
+
+# ---- encoders ---------------------------------------------------------------------------------
+def _conv_block(c_in: int, c_out: int, kernel: int, stride: int) -> list[nn.Module]:
+    padding = kernel // 2 if stride == 1 else (1 if kernel == 3 else 0)
+    return [nn.Conv2d(c_in, c_out, kernel, stride=stride, padding=padding), nn.GroupNorm(1, c_out), nn.GELU()]
+
+
+def _grid_stages(size: int, n_tokens: int) -> int:
+    """How many stride-2 convolutions take a ``size`` map to ``sqrt(n_tokens)`` per side."""
+    side = int(round(math.sqrt(n_tokens)))
+    stages = math.log2(size / side) if side * side == n_tokens else -1
+    if stages < 0 or stages != int(stages):
+        raise ModelError(f"grid encoder: {n_tokens} tokens must be a square whose side divides the "
+                         f"{size}x{size} patch map by a power of 2")
+    return int(stages)
+
+
+class _CoordInput(nn.Module):
+    """Prepends the x/y coordinate channels (in [-1, 1]) to centred images."""
+
+    def __init__(self, image_size: int):
+        super().__init__()
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, image_size), torch.linspace(-1, 1, image_size), indexing="ij")
+        self.register_buffer("coords", torch.stack([xs, ys])[None], persistent=False)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return torch.cat([images - 0.5, self.coords.expand(images.shape[0], -1, -1, -1)], dim=1)
+
+
+class GridEncoder(nn.Module):
+    """(B,3,H,W) in [0,1] -> (B, n, d): a ViT-style patchify conv, strided 3x3 convs down to a
+    ``sqrt(n) x sqrt(n)`` map, one token per cell (plus a learned position embedding)."""
+
+    def __init__(self, image_size: int, patch: int, n_tokens: int, channels: Sequence[int], d_model: int):
+        super().__init__()
+        self.inputs = _CoordInput(image_size)
+        layers, width = _conv_block(5, channels[0], patch, patch), channels[0]
+        for stage in range(_grid_stages(image_size // patch, n_tokens)):
+            nxt = channels[min(stage + 1, len(channels) - 1)]
+            layers += _conv_block(width, nxt, 3, 2)
+            width = nxt
+        self.body = nn.Sequential(*layers)
+        self.proj = nn.Linear(width, d_model)
+        self.pos = nn.Parameter(torch.randn(n_tokens, d_model) * 0.02)
+        self.out_norm = nn.RMSNorm(d_model)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        feats = self.body(self.inputs(images)).flatten(2).transpose(1, 2)      # (B, n, C)
+        return self.out_norm(self.proj(feats) + self.pos)
+
+
+class KeypointEncoder(nn.Module):
+    """(B,3,H,W) in [0,1] -> (B, n, d): one token per learned spatial-softmax keypoint.
+
+    A patchify conv and 3x3 convs give a feature map at 1/patch resolution; each of ``n`` 1x1
+    heads turns it into a softmax attention map, and its token embeds the map's expected (x, y)
+    and the features pooled under it. Spatial softmax is the standard visuomotor encoder because
+    it hands the policy object coordinates directly, which is what reaching and placing need.
+    """
+
+    def __init__(self, image_size: int, patch: int, n_tokens: int, channels: Sequence[int], d_model: int):
+        super().__init__()
+        self.inputs = _CoordInput(image_size)
+        layers, width = _conv_block(5, channels[0], patch, patch), channels[0]
+        for nxt in channels[1:]:
+            layers += _conv_block(width, nxt, 3, 1)
+            width = nxt
+        self.body = nn.Sequential(*layers)
+        self.heads = nn.Linear(width, n_tokens, bias=False)   # a bias would cancel in the softmax
+        self.log_temperature = nn.Parameter(torch.zeros(()))
+        self.proj = nn.Linear(width + 2, d_model)
+        self.embed = nn.Parameter(torch.randn(n_tokens, d_model) * 0.02)
+        self.out_norm = nn.RMSNorm(d_model)
+        side = image_size // patch
+        ys, xs = torch.meshgrid(torch.linspace(-1, 1, side), torch.linspace(-1, 1, side), indexing="ij")
+        self.register_buffer("grid_xy", torch.stack([xs.flatten(), ys.flatten()], dim=1), persistent=False)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        feats = self.body(self.inputs(images)).flatten(2).transpose(1, 2)     # (B, S*S, C)
+        logits = self.heads(feats).transpose(1, 2) * self.log_temperature.exp()
+        attn = torch.softmax(logits, dim=-1)                                  # (B, n, S*S)
+        xy = attn @ self.grid_xy                                              # (B, n, 2)
+        pooled = attn @ feats                                                 # (B, n, C)
+        return self.out_norm(self.proj(torch.cat([pooled, xy], dim=-1)) + self.embed)
+
+
+ENCODERS: dict[str, type[nn.Module]] = {"keypoints": KeypointEncoder, "grid": GridEncoder}
+
+
+class StateEncoder(nn.Module):
+    """Standardised robot state (B, S) -> (B, d): an MLP over the state and its Fourier features.
+
+    Reaching and gripping switch at millimetre offsets; sin/cos features at a few octaves let a
+    small MLP represent such sharp functions of the position without many training steps.
+    """
+
+    def __init__(self, state_dim: int, octaves: int, d_model: int):
+        super().__init__()
+        self.register_buffer("freqs", math.pi * 2.0 ** torch.arange(octaves, dtype=torch.float32),
+                             persistent=False)
+        width = state_dim * (1 + 2 * octaves)
+        self.mlp = nn.Sequential(nn.Linear(width, d_model), nn.GELU(), nn.Linear(d_model, d_model))
+        self.out_norm = nn.RMSNorm(d_model)
+
+    def forward(self, states: torch.Tensor) -> torch.Tensor:
+        angles = (states[..., None] * self.freqs).flatten(-2)
+        return self.out_norm(self.mlp(torch.cat([states, torch.sin(angles), torch.cos(angles)], dim=-1)))
+
+
+@dataclass
+class VLAInputs:
+    """One forward pass: ``inputs_embeds`` (B,T,d), ``attention_mask`` (B,T) long,
+    ``position_ids`` (B,T), ``input_ids`` (B,T) with -1 where a position holds no token, and
+    boolean ``masks`` (T,) for batch 1 or (B,T) for "image", "instruction" (words after <s>),
+    "state" and "action". The <s> position belongs to no mask (as the adapters' "bos" segment)."""
+
+    inputs_embeds: torch.Tensor
+    attention_mask: torch.Tensor
+    position_ids: torch.Tensor
+    input_ids: torch.Tensor
+    masks: dict[str, torch.Tensor]
+
+
+# ---- the model --------------------------------------------------------------------------------
+class TinyVLA(nn.Module):
+    def __init__(self, config: TinyVLAConfig, tokenizer: Any, norm_stats: NormStats | None = None,
+                 language_model: nn.Module | None = None):
+        super().__init__()
+        from transformers import LlamaForCausalLM
+
+        if len(tokenizer) != config.vocab_size:
+            raise ModelError(f"tokenizer has {len(tokenizer)} ids but the config says vocab_size {config.vocab_size}")
+        self.config = config
+        self.language_model = language_model if language_model is not None else LlamaForCausalLM(config.llama_config())
+        self.image_encoders = nn.ModuleDict({
+            cam: ENCODERS[config.image_encoder](config.image_size, config.patch_size, n, config.encoder_channels,
+                                                config.d_model)
+            for cam, n in zip(config.cameras, config.image_tokens)})
+        self.state_proj = StateEncoder(config.state_dim, config.state_fourier, config.d_model)
+        self._match_token_scale()
+        self.tokenizer = tokenizer
+        self.bins = ActionBins(config.vocab_size, config.n_bins)
+        self.norm_stats = norm_stats or NormStats.identity(config.action_dim, config.state_dim)
+        self.encode_instruction = InstructionEncoder(tokenizer)
+
+    @torch.no_grad()
+    def _match_token_scale(self) -> None:
+        """Start image and state tokens at the RMS of the text embeddings.
+
+        Unscaled projections come out ~30x larger than (pretrained) word embeddings, so they swamp
+        the residual stream and the instruction barely registers; matching scales lets attention
+        mix the modalities from the first step. The gains stay learnable.
+        """
+        rms = float(self.embed_tokens.weight.pow(2).mean().sqrt())
+        for module in [*self.image_encoders.values(), self.state_proj]:
+            module.out_norm.weight.fill_(rms)
+
+    # ---- embedding pieces ------------------------------------------------------------------
+    @property
+    def embed_tokens(self) -> nn.Embedding:
+        return self.language_model.model.embed_tokens
+
+    def embed_images(self, images: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """camera -> (B,3,H,W) float in [0,1]; returns (B, n_image_tokens, d)."""
+        return torch.cat([self.image_encoders[cam](images[cam]) for cam in self.config.cameras], dim=1)
+
+    def prefix(self, images: Mapping[str, torch.Tensor], instr_ids: torch.Tensor, instr_mask: torch.Tensor,
+               states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """[image][<s> instruction (padded)][state] embeddings (B,P,d) and attention mask (B,P)."""
+        img = self.embed_images(images)
+        text = self.embed_tokens(instr_ids)
+        state = self.state_proj(states)[:, None]
+        batch = img.shape[0]
+        ones = lambda n: torch.ones(batch, n, dtype=torch.long, device=img.device)  # noqa: E731
+        mask = torch.cat([ones(img.shape[1]), instr_mask.long(), ones(1)], dim=1)
+        return torch.cat([img, text, state], dim=1), mask
+
+    @staticmethod
+    def positions(mask: torch.Tensor) -> torch.Tensor:
+        return (mask.cumsum(dim=1) - 1).clamp(min=0)
+
+    def action_logits(self, images: Mapping[str, torch.Tensor], instr_ids: torch.Tensor, instr_mask: torch.Tensor,
+                      states: torch.Tensor, action_ids: torch.Tensor) -> torch.Tensor:
+        """Teacher-forced logits (B, 7, vocab) for the 7 action tokens (training and scoring)."""
+        embeds, mask = self.prefix(images, instr_ids, instr_mask, states)
+        n_prefix = embeds.shape[1]
+        embeds = torch.cat([embeds, self.embed_tokens(action_ids[:, :-1])], dim=1)
+        mask = torch.cat([mask, torch.ones_like(action_ids[:, :-1])], dim=1)
+        hidden = self.language_model.model(inputs_embeds=embeds, attention_mask=mask,
+                                           position_ids=self.positions(mask)).last_hidden_state
+        return self.language_model.lm_head(hidden[:, n_prefix - 1:])
+
+    # ---- observation handling ----------------------------------------------------------------
+    def prepare_images(self, observations: Sequence[Mapping[str, Any]]) -> dict[str, torch.Tensor]:
+        out = {}
+        for cam in self.config.cameras:
+            key = CAMERA_OBS_KEYS[cam]
+            if any(key not in obs for obs in observations):
+                raise ModelError(f"observation lacks {key!r} (camera {cam!r}); the tiny VLA needs "
+                                 f"{[CAMERA_OBS_KEYS[c] for c in self.config.cameras]} and {STATE_KEY!r}")
+            frames = np.stack([np.asarray(obs[key], dtype=np.uint8) for obs in observations])
+            out[cam] = images_to_tensor(frames, self.config.image_size)
+        return out
+
+    def prepare_states(self, observations: Sequence[Mapping[str, Any]]) -> torch.Tensor:
+        if any(STATE_KEY not in obs for obs in observations):
+            raise ModelError(f"observation lacks {STATE_KEY!r} (gripper qpos 2 + eef pos 3 + eef quat 4)")
+        states = np.stack([np.asarray(obs[STATE_KEY], dtype=np.float64) for obs in observations])
+        return torch.as_tensor(self.norm_stats.normalize_state(states), dtype=torch.float32)
+
+    def prepare_instructions(self, instructions: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Right-padded (B, L) ids ``[<s> words...]`` and their (B, L) mask."""
+        encoded = [self.encode_instruction(text) for text in instructions]
+        width = max(len(ids) for ids in encoded)
+        ids = torch.full((len(encoded), width), self.config.pad_token_id, dtype=torch.long)
+        mask = torch.zeros((len(encoded), width), dtype=torch.long)
+        for row, seq in enumerate(encoded):
+            ids[row, :len(seq)] = torch.tensor(seq)
+            mask[row, :len(seq)] = 1
+        return ids, mask
+
+    def _prefix_for(self, observations: Sequence[Mapping[str, Any]], instructions: Sequence[str]):
+        if len(observations) != len(instructions):
+            raise ModelError(f"{len(observations)} observations but {len(instructions)} instructions")
+        ids, mask = self.prepare_instructions(instructions)
+        embeds, attn = self.prefix(self.prepare_images(observations), ids, mask, self.prepare_states(observations))
+        return embeds, attn, ids, mask
+
+    # ---- inputs for analysis -----------------------------------------------------------------
+    def build_inputs(self, observation: Mapping[str, Any], instruction: str,
+                     action: np.ndarray | None = None) -> VLAInputs:
+        """Inputs of one forward pass for one observation and instruction (batch 1), with masks.
+
+        Without ``action``: the prefill pass (image, <s>, instruction, state). With a raw 7-D
+        ``action``: its 7 action tokens appended (teacher forcing), marked "action". Gradients
+        are the caller's choice (wrap in ``torch.no_grad()`` for plain captures).
+        """
+        embeds, attn, ids, _ = self._prefix_for([observation], [instruction])
+        cfg = self.config
+        n_img, n_text = cfg.n_image_tokens, ids.shape[1]
+        token_ids = torch.cat([torch.full((1, n_img), -1), ids, torch.full((1, 1), -1)], dim=1)
+        kinds = ["image"] * n_img + ["bos"] + ["instruction"] * (n_text - 1) + ["state"]
+        if action is not None:
+            act_ids = torch.as_tensor(self.action_to_ids(np.asarray(action)[None]), dtype=torch.long)
+            embeds = torch.cat([embeds, self.embed_tokens(act_ids)], dim=1)
+            attn = torch.cat([attn, torch.ones_like(act_ids)], dim=1)
+            token_ids = torch.cat([token_ids, act_ids], dim=1)
+            kinds += ["action"] * cfg.action_dim
+        masks = {kind: torch.tensor([k == kind for k in kinds]) for kind in POSITION_KINDS}
+        return VLAInputs(embeds, attn, self.positions(attn), token_ids, masks)
+
+    def forward(self, inputs: VLAInputs) -> torch.Tensor:
+        """Logits (B, T, vocab) of a full forward pass over ``inputs``."""
+        out = self.language_model(inputs_embeds=inputs.inputs_embeds, attention_mask=inputs.attention_mask,
+                                  position_ids=inputs.position_ids)
+        return out.logits
+
+    # ---- acting ------------------------------------------------------------------------------
+    def action_to_ids(self, actions: np.ndarray) -> np.ndarray:
+        """Raw actions (B, 7) -> action token ids (B, 7)."""
+        return self.bins.encode(self.norm_stats.normalize_action(actions))
+
+    def ids_to_action(self, token_ids: np.ndarray) -> np.ndarray:
+        """Action token ids (B, 7) -> raw actions (B, 7) (bin centres, un-normalised)."""
+        return self.norm_stats.unnormalize_action(self.bins.decode(token_ids))
+
+    def _next_action_id(self, hidden: torch.Tensor) -> torch.Tensor:
+        """Greedy choice restricted to the action-bin ids; hidden (B, d) -> ids (B, 1)."""
+        logits = self.language_model.lm_head(hidden)[:, self.bins.first_id:]
+        return logits.argmax(dim=-1, keepdim=True) + self.bins.first_id
+
+    @torch.no_grad()
+    def decode_action_ids(self, embeds: torch.Tensor, mask: torch.Tensor, use_cache: bool = True) -> torch.Tensor:
+        """Greedy decode of ``action_dim`` tokens after a prefix; (B, 7) ids.
+
+        With ``use_cache`` one prefill pass then one single-token pass per token (the Llama KV
+        cache); without, every step recomputes the whole sequence (the reference for tests).
+        """
+        lm = self.language_model.model
+        positions = self.positions(mask)
+        out = lm(inputs_embeds=embeds, attention_mask=mask, position_ids=positions, use_cache=use_cache)
+        tokens: list[torch.Tensor] = []
+        for step in range(self.config.action_dim):
+            next_id = self._next_action_id(out.last_hidden_state[:, -1])
+            tokens.append(next_id)
+            if step + 1 == self.config.action_dim:
+                break
+            step_embed = self.embed_tokens(next_id)
+            mask = torch.cat([mask, torch.ones_like(next_id)], dim=1)
+            next_pos = positions[:, -1:] + 1
+            positions = torch.cat([positions, next_pos], dim=1)
+            if use_cache:
+                out = lm(inputs_embeds=step_embed, attention_mask=mask, position_ids=next_pos,
+                         cache=out.cache, use_cache=True)
+            else:
+                embeds = torch.cat([embeds, step_embed], dim=1)
+                out = lm(inputs_embeds=embeds, attention_mask=mask, position_ids=positions, use_cache=False)
+        return torch.cat(tokens, dim=1)
+
+    @torch.no_grad()
+    def predict_actions(self, observations: Sequence[Mapping[str, Any]], instructions: Sequence[str],
+                        use_cache: bool = True) -> np.ndarray:
+        """Batched: one raw 7-D action per (observation, instruction); (B, 7) float64."""
+        embeds, mask, _, _ = self._prefix_for(observations, instructions)
+        ids = self.decode_action_ids(embeds, mask, use_cache=use_cache)
+        return self.ids_to_action(ids.numpy())
+
+    def predict_action(self, observation: Mapping[str, Any], instruction: str) -> np.ndarray:
+        """One raw 7-D LIBERO action for an env observation and an instruction."""
+        return self.predict_actions([observation], [instruction])[0]
+
+    # ---- persistence -------------------------------------------------------------------------
+    def save_pretrained(self, directory: str | Path, provenance: Mapping[str, Any] | None = None) -> Path:
+        """config.json, model.safetensors, tokenizer files, action_bins.json, norm_stats.json and the
+        marker (written last, so a directory with a marker is complete)."""
+        from safetensors.torch import save_file
+
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        write_json(directory / CONFIG_FILE, self.config.to_dict())
+        state = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}
+        from interp.models.io import atomic_path
+
+        with atomic_path(directory / WEIGHTS_FILE) as tmp:
+            save_file(state, str(tmp), metadata={"format": "pt", "model_type": "tiny_vla"})
+        self.tokenizer.save_pretrained(str(directory))
+        self.bins.save(directory / ACTION_BINS_FILE)
+        write_json(directory / NORM_STATS_FILE, self.norm_stats.to_json())
+        write_marker(directory, "tiny_vla", provenance or {})
+        return directory
+
+    @classmethod
+    def from_pretrained(cls, directory: str | Path) -> TinyVLA:
+        """Load a saved tiny VLA; ModelError naming the file that is missing or inconsistent."""
+        directory = Path(directory)
+        if not directory.is_dir():
+            raise ModelError(f"model directory not found: {directory}")
+        kind = read_marker(directory)["kind"]
+        if kind != "tiny_vla":
+            raise ModelError(f"{directory / MARKER_FILE}: kind {kind!r} (a base LM); load it with load_base_lm()")
+        require_files(directory, MODEL_FILES)
+        config = TinyVLAConfig.from_dict(read_json(directory / CONFIG_FILE, "config"), str(directory / CONFIG_FILE))
+        tokenizer = load_tokenizer(directory)
+        bins = ActionBins.from_json(read_json(directory / ACTION_BINS_FILE), str(directory / ACTION_BINS_FILE))
+        _check_vocab(directory, config.vocab_size, len(tokenizer), bins)
+        norm = NormStats.from_json(read_json(directory / NORM_STATS_FILE), config.action_dim, config.state_dim,
+                                   str(directory / NORM_STATS_FILE))
+        model = cls(config, tokenizer, norm)
+        load_weights(model, directory / WEIGHTS_FILE, directory / CONFIG_FILE)
+        return model.eval()
+
+
+def _check_vocab(directory: Path, config_vocab: int, tokenizer_vocab: int, bins: ActionBins) -> None:
+    if tokenizer_vocab != config_vocab:
+        raise ModelError(f"{directory / CONFIG_FILE}: vocab_size {config_vocab} but {directory / TOKENIZER_FILE} "
+                         f"has {tokenizer_vocab} tokens")
+    if bins.vocab_size != config_vocab:
+        raise ModelError(f"{directory / ACTION_BINS_FILE}: vocab_size {bins.vocab_size} but "
+                         f"{directory / CONFIG_FILE} says {config_vocab}")
+
+
+def load_weights(module: nn.Module, path: Path, config_path: Path | None = None) -> None:
+    """Strictly load a safetensors state dict; ModelError naming the file on any mismatch."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    try:
+        state = load_file(str(path))
+    except (SafetensorError, OSError) as err:
+        raise ModelError(f"{path}: not a readable safetensors file: {err}") from err
+    expected = module.state_dict()
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    wrong = sorted(k for k in set(state) & set(expected) if state[k].shape != expected[k].shape)
+    if missing or unexpected or wrong:
+        detail = "; ".join(f"{name} {keys[:4]}{'...' if len(keys) > 4 else ''}" for name, keys in
+                           (("missing", missing), ("unexpected", unexpected), ("wrong shape", wrong)) if keys)
+        raise ModelError(f"{path} does not match {config_path or 'the config'}: {detail}")
+    module.load_state_dict(state, strict=True)
+
+
+def images_to_tensor(frames: np.ndarray, size: int) -> torch.Tensor:
+    """(B,H,W,3) uint8 -> (B,3,size,size) float in [0,1], area-resized when the size differs."""
+    x = torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float().div_(255.0)
+    if x.shape[-1] != size or x.shape[-2] != size:
+        x = F.interpolate(x, size=(size, size), mode="area")
+    return x
+
+
+# ---- the base LM --------------------------------------------------------------------------------
+BASE_LM_FILES = (MARKER_FILE, CONFIG_FILE, WEIGHTS_FILE, TOKENIZER_FILE)
+
+
+def save_base_lm(model: nn.Module, tokenizer: Any, directory: str | Path,
+                 provenance: Mapping[str, Any] | None = None) -> Path:
+    """A plain HF LlamaForCausalLM directory (config.json + model.safetensors) + tokenizer + marker."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    model.save_pretrained(str(directory), safe_serialization=True)
+    tokenizer.save_pretrained(str(directory))
+    write_marker(directory, "base_lm", provenance or {})
+    return directory
+
+
+def load_base_lm(directory: str | Path) -> tuple[nn.Module, Any]:
+    """(LlamaForCausalLM, tokenizer) of a saved base LM; ModelError naming a missing/bad file."""
+    from transformers import LlamaConfig, LlamaForCausalLM
+
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise ModelError(f"base LM directory not found: {directory}")
+    kind = read_marker(directory)["kind"]
+    if kind != "base_lm":
+        raise ModelError(f"{directory / MARKER_FILE}: kind {kind!r}; expected 'base_lm' (use TinyVLA.from_pretrained)")
+    require_files(directory, BASE_LM_FILES)
+    raw = read_json(directory / CONFIG_FILE, "config")
+    if raw.get("model_type") != "llama":
+        raise ModelError(f"{directory / CONFIG_FILE}: model_type {raw.get('model_type')!r}; expected 'llama'")
+    tokenizer = load_tokenizer(directory)
+    config = LlamaConfig.from_pretrained(str(directory), local_files_only=True)
+    if config.vocab_size != len(tokenizer):
+        raise ModelError(f"{directory / CONFIG_FILE}: vocab_size {config.vocab_size} but "
+                         f"{directory / TOKENIZER_FILE} has {len(tokenizer)} tokens")
+    model = LlamaForCausalLM(config)
+    load_weights(model, directory / WEIGHTS_FILE, directory / CONFIG_FILE)
+    return model.eval(), tokenizer

@@ -1,0 +1,147 @@
+"""TinyVLA: module layout, position masks, KV-cache decoding, persistence and its errors."""
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from interp.models.tiny_vla import MODEL_FILES, TinyVLA, load_base_lm, save_base_lm
+from steering.errors import ModelError
+
+from .conftest import fake_obs
+
+INSTR = "put the bowl on the plate quickly, lifting it high"
+
+
+def test_llama_layout_and_untied_head(small_vla):
+    lm = small_vla.language_model
+    assert type(lm).__name__ == "LlamaForCausalLM"
+    mlp = lm.model.layers[1].mlp
+    assert {"gate_proj", "up_proj", "down_proj"} <= {n for n, _ in mlp.named_children()}
+    assert type(lm.model.norm).__name__ == "LlamaRMSNorm"
+    assert lm.lm_head.weight.data_ptr() != lm.model.embed_tokens.weight.data_ptr()
+
+
+def test_position_masks_count_each_segment(small_vla, tokenizer):
+    cfg = small_vla.config
+    n_words = len(tokenizer(INSTR)["input_ids"]) - 1              # without <s>
+    action = np.array([0.3, -0.2, 0.9, 0, 0, 0, 1.0])
+    inputs = small_vla.build_inputs(fake_obs(0), INSTR, action)
+    counts = {k: int(v.sum()) for k, v in inputs.masks.items()}
+    assert counts == {"image": cfg.n_image_tokens, "instruction": n_words, "state": 1, "action": 7}
+    seq = inputs.inputs_embeds.shape[1]
+    assert seq == cfg.n_image_tokens + 1 + n_words + 1 + 7
+    covered = torch.stack(list(inputs.masks.values())).sum(0)
+    assert covered.max() == 1 and int((covered == 0).sum()) == 1   # disjoint; only <s> is in none
+    assert inputs.input_ids[0, cfg.n_image_tokens] == tokenizer.bos_token_id
+    ids = inputs.input_ids[0]
+    assert torch.all(ids[inputs.masks["image"]] == -1) and torch.all(ids[inputs.masks["state"]] == -1)
+    np.testing.assert_array_equal(ids[inputs.masks["action"]].numpy(), small_vla.action_to_ids(action[None])[0])
+    prefill = small_vla.build_inputs(fake_obs(0), INSTR)
+    assert int(prefill.masks["action"].sum()) == 0 and prefill.inputs_embeds.shape[1] == seq - 7
+
+
+def _full_recompute_decode(model: TinyVLA, obs: dict, instruction: str) -> list[int]:
+    """Reference decode: the whole sequence through the LlamaForCausalLM at every step, no cache."""
+    inputs = model.build_inputs(obs, instruction)
+    embeds, first = inputs.inputs_embeds, model.bins.first_id
+    tokens = []
+    with torch.no_grad():
+        for _ in range(7):
+            logits = model.language_model(inputs_embeds=embeds, use_cache=False).logits[0, -1]
+            token = int(torch.argmax(logits[first:])) + first
+            tokens.append(token)
+            embeds = torch.cat([embeds, model.language_model.get_input_embeddings()(torch.tensor([[token]]))], 1)
+    return tokens
+
+
+def test_kv_cache_decode_equals_full_recompute(small_vla):
+    for seed in range(4):
+        obs = fake_obs(seed)
+        embeds, mask, _, _ = small_vla._prefix_for([obs], [INSTR])
+        cached = small_vla.decode_action_ids(embeds, mask, use_cache=True)[0].tolist()
+        assert cached == _full_recompute_decode(small_vla, obs, INSTR)
+        assert all(small_vla.bins.is_action_id(t) for t in cached)
+
+
+def test_batched_prediction_with_padding_equals_one_by_one(small_vla):
+    obs = [fake_obs(s) for s in range(3)]
+    instructions = ["turn on the stove", INSTR, "open the top drawer of the cabinet slowly"]
+    batched = small_vla.predict_actions(obs, instructions)
+    single = np.stack([small_vla.predict_action(o, i) for o, i in zip(obs, instructions)])
+    np.testing.assert_allclose(batched, single, atol=1e-12)
+    assert batched.shape == (3, 7) and np.all(np.abs(batched) <= 1.0)
+
+
+def test_prediction_is_unnormalised_bin_centres(small_vla):
+    action = small_vla.predict_action(fake_obs(5), INSTR)
+    stats = small_vla.norm_stats
+    normalised = 2 * (action - stats.action_q01) / (stats.action_q99 - stats.action_q01) - 1
+    normalised[~stats.action_mask] = action[~stats.action_mask]
+    centres = small_vla.bins.centers
+    assert all(np.min(np.abs(centres - v)) < 1e-9 for v in normalised)
+
+
+def test_save_load_round_trip_gives_identical_predictions(tmp_path, small_vla):
+    small_vla.save_pretrained(tmp_path / "m", {"command": "test", "seed": 0})
+    assert sorted(p.name for p in (tmp_path / "m").iterdir() if p.suffix in (".bin", ".pt", ".pkl")) == []
+    loaded = TinyVLA.from_pretrained(tmp_path / "m")
+    for seed in range(3):
+        np.testing.assert_array_equal(loaded.predict_action(fake_obs(seed), INSTR),
+                                      small_vla.predict_action(fake_obs(seed), INSTR))
+    weights = load_file(str(tmp_path / "m" / "model.safetensors"))         # read back with safetensors
+    assert torch.equal(weights["language_model.lm_head.weight"], small_vla.language_model.lm_head.weight)
+    marker = json.loads((tmp_path / "m" / "vla_steer_tiny_vla.json").read_text())
+    assert marker["kind"] == "tiny_vla" and marker["provenance"]["seed"] == 0
+    norm = json.loads((tmp_path / "m" / "norm_stats.json").read_text())
+    assert len(norm["action"]["q01"]) == 7 and norm["action"]["mask"][6] is False
+
+
+@pytest.fixture(scope="module")
+def saved_dir(tmp_path_factory, small_vla):
+    return small_vla.save_pretrained(tmp_path_factory.mktemp("saved") / "m")
+
+
+@pytest.mark.parametrize("missing", MODEL_FILES)
+def test_missing_file_error_names_the_file(tmp_path, saved_dir, missing):
+    broken = tmp_path / "broken"
+    shutil.copytree(saved_dir, broken)
+    (broken / missing).unlink()
+    with pytest.raises(ModelError, match=missing.replace(".", r"\.")):
+        TinyVLA.from_pretrained(broken)
+
+
+@pytest.mark.parametrize("file,edit", [
+    ("config.json", lambda d: d.update(vocab_size=d["vocab_size"] + 1)),
+    ("config.json", lambda d: d.update(d_model=48)),
+    ("norm_stats.json", lambda d: d["action"].update(q01=[0.0] * 6)),
+    ("action_bins.json", lambda d: d.update(vocab_size=7)),
+])
+def test_inconsistent_files_raise_model_error_naming_the_file(tmp_path, saved_dir, file, edit):
+    broken = tmp_path / "broken"
+    shutil.copytree(saved_dir, broken)
+    data = json.loads((broken / file).read_text())
+    edit(data)
+    (broken / file).write_text(json.dumps(data))
+    with pytest.raises(ModelError, match=file.replace(".", r"\.")):
+        TinyVLA.from_pretrained(broken)
+
+
+def test_base_lm_is_a_plain_hf_directory(tmp_path, small_vla, tokenizer):
+    from transformers import AutoModelForCausalLM
+
+    save_base_lm(small_vla.language_model, tokenizer, tmp_path / "lm", {"seed": 1})
+    ids = torch.tensor([tokenizer("turn on the stove")["input_ids"]])
+    hf = AutoModelForCausalLM.from_pretrained(tmp_path / "lm", local_files_only=True, use_safetensors=True)
+    ours, tok = load_base_lm(tmp_path / "lm")
+    with torch.no_grad():
+        expected = small_vla.language_model(input_ids=ids).logits
+        torch.testing.assert_close(hf(input_ids=ids).logits, expected)
+        torch.testing.assert_close(ours(input_ids=ids).logits, expected)
+    assert len(tok) == len(tokenizer)
+    with pytest.raises(ModelError, match="base_lm"):
+        TinyVLA.from_pretrained(tmp_path / "lm")

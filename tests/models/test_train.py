@@ -1,0 +1,113 @@
+"""Both training stages on the micro preset: the loss falls, outputs load, resuming is exact."""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from interp.models.train import PRESETS, get_preset, train_policy
+from interp.models.tiny_vla import TinyVLA, load_base_lm
+from steering.errors import UnknownNameError
+
+
+@pytest.fixture(scope="module")
+def micro_run(tiny_demos, tmp_path_factory):
+    out = tmp_path_factory.mktemp("micro") / "policy"
+    return train_policy(tiny_demos, out, "micro", seed=0, quiet=True)
+
+
+def test_micro_preset_learns_from_scratch(micro_run):
+    losses = micro_run.losses
+    assert len(losses) == PRESETS["micro"].steps
+    assert np.mean(losses[-20:]) < 0.6 * np.mean(losses[:10])
+
+
+def test_outputs_load_and_carry_provenance(micro_run, tiny_demos):
+    model = TinyVLA.from_pretrained(micro_run.out)
+    marker = json.loads((micro_run.out / "vla_steer_tiny_vla.json").read_text())
+    prov = marker["provenance"]
+    assert marker["kind"] == "tiny_vla" and prov["seed"] == 0 and prov["preset"]["name"] == "micro"
+    for entry in prov["data_files"]:
+        digest = hashlib.sha256((tiny_demos / entry["file"]).read_bytes()).hexdigest()
+        assert entry["sha256"] == digest
+    base = micro_run.out / "base_lm"
+    assert json.loads((base / "vla_steer_tiny_vla.json").read_text())["kind"] == "base_lm"
+    lm, _ = load_base_lm(base)
+    assert lm.config.hidden_size == model.config.d_model
+    assert model.config.image_size == 32
+    # q01/q99 come from the demos' actions; the gripper dimension is not normalised.
+    stats = json.loads((micro_run.out / "norm_stats.json").read_text())
+    assert stats["action"]["mask"] == [True] * 6 + [False]
+    action = model.predict_action(_obs_from_demo(tiny_demos), "turn on the stove")
+    assert action.shape == (7,) and np.all(np.abs(action) <= 1)
+
+
+def _obs_from_demo(demos_dir):
+    from rollouts.datasets import open_demos
+
+    with open_demos(sorted(demos_dir.glob("*.hdf5"))[0]) as f:
+        demo = next(iter(f))
+        return {"agentview_image": demo.images("agentview_rgb")[0],
+                "robot0_eye_in_hand_image": demo.images("eye_in_hand_rgb")[0],
+                "robot_states": demo.robot_states[0]}
+
+
+def test_resumed_training_equals_uninterrupted(micro_run, tiny_demos, tmp_path):
+    preset = dataclasses.replace(get_preset("micro"), steps=30, checkpoint_every=15, lm_every=4)
+    base = micro_run.out / "base_lm"
+    first = train_policy(tiny_demos, tmp_path / "a", preset, seed=1, base_lm=base, quiet=True)
+    ckpt = tmp_path / "a" / "checkpoint"
+    assert json.loads((ckpt / "trainer_state.json").read_text())["step"] == 15
+    assert "rng_state" in load_file(str(ckpt / "optimizer.safetensors"))
+    # "Interrupt" after the checkpoint: a second output dir that holds only the step-15 checkpoint.
+    import shutil
+
+    shutil.copytree(ckpt, tmp_path / "b" / "checkpoint")
+    resumed = train_policy(tiny_demos, tmp_path / "b", preset, seed=1, base_lm=base, quiet=True)
+    assert resumed.losses == first.losses            # steps 16..30 recomputed after the resume
+    a = load_file(str(tmp_path / "a" / "model.safetensors"))
+    b = load_file(str(tmp_path / "b" / "model.safetensors"))
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_unknown_preset_lists_the_valid_ones():
+    with pytest.raises(UnknownNameError, match="default, micro"):
+        get_preset("huge")
+
+
+def test_noop_mask_drops_idle_repeats_only():
+    from interp.models.train import noop_mask
+
+    a = np.zeros((6, 7))
+    a[0, :3] = 0.5                       # move, gripper half open
+    a[1, 6] = 1.0                        # still, but the gripper command changes: kept
+    a[2, 6] = a[3, 6] = 1.0              # still, same command: no-ops
+    a[4, :3], a[4, 6] = (-0.5, 0, 0), 1.0
+    a[5, 6] = -1.0                       # gripper opens: kept
+    assert noop_mask(a).tolist() == [True, True, False, False, True, True]
+
+
+def test_demo_frames_match_the_files_read_with_h5py(tiny_demos):
+    import h5py
+
+    from interp.models.train import load_demo_frames
+
+    frames = load_demo_frames(tiny_demos, ("agentview",))
+    kept = switches = 0
+    for path in sorted(tiny_demos.glob("*.hdf5")):
+        with h5py.File(path, "r") as f:
+            for name in f["data"]:
+                acts = f["data"][name]["actions"][()]
+                idle = (np.abs(acts[1:, :6]).max(1) < 1e-6) & (acts[1:, 6] == acts[:-1, 6])
+                kept += len(acts) - int(idle.sum())
+                grip = acts[np.concatenate([[True], ~idle]), 6]
+                switches += int((grip[1:] != grip[:-1]).sum())
+    assert len(frames) == kept and int(frames.gripper_switch.sum()) == switches
+    assert frames.images["agentview"].shape[1:] == (32, 32, 3)
+    assert sorted(frames.instructions) == ["open the top drawer of the cabinet quickly", "turn on the stove"]
