@@ -177,6 +177,28 @@ def entanglement_command(
     typer.echo(f"-> {out}/scores.json")
 
 
+@app.command("train-policy")
+def train_policy_command(
+    demos: Path = typer.Option(..., "--demos", help="Directory of LIBERO-format demo files (vla-steer collect --suite)."),
+    out: Path = typer.Option(..., "--out", help="Model directory (resumes from OUT/checkpoint)."),
+    preset: str = typer.Option("default", "--preset", help="default or micro."),
+    seed: int = typer.Option(0, "--seed"),
+    steps: Optional[int] = typer.Option(None, "--steps", min=1, help="Override the preset's VLA training steps."),
+    base_lm: Optional[Path] = typer.Option(None, "--base-lm", help="Start from this base LM (else pretrain one)."),
+    quiet: bool = typer.Option(False, "--quiet"),
+) -> None:
+    """Two-stage training of the embedded tiny VLA: base LM pretraining, then VLA fine-tuning."""
+    import dataclasses
+
+    from interp.models.train import get_preset, train_policy
+
+    chosen = get_preset(preset)
+    if steps is not None:
+        chosen = dataclasses.replace(chosen, steps=steps)
+    result = train_policy(demos, out, chosen, seed, base_lm=base_lm, quiet=quiet)
+    typer.echo(f"trained {chosen.name} ({len(result.losses)} steps, final loss {result.losses[-1]:.3f}) -> {out}")
+
+
 @app.command("evaluate")
 def evaluate_command(
     model: str = typer.Option(..., "--model", help="Model directory, 'random' (the floor) or 'expert' (scripted)."),
