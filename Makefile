@@ -27,13 +27,10 @@ system-deps:
 			libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libosmesa6 chromium >/dev/null; \
 	fi
 
+# The whole method on the shipped tiny VLA (quick sizes; `vla-steer demo` without --quick is the full run).
 demo: $(STAMP)
-	$(BIN)/vla-steer tasks
-	$(BIN)/vla-steer collect --task open_drawer --style quickly --episodes 10 --seed 0 --out out/demo/open_drawer_quickly.hdf5
-	$(BIN)/vla-steer collect --task close_drawer --style slowly --episodes 10 --seed 0 --out out/demo/close_drawer_slowly.hdf5
-	$(BIN)/vla-steer render-demo out/demo/open_drawer_quickly.hdf5 --demo 0 --out out/demo/open_drawer_quickly.gif
-	$(BIN)/vla-steer render-demo out/demo/close_drawer_slowly.hdf5 --demo 0 --out out/demo/close_drawer_slowly.gif
-	@echo "demo artifacts in out/demo/"
+	$(BIN)/vla-steer demo --out runs/demo --quick
+	@echo "open runs/demo/index.html"
 
 test: $(STAMP)
 	$(BIN)/pytest -q
