@@ -71,6 +71,11 @@ def run_demo(config: DemoConfig = DemoConfig(), echo: Callable[[str], None] = pr
     base_dir = config.base_lm or checkpoint_path("base-lm")
     stages = Stages(out, echo)
     stages.run("collect contrast demos", out / "demos" / "DONE", lambda: _collect(config))
+    if not (model_dir / "vla_steer_tiny_vla.json").is_file():
+        # No shipped checkpoint in this checkout: train the micro preset on the demos just collected.
+        model_dir, base_dir = out / "model", out / "model" / "base_lm"
+        stages.run("train a micro tiny VLA (no shipped checkpoint)", model_dir / "model.safetensors",
+                   lambda: _train_micro(out))
     stages.run("value vectors + clusters", out / "clusters" / "up.yaml", lambda: _token_space(model_dir, out))
     layer = _middle_layer(model_dir)
     stages.run("activations (base LM, VLA)", out / "acts" / "vla.h5", lambda: _activations(model_dir, base_dir, out, layer))
@@ -83,6 +88,12 @@ def run_demo(config: DemoConfig = DemoConfig(), echo: Callable[[str], None] = pr
     index = write_index(out, stages.times)
     echo(f"open {index}")
     return index
+
+
+def _train_micro(out: Path) -> None:
+    from interp.models.train import train_policy
+
+    train_policy(out / "demos", out / "model", "micro", 0, quiet=True)
 
 
 def _middle_layer(model_dir: Path) -> int:
