@@ -87,6 +87,77 @@ class VectorAdd:
                           self.positions, self.phase)
 
 
+@dataclass(frozen=True)
+class SAEFeature:
+    """Set SAE feature ``feature`` to ``value`` in the residual stream after block ``layer``.
+
+    The residual x is moved by (value - z_k(x)) * W_dec[k]: exactly the change the SAE's
+    reconstruction would see, while x's reconstruction error is kept (so value = z_k is a no-op)."""
+
+    layer: int
+    sae: Any                      # sae.io.LoadedSAE
+    feature: int
+    value: float
+    positions: Positions = "all"
+    phase: Phase = "every_step"
+    group: str | None = None
+
+    def apply(self, adapter: VLAAdapter) -> ContextManager[None]:
+        from interp.hooks import replace_activation
+
+        if not 0 <= self.feature < self.sae.d_sae:
+            raise VlaSteerError(f"SAE feature {self.feature} out of range: the SAE has {self.sae.d_sae} features")
+        row = self.sae.sae.W_dec[self.feature].detach()
+        scale = self.sae.input_scale or 1.0
+
+        def set_feature(selected: torch.Tensor, info: Any) -> torch.Tensor:
+            with torch.no_grad():
+                z = self.sae.encode(selected.float())[..., self.feature]
+                step = ((self.value - z) / scale)[..., None] * row.to(selected.device)
+            return selected + step.to(selected.dtype)
+
+        return replace_activation(adapter, Site("resid", self.layer, self.group), set_feature, self.positions,
+                                  self.phase)
+
+
+def condition_intervention(adapter: VLAAdapter, point: Any, resolve: Callable[[str], str]) -> ContextManager[Any]:
+    """The intervention an experiment grid point names (types: neurons, random_neurons, vector,
+    sae_feature); relative paths go through ``resolve``."""
+    from interp.token_space import load_cluster
+
+    kind = point.type
+    positions, phase = point.param("positions", "all"), point.param("phase", "every_step")
+    if kind in ("neurons", "random_neurons"):
+        cluster = load_cluster(resolve(point.param("clusters")), adapter)
+        size = point.param("size")
+        if size is not None:              # the N members most similar to the concept
+            ranked = sorted(cluster.neurons, key=lambda n: -(n.cosine if n.cosine is not None else 0.0))
+            cluster = type(cluster)(cluster.concept, cluster.method, ranked[:int(size)], cluster.model,
+                                    cluster.parameters, cluster.seed, cluster.provenance)
+        if kind == "random_neurons":
+            cluster = random_like(cluster, int(point.param("seed", 0)))
+        return NeuronOverride.from_cluster(cluster, float(point.param("alpha")), positions, phase).apply(adapter)
+    if kind == "vector":
+        from steering.vectors import load_vectors
+
+        vectors = load_vectors(resolve(point.param("vectors")))
+        method = point.param("method", "residual")
+        if method not in vectors.methods or vectors.methods[method].space != "residual":
+            usable = [m for m, v in vectors.methods.items() if v.space == "residual"]
+            raise VlaSteerError(f"vectors method {method!r} is not a residual-space direction in "
+                                f"{point.param('vectors')}; choose one of {usable}")
+        direction = torch.as_tensor(vectors.methods[method].direction, dtype=torch.float32)
+        layer = int(point.param("layer", vectors.layer))
+        return VectorAdd(layer, direction, float(point.param("alpha")), "resid", positions, phase).apply(adapter)
+    if kind == "sae_feature":
+        from sae.io import load_sae
+
+        sae = load_sae(resolve(point.param("sae")))
+        return SAEFeature(int(point.param("layer")), sae, int(point.param("feature")), float(point.param("value")),
+                          positions, phase).apply(adapter)
+    raise VlaSteerError(f"condition type {kind!r} has no intervention")
+
+
 def apply_interventions(adapter: VLAAdapter, specs: Sequence[Intervention]) -> ContextManager[Any]:
     """All ``specs`` at once (entered in order, removed together)."""
     return compose(*(spec.apply(adapter) for spec in specs))
