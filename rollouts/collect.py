@@ -17,6 +17,7 @@ from steering.files import write_json_atomic
 
 SUITE_EPISODES = 30          # per (task, style) in the default training suite
 SUITE_IMAGE_SIZE = 64        # the tiny VLA's input size; keeps the suite at a few hundred MB
+SUITE_PERTURB_FRACTION = 0.5  # half the suite's episodes carry recovery pushes (policy training data)
 
 
 @dataclass(frozen=True)
@@ -27,9 +28,19 @@ class CollectJob:
     seed: int
     out: Path
     image_size: int = 128
+    perturb_fraction: float = 0.0     # share of episodes with recovery pushes (rollouts.experts.Perturbation)
 
     def __post_init__(self) -> None:
         T.parse_style(self.style, self.task)     # unknown task or style fails before any work
+        if not 0.0 <= self.perturb_fraction <= 1.0:
+            raise ValueError(f"perturb_fraction must be in [0, 1], got {self.perturb_fraction}")
+
+    def perturbation_for(self, seed: int):
+        """The episode's Perturbation or None; drawn from its seed, so reruns agree."""
+        from rollouts.experts import Perturbation
+
+        chosen = np.random.default_rng([seed, 13]).random() < self.perturb_fraction
+        return Perturbation() if chosen else None
 
     @property
     def instruction(self) -> str:
@@ -37,7 +48,8 @@ class CollectJob:
 
 
 def suite_jobs(out_dir: Path, episodes: int = SUITE_EPISODES, seed: int = 0,
-               image_size: int = SUITE_IMAGE_SIZE) -> list[CollectJob]:
+               image_size: int = SUITE_IMAGE_SIZE,
+               perturb_fraction: float = SUITE_PERTURB_FRACTION) -> list[CollectJob]:
     """The default training suite: every task at every speed, bowl tasks also at both heights."""
     jobs = []
     for index, task in enumerate(T.TASKS):
@@ -45,11 +57,11 @@ def suite_jobs(out_dir: Path, episodes: int = SUITE_EPISODES, seed: int = 0,
         for style in styles:
             name = f"{task}_{style or 'default'}.hdf5"
             job_seed = seed + 10_000 * (len(jobs) + 1)   # distinct initial states per file
-            jobs.append(CollectJob(task, style, episodes, job_seed, out_dir / name, image_size))
+            jobs.append(CollectJob(task, style, episodes, job_seed, out_dir / name, image_size, perturb_fraction))
     return jobs
 
 
-def _episode_record(env, task: str, style: str, seed: int):
+def _episode_record(env, task: str, style: str, seed: int, perturbation=None):
     """Run one expert episode, recording LIBERO's per-step arrays (observation before each action)."""
     from rollouts.datasets import EpisodeRecord
     from rollouts.experts import run_expert
@@ -65,7 +77,7 @@ def _episode_record(env, task: str, style: str, seed: int):
         steps["grip"].append(obs["robot0_gripper_qpos"])
         steps["joints"].append(obs["robot0_joint_pos"])
 
-    result = run_expert(env, seed, on_step=record)
+    result = run_expert(env, seed, on_step=record, perturbation=perturbation)
     n = result.length
     eef = np.array(steps["eef"])
     ori = np.zeros((n, 3))                      # axis-angle of the world-aligned gripper frame
@@ -77,7 +89,7 @@ def _episode_record(env, task: str, style: str, seed: int):
         task=task, style=style, instruction=env.instruction, seed=seed, success=result.success,
         actions=result.actions.astype(np.float64), states=states,
         robot_states=np.array(steps["robot_states"]), rewards=rewards, dones=dones,
-        init_state=states[0].copy(), model_file=env.model_xml,
+        init_state=states[0].copy(), model_file=env.model_xml, perturbed=result.perturbed,
         obs={"agentview_rgb": np.array(steps["agent"]), "eye_in_hand_rgb": np.array(steps["wrist"]),
              "ee_pos": eef, "ee_ori": ori, "ee_states": np.concatenate([eef, ori], axis=1),
              "gripper_states": np.array(steps["grip"]), "joint_states": np.array(steps["joints"])},
@@ -101,7 +113,7 @@ def collect(job: CollectJob, progress: Callable[[], object] | None = None,
     def episodes() -> Iterator:
         written, seed = 0, job.seed
         while written < job.episodes:
-            record = _episode_record(env, job.task, job.style, seed)
+            record = _episode_record(env, job.task, job.style, seed, job.perturbation_for(seed))
             seed += 1
             if only_successes and not record.success:
                 continue
@@ -114,7 +126,8 @@ def collect(job: CollectJob, progress: Callable[[], object] | None = None,
                         "language_instruction": job.instruction}
         return write_demos(job.out, episodes(), env_args=env_args_for(job), problem_info=problem_info,
                            progress=progress, provenance={"seed": job.seed, "style": job.style,
-                                                          "only_successes": only_successes})
+                                                          "only_successes": only_successes,
+                                                          "perturb_fraction": job.perturb_fraction})
     finally:
         env.close()
 
@@ -126,7 +139,8 @@ def _collect_in_worker(job: CollectJob) -> tuple[str, int]:
 
 
 def collect_suite(out_dir: Path, episodes: int = SUITE_EPISODES, seed: int = 0, workers: int = 2,
-                  image_size: int = SUITE_IMAGE_SIZE, quiet: bool = False) -> list[Path]:
+                  image_size: int = SUITE_IMAGE_SIZE, quiet: bool = False,
+                  perturb_fraction: float = SUITE_PERTURB_FRACTION) -> list[Path]:
     """Collect the default suite with a process pool; files already complete are kept (resume)."""
     from multiprocessing import get_context
 
@@ -134,7 +148,7 @@ def collect_suite(out_dir: Path, episodes: int = SUITE_EPISODES, seed: int = 0, 
 
     from rollouts.datasets import DatasetError, validate_demos
 
-    jobs = suite_jobs(Path(out_dir), episodes, seed, image_size)
+    jobs = suite_jobs(Path(out_dir), episodes, seed, image_size, perturb_fraction)
     todo = []
     for job in jobs:
         try:
@@ -151,6 +165,7 @@ def collect_suite(out_dir: Path, episodes: int = SUITE_EPISODES, seed: int = 0, 
             bar.set_postfix_str(Path(path).name)
     bar.close()
     manifest = {"episodes_per_file": episodes, "seed": seed, "image_size": image_size,
+                "perturb_fraction": perturb_fraction,
                 "files": [{"file": j.out.name, "task": j.task, "style": j.style, "seed": j.seed,
                            "instruction": j.instruction} for j in jobs]}
     write_json_atomic(Path(out_dir) / "suite.json", manifest)

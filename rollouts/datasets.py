@@ -48,6 +48,7 @@ VLA_STEER_DEMO_ATTRS: dict[str, str] = {
     "instruction": "vla_steer_instruction",
     "seed": "vla_steer_seed",
     "success": "vla_steer_success",
+    "perturbed": "vla_steer_perturbed",      # (T,) uint8: steps whose action was a recovery-data push
 }
 VLA_STEER_DATA_ATTRS: tuple[str, ...] = ("vla_steer_version", "vla_steer_provenance")
 
@@ -104,6 +105,7 @@ class EpisodeRecord:
     init_state: np.ndarray
     model_file: str
     obs: dict[str, np.ndarray] = field(default_factory=dict)
+    perturbed: np.ndarray | None = None      # (T,) bool, see rollouts.experts.Perturbation
 
 
 def _episode_arrays(rec: EpisodeRecord, index: int, path: Path) -> dict[str, np.ndarray]:
@@ -129,6 +131,8 @@ def _episode_arrays(rec: EpisodeRecord, index: int, path: Path) -> dict[str, np.
         img = arrays[f"obs/{cam}"]
         if img.dtype != np.uint8 or img.ndim != 4 or img.shape[-1] != 3:
             raise _error(path, where, f"obs/{cam}", f"expected (T,H,W,3) uint8 images, got {img.dtype} {img.shape}")
+    if rec.perturbed is not None and np.shape(rec.perturbed) != (steps,):
+        raise _error(path, where, "perturbed", f"expected a ({steps},) step mask, got shape {np.shape(rec.perturbed)}")
     states, init_state = arrays["states"], np.asarray(rec.init_state)
     if states.ndim != 2 or init_state.shape != states.shape[1:]:
         raise _error(path, where, "init_state", f"expected a 1-D state as wide as 'states' {states.shape}, "
@@ -156,6 +160,9 @@ def _write_demo(data: h5py.Group, index: int, rec: EpisodeRecord, arrays: dict[s
     grp.attrs["vla_steer_instruction"] = rec.instruction
     grp.attrs["vla_steer_seed"] = int(rec.seed)
     grp.attrs["vla_steer_success"] = bool(rec.success)
+    steps = arrays["actions"].shape[0]
+    perturbed = np.zeros(steps, bool) if rec.perturbed is None else np.asarray(rec.perturbed, bool)
+    grp.attrs["vla_steer_perturbed"] = perturbed.astype(np.uint8)
 
 
 def write_demos(
@@ -282,6 +289,16 @@ class Demo:
     def success(self) -> bool | None:
         value = self._attr("vla_steer_success")
         return None if value is None else bool(value)
+
+    @property
+    def perturbed(self) -> np.ndarray:
+        """(T,) bool: steps whose action was a recovery-data push, not the expert's (all False
+        for files without the mark, e.g. LIBERO's)."""
+        value = self._attr("vla_steer_perturbed")
+        mask = np.zeros(len(self), bool) if value is None else np.asarray(value).astype(bool)
+        if mask.shape != (len(self),):
+            raise self._fail("vla_steer_perturbed", f"expected a ({len(self)},) step mask, got shape {mask.shape}")
+        return mask
 
     @property
     def num_samples(self) -> int:

@@ -204,15 +204,56 @@ class EpisodeResult:
     length: int
     actions: np.ndarray
     eef_positions: np.ndarray     # (T+1, 3): before the first and after every action
+    perturbed: np.ndarray | None = None   # (T,) bool: steps whose action was a perturbation
 
 
-def run_expert(env: TabletopEnv, seed: int, on_step: Callable | None = None) -> EpisodeResult:
-    """One seeded expert episode; `on_step(obs, action)` is called before every env.step."""
+# Phases where a push off course is recoverable: free-space reaching and carrying. Perturbing a
+# grip, a pull or a push would only produce failed demos.
+PERTURBABLE_PHASES = ("approach", "lower", "lift", "carry")
+
+
+@dataclass(frozen=True)
+class Perturbation:
+    """DART-style recovery data: now and then the expert's action is replaced for a few steps by a
+    push in a random direction at the style's speed; the expert then corrects from wherever it
+    ended up. Behaviour cloning on expert-only paths never sees the off-course states its own
+    errors lead to; these bursts put corrective actions from such states into the demos. The
+    pushed steps are marked, so training skips them (their actions are not the expert's).
+    """
+
+    start_probability: float = 0.05      # per eligible step, when no burst is running
+    min_steps: int = 3
+    max_steps: int = 8
+    max_down: float = 0.3                # cap on the downward share of a push (keeps off the table)
+
+    def push(self, rng: np.random.Generator, speed: float) -> tuple[np.ndarray, int]:
+        direction = rng.normal(size=3)
+        direction /= np.linalg.norm(direction)
+        direction[2] = max(direction[2], -self.max_down)
+        return speed * direction, int(rng.integers(self.min_steps, self.max_steps + 1))
+
+
+def run_expert(env: TabletopEnv, seed: int, on_step: Callable | None = None,
+               perturbation: Perturbation | None = None) -> EpisodeResult:
+    """One seeded expert episode; `on_step(obs, action)` is called before every env.step.
+
+    With a `perturbation`, bursts of pushes replace the expert's action now and then (their own
+    random stream, so the unperturbed parts of the episode draw the same expert noise)."""
     obs, _ = env.reset(seed=seed)
     expert = ScriptedExpert(env, np.random.default_rng([seed, 7]))
-    actions, positions, success = [], [env.eef_pos()], False
+    push_rng = np.random.default_rng([seed, 11])
+    actions, positions, pushed, success = [], [env.eef_pos()], [], False
+    push, push_left = np.zeros(3), 0
     for _ in range(env.max_steps):
-        action = expert.act()
+        action = expert.act()           # always: keeps the expert's phase machine and counters going
+        if perturbation is not None and push_left == 0 and expert.phase.startswith(PERTURBABLE_PHASES) \
+                and push_rng.random() < perturbation.start_probability:
+            push, push_left = perturbation.push(push_rng, expert.speed)
+        pushed.append(push_left > 0)
+        if push_left > 0:
+            action = action.copy()
+            action[:3] = np.clip(push, -1.0, 1.0)
+            push_left -= 1
         if on_step is not None:
             on_step(obs, action)
         obs, _, success, truncated, _ = env.step(action)
@@ -220,7 +261,8 @@ def run_expert(env: TabletopEnv, seed: int, on_step: Callable | None = None) -> 
         positions.append(env.eef_pos())
         if success or truncated:
             break
-    return EpisodeResult(bool(success), len(actions), np.array(actions), np.array(positions))
+    return EpisodeResult(bool(success), len(actions), np.array(actions), np.array(positions),
+                         np.array(pushed, dtype=bool))
 
 
 class ExpertPolicy:

@@ -40,6 +40,9 @@ def collect_command(
     suite: Optional[str] = typer.Option(None, "--suite", help="'default': every task and style, into --out/."),
     image_size: Optional[int] = typer.Option(None, "--image-size", min=16, help="Camera resolution (default 128; suite 64)."),
     workers: int = typer.Option(2, "--workers", min=1, help="Processes for --suite."),
+    perturb: Optional[float] = typer.Option(None, "--perturb", min=0.0, max=1.0,
+                                            help="Share of episodes with recovery pushes, marked in each demo's "
+                                                 "vla_steer_perturbed attribute (default 0; suite 0.5)."),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
     """Collect scripted-expert demonstrations in LIBERO's HDF5 schema."""
@@ -51,7 +54,8 @@ def collect_command(
             raise UnknownNameError("suite", suite, ["default"])
         size = image_size or C.SUITE_IMAGE_SIZE
         eps = episodes if episodes != 50 else C.SUITE_EPISODES
-        paths = C.collect_suite(out, eps, seed, workers, size, quiet)
+        fraction = C.SUITE_PERTURB_FRACTION if perturb is None else perturb
+        paths = C.collect_suite(out, eps, seed, workers, size, quiet, fraction)
         typer.echo(f"wrote {len(paths)} files to {out}/ (manifest: {out / 'suite.json'})")
         return
     if task is None:
@@ -60,7 +64,7 @@ def collect_command(
         raise UnknownNameError("task (give --task NAME or --suite default)", "", sorted(TASKS))
     from tqdm import tqdm
 
-    job = C.CollectJob(task, style, episodes, seed, out, image_size or 128)
+    job = C.CollectJob(task, style, episodes, seed, out, image_size or 128, perturb or 0.0)
     with tqdm(total=episodes, desc=f"collect {task}", unit="ep", disable=quiet) as bar:
         path = C.collect(job, progress=bar.update)
     typer.echo(f"wrote {episodes} demos to {path}")

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +34,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+from transformers import DynamicCache
 
 from interp.models.io import MARKER_FILE, read_json, read_marker, require_files, write_json, write_marker
 from interp.models.tokenizer import ActionBins, InstructionEncoder, load_tokenizer
@@ -75,6 +76,7 @@ class TinyVLAConfig:
     encoder_channels: tuple[int, ...] = (32, 64)
     state_dim: int = 9
     state_fourier: int = 4                        # octaves of sin/cos features of the state (0 = none)
+    scene_dim: int = 0                            # perceived object-state features fed to the state token
     action_dim: int = 7
     n_bins: int = 256
 
@@ -148,6 +150,9 @@ class NormStats:
     state_mean: np.ndarray
     state_std: np.ndarray
     source: dict[str, Any] = field(default_factory=dict)
+    scene_names: list[str] = field(default_factory=list)     # the scene head's targets, if any
+    scene_mean: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    scene_std: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     @classmethod
     def from_arrays(cls, actions: np.ndarray, states: np.ndarray, gripper_dims: Sequence[int] = (6,),
@@ -157,6 +162,14 @@ class NormStats:
         std = states.std(axis=0)
         return cls(np.quantile(actions, 0.01, axis=0), np.quantile(actions, 0.99, axis=0), mask,
                    states.mean(axis=0), np.where(std > 1e-6, std, 1.0), dict(source or {}))
+
+    def with_scene(self, names: Sequence[str], scene_state: np.ndarray) -> NormStats:
+        std = scene_state.std(axis=0)
+        return replace(self, scene_names=list(names), scene_mean=scene_state.mean(axis=0),
+                       scene_std=np.where(std > 1e-6, std, 1.0))
+
+    def normalize_scene(self, scene_state: np.ndarray) -> np.ndarray:
+        return (np.asarray(scene_state) - self.scene_mean) / self.scene_std
 
     @classmethod
     def identity(cls, action_dim: int, state_dim: int) -> NormStats:
@@ -179,23 +192,28 @@ class NormStats:
         return {"action": {"q01": self.action_q01.tolist(), "q99": self.action_q99.tolist(),
                            "mask": self.action_mask.tolist()},
                 "state": {"key": STATE_KEY, "mean": self.state_mean.tolist(), "std": self.state_std.tolist()},
+                "scene": {"names": self.scene_names, "mean": self.scene_mean.tolist(), "std": self.scene_std.tolist()},
                 "source": self.source}
 
     @classmethod
-    def from_json(cls, data: Mapping[str, Any], action_dim: int, state_dim: int,
+    def from_json(cls, data: Mapping[str, Any], action_dim: int, state_dim: int, scene_dim: int = 0,
                   source: str = NORM_STATS_FILE) -> NormStats:
         try:
             act, st = data["action"], data["state"]
+            scene = data.get("scene", {"names": [], "mean": [], "std": []})
             stats = cls(np.asarray(act["q01"], float), np.asarray(act["q99"], float),
                         np.asarray(act["mask"], bool), np.asarray(st["mean"], float), np.asarray(st["std"], float),
-                        dict(data.get("source", {})))
+                        dict(data.get("source", {})), list(scene["names"]), np.asarray(scene["mean"], float),
+                        np.asarray(scene["std"], float))
         except (KeyError, TypeError, ValueError) as err:
             raise ModelError(f"{source}: expected action.q01/q99/mask and state.mean/std ({err!r})") from err
         shapes = {"action": (stats.action_q01.shape, stats.action_q99.shape, stats.action_mask.shape),
-                  "state": (stats.state_mean.shape, stats.state_std.shape)}
-        if set(shapes["action"]) != {(action_dim,)} or set(shapes["state"]) != {(state_dim,)}:
+                  "state": (stats.state_mean.shape, stats.state_std.shape),
+                  "scene": (stats.scene_mean.shape, stats.scene_std.shape, (len(stats.scene_names),))}
+        if (set(shapes["action"]) != {(action_dim,)} or set(shapes["state"]) != {(state_dim,)}
+                or set(shapes["scene"]) != {(scene_dim,)}):
             raise ModelError(f"{source}: shapes {shapes} do not match config action_dim {action_dim}, "
-                             f"state_dim {state_dim}")
+                             f"state_dim {state_dim}, scene_dim {scene_dim}")
         return stats
 
 
@@ -307,6 +325,27 @@ class StateEncoder(nn.Module):
         return self.out_norm(self.mlp(torch.cat([states, torch.sin(angles), torch.cos(angles)], dim=-1)))
 
 
+class SceneHead(nn.Module):
+    """Perception head: the scene's object state (free-body positions, drawer and knob joints, in
+    standardised units) estimated from the image tokens and the robot state.
+
+    Trained with an auxiliary loss against the object state the demos' MuJoCo ``states`` record,
+    and fed into the state token. Without it the image encoders learn to localise the bowl, but
+    the decoder needs far more steps than the CPU budget allows to route those coordinates into
+    reaching motions; next to the gripper position in one token, "bowl minus gripper" is one MLP
+    layer away.
+    """
+
+    def __init__(self, n_tokens: int, d_model: int, state_dim: int, out_dim: int, hidden: int = 256):
+        super().__init__()
+        self.mlp = nn.Sequential(nn.Linear(n_tokens * d_model + state_dim, hidden), nn.GELU(),
+                                 nn.Linear(hidden, out_dim))
+
+    def forward(self, image_tokens: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
+        unit = F.rms_norm(image_tokens, (image_tokens.shape[-1],))   # tokens start at word-embedding scale
+        return self.mlp(torch.cat([unit.flatten(1), states], dim=-1))
+
+
 @dataclass
 class VLAInputs:
     """One forward pass: ``inputs_embeds`` (B,T,d), ``attention_mask`` (B,T) long,
@@ -336,7 +375,9 @@ class TinyVLA(nn.Module):
             cam: ENCODERS[config.image_encoder](config.image_size, config.patch_size, n, config.encoder_channels,
                                                 config.d_model)
             for cam, n in zip(config.cameras, config.image_tokens)})
-        self.state_proj = StateEncoder(config.state_dim, config.state_fourier, config.d_model)
+        self.scene_head = SceneHead(config.n_image_tokens, config.d_model, config.state_dim, config.scene_dim) \
+            if config.scene_dim else None
+        self.state_proj = StateEncoder(config.state_dim + config.scene_dim, config.state_fourier, config.d_model)
         self._match_token_scale()
         self.tokenizer = tokenizer
         self.bins = ActionBins(config.vocab_size, config.n_bins)
@@ -367,28 +408,40 @@ class TinyVLA(nn.Module):
     def prefix(self, images: Mapping[str, torch.Tensor], instr_ids: torch.Tensor, instr_mask: torch.Tensor,
                states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """[image][<s> instruction (padded)][state] embeddings (B,P,d) and attention mask (B,P)."""
+        embeds, mask, _ = self._prefix_parts(images, instr_ids, instr_mask, states)
+        return embeds, mask
+
+    def _prefix_parts(self, images: Mapping[str, torch.Tensor], instr_ids: torch.Tensor, instr_mask: torch.Tensor,
+                      states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         img = self.embed_images(images)
+        scene = self.scene_head(img, states) if self.scene_head is not None else None
+        # The policy reads the estimate but does not train it: action gradients through it would
+        # pull it away from the object state (they did, in trials) and it is supervised directly.
+        state_in = states if scene is None else torch.cat([states, scene.detach()], dim=-1)
+        state = self.state_proj(state_in)[:, None]
         text = self.embed_tokens(instr_ids)
-        state = self.state_proj(states)[:, None]
         batch = img.shape[0]
         ones = lambda n: torch.ones(batch, n, dtype=torch.long, device=img.device)  # noqa: E731
         mask = torch.cat([ones(img.shape[1]), instr_mask.long(), ones(1)], dim=1)
-        return torch.cat([img, text, state], dim=1), mask
+        return torch.cat([img, text, state], dim=1), mask, scene
 
     @staticmethod
     def positions(mask: torch.Tensor) -> torch.Tensor:
         return (mask.cumsum(dim=1) - 1).clamp(min=0)
 
     def action_logits(self, images: Mapping[str, torch.Tensor], instr_ids: torch.Tensor, instr_mask: torch.Tensor,
-                      states: torch.Tensor, action_ids: torch.Tensor) -> torch.Tensor:
-        """Teacher-forced logits (B, 7, vocab) for the 7 action tokens (training and scoring)."""
-        embeds, mask = self.prefix(images, instr_ids, instr_mask, states)
+                      states: torch.Tensor, action_ids: torch.Tensor,
+                      with_scene: bool = False) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor | None]:
+        """Teacher-forced logits (B, 7, vocab) for the 7 action tokens (training and scoring);
+        with ``with_scene`` also the scene head's estimate (B, scene_dim), None without a head."""
+        embeds, mask, scene = self._prefix_parts(images, instr_ids, instr_mask, states)
         n_prefix = embeds.shape[1]
         embeds = torch.cat([embeds, self.embed_tokens(action_ids[:, :-1])], dim=1)
         mask = torch.cat([mask, torch.ones_like(action_ids[:, :-1])], dim=1)
         hidden = self.language_model.model(inputs_embeds=embeds, attention_mask=mask,
                                            position_ids=self.positions(mask)).last_hidden_state
-        return self.language_model.lm_head(hidden[:, n_prefix - 1:])
+        logits = self.language_model.lm_head(hidden[:, n_prefix - 1:])
+        return (logits, scene) if with_scene else logits
 
     # ---- observation handling ----------------------------------------------------------------
     def prepare_images(self, observations: Sequence[Mapping[str, Any]]) -> dict[str, torch.Tensor]:
@@ -469,35 +522,56 @@ class TinyVLA(nn.Module):
         logits = self.language_model.lm_head(hidden)[:, self.bins.first_id:]
         return logits.argmax(dim=-1, keepdim=True) + self.bins.first_id
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def decode_action_ids(self, embeds: torch.Tensor, mask: torch.Tensor, use_cache: bool = True) -> torch.Tensor:
         """Greedy decode of ``action_dim`` tokens after a prefix; (B, 7) ids.
 
         With ``use_cache`` one prefill pass then one single-token pass per token (the Llama KV
         cache); without, every step recomputes the whole sequence (the reference for tests).
         """
-        lm = self.language_model.model
+        step_fn = self._unpadded_step if use_cache and bool(mask.all()) else self._llama_step
         positions = self.positions(mask)
-        out = lm(inputs_embeds=embeds, attention_mask=mask, position_ids=positions, use_cache=use_cache)
+        cache = DynamicCache(config=self.language_model.config) if use_cache else None
+        hidden = step_fn(embeds, mask, positions, cache)
         tokens: list[torch.Tensor] = []
         for step in range(self.config.action_dim):
-            next_id = self._next_action_id(out.last_hidden_state[:, -1])
+            next_id = self._next_action_id(hidden[:, -1])
             tokens.append(next_id)
             if step + 1 == self.config.action_dim:
                 break
             step_embed = self.embed_tokens(next_id)
             mask = torch.cat([mask, torch.ones_like(next_id)], dim=1)
-            next_pos = positions[:, -1:] + 1
-            positions = torch.cat([positions, next_pos], dim=1)
+            positions = torch.cat([positions, positions[:, -1:] + 1], dim=1)
             if use_cache:
-                out = lm(inputs_embeds=step_embed, attention_mask=mask, position_ids=next_pos,
-                         cache=out.cache, use_cache=True)
+                hidden = step_fn(step_embed, mask, positions[:, -1:], cache)
             else:
                 embeds = torch.cat([embeds, step_embed], dim=1)
-                out = lm(inputs_embeds=embeds, attention_mask=mask, position_ids=positions, use_cache=False)
+                hidden = step_fn(embeds, mask, positions, None)
         return torch.cat(tokens, dim=1)
 
-    @torch.no_grad()
+    def _llama_step(self, embeds: torch.Tensor, mask: torch.Tensor, positions: torch.Tensor,
+                    cache: Any) -> torch.Tensor:
+        """One pass through ``LlamaModel.forward`` (handles padded batches); last hidden states."""
+        return self.language_model.model(inputs_embeds=embeds, attention_mask=mask, position_ids=positions,
+                                         cache=cache, use_cache=cache is not None).last_hidden_state
+
+    def _unpadded_step(self, embeds: torch.Tensor, mask: torch.Tensor, positions: torch.Tensor,
+                       cache: Any) -> torch.Tensor:
+        """The same decoder layers, rotary embedding, cache and final norm, called directly.
+
+        Without padding no mask is needed (SDPA applies causality itself for multi-token
+        queries), and skipping LlamaModel.forward's per-call mask and output bookkeeping saves a
+        few ms per action on one CPU core. Hooks on the layers and their submodules fire as usual.
+        """
+        lm = self.language_model.model
+        hidden = embeds
+        rotary = lm.rotary_emb(hidden, positions)
+        for layer in lm.layers:
+            hidden = layer(hidden, attention_mask=None, position_embeddings=rotary, position_ids=positions,
+                           cache=cache, use_cache=True)
+        return lm.norm(hidden)
+
+    @torch.inference_mode()
     def predict_actions(self, observations: Sequence[Mapping[str, Any]], instructions: Sequence[str],
                         use_cache: bool = True) -> np.ndarray:
         """Batched: one raw 7-D action per (observation, instruction); (B, 7) float64."""
@@ -544,7 +618,7 @@ class TinyVLA(nn.Module):
         bins = ActionBins.from_json(read_json(directory / ACTION_BINS_FILE), str(directory / ACTION_BINS_FILE))
         _check_vocab(directory, config.vocab_size, len(tokenizer), bins)
         norm = NormStats.from_json(read_json(directory / NORM_STATS_FILE), config.action_dim, config.state_dim,
-                                   str(directory / NORM_STATS_FILE))
+                                   config.scene_dim, str(directory / NORM_STATS_FILE))
         model = cls(config, tokenizer, norm)
         load_weights(model, directory / WEIGHTS_FILE, directory / CONFIG_FILE)
         return model.eval()

@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 
 import math
+import os
 import shlex
 import sys
 import time
@@ -56,7 +57,7 @@ class Preset:
     d_ffn: int = 512
     cameras: tuple[str, ...] = ("agentview", "eye_in_hand")
     image_encoder: str = "keypoints"
-    image_tokens: tuple[int, ...] = (16, 8)
+    image_tokens: tuple[int, ...] = (12, 6)
     patch_size: int = 4
     encoder_channels: tuple[int, ...] = (32, 64)
     # corpus and language pretraining
@@ -67,7 +68,7 @@ class Preset:
     pretrain_lr: float = 2e-3
     # policy fine-tuning
     steps: int = 3000
-    batch_size: int = 64
+    batch_size: int = 32
     lr: float = 1e-3
     min_lr_ratio: float = 0.05
     warmup: int = 100
@@ -76,13 +77,15 @@ class Preset:
     bin_sigma: float = 2.0          # Gaussian soft targets over neighbouring bins (0 = one-hot)
     drop_noops: bool = True         # drop idle frames (OpenVLA's LIBERO no-op filter), see noop_mask
     switch_weight: float = 4.0      # extra sampling weight of frames where the gripper command changes
+    scene_weight: float = 1.0       # weight of the scene-state loss of the perception head (0 = no head)
     lm_every: int = 8               # co-train the language loss every k steps (0 = never)
     lm_batch: int = 32
     checkpoint_every: int = 500
     threads: int = 0                # torch threads (0 = auto: re-tuned while training, see ThreadTuner)
 
-    def model_config(self, vocab_size: int, image_size: int) -> TinyVLAConfig:
-        return TinyVLAConfig(vocab_size=vocab_size, d_model=self.d_model, n_layers=self.n_layers,
+    def model_config(self, vocab_size: int, image_size: int, scene_dim: int = 0) -> TinyVLAConfig:
+        return TinyVLAConfig(vocab_size=vocab_size, scene_dim=scene_dim if self.scene_weight > 0 else 0,
+                             d_model=self.d_model, n_layers=self.n_layers,
                              n_heads=self.n_heads, n_kv_heads=self.n_heads, d_ffn=self.d_ffn,
                              image_size=image_size, cameras=self.cameras, image_encoder=self.image_encoder,
                              image_tokens=self.image_tokens, patch_size=self.patch_size,
@@ -272,6 +275,8 @@ class DemoFrames:
     gripper_switch: np.ndarray          # (N,) bool: the gripper command differs from the previous frame's
     instructions: list[str]
     files: list[dict[str, Any]]         # provenance: name, sha256, demos, frames
+    scene_state: np.ndarray | None = None   # (N, K) object state from the demos' MuJoCo states
+    scene_names: list[str] = field(default_factory=list)
 
     @property
     def image_size(self) -> int:
@@ -303,14 +308,78 @@ def noop_mask(actions: np.ndarray, eps: float = 1e-6) -> np.ndarray:
     return ~(still & same_grip)
 
 
+ROBOT_JOINT_PREFIXES = ("robot", "gripper", "mount")
+
+
+class SceneReader:
+    """The scene's object state at every frame of LIBERO-style demos, for the scene head.
+
+    For every joint that is not the robot's: its value (slide and hinge joints) and the position
+    of the body it moves *relative to the end effector* (free bodies: that position only). The
+    MJCF comes from the demo's ``model_file`` and the poses from its ``states`` rows
+    ``[time, qpos, qvel]``, through MuJoCo's forward kinematics. Relative positions are what the
+    policy needs (move by "bowl minus gripper") and what the wrist camera sees directly.
+    """
+
+    def __init__(self) -> None:
+        self._models: dict[int, Any] = {}
+
+    def names(self, model_xml: str) -> list[str]:
+        return self._layout(model_xml)[1]
+
+    def _layout(self, model_xml: str) -> tuple[Any, list[str], list[tuple[str, int, int]]]:
+        key = hash(model_xml)
+        if key not in self._models:
+            os.environ.setdefault("MUJOCO_GL", "egl")   # as rollouts.env: the first import picks the GL backend
+            import mujoco
+
+            model = mujoco.MjModel.from_xml_string(model_xml)
+            names, parts = [], []
+            for j in range(model.njnt):
+                joint = model.joint(j)
+                if joint.name.startswith(ROBOT_JOINT_PREFIXES):
+                    continue
+                body = int(model.jnt_bodyid[j])
+                if int(model.jnt_type[j]) in (int(mujoco.mjtJoint.mjJNT_SLIDE), int(mujoco.mjtJoint.mjJNT_HINGE)):
+                    names.append(joint.name)
+                    parts.append(("value", int(model.jnt_qposadr[j]), -1))
+                elif int(model.jnt_type[j]) != int(mujoco.mjtJoint.mjJNT_FREE):
+                    continue                                   # ball joints: not in the embedded scene
+                names += [f"{model.body(body).name}.rel_{axis}" for axis in "xyz"]
+                parts.append(("body", body, -1))
+            self._models[key] = (model, names, parts)
+        return self._models[key]
+
+    def read(self, model_xml: str, states: np.ndarray, eef_pos: np.ndarray) -> np.ndarray:
+        """(T, len(names)) object state for ``states`` (T, 1+nq+nv) and end-effector positions (T, 3)."""
+        import mujoco
+
+        model, names, parts = self._layout(model_xml)
+        data = mujoco.MjData(model)
+        out = np.empty((len(states), len(names)))
+        for t, row in enumerate(states):
+            data.qpos[:] = row[1:1 + model.nq]
+            mujoco.mj_kinematics(model, data)
+            values: list[float] = []
+            for kind, index, _ in parts:
+                if kind == "value":
+                    values.append(float(data.qpos[index]))
+                else:
+                    values.extend(data.xpos[index] - eef_pos[t])
+            out[t] = values
+        return out
+
+
 def load_demo_frames(demos_dir: str | Path, cameras: Sequence[str], drop_noops: bool = True) -> DemoFrames:
     """Read all frames of all ``*.hdf5`` files in ``demos_dir`` (LIBERO schema), optionally
-    without the no-op frames (:func:`noop_mask`)."""
+    without the no-op frames (:func:`noop_mask`), and never the recovery pushes (their actions
+    are not the expert's; the frames after them, where the expert corrects, are kept)."""
     from rollouts.datasets import open_demos
 
     demos_dir = Path(demos_dir)
     images: dict[str, list[np.ndarray]] = {cam: [] for cam in cameras}
     states, actions, index, switches, instructions, files = [], [], [], [], [], []
+    scene, reader, scene_names = [], SceneReader(), None
     for path in demo_files(demos_dir):
         frames = dropped = 0
         with open_demos(path) as demo_file:
@@ -319,6 +388,7 @@ def load_demo_frames(demos_dir: str | Path, cameras: Sequence[str], drop_noops: 
                     instructions.append(demo.instruction)
                 acts = demo.actions
                 keep = noop_mask(acts) if drop_noops else np.ones(len(acts), dtype=bool)
+                keep &= ~demo.perturbed
                 for cam in cameras:
                     images[cam].append(demo.images(CAMERA_DEMO_KEYS[cam], upright=True)[keep])
                 states.append(demo.robot_states[keep])
@@ -326,6 +396,13 @@ def load_demo_frames(demos_dir: str | Path, cameras: Sequence[str], drop_noops: 
                 index.append(np.full(int(keep.sum()), instructions.index(demo.instruction)))
                 kept = acts[keep]
                 switches.append(np.concatenate([[False], kept[1:, 6] != kept[:-1, 6]]))
+                names = _scene_names(reader, demo.model_file)
+                if names and scene_names in (None, names):
+                    scene_names = names
+                    robot = demo.robot_states[keep]
+                    scene.append(reader.read(demo.model_file, demo.states[keep], robot[:, 2:5]))
+                else:
+                    scene_names = []          # scenes differ or have no model: no scene targets
                 frames += int(keep.sum())
                 dropped += int((~keep).sum())
             files.append({"file": path.name, "sha256": sha256_file(path), "demos": len(demo_file),
@@ -334,8 +411,18 @@ def load_demo_frames(demos_dir: str | Path, cameras: Sequence[str], drop_noops: 
     sizes = {tuple(v.shape[1:3]) for v in stacked.values()}
     if len(sizes) != 1 or len(next(iter(sizes))) != 2 or next(iter(sizes))[0] != next(iter(sizes))[1]:
         raise VlaSteerError(f"{demos_dir}: demo images must be square and share one size; got {sorted(sizes)}")
+    scene_state = np.concatenate(scene) if scene_names else None
     return DemoFrames(stacked, np.concatenate(states), np.concatenate(actions), np.concatenate(index),
-                      np.concatenate(switches), instructions, files)
+                      np.concatenate(switches), instructions, files, scene_state, list(scene_names or []))
+
+
+def _scene_names(reader: SceneReader, model_xml: str | None) -> list[str]:
+    if not model_xml:
+        return []
+    try:
+        return reader.names(model_xml)
+    except Exception:  # noqa: BLE001 - an unparsable scene only disables the scene head
+        return []
 
 
 class PolicyBatches:
@@ -349,6 +436,9 @@ class PolicyBatches:
         self.action_ids = torch.as_tensor(model.action_to_ids(data.actions), dtype=torch.long)
         self.instr_ids, self.instr_mask = model.prepare_instructions(data.instructions)
         self.instr_index = torch.as_tensor(data.instruction_index, dtype=torch.long)
+        self.scene = None
+        if data.scene_state is not None and model.scene_head is not None:
+            self.scene = torch.as_tensor(model.norm_stats.normalize_scene(data.scene_state), dtype=torch.float32)
 
     def sample(self, batch: int, generator: torch.Generator) -> dict[str, Any]:
         idx = torch.multinomial(self.weights, batch, replacement=True, generator=generator)
@@ -357,8 +447,11 @@ class PolicyBatches:
         width = int(mask.sum(dim=1).max())          # drop pad columns no row of this batch needs
         images = {cam: frames[idx].permute(0, 3, 1, 2).float().div_(255.0)
                   for cam, frames in self.data.images.items()}
-        return {"images": images, "instr_ids": ids[:, :width], "instr_mask": mask[:, :width],
-                "states": self.states[idx], "action_ids": self.action_ids[idx]}
+        batch = {"images": images, "instr_ids": ids[:, :width], "instr_mask": mask[:, :width],
+                 "states": self.states[idx], "action_ids": self.action_ids[idx]}
+        if self.scene is not None:
+            batch["scene"] = self.scene[idx]
+        return batch
 
 
 def soft_bin_targets(action_ids: torch.Tensor, first_id: int, n_bins: int, sigma: float) -> torch.Tensor:
@@ -372,17 +465,22 @@ def soft_bin_targets(action_ids: torch.Tensor, first_id: int, n_bins: int, sigma
     return weights / weights.sum(dim=-1, keepdim=True)
 
 
-def action_loss(model: TinyVLA, batch: dict[str, Any], sigma: float) -> torch.Tensor:
-    logits = model.action_logits(batch["images"], batch["instr_ids"], batch["instr_mask"], batch["states"],
-                                 batch["action_ids"])
+def action_loss(model: TinyVLA, batch: dict[str, Any], sigma: float, scene_weight: float = 0.0) -> torch.Tensor:
+    """Cross-entropy on the 7 action tokens (+ ``scene_weight`` x the scene-state MSE when available)."""
+    args = (batch["images"], batch["instr_ids"], batch["instr_mask"], batch["states"], batch["action_ids"])
+    logits, scene = model.action_logits(*args, with_scene=True)
     targets = batch["action_ids"]
     if sigma <= 0:
-        return F.cross_entropy(logits.reshape(-1, logits.shape[-1]), targets.reshape(-1))
-    first = model.bins.first_id
-    # Full-vocabulary log-softmax (the text ids get pushed down too), soft targets on the bins.
-    logp = F.log_softmax(logits, dim=-1)[..., first:]
-    soft = soft_bin_targets(targets, first, model.config.n_bins, sigma)
-    return -(soft * logp).sum(dim=-1).mean()
+        loss = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), targets.reshape(-1))
+    else:
+        first = model.bins.first_id
+        # Full-vocabulary log-softmax (the text ids get pushed down too), soft targets on the bins.
+        logp = F.log_softmax(logits, dim=-1)[..., first:]
+        soft = soft_bin_targets(targets, first, model.config.n_bins, sigma)
+        loss = -(soft * logp).sum(dim=-1).mean()
+    if scene is not None and scene_weight > 0 and "scene" in batch:
+        loss = loss + scene_weight * F.mse_loss(scene, batch["scene"])
+    return loss
 
 
 @dataclass
@@ -423,7 +521,8 @@ def _ensure_base_lm(path: Path, preset: Preset, seed: int, quiet: bool, image_si
 
 def _new_model(data: DemoFrames, preset: Preset, seed: int, base_lm: Path) -> TinyVLA:
     language_model, tokenizer = load_base_lm(base_lm)
-    config = preset.model_config(len(tokenizer), data.image_size)
+    scene_dim = len(data.scene_names) if data.scene_state is not None and preset.scene_weight > 0 else 0
+    config = preset.model_config(len(tokenizer), data.image_size, scene_dim)
     lm_cfg = language_model.config
     if (lm_cfg.hidden_size, lm_cfg.num_hidden_layers, lm_cfg.intermediate_size) != (
             config.d_model, config.n_layers, config.d_ffn):
@@ -431,6 +530,8 @@ def _new_model(data: DemoFrames, preset: Preset, seed: int, base_lm: Path) -> Ti
                          f"{lm_cfg.num_hidden_layers}, ffn {lm_cfg.intermediate_size}) differ from preset "
                          f"{preset.name!r} (d {config.d_model}, layers {config.n_layers}, ffn {config.d_ffn})")
     stats = NormStats.from_arrays(data.actions, data.states, source={"files": data.files})
+    if scene_dim:
+        stats = stats.with_scene(data.scene_names, data.scene_state)
     with seeded(seed + 1):
         return TinyVLA(config, tokenizer, stats, language_model=language_model)
 
@@ -471,7 +572,7 @@ def _fit(model: TinyVLA, opt: torch.optim.Optimizer, data: DemoFrames, preset: P
         while step < preset.steps:
             if tuner:
                 tuner.before_step()
-            loss = action_loss(model, batches.sample(preset.batch_size, gen), preset.bin_sigma)
+            loss = action_loss(model, batches.sample(preset.batch_size, gen), preset.bin_sigma, preset.scene_weight)
             if text is not None and step % preset.lm_every == 0:
                 loss = loss + 0.5 * lm_loss(model.language_model, text.sample(preset.lm_batch, gen))
             opt.zero_grad(set_to_none=True)

@@ -41,14 +41,17 @@ def rows_by_key(store: ActivationStore) -> dict:
     return {(int(e), int(p)): acts[i] for i, (e, p) in enumerate(keys)}
 
 
-def test_two_shards_merge_into_the_single_process_store(model_and_corpus):
+@pytest.mark.parametrize("executor", ["local", "ray"])
+def test_two_shards_merge_into_the_single_process_store(model_and_corpus, executor, request):
     root = model_and_corpus
+    if executor == "ray":
+        request.getfixturevalue("ray_session")
     adapter = load_adapter(root / "lm")
     single = collect_activations(adapter, text_frames(root / "corpus.txt"), 1, "all", root / "single.h5",
                                  dtype="float32", tasks=("text",))
-    job = ShardJob(str(root / "lm"), 1, "all", str(root / "merged.h5"), n_shards=2, text=str(root / "corpus.txt"),
-                   dtype="float32", tasks=("text",))
-    merged = collect_sharded(job, executor="local", workers=2)
+    job = ShardJob(str(root / "lm"), 1, "all", str(root / f"merged_{executor}.h5"), n_shards=2,
+                   text=str(root / "corpus.txt"), dtype="float32", tasks=("text",))
+    merged = collect_sharded(job, executor=executor, workers=2)
     with ActivationStore(single.path) as a, ActivationStore(merged) as b:
         assert b.n_rows == a.n_rows > 0 and b.tasks == a.tasks == ["text"]
         ra, rb = rows_by_key(a), rows_by_key(b)

@@ -18,7 +18,7 @@ def tokenizer():
 def small_config(vocab_size: int, **kw) -> TinyVLAConfig:
     args = dict(vocab_size=vocab_size, d_model=32, n_layers=2, n_heads=2, n_kv_heads=2, d_ffn=64,
                 image_size=32, cameras=("agentview", "eye_in_hand"), image_tokens=(4, 2),
-                encoder_channels=(8, 16))
+                encoder_channels=(8, 16), scene_dim=3)
     args.update(kw)
     return TinyVLAConfig(**args)
 
@@ -27,6 +27,7 @@ def small_config(vocab_size: int, **kw) -> TinyVLAConfig:
 def small_vla(tokenizer) -> TinyVLA:
     rng = np.random.default_rng(0)
     stats = NormStats.from_arrays(rng.uniform(-0.8, 0.8, (200, 7)), rng.normal(0, 0.1, (200, 9)))
+    stats = stats.with_scene(["bowl.x", "bowl.y", "drawer"], rng.normal(0, 0.05, (200, 3)))
     with torch.random.fork_rng():
         torch.manual_seed(0)
         model = TinyVLA(small_config(len(tokenizer)), tokenizer, stats)

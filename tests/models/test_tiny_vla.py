@@ -119,6 +119,7 @@ def test_missing_file_error_names_the_file(tmp_path, saved_dir, missing):
     ("config.json", lambda d: d.update(vocab_size=d["vocab_size"] + 1)),
     ("config.json", lambda d: d.update(d_model=48)),
     ("norm_stats.json", lambda d: d["action"].update(q01=[0.0] * 6)),
+    ("norm_stats.json", lambda d: d["scene"].update(mean=[0.0])),
     ("action_bins.json", lambda d: d.update(vocab_size=7)),
 ])
 def test_inconsistent_files_raise_model_error_naming_the_file(tmp_path, saved_dir, file, edit):

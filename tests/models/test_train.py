@@ -111,3 +111,83 @@ def test_demo_frames_match_the_files_read_with_h5py(tiny_demos):
     assert len(frames) == kept and int(frames.gripper_switch.sum()) == switches
     assert frames.images["agentview"].shape[1:] == (32, 32, 3)
     assert sorted(frames.instructions) == ["open the top drawer of the cabinet quickly", "turn on the stove"]
+
+
+def test_scene_targets_match_the_env(tiny_demos):
+    """The scene head's targets, computed from demo states through the stored MJCF, equal the
+    env's own accessors after restoring the same state."""
+    from rollouts.datasets import open_demos
+    from rollouts.env import TabletopEnv
+
+    from interp.models.train import SceneReader
+
+    reader = SceneReader()
+    with open_demos(sorted(tiny_demos.glob("*.hdf5"))[0]) as f:
+        demo = next(iter(f))
+        names = reader.names(demo.model_file)
+        values = reader.read(demo.model_file, demo.states[3:4], demo.robot_states[3:4, 2:5])[0]
+        state = demo.states[3]
+    scene = dict(zip(names, values))
+    env = TabletopEnv("stove_on", render_images=False)
+    env.reset(seed=0)
+    env.set_sim_state(state)
+    assert scene["top_drawer_slide"] == pytest.approx(env.drawer_qpos())
+    assert scene["stove_knob_hinge"] == pytest.approx(env.knob_qpos())
+    for body in ("bowl", "plate", "knob"):
+        rel = [scene[f"{body}.rel_{a}"] for a in "xyz"]
+        np.testing.assert_allclose(rel, env.body_pos(body) - env.eef_pos(), atol=1e-9)
+    env.close()
+
+
+def test_a_training_step_does_not_depend_on_the_thread_count(micro_run, tiny_demos):
+    """ThreadTuner switches threads mid-run; that must not change the numbers."""
+    from interp.models.train import PolicyBatches, action_loss, load_demo_frames
+
+    model = TinyVLA.from_pretrained(micro_run.out).train()
+    batches = PolicyBatches(load_demo_frames(tiny_demos, model.config.cameras), model)
+    batch = batches.sample(16, torch.Generator().manual_seed(0))
+    grads, before = [], torch.get_num_threads()
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            model.zero_grad()
+            action_loss(model, batch, 2.0, 1.0).backward()
+            grads.append([p.grad.clone() for p in model.parameters() if p.grad is not None])
+    finally:
+        torch.set_num_threads(before)
+    assert all(torch.equal(a, b) for a, b in zip(*grads))
+
+
+def _approach(act, task: str, seed: int, steps: int = 60) -> float:
+    """How much closer (metres) the gripper got to the task's first target than it started."""
+    from rollouts.env import TabletopEnv
+
+    env = TabletopEnv(task, "", image_size=32, max_steps=steps)
+    try:
+        obs, _ = env.reset(seed=seed)
+        target = env.knob_center() if task.startswith("stove") else env.site_pos("handle_site")
+        start = closest = float(np.linalg.norm(env.eef_pos() - target))
+        for _ in range(steps):
+            obs, _, done, truncated, _ = env.step(act(obs, env.instruction))
+            closest = min(closest, float(np.linalg.norm(env.eef_pos() - target)))
+            if done or truncated:
+                break
+        return start - closest
+    finally:
+        env.close()
+
+
+def test_micro_policy_beats_random_in_closed_loop(micro_run):
+    """Trained for seconds on 8 demos, the micro policy still heads for the knob or the handle
+    that its instruction names, on initial states it never saw; uniform random actions do not."""
+    from rollouts.runner import RandomPolicy
+
+    model = TinyVLA.from_pretrained(micro_run.out)
+    random_policy = RandomPolicy(0)
+    pairs = []
+    for task in ("stove_on", "open_drawer"):
+        for seed in range(900, 903):
+            random_policy.bind_env(None, seed)
+            pairs.append((_approach(model.predict_action, task, seed), _approach(random_policy.act, task, seed)))
+    trained, random_ = np.array(pairs).T
+    assert trained.mean() > 0.05 and trained.mean() > random_.mean() + 0.03, (trained, random_)

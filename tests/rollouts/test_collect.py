@@ -130,3 +130,32 @@ def test_render_demo_on_a_file_that_is_not_hdf5(tmp_path):
     bad.write_text("not hdf5")
     proc = run_cli("render-demo", str(bad), "--out", str(tmp_path / "x.gif"), check=False)
     assert proc.returncode == 2 and "notes.hdf5" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_recovery_pushes_are_marked_replay_exactly_and_stay_out_of_training(tmp_path):
+    from interp.models.train import load_demo_frames, noop_mask
+    from rollouts.experts import Perturbation, run_expert
+
+    out = tmp_path / "open_drawer_default.hdf5"
+    run_cli("collect", "--task", "open_drawer", "--episodes", "2", "--seed", "3", "--image-size", "32",
+            "--perturb", "1", "--out", str(out), "--quiet")
+    env = TabletopEnv("open_drawer", render_images=False)
+    kept = 0
+    with h5py.File(out, "r") as f:
+        for k in range(2):
+            demo = f[f"data/demo_{k}"]
+            mask = demo.attrs["vla_steer_perturbed"].astype(bool)
+            actions, states = demo["actions"][()], demo["states"][()]
+            assert mask.shape == (len(actions),) and 0 < mask.sum() < len(mask)
+            # The mark is the expert's own record of which steps it did not choose.
+            expected = run_expert(env, int(demo.attrs["vla_steer_seed"]), perturbation=Perturbation())
+            np.testing.assert_array_equal(expected.perturbed, mask)
+            np.testing.assert_array_equal(expected.actions, actions)
+            # The stored actions are the executed ones: replaying them reproduces every state.
+            env.reset(options={"init_state": demo.attrs["init_state"]})
+            for t, action in enumerate(actions[:-1]):
+                env.step(action)
+                np.testing.assert_allclose(env.get_sim_state(), states[t + 1], atol=1e-9)
+            kept += int((noop_mask(actions) & ~mask).sum())
+    env.close()
+    assert len(load_demo_frames(tmp_path, ("agentview",)).actions) == kept

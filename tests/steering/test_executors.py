@@ -25,14 +25,6 @@ def episodes_by_key(run_dir):
     return out
 
 
-@pytest.fixture(scope="module")
-def ray_session():
-    ray = pytest.importorskip("ray", reason="the [ray] extra is installed by make test")
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
-    yield ray
-    ray.shutdown()
-
-
 def test_local_pool_and_ray_give_identical_episodes(tmp_path, ray_session):
     spec = parse_spec(SPEC)
     run_experiment(spec, tmp_path / "local", workers=2, quiet=True)
