@@ -122,9 +122,12 @@ def pca_baseline(store: ActivationStore, ks: Sequence[int], *, max_rows: int | N
 
 
 def evaluate(sae_dir: Path | str, acts: Path | str, *, out: Path | str | None = None, max_rows: int | None = None,
-             batch_size: int = 4096, pca: bool = True) -> dict[str, Any]:
+             batch_size: int = 4096, pca: bool = True, fidelity_model: Path | str | None = None,
+             fidelity_demos: Path | str | None = None, fidelity_frames: int = 200,
+             fidelity_stride: int = 5) -> dict[str, Any]:
     """``vla-steer sae eval``: metrics of an SAE directory on a store, plus the PCA baseline at the
-    SAE's L0 (rounded) and at powers of two; written as JSON to ``out`` when given."""
+    SAE's L0 (rounded) and at powers of two, and (given a policy and logged demos) action fidelity
+    at the store's layer and positions; written as JSON to ``out`` when given."""
     from interp.activations import ActivationStore
     from sae.io import load_sae, sae_provenance
     from steering.files import provenance, write_json_atomic
@@ -140,10 +143,30 @@ def evaluate(sae_dir: Path | str, acts: Path | str, *, out: Path | str | None = 
             base = pca_baseline(store, ks, max_rows=max_rows)
             report["pca"] = {**base, "matched_k": matched,
                              "matched_explained_variance": base["explained_variance"][matched]}
-    report["provenance"] = provenance(max_rows=max_rows)
+        layer, positions = int(store.attrs["layer"]), str(store.attrs["positions"])
+    if fidelity_model is not None and fidelity_demos is not None:
+        report["action_fidelity"] = _fidelity_on_demos(loaded, fidelity_model, fidelity_demos, layer, positions,
+                                                       fidelity_frames, fidelity_stride)
+    report["provenance"] = provenance(max_rows=max_rows, fidelity_model=_str_or_none(fidelity_model),
+                                      fidelity_demos=_str_or_none(fidelity_demos))
     if out is not None:
         write_json_atomic(out, report)
     return report
+
+
+def _str_or_none(path: Path | str | None) -> str | None:
+    return None if path is None else str(path)
+
+
+def _fidelity_on_demos(sae: LoadedSAE, model: Path | str, demos: Path | str, layer: int, positions: str,
+                       frames: int, stride: int) -> dict[str, Any]:
+    from itertools import islice
+
+    from interp.activations import demo_frames
+    from interp.adapters.inspect import load_adapter
+
+    adapter = load_adapter(Path(model))
+    return action_fidelity(adapter, sae, islice(demo_frames(demos, stride=stride), frames), layer, positions)
 
 
 def format_report(report: dict[str, Any]) -> str:
@@ -154,6 +177,11 @@ def format_report(report: dict[str, Any]) -> str:
         pca = report["pca"]
         lines.append(f"{'pca explained variance @k=' + str(pca['matched_k']) + ' (L0)':<30} "
                      f"{pca['matched_explained_variance']:.6g}")
+    if "action_fidelity" in report:
+        fid = report["action_fidelity"]
+        for kind, row in fid["conditions"].items():
+            lines.append(f"{'action |a - a_ref| (' + kind + ')':<30} {row['mean_abs_error']:.6g}")
+        lines.append(f"{'action recovered vs zero/mean':<30} {fid['recovered_vs_zero']:.4g} / {fid['recovered_vs_mean']:.4g}")
     return "\n".join(lines)
 
 

@@ -161,7 +161,9 @@ def vectors_command(
 @app.command("entanglement")
 def entanglement_command(
     vectors: Path = typer.Option(..., "--vectors", help="Directory of vectors files (or one file)."),
-    pairs: list[str] = typer.Option(..., "--pairs", help="concept:concept, repeatable (e.g. open:front)."),
+    pairs: list[str] = typer.Option(..., "--pairs", help="concept:concept pairs: --pairs open:front open:on "
+                                                          "(or --pairs repeated)."),
+    more_pairs: Optional[list[str]] = typer.Argument(None, hidden=True),   # the words after the first --pairs
     out: Path = typer.Option(..., "--out", help="Directory for scores.json, scores.md and figures."),
     bootstrap: int = typer.Option(1000, "--bootstrap", min=0),
     null_samples: int = typer.Option(1000, "--null-samples", min=1),
@@ -172,7 +174,7 @@ def entanglement_command(
 
     files = sorted(vectors.glob("*.safetensors")) if vectors.is_dir() else [vectors]
     parsed = []
-    for pair in pairs:
+    for pair in [*pairs, *(more_pairs or [])]:
         if pair.count(":") != 1:
             raise VlaSteerError(f"--pairs {pair!r}: expected concept:concept, e.g. open:front")
         parsed.append(tuple(pair.split(":")))
@@ -385,12 +387,21 @@ def sae_eval_command(
     out: Optional[Path] = typer.Option(None, "--out", help="JSON report (default: <sae>/eval.json)."),
     max_rows: Optional[int] = typer.Option(None, "--max-rows", min=1),
     pca: bool = typer.Option(True, "--pca/--no-pca", help="PCA baseline at the SAE's L0."),
+    model: Optional[Path] = typer.Option(None, "--model", help="Policy for action fidelity (with --demos)."),
+    demos: Optional[Path] = typer.Option(None, "--demos", help="Logged frames (LIBERO HDF5 file or directory) "
+                                                               "for action fidelity."),
+    frames: int = typer.Option(200, "--frames", min=1, help="Action fidelity: at most this many frames."),
+    stride: int = typer.Option(5, "--stride", min=1, help="Action fidelity: every N-th logged step."),
 ) -> None:
-    """Reconstruction and sparsity metrics of an SAE on a store, with a PCA baseline."""
+    """Reconstruction and sparsity metrics of an SAE on a store, with a PCA baseline; with
+    --model and --demos also action fidelity (the SAE's reconstruction spliced into the policy)."""
     from sae.metrics import evaluate, format_report
 
+    if (model is None) != (demos is None):
+        raise VlaSteerError("action fidelity needs both --model and --demos")
     target = out or sae / "eval.json"
-    report = evaluate(sae, acts, out=target, max_rows=max_rows, pca=pca)
+    report = evaluate(sae, acts, out=target, max_rows=max_rows, pca=pca, fidelity_model=model,
+                      fidelity_demos=demos, fidelity_frames=frames, fidelity_stride=stride)
     typer.echo(format_report(report))
     typer.echo(f"wrote {target}")
 

@@ -63,7 +63,15 @@ class Contrast:
 
     @property
     def width(self) -> int:
-        return int(self.fixed.shape[-1] if self.fixed is not None else self.a.shape[1])
+        """Width of the direction, which is not the samples' width for a decoded SAE feature
+        (latent samples in, a residual-space decoder row out)."""
+        return int(np.shape(self.direction())[-1])
+
+    @property
+    def label_invariant(self) -> bool:
+        """True when shuffling task labels cannot change |cos|: a fixed direction, or the pooled
+        PCA (labels only choose its sign). The shuffled-label null says nothing about those."""
+        return self.fixed is not None or self.direction_fn is first_principal_component
 
     def direction(self) -> np.ndarray:
         return self.fixed if self.fixed is not None else self.direction_fn(self.a, self.b)
@@ -94,12 +102,15 @@ def entanglement(u: Contrast, v: Contrast, bootstrap: int = 1000, seed: int = 0,
     boot = np.array([abs_cos(u.resampled(rng), v.resampled(rng)) for _ in range(bootstrap)])
     tail = (1 - level) / 2
     random_null = random_direction_null(u.width, null_samples, rng)
-    shuffled_null = np.array([abs_cos(u.label_shuffled(rng), v.label_shuffled(rng)) for _ in range(null_samples)])
+    shuffled = None
+    if not (u.label_invariant or v.label_invariant):
+        null = np.array([abs_cos(u.label_shuffled(rng), v.label_shuffled(rng)) for _ in range(null_samples)])
+        shuffled = _null_summary(null, point)
     return {
         "pair": [u.concept, v.concept], "E": point,
         "ci95": [float(np.quantile(boot, tail)), float(np.quantile(boot, 1 - tail))] if bootstrap else None,
         "null_random": _null_summary(random_null, point),
-        "null_shuffled_labels": _null_summary(shuffled_null, point),
+        "null_shuffled_labels": shuffled,                 # None: not defined for label-invariant methods
         "width": u.width, "bootstrap": bootstrap,
     }
 
@@ -139,11 +150,12 @@ def plot_entanglement(scores: list[dict], out, title: str = "Entanglement |cos| 
             if s.get("ci95"):
                 err = [[s["E"] - s["ci95"][0]], [s["ci95"][1] - s["E"]]]
             ax.bar(x, s["E"], width * 0.9, yerr=err, capsize=3, color=f"C{m}", label=method if p == 0 else None)
-            ax.hlines(s["null_shuffled_labels"]["p95"], x - width / 2, x + width / 2, colors="k", linestyles=":")
+            null = s["null_shuffled_labels"] or s["null_random"]
+            ax.hlines(null["p95"], x - width / 2, x + width / 2, colors="k", linestyles=":")
             ax.text(x, s["E"] + 0.02, f"{s['E']:.2f}", ha="center", va="bottom", fontsize=7)
     ax.set_xticks(range(len(pairs)), pairs)
     ax.set_ylim(0, 1.1)
-    ax.set_ylabel("E = |cos(u, v)|  (dotted: shuffled-label null, 95th pct)")
+    ax.set_ylabel("E = |cos(u, v)|\n(dotted: 95th pct of the shuffled-label null;\nrandom-direction null for PCA and clusters)")
     ax.set_title(title)
     ax.legend(frameon=False, fontsize=8)
     fig.tight_layout()
@@ -184,11 +196,12 @@ def entanglement_table(files: Sequence[Path | str], pairs: Sequence[tuple[str, s
 
 
 def format_scores(scores: list[dict]) -> str:
-    lines = ["| pair | method | space | E | 95% CI | null (shuffled labels) p95 | p | null (random) mean |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| pair | method | space | E | 95% CI | random null p95 | p | shuffled-label null p95 | p |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for s in scores:
         ci = s["ci95"] or [float("nan")] * 2
+        rand, shuf = s["null_random"], s["null_shuffled_labels"]
+        shuffled = f"{shuf['p95']:.3f} | {shuf['p_value']:.3f}" if shuf else "n/a | n/a"
         lines.append(f"| {s['pair'][0]} / {s['pair'][1]} | {s['method']} | {s['space']} | {s['E']:.3f} | "
-                     f"[{ci[0]:.3f}, {ci[1]:.3f}] | {s['null_shuffled_labels']['p95']:.3f} | "
-                     f"{s['null_shuffled_labels']['p_value']:.3f} | {s['null_random']['mean']:.3f} |")
+                     f"[{ci[0]:.3f}, {ci[1]:.3f}] | {rand['p95']:.3f} | {rand['p_value']:.3f} | {shuffled} |")
     return "\n".join(lines) + "\n"

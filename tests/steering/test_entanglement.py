@@ -46,6 +46,34 @@ def test_nulls_separate_a_real_alignment_from_chance():
     assert chance["null_shuffled_labels"]["p_value"] > 0.01
 
 
+def test_shuffled_label_null_is_left_out_where_labels_cannot_matter():
+    """Pooled PCA is label-free up to sign and a token cluster is fixed: shuffling labels gives
+    back E itself, a 'null' that would read as p ~ 0.5 whatever the truth. It is not reported."""
+    rng = np.random.default_rng(4)
+    u, v = synthetic_contrast(rng, rng.normal(size=8), name="u"), synthetic_contrast(rng, rng.normal(size=8), name="v")
+    pca_u = Contrast("u", u.a, u.b, first_principal_component)
+    pca_v = Contrast("v", v.a, v.b, first_principal_component)
+    assert abs_cos(pca_u.label_shuffled(rng), pca_v.label_shuffled(rng)) == pytest.approx(
+        abs_cos(pca_u.direction(), pca_v.direction()))
+    fixed = Contrast("w", u.a, u.b, fixed=rng.normal(size=8))
+    for a, b in ((pca_u, pca_v), (u, fixed)):
+        result = entanglement(a, b, bootstrap=20, null_samples=50)
+        assert result["null_shuffled_labels"] is None and result["null_random"]["p95"] > 0
+    assert entanglement(u, v, bootstrap=20, null_samples=50)["null_shuffled_labels"] is not None
+
+
+def test_random_null_lives_in_the_space_of_the_direction_not_of_the_samples():
+    rng = np.random.default_rng(5)
+    w_dec = rng.normal(size=(64, 8))                  # 64 latents decoding into an 8-d residual
+    za, zb = rng.normal(size=(20, 64)) + 1.0, rng.normal(size=(20, 64))
+    u = Contrast("u", za, zb, decoded_top_feature(w_dec))
+    v = Contrast("v", zb, za + 0.5, decoded_top_feature(w_dec))
+    result = entanglement(u, v, bootstrap=10, null_samples=4000)
+    assert result["width"] == 8
+    expected_p95 = np.quantile(random_direction_null(8, 20000, np.random.default_rng(0)), 0.95)
+    assert result["null_random"]["p95"] == pytest.approx(expected_p95, abs=0.03)
+
+
 def test_random_direction_null_matches_its_known_mean():
     rng = np.random.default_rng(2)
     d = 64
