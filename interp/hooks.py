@@ -389,6 +389,10 @@ def capture(adapter: VLAAdapter, site_list: Sequence[Site], positions: Positions
 def write_positions(activation: torch.Tensor, selection: Selection, value: torch.Tensor | float,
                     columns: torch.Tensor | None = None) -> torch.Tensor:
     """A clone of ``activation`` with ``value`` written at ``selection`` (and ``columns`` of the last axis)."""
+    if columns is not None and not isinstance(value, torch.Tensor) and _covers(selection, activation.shape[1]):
+        # The common neuron override (every position): one out-of-place kernel, half the cost of
+        # clone + indexed assignment, which shows in the per-action cost of steering.
+        return activation.index_fill(-1, columns, value)
     new = activation.clone()
     if isinstance(selection, torch.Tensor):
         selection = selection.to(activation.device)  # index tensors must share the activation's device
@@ -399,6 +403,12 @@ def write_positions(activation: torch.Tensor, selection: Selection, value: torch
     else:
         new[:, selection[:, None], columns[None, :]] = value
     return new
+
+
+def _covers(selection: Selection, length: int) -> bool:
+    """True when ``selection`` is a slice over every position of an axis of ``length``."""
+    return (isinstance(selection, slice) and selection.step in (None, 1) and selection.start in (None, 0)
+            and (selection.stop is None or selection.stop >= length))
 
 
 def _neuron_columns(adapter: VLAAdapter, neurons: Mapping[int, Sequence[int]], group: str | None) -> dict[int, torch.Tensor]:

@@ -149,9 +149,9 @@ def _write_demo(data: h5py.Group, index: int, rec: EpisodeRecord, arrays: dict[s
         if key.removeprefix("obs/") in LIBERO_IMAGE_KEYS:
             # LIBERO stores robosuite's raw renders (the upright frame turned 180 degrees); one chunk per frame so readers can fetch a frame alone.
             grp.create_dataset(key, data=np.ascontiguousarray(arr[:, ::-1, ::-1]), chunks=(1, *arr.shape[1:]),
-                               compression=compression)
+                               compression=compression, track_times=False)
         else:
-            grp.create_dataset(key, data=arr)
+            grp.create_dataset(key, data=arr, track_times=False)   # no object timestamps in the file
     grp.attrs["num_samples"] = int(arrays["actions"].shape[0])
     grp.attrs["model_file"] = rec.model_file
     grp.attrs["init_state"] = np.asarray(rec.init_state, dtype=np.float64)

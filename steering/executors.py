@@ -45,8 +45,8 @@ class LocalExecutor:
         pending = dict(enumerate(items))
         attempts = {i: 0 for i in pending}
         while pending:
-            with ProcessPoolExecutor(self.workers, mp_context=get_context("spawn"), initializer=init,
-                                     initargs=init_args) as pool:
+            with ProcessPoolExecutor(self.workers, mp_context=get_context("spawn"), initializer=_pool_worker_init,
+                                     initargs=(init, init_args)) as pool:
                 futures = {pool.submit(fn, item): i for i, item in pending.items()}
                 try:
                     while futures:
@@ -63,6 +63,35 @@ class LocalExecutor:
                         if attempts[i] > self.max_retries:
                             raise ExecutorError(f"item {pending[i]!r} failed {attempts[i]} times: its worker "
                                                 "process died each time") from None
+
+
+def _pool_worker_init(init: Callable, init_args: tuple) -> None:
+    """Tie the worker's life to its parent's (Linux), give it one torch thread, then run the
+    caller's initialiser.
+
+    Without the first, killing a run (`kill`, a CI timeout) leaves its spawned workers computing,
+    and writing, for minutes. Without the second, N workers each take every core's worth of
+    intra-op threads and oversubscribe the machine (the experiment runner pins one thread for the
+    same reason; collection and sweep workers did not)."""
+    import sys
+
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:
+        pass
+
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import os
+        import signal
+
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        if os.getppid() == 1:            # the parent died before the call took effect
+            os._exit(1)
+    init(*init_args)
 
 
 @dataclass

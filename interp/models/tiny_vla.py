@@ -529,10 +529,9 @@ class TinyVLA(nn.Module):
         With ``use_cache`` one prefill pass then one single-token pass per token (the Llama KV
         cache); without, every step recomputes the whole sequence (the reference for tests).
         """
-        step_fn = self._unpadded_step if use_cache and bool(mask.all()) else self._llama_step
         positions = self.positions(mask)
         cache = DynamicCache(config=self.language_model.config) if use_cache else None
-        hidden = step_fn(embeds, mask, positions, cache)
+        hidden = self._decoder_pass(embeds, mask, positions, cache)
         tokens: list[torch.Tensor] = []
         for step in range(self.config.action_dim):
             next_id = self._next_action_id(hidden[:, -1])
@@ -543,33 +542,23 @@ class TinyVLA(nn.Module):
             mask = torch.cat([mask, torch.ones_like(next_id)], dim=1)
             positions = torch.cat([positions, positions[:, -1:] + 1], dim=1)
             if use_cache:
-                hidden = step_fn(step_embed, mask, positions[:, -1:], cache)
+                hidden = self._decoder_pass(step_embed, mask, positions[:, -1:], cache)
             else:
                 embeds = torch.cat([embeds, step_embed], dim=1)
-                hidden = step_fn(embeds, mask, positions, None)
+                hidden = self._decoder_pass(embeds, mask, positions, None)
         return torch.cat(tokens, dim=1)
 
-    def _llama_step(self, embeds: torch.Tensor, mask: torch.Tensor, positions: torch.Tensor,
+    def _decoder_pass(self, embeds: torch.Tensor, mask: torch.Tensor, positions: torch.Tensor,
                     cache: Any) -> torch.Tensor:
-        """One pass through ``LlamaModel.forward`` (handles padded batches); last hidden states."""
-        return self.language_model.model(inputs_embeds=embeds, attention_mask=mask, position_ids=positions,
-                                         cache=cache, use_cache=cache is not None).last_hidden_state
+        """One pass through ``LlamaModel.forward``; last hidden states.
 
-    def _unpadded_step(self, embeds: torch.Tensor, mask: torch.Tensor, positions: torch.Tensor,
-                       cache: Any) -> torch.Tensor:
-        """The same decoder layers, rotary embedding, cache and final norm, called directly.
-
-        Without padding no mask is needed (SDPA applies causality itself for multi-token
-        queries), and skipping LlamaModel.forward's per-call mask and output bookkeeping saves a
-        few ms per action on one CPU core. Hooks on the layers and their submodules fire as usual.
-        """
-        lm = self.language_model.model
-        hidden = embeds
-        rotary = lm.rotary_emb(hidden, positions)
-        for layer in lm.layers:
-            hidden = layer(hidden, attention_mask=None, position_embeddings=rotary, position_ids=positions,
-                           cache=cache, use_cache=True)
-        return lm.norm(hidden)
+        It goes through the decoder module itself (never around it), so hooks on the decoder see
+        every pass: the hook tracker tells prefill from decode steps that way. Without padding no
+        mask is passed (causality is implied), which spares the per-call mask construction."""
+        attention_mask = None if bool(mask.all()) else mask
+        return self.language_model.model(inputs_embeds=embeds, attention_mask=attention_mask,
+                                         position_ids=positions, cache=cache,
+                                         use_cache=cache is not None).last_hidden_state
 
     @torch.inference_mode()
     def predict_actions(self, observations: Sequence[Mapping[str, Any]], instructions: Sequence[str],

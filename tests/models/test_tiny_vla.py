@@ -146,3 +146,27 @@ def test_base_lm_is_a_plain_hf_directory(tmp_path, small_vla, tokenizer):
     assert len(tok) == len(tokenizer)
     with pytest.raises(ModelError, match="base_lm"):
         TinyVLA.from_pretrained(tmp_path / "lm")
+
+
+def test_hooks_see_prefill_then_decode_steps_through_the_adapter(small_vla):
+    """act() must run every pass through the decoder module, so the hook tracker can tell the
+    prefill from the 6 single-token decode steps (a fast path around it once made every step read
+    as a fresh prefill, and instruction-position hooks then failed in closed loop)."""
+    from interp.adapters.tiny_vla import TinyVLAAdapter
+    from interp.hooks import Site, add_vector, capture
+
+    adapter, obs = TinyVLAAdapter(small_vla), fake_obs(3)
+    site = Site("resid", 1)
+    with capture(adapter, [site], positions="all", phase="every_step") as every, \
+            capture(adapter, [site], positions="instruction", phase="every_step") as words:
+        action = adapter.act(obs, "open the drawer quickly")
+    phases = [(r.info.phase, r.info.step) for r in every.records]
+    assert phases == [("prefill", 0)] + [("decode", k) for k in range(1, 7)]
+    prefix = every.records[0].value.shape[1]
+    assert [r.info.offset for r in every.records[1:]] == list(range(prefix, prefix + 6))
+    assert [r.info.phase for r in words.records] == ["prefill"]
+    # A prefill-only vector at the instruction positions changes the prefill, not the KV-cached steps.
+    with add_vector(adapter, site, torch.ones(small_vla.config.d_model) * 5.0, positions="instruction",
+                    phase="prefill"):
+        steered = adapter.act(obs, "open the drawer quickly")
+    assert steered.shape == action.shape == (7,)

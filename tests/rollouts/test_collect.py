@@ -159,3 +159,4 @@ def test_recovery_pushes_are_marked_replay_exactly_and_stay_out_of_training(tmp_
             kept += int((noop_mask(actions) & ~mask).sum())
     env.close()
     assert len(load_demo_frames(tmp_path, ("agentview",)).actions) == kept
+

@@ -40,6 +40,25 @@ def test_twenty_steps_of_a_policy_record_metrics(env):
     assert len(record["eef_positions"]) == 21
 
 
+def test_tiny_vla_with_a_neuron_override_drives_the_libero_scene(env):
+    """The issue's smoke test: the shipped tiny VLA through the adapter protocol, a Häon-style
+    override hook attached, 20 steps of a real LIBERO-90 drawer task, metrics recorded."""
+    from interp.adapters.inspect import load_adapter
+    from interp.models import checkpoint_path
+    from steering.interventions import NeuronOverride
+
+    adapter = load_adapter(checkpoint_path())
+    d_ffn = adapter.group(None).d_ffn
+    neurons = tuple(layer * d_ffn + k for layer in range(adapter.n_layers) for k in (3, 70, 200))
+    plain = run_episode(adapter, env, seed=1, instruction=env.instruction)
+    with NeuronOverride(neurons, 10.0).apply(adapter):
+        steered = run_episode(adapter, env, seed=1, instruction=env.instruction)
+    for record in (plain, steered):
+        assert record["error"] is None and record["length"] == 20
+        assert record["metrics"]["displacement_per_step"] > 0 and len(record["eef_positions"]) == 21
+    assert not np.allclose(plain["actions"], steered["actions"])      # the hook acted
+
+
 def test_env_names_and_unknown_tasks():
     assert parse_env_name("libero:libero_90:" + DRAWER_TASK, None) == ("libero_90", DRAWER_TASK)
     assert parse_env_name("libero:libero_10", "3") == ("libero_10", "3")

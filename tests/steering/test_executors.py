@@ -3,6 +3,7 @@ killed mid-episode has its episode rerun elsewhere with nothing finished repeate
 import json
 import os
 import signal
+from pathlib import Path
 
 import psutil
 import pytest
@@ -73,3 +74,41 @@ def test_a_worker_killed_mid_run_loses_nothing(executor, request):
 def test_unknown_executor_lists_the_valid_ones():
     with pytest.raises(UnknownNameError, match="local, ray"):
         make_executor("dask")
+
+
+def _sleep_and_report(path: str) -> None:
+    import time
+
+    with open(path, "a") as f:
+        f.write(f"{os.getpid()}\n")
+    time.sleep(120)
+
+
+def test_pool_workers_die_with_a_killed_parent(tmp_path):
+    """A run killed from outside must not leave its workers computing (and writing) behind it."""
+    import subprocess
+    import sys
+    import time
+
+    pids = tmp_path / "pids.txt"
+    script = ("import sys; sys.path[:0] = [{root!r}, {tests!r}]\n"
+              "from steering.executors import LocalExecutor\n"
+              "from test_executors import _sleep_and_report\n"
+              "list(LocalExecutor(2).map_unordered(print, ('worker up',), _sleep_and_report, [{p!r}, {p!r}]))\n"
+              ).format(root=str(Path(__file__).parents[2]), tests=str(Path(__file__).parent), p=str(pids))
+    parent = subprocess.Popen([sys.executable, "-c", script])
+    deadline = time.time() + 60
+    while time.time() < deadline and (not pids.exists() or len(pids.read_text().split()) < 2):
+        time.sleep(0.2)
+    workers = [int(x) for x in pids.read_text().split()]
+    assert len(workers) == 2
+    parent.kill()
+    parent.wait()
+    deadline = time.time() + 10
+    while time.time() < deadline and any(psutil.pid_exists(p) and psutil.Process(p).status() != "zombie"
+                                         for p in workers):
+        time.sleep(0.2)
+    alive = [p for p in workers if psutil.pid_exists(p) and psutil.Process(p).status() != "zombie"]
+    for p in alive:
+        os.kill(p, signal.SIGKILL)
+    assert not alive, f"workers {alive} outlived their killed parent"
