@@ -35,7 +35,7 @@ import torch
 from interp.adapters.base import VLAAdapter
 from interp.value_vectors import TopTokens, model_summary, project_value_vectors, token_strings
 from steering.errors import ModelError, VlaSteerError
-from steering.files import atomic_path, provenance
+from steering.files import atomic_path, provenance, save_figure
 
 METHODS: tuple[str, ...] = ("kmeans", "knn", "random")
 DEFAULT_EMBED_TOP_K = 5
@@ -484,11 +484,7 @@ def plot_tsne(search: ConceptSearch, path: Path | str, seed: int = 0, n_clusters
            xticks=[], yticks=[])
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 def _figure_rows(n: int, selected: np.ndarray, max_points: int, seed: int) -> np.ndarray:

@@ -26,7 +26,7 @@ import torch
 
 from interp.adapters.base import VLAAdapter
 from steering.errors import ModelError, VlaSteerError
-from steering.files import atomic_path, provenance, write_json_atomic
+from steering.files import atomic_path, provenance, save_figure, write_json_atomic
 
 DEFAULT_TOP_K = 10
 #: Bytes of fp32 logits one projection batch may hold (batch_rows x vocab x 4).
@@ -185,11 +185,7 @@ def plot_action_fraction(stats: dict[str, Any], path: Path | str, title: str = "
            title=title or f"value vectors dominated by action tokens (top-{stats['top_k']})")
     ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
 
 
 # ---- files --------------------------------------------------------------------------------

@@ -27,6 +27,17 @@ def atomic_path(path: Path | str) -> Iterator[Path]:
         raise
 
 
+def save_figure(fig: Any, path: Path | str, dpi: int = 120) -> Path:
+    """Write a matplotlib figure as PNG atomically, then close it."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=dpi)
+    plt.close(fig)
+    return path
+
+
 def write_json_atomic(path: Path | str, payload: Any, indent: int = 2) -> Path:
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps(payload, indent=indent, default=_json_default) + "\n")

@@ -3,13 +3,12 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-from collections.abc import Iterator, Mapping
-from contextlib import contextmanager
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 from steering.errors import ModelError
+from steering.files import atomic_path
 
 MARKER_FILE = "vla_steer_tiny_vla.json"
 MARKER_KINDS = ("tiny_vla", "base_lm")
@@ -23,19 +22,6 @@ def toolkit_version() -> str:
         return version("vla-steer")
     except PackageNotFoundError:
         return "0+unknown"
-
-
-@contextmanager
-def atomic_path(path: Path) -> Iterator[Path]:
-    """A temp path beside ``path``, renamed over it only when the body completes."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
 
 
 def write_json(path: Path, payload: Any) -> None:
