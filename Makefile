@@ -27,9 +27,9 @@ system-deps:
 			libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libosmesa6 chromium >/dev/null; \
 	fi
 
-# The whole method on the shipped tiny VLA (quick sizes; `vla-steer demo` without --quick is the full run).
+# The whole method on the shipped tiny VLA (about 4 minutes on 2 cores; add --quick for ~2).
 demo: $(STAMP)
-	$(BIN)/vla-steer demo --out runs/demo --quick
+	$(BIN)/vla-steer demo --out runs/demo
 	@echo "open runs/demo/index.html"
 
 test: $(STAMP)
