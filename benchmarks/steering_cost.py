@@ -4,10 +4,12 @@
    interleaved with the same call under a Häon-style neuron override (20 neurons spread over
    every layer, alpha 6) and under a residual-vector addition at the middle layer. Target: an
    active intervention costs at most 5 % per action.
-2. Throughput. Baseline (named): the same experiment spec run with 1 worker; then with 2 workers
-   (process pool, one model per worker). Target: at least 1.7x more episodes per second.
+2. Throughput. Baseline (named): the same experiment spec run with 1 worker (in-process); then with
+   2 workers (process pool, one model per worker, each spawned, importing torch and MuJoCo and
+   loading the model). Target: at least 1.7x more episodes per second. Wall-clock ratios at two
+   run lengths, and the steady-state ratio from their difference (start-up cancels out).
 
-Run: ``python benchmarks/steering_cost.py [--model DIR] [--repeats 200] [--episodes 8]``.
+Run: ``python benchmarks/steering_cost.py [--model DIR] [--repeats 200] [--episodes 8 32]``.
 """
 from __future__ import annotations
 
@@ -70,7 +72,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--model", type=Path, default=None, help="policy directory (default: the shipped tiny VLA)")
     parser.add_argument("--repeats", type=int, default=200)
-    parser.add_argument("--episodes", type=int, default=8)
+    parser.add_argument("--episodes", type=int, nargs=2, default=[8, 32], metavar=("SHORT", "LONG"))
     args = parser.parse_args()
     model = args.model or checkpoint_path()
     torch.set_num_threads(1)
@@ -79,11 +81,17 @@ def main() -> None:
     print(f"per action, one thread, median of {args.repeats} interleaved calls")
     for name, median in medians.items():
         print(f"  {name:30s} {median * 1e3:7.2f} ms   {100 * (median / base - 1):+6.1f} % vs unsteered")
-    one = experiment_seconds(model, 1, args.episodes)
-    two = experiment_seconds(model, 2, args.episodes)
-    print(f"experiment, {args.episodes} episodes x 100 steps of open_drawer, wall seconds incl. worker start-up")
-    print(f"  1 worker (baseline): {one:7.2f} s")
-    print(f"  2 workers:           {two:7.2f} s   throughput {one / two:5.2f}x (target >= 1.7x)")
+    short, long = args.episodes
+    seconds = {(w, n): experiment_seconds(model, w, n) for n in (short, long) for w in (1, 2)}
+    print("experiment, open_drawer, 100 max steps, wall seconds including worker start-up")
+    for n in (short, long):
+        one, two = seconds[1, n], seconds[2, n]
+        print(f"  {n:3d} episodes: 1 worker (baseline) {one:7.2f} s, 2 workers {two:7.2f} s, "
+              f"throughput {one / two:5.2f}x")
+    per_episode = {w: (seconds[w, long] - seconds[w, short]) / (long - short) for w in (1, 2)}
+    print(f"  steady state (episodes {short}->{long}): {per_episode[1]:.3f} vs {per_episode[2]:.3f} s per episode, "
+          f"throughput {per_episode[1] / per_episode[2]:5.2f}x (target >= 1.7x); start-up of the 2-worker pool "
+          f"{seconds[2, short] - short * per_episode[2]:.1f} s")
 
 
 if __name__ == "__main__":
