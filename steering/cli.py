@@ -191,6 +191,8 @@ def train_policy_command(
     seed: int = typer.Option(0, "--seed"),
     steps: Optional[int] = typer.Option(None, "--steps", min=1, help="Override the preset's VLA training steps."),
     base_lm: Optional[Path] = typer.Option(None, "--base-lm", help="Start from this base LM (else pretrain one)."),
+    threads: Optional[int] = typer.Option(None, "--threads", min=1,
+                                          help="Pin the torch thread count (default: re-tuned while training)."),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
     """Two-stage training of the embedded tiny VLA: base LM pretraining, then VLA fine-tuning."""
@@ -199,8 +201,8 @@ def train_policy_command(
     from interp.models.train import get_preset, train_policy
 
     chosen = get_preset(preset)
-    if steps is not None:
-        chosen = dataclasses.replace(chosen, steps=steps)
+    overrides = {"steps": steps, "threads": threads}
+    chosen = dataclasses.replace(chosen, **{k: v for k, v in overrides.items() if v is not None})
     result = train_policy(demos, out, chosen, seed, base_lm=base_lm, quiet=quiet)
     typer.echo(f"trained {chosen.name} ({len(result.losses)} steps, final loss {result.losses[-1]:.3f}) -> {out}")
 

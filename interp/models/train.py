@@ -541,8 +541,11 @@ def _start_or_resume(out: Path, data: DemoFrames, preset: Preset, seed: int, bas
     gen = torch.Generator().manual_seed(seed + 2)
     if (ckpt / TRAINER_STATE_FILE).is_file():
         state = read_json(ckpt / TRAINER_STATE_FILE, "trainer state")
-        # Compare as JSON: the saved preset's tuples come back as lists.
-        if state.get("preset") != json.loads(json.dumps(asdict(preset))) or state.get("seed") != seed:
+        # Compare as JSON (the saved preset's tuples come back as lists), minus the thread count,
+        # a run-time setting that a resumed run may change.
+        saved = {k: v for k, v in (state.get("preset") or {}).items() if k != "threads"}
+        wanted = {k: v for k, v in json.loads(json.dumps(asdict(preset))).items() if k != "threads"}
+        if saved != wanted or state.get("seed") != seed:
             raise ModelError(f"{ckpt / TRAINER_STATE_FILE}: checkpoint was made with another preset or seed; "
                              f"remove {ckpt} to start over")
         model = TinyVLA.from_pretrained(ckpt).train()

@@ -191,3 +191,17 @@ def test_micro_policy_beats_random_in_closed_loop(micro_run):
             pairs.append((_approach(model.predict_action, task, seed), _approach(random_policy.act, task, seed)))
     trained, random_ = np.array(pairs).T
     assert trained.mean() > 0.05 and trained.mean() > random_.mean() + 0.03, (trained, random_)
+
+
+def test_cli_overrides_steps_and_pins_threads(micro_run, tiny_demos, tmp_path):
+    from typer.testing import CliRunner
+
+    from steering.cli import app
+
+    out = tmp_path / "pinned"
+    result = CliRunner().invoke(app, ["train-policy", "--demos", str(tiny_demos), "--out", str(out), "--preset",
+                                      "micro", "--steps", "3", "--threads", "1", "--base-lm",
+                                      str(micro_run.out / "base_lm"), "--quiet"])
+    assert result.exit_code == 0, result.output
+    preset = json.loads((out / "vla_steer_tiny_vla.json").read_text())["provenance"]["preset"]
+    assert preset["steps"] == 3 and preset["threads"] == 1 and preset["name"] == "micro"
