@@ -652,7 +652,8 @@ def block_output_hook(adapter: VLAAdapter, layer: int,
     """Call ``edit(hidden)`` on the residual stream after block ``layer`` ([B, T, d]); a tensor
     it returns replaces that output. Removed on exit, even when the body raises.
 
-    The single local stand-in for ``interp.hooks``' capture/intervene API (being written)."""
+    A bare forward hook, with none of ``interp.hooks``' pass tracking or position resolution:
+    collection runs one full-length forward per batch, where that machinery is not needed."""
     def hook(module: Any, args: Any, output: Any) -> Any:
         hidden = output[0] if isinstance(output, tuple) else output
         new = edit(hidden)
