@@ -652,8 +652,9 @@ def block_output_hook(adapter: VLAAdapter, layer: int,
     """Call ``edit(hidden)`` on the residual stream after block ``layer`` ([B, T, d]); a tensor
     it returns replaces that output. Removed on exit, even when the body raises.
 
-    A bare forward hook, with none of ``interp.hooks``' pass tracking or position resolution:
-    collection runs one full-length forward per batch, where that machinery is not needed."""
+    A bare forward hook, with none of ``interp.hooks``' pass tracking or position resolution: its
+    users edit one full-length pass (collection's batched forward; action fidelity's prefill,
+    which ``edit`` recognises by its length), where that machinery is not needed."""
     def hook(module: Any, args: Any, output: Any) -> Any:
         hidden = output[0] if isinstance(output, tuple) else output
         new = edit(hidden)
