@@ -1,32 +1,18 @@
-"""Small file helpers shared by the tiny VLA and its trainer: atomic writes, hashes, markers."""
+"""File helpers of the tiny VLA and its trainer: JSON that fails naming the file, and the marker
+that says what a saved directory holds. Generic ones (atomic writes, hashes) live in steering.files."""
 from __future__ import annotations
 
-import hashlib
 import json
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 from steering.errors import ModelError
-from steering.files import atomic_path
+from steering.files import toolkit_version, write_json_atomic
 
 MARKER_FILE = "vla_steer_tiny_vla.json"
 MARKER_KINDS = ("tiny_vla", "base_lm")
 FORMAT_VERSION = 1
-
-
-def toolkit_version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("vla-steer")
-    except PackageNotFoundError:
-        return "0+unknown"
-
-
-def write_json(path: Path, payload: Any) -> None:
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(payload, indent=2, sort_keys=False) + "\n")
 
 
 def read_json(path: Path, what: str = "file") -> Any:
@@ -39,20 +25,24 @@ def read_json(path: Path, what: str = "file") -> Any:
         raise ModelError(f"{path} is not valid JSON: {err}") from err
 
 
-def sha256_file(path: Path, chunk: int = 1 << 20) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(chunk):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def write_marker(directory: Path, kind: str, provenance: Mapping[str, Any]) -> None:
     if kind not in MARKER_KINDS:
         raise ValueError(f"marker kind {kind!r} not in {MARKER_KINDS}")
-    write_json(directory / MARKER_FILE, {"kind": kind, "format_version": FORMAT_VERSION,
+    write_json_atomic(directory / MARKER_FILE, {"kind": kind, "format_version": FORMAT_VERSION,
                                          "vla_steer_version": toolkit_version(),
                                          "provenance": dict(provenance)})
+
+
+def require_saved(directory: str | Path, kind: str, label: str, other: str) -> Path:
+    """``directory`` as a Path, after checking it exists (``label`` names it in the error) and its
+    marker says ``kind``; ``other`` tells the user what to call when it holds the other kind."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise ModelError(f"{label} directory not found: {directory}")
+    found = read_marker(directory)["kind"]
+    if found != kind:
+        raise ModelError(f"{directory / MARKER_FILE}: kind {found!r}; expected {kind!r} ({other})")
+    return directory
 
 
 def read_marker(directory: Path) -> dict[str, Any]:

@@ -36,9 +36,10 @@ import torch.nn.functional as F
 from torch import nn
 from transformers import DynamicCache
 
-from interp.models.io import MARKER_FILE, read_json, read_marker, require_files, write_json, write_marker
+from interp.models.io import MARKER_FILE, read_json, require_files, require_saved, write_marker
 from interp.models.tokenizer import ActionBins, InstructionEncoder, load_tokenizer
 from steering.errors import ModelError
+from steering.files import atomic_path, write_json_atomic
 
 CONFIG_FILE, WEIGHTS_FILE = "config.json", "model.safetensors"
 NORM_STATS_FILE, ACTION_BINS_FILE = "norm_stats.json", "action_bins.json"
@@ -580,27 +581,21 @@ class TinyVLA(nn.Module):
 
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
-        write_json(directory / CONFIG_FILE, self.config.to_dict())
+        write_json_atomic(directory / CONFIG_FILE, self.config.to_dict())
         state = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()}
-        from interp.models.io import atomic_path
 
         with atomic_path(directory / WEIGHTS_FILE) as tmp:
             save_file(state, str(tmp), metadata={"format": "pt", "model_type": "tiny_vla"})
         self.tokenizer.save_pretrained(str(directory))
         self.bins.save(directory / ACTION_BINS_FILE)
-        write_json(directory / NORM_STATS_FILE, self.norm_stats.to_json())
+        write_json_atomic(directory / NORM_STATS_FILE, self.norm_stats.to_json())
         write_marker(directory, "tiny_vla", provenance or {})
         return directory
 
     @classmethod
     def from_pretrained(cls, directory: str | Path) -> TinyVLA:
         """Load a saved tiny VLA; ModelError naming the file that is missing or inconsistent."""
-        directory = Path(directory)
-        if not directory.is_dir():
-            raise ModelError(f"model directory not found: {directory}")
-        kind = read_marker(directory)["kind"]
-        if kind != "tiny_vla":
-            raise ModelError(f"{directory / MARKER_FILE}: kind {kind!r} (a base LM); load it with load_base_lm()")
+        directory = require_saved(directory, "tiny_vla", "model", "a base LM: load it with load_base_lm()")
         require_files(directory, MODEL_FILES)
         config = TinyVLAConfig.from_dict(read_json(directory / CONFIG_FILE, "config"), str(directory / CONFIG_FILE))
         tokenizer = load_tokenizer(directory)
@@ -669,12 +664,7 @@ def load_base_lm(directory: str | Path) -> tuple[nn.Module, Any]:
     """(LlamaForCausalLM, tokenizer) of a saved base LM; ModelError naming a missing/bad file."""
     from transformers import LlamaConfig, LlamaForCausalLM
 
-    directory = Path(directory)
-    if not directory.is_dir():
-        raise ModelError(f"base LM directory not found: {directory}")
-    kind = read_marker(directory)["kind"]
-    if kind != "base_lm":
-        raise ModelError(f"{directory / MARKER_FILE}: kind {kind!r}; expected 'base_lm' (use TinyVLA.from_pretrained)")
+    directory = require_saved(directory, "base_lm", "base LM", "a policy: load it with TinyVLA.from_pretrained")
     require_files(directory, BASE_LM_FILES)
     raw = read_json(directory / CONFIG_FILE, "config")
     if raw.get("model_type") != "llama":

@@ -31,12 +31,13 @@ import torch.nn.functional as F
 from torch import nn
 
 from interp.models.corpus import build_corpus
-from interp.models.io import MARKER_FILE, read_json, read_marker, sha256_file, write_json
+from interp.models.io import MARKER_FILE, read_json, read_marker
 from interp.models.tiny_vla import (
-    CAMERA_DEMO_KEYS, NormStats, TinyVLA, TinyVLAConfig, load_base_lm, load_weights, save_base_lm,
+    CAMERA_DEMO_KEYS, NormStats, TinyVLA, TinyVLAConfig, load_base_lm, save_base_lm,
 )
 from interp.models.tokenizer import EOS, train_tokenizer
 from steering.errors import ModelError, UnknownNameError, VlaSteerError
+from steering.files import atomic_path, file_sha256, write_json_atomic
 
 CHECKPOINT_DIR = "checkpoint"
 BASE_LM_DIR = "base_lm"
@@ -405,7 +406,7 @@ def load_demo_frames(demos_dir: str | Path, cameras: Sequence[str], drop_noops: 
                     scene_names = []          # scenes differ or have no model: no scene targets
                 frames += int(keep.sum())
                 dropped += int((~keep).sum())
-            files.append({"file": path.name, "sha256": sha256_file(path), "demos": len(demo_file),
+            files.append({"file": path.name, "sha256": file_sha256(path), "demos": len(demo_file),
                           "frames": frames, "noop_frames_dropped": dropped})
     stacked = {cam: torch.from_numpy(np.concatenate(v)) for cam, v in images.items()}
     sizes = {tuple(v.shape[1:3]) for v in stacked.values()}
@@ -600,7 +601,6 @@ def _save_checkpoint(ckpt: Path, model: TinyVLA, opt: torch.optim.Optimizer, gen
                      preset: Preset, seed: int, losses: list[float]) -> None:
     from safetensors.torch import save_file
 
-    from interp.models.io import atomic_path
 
     model.save_pretrained(ckpt, {"stage": "checkpoint", "step": step})
     tensors = {"rng_state": gen.get_state()}
@@ -612,7 +612,7 @@ def _save_checkpoint(ckpt: Path, model: TinyVLA, opt: torch.optim.Optimizer, gen
                 tensors[f"{index}.{key}"] = value.reshape(1) if key == "step" else value
     with atomic_path(ckpt / OPTIMIZER_FILE) as tmp:
         save_file(tensors, str(tmp))
-    write_json(ckpt / TRAINER_STATE_FILE, {"step": step, "seed": seed, "preset": asdict(preset), "losses": losses})
+    write_json_atomic(ckpt / TRAINER_STATE_FILE, {"step": step, "seed": seed, "preset": asdict(preset), "losses": losses})
 
 
 def _load_optimizer(opt: torch.optim.Optimizer, path: Path) -> None:
@@ -644,6 +644,6 @@ def _policy_provenance(preset: Preset, seed: int, data: DemoFrames, base_lm: Pat
     return {"command": _command_line(), "stage": "train_policy", "preset": asdict(preset), "seed": seed,
             "demos_dir": str(demos_dir), "data_files": data.files, "frames": len(data),
             "instructions": data.instructions,
-            "base_lm": {"path": str(base_lm), "sha256": sha256_file(base_lm / "model.safetensors"),
+            "base_lm": {"path": str(base_lm), "sha256": file_sha256(base_lm / "model.safetensors"),
                         "provenance": base_marker.get("provenance", {})},
             "final_loss": float(np.mean(losses[-50:])) if losses else None, "seconds": round(seconds, 1)}
