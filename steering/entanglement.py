@@ -62,12 +62,6 @@ class Contrast:
     fixed: np.ndarray | None = None   # a direction with no sampling uncertainty (a token cluster)
 
     @property
-    def width(self) -> int:
-        """Width of the direction, which is not the samples' width for a decoded SAE feature
-        (latent samples in, a residual-space decoder row out)."""
-        return int(np.shape(self.direction())[-1])
-
-    @property
     def label_invariant(self) -> bool:
         """True when shuffling task labels cannot change |cos|: a fixed direction, or the pooled
         PCA (labels only choose its sign). The shuffled-label null says nothing about those."""
@@ -94,14 +88,17 @@ class Contrast:
 def entanglement(u: Contrast, v: Contrast, bootstrap: int = 1000, seed: int = 0,
                  null_samples: int = 1000, level: float = 0.95) -> dict:
     """E(u, v) with a bootstrap interval and both nulls (their mean and 95th percentile)."""
-    if u.width != v.width:
-        raise EntanglementError(f"cannot compare {u.concept!r} (width {u.width}) with {v.concept!r} "
-                                f"(width {v.width}): directions must live in the same space")
+    du, dv = u.direction(), v.direction()
+    # The directions' width, not the samples': a decoded SAE feature maps latents to the residual.
+    width = int(du.shape[-1])
+    if dv.shape[-1] != width:
+        raise EntanglementError(f"cannot compare {u.concept!r} (width {width}) with {v.concept!r} "
+                                f"(width {dv.shape[-1]}): directions must live in the same space")
     rng = np.random.default_rng(seed)
-    point = abs_cos(u.direction(), v.direction())
+    point = abs_cos(du, dv)
     boot = np.array([abs_cos(u.resampled(rng), v.resampled(rng)) for _ in range(bootstrap)])
     tail = (1 - level) / 2
-    random_null = random_direction_null(u.width, null_samples, rng)
+    random_null = random_direction_null(width, null_samples, rng)
     shuffled = None
     if not (u.label_invariant or v.label_invariant):
         null = np.array([abs_cos(u.label_shuffled(rng), v.label_shuffled(rng)) for _ in range(null_samples)])
@@ -111,7 +108,7 @@ def entanglement(u: Contrast, v: Contrast, bootstrap: int = 1000, seed: int = 0,
         "ci95": [float(np.quantile(boot, tail)), float(np.quantile(boot, 1 - tail))] if bootstrap else None,
         "null_random": _null_summary(random_null, point),
         "null_shuffled_labels": shuffled,                 # None: not defined for label-invariant methods
-        "width": u.width, "bootstrap": bootstrap,
+        "width": width, "bootstrap": bootstrap,
     }
 
 

@@ -309,9 +309,6 @@ def noop_mask(actions: np.ndarray, eps: float = 1e-6) -> np.ndarray:
     return ~(still & same_grip)
 
 
-ROBOT_JOINT_PREFIXES = ("robot", "gripper", "mount")
-
-
 class SceneReader:
     """The scene's object state at every frame of LIBERO-style demos, for the scene head.
 
@@ -328,11 +325,13 @@ class SceneReader:
     def names(self, model_xml: str) -> list[str]:
         return self._layout(model_xml)[1]
 
-    def _layout(self, model_xml: str) -> tuple[Any, list[str], list[tuple[str, int, int]]]:
+    def _layout(self, model_xml: str) -> tuple[Any, list[str], list[tuple[str, int]]]:
         key = hash(model_xml)
         if key not in self._models:
             os.environ.setdefault("MUJOCO_GL", "egl")   # as rollouts.env: the first import picks the GL backend
             import mujoco
+
+            from steering.contrastive import ROBOT_JOINT_PREFIXES
 
             model = mujoco.MjModel.from_xml_string(model_xml)
             names, parts = [], []
@@ -343,11 +342,11 @@ class SceneReader:
                 body = int(model.jnt_bodyid[j])
                 if int(model.jnt_type[j]) in (int(mujoco.mjtJoint.mjJNT_SLIDE), int(mujoco.mjtJoint.mjJNT_HINGE)):
                     names.append(joint.name)
-                    parts.append(("value", int(model.jnt_qposadr[j]), -1))
+                    parts.append(("value", int(model.jnt_qposadr[j])))
                 elif int(model.jnt_type[j]) != int(mujoco.mjtJoint.mjJNT_FREE):
                     continue                                   # ball joints: not in the embedded scene
                 names += [f"{model.body(body).name}.rel_{axis}" for axis in "xyz"]
-                parts.append(("body", body, -1))
+                parts.append(("body", body))
             self._models[key] = (model, names, parts)
         return self._models[key]
 
@@ -362,7 +361,7 @@ class SceneReader:
             data.qpos[:] = row[1:1 + model.nq]
             mujoco.mj_kinematics(model, data)
             values: list[float] = []
-            for kind, index, _ in parts:
+            for kind, index in parts:
                 if kind == "value":
                     values.append(float(data.qpos[index]))
                 else:
