@@ -23,19 +23,16 @@ from pathlib import Path
 
 import torch
 
+from action_latency import observation
 from interp.adapters.inspect import load_adapter
 from interp.models import checkpoint_path
-from rollouts.env import TabletopEnv
 from rollouts.experiment import parse_spec, run_experiment
 from steering.interventions import NeuronOverride, VectorAdd
 
 
 def intervention_cost(model: Path, repeats: int) -> dict[str, float]:
     adapter = load_adapter(model)
-    env = TabletopEnv("open_drawer", "", image_size=64)
-    obs, _ = env.reset(seed=0)
-    instruction = env.instruction
-    env.close()
+    obs, instruction = observation(64)
     spec = adapter.group(None)
     neurons = tuple(layer * spec.d_ffn + 37 * k % spec.d_ffn for layer in range(spec.n_layers) for k in range(5))
     vector = torch.randn(spec.d_model, generator=torch.Generator().manual_seed(0))
