@@ -16,8 +16,9 @@ Phases, under KV-cache decoding
     Each call of ``adapter.decoder`` is one forward pass. A pass whose past length is 0 (no cache,
     or an empty one) is a **prefill**: the prompt pass of a decode, or any plain full forward. A
     pass that extends a cache is a **decode** step (``StepInfo.step`` = 1, 2, ... after its
-    prefill). The past length comes from the cache argument (``cache`` / ``past_key_values``), or
-    else from ``attention_mask`` being longer than the inputs. ``phase="prefill"`` acts on prefill
+    prefill). The past length comes from the cache argument (under the name the installed
+    transformers gives it, see :mod:`interp.hf_compat`), or else from ``attention_mask`` being
+    longer than the inputs. ``phase="prefill"`` acts on prefill
     passes only; ``phase="every_step"`` on every pass. A hooked module that runs outside the
     decoder counts as a prefill of its own length.
 
@@ -40,12 +41,27 @@ Collecting activations over many forward passes (what ``interp.activations`` bui
 
 ``capture(..., on_record=store.append, keep=False)`` streams each :class:`CaptureRecord` to a
 callback instead of keeping it, so memory stays bounded over long runs.
+
+Batches (several episodes in one pass, e.g. ``TinyVLAAdapter.act_batch``)
+    Positions are per row, in each row's own sequence: what they would be in that row's batch-1
+    pass. The tracker reads each pass's ``position_ids`` and ``attention_mask`` (a batch whose
+    instructions differ in length is right-padded inside the instruction segment: pads are masked
+    and skipped by the position ids), and named positions read the ``[B, T]`` masks of
+    ``adapter.last_inputs``. Padding belongs to no position (not even ``"all"``). Where rows
+    differ, a callback is called once per group of rows that share their selection (and, for
+    captures and replacements, their absolute positions), with those rows' activations
+    ``[b, T, W]`` and a :class:`StepInfo` whose ``offset`` / ``positions`` are theirs and whose
+    ``rows`` names them; its result is written back to those rows only. A batch-1 pass, or one
+    whose rows are alike, is one call with ``rows=None``, as before.
+    :func:`restrict_rows` scopes every hook context entered inside it to the rows a
+    :class:`RowScope` names (updated by the batching runner before each call), so a batch can mix
+    interventions: each acts on its own episodes' rows and leaves the others untouched.
 """
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import ExitStack, contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, ContextManager, Literal, Union
 
 import torch
@@ -53,7 +69,8 @@ from torch import nn
 from torch.utils.hooks import RemovableHandle
 
 from interp.adapters.base import POSITION_KINDS, VLAAdapter, get_path
-from steering.errors import ModelError, VlaSteerError
+from interp.hf_compat import CACHE_NAMES, passed_cache
+from vla_steer.errors import ModelError, VlaSteerError
 
 SiteKind = Literal["resid", "ffn", "attn"]
 Phase = Literal["prefill", "every_step"]
@@ -100,12 +117,81 @@ class StepInfo:
     ``phase``: "prefill" or "decode"; ``offset``: absolute position of the pass's first token
     (0 at a prefill); ``step``: 0 at a prefill, k at the k-th decode step after it;
     ``forward_index``: decoder passes seen by this context before this one.
+    In a batch whose rows differ (see the module docstring): ``rows``, the batch rows the
+    callback's activation holds (None: every row), ``offset`` their own past length and
+    ``positions`` the absolute positions (long ``[n]``) of the selection in their sequences.
     """
 
     phase: Literal["prefill", "decode"]
     offset: int
     step: int
     forward_index: int
+    rows: torch.Tensor | None = field(default=None, compare=False)
+    positions: torch.Tensor | None = field(default=None, compare=False)
+
+
+@dataclass(frozen=True)
+class RowLayout:
+    """Where each row's tokens sit in one batched pass: ``positions`` long ``[B, t]``, the absolute
+    position of each local index in the row's own sequence, and ``valid`` bool ``[B, t]`` (False
+    at padding)."""
+
+    positions: torch.Tensor
+    valid: torch.Tensor
+
+
+def row_layout(args: tuple, kwargs: Mapping[str, Any], offset: int) -> RowLayout | None:
+    """The per-row layout of a decoder call, or None when every row's positions are
+    ``offset .. offset + t - 1`` and none is padding (batch 1, or a batch without padding)."""
+    inputs = next((v for v in (kwargs.get("inputs_embeds"), kwargs.get("input_ids"), args[0] if args else None)
+                   if isinstance(v, torch.Tensor) and v.ndim >= 2), None)
+    if inputs is None:
+        return None
+    batch, length = int(inputs.shape[0]), int(inputs.shape[1])
+    mask, given = kwargs.get("attention_mask"), kwargs.get("position_ids")
+    valid = positions = None
+    if isinstance(mask, torch.Tensor) and mask.ndim == 2 and mask.shape[1] >= length:
+        current = mask[:, mask.shape[1] - length:].bool()
+        if not bool(current.all()):
+            valid = current
+    default = torch.arange(offset, offset + length, device=inputs.device)
+    if isinstance(given, torch.Tensor) and given.ndim == 2 and given.shape[-1] == length:
+        if not bool((given == default).all()):
+            positions = given
+    if valid is None and positions is None:
+        return None
+    positions = (default if positions is None else positions).expand(batch, length)
+    valid = torch.ones(batch, length, dtype=torch.bool, device=inputs.device) if valid is None else valid
+    return RowLayout(positions.cpu(), valid.expand(batch, length).cpu())
+
+
+class RowScope:
+    """The rows of a batched pass that hook contexts entered under :func:`restrict_rows` act on.
+
+    ``rows``: indices into the batch (None: every row; empty: none). Whoever batches the calls
+    sets it before each call; a scope is read at every pass, never cached across calls."""
+
+    def __init__(self, rows: Sequence[int] | torch.Tensor | None = None) -> None:
+        self.set(rows)
+
+    def set(self, rows: Sequence[int] | torch.Tensor | None) -> None:
+        self.rows = None if rows is None else torch.as_tensor(rows, dtype=torch.long).flatten()
+
+
+#: The adapter attribute :func:`restrict_rows` sets while it is active.
+_SCOPE_ATTRIBUTE = "_hook_row_scope"
+
+
+@contextmanager
+def restrict_rows(adapter: VLAAdapter, scope: RowScope) -> Iterator[RowScope]:
+    """Every hook context entered inside this block acts only on the rows ``scope`` names, for its
+    whole life (it keeps the scope after this block ends); the block itself registers nothing."""
+    previous = getattr(adapter, _SCOPE_ATTRIBUTE, None)
+    setattr(adapter, _SCOPE_ATTRIBUTE, scope)
+    try:
+        yield scope
+    finally:
+        setattr(adapter, _SCOPE_ATTRIBUTE, previous)
 
 
 def _input_length(args: tuple, kwargs: Mapping[str, Any]) -> int | None:
@@ -115,12 +201,14 @@ def _input_length(args: tuple, kwargs: Mapping[str, Any]) -> int | None:
     return None
 
 
-def past_length(args: tuple, kwargs: Mapping[str, Any]) -> int:
-    """Tokens already in the KV cache when the decoder is called with ``args`` / ``kwargs``."""
-    for name in ("cache", "past_key_values"):
-        cache = kwargs.get(name)
-        if cache is None:
-            continue
+def past_length(args: tuple, kwargs: Mapping[str, Any], module: nn.Module | None = None) -> int:
+    """Tokens already in the KV cache when the decoder ``module`` is called with ``args`` / ``kwargs``
+    (the cache is read under the name ``module``'s forward gives it; any known name without one)."""
+    if module is not None:
+        cache = passed_cache(module, kwargs)
+    else:
+        cache = next((kwargs[name] for name in CACHE_NAMES if kwargs.get(name) is not None), None)
+    if cache is not None:
         if hasattr(cache, "get_seq_length"):
             return int(cache.get_seq_length())
         if isinstance(cache, (tuple, list)) and cache and cache[0] is not None:  # legacy tuples
@@ -136,6 +224,7 @@ class StepTracker:
 
     def __init__(self) -> None:
         self.current: StepInfo | None = None
+        self.layout: RowLayout | None = None
         self.forwards = 0
         self._last_step = 0
 
@@ -147,19 +236,22 @@ class StepTracker:
         ]
 
     def _enter(self, module: nn.Module, args: tuple, kwargs: dict) -> None:
-        offset = past_length(args, kwargs)
+        offset = past_length(args, kwargs, module)
         step = 0 if offset == 0 else self._last_step + 1
         self.current = StepInfo("prefill" if offset == 0 else "decode", offset, step, self.forwards)
+        self.layout = row_layout(args, kwargs, offset)
         self._last_step = step
         self.forwards += 1
 
     def _leave(self, module: nn.Module, args: tuple, output: Any) -> None:
         self.current = None
+        self.layout = None
 
     def info(self) -> StepInfo:
         if self.current is not None:
             return self.current
         self.forwards += 1  # a hooked module called on its own: a full pass of its own length
+        self.layout = None
         return StepInfo("prefill", 0, 0, self.forwards - 1)
 
 
@@ -202,12 +294,96 @@ class PositionResolver:
         else:
             self.name, self.explicit = None, _explicit_positions(spec)
         self._cache: tuple[tuple[int, int], Selection | None] | None = None
+        self._groups: tuple[tuple, list[tuple[Selection, StepInfo]]] | None = None
 
     def select(self, info: StepInfo, length: int) -> Selection | None:
+        """The selection of a pass whose rows are alike (batch 1, or no padding)."""
         key = (info.forward_index, length)
         if self._cache is None or self._cache[0] != key:
             self._cache = (key, self._resolve(info, length))
         return self._cache[1]
+
+    def groups(self, info: StepInfo, layout: RowLayout | None, batch: int, length: int,
+               scope: RowScope | None = None, by_position: bool = True) -> list[tuple[Selection, StepInfo]]:
+        """(selection, info) per group of rows of one pass, for the rows ``scope`` allows; one
+        group with ``info.rows`` None where every row is alike and allowed. ``by_position``: rows
+        whose selections agree but whose absolute positions differ are separate groups."""
+        scope_rows = None if scope is None or scope.rows is None else scope.rows
+        key = (info.forward_index, length, batch, by_position,
+               None if scope_rows is None else tuple(scope_rows.tolist()))
+        if self._groups is None or self._groups[0] != key:
+            self._groups = (key, self._group_rows(info, layout, batch, length, scope_rows, by_position))
+        return self._groups[1]
+
+    def _group_rows(self, info: StepInfo, layout: RowLayout | None, batch: int, length: int,
+                    scope_rows: torch.Tensor | None, by_position: bool) -> list[tuple[Selection, StepInfo]]:
+        if layout is None and not self._masks_differ(info, batch, length):
+            selection = self.select(info, length)
+            if selection is None:
+                return []
+            if scope_rows is None:
+                return [(selection, info)]
+            rows = scope_rows[scope_rows < batch]
+            if rows.numel() == 0:
+                return []
+            return [(selection, info if rows.numel() == batch and bool((rows == torch.arange(batch)).all())
+                     else replace(info, rows=rows))]
+        chosen = self._row_masks(info, layout, batch, length)            # bool [B, t]
+        if chosen is None:
+            return []
+        absolute = _absolute_positions(info, layout, batch, length)
+        allowed = set(range(batch)) if scope_rows is None else set(scope_rows.tolist())
+        found: dict[tuple, list[int]] = {}
+        for row in range(batch):
+            if row not in allowed or not bool(chosen[row].any()):
+                continue
+            local = chosen[row].nonzero(as_tuple=False).flatten()
+            key = (tuple(local.tolist()), tuple(absolute[row, local].tolist()) if by_position else ())
+            found.setdefault(key, []).append(row)
+        out = []
+        for (local, _), rows in found.items():
+            local_t = torch.tensor(local, dtype=torch.long)
+            selection = _as_selection(local_t)
+            row_t = torch.tensor(rows, dtype=torch.long)
+            if by_position:
+                positions = absolute[rows[0], local_t].clone()
+                offset = int(absolute[rows[0], 0]) if info.phase == "decode" else 0
+            else:
+                positions, offset = None, info.offset
+            whole = len(rows) == batch
+            if whole and (positions is None or bool((positions == local_t + info.offset).all())):
+                out.append((selection, info))
+            else:
+                out.append((selection, replace(info, offset=offset, rows=None if whole else row_t,
+                                               positions=positions)))
+        return out
+
+    def _masks_differ(self, info: StepInfo, batch: int, length: int) -> bool:
+        """True when a named prefill selection reads ``[B, T]`` masks whose rows differ."""
+        if self.explicit is not None or info.phase != "prefill" or self.name in ("all", "last") or batch == 1:
+            return False
+        mask = self._prefill_mask(length)
+        return mask.ndim == 2 and not bool((mask == mask[:1]).all())
+
+    def _row_masks(self, info: StepInfo, layout: RowLayout | None, batch: int, length: int) -> torch.Tensor | None:
+        """bool ``[B, length]``: the local positions each row selects (padding never), None for none."""
+        valid = layout.valid if layout is not None else torch.ones(batch, length, dtype=torch.bool)
+        if self.explicit is not None:
+            return torch.isin(_absolute_positions(info, layout, batch, length), self.explicit) & valid
+        if self.name == "all" or (self.name == "action" and info.phase == "decode"):
+            return valid
+        if self.name == "last":
+            chosen = torch.zeros(batch, length, dtype=torch.bool)
+            chosen[:, -1] = True
+            return chosen & valid
+        if info.phase == "decode":
+            return None
+        mask = self._prefill_mask(length)
+        mask = mask.expand(batch, length) if mask.ndim == 1 else mask
+        if mask.shape[0] != batch:
+            raise ModelError(f"positions {self.name!r}: the last built inputs hold {mask.shape[0]} rows but this pass "
+                             f"has {batch}; build the batch's inputs (act_batch does) or pass an explicit mask")
+        return mask.bool() & valid
 
     def _resolve(self, info: StepInfo, length: int) -> Selection | None:
         if self.explicit is not None:
@@ -219,7 +395,9 @@ class PositionResolver:
             return slice(length - 1, length)
         if info.phase == "decode":
             return None  # instruction / image / state positions live in the cache, not in a step
-        return _as_selection(self._prefill_mask(length).nonzero(as_tuple=False).flatten())
+        mask = self._prefill_mask(length)
+        mask = mask[0] if mask.ndim == 2 else mask       # a batch whose rows are alike
+        return _as_selection(mask.nonzero(as_tuple=False).flatten())
 
     def _prefill_mask(self, length: int) -> torch.Tensor:
         inputs = self.adapter.last_inputs
@@ -231,11 +409,21 @@ class PositionResolver:
             )
         if self.name == "action" and "action" not in inputs.masks:
             return torch.zeros(length, dtype=torch.bool)  # a prompt before decoding holds no action yet
-        return inputs.mask(self.name)
+        return inputs.mask(self.name)                     # [T], or [B, T] for a batch (rows may differ)
+
+
+def _absolute_positions(info: StepInfo, layout: RowLayout | None, batch: int, length: int) -> torch.Tensor:
+    """long ``[B, length]``: each row's absolute position of every local index of the pass."""
+    if layout is not None:
+        return layout.positions
+    return torch.arange(info.offset, info.offset + length).expand(batch, length)
 
 
 def absolute_positions(selection: Selection, info: StepInfo) -> torch.Tensor:
-    """Absolute sequence positions (long ``[n]``) of a selection made in the pass ``info``."""
+    """Absolute sequence positions (long ``[n]``) of a selection made in the pass ``info``
+    (in a batch, those of the rows ``info.rows``)."""
+    if info.positions is not None:
+        return info.positions
     if isinstance(selection, slice):
         return torch.arange(selection.start + info.offset, selection.stop + info.offset)
     return selection + info.offset
@@ -289,22 +477,41 @@ def _check_phase(phase: str) -> None:
 
 @contextmanager
 def hook_sites(adapter: VLAAdapter, site_list: Sequence[Site], callback: SiteCallback,
-               positions: Positions = "all", phase: Phase = "every_step") -> Iterator[StepTracker]:
+               positions: Positions = "all", phase: Phase = "every_step",
+               per_row_positions: bool = True) -> Iterator[StepTracker]:
     """Call ``callback`` on each site's activation at the selected positions of each pass of the
     chosen phase; its return value (if not None) replaces the activation. The general primitive
-    behind :func:`capture` and the interventions. Yields the pass tracker."""
+    behind :func:`capture` and the interventions. Yields the pass tracker.
+
+    In a batch whose rows differ the callback is called per group of rows (module docstring);
+    ``per_row_positions=False`` groups rows by their local selection only (for callbacks that
+    ignore ``info.offset`` / ``info.positions``: fewer calls). Under :func:`restrict_rows`, only
+    the scope's rows."""
     _check_phase(phase)
     resolver = PositionResolver(adapter, positions)
     modules = [(site, site_module(adapter, site)) for site in site_list]  # fail before registering
     tracker = StepTracker()
+    scope: RowScope | None = getattr(adapter, _SCOPE_ATTRIBUTE, None)
 
     def runner(site: Site) -> Callable[[torch.Tensor], torch.Tensor | None]:
         def run(activation: torch.Tensor) -> torch.Tensor | None:
             info = tracker.info()
             if phase == "prefill" and info.phase != "prefill":
                 return None
-            selection = resolver.select(info, int(activation.shape[-2]))
-            return None if selection is None else callback(site, activation, selection, info)
+            batch = int(activation.shape[0]) if activation.ndim >= 3 else 1
+            groups = resolver.groups(info, tracker.layout, batch, int(activation.shape[-2]), scope,
+                                     per_row_positions)
+            if len(groups) == 1 and groups[0][1].rows is None:
+                selection, pass_info = groups[0]
+                return callback(site, activation, selection, pass_info)
+            out = None
+            for selection, group_info in groups:      # rows that differ: each group on its own rows
+                rows = group_info.rows.to(activation.device)
+                new = callback(site, activation.index_select(0, rows), selection, group_info)
+                if new is not None:
+                    out = activation.clone() if out is None else out
+                    out[rows] = new.to(out.dtype)
+            return out
         return run
 
     handles: list[RemovableHandle] = []
@@ -340,6 +547,7 @@ class CaptureRecord:
     info: StepInfo
     positions: torch.Tensor
     value: torch.Tensor
+    rows: torch.Tensor | None = None     # the batch rows ``value`` holds (None: every row of the pass)
 
 
 @dataclass
@@ -373,7 +581,7 @@ def capture(adapter: VLAAdapter, site_list: Sequence[Site], positions: Positions
 
     def record(site: Site, activation: torch.Tensor, selection: Selection, info: StepInfo) -> None:
         value = activation.detach()[:, selection].to(device=device, dtype=dtype or activation.dtype, copy=True)
-        rec = CaptureRecord(site, info, absolute_positions(selection, info), value)
+        rec = CaptureRecord(site, info, absolute_positions(selection, info), value, info.rows)
         if on_record is not None:
             on_record(rec)
         if keep:
@@ -433,7 +641,8 @@ def override_neurons(adapter: VLAAdapter, neurons: Mapping[int, Sequence[int]], 
     def override(site: Site, activation: torch.Tensor, selection: Selection, info: StepInfo) -> torch.Tensor:
         return write_positions(activation, selection, value, columns[site.layer].to(activation.device))
 
-    with hook_sites(adapter, sites("ffn", sorted(columns), group), override, positions, phase):
+    with hook_sites(adapter, sites("ffn", sorted(columns), group), override, positions, phase,
+                    per_row_positions=False):
         yield
 
 
@@ -456,7 +665,7 @@ def add_vector(adapter: VLAAdapter, site: Site, vector: torch.Tensor | Sequence[
         shifted = activation[:, selection] + delta.to(device=activation.device, dtype=activation.dtype)
         return write_positions(activation, selection, shifted)
 
-    with hook_sites(adapter, [site], add, positions, phase):
+    with hook_sites(adapter, [site], add, positions, phase, per_row_positions=False):
         yield
 
 

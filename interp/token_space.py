@@ -24,7 +24,7 @@ from __future__ import annotations
 import difflib
 import math
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,8 +34,8 @@ import torch
 
 from interp.adapters.base import VLAAdapter
 from interp.value_vectors import TopTokens, model_summary, project_value_vectors, token_strings
-from steering.errors import ModelError, VlaSteerError
-from steering.files import atomic_path, provenance, save_figure
+from vla_steer.errors import ModelError, VlaSteerError
+from vla_steer.files import atomic_path, provenance, save_figure
 
 METHODS: tuple[str, ...] = ("kmeans", "knn", "random")
 DEFAULT_EMBED_TOP_K = 5
@@ -255,9 +255,12 @@ def find_cluster(adapter: VLAAdapter, concept: str | Sequence[str] | None, metho
                  size: int | None = 10, layers: str | Sequence[int] = "full", seed: int = 0,
                  top_k: int = DEFAULT_EMBED_TOP_K, n_clusters: int = DEFAULT_N_CLUSTERS,
                  final_norm: bool = False, like: NeuronCluster | None = None, top: TopTokens | None = None,
-                 source: str | Path | None = None, group: str | None = None) -> ConceptSearch:
+                 source: str | Path | None = None, group: str | None = None,
+                 progress: Callable[[str], object] | None = None) -> ConceptSearch:
     """Choose a concept's neurons by ``method`` (see the module docstring). ``top``: a projection
-    to reuse (e.g. :func:`interp.value_vectors.read_top_tokens`); otherwise one is computed."""
+    to reuse (e.g. :func:`interp.value_vectors.read_top_tokens`); otherwise one is computed.
+    ``progress(stage)`` is called as each stage starts (the CLI shows it)."""
+    stage = progress or (lambda _stage: None)
     if method not in METHODS:
         raise VlaSteerError(f"unknown method {method!r}; expected one of: {', '.join(METHODS)}")
     if method != "random" and concept is None:
@@ -270,10 +273,14 @@ def find_cluster(adapter: VLAAdapter, concept: str | Sequence[str] | None, metho
     chosen_layers = sorted(like.by_layer()) if like is not None else layer_range(layers, spec.n_layers)
     if top is not None and top.d_ffn != spec.d_ffn:
         raise VlaSteerError(f"the given top tokens were projected for d_ffn {top.d_ffn}; this model has {spec.d_ffn}")
-    top = top if top is not None else project_value_vectors(adapter, top_k, final_norm, chosen_layers, group)
+    if top is None:
+        stage(f"projecting the value vectors of {len(chosen_layers)} layers onto the vocabulary")
+        top = project_value_vectors(adapter, top_k, final_norm, chosen_layers, group)
     top = top.subset(np.isin(top.layer, chosen_layers))
+    stage(f"semantic embeddings of {len(top)} neurons")
     embeddings = semantic_embeddings(top, adapter.input_embedding(), top_k)
     cosines = cosine_to(embeddings, concept_vec) if concept_vec is not None else np.full(len(top), np.nan)
+    stage(f"{method} selection" + (f" ({n_clusters} clusters)" if method == "kmeans" else ""))
     rows, labels, label = _select_rows(method, embeddings, cosines, concept_vec, top, size, seed, n_clusters, like)
     parameters = {"size": size, "layers": layers if isinstance(layers, str) else list(layers),
                   "layer_list": chosen_layers, "top_k": top_k, "final_norm": final_norm,
@@ -455,9 +462,11 @@ def cluster_summary(cluster: NeuronCluster, tokens: int = 5) -> str:
 
 # ---- figure -------------------------------------------------------------------------------
 def plot_tsne(search: ConceptSearch, path: Path | str, seed: int = 0, n_clusters: int = DEFAULT_N_CLUSTERS,
-              max_points: int = 2000, max_iter: int = 1000) -> Path:
+              max_points: int = 2000, max_iter: int = 1000, progress: Callable[[str], object] | None = None) -> Path:
     """t-SNE of the semantic embeddings coloured by k-means cluster, chosen neurons marked (the
-    paper's Figure 2). At most ``max_points`` neurons are drawn (the chosen ones always)."""
+    paper's Figure 2). At most ``max_points`` neurons are drawn (the chosen ones always).
+    ``progress(stage)`` is called as each stage starts."""
+
     import matplotlib
 
     matplotlib.use("Agg")
@@ -465,10 +474,13 @@ def plot_tsne(search: ConceptSearch, path: Path | str, seed: int = 0, n_clusters
     from sklearn.manifold import TSNE
     from threadpoolctl import threadpool_limits
 
+    stage = progress or (lambda _stage: None)
     labels = search.labels
     if labels is None:
+        stage(f"k-means colours ({min(n_clusters, len(search.top))} clusters of {len(search.top)} neurons)")
         labels, _ = kmeans_labels(search.embeddings, min(n_clusters, len(search.top)), seed)
     rows = _figure_rows(len(search.top), search.selected_rows, max_points, seed)
+    stage(f"t-SNE of {len(rows)} neurons ({max_iter} iterations)")
     unit = torch.nn.functional.normalize(search.embeddings[rows], dim=1, eps=1e-12).numpy()
     perplexity = float(min(30.0, max(2.0, (len(rows) - 1) / 3)))
     # One OpenMP thread: at <= a few thousand points Barnes-Hut's per-iteration work is smaller than
@@ -480,8 +492,9 @@ def plot_tsne(search: ConceptSearch, path: Path | str, seed: int = 0, n_clusters
     ax.scatter(xy[:, 0], xy[:, 1], c=labels[rows], cmap="tab20", s=8, alpha=0.7, linewidths=0)
     ax.scatter(xy[chosen, 0], xy[chosen, 1], facecolors="none", edgecolors="black", s=40, linewidths=1.0,
                label=f"{search.cluster.concept or 'random'} ({search.cluster.method}, {int(chosen.sum())} neurons)")
-    ax.set(title=f"semantic embeddings of FFN value vectors ({len(rows)} neurons), k-means colours",
-           xticks=[], yticks=[])
+    # Two lines: as one line the title is wider than the figure and was cut off at both ends.
+    ax.set_title(f"semantic embeddings of FFN value vectors\n({len(rows)} neurons, k-means colours)", fontsize=10)
+    ax.set(xticks=[], yticks=[])
     ax.legend(loc="best", fontsize=8)
     fig.tight_layout()
     return save_figure(fig, path)

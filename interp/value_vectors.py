@@ -25,8 +25,8 @@ import numpy as np
 import torch
 
 from interp.adapters.base import VLAAdapter
-from steering.errors import ModelError, VlaSteerError
-from steering.files import atomic_path, provenance, save_figure, write_json_atomic
+from vla_steer.errors import ModelError, VlaSteerError
+from vla_steer.files import atomic_path, provenance, save_figure, write_json_atomic
 
 DEFAULT_TOP_K = 10
 #: Bytes of fp32 logits one projection batch may hold (batch_rows x vocab x 4).
@@ -178,11 +178,13 @@ def plot_action_fraction(stats: dict[str, Any], path: Path | str, title: str = "
 
     layers = [row["layer"] for row in stats["per_layer"]]
     fractions = [row["fraction"] for row in stats["per_layer"]]
-    fig, ax = plt.subplots(figsize=(max(4.0, 0.25 * len(layers) + 2), 3.2))
+    fig, ax = plt.subplots(figsize=(max(4.5, 0.25 * len(layers) + 2), 3.4))
     ax.bar(layers, fractions, color="#4C72B0")
     ax.axhline(stats["overall_fraction"], color="#C44E52", ls="--", lw=1, label=f"overall {stats['overall_fraction']:.2f}")
-    ax.set(xlabel="layer", ylabel="fraction of value vectors", ylim=(0, 1),
-           title=title or f"value vectors dominated by action tokens (top-{stats['top_k']})")
+    ax.set(xlabel="layer", ylabel="fraction of value vectors", ylim=(0, 1), xticks=layers)
+    # Two lines: on one, the default title is wider than a 4-layer figure and was cut off.
+    ax.set_title(title or f"value vectors dominated by action tokens\n(more than {stats['threshold']:.0%} of "
+                 f"the top-{stats['top_k']} tokens are action bins)", fontsize=10)
     ax.legend(loc="upper left", fontsize=8)
     fig.tight_layout()
     return save_figure(fig, path)

@@ -6,14 +6,14 @@ One file per (task, style), as LIBERO keeps one file per task. Episode i of a fi
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator
+from typing import Any, Callable, Iterator
 
 import numpy as np
 
 from rollouts import tasks as T
-from steering.files import write_json_atomic
+from vla_steer.files import write_json_atomic
 
 SUITE_EPISODES = 30          # per (task, style) in the default training suite
 SUITE_IMAGE_SIZE = 64        # the tiny VLA's input size; keeps the suite at a few hundred MB
@@ -138,35 +138,107 @@ def _collect_in_worker(job: CollectJob) -> tuple[str, int]:
     return str(job.out), job.episodes
 
 
+SUITE_MANIFEST = "suite.json"
+
+
+@dataclass
+class SuiteResult:
+    """What `collect_suite` did: every file of the suite, those it wrote and those already complete."""
+
+    files: list[Path]
+    written: list[Path] = field(default_factory=list)
+    skipped: list[Path] = field(default_factory=list)
+    manifest: Path | None = None
+
+    def describe(self) -> str:
+        return f"{len(self.skipped)} files already complete, wrote {len(self.written)}"
+
+
+def _recorded(job: CollectJob) -> dict[str, Any] | None:
+    """The settings an existing file was collected with, or None if it must be collected (again):
+    missing, or unreadable / not a complete LIBERO file (writes are atomic, so that is foreign)."""
+    from rollouts.datasets import DatasetError, open_demos
+
+    if not job.out.exists():
+        return None
+    try:
+        with open_demos(job.out) as demos:
+            demos.validate()
+            kwargs = demos.env_args.get("env_kwargs", {})
+            made = demos._json_attr("vla_steer_provenance", required=False)
+            return {"episodes": len(demos), "task": kwargs.get("task"), "style": kwargs.get("style"),
+                    "image_size": kwargs.get("image_size"), "seed": made.get("seed"),
+                    "perturb_fraction": made.get("perturb_fraction"), "only_successes": made.get("only_successes")}
+    except DatasetError:
+        return None
+
+
+def _wanted(job: CollectJob) -> dict[str, Any]:
+    return {"episodes": job.episodes, "task": job.task, "style": job.style, "image_size": job.image_size,
+            "seed": job.seed, "perturb_fraction": job.perturb_fraction, "only_successes": True}
+
+
+def _check_manifest(out_dir: Path, manifest: dict[str, Any]) -> None:
+    """A suite directory holds one suite: its suite.json must agree with this run's settings."""
+    import json
+
+    from vla_steer.files import RunMismatchError
+
+    path = out_dir / SUITE_MANIFEST
+    if not path.is_file():
+        return
+    try:
+        existing = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise RunMismatchError(f"{path}: not valid JSON ({err}); pass --overwrite to collect the suite again") from None
+    for key in ("episodes_per_file", "seed", "image_size", "perturb_fraction"):
+        if existing.get(key, "(not recorded)") != manifest[key]:
+            raise RunMismatchError(f"{path}: this directory holds a suite collected with {key} "
+                                   f"{existing.get(key, '(not recorded)')!r}, this run asks for {manifest[key]!r}; "
+                                   "pass --overwrite to collect it again, or use another --out")
+
+
 def collect_suite(out_dir: Path, episodes: int = SUITE_EPISODES, seed: int = 0, workers: int = 2,
                   image_size: int = SUITE_IMAGE_SIZE, quiet: bool = False,
-                  perturb_fraction: float = SUITE_PERTURB_FRACTION) -> list[Path]:
-    """Collect the default suite with a process pool; files already complete are kept (resume)."""
+                  perturb_fraction: float = SUITE_PERTURB_FRACTION, overwrite: bool = False) -> SuiteResult:
+    """Collect the default suite with a process pool; files already complete are kept (resume).
+
+    A file is kept only if it was collected with this run's settings (episodes, image size, seed,
+    perturbation share, task, style); a file or suite.json with others raises RunMismatchError
+    naming the file and key, unless ``overwrite`` (collect every file again).
+    """
     from multiprocessing import get_context
 
     from tqdm import tqdm
 
-    from rollouts.datasets import DatasetError, validate_demos
+    from vla_steer.files import RunMismatchError
 
-    jobs = suite_jobs(Path(out_dir), episodes, seed, image_size, perturb_fraction)
-    todo = []
-    for job in jobs:
-        try:
-            if job.out.exists() and len(validate_demos(job.out)) == job.episodes:
-                continue                            # finished by an earlier run
-        except DatasetError:
-            pass                                    # unreadable: collect it again
-        todo.append(job)
-    bar = tqdm(total=sum(j.episodes for j in jobs), initial=sum(j.episodes for j in jobs if j not in todo),
-               desc="collect suite", unit="ep", disable=quiet)
-    with get_context("spawn").Pool(max(1, workers)) as pool:
-        for path, n in pool.imap_unordered(_collect_in_worker, todo):
-            bar.update(n)
-            bar.set_postfix_str(Path(path).name)
-    bar.close()
+    out_dir = Path(out_dir)
+    jobs = suite_jobs(out_dir, episodes, seed, image_size, perturb_fraction)
     manifest = {"episodes_per_file": episodes, "seed": seed, "image_size": image_size,
                 "perturb_fraction": perturb_fraction,
                 "files": [{"file": j.out.name, "task": j.task, "style": j.style, "seed": j.seed,
                            "instruction": j.instruction} for j in jobs]}
-    write_json_atomic(Path(out_dir) / "suite.json", manifest)
-    return [j.out for j in jobs]
+    if not overwrite:
+        _check_manifest(out_dir, manifest)
+    todo = []
+    for job in jobs:
+        recorded = None if overwrite else _recorded(job)
+        if recorded is None:
+            todo.append(job)
+            continue
+        for key, value in _wanted(job).items():
+            if recorded[key] != value:
+                raise RunMismatchError(
+                    f"{job.out}: collected with {key} {recorded[key]!r}, this run asks for {value!r}; pass "
+                    "--overwrite to collect the suite again, or use another --out")
+    bar = tqdm(total=sum(j.episodes for j in jobs), initial=sum(j.episodes for j in jobs if j not in todo),
+               desc="collect suite", unit="ep", disable=quiet)
+    if todo:                                        # a rerun with every file complete starts no workers
+        with get_context("spawn").Pool(max(1, min(workers, len(todo)))) as pool:
+            for path, n in pool.imap_unordered(_collect_in_worker, todo):
+                bar.update(n)
+                bar.set_postfix_str(Path(path).name)
+    bar.close()
+    path = write_json_atomic(out_dir / SUITE_MANIFEST, manifest)
+    return SuiteResult([j.out for j in jobs], [j.out for j in todo], [j.out for j in jobs if j not in todo], path)

@@ -27,8 +27,8 @@ from typing import Any
 import h5py
 import numpy as np
 
-from steering.errors import DatasetError
-from steering.files import atomic_path, toolkit_version
+from vla_steer.errors import DatasetError
+from vla_steer.files import atomic_path, toolkit_version
 
 # --- schema constants: the exact LIBERO key sets ------------------------------------------------
 LIBERO_DATA_ATTRS: tuple[str, ...] = ("problem_info", "env_args", "bddl_file_content", "num_demos", "total")
@@ -40,6 +40,8 @@ LIBERO_OBS_KEYS: tuple[str, ...] = LIBERO_IMAGE_KEYS + (
     "ee_pos", "ee_ori", "ee_states", "gripper_states", "joint_states",
 )
 ACTION_DIM = 7
+# Joint-name prefixes of the robot in our scene and in LIBERO's robosuite XML (not task objects).
+ROBOT_JOINT_PREFIXES = ("robot", "gripper", "mount")
 
 # EpisodeRecord field -> per-demo attribute name (names LIBERO never uses).
 VLA_STEER_DEMO_ATTRS: dict[str, str] = {
@@ -498,3 +500,10 @@ def render_demo_gif(path: Path | str, demo: str | int, out: Path | str, camera: 
         if len(frames) == 0:
             raise stored._fail(f"obs/{camera}", "expected at least one frame, got none")
     return write_gif(frames, out, fps=fps, scale=scale)
+
+
+def env_observation(agent: np.ndarray, wrist: np.ndarray, state: np.ndarray) -> dict[str, np.ndarray]:
+    """The env's observation names; robot_states = gripper qpos 2 + eef pos 3 + eef quat 4."""
+    state = np.asarray(state, dtype=np.float64)
+    return {"agentview_image": agent, "robot0_eye_in_hand_image": wrist, "robot_states": state,
+            "robot0_gripper_qpos": state[:2], "robot0_eef_pos": state[2:5], "robot0_eef_quat": state[5:9]}

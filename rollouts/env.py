@@ -11,6 +11,7 @@ handles on write and read.
 """
 from __future__ import annotations
 
+import atexit
 import os
 import weakref
 from importlib import resources
@@ -90,9 +91,11 @@ class TabletopEnv(gym.Env):
         return self.render_camera("agentview")
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        """Free the renderer's GL context (rendering again opens a new one); safe to call twice."""
+        renderer, self._renderer = self._renderer, None
+        _OPEN_RENDERERS.discard(self)
+        if renderer is not None:
+            renderer.close()
 
     # ----- LIBERO-style state access ---------------------------------------------------------
     def get_sim_state(self) -> np.ndarray:
@@ -156,8 +159,7 @@ class TabletopEnv(gym.Env):
     def render_camera(self, camera: str) -> np.ndarray:
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
-            # Close the GL context at exit while EGL is still loaded (not in interpreter teardown).
-            weakref.finalize(self, _close_quietly, self._renderer)
+            _track_renderer(self)
         self._update_burner_colour()
         self._renderer.update_scene(self.data, camera=camera)
         return self._renderer.render().copy()
@@ -214,12 +216,29 @@ class TabletopEnv(gym.Env):
         mujoco.mj_forward(self.model, self.data)
 
 
-def _close_quietly(renderer) -> None:
-    """At exit the EGL display may already be gone; the context dies with the process anyway."""
-    try:
-        renderer.close()
-    except Exception:  # noqa: BLE001 - nothing useful to report while the interpreter exits
-        pass
+# Envs whose renderer is open. MuJoCo's EGL backend registers `eglTerminate` with atexit when it
+# makes its first context; a renderer still open after that (an env a test, a worker dict or a
+# crashed command still holds) fails to free its context and MuJoCo's `Renderer.__del__` prints an
+# "Exception ignored ... EGLError" traceback at exit. So the first renderer also registers
+# `close_renderers` with atexit: registered later, it runs earlier (atexit is LIFO), while the EGL
+# display is still alive. Callers should still close their envs (`env.close()`, `with env:`).
+_OPEN_RENDERERS: "weakref.WeakSet[TabletopEnv]" = weakref.WeakSet()
+_EXIT_HOOK: list[bool] = []
+
+
+def _track_renderer(env: "TabletopEnv") -> None:
+    _OPEN_RENDERERS.add(env)
+    if not _EXIT_HOOK:                    # after mujoco.Renderer(): EGL's own atexit hook exists now
+        atexit.register(close_renderers)
+        _EXIT_HOOK.append(True)
+
+
+def close_renderers() -> int:
+    """Close every TabletopEnv renderer still open in this process; returns how many were."""
+    envs = list(_OPEN_RENDERERS)
+    for env in envs:
+        env.close()
+    return len(envs)
 
 
 # The gripper frame is world-aligned (no rotation joints): identity quaternion, robosuite's xyzw order.

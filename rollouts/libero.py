@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from steering.errors import UnknownNameError, VlaSteerError
+from vla_steer.errors import UnknownNameError, VlaSteerError
 
 SUITE_MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520,
                    "libero_90": 400}

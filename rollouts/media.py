@@ -6,8 +6,8 @@ from typing import Sequence
 
 import numpy as np
 
-from steering.errors import VlaSteerError
-from steering.files import atomic_path
+from vla_steer.errors import VlaSteerError
+from vla_steer.files import atomic_path
 
 
 def write_gif(frames: Sequence[np.ndarray] | np.ndarray, out: Path | str, fps: int = 20, scale: int = 1) -> Path:

@@ -3,11 +3,17 @@
 Displacement per step is measured on the end effector's actual path (||p_{t+1} - p_t||), which is
 what a person watching the robot sees; Häon et al.'s action-space proxy (mean |a[:3]|) is reported
 beside it. Success is summarised with a 95 % Wilson interval, means with a seeded bootstrap.
+Paired comparisons report what small samples support and n/a (with the reason) for the rest:
+the t-test, d_z and the bootstrap interval need two pairs whose differences vary; the Wilcoxon
+signed-rank test uses its exact null distribution (ties included) up to 200 nonzero pairs.
+
+Every comparison also states its minimum detectable effect (MDE) at 80 % power, two-sided
+alpha 0.05, for its N: what a null result could have found (:data:`MDE_METHODS`).
 """
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -49,9 +55,10 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
 
 def bootstrap_mean_ci(values: Sequence[float], seed: int = 0, resamples: int = 2000,
                       level: float = 0.95) -> tuple[float, float]:
-    """Percentile bootstrap interval of the mean."""
+    """Percentile bootstrap interval of the mean; (nan, nan) for fewer than two values, whose
+    every resample is the same (an interval of zero width would read as certainty)."""
     values = np.asarray(values, dtype=np.float64)
-    if len(values) == 0:
+    if len(values) < 2:
         return (math.nan, math.nan)
     rng = np.random.default_rng(seed)
     means = values[rng.integers(0, len(values), size=(resamples, len(values)))].mean(axis=1)
@@ -75,9 +82,152 @@ def summarize(episodes: Sequence[dict], seed: int = 0) -> dict:
 
 
 # ----- paired comparisons between conditions (episode i of each condition shares its seed) --------
+ALPHA = 0.05                 # the level every "significant" flag and report colour uses
+EXACT_WILCOXON_MAX_N = 200   # above this many nonzero differences, the normal approximation
+POWER = 0.80                 # the power every minimum detectable effect is stated at
+#: How each minimum detectable effect is computed (summary.json carries this under "power").
+MDE_METHODS = {
+    "displacement": "paired t-test, two-sided alpha 0.05, power 0.80: the true mean paired difference whose "
+                    "noncentral-t power (df N-1, noncentrality delta*sqrt(N)/SD) is 0.80, with SD the "
+                    "observed standard deviation of the N paired differences; relative: over the control mean",
+    "success": "two-proportion test, two-sided alpha 0.05, power 0.80, N episodes per condition, by the "
+               "arcsine (Cohen's h) normal approximation at the control's observed success rate: the "
+               "smallest rise and fall of the success rate it detects (None where the rate cannot move "
+               "that way). Conservative for paired seeds, whose outcomes correlate positively",
+}
+
+
+def paired_mde(sd: float, n: int, alpha: float = ALPHA, power: float = POWER) -> float:
+    """Minimum detectable mean paired difference of a two-sided paired t-test at ``alpha`` with
+    ``power``, for ``n`` pairs whose differences have standard deviation ``sd``: the delta whose
+    exact power under the noncentral t distribution (df n-1, noncentrality delta*sqrt(n)/sd) is
+    ``power``. nan for n < 2 or an SD that is not positive and finite."""
+    from scipy import optimize, stats
+
+    if n < 2 or not _finite(sd) or sd <= 0:
+        return math.nan
+    df = n - 1
+    critical = float(stats.t.ppf(1 - alpha / 2, df))
+
+    def shortfall(noncentrality: float) -> float:
+        upper = float(stats.nct.sf(critical, df, noncentrality))
+        lower = float(stats.nct.sf(critical, df, -noncentrality))     # P(T < -c), by symmetry
+        return upper + (lower if math.isfinite(lower) else 0.0) - power  # scipy's far tail can read nan
+
+    high = 2 * (critical + float(stats.norm.ppf(power))) + 1
+    while shortfall(high) < 0:                # df 1 has heavy tails: widen the bracket until it holds
+        high *= 2
+    return float(optimize.brentq(shortfall, 0.0, high, xtol=1e-10)) * sd / math.sqrt(n)
+
+
+def proportion_mde(p_control: float, n: int, alpha: float = ALPHA,
+                   power: float = POWER) -> tuple[float | None, float | None]:
+    """(rise, fall): the smallest increase and decrease of a success rate ``p_control`` that a
+    two-sided two-proportion test with ``n`` per group detects at ``power`` (arcsine / Cohen's h
+    normal approximation: ``2 asin sqrt(p1) - 2 asin sqrt(p0) = (z_{1-alpha/2} + z_power) sqrt(2/n)``).
+    None for a direction the rate cannot move that far (past 0 or 1); (None, None) for n < 1."""
+    from scipy import stats
+
+    if n < 1 or not _finite(p_control):
+        return None, None
+    h = float(stats.norm.ppf(1 - alpha / 2) + stats.norm.ppf(power)) * math.sqrt(2.0 / n)
+    phi = math.asin(math.sqrt(min(max(p_control, 0.0), 1.0)))
+    up, down = phi + h / 2, phi - h / 2
+    rise = math.sin(up) ** 2 - p_control if up <= math.pi / 2 else None
+    fall = p_control - math.sin(down) ** 2 if down >= 0 else None
+    return rise, fall
+
+
+def cluster_bootstrap_mean_ci(values: Sequence[float], clusters: Sequence[Any], seed: int = 0,
+                              resamples: int = 2000, level: float = 0.95) -> tuple[float, float]:
+    """Percentile bootstrap interval of the pooled mean, resampling whole clusters (e.g. the demos
+    a set of steps came from) with replacement; each resample's mean is its steps' pooled mean.
+
+    Steps of one demo are not independent; resampling them as if they were gives intervals as
+    narrow as the number of steps allows, not as the number of demos does. Fewer than two
+    clusters give (nan, nan): nothing varies between resamples."""
+    values = np.asarray(values, dtype=np.float64)
+    labels = np.asarray(list(clusters), dtype=object)
+    if len(labels) != len(values):
+        raise ValueError(f"values and clusters must have equal length, got {len(values)} and {len(labels)}")
+    _, index = np.unique(labels.astype(str), return_inverse=True)
+    groups = int(index.max()) + 1 if len(index) else 0
+    if groups < 2:
+        return (math.nan, math.nan)
+    sums = np.bincount(index, weights=values, minlength=groups)
+    counts = np.bincount(index, minlength=groups).astype(np.float64)
+    rng = np.random.default_rng(seed)
+    draws = rng.integers(0, groups, size=(resamples, groups))
+    means = sums[draws].sum(axis=1) / counts[draws].sum(axis=1)
+    tail = (1 - level) / 2
+    return float(np.quantile(means, tail)), float(np.quantile(means, 1 - tail))
+
+
+def _all_equal(values: np.ndarray) -> bool:
+    """True when the values do not vary beyond rounding (relative 1e-9 of their largest magnitude):
+    e.g. differences 0.2 and 0.19999999999999998 are one value, not a variance of 1e-34."""
+    if len(values) == 0:
+        return True
+    return float(np.ptp(values)) <= 1e-9 * float(np.abs(values).max())
+
+
+def wilcoxon_signed_rank(differences: Sequence[float]) -> dict:
+    """Two-sided Wilcoxon signed-rank test of paired differences, exact wherever it can be.
+
+    Zero differences are dropped (Wilcoxon's convention; their count is reported). Without ties
+    among the |differences|, scipy's exact null distribution (``method='exact'``). With ties,
+    scipy's exact method is not exact (it assumes distinct ranks), so the exact conditional null
+    of the mid-rank statistic is computed here: every sign flip is equally likely under H0, and
+    the distribution of the positive-rank sum is convolved rank by rank (doubled mid-ranks are
+    integers). Above ``EXACT_WILCOXON_MAX_N`` nonzero differences, scipy's normal approximation
+    (with its tie correction). ``p`` is nan, with ``reason``, when no difference is nonzero."""
+    from scipy import stats
+
+    d = np.asarray(differences, dtype=np.float64)
+    nonzero = d[d != 0]
+    n = len(nonzero)
+    out: dict[str, Any] = {"nonzero": n, "zeros": int(len(d) - n), "statistic": math.nan, "p": math.nan,
+                           "method": None, "min_attainable_p": min(1.0, 2.0 ** (1 - n)) if n else math.nan,
+                           "reason": None}
+    if n == 0:
+        out["reason"] = (f"all {len(d)} differences are zero" if len(d) else "no pairs")
+        return out
+    ranks = stats.rankdata(np.abs(nonzero))
+    ties = len(np.unique(ranks)) < n
+    out["statistic"] = float(ranks[nonzero > 0].sum())          # W+, the sum of positive ranks
+    if n > EXACT_WILCOXON_MAX_N:
+        out["p"] = float(stats.wilcoxon(nonzero, method="asymptotic").pvalue)
+        out["method"] = "normal approximation"
+        return out
+    if not ties:
+        out["p"] = float(stats.wilcoxon(nonzero, method="exact").pvalue)
+        out["method"] = "exact"
+        return out
+    doubled = np.rint(2 * ranks).astype(np.int64)               # mid-ranks are multiples of 1/2
+    null = np.zeros(int(doubled.sum()) + 1)
+    null[0] = 1.0
+    for w in doubled:                                           # P(sum) after adding rank w with prob 1/2
+        shifted = np.zeros_like(null)
+        shifted[w:] = null[:-w]
+        null = 0.5 * null + 0.5 * shifted
+    observed = int(doubled[nonzero > 0].sum())
+    lower, upper = float(null[:observed + 1].sum()), float(null[observed:].sum())
+    out["p"] = min(1.0, 2 * min(lower, upper))
+    out["method"] = "exact (ties: mid-ranks, conditional)"
+    return out
+
+
 def paired_comparison(treated: Sequence[float], control: Sequence[float], seed: int = 0,
                       resamples: int = 2000) -> dict:
-    """Mean difference with a bootstrap interval over pairs, paired t and Wilcoxon p, Cohen's d_z."""
+    """Mean difference with a bootstrap interval over pairs, paired t and Wilcoxon p, Cohen's d_z.
+
+    A statistic that the data cannot support is nan, and ``unavailable[key]`` says why: the t-test,
+    d_z and the bootstrap interval need at least two pairs whose differences vary (with one pair
+    or zero variance they would read as p = 0, d_z = inf and an interval of zero width); the
+    Wilcoxon test needs a nonzero difference (:func:`wilcoxon_signed_rank`, exact at small n).
+    ``test`` names the test behind ``significant``: the paired t-test where it is defined, else
+    the Wilcoxon test; ``significant`` is true only when that test's p < ALPHA and the interval
+    is defined and excludes zero (see :func:`supports_difference`)."""
     from scipy import stats
 
     t, c = np.asarray(treated, dtype=np.float64), np.asarray(control, dtype=np.float64)
@@ -85,17 +235,55 @@ def paired_comparison(treated: Sequence[float], control: Sequence[float], seed: 
         raise ValueError(f"paired samples must have equal length, got {len(t)} and {len(c)}")
     diff = t - c
     n = len(diff)
-    result = {"n": n, "mean_treated": _mean(t), "mean_control": _mean(c), "mean_difference": _mean(diff),
-              "relative_difference": _mean(diff) / _mean(c) if n and _mean(c) != 0 else math.nan,
-              "difference_ci95": bootstrap_mean_ci(diff, seed, resamples)}
-    sd = float(diff.std(ddof=1)) if n > 1 else 0.0
-    result["cohens_dz"] = _mean(diff) / sd if sd > 0 else (0.0 if _mean(diff) == 0 else math.inf)
-    if n > 1 and sd > 0:
-        result["p_paired_t"] = float(stats.ttest_rel(t, c).pvalue)
-        result["p_wilcoxon"] = float(stats.wilcoxon(diff).pvalue) if np.any(diff != 0) else 1.0
+    mean_diff = float(diff.mean()) if n else math.nan
+    result: dict[str, Any] = {
+        "n": n, "mean_treated": _mean(t), "mean_control": _mean(c), "mean_difference": mean_diff,
+        "relative_difference": mean_diff / _mean(c) if n and _mean(c) != 0 else math.nan}
+    unavailable: dict[str, str] = {}
+    if n < 2:
+        why = f"{n} pair{'' if n == 1 else 's'}: needs at least 2"
+    elif _all_equal(diff):
+        why = f"zero variance: all {n} differences equal {diff[0]:.6g}"
     else:
-        result["p_paired_t"] = result["p_wilcoxon"] = 1.0 if _mean(diff) == 0 else 0.0
+        why = None
+    if why is None:
+        sd = float(diff.std(ddof=1))
+        result["difference_ci95"] = bootstrap_mean_ci(diff, seed, resamples)
+        result["cohens_dz"] = mean_diff / sd
+        result["p_paired_t"] = float(stats.ttest_rel(t, c).pvalue)
+        result["mde80"] = paired_mde(sd, n)
+        control_mean = _mean(c)
+        result["mde80_relative"] = result["mde80"] / abs(control_mean) if control_mean != 0 else math.nan
+    else:
+        result["difference_ci95"] = (math.nan, math.nan)
+        result["cohens_dz"] = result["p_paired_t"] = math.nan
+        result["mde80"] = result["mde80_relative"] = math.nan
+        unavailable.update({"difference_ci95": why, "cohens_dz": why, "p_paired_t": why, "mde80": why})
+    wilcoxon = wilcoxon_signed_rank(diff)
+    result["p_wilcoxon"] = wilcoxon["p"]
+    result["wilcoxon"] = {k: wilcoxon[k] for k in ("method", "statistic", "nonzero", "zeros", "min_attainable_p")}
+    if wilcoxon["reason"]:
+        unavailable["p_wilcoxon"] = wilcoxon["reason"]
+    result["test"] = ("paired_t" if not math.isnan(result["p_paired_t"])
+                      else "wilcoxon" if not math.isnan(result["p_wilcoxon"]) else None)
+    result["unavailable"] = unavailable
+    result["significant"] = supports_difference(result)
     return result
+
+
+def supports_difference(comparison: dict, alpha: float = ALPHA) -> bool:
+    """True when a paired comparison's stated test and its interval both support a difference:
+    the test named by ``test`` gives p < alpha, and the interval is defined and excludes zero."""
+    test = comparison.get("test", "paired_t")            # summaries written before `test` existed: t
+    p = {"paired_t": comparison.get("p_paired_t"), "wilcoxon": comparison.get("p_wilcoxon")}.get(test)
+    ci = comparison.get("difference_ci95") or (math.nan, math.nan)
+    if not _finite(p) or not all(_finite(v) for v in ci):
+        return False
+    return p < alpha and (ci[0] > 0 or ci[1] < 0)
+
+
+def _finite(value: Any) -> bool:
+    return isinstance(value, (int, float)) and math.isfinite(value)
 
 
 def mcnemar_exact(treated: Sequence[bool], control: Sequence[bool]) -> dict:
@@ -105,9 +293,11 @@ def mcnemar_exact(treated: Sequence[bool], control: Sequence[bool]) -> dict:
     t, c = np.asarray(treated, dtype=bool), np.asarray(control, dtype=bool)
     gained, lost = int((t & ~c).sum()), int((~t & c).sum())
     p = float(stats.binomtest(gained, gained + lost, 0.5).pvalue) if gained + lost else 1.0
+    rise, fall = proportion_mde(float(c.mean()) if len(c) else math.nan, len(c))
     return {"n": len(t), "success_treated": float(t.mean()) if len(t) else math.nan,
             "success_control": float(c.mean()) if len(c) else math.nan,
-            "gained": gained, "lost": lost, "p_mcnemar": p}
+            "gained": gained, "lost": lost, "p_mcnemar": p,
+            "mde80_rise": rise, "mde80_fall": fall}
 
 
 def length_controlled_displacement(positions_a: np.ndarray, positions_b: np.ndarray) -> tuple[float, float]:
@@ -124,36 +314,69 @@ def length_controlled_displacement(positions_a: np.ndarray, positions_b: np.ndar
 
 
 # ----- experiment summaries ---------------------------------------------------------------------
+_MATCH_KEYS = ("clusters", "alpha", "size", "positions", "phase")
+_MATCH_DEFAULTS = {"positions": "all", "phase": "every_step"}
+
+
+def matched_random_controls(points: Mapping[str, tuple[str, str, Mapping[str, Any]]]) -> dict[str, list[str]]:
+    """{neurons point id: [ids of the random_neurons points that are its matched control]}.
+
+    ``points``: {point id: (condition name, condition type, params)}. A random point with
+    ``matched_to: X`` controls the points of neurons condition X with its alpha and size; one
+    without ``matched_to`` controls every neurons point with the same clusters file, alpha, size,
+    positions and phase (the random set then has that file's per-layer counts). Every neurons
+    point is listed, with [] where the run has no matched control. More than one id means the
+    match is ambiguous (``rollouts.experiment`` refuses such specs)."""
+    def key(params: Mapping[str, Any]) -> tuple:
+        return tuple(params.get(k, _MATCH_DEFAULTS.get(k)) for k in _MATCH_KEYS)
+
+    out: dict[str, list[str]] = {}
+    for point, (name, kind, params) in points.items():
+        if kind != "neurons":
+            continue
+        out[point] = []
+        for other, (_, other_kind, other_params) in points.items():
+            if other_kind != "random_neurons":
+                continue
+            target = other_params.get("matched_to")
+            if target is not None:
+                matched = target == name and all(other_params.get(k) == params.get(k) for k in ("alpha", "size"))
+            else:
+                matched = key(other_params) == key(params)
+            if matched:
+                out[point].append(other)
+    return out
+
+
 def summarize_experiment(episodes: Sequence[dict], seed: int = 0) -> dict:
     """Per-condition statistics, per-task breakdowns, and paired comparisons of every condition
-    against `unsteered` and against its matched random-neuron control (same alpha and size)."""
+    against `unsteered` and of every neurons condition against its matched random-neuron control
+    (same per-layer counts, alpha and size; :func:`matched_random_controls`). Each comparison's
+    ``baseline_kind`` is "unsteered" or "matched_random"; each neurons condition lists its
+    ``matched_controls`` (empty: none in this run)."""
     by_point: dict[str, list[dict]] = {}
     for e in episodes:
         by_point.setdefault(e["condition"], []).append(e)
+    controls = matched_random_controls({p: (eps[0].get("condition_name", p.split("@")[0]), eps[0]["condition_type"],
+                                            eps[0]["params"]) for p, eps in by_point.items()})
     conditions = {}
     for point, eps in by_point.items():
         tasks = sorted({e["task"] for e in eps})
         conditions[point] = {"type": eps[0]["condition_type"], "params": eps[0]["params"],
                              **summarize(eps, seed),
                              "per_task": {t: summarize([e for e in eps if e["task"] == t], seed) for t in tasks}}
+        if point in controls:
+            conditions[point]["matched_controls"] = controls[point]
     comparisons = []
     for point, eps in by_point.items():
-        for baseline in _baselines(point, eps[0], by_point):
-            comparisons.append(_compare(point, baseline, eps, by_point[baseline], seed))
-    return {"conditions": conditions, "comparisons": comparisons}
-
-
-def _baselines(point: str, first: dict, by_point: dict[str, list[dict]]) -> list[str]:
-    out = []
-    if point != "unsteered" and "unsteered" in by_point:
-        out.append("unsteered")
-    if first["condition_type"] == "neurons":
-        wanted = {k: first["params"].get(k) for k in ("alpha", "size")}
-        for other, eps in by_point.items():
-            if eps[0]["condition_type"] == "random_neurons" and all(
-                    eps[0]["params"].get(k) == v for k, v in wanted.items()):
-                out.append(other)
-    return out
+        if point != "unsteered" and "unsteered" in by_point:
+            comparisons.append({**_compare(point, "unsteered", eps, by_point["unsteered"], seed),
+                                "baseline_kind": "unsteered"})
+        for baseline in controls.get(point, []):
+            comparisons.append({**_compare(point, baseline, eps, by_point[baseline], seed),
+                                "baseline_kind": "matched_random"})
+    return {"conditions": conditions, "comparisons": comparisons,
+            "power": {"level": POWER, "alpha": ALPHA, "methods": dict(MDE_METHODS)}}
 
 
 def _compare(point: str, baseline: str, treated: list[dict], control: list[dict], seed: int) -> dict:

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from rollouts.runner import read_episodes
-from steering.errors import VlaSteerError
+from vla_steer.errors import VlaSteerError
 
 CSS = """
 body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:2rem auto;max-width:1200px;color:#222}
@@ -28,12 +28,13 @@ th,td{border-bottom:1px solid #eee;padding:.3rem .6rem;text-align:right} th{back
 td:first-child,th:first-child{text-align:left} .up{color:#0a7d32} .down{color:#b3261e} .ns{color:#888}
 .grid{display:flex;flex-wrap:wrap;gap:1rem} figure{margin:0} figcaption{font-size:.8rem;color:#555;text-align:center}
 img{max-width:100%} .note{font-size:.85rem;color:#555;max-width:60rem}
+td.what{text-align:left;font-size:.8rem;max-width:22rem}
 """
 
 
 def build_report(run_dir: Path | str, out: Path | str | None = None) -> Path:
     """Write `report.html` for a finished (or partial) experiment directory."""
-    from steering.files import atomic_path
+    from vla_steer.files import atomic_path
 
     run_dir = Path(run_dir)
     episodes = list(read_episodes(run_dir))
@@ -43,7 +44,7 @@ def build_report(run_dir: Path | str, out: Path | str | None = None) -> Path:
     spec = json.loads((run_dir / "spec.json").read_text()) if (run_dir / "spec.json").exists() else {}
     sections = [
         _header(spec, episodes),
-        _summary_table(summary),
+        _summary_table(summary, spec),
         _figures_section(summary, episodes),
         _per_task_table(summary),
         _gif_section(run_dir, episodes),
@@ -91,41 +92,209 @@ def _success_text(s: dict) -> str:
     return f"{s['success_rate']:.0%} <span class='ns'>[{low:.0%}, {high:.0%}]</span>"
 
 
+def _comparison_html(comp: dict) -> tuple[str, str]:
+    """(css class, cell text) of one paired comparison's displacement difference. Coloured only
+    when the stated test (paired t, else exact Wilcoxon) gives p < 0.05 and the bootstrap interval
+    excludes zero (rollouts.metrics.supports_difference); statistics the data cannot give read
+    n/a, with the reason as the cell's tooltip and in small print."""
+    from rollouts.metrics import supports_difference
+
+    d = comp["displacement_per_step"]
+    cls = ("up" if d["mean_difference"] > 0 else "down") if supports_difference(d) else "ns"
+    rel = d["relative_difference"]
+    parts = [f"{rel:+.1%}" if _finite(rel) else "–"]
+    low, high = d.get("difference_ci95") or (math.nan, math.nan)
+    interval = f"[{low * 1000:+.2f}, {high * 1000:+.2f}]" if _finite(low) and _finite(high) else "[CI n/a]"
+    parts.append(f"({d['mean_difference'] * 1000:+.2f} mm {interval})")
+    p_t, p_w, dz = d.get("p_paired_t"), d.get("p_wilcoxon"), d.get("cohens_dz")
+    parts.append(f"p<sub>t</sub>={p_t:.3g}" if _finite(p_t) else "p<sub>t</sub> n/a")
+    exact = "" if (d.get("wilcoxon") or {}).get("method", "exact").startswith("exact") else " approx."
+    parts.append(f"p<sub>W</sub>={p_w:.3g}{exact}" if _finite(p_w) else "p<sub>W</sub> n/a")
+    parts.append(f"d={dz:.2f}" if _finite(dz) else "d n/a")
+    mde, mde_rel = d.get("mde80"), d.get("mde80_relative")
+    if "mde80" in d:                       # summaries written before the power statement have none
+        parts.append(f"MDE<sub>80</sub> &plusmn;{mde * 1000:.2f} mm"
+                     + (f" ({mde_rel:.1%})" if _finite(mde_rel) else "") if _finite(mde) else "MDE<sub>80</sub> n/a")
+    reasons = sorted(set((d.get("unavailable") or {}).values()))
+    text = " ".join(parts)
+    success_mde = _success_mde_text(comp.get("success"))
+    if success_mde:
+        text += f"<br><small class='ns'>success: MDE<sub>80</sub> {success_mde}</small>"
+    if reasons:
+        text += f" <small class='ns'>n/a: {html.escape('; '.join(reasons))}</small>"
+    return cls, text
+
+
+def _success_mde_text(m: dict | None) -> str:
+    """The success rate's minimum detectable fall and rise in percentage points ('' without them)."""
+    if not m or ("mde80_rise" not in m and "mde80_fall" not in m):
+        return ""
+    fall, rise = _number(m.get("mde80_fall")), _number(m.get("mde80_rise"))
+    return (f"-{fall * 100:.0f} pp" if fall is not None else "no fall") + " / " + (
+        f"+{rise * 100:.0f} pp" if rise is not None else "no rise")
+
+
 def _comparison_cell(comp: dict | None) -> str:
     if not comp or "displacement_per_step" not in comp:
         return "<td class='ns'>–</td>"
-    d = comp["displacement_per_step"]
-    low, high = d["difference_ci95"]
-    significant = low > 0 or high < 0
-    cls = ("up" if d["mean_difference"] > 0 else "down") if significant else "ns"
-    rel = d["relative_difference"]
-    rel_text = f"{rel:+.1%}" if not math.isnan(rel) else "–"
-    return (f"<td class='{cls}'>{rel_text} ({d['mean_difference'] * 1000:+.2f} mm "
-            f"[{low * 1000:+.2f}, {high * 1000:+.2f}]) p={d['p_paired_t']:.3g} d={d['cohens_dz']:.2f}</td>")
+    cls, text = _comparison_html(comp)
+    return f"<td class='{cls}'>{text}</td>"
 
 
-def _summary_table(summary: dict) -> str:
-    comps = {(c["condition"], "unsteered" if c["baseline"] == "unsteered" else "random"): c
-             for c in summary["comparisons"]}
+def _control_cell(point: str, s: dict, comps: list[dict]) -> str:
+    """Every matched random control a neurons row is compared to, each named."""
+    if s["type"] != "neurons":
+        return "<td class='ns'>–</td>"
+    if not comps:
+        return "<td class='ns'>no matched random control in this run</td>"
+    lines = []
+    for comp in comps:
+        name = html.escape(comp["baseline"])
+        if "displacement_per_step" not in comp:
+            lines.append(f"<span class='ns'>vs <b>{name}</b>: no finished pairs</span>")
+            continue
+        cls, text = _comparison_html(comp)
+        lines.append(f"<span class='{cls}'>vs <b>{name}</b>: {text}</span>")
+    return "<td>" + "<br>".join(lines) + "</td>"
+
+
+def _finite(value: Any) -> bool:
+    return isinstance(value, (int, float)) and math.isfinite(value)
+
+
+def _summary_table(summary: dict, spec: dict | None = None) -> str:
+    spec = spec or {}
+    vs_unsteered = {c["condition"]: c for c in summary["comparisons"] if c["baseline"] == "unsteered"}
+    vs_random: dict[str, list[dict]] = {}
+    for c in summary["comparisons"]:
+        kind = c.get("baseline_kind") or (
+            "matched_random" if summary["conditions"].get(c["baseline"], {}).get("type") == "random_neurons" else "")
+        if kind == "matched_random":
+            vs_random.setdefault(c["condition"], []).append(c)
+    controlled: dict[str, list[str]] = {}
+    for neurons_point, cs in summary["conditions"].items():
+        for ctrl in cs.get("matched_controls", []):
+            controlled.setdefault(ctrl, []).append(neurons_point)
     rows = []
     for point, s in sorted(summary["conditions"].items(), key=lambda kv: _order(kv[0], kv[1])):
-        length_ctrl = comps.get((point, "unsteered"), {}).get("displacement_length_controlled")
-        lc = (f"{length_ctrl['relative_difference']:+.1%}" if length_ctrl and not math.isnan(
+        length_ctrl = vs_unsteered.get(point, {}).get("displacement_length_controlled")
+        lc = (f"{length_ctrl['relative_difference']:+.1%}" if length_ctrl and _finite(
             length_ctrl["relative_difference"]) else "–")
+        what = describe_condition(s["type"], s.get("params") or {}, spec.get("base_dir", "."),
+                                  controls_for=", ".join(controlled.get(point, [])) or None)
         rows.append(
-            f"<tr><td>{html.escape(point)}</td><td>{s['type']}</td>"
+            f"<tr><td>{html.escape(point)}</td><td class='what'>{what}</td><td>{s['type']}</td>"
             f"<td>{s['successes']}/{s['episodes'] - s['errors']} = {_success_text(s)}</td>"
             f"<td>{_fmt_ci(s['displacement_per_step'], s['displacement_per_step_ci95'], 1000)}</td>"
-            f"{_comparison_cell(comps.get((point, 'unsteered')))}{_comparison_cell(comps.get((point, 'random')))}"
+            f"{_comparison_cell(vs_unsteered.get(point))}{_control_cell(point, s, vs_random.get(point, []))}"
             f"<td>{lc}</td><td>{s['length']:.0f}</td><td>{s['errors']}</td></tr>")
     return ("<h2>Summary</h2><p class='note'>Success with 95 % Wilson intervals; displacement = mean "
             "end-effector path per step (mm) with bootstrap 95 % intervals. Differences are paired by seed: "
-            "relative change, mean difference [bootstrap 95 %], paired t-test p, Cohen's d<sub>z</sub>. "
-            "Green/red only where the interval excludes zero. Length-controlled: both episodes of a pair "
-            "truncated to the shorter one.</p>"
-            "<table><tr><th>condition</th><th>type</th><th>success</th><th>displacement/step (mm)</th>"
-            "<th>vs unsteered</th><th>vs matched random neurons</th><th>length-controlled vs unsteered</th>"
-            "<th>mean length</th><th>crashed</th></tr>" + "".join(rows) + "</table>")
+            "relative change, mean difference [bootstrap 95 % over pairs], paired t-test p<sub>t</sub>, "
+            "Wilcoxon signed-rank p<sub>W</sub> (exact null distribution; zero differences dropped), "
+            "Cohen's d<sub>z</sub>. A statistic reads n/a, with the reason, where the pairs cannot give it "
+            "(fewer than 2 pairs, or differences without variance). Green/red only where the stated test "
+            "(paired t, else Wilcoxon) gives p &lt; 0.05 and the interval excludes zero. Each neurons row is "
+            "compared to its own matched random-neuron control (same per-layer counts, alpha and size), "
+            "named in the cell. Length-controlled: both episodes of a pair truncated to the shorter one. "
+            "MDE<sub>80</sub>: the smallest true effect each comparison detects with 80 % power at its N "
+            "(two-sided alpha 0.05), i.e. what a null result could have found: displacement by the paired "
+            "t-test's noncentral t with the observed SD of the differences (and relative to the control "
+            "mean); success as the smallest fall / rise of the control's rate a two-proportion test of N "
+            "episodes per condition detects (arcsine approximation; conservative for paired seeds).</p>"
+            "<table><tr><th>condition</th><th>what it is</th><th>type</th><th>success</th>"
+            "<th>displacement/step (mm)</th><th>vs unsteered</th><th>vs matched random neurons</th>"
+            "<th>length-controlled vs unsteered</th><th>mean length</th><th>crashed</th></tr>"
+            + "".join(rows) + "</table>")
+
+
+def describe_condition(kind: str, params: dict, base_dir: str | Path = ".", controls_for: str | None = None) -> str:
+    """What a condition point was, as HTML: its clusters file, concept, per-layer neuron counts,
+    vectors file and method, SAE feature, layer, alpha. Files are read where they can be (paths
+    relative to the spec's folder ``base_dir``); ``controls_for``: the neurons point a random control
+    is matched to."""
+    def file_label(value: Any) -> str:
+        text = str(value)
+        return f"<code title='{html.escape(text)}'>{html.escape(Path(text).name or text)}</code>"
+
+    def where() -> list[str]:
+        out = []
+        if params.get("positions", "all") != "all" or params.get("phase", "every_step") != "every_step":
+            out.append(f"positions {html.escape(str(params.get('positions', 'all')))}, "
+                       f"{html.escape(str(params.get('phase', 'every_step')))}")
+        return out
+
+    if kind == "unsteered":
+        return "no intervention"
+    if kind in ("neurons", "random_neurons"):
+        clusters = params.get("clusters")
+        info = _cluster_info(clusters, base_dir, params.get("size")) if clusters else None
+        counts = (", ".join(f"L{layer}: {n}" for layer, n in info["layers"].items()) if info else "")
+        if kind == "neurons":
+            parts = [f"clusters {file_label(clusters)}"]
+            if info:
+                concept = html.escape(str(info["concept"]))
+                parts.append(f"concept '{concept}' ({html.escape(str(info['method']))}), "
+                             f"{info['selected']} neurons ({counts})"
+                             + (f", the {info['selected']} most concept-similar of {info['total']}"
+                                if params.get("size") is not None else ""))
+        else:
+            target = params.get("matched_to")
+            parts = [f"random neurons (seed {params.get('seed', 0)}) with the per-layer counts of "
+                     f"{file_label(clusters)}" + (f" ({counts})" if counts else "")]
+            parts.append(f"matched to <b>{html.escape(str(controls_for or target))}</b>" if (controls_for or target)
+                         else "matched to no neurons condition of this run")
+        parts.append(f"alpha {params.get('alpha')}")
+        return " · ".join(parts + where())
+    if kind == "vector":
+        vectors = params.get("vectors")
+        meta = _vectors_info(vectors, base_dir) if vectors else None
+        parts = [f"vectors {file_label(vectors)}"]
+        if meta:
+            parts.append(f"concept '{html.escape(str(meta['concept']))}'")
+        layer = params.get("layer", meta["layer"] if meta else "?")
+        parts += [f"method {html.escape(str(params.get('method', 'residual')))}", f"layer {layer}",
+                  f"alpha {params.get('alpha')}"]
+        return " · ".join(parts + where())
+    if kind == "sae_feature":
+        return " · ".join([f"SAE {file_label(params.get('sae'))}", f"feature {params.get('feature')} set to "
+                           f"{params.get('alpha', params.get('value'))}", f"after block {params.get('layer')}"] + where())
+    return html.escape(", ".join(f"{k}={v}" for k, v in sorted(params.items())))
+
+
+def _resolve(path: Any, base_dir: str | Path) -> Path:
+    p = Path(str(path))
+    return p if p.is_absolute() else Path(base_dir) / p
+
+
+def _cluster_info(path: Any, base_dir: str | Path, size: Any = None) -> dict | None:
+    """Concept, method and per-layer counts of a clusters file (our YAML), over its ``size`` most
+    concept-similar members where a size is given (the experiment's selection); None if unreadable."""
+    import yaml
+
+    try:
+        data = yaml.safe_load(_resolve(path, base_dir).read_text())
+        neurons = list(data["neurons"] or [])
+    except Exception:                     # a missing or foreign file: the row still names it
+        return None
+    ranked = sorted(neurons, key=lambda n: -(n.get("cosine") if n.get("cosine") is not None else 0.0))
+    chosen = ranked[:int(size)] if size is not None else neurons
+    layers: dict[int, int] = {}
+    for n in sorted(chosen, key=lambda n: int(n["layer"])):
+        layers[int(n["layer"])] = layers.get(int(n["layer"]), 0) + 1
+    return {"concept": data.get("concept") or data.get("method"), "method": data.get("method"),
+            "selected": len(chosen), "total": len(neurons), "layers": layers}
+
+
+def _vectors_info(path: Any, base_dir: str | Path) -> dict | None:
+    try:
+        from safetensors import safe_open
+
+        with safe_open(str(_resolve(path, base_dir)), framework="numpy") as f:
+            meta = f.metadata() or {}
+        return {"concept": meta["concept"], "layer": meta["layer"]}
+    except Exception:                     # a missing or foreign file: the row still names it
+        return None
 
 
 def _order(point: str, s: dict) -> tuple:
@@ -258,3 +427,134 @@ def _trajectory_section(episodes: list[dict]) -> str:
         top.legend(fontsize=6, frameon=False)
         figures.append(_figure(_png(fig), f"{task}: end-effector path of episode 0 under each condition"))
     return "<h2>End-effector trajectories</h2><div class='grid'>" + "".join(figures) + "</div>"
+
+
+# ----- markdown: the headline table of README / RESULTS, regenerable from a run ----------------------
+MARKDOWN_COLUMNS = ("condition", "success (95 % CI)", "displacement per step [95 % CI]", "vs unsteered (paired)",
+                    "success vs unsteered (McNemar)", "vs matched random neurons")
+
+
+def load_run_summary(run_dir: Path | str) -> tuple[dict, list[dict]]:
+    """summary.json when it covers every finished episode, else recomputed from episodes.jsonl."""
+    from rollouts.metrics import summarize_experiment
+
+    run_dir = Path(run_dir)
+    episodes = list(read_episodes(run_dir))
+    if not episodes:
+        raise VlaSteerError(f"{run_dir}: no episodes.jsonl with finished episodes; run the experiment first")
+    path = run_dir / "summary.json"
+    if path.is_file():
+        summary = json.loads(path.read_text())
+        if sum(s.get("episodes", 0) for s in summary.get("conditions", {}).values()) == len(episodes):
+            return summary, episodes
+    return summarize_experiment(episodes), episodes
+
+
+def _number(value: Any) -> float | None:
+    """A finite float, or None for what a statistic could not give (None, NaN, inf)."""
+    return float(value) if isinstance(value, (int, float)) and math.isfinite(value) else None
+
+
+def _md_p(value: Any) -> str:
+    p = _number(value)
+    return "n/a" if p is None else f"{p:.2g}"
+
+
+def _md_success(s: dict) -> str:
+    n = s["episodes"] - s["errors"]
+    if n == 0:
+        return f"0/0 ({s['errors']} crashed)"
+    low, high = s["success_ci95"]
+    return f"{s['successes']}/{n} ({low * 100:.0f}-{high * 100:.0f} %)"
+
+
+def _md_displacement(s: dict) -> str:
+    value, ci = _number(s.get("displacement_per_step")), s.get("displacement_per_step_ci95") or (None, None)
+    if value is None:
+        return "-"
+    low, high = (_number(c) for c in ci)
+    interval = f" [{low * 1000:.2f}, {high * 1000:.2f}]" if low is not None and high is not None else ""
+    return f"{value * 1000:.2f} mm{interval}"
+
+
+def _md_paired(comp: dict | None) -> str:
+    """Relative change [the paired difference's bootstrap 95 % interval, relative to the control
+    mean], paired t p, Cohen's d_z; n/a where a statistic could not be computed."""
+    d = (comp or {}).get("displacement_per_step")
+    if not d:
+        return "-"
+    control = _number(d.get("mean_control"))
+    rel = _number(d.get("relative_difference"))
+    low, high = (_number(c) for c in (d.get("difference_ci95") or (None, None)))
+    text = "n/a" if rel is None else f"{rel * 100:+.1f} %"
+    if control and low is not None and high is not None:
+        text += f" [{low / control * 100:+.1f}, {high / control * 100:+.1f}]"
+    dz = _number(d.get("cohens_dz"))
+    text = f"{text}, p = {_md_p(d.get('p_paired_t'))}, d_z = {'n/a' if dz is None else f'{dz:.2f}'}"
+    if "mde80" in d:                       # summaries written before the power statement have none
+        rel = _number(d.get("mde80_relative"))
+        text += f"; MDE80 {'n/a' if rel is None else f'±{rel * 100:.1f} %'}"
+        success = _success_mde_text((comp or {}).get("success"))
+        if success:
+            text += f" (success {success})"
+    return text
+
+
+def _md_mcnemar(comp: dict | None) -> str:
+    m = (comp or {}).get("success")
+    if not m:
+        return "-"
+    return f"{m['lost']} lost, {m['gained']} gained, p = {_md_p(m.get('p_mcnemar'))}"
+
+
+def markdown_rows(summary: dict) -> list[dict[str, str]]:
+    """One row per condition point (unsteered first), cells as the README table writes them."""
+    by_condition: dict[str, list[dict]] = {}
+    for comp in summary.get("comparisons", []):
+        by_condition.setdefault(comp["condition"], []).append(comp)
+    conditions = summary["conditions"]
+    rows = []
+    for point, s in sorted(conditions.items(), key=lambda kv: _order(kv[0], kv[1])):
+        comps = by_condition.get(point, [])
+        vs_unsteered = next((c for c in comps if c["baseline"] == "unsteered"), None)
+        controls = [c for c in comps if conditions.get(c["baseline"], {}).get("type") == "random_neurons"]
+        random_cell = "; ".join(f"{c['baseline']}: {_md_paired(c)}" for c in controls) or "-"
+        rows.append({"condition": point, "success (95 % CI)": _md_success(s),
+                     "displacement per step [95 % CI]": _md_displacement(s),
+                     "vs unsteered (paired)": _md_paired(vs_unsteered),
+                     "success vs unsteered (McNemar)": _md_mcnemar(vs_unsteered),
+                     "vs matched random neurons": random_cell})
+    return rows
+
+
+def markdown_report(run_dir: Path | str) -> str:
+    """The headline table (the one README and RESULTS.md show) of an experiment run, as markdown."""
+    run_dir = Path(run_dir)
+    summary, episodes = load_run_summary(run_dir)
+    spec = json.loads((run_dir / "spec.json").read_text()) if (run_dir / "spec.json").exists() else {}
+    tasks = sorted({e["task"] for e in episodes})
+    per_point = max((s["episodes"] for s in summary["conditions"].values()), default=0)
+    lines = [f"Experiment `{spec.get('name', run_dir.name)}`: model `{spec.get('model', '?')}`, tasks "
+             f"{', '.join(tasks)}, {per_point} paired episodes per condition (seed {spec.get('seed', '?')}). "
+             "Success: Wilson 95 % interval; displacement: bootstrap 95 % interval; paired columns: relative "
+             "change [bootstrap 95 % interval of the mean paired difference, relative to the control mean], "
+             "paired t-test p, Cohen's d_z, and MDE80: the smallest relative change of displacement (paired "
+             "t, observed SD of the differences) and the smallest fall / rise of success in percentage points "
+             "(two-proportion, arcsine approximation) detectable with 80 % power at this N, two-sided alpha "
+             "0.05; McNemar: pairs lost and gained against unsteered, exact p; the "
+             "matched random-neuron column names the control each row is compared to.", "",
+             "| " + " | ".join(MARKDOWN_COLUMNS) + " |", "|" + "---|" * len(MARKDOWN_COLUMNS)]
+    for row in markdown_rows(summary):
+        lines.append("| " + " | ".join(row[c].replace("|", "\\|") for c in MARKDOWN_COLUMNS) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def build_markdown(run_dir: Path | str, out: Path | str | None = None) -> str:
+    """The markdown report; also written (atomically) to ``out`` when given."""
+    from vla_steer.files import atomic_path
+
+    text = markdown_report(run_dir)
+    if out is not None:
+        with atomic_path(out) as tmp:
+            tmp.write_text(text)
+    return text

@@ -8,11 +8,17 @@ the simulator), and an optional `image_size` attribute sets the cameras' resolut
 
 Results stream into `episodes.jsonl` (one line per finished episode, flushed), so an interrupted
 run resumes where it stopped; a crashed episode is recorded with its error and counted apart.
+`config.json` records what the run is of (the model's resolved path and weights digest, env, task,
+style, image size, max steps, seed); a resume with anything else there is refused.
+
+``evaluate(..., batch=B)`` runs B episodes side by side in lockstep (:mod:`rollouts.batched`: one
+batched policy call per control step where the policy has ``act_batch``); the batch size is an
+execution setting, like the number of workers, and a resume may change it.
 """
 from __future__ import annotations
 
-import json
 import traceback
+from contextlib import closing
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Iterator, Protocol
@@ -21,10 +27,18 @@ import numpy as np
 
 from rollouts import tasks as T
 from rollouts.metrics import episode_metrics, summarize
-from steering.errors import VlaSteerError
-from steering.files import write_json_atomic
+from vla_steer.files import (WEIGHT_SUFFIXES, JsonlLog, check_or_write_identity, clear_run, toolkit_version,
+                            tree_sha256, write_json_atomic)
 
 EPISODES_FILE = "episodes.jsonl"
+CONFIG_FILE = "config.json"
+#: What ``--overwrite`` removes from a run directory before starting over (nothing else is touched).
+RUN_FILES = (EPISODES_FILE, "summary.json", CONFIG_FILE, "spec.json", "report.html", "gifs")
+#: config.json keys a resume may change: more episodes or GIFs may be added, the toolkit may be newer.
+RESUMABLE_KEYS = ("episodes", "gifs", "vla_steer_version")
+BUILTIN_MODELS = ("random", "expert")
+#: Files with a weights suffix that hold no weights (the golden check's stored inputs).
+NOT_WEIGHTS = ("golden.safetensors",)
 
 
 class Policy(Protocol):
@@ -98,6 +112,14 @@ def run_episode(policy: Policy, env, seed: int, instruction: str, keep_frames: b
     except Exception as exc:  # a crash is data about the policy, not a failure of the run
         error = f"{type(exc).__name__}: {exc}"
         traceback_text = traceback.format_exc(limit=4)
+    return episode_record(seed, success, actions, positions, error, traceback_text if error else None,
+                          frames if keep_frames else None)
+
+
+def episode_record(seed: int, success: bool, actions: list[np.ndarray], positions: list[np.ndarray],
+                   error: str | None = None, traceback_text: str | None = None,
+                   frames: list[np.ndarray] | None = None) -> dict[str, Any]:
+    """The record of one episode (run_episode's, and the lockstep runner's in rollouts.batched)."""
     record: dict[str, Any] = {
         "seed": seed, "success": None if error else bool(success), "length": len(actions), "error": error,
         "actions": np.round(np.array(actions), 5).tolist(),
@@ -107,37 +129,42 @@ def run_episode(policy: Policy, env, seed: int, instruction: str, keep_frames: b
     }
     if error:
         record["traceback"] = traceback_text
-    if keep_frames:
+    if frames is not None:
         record["_frames"] = frames
     return record
 
 
-def evaluate(policy: Policy, config: EvalConfig, out_dir: Path | str, quiet: bool = False) -> dict:
-    """Run `config.episodes` episodes into out_dir (episodes.jsonl, summary.json, gifs/); resumable."""
+def evaluate(policy: Policy, config: EvalConfig, out_dir: Path | str, quiet: bool = False, *,
+             model: str | Path | None = None, overwrite: bool = False, batch: int = 1,
+             exact: bool = False) -> dict:
+    """Run `config.episodes` episodes into out_dir (episodes.jsonl, summary.json, gifs/); resumable.
+
+    ``model`` names what `policy` was loaded from (a directory, 'random' or 'expert'), so that
+    config.json records its resolved path and weights digest; a resume of a run made with another
+    model or settings raises RunMismatchError. ``overwrite`` deletes the run's files first.
+    ``batch`` > 1 runs that many episodes in lockstep (rollouts.batched; ``exact``: its
+    bitwise-reproducible mode); episodes are then logged in the order they finish.
+    """
     from tqdm import tqdm
 
     from rollouts.media import write_gif
 
     out_dir = Path(out_dir)
-    _check_or_write_config(out_dir, config, policy)
-    _drop_torn_tail(out_dir / EPISODES_FILE)
-    done = {r["episode"]: r for r in read_episodes(out_dir)}
-    env = make_env(config.env, config.task, config.style, getattr(policy, "image_size", config.image_size),
-                   config.max_steps)
+    _check_or_write_config(out_dir, config, policy, model, overwrite)
+    log = episode_log(out_dir)
+    done = {r["episode"]: r for r in log.resume()}
+    env = make_env(config.env, config.task, config.style, _image_size(policy, config), config.max_steps)
     bar = tqdm(total=config.episodes, initial=len(done), desc=f"evaluate {config.task}", unit="ep", disable=quiet)
     try:
-        with open(out_dir / EPISODES_FILE, "a") as sink:
-            for i in range(config.episodes):
-                if i in done:
-                    continue
-                record = run_episode(policy, env, config.seed + i, env.instruction, keep_frames=i < config.gifs)
+        pending = [i for i in range(config.episodes) if i not in done]
+        with log, closing(_episodes(policy, env, config, pending, batch, exact)) as episodes:
+            for i, record in episodes:
                 frames = record.pop("_frames", None)
                 if frames:
                     write_gif(frames, out_dir / "gifs" / f"episode_{i:03d}.gif", fps=20, scale=2)
                 record = {"episode": i, "task": config.task, "style": config.style,
                           "instruction": env.instruction, **record}
-                sink.write(json.dumps(record) + "\n")
-                sink.flush()
+                log.append(record)
                 done[i] = record
                 bar.update(1)
                 bar.set_postfix(success=f"{np.mean([bool(r['success']) for r in done.values()]):.2f}")
@@ -150,43 +177,70 @@ def evaluate(policy: Policy, config: EvalConfig, out_dir: Path | str, quiet: boo
     return summary
 
 
+def _episodes(policy: Policy, env, config: EvalConfig, pending: list[int], batch: int,
+              exact: bool) -> Iterator[tuple[int, dict]]:
+    """(episode index, record) of each pending episode: one at a time in ``env``, or in lockstep."""
+    if batch <= 1:
+        for i in pending:
+            yield i, run_episode(policy, env, config.seed + i, env.instruction, keep_frames=i < config.gifs)
+        return
+    from rollouts.batched import EnvPool, EpisodeRequest, LockstepRunner
+
+    size = _image_size(policy, config)
+    pool = EnvPool(lambda key: make_env(config.env, config.task, config.style, size, config.max_steps))
+    pool.add(None, env)
+    requests = (EpisodeRequest(config.seed + i, None, keep_frames=i < config.gifs, tag=i) for i in pending)
+    with LockstepRunner(policy, batch=batch, exact=exact, pool=pool) as runner:
+        try:
+            for finished in runner.run(requests):
+                yield finished.request.tag, finished.record
+        finally:
+            pool.close()                  # env included (closing twice is safe)
+
+
 def read_episodes(out_dir: Path | str) -> Iterator[dict]:
     """Finished episodes of a run; a torn last line (the run was killed mid-write) is skipped."""
-    path = Path(out_dir) / EPISODES_FILE
+    return episode_log(out_dir).read()
+
+
+def episode_log(out_dir: Path | str) -> JsonlLog:
+    """The one append-and-resume path of `episodes.jsonl` (evaluate and run_experiment): `resume()`
+    cuts a torn last line and returns the finished episodes; `with log: log.append(record)`."""
+    return JsonlLog(Path(out_dir) / EPISODES_FILE, "episode")
+
+
+def model_identity(model: str | Path | None, policy: Any = None) -> dict[str, Any]:
+    """What a run records about its model: its name, resolved path and weights' digest.
+
+    'random' and 'expert' have no files (their seed is recorded with the run); a policy passed
+    without a name is recorded by its kind only.
+    """
+    from vla_steer.errors import ModelError
+
+    if model is None:
+        return {"name": _policy_name(policy) if policy is not None else None, "path": None, "weights_sha256": None}
+    if str(model) in BUILTIN_MODELS:
+        return {"name": str(model), "path": None, "weights_sha256": None}
+    path = Path(model).expanduser().resolve()
     if not path.exists():
-        return
-    lines = path.read_text().splitlines()
-    for number, line in enumerate(lines, 1):
-        try:
-            yield json.loads(line)
-        except json.JSONDecodeError:
-            if number != len(lines):
-                raise VlaSteerError(f"{path}: line {number} is not valid JSON (expected one episode per line)")
+        raise ModelError(f"model directory not found: {model}")
+    digest = tree_sha256(path, WEIGHT_SUFFIXES, exclude=NOT_WEIGHTS)
+    return {"name": path.name, "path": str(path), "weights_sha256": digest}
 
 
-def _drop_torn_tail(path: Path) -> None:
-    """Cut a half-written last line (the run was killed mid-write) before appending after it."""
-    if not path.exists():
-        return
-    data = path.read_bytes()
-    if data and not data.endswith(b"\n"):
-        with open(path, "r+b") as f:
-            f.truncate(data.rfind(b"\n") + 1)
+def _image_size(policy: Policy, config: EvalConfig) -> int:
+    return getattr(policy, "image_size", config.image_size)
 
 
-def _check_or_write_config(out_dir: Path, config: EvalConfig, policy: Policy) -> None:
-    """A run directory belongs to one config (more episodes may be added): mixing would corrupt it."""
-    wanted = {**asdict(config), "policy": _policy_name(policy)}
-    path = out_dir / "config.json"
-    if path.exists():
-        existing = json.loads(path.read_text())
-        changed = sorted(k for k in set(existing) | set(wanted)
-                         if k not in ("gifs", "episodes") and existing.get(k) != wanted.get(k))
-        if changed:
-            raise VlaSteerError(f"{path}: this run directory holds a different evaluation "
-                                f"(differs in {', '.join(changed)}); use another --out or delete it")
-        return
-    write_json_atomic(path, wanted)
+def _check_or_write_config(out_dir: Path, config: EvalConfig, policy: Policy, model: str | Path | None = None,
+                           overwrite: bool = False) -> None:
+    """A run directory belongs to one model and config (more episodes may be added): mixing would corrupt it."""
+    wanted = {"kind": "evaluate", **asdict(config), "image_size": _image_size(policy, config),
+              "policy": _policy_name(policy), "model": model_identity(model, policy), "intervention": None,
+              "vla_steer_version": toolkit_version()}
+    if overwrite:
+        clear_run(out_dir, RUN_FILES)
+    check_or_write_identity(out_dir / CONFIG_FILE, wanted, "evaluation", ignore=RESUMABLE_KEYS)
 
 
 def _policy_name(policy: Policy) -> str:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from steering.errors import UnknownNameError
+from vla_steer.errors import UnknownNameError
 
 SPEEDS = ("slowly", "quickly")
 HEIGHTS = ("low", "high")

@@ -5,20 +5,25 @@ content hash is checked unchanged at the end); every other parameter (``W_enc``,
 JumpReLU threshold where there is one) is trained with Adam (torch's fused kernel where it has one). The loss is sae-lens's own
 ``training_forward_pass`` (squared error summed over dimensions, plus the architecture's sparsity
 term, for ``standard`` ``l1 * |f * ||W_dec|| |_1``), so this loop and ``sae_lens.SAETrainer`` optimise
-the same objective; what differs is the bookkeeping: epochs over an out-of-core store, safetensors +
+the same objective. ``FinetuneConfig.l1_coefficient`` (``--l1``) sets the architecture's own sparsity
+coefficient, the one term of its ``get_coefficients()`` (:func:`sparsity_coefficient`):
+``l1_coefficient`` for ``standard`` and ``gated``, ``l0_coefficient`` for ``jumprelu``; TopK-style SAEs
+have none (``k`` sets their sparsity), and giving one for them is refused rather than ignored.
+What differs from sae-lens's trainer is the bookkeeping: epochs over an out-of-core store, safetensors +
 JSON checkpoints (no pickles) with exact resume, no per-step host syncs, AMP (bf16) on a GPU.
 
-Normalisation modes (``FinetuneConfig.normalization``); none rescales the frozen decoder:
+Normalisation modes (``FinetuneConfig.normalization``); none rescales the frozen decoder while training:
 
 ``none``              raw inputs (the paper's choice).
 ``l2``                per token, ``x * sqrt(d_in) / |x|``; the reconstruction is scaled back per token.
                       This is SAELens's ``constant_norm_rescale``, recorded in ``cfg.json`` and applied
                       at run time by SAELens itself, so the saved SAE takes raw inputs.
 ``expected_average``  one factor ``s = sqrt(d_in) / E|x|`` (Anthropic's scaling), estimated on the
-                      store; the loss is in the scaled space. sae-lens would fold ``s`` into
-                      ``W_dec`` at the end; here it is never folded: the output says
-                      ``expected_average_only_in`` and records ``s`` in ``activation_scaler.json``
-                      (:class:`sae.io.LoadedSAE` applies it).
+                      store; the loss is in the scaled space and the decoder stays frozen while
+                      training. The saved SAE has ``s`` folded in as sae-lens's trainer does
+                      (``W_enc * s``, ``W_dec / s``, ``b_dec / s``: the same dictionary directions),
+                      so a plain ``sae_lens.SAE.load_from_disk`` takes raw inputs;
+                      ``FinetuneResult.sae`` stays unfolded, with ``input_scale`` = ``s``.
 """
 from __future__ import annotations
 
@@ -32,7 +37,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from steering.errors import ModelError, UnknownNameError
+from vla_steer.errors import ModelError, UnknownNameError
 
 if TYPE_CHECKING:
     import torch
@@ -45,6 +50,8 @@ NORMALIZATIONS: dict[str, str] = {"none": "none", "l2": "constant_norm_rescale",
                                   "expected_average": "expected_average_only_in"}
 FROZEN = ("W_dec", "b_dec")
 CHECKPOINT_FORMAT = "vla-steer-sae-finetune-checkpoint/1"
+#: The paper's L1 coefficient (appendix 8.3): the default where the sparsity term is an L1 penalty.
+DEFAULT_L1 = 3e-5
 #: Config fields a resumed run may change (everything else must match the checkpoint).
 RESUMABLE_CHANGES = ("epochs", "checkpoint_every", "log_every", "keep_checkpoints")
 
@@ -56,7 +63,7 @@ class FinetuneConfig:
 
     lr: float = 1e-4
     batch_size: int = 128
-    l1_coefficient: float = 3e-5
+    l1_coefficient: float | None = None  # the sparsity coefficient; None: see sparsity_coefficient()
     normalization: str = "none"
     epochs: int = 10
     seed: int = 0
@@ -80,6 +87,68 @@ class FinetuneConfig:
                 raise ModelError(f"finetune {name} is {getattr(self, name)}; expected >= 1")
         if not self.lr > 0:
             raise ModelError(f"finetune lr is {self.lr}; expected > 0")
+
+
+@dataclass(frozen=True)
+class SparsityCoefficient:
+    """The sparsity coefficient a fine-tuning run uses: ``term`` is its key in the SAE's
+    ``get_coefficients()`` (``l1``, ``l0``), ``field`` its sae-lens config field; both None where
+    the architecture has none (TopK: ``k`` sets the sparsity)."""
+
+    term: str | None
+    field: str | None
+    value: float | None
+    source: str
+
+
+def sparsity_coefficient(base: LoadedSAE, requested: float | None, flag: str = "--l1") -> SparsityCoefficient:
+    """Map ``l1_coefficient`` / ``--l1`` onto ``base``'s own sparsity coefficient.
+
+    Given (``requested``): it becomes the architecture's one coefficient (``l1_coefficient`` for
+    standard/gated, ``l0_coefficient`` for jumprelu), and an architecture without one (topk,
+    batchtopk, matching pursuit) is refused. Left out (None): :data:`DEFAULT_L1` for an L1 term;
+    otherwise the value the base's ``cfg.json`` records in its training details, else
+    sae-lens's default. ``flag`` names the option in messages."""
+    sae, arch = base.sae, base.architecture
+    terms = list(sae.get_coefficients())
+    where = f"base SAE {base.path or '(in memory)'}"
+    if not terms:
+        if requested is not None:
+            k = getattr(sae.cfg, "k", None)
+            how = f"k = {k} active latents sets its sparsity" if k is not None else "its loss has no sparsity term"
+            raise ModelError(f"{where} is a {arch} SAE: sae-lens trains it with no sparsity coefficient ({how}), so "
+                             f"l1_coefficient / {flag} {requested:g} would be ignored; leave it out")
+        how = "k sets the sparsity" if hasattr(sae.cfg, "k") else "no sparsity term"
+        return SparsityCoefficient(None, None, None, f"{arch}: {how}")
+    if len(terms) > 1:
+        if requested is not None:
+            raise ModelError(f"{where} is a {arch} SAE with several loss coefficients ({', '.join(terms)}); "
+                             f"l1_coefficient / {flag} cannot say which one; leave it out")
+        return SparsityCoefficient(None, None, None, f"{arch}: its own coefficients {', '.join(terms)}")
+    term = terms[0]
+    field = f"{term}_coefficient"
+    if requested is not None:
+        return SparsityCoefficient(term, field, float(requested), "l1_coefficient / --l1")
+    if term == "l1":
+        return SparsityCoefficient(term, field, DEFAULT_L1, "the paper's default")
+    recorded = _recorded_training_detail(base, field)
+    if isinstance(recorded, (int, float)) and not isinstance(recorded, bool):
+        return SparsityCoefficient(term, field, float(recorded), "the base SAE's cfg.json training details")
+    current = sae.get_coefficients()[term]
+    return SparsityCoefficient(term, field, float(getattr(current, "value", current)), "sae-lens's default")
+
+
+def _recorded_training_detail(base: LoadedSAE, field: str) -> Any:
+    """``metadata.training_architecture_details[field]`` as the base's ``cfg.json`` has it (a
+    loaded ``*TrainingSAE`` overwrites its in-memory copy with sae-lens's defaults)."""
+    if base.path is None:
+        return None
+    try:
+        details = json.loads((Path(base.path) / "cfg.json").read_text()).get("metadata", {}) \
+            .get("training_architecture_details", {})
+    except (OSError, ValueError, AttributeError):
+        return None
+    return details.get(field) if isinstance(details, dict) else None
 
 
 @dataclass
@@ -115,9 +184,12 @@ def tensor_sha256(*tensors: torch.Tensor) -> str:
 # --------------------------------------------------------------------------------------------
 # Setup
 # --------------------------------------------------------------------------------------------
-def prepare_sae(base: LoadedSAE, config: FinetuneConfig) -> list[str]:
-    """Freeze the decoder, set the normalisation mode; return the names of trained parameters."""
+def prepare_sae(base: LoadedSAE, config: FinetuneConfig, sparsity: SparsityCoefficient | None = None) -> list[str]:
+    """Freeze the decoder, set the normalisation mode and the sparsity coefficient (in the config,
+    so the saved training details say what was used); return the names of trained parameters."""
     from sae.io import set_normalization
+
+    sparsity = sparsity or sparsity_coefficient(base, config.l1_coefficient)
 
     sae = base.sae
     current, target = sae.cfg.normalize_activations, NORMALIZATIONS[config.normalization]
@@ -128,8 +200,8 @@ def prepare_sae(base: LoadedSAE, config: FinetuneConfig) -> list[str]:
         raise ModelError(f"base SAE {base.path} records an input scale (activation_scaler.json); fold it into the "
                          "weights before fine-tuning, or start from an SAE that takes raw inputs")
     set_normalization(sae, target)
-    if hasattr(sae.cfg, "l1_coefficient"):  # so the saved training details say what was used
-        sae.cfg.l1_coefficient = config.l1_coefficient
+    if sparsity.field is not None and hasattr(sae.cfg, sparsity.field):
+        setattr(sae.cfg, sparsity.field, sparsity.value)
     for name in FROZEN:
         getattr(sae, name).requires_grad_(False)
     trained = [n for n, p in sae.named_parameters() if n not in FROZEN]
@@ -168,7 +240,8 @@ class _Trainer:
 
         self.base, self.store, self.config, self.device = base, store, config, device
         self.sae = base.sae.to(device)
-        self.trained = prepare_sae(base, config)
+        self.coefficient = sparsity_coefficient(base, config.l1_coefficient)
+        self.trained = prepare_sae(base, config, self.coefficient)
         self.params = [getattr(self.sae, n) for n in self.trained]
         self.optimizer = _adam(self.params, config)
         self.scale = _input_scale(store, config)
@@ -186,16 +259,19 @@ class _Trainer:
         self._identity: dict[str, Any] | None = None
         self.state = _State()
         self.batches_per_epoch = math.ceil(store.n_rows / config.batch_size)
+        if config.amp and not device.startswith("cuda"):
+            raise ModelError(f"finetune amp (bf16 autocast, --amp) needs a CUDA device; this run is on {device!r}, "
+                             "where it would be ignored: leave it out or pass --no-amp")
         use_amp = config.amp if config.amp is not None else device.startswith("cuda")
         self.autocast = torch.autocast("cuda", dtype=torch.bfloat16) if use_amp and device.startswith("cuda") else nullcontext()
 
     def _coefficients(self) -> dict[str, float]:
-        """The architecture's loss coefficients; ``l1`` takes the configured value."""
+        """The architecture's loss coefficients; its sparsity term takes the resolved value."""
         coeffs = {}
         for name, value in self.sae.get_coefficients().items():
             coeffs[name] = float(value.value if hasattr(value, "value") else value)
-        if "l1" in coeffs:
-            coeffs["l1"] = self.config.l1_coefficient
+        if self.coefficient.term is not None:
+            coeffs[self.coefficient.term] = self.coefficient.value
         return coeffs
 
     # ---- one step ---------------------------------------------------------------------------
@@ -267,7 +343,7 @@ class _Trainer:
         from safetensors.torch import save_file
 
         from sae.io import atomic_dir
-        from steering.files import write_json_atomic
+        from vla_steer.files import write_json_atomic
 
         name = f"step_{self.state.step:09d}"
         opt = self.optimizer.state_dict()
@@ -375,7 +451,8 @@ def finetune_encoder(
     if ckpt_dir is not None and not config.keep_checkpoints:
         shutil.rmtree(ckpt_dir, ignore_errors=True)
     record = {"stage": "finetune", "config": asdict(config), "base_sae": trainer.base_record,
-              "store": trainer.store_record, "decoder_sha256": trainer.decoder_sha256, "input_scale": trainer.scale}
+              "store": trainer.store_record, "decoder_sha256": trainer.decoder_sha256, "input_scale": trainer.scale,
+              "sparsity_coefficient": asdict(trainer.coefficient)}
     return FinetuneResult(trainer.sae, trainer.scale, trainer.state.history, trainer.sparsity(), trainer.state.step,
                           record)
 
@@ -415,7 +492,7 @@ def finetune(
     directory at ``out`` (checkpoints in ``out``'s sibling ``<name>.checkpoints`` by default)."""
     from interp.activations import ActivationStore
     from sae.io import load_sae, save_sae
-    from steering.files import provenance
+    from vla_steer.files import provenance
 
     config.validate()
     out = Path(out)

@@ -2,11 +2,12 @@
 
 A directory holds ``cfg.json``, ``sae_weights.safetensors`` and optionally
 ``sparsity.safetensors`` (key ``sparsity``: log10 firing frequency), exactly what
-``sae_lens.SAE.load_from_disk`` reads. One addition, also SAELens's own convention for unfolded
-checkpoints: when ``cfg.json`` says ``normalize_activations: "expected_average_only_in"``, an
-``activation_scaler.json`` gives the factor inputs are multiplied by before encoding (the
-fine-tuned SAEs whose frozen decoder must not absorb the scale are saved this way).
-:class:`LoadedSAE` applies that factor, so ``reconstruct(x)`` is always in the input's space.
+``sae_lens.SAE.load_from_disk`` reads, and all a plain SAELens load needs: an input scale
+(``expected_average``) is folded into the weights when saving, as sae-lens's own trainer does
+(:func:`save_sae`), so the saved SAE takes raw inputs. Directories written before that (and
+SAELens's unfolded checkpoints) say ``normalize_activations: "expected_average_only_in"`` and
+keep the factor in ``activation_scaler.json``; :class:`LoadedSAE` still reads and applies it, so
+``reconstruct(x)`` is always in the input's space.
 
 ``import sae_lens`` is slow (~4 s): it happens inside the functions that need it.
 """
@@ -21,7 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from steering.errors import ModelError
+from vla_steer.errors import ModelError
 
 if TYPE_CHECKING:
     import torch
@@ -99,11 +100,34 @@ class LoadedSAE:
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         return self.sae.encode(x * self.input_scale if self.input_scale else x)
 
+    def decode(self, features: torch.Tensor) -> torch.Tensor:
+        """``features`` back in the input's space (the recorded scale undone). SAELens's per-token
+        normalisations (``constant_norm_rescale``, ``layer_norm``) undo the statistics of the
+        last :meth:`encode` call, so decode right after encoding the same rows; leading axes
+        may be added in front of them (e.g. ``[2, *x.shape[:-1], d_sae]``)."""
+        x_hat = self.sae.decode(features)
+        return x_hat / self.input_scale if self.input_scale else x_hat
+
     def reconstruct(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(x_hat, features)`` with ``x_hat`` in ``x``'s space (the recorded scale undone)."""
         features = self.encode(x)
-        x_hat = self.sae.decode(features)
-        return (x_hat / self.input_scale if self.input_scale else x_hat), features
+        return self.decode(features), features
+
+    def feature_change(self, x: torch.Tensor, feature: int, value: float) -> torch.Tensor:
+        """How much this SAE's reconstruction of ``x`` [..., d_in] moves, in ``x``'s space, when
+        latent ``feature`` is set to ``value``: ``decode(z') - decode(z)`` with ``z = encode(x)``
+        and ``z'`` equal to ``z`` but for ``z'[..., feature] = value``. This includes whatever
+        the SAE's own decode applies per token (``constant_norm_rescale`` scales by
+        ``|x| / sqrt(d_in)``; a TopK SAE with ``rescale_acts_by_decoder_norm`` uses unit rows)
+        and is exactly zero on tokens where ``z[..., feature] == value``."""
+        import torch
+
+        z = self.encode(x)
+        delta = value - z[..., feature]
+        z_set = z.clone()
+        z_set[..., feature] = value
+        both = self.decode(torch.stack([z_set, z]))  # one decode: per-token statistics of this encode
+        return torch.where((delta == 0)[..., None], torch.zeros_like(both[0]), both[0] - both[1])
 
     def require_store_width(self, store: ActivationStore) -> None:
         store.require_width(self.d_in, f"the SAE in {self.path or 'memory'}")
@@ -170,12 +194,16 @@ def save_sae(sae: SAE, path: Path | str, *, sparsity: torch.Tensor | None = None
              hook_name: str | None = None) -> Path:
     """Write a SAELens directory atomically (a ``*TrainingSAE`` is saved in inference format).
 
-    ``provenance`` lands in ``cfg.json`` metadata under :data:`PROVENANCE_KEY`; ``input_scale``
-    sets ``normalize_activations`` to the scaled mode and writes ``activation_scaler.json``."""
+    ``provenance`` lands in ``cfg.json`` metadata under :data:`PROVENANCE_KEY`. ``input_scale``
+    says ``sae`` expects inputs multiplied by that factor: it is folded into the saved weights
+    with sae-lens's own ``fold_activation_norm_scaling_factor`` (``W_enc * s``, ``W_dec / s``,
+    ``b_dec / s``; ``normalize_activations: "none"``), so ``sae_lens.SAE.load_from_disk`` gives
+    an SAE that takes raw inputs and reconstructs in their space; the factor is recorded in the
+    provenance as ``input_scale_folded``. ``sae`` itself is left unchanged (a copy is folded)."""
+    import copy
+
     from safetensors.torch import save_file
     from sae_lens import TrainingSAE
-
-    from steering.files import write_json_atomic
 
     meta = sae.cfg.metadata
     if provenance is not None:
@@ -185,19 +213,23 @@ def save_sae(sae: SAE, path: Path | str, *, sparsity: torch.Tensor | None = None
     if hook_name is not None:
         meta.hook_name = hook_name
     if input_scale is not None:
-        set_normalization(sae, SCALED_MODE)
+        if not input_scale > 0:
+            raise SAEFormatError(f"input scale {input_scale!r} for {path}: expected a positive factor")
+        record = dict(meta[PROVENANCE_KEY]) if PROVENANCE_KEY in meta else {}
+        meta[PROVENANCE_KEY] = {**record, "input_scale_folded": float(input_scale)}
+        sae = copy.deepcopy(sae)
+        sae.fold_activation_norm_scaling_factor(float(input_scale))
+        set_normalization(sae, "none")
     with atomic_dir(path) as tmp:
         (sae.save_inference_model if isinstance(sae, TrainingSAE) else sae.save_model)(tmp)
         if sparsity is not None:
             save_file({"sparsity": sparsity.detach().float().cpu().contiguous()}, tmp / SPARSITY_FILE)
-        if input_scale is not None:
-            write_json_atomic(tmp / SCALER_FILE, {"scaling_factor": float(input_scale), "has_whitening": False})
     return Path(path)
 
 
 def sae_provenance(loaded: LoadedSAE) -> dict[str, Any]:
     """How to identify an SAE input: its path, the weights' content hash, its architecture."""
-    from steering.files import file_sha256
+    from vla_steer.files import file_sha256
 
     record: dict[str, Any] = {"architecture": loaded.architecture, "d_in": loaded.d_in, "d_sae": loaded.d_sae}
     if loaded.path is not None:

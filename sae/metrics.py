@@ -102,9 +102,18 @@ def evaluate_sae(sae: LoadedSAE, store: ActivationStore, *, batch_size: int = 40
     return sums.result(store.d_model, dense_thresholds)
 
 
+def pca_limit(d: int, rows: int) -> int:
+    """The most principal components there are: ``min(width, rows)``, as in scikit-learn."""
+    return max(1, min(int(d), int(rows)))
+
+
 def pca_baseline(store: ActivationStore, ks: Sequence[int], *, max_rows: int | None = None) -> dict[str, Any]:
     """Fraction of the variance the top-``k`` principal components explain, for each ``k``:
-    what a dense linear code of that many dimensions achieves on the same rows."""
+    what a dense linear code of that many dimensions achieves on the same rows.
+
+    There are at most ``max_k`` = :func:`pca_limit` (the store's width, or its rows if fewer)
+    components: a larger ``k`` is reported at ``max_k`` (keyed by ``max_k``, never by the larger
+    number) and listed in ``clipped`` as ``{requested: max_k}``."""
     d = store.d_model
     ref, n = None, 0
     s1, s2 = np.zeros(d), np.zeros((d, d))
@@ -118,7 +127,11 @@ def pca_baseline(store: ActivationStore, ks: Sequence[int], *, max_rows: int | N
     cov = s2 / n - np.outer(s1 / n, s1 / n)
     eig = np.clip(np.linalg.eigvalsh(cov)[::-1], 0.0, None)
     cumulative = np.cumsum(eig) / eig.sum()
-    return {"rows": n, "explained_variance": {int(k): float(cumulative[min(max(int(k), 1), d) - 1]) for k in ks}}
+    limit = pca_limit(d, n)
+    effective = {int(k): min(max(int(k), 1), limit) for k in ks}
+    return {"rows": n, "max_k": limit,
+            "explained_variance": {k: float(cumulative[k - 1]) for k in sorted(set(effective.values()))},
+            "clipped": {k: e for k, e in effective.items() if e != k}}
 
 
 def evaluate(sae_dir: Path | str, acts: Path | str, *, out: Path | str | None = None, max_rows: int | None = None,
@@ -130,22 +143,30 @@ def evaluate(sae_dir: Path | str, acts: Path | str, *, out: Path | str | None = 
     at the store's layer and positions; written as JSON to ``out`` when given."""
     from interp.activations import ActivationStore
     from sae.io import load_sae, sae_provenance
-    from steering.files import provenance, write_json_atomic
+    from vla_steer.files import provenance, write_json_atomic
 
     loaded = load_sae(sae_dir)
+    policy = fidelity_adapter(loaded, fidelity_model) if fidelity_model is not None else None   # fail early
     with ActivationStore(acts) as store:
         loaded.require_store_width(store)
         metrics = evaluate_sae(loaded, store, batch_size=batch_size, max_rows=max_rows)
         report: dict[str, Any] = {"sae": sae_provenance(loaded), "store": store.fingerprint(), "metrics": metrics}
         if pca:
-            matched = max(1, round(metrics["l0"]))
-            ks = sorted({matched, *(2 ** i for i in range(int(np.log2(store.d_model)) + 1))})
+            l0_k = max(1, round(metrics["l0"]))
+            limit = pca_limit(store.d_model, metrics["rows"])   # PCA has no more components than this
+            matched = min(l0_k, limit)
+            ks = sorted({matched, *(2 ** i for i in range(int(np.log2(limit)) + 1))})
             base = pca_baseline(store, ks, max_rows=max_rows)
-            report["pca"] = {**base, "matched_k": matched,
+            clipped = None
+            if matched < l0_k:
+                why = (f"the residual width d_model={store.d_model}" if limit == store.d_model
+                       else f"the {limit} rows evaluated")
+                clipped = f"the SAE's L0 ({l0_k}) exceeds {why}: PCA has {limit} components at most"
+            report["pca"] = {**base, "matched_k": matched, "l0_k": l0_k, "k_clipped": clipped,
                              "matched_explained_variance": base["explained_variance"][matched]}
         layer, positions = int(store.attrs["layer"]), str(store.attrs["positions"])
     if fidelity_model is not None and fidelity_demos is not None:
-        report["action_fidelity"] = _fidelity_on_demos(loaded, fidelity_model, fidelity_demos, layer, positions,
+        report["action_fidelity"] = _fidelity_on_demos(loaded, policy, fidelity_demos, layer, positions,
                                                        fidelity_frames, fidelity_stride)
     report["provenance"] = provenance(max_rows=max_rows, fidelity_model=_str_or_none(fidelity_model),
                                       fidelity_demos=_str_or_none(fidelity_demos))
@@ -158,14 +179,35 @@ def _str_or_none(path: Path | str | None) -> str | None:
     return None if path is None else str(path)
 
 
-def _fidelity_on_demos(sae: LoadedSAE, model: Path | str, demos: Path | str, layer: int, positions: str,
+def fidelity_adapter(sae: LoadedSAE, model: Path | str | VLAAdapter) -> VLAAdapter:
+    """The policy for action fidelity (a model directory is loaded), checked against the SAE: its
+    residual stream must be as wide as the SAE's input. SAEFormatError naming both otherwise."""
+    from sae.io import SAEFormatError
+
+    if isinstance(model, (str, Path)):
+        from interp.adapters.inspect import load_adapter
+
+        adapter, where = load_adapter(Path(model)), str(model)
+    else:
+        adapter, where = model, getattr(model, "name", "the policy")
+    if int(adapter.d_model) != sae.d_in:
+        raise SAEFormatError(f"--model {where}: its residual stream is {adapter.d_model} wide but the SAE in "
+                             f"{sae.path or 'memory'} expects d_in={sae.d_in}; expected the model whose activations "
+                             "the SAE was trained on")
+    return adapter
+
+
+def _fidelity_on_demos(sae: LoadedSAE, model: Path | str | VLAAdapter, demos: Path | str, layer: int, positions: str,
                        frames: int, stride: int) -> dict[str, Any]:
     from itertools import islice
 
     from interp.activations import demo_frames
-    from interp.adapters.inspect import load_adapter
+    from sae.io import SAEFormatError
 
-    adapter = load_adapter(Path(model))
+    adapter = fidelity_adapter(sae, model)
+    if not 0 <= layer < adapter.n_layers:
+        raise SAEFormatError(f"the store's layer {layer} is not a block of the --model ({adapter.n_layers} layers); "
+                             "expected the model the store was collected from")
     return action_fidelity(adapter, sae, islice(demo_frames(demos, stride=stride), frames), layer, positions)
 
 
@@ -175,8 +217,12 @@ def format_report(report: dict[str, Any]) -> str:
              for name, value in report["metrics"].items()]
     if "pca" in report:
         pca = report["pca"]
-        lines.append(f"{'pca explained variance @k=' + str(pca['matched_k']) + ' (L0)':<30} "
-                     f"{pca['matched_explained_variance']:.6g}")
+        label = f"pca explained variance @k={pca['matched_k']} (L0)"
+        if pca.get("k_clipped"):
+            label = f"pca explained variance @k={pca['matched_k']} (L0 {pca['l0_k']}, clipped)"
+        lines.append(f"{label:<30} {pca['matched_explained_variance']:.6g}")
+        if pca.get("k_clipped"):
+            lines.append(f"  k clipped to {pca['matched_k']}: {pca['k_clipped']}")
     if "action_fidelity" in report:
         fid = report["action_fidelity"]
         for kind, row in fid["conditions"].items():
@@ -250,7 +296,7 @@ def action_fidelity(adapter: VLAAdapter, sae: LoadedSAE, frames: Iterable[Frame]
 
     frames = list(frames)
     if not frames:
-        from steering.errors import VlaSteerError
+        from vla_steer.errors import VlaSteerError
 
         raise VlaSteerError("action_fidelity needs at least one frame (logged observation + instruction)")
     mean_t = torch.as_tensor(mean, dtype=torch.float32) if mean is not None else residual_mean(adapter, frames, layer, positions)

@@ -1,10 +1,20 @@
 """The paper's fine-tuning sweep (appendix 8.3): lr x L1 x normalisation, with a results table,
 loss curves and the L0-versus-MSE frontier. Resumable: a point whose ``result.json`` exists is
-skipped, and an interrupted point resumes from its checkpoint.
+skipped (if it was made from the same base SAE, store and evaluation store, by their digests, and
+the same configuration), and an interrupted point resumes from its checkpoint.
+
+The L1 axis is the base SAE's own sparsity coefficient (:func:`sae.finetune.sparsity_coefficient`):
+``l1_coefficient`` for standard / gated SAEs (default grid :data:`L1S`), ``l0_coefficient`` for
+JumpReLU (no default grid: L1 values are on another scale, so ``l1s`` must be given), and none for
+TopK-style SAEs (the grid is lr x normalisation; giving ``l1s`` is refused). Point names and the
+loss-curve legends say which it is (``lr0.0001_l13e-05_none``, ``lr0.0001_l00.5_none``,
+``lr0.0001_none``).
 
 Layout of ``out/``::
 
-    points/<name>/result.json     config, metrics (raw-space, comparable across normalisations), history
+    sweep.json                    inputs (base SAE weights digest, store fingerprints), where it scored
+    points/<name>/result.json     config, inputs, scored_on, metrics (raw space, comparable across
+                                  normalisations), history
     points/<name>/checkpoints/    while the point runs
     points/<name>/sae/            the fine-tuned SAE (only with ``keep_saes``)
     results.csv, results.md       one row per point; ``*`` marks the L0-MSE Pareto front
@@ -19,7 +29,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from steering.errors import ModelError, UnknownNameError
+from vla_steer.errors import ModelError, UnknownNameError
 
 LRS = (3e-5, 1e-4, 3e-4)
 L1S = (1e-5, 3e-5, 1e-4)
@@ -32,11 +42,27 @@ class SweepConfig:
     """The grid and what each point shares (``base``: epochs, batch size, seed, ...)."""
 
     lrs: tuple[float, ...] = LRS
-    l1s: tuple[float, ...] = L1S
+    l1s: tuple[float | None, ...] | None = None   # None: the base architecture's default (see above)
     normalizations: tuple[str, ...] = ("none", "l2", "expected_average")
     base: Any = None              # a FinetuneConfig; None: FinetuneConfig(epochs=1)
     eval_max_rows: int | None = None
     keep_saes: bool = False
+    sparsity_term: str | None = "l1"  # the base's sparsity term (l1, l0; None: none): set by for_base
+
+    def for_base(self, base: Any) -> SweepConfig:
+        """This grid with its L1 axis resolved against the base SAE (a :class:`sae.io.LoadedSAE`),
+        refusing values the base's architecture would ignore."""
+        from sae.finetune import sparsity_coefficient
+
+        given = [v for v in self.l1s or () if v is not None]
+        resolved = sparsity_coefficient(base, given[0] if given else None, "--l1s")  # raises where there is none
+        if resolved.term is None:
+            return replace(self, l1s=(None,), sparsity_term=None)
+        if not given and self.l1s is None and resolved.term != "l1":
+            raise ModelError(f"base SAE {base.path or '(in memory)'} is a {base.architecture} SAE: the sweep's L1 axis "
+                             f"sets its {resolved.field} ({resolved.value:g} by default), on another scale than the "
+                             f"default L1 grid {', '.join(f'{v:g}' for v in L1S)}; give the values (--l1s)")
+        return replace(self, l1s=self.l1s if self.l1s is not None else L1S, sparsity_term=resolved.term)
 
     def finetune_configs(self) -> list[tuple[str, Any]]:
         from sae.finetune import NORMALIZATIONS, FinetuneConfig
@@ -47,8 +73,9 @@ class SweepConfig:
             if norm not in NORMALIZATIONS:
                 raise UnknownNameError("normalization", norm, list(NORMALIZATIONS))
             for lr in self.lrs:
-                for l1 in self.l1s:
-                    points.append((f"lr{lr:g}_l1{l1:g}_{norm}", replace(base, lr=lr, l1_coefficient=l1, normalization=norm)))
+                for l1 in (self.l1s if self.l1s is not None else L1S):
+                    axis = "" if l1 is None else f"_{self.sparsity_term or 'l1'}{l1:g}"
+                    points.append((f"lr{lr:g}{axis}_{norm}", replace(base, lr=lr, l1_coefficient=l1, normalization=norm)))
         return points
 
 
@@ -58,15 +85,44 @@ class SweepResult:
     ran: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
     files: dict[str, Path] = field(default_factory=dict)
+    scored_on: str = "held-out store"     # or TRAINING_STORE: the metrics are in-sample
+
+
+#: ``scored_on`` without an evaluation store: the metrics are measured on the rows trained on.
+TRAINING_STORE = "training store (no --eval-acts: in-sample metrics)"
+
+
+def sweep_inputs(sae_dir: Path | str, acts: Path | str, eval_acts: Path | str | None) -> dict[str, Any]:
+    """What every point is made from, by content: the base SAE's weights and cfg digests and the
+    stores' fingerprints (identity, shape, first/last-chunk hash; paths left out, files may move)."""
+    from interp.activations import ActivationStore
+    from sae.io import load_sae, sae_provenance
+    from vla_steer.files import file_sha256
+
+    sae_dir = Path(sae_dir)
+    base = {k: v for k, v in sae_provenance(load_sae(sae_dir, training=True)).items() if k != "path"}
+    if (sae_dir / "cfg.json").is_file():
+        base["cfg_sha256"] = file_sha256(sae_dir / "cfg.json")
+
+    def fingerprint(path: Path | str) -> dict[str, Any]:
+        store = ActivationStore(path)
+        try:
+            return {k: v for k, v in store.fingerprint().items() if k != "path"}
+        finally:
+            store.close()
+
+    return {"base_sae": base, "store": fingerprint(acts),
+            "eval_store": "training store" if eval_acts is None else fingerprint(eval_acts)}
 
 
 def run_point(name: str, config: Any, sae_dir: Path, store: Any, eval_store: Any, point_dir: Path,
-              sweep: SweepConfig, quiet: bool) -> dict[str, Any]:
+              sweep: SweepConfig, quiet: bool, inputs: dict[str, Any] | None = None,
+              scored_on: str = "held-out store") -> dict[str, Any]:
     """Fine-tune and evaluate one point; write its ``result.json`` last (the "finished" mark)."""
     from sae.finetune import finetune_encoder
     from sae.io import LoadedSAE, load_sae, save_sae
     from sae.metrics import evaluate_sae
-    from steering.files import write_json_atomic
+    from vla_steer.files import write_json_atomic
 
     base = load_sae(sae_dir, training=True)
     result = finetune_encoder(base, store, config, checkpoint_dir=point_dir / "checkpoints", quiet=quiet)
@@ -75,13 +131,16 @@ def run_point(name: str, config: Any, sae_dir: Path, store: Any, eval_store: Any
     if sweep.keep_saes:
         save_sae(result.sae, point_dir / "sae", sparsity=result.sparsity, input_scale=result.input_scale,
                  provenance=result.provenance)
-    record = {"name": name, "config": asdict(config), "metrics": metrics, "history": result.history}
+    record = {"name": name, "config": asdict(config), "inputs": inputs, "scored_on": scored_on, "metrics": metrics,
+              "history": result.history, "sparsity_coefficient": result.provenance.get("sparsity_coefficient")}
     write_json_atomic(point_dir / "result.json", record)
     return record
 
 
-def _finished(point_dir: Path, name: str, config: Any) -> dict[str, Any] | None:
-    """The point's saved result, if it finished with this same configuration."""
+def _finished(point_dir: Path, name: str, config: Any, inputs: dict[str, Any] | None = None) -> dict[str, Any] | None:
+    """The point's saved result, if it finished with this same configuration and inputs."""
+    from vla_steer.files import identity_changes
+
     path = point_dir / "result.json"
     if not path.is_file():
         return None
@@ -89,6 +148,12 @@ def _finished(point_dir: Path, name: str, config: Any) -> dict[str, Any] | None:
     if record.get("config") != json.loads(json.dumps(asdict(config))):
         raise ModelError(f"{path}: point {name} finished with a different configuration; use another --out "
                          "or delete that point's directory")
+    if inputs is not None:
+        changes = identity_changes({"inputs": record.get("inputs")}, {"inputs": inputs})
+        if changes:
+            more = f" (and {len(changes) - 3} more)" if len(changes) > 3 else ""
+            raise ModelError(f"{path}: point {name} was made from other inputs: {'; '.join(changes[:3])}{more}; "
+                             "use another --out or delete the sweep's points/")
     return record
 
 
@@ -101,41 +166,56 @@ def run_sweep(sae_dir: Path | str, acts: Path | str, out: Path | str, config: Sw
     the local pool or a Ray actor) and a sweep resumes the same way whichever ran it.
     """
     from sae.io import load_sae
-    from steering.executors import make_executor
+    from vla_steer.executors import make_executor
+    from vla_steer.files import write_json_atomic
 
     out, sae_dir = Path(out), Path(sae_dir)
-    load_sae(sae_dir, training=True)  # validate the base SAE once, before any point starts
+    inputs = sweep_inputs(sae_dir, acts, eval_acts)   # also validates the base SAE, before any point starts
+    config = config.for_base(load_sae(sae_dir, training=True))  # the L1 axis, for the base's architecture
+    scored_on = TRAINING_STORE if eval_acts is None else f"held-out store {eval_acts}"
     done, pending = {}, []
     for name, point in config.finetune_configs():
-        record = _finished(out / "points" / name, name, point)
+        record = _finished(out / "points" / name, name, point, inputs)
         if record is None:
             pending.append((name, point))
         else:
             done[name] = record
     skipped = list(done)
-    worker_args = (str(sae_dir), str(acts), str(eval_acts or acts), str(out), config, quiet)
+    worker_args = (str(sae_dir), str(acts), str(eval_acts or acts), str(out), config, quiet, inputs, scored_on)
+    from tqdm.auto import tqdm
+
+    # The point counter (finished points count from the start, so a resume shows where it stands).
+    bar = tqdm(total=len(done) + len(pending), initial=len(done), desc="sae sweep", unit="point", disable=quiet)
     try:
         for record in make_executor(executor, workers, address).map_unordered(
                 _init_sweep_worker, worker_args, _run_sweep_point, pending):
             done[record["name"]] = record
+            metrics = record.get("metrics") or {}
+            bar.set_postfix_str(f"{record['name']}: mse {metrics.get('mse', float('nan')):.3g}, "
+                                f"L0 {metrics.get('l0', float('nan')):.1f}", refresh=False)
+            bar.update(1)
     finally:
+        bar.close()
         _close_sweep_worker()          # a one-worker run opened the stores in this process
     records = [done[name] for name, _ in config.finetune_configs()]
     rows = table_rows(records)
     files = write_tables(rows, out)
     files.update(write_figures(records, rows, out))
-    return SweepResult(rows, [name for name, _ in pending], skipped, files)
+    files["sweep"] = write_json_atomic(out / "sweep.json", {"inputs": inputs, "scored_on": scored_on,
+                                                            "points": [name for name, _ in config.finetune_configs()]})
+    return SweepResult(rows, [name for name, _ in pending], skipped, files, scored_on)
 
 
 _SWEEP_WORKER: dict[str, Any] = {}
 
 
-def _init_sweep_worker(sae_dir: str, acts: str, eval_acts: str, out: str, config: SweepConfig, quiet: bool) -> None:
+def _init_sweep_worker(sae_dir: str, acts: str, eval_acts: str, out: str, config: SweepConfig, quiet: bool,
+                       inputs: dict[str, Any] | None = None, scored_on: str = "held-out store") -> None:
     """Open the stores once per worker (they are read-only here)."""
     from interp.activations import ActivationStore
 
     _SWEEP_WORKER.update(sae_dir=Path(sae_dir), store=ActivationStore(acts), eval_store=ActivationStore(eval_acts),
-                         out=Path(out), config=config, quiet=quiet)
+                         out=Path(out), config=config, quiet=quiet, inputs=inputs, scored_on=scored_on)
 
 
 def _close_sweep_worker() -> None:
@@ -149,7 +229,7 @@ def _run_sweep_point(item: tuple[str, Any]) -> dict[str, Any]:
     name, point = item
     w = _SWEEP_WORKER
     return run_point(name, point, w["sae_dir"], w["store"], w["eval_store"], w["out"] / "points" / name,
-                     w["config"], w["quiet"])
+                     w["config"], w["quiet"], w.get("inputs"), w.get("scored_on", "held-out store"))
 
 
 # --------------------------------------------------------------------------------------------
@@ -174,11 +254,21 @@ def table_rows(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
 
 
 def _fmt(value: Any) -> str:
+    if value is None:
+        return "-"
     return f"{value:.4g}" if isinstance(value, float) else ("*" if value is True else "" if value is False else str(value))
 
 
+def _point_label(record: dict[str, Any]) -> str:
+    """Legend of one point: its lr and its sparsity coefficient by the architecture's own name."""
+    c, sparsity = record["config"], record.get("sparsity_coefficient") or {}
+    if sparsity.get("field"):
+        return f"lr {c['lr']:g}, {sparsity['field']} {sparsity['value']:g}"
+    return f"lr {c['lr']:g}" + (f", L1 {c['l1_coefficient']:g}" if c.get("l1_coefficient") is not None else "")
+
+
 def write_tables(rows: list[dict[str, Any]], out: Path) -> dict[str, Path]:
-    from steering.files import atomic_path
+    from vla_steer.files import atomic_path
 
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=COLUMNS)
@@ -200,15 +290,14 @@ def write_figures(records: list[dict[str, Any]], rows: list[dict[str, Any]], out
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from steering.files import atomic_path
+    from vla_steer.files import atomic_path
 
     norms = list(dict.fromkeys(r["config"]["normalization"] for r in records))
     fig, axes = plt.subplots(1, len(norms), figsize=(5 * len(norms), 3.6), squeeze=False, sharey=True)
     for ax, norm in zip(axes[0], norms):
         for r in (r for r in records if r["config"]["normalization"] == norm):
             h = r["history"]
-            ax.plot([e["step"] for e in h], [e["mse"] for e in h],
-                    label=f"lr {r['config']['lr']:g}, L1 {r['config']['l1_coefficient']:g}")
+            ax.plot([e["step"] for e in h], [e["mse"] for e in h], label=_point_label(r))
         ax.set(title=f"normalization: {norm}", xlabel="step", yscale="log")
         ax.legend(fontsize=6)
     axes[0][0].set_ylabel("training MSE per token (the mode's loss space)")

@@ -11,7 +11,7 @@ from typing import Optional
 
 import typer
 
-from steering.errors import VlaSteerError
+from vla_steer.errors import VlaSteerError
 
 app = typer.Typer(
     name="vla-steer",
@@ -35,7 +35,7 @@ def collect_command(
     out: Path = typer.Option(..., "--out", help="HDF5 file (one task) or directory (--suite)."),
     task: Optional[str] = typer.Option(None, "--task", help="Task name (see `vla-steer tasks`)."),
     style: str = typer.Option("", "--style", help="slowly|quickly, and low|high for bowl tasks, e.g. 'quickly,high'."),
-    episodes: int = typer.Option(50, "--episodes", min=1),
+    episodes: Optional[int] = typer.Option(None, "--episodes", min=1, help="Demos per file (default 50; suite 30)."),
     seed: int = typer.Option(0, "--seed"),
     suite: Optional[str] = typer.Option(None, "--suite", help="'default': every task and style, into --out/."),
     image_size: Optional[int] = typer.Option(None, "--image-size", min=16, help="Camera resolution (default 128; suite 64)."),
@@ -43,20 +43,22 @@ def collect_command(
     perturb: Optional[float] = typer.Option(None, "--perturb", min=0.0, max=1.0,
                                             help="Share of episodes with recovery pushes, marked in each demo's "
                                                  "vla_steer_perturbed attribute (default 0; suite 0.5)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="--suite: collect every file again (a resume keeps "
+                                                              "only files made with the same settings)."),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
     """Collect scripted-expert demonstrations in LIBERO's HDF5 schema."""
     from rollouts import collect as C
-    from steering.errors import UnknownNameError
+    from vla_steer.errors import UnknownNameError
 
     if suite is not None:
         if suite != "default":
             raise UnknownNameError("suite", suite, ["default"])
         size = image_size or C.SUITE_IMAGE_SIZE
-        eps = episodes if episodes != 50 else C.SUITE_EPISODES
+        eps = C.SUITE_EPISODES if episodes is None else episodes
         fraction = C.SUITE_PERTURB_FRACTION if perturb is None else perturb
-        paths = C.collect_suite(out, eps, seed, workers, size, quiet, fraction)
-        typer.echo(f"wrote {len(paths)} files to {out}/ (manifest: {out / 'suite.json'})")
+        result = C.collect_suite(out, eps, seed, workers, size, quiet, fraction, overwrite=overwrite)
+        typer.echo(f"{result.describe()} ({eps} demos each) to {out}/ (manifest: {result.manifest})")
         return
     if task is None:
         from rollouts.tasks import TASKS
@@ -64,6 +66,7 @@ def collect_command(
         raise UnknownNameError("task (give --task NAME or --suite default)", "", sorted(TASKS))
     from tqdm import tqdm
 
+    episodes = 50 if episodes is None else episodes
     job = C.CollectJob(task, style, episodes, seed, out, image_size or 128, perturb or 0.0)
     with tqdm(total=episodes, desc=f"collect {task}", unit="ep", disable=quiet) as bar:
         path = C.collect(job, progress=bar.update)
@@ -89,12 +92,41 @@ def render_demo_command(
 
 @app.command("inspect")
 def inspect_command(
-    model: Path = typer.Argument(..., help="Local model directory (tiny VLA, base LM or HF causal LM)."),
+    model: Path = typer.Argument(..., help="Local model directory (tiny VLA, base LM or HF causal LM), or a "
+                                           "shipped checkpoint's name (`vla-steer models`)."),
+    verify: bool = typer.Option(False, "--verify", help="Only recompute the saved golden outputs (tiny VLA, base "
+                                                        "LM): one line if they match, else the first differing "
+                                                        "sample and exit 2."),
+    write_golden: bool = typer.Option(False, "--write-golden", help="(Re)write the golden outputs from what this "
+                                                                    "environment computes: only in a trusted install."),
 ) -> None:
     """Print a model's layers, widths, vocabulary, action tokens and resolved module paths."""
     from interp.adapters.inspect import inspect_model
 
+    if verify or write_golden:
+        from interp.models.golden import verify_model_dir, write_model_dir_golden
+
+        if write_golden:
+            typer.echo(write_model_dir_golden(model))
+        if verify:
+            typer.echo(verify_model_dir(model))
+        return
     typer.echo(inspect_model(model))
+
+
+@app.command("models")
+def models_command() -> None:
+    """List the shipped checkpoints: every --model takes their names, from any directory."""
+    from interp.models import shipped_checkpoints
+
+    rows = shipped_checkpoints()
+    width = max(len(row["name"]) for row in rows)
+    for row in rows:
+        size = f"{row['bytes'] / 1e6:.1f} MB" if row["exists"] else "missing"
+        typer.echo(f"{row['name']:<{width}}  {row['kind'] or '-':<8}  {size:>8}  {row['path']}")
+        typer.echo(f"{'':<{width}}  {row['description']}")
+    typer.echo(f"use a name wherever a model directory goes, e.g. `vla-steer inspect {rows[0]['name']}` or "
+               f"`--model {rows[0]['name']}` (a folder of that name in the working directory takes precedence)")
 
 
 @app.command("segment")
@@ -132,29 +164,38 @@ def vectors_command(
     clusters: Optional[Path] = typer.Option(None, "--clusters", help="Token-space cluster YAML (its value vectors)."),
     positions: str = typer.Option("instruction", "--positions"),
     stride: int = typer.Option(1, "--stride", min=1),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar, and only the output path."),
 ) -> None:
     """Mean-difference steering vectors (residual, PCA, SAE latent and decoded, cluster) from segments."""
-    import json
-
     from interp.adapters.inspect import load_adapter
     from interp.token_space import load_cluster
     from sae.io import load_sae
-    from steering.files import provenance
-    from steering.vectors import compute_vectors, save_vectors
+    from vla_steer.files import provenance
+    from steering.vectors import check_sae_widths, compute_vectors, load_manifest, save_vectors
 
+    data = load_manifest(manifest)            # input errors first, before the model loads
     adapter = load_adapter(model)
     saes = {}
     for item in sae:
         name, _, path = item.rpartition("=")
         saes[name or Path(path).name] = load_sae(path)
+    check_sae_widths(adapter, saes)
     cluster = load_cluster(clusters, adapter) if clusters else None
-    data = json.loads(Path(manifest).read_text())
-    vectors = compute_vectors(adapter, data, concept, layer, positive=positive, saes=saes, cluster=cluster,
-                              positions=positions, stride=stride)
+    from tqdm import tqdm
+
+    with tqdm(desc=f"vectors {concept} L{layer}", unit="frame", disable=quiet) as bar:
+        def tick(done: int, total: int) -> None:
+            bar.total = total
+            bar.update(done - bar.n)
+
+        vectors = compute_vectors(adapter, data, concept, layer, positive=positive, saes=saes, cluster=cluster,
+                                  positions=positions, stride=stride, progress=tick)
     sources = [manifest, *(Path(p.rpartition("=")[2]) / "cfg.json" for p in sae)] + ([clusters] if clusters else [])
     save_vectors(vectors, out, provenance(sources, model=str(model), layer=layer, positions=positions))
     for name, mv in vectors.methods.items():
-        typer.echo(f"{name:<20} {mv.space:<8} width {len(mv.direction):>5}  |v| {float((mv.direction ** 2).sum() ** 0.5):.3f}")
+        if not quiet:
+            typer.echo(f"{name:<20} {mv.space:<8} width {len(mv.direction):>5}  "
+                       f"|v| {float((mv.direction ** 2).sum() ** 0.5):.3f}")
     typer.echo(f"-> {out}")
 
 
@@ -190,26 +231,49 @@ def train_policy_command(
     preset: str = typer.Option("default", "--preset", help="default or micro."),
     seed: int = typer.Option(0, "--seed"),
     steps: Optional[int] = typer.Option(None, "--steps", min=1, help="Override the preset's VLA training steps."),
-    base_lm: Optional[Path] = typer.Option(None, "--base-lm", help="Start from this base LM (else pretrain one)."),
+    base_lm: Optional[Path] = typer.Option(None, "--base-lm", help="Start from this base LM directory or shipped "
+                                                                   "name, e.g. base-lm (else pretrain one)."),
     threads: Optional[int] = typer.Option(None, "--threads", min=1,
-                                          help="Pin the torch thread count (default: re-tuned while training)."),
+                                          help="Torch thread count, fixed for the run and recorded (default: the "
+                                               "CPUs available); a resume keeps its checkpoint's."),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
     """Two-stage training of the embedded tiny VLA: base LM pretraining, then VLA fine-tuning."""
     import dataclasses
+    import warnings
 
-    from interp.models.train import get_preset, train_policy
+    from interp.models.train import ThreadCountWarning, get_preset, train_policy
 
+    if demos.is_file():
+        raise VlaSteerError(f"--demos {demos}: is a file; expected a directory of LIBERO-format .hdf5 demo files "
+                            "(every *.hdf5 in it is read): move the file into a folder of its own and pass that, "
+                            "or collect one with `vla-steer collect --suite default --out DIR`")
     chosen = get_preset(preset)
     overrides = {"steps": steps, "threads": threads}
     chosen = dataclasses.replace(chosen, **{k: v for k, v in overrides.items() if v is not None})
-    result = train_policy(demos, out, chosen, seed, base_lm=base_lm, quiet=quiet)
-    typer.echo(f"trained {chosen.name} ({len(result.losses)} steps, final loss {result.losses[-1]:.3f}) -> {out}")
+    if base_lm is not None:
+        from interp.models import resolve_model
+
+        base_lm = resolve_model(base_lm)             # e.g. --base-lm base-lm, the shipped one
+    shown = warnings.showwarning
+
+    def show(message, category, *args, **kwargs):  # a resume keeping its recorded thread count says so, plainly
+        if issubclass(category, ThreadCountWarning):
+            return typer.echo(f"note: {message}", err=True)
+        return shown(message, category, *args, **kwargs)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", ThreadCountWarning)
+        warnings.showwarning = show
+        result = train_policy(demos, out, chosen, seed, base_lm=base_lm, quiet=quiet)
+    typer.echo(f"trained {chosen.name} ({len(result.losses)} steps, {result.threads} threads, "
+               f"final loss {result.losses[-1]:.3f}) -> {out}")
 
 
 @app.command("evaluate")
 def evaluate_command(
-    model: str = typer.Option(..., "--model", help="Model directory, 'random' (the floor) or 'expert' (scripted)."),
+    model: str = typer.Option(..., "--model", help="Model directory, a shipped checkpoint's name (`vla-steer models`), "
+                                                   "'random' (the floor) or 'expert' (scripted)."),
     task: Optional[str] = typer.Option(None, "--task", help="Tabletop task, or a LIBERO task name/index."),
     style: str = typer.Option("", "--style"),
     episodes: int = typer.Option(50, "--episodes", min=1),
@@ -217,7 +281,10 @@ def evaluate_command(
     out: Path = typer.Option(..., "--out", help="Run directory: episodes.jsonl, summary.json, gifs/."),
     max_steps: Optional[int] = typer.Option(None, "--max-steps", min=1, help="Default: 400 (LIBERO: per suite)."),
     gifs: int = typer.Option(0, "--gifs", min=0, help="Save GIFs of the first N episodes."),
-    env: str = typer.Option("tabletop", "--env", help="tabletop, or libero:<suite>[:<task>] (the [libero] extra)."),
+    env: str = typer.Option("tabletop", "--env", help="tabletop, or libero:<suite>[:<task>] (the \\[libero] extra)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Delete the run in --out and start over (a resume "
+                                                              "must match its config.json: model, weights, settings)."),
+    batch: int = typer.Option(1, "--batch", min=1, help="Episodes run in lockstep, one batched policy call per step."),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
     """Run seeded closed-loop episodes of a policy; resumable (finished episodes are kept)."""
@@ -229,7 +296,13 @@ def evaluate_command(
         raise VlaSteerError("name the task: --task NAME (see `vla-steer tasks`), or --env libero:<suite>:<task>")
     task = task or env.split(":", 2)[2]
     config = EvalConfig(task, style, episodes, seed, max_steps, gifs=gifs, env=env)
-    summary = evaluate(load_policy(model, seed), config, out, quiet=quiet)
+    if model not in ("random", "expert"):
+        from interp.models import resolve_model
+
+        model = str(resolve_model(model))            # a shipped checkpoint's name works from any directory
+    # load_policy recomputes a saved model's golden outputs (ModelError, exit 2) before any episode starts
+    summary = evaluate(load_policy(model, seed), config, out, quiet=quiet, model=model, overwrite=overwrite,
+                       batch=batch)
     low, high = summary["success_ci95"]
     typer.echo(f"{task} {style or 'default'}: success {summary['successes']}/{summary['episodes'] - summary['errors']}"
                f" = {summary['success_rate']:.0%} (95% CI {low:.0%}-{high:.0%}), errors {summary['errors']}, "
@@ -248,24 +321,102 @@ def experiment_run_command(
     workers: int = typer.Option(1, "--workers", min=1, help="Workers, each holding one model."),
     executor: str = typer.Option("local", "--executor", help="local (process pool) or ray."),
     address: Optional[str] = typer.Option(None, "--address", help="Ray cluster: 'auto' or host:port; none starts a local Ray."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Delete the run in --out and start over (a resume "
+                                                              "must match its config.json: model, weights, conditions)."),
+    batch: int = typer.Option(1, "--batch", min=1, help="Episodes per worker run in lockstep (any tasks and "
+                                                        "conditions), one batched policy call per step."),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
     """Run (or resume) an experiment; finished episodes are never repeated."""
     from rollouts.experiment import load_spec, run_experiment
 
-    summary = run_experiment(load_spec(spec), out, workers=workers, quiet=quiet, executor=executor, address=address)
+    loaded = load_spec(spec)
+    with _removed_on_error(out, keep=_holds_episodes):
+        summary = run_experiment(loaded, out, workers=workers, quiet=quiet, executor=executor, address=address,
+                                 overwrite=overwrite, batch=batch)
     for point, s in summary["conditions"].items():
         typer.echo(f"{point:<32} success {s['success_rate']:.0%}  displacement/step "
                    f"{s['displacement_per_step'] * 1000:.2f} mm  ({s['episodes']} episodes, {s['errors']} crashed)")
     typer.echo(f"-> {out}/summary.json; `vla-steer report {out}` for the HTML report")
+    _check_crashes(out, summary)
+
+
+def _shards_hold_rows(shard_dir: Path) -> bool:
+    """Whether a failed sharded collection committed rows worth resuming."""
+    from interp.activations import ActivationStore
+
+    for path in shard_dir.glob("*.h5"):
+        try:
+            with ActivationStore(path) as store:
+                if store.n_rows:
+                    return True
+        except VlaSteerError:
+            return True                       # not ours to judge: keep the folder
+    return False
+
+
+def _holds_episodes(run: Path) -> bool:
+    from rollouts.runner import EPISODES_FILE
+
+    episodes = run / EPISODES_FILE
+    return episodes.is_file() and episodes.stat().st_size > 0
+
+
+def _removed_on_error(path: Path, keep=None):
+    """Bad input leaves nothing behind: a file or folder that did not exist before this command is
+    removed again when the command fails, unless ``keep(path)`` says it already holds results."""
+    from contextlib import contextmanager
+
+    @contextmanager
+    def guard():
+        existed = path.exists() or path.is_symlink()
+        try:
+            yield
+        except BaseException:
+            if not existed and path.exists() and not (keep is not None and keep(path)):
+                import shutil
+
+                shutil.rmtree(path) if path.is_dir() and not path.is_symlink() else path.unlink()
+            raise
+
+    return guard()
+
+
+def _check_crashes(out: Path, summary: dict) -> None:
+    """A condition whose every episode crashed measured nothing: say so (stderr); when that is
+    every episode of the run, fail (exit 2) naming the first error."""
+    from rollouts.runner import read_episodes
+
+    conditions = summary.get("conditions", {})
+    dead = [point for point, s in conditions.items() if s["episodes"] and s["errors"] == s["episodes"]]
+    if not dead:
+        return
+    errors = {}
+    for record in read_episodes(out):
+        if record.get("error"):
+            errors.setdefault(record["condition"], " ".join(str(record["error"]).split()))
+    if len(dead) == len(conditions):
+        first = next(iter(errors.values()), "unknown")
+        raise VlaSteerError(f"every episode of {out} crashed ({sum(s['episodes'] for s in conditions.values())} "
+                            f"episodes); nothing was measured. First error: {first} (all in {out}/episodes.jsonl)")
+    for point in dead:
+        typer.echo(f"warning: every episode of {point} crashed: {errors.get(point, 'unknown')}", err=True)
 
 
 @app.command("report")
 def report_command(
     run: Path = typer.Argument(..., help="Experiment run directory."),
-    out: Optional[Path] = typer.Option(None, "--out", help="HTML file (default RUN/report.html)."),
+    out: Optional[Path] = typer.Option(None, "--out", help="HTML file (default RUN/report.html); with --markdown, "
+                                                           "also write the table there."),
+    markdown: bool = typer.Option(False, "--markdown", help="Print the headline table (success with intervals, "
+                                                            "displacement, paired and McNemar columns) as markdown."),
 ) -> None:
-    """Write one self-contained HTML report of an experiment."""
+    """Write one self-contained HTML report of an experiment (or, --markdown, its headline table)."""
+    if markdown:
+        from rollouts.report import build_markdown
+
+        typer.echo(build_markdown(run, out), nl=False)
+        return
     from rollouts.report import build_report
 
     typer.echo(f"wrote {build_report(run, out)}")
@@ -286,6 +437,8 @@ def activations_command(
     workers: int = typer.Option(1, "--workers", min=1, help="> 1: shard episodes across workers, then merge."),
     executor: str = typer.Option("local", "--executor", help="local (process pool) or ray."),
     address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address ('auto' or host:port)."),
+    keep_shards: bool = typer.Option(False, "--keep-shards", help="With --workers: keep OUT.shards/ and make OUT a "
+                                                                  "view of it (no copy) instead of one file."),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
     """Capture residual-stream activations into an out-of-core store (resumable)."""
@@ -304,11 +457,14 @@ def activations_command(
         job = A.ShardJob(str(model), layer, positions, str(out), workers, str(demos) if demos else None,
                          str(text) if text else None, stride, batch_size, dtype, tuple(A.source_tasks(sources, text is not None)),
                          json.dumps(record, default=str))
-        with tqdm(total=workers, desc=f"activations L{layer} shards", unit="shard", disable=quiet) as bar:
-            merged = A.collect_sharded(job, executor, workers, address, progress=lambda n: bar.update(n - bar.n))
+        shard_dir = job.shard_path(0).parent
+        with tqdm(total=workers, desc=f"activations L{layer} shards", unit="shard", disable=quiet) as bar, \
+                _removed_on_error(shard_dir, keep=_shards_hold_rows):
+            merged = A.collect_sharded(job, executor, workers, address, progress=lambda n: bar.update(n - bar.n),
+                                       keep_shards=keep_shards)
         with A.ActivationStore(merged) as store:
-            typer.echo(f"{merged}: {store.n_rows} rows x {store.d_model} from {workers} shards "
-                       f"({job.shard_path(0).parent}/)")
+            where = f"a view of {shard_dir}/" if keep_shards else "merged into one file"
+            typer.echo(f"{merged}: {store.n_rows} rows x {store.d_model} from {workers} shards ({where})")
         return
     frames = A.demo_frames(demos, stride) if demos is not None else A.text_frames(text)
     adapter = load_adapter(model)
@@ -330,8 +486,8 @@ def sae_pretrain_command(
     out: Path = typer.Option(..., "--out", help="SAELens directory to write."),
     d_sae: int = typer.Option(1024, "--d-sae", min=1),
     architecture: str = typer.Option("standard", "--architecture", help="standard (ReLU + L1) | topk."),
-    k: int = typer.Option(32, "--k", min=1, help="Active latents for topk."),
-    l1: float = typer.Option(5.0, "--l1", help="L1 coefficient (standard)."),
+    k: Optional[int] = typer.Option(None, "--k", min=1, help="Active latents (topk only; default 32)."),
+    l1: Optional[float] = typer.Option(None, "--l1", help="L1 coefficient (standard only; default 5)."),
     lr: float = typer.Option(3e-4, "--lr"),
     batch_size: int = typer.Option(256, "--batch-size", min=1),
     epochs: int = typer.Option(10, "--epochs", min=1),
@@ -344,10 +500,14 @@ def sae_pretrain_command(
 
     config = PretrainConfig(d_sae=d_sae, architecture=architecture, k=k, l1_coefficient=l1, lr=lr,
                             batch_size=batch_size, epochs=epochs, normalization=normalization, seed=seed, device=device)
-    typer.echo(f"wrote {pretrain(acts, out, config)}")
+    saved = pretrain(acts, out, config)
+    from sae.train import TRAINING_METRICS_FILE, format_training_metrics, read_training_metrics
+
+    typer.echo(format_training_metrics(read_training_metrics(saved)))
+    typer.echo(f"wrote {saved} (metrics: {saved / TRAINING_METRICS_FILE})")
 
 
-def _finetune_config(lr: float, batch_size: int, l1: float, normalization: str, epochs: int, seed: int,
+def _finetune_config(lr: float, batch_size: int, l1: Optional[float], normalization: str, epochs: int, seed: int,
                      amp: Optional[bool], device: Optional[str], checkpoint_every: int) -> object:
     from sae.finetune import FinetuneConfig
 
@@ -362,7 +522,9 @@ def sae_finetune_command(
     out: Path = typer.Option(..., "--out", help="SAELens directory to write."),
     lr: float = typer.Option(1e-4, "--lr"),
     batch_size: int = typer.Option(128, "--batch-size", min=1),
-    l1: float = typer.Option(3e-5, "--l1"),
+    l1: Optional[float] = typer.Option(None, "--l1", help="The base SAE's sparsity coefficient: l1_coefficient for "
+                                       "standard/gated (default 3e-5), l0_coefficient for jumprelu (default: the "
+                                       "base's); refused for topk (k sets its sparsity)."),
     normalization: str = typer.Option("none", "--normalization", help="none | l2 | expected_average."),
     epochs: int = typer.Option(10, "--epochs", min=1),
     seed: int = typer.Option(0, "--seed"),
@@ -378,8 +540,10 @@ def sae_finetune_command(
     config = _finetune_config(lr, batch_size, l1, normalization, epochs, seed, amp, device, checkpoint_every)
     result = finetune(sae, acts, out, config, resume=resume, quiet=quiet)
     last = result.history[-1] if result.history else {}
+    sparsity = result.provenance.get("sparsity_coefficient") or {}
+    used = f"{sparsity['field']} {sparsity['value']:g}" if sparsity.get("field") else "no sparsity coefficient"
     typer.echo(f"wrote {out} after {result.steps} steps (last mse {last.get('mse', float('nan')):.4g}, "
-               f"l0 {last.get('l0', float('nan')):.1f})")
+               f"l0 {last.get('l0', float('nan')):.1f}; {used})")
 
 
 @sae_app.command("eval")
@@ -414,7 +578,9 @@ def sae_sweep_command(
     acts: Path = typer.Option(..., "--acts", help="Activation store to fine-tune on."),
     out: Path = typer.Option(..., "--out", help="Sweep directory (resumable)."),
     lrs: str = typer.Option("3e-5,1e-4,3e-4", "--lrs"),
-    l1s: str = typer.Option("1e-5,3e-5,1e-4", "--l1s"),
+    l1s: Optional[str] = typer.Option(None, "--l1s", help="The base SAE's sparsity coefficient (see finetune --l1); "
+                                      "default 1e-5,3e-5,1e-4 for standard/gated; required for jumprelu "
+                                      "(l0_coefficient); refused for topk (no L1 axis)."),
     norms: str = typer.Option("none,l2,expected_average", "--norms"),
     epochs: int = typer.Option(1, "--epochs", min=1),
     batch_size: int = typer.Option(128, "--batch-size", min=1),
@@ -436,12 +602,17 @@ def sae_sweep_command(
         except ValueError:
             raise VlaSteerError(f"expected comma-separated numbers, got {text!r}") from None
 
-    base = _finetune_config(1e-4, batch_size, 3e-5, "none", epochs, seed, None, None, 0)
-    config = SweepConfig(floats(lrs), floats(l1s), tuple(n.strip() for n in norms.split(",")), base,
+    base = _finetune_config(1e-4, batch_size, None, "none", epochs, seed, None, None, 0)
+    grid_l1s = None if l1s is None else floats(l1s)   # None: the base architecture's default axis
+    config = SweepConfig(floats(lrs), grid_l1s, tuple(n.strip() for n in norms.split(",")), base,
                          eval_max_rows, keep_saes)
+    if eval_acts is None:
+        typer.echo(f"warning: no --eval-acts: every point is scored on its training store {acts} (in-sample "
+                   "metrics; pass a held-out store to compare points fairly)", err=True)
     result = run_sweep(sae, acts, out, config, eval_acts=eval_acts, quiet=quiet, executor=executor,
                        workers=workers, address=address)
-    typer.echo(f"{len(result.ran)} points run, {len(result.skipped)} already done -> {result.files['markdown']}")
+    typer.echo(f"{len(result.ran)} points run, {len(result.skipped)} already done, scored on the "
+               f"{result.scored_on} -> {result.files['markdown']}")
 
 
 @app.command("value-vectors")
@@ -485,23 +656,54 @@ def clusters_command(
     like: Optional[Path] = typer.Option(None, "--like", help="random: as many neurons per layer as this clusters file."),
     top_tokens: Optional[Path] = typer.Option(None, "--top-tokens", help="Reuse a `value-vectors --out` directory."),
     figure: bool = typer.Option(True, "--figure/--no-figure", help="Write the t-SNE figure (<out>.tsne.png)."),
+    quiet: bool = typer.Option(False, "--quiet", help="No stage progress on stderr."),
 ) -> None:
     """Choose a concept's FFN neurons in token space (Häon et al.'s knn, k-means, or a random control)."""
     from interp.adapters.inspect import load_adapter
     from interp.token_space import cluster_summary, find_cluster, load_cluster, plot_tsne, save_cluster
     from interp.value_vectors import read_top_tokens
 
-    adapter = load_adapter(model)
-    reference = load_cluster(like, adapter) if like is not None else None
-    top = read_top_tokens(top_tokens) if top_tokens is not None else None
-    size = size if size is not None or method == "kmeans" else 10
-    search = find_cluster(adapter, concept, method, size, layers, seed, top_k, n_clusters, final_norm,
-                          like=reference, top=top, source=model)
-    save_cluster(search.cluster, out)
+    with _Stages("clusters", quiet) as stage:
+        stage(f"loading {model}")
+        adapter = load_adapter(model)
+        reference = load_cluster(like, adapter) if like is not None else None
+        top = read_top_tokens(top_tokens) if top_tokens is not None else None
+        size = size if size is not None or method == "kmeans" else 10
+        search = find_cluster(adapter, concept, method, size, layers, seed, top_k, n_clusters, final_norm,
+                              like=reference, top=top, source=model, progress=stage)
+        save_cluster(search.cluster, out)
+        picture = plot_tsne(search, out.with_suffix(".tsne.png"), seed, n_clusters, progress=stage) if figure else None
     typer.echo(cluster_summary(search.cluster))
-    if figure:
-        typer.echo(f"figure {plot_tsne(search, out.with_suffix('.tsne.png'), seed, n_clusters)}")
+    if picture is not None:
+        typer.echo(f"figure {picture}")
     typer.echo(f"wrote {search.cluster.size} neurons to {out}")
+
+
+class _Stages:
+    """Stage-by-stage progress on stderr for work made of a few long steps (no per-item count):
+    a tqdm line naming the running stage, with elapsed time; ``--quiet`` turns it off."""
+
+    def __init__(self, desc: str, quiet: bool):
+        self.desc, self.quiet, self.bar, self.running = desc, quiet, None, False
+
+    def __enter__(self) -> "_Stages":
+        from tqdm import tqdm
+
+        self.bar = tqdm(desc=self.desc, unit="stage", disable=self.quiet,
+                        bar_format="{desc} ({n_fmt} done, {elapsed})")
+        return self
+
+    def __call__(self, stage: str) -> None:
+        if self.running:                  # the previous stage is done
+            self.bar.update(1)
+        self.running = True
+        self.bar.set_description_str(f"{self.desc}: {stage}")
+
+    def __exit__(self, *exc: object) -> None:
+        if exc[0] is None and self.running:
+            self.bar.update(1)
+            self.bar.set_description_str(f"{self.desc}: done", refresh=False)
+        self.bar.close()
 
 
 @app.command("probe-steer")
@@ -535,7 +737,12 @@ def probe_steer_command(
         labels = [path.stem for path in clusters]
     config = ProbeConfig(alphas=alpha, seed=seed, stride=stride, max_demos=max_demos, max_steps=max_steps,
                          positions=positions, phase=phase, random_control=random_control)
-    with tqdm(desc="probe", unit="act", disable=quiet) as bar:
+    import warnings
+
+    from steering.entanglement import SmallSampleWarning
+
+    with tqdm(desc="probe", unit="act", disable=quiet) as bar, warnings.catch_warnings():
+        warnings.simplefilter("ignore", SmallSampleWarning)        # the table below states it
         report = probe_steer(adapter, list(zip(labels, loaded)), demos, out, config, progress=bar.update)
     typer.echo(format_probe_table(report))
     typer.echo(f"wrote {out}/probe.json and {out}/probe.txt")
@@ -544,16 +751,19 @@ def probe_steer_command(
 @app.command("demo")
 def demo_command(
     out: Path = typer.Option(Path("runs/demo"), "--out", help="Where every stage writes; reruns resume."),
-    quick: bool = typer.Option(False, "--quick", help="Fewer demos, epochs and episodes (about 3 minutes)."),
+    quick: bool = typer.Option(False, "--quick", help="Fewer demos, epochs and episodes, one task."),
+    micro: bool = typer.Option(False, "--micro", help="The smallest sizes, to check the pipeline runs (with a "
+                                                      "micro --model; its numbers mean nothing)."),
     workers: int = typer.Option(2, "--workers", min=1),
-    model: Optional[Path] = typer.Option(None, "--model", help="Tiny-VLA directory (default: the shipped one)."),
-    base_lm: Optional[Path] = typer.Option(None, "--base-lm", help="Its base LM (default: the shipped one)."),
+    model: Optional[Path] = typer.Option(None, "--model", help="Tiny-VLA directory or shipped name (default: "
+                                                               "tiny-vla-default)."),
+    base_lm: Optional[Path] = typer.Option(None, "--base-lm", help="Its base LM (default: the shipped base-lm)."),
     seed: int = typer.Option(0, "--seed"),
 ) -> None:
-    """The whole method on the embedded defaults, ending in OUT/index.html."""
+    """The whole method on the embedded defaults, ending in OUT/index.html (a page of what it found)."""
     from steering.pipeline import DemoConfig, run_demo
 
-    run_demo(DemoConfig(out, quick, seed, workers, model, base_lm), echo=typer.echo)
+    run_demo(DemoConfig(out, quick, seed, workers, model, base_lm, micro), echo=typer.echo)
 
 
 def main(argv: Optional[list[str]] = None) -> None:
@@ -565,7 +775,8 @@ def main(argv: Optional[list[str]] = None) -> None:
     try:
         app(args=argv)
     except VlaSteerError as err:
-        typer.echo(f"error: {err}", err=True)
+        message = "; ".join(line.strip() for line in str(err).splitlines() if line.strip())   # one line
+        typer.echo(f"error: {message}", err=True)
         sys.exit(2)
 
 

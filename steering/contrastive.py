@@ -18,9 +18,9 @@ from typing import Sequence
 
 import numpy as np
 
-from steering.errors import VlaSteerError
+from rollouts.datasets import ROBOT_JOINT_PREFIXES
+from vla_steer.errors import VlaSteerError
 
-ROBOT_JOINT_PREFIXES = ("robot", "gripper", "mount")
 QPOS_WIDTH = {"free": 7, "ball": 4, "slide": 1, "hinge": 1}
 
 
@@ -278,7 +278,7 @@ def segment_files(a: Sequence[Path | str], b: Sequence[Path | str], out: Path | 
                   a_task: str | None = None, b_task: str | None = None,
                   config: SegmentConfig = SegmentConfig(), figure: bool = True) -> dict:
     """`vla-steer segment`: read both sides, segment, write the manifest (and its figure)."""
-    from steering.files import provenance, write_json_atomic
+    from vla_steer.files import provenance, write_json_atomic
 
     manifest = segment(load_demo_states(a, a_task), load_demo_states(b, b_task), config)
     manifest["sources"] = {"a": [str(p) for p in a], "b": [str(p) for p in b],
@@ -305,7 +305,7 @@ def plot_segments(manifest: dict, out: Path, length: int = 50) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from steering.files import atomic_path
+    from vla_steer.files import atomic_path
 
     fig, ax = plt.subplots(figsize=(6, 3.6), dpi=120)
     x = np.linspace(0, 1, length)

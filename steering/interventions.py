@@ -11,7 +11,9 @@ The probe (:func:`probe_steer`) replays logged observations from a LIBERO-format
 the actions a policy predicts unsteered, steered by a cluster at each alpha, and steered by a
 random cluster with as many neurons per layer (seeded): mean |delta pos| per step (the norm of the
 action's translation part a[:3]), per-axis means, their paired differences from unsteered, and
-the action-bin histogram, with bootstrap 95 % intervals over steps.
+the action-bin histogram, with 95 % intervals from a cluster bootstrap over demos: the steps of one
+demo are not independent, so whole demos are resampled (fewer than two demos give no interval,
+fewer than ``FEW_DEMOS`` a warning in probe.json and the table).
 """
 from __future__ import annotations
 
@@ -27,12 +29,13 @@ import torch
 from interp.adapters.base import ActionNormStats, VLAAdapter
 from interp.hooks import Phase, Positions, Site, add_vector, compose, override_neurons
 from interp.token_space import NeuronCluster, check_cluster_model, random_like
-from rollouts.metrics import bootstrap_mean_ci
-from steering.errors import VlaSteerError
-from steering.files import atomic_path, provenance, write_json_atomic
+from rollouts.metrics import cluster_bootstrap_mean_ci
+from vla_steer.errors import VlaSteerError
+from vla_steer.files import atomic_path, provenance, write_json_atomic
 
 AXES: tuple[str, ...] = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
 PROBE_JSON, PROBE_TEXT = "probe.json", "probe.txt"
+FEW_DEMOS = 10          # below this many demos, a percentile bootstrap over demos is a rough interval
 
 
 class Intervention(Protocol):
@@ -91,8 +94,10 @@ class VectorAdd:
 class SAEFeature:
     """Set SAE feature ``feature`` to ``value`` in the residual stream after block ``layer``.
 
-    The residual x is moved by (value - z_k(x)) * W_dec[k]: exactly the change the SAE's
-    reconstruction would see, while x's reconstruction error is kept (so value = z_k is a no-op)."""
+    The residual x is moved by decode(z') - decode(z), z = encode(x), z' = z with z'_k = value:
+    exactly the change in the SAE's own reconstruction, including its per-token rescale (for
+    ``constant_norm_rescale``, ``(value - z_k) * W_dec[k] * |x| / sqrt(d_in)``), while x's
+    reconstruction error is kept (so value = z_k is a no-op)."""
 
     layer: int
     sae: Any                      # sae.io.LoadedSAE
@@ -107,17 +112,19 @@ class SAEFeature:
 
         if not 0 <= self.feature < self.sae.d_sae:
             raise VlaSteerError(f"SAE feature {self.feature} out of range: the SAE has {self.sae.d_sae} features")
-        row = self.sae.sae.W_dec[self.feature].detach()
-        scale = self.sae.input_scale or 1.0
+        sae_device = self.sae.sae.W_dec.device
 
         def set_feature(selected: torch.Tensor, info: Any) -> torch.Tensor:
             with torch.no_grad():
-                z = self.sae.encode(selected.float())[..., self.feature]
-                step = ((self.value - z) / scale)[..., None] * row.to(selected.device)
-            return selected + step.to(selected.dtype)
+                step = self.sae.feature_change(selected.to(sae_device, torch.float32), self.feature, self.value)
+            return selected + step.to(selected.device, selected.dtype)
 
         return replace_activation(adapter, Site("resid", self.layer, self.group), set_feature, self.positions,
                                   self.phase)
+
+
+_POINT_NEEDS = {"neurons": ("clusters", "alpha"), "random_neurons": ("clusters", "alpha"),
+                "vector": ("vectors", "alpha"), "sae_feature": ("sae", "feature", "alpha", "layer")}
 
 
 def condition_intervention(adapter: VLAAdapter, point: Any, resolve: Callable[[str], str]) -> ContextManager[Any]:
@@ -127,6 +134,9 @@ def condition_intervention(adapter: VLAAdapter, point: Any, resolve: Callable[[s
 
     kind = point.type
     positions, phase = point.param("positions", "all"), point.param("phase", "every_step")
+    missing = [key for key in _POINT_NEEDS.get(kind, ()) if point.param(key) is None]
+    if missing:                           # rollouts.spec.validate_spec reports these before any episode
+        raise VlaSteerError(f"condition {point.condition!r} ({kind}) lacks {', '.join(map(repr, missing))}")
     if kind in ("neurons", "random_neurons"):
         cluster = load_cluster(resolve(point.param("clusters")), adapter)
         size = point.param("size")
@@ -153,7 +163,7 @@ def condition_intervention(adapter: VLAAdapter, point: Any, resolve: Callable[[s
         from sae.io import load_sae
 
         sae = load_sae(resolve(point.param("sae")))
-        return SAEFeature(int(point.param("layer")), sae, int(point.param("feature")), float(point.param("value")),
+        return SAEFeature(int(point.param("layer")), sae, int(point.param("feature")), float(point.param("alpha")),
                           positions, phase).apply(adapter)
     raise VlaSteerError(f"condition type {kind!r} has no intervention")
 
@@ -175,7 +185,7 @@ class LoggedStep:
 def demo_steps(path: Path | str, stride: int = 1, max_demos: int | None = None,
                max_steps: int | None = None) -> list[LoggedStep]:
     """Env-style observations (upright images, robot state) of every ``stride``-th step of the demos."""
-    from rollouts.datasets import open_demos
+    from rollouts.datasets import env_observation, open_demos
 
     if stride < 1:
         raise VlaSteerError(f"stride must be at least 1; got {stride}")
@@ -194,13 +204,6 @@ def demo_steps(path: Path | str, stride: int = 1, max_demos: int | None = None,
     return out
 
 
-def env_observation(agent: np.ndarray, wrist: np.ndarray, state: np.ndarray) -> dict[str, np.ndarray]:
-    """The env's observation names; robot_states = gripper qpos 2 + eef pos 3 + eef quat 4."""
-    state = np.asarray(state, dtype=np.float64)
-    return {"agentview_image": agent, "robot0_eye_in_hand_image": wrist, "robot_states": state,
-            "robot0_gripper_qpos": state[:2], "robot0_eef_pos": state[2:5], "robot0_eef_quat": state[5:9]}
-
-
 def predict_actions(adapter: VLAAdapter, steps: Sequence[LoggedStep], intervention: Intervention | None = None,
                     progress: Callable[[], object] | None = None) -> np.ndarray:
     """``[N, 7]``: ``adapter.act`` on each logged step, under ``intervention`` if given."""
@@ -214,9 +217,21 @@ def predict_actions(adapter: VLAAdapter, steps: Sequence[LoggedStep], interventi
 
 
 # ---- statistics -----------------------------------------------------------------------------
-def _mean_ci(values: np.ndarray, seed: int) -> dict[str, Any]:
-    low, high = bootstrap_mean_ci(values.tolist(), seed)
+def _mean_ci(values: np.ndarray, seed: int, demos: Sequence[str]) -> dict[str, Any]:
+    low, high = cluster_bootstrap_mean_ci(values, demos, seed)
     return {"mean": float(np.mean(values)), "ci95": [low, high]}
+
+
+def bootstrap_note(demos: Sequence[str]) -> dict[str, Any]:
+    """How the probe's intervals were resampled, and a warning where too few demos back them."""
+    n = len(set(demos))
+    warning = None
+    if n < 2:
+        warning = f"{n} demo: no interval (resampling demos needs at least 2)"
+    elif n < FEW_DEMOS:
+        warning = (f"only {n} demos: the 95 % intervals resample {n} demos and are rough "
+                   "(a percentile bootstrap over so few demos tends to be too narrow)")
+    return {"unit": "demo", "demos": n, "steps": len(demos), "warning": warning}
 
 
 def action_bins(adapter: VLAAdapter, actions: np.ndarray) -> np.ndarray | None:
@@ -254,21 +269,24 @@ def _total_variation(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def condition_stats(actions: np.ndarray, seed: int, base: np.ndarray | None = None,
-                    tokens: np.ndarray | None = None, base_tokens: np.ndarray | None = None) -> dict[str, Any]:
-    """Translation norm and per-axis means (with bootstrap CIs); against ``base``, paired differences."""
+                    tokens: np.ndarray | None = None, base_tokens: np.ndarray | None = None,
+                    demos: Sequence[str] | None = None) -> dict[str, Any]:
+    """Translation norm and per-axis means with 95 % intervals from a bootstrap over ``demos`` (the
+    demo each row came from; None: every row its own demo); against ``base``, paired differences."""
+    demos = [str(i) for i in range(len(actions))] if demos is None else list(demos)
     norm = np.linalg.norm(actions[:, :3], axis=1)
     stats: dict[str, Any] = {
         "steps": int(len(actions)),
-        "delta_pos_norm": _mean_ci(norm, seed),
-        "per_axis": {axis: _mean_ci(actions[:, i], seed) for i, axis in enumerate(AXES[: actions.shape[1]])},
+        "delta_pos_norm": _mean_ci(norm, seed, demos),
+        "per_axis": {axis: _mean_ci(actions[:, i], seed, demos) for i, axis in enumerate(AXES[: actions.shape[1]])},
         "token_histogram": _histogram(tokens),
     }
     if base is not None:
         base_norm = np.linalg.norm(base[:, :3], axis=1)
         stats["vs_unsteered"] = {
-            "delta_pos_norm_change": _mean_ci(norm - base_norm, seed),
+            "delta_pos_norm_change": _mean_ci(norm - base_norm, seed, demos),
             "relative_change": float(norm.mean() / base_norm.mean() - 1.0) if base_norm.mean() > 0 else None,
-            "per_axis_change": {axis: _mean_ci(actions[:, i] - base[:, i], seed)
+            "per_axis_change": {axis: _mean_ci(actions[:, i] - base[:, i], seed, demos)
                                 for i, axis in enumerate(AXES[: actions.shape[1]])},
             "changed_steps": float(np.mean(np.any(actions != base, axis=1))),
             "token_tv_distance": _total_variation(tokens, base_tokens) if tokens is not None and base_tokens is not None else None,
@@ -325,6 +343,14 @@ def probe_steer(adapter: VLAAdapter, clusters: Sequence[tuple[str, NeuronCluster
         raise VlaSteerError(f"{demos}: no logged steps to probe (check --max-demos / --max-steps)")
     results: dict[str, Any] = {}
     base = base_tokens = None
+    demo_of_step = [s.demo for s in steps]
+    bootstrap = bootstrap_note(demo_of_step)
+    if bootstrap["warning"]:
+        import warnings
+
+        from steering.entanglement import SmallSampleWarning
+
+        warnings.warn(f"probe on {demos}: {bootstrap['warning']}", SmallSampleWarning, stacklevel=2)
     for condition in _conditions(clusters, config):
         actions = predict_actions(adapter, steps, condition.intervention, progress)
         tokens = action_bins(adapter, actions)
@@ -333,9 +359,10 @@ def probe_steer(adapter: VLAAdapter, clusters: Sequence[tuple[str, NeuronCluster
         results[condition.name] = {"cluster": condition.cluster, "alpha": condition.alpha,
                                    "neurons": condition.neurons,
                                    **condition_stats(actions, config.seed, base if condition.intervention else None,
-                                                     tokens, base_tokens),
+                                                     tokens, base_tokens, demo_of_step),
                                    "actions": actions.round(6).tolist()}
     report = {"demos": str(demos), "steps": len(steps), "logged_steps": [[s.demo, s.step] for s in steps],
+              "bootstrap": bootstrap,
               "config": {**{k: v for k, v in vars(config).items() if k != "positions"},
                          "positions": config.positions if isinstance(config.positions, str) else "explicit"},
               "conditions": results,
@@ -350,7 +377,13 @@ def format_probe_table(report: Mapping[str, Any]) -> str:
     """A short text table: one row per condition."""
     header = (f"{'condition':<24} {'|dpos|/step':>12} {'95% CI':>21} {'vs unsteered':>13} {'95% CI':>21} "
               f"{'rel':>7} {'changed':>8} {'tok TV':>7}")
-    lines = [f"open-loop probe on {report['steps']} logged steps of {report['demos']}", header]
+    boot = report.get("bootstrap") or {}
+    lines = [f"open-loop probe on {report['steps']} logged steps of "
+             + (f"{boot['demos']} demos in " if boot.get("demos") is not None else "") + f"{report['demos']}"
+             + (" (95% CIs: bootstrap over demos)" if boot else "")]
+    if boot.get("warning"):
+        lines.append(f"warning: {boot['warning']}")
+    lines.append(header)
     for name, row in report["conditions"].items():
         mean, (low, high) = row["delta_pos_norm"]["mean"], row["delta_pos_norm"]["ci95"]
         line = f"{name:<24} {mean:>12.5f} [{low:>8.5f}, {high:>8.5f}]"

@@ -18,12 +18,12 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from steering.entanglement import Contrast, decoded_top_feature, first_principal_component, mean_difference
-from steering.errors import VlaSteerError
+from steering.directions import Contrast, decoded_top_feature, first_principal_component, mean_difference
+from vla_steer.errors import VlaSteerError
 
 FORMAT = "vla-steer-vectors/1"
 
@@ -63,8 +63,7 @@ class ConceptVectors:
 # ----- frames of the segments --------------------------------------------------------------------
 def segment_frames(manifest: Mapping[str, Any], stride: int = 1) -> dict[str, list[list[tuple[str, dict]]]]:
     """{task label: [episode: [(instruction, observation) per frame]]} for the manifest's segments."""
-    from rollouts.datasets import open_demos
-    from steering.interventions import env_observation
+    from rollouts.datasets import env_observation, open_demos
 
     out: dict[str, list[list[tuple[str, dict]]]] = {}
     by_file: dict[str, list[dict]] = {}
@@ -86,8 +85,10 @@ def segment_frames(manifest: Mapping[str, Any], stride: int = 1) -> dict[str, li
 
 
 def episode_residuals(adapter, episodes: list[list[tuple[str, dict]]], layer: int,
-                      positions: str = "instruction", sae_list: Sequence = ()) -> tuple[np.ndarray, list[np.ndarray]]:
-    """Per-episode mean residual [n_episodes, d] and, per SAE, per-episode mean latents [n, d_sae]."""
+                      positions: str = "instruction", sae_list: Sequence = (),
+                      progress: Callable[[], object] | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Per-episode mean residual [n_episodes, d] and, per SAE, per-episode mean latents [n, d_sae].
+    ``progress()`` is called after each frame's forward pass."""
     import torch
 
     from interp.hooks import Site, capture
@@ -104,6 +105,8 @@ def episode_residuals(adapter, episodes: list[list[tuple[str, dict]]], layer: in
                 per_frame.append(resid.mean(0))
                 for i, sae in enumerate(sae_list):
                     per_frame_z[i].append(sae.encode(resid).float().mean(0))
+                if progress is not None:
+                    progress()
             means.append(torch.stack(per_frame).mean(0).numpy())
             for i in range(len(sae_list)):
                 latents[i].append(torch.stack(per_frame_z[i]).mean(0).numpy())
@@ -124,18 +127,27 @@ def cluster_direction(adapter, cluster) -> np.ndarray:
 
 def compute_vectors(adapter, manifest: Mapping[str, Any], concept: str, layer: int, *, positive: str = "a",
                     saes: Mapping[str, Any] | None = None, cluster=None, positions: str = "instruction",
-                    stride: int = 1) -> ConceptVectors:
-    """Every method's direction for `concept` (the manifest's side `positive`, 'a' or 'b')."""
+                    stride: int = 1, progress: Callable[[int, int], object] | None = None) -> ConceptVectors:
+    """Every method's direction for `concept` (the manifest's side `positive`, 'a' or 'b').
+    ``progress(done, total)`` counts the segment frames run through the model."""
     if positive not in ("a", "b"):
         raise VectorsError(f"positive side must be 'a' or 'b', got {positive!r}")
+    check_sae_widths(adapter, saes or {})
     labels = (manifest["a"], manifest["b"]) if positive == "a" else (manifest["b"], manifest["a"])
     frames = segment_frames(manifest, stride)
     missing = [label for label in labels if label not in frames]
     if missing:
         raise VectorsError(f"manifest has no segments for {missing}; it contrasts {sorted(frames)}")
     saes = dict(saes or {})
-    (res_a, z_a), (res_b, z_b) = (episode_residuals(adapter, frames[label], layer, positions, list(saes.values()))
-                                  for label in labels)
+    total, done = sum(len(episode) for label in labels for episode in frames[label]), [0]
+
+    def tick() -> None:
+        done[0] += 1
+        if progress is not None:
+            progress(done[0], total)
+
+    (res_a, z_a), (res_b, z_b) = (episode_residuals(adapter, frames[label], layer, positions, list(saes.values()),
+                                                    tick) for label in labels)
     out = ConceptVectors(concept, layer, metadata={"positive_task": labels[0], "negative_task": labels[1],
                                                    "positions": positions, "stride": stride})
     out.methods["residual"] = MethodVectors(mean_difference(res_a, res_b), "residual", res_a, res_b)
@@ -153,11 +165,52 @@ def compute_vectors(adapter, manifest: Mapping[str, Any], concept: str, layer: i
     return out
 
 
+def check_sae_widths(adapter, saes: Mapping[str, Any]) -> None:
+    """VectorsError naming the first SAE whose d_in is not the model's residual width."""
+    for name, sae in saes.items():
+        if int(sae.d_in) != int(adapter.d_model):
+            where = getattr(sae, "path", None) or name
+            raise VectorsError(f"--sae {where}: the SAE has d_in {sae.d_in}; expected {adapter.d_model}, the residual "
+                               "width of the model (was it trained on another model's activations?)")
+
+
 # ----- files -----------------------------------------------------------------------------------------
+MANIFEST_KEYS = ("a", "b", "segments")
+SEGMENT_KEYS = ("file", "demo", "start", "end", "label", "instruction")
+
+
+def load_manifest(path: Path | str) -> dict[str, Any]:
+    """A segmentation manifest (`vla-steer segment`), checked: a JSON object with the contrasted
+    labels ``a`` and ``b`` and a list of ``segments``; VectorsError naming the file otherwise."""
+    path = Path(path)
+    expected = "expected the JSON manifest written by `vla-steer segment`"
+    if not path.is_file():
+        raise VectorsError(f"manifest not found: {path}; {expected}" if not path.is_dir()
+                           else f"{path}: is a directory; {expected}")
+    try:
+        data = json.loads(path.read_bytes().decode("utf-8"))
+    except UnicodeDecodeError as err:
+        raise VectorsError(f"{path}: a binary file (byte {err.start} is not UTF-8 text); {expected}") from None
+    except json.JSONDecodeError as err:
+        raise VectorsError(f"{path}: not JSON ({err.msg} at line {err.lineno}, column {err.colno}); {expected}") from None
+    if not isinstance(data, dict):
+        raise VectorsError(f"{path}: holds a JSON {type(data).__name__}; {expected} (an object)")
+    missing = [key for key in MANIFEST_KEYS if key not in data]
+    if missing:
+        raise VectorsError(f"{path}: missing key(s) {', '.join(map(repr, missing))}; {expected}")
+    if not isinstance(data["segments"], list):
+        raise VectorsError(f"{path}: key 'segments' is a {type(data['segments']).__name__}; expected a list")
+    for i, segment in enumerate(data["segments"]):
+        lacking = [k for k in SEGMENT_KEYS if not isinstance(segment, dict) or k not in segment]
+        if lacking:
+            raise VectorsError(f"{path}: segments[{i}] lacks {', '.join(map(repr, lacking))}; {expected}")
+    return data
+
+
 def save_vectors(vectors: ConceptVectors, path: Path | str, provenance: Mapping[str, Any] | None = None) -> Path:
     from safetensors.numpy import save_file
 
-    from steering.files import atomic_path
+    from vla_steer.files import atomic_path
 
     tensors, methods = {}, {}
     for name, mv in vectors.methods.items():

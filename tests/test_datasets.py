@@ -24,7 +24,7 @@ from rollouts.datasets import (
     validate_demos,
     write_demos,
 )
-from steering.errors import DatasetError
+from vla_steer.errors import DatasetError
 
 H = W = 16
 STATE_DIM = 1 + 9 + 8  # time + nq + nv of a small scene

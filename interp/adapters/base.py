@@ -34,7 +34,6 @@ Batch size is 1 throughout: the analyses capture one episode step at a time.
 """
 from __future__ import annotations
 
-import inspect
 from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -44,7 +43,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from steering.errors import ModelError
+from interp.hf_compat import call_forward, output_cache
+from vla_steer.errors import ModelError
 
 #: The position kinds a mask may name. Adapters emit only those that apply to them.
 POSITION_KINDS: tuple[str, ...] = ("instruction", "image", "state", "action")
@@ -409,7 +409,9 @@ class VLAAdapter(ABC):
         token_id = int(token_id)
         codec = self.action_codec
         if codec is not None and token_id in codec.token_ids:
-            return f"<act bin {int(codec.bin_index(token_id))} = {float(codec.decode(token_id)):+.3f}>"
+            # The bin the token stands for (digit - 1, 0..n_bins-1: the first id is the top bin), not the
+            # clipped index of the centre it decodes to (the top two bins share the last centre).
+            return f"<act bin {codec.vocab_end - 1 - token_id} = {float(codec.decode(token_id)):+.3f}>"
         if self.tokenizer is None:
             return f"<id {token_id}>"
         return self.tokenizer.decode([token_id])
@@ -460,16 +462,16 @@ class VLAAdapter(ABC):
     def forward(self, inputs: ModelInputs) -> torch.Tensor:
         """Run the default group's decoder on ``inputs``: logits ``[1, T, vocab_size]``
         (``last_hidden_state @ unembedding().T``; gradients are the caller's choice)."""
-        out = self._decoder(inputs_embeds=inputs.inputs_embeds, attention_mask=inputs.attention_mask)
+        out = call_forward(self._decoder, inputs_embeds=inputs.inputs_embeds, attention_mask=inputs.attention_mask)
         return self._logits(out.last_hidden_state)
 
     @torch.no_grad()
     def greedy_decode(self, inputs: ModelInputs, n_tokens: int) -> list[int]:
         """Greedy decoding of ``n_tokens`` after ``inputs`` with a KV cache (one prefill pass,
-        then one single-token pass per step), as HF ``generate(do_sample=False)`` does."""
-        # transformers 5.2x names the KV cache `cache`; older releases (OpenVLA's 4.40) `past_key_values`
-        cache_name = "cache" if "cache" in inspect.signature(self._decoder.forward).parameters else "past_key_values"
-        out = self._decoder(inputs_embeds=inputs.inputs_embeds, attention_mask=inputs.attention_mask, use_cache=True)
+        then one single-token pass per step), as HF ``generate(do_sample=False)`` does. The cache's
+        name in the call and in the output is the installed transformers' (:mod:`interp.hf_compat`)."""
+        out = call_forward(self._decoder, inputs_embeds=inputs.inputs_embeds, attention_mask=inputs.attention_mask,
+                           use_cache=True)
         mask, tokens = inputs.attention_mask, []
         for step in range(n_tokens):
             next_id = self._logits(out.last_hidden_state[:, -1]).argmax(dim=-1, keepdim=True)
@@ -477,10 +479,8 @@ class VLAAdapter(ABC):
             if step + 1 == n_tokens:
                 break
             mask = torch.cat([mask, torch.ones_like(mask[:, :1])], dim=1)
-            out = self._decoder(
-                inputs_embeds=self.embed_tokens(next_id), attention_mask=mask, use_cache=True,
-                **{cache_name: getattr(out, cache_name)},
-            )
+            out = call_forward(self._decoder, inputs_embeds=self.embed_tokens(next_id), attention_mask=mask,
+                               use_cache=True, cache=output_cache(out))
         return tokens
 
     # ---- acting -----------------------------------------------------------------------------

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from interp.adapters.base import GroupLayout, Segment, VLAAdapter
-from steering.errors import ModelError
+from vla_steer.errors import ModelError
 
 
 class HFCausalLMAdapter(VLAAdapter):

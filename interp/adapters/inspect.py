@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from interp.adapters.base import VLAAdapter
-from steering.errors import ModelError
+from vla_steer.errors import ModelError
 
 #: The file whose presence marks a directory saved by the embedded tiny VLA.
 TINY_VLA_MARKER = "vla_steer_tiny_vla.json"
@@ -143,10 +143,14 @@ def register_loader(name: str, loader: AdapterLoader) -> None:
 
 
 def load_adapter(path: str | Path, trust_remote_code: bool = False) -> VLAAdapter:
-    """Build the adapter for a local model directory (never downloads)."""
-    path = Path(path)
+    """Build the adapter for a local model directory, or a shipped checkpoint by name
+    (``tiny-vla-default``, ``base-lm``; see ``vla-steer models``). Never downloads."""
+    from interp.models import SHIPPED_CHECKPOINTS, resolve_model
+
+    path = resolve_model(path)
     if not path.exists():
-        raise ModelError(f"model directory not found: {path}")
+        raise ModelError(f"model directory not found: {path} (shipped checkpoints by name: "
+                         f"{', '.join(SHIPPED_CHECKPOINTS)})")
     if not path.is_dir():
         raise ModelError(f"{path} is not a directory; expected a model directory with config.json")
     ordered = sorted(ADAPTER_LOADERS.values(), key=lambda loader: loader.fallback)
@@ -162,7 +166,7 @@ def _action_line(adapter: VLAAdapter) -> str:
     low, high = min(ids), max(ids)
     return (
         f"action tokens   {len(ids)}, ids {low}..{high} "
-        f"({adapter.describe_token(low)} .. {adapter.describe_token(high)})"
+        f"({adapter.describe_token(low)} .. {adapter.describe_token(high)}; OpenVLA's order: the last id is bin 0)"
     )
 
 
@@ -202,5 +206,7 @@ def inspect_model(model: str | Path | VLAAdapter, trust_remote_code: bool = Fals
     """The text ``vla-steer inspect MODEL`` prints, for a directory or an adapter."""
     if isinstance(model, VLAAdapter):
         return describe_adapter(model)
+    from interp.models import resolve_model
+
     adapter = load_adapter(model, trust_remote_code=trust_remote_code)
-    return f"source          {Path(model)}\n" + describe_adapter(adapter)
+    return f"source          {resolve_model(model)}\n" + describe_adapter(adapter)

@@ -34,7 +34,8 @@ import torch
 from torch import nn
 
 from interp.adapters.base import GroupLayout, Segment, VLAAdapter, get_path, module_dtype
-from steering.errors import ModelError
+from interp.hf_compat import call_forward
+from vla_steer.errors import ModelError
 
 Processor = Callable[[Any], Any]
 
@@ -159,7 +160,7 @@ class SmolVLAAdapter(LeRobotAdapter):
 
     def _image_embeds(self, pixels: torch.Tensor) -> torch.Tensor:
         vlm = get_path(self.module, f"{_VLM}.model")
-        return vlm.connector(vlm.vision_model(pixel_values=pixels).last_hidden_state)
+        return vlm.connector(call_forward(vlm.vision_model, pixel_values=pixels).last_hidden_state)
 
     def _state_embeds(self, state: Any) -> torch.Tensor:
         """A 1-D state, zero-padded to ``state_proj.in_features`` as lerobot pads it -> ``[1, 1, d]``."""

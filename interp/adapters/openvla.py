@@ -35,7 +35,7 @@ from interp.adapters.base import (
     get_path,
     module_dtype,
 )
-from steering.errors import ModelError
+from vla_steer.errors import ModelError
 
 PROMPT_TEMPLATE = "In: What action should the robot take to {instruction}?\nOut:"
 #: Llama's "▁" token; OpenVLA appends it to every prompt before generating actions.

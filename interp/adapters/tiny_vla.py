@@ -8,7 +8,7 @@ every prefill, which is what `interp.hooks` needs to resolve named positions ins
 """
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from interp.adapters.base import GroupLayout, ModelInputs, Segment, VLAAdapter
-from steering.errors import ModelError
+from vla_steer.errors import ModelError
 
 
 class TinyVLAAdapter(VLAAdapter):
@@ -42,7 +42,9 @@ class TinyVLAAdapter(VLAAdapter):
         bins = self.model.bins
         if bins.is_action_id(token_id):
             value = float(bins.decode(np.array([[token_id]]))[0, 0])
-            return f"<act bin {int(bins.value_to_bin(np.array([value]))[0])} = {value:+.3f}>"
+            # The token's own bin (id V-1-b, the tokenizer's <act_b>); re-binning the decoded value
+            # would call the top bin 254, since bins 254 and 255 decode to the same centre.
+            return f"<act bin {int(bins.id_to_bin(np.array([token_id]))[0])} = {value:+.3f}>"
         return super().describe_token(token_id)
 
     def action_tokens(self, actions: np.ndarray) -> np.ndarray:
@@ -69,6 +71,31 @@ class TinyVLAAdapter(VLAAdapter):
         inputs = self.build_inputs(instruction, observation)
         ids = self.model.decode_action_ids(inputs.inputs_embeds, inputs.attention_mask)
         return self.model.ids_to_action(ids.numpy())[0]
+
+    def build_batch_inputs(self, instructions: Sequence[str],
+                           observations: Sequence[Mapping[str, Any]]) -> ModelInputs:
+        """One prefill over a batch of rows, recorded as ``last_inputs`` with ``[B, T]`` masks
+        (rows right-padded inside the instruction segment; pads are in no mask)."""
+        if len(instructions) != len(observations):
+            raise ModelError(f"{len(observations)} observations but {len(instructions)} instructions")
+        vla = self.model.build_batch_inputs(observations, instructions)
+        inputs = ModelInputs(vla.inputs_embeds, vla.attention_mask, vla.input_ids,
+                             {k: v for k, v in vla.masks.items() if bool(v.any()) or k == "action"})
+        self.last_inputs = inputs
+        return inputs
+
+    @torch.no_grad()
+    def act_batch(self, observations: Sequence[Mapping[str, Any]], instructions: Sequence[str]) -> np.ndarray:
+        """``(B, 7)`` actions, one per row, from one batched prefill and 7 KV-cached steps for all
+        rows at once (hooks see per-row positions, see :mod:`interp.hooks`). One row is
+        :meth:`act` exactly. Rows agree with their own :meth:`act` up to float summation order:
+        the image encoders' convolutions sum in another order at another batch size (about 1e-7),
+        which can flip an action bin where two bins' logits all but tie."""
+        if len(observations) == 1:
+            return self.act(observations[0], instructions[0])[None]
+        inputs = self.build_batch_inputs(list(instructions), list(observations))
+        ids = self.model.decode_action_ids(inputs.inputs_embeds, inputs.attention_mask)
+        return self.model.ids_to_action(ids.numpy())
 
 
 def load(path: str | Path) -> VLAAdapter:

@@ -27,9 +27,43 @@ _EXPORTS = {
 }
 
 
+#: The checkpoints shipped as package data, by the name every ``--model`` accepts from any directory.
+SHIPPED_CHECKPOINTS: dict[str, str] = {
+    "tiny-vla-default": "the trained default tiny VLA policy (default preset, seed 0; see TRAINED_BY.md)",
+    "base-lm": "the language-pretrained base LM that tiny-vla-default was fine-tuned from",
+}
+
+
 def checkpoint_path(name: str = "tiny-vla-default") -> Path:
     """Directory of a shipped checkpoint: "tiny-vla-default" or "base-lm"."""
     return Path(str(resources.files("interp.models") / "checkpoints" / name))
+
+
+def resolve_model(model: str | Path) -> Path:
+    """A ``--model`` argument as a directory: an existing path as given (so a folder of that name in
+    the working directory wins), else a shipped checkpoint's name (works from any directory), else
+    the path as given, for the loader to report as missing."""
+    path = Path(model).expanduser()
+    if not path.exists() and str(model) in SHIPPED_CHECKPOINTS:
+        return checkpoint_path(str(model))
+    return path
+
+
+def shipped_checkpoints() -> list[dict[str, Any]]:
+    """Name, kind (from the marker file), path, size on disk and description of each shipped checkpoint."""
+    import json
+
+    rows = []
+    for name, description in SHIPPED_CHECKPOINTS.items():
+        path = checkpoint_path(name)
+        files = [f for f in path.rglob("*") if f.is_file()] if path.is_dir() else []
+        try:
+            kind = json.loads((path / "vla_steer_tiny_vla.json").read_text()).get("kind")
+        except (OSError, ValueError, AttributeError):
+            kind = None
+        rows.append({"name": name, "kind": kind, "path": str(path), "exists": path.is_dir() and kind is not None,
+                     "bytes": sum(f.stat().st_size for f in files), "description": description})
+    return rows
 
 
 def __getattr__(name: str) -> Any:
@@ -38,4 +72,4 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module 'interp.models' has no attribute {name!r}")
 
 
-__all__ = sorted([*_EXPORTS, "checkpoint_path"])
+__all__ = sorted([*_EXPORTS, "checkpoint_path", "resolve_model", "shipped_checkpoints", "SHIPPED_CHECKPOINTS"])

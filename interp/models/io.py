@@ -1,5 +1,5 @@
 """File helpers of the tiny VLA and its trainer: JSON that fails naming the file, and the marker
-that says what a saved directory holds. Generic ones (atomic writes, hashes) live in steering.files."""
+that says what a saved directory holds. Generic ones (atomic writes, hashes) live in vla_steer.files."""
 from __future__ import annotations
 
 import json
@@ -7,8 +7,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from steering.errors import ModelError
-from steering.files import toolkit_version, write_json_atomic
+from vla_steer.errors import ModelError
+from vla_steer.files import toolkit_version, write_json_atomic
 
 MARKER_FILE = "vla_steer_tiny_vla.json"
 MARKER_KINDS = ("tiny_vla", "base_lm")

@@ -36,10 +36,11 @@ import torch.nn.functional as F
 from torch import nn
 from transformers import DynamicCache
 
+from interp.hf_compat import call_forward
 from interp.models.io import MARKER_FILE, read_json, require_files, require_saved, write_marker
 from interp.models.tokenizer import ActionBins, InstructionEncoder, load_tokenizer
-from steering.errors import ModelError
-from steering.files import atomic_path, write_json_atomic
+from vla_steer.errors import ModelError
+from vla_steer.files import atomic_path, write_json_atomic
 
 CONFIG_FILE, WEIGHTS_FILE = "config.json", "model.safetensors"
 NORM_STATS_FILE, ACTION_BINS_FILE = "norm_stats.json", "action_bins.json"
@@ -439,8 +440,8 @@ class TinyVLA(nn.Module):
         n_prefix = embeds.shape[1]
         embeds = torch.cat([embeds, self.embed_tokens(action_ids[:, :-1])], dim=1)
         mask = torch.cat([mask, torch.ones_like(action_ids[:, :-1])], dim=1)
-        hidden = self.language_model.model(inputs_embeds=embeds, attention_mask=mask,
-                                           position_ids=self.positions(mask)).last_hidden_state
+        hidden = call_forward(self.language_model.model, inputs_embeds=embeds, attention_mask=mask,
+                              position_ids=self.positions(mask)).last_hidden_state
         logits = self.language_model.lm_head(hidden[:, n_prefix - 1:])
         return (logits, scene) if with_scene else logits
 
@@ -503,10 +504,27 @@ class TinyVLA(nn.Module):
         masks = {kind: torch.tensor([k == kind for k in kinds]) for kind in POSITION_KINDS}
         return VLAInputs(embeds, attn, self.positions(attn), token_ids, masks)
 
+    def build_batch_inputs(self, observations: Sequence[Mapping[str, Any]],
+                           instructions: Sequence[str]) -> VLAInputs:
+        """Prefill inputs of a batch (one row per observation and instruction), with ``[B, T]`` masks.
+
+        Instructions of different lengths are right-padded inside the instruction segment (as in
+        training): the attention mask hides the pads, ``position_ids`` skip them, and a pad
+        belongs to no mask, so every row's real positions are those of its batch-1
+        :meth:`build_inputs` (shifted past the pads only in the padded tensor's index)."""
+        embeds, attn, ids, instr_mask = self._prefix_for(observations, instructions)
+        batch, n_img, width = ids.shape[0], self.config.n_image_tokens, ids.shape[1]
+        token_ids = torch.cat([torch.full((batch, n_img), -1), ids, torch.full((batch, 1), -1)], dim=1)
+        masks = {kind: torch.zeros(batch, token_ids.shape[1], dtype=torch.bool) for kind in POSITION_KINDS}
+        masks["image"][:, :n_img] = True
+        masks["instruction"][:, n_img + 1:n_img + width] = instr_mask[:, 1:].bool()
+        masks["state"][:, -1] = True
+        return VLAInputs(embeds, attn, self.positions(attn), token_ids, masks)
+
     def forward(self, inputs: VLAInputs) -> torch.Tensor:
         """Logits (B, T, vocab) of a full forward pass over ``inputs``."""
-        out = self.language_model(inputs_embeds=inputs.inputs_embeds, attention_mask=inputs.attention_mask,
-                                  position_ids=inputs.position_ids)
+        out = call_forward(self.language_model, inputs_embeds=inputs.inputs_embeds,
+                           attention_mask=inputs.attention_mask, position_ids=inputs.position_ids)
         return out.logits
 
     # ---- acting ------------------------------------------------------------------------------
@@ -555,11 +573,12 @@ class TinyVLA(nn.Module):
 
         It goes through the decoder module itself (never around it), so hooks on the decoder see
         every pass: the hook tracker tells prefill from decode steps that way. Without padding no
-        mask is passed (causality is implied), which spares the per-call mask construction."""
+        mask is passed (causality is implied), which spares the per-call mask construction. The
+        keywords go through :mod:`interp.hf_compat`, which names the cache as the installed
+        transformers does (a misnamed cache is silently dropped by ``**kwargs``)."""
         attention_mask = None if bool(mask.all()) else mask
-        return self.language_model.model(inputs_embeds=embeds, attention_mask=attention_mask,
-                                         position_ids=positions, cache=cache,
-                                         use_cache=cache is not None).last_hidden_state
+        return call_forward(self.language_model.model, inputs_embeds=embeds, attention_mask=attention_mask,
+                            position_ids=positions, cache=cache, use_cache=cache is not None).last_hidden_state
 
     @torch.inference_mode()
     def predict_actions(self, observations: Sequence[Mapping[str, Any]], instructions: Sequence[str],
@@ -574,11 +593,22 @@ class TinyVLA(nn.Module):
         return self.predict_actions([observation], [instruction])[0]
 
     # ---- persistence -------------------------------------------------------------------------
-    def save_pretrained(self, directory: str | Path, provenance: Mapping[str, Any] | None = None) -> Path:
-        """config.json, model.safetensors, tokenizer files, action_bins.json, norm_stats.json and the
-        marker (written last, so a directory with a marker is complete)."""
+    def save_pretrained(self, directory: str | Path, provenance: Mapping[str, Any] | None = None,
+                        golden_observations: Sequence[Mapping[str, Any]] | None = None,
+                        golden_instructions: Sequence[str] | None = None) -> Path:
+        """config.json, model.safetensors, tokenizer files, action_bins.json, norm_stats.json, the
+        golden outputs (golden.json + golden.safetensors, see :mod:`interp.models.golden`: the action
+        ids this model gives a few stored observations, which loading recomputes) and the marker
+        (written last, so a directory with a marker is complete).
+
+        ``golden_observations`` / ``golden_instructions``: the candidate inputs of the golden samples
+        (default: seeded synthetic observations and four task instructions). Nothing is written when
+        this environment's KV-cached decoding disagrees with a full forward (ModelError)."""
         from safetensors.torch import save_file
 
+        from interp.models.golden import make_policy_golden, write_golden
+
+        golden = make_policy_golden(self, golden_observations, golden_instructions)   # before any file
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         write_json_atomic(directory / CONFIG_FILE, self.config.to_dict())
@@ -589,12 +619,16 @@ class TinyVLA(nn.Module):
         self.tokenizer.save_pretrained(str(directory))
         self.bins.save(directory / ACTION_BINS_FILE)
         write_json_atomic(directory / NORM_STATS_FILE, self.norm_stats.to_json())
+        write_golden(directory, *golden)
         write_marker(directory, "tiny_vla", provenance or {})
         return directory
 
     @classmethod
-    def from_pretrained(cls, directory: str | Path) -> TinyVLA:
-        """Load a saved tiny VLA; ModelError naming the file that is missing or inconsistent."""
+    def from_pretrained(cls, directory: str | Path, verify: bool = True) -> TinyVLA:
+        """Load a saved tiny VLA; ModelError naming the file that is missing or inconsistent.
+
+        With ``verify`` (the default; a fraction of a second) the golden samples are recomputed and a
+        ModelError names the first whose action ids differ from those stored at save time."""
         directory = require_saved(directory, "tiny_vla", "model", "a base LM: load it with load_base_lm()")
         require_files(directory, MODEL_FILES)
         config = TinyVLAConfig.from_dict(read_json(directory / CONFIG_FILE, "config"), str(directory / CONFIG_FILE))
@@ -605,6 +639,10 @@ class TinyVLA(nn.Module):
                                    config.scene_dim, str(directory / NORM_STATS_FILE))
         model = cls(config, tokenizer, norm)
         load_weights(model, directory / WEIGHTS_FILE, directory / CONFIG_FILE)
+        if verify:
+            from interp.models.golden import verify_policy
+
+            verify_policy(model, directory)
         return model.eval()
 
 
@@ -650,18 +688,24 @@ BASE_LM_FILES = (MARKER_FILE, CONFIG_FILE, WEIGHTS_FILE, TOKENIZER_FILE)
 
 
 def save_base_lm(model: nn.Module, tokenizer: Any, directory: str | Path,
-                 provenance: Mapping[str, Any] | None = None) -> Path:
-    """A plain HF LlamaForCausalLM directory (config.json + model.safetensors) + tokenizer + marker."""
+                 provenance: Mapping[str, Any] | None = None, golden_prompts: Sequence[str] | None = None) -> Path:
+    """A plain HF LlamaForCausalLM directory (config.json + model.safetensors) + tokenizer + golden.json
+    (a few prompts and their greedy next-token ids, which loading recomputes) + marker."""
+    from interp.models.golden import make_lm_golden, write_golden
+
+    golden = make_lm_golden(model, tokenizer, golden_prompts)     # before any file
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     model.save_pretrained(str(directory), safe_serialization=True)
     tokenizer.save_pretrained(str(directory))
+    write_golden(directory, golden)
     write_marker(directory, "base_lm", provenance or {})
     return directory
 
 
-def load_base_lm(directory: str | Path) -> tuple[nn.Module, Any]:
-    """(LlamaForCausalLM, tokenizer) of a saved base LM; ModelError naming a missing/bad file."""
+def load_base_lm(directory: str | Path, verify: bool = True) -> tuple[nn.Module, Any]:
+    """(LlamaForCausalLM, tokenizer) of a saved base LM; ModelError naming a missing/bad file, and
+    (with ``verify``, the default) naming the first golden prompt whose greedy ids changed."""
     from transformers import LlamaConfig, LlamaForCausalLM
 
     directory = require_saved(directory, "base_lm", "base LM", "a policy: load it with TinyVLA.from_pretrained")
@@ -676,4 +720,8 @@ def load_base_lm(directory: str | Path) -> tuple[nn.Module, Any]:
                          f"{directory / TOKENIZER_FILE} has {len(tokenizer)} tokens")
     model = LlamaForCausalLM(config)
     load_weights(model, directory / WEIGHTS_FILE, directory / CONFIG_FILE)
+    if verify:
+        from interp.models.golden import verify_lm
+
+        verify_lm(model, tokenizer, directory)
     return model.eval(), tokenizer

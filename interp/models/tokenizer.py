@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from steering.errors import ModelError
+from vla_steer.errors import ModelError
 
 PAD, BOS, EOS, UNK = "<pad>", "<s>", "</s>", "<unk>"
 SPECIAL_TOKENS = (PAD, BOS, EOS, UNK)

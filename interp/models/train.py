@@ -9,16 +9,24 @@
 Resumable: every ``checkpoint_every`` steps the full model, the AdamW state (as safetensors
 tensors) and the sampler's RNG state go to ``out/checkpoint/``; running ``train_policy`` again on
 the same ``out`` continues from there. No pickles anywhere.
+
+Deterministic whatever else the machine runs: the torch thread count is fixed before the first
+step (``threads=0`` resolves once to :func:`auto_threads`), OpenMP's and MKL's load-based thread
+adjustment is off while training (:func:`cpu_settings`), and the count is recorded in the
+checkpoint and the provenance. A resumed run uses the checkpoint's count: the kernels' work split,
+and so the floating-point sums, depend on it, so a changed count would give other weights.
 """
 from __future__ import annotations
 
+import ctypes
+import functools
 import json
-
 import math
 import os
 import shlex
 import sys
 import time
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
@@ -30,14 +38,15 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from interp.hf_compat import call_forward
 from interp.models.corpus import build_corpus
 from interp.models.io import MARKER_FILE, read_json, read_marker
 from interp.models.tiny_vla import (
     CAMERA_DEMO_KEYS, NormStats, TinyVLA, TinyVLAConfig, load_base_lm, save_base_lm,
 )
 from interp.models.tokenizer import EOS, train_tokenizer
-from steering.errors import ModelError, UnknownNameError, VlaSteerError
-from steering.files import atomic_path, file_sha256, write_json_atomic
+from vla_steer.errors import ModelError, UnknownNameError, VlaSteerError
+from vla_steer.files import atomic_path, file_sha256, write_json_atomic
 
 CHECKPOINT_DIR = "checkpoint"
 BASE_LM_DIR = "base_lm"
@@ -82,7 +91,7 @@ class Preset:
     lm_every: int = 8               # co-train the language loss every k steps (0 = never)
     lm_batch: int = 32
     checkpoint_every: int = 500
-    threads: int = 0                # torch threads (0 = auto: re-tuned while training, see ThreadTuner)
+    threads: int = 0                # torch threads, fixed for the run (0 = auto_threads(), resolved once)
 
     def model_config(self, vocab_size: int, image_size: int, scene_dim: int = 0) -> TinyVLAConfig:
         return TinyVLAConfig(vocab_size=vocab_size, scene_dim=scene_dim if self.scene_weight > 0 else 0,
@@ -120,61 +129,87 @@ def seeded(seed: int) -> Iterator[None]:
         yield
 
 
-@contextmanager
-def cpu_settings(threads: int) -> Iterator[None]:
-    """Flush denormals (tiny gradients otherwise slow CPU matmuls down by 10x) and set threads."""
-    old_threads, old_flush = torch.get_num_threads(), torch.set_flush_denormal(True)
-    if threads:
-        torch.set_num_threads(threads)
+class ThreadCountWarning(UserWarning):
+    """A resumed run keeps the checkpoint's thread count, not the one asked for."""
+
+
+def auto_threads() -> int:
+    """What ``threads=0`` means: ``OMP_NUM_THREADS`` when it is a positive integer, else the
+    number of CPUs this process may run on (torch's own default). A property of the machine and
+    its settings, never of its load, so it is the same at every start on the same machine."""
+    env = os.environ.get("OMP_NUM_THREADS", "").strip()
+    if env.isdigit() and int(env) > 0:
+        return int(env)
     try:
-        yield
+        return len(os.sched_getaffinity(0))
+    except AttributeError:                   # not Linux
+        return os.cpu_count() or 1
+
+
+def resolve_threads(threads: int) -> int:
+    """A concrete thread count: ``threads`` itself, or :func:`auto_threads` for 0."""
+    if threads < 0:
+        raise VlaSteerError(f"threads must be a positive count or 0 (auto), got {threads}")
+    return int(threads) or auto_threads()
+
+
+@contextmanager
+def cpu_settings(threads: int) -> Iterator[int]:
+    """Fix the thread count for the body (0: :func:`auto_threads`) and yield it; flush denormals
+    (tiny gradients otherwise slow CPU matmuls down by 10x).
+
+    A fixed count is not enough on its own: with ``OMP_DYNAMIC=true`` libgomp gives a parallel
+    region fewer threads as the load average rises, and MKL's dynamic mode (on by default) may
+    use fewer than asked; either changes how reductions are split, hence the bits. Intel's
+    reproducibility conditions ask for both off, so they are off in the body and restored after.
+
+    The price of a fixed count on a busy machine: OpenMP threads spin-wait for a descheduled peer.
+    ``OMP_WAIT_POLICY=PASSIVE`` in the environment (read when torch loads) makes them sleep instead,
+    without changing the numbers; ``--threads 1`` avoids the wait altogether.
+    """
+    count = resolve_threads(threads)
+    old_threads, old_flush = torch.get_num_threads(), torch.set_flush_denormal(True)
+    old_dynamic = _set_dynamic_threads(False)
+    torch.set_num_threads(count)
+    try:
+        yield count
     finally:
         torch.set_num_threads(old_threads)
+        _set_dynamic_threads(*old_dynamic)
         torch.set_flush_denormal(False) if not old_flush else None
 
 
-class ThreadTuner:
-    """Re-picks torch's thread count while training by timing a few real steps with each choice.
+@functools.lru_cache(maxsize=1)
+def _threading_libraries() -> tuple[Any, Any]:
+    """The OpenMP runtime and the MKL that torch runs on, as ctypes handles (None where absent)."""
+    lib = Path(torch.__file__).parent / "lib"
+    found: list[Any] = []
+    for names, symbol in ((sorted(lib.glob("libgomp*.so*")) + sorted(lib.glob("libiomp*.so*")), "omp_set_dynamic"),
+                          ([lib / "libtorch_cpu.so"], "MKL_Set_Dynamic")):   # C API (mkl_set_dynamic: Fortran's)
+        handle = None
+        for candidate in [*names, None]:    # None: symbols already global in the process
+            try:
+                loaded = ctypes.CDLL(str(candidate) if candidate else None)
+            except OSError:
+                continue
+            if hasattr(loaded, symbol):
+                handle = loaded
+                break
+        found.append(handle)
+    return found[0], found[1]
 
-    On a shared CPU, two intra-op threads spin-wait for each other whenever the OS deschedules
-    one, which can make a step ten times slower than with one thread; alone, two threads are ~1.8x
-    faster. So the tuner probes every ``interval_s`` seconds, and at once when steps get 1.5x slower
-    than the last probe's best. Results do not depend on the count (the kernels split work, not
-    reductions; a test checks a step bitwise), so switching keeps runs reproducible.
-    """
 
-    def __init__(self, max_threads: int, probe: int = 3, interval_s: float = 60.0):
-        self.choices = sorted({1, max_threads})
-        self.probe, self.interval_s = probe, interval_s
-        self.queue: list[int] = []
-        self.timings: dict[int, list[float]] = {}
-        self.best_time, self.recent, self.last_probe = float("inf"), float("inf"), -float("inf")
-        self._start = 0.0
-
-    def before_step(self) -> None:
-        if len(self.choices) < 2:
-            return
-        now = time.perf_counter()
-        stale = now - self.last_probe > self.interval_s or self.recent > 1.5 * self.best_time
-        if not self.queue and stale:
-            self.queue = [n for n in self.choices for _ in range(self.probe)]
-            self.timings, self.last_probe = {}, now
-        if self.queue:
-            torch.set_num_threads(self.queue[0])
-        self._start = now
-
-    def after_step(self) -> None:
-        if len(self.choices) < 2:
-            return
-        elapsed = time.perf_counter() - self._start
-        if self.queue:
-            self.timings.setdefault(self.queue.pop(0), []).append(elapsed)
-            if not self.queue:            # probe done: keep the faster count (first step of each is warm-up)
-                best = min(self.timings, key=lambda n: float(np.median(self.timings[n][1:])))
-                self.best_time = self.recent = float(np.median(self.timings[best][1:]))
-                torch.set_num_threads(best)
-        else:
-            self.recent = 0.8 * self.recent + 0.2 * elapsed
+def _set_dynamic_threads(omp: bool, mkl: bool | None = None) -> tuple[bool, bool]:
+    """Set OpenMP's and MKL's dynamic thread adjustment (``mkl`` None: as ``omp``); return the
+    previous settings (MKL's from ``MKL_DYNAMIC``, default on: MKL has no getter)."""
+    omp_lib, mkl_lib = _threading_libraries()
+    old_omp = bool(omp_lib.omp_get_dynamic()) if omp_lib is not None else False
+    old_mkl = os.environ.get("MKL_DYNAMIC", "true").strip().lower() not in ("false", "0", "no")
+    if omp_lib is not None:
+        omp_lib.omp_set_dynamic(ctypes.c_int(int(omp)))
+    if mkl_lib is not None:
+        mkl_lib.MKL_Set_Dynamic(ctypes.c_int(int(omp if mkl is None else mkl)))
+    return old_omp, old_mkl
 
 
 def _command_line() -> str:
@@ -223,17 +258,18 @@ class TextBlocks:
 
 
 def lm_loss(language_model: nn.Module, ids: torch.Tensor) -> torch.Tensor:
-    logits = language_model(input_ids=ids[:, :-1]).logits
+    logits = call_forward(language_model, input_ids=ids[:, :-1]).logits     # keywords checked: interp.hf_compat
     return F.cross_entropy(logits.reshape(-1, logits.shape[-1]), ids[:, 1:].reshape(-1))
 
 
 def pretrain_base_lm(corpus: Sequence[str] | None, preset: str | Preset, seed: int, out: str | Path,
-                     quiet: bool = False, image_size: int = 64) -> Path:
+                     quiet: bool = False, image_size: int = 64, threads: int | None = None) -> Path:
     """Train a tokenizer and the Llama decoder on ``corpus`` (None: generate it from ``seed``);
-    save the base LM to ``out`` and return ``out``."""
+    save the base LM to ``out`` and return ``out``. ``threads`` (None: the preset's) is fixed
+    for the whole stage and recorded in the provenance."""
     preset, out = get_preset(preset), Path(out)
     sentences = list(corpus) if corpus is not None else build_corpus(seed, preset.corpus_sentences)
-    with cpu_settings(preset.threads):
+    with cpu_settings(preset.threads if threads is None else threads) as threads:
         tokenizer = train_tokenizer(sentences)
         config = preset.model_config(len(tokenizer), image_size)
         from transformers import LlamaForCausalLM
@@ -259,7 +295,8 @@ def pretrain_base_lm(corpus: Sequence[str] | None, preset: str | Preset, seed: i
                 bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
                 bar.update()
     provenance = {"command": _command_line(), "stage": "pretrain_base_lm", "preset": asdict(preset),
-                  "seed": seed, "corpus": {"generated": corpus is None, "seed": seed, "sentences": len(sentences)},
+                  "threads": threads, "seed": seed,
+                  "corpus": {"generated": corpus is None, "seed": seed, "sentences": len(sentences)},
                   "final_loss": float(np.mean(losses[-20:])), "seconds": round(time.time() - start, 1)}
     return save_base_lm(model.eval(), tokenizer, out, provenance)
 
@@ -331,7 +368,7 @@ class SceneReader:
             os.environ.setdefault("MUJOCO_GL", "egl")   # as rollouts.env: the first import picks the GL backend
             import mujoco
 
-            from steering.contrastive import ROBOT_JOINT_PREFIXES
+            from rollouts.datasets import ROBOT_JOINT_PREFIXES
 
             model = mujoco.MjModel.from_xml_string(model_xml)
             names, parts = [], []
@@ -490,6 +527,7 @@ class TrainResult:
     final_loss: float
     seconds: float
     losses: list[float] = field(default_factory=list)
+    threads: int = 0                    # the torch thread count every step ran with
 
 
 def train_policy(demos_dir: str | Path, out: str | Path, preset: str | Preset = "default", seed: int = 0,
@@ -497,26 +535,49 @@ def train_policy(demos_dir: str | Path, out: str | Path, preset: str | Preset = 
     """Fine-tune the tiny VLA on every demo file in ``demos_dir``; save it to ``out``.
 
     Starts from ``base_lm`` (pretrained first into ``out/base_lm`` when not given); continues from
-    ``out/checkpoint`` when one exists.
+    ``out/checkpoint`` when one exists, with the thread count that checkpoint recorded (a
+    :class:`ThreadCountWarning` says so when ``preset.threads`` asks for another).
     """
     preset, out, demos_dir = get_preset(preset), Path(out), Path(demos_dir)
     started = time.time()
-    with cpu_settings(preset.threads):
+    with cpu_settings(run_threads(out, preset)) as threads:
         data = load_demo_frames(demos_dir, preset.cameras, preset.drop_noops)
         if base_lm is None:
-            base_lm = _ensure_base_lm(out / BASE_LM_DIR, preset, seed, quiet, data.image_size)
+            base_lm = _ensure_base_lm(out / BASE_LM_DIR, preset, seed, quiet, data.image_size, threads)
         model, opt, step, gen, losses = _start_or_resume(out, data, preset, seed, Path(base_lm))
-        losses = _fit(model, opt, data, preset, seed, step, gen, losses, out, Path(base_lm), quiet)
+        losses = _fit(model, opt, data, preset, seed, step, gen, losses, out, Path(base_lm), quiet, threads)
     seconds = time.time() - started
     model.save_pretrained(out, _policy_provenance(preset, seed, data, Path(base_lm), losses, seconds,
-                                                  demos_dir))
-    return TrainResult(out, preset.steps, float(np.mean(losses[-50:])), seconds, losses)
+                                                  demos_dir, threads))
+    return TrainResult(out, preset.steps, float(np.mean(losses[-50:])), seconds, losses, threads)
 
 
-def _ensure_base_lm(path: Path, preset: Preset, seed: int, quiet: bool, image_size: int) -> Path:
+def run_threads(out: str | Path, preset: Preset) -> int:
+    """The thread count a run in ``out`` trains with: the checkpoint's, when it recorded one (the
+    numbers depend on it), else ``preset.threads`` resolved (0: :func:`auto_threads`)."""
+    state_file = Path(out) / CHECKPOINT_DIR / TRAINER_STATE_FILE
+    wanted = resolve_threads(preset.threads)
+    if not state_file.is_file():
+        return wanted
+    recorded = read_json(state_file, "trainer state").get("threads")
+    if recorded is None:
+        warnings.warn(f"{state_file} records no thread count (made before counts were recorded): resuming with "
+                      f"{wanted}; the result may differ slightly from an uninterrupted run", ThreadCountWarning,
+                      stacklevel=3)
+        return wanted
+    if not isinstance(recorded, int) or recorded < 1:
+        raise ModelError(f"{state_file}: 'threads' must be a positive integer, got {recorded!r}")
+    if preset.threads and preset.threads != recorded:
+        warnings.warn(f"resuming {state_file.parent} with its recorded {recorded} torch threads, not the "
+                      f"{preset.threads} asked for (a changed count changes the numbers); remove "
+                      f"{state_file.parent} to start over with {preset.threads}", ThreadCountWarning, stacklevel=3)
+    return recorded
+
+
+def _ensure_base_lm(path: Path, preset: Preset, seed: int, quiet: bool, image_size: int, threads: int) -> Path:
     if (path / MARKER_FILE).is_file() and read_marker(path)["kind"] == "base_lm":
         return path                                     # resumed run: keep the one already trained
-    return pretrain_base_lm(None, preset, seed, path, quiet=quiet, image_size=image_size)
+    return pretrain_base_lm(None, preset, seed, path, quiet=quiet, image_size=image_size, threads=threads)
 
 
 def _new_model(data: DemoFrames, preset: Preset, seed: int, base_lm: Path) -> TinyVLA:
@@ -541,8 +602,8 @@ def _start_or_resume(out: Path, data: DemoFrames, preset: Preset, seed: int, bas
     gen = torch.Generator().manual_seed(seed + 2)
     if (ckpt / TRAINER_STATE_FILE).is_file():
         state = read_json(ckpt / TRAINER_STATE_FILE, "trainer state")
-        # Compare as JSON (the saved preset's tuples come back as lists), minus the thread count,
-        # a run-time setting that a resumed run may change.
+        # Compare as JSON (the saved preset's tuples come back as lists), minus the thread count
+        # asked for: a resumed run keeps the checkpoint's recorded count (see run_threads).
         saved = {k: v for k, v in (state.get("preset") or {}).items() if k != "threads"}
         wanted = {k: v for k, v in json.loads(json.dumps(asdict(preset))).items() if k != "threads"}
         if saved != wanted or state.get("seed") != seed:
@@ -558,7 +619,8 @@ def _start_or_resume(out: Path, data: DemoFrames, preset: Preset, seed: int, bas
 
 
 def _fit(model: TinyVLA, opt: torch.optim.Optimizer, data: DemoFrames, preset: Preset, seed: int, step: int,
-         gen: torch.Generator, losses: list[float], out: Path, base_lm: Path, quiet: bool) -> list[float]:
+         gen: torch.Generator, losses: list[float], out: Path, base_lm: Path, quiet: bool,
+         threads: int) -> list[float]:
     batches = PolicyBatches(data, model, preset.switch_weight)
     text = None
     if preset.lm_every:
@@ -569,12 +631,10 @@ def _fit(model: TinyVLA, opt: torch.optim.Optimizer, data: DemoFrames, preset: P
         sched.last_epoch = step
         for group, base in zip(opt.param_groups, sched.base_lrs):
             group["lr"] = base * schedule(step)
-    tuner = ThreadTuner(torch.get_num_threads()) if preset.threads == 0 else None
     model.train()
     with _progress(preset.steps, step, "train policy", quiet) as bar:
+        bar.set_postfix(threads=threads)
         while step < preset.steps:
-            if tuner:
-                tuner.before_step()
             loss = action_loss(model, batches.sample(preset.batch_size, gen), preset.bin_sigma, preset.scene_weight)
             if text is not None and step % preset.lm_every == 0:
                 loss = loss + 0.5 * lm_loss(model.language_model, text.sample(preset.lm_batch, gen))
@@ -583,25 +643,22 @@ def _fit(model: TinyVLA, opt: torch.optim.Optimizer, data: DemoFrames, preset: P
             nn.utils.clip_grad_norm_(model.parameters(), preset.grad_clip)
             opt.step()
             sched.step()
-            if tuner:
-                tuner.after_step()
             step += 1
             losses.append(round(loss.item(), 5))
-            bar.set_postfix(loss=f"{np.mean(losses[-50:]):.3f}", threads=torch.get_num_threads())
+            bar.set_postfix(loss=f"{np.mean(losses[-50:]):.3f}", threads=threads)
             bar.update()
             if step % preset.checkpoint_every == 0 and step < preset.steps:
-                _save_checkpoint(out / CHECKPOINT_DIR, model, opt, gen, step, preset, seed, losses)
+                _save_checkpoint(out / CHECKPOINT_DIR, model, opt, gen, step, preset, seed, losses, threads)
     model.eval()
     return losses
 
 
 # ---- checkpoints: model dir + AdamW state and RNG state as safetensors --------------------------
 def _save_checkpoint(ckpt: Path, model: TinyVLA, opt: torch.optim.Optimizer, gen: torch.Generator, step: int,
-                     preset: Preset, seed: int, losses: list[float]) -> None:
+                     preset: Preset, seed: int, losses: list[float], threads: int) -> None:
     from safetensors.torch import save_file
 
-
-    model.save_pretrained(ckpt, {"stage": "checkpoint", "step": step})
+    model.save_pretrained(ckpt, {"stage": "checkpoint", "step": step, "threads": threads})
     tensors = {"rng_state": gen.get_state()}
     for index, param in enumerate(p for group in opt.param_groups for p in group["params"]):
         state = opt.state.get(param, {})
@@ -611,7 +668,8 @@ def _save_checkpoint(ckpt: Path, model: TinyVLA, opt: torch.optim.Optimizer, gen
                 tensors[f"{index}.{key}"] = value.reshape(1) if key == "step" else value
     with atomic_path(ckpt / OPTIMIZER_FILE) as tmp:
         save_file(tensors, str(tmp))
-    write_json_atomic(ckpt / TRAINER_STATE_FILE, {"step": step, "seed": seed, "preset": asdict(preset), "losses": losses})
+    write_json_atomic(ckpt / TRAINER_STATE_FILE, {"step": step, "seed": seed, "preset": asdict(preset),
+                                                  "threads": threads, "losses": losses})
 
 
 def _load_optimizer(opt: torch.optim.Optimizer, path: Path) -> None:
@@ -638,10 +696,10 @@ def _load_rng(path: Path) -> torch.Tensor:
 
 
 def _policy_provenance(preset: Preset, seed: int, data: DemoFrames, base_lm: Path, losses: list[float],
-                       seconds: float, demos_dir: Path) -> dict[str, Any]:
+                       seconds: float, demos_dir: Path, threads: int) -> dict[str, Any]:
     base_marker = read_marker(base_lm)
-    return {"command": _command_line(), "stage": "train_policy", "preset": asdict(preset), "seed": seed,
-            "demos_dir": str(demos_dir), "data_files": data.files, "frames": len(data),
+    return {"command": _command_line(), "stage": "train_policy", "preset": asdict(preset), "threads": threads,
+            "seed": seed, "demos_dir": str(demos_dir), "data_files": data.files, "frames": len(data),
             "instructions": data.instructions,
             "base_lm": {"path": str(base_lm), "sha256": file_sha256(base_lm / "model.safetensors"),
                         "provenance": base_marker.get("provenance", {})},

@@ -8,7 +8,7 @@ from torch import nn
 from transformers.pytorch_utils import Conv1D
 
 from interp.adapters import ActionNormStats, ActionTokenCodec, ModelInputs, get_path, resolve_path, value_vectors_of
-from steering.errors import ModelError
+from vla_steer.errors import ModelError
 
 
 class _Inner(nn.Module):

@@ -10,7 +10,7 @@ from transformers import (
 )
 
 from interp.adapters import HFCausalLMAdapter
-from steering.errors import ModelError
+from vla_steer.errors import ModelError
 
 VOCAB = 128
 SIZES = dict(vocab_size=VOCAB, hidden_size=32, intermediate_size=64, num_hidden_layers=2,

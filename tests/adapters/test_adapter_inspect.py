@@ -13,7 +13,7 @@ from interp.adapters import HFCausalLMAdapter, OpenVLAAdapter
 from interp.adapters.inspect import (
     ADAPTER_LOADERS, AdapterLoader, inspect_model, load_adapter, register_loader,
 )
-from steering.errors import ModelError
+from vla_steer.errors import ModelError
 
 VLA_STEER = Path(__file__).resolve().parents[2] / ".venv" / "bin" / "vla-steer"
 
@@ -50,7 +50,7 @@ def test_inspect_an_adapter_shows_action_tokens(make_llama, make_tokenizer) -> N
     root = torch.nn.Module()
     root.language_model = make_llama(32064)
     text = inspect_model(OpenVLAAdapter(root, make_tokenizer(32000)))
-    assert "action tokens   256, ids 31744..31999 (<act bin 254 = +0.996> .. <act bin 0 = -0.996>)" in text
+    assert "action tokens   256, ids 31744..31999 (<act bin 255 = +0.996> .. <act bin 0 = -0.996>; OpenVLA's order: the last id is bin 0)" in text
     assert "  block         language_model.model.layers.{i}" in text
 
 
@@ -105,5 +105,5 @@ def test_cli_inspect(llama_dir, tmp_path) -> None:
     missing = tmp_path / "missing"
     done = subprocess.run([str(VLA_STEER), "inspect", str(missing)], capture_output=True, text=True, timeout=120)
     assert done.returncode == 2
-    assert done.stderr.strip() == f"error: model directory not found: {missing}"
+    assert done.stderr.strip().startswith(f"error: model directory not found: {missing} (shipped checkpoints")
     assert "Traceback" not in done.stderr and done.stdout == ""

@@ -13,7 +13,7 @@ from transformers import (
 )
 
 from interp.adapters import PI05Adapter, SmolVLAAdapter
-from steering.errors import ModelError
+from vla_steer.errors import ModelError
 
 VOCAB = 400
 DIGITS = tuple(str(i) for i in range(256))

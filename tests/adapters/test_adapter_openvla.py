@@ -7,7 +7,7 @@ import torch
 from torch import nn
 
 from interp.adapters import OpenVLAAdapter
-from steering.errors import ModelError
+from vla_steer.errors import ModelError
 
 ACTION_IDS = range(31744, 32000)
 Q01 = np.array([-0.5, -0.4, -0.3, -0.2, -0.1, 0.0, -1.0])

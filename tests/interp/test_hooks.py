@@ -9,7 +9,7 @@ from interp.adapters import ModelInputs
 from interp.hooks import (
     HookError, Site, add_vector, capture, compose, hook_sites, override_neurons, replace_activation, sites,
 )
-from steering.errors import ModelError
+from vla_steer.errors import ModelError
 
 
 def _inputs(adapter, observation, text: str = "open the drawer quickly") -> ModelInputs:

@@ -14,7 +14,7 @@ from interp.token_space import (
     random_like, save_cluster, semantic_embeddings,
 )
 from interp.value_vectors import all_value_vectors, project_value_vectors
-from steering.errors import ModelError
+from vla_steer.errors import ModelError
 
 
 def test_semantic_embedding_is_the_softmax_weighted_token_mean(llama_adapter) -> None:

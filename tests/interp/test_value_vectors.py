@@ -12,7 +12,7 @@ from interp.value_vectors import (
     TopTokens, action_token_fraction, all_value_vectors, flat_index, project_value_vectors, read_top_tokens,
     split_flat_index, stream_topk, write_value_vector_report,
 )
-from steering.errors import ModelError, VlaSteerError
+from vla_steer.errors import ModelError, VlaSteerError
 
 
 def test_flat_index_rows_are_down_proj_columns(hf_adapter) -> None:

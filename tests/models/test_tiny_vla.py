@@ -10,7 +10,7 @@ import torch
 from safetensors.torch import load_file
 
 from interp.models.tiny_vla import MODEL_FILES, TinyVLA, load_base_lm, save_base_lm
-from steering.errors import ModelError
+from vla_steer.errors import ModelError
 
 from .conftest import fake_obs
 

@@ -4,6 +4,11 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import os
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -12,7 +17,7 @@ from safetensors.torch import load_file
 
 from interp.models.train import PRESETS, get_preset, train_policy
 from interp.models.tiny_vla import TinyVLA, load_base_lm
-from steering.errors import UnknownNameError
+from vla_steer.errors import UnknownNameError
 
 
 @pytest.fixture(scope="module")
@@ -32,6 +37,10 @@ def test_outputs_load_and_carry_provenance(micro_run, tiny_demos):
     marker = json.loads((micro_run.out / "vla_steer_tiny_vla.json").read_text())
     prov = marker["provenance"]
     assert marker["kind"] == "tiny_vla" and prov["seed"] == 0 and prov["preset"]["name"] == "micro"
+    from interp.models.train import auto_threads
+
+    base_prov = json.loads((micro_run.out / "base_lm" / "vla_steer_tiny_vla.json").read_text())["provenance"]
+    assert prov["threads"] == base_prov["threads"] == micro_run.threads == auto_threads()   # 'auto', resolved
     for entry in prov["data_files"]:
         digest = hashlib.sha256((tiny_demos / entry["file"]).read_bytes()).hexdigest()
         assert entry["sha256"] == digest
@@ -57,23 +66,79 @@ def _obs_from_demo(demos_dir):
                 "robot_states": demo.robot_states[0]}
 
 
-def test_resumed_training_equals_uninterrupted(micro_run, tiny_demos, tmp_path):
-    preset = dataclasses.replace(get_preset("micro"), steps=30, checkpoint_every=15, lm_every=4)
-    base = micro_run.out / "base_lm"
-    first = train_policy(tiny_demos, tmp_path / "a", preset, seed=1, base_lm=base, quiet=True)
-    ckpt = tmp_path / "a" / "checkpoint"
-    assert json.loads((ckpt / "trainer_state.json").read_text())["step"] == 15
-    assert "rng_state" in load_file(str(ckpt / "optimizer.safetensors"))
-    # "Interrupt" after the checkpoint: a second output dir that holds only the step-15 checkpoint.
+@contextmanager
+def busy_cores(n: int):
+    """``n`` processes spinning at full speed beside the test: a loaded machine."""
+    spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+    try:
+        time.sleep(0.5)                              # let them get going
+        yield
+    finally:
+        for proc in spinners:
+            proc.kill()
+            proc.wait()
+
+
+def test_resumed_training_equals_uninterrupted_on_a_loaded_machine(micro_run, tiny_demos, tmp_path):
+    """With every core busy, an uninterrupted run, a run resumed from its step-15 checkpoint and
+    one resumed asking for another thread count give the same weights bit for bit. (Before the
+    thread count was fixed and recorded, a timing-driven tuner re-picked it mid-run and again on
+    resume, and 1- and 2-thread steps round differently: the weights differed.)"""
     import shutil
 
-    shutil.copytree(ckpt, tmp_path / "b" / "checkpoint")
-    resumed = train_policy(tiny_demos, tmp_path / "b", preset, seed=1, base_lm=base, quiet=True)
-    assert resumed.losses == first.losses            # steps 16..30 recomputed after the resume
+    from interp.models.train import ThreadCountWarning, auto_threads
+
+    preset = dataclasses.replace(get_preset("micro"), steps=30, checkpoint_every=15, lm_every=4)
+    base = micro_run.out / "base_lm"
+    with busy_cores(max(2, auto_threads())):
+        first = train_policy(tiny_demos, tmp_path / "a", preset, seed=1, base_lm=base, quiet=True)
+        ckpt = tmp_path / "a" / "checkpoint"
+        state = json.loads((ckpt / "trainer_state.json").read_text())
+        assert state["step"] == 15 and state["threads"] == auto_threads() == first.threads
+        assert "rng_state" in load_file(str(ckpt / "optimizer.safetensors"))
+        # "Interrupt" after the checkpoint: other output dirs that hold only the step-15 checkpoint.
+        shutil.copytree(ckpt, tmp_path / "b" / "checkpoint")
+        shutil.copytree(ckpt, tmp_path / "c" / "checkpoint")
+        resumed = train_policy(tiny_demos, tmp_path / "b", preset, seed=1, base_lm=base, quiet=True)
+        other = dataclasses.replace(preset, threads=first.threads + 1)
+        with pytest.warns(ThreadCountWarning, match=f"recorded {first.threads} torch threads, not the "
+                                                    f"{first.threads + 1} asked for"):
+            kept = train_policy(tiny_demos, tmp_path / "c", other, seed=1, base_lm=base, quiet=True)
+    assert resumed.losses == first.losses == kept.losses     # steps 16..30 recomputed after the resume
+    assert resumed.threads == kept.threads == first.threads
     a = load_file(str(tmp_path / "a" / "model.safetensors"))
-    b = load_file(str(tmp_path / "b" / "model.safetensors"))
-    assert a.keys() == b.keys()
-    assert all(torch.equal(a[k], b[k]) for k in a)
+    for run in ("b", "c"):
+        b = load_file(str(tmp_path / run / "model.safetensors"))
+        assert a.keys() == b.keys()
+        assert [k for k in a if not torch.equal(a[k], b[k])] == [], run
+    prov = json.loads((tmp_path / "c" / "vla_steer_tiny_vla.json").read_text())["provenance"]
+    assert prov["threads"] == first.threads and prov["preset"]["threads"] == first.threads + 1
+
+
+def test_thread_settings_are_fixed_while_training_and_restored_after(monkeypatch):
+    """cpu_settings resolves 'auto' to a number, pins it, turns OpenMP's load-based thread
+    adjustment (OMP_DYNAMIC) and MKL's dynamic mode off, and restores all of it on exit."""
+    from interp.models.train import _set_dynamic_threads, _threading_libraries, auto_threads, cpu_settings
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    assert auto_threads() == 3
+    monkeypatch.delenv("OMP_NUM_THREADS")
+    assert auto_threads() == len(os.sched_getaffinity(0))
+    omp, _ = _threading_libraries()
+    before_threads, before_dynamic = torch.get_num_threads(), _set_dynamic_threads(True)
+    try:
+        with cpu_settings(0) as count:
+            assert count == auto_threads() == torch.get_num_threads()
+            if omp is not None:
+                assert omp.omp_get_dynamic() == 0
+        assert torch.get_num_threads() == before_threads
+        if omp is not None:
+            assert omp.omp_get_dynamic() == 1
+        with cpu_settings(1) as count:
+            assert count == torch.get_num_threads() == 1
+    finally:
+        _set_dynamic_threads(*before_dynamic)
+        torch.set_num_threads(before_threads)
 
 
 def test_unknown_preset_lists_the_valid_ones():
@@ -139,25 +204,6 @@ def test_scene_targets_match_the_env(tiny_demos):
     env.close()
 
 
-def test_a_training_step_does_not_depend_on_the_thread_count(micro_run, tiny_demos):
-    """ThreadTuner switches threads mid-run; that must not change the numbers."""
-    from interp.models.train import PolicyBatches, action_loss, load_demo_frames
-
-    model = TinyVLA.from_pretrained(micro_run.out).train()
-    batches = PolicyBatches(load_demo_frames(tiny_demos, model.config.cameras), model)
-    batch = batches.sample(16, torch.Generator().manual_seed(0))
-    grads, before = [], torch.get_num_threads()
-    try:
-        for threads in (1, 2):
-            torch.set_num_threads(threads)
-            model.zero_grad()
-            action_loss(model, batch, 2.0, 1.0).backward()
-            grads.append([p.grad.clone() for p in model.parameters() if p.grad is not None])
-    finally:
-        torch.set_num_threads(before)
-    assert all(torch.equal(a, b) for a, b in zip(*grads))
-
-
 def _approach(act, task: str, seed: int, steps: int = 60) -> float:
     """How much closer (metres) the gripper got to the task's first target than it started."""
     from rollouts.env import TabletopEnv
@@ -205,3 +251,5 @@ def test_cli_overrides_steps_and_pins_threads(micro_run, tiny_demos, tmp_path):
     assert result.exit_code == 0, result.output
     preset = json.loads((out / "vla_steer_tiny_vla.json").read_text())["provenance"]["preset"]
     assert preset["steps"] == 3 and preset["threads"] == 1 and preset["name"] == "micro"
+    assert json.loads((out / "vla_steer_tiny_vla.json").read_text())["provenance"]["threads"] == 1
+    assert "1 threads" in result.output

@@ -111,7 +111,7 @@ def test_burner_glows_only_when_stove_is_on():
 
 
 def test_style_words_enter_the_instruction_and_bad_names_list_valid_ones():
-    from steering.errors import UnknownNameError
+    from vla_steer.errors import UnknownNameError
 
     assert T.instruction_for("open_drawer", "quickly") == "open the top drawer of the cabinet quickly"
     assert T.instruction_for("bowl_on_plate", "slowly,high") == "put the bowl on the plate slowly, lifting it high"

@@ -51,7 +51,7 @@ def test_vector_and_sae_feature_conditions_match_the_interventions_applied_by_ha
             {"name": "unsteered", "type": "unsteered"},
             {"name": "open_vector", "type": "vector", "vectors": str(root / "open.safetensors"),
              "method": "residual", "alpha": [4.0], "layer": LAYER},
-            {"name": "feature", "type": "sae_feature", "sae": str(root / "sae"), "feature": 5, "value": 40.0,
+            {"name": "feature", "type": "sae_feature", "sae": str(root / "sae"), "feature": 5, "alpha": 40.0,
              "layer": LAYER},
         ]})
     run_experiment(spec, tmp_path / "run", workers=1, quiet=True)

@@ -6,7 +6,7 @@ pytest.importorskip("libero.libero", reason="the [libero] extra is installed by 
 
 from rollouts.libero import NO_OP_STEPS, LiberoEnv, parse_env_name  # noqa: E402
 from rollouts.runner import RandomPolicy, run_episode  # noqa: E402
-from steering.errors import UnknownNameError  # noqa: E402
+from vla_steer.errors import UnknownNameError  # noqa: E402
 
 DRAWER_TASK = "KITCHEN_SCENE1_open_the_top_drawer_of_the_cabinet"
 

@@ -10,7 +10,8 @@ from rollouts.experiment import load_spec, run_experiment
 from rollouts.report import build_report
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-# Set VLA_STEER_SCREENSHOT=path to keep the screenshot (the README's picture is made this way).
+# Set VLA_STEER_SCREENSHOT=path to keep the screenshot. The README's picture is the demo's report,
+# drawn by `python -m rollouts.screenshot runs/demo/experiment` (rollouts/screenshot.py).
 SCREENSHOT = os.environ.get("VLA_STEER_SCREENSHOT")
 
 

@@ -6,7 +6,7 @@ import pytest
 
 from rollouts.experts import ExpertPolicy
 from rollouts.runner import EvalConfig, RandomPolicy, evaluate, read_episodes
-from steering.errors import VlaSteerError
+from vla_steer.errors import VlaSteerError
 
 
 class CrashingPolicy(RandomPolicy):

@@ -84,6 +84,20 @@ def base_sae_dir(tmp_path_factory, base_store):
         return pretrain(base_store, tmp_path_factory.mktemp("saes") / "base_l1", config)
 
 
+@pytest.fixture(scope="session")
+def other_bases(tmp_path_factory):
+    """A JumpReLU SAE (sparsity term l0, recorded l0_coefficient 2.0) and a TopK SAE (no sparsity
+    coefficient), initialised and saved by sae-lens itself."""
+    from sae_lens import JumpReLUTrainingSAE, JumpReLUTrainingSAEConfig, TopKTrainingSAE, TopKTrainingSAEConfig
+
+    root = tmp_path_factory.mktemp("archs")
+    torch.manual_seed(0)
+    JumpReLUTrainingSAE(JumpReLUTrainingSAEConfig(d_in=32, d_sae=64, l0_coefficient=2.0)).save_inference_model(
+        root / "jumprelu")
+    TopKTrainingSAE(TopKTrainingSAEConfig(d_in=32, d_sae=64, k=4)).save_inference_model(root / "topk")
+    return root
+
+
 # ---- small real models -------------------------------------------------------------------------
 WORDS = "In What action should the robot take to open close the drawer pick up bowl ? Out : quickly slowly".split()
 

@@ -11,7 +11,7 @@ import torch
 from safetensors.numpy import load_file
 
 from interp.activations import ActivationStore
-from sae.io import SAEFormatError, load_sae, read_sae_config, save_sae
+from sae.io import LoadedSAE, SAEFormatError, load_sae, read_sae_config, save_sae
 
 
 def test_stage1_directory_loads_in_sae_lens_and_matches_the_formulas(base_sae_dir, base_store):
@@ -46,6 +46,18 @@ def test_topk_stage1_keeps_k_latents(tmp_path, base_store):
     with ActivationStore(base_store) as store, torch.no_grad():
         feats = loaded.encode(torch.from_numpy(store.read(0, 256)))
     assert ((feats > 0).sum(1) <= 4).all() and (feats > 0).sum(1).float().mean() > 3
+
+
+def test_pretrain_refuses_a_hyperparameter_its_architecture_would_ignore(tmp_path, base_store, capsys):
+    from steering.cli import main
+
+    for args, fragment in ((["--architecture", "topk", "--l1", "1"], "topk SAEs have no L1 coefficient"),
+                           (["--k", "4"], "a standard SAE would ignore it")):
+        with pytest.raises(SystemExit) as done:
+            main(["sae", "pretrain", "--acts", str(base_store), "--out", str(tmp_path / "never"), *args])
+        err = capsys.readouterr().err.strip()
+        assert done.value.code == 2 and fragment in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "never").exists()
 
 
 def _copy(src, dst):
@@ -88,6 +100,8 @@ def test_bad_directories_fail_with_the_file_and_what_was_expected(tmp_path, base
 
 
 def test_save_is_atomic_an_existing_directory_survives_a_failed_save(tmp_path, base_sae_dir):
+    from sae_lens import SAE
+
     target = _copy(base_sae_dir, tmp_path / "sae")
     before = {p.name: p.read_bytes() for p in target.iterdir()}
     loaded = load_sae(target)
@@ -95,6 +109,28 @@ def test_save_is_atomic_an_existing_directory_survives_a_failed_save(tmp_path, b
         save_sae(loaded.sae, target, sparsity="not a tensor")
     assert {p.name: p.read_bytes() for p in target.iterdir()} == before
     assert [p.name for p in tmp_path.iterdir()] == ["sae"]  # no temp directory left behind
-    save_sae(loaded.sae, target, input_scale=0.5)  # replaces it, scaler recorded
+    save_sae(loaded.sae, target, input_scale=0.5)  # replaces it, the scale folded into the weights
     again = load_sae(target)
-    assert again.input_scale == 0.5 and json.loads((target / "activation_scaler.json").read_text())["scaling_factor"] == 0.5
+    assert again.input_scale is None and not (target / "activation_scaler.json").exists()
+    x = torch.randn(64, 32, generator=torch.Generator().manual_seed(0)) * 4 + 2
+    with torch.no_grad():
+        expected, _ = LoadedSAE(loaded.sae, None, 0.5).reconstruct(x)
+        np.testing.assert_allclose(SAE.load_from_disk(target)(x).numpy(), expected.numpy(), rtol=1e-5, atol=1e-5)
+    assert json.loads((target / "cfg.json").read_text())["metadata"]["vla_steer"]["input_scale_folded"] == 0.5
+
+
+def test_an_unfolded_directory_with_activation_scaler_json_still_loads(tmp_path, base_sae_dir):
+    """Directories written before the scale was folded (and SAELens's unfolded checkpoints)."""
+    from sae_lens import SAE
+
+    target = _copy(base_sae_dir, tmp_path / "scaled")
+    cfg = json.loads((target / "cfg.json").read_text())
+    (target / "cfg.json").write_text(json.dumps({**cfg, "normalize_activations": "expected_average_only_in"}))
+    (target / "activation_scaler.json").write_text(json.dumps({"scaling_factor": 2.0}))
+    loaded = load_sae(target)
+    x = torch.randn(16, 32, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        x_hat, feats = loaded.reconstruct(x)
+        plain = SAE.load_from_disk(base_sae_dir)
+        torch.testing.assert_close(feats, plain.encode(2 * x))
+        torch.testing.assert_close(x_hat, plain.decode(plain.encode(2 * x)) / 2)

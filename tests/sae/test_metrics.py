@@ -56,7 +56,8 @@ def test_eval_command_prints_and_writes_json(tmp_path, base_sae_dir, vla_store, 
     report = json.loads(out.read_text())
     printed = capsys.readouterr().out
     assert f"{report['metrics']['explained_variance']:.6g}" in printed and "pca explained variance" in printed
-    assert report["pca"]["matched_k"] == max(1, round(report["metrics"]["l0"]))
+    l0_k = max(1, round(report["metrics"]["l0"]))
+    assert report["pca"]["l0_k"] == l0_k and report["pca"]["matched_k"] == min(l0_k, 32)   # a 32-wide store
     again = json.loads(json.dumps(evaluate(base_sae_dir, vla_store)))
     assert report == again | {"provenance": report["provenance"]}
 
@@ -126,3 +127,34 @@ def test_block_output_hook_is_removed_even_when_the_body_raises(vla_adapter, fra
         assert len(hooks) == len(before) + 1
         raise RuntimeError
     assert dict(hooks) == before
+
+
+def test_pca_k_is_clipped_to_the_width_and_the_rows_and_the_output_says_so(tmp_path, make_store, capsys):
+    """An SAE whose L0 (every one of its 32 latents fires) exceeds an 8-wide store: PCA is scored
+    at k = 8, which explains all the variance, and the printed report says k was clipped."""
+    from sae_lens import SAE
+
+    from sae.io import save_sae
+    from steering.cli import main
+
+    rng = np.random.default_rng(0)
+    x = (rng.standard_normal((300, 8)) @ rng.standard_normal((8, 8))).astype(np.float32)
+    sae_dir = save_sae(_sae(torch.randn(8, 32), torch.full((32,), 100.0), torch.randn(32, 8), torch.zeros(8)).sae,
+                       tmp_path / "dense")
+    assert SAE.load_from_disk(sae_dir).cfg.d_sae == 32
+    for rows, limit, why in ((300, 8, "the residual width d_model=8"), (5, 5, "the 5 rows evaluated")):
+        store = make_store(tmp_path / f"x{rows}.h5", x[:rows])
+        out = tmp_path / f"eval{rows}.json"
+        with pytest.raises(SystemExit) as done:
+            main(["sae", "eval", "--sae", str(sae_dir), "--acts", str(store), "--out", str(out)])
+        assert done.value.code in (0, None)
+        report, printed = json.loads(out.read_text()), capsys.readouterr().out
+        pca = report["pca"]
+        assert report["metrics"]["l0"] == 32 and pca["l0_k"] == 32 and pca["matched_k"] == limit == pca["max_k"]
+        assert all(int(k) <= limit for k in pca["explained_variance"])
+        centred = x[:rows].astype(np.float64) - x[:rows].mean(0)
+        s2 = np.linalg.svd(centred, compute_uv=False) ** 2
+        assert pca["matched_explained_variance"] == pytest.approx(s2[:limit].sum() / s2.sum()) == pytest.approx(1.0)
+        assert f"@k={limit} (L0 32, clipped)" in printed and why in printed and "@k=32" not in printed
+    with ActivationStore(store) as s:
+        assert pca_baseline(s, [2, 40])["clipped"] == {40: 5}

@@ -74,3 +74,33 @@ def test_sae_cli_pretrain_finetune_eval_sweep(tmp_path, base_store, vla_store, c
     assert cli("sae", "finetune", "--sae", str(tmp_path), "--acts", str(vla_store), "--out", str(ft)) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and "cfg.json is missing" in err and len(err.splitlines()) == 1
+
+
+def test_the_l1_axis_is_the_base_architectures_own_coefficient(tmp_path, other_bases, vla_store, capsys):
+    """TopK: no L1 axis (explicit values refused, exit 2); JumpReLU: the values are its
+    l0_coefficient and must be given; nothing is run or written when refused."""
+    from steering.cli import main
+    from vla_steer.errors import ModelError
+
+    grid = dict(lrs=(1e-3,), normalizations=("none",), base=FinetuneConfig(epochs=1, batch_size=512, log_every=1))
+    topk = run_sweep(other_bases / "topk", vla_store, tmp_path / "topk", SweepConfig(**grid), quiet=True)
+    assert topk.ran == ["lr0.001_none"] and topk.rows[0]["l1"] is None
+    assert "| 0.001 | - | none |" in (tmp_path / "topk" / "results.md").read_text()
+    with pytest.raises(ModelError, match="no sparsity coefficient"):
+        run_sweep(other_bases / "topk", vla_store, tmp_path / "topk2", SweepConfig(**grid, l1s=(1e-4,)), quiet=True)
+    with pytest.raises(ModelError, match=r"jumprelu SAE: the sweep's L1 axis sets its l0_coefficient.*--l1s"):
+        run_sweep(other_bases / "jumprelu", vla_store, tmp_path / "jr", SweepConfig(**grid), quiet=True)
+    assert not (tmp_path / "topk2").exists() and not (tmp_path / "jr").exists()
+    jumprelu = run_sweep(other_bases / "jumprelu", vla_store, tmp_path / "jr", SweepConfig(**grid, l1s=(0.5,)),
+                         quiet=True)
+    point = json.loads((tmp_path / "jr" / "points" / "lr0.001_l00.5_none" / "result.json").read_text())
+    assert jumprelu.ran == ["lr0.001_l00.5_none"]
+    assert point["sparsity_coefficient"]["field"] == "l0_coefficient" and point["sparsity_coefficient"]["value"] == 0.5
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as done:
+        main(["sae", "sweep", "--sae", str(other_bases / "topk"), "--acts", str(vla_store), "--eval-acts",
+              str(vla_store), "--out", str(tmp_path / "cli"), "--lrs", "1e-3", "--l1s", "1e-5,1e-4", "--norms", "none",
+              "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert done.value.code == 2 and len(err.splitlines()) == 1 and "topk SAE" in err and "--l1s 1e-05 would be ignored" in err
+    assert not (tmp_path / "cli").exists()

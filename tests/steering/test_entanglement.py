@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from steering.entanglement import (Contrast, EntanglementError, abs_cos, decoded_top_feature, entanglement,
-                                   first_principal_component, random_direction_null)
+from steering.directions import Contrast, abs_cos, decoded_top_feature, first_principal_component
+from steering.entanglement import EntanglementError, entanglement, random_direction_null
 
 
 def synthetic_contrast(rng, direction, n=30, noise=1.0, name="c"):

@@ -9,8 +9,8 @@ import psutil
 import pytest
 
 from rollouts.experiment import _init_worker, _run_job, jobs_for, parse_spec, run_experiment
-from steering.executors import LocalExecutor, RayExecutor, make_executor
-from steering.errors import UnknownNameError
+from vla_steer.executors import LocalExecutor, RayExecutor, make_executor
+from vla_steer.errors import UnknownNameError
 
 SPEC = {"name": "exec", "model": "random", "tasks": ["stove_on", "open_drawer"], "episodes": 3, "seed": 5,
         "max_steps": 40, "gifs": 0, "image_size": 32, "conditions": [{"name": "unsteered", "type": "unsteered"}]}
@@ -92,7 +92,7 @@ def test_pool_workers_die_with_a_killed_parent(tmp_path):
 
     pids = tmp_path / "pids.txt"
     script = ("import sys; sys.path[:0] = [{root!r}, {tests!r}]\n"
-              "from steering.executors import LocalExecutor\n"
+              "from vla_steer.executors import LocalExecutor\n"
               "from test_executors import _sleep_and_report\n"
               "list(LocalExecutor(2).map_unordered(print, ('worker up',), _sleep_and_report, [{p!r}, {p!r}]))\n"
               ).format(root=str(Path(__file__).parents[2]), tests=str(Path(__file__).parent), p=str(pids))

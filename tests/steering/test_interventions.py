@@ -12,7 +12,7 @@ import torch
 from interp.hooks import Site, add_vector, capture, override_neurons
 from interp.token_space import find_cluster, random_like
 from rollouts.datasets import open_demos
-from steering.errors import VlaSteerError
+from vla_steer.errors import VlaSteerError
 from steering.interventions import (
     NeuronOverride, ProbeConfig, VectorAdd, action_bins, apply_interventions, probe_steer,
 )
@@ -106,3 +106,56 @@ def test_probe_refuses_a_cluster_of_another_model(openvla_adapter, llama_adapter
     wide.model["d_ffn"] = 128
     with pytest.raises(VlaSteerError, match="n_layers 2, d_ffn 128"):
         probe_steer(openvla_adapter, [("fast", wide)], demo_file)
+
+
+def _l2_sae_dir(tmp_path, d_in: int, d_sae: int = 16):
+    """An SAE in the format `sae finetune --normalization l2` writes (SAELens's
+    constant_norm_rescale), with random weights, saved by sae_lens itself."""
+    from sae_lens import StandardSAE
+    from sae_lens.saes.standard_sae import StandardSAEConfig
+
+    sae = StandardSAE(StandardSAEConfig(d_in=d_in, d_sae=d_sae, normalize_activations="constant_norm_rescale"))
+    g = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        sae.W_enc.copy_(torch.randn(d_in, d_sae, generator=g))
+        sae.W_dec.copy_(torch.randn(d_sae, d_in, generator=g))
+        sae.b_enc.copy_(torch.full((d_sae,), 0.5))
+        sae.b_dec.copy_(torch.randn(d_in, generator=g) * 0.1)
+    sae.save_model(tmp_path / "sae_l2")
+    return tmp_path / "sae_l2"
+
+
+@torch.no_grad()
+def test_sae_feature_moves_the_residual_by_the_change_in_the_saes_own_reconstruction(llama_adapter, tmp_path) -> None:
+    """On an l2-normalised SAE (constant_norm_rescale), setting feature k to a value moves the
+    residual by exactly what that does to sae_lens's own reconstruction, |x|/sqrt(d) times the
+    bare decoder row."""
+    from sae_lens import SAE
+
+    from sae.io import load_sae
+    from steering.interventions import SAEFeature
+
+    adapter, layer, k, value = llama_adapter, 1, 2, 5.0
+    sae_dir = _l2_sae_dir(tmp_path, adapter.d_model)
+    inputs = adapter.build_inputs("open the drawer")
+    site = Site("resid", layer)
+    with capture(adapter, [site]) as cap:
+        adapter.forward(inputs)
+    x = cap.stack(site).float()                                   # [positions, d]
+    with SAEFeature(layer, load_sae(sae_dir), k, value).apply(adapter), capture(adapter, [site]) as cap:
+        adapter.forward(inputs)
+    moved = cap.stack(site).float() - x
+
+    theirs = SAE.load_from_disk(sae_dir)                          # read back with sae_lens
+    z = theirs.encode(x)
+    before = theirs.decode(z)
+    z_set = z.clone()
+    z_set[:, k] = value
+    theirs.encode(x)                                              # per-token norm of these rows again
+    after = theirs.decode(z_set)
+    torch.testing.assert_close(moved, after - before, rtol=1e-4, atol=1e-5)
+    # the same, written out: (value - z_k) W_dec[k] |x| / sqrt(d)
+    norm = x.norm(dim=1, keepdim=True) / adapter.d_model ** 0.5
+    expected = (value - z[:, k:k + 1]) * theirs.W_dec[k] * norm
+    torch.testing.assert_close(moved, expected, rtol=1e-4, atol=1e-5)
+    assert not torch.allclose(norm, torch.ones_like(norm), rtol=0.1)  # the rescale matters here

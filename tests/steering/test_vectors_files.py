@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 from safetensors import safe_open
 
-from steering.entanglement import abs_cos, entanglement_table
+from steering.directions import abs_cos
+from steering.entanglement import entanglement_table
 from steering.vectors import ConceptVectors, MethodVectors, VectorsError, load_vectors, save_vectors
 
 

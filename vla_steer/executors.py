@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Iterator
 
-from steering.errors import UnknownNameError, VlaSteerError
+from vla_steer.errors import UnknownNameError, VlaSteerError
 
 EXECUTORS = ("local", "ray")
 
@@ -120,7 +120,13 @@ class RayExecutor:
         if ray.is_initialized():
             return False
         if self.address:
-            ray.init(address=self.address, log_to_driver=False)
+            _probe_ray_address(self.address)
+            try:
+                ray.init(address=self.address, log_to_driver=False)
+            except (ConnectionError, TimeoutError) as err:
+                reason = " ".join(str(err).split(". ")[0].split())
+                raise ExecutorError(f"--address {self.address}: no Ray cluster to connect to ({reason}); start one "
+                                    "with `ray start --head`, or leave --address out to start a local Ray") from None
         else:
             ray.init(num_cpus=self.workers, include_dashboard=False, log_to_driver=False,
                      configure_logging=False)
@@ -146,6 +152,22 @@ class RayExecutor:
             if queue:
                 running[actor.run.remote(fn, queue.pop())] = actor
             yield result
+
+
+def _probe_ray_address(address: str, timeout: float = 3.0) -> None:
+    """A host:port address where nothing listens fails here at once (ray.init would retry for
+    minutes); 'auto' is left to Ray, which fails fast when no cluster is running."""
+    import socket
+
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout).close()
+    except OSError as err:
+        raise ExecutorError(f"--address {address}: no Ray cluster answers at {host}:{port} "
+                            f"({err.strerror or type(err).__name__}); start one with `ray start --head`, "
+                            "or leave --address out to start a local Ray") from None
 
 
 class _RayWorker:

@@ -1,0 +1,172 @@
+"""Closed-loop episodes per second: lockstep batches of B episodes against the one-episode loop.
+
+Baseline (named): the current one-episode loop (``rollouts.runner.run_episode`` over the same
+episodes, one env per task reused, as ``evaluate`` and an experiment worker run them). Measured:
+``rollouts.batched.LockstepRunner`` at each B (default mode: one batched policy call per control
+step), on the same seeds, tasks and step limit, in the same process, after a warm-up. Per mode:
+episodes per second and its ratio to the baseline (wall clock, and CPU time of this process, which
+a machine shared with other jobs distorts far less), the time split between the policy and the env
+(physics + rendering both cameras), and the identity rate: the share of episodes whose record is
+bitwise the baseline's (the default mode agrees up to float summation order, see
+rollouts.batched). ``--exact B`` adds the exact mode at that B (identity must be 100 %).
+
+``--latency`` adds the closed-loop action vs plain forward ratio (issue 16: <= 2.0x), at batch 1
+and at B = 16: one ``predict_actions`` (prefix, prefill, 6 KV-cached steps) against one
+teacher-forced forward of the same prefix + 7 action positions, interleaved medians.
+
+Envs are built before the timed runs (enough per task for the largest B), so the ratios are
+steady-state throughput; episodes cycle through four tasks. ``--rounds 2`` runs every mode twice,
+in opposite orders (A B C .. C B A), and sums each mode's times, so a load that drifts during the
+run biases no mode. Goal: >= 5x at B = 16 on 2 cores.
+
+Run: ``python benchmarks/batched_rollouts.py [--episodes 32] [--max-steps 40] [--batches 1 4 16 32]
+[--threads 1] [--rounds 2] [--exact 16] [--latency]``.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from interp.adapters.inspect import load_adapter
+from interp.models import checkpoint_path
+from rollouts.batched import EnvPool, EpisodeRequest, LockstepRunner
+from rollouts.runner import make_env, run_episode
+
+TASKS = (("open_drawer", ""), ("stove_on", ""), ("bowl_on_plate", ""), ("close_drawer", ""))
+
+
+class TimedPolicy:
+    """The adapter with its act() timed (the baseline's policy share)."""
+
+    def __init__(self, adapter):
+        self.adapter, self.seconds = adapter, 0.0
+
+    def act(self, observation, instruction):
+        start = time.perf_counter()
+        try:
+            return self.adapter.act(observation, instruction)
+        finally:
+            self.seconds += time.perf_counter() - start
+
+
+def baseline(adapter, pool: EnvPool, requests: list[EpisodeRequest]) -> tuple[dict, dict]:
+    policy, records = TimedPolicy(adapter), {}
+    envs = {key: pool.acquire(key) for key in TASKS}
+    start, cpu = time.perf_counter(), time.process_time()
+    for request in requests:
+        env = envs[request.env_key]
+        records[request.tag] = run_episode(policy, env, request.seed, env.instruction)
+    wall, cpu = time.perf_counter() - start, time.process_time() - cpu
+    for key, env in envs.items():
+        pool.release(key, env)
+    return {"wall": wall, "cpu": cpu, "policy": policy.seconds, "env": wall - policy.seconds}, records
+
+
+def lockstep(adapter, pool: EnvPool, requests: list[EpisodeRequest], batch: int, exact: bool) -> tuple[dict, dict]:
+    created = len(pool.all)
+    runner = LockstepRunner(adapter, batch=batch, exact=exact, pool=pool)
+    start, cpu = time.perf_counter(), time.process_time()
+    records = {f.request.tag: f.record for f in runner.run(requests)}
+    wall, cpu = time.perf_counter() - start, time.process_time() - cpu
+    stats = runner.stats
+    return {"wall": wall, "cpu": cpu, "policy": stats.policy_s, "env": stats.env_s, "calls": stats.policy_calls,
+            "new_envs": len(pool.all) - created}, records
+
+
+def latency(adapter, batch: int, repeats: int) -> tuple[float, float]:
+    """(closed-loop action, plain forward) medians in seconds at ``batch`` rows."""
+    model = adapter.model
+    observations, instructions = [], []
+    for i in range(batch):
+        task, style = TASKS[i % len(TASKS)]
+        env = make_env("tabletop", task, style, adapter.image_size, 10)
+        observations.append(env.reset(seed=i)[0])
+        instructions.append(env.instruction)
+        env.close()
+    with torch.inference_mode():
+        images, states = model.prepare_images(observations), model.prepare_states(observations)
+        ids, mask = model.prepare_instructions(instructions)
+        action_ids = torch.as_tensor(model.action_to_ids(model.predict_actions(observations, instructions)))
+        runs = {"act": lambda: model.predict_actions(observations, instructions),
+                "forward": lambda: model.action_logits(images, ids, mask, states, action_ids)}
+        times: dict[str, list[float]] = {name: [] for name in runs}
+        for _ in range(5):
+            for run in runs.values():
+                run()
+        for _ in range(repeats):
+            for name, run in runs.items():
+                start = time.perf_counter()
+                run()
+                times[name].append(time.perf_counter() - start)
+    return statistics.median(times["act"]), statistics.median(times["forward"])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--model", default=None, help="tiny VLA directory (default: the shipped checkpoint)")
+    parser.add_argument("--episodes", type=int, default=32)
+    parser.add_argument("--max-steps", type=int, default=40)
+    parser.add_argument("--batches", type=int, nargs="+", default=[1, 4, 16, 32])
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--seed", type=int, default=9000)
+    parser.add_argument("--exact", type=int, default=None, help="also run the exact mode at this B")
+    parser.add_argument("--latency", action="store_true", help="closed-loop action vs plain forward ratios")
+    parser.add_argument("--rounds", type=int, default=1, help="passes over the modes, alternating their order")
+    parser.add_argument("--repeats", type=int, default=50, help="latency repeats")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(True)
+    adapter = load_adapter(args.model or checkpoint_path())
+    pool = EnvPool(lambda key: make_env("tabletop", key[0], key[1], adapter.image_size, args.max_steps))
+    per_task = math.ceil(max(args.batches + [args.exact or 1]) / len(TASKS)) + 2
+    for key in TASKS:                                        # envs built before any timed run
+        for _ in range(per_task):
+            pool.add(key, make_env("tabletop", key[0], key[1], adapter.image_size, args.max_steps))
+    requests = [EpisodeRequest(args.seed + i, TASKS[i % len(TASKS)], tag=i) for i in range(args.episodes)]
+    modes = [("one-episode loop (baseline)", lambda: baseline(adapter, pool, requests))]
+    modes += [(f"lockstep B={b}", lambda b=b: lockstep(adapter, pool, requests, b, False)) for b in args.batches]
+    if args.exact:
+        modes.append((f"lockstep B={args.exact}, exact mode",
+                      lambda: lockstep(adapter, pool, requests, args.exact, True)))
+    totals: dict[str, dict] = {}
+    first: dict[str, dict] = {}
+    with torch.inference_mode():
+        lockstep(adapter, pool, requests[:4], 4, False)      # warm-up: allocator, renderers, kernels
+        for round_ in range(args.rounds):
+            for name, run in (modes if round_ % 2 == 0 else modes[::-1]):
+                timing, records = run()
+                first.setdefault(name, records)
+                total = totals.setdefault(name, {})
+                for key, value in timing.items():
+                    total[key] = total.get(key, 0) + value
+    pool.close()
+    base, reference = totals[modes[0][0]], first[modes[0][0]]
+    rows = [(name, totals[name], first[name]) for name, _ in modes]
+    steps = sum(r["length"] for r in reference.values())
+    print(f"torch {torch.__version__}, {args.threads} torch thread(s); {args.episodes} episodes over "
+          f"{len(TASKS)} tasks, seeds {args.seed}..{args.seed + args.episodes - 1}, max {args.max_steps} steps "
+          f"({steps} control steps in all); image size {adapter.image_size}")
+    print(f"{'mode':34s} {'episodes/s':>10s} {'ratio':>7s} {'CPU ratio':>9s} {'policy':>7s} {'env':>6s} {'calls':>6s} "
+          f"{'identical':>10s}")
+    for name, timing, records in rows:
+        eps = args.episodes * args.rounds / timing["wall"]
+        same = sum(records[i] == reference[i] for i in reference)
+        print(f"{name:34s} {eps:10.3f} {base['wall'] / timing['wall']:6.2f}x {base['cpu'] / timing['cpu']:8.2f}x "
+              f"{timing['policy'] / timing['wall']:6.0%} "
+              f"{timing['env'] / timing['wall']:6.0%} {timing.get('calls', steps * args.rounds) // args.rounds:6d} "
+              f"{same:4d}/{len(reference):<4d}"
+              + (f"  (+{timing['new_envs']} envs built while timed)" if timing.get("new_envs") else ""))
+    if args.latency:
+        for batch in (1, 16):
+            act, forward = latency(adapter, batch, args.repeats)
+            print(f"closed-loop action vs plain forward at B={batch}: {act * 1e3:.2f} ms vs {forward * 1e3:.2f} ms "
+                  f"= {act / forward:.2f}x (goal <= 2.0x)")
+
+
+if __name__ == "__main__":
+    main()

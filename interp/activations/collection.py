@@ -1,0 +1,224 @@
+"""Collection: block hooks and residuals, :func:`select_positions`, :func:`collect_activations`
+and :func:`collection_provenance`.
+
+Collection (:func:`collect_activations`) runs an adapter over frames (LIBERO demos, or lines of
+a text corpus for a text-only model) and appends the residuals after block ``layer`` at the
+chosen positions. The capture goes through :func:`block_output_hook`, the one place here that
+touches module hooks, so it can be swapped for the shared capture API of ``interp.hooks``.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import h5py
+import numpy as np
+
+from interp.activations.store import ActivationStoreError
+from interp.activations.writer import ActivationWriter, StoreSpec
+
+if TYPE_CHECKING:
+    import torch
+
+    from interp.activations.frames import Frame
+    from interp.adapters.base import ModelInputs, VLAAdapter
+
+
+@contextmanager
+def block_output_hook(adapter: VLAAdapter, layer: int,
+                      edit: Callable[[torch.Tensor], torch.Tensor | None]) -> Iterator[None]:
+    """Call ``edit(hidden)`` on the residual stream after block ``layer`` ([B, T, d]); a tensor
+    it returns replaces that output. Removed on exit, even when the body raises.
+
+    A bare forward hook, with none of ``interp.hooks``' pass tracking or position resolution: its
+    users edit one full-length pass (collection's batched forward; action fidelity's prefill,
+    which ``edit`` recognises by its length), where that machinery is not needed."""
+    def hook(module: Any, args: Any, output: Any) -> Any:
+        hidden = output[0] if isinstance(output, tuple) else output
+        new = edit(hidden)
+        if new is None:
+            return None
+        return (new, *output[1:]) if isinstance(output, tuple) else new
+
+    handle = adapter.block(layer).register_forward_hook(hook)
+    try:
+        yield
+    finally:
+        handle.remove()
+
+
+class _Captured(Exception):
+    """Raised from the hook once the block output is held: later layers need not run."""
+
+
+def block_residuals(adapter: VLAAdapter, inputs: ModelInputs, layer: int) -> torch.Tensor:
+    """The residual stream after block ``layer`` for ``inputs``: ``[B, T, d_model]``."""
+    import torch
+
+    held: list[torch.Tensor] = []
+
+    def grab(hidden: torch.Tensor) -> None:
+        held.append(hidden.detach())
+        raise _Captured
+
+    with torch.no_grad(), block_output_hook(adapter, layer, grab):
+        try:
+            adapter.forward(inputs)
+        except _Captured:
+            pass
+    if not held:
+        raise ActivationStoreError(f"block {layer} of {adapter.name} did not run during forward()")
+    return held[0]
+
+
+def select_positions(inputs: ModelInputs, positions: str) -> torch.Tensor:
+    """Indices of ``positions``: ``all``, ``last``, or comma-separated kinds (``instruction``,
+    ``image``, ``state``, ``action``) that the input has."""
+    import torch
+
+    T = inputs.seq_len
+    if positions == "all":
+        return torch.arange(T)
+    if positions == "last":
+        return torch.tensor([T - 1])
+    mask = torch.zeros(T, dtype=torch.bool)
+    for kind in positions.split(","):
+        mask |= inputs.mask(kind.strip())
+    return torch.nonzero(mask, as_tuple=False).flatten()
+
+
+def _check_positions(positions: str) -> None:
+    from interp.adapters.base import POSITION_KINDS
+
+    if positions in ("all", "last"):
+        return
+    if not positions or any(kind.strip() not in POSITION_KINDS for kind in positions.split(",")):
+        raise ActivationStoreError(f"positions {positions!r}: expected 'all', 'last' or comma-separated kinds "
+                                   f"from {', '.join(POSITION_KINDS)}")
+
+
+def _stack(batch: Sequence[ModelInputs]) -> ModelInputs:
+    """Inputs of equal layout (same masks) as one batched forward pass."""
+    import torch
+
+    from interp.adapters.base import ModelInputs as MI
+
+    first = batch[0]
+    return MI(torch.cat([b.inputs_embeds for b in batch]), torch.cat([b.attention_mask for b in batch]),
+              torch.cat([b.input_ids for b in batch]), first.masks)
+
+
+def _layout_key(inputs: ModelInputs) -> tuple:
+    return (inputs.seq_len, *sorted((k, m.numpy().tobytes()) for k, m in inputs.masks.items()))
+
+
+@dataclass
+class CollectResult:
+    path: Path
+    rows: int
+    new_rows: int
+    frames: int
+    skipped_frames: int
+
+
+def collect_activations(
+    adapter: VLAAdapter,
+    frames: Iterable[Frame],
+    layer: int,
+    positions: str,
+    out: Path | str,
+    *,
+    batch_size: int = 8,
+    dtype: str = "float16",
+    model_name: str = "",
+    provenance: Mapping[str, Any] | None = None,
+    chunk_rows: int | None = None,
+    overwrite: bool = False,
+    progress: Callable[[int], object] | None = None,
+    tasks: Sequence[str] = (),
+) -> CollectResult:
+    """Run ``adapter`` over ``frames`` and append the residuals after block ``layer`` at
+    ``positions`` to the store ``out`` (created, or resumed: committed frames are skipped).
+
+    Frames are batched ``batch_size`` at a time among those with the same position layout;
+    ``progress(n_frames)`` is called after each batch. Interrupted runs keep every committed
+    frame; rerunning the same call finishes the store without duplicates."""
+    _check_positions(positions)
+    group = adapter.group()
+    spec = StoreSpec(adapter.d_model, dtype, model_name, int(layer),
+                     f"{group.layers_path}.{layer}.output", positions)
+    adapter.block(layer)  # fail on a bad layer before any file is touched
+    done = skipped = 0
+    created = overwrite or not Path(out).exists()
+    with _empty_store_removed_on_error(Path(out), created), \
+            ActivationWriter(out, spec, provenance=provenance, chunk_rows=chunk_rows, overwrite=overwrite) as writer:
+        for name in tasks:                  # fixed task ids, shared by every shard of a collection
+            writer.task_id(name)
+        start_rows = writer.n_rows
+        pending: dict[tuple, list[tuple[Frame, ModelInputs]]] = {}
+        for frame in frames:
+            if writer.has_frame(frame.episode, frame.step):
+                skipped += 1
+                continue
+            inputs = adapter.build_inputs(frame.instruction, frame.observation)
+            group_frames = pending.setdefault(_layout_key(inputs), [])
+            group_frames.append((frame, inputs))
+            if len(group_frames) >= batch_size:
+                done += _capture_batch(adapter, writer, pending.pop(_layout_key(inputs)), layer, positions)
+                if progress:
+                    progress(done + skipped)
+        for group_frames in pending.values():
+            done += _capture_batch(adapter, writer, group_frames, layer, positions)
+        if progress:
+            progress(done + skipped)
+        writer.flush()
+        return CollectResult(Path(out), writer.n_rows, writer.n_rows - start_rows, done, skipped)
+
+
+@contextmanager
+def _empty_store_removed_on_error(path: Path, created: bool) -> Iterator[None]:
+    """Bad input leaves nothing behind: a store this call created is deleted again when the call
+    fails before a row was committed (a store with committed rows stays, to be resumed)."""
+    try:
+        yield
+    except BaseException:
+        if created and path.is_file():
+            try:
+                with h5py.File(path, "r") as f:
+                    empty = int(f.attrs.get("n_rows", -1)) == 0
+            except OSError:
+                empty = False
+            if empty:
+                path.unlink(missing_ok=True)
+        raise
+
+
+def _capture_batch(adapter: VLAAdapter, writer: ActivationWriter, batch: list[tuple[Frame, ModelInputs]],
+                   layer: int, positions: str) -> int:
+    """One batched forward; append every frame's rows in one call (so they commit together)."""
+    import torch
+
+    inputs = _stack([i for _, i in batch])
+    idx = select_positions(batch[0][1], positions)
+    hidden = block_residuals(adapter, inputs, layer)[:, idx]          # [B, P, d]
+    n_pos = len(idx)
+    frames = [f for f, _ in batch]
+    writer.append(
+        hidden.reshape(-1, hidden.shape[-1]),
+        episode=np.repeat([f.episode for f in frames], n_pos),
+        step=np.repeat([f.step for f in frames], n_pos),
+        position=np.tile(idx.numpy(), len(frames)),
+        task=np.repeat([writer.task_id(f.task) for f in frames], n_pos),
+        token=inputs.input_ids[:, idx].reshape(-1).to(torch.int32).numpy(),
+    )
+    return len(frames)
+
+
+def collection_provenance(sources: Sequence[Path], **config: Any) -> dict[str, Any]:
+    """Provenance of a store: toolkit version, source content hashes, the collection config."""
+    from vla_steer.files import provenance
+
+    return provenance(list(sources), config=config)

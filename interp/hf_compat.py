@@ -1,0 +1,130 @@
+"""The one place where the toolkit passes keywords to a Hugging Face ``forward``.
+
+transformers renames arguments between releases and its forwards end in ``**kwargs``, so a
+keyword that the installed release calls by another name is swallowed without a word. That is
+how the KV cache got lost: 5.27 names it ``cache``, 5.5 and 5.23 ``past_key_values``, and a
+``cache=`` passed to 5.23's ``LlamaModel.forward`` went into ``**kwargs``, so every decode step
+saw one token and no context.
+
+Rules, for every call of an HF module in the toolkit (decoders, causal LMs, vision towers):
+
+- Call it through :func:`call_forward` (or build the keywords with :func:`forward_kwargs`), so
+  the call still goes through ``module.__call__`` and every hook sees it.
+- Pass the KV cache as ``cache=`` (either known name is accepted): it is renamed to whatever the
+  installed ``forward`` names explicitly (:func:`cache_argument`).
+- Any other keyword must be named explicitly by the installed ``forward``'s signature; one that
+  would only land in ``**kwargs`` raises :class:`ModelError` naming the keyword, the module class
+  and the transformers version.
+- Read the cache a call returned with :func:`output_cache` (``out.cache`` in 5.27,
+  ``out.past_key_values`` before), and the cache a call was given with :func:`passed_cache`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import inspect
+import sys
+from collections.abc import Mapping
+from functools import lru_cache
+from typing import Any
+
+from vla_steer.errors import ModelError
+
+#: Names transformers has given the KV-cache argument of a forward (and the output field), newest first.
+CACHE_NAMES: tuple[str, ...] = ("cache", "past_key_values")
+
+
+def transformers_version() -> str:
+    """The version of the transformers in use (the one imported, else the one installed)."""
+    module = sys.modules.get("transformers")
+    if module is not None and getattr(module, "__version__", None):
+        return str(module.__version__)
+    try:
+        from importlib.metadata import PackageNotFoundError, version
+
+        return version("transformers")
+    except (ImportError, PackageNotFoundError):
+        return "not installed"
+
+
+def _forward_function(module: Any) -> Any:
+    forward = getattr(module, "forward", None)
+    if forward is None or not callable(forward):
+        raise ModelError(f"{type(module).__name__} has no forward method to call")
+    return getattr(forward, "__func__", forward)   # the function, shared by every instance of the class
+
+
+@lru_cache(maxsize=512)
+def _explicit_parameters(function: Any) -> frozenset[str]:
+    try:
+        signature = inspect.signature(function)
+    except (TypeError, ValueError) as err:
+        raise ModelError(f"cannot read the signature of {getattr(function, '__qualname__', function)}: {err}") from err
+    explicit = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+    return frozenset(name for name, p in signature.parameters.items() if p.kind in explicit and name != "self")
+
+
+def forward_parameters(module: Any) -> frozenset[str]:
+    """The keywords ``module.forward`` names explicitly (never what only ``**kwargs`` would take)."""
+    return _explicit_parameters(_forward_function(module))
+
+
+def cache_argument(module: Any, required: bool = True) -> str | None:
+    """The name the installed ``module.forward`` gives its KV cache (``cache`` or ``past_key_values``).
+
+    ModelError when it names neither (None instead when not ``required``)."""
+    params = forward_parameters(module)
+    for name in CACHE_NAMES:
+        if name in params:
+            return name
+    if not required:
+        return None
+    raise ModelError(f"{type(module).__name__}.forward (transformers {transformers_version()}) takes no KV cache: "
+                     f"it names neither of {', '.join(CACHE_NAMES)} (its parameters: {', '.join(sorted(params))})")
+
+
+def forward_kwargs(module: Any, **kwargs: Any) -> dict[str, Any]:
+    """``kwargs`` as the installed ``module.forward`` names them: the cache under its name, every
+    other keyword checked against the signature (ModelError naming the first it does not name)."""
+    given = [name for name in CACHE_NAMES if name in kwargs]
+    if len(given) > 1:
+        raise ModelError(f"a call of {type(module).__name__} passes the KV cache twice ({' and '.join(given)})")
+    params = forward_parameters(module)
+    out: dict[str, Any] = {}
+    for name, value in kwargs.items():
+        if name in CACHE_NAMES:
+            target = cache_argument(module, required=value is not None)
+            if target is not None:             # no cache to pass to a forward that takes none: nothing lost
+                out[target] = value
+        elif name in params:
+            out[name] = value
+        else:
+            raise ModelError(
+                f"{type(module).__name__}.forward (transformers {transformers_version()}) does not name the "
+                f"keyword {name!r}: it would land in **kwargs and be ignored silently (it names "
+                f"{', '.join(sorted(params))})")
+    return out
+
+
+def call_forward(module: Any, **kwargs: Any) -> Any:
+    """``module(**forward_kwargs(module, **kwargs))``: through ``__call__``, so hooks see the pass."""
+    return module(**forward_kwargs(module, **kwargs))
+
+
+def output_cache(output: Any) -> Any:
+    """The KV cache a forward returned, under whichever name its output class gives it."""
+    if dataclasses.is_dataclass(output) and not isinstance(output, type):
+        names = {f.name for f in dataclasses.fields(output)}
+    else:
+        names = {name for name in CACHE_NAMES if hasattr(output, name)}
+    for name in CACHE_NAMES:
+        if name in names:
+            return getattr(output, name)
+    raise ModelError(f"{type(output).__name__} (transformers {transformers_version()}) carries no KV cache: "
+                     f"it has no field {' or '.join(CACHE_NAMES)} (was it called with use_cache=True and "
+                     "return_dict?)")
+
+
+def passed_cache(module: Any, kwargs: Mapping[str, Any]) -> Any:
+    """The KV cache a call of ``module`` was given (None without one), read by the installed name."""
+    name = cache_argument(module, required=False)
+    return None if name is None else kwargs.get(name)

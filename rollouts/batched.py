@@ -1,0 +1,332 @@
+"""Lockstep batched rollouts: B episodes side by side, one batched policy call per control step.
+
+:class:`LockstepRunner` keeps up to ``batch`` episodes running, each in its own env. Every control
+step it gathers the running episodes' observations, makes ONE ``policy.act_batch(observations,
+instructions)`` call, and steps each env with its row's action. An episode that ends (success,
+truncation, its step limit, or a crash) drops out and the next pending episode takes its place, so
+the batch stays full until the queue runs dry; rows are independent, so no episode sees which
+others shared its batch. Each record is :func:`rollouts.runner.run_episode`'s, field for field.
+
+Conditions. A request may name a ``condition`` (an experiment's grid point): the runner enters
+that condition's intervention once, under :func:`interp.hooks.restrict_rows`, when its first row
+starts, points the condition's :class:`~interp.hooks.RowScope` at its rows before every call, and
+exits it when its last row ends. So one batch may mix tasks, styles and conditions, and steering
+a batch is steering each of its episodes alone.
+
+Modes.
+  default (``exact=False``) one batched call per step. A row's actions equal its episode run
+      alone up to float summation order: the image encoders' convolutions sum in another order
+      at another batch size (relative 1e-7 on the shipped tiny VLA; the decoder was bitwise
+      batch-invariant in our checks), which changes an action only where two action bins' logits
+      all but tie, and the episode then continues from another state. How often that happens is
+      measured by ``benchmarks/batched_rollouts.py`` (the identity rate, RESULTS.md).
+  exact (``exact=True``) the envs still run in lockstep, but the policy is called one row at a
+      time with ``act``, exactly as alone: every record is bitwise the one-episode loop's. It is
+      the reference for the default mode, not a fast path (the policy time is the one-episode
+      loop's).
+
+Policies without ``act_batch`` (the random floor, the scripted expert) are called row by row;
+one with per-episode state (``reset`` or ``bind_env``) gets a shallow copy per row, so that state
+must be (re)assigned in those methods, as :class:`rollouts.runner.RandomPolicy` and
+:class:`rollouts.experts.ExpertPolicy` do.
+"""
+from __future__ import annotations
+
+import copy
+import time
+import traceback
+from collections.abc import Callable, Hashable, Iterable, Iterator
+from dataclasses import dataclass, field
+from typing import Any, ContextManager
+
+import numpy as np
+
+from rollouts.runner import episode_record
+from vla_steer.errors import VlaSteerError
+
+
+@dataclass(frozen=True)
+class EpisodeRequest:
+    """One episode to run: its seed, the env kind it runs in, and what the caller needs back."""
+
+    seed: int
+    env_key: Hashable                 # rows with one key draw their envs from one pool (task, style)
+    keep_frames: bool = False         # record the agentview frames (for a GIF)
+    condition: Hashable | None = None  # the intervention its rows share (None: unsteered)
+    tag: Any = None                   # handed back with the record (episode index, job)
+
+
+@dataclass(frozen=True)
+class Finished:
+    """A finished episode: its request, its record (run_episode's) and the instruction it ran under."""
+
+    request: EpisodeRequest
+    record: dict
+    instruction: str
+
+
+@dataclass
+class LockstepStats:
+    """Where the time went: ``policy_s`` in policy calls, ``env_s`` in env resets and steps
+    (physics and both cameras' rendering)."""
+
+    episodes: int = 0
+    steps: int = 0
+    policy_calls: int = 0
+    policy_s: float = 0.0
+    env_s: float = 0.0
+
+    def as_dict(self) -> dict[str, float]:
+        return dict(vars(self))
+
+
+class EnvPool:
+    """Envs by key, reused across episodes (each is reset at the start of an episode)."""
+
+    def __init__(self, make: Callable[[Hashable], Any]):
+        self.make = make
+        self.free: dict[Hashable, list[Any]] = {}
+        self.all: list[Any] = []
+
+    def add(self, key: Hashable, env: Any) -> None:
+        self.free.setdefault(key, []).append(env)
+        self.all.append(env)
+
+    def acquire(self, key: Hashable) -> Any:
+        free = self.free.setdefault(key, [])
+        if free:
+            return free.pop()
+        env = self.make(key)
+        self.all.append(env)
+        return env
+
+    def release(self, key: Hashable, env: Any) -> None:
+        self.free.setdefault(key, []).append(env)
+
+    def close(self) -> None:
+        for env in self.all:
+            env.close()
+        self.free.clear()
+        self.all.clear()
+
+
+@dataclass
+class _Row:
+    request: EpisodeRequest
+    env: Any
+    policy: Any
+    instruction: str = ""
+    obs: Any = None
+    actions: list = field(default_factory=list)
+    positions: list = field(default_factory=list)
+    frames: list = field(default_factory=list)
+    success: bool = False
+    done: bool = False
+    error: str | None = None
+    traceback_text: str | None = None
+    condition_failed: bool = False        # its condition's intervention could not be entered
+    released: bool = False
+
+    def fail(self, exc: BaseException) -> None:
+        self.error = f"{type(exc).__name__}: {exc}"
+        self.traceback_text = traceback.format_exc(limit=4)
+        self.done = True
+
+
+class _Condition:
+    """One condition's intervention, entered under a row scope while any of its rows runs."""
+
+    def __init__(self, manager: ContextManager[Any], scope: Any):
+        self.manager, self.scope, self.rows = manager, scope, 0
+
+
+class LockstepRunner:
+    """Runs episode requests ``batch`` at a time in lockstep (see the module docstring).
+
+    ``make_env(key)`` builds an env for a request's ``env_key`` (or pass a shared ``pool``);
+    ``intervention(condition)`` returns the context manager of a condition (e.g.
+    :func:`rollouts.experiment.condition_context`); entering it may raise VlaSteerError, which is
+    recorded as that episode's error, as the one-episode path does. ``stats`` accumulates the time
+    split over every :meth:`run`.
+    """
+
+    def __init__(self, policy: Any, make_env: Callable[[Hashable], Any] | None = None, batch: int = 16, *,
+                 exact: bool = False, intervention: Callable[[Hashable], ContextManager[Any]] | None = None,
+                 pool: EnvPool | None = None):
+        if batch < 1:
+            raise VlaSteerError(f"batch must be at least 1; got {batch}")
+        if pool is None and make_env is None:
+            raise VlaSteerError("LockstepRunner needs make_env or an EnvPool")
+        self.policy, self.batch, self.exact = policy, int(batch), bool(exact)
+        self.intervention = intervention
+        self.pool, self._own_pool = (pool, False) if pool is not None else (EnvPool(make_env), True)
+        self.stats = LockstepStats()
+        self._conditions: dict[Hashable, _Condition] = {}
+        self._stateful = hasattr(policy, "reset") or hasattr(policy, "bind_env")
+        self.batched = hasattr(policy, "act_batch") and not self.exact and not self._stateful
+
+    # ---- the loop -----------------------------------------------------------------------------
+    def run(self, requests: Iterable[EpisodeRequest]) -> Iterator[Finished]:
+        """One :class:`Finished` per request, in the order episodes finish."""
+        queue = iter(requests)
+        active: list[_Row] = []
+        exhausted = False
+        try:
+            while True:
+                while not exhausted and len(active) < self.batch:
+                    request = next(queue, None)
+                    if request is None:
+                        exhausted = True
+                        break
+                    row = self._start(request)
+                    if row.done:
+                        yield self._finish(row)
+                    else:
+                        active.append(row)
+                if not active:
+                    return
+                self._step(active)
+                for row in [r for r in active if r.done]:
+                    active.remove(row)
+                    yield self._finish(row)
+        finally:
+            for row in active:                  # abandoned (the caller stopped early): free what they hold
+                self._release(row)
+
+    def _start(self, request: EpisodeRequest) -> _Row:
+        env = self.pool.acquire(request.env_key)
+        policy = copy.copy(self.policy) if self._stateful else self.policy
+        row = _Row(request, env, policy, getattr(env, "instruction", ""))
+        try:
+            self._enter_condition(request.condition)
+        except VlaSteerError as err:             # an intervention that cannot be applied
+            row.error, row.done, row.condition_failed = f"{type(err).__name__}: {err}", True, True
+            return row
+        start = time.perf_counter()
+        try:
+            if hasattr(policy, "reset"):
+                policy.reset()
+            row.obs, _ = env.reset(seed=request.seed)
+            if hasattr(policy, "bind_env"):      # privileged policies (the scripted expert)
+                policy.bind_env(env, request.seed)
+            row.positions.append(env.eef_pos())
+            row.done = env.max_steps <= 0
+        except Exception as exc:
+            row.fail(exc)
+        self.stats.env_s += time.perf_counter() - start
+        return row
+
+    def _step(self, active: list[_Row]) -> None:
+        for row in active:
+            if row.request.keep_frames:
+                row.frames.append(row.obs["agentview_image"])
+        actions = self._act(active)
+        start = time.perf_counter()
+        for row, action in zip(active, actions):
+            if row.done:                          # its policy call raised
+                continue
+            try:
+                action = np.asarray(action, dtype=np.float64).reshape(7)
+                row.obs, _, success, truncated, _ = row.env.step(action)
+                row.success = bool(success)
+                row.actions.append(action)
+                row.positions.append(row.env.eef_pos())
+                row.done = bool(success or truncated) or len(row.actions) >= row.env.max_steps
+            except Exception as exc:
+                row.fail(exc)
+        self.stats.env_s += time.perf_counter() - start
+        self.stats.steps += len(active)
+
+    def _act(self, active: list[_Row]) -> list[Any]:
+        """One action per row (None where the row's policy call raised: the row is marked failed)."""
+        start = time.perf_counter()
+        try:
+            if self.batched:
+                self._point_scopes([row.request.condition for row in active])
+                self.stats.policy_calls += 1
+                try:
+                    return list(self.policy.act_batch([r.obs for r in active], [r.instruction for r in active]))
+                except Exception:
+                    pass                          # find the row(s) that raise: each alone, as run_episode would
+            out: list[Any] = []
+            for row in active:
+                self._point_scopes([row.request.condition])
+                self.stats.policy_calls += 1
+                try:
+                    out.append(row.policy.act(row.obs, row.instruction))
+                except Exception as exc:
+                    row.fail(exc)
+                    out.append(None)
+            return out
+        finally:
+            self.stats.policy_s += time.perf_counter() - start
+
+    def _finish(self, row: _Row) -> Finished:
+        self._release(row)
+        if row.condition_failed:
+            record = {"seed": row.request.seed, "success": None, "length": 0, "error": row.error,
+                      "actions": [], "eef_positions": [], "metrics": None}
+        else:
+            record = episode_record(row.request.seed, row.success, row.actions, row.positions, row.error,
+                                    row.traceback_text, row.frames if row.request.keep_frames else None)
+        self.stats.episodes += 1
+        return Finished(row.request, record, row.instruction)
+
+    def _release(self, row: _Row) -> None:
+        if row.released:
+            return
+        row.released = True
+        self.pool.release(row.request.env_key, row.env)
+        if not row.condition_failed:
+            self._leave_condition(row.request.condition)
+
+    # ---- conditions ---------------------------------------------------------------------------
+    def _enter_condition(self, condition: Hashable | None) -> None:
+        if condition is None or self.intervention is None:
+            return
+        entry = self._conditions.get(condition)
+        if entry is None:
+            from interp.hooks import RowScope, restrict_rows
+
+            scope = RowScope([])
+            manager = self.intervention(condition)
+            with restrict_rows(self.policy, scope):
+                manager.__enter__()
+            entry = self._conditions[condition] = _Condition(manager, scope)
+        entry.rows += 1
+
+    def _leave_condition(self, condition: Hashable | None) -> None:
+        entry = self._conditions.get(condition) if condition is not None else None
+        if entry is None:
+            return
+        entry.rows -= 1
+        if entry.rows == 0:
+            del self._conditions[condition]
+            entry.manager.__exit__(None, None, None)
+
+    def _point_scopes(self, conditions: list[Hashable | None]) -> None:
+        """Each condition's scope names the rows of the coming call that belong to it."""
+        for condition, entry in self._conditions.items():
+            entry.scope.set([i for i, c in enumerate(conditions) if c == condition])
+
+    def close(self) -> None:
+        """Exit any condition still entered and close the envs this runner created."""
+        for condition in list(self._conditions):
+            entry = self._conditions.pop(condition)
+            entry.manager.__exit__(None, None, None)
+        if self._own_pool:
+            self.pool.close()
+
+    def __enter__(self) -> LockstepRunner:
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def run_lockstep(policy: Any, requests: Iterable[EpisodeRequest], make_env: Callable[[Hashable], Any],
+                 batch: int = 16, *, exact: bool = False,
+                 intervention: Callable[[Hashable], ContextManager[Any]] | None = None) -> list[Finished]:
+    """Every request's :class:`Finished`, in finishing order; the envs are closed at the end."""
+    with LockstepRunner(policy, make_env, batch, exact=exact, intervention=intervention) as runner:
+        return list(runner.run(requests))

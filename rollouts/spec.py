@@ -1,0 +1,344 @@
+"""Experiment specs checked whole before the first episode.
+
+Two passes, both raising :class:`rollouts.experiment.SpecError` with one line that names the spec
+file, the key (``conditions[2] ('fast') key 'alpha'``) and what was expected:
+
+- :func:`read_spec_file` / :func:`check_raw_spec`: the file is text, is YAML (syntax errors give
+  the spec's own path, line and column), and every key has the right type: ``episodes: two`` is
+  not a whole number, ``conditions: unsteered`` is not a list, ``alpha`` is a number or a list of
+  numbers, a ``sae_feature`` names its ``layer``, and so on. Nothing is loaded.
+- :func:`validate_spec`: what the spec points at. The model loads (as the workers will load it;
+  with only unsteered conditions its directory need only exist, so a large model loads once);
+  every condition that steers the model's internals has a real model (not ``random`` or
+  ``expert``); every clusters, vectors and SAE file exists and loads; clusters were made for this
+  model's layers x FFN width; vectors and SAEs are as wide as its residual stream; layers, SAE
+  features and cluster sizes are in range; positions and phases are known names.
+
+:func:`rollouts.experiment.run_experiment` runs :func:`validate_spec` before it creates the run
+directory, so a bad spec leaves nothing behind.
+"""
+from __future__ import annotations
+
+import itertools
+from pathlib import Path
+from typing import Any, Mapping
+
+from rollouts import experiment as _experiment
+from rollouts.experiment import CONDITION_KEYS, SPEC_KEYS, ExperimentSpec, SpecError
+from vla_steer.errors import VlaSteerError
+
+#: Keys a condition of each type must give (the rest have defaults; a random_neurons condition with
+#: ``matched_to`` takes its clusters and alpha from the neurons condition it names).
+REQUIRED_KEYS: dict[str, tuple[str, ...]] = {
+    "unsteered": (),
+    "neurons": ("clusters", "alpha"),
+    "random_neurons": ("clusters", "alpha"),
+    "vector": ("vectors", "alpha"),
+    "sae_feature": ("sae", "feature", "alpha", "layer"),
+}
+#: Condition types that steer the model's internals (they need a model directory).
+STEERED_TYPES = ("neurons", "random_neurons", "vector", "sae_feature")
+_FILE_KINDS = {"clusters": "a clusters YAML (`vla-steer clusters`)",
+               "vectors": "a vectors .safetensors file (`vla-steer vectors`)",
+               "sae": "a SAELens SAE directory (`vla-steer sae finetune`)"}
+_SOURCE_ATTR = "_spec_source"
+
+
+# ----- the file ----------------------------------------------------------------------------------
+def read_spec_file(path: Path | str) -> Any:
+    """The YAML document in ``path``; SpecError when it is missing, binary or not YAML."""
+    import yaml
+
+    path = Path(path)
+    if path.is_dir():
+        raise SpecError(f"{path}: is a directory; expected an experiment spec (a YAML file)")
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise SpecError(f"experiment spec not found: {path}") from None
+    except OSError as err:
+        raise SpecError(f"{path}: cannot be read ({err.strerror or err}); expected an experiment spec (YAML)") from None
+    try:
+        if b"\x00" in data:
+            raise UnicodeDecodeError("utf-8", data, data.index(b"\x00"), data.index(b"\x00") + 1, "NUL byte")
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise SpecError(f"{path}: a binary file (byte {err.start} is not UTF-8 text); "
+                        "expected an experiment spec in YAML") from None
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        raise SpecError(f"{path}{_yaml_where(err)}: not valid YAML ({_yaml_problem(err)})") from None
+
+
+def _yaml_where(err: Exception) -> str:
+    mark = getattr(err, "problem_mark", None)
+    return f", line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+
+
+def _yaml_problem(err: Exception) -> str:
+    parts = [getattr(err, "context", None), getattr(err, "problem", None)]
+    text = "; ".join(p for p in parts if p) or str(err)
+    return " ".join(text.split())
+
+
+# ----- types, before anything is loaded ----------------------------------------------------------
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _shown(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _label(index: int, condition: Mapping[str, Any]) -> str:
+    return f"conditions[{index}] ({str(condition.get('name', condition.get('type', '?')))!r})"
+
+
+def check_raw_spec(raw: Any, source: Path | str = "<spec>") -> None:
+    """Every key of a spec (as read from YAML) has the right type; SpecError naming the first that
+    does not. Files are not opened here (see :func:`validate_spec`)."""
+    if not isinstance(raw, Mapping):
+        got = "an empty file" if raw is None else f"a {type(raw).__name__} ({_shown(raw)})"
+        raise SpecError(f"{source}: expected a mapping with keys {', '.join(sorted(SPEC_KEYS))}; got {got}")
+    unknown = sorted(set(raw) - SPEC_KEYS, key=str)
+    if unknown:
+        raise SpecError(f"{source}: unknown key(s) {', '.join(map(repr, unknown))}; "
+                        f"valid keys: {', '.join(sorted(SPEC_KEYS))}")
+    for key in ("model", "tasks", "conditions"):
+        if key not in raw:
+            raise SpecError(f"{source}: missing key {key!r}")
+
+    def bad(key: str, expected: str) -> SpecError:
+        return SpecError(f"{source}: key {key!r} is {_shown(raw[key])}; expected {expected}")
+
+    if not isinstance(raw["model"], str) or not raw["model"].strip():
+        raise bad("model", "a model directory, 'random' or 'expert'")
+    if "env" in raw and (not isinstance(raw["env"], str) or not raw["env"]):
+        raise bad("env", "'tabletop' or 'libero:<suite>[:<task>]'")
+    tasks = raw["tasks"]
+    if isinstance(tasks, str):
+        tasks = [tasks]
+    if not isinstance(tasks, list) or not tasks or not all(isinstance(t, str) and t for t in tasks):
+        raise bad("tasks", "a task name or a non-empty list of task names (see `vla-steer tasks`)")
+    if "styles" in raw:
+        styles = raw["styles"]
+        if not isinstance(styles, list) or not styles or not all(s is None or isinstance(s, str) for s in styles):
+            raise bad("styles", "a non-empty list of styles, e.g. ['', 'quickly'] ('' is the default style)")
+    for key, low in (("episodes", 1), ("max_steps", 1), ("gifs", 0), ("seed", None), ("image_size", 16)):
+        if key not in raw or (key == "image_size" and raw[key] is None):
+            continue
+        if not _is_int(raw[key]) or (low is not None and raw[key] < low):
+            raise bad(key, "a whole number" + (f" >= {low}" if low is not None else ""))
+    if "name" in raw and (not isinstance(raw["name"], str) or not raw["name"]):
+        raise bad("name", "a non-empty string")
+    conditions = raw["conditions"]
+    if not isinstance(conditions, list) or not conditions:
+        raise bad("conditions", "a non-empty list of condition mappings, e.g. [{name: unsteered, type: unsteered}]")
+    for i, condition in enumerate(conditions):
+        check_raw_condition(condition, i, source)
+    if raw.get("env", "tabletop") == "tabletop":
+        from rollouts import tasks as T
+
+        for task, style in itertools.product(tasks, raw.get("styles") or [""]):
+            try:
+                T.parse_style(style, task)
+            except VlaSteerError as err:
+                key = "tasks" if task not in T.TASKS else "styles"
+                raise SpecError(f"{source}: key {key!r}: {err}") from None
+
+
+def check_raw_condition(condition: Any, index: int, source: Path | str = "<spec>") -> None:
+    """One entry of ``conditions``: a mapping with a known type, its keys and their types."""
+    types = ", ".join(CONDITION_KEYS)
+    if not isinstance(condition, Mapping):
+        raise SpecError(f"{source}: conditions[{index}] is {_shown(condition)}; expected a mapping with a "
+                        f"'type' (one of {types})")
+    where = f"{source}: {_label(index, condition)}"
+    kind = condition.get("type")
+    if kind is None:
+        raise SpecError(f"{where}: missing key 'type'; expected one of {types}")
+    if not isinstance(kind, str) or kind not in CONDITION_KEYS:
+        raise SpecError(f"{where}: unknown type {_shown(kind)}; valid types: {types}")
+    renames = getattr(_experiment, "RENAMED_KEYS", {}).get(kind, {})      # old names still read
+    unknown = sorted(set(condition) - CONDITION_KEYS[kind] - set(renames), key=str)
+    if unknown:
+        raise SpecError(f"{where}: unknown key(s) {', '.join(map(repr, unknown))} for type {kind!r}; "
+                        f"valid keys: {', '.join(sorted(CONDITION_KEYS[kind]))}")
+    condition = {renames.get(k, k): v for k, v in condition.items()}
+    required = REQUIRED_KEYS[kind]
+    if kind == "random_neurons" and "matched_to" in condition:
+        required = ()
+    missing = [key for key in required if key not in condition]
+    if missing:
+        raise SpecError(f"{where}: missing key(s) {', '.join(map(repr, missing))}; a {kind} condition needs "
+                        f"{', '.join(required)}")
+
+    def bad(key: str, expected: str) -> SpecError:
+        return SpecError(f"{where} key {key!r} is {_shown(condition[key])}; expected {expected}")
+
+    def axis_ok(value: Any, test) -> bool:
+        values = value if isinstance(value, list) else [value]
+        return bool(values) and all(test(v) for v in values)
+
+    checks = {
+        "name": (lambda v: isinstance(v, str) and v != "", "a non-empty string"),
+        "clusters": (lambda v: isinstance(v, str) and v != "", _FILE_KINDS["clusters"]),
+        "vectors": (lambda v: isinstance(v, str) and v != "", _FILE_KINDS["vectors"]),
+        "sae": (lambda v: isinstance(v, str) and v != "", _FILE_KINDS["sae"]),
+        "alpha": (lambda v: axis_ok(v, _is_number), "a number or a non-empty list of numbers"),
+        "sizes": (lambda v: axis_ok(v, lambda s: _is_int(s) and s >= 1),
+                  "a whole number >= 1 or a non-empty list of them"),
+        "layer": (lambda v: _is_int(v) and v >= 0, "a block index (a whole number >= 0)"),
+        "feature": (lambda v: _is_int(v) and v >= 0, "an SAE feature index (a whole number >= 0)"),
+        "seed": (_is_int, "a whole number"),
+        "matched_to": (lambda v: isinstance(v, str) and v != "", "the name of a neurons condition"),
+        "method": (lambda v: isinstance(v, str) and v != "", "a method name in the vectors file, e.g. 'residual'"),
+        "positions": (lambda v: (isinstance(v, str) and v != "") or (isinstance(v, list) and bool(v) and all(
+            _is_int(p) and p >= 0 for p in v)), "a positions name (all, last, instruction, image, state, action) "
+                                               "or a list of absolute positions"),
+        "phase": (lambda v: isinstance(v, str), "'every_step' or 'prefill'"),
+    }
+    for key, (test, expected) in checks.items():
+        if key in condition and not test(condition[key]):
+            raise bad(key, expected)
+
+
+# ----- what the spec points at -------------------------------------------------------------------
+def spec_source(spec: ExperimentSpec) -> str:
+    """The file a spec was read from (as parse_spec was told), for messages."""
+    return str(getattr(spec, _SOURCE_ATTR, None) or Path(spec.base_dir) / "<spec>")
+
+
+def set_spec_source(spec: ExperimentSpec, source: Path | str) -> ExperimentSpec:
+    """Remember the spec's file on the object (not a dataclass field: spec.json stays as it was)."""
+    setattr(spec, _SOURCE_ATTR, str(source))
+    return spec
+
+
+def validate_spec(spec: ExperimentSpec) -> None:
+    """Load what the spec names and check it against the model; SpecError naming the spec file,
+    the key and what was expected. Run before any file of the run is written."""
+    source = spec_source(spec)
+    conditions = getattr(_experiment, "resolve_matched_controls", list)(spec.conditions)
+    steered = [(i, c) for i, c in enumerate(conditions) if c.get("type") in STEERED_TYPES]
+    _check_env(spec, source)
+    if spec.model in ("random", "expert"):
+        if steered:
+            i, condition = steered[0]
+            raise SpecError(f"{source}: {_label(i, condition)} is a {condition['type']} condition: it steers the "
+                            f"model's internals, but key 'model' is {spec.model!r}; expected a model directory")
+        return
+    if not steered:                     # nothing to check against the model: leave loading it to the workers
+        path = Path(spec.resolve(spec.model))
+        if not path.is_dir():
+            raise SpecError(f"{source}: key 'model' is {spec.model!r}: no model directory at {path}; expected a "
+                            "model directory, a shipped checkpoint's name (`vla-steer models`), 'random' or 'expert'")
+        return
+    adapter = _load_model(spec, source)
+    for i, condition in steered:
+        _check_condition(spec, adapter, i, condition, source)
+
+
+def _check_env(spec: ExperimentSpec, source: str) -> None:
+    if spec.env == "tabletop":
+        return
+    import importlib.util
+
+    from rollouts.libero import parse_env_name
+
+    for task in spec.tasks:
+        try:
+            parse_env_name(spec.env, task)
+        except VlaSteerError as err:
+            raise SpecError(f"{source}: key 'env': {err}") from None
+    if importlib.util.find_spec("libero") is None:
+        raise SpecError(f"{source}: key 'env' is {spec.env!r}: LIBERO scenes need the optional extra "
+                        "(pip install 'vla-steer[libero]'); expected 'tabletop' without it")
+    if spec.model == "expert":
+        raise SpecError(f"{source}: key 'model' is 'expert': the scripted expert acts only in the tabletop "
+                        f"scene, but key 'env' is {spec.env!r}")
+
+
+def _load_model(spec: ExperimentSpec, source: str):
+    from rollouts.experiment import load_policy
+
+    path = spec.resolve(spec.model)
+    try:
+        return load_policy(path, spec.seed)
+    except VlaSteerError as err:
+        raise SpecError(f"{source}: key 'model': {err}") from None
+    except (OSError, ValueError, KeyError) as err:
+        raise SpecError(f"{source}: key 'model': cannot load {path} ({type(err).__name__}: {err}); "
+                        "expected a model directory, 'random' or 'expert'") from None
+
+
+def _check_condition(spec: ExperimentSpec, adapter: Any, index: int, condition: Mapping[str, Any],
+                     source: str) -> None:
+    from interp.hooks import NAMED_POSITIONS, PHASES
+
+    where = f"{source}: {_label(index, condition)}"
+    positions, phase = condition.get("positions", "all"), condition.get("phase", "every_step")
+    if isinstance(positions, str) and positions not in NAMED_POSITIONS:
+        raise SpecError(f"{where} key 'positions' is {positions!r}; expected one of {', '.join(NAMED_POSITIONS)} "
+                        "or a list of absolute positions")
+    if phase not in PHASES:
+        raise SpecError(f"{where} key 'phase' is {phase!r}; expected one of {', '.join(PHASES)}")
+    n_layers, d_model = int(adapter.n_layers), int(adapter.d_model)
+    model = f"model {spec.model!r}"
+    kind = condition["type"]
+
+    def check_layer(layer: int, origin: str) -> None:
+        if not 0 <= layer < n_layers:
+            raise SpecError(f"{where} {origin} is {layer}; expected a block index 0..{n_layers - 1} "
+                            f"({model} has {n_layers} layers)")
+
+    def loaded(key: str, load):
+        path = spec.resolve(condition[key])
+        try:
+            return path, load(path)
+        except VlaSteerError as err:
+            raise SpecError(f"{where} key {key!r}: {' '.join(str(err).split())}") from None
+
+    if kind in ("neurons", "random_neurons"):
+        from interp.token_space import load_cluster
+
+        path, cluster = loaded("clusters", lambda p: load_cluster(p, adapter))
+        if not cluster.neurons:
+            raise SpecError(f"{where} key 'clusters': {path} holds no neurons; expected a non-empty cluster")
+        sizes = condition.get("sizes")
+        for size in (sizes if isinstance(sizes, list) else [] if sizes is None else [sizes]):
+            if size > cluster.size:
+                raise SpecError(f"{where} key 'sizes' has {size}; expected at most the {cluster.size} neurons of "
+                                f"{path}")
+    elif kind == "vector":
+        from steering.vectors import load_vectors
+
+        path, vectors = loaded("vectors", load_vectors)
+        method = condition.get("method", "residual")
+        usable = [m for m, v in vectors.methods.items() if v.space == "residual"]
+        if method not in usable:
+            raise SpecError(f"{where} key 'method' is {method!r}; expected a residual-space method of {path}: "
+                            f"{', '.join(usable) or '(none)'}")
+        width = len(vectors.methods[method].direction)
+        if width != d_model:
+            raise SpecError(f"{where} key 'vectors': {path} method {method!r} is {width} wide; expected {d_model}, "
+                            f"the residual width of {model} (were the vectors computed on another model?)")
+        layer = condition.get("layer", vectors.layer)
+        check_layer(int(layer), "key 'layer'" if "layer" in condition else f"the layer of {path}")
+    elif kind == "sae_feature":
+        from sae.io import load_sae
+
+        path, sae = loaded("sae", load_sae)
+        if sae.d_in != d_model:
+            raise SpecError(f"{where} key 'sae': {path} has d_in {sae.d_in}; expected {d_model}, the residual "
+                            f"width of {model} (was the SAE trained on another model?)")
+        if condition["feature"] >= sae.d_sae:
+            raise SpecError(f"{where} key 'feature' is {condition['feature']}; expected 0..{sae.d_sae - 1} "
+                            f"({path} has {sae.d_sae} features)")
+        check_layer(condition["layer"], "key 'layer'")

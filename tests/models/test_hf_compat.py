@@ -1,0 +1,108 @@
+"""interp.hf_compat: the KV cache goes by the installed forward's name, and no keyword is swallowed.
+
+The fake modules stand for the two spellings transformers has used (5.27's ``cache``, 5.5 / 5.23's
+``past_key_values``), so both are exercised whichever release is installed; the Llama tests run
+against the installed one (run them again with another release on PYTHONPATH to check it).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import pytest
+import torch
+from torch import nn
+
+from interp import hf_compat
+from interp.hf_compat import cache_argument, call_forward, forward_kwargs, output_cache, passed_cache
+from vla_steer.errors import ModelError
+
+
+class NewDecoder(nn.Module):          # 5.27's spelling
+    def forward(self, inputs_embeds=None, attention_mask=None, cache=None, use_cache=None, **kwargs: Any):
+        return {"cache": cache, "kwargs": kwargs}
+
+
+class OldDecoder(nn.Module):          # 5.5 / 5.23's spelling
+    def forward(self, inputs_embeds=None, attention_mask=None, past_key_values=None, use_cache=None, **kwargs: Any):
+        return {"past_key_values": past_key_values, "kwargs": kwargs}
+
+
+class NoCache(nn.Module):
+    def forward(self, pixel_values=None, **kwargs: Any):
+        return kwargs
+
+
+@pytest.mark.parametrize("module,name", [(NewDecoder(), "cache"), (OldDecoder(), "past_key_values")])
+@pytest.mark.parametrize("given", ["cache", "past_key_values"])
+def test_the_cache_reaches_the_forward_under_its_installed_name(module, name, given):
+    marker = object()
+    assert cache_argument(module) == name
+    out = call_forward(module, inputs_embeds=torch.zeros(1, 2, 4), use_cache=True, **{given: marker})
+    assert out[name] is marker and out["kwargs"] == {}       # not one keyword went to **kwargs
+    assert passed_cache(module, {name: marker}) is marker
+
+
+@pytest.mark.parametrize("module", [NewDecoder(), OldDecoder(), NoCache()])
+def test_a_keyword_the_signature_does_not_name_raises_model_error_naming_it(module):
+    with pytest.raises(ModelError) as err:
+        forward_kwargs(module, **{next(iter(hf_compat.forward_parameters(module))): None}, output_hiden_states=True)
+    message = str(err.value)
+    assert "'output_hiden_states'" in message and type(module).__name__ in message
+    assert f"transformers {hf_compat.transformers_version()}" in message
+
+
+def test_cache_twice_or_to_a_forward_without_one():
+    with pytest.raises(ModelError, match="twice"):
+        forward_kwargs(NewDecoder(), cache=1, past_key_values=1)
+    with pytest.raises(ModelError, match="NoCache.*takes no KV cache"):
+        forward_kwargs(NoCache(), pixel_values=1, cache=object())
+    assert forward_kwargs(NoCache(), pixel_values=1, cache=None) == {"pixel_values": 1}   # nothing to lose
+
+
+def test_output_cache_reads_either_field_and_refuses_an_output_without_one():
+    @dataclass
+    class New:
+        cache: Any = None
+
+    @dataclass
+    class Old:
+        past_key_values: Any = None
+
+    @dataclass
+    class Neither:
+        last_hidden_state: Any = None
+
+    assert output_cache(New(cache=1)) == 1 and output_cache(Old(past_key_values=2)) == 2
+    with pytest.raises(ModelError, match="Neither.*carries no KV cache"):
+        output_cache(Neither())
+
+
+# ---- the installed transformers' Llama -------------------------------------------------------
+@pytest.fixture(scope="module")
+def llama():
+    from transformers import LlamaConfig, LlamaForCausalLM
+
+    torch.manual_seed(0)
+    return LlamaForCausalLM(LlamaConfig(vocab_size=64, hidden_size=32, intermediate_size=64, num_hidden_layers=2,
+                                        num_attention_heads=2, num_key_value_heads=1)).eval()
+
+
+def test_installed_llama_takes_the_cache_it_is_given_and_returns_it(llama):
+    from transformers import DynamicCache
+
+    decoder = llama.model
+    assert cache_argument(decoder) in hf_compat.CACHE_NAMES
+    cache = DynamicCache(config=llama.config)
+    with torch.no_grad():
+        out = call_forward(decoder, input_ids=torch.tensor([[1, 5, 9]]), cache=cache, use_cache=True)
+        assert cache.get_seq_length() == 3 and output_cache(out) is cache      # the cache was really used
+        step = call_forward(decoder, input_ids=torch.tensor([[7]]), cache=output_cache(out), use_cache=True)
+        full = call_forward(decoder, input_ids=torch.tensor([[1, 5, 9, 7]]), use_cache=False)
+    assert cache.get_seq_length() == 4
+    torch.testing.assert_close(step.last_hidden_state[:, -1], full.last_hidden_state[:, -1], atol=1e-5, rtol=1e-5)
+
+
+def test_installed_llama_refuses_a_misspelt_keyword(llama):
+    with pytest.raises(ModelError, match="LlamaModel.forward .*'position_id'"):
+        call_forward(llama.model, input_ids=torch.tensor([[1, 2]]), position_id=torch.tensor([[0, 1]]))

@@ -1,0 +1,63 @@
+"""What `sae pretrain` and `sae sweep` print: final metrics (checked against a reconstruction computed
+with sae_lens itself) and a point counter."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+
+def cli(*args: str) -> int:
+    from steering.cli import main
+
+    try:
+        main(list(args))
+    except SystemExit as done:
+        return int(done.code or 0)
+    return 0
+
+
+def test_pretrain_prints_and_records_its_final_metrics(tmp_path, base_store, capsys):
+    import h5py
+    import torch
+    from sae_lens import SAE
+
+    out = tmp_path / "base"
+    assert cli("sae", "pretrain", "--acts", str(base_store), "--d-sae", "64", "--out", str(out), "--epochs", "1",
+               "--l1", "1", "--lr", "3e-3") == 0
+    printed = capsys.readouterr().out
+    record = json.loads((out / "training_metrics.json").read_text())
+    m = record["metrics"]
+    # the same numbers from the saved file, read back by sae_lens, on the store read by h5py
+    with h5py.File(base_store, "r") as f:
+        x = torch.from_numpy(np.asarray(f["activations"][: int(f.attrs["n_rows"])], dtype=np.float32))
+    sae = SAE.load_from_disk(str(out))
+    with torch.no_grad():
+        z = sae.encode(x)
+        x_hat = sae.decode(z)
+    err = ((x - x_hat) ** 2).double()
+    assert m["rows"] == len(x)
+    assert m["mse"] == pytest.approx(float(err.mean()), rel=1e-4)
+    centred = ((x - x.mean(0)) ** 2).double().sum()
+    assert m["explained_variance"] == pytest.approx(1 - float(err.sum() / centred), abs=1e-4)
+    assert m["l0"] == pytest.approx(float((z > 0).sum(-1).float().mean()), rel=1e-4)
+    line = next(line for line in printed.splitlines() if line.startswith("final mse"))
+    assert f"final mse {m['mse']:.4g}" in line and f"explained variance {m['explained_variance']:.3f}" in line
+    assert f"L0 {m['l0']:.1f}" in line and "in-sample" in line
+
+
+def test_sweep_counts_its_points(tmp_path, base_sae_dir, vla_store, capsys):
+    assert cli("sae", "sweep", "--sae", str(base_sae_dir), "--acts", str(vla_store), "--out", str(tmp_path / "sw"),
+               "--lrs", "1e-3,3e-3", "--l1s", "3e-5", "--norms", "none", "--batch-size", "512") == 0
+    err = capsys.readouterr().err
+    assert "sae sweep: 100%" in err and "2/2 [" in err, err[-500:]
+    assert "mse " in err and "L0 " in err                          # the last finished point's numbers
+    # a resume starts the counter at the finished points
+    assert cli("sae", "sweep", "--sae", str(base_sae_dir), "--acts", str(vla_store), "--out", str(tmp_path / "sw"),
+               "--lrs", "1e-3,3e-3", "--l1s", "3e-5", "--norms", "none", "--batch-size", "512") == 0
+    captured = capsys.readouterr()
+    assert "2/2 [" in captured.err and "0 points run, 2 already done" in captured.out
+    assert cli("sae", "sweep", "--sae", str(base_sae_dir), "--acts", str(vla_store), "--out", str(tmp_path / "sw"),
+               "--lrs", "1e-3,3e-3", "--l1s", "3e-5", "--norms", "none", "--batch-size", "512", "--quiet") == 0
+    assert "sae sweep" not in capsys.readouterr().err

@@ -1,0 +1,34 @@
+"""The demo's closed-loop experiment (steering.pipeline): each neuron condition has its own matched
+random-neuron control, with that condition's per-layer counts and alpha (issue 17, section 3)."""
+from __future__ import annotations
+
+import numpy as np
+
+from interp.models import checkpoint_path
+from interp.token_space import ClusterNeuron, NeuronCluster, load_cluster, random_like, save_cluster
+from rollouts.metrics import matched_random_controls
+from steering.pipeline import DemoConfig, experiment_spec
+from steering.vectors import ConceptVectors, MethodVectors, save_vectors
+
+
+def test_demo_matches_a_random_control_to_each_neuron_condition(tmp_path):
+    out = tmp_path / "demo"
+    model = {"n_layers": 4, "d_ffn": 512}
+    layouts = {"fast": {0: 4, 1: 6, 2: 4, 3: 6}, "slow": {0: 1, 1: 5, 2: 7, 3: 7}}
+    for concept, layout in layouts.items():
+        neurons = [ClusterNeuron(layer * 512 + i, layer, i, 0.5) for layer, n in layout.items() for i in range(n)]
+        save_cluster(NeuronCluster(concept, "knn", neurons, model), out / "clusters" / f"{concept}.yaml")
+    save_vectors(ConceptVectors("open", 2, {"residual": MethodVectors(np.ones(128, np.float32), "residual")}),
+                 out / "vectors" / "open.safetensors")
+    spec = experiment_spec(DemoConfig(out=out, quick=True), checkpoint_path(), 2)
+    grid = {p.id: p for p in spec.grid()}
+    controls = matched_random_controls({i: (p.condition, p.type, dict(p.params)) for i, p in grid.items()})
+    assert controls == {"fast@alpha=6.0": ["random_fast@alpha=6.0"], "slow@alpha=6.0": ["random_slow@alpha=6.0"]}
+    drawn = {}
+    for concept in layouts:
+        point = grid[f"random_{concept}@alpha=6.0"]
+        assert point.param("alpha") == grid[f"{concept}@alpha=6.0"].param("alpha") == 6.0
+        cluster = random_like(load_cluster(spec.resolve(point.param("clusters"))), point.param("seed"))
+        assert {layer: len(n) for layer, n in cluster.by_layer().items()} == layouts[concept]
+        drawn[concept] = set(cluster.flat_indices)
+    assert drawn["fast"] != drawn["slow"]

@@ -1,0 +1,235 @@
+"""Atomic file writes: every artifact appears complete or not at all (DESIGN.md conventions)."""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, Iterator
+
+from vla_steer.errors import VlaSteerError
+
+
+@contextmanager
+def atomic_path(path: Path | str) -> Iterator[Path]:
+    """Yield a temp path beside `path`; rename it over `path` only if the body completes.
+
+    Same directory so the rename is atomic; BaseException so Ctrl-C also cleans up, and a file
+    already at `path` is untouched until the new one is complete.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def save_figure(fig: Any, path: Path | str, dpi: int = 120) -> Path:
+    """Write a matplotlib figure as PNG atomically, then close it."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=dpi)
+    plt.close(fig)
+    return path
+
+
+def write_json_atomic(path: Path | str, payload: Any, indent: int = 2) -> Path:
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(payload, indent=indent, default=_json_default) + "\n")
+    return Path(path)
+
+
+def _json_default(obj: Any) -> Any:
+    """numpy scalars and arrays, and paths, as plain JSON."""
+    if hasattr(obj, "tolist"):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def toolkit_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("vla-steer")
+    except PackageNotFoundError:
+        return "0+unknown"
+
+
+def file_sha256(path: Path | str) -> str:
+    """Content hash of a source file, for provenance records."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def provenance(sources: list[Path | str] | tuple = (), **extra: Any) -> dict[str, Any]:
+    """What every artifact records about how it was made: version, inputs' hashes, config, seed."""
+    return {"vla_steer_version": toolkit_version(),
+            "sources": {str(p): file_sha256(p) for p in sources}, **extra}
+
+
+# ---- content digests ------------------------------------------------------------------------
+WEIGHT_SUFFIXES = (".safetensors", ".bin", ".pt", ".pth", ".ckpt", ".npz", ".npy", ".h5", ".msgpack", ".gguf",
+                   ".onnx")
+
+
+def tree_sha256(path: Path | str, suffixes: tuple[str, ...] | None = None, exclude: tuple[str, ...] = ()) -> str:
+    """Content hash of a file, or of a directory's files (relative names and contents, sorted).
+
+    ``suffixes`` keeps only the files whose names end so (e.g. a model's weights); a directory with
+    none of them is hashed whole, so the digest never silently covers nothing. ``exclude``: file
+    names left out (e.g. ``golden.safetensors``, inputs rather than weights).
+    """
+    path = Path(path)
+    if path.is_file():
+        return file_sha256(path)
+    files = sorted(p for p in path.rglob("*")
+                   if p.is_file() and not p.name.startswith(".") and p.name not in exclude)
+    if suffixes is not None:
+        files = [p for p in files if p.name.endswith(suffixes)] or files
+    digest = hashlib.sha256()
+    for p in files:
+        digest.update(p.relative_to(path).as_posix().encode() + b"\0" + file_sha256(p).encode() + b"\n")
+    return digest.hexdigest()
+
+
+# ---- run directories that resume ---------------------------------------------------------------
+class RunMismatchError(VlaSteerError):
+    """A resume into a directory whose recorded identity (model, inputs, settings) differs."""
+
+
+def _flatten(value: Any, prefix: str = "") -> dict[str, Any]:
+    """Nested mappings and lists as dotted keys (``model.weights_sha256``, ``conditions[1].alpha``)."""
+    if isinstance(value, dict) and value:
+        out: dict[str, Any] = {}
+        for key, item in value.items():
+            out.update(_flatten(item, f"{prefix}.{key}" if prefix else str(key)))
+        return out
+    if isinstance(value, list) and value:
+        out = {}
+        for i, item in enumerate(value):
+            out.update(_flatten(item, f"{prefix}[{i}]"))
+        return out
+    return {prefix: value}
+
+
+def _shown(value: Any, missing: bool = False) -> str:
+    if missing:
+        return "(not recorded)"
+    text = json.dumps(value, default=_json_default)
+    return text if len(text) <= 100 else text[:97] + "..."
+
+
+def identity_changes(existing: dict, wanted: dict, ignore: tuple[str, ...] = ()) -> list[str]:
+    """``key: was OLD, now NEW`` for every (flattened) key whose recorded value differs."""
+    old = _flatten(json.loads(json.dumps(existing, default=_json_default)))
+    new = _flatten(json.loads(json.dumps(wanted, default=_json_default)))
+    skip = lambda key: key.split(".")[0].split("[")[0] in ignore  # noqa: E731
+    keys = [k for k in dict.fromkeys([*new, *old]) if not skip(k) and (k not in old or k not in new or old[k] != new[k])]
+    return [f"{k} was {_shown(old.get(k), k not in old)}, now {_shown(new.get(k), k not in new)}" for k in keys]
+
+
+def check_or_write_identity(path: Path | str, wanted: dict, what: str, ignore: tuple[str, ...] = ()) -> None:
+    """A run directory belongs to one identity: ``path`` (its config.json) is written on the first
+    run and compared key by key on every resume; a difference raises naming the key, old and new
+    value. Keys in ``ignore`` (episode counts, GIF counts, the toolkit version) may change."""
+    path = Path(path)
+    if path.exists():
+        try:
+            existing = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise RunMismatchError(f"{path}: not valid JSON ({err}); pass --overwrite to start over") from None
+        changes = identity_changes(existing if isinstance(existing, dict) else {}, wanted, ignore)
+        if changes:
+            more = f" (and {len(changes) - 4} more)" if len(changes) > 4 else ""
+            raise RunMismatchError(f"{path}: this run directory holds a different {what}: "
+                                   f"{'; '.join(changes[:4])}{more}; pass --overwrite to start over, "
+                                   "or use another --out")
+        return
+    write_json_atomic(path, wanted)
+
+
+def clear_run(out_dir: Path | str, names: tuple[str, ...]) -> None:
+    """``--overwrite``: remove a run's own files and folders (only those named), nothing else."""
+    import shutil
+
+    for name in names:
+        target = Path(out_dir) / name
+        if target.is_dir() and not target.is_symlink():
+            shutil.rmtree(target)
+        else:
+            target.unlink(missing_ok=True)
+
+
+class JsonlLog:
+    """An append-only JSON-lines file that a run resumes (``episodes.jsonl``): one flushed line per
+    record, so an interrupted run loses at most the record being written.
+
+    ``resume()`` first repairs the tail: a last line without its newline is kept if it is a
+    complete JSON object (the newline is added) and cut otherwise, so the next record never gets
+    glued to a fragment. Then it returns every record. Use as a context manager to ``append``.
+    """
+
+    def __init__(self, path: Path | str, what: str = "record"):
+        self.path, self.what = Path(path), what
+        self._sink: Any = None
+
+    def read(self) -> Iterator[dict]:
+        """The records; a torn last line is skipped, any other invalid line raises."""
+        if not self.path.exists():
+            return
+        lines = self.path.read_text().splitlines()
+        for number, line in enumerate(lines, 1):
+            try:
+                yield json.loads(line)
+            except json.JSONDecodeError:
+                if number != len(lines):
+                    raise VlaSteerError(f"{self.path}: line {number} is not valid JSON "
+                                        f"(expected one {self.what} per line)") from None
+
+    def repair_tail(self) -> None:
+        if not self.path.exists():
+            return
+        data = self.path.read_bytes()
+        if not data or data.endswith(b"\n"):
+            return
+        start = data.rfind(b"\n") + 1
+        try:
+            complete = isinstance(json.loads(data[start:]), dict)
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            complete = False
+        with open(self.path, "r+b") as f:
+            if complete:
+                f.seek(0, os.SEEK_END)
+                f.write(b"\n")
+            else:
+                f.truncate(start)
+
+    def resume(self) -> list[dict]:
+        self.repair_tail()
+        return list(self.read())
+
+    def __enter__(self) -> "JsonlLog":
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.repair_tail()
+        self._sink = open(self.path, "a")
+        return self
+
+    def append(self, record: dict) -> None:
+        self._sink.write(json.dumps(record, default=_json_default) + "\n")
+        self._sink.flush()
+
+    def __exit__(self, *exc: object) -> None:
+        self._sink.close()
+        self._sink = None
