@@ -141,14 +141,17 @@ class RowLayout:
 
 
 def row_layout(args: tuple, kwargs: Mapping[str, Any], offset: int) -> RowLayout | None:
-    """The per-row layout of a decoder call, or None when every row's positions are
-    ``offset .. offset + t - 1`` and none is padding (batch 1, or a batch without padding)."""
+    """The per-row layout of a batched decoder call, or None when every row's positions are
+    ``offset .. offset + t - 1`` and none is padding. A batch-1 pass is always None (positions
+    count from its offset, as they always have): rows only need telling apart in a batch."""
     inputs = next((v for v in (kwargs.get("inputs_embeds"), kwargs.get("input_ids"), args[0] if args else None)
                    if isinstance(v, torch.Tensor) and v.ndim >= 2), None)
-    if inputs is None:
+    if inputs is None or inputs.shape[0] == 1:
         return None
     batch, length = int(inputs.shape[0]), int(inputs.shape[1])
     mask, given = kwargs.get("attention_mask"), kwargs.get("position_ids")
+    if mask is None and given is None:
+        return None
     valid = positions = None
     if isinstance(mask, torch.Tensor) and mask.ndim == 2 and mask.shape[1] >= length:
         current = mask[:, mask.shape[1] - length:].bool()
@@ -499,6 +502,9 @@ def hook_sites(adapter: VLAAdapter, site_list: Sequence[Site], callback: SiteCal
             if phase == "prefill" and info.phase != "prefill":
                 return None
             batch = int(activation.shape[0]) if activation.ndim >= 3 else 1
+            if batch == 1 and scope is None:          # one row: the selection of the pass, as always
+                selection = resolver.select(info, int(activation.shape[-2]))
+                return None if selection is None else callback(site, activation, selection, info)
             groups = resolver.groups(info, tracker.layout, batch, int(activation.shape[-2]), scope,
                                      per_row_positions)
             if len(groups) == 1 and groups[0][1].rows is None:

@@ -755,6 +755,7 @@ def demo_command(
     micro: bool = typer.Option(False, "--micro", help="The smallest sizes, to check the pipeline runs (with a "
                                                       "micro --model; its numbers mean nothing)."),
     workers: int = typer.Option(2, "--workers", min=1),
+    batch: int = typer.Option(16, "--batch", min=1, help="Closed-loop episodes per worker in lockstep."),
     model: Optional[Path] = typer.Option(None, "--model", help="Tiny-VLA directory or shipped name (default: "
                                                                "tiny-vla-default)."),
     base_lm: Optional[Path] = typer.Option(None, "--base-lm", help="Its base LM (default: the shipped base-lm)."),
@@ -763,7 +764,7 @@ def demo_command(
     """The whole method on the embedded defaults, ending in OUT/index.html (a page of what it found)."""
     from steering.pipeline import DemoConfig, run_demo
 
-    run_demo(DemoConfig(out, quick, seed, workers, model, base_lm, micro), echo=typer.echo)
+    run_demo(DemoConfig(out, quick, seed, workers, model, base_lm, micro, batch), echo=typer.echo)
 
 
 def main(argv: Optional[list[str]] = None) -> None:

@@ -36,6 +36,7 @@ class DemoConfig:
     model: Path | None = None          # default: the shipped tiny VLA (a directory or a shipped name)
     base_lm: Path | None = None        # default: the shipped base LM it was fine-tuned from
     micro: bool = False
+    batch: int = 16                    # closed-loop episodes per worker in lockstep (rollouts.batched)
 
     @property
     def demo_episodes(self) -> int:
@@ -47,7 +48,9 @@ class DemoConfig:
 
     @property
     def experiment_episodes(self) -> int:
-        return 1 if self.micro else 10
+        """Paired episodes per condition and task: 30, enough for a minimum detectable effect a
+        reader can use (each summary states it), affordable because the episodes run in batches."""
+        return 1 if self.micro else 30
 
     @property
     def max_steps(self) -> int:
@@ -258,7 +261,7 @@ def _experiment(config: DemoConfig, model_dir: Path, layer: int) -> None:
     from rollouts.experiment import run_experiment
 
     run_experiment(experiment_spec(config, model_dir, layer), config.out.resolve() / "experiment",
-                   workers=config.workers)
+                   workers=config.workers, batch=config.batch)
 
 
 def experiment_spec(config: DemoConfig, model_dir: Path, layer: int):
@@ -294,7 +297,7 @@ body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:2rem 
 line-height:1.45;padding:0 1rem} h1{font-size:1.7rem;margin-bottom:.2rem} h2{margin-top:2rem;border-bottom:1px solid #ddd}
 .meta{color:#555} table{border-collapse:collapse;font-size:.85rem;margin:.6rem 0}
 th,td{border-bottom:1px solid #eee;padding:.3rem .55rem;text-align:left;vertical-align:top} th{background:#f6f6f6}
-td.num{text-align:right;white-space:nowrap} .grid{display:flex;flex-wrap:wrap;gap:1.2rem;align-items:flex-start}
+td.num{text-align:right} td.short{white-space:nowrap} .grid{display:flex;flex-wrap:wrap;gap:1.2rem;align-items:flex-start}
 figure{margin:0;max-width:540px} figure img{max-width:100%;border:1px solid #eee}
 figcaption{font-size:.8rem;color:#555} ol.stages li{margin:.45rem 0} .stage{font-weight:600}
 .files{font-size:.85rem} .files p{margin:.3rem 0} .note{font-size:.85rem;color:#555;max-width:62rem}
@@ -303,8 +306,9 @@ img.gif{image-rendering:pixelated;width:256px}
 """
 #: What index.html shows inline, with a caption each (path under the run directory).
 KEY_FIGURES = (
-    ("clusters/tsne_fast.png", "Token space: the value vectors' semantic embeddings (t-SNE), k-means colours; "
-                               "circled: the neurons chosen for 'fast'"),
+    ("clusters/tsne_fast.png", "Token space: the value vectors' semantic embeddings (t-SNE), coloured by k-means "
+                               "cluster; circled: the cluster nearest the 'fast' synonyms (the fast condition "
+                               "uses the 20 knn neurons of clusters/fast.yaml)"),
     ("value_vectors/action_token_fraction.png", "Value vectors dominated by action tokens, per layer"),
     ("manifests/open.png", "Segmentation: the separating state dimension over each demo, open vs close"),
     ("entanglement/entanglement_residual.png", "Entanglement |cos| between concept directions (residual space), "
@@ -370,11 +374,15 @@ def _experiment_table(out: Path) -> str:
     head = "".join(f"<th>{_esc(c)}</th>" for c in MARKDOWN_COLUMNS)
     rows = []
     for row in markdown_rows(summary):
-        cells = "".join(f"<td{'' if c == 'condition' else ' class=num'}>{_esc(row[c])}</td>" for c in MARKDOWN_COLUMNS)
+        cells = "".join(f"<td class='{'short' if c == 'condition' else 'num short' if i < 3 else 'num'}'>"
+                        f"{_esc(row[c])}</td>" for i, c in enumerate(MARKDOWN_COLUMNS))
         rows.append(f"<tr data-condition='{_esc(row['condition'])}'>{cells}</tr>")
     tasks = ", ".join(spec.get("tasks", [])) or "?"
+    per_task = max((t["episodes"] for s in summary["conditions"].values() for t in s.get("per_task", {}).values()),
+                   default=per_point)
+    each = f" ({per_task} per task)" if per_task != per_point else ""
     return (f"<h3>Closed loop: {_esc(tasks)}, {per_point} paired episode{'' if per_point == 1 else 's'} per "
-            f"condition and task (max {_esc(spec.get('max_steps', '?'))} steps)</h3>"
+            f"condition{each}, at most {_esc(spec.get('max_steps', '?'))} steps</h3>"
             f"<p>{_experiment_sentence(summary)}</p>"
             f"<table id='experiment'><tr>{head}</tr>{''.join(rows)}</table>"
             "<p class='note'>Success: Wilson 95 % interval. Displacement: mean end-effector path per step, "
