@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import math
 import statistics
+import sys
 import time
 
 import numpy as np
@@ -140,6 +141,7 @@ def main() -> None:
         for round_ in range(args.rounds):
             for name, run in (modes if round_ % 2 == 0 else modes[::-1]):
                 timing, records = run()
+                print(f"  round {round_ + 1}: {name}: {timing['wall']:.1f} s wall", file=sys.stderr, flush=True)
                 first.setdefault(name, records)
                 total = totals.setdefault(name, {})
                 for key, value in timing.items():

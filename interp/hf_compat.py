@@ -17,6 +17,11 @@ Rules, for every call of an HF module in the toolkit (decoders, causal LMs, visi
   and the transformers version.
 - Read the cache a call returned with :func:`output_cache` (``out.cache`` in 5.27,
   ``out.past_key_values`` before), and the cache a call was given with :func:`passed_cache`.
+- Start a decode with no cache (``cache=None, use_cache=True``) and go on from the cache each
+  call returned, never from the object a call was given: 5.x fills a ``DynamicCache`` in place,
+  but 4.40 copies the one it is given into a new one and returns that in the legacy form, a tuple
+  of per-layer ``(key, value)`` pairs (which it takes back as the next step's cache), so a cache
+  reused by reference stays empty there. :func:`cache_length` measures either form.
 """
 from __future__ import annotations
 
@@ -128,3 +133,17 @@ def passed_cache(module: Any, kwargs: Mapping[str, Any]) -> Any:
     """The KV cache a call of ``module`` was given (None without one), read by the installed name."""
     name = cache_argument(module, required=False)
     return None if name is None else kwargs.get(name)
+
+
+def cache_length(cache: Any) -> int:
+    """Tokens held by a KV cache: a ``Cache`` object, or the legacy tuple of per-layer
+    ``(key [B, heads, T, d], value)`` pairs that transformers 4.40 returns; 0 for None or empty."""
+    if cache is None:
+        return 0
+    if hasattr(cache, "get_seq_length"):
+        return int(cache.get_seq_length())
+    if isinstance(cache, (tuple, list)):
+        first = cache[0] if cache else None
+        return 0 if first is None else int(first[0].shape[-2])
+    raise ModelError(f"a KV cache of type {type(cache).__name__} (transformers {transformers_version()}): expected "
+                     "a transformers Cache or a tuple of (key, value) pairs per layer")

@@ -20,7 +20,10 @@ Phases, under KV-cache decoding
     transformers gives it, see :mod:`interp.hf_compat`), or else from ``attention_mask`` being
     longer than the inputs. ``phase="prefill"`` acts on prefill
     passes only; ``phase="every_step"`` on every pass. A hooked module that runs outside the
-    decoder counts as a prefill of its own length.
+    decoder counts as a prefill of its own length. ``adapter.direct_pass_modules`` are passes
+    too (their ``forward`` is wrapped while a context is open; a pass inside a pass is one pass):
+    in lerobot's pi0.5 / SmolVLA ``select_action`` the prefix pass is the prefill and the k-th
+    denoising step of the action expert, which reads the prefix from the cache, decode step k.
 
 Positions (which token positions of each pass), in absolute sequence positions
     ``"all"`` / ``"last"``: every / the last position of the pass.
@@ -59,6 +62,7 @@ Batches (several episodes in one pass, e.g. ``TinyVLAAdapter.act_batch``)
 """
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass, field, replace
@@ -222,6 +226,34 @@ def past_length(args: tuple, kwargs: Mapping[str, Any], module: nn.Module | None
     return 0
 
 
+class _ForwardWrapper:
+    """A module's instance ``forward`` replaced by one that tells a :class:`StepTracker` where each
+    call starts and ends; ``remove()`` puts back what was there (wrappers nest, removed in reverse)."""
+
+    _MISSING = object()
+
+    def __init__(self, module: nn.Module, tracker: StepTracker) -> None:
+        self.module = module
+        self.previous = module.__dict__.get("forward", self._MISSING)
+        inner = module.forward
+
+        @functools.wraps(inner)
+        def forward(*args: Any, **kwargs: Any) -> Any:
+            tracker._enter(module, args, kwargs)
+            try:
+                return inner(*args, **kwargs)
+            finally:
+                tracker._leave(module, args, None)
+
+        module.forward = forward
+
+    def remove(self) -> None:
+        if self.previous is self._MISSING:
+            self.module.__dict__.pop("forward", None)
+        else:
+            self.module.forward = self.previous
+
+
 class StepTracker:
     """Follows the calls of ``adapter.decoder`` so hooks inside it know which pass is running."""
 
@@ -230,6 +262,7 @@ class StepTracker:
         self.layout: RowLayout | None = None
         self.forwards = 0
         self._last_step = 0
+        self._depth = 0
 
     def attach(self, decoder: nn.Module) -> list[RemovableHandle]:
         return [
@@ -238,7 +271,16 @@ class StepTracker:
             decoder.register_forward_hook(self._leave, always_call=True),
         ]
 
+    def wrap(self, module: nn.Module) -> _ForwardWrapper:
+        """Follow a module whose owner calls ``module.forward(...)`` itself (module hooks never see
+        such a call, e.g. lerobot's joint expert models): its instance ``forward`` is wrapped until
+        the returned handle's ``remove()``."""
+        return _ForwardWrapper(module, self)
+
     def _enter(self, module: nn.Module, args: tuple, kwargs: dict) -> None:
+        if self.current is not None:   # a pass module called inside another pass: the same pass
+            self._depth += 1
+            return
         offset = past_length(args, kwargs, module)
         step = 0 if offset == 0 else self._last_step + 1
         self.current = StepInfo("prefill" if offset == 0 else "decode", offset, step, self.forwards)
@@ -247,6 +289,9 @@ class StepTracker:
         self.forwards += 1
 
     def _leave(self, module: nn.Module, args: tuple, output: Any) -> None:
+        if self._depth:
+            self._depth -= 1
+            return
         self.current = None
         self.layout = None
 
@@ -523,6 +568,7 @@ def hook_sites(adapter: VLAAdapter, site_list: Sequence[Site], callback: SiteCal
     handles: list[RemovableHandle] = []
     try:
         handles += tracker.attach(adapter.decoder)
+        handles += [tracker.wrap(module) for module in adapter.direct_pass_modules]
         for site, module in modules:
             hook = _input_hook(runner(site)) if site.kind == "ffn" else _output_hook(runner(site))
             register = module.register_forward_pre_hook if site.kind == "ffn" else module.register_forward_hook

@@ -26,6 +26,11 @@ CONDITION_KEYS = {
     "random_neurons": {"name", "type", "clusters", "alpha", "sizes", "positions", "phase", "seed", "matched_to"},
     "vector": {"name", "type", "vectors", "method", "alpha", "layer", "positions", "phase"},
     "sae_feature": {"name", "type", "sae", "feature", "alpha", "layer", "positions", "phase"},
+    # a direction of the named vectors' norm, drawn at random (seeded): the same-site control
+    "random_vector": {"name", "type", "vectors", "method", "alpha", "layer", "positions", "phase", "seed",
+                      "matched_to"},
+    # a steering spec file (rollouts.spec.load_steer_spec), read into the condition it holds
+    "spec": {"name", "type", "file", "alpha", "layer", "positions", "phase"},
 }
 #: Old key names still read, with a FutureWarning: condition type -> {old: new}.
 RENAMED_KEYS = {"sae_feature": {"value": "alpha"}}
@@ -105,7 +110,8 @@ def parse_spec(raw: Any, source: Path | str = "<spec>") -> ExperimentSpec:
     if raw.get("env", "tabletop") == "tabletop":
         for task, style in itertools.product(tasks, styles):
             T.parse_style(style, task)
-    spec = ExperimentSpec(model=str(raw["model"]), tasks=tasks, conditions=_renamed_keys(raw["conditions"], source),
+    conditions = _inline_spec_files(_renamed_keys(raw["conditions"], source), source)
+    spec = ExperimentSpec(model=str(raw["model"]), tasks=tasks, conditions=conditions,
                           env=raw.get("env", "tabletop"), styles=styles,
                           episodes=int(raw.get("episodes", 10)), seed=int(raw.get("seed", 0)),
                           max_steps=int(raw.get("max_steps", 400)), gifs=int(raw.get("gifs", 2)),
@@ -121,36 +127,55 @@ def parse_spec(raw: Any, source: Path | str = "<spec>") -> ExperimentSpec:
     return set_spec_source(spec, source)
 
 
-# ----- matched random-neuron controls (rollouts.metrics.matched_random_controls pairs them) ---------
+def _inline_spec_files(conditions: Any, source: Path | str) -> Any:
+    """Every ``{type: spec, file: F}`` condition replaced by the condition F holds (relative F
+    against the spec's folder; errors name the spec, the condition and F's key)."""
+    from rollouts.spec import inline_spec_condition
+
+    if not isinstance(conditions, list):
+        return conditions
+    base = Path(str(source)).parent
+    return [inline_spec_condition(c, i, source, base) if isinstance(c, dict) and c.get("type") == "spec" else c
+            for i, c in enumerate(conditions)]
+
+
+# ----- matched random controls (rollouts.metrics.matched_random_controls pairs neuron ones) ---------
 #: What a `random_neurons` condition with `matched_to: X` takes from neurons condition X.
 MATCHED_KEYS = ("clusters", "alpha", "sizes", "positions", "phase")
+#: Per control type: the type it is matched to and the keys it takes from that condition.
+MATCHED_CONTROLS = {"random_neurons": ("neurons", MATCHED_KEYS),
+                    "random_vector": ("vector", ("vectors", "method", "alpha", "layer", "positions", "phase"))}
 
 
 def resolve_matched_controls(conditions: list) -> list:
     """Conditions with every ``random_neurons`` + ``matched_to: X`` given X's clusters file,
     alpha, sizes, positions and phase: one random set per point of X, with X's per-layer counts
-    (its own ``seed``). The spec as written is kept; this is what its grid expands."""
+    (its own ``seed``); and every ``random_vector`` + ``matched_to: X`` given vector condition X's
+    vectors file, method, alpha, layer, positions and phase (a random direction of X's norm at X's
+    site). The spec as written is kept; this is what its grid expands."""
     named: dict[str, list[dict]] = {}
     for condition in conditions:
         if isinstance(condition, dict):
             named.setdefault(str(condition.get("name", condition.get("type"))), []).append(condition)
     out = []
     for condition in conditions:
-        if isinstance(condition, dict) and condition.get("type") == "random_neurons" and "matched_to" in condition:
-            name, target = condition.get("name", "random_neurons"), condition["matched_to"]
-            neurons = sorted(n for n, cs in named.items() if any(c.get("type") == "neurons" for c in cs))
+        kind = condition.get("type") if isinstance(condition, dict) else None
+        if kind in MATCHED_CONTROLS and "matched_to" in condition:
+            target_type, keys = MATCHED_CONTROLS[kind]
+            name, target = condition.get("name", kind), condition["matched_to"]
+            candidates = sorted(n for n, cs in named.items() if any(c.get("type") == target_type for c in cs))
             found = named.get(str(target), [])
-            if not isinstance(target, str) or not found or found[0].get("type") != "neurons":
-                raise SpecError(f"condition {name!r}: matched_to {target!r} must name a neurons condition; "
-                                f"the spec's neurons conditions: {', '.join(neurons) or 'none'}")
+            if not isinstance(target, str) or not found or found[0].get("type") != target_type:
+                raise SpecError(f"condition {name!r}: matched_to {target!r} must name a {target_type} condition; "
+                                f"the spec's {target_type} conditions: {', '.join(candidates) or 'none'}")
             if len(found) > 1:
                 raise SpecError(f"condition {name!r}: matched_to {target!r} is ambiguous: {len(found)} conditions "
                                 "have that name")
-            given = [k for k in MATCHED_KEYS if k in condition]
+            given = [k for k in keys if k in condition]
             if given:
-                raise SpecError(f"condition {name!r}: matched_to {target!r} takes {', '.join(MATCHED_KEYS)} from "
+                raise SpecError(f"condition {name!r}: matched_to {target!r} takes {', '.join(keys)} from "
                                 f"{target!r}; remove {', '.join(map(repr, given))}")
-            condition = {**condition, **{k: found[0][k] for k in MATCHED_KEYS if k in found[0]}}
+            condition = {**condition, **{k: found[0][k] for k in keys if k in found[0]}}
         out.append(condition)
     return out
 
@@ -351,7 +376,9 @@ def condition_context(policy: Any, point: GridPoint, spec: ExperimentSpec):
 
 
 def load_policy(model: str, seed: int = 0):
-    """'random', 'expert', or a model directory (any adapter)."""
+    """'random', 'expert', or a model directory (any adapter). A model other than the embedded ones
+    (checked by their golden outputs as they load) must pass the cheap sanity checks first
+    (:func:`interp.adapters.sanity.require_sane`: ModelError naming each failed check)."""
     if model == "random":
         from rollouts.runner import RandomPolicy
 
@@ -361,8 +388,11 @@ def load_policy(model: str, seed: int = 0):
 
         return ExpertPolicy()
     from interp.adapters.inspect import load_adapter
+    from interp.adapters.sanity import require_sane
 
-    return load_adapter(Path(model))
+    adapter = load_adapter(Path(model))
+    require_sane(adapter, model)
+    return adapter
 
 
 def run_experiment(spec: ExperimentSpec, out_dir: Path | str, workers: int = 1, quiet: bool = False,

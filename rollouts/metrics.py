@@ -147,20 +147,34 @@ def cluster_bootstrap_mean_ci(values: Sequence[float], clusters: Sequence[Any], 
     narrow as the number of steps allows, not as the number of demos does. Fewer than two
     clusters give (nan, nan): nothing varies between resamples."""
     values = np.asarray(values, dtype=np.float64)
+    return cluster_bootstrap_ratio_ci(values, np.ones_like(values), clusters, seed, resamples, level)
+
+
+def cluster_bootstrap_ratio_ci(numerators: Sequence[float], denominators: Sequence[float], clusters: Sequence[Any],
+                               seed: int = 0, resamples: int = 2000, level: float = 0.95) -> tuple[float, float]:
+    """Percentile bootstrap interval of a pooled ratio ``sum(numerators) / sum(denominators)``,
+    resampling whole clusters with replacement (the pooled mean is the ratio with denominators
+    of one). Fewer than two clusters give (nan, nan); so does a resample whose denominators sum
+    to zero (then the interval is undefined, not infinite)."""
+    num = np.asarray(numerators, dtype=np.float64)
+    den = np.asarray(denominators, dtype=np.float64)
     labels = np.asarray(list(clusters), dtype=object)
-    if len(labels) != len(values):
-        raise ValueError(f"values and clusters must have equal length, got {len(values)} and {len(labels)}")
+    if not len(labels) == len(num) == len(den):
+        raise ValueError(f"values and clusters must have equal length, got {len(num)}, {len(den)} and {len(labels)}")
     _, index = np.unique(labels.astype(str), return_inverse=True)
     groups = int(index.max()) + 1 if len(index) else 0
     if groups < 2:
         return (math.nan, math.nan)
-    sums = np.bincount(index, weights=values, minlength=groups)
-    counts = np.bincount(index, minlength=groups).astype(np.float64)
+    sums = np.bincount(index, weights=num, minlength=groups)
+    counts = np.bincount(index, weights=den, minlength=groups)
     rng = np.random.default_rng(seed)
     draws = rng.integers(0, groups, size=(resamples, groups))
-    means = sums[draws].sum(axis=1) / counts[draws].sum(axis=1)
+    totals = counts[draws].sum(axis=1)
+    if np.any(totals == 0):
+        return (math.nan, math.nan)
+    ratios = sums[draws].sum(axis=1) / totals
     tail = (1 - level) / 2
-    return float(np.quantile(means, tail)), float(np.quantile(means, 1 - tail))
+    return float(np.quantile(ratios, tail)), float(np.quantile(ratios, 1 - tail))
 
 
 def _all_equal(values: np.ndarray) -> bool:
@@ -393,5 +407,7 @@ def _compare(point: str, baseline: str, treated: list[dict], control: list[dict]
         result["vertical_per_step"] = paired_comparison(
             [a["metrics"]["displacement_z_per_step"] for a, _ in pairs],
             [b["metrics"]["displacement_z_per_step"] for _, b in pairs], seed=seed)
+        result["peak_height"] = paired_comparison([a["metrics"]["peak_height"] for a, _ in pairs],
+                                                  [b["metrics"]["peak_height"] for _, b in pairs], seed=seed)
         result["success"] = mcnemar_exact([a["success"] for a, _ in pairs], [b["success"] for _, b in pairs])
     return result

@@ -246,10 +246,12 @@ def describe_condition(kind: str, params: dict, base_dir: str | Path = ".", cont
                          else "matched to no neurons condition of this run")
         parts.append(f"alpha {params.get('alpha')}")
         return " · ".join(parts + where())
-    if kind == "vector":
+    if kind in ("vector", "random_vector"):
         vectors = params.get("vectors")
         meta = _vectors_info(vectors, base_dir) if vectors else None
         parts = [f"vectors {file_label(vectors)}"]
+        if kind == "random_vector":
+            parts = [f"random direction (seed {params.get('seed', 0)}) of the norm of {file_label(vectors)}"]
         if meta:
             parts.append(f"concept '{html.escape(str(meta['concept']))}'")
         layer = params.get("layer", meta["layer"] if meta else "?")
@@ -297,8 +299,12 @@ def _vectors_info(path: Any, base_dir: str | Path) -> dict | None:
         return None
 
 
+#: Condition types in table order (their figure colours C0, C1, ...).
+CONDITION_TYPES = ("unsteered", "neurons", "random_neurons", "vector", "sae_feature", "random_vector")
+
+
 def _order(point: str, s: dict) -> tuple:
-    rank = {"unsteered": 0, "neurons": 1, "random_neurons": 2, "vector": 3, "sae_feature": 4}
+    rank = {t: i for i, t in enumerate(CONDITION_TYPES)}
     return (rank.get(s["type"], 9), point)
 
 
@@ -341,8 +347,7 @@ def _bars(summary: dict, key: str, scale: float, label: str) -> bytes:
     cis = [s.get(f"{key}_ci95") or s.get("success_ci95") for _, s in items]
     err = np.array([[v - c[0] * scale, c[1] * scale - v] for v, c in zip(values, cis)]).T
     fig, ax = plt.subplots(figsize=(max(4.5, 0.7 * len(items)), 3.2))
-    colours = [f"C{['unsteered', 'neurons', 'random_neurons', 'vector', 'sae_feature'].index(s['type'])}"
-               for _, s in items]
+    colours = [f"C{CONDITION_TYPES.index(s['type']) if s['type'] in CONDITION_TYPES else 9}" for _, s in items]
     ax.bar(range(len(items)), values, yerr=np.clip(err, 0, None), capsize=3, color=colours)
     for i, v in enumerate(values):
         ax.text(i, v, f"{v:.1f}", ha="center", va="bottom", fontsize=7)

@@ -18,10 +18,11 @@ execution setting, like the number of workers, and a resume may change it.
 from __future__ import annotations
 
 import traceback
-from contextlib import closing
+from collections.abc import Callable
+from contextlib import closing, nullcontext
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Iterator, Protocol
+from typing import Any, ContextManager, Iterator, Protocol
 
 import numpy as np
 
@@ -136,7 +137,8 @@ def episode_record(seed: int, success: bool, actions: list[np.ndarray], position
 
 def evaluate(policy: Policy, config: EvalConfig, out_dir: Path | str, quiet: bool = False, *,
              model: str | Path | None = None, overwrite: bool = False, batch: int = 1,
-             exact: bool = False) -> dict:
+             exact: bool = False, intervention: Callable[[], ContextManager[Any]] | None = None,
+             intervention_identity: dict | None = None) -> dict:
     """Run `config.episodes` episodes into out_dir (episodes.jsonl, summary.json, gifs/); resumable.
 
     ``model`` names what `policy` was loaded from (a directory, 'random' or 'expert'), so that
@@ -144,20 +146,22 @@ def evaluate(policy: Policy, config: EvalConfig, out_dir: Path | str, quiet: boo
     model or settings raises RunMismatchError. ``overwrite`` deletes the run's files first.
     ``batch`` > 1 runs that many episodes in lockstep (rollouts.batched; ``exact``: its
     bitwise-reproducible mode); episodes are then logged in the order they finish.
+    ``intervention()`` (e.g. a steering spec's, ``vla-steer evaluate --steer``) returns the context
+    every episode runs inside; ``intervention_identity`` is what config.json records of it.
     """
     from tqdm import tqdm
 
     from rollouts.media import write_gif
 
     out_dir = Path(out_dir)
-    _check_or_write_config(out_dir, config, policy, model, overwrite)
+    _check_or_write_config(out_dir, config, policy, model, overwrite, intervention_identity)
     log = episode_log(out_dir)
     done = {r["episode"]: r for r in log.resume()}
     env = make_env(config.env, config.task, config.style, _image_size(policy, config), config.max_steps)
     bar = tqdm(total=config.episodes, initial=len(done), desc=f"evaluate {config.task}", unit="ep", disable=quiet)
     try:
         pending = [i for i in range(config.episodes) if i not in done]
-        with log, closing(_episodes(policy, env, config, pending, batch, exact)) as episodes:
+        with log, closing(_episodes(policy, env, config, pending, batch, exact, intervention)) as episodes:
             for i, record in episodes:
                 frames = record.pop("_frames", None)
                 if frames:
@@ -178,19 +182,25 @@ def evaluate(policy: Policy, config: EvalConfig, out_dir: Path | str, quiet: boo
 
 
 def _episodes(policy: Policy, env, config: EvalConfig, pending: list[int], batch: int,
-              exact: bool) -> Iterator[tuple[int, dict]]:
-    """(episode index, record) of each pending episode: one at a time in ``env``, or in lockstep."""
+              exact: bool, intervention: Callable[[], ContextManager[Any]] | None = None
+              ) -> Iterator[tuple[int, dict]]:
+    """(episode index, record) of each pending episode: one at a time in ``env``, or in lockstep;
+    under ``intervention()`` where given."""
     if batch <= 1:
-        for i in pending:
-            yield i, run_episode(policy, env, config.seed + i, env.instruction, keep_frames=i < config.gifs)
+        with intervention() if intervention is not None else nullcontext():
+            for i in pending:
+                yield i, run_episode(policy, env, config.seed + i, env.instruction, keep_frames=i < config.gifs)
         return
     from rollouts.batched import EnvPool, EpisodeRequest, LockstepRunner
 
     size = _image_size(policy, config)
     pool = EnvPool(lambda key: make_env(config.env, config.task, config.style, size, config.max_steps))
     pool.add(None, env)
-    requests = (EpisodeRequest(config.seed + i, None, keep_frames=i < config.gifs, tag=i) for i in pending)
-    with LockstepRunner(policy, batch=batch, exact=exact, pool=pool) as runner:
+    condition = None if intervention is None else "steer"
+    requests = (EpisodeRequest(config.seed + i, None, keep_frames=i < config.gifs, condition=condition, tag=i)
+                for i in pending)
+    with LockstepRunner(policy, batch=batch, exact=exact, pool=pool,
+                        intervention=None if intervention is None else lambda _: intervention()) as runner:
         try:
             for finished in runner.run(requests):
                 yield finished.request.tag, finished.record
@@ -233,10 +243,11 @@ def _image_size(policy: Policy, config: EvalConfig) -> int:
 
 
 def _check_or_write_config(out_dir: Path, config: EvalConfig, policy: Policy, model: str | Path | None = None,
-                           overwrite: bool = False) -> None:
-    """A run directory belongs to one model and config (more episodes may be added): mixing would corrupt it."""
+                           overwrite: bool = False, intervention: dict | None = None) -> None:
+    """A run directory belongs to one model, config and intervention (more episodes may be added):
+    mixing would corrupt it."""
     wanted = {"kind": "evaluate", **asdict(config), "image_size": _image_size(policy, config),
-              "policy": _policy_name(policy), "model": model_identity(model, policy), "intervention": None,
+              "policy": _policy_name(policy), "model": model_identity(model, policy), "intervention": intervention,
               "vla_steer_version": toolkit_version()}
     if overwrite:
         clear_run(out_dir, RUN_FILES)

@@ -1,4 +1,4 @@
-"""Experiment specs checked whole before the first episode.
+"""Experiment specs and steering spec files, checked whole before the first episode.
 
 Two passes, both raising :class:`rollouts.experiment.SpecError` with one line that names the spec
 file, the key (``conditions[2] ('fast') key 'alpha'``) and what was expected:
@@ -16,12 +16,20 @@ file, the key (``conditions[2] ('fast') key 'alpha'``) and what was expected:
 
 :func:`rollouts.experiment.run_experiment` runs :func:`validate_spec` before it creates the run
 directory, so a bad spec leaves nothing behind.
+
+A **steering spec file** (:func:`load_steer_spec`) is one intervention on its own: a YAML mapping
+with a condition's keys (``type`` vector / random_vector / sae_feature / neurons / random_neurons,
+its direction file, ``layer``, ``positions``, ``phase``, ``alpha``) and, optionally, the
+``model`` it was derived on, that model's ``weights_sha256`` and a free-text ``description``.
+``vla-steer evaluate --steer FILE`` runs it; an experiment condition ``{type: spec, file: FILE}``
+(with ``alpha``, ``layer``, ``positions`` or ``phase`` overriding the file's) is that condition.
+Its errors name the spec file and the key (``faster.yaml key 'alpha' is 'x'; expected ...``).
 """
 from __future__ import annotations
 
 import itertools
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 from rollouts import experiment as _experiment
 from rollouts.experiment import CONDITION_KEYS, SPEC_KEYS, ExperimentSpec, SpecError
@@ -35,9 +43,17 @@ REQUIRED_KEYS: dict[str, tuple[str, ...]] = {
     "random_neurons": ("clusters", "alpha"),
     "vector": ("vectors", "alpha"),
     "sae_feature": ("sae", "feature", "alpha", "layer"),
+    "random_vector": ("vectors", "alpha"),
+    "spec": ("file",),
 }
 #: Condition types that steer the model's internals (they need a model directory).
-STEERED_TYPES = ("neurons", "random_neurons", "vector", "sae_feature")
+STEERED_TYPES = ("neurons", "random_neurons", "vector", "sae_feature", "random_vector")
+#: Control types whose ``matched_to`` supplies the required keys.
+MATCHED_CONTROL_TYPES = ("random_neurons", "random_vector")
+#: Keys of a steering spec file besides its condition's: what it belongs to, and a note.
+STEER_META_KEYS = {"model", "weights_sha256", "description"}
+#: Condition types a steering spec file may hold (a control's matched_to needs an experiment).
+STEER_TYPES = ("vector", "random_vector", "sae_feature", "neurons", "random_neurons")
 _FILE_KINDS = {"clusters": "a clusters YAML (`vla-steer clusters`)",
                "vectors": "a vectors .safetensors file (`vla-steer vectors`)",
                "sae": "a SAELens SAE directory (`vla-steer sae finetune`)"}
@@ -45,26 +61,26 @@ _SOURCE_ATTR = "_spec_source"
 
 
 # ----- the file ----------------------------------------------------------------------------------
-def read_spec_file(path: Path | str) -> Any:
+def read_spec_file(path: Path | str, what: str = "experiment spec") -> Any:
     """The YAML document in ``path``; SpecError when it is missing, binary or not YAML."""
     import yaml
 
     path = Path(path)
     if path.is_dir():
-        raise SpecError(f"{path}: is a directory; expected an experiment spec (a YAML file)")
+        raise SpecError(f"{path}: is a directory; expected an {what} (a YAML file)")
     try:
         data = path.read_bytes()
     except FileNotFoundError:
-        raise SpecError(f"experiment spec not found: {path}") from None
+        raise SpecError(f"{what} not found: {path}") from None
     except OSError as err:
-        raise SpecError(f"{path}: cannot be read ({err.strerror or err}); expected an experiment spec (YAML)") from None
+        raise SpecError(f"{path}: cannot be read ({err.strerror or err}); expected an {what} (YAML)") from None
     try:
         if b"\x00" in data:
             raise UnicodeDecodeError("utf-8", data, data.index(b"\x00"), data.index(b"\x00") + 1, "NUL byte")
         text = data.decode("utf-8")
     except UnicodeDecodeError as err:
         raise SpecError(f"{path}: a binary file (byte {err.start} is not UTF-8 text); "
-                        "expected an experiment spec in YAML") from None
+                        f"expected an {what} in YAML") from None
     try:
         return yaml.safe_load(text)
     except yaml.YAMLError as err:
@@ -159,20 +175,27 @@ def check_raw_condition(condition: Any, index: int, source: Path | str = "<spec>
     if not isinstance(condition, Mapping):
         raise SpecError(f"{source}: conditions[{index}] is {_shown(condition)}; expected a mapping with a "
                         f"'type' (one of {types})")
-    where = f"{source}: {_label(index, condition)}"
+    _check_condition_fields(condition, f"{source}: {_label(index, condition)}", CONDITION_KEYS)
+
+
+def _check_condition_fields(condition: Mapping[str, Any], where: str, valid: Mapping[str, set[str]],
+                            extra: set[str] = frozenset()) -> None:
+    """A condition mapping's type, keys and their types; SpecError messages start with ``where``.
+    ``valid``: the types allowed there and their keys; ``extra``: other keys allowed beside them."""
+    types = ", ".join(valid)
     kind = condition.get("type")
     if kind is None:
         raise SpecError(f"{where}: missing key 'type'; expected one of {types}")
-    if not isinstance(kind, str) or kind not in CONDITION_KEYS:
+    if not isinstance(kind, str) or kind not in valid:
         raise SpecError(f"{where}: unknown type {_shown(kind)}; valid types: {types}")
     renames = getattr(_experiment, "RENAMED_KEYS", {}).get(kind, {})      # old names still read
-    unknown = sorted(set(condition) - CONDITION_KEYS[kind] - set(renames), key=str)
+    unknown = sorted(set(condition) - valid[kind] - set(renames) - set(extra), key=str)
     if unknown:
         raise SpecError(f"{where}: unknown key(s) {', '.join(map(repr, unknown))} for type {kind!r}; "
-                        f"valid keys: {', '.join(sorted(CONDITION_KEYS[kind]))}")
+                        f"valid keys: {', '.join(sorted(valid[kind] | set(extra)))}")
     condition = {renames.get(k, k): v for k, v in condition.items()}
     required = REQUIRED_KEYS[kind]
-    if kind == "random_neurons" and "matched_to" in condition:
+    if kind in MATCHED_CONTROL_TYPES and "matched_to" in condition:
         required = ()
     missing = [key for key in required if key not in condition]
     if missing:
@@ -197,7 +220,12 @@ def check_raw_condition(condition: Any, index: int, source: Path | str = "<spec>
         "layer": (lambda v: _is_int(v) and v >= 0, "a block index (a whole number >= 0)"),
         "feature": (lambda v: _is_int(v) and v >= 0, "an SAE feature index (a whole number >= 0)"),
         "seed": (_is_int, "a whole number"),
-        "matched_to": (lambda v: isinstance(v, str) and v != "", "the name of a neurons condition"),
+        "matched_to": (lambda v: isinstance(v, str) and v != "", "the name of a neurons (random_neurons) or "
+                       "vector (random_vector) condition"),
+        "file": (lambda v: isinstance(v, str) and v != "", "a steering spec file (YAML)"),
+        "model": (lambda v: isinstance(v, str) and v != "", "the model directory or shipped name it was derived on"),
+        "weights_sha256": (lambda v: isinstance(v, str) and len(v) == 64, "the model's weights digest (64 hex)"),
+        "description": (lambda v: isinstance(v, str), "a string"),
         "method": (lambda v: isinstance(v, str) and v != "", "a method name in the vectors file, e.g. 'residual'"),
         "positions": (lambda v: (isinstance(v, str) and v != "") or (isinstance(v, list) and bool(v) and all(
             _is_int(p) and p >= 0 for p in v)), "a positions name (all, last, instruction, image, state, action) "
@@ -242,7 +270,8 @@ def validate_spec(spec: ExperimentSpec) -> None:
         return
     adapter = _load_model(spec, source)
     for i, condition in steered:
-        _check_condition(spec, adapter, i, condition, source)
+        check_condition_against(adapter, condition, f"{source}: {_label(i, condition)}", spec.resolve,
+                                f"model {spec.model!r}")
 
 
 def _check_env(spec: ExperimentSpec, source: str) -> None:
@@ -278,11 +307,12 @@ def _load_model(spec: ExperimentSpec, source: str):
                         "expected a model directory, 'random' or 'expert'") from None
 
 
-def _check_condition(spec: ExperimentSpec, adapter: Any, index: int, condition: Mapping[str, Any],
-                     source: str) -> None:
+def check_condition_against(adapter: Any, condition: Mapping[str, Any], where: str,
+                            resolve: Callable[[str], str], model: str) -> None:
+    """What a steering condition names (files, layers, widths, features, positions, phase) fits the
+    loaded model ``adapter`` (called ``model`` in messages); SpecError starting with ``where``."""
     from interp.hooks import NAMED_POSITIONS, PHASES
 
-    where = f"{source}: {_label(index, condition)}"
     positions, phase = condition.get("positions", "all"), condition.get("phase", "every_step")
     if isinstance(positions, str) and positions not in NAMED_POSITIONS:
         raise SpecError(f"{where} key 'positions' is {positions!r}; expected one of {', '.join(NAMED_POSITIONS)} "
@@ -290,7 +320,6 @@ def _check_condition(spec: ExperimentSpec, adapter: Any, index: int, condition: 
     if phase not in PHASES:
         raise SpecError(f"{where} key 'phase' is {phase!r}; expected one of {', '.join(PHASES)}")
     n_layers, d_model = int(adapter.n_layers), int(adapter.d_model)
-    model = f"model {spec.model!r}"
     kind = condition["type"]
 
     def check_layer(layer: int, origin: str) -> None:
@@ -299,7 +328,7 @@ def _check_condition(spec: ExperimentSpec, adapter: Any, index: int, condition: 
                             f"({model} has {n_layers} layers)")
 
     def loaded(key: str, load):
-        path = spec.resolve(condition[key])
+        path = resolve(condition[key])
         try:
             return path, load(path)
         except VlaSteerError as err:
@@ -316,7 +345,7 @@ def _check_condition(spec: ExperimentSpec, adapter: Any, index: int, condition: 
             if size > cluster.size:
                 raise SpecError(f"{where} key 'sizes' has {size}; expected at most the {cluster.size} neurons of "
                                 f"{path}")
-    elif kind == "vector":
+    elif kind in ("vector", "random_vector"):
         from steering.vectors import load_vectors
 
         path, vectors = loaded("vectors", load_vectors)
@@ -342,3 +371,74 @@ def _check_condition(spec: ExperimentSpec, adapter: Any, index: int, condition: 
             raise SpecError(f"{where} key 'feature' is {condition['feature']}; expected 0..{sae.d_sae - 1} "
                             f"({path} has {sae.d_sae} features)")
         check_layer(condition["layer"], "key 'layer'")
+
+
+# ----- steering spec files -----------------------------------------------------------------------
+def check_steer_spec(raw: Any, source: Path | str) -> None:
+    """A steering spec file's mapping (as read from YAML): one condition's keys (no ``name`` is
+    needed) plus :data:`STEER_META_KEYS`; SpecError naming the file and the key."""
+    valid = {kind: CONDITION_KEYS[kind] - {"matched_to"} for kind in STEER_TYPES}
+    if not isinstance(raw, Mapping):
+        got = "an empty file" if raw is None else f"a {type(raw).__name__} ({_shown(raw)})"
+        raise SpecError(f"{source}: expected a steering spec, a mapping with keys type, alpha, layer, positions, "
+                        f"phase and a direction file; got {got}")
+    _check_condition_fields(raw, str(source), valid, STEER_META_KEYS)
+
+
+#: Keys of a steering spec file that name files (resolved against the spec file's folder).
+STEER_FILE_KEYS = ("vectors", "clusters", "sae")
+
+
+def load_steer_spec(path: Path | str) -> dict[str, Any]:
+    """The condition a steering spec file stands for: its keys, with the files it names made
+    absolute (relative paths resolve against the file's folder) and its meta keys under
+    ``_steer_spec`` (the file, model, digest); SpecError naming the file and the key."""
+    path = Path(path)
+    raw = read_spec_file(path, "steering spec")
+    check_steer_spec(raw, path)
+    condition = {k: v for k, v in raw.items() if k not in STEER_META_KEYS}
+    for key in STEER_FILE_KEYS:
+        if key in condition and not Path(condition[key]).is_absolute():
+            condition[key] = str((path.parent / condition[key]).resolve())
+    condition.setdefault("name", path.stem)
+    condition["_steer_spec"] = {"file": str(path.resolve()), **{k: raw[k] for k in STEER_META_KEYS if k in raw}}
+    return condition
+
+
+#: Keys an experiment's ``{type: spec, file: ...}`` condition may set over its file's.
+SPEC_OVERRIDES = ("alpha", "layer", "positions", "phase")
+
+
+def inline_spec_condition(condition: Mapping[str, Any], index: int, source: Path | str,
+                          base_dir: Path | str) -> dict[str, Any]:
+    """An experiment condition ``{type: spec, file: F, ...}`` as the condition ``F`` holds (its name
+    the condition's, else F's stem; ``alpha``, ``layer``, ``positions``, ``phase`` overriding F's)."""
+    file = Path(condition["file"])
+    file = file if file.is_absolute() else Path(base_dir) / file
+    try:
+        inner = load_steer_spec(file)
+    except SpecError as err:
+        raise SpecError(f"{source}: {_label(index, condition)} key 'file': {err}") from None
+    inner.pop("_steer_spec")
+    overrides = {k: condition[k] for k in SPEC_OVERRIDES if k in condition}
+    return {**inner, **overrides, "name": condition.get("name", inner["name"])}
+
+
+def check_steer_spec_model(condition: Mapping[str, Any], adapter: Any, model_path: str | None = None) -> None:
+    """A loaded steering spec (:func:`load_steer_spec`) fits ``adapter``: its files, layer, widths and
+    positions (SpecError naming the file and key). A spec derived on another checkpoint (its
+    ``weights_sha256`` differs from ``model_path``'s) is warned about, not refused."""
+    meta = condition.get("_steer_spec", {})
+    source = meta.get("file", "<steering spec>")
+    check_condition_against(adapter, condition, source, lambda p: p, f"model {model_path or adapter!r}")
+    wanted = meta.get("weights_sha256")
+    if wanted and model_path is not None:
+        import warnings
+
+        from rollouts.runner import model_identity
+
+        have = model_identity(model_path)["weights_sha256"]
+        if have != wanted:
+            warnings.warn(f"{source}: derived on {meta.get('model', 'another model')} (weights_sha256 {wanted[:12]}...); "
+                          f"{model_path} has {str(have)[:12]}...: rerun the recorded command to rederive it",
+                          UserWarning, stacklevel=2)

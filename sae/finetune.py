@@ -1,8 +1,21 @@
-"""Stage 2: fine-tune only the encoder of a pretrained SAE on a VLA's residuals.
+"""Stage 2: fine-tune a pretrained SAE on a VLA's residuals (by default only its encoder).
 
-The pretrained dictionary is kept and remapped: ``W_dec`` and ``b_dec`` are frozen (and their
-content hash is checked unchanged at the end); every other parameter (``W_enc``, ``b_enc``, and a
-JumpReLU threshold where there is one) is trained with Adam (torch's fused kernel where it has one). The loss is sae-lens's own
+Modes (``FinetuneConfig.mode``, ``--mode``), on the same data and step budget:
+
+``encoder``       the paper's: the pretrained dictionary is kept and remapped, ``W_dec`` and ``b_dec``
+                  frozen (their content hash is checked unchanged at the end);
+``encoder_bdec``  ``W_dec`` frozen, ``b_dec`` trained with the encoder;
+``full``          every parameter trained, starting from the pretrained SAE;
+``scratch``       a fresh SAE of the same width (sae-lens's own initialisation, seeded; ``b_dec`` at
+                  the data mean as in stage 1) trained on the VLA residuals alone.
+
+``FinetuneConfig.architecture`` (``--architecture``) picks the sae-lens training class (standard,
+topk, batchtopk, jumprelu; default: the one the base was trained as, which sae-lens records in
+``cfg.json`` metadata; a BatchTopK SAE is saved as JumpReLU but fine-tunes as BatchTopK), and ``k``
+(``--k``) its active latents; another architecture than the base's starts from the base's
+``W_enc``, ``b_enc``, ``W_dec``, ``b_dec`` (and a BatchTopK threshold from a JumpReLU one).
+Every trained parameter (``W_enc``, ``b_enc``, a JumpReLU threshold, ...) is trained with Adam
+(torch's fused kernel where it has one), then sae-lens's ``post_optimizer_step``. The loss is sae-lens's own
 ``training_forward_pass`` (squared error summed over dimensions, plus the architecture's sparsity
 term, for ``standard`` ``l1 * |f * ||W_dec|| |_1``), so this loop and ``sae_lens.SAETrainer`` optimise
 the same objective. ``FinetuneConfig.l1_coefficient`` (``--l1``) sets the architecture's own sparsity
@@ -48,7 +61,10 @@ if TYPE_CHECKING:
 #: Our mode -> the SAELens ``normalize_activations`` value the saved SAE carries.
 NORMALIZATIONS: dict[str, str] = {"none": "none", "l2": "constant_norm_rescale",
                                   "expected_average": "expected_average_only_in"}
-FROZEN = ("W_dec", "b_dec")
+#: Mode -> the parameters it keeps frozen.
+MODES: dict[str, tuple[str, ...]] = {"encoder": ("W_dec", "b_dec"), "encoder_bdec": ("W_dec",), "full": (),
+                                     "scratch": ()}
+FROZEN = MODES["encoder"]
 CHECKPOINT_FORMAT = "vla-steer-sae-finetune-checkpoint/1"
 #: The paper's L1 coefficient (appendix 8.3): the default where the sparsity term is an L1 penalty.
 DEFAULT_L1 = 3e-5
@@ -58,8 +74,9 @@ RESUMABLE_CHANGES = ("epochs", "checkpoint_every", "log_every", "keep_checkpoint
 
 @dataclass
 class FinetuneConfig:
-    """Encoder-only fine-tuning. Defaults are the paper's (appendix 8.3); ``amp`` / ``device``
-    None mean "on a GPU when there is one". ``checkpoint_every`` is in steps (0: epoch ends only)."""
+    """Fine-tuning. Defaults are the paper's (appendix 8.3: encoder only); ``amp`` / ``device``
+    None mean "on a GPU when there is one". ``checkpoint_every`` is in steps (0: epoch ends only).
+    ``architecture`` / ``k`` None: the base's (see the module docstring)."""
 
     lr: float = 1e-4
     batch_size: int = 128
@@ -78,10 +95,19 @@ class FinetuneConfig:
     buffer_rows: int | None = None
     scale_estimate_rows: int | None = None  # None: every row (one extra pass, exact)
     keep_checkpoints: bool = False
+    mode: str = "encoder"
+    architecture: str | None = None
+    k: float | None = None
 
     def validate(self) -> None:
+        from sae.train import ARCHITECTURES
+
         if self.normalization not in NORMALIZATIONS:
             raise UnknownNameError("normalization", self.normalization, list(NORMALIZATIONS))
+        if self.mode not in MODES:
+            raise UnknownNameError("fine-tuning mode", self.mode, list(MODES))
+        if self.architecture is not None and self.architecture not in ARCHITECTURES:
+            raise UnknownNameError("architecture", self.architecture, ARCHITECTURES)
         for name in ("batch_size", "epochs", "log_every"):
             if getattr(self, name) < 1:
                 raise ModelError(f"finetune {name} is {getattr(self, name)}; expected >= 1")
@@ -101,24 +127,28 @@ class SparsityCoefficient:
     source: str
 
 
-def sparsity_coefficient(base: LoadedSAE, requested: float | None, flag: str = "--l1") -> SparsityCoefficient:
+def sparsity_coefficient(base: LoadedSAE, requested: float | None, flag: str = "--l1",
+                         architecture: str | None = None) -> SparsityCoefficient:
     """Map ``l1_coefficient`` / ``--l1`` onto ``base``'s own sparsity coefficient.
 
     Given (``requested``): it becomes the architecture's one coefficient (``l1_coefficient`` for
     standard/gated, ``l0_coefficient`` for jumprelu), and an architecture without one (topk,
     batchtopk, matching pursuit) is refused. Left out (None): :data:`DEFAULT_L1` for an L1 term;
     otherwise the value the base's ``cfg.json`` records in its training details, else
-    sae-lens's default. ``flag`` names the option in messages."""
-    sae, arch = base.sae, base.architecture
-    terms = list(sae.get_coefficients())
+    sae-lens's default. ``flag`` names the option in messages. ``architecture``: the one ``base`` will be
+    fine-tuned as, when not its loaded class's (a BatchTopK SAE loads as JumpReLU)."""
+    from sae.train import K_ARCHITECTURES
+
+    sae, arch = base.sae, architecture or base.architecture
+    terms = [] if arch in K_ARCHITECTURES else list(sae.get_coefficients())
     where = f"base SAE {base.path or '(in memory)'}"
     if not terms:
         if requested is not None:
-            k = getattr(sae.cfg, "k", None)
+            k = _base_k(base)
             how = f"k = {k} active latents sets its sparsity" if k is not None else "its loss has no sparsity term"
             raise ModelError(f"{where} is a {arch} SAE: sae-lens trains it with no sparsity coefficient ({how}), so "
                              f"l1_coefficient / {flag} {requested:g} would be ignored; leave it out")
-        how = "k sets the sparsity" if hasattr(sae.cfg, "k") else "no sparsity term"
+        how = "k sets the sparsity" if arch in K_ARCHITECTURES else "no sparsity term"
         return SparsityCoefficient(None, None, None, f"{arch}: {how}")
     if len(terms) > 1:
         if requested is not None:
@@ -141,13 +171,7 @@ def sparsity_coefficient(base: LoadedSAE, requested: float | None, flag: str = "
 def _recorded_training_detail(base: LoadedSAE, field: str) -> Any:
     """``metadata.training_architecture_details[field]`` as the base's ``cfg.json`` has it (a
     loaded ``*TrainingSAE`` overwrites its in-memory copy with sae-lens's defaults)."""
-    if base.path is None:
-        return None
-    try:
-        details = json.loads((Path(base.path) / "cfg.json").read_text()).get("metadata", {}) \
-            .get("training_architecture_details", {})
-    except (OSError, ValueError, AttributeError):
-        return None
+    details = recorded_metadata(base.path, "training_architecture_details")
     return details.get(field) if isinstance(details, dict) else None
 
 
@@ -185,13 +209,18 @@ def tensor_sha256(*tensors: torch.Tensor) -> str:
 # Setup
 # --------------------------------------------------------------------------------------------
 def prepare_sae(base: LoadedSAE, config: FinetuneConfig, sparsity: SparsityCoefficient | None = None) -> list[str]:
-    """Freeze the decoder, set the normalisation mode and the sparsity coefficient (in the config,
-    so the saved training details say what was used); return the names of trained parameters."""
+    """Freeze the mode's parameters (:data:`MODES`), set the normalisation mode and the sparsity
+    coefficient (in the config, so the saved training details say what was used); return the
+    names of trained parameters."""
     from sae.io import set_normalization
 
     sparsity = sparsity or sparsity_coefficient(base, config.l1_coefficient)
 
     sae = base.sae
+    if config.normalization == "l2" and hasattr(sae.cfg, "k"):
+        raise ModelError(f"normalization l2 (SAELens constant_norm_rescale) is not supported by sae-lens for training "
+                         f"{sae.cfg.architecture()} SAEs (its auxiliary loss would mix spaces); expected --normalization "
+                         "none or expected_average")
     current, target = sae.cfg.normalize_activations, NORMALIZATIONS[config.normalization]
     if current not in ("none", target):
         raise ModelError(f"base SAE {base.path}: normalize_activations is {current!r}; stage 2 starts from an SAE "
@@ -202,12 +231,81 @@ def prepare_sae(base: LoadedSAE, config: FinetuneConfig, sparsity: SparsityCoeff
     set_normalization(sae, target)
     if sparsity.field is not None and hasattr(sae.cfg, sparsity.field):
         setattr(sae.cfg, sparsity.field, sparsity.value)
-    for name in FROZEN:
+    frozen = MODES[config.mode]
+    for name in frozen:
         getattr(sae, name).requires_grad_(False)
-    trained = [n for n, p in sae.named_parameters() if n not in FROZEN]
+    trained = [n for n, p in sae.named_parameters() if n not in frozen]
     for name in trained:
         getattr(sae, name).requires_grad_(True)
     return trained
+
+
+def recorded_metadata(path: Path | str | None, key: str) -> Any:
+    """``metadata[key]`` as an SAE directory's ``cfg.json`` has it (None when absent or unreadable)."""
+    if path is None:
+        return None
+    try:
+        meta = json.loads((Path(path) / "cfg.json").read_text()).get("metadata", {})
+    except (OSError, ValueError, AttributeError):
+        return None
+    return meta.get(key) if isinstance(meta, dict) else None
+
+
+def base_training_architecture(base: LoadedSAE) -> str:
+    """The architecture ``base`` was trained as: sae-lens records it in ``cfg.json`` metadata
+    (``training_architecture``; a BatchTopK SAE loads as JumpReLU), else its loaded class's."""
+    from sae.train import ARCHITECTURES
+
+    recorded = recorded_metadata(base.path, "training_architecture")
+    return recorded if recorded in ARCHITECTURES else base.architecture
+
+
+def _base_k(base: LoadedSAE) -> float | None:
+    k = getattr(base.sae.cfg, "k", None)
+    return k if k is not None else _recorded_training_detail(base, "k")
+
+
+def starting_sae(base: LoadedSAE, config: FinetuneConfig, store: ActivationStore, scale: float | None,
+                 device: str) -> LoadedSAE:
+    """What fine-tuning starts from: ``base`` itself when its architecture and ``k`` are kept (not
+    ``scratch``); otherwise a fresh sae-lens training SAE of the chosen architecture and the base's
+    width, carrying the base's weights (or, for ``scratch``, its own seeded initialisation with
+    ``b_dec`` at the data mean). ``path`` is None for a rebuilt SAE."""
+    import torch
+
+    from sae.train import K_ARCHITECTURES, new_training_sae
+
+    architecture = config.architecture or base_training_architecture(base)
+    if config.k is not None and architecture not in K_ARCHITECTURES:
+        raise ModelError(f"k / --k {config.k:g} is the number of active latents of a topk / batchtopk SAE; the "
+                         f"{architecture} SAE fine-tuned from {base.path or 'the base'} would ignore it: leave it out "
+                         "or pass --architecture topk / batchtopk")
+    keep_k = config.k is None or config.k == getattr(base.sae.cfg, "k", None)
+    if config.mode != "scratch" and architecture == base.architecture and keep_k:
+        return base
+    k = config.k if config.k is not None else (_base_k(base) if architecture in K_ARCHITECTURES else None)
+    cfg = base.sae.cfg
+    torch.manual_seed(config.seed)
+    sae = new_training_sae(architecture, cfg.d_in, cfg.d_sae, device, cfg.normalize_activations, k=k)
+    with torch.no_grad():
+        if config.mode == "scratch":
+            mean, _ = store.mean_and_norm(config.scale_estimate_rows)
+            sae.b_dec.copy_(torch.as_tensor(mean * (scale or 1.0), dtype=sae.b_dec.dtype))
+        else:
+            _copy_shared_weights(base.sae, sae)
+    return type(base)(sae, None, base.input_scale)
+
+
+def _copy_shared_weights(source: Any, target: Any) -> None:
+    """The parameters both SAEs have (same name and shape); a JumpReLU threshold seeds a BatchTopK one."""
+    import torch
+
+    theirs, ours = source.state_dict(), target.state_dict()
+    shared = {n: t for n, t in theirs.items() if n in ours and ours[n].shape == t.shape}
+    target.load_state_dict(shared, strict=False)
+    if "topk_threshold" in ours and "threshold" in theirs:
+        target.topk_threshold = torch.as_tensor(float(theirs["threshold"].float().mean()),
+                                                dtype=target.topk_threshold.dtype, device=target.topk_threshold.device)
 
 
 def _adam(params: list[torch.Tensor], config: FinetuneConfig) -> torch.optim.Optimizer:
@@ -238,13 +336,17 @@ class _Trainer:
 
         from sae.io import sae_provenance
 
-        self.base, self.store, self.config, self.device = base, store, config, device
-        self.sae = base.sae.to(device)
-        self.coefficient = sparsity_coefficient(base, config.l1_coefficient)
-        self.trained = prepare_sae(base, config, self.coefficient)
+        self.store, self.config, self.device = store, config, device
+        self.base_record = sae_provenance(base)
+        self.scale = _input_scale(store, config)
+        base.sae.to(device)
+        self.base = starting_sae(base, config, store, self.scale, device)
+        self.sae = self.base.sae.to(device)
+        self.coefficient = sparsity_coefficient(self.base, config.l1_coefficient)
+        self.trained = prepare_sae(self.base, config, self.coefficient)
+        self.frozen = MODES[config.mode]
         self.params = [getattr(self.sae, n) for n in self.trained]
         self.optimizer = _adam(self.params, config)
-        self.scale = _input_scale(store, config)
         self.scaler = ActivationScaler(scaling_factor=self.scale)
         self.coefficients = self._coefficients()
         d_sae = self.sae.cfg.d_sae
@@ -254,8 +356,8 @@ class _Trainer:
             "since_fired": torch.zeros(d_sae, device=device),    # steps since each feature fired
             "window": torch.zeros(4, device=device, dtype=torch.float64),  # mse, l0, loss, batches
         }
-        self.decoder_sha256 = tensor_sha256(*(getattr(self.sae, n) for n in FROZEN))
-        self.base_record, self.store_record = sae_provenance(base), store.fingerprint()
+        self.decoder_sha256 = tensor_sha256(*(getattr(self.sae, n) for n in self.frozen))
+        self.store_record = store.fingerprint()
         self._identity: dict[str, Any] | None = None
         self.state = _State()
         self.batches_per_epoch = math.ceil(store.n_rows / config.batch_size)
@@ -289,6 +391,7 @@ class _Trainer:
         if self.config.max_grad_norm is not None:
             torch.nn.utils.clip_grad_norm_(self.params, self.config.max_grad_norm)
         self.optimizer.step()
+        self.sae.post_optimizer_step()   # sae-lens's constraints (a JumpReLU threshold stays >= 0)
         self.optimizer.zero_grad(set_to_none=True)
         with torch.no_grad():  # device-side bookkeeping only: no host sync per step
             fired = out.feature_acts > 0
@@ -323,9 +426,10 @@ class _Trainer:
         return torch.log10(self.counters["last_epoch_fired"].cpu() / self.store.n_rows + 1e-10)
 
     def check_decoder(self) -> None:
-        now = tensor_sha256(*(getattr(self.sae, n) for n in FROZEN))
+        now = tensor_sha256(*(getattr(self.sae, n) for n in self.frozen))
         if now != self.decoder_sha256:
-            raise AssertionError(f"frozen decoder changed during fine-tuning ({self.decoder_sha256[:12]} -> {now[:12]})")
+            raise AssertionError(f"frozen {', '.join(self.frozen)} changed during fine-tuning "
+                                 f"({self.decoder_sha256[:12]} -> {now[:12]})")
 
     # ---- checkpoints ------------------------------------------------------------------------
     def identity(self) -> dict[str, Any]:
@@ -340,6 +444,7 @@ class _Trainer:
         return self._identity
 
     def save_checkpoint(self, directory: Path) -> None:
+        import torch
         from safetensors.torch import save_file
 
         from sae.io import atomic_dir
@@ -354,6 +459,8 @@ class _Trainer:
                       tmp / "trained.safetensors")
             save_file(optim_tensors, tmp / "optimizer.safetensors")
             save_file({k: v.detach().cpu().contiguous() for k, v in self.counters.items()}, tmp / "counters.safetensors")
+            save_file({n: b.detach().cpu().contiguous().clone() for n, b in self.sae.named_buffers()} or
+                      {"none": torch.zeros(0)}, tmp / "buffers.safetensors")  # e.g. a BatchTopK threshold
             write_json_atomic(tmp / "state.json", {
                 "format": CHECKPOINT_FORMAT, **asdict(self.state), "input_scale": self.scale,
                 "param_groups": opt["param_groups"], "identity": self.identity(),
@@ -386,6 +493,10 @@ class _Trainer:
         self.optimizer.load_state_dict({"state": per_param, "param_groups": state["param_groups"]})
         for k, v in load_file(ckpt / "counters.safetensors", device=self.device).items():
             self.counters[k].copy_(v)
+        buffers = dict(self.sae.named_buffers())
+        for name, value in load_file(ckpt / "buffers.safetensors", device=self.device).items():
+            if name in buffers:
+                setattr(self.sae, name, value.to(buffers[name].dtype))
         self.scale = state["input_scale"]
         self.scaler.scaling_factor = self.scale
         self.state = _State(state["step"], state["epoch"], state["batch"], state["history"])
@@ -450,8 +561,11 @@ def finetune_encoder(
     trainer.check_decoder()
     if ckpt_dir is not None and not config.keep_checkpoints:
         shutil.rmtree(ckpt_dir, ignore_errors=True)
-    record = {"stage": "finetune", "config": asdict(config), "base_sae": trainer.base_record,
-              "store": trainer.store_record, "decoder_sha256": trainer.decoder_sha256, "input_scale": trainer.scale,
+    record = {"stage": "finetune", "config": asdict(config), "mode": config.mode,
+              "architecture": trainer.sae.cfg.architecture(), "k": getattr(trainer.sae.cfg, "k", None),
+              "frozen": list(trainer.frozen),
+              "base_sae": trainer.base_record, "store": trainer.store_record,
+              "decoder_sha256": trainer.decoder_sha256, "input_scale": trainer.scale,
               "sparsity_coefficient": asdict(trainer.coefficient)}
     return FinetuneResult(trainer.sae, trainer.scale, trainer.state.history, trainer.sparsity(), trainer.state.step,
                           record)
@@ -487,9 +601,12 @@ def finetune(
     checkpoint_dir: Path | str | None = None,
     resume: bool = True,
     quiet: bool = False,
+    command: str | None = None,
 ) -> FinetuneResult:
-    """Load the base SAE directory, fine-tune its encoder on the store ``acts``, save a SAELens
-    directory at ``out`` (checkpoints in ``out``'s sibling ``<name>.checkpoints`` by default)."""
+    """Load the base SAE directory, fine-tune it on the store ``acts`` (``config.mode``), save a
+    SAELens directory at ``out`` (checkpoints in ``out``'s sibling ``<name>.checkpoints`` by
+    default). The provenance holds ``command`` (the command line, when given) and the store's own
+    provenance (the demo files' digests)."""
     from interp.activations import ActivationStore
     from sae.io import load_sae, save_sae
     from vla_steer.files import provenance
@@ -502,7 +619,8 @@ def finetune(
         base.require_store_width(store)
         ckpt = Path(checkpoint_dir) if checkpoint_dir is not None else out.with_name(out.name + ".checkpoints")
         result = finetune_encoder(base, store, config, checkpoint_dir=ckpt, resume=resume, quiet=quiet)
-        record = provenance(seed=config.seed, steps=result.steps, history=result.history, **result.provenance)
+        record = provenance(seed=config.seed, steps=result.steps, history=result.history, command=command,
+                            store_provenance=store.attrs.get("provenance"), **result.provenance)
         save_sae(result.sae, out, sparsity=result.sparsity, input_scale=result.input_scale, provenance=record,
-                 model_name=str(store.attrs["model"]), hook_name=str(store.attrs["hook"]))
+                 store=store)
     return result

@@ -191,7 +191,7 @@ def atomic_dir(path: Path | str) -> Iterator[Path]:
 
 def save_sae(sae: SAE, path: Path | str, *, sparsity: torch.Tensor | None = None, input_scale: float | None = None,
              provenance: Mapping[str, Any] | None = None, model_name: str | None = None,
-             hook_name: str | None = None) -> Path:
+             hook_name: str | None = None, store: ActivationStore | None = None) -> Path:
     """Write a SAELens directory atomically (a ``*TrainingSAE`` is saved in inference format).
 
     ``provenance`` lands in ``cfg.json`` metadata under :data:`PROVENANCE_KEY`. ``input_scale``
@@ -199,13 +199,19 @@ def save_sae(sae: SAE, path: Path | str, *, sparsity: torch.Tensor | None = None
     with sae-lens's own ``fold_activation_norm_scaling_factor`` (``W_enc * s``, ``W_dec / s``,
     ``b_dec / s``; ``normalize_activations: "none"``), so ``sae_lens.SAE.load_from_disk`` gives
     an SAE that takes raw inputs and reconstructs in their space; the factor is recorded in the
-    provenance as ``input_scale_folded``. ``sae`` itself is left unchanged (a copy is folded)."""
+    provenance as ``input_scale_folded``. ``sae`` itself is left unchanged (a copy is folded).
+    ``store``: the activation store it was trained on; its model, hook, layer and positions become
+    the metadata's ``model_name``, ``hook_name``, ``hook_layer`` and ``positions`` (the value of
+    ``vla-steer activations --positions``)."""
     import copy
 
     from safetensors.torch import save_file
     from sae_lens import TrainingSAE
 
     meta = sae.cfg.metadata
+    if store is not None:
+        model_name, hook_name = model_name or str(store.attrs["model"]), hook_name or str(store.attrs["hook"])
+        meta["hook_layer"], meta["positions"] = int(store.attrs["layer"]), str(store.attrs["positions"])
     if provenance is not None:
         meta[PROVENANCE_KEY] = json.loads(json.dumps(dict(provenance), default=str))
     if model_name is not None:

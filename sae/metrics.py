@@ -107,13 +107,9 @@ def pca_limit(d: int, rows: int) -> int:
     return max(1, min(int(d), int(rows)))
 
 
-def pca_baseline(store: ActivationStore, ks: Sequence[int], *, max_rows: int | None = None) -> dict[str, Any]:
-    """Fraction of the variance the top-``k`` principal components explain, for each ``k``:
-    what a dense linear code of that many dimensions achieves on the same rows.
-
-    There are at most ``max_k`` = :func:`pca_limit` (the store's width, or its rows if fewer)
-    components: a larger ``k`` is reported at ``max_k`` (keyed by ``max_k``, never by the larger
-    number) and listed in ``clipped`` as ``{requested: max_k}``."""
+def _moments(store: ActivationStore, max_rows: int | None = None) -> tuple[int, np.ndarray, np.ndarray]:
+    """Rows, mean and covariance of (the first ``max_rows`` of) ``store``, streamed in float64 and
+    centred on the first chunk's mean (no catastrophic cancellation on offset residuals)."""
     d = store.d_model
     ref, n = None, 0
     s1, s2 = np.zeros(d), np.zeros((d, d))
@@ -124,14 +120,39 @@ def pca_baseline(store: ActivationStore, ks: Sequence[int], *, max_rows: int | N
         s1 += c.sum(axis=0)
         s2 += c.T @ c
         n += len(x)
-    cov = s2 / n - np.outer(s1 / n, s1 / n)
+    mean_c = s1 / max(n, 1)
+    return n, (0 if ref is None else ref) + mean_c, s2 / max(n, 1) - np.outer(mean_c, mean_c)
+
+
+def pca_baseline(store: ActivationStore, ks: Sequence[int], *, max_rows: int | None = None) -> dict[str, Any]:
+    """Fraction of the variance the top-``k`` principal components explain, for each ``k``:
+    what a dense linear code of that many dimensions achieves on the same rows.
+
+    There are at most ``max_k`` = :func:`pca_limit` (the store's width, or its rows if fewer)
+    components: a larger ``k`` is reported at ``max_k`` (keyed by ``max_k``, never by the larger
+    number) and listed in ``clipped`` as ``{requested: max_k}``."""
+    n, _, cov = _moments(store, max_rows)
     eig = np.clip(np.linalg.eigvalsh(cov)[::-1], 0.0, None)
     cumulative = np.cumsum(eig) / eig.sum()
-    limit = pca_limit(d, n)
+    limit = pca_limit(store.d_model, n)
     effective = {int(k): min(max(int(k), 1), limit) for k in ks}
     return {"rows": n, "max_k": limit,
             "explained_variance": {k: float(cumulative[k - 1]) for k in sorted(set(effective.values()))},
             "clipped": {k: e for k, e in effective.items() if e != k}}
+
+
+def pca_heldout_curve(fit: ActivationStore, score: ActivationStore, *, max_rows: int | None = None) -> list[float]:
+    """Explained variance on ``score`` of PCA fitted on ``fit`` (its mean and top-``k`` components),
+    for every ``k`` = 1..d: entry ``k - 1``. The out-of-sample baseline for an SAE trained on ``fit``
+    and evaluated on ``score`` (``fit`` may be ``score``: then it equals :func:`pca_baseline`)."""
+    _, mean_fit, cov_fit = _moments(fit, max_rows)
+    _, mean_score, cov_score = _moments(score, max_rows)
+    vectors = np.linalg.eigh(cov_fit)[1][:, ::-1]
+    offset = mean_score - mean_fit
+    around_fit = cov_score + np.outer(offset, offset)      # E[(x - mean_fit)(x - mean_fit)^T] on score
+    captured = np.cumsum(np.einsum("dk,de,ek->k", vectors, around_fit, vectors))
+    total = float(np.trace(cov_score))
+    return [float(1.0 - (np.trace(around_fit) - c) / total) for c in captured]
 
 
 def evaluate(sae_dir: Path | str, acts: Path | str, *, out: Path | str | None = None, max_rows: int | None = None,
@@ -291,24 +312,41 @@ def action_fidelity(adapter: VLAAdapter, sae: LoadedSAE, frames: Iterable[Frame]
     ``max_abs_error`` and ``agreement`` (fraction of frames whose action is within ``atol`` in every
     dimension). ``recovered_vs_zero`` / ``recovered_vs_mean`` = ``1 - err_sae / err_ablation``
     (1: the SAE is as good as the real residual; 0: no better than ablating). ``mean`` defaults to
-    the mean residual over these frames' positions."""
-    import torch
+    the mean residual over these frames' positions. :class:`FidelityProbe` scores many SAEs on the
+    same frames, running the policy's reference and ablations once."""
+    return FidelityProbe(adapter, frames, layer, positions, mean=mean, atol=atol).score(sae)
 
-    frames = list(frames)
-    if not frames:
-        from vla_steer.errors import VlaSteerError
 
-        raise VlaSteerError("action_fidelity needs at least one frame (logged observation + instruction)")
-    mean_t = torch.as_tensor(mean, dtype=torch.float32) if mean is not None else residual_mean(adapter, frames, layer, positions)
-    reference = np.stack([np.asarray(adapter.act(f.observation, f.instruction), dtype=np.float64) for f in frames])
-    report: dict[str, Any] = {"frames": len(frames), "layer": layer, "positions": positions, "conditions": {}}
-    for kind in ("sae", "zero", "mean"):
-        replace = _replacement(kind, sae, mean_t)
-        actions = np.stack([act_with_splice(adapter, f, layer, positions, replace) for f in frames])
-        diff = np.abs(actions - reference)
-        report["conditions"][kind] = {"mean_abs_error": float(diff.mean()), "max_abs_error": float(diff.max()),
-                                      "agreement": float((diff <= atol).all(axis=1).mean())}
-    errors = {k: v["mean_abs_error"] for k, v in report["conditions"].items()}
-    for ablation in ("zero", "mean"):
-        report[f"recovered_vs_{ablation}"] = 1.0 - errors["sae"] / errors[ablation] if errors[ablation] else float("nan")
-    return report
+class FidelityProbe:
+    """Action fidelity on fixed frames: the unmodified actions and the zero- and mean-ablation
+    conditions are computed once, at construction; :meth:`score` splices one SAE in."""
+
+    def __init__(self, adapter: VLAAdapter, frames: Iterable[Frame], layer: int, positions: str = "instruction", *,
+                 mean: torch.Tensor | np.ndarray | None = None, atol: float = 1e-6):
+        import torch
+
+        self.adapter, self.frames, self.layer, self.positions, self.atol = adapter, list(frames), layer, positions, atol
+        if not self.frames:
+            from vla_steer.errors import VlaSteerError
+
+            raise VlaSteerError("action_fidelity needs at least one frame (logged observation + instruction)")
+        self.mean = (torch.as_tensor(mean, dtype=torch.float32) if mean is not None
+                     else residual_mean(adapter, self.frames, layer, positions))
+        self.reference = np.stack([np.asarray(adapter.act(f.observation, f.instruction), dtype=np.float64)
+                                   for f in self.frames])
+        self.ablations = {kind: self._condition(_replacement(kind, None, self.mean)) for kind in ("zero", "mean")}
+
+    def _condition(self, replace: Any) -> dict[str, float]:
+        actions = np.stack([act_with_splice(self.adapter, f, self.layer, self.positions, replace) for f in self.frames])
+        diff = np.abs(actions - self.reference)
+        return {"mean_abs_error": float(diff.mean()), "max_abs_error": float(diff.max()),
+                "agreement": float((diff <= self.atol).all(axis=1).mean())}
+
+    def score(self, sae: LoadedSAE) -> dict[str, Any]:
+        conditions = {"sae": self._condition(_replacement("sae", sae, self.mean)), **self.ablations}
+        report: dict[str, Any] = {"frames": len(self.frames), "layer": self.layer, "positions": self.positions,
+                                  "conditions": conditions}
+        errors = {k: v["mean_abs_error"] for k, v in conditions.items()}
+        for ablation in ("zero", "mean"):
+            report[f"recovered_vs_{ablation}"] = 1.0 - errors["sae"] / errors[ablation] if errors[ablation] else float("nan")
+        return report

@@ -1,5 +1,7 @@
-"""The paper's fine-tuning sweep (appendix 8.3): lr x L1 x normalisation, with a results table,
-loss curves and the L0-versus-MSE frontier. Resumable: a point whose ``result.json`` exists is
+"""The paper's fine-tuning sweep (appendix 8.3): lr x L1 x normalisation, widened to fine-tuning
+modes x k (issue 15), with a results table, loss curves, the L0-versus-MSE frontier and the
+four-metric frontier of :mod:`sae.frontier` (L0, explained variance, action fidelity, dead
+fraction, with PCA at k = L0 fitted on the training store). Resumable: a point whose ``result.json`` exists is
 skipped (if it was made from the same base SAE, store and evaluation store, by their digests, and
 the same configuration), and an interrupted point resumes from its checkpoint.
 
@@ -8,7 +10,9 @@ The L1 axis is the base SAE's own sparsity coefficient (:func:`sae.finetune.spar
 JumpReLU (no default grid: L1 values are on another scale, so ``l1s`` must be given), and none for
 TopK-style SAEs (the grid is lr x normalisation; giving ``l1s`` is refused). Point names and the
 loss-curve legends say which it is (``lr0.0001_l13e-05_none``, ``lr0.0001_l00.5_none``,
-``lr0.0001_none``).
+``lr0.0001_none``). TopK / BatchTopK bases have a ``k`` axis instead (``ks``; default the base's k;
+``lr0.001_k32_none``); modes other than ``encoder`` end the name (``lr0.001_k32_none_full``).
+With a :class:`FidelitySpec` every point also gets action fidelity on the same logged frames.
 
 Layout of ``out/``::
 
@@ -34,7 +38,19 @@ from vla_steer.errors import ModelError, UnknownNameError
 LRS = (3e-5, 1e-4, 3e-4)
 L1S = (1e-5, 3e-5, 1e-4)
 COLUMNS = ("name", "lr", "l1", "normalization", "mse", "explained_variance", "cosine", "l0", "dead_fraction",
-           "dense_fraction@0.1", "shrinkage", "final_loss", "pareto")
+           "dense_fraction@0.1", "shrinkage", "final_loss", "pareto", "mode", "k", "recovered_vs_zero",
+           "recovered_vs_mean", "pca_ev@l0")
+
+
+@dataclass(frozen=True)
+class FidelitySpec:
+    """Action fidelity for every sweep point: the policy, logged demos (every ``stride``-th step,
+    at most ``frames`` frames), at the store's layer and positions."""
+
+    model: str
+    demos: str
+    frames: int = 150
+    stride: int = 5
 
 
 @dataclass
@@ -48,35 +64,53 @@ class SweepConfig:
     eval_max_rows: int | None = None
     keep_saes: bool = False
     sparsity_term: str | None = "l1"  # the base's sparsity term (l1, l0; None: none): set by for_base
+    modes: tuple[str, ...] = ("encoder",)
+    ks: tuple[float | None, ...] | None = None   # topk / batchtopk bases; None: the base's k
+    fidelity: FidelitySpec | None = None
 
     def for_base(self, base: Any) -> SweepConfig:
         """This grid with its L1 axis resolved against the base SAE (a :class:`sae.io.LoadedSAE`),
         refusing values the base's architecture would ignore."""
-        from sae.finetune import sparsity_coefficient
+        from sae.finetune import base_training_architecture, sparsity_coefficient
+        from sae.train import K_ARCHITECTURES
 
+        arch = (self.base.architecture if self.base is not None else None) or base_training_architecture(base)
+        if self.ks is not None and arch not in K_ARCHITECTURES:
+            raise ModelError(f"--ks {','.join(f'{k:g}' for k in self.ks if k is not None)}: the number of active "
+                             f"latents of a topk / batchtopk SAE; base SAE {base.path or '(in memory)'} fine-tunes as "
+                             f"{arch}, which would ignore it: leave it out")
         given = [v for v in self.l1s or () if v is not None]
-        resolved = sparsity_coefficient(base, given[0] if given else None, "--l1s")  # raises where there is none
+        resolved = sparsity_coefficient(base, given[0] if given else None, "--l1s", arch)  # raises where there is none
         if resolved.term is None:
-            return replace(self, l1s=(None,), sparsity_term=None)
+            return replace(self, l1s=(None,), sparsity_term=None, ks=self.ks or (None,))
         if not given and self.l1s is None and resolved.term != "l1":
             raise ModelError(f"base SAE {base.path or '(in memory)'} is a {base.architecture} SAE: the sweep's L1 axis "
                              f"sets its {resolved.field} ({resolved.value:g} by default), on another scale than the "
                              f"default L1 grid {', '.join(f'{v:g}' for v in L1S)}; give the values (--l1s)")
-        return replace(self, l1s=self.l1s if self.l1s is not None else L1S, sparsity_term=resolved.term)
+        return replace(self, l1s=self.l1s if self.l1s is not None else L1S, sparsity_term=resolved.term, ks=(None,))
 
     def finetune_configs(self) -> list[tuple[str, Any]]:
-        from sae.finetune import NORMALIZATIONS, FinetuneConfig
+        from sae.finetune import MODES, NORMALIZATIONS, FinetuneConfig
 
         base = self.base or FinetuneConfig(epochs=1)
+        for value, valid, what in ((self.normalizations, NORMALIZATIONS, "normalization"),
+                                   (self.modes, MODES, "fine-tuning mode")):
+            for item in value:
+                if item not in valid:
+                    raise UnknownNameError(what, item, list(valid))
         points = []
-        for norm in self.normalizations:
-            if norm not in NORMALIZATIONS:
-                raise UnknownNameError("normalization", norm, list(NORMALIZATIONS))
-            for lr in self.lrs:
-                for l1 in (self.l1s if self.l1s is not None else L1S):
-                    axis = "" if l1 is None else f"_{self.sparsity_term or 'l1'}{l1:g}"
-                    points.append((f"lr{lr:g}{axis}_{norm}", replace(base, lr=lr, l1_coefficient=l1, normalization=norm)))
+        for mode in self.modes:
+            for norm in self.normalizations:
+                for lr in self.lrs:
+                    for l1 in (self.l1s if self.l1s is not None else L1S):
+                        for k in self.ks or (None,):
+                            points.append((self._name(lr, l1, k, norm, mode), replace(
+                                base, lr=lr, l1_coefficient=l1, normalization=norm, mode=mode, k=k)))
         return points
+
+    def _name(self, lr: float, l1: float | None, k: float | None, norm: str, mode: str) -> str:
+        axis = ("" if l1 is None else f"_{self.sparsity_term or 'l1'}{l1:g}") + ("" if k is None else f"_k{k:g}")
+        return f"lr{lr:g}{axis}_{norm}" + ("" if mode == "encoder" else f"_{mode}")
 
 
 @dataclass
@@ -92,9 +126,11 @@ class SweepResult:
 TRAINING_STORE = "training store (no --eval-acts: in-sample metrics)"
 
 
-def sweep_inputs(sae_dir: Path | str, acts: Path | str, eval_acts: Path | str | None) -> dict[str, Any]:
-    """What every point is made from, by content: the base SAE's weights and cfg digests and the
-    stores' fingerprints (identity, shape, first/last-chunk hash; paths left out, files may move)."""
+def sweep_inputs(sae_dir: Path | str, acts: Path | str, eval_acts: Path | str | None,
+                 fidelity: FidelitySpec | None = None) -> dict[str, Any]:
+    """What every point is made from, by content: the base SAE's weights and cfg digests, the
+    stores' fingerprints (identity, shape, first/last-chunk hash; paths left out, files may move)
+    and, with action fidelity, the policy's weights and the demos' digests and the frame choice."""
     from interp.activations import ActivationStore
     from sae.io import load_sae, sae_provenance
     from vla_steer.files import file_sha256
@@ -111,28 +147,66 @@ def sweep_inputs(sae_dir: Path | str, acts: Path | str, eval_acts: Path | str | 
         finally:
             store.close()
 
-    return {"base_sae": base, "store": fingerprint(acts),
-            "eval_store": "training store" if eval_acts is None else fingerprint(eval_acts)}
+    inputs = {"base_sae": base, "store": fingerprint(acts),
+              "eval_store": "training store" if eval_acts is None else fingerprint(eval_acts)}
+    if fidelity is not None:
+        inputs["fidelity"] = fidelity_inputs(fidelity)
+    return inputs
+
+
+def fidelity_inputs(spec: FidelitySpec) -> dict[str, Any]:
+    """The content behind a :class:`FidelitySpec` (weights digest, demo files' digest, frames, stride)."""
+    from interp.activations import demo_files
+    from interp.models import resolve_model
+    from vla_steer.files import file_sha256, tree_sha256
+
+    model = resolve_model(spec.model)
+    if not model.is_dir():
+        raise ModelError(f"--model {spec.model}: not a model directory; expected the policy the stores were collected from")
+    return {"model_weights_sha256": tree_sha256(model, (".safetensors",), exclude=("golden.safetensors",)),
+            "demos_sha256": [file_sha256(f) for f in demo_files(spec.demos)], "frames": spec.frames,
+            "stride": spec.stride}
+
+
+def fidelity_probe(spec: FidelitySpec, store: Any) -> Any:
+    """A :class:`sae.metrics.FidelityProbe` for ``spec`` at ``store``'s layer and positions."""
+    from itertools import islice
+
+    from interp.activations import demo_frames
+    from interp.adapters.inspect import load_adapter
+    from sae.metrics import FidelityProbe
+
+    frames = islice(demo_frames(spec.demos, stride=spec.stride), spec.frames)
+    return FidelityProbe(load_adapter(spec.model), frames, int(store.attrs["layer"]), str(store.attrs["positions"]))
 
 
 def run_point(name: str, config: Any, sae_dir: Path, store: Any, eval_store: Any, point_dir: Path,
               sweep: SweepConfig, quiet: bool, inputs: dict[str, Any] | None = None,
-              scored_on: str = "held-out store") -> dict[str, Any]:
-    """Fine-tune and evaluate one point; write its ``result.json`` last (the "finished" mark)."""
+              scored_on: str = "held-out store", probe: Any = None) -> dict[str, Any]:
+    """Fine-tune and evaluate one point (with ``probe``, a :class:`sae.metrics.FidelityProbe`,
+    also its action fidelity); write its ``result.json`` last (the "finished" mark). What is scored
+    is the SAE as saved and read back (a BatchTopK SAE as the JumpReLU SAE sae-lens saves it as,
+    not its batch-level training activation); it is kept in ``<point>/sae`` with ``keep_saes``."""
+    import shutil
+
     from sae.finetune import finetune_encoder
-    from sae.io import LoadedSAE, load_sae, save_sae
+    from sae.io import load_sae, save_sae
     from sae.metrics import evaluate_sae
     from vla_steer.files import write_json_atomic
 
     base = load_sae(sae_dir, training=True)
     result = finetune_encoder(base, store, config, checkpoint_dir=point_dir / "checkpoints", quiet=quiet)
-    trained = LoadedSAE(result.sae, None, result.input_scale)
+    saved = save_sae(result.sae, point_dir / "sae", sparsity=result.sparsity, input_scale=result.input_scale,
+                     provenance=result.provenance, store=store)
+    trained = load_sae(saved)
     metrics = evaluate_sae(trained, eval_store, max_rows=sweep.eval_max_rows)
-    if sweep.keep_saes:
-        save_sae(result.sae, point_dir / "sae", sparsity=result.sparsity, input_scale=result.input_scale,
-                 provenance=result.provenance)
+    fidelity = probe.score(trained) if probe is not None else None
+    if not sweep.keep_saes:
+        shutil.rmtree(saved)
     record = {"name": name, "config": asdict(config), "inputs": inputs, "scored_on": scored_on, "metrics": metrics,
-              "history": result.history, "sparsity_coefficient": result.provenance.get("sparsity_coefficient")}
+              "history": result.history, "sparsity_coefficient": result.provenance.get("sparsity_coefficient"),
+              "architecture": result.provenance.get("architecture"), "k": result.provenance.get("k"),
+              "action_fidelity": fidelity}
     write_json_atomic(point_dir / "result.json", record)
     return record
 
@@ -170,7 +244,7 @@ def run_sweep(sae_dir: Path | str, acts: Path | str, out: Path | str, config: Sw
     from vla_steer.files import write_json_atomic
 
     out, sae_dir = Path(out), Path(sae_dir)
-    inputs = sweep_inputs(sae_dir, acts, eval_acts)   # also validates the base SAE, before any point starts
+    inputs = sweep_inputs(sae_dir, acts, eval_acts, config.fidelity)   # also validates the base SAE first
     config = config.for_base(load_sae(sae_dir, training=True))  # the L1 axis, for the base's architecture
     scored_on = TRAINING_STORE if eval_acts is None else f"held-out store {eval_acts}"
     done, pending = {}, []
@@ -198,12 +272,26 @@ def run_sweep(sae_dir: Path | str, acts: Path | str, out: Path | str, config: Sw
         bar.close()
         _close_sweep_worker()          # a one-worker run opened the stores in this process
     records = [done[name] for name, _ in config.finetune_configs()]
-    rows = table_rows(records)
+    pca = _pca_curve(acts, eval_acts)
+    rows = table_rows(records, pca)
     files = write_tables(rows, out)
     files.update(write_figures(records, rows, out))
     files["sweep"] = write_json_atomic(out / "sweep.json", {"inputs": inputs, "scored_on": scored_on,
-                                                            "points": [name for name, _ in config.finetune_configs()]})
+                                                            "points": [name for name, _ in config.finetune_configs()],
+                                                            "pca_explained_variance": pca})
+    from sae.frontier import frontier_rows, write_frontier
+
+    files.update(write_frontier(frontier_rows([out]), out))
     return SweepResult(rows, [name for name, _ in pending], skipped, files, scored_on)
+
+
+def _pca_curve(acts: Path | str, eval_acts: Path | str | None) -> list[float]:
+    """PCA fitted on the training store, scored on the evaluation store, for k = 1..d."""
+    from interp.activations import ActivationStore
+    from sae.metrics import pca_heldout_curve
+
+    with ActivationStore(acts) as fit, ActivationStore(eval_acts or acts) as score:
+        return pca_heldout_curve(fit, score)
 
 
 _SWEEP_WORKER: dict[str, Any] = {}
@@ -216,6 +304,8 @@ def _init_sweep_worker(sae_dir: str, acts: str, eval_acts: str, out: str, config
 
     _SWEEP_WORKER.update(sae_dir=Path(sae_dir), store=ActivationStore(acts), eval_store=ActivationStore(eval_acts),
                          out=Path(out), config=config, quiet=quiet, inputs=inputs, scored_on=scored_on)
+    if config.fidelity is not None:
+        _SWEEP_WORKER["probe"] = fidelity_probe(config.fidelity, _SWEEP_WORKER["store"])
 
 
 def _close_sweep_worker() -> None:
@@ -229,7 +319,7 @@ def _run_sweep_point(item: tuple[str, Any]) -> dict[str, Any]:
     name, point = item
     w = _SWEEP_WORKER
     return run_point(name, point, w["sae_dir"], w["store"], w["eval_store"], w["out"] / "points" / name,
-                     w["config"], w["quiet"], w.get("inputs"), w.get("scored_on", "held-out store"))
+                     w["config"], w["quiet"], w.get("inputs"), w.get("scored_on", "held-out store"), w.get("probe"))
 
 
 # --------------------------------------------------------------------------------------------
@@ -240,17 +330,30 @@ def pareto_front(points: list[tuple[float, float]]) -> list[bool]:
     return [not any(o[0] <= p[0] and o[1] <= p[1] and o != p for o in points) for p in points]
 
 
-def table_rows(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def table_rows(records: list[dict[str, Any]], pca: list[float] | None = None) -> list[dict[str, Any]]:
+    """One row per point; ``pca``: explained variance of PCA with k = 1..d components (entry k - 1),
+    read at k = round(L0)."""
     rows = []
     for r in records:
         m, c = r["metrics"], r["config"]
         final = r["history"][-1]["loss"] if r["history"] else float("nan")
+        fidelity = r.get("action_fidelity") or {}
         rows.append({"name": r["name"], "lr": c["lr"], "l1": c["l1_coefficient"], "normalization": c["normalization"],
-                     **{k: m.get(k, float("nan")) for k in COLUMNS[4:11]}, "final_loss": final})
+                     **{k: m.get(k, float("nan")) for k in COLUMNS[4:11]}, "final_loss": final,
+                     "mode": c.get("mode", "encoder"), "k": r.get("k", c.get("k")),
+                     "recovered_vs_zero": fidelity.get("recovered_vs_zero"),
+                     "recovered_vs_mean": fidelity.get("recovered_vs_mean"), "pca_ev@l0": pca_at(pca, m["l0"])})
     front = pareto_front([(row["l0"], row["mse"]) for row in rows])
     for row, on in zip(rows, front):
         row["pareto"] = on
     return rows
+
+
+def pca_at(curve: list[float] | None, l0: float) -> float | None:
+    """The PCA curve at k = round(L0), clipped to 1..len(curve) (None without a curve)."""
+    if not curve:
+        return None
+    return curve[min(max(round(l0), 1), len(curve)) - 1]
 
 
 def _fmt(value: Any) -> str:

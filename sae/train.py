@@ -1,7 +1,9 @@
 """Stage 1: train an SAE on a base language model's residuals with sae-lens's own trainer.
 
-This plays the part of the SAELens Gemma-2B SAE for the embedded model. The SAE is a
-``StandardTrainingSAE`` (ReLU + L1) or a ``TopKTrainingSAE``; ``sae_lens.SAETrainer`` trains it
+This plays the part of the SAELens Gemma-2B SAE for the embedded model. The SAE is one of
+sae-lens's training classes (:data:`ARCHITECTURES`: ``StandardTrainingSAE`` (ReLU + L1),
+``TopKTrainingSAE``, ``BatchTopKTrainingSAE`` (saved, as sae-lens saves it, as a JumpReLU SAE with
+the learnt threshold) or ``JumpReLUTrainingSAE``); ``sae_lens.SAETrainer`` trains it
 from an :class:`~interp.activations.ActivationStore` stream (shuffled, out of core). Two things
 differ from sae-lens's defaults, both for non-LLM-sized data: ``b_dec`` starts at the data mean
 (v6 starts it at zero, which leaves features dead on offset activations), and the
@@ -16,22 +18,25 @@ from typing import Any
 
 from vla_steer.errors import ModelError, UnknownNameError
 
-ARCHITECTURES = ("standard", "topk")
+ARCHITECTURES = ("standard", "topk", "batchtopk", "jumprelu")
+#: Architectures whose sparsity is set by ``k`` (active latents per token, or per token on average).
+K_ARCHITECTURES = ("topk", "batchtopk")
 STAGE1_NORMALIZATIONS = ("expected_average", "none")
 
 
 @dataclass
 class PretrainConfig:
-    """Stage-1 hyperparameters. ``l1_coefficient`` applies to ``standard`` only (default
-    :data:`DEFAULT_L1`), ``k`` to ``topk`` only (default :data:`DEFAULT_K`): giving one for the
-    other architecture is refused, not ignored. ``normalization`` ``expected_average`` scales
-    inputs to norm sqrt(d_in) while training."""
+    """Stage-1 hyperparameters. ``l1_coefficient`` is the architecture's sparsity coefficient:
+    ``l1_coefficient`` of ``standard`` (default :data:`DEFAULT_L1`), ``l0_coefficient`` of
+    ``jumprelu`` (default :data:`DEFAULT_L0`); ``k`` applies to ``topk`` / ``batchtopk`` only
+    (default :data:`DEFAULT_K`): giving one for an architecture without it is refused, not
+    ignored. ``normalization`` ``expected_average`` scales inputs to norm sqrt(d_in) while training."""
 
     d_sae: int = 1024
     architecture: str = "standard"
     l1_coefficient: float | None = None
     l1_warm_up_fraction: float = 0.05
-    k: int | None = None
+    k: float | None = None
     lr: float = 3e-4
     batch_size: int = 256
     epochs: int = 10
@@ -46,15 +51,26 @@ class PretrainConfig:
             raise UnknownNameError("stage-1 architecture", self.architecture, ARCHITECTURES)
         if self.normalization not in STAGE1_NORMALIZATIONS:
             raise UnknownNameError("stage-1 normalization", self.normalization, STAGE1_NORMALIZATIONS)
-        if self.architecture == "topk" and self.l1_coefficient is not None:
-            raise ModelError(f"stage-1 topk SAEs have no L1 coefficient (k sets their sparsity), so l1_coefficient / "
-                             f"--l1 {self.l1_coefficient:g} would be ignored; leave it out or use --architecture standard")
-        if self.architecture != "topk" and self.k is not None:
-            raise ModelError(f"k / --k {self.k} is the number of active latents of a topk SAE; a {self.architecture} "
-                             "SAE would ignore it: leave it out or use --architecture topk")
+        check_sparsity_options(self.architecture, self.k, self.l1_coefficient, "stage-1")
+
+
+def check_sparsity_options(architecture: str, k: float | None, coefficient: float | None, what: str) -> None:
+    """Refuse ``k`` for an architecture without one, and a sparsity coefficient for a k-architecture
+    (one line naming the option and what the architecture takes instead)."""
+    if architecture in K_ARCHITECTURES and coefficient is not None:
+        raise ModelError(f"{what} {architecture} SAEs have no L1 coefficient (nor an L0 one: k sets their sparsity), so "
+                         f"l1_coefficient / --l1 {coefficient:g} would be ignored; leave it out or use --architecture "
+                         "standard / jumprelu")
+    if architecture not in K_ARCHITECTURES and k is not None:
+        raise ModelError(f"k / --k {k:g} is the number of active latents of a topk / batchtopk SAE; a "
+                         f"{architecture} SAE would ignore it: leave it out or use --architecture topk / batchtopk")
+    if k is not None and not k > 0:
+        raise ModelError(f"k / --k is {k:g}; expected a positive number of active latents")
 
 
 DEFAULT_L1 = 5.0
+#: Stage-1 ``l0_coefficient`` of a JumpReLU SAE (its L0 term, per token, against the summed MSE).
+DEFAULT_L0 = 0.5
 DEFAULT_K = 32
 
 
@@ -64,19 +80,38 @@ def resolve_device(device: str | None) -> str:
     return device or ("cuda" if torch.cuda.is_available() else "cpu")
 
 
-def build_training_sae(d_in: int, config: PretrainConfig, total_steps: int, device: str) -> Any:
-    """A fresh sae-lens training SAE of the configured architecture."""
+def new_training_sae(architecture: str, d_in: int, d_sae: int, device: str, normalize_activations: str = "none", *,
+                     k: float | None = None, coefficient: float | None = None, warm_up_steps: int = 0) -> Any:
+    """A fresh, sae-lens-initialised training SAE (its own class and config) of ``architecture``:
+    ``k`` for topk / batchtopk, ``coefficient`` the sparsity coefficient of standard (L1) or
+    jumprelu (L0); None: :data:`DEFAULT_K` / :data:`DEFAULT_L1` / :data:`DEFAULT_L0`."""
     import sae_lens
 
-    norm = "expected_average_only_in" if config.normalization == "expected_average" else "none"
-    common = dict(d_in=d_in, d_sae=config.d_sae, device=device, normalize_activations=norm)
-    if config.architecture == "topk":
-        k = DEFAULT_K if config.k is None else config.k
-        return sae_lens.TopKTrainingSAE(sae_lens.TopKTrainingSAEConfig(k=k, **common))
-    warm = int(config.l1_warm_up_fraction * total_steps)
-    l1 = DEFAULT_L1 if config.l1_coefficient is None else config.l1_coefficient
+    if architecture not in ARCHITECTURES:
+        raise UnknownNameError("architecture", architecture, ARCHITECTURES)
+    check_sparsity_options(architecture, k, coefficient, "the")
+    common = dict(d_in=d_in, d_sae=d_sae, device=device, normalize_activations=normalize_activations)
+    if architecture == "topk":
+        k_int = DEFAULT_K if k is None else int(k)
+        if k_int != k and k is not None:
+            raise ModelError(f"k / --k is {k:g}; a topk SAE keeps a whole number of latents per token")
+        return sae_lens.TopKTrainingSAE(sae_lens.TopKTrainingSAEConfig(k=k_int, **common))
+    if architecture == "batchtopk":
+        return sae_lens.BatchTopKTrainingSAE(sae_lens.BatchTopKTrainingSAEConfig(
+            k=float(DEFAULT_K if k is None else k), **common))
+    if architecture == "jumprelu":
+        return sae_lens.JumpReLUTrainingSAE(sae_lens.JumpReLUTrainingSAEConfig(
+            l0_coefficient=DEFAULT_L0 if coefficient is None else coefficient, l0_warm_up_steps=warm_up_steps, **common))
     return sae_lens.StandardTrainingSAE(sae_lens.StandardTrainingSAEConfig(
-        l1_coefficient=l1, l1_warm_up_steps=warm, **common))
+        l1_coefficient=DEFAULT_L1 if coefficient is None else coefficient, l1_warm_up_steps=warm_up_steps, **common))
+
+
+def build_training_sae(d_in: int, config: PretrainConfig, total_steps: int, device: str) -> Any:
+    """A fresh sae-lens training SAE of the configured architecture."""
+    norm = "expected_average_only_in" if config.normalization == "expected_average" else "none"
+    return new_training_sae(config.architecture, d_in, config.d_sae, device, norm, k=config.k,
+                            coefficient=config.l1_coefficient,
+                            warm_up_steps=int(config.l1_warm_up_fraction * total_steps))
 
 
 def pretrain(acts: Path | str, out: Path | str, config: PretrainConfig = PretrainConfig()) -> Path:
@@ -113,8 +148,7 @@ def pretrain(acts: Path | str, out: Path | str, config: PretrainConfig = Pretrai
         trained = trainer.fit()
         record = provenance(stage="pretrain", config=asdict(config), store=store.fingerprint(),
                             input_scale_folded=float(scale), steps=steps)
-        saved = save_sae(trained, out, sparsity=trainer.log_feature_sparsity, provenance=record,
-                         model_name=str(store.attrs["model"]), hook_name=str(store.attrs["hook"]))
+        saved = save_sae(trained, out, sparsity=trainer.log_feature_sparsity, provenance=record, store=store)
         write_training_metrics(saved, store)
         return saved
 

@@ -99,10 +99,24 @@ def inspect_command(
                                                         "sample and exit 2."),
     write_golden: bool = typer.Option(False, "--write-golden", help="(Re)write the golden outputs from what this "
                                                                     "environment computes: only in a trusted install."),
+    sanity: bool = typer.Option(False, "--sanity", help="Check the model computes what the toolkit assumes: actions "
+                                                        "differ for black vs white frames and for two instructions, "
+                                                        "cached decode equals uncached, hooks see prefill / decode, "
+                                                        "value-vector shapes; names each failed check, exit 2."),
 ) -> None:
     """Print a model's layers, widths, vocabulary, action tokens and resolved module paths."""
     from interp.adapters.inspect import inspect_model
 
+    if sanity:
+        from interp.adapters.inspect import load_adapter
+        from interp.adapters.sanity import run_sanity
+        from vla_steer.errors import ModelError
+
+        report = run_sanity(load_adapter(model), str(model))
+        typer.echo(report.text())
+        if report.failed:
+            raise ModelError(f"{model} fails the sanity checks: {', '.join(report.failed)} (details above)")
+        return
     if verify or write_golden:
         from interp.models.golden import verify_model_dir, write_model_dir_golden
 
@@ -285,9 +299,12 @@ def evaluate_command(
     overwrite: bool = typer.Option(False, "--overwrite", help="Delete the run in --out and start over (a resume "
                                                               "must match its config.json: model, weights, settings)."),
     batch: int = typer.Option(1, "--batch", min=1, help="Episodes run in lockstep, one batched policy call per step."),
+    steer: Optional[Path] = typer.Option(None, "--steer", help="Steering spec (YAML: type, direction file, layer, "
+                                                               "positions, phase, alpha) applied in every episode, "
+                                                               "e.g. steering/presets/tiny-vla-default/faster.yaml."),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
-    """Run seeded closed-loop episodes of a policy; resumable (finished episodes are kept)."""
+    """Run seeded closed-loop episodes of a policy (optionally steered); resumable (finished episodes are kept)."""
     from rollouts.runner import EvalConfig, evaluate
 
     from rollouts.experiment import load_policy
@@ -300,14 +317,119 @@ def evaluate_command(
         from interp.models import resolve_model
 
         model = str(resolve_model(model))            # a shipped checkpoint's name works from any directory
+    if steer is not None:
+        from rollouts.spec import load_steer_spec
+
+        load_steer_spec(steer)                       # its own errors first, before the model loads
+        if model in ("random", "expert"):
+            raise VlaSteerError(f"--steer {steer}: steers a model's internals; --model {model!r} has none")
     # load_policy recomputes a saved model's golden outputs (ModelError, exit 2) before any episode starts
-    summary = evaluate(load_policy(model, seed), config, out, quiet=quiet, model=model, overwrite=overwrite,
-                       batch=batch)
+    policy = load_policy(model, seed)
+    intervention = identity = None
+    if steer is not None:
+        from steering.interventions import load_steer_intervention
+
+        intervention, identity = load_steer_intervention(steer, policy, model)
+    summary = evaluate(policy, config, out, quiet=quiet, model=model, overwrite=overwrite, batch=batch,
+                       intervention=intervention, intervention_identity=identity)
     low, high = summary["success_ci95"]
     typer.echo(f"{task} {style or 'default'}: success {summary['successes']}/{summary['episodes'] - summary['errors']}"
                f" = {summary['success_rate']:.0%} (95% CI {low:.0%}-{high:.0%}), errors {summary['errors']}, "
                f"displacement/step {summary['displacement_per_step'] * 1000:.2f} mm, "
                f"mean length {summary['length']:.0f} -> {out}/summary.json")
+
+
+@app.command("site-vectors")
+def site_vectors_command(
+    model: str = typer.Argument(..., help="Model directory or shipped name."),
+    a: list[Path] = typer.Option(..., "--a", help="Demo file(s) of side A, the concept (e.g. the quickly demos); "
+                                                  "repeatable."),
+    b: list[Path] = typer.Option(..., "--b", help="Demo file(s) of side B (e.g. the default-style demos)."),
+    concept: str = typer.Option(..., "--concept", help="Name of the direction, e.g. 'faster'."),
+    layer: int = typer.Option(..., "--layer", min=0, help="Residual stream after this block."),
+    out: Path = typer.Option(..., "--out", help="vectors .safetensors file."),
+    positions: str = typer.Option("state", "--positions", help="instruction | image | state | action | all | last."),
+    phase: str = typer.Option("prefill", "--phase", help="prefill (the prompt pass) or every_step (the whole decode: "
+                                                         "needed for action positions)."),
+    stride: int = typer.Option(1, "--stride", min=1, help="Every N-th frame of each demo."),
+    quiet: bool = typer.Option(False, "--quiet"),
+) -> None:
+    """Steering directions at one site (layer x positions x phase) from two sets of whole demos: mean difference and
+    PCA of A vs B, e.g. quickly vs default demos of the same tasks (no segmentation: a style contrast)."""
+    from interp.adapters.inspect import load_adapter
+    from interp.hooks import NAMED_POSITIONS, PHASES
+    from interp.models import resolve_model
+    from steering.vectors import compute_vectors, demo_manifest, save_vectors
+    from vla_steer.files import provenance
+
+    if positions not in NAMED_POSITIONS or phase not in PHASES:
+        raise VlaSteerError(f"--positions {positions!r} / --phase {phase!r}: expected one of "
+                            f"{', '.join(NAMED_POSITIONS)} / {', '.join(PHASES)}")
+    manifest = demo_manifest(a, b, concept, f"not-{concept}")
+    path = resolve_model(model)
+    adapter = load_adapter(path)
+    if layer >= adapter.n_layers:
+        raise VlaSteerError(f"--layer {layer}: {model} has layers 0..{adapter.n_layers - 1}")
+    from tqdm import tqdm
+
+    from rollouts.runner import model_identity
+
+    with tqdm(desc=f"site-vectors {concept} L{layer} {positions}", unit="frame", disable=quiet) as bar:
+        def tick(done: int, total: int) -> None:
+            bar.total = total
+            bar.update(done - bar.n)
+
+        vectors = compute_vectors(adapter, manifest, concept, layer, positions=positions, stride=stride,
+                                  progress=tick, phase=phase)
+    vectors.metadata.update({"model": model, "weights_sha256": model_identity(path)["weights_sha256"],
+                             "d_model": int(adapter.d_model), "n_layers": int(adapter.n_layers)})
+    save_vectors(vectors, out, provenance([*a, *b], model=model, layer=layer, positions=positions, phase=phase,
+                                          stride=stride, command=_command_line()))
+    typer.echo(f"{concept}: L{layer} {positions} ({phase}), |mean difference| "
+               f"{float((vectors.methods['residual'].direction ** 2).sum() ** 0.5):.3f} -> {out}")
+
+
+def _command_line() -> str:
+    import shlex
+
+    return shlex.join(["vla-steer", *sys.argv[1:]])
+
+
+@app.command("steer-spec")
+def steer_spec_command(
+    vectors: Path = typer.Option(..., "--vectors", help="Direction file (vla-steer site-vectors / vectors / probe)."),
+    out: Path = typer.Option(..., "--out", help="Steering spec YAML to write (the vectors path is stored relative "
+                                                "to it)."),
+    model: str = typer.Option(..., "--model", help="The model the direction belongs to (its digest is recorded)."),
+    method: str = typer.Option("residual", "--method", help="Method in the vectors file."),
+    positions: Optional[str] = typer.Option(None, "--positions", help="Default: the positions the file was made at."),
+    phase: str = typer.Option("every_step", "--phase"),
+    alpha: Optional[float] = typer.Option(None, "--alpha", help="The scale; or choose it with --tuning."),
+    tuning: Optional[Path] = typer.Option(None, "--tuning", help="Experiment run of an alpha sweep of this direction "
+                                                                 "(condition --condition): pick the alpha there."),
+    condition: Optional[str] = typer.Option(None, "--condition", help="With --tuning: the swept condition's name."),
+    metric: str = typer.Option("displacement_per_step", "--metric", help="With --tuning: displacement_per_step or "
+                                                                         "peak_height."),
+    goal: float = typer.Option(0.4, "--goal", help="With --tuning: the wanted change vs unsteered: relative for "
+                                                   "displacement (0.4 = +40 %, -0.3 = -30 %), metres for peak_height."),
+    min_success: float = typer.Option(0.8, "--min-success", help="With --tuning: success kept, as a share of "
+                                                                 "unsteered's."),
+) -> None:
+    """Write a steering spec file for a direction; with --tuning, alpha is read off the sweep: of the alphas that
+    keep --min-success and reach --goal, the one keeping the most success (none reaching it: the closest)."""
+    from steering.steer_specs import choose_alpha, write_steer_spec
+
+    if (alpha is None) == (tuning is None):
+        raise VlaSteerError("give exactly one of --alpha or --tuning (with --condition)")
+    choice = None
+    if tuning is not None:
+        if condition is None:
+            raise VlaSteerError("--tuning needs --condition, the name of the swept condition in that run")
+        choice = choose_alpha(tuning, condition, metric, goal, min_success)
+        alpha = choice["alpha"]
+    path = write_steer_spec(out, vectors, model, alpha, method=method, positions=positions, phase=phase,
+                            command=_command_line(), choice=choice)
+    typer.echo(f"alpha {alpha:g}" + (f" ({choice['reason']})" if choice else "") + f" -> {path}")
 
 
 experiment_app = typer.Typer(help="Steering experiments: conditions x tasks x paired seeds.", no_args_is_help=True)
@@ -476,7 +598,8 @@ def activations_command(
                f"frames, {result.skipped_frames} frames already stored)")
 
 
-sae_app = typer.Typer(help="SAELens-format sparse autoencoders: pretrain, finetune, eval, sweep.", no_args_is_help=True)
+sae_app = typer.Typer(help="SAELens-format sparse autoencoders: pretrain, finetune, eval, sweep, frontier.",
+                      no_args_is_help=True)
 app.add_typer(sae_app, name="sae")
 
 
@@ -485,9 +608,12 @@ def sae_pretrain_command(
     acts: Path = typer.Option(..., "--acts", help="Activation store of the base LM."),
     out: Path = typer.Option(..., "--out", help="SAELens directory to write."),
     d_sae: int = typer.Option(1024, "--d-sae", min=1),
-    architecture: str = typer.Option("standard", "--architecture", help="standard (ReLU + L1) | topk."),
-    k: Optional[int] = typer.Option(None, "--k", min=1, help="Active latents (topk only; default 32)."),
-    l1: Optional[float] = typer.Option(None, "--l1", help="L1 coefficient (standard only; default 5)."),
+    architecture: str = typer.Option("standard", "--architecture",
+                                     help="standard (ReLU + L1) | topk | batchtopk | jumprelu (sae-lens classes)."),
+    k: Optional[float] = typer.Option(None, "--k", min=1, help="Active latents per token (topk, whole) or on average "
+                                                               "(batchtopk); default 32."),
+    l1: Optional[float] = typer.Option(None, "--l1", help="Sparsity coefficient: l1_coefficient (standard; default 5) "
+                                                          "or l0_coefficient (jumprelu; default 0.5)."),
     lr: float = typer.Option(3e-4, "--lr"),
     batch_size: int = typer.Option(256, "--batch-size", min=1),
     epochs: int = typer.Option(10, "--epochs", min=1),
@@ -508,11 +634,23 @@ def sae_pretrain_command(
 
 
 def _finetune_config(lr: float, batch_size: int, l1: Optional[float], normalization: str, epochs: int, seed: int,
-                     amp: Optional[bool], device: Optional[str], checkpoint_every: int) -> object:
+                     amp: Optional[bool], device: Optional[str], checkpoint_every: int, mode: str = "encoder",
+                     architecture: Optional[str] = None, k: Optional[float] = None,
+                     dead_feature_window: int = 1000) -> object:
     from sae.finetune import FinetuneConfig
 
     return FinetuneConfig(lr=lr, batch_size=batch_size, l1_coefficient=l1, normalization=normalization,
-                          epochs=epochs, seed=seed, amp=amp, device=device, checkpoint_every=checkpoint_every)
+                          epochs=epochs, seed=seed, amp=amp, device=device, checkpoint_every=checkpoint_every,
+                          mode=mode, architecture=architecture, k=k, dead_feature_window=dead_feature_window)
+
+
+def _dead_window_option() -> object:
+    return typer.Option(1000, "--dead-feature-window", min=1, help="Steps without firing after which a latent counts "
+                        "as dead for sae-lens's auxiliary losses (TopK's AuxK, JumpReLU's pre-act loss).")
+
+
+MODE_HELP = ("encoder (W_dec, b_dec frozen: the paper's) | encoder_bdec (W_dec frozen) | full (all trained, from the "
+             "base) | scratch (a fresh SAE of the base's width).")
 
 
 @sae_app.command("finetune")
@@ -532,13 +670,23 @@ def sae_finetune_command(
     device: Optional[str] = typer.Option(None, "--device"),
     checkpoint_every: int = typer.Option(1000, "--checkpoint-every", min=0, help="Steps (0: epoch ends only)."),
     resume: bool = typer.Option(True, "--resume/--no-resume", help="Continue from OUT.checkpoints if present."),
+    mode: str = typer.Option("encoder", "--mode", help=MODE_HELP),
+    architecture: Optional[str] = typer.Option(None, "--architecture", help="standard | topk | batchtopk | jumprelu "
+                                               "(default: the one the base was trained as)."),
+    k: Optional[float] = typer.Option(None, "--k", min=1, help="Active latents (topk / batchtopk; default the base's)."),
+    dead_feature_window: int = _dead_window_option(),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
-    """Stage 2: fine-tune only the encoder (decoder frozen) on the VLA's residuals."""
+    """Stage 2: fine-tune on the VLA's residuals (default: only the encoder, decoder frozen)."""
     from sae.finetune import finetune
 
-    config = _finetune_config(lr, batch_size, l1, normalization, epochs, seed, amp, device, checkpoint_every)
-    result = finetune(sae, acts, out, config, resume=resume, quiet=quiet)
+    config = _finetune_config(lr, batch_size, l1, normalization, epochs, seed, amp, device, checkpoint_every, mode,
+                              architecture, k, dead_feature_window)
+    import shlex
+    import sys
+
+    result = finetune(sae, acts, out, config, resume=resume, quiet=quiet,
+                      command=shlex.join(["vla-steer", *sys.argv[1:]]))
     last = result.history[-1] if result.history else {}
     sparsity = result.provenance.get("sparsity_coefficient") or {}
     used = f"{sparsity['field']} {sparsity['value']:g}" if sparsity.get("field") else "no sparsity coefficient"
@@ -588,13 +736,22 @@ def sae_sweep_command(
     eval_acts: Optional[Path] = typer.Option(None, "--eval-acts", help="Held-out store for the metrics."),
     eval_max_rows: Optional[int] = typer.Option(None, "--eval-max-rows", min=1),
     keep_saes: bool = typer.Option(False, "--keep-saes", help="Also save every point's SAE."),
+    modes: str = typer.Option("encoder", "--modes", help="Comma-separated fine-tuning modes: " + MODE_HELP),
+    ks: Optional[str] = typer.Option(None, "--ks", help="k axis of a topk / batchtopk base (default: the base's k)."),
+    model: Optional[Path] = typer.Option(None, "--model", help="Policy: also score every point's action fidelity "
+                                                               "(with --demos)."),
+    demos: Optional[Path] = typer.Option(None, "--demos", help="Logged frames for action fidelity (held-out episodes)."),
+    frames: int = typer.Option(150, "--frames", min=1, help="Action fidelity: at most this many frames."),
+    stride: int = typer.Option(5, "--stride", min=1, help="Action fidelity: every N-th logged step."),
+    dead_feature_window: int = _dead_window_option(),
     workers: int = typer.Option(1, "--workers", min=1),
     executor: str = typer.Option("local", "--executor", help="local (process pool) or ray."),
     address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address ('auto' or host:port)."),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
-    """The paper's sweep: lr x L1 x normalisation; CSV + markdown table, loss curves, L0-MSE frontier."""
-    from sae.sweep import SweepConfig, run_sweep
+    """The paper's sweep: lr x L1 (or k) x normalisation x mode; CSV + markdown tables, loss curves, the L0-MSE
+    frontier and the L0 / explained variance / action fidelity / dead fraction frontier (with PCA at k = L0)."""
+    from sae.sweep import FidelitySpec, SweepConfig, run_sweep
 
     def floats(text: str) -> tuple[float, ...]:
         try:
@@ -602,17 +759,38 @@ def sae_sweep_command(
         except ValueError:
             raise VlaSteerError(f"expected comma-separated numbers, got {text!r}") from None
 
-    base = _finetune_config(1e-4, batch_size, None, "none", epochs, seed, None, None, 0)
+    if (model is None) != (demos is None):
+        raise VlaSteerError("action fidelity needs both --model and --demos")
+    base = _finetune_config(1e-4, batch_size, None, "none", epochs, seed, None, None, 0,
+                            dead_feature_window=dead_feature_window)
     grid_l1s = None if l1s is None else floats(l1s)   # None: the base architecture's default axis
+    fidelity = None if model is None else FidelitySpec(str(model), str(demos), frames, stride)
     config = SweepConfig(floats(lrs), grid_l1s, tuple(n.strip() for n in norms.split(",")), base,
-                         eval_max_rows, keep_saes)
+                         eval_max_rows, keep_saes, modes=tuple(m.strip() for m in modes.split(",")),
+                         ks=None if ks is None else floats(ks), fidelity=fidelity)
     if eval_acts is None:
         typer.echo(f"warning: no --eval-acts: every point is scored on its training store {acts} (in-sample "
                    "metrics; pass a held-out store to compare points fairly)", err=True)
     result = run_sweep(sae, acts, out, config, eval_acts=eval_acts, quiet=quiet, executor=executor,
                        workers=workers, address=address)
     typer.echo(f"{len(result.ran)} points run, {len(result.skipped)} already done, scored on the "
-               f"{result.scored_on} -> {result.files['markdown']}")
+               f"{result.scored_on} -> {result.files['markdown']}, {result.files['frontier_md']}")
+
+
+@sae_app.command("frontier")
+def sae_frontier_command(
+    sweeps: list[Path] = typer.Argument(..., help="Finished `vla-steer sae sweep` directories (one per base SAE)."),
+    out: Path = typer.Option(..., "--out", help="Directory for frontier.csv / .md / .png."),
+) -> None:
+    """One frontier over sweeps: L0, explained variance, action fidelity, dead fraction, PCA at k = L0; marks the
+    points meeting issue 15's goal (L0 <= 32, EV >= 0.90, >= 90 % of the mean-ablation gap, <= 10 % dead, > PCA-32)."""
+    from sae.frontier import frontier_rows, write_frontier
+
+    rows = frontier_rows(sweeps)
+    files = write_frontier(rows, out)
+    met = [f"{r['sweep']}/{r['name']}" for r in rows if r["goal"]]
+    typer.echo(f"{len(rows)} points, {len(met)} meet the goal{': ' + ', '.join(met) if met else ''} -> "
+               f"{files['frontier_md']}")
 
 
 @app.command("value-vectors")
@@ -746,6 +924,119 @@ def probe_steer_command(
         report = probe_steer(adapter, list(zip(labels, loaded)), demos, out, config, progress=bar.update)
     typer.echo(format_probe_table(report))
     typer.echo(f"wrote {out}/probe.json and {out}/probe.txt")
+
+
+def _split_option(value: str, what: str) -> list[str]:
+    items = [item.strip() for item in value.split(",") if item.strip()]
+    if not items:
+        raise VlaSteerError(f"{what} {value!r}: expected a comma-separated list")
+    return items
+
+
+def _layers_option(value: Optional[str]) -> Optional[list[int]]:
+    if value is None:
+        return None
+    try:
+        return [int(item) for item in _split_option(value, "--layers")]
+    except ValueError:
+        raise VlaSteerError(f"--layers {value!r}: expected comma-separated layer numbers, e.g. 0,2") from None
+
+
+@app.command("patch")
+def patch_command(
+    model: Path = typer.Argument(..., help="Model directory or shipped name (a VLA that acts, or a text LM)."),
+    out: Path = typer.Option(..., "--out", help="Directory for patching.json and patching.png."),
+    demos: Optional[Path] = typer.Option(None, "--demos", help="LIBERO HDF5 file or directory: one contrast pair "
+                                                               "per frame (omit for a text model: one pair)."),
+    a: Optional[str] = typer.Option(None, "--a", help="Instruction A, the clean source patched in."),
+    b: Optional[str] = typer.Option(None, "--b", help="Instruction B, the run that is patched."),
+    a_style: Optional[str] = typer.Option(None, "--a-style", help="Instead of --a: each frame's task with this "
+                                                                  "style, e.g. quickly."),
+    b_style: Optional[str] = typer.Option(None, "--b-style", help="Instead of --b: e.g. slowly."),
+    sites: str = typer.Option("resid,attn,mlp", "--sites", help="Comma-separated: resid, attn, mlp."),
+    layers: Optional[str] = typer.Option(None, "--layers", help="Comma-separated layers (default: all)."),
+    stride: int = typer.Option(10, "--stride", min=1, help="Use every N-th frame of each demo."),
+    max_demos: Optional[int] = typer.Option(None, "--max-demos", min=1),
+    singles: bool = typer.Option(True, "--singles/--no-singles", help="Also one column per single position."),
+    tokens: int = typer.Option(1, "--tokens", min=1, help="Tokens a text model decodes (a VLA: its action)."),
+    batch_size: int = typer.Option(512, "--batch-size", min=1, help="Rows per model call (frames x columns)."),
+    resamples: int = typer.Option(1000, "--resamples", min=1, help="Bootstrap resamples (over episodes)."),
+    seed: int = typer.Option(0, "--seed"),
+    threads: int = typer.Option(1, "--threads", min=1, help="Torch threads (1 is fastest on a shared CPU)."),
+    quiet: bool = typer.Option(False, "--quiet"),
+) -> None:
+    """Activation patching: run B with one site (layer x position) set to A's activation; heatmap of the gap recovered."""
+    import torch
+    from tqdm import tqdm
+
+    from interp.adapters.inspect import load_adapter
+    from interp.patching import (PATCH_JSON, PATCH_PNG, ContrastPair, PatchConfig, Side, demo_pairs,
+                                 format_patching, patch_contrast, write_patching)
+
+    torch.set_num_threads(threads)
+    if demos is not None:
+        pairs = demo_pairs(demos, a, b, a_style, b_style, stride, max_demos)
+    elif a is None or b is None:
+        raise VlaSteerError("without --demos, give both --a and --b (a text model's two prompts)")
+    else:
+        pairs = [ContrastPair(Side(a), Side(b))]
+    adapter = load_adapter(model)
+    config = PatchConfig(_split_option(sites, "--sites"), _layers_option(layers), singles, tokens, batch_size,
+                         resamples, seed)
+    with tqdm(desc="patch", unit="cell", disable=quiet) as bar:
+        def tick(done: int, total: int) -> None:
+            bar.total = total
+            bar.update(done - bar.n)
+
+        result = patch_contrast(adapter, pairs, config, progress=tick)
+    report = write_patching(result, config, out, extra={"model": str(model), "demos": str(demos) if demos else None,
+                                                        "threads": threads})
+    typer.echo(format_patching(report))
+    typer.echo(f"wrote {out / PATCH_JSON} and {out / PATCH_PNG}")
+
+
+@app.command("probe")
+def probe_command(
+    model: Path = typer.Argument(..., help="Model directory or shipped name."),
+    demos: Path = typer.Option(..., "--demos", help="LIBERO HDF5 file or directory of them (labels from their "
+                                                    "style / task attributes and steps)."),
+    out: Path = typer.Option(..., "--out", help="Directory for probes.json, probes.png and <label>.safetensors."),
+    labels: str = typer.Option("speed,height,task,phase,progress,translation", "--labels",
+                               help="Comma-separated labels to probe."),
+    layers: Optional[str] = typer.Option(None, "--layers", help="Comma-separated layers (default: all)."),
+    stride: int = typer.Option(5, "--stride", min=1, help="Use every N-th frame of each demo."),
+    max_demos: Optional[int] = typer.Option(None, "--max-demos", min=1),
+    folds: int = typer.Option(5, "--folds", min=2, help="Cross-validation folds, split by episode."),
+    strength: float = typer.Option(1.0, "--strength", min=1e-6, help="Regularisation: alpha (ridge), 1/C (logistic)."),
+    classifier: str = typer.Option("ridge", "--classifier", help="Class labels: ridge (fast) or logistic."),
+    resamples: int = typer.Option(1000, "--resamples", min=1, help="Bootstrap resamples (over episodes)."),
+    seed: int = typer.Option(0, "--seed"),
+    threads: int = typer.Option(1, "--threads", min=1, help="Torch threads (1 is fastest on a shared CPU)."),
+    quiet: bool = typer.Option(False, "--quiet"),
+) -> None:
+    """Linear probes per layer and position kind, held out by episode, with control-task selectivity."""
+    import torch
+    from tqdm import tqdm
+
+    from interp.adapters.inspect import load_adapter
+    from interp.probes import PROBES_JSON, PROBES_PNG, ProbeConfig, format_probes, probe_demos
+
+    from threadpoolctl import threadpool_limits
+
+    torch.set_num_threads(threads)
+    threadpool_limits(threads)            # sklearn's BLAS too: oversubscribed threads stall a shared CPU
+    adapter = load_adapter(model)
+    config = ProbeConfig(_split_option(labels, "--labels"), _layers_option(layers), folds, strength, classifier,
+                         resamples, seed)
+    with tqdm(desc="probe", disable=quiet) as bar:
+        def tick(stage: str, done: int, total: int) -> None:
+            bar.set_description_str(f"probe: {stage}")
+            bar.total = total
+            bar.update(done - bar.n if done >= bar.n else done)
+
+        report = probe_demos(adapter, demos, out, config, stride, max_demos, str(model), progress=tick)
+    typer.echo(format_probes(report))
+    typer.echo(f"wrote {out / PROBES_JSON}, {out / PROBES_PNG} and one direction file per label in {out}")
 
 
 @app.command("demo")

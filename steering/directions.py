@@ -75,3 +75,11 @@ class Contrast:
         pooled = np.concatenate([self.a, self.b])
         order = rng.permutation(len(pooled))
         return self.direction_fn(pooled[order[:len(self.a)]], pooled[order[len(self.a):]])
+
+
+def random_direction(like: np.ndarray, seed: int = 0) -> np.ndarray:
+    """A direction drawn uniformly on the sphere (seeded), with ``like``'s width and norm: the
+    same-site, same-norm control for a steering vector."""
+    like = np.asarray(like, dtype=np.float64)
+    draw = np.random.default_rng(seed).standard_normal(like.shape)
+    return draw / np.linalg.norm(draw) * float(np.linalg.norm(like))

@@ -124,12 +124,13 @@ class SAEFeature:
 
 
 _POINT_NEEDS = {"neurons": ("clusters", "alpha"), "random_neurons": ("clusters", "alpha"),
-                "vector": ("vectors", "alpha"), "sae_feature": ("sae", "feature", "alpha", "layer")}
+                "vector": ("vectors", "alpha"), "random_vector": ("vectors", "alpha"),
+                "sae_feature": ("sae", "feature", "alpha", "layer")}
 
 
 def condition_intervention(adapter: VLAAdapter, point: Any, resolve: Callable[[str], str]) -> ContextManager[Any]:
     """The intervention an experiment grid point names (types: neurons, random_neurons, vector,
-    sae_feature); relative paths go through ``resolve``."""
+    random_vector, sae_feature); relative paths go through ``resolve``."""
     from interp.token_space import load_cluster
 
     kind = point.type
@@ -147,18 +148,14 @@ def condition_intervention(adapter: VLAAdapter, point: Any, resolve: Callable[[s
         if kind == "random_neurons":
             cluster = random_like(cluster, int(point.param("seed", 0)))
         return NeuronOverride.from_cluster(cluster, float(point.param("alpha")), positions, phase).apply(adapter)
-    if kind == "vector":
-        from steering.vectors import load_vectors
+    if kind in ("vector", "random_vector"):
+        layer, direction = point_direction(point, resolve)
+        if kind == "random_vector":
+            from steering.directions import random_direction
 
-        vectors = load_vectors(resolve(point.param("vectors")))
-        method = point.param("method", "residual")
-        if method not in vectors.methods or vectors.methods[method].space != "residual":
-            usable = [m for m, v in vectors.methods.items() if v.space == "residual"]
-            raise VlaSteerError(f"vectors method {method!r} is not a residual-space direction in "
-                                f"{point.param('vectors')}; choose one of {usable}")
-        direction = torch.as_tensor(vectors.methods[method].direction, dtype=torch.float32)
-        layer = int(point.param("layer", vectors.layer))
-        return VectorAdd(layer, direction, float(point.param("alpha")), "resid", positions, phase).apply(adapter)
+            direction = random_direction(direction, int(point.param("seed", 0)))
+        return VectorAdd(layer, torch.as_tensor(direction, dtype=torch.float32), float(point.param("alpha")), "resid",
+                         positions, phase).apply(adapter)
     if kind == "sae_feature":
         from sae.io import load_sae
 
@@ -166,6 +163,41 @@ def condition_intervention(adapter: VLAAdapter, point: Any, resolve: Callable[[s
         return SAEFeature(int(point.param("layer")), sae, int(point.param("feature")), float(point.param("alpha")),
                           positions, phase).apply(adapter)
     raise VlaSteerError(f"condition type {kind!r} has no intervention")
+
+
+def point_direction(point: Any, resolve: Callable[[str], str]) -> tuple[int, np.ndarray]:
+    """(layer, residual-space direction) of a vector grid point: its vectors file's ``method``
+    (default residual) at its ``layer`` (default the file's)."""
+    from steering.vectors import load_vectors
+
+    vectors = load_vectors(resolve(point.param("vectors")))
+    method = point.param("method", "residual")
+    if method not in vectors.methods or vectors.methods[method].space != "residual":
+        usable = [m for m, v in vectors.methods.items() if v.space == "residual"]
+        raise VlaSteerError(f"vectors method {method!r} is not a residual-space direction in "
+                            f"{point.param('vectors')}; choose one of {usable}")
+    return int(point.param("layer", vectors.layer)), vectors.methods[method].direction
+
+
+def load_steer_intervention(path: Path | str, adapter: VLAAdapter, model_path: str | None = None
+                            ) -> tuple[Callable[[], ContextManager[Any]], dict[str, Any]]:
+    """A steering spec file (:func:`rollouts.spec.load_steer_spec`) checked against ``adapter``:
+    (a factory of its intervention context, the identity a run records: the spec's file, its
+    condition and the digests of the files it names). SpecError naming the file and key."""
+    from rollouts.experiment import SpecError, expand_condition
+    from rollouts.spec import STEER_FILE_KEYS, check_steer_spec_model, load_steer_spec
+    from vla_steer.files import tree_sha256
+
+    condition = load_steer_spec(path)
+    if isinstance(condition.get("alpha"), list):
+        raise SpecError(f"{path} key 'alpha' is {condition['alpha']!r}; expected one number (a list of alphas is a "
+                        "sweep: give the file to an experiment condition {type: spec, file: ...})")
+    check_steer_spec_model(condition, adapter, model_path)
+    meta = condition.pop("_steer_spec")
+    (point,) = expand_condition(condition)
+    files = {condition[k]: tree_sha256(Path(condition[k])) for k in STEER_FILE_KEYS if k in condition}
+    identity = {"steer_spec": meta["file"], "condition": condition, "files": files}
+    return (lambda: condition_intervention(adapter, point, str)), identity
 
 
 def apply_interventions(adapter: VLAAdapter, specs: Sequence[Intervention]) -> ContextManager[Any]:

@@ -86,21 +86,30 @@ def segment_frames(manifest: Mapping[str, Any], stride: int = 1) -> dict[str, li
 
 def episode_residuals(adapter, episodes: list[list[tuple[str, dict]]], layer: int,
                       positions: str = "instruction", sae_list: Sequence = (),
-                      progress: Callable[[], object] | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
+                      progress: Callable[[], object] | None = None,
+                      phase: str = "prefill") -> tuple[np.ndarray, list[np.ndarray]]:
     """Per-episode mean residual [n_episodes, d] and, per SAE, per-episode mean latents [n, d_sae].
-    ``progress()`` is called after each frame's forward pass."""
+    ``phase="prefill"``: one forward of each frame's prompt; ``"every_step"``: the frame's whole
+    decode (``adapter.act``), so ``action`` positions (the fed-back action tokens) are seen too.
+    ``progress()`` is called after each frame."""
     import torch
 
     from interp.hooks import Site, capture
 
     site = Site("resid", layer)
     means, latents = [], [[] for _ in sae_list]
-    with torch.no_grad(), capture(adapter, [site], positions=positions, phase="prefill") as cap:
+    with torch.no_grad(), capture(adapter, [site], positions=positions, phase=phase) as cap:
         for frames in episodes:
             per_frame, per_frame_z = [], [[] for _ in sae_list]
             for instruction, observation in frames:
                 cap.clear()
-                adapter.forward(adapter.build_inputs(instruction, observation))
+                if phase == "prefill":
+                    adapter.forward(adapter.build_inputs(instruction, observation))
+                else:
+                    adapter.act(observation, instruction)
+                if not cap.records:
+                    raise VectorsError(f"positions {positions!r} select nothing in phase {phase!r} (action "
+                                       "positions exist only in decode steps: use phase every_step)")
                 resid = cap.stack(site).float()                          # [positions, d]
                 per_frame.append(resid.mean(0))
                 for i, sae in enumerate(sae_list):
@@ -127,9 +136,11 @@ def cluster_direction(adapter, cluster) -> np.ndarray:
 
 def compute_vectors(adapter, manifest: Mapping[str, Any], concept: str, layer: int, *, positive: str = "a",
                     saes: Mapping[str, Any] | None = None, cluster=None, positions: str = "instruction",
-                    stride: int = 1, progress: Callable[[int, int], object] | None = None) -> ConceptVectors:
-    """Every method's direction for `concept` (the manifest's side `positive`, 'a' or 'b').
-    ``progress(done, total)`` counts the segment frames run through the model."""
+                    stride: int = 1, progress: Callable[[int, int], object] | None = None,
+                    phase: str = "prefill") -> ConceptVectors:
+    """Every method's direction for `concept` (the manifest's side `positive`, 'a' or 'b'), from
+    the residual after block ``layer`` at ``positions`` in passes of ``phase`` (see
+    :func:`episode_residuals`). ``progress(done, total)`` counts the segment frames run."""
     if positive not in ("a", "b"):
         raise VectorsError(f"positive side must be 'a' or 'b', got {positive!r}")
     check_sae_widths(adapter, saes or {})
@@ -147,9 +158,9 @@ def compute_vectors(adapter, manifest: Mapping[str, Any], concept: str, layer: i
             progress(done[0], total)
 
     (res_a, z_a), (res_b, z_b) = (episode_residuals(adapter, frames[label], layer, positions, list(saes.values()),
-                                                    tick) for label in labels)
+                                                    tick, phase) for label in labels)
     out = ConceptVectors(concept, layer, metadata={"positive_task": labels[0], "negative_task": labels[1],
-                                                   "positions": positions, "stride": stride})
+                                                   "positions": positions, "phase": phase, "stride": stride})
     out.methods["residual"] = MethodVectors(mean_difference(res_a, res_b), "residual", res_a, res_b)
     out.methods["pca"] = MethodVectors(first_principal_component(res_a, res_b), "residual", res_a, res_b)
     for i, (name, sae) in enumerate(saes.items()):
@@ -254,3 +265,23 @@ def load_vectors(path: Path | str) -> ConceptVectors:
 def _maybe(tensors: Mapping[str, np.ndarray], key: str) -> np.ndarray | None:
     value = tensors.get(key)
     return None if value is None else value.astype(np.float64)
+
+
+def demo_manifest(a: Sequence[Path | str], b: Sequence[Path | str], a_label: str = "a",
+                  b_label: str = "b") -> dict[str, Any]:
+    """A manifest (:func:`load_manifest`'s keys) whose segments are whole demos: every demo of the
+    files ``a`` labelled ``a_label``, of ``b`` ``b_label``. For contrasts of style rather than task
+    (quickly vs default demos of the same tasks), where no state dim separates the two sides."""
+    from rollouts.datasets import open_demos
+
+    if a_label == b_label:
+        raise VectorsError(f"the two sides need different labels; both are {a_label!r}")
+    segments = []
+    for label, files in ((a_label, a), (b_label, b)):
+        if not files:
+            raise VectorsError(f"no demo files for side {label!r}")
+        for file in files:
+            with open_demos(file) as demos:
+                segments += [{"file": str(file), "demo": demo.name, "start": 0, "end": len(demo) - 1,
+                              "label": label, "instruction": demo.instruction} for demo in demos]
+    return {"a": a_label, "b": b_label, "segments": segments, "source": "whole demos"}

@@ -342,6 +342,14 @@ class VLAAdapter(ABC):
         return self._decoder
 
     @property
+    def direct_pass_modules(self) -> tuple[nn.Module, ...]:
+        """Modules besides ``decoder`` each call of which is one forward pass and which the
+        model's own code calls as ``module.forward(...)``, past any module hook (lerobot's joint
+        expert models: the prefix pass, then one pass per denoising step). :mod:`interp.hooks`
+        follows them by wrapping their ``forward`` while a hook context is open. None by default."""
+        return ()
+
+    @property
     def n_layers(self) -> int:
         return self.group().n_layers
 
@@ -487,6 +495,13 @@ class VLAAdapter(ABC):
     @abstractmethod
     def act(self, observation: Mapping[str, Any], instruction: str) -> np.ndarray:
         """One 7-D action for ``observation`` under ``instruction``; ModelError where impossible."""
+
+    def blank_observation(self, level: int) -> Mapping[str, Any] | None:
+        """An observation ``act`` takes whose every camera frame is the uniform grey ``level``
+        (0 black, 255 white) and whose state is zero (:mod:`interp.adapters.sanity` compares the
+        actions); None where the adapter cannot make one (text-only models, or a policy whose own
+        processors read the observation)."""
+        return None
 
 
 def module_dtype(module: nn.Module) -> torch.dtype:

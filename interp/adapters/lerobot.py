@@ -17,23 +17,36 @@ SmolVLA (``SmolVLAAdapter``), with ``VLM = model.vlm_with_expert.vlm``::
     embedding  VLM.model.text_model.embed_tokens; unembedding VLM.lm_head
     prefix     [image tokens per camera] [task tokens] [one projected state token, model.state_proj]
 
-``forward`` runs the prefix through the knowledge expert alone, with causal attention, on
-embeddings as the HF model computes them: enough to capture and steer the VLM's residual stream
-at known positions. The action expert's layers run only inside the policy's own
-``select_action`` (lerobot's joint-attention forward), which is what ``act`` calls. lerobot needs
-Python >= 3.12, so on this Python 3.11 toolkit the policy is built in a lerobot environment.
+``build_inputs`` makes the prefix lerobot's ``embed_prefix`` makes (pi0.5: the whole prompt
+tokenized at once, state positions found by character offsets; SmolVLA: image and text
+embeddings scaled by sqrt(width) as lerobot scales them). ``forward`` runs it through the
+knowledge expert alone with causal attention (lerobot's prefix attends bidirectionally): enough
+to capture and steer the VLM's residual stream at known positions. ``act`` runs the policy's own
+``select_action``; while it runs, ``last_inputs`` is the prefix lerobot embedded (recorded from
+its ``embed_prefix``), so named positions resolve in its prefix pass, and the joint expert model
+is a :attr:`direct_pass_modules` pass: the prefix pass is the prefill, denoising step k is decode
+step k, whose positions are the action chunk (``"action"``).
+
+On the real classes (lerobot 0.6.1, tested at tiny sizes): pi0.5's prefix pass and denoising
+steps call whole decoder layers, so every site fires; SmolVLA's ``SmolVLMWithExpertModel``
+runs each layer's parts (norms, projections, MLP) itself, so inside ``act`` only ``ffn`` sites
+fire (``resid`` / ``attn`` fire in ``forward`` only). lerobot 0.6.1 declares Python >= 3.12; on
+this Python 3.11 toolkit it imports through :mod:`interp.adapters.lerobot_compat`.
 """
 from __future__ import annotations
 
+import inspect
+import math
 from abc import abstractmethod
-from collections.abc import Mapping
-from typing import Any, Callable
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from typing import Any, Callable, ClassVar
 
 import numpy as np
 import torch
 from torch import nn
 
-from interp.adapters.base import GroupLayout, Segment, VLAAdapter, get_path, module_dtype
+from interp.adapters.base import POSITION_KINDS, GroupLayout, ModelInputs, Segment, VLAAdapter, get_path, module_dtype
 from interp.hf_compat import call_forward
 from vla_steer.errors import ModelError
 
@@ -50,6 +63,8 @@ class LeRobotAdapter(VLAAdapter):
     """
 
     policy_class: str = "a lerobot policy"
+    #: lerobot's joint model of both experts; it calls it as ``.forward(...)`` once per pass.
+    JOINT_MODEL: ClassVar[str] = ""
 
     def __init__(
         self,
@@ -76,19 +91,74 @@ class LeRobotAdapter(VLAAdapter):
         dtype = module_dtype(self._decoder)
         return [Segment("image", embeds=self._image_embeds(cam.unsqueeze(0).to(dtype))) for cam in pixels]
 
+    @property
+    def direct_pass_modules(self) -> tuple[nn.Module, ...]:
+        joint = get_path(self.module, self.JOINT_MODEL)
+        return (joint,) if isinstance(joint, nn.Module) else ()
+
+    # ---- the prefix lerobot embeds inside select_action -------------------------------------
+    @abstractmethod
+    def _text_kinds(self, token_ids: list[int], prompt: str | None) -> list[str | None]:
+        """The kind of each (unpadded) language token of lerobot's prefix."""
+
+    #: Positions after the language tokens in lerobot's prefix (SmolVLA: one state token).
+    TRAILING_STATE = 0
+
+    def _prefix_inputs(self, embeds: torch.Tensor, pad_mask: torch.Tensor, tokens: torch.Tensor,
+                       prompt: str | None) -> ModelInputs:
+        """ModelInputs for lerobot's prefix ``embeds`` ``[1, T, d]`` (pad positions belong to no kind)."""
+        length, n_text = int(embeds.shape[1]), int(tokens.shape[1])
+        text_start = length - n_text - self.TRAILING_STATE
+        valid = pad_mask[0].bool().cpu()
+        text_valid = valid[text_start:text_start + n_text]
+        kinds: list[str | None] = ["image"] * text_start + [None] * n_text + ["state"] * self.TRAILING_STATE
+        text_ids = tokens[0].cpu()[text_valid].tolist()
+        for index, kind in zip(torch.nonzero(text_valid).flatten().tolist(), self._text_kinds(text_ids, prompt)):
+            kinds[text_start + index] = kind
+        input_ids = torch.full((1, length), -1, dtype=torch.long)
+        input_ids[0, text_start:text_start + n_text] = tokens[0].cpu()
+        masks = {kind: torch.tensor([k == kind and bool(v) for k, v in zip(kinds, valid)])
+                 for kind in POSITION_KINDS if kind in kinds}
+        return ModelInputs(embeds, pad_mask.long(), input_ids, masks)
+
+    @contextmanager
+    def _recording_prefix(self, batch: Mapping[str, Any]) -> Iterator[None]:
+        """While open, each call of lerobot's ``model.embed_prefix`` sets ``last_inputs``."""
+        core = get_path(self.module, "model")
+        embed = getattr(core, "embed_prefix", None)
+        if not callable(embed):
+            yield
+            return
+        signature = inspect.signature(embed)
+        prompts = batch.get("task") if isinstance(batch, Mapping) else None
+        prompt = prompts[0] if isinstance(prompts, (list, tuple)) and prompts else None
+
+        def recording(*args: Any, **kwargs: Any) -> Any:
+            out = embed(*args, **kwargs)
+            tokens = list(signature.bind(*args, **kwargs).arguments.values())[2]  # images, masks, tokens
+            self.last_inputs = self._prefix_inputs(out[0], out[1], tokens, prompt)
+            return out
+
+        core.embed_prefix = recording
+        try:
+            yield
+        finally:
+            del core.embed_prefix
+
     # ---- acting -----------------------------------------------------------------------------
     def act(self, observation: Mapping[str, Any], instruction: str) -> np.ndarray:
         select = getattr(self.module, "select_action", None)
         if not callable(select):
             raise ModelError(
                 f"{self.name} act() delegates to {self.policy_class}.select_action(batch), and "
-                f"{type(self.module).__name__} has none: build the policy with lerobot (it needs "
-                "Python >= 3.12) and pass it, with its pre/postprocessors, to this adapter"
+                f"{type(self.module).__name__} has none: build the policy with lerobot (it declares "
+                "Python >= 3.12; on 3.11 call interp.adapters.lerobot_compat.install() before importing it) "
+                "and pass it, with its pre/postprocessors, to this adapter"
             )
         batch: Any = {**observation, "task": [instruction]}
         if self.preprocessor is not None:
             batch = self.preprocessor(batch)
-        with torch.no_grad():
+        with torch.no_grad(), self._recording_prefix(batch):
             action = select(batch)
         if self.postprocessor is not None:
             action = self.postprocessor(action)
@@ -120,23 +190,51 @@ class PI05Adapter(LeRobotAdapter):
     DECODER = (f"{_PG}.model.language_model",)
     INPUT_EMBEDDING = (f"{_PG}.model.language_model.embed_tokens",)
     UNEMBEDDING = (f"{_PG}.lm_head", f"{_PG}.model.language_model.embed_tokens")  # tied
+    JOINT_MODEL = "model.paligemma_with_expert"
+    STATE_OPEN, STATE_CLOSE = ", State: ", ";\nAction: "
 
     def _image_embeds(self, pixels: torch.Tensor) -> torch.Tensor:
         features = get_path(self.module, f"{_PG}.model").get_image_features(pixels)
         return getattr(features, "pooler_output", features)  # transformers 5 wraps the projection
 
-    def _segments(self, instruction: str, observation: Mapping[str, Any] | None) -> list[Segment]:
+    def prompt(self, instruction: str, state: Any = None) -> str:
+        """lerobot's pi0.5 prompt (``Pi05PrepareStateTokenizerProcessorStep``) for a normalised state."""
         task = instruction.strip().replace("_", " ").replace("\n", " ")
-        state = None if observation is None else observation.get("state")
         if state is None:
-            text = [("instruction", f"Task: {task};\nAction: ")]
-        else:
-            bins = " ".join(str(int(b)) for b in discretize_state(np.asarray(state).reshape(-1)))
-            text = [("instruction", f"Task: {task}, State: "), ("state", bins), ("instruction", ";\nAction: ")]
+            return f"Task: {task}{self.STATE_CLOSE}"
+        bins = " ".join(str(int(b)) for b in discretize_state(np.asarray(state).reshape(-1)))
+        return f"Task: {task}{self.STATE_OPEN}{bins}{self.STATE_CLOSE}"
+
+    def _prompt_tokens(self, prompt: str) -> tuple[list[int], list[str]]:
+        """The prompt tokenized whole, as lerobot's tokenizer step does, and each token's kind: the
+        tokens inside the state's characters are ``state``, the others ``instruction``."""
+        encoded = self._require_tokenizer()(prompt, return_offsets_mapping=True)
+        start = prompt.find(self.STATE_OPEN)
+        first = start + len(self.STATE_OPEN) if start >= 0 else len(prompt)
+        last = prompt.rfind(self.STATE_CLOSE) if start >= 0 else len(prompt)
+        kinds = ["state" if first <= a and b <= last and b > a else "instruction" for a, b in encoded["offset_mapping"]]
+        return [int(i) for i in encoded["input_ids"]], kinds
+
+    def _segments(self, instruction: str, observation: Mapping[str, Any] | None) -> list[Segment]:
+        state = None if observation is None else observation.get("state")
+        ids, kinds = self._prompt_tokens(self.prompt(instruction, state))
         segments = self._image_segments(observation)
-        for index, (kind, piece) in enumerate(text):
-            segments.append(Segment(kind, token_ids=self.encode_text(piece, add_special_tokens=index == 0)))
+        for token_id, kind in zip(ids, kinds):
+            if segments and segments[-1].kind == kind and segments[-1].token_ids is not None:
+                segments[-1].token_ids.append(token_id)
+            else:
+                segments.append(Segment(kind, token_ids=[token_id]))
         return segments
+
+    def _text_kinds(self, token_ids: list[int], prompt: str | None) -> list[str | None]:
+        if self.tokenizer is None or prompt is None:
+            return [None] * len(token_ids)  # without the tokenizer only image positions are named
+        ids, kinds = self._prompt_tokens(prompt)
+        if ids != token_ids:
+            raise ModelError(f"{self.name}: this adapter's tokenizer gives {len(ids)} tokens {ids[:8]}... for the "
+                             f"prompt {prompt!r:.60}, the policy's preprocessor {len(token_ids)} tokens "
+                             f"{token_ids[:8]}...; pass the preprocessor's tokenizer as tokenizer=")
+        return kinds
 
 
 # ---- SmolVLA --------------------------------------------------------------------------------
@@ -157,10 +255,21 @@ class SmolVLAAdapter(LeRobotAdapter):
     DECODER = (f"{_VLM}.model.text_model",)
     INPUT_EMBEDDING = (f"{_VLM}.model.text_model.embed_tokens",)
     UNEMBEDDING = (f"{_VLM}.lm_head",)
+    JOINT_MODEL = "model.vlm_with_expert"
+    TRAILING_STATE = 1
 
     def _image_embeds(self, pixels: torch.Tensor) -> torch.Tensor:
+        """Connector output scaled by sqrt(width), as lerobot's ``VLAFlowMatching.embed_prefix``."""
         vlm = get_path(self.module, f"{_VLM}.model")
-        return vlm.connector(call_forward(vlm.vision_model, pixel_values=pixels).last_hidden_state)
+        features = vlm.connector(call_forward(vlm.vision_model, pixel_values=pixels).last_hidden_state)
+        return features * math.sqrt(features.shape[-1])
+
+    def embed_tokens(self, token_ids: torch.Tensor) -> torch.Tensor:
+        """Token embeddings scaled by sqrt(width), as lerobot scales the language tokens."""
+        return super().embed_tokens(token_ids) * math.sqrt(self._embedding.weight.shape[-1])
+
+    def _text_kinds(self, token_ids: list[int], prompt: str | None) -> list[str | None]:
+        return ["instruction"] * len(token_ids)
 
     def _state_embeds(self, state: Any) -> torch.Tensor:
         """A 1-D state, zero-padded to ``state_proj.in_features`` as lerobot pads it -> ``[1, 1, d]``."""

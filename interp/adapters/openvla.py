@@ -89,6 +89,7 @@ class OpenVLAAdapter(VLAAdapter):
         append_empty_token: bool | None = None,
         image_processor: ImageProcessor | None = None,
         image_key: str = "image",
+        image_size: int = 224,
         action_dim: int = 7,
     ) -> None:
         super().__init__(module, tokenizer)
@@ -98,6 +99,7 @@ class OpenVLAAdapter(VLAAdapter):
         self.append_empty_token = _is_llama_tokenizer(tokenizer) if append_empty_token is None else append_empty_token
         self.image_processor = image_processor or default_pixel_values
         self.image_key = image_key
+        self.image_size = image_size          # the side of the frames blank_observation makes
         self.action_dim = action_dim
         self._vision = self._vision_modules()
 
@@ -170,6 +172,11 @@ class OpenVLAAdapter(VLAAdapter):
         return self._assemble(segments)
 
     # ---- acting -----------------------------------------------------------------------------
+    def blank_observation(self, level: int) -> dict[str, np.ndarray] | None:
+        if self._vision is None:
+            return None
+        return {self.image_key: np.full((self.image_size, self.image_size, 3), level, dtype=np.uint8)}
+
     def _stats(self) -> ActionNormStats:
         if self.norm_stats is None:
             raise ModelError("OpenVLA actions need norm stats (q01, q99, mask): pass norm_stats=")

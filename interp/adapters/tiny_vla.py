@@ -68,9 +68,23 @@ class TinyVLAAdapter(VLAAdapter):
     @torch.no_grad()
     def act(self, observation: Mapping[str, Any], instruction: str) -> np.ndarray:
         """One prefill over [image][<s> instruction][state], then 7 KV-cached action-token steps."""
-        inputs = self.build_inputs(instruction, observation)
+        return self.act_inputs(self.build_inputs(instruction, observation))[0]
+
+    def blank_observation(self, level: int) -> dict[str, np.ndarray]:
+        from interp.models.tiny_vla import CAMERA_OBS_KEYS, STATE_KEY
+
+        size, state_dim = self.image_size, int(self.model.config.state_dim)
+        frames = {CAMERA_OBS_KEYS[c]: np.full((size, size, 3), level, dtype=np.uint8) for c in self.model.config.cameras}
+        return {**frames, STATE_KEY: np.zeros(state_dim)}
+
+    @torch.no_grad()
+    def act_inputs(self, inputs: ModelInputs) -> np.ndarray:
+        """``(B, 7)`` actions from inputs already built (:meth:`build_inputs` or
+        :meth:`build_batch_inputs`): the prefill and 7 KV-cached steps, without re-encoding the
+        images (what activation patching reruns many times). Records ``inputs`` as ``last_inputs``."""
+        self.last_inputs = inputs
         ids = self.model.decode_action_ids(inputs.inputs_embeds, inputs.attention_mask)
-        return self.model.ids_to_action(ids.numpy())[0]
+        return self.model.ids_to_action(ids.numpy())
 
     def build_batch_inputs(self, instructions: Sequence[str],
                            observations: Sequence[Mapping[str, Any]]) -> ModelInputs:
@@ -93,9 +107,7 @@ class TinyVLAAdapter(VLAAdapter):
         which can flip an action bin where two bins' logits all but tie."""
         if len(observations) == 1:
             return self.act(observations[0], instructions[0])[None]
-        inputs = self.build_batch_inputs(list(instructions), list(observations))
-        ids = self.model.decode_action_ids(inputs.inputs_embeds, inputs.attention_mask)
-        return self.model.ids_to_action(ids.numpy())
+        return self.act_inputs(self.build_batch_inputs(list(instructions), list(observations)))
 
 
 def load(path: str | Path) -> VLAAdapter:

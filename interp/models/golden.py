@@ -34,7 +34,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from interp.hf_compat import call_forward, transformers_version
+from interp.hf_compat import call_forward, output_cache, transformers_version
 from interp.models.io import MARKER_FILE, read_json, read_marker
 from vla_steer.errors import ModelError
 from vla_steer.files import atomic_path, file_sha256, toolkit_version, write_json_atomic
@@ -235,15 +235,12 @@ def _observation(observations: list[dict], sample: Mapping[str, Any], directory:
 # ---- the base LM ----------------------------------------------------------------------------
 def _lm_pass(model: nn.Module, prompt_ids: list[int], n_new: int) -> tuple[list[int], list[int], torch.Tensor]:
     """(KV-cached greedy ids, argmax ids of one full forward over prompt + them, its logits)."""
-    from transformers import DynamicCache
-
-    cache = DynamicCache(config=model.config)
-    out = call_forward(model, input_ids=torch.tensor([prompt_ids]), cache=cache, use_cache=True)
+    out = call_forward(model, input_ids=torch.tensor([prompt_ids]), use_cache=True)
     tokens: list[int] = []
     for step in range(n_new):
         tokens.append(int(out.logits[0, -1].argmax()))
         if step + 1 < n_new:
-            out = call_forward(model, input_ids=torch.tensor([tokens[-1:]]), cache=cache, use_cache=True)
+            out = call_forward(model, input_ids=torch.tensor([tokens[-1:]]), cache=output_cache(out), use_cache=True)
     full_ids = torch.tensor([prompt_ids + tokens[:-1]])
     logits = call_forward(model, input_ids=full_ids, use_cache=False).logits[0, len(prompt_ids) - 1:]
     return tokens, logits.argmax(dim=-1).tolist(), logits

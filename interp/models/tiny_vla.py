@@ -34,9 +34,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
-from transformers import DynamicCache
 
-from interp.hf_compat import call_forward
+from interp.hf_compat import call_forward, output_cache
 from interp.models.io import MARKER_FILE, read_json, require_files, require_saved, write_marker
 from interp.models.tokenizer import ActionBins, InstructionEncoder, load_tokenizer
 from vla_steer.errors import ModelError
@@ -549,11 +548,10 @@ class TinyVLA(nn.Module):
         cache); without, every step recomputes the whole sequence (the reference for tests).
         """
         positions = self.positions(mask)
-        cache = DynamicCache(config=self.language_model.config) if use_cache else None
-        hidden = self._decoder_pass(embeds, mask, positions, cache)
+        out = self._decoder_pass(embeds, mask, positions, None, use_cache)
         tokens: list[torch.Tensor] = []
         for step in range(self.config.action_dim):
-            next_id = self._next_action_id(hidden[:, -1])
+            next_id = self._next_action_id(out.last_hidden_state[:, -1])
             tokens.append(next_id)
             if step + 1 == self.config.action_dim:
                 break
@@ -561,24 +559,25 @@ class TinyVLA(nn.Module):
             mask = torch.cat([mask, torch.ones_like(next_id)], dim=1)
             positions = torch.cat([positions, positions[:, -1:] + 1], dim=1)
             if use_cache:
-                hidden = self._decoder_pass(step_embed, mask, positions[:, -1:], cache)
+                out = self._decoder_pass(step_embed, mask, positions[:, -1:], output_cache(out), True)
             else:
                 embeds = torch.cat([embeds, step_embed], dim=1)
-                hidden = self._decoder_pass(embeds, mask, positions, None)
+                out = self._decoder_pass(embeds, mask, positions, None, False)
         return torch.cat(tokens, dim=1)
 
     def _decoder_pass(self, embeds: torch.Tensor, mask: torch.Tensor, positions: torch.Tensor,
-                    cache: Any) -> torch.Tensor:
-        """One pass through ``LlamaModel.forward``; last hidden states.
+                      cache: Any, use_cache: bool) -> Any:
+        """One pass through ``LlamaModel.forward``; its output (``last_hidden_state`` and the cache).
 
         It goes through the decoder module itself (never around it), so hooks on the decoder see
         every pass: the hook tracker tells prefill from decode steps that way. Without padding no
         mask is passed (causality is implied), which spares the per-call mask construction. The
         keywords go through :mod:`interp.hf_compat`, which names the cache as the installed
-        transformers does (a misnamed cache is silently dropped by ``**kwargs``)."""
+        transformers does (a misnamed cache is silently dropped by ``**kwargs``); each step goes on
+        from the cache the previous pass returned (4.40 returns a new one, in the legacy form)."""
         attention_mask = None if bool(mask.all()) else mask
         return call_forward(self.language_model.model, inputs_embeds=embeds, attention_mask=attention_mask,
-                            position_ids=positions, cache=cache, use_cache=cache is not None).last_hidden_state
+                            position_ids=positions, cache=cache, use_cache=use_cache)
 
     @torch.inference_mode()
     def predict_actions(self, observations: Sequence[Mapping[str, Any]], instructions: Sequence[str],

@@ -149,8 +149,9 @@ def train_tokenizer(corpus: Iterable[str], min_frequency: int = 1) -> Any:
 def wrap_tokenizer(tok: Any) -> Any:
     from transformers import PreTrainedTokenizerFast
 
+    # clean_up_tokenization_spaces: 5.x defaults to False, 4.40 to True (it would glue " ," to ",")
     return PreTrainedTokenizerFast(tokenizer_object=tok, bos_token=BOS, eos_token=EOS, unk_token=UNK,
-                                   pad_token=PAD, model_max_length=512)
+                                   pad_token=PAD, model_max_length=512, clean_up_tokenization_spaces=False)
 
 
 def _check_layout(tokenizer: Any, base_size: int) -> None:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from torch import nn
 from tokenizers import Tokenizer
 from tokenizers.models import WordLevel
 from tokenizers.pre_tokenizers import Whitespace
@@ -38,6 +39,47 @@ def tiny_llama(vocab_size: int, seed: int = 0, **overrides: int) -> LlamaForCaus
         bos_token_id=1, eos_token_id=2, pad_token_id=0, **overrides,
     )
     return LlamaForCausalLM(config).eval()
+
+
+class PatchBackbone(nn.Module):
+    """Stands in for OpenVLA's fused DINO+SigLIP backbone: pixels -> [1, P, 24] patch features."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(3, 24, kernel_size=8, stride=8)
+
+    def forward(self, pixel_values: torch.Tensor) -> torch.Tensor:
+        return self.conv(pixel_values).flatten(2).transpose(1, 2)
+
+
+class OpenVLALike(nn.Module):
+    """OpenVLA's attribute layout: vision_backbone, projector, language_model (a Llama)."""
+
+    def __init__(self, language_model: nn.Module, backbone: nn.Module | None = None) -> None:
+        super().__init__()
+        self.vision_backbone = backbone if backbone is not None else PatchBackbone()
+        self.projector = nn.Linear(24, 32)
+        self.language_model = language_model
+
+
+def openvla_like(backbone: nn.Module | None = None, language_model: nn.Module | None = None,
+                 lm_seed: int = 0, seed: int = 3) -> OpenVLALike:
+    """A small OpenVLA-shaped model: a 32064-id Llama (32000 base ids padded to a multiple of 64,
+    as in OpenVLA; ``lm_seed``) whose LM head keeps only the 256 action rows, so greedy tokens are
+    action bins, and a backbone and projector drawn from ``seed``."""
+    lm = language_model if language_model is not None else tiny_llama(32064, seed=lm_seed)
+    with torch.no_grad():
+        keep = torch.zeros(lm.lm_head.weight.shape[0], dtype=torch.bool)
+        keep[31744:32000] = True
+        lm.lm_head.weight[~keep] = 0.0
+    torch.manual_seed(seed)
+    return OpenVLALike(lm, backbone).eval()
+
+
+@pytest.fixture(scope="session")
+def make_openvla():
+    """The :func:`openvla_like` factory."""
+    return openvla_like
 
 
 @pytest.fixture(scope="session")

@@ -6,14 +6,24 @@ import copy
 import numpy as np
 import pytest
 import torch
+from packaging.version import Version
 from torch import nn
-from transformers import (
+
+from interp.hf_compat import transformers_version
+
+#: The stand-ins are built from PaliGemma (transformers 4.41) and SmolVLM (4.50) classes.
+NEEDS_TRANSFORMERS = "4.50"
+if Version(transformers_version()) < Version(NEEDS_TRANSFORMERS):
+    pytest.skip(f"lerobot adapter tests need transformers >= {NEEDS_TRANSFORMERS} (PaliGemmaConfig, SmolVLMConfig); "
+                f"this is transformers {transformers_version()}", allow_module_level=True)
+
+from transformers import (  # noqa: E402  (after the version check)
     AutoModel, GemmaConfig, GemmaForCausalLM, PaliGemmaConfig, PaliGemmaForConditionalGeneration,
     SmolVLMConfig, SmolVLMForConditionalGeneration,
 )
 
-from interp.adapters import PI05Adapter, SmolVLAAdapter
-from vla_steer.errors import ModelError
+from interp.adapters import PI05Adapter, SmolVLAAdapter  # noqa: E402
+from vla_steer.errors import ModelError  # noqa: E402
 
 VOCAB = 400
 DIGITS = tuple(str(i) for i in range(256))

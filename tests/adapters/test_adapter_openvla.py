@@ -13,26 +13,7 @@ ACTION_IDS = range(31744, 32000)
 Q01 = np.array([-0.5, -0.4, -0.3, -0.2, -0.1, 0.0, -1.0])
 Q99 = np.array([0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.0])
 MASK = np.array([True] * 6 + [False])  # the gripper stays as decoded, as in OpenVLA's stats
-N_PATCHES = 16  # a 32x32 image through an 8x8-stride conv
-
-
-class PatchBackbone(nn.Module):
-    """Stands in for OpenVLA's fused DINO+SigLIP backbone: pixels -> [1, P, 24] patch features."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.conv = nn.Conv2d(3, 24, kernel_size=8, stride=8)
-
-    def forward(self, pixel_values: torch.Tensor) -> torch.Tensor:
-        return self.conv(pixel_values).flatten(2).transpose(1, 2)
-
-
-class OpenVLALike(nn.Module):
-    def __init__(self, language_model: nn.Module) -> None:
-        super().__init__()
-        self.vision_backbone = PatchBackbone()
-        self.projector = nn.Linear(24, 32)
-        self.language_model = language_model
+N_PATCHES = 16  # a 32x32 image through the stand-in backbone's 8x8-stride conv (conftest)
 
 
 @pytest.fixture(scope="module")
@@ -41,14 +22,8 @@ def vla_tokenizer(make_tokenizer):
 
 
 @pytest.fixture(scope="module")
-def vla(make_llama) -> OpenVLALike:
-    lm = make_llama(32064)  # 32000 base ids padded to a multiple of 64, as in OpenVLA
-    with torch.no_grad():  # only action rows keep logits, so the greedy tokens are action bins
-        keep = torch.zeros(32064, dtype=torch.bool)
-        keep[ACTION_IDS.start:ACTION_IDS.stop] = True
-        lm.lm_head.weight[~keep] = 0.0
-    torch.manual_seed(3)
-    return OpenVLALike(lm).eval()
+def vla(make_openvla) -> torch.nn.Module:
+    return make_openvla()
 
 
 @pytest.fixture(scope="module")
@@ -61,7 +36,7 @@ def observation() -> dict[str, np.ndarray]:
     return {"image": np.random.default_rng(0).integers(0, 256, size=(32, 32, 3), dtype=np.uint8)}
 
 
-def _reference_action(vla: OpenVLALike, tokenizer, observation, instruction: str) -> tuple[list[int], np.ndarray]:
+def _reference_action(vla: nn.Module, tokenizer, observation, instruction: str) -> tuple[list[int], np.ndarray]:
     """Greedy decoding without a KV cache over the full sequence, then OpenVLA's decode formula."""
     lm = vla.language_model
     ids = tokenizer(f"In: What action should the robot take to {instruction.lower()}?\nOut:")["input_ids"]

@@ -1,7 +1,7 @@
 """Small real models behind the adapter protocol, for the hook, value-vector and cluster tests.
 
 The tokenizer and Llama builders and the OpenVLA-layout module are the adapter tests' own
-(loaded from tests/adapters by path: conftest helpers are not importable packages).
+(tests/adapters/conftest.py, loaded by path: conftest helpers are not importable packages).
 """
 from __future__ import annotations
 
@@ -30,7 +30,7 @@ def _load(name: str, path: Path) -> ModuleType:
 
 
 _ADAPTER_HELPERS = _load("_adapter_test_helpers", ADAPTER_TESTS / "conftest.py")
-_OPENVLA_HELPERS = _load("_openvla_test_helpers", ADAPTER_TESTS / "test_adapter_openvla.py")
+_OPENVLA_HELPERS = _load("_openvla_test_helpers", ADAPTER_TESTS / "test_adapter_openvla.py")   # Q01, Q99, MASK
 word_tokenizer = _ADAPTER_HELPERS.word_tokenizer
 tiny_llama = _ADAPTER_HELPERS.tiny_llama
 
@@ -51,13 +51,7 @@ def build_family(family: str) -> nn.Module:
 
 def openvla_module(seed: int = 3) -> nn.Module:
     """OpenVLA's attribute layout; only action rows of the LM head are non-zero (greedy = action bins)."""
-    lm = tiny_llama(32064, seed=seed)
-    with torch.no_grad():
-        keep = torch.zeros(32064, dtype=torch.bool)
-        keep[31744:32000] = True
-        lm.lm_head.weight[~keep] = 0.0
-    torch.manual_seed(seed)
-    return _OPENVLA_HELPERS.OpenVLALike(lm).eval()
+    return _ADAPTER_HELPERS.openvla_like(lm_seed=seed, seed=seed)
 
 
 @pytest.fixture(scope="session")

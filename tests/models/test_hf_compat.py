@@ -14,7 +14,9 @@ import torch
 from torch import nn
 
 from interp import hf_compat
-from interp.hf_compat import cache_argument, call_forward, forward_kwargs, output_cache, passed_cache
+from interp.hf_compat import (
+    cache_argument, cache_length, call_forward, forward_kwargs, output_cache, passed_cache,
+)
 from vla_steer.errors import ModelError
 
 
@@ -88,19 +90,33 @@ def llama():
                                         num_attention_heads=2, num_key_value_heads=1)).eval()
 
 
-def test_installed_llama_takes_the_cache_it_is_given_and_returns_it(llama):
-    from transformers import DynamicCache
-
+def test_installed_llama_decodes_from_the_cache_it_returned(llama):
+    """Prefill without a cache, then one step from the cache the prefill returned (a Cache in 5.x,
+    4.40's legacy tuple of (key, value) pairs): the step's last hidden state equals a full forward's."""
     decoder = llama.model
     assert cache_argument(decoder) in hf_compat.CACHE_NAMES
-    cache = DynamicCache(config=llama.config)
     with torch.no_grad():
-        out = call_forward(decoder, input_ids=torch.tensor([[1, 5, 9]]), cache=cache, use_cache=True)
-        assert cache.get_seq_length() == 3 and output_cache(out) is cache      # the cache was really used
+        out = call_forward(decoder, input_ids=torch.tensor([[1, 5, 9]]), cache=None, use_cache=True)
+        assert cache_length(output_cache(out)) == 3
         step = call_forward(decoder, input_ids=torch.tensor([[7]]), cache=output_cache(out), use_cache=True)
         full = call_forward(decoder, input_ids=torch.tensor([[1, 5, 9, 7]]), use_cache=False)
-    assert cache.get_seq_length() == 4
+    assert cache_length(output_cache(step)) == 4
     torch.testing.assert_close(step.last_hidden_state[:, -1], full.last_hidden_state[:, -1], atol=1e-5, rtol=1e-5)
+    without_context = call_forward(decoder, input_ids=torch.tensor([[7]]), use_cache=False).last_hidden_state
+    assert not torch.allclose(without_context[:, -1], full.last_hidden_state[:, -1], atol=1e-3)   # context mattered
+
+
+def test_cache_length_reads_a_cache_object_and_legacy_tuples():
+    key = torch.zeros(1, 2, 5, 4)
+    assert cache_length(((key, key), (key, key))) == 5 and cache_length(()) == 0 and cache_length(None) == 0
+
+    class Counted:
+        def get_seq_length(self) -> int:
+            return 7
+
+    assert cache_length(Counted()) == 7
+    with pytest.raises(ModelError, match="KV cache of type str"):
+        cache_length("not a cache")
 
 
 def test_installed_llama_refuses_a_misspelt_keyword(llama):

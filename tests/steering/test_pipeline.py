@@ -294,6 +294,8 @@ def test_the_readme_example_spec_runs_one_episode_per_point(demo_run, micro_mode
         if "feature" in condition:
             condition["feature"] = 3
     (root / "spec.yaml").write_text(yaml.safe_dump(spec, sort_keys=False))
+    assert _cli("steer-spec", "--vectors", str(root / "runs/demo/vectors/open.safetensors"), "--model", str(vla),
+                "--alpha", "2", "--out", str(root / "runs/demo/open_steer.yaml")) == 0   # the spec condition's file
     assert _cli("experiment", "run", str(root / "spec.yaml"), "--out", str(root / "runs" / "example"),
                 "--quiet") == 0, capsys.readouterr().err
     records = [json.loads(line) for line in (root / "runs" / "example" / "episodes.jsonl").read_text().splitlines()]

@@ -1,0 +1,13 @@
+# Held-out measurement of higher (PROVENANCE.md): bowl tasks and seeds it was neither derived nor
+# tuned on, default-style instructions, beside a random direction of its norm at its site.
+name: heldout_height
+model: tiny-vla-default
+tasks: [bowl_on_plate, bowl_behind_plate]
+episodes: 30
+seed: 20000
+max_steps: 300
+gifs: 0
+conditions:
+  - {name: unsteered, type: unsteered}
+  - {name: higher, type: spec, file: higher.yaml}
+  - {name: higher_random, type: random_vector, matched_to: higher, seed: 1}

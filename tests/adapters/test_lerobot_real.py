@@ -1,0 +1,342 @@
+"""PI05Adapter and SmolVLAAdapter on lerobot 0.6.1's own PI05Policy and SmolVLAPolicy, built at tiny
+sizes with random weights and local tokenizers (nothing downloaded). They run where lerobot is
+installed: `make test-profile-lerobot-0.6.1` (profiles/lerobot-0.6.1.in); elsewhere they skip."""
+from __future__ import annotations
+
+import importlib.util
+import os
+from contextlib import contextmanager
+from dataclasses import replace
+
+import pytest
+
+if importlib.util.find_spec("lerobot") is None:
+    pytest.skip("lerobot is not installed; `make test-profile-lerobot-0.6.1` runs these tests", allow_module_level=True)
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+from interp.adapters import lerobot_compat  # noqa: E402
+
+lerobot_compat.install()
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from lerobot.configs import FeatureType, PolicyFeature  # noqa: E402
+from lerobot.policies.pi05.configuration_pi05 import PI05Config  # noqa: E402
+from lerobot.policies.pi05.modeling_pi05 import PI05Policy  # noqa: E402
+from lerobot.policies.pi05.processor_pi05 import make_pi05_pre_post_processors  # noqa: E402
+from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig  # noqa: E402
+from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy  # noqa: E402
+from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors  # noqa: E402
+from transformers import (  # noqa: E402
+    PreTrainedTokenizerFast, SmolVLMConfig, SmolVLMImageProcessor, SmolVLMProcessor,
+    SmolVLMVideoProcessor,
+)
+
+from interp.adapters import PI05Adapter, SmolVLAAdapter  # noqa: E402
+from interp.hooks import Site, add_vector, capture  # noqa: E402
+
+VOCAB, CAM, STATE_DIM, ACTION_DIM, CHUNK, STEPS = 400, "observation.images.cam", 6, 7, 4, 3
+TASK = "open the drawer"
+SMOL_SPECIALS = {"fake_image_token": "<fake_token_around_image>", "image_token": "<image>",
+                 "global_image_token": "<global-img>", "end_of_utterance_token": "<end_of_utterance>"}
+FEATURES = dict(
+    output_features={"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
+    chunk_size=CHUNK, n_action_steps=CHUNK, device="cpu", push_to_hub=False,
+)
+
+
+def _inputs(size: int) -> dict:
+    return {CAM: PolicyFeature(FeatureType.VISUAL, (3, size, size)),
+            "observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,))}
+
+
+def _stats(dim: int) -> dict:
+    """Identity normalisation (mean 0, std 1, quantiles at -1 / 1): a normalised value is the raw one."""
+    ones = torch.ones(dim)
+    return {"mean": 0 * ones, "std": ones, "min": -ones, "max": ones, "q01": -ones, "q99": ones}
+
+
+STATS = {"observation.state": _stats(STATE_DIM), "action": _stats(ACTION_DIM)}
+
+
+def _observation(size: int) -> dict:
+    g = torch.Generator().manual_seed(1)
+    return {CAM: torch.rand(3, size, size, generator=g),
+            "observation.state": torch.rand(STATE_DIM, generator=g) * 1.8 - 0.9}
+
+
+def _tokenizer(make_tokenizer, *extra: str):
+    tokenizer = make_tokenizer(VOCAB, ("<pad>", *extra, *(str(i) for i in range(256))))
+    tokenizer.pad_token = "<pad>"
+    return tokenizer
+
+
+class Built:
+    """One policy, its processors and the adapter on it; ``act`` starts a fresh chunk from seed 0."""
+
+    def __init__(self, adapter_class, policy, pre, post, tokenizer, size: int) -> None:
+        self.policy, self.pre, self.post, self.size = policy.eval(), pre, post, size
+        self.adapter = adapter_class(policy, tokenizer, preprocessor=pre, postprocessor=post)
+        self.observation = _observation(size)
+
+    def act(self, task: str = TASK) -> np.ndarray:
+        self.policy.reset()
+        torch.manual_seed(0)
+        return self.adapter.act(self.observation, task)
+
+    def batch(self, task: str = TASK) -> dict:
+        return self.pre({**self.observation, "task": [task]})
+
+
+@pytest.fixture(scope="module")
+def pi05(make_tokenizer) -> Built:
+    config = PI05Config(input_features=_inputs(56), image_resolution=(56, 56), tokenizer_max_length=32,
+                        num_inference_steps=STEPS, dtype="float32", **FEATURES)
+    torch.manual_seed(0)
+    with lerobot_compat.tiny_pi05(width=64, expert_width=32, depth=2, vocab_size=VOCAB, patch_size=14):
+        policy = PI05Policy(config)
+    tokenizer = _tokenizer(make_tokenizer)
+    with lerobot_compat.paligemma_tokenizer(tokenizer):
+        pre, post = make_pi05_pre_post_processors(config, dataset_stats=STATS)
+    return Built(PI05Adapter, policy, pre, post, tokenizer, 56)
+
+
+@pytest.fixture(scope="module")
+def smolvla(make_tokenizer, tmp_path_factory) -> Built:
+    """SmolVLA needs only a local VLM directory (config, tokenizer, processor) and load_vlm_weights=False."""
+    words = _tokenizer(make_tokenizer, *SMOL_SPECIALS.values())
+    tokenizer = PreTrainedTokenizerFast(tokenizer_object=words.backend_tokenizer, bos_token="<s>", eos_token="</s>",
+                                        unk_token="<unk>", pad_token="<pad>", extra_special_tokens=SMOL_SPECIALS)
+    vlm_dir = tmp_path_factory.mktemp("smolvlm")
+    SmolVLMConfig(
+        text_config=dict(model_type="llama", hidden_size=64, intermediate_size=128, num_hidden_layers=2,
+                         num_attention_heads=4, num_key_value_heads=2, head_dim=16, vocab_size=VOCAB,
+                         pad_token_id=tokenizer.pad_token_id, tie_word_embeddings=False),
+        vision_config=dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2,
+                           image_size=32, patch_size=8),
+        scale_factor=2, image_token_id=tokenizer.convert_tokens_to_ids("<image>"), tie_word_embeddings=False,
+    ).save_pretrained(vlm_dir)
+    image_processor = SmolVLMImageProcessor(do_resize=False, do_image_splitting=False,
+                                            size={"longest_edge": 32}, max_image_size={"longest_edge": 32})
+    SmolVLMProcessor(image_processor=image_processor, tokenizer=tokenizer, video_processor=SmolVLMVideoProcessor(),
+                     image_seq_len=4).save_pretrained(vlm_dir)
+    config = SmolVLAConfig(input_features=_inputs(32), vlm_model_name=str(vlm_dir), load_vlm_weights=False,
+                           resize_imgs_with_padding=(32, 32), num_steps=STEPS, **FEATURES)
+    torch.manual_seed(0)
+    policy = SmolVLAPolicy(config)
+    pre, post = make_smolvla_pre_post_processors(config, dataset_stats=STATS)
+    return Built(SmolVLAAdapter, policy, pre, post, tokenizer, 32)
+
+
+def _layers(built: Built, group: str) -> torch.nn.ModuleList:
+    return built.policy.get_submodule(built.adapter.group(group).layers_path)
+
+
+
+
+@contextmanager
+def manual_hook(module: torch.nn.Module, edit, on_input: bool = False):
+    """A plain PyTorch hook: ``edit(activation)`` sees the module's output (or first input) and may
+    return a replacement; the expectation the toolkit's hooks are checked against."""
+    if on_input:
+        handle = module.register_forward_pre_hook(lambda m, args: _swap_first(args, edit(args[0])))
+    else:
+        handle = module.register_forward_hook(
+            lambda m, args, out: _swap_first(out, edit(out[0] if isinstance(out, tuple) else out)))
+    try:
+        yield
+    finally:
+        handle.remove()
+
+
+def _swap_first(value, new):
+    if new is None:
+        return None
+    return (new, *value[1:]) if isinstance(value, tuple) else new
+
+
+def _recorder(store: list):
+    return lambda activation: store.append(activation.detach().clone())
+
+
+def _site_module(built: Built, site: Site) -> torch.nn.Module:
+    block = _layers(built, site.group)[site.layer]
+    return block.mlp.down_proj if site.kind == "ffn" else block
+
+
+N_IMAGE = {"pi05": (56 // 14) ** 2, "smolvla": (32 // 8) ** 2 // 2 ** 2}  # SigLIP patches; SmolVLM pixel-shuffles by 2
+
+
+def _expected_positions(which: str, built: Built, kind: str) -> list[int]:
+    """Prefix positions of ``kind``, counted from the tokenizer's own output (not the adapter's masks)."""
+    tok, n_image = built.adapter.tokenizer, N_IMAGE[which]
+    if which == "smolvla":
+        n_text = len(tok(f"{TASK}\n")["input_ids"])
+        return list(range(n_image, n_image + n_text))
+    head = len(tok(f"Task: {TASK}, State: ")["input_ids"])
+    n_prompt = len(tok(built.batch()["task"][0])["input_ids"])
+    state = list(range(n_image + head, n_image + head + STATE_DIM))
+    if kind == "state":
+        return state
+    return [i for i in range(n_image, n_image + n_prompt) if i not in state]
+
+
+GROUPS = {
+    "pi05": {"knowledge": ("model.paligemma_with_expert.paligemma.model.language_model.layers", 64),
+             "action": ("model.paligemma_with_expert.gemma_expert.model.layers", 32)},
+    "smolvla": {"vlm": ("model.vlm_with_expert.vlm.model.text_model.layers", 64),
+                "expert": ("model.vlm_with_expert.lm_expert.layers", 48)},
+}
+BOTH = pytest.mark.parametrize("which", ["pi05", "smolvla"])
+
+
+@BOTH
+def test_both_experts_are_layer_groups(request, which) -> None:
+    built = request.getfixturevalue(which)
+    adapter = built.adapter
+    assert list(adapter.layer_groups) == list(GROUPS[which])
+    for group, (path, width) in GROUPS[which].items():
+        spec = adapter.layer_groups[group]
+        down = built.policy.get_submodule(f"{path}.0.mlp.down_proj")
+        assert (spec.layers_path, spec.n_layers, spec.d_model, spec.d_ffn) == (path, 2, width, down.in_features)
+        for layer in range(2):
+            assert adapter.block(layer, group) is built.policy.get_submodule(f"{path}.{layer}")
+            assert adapter.down_proj(layer, group) is built.policy.get_submodule(f"{path}.{layer}.mlp.down_proj")
+
+
+@BOTH
+def test_value_vectors_of_the_knowledge_expert(request, which) -> None:
+    """Row i of the value-vector matrix is what FFN neuron i adds: down_proj(a) == a @ V."""
+    adapter = request.getfixturevalue(which).adapter
+    for layer in range(adapter.n_layers):
+        vectors, down = adapter.value_vector_matrix(layer), adapter.down_proj(layer)
+        assert vectors.shape == (adapter.d_ffn, adapter.d_model)
+        activation = torch.randn(5, adapter.d_ffn, generator=torch.Generator().manual_seed(layer))
+        with torch.no_grad():
+            torch.testing.assert_close(down(activation), activation @ vectors)
+
+
+@BOTH
+def test_act_is_select_action_between_the_processors(request, which) -> None:
+    built = request.getfixturevalue(which)
+    action = built.act()
+    built.policy.reset()
+    torch.manual_seed(0)
+    with torch.no_grad():
+        expected = built.post(built.policy.select_action(built.batch()))
+    assert action.shape == (ACTION_DIM,)
+    np.testing.assert_allclose(action, expected[0].numpy(), rtol=0, atol=1e-6)
+
+
+def test_pi05_prefix_is_lerobots(pi05) -> None:
+    policy, batch = pi05.policy, pi05.batch()
+    images, image_masks = policy._preprocess_images(batch)
+    tokens, masks = batch["observation.language.tokens"], batch["observation.language.attention_mask"]
+    with torch.no_grad():
+        embeds, pad, _ = policy.model.embed_prefix(images, image_masks, tokens, masks)
+        inputs = pi05.adapter.build_inputs(TASK, {"pixel_values": images[0][0], "state": batch["observation.state"][0]})
+    torch.testing.assert_close(inputs.inputs_embeds[0], embeds[0][pad[0]])
+    assert inputs.input_ids[0, N_IMAGE["pi05"]:].tolist() == tokens[0][masks[0]].tolist()
+    assert inputs.positions("state").tolist() == _expected_positions("pi05", pi05, "state")
+
+
+def test_smolvla_prefix_is_lerobots(smolvla) -> None:
+    policy, batch = smolvla.policy, smolvla.batch()
+    images, image_masks = policy.prepare_images(batch)
+    tokens, masks = batch["observation.language.tokens"], batch["observation.language.attention_mask"]
+    with torch.no_grad():
+        state = policy.prepare_state(batch)
+        embeds, pad, _ = policy.model.embed_prefix(images, image_masks, tokens, masks, state=state)
+        observation = {"pixel_values": images[0][0], "state": batch["observation.state"][0]}
+        inputs = smolvla.adapter.build_inputs(TASK, observation)
+    torch.testing.assert_close(inputs.inputs_embeds[0], embeds[0][pad[0]])
+    assert inputs.positions("instruction").tolist() == _expected_positions("smolvla", smolvla, "instruction")
+    assert inputs.positions("state").tolist() == [inputs.seq_len - 1]
+
+
+#: (site in the knowledge expert's prefix, named positions) per policy. SmolVLA's layers run in
+#: parts inside lerobot's joint forward, so there the FFN input is the site that fires.
+PREFIX_SITE = {"pi05": (Site("resid", 1, "knowledge"), "state"), "smolvla": (Site("ffn", 1, "vlm"), "instruction")}
+ACTION_SITE = {"pi05": Site("resid", 1, "action"), "smolvla": Site("ffn", 1, "expert")}
+
+
+@BOTH
+def test_capture_at_prefix_positions_inside_act(request, which) -> None:
+    built = request.getfixturevalue(which)
+    site, kind = PREFIX_SITE[which]
+    manual: list[torch.Tensor] = []
+    with capture(built.adapter, [site], positions=kind) as cap, \
+            manual_hook(_site_module(built, site), _recorder(manual), on_input=site.kind == "ffn"):
+        built.act()
+    positions = _expected_positions(which, built, kind)
+    (record,) = cap.records
+    assert (record.info.phase, record.info.step) == ("prefill", 0) and len(manual) == 1
+    assert record.positions.tolist() == positions
+    torch.testing.assert_close(record.value, manual[0][:, positions])
+
+
+@BOTH
+def test_hook_phases_across_the_denoising_loop(request, which) -> None:
+    built = request.getfixturevalue(which)
+    prefix_site, action_site = PREFIX_SITE[which][0], ACTION_SITE[which]
+    manual: list[torch.Tensor] = []
+    with capture(built.adapter, [prefix_site, action_site], positions="all", phase="every_step") as every, \
+            capture(built.adapter, [action_site], positions="action", phase="every_step") as chunk, \
+            capture(built.adapter, [action_site], positions="all", phase="prefill") as prefill_only, \
+            manual_hook(_site_module(built, action_site), _recorder(manual), on_input=action_site.kind == "ffn"):
+        built.act()
+    prefix_len = built.adapter.last_inputs.seq_len
+    assert [(r.info.phase, r.info.step) for r in every.for_site(prefix_site)] == [("prefill", 0)]
+    denoising = every.for_site(action_site)
+    assert [(r.info.phase, r.info.step, r.info.offset) for r in denoising] == \
+        [("decode", k, prefix_len) for k in range(1, STEPS + 1)]
+    assert len(manual) == STEPS
+    for record, value in zip(denoising, manual):
+        torch.testing.assert_close(record.value, value)
+    assert [r.positions.tolist() for r in chunk.records] == [list(range(prefix_len, prefix_len + CHUNK))] * STEPS
+    assert prefill_only.records == []  # denoising steps read the prefix from the cache: never a prefill
+
+
+def _shift(positions: list[int] | None, delta: torch.Tensor):
+    def edit(activation: torch.Tensor) -> torch.Tensor:
+        new = activation.clone()
+        if positions is None:
+            new += delta
+        else:
+            new[:, positions] += delta
+        return new
+    return edit
+
+
+@pytest.mark.parametrize("which, where", [("pi05", "prefix"), ("pi05", "action"), ("smolvla", "prefix"),
+                                         ("smolvla", "action")])
+def test_steering_changes_the_action_as_a_manual_hook_does(request, which, where) -> None:
+    built = request.getfixturevalue(which)
+    if where == "prefix":  # layer 0: the action expert reads each knowledge layer's keys and values, so
+        # the residual after the LAST knowledge layer never reaches it (only the unused prefix output)
+        site, positions, phase = replace(PREFIX_SITE[which][0], layer=0), "instruction", "prefill"
+        manual_positions = _expected_positions(which, built, "instruction")
+    else:
+        site, positions, phase, manual_positions = ACTION_SITE[which], "action", "every_step", None
+    spec = built.adapter.group(site.group)
+    width = spec.d_ffn if site.kind == "ffn" else spec.d_model
+    vector = torch.randn(width, generator=torch.Generator().manual_seed(7)) * 4.0
+    baseline = built.act()
+    with add_vector(built.adapter, site, vector, positions=positions, phase=phase):
+        steered = built.act()
+    with manual_hook(_site_module(built, site), _shift(manual_positions, vector), on_input=site.kind == "ffn"):
+        expected = built.act()
+    assert np.abs(steered - baseline).max() > 1e-3
+    np.testing.assert_allclose(steered, expected, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(built.act(), baseline, rtol=0, atol=1e-6)  # every hook removed on exit
+
+
+def test_smolvla_runs_its_layers_in_parts(smolvla) -> None:
+    """lerobot's SmolVLMWithExpertModel calls each layer's norms, projections and MLP itself, never
+    the layer: inside act only ``ffn`` sites fire (docs of interp.adapters.lerobot)."""
+    blocks, downs = [], []
+    with manual_hook(smolvla.adapter.block(0), _recorder(blocks)), \
+            manual_hook(smolvla.adapter.down_proj(0), _recorder(downs), on_input=True):
+        smolvla.act()
+    assert blocks == [] and len(downs) == 1
+
