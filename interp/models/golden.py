@@ -210,13 +210,19 @@ def verify_policy(model: Any, directory: str | Path) -> dict[str, Any]:
                                          f"{sample['instruction_ids']} stored at save time", None))
                 continue
             cached, full, _ = _policy_pass(model, _observation(observations, sample, directory), text)
-            for path, got in (("KV-cached decoding", cached), ("a full forward", full)):
-                if got != expected:
-                    failures.append((sample, f"{path} gives action ids {got}, not the {expected} stored at "
-                                             "save time", got))
-                    break
+            _compare_passes(failures, sample, expected, "action ids",
+                            (("KV-cached decoding", cached), ("a full forward", full)))
     _raise_first(directory, record, failures, "instruction")
     return record
+
+
+def _compare_passes(failures: list, sample: Mapping, expected: list[int], what: str,
+                    passes: Sequence[tuple[str, list[int]]]) -> None:
+    """Record the first decoding path whose ids differ from the stored ones (one failure per sample)."""
+    for path, got in passes:
+        if got != expected:
+            failures.append((sample, f"{path} gives {what} {got}, not the {expected} stored at save time", got))
+            return
 
 
 def _n_observations(tensors: Mapping[str, torch.Tensor]) -> int:
@@ -283,11 +289,8 @@ def verify_lm(model: nn.Module, tokenizer: Any, directory: str | Path) -> dict[s
                                          "stored at save time", None))
                 continue
             cached, full, _ = _lm_pass(model, stored_ids, len(expected))
-            for path, got in (("KV-cached greedy decoding", cached), ("a full forward", full)):
-                if got != expected:
-                    failures.append((sample, f"{path} gives next ids {got}, not the {expected} stored at save "
-                                             "time", got))
-                    break
+            _compare_passes(failures, sample, expected, "next ids",
+                            (("KV-cached greedy decoding", cached), ("a full forward", full)))
     _raise_first(directory, record, failures, "prompt")
     return record
 
