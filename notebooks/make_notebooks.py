@@ -1,4 +1,4 @@
-"""Writes the three analysis notebooks from the cell lists below (run: python notebooks/make_notebooks.py).
+"""Writes the four analysis notebooks from the cell lists below (run: python notebooks/make_notebooks.py).
 
 Keeping the source here makes diffs readable; the .ipynb files are what users open, and the tests
 execute them top to bottom.
@@ -159,6 +159,91 @@ print("report:", report)'''),
 ]
 
 
+# The frontier section of notebook 4: the committed result of benchmarks/frontier/build.sh (or the
+# run named by VLA_STEER_FRONTIER: a run directory with frontier.json, or the file itself), redrawn
+# by the module that wrote it, with its table.
+FRONTIER_CELL = '''from IPython.display import Markdown
+from rollouts.frontier import frontier_markdown, load_frontier, plot_frontier
+REPO = MODEL.parents[3]                    # interp/models/checkpoints/<name> -> the repository
+source = os.environ.get("VLA_STEER_FRONTIER", REPO / "benchmarks" / "figures" / "frontier.json")
+result = load_frontier(source)
+display(Image(filename=str(plot_frontier(result, WORK / "frontier.png"))))
+display(Markdown(frontier_markdown(result)))'''
+
+NB4 = [
+    ("md", "# 4. Where does speed live?\n\nThe policy obeys speed words (\"quickly\" runs about 3x the "
+           "displacement per step of \"slowly\"). Before steering, find where that difference lives: "
+           "**activation patching** (run \"slowly\" with one site set to \"quickly\"'s activation), "
+           "**linear probes** (which layer and position kind a speed label can be read from, against a "
+           "control task), **prompt tests** in closed loop (does the policy follow its instruction at all, "
+           "or the scene?), and finally the **closed-loop frontier** of the steering methods."),
+    ("code", SETUP),
+    ("code", '''import torch
+from rollouts.collect import CollectJob, collect
+torch.set_num_threads(1)           # fastest on a shared CPU (benchmarks/RESULTS.md, patching)
+demos = WORK / "speed_demos"
+per_file = 2 if QUICK else 4
+for task, style in (("open_drawer", ""), ("open_drawer", "quickly"), ("open_drawer", "slowly"),
+                    ("stove_on", ""), ("stove_on", "quickly")):
+    path = demos / f"{task}_{style or 'default'}.hdf5"
+    if not path.exists():
+        collect(CollectJob(task, style, per_file, 0, path, image_size=vla.image_size), only_successes=True)
+sorted(p.name for p in demos.glob("*.hdf5"))'''),
+    ("md", "## Activation patching: quickly vs slowly\n\nSame frames (default-style open_drawer demos), "
+           "B = \"... slowly\", A = \"... quickly\". Each cell: the share of the speed gap (|a[:3]|, the "
+           "commanded displacement) that replacing B's activation at that site, layer and position by A's "
+           "recovers; a dot marks a 95 % interval (bootstrap over episodes) that excludes 0."),
+    ("code", '''from interp.patching import PatchConfig, demo_pairs, format_patching, patch_contrast, write_patching
+pairs = demo_pairs(demos / "open_drawer_default.hdf5", a_style="quickly", b_style="slowly",
+                   stride=16 if QUICK else 8, max_demos=1 if QUICK else None)
+config = PatchConfig(sites=("resid",) if QUICK else ("resid", "attn", "mlp"), resamples=100 if QUICK else 1000)
+patching = write_patching(patch_contrast(vla, pairs, config), config, WORK / "patching")
+print(format_patching(patching))
+display(Image(filename=str(WORK / "patching" / "patching.png")))'''),
+    ("md", "What to look for: the speed word's own position at layer 0 carries the whole gap; attention "
+           "then moves it to the state token (the last prompt position) by layer 2, while the image "
+           "positions, which come before the instruction, stay blind to it. A steering site must be one "
+           "of those live cells."),
+    ("md", "## Probes: speed style per layer and position kind\n\nRidge probes on the residual stream "
+           "(mean over each position kind), held out by episode; the control task permutes the labels of "
+           "whole episodes, so a probe that only memorises frames scores the same on it (selectivity ~ 0)."),
+    ("code", '''from interp.probes import ProbeConfig, format_probes, probe_demos
+labels = ("speed",) if QUICK else ("speed", "task", "phase")
+probes = probe_demos(vla, demos, WORK / "probes", ProbeConfig(labels, folds=3 if QUICK else 5,
+                     resamples=100 if QUICK else 1000), stride=8 if QUICK else 5, model=str(MODEL))
+print(format_probes(probes))
+display(Image(filename=str(WORK / "probes" / "probes.png")))'''),
+    ("md", "Speed is trivially readable at the instruction positions (it is a word there); the informative "
+           "rows are the state token (speed arrives there from layer 1 on) and the image positions, which "
+           "cannot see the instruction: what a probe finds there is the task or scene, confounded with "
+           "speed in this small set."),
+    ("md", "## Prompt tests in closed loop\n\nEvery episode runs in one task's scene under a prompt: its own, "
+           "the empty one (null), another task's (wrong), or its own with the residual stream at one site "
+           "replaced, step by step, by another task's recorded episode (inject). Alignment says whose path "
+           "the robot followed: DTW distance of its end-effector path to each task's scripted-expert path "
+           "under the same seed, 1 = the source task's, 0 = the scene's own. Seeds are paired across cells."),
+    ("code", '''from IPython.display import Markdown
+from interp.prompt_tests import PromptTestConfig, format_prompt_tests, run_prompt_tests
+tasks = ["stove_on", "open_drawer"] if QUICK else ["open_drawer", "stove_on", "bowl_on_plate"]
+prompt_config = PromptTestConfig(tasks, episodes=2 if QUICK else 10, max_steps=20 if QUICK else 200,
+                                 batch=8 if QUICK else 16, resamples=100 if QUICK else 2000)
+prompt_tests = run_prompt_tests(vla, prompt_config, WORK / "prompt_tests", str(MODEL))
+display(Markdown(format_prompt_tests(prompt_tests)))
+display(Image(filename=str(WORK / "prompt_tests" / "prompt_tests.png")))'''),
+    ("md", "Read success and alignment together: a policy that ignores its instruction keeps the scene's "
+           "success and alignment near 0 under a wrong prompt; one that obeys it loses the scene's task and "
+           "follows the source's path (alignment near 1, the source's goal reached). `benchmarks/RESULTS.md` "
+           "has the 20-episode runs of `vla-steer prompt-test`."),
+    ("md", "## The closed-loop frontier\n\nEach steering method (token clusters, contrastive residual vectors, "
+           "probe directions, SAE features) over its alphas, on tasks and seeds its direction was not derived "
+           "on: target effect vs success retained, one curve per method, 95 % intervals over paired seeds. The "
+           "run is long (`bash benchmarks/frontier/build.sh`: 26 points x 3 tasks x 30 episodes), so the cell "
+           "redraws its committed result `benchmarks/figures/frontier.json` (or the run `VLA_STEER_FRONTIER` "
+           "names) with `rollouts.frontier`."),
+    ("code", FRONTIER_CELL),
+]
+
+
 def build(cells):
     nb = nbf.v4.new_notebook()
     nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
@@ -168,6 +253,6 @@ def build(cells):
 
 if __name__ == "__main__":
     for name, cells in (("01_value_vectors_and_clusters", NB1), ("02_sae_geometry_and_entanglement", NB2),
-                        ("03_rollout_comparison", NB3)):
+                        ("03_rollout_comparison", NB3), ("04_where_does_speed_live", NB4)):
         nbf.write(build(cells), HERE / f"{name}.ipynb")
         print("wrote", HERE / f"{name}.ipynb")

@@ -305,6 +305,12 @@ _SUCCESS = {
 }
 
 
+def task_success(env: TabletopEnv, task: str) -> bool:
+    """Whether ``task``'s goal holds in ``env``, whatever task the env was built for (the scene is
+    shared: a prompt test checks the source task's goal in another task's episode)."""
+    return _SUCCESS[T.get_task(task).name](env)
+
+
 def register_envs() -> None:
     """Register `vla_steer/Tabletop-v0` with Gymnasium (idempotent; also run by the entry point)."""
     env_id = "vla_steer/Tabletop-v0"

@@ -256,9 +256,11 @@ class EpisodeJob:
 
 
 def jobs_for(spec: ExperimentSpec) -> list[EpisodeJob]:
+    """Every episode of the run, seed-major: episode i of every point, task and style before episode
+    i + 1, so a run stopped early (or still going) holds balanced, paired data for every point."""
     return [EpisodeJob(point, task, style, i, spec.seed + i)
-            for point in spec.grid() for task in spec.tasks for style in spec.styles
-            for i in range(spec.episodes)]
+            for i in range(spec.episodes) for point in spec.grid() for task in spec.tasks
+            for style in spec.styles]
 
 
 def pending_jobs(spec: ExperimentSpec, out_dir: Path, finished: list[dict] | None = None) -> list[EpisodeJob]:
@@ -271,13 +273,13 @@ def pending_jobs(spec: ExperimentSpec, out_dir: Path, finished: list[dict] | Non
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(spec: ExperimentSpec) -> None:
+def _init_worker(spec: ExperimentSpec, load: Any = None) -> None:
     import os
 
     os.environ.setdefault("MUJOCO_GL", "egl")
     _one_torch_thread()
     _WORKER["spec"] = spec
-    _WORKER["policy"] = load_policy(spec.resolve(spec.model), spec.seed)
+    _WORKER["policy"] = load_policy(spec.resolve(spec.model), spec.seed, load)
     _WORKER["envs"] = {}
 
 
@@ -375,9 +377,10 @@ def condition_context(policy: Any, point: GridPoint, spec: ExperimentSpec):
     return condition_intervention(policy, point, spec.resolve)
 
 
-def load_policy(model: str, seed: int = 0):
-    """'random', 'expert', or a model directory (any adapter). A model other than the embedded ones
-    (checked by their golden outputs as they load) must pass the cheap sanity checks first
+def load_policy(model: str, seed: int = 0, options: Any = None):
+    """'random', 'expert', or a model directory (any adapter; ``options``: its
+    :class:`interp.adapters.inspect.LoadOptions`). A model other than the embedded ones (checked by
+    their golden outputs as they load) must pass the cheap sanity checks first
     (:func:`interp.adapters.sanity.require_sane`: ModelError naming each failed check)."""
     if model == "random":
         from rollouts.runner import RandomPolicy
@@ -387,17 +390,18 @@ def load_policy(model: str, seed: int = 0):
         from rollouts.experts import ExpertPolicy
 
         return ExpertPolicy()
-    from interp.adapters.inspect import load_adapter
+    from interp.adapters.inspect import LoadOptions, load_adapter
     from interp.adapters.sanity import require_sane
 
-    adapter = load_adapter(Path(model))
+    options = options or LoadOptions()
+    adapter = load_adapter(Path(model), options.trust_remote_code, options.unnorm_key)
     require_sane(adapter, model)
     return adapter
 
 
 def run_experiment(spec: ExperimentSpec, out_dir: Path | str, workers: int = 1, quiet: bool = False,
                    executor: str = "local", address: str | None = None, overwrite: bool = False,
-                   batch: int = 1, exact: bool = False) -> dict:
+                   batch: int = 1, exact: bool = False, load: Any = None) -> dict:
     """Run every pending episode on the chosen executor; returns the summary (also summary.json).
 
     A resume checks config.json (the model's path and weights digest, the conditions and their
@@ -405,7 +409,8 @@ def run_experiment(spec: ExperimentSpec, out_dir: Path | str, workers: int = 1, 
     naming what differs; ``overwrite`` deletes the run's files first and starts over.
     ``batch`` > 1: each worker runs that many episodes in lockstep (rollouts.batched), of any
     tasks and conditions, one batched policy call per step (``exact``: the bitwise-reproducible
-    mode). One local worker streams every episode as it finishes; otherwise work items of a few
+    mode). ``load``: how the model directory is built (LoadOptions: --trust-remote-code,
+    --unnorm-key), in the workers and in the spec's validation. One local worker streams every episode as it finishes; otherwise work items of a few
     batches go to the workers, and an item's episodes are logged when it returns.
     """
     from tqdm import tqdm
@@ -413,7 +418,7 @@ def run_experiment(spec: ExperimentSpec, out_dir: Path | str, workers: int = 1, 
     from rollouts.spec import validate_spec
 
     out_dir = Path(out_dir)
-    validate_spec(spec)                 # the whole spec, before any file of the run is written
+    validate_spec(spec, load)           # the whole spec, before any file of the run is written
     _check_or_write_identity(out_dir, spec, overwrite)
     _check_or_write_spec(out_dir, spec)
     log = episode_log(out_dir)
@@ -422,7 +427,7 @@ def run_experiment(spec: ExperimentSpec, out_dir: Path | str, workers: int = 1, 
     bar = tqdm(total=total, initial=total - len(todo), desc=f"experiment {spec.name}", unit="ep", disable=quiet)
     try:
         with log:
-            for record in _records(spec, todo, workers, executor, address, batch, exact):
+            for record in _records(spec, todo, workers, executor, address, batch, exact, load):
                 _save_gif(out_dir, record)
                 log.append(record)
                 bar.update(1)
@@ -433,19 +438,19 @@ def run_experiment(spec: ExperimentSpec, out_dir: Path | str, workers: int = 1, 
 
 
 def _records(spec: ExperimentSpec, todo: list[EpisodeJob], workers: int, executor: str, address: str | None,
-             batch: int, exact: bool):
+             batch: int, exact: bool, load: Any = None):
     """Every pending job's record, as the executor returns them (one at a time, or in lockstep)."""
     from vla_steer.executors import make_executor
 
     if batch <= 1:
-        yield from make_executor(executor, workers, address).map_unordered(_init_worker, (spec,), _run_job, todo)
+        yield from make_executor(executor, workers, address).map_unordered(_init_worker, (spec, load), _run_job, todo)
         return
     if executor == "local" and workers <= 1 and todo:
-        _init_worker(spec)
+        _init_worker(spec, load)
         yield from _run_lockstep(todo, batch, exact)
         return
     items = _batch_items(todo, batch, workers, exact)
-    for records in make_executor(executor, workers, address).map_unordered(_init_worker, (spec,), _run_batch_item,
+    for records in make_executor(executor, workers, address).map_unordered(_init_worker, (spec, load), _run_batch_item,
                                                                             items):
         yield from records
 

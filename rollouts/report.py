@@ -12,6 +12,7 @@ import html
 import io
 import json
 import math
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +47,7 @@ def build_report(run_dir: Path | str, out: Path | str | None = None) -> Path:
         _header(spec, episodes),
         _summary_table(summary, spec),
         _figures_section(summary, episodes),
+        _frontier_section(run_dir, episodes),
         _per_task_table(summary),
         _gif_section(run_dir, episodes),
         _trajectory_section(episodes),
@@ -108,7 +110,7 @@ def _comparison_html(comp: dict) -> tuple[str, str]:
     parts.append(f"({d['mean_difference'] * 1000:+.2f} mm {interval})")
     p_t, p_w, dz = d.get("p_paired_t"), d.get("p_wilcoxon"), d.get("cohens_dz")
     parts.append(f"p<sub>t</sub>={p_t:.3g}" if _finite(p_t) else "p<sub>t</sub> n/a")
-    exact = "" if (d.get("wilcoxon") or {}).get("method", "exact").startswith("exact") else " approx."
+    exact = "" if ((d.get("wilcoxon") or {}).get("method") or "exact").startswith("exact") else " approx."  # None: no test
     parts.append(f"p<sub>W</sub>={p_w:.3g}{exact}" if _finite(p_w) else "p<sub>W</sub> n/a")
     parts.append(f"d={dz:.2f}" if _finite(dz) else "d n/a")
     mde, mde_rel = d.get("mde80"), d.get("mde80_relative")
@@ -317,6 +319,32 @@ def _figures_section(summary: dict, episodes: list[dict]) -> str:
         if heat:
             figures.append(_figure(heat, f"{name}: displacement per step over alpha x cluster size"))
     return "<h2>Figures</h2><div class='grid'>" + "".join(figures) + "</div>"
+
+
+def _frontier_section(run_dir: Path, episodes: list[dict]) -> str:
+    """Target effect vs success retained per method (rollouts.frontier), for runs that sweep alpha."""
+    from rollouts import frontier as F
+
+    if not has_unsteered(episodes) or not F.has_sweep(episodes):
+        return ""
+    blocks = []
+    for metric in ("displacement_per_step", "peak_height"):
+        result = {"run": str(run_dir), "metric": metric, "unit": F.METRICS[metric][1],
+                  "points": [asdict(p) for p in F.frontier_points(episodes, metric)]}
+        head = "".join(f"<th>{html.escape(h)}</th>" for h in F.FRONTIER_HEADER)
+        body = "".join("<tr>" + "".join(f"<td class='{'up' if sig and i == 4 else ''}'>{html.escape(c)}</td>"
+                                        for i, c in enumerate(cells)) + "</tr>"
+                       for cells, sig in F.frontier_rows(result))
+        blocks.append(_figure(_png(F.frontier_figure(result)), f"Frontier: {result['unit']} vs success retained")
+                      + f"<table><tr>{head}</tr>{body}</table>")
+    return ("<h2>Frontier: target effect vs success retained</h2><p class='note'>Each point is one condition "
+            "at one alpha against unsteered on the same seeds; 95 % bootstrap intervals over the pairs on both "
+            "axes; controls (random direction of the same norm at the same site, random neurons) as grey crosses. "
+            "Highlighted: the paired test and its interval agree on a difference.</p>" + "".join(blocks))
+
+
+def has_unsteered(episodes: list[dict]) -> bool:
+    return any(e["condition"] == "unsteered" for e in episodes)
 
 
 def _figure(png: bytes, caption: str) -> str:

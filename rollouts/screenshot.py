@@ -15,8 +15,11 @@ from __future__ import annotations
 import argparse
 import shutil
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from vla_steer.errors import VlaSteerError
 
@@ -47,15 +50,14 @@ def chromium() -> str:
     return path
 
 
-def screenshot(page: Path | str, png: Path | str | None = None, width: int = 1280, height: int = 1000,
-               full_page: bool = False) -> PageCheck:
-    """Open ``page`` (an HTML file) in headless Chromium, wait for it to load, and write ``png``
-    (the top ``width`` x ``height`` pixels, or the whole page) atomically. Returns what loaded."""
+@contextmanager
+def browser_tab(page: Path | str, width: int = 1280, height: int = 1000) -> Iterator[tuple[Any, list[str]]]:
+    """``(tab, errors)``: ``page`` (an HTML file) loaded in a headless Chromium tab, and the console
+    errors and uncaught exceptions it reports (the list keeps filling while the tab is used)."""
     try:
         from playwright.sync_api import sync_playwright
     except ImportError:
         raise VlaSteerError("playwright is not installed: pip install -e '.[dev]'") from None
-    from vla_steer.files import atomic_path
 
     page = Path(page).resolve()
     if not page.is_file():
@@ -70,13 +72,28 @@ def screenshot(page: Path | str, png: Path | str | None = None, width: int = 128
             tab.on("pageerror", lambda exc: errors.append(str(exc)))
             tab.goto(page.as_uri())
             tab.wait_for_load_state("load")
-            images = tab.evaluate("() => Array.from(document.images).map(i => [i.alt, i.complete, i.naturalWidth])")
-            check = PageCheck(tab.title(), [tuple(i) for i in images], errors)
-            if png is not None:
-                with atomic_path(Path(png)) as tmp:
-                    tab.screenshot(path=str(tmp), type="png", full_page=full_page)
+            yield tab, errors
         finally:
             browser.close()
+
+
+def page_images(tab: Any) -> list[tuple[str, bool, int]]:
+    """Every image of the tab's page: ``(alt, complete, naturalWidth)``."""
+    images = tab.evaluate("() => Array.from(document.images).map(i => [i.alt, i.complete, i.naturalWidth])")
+    return [tuple(i) for i in images]
+
+
+def screenshot(page: Path | str, png: Path | str | None = None, width: int = 1280, height: int = 1000,
+               full_page: bool = False) -> PageCheck:
+    """Open ``page`` (an HTML file) in headless Chromium, wait for it to load, and write ``png``
+    (the top ``width`` x ``height`` pixels, or the whole page) atomically. Returns what loaded."""
+    from vla_steer.files import atomic_path
+
+    with browser_tab(page, width, height) as (tab, errors):
+        check = PageCheck(tab.title(), page_images(tab), errors)
+        if png is not None:
+            with atomic_path(Path(png)) as tmp:
+                tab.screenshot(path=str(tmp), type="png", full_page=full_page)
     return check
 
 

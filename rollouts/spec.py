@@ -249,9 +249,10 @@ def set_spec_source(spec: ExperimentSpec, source: Path | str) -> ExperimentSpec:
     return spec
 
 
-def validate_spec(spec: ExperimentSpec) -> None:
-    """Load what the spec names and check it against the model; SpecError naming the spec file,
-    the key and what was expected. Run before any file of the run is written."""
+def validate_spec(spec: ExperimentSpec, load: Any = None) -> None:
+    """Load what the spec names and check it against the model (``load``: its LoadOptions);
+    SpecError naming the spec file, the key and what was expected. Run before any file of the run
+    is written."""
     source = spec_source(spec)
     conditions = getattr(_experiment, "resolve_matched_controls", list)(spec.conditions)
     steered = [(i, c) for i, c in enumerate(conditions) if c.get("type") in STEERED_TYPES]
@@ -268,7 +269,7 @@ def validate_spec(spec: ExperimentSpec) -> None:
             raise SpecError(f"{source}: key 'model' is {spec.model!r}: no model directory at {path}; expected a "
                             "model directory, a shipped checkpoint's name (`vla-steer models`), 'random' or 'expert'")
         return
-    adapter = _load_model(spec, source)
+    adapter = _load_model(spec, source, load)
     for i, condition in steered:
         check_condition_against(adapter, condition, f"{source}: {_label(i, condition)}", spec.resolve,
                                 f"model {spec.model!r}")
@@ -294,12 +295,12 @@ def _check_env(spec: ExperimentSpec, source: str) -> None:
                         f"scene, but key 'env' is {spec.env!r}")
 
 
-def _load_model(spec: ExperimentSpec, source: str):
+def _load_model(spec: ExperimentSpec, source: str, load: Any = None):
     from rollouts.experiment import load_policy
 
     path = spec.resolve(spec.model)
     try:
-        return load_policy(path, spec.seed)
+        return load_policy(path, spec.seed, load)
     except VlaSteerError as err:
         raise SpecError(f"{source}: key 'model': {err}") from None
     except (OSError, ValueError, KeyError) as err:

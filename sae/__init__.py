@@ -8,6 +8,7 @@
 - :mod:`sae.metrics`: reconstruction and sparsity metrics, the PCA baselines, action fidelity.
 - :mod:`sae.sweep`: the lr x L1 (or k) x normalisation x mode sweep with tables and figures.
 - :mod:`sae.frontier`: one L0 / explained variance / action fidelity / dead fraction frontier over sweeps.
+- :mod:`sae.browse` / :mod:`sae.browse_site`: the feature browser (`vla-steer sae browse`), a static site.
 
 Submodules import torch and sae_lens lazily; importing this package is cheap.
 """

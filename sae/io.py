@@ -77,6 +77,24 @@ def read_sae_config(path: Path | str, training: bool = False) -> dict[str, Any]:
     return cfg
 
 
+def sae_site(path: Path | str) -> dict[str, Any]:
+    """Where an SAE was trained, from its ``cfg.json`` metadata: ``hook_layer`` and ``positions``
+    (None where the file does not say, e.g. an SAE from another tool)."""
+    meta = read_sae_config(path).get("metadata") or {}
+    return {"hook_layer": meta.get("hook_layer"), "positions": meta.get("positions")}
+
+
+def sae_beside_model(model_dir: Path | str, layer: int, positions: str = "instruction") -> Path | None:
+    """The SAE shipped beside a checkpoint, in ``<model dir>-saes/<name>/``, that was trained at
+    ``layer`` on ``positions`` (its cfg.json metadata); None if there is none."""
+    model_dir = Path(model_dir)
+    folder = model_dir.parent / f"{model_dir.name}-saes"
+    for path in sorted(folder.glob(f"*/{CFG_FILE}")) if folder.is_dir() else []:
+        if sae_site(path.parent) == {"hook_layer": layer, "positions": positions}:
+            return path.parent
+    return None
+
+
 @dataclass
 class LoadedSAE:
     """A SAELens SAE plus the input scale its directory records (None: inputs as they are)."""

@@ -90,6 +90,17 @@ def render_demo_command(
     typer.echo(f"wrote {path}")
 
 
+def _trust_option() -> object:
+    return typer.Option(False, "--trust-remote-code", help="Build a model directory that ships its own Python code "
+                        "(config.json auto_map, e.g. an OpenVLA checkpoint) by running that code: only for a "
+                        "checkpoint you trust. Off: such a directory is refused.")
+
+
+def _unnorm_option() -> object:
+    return typer.Option(None, "--unnorm-key", help="OpenVLA: the dataset in config.json's norm_stats whose action "
+                        "statistics un-normalise actions (needed to act when it has several).")
+
+
 @app.command("inspect")
 def inspect_command(
     model: Path = typer.Argument(..., help="Local model directory (tiny VLA, base LM or HF causal LM), or a "
@@ -103,6 +114,8 @@ def inspect_command(
                                                         "differ for black vs white frames and for two instructions, "
                                                         "cached decode equals uncached, hooks see prefill / decode, "
                                                         "value-vector shapes; names each failed check, exit 2."),
+    trust_remote_code: bool = _trust_option(),
+    unnorm_key: Optional[str] = _unnorm_option(),
 ) -> None:
     """Print a model's layers, widths, vocabulary, action tokens and resolved module paths."""
     from interp.adapters.inspect import inspect_model
@@ -112,7 +125,7 @@ def inspect_command(
         from interp.adapters.sanity import run_sanity
         from vla_steer.errors import ModelError
 
-        report = run_sanity(load_adapter(model), str(model))
+        report = run_sanity(load_adapter(model, trust_remote_code, unnorm_key), str(model))
         typer.echo(report.text())
         if report.failed:
             raise ModelError(f"{model} fails the sanity checks: {', '.join(report.failed)} (details above)")
@@ -125,7 +138,7 @@ def inspect_command(
         if verify:
             typer.echo(verify_model_dir(model))
         return
-    typer.echo(inspect_model(model))
+    typer.echo(inspect_model(model, trust_remote_code, unnorm_key))
 
 
 @app.command("models")
@@ -179,6 +192,7 @@ def vectors_command(
     positions: str = typer.Option("instruction", "--positions"),
     stride: int = typer.Option(1, "--stride", min=1),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar, and only the output path."),
+    trust_remote_code: bool = _trust_option(),
 ) -> None:
     """Mean-difference steering vectors (residual, PCA, SAE latent and decoded, cluster) from segments."""
     from interp.adapters.inspect import load_adapter
@@ -188,7 +202,7 @@ def vectors_command(
     from steering.vectors import check_sae_widths, compute_vectors, load_manifest, save_vectors
 
     data = load_manifest(manifest)            # input errors first, before the model loads
-    adapter = load_adapter(model)
+    adapter = load_adapter(model, trust_remote_code)
     saes = {}
     for item in sae:
         name, _, path = item.rpartition("=")
@@ -303,10 +317,13 @@ def evaluate_command(
                                                                "positions, phase, alpha) applied in every episode, "
                                                                "e.g. steering/presets/tiny-vla-default/faster.yaml."),
     quiet: bool = typer.Option(False, "--quiet"),
+    trust_remote_code: bool = _trust_option(),
+    unnorm_key: Optional[str] = _unnorm_option(),
 ) -> None:
     """Run seeded closed-loop episodes of a policy (optionally steered); resumable (finished episodes are kept)."""
     from rollouts.runner import EvalConfig, evaluate
 
+    from interp.adapters.inspect import LoadOptions
     from rollouts.experiment import load_policy
 
     if task is None and env.count(":") < 2:
@@ -324,7 +341,7 @@ def evaluate_command(
         if model in ("random", "expert"):
             raise VlaSteerError(f"--steer {steer}: steers a model's internals; --model {model!r} has none")
     # load_policy recomputes a saved model's golden outputs (ModelError, exit 2) before any episode starts
-    policy = load_policy(model, seed)
+    policy = load_policy(model, seed, LoadOptions(trust_remote_code, unnorm_key))
     intervention = identity = None
     if steer is not None:
         from steering.interventions import load_steer_intervention
@@ -352,14 +369,19 @@ def site_vectors_command(
     phase: str = typer.Option("prefill", "--phase", help="prefill (the prompt pass) or every_step (the whole decode: "
                                                          "needed for action positions)."),
     stride: int = typer.Option(1, "--stride", min=1, help="Every N-th frame of each demo."),
+    sae: list[Path] = typer.Option([], "--sae", help="SAE directory (SAELens format, trained at this site); repeatable: "
+                                                    "adds its latent mean difference (sae:<dir name>) and the top "
+                                                    "features, the choice for a sae_feature condition."),
     quiet: bool = typer.Option(False, "--quiet"),
+    trust_remote_code: bool = _trust_option(),
 ) -> None:
     """Steering directions at one site (layer x positions x phase) from two sets of whole demos: mean difference and
-    PCA of A vs B, e.g. quickly vs default demos of the same tasks (no segmentation: a style contrast)."""
+    PCA of A vs B, e.g. quickly vs default demos of the same tasks (no segmentation: a style contrast); with --sae,
+    also each SAE's latent mean difference and its features ranked by it."""
     from interp.adapters.inspect import load_adapter
     from interp.hooks import NAMED_POSITIONS, PHASES
     from interp.models import resolve_model
-    from steering.vectors import compute_vectors, demo_manifest, save_vectors
+    from steering.vectors import compute_vectors, demo_manifest, save_vectors, top_features_line
     from vla_steer.files import provenance
 
     if positions not in NAMED_POSITIONS or phase not in PHASES:
@@ -367,7 +389,7 @@ def site_vectors_command(
                             f"{', '.join(NAMED_POSITIONS)} / {', '.join(PHASES)}")
     manifest = demo_manifest(a, b, concept, f"not-{concept}")
     path = resolve_model(model)
-    adapter = load_adapter(path)
+    adapter = load_adapter(path, trust_remote_code)
     if layer >= adapter.n_layers:
         raise VlaSteerError(f"--layer {layer}: {model} has layers 0..{adapter.n_layers - 1}")
     from tqdm import tqdm
@@ -380,13 +402,31 @@ def site_vectors_command(
             bar.update(done - bar.n)
 
         vectors = compute_vectors(adapter, manifest, concept, layer, positions=positions, stride=stride,
-                                  progress=tick, phase=phase)
+                                  progress=tick, phase=phase, saes=_site_saes(sae, layer, positions))
     vectors.metadata.update({"model": model, "weights_sha256": model_identity(path)["weights_sha256"],
                              "d_model": int(adapter.d_model), "n_layers": int(adapter.n_layers)})
     save_vectors(vectors, out, provenance([*a, *b], model=model, layer=layer, positions=positions, phase=phase,
                                           stride=stride, command=_command_line()))
     typer.echo(f"{concept}: L{layer} {positions} ({phase}), |mean difference| "
                f"{float((vectors.methods['residual'].direction ** 2).sum() ** 0.5):.3f} -> {out}")
+    for name in (m for m in vectors.methods if m.startswith("sae:") and not m.endswith(":dec")):
+        typer.echo(f"{name}: {top_features_line(vectors.methods[name])}")
+
+
+def _site_saes(paths: list[Path], layer: int, positions: str) -> dict:
+    """The --sae directories, loaded; one trained at another layer or on other positions is refused (its
+    features would be read off a site it never saw)."""
+    from sae.io import load_sae, sae_site
+
+    saes = {}
+    for path in paths:
+        trained = sae_site(path)
+        if trained.get("hook_layer") not in (None, layer) or trained.get("positions") not in (None, positions):
+            raise VlaSteerError(f"--sae {path}: trained at layer {trained.get('hook_layer')}, positions "
+                                f"{trained.get('positions')!r} (cfg.json metadata); expected --layer {layer} "
+                                f"--positions {positions}")
+        saes[path.name] = load_sae(path)
+    return saes
 
 
 def _command_line() -> str:
@@ -448,14 +488,17 @@ def experiment_run_command(
     batch: int = typer.Option(1, "--batch", min=1, help="Episodes per worker run in lockstep (any tasks and "
                                                         "conditions), one batched policy call per step."),
     quiet: bool = typer.Option(False, "--quiet"),
+    trust_remote_code: bool = _trust_option(),
+    unnorm_key: Optional[str] = _unnorm_option(),
 ) -> None:
     """Run (or resume) an experiment; finished episodes are never repeated."""
+    from interp.adapters.inspect import LoadOptions
     from rollouts.experiment import load_spec, run_experiment
 
     loaded = load_spec(spec)
     with _removed_on_error(out, keep=_holds_episodes):
         summary = run_experiment(loaded, out, workers=workers, quiet=quiet, executor=executor, address=address,
-                                 overwrite=overwrite, batch=batch)
+                                 overwrite=overwrite, batch=batch, load=LoadOptions(trust_remote_code, unnorm_key))
     for point, s in summary["conditions"].items():
         typer.echo(f"{point:<32} success {s['success_rate']:.0%}  displacement/step "
                    f"{s['displacement_per_step'] * 1000:.2f} mm  ({s['episodes']} episodes, {s['errors']} crashed)")
@@ -544,6 +587,24 @@ def report_command(
     typer.echo(f"wrote {build_report(run, out)}")
 
 
+@app.command("frontier")
+def frontier_command(
+    run: Path = typer.Argument(..., help="Experiment run directory with unsteered and alpha-swept conditions."),
+    metric: str = typer.Option("displacement_per_step", "--metric", help="displacement_per_step (relative change) "
+                                                                         "or peak_height (change in cm)."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Directory for frontier.json and frontier.png "
+                                                           "(default: RUN)."),
+    task: Optional[str] = typer.Option(None, "--task", help="One task's episodes only (frontier_TASK.json/.png)."),
+) -> None:
+    """Target effect vs success retained, per method and alpha, paired with unsteered: figure, JSON, markdown table."""
+    from rollouts.frontier import frontier_files, frontier_markdown, run_frontier
+
+    result = run_frontier(run, metric, out, task)
+    typer.echo(frontier_markdown(result))
+    where = out or run
+    typer.echo("wrote " + " and ".join(str(where / name) for name in frontier_files(task)))
+
+
 @app.command("activations")
 def activations_command(
     model: Path = typer.Argument(..., help="Local model directory (tiny VLA, base LM or HF causal LM)."),
@@ -562,6 +623,7 @@ def activations_command(
     keep_shards: bool = typer.Option(False, "--keep-shards", help="With --workers: keep OUT.shards/ and make OUT a "
                                                                   "view of it (no copy) instead of one file."),
     quiet: bool = typer.Option(False, "--quiet"),
+    trust_remote_code: bool = _trust_option(),
 ) -> None:
     """Capture residual-stream activations into an out-of-core store (resumable)."""
     import json
@@ -578,7 +640,7 @@ def activations_command(
     if workers > 1 or executor != "local":
         job = A.ShardJob(str(model), layer, positions, str(out), workers, str(demos) if demos else None,
                          str(text) if text else None, stride, batch_size, dtype, tuple(A.source_tasks(sources, text is not None)),
-                         json.dumps(record, default=str))
+                         json.dumps(record, default=str), trust_remote_code)
         shard_dir = job.shard_path(0).parent
         with tqdm(total=workers, desc=f"activations L{layer} shards", unit="shard", disable=quiet) as bar, \
                 _removed_on_error(shard_dir, keep=_shards_hold_rows):
@@ -589,7 +651,7 @@ def activations_command(
             typer.echo(f"{merged}: {store.n_rows} rows x {store.d_model} from {workers} shards ({where})")
         return
     frames = A.demo_frames(demos, stride) if demos is not None else A.text_frames(text)
-    adapter = load_adapter(model)
+    adapter = load_adapter(model, trust_remote_code)
     with tqdm(desc=f"activations L{layer}", unit="frame", disable=quiet) as bar:
         result = A.collect_activations(adapter, frames, layer, positions, out, batch_size=batch_size, dtype=dtype,
                                        model_name=str(model), provenance=record, overwrite=overwrite,
@@ -598,7 +660,7 @@ def activations_command(
                f"frames, {result.skipped_frames} frames already stored)")
 
 
-sae_app = typer.Typer(help="SAELens-format sparse autoencoders: pretrain, finetune, eval, sweep, frontier.",
+sae_app = typer.Typer(help="SAELens-format sparse autoencoders: pretrain, finetune, eval, sweep, frontier, browse.",
                       no_args_is_help=True)
 app.add_typer(sae_app, name="sae")
 
@@ -793,6 +855,44 @@ def sae_frontier_command(
                f"{files['frontier_md']}")
 
 
+@sae_app.command("browse")
+def sae_browse_command(
+    sae: Path = typer.Option(..., "--sae", help="SAELens directory (cfg.json metadata: hook_layer, positions)."),
+    model: Path = typer.Option(..., "--model", help="Model directory or shipped name, e.g. tiny-vla-default."),
+    demos: Path = typer.Option(..., "--demos", help="LIBERO HDF5 file or directory of them (`vla-steer collect`)."),
+    out: Path = typer.Option(..., "--out", help="Directory for the static site (index.html)."),
+    pages: Optional[int] = typer.Option(None, "--pages", min=1, help="Features with a page: the N densest live ones "
+                                                                     "(default: every live feature)."),
+    examples: int = typer.Option(8, "--examples", min=1, help="Top-activating frames per feature."),
+    stride: int = typer.Option(1, "--stride", min=1, help="Every N-th demo step."),
+    heldout_every: int = typer.Option(4, "--heldout-every", min=2, help="Every N-th episode is held out for "
+                                                                        "the steering test."),
+    steer_frames: int = typer.Option(16, "--steer-frames", min=2, help="Held-out frames steered open loop."),
+    alpha_scale: float = typer.Option(1.0, "--alpha-scale", help="Steer to +/- this x the feature's max activation."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty OUT (whole)."),
+    quiet: bool = typer.Option(False, "--quiet"),
+) -> None:
+    """A static feature browser (works from file://): feature list with search; per feature the
+    top-activating frames, histogram, decoder tokens and the effect of steering it on the action."""
+    from interp.models import resolve_model
+    from sae.browse import BrowseConfig, browse
+
+    config = BrowseConfig(pages=pages, examples=examples, stride=stride, heldout_every=heldout_every,
+                          steer_frames=steer_frames, alpha_scale=alpha_scale)
+    with _Stages("sae browse", quiet) as stage:
+        running = [""]
+
+        def tick(name: str, done: int, total: int) -> None:   # a stage per name; counts within it
+            if name != running[0]:
+                stage(name)
+                running[0] = name
+            if total > 1:
+                stage.bar.set_description_str(f"sae browse: {name} {done}/{total}")
+
+        index = browse(sae, resolve_model(model), demos, out, config, overwrite=overwrite, progress=tick)
+    typer.echo(f"wrote {index}")
+
+
 @app.command("value-vectors")
 def value_vectors_command(
     model: Path = typer.Argument(..., help="Local model directory."),
@@ -801,6 +901,7 @@ def value_vectors_command(
     final_norm: bool = typer.Option(False, "--final-norm", help="Apply the model's final norm before projecting."),
     layers: str = typer.Option("full", "--layers", help="full, early, late or explicit, e.g. '0-3,7'."),
     quiet: bool = typer.Option(False, "--quiet"),
+    trust_remote_code: bool = _trust_option(),
 ) -> None:
     """Project every FFN value vector onto the vocabulary; count the neurons dominated by action tokens."""
     from tqdm import tqdm
@@ -809,7 +910,7 @@ def value_vectors_command(
     from interp.token_space import layer_range
     from interp.value_vectors import write_value_vector_report
 
-    adapter = load_adapter(model)
+    adapter = load_adapter(model, trust_remote_code)
     chosen = layer_range(layers, adapter.n_layers)
     with tqdm(total=len(chosen), desc="value vectors", unit="layer", disable=quiet) as bar:
         stats = write_value_vector_report(adapter, out, top_k, final_norm, chosen, source=model,
@@ -835,6 +936,7 @@ def clusters_command(
     top_tokens: Optional[Path] = typer.Option(None, "--top-tokens", help="Reuse a `value-vectors --out` directory."),
     figure: bool = typer.Option(True, "--figure/--no-figure", help="Write the t-SNE figure (<out>.tsne.png)."),
     quiet: bool = typer.Option(False, "--quiet", help="No stage progress on stderr."),
+    trust_remote_code: bool = _trust_option(),
 ) -> None:
     """Choose a concept's FFN neurons in token space (Häon et al.'s knn, k-means, or a random control)."""
     from interp.adapters.inspect import load_adapter
@@ -843,7 +945,7 @@ def clusters_command(
 
     with _Stages("clusters", quiet) as stage:
         stage(f"loading {model}")
-        adapter = load_adapter(model)
+        adapter = load_adapter(model, trust_remote_code)
         reference = load_cluster(like, adapter) if like is not None else None
         top = read_top_tokens(top_tokens) if top_tokens is not None else None
         size = size if size is not None or method == "kmeans" else 10
@@ -900,6 +1002,8 @@ def probe_steer_command(
     dictionary: Optional[str] = typer.Option(None, "--dictionary", help="Dictionary name in a Häon-style file."),
     random_control: bool = typer.Option(True, "--random/--no-random", help="Also steer a random cluster."),
     quiet: bool = typer.Option(False, "--quiet"),
+    trust_remote_code: bool = _trust_option(),
+    unnorm_key: Optional[str] = _unnorm_option(),
 ) -> None:
     """Open-loop steering probe: how predicted actions on logged observations shift under neuron overrides."""
     from tqdm import tqdm
@@ -908,7 +1012,7 @@ def probe_steer_command(
     from interp.token_space import load_cluster
     from steering.interventions import ProbeConfig, format_probe_table, probe_steer
 
-    adapter = load_adapter(model)
+    adapter = load_adapter(model, trust_remote_code, unnorm_key)
     loaded = [load_cluster(path, adapter, dictionary) for path in clusters]
     labels = [c.concept or path.stem for c, path in zip(loaded, clusters)]
     if len(set(labels)) < len(labels):
@@ -964,6 +1068,8 @@ def patch_command(
     seed: int = typer.Option(0, "--seed"),
     threads: int = typer.Option(1, "--threads", min=1, help="Torch threads (1 is fastest on a shared CPU)."),
     quiet: bool = typer.Option(False, "--quiet"),
+    trust_remote_code: bool = _trust_option(),
+    unnorm_key: Optional[str] = _unnorm_option(),
 ) -> None:
     """Activation patching: run B with one site (layer x position) set to A's activation; heatmap of the gap recovered."""
     import torch
@@ -980,7 +1086,7 @@ def patch_command(
         raise VlaSteerError("without --demos, give both --a and --b (a text model's two prompts)")
     else:
         pairs = [ContrastPair(Side(a), Side(b))]
-    adapter = load_adapter(model)
+    adapter = load_adapter(model, trust_remote_code, unnorm_key)
     config = PatchConfig(_split_option(sites, "--sites"), _layers_option(layers), singles, tokens, batch_size,
                          resamples, seed)
     with tqdm(desc="patch", unit="cell", disable=quiet) as bar:
@@ -1013,6 +1119,7 @@ def probe_command(
     seed: int = typer.Option(0, "--seed"),
     threads: int = typer.Option(1, "--threads", min=1, help="Torch threads (1 is fastest on a shared CPU)."),
     quiet: bool = typer.Option(False, "--quiet"),
+    trust_remote_code: bool = _trust_option(),
 ) -> None:
     """Linear probes per layer and position kind, held out by episode, with control-task selectivity."""
     import torch
@@ -1025,7 +1132,7 @@ def probe_command(
 
     torch.set_num_threads(threads)
     threadpool_limits(threads)            # sklearn's BLAS too: oversubscribed threads stall a shared CPU
-    adapter = load_adapter(model)
+    adapter = load_adapter(model, trust_remote_code)
     config = ProbeConfig(_split_option(labels, "--labels"), _layers_option(layers), folds, strength, classifier,
                          resamples, seed)
     with tqdm(desc="probe", disable=quiet) as bar:
@@ -1037,6 +1144,41 @@ def probe_command(
         report = probe_demos(adapter, demos, out, config, stride, max_demos, str(model), progress=tick)
     typer.echo(format_probes(report))
     typer.echo(f"wrote {out / PROBES_JSON}, {out / PROBES_PNG} and one direction file per label in {out}")
+
+
+@app.command("prompt-test")
+def prompt_test_command(
+    out: Path = typer.Option(..., "--out", help="Directory for prompt_tests.json, prompt_tests.png, episodes.jsonl."),
+    model: Path = typer.Option(Path("tiny-vla-default"), "--model", help="Tiny-VLA directory or shipped name."),
+    tasks: str = typer.Option("open_drawer,stove_on,bowl_on_plate", "--tasks", help="Comma-separated scene tasks; "
+                                                                               "each is also the others' source."),
+    prompts: str = typer.Option("null,wrong,inject", "--prompts", help="Besides own: some of null, wrong, inject."),
+    episodes: int = typer.Option(20, "--episodes", min=1, help="Paired episodes (seeds) per cell."),
+    seed: int = typer.Option(0, "--seed"),
+    max_steps: int = typer.Option(200, "--max-steps", min=1),
+    layer: int = typer.Option(0, "--layer", help="Inject: the residual stream after this block."),
+    positions: str = typer.Option("instruction", "--positions", help="Inject: instruction, image or state."),
+    batch: int = typer.Option(16, "--batch", min=1, help="Episodes in lockstep, one batched policy call per step."),
+    resamples: int = typer.Option(2000, "--resamples", min=1, help="Bootstrap resamples (over episodes)."),
+    threads: int = typer.Option(1, "--threads", min=1, help="Torch threads (1 is fastest on a shared CPU)."),
+    quiet: bool = typer.Option(False, "--quiet"),
+) -> None:
+    """Null / wrong prompts and cross-task activation injection in closed loop: success and path alignment."""
+    import torch
+    from tqdm import tqdm
+
+    from interp.adapters.inspect import load_adapter
+    from interp.prompt_tests import RESULT_JSON, RESULT_PNG, PromptTestConfig, format_prompt_tests, run_prompt_tests
+
+    torch.set_num_threads(threads)
+    config = PromptTestConfig(_split_option(tasks, "--tasks"), episodes, seed, max_steps,
+                              _split_option(prompts, "--prompts"), layer, positions, batch, resamples)
+    config.check(10 ** 6)                     # names and sizes before the model loads; the layer after
+    adapter = load_adapter(model)
+    with tqdm(total=len(config.conditions()) * episodes, desc="prompt-test", unit="ep", disable=quiet) as bar:
+        report = run_prompt_tests(adapter, config, out, str(model), progress=bar.update)
+    typer.echo(format_prompt_tests(report))
+    typer.echo(f"{report['seconds']:.0f} s; wrote {out / RESULT_JSON}, {out / RESULT_PNG}")
 
 
 @app.command("demo")

@@ -226,12 +226,15 @@ def _segment(out: Path) -> None:
 
 def _vectors(model_dir: Path, out: Path, layer: int) -> None:
     from interp.adapters.inspect import load_adapter
-    from sae.io import load_sae
+    from sae.io import load_sae, sae_beside_model
     from vla_steer.files import provenance
     from steering.vectors import compute_vectors, save_vectors
 
     adapter = load_adapter(model_dir)
     saes = {"pretrained": load_sae(out / "saes" / "base"), "finetuned": load_sae(out / "saes" / "vla_ft")}
+    sparse = sae_beside_model(model_dir, layer)
+    if sparse is not None:                 # the shipped sparse SAE of this checkpoint (issue 15): no training
+        saes["sparse"] = load_sae(sparse)
     for concept, _, _ in PAIRS:
         manifest_path = out / "manifests" / f"{concept}.json"
         manifest = json.loads(manifest_path.read_text())
@@ -282,7 +285,33 @@ def experiment_spec(config: DemoConfig, model_dir: Path, layer: int):
             {"name": "random_slow", "type": "random_neurons", "matched_to": "slow", "seed": config.seed},
             {"name": "open_vector", "type": "vector", "vectors": str(out / "vectors" / "open.safetensors"),
              "method": "residual", "alpha": [2.0], "layer": layer},
+            *_sae_feature_conditions(out / "vectors" / "open.safetensors", model_dir, layer),
         ]}, out / "experiment.yaml")
+
+
+#: How far the SAE-feature condition clamps its feature: this many times the feature's mean
+#: activation on the concept's side of the contrast (the paper's clamping to a multiple of it).
+SAE_CLAMP_FACTOR = 4.0
+
+
+def _sae_feature_conditions(vectors_file: Path, model_dir: Path, layer: int) -> list[dict]:
+    """The open concept steered through the shipped sparse SAE, where the vectors file has it: the
+    feature the contrastive segmentation ranks first (largest latent mean difference), clamped to
+    SAE_CLAMP_FACTOR x its mean activation on the open side, at the SAE's own site."""
+    import numpy as np
+
+    from sae.io import sae_beside_model
+    from steering.vectors import load_vectors
+
+    sae = sae_beside_model(model_dir, layer)
+    vectors = load_vectors(vectors_file) if sae is not None and vectors_file.is_file() else None
+    if vectors is None or "sae:sparse" not in vectors.methods:
+        return []
+    feature = int(vectors.metadata["sae:sparse:top_feature"])
+    active = float(np.mean(vectors.methods["sae:sparse"].samples_a[:, feature]))
+    return [{"name": "open_sae", "type": "sae_feature", "sae": str(sae), "feature": feature,
+             "alpha": [round(SAE_CLAMP_FACTOR * active, 3)], "layer": layer, "positions": "instruction",
+             "phase": "prefill"}]
 
 
 def _report(out: Path) -> None:
@@ -427,6 +456,10 @@ def _experiment_sentence(summary: dict) -> str:
     return _esc(" ".join(parts))
 
 
+#: The entanglement methods the index page shows (all of them are in entanglement/scores.md).
+ENTANGLEMENT_TABLE_METHODS = ("residual", "pca", "sae:finetuned", "sae:sparse", "sae:sparse:dec")
+
+
 def _entanglement_table(out: Path) -> str:
     from steering.entanglement import score_marks
 
@@ -435,7 +468,7 @@ def _entanglement_table(out: Path) -> str:
         return f"<p>Entanglement: {_missing('entanglement/scores.json')}</p>"
     rows = []
     for s in table["scores"]:
-        if s["method"] not in ("residual", "pca", "sae:finetuned"):
+        if s["method"] not in ENTANGLEMENT_TABLE_METHODS:
             continue
         ci = s.get("ci95")
         shuffled = s.get("null_shuffled_labels")
@@ -450,8 +483,9 @@ def _entanglement_table(out: Path) -> str:
             f"<p>{_esc(_entanglement_sentence(table))}</p>"
             "<table id='entanglement'><tr><th>pair</th><th>method</th><th>E</th><th>95 % CI</th>"
             "<th>random-direction null p95</th><th>shuffled-label null p95</th></tr>" + "".join(rows) + "</table>"
-            "<p class='note'>Residual mean difference, its first principal component, and the fine-tuned SAE's "
-            "latent difference; every method is in <a href='entanglement/scores.md'>entanglement/scores.md</a> "
+            "<p class='note'>Residual mean difference, its first principal component, the fine-tuned SAE's "
+            "latent difference (the paper's: dense) and the shipped sparse SAE's (TopK, L0 32) latent difference "
+            "and its decoded top feature; every method is in <a href='entanglement/scores.md'>entanglement/scores.md</a> "
             "(from <a href='entanglement/scores.json'>scores.json</a>).</p>")
 
 

@@ -176,6 +176,17 @@ def compute_vectors(adapter, manifest: Mapping[str, Any], concept: str, layer: i
     return out
 
 
+def top_features(latent: MethodVectors, k: int = 5) -> list[tuple[int, float]]:
+    """The ``k`` SAE features whose mean activation differs most between the two sides
+    (feature, A - B), largest |difference| first: the contrastive choice of features to steer."""
+    order = np.argsort(-np.abs(latent.direction))[:k]
+    return [(int(i), float(latent.direction[i])) for i in order]
+
+
+def top_features_line(latent: MethodVectors, k: int = 5) -> str:
+    return "top features by mean difference " + ", ".join(f"{i} ({d:+.3f})" for i, d in top_features(latent, k))
+
+
 def check_sae_widths(adapter, saes: Mapping[str, Any]) -> None:
     """VectorsError naming the first SAE whose d_in is not the model's residual width."""
     for name, sae in saes.items():

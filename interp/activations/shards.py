@@ -40,6 +40,7 @@ class ShardJob:
     dtype: str = "float16"
     tasks: tuple[str, ...] = ()
     provenance_json: str = "{}"
+    trust_remote_code: bool = False     # --trust-remote-code: each worker builds the model with its code
 
     def shard_path(self, k: int) -> Path:
         out = Path(self.out)
@@ -65,7 +66,7 @@ _SHARD_WORKER: dict[str, Any] = {}
 def _init_shard_worker(job: ShardJob) -> None:
     from interp.adapters.inspect import load_adapter
 
-    _SHARD_WORKER.update(job=job, adapter=load_adapter(Path(job.model)))
+    _SHARD_WORKER.update(job=job, adapter=load_adapter(Path(job.model), job.trust_remote_code))
 
 
 def _collect_shard(k: int) -> tuple[int, CollectResult]:

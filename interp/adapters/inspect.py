@@ -29,7 +29,8 @@ TOKENIZER_FILES = ("tokenizer.json", "tokenizer_config.json", "tokenizer.model")
 @dataclass(frozen=True)
 class AdapterLoader:
     """``detect(path)``: does this loader own the directory? ``load(path, **options)``: build the
-    adapter (options: ``trust_remote_code``). Fallback loaders are tried after all others."""
+    adapter (options, passed only when given: ``trust_remote_code``, ``unnorm_key``). Fallback
+    loaders are tried after all others."""
 
     detect: Callable[[Path], bool]
     load: Callable[..., VLAAdapter]
@@ -68,12 +69,16 @@ def _load_tiny_vla(path: Path, **options: Any) -> VLAAdapter:
     return importlib.import_module(TINY_VLA_MODULE).load(path)
 
 
-def _refuse_openvla(path: Path, **options: Any) -> VLAAdapter:
-    raise ModelError(
-        f"{path / 'config.json'} is an OpenVLA checkpoint (model_type 'openvla'): its remote code needs "
-        "transformers 4.40 and timm 0.9, so load it in that environment (trust_remote_code=True) and wrap "
-        "the module with interp.adapters.OpenVLAAdapter(model, processor.tokenizer, model.config.norm_stats[...])"
-    )
+def _load_openvla(path: Path, trust_remote_code: bool = False, unnorm_key: str | None = None) -> VLAAdapter:
+    if not trust_remote_code:
+        raise ModelError(
+            f"{path / 'config.json'} is an OpenVLA checkpoint (model_type 'openvla'): building it runs the Python "
+            "code the directory ships (its auto_map), so pass --trust-remote-code (Python: trust_remote_code=True) "
+            "for a checkpoint you trust, in OpenVLA's environment (transformers 4.40.1, timm 0.9.10)"
+        )
+    from interp.adapters.remote_code import load_openvla
+
+    return load_openvla(path, read_config(path), unnorm_key)
 
 
 def _refuse_lerobot(path: Path, **options: Any) -> VLAAdapter:
@@ -126,7 +131,8 @@ ADAPTER_LOADERS: dict[str, AdapterLoader] = {
         lambda p: (p / TINY_VLA_MARKER).is_file(), _load_tiny_vla, f"directories holding {TINY_VLA_MARKER}"
     ),
     "openvla": AdapterLoader(
-        lambda p: _config_field(p, "model_type") == "openvla", _refuse_openvla, "OpenVLA checkpoints (explains)"
+        lambda p: _config_field(p, "model_type") == "openvla", _load_openvla,
+        "OpenVLA checkpoints (their remote code, with trust_remote_code only)"
     ),
     "lerobot": AdapterLoader(
         lambda p: _config_field(p, "type") in ("pi05", "smolvla"), _refuse_lerobot, "lerobot policies (explains)"
@@ -137,14 +143,24 @@ ADAPTER_LOADERS: dict[str, AdapterLoader] = {
 }
 
 
+@dataclass(frozen=True)
+class LoadOptions:
+    """:func:`load_adapter`'s options, carried to worker processes (``--trust-remote-code``,
+    ``--unnorm-key``)."""
+
+    trust_remote_code: bool = False
+    unnorm_key: str | None = None
+
+
 def register_loader(name: str, loader: AdapterLoader) -> None:
     """Add or replace a loader; non-fallback loaders are tried before the HF fallback."""
     ADAPTER_LOADERS[name] = loader
 
 
-def load_adapter(path: str | Path, trust_remote_code: bool = False) -> VLAAdapter:
+def load_adapter(path: str | Path, trust_remote_code: bool = False, unnorm_key: str | None = None) -> VLAAdapter:
     """Build the adapter for a local model directory, or a shipped checkpoint by name
-    (``tiny-vla-default``, ``base-lm``; see ``vla-steer models``). Never downloads."""
+    (``tiny-vla-default``, ``base-lm``; see ``vla-steer models``). Never downloads.
+    ``unnorm_key``: which dataset's action statistics an OpenVLA checkpoint un-normalises with."""
     from interp.models import SHIPPED_CHECKPOINTS, resolve_model
 
     path = resolve_model(path)
@@ -155,7 +171,12 @@ def load_adapter(path: str | Path, trust_remote_code: bool = False) -> VLAAdapte
         raise ModelError(f"{path} is not a directory; expected a model directory with config.json")
     ordered = sorted(ADAPTER_LOADERS.values(), key=lambda loader: loader.fallback)
     loader = next(loader for loader in ordered if loader.detect(path))
-    return loader.load(path, trust_remote_code=True) if trust_remote_code else loader.load(path)
+    if unnorm_key is not None and loader is not ADAPTER_LOADERS.get("openvla"):
+        raise ModelError(f"--unnorm-key {unnorm_key!r}: {path} is not an OpenVLA checkpoint (config.json "
+                         f"model_type {_config_field(path, 'model_type')!r}); only OpenVLA's norm_stats are keyed")
+    # Only the options given reach the loader, so loaders registered with ``load(path)`` keep working.
+    options = {"trust_remote_code": trust_remote_code, "unnorm_key": unnorm_key}
+    return loader.load(path, **{name: value for name, value in options.items() if value})
 
 
 # ---- description ----------------------------------------------------------------------------
@@ -202,11 +223,11 @@ def describe_adapter(adapter: VLAAdapter) -> str:
     return "\n".join(lines)
 
 
-def inspect_model(model: str | Path | VLAAdapter, trust_remote_code: bool = False) -> str:
+def inspect_model(model: str | Path | VLAAdapter, trust_remote_code: bool = False, unnorm_key: str | None = None) -> str:
     """The text ``vla-steer inspect MODEL`` prints, for a directory or an adapter."""
     if isinstance(model, VLAAdapter):
         return describe_adapter(model)
     from interp.models import resolve_model
 
-    adapter = load_adapter(model, trust_remote_code=trust_remote_code)
+    adapter = load_adapter(model, trust_remote_code=trust_remote_code, unnorm_key=unnorm_key)
     return f"source          {resolve_model(model)}\n" + describe_adapter(adapter)

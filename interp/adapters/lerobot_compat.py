@@ -99,6 +99,12 @@ def install() -> None:
     torchvision registration modules. Idempotent."""
     if sys.version_info < (3, 12) and not any(isinstance(f, _Pep695Finder) for f in sys.meta_path):
         sys.meta_path.insert(0, _Pep695Finder())
+    seed_torchvision_registrations()
+
+
+def seed_torchvision_registrations() -> None:
+    """Let PyPI's CUDA-built torchvision import beside CPU torch (lerobot's, and timm's for OpenVLA's
+    backbone): its native-op registration modules become empty ones; no native op is then usable."""
     for name in _TORCHVISION_REGISTRATIONS:
         sys.modules.setdefault(name, types.ModuleType(name))
 

@@ -13,8 +13,9 @@ BOS, plus the empty token (id 29871, Llama's "▁") that OpenVLA's ``predict_act
 Sequence the decoder sees: ``[BOS] [P image patches] [prompt tokens...]`` (image right after BOS).
 Actions: 7 tokens decoded greedily with a KV cache; ``id -> bin_centers[clip(32000 - id - 1, 0,
 254)]`` over 256 uniform bins on [-1, 1]; un-normalised with the q01/q99 statistics where the mask
-is true. The real checkpoint's remote code needs transformers 4.40 and timm 0.9, so load it in a
-separate environment and hand the built module to this adapter.
+is true. The real checkpoint's remote code needs transformers 4.40 and timm 0.9: load it in that
+environment (``load_adapter(path, trust_remote_code=True)``, see interp.adapters.remote_code) or
+hand a module built there to this adapter.
 """
 from __future__ import annotations
 
@@ -95,6 +96,7 @@ class OpenVLAAdapter(VLAAdapter):
         super().__init__(module, tokenizer)
         self._require_tokenizer()
         self.action_codec = codec or ActionTokenCodec()
+        self._unchosen_keys: list[str] = []
         self.norm_stats = self._norm_stats(norm_stats, unnorm_key)
         self.append_empty_token = _is_llama_tokenizer(tokenizer) if append_empty_token is None else append_empty_token
         self.image_processor = image_processor or default_pixel_values
@@ -112,10 +114,11 @@ class OpenVLAAdapter(VLAAdapter):
         if stats is None:
             return None  # act() will say norm stats are needed; structure analysis works without
         if key is None and len(stats) != 1:
-            raise ModelError(f"config.norm_stats has keys {sorted(stats)}; pass unnorm_key= to pick one")
+            self._unchosen_keys = sorted(stats)   # structure analysis needs no stats: act() says to pick one
+            return None
         key = key or next(iter(stats))
         if key not in stats:
-            raise ModelError(f"unnorm_key {key!r} not in config.norm_stats; it has {sorted(stats)}")
+            raise ModelError(f"unnorm_key {key!r} (--unnorm-key) not in config.norm_stats; it has {sorted(stats)}")
         return ActionNormStats.from_mapping(stats[key]["action"])
 
     def _vision_modules(self) -> tuple[nn.Module, nn.Module] | None:
@@ -178,6 +181,9 @@ class OpenVLAAdapter(VLAAdapter):
         return {self.image_key: np.full((self.image_size, self.image_size, 3), level, dtype=np.uint8)}
 
     def _stats(self) -> ActionNormStats:
+        if self.norm_stats is None and self._unchosen_keys:
+            raise ModelError(f"config.norm_stats has keys {self._unchosen_keys}: pick the dataset whose action "
+                             "statistics un-normalise actions with unnorm_key= (--unnorm-key)")
         if self.norm_stats is None:
             raise ModelError("OpenVLA actions need norm stats (q01, q99, mask): pass norm_stats=")
         return self.norm_stats

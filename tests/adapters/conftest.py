@@ -83,6 +83,12 @@ def make_openvla():
 
 
 @pytest.fixture(scope="session")
+def patch_backbone_class() -> type[nn.Module]:
+    """:class:`PatchBackbone`, e.g. for its source in a remote-code stand-in's modeling file."""
+    return PatchBackbone
+
+
+@pytest.fixture(scope="session")
 def small_tokenizer() -> PreTrainedTokenizerFast:
     return word_tokenizer(128)
 

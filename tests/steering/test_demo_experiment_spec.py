@@ -3,6 +3,7 @@ random-neuron control, with that condition's per-layer counts and alpha (issue 1
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from interp.models import checkpoint_path
 from interp.token_space import ClusterNeuron, NeuronCluster, load_cluster, random_like, save_cluster
@@ -32,3 +33,32 @@ def test_demo_matches_a_random_control_to_each_neuron_condition(tmp_path):
         assert {layer: len(n) for layer, n in cluster.by_layer().items()} == layouts[concept]
         drawn[concept] = set(cluster.flat_indices)
     assert drawn["fast"] != drawn["slow"]
+
+
+def test_the_demo_steers_the_sparse_sae_feature_the_contrast_ranks_first(tmp_path):
+    """With the shipped checkpoint, the demo adds an SAE-feature condition (issue 15, item 5): the
+    shipped sparse SAE found beside the model by its recorded site, the feature whose latent mean
+    differs most between the open and close demos, clamped to 4x its mean on the open side."""
+    from sae.io import sae_beside_model
+    from steering.pipeline import SAE_CLAMP_FACTOR
+
+    shipped = checkpoint_path().parent / "tiny-vla-default-saes" / "l2-instruction-topk32"
+    assert sae_beside_model(checkpoint_path(), 2) == shipped
+    assert sae_beside_model(checkpoint_path(), 1) is None                     # no SAE trained at layer 1
+    assert sae_beside_model(checkpoint_path(), 2, positions="state") is None
+    rng = np.random.default_rng(0)
+    z_a, z_b = rng.random((6, 256)), rng.random((6, 256))
+    z_a[:, 77] += 3.0                                                            # the contrast's top feature
+    delta = z_a.mean(0) - z_b.mean(0)
+    vectors = ConceptVectors("open", 2, {"residual": MethodVectors(np.ones(128, np.float32), "residual"),
+                                         "sae:sparse": MethodVectors(delta, "latent", z_a, z_b)},
+                             metadata={"sae:sparse:top_feature": int(np.argmax(np.abs(delta)))})
+    out = tmp_path / "demo"
+    save_vectors(vectors, out / "vectors" / "open.safetensors")
+    spec = experiment_spec(DemoConfig(out=out, quick=True), checkpoint_path(), 2)
+    (condition,) = [c for c in spec.conditions if c["type"] == "sae_feature"]
+    assert condition["feature"] == 77 and condition["sae"] == str(shipped) and condition["layer"] == 2
+    assert condition["alpha"] == [pytest.approx(SAE_CLAMP_FACTOR * z_a[:, 77].mean(), abs=1e-3)]
+    # another model (no SAE beside it) gets no such condition
+    other = experiment_spec(DemoConfig(out=out, quick=True), tmp_path / "elsewhere" / "model", 2)
+    assert not [c for c in other.conditions if c["type"] == "sae_feature"]

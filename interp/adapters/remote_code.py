@@ -1,0 +1,102 @@
+"""Build a model directory with the Python code it ships (config.json ``auto_map``), as OpenVLA's
+checkpoints must be: configuration_prismatic.OpenVLAConfig, modeling_prismatic.OpenVLAForActionPrediction
+and (preprocessor_config.json) processing_prismatic.PrismaticProcessor.
+
+Reached only through ``load_adapter(path, trust_remote_code=True)`` (``--trust-remote-code``).
+Every load is ``local_files_only`` and safetensors-only. The keyword arguments passed into
+transformers are the ones every version from 4.40.1 to 5.27 accepts (no ``torch_dtype`` /
+``dtype``: renamed between them), so the model loads in transformers' default dtype.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from interp.adapters.base import VLAAdapter
+from vla_steer.errors import ModelError
+
+#: The auto classes an ``auto_map`` may name for the model, in the order they are looked for.
+MODEL_AUTO_CLASSES = ("AutoModelForVision2Seq", "AutoModelForImageTextToText", "AutoModelForCausalLM")
+LOCAL_REMOTE = {"local_files_only": True, "trust_remote_code": True}
+#: What a load can raise when the shipped code does not fit this environment (ImportError: a package
+#: it imports, e.g. timm, is missing; AttributeError / TypeError: an API it calls changed).
+LOAD_ERRORS = (OSError, ValueError, RuntimeError, KeyError, ImportError, AttributeError, TypeError)
+
+
+def model_auto_map_entry(path: Path, config: dict[str, Any]) -> tuple[str, str]:
+    """(auto class name, ``module.Class`` reference) of the model in config.json's ``auto_map``."""
+    auto_map = config.get("auto_map")
+    example = "{'AutoModelForVision2Seq': 'modeling_prismatic.OpenVLAForActionPrediction'}"
+    if not isinstance(auto_map, dict):
+        raise ModelError(f"{path / 'config.json'}: key 'auto_map' is {auto_map!r}; expected an object naming the "
+                         f"model class its code defines, e.g. {example}")
+    for name in MODEL_AUTO_CLASSES:
+        if isinstance(auto_map.get(name), str):
+            return name, auto_map[name]
+    raise ModelError(f"{path / 'config.json'}: key 'auto_map' has {sorted(auto_map)}; expected one of "
+                     f"{', '.join(MODEL_AUTO_CLASSES)}, e.g. {example}")
+
+
+def model_class(path: Path, config: dict[str, Any]) -> Any:
+    """The auto class config.json names, or the class its entry points to where this transformers
+    has no such auto class (5.x dropped AutoModelForVision2Seq): resolved by the function the
+    auto classes call themselves."""
+    import transformers
+
+    name, reference = model_auto_map_entry(path, config)
+    auto = getattr(transformers, name, None)
+    if auto is not None:
+        return auto
+    from transformers.dynamic_module_utils import get_class_from_dynamic_module
+
+    return get_class_from_dynamic_module(reference, str(path), local_files_only=True)
+
+
+def load_remote_model(path: Path, config: dict[str, Any]) -> torch.nn.Module:
+    from interp.adapters.inspect import _hf_weights_file
+
+    _hf_weights_file(path)                      # safetensors or a one-line refusal, before any code runs
+    return model_class(path, config).from_pretrained(path, use_safetensors=True, **LOCAL_REMOTE).eval()
+
+
+def pixel_values_from(image_processor: Any):
+    """HxWx3 uint8 frame -> the processor's ``pixel_values`` tensor (OpenVLA's takes a PIL image)."""
+    from PIL import Image
+
+    def pixels(image: np.ndarray) -> torch.Tensor:
+        frame = Image.fromarray(np.asarray(image, dtype=np.uint8))
+        return torch.as_tensor(image_processor(frame, return_tensors="pt")["pixel_values"])
+
+    return pixels
+
+
+def check_unnorm_key(path: Path, config: dict[str, Any], unnorm_key: str | None) -> None:
+    """A key that config.json's norm_stats lacks is refused before seven billion weights load."""
+    stats = config.get("norm_stats")
+    keys = sorted(stats) if isinstance(stats, dict) else []
+    if unnorm_key is not None and unnorm_key not in keys:
+        raise ModelError(f"--unnorm-key {unnorm_key!r}: {path / 'config.json'} key 'norm_stats' has {keys}; "
+                         "expected one of them")
+
+
+def load_openvla(path: Path, config: dict[str, Any], unnorm_key: str | None = None) -> VLAAdapter:
+    """OpenVLAAdapter over the checkpoint's own model and processor (its tokenizer and image
+    transform); ``unnorm_key`` picks the norm_stats entry (needed for acting when there are several)."""
+    from transformers import AutoProcessor
+
+    from interp.adapters.openvla import OpenVLAAdapter
+
+    check_unnorm_key(path, config, unnorm_key)
+    try:
+        model = load_remote_model(path, config)
+        processor = AutoProcessor.from_pretrained(path, **LOCAL_REMOTE)
+    except ModelError:
+        raise
+    except LOAD_ERRORS as err:
+        raise ModelError(f"cannot build {path} with its remote code (config.json auto_map): "
+                         f"{type(err).__name__}: {' '.join(str(err).split())}") from err
+    return OpenVLAAdapter(model, processor.tokenizer, unnorm_key=unnorm_key,
+                          image_processor=pixel_values_from(processor.image_processor))
