@@ -24,7 +24,8 @@ from vla_steer.errors import VlaSteerError
 #: metric -> (how the effect is expressed, axis label, scale applied to the paired difference)
 METRICS = {
     "displacement_per_step": ("relative", "displacement per step vs unsteered (%)", 100.0),
-    "peak_height": ("absolute", "peak carry height vs unsteered (cm)", 100.0),
+    "peak_height": ("absolute", "peak height (episode maximum) vs unsteered (cm)", 100.0),
+    "peak_carry_height": ("absolute", "peak carry height vs unsteered (cm)", 100.0),
 }
 CONTROL_TYPES = ("random_vector", "random_neurons")
 FRONTIER_JSON, FRONTIER_PNG = "frontier.json", "frontier.png"
@@ -73,19 +74,29 @@ def _point(name: str, episodes: list[dict], control: dict, metric: str, seed: in
     if not pairs:
         raise VlaSteerError(f"condition point {name!r} shares no seeds with unsteered: nothing to pair")
     kind, _, scale = METRICS[metric]
-    comparison = paired_comparison([a["metrics"][metric] for a, _ in pairs], [b["metrics"][metric] for _, b in pairs],
-                                   seed=seed)
+    measured = [(_metric(a, metric), _metric(b, metric)) for a, b in pairs]
+    measured = [(a, b) for a, b in measured if math.isfinite(a) and math.isfinite(b)]   # e.g. no carry: NaN
+    if not measured:
+        raise VlaSteerError(f"condition point {name!r}: no pair with a finite {metric} (did any episode carry?)")
+    comparison = paired_comparison(*zip(*measured), seed=seed)
     norm = scale / comparison["mean_control"] if kind == "relative" else scale
     treated, untreated = ([float(x["success"]) for x in side] for side in zip(*pairs))
     retained = sum(treated) / sum(untreated) if sum(untreated) else math.nan
     first = episodes[0]
     return FrontierPoint(
         point=name, method=first.get("condition_name", name.split("@")[0]), type=first["condition_type"],
-        alpha=_alpha(first["params"]), pairs=len(pairs), effect=comparison["mean_difference"] * norm,
+        alpha=_alpha(first["params"]), pairs=len(measured), effect=comparison["mean_difference"] * norm,
         effect_ci95=tuple(v * norm for v in comparison["difference_ci95"]), significant=supports_difference(comparison),
         p=comparison["p_paired_t"], success_retained=retained,
         success_retained_ci95=cluster_bootstrap_ratio_ci(treated, untreated, range(len(pairs)), seed=seed),
         control=first["condition_type"] in CONTROL_TYPES)
+
+
+def _metric(episode: dict, metric: str) -> float:
+    """An episode's metric (the carry peak also for runs recorded before it existed)."""
+    from rollouts.metrics import episode_carry_peak
+
+    return episode_carry_peak(episode) if metric == "peak_carry_height" else float(episode["metrics"][metric])
 
 
 def _alpha(params: dict) -> float | None:

@@ -36,7 +36,42 @@ def episode_metrics(eef_positions: np.ndarray, actions: np.ndarray) -> dict[str,
     for i, axis in enumerate(AXES):
         metrics[f"displacement_{axis}_per_step"] = _mean(np.abs(steps[:, i]))
     metrics["net_vertical"] = float(eef_positions[-1, 2] - eef_positions[0, 2])
+    carry = carry_peak_height(eef_positions, actions)
+    metrics["peak_carry_height"] = carry if math.isfinite(carry) else None   # null: nothing carried (NaN != NaN)
     return metrics
+
+
+#: A commanded gripper value above this closes, below minus this opens (LIBERO: -1 open, +1 closed;
+#: the policy's decoded values sit near those, the expert's half-open approach is 0).
+GRIP_THRESHOLD = 0.5
+
+
+def carry_peak_height(eef_positions: np.ndarray, actions: np.ndarray) -> float:
+    """Highest end-effector z while carrying: from the first step that closes the gripper after an
+    open one until the next opening (or the end). NaN when the episode never closes after opening
+    (tasks run with a closed gripper throughout, or a grasp never tried). ``peak_height`` is the
+    episode maximum, which includes the start pose; this is the transport's peak."""
+    grip = np.asarray(actions, dtype=np.float64).reshape(-1, 7)[:, 6]
+    steps = np.arange(len(grip))
+    opened = np.flatnonzero(grip < -GRIP_THRESHOLD)
+    closes = np.flatnonzero((grip > GRIP_THRESHOLD) & (steps > opened[0])) if len(opened) else opened
+    if not len(closes):
+        return math.nan
+    reopened = np.flatnonzero((grip < -GRIP_THRESHOLD) & (steps > closes[0]))
+    end = reopened[0] if len(reopened) else len(grip)
+    return float(np.asarray(eef_positions, dtype=np.float64)[closes[0] + 1:end + 1, 2].max())
+
+
+def episode_carry_peak(episode: dict) -> float:
+    """An episode record's carry peak: its metric, else recomputed from its path and actions (runs
+    recorded before the metric existed), else NaN."""
+    metrics = episode.get("metrics", {})
+    if "peak_carry_height" in metrics:
+        value = metrics["peak_carry_height"]
+        return math.nan if value is None else float(value)
+    if "eef_positions" in episode and "actions" in episode:
+        return carry_peak_height(episode["eef_positions"], episode["actions"])
+    return math.nan
 
 
 def _mean(values: np.ndarray) -> float:
@@ -409,5 +444,8 @@ def _compare(point: str, baseline: str, treated: list[dict], control: list[dict]
             [b["metrics"]["displacement_z_per_step"] for _, b in pairs], seed=seed)
         result["peak_height"] = paired_comparison([a["metrics"]["peak_height"] for a, _ in pairs],
                                                   [b["metrics"]["peak_height"] for _, b in pairs], seed=seed)
+        carried = [(a, b) for a, b in ((episode_carry_peak(a), episode_carry_peak(b)) for a, b in pairs)
+                   if math.isfinite(a) and math.isfinite(b)]
+        result["peak_carry_height"] = paired_comparison(*zip(*carried), seed=seed) if carried else None
         result["success"] = mcnemar_exact([a["success"] for a, _ in pairs], [b["success"] for _, b in pairs])
     return result

@@ -328,9 +328,13 @@ def _frontier_section(run_dir: Path, episodes: list[dict]) -> str:
     if not has_unsteered(episodes) or not F.has_sweep(episodes):
         return ""
     blocks = []
-    for metric in ("displacement_per_step", "peak_height"):
+    for metric in ("displacement_per_step", "peak_carry_height"):
+        try:
+            points = F.frontier_points(episodes, metric)
+        except VlaSteerError:          # no carry in some point's episodes (e.g. stove and drawer tasks only)
+            continue
         result = {"run": str(run_dir), "metric": metric, "unit": F.METRICS[metric][1],
-                  "points": [asdict(p) for p in F.frontier_points(episodes, metric)]}
+                  "points": [asdict(p) for p in points]}
         head = "".join(f"<th>{html.escape(h)}</th>" for h in F.FRONTIER_HEADER)
         body = "".join("<tr>" + "".join(f"<td class='{'up' if sig and i == 4 else ''}'>{html.escape(c)}</td>"
                                         for i, c in enumerate(cells)) + "</tr>"

@@ -361,7 +361,8 @@ def site_vectors_command(
     model: str = typer.Argument(..., help="Model directory or shipped name."),
     a: list[Path] = typer.Option(..., "--a", help="Demo file(s) of side A, the concept (e.g. the quickly demos); "
                                                   "repeatable."),
-    b: list[Path] = typer.Option(..., "--b", help="Demo file(s) of side B (e.g. the default-style demos)."),
+    b: list[Path] = typer.Option([], "--b", help="Demo file(s) of side B (e.g. the default-style demos); with "
+                                                "--a-style / --b-style, more observations for both sides."),
     concept: str = typer.Option(..., "--concept", help="Name of the direction, e.g. 'faster'."),
     layer: int = typer.Option(..., "--layer", min=0, help="Residual stream after this block."),
     out: Path = typer.Option(..., "--out", help="vectors .safetensors file."),
@@ -372,22 +373,34 @@ def site_vectors_command(
     sae: list[Path] = typer.Option([], "--sae", help="SAE directory (SAELens format, trained at this site); repeatable: "
                                                     "adds its latent mean difference (sae:<dir name>) and the top "
                                                     "features, the choice for a sae_feature condition."),
+    a_style: Optional[str] = typer.Option(None, "--a-style", help="Prompt contrast: every frame of the demos with "
+                                                                  "its task's instruction in this style (e.g. high) "
+                                                                  "as side A ..."),
+    b_style: Optional[str] = typer.Option(None, "--b-style", help="... and in this one as side B ('default': no "
+                                                                  "style word). Same observations on both sides."),
     quiet: bool = typer.Option(False, "--quiet"),
     trust_remote_code: bool = _trust_option(),
 ) -> None:
     """Steering directions at one site (layer x positions x phase) from two sets of whole demos: mean difference and
     PCA of A vs B, e.g. quickly vs default demos of the same tasks (no segmentation: a style contrast); with --sae,
-    also each SAE's latent mean difference and its features ranked by it."""
+    also each SAE's latent mean difference and its features ranked by it. With --a-style/--b-style, a prompt
+    contrast instead: the same frames under two instructions, so only the instruction differs."""
     from interp.adapters.inspect import load_adapter
     from interp.hooks import NAMED_POSITIONS, PHASES
     from interp.models import resolve_model
-    from steering.vectors import compute_vectors, demo_manifest, save_vectors, top_features_line
+    from steering.vectors import (compute_vectors, demo_manifest, prompt_contrast_vectors, save_vectors,
+                                  top_features_line)
     from vla_steer.files import provenance
 
     if positions not in NAMED_POSITIONS or phase not in PHASES:
         raise VlaSteerError(f"--positions {positions!r} / --phase {phase!r}: expected one of "
                             f"{', '.join(NAMED_POSITIONS)} / {', '.join(PHASES)}")
-    manifest = demo_manifest(a, b, concept, f"not-{concept}")
+    prompt_contrast = a_style is not None or b_style is not None
+    if prompt_contrast and (a_style is None or b_style is None):
+        raise VlaSteerError("give both --a-style and --b-style (a prompt contrast), or neither")
+    if not prompt_contrast and not b:
+        raise VlaSteerError("--b: give side B's demo files (or --a-style and --b-style for a prompt contrast)")
+    manifest = None if prompt_contrast else demo_manifest(a, b, concept, f"not-{concept}")
     path = resolve_model(model)
     adapter = load_adapter(path, trust_remote_code)
     if layer >= adapter.n_layers:
@@ -401,8 +414,10 @@ def site_vectors_command(
             bar.total = total
             bar.update(done - bar.n)
 
-        vectors = compute_vectors(adapter, manifest, concept, layer, positions=positions, stride=stride,
-                                  progress=tick, phase=phase, saes=_site_saes(sae, layer, positions))
+        options = dict(positions=positions, stride=stride, progress=tick, phase=phase,
+                       saes=_site_saes(sae, layer, positions))
+        vectors = (prompt_contrast_vectors(adapter, [*a, *b], _style(a_style), _style(b_style), concept, layer, **options)
+                   if prompt_contrast else compute_vectors(adapter, manifest, concept, layer, **options))
     vectors.metadata.update({"model": model, "weights_sha256": model_identity(path)["weights_sha256"],
                              "d_model": int(adapter.d_model), "n_layers": int(adapter.n_layers)})
     save_vectors(vectors, out, provenance([*a, *b], model=model, layer=layer, positions=positions, phase=phase,
@@ -411,6 +426,11 @@ def site_vectors_command(
                f"{float((vectors.methods['residual'].direction ** 2).sum() ** 0.5):.3f} -> {out}")
     for name in (m for m in vectors.methods if m.startswith("sae:") and not m.endswith(":dec")):
         typer.echo(f"{name}: {top_features_line(vectors.methods[name])}")
+
+
+def _style(name: str) -> str:
+    """A style option's value: 'default' (or empty) is the instruction without a style word."""
+    return "" if name in ("default", "") else name
 
 
 def _site_saes(paths: list[Path], layer: int, positions: str) -> dict:

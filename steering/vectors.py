@@ -149,18 +149,50 @@ def compute_vectors(adapter, manifest: Mapping[str, Any], concept: str, layer: i
     missing = [label for label in labels if label not in frames]
     if missing:
         raise VectorsError(f"manifest has no segments for {missing}; it contrasts {sorted(frames)}")
+    metadata = {"positive_task": labels[0], "negative_task": labels[1]}
+    return vectors_from_frames(adapter, frames[labels[0]], frames[labels[1]], concept, layer, metadata, saes=saes,
+                               cluster=cluster, positions=positions, stride=stride, progress=progress, phase=phase)
+
+
+def prompt_contrast_vectors(adapter, demos: Sequence[Path | str], a_style: str, b_style: str, concept: str,
+                            layer: int, **options: Any) -> ConceptVectors:
+    """Directions from the same observations under two instructions: every ``stride``-th frame of
+    ``demos`` with its task's instruction in style A and in style B (e.g. high vs ""). What differs
+    is the instruction alone; a styled-vs-default demo contrast also carries the styled demos' other
+    states (a high carry puts the arm higher, which the state token encodes). ``options``: as
+    :func:`vectors_from_frames` (positions, stride, phase, saes, progress)."""
+    from interp.activations.frames import demo_frames
+    from rollouts.tasks import instruction_for
+
+    episodes: dict[tuple[str, int], list] = {}
+    for path in demos:
+        for frame in demo_frames(path, options.get("stride", 1)):
+            episodes.setdefault((str(path), frame.episode), []).append(frame)
+    sides = [[[(instruction_for(f.task, style), f.observation) for f in frames] for frames in episodes.values()]
+             for style in (a_style, b_style)]
+    metadata = {"positive_task": f"style {a_style or 'default'}", "negative_task": f"style {b_style or 'default'}",
+                "contrast": "prompt"}
+    return vectors_from_frames(adapter, sides[0], sides[1], concept, layer, metadata, **options)
+
+
+def vectors_from_frames(adapter, episodes_a: list, episodes_b: list, concept: str, layer: int,
+                        metadata: Mapping[str, Any], *, saes: Mapping[str, Any] | None = None, cluster=None,
+                        positions: str = "instruction", stride: int = 1,
+                        progress: Callable[[int, int], object] | None = None, phase: str = "prefill") -> ConceptVectors:
+    """Every method's direction from two sides' episodes of (instruction, observation) frames."""
+    check_sae_widths(adapter, saes or {})
     saes = dict(saes or {})
-    total, done = sum(len(episode) for label in labels for episode in frames[label]), [0]
+    total, done = sum(len(episode) for side in (episodes_a, episodes_b) for episode in side), [0]
 
     def tick() -> None:
         done[0] += 1
         if progress is not None:
             progress(done[0], total)
 
-    (res_a, z_a), (res_b, z_b) = (episode_residuals(adapter, frames[label], layer, positions, list(saes.values()),
-                                                    tick, phase) for label in labels)
-    out = ConceptVectors(concept, layer, metadata={"positive_task": labels[0], "negative_task": labels[1],
-                                                   "positions": positions, "phase": phase, "stride": stride})
+    (res_a, z_a), (res_b, z_b) = (episode_residuals(adapter, side, layer, positions, list(saes.values()), tick, phase)
+                                  for side in (episodes_a, episodes_b))
+    out = ConceptVectors(concept, layer, metadata={**metadata, "positions": positions, "phase": phase,
+                                                   "stride": stride})
     out.methods["residual"] = MethodVectors(mean_difference(res_a, res_b), "residual", res_a, res_b)
     out.methods["pca"] = MethodVectors(first_principal_component(res_a, res_b), "residual", res_a, res_b)
     for i, (name, sae) in enumerate(saes.items()):

@@ -134,8 +134,24 @@ def checkpoint(tmp_path_factory, stand_in, tokenizer, patch_backbone_class) -> P
 
 
 @pytest.fixture(scope="module")
-def remote(checkpoint) -> OpenVLAAdapter:
-    return load_adapter(checkpoint, trust_remote_code=True, unnorm_key="libero_spatial")
+def buildable(checkpoint) -> Path:
+    """The checkpoint, if this environment can build its processor: transformers 5.5 and 5.27 (not
+    4.40 or 5.23) refuse an AutoImageProcessor without torchvision, which OpenVLA's environment has
+    (timm needs it) and the 5.5.4 / 5.27.1 profiles do not."""
+    from transformers import AutoProcessor
+
+    try:
+        AutoProcessor.from_pretrained(checkpoint, local_files_only=True, trust_remote_code=True)
+    except ImportError as err:
+        if "orchvision" not in str(err):
+            raise
+        pytest.skip(f"this transformers needs torchvision for AutoImageProcessor: {str(err).strip()[:80]}")
+    return checkpoint
+
+
+@pytest.fixture(scope="module")
+def remote(buildable) -> OpenVLAAdapter:
+    return load_adapter(buildable, trust_remote_code=True, unnorm_key="libero_spatial")
 
 
 def _exit_code(argv: list[str]) -> int:
@@ -175,7 +191,7 @@ def test_it_acts_as_the_stand_in_does_through_the_checkpoints_processor(remote, 
                                              image_processor=by_hand).act(frame, INSTRUCTIONS[1]))
 
 
-def test_inspect_sanity_passes_with_the_flag(checkpoint, capsys) -> None:
+def test_inspect_sanity_passes_with_the_flag(checkpoint, buildable, capsys) -> None:
     code = _exit_code(["inspect", "--sanity", str(checkpoint), "--trust-remote-code", "--unnorm-key",
                        "libero_spatial"])
     out = capsys.readouterr().out
@@ -196,7 +212,7 @@ def test_an_unknown_unnorm_key_and_a_missing_auto_map_are_one_line_errors(checkp
         load_adapter(bare, trust_remote_code=True)
 
 
-def test_without_a_key_the_structure_loads_and_acting_names_the_keys(checkpoint) -> None:
+def test_without_a_key_the_structure_loads_and_acting_names_the_keys(checkpoint, buildable) -> None:
     adapter = load_adapter(checkpoint, trust_remote_code=True)
     assert adapter.n_layers == 2 and adapter.norm_stats is None
     with pytest.raises(ModelError, match=r"norm_stats has keys \['bridge_orig', 'libero_spatial'\].*--unnorm-key"):

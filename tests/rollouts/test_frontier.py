@@ -84,7 +84,7 @@ def test_report_has_a_frontier_section(run):
     assert has_sweep(list(read_episodes(run)))
     text = build_report(run).read_text()
     assert "Frontier: target effect vs success retained" in text
-    assert text.count("faster</td>") >= 2 * len(ALPHAS)       # a row per alpha in both metrics' tables
+    assert text.count("faster</td>") >= len(ALPHAS)           # a row per alpha (stove_on: no carry table)
     assert "faster@alpha=0.0" in markdown_report(run)          # a no-op point (all differences 0) renders too
 
 

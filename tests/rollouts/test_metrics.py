@@ -50,3 +50,23 @@ def test_length_control_truncates_to_the_shorter_episode():
     a, b = length_controlled_displacement(fast_then_stop[:11], steady)
     assert a == pytest.approx(0.1) and b == pytest.approx(0.05)
     assert episode_metrics(steady, np.zeros((40, 7)))["displacement_per_step"] == pytest.approx(0.05)
+
+
+def test_carry_peak_height_is_the_highest_point_between_grasp_and_release():
+    import math
+
+    from rollouts.metrics import carry_peak_height, episode_metrics
+
+    # start high (0.30, the start pose), open and descend, close (grasp), lift to 0.22, open at 0.12
+    z = [0.30, 0.20, 0.10, 0.05, 0.05, 0.12, 0.22, 0.18, 0.12, 0.12, 0.25]
+    grip = [-1, -1, -1, 1, 1, 1, 1, 1, -1, -1]
+    path = np.array([[0.0, 0.0, h] for h in z])
+    actions = np.zeros((len(grip), 7))
+    actions[:, 6] = grip
+    assert carry_peak_height(path, actions) == 0.22                    # not 0.30 (start) nor 0.25 (after release)
+    assert episode_metrics(path, actions)["peak_height"] == 0.30
+    actions[:, 6] = 1.0                                                # closed from the start: nothing carried
+    assert math.isnan(carry_peak_height(path, actions))
+    assert episode_metrics(path, actions)["peak_carry_height"] is None  # JSON null, so records compare equal
+    actions[:, 6] = -1.0                                               # never closed
+    assert math.isnan(carry_peak_height(path, actions))

@@ -49,3 +49,25 @@ def test_an_sae_trained_at_another_layer_is_refused(demos, tmp_path):
     message = str(result.exception) if result.exception else result.output
     assert "trained at layer 2" in message and "expected --layer 1" in message
     assert not (tmp_path / "x.safetensors").exists()
+
+
+def _prompt_contrast(demos, out: Path, a_style: str, b_style: str):
+    return CliRunner().invoke(app, ["site-vectors", "tiny-vla-default", "--concept", "faster", "--layer", "0",
+                                    "--positions", "state", "--stride", "8", "--a", str(demos["default"]),
+                                    "--a-style", a_style, "--b-style", b_style, "--out", str(out), "--quiet"])
+
+
+def test_a_prompt_contrast_differs_only_by_the_instruction(demos, tmp_path):
+    same = _prompt_contrast(demos, tmp_path / "same.safetensors", "default", "default")
+    assert same.exit_code == 0, same.output
+    assert not np.any(load_vectors(tmp_path / "same.safetensors").methods["residual"].direction)  # identical inputs
+    styled = _prompt_contrast(demos, tmp_path / "styled.safetensors", "quickly", "default")
+    assert styled.exit_code == 0, styled.output
+    vectors = load_vectors(tmp_path / "styled.safetensors")
+    residual = vectors.methods["residual"]
+    assert vectors.metadata["contrast"] == "prompt" and np.linalg.norm(residual.direction) > 0.1
+    assert len(residual.samples_a) == len(residual.samples_b)          # the same episodes on both sides
+    one = CliRunner().invoke(app, ["site-vectors", "tiny-vla-default", "--concept", "x", "--layer", "0",
+                                   "--a", str(demos["default"]), "--a-style", "quickly", "--out",
+                                   str(tmp_path / "one.safetensors")])
+    assert one.exit_code != 0 and "give both --a-style and --b-style" in str(one.exception)
