@@ -59,7 +59,7 @@ def frontier_points(episodes: Sequence[dict], metric: str = "displacement_per_st
     if metric not in METRICS:
         raise VlaSteerError(f"--metric {metric!r}: expected one of {', '.join(METRICS)}")
     by_point: dict[str, list[dict]] = {}
-    for e in episodes:
+    for e in sorted(episodes, key=_pair_key):          # a fixed order: the bootstrap must not follow arrival
         if e.get("error") is None:
             by_point.setdefault(e["condition"], []).append(e)
     if baseline not in by_point:

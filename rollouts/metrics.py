@@ -404,7 +404,7 @@ def summarize_experiment(episodes: Sequence[dict], seed: int = 0) -> dict:
     ``baseline_kind`` is "unsteered" or "matched_random"; each neurons condition lists its
     ``matched_controls`` (empty: none in this run)."""
     by_point: dict[str, list[dict]] = {}
-    for e in episodes:
+    for e in sorted(episodes, key=_episode_order):   # arrival order (workers, batches) must not move a bootstrap
         by_point.setdefault(e["condition"], []).append(e)
     controls = matched_random_controls({p: (eps[0].get("condition_name", p.split("@")[0]), eps[0]["condition_type"],
                                             eps[0]["params"]) for p, eps in by_point.items()})
@@ -426,6 +426,10 @@ def summarize_experiment(episodes: Sequence[dict], seed: int = 0) -> dict:
                                 "baseline_kind": "matched_random"})
     return {"conditions": conditions, "comparisons": comparisons,
             "power": {"level": POWER, "alpha": ALPHA, "methods": dict(MDE_METHODS)}}
+
+
+def _episode_order(episode: dict) -> tuple:
+    return episode["condition"], episode["task"], episode["style"], episode["episode"]
 
 
 def _compare(point: str, baseline: str, treated: list[dict], control: list[dict], seed: int) -> dict:

@@ -23,6 +23,6 @@ $VS site-vectors tiny-vla-default --concept faster_l2 --layer 2 --positions inst
   --a $D/close_drawer_quickly.hdf5 --a $D/stove_off_quickly.hdf5 --a $D/bowl_front_of_plate_quickly.hdf5 \
   --b $D/close_drawer_default.hdf5 --b $D/stove_off_default.hdf5 --b $D/bowl_front_of_plate_default.hdf5 \
   --sae $SAE --out "$W/faster_l2.safetensors" --quiet          # prints the top features: 254 first
-$VS experiment run "$W/speed_frontier.yaml" --out "$W/speed" --workers 2 --batch 16
+$VS experiment run "$W/speed_frontier.yaml" --out "$W/speed" --workers 2 --batch 32
 $VS frontier "$W/speed" --out "$W/speed"
 $VS report "$W/speed"

@@ -135,9 +135,10 @@ def checkpoint(tmp_path_factory, stand_in, tokenizer, patch_backbone_class) -> P
 
 @pytest.fixture(scope="module")
 def buildable(checkpoint) -> Path:
-    """The checkpoint, if this environment can build its processor: transformers 5.5 and 5.27 (not
-    4.40 or 5.23) refuse an AutoImageProcessor without torchvision, which OpenVLA's environment has
-    (timm needs it) and the 5.5.4 / 5.27.1 profiles do not."""
+    """The checkpoint, if this environment can build its processor: transformers 5.5 refuses an
+    AutoImageProcessor without torchvision (which OpenVLA's environment has, for timm, and the 5.5.4
+    profile does not), and 5.27 an image processor class without ``valid_kwargs`` (OpenVLA's
+    processing_prismatic.py, written for 4.40, has none)."""
     from transformers import AutoProcessor
 
     try:
@@ -146,6 +147,10 @@ def buildable(checkpoint) -> Path:
         if "orchvision" not in str(err):
             raise
         pytest.skip(f"this transformers needs torchvision for AutoImageProcessor: {str(err).strip()[:80]}")
+    except AttributeError as err:        # 5.27: image processor classes must declare valid_kwargs, OpenVLA's do not
+        if "valid_kwargs" not in str(err):
+            raise
+        pytest.skip(f"this transformers needs valid_kwargs on the image processor class: {err}")
     return checkpoint
 
 
