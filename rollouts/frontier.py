@@ -18,7 +18,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from rollouts.metrics import cluster_bootstrap_ratio_ci, paired_comparison, supports_difference
+from rollouts.metrics import cluster_bootstrap_ratio_ci, finite, paired_comparison, supports_difference
 from vla_steer.errors import VlaSteerError
 
 #: metric -> (how the effect is expressed, axis label, scale applied to the paired difference)
@@ -75,7 +75,7 @@ def _point(name: str, episodes: list[dict], control: dict, metric: str, seed: in
         raise VlaSteerError(f"condition point {name!r} shares no seeds with unsteered: nothing to pair")
     kind, _, scale = METRICS[metric]
     measured = [(_metric(a, metric), _metric(b, metric)) for a, b in pairs]
-    measured = [(a, b) for a, b in measured if math.isfinite(a) and math.isfinite(b)]   # e.g. no carry: NaN
+    measured = [(a, b) for a, b in measured if finite(a) and finite(b)]   # e.g. no carry: NaN
     if not measured:
         raise VlaSteerError(f"condition point {name!r}: no pair with a finite {metric} (did any episode carry?)")
     comparison = paired_comparison(*zip(*measured), seed=seed)
@@ -121,15 +121,19 @@ def run_frontier(run_dir: Path | str, metric: str = "displacement_per_step",
         episodes = [e for e in episodes if e["task"] == task]
         if not episodes:
             raise VlaSteerError(f"--task {task!r}: the run has no episodes of it; its tasks: {', '.join(tasks)}")
-    points = frontier_points(episodes, metric)
-    result = {"run": str(run_dir), "metric": metric, "unit": METRICS[metric][1], "task": task,
-              "points": [asdict(p) for p in points]}
+    result = frontier_result(episodes, metric, run_dir, task)
     out = Path(out) if out else run_dir
     out.mkdir(parents=True, exist_ok=True)
     json_name, png_name = frontier_files(task)
     write_json_atomic(out / json_name, result)
     plot_frontier(result, out / png_name)
     return result
+
+
+def frontier_result(episodes: Sequence[dict], metric: str, run_dir: Path | str, task: str | None = None) -> dict:
+    """What frontier.json holds: the run, the metric and its unit, the task (None: pooled), the points."""
+    points = [asdict(p) for p in frontier_points(episodes, metric)]      # checks the metric first
+    return {"run": str(run_dir), "metric": metric, "unit": METRICS[metric][1], "task": task, "points": points}
 
 
 def frontier_files(task: str | None = None) -> tuple[str, str]:
@@ -222,13 +226,10 @@ def _draw_curve(ax, method: str, points: list[dict], control_marker: str | None 
 
 def _err(center: np.ndarray, intervals: list) -> np.ndarray:
     """Errorbar half-widths from intervals; an undefined interval (nan) draws none."""
-    lo = np.array([i[0] if i and _finite(i[0]) else c for i, c in zip(intervals, center)], dtype=float)
-    hi = np.array([i[1] if i and _finite(i[1]) else c for i, c in zip(intervals, center)], dtype=float)
+    lo = np.array([i[0] if i and finite(i[0]) else c for i, c in zip(intervals, center)], dtype=float)
+    hi = np.array([i[1] if i and finite(i[1]) else c for i, c in zip(intervals, center)], dtype=float)
     return np.vstack([np.clip(center - lo, 0, None), np.clip(hi - center, 0, None)])
 
-
-def _finite(value: Any) -> bool:
-    return isinstance(value, (int, float)) and math.isfinite(value)
 
 
 FRONTIER_HEADER = ("method", "type", "alpha", "pairs", "effect [95 % CI]", "p", "success retained [95 % CI]")
@@ -265,12 +266,12 @@ def _g(value: Any) -> str:
 
 
 def _f(value: Any) -> str:
-    return f"{value:+.1f}" if _finite(value) else "n/a"
+    return f"{value:+.1f}" if finite(value) else "n/a"
 
 
 def _p(value: Any) -> str:
-    return f"{value:.2g}" if _finite(value) else "n/a"
+    return f"{value:.2g}" if finite(value) else "n/a"
 
 
 def _pct(value: Any) -> str:
-    return f"{100 * value:.0f} %" if _finite(value) else "n/a"
+    return f"{100 * value:.0f} %" if finite(value) else "n/a"

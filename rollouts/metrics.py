@@ -139,7 +139,7 @@ def paired_mde(sd: float, n: int, alpha: float = ALPHA, power: float = POWER) ->
     ``power``. nan for n < 2 or an SD that is not positive and finite."""
     from scipy import optimize, stats
 
-    if n < 2 or not _finite(sd) or sd <= 0:
+    if n < 2 or not finite(sd) or sd <= 0:
         return math.nan
     df = n - 1
     critical = float(stats.t.ppf(1 - alpha / 2, df))
@@ -163,7 +163,7 @@ def proportion_mde(p_control: float, n: int, alpha: float = ALPHA,
     None for a direction the rate cannot move that far (past 0 or 1); (None, None) for n < 1."""
     from scipy import stats
 
-    if n < 1 or not _finite(p_control):
+    if n < 1 or not finite(p_control):
         return None, None
     h = float(stats.norm.ppf(1 - alpha / 2) + stats.norm.ppf(power)) * math.sqrt(2.0 / n)
     phi = math.asin(math.sqrt(min(max(p_control, 0.0), 1.0)))
@@ -326,12 +326,13 @@ def supports_difference(comparison: dict, alpha: float = ALPHA) -> bool:
     test = comparison.get("test", "paired_t")            # summaries written before `test` existed: t
     p = {"paired_t": comparison.get("p_paired_t"), "wilcoxon": comparison.get("p_wilcoxon")}.get(test)
     ci = comparison.get("difference_ci95") or (math.nan, math.nan)
-    if not _finite(p) or not all(_finite(v) for v in ci):
+    if not finite(p) or not all(finite(v) for v in ci):
         return False
     return p < alpha and (ci[0] > 0 or ci[1] < 0)
 
 
-def _finite(value: Any) -> bool:
+def finite(value: Any) -> bool:
+    """A real number that is not NaN or infinite (statistics the data could not give are NaN)."""
     return isinstance(value, (int, float)) and math.isfinite(value)
 
 

@@ -12,12 +12,12 @@ import html
 import io
 import json
 import math
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from rollouts.metrics import finite
 from rollouts.runner import read_episodes
 from vla_steer.errors import VlaSteerError
 
@@ -104,19 +104,19 @@ def _comparison_html(comp: dict) -> tuple[str, str]:
     d = comp["displacement_per_step"]
     cls = ("up" if d["mean_difference"] > 0 else "down") if supports_difference(d) else "ns"
     rel = d["relative_difference"]
-    parts = [f"{rel:+.1%}" if _finite(rel) else "–"]
+    parts = [f"{rel:+.1%}" if finite(rel) else "–"]
     low, high = d.get("difference_ci95") or (math.nan, math.nan)
-    interval = f"[{low * 1000:+.2f}, {high * 1000:+.2f}]" if _finite(low) and _finite(high) else "[CI n/a]"
+    interval = f"[{low * 1000:+.2f}, {high * 1000:+.2f}]" if finite(low) and finite(high) else "[CI n/a]"
     parts.append(f"({d['mean_difference'] * 1000:+.2f} mm {interval})")
     p_t, p_w, dz = d.get("p_paired_t"), d.get("p_wilcoxon"), d.get("cohens_dz")
-    parts.append(f"p<sub>t</sub>={p_t:.3g}" if _finite(p_t) else "p<sub>t</sub> n/a")
+    parts.append(f"p<sub>t</sub>={p_t:.3g}" if finite(p_t) else "p<sub>t</sub> n/a")
     exact = "" if ((d.get("wilcoxon") or {}).get("method") or "exact").startswith("exact") else " approx."  # None: no test
-    parts.append(f"p<sub>W</sub>={p_w:.3g}{exact}" if _finite(p_w) else "p<sub>W</sub> n/a")
-    parts.append(f"d={dz:.2f}" if _finite(dz) else "d n/a")
+    parts.append(f"p<sub>W</sub>={p_w:.3g}{exact}" if finite(p_w) else "p<sub>W</sub> n/a")
+    parts.append(f"d={dz:.2f}" if finite(dz) else "d n/a")
     mde, mde_rel = d.get("mde80"), d.get("mde80_relative")
     if "mde80" in d:                       # summaries written before the power statement have none
         parts.append(f"MDE<sub>80</sub> &plusmn;{mde * 1000:.2f} mm"
-                     + (f" ({mde_rel:.1%})" if _finite(mde_rel) else "") if _finite(mde) else "MDE<sub>80</sub> n/a")
+                     + (f" ({mde_rel:.1%})" if finite(mde_rel) else "") if finite(mde) else "MDE<sub>80</sub> n/a")
     reasons = sorted(set((d.get("unavailable") or {}).values()))
     text = " ".join(parts)
     success_mde = _success_mde_text(comp.get("success"))
@@ -160,9 +160,6 @@ def _control_cell(point: str, s: dict, comps: list[dict]) -> str:
     return "<td>" + "<br>".join(lines) + "</td>"
 
 
-def _finite(value: Any) -> bool:
-    return isinstance(value, (int, float)) and math.isfinite(value)
-
 
 def _summary_table(summary: dict, spec: dict | None = None) -> str:
     spec = spec or {}
@@ -180,7 +177,7 @@ def _summary_table(summary: dict, spec: dict | None = None) -> str:
     rows = []
     for point, s in sorted(summary["conditions"].items(), key=lambda kv: _order(kv[0], kv[1])):
         length_ctrl = vs_unsteered.get(point, {}).get("displacement_length_controlled")
-        lc = (f"{length_ctrl['relative_difference']:+.1%}" if length_ctrl and _finite(
+        lc = (f"{length_ctrl['relative_difference']:+.1%}" if length_ctrl and finite(
             length_ctrl["relative_difference"]) else "–")
         what = describe_condition(s["type"], s.get("params") or {}, spec.get("base_dir", "."),
                                   controls_for=", ".join(controlled.get(point, [])) or None)
@@ -325,30 +322,26 @@ def _frontier_section(run_dir: Path, episodes: list[dict]) -> str:
     """Target effect vs success retained per method (rollouts.frontier), for runs that sweep alpha."""
     from rollouts import frontier as F
 
-    if not has_unsteered(episodes) or not F.has_sweep(episodes):
+    if not F.has_sweep(episodes):
         return ""
     blocks = []
     for metric in ("displacement_per_step", "peak_carry_height"):
         try:
-            points = F.frontier_points(episodes, metric)
-        except VlaSteerError:          # no carry in some point's episodes (e.g. stove and drawer tasks only)
+            result = F.frontier_result(episodes, metric, run_dir)
+        except VlaSteerError:          # no unsteered, or no carry (e.g. stove and drawer tasks only)
             continue
-        result = {"run": str(run_dir), "metric": metric, "unit": F.METRICS[metric][1],
-                  "points": [asdict(p) for p in points]}
         head = "".join(f"<th>{html.escape(h)}</th>" for h in F.FRONTIER_HEADER)
         body = "".join("<tr>" + "".join(f"<td class='{'up' if sig and i == 4 else ''}'>{html.escape(c)}</td>"
                                         for i, c in enumerate(cells)) + "</tr>"
                        for cells, sig in F.frontier_rows(result))
         blocks.append(_figure(_png(F.frontier_figure(result)), f"Frontier: {result['unit']} vs success retained")
                       + f"<table><tr>{head}</tr>{body}</table>")
+    if not blocks:
+        return ""
     return ("<h2>Frontier: target effect vs success retained</h2><p class='note'>Each point is one condition "
             "at one alpha against unsteered on the same seeds; 95 % bootstrap intervals over the pairs on both "
             "axes; controls (random direction of the same norm at the same site, random neurons) as grey crosses. "
             "Highlighted: the paired test and its interval agree on a difference.</p>" + "".join(blocks))
-
-
-def has_unsteered(episodes: list[dict]) -> bool:
-    return any(e["condition"] == "unsteered" for e in episodes)
 
 
 def _figure(png: bytes, caption: str) -> str:

@@ -78,7 +78,7 @@ def _load_openvla(path: Path, trust_remote_code: bool = False, unnorm_key: str |
         )
     from interp.adapters.remote_code import load_openvla
 
-    return load_openvla(path, read_config(path), unnorm_key)
+    return load_openvla(path, read_config(path), trust_remote_code, unnorm_key)
 
 
 def _refuse_lerobot(path: Path, **options: Any) -> VLAAdapter:

@@ -20,7 +20,6 @@ from vla_steer.errors import ModelError
 
 #: The auto classes an ``auto_map`` may name for the model, in the order they are looked for.
 MODEL_AUTO_CLASSES = ("AutoModelForVision2Seq", "AutoModelForImageTextToText", "AutoModelForCausalLM")
-LOCAL_REMOTE = {"local_files_only": True, "trust_remote_code": True}
 #: What a load can raise when the shipped code does not fit this environment (ImportError: a package
 #: it imports, e.g. timm, is missing; AttributeError / TypeError: an API it calls changed).
 LOAD_ERRORS = (OSError, ValueError, RuntimeError, KeyError, ImportError, AttributeError, TypeError)
@@ -40,7 +39,7 @@ def model_auto_map_entry(path: Path, config: dict[str, Any]) -> tuple[str, str]:
                      f"{', '.join(MODEL_AUTO_CLASSES)}, e.g. {example}")
 
 
-def model_class(path: Path, config: dict[str, Any]) -> Any:
+def model_class(path: Path, config: dict[str, Any], trust_remote_code: bool) -> Any:
     """The auto class config.json names, or the class its entry points to where this transformers
     has no such auto class (5.x dropped AutoModelForVision2Seq): resolved by the function the
     auto classes call themselves."""
@@ -52,14 +51,17 @@ def model_class(path: Path, config: dict[str, Any]) -> Any:
         return auto
     from transformers.dynamic_module_utils import get_class_from_dynamic_module
 
+    if not trust_remote_code:               # importing the entry's module runs the directory's code
+        raise ModelError(f"{path / 'config.json'}: its auto_map code runs only with --trust-remote-code")
     return get_class_from_dynamic_module(reference, str(path), local_files_only=True)
 
 
-def load_remote_model(path: Path, config: dict[str, Any]) -> torch.nn.Module:
+def load_remote_model(path: Path, config: dict[str, Any], trust_remote_code: bool) -> torch.nn.Module:
     from interp.adapters.inspect import _hf_weights_file
 
     _hf_weights_file(path)                      # safetensors or a one-line refusal, before any code runs
-    return model_class(path, config).from_pretrained(path, use_safetensors=True, **LOCAL_REMOTE).eval()
+    return model_class(path, config, trust_remote_code).from_pretrained(
+        path, use_safetensors=True, local_files_only=True, trust_remote_code=trust_remote_code).eval()
 
 
 def pixel_values_from(image_processor: Any):
@@ -82,17 +84,19 @@ def check_unnorm_key(path: Path, config: dict[str, Any], unnorm_key: str | None)
                          "expected one of them")
 
 
-def load_openvla(path: Path, config: dict[str, Any], unnorm_key: str | None = None) -> VLAAdapter:
+def load_openvla(path: Path, config: dict[str, Any], trust_remote_code: bool,
+                 unnorm_key: str | None = None) -> VLAAdapter:
     """OpenVLAAdapter over the checkpoint's own model and processor (its tokenizer and image
-    transform); ``unnorm_key`` picks the norm_stats entry (needed for acting when there are several)."""
+    transform); ``unnorm_key`` picks the norm_stats entry (needed for acting when there are several).
+    ``trust_remote_code`` is the user's flag, handed to transformers as given."""
     from transformers import AutoProcessor
 
     from interp.adapters.openvla import OpenVLAAdapter
 
     check_unnorm_key(path, config, unnorm_key)
     try:
-        model = load_remote_model(path, config)
-        processor = AutoProcessor.from_pretrained(path, **LOCAL_REMOTE)
+        model = load_remote_model(path, config, trust_remote_code)
+        processor = AutoProcessor.from_pretrained(path, local_files_only=True, trust_remote_code=trust_remote_code)
     except ModelError:
         raise
     except LOAD_ERRORS as err:
