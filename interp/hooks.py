@@ -738,3 +738,30 @@ def replace_activation(adapter: VLAAdapter, site: Site, value: Replacement, posi
 
     with hook_sites(adapter, [site], replace, positions, phase):
         yield
+
+
+# ---- a plain PyTorch hook, the reference the toolkit's hooks are checked against -----------------
+@contextmanager
+def plain_hook(module: nn.Module, edit: Callable[[torch.Tensor], torch.Tensor | None], on_input: bool = False):
+    """While open, every call of ``module`` hands ``edit`` its output (or, ``on_input``, its first
+    input) and uses what ``edit`` returns instead (None: unchanged). No positions, phases or rows:
+    the bare mechanism, for checking :func:`capture` / :func:`add_vector` against by hand."""
+    def swap(value: Any, new: torch.Tensor | None) -> Any:
+        if new is None:
+            return None
+        return (new, *value[1:]) if isinstance(value, tuple) else new
+
+    if on_input:
+        handle = module.register_forward_pre_hook(lambda m, args: swap(args, edit(args[0])))
+    else:
+        handle = module.register_forward_hook(
+            lambda m, args, out: swap(out, edit(out[0] if isinstance(out, tuple) else out)))
+    try:
+        yield
+    finally:
+        handle.remove()
+
+
+def recorder(store: list) -> Callable[[torch.Tensor], None]:
+    """An ``edit`` for :func:`plain_hook` that appends a copy of each activation to ``store``."""
+    return lambda activation: store.append(activation.detach().clone())

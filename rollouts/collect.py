@@ -18,6 +18,10 @@ from vla_steer.files import write_json_atomic
 SUITE_EPISODES = 30          # per (task, style) in the default training suite
 SUITE_IMAGE_SIZE = 64        # the tiny VLA's input size; keeps the suite at a few hundred MB
 SUITE_PERTURB_FRACTION = 0.5  # half the suite's episodes carry recovery pushes (policy training data)
+#: Bumped whenever the scripted experts or their perturbations change what a seed produces, so a
+#: resumed collection never mixes files of two experts. 2: open_drawer's widened grasp region and
+#: handle misses (rollouts.experts.HandleMiss); files without the field are version 1.
+EXPERT_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -127,7 +131,8 @@ def collect(job: CollectJob, progress: Callable[[], object] | None = None,
         return write_demos(job.out, episodes(), env_args=env_args_for(job), problem_info=problem_info,
                            progress=progress, provenance={"seed": job.seed, "style": job.style,
                                                           "only_successes": only_successes,
-                                                          "perturb_fraction": job.perturb_fraction})
+                                                          "perturb_fraction": job.perturb_fraction,
+                                                          "expert_version": EXPERT_VERSION})
     finally:
         env.close()
 
@@ -168,14 +173,16 @@ def _recorded(job: CollectJob) -> dict[str, Any] | None:
             made = demos._json_attr("vla_steer_provenance", required=False)
             return {"episodes": len(demos), "task": kwargs.get("task"), "style": kwargs.get("style"),
                     "image_size": kwargs.get("image_size"), "seed": made.get("seed"),
-                    "perturb_fraction": made.get("perturb_fraction"), "only_successes": made.get("only_successes")}
+                    "perturb_fraction": made.get("perturb_fraction"), "only_successes": made.get("only_successes"),
+                    "expert_version": made.get("expert_version", 1)}
     except DatasetError:
         return None
 
 
 def _wanted(job: CollectJob) -> dict[str, Any]:
     return {"episodes": job.episodes, "task": job.task, "style": job.style, "image_size": job.image_size,
-            "seed": job.seed, "perturb_fraction": job.perturb_fraction, "only_successes": True}
+            "seed": job.seed, "perturb_fraction": job.perturb_fraction, "only_successes": True,
+            "expert_version": EXPERT_VERSION}
 
 
 def _check_manifest(out_dir: Path, manifest: dict[str, Any]) -> None:
@@ -191,8 +198,8 @@ def _check_manifest(out_dir: Path, manifest: dict[str, Any]) -> None:
         existing = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise RunMismatchError(f"{path}: not valid JSON ({err}); pass --overwrite to collect the suite again") from None
-    for key in ("episodes_per_file", "seed", "image_size", "perturb_fraction"):
-        if existing.get(key, "(not recorded)") != manifest[key]:
+    for key in ("episodes_per_file", "seed", "image_size", "perturb_fraction", "expert_version"):
+        if existing.get(key, 1 if key == "expert_version" else "(not recorded)") != manifest[key]:
             raise RunMismatchError(f"{path}: this directory holds a suite collected with {key} "
                                    f"{existing.get(key, '(not recorded)')!r}, this run asks for {manifest[key]!r}; "
                                    "pass --overwrite to collect it again, or use another --out")
@@ -216,7 +223,7 @@ def collect_suite(out_dir: Path, episodes: int = SUITE_EPISODES, seed: int = 0, 
     out_dir = Path(out_dir)
     jobs = suite_jobs(out_dir, episodes, seed, image_size, perturb_fraction)
     manifest = {"episodes_per_file": episodes, "seed": seed, "image_size": image_size,
-                "perturb_fraction": perturb_fraction,
+                "perturb_fraction": perturb_fraction, "expert_version": EXPERT_VERSION,
                 "files": [{"file": j.out.name, "task": j.task, "style": j.style, "seed": j.seed,
                            "instruction": j.instruction} for j in jobs]}
     if not overwrite:

@@ -23,6 +23,11 @@ OPEN, HALF_OPEN, CLOSED = -1.0, 0.0, 1.0
 
 # Geometry the experts rely on (metres / radians), matched to scenes/tabletop_kitchen.xml.
 HANDLE_ABOVE = 0.07
+# The drawer closes on the handle once the grip site is at its height and this close sideways:
+# grasps up to 15 mm off still open the drawer (docs/open_drawer_stalls.md, oracle check), so the
+# expert's grasps spread over the region a policy actually arrives in, not a 4 mm cluster.
+HANDLE_GRASP_HEIGHT = 0.005
+HANDLE_GRASP_LATERAL = 0.010
 KNOB_PUSH_RADIUS = 0.045
 KNOB_LEVER_Z = 0.055
 KNOB_BEHIND = 0.7          # angle between the finger and the lever while pushing
@@ -52,6 +57,20 @@ def waited(n: int):
     return lambda env, target, steps: steps >= n
 
 
+def at_grasp_height(height: float, lateral: float):
+    """Within ``height`` of the target vertically and ``lateral`` of it in the horizontal plane."""
+    def check(env, target, steps):
+        if target is None:
+            return False
+        delta = env.eef_pos() - target
+        return abs(delta[2]) < height and np.linalg.norm(delta[:2]) < lateral
+    return check
+
+
+def either(*conditions):
+    return lambda env, target, steps: any(c(env, target, steps) for c in conditions)
+
+
 class ScriptedExpert:
     """Runs a task's phases in closed loop; `act(env)` returns the next 7-D action."""
 
@@ -76,7 +95,7 @@ class ScriptedExpert:
             return np.array([0, 0, 0, 0, 0, 0, self.phases[-1].gripper], dtype=np.float64)
         phase = self.phases[self._index]
         target = self._current_target(phase)
-        move = np.zeros(3) if target is None else self._velocity_towards(target)
+        move = np.zeros(3) if target is None else self.velocity_towards(target)
         self._steps += 1
         return np.concatenate([move, np.zeros(3), [phase.gripper]])
 
@@ -102,7 +121,8 @@ class ScriptedExpert:
             return None
         return self._target if phase.frozen else phase.target(self.env) + self.jitter
 
-    def _velocity_towards(self, target: np.ndarray) -> np.ndarray:
+    def velocity_towards(self, target: np.ndarray) -> np.ndarray:
+        """The expert's translation command towards ``target`` at its speed (with its action noise)."""
         delta = target - self.env.eef_pos()
         desired = delta / STEP_METRES * 0.7                  # proportional: slow down near the target
         norm = np.linalg.norm(desired)
@@ -121,7 +141,8 @@ def _open_drawer(ex: ScriptedExpert) -> list[Phase]:
     handle = lambda env: env.site_pos("handle_site")  # noqa: E731
     return [
         Phase("approach_handle", lambda env: _above(handle(env), HANDLE_ABOVE), HALF_OPEN, reached(0.012)),
-        Phase("lower_to_handle", handle, HALF_OPEN, reached(0.006)),
+        Phase("lower_to_handle", handle, HALF_OPEN,
+              either(reached(0.006), at_grasp_height(HANDLE_GRASP_HEIGHT, HANDLE_GRASP_LATERAL))),
         Phase("grip_handle", None, CLOSED, waited(ex.wait)),
         Phase("pull", lambda env: handle(env) + [-0.05, 0.0, 0.0], CLOSED,
               lambda env, target, steps: env.drawer_qpos() < T.DRAWER_OPEN_BELOW - 0.02, max_steps=200),
@@ -213,18 +234,45 @@ PERTURBABLE_PHASES = ("approach", "lower", "lift", "carry")
 
 
 @dataclass(frozen=True)
+class HandleMiss:
+    """A policy's typical open_drawer mistake, acted out before the expert corrects it.
+
+    A learned policy starts down onto the handle 9-17 mm off, descends past its height without
+    closing and ends pressing on the bar (docs/open_drawer_stalls.md); expert-only demos never visit
+    those states, so the policy has no label there. On entering the lowering phase, a perturbed
+    episode steers (with this probability) to a point beside and up to ``below`` under the handle,
+    as such a policy would; the expert then takes over from there. The miss steps are marked
+    perturbed (training drops them) and the correction the expert makes is kept.
+    """
+
+    probability: float = 0.7
+    lateral: tuple[float, float] = (0.004, 0.016)   # horizontal miss distance (m), uniform
+    below: tuple[float, float] = (-0.024, 0.003)    # vertical offset from the handle (m), uniform
+    max_steps: int = 30
+    phase: str = "lower_to_handle"
+    site: str = "handle_site"
+
+    def target(self, rng: np.random.Generator, handle: np.ndarray) -> np.ndarray:
+        angle = rng.uniform(0.0, 2.0 * np.pi)
+        distance = rng.uniform(*self.lateral)
+        return handle + np.array([distance * np.cos(angle), distance * np.sin(angle), rng.uniform(*self.below)])
+
+
+@dataclass(frozen=True)
 class Perturbation:
     """DART-style recovery data: now and then the expert's action is replaced for a few steps by a
     push in a random direction at the style's speed; the expert then corrects from wherever it
     ended up. Behaviour cloning on expert-only paths never sees the off-course states its own
     errors lead to; these bursts put corrective actions from such states into the demos. The
     pushed steps are marked, so training skips them (their actions are not the expert's).
+    ``handle_miss`` adds the open_drawer mistake a policy makes at the handle (:class:`HandleMiss`).
     """
 
     start_probability: float = 0.05      # per eligible step, when no burst is running
     min_steps: int = 3
     max_steps: int = 8
     max_down: float = 0.3                # cap on the downward share of a push (keeps off the table)
+    handle_miss: HandleMiss | None = HandleMiss()
 
     def push(self, rng: np.random.Generator, speed: float) -> tuple[np.ndarray, int]:
         direction = rng.normal(size=3)
@@ -233,23 +281,53 @@ class Perturbation:
         return speed * direction, int(rng.integers(self.min_steps, self.max_steps + 1))
 
 
+class _MissRun:
+    """The steps of one :class:`HandleMiss`: towards its point until there, stuck or out of steps."""
+
+    def __init__(self, miss: HandleMiss, expert: ScriptedExpert, rng: np.random.Generator):
+        self.miss, self.expert = miss, expert
+        self.point = miss.target(rng, expert.env.site_pos(miss.site))
+        self.steps, self.last = 0, expert.env.eef_pos()
+
+    def act(self, gripper: float) -> np.ndarray | None:
+        """The next miss action, or None once the miss is over."""
+        position = self.expert.env.eef_pos()
+        stuck = self.steps >= 3 and np.linalg.norm(position - self.last) < 5e-4
+        if self.steps >= self.miss.max_steps or stuck or np.linalg.norm(position - self.point) < 0.004:
+            return None
+        self.steps, self.last = self.steps + 1, position
+        return np.concatenate([self.expert.velocity_towards(self.point), np.zeros(3), [gripper]])
+
+
 def run_expert(env: TabletopEnv, seed: int, on_step: Callable | None = None,
                perturbation: Perturbation | None = None) -> EpisodeResult:
     """One seeded expert episode; `on_step(obs, action)` is called before every env.step.
 
     With a `perturbation`, bursts of pushes replace the expert's action now and then (their own
-    random stream, so the unperturbed parts of the episode draw the same expert noise)."""
+    random stream, so the unperturbed parts of the episode draw the same expert noise), and a
+    :class:`HandleMiss` may detour the lowering onto the handle (the expert waits meanwhile)."""
     obs, _ = env.reset(seed=seed)
     expert = ScriptedExpert(env, np.random.default_rng([seed, 7]))
     push_rng = np.random.default_rng([seed, 11])
+    miss_rng = np.random.default_rng([seed, 17])
+    miss = perturbation.handle_miss if perturbation is not None else None
+    missing: _MissRun | None = None
     actions, positions, pushed, success = [], [env.eef_pos()], [], False
     push, push_left = np.zeros(3), 0
     for _ in range(env.max_steps):
-        action = expert.act()           # always: keeps the expert's phase machine and counters going
-        if perturbation is not None and push_left == 0 and expert.phase.startswith(PERTURBABLE_PHASES) \
-                and push_rng.random() < perturbation.start_probability:
+        if miss is not None and missing is None and expert.phase == miss.phase:
+            missing = _MissRun(miss, expert, miss_rng) if miss_rng.random() < miss.probability else None
+            miss = None                 # one decision per episode
+        action = missing.act(HALF_OPEN) if missing is not None else None
+        if action is None:
+            missing = None
+            action = expert.act()       # keeps the expert's phase machine and counters going
+        elif push_left > 0:
+            push_left = 0
+        if perturbation is not None and push_left == 0 and missing is None \
+                and expert.phase.startswith(PERTURBABLE_PHASES) and push_rng.random() < perturbation.start_probability:
             push, push_left = perturbation.push(push_rng, expert.speed)
-        pushed.append(push_left > 0)
+        pushed.append(push_left > 0 or missing is not None)
         if push_left > 0:
             action = action.copy()
             action[:3] = np.clip(push, -1.0, 1.0)

@@ -252,6 +252,27 @@ def entanglement_command(
     typer.echo(f"-> {out}/scores.json")
 
 
+@app.command("train-pi05")
+def train_pi05_command(
+    demos: Path = typer.Option(..., "--demos", help="Directory of LIBERO-format demo files (vla-steer collect --suite)."),
+    out: Path = typer.Option(..., "--out", help="Model directory (the base LM goes to OUT/base_lm)."),
+    preset: str = typer.Option("default", "--preset", help="default or micro."),
+    seed: int = typer.Option(0, "--seed"),
+    steps: Optional[int] = typer.Option(None, "--steps", min=1, help="Override the preset's policy training steps."),
+    quiet: bool = typer.Option(False, "--quiet"),
+) -> None:
+    """Train the embedded tiny pi0.5 (Gemma base LM, then knowledge + flow-matching action expert)."""
+    from interp.models.train_pi05 import train_pi05
+
+    if not demos.is_dir():
+        raise VlaSteerError(f"--demos {demos}: expected a directory of LIBERO-format .hdf5 demo files "
+                            "(`vla-steer collect --suite default --out DIR`)")
+    result = train_pi05(demos, out, preset, seed, quiet, steps)
+    losses = ", ".join(f"{k} {v:.3f}" for k, v in result.final_losses.items())
+    typer.echo(f"trained tiny pi0.5 ({result.steps} steps, {result.seconds:.0f} s, {result.threads} threads; "
+               f"final losses {losses}) -> {result.out}")
+
+
 @app.command("train-policy")
 def train_policy_command(
     demos: Path = typer.Option(..., "--demos", help="Directory of LIBERO-format demo files (vla-steer collect --suite)."),

@@ -73,10 +73,19 @@ class LeRobotAdapter(VLAAdapter):
         *,
         preprocessor: Processor | None = None,
         postprocessor: Processor | None = None,
+        observation_fn: Processor | None = None,
     ) -> None:
         super().__init__(module, tokenizer)
         self.preprocessor = preprocessor
         self.postprocessor = postprocessor
+        #: Maps a caller's observation (an env's camera images and robot_states) to the keys above,
+        #: for inputs built outside ``act`` (capture from demos); ``act`` leaves it to ``preprocessor``.
+        self.observation_fn = observation_fn
+
+    def build_inputs(self, instruction: str, observation: Mapping[str, Any] | None = None) -> ModelInputs:
+        if observation is not None and self.observation_fn is not None:
+            observation = self.observation_fn(observation)
+        return super().build_inputs(instruction, observation)
 
     # ---- prefix -----------------------------------------------------------------------------
     @abstractmethod

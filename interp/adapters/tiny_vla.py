@@ -118,6 +118,10 @@ def load(path: str | Path) -> VLAAdapter:
 
     path = Path(path)
     kind = read_marker(path)["kind"]
+    if kind == "tiny_pi05":
+        from interp.models.tiny_pi05 import load_pi05, pi05_adapter
+
+        return pi05_adapter(load_pi05(path))
     if kind == "base_lm":
         model, tokenizer = load_base_lm(path)
         return HFCausalLMAdapter(model, tokenizer)

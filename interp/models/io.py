@@ -11,7 +11,7 @@ from vla_steer.errors import ModelError
 from vla_steer.files import toolkit_version, write_json_atomic
 
 MARKER_FILE = "vla_steer_tiny_vla.json"
-MARKER_KINDS = ("tiny_vla", "base_lm")
+MARKER_KINDS = ("tiny_vla", "base_lm", "tiny_pi05")
 FORMAT_VERSION = 1
 
 

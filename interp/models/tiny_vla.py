@@ -157,12 +157,15 @@ class NormStats:
 
     @classmethod
     def from_arrays(cls, actions: np.ndarray, states: np.ndarray, gripper_dims: Sequence[int] = (6,),
-                    source: dict[str, Any] | None = None) -> NormStats:
+                    source: dict[str, Any] | None = None, full_range_dims: Sequence[int] = ()) -> NormStats:
+        """q01/q99 per action dim; ``full_range_dims`` span the action space's whole [-1, 1] instead
+        (a style whose actions sit beyond the quantiles, "quickly", is then not clipped)."""
         mask = np.ones(actions.shape[1], dtype=bool)
         mask[list(gripper_dims)] = False
+        low, high = np.quantile(actions, 0.01, axis=0), np.quantile(actions, 0.99, axis=0)
+        low[list(full_range_dims)], high[list(full_range_dims)] = -1.0, 1.0
         std = states.std(axis=0)
-        return cls(np.quantile(actions, 0.01, axis=0), np.quantile(actions, 0.99, axis=0), mask,
-                   states.mean(axis=0), np.where(std > 1e-6, std, 1.0), dict(source or {}))
+        return cls(low, high, mask, states.mean(axis=0), np.where(std > 1e-6, std, 1.0), dict(source or {}))
 
     def with_scene(self, names: Sequence[str], scene_state: np.ndarray) -> NormStats:
         std = scene_state.std(axis=0)
@@ -664,14 +667,16 @@ def load_weights(module: nn.Module, path: Path, config_path: Path | None = None)
     except (SafetensorError, OSError) as err:
         raise ModelError(f"{path}: not a readable safetensors file: {err}") from err
     expected = module.state_dict()
-    missing = sorted(set(expected) - set(state))
+    # A tied weight (Gemma's lm_head = embed_tokens) is saved once; the others sharing it are not missing.
+    stored = {expected[k].data_ptr() for k in state if k in expected}
+    missing = sorted(k for k in set(expected) - set(state) if expected[k].data_ptr() not in stored)
     unexpected = sorted(set(state) - set(expected))
     wrong = sorted(k for k in set(state) & set(expected) if state[k].shape != expected[k].shape)
     if missing or unexpected or wrong:
         detail = "; ".join(f"{name} {keys[:4]}{'...' if len(keys) > 4 else ''}" for name, keys in
                            (("missing", missing), ("unexpected", unexpected), ("wrong shape", wrong)) if keys)
         raise ModelError(f"{path} does not match {config_path or 'the config'}: {detail}")
-    module.load_state_dict(state, strict=True)
+    module.load_state_dict(state, strict=not missing and len(state) == len(expected))
 
 
 def images_to_tensor(frames: np.ndarray, size: int) -> torch.Tensor:
@@ -703,21 +708,25 @@ def save_base_lm(model: nn.Module, tokenizer: Any, directory: str | Path,
 
 
 def load_base_lm(directory: str | Path, verify: bool = True) -> tuple[nn.Module, Any]:
-    """(LlamaForCausalLM, tokenizer) of a saved base LM; ModelError naming a missing/bad file, and
+    """(LlamaForCausalLM or GemmaForCausalLM, tokenizer) of a saved base LM; ModelError naming a missing/bad file, and
     (with ``verify``, the default) naming the first golden prompt whose greedy ids changed."""
-    from transformers import LlamaConfig, LlamaForCausalLM
+    import transformers
 
     directory = require_saved(directory, "base_lm", "base LM", "a policy: load it with TinyVLA.from_pretrained")
     require_files(directory, BASE_LM_FILES)
     raw = read_json(directory / CONFIG_FILE, "config")
-    if raw.get("model_type") != "llama":
-        raise ModelError(f"{directory / CONFIG_FILE}: model_type {raw.get('model_type')!r}; expected 'llama'")
+    # llama: the tiny VLA's; gemma: the tiny pi0.5's knowledge expert before it became a policy
+    classes = {"llama": ("LlamaConfig", "LlamaForCausalLM"), "gemma": ("GemmaConfig", "GemmaForCausalLM")}
+    if raw.get("model_type") not in classes:
+        raise ModelError(f"{directory / CONFIG_FILE}: model_type {raw.get('model_type')!r}; expected one of "
+                         f"{', '.join(repr(k) for k in classes)}")
+    config_class, model_class = (getattr(transformers, name) for name in classes[raw["model_type"]])
     tokenizer = load_tokenizer(directory)
-    config = LlamaConfig.from_pretrained(str(directory), local_files_only=True)
+    config = config_class.from_pretrained(str(directory), local_files_only=True)
     if config.vocab_size != len(tokenizer):
         raise ModelError(f"{directory / CONFIG_FILE}: vocab_size {config.vocab_size} but "
                          f"{directory / TOKENIZER_FILE} has {len(tokenizer)} tokens")
-    model = LlamaForCausalLM(config)
+    model = model_class(config)
     load_weights(model, directory / WEIGHTS_FILE, directory / CONFIG_FILE)
     if verify:
         from interp.models.golden import verify_lm

@@ -87,6 +87,9 @@ class Preset:
     bin_sigma: float = 2.0          # Gaussian soft targets over neighbouring bins (0 = one-hot)
     drop_noops: bool = True         # drop idle frames (OpenVLA's LIBERO no-op filter), see noop_mask
     switch_weight: float = 4.0      # extra sampling weight of frames where the gripper command changes
+    # action dims binned over the whole [-1, 1] rather than the demos' q01/q99: the translation, so
+    # the "quickly" demos (28-59 % of whose frames lie beyond q99) are not capped at ~63 % speed
+    full_range_action_dims: tuple[int, ...] = (0, 1, 2)
     scene_weight: float = 1.0       # weight of the scene-state loss of the perception head (0 = no head)
     lm_every: int = 8               # co-train the language loss every k steps (0 = never)
     lm_batch: int = 32
@@ -590,7 +593,8 @@ def _new_model(data: DemoFrames, preset: Preset, seed: int, base_lm: Path) -> Ti
         raise ModelError(f"{base_lm / 'config.json'}: base LM sizes (d {lm_cfg.hidden_size}, layers "
                          f"{lm_cfg.num_hidden_layers}, ffn {lm_cfg.intermediate_size}) differ from preset "
                          f"{preset.name!r} (d {config.d_model}, layers {config.n_layers}, ffn {config.d_ffn})")
-    stats = NormStats.from_arrays(data.actions, data.states, source={"files": data.files})
+    stats = NormStats.from_arrays(data.actions, data.states, source={"files": data.files},
+                                  full_range_dims=preset.full_range_action_dims)
     if scene_dim:
         stats = stats.with_scene(data.scene_names, data.scene_state)
     with seeded(seed + 1):

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import importlib.util
 import os
-from contextlib import contextmanager
 from dataclasses import replace
 
 import pytest
@@ -34,6 +33,7 @@ from transformers import (  # noqa: E402
 
 from interp.adapters import PI05Adapter, SmolVLAAdapter  # noqa: E402
 from interp.hooks import Site, add_vector, capture  # noqa: E402
+from interp.hooks import plain_hook as manual_hook, recorder as _recorder  # noqa: E402
 
 VOCAB, CAM, STATE_DIM, ACTION_DIM, CHUNK, STEPS = 400, "observation.images.cam", 6, 7, 4, 3
 TASK = "open the drawer"
@@ -132,31 +132,6 @@ def _layers(built: Built, group: str) -> torch.nn.ModuleList:
     return built.policy.get_submodule(built.adapter.group(group).layers_path)
 
 
-
-
-@contextmanager
-def manual_hook(module: torch.nn.Module, edit, on_input: bool = False):
-    """A plain PyTorch hook: ``edit(activation)`` sees the module's output (or first input) and may
-    return a replacement; the expectation the toolkit's hooks are checked against."""
-    if on_input:
-        handle = module.register_forward_pre_hook(lambda m, args: _swap_first(args, edit(args[0])))
-    else:
-        handle = module.register_forward_hook(
-            lambda m, args, out: _swap_first(out, edit(out[0] if isinstance(out, tuple) else out)))
-    try:
-        yield
-    finally:
-        handle.remove()
-
-
-def _swap_first(value, new):
-    if new is None:
-        return None
-    return (new, *value[1:]) if isinstance(value, tuple) else new
-
-
-def _recorder(store: list):
-    return lambda activation: store.append(activation.detach().clone())
 
 
 def _site_module(built: Built, site: Site) -> torch.nn.Module:

@@ -45,3 +45,30 @@ def test_same_seed_gives_the_same_demonstration_and_noise_varies_it():
     a, b, c = run_expert(env, 4), run_expert(env, 4), run_expert(env, 5)
     np.testing.assert_array_equal(a.actions, b.actions)
     assert a.actions.shape != c.actions.shape or not np.allclose(a.actions, c.actions)
+
+
+def test_handle_miss_acts_out_a_policy_mistake_and_the_expert_recovers():
+    """Perturbed open_drawer episodes may steer beside / under the handle (marked perturbed); the
+    expert then corrects and grasps at handle height within the widened region, and the drawer opens."""
+    from rollouts.experts import HANDLE_GRASP_HEIGHT, HANDLE_GRASP_LATERAL, HandleMiss, Perturbation
+
+    miss = HandleMiss(probability=1.0)
+    always = Perturbation(start_probability=0.0, handle_miss=miss)     # the miss only, no random pushes
+    env = TabletopEnv("open_drawer", render_images=False)
+    for seed in range(3):
+        env.reset(seed=seed)
+        handle = env.site_pos("handle_site").copy()
+        result = run_expert(env, seed, perturbation=always)
+        assert result.success
+        marked = np.flatnonzero(result.perturbed)
+        assert len(marked) and np.all(np.diff(marked) == 1), "one contiguous miss"
+        end = result.eef_positions[marked[-1] + 1] - handle                 # where the miss left the gripper
+        assert 0.0 <= np.linalg.norm(end[:2]) <= miss.lateral[1] + 0.006
+        assert miss.below[0] - 0.006 <= end[2] <= 0.03
+        close = int(np.flatnonzero(result.actions[:, 6] > 0.5)[0])
+        assert close > marked[-1], "the grasp is the expert's, after the miss"
+        at_close = result.eef_positions[close] - handle
+        assert abs(at_close[2]) < HANDLE_GRASP_HEIGHT + 0.001 or np.linalg.norm(at_close) < 0.006
+        assert np.linalg.norm(at_close[:2]) < HANDLE_GRASP_LATERAL + 0.001
+    unperturbed = run_expert(env, 0)
+    assert not unperturbed.perturbed.any() and unperturbed.success

@@ -194,7 +194,7 @@ def test_jsonl_log_keeps_a_complete_last_record_without_its_newline(tmp_path):
 SUITE = ("collect", "--suite", "default", "--episodes", "1", "--image-size", "16", "--workers", "2", "--quiet")
 
 
-def test_collect_suite_resume_checks_settings_not_just_counts(tmp_path, capsys):
+def test_collect_suite_resume_checks_settings_not_just_counts(tmp_path, capsys, monkeypatch):
     out = tmp_path / "demos"
     code, first, _ = cli(capsys, *SUITE, "--out", out)
     assert code == 0 and "0 files already complete, wrote 27" in first
@@ -212,6 +212,10 @@ def test_collect_suite_resume_checks_settings_not_just_counts(tmp_path, capsys):
     assert code == 2 and ".hdf5: collected with image_size 16, this run asks for 32" in err
     code, _, err = cli(capsys, *SUITE, "--perturb", "0.2", "--out", out)
     assert code == 2 and "collected with perturb_fraction 0.5, this run asks for 0.2" in err
+    from rollouts import collect as C                                 # files of an older scripted expert
+    monkeypatch.setattr(C, "EXPERT_VERSION", C.EXPERT_VERSION + 1)
+    code, _, err = cli(capsys, *SUITE, "--out", out)
+    assert code == 2 and f"collected with expert_version {C.EXPERT_VERSION - 1}, this run asks for" in err
     assert {p: p.stat().st_mtime_ns for p in out.glob("*.hdf5")} == stamps      # nothing was rewritten
 
 

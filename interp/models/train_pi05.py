@@ -1,0 +1,305 @@
+"""Training of the embedded tiny pi0.5 (:mod:`interp.models.tiny_pi05`), in two stages as the tiny VLA:
+
+(a) a Gemma base LM pretrained on the instruction corpus (the analogue of PaliGemma's Gemma before
+    it became pi0.5; the stage-1 SAE reads its text residuals), with a word-level tokenizer that
+    also knows pi0.5's prompt words and the 256 state-bin numbers;
+(b) the policy: the knowledge expert starts from the base LM; every step trains the action expert
+    by flow matching on action chunks (reading the prefix cache without gradient: knowledge
+    insulation) and the knowledge expert on the first action's 7 bin tokens and the scene state.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from interp.models.corpus import build_corpus
+from interp.models.tiny_pi05 import TinyPI05Config, TinyPI05Policy
+from interp.models.tokenizer import ActionBins, train_tokenizer
+from interp.models.train import (
+    CAMERA_DEMO_KEYS, Preset, SceneReader, TextBlocks, _lr_lambda, _make_optimizer, _progress, _scene_names,
+    cpu_settings, demo_files, lm_loss, noop_mask, seeded,
+)
+from vla_steer.errors import VlaSteerError
+from vla_steer.files import file_sha256
+
+#: Words of pi0.5's prompt and the state-bin numbers, so the word-level tokenizer has them all.
+PROMPT_WORDS = "task : , state ; action " + " ".join(str(b) for b in range(256))
+
+
+@dataclass(frozen=True)
+class PI05Preset:
+    """The model's sizes; ``schedule`` is the tiny VLA's :class:`~interp.models.train.Preset` for every
+    corpus, step, batch, learning-rate and loss-weight knob both stages share with it."""
+
+    name: str = "default"
+    width: int = 128
+    depth: int = 4
+    ffn: int = 512
+    expert_width: int = 64
+    expert_ffn: int = 256
+    chunk: int = 8
+    denoise_steps: int = 5
+    token_weight: float = 1.0        # knowledge expert: the first action's bin tokens
+    schedule: Preset = field(default_factory=lambda: Preset("pi05"))   # scene_weight: the scene regression
+
+    def config(self, vocab_size: int, image_size: int, scene_dim: int) -> TinyPI05Config:
+        return TinyPI05Config(vocab_size=vocab_size, width=self.width, depth=self.depth, ffn=self.ffn,
+                              expert_width=self.expert_width, expert_ffn=self.expert_ffn, image_size=image_size,
+                              scene_dim=scene_dim, chunk=self.chunk, denoise_steps=self.denoise_steps)
+
+
+PI05_PRESETS = {
+    "default": PI05Preset(),
+    "micro": PI05Preset("micro", width=64, depth=2, ffn=128, expert_width=32, expert_ffn=64, chunk=4, denoise_steps=2,
+                        schedule=Preset("pi05-micro", corpus_sentences=2_000, pretrain_steps=20, steps=20, batch_size=8)),
+}
+
+
+# ---- (a) the Gemma base LM ------------------------------------------------------------------------
+def pi05_tokenizer(sentences: Sequence[str]) -> Any:
+    return train_tokenizer([*sentences, PROMPT_WORDS])
+
+
+def pretrain_gemma(sentences: Sequence[str], tokenizer: Any, preset: PI05Preset, seed: int,
+                   quiet: bool = False) -> tuple[nn.Module, float]:
+    """A ``GemmaForCausalLM`` of the knowledge expert's size trained on ``sentences``; (model, final loss)."""
+    from transformers import GemmaForCausalLM
+
+    config, plan = preset.config(len(tokenizer), 64, 0), preset.schedule
+    with seeded(seed):
+        model = GemmaForCausalLM(config.gemma())
+    blocks = TextBlocks(sentences, tokenizer, plan.pretrain_block)
+    gen = torch.Generator().manual_seed(seed)
+    opt = _make_optimizer(model, plan.pretrain_lr, plan.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, _schedule(plan, plan.pretrain_steps))
+    losses: list[float] = []
+    model.train()
+    with _progress(plan.pretrain_steps, 0, "pretrain Gemma base LM", quiet) as bar:
+        for _ in range(plan.pretrain_steps):
+            loss = lm_loss(model, blocks.sample(plan.pretrain_batch, gen))
+            _step(model, opt, sched, loss, plan.grad_clip)
+            losses.append(loss.item())
+            bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
+            bar.update()
+    return model.eval(), float(np.mean(losses[-20:]))
+
+
+def _schedule(plan: Preset, total: int):
+    """The tiny VLA's warmup + cosine, the warmup capped at a tenth of the stage."""
+    return _lr_lambda(replace(plan, warmup=max(1, min(plan.warmup, total // 10))), total)
+
+
+def _step(model: nn.Module, opt: torch.optim.Optimizer, sched: Any, loss: torch.Tensor, clip: float) -> None:
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    nn.utils.clip_grad_norm_(model.parameters(), clip)
+    opt.step()
+    sched.step()
+
+
+# ---- (b) action chunks from the demos ---------------------------------------------------------------
+@dataclass
+class ChunkFrames:
+    """Every kept frame of every demo, with the chunk of actions that follows it in its episode."""
+
+    images: dict[str, torch.Tensor]     # camera -> (N, H, W, 3) uint8
+    states: np.ndarray                  # (N, 9) robot_states
+    chunks: np.ndarray                  # (N, chunk, 7) the frame's action and the next chunk-1
+    chunk_valid: np.ndarray             # (N, chunk) False past the episode's end or on a recovery push
+    instruction_index: np.ndarray
+    instructions: list[str]
+    files: list[dict[str, Any]]
+    scene_state: np.ndarray | None
+    scene_names: list[str] = field(default_factory=list)
+
+    @property
+    def image_size(self) -> int:
+        return int(next(iter(self.images.values())).shape[1])
+
+
+def episode_chunks(actions: np.ndarray, valid: np.ndarray, chunk: int) -> tuple[np.ndarray, np.ndarray]:
+    """(T, chunk, 7) windows ``actions[t:t+chunk]`` (the last action repeated past the end) and their
+    validity (False past the end or where ``valid`` is False)."""
+    steps = len(actions)
+    index = np.arange(steps)[:, None] + np.arange(chunk)[None]
+    inside = index < steps
+    clipped = np.minimum(index, steps - 1)
+    return actions[clipped], inside & valid[clipped]
+
+
+def load_chunk_frames(demos_dir: str | Path, cameras: Sequence[str], chunk: int) -> ChunkFrames:
+    """The frames the tiny VLA trains on (no no-ops, no recovery pushes), each with its action chunk."""
+    from rollouts.datasets import open_demos
+
+    images: dict[str, list[np.ndarray]] = {cam: [] for cam in cameras}
+    states, chunks, valid, index, instructions, files, scene = [], [], [], [], [], [], []
+    reader, scene_names = SceneReader(), None
+    for path in demo_files(Path(demos_dir)):
+        frames = 0
+        with open_demos(path) as demo_file:
+            for demo in demo_file:
+                if demo.instruction not in instructions:
+                    instructions.append(demo.instruction)
+                acts = demo.actions
+                keep = noop_mask(acts) & ~demo.perturbed
+                windows, ok = episode_chunks(acts, ~demo.perturbed, chunk)
+                for cam in cameras:
+                    images[cam].append(demo.images(CAMERA_DEMO_KEYS[cam], upright=True)[keep])
+                states.append(demo.robot_states[keep])
+                chunks.append(windows[keep])
+                valid.append(ok[keep])
+                index.append(np.full(int(keep.sum()), instructions.index(demo.instruction)))
+                names = _scene_names(reader, demo.model_file)
+                if names and scene_names in (None, names):
+                    scene_names = names
+                    scene.append(reader.read(demo.model_file, demo.states[keep], demo.robot_states[keep][:, 2:5]))
+                else:
+                    scene_names = []
+                frames += int(keep.sum())
+            files.append({"file": path.name, "sha256": file_sha256(path), "demos": len(demo_file), "frames": frames})
+    if not files:
+        raise VlaSteerError(f"{demos_dir}: no *.hdf5 demo files")
+    return ChunkFrames({cam: torch.from_numpy(np.concatenate(v)) for cam, v in images.items()},
+                       np.concatenate(states), np.concatenate(chunks), np.concatenate(valid), np.concatenate(index),
+                       instructions, files, np.concatenate(scene) if scene_names else None, list(scene_names or []))
+
+
+class ChunkBatches:
+    """Random training batches: observations in the policy's form, prompts, chunks, targets."""
+
+    def __init__(self, data: ChunkFrames, policy: TinyPI05Policy):
+        self.data, self.policy = data, policy
+        self.norm_states = policy.normalize_state(data.states)
+        bins = ActionBins(policy.config.vocab_size)
+        self.first_ids = torch.as_tensor(bins.encode(data.chunks[:, 0]), dtype=torch.long)
+        self.scene = None
+        if data.scene_state is not None and policy.config.scene_dim:
+            mean, std = data.scene_state.mean(0), data.scene_state.std(0)
+            self.scene = torch.as_tensor((data.scene_state - mean) / np.where(std > 1e-6, std, 1.0), dtype=torch.float32)
+
+    def sample(self, batch: int, generator: torch.Generator) -> dict[str, Any]:
+        idx = torch.randint(0, len(self.data.states), (batch,), generator=generator)
+        pixels = torch.stack([self.data.images[cam][idx] for cam in self.policy.config.cameras], dim=1)
+        pixels = pixels.permute(0, 1, 4, 2, 3).float() / 127.5 - 1.0
+        prompts = [self.policy.prompt(self.data.instructions[self.data.instruction_index[i]], self.norm_states[i])
+                   for i in idx.tolist()]
+        out = {"pixels": pixels, "prompts": prompts, "first_ids": self.first_ids[idx],
+               "chunks": torch.as_tensor(self.data.chunks[idx.numpy()], dtype=torch.float32),
+               "chunk_valid": torch.as_tensor(self.data.chunk_valid[idx.numpy()])}
+        if self.scene is not None:
+            out["scene"] = self.scene[idx]
+        return out
+
+
+# ---- (b) the losses ---------------------------------------------------------------------------------
+def knowledge_losses(policy: TinyPI05Policy, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
+    """The knowledge expert's own losses over [images][prompt + the first action's 7 bin tokens]:
+    next-token cross-entropy on those tokens, and the scene regression from its image positions."""
+    model, tokenizer = policy.model, policy.tokenizer
+    rows = [tokenizer(p)["input_ids"] + ids for p, ids in zip(batch["prompts"], batch["first_ids"].tolist())]
+    length = max(len(r) for r in rows)
+    tokens = torch.zeros(len(rows), length, dtype=torch.long)
+    masks = torch.zeros(len(rows), length, dtype=torch.bool)
+    for i, r in enumerate(rows):
+        tokens[i, :len(r)], masks[i, :len(r)] = torch.tensor(r), True
+    img_masks = torch.ones(batch["pixels"].shape[:2], dtype=torch.bool)
+    embeds, pad, _ = model.embed_prefix(batch["pixels"], img_masks, tokens, masks)
+    hidden = model.prefix_pass(embeds, pad).hidden
+    n_image = embeds.shape[1] - length
+    ends = n_image + masks.sum(1) - 7                      # first action token's position per row
+    where = ends[:, None] + torch.arange(-1, 6)[None]       # the positions that predict the 7 tokens
+    picked = hidden.gather(1, where[..., None].expand(-1, -1, hidden.shape[-1]))
+    logits = policy.model.paligemma_with_expert.paligemma.lm_head(picked)
+    losses = {"tokens": F.cross_entropy(logits.reshape(-1, logits.shape[-1]), batch["first_ids"].reshape(-1))}
+    if model.scene_head is not None and "scene" in batch:
+        losses["scene"] = F.mse_loss(model.scene_head(hidden[:, :n_image].mean(1)), batch["scene"])
+    return losses
+
+
+def flow_matching_loss(policy: TinyPI05Policy, batch: dict[str, Any], generator: torch.Generator) -> torch.Tensor:
+    """pi0's flow matching on the chunk: x_t = t noise + (1 - t) actions, target velocity noise - actions;
+    the prefix cache comes from a pass without gradient (knowledge insulation)."""
+    model = policy.model
+    with torch.no_grad():
+        tokens, masks = policy.tokenize(batch["prompts"])
+        img_masks = torch.ones(batch["pixels"].shape[:2], dtype=torch.bool)
+        prefix = model.prefix_pass(*model.embed_prefix(batch["pixels"], img_masks, tokens, masks)[:2])
+    actions = batch["chunks"]
+    noise = torch.randn(actions.shape, generator=generator)
+    t = torch.distributions.Beta(1.5, 1.0).sample((len(actions),)) * 0.999 + 0.001
+    x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * actions
+    error = (model.velocity(prefix, x_t, t) - (noise - actions)) ** 2
+    valid = batch["chunk_valid"][..., None].float()
+    return (error * valid).sum() / (valid.sum() * actions.shape[-1]).clamp(min=1.0)
+
+
+@dataclass
+class PI05TrainResult:
+    out: Path
+    steps: int
+    final_losses: dict[str, float]
+    seconds: float
+    threads: int
+
+
+def train_pi05(demos_dir: str | Path, out: str | Path, preset: str = "default", seed: int = 0,
+               quiet: bool = False, steps: int | None = None) -> PI05TrainResult:
+    """Both stages from scratch; saves the base LM to ``out/base_lm`` and the policy to ``out``."""
+    from interp.models.tiny_pi05 import save_pi05
+    from interp.models.tiny_vla import save_base_lm
+
+    if preset not in PI05_PRESETS:
+        from vla_steer.errors import UnknownNameError
+
+        raise UnknownNameError("preset", preset, sorted(PI05_PRESETS))
+    settings, out = PI05_PRESETS[preset], Path(out)
+    settings = replace(settings, schedule=replace(settings.schedule, steps=steps)) if steps else settings
+    plan = settings.schedule
+    started = time.time()
+    with cpu_settings(plan.threads) as threads:
+        data = load_chunk_frames(demos_dir, ("agentview", "eye_in_hand"), settings.chunk)
+        sentences = build_corpus(seed, plan.corpus_sentences)
+        tokenizer = pi05_tokenizer(sentences)
+        base, base_loss = pretrain_gemma(sentences, tokenizer, settings, seed, quiet)
+        save_base_lm(base, tokenizer, out / "base_lm", {"stage": "pretrain_gemma", "preset": asdict(settings),
+                                                        "seed": seed, "final_loss": base_loss})
+        config = settings.config(len(tokenizer), data.image_size, len(data.scene_names) if plan.scene_weight else 0)
+        norm = {"state_q01": np.quantile(data.states, 0.01, axis=0).tolist(),
+                "state_q99": np.quantile(data.states, 0.99, axis=0).tolist()}
+        with seeded(seed + 1):
+            policy = TinyPI05Policy(config, tokenizer, norm)
+        policy.model.language_model.load_state_dict(base.model.state_dict())
+        losses = _fit(policy, ChunkBatches(data, policy), settings, seed, quiet)
+    seconds = time.time() - started
+    provenance = {"stage": "train_pi05", "preset": asdict(settings), "seed": seed, "threads": threads,
+                  "data_files": data.files, "frames": int(len(data.states)), "seconds": round(seconds, 1),
+                  "final_losses": {k: float(np.mean(v[-50:])) for k, v in losses.items()}}
+    save_pi05(policy.eval(), out, provenance)
+    return PI05TrainResult(out, plan.steps, provenance["final_losses"], seconds, threads)
+
+
+def _fit(policy: TinyPI05Policy, batches: ChunkBatches, preset: PI05Preset, seed: int,
+         quiet: bool) -> dict[str, list[float]]:
+    plan, gen = preset.schedule, torch.Generator().manual_seed(seed)
+    opt = _make_optimizer(policy, plan.lr, plan.weight_decay)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, _schedule(plan, plan.steps))
+    losses: dict[str, list[float]] = {"flow": [], "tokens": [], "scene": []}
+    policy.train()
+    weights = {"flow": 1.0, "tokens": preset.token_weight, "scene": plan.scene_weight}
+    with _progress(plan.steps, 0, "train tiny pi0.5", quiet) as bar:
+        for _ in range(plan.steps):
+            batch = batches.sample(plan.batch_size, gen)
+            parts = {"flow": flow_matching_loss(policy, batch, gen), **knowledge_losses(policy, batch)}
+            _step(policy, opt, sched, sum(weights[k] * v for k, v in parts.items()), plan.grad_clip)
+            for key, value in parts.items():
+                losses[key].append(value.item())
+            bar.set_postfix({k: f"{np.mean(v[-20:]):.3f}" for k, v in losses.items() if v})
+            bar.update()
+    return losses

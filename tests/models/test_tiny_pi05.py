@@ -1,0 +1,162 @@
+"""The embedded tiny pi0.5 under lerobot's layout: PI05Adapter finds both experts, captures and steers
+the knowledge expert's prefix inside ``act`` (the action expert reads it through the cache), sees the
+prefix pass and each denoising step as phases, and a trained and saved model loads by its marker."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from interp.adapters.inspect import load_adapter
+from interp.hooks import Site, add_vector, capture, plain_hook, recorder
+from interp.models.corpus import build_corpus
+from interp.models.tiny_pi05 import TinyPI05Config, TinyPI05Policy, load_pi05, pi05_adapter, save_pi05
+from interp.models.train_pi05 import episode_chunks, pi05_tokenizer
+from vla_steer.errors import ModelError
+
+TASK = "open the top drawer of the cabinet"
+STEPS, CHUNK, STATE_DIM, N_IMAGE = 3, 4, 9, 2 * (32 // 16) ** 2
+KNOWLEDGE = "model.paligemma_with_expert.paligemma.model.language_model.layers"
+ACTION = "model.paligemma_with_expert.gemma_expert.model.layers"
+
+
+@pytest.fixture(scope="module")
+def policy() -> TinyPI05Policy:
+    tokenizer = pi05_tokenizer(build_corpus(seed=1, n_sentences=200))
+    config = TinyPI05Config(vocab_size=len(tokenizer), width=64, depth=2, ffn=128, head_dim=16, expert_width=32,
+                            expert_ffn=64, image_size=32, vision_width=32, vision_depth=1, chunk=CHUNK,
+                            denoise_steps=STEPS, scene_dim=3)
+    torch.manual_seed(0)
+    return TinyPI05Policy(config, tokenizer).eval()
+
+
+@pytest.fixture(scope="module")
+def observation() -> dict:
+    rng = np.random.default_rng(0)
+    return {"agentview_image": rng.integers(0, 256, (32, 32, 3), dtype=np.uint8),
+            "robot0_eye_in_hand_image": rng.integers(0, 256, (32, 32, 3), dtype=np.uint8),
+            "robot_states": rng.uniform(-0.9, 0.9, STATE_DIM)}
+
+
+def _act(adapter, observation, task: str = TASK) -> np.ndarray:
+    torch.manual_seed(0)
+    return adapter.act(observation, task)
+
+
+def _positions(policy: TinyPI05Policy, observation: dict, kind: str) -> list[int]:
+    """Prefix positions of ``kind``, counted from the tokenizer's own output (not the adapter's masks)."""
+    tok = policy.tokenizer
+    head = len(tok(f"Task: {TASK}, State: ")["input_ids"])
+    prompt = policy.prompt(TASK, policy.normalize_state(observation["robot_states"]))
+    state = list(range(N_IMAGE + head, N_IMAGE + head + STATE_DIM))
+    return state if kind == "state" else [i for i in range(N_IMAGE, N_IMAGE + len(tok(prompt)["input_ids"]))
+                                          if i not in state]
+
+
+def test_both_experts_are_layer_groups_at_lerobots_paths(policy) -> None:
+    adapter = pi05_adapter(policy)
+    assert list(adapter.layer_groups) == ["knowledge", "action"]
+    for group, path, width in (("knowledge", KNOWLEDGE, 64), ("action", ACTION, 32)):
+        spec = adapter.layer_groups[group]
+        assert (spec.layers_path, spec.n_layers, spec.d_model) == (path, 2, width)
+        assert adapter.block(1, group) is policy.get_submodule(f"{path}.1")
+    torch.testing.assert_close(adapter.unembedding(), policy.model.language_model.embed_tokens.weight)
+
+
+def test_act_is_select_action_on_the_preprocessed_batch(policy, observation) -> None:
+    action = _act(pi05_adapter(policy), observation)
+    torch.manual_seed(0)
+    expected = policy.select_action(policy.preprocess({**observation, "task": [TASK]}))
+    assert action.shape == (7,) and np.abs(action).max() <= 1.0
+    np.testing.assert_allclose(action, expected[0].numpy(), rtol=0, atol=0)
+
+
+def test_capture_at_prefix_positions_inside_act_is_the_forward_pass(policy, observation) -> None:
+    adapter, site = pi05_adapter(policy), Site("resid", 1, "knowledge")
+    manual: list[torch.Tensor] = []
+    with capture(adapter, [site], positions="state") as cap:
+        _act(adapter, observation)
+    with plain_hook(policy.get_submodule(f"{KNOWLEDGE}.1"), recorder(manual)), torch.no_grad():
+        adapter.forward(adapter.build_inputs(TASK, observation))       # the knowledge expert alone
+    (record,) = cap.records
+    positions = _positions(policy, observation, "state")
+    assert (record.info.phase, record.info.step) == ("prefill", 0)
+    assert record.positions.tolist() == positions
+    torch.testing.assert_close(record.value, manual[0][:, positions])
+
+
+def test_hook_phases_are_the_prefix_pass_and_each_denoising_step(policy, observation) -> None:
+    adapter = pi05_adapter(policy)
+    prefix_site, action_site = Site("resid", 0, "knowledge"), Site("resid", 1, "action")
+    with capture(adapter, [prefix_site, action_site], positions="all", phase="every_step") as every, \
+            capture(adapter, [action_site], positions="action", phase="every_step") as chunk:
+        _act(adapter, observation)
+    prefix_len = adapter.last_inputs.seq_len
+    assert [(r.info.phase, r.info.step) for r in every.for_site(prefix_site)] == [("prefill", 0)]
+    assert [(r.info.phase, r.info.step) for r in every.for_site(action_site)] == \
+        [("decode", k) for k in range(1, STEPS + 1)]
+    assert [r.positions.tolist() for r in chunk.records] == [list(range(prefix_len, prefix_len + CHUNK))] * STEPS
+
+
+def test_steering_the_prefix_reaches_the_action_expert(policy, observation) -> None:
+    """The action expert reads each knowledge layer's keys and values: a vector added after layer 0 at
+    the instruction positions changes the action, exactly as the same shift in a plain hook does."""
+    adapter, site = pi05_adapter(policy), Site("resid", 0, "knowledge")
+    vector = torch.randn(64, generator=torch.Generator().manual_seed(7)) * 4.0
+    positions = _positions(policy, observation, "instruction")
+    baseline = _act(adapter, observation)
+    with add_vector(adapter, site, vector, positions="instruction", phase="prefill"):
+        steered = _act(adapter, observation)
+
+    def shift(activation: torch.Tensor) -> torch.Tensor:
+        new = activation.clone()
+        new[:, positions] += vector
+        return new
+
+    with plain_hook(policy.get_submodule(f"{KNOWLEDGE}.0"), shift):
+        expected = _act(adapter, observation)
+    assert np.abs(steered - baseline).max() > 1e-3
+    np.testing.assert_allclose(steered, expected, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(_act(adapter, observation), baseline, rtol=0, atol=0)
+
+
+def test_saved_policy_loads_by_its_marker_and_acts_the_same(policy, observation, tmp_path) -> None:
+    save_pi05(policy, tmp_path / "pi05", {"note": "test"})
+    loaded = load_adapter(tmp_path / "pi05")
+    assert type(loaded).__name__ == "PI05Adapter"
+    np.testing.assert_allclose(_act(loaded, observation), _act(pi05_adapter(policy), observation), rtol=0, atol=0)
+    config = json.loads((tmp_path / "pi05" / "tiny_pi05.json").read_text())
+    (tmp_path / "pi05" / "tiny_pi05.json").write_text(json.dumps({**config, "widht": 3}))
+    with pytest.raises(ModelError, match=r"tiny_pi05.json: unknown keys \['widht'\]"):
+        load_pi05(tmp_path / "pi05")
+
+
+def test_episode_chunks_are_the_next_actions_within_the_episode() -> None:
+    actions = np.arange(5 * 7, dtype=float).reshape(5, 7)
+    valid = np.array([True, True, False, True, True])
+    chunks, ok = episode_chunks(actions, valid, 3)
+    for t in range(5):
+        for k in range(3):
+            source = min(t + k, 4)
+            np.testing.assert_array_equal(chunks[t, k], actions[source])
+            assert ok[t, k] == (t + k < 5 and valid[source])
+
+
+def test_micro_training_writes_a_policy_and_its_gemma_base_lm(tmp_path) -> None:
+    """Both stages on two real demos (LIBERO HDF5 from the scripted expert); the results load by marker."""
+    from rollouts.collect import CollectJob, collect
+    from interp.models.train_pi05 import train_pi05
+
+    demos = tmp_path / "demos"
+    collect(CollectJob("stove_on", "", 2, 11, demos / "stove_on_default.hdf5", image_size=32, perturb_fraction=0.5))
+    result = train_pi05(demos, tmp_path / "pi05", "micro", seed=0, quiet=True)
+    assert set(result.final_losses) == {"flow", "tokens", "scene"} and all(np.isfinite(list(result.final_losses.values())))
+    adapter = load_adapter(tmp_path / "pi05")
+    env_obs = {"agentview_image": np.zeros((32, 32, 3), np.uint8),
+               "robot0_eye_in_hand_image": np.zeros((32, 32, 3), np.uint8), "robot_states": np.zeros(STATE_DIM)}
+    assert adapter.act(env_obs, TASK).shape == (7,)
+    base = load_adapter(tmp_path / "pi05" / "base_lm")                  # golden prompts re-checked on load
+    assert type(base.module).__name__ == "GemmaForCausalLM"
+    assert adapter.module.model.language_model.embed_tokens.weight.shape == base.module.model.embed_tokens.weight.shape
