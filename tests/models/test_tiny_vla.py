@@ -170,3 +170,21 @@ def test_hooks_see_prefill_then_decode_steps_through_the_adapter(small_vla):
                     phase="prefill"):
         steered = adapter.act(obs, "open the drawer quickly")
     assert steered.shape == action.shape == (7,)
+
+
+def test_full_range_dims_span_the_action_space_so_fast_actions_survive():
+    """Translation binned over [-1, 1] (the default preset): an action beyond the demos' q99 round-trips;
+    with q01/q99 it would be clipped there. The other dims keep the demos' quantiles."""
+    from interp.models.tiny_vla import NormStats
+
+    rng = np.random.default_rng(0)
+    actions = np.concatenate([rng.uniform(-0.6, 0.6, (500, 6)), rng.choice([-1.0, 1.0], (500, 1))], axis=1)
+    states = rng.normal(size=(500, 9))
+    quantile = NormStats.from_arrays(actions, states)
+    full = NormStats.from_arrays(actions, states, full_range_dims=(0, 1, 2))
+    np.testing.assert_array_equal(full.action_q01[:3], -1.0)
+    np.testing.assert_array_equal(full.action_q99[:3], 1.0)
+    np.testing.assert_allclose(full.action_q01[3:], np.quantile(actions, 0.01, axis=0)[3:])
+    fast = np.array([0.95, -0.9, 0.8, 0.0, 0.0, 0.0, 1.0])
+    np.testing.assert_allclose(full.unnormalize_action(full.normalize_action(fast))[:3], fast[:3], atol=1e-12)
+    assert np.all(np.abs(quantile.unnormalize_action(quantile.normalize_action(fast))[:3]) < 0.61)
