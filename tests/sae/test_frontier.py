@@ -33,7 +33,11 @@ def test_heldout_pca_is_fitted_on_one_store_and_scored_on_another(tmp_path, make
         expected = 1 - ((score_x - x_hat) ** 2).sum() / ((score_x - score_x.mean(0)) ** 2).sum()
         assert curve[k - 1] == pytest.approx(expected, abs=1e-6)
     assert same[3] == pytest.approx(in_sample[4], abs=1e-9) and same[15] == pytest.approx(in_sample[16], abs=1e-9)
-    assert curve[-1] < 1.0 and same[-1] == pytest.approx(1.0)           # another mean: never all the variance
+    # PCA in-sample is the best affine k-subspace, so another store's mean and components capture
+    # less at every k < d; with all d components any data is reconstructed (1.0 up to rounding,
+    # which was once asserted to stay below 1 and did not under another BLAS summation order).
+    assert all(c < s - 1e-3 for c, s in zip(curve[:4], same[:4]))
+    assert curve[-1] == pytest.approx(1.0) and same[-1] == pytest.approx(1.0)
 
 
 def test_sweep_mode_and_k_axes_resume_and_write_the_frontier(tmp_path, other_bases, vla_store):
