@@ -264,8 +264,10 @@ class TinyPI05Policy(nn.Module):
         normalised state, the keys PI05Adapter and select_action read; already converted ones pass."""
         if "pixel_values" in env_obs:
             return dict(env_obs)
-        images = [torch.as_tensor(np.ascontiguousarray(env_obs[CAMERA_OBS_KEYS[c]])) for c in self.config.cameras]
-        pixels = torch.stack(images).permute(0, 3, 1, 2).float() / 127.5 - 1.0
+        from interp.models.tiny_vla import images_to_tensor
+
+        frames = np.stack([np.ascontiguousarray(env_obs[CAMERA_OBS_KEYS[c]]) for c in self.config.cameras])
+        pixels = images_to_tensor(frames, self.config.image_size) * 2.0 - 1.0      # area-resized when needed
         return {"pixel_values": pixels, "state": self.normalize_state(env_obs[STATE_KEY])}
 
     def prompt(self, instruction: str, state: np.ndarray) -> str:
@@ -367,4 +369,6 @@ def pi05_adapter(policy: TinyPI05Policy):
     """lerobot's layout adapter on the tiny pi0.5, with its preprocessor and observation conversion."""
     from interp.adapters.lerobot import PI05Adapter
 
-    return PI05Adapter(policy, policy.tokenizer, preprocessor=policy.preprocess, observation_fn=policy.observation)
+    adapter = PI05Adapter(policy, policy.tokenizer, preprocessor=policy.preprocess, observation_fn=policy.observation)
+    adapter.image_size = policy.config.image_size          # what rollouts render the cameras at
+    return adapter

@@ -160,3 +160,18 @@ def test_micro_training_writes_a_policy_and_its_gemma_base_lm(tmp_path) -> None:
     base = load_adapter(tmp_path / "pi05" / "base_lm")                  # golden prompts re-checked on load
     assert type(base.module).__name__ == "GemmaForCausalLM"
     assert adapter.module.model.language_model.embed_tokens.weight.shape == base.module.model.embed_tokens.weight.shape
+
+
+def test_a_closed_loop_episode_runs_at_the_models_image_size(policy) -> None:
+    """The rollout runner renders at the adapter's image_size and acts through select_action."""
+    from rollouts.env import TabletopEnv
+    from rollouts.runner import run_episode
+
+    adapter = pi05_adapter(policy)
+    env = TabletopEnv("stove_on", image_size=adapter.image_size, max_steps=3)
+    try:
+        record = run_episode(adapter, env, 0, env.instruction)
+    finally:
+        env.close()
+    assert record["error"] is None and record["length"] == 3
+    assert np.abs(np.array(record["actions"])).max() <= 1.0
