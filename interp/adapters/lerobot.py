@@ -185,6 +185,18 @@ def discretize_state(state: np.ndarray, n_bins: int = 256) -> np.ndarray:
     return np.digitize(np.asarray(state, dtype=np.float64), bins=edges) - 1
 
 
+PI05_STATE_OPEN, PI05_STATE_CLOSE = ", State: ", ";\nAction: "
+
+
+def pi05_prompt(instruction: str, state: Any = None) -> str:
+    """lerobot's pi0.5 prompt (``Pi05PrepareStateTokenizerProcessorStep``) for a normalised state."""
+    task = instruction.strip().replace("_", " ").replace("\n", " ")
+    if state is None:
+        return f"Task: {task}{PI05_STATE_CLOSE}"
+    bins = " ".join(str(int(b)) for b in discretize_state(np.asarray(state).reshape(-1)))
+    return f"Task: {task}{PI05_STATE_OPEN}{bins}{PI05_STATE_CLOSE}"
+
+
 class PI05Adapter(LeRobotAdapter):
     """lerobot's ``PI05Policy`` layout: PaliGemma knowledge expert + Gemma action expert."""
 
@@ -200,19 +212,14 @@ class PI05Adapter(LeRobotAdapter):
     INPUT_EMBEDDING = (f"{_PG}.model.language_model.embed_tokens",)
     UNEMBEDDING = (f"{_PG}.lm_head", f"{_PG}.model.language_model.embed_tokens")  # tied
     JOINT_MODEL = "model.paligemma_with_expert"
-    STATE_OPEN, STATE_CLOSE = ", State: ", ";\nAction: "
+    STATE_OPEN, STATE_CLOSE = PI05_STATE_OPEN, PI05_STATE_CLOSE
 
     def _image_embeds(self, pixels: torch.Tensor) -> torch.Tensor:
         features = get_path(self.module, f"{_PG}.model").get_image_features(pixels)
         return getattr(features, "pooler_output", features)  # transformers 5 wraps the projection
 
     def prompt(self, instruction: str, state: Any = None) -> str:
-        """lerobot's pi0.5 prompt (``Pi05PrepareStateTokenizerProcessorStep``) for a normalised state."""
-        task = instruction.strip().replace("_", " ").replace("\n", " ")
-        if state is None:
-            return f"Task: {task}{self.STATE_CLOSE}"
-        bins = " ".join(str(int(b)) for b in discretize_state(np.asarray(state).reshape(-1)))
-        return f"Task: {task}{self.STATE_OPEN}{bins}{self.STATE_CLOSE}"
+        return pi05_prompt(instruction, state)
 
     def _prompt_tokens(self, prompt: str) -> tuple[list[int], list[str]]:
         """The prompt tokenized whole, as lerobot's tokenizer step does, and each token's kind: the

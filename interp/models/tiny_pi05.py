@@ -271,9 +271,9 @@ class TinyPI05Policy(nn.Module):
         return {"pixel_values": pixels, "state": self.normalize_state(env_obs[STATE_KEY])}
 
     def prompt(self, instruction: str, state: np.ndarray) -> str:
-        from interp.adapters.lerobot import PI05Adapter
+        from interp.adapters.lerobot import pi05_prompt
 
-        return PI05Adapter.prompt(PI05Adapter.__new__(PI05Adapter), instruction, state)
+        return pi05_prompt(instruction, state)
 
     def preprocess(self, batch: Mapping[str, Any]) -> dict[str, Any]:
         """lerobot's pi0.5 preprocessor, for this policy: the observation converted and ``task``
