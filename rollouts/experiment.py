@@ -17,6 +17,7 @@ from typing import Any
 from rollouts import tasks as T
 from rollouts.runner import episode_log, read_episodes
 from vla_steer.errors import VlaSteerError
+from vla_steer.files import run_lock
 
 SPEC_KEYS = {"model", "env", "tasks", "styles", "episodes", "seed", "max_steps", "conditions", "gifs",
              "image_size", "name"}
@@ -419,22 +420,23 @@ def run_experiment(spec: ExperimentSpec, out_dir: Path | str, workers: int = 1, 
 
     out_dir = Path(out_dir)
     validate_spec(spec, load)           # the whole spec, before any file of the run is written
-    _check_or_write_identity(out_dir, spec, overwrite)
-    _check_or_write_spec(out_dir, spec)
-    log = episode_log(out_dir)
-    todo = pending_jobs(spec, out_dir, log.resume())
-    total = len(jobs_for(spec))
-    bar = tqdm(total=total, initial=total - len(todo), desc=f"experiment {spec.name}", unit="ep", disable=quiet)
-    try:
-        with log:
-            for record in _records(spec, todo, workers, executor, address, batch, exact, load):
-                _save_gif(out_dir, record)
-                log.append(record)
-                bar.update(1)
-    finally:
-        bar.close()
-        _close_worker()                 # workers=1 ran in this process: close its envs' renderers
-    return write_summary(out_dir)
+    with run_lock(out_dir):     # one writer per run directory
+        _check_or_write_identity(out_dir, spec, overwrite)
+        _check_or_write_spec(out_dir, spec)
+        log = episode_log(out_dir)
+        todo = pending_jobs(spec, out_dir, log.resume())
+        total = len(jobs_for(spec))
+        bar = tqdm(total=total, initial=total - len(todo), desc=f"experiment {spec.name}", unit="ep", disable=quiet)
+        try:
+            with log:
+                for record in _records(spec, todo, workers, executor, address, batch, exact, load):
+                    _save_gif(out_dir, record)
+                    log.append(record)
+                    bar.update(1)
+        finally:
+            bar.close()
+            _close_worker()             # workers=1 ran in this process: close its envs' renderers
+        return write_summary(out_dir)
 
 
 def _records(spec: ExperimentSpec, todo: list[EpisodeJob], workers: int, executor: str, address: str | None,

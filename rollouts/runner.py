@@ -28,8 +28,8 @@ import numpy as np
 
 from rollouts import tasks as T
 from rollouts.metrics import episode_metrics, summarize
-from vla_steer.files import (WEIGHT_SUFFIXES, JsonlLog, check_or_write_identity, clear_run, toolkit_version,
-                            tree_sha256, write_json_atomic)
+from vla_steer.files import (WEIGHT_SUFFIXES, JsonlLog, check_or_write_identity, clear_run, run_lock,
+                            toolkit_version, tree_sha256, write_json_atomic)
 
 EPISODES_FILE = "episodes.jsonl"
 CONFIG_FILE = "config.json"
@@ -154,31 +154,32 @@ def evaluate(policy: Policy, config: EvalConfig, out_dir: Path | str, quiet: boo
     from rollouts.media import write_gif
 
     out_dir = Path(out_dir)
-    _check_or_write_config(out_dir, config, policy, model, overwrite, intervention_identity)
-    log = episode_log(out_dir)
-    done = {r["episode"]: r for r in log.resume()}
-    env = make_env(config.env, config.task, config.style, _image_size(policy, config), config.max_steps)
-    bar = tqdm(total=config.episodes, initial=len(done), desc=f"evaluate {config.task}", unit="ep", disable=quiet)
-    try:
-        pending = [i for i in range(config.episodes) if i not in done]
-        with log, closing(_episodes(policy, env, config, pending, batch, exact, intervention)) as episodes:
-            for i, record in episodes:
-                frames = record.pop("_frames", None)
-                if frames:
-                    write_gif(frames, out_dir / "gifs" / f"episode_{i:03d}.gif", fps=20, scale=2)
-                record = {"episode": i, "task": config.task, "style": config.style,
-                          "instruction": env.instruction, **record}
-                log.append(record)
-                done[i] = record
-                bar.update(1)
-                bar.set_postfix(success=f"{np.mean([bool(r['success']) for r in done.values()]):.2f}")
-    finally:
-        bar.close()
-        env.close()
-    summary = summarize([done[i] for i in sorted(done)], seed=config.seed)
-    summary.update({"task": config.task, "style": config.style, "env": config.env})
-    write_json_atomic(out_dir / "summary.json", summary)
-    return summary
+    with run_lock(out_dir):     # one writer per run directory
+        _check_or_write_config(out_dir, config, policy, model, overwrite, intervention_identity)
+        log = episode_log(out_dir)
+        done = {r["episode"]: r for r in log.resume()}
+        env = make_env(config.env, config.task, config.style, _image_size(policy, config), config.max_steps)
+        bar = tqdm(total=config.episodes, initial=len(done), desc=f"evaluate {config.task}", unit="ep", disable=quiet)
+        try:
+            pending = [i for i in range(config.episodes) if i not in done]
+            with log, closing(_episodes(policy, env, config, pending, batch, exact, intervention)) as episodes:
+                for i, record in episodes:
+                    frames = record.pop("_frames", None)
+                    if frames:
+                        write_gif(frames, out_dir / "gifs" / f"episode_{i:03d}.gif", fps=20, scale=2)
+                    record = {"episode": i, "task": config.task, "style": config.style,
+                              "instruction": env.instruction, **record}
+                    log.append(record)
+                    done[i] = record
+                    bar.update(1)
+                    bar.set_postfix(success=f"{np.mean([bool(r['success']) for r in done.values()]):.2f}")
+        finally:
+            bar.close()
+            env.close()
+        summary = summarize([done[i] for i in sorted(done)], seed=config.seed)
+        summary.update({"task": config.task, "style": config.style, "env": config.env})
+        write_json_atomic(out_dir / "summary.json", summary)
+        return summary
 
 
 def _episodes(policy: Policy, env, config: EvalConfig, pending: list[int], batch: int,

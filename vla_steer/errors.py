@@ -20,3 +20,7 @@ class UnknownNameError(VlaSteerError):
 
 class ModelError(VlaSteerError):
     """A model directory or module that lacks a file, a key or an expected layout."""
+
+
+class RunInUseError(VlaSteerError):
+    """A run directory another process is writing (its episode log is locked)."""

@@ -1,6 +1,7 @@
 """Atomic file writes: every artifact appears complete or not at all (DESIGN.md conventions)."""
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import os
@@ -8,7 +9,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator
 
-from vla_steer.errors import VlaSteerError
+from vla_steer.errors import RunInUseError, VlaSteerError
 
 
 @contextmanager
@@ -170,6 +171,29 @@ def clear_run(out_dir: Path | str, names: tuple[str, ...]) -> None:
             shutil.rmtree(target)
         else:
             target.unlink(missing_ok=True)
+
+
+RUN_LOCK_FILE = ".vla-steer.lock"
+
+
+@contextmanager
+def run_lock(run_dir: Path | str) -> Iterator[None]:
+    """Hold a run directory for this process while it writes there.
+
+    Two processes resuming one run would each redo the missing records and append them twice (or
+    one would ``--overwrite`` the other's files): the second one gets a :class:`RunInUseError`
+    before it touches anything. An advisory ``flock`` on a file the run keeps (never cleared by
+    ``--overwrite``); the kernel releases it when the process exits, however it exits.
+    """
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with open(run_dir / RUN_LOCK_FILE, "a") as handle:
+        try:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RunInUseError(f"{run_dir}: another process is writing this run (it holds {RUN_LOCK_FILE}); "
+                                "let it finish or stop it before resuming, or write to another --out") from None
+        yield
 
 
 class JsonlLog:

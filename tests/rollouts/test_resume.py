@@ -190,6 +190,31 @@ def test_jsonl_log_keeps_a_complete_last_record_without_its_newline(tmp_path):
     assert log.resume() == [{"a": 1}, {"a": 2}] and path.read_text().endswith("}\n")
 
 
+def test_a_run_another_process_is_writing_is_refused_before_anything_is_touched(tmp_path):
+    """Two evaluates on one run directory would each redo the missing episodes and write them twice:
+    while one process holds the run, a second one (a real CLI process, here with --overwrite) stops
+    with a one-line error naming the directory, and every file of the run is as it was."""
+    import subprocess
+    import sys
+
+    from vla_steer.files import run_lock
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "episodes.jsonl").write_text('{"episode": 0}\n{"episode": 1, "tor')      # a torn tail, left alone
+    before = {p.name: p.read_bytes() for p in run.iterdir()}
+    command = [sys.executable, "-m", "steering.cli", "evaluate", "--model", "random", "--task", "stove_on",
+               "--episodes", "2", "--max-steps", "2", "--quiet", "--overwrite", "--out", str(run)]
+    with run_lock(run):
+        second = subprocess.run(command, capture_output=True, text=True, timeout=300)
+        assert second.returncode == 2, second.stderr
+        assert f"{run}: another process is writing this run" in second.stderr
+        assert {p.name: p.read_bytes() for p in run.iterdir() if p.name != ".vla-steer.lock"} == before
+    third = subprocess.run(command, capture_output=True, text=True, timeout=300)     # released: it runs
+    assert third.returncode == 0, third.stderr
+    assert sorted(r["episode"] for r in read_episodes(run)) == [0, 1]
+
+
 # ---- collect --suite ------------------------------------------------------------------------------
 SUITE = ("collect", "--suite", "default", "--episodes", "1", "--image-size", "16", "--workers", "2", "--quiet")
 
