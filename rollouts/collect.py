@@ -20,8 +20,9 @@ SUITE_IMAGE_SIZE = 64        # the tiny VLA's input size; keeps the suite at a f
 SUITE_PERTURB_FRACTION = 0.5  # half the suite's episodes carry recovery pushes (policy training data)
 #: Bumped whenever the scripted experts or their perturbations change what a seed produces, so a
 #: resumed collection never mixes files of two experts. 2: open_drawer's widened grasp region and
-#: handle misses (rollouts.experts.HandleMiss); files without the field are version 1.
-EXPERT_VERSION = 2
+#: handle misses (rollouts.experts.HandleMiss); 3: misses from behind onto the bar, after which
+#: the expert starts over from its approach; files without the field are version 1.
+EXPERT_VERSION = 3
 
 
 @dataclass(frozen=True)

@@ -99,6 +99,11 @@ class ScriptedExpert:
         self._steps += 1
         return np.concatenate([move, np.zeros(3), [phase.gripper]])
 
+    def restart(self, phase: str) -> None:
+        """Start the plan over from the phase named ``phase`` (after a mistake it cannot fix in place)."""
+        self._index = [p.name for p in self.phases].index(phase)
+        self._enter_phase()
+
     # ----- internals -----------------------------------------------------------------------
     def _advance(self) -> None:
         while self._index < len(self.phases):
@@ -235,27 +240,40 @@ PERTURBABLE_PHASES = ("approach", "lower", "lift", "carry")
 
 @dataclass(frozen=True)
 class HandleMiss:
-    """A policy's typical open_drawer mistake, acted out before the expert corrects it.
+    """A policy's typical open_drawer mistakes, acted out before the expert corrects them.
 
-    A learned policy starts down onto the handle 9-17 mm off, descends past its height without
-    closing and ends pressing on the bar (docs/open_drawer_stalls.md); expert-only demos never visit
-    those states, so the policy has no label there. On entering the lowering phase, a perturbed
-    episode steers (with this probability) to a point beside and up to ``below`` under the handle,
-    as such a policy would; the expert then takes over from there. The miss steps are marked
-    perturbed (training drops them) and the correction the expert makes is kept.
+    A learned policy starts down onto the handle off target and stalls (docs/open_drawer_stalls.md):
+    either it descends past the handle's height beside it and presses the palm on the bar, or it
+    comes straight down 18-23 mm behind it (+x) and one finger lands on top of the bar, the other on
+    the drawer front. Expert-only demos never visit those states, so the policy has no label there.
+    On entering the lowering phase, a perturbed episode (with this probability) acts one of them
+    out: ``behind_share`` of the misses move over to a point behind the handle and descend straight
+    down onto the bar, the rest steer to a point beside and up to ``below`` under the handle. The
+    miss steps are marked perturbed (training drops them); the expert's correction is kept. After a
+    miss from behind that got stuck, the expert starts its plan over from ``restart_phase`` (lift
+    off, approach again): straight at the handle from there would push the finger into the bar.
     """
 
-    probability: float = 0.7
+    probability: float = 0.8
     lateral: tuple[float, float] = (0.004, 0.016)   # horizontal miss distance (m), uniform
     below: tuple[float, float] = (-0.024, 0.003)    # vertical offset from the handle (m), uniform
-    max_steps: int = 30
+    behind_share: float = 0.5
+    behind: tuple[float, float] = (0.021, 0.029)    # +x offset of the misses from behind (m), uniform
+    behind_sideways: float = 0.012                  # their |y| offset (m), uniform up to this
+    behind_from: float = 0.06                       # height above the handle they descend from (m)
+    max_steps: int = 40
     phase: str = "lower_to_handle"
+    restart_phase: str = "approach_handle"
     site: str = "handle_site"
 
-    def target(self, rng: np.random.Generator, handle: np.ndarray) -> np.ndarray:
+    def waypoints(self, rng: np.random.Generator, handle: np.ndarray) -> tuple[list[np.ndarray], bool]:
+        """The points one miss steers through, and whether it comes from behind."""
+        if rng.random() < self.behind_share:
+            over = handle + np.array([rng.uniform(*self.behind), rng.uniform(-1.0, 1.0) * self.behind_sideways, 0.0])
+            return [over + [0.0, 0.0, self.behind_from], over + [0.0, 0.0, self.below[0]]], True
         angle = rng.uniform(0.0, 2.0 * np.pi)
         distance = rng.uniform(*self.lateral)
-        return handle + np.array([distance * np.cos(angle), distance * np.sin(angle), rng.uniform(*self.below)])
+        return [handle + np.array([distance * np.cos(angle), distance * np.sin(angle), rng.uniform(*self.below)])], False
 
 
 @dataclass(frozen=True)
@@ -282,21 +300,27 @@ class Perturbation:
 
 
 class _MissRun:
-    """The steps of one :class:`HandleMiss`: towards its point until there, stuck or out of steps."""
+    """The steps of one :class:`HandleMiss`: through its points until the last, stuck or out of steps."""
 
     def __init__(self, miss: HandleMiss, expert: ScriptedExpert, rng: np.random.Generator):
         self.miss, self.expert = miss, expert
-        self.point = miss.target(rng, expert.env.site_pos(miss.site))
-        self.steps, self.last = 0, expert.env.eef_pos()
+        self.points, self.from_behind = miss.waypoints(rng, expert.env.site_pos(miss.site))
+        self.steps, self.last, self.stuck = 0, expert.env.eef_pos(), False
+
+    @property
+    def restarts_plan(self) -> bool:
+        return self.from_behind and self.stuck
 
     def act(self, gripper: float) -> np.ndarray | None:
         """The next miss action, or None once the miss is over."""
         position = self.expert.env.eef_pos()
-        stuck = self.steps >= 3 and np.linalg.norm(position - self.last) < 5e-4
-        if self.steps >= self.miss.max_steps or stuck or np.linalg.norm(position - self.point) < 0.004:
+        self.stuck = self.steps >= 3 and np.linalg.norm(position - self.last) < 5e-4
+        if len(self.points) > 1 and np.linalg.norm(position - self.points[0]) < 0.004:
+            self.points.pop(0)
+        if self.steps >= self.miss.max_steps or self.stuck or np.linalg.norm(position - self.points[-1]) < 0.004:
             return None
         self.steps, self.last = self.steps + 1, position
-        return np.concatenate([self.expert.velocity_towards(self.point), np.zeros(3), [gripper]])
+        return np.concatenate([self.expert.velocity_towards(self.points[0]), np.zeros(3), [gripper]])
 
 
 def run_expert(env: TabletopEnv, seed: int, on_step: Callable | None = None,
@@ -320,6 +344,8 @@ def run_expert(env: TabletopEnv, seed: int, on_step: Callable | None = None,
             miss = None                 # one decision per episode
         action = missing.act(HALF_OPEN) if missing is not None else None
         if action is None:
+            if missing is not None and missing.restarts_plan:
+                expert.restart(missing.miss.restart_phase)
             missing = None
             action = expert.act()       # keeps the expert's phase machine and counters going
         elif push_left > 0:

@@ -52,7 +52,7 @@ def test_handle_miss_acts_out_a_policy_mistake_and_the_expert_recovers():
     expert then corrects and grasps at handle height within the widened region, and the drawer opens."""
     from rollouts.experts import HANDLE_GRASP_HEIGHT, HANDLE_GRASP_LATERAL, HandleMiss, Perturbation
 
-    miss = HandleMiss(probability=1.0)
+    miss = HandleMiss(probability=1.0, behind_share=0.0)
     always = Perturbation(start_probability=0.0, handle_miss=miss)     # the miss only, no random pushes
     env = TabletopEnv("open_drawer", render_images=False)
     for seed in range(3):
@@ -72,3 +72,29 @@ def test_handle_miss_acts_out_a_policy_mistake_and_the_expert_recovers():
         assert np.linalg.norm(at_close[:2]) < HANDLE_GRASP_LATERAL + 0.001
     unperturbed = run_expert(env, 0)
     assert not unperturbed.perturbed.any() and unperturbed.success
+
+
+def test_a_miss_from_behind_stalls_on_the_bar_and_the_expert_lifts_off_and_starts_over():
+    """A miss from behind comes down onto the bar (a finger on top: the gripper stops well above the
+    handle, behind it); the expert then climbs back to its approach height before it grasps."""
+    from rollouts.experts import HANDLE_ABOVE, HandleMiss, Perturbation
+
+    miss = HandleMiss(probability=1.0, behind_share=1.0)
+    always = Perturbation(start_probability=0.0, handle_miss=miss)
+    env = TabletopEnv("open_drawer", render_images=False)
+    stalled = 0
+    for seed in range(4):
+        env.reset(seed=seed)
+        handle = env.site_pos("handle_site").copy()
+        result = run_expert(env, seed, perturbation=always)
+        assert result.success
+        marked = np.flatnonzero(result.perturbed)
+        end = result.eef_positions[marked[-1] + 1] - handle
+        assert end[0] > 0.012, "the miss comes down behind the handle (+x)"
+        if end[2] < 0.02:
+            continue                                # it slipped past the bar: no stall to recover from
+        stalled += 1
+        close = int(np.flatnonzero(result.actions[:, 6] > 0.5)[0])
+        climb = result.eef_positions[marked[-1] + 1:close + 1, 2] - handle[2]
+        assert climb.max() > HANDLE_ABOVE - 0.015, "started over from the approach point"
+    assert stalled >= 2, "most misses from behind end with a finger on the bar"
