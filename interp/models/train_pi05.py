@@ -5,10 +5,12 @@
     also knows pi0.5's prompt words and the 256 state-bin numbers;
 (b) the policy: the knowledge expert starts from the base LM; every step trains the action expert
     by flow matching on action chunks (reading the prefix cache without gradient: knowledge
-    insulation) and the knowledge expert on the first action's 7 bin tokens and the scene state.
+    insulation) and the knowledge expert on the first action's 7 bin tokens and the scene state,
+    both from one prefix pass.
 """
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -20,7 +22,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from interp.models.corpus import build_corpus
-from interp.models.tiny_pi05 import TinyPI05Config, TinyPI05Policy
+from interp.models.tiny_pi05 import PrefixPass, TinyPI05Config, TinyPI05Policy
 from interp.models.tokenizer import ActionBins, train_tokenizer
 from interp.models.train import (
     CAMERA_DEMO_KEYS, Preset, SceneReader, TextBlocks, _lr_lambda, _make_optimizer, _progress, _scene_names,
@@ -199,9 +201,10 @@ class ChunkBatches:
 
 
 # ---- (b) the losses ---------------------------------------------------------------------------------
-def knowledge_losses(policy: TinyPI05Policy, batch: dict[str, Any]) -> dict[str, torch.Tensor]:
-    """The knowledge expert's own losses over [images][prompt + the first action's 7 bin tokens]:
-    next-token cross-entropy on those tokens, and the scene regression from its image positions."""
+def knowledge_losses(policy: TinyPI05Policy, batch: dict[str, Any]) -> tuple[dict[str, torch.Tensor], PrefixPass]:
+    """One prefix pass over [images][prompt + the first action's 7 bin tokens] for the knowledge
+    expert's own losses (next-token cross-entropy on those tokens, the scene regression from its
+    image positions), and the prefix the action expert reads, insulated (:func:`insulated_prefix`)."""
     model, tokenizer = policy.model, policy.tokenizer
     rows = [tokenizer(p)["input_ids"] + ids for p, ids in zip(batch["prompts"], batch["first_ids"].tolist())]
     length = max(len(r) for r in rows)
@@ -211,7 +214,8 @@ def knowledge_losses(policy: TinyPI05Policy, batch: dict[str, Any]) -> dict[str,
         tokens[i, :len(r)], masks[i, :len(r)] = torch.tensor(r), True
     img_masks = torch.ones(batch["pixels"].shape[:2], dtype=torch.bool)
     embeds, pad, _ = model.embed_prefix(batch["pixels"], img_masks, tokens, masks)
-    hidden = model.prefix_pass(embeds, pad).hidden
+    prefix = model.prefix_pass(embeds, pad)
+    hidden = prefix.hidden
     n_image = embeds.shape[1] - length
     ends = n_image + masks.sum(1) - 7                      # first action token's position per row
     where = ends[:, None] + torch.arange(-1, 6)[None]       # the positions that predict the 7 tokens
@@ -220,17 +224,41 @@ def knowledge_losses(policy: TinyPI05Policy, batch: dict[str, Any]) -> dict[str,
     losses = {"tokens": F.cross_entropy(logits.reshape(-1, logits.shape[-1]), batch["first_ids"].reshape(-1))}
     if model.scene_head is not None and "scene" in batch:
         losses["scene"] = F.mse_loss(model.scene_head(hidden[:, :n_image].mean(1)), batch["scene"])
-    return losses
+    return losses, insulated_prefix(prefix, ends[:, None] + torch.arange(7)[None])
 
 
-def flow_matching_loss(policy: TinyPI05Policy, batch: dict[str, Any], generator: torch.Generator) -> torch.Tensor:
-    """pi0's flow matching on the chunk: x_t = t noise + (1 - t) actions, target velocity noise - actions;
-    the prefix cache comes from a pass without gradient (knowledge insulation)."""
+def insulated_prefix(prefix: PrefixPass, hidden_positions: torch.Tensor) -> PrefixPass:
+    """The prefix as the action expert sees it: its cache detached (knowledge insulation: no gradient
+    from the action expert into the knowledge expert) and the positions ``hidden_positions``
+    ``[B, k]`` (the action-bin tokens, which the action expert must not read) masked out. Prompt
+    positions precede them and attention is causal, so their keys and values are those of a pass
+    over the images and the prompt alone."""
+    mask = prefix.mask.clone()
+    mask.scatter_(1, hidden_positions, 0)
+    return PrefixPass(_detached(prefix.cache), mask, prefix.hidden.detach())
+
+
+def _detached(value: Any) -> Any:
+    """A copy of a KV cache (a Cache object of any transformers version, or legacy tuples) whose
+    tensors are detached; the structure is copied shallowly, the tensors are shared."""
+    if isinstance(value, torch.Tensor):
+        return value.detach()
+    if isinstance(value, (list, tuple)):
+        return type(value)(_detached(v) for v in value)
+    if isinstance(value, dict):
+        return {k: _detached(v) for k, v in value.items()}
+    if hasattr(value, "__dict__") and not isinstance(value, type):
+        clone = copy.copy(value)
+        clone.__dict__.update({k: _detached(v) for k, v in vars(value).items()})
+        return clone
+    return value
+
+
+def flow_matching_loss(policy: TinyPI05Policy, batch: dict[str, Any], generator: torch.Generator,
+                       prefix: PrefixPass) -> torch.Tensor:
+    """pi0's flow matching on the chunk: x_t = t noise + (1 - t) actions, target velocity noise - actions,
+    the action expert reading ``prefix`` (insulated: :func:`knowledge_losses`)."""
     model = policy.model
-    with torch.no_grad():
-        tokens, masks = policy.tokenize(batch["prompts"])
-        img_masks = torch.ones(batch["pixels"].shape[:2], dtype=torch.bool)
-        prefix = model.prefix_pass(*model.embed_prefix(batch["pixels"], img_masks, tokens, masks)[:2])
     actions = batch["chunks"]
     noise = torch.randn(actions.shape, generator=generator)
     t = torch.distributions.Beta(1.5, 1.0).sample((len(actions),)) * 0.999 + 0.001
@@ -296,7 +324,8 @@ def _fit(policy: TinyPI05Policy, batches: ChunkBatches, preset: PI05Preset, seed
     with _progress(plan.steps, 0, "train tiny pi0.5", quiet) as bar:
         for _ in range(plan.steps):
             batch = batches.sample(plan.batch_size, gen)
-            parts = {"flow": flow_matching_loss(policy, batch, gen), **knowledge_losses(policy, batch)}
+            knowledge, prefix = knowledge_losses(policy, batch)
+            parts = {"flow": flow_matching_loss(policy, batch, gen, prefix), **knowledge}
             _step(policy, opt, sched, sum(weights[k] * v for k, v in parts.items()), plan.grad_clip)
             for key, value in parts.items():
                 losses[key].append(value.item())

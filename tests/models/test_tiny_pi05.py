@@ -13,7 +13,7 @@ from interp.adapters.inspect import load_adapter
 from interp.hooks import Site, add_vector, capture, plain_hook, recorder
 from interp.models.corpus import build_corpus
 from interp.models.tiny_pi05 import TinyPI05Config, TinyPI05Policy, load_pi05, pi05_adapter, save_pi05
-from interp.models.train_pi05 import episode_chunks, pi05_tokenizer
+from interp.models.train_pi05 import episode_chunks, knowledge_losses, pi05_tokenizer
 from vla_steer.errors import ModelError
 
 TASK = "open the top drawer of the cabinet"
@@ -120,6 +120,38 @@ def test_steering_the_prefix_reaches_the_action_expert(policy, observation) -> N
     assert np.abs(steered - baseline).max() > 1e-3
     np.testing.assert_allclose(steered, expected, rtol=0, atol=1e-6)
     np.testing.assert_allclose(_act(adapter, observation), baseline, rtol=0, atol=0)
+
+
+def test_the_action_expert_reads_an_insulated_prefix_equal_to_a_prompt_only_pass(policy) -> None:
+    """Training makes one prefix pass (prompt + the first action's bin tokens) for both losses; the
+    action expert's view of it, with the bin tokens masked out, must equal a separate pass over the
+    images and the prompt alone, and no gradient of the flow loss may reach the knowledge expert."""
+    rng = np.random.default_rng(1)
+    prompts = [policy.prompt(task, rng.uniform(-1, 1, STATE_DIM)) for task in (TASK, "turn on the stove quickly")]
+    batch = {"pixels": torch.rand(2, 2, 3, 32, 32) * 2 - 1, "prompts": prompts,
+             "first_ids": torch.randint(4, policy.config.vocab_size, (2, 7))}
+    x_t, t = torch.randn(2, CHUNK, 7), torch.tensor([0.3, 0.8])
+    model = policy.model
+    with torch.no_grad():
+        tokens, masks = policy.tokenize(prompts)                       # the prompt alone, its own padding
+        alone = model.prefix_pass(*model.embed_prefix(batch["pixels"], torch.ones(2, 2, dtype=torch.bool),
+                                                      tokens, masks)[:2])
+        expected = model.velocity(alone, x_t, t)
+    policy.train()
+    try:
+        losses, insulated = knowledge_losses(policy, batch)
+        velocity = model.velocity(insulated, x_t, t)
+        torch.testing.assert_close(velocity, expected, atol=1e-5, rtol=1e-4)
+        policy.zero_grad()
+        velocity.square().sum().backward()
+        knowledge = [p.grad for p in model.paligemma_with_expert.paligemma.parameters()]
+        assert all(g is None or not g.any() for g in knowledge), "gradient leaked into the knowledge expert"
+        assert any(p.grad is not None and p.grad.any() for p in model.paligemma_with_expert.gemma_expert.parameters())
+        losses["tokens"].backward()                                    # the knowledge expert still trains
+        assert any(g is not None and g.any() for g in (p.grad for p in model.language_model.parameters()))
+    finally:
+        policy.zero_grad()
+        policy.eval()
 
 
 def test_saved_policy_loads_by_its_marker_and_acts_the_same(policy, observation, tmp_path) -> None:
