@@ -47,18 +47,24 @@ def test_same_seed_gives_the_same_demonstration_and_noise_varies_it():
     assert a.actions.shape != c.actions.shape or not np.allclose(a.actions, c.actions)
 
 
+def _episodes_with_a_miss(miss, seeds):
+    """(handle position at reset, expert episode) per seed, with ``miss`` and no random pushes."""
+    from rollouts.experts import Perturbation
+
+    env = TabletopEnv("open_drawer", render_images=False)
+    for seed in seeds:
+        env.reset(seed=seed)
+        handle = env.site_pos("handle_site").copy()
+        yield handle, run_expert(env, seed, perturbation=Perturbation(start_probability=0.0, handle_miss=miss))
+
+
 def test_handle_miss_acts_out_a_policy_mistake_and_the_expert_recovers():
     """Perturbed open_drawer episodes may steer beside / under the handle (marked perturbed); the
     expert then corrects and grasps at handle height within the widened region, and the drawer opens."""
-    from rollouts.experts import HANDLE_GRASP_HEIGHT, HANDLE_GRASP_LATERAL, HandleMiss, Perturbation
+    from rollouts.experts import HANDLE_GRASP_HEIGHT, HANDLE_GRASP_LATERAL, HandleMiss
 
     miss = HandleMiss(probability=1.0, behind_share=0.0)
-    always = Perturbation(start_probability=0.0, handle_miss=miss)     # the miss only, no random pushes
-    env = TabletopEnv("open_drawer", render_images=False)
-    for seed in range(3):
-        env.reset(seed=seed)
-        handle = env.site_pos("handle_site").copy()
-        result = run_expert(env, seed, perturbation=always)
+    for handle, result in _episodes_with_a_miss(miss, range(3)):
         assert result.success
         marked = np.flatnonzero(result.perturbed)
         assert len(marked) and np.all(np.diff(marked) == 1), "one contiguous miss"
@@ -70,23 +76,17 @@ def test_handle_miss_acts_out_a_policy_mistake_and_the_expert_recovers():
         at_close = result.eef_positions[close] - handle
         assert abs(at_close[2]) < HANDLE_GRASP_HEIGHT + 0.001 or np.linalg.norm(at_close) < 0.006
         assert np.linalg.norm(at_close[:2]) < HANDLE_GRASP_LATERAL + 0.001
-    unperturbed = run_expert(env, 0)
+    unperturbed = run_expert(TabletopEnv("open_drawer", render_images=False), 0)
     assert not unperturbed.perturbed.any() and unperturbed.success
 
 
 def test_a_miss_from_behind_stalls_on_the_bar_and_the_expert_lifts_off_and_starts_over():
     """A miss from behind comes down onto the bar (a finger on top: the gripper stops well above the
     handle, behind it); the expert then climbs back to its approach height before it grasps."""
-    from rollouts.experts import HANDLE_ABOVE, HandleMiss, Perturbation
+    from rollouts.experts import HANDLE_ABOVE, HandleMiss
 
-    miss = HandleMiss(probability=1.0, behind_share=1.0)
-    always = Perturbation(start_probability=0.0, handle_miss=miss)
-    env = TabletopEnv("open_drawer", render_images=False)
     stalled = 0
-    for seed in range(4):
-        env.reset(seed=seed)
-        handle = env.site_pos("handle_site").copy()
-        result = run_expert(env, seed, perturbation=always)
+    for handle, result in _episodes_with_a_miss(HandleMiss(probability=1.0, behind_share=1.0), range(4)):
         assert result.success
         marked = np.flatnonzero(result.perturbed)
         end = result.eef_positions[marked[-1] + 1] - handle
