@@ -21,13 +21,17 @@ def table_rows(text: str, header_start: str) -> list[list[str]]:
 
 
 def test_readme_speed_ratios_are_the_closed_loop_tables():
-    rows = table_rows(RESULTS, "| task | style | success (95 % Wilson CI) | displacement per step")
-    mm = {(task, style): float(re.match(r"([\d.]+) mm", disp).group(1)) for task, style, _, disp, *_ in rows}
-    ratios = {task: mm[(task, "quickly")] / mm[(task, "slowly")] for task, style in mm if style == "quickly"}
+    """The README's quickly/slowly ratios of the shipped policy are those of the N = 50 table (ratios
+    of the rounded per-cell means, so within 0.01 of the bootstrap script's printed ratio)."""
+    rows = table_rows(RESULTS, "| cell | shipped success (95 % CI) | shipped mm/step [95 % CI] |")
+    mm = {cell: float(disp.split()[0]) for cell, _, disp, *_ in rows}
+    ratios = {cell[:-len("_quickly")]: mm[cell] / mm[cell.replace("_quickly", "_slowly")]
+              for cell in mm if cell.endswith("_quickly")}
     assert set(ratios) == {"open_drawer", "stove_on", "bowl_on_plate"}
     flat = " ".join(README.split())
-    for task, ratio in ratios.items():                      # every task's ratio, the weak one included
-        assert f"{ratio:.2f}x on {task}" in flat, (task, ratio)
+    for task, ratio in ratios.items():                      # every task's ratio, the weakest included
+        quoted = re.search(rf"([\d.]+)x on {task}", flat)
+        assert quoted and abs(float(quoted.group(1)) - ratio) <= 0.011, (task, ratio, quoted and quoted.group(0))
     assert "about 2.9x" not in flat
 
 
