@@ -261,6 +261,7 @@ class HandleMiss:
     behind: tuple[float, float] = (0.021, 0.029)    # +x offset of the misses from behind (m), uniform
     behind_sideways: float = 0.012                  # their |y| offset (m), uniform up to this
     behind_from: float = 0.06                       # height above the handle they descend from (m)
+    behind_down_to: float = -0.024                  # ... and towards (m); most stop on the bar on the way
     max_steps: int = 40
     phase: str = "lower_to_handle"
     restart_phase: str = "approach_handle"
@@ -270,7 +271,7 @@ class HandleMiss:
         """The points one miss steers through, and whether it comes from behind."""
         if rng.random() < self.behind_share:
             over = handle + np.array([rng.uniform(*self.behind), rng.uniform(-1.0, 1.0) * self.behind_sideways, 0.0])
-            return [over + [0.0, 0.0, self.behind_from], over + [0.0, 0.0, self.below[0]]], True
+            return [over + [0.0, 0.0, self.behind_from], over + [0.0, 0.0, self.behind_down_to]], True
         angle = rng.uniform(0.0, 2.0 * np.pi)
         distance = rng.uniform(*self.lateral)
         return [handle + np.array([distance * np.cos(angle), distance * np.sin(angle), rng.uniform(*self.below)])], False

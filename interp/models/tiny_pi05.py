@@ -286,13 +286,7 @@ class TinyPI05Policy(nn.Module):
         """Right-padded ids and masks ``[B, L]`` of whole prompts (the adapter tokenises the same way)."""
         if self.tokenizer is None:
             raise ModelError("TinyPI05Policy has no tokenizer: load it with TinyPI05Policy.from_pretrained")
-        ids = [self.tokenizer(p)["input_ids"] for p in prompts]
-        length = max(len(i) for i in ids)
-        tokens = torch.zeros(len(ids), length, dtype=torch.long)
-        masks = torch.zeros(len(ids), length, dtype=torch.bool)
-        for row, row_ids in enumerate(ids):
-            tokens[row, :len(row_ids)], masks[row, :len(row_ids)] = torch.tensor(row_ids), True
-        return tokens, masks
+        return right_padded([self.tokenizer(p)["input_ids"] for p in prompts])
 
     def prefix_inputs(self, observations: Sequence[Mapping[str, Any]], prompts: Sequence[str]):
         """embed_prefix's arguments for observations (either form) and whole prompts."""
@@ -326,6 +320,16 @@ class TinyPI05Policy(nn.Module):
         return torch.Generator().manual_seed(int(torch.randint(0, 2**62, (1,)).item()))
 
 
+def right_padded(rows: Sequence[Sequence[int]]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Token id rows -> right-padded ids and masks ``[B, L]`` (pad id 0)."""
+    length = max(len(r) for r in rows)
+    tokens = torch.zeros(len(rows), length, dtype=torch.long)
+    masks = torch.zeros(len(rows), length, dtype=torch.bool)
+    for i, row in enumerate(rows):
+        tokens[i, :len(row)], masks[i, :len(row)] = torch.tensor(list(row), dtype=torch.long), True
+    return tokens, masks
+
+
 # ---- saving and loading -----------------------------------------------------------------------
 def save_pi05(policy: TinyPI05Policy, directory: str | Path, provenance: Mapping[str, Any] | None = None) -> Path:
     """tiny_pi05.json + model.safetensors (tied weights stored once) + tokenizer + norm_stats.json + marker."""
@@ -345,9 +349,8 @@ def save_pi05(policy: TinyPI05Policy, directory: str | Path, provenance: Mapping
 
 def load_pi05(directory: str | Path) -> TinyPI05Policy:
     """A saved tiny pi0.5 (ModelError naming a missing or malformed file)."""
-    from safetensors.torch import load_model
-
     from interp.models.io import read_json, require_files, require_saved
+    from interp.models.tiny_vla import load_weights
     from interp.models.tokenizer import load_tokenizer
 
     directory = require_saved(directory, "tiny_pi05", "tiny pi0.5", "load it with the loader of its kind")
@@ -358,10 +361,7 @@ def load_pi05(directory: str | Path) -> TinyPI05Policy:
         raise ModelError(f"{directory / CONFIG_FILE}: vocab_size {config.vocab_size} but the tokenizer has "
                          f"{len(tokenizer)} tokens")
     policy = TinyPI05Policy(config, tokenizer, read_json(directory / NORM_FILE, "normalisation statistics"))
-    missing, unexpected = load_model(policy, str(directory / WEIGHTS_FILE), strict=False)
-    if missing or unexpected:
-        raise ModelError(f"{directory / WEIGHTS_FILE}: missing {sorted(missing)[:4]}, unexpected "
-                         f"{sorted(unexpected)[:4]} for TinyPI05Config {directory / CONFIG_FILE}")
+    load_weights(policy, directory / WEIGHTS_FILE, directory / CONFIG_FILE)
     return policy.eval()
 
 

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from interp.models.corpus import build_corpus
-from interp.models.tiny_pi05 import PrefixPass, TinyPI05Config, TinyPI05Policy
+from interp.models.tiny_pi05 import PrefixPass, TinyPI05Config, TinyPI05Policy, right_padded
 from interp.models.tokenizer import ActionBins, train_tokenizer
 from interp.models.train import (
     CAMERA_DEMO_KEYS, Preset, SceneReader, TextBlocks, _lr_lambda, _make_optimizer, _progress, _scene_names,
@@ -206,12 +206,9 @@ def knowledge_losses(policy: TinyPI05Policy, batch: dict[str, Any]) -> tuple[dic
     expert's own losses (next-token cross-entropy on those tokens, the scene regression from its
     image positions), and the prefix the action expert reads, insulated (:func:`insulated_prefix`)."""
     model, tokenizer = policy.model, policy.tokenizer
-    rows = [tokenizer(p)["input_ids"] + ids for p, ids in zip(batch["prompts"], batch["first_ids"].tolist())]
-    length = max(len(r) for r in rows)
-    tokens = torch.zeros(len(rows), length, dtype=torch.long)
-    masks = torch.zeros(len(rows), length, dtype=torch.bool)
-    for i, r in enumerate(rows):
-        tokens[i, :len(r)], masks[i, :len(r)] = torch.tensor(r), True
+    tokens, masks = right_padded([tokenizer(p)["input_ids"] + ids
+                                  for p, ids in zip(batch["prompts"], batch["first_ids"].tolist())])
+    length = tokens.shape[1]
     img_masks = torch.ones(batch["pixels"].shape[:2], dtype=torch.bool)
     embeds, pad, _ = model.embed_prefix(batch["pixels"], img_masks, tokens, masks)
     prefix = model.prefix_pass(embeds, pad)
