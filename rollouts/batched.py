@@ -28,7 +28,9 @@ Modes.
 Policies without ``act_batch`` (the random floor, the scripted expert) are called row by row;
 one with per-episode state (``reset`` or ``bind_env``) gets a shallow copy per row, so that state
 must be (re)assigned in those methods, as :class:`rollouts.runner.RandomPolicy` and
-:class:`rollouts.experts.ExpertPolicy` do.
+:class:`rollouts.experts.ExpertPolicy` do. An adapter that queues planned actions (the lerobot
+adapters' ``n_action_steps``) gives each row its own queue by ``episode_actor()`` instead: a copy
+would record its prefix (``last_inputs``) where the shared adapter's hooks do not read it.
 """
 from __future__ import annotations
 
@@ -195,7 +197,7 @@ class LockstepRunner:
 
     def _start(self, request: EpisodeRequest) -> _Row:
         env = self.pool.acquire(request.env_key)
-        policy = copy.copy(self.policy) if self._stateful else self.policy
+        policy = self._episode_policy()
         row = _Row(request, env, policy, getattr(env, "instruction", ""))
         try:
             self._enter_condition(request.condition)
@@ -206,6 +208,8 @@ class LockstepRunner:
         try:
             if hasattr(policy, "reset"):
                 policy.reset()
+            if hasattr(policy, "seed_episode"):
+                policy.seed_episode(request.seed)
             row.obs, _ = env.reset(seed=request.seed)
             if hasattr(policy, "bind_env"):      # privileged policies (the scripted expert)
                 policy.bind_env(env, request.seed)
@@ -215,6 +219,13 @@ class LockstepRunner:
             row.fail(exc)
         self.stats.env_s += time.perf_counter() - start
         return row
+
+    def _episode_policy(self) -> Any:
+        """What one row acts with: the policy itself, or per-episode state of its own (an adapter's
+        ``episode_actor``: a queue of planned actions over the shared adapter; else a shallow copy)."""
+        if hasattr(self.policy, "episode_actor"):
+            return self.policy.episode_actor()
+        return copy.copy(self.policy) if self._stateful else self.policy
 
     def _step(self, active: list[_Row]) -> None:
         for row in active:

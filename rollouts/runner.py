@@ -2,8 +2,9 @@
 
 A policy is anything with `act(observation, instruction) -> 7-D action` (every adapter of
 `interp.adapters`, the random baseline below, the scripted expert); an optional `reset()` is
-called before each episode, an optional `bind_env(env, seed)` after it (for policies that read
-the simulator), and an optional `image_size` attribute sets the cameras' resolution. Episode i uses seed
+called before each episode, then an optional `seed_episode(seed)` (stochastic policies: the
+lerobot adapters draw their flow noise from it), an optional `bind_env(env, seed)` after the env's
+reset (for policies that read the simulator), and an optional `image_size` attribute sets the cameras' resolution. Episode i uses seed
 `seed + i`, so two policies evaluated with the same seed start from the same states.
 
 Results stream into `episodes.jsonl` (one line per finished episode, flushed), so an interrupted
@@ -97,6 +98,8 @@ def run_episode(policy: Policy, env, seed: int, instruction: str, keep_frames: b
     try:
         if hasattr(policy, "reset"):
             policy.reset()
+        if hasattr(policy, "seed_episode"):      # stochastic policies: noise from the episode's seed
+            policy.seed_episode(seed)
         obs, _ = env.reset(seed=seed)
         if hasattr(policy, "bind_env"):          # privileged policies (the scripted expert)
             policy.bind_env(env, seed)

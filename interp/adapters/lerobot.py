@@ -38,6 +38,7 @@ from __future__ import annotations
 import inspect
 import math
 from abc import abstractmethod
+from collections import deque
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from typing import Any, Callable, ClassVar
@@ -81,6 +82,9 @@ class LeRobotAdapter(VLAAdapter):
         #: Maps a caller's observation (an env's camera images and robot_states) to the keys above,
         #: for inputs built outside ``act`` (capture from demos); ``act`` leaves it to ``preprocessor``.
         self.observation_fn = observation_fn
+        #: Actions executed per planned chunk; None: the policy config's ``n_action_steps`` (else 1).
+        self.n_action_steps_override: int | None = None
+        self._episode = PlannedActions(self)
 
     def build_inputs(self, instruction: str, observation: Mapping[str, Any] | None = None) -> ModelInputs:
         if observation is not None and self.observation_fn is not None:
@@ -155,7 +159,36 @@ class LeRobotAdapter(VLAAdapter):
             del core.embed_prefix
 
     # ---- acting -----------------------------------------------------------------------------
+    @property
+    def n_action_steps(self) -> int:
+        if self.n_action_steps_override is not None:
+            return int(self.n_action_steps_override)
+        return int(getattr(getattr(self.module, "config", None), "n_action_steps", 1) or 1)
+
     def act(self, observation: Mapping[str, Any], instruction: str) -> np.ndarray:
+        """The next action of this episode's plan (:class:`PlannedActions`); :meth:`reset` starts one."""
+        return self._episode.act(observation, instruction)
+
+    def reset(self) -> None:
+        """A new episode: the planned actions are dropped (and the policy's own state reset)."""
+        self._episode.reset()
+        reset = getattr(self.module, "reset", None)
+        if callable(reset):
+            reset()
+
+    def seed_episode(self, seed: int) -> None:
+        """Make this episode's flow noise a function of ``seed`` (see :class:`PlannedActions`)."""
+        self._episode.seed_episode(seed)
+
+    def episode_actor(self) -> PlannedActions:
+        """A queue of planned actions of its own over this adapter, for one of several episodes run
+        side by side on one policy (``rollouts.batched``): lerobot's queue sits on the shared policy."""
+        return PlannedActions(self)
+
+    def plan(self, observation: Mapping[str, Any], instruction: str) -> list[np.ndarray]:
+        """The actions one policy call plans: the first ``n_action_steps`` of the chunk lerobot's
+        ``predict_action_chunk`` samples (what its ``select_action`` queues), each through the
+        postprocessor; one ``select_action`` where the policy has no chunk method or executes one step."""
         select = getattr(self.module, "select_action", None)
         if not callable(select):
             raise ModelError(
@@ -167,11 +200,59 @@ class LeRobotAdapter(VLAAdapter):
         batch: Any = {**observation, "task": [instruction]}
         if self.preprocessor is not None:
             batch = self.preprocessor(batch)
+        steps, chunk_fn = self.n_action_steps, getattr(self.module, "predict_action_chunk", None)
         with torch.no_grad(), self._recording_prefix(batch):
-            action = select(batch)
+            if steps > 1 and callable(chunk_fn):
+                chunk = chunk_fn(batch)[:, :steps]
+                planned = [chunk[:, k] for k in range(chunk.shape[1])]
+            else:
+                planned = [select(batch)]
+        return [self._action_out(action) for action in planned]
+
+    def _action_out(self, action: Any) -> np.ndarray:
         if self.postprocessor is not None:
             action = self.postprocessor(action)
         return torch.as_tensor(action).detach().float().cpu().numpy().reshape(-1).astype(np.float64)
+
+
+class PlannedActions:
+    """One episode's queue of planned actions (lerobot's ``n_action_steps``): when it is empty the
+    policy plans a chunk (:meth:`LeRobotAdapter.plan`) and its actions are executed in turn. Steering
+    and capture act on the planning calls; the steps between run no model.
+
+    Flow-matching policies sample noise from torch's global generator. After ``seed_episode(seed)``
+    the k-th plan of the episode runs with that generator seeded from (seed, k) and restored after,
+    so an episode's noise does not depend on what ran before it or beside it (alone = in a batch),
+    and conditions that share an episode seed share their noise (paired comparisons)."""
+
+    def __init__(self, adapter: LeRobotAdapter) -> None:
+        self.adapter, self.queue = adapter, deque()
+        self.seed: int | None = None
+        self.plans = 0
+
+    def reset(self) -> None:
+        self.queue.clear()
+        self.seed, self.plans = None, 0
+
+    def seed_episode(self, seed: int) -> None:
+        self.seed, self.plans = int(seed), 0
+
+    def act(self, observation: Mapping[str, Any], instruction: str) -> np.ndarray:
+        if not self.queue:
+            with self._noise():
+                self.queue.extend(self.adapter.plan(observation, instruction))
+            self.plans += 1
+        return self.queue.popleft()
+
+    @contextmanager
+    def _noise(self) -> Iterator[None]:
+        if self.seed is None:
+            yield
+            return
+        devices = list(range(torch.cuda.device_count())) if torch.cuda.is_available() else []
+        with torch.random.fork_rng(devices=devices):
+            torch.manual_seed(int(np.random.SeedSequence([self.seed, self.plans]).generate_state(1)[0]))
+            yield
 
 
 # ---- pi0.5 ----------------------------------------------------------------------------------

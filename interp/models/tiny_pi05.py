@@ -27,14 +27,16 @@ supervision at training time only, as the tiny VLA's perception head).
 Differences from lerobot's PI05 that do not change the module layout: causal attention inside
 the prefix and the chunk (lerobot: bidirectional prefix, bidirectional chunk), the flow-matching
 time enters by an MLP over [action, time] features (pi0's), not adaRMS; any widths (lerobot's
-reshape fixes 8 heads); ``select_action`` replans every call (``n_action_steps`` 1: stateless, so
-batched rollouts can share one policy).
+reshape fixes 8 heads). ``select_action`` executes ``n_action_steps`` actions of each chunk from a
+queue, as lerobot's; the toolkit's adapter keeps that queue itself, one per episode, so batched
+rollouts share one policy.
 """
 from __future__ import annotations
 
 import copy
 import json
 import math
+from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -78,6 +80,7 @@ class TinyPI05Config:
     action_dim: int = 7
     chunk: int = 8
     denoise_steps: int = 5
+    n_action_steps: int = 1          # actions executed per chunk (lerobot's name; 1: replan every step)
 
     def gemma(self, expert: bool = False) -> Any:
         from transformers import GemmaConfig
@@ -252,6 +255,7 @@ class TinyPI05Policy(nn.Module):
         self.config, self.tokenizer = config, tokenizer
         self.model = TinyPI05Model(config)
         self.norm = dict(norm or {"state_q01": [-1.0] * config.state_dim, "state_q99": [1.0] * config.state_dim})
+        self.reset()
 
     # ---- observations and prompts -------------------------------------------------------------
     def normalize_state(self, state: np.ndarray) -> np.ndarray:
@@ -298,7 +302,8 @@ class TinyPI05Policy(nn.Module):
 
     # ---- acting -------------------------------------------------------------------------------
     def reset(self) -> None:
-        """lerobot's API; nothing to clear (every call replans)."""
+        """lerobot's API: a new episode empties the queue of planned actions."""
+        self._action_queue: deque[torch.Tensor] = deque()
 
     @torch.no_grad()
     def actions(self, observations: Sequence[Mapping[str, Any]], prompts: Sequence[str],
@@ -309,11 +314,19 @@ class TinyPI05Policy(nn.Module):
         return self.model.sample_actions(embeds, pad, noise.to(embeds.dtype)).clamp(-1.0, 1.0)
 
     @torch.no_grad()
-    def select_action(self, batch: Mapping[str, Any]) -> torch.Tensor:
-        """The first action of a fresh chunk ``[1, 7]``; batch: :meth:`preprocess`'s (``task``: the prompt)."""
+    def predict_action_chunk(self, batch: Mapping[str, Any]) -> torch.Tensor:
+        """A fresh chunk ``[1, chunk, 7]``; batch: :meth:`preprocess`'s (``task``: the prompt)."""
         task = batch["task"][0] if isinstance(batch["task"], (list, tuple)) else batch["task"]
         observation = {k: v for k, v in batch.items() if k != "task"}
-        return self.actions([observation], [task], self._noise_generator())[:, 0]
+        return self.actions([observation], [task], self._noise_generator())
+
+    @torch.no_grad()
+    def select_action(self, batch: Mapping[str, Any]) -> torch.Tensor:
+        """The next action ``[1, 7]``: the first ``n_action_steps`` of a chunk, one per call."""
+        if not self._action_queue:
+            chunk = self.predict_action_chunk(batch)[:, :self.config.n_action_steps]
+            self._action_queue.extend(chunk.transpose(0, 1))
+        return self._action_queue.popleft()
 
     def _noise_generator(self) -> torch.Generator:
         # Seeded per call from torch's global stream, so a caller's torch.manual_seed fixes the noise.

@@ -80,7 +80,7 @@ class Built:
         self.observation = _observation(size)
 
     def act(self, task: str = TASK) -> np.ndarray:
-        self.policy.reset()
+        self.adapter.reset()                     # the adapter's queue of planned actions, and the policy's
         torch.manual_seed(0)
         return self.adapter.act(self.observation, task)
 
@@ -201,6 +201,37 @@ def test_act_is_select_action_between_the_processors(request, which) -> None:
         expected = built.post(built.policy.select_action(built.batch()))
     assert action.shape == (ACTION_DIM,)
     np.testing.assert_allclose(action, expected[0].numpy(), rtol=0, atol=1e-6)
+
+
+@BOTH
+def test_act_executes_lerobots_action_queue_and_each_episode_keeps_its_own(request, which) -> None:
+    """n_action_steps = CHUNK: the adapter's acts are select_action's sequence (a new chunk after CHUNK
+    steps); episodes side by side (episode_actor, as in a lockstep batch) each act as alone, their
+    flow noise drawn from their own episode seed."""
+    built, steps = request.getfixturevalue(which), CHUNK + 2
+    built.adapter.reset()
+    torch.manual_seed(0)
+    acted = [built.adapter.act(built.observation, TASK) for _ in range(steps)]
+    built.policy.reset()
+    torch.manual_seed(0)
+    with torch.no_grad():
+        expected = [built.post(built.policy.select_action(built.batch()))[0].numpy() for _ in range(steps)]
+    np.testing.assert_allclose(np.array(acted), np.array(expected), rtol=0, atol=1e-6)
+
+    def actor(seed: int):
+        episode = built.adapter.episode_actor()
+        episode.seed_episode(seed)
+        return episode
+
+    alone = {}
+    for seed in (1, 2):
+        episode = actor(seed)
+        alone[seed] = [episode.act(built.observation, TASK) for _ in range(steps)]
+    first, second = actor(1), actor(2)
+    together = [(first.act(built.observation, TASK), second.act(built.observation, TASK)) for _ in range(steps)]
+    np.testing.assert_array_equal(np.array([a for a, _ in together]), np.array(alone[1]))
+    np.testing.assert_array_equal(np.array([b for _, b in together]), np.array(alone[2]))
+    assert not np.allclose(alone[1], alone[2])
 
 
 def test_pi05_prefix_is_lerobots(pi05) -> None:

@@ -207,3 +207,55 @@ def test_a_closed_loop_episode_runs_at_the_models_image_size(policy) -> None:
         env.close()
     assert record["error"] is None and record["length"] == 3
     assert np.abs(np.array(record["actions"])).max() <= 1.0
+
+
+@pytest.fixture(scope="module")
+def chunked(policy) -> TinyPI05Policy:
+    """The same weights executing 3 actions of each 4-action chunk (lerobot's n_action_steps)."""
+    from dataclasses import replace
+
+    twin = TinyPI05Policy(replace(policy.config, n_action_steps=3), policy.tokenizer, policy.norm)
+    twin.load_state_dict(policy.state_dict())
+    return twin.eval()
+
+
+def test_executing_part_of_each_chunk_is_lerobots_action_queue(chunked, observation) -> None:
+    """Five acts plan twice (prefix passes at acts 1 and 4) and return lerobot's select_action sequence."""
+    adapter = pi05_adapter(chunked)
+    adapter.reset()
+    torch.manual_seed(0)
+    with capture(adapter, [Site("resid", 0, "knowledge")], positions="all") as cap:
+        acted = [adapter.act(observation, TASK) for _ in range(5)]
+    chunked.reset()
+    torch.manual_seed(0)
+    batch = chunked.preprocess({**observation, "task": [TASK]})
+    expected = [chunked.select_action(batch)[0].numpy() for _ in range(5)]
+    assert len(cap.records) == 2
+    np.testing.assert_allclose(np.array(acted), np.array(expected), rtol=0, atol=0)
+    assert np.abs(acted[1] - acted[0]).max() > 1e-4            # a chunk's actions are not one action repeated
+
+
+def test_episodes_in_a_lockstep_batch_keep_their_own_plans_and_noise(chunked) -> None:
+    """Each row of a batch has its own queue of planned actions and draws its flow noise from its episode
+    seed, so every episode is the one run alone, whatever ran before or beside it."""
+    from rollouts.batched import EpisodeRequest, run_lockstep
+    from rollouts.env import TabletopEnv
+    from rollouts.runner import run_episode
+
+    adapter = pi05_adapter(chunked)
+
+    def make_env(task):
+        return TabletopEnv(task, image_size=adapter.image_size, max_steps=7)
+
+    requests = [EpisodeRequest(5 + i, ("stove_on", "open_drawer", "stove_on")[i], tag=i) for i in range(3)]
+    torch.manual_seed(123)
+    batched = {f.request.tag: f.record for f in run_lockstep(adapter, requests, make_env, batch=3)}
+    for request in reversed(requests):                     # another order, another global generator state
+        env = make_env(request.env_key)
+        try:
+            alone = run_episode(adapter, env, request.seed, env.instruction)
+        finally:
+            env.close()
+        assert alone["error"] is None and alone["length"] == 7
+        assert alone["actions"] == batched[request.tag]["actions"]
+    assert batched[0]["actions"] != batched[2]["actions"]      # same task, other seed: other noise and start
