@@ -1230,9 +1230,10 @@ def demo_command(
                                                       "micro --model; its numbers mean nothing)."),
     workers: int = typer.Option(2, "--workers", min=1),
     batch: int = typer.Option(16, "--batch", min=1, help="Closed-loop episodes per worker in lockstep."),
-    model: Optional[Path] = typer.Option(None, "--model", help="Tiny-VLA directory or shipped name (default: "
-                                                               "tiny-vla-default)."),
-    base_lm: Optional[Path] = typer.Option(None, "--base-lm", help="Its base LM (default: the shipped base-lm)."),
+    model: Optional[Path] = typer.Option(None, "--model", help="Tiny-VLA or tiny pi0.5 directory, or a shipped "
+                                                               "name (default: tiny-vla-default)."),
+    base_lm: Optional[Path] = typer.Option(None, "--base-lm", help="Its base LM (default: MODEL/base_lm where "
+                                                                   "there is one, else the shipped base-lm)."),
     seed: int = typer.Option(0, "--seed"),
 ) -> None:
     """The whole method on the embedded defaults, ending in OUT/index.html (a page of what it found)."""

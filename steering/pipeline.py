@@ -33,8 +33,8 @@ class DemoConfig:
     quick: bool = False
     seed: int = 0
     workers: int = 2
-    model: Path | None = None          # default: the shipped tiny VLA (a directory or a shipped name)
-    base_lm: Path | None = None        # default: the shipped base LM it was fine-tuned from
+    model: Path | None = None          # default: the shipped tiny VLA (a directory or a shipped name); a tiny pi0.5 too
+    base_lm: Path | None = None        # default: the model's own base_lm folder, else the shipped base LM
     micro: bool = False
     batch: int = 16                    # closed-loop episodes per worker in lockstep (rollouts.batched)
 
@@ -117,7 +117,7 @@ def run_demo(config: DemoConfig = DemoConfig(), echo: Callable[[str], None] = pr
     out.mkdir(parents=True, exist_ok=True)
     # Absolute: the experiment's spec resolves relative paths against its own folder, not the cwd.
     model_dir = (resolve_model(config.model) if config.model else checkpoint_path("tiny-vla-default")).resolve()
-    base_dir = (resolve_model(config.base_lm) if config.base_lm else checkpoint_path("base-lm")).resolve()
+    base_dir = (resolve_model(config.base_lm) if config.base_lm else _base_lm_of(model_dir)).resolve()
     stages = Stages(out, echo)
     for saved in (model_dir, base_dir):     # seconds, not after minutes of demos: a model that no longer
         if (saved / "vla_steer_tiny_vla.json").is_file():     # computes its golden outputs stops here
@@ -143,6 +143,16 @@ def run_demo(config: DemoConfig = DemoConfig(), echo: Callable[[str], None] = pr
     index = write_index(out, stages.recorded)
     echo(f"open {index}")
     return index
+
+
+def _base_lm_of(model_dir: Path) -> Path:
+    """The base LM a model was trained from: its own ``base_lm`` folder (``vla-steer train-pi05``
+    writes one beside the tiny pi0.5), else the shipped base LM (the shipped tiny VLA's)."""
+    from interp.models import checkpoint_path
+    from interp.models.io import MARKER_FILE
+
+    own = model_dir / "base_lm"
+    return own if (own / MARKER_FILE).is_file() else checkpoint_path("base-lm")
 
 
 def _train_micro(out: Path) -> None:

@@ -15,7 +15,10 @@ Files (both human-openable)::
 
 Tiny VLA: each sample is (observation, instruction) -> the 7 action token ids of greedy KV-cached
 decoding (what ``act()`` runs), cross-checked against a full teacher-forced forward. Base LM: each
-sample is a prompt -> its greedy next token ids, KV-cached, cross-checked the same way.
+sample is a prompt -> its greedy next token ids, KV-cached, cross-checked the same way. Tiny pi0.5:
+each sample is (observation, instruction, noise seed) -> the action chunk its flow denoises from that
+seed's noise; actions are continuous, so they must agree within ``PI05_TOLERANCE`` (float noise of
+another thread count is ~1e-6; a dropped cache or mask changes them by tenths).
 
 Samples are chosen at save time from a pool of candidates by their logit margin (top-1 minus
 runner-up over every decoded step), so float noise (another thread count, another BLAS) cannot
@@ -41,6 +44,7 @@ from vla_steer.files import atomic_path, file_sha256, toolkit_version, write_jso
 
 GOLDEN_FILE, GOLDEN_TENSORS = "golden.json", "golden.safetensors"
 GOLDEN_FORMAT, GOLDEN_VERSION = "vla-steer golden outputs", 1
+PI05_TOLERANCE = 1e-4       # largest |action difference| a tiny pi0.5 golden sample may show
 N_OBSERVATIONS = 3          # stored observations (3 x 2 cameras x 64x64x3 uint8 = 72 KiB for the default)
 N_SAMPLES = 6               # samples kept from the candidate pool
 LM_NEW_TOKENS = 6
@@ -176,9 +180,7 @@ def make_policy_golden(model: Any, observations: Sequence[Mapping[str, Any]] | N
                 margins.append(_margin(logits, cached, model.bins.first_id))
     chosen = _select(margins, min(n_samples, len(candidates)), "tiny VLA")
     used = sorted({candidates[i][0] for i in chosen})
-    tensors = {key: torch.as_tensor(np.stack([np.asarray(observations[j][key]) for j in used]))
-               for key in keys}
-    tensors = {k: v.to(torch.uint8) if k != STATE_KEY else v.to(torch.float64) for k, v in tensors.items()}
+    tensors = _observation_tensors(observations, used, keys, STATE_KEY)
     samples = []
     for index, i in enumerate(chosen):
         j, text, ids = candidates[i]
@@ -187,19 +189,33 @@ def make_policy_golden(model: Any, observations: Sequence[Mapping[str, Any]] | N
                         "action_ids": [int(t) for t in ids],
                         "action": [round(float(a), 6) for a in model.ids_to_action(np.array([ids]))[0]],
                         "margin": round(margins[i], 6)})
-    record = {"format": GOLDEN_FORMAT, "format_version": GOLDEN_VERSION, "kind": "tiny_vla",
-              "written_with": environment(), "tensors": GOLDEN_TENSORS,
-              "observation_keys": keys, "samples": samples}
-    return record, tensors
+    return _observation_record("tiny_vla", keys, samples), tensors
+
+
+def _observation_tensors(observations: Sequence[Mapping[str, Any]], used: Sequence[int], keys: Sequence[str],
+                         state_key: str) -> dict[str, torch.Tensor]:
+    """golden.safetensors of observations ``used``: uint8 camera images, the float64 state."""
+    stacked = {key: torch.as_tensor(np.stack([np.asarray(observations[j][key]) for j in used])) for key in keys}
+    return {k: v.to(torch.float64) if k == state_key else v.to(torch.uint8) for k, v in stacked.items()}
+
+
+def _observation_record(kind: str, keys: Sequence[str], samples: list[dict], **extra: Any) -> dict[str, Any]:
+    return {"format": GOLDEN_FORMAT, "format_version": GOLDEN_VERSION, "kind": kind, "written_with": environment(),
+            "tensors": GOLDEN_TENSORS, **extra, "observation_keys": list(keys), "samples": samples}
+
+
+def _stored_observations(directory: Path, kind: str) -> tuple[dict[str, Any], list[dict[str, np.ndarray]]]:
+    """The golden record of a policy directory and the observations its tensors hold."""
+    record = _read_record(directory, kind)
+    tensors = _read_tensors(directory, record)
+    return record, [{k: t[i].numpy() for k, t in tensors.items()} for i in range(_n_observations(tensors))]
 
 
 def verify_policy(model: Any, directory: str | Path) -> dict[str, Any]:
     """Recompute a tiny VLA's golden samples; ModelError naming the first that differs. Returns the record."""
     directory = Path(directory)
-    record = _read_record(directory, "tiny_vla")
-    tensors = _read_tensors(directory, record)
+    record, observations = _stored_observations(directory, "tiny_vla")
     samples = record["samples"]
-    observations = [{k: t[i].numpy() for k, t in tensors.items()} for i in range(_n_observations(tensors))]
     failures = []
     with _evaluating(model):
         for sample in samples:
@@ -295,6 +311,77 @@ def verify_lm(model: nn.Module, tokenizer: Any, directory: str | Path) -> dict[s
     return record
 
 
+# ---- the tiny pi0.5 ---------------------------------------------------------------------------
+def _pi05_chunk(policy: Any, obs: Mapping[str, Any], instruction: str, seed: int) -> tuple[list[int], torch.Tensor]:
+    """(the prompt's ids, the chunk ``[chunk, 7]`` denoised from the noise of ``seed``)."""
+    prompt = policy.prompt(instruction, policy.observation(obs)["state"])
+    ids = [int(t) for t in policy.tokenizer(prompt)["input_ids"]]
+    chunk = policy.actions([obs], [prompt], torch.Generator().manual_seed(seed))[0]
+    return ids, chunk
+
+
+def pi05_observations(policy: Any, n: int = N_OBSERVATIONS, seed: int = 0) -> list[dict[str, np.ndarray]]:
+    """Seeded observations at a tiny pi0.5's image size: blocky random images, states inside q01..q99."""
+    from interp.models.tiny_pi05 import CAMERA_OBS_KEYS, STATE_KEY
+
+    cfg, rng = policy.config, np.random.default_rng(seed)
+    low, high = np.asarray(policy.norm["state_q01"]), np.asarray(policy.norm["state_q99"])
+    block = max(1, cfg.image_size // 8)
+    out = []
+    for _ in range(n):
+        obs = {CAMERA_OBS_KEYS[cam]: np.kron(rng.integers(0, 256, (-(-cfg.image_size // block),) * 2 + (3,),
+                                                          dtype=np.uint8),
+                                             np.ones((block, block, 1), np.uint8))[:cfg.image_size, :cfg.image_size]
+               for cam in cfg.cameras}
+        obs[STATE_KEY] = low + (high - low) * rng.uniform(0.2, 0.8, len(low))
+        out.append(obs)
+    return out
+
+
+def make_pi05_golden(policy: Any, observations: Sequence[Mapping[str, Any]] | None = None,
+                     instructions: Sequence[str] | None = None,
+                     n_samples: int = N_SAMPLES) -> tuple[dict[str, Any], dict[str, torch.Tensor]]:
+    """golden.json content and golden.safetensors tensors of a tiny pi0.5: ``n_samples`` pairs of the
+    observations (default :func:`pi05_observations`) and instructions, each with its own noise seed."""
+    from interp.models.tiny_pi05 import CAMERA_OBS_KEYS, STATE_KEY
+
+    observations = list(observations) if observations is not None else pi05_observations(policy)
+    instructions = list(instructions) if instructions is not None else default_instructions()
+    keys = [CAMERA_OBS_KEYS[cam] for cam in policy.config.cameras] + [STATE_KEY]
+    pairs = [(j, text) for j in range(len(observations)) for text in instructions]
+    pairs = [pairs[round(k * (len(pairs) - 1) / max(1, n_samples - 1))] for k in range(min(n_samples, len(pairs)))]
+    used = sorted({j for j, _ in pairs})
+    tensors = _observation_tensors(observations, used, keys, STATE_KEY)
+    samples = []
+    with _evaluating(policy):
+        for index, (j, text) in enumerate(pairs):
+            ids, chunk = _pi05_chunk(policy, observations[j], text, seed=index)
+            samples.append({"index": index, "observation": used.index(j), "instruction": text, "prompt_ids": ids,
+                            "noise_seed": index, "chunk": [[float(a) for a in row] for row in chunk.tolist()]})
+    return _observation_record("tiny_pi05", keys, samples, tolerance=PI05_TOLERANCE), tensors
+
+
+def verify_pi05(policy: Any, directory: str | Path) -> dict[str, Any]:
+    """Recompute a tiny pi0.5's golden chunks; ModelError naming the first that differs. Returns the record."""
+    directory = Path(directory)
+    record, observations = _stored_observations(directory, "tiny_pi05")
+    failures = []
+    with _evaluating(policy):
+        for sample in record["samples"]:
+            obs = _observation(observations, sample, directory)
+            ids, chunk = _pi05_chunk(policy, obs, sample["instruction"], int(sample["noise_seed"]))
+            if ids != [int(t) for t in sample["prompt_ids"]]:
+                failures.append((sample, f"the tokenizer now encodes its prompt as {ids[:12]}..., not the "
+                                         f"{sample['prompt_ids'][:12]}... stored at save time", None))
+                continue
+            worst = float((chunk - torch.tensor(sample["chunk"], dtype=chunk.dtype)).abs().max())
+            if not worst <= PI05_TOLERANCE:
+                failures.append((sample, f"its action chunk differs from the stored one by up to {worst:.3g} "
+                                         f"(tolerance {PI05_TOLERANCE:g})", None))
+    _raise_first(directory, record, failures, "instruction")
+    return record
+
+
 # ---- files ----------------------------------------------------------------------------------
 def write_golden(directory: str | Path, record: Mapping[str, Any],
                  tensors: Mapping[str, torch.Tensor] | None = None) -> None:
@@ -310,6 +397,11 @@ def write_golden(directory: str | Path, record: Mapping[str, Any],
     write_json_atomic(directory / GOLDEN_FILE, record)
 
 
+SAMPLE_KEYS = {"tiny_vla": ("action_ids", "instruction", "instruction_ids", "observation"),
+               "base_lm": ("next_ids", "prompt", "prompt_ids"),
+               "tiny_pi05": ("chunk", "instruction", "prompt_ids", "observation", "noise_seed")}
+
+
 def _read_record(directory: Path, kind: str) -> dict[str, Any]:
     path = directory / GOLDEN_FILE
     if not path.is_file():
@@ -322,9 +414,7 @@ def _read_record(directory: Path, kind: str) -> dict[str, Any]:
     if record.get("format_version") != GOLDEN_VERSION or record.get("kind") != kind:
         raise ModelError(f"{path}: format_version {record.get('format_version')!r}, kind {record.get('kind')!r}; "
                          f"expected {GOLDEN_VERSION} and {kind!r}")
-    ids_key = "action_ids" if kind == "tiny_vla" else "next_ids"
-    needed = (ids_key, "instruction", "instruction_ids", "observation") if kind == "tiny_vla" else \
-        (ids_key, "prompt", "prompt_ids")
+    needed = SAMPLE_KEYS[kind]
     samples = record.get("samples")
     if not isinstance(samples, list) or not samples or any(
             not isinstance(s, dict) or any(k not in s for k in needed) for s in samples):
@@ -379,6 +469,10 @@ def verify_model_dir(path: str | Path) -> str:
     kind = read_marker(directory)["kind"]
     if kind == "tiny_vla":
         record = verify_policy(TinyVLA.from_pretrained(directory, verify=False), directory)
+    elif kind == "tiny_pi05":
+        from interp.models.tiny_pi05 import load_pi05
+
+        record = verify_pi05(load_pi05(directory, verify=False), directory)
     else:
         model, tokenizer = load_base_lm(directory, verify=False)
         record = verify_lm(model, tokenizer, directory)
@@ -404,6 +498,12 @@ def write_model_dir_golden(path: str | Path, observations: str = "tabletop") -> 
         else:
             golden = make_policy_golden(model)
         write_golden(directory, *golden)
+    elif kind == "tiny_pi05":
+        from interp.models.tiny_pi05 import load_pi05
+
+        policy = load_pi05(directory, verify=False)
+        chosen = tabletop_observations(policy.config.image_size) if observations == "tabletop" else None
+        write_golden(directory, *make_pi05_golden(policy, chosen))
     else:
         model, tokenizer = load_base_lm(directory, verify=False)
         write_golden(directory, make_lm_golden(model, tokenizer))

@@ -81,6 +81,7 @@ class TinyPI05Config:
     chunk: int = 8
     denoise_steps: int = 5
     n_action_steps: int = 1          # actions executed per chunk (lerobot's name; 1: replan every step)
+    noise_scale: float = 1.0         # of the initial flow noise when acting (0: one deterministic chunk)
 
     def gemma(self, expert: bool = False) -> Any:
         from transformers import GemmaConfig
@@ -311,6 +312,7 @@ class TinyPI05Policy(nn.Module):
         """``[B, chunk, 7]`` action chunks for a batch of observations and their whole prompts."""
         embeds, pad, _ = self.model.embed_prefix(*self.prefix_inputs(observations, prompts))
         noise = torch.randn(len(observations), self.config.chunk, self.config.action_dim, generator=generator)
+        noise = noise * self.config.noise_scale
         return self.model.sample_actions(embeds, pad, noise.to(embeds.dtype)).clamp(-1.0, 1.0)
 
     @torch.no_grad()
@@ -345,23 +347,28 @@ def right_padded(rows: Sequence[Sequence[int]]) -> tuple[torch.Tensor, torch.Ten
 
 # ---- saving and loading -----------------------------------------------------------------------
 def save_pi05(policy: TinyPI05Policy, directory: str | Path, provenance: Mapping[str, Any] | None = None) -> Path:
-    """tiny_pi05.json + model.safetensors (tied weights stored once) + tokenizer + norm_stats.json + marker."""
+    """tiny_pi05.json + model.safetensors (tied weights stored once) + tokenizer + norm_stats.json + the
+    golden outputs (:mod:`interp.models.golden`: action chunks from seeded noise) + the marker, last."""
     from safetensors.torch import save_model
 
+    from interp.models.golden import make_pi05_golden, write_golden
     from interp.models.io import write_marker
 
+    golden = make_pi05_golden(policy)                     # before any file
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     save_model(policy, str(directory / WEIGHTS_FILE))
     policy.tokenizer.save_pretrained(str(directory))
     (directory / CONFIG_FILE).write_text(json.dumps(policy.config.to_json(), indent=2))
     (directory / NORM_FILE).write_text(json.dumps(policy.norm, indent=2))
+    write_golden(directory, *golden)
     write_marker(directory, "tiny_pi05", provenance or {})
     return directory
 
 
-def load_pi05(directory: str | Path) -> TinyPI05Policy:
-    """A saved tiny pi0.5 (ModelError naming a missing or malformed file)."""
+def load_pi05(directory: str | Path, verify: bool = True) -> TinyPI05Policy:
+    """A saved tiny pi0.5 (ModelError naming a missing or malformed file). With ``verify`` its golden
+    chunks are recomputed and a ModelError names the first that differs from the stored one."""
     from interp.models.io import read_json, require_files, require_saved
     from interp.models.tiny_vla import load_weights
     from interp.models.tokenizer import load_tokenizer
@@ -375,6 +382,10 @@ def load_pi05(directory: str | Path) -> TinyPI05Policy:
                          f"{len(tokenizer)} tokens")
     policy = TinyPI05Policy(config, tokenizer, read_json(directory / NORM_FILE, "normalisation statistics"))
     load_weights(policy, directory / WEIGHTS_FILE, directory / CONFIG_FILE)
+    if verify:
+        from interp.models.golden import verify_pi05
+
+        verify_pi05(policy, directory)
     return policy.eval()
 
 

@@ -4,6 +4,7 @@ prefix pass and each denoising step as phases, and a trained and saved model loa
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -12,6 +13,7 @@ import torch
 from interp.adapters.inspect import load_adapter
 from interp.hooks import Site, add_vector, capture, plain_hook, recorder
 from interp.models.corpus import build_corpus
+from interp.models.golden import verify_model_dir, verify_pi05
 from interp.models.tiny_pi05 import TinyPI05Config, TinyPI05Policy, load_pi05, pi05_adapter, save_pi05
 from interp.models.train_pi05 import episode_chunks, knowledge_losses, pi05_tokenizer
 from vla_steer.errors import ModelError
@@ -159,10 +161,39 @@ def test_saved_policy_loads_by_its_marker_and_acts_the_same(policy, observation,
     loaded = load_adapter(tmp_path / "pi05")
     assert type(loaded).__name__ == "PI05Adapter"
     np.testing.assert_allclose(_act(loaded, observation), _act(pi05_adapter(policy), observation), rtol=0, atol=0)
+    verified = verify_model_dir(tmp_path / "pi05")
+    assert verified.startswith(f"verified {tmp_path / 'pi05'}: 6 of 6 golden samples reproduced (tiny_pi05")
     config = json.loads((tmp_path / "pi05" / "tiny_pi05.json").read_text())
     (tmp_path / "pi05" / "tiny_pi05.json").write_text(json.dumps({**config, "widht": 3}))
     with pytest.raises(ModelError, match=r"tiny_pi05.json: unknown keys \['widht'\]"):
         load_pi05(tmp_path / "pi05")
+
+
+def test_golden_chunks_catch_a_changed_computation_and_hold_across_thread_counts(policy, tmp_path) -> None:
+    """Saving stores action chunks denoised from seeded noise; loading recomputes them. One thread
+    instead of two reproduces them (within the tolerance); the action expert reading one prefix
+    position instead of all (what a dropped cache or mask argument looks like) does not."""
+    save_pi05(policy, tmp_path / "pi05")
+    record = json.loads((tmp_path / "pi05" / "golden.json").read_text())
+    assert record["kind"] == "tiny_pi05" and len(record["samples"]) == 6
+    assert len({tuple(s["prompt_ids"]) for s in record["samples"]}) > 1
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        load_pi05(tmp_path / "pi05")
+    finally:
+        torch.set_num_threads(threads)
+    broken = load_pi05(tmp_path / "pi05", verify=False)
+    velocity = broken.model.velocity
+
+    def reading_one_prefix_position(prefix, x_t, t):
+        mask = prefix.mask.clone()
+        mask[:, 1:] = 0
+        return velocity(replace(prefix, mask=mask), x_t, t)
+
+    broken.model.velocity = reading_one_prefix_position
+    with pytest.raises(ModelError, match=r"golden.json: sample 0 .*action chunk differs from the stored one by up to"):
+        verify_pi05(broken, tmp_path / "pi05")
 
 
 def test_episode_chunks_are_the_next_actions_within_the_episode() -> None:
@@ -212,8 +243,6 @@ def test_a_closed_loop_episode_runs_at_the_models_image_size(policy) -> None:
 @pytest.fixture(scope="module")
 def chunked(policy) -> TinyPI05Policy:
     """The same weights executing 3 actions of each 4-action chunk (lerobot's n_action_steps)."""
-    from dataclasses import replace
-
     twin = TinyPI05Policy(replace(policy.config, n_action_steps=3), policy.tokenizer, policy.norm)
     twin.load_state_dict(policy.state_dict())
     return twin.eval()
@@ -259,3 +288,15 @@ def test_episodes_in_a_lockstep_batch_keep_their_own_plans_and_noise(chunked) ->
         assert alone["error"] is None and alone["length"] == 7
         assert alone["actions"] == batched[request.tag]["actions"]
     assert batched[0]["actions"] != batched[2]["actions"]      # same task, other seed: other noise and start
+
+
+def test_noise_scale_zero_denoises_one_deterministic_chunk(policy, observation) -> None:
+    twin = TinyPI05Policy(replace(policy.config, noise_scale=0.0), policy.tokenizer, policy.norm)
+    twin.load_state_dict(policy.state_dict())
+    prompt = policy.prompt(TASK, policy.normalize_state(observation["robot_states"]))
+
+    def chunk(model, seed):
+        return model.actions([observation], [prompt], torch.Generator().manual_seed(seed))
+
+    torch.testing.assert_close(chunk(twin, 1), chunk(twin, 2), rtol=0, atol=0)
+    assert (chunk(policy, 1) - chunk(policy, 2)).abs().max() > 1e-3

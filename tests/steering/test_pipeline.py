@@ -322,3 +322,67 @@ def test_the_old_sae_feature_key_value_still_reads_as_alpha(demo_run, micro_mode
     with pytest.raises(Exception, match="gives both 'value' and 'alpha'"):
         parse_spec(both)
 
+
+
+# ----- the same demo on a micro tiny pi0.5 ---------------------------------------------------------
+@pytest.fixture(scope="module")
+def micro_pi05(tmp_path_factory) -> Path:
+    """A randomly initialised micro tiny pi0.5 (knowledge expert width 48, 3 layers; 32x32 cameras) with
+    its Gemma base LM in ``base_lm/``, where ``vla-steer train-pi05`` puts it."""
+    from dataclasses import replace
+
+    from transformers import GemmaForCausalLM
+
+    from interp.models.corpus import build_corpus
+    from interp.models.tiny_pi05 import TinyPI05Config, TinyPI05Policy, save_pi05
+    from interp.models.tiny_vla import save_base_lm
+    from interp.models.train_pi05 import pi05_tokenizer
+
+    root = tmp_path_factory.mktemp("micro_pi05") / "pi05"
+    tokenizer = pi05_tokenizer(build_corpus(seed=0, n_sentences=800))
+    config = TinyPI05Config(vocab_size=len(tokenizer), width=48, depth=3, ffn=96, head_dim=16, expert_width=32,
+                            expert_ffn=64, image_size=32, vision_width=32, vision_depth=1, chunk=4, denoise_steps=2)
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        base = GemmaForCausalLM(config.gemma()).eval()
+        base.model.embed_tokens.weight.data.mul_(30)            # well-separated greedy choices (golden)
+        policy = TinyPI05Policy(replace(config), tokenizer)
+    policy.model.language_model.load_state_dict(base.model.state_dict())
+    save_base_lm(base, tokenizer, root / "base_lm")
+    save_pi05(policy.eval(), root)
+    return root
+
+
+def test_the_demo_runs_on_a_tiny_pi05_and_steers_it_through_the_prefix(micro_pi05, tmp_path) -> None:
+    """Every stage on the pi0.5 layout (its own base LM found beside it): the VLA's activations are
+    the knowledge expert's, and a residual vector added to its middle layer changes the actions the
+    action expert denoises (it reads the steered prefix through its attention), while a rerun of the
+    unsteered condition is the same episode (the flow noise comes from the episode seed)."""
+    import h5py
+
+    lines: list[str] = []
+    out = tmp_path / "demo"
+    run_demo(DemoConfig(out, seed=0, workers=1, model=micro_pi05, micro=True), echo=lines.append)
+    for stage in STAGES:
+        assert any(line.startswith(f"[done] {stage}") for line in lines), (stage, lines)
+    assert any(line.startswith(f"[ok  ] verified {micro_pi05}: ") and "(tiny_pi05;" in line for line in lines)
+    assert any(line.startswith(f"[ok  ] verified {micro_pi05 / 'base_lm'}: ") for line in lines)
+    with h5py.File(out / "acts" / "vla.h5", "r") as acts:
+        widths = {d.shape[-1] for d in acts.values() if isinstance(d, h5py.Dataset) and d.ndim == 2}
+    assert widths == {48}, widths
+    episodes = [json.loads(line) for line in (out / "experiment" / "episodes.jsonl").read_text().splitlines()]
+    actions = {e["condition"]: e["actions"] for e in episodes}
+    summary = json.loads((out / "experiment" / "summary.json").read_text())
+    assert not {p: s["errors"] for p, s in summary["conditions"].items() if s["errors"]}
+    assert np.abs(np.array(actions["open_vector@alpha=2.0"]) - np.array(actions["unsteered"])).max() > 1e-3
+    from rollouts.runner import make_env, run_episode
+    from interp.adapters.inspect import load_adapter
+
+    adapter = load_adapter(micro_pi05)
+    first = episodes[[e["condition"] for e in episodes].index("unsteered")]
+    env = make_env("tabletop", "open_drawer", "", adapter.image_size, len(first["actions"]))
+    try:
+        again = run_episode(adapter, env, first["seed"], env.instruction)
+    finally:
+        env.close()
+    assert again["actions"] == first["actions"]
