@@ -21,8 +21,10 @@ SmolVLA (``SmolVLAAdapter``), with ``VLM = model.vlm_with_expert.vlm``::
 tokenized at once, state positions found by character offsets; SmolVLA: image and text
 embeddings scaled by sqrt(width) as lerobot scales them). ``forward`` runs it through the
 knowledge expert alone with causal attention (lerobot's prefix attends bidirectionally): enough
-to capture and steer the VLM's residual stream at known positions. ``act`` runs the policy's own
-``select_action``; while it runs, ``last_inputs`` is the prefix lerobot embedded (recorded from
+to capture and steer the VLM's residual stream at known positions. ``act`` plans as the policy's
+own ``select_action`` does (a chunk from ``predict_action_chunk``, its first ``n_action_steps``
+executed in turn, from a queue each episode keeps: :class:`PlannedActions`); while a plan is made,
+``last_inputs`` is the prefix lerobot embedded (recorded from
 its ``embed_prefix``), so named positions resolve in its prefix pass, and the joint expert model
 is a :attr:`direct_pass_modules` pass: the prefix pass is the prefill, denoising step k is decode
 step k, whose positions are the action chunk (``"action"``).

@@ -83,6 +83,12 @@ class TinyPI05Config:
     n_action_steps: int = 1          # actions executed per chunk (lerobot's name; 1: replan every step)
     noise_scale: float = 1.0         # of the initial flow noise when acting (0: one deterministic chunk)
 
+    def __post_init__(self) -> None:
+        if not 1 <= self.n_action_steps <= self.chunk:
+            raise ModelError(f"{CONFIG_FILE}: n_action_steps {self.n_action_steps}; expected 1..chunk ({self.chunk})")
+        if not self.noise_scale >= 0:
+            raise ModelError(f"{CONFIG_FILE}: noise_scale {self.noise_scale}; expected >= 0")
+
     def gemma(self, expert: bool = False) -> Any:
         from transformers import GemmaConfig
 

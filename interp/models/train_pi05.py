@@ -47,19 +47,28 @@ class PI05Preset:
     expert_width: int = 64
     expert_ffn: int = 256
     chunk: int = 8
-    denoise_steps: int = 5
+    # acting (saved in the model's config): Euler steps, actions executed per chunk, noise scale.
+    # Chosen on seeds 700000.. / 710000.. with the first default run's weights (RESULTS.md): 10 steps,
+    # 4 of 8 actions and half-scale noise beat 5 / 1 / 1.0 there (deterministic noise stalled bowl_behind).
+    denoise_steps: int = 10
+    n_action_steps: int = 4
+    noise_scale: float = 0.5
     token_weight: float = 1.0        # knowledge expert: the first action's bin tokens
-    schedule: Preset = field(default_factory=lambda: Preset("pi05"))   # scene_weight: the scene regression
+    # scene_weight: the scene regression, the knowledge expert's only supervision of where things are
+    # (the action expert's gradient does not reach it: knowledge insulation)
+    schedule: Preset = field(default_factory=lambda: Preset("pi05", scene_weight=4.0))
 
     def config(self, vocab_size: int, image_size: int, scene_dim: int) -> TinyPI05Config:
         return TinyPI05Config(vocab_size=vocab_size, width=self.width, depth=self.depth, ffn=self.ffn,
                               expert_width=self.expert_width, expert_ffn=self.expert_ffn, image_size=image_size,
-                              scene_dim=scene_dim, chunk=self.chunk, denoise_steps=self.denoise_steps)
+                              scene_dim=scene_dim, chunk=self.chunk, denoise_steps=self.denoise_steps,
+                              n_action_steps=self.n_action_steps, noise_scale=self.noise_scale)
 
 
 PI05_PRESETS = {
     "default": PI05Preset(),
     "micro": PI05Preset("micro", width=64, depth=2, ffn=128, expert_width=32, expert_ffn=64, chunk=4, denoise_steps=2,
+                        n_action_steps=2,
                         schedule=Preset("pi05-micro", corpus_sentences=2_000, pretrain_steps=20, steps=20, batch_size=8)),
 }
 

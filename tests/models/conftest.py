@@ -1,10 +1,12 @@
-"""Shared fixtures: a small tokenizer, a small random TinyVLA, fake observations, tiny demos."""
+"""Shared fixtures: a small tokenizer, a small random TinyVLA, fake observations, tiny demos, and the
+bug golden outputs guard against (a dropped KV cache)."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import torch
 
+from interp import hf_compat
 from interp.models.corpus import build_corpus
 from interp.models.tiny_vla import NormStats, TinyVLA, TinyVLAConfig
 from interp.models.tokenizer import train_tokenizer
@@ -52,3 +54,22 @@ def tiny_demos(tmp_path_factory):
     for task, style in (("stove_on", ""), ("open_drawer", "quickly")):
         collect(CollectJob(task, style, 4, 7, out / f"{task}_{style or 'default'}.hdf5", 32))
     return out
+
+
+def drop_cache(monkeypatch) -> None:
+    """The bug golden outputs guard against: the KV cache never reaches the decoder (as a ``cache=``
+    keyword that a transformers release swallows into ``**kwargs``)."""
+    keep = hf_compat.forward_kwargs
+
+    def dropping(module, **kwargs):
+        out = keep(module, **kwargs)
+        for name in hf_compat.CACHE_NAMES:
+            out.pop(name, None)
+        return out
+
+    monkeypatch.setattr(hf_compat, "forward_kwargs", dropping)
+
+
+@pytest.fixture
+def cache_dropped(monkeypatch):
+    drop_cache(monkeypatch)

@@ -38,21 +38,6 @@ def copy_of(tmp_path):
     return copy
 
 
-@pytest.fixture
-def cache_dropped(monkeypatch):
-    """The bug this guards against: the KV cache never reaches the decoder (as a ``cache=`` keyword
-    that a transformers release swallows into ``**kwargs``)."""
-    keep = hf_compat.forward_kwargs
-
-    def dropping(module, **kwargs):
-        out = keep(module, **kwargs)
-        for name in hf_compat.CACHE_NAMES:
-            out.pop(name, None)
-        return out
-
-    monkeypatch.setattr(hf_compat, "forward_kwargs", dropping)
-
-
 def test_golden_files_hold_the_ids_the_model_gives_its_stored_observations(saved, small_vla):
     record = json.loads((saved / GOLDEN_FILE).read_text())
     observations = load_file(str(saved / GOLDEN_TENSORS))          # read back with safetensors' numpy API

@@ -18,6 +18,8 @@ from interp.models.tiny_pi05 import TinyPI05Config, TinyPI05Policy, load_pi05, p
 from interp.models.train_pi05 import episode_chunks, knowledge_losses, pi05_tokenizer
 from vla_steer.errors import ModelError
 
+from .conftest import drop_cache
+
 TASK = "open the top drawer of the cabinet"
 STEPS, CHUNK, STATE_DIM, N_IMAGE = 3, 4, 9, 2 * (32 // 16) ** 2
 KNOWLEDGE = "model.paligemma_with_expert.paligemma.model.language_model.layers"
@@ -169,10 +171,10 @@ def test_saved_policy_loads_by_its_marker_and_acts_the_same(policy, observation,
         load_pi05(tmp_path / "pi05")
 
 
-def test_golden_chunks_catch_a_changed_computation_and_hold_across_thread_counts(policy, tmp_path) -> None:
+def test_golden_chunks_hold_across_thread_counts_and_catch_a_dropped_cache(policy, tmp_path, monkeypatch):
     """Saving stores action chunks denoised from seeded noise; loading recomputes them. One thread
-    instead of two reproduces them (within the tolerance); the action expert reading one prefix
-    position instead of all (what a dropped cache or mask argument looks like) does not."""
+    instead of two reproduces them (within the tolerance); an action expert that never receives the
+    prefix's KV cache (a keyword some transformers release drops) does not."""
     save_pi05(policy, tmp_path / "pi05")
     record = json.loads((tmp_path / "pi05" / "golden.json").read_text())
     assert record["kind"] == "tiny_pi05" and len(record["samples"]) == 6
@@ -183,17 +185,9 @@ def test_golden_chunks_catch_a_changed_computation_and_hold_across_thread_counts
         load_pi05(tmp_path / "pi05")
     finally:
         torch.set_num_threads(threads)
-    broken = load_pi05(tmp_path / "pi05", verify=False)
-    velocity = broken.model.velocity
-
-    def reading_one_prefix_position(prefix, x_t, t):
-        mask = prefix.mask.clone()
-        mask[:, 1:] = 0
-        return velocity(replace(prefix, mask=mask), x_t, t)
-
-    broken.model.velocity = reading_one_prefix_position
+    drop_cache(monkeypatch)
     with pytest.raises(ModelError, match=r"golden.json: sample 0 .*action chunk differs from the stored one by up to"):
-        verify_pi05(broken, tmp_path / "pi05")
+        load_pi05(tmp_path / "pi05")
 
 
 def test_episode_chunks_are_the_next_actions_within_the_episode() -> None:
