@@ -340,9 +340,18 @@ def evaluate_command(
     quiet: bool = typer.Option(False, "--quiet"),
     trust_remote_code: bool = _trust_option(),
     unnorm_key: Optional[str] = _unnorm_option(),
+    threads: Optional[int] = typer.Option(None, "--threads", min=1,
+                                          help="Torch threads of this process (default: torch's, one per core). "
+                                               "Give 1 when several evaluate processes share the machine: with "
+                                               "torch's default they spin against each other (~20x slower here)."),
 ) -> None:
     """Run seeded closed-loop episodes of a policy (optionally steered); resumable (finished episodes are kept)."""
     from rollouts.runner import EvalConfig, evaluate
+
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(threads)
 
     from interp.adapters.inspect import LoadOptions
     from rollouts.experiment import load_policy

@@ -191,3 +191,22 @@ def test_cli_batch_option(tmp_path):
                                       "--max-steps", "6", "--batch", "2", "--out", str(tmp_path / "run"), "--quiet"])
     assert result.exit_code == 0, result.output
     assert sorted(e["episode"] for e in read_episodes(tmp_path / "run")) == [0, 1, 2]
+
+
+def test_cli_threads_option_sets_the_processs_torch_threads(tmp_path):
+    """`evaluate --threads 1` (for several evaluate processes on one machine) takes effect in the process."""
+    import torch
+    from typer.testing import CliRunner
+
+    from steering.cli import app
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        result = CliRunner().invoke(app, ["evaluate", "--model", "random", "--task", "stove_on", "--episodes", "1",
+                                          "--max-steps", "3", "--threads", "1", "--out", str(tmp_path / "run"),
+                                          "--quiet"])
+        assert result.exit_code == 0, result.output
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
