@@ -20,7 +20,7 @@ from vla_steer.errors import VlaSteerError
 from vla_steer.files import run_lock
 
 SPEC_KEYS = {"model", "env", "tasks", "styles", "episodes", "seed", "max_steps", "conditions", "gifs",
-             "image_size", "name"}
+             "image_size", "name", "base_dir"}
 CONDITION_KEYS = {
     "unsteered": {"name", "type"},
     "neurons": {"name", "type", "clusters", "alpha", "sizes", "positions", "phase"},
@@ -117,7 +117,7 @@ def parse_spec(raw: Any, source: Path | str = "<spec>") -> ExperimentSpec:
                           episodes=int(raw.get("episodes", 10)), seed=int(raw.get("seed", 0)),
                           max_steps=int(raw.get("max_steps", 400)), gifs=int(raw.get("gifs", 2)),
                           image_size=raw.get("image_size"), name=raw.get("name", Path(str(source)).stem),
-                          base_dir=str(Path(str(source)).parent))
+                          base_dir=_base_dir(raw, source))
     names = [point.id for point in spec.grid()]
     duplicates = sorted({n for n in names if names.count(n) > 1})
     if duplicates:
@@ -126,6 +126,13 @@ def parse_spec(raw: Any, source: Path | str = "<spec>") -> ExperimentSpec:
     from rollouts.spec import set_spec_source
 
     return set_spec_source(spec, source)
+
+
+def _base_dir(raw: Any, source: Path | str) -> str:
+    """Where the spec's relative paths resolve: its own folder, or ``base_dir`` when it names one
+    (a run's spec.json records the folder of the spec it was run from, so it can be run again)."""
+    folder = Path(str(source)).parent
+    return str(folder / raw["base_dir"]) if raw.get("base_dir") else str(folder)
 
 
 def _inline_spec_files(conditions: Any, source: Path | str) -> Any:

@@ -153,6 +153,8 @@ def check_raw_spec(raw: Any, source: Path | str = "<spec>") -> None:
             raise bad(key, "a whole number" + (f" >= {low}" if low is not None else ""))
     if "name" in raw and (not isinstance(raw["name"], str) or not raw["name"]):
         raise bad("name", "a non-empty string")
+    if "base_dir" in raw and (not isinstance(raw["base_dir"], str) or not raw["base_dir"]):
+        raise bad("base_dir", "the folder the spec's relative paths resolve against")
     conditions = raw["conditions"]
     if not isinstance(conditions, list) or not conditions:
         raise bad("conditions", "a non-empty list of condition mappings, e.g. [{name: unsteered, type: unsteered}]")

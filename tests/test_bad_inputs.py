@@ -138,6 +138,8 @@ CASES = [
      "key 'episodes' is 'two'; expected a whole number >= 1"),
     ("conditions-string", lambda fx: (RUN, spec_text(fx, "").replace("conditions:\n", "conditions: unsteered\n")),
      "key 'conditions' is 'unsteered'; expected a non-empty list"),
+    ("base-dir-not-a-string", lambda fx: (RUN, spec_text(fx, UNSTEERED, base_dir=3)),
+     "key 'base_dir' is 3; expected the folder the spec's relative paths resolve against"),
     ("styles-string", lambda fx: (RUN, spec_text(fx, UNSTEERED, styles="quickly")),
      "key 'styles' is 'quickly'; expected a non-empty list"),
     ("alpha-string", lambda fx: (RUN, spec_text(fx, f"  - {{name: fast, type: neurons, clusters: {fx['fast']}, "

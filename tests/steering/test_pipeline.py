@@ -276,7 +276,7 @@ def _expected_labels(conditions: list[dict]) -> set[str]:
     return labels
 
 
-def test_the_readme_example_spec_runs_one_episode_per_point(demo_run, micro_models, capsys):
+def test_the_readme_example_spec_runs_one_episode_per_point(demo_run, micro_models, capsys, tmp_path_factory):
     out, _ = demo_run
     vla, _ = micro_models
     root = out.parent.parent                   # the spec's folder: its paths are runs/demo/...
@@ -303,6 +303,14 @@ def test_the_readme_example_spec_runs_one_episode_per_point(demo_run, micro_mode
     assert len(records) == len(expected)                                 # one episode per point
     assert [r["condition"] for r in records if r["error"] is not None] == []
     assert all(r["length"] == 3 for r in records)
+    # the run's spec.json runs the same experiment again, from another folder (its base_dir resolves the paths)
+    again = tmp_path_factory.mktemp("again")
+    assert _cli("experiment", "run", str(root / "runs" / "example" / "spec.json"), "--out", str(again / "example"),
+                "--quiet") == 0, capsys.readouterr().err
+    rerun = [json.loads(line) for line in (again / "example" / "episodes.jsonl").read_text().splitlines()]
+    key = lambda r: (r["condition"], r["task"], r["episode"])  # noqa: E731
+    assert [(key(r), r["actions"]) for r in sorted(rerun, key=key)] == \
+        [(key(r), r["actions"]) for r in sorted(records, key=key)]
 
 
 def test_the_old_sae_feature_key_value_still_reads_as_alpha(demo_run, micro_models):
