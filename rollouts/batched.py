@@ -43,7 +43,7 @@ from typing import Any, ContextManager
 
 import numpy as np
 
-from rollouts.runner import episode_record
+from rollouts.runner import begin_episode, episode_record
 from vla_steer.errors import VlaSteerError
 
 
@@ -206,13 +206,7 @@ class LockstepRunner:
             return row
         start = time.perf_counter()
         try:
-            if hasattr(policy, "reset"):
-                policy.reset()
-            if hasattr(policy, "seed_episode"):
-                policy.seed_episode(request.seed)
-            row.obs, _ = env.reset(seed=request.seed)
-            if hasattr(policy, "bind_env"):      # privileged policies (the scripted expert)
-                policy.bind_env(env, request.seed)
+            row.obs = begin_episode(policy, env, request.seed)
             row.positions.append(env.eef_pos())
             row.done = env.max_steps <= 0
         except Exception as exc:

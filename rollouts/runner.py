@@ -89,6 +89,18 @@ def make_env(env: str, task: str, style: str = "", image_size: int = 128, max_st
     return LiberoEnv(suite, libero_task, image_size=image_size, max_steps=max_steps)
 
 
+def begin_episode(policy: Policy, env, seed: int) -> dict[str, Any]:
+    """The episode-start protocol every runner follows; the env's first observation."""
+    if hasattr(policy, "reset"):
+        policy.reset()
+    if hasattr(policy, "seed_episode"):          # stochastic policies: noise from the episode's seed
+        policy.seed_episode(seed)
+    obs, _ = env.reset(seed=seed)
+    if hasattr(policy, "bind_env"):              # privileged policies (the scripted expert)
+        policy.bind_env(env, seed)
+    return obs
+
+
 def run_episode(policy: Policy, env, seed: int, instruction: str, keep_frames: bool = False) -> dict[str, Any]:
     """One closed-loop episode; exceptions inside it are caught and recorded, never scored."""
     actions: list[np.ndarray] = []
@@ -96,13 +108,7 @@ def run_episode(policy: Policy, env, seed: int, instruction: str, keep_frames: b
     frames: list[np.ndarray] = []
     success, error = False, None
     try:
-        if hasattr(policy, "reset"):
-            policy.reset()
-        if hasattr(policy, "seed_episode"):      # stochastic policies: noise from the episode's seed
-            policy.seed_episode(seed)
-        obs, _ = env.reset(seed=seed)
-        if hasattr(policy, "bind_env"):          # privileged policies (the scripted expert)
-            policy.bind_env(env, seed)
+        obs = begin_episode(policy, env, seed)
         positions.append(env.eef_pos())
         for _ in range(env.max_steps):
             if keep_frames:

@@ -121,17 +121,19 @@ def synthetic_observations(model: Any, n: int = N_OBSERVATIONS, seed: int = 0) -
 
     cfg, stats = model.config, model.norm_stats
     rng = np.random.default_rng(seed)
-    block = max(1, cfg.image_size // 8)
     out = []
     for _ in range(n):
-        obs = {}
-        for cam in cfg.cameras:
-            coarse = rng.integers(0, 256, (-(-cfg.image_size // block),) * 2 + (3,), dtype=np.uint8)
-            obs[CAMERA_OBS_KEYS[cam]] = np.kron(coarse, np.ones((block, block, 1), np.uint8))[:cfg.image_size,
-                                                                                               :cfg.image_size]
+        obs = {CAMERA_OBS_KEYS[cam]: _blocky_image(rng, cfg.image_size) for cam in cfg.cameras}
         obs[STATE_KEY] = stats.state_mean + 0.5 * stats.state_std * rng.standard_normal(cfg.state_dim)
         out.append(obs)
     return out
+
+
+def _blocky_image(rng: np.random.Generator, size: int) -> np.ndarray:
+    """A seeded random uint8 image ``[size, size, 3]`` of 8 x 8 uniform blocks."""
+    block = max(1, size // 8)
+    coarse = rng.integers(0, 256, (-(-size // block),) * 2 + (3,), dtype=np.uint8)
+    return np.kron(coarse, np.ones((block, block, 1), np.uint8))[:size, :size]
 
 
 def tabletop_observations(image_size: int, seed: int = 0) -> list[dict[str, np.ndarray]]:
@@ -326,13 +328,9 @@ def pi05_observations(policy: Any, n: int = N_OBSERVATIONS, seed: int = 0) -> li
 
     cfg, rng = policy.config, np.random.default_rng(seed)
     low, high = np.asarray(policy.norm["state_q01"]), np.asarray(policy.norm["state_q99"])
-    block = max(1, cfg.image_size // 8)
     out = []
     for _ in range(n):
-        obs = {CAMERA_OBS_KEYS[cam]: np.kron(rng.integers(0, 256, (-(-cfg.image_size // block),) * 2 + (3,),
-                                                          dtype=np.uint8),
-                                             np.ones((block, block, 1), np.uint8))[:cfg.image_size, :cfg.image_size]
-               for cam in cfg.cameras}
+        obs = {CAMERA_OBS_KEYS[cam]: _blocky_image(rng, cfg.image_size) for cam in cfg.cameras}
         obs[STATE_KEY] = low + (high - low) * rng.uniform(0.2, 0.8, len(low))
         out.append(obs)
     return out
