@@ -10,9 +10,18 @@ a machine shared with other jobs distorts far less), the time split between the 
 bitwise the baseline's (the default mode agrees up to float summation order, see
 rollouts.batched). ``--exact B`` adds the exact mode at that B (identity must be 100 %).
 
+``--two-cores B`` adds the machine's second core, two ways: the one-episode loop with 2 torch threads
+(what a second core gives the baseline), and two worker processes of 1 thread each, each running a
+lockstep batch of B over half the episodes (``experiment run --workers 2 --batch B``'s composition;
+the wall clock spans both, from work handed out to the last record back, workers started and warmed
+up before).
+
 ``--latency`` adds the closed-loop action vs plain forward ratio (issue 16: <= 2.0x), at batch 1
 and at B = 16: one ``predict_actions`` (prefix, prefill, 6 KV-cached steps) against one
-teacher-forced forward of the same prefix + 7 action positions, interleaved medians.
+teacher-forced forward of the same prefix + 7 action positions, interleaved medians. ``--compile``
+then measures both again with the decoder's forward compiled by ``torch.compile`` (inductor,
+dynamic shapes; the toolkit itself never compiles), printing the compile time and the ratios
+against the compiled and the eager forward.
 
 Envs are built before the timed runs (enough per task for the largest B), so the ratios are
 steady-state throughput; episodes cycle through four tasks. ``--rounds 2`` runs every mode twice,
@@ -20,12 +29,14 @@ in opposite orders (A B C .. C B A), and sums each mode's times, so a load that 
 run biases no mode. Goal: >= 5x at B = 16 on 2 cores.
 
 Run: ``python benchmarks/batched_rollouts.py [--episodes 32] [--max-steps 40] [--batches 1 4 16 32]
-[--threads 1] [--rounds 2] [--exact 16] [--latency]``.
+[--threads 1] [--rounds 2] [--exact 16] [--two-cores 16] [--latency [--compile]]``.
 """
 from __future__ import annotations
 
 import argparse
 import math
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
 import statistics
 import sys
 import time
@@ -79,6 +90,51 @@ def lockstep(adapter, pool: EnvPool, requests: list[EpisodeRequest], batch: int,
             "new_envs": len(pool.all) - created}, records
 
 
+def with_threads(threads: int, run):
+    """``run()`` with torch using ``threads`` threads, restored after."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        return run()
+    finally:
+        torch.set_num_threads(before)
+
+
+_WORKER: dict = {}
+
+
+def _start_worker(model: str | None, max_steps: int, per_task: int) -> None:
+    torch.set_num_threads(1)
+    torch.set_flush_denormal(True)
+    adapter = load_adapter(model or checkpoint_path())
+    _WORKER.update(adapter=adapter, pool=env_pool(adapter, max_steps, per_task))
+
+
+def _worker_lockstep(requests: list[EpisodeRequest], batch: int) -> tuple[dict, dict]:
+    with torch.inference_mode():
+        return lockstep(_WORKER["adapter"], _WORKER["pool"], requests, batch, False)
+
+
+def two_workers(executor: ProcessPoolExecutor, requests: list[EpisodeRequest], batch: int) -> tuple[dict, dict]:
+    """Half the episodes (every other one, so both halves mix the tasks) to each of two workers."""
+    start = time.perf_counter()
+    futures = [executor.submit(_worker_lockstep, requests[half::2], batch) for half in (0, 1)]
+    results = [future.result() for future in futures]
+    wall = time.perf_counter() - start
+    timing = {"wall": wall, "cpu": sum(t["cpu"] for t, _ in results), "calls": sum(t["calls"] for t, _ in results),
+              "policy": sum(t["policy"] for t, _ in results) / 2, "env": sum(t["env"] for t, _ in results) / 2}
+    return timing, {tag: record for _, records in results for tag, record in records.items()}
+
+
+def env_pool(adapter, max_steps: int, per_task: int) -> EnvPool:
+    """Envs built before any timed run: ``per_task`` of each task."""
+    pool = EnvPool(lambda key: make_env("tabletop", key[0], key[1], adapter.image_size, max_steps))
+    for key in TASKS:
+        for _ in range(per_task):
+            pool.add(key, make_env("tabletop", key[0], key[1], adapter.image_size, max_steps))
+    return pool
+
+
 def latency(adapter, batch: int, repeats: int) -> tuple[float, float]:
     """(closed-loop action, plain forward) medians in seconds at ``batch`` rows."""
     model = adapter.model
@@ -116,24 +172,32 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--seed", type=int, default=9000)
     parser.add_argument("--exact", type=int, default=None, help="also run the exact mode at this B")
+    parser.add_argument("--two-cores", type=int, default=None, metavar="B",
+                        help="also the baseline at 2 threads and 2 workers x lockstep B")
     parser.add_argument("--latency", action="store_true", help="closed-loop action vs plain forward ratios")
+    parser.add_argument("--compile", action="store_true", help="with --latency: again with the decoder compiled")
     parser.add_argument("--rounds", type=int, default=1, help="passes over the modes, alternating their order")
     parser.add_argument("--repeats", type=int, default=50, help="latency repeats")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.set_flush_denormal(True)
     adapter = load_adapter(args.model or checkpoint_path())
-    pool = EnvPool(lambda key: make_env("tabletop", key[0], key[1], adapter.image_size, args.max_steps))
-    per_task = math.ceil(max(args.batches + [args.exact or 1]) / len(TASKS)) + 2
-    for key in TASKS:                                        # envs built before any timed run
-        for _ in range(per_task):
-            pool.add(key, make_env("tabletop", key[0], key[1], adapter.image_size, args.max_steps))
+    per_task = math.ceil(max(args.batches + [args.exact or 1, args.two_cores or 1]) / len(TASKS)) + 2
+    pool = env_pool(adapter, args.max_steps, per_task)
     requests = [EpisodeRequest(args.seed + i, TASKS[i % len(TASKS)], tag=i) for i in range(args.episodes)]
     modes = [("one-episode loop (baseline)", lambda: baseline(adapter, pool, requests))]
     modes += [(f"lockstep B={b}", lambda b=b: lockstep(adapter, pool, requests, b, False)) for b in args.batches]
     if args.exact:
         modes.append((f"lockstep B={args.exact}, exact mode",
                       lambda: lockstep(adapter, pool, requests, args.exact, True)))
+    executor = None
+    if args.two_cores:
+        executor = ProcessPoolExecutor(2, mp_context=get_context("spawn"), initializer=_start_worker,
+                                       initargs=(args.model, args.max_steps, per_task))
+        for future in [executor.submit(_worker_lockstep, requests[:2], 2) for _ in range(2)]:
+            future.result()                                   # both workers up and warm before timing
+        modes.append(("one-episode loop, 2 torch threads", lambda: with_threads(2, lambda: baseline(adapter, pool, requests))))
+        modes.append((f"2 workers x lockstep B={args.two_cores}", lambda: two_workers(executor, requests, args.two_cores)))
     totals: dict[str, dict] = {}
     first: dict[str, dict] = {}
     with torch.inference_mode():
@@ -147,6 +211,8 @@ def main() -> None:
                 for key, value in timing.items():
                     total[key] = total.get(key, 0) + value
     pool.close()
+    if executor is not None:
+        executor.shutdown()
     base, reference = totals[modes[0][0]], first[modes[0][0]]
     rows = [(name, totals[name], first[name]) for name, _ in modes]
     steps = sum(r["length"] for r in reference.values())
@@ -164,10 +230,30 @@ def main() -> None:
               f"{same:4d}/{len(reference):<4d}"
               + (f"  (+{timing['new_envs']} envs built while timed)" if timing.get("new_envs") else ""))
     if args.latency:
+        eager = {}
         for batch in (1, 16):
-            act, forward = latency(adapter, batch, args.repeats)
+            act, forward = eager[batch] = latency(adapter, batch, args.repeats)
             print(f"closed-loop action vs plain forward at B={batch}: {act * 1e3:.2f} ms vs {forward * 1e3:.2f} ms "
                   f"= {act / forward:.2f}x (goal <= 2.0x)")
+        if args.compile:
+            compiled_latency(adapter, eager, args.repeats)
+
+
+def compiled_latency(adapter, eager: dict[int, tuple[float, float]], repeats: int) -> None:
+    """The latency pair again with the decoder's forward compiled (first calls, i.e. compiling, untimed)."""
+    decoder = adapter.model.language_model.model
+    start = time.perf_counter()
+    decoder.forward = torch.compile(decoder.forward, dynamic=True)
+    try:
+        for batch in (1, 16):
+            act, forward = latency(adapter, batch, repeats)
+            if batch == 1:
+                print(f"compiled (inductor, dynamic shapes): warm-up and measurement {time.perf_counter() - start:.0f} s")
+            print(f"compiled at B={batch}: action {act * 1e3:.2f} ms vs compiled forward {forward * 1e3:.2f} ms "
+                  f"= {act / forward:.2f}x; vs the eager forward {eager[batch][1] * 1e3:.2f} ms = "
+                  f"{act / eager[batch][1]:.2f}x")
+    finally:
+        del decoder.forward
 
 
 if __name__ == "__main__":

@@ -401,7 +401,7 @@ def browse_data(loaded: LoadedSAE, adapter: VLAAdapter, demos: Path | str, confi
 
 
 def browse(sae: Path | str, model: Path | str, demos: Path | str, out: Path | str, config: BrowseConfig = BrowseConfig(),
-           overwrite: bool = False, progress: Progress | None = None) -> Path:
+           overwrite: bool = False, progress: Progress | None = None, trust_remote_code: bool = False) -> Path:
     """Write the site for ``sae`` on ``model`` over ``demos`` into ``out``; returns its index page.
     ``out`` must be empty or absent unless ``overwrite`` (then it is replaced whole, atomically)."""
     from interp.adapters.inspect import load_adapter
@@ -414,7 +414,7 @@ def browse(sae: Path | str, model: Path | str, demos: Path | str, out: Path | st
                             "with new ones)")
     if progress:
         progress("load", 0, 1)
-    loaded, adapter = load_sae(sae), load_adapter(model)
+    loaded, adapter = load_sae(sae), load_adapter(model, trust_remote_code)
     data = browse_data(loaded, adapter, demos, config, progress)
     if progress:
         progress("write", 0, 1)

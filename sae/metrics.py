@@ -158,7 +158,7 @@ def pca_heldout_curve(fit: ActivationStore, score: ActivationStore, *, max_rows:
 def evaluate(sae_dir: Path | str, acts: Path | str, *, out: Path | str | None = None, max_rows: int | None = None,
              batch_size: int = 4096, pca: bool = True, fidelity_model: Path | str | None = None,
              fidelity_demos: Path | str | None = None, fidelity_frames: int = 200,
-             fidelity_stride: int = 5) -> dict[str, Any]:
+             fidelity_stride: int = 5, trust_remote_code: bool = False) -> dict[str, Any]:
     """``vla-steer sae eval``: metrics of an SAE directory on a store, plus the PCA baseline at the
     SAE's L0 (rounded) and at powers of two, and (given a policy and logged demos) action fidelity
     at the store's layer and positions; written as JSON to ``out`` when given."""
@@ -167,7 +167,8 @@ def evaluate(sae_dir: Path | str, acts: Path | str, *, out: Path | str | None = 
     from vla_steer.files import provenance, write_json_atomic
 
     loaded = load_sae(sae_dir)
-    policy = fidelity_adapter(loaded, fidelity_model) if fidelity_model is not None else None   # fail early
+    policy = (fidelity_adapter(loaded, fidelity_model, trust_remote_code)                     # fail early
+              if fidelity_model is not None else None)
     with ActivationStore(acts) as store:
         loaded.require_store_width(store)
         metrics = evaluate_sae(loaded, store, batch_size=batch_size, max_rows=max_rows)
@@ -200,15 +201,16 @@ def _str_or_none(path: Path | str | None) -> str | None:
     return None if path is None else str(path)
 
 
-def fidelity_adapter(sae: LoadedSAE, model: Path | str | VLAAdapter) -> VLAAdapter:
-    """The policy for action fidelity (a model directory is loaded), checked against the SAE: its
+def fidelity_adapter(sae: LoadedSAE, model: Path | str | VLAAdapter, trust_remote_code: bool = False) -> VLAAdapter:
+    """The policy for action fidelity (a model directory is loaded, its own Python code built only
+    with ``trust_remote_code``), checked against the SAE: its
     residual stream must be as wide as the SAE's input. SAEFormatError naming both otherwise."""
     from sae.io import SAEFormatError
 
     if isinstance(model, (str, Path)):
         from interp.adapters.inspect import load_adapter
 
-        adapter, where = load_adapter(Path(model)), str(model)
+        adapter, where = load_adapter(Path(model), trust_remote_code), str(model)
     else:
         adapter, where = model, getattr(model, "name", "the policy")
     if int(adapter.d_model) != sae.d_in:

@@ -51,6 +51,7 @@ class FidelitySpec:
     demos: str
     frames: int = 150
     stride: int = 5
+    trust_remote_code: bool = False      # build a model directory that ships its own Python code
 
 
 @dataclass
@@ -177,7 +178,7 @@ def fidelity_probe(spec: FidelitySpec, store: Any) -> Any:
     from sae.metrics import FidelityProbe
 
     frames = islice(demo_frames(spec.demos, stride=spec.stride), spec.frames)
-    return FidelityProbe(load_adapter(spec.model), frames, int(store.attrs["layer"]), str(store.attrs["positions"]))
+    return FidelityProbe(load_adapter(spec.model, spec.trust_remote_code), frames, int(store.attrs["layer"]), str(store.attrs["positions"]))
 
 
 def run_point(name: str, config: Any, sae_dir: Path, store: Any, eval_store: Any, point_dir: Path,

@@ -818,6 +818,7 @@ def sae_eval_command(
                                                                "for action fidelity."),
     frames: int = typer.Option(200, "--frames", min=1, help="Action fidelity: at most this many frames."),
     stride: int = typer.Option(5, "--stride", min=1, help="Action fidelity: every N-th logged step."),
+    trust_remote_code: bool = _trust_option(),
 ) -> None:
     """Reconstruction and sparsity metrics of an SAE on a store, with a PCA baseline; with
     --model and --demos also action fidelity (the SAE's reconstruction spliced into the policy)."""
@@ -827,7 +828,8 @@ def sae_eval_command(
         raise VlaSteerError("action fidelity needs both --model and --demos")
     target = out or sae / "eval.json"
     report = evaluate(sae, acts, out=target, max_rows=max_rows, pca=pca, fidelity_model=model,
-                      fidelity_demos=demos, fidelity_frames=frames, fidelity_stride=stride)
+                      fidelity_demos=demos, fidelity_frames=frames, fidelity_stride=stride,
+                      trust_remote_code=trust_remote_code)
     typer.echo(format_report(report))
     typer.echo(f"wrote {target}")
 
@@ -860,6 +862,7 @@ def sae_sweep_command(
     executor: str = typer.Option("local", "--executor", help="local (process pool) or ray."),
     address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address ('auto' or host:port)."),
     quiet: bool = typer.Option(False, "--quiet"),
+    trust_remote_code: bool = _trust_option(),
 ) -> None:
     """The paper's sweep: lr x L1 (or k) x normalisation x mode; CSV + markdown tables, loss curves, the L0-MSE
     frontier and the L0 / explained variance / action fidelity / dead fraction frontier (with PCA at k = L0)."""
@@ -876,7 +879,7 @@ def sae_sweep_command(
     base = _finetune_config(1e-4, batch_size, None, "none", epochs, seed, None, None, 0,
                             dead_feature_window=dead_feature_window)
     grid_l1s = None if l1s is None else floats(l1s)   # None: the base architecture's default axis
-    fidelity = None if model is None else FidelitySpec(str(model), str(demos), frames, stride)
+    fidelity = None if model is None else FidelitySpec(str(model), str(demos), frames, stride, trust_remote_code)
     config = SweepConfig(floats(lrs), grid_l1s, tuple(n.strip() for n in norms.split(",")), base,
                          eval_max_rows, keep_saes, modes=tuple(m.strip() for m in modes.split(",")),
                          ks=None if ks is None else floats(ks), fidelity=fidelity)
@@ -921,6 +924,7 @@ def sae_browse_command(
     alpha_scale: float = typer.Option(1.0, "--alpha-scale", help="Steer to +/- this x the feature's max activation."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty OUT (whole)."),
     quiet: bool = typer.Option(False, "--quiet"),
+    trust_remote_code: bool = _trust_option(),
 ) -> None:
     """A static feature browser (works from file://): feature list with search; per feature the
     top-activating frames, histogram, decoder tokens and the effect of steering it on the action."""
@@ -939,7 +943,8 @@ def sae_browse_command(
             if total > 1:
                 stage.bar.set_description_str(f"sae browse: {name} {done}/{total}")
 
-        index = browse(sae, resolve_model(model), demos, out, config, overwrite=overwrite, progress=tick)
+        index = browse(sae, resolve_model(model), demos, out, config, overwrite=overwrite, progress=tick,
+                       trust_remote_code=trust_remote_code)
     typer.echo(f"wrote {index}")
 
 

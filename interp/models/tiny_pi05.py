@@ -182,11 +182,29 @@ class PaliGemmaWithExpert(nn.Module):
             return call_forward(self.paligemma.model.language_model, inputs_embeds=prefix,
                                 attention_mask=attention_mask, position_ids=positions, cache=None, use_cache=True)
         length = suffix.shape[1]
-        # The cache is the prefix's; every step starts from a copy, so steps never see each other.
+        # The cache is the prefix's; every step starts from a copy of its structure (a step appends
+        # its keys by concatenation, never in place), so steps never see each other and the prefix's
+        # tensors, and their gradient when training reads them uninsulated, are shared.
         # use_cache=True: 4.40 turns the legacy tuple it returned into a Cache only then.
         return call_forward(self.gemma_expert.model, inputs_embeds=suffix, attention_mask=attention_mask,
-                            position_ids=positions[:, -length:], cache=copy.deepcopy(past_key_values),
+                            position_ids=positions[:, -length:], cache=map_cache_tensors(past_key_values),
                             use_cache=True).last_hidden_state
+
+
+def map_cache_tensors(value: Any, fn: Any = None) -> Any:
+    """A copy of a KV cache (a Cache object of any transformers version, or legacy tuples) with ``fn``
+    applied to each tensor (None: the tensors themselves); the structure is copied shallowly."""
+    if isinstance(value, torch.Tensor):
+        return value if fn is None else fn(value)
+    if isinstance(value, (list, tuple)):
+        return type(value)(map_cache_tensors(v, fn) for v in value)
+    if isinstance(value, dict):
+        return {k: map_cache_tensors(v, fn) for k, v in value.items()}
+    if hasattr(value, "__dict__") and not isinstance(value, type):
+        clone = copy.copy(value)
+        clone.__dict__.update({k: map_cache_tensors(v, fn) for k, v in vars(value).items()})
+        return clone
+    return value
 
 
 def time_features(t: torch.Tensor, width: int) -> torch.Tensor:

@@ -10,7 +10,6 @@
 """
 from __future__ import annotations
 
-import copy
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -22,7 +21,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from interp.models.corpus import build_corpus
-from interp.models.tiny_pi05 import PrefixPass, TinyPI05Config, TinyPI05Policy, right_padded
+from interp.models.tiny_pi05 import PrefixPass, TinyPI05Config, TinyPI05Policy, map_cache_tensors, right_padded
 from interp.models.tokenizer import ActionBins, train_tokenizer
 from interp.models.train import (
     CAMERA_DEMO_KEYS, Preset, SceneReader, TextBlocks, _lr_lambda, _make_optimizer, _progress, _scene_names,
@@ -54,6 +53,14 @@ class PI05Preset:
     n_action_steps: int = 4
     noise_scale: float = 0.5
     token_weight: float = 1.0        # knowledge expert: the first action's bin tokens
+    # flow matching draws (noise, t) this many times per prefix: the prefix pass (vision tower and
+    # knowledge expert) is most of a step, the small action expert's extra rows are cheap
+    flow_samples: int = 1
+    # the saved weights are an exponential moving average of the trained ones (0 = the last step's)
+    ema_decay: float = 0.0
+    # knowledge insulation (pi0.5): no gradient from the action expert into the knowledge expert;
+    # False is a diagnostic (is insulation what limits it?), not pi0.5's training
+    insulate: bool = True
     # scene_weight: the scene regression, the knowledge expert's only supervision of where things are
     # (the action expert's gradient does not reach it: knowledge insulation)
     schedule: Preset = field(default_factory=lambda: Preset("pi05", scene_weight=4.0))
@@ -67,6 +74,11 @@ class PI05Preset:
 
 PI05_PRESETS = {
     "default": PI05Preset(),
+    # 2200 steps (19 min on the 2 cores) with 4 flow draws per prefix and weight averaging: within the
+    # time bar, but 82/140 default-style successes against the default's 101/140 (RESULTS.md)
+    "short": PI05Preset("short", flow_samples=4, ema_decay=0.998,
+                        schedule=Preset("pi05-short", steps=2200, scene_weight=4.0)),
+    "uninsulated": PI05Preset("uninsulated", insulate=False),
     "micro": PI05Preset("micro", width=64, depth=2, ffn=128, expert_width=32, expert_ffn=64, chunk=4, denoise_steps=2,
                         n_action_steps=2,
                         schedule=Preset("pi05-micro", corpus_sentences=2_000, pretrain_steps=20, steps=20, batch_size=8)),
@@ -210,10 +222,12 @@ class ChunkBatches:
 
 
 # ---- (b) the losses ---------------------------------------------------------------------------------
-def knowledge_losses(policy: TinyPI05Policy, batch: dict[str, Any]) -> tuple[dict[str, torch.Tensor], PrefixPass]:
+def knowledge_losses(policy: TinyPI05Policy, batch: dict[str, Any],
+                     insulate: bool = True) -> tuple[dict[str, torch.Tensor], PrefixPass]:
     """One prefix pass over [images][prompt + the first action's 7 bin tokens] for the knowledge
     expert's own losses (next-token cross-entropy on those tokens, the scene regression from its
-    image positions), and the prefix the action expert reads, insulated (:func:`insulated_prefix`)."""
+    image positions), and the prefix the action expert reads (:func:`insulated_prefix`; with
+    ``insulate=False`` its cache keeps its gradient)."""
     model, tokenizer = policy.model, policy.tokenizer
     tokens, masks = right_padded([tokenizer(p)["input_ids"] + ids
                                   for p, ids in zip(batch["prompts"], batch["first_ids"].tolist())])
@@ -230,47 +244,43 @@ def knowledge_losses(policy: TinyPI05Policy, batch: dict[str, Any]) -> tuple[dic
     losses = {"tokens": F.cross_entropy(logits.reshape(-1, logits.shape[-1]), batch["first_ids"].reshape(-1))}
     if model.scene_head is not None and "scene" in batch:
         losses["scene"] = F.mse_loss(model.scene_head(hidden[:, :n_image].mean(1)), batch["scene"])
-    return losses, insulated_prefix(prefix, ends[:, None] + torch.arange(7)[None])
+    return losses, insulated_prefix(prefix, ends[:, None] + torch.arange(7)[None], insulate)
 
 
-def insulated_prefix(prefix: PrefixPass, hidden_positions: torch.Tensor) -> PrefixPass:
+def insulated_prefix(prefix: PrefixPass, hidden_positions: torch.Tensor, insulate: bool = True) -> PrefixPass:
     """The prefix as the action expert sees it: its cache detached (knowledge insulation: no gradient
-    from the action expert into the knowledge expert) and the positions ``hidden_positions``
+    from the action expert into the knowledge expert; kept with ``insulate=False``) and the positions ``hidden_positions``
     ``[B, k]`` (the action-bin tokens, which the action expert must not read) masked out. Prompt
     positions precede them and attention is causal, so their keys and values are those of a pass
     over the images and the prompt alone."""
     mask = prefix.mask.clone()
     mask.scatter_(1, hidden_positions, 0)
-    return PrefixPass(_detached(prefix.cache), mask, prefix.hidden.detach())
+    if not insulate:
+        return PrefixPass(prefix.cache, mask, prefix.hidden)
+    return PrefixPass(map_cache_tensors(prefix.cache, torch.Tensor.detach), mask, prefix.hidden.detach())
 
 
-def _detached(value: Any) -> Any:
-    """A copy of a KV cache (a Cache object of any transformers version, or legacy tuples) whose
-    tensors are detached; the structure is copied shallowly, the tensors are shared."""
-    if isinstance(value, torch.Tensor):
-        return value.detach()
-    if isinstance(value, (list, tuple)):
-        return type(value)(_detached(v) for v in value)
-    if isinstance(value, dict):
-        return {k: _detached(v) for k, v in value.items()}
-    if hasattr(value, "__dict__") and not isinstance(value, type):
-        clone = copy.copy(value)
-        clone.__dict__.update({k: _detached(v) for k, v in vars(value).items()})
-        return clone
-    return value
+def repeated_prefix(prefix: PrefixPass, times: int) -> PrefixPass:
+    """Each row of ``prefix`` repeated ``times`` times in place (row i -> rows i*times .. i*times+times-1)."""
+    if times == 1:
+        return prefix
+    def repeat(tensor: torch.Tensor) -> torch.Tensor:
+        return tensor.repeat_interleave(times, dim=0)
+    return PrefixPass(map_cache_tensors(prefix.cache, repeat), repeat(prefix.mask), repeat(prefix.hidden))
 
 
 def flow_matching_loss(policy: TinyPI05Policy, batch: dict[str, Any], generator: torch.Generator,
-                       prefix: PrefixPass) -> torch.Tensor:
+                       prefix: PrefixPass, samples: int = 1) -> torch.Tensor:
     """pi0's flow matching on the chunk: x_t = t noise + (1 - t) actions, target velocity noise - actions,
-    the action expert reading ``prefix`` (insulated: :func:`knowledge_losses`)."""
-    model = policy.model
-    actions = batch["chunks"]
+    the action expert reading ``prefix`` (insulated: :func:`knowledge_losses`); ``samples`` draws of
+    (noise, t) per row."""
+    model, prefix = policy.model, repeated_prefix(prefix, samples)
+    actions = batch["chunks"].repeat_interleave(samples, dim=0)
     noise = torch.randn(actions.shape, generator=generator)
     t = torch.distributions.Beta(1.5, 1.0).sample((len(actions),)) * 0.999 + 0.001
     x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * actions
     error = (model.velocity(prefix, x_t, t) - (noise - actions)) ** 2
-    valid = batch["chunk_valid"][..., None].float()
+    valid = batch["chunk_valid"].repeat_interleave(samples, dim=0)[..., None].float()
     return (error * valid).sum() / (valid.sum() * actions.shape[-1]).clamp(min=1.0)
 
 
@@ -327,14 +337,35 @@ def _fit(policy: TinyPI05Policy, batches: ChunkBatches, preset: PI05Preset, seed
     losses: dict[str, list[float]] = {"flow": [], "tokens": [], "scene": []}
     policy.train()
     weights = {"flow": 1.0, "tokens": preset.token_weight, "scene": plan.scene_weight}
+    average = WeightAverage(policy, preset.ema_decay)
     with _progress(plan.steps, 0, "train tiny pi0.5", quiet) as bar:
         for _ in range(plan.steps):
             batch = batches.sample(plan.batch_size, gen)
-            knowledge, prefix = knowledge_losses(policy, batch)
-            parts = {"flow": flow_matching_loss(policy, batch, gen, prefix), **knowledge}
+            knowledge, prefix = knowledge_losses(policy, batch, preset.insulate)
+            parts = {"flow": flow_matching_loss(policy, batch, gen, prefix, preset.flow_samples), **knowledge}
             _step(policy, opt, sched, sum(weights[k] * v for k, v in parts.items()), plan.grad_clip)
+            average.update()
             for key, value in parts.items():
                 losses[key].append(value.item())
             bar.set_postfix({k: f"{np.mean(v[-20:]):.3f}" for k, v in losses.items() if v})
             bar.update()
+    average.copy_to_model()
     return losses
+
+
+class WeightAverage:
+    """An exponential moving average of a module's parameters (decay 0: none, the last step's weights)."""
+
+    def __init__(self, module: nn.Module, decay: float):
+        self.decay, self.params = decay, [p for p in module.parameters() if p.requires_grad]
+        self.average = [p.detach().clone() for p in self.params] if decay > 0 else []
+
+    @torch.no_grad()
+    def update(self) -> None:
+        for value, param in zip(self.average, self.params):
+            value.lerp_(param, 1.0 - self.decay)
+
+    @torch.no_grad()
+    def copy_to_model(self) -> None:
+        for param, value in zip(self.params, self.average):
+            param.copy_(value)

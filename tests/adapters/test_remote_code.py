@@ -222,3 +222,23 @@ def test_without_a_key_the_structure_loads_and_acting_names_the_keys(checkpoint,
     assert adapter.n_layers == 2 and adapter.norm_stats is None
     with pytest.raises(ModelError, match=r"norm_stats has keys \['bridge_orig', 'libero_spatial'\].*--unnorm-key"):
         adapter.act(adapter.blank_observation(0), INSTRUCTIONS[0])
+
+
+def test_the_sae_commands_that_load_a_policy_take_the_flag_too(checkpoint, buildable, remote) -> None:
+    """`sae eval` / `sweep` / `browse --model` load the policy for action fidelity or steering: they pass
+    --trust-remote-code down to the loader (refused without it, built with it)."""
+    from types import SimpleNamespace
+
+    from sae.metrics import fidelity_adapter
+
+    sae = SimpleNamespace(d_in=remote.d_model, path=None)       # only the width is read before the model loads
+    with pytest.raises(ModelError, match="--trust-remote-code"):
+        fidelity_adapter(sae, checkpoint)
+    assert type(fidelity_adapter(sae, checkpoint, trust_remote_code=True)).__name__ == "OpenVLAAdapter"
+    import typer
+
+    from steering.cli import app
+
+    sae_commands = typer.main.get_command(app).commands["sae"].commands
+    for command in ("eval", "sweep", "browse"):
+        assert "--trust-remote-code" in [opt for p in sae_commands[command].params for opt in p.opts], command

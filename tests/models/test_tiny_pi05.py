@@ -14,8 +14,12 @@ from interp.adapters.inspect import load_adapter
 from interp.hooks import Site, add_vector, capture, plain_hook, recorder
 from interp.models.corpus import build_corpus
 from interp.models.golden import verify_model_dir, verify_pi05
-from interp.models.tiny_pi05 import TinyPI05Config, TinyPI05Policy, load_pi05, pi05_adapter, save_pi05
-from interp.models.train_pi05 import episode_chunks, knowledge_losses, pi05_tokenizer
+from interp.models.tiny_pi05 import (
+    TinyPI05Config, TinyPI05Policy, load_pi05, map_cache_tensors, pi05_adapter, save_pi05,
+)
+from interp.models.train_pi05 import (
+    WeightAverage, episode_chunks, flow_matching_loss, knowledge_losses, pi05_tokenizer, repeated_prefix,
+)
 from vla_steer.errors import ModelError
 
 from .conftest import drop_cache
@@ -156,6 +160,82 @@ def test_the_action_expert_reads_an_insulated_prefix_equal_to_a_prompt_only_pass
     finally:
         policy.zero_grad()
         policy.eval()
+
+
+def test_without_insulation_the_action_loss_trains_the_knowledge_expert_on_the_same_view(policy) -> None:
+    """The ``uninsulated`` diagnostic keeps the bin-token mask (the action expert never reads the answer)
+    and drops only the stop-gradient: same velocity, gradient now in the knowledge expert; and the
+    prefix pass's tensors are untouched by the denoising steps that read them."""
+    prompts = [policy.prompt(TASK, np.zeros(STATE_DIM))]
+    batch = {"pixels": torch.rand(1, 2, 3, 32, 32) * 2 - 1, "prompts": prompts,
+             "first_ids": torch.randint(4, policy.config.vocab_size, (1, 7))}
+    x_t, t, model = torch.randn(1, CHUNK, 7), torch.tensor([0.5]), policy.model
+    policy.train()
+    try:
+        _, insulated = knowledge_losses(policy, batch)
+        _, uninsulated = knowledge_losses(policy, batch, insulate=False)
+        keys = [tensor.clone() for tensor in _cache_tensors(uninsulated.cache)]
+        velocity = model.velocity(uninsulated, x_t, t)
+        torch.testing.assert_close(velocity, model.velocity(insulated, x_t, t), atol=1e-6, rtol=1e-5)
+        after = _cache_tensors(uninsulated.cache)
+        assert len(after) == len(keys) and all(torch.equal(a, b) for a, b in zip(keys, after))
+        policy.zero_grad()
+        velocity.square().sum().backward()
+        assert any(p.grad is not None and p.grad.any() for p in model.paligemma_with_expert.paligemma.parameters())
+    finally:
+        policy.zero_grad()
+        policy.eval()
+
+
+def _cache_tensors(cache) -> list[torch.Tensor]:
+    found: list[torch.Tensor] = []
+    map_cache_tensors(cache, lambda tensor: found.append(tensor) or tensor)
+    return found
+
+
+def test_several_flow_draws_per_prefix_are_the_loss_of_each_row_repeated(policy) -> None:
+    """``flow_samples`` draws (noise, t) K times per prefix by repeating its rows (cache included): the
+    velocity of each copy must be its row's, and the loss the one of a batch whose rows are repeated."""
+    rng = np.random.default_rng(2)
+    prompts = [policy.prompt(task, rng.uniform(-1, 1, STATE_DIM)) for task in (TASK, "turn on the stove quickly")]
+    pixels, model = torch.rand(2, 2, 3, 32, 32) * 2 - 1, policy.model
+    with torch.no_grad():
+        tokens, masks = policy.tokenize(prompts)
+        prefix = model.prefix_pass(*model.embed_prefix(pixels, torch.ones(2, 2, dtype=torch.bool), tokens, masks)[:2])
+        x_t, t = torch.randn(6, CHUNK, 7), torch.rand(6)
+        velocity = model.velocity(repeated_prefix(prefix, 3), x_t, t)
+        for row in range(6):
+            alone = model.prefix_pass(*model.embed_prefix(pixels[row // 3:row // 3 + 1],
+                                                          torch.ones(1, 2, dtype=torch.bool),
+                                                          tokens[row // 3:row // 3 + 1], masks[row // 3:row // 3 + 1])[:2])
+            torch.testing.assert_close(velocity[row:row + 1], model.velocity(alone, x_t[row:row + 1], t[row:row + 1]),
+                                       atol=1e-5, rtol=1e-4)
+        batch = {"chunks": torch.randn(2, CHUNK, 7), "chunk_valid": torch.tensor([[True] * CHUNK, [True, True, False, False]])}
+        repeated = {key: value.repeat_interleave(3, dim=0) for key, value in batch.items()}
+        torch.manual_seed(5)                                           # t is drawn from the global generator
+        drawn = flow_matching_loss(policy, batch, torch.Generator().manual_seed(5), prefix, samples=3)
+        torch.manual_seed(5)
+        expected = flow_matching_loss(policy, repeated, torch.Generator().manual_seed(5), repeated_prefix(prefix, 3))
+    torch.testing.assert_close(drawn, expected, atol=1e-6, rtol=1e-5)
+
+
+def test_the_weight_average_is_the_exponential_moving_average_of_the_steps() -> None:
+    layer = torch.nn.Linear(3, 2)
+    start = [p.detach().numpy().copy() for p in layer.parameters()]
+    average, expected = WeightAverage(layer, 0.9), start
+    for step in range(4):
+        with torch.no_grad():
+            for param in layer.parameters():
+                param.add_(float(step + 1))
+        average.update()
+        expected = [0.9 * e + 0.1 * p.detach().numpy() for e, p in zip(expected, layer.parameters())]
+    average.copy_to_model()
+    for param, value in zip(layer.parameters(), expected):
+        np.testing.assert_allclose(param.detach().numpy(), value, rtol=1e-6)
+    untouched = torch.nn.Linear(3, 2)
+    before = [p.detach().clone() for p in untouched.parameters()]
+    WeightAverage(untouched, 0.0).copy_to_model()                   # decay 0: the last step's weights stay
+    assert all(torch.equal(a, b) for a, b in zip(before, untouched.parameters()))
 
 
 def test_saved_policy_loads_by_its_marker_and_acts_the_same(policy, observation, tmp_path) -> None:
