@@ -178,7 +178,8 @@ def fidelity_probe(spec: FidelitySpec, store: Any) -> Any:
     from sae.metrics import FidelityProbe
 
     frames = islice(demo_frames(spec.demos, stride=spec.stride), spec.frames)
-    return FidelityProbe(load_adapter(spec.model, spec.trust_remote_code), frames, int(store.attrs["layer"]), str(store.attrs["positions"]))
+    return FidelityProbe(load_adapter(spec.model, spec.trust_remote_code), frames, int(store.attrs["layer"]),
+                         str(store.attrs["positions"]))
 
 
 def run_point(name: str, config: Any, sae_dir: Path, store: Any, eval_store: Any, point_dir: Path,

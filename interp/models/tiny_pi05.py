@@ -258,8 +258,8 @@ class TinyPI05Model(nn.Module):
         time = time_features(t, e).to(act.dtype)[:, None].expand_as(act)
         suffix = self.action_time_mlp_out(nn.functional.silu(self.action_time_mlp_in(torch.cat([act, time], -1))))
         mask = torch.cat([prefix.mask, torch.ones(x_t.shape[:2], dtype=prefix.mask.dtype)], dim=1)
-        hidden = self.paligemma_with_expert(inputs_embeds=[None, suffix], attention_mask=mask,
-                                            past_key_values=prefix.cache)
+        hidden = call_forward(self.paligemma_with_expert, inputs_embeds=[None, suffix], attention_mask=mask,
+                              cache=prefix.cache)
         return self.action_out_proj(hidden)
 
     def sample_actions(self, embeds: torch.Tensor, pad: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:

@@ -249,8 +249,8 @@ def knowledge_losses(policy: TinyPI05Policy, batch: dict[str, Any],
 
 def insulated_prefix(prefix: PrefixPass, hidden_positions: torch.Tensor, insulate: bool = True) -> PrefixPass:
     """The prefix as the action expert sees it: its cache detached (knowledge insulation: no gradient
-    from the action expert into the knowledge expert; kept with ``insulate=False``) and the positions ``hidden_positions``
-    ``[B, k]`` (the action-bin tokens, which the action expert must not read) masked out. Prompt
+    from the action expert into the knowledge expert; kept with ``insulate=False``) and the positions
+    ``hidden_positions`` ``[B, k]`` (the action-bin tokens, which the action expert must not read) masked out. Prompt
     positions precede them and attention is causal, so their keys and values are those of a pass
     over the images and the prompt alone."""
     mask = prefix.mask.clone()
@@ -264,6 +264,7 @@ def repeated_prefix(prefix: PrefixPass, times: int) -> PrefixPass:
     """Each row of ``prefix`` repeated ``times`` times in place (row i -> rows i*times .. i*times+times-1)."""
     if times == 1:
         return prefix
+
     def repeat(tensor: torch.Tensor) -> torch.Tensor:
         return tensor.repeat_interleave(times, dim=0)
     return PrefixPass(map_cache_tensors(prefix.cache, repeat), repeat(prefix.mask), repeat(prefix.hidden))
