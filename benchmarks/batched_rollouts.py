@@ -9,6 +9,9 @@ a machine shared with other jobs distorts far less), the time split between the 
 (physics + rendering both cameras), and the identity rate: the share of episodes whose record is
 bitwise the baseline's (the default mode agrees up to float summation order, see
 rollouts.batched). ``--exact B`` adds the exact mode at that B (identity must be 100 %).
+``--one-token-per-pass`` adds the baseline with the tiny VLA's speculative decoding turned off (a
+no-op hook on the decoder; every action is the prefill and six single-token passes, as under any
+steering hook): its ratio is what speculation gains, its identity rate how often it changes a record.
 
 ``--two-cores B`` adds the machine's second core, two ways: the one-episode loop with 2 torch threads
 (what a second core gives the baseline), and two worker processes of 1 thread each, each running a
@@ -17,11 +20,17 @@ the wall clock spans both, from work handed out to the last record back, workers
 up before).
 
 ``--latency`` adds the closed-loop action vs plain forward ratio (issue 16: <= 2.0x), at batch 1
-and at B = 16: one ``predict_actions`` (prefix, prefill, 6 KV-cached steps) against one
-teacher-forced forward of the same prefix + 7 action positions, interleaved medians. ``--compile``
-then measures both again with the decoder's forward compiled by ``torch.compile`` (inductor,
-dynamic shapes; the toolkit itself never compiles), printing the compile time and the ratios
-against the compiled and the eager forward.
+and at B = 16: one ``predict_actions`` (prefix, then the speculative decode of
+``TinyVLA._decode_jacobi``: the prefix and six tokens guessed from the episode's previous action in
+one pass, then short KV-cached passes until every token is settled; a batch decodes one token per
+pass) against one teacher-forced forward of the same prefix + 7
+action positions, and the same action decoded one token per pass (prefill + 6 single-token steps,
+what a hooked decoder gets), interleaved medians over observations taken along closed-loop
+episodes (the passes a speculative action needs depend on them; their mean is printed).
+``--compile`` then measures again with the decoder's forward compiled by ``torch.compile``
+(inductor, dynamic shapes; the toolkit itself never compiles; a replaced forward counts as a hook,
+so that action is the one-token-per-pass decode), printing the compile time and the ratios against
+the compiled and the eager forward.
 
 Envs are built before the timed runs (enough per task for the largest B), so the ratios are
 steady-state throughput; episodes cycle through four tasks. ``--rounds 2`` runs every mode twice,
@@ -29,13 +38,14 @@ in opposite orders (A B C .. C B A), and sums each mode's times, so a load that 
 run biases no mode. Goal: >= 5x at B = 16 on 2 cores.
 
 Run: ``python benchmarks/batched_rollouts.py [--episodes 32] [--max-steps 40] [--batches 1 4 16 32]
-[--threads 1] [--rounds 2] [--exact 16] [--two-cores 16] [--latency [--compile]]``.
+[--threads 1] [--rounds 2] [--exact 16] [--two-cores 16] [--one-token-per-pass] [--latency [--compile]]``.
 """
 from __future__ import annotations
 
 import argparse
 import math
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
 from multiprocessing import get_context
 import statistics
 import sys
@@ -100,6 +110,16 @@ def with_threads(threads: int, run):
         torch.set_num_threads(before)
 
 
+def one_token_per_pass(adapter, run):
+    """``run()`` with a no-op forward hook on the decoder: any hook turns the tiny VLA's speculative
+    decoding off, so every action is the prefill and six single-token passes (what steered runs get)."""
+    handle = adapter.model.language_model.model.register_forward_hook(lambda module, args, output: None)
+    try:
+        return run()
+    finally:
+        handle.remove()
+
+
 _WORKER: dict = {}
 
 
@@ -135,32 +155,70 @@ def env_pool(adapter, max_steps: int, per_task: int) -> EnvPool:
     return pool
 
 
-def latency(adapter, batch: int, repeats: int) -> tuple[float, float]:
-    """(closed-loop action, plain forward) medians in seconds at ``batch`` rows."""
-    model = adapter.model
-    observations, instructions = [], []
+@dataclass
+class Latency:
+    """Medians (seconds) of one closed-loop action (speculative decoding), the same action decoded
+    one token per pass (the loop), and the plain forward; the action's mean decoder passes."""
+
+    act: float
+    loop: float
+    forward: float
+    passes: float
+
+
+def closed_loop_frames(adapter, batch: int, steps: int) -> list[tuple[list, list, torch.Tensor | None]]:
+    """``steps`` batches of ``batch`` rows: row i's observations along its own closed-loop episode
+    (task i mod 4, seed i), with the row's previous action tokens (the speculative decode's guess
+    in a rollout: how many passes it needs depends on both; None at an episode's first step)."""
+    model, rows = adapter.model, []
     for i in range(batch):
         task, style = TASKS[i % len(TASKS)]
-        env = make_env("tabletop", task, style, adapter.image_size, 10)
-        observations.append(env.reset(seed=i)[0])
-        instructions.append(env.instruction)
+        env = make_env("tabletop", task, style, adapter.image_size, steps)
+        adapter.seed_episode(i)
+        obs, frames, previous = env.reset(seed=i)[0], [], []
+        for _ in range(steps):
+            frames.append(obs)
+            action = adapter.act(obs, env.instruction)
+            previous.append(torch.as_tensor(model.action_to_ids(action[None])))
+            obs = env.step(action)[0]
+        rows.append((frames, env.instruction, [None] + previous[:-1]))
         env.close()
+    return [([frames[t] for frames, _, _ in rows], [instruction for _, instruction, _ in rows],
+             None if t == 0 else torch.cat([guesses[t] for _, _, guesses in rows]))
+            for t in range(steps)]
+
+
+def latency(adapter, batch: int, repeats: int, steps: int = 24) -> Latency:
+    """Interleaved medians over ``repeats`` calls cycling through closed-loop frames."""
+    model = adapter.model
+    frames = closed_loop_frames(adapter, batch, steps)
+    passes: list[int] = []
+    decoder_pass = model._decoder_pass
+
+    def counted(*args, **kwargs):        # an instance attribute, not a hook (hooks turn speculation off)
+        passes.append(1)
+        return decoder_pass(*args, **kwargs)
+
+    times: dict[str, list[float]] = {"act": [], "loop": [], "forward": []}
     with torch.inference_mode():
-        images, states = model.prepare_images(observations), model.prepare_states(observations)
-        ids, mask = model.prepare_instructions(instructions)
-        action_ids = torch.as_tensor(model.action_to_ids(model.predict_actions(observations, instructions)))
-        runs = {"act": lambda: model.predict_actions(observations, instructions),
-                "forward": lambda: model.action_logits(images, ids, mask, states, action_ids)}
-        times: dict[str, list[float]] = {name: [] for name in runs}
-        for _ in range(5):
-            for run in runs.values():
-                run()
-        for _ in range(repeats):
+        for repeat in range(repeats + 5):
+            observations, instructions, guess = frames[repeat % steps]
+            images, states = model.prepare_images(observations), model.prepare_states(observations)
+            ids, mask = model.prepare_instructions(instructions)
+            action_ids = torch.as_tensor(model.action_to_ids(model.predict_actions(observations, instructions)))
+            runs = {"act": lambda: model.predict_actions(observations, instructions, guess=guess),
+                    "loop": lambda: model.predict_actions(observations, instructions, speculate=False),
+                    "forward": lambda: model.action_logits(images, ids, mask, states, action_ids)}
             for name, run in runs.items():
                 start = time.perf_counter()
                 run()
-                times[name].append(time.perf_counter() - start)
-    return statistics.median(times["act"]), statistics.median(times["forward"])
+                if repeat >= 5:                               # the first rounds warm up
+                    times[name].append(time.perf_counter() - start)
+            if repeat >= 5:
+                model._decoder_pass = counted
+                model.predict_actions(observations, instructions, guess=guess)
+                del model._decoder_pass
+    return Latency(*(statistics.median(times[name]) for name in ("act", "loop", "forward")), len(passes) / repeats)
 
 
 def main() -> None:
@@ -175,6 +233,8 @@ def main() -> None:
     parser.add_argument("--two-cores", type=int, default=None, metavar="B",
                         help="also the baseline at 2 threads and 2 workers x lockstep B")
     parser.add_argument("--latency", action="store_true", help="closed-loop action vs plain forward ratios")
+    parser.add_argument("--one-token-per-pass", action="store_true",
+                        help="also the baseline with speculative decoding off (a no-op hook on the decoder)")
     parser.add_argument("--compile", action="store_true", help="with --latency: again with the decoder compiled")
     parser.add_argument("--rounds", type=int, default=1, help="passes over the modes, alternating their order")
     parser.add_argument("--repeats", type=int, default=50, help="latency repeats")
@@ -186,6 +246,8 @@ def main() -> None:
     pool = env_pool(adapter, args.max_steps, per_task)
     requests = [EpisodeRequest(args.seed + i, TASKS[i % len(TASKS)], tag=i) for i in range(args.episodes)]
     modes = [("one-episode loop (baseline)", lambda: baseline(adapter, pool, requests))]
+    if args.one_token_per_pass:
+        modes.append(("one-episode loop, 1 token/pass", lambda: one_token_per_pass(adapter, lambda: baseline(adapter, pool, requests))))
     modes += [(f"lockstep B={b}", lambda b=b: lockstep(adapter, pool, requests, b, False)) for b in args.batches]
     if args.exact:
         modes.append((f"lockstep B={args.exact}, exact mode",
@@ -232,26 +294,29 @@ def main() -> None:
     if args.latency:
         eager = {}
         for batch in (1, 16):
-            act, forward = eager[batch] = latency(adapter, batch, args.repeats)
-            print(f"closed-loop action vs plain forward at B={batch}: {act * 1e3:.2f} ms vs {forward * 1e3:.2f} ms "
-                  f"= {act / forward:.2f}x (goal <= 2.0x)")
+            timing = eager[batch] = latency(adapter, batch, args.repeats)
+            print(f"closed-loop action vs plain forward at B={batch}: {timing.act * 1e3:.2f} ms vs "
+                  f"{timing.forward * 1e3:.2f} ms = {timing.act / timing.forward:.2f}x (goal <= 2.0x); "
+                  f"{timing.passes:.2f} decoder passes per action; one token per pass (7 passes): "
+                  f"{timing.loop * 1e3:.2f} ms = {timing.loop / timing.forward:.2f}x")
         if args.compile:
             compiled_latency(adapter, eager, args.repeats)
 
 
-def compiled_latency(adapter, eager: dict[int, tuple[float, float]], repeats: int) -> None:
-    """The latency pair again with the decoder's forward compiled (first calls, i.e. compiling, untimed)."""
+def compiled_latency(adapter, eager: dict[int, Latency], repeats: int) -> None:
+    """The latency pair again with the decoder's forward compiled (first calls, i.e. compiling,
+    untimed). A replaced ``forward`` counts as a hook, so the action decodes one token per pass."""
     decoder = adapter.model.language_model.model
     start = time.perf_counter()
     decoder.forward = torch.compile(decoder.forward, dynamic=True)
     try:
         for batch in (1, 16):
-            act, forward = latency(adapter, batch, repeats)
+            timing = latency(adapter, batch, repeats)
             if batch == 1:
                 print(f"compiled (inductor, dynamic shapes): warm-up and measurement {time.perf_counter() - start:.0f} s")
-            print(f"compiled at B={batch}: action {act * 1e3:.2f} ms vs compiled forward {forward * 1e3:.2f} ms "
-                  f"= {act / forward:.2f}x; vs the eager forward {eager[batch][1] * 1e3:.2f} ms = "
-                  f"{act / eager[batch][1]:.2f}x")
+            print(f"compiled at B={batch}: action {timing.act * 1e3:.2f} ms ({timing.passes:.2f} passes) vs compiled "
+                  f"forward {timing.forward * 1e3:.2f} ms = {timing.act / timing.forward:.2f}x; vs the eager forward "
+                  f"{eager[batch].forward * 1e3:.2f} ms = {timing.act / eager[batch].forward:.2f}x")
     finally:
         del decoder.forward
 

@@ -25,12 +25,15 @@ Rules, for every call of an HF module in the toolkit (decoders, causal LMs, visi
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import inspect
 import sys
 from collections.abc import Mapping
 from functools import lru_cache
 from typing import Any
+
+import torch
 
 from vla_steer.errors import ModelError
 
@@ -147,3 +150,27 @@ def cache_length(cache: Any) -> int:
         return 0 if first is None else int(first[0].shape[-2])
     raise ModelError(f"a KV cache of type {type(cache).__name__} (transformers {transformers_version()}): expected "
                      "a transformers Cache or a tuple of (key, value) pairs per layer")
+
+
+def map_cache_tensors(value: Any, fn: Any = None) -> Any:
+    """A copy of a KV cache (a Cache object of any transformers version, or legacy tuples) with ``fn``
+    applied to each tensor (None: the tensors themselves); the structure is copied shallowly."""
+    if isinstance(value, torch.Tensor):
+        return value if fn is None else fn(value)
+    if isinstance(value, (list, tuple)):
+        return type(value)(map_cache_tensors(v, fn) for v in value)
+    if isinstance(value, dict):
+        return {k: map_cache_tensors(v, fn) for k, v in value.items()}
+    if hasattr(value, "__dict__") and not isinstance(value, type):
+        clone = copy.copy(value)
+        clone.__dict__.update({k: map_cache_tensors(v, fn) for k, v in vars(value).items()})
+        return clone
+    return value
+
+
+def crop_cache(cache: Any, length: int) -> Any:
+    """A copy of a KV cache holding its first ``length`` positions only (either form, any release):
+    the key and value tensors ``[B, heads, T, head_dim]`` are sliced, nothing is changed in place.
+    Releases disagree on ``DynamicCache.crop`` (5.23 takes the number of positions to remove), and
+    4.40's legacy tuples have none."""
+    return map_cache_tensors(cache, lambda tensor: tensor[:, :, :length] if tensor.dim() == 4 else tensor)

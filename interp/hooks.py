@@ -24,6 +24,9 @@ Phases, under KV-cache decoding
     too (their ``forward`` is wrapped while a context is open; a pass inside a pass is one pass):
     in lerobot's pi0.5 / SmolVLA ``select_action`` the prefix pass is the prefill and the k-th
     denoising step of the action expert, which reads the prefix from the cache, decode step k.
+    The tiny VLA decodes its 7 action tokens in fewer passes while nothing is hooked on its decoder
+    (speculative decoding, ``TinyVLA._decode_jacobi``); any hook (these contexts register some)
+    gives it back the passes described here: the prefill, then one single-token step per token.
 
 Positions (which token positions of each pass), in absolute sequence positions
     ``"all"`` / ``"last"``: every / the last position of the pass.

@@ -21,8 +21,12 @@ SUITE_PERTURB_FRACTION = 0.5  # half the suite's episodes carry recovery pushes 
 #: Bumped whenever the scripted experts or their perturbations change what a seed produces, so a
 #: resumed collection never mixes files of two experts. 2: open_drawer's widened grasp region and
 #: handle misses (rollouts.experts.HandleMiss); 3: misses from behind onto the bar, after which
-#: the expert starts over from its approach; files without the field are version 1.
+#: the expert starts over from its approach; 4 (only on request, not the default): knob-cap
+#: landings and missed bowl grasps too (rollouts.experts.KnobMiss, BowlMiss; its drawer files equal
+#: version 3's), which made the tiny pi0.5 worse (benchmarks/RESULTS.md, "Knob and bowl misses").
+#: Files without the field are version 1. Versions 3 and 4 can be collected.
 EXPERT_VERSION = 3
+COLLECTABLE_VERSIONS = (3, 4)
 
 
 @dataclass(frozen=True)
@@ -34,18 +38,21 @@ class CollectJob:
     out: Path
     image_size: int = 128
     perturb_fraction: float = 0.0     # share of episodes with recovery pushes (rollouts.experts.Perturbation)
+    expert_version: int = EXPERT_VERSION
 
     def __post_init__(self) -> None:
         T.parse_style(self.style, self.task)     # unknown task or style fails before any work
         if not 0.0 <= self.perturb_fraction <= 1.0:
             raise ValueError(f"perturb_fraction must be in [0, 1], got {self.perturb_fraction}")
+        if self.expert_version not in COLLECTABLE_VERSIONS:
+            raise ValueError(f"expert_version must be one of {COLLECTABLE_VERSIONS}, got {self.expert_version!r}")
 
     def perturbation_for(self, seed: int):
         """The episode's Perturbation or None; drawn from its seed, so reruns agree."""
-        from rollouts.experts import Perturbation
+        from rollouts.experts import perturbation_for_version
 
         chosen = np.random.default_rng([seed, 13]).random() < self.perturb_fraction
-        return Perturbation() if chosen else None
+        return perturbation_for_version(self.expert_version) if chosen else None
 
     @property
     def instruction(self) -> str:
@@ -54,7 +61,8 @@ class CollectJob:
 
 def suite_jobs(out_dir: Path, episodes: int = SUITE_EPISODES, seed: int = 0,
                image_size: int = SUITE_IMAGE_SIZE,
-               perturb_fraction: float = SUITE_PERTURB_FRACTION) -> list[CollectJob]:
+               perturb_fraction: float = SUITE_PERTURB_FRACTION,
+               expert_version: int = EXPERT_VERSION) -> list[CollectJob]:
     """The default training suite: every task at every speed, bowl tasks also at both heights."""
     jobs = []
     for index, task in enumerate(T.TASKS):
@@ -62,7 +70,8 @@ def suite_jobs(out_dir: Path, episodes: int = SUITE_EPISODES, seed: int = 0,
         for style in styles:
             name = f"{task}_{style or 'default'}.hdf5"
             job_seed = seed + 10_000 * (len(jobs) + 1)   # distinct initial states per file
-            jobs.append(CollectJob(task, style, episodes, job_seed, out_dir / name, image_size, perturb_fraction))
+            jobs.append(CollectJob(task, style, episodes, job_seed, out_dir / name, image_size, perturb_fraction,
+                                   expert_version))
     return jobs
 
 
@@ -133,7 +142,7 @@ def collect(job: CollectJob, progress: Callable[[], object] | None = None,
                            progress=progress, provenance={"seed": job.seed, "style": job.style,
                                                           "only_successes": only_successes,
                                                           "perturb_fraction": job.perturb_fraction,
-                                                          "expert_version": EXPERT_VERSION})
+                                                          "expert_version": job.expert_version})
     finally:
         env.close()
 
@@ -183,7 +192,7 @@ def _recorded(job: CollectJob) -> dict[str, Any] | None:
 def _wanted(job: CollectJob) -> dict[str, Any]:
     return {"episodes": job.episodes, "task": job.task, "style": job.style, "image_size": job.image_size,
             "seed": job.seed, "perturb_fraction": job.perturb_fraction, "only_successes": True,
-            "expert_version": EXPERT_VERSION}
+            "expert_version": job.expert_version}
 
 
 def _check_manifest(out_dir: Path, manifest: dict[str, Any]) -> None:
@@ -208,7 +217,8 @@ def _check_manifest(out_dir: Path, manifest: dict[str, Any]) -> None:
 
 def collect_suite(out_dir: Path, episodes: int = SUITE_EPISODES, seed: int = 0, workers: int = 2,
                   image_size: int = SUITE_IMAGE_SIZE, quiet: bool = False,
-                  perturb_fraction: float = SUITE_PERTURB_FRACTION, overwrite: bool = False) -> SuiteResult:
+                  perturb_fraction: float = SUITE_PERTURB_FRACTION, overwrite: bool = False,
+                  expert_version: int = EXPERT_VERSION) -> SuiteResult:
     """Collect the default suite with a process pool; files already complete are kept (resume).
 
     A file is kept only if it was collected with this run's settings (episodes, image size, seed,
@@ -222,9 +232,9 @@ def collect_suite(out_dir: Path, episodes: int = SUITE_EPISODES, seed: int = 0, 
     from vla_steer.files import RunMismatchError
 
     out_dir = Path(out_dir)
-    jobs = suite_jobs(out_dir, episodes, seed, image_size, perturb_fraction)
+    jobs = suite_jobs(out_dir, episodes, seed, image_size, perturb_fraction, expert_version)
     manifest = {"episodes_per_file": episodes, "seed": seed, "image_size": image_size,
-                "perturb_fraction": perturb_fraction, "expert_version": EXPERT_VERSION,
+                "perturb_fraction": perturb_fraction, "expert_version": expert_version,
                 "files": [{"file": j.out.name, "task": j.task, "style": j.style, "seed": j.seed,
                            "instruction": j.instruction} for j in jobs]}
     if not overwrite:

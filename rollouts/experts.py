@@ -101,8 +101,11 @@ class ScriptedExpert:
 
     def restart(self, phase: str) -> None:
         """Start the plan over from the phase named ``phase`` (after a mistake it cannot fix in place)."""
-        self._index = [p.name for p in self.phases].index(phase)
+        self._index = self.phase_index(phase)
         self._enter_phase()
+
+    def phase_index(self, phase: str) -> int:
+        return [p.name for p in self.phases].index(phase)
 
     # ----- internals -----------------------------------------------------------------------
     def _advance(self) -> None:
@@ -238,6 +241,17 @@ class EpisodeResult:
 PERTURBABLE_PHASES = ("approach", "lower", "lift", "carry")
 
 
+@dataclass
+class MissPlan:
+    """The steps of one acted-out mistake: the points it steers through, the gripper it holds, how
+    many steps it then closes the gripper for where it ended, and whether the expert starts over."""
+
+    points: list[np.ndarray]
+    gripper: float
+    restart: str                  # "never", "if_stuck" or "always"
+    close_steps: int = 0
+
+
 @dataclass(frozen=True)
 class HandleMiss:
     """A policy's typical open_drawer mistakes, acted out before the expert corrects them.
@@ -276,6 +290,59 @@ class HandleMiss:
         distance = rng.uniform(*self.lateral)
         return [handle + np.array([distance * np.cos(angle), distance * np.sin(angle), rng.uniform(*self.below)])], False
 
+    def plan(self, rng: np.random.Generator, expert: ScriptedExpert) -> MissPlan:
+        points, from_behind = self.waypoints(rng, expert.env.site_pos(self.site))
+        return MissPlan(points, HALF_OPEN, "if_stuck" if from_behind else "never")
+
+
+def _random_offset(rng: np.random.Generator, distance: tuple[float, float]) -> np.ndarray:
+    """A horizontal offset of uniform length in ``distance`` at a uniform angle."""
+    angle, length = rng.uniform(0.0, 2.0 * np.pi), rng.uniform(*distance)
+    return np.array([length * np.cos(angle), length * np.sin(angle), 0.0])
+
+
+@dataclass(frozen=True)
+class KnobMiss:
+    """The stove tasks' typical policy mistake: it comes down near the knob's centre instead of
+    beside the lever (where the lever lies depends on the knob's angle, which only the images show)
+    and stalls at ~88 mm with both finger pads on the knob cap, or on the lever (benchmarks/
+    RESULTS.md, "Where its failures stall"). Acted out on entering the lowering phase: down towards
+    a point ``distance`` from the knob's centre at lever height (within ~20 mm the pads land on the
+    cap); the expert then lifts off and starts over from its approach."""
+
+    probability: float = 0.8
+    distance: tuple[float, float] = (0.0, 0.028)
+    max_steps: int = 40
+    phase: str = "lower_beside_lever"
+    restart_phase: str = "approach_knob"
+
+    def plan(self, rng: np.random.Generator, expert: ScriptedExpert) -> MissPlan:
+        centre = expert.env.knob_center()
+        at_lever = np.array([centre[0], centre[1], KNOB_LEVER_Z])
+        return MissPlan([at_lever + _random_offset(rng, self.distance)], CLOSED, "always")
+
+
+@dataclass(frozen=True)
+class BowlMiss:
+    """The bowl tasks' typical policy mistake: the gripper comes down to grasp height ``distance``
+    from the bowl and closes on nothing (a trace showed it re-closing there for most of an episode).
+    Acted out on entering the lowering phase: down beside the bowl, closed for ``close_steps``;
+    the expert then opens, climbs back to its approach point above the bowl and grasps."""
+
+    probability: float = 0.8
+    distance: tuple[float, float] = (0.05, 0.14)
+    close_steps: int = 6
+    max_steps: int = 60
+    phase: str = "lower_to_bowl"
+    restart_phase: str = "approach_bowl"
+
+    def plan(self, rng: np.random.Generator, expert: ScriptedExpert) -> MissPlan:
+        at_grasp = expert.phases[expert.phase_index(self.phase)].target(expert.env)
+        return MissPlan([at_grasp + _random_offset(rng, self.distance)], OPEN, "always", self.close_steps)
+
+
+Miss = HandleMiss | KnobMiss | BowlMiss
+
 
 @dataclass(frozen=True)
 class Perturbation:
@@ -284,14 +351,16 @@ class Perturbation:
     ended up. Behaviour cloning on expert-only paths never sees the off-course states its own
     errors lead to; these bursts put corrective actions from such states into the demos. The
     pushed steps are marked, so training skips them (their actions are not the expert's).
-    ``handle_miss`` adds the open_drawer mistake a policy makes at the handle (:class:`HandleMiss`).
+    ``misses`` act out the mistakes a policy makes where a task needs precision (:class:`HandleMiss`;
+    expert version 4 adds :class:`KnobMiss` and :class:`BowlMiss`); each names the phase it detours,
+    so a task meets at most the one of its own plan.
     """
 
     start_probability: float = 0.05      # per eligible step, when no burst is running
     min_steps: int = 3
     max_steps: int = 8
     max_down: float = 0.3                # cap on the downward share of a push (keeps off the table)
-    handle_miss: HandleMiss | None = HandleMiss()
+    misses: tuple[Miss, ...] = (HandleMiss(),)
 
     def push(self, rng: np.random.Generator, speed: float) -> tuple[np.ndarray, int]:
         direction = rng.normal(size=3)
@@ -299,29 +368,50 @@ class Perturbation:
         direction[2] = max(direction[2], -self.max_down)
         return speed * direction, int(rng.integers(self.min_steps, self.max_steps + 1))
 
+    def miss_for(self, phase: str) -> Miss | None:
+        return next((miss for miss in self.misses if miss.phase == phase), None)
+
+
+def perturbation_for_version(expert_version: int) -> Perturbation:
+    """The suite's perturbation at an expert version that is still reproducible (3 or 4)."""
+    if expert_version == 3:
+        return Perturbation()
+    if expert_version == 4:
+        return Perturbation(misses=(HandleMiss(), KnobMiss(), BowlMiss()))
+    raise ValueError(f"expert_version {expert_version!r} cannot be collected any more: expected 3 or 4")
+
 
 class _MissRun:
-    """The steps of one :class:`HandleMiss`: through its points until the last, stuck or out of steps."""
+    """The steps of one miss: through its points until the last, stuck or out of steps; then its
+    gripper closes there for the plan's ``close_steps``."""
 
-    def __init__(self, miss: HandleMiss, expert: ScriptedExpert, rng: np.random.Generator):
+    def __init__(self, miss: Miss, expert: ScriptedExpert, rng: np.random.Generator):
         self.miss, self.expert = miss, expert
-        self.points, self.from_behind = miss.waypoints(rng, expert.env.site_pos(miss.site))
-        self.steps, self.last, self.stuck = 0, expert.env.eef_pos(), False
+        self.plan = miss.plan(rng, expert)
+        self.steps, self.last, self.stuck, self.closed = 0, expert.env.eef_pos(), False, 0
 
     @property
     def restarts_plan(self) -> bool:
-        return self.from_behind and self.stuck
+        return self.plan.restart == "always" or (self.plan.restart == "if_stuck" and self.stuck)
 
-    def act(self, gripper: float) -> np.ndarray | None:
+    def act(self) -> np.ndarray | None:
         """The next miss action, or None once the miss is over."""
-        position = self.expert.env.eef_pos()
+        if self.closed:
+            return self._close()
+        points, position = self.plan.points, self.expert.env.eef_pos()
         self.stuck = self.steps >= 3 and np.linalg.norm(position - self.last) < 5e-4
-        if len(self.points) > 1 and np.linalg.norm(position - self.points[0]) < 0.004:
-            self.points.pop(0)
-        if self.steps >= self.miss.max_steps or self.stuck or np.linalg.norm(position - self.points[-1]) < 0.004:
-            return None
+        if len(points) > 1 and np.linalg.norm(position - points[0]) < 0.004:
+            points.pop(0)
+        if self.steps >= self.miss.max_steps or self.stuck or np.linalg.norm(position - points[-1]) < 0.004:
+            return self._close()
         self.steps, self.last = self.steps + 1, position
-        return np.concatenate([self.expert.velocity_towards(self.points[0]), np.zeros(3), [gripper]])
+        return np.concatenate([self.expert.velocity_towards(points[0]), np.zeros(3), [self.plan.gripper]])
+
+    def _close(self) -> np.ndarray | None:
+        if self.closed >= self.plan.close_steps:
+            return None
+        self.closed += 1
+        return np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, CLOSED])
 
 
 def run_expert(env: TabletopEnv, seed: int, on_step: Callable | None = None,
@@ -329,21 +419,22 @@ def run_expert(env: TabletopEnv, seed: int, on_step: Callable | None = None,
     """One seeded expert episode; `on_step(obs, action)` is called before every env.step.
 
     With a `perturbation`, bursts of pushes replace the expert's action now and then (their own
-    random stream, so the unperturbed parts of the episode draw the same expert noise), and a
-    :class:`HandleMiss` may detour the lowering onto the handle (the expert waits meanwhile)."""
+    random stream, so the unperturbed parts of the episode draw the same expert noise), and one of
+    its misses may detour the phase it names (the expert waits meanwhile)."""
     obs, _ = env.reset(seed=seed)
     expert = ScriptedExpert(env, np.random.default_rng([seed, 7]))
     push_rng = np.random.default_rng([seed, 11])
     miss_rng = np.random.default_rng([seed, 17])
-    miss = perturbation.handle_miss if perturbation is not None else None
+    decided = perturbation is None                 # one miss decision per episode
     missing: _MissRun | None = None
     actions, positions, pushed, success = [], [env.eef_pos()], [], False
     push, push_left = np.zeros(3), 0
     for _ in range(env.max_steps):
-        if miss is not None and missing is None and expert.phase == miss.phase:
+        miss = None if decided else perturbation.miss_for(expert.phase)
+        if miss is not None:
             missing = _MissRun(miss, expert, miss_rng) if miss_rng.random() < miss.probability else None
-            miss = None                 # one decision per episode
-        action = missing.act(HALF_OPEN) if missing is not None else None
+            decided = True
+        action = missing.act() if missing is not None else None
         if action is None:
             if missing is not None and missing.restarts_plan:
                 expert.restart(missing.miss.restart_phase)

@@ -3,7 +3,8 @@
 A policy is anything with `act(observation, instruction) -> 7-D action` (every adapter of
 `interp.adapters`, the random baseline below, the scripted expert); an optional `reset()` is
 called before each episode, then an optional `seed_episode(seed)` (stochastic policies: the
-lerobot adapters draw their flow noise from it), an optional `bind_env(env, seed)` after the env's
+lerobot adapters draw their flow noise from it; the tiny VLA forgets the last episode's action, its
+decoding guess), an optional `bind_env(env, seed)` after the env's
 reset (for policies that read the simulator), and an optional `image_size` attribute sets the cameras' resolution. Episode i uses seed
 `seed + i`, so two policies evaluated with the same seed start from the same states.
 

@@ -45,19 +45,26 @@ def collect_command(
                                                  "vla_steer_perturbed attribute (default 0; suite 0.5)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="--suite: collect every file again (a resume keeps "
                                                               "only files made with the same settings)."),
+    expert_version: int = typer.Option(3, "--expert-version",
+                                       help="Which mistakes the perturbed episodes act out: 3 (drawer-handle misses; "
+                                            "the shipped tiny VLA's suite) or 4 (also knob-cap landings and missed "
+                                            "bowl grasps)."),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
     """Collect scripted-expert demonstrations in LIBERO's HDF5 schema."""
     from rollouts import collect as C
     from vla_steer.errors import UnknownNameError
 
+    if expert_version not in C.COLLECTABLE_VERSIONS:
+        raise UnknownNameError("expert version", str(expert_version), [str(v) for v in C.COLLECTABLE_VERSIONS])
     if suite is not None:
         if suite != "default":
             raise UnknownNameError("suite", suite, ["default"])
         size = image_size or C.SUITE_IMAGE_SIZE
         eps = C.SUITE_EPISODES if episodes is None else episodes
         fraction = C.SUITE_PERTURB_FRACTION if perturb is None else perturb
-        result = C.collect_suite(out, eps, seed, workers, size, quiet, fraction, overwrite=overwrite)
+        result = C.collect_suite(out, eps, seed, workers, size, quiet, fraction, overwrite=overwrite,
+                                 expert_version=expert_version)
         typer.echo(f"{result.describe()} ({eps} demos each) to {out}/ (manifest: {result.manifest})")
         return
     if task is None:
@@ -67,7 +74,7 @@ def collect_command(
     from tqdm import tqdm
 
     episodes = 50 if episodes is None else episodes
-    job = C.CollectJob(task, style, episodes, seed, out, image_size or 128, perturb or 0.0)
+    job = C.CollectJob(task, style, episodes, seed, out, image_size or 128, perturb or 0.0, expert_version)
     with tqdm(total=episodes, desc=f"collect {task}", unit="ep", disable=quiet) as bar:
         path = C.collect(job, progress=bar.update)
     typer.echo(f"wrote {episodes} demos to {path}")

@@ -32,6 +32,7 @@ class TinyVLAAdapter(VLAAdapter):
         self.model = model
         self.image_size = int(model.config.image_size)   # the runner renders cameras at this size
         self.norm_stats = model.norm_stats
+        self._previous_ids: torch.Tensor | None = None    # the last act's tokens: the next act's guess
 
     # ---- tokens ------------------------------------------------------------------------------
     def action_token_ids(self) -> list[int]:
@@ -67,8 +68,18 @@ class TinyVLAAdapter(VLAAdapter):
     # ---- acting ------------------------------------------------------------------------------
     @torch.no_grad()
     def act(self, observation: Mapping[str, Any], instruction: str) -> np.ndarray:
-        """One prefill over [image][<s> instruction][state], then 7 KV-cached action-token steps."""
-        return self.act_inputs(self.build_inputs(instruction, observation))[0]
+        """One prefill over [image][<s> instruction][state], then 7 KV-cached action-token steps
+        (with no hook on the decoder, the same tokens in fewer passes, guessed from this episode's
+        previous action: :meth:`TinyVLA.decode_action_ids`)."""
+        inputs = self.build_inputs(instruction, observation)
+        ids = self.model.decode_action_ids(inputs.inputs_embeds, inputs.attention_mask, guess=self._previous_ids)
+        self._previous_ids = ids
+        return self.model.ids_to_action(ids.numpy())[0]
+
+    def seed_episode(self, seed: int) -> None:
+        """At every episode's start (``rollouts.runner.begin_episode``): forget the last episode's
+        action, so an episode's guesses, like its tokens, depend on that episode alone."""
+        self._previous_ids = None
 
     def blank_observation(self, level: int) -> dict[str, np.ndarray]:
         from interp.models.tiny_vla import CAMERA_OBS_KEYS, STATE_KEY

@@ -33,7 +33,6 @@ rollouts share one policy.
 """
 from __future__ import annotations
 
-import copy
 import json
 import math
 from collections import deque
@@ -46,7 +45,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from interp.hf_compat import call_forward, output_cache
+from interp.hf_compat import call_forward, map_cache_tensors, output_cache
 from vla_steer.errors import ModelError
 
 CONFIG_FILE = "tiny_pi05.json"
@@ -189,22 +188,6 @@ class PaliGemmaWithExpert(nn.Module):
         return call_forward(self.gemma_expert.model, inputs_embeds=suffix, attention_mask=attention_mask,
                             position_ids=positions[:, -length:], cache=map_cache_tensors(past_key_values),
                             use_cache=True).last_hidden_state
-
-
-def map_cache_tensors(value: Any, fn: Any = None) -> Any:
-    """A copy of a KV cache (a Cache object of any transformers version, or legacy tuples) with ``fn``
-    applied to each tensor (None: the tensors themselves); the structure is copied shallowly."""
-    if isinstance(value, torch.Tensor):
-        return value if fn is None else fn(value)
-    if isinstance(value, (list, tuple)):
-        return type(value)(map_cache_tensors(v, fn) for v in value)
-    if isinstance(value, dict):
-        return {k: map_cache_tensors(v, fn) for k, v in value.items()}
-    if hasattr(value, "__dict__") and not isinstance(value, type):
-        clone = copy.copy(value)
-        clone.__dict__.update({k: map_cache_tensors(v, fn) for k, v in vars(value).items()})
-        return clone
-    return value
 
 
 def time_features(t: torch.Tensor, width: int) -> torch.Tensor:

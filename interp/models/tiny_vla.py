@@ -35,7 +35,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from interp.hf_compat import call_forward, output_cache
+from interp.hf_compat import call_forward, crop_cache, output_cache
 from interp.models.io import MARKER_FILE, read_json, require_files, require_saved, write_marker
 from interp.models.tokenizer import ActionBins, InstructionEncoder, load_tokenizer
 from vla_steer.errors import ModelError
@@ -540,16 +540,29 @@ class TinyVLA(nn.Module):
 
     def _next_action_id(self, hidden: torch.Tensor) -> torch.Tensor:
         """Greedy choice restricted to the action-bin ids; hidden (B, d) -> ids (B, 1)."""
-        logits = self.language_model.lm_head(hidden)[:, self.bins.first_id:]
-        return logits.argmax(dim=-1, keepdim=True) + self.bins.first_id
+        return self._action_ids(hidden[:, None])
+
+    def _action_ids(self, hidden: torch.Tensor) -> torch.Tensor:
+        """Greedy action-bin ids at every position; hidden (B, T, d) -> ids (B, T)."""
+        logits = self.language_model.lm_head(hidden)[..., self.bins.first_id:]
+        return logits.argmax(dim=-1) + self.bins.first_id
 
     @torch.inference_mode()
-    def decode_action_ids(self, embeds: torch.Tensor, mask: torch.Tensor, use_cache: bool = True) -> torch.Tensor:
+    def decode_action_ids(self, embeds: torch.Tensor, mask: torch.Tensor, use_cache: bool = True,
+                          speculate: bool = True, guess: torch.Tensor | None = None) -> torch.Tensor:
         """Greedy decode of ``action_dim`` tokens after a prefix; (B, 7) ids.
 
         With ``use_cache`` one prefill pass then one single-token pass per token (the Llama KV
         cache); without, every step recomputes the whole sequence (the reference for tests).
+        With ``speculate`` (and the cache), a single row whose decoder has no hook on it gets the same
+        greedy tokens from fewer passes (:meth:`_decode_jacobi`; ``guess``, e.g. the episode's previous
+        action tokens ``(1, 7)``, only changes how many). A hooked decoder always gets the
+        passes above, which is what the hooks' phases and positions describe; so does a batch: its
+        rows share every pass, so the slowest row sets the count, and a batch pass costs arithmetic
+        more than overhead (measured slower from B = 4 on, benchmarks/RESULTS.md).
         """
+        if use_cache and speculate and embeds.shape[0] == 1 and not hooked(self.language_model.model):
+            return self._decode_jacobi(embeds, mask, guess)
         positions = self.positions(mask)
         out = self._decoder_pass(embeds, mask, positions, None, use_cache)
         tokens: list[torch.Tensor] = []
@@ -568,6 +581,50 @@ class TinyVLA(nn.Module):
                 out = self._decoder_pass(embeds, mask, positions, None, False)
         return torch.cat(tokens, dim=1)
 
+    def _decode_jacobi(self, embeds: torch.Tensor, mask: torch.Tensor, guess: torch.Tensor | None = None) -> torch.Tensor:
+        """Greedy decoding by Jacobi iteration (speculative decoding that drafts from a guess and
+        from itself): the tokens of :meth:`decode_action_ids`'s loop in 1-7 passes, 2-3 on average
+        in closed loop with the previous action as the guess (benchmarks/RESULTS.md).
+
+        The first pass runs the prefix and the guessed action tokens together; each pass's greedy
+        token at the first unsettled position is right (everything before it is), and every later
+        token whose guess agreed with what the pass chose before it is right too. The next pass
+        drops the cache past the last settled token and re-feeds the pass's own later choices as
+        the new guess. Without a ``guess`` (B, 7) it is standing still. In exact arithmetic the
+        tokens are the loop's whatever the guess; in floats a multi-token pass may sum in another
+        order than single-token ones, which could change a token only where two bins' logits all
+        but tie (identical in every measured run: benchmarks/batched_rollouts.py). Rows of a batch
+        settle together: a pass commits the positions settled in every row.
+        """
+        n = self.config.action_dim
+        batch, prefix = embeds.shape[0], embeds.shape[1]
+        positions = self.positions(mask)
+        after = positions[:, -1:] + 1
+        guess = self._zero_motion_ids(batch) if guess is None else guess[:, :n - 1]   # positions 0 .. n-2
+        out = self._decoder_pass(torch.cat([embeds, self.embed_tokens(guess)], dim=1),
+                                 torch.cat([mask, torch.ones_like(guess)], dim=1),
+                                 torch.cat([positions, after + torch.arange(n - 1)], dim=1), None, True)
+        chosen = self._action_ids(out.last_hidden_state[:, prefix - 1:])     # positions 0 .. n-1
+        settled = chosen.new_empty((batch, 0))
+        while True:
+            agree = int((chosen[:, :-1] == guess).all(dim=0).long().cumprod(dim=0).sum())
+            settled = torch.cat([settled, chosen[:, :agree + 1]], dim=1)
+            done = settled.shape[1]
+            if done >= n:
+                return settled[:, :n]
+            guess = chosen[:, agree + 1:-1]                        # positions done .. n-2
+            feed = torch.cat([settled[:, -1:], guess], dim=1)      # from position done - 1
+            out = self._decoder_pass(self.embed_tokens(feed),
+                                     torch.cat([mask, torch.ones(batch, done + guess.shape[1], dtype=mask.dtype)], 1),
+                                     after + (done - 1) + torch.arange(feed.shape[1]),
+                                     crop_cache(output_cache(out), prefix + done - 1), True)
+            chosen = self._action_ids(out.last_hidden_state)       # positions done .. n-1
+
+    def _zero_motion_ids(self, batch: int) -> torch.Tensor:
+        """The action tokens of standing still (all but the last dimension), as the Jacobi guess."""
+        still = self.action_to_ids(np.zeros((1, self.config.action_dim)))[:, :-1]
+        return torch.as_tensor(still, dtype=torch.long).expand(batch, -1)
+
     def _decoder_pass(self, embeds: torch.Tensor, mask: torch.Tensor, positions: torch.Tensor,
                       cache: Any, use_cache: bool) -> Any:
         """One pass through ``LlamaModel.forward``; its output (``last_hidden_state`` and the cache).
@@ -584,10 +641,10 @@ class TinyVLA(nn.Module):
 
     @torch.inference_mode()
     def predict_actions(self, observations: Sequence[Mapping[str, Any]], instructions: Sequence[str],
-                        use_cache: bool = True) -> np.ndarray:
+                        use_cache: bool = True, speculate: bool = True, guess: torch.Tensor | None = None) -> np.ndarray:
         """Batched: one raw 7-D action per (observation, instruction); (B, 7) float64."""
         embeds, mask, _, _ = self._prefix_for(observations, instructions)
-        ids = self.decode_action_ids(embeds, mask, use_cache=use_cache)
+        ids = self.decode_action_ids(embeds, mask, use_cache=use_cache, speculate=speculate, guess=guess)
         return self.ids_to_action(ids.numpy())
 
     def predict_action(self, observation: Mapping[str, Any], instruction: str) -> np.ndarray:
@@ -646,6 +703,16 @@ class TinyVLA(nn.Module):
 
             verify_policy(model, directory)
         return model.eval()
+
+
+def hooked(module: nn.Module) -> bool:
+    """Whether any forward hook (or a wrapped ``forward``: :mod:`interp.hooks`' pass tracker) is on
+    ``module`` or below it, or a global module hook is registered."""
+    from torch.nn.modules import module as torch_module
+
+    if torch_module._global_forward_hooks or torch_module._global_forward_pre_hooks:
+        return True
+    return any(m._forward_hooks or m._forward_pre_hooks or "forward" in vars(m) for m in module.modules())
 
 
 def _check_vocab(directory: Path, config_vocab: int, tokenizer_vocab: int, bins: ActionBins) -> None:

@@ -15,7 +15,7 @@ from torch import nn
 
 from interp import hf_compat
 from interp.hf_compat import (
-    cache_argument, cache_length, call_forward, forward_kwargs, output_cache, passed_cache,
+    cache_argument, cache_length, call_forward, crop_cache, forward_kwargs, output_cache, passed_cache,
 )
 from vla_steer.errors import ModelError
 
@@ -104,6 +104,21 @@ def test_installed_llama_decodes_from_the_cache_it_returned(llama):
     torch.testing.assert_close(step.last_hidden_state[:, -1], full.last_hidden_state[:, -1], atol=1e-5, rtol=1e-5)
     without_context = call_forward(decoder, input_ids=torch.tensor([[7]]), use_cache=False).last_hidden_state
     assert not torch.allclose(without_context[:, -1], full.last_hidden_state[:, -1], atol=1e-3)   # context mattered
+
+
+def test_a_cropped_cache_continues_as_the_shorter_prefix_does_and_the_original_is_untouched(llama):
+    """crop_cache on the installed release's cache: a 5-token cache cut to 3, then token 7, gives
+    the hidden state of a full forward over the first 3 tokens and 7; the 5-token cache still holds 5."""
+    decoder = llama.model
+    with torch.no_grad():
+        long = output_cache(call_forward(decoder, input_ids=torch.tensor([[1, 5, 9, 4, 2]]), cache=None, use_cache=True))
+        cropped = crop_cache(long, 3)
+        assert cache_length(cropped) == 3 and cache_length(long) == 5
+        step = call_forward(decoder, input_ids=torch.tensor([[7]]), position_ids=torch.tensor([[3]]),
+                            cache=cropped, use_cache=True)
+        full = call_forward(decoder, input_ids=torch.tensor([[1, 5, 9, 7]]), use_cache=False)
+    torch.testing.assert_close(step.last_hidden_state[:, -1], full.last_hidden_state[:, -1], atol=1e-5, rtol=1e-5)
+    assert cache_length(long) == 5
 
 
 def test_cache_length_reads_a_cache_object_and_legacy_tuples():

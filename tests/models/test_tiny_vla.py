@@ -63,9 +63,73 @@ def test_kv_cache_decode_equals_full_recompute(small_vla):
     for seed in range(4):
         obs = fake_obs(seed)
         embeds, mask, _, _ = small_vla._prefix_for([obs], [INSTR])
-        cached = small_vla.decode_action_ids(embeds, mask, use_cache=True)[0].tolist()
-        assert cached == _full_recompute_decode(small_vla, obs, INSTR)
+        expected = _full_recompute_decode(small_vla, obs, INSTR)
+        for speculate in (False, True):
+            cached = small_vla.decode_action_ids(embeds, mask, use_cache=True, speculate=speculate)[0].tolist()
+            assert cached == expected
         assert all(small_vla.bins.is_action_id(t) for t in cached)
+
+
+def _count_passes(model, monkeypatch) -> list[int]:
+    """The length of every decoder pass the model makes from now on (not a hook: hooks turn
+    speculation off)."""
+    lengths: list[int] = []
+    original = model._decoder_pass
+
+    def counted(embeds, *args, **kwargs):
+        lengths.append(embeds.shape[1])
+        return original(embeds, *args, **kwargs)
+
+    monkeypatch.setattr(model, "_decoder_pass", counted)
+    return lengths
+
+
+def test_jacobi_decode_gives_the_loops_tokens_in_fewer_passes_and_steps_aside_for_hooks(monkeypatch):
+    """On the shipped policy along a closed-loop episode: speculative decoding picks the tokens of
+    the one-token-per-pass loop (here bitwise) in fewer passes (the first runs the prefix and
+    six guessed tokens); batched rows with padding too (a batch itself decodes one token per pass).
+    With a hook on the decoder, the passes are the loop's seven (prefill, six single-token steps),
+    which is what hook phases describe."""
+    from interp.adapters.tiny_vla import TinyVLAAdapter
+    from interp.hooks import Site, capture
+    from interp.models import checkpoint_path
+    from rollouts.env import TabletopEnv
+
+    model = TinyVLA.from_pretrained(checkpoint_path())
+    adapter = TinyVLAAdapter(model)
+    env = TabletopEnv("open_drawer", image_size=model.config.image_size)
+    adapter.seed_episode(3)
+    obs, _ = env.reset(seed=3)
+    passes = _count_passes(model, monkeypatch)
+    frames, guessed, unguessed = [], [], []
+    for _ in range(12):
+        embeds, mask, _, _ = model._prefix_for([obs], [env.instruction])
+        loop = model.decode_action_ids(embeds, mask, speculate=False)
+        del passes[:]
+        assert torch.equal(model.decode_action_ids(embeds, mask), loop)        # guess: standing still
+        unguessed.append(len(passes))
+        del passes[:]
+        action = adapter.act(obs, env.instruction)                             # guess: its previous action
+        np.testing.assert_array_equal(action, model.ids_to_action(loop.numpy())[0])
+        assert passes[0] == embeds.shape[1] + 6 and len(passes) <= 7
+        guessed.append(len(passes))
+        frames.append(obs)
+        obs, *_ = env.step(action)
+    env.close()
+    assert np.mean(guessed) <= 3.0 and np.mean(unguessed) < 7, (guessed, unguessed)
+    instructions = [env.instruction, "turn off the stove quickly", "put the bowl on the plate"] * 4
+    embeds, mask, _, _ = model._prefix_for(frames, instructions)       # rows of different lengths: padding
+    assert not bool(mask.all())
+    del passes[:]
+    batched = model.decode_action_ids(embeds, mask)
+    assert len(passes) == 7, "a batch decodes one token per pass"
+    assert torch.equal(model._decode_jacobi(embeds, mask), batched)     # the Jacobi decoder handles batches too
+
+    del passes[:]
+    with capture(adapter, [Site("resid", 1)], positions="last", phase="every_step") as cap:
+        hooked_action = adapter.act(frames[-1], env.instruction)
+    assert len(passes) == 7 and [r.info.step for r in cap.records] == list(range(7))
+    np.testing.assert_array_equal(hooked_action, adapter.act(frames[-1], env.instruction))
 
 
 def test_batched_prediction_with_padding_equals_one_by_one(small_vla):

@@ -88,6 +88,7 @@ def test_replaying_actions_from_init_state_reproduces_the_episode(collected):
     (["--task", "open_drawer", "--style", "fast"], "unknown style 'fast'"),
     (["--task", "open_drawer", "--style", "high"], "unknown style for task 'open_drawer' 'high'"),
     (["--suite", "huge"], "unknown suite 'huge'"),
+    (["--suite", "default", "--expert-version", "2"], "unknown expert version '2'"),
 ])
 def test_bad_names_exit_2_with_the_valid_names(tmp_path, args, expected):
     proc = run_cli("collect", *args, "--out", str(tmp_path / "x.hdf5"), check=False)

@@ -219,7 +219,7 @@ def test_a_run_another_process_is_writing_is_refused_before_anything_is_touched(
 SUITE = ("collect", "--suite", "default", "--episodes", "1", "--image-size", "16", "--workers", "2", "--quiet")
 
 
-def test_collect_suite_resume_checks_settings_not_just_counts(tmp_path, capsys, monkeypatch):
+def test_collect_suite_resume_checks_settings_not_just_counts(tmp_path, capsys):
     out = tmp_path / "demos"
     code, first, _ = cli(capsys, *SUITE, "--out", out)
     assert code == 0 and "0 files already complete, wrote 27" in first
@@ -237,10 +237,10 @@ def test_collect_suite_resume_checks_settings_not_just_counts(tmp_path, capsys, 
     assert code == 2 and ".hdf5: collected with image_size 16, this run asks for 32" in err
     code, _, err = cli(capsys, *SUITE, "--perturb", "0.2", "--out", out)
     assert code == 2 and "collected with perturb_fraction 0.5, this run asks for 0.2" in err
-    from rollouts import collect as C                                 # files of an older scripted expert
-    monkeypatch.setattr(C, "EXPERT_VERSION", C.EXPERT_VERSION + 1)
-    code, _, err = cli(capsys, *SUITE, "--out", out)
-    assert code == 2 and f"collected with expert_version {C.EXPERT_VERSION - 1}, this run asks for" in err
+    from rollouts import collect as C                                 # files of another scripted expert
+    assert C.EXPERT_VERSION == 3                                      # the command line's default
+    code, _, err = cli(capsys, *SUITE, "--expert-version", "4", "--out", out)
+    assert code == 2 and "collected with expert_version 3, this run asks for 4" in err
     assert {p: p.stat().st_mtime_ns for p in out.glob("*.hdf5")} == stamps      # nothing was rewritten
 
 
