@@ -36,9 +36,7 @@ def pi05_scene_errors(policy, data: ChunkFrames, frames: int, batch: int = 64) -
             tokens, masks = right_padded([policy.tokenizer(p)["input_ids"] for p in sample["prompts"]])
             images = torch.ones(sample["pixels"].shape[:2], dtype=torch.bool)
             embeds, pad, _ = model.embed_prefix(sample["pixels"], images, tokens, masks)
-            hidden = model.prefix_pass(embeds, pad).hidden
-            n_image = embeds.shape[1] - tokens.shape[1]
-            estimate = model.scene_head(hidden[:, :n_image].mean(1))
+            estimate = model.scene_estimate(model.prefix_pass(embeds, pad).hidden, embeds.shape[1] - tokens.shape[1])
             errors.append(((estimate - sample["scene"]) * spread).numpy())
     return np.concatenate(errors)
 

@@ -8,7 +8,7 @@ waypoint jitter keep demonstrations from being identical.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Literal
 
 import numpy as np
 
@@ -248,7 +248,7 @@ class MissPlan:
 
     points: list[np.ndarray]
     gripper: float
-    restart: str                  # "never", "if_stuck" or "always"
+    restart: Literal["never", "if_stuck", "always"]
     close_steps: int = 0
 
 

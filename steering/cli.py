@@ -45,16 +45,17 @@ def collect_command(
                                                  "vla_steer_perturbed attribute (default 0; suite 0.5)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="--suite: collect every file again (a resume keeps "
                                                               "only files made with the same settings)."),
-    expert_version: int = typer.Option(3, "--expert-version",
-                                       help="Which mistakes the perturbed episodes act out: 3 (drawer-handle misses; "
-                                            "the shipped tiny VLA's suite) or 4 (also knob-cap landings and missed "
-                                            "bowl grasps)."),
+    expert_version: Optional[int] = typer.Option(None, "--expert-version",
+                                                 help="Which mistakes the perturbed episodes act out: 3 (the default: "
+                                                      "drawer-handle misses, the shipped tiny VLA's suite) or 4 (also "
+                                                      "knob-cap landings and missed bowl grasps)."),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
     """Collect scripted-expert demonstrations in LIBERO's HDF5 schema."""
     from rollouts import collect as C
     from vla_steer.errors import UnknownNameError
 
+    expert_version = C.EXPERT_VERSION if expert_version is None else expert_version
     if expert_version not in C.COLLECTABLE_VERSIONS:
         raise UnknownNameError("expert version", str(expert_version), [str(v) for v in C.COLLECTABLE_VERSIONS])
     if suite is not None:

@@ -230,6 +230,11 @@ class TinyPI05Model(nn.Module):
         pad = torch.cat([image_mask, masks.bool()], dim=1)
         return embeds, pad, torch.zeros_like(pad)
 
+    def scene_estimate(self, hidden: torch.Tensor, n_image: int) -> torch.Tensor:
+        """The scene head's object state ``[B, scene_dim]`` (standardised units) from a prefix pass's
+        output ``[B, P, width]`` whose first ``n_image`` positions are image tokens (their mean)."""
+        return self.scene_head(hidden[:, :n_image].mean(1))
+
     def prefix_pass(self, embeds: torch.Tensor, pad: torch.Tensor) -> PrefixPass:
         out = self.paligemma_with_expert(inputs_embeds=[embeds, None], attention_mask=pad.long())
         return PrefixPass(output_cache(out), pad.long(), out.last_hidden_state)

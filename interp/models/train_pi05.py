@@ -243,7 +243,7 @@ def knowledge_losses(policy: TinyPI05Policy, batch: dict[str, Any],
     logits = policy.model.paligemma_with_expert.paligemma.lm_head(picked)
     losses = {"tokens": F.cross_entropy(logits.reshape(-1, logits.shape[-1]), batch["first_ids"].reshape(-1))}
     if model.scene_head is not None and "scene" in batch:
-        losses["scene"] = F.mse_loss(model.scene_head(hidden[:, :n_image].mean(1)), batch["scene"])
+        losses["scene"] = F.mse_loss(model.scene_estimate(hidden, n_image), batch["scene"])
     return losses, insulated_prefix(prefix, ends[:, None] + torch.arange(7)[None], insulate)
 
 
