@@ -29,6 +29,7 @@ import numpy as np
 
 from vla_steer.errors import DatasetError
 from vla_steer.files import atomic_path, toolkit_version
+from vla_steer.interrupts import raise_if_interrupted
 
 # --- schema constants: the exact LIBERO key sets ------------------------------------------------
 LIBERO_DATA_ATTRS: tuple[str, ...] = ("problem_info", "env_args", "bddl_file_content", "num_demos", "total")
@@ -200,6 +201,7 @@ def write_demos(
                 seeds.append(int(rec.seed))
                 if progress is not None:
                     progress()
+                raise_if_interrupted()
             if not seeds:
                 raise _error(path, "data", None, "expected at least one episode, the iterable yielded none")
             version = toolkit_version()

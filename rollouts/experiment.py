@@ -18,6 +18,7 @@ from rollouts import tasks as T
 from rollouts.runner import episode_log, read_episodes
 from vla_steer.errors import VlaSteerError
 from vla_steer.files import run_lock
+from vla_steer.interrupts import raise_if_interrupted
 
 SPEC_KEYS = {"model", "env", "tasks", "styles", "episodes", "seed", "max_steps", "conditions", "gifs",
              "image_size", "name", "base_dir"}
@@ -440,6 +441,7 @@ def run_experiment(spec: ExperimentSpec, out_dir: Path | str, workers: int = 1, 
                     _save_gif(out_dir, record)
                     log.append(record)
                     bar.update(1)
+                    raise_if_interrupted()
         finally:
             bar.close()
             _close_worker()             # workers=1 ran in this process: close its envs' renderers

@@ -264,7 +264,9 @@ def entanglement_command(
 def train_pi05_command(
     demos: Path = typer.Option(..., "--demos", help="Directory of LIBERO-format demo files (vla-steer collect --suite)."),
     out: Path = typer.Option(..., "--out", help="Model directory (the base LM goes to OUT/base_lm)."),
-    preset: str = typer.Option("default", "--preset", help="default or micro."),
+    preset: str = typer.Option("default", "--preset", help="default, perceive / perceive-keypoints (a scene "
+                                                            "estimate in the prompt's state), short, uninsulated "
+                                                            "or micro."),
     seed: int = typer.Option(0, "--seed"),
     steps: Optional[int] = typer.Option(None, "--steps", min=1, help="Override the preset's policy training steps."),
     quiet: bool = typer.Option(False, "--quiet"),
@@ -1270,8 +1272,11 @@ def main(argv: Optional[list[str]] = None) -> None:
     Typer handles usage errors itself (exit 2) and Ctrl-C ("Aborted!", exit 1); our own errors
     propagate out of it and are reported here.
     """
+    from vla_steer.interrupts import latched_interrupts
+
     try:
-        app(args=argv)
+        with latched_interrupts():   # a Ctrl-C swallowed inside native code still stops the long loops
+            app(args=argv)
     except VlaSteerError as err:
         message = "; ".join(line.strip() for line in str(err).splitlines() if line.strip())   # one line
         typer.echo(f"error: {message}", err=True)

@@ -24,6 +24,12 @@ losses, next-token prediction of the first action's 7 bin tokens after ``Action:
 actions pi0.5 co-trains with) and a scene-state regression from its image tokens (privileged
 supervision at training time only, as the tiny VLA's perception head).
 
+With ``scene_in_state`` (the ``perceive`` preset; not pi0.5's) a perception path runs first: the
+tiny VLA's ``SceneHead`` over the image tokens and the robot state estimates the scene's object
+state, and the prompt's ``State:`` bins carry it after the robot's, as the tiny VLA feeds its estimate
+into its state token. ``observation`` makes that state, so the adapter, the prompt and its
+``state`` positions need nothing else.
+
 Differences from lerobot's PI05 that do not change the module layout: causal attention inside
 the prefix and the chunk (lerobot: bidirectional prefix, bidirectional chunk), the flow-matching
 time enters by an MLP over [action, time] features (pi0's), not adaRMS; any widths (lerobot's
@@ -53,6 +59,11 @@ WEIGHTS_FILE = "model.safetensors"
 NORM_FILE = "norm_stats.json"
 CAMERA_OBS_KEYS = {"agentview": "agentview_image", "eye_in_hand": "robot0_eye_in_hand_image"}
 STATE_KEY = "robot_states"
+#: What the perception path reads (TinyPI05Config.perception); the keypoint encoders' tokens per camera
+PERCEPTIONS = ("image_tokens", "keypoints")
+KEYPOINTS_PER_CAMERA, KEYPOINT_PATCH, KEYPOINT_CHANNELS = (12, 6), 4, (32, 64)   # the shipped tiny VLA's
+#: Standardised scene units mapped onto the state bins' [-1, 1]: +-3 standard deviations (256 bins, ~0.02 each)
+SCENE_SPAN = 3.0
 
 
 @dataclass
@@ -76,6 +87,12 @@ class TinyPI05Config:
     cameras: tuple[str, ...] = ("agentview", "eye_in_hand")
     state_dim: int = 9
     scene_dim: int = 0
+    # The perception path (not pi0.5's): the scene's object state estimated from the cameras and the robot
+    # state, carried by the prompt's state after the robot's (see perceive). perception: what it reads,
+    # "image_tokens" (the vision tower's, shared with the prefix) or "keypoints" (encoders of its own,
+    # the tiny VLA's spatial-softmax keypoints at patch 4)
+    scene_in_state: bool = False
+    perception: str = "image_tokens"
     action_dim: int = 7
     chunk: int = 8
     denoise_steps: int = 5
@@ -87,6 +104,15 @@ class TinyPI05Config:
             raise ModelError(f"{CONFIG_FILE}: n_action_steps {self.n_action_steps}; expected 1..chunk ({self.chunk})")
         if not self.noise_scale >= 0:
             raise ModelError(f"{CONFIG_FILE}: noise_scale {self.noise_scale}; expected >= 0")
+        if self.scene_in_state and not self.scene_dim:
+            raise ModelError(f"{CONFIG_FILE}: scene_in_state needs scene_dim > 0 (the object state it estimates)")
+        if self.perception not in PERCEPTIONS:
+            raise ModelError(f"{CONFIG_FILE}: perception {self.perception!r}; expected one of {list(PERCEPTIONS)}")
+
+    @property
+    def image_tokens(self) -> int:
+        """Image tokens of the prefix: one per patch of every camera."""
+        return len(self.cameras) * (self.image_size // self.patch_size) ** 2
 
     def gemma(self, expert: bool = False) -> Any:
         from transformers import GemmaConfig
@@ -190,6 +216,27 @@ class PaliGemmaWithExpert(nn.Module):
                             use_cache=True).last_hidden_state
 
 
+class KeypointPerception(nn.Module):
+    """The perception path's own eyes: per camera the tiny VLA's ``KeypointEncoder`` (spatial-softmax
+    keypoints, whose tokens carry image coordinates), then its ``SceneHead`` over them and the state."""
+
+    def __init__(self, config: TinyPI05Config):
+        super().__init__()
+        from interp.models.tiny_vla import KeypointEncoder, SceneHead
+
+        if len(config.cameras) != len(KEYPOINTS_PER_CAMERA):
+            raise ModelError(f"{CONFIG_FILE}: keypoint perception is sized for {len(KEYPOINTS_PER_CAMERA)} cameras, "
+                             f"cameras are {list(config.cameras)}")
+        self.encoders = nn.ModuleList(KeypointEncoder(config.image_size, KEYPOINT_PATCH, n, KEYPOINT_CHANNELS,
+                                                      config.width) for n in KEYPOINTS_PER_CAMERA)
+        self.head = SceneHead(sum(KEYPOINTS_PER_CAMERA), config.width, config.state_dim, config.scene_dim)
+
+    def forward(self, images: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
+        unit = (images + 1.0) / 2.0                                   # the encoders read [0, 1]
+        tokens = torch.cat([encoder(unit[:, i]) for i, encoder in enumerate(self.encoders)], dim=1)
+        return self.head(tokens, states)
+
+
 def time_features(t: torch.Tensor, width: int) -> torch.Tensor:
     """Sinusoidal features of the flow-matching time ``t`` ``[B]`` -> ``[B, width]`` (periods 4e-3..4)."""
     half = width // 2
@@ -211,6 +258,12 @@ class TinyPI05Model(nn.Module):
         self.action_time_mlp_out = nn.Linear(e, e)
         self.action_out_proj = nn.Linear(e, config.action_dim)
         self.scene_head = nn.Linear(config.width, config.scene_dim) if config.scene_dim else None
+        self.scene_encoder = None
+        if config.scene_in_state:
+            from interp.models.tiny_vla import SceneHead
+
+            self.scene_encoder = (KeypointPerception(config) if config.perception == "keypoints" else
+                                  SceneHead(config.image_tokens, config.width, config.state_dim, config.scene_dim))
 
     @property
     def language_model(self) -> nn.Module:
@@ -220,15 +273,28 @@ class TinyPI05Model(nn.Module):
                      masks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """lerobot's signature: images ``[B, n_cam, 3, H, W]``, img_masks ``[B, n_cam]``, tokens and
         masks ``[B, L]`` -> (embeddings ``[B, P, width]``, pad mask ``[B, P]``, attention-type mask)."""
-        pg = self.paligemma_with_expert.paligemma.model
-        batch, cams = images.shape[:2]
-        image = pg.get_image_features(images.flatten(0, 1)).unflatten(0, (batch, cams)).flatten(1, 2)
+        cams = images.shape[1]
+        image = self.image_tokens(images)
         per_cam = image.shape[1] // cams
         image_mask = img_masks.bool().repeat_interleave(per_cam, dim=1)
         text = self.language_model.embed_tokens(tokens)
         embeds = torch.cat([image, text], dim=1)
         pad = torch.cat([image_mask, masks.bool()], dim=1)
         return embeds, pad, torch.zeros_like(pad)
+
+    def image_tokens(self, images: torch.Tensor) -> torch.Tensor:
+        """Cameras ``[B, n_cam, 3, H, W]`` -> their image tokens ``[B, n_cam * patches, width]``, camera by camera."""
+        pg = self.paligemma_with_expert.paligemma.model
+        return pg.get_image_features(images.flatten(0, 1)).unflatten(0, images.shape[:2]).flatten(1, 2)
+
+    def perceive(self, images: torch.Tensor, states: torch.Tensor) -> torch.Tensor:
+        """The perception path's object state ``[B, scene_dim]`` (standardised units) from the cameras
+        ``[B, n_cam, 3, H, W]`` and the normalised robot state ``[B, state_dim]``: the tiny VLA's
+        ``SceneHead`` over the image tokens the prefix embeds (the vision tower runs for both) or over
+        keypoint tokens of its own (``perception``)."""
+        if isinstance(self.scene_encoder, KeypointPerception):
+            return self.scene_encoder(images, states)
+        return self.scene_encoder(self.image_tokens(images), states)
 
     def scene_estimate(self, hidden: torch.Tensor, n_image: int) -> torch.Tensor:
         """The scene head's object state ``[B, scene_dim]`` (standardised units) from a prefix pass's
@@ -285,7 +351,16 @@ class TinyPI05Policy(nn.Module):
 
         frames = np.stack([np.ascontiguousarray(env_obs[CAMERA_OBS_KEYS[c]]) for c in self.config.cameras])
         pixels = images_to_tensor(frames, self.config.image_size) * 2.0 - 1.0      # area-resized when needed
-        return {"pixel_values": pixels, "state": self.normalize_state(env_obs[STATE_KEY])}
+        state = self.normalize_state(env_obs[STATE_KEY])
+        if self.model.scene_encoder is not None:
+            state = np.concatenate([state, self.perceived_scene(pixels[None], state[None])[0]])
+        return {"pixel_values": pixels, "state": state}
+
+    @torch.no_grad()
+    def perceived_scene(self, pixels: torch.Tensor, states: np.ndarray) -> np.ndarray:
+        """The perception path's estimate ``[B, scene_dim]`` in the state's [-1, 1] (``SCENE_SPAN``), for the prompt."""
+        estimate = self.model.perceive(pixels.float(), torch.as_tensor(np.asarray(states), dtype=torch.float32))
+        return scene_to_state(estimate).numpy().astype(np.float64)
 
     def prompt(self, instruction: str, state: np.ndarray) -> str:
         from interp.adapters.lerobot import pi05_prompt
@@ -345,6 +420,11 @@ class TinyPI05Policy(nn.Module):
     def _noise_generator(self) -> torch.Generator:
         # Seeded per call from torch's global stream, so a caller's torch.manual_seed fixes the noise.
         return torch.Generator().manual_seed(int(torch.randint(0, 2**62, (1,)).item()))
+
+
+def scene_to_state(estimate: torch.Tensor) -> torch.Tensor:
+    """Standardised scene units -> the [-1, 1] the prompt's state bins cover (``SCENE_SPAN``, clipped)."""
+    return (estimate / SCENE_SPAN).clamp(-1.0, 1.0)
 
 
 def right_padded(rows: Sequence[Sequence[int]]) -> tuple[torch.Tensor, torch.Tensor]:

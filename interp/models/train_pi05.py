@@ -21,7 +21,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from interp.models.corpus import build_corpus
-from interp.models.tiny_pi05 import PrefixPass, TinyPI05Config, TinyPI05Policy, map_cache_tensors, right_padded
+from interp.models.tiny_pi05 import (
+    PrefixPass, TinyPI05Config, TinyPI05Policy, map_cache_tensors, right_padded, scene_to_state,
+)
 from interp.models.tokenizer import ActionBins, train_tokenizer
 from interp.models.train import (
     CAMERA_DEMO_KEYS, Preset, SceneReader, TextBlocks, _lr_lambda, _make_optimizer, _progress, _scene_names,
@@ -61,6 +63,11 @@ class PI05Preset:
     # knowledge insulation (pi0.5): no gradient from the action expert into the knowledge expert;
     # False is a diagnostic (is insulation what limits it?), not pi0.5's training
     insulate: bool = True
+    # the perception path (TinyPI05Config.scene_in_state / perception): a scene estimate read from the
+    # cameras and the robot state goes into the prompt's state bins, as the tiny VLA feeds its estimate
+    # into its state token; trained by its own scene regression (weight scene_weight)
+    scene_in_state: bool = False
+    perception: str = "image_tokens"
     # scene_weight: the scene regression, the knowledge expert's only supervision of where things are
     # (the action expert's gradient does not reach it: knowledge insulation)
     schedule: Preset = field(default_factory=lambda: Preset("pi05", scene_weight=4.0))
@@ -68,7 +75,9 @@ class PI05Preset:
     def config(self, vocab_size: int, image_size: int, scene_dim: int) -> TinyPI05Config:
         return TinyPI05Config(vocab_size=vocab_size, width=self.width, depth=self.depth, ffn=self.ffn,
                               expert_width=self.expert_width, expert_ffn=self.expert_ffn, image_size=image_size,
-                              scene_dim=scene_dim, chunk=self.chunk, denoise_steps=self.denoise_steps,
+                              scene_dim=scene_dim, scene_in_state=self.scene_in_state and scene_dim > 0,
+                              perception=self.perception,
+                              chunk=self.chunk, denoise_steps=self.denoise_steps,
                               n_action_steps=self.n_action_steps, noise_scale=self.noise_scale)
 
 
@@ -79,6 +88,9 @@ PI05_PRESETS = {
     "short": PI05Preset("short", flow_samples=4, ema_decay=0.998,
                         schedule=Preset("pi05-short", steps=2200, scene_weight=4.0)),
     "uninsulated": PI05Preset("uninsulated", insulate=False),
+    # the perception path on the vision tower's tokens: 105/140 (RESULTS.md); on keypoints of its own
+    "perceive": PI05Preset("perceive", scene_in_state=True),
+    "perceive-keypoints": PI05Preset("perceive-keypoints", scene_in_state=True, perception="keypoints"),
     "micro": PI05Preset("micro", width=64, depth=2, ffn=128, expert_width=32, expert_ffn=64, chunk=4, denoise_steps=2,
                         n_action_steps=2,
                         schedule=Preset("pi05-micro", corpus_sentences=2_000, pretrain_steps=20, steps=20, batch_size=8)),
@@ -194,6 +206,19 @@ def load_chunk_frames(demos_dir: str | Path, cameras: Sequence[str], chunk: int)
                        instructions, files, np.concatenate(scene) if scene_names else None, list(scene_names or []))
 
 
+def scene_statistics(scene_state: np.ndarray) -> dict[str, list[float]]:
+    """The standardisation of the scene targets (saved in norm_stats.json as ``scene_mean`` / ``scene_std``)."""
+    std = scene_state.std(0)
+    return {"scene_mean": scene_state.mean(0).tolist(), "scene_std": np.where(std > 1e-6, std, 1.0).tolist()}
+
+
+def scene_units(policy: TinyPI05Policy, data: ChunkFrames) -> tuple[np.ndarray, np.ndarray]:
+    """(mean, std) of the scene's standardised units: the training demos' (in the policy's norm since
+    2026-12-23), else those of ``data`` (older models: exact on their training demos only)."""
+    stats = policy.norm if "scene_std" in policy.norm else scene_statistics(data.scene_state)
+    return np.asarray(stats["scene_mean"]), np.asarray(stats["scene_std"])
+
+
 class ChunkBatches:
     """Random training batches: observations in the policy's form, prompts, chunks, targets."""
 
@@ -204,16 +229,16 @@ class ChunkBatches:
         self.first_ids = torch.as_tensor(bins.encode(data.chunks[:, 0]), dtype=torch.long)
         self.scene = None
         if data.scene_state is not None and policy.config.scene_dim:
-            mean, std = data.scene_state.mean(0), data.scene_state.std(0)
-            self.scene = torch.as_tensor((data.scene_state - mean) / np.where(std > 1e-6, std, 1.0), dtype=torch.float32)
+            mean, std = scene_units(policy, data)
+            self.scene = torch.as_tensor((data.scene_state - mean) / std, dtype=torch.float32)
 
     def sample(self, batch: int, generator: torch.Generator) -> dict[str, Any]:
         idx = torch.randint(0, len(self.data.states), (batch,), generator=generator)
         pixels = torch.stack([self.data.images[cam][idx] for cam in self.policy.config.cameras], dim=1)
         pixels = pixels.permute(0, 1, 4, 2, 3).float() / 127.5 - 1.0
-        prompts = [self.policy.prompt(self.data.instructions[self.data.instruction_index[i]], self.norm_states[i])
-                   for i in idx.tolist()]
-        out = {"pixels": pixels, "prompts": prompts, "first_ids": self.first_ids[idx],
+        out = {"pixels": pixels, "states": torch.as_tensor(self.norm_states[idx.numpy()], dtype=torch.float32),
+               "instructions": [self.data.instructions[self.data.instruction_index[i]] for i in idx.tolist()],
+               "first_ids": self.first_ids[idx],
                "chunks": torch.as_tensor(self.data.chunks[idx.numpy()], dtype=torch.float32),
                "chunk_valid": torch.as_tensor(self.data.chunk_valid[idx.numpy()])}
         if self.scene is not None:
@@ -222,6 +247,22 @@ class ChunkBatches:
 
 
 # ---- (b) the losses ---------------------------------------------------------------------------------
+def batch_prompts(policy: TinyPI05Policy, batch: dict[str, Any]) -> tuple[list[str], dict[str, torch.Tensor]]:
+    """The batch's whole prompts (given as ``prompts``, or made from ``instructions`` and ``states``) and,
+    with the perception path, its scene regression: the estimate goes into the prompt's state bins as
+    it does when acting (detached: bins carry no gradient), so training sees the inputs acting sees."""
+    if "prompts" in batch:
+        return list(batch["prompts"]), {}
+    states, losses = batch["states"], {}
+    if policy.model.scene_encoder is not None:
+        estimate = policy.model.perceive(batch["pixels"], states)
+        if "scene" in batch:
+            losses["perception"] = F.mse_loss(estimate, batch["scene"])
+        states = torch.cat([states, scene_to_state(estimate.detach())], dim=1)
+    prompts = [policy.prompt(text, row) for text, row in zip(batch["instructions"], states.double().numpy())]
+    return prompts, losses
+
+
 def knowledge_losses(policy: TinyPI05Policy, batch: dict[str, Any],
                      insulate: bool = True) -> tuple[dict[str, torch.Tensor], PrefixPass]:
     """One prefix pass over [images][prompt + the first action's 7 bin tokens] for the knowledge
@@ -229,8 +270,8 @@ def knowledge_losses(policy: TinyPI05Policy, batch: dict[str, Any],
     image positions), and the prefix the action expert reads (:func:`insulated_prefix`; with
     ``insulate=False`` its cache keeps its gradient)."""
     model, tokenizer = policy.model, policy.tokenizer
-    tokens, masks = right_padded([tokenizer(p)["input_ids"] + ids
-                                  for p, ids in zip(batch["prompts"], batch["first_ids"].tolist())])
+    prompts, losses = batch_prompts(policy, batch)
+    tokens, masks = right_padded([tokenizer(p)["input_ids"] + ids for p, ids in zip(prompts, batch["first_ids"].tolist())])
     length = tokens.shape[1]
     img_masks = torch.ones(batch["pixels"].shape[:2], dtype=torch.bool)
     embeds, pad, _ = model.embed_prefix(batch["pixels"], img_masks, tokens, masks)
@@ -241,7 +282,7 @@ def knowledge_losses(policy: TinyPI05Policy, batch: dict[str, Any],
     where = ends[:, None] + torch.arange(-1, 6)[None]       # the positions that predict the 7 tokens
     picked = hidden.gather(1, where[..., None].expand(-1, -1, hidden.shape[-1]))
     logits = policy.model.paligemma_with_expert.paligemma.lm_head(picked)
-    losses = {"tokens": F.cross_entropy(logits.reshape(-1, logits.shape[-1]), batch["first_ids"].reshape(-1))}
+    losses["tokens"] = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), batch["first_ids"].reshape(-1))
     if model.scene_head is not None and "scene" in batch:
         losses["scene"] = F.mse_loss(model.scene_estimate(hidden, n_image), batch["scene"])
     return losses, insulated_prefix(prefix, ends[:, None] + torch.arange(7)[None], insulate)
@@ -317,7 +358,8 @@ def train_pi05(demos_dir: str | Path, out: str | Path, preset: str = "default", 
                                                         "seed": seed, "final_loss": base_loss})
         config = settings.config(len(tokenizer), data.image_size, len(data.scene_names) if plan.scene_weight else 0)
         norm = {"state_q01": np.quantile(data.states, 0.01, axis=0).tolist(),
-                "state_q99": np.quantile(data.states, 0.99, axis=0).tolist()}
+                "state_q99": np.quantile(data.states, 0.99, axis=0).tolist(),
+                **(scene_statistics(data.scene_state) if data.scene_state is not None else {})}
         with seeded(seed + 1):
             policy = TinyPI05Policy(config, tokenizer, norm)
         policy.model.language_model.load_state_dict(base.model.state_dict())
@@ -325,7 +367,7 @@ def train_pi05(demos_dir: str | Path, out: str | Path, preset: str = "default", 
     seconds = time.time() - started
     provenance = {"stage": "train_pi05", "preset": asdict(settings), "seed": seed, "threads": threads,
                   "data_files": data.files, "frames": int(len(data.states)), "seconds": round(seconds, 1),
-                  "final_losses": {k: float(np.mean(v[-50:])) for k, v in losses.items()}}
+                  "final_losses": {k: float(np.mean(v[-50:])) for k, v in losses.items() if v}}
     save_pi05(policy.eval(), out, provenance)
     return PI05TrainResult(out, plan.steps, provenance["final_losses"], seconds, threads)
 
@@ -335,9 +377,9 @@ def _fit(policy: TinyPI05Policy, batches: ChunkBatches, preset: PI05Preset, seed
     plan, gen = preset.schedule, torch.Generator().manual_seed(seed)
     opt = _make_optimizer(policy, plan.lr, plan.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _schedule(plan, plan.steps))
-    losses: dict[str, list[float]] = {"flow": [], "tokens": [], "scene": []}
+    losses: dict[str, list[float]] = {"flow": [], "tokens": [], "scene": [], "perception": []}
     policy.train()
-    weights = {"flow": 1.0, "tokens": preset.token_weight, "scene": plan.scene_weight}
+    weights = {"flow": 1.0, "tokens": preset.token_weight, "scene": plan.scene_weight, "perception": plan.scene_weight}
     average = WeightAverage(policy, preset.ema_decay)
     with _progress(plan.steps, 0, "train tiny pi0.5", quiet) as bar:
         for _ in range(plan.steps):

@@ -290,6 +290,13 @@ def test_micro_training_writes_a_policy_and_its_gemma_base_lm(tmp_path) -> None:
     collect(CollectJob("stove_on", "", 2, 11, demos / "stove_on_default.hdf5", image_size=32, perturb_fraction=0.5))
     result = train_pi05(demos, tmp_path / "pi05", "micro", seed=0, quiet=True)
     assert set(result.final_losses) == {"flow", "tokens", "scene"} and all(np.isfinite(list(result.final_losses.values())))
+    # the scene targets' standardisation is saved with the policy (the readout's native units)
+    from interp.models.train_pi05 import load_chunk_frames
+
+    scene = load_chunk_frames(demos, ("agentview", "eye_in_hand"), 4).scene_state
+    norm = json.loads((tmp_path / "pi05" / "norm_stats.json").read_text())
+    np.testing.assert_allclose(norm["scene_mean"], scene.mean(0), atol=1e-12)
+    np.testing.assert_allclose(norm["scene_std"], np.where(scene.std(0) > 1e-6, scene.std(0), 1.0), atol=1e-12)
     adapter = load_adapter(tmp_path / "pi05")
     env_obs = {"agentview_image": np.zeros((32, 32, 3), np.uint8),
                "robot0_eye_in_hand_image": np.zeros((32, 32, 3), np.uint8), "robot_states": np.zeros(STATE_DIM)}
@@ -374,3 +381,69 @@ def test_noise_scale_zero_denoises_one_deterministic_chunk(policy, observation) 
 
     torch.testing.assert_close(chunk(twin, 1), chunk(twin, 2), rtol=0, atol=0)
     assert (chunk(policy, 1) - chunk(policy, 2)).abs().max() > 1e-3
+
+
+@pytest.fixture(scope="module", params=["image_tokens", "keypoints"])
+def perceiving(request, policy) -> TinyPI05Policy:
+    """The perception path: the scene estimate from the cameras and the state rides in the prompt."""
+    torch.manual_seed(1)
+    return TinyPI05Policy(replace(policy.config, scene_in_state=True, perception=request.param), policy.tokenizer).eval()
+
+
+def _vision_tower(policy: TinyPI05Policy):
+    return policy.model.paligemma_with_expert.paligemma.model.vision_tower
+
+
+def test_the_perception_paths_estimate_rides_in_the_prompts_state_when_acting_and_training(perceiving, observation):
+    """Acting: the state after the robot's 9 entries is the perception path's estimate (clipped to
+    +-SCENE_SPAN standard deviations; on the image tokens, those the prefix embeds), and the adapter
+    names all of it ``state``. Training builds the same prompt for the same frame, and its perception
+    loss trains what the path reads (the vision tower, or only the keypoint encoders) and never the
+    knowledge expert's decoder."""
+    from interp.models.tiny_pi05 import SCENE_SPAN
+    from interp.models.train_pi05 import batch_prompts
+
+    converted, model = perceiving.observation(observation), perceiving.model
+    robot = perceiving.normalize_state(observation["robot_states"])
+    pixels, states = torch.as_tensor(converted["pixel_values"])[None], torch.as_tensor(robot[None], dtype=torch.float32)
+    with torch.no_grad():
+        if perceiving.config.perception == "image_tokens":
+            tokens, masks = perceiving.tokenize([TASK])
+            embeds, _, _ = model.embed_prefix(pixels, torch.ones(1, 2, dtype=torch.bool), tokens, masks)
+            estimate = model.scene_encoder(embeds[:, :N_IMAGE], states)
+        else:
+            keypoints = model.scene_encoder
+            estimate = keypoints.head(torch.cat([keypoints.encoders[i]((pixels[:, i] + 1) / 2) for i in range(2)], 1),
+                                      states)
+    assert converted["state"].shape == (STATE_DIM + 3,)
+    np.testing.assert_array_equal(converted["state"][:STATE_DIM], robot)
+    np.testing.assert_allclose(converted["state"][STATE_DIM:], np.clip(estimate[0].numpy() / SCENE_SPAN, -1, 1),
+                               rtol=0, atol=1e-6)
+    adapter = pi05_adapter(perceiving)
+    with capture(adapter, [Site("resid", 0, "knowledge")], positions="state") as cap:
+        _act(adapter, observation)
+    assert len(cap.records[0].positions) == STATE_DIM + 3
+
+    acting_prompt = perceiving.preprocess({**observation, "task": [TASK]})["task"][0]
+    batch = {"pixels": pixels, "states": states, "instructions": [TASK], "scene": torch.zeros(1, 3)}
+    perceiving.zero_grad()
+    prompts, losses = batch_prompts(perceiving, batch)
+    assert prompts == [acting_prompt]
+    losses["perception"].backward()
+    try:
+        tower_trained = any(p.grad is not None and p.grad.any() for p in _vision_tower(perceiving).parameters())
+        assert tower_trained == (perceiving.config.perception == "image_tokens")
+        assert any(p.grad is not None and p.grad.any() for p in model.scene_encoder.parameters())
+        assert all(p.grad is None for p in model.language_model.parameters())
+    finally:
+        perceiving.zero_grad()
+
+
+def test_a_saved_perceiving_policy_reloads_and_reproduces_its_golden_chunks(perceiving, observation, tmp_path):
+    save_pi05(perceiving, tmp_path / "pi05")
+    loaded = load_pi05(tmp_path / "pi05")                     # golden chunks recomputed through the estimate
+    assert loaded.config.scene_in_state and loaded.model.scene_encoder is not None
+    np.testing.assert_allclose(_act(pi05_adapter(loaded), observation), _act(pi05_adapter(perceiving), observation),
+                               rtol=0, atol=0)
+    with pytest.raises(ModelError, match="scene_in_state needs scene_dim > 0"):
+        replace(perceiving.config, scene_dim=0)
