@@ -21,6 +21,15 @@ class _InterruptedWhileCollected:
             pass
 
 
+@pytest.fixture(autouse=True)
+def pythons_own_sigint_handler():
+    """Each test starts where the CLI does, with Python's handler (a test or library run earlier in
+    the session may have left SIGINT ignored or handled otherwise)."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
 @pytest.fixture
 def unraisable(monkeypatch) -> list:
     seen: list = []

@@ -1,0 +1,103 @@
+"""Is the tiny pi0.5's perception what limits it? The perceiving policy with the true scene in its prompt.
+
+A tiny pi0.5 trained with the perception path (``train-pi05 --preset perceive`` or
+``perceive-keypoints``) carries its scene estimate in the prompt's ``State:`` bins. Here the same
+episodes run twice on the same seeds: as trained (``perceived``), and with the bins holding the
+object state MuJoCo reports (``oracle``: the quantity the estimate was trained to regress, read with
+``SceneReader`` from the env's state as the training targets were, standardised with the policy's
+saved ``scene_mean`` / ``scene_std``). If the oracle lifts success, the estimate's error is what
+limits the policy; if not, the channel (bins -> action expert) or the policy itself is.
+
+Episodes run one at a time through the rollout runner's ``run_episode`` at one thread; pass the
+directory of ``benchmarks/policy_table/pi05.sh`` with ``--table`` to check that the perceived runs
+reproduce that table's episodes seed for seed (they must: batched episodes equal single ones).
+
+Run: ``python benchmarks/oracle_scene.py MODEL --tasks stove_off,stove_on --episodes 20 --seed 720000
+[--table WORK/LABEL]``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from interp.models.tiny_pi05 import load_pi05, pi05_adapter, scene_to_state
+from interp.models.train import SceneReader
+from rollouts.runner import make_env, run_episode
+
+
+class OracleScene:
+    """The adapter with the perception path's estimate replaced by the env's true object state."""
+
+    def __init__(self, adapter, policy):
+        self.adapter, self.policy, self.reader, self.env = adapter, policy, SceneReader(), None
+        self.mean, self.std = (np.asarray(policy.norm[k]) for k in ("scene_mean", "scene_std"))
+
+    def reset(self) -> None:
+        self.adapter.reset()
+
+    def seed_episode(self, seed: int) -> None:
+        self.adapter.seed_episode(seed)
+
+    def bind_env(self, env, seed: int) -> None:
+        self.env = env
+
+    def act(self, observation, instruction: str) -> np.ndarray:
+        converted = self.policy.observation(observation)
+        robot = self.policy.config.state_dim
+        truth = self.reader.read(self.env.model_xml, self.env.get_sim_state()[None],
+                                 np.asarray(observation["robot_states"])[None, 2:5])[0]
+        standardised = torch.as_tensor((truth - self.mean) / self.std, dtype=torch.float32)
+        state = np.concatenate([converted["state"][:robot], scene_to_state(standardised).double().numpy()])
+        return self.adapter.act({**converted, "state": state}, instruction)
+
+
+def run_cell(policy, task: str, episodes: int, seed: int, oracle: bool) -> list[bool]:
+    adapter = pi05_adapter(policy)
+    actor = OracleScene(adapter, policy) if oracle else adapter
+    env = make_env("tabletop", task, "", policy.config.image_size, 400)
+    try:
+        return [bool(run_episode(actor, env, seed + i, env.instruction)["success"]) for i in range(episodes)]
+    finally:
+        env.close()
+
+
+def table_successes(table: Path, task: str) -> dict[int, bool]:
+    rows = [json.loads(line) for line in (table / f"{task}_default" / "episodes.jsonl").read_text().splitlines()]
+    return {int(r["seed"]): bool(r["success"]) for r in rows}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("model", help="a tiny pi0.5 trained with the perception path")
+    parser.add_argument("--tasks", default="stove_off,stove_on,bowl_on_plate,open_drawer")
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--seed", type=int, default=720000)
+    parser.add_argument("--table", type=Path, default=None, help="pi05.sh's WORK/LABEL, to check the perceived runs")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    policy = load_pi05(args.model)
+    if not policy.config.scene_in_state or "scene_std" not in policy.norm:
+        raise SystemExit(f"{args.model}: not a perceiving tiny pi0.5 with its scene standardisation in norm_stats.json")
+    print(f"{'task':16s} {'perceived':>10s} {'oracle':>8s} {'both':>5s} {'only oracle':>12s} {'only perceived':>15s}")
+    for task in args.tasks.split(","):
+        started = time.time()
+        perceived = run_cell(policy, task, args.episodes, args.seed, oracle=False)
+        oracle = run_cell(policy, task, args.episodes, args.seed, oracle=True)
+        if args.table is not None:
+            recorded = table_successes(args.table, task)
+            mismatched = [args.seed + i for i, ok in enumerate(perceived) if recorded.get(args.seed + i) != ok]
+            if mismatched:
+                raise SystemExit(f"{task}: perceived episodes {mismatched} differ from {args.table}'s")
+        pairs = list(zip(perceived, oracle))
+        print(f"{task:16s} {sum(perceived):>7d}/{args.episodes} {sum(oracle):>5d}/{args.episodes} "
+              f"{sum(a and b for a, b in pairs):>5d} {sum(b and not a for a, b in pairs):>12d} "
+              f"{sum(a and not b for a, b in pairs):>15d}   ({time.time() - started:.0f} s)", flush=True)
+
+
+if __name__ == "__main__":
+    main()
