@@ -8,14 +8,16 @@ object state MuJoCo reports (``oracle``: the quantity the estimate was trained t
 saved ``scene_mean`` / ``scene_std``). If the oracle lifts success, the estimate's error is what
 limits the policy; if not, the channel (bins -> action expert) or the policy itself is. With
 ``--scene mean`` the bins hold the training mean instead (no scene information at all): if that
-changes nothing either, the policy does not read its scene bins.
+changes nothing either, the policy does not read its scene bins. ``--robot-constant`` holds the
+robot's own 9 bins at the middle of their range (0, between the q01 and q99 of the demos), with the
+scene bins as ``--scene`` says (``perceived``: the policy's own estimate).
 
 Episodes run one at a time through the rollout runner's ``run_episode`` at one thread; pass the
 directory of ``benchmarks/policy_table/pi05.sh`` with ``--table`` to check that the perceived runs
 reproduce that table's episodes seed for seed (they must: batched episodes equal single ones).
 
 Run: ``python benchmarks/oracle_scene.py MODEL --tasks stove_off,stove_on --episodes 20 --seed 720000
-[--table WORK/LABEL] [--scene truth|mean]``.
+[--table WORK/LABEL] [--scene truth|mean|perceived] [--robot-constant]``.
 """
 from __future__ import annotations
 
@@ -35,8 +37,9 @@ from rollouts.runner import make_env, run_episode
 class OracleScene:
     """The adapter with the perception path's estimate replaced by the env's true object state."""
 
-    def __init__(self, adapter, policy, scene: str = "truth"):
-        self.adapter, self.policy, self.reader, self.env, self.scene = adapter, policy, SceneReader(), None, scene
+    def __init__(self, adapter, policy, scene: str = "truth", robot_constant: bool = False):
+        self.adapter, self.policy, self.reader, self.env = adapter, policy, SceneReader(), None
+        self.scene, self.robot_constant = scene, robot_constant
         self.mean, self.std = (np.asarray(policy.norm[k]) for k in ("scene_mean", "scene_std"))
 
     def reset(self) -> None:
@@ -51,18 +54,22 @@ class OracleScene:
     def act(self, observation, instruction: str) -> np.ndarray:
         converted = self.policy.observation(observation)
         robot = self.policy.config.state_dim
+        own = np.zeros(robot) if self.robot_constant else converted["state"][:robot]
+        if self.scene == "perceived":
+            return self.adapter.act({**converted, "state": np.concatenate([own, converted["state"][robot:]])},
+                                    instruction)
         truth = self.reader.read(self.env.model_xml, self.env.get_sim_state()[None],
                                  np.asarray(observation["robot_states"])[None, 2:5])[0]
         standardised = torch.as_tensor((truth - self.mean) / self.std, dtype=torch.float32)
         if self.scene == "mean":
             standardised = torch.zeros_like(standardised)
-        state = np.concatenate([converted["state"][:robot], scene_to_state(standardised).double().numpy()])
+        state = np.concatenate([own, scene_to_state(standardised).double().numpy()])
         return self.adapter.act({**converted, "state": state}, instruction)
 
 
-def run_cell(policy, task: str, episodes: int, seed: int, scene: str | None) -> list[bool]:
+def run_cell(policy, task: str, episodes: int, seed: int, scene: str | None, robot_constant: bool = False) -> list[bool]:
     adapter = pi05_adapter(policy)
-    actor = OracleScene(adapter, policy, scene) if scene else adapter
+    actor = OracleScene(adapter, policy, scene, robot_constant) if scene else adapter
     env = make_env("tabletop", task, "", policy.config.image_size, 400)
     try:
         return [bool(run_episode(actor, env, seed + i, env.instruction)["success"]) for i in range(episodes)]
@@ -82,19 +89,20 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--seed", type=int, default=720000)
     parser.add_argument("--table", type=Path, default=None, help="pi05.sh's WORK/LABEL, to check the perceived runs")
-    parser.add_argument("--scene", choices=("truth", "mean"), default="truth",
-                        help="what the scene bins hold: the true object state, or the training mean")
+    parser.add_argument("--scene", choices=("truth", "mean", "perceived"), default="truth",
+                        help="what the scene bins hold: the true object state, the training mean, or the estimate")
+    parser.add_argument("--robot-constant", action="store_true", help="hold the robot's own state bins at 0")
     args = parser.parse_args()
     torch.set_num_threads(1)
     policy = load_pi05(args.model)
     if not policy.config.scene_in_state or "scene_std" not in policy.norm:
         raise SystemExit(f"{args.model}: not a perceiving tiny pi0.5 with its scene standardisation in norm_stats.json")
-    print(f"{'task':16s} {'perceived':>10s} {args.scene:>8s} {'both':>5s} {'only ' + args.scene:>12s} "
-          f"{'only perceived':>15s}")
+    label = args.scene + ("+robot0" if args.robot_constant else "")
+    print(f"{'task':16s} {'perceived':>10s} {label:>8s} {'both':>5s} {'only ' + label:>12s} {'only perceived':>15s}")
     for task in args.tasks.split(","):
         started = time.time()
         perceived = run_cell(policy, task, args.episodes, args.seed, None)
-        oracle = run_cell(policy, task, args.episodes, args.seed, args.scene)
+        oracle = run_cell(policy, task, args.episodes, args.seed, args.scene, args.robot_constant)
         if args.table is not None:
             recorded = table_successes(args.table, task)
             mismatched = [args.seed + i for i, ok in enumerate(perceived) if recorded.get(args.seed + i) != ok]
