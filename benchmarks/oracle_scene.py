@@ -55,16 +55,19 @@ class OracleScene:
         converted = self.policy.observation(observation)
         robot = self.policy.config.state_dim
         own = np.zeros(robot) if self.robot_constant else converted["state"][:robot]
+        state = np.concatenate([own, self._scene_bins(observation, converted["state"][robot:])])
+        return self.adapter.act({**converted, "state": state}, instruction)
+
+    def _scene_bins(self, observation, perceived: np.ndarray) -> np.ndarray:
+        """The scene part of the prompt's state in [-1, 1]: the estimate, the training mean (0) or the truth."""
         if self.scene == "perceived":
-            return self.adapter.act({**converted, "state": np.concatenate([own, converted["state"][robot:]])},
-                                    instruction)
+            return perceived
+        if self.scene == "mean":
+            return np.zeros_like(perceived)
         truth = self.reader.read(self.env.model_xml, self.env.get_sim_state()[None],
                                  np.asarray(observation["robot_states"])[None, 2:5])[0]
         standardised = torch.as_tensor((truth - self.mean) / self.std, dtype=torch.float32)
-        if self.scene == "mean":
-            standardised = torch.zeros_like(standardised)
-        state = np.concatenate([own, scene_to_state(standardised).double().numpy()])
-        return self.adapter.act({**converted, "state": state}, instruction)
+        return scene_to_state(standardised).double().numpy()
 
 
 def run_cell(policy, task: str, episodes: int, seed: int, scene: str | None, robot_constant: bool = False) -> list[bool]:

@@ -16,8 +16,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
-_pending = threading.Event()
-_latched = threading.Event()
+_pending = threading.Event()      # set only by the handler, which is installed only while latched
 
 
 def _on_sigint(signum: int, frame: Any) -> None:
@@ -39,11 +38,9 @@ def latched_interrupts() -> Iterator[None]:
         return
     signal.signal(signal.SIGINT, _on_sigint)
     _pending.clear()
-    _latched.set()
     try:
         yield
     finally:
-        _latched.clear()
         _pending.clear()
         signal.signal(signal.SIGINT, previous)
 
@@ -52,5 +49,5 @@ def raise_if_interrupted() -> None:
     """Raise KeyboardInterrupt if a SIGINT arrived while :func:`latched_interrupts` was open (again,
     if the first was swallowed; a caught-and-handled one is raised again too: call this only where
     stopping is what a Ctrl-C should do)."""
-    if _latched.is_set() and _pending.is_set():
+    if _pending.is_set():
         raise KeyboardInterrupt

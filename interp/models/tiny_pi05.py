@@ -24,9 +24,9 @@ losses, next-token prediction of the first action's 7 bin tokens after ``Action:
 actions pi0.5 co-trains with) and a scene-state regression from its image tokens (privileged
 supervision at training time only, as the tiny VLA's perception head).
 
-With ``scene_in_state`` (the ``perceive`` preset; not pi0.5's) a perception path runs first: the
-tiny VLA's ``SceneHead`` over the image tokens and the robot state estimates the scene's object
-state, and the prompt's ``State:`` bins carry it after the robot's, as the tiny VLA feeds its estimate
+With ``scene_in_state`` (the ``perceive`` / ``perceive-keypoints`` presets; not pi0.5's) a perception
+path runs first: the tiny VLA's ``SceneHead`` over image tokens (the vision tower's, or keypoint
+encoders of its own: ``perception``) and the robot state estimates the scene's object state, and the prompt's ``State:`` bins carry it after the robot's, as the tiny VLA feeds its estimate
 into its state token. ``observation`` makes that state, so the adapter, the prompt and its
 ``state`` positions need nothing else.
 
