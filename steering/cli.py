@@ -265,8 +265,9 @@ def train_pi05_command(
     demos: Path = typer.Option(..., "--demos", help="Directory of LIBERO-format demo files (vla-steer collect --suite)."),
     out: Path = typer.Option(..., "--out", help="Model directory (the base LM goes to OUT/base_lm)."),
     preset: str = typer.Option("default", "--preset", help="default, perceive / perceive-keypoints (a scene "
-                                                            "estimate in the prompt's state), short, uninsulated "
-                                                            "or micro."),
+                                                            "estimate in the prompt's state), "
+                                                            "perceive-keypoints-ordered (its bin numbers "
+                                                            "embedded in order), short, uninsulated or micro."),
     seed: int = typer.Option(0, "--seed"),
     steps: Optional[int] = typer.Option(None, "--steps", min=1, help="Override the preset's policy training steps."),
     quiet: bool = typer.Option(False, "--quiet"),

@@ -10,6 +10,7 @@
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -33,7 +34,9 @@ from vla_steer.errors import VlaSteerError
 from vla_steer.files import file_sha256
 
 #: Words of pi0.5's prompt and the state-bin numbers, so the word-level tokenizer has them all.
-PROMPT_WORDS = "task : , state ; action " + " ".join(str(b) for b in range(256))
+N_STATE_BINS = 256
+NUMBER_EMBEDDINGS = ("random", "ordered")
+PROMPT_WORDS = "task : , state ; action " + " ".join(str(b) for b in range(N_STATE_BINS))
 
 
 @dataclass(frozen=True)
@@ -68,9 +71,18 @@ class PI05Preset:
     # into its state token; trained by its own scene regression (weight scene_weight)
     scene_in_state: bool = False
     perception: str = "image_tokens"
+    # the bin numbers' input embeddings: "random" (the base LM's init: it never sees a number in its
+    # corpus, so nothing orders them) or "ordered" (ordered_number_rows: Fourier features of the number,
+    # the structure a pretrained LM's number tokens have, which PaliGemma's Gemma brings to pi0.5)
+    number_embeddings: str = "random"
     # scene_weight: the scene regression, the knowledge expert's only supervision of where things are
     # (the action expert's gradient does not reach it: knowledge insulation)
     schedule: Preset = field(default_factory=lambda: Preset("pi05", scene_weight=4.0))
+
+    def __post_init__(self) -> None:
+        if self.number_embeddings not in NUMBER_EMBEDDINGS:
+            raise VlaSteerError(f"preset {self.name}: number_embeddings {self.number_embeddings!r}; "
+                                f"expected one of {list(NUMBER_EMBEDDINGS)}")
 
     def config(self, vocab_size: int, image_size: int, scene_dim: int) -> TinyPI05Config:
         return TinyPI05Config(vocab_size=vocab_size, width=self.width, depth=self.depth, ffn=self.ffn,
@@ -91,6 +103,10 @@ PI05_PRESETS = {
     # the perception path on the vision tower's tokens: 105/140 (RESULTS.md); on keypoints of its own
     "perceive": PI05Preset("perceive", scene_in_state=True),
     "perceive-keypoints": PI05Preset("perceive-keypoints", scene_in_state=True, perception="keypoints"),
+    # and with bin numbers whose embeddings are ordered by value (benchmarks/state_readout.py: random
+    # rows lose most of what the bins carry): 81/140 as without
+    "perceive-keypoints-ordered": PI05Preset("perceive-keypoints-ordered", scene_in_state=True, perception="keypoints",
+                                             number_embeddings="ordered"),
     "micro": PI05Preset("micro", width=64, depth=2, ffn=128, expert_width=32, expert_ffn=64, chunk=4, denoise_steps=2,
                         n_action_steps=2,
                         schedule=Preset("pi05-micro", corpus_sentences=2_000, pretrain_steps=20, steps=20, batch_size=8)),
@@ -102,6 +118,35 @@ def pi05_tokenizer(sentences: Sequence[str]) -> Any:
     return train_tokenizer([*sentences, PROMPT_WORDS])
 
 
+def ordered_number_rows(count: int, width: int, generator: torch.Generator, periods: int = 16) -> torch.Tensor:
+    """``[count, width]`` embeddings of the numbers 0..count-1 ordered by value: sine and cosine of the
+    number at ``periods`` periods from 4 to 4 * count (geometric; the longest are monotone over the range,
+    the shortest tell neighbours apart), mapped into the width by a random orthonormal map. Pretrained
+    LMs' number tokens carry such Fourier features (Zhou et al. 2024, arXiv 2406.03445); the tiny base
+    LM's corpus has no numbers to learn them from."""
+    if 2 * periods > width:
+        raise VlaSteerError(f"ordered_number_rows: {2 * periods} Fourier features do not fit width {width}")
+    lengths = torch.logspace(math.log10(4.0), math.log10(4.0 * count), periods, dtype=torch.float64)
+    angles = 2 * math.pi * torch.arange(count, dtype=torch.float64)[:, None] / lengths[None]
+    features = torch.cat([angles.sin(), angles.cos()], dim=1) / math.sqrt(periods)    # unit rows
+    basis, _ = torch.linalg.qr(torch.randn(width, 2 * periods, generator=generator, dtype=torch.float64))
+    return (features @ basis.T).float()
+
+
+def order_number_embeddings(model: nn.Module, tokenizer: Any, seed: int) -> None:
+    """Overwrite the bin numbers' rows of ``model``'s input embeddings with :func:`ordered_number_rows`,
+    scaled to the mean norm of the other rows (the tied output side sees the same rows)."""
+    table = model.get_input_embeddings().weight
+    ids = torch.tensor([tokenizer.convert_tokens_to_ids(str(b)) for b in range(N_STATE_BINS)])
+    if (ids == tokenizer.unk_token_id).any():
+        raise VlaSteerError("order_number_embeddings: the tokenizer has no word for some bin numbers 0..255")
+    rows = ordered_number_rows(N_STATE_BINS, table.shape[1], torch.Generator().manual_seed(seed))
+    others = torch.ones(table.shape[0], dtype=torch.bool)
+    others[ids] = False
+    with torch.no_grad():
+        table[ids] = rows * table[others].norm(dim=1).mean()
+
+
 def pretrain_gemma(sentences: Sequence[str], tokenizer: Any, preset: PI05Preset, seed: int,
                    quiet: bool = False) -> tuple[nn.Module, float]:
     """A ``GemmaForCausalLM`` of the knowledge expert's size trained on ``sentences``; (model, final loss)."""
@@ -110,6 +155,8 @@ def pretrain_gemma(sentences: Sequence[str], tokenizer: Any, preset: PI05Preset,
     config, plan = preset.config(len(tokenizer), 64, 0), preset.schedule
     with seeded(seed):
         model = GemmaForCausalLM(config.gemma())
+    if preset.number_embeddings == "ordered":
+        order_number_embeddings(model, tokenizer, seed)
     blocks = TextBlocks(sentences, tokenizer, plan.pretrain_block)
     gen = torch.Generator().manual_seed(seed)
     opt = _make_optimizer(model, plan.pretrain_lr, plan.weight_decay)

@@ -447,3 +447,47 @@ def test_a_saved_perceiving_policy_reloads_and_reproduces_its_golden_chunks(perc
                                rtol=0, atol=0)
     with pytest.raises(ModelError, match="scene_in_state needs scene_dim > 0"):
         replace(perceiving.config, scene_dim=0)
+
+
+def _ridge_r2(rows: np.ndarray, values: np.ndarray) -> float:
+    """Held-out R^2 of a ridge map from rows to values: fitted on the even numbers, scored on the odd."""
+    rows = rows / np.linalg.norm(rows, axis=1).mean()
+    fit = np.hstack([rows[::2], np.ones((len(rows[::2]), 1))])
+    weights = np.linalg.solve(fit.T @ fit + 0.1 * np.eye(fit.shape[1]), fit.T @ values[::2])
+    predicted = np.hstack([rows[1::2], np.ones((len(rows[1::2]), 1))]) @ weights
+    return 1.0 - ((predicted - values[1::2]) ** 2).sum() / ((values[1::2] - values[1::2].mean()) ** 2).sum()
+
+
+def test_ordered_number_rows_carry_the_value_to_numbers_never_fitted() -> None:
+    from interp.models.train_pi05 import ordered_number_rows
+
+    rows = ordered_number_rows(256, 64, torch.Generator().manual_seed(0)).double().numpy()
+    values = np.arange(256) / 255.0
+    assert _ridge_r2(rows, values) > 0.99
+    control = torch.randn(256, 64, generator=torch.Generator().manual_seed(0)).double().numpy()
+    assert _ridge_r2(control, values) < 0.5                    # random rows (the default's) carry nothing between
+    np.testing.assert_allclose(np.linalg.norm(rows, axis=1), 1.0, atol=1e-6)
+    with pytest.raises(Exception, match="do not fit width 16"):
+        ordered_number_rows(256, 16, torch.Generator())
+
+
+def test_ordering_the_number_embeddings_rewrites_the_bin_numbers_rows_only(policy) -> None:
+    from transformers import GemmaForCausalLM
+
+    from interp.models.train_pi05 import PI05Preset, order_number_embeddings
+
+    tokenizer = policy.tokenizer
+    torch.manual_seed(0)
+    model = GemmaForCausalLM(policy.config.gemma())
+    before = model.get_input_embeddings().weight.detach().clone()
+    order_number_embeddings(model, tokenizer, seed=0)
+    after = model.get_input_embeddings().weight.detach()
+    numbers = [tokenizer(str(b))["input_ids"][-1] for b in range(256)]       # through the tokenizer, as prompts are
+    others = sorted(set(range(len(after))) - set(numbers))
+    assert torch.equal(after[others], before[others])
+    assert torch.equal(model.lm_head.weight, model.get_input_embeddings().weight)       # tied: one table
+    norms = after[numbers].norm(dim=1)
+    torch.testing.assert_close(norms, torch.full_like(norms, before[others].norm(dim=1).mean().item()))
+    assert _ridge_r2(after[numbers].double().numpy(), np.arange(256) / 255.0) > 0.99
+    with pytest.raises(Exception, match="number_embeddings 'sorted'"):
+        PI05Preset("x", number_embeddings="sorted")
