@@ -358,6 +358,13 @@ def repeated_prefix(prefix: PrefixPass, times: int) -> PrefixPass:
     return PrefixPass(map_cache_tensors(prefix.cache, repeat), repeat(prefix.mask), repeat(prefix.hidden))
 
 
+def flow_times(count: int, generator: torch.Generator) -> torch.Tensor:
+    """pi0's flow-matching times: Beta(1.5, 1) scaled into [0.001, 1], drawn from ``generator`` (the
+    run's seeded stream; torch's Beta sampler takes none, and drawing from the global stream made
+    every training run differ). Beta(a, 1) is U ** (1 / a): its CDF is x ** a."""
+    return torch.rand(count, generator=generator, dtype=torch.float64).pow(1 / 1.5).float() * 0.999 + 0.001
+
+
 def flow_matching_loss(policy: TinyPI05Policy, batch: dict[str, Any], generator: torch.Generator,
                        prefix: PrefixPass, samples: int = 1) -> torch.Tensor:
     """pi0's flow matching on the chunk: x_t = t noise + (1 - t) actions, target velocity noise - actions,
@@ -366,7 +373,7 @@ def flow_matching_loss(policy: TinyPI05Policy, batch: dict[str, Any], generator:
     model, prefix = policy.model, repeated_prefix(prefix, samples)
     actions = batch["chunks"].repeat_interleave(samples, dim=0)
     noise = torch.randn(actions.shape, generator=generator)
-    t = torch.distributions.Beta(1.5, 1.0).sample((len(actions),)) * 0.999 + 0.001
+    t = flow_times(len(actions), generator)
     x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * actions
     error = (model.velocity(prefix, x_t, t) - (noise - actions)) ** 2
     valid = batch["chunk_valid"].repeat_interleave(samples, dim=0)[..., None].float()

@@ -212,11 +212,29 @@ def test_several_flow_draws_per_prefix_are_the_loss_of_each_row_repeated(policy)
                                        atol=1e-5, rtol=1e-4)
         batch = {"chunks": torch.randn(2, CHUNK, 7), "chunk_valid": torch.tensor([[True] * CHUNK, [True, True, False, False]])}
         repeated = {key: value.repeat_interleave(3, dim=0) for key, value in batch.items()}
-        torch.manual_seed(5)                                           # t is drawn from the global generator
         drawn = flow_matching_loss(policy, batch, torch.Generator().manual_seed(5), prefix, samples=3)
-        torch.manual_seed(5)
         expected = flow_matching_loss(policy, repeated, torch.Generator().manual_seed(5), repeated_prefix(prefix, 3))
     torch.testing.assert_close(drawn, expected, atol=1e-6, rtol=1e-5)
+
+
+def test_flow_times_come_from_the_runs_generator_with_pi0s_beta_law() -> None:
+    from interp.models.train_pi05 import flow_times
+
+    torch.manual_seed(0)
+    before = torch.get_rng_state()
+    first = flow_times(20_000, torch.Generator().manual_seed(3))
+    torch.manual_seed(1)                                               # another global stream: same times
+    assert torch.equal(first, flow_times(20_000, torch.Generator().manual_seed(3)))
+    torch.manual_seed(0)
+    flow_times(10, torch.Generator())
+    assert torch.equal(torch.get_rng_state(), before)                  # the global stream is not drawn from
+    beta = torch.distributions.Beta(torch.tensor(1.5), torch.tensor(1.0))
+    unscaled = ((first - 0.001) / 0.999).double()
+    reference = beta.sample((20_000,)).double()
+    assert abs(unscaled.mean().item() - beta.mean.item()) < 0.01 and abs(unscaled.var().item() - beta.variance.item()) < 0.005
+    grid = torch.linspace(0, 1, 101, dtype=torch.float64)
+    ecdf = lambda x: (x[None] <= grid[:, None]).double().mean(1)      # two-sample Kolmogorov-Smirnov distance
+    assert (ecdf(unscaled) - ecdf(reference)).abs().max().item() < 0.03
 
 
 def test_the_weight_average_is_the_exponential_moving_average_of_the_steps() -> None:
@@ -289,6 +307,12 @@ def test_micro_training_writes_a_policy_and_its_gemma_base_lm(tmp_path) -> None:
     demos = tmp_path / "demos"
     collect(CollectJob("stove_on", "", 2, 11, demos / "stove_on_default.hdf5", image_size=32, perturb_fraction=0.5))
     result = train_pi05(demos, tmp_path / "pi05", "micro", seed=0, quiet=True)
+    again = train_pi05(demos, tmp_path / "again", "micro", seed=0, quiet=True)     # a seed fixes the run
+    from safetensors.torch import load_file
+
+    weights, repeat = load_file(tmp_path / "pi05" / "model.safetensors"), load_file(tmp_path / "again" / "model.safetensors")
+    assert weights.keys() == repeat.keys() and all(torch.equal(weights[k], repeat[k]) for k in weights)
+    assert again.final_losses == result.final_losses
     assert set(result.final_losses) == {"flow", "tokens", "scene"} and all(np.isfinite(list(result.final_losses.values())))
     # the scene targets' standardisation is saved with the policy (the readout's native units)
     from interp.models.train_pi05 import load_chunk_frames
