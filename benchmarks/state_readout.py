@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from interp.models.tiny_pi05 import load_pi05, right_padded
-from interp.models.train_pi05 import ChunkBatches, batch_prompts, load_chunk_frames
+from interp.models.train_pi05 import ChunkBatches, batch_prompts, load_chunk_frames, number_token_ids
 
 #: LIBERO's robot_states: gripper qpos (2), end-effector position (3) and quaternion (4)
 STATE_NAMES = ("grip_l", "grip_r", "eef_x", "eef_y", "eef_z", "quat_w", "quat_x", "quat_y", "quat_z")
@@ -99,10 +99,9 @@ def ridge_r2(train_x: np.ndarray, train_y: np.ndarray, test_x: np.ndarray, test_
 def bin_order(policy) -> tuple[float, float]:
     """Mean cosine of neighbouring bin numbers' input embeddings, and of random pairs of them."""
     table = policy.model.language_model.embed_tokens.weight.detach().double()
-    ids = torch.tensor([policy.tokenizer(str(b))["input_ids"][-1] for b in range(256)])
-    rows = torch.nn.functional.normalize(table[ids], dim=1)
+    rows = torch.nn.functional.normalize(table[number_token_ids(policy.tokenizer)], dim=1)
     neighbours = (rows[1:] * rows[:-1]).sum(1).mean().item()
-    perm = torch.randperm(256, generator=torch.Generator().manual_seed(0))
+    perm = torch.randperm(len(rows), generator=torch.Generator().manual_seed(0))
     return neighbours, (rows * rows[perm]).sum(1).mean().item()
 
 

@@ -133,13 +133,19 @@ def ordered_number_rows(count: int, width: int, generator: torch.Generator, peri
     return (features @ basis.T).float()
 
 
+def number_token_ids(tokenizer: Any) -> torch.Tensor:
+    """The token ids of the state-bin numbers 0..255, in order (words of :data:`PROMPT_WORDS`)."""
+    ids = torch.tensor([tokenizer.convert_tokens_to_ids(str(b)) for b in range(N_STATE_BINS)])
+    if (ids == tokenizer.unk_token_id).any():
+        raise VlaSteerError(f"the tokenizer has no word for some bin numbers 0..{N_STATE_BINS - 1}")
+    return ids
+
+
 def order_number_embeddings(model: nn.Module, tokenizer: Any, seed: int) -> None:
     """Overwrite the bin numbers' rows of ``model``'s input embeddings with :func:`ordered_number_rows`,
     scaled to the mean norm of the other rows (the tied output side sees the same rows)."""
     table = model.get_input_embeddings().weight
-    ids = torch.tensor([tokenizer.convert_tokens_to_ids(str(b)) for b in range(N_STATE_BINS)])
-    if (ids == tokenizer.unk_token_id).any():
-        raise VlaSteerError("order_number_embeddings: the tokenizer has no word for some bin numbers 0..255")
+    ids = number_token_ids(tokenizer)
     rows = ordered_number_rows(N_STATE_BINS, table.shape[1], torch.Generator().manual_seed(seed))
     others = torch.ones(table.shape[0], dtype=torch.bool)
     others[ids] = False
