@@ -36,6 +36,7 @@ from vla_steer.files import file_sha256
 #: Words of pi0.5's prompt and the state-bin numbers, so the word-level tokenizer has them all.
 N_STATE_BINS = 256
 NUMBER_EMBEDDINGS = ("random", "ordered")
+LAST_STEP_DIR = "last_step"          # with weight averaging, the raw weights of the same run go here
 PROMPT_WORDS = "task : , state ; action " + " ".join(str(b) for b in range(N_STATE_BINS))
 
 
@@ -99,6 +100,9 @@ PI05_PRESETS = {
     # time bar, but 82/140 default-style successes against the default's 101/140 (RESULTS.md)
     "short": PI05Preset("short", flow_samples=4, ema_decay=0.998,
                         schedule=Preset("pi05-short", steps=2200, scene_weight=4.0)),
+    # the default with its weights averaged (the average does not feed back into training, so the
+    # run's OUT/last_step is the default's own weights for the seed): averaged vs raw, paired per run
+    "ema": PI05Preset("ema", ema_decay=0.998),
     "uninsulated": PI05Preset("uninsulated", insulate=False),
     # the perception path on the vision tower's tokens: 105/140 (RESULTS.md); on keypoints of its own
     "perceive": PI05Preset("perceive", scene_in_state=True),
@@ -397,7 +401,8 @@ class PI05TrainResult:
 
 def train_pi05(demos_dir: str | Path, out: str | Path, preset: str = "default", seed: int = 0,
                quiet: bool = False, steps: int | None = None) -> PI05TrainResult:
-    """Both stages from scratch; saves the base LM to ``out/base_lm`` and the policy to ``out``."""
+    """Both stages from scratch; saves the base LM to ``out/base_lm`` and the policy to ``out`` (with
+    weight averaging, the average, and the last step's weights to ``out/last_step``)."""
     from interp.models.tiny_pi05 import save_pi05
     from interp.models.tiny_vla import save_base_lm
 
@@ -423,17 +428,24 @@ def train_pi05(demos_dir: str | Path, out: str | Path, preset: str = "default", 
         with seeded(seed + 1):
             policy = TinyPI05Policy(config, tokenizer, norm)
         policy.model.language_model.load_state_dict(base.model.state_dict())
-        losses = _fit(policy, ChunkBatches(data, policy), settings, seed, quiet)
+        losses, average = _fit(policy, ChunkBatches(data, policy), settings, seed, quiet)
     seconds = time.time() - started
     provenance = {"stage": "train_pi05", "preset": asdict(settings), "seed": seed, "threads": threads,
                   "data_files": data.files, "frames": int(len(data.states)), "seconds": round(seconds, 1),
                   "final_losses": {k: float(np.mean(v[-50:])) for k, v in losses.items() if v}}
-    save_pi05(policy.eval(), out, provenance)
+    policy.eval()
+    if average.average:
+        # the last step's weights too, so one run compares averaged and raw weights on paired seeds
+        save_pi05(policy, out / LAST_STEP_DIR, {**provenance, "weights": "last step (not averaged)"})
+        average.copy_to_model()
+    save_pi05(policy, out, {**provenance, "weights": f"average (decay {settings.ema_decay})"
+                            if average.average else "last step"})
     return PI05TrainResult(out, plan.steps, provenance["final_losses"], seconds, threads)
 
 
 def _fit(policy: TinyPI05Policy, batches: ChunkBatches, preset: PI05Preset, seed: int,
-         quiet: bool) -> dict[str, list[float]]:
+         quiet: bool) -> tuple[dict[str, list[float]], "WeightAverage"]:
+    """The policy trained in place (its last step's weights) and the losses, with the weights' average."""
     plan, gen = preset.schedule, torch.Generator().manual_seed(seed)
     opt = _make_optimizer(policy, plan.lr, plan.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _schedule(plan, plan.steps))
@@ -452,8 +464,7 @@ def _fit(policy: TinyPI05Policy, batches: ChunkBatches, preset: PI05Preset, seed
                 losses[key].append(value.item())
             bar.set_postfix({k: f"{np.mean(v[-20:]):.3f}" for k, v in losses.items() if v})
             bar.update()
-    average.copy_to_model()
-    return losses
+    return losses, average
 
 
 class WeightAverage:

@@ -299,20 +299,28 @@ def test_episode_chunks_are_the_next_actions_within_the_episode() -> None:
             assert ok[t, k] == (t + k < 5 and valid[source])
 
 
-def test_micro_training_writes_a_policy_and_its_gemma_base_lm(tmp_path) -> None:
-    """Both stages on two real demos (LIBERO HDF5 from the scripted expert); the results load by marker."""
+def test_micro_training_writes_a_policy_and_its_gemma_base_lm(tmp_path, monkeypatch) -> None:
+    """Both stages on two real demos (LIBERO HDF5 from the scripted expert); the results load by marker.
+    The same seed again, with weight averaging: its last-step weights are the first run's, bit for bit
+    (a seed fixes the run, and the average does not feed back into training)."""
     from rollouts.collect import CollectJob, collect
-    from interp.models.train_pi05 import train_pi05
+    from interp.models import train_pi05 as module
+    from interp.models.train_pi05 import LAST_STEP_DIR, PI05_PRESETS, train_pi05
 
     demos = tmp_path / "demos"
     collect(CollectJob("stove_on", "", 2, 11, demos / "stove_on_default.hdf5", image_size=32, perturb_fraction=0.5))
     result = train_pi05(demos, tmp_path / "pi05", "micro", seed=0, quiet=True)
-    again = train_pi05(demos, tmp_path / "again", "micro", seed=0, quiet=True)     # a seed fixes the run
+    monkeypatch.setitem(module.PI05_PRESETS, "micro-ema", replace(PI05_PRESETS["micro"], name="micro-ema", ema_decay=0.9))
+    again = train_pi05(demos, tmp_path / "again", "micro-ema", seed=0, quiet=True)
     from safetensors.torch import load_file
 
-    weights, repeat = load_file(tmp_path / "pi05" / "model.safetensors"), load_file(tmp_path / "again" / "model.safetensors")
+    weights, repeat = load_file(tmp_path / "pi05" / "model.safetensors"), load_file(tmp_path / "again" / LAST_STEP_DIR / "model.safetensors")
     assert weights.keys() == repeat.keys() and all(torch.equal(weights[k], repeat[k]) for k in weights)
     assert again.final_losses == result.final_losses
+    averaged = load_file(tmp_path / "again" / "model.safetensors")
+    assert not torch.equal(averaged["model.action_out_proj.weight"], weights["model.action_out_proj.weight"])
+    assert not (tmp_path / "pi05" / LAST_STEP_DIR).exists()               # nothing to pair without averaging
+    load_adapter(tmp_path / "again" / LAST_STEP_DIR)                    # loads, its golden chunks re-checked
     assert set(result.final_losses) == {"flow", "tokens", "scene"} and all(np.isfinite(list(result.final_losses.values())))
     # the scene targets' standardisation is saved with the policy (the readout's native units)
     from interp.models.train_pi05 import load_chunk_frames
