@@ -270,6 +270,10 @@ def train_pi05_command(
                                                             "embedded in order), short, uninsulated or micro."),
     seed: int = typer.Option(0, "--seed"),
     steps: Optional[int] = typer.Option(None, "--steps", min=1, help="Override the preset's policy training steps."),
+    workers: Optional[int] = typer.Option(None, "--workers", min=1,
+                                          help="Data-parallel processes, one core each, sharing every batch "
+                                               "(default: the preset's, 1). A seed fixes the run for a given "
+                                               "count; 2 trains ~1.9x faster than 1 on 2 cores."),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
     """Train the embedded tiny pi0.5 (Gemma base LM, then knowledge + flow-matching action expert)."""
@@ -278,10 +282,10 @@ def train_pi05_command(
     if not demos.is_dir():
         raise VlaSteerError(f"--demos {demos}: expected a directory of LIBERO-format .hdf5 demo files "
                             "(`vla-steer collect --suite default --out DIR`)")
-    result = train_pi05(demos, out, preset, seed, quiet, steps)
+    result = train_pi05(demos, out, preset, seed, quiet, steps, workers)
     losses = ", ".join(f"{k} {v:.3f}" for k, v in result.final_losses.items())
-    typer.echo(f"trained tiny pi0.5 ({result.steps} steps, {result.seconds:.0f} s, {result.threads} threads; "
-               f"final losses {losses}) -> {result.out}")
+    typer.echo(f"trained tiny pi0.5 ({result.steps} steps, {result.seconds:.0f} s, {result.workers} x "
+               f"{result.threads} threads; final losses {losses}) -> {result.out}")
 
 
 @app.command("train-policy")

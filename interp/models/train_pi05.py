@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from interp.models.corpus import build_corpus
+from interp.models.data_parallel import Team, run_team
 from interp.models.tiny_pi05 import (
     PrefixPass, TinyPI05Config, TinyPI05Policy, map_cache_tensors, right_padded, scene_to_state,
 )
@@ -79,8 +80,13 @@ class PI05Preset:
     # scene_weight: the scene regression, the knowledge expert's only supervision of where things are
     # (the action expert's gradient does not reach it: knowledge insulation)
     schedule: Preset = field(default_factory=lambda: Preset("pi05", scene_weight=4.0))
+    # training processes, one core each (interp.models.data_parallel): the schedule's batches are
+    # split between them, so a seed fixes a run for a given worker count
+    workers: int = 1
 
     def __post_init__(self) -> None:
+        if self.workers < 1:
+            raise VlaSteerError(f"preset {self.name}: workers {self.workers}; expected 1 or more")
         if self.number_embeddings not in NUMBER_EMBEDDINGS:
             raise VlaSteerError(f"preset {self.name}: number_embeddings {self.number_embeddings!r}; "
                                 f"expected one of {list(NUMBER_EMBEDDINGS)}")
@@ -158,7 +164,7 @@ def order_number_embeddings(model: nn.Module, tokenizer: Any, seed: int) -> None
 
 
 def pretrain_gemma(sentences: Sequence[str], tokenizer: Any, preset: PI05Preset, seed: int,
-                   quiet: bool = False) -> tuple[nn.Module, float]:
+                   quiet: bool = False, team: Team = Team.solo()) -> tuple[nn.Module, float]:
     """A ``GemmaForCausalLM`` of the knowledge expert's size trained on ``sentences``; (model, final loss)."""
     from transformers import GemmaForCausalLM
 
@@ -167,17 +173,18 @@ def pretrain_gemma(sentences: Sequence[str], tokenizer: Any, preset: PI05Preset,
         model = GemmaForCausalLM(config.gemma())
     if preset.number_embeddings == "ordered":
         order_number_embeddings(model, tokenizer, seed)
+    team.start_in_sync(model)
     blocks = TextBlocks(sentences, tokenizer, plan.pretrain_block)
-    gen = torch.Generator().manual_seed(seed)
+    gen, batch = team.generator(seed), team.share(plan.pretrain_batch, "pretrain batch")
     opt = _make_optimizer(model, plan.pretrain_lr, plan.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _schedule(plan, plan.pretrain_steps))
     losses: list[float] = []
     model.train()
-    with _progress(plan.pretrain_steps, 0, "pretrain Gemma base LM", quiet) as bar:
+    with _progress(plan.pretrain_steps, 0, "pretrain Gemma base LM", quiet or not team.leads) as bar:
         for _ in range(plan.pretrain_steps):
-            loss = lm_loss(model, blocks.sample(plan.pretrain_batch, gen))
-            _step(model, opt, sched, loss, plan.grad_clip)
-            losses.append(loss.item())
+            loss = lm_loss(model, blocks.sample(batch, gen))
+            _step(model, opt, sched, loss, plan.grad_clip, team)
+            losses.append(team.mean(loss.detach()).item())
             bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
             bar.update()
     return model.eval(), float(np.mean(losses[-20:]))
@@ -188,9 +195,11 @@ def _schedule(plan: Preset, total: int):
     return _lr_lambda(replace(plan, warmup=max(1, min(plan.warmup, total // 10))), total)
 
 
-def _step(model: nn.Module, opt: torch.optim.Optimizer, sched: Any, loss: torch.Tensor, clip: float) -> None:
+def _step(model: nn.Module, opt: torch.optim.Optimizer, sched: Any, loss: torch.Tensor, clip: float,
+          team: Team = Team.solo()) -> None:
     opt.zero_grad(set_to_none=True)
     loss.backward()
+    team.average_gradients(model.parameters())
     nn.utils.clip_grad_norm_(model.parameters(), clip)
     opt.step()
     sched.step()
@@ -397,14 +406,15 @@ class PI05TrainResult:
     final_losses: dict[str, float]
     seconds: float
     threads: int
+    workers: int = 1
 
 
 def train_pi05(demos_dir: str | Path, out: str | Path, preset: str = "default", seed: int = 0,
-               quiet: bool = False, steps: int | None = None) -> PI05TrainResult:
+               quiet: bool = False, steps: int | None = None, workers: int | None = None) -> PI05TrainResult:
     """Both stages from scratch; saves the base LM to ``out/base_lm`` and the policy to ``out`` (with
-    weight averaging, the average, and the last step's weights to ``out/last_step``)."""
-    from interp.models.tiny_pi05 import save_pi05
-    from interp.models.tiny_vla import save_base_lm
+    weight averaging, the average, and the last step's weights to ``out/last_step``). ``workers``
+    (default: the preset's) data-parallel processes share each batch, one core each."""
+    from interp.models.io import read_marker
 
     if preset not in PI05_PRESETS:
         from vla_steer.errors import UnknownNameError
@@ -412,15 +422,34 @@ def train_pi05(demos_dir: str | Path, out: str | Path, preset: str = "default", 
         raise UnknownNameError("preset", preset, sorted(PI05_PRESETS))
     settings, out = PI05_PRESETS[preset], Path(out)
     settings = replace(settings, schedule=replace(settings.schedule, steps=steps)) if steps else settings
+    settings = replace(settings, workers=settings.workers if workers is None else workers)
+    if settings.workers == 1:
+        return _train(Team.solo(), demos_dir, out, settings, seed, quiet)
+    team = Team(0, settings.workers)             # refuse an uneven split before any process starts
+    team.share(settings.schedule.batch_size, "batch size"), team.share(settings.schedule.pretrain_batch, "pretrain batch")
+    started = time.time()
+    run_team(_train, settings.workers, demos_dir, out, settings, seed, quiet)
+    provenance = read_marker(out)["provenance"]
+    return PI05TrainResult(out, settings.schedule.steps, provenance["final_losses"], time.time() - started,
+                           provenance["threads"], settings.workers)
+
+
+def _train(team: Team, demos_dir: str | Path, out: Path, settings: PI05Preset, seed: int,
+           quiet: bool) -> PI05TrainResult | None:
+    """One worker's whole run (the lead's writes the files and returns the result)."""
+    from interp.models.tiny_pi05 import save_pi05
+    from interp.models.tiny_vla import save_base_lm
+
     plan = settings.schedule
     started = time.time()
-    with cpu_settings(plan.threads) as threads:
+    with cpu_settings(plan.threads if team.size == 1 else 1) as threads:
         data = load_chunk_frames(demos_dir, ("agentview", "eye_in_hand"), settings.chunk)
         sentences = build_corpus(seed, plan.corpus_sentences)
         tokenizer = pi05_tokenizer(sentences)
-        base, base_loss = pretrain_gemma(sentences, tokenizer, settings, seed, quiet)
-        save_base_lm(base, tokenizer, out / "base_lm", {"stage": "pretrain_gemma", "preset": asdict(settings),
-                                                        "seed": seed, "final_loss": base_loss})
+        base, base_loss = pretrain_gemma(sentences, tokenizer, settings, seed, quiet, team)
+        if team.leads:
+            save_base_lm(base, tokenizer, out / "base_lm", {"stage": "pretrain_gemma", "preset": asdict(settings),
+                                                            "seed": seed, "final_loss": base_loss})
         config = settings.config(len(tokenizer), data.image_size, len(data.scene_names) if plan.scene_weight else 0)
         norm = {"state_q01": np.quantile(data.states, 0.01, axis=0).tolist(),
                 "state_q99": np.quantile(data.states, 0.99, axis=0).tolist(),
@@ -428,9 +457,14 @@ def train_pi05(demos_dir: str | Path, out: str | Path, preset: str = "default", 
         with seeded(seed + 1):
             policy = TinyPI05Policy(config, tokenizer, norm)
         policy.model.language_model.load_state_dict(base.model.state_dict())
-        losses, average = _fit(policy, ChunkBatches(data, policy), settings, seed, quiet)
+        team.start_in_sync(policy)
+        losses, average = _fit(policy, ChunkBatches(data, policy), settings, seed, quiet, team)
+        team.check_in_sync(policy)
+    if not team.leads:
+        return None
     seconds = time.time() - started
     provenance = {"stage": "train_pi05", "preset": asdict(settings), "seed": seed, "threads": threads,
+                  "workers": team.size,
                   "data_files": data.files, "frames": int(len(data.states)), "seconds": round(seconds, 1),
                   "final_losses": {k: float(np.mean(v[-50:])) for k, v in losses.items() if v}}
     policy.eval()
@@ -440,31 +474,43 @@ def train_pi05(demos_dir: str | Path, out: str | Path, preset: str = "default", 
         average.copy_to_model()
     save_pi05(policy, out, {**provenance, "weights": f"average (decay {settings.ema_decay})"
                             if average.average else "last step"})
-    return PI05TrainResult(out, plan.steps, provenance["final_losses"], seconds, threads)
+    return PI05TrainResult(out, plan.steps, provenance["final_losses"], seconds, threads, team.size)
 
 
-def _fit(policy: TinyPI05Policy, batches: ChunkBatches, preset: PI05Preset, seed: int,
-         quiet: bool) -> tuple[dict[str, list[float]], "WeightAverage"]:
-    """The policy trained in place (its last step's weights) and the losses, with the weights' average."""
-    plan, gen = preset.schedule, torch.Generator().manual_seed(seed)
+def _fit(policy: TinyPI05Policy, batches: ChunkBatches, preset: PI05Preset, seed: int, quiet: bool,
+         team: Team = Team.solo()) -> tuple[dict[str, list[float]], "WeightAverage"]:
+    """The policy trained in place (its last step's weights) and the losses (the workers' mean), with
+    the weights' average (kept by the lead only: the workers' weights are equal)."""
+    plan, gen = preset.schedule, team.generator(seed)
+    batch = team.share(plan.batch_size, "batch size")
     opt = _make_optimizer(policy, plan.lr, plan.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _schedule(plan, plan.steps))
     losses: dict[str, list[float]] = {"flow": [], "tokens": [], "scene": [], "perception": []}
     policy.train()
-    weights = {"flow": 1.0, "tokens": preset.token_weight, "scene": plan.scene_weight, "perception": plan.scene_weight}
-    average = WeightAverage(policy, preset.ema_decay)
-    with _progress(plan.steps, 0, "train tiny pi0.5", quiet) as bar:
+    average = WeightAverage(policy, preset.ema_decay if team.leads else 0.0)
+    with _progress(plan.steps, 0, "train tiny pi0.5", quiet or not team.leads) as bar:
         for _ in range(plan.steps):
-            batch = batches.sample(plan.batch_size, gen)
-            knowledge, prefix = knowledge_losses(policy, batch, preset.insulate)
-            parts = {"flow": flow_matching_loss(policy, batch, gen, prefix, preset.flow_samples), **knowledge}
-            _step(policy, opt, sched, sum(weights[k] * v for k, v in parts.items()), plan.grad_clip)
+            parts = fit_step(policy, batches, preset, batch, gen, opt, sched, team)
             average.update()
-            for key, value in parts.items():
-                losses[key].append(value.item())
+            for key, value in zip(parts, team.mean(torch.stack([v.detach() for v in parts.values()])).tolist()):
+                losses[key].append(value)
             bar.set_postfix({k: f"{np.mean(v[-20:]):.3f}" for k, v in losses.items() if v})
             bar.update()
     return losses, average
+
+
+def fit_step(policy: TinyPI05Policy, batches: ChunkBatches, preset: PI05Preset, batch_size: int,
+             generator: torch.Generator, opt: torch.optim.Optimizer, sched: Any,
+             team: Team = Team.solo()) -> dict[str, torch.Tensor]:
+    """One optimiser step on a fresh batch (this worker's share of it): one prefix pass serves both
+    experts' losses (returned, this worker's)."""
+    plan = preset.schedule
+    weights = {"flow": 1.0, "tokens": preset.token_weight, "scene": plan.scene_weight, "perception": plan.scene_weight}
+    batch = batches.sample(batch_size, generator)
+    knowledge, prefix = knowledge_losses(policy, batch, preset.insulate)
+    parts = {"flow": flow_matching_loss(policy, batch, generator, prefix, preset.flow_samples), **knowledge}
+    _step(policy, opt, sched, sum(weights[k] * v for k, v in parts.items()), plan.grad_clip, team)
+    return parts
 
 
 class WeightAverage:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,7 +21,7 @@ from interp.models.tiny_pi05 import (
 from interp.models.train_pi05 import (
     WeightAverage, episode_chunks, flow_matching_loss, knowledge_losses, pi05_tokenizer, repeated_prefix,
 )
-from vla_steer.errors import ModelError
+from vla_steer.errors import ModelError, VlaSteerError
 
 from .conftest import drop_cache
 
@@ -299,16 +300,24 @@ def test_episode_chunks_are_the_next_actions_within_the_episode() -> None:
             assert ok[t, k] == (t + k < 5 and valid[source])
 
 
-def test_micro_training_writes_a_policy_and_its_gemma_base_lm(tmp_path, monkeypatch) -> None:
-    """Both stages on two real demos (LIBERO HDF5 from the scripted expert); the results load by marker.
-    The same seed again, with weight averaging: its last-step weights are the first run's, bit for bit
-    (a seed fixes the run, and the average does not feed back into training)."""
+@pytest.fixture(scope="module")
+def micro_demos(tmp_path_factory) -> Path:
+    """Two real demos (LIBERO HDF5 from the scripted expert) at 32 px."""
     from rollouts.collect import CollectJob, collect
+
+    demos = tmp_path_factory.mktemp("micro") / "demos"
+    collect(CollectJob("stove_on", "", 2, 11, demos / "stove_on_default.hdf5", image_size=32, perturb_fraction=0.5))
+    return demos
+
+
+def test_micro_training_writes_a_policy_and_its_gemma_base_lm(micro_demos, tmp_path, monkeypatch) -> None:
+    """Both stages on two real demos; the results load by marker. The same seed again, with weight
+    averaging: its last-step weights are the first run's, bit for bit (a seed fixes the run, and the
+    average does not feed back into training)."""
     from interp.models import train_pi05 as module
     from interp.models.train_pi05 import LAST_STEP_DIR, PI05_PRESETS, train_pi05
 
-    demos = tmp_path / "demos"
-    collect(CollectJob("stove_on", "", 2, 11, demos / "stove_on_default.hdf5", image_size=32, perturb_fraction=0.5))
+    demos = micro_demos
     result = train_pi05(demos, tmp_path / "pi05", "micro", seed=0, quiet=True)
     monkeypatch.setitem(module.PI05_PRESETS, "micro-ema", replace(PI05_PRESETS["micro"], name="micro-ema", ema_decay=0.9))
     again = train_pi05(demos, tmp_path / "again", "micro-ema", seed=0, quiet=True)
@@ -336,6 +345,26 @@ def test_micro_training_writes_a_policy_and_its_gemma_base_lm(tmp_path, monkeypa
     base = load_adapter(tmp_path / "pi05" / "base_lm")                  # golden prompts re-checked on load
     assert type(base.module).__name__ == "GemmaForCausalLM"
     assert adapter.module.model.language_model.embed_tokens.weight.shape == base.module.model.embed_tokens.weight.shape
+
+
+def test_two_workers_train_a_reproducible_policy_on_shared_batches(micro_demos, tmp_path) -> None:
+    """Data-parallel training (two processes, each half of every batch): the workers end with equal
+    weights (checked inside the run), a seed fixes the run, and the saved policy and base LM load."""
+    from safetensors.torch import load_file
+
+    from interp.models.io import read_marker
+    from interp.models.train_pi05 import train_pi05
+
+    runs = [train_pi05(micro_demos, tmp_path / name, "micro", seed=0, quiet=True, workers=2) for name in ("a", "b")]
+    first, second = (load_file(tmp_path / name / "model.safetensors") for name in ("a", "b"))
+    assert all(torch.equal(first[k], second[k]) for k in first)
+    assert runs[0].final_losses == runs[1].final_losses and runs[0].workers == 2
+    provenance = read_marker(tmp_path / "a")["provenance"]
+    assert provenance["workers"] == 2 and provenance["threads"] == 1
+    load_adapter(tmp_path / "a"), load_adapter(tmp_path / "a" / "base_lm")     # golden outputs re-checked
+    with pytest.raises(VlaSteerError, match="batch size 8 does not split into 3"):
+        train_pi05(micro_demos, tmp_path / "uneven", "micro", seed=0, quiet=True, workers=3)
+    assert not (tmp_path / "uneven").exists()
 
 
 def test_a_closed_loop_episode_runs_at_the_models_image_size(policy) -> None:
