@@ -273,7 +273,7 @@ def train_pi05_command(
     workers: Optional[int] = typer.Option(None, "--workers", min=1,
                                           help="Data-parallel processes, one core each, sharing every batch "
                                                "(default: the preset's, 1). A seed fixes the run for a given "
-                                               "count; 2 trains ~1.9x faster than 1 on 2 cores."),
+                                               "count; on 2 cores, 2 make a step 1.3x faster than one process on both."),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
     """Train the embedded tiny pi0.5 (Gemma base LM, then knowledge + flow-matching action expert)."""

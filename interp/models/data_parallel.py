@@ -1,8 +1,9 @@
 """Data-parallel training on the CPU's cores: one process per core, gradients averaged by gloo.
 
 Why not torch's threads: the tiny models' steps are made of many small ops, and a second intra-op
-thread buys ~1.05-1.2x on the 2 cores here (benchmarks/pi05_train_step.py), where a second process
-on half of each batch buys ~1.9x. Every worker holds the whole model, takes its own share of the
+thread makes the tiny pi0.5's step 1.2x faster on the 2 cores here, where a second process on half
+of each batch makes it 1.6x faster than one thread, 1.3x faster than two (benchmarks/RESULTS.md,
+benchmarks/pi05_train_step.py). Every worker holds the whole model, takes its own share of the
 batch from its own random stream, and after each backward pass all workers average their gradients
 (one all-reduce of the flattened gradients), so every optimiser step sees the whole batch and the
 workers' weights stay equal bit for bit (checked at the end of a run by :meth:`Team.check_in_sync`).
