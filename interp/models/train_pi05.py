@@ -81,8 +81,9 @@ class PI05Preset:
     # (the action expert's gradient does not reach it: knowledge insulation)
     schedule: Preset = field(default_factory=lambda: Preset("pi05", scene_weight=4.0))
     # training processes, one core each (interp.models.data_parallel): the schedule's batches are
-    # split between them, so a seed fixes a run for a given worker count
-    workers: int = 1
+    # split between them, so a seed fixes a run for a given worker count. Two: the default's 3000
+    # steps take ~13 min on the 2 cores, one process on both threads ~20 (RESULTS.md, 2026-12-24)
+    workers: int = 2
 
     def __post_init__(self) -> None:
         if self.workers < 1:
@@ -118,7 +119,7 @@ PI05_PRESETS = {
     "perceive-keypoints-ordered": PI05Preset("perceive-keypoints-ordered", scene_in_state=True, perception="keypoints",
                                              number_embeddings="ordered"),
     "micro": PI05Preset("micro", width=64, depth=2, ffn=128, expert_width=32, expert_ffn=64, chunk=4, denoise_steps=2,
-                        n_action_steps=2,
+                        n_action_steps=2, workers=1,
                         schedule=Preset("pi05-micro", corpus_sentences=2_000, pretrain_steps=20, steps=20, batch_size=8)),
 }
 

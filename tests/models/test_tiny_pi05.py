@@ -367,6 +367,20 @@ def test_two_workers_train_a_reproducible_policy_on_shared_batches(micro_demos, 
     assert not (tmp_path / "uneven").exists()
 
 
+def test_every_preset_splits_its_batches_between_its_workers() -> None:
+    """A preset whose batches do not split would fail only after its processes start."""
+    from interp.models.data_parallel import Team
+    from interp.models.train_pi05 import PI05_PRESETS, PI05Preset
+
+    for name, preset in PI05_PRESETS.items():
+        team = Team(0, preset.workers)
+        assert team.share(preset.schedule.batch_size, name) * preset.workers == preset.schedule.batch_size
+        assert team.share(preset.schedule.pretrain_batch, name) * preset.workers == preset.schedule.pretrain_batch
+    assert PI05_PRESETS["default"].workers == 2 and PI05_PRESETS["micro"].workers == 1
+    with pytest.raises(VlaSteerError, match="workers 0"):
+        PI05Preset("none", workers=0)
+
+
 def test_a_closed_loop_episode_runs_at_the_models_image_size(policy) -> None:
     """The rollout runner renders at the adapter's image_size and acts through select_action."""
     from rollouts.env import TabletopEnv
