@@ -13,7 +13,7 @@ preset, not one set of weights), the standard deviation between runs, and how mu
 table's binomial noise explains (the rest is the spread between training runs). For every later
 arm against the first, when both hold runs of the same training seeds in the same order: the
 per-run differences and their mean with a t interval, and an exact McNemar test over all
-default-style episode pairs (same training seed, same evaluation seed). That test asks whether
+episode pairs (same training seed, same evaluation seed), in the default style and over all cells. That test asks whether
 these weights differ from those; only the run-level interval speaks to the presets.
 """
 from __future__ import annotations
@@ -47,7 +47,11 @@ def speed_ratios(cells: dict[str, list[dict]]) -> dict[str, float]:
 
 
 def default_episodes(cells: dict[str, list[dict]]) -> dict[tuple[str, int], bool]:
-    return {(c, r["seed"]): bool(r["success"]) for c, recs in cells.items() if c.endswith("_default") for r in recs}
+    return all_episodes({c: recs for c, recs in cells.items() if c.endswith("_default")})
+
+
+def all_episodes(cells: dict[str, list[dict]]) -> dict[tuple[str, int], bool]:
+    return {(c, r["seed"]): bool(r["success"]) for c, recs in cells.items() for r in recs}
 
 
 def mean_interval(values: list[float]) -> str:
@@ -58,7 +62,7 @@ def mean_interval(values: list[float]) -> str:
     return f"{values.mean():.1f} [{values.mean() - half:.1f}, {values.mean() + half:.1f}]"
 
 
-def describe_arm(name: str, runs: dict[str, dict[str, list[dict]]]) -> list[int]:
+def describe_arm(name: str, runs: dict[str, dict[str, list[dict]]]) -> None:
     print(f"\n{name}:")
     successes = []
     for run, cells in runs.items():
@@ -77,21 +81,23 @@ def describe_arm(name: str, runs: dict[str, dict[str, list[dict]]]) -> list[int]
         spread = np.sqrt(max(between ** 2 - binomial ** 2, 0.0))
         print(f"  sd between runs {between:.1f}; the table's binomial noise alone {binomial:.1f}; "
               f"the training runs' own spread {spread:.1f}")
-    return successes
 
 
-def compare(first: str, other: str, runs_a: dict, runs_b: dict, success_a: list[int], success_b: list[int]) -> None:
-    differences = [b - a for a, b in zip(success_a, success_b)]
-    treated, control = [], []
-    for cells_a, cells_b in zip(runs_a.values(), runs_b.values()):
-        a, b = default_episodes(cells_a), default_episodes(cells_b)
-        for key in sorted(a.keys() & b.keys()):
-            control.append(a[key])
-            treated.append(b[key])
-    test = mcnemar_exact(treated, control)
-    print(f"\n{other} - {first}, run by run: {differences}; mean (the presets' difference) {mean_interval(differences)}")
-    print(f"  these weights against those, episode pairs {test['n']}: +{test['gained']} / -{test['lost']}, exact "
-          f"McNemar p = {test['p_mcnemar']:.3g} (blind to the spread between runs: not a test of the presets)")
+def compare(first: str, other: str, runs_a: dict, runs_b: dict) -> None:
+    """Per run and pooled over runs, in the default style and over all cells."""
+    for label, pick in (("default style", default_episodes), ("all cells", all_episodes)):
+        differences, treated, control = [], [], []
+        for cells_a, cells_b in zip(runs_a.values(), runs_b.values()):
+            a, b = pick(cells_a), pick(cells_b)
+            shared = sorted(a.keys() & b.keys())
+            differences.append(sum(b[k] for k in shared) - sum(a[k] for k in shared))
+            control += [a[k] for k in shared]
+            treated += [b[k] for k in shared]
+        test = mcnemar_exact(treated, control)
+        print(f"\n{other} - {first}, {label}, run by run: {differences}; mean (the presets' difference) "
+              f"{mean_interval(differences)}")
+        print(f"  these weights against those, episode pairs {test['n']}: +{test['gained']} / -{test['lost']}, exact "
+              f"McNemar p = {test['p_mcnemar']:.3g} (blind to the spread between runs: not a test of the presets)")
 
 
 def main(work: Path, arms: list[str]) -> None:
@@ -101,11 +107,12 @@ def main(work: Path, arms: list[str]) -> None:
         if not name or not runs:
             raise SystemExit(f"{arm!r}: expected ARM=RUN,RUN,... (run directories under {work})")
         parsed[name] = {run: run_cells(work, run) for run in runs.split(",")}
-    successes = {name: describe_arm(name, runs) for name, runs in parsed.items()}
+    for name, runs in parsed.items():
+        describe_arm(name, runs)
     first = next(iter(parsed))
     for other in list(parsed)[1:]:
         if len(parsed[other]) == len(parsed[first]):
-            compare(first, other, parsed[first], parsed[other], successes[first], successes[other])
+            compare(first, other, parsed[first], parsed[other])
 
 
 if __name__ == "__main__":

@@ -108,7 +108,8 @@ PI05_PRESETS = {
     "short": PI05Preset("short", flow_samples=4, ema_decay=0.998,
                         schedule=Preset("pi05-short", steps=2200, scene_weight=4.0)),
     # the default with its weights averaged (the average does not feed back into training, so the
-    # run's OUT/last_step is the default's own weights for the seed): averaged vs raw, paired per run
+    # run's OUT/last_step is the default's own weights for the seed): averaged vs raw, paired per run.
+    # Three runs: no better in the default style, 13-14 of 260 worse over all cells (RESULTS.md)
     "ema": PI05Preset("ema", ema_decay=0.998),
     "uninsulated": PI05Preset("uninsulated", insulate=False),
     # the perception path on the vision tower's tokens: 105/140 (RESULTS.md); on keypoints of its own
