@@ -29,7 +29,7 @@ from interp.models.data_parallel import Team, run_team
 from interp.models.tiny_pi05 import TinyPI05Policy
 from interp.models.train import _make_optimizer, cpu_settings
 from interp.models.train_pi05 import (
-    PI05_PRESETS, ChunkBatches, _schedule, fit_step, load_chunk_frames, pi05_tokenizer,
+    PI05_PRESETS, ChunkBatches, _schedule, fit_step, load_chunk_frames, pi05_tokenizer, policy_norm,
 )
 
 
@@ -46,10 +46,8 @@ def build(demos: str, preset_name: str) -> tuple[TinyPI05Policy, ChunkBatches]:
     data = load_chunk_frames(demos, ("agentview", "eye_in_hand"), preset.chunk)
     tokenizer = pi05_tokenizer(build_corpus(0, preset.schedule.corpus_sentences))
     config = preset.config(len(tokenizer), data.image_size, len(data.scene_names) if preset.schedule.scene_weight else 0)
-    norm = {"state_q01": np.quantile(data.states, 0.01, axis=0).tolist(),
-            "state_q99": np.quantile(data.states, 0.99, axis=0).tolist()}
     torch.manual_seed(0)
-    policy = TinyPI05Policy(config, tokenizer, norm).train()
+    policy = TinyPI05Policy(config, tokenizer, policy_norm(data)).train()
     return policy, ChunkBatches(data, policy)
 
 

@@ -67,7 +67,7 @@ def describe_arm(name: str, runs: dict[str, dict[str, list[dict]]]) -> None:
     successes = []
     for run, cells in runs.items():
         default = default_episodes(cells)
-        everything = [bool(r["success"]) for recs in cells.values() for r in recs]
+        everything = list(all_episodes(cells).values())
         good = sum(np.mean([bool(r["success"]) for r in recs]) >= 0.8 for recs in cells.values())
         ratios = ", ".join(f"{t} {v:.2f}x" for t, v in speed_ratios(cells).items())
         successes.append(sum(default.values()))

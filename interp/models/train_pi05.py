@@ -287,6 +287,13 @@ def scene_units(policy: TinyPI05Policy, data: ChunkFrames) -> tuple[np.ndarray, 
     return np.asarray(stats["scene_mean"]), np.asarray(stats["scene_std"])
 
 
+def policy_norm(data: ChunkFrames) -> dict[str, Any]:
+    """The normalisation a policy trained on ``data`` saves: the state's q01 / q99 and the scene's units."""
+    return {"state_q01": np.quantile(data.states, 0.01, axis=0).tolist(),
+            "state_q99": np.quantile(data.states, 0.99, axis=0).tolist(),
+            **(scene_statistics(data.scene_state) if data.scene_state is not None else {})}
+
+
 class ChunkBatches:
     """Random training batches: observations in the policy's form, prompts, chunks, targets."""
 
@@ -428,7 +435,8 @@ def train_pi05(demos_dir: str | Path, out: str | Path, preset: str = "default", 
     if settings.workers == 1:
         return _train(Team.solo(), demos_dir, out, settings, seed, quiet)
     team = Team(0, settings.workers)             # refuse an uneven split before any process starts
-    team.share(settings.schedule.batch_size, "batch size"), team.share(settings.schedule.pretrain_batch, "pretrain batch")
+    team.share(settings.schedule.batch_size, "batch size")
+    team.share(settings.schedule.pretrain_batch, "pretrain batch")
     started = time.time()
     run_team(_train, settings.workers, demos_dir, out, settings, seed, quiet)
     provenance = read_marker(out)["provenance"]
@@ -453,11 +461,8 @@ def _train(team: Team, demos_dir: str | Path, out: Path, settings: PI05Preset, s
             save_base_lm(base, tokenizer, out / "base_lm", {"stage": "pretrain_gemma", "preset": asdict(settings),
                                                             "seed": seed, "final_loss": base_loss})
         config = settings.config(len(tokenizer), data.image_size, len(data.scene_names) if plan.scene_weight else 0)
-        norm = {"state_q01": np.quantile(data.states, 0.01, axis=0).tolist(),
-                "state_q99": np.quantile(data.states, 0.99, axis=0).tolist(),
-                **(scene_statistics(data.scene_state) if data.scene_state is not None else {})}
         with seeded(seed + 1):
-            policy = TinyPI05Policy(config, tokenizer, norm)
+            policy = TinyPI05Policy(config, tokenizer, policy_norm(data))
         policy.model.language_model.load_state_dict(base.model.state_dict())
         team.start_in_sync(policy)
         losses, average = _fit(policy, ChunkBatches(data, policy), settings, seed, quiet, team)

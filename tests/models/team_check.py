@@ -1,10 +1,11 @@
 """Two data-parallel workers on a linear layer, run as a script by test_data_parallel.py (spawned
 workers must import their function by name, which pytest's importlib mode does not allow for a test
-module). Each worker writes what it saw to OUT/rank{r}.pt; the test computes the expected values."""
+module). Each worker writes what it saw to OUT/rank{r}.safetensors; the test computes the expected values."""
 import sys
 from pathlib import Path
 
 import torch
+from safetensors.torch import save_file
 
 from interp.models.data_parallel import Team, run_team
 from vla_steer.errors import VlaSteerError
@@ -40,8 +41,8 @@ def worker(team: Team, out: Path) -> None:
         error = None
     except VlaSteerError as exc:
         error = str(exc)
-    torch.save({"start": start, "weight_grad": model.weight.grad, "bias_grad": model.bias.grad,
-                "loss": mean_loss, "error": error}, out / f"rank{team.rank}.pt")
+    save_file({"start": start, "weight_grad": model.weight.grad, "bias_grad": model.bias.grad, "loss": mean_loss},
+              str(out / f"rank{team.rank}.safetensors"), metadata={"error": error or ""})
 
 
 if __name__ == "__main__":

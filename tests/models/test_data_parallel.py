@@ -5,6 +5,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from safetensors import safe_open
 
 from interp.models.data_parallel import Team
 from vla_steer.errors import VlaSteerError
@@ -13,11 +14,16 @@ sys.path.insert(0, str(Path(__file__).parent))
 from team_check import batch  # noqa: E402
 
 
+def read_rank(path: Path) -> dict:
+    with safe_open(str(path), "pt") as f:
+        return {**{key: f.get_tensor(key) for key in f.keys()}, "error": f.metadata()["error"]}
+
+
 def test_two_workers_average_gradients_as_the_whole_batch_does(tmp_path) -> None:
     """Each worker backpropagates its half; after averaging, both hold the whole batch's gradient."""
     script = Path(__file__).parent / "team_check.py"
     subprocess.run([sys.executable, str(script), str(tmp_path)], check=True, timeout=120)
-    ranks = [torch.load(tmp_path / f"rank{r}.pt") for r in range(2)]
+    ranks = [read_rank(tmp_path / f"rank{r}.safetensors") for r in range(2)]
     torch.manual_seed(0)
     model = torch.nn.Linear(3, 2)
     x, y = batch()
