@@ -30,7 +30,10 @@ one with per-episode state (``reset`` or ``bind_env``) gets a shallow copy per r
 must be (re)assigned in those methods, as :class:`rollouts.runner.RandomPolicy` and
 :class:`rollouts.experts.ExpertPolicy` do. An adapter that queues planned actions (the lerobot
 adapters' ``n_action_steps``) gives each row its own queue by ``episode_actor()`` instead: a copy
-would record its prefix (``last_inputs``) where the shared adapter's hooks do not read it.
+would record its prefix (``last_inputs``) where the shared adapter's hooks do not read it. Where
+it ``can_plan_together`` (default mode), the rows whose queues ran out at a step plan in one call,
+``plan_together``, each with the flow noise its episode draws alone: as with ``act_batch``, a row
+then equals its episode alone up to float summation order (the vision tower's convolutions).
 """
 from __future__ import annotations
 
@@ -166,6 +169,7 @@ class LockstepRunner:
         self._conditions: dict[Hashable, _Condition] = {}
         self._stateful = hasattr(policy, "reset") or hasattr(policy, "bind_env")
         self.batched = hasattr(policy, "act_batch") and not self.exact and not self._stateful
+        self.plans_together = not self.exact and bool(getattr(policy, "can_plan_together", False))
 
     # ---- the loop -----------------------------------------------------------------------------
     def run(self, requests: Iterable[EpisodeRequest]) -> Iterator[Finished]:
@@ -253,6 +257,8 @@ class LockstepRunner:
                     return list(self.policy.act_batch([r.obs for r in active], [r.instruction for r in active]))
                 except Exception:
                     pass                          # find the row(s) that raise: each alone, as run_episode would
+            if self.plans_together:
+                self._plan_together(active)
             out: list[Any] = []
             for row in active:
                 self._point_scopes([row.request.condition])
@@ -265,6 +271,21 @@ class LockstepRunner:
             return out
         finally:
             self.stats.policy_s += time.perf_counter() - start
+
+    def _plan_together(self, active: list[_Row]) -> None:
+        """The rows whose planned actions ran out plan in one policy call (``plan_together``); their acts
+        then pop from their queues. If that call raises, each plans alone in its own act, as
+        run_episode would, where its own error is recorded."""
+        waiting = [row for row in active if not row.done and row.policy.needs_plan]
+        if len(waiting) < 2:
+            return
+        self._point_scopes([row.request.condition for row in waiting])
+        self.stats.policy_calls += 1
+        try:
+            self.policy.plan_together([row.policy for row in waiting], [row.obs for row in waiting],
+                                      [row.instruction for row in waiting])
+        except Exception:
+            pass
 
     def _finish(self, row: _Row) -> Finished:
         self._release(row)

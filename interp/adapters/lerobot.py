@@ -41,7 +41,7 @@ import inspect
 import math
 from abc import abstractmethod
 from collections import deque
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from typing import Any, Callable, ClassVar
 
@@ -120,25 +120,38 @@ class LeRobotAdapter(VLAAdapter):
     TRAILING_STATE = 0
 
     def _prefix_inputs(self, embeds: torch.Tensor, pad_mask: torch.Tensor, tokens: torch.Tensor,
-                       prompt: str | None) -> ModelInputs:
-        """ModelInputs for lerobot's prefix ``embeds`` ``[1, T, d]`` (pad positions belong to no kind)."""
-        length, n_text = int(embeds.shape[1]), int(tokens.shape[1])
+                       prompts: list[str | None]) -> ModelInputs:
+        """ModelInputs for lerobot's prefix ``embeds`` ``[B, T, d]``, one prompt per row (pad positions
+        belong to no kind); masks ``[T]`` for one row, ``[B, T]`` for several (rows may differ)."""
+        rows, length, n_text = int(embeds.shape[0]), int(embeds.shape[1]), int(tokens.shape[1])
         text_start = length - n_text - self.TRAILING_STATE
-        valid = pad_mask[0].bool().cpu()
+        input_ids = torch.full((rows, length), -1, dtype=torch.long)
+        input_ids[:, text_start:text_start + n_text] = tokens.cpu()
+        per_row = [self._row_kinds(pad_mask[row].bool().cpu(), tokens[row].cpu(), text_start, prompt)
+                   for row, prompt in zip(range(rows), prompts)]
+        masks = {}
+        for kind in POSITION_KINDS:
+            if any(kind in kinds for kinds, _ in per_row):
+                stacked = torch.stack([torch.tensor([k == kind and bool(v) for k, v in zip(kinds, valid)])
+                                       for kinds, valid in per_row])
+                masks[kind] = stacked[0] if rows == 1 else stacked
+        return ModelInputs(embeds, pad_mask.long(), input_ids, masks)
+
+    def _row_kinds(self, valid: torch.Tensor, tokens: torch.Tensor, text_start: int,
+                   prompt: str | None) -> tuple[list[str | None], torch.Tensor]:
+        """One row of the prefix: the kind at each position (pads: None) and its valid mask ``[T]``."""
+        n_text = int(tokens.shape[0])
         text_valid = valid[text_start:text_start + n_text]
         kinds: list[str | None] = ["image"] * text_start + [None] * n_text + ["state"] * self.TRAILING_STATE
-        text_ids = tokens[0].cpu()[text_valid].tolist()
+        text_ids = tokens[text_valid].tolist()
         for index, kind in zip(torch.nonzero(text_valid).flatten().tolist(), self._text_kinds(text_ids, prompt)):
             kinds[text_start + index] = kind
-        input_ids = torch.full((1, length), -1, dtype=torch.long)
-        input_ids[0, text_start:text_start + n_text] = tokens[0].cpu()
-        masks = {kind: torch.tensor([k == kind and bool(v) for k, v in zip(kinds, valid)])
-                 for kind in POSITION_KINDS if kind in kinds}
-        return ModelInputs(embeds, pad_mask.long(), input_ids, masks)
+        return kinds, valid
 
     @contextmanager
     def _recording_prefix(self, batch: Mapping[str, Any]) -> Iterator[None]:
-        """While open, each call of lerobot's ``model.embed_prefix`` sets ``last_inputs``."""
+        """While open, each call of lerobot's ``model.embed_prefix`` sets ``last_inputs`` (its rows are
+        the batch's, each named by its own prompt in ``task``)."""
         core = get_path(self.module, "model")
         embed = getattr(core, "embed_prefix", None)
         if not callable(embed):
@@ -146,12 +159,14 @@ class LeRobotAdapter(VLAAdapter):
             return
         signature = inspect.signature(embed)
         prompts = batch.get("task") if isinstance(batch, Mapping) else None
-        prompt = prompts[0] if isinstance(prompts, (list, tuple)) and prompts else None
+        prompts = list(prompts) if isinstance(prompts, (list, tuple)) else []
 
         def recording(*args: Any, **kwargs: Any) -> Any:
             out = embed(*args, **kwargs)
             tokens = list(signature.bind(*args, **kwargs).arguments.values())[2]  # images, masks, tokens
-            self.last_inputs = self._prefix_inputs(out[0], out[1], tokens, prompt)
+            rows = int(tokens.shape[0])
+            named = prompts if len(prompts) == rows else [None] * rows
+            self.last_inputs = self._prefix_inputs(out[0], out[1], tokens, named)
             return out
 
         core.embed_prefix = recording
@@ -191,6 +206,13 @@ class LeRobotAdapter(VLAAdapter):
         """The actions one policy call plans: the first ``n_action_steps`` of the chunk lerobot's
         ``predict_action_chunk`` samples (what its ``select_action`` queues), each through the
         postprocessor; one ``select_action`` where the policy has no chunk method or executes one step."""
+        return self.plan_rows([observation], [instruction])[0]
+
+    def plan_rows(self, observations: Sequence[Mapping[str, Any]], instructions: Sequence[str],
+                  noise: torch.Tensor | None = None) -> list[list[np.ndarray]]:
+        """:meth:`plan` for several rows in one policy call (each row preprocessed alone, then
+        concatenated: :func:`collate_rows`), from the initial flow ``noise`` ``[B, chunk, action dim]``
+        (lerobot's ``noise`` keyword) or, where None, the noise the policy draws itself."""
         select = getattr(self.module, "select_action", None)
         if not callable(select):
             raise ModelError(
@@ -199,17 +221,47 @@ class LeRobotAdapter(VLAAdapter):
                 "Python >= 3.12; on 3.11 call interp.adapters.lerobot_compat.install() before importing it) "
                 "and pass it, with its pre/postprocessors, to this adapter"
             )
-        batch: Any = {**observation, "task": [instruction]}
+        rows = [{**observation, "task": [instruction]} for observation, instruction in zip(observations, instructions)]
         if self.preprocessor is not None:
-            batch = self.preprocessor(batch)
+            rows = [self.preprocessor(row) for row in rows]
+        batch = rows[0] if len(rows) == 1 else collate_rows(rows)
         steps, chunk_fn = self.n_action_steps, getattr(self.module, "predict_action_chunk", None)
         with torch.no_grad(), self._recording_prefix(batch):
             if steps > 1 and callable(chunk_fn):
-                chunk = chunk_fn(batch)[:, :steps]
-                planned = [chunk[:, k] for k in range(chunk.shape[1])]
-            else:
-                planned = [select(batch)]
-        return [self._action_out(action) for action in planned]
+                chunk = (chunk_fn(batch) if noise is None else chunk_fn(batch, noise=noise))[:, :steps]
+                return [[self._action_out(chunk[row:row + 1, k]) for k in range(chunk.shape[1])]
+                        for row in range(len(rows))]
+            if len(rows) > 1 or noise is not None:
+                raise ModelError(f"{self.name}: planning rows together needs the policy's predict_action_chunk "
+                                 f"and n_action_steps > 1 (it has {steps}); plan each row alone")
+            return [[self._action_out(select(batch))]]
+
+    @property
+    def can_plan_together(self) -> bool:
+        """Whether episodes side by side can plan in one call (:meth:`plan_together`): the policy samples
+        chunks (``predict_action_chunk``), executes several actions of each, and draws its flow noise
+        through ``model.sample_noise``, so each row's noise can be drawn as alone and passed in."""
+        model = get_path(self.module, "model")
+        return (self.n_action_steps > 1 and callable(getattr(self.module, "predict_action_chunk", None))
+                and callable(getattr(model, "sample_noise", None)))
+
+    def flow_noise(self) -> torch.Tensor:
+        """One row's initial flow noise ``[1, chunk_size, max_action_dim]``, drawn from torch's global
+        stream as the policy's ``sample_actions`` draws it when given none."""
+        config, model = self.module.config, get_path(self.module, "model")
+        device = next(self.module.parameters()).device
+        return model.sample_noise((1, int(config.chunk_size), int(config.max_action_dim)), device)
+
+    def plan_together(self, episodes: Sequence[PlannedActions], observations: Sequence[Mapping[str, Any]],
+                      instructions: Sequence[str]) -> None:
+        """Refill the queues of several episodes (:meth:`episode_actor`) in one policy call: each row's
+        noise is drawn as its episode alone would draw it (its seed and plan count), so each plans what
+        it plans alone, up to float summation order in the batched pass. Nothing changes if it raises."""
+        noise = torch.cat([episode.draw_noise() for episode in episodes])
+        planned = self.plan_rows(observations, instructions, noise)
+        for episode, actions in zip(episodes, planned):
+            episode.queue.extend(actions)
+            episode.plans += 1
 
     def _action_out(self, action: Any) -> np.ndarray:
         if self.postprocessor is not None:
@@ -239,12 +291,22 @@ class PlannedActions:
     def seed_episode(self, seed: int) -> None:
         self.seed, self.plans = int(seed), 0
 
+    @property
+    def needs_plan(self) -> bool:
+        """Whether the next :meth:`act` plans (its queue is empty)."""
+        return not self.queue
+
     def act(self, observation: Mapping[str, Any], instruction: str) -> np.ndarray:
         if not self.queue:
             with self._noise():
                 self.queue.extend(self.adapter.plan(observation, instruction))
             self.plans += 1
         return self.queue.popleft()
+
+    def draw_noise(self) -> torch.Tensor:
+        """The flow noise this episode's next plan would draw (:meth:`LeRobotAdapter.flow_noise`)."""
+        with self._noise():
+            return self.adapter.flow_noise()
 
     @contextmanager
     def _noise(self) -> Iterator[None]:
@@ -255,6 +317,41 @@ class PlannedActions:
         with torch.random.fork_rng(devices=devices):
             torch.manual_seed(int(np.random.SeedSequence([self.seed, self.plans]).generate_state(1)[0]))
             yield
+
+
+def collate_rows(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Preprocessed batches of one row each -> one batch: tensors and arrays concatenated along their
+    leading (batch) dimension, lists joined, other values kept where every row agrees. ``[1, L]``
+    tensors of different lengths (token ids and their attention masks, where a tokenizer step pads to
+    the longest row, as SmolVLA's does) are right-padded with zeros first: pad positions are masked,
+    so a pad's id never reaches a real position."""
+    keys = list(rows[0])
+    for index, row in enumerate(rows[1:], start=1):
+        if list(row) != keys:
+            raise ModelError(f"preprocessed row {index} has keys {sorted(row)}; row 0 has {sorted(keys)}")
+    batch: dict[str, Any] = {}
+    for key in keys:
+        values = [row[key] for row in rows]
+        first = values[0]
+        if isinstance(first, (torch.Tensor, np.ndarray)):
+            values = _right_padded(values) if isinstance(first, torch.Tensor) and first.ndim == 2 else values
+            shapes = {tuple(v.shape[1:]) for v in values}
+            if first.ndim == 0 or len(shapes) > 1:
+                raise ModelError(f"preprocessed key {key!r}: rows of shapes {[tuple(v.shape) for v in values]} do "
+                                 "not concatenate along a leading batch dimension")
+            batch[key] = torch.cat(values) if isinstance(first, torch.Tensor) else np.concatenate(values)
+        elif isinstance(first, (list, tuple)):
+            batch[key] = [item for value in values for item in value]
+        elif all(value == first for value in values):
+            batch[key] = first
+        else:
+            raise ModelError(f"preprocessed key {key!r} differs between rows and is neither a tensor nor a list")
+    return batch
+
+
+def _right_padded(values: list[torch.Tensor]) -> list[torch.Tensor]:
+    length = max(int(v.shape[1]) for v in values)
+    return [nn.functional.pad(v, (0, length - int(v.shape[1]))) for v in values]
 
 
 # ---- pi0.5 ----------------------------------------------------------------------------------

@@ -12,7 +12,7 @@ so :class:`interp.adapters.PI05Adapter` runs on it as on lerobot's ``PI05Policy`
           .paligemma.model.language_model      GemmaModel, the knowledge expert (its .layers / .norm / .embed_tokens)
           .paligemma.lm_head                   tied to embed_tokens
           .gemma_expert.model                  GemmaModel, the action expert (same depth, heads, head_dim)
-      .select_action(batch)                    batch: pixel_values [n_cam, 3, H, W], state in [-1, 1], task
+      .select_action(batch)                    batch: preprocess's (pixel_values [1, n_cam, 3, H, W], state, task)
 
 Prefix (pi0.5's): one block of image tokens per camera, then the prompt
 ``Task: {instruction}, State: {256-bin state};\\nAction: `` tokenised whole. The knowledge expert
@@ -35,7 +35,8 @@ the prefix and the chunk (lerobot: bidirectional prefix, bidirectional chunk), t
 time enters by an MLP over [action, time] features (pi0's), not adaRMS; any widths (lerobot's
 reshape fixes 8 heads). ``select_action`` executes ``n_action_steps`` actions of each chunk from a
 queue, as lerobot's; the toolkit's adapter keeps that queue itself, one per episode, so batched
-rollouts share one policy.
+rollouts share one policy, and plans for the episodes whose queues ran out in one call with each
+row's noise drawn as alone (``predict_action_chunk(batch, noise=...)``, lerobot's keyword).
 """
 from __future__ import annotations
 
@@ -108,6 +109,16 @@ class TinyPI05Config:
             raise ModelError(f"{CONFIG_FILE}: scene_in_state needs scene_dim > 0 (the object state it estimates)")
         if self.perception not in PERCEPTIONS:
             raise ModelError(f"{CONFIG_FILE}: perception {self.perception!r}; expected one of {list(PERCEPTIONS)}")
+
+    @property
+    def chunk_size(self) -> int:
+        """lerobot's name for ``chunk`` (the toolkit's adapter shapes a chunk's noise by lerobot's names)."""
+        return self.chunk
+
+    @property
+    def max_action_dim(self) -> int:
+        """lerobot's name for the width of the flow's action rows (here ``action_dim``: nothing is padded)."""
+        return self.action_dim
 
     @property
     def image_tokens(self) -> int:
@@ -316,6 +327,13 @@ class TinyPI05Model(nn.Module):
                               cache=prefix.cache)
         return self.action_out_proj(hidden)
 
+    def sample_noise(self, shape: Sequence[int], device: Any = None) -> torch.Tensor:
+        """lerobot's: the initial flow noise when acting, ``noise_scale`` times a normal draw made through
+        a generator seeded from torch's global stream (so a caller's ``torch.manual_seed`` fixes it)."""
+        generator = torch.Generator().manual_seed(int(torch.randint(0, 2**62, (1,)).item()))
+        noise = torch.randn(*shape, generator=generator) * self.config.noise_scale
+        return noise if device is None else noise.to(device)
+
     def sample_actions(self, embeds: torch.Tensor, pad: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         """Euler integration of the flow from noise (t = 1) to actions (t = 0), ``denoise_steps`` steps."""
         prefix = self.prefix_pass(embeds, pad)
@@ -368,11 +386,15 @@ class TinyPI05Policy(nn.Module):
         return pi05_prompt(instruction, state)
 
     def preprocess(self, batch: Mapping[str, Any]) -> dict[str, Any]:
-        """lerobot's pi0.5 preprocessor, for this policy: the observation converted and ``task``
-        replaced by the whole prompt (instruction and state bins), which ``select_action`` tokenises."""
+        """lerobot's pi0.5 preprocessor, for this policy: one observation converted into a batch of one
+        (``pixel_values`` ``[1, n_cam, 3, H, W]``, ``state`` ``[1, D]``, as lerobot's add a batch
+        dimension, so preprocessed rows concatenate into a batch) and ``task`` replaced by the whole
+        prompt (instruction and state bins), which ``predict_action_chunk`` tokenises."""
         tasks = batch["task"] if isinstance(batch["task"], (list, tuple)) else [batch["task"]]
         observation = self.observation({k: v for k, v in batch.items() if k != "task"})
-        return {**observation, "task": [self.prompt(tasks[0], observation["state"])]}
+        return {"pixel_values": torch.as_tensor(observation["pixel_values"])[None],
+                "state": torch.as_tensor(observation["state"])[None],
+                "task": [self.prompt(tasks[0], observation["state"])]}
 
     def tokenize(self, prompts: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
         """Right-padded ids and masks ``[B, L]`` of whole prompts (the adapter tokenises the same way)."""
@@ -395,19 +417,25 @@ class TinyPI05Policy(nn.Module):
 
     @torch.no_grad()
     def actions(self, observations: Sequence[Mapping[str, Any]], prompts: Sequence[str],
-                generator: torch.Generator | None = None) -> torch.Tensor:
-        """``[B, chunk, 7]`` action chunks for a batch of observations and their whole prompts."""
+                generator: torch.Generator | None = None, noise: torch.Tensor | None = None) -> torch.Tensor:
+        """``[B, chunk, 7]`` action chunks for a batch of observations and their whole prompts, from the
+        initial flow ``noise`` ``[B, chunk, 7]`` as given, else ``noise_scale`` times a draw from ``generator``."""
         embeds, pad, _ = self.model.embed_prefix(*self.prefix_inputs(observations, prompts))
-        noise = torch.randn(len(observations), self.config.chunk, self.config.action_dim, generator=generator)
-        noise = noise * self.config.noise_scale
+        if noise is None:
+            shape = (len(observations), self.config.chunk, self.config.action_dim)
+            noise = torch.randn(*shape, generator=generator) * self.config.noise_scale
         return self.model.sample_actions(embeds, pad, noise.to(embeds.dtype)).clamp(-1.0, 1.0)
 
     @torch.no_grad()
-    def predict_action_chunk(self, batch: Mapping[str, Any]) -> torch.Tensor:
-        """A fresh chunk ``[1, chunk, 7]``; batch: :meth:`preprocess`'s (``task``: the prompt)."""
-        task = batch["task"][0] if isinstance(batch["task"], (list, tuple)) else batch["task"]
-        observation = {k: v for k, v in batch.items() if k != "task"}
-        return self.actions([observation], [task], self._noise_generator())
+    def predict_action_chunk(self, batch: Mapping[str, Any], noise: torch.Tensor | None = None) -> torch.Tensor:
+        """Fresh chunks ``[B, chunk, 7]``, one per row of a :meth:`preprocess` batch (``task``: the rows'
+        prompts), from lerobot's ``noise`` when given, else from :meth:`TinyPI05Model.sample_noise`."""
+        pixels = torch.as_tensor(batch["pixel_values"])
+        pixels = pixels[None] if pixels.ndim == 4 else pixels          # one observation's cameras
+        prompts = list(batch["task"]) if isinstance(batch["task"], (list, tuple)) else [batch["task"]]
+        if noise is None:
+            noise = self.model.sample_noise((len(prompts), self.config.chunk, self.config.action_dim))
+        return self.actions([{"pixel_values": p} for p in pixels], prompts, noise=noise)
 
     @torch.no_grad()
     def select_action(self, batch: Mapping[str, Any]) -> torch.Tensor:
@@ -416,10 +444,6 @@ class TinyPI05Policy(nn.Module):
             chunk = self.predict_action_chunk(batch)[:, :self.config.n_action_steps]
             self._action_queue.extend(chunk.transpose(0, 1))
         return self._action_queue.popleft()
-
-    def _noise_generator(self) -> torch.Generator:
-        # Seeded per call from torch's global stream, so a caller's torch.manual_seed fixes the noise.
-        return torch.Generator().manual_seed(int(torch.randint(0, 2**62, (1,)).item()))
 
 
 def scene_to_state(estimate: torch.Tensor) -> torch.Tensor:

@@ -234,6 +234,42 @@ def test_act_executes_lerobots_action_queue_and_each_episode_keeps_its_own(reque
     assert not np.allclose(alone[1], alone[2])
 
 
+@BOTH
+def test_episodes_that_plan_together_plan_as_alone(request, which) -> None:
+    """plan_together refills two episodes' queues with one predict_action_chunk call (lerobot's
+    ``noise`` keyword carrying each row's own draw): each row's chunk is its episode's plan alone."""
+    built = request.getfixturevalue(which)
+    adapter = built.adapter
+    other = {**built.observation, "observation.state": built.observation["observation.state"].flip(0)}
+    observations, tasks = [built.observation, other], [TASK, "close the drawer slowly"]
+
+    def episodes():
+        made = [adapter.episode_actor() for _ in tasks]
+        for seed, episode in enumerate(made, start=3):
+            episode.seed_episode(seed)
+        return made
+
+    alone = [[e.act(o, t) for _ in range(CHUNK)] for e, o, t in zip(episodes(), observations, tasks)]
+    calls: list[int] = []
+    chunk_fn = built.policy.predict_action_chunk
+
+    def counted(batch, **kwargs):
+        calls.append(int(kwargs["noise"].shape[0]))
+        return chunk_fn(batch, **kwargs)
+
+    built.policy.predict_action_chunk = counted
+    try:
+        assert adapter.can_plan_together
+        together = episodes()
+        adapter.plan_together(together, observations, tasks)
+    finally:
+        del built.policy.predict_action_chunk
+    planned = [[e.act(o, t) for _ in range(CHUNK)] for e, o, t in zip(together, observations, tasks)]
+    assert calls == [2]
+    np.testing.assert_allclose(np.array(planned), np.array(alone), rtol=0, atol=1e-5)
+    assert not np.allclose(alone[0], alone[1])
+
+
 def test_pi05_prefix_is_lerobots(pi05) -> None:
     policy, batch = pi05.policy, pi05.batch()
     images, image_masks = policy._preprocess_images(batch)

@@ -422,7 +422,8 @@ def test_executing_part_of_each_chunk_is_lerobots_action_queue(chunked, observat
 
 def test_episodes_in_a_lockstep_batch_keep_their_own_plans_and_noise(chunked) -> None:
     """Each row of a batch has its own queue of planned actions and draws its flow noise from its episode
-    seed, so every episode is the one run alone, whatever ran before or beside it."""
+    seed, so every episode is the one run alone (to float summation order: rows plan together), whatever
+    ran before or beside it."""
     from rollouts.batched import EpisodeRequest, run_lockstep
     from rollouts.env import TabletopEnv
     from rollouts.runner import run_episode
@@ -442,8 +443,95 @@ def test_episodes_in_a_lockstep_batch_keep_their_own_plans_and_noise(chunked) ->
         finally:
             env.close()
         assert alone["error"] is None and alone["length"] == 7
-        assert alone["actions"] == batched[request.tag]["actions"]
+        np.testing.assert_allclose(alone["actions"], batched[request.tag]["actions"], rtol=0, atol=1e-5)
     assert batched[0]["actions"] != batched[2]["actions"]      # same task, other seed: other noise and start
+
+
+def _prefill_rows(adapter) -> tuple[list[int], object]:
+    """The batch size of every knowledge-expert prefix pass, recorded by a hook of torch's own."""
+    sizes: list[int] = []
+    handle = adapter.module.get_submodule(KNOWLEDGE.rsplit(".", 1)[0]).register_forward_pre_hook(
+        lambda module, args, kwargs: sizes.append(int(kwargs["inputs_embeds"].shape[0])), with_kwargs=True)
+    return sizes, handle
+
+
+def test_episodes_that_plan_together_plan_as_alone_and_keep_their_own_positions(chunked, observation) -> None:
+    """plan_together refills three episodes' queues in one prefix pass, each row with its own episode's
+    noise: each row's actions are its plan alone; its prefix masks are its own (prompts of three lengths,
+    right-padded); a vector added at one row's state positions (restrict_rows) steers that row alone."""
+    from interp.hooks import RowScope, restrict_rows
+
+    adapter, site = pi05_adapter(chunked), Site("resid", 0, "knowledge")
+    rng = np.random.default_rng(3)
+    observations = [observation] + [{**observation, "robot_states": rng.uniform(-0.9, 0.9, STATE_DIM)}
+                                    for _ in range(2)]
+    tasks = [TASK, "turn on the stove", "put the bowl on the plate"]
+    vector = torch.randn(64, generator=torch.Generator().manual_seed(5)) * 4.0
+
+    def episodes():
+        made = [adapter.episode_actor() for _ in tasks]
+        for seed, episode in enumerate(made, start=11):
+            episode.seed_episode(seed)
+        return made
+
+    alone, masks, steered = [], [], []
+    for episode, obs, task in zip(episodes(), observations, tasks):
+        alone.append([episode.act(obs, task) for _ in range(3)])
+        masks.append(adapter.last_inputs.mask("state"))
+    for episode, obs, task in zip(episodes(), observations, tasks):
+        with add_vector(adapter, site, vector, positions="state", phase="prefill"):
+            steered.append(episode.act(obs, task))
+    assert len({m.numel() for m in masks}) == 3                       # three prompt lengths
+
+    sizes, handle = _prefill_rows(adapter)
+    try:
+        together = episodes()
+        adapter.plan_together(together, observations, tasks)
+        assert not any(e.needs_plan for e in together)
+        batch_masks = adapter.last_inputs.mask("state")
+        planned = [[e.act(o, t) for _ in range(3)] for e, o, t in zip(together, observations, tasks)]
+        scope = RowScope([1])
+        with restrict_rows(adapter, scope), add_vector(adapter, site, vector, positions="state", phase="prefill"):
+            second = episodes()
+            adapter.plan_together(second, observations, tasks)
+        mixed = [e.act(o, t) for e, o, t in zip(second, observations, tasks)]
+    finally:
+        handle.remove()
+    assert sizes == [3, 3]                                            # one pass per plan_together, no row alone
+    np.testing.assert_allclose(np.array(planned), np.array(alone), rtol=0, atol=1e-5)
+    for row, mask in enumerate(masks):
+        assert batch_masks[row, :mask.numel()].tolist() == mask.tolist() and not batch_masks[row, mask.numel():].any()
+    np.testing.assert_allclose(mixed[1], steered[1], rtol=0, atol=1e-5)
+    assert np.abs(steered[1] - alone[1][0]).max() > 1e-3
+    for row in (0, 2):
+        np.testing.assert_allclose(mixed[row], alone[row][0], rtol=0, atol=1e-5)
+
+
+def test_lockstep_rows_plan_in_one_call_where_queues_run_out_together(chunked) -> None:
+    """In a lockstep batch the rows whose queues are empty plan in one call; the records match the exact
+    mode's (each row planned alone) to float summation order."""
+    from rollouts.batched import EpisodeRequest, LockstepRunner
+    from rollouts.env import TabletopEnv
+
+    adapter = pi05_adapter(chunked)
+    tasks = ("stove_on", "open_drawer", "bowl_on_plate")
+
+    def make_env(task):
+        return TabletopEnv(task, image_size=adapter.image_size, max_steps=7)
+
+    requests = [EpisodeRequest(20 + i, tasks[i], tag=i) for i in range(3)]
+    records = {}
+    for exact in (True, False):
+        sizes, handle = _prefill_rows(adapter)
+        try:
+            with LockstepRunner(adapter, make_env, batch=3, exact=exact) as runner:
+                records[exact] = {f.request.tag: f.record for f in runner.run(requests)}
+        finally:
+            handle.remove()
+        assert sizes == ([1] * 9 if exact else [3] * 3)                # 7 steps, 3 actions per plan
+    for tag in range(3):
+        assert records[False][tag]["length"] == records[True][tag]["length"] == 7
+        np.testing.assert_allclose(records[False][tag]["actions"], records[True][tag]["actions"], rtol=0, atol=1e-5)
 
 
 def test_noise_scale_zero_denoises_one_deterministic_chunk(policy, observation) -> None:
