@@ -63,10 +63,14 @@ TASKS = (("open_drawer", ""), ("stove_on", ""), ("bowl_on_plate", ""), ("close_d
 
 
 class TimedPolicy:
-    """The adapter with its act() timed (the baseline's policy share)."""
+    """The adapter with its act() timed (the baseline's policy share); the episode protocol the runner
+    looks for (``reset``, ``seed_episode``: a lerobot adapter's queue and flow noise) is the adapter's."""
 
     def __init__(self, adapter):
         self.adapter, self.seconds = adapter, 0.0
+        for name in ("reset", "seed_episode"):
+            if hasattr(adapter, name):
+                setattr(self, name, getattr(adapter, name))
 
     def act(self, observation, instruction):
         start = time.perf_counter()
