@@ -264,10 +264,10 @@ def entanglement_command(
 def train_pi05_command(
     demos: Path = typer.Option(..., "--demos", help="Directory of LIBERO-format demo files (vla-steer collect --suite)."),
     out: Path = typer.Option(..., "--out", help="Model directory (the base LM goes to OUT/base_lm)."),
-    preset: str = typer.Option("default", "--preset", help="default, perceive / perceive-keypoints (a scene "
-                                                            "estimate in the prompt's state), "
+    preset: str = typer.Option("default", "--preset", help="default, long (4500 steps), perceive / "
+                                                            "perceive-keypoints (a scene estimate in the prompt's state), "
                                                             "perceive-keypoints-ordered (its bin numbers "
-                                                            "embedded in order), short, uninsulated or micro."),
+                                                            "embedded in order), short, ema, uninsulated or micro."),
     seed: int = typer.Option(0, "--seed"),
     steps: Optional[int] = typer.Option(None, "--steps", min=1, help="Override the preset's policy training steps."),
     workers: Optional[int] = typer.Option(None, "--workers", min=1,

@@ -103,6 +103,10 @@ class PI05Preset:
 
 PI05_PRESETS = {
     "default": PI05Preset(),
+    # the default for 4500 policy steps: 115 / 107 / 101 of 140 in the default style on training seeds
+    # 0-2 against the default's 76 / 62 / 92, but 20 min 42 s on two processes, over the time budget
+    # (RESULTS.md, 2026-12-24)
+    "long": PI05Preset("long", schedule=Preset("pi05-long", steps=4500, scene_weight=4.0)),
     # 2200 steps (19 min on the 2 cores) with 4 flow draws per prefix and weight averaging: within the
     # time bar, but 82/140 default-style successes against the default's 101/140 (RESULTS.md)
     "short": PI05Preset("short", flow_samples=4, ema_decay=0.998,
