@@ -3,8 +3,9 @@
 :class:`LockstepRunner` keeps up to ``batch`` episodes running, each in its own env. Every control
 step it gathers the running episodes' observations, makes ONE ``policy.act_batch(observations,
 instructions)`` call, and steps each env with its row's action. An episode that ends (success,
-truncation, its step limit, or a crash) drops out and the next pending episode takes its place, so
-the batch stays full until the queue runs dry; rows are independent, so no episode sees which
+truncation, its step limit, or a crash) drops out and the next pending episode takes its place (for
+rows that plan together, at the next planning step), so the batch stays full until the queue runs
+dry; rows are independent, so no episode sees which
 others shared its batch. Each record is :func:`rollouts.runner.run_episode`'s, field for field.
 
 Conditions. A request may name a ``condition`` (an experiment's grid point): the runner enters
@@ -33,7 +34,11 @@ adapters' ``n_action_steps``) gives each row its own queue by ``episode_actor()`
 would record its prefix (``last_inputs``) where the shared adapter's hooks do not read it. Where
 it ``can_plan_together`` (default mode), the rows whose queues ran out at a step plan in one call,
 ``plan_together``, each with the flow noise its episode draws alone: as with ``act_batch``, a row
-then equals its episode alone up to float summation order (the vision tower's convolutions).
+then equals its episode alone up to float summation order (the vision tower's convolutions). So
+that those rows are many, a freed row is refilled only at every ``n_action_steps``-th step, when
+the running rows plan: all rows stay in phase and plan in one call. Nothing in an episode depends
+on the step it starts at (its noise comes from its seed), so this only delays starts, by fewer
+than ``n_action_steps`` steps each.
 """
 from __future__ import annotations
 
@@ -170,16 +175,19 @@ class LockstepRunner:
         self._stateful = hasattr(policy, "reset") or hasattr(policy, "bind_env")
         self.batched = hasattr(policy, "act_batch") and not self.exact and not self._stateful
         self.plans_together = not self.exact and bool(getattr(policy, "can_plan_together", False))
+        # rows that plan together start only every n_action_steps steps, so they stay in phase
+        self.start_every = int(getattr(policy, "n_action_steps", 1)) if self.plans_together else 1
 
     # ---- the loop -----------------------------------------------------------------------------
     def run(self, requests: Iterable[EpisodeRequest]) -> Iterator[Finished]:
         """One :class:`Finished` per request, in the order episodes finish."""
         queue = iter(requests)
         active: list[_Row] = []
-        exhausted = False
+        exhausted, step = False, 0
         try:
             while True:
-                while not exhausted and len(active) < self.batch:
+                step = step if active else 0
+                while not exhausted and len(active) < self.batch and step % self.start_every == 0:
                     request = next(queue, None)
                     if request is None:
                         exhausted = True
@@ -192,6 +200,7 @@ class LockstepRunner:
                 if not active:
                     return
                 self._step(active)
+                step += 1
                 for row in [r for r in active if r.done]:
                     active.remove(row)
                     yield self._finish(row)

@@ -510,28 +510,49 @@ def test_episodes_that_plan_together_plan_as_alone_and_keep_their_own_positions(
 def test_lockstep_rows_plan_in_one_call_where_queues_run_out_together(chunked) -> None:
     """In a lockstep batch the rows whose queues are empty plan in one call; the records match the exact
     mode's (each row planned alone) to float summation order."""
-    from rollouts.batched import EpisodeRequest, LockstepRunner
+    from rollouts.batched import EpisodeRequest
+
+    tasks = ("stove_on", "open_drawer", "bowl_on_plate")
+    requests = [EpisodeRequest(20 + i, tasks[i], tag=i) for i in range(3)]
+    sizes = _exact_and_default_lockstep(pi05_adapter(chunked), requests, 3, dict.fromkeys(tasks, 7))
+    assert sizes == {True: [1] * 9, False: [3] * 3}                      # 7 steps, 3 actions per plan
+
+
+def _exact_and_default_lockstep(adapter, requests, batch: int, limits: dict[str, int]) -> dict[bool, list[int]]:
+    """Run ``requests`` (env key: a task, run for ``limits[task]`` steps) in the exact and the default mode;
+    check each record's length and its actions against the exact mode's (within 1e-5); the prefix
+    passes' batch sizes by mode."""
+    from rollouts.batched import LockstepRunner
     from rollouts.env import TabletopEnv
 
-    adapter = pi05_adapter(chunked)
-    tasks = ("stove_on", "open_drawer", "bowl_on_plate")
-
     def make_env(task):
-        return TabletopEnv(task, image_size=adapter.image_size, max_steps=7)
+        return TabletopEnv(task, image_size=adapter.image_size, max_steps=limits[task])
 
-    requests = [EpisodeRequest(20 + i, tasks[i], tag=i) for i in range(3)]
-    records = {}
+    records, sizes = {}, {}
     for exact in (True, False):
-        sizes, handle = _prefill_rows(adapter)
+        sizes[exact], handle = _prefill_rows(adapter)
         try:
-            with LockstepRunner(adapter, make_env, batch=3, exact=exact) as runner:
+            with LockstepRunner(adapter, make_env, batch=batch, exact=exact) as runner:
                 records[exact] = {f.request.tag: f.record for f in runner.run(requests)}
         finally:
             handle.remove()
-        assert sizes == ([1] * 9 if exact else [3] * 3)                # 7 steps, 3 actions per plan
-    for tag in range(3):
-        assert records[False][tag]["length"] == records[True][tag]["length"] == 7
-        np.testing.assert_allclose(records[False][tag]["actions"], records[True][tag]["actions"], rtol=0, atol=1e-5)
+    for request in requests:
+        default, exact = records[False][request.tag], records[True][request.tag]
+        assert default["length"] == exact["length"] == limits[request.env_key]
+        np.testing.assert_allclose(default["actions"], exact["actions"], rtol=0, atol=1e-5)
+    return sizes
+
+
+def test_a_freed_row_starts_when_the_others_plan_so_rows_stay_in_phase(chunked) -> None:
+    """Batch 2 over episodes of 5, 7, 5, 7 steps, 3 actions per plan: the rows freed at steps 5 and 7
+    start at steps 6 and 9, where the running row plans, so every plan serves both rows while two run
+    (started at once, the third would plan alone at 5, 8 and the second at 6); the records are those of
+    the exact mode."""
+    from rollouts.batched import EpisodeRequest
+
+    requests = [EpisodeRequest(30 + i, task, tag=i) for i, task in enumerate(["stove_on", "open_drawer"] * 2)]
+    sizes = _exact_and_default_lockstep(pi05_adapter(chunked), requests, 2, {"stove_on": 5, "open_drawer": 7})
+    assert sizes[False] == [2, 2, 2, 2, 1, 1]        # steps 0, 3, 6, 9 both rows; 12, 15 the last alone
 
 
 def test_noise_scale_zero_denoises_one_deterministic_chunk(policy, observation) -> None:
