@@ -56,12 +56,12 @@ def time_steps(policy, batches, preset, batch: int, steps: int, seed: int, team:
     plan = preset.schedule
     opt = _make_optimizer(policy, plan.lr, plan.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _schedule(plan, plan.steps))
-    gen, share = team.generator(seed), team.share(batch, "batch")
-    fit_step(policy, batches, preset, share, gen, opt, sched, team)
+    gen = team.generator(seed)
+    fit_step(policy, batches, preset, batch, gen, opt, sched, team)
     team.mean(torch.zeros(1))                             # a barrier: every worker starts the clock together
     start = time.perf_counter()
     for _ in range(steps):
-        fit_step(policy, batches, preset, share, gen, opt, sched, team)
+        fit_step(policy, batches, preset, batch, gen, opt, sched, team)
     team.mean(torch.zeros(1))
     return (time.perf_counter() - start) / steps
 

@@ -272,9 +272,9 @@ def train_pi05_command(
     steps: Optional[int] = typer.Option(None, "--steps", min=1, help="Override the preset's policy training steps."),
     workers: Optional[int] = typer.Option(None, "--workers", min=1,
                                           help="Data-parallel processes, one core each, sharing every batch "
-                                               "(default: the preset's, 2; micro's 1). A seed fixes the run for a "
-                                               "given count; on 2 cores, 2 train the default in ~13 min, one "
-                                               "process in ~20."),
+                                               "(default: the preset's, 2; micro's 1). A seed fixes the run, the "
+                                               "same for any count up to float rounding; on 2 cores, 2 train the "
+                                               "default in ~13 min, one process in ~20."),
     quiet: bool = typer.Option(False, "--quiet"),
 ) -> None:
     """Train the embedded tiny pi0.5 (Gemma base LM, then knowledge + flow-matching action expert)."""

@@ -31,11 +31,13 @@ _EXPORTS = {
 SHIPPED_CHECKPOINTS: dict[str, str] = {
     "tiny-vla-default": "the trained default tiny VLA policy (default preset, seed 0; see TRAINED_BY.md)",
     "base-lm": "the language-pretrained base LM that tiny-vla-default was fine-tuned from",
+    "tiny-pi05-default": "the trained tiny pi0.5 (knowledge + action expert; its Gemma base LM in base_lm/; "
+                         "see TRAINED_BY.md)",
 }
 
 
 def checkpoint_path(name: str = "tiny-vla-default") -> Path:
-    """Directory of a shipped checkpoint: "tiny-vla-default" or "base-lm"."""
+    """Directory of a shipped checkpoint (a name in :data:`SHIPPED_CHECKPOINTS`)."""
     return Path(str(resources.files("interp.models") / "checkpoints" / name))
 
 

@@ -4,12 +4,15 @@ Why not torch's threads: the tiny models' steps are made of many small ops, and 
 thread makes the tiny pi0.5's step 1.2x faster on the 2 cores here, where a second process on half
 of each batch makes it 1.6x faster than one thread, 1.3x faster than two (benchmarks/RESULTS.md,
 benchmarks/pi05_train_step.py). Every worker holds the whole model, takes its own share of the
-batch from its own random stream, and after each backward pass all workers average their gradients
-(one all-reduce of the flattened gradients), so every optimiser step sees the whole batch and the
+batch (every worker draws the whole batch from the run's one random stream and keeps its rows), and
+after each backward pass all workers average their gradients (one all-reduce of the flattened
+gradients), so every optimiser step sees the whole batch, the one a single process would draw, and the
 workers' weights stay equal bit for bit (checked at the end of a run by :meth:`Team.check_in_sync`).
 
 A :class:`Team` of one (:meth:`Team.solo`) is the plain single-process run: no collective is called
-and the random streams are the ones a single process always used, so old seeds reproduce.
+and the random streams are the ones a single process always used, so old seeds reproduce. Until
+2026-12-24 each worker drew from a stream of its own, so a seed fixed a run only for one worker
+count (the two-process runs of benchmarks/RESULTS.md until then were made so).
 """
 from __future__ import annotations
 
@@ -18,7 +21,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
-import numpy as np
 import torch
 from torch import nn
 
@@ -49,11 +51,19 @@ class Team:
         return batch // self.size
 
     def generator(self, seed: int) -> torch.Generator:
-        """This worker's random stream: ``seed`` itself for rank 0 of a solo run, else one of its own."""
-        if self.size == 1:
-            return torch.Generator().manual_seed(seed)
-        state = np.random.SeedSequence([seed, self.rank, self.size]).generate_state(1, np.uint64)[0]
-        return torch.Generator().manual_seed(int(state))
+        """The run's random stream, the same in every worker: each draws the whole batch's values (row
+        indices, noise) from it and keeps its own rows (:meth:`mine`), so a seed fixes the run's draws
+        whatever the worker count, and a team trains the run one process would, up to float rounding."""
+        return torch.Generator().manual_seed(seed)
+
+    def mine(self, values: torch.Tensor) -> torch.Tensor:
+        """This worker's rows of a whole batch's ``values`` (dim 0; rank r takes the r-th equal part)."""
+        part = self.share(len(values), "batch of draws")
+        return values[self.rank * part:(self.rank + 1) * part]
+
+    def total(self, value: torch.Tensor) -> torch.Tensor:
+        """The workers' sum of a (detached) tensor, e.g. a loss's denominator over the whole batch."""
+        return self.mean(value) * self.size
 
     def average_gradients(self, params: Iterable[nn.Parameter]) -> None:
         """Replace every worker's gradients by their mean over the workers (in place). The workers run

@@ -81,7 +81,7 @@ class PI05Preset:
     # (the action expert's gradient does not reach it: knowledge insulation)
     schedule: Preset = field(default_factory=lambda: Preset("pi05", scene_weight=4.0))
     # training processes, one core each (interp.models.data_parallel): the schedule's batches are
-    # split between them, so a seed fixes a run for a given worker count. Two: the default's 3000
+    # split between them (a seed's run is the same for any count, up to float rounding). Two: the default's 3000
     # steps take ~13 min on the 2 cores, one process on both threads ~20 (RESULTS.md, 2026-12-24)
     workers: int = 2
 
@@ -104,8 +104,8 @@ class PI05Preset:
 PI05_PRESETS = {
     "default": PI05Preset(),
     # the default for 4500 policy steps: 115 / 107 / 101 of 140 in the default style on training seeds
-    # 0-2 against the default's 76 / 62 / 92, but 20 min 42 s on two processes, over the time budget
-    # (RESULTS.md, 2026-12-24)
+    # 0-2 (one process) against the default's 76 / 62 / 92. Seed 0 on two processes (17-19 min on the
+    # 2 cores) is the shipped tiny-pi05-default: 122/140 (RESULTS.md, 2026-12-24)
     "long": PI05Preset("long", schedule=Preset("pi05-long", steps=4500, scene_weight=4.0)),
     # 2200 steps (19 min on the 2 cores) with 4 flow draws per prefix and weight averaging: within the
     # time bar, but 82/140 default-style successes against the default's 101/140 (RESULTS.md)
@@ -181,14 +181,15 @@ def pretrain_gemma(sentences: Sequence[str], tokenizer: Any, preset: PI05Preset,
         order_number_embeddings(model, tokenizer, seed)
     team.start_in_sync(model)
     blocks = TextBlocks(sentences, tokenizer, plan.pretrain_block)
-    gen, batch = team.generator(seed), team.share(plan.pretrain_batch, "pretrain batch")
+    gen = team.generator(seed)
+    team.share(plan.pretrain_batch, "pretrain batch")
     opt = _make_optimizer(model, plan.pretrain_lr, plan.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _schedule(plan, plan.pretrain_steps))
     losses: list[float] = []
     model.train()
     with _progress(plan.pretrain_steps, 0, "pretrain Gemma base LM", quiet or not team.leads) as bar:
         for _ in range(plan.pretrain_steps):
-            loss = lm_loss(model, blocks.sample(batch, gen))
+            loss = lm_loss(model, team.mine(blocks.sample(plan.pretrain_batch, gen)))
             _step(model, opt, sched, loss, plan.grad_clip, team)
             losses.append(team.mean(loss.detach()).item())
             bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
@@ -311,8 +312,9 @@ class ChunkBatches:
             mean, std = scene_units(policy, data)
             self.scene = torch.as_tensor((data.scene_state - mean) / std, dtype=torch.float32)
 
-    def sample(self, batch: int, generator: torch.Generator) -> dict[str, Any]:
-        idx = torch.randint(0, len(self.data.states), (batch,), generator=generator)
+    def sample(self, batch: int, generator: torch.Generator, team: Team = Team.solo()) -> dict[str, Any]:
+        """This worker's rows of a ``batch``-row draw (all of it for one process)."""
+        idx = team.mine(torch.randint(0, len(self.data.states), (batch,), generator=generator))
         pixels = torch.stack([self.data.images[cam][idx] for cam in self.policy.config.cameras], dim=1)
         pixels = pixels.permute(0, 1, 4, 2, 3).float() / 127.5 - 1.0
         out = {"pixels": pixels, "states": torch.as_tensor(self.norm_states[idx.numpy()], dtype=torch.float32),
@@ -398,18 +400,20 @@ def flow_times(count: int, generator: torch.Generator) -> torch.Tensor:
 
 
 def flow_matching_loss(policy: TinyPI05Policy, batch: dict[str, Any], generator: torch.Generator,
-                       prefix: PrefixPass, samples: int = 1) -> torch.Tensor:
+                       prefix: PrefixPass, samples: int = 1, team: Team = Team.solo()) -> torch.Tensor:
     """pi0's flow matching on the chunk: x_t = t noise + (1 - t) actions, target velocity noise - actions,
     the action expert reading ``prefix`` (insulated: :func:`knowledge_losses`); ``samples`` draws of
-    (noise, t) per row."""
+    (noise, t) per row. In a team, ``batch`` is this worker's rows: the noise and times are drawn for the
+    whole batch and sliced, and the mean is over the whole batch's valid steps (the workers' gradients
+    are averaged, hence the factor ``team.size``), so the team's step is the one process's."""
     model, prefix = policy.model, repeated_prefix(prefix, samples)
     actions = batch["chunks"].repeat_interleave(samples, dim=0)
-    noise = torch.randn(actions.shape, generator=generator)
-    t = flow_times(len(actions), generator)
+    noise = team.mine(torch.randn((len(actions) * team.size, *actions.shape[1:]), generator=generator))
+    t = team.mine(flow_times(len(actions) * team.size, generator))
     x_t = t[:, None, None] * noise + (1 - t[:, None, None]) * actions
     error = (model.velocity(prefix, x_t, t) - (noise - actions)) ** 2
     valid = batch["chunk_valid"].repeat_interleave(samples, dim=0)[..., None].float()
-    return (error * valid).sum() / (valid.sum() * actions.shape[-1]).clamp(min=1.0)
+    return (error * valid).sum() * team.size / (team.total(valid.sum()) * actions.shape[-1]).clamp(min=1.0)
 
 
 @dataclass
@@ -493,7 +497,7 @@ def _fit(policy: TinyPI05Policy, batches: ChunkBatches, preset: PI05Preset, seed
     """The policy trained in place (its last step's weights) and the losses (the workers' mean), with
     the weights' average (kept by the lead only: the workers' weights are equal)."""
     plan, gen = preset.schedule, team.generator(seed)
-    batch = team.share(plan.batch_size, "batch size")
+    team.share(plan.batch_size, "batch size")
     opt = _make_optimizer(policy, plan.lr, plan.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _schedule(plan, plan.steps))
     losses: dict[str, list[float]] = {"flow": [], "tokens": [], "scene": [], "perception": []}
@@ -501,7 +505,7 @@ def _fit(policy: TinyPI05Policy, batches: ChunkBatches, preset: PI05Preset, seed
     average = WeightAverage(policy, preset.ema_decay if team.leads else 0.0)
     with _progress(plan.steps, 0, "train tiny pi0.5", quiet or not team.leads) as bar:
         for _ in range(plan.steps):
-            parts = fit_step(policy, batches, preset, batch, gen, opt, sched, team)
+            parts = fit_step(policy, batches, preset, plan.batch_size, gen, opt, sched, team)
             average.update()
             for key, value in zip(parts, team.mean(torch.stack([v.detach() for v in parts.values()])).tolist()):
                 losses[key].append(value)
@@ -513,13 +517,13 @@ def _fit(policy: TinyPI05Policy, batches: ChunkBatches, preset: PI05Preset, seed
 def fit_step(policy: TinyPI05Policy, batches: ChunkBatches, preset: PI05Preset, batch_size: int,
              generator: torch.Generator, opt: torch.optim.Optimizer, sched: Any,
              team: Team = Team.solo()) -> dict[str, torch.Tensor]:
-    """One optimiser step on a fresh batch (this worker's share of it): one prefix pass serves both
-    experts' losses (returned, this worker's)."""
+    """One optimiser step on a fresh ``batch_size``-row batch (this worker's rows of it): one prefix pass
+    serves both experts' losses (returned, this worker's)."""
     plan = preset.schedule
     weights = {"flow": 1.0, "tokens": preset.token_weight, "scene": plan.scene_weight, "perception": plan.scene_weight}
-    batch = batches.sample(batch_size, generator)
+    batch = batches.sample(batch_size, generator, team)
     knowledge, prefix = knowledge_losses(policy, batch, preset.insulate)
-    parts = {"flow": flow_matching_loss(policy, batch, generator, prefix, preset.flow_samples), **knowledge}
+    parts = {"flow": flow_matching_loss(policy, batch, generator, prefix, preset.flow_samples, team), **knowledge}
     _step(policy, opt, sched, sum(weights[k] * v for k, v in parts.items()), plan.grad_clip, team)
     return parts
 

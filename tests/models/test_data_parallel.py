@@ -49,11 +49,15 @@ def test_a_team_of_one_is_the_plain_run() -> None:
     assert torch.equal(layer.weight.grad, grad)
 
 
-def test_workers_draw_their_own_streams_and_split_batches_evenly() -> None:
+def test_workers_share_the_run_stream_and_keep_their_own_rows_of_each_draw() -> None:
     first, second = Team(0, 2), Team(1, 2)
     a, b = (torch.rand(8, generator=t.generator(3)) for t in (first, second))
-    assert not torch.equal(a, b)
-    assert torch.equal(a, torch.rand(8, generator=Team(0, 2).generator(3)))   # a seed fixes each stream
-    assert first.share(32, "batch size") == 16 and not second.leads
+    whole = torch.rand(8, generator=Team.solo().generator(3))
+    assert torch.equal(a, whole) and torch.equal(b, whole)           # one process's draws, in every worker
+    assert torch.equal(torch.cat([first.mine(whole), second.mine(whole)]), whole)
+    assert first.mine(whole).shape == (4,) and not second.leads
+    assert first.share(32, "batch size") == 16
     with pytest.raises(VlaSteerError, match="batch size 9 does not split into 2"):
         first.share(9, "batch size")
+    with pytest.raises(VlaSteerError, match="batch of draws 7 does not split into 2"):
+        second.mine(torch.zeros(7))

@@ -137,7 +137,7 @@ def test_base_lm_golden_prompts_and_their_guard(saved_lm, copy_of, cache_dropped
         load_base_lm(broken)
 
 
-@pytest.mark.parametrize("name", ["tiny-vla-default", "base-lm"])
+@pytest.mark.parametrize("name", ["tiny-vla-default", "base-lm", "tiny-pi05-default", "tiny-pi05-default/base_lm"])
 def test_shipped_checkpoints_reproduce_their_golden_outputs(name):
     assert verify_model_dir(checkpoint_path(name)).startswith(f"verified {checkpoint_path(name)}")
 

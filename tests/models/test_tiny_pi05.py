@@ -347,18 +347,25 @@ def test_micro_training_writes_a_policy_and_its_gemma_base_lm(micro_demos, tmp_p
     assert adapter.module.model.language_model.embed_tokens.weight.shape == base.module.model.embed_tokens.weight.shape
 
 
-def test_two_workers_train_a_reproducible_policy_on_shared_batches(micro_demos, tmp_path) -> None:
+def test_two_workers_train_the_one_process_run_on_shared_batches(micro_demos, tmp_path) -> None:
     """Data-parallel training (two processes, each half of every batch): the workers end with equal
-    weights (checked inside the run), a seed fixes the run, and the saved policy and base LM load."""
+    weights (checked inside the run), a seed fixes the run, it is the one-process run of that seed up
+    to float rounding (both stages: each worker keeps its rows of the run's draws; with a stream of
+    its own per worker, as until 2026-12-24, weights differed by 0.06), and the saved policy and base LM load."""
     from safetensors.torch import load_file
 
     from interp.models.io import read_marker
     from interp.models.train_pi05 import train_pi05
 
-    runs = [train_pi05(micro_demos, tmp_path / name, "micro", seed=0, quiet=True, workers=2) for name in ("a", "b")]
-    first, second = (load_file(tmp_path / name / "model.safetensors") for name in ("a", "b"))
+    runs = [train_pi05(micro_demos, tmp_path / name, "micro", seed=0, quiet=True, workers=w)
+            for name, w in (("a", 2), ("b", 2), ("solo", 1))]
+    first, second, solo = (load_file(tmp_path / name / "model.safetensors") for name in ("a", "b", "solo"))
     assert all(torch.equal(first[k], second[k]) for k in first)
     assert runs[0].final_losses == runs[1].final_losses and runs[0].workers == 2
+    assert max((first[k] - solo[k]).abs().max().item() for k in first) < 1e-3
+    assert runs[0].final_losses == pytest.approx(runs[2].final_losses, rel=1e-5)
+    lead, alone = (load_file(tmp_path / name / "base_lm" / "model.safetensors") for name in ("a", "solo"))
+    assert max((lead[k] - alone[k]).abs().max().item() for k in lead) < 1e-4
     provenance = read_marker(tmp_path / "a")["provenance"]
     assert provenance["workers"] == 2 and provenance["threads"] == 1
     load_adapter(tmp_path / "a"), load_adapter(tmp_path / "a" / "base_lm")     # golden outputs re-checked

@@ -47,7 +47,22 @@ def test_a_shipped_name_works_from_any_directory(tmp_path):
     assert Path(config["model"]["path"]) == checkpoint_path("tiny-vla-default").resolve()
     # a folder of that name in the working directory takes precedence; a wrong name says what exists
     done = run_cli("inspect", "tiny-vla-defualt", cwd=tmp_path)
-    assert done.returncode == 2 and "shipped checkpoints by name: tiny-vla-default, base-lm" in done.stderr
+    assert done.returncode == 2 and "shipped checkpoints by name: tiny-vla-default, base-lm, tiny-pi05-default" in done.stderr
+
+
+def test_the_shipped_tiny_pi05_closes_the_drawer_by_name(tmp_path):
+    """The shipped tiny pi0.5 through its lerobot-layout adapter, by name: two close_drawer episodes
+    (its surest cell: 20/20 on the seeds 720000.. and 730000.., benchmarks/RESULTS.md) both succeed."""
+    from interp.models import checkpoint_path
+
+    done = run_cli("evaluate", "--model", "tiny-pi05-default", "--task", "close_drawer", "--episodes", "2",
+                   "--seed", "720000", "--max-steps", "200", "--batch", "2", "--threads", "1", "--out", "run",
+                   "--quiet", cwd=tmp_path, timeout=600)
+    assert done.returncode == 0, done.stderr
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["episodes"] == 2 and summary["successes"] == 2, summary
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert Path(config["model"]["path"]) == checkpoint_path("tiny-pi05-default").resolve()
 
 
 def test_resolve_model_and_spec_paths(tmp_path):
