@@ -174,3 +174,57 @@ def crop_cache(cache: Any, length: int) -> Any:
     Releases disagree on ``DynamicCache.crop`` (5.23 takes the number of positions to remove), and
     4.40's legacy tuples have none."""
     return map_cache_tensors(cache, lambda tensor: tensor[:, :, :length] if tensor.dim() == 4 else tensor)
+
+
+#: SigLIP's vision tower keeps its embeddings and encoder under ``vision_model.`` up to transformers 5.5
+#: and directly under the tower from 5.6 (SiglipVisionModel's own layout change), so a state dict saved
+#: under one release misses every vision key under the other.
+SIGLIP_WRAPPED, SIGLIP_FLAT = ".vision_tower.vision_model.", ".vision_tower."
+
+
+def state_in_installed_layout(state: Mapping[str, Any], expected: Any) -> dict[str, Any]:
+    """``state`` (a saved state dict) with each SigLIP key that ``expected`` (the module's keys under
+    the installed transformers) lacks renamed to the other release's layout where that one is expected;
+    every other key as it is."""
+    expected = set(expected)
+
+    def installed(key: str) -> str:
+        if key in expected:
+            return key
+        other = (key.replace(SIGLIP_WRAPPED, SIGLIP_FLAT, 1) if SIGLIP_WRAPPED in key
+                 else key.replace(SIGLIP_FLAT, SIGLIP_WRAPPED, 1))
+        return other if other in expected else key
+    return {installed(key): value for key, value in state.items()}
+
+
+def _gemma_scales_in_forward(decoder: Any) -> bool:
+    """Whether ``decoder`` is a Gemma decoder of transformers 4.x, whose forward multiplies
+    ``inputs_embeds`` by sqrt(hidden_size); 5.x moved that scale into the embedding module
+    (``GemmaTextScaledWordEmbedding``, with an ``embed_scale`` buffer) and takes ``inputs_embeds`` as
+    they are."""
+    config, embedding = getattr(decoder, "config", None), getattr(decoder, "embed_tokens", None)
+    return getattr(config, "model_type", None) == "gemma" and embedding is not None and not hasattr(embedding, "embed_scale")
+
+
+def _gemma_scale(decoder: Any, dtype: torch.dtype) -> torch.Tensor:
+    return torch.tensor(decoder.config.hidden_size ** 0.5, dtype=dtype)
+
+
+def first_layer_embeds(decoder: Any, embedded: torch.Tensor) -> torch.Tensor:
+    """What ``decoder``'s embedding module gave (``embedded``) as its first layer reads it when the
+    decoder embeds the ids itself (a Gemma's scaled by sqrt(hidden_size)), under any release: for a
+    sequence that mixes them with embeddings made otherwise, to pass through :func:`decoder_input_embeds`."""
+    return embedded * _gemma_scale(decoder, embedded.dtype) if _gemma_scales_in_forward(decoder) else embedded
+
+
+def token_embeds(decoder: Any, ids: torch.Tensor) -> torch.Tensor:
+    """:func:`first_layer_embeds` of ``decoder.embed_tokens(ids)``."""
+    return first_layer_embeds(decoder, decoder.embed_tokens(ids))
+
+
+def decoder_input_embeds(decoder: Any, embeds: torch.Tensor) -> torch.Tensor:
+    """``embeds`` as ``decoder.forward(inputs_embeds=...)`` must receive them for its first layer to read
+    ``embeds`` as given (4.x's Gemma multiplies them by sqrt(hidden_size) in its forward). Without it,
+    the tiny pi0.5's image tokens and noisy action chunk were scaled by sqrt(width) under 4.40 only
+    and its text was not, so the same weights computed another policy there."""
+    return embeds / _gemma_scale(decoder, embeds.dtype) if _gemma_scales_in_forward(decoder) else embeds

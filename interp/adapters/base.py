@@ -43,7 +43,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from interp.hf_compat import call_forward, output_cache
+from interp.hf_compat import call_forward, decoder_input_embeds, first_layer_embeds, output_cache
 from vla_steer.errors import ModelError
 
 #: The position kinds a mask may name. Adapters emit only those that apply to them.
@@ -443,8 +443,9 @@ class VLAAdapter(ABC):
         return self._assemble(self._segments(instruction, observation))
 
     def embed_tokens(self, token_ids: torch.Tensor) -> torch.Tensor:
-        """``[1, n]`` ids -> ``[1, n, d_model]`` through the embedding module (its scaling included)."""
-        return self._embedding(token_ids.to(self._embedding.weight.device))
+        """``[1, n]`` ids -> ``[1, n, d_model]`` through the embedding module, as the decoder's first layer
+        reads them (its scaling included, under any transformers release: :mod:`interp.hf_compat`)."""
+        return first_layer_embeds(self._decoder, self._embedding(token_ids.to(self._embedding.weight.device)))
 
     def _assemble(self, segments: list[Segment]) -> ModelInputs:
         embeds, ids, kinds = [], [], []
@@ -470,7 +471,8 @@ class VLAAdapter(ABC):
     def forward(self, inputs: ModelInputs) -> torch.Tensor:
         """Run the default group's decoder on ``inputs``: logits ``[1, T, vocab_size]``
         (``last_hidden_state @ unembedding().T``; gradients are the caller's choice)."""
-        out = call_forward(self._decoder, inputs_embeds=inputs.inputs_embeds, attention_mask=inputs.attention_mask)
+        out = call_forward(self._decoder, inputs_embeds=decoder_input_embeds(self._decoder, inputs.inputs_embeds),
+                           attention_mask=inputs.attention_mask)
         return self._logits(out.last_hidden_state)
 
     @torch.no_grad()
@@ -478,8 +480,8 @@ class VLAAdapter(ABC):
         """Greedy decoding of ``n_tokens`` after ``inputs`` with a KV cache (one prefill pass,
         then one single-token pass per step), as HF ``generate(do_sample=False)`` does. The cache's
         name in the call and in the output is the installed transformers' (:mod:`interp.hf_compat`)."""
-        out = call_forward(self._decoder, inputs_embeds=inputs.inputs_embeds, attention_mask=inputs.attention_mask,
-                           use_cache=True)
+        out = call_forward(self._decoder, inputs_embeds=decoder_input_embeds(self._decoder, inputs.inputs_embeds),
+                           attention_mask=inputs.attention_mask, use_cache=True)
         mask, tokens = inputs.attention_mask, []
         for step in range(n_tokens):
             next_id = self._logits(out.last_hidden_state[:, -1]).argmax(dim=-1, keepdim=True)
@@ -487,8 +489,9 @@ class VLAAdapter(ABC):
             if step + 1 == n_tokens:
                 break
             mask = torch.cat([mask, torch.ones_like(mask[:, :1])], dim=1)
-            out = call_forward(self._decoder, inputs_embeds=self.embed_tokens(next_id), attention_mask=mask,
-                               use_cache=True, cache=output_cache(out))
+            step_embeds = decoder_input_embeds(self._decoder, self.embed_tokens(next_id))
+            out = call_forward(self._decoder, inputs_embeds=step_embeds, attention_mask=mask, use_cache=True,
+                               cache=output_cache(out))
         return tokens
 
     # ---- acting -----------------------------------------------------------------------------

@@ -52,7 +52,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from interp.hf_compat import call_forward, map_cache_tensors, output_cache
+from interp.hf_compat import call_forward, decoder_input_embeds, map_cache_tensors, output_cache, token_embeds
 from vla_steer.errors import ModelError
 
 CONFIG_FILE = "tiny_pi05.json"
@@ -215,14 +215,16 @@ class PaliGemmaWithExpert(nn.Module):
         prefix, suffix = inputs_embeds
         positions = (attention_mask.long().cumsum(-1) - 1).clamp(min=0)
         if prefix is not None:
-            return call_forward(self.paligemma.model.language_model, inputs_embeds=prefix,
+            knowledge = self.paligemma.model.language_model
+            return call_forward(knowledge, inputs_embeds=decoder_input_embeds(knowledge, prefix),
                                 attention_mask=attention_mask, position_ids=positions, cache=None, use_cache=True)
         length = suffix.shape[1]
         # The cache is the prefix's; every step starts from a copy of its structure (a step appends
         # its keys by concatenation, never in place), so steps never see each other and the prefix's
         # tensors, and their gradient when training reads them uninsulated, are shared.
         # use_cache=True: 4.40 turns the legacy tuple it returned into a Cache only then.
-        return call_forward(self.gemma_expert.model, inputs_embeds=suffix, attention_mask=attention_mask,
+        expert = self.gemma_expert.model
+        return call_forward(expert, inputs_embeds=decoder_input_embeds(expert, suffix), attention_mask=attention_mask,
                             position_ids=positions[:, -length:], cache=map_cache_tensors(past_key_values),
                             use_cache=True).last_hidden_state
 
@@ -288,7 +290,7 @@ class TinyPI05Model(nn.Module):
         image = self.image_tokens(images)
         per_cam = image.shape[1] // cams
         image_mask = img_masks.bool().repeat_interleave(per_cam, dim=1)
-        text = self.language_model.embed_tokens(tokens)
+        text = token_embeds(self.language_model, tokens)
         embeds = torch.cat([image, text], dim=1)
         pad = torch.cat([image_mask, masks.bool()], dim=1)
         return embeds, pad, torch.zeros_like(pad)

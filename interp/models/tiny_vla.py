@@ -35,7 +35,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from interp.hf_compat import call_forward, crop_cache, output_cache
+from interp.hf_compat import call_forward, crop_cache, output_cache, state_in_installed_layout
 from interp.models.io import MARKER_FILE, read_json, require_files, require_saved, write_marker
 from interp.models.tokenizer import ActionBins, InstructionEncoder, load_tokenizer
 from vla_steer.errors import ModelError
@@ -734,6 +734,7 @@ def load_weights(module: nn.Module, path: Path, config_path: Path | None = None)
     except (SafetensorError, OSError) as err:
         raise ModelError(f"{path}: not a readable safetensors file: {err}") from err
     expected = module.state_dict()
+    state = state_in_installed_layout(state, expected)      # a tiny pi0.5 saved under another release
     # A tied weight (Gemma's lm_head = embed_tokens) is saved once; the others sharing it are not missing.
     stored = {expected[k].data_ptr() for k in state if k in expected}
     missing = sorted(k for k in set(expected) - set(state) if expected[k].data_ptr() not in stored)

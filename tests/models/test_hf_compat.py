@@ -137,3 +137,32 @@ def test_cache_length_reads_a_cache_object_and_legacy_tuples():
 def test_installed_llama_refuses_a_misspelt_keyword(llama):
     with pytest.raises(ModelError, match="LlamaModel.forward .*'position_id'"):
         call_forward(llama.model, input_ids=torch.tensor([[1, 2]]), position_id=torch.tensor([[0, 1]]))
+
+
+def test_a_gemma_decoder_reads_mixed_embeddings_as_given_under_the_installed_release():
+    """4.x's Gemma scales ``inputs_embeds`` by sqrt(hidden_size) in its forward, 5.x in its embedding
+    module: through token_embeds and decoder_input_embeds, token ids give the decoder's own output
+    for those ids, and embeddings made otherwise (the tiny pi0.5's image tokens) reach layer 0 as given."""
+    from transformers import GemmaConfig, GemmaModel
+
+    from interp.hf_compat import decoder_input_embeds, token_embeds
+
+    torch.manual_seed(0)
+    config = GemmaConfig(vocab_size=32, hidden_size=16, intermediate_size=32, num_hidden_layers=1, num_attention_heads=2,
+                         num_key_value_heads=1, head_dim=8, hidden_activation="gelu_pytorch_tanh", pad_token_id=0)
+    decoder = GemmaModel(config).eval()
+    ids = torch.tensor([[3, 7, 1, 9]])
+    with torch.no_grad():
+        own = call_forward(decoder, input_ids=ids).last_hidden_state
+        mixed = call_forward(decoder, inputs_embeds=decoder_input_embeds(decoder, token_embeds(decoder, ids))).last_hidden_state
+        torch.testing.assert_close(mixed, own, rtol=1e-5, atol=1e-5)
+        torch.testing.assert_close(token_embeds(decoder, ids), decoder.embed_tokens.weight[ids] * 4.0)   # sqrt(16)
+        seen = []
+
+        def first_layer_input(module, args, kwargs):
+            seen.append(args[0] if args else kwargs["hidden_states"])
+        handle = decoder.layers[0].register_forward_pre_hook(first_layer_input, with_kwargs=True)
+        image = torch.randn(1, 4, 16)
+        call_forward(decoder, inputs_embeds=decoder_input_embeds(decoder, image))
+        handle.remove()
+        torch.testing.assert_close(seen[0], image, rtol=1e-6, atol=1e-6)

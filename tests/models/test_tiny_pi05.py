@@ -270,6 +270,31 @@ def test_saved_policy_loads_by_its_marker_and_acts_the_same(policy, observation,
         load_pi05(tmp_path / "pi05")
 
 
+def test_a_policy_saved_under_the_other_siglip_layout_loads_and_reproduces(policy, observation, tmp_path) -> None:
+    """transformers 5.6 moved SigLIP's weights out of ``vision_model.``: a policy saved under a release
+    on the other side of it (its vision keys rewritten here into that layout) loads, acts as the
+    policy and reproduces its golden chunks; the shipped tiny-pi05-default, saved under 5.23, is
+    checked under 4.40 and 5.5 by tests/models/test_golden.py."""
+    from safetensors.torch import load_file, save_file
+
+    from interp.hf_compat import SIGLIP_FLAT, SIGLIP_WRAPPED
+
+    save_pi05(policy, tmp_path / "pi05")
+    weights = tmp_path / "pi05" / "model.safetensors"
+    state = load_file(str(weights))
+    wrapped = any(SIGLIP_WRAPPED in key for key in state)
+    other = {(key.replace(SIGLIP_WRAPPED, SIGLIP_FLAT) if wrapped else key.replace(SIGLIP_FLAT, SIGLIP_WRAPPED)): value
+             for key, value in state.items()}
+    assert sum(key not in state for key in other) >= 10          # every vision weight renamed
+    save_file(other, str(weights))
+    loaded = load_adapter(tmp_path / "pi05")                      # golden chunks recomputed on load
+    np.testing.assert_allclose(_act(loaded, observation), _act(pi05_adapter(policy), observation), rtol=0, atol=0)
+    broken = {key.replace("patch_embedding", "patch_embeding"): value for key, value in other.items()}
+    save_file(broken, str(weights))
+    with pytest.raises(ModelError, match="missing .*patch_embedding.*unexpected .*patch_embeding"):
+        load_pi05(tmp_path / "pi05")
+
+
 def test_golden_chunks_hold_across_thread_counts_and_catch_a_dropped_cache(policy, tmp_path, monkeypatch):
     """Saving stores action chunks denoised from seeded noise; loading recomputes them. One thread
     instead of two reproduces them (within the tolerance); an action expert that never receives the
