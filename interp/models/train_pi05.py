@@ -182,7 +182,6 @@ def pretrain_gemma(sentences: Sequence[str], tokenizer: Any, preset: PI05Preset,
     team.start_in_sync(model)
     blocks = TextBlocks(sentences, tokenizer, plan.pretrain_block)
     gen = team.generator(seed)
-    team.share(plan.pretrain_batch, "pretrain batch")
     opt = _make_optimizer(model, plan.pretrain_lr, plan.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _schedule(plan, plan.pretrain_steps))
     losses: list[float] = []
@@ -497,7 +496,6 @@ def _fit(policy: TinyPI05Policy, batches: ChunkBatches, preset: PI05Preset, seed
     """The policy trained in place (its last step's weights) and the losses (the workers' mean), with
     the weights' average (kept by the lead only: the workers' weights are equal)."""
     plan, gen = preset.schedule, team.generator(seed)
-    team.share(plan.batch_size, "batch size")
     opt = _make_optimizer(policy, plan.lr, plan.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _schedule(plan, plan.steps))
     losses: dict[str, list[float]] = {"flow": [], "tokens": [], "scene": [], "perception": []}
