@@ -9,6 +9,7 @@ and the same decode with the cache off (every step recomputes the sequence). Tar
 
 Run: ``python benchmarks/action_latency.py [--model DIR] [--repeats 200] [--threads 1]``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -63,9 +64,11 @@ def main() -> None:
                 start = time.perf_counter()
                 run()
                 times[name].append(time.perf_counter() - start)
-    print(f"torch {torch.__version__}, {args.threads} thread(s), median of {args.repeats} interleaved calls; "
-          f"model d_model {model.config.d_model}, {model.config.n_layers} layers, "
-          f"{model.config.n_image_tokens} image tokens")
+    print(
+        f"torch {torch.__version__}, {args.threads} thread(s), median of {args.repeats} interleaved calls; "
+        f"model d_model {model.config.d_model}, {model.config.n_layers} layers, "
+        f"{model.config.n_image_tokens} image tokens"
+    )
     base = statistics.median(times["plain forward (baseline)"])
     for name, values in times.items():
         median = statistics.median(values)

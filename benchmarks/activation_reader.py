@@ -12,6 +12,7 @@ process's baseline (imports done) should stay flat as the store grows.
 Run: `python benchmarks/activation_reader.py [--d 2048] [--mb 256 1024] [--batch 4096]`.
 The stores are written to a temp directory and deleted afterwards.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -47,7 +48,7 @@ def contiguous_rows_per_s(path: Path) -> float:
         step = max(1, (4 << 20) // (ds.shape[1] * ds.dtype.itemsize))
         start = time.perf_counter()
         for s in range(0, ds.shape[0], step):
-            ds[s: s + step]
+            ds[s : s + step]
         return ds.shape[0] / (time.perf_counter() - start)
 
 
@@ -95,22 +96,40 @@ def main() -> None:
             shuffled = max(reader_rows_per_s(path, args.batch, True) for _ in range(args.repeats))
             ordered = max(reader_rows_per_s(path, args.batch, False) for _ in range(args.repeats))
             raw = max(reader_rows_per_s(path, args.batch, True, torch.float16) for _ in range(args.repeats))
-            child = subprocess.run([sys.executable, __file__, "--child", str(path), "--batch", str(args.batch),
-                                    "--threads", str(args.threads)],
-                                   capture_output=True, text=True, check=True)
-            results.append((mb, rows, contiguous, shuffled, ordered, raw,
-                            json.loads(child.stdout.strip().splitlines()[-1])))
+            child = subprocess.run(
+                [
+                    sys.executable,
+                    __file__,
+                    "--child",
+                    str(path),
+                    "--batch",
+                    str(args.batch),
+                    "--threads",
+                    str(args.threads),
+                ],
+                capture_output=True,
+                text=True,
+                check=True,
+            )
+            results.append(
+                (mb, rows, contiguous, shuffled, ordered, raw, json.loads(child.stdout.strip().splitlines()[-1]))
+            )
             path.unlink()
     row_mb = args.d * 2 / 2**20
     print(f"d={args.d} float16, batch {args.batch}, {args.threads} torch thread(s); rows/s; best of {args.repeats}")
     for mb, rows, contiguous, shuffled, ordered, raw, mem in results:
         print(f"store {mb:5d} MiB ({rows} rows)")
-        print(f"  contiguous h5py slice read (baseline): {contiguous:12,.0f} rows/s ({contiguous * row_mb / 1024:.2f} GiB/s)")
+        print(
+            f"  contiguous h5py slice read (baseline): {contiguous:12,.0f} rows/s "
+            f"({contiguous * row_mb / 1024:.2f} GiB/s)"
+        )
         print(f"  reader, shuffled (float32 tensors):    {shuffled:12,.0f} rows/s   ratio {shuffled / contiguous:.2f}")
         print(f"  reader, file order (float32 tensors):  {ordered:12,.0f} rows/s   ratio {ordered / contiguous:.2f}")
         print(f"  reader, shuffled, float16 (no cast):   {raw:12,.0f} rows/s   ratio {raw / contiguous:.2f}")
-        print(f"  peak RSS over one shuffled epoch:      {mem['peak_mb'] - mem['baseline_mb']:8.1f} MiB above "
-              f"baseline ({mem['peak_mb']:.0f} MiB total)")
+        print(
+            f"  peak RSS over one shuffled epoch:      {mem['peak_mb'] - mem['baseline_mb']:8.1f} MiB above "
+            f"baseline ({mem['peak_mb']:.0f} MiB total)"
+        )
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Closed-loop episodes per second: lockstep batches of B episodes against the one-episode loop.
 
-Baseline (named): the current one-episode loop (``rollouts.runner.run_episode`` over the same
+Baseline (named): the current one-episode loop (``rollouts.episode.run_episode`` over the same
 episodes, one env per task reused, as ``evaluate`` and an experiment worker run them). Measured:
 ``rollouts.batched.LockstepRunner`` at each B (default mode: one batched policy call per control
 step), on the same seeds, tasks and step limit, in the same process, after a warm-up. Per mode:
@@ -19,7 +19,7 @@ lockstep batch of B over half the episodes (``experiment run --workers 2 --batch
 the wall clock spans both, from work handed out to the last record back, workers started and warmed
 up before).
 
-``--latency`` adds the closed-loop action vs plain forward ratio (issue 16: <= 2.0x), at batch 1
+``--latency`` adds the closed-loop action vs plain forward ratio (the budget: at most 2.0x), at batch 1
 and at B = 16: one ``predict_actions`` (prefix, then the speculative decode of
 ``TinyVLA._decode_jacobi``: the prefix and six tokens guessed from the episode's previous action in
 one pass, then short KV-cached passes until every token is settled; a batch decodes one token per
@@ -40,24 +40,24 @@ run biases no mode. Goal: >= 5x at B = 16 on 2 cores.
 Run: ``python benchmarks/batched_rollouts.py [--episodes 32] [--max-steps 40] [--batches 1 4 16 32]
 [--threads 1] [--rounds 2] [--exact 16] [--two-cores 16] [--one-token-per-pass] [--latency [--compile]]``.
 """
+
 from __future__ import annotations
 
 import argparse
 import math
-from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
-from multiprocessing import get_context
 import statistics
 import sys
 import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from multiprocessing import get_context
 
-import numpy as np
 import torch
 
 from interp.adapters.inspect import load_adapter
 from interp.models import checkpoint_path
 from rollouts.batched import EnvPool, EpisodeRequest, LockstepRunner
-from rollouts.runner import make_env, run_episode
+from rollouts.episode import make_env, run_episode
 
 TASKS = (("open_drawer", ""), ("stove_on", ""), ("bowl_on_plate", ""), ("close_drawer", ""))
 
@@ -100,8 +100,14 @@ def lockstep(adapter, pool: EnvPool, requests: list[EpisodeRequest], batch: int,
     records = {f.request.tag: f.record for f in runner.run(requests)}
     wall, cpu = time.perf_counter() - start, time.process_time() - cpu
     stats = runner.stats
-    return {"wall": wall, "cpu": cpu, "policy": stats.policy_s, "env": stats.env_s, "calls": stats.policy_calls,
-            "new_envs": len(pool.all) - created}, records
+    return {
+        "wall": wall,
+        "cpu": cpu,
+        "policy": stats.policy_s,
+        "env": stats.env_s,
+        "calls": stats.policy_calls,
+        "new_envs": len(pool.all) - created,
+    }, records
 
 
 def with_threads(threads: int, run):
@@ -145,8 +151,13 @@ def two_workers(executor: ProcessPoolExecutor, requests: list[EpisodeRequest], b
     futures = [executor.submit(_worker_lockstep, requests[half::2], batch) for half in (0, 1)]
     results = [future.result() for future in futures]
     wall = time.perf_counter() - start
-    timing = {"wall": wall, "cpu": sum(t["cpu"] for t, _ in results), "calls": sum(t["calls"] for t, _ in results),
-              "policy": sum(t["policy"] for t, _ in results) / 2, "env": sum(t["env"] for t, _ in results) / 2}
+    timing = {
+        "wall": wall,
+        "cpu": sum(t["cpu"] for t, _ in results),
+        "calls": sum(t["calls"] for t, _ in results),
+        "policy": sum(t["policy"] for t, _ in results) / 2,
+        "env": sum(t["env"] for t, _ in results) / 2,
+    }
     return timing, {tag: record for _, records in results for tag, record in records.items()}
 
 
@@ -187,9 +198,14 @@ def closed_loop_frames(adapter, batch: int, steps: int) -> list[tuple[list, list
             obs = env.step(action)[0]
         rows.append((frames, env.instruction, [None] + previous[:-1]))
         env.close()
-    return [([frames[t] for frames, _, _ in rows], [instruction for _, instruction, _ in rows],
-             None if t == 0 else torch.cat([guesses[t] for _, _, guesses in rows]))
-            for t in range(steps)]
+    return [
+        (
+            [frames[t] for frames, _, _ in rows],
+            [instruction for _, instruction, _ in rows],
+            None if t == 0 else torch.cat([guesses[t] for _, _, guesses in rows]),
+        )
+        for t in range(steps)
+    ]
 
 
 def latency(adapter, batch: int, repeats: int, steps: int = 24) -> Latency:
@@ -199,7 +215,7 @@ def latency(adapter, batch: int, repeats: int, steps: int = 24) -> Latency:
     passes: list[int] = []
     decoder_pass = model._decoder_pass
 
-    def counted(*args, **kwargs):        # an instance attribute, not a hook (hooks turn speculation off)
+    def counted(*args, **kwargs):  # an instance attribute, not a hook (hooks turn speculation off)
         passes.append(1)
         return decoder_pass(*args, **kwargs)
 
@@ -210,13 +226,15 @@ def latency(adapter, batch: int, repeats: int, steps: int = 24) -> Latency:
             images, states = model.prepare_images(observations), model.prepare_states(observations)
             ids, mask = model.prepare_instructions(instructions)
             action_ids = torch.as_tensor(model.action_to_ids(model.predict_actions(observations, instructions)))
-            runs = {"act": lambda: model.predict_actions(observations, instructions, guess=guess),
-                    "loop": lambda: model.predict_actions(observations, instructions, speculate=False),
-                    "forward": lambda: model.action_logits(images, ids, mask, states, action_ids)}
+            runs = {
+                "act": lambda: model.predict_actions(observations, instructions, guess=guess),
+                "loop": lambda: model.predict_actions(observations, instructions, speculate=False),
+                "forward": lambda: model.action_logits(images, ids, mask, states, action_ids),
+            }
             for name, run in runs.items():
                 start = time.perf_counter()
                 run()
-                if repeat >= 5:                               # the first rounds warm up
+                if repeat >= 5:  # the first rounds warm up
                     times[name].append(time.perf_counter() - start)
             if repeat >= 5:
                 model._decoder_pass = counted
@@ -234,11 +252,19 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--seed", type=int, default=9000)
     parser.add_argument("--exact", type=int, default=None, help="also run the exact mode at this B")
-    parser.add_argument("--two-cores", type=int, default=None, metavar="B",
-                        help="also the baseline at 2 threads and 2 workers x lockstep B")
+    parser.add_argument(
+        "--two-cores",
+        type=int,
+        default=None,
+        metavar="B",
+        help="also the baseline at 2 threads and 2 workers x lockstep B",
+    )
     parser.add_argument("--latency", action="store_true", help="closed-loop action vs plain forward ratios")
-    parser.add_argument("--one-token-per-pass", action="store_true",
-                        help="also the baseline with speculative decoding off (a no-op hook on the decoder)")
+    parser.add_argument(
+        "--one-token-per-pass",
+        action="store_true",
+        help="also the baseline with speculative decoding off (a no-op hook on the decoder)",
+    )
     parser.add_argument("--compile", action="store_true", help="with --latency: again with the decoder compiled")
     parser.add_argument("--rounds", type=int, default=1, help="passes over the modes, alternating their order")
     parser.add_argument("--repeats", type=int, default=50, help="latency repeats")
@@ -251,25 +277,39 @@ def main() -> None:
     requests = [EpisodeRequest(args.seed + i, TASKS[i % len(TASKS)], tag=i) for i in range(args.episodes)]
     modes = [("one-episode loop (baseline)", lambda: baseline(adapter, pool, requests))]
     if args.one_token_per_pass:
-        modes.append(("one-episode loop, 1 token/pass", lambda: one_token_per_pass(adapter, lambda: baseline(adapter, pool, requests))))
+        modes.append(
+            (
+                "one-episode loop, 1 token/pass",
+                lambda: one_token_per_pass(adapter, lambda: baseline(adapter, pool, requests)),
+            )
+        )
     modes += [(f"lockstep B={b}", lambda b=b: lockstep(adapter, pool, requests, b, False)) for b in args.batches]
     if args.exact:
-        modes.append((f"lockstep B={args.exact}, exact mode",
-                      lambda: lockstep(adapter, pool, requests, args.exact, True)))
+        modes.append(
+            (f"lockstep B={args.exact}, exact mode", lambda: lockstep(adapter, pool, requests, args.exact, True))
+        )
     executor = None
     if args.two_cores:
-        executor = ProcessPoolExecutor(2, mp_context=get_context("spawn"), initializer=_start_worker,
-                                       initargs=(args.model, args.max_steps, per_task))
+        executor = ProcessPoolExecutor(
+            2,
+            mp_context=get_context("spawn"),
+            initializer=_start_worker,
+            initargs=(args.model, args.max_steps, per_task),
+        )
         for future in [executor.submit(_worker_lockstep, requests[:2], 2) for _ in range(2)]:
-            future.result()                                   # both workers up and warm before timing
-        modes.append(("one-episode loop, 2 torch threads", lambda: with_threads(2, lambda: baseline(adapter, pool, requests))))
-        modes.append((f"2 workers x lockstep B={args.two_cores}", lambda: two_workers(executor, requests, args.two_cores)))
+            future.result()  # both workers up and warm before timing
+        modes.append(
+            ("one-episode loop, 2 torch threads", lambda: with_threads(2, lambda: baseline(adapter, pool, requests)))
+        )
+        modes.append(
+            (f"2 workers x lockstep B={args.two_cores}", lambda: two_workers(executor, requests, args.two_cores))
+        )
     totals: dict[str, dict] = {}
     first: dict[str, dict] = {}
     with torch.inference_mode():
-        lockstep(adapter, pool, requests[:4], 4, False)      # warm-up: allocator, renderers, kernels
+        lockstep(adapter, pool, requests[:4], 4, False)  # warm-up: allocator, renderers, kernels
         for round_ in range(args.rounds):
-            for name, run in (modes if round_ % 2 == 0 else modes[::-1]):
+            for name, run in modes if round_ % 2 == 0 else modes[::-1]:
                 timing, records = run()
                 print(f"  round {round_ + 1}: {name}: {timing['wall']:.1f} s wall", file=sys.stderr, flush=True)
                 first.setdefault(name, records)
@@ -282,27 +322,35 @@ def main() -> None:
     base, reference = totals[modes[0][0]], first[modes[0][0]]
     rows = [(name, totals[name], first[name]) for name, _ in modes]
     steps = sum(r["length"] for r in reference.values())
-    print(f"torch {torch.__version__}, {args.threads} torch thread(s); {args.episodes} episodes over "
-          f"{len(TASKS)} tasks, seeds {args.seed}..{args.seed + args.episodes - 1}, max {args.max_steps} steps "
-          f"({steps} control steps in all); image size {adapter.image_size}")
-    print(f"{'mode':34s} {'episodes/s':>10s} {'ratio':>7s} {'CPU ratio':>9s} {'policy':>7s} {'env':>6s} {'calls':>6s} "
-          f"{'identical':>10s}")
+    print(
+        f"torch {torch.__version__}, {args.threads} torch thread(s); {args.episodes} episodes over "
+        f"{len(TASKS)} tasks, seeds {args.seed}..{args.seed + args.episodes - 1}, max {args.max_steps} steps "
+        f"({steps} control steps in all); image size {adapter.image_size}"
+    )
+    print(
+        f"{'mode':34s} {'episodes/s':>10s} {'ratio':>7s} {'CPU ratio':>9s} {'policy':>7s} {'env':>6s} {'calls':>6s} "
+        f"{'identical':>10s}"
+    )
     for name, timing, records in rows:
         eps = args.episodes * args.rounds / timing["wall"]
         same = sum(records[i] == reference[i] for i in reference)
-        print(f"{name:34s} {eps:10.3f} {base['wall'] / timing['wall']:6.2f}x {base['cpu'] / timing['cpu']:8.2f}x "
-              f"{timing['policy'] / timing['wall']:6.0%} "
-              f"{timing['env'] / timing['wall']:6.0%} {timing.get('calls', steps * args.rounds) // args.rounds:6d} "
-              f"{same:4d}/{len(reference):<4d}"
-              + (f"  (+{timing['new_envs']} envs built while timed)" if timing.get("new_envs") else ""))
+        print(
+            f"{name:34s} {eps:10.3f} {base['wall'] / timing['wall']:6.2f}x {base['cpu'] / timing['cpu']:8.2f}x "
+            f"{timing['policy'] / timing['wall']:6.0%} "
+            f"{timing['env'] / timing['wall']:6.0%} {timing.get('calls', steps * args.rounds) // args.rounds:6d} "
+            f"{same:4d}/{len(reference):<4d}"
+            + (f"  (+{timing['new_envs']} envs built while timed)" if timing.get("new_envs") else "")
+        )
     if args.latency:
         eager = {}
         for batch in (1, 16):
             timing = eager[batch] = latency(adapter, batch, args.repeats)
-            print(f"closed-loop action vs plain forward at B={batch}: {timing.act * 1e3:.2f} ms vs "
-                  f"{timing.forward * 1e3:.2f} ms = {timing.act / timing.forward:.2f}x (goal <= 2.0x); "
-                  f"{timing.passes:.2f} decoder passes per action; one token per pass (7 passes): "
-                  f"{timing.loop * 1e3:.2f} ms = {timing.loop / timing.forward:.2f}x")
+            print(
+                f"closed-loop action vs plain forward at B={batch}: {timing.act * 1e3:.2f} ms vs "
+                f"{timing.forward * 1e3:.2f} ms = {timing.act / timing.forward:.2f}x (goal <= 2.0x); "
+                f"{timing.passes:.2f} decoder passes per action; one token per pass (7 passes): "
+                f"{timing.loop * 1e3:.2f} ms = {timing.loop / timing.forward:.2f}x"
+            )
         if args.compile:
             compiled_latency(adapter, eager, args.repeats)
 
@@ -317,10 +365,14 @@ def compiled_latency(adapter, eager: dict[int, Latency], repeats: int) -> None:
         for batch in (1, 16):
             timing = latency(adapter, batch, repeats)
             if batch == 1:
-                print(f"compiled (inductor, dynamic shapes): warm-up and measurement {time.perf_counter() - start:.0f} s")
-            print(f"compiled at B={batch}: action {timing.act * 1e3:.2f} ms ({timing.passes:.2f} passes) vs compiled "
-                  f"forward {timing.forward * 1e3:.2f} ms = {timing.act / timing.forward:.2f}x; vs the eager forward "
-                  f"{eager[batch].forward * 1e3:.2f} ms = {timing.act / eager[batch].forward:.2f}x")
+                print(
+                    f"compiled (inductor, dynamic shapes): warm-up and measurement {time.perf_counter() - start:.0f} s"
+                )
+            print(
+                f"compiled at B={batch}: action {timing.act * 1e3:.2f} ms ({timing.passes:.2f} passes) vs compiled "
+                f"forward {timing.forward * 1e3:.2f} ms = {timing.act / timing.forward:.2f}x; vs the eager forward "
+                f"{eager[batch].forward * 1e3:.2f} ms = {timing.act / eager[batch].forward:.2f}x"
+            )
     finally:
         del decoder.forward
 

@@ -1,7 +1,10 @@
 """`vla-steer --help` start-up time against a bare interpreter start (the named baseline).
 
-Run: `python benchmarks/cli_startup.py [--repeats 10]`. Target: --help under one second.
+Run: `python benchmarks/cli_startup.py [--repeats 10]`. Target: --help under 0.5 s. Times the console
+script and `python -m steering.cli` (the steering.cli package: typer and the standard library only;
+every command imports its project modules when it runs).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -9,9 +12,12 @@ import statistics
 import subprocess
 import sys
 import time
+from pathlib import Path
+
+TARGET_S = 0.5
 
 
-def best_time(command: list[str], repeats: int) -> float:
+def best_time(command: list[str], repeats: int) -> tuple[float, float]:
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
@@ -24,11 +30,26 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--repeats", type=int, default=10)
     args = parser.parse_args()
-    bare = best_time([sys.executable, "-c", "pass"], args.repeats)
-    cli = best_time([sys.executable, "-m", "steering.cli", "--help"], args.repeats)
-    print(f"bare python start (baseline): best {bare[0] * 1000:6.0f} ms, median {bare[1] * 1000:6.0f} ms")
-    print(f"vla-steer --help:             best {cli[0] * 1000:6.0f} ms, median {cli[1] * 1000:6.0f} ms")
-    print(f"ratio (median):               {cli[1] / bare[1]:6.2f}x; target < 1 s: {'PASS' if cli[1] < 1 else 'FAIL'}")
+    script = Path(sys.executable).with_name("vla-steer")
+    rows = [
+        ("bare python start (baseline)", [sys.executable, "-c", "pass"]),
+        ("python -m steering.cli --help", [sys.executable, "-m", "steering.cli", "--help"]),
+    ]
+    if script.is_file():
+        rows.append(("vla-steer --help", [str(script), "--help"]))
+    bare = None
+    for label, command in rows:
+        best, median = best_time(command, args.repeats)
+        bare = bare or median
+        verdict = (
+            ""
+            if command[-1] == "pass"
+            else (
+                f"; {median / bare:5.2f}x the baseline; target < {TARGET_S} s: "
+                f"{'PASS' if median < TARGET_S else 'FAIL'}"
+            )
+        )
+        print(f"{label:<32} best {best * 1000:6.0f} ms, median {median * 1000:6.0f} ms{verdict}")
 
 
 if __name__ == "__main__":

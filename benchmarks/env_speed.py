@@ -3,13 +3,14 @@
 Baseline (named): the physics-only step of the same env in the same run; the ratio says what
 rendering two cameras costs. Run: `python benchmarks/env_speed.py [--steps 2000] [--size 128]`.
 """
+
 from __future__ import annotations
 
 import argparse
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("LP_NUM_THREADS", "1")      # Mesa llvmpipe: render on this one core too
+os.environ.setdefault("LP_NUM_THREADS", "1")  # Mesa llvmpipe: render on this one core too
 if hasattr(os, "sched_setaffinity"):
     os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
 
@@ -25,7 +26,7 @@ def steps_per_second(render: bool, steps: int, size: int, seed: int = 0) -> floa
     rng = np.random.default_rng(seed)
     actions = rng.uniform(-1, 1, size=(steps, 7))
     env.reset(seed=seed)
-    for a in actions[:20]:                          # warm up (renderer context, caches)
+    for a in actions[:20]:  # warm up (renderer context, caches)
         env.step(a)
     start = time.perf_counter()
     for i, a in enumerate(actions):

@@ -3,6 +3,7 @@ named baseline), in one run: wall-time ratio and Ray's scheduling overhead per e
 
 Run: `python benchmarks/executors.py [--episodes 12]` (needs the [ray] extra).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -11,7 +12,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from rollouts.experiment import parse_spec, run_experiment
+from steering.experiment.run import run_experiment
+from steering.experiment.validation import parse_spec
 
 
 def timed_run(spec, executor: str, workers: int) -> float:
@@ -28,9 +30,18 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=12)
     parser.add_argument("--max-steps", type=int, default=100)
     args = parser.parse_args()
-    spec = parse_spec({"name": "bench", "model": "expert", "tasks": ["open_drawer", "bowl_on_plate"],
-                       "episodes": args.episodes, "max_steps": args.max_steps, "gifs": 0, "image_size": 64,
-                       "conditions": [{"name": "unsteered", "type": "unsteered"}]})
+    spec = parse_spec(
+        {
+            "name": "bench",
+            "model": "expert",
+            "tasks": ["open_drawer", "bowl_on_plate"],
+            "episodes": args.episodes,
+            "max_steps": args.max_steps,
+            "gifs": 0,
+            "image_size": 64,
+            "conditions": [{"name": "unsteered", "type": "unsteered"}],
+        }
+    )
     n = 2 * args.episodes
     one = timed_run(spec, "local", 1)
     local = timed_run(spec, "local", 2)

@@ -4,6 +4,7 @@ For every task: success over N seeded episodes (default style), with a 95 % Wils
 every task: fast/slow mean end-effector displacement per step (same seeds, paired); for the bowl
 tasks: peak bowl height high vs low. Run: `python benchmarks/expert_quality.py [--episodes 100]`.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -38,8 +39,10 @@ def main() -> None:
     args = parser.parse_args()
     seeds = range(args.seed, args.seed + args.episodes)
     style_seeds = range(args.seed, args.seed + args.style_episodes)
-    print(f"| task | success ({args.episodes} eps) | 95% Wilson | mean length | fast/slow disp per step "
-          f"({args.style_episodes} paired seeds) | high/low peak bowl height (m) | success slowly / quickly |")
+    print(
+        f"| task | success ({args.episodes} eps) | 95% Wilson | mean length | fast/slow disp per step "
+        f"({args.style_episodes} paired seeds) | high/low peak bowl height (m) | success slowly / quickly |"
+    )
     print("|---|---|---|---|---|---|---|")
     for task in T.TASKS:
         env = TabletopEnv(task, render_images=False)
@@ -47,8 +50,9 @@ def main() -> None:
         k = sum(r.success for r in results)
         lo, hi = wilson_interval(k, len(results))
         length = np.mean([r.length for r in results])
-        styled = {st: [run_expert(TabletopEnv(task, st, render_images=False), s) for s in style_seeds]
-                  for st in T.SPEEDS}
+        styled = {
+            st: [run_expert(TabletopEnv(task, st, render_images=False), s) for s in style_seeds] for st in T.SPEEDS
+        }
         speed = {st: [displacement_per_step(r) for r in runs] for st, runs in styled.items()}
         ratio = np.mean(speed["quickly"]) / np.mean(speed["slowly"])
         styled_success = " / ".join(f"{sum(r.success for r in runs)}/{len(runs)}" for runs in styled.values())
@@ -57,9 +61,12 @@ def main() -> None:
             high = np.mean([peak_bowl_height(task, "high", s) for s in style_seeds])
             low = np.mean([peak_bowl_height(task, "low", s) for s in style_seeds])
             heights = f"{high:.3f} / {low:.3f}"
-        print(f"| {task} | {k}/{len(results)} = {k / len(results):.0%} | [{lo:.2f}, {hi:.2f}] | {length:.1f} "
-              f"| {ratio:.2f} ({np.mean(speed['quickly']) * 1000:.1f} / {np.mean(speed['slowly']) * 1000:.1f} mm) "
-              f"| {heights} | {styled_success} |", flush=True)
+        print(
+            f"| {task} | {k}/{len(results)} = {k / len(results):.0%} | [{lo:.2f}, {hi:.2f}] | {length:.1f} "
+            f"| {ratio:.2f} ({np.mean(speed['quickly']) * 1000:.1f} / {np.mean(speed['slowly']) * 1000:.1f} mm) "
+            f"| {heights} | {styled_success} |",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ store here; the bound is the mixing buffer, not the file.)
 Run: ``python benchmarks/finetune_memory.py [--gb 1 8] [--d 2048] [--d-sae 4096] [--steps 300]``.
 The stores (float16) are written to a temp directory and deleted afterwards.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -56,13 +57,15 @@ def make_sae(directory: Path, d: int, d_sae: int) -> Path:
 
     torch.manual_seed(0)
     StandardTrainingSAE(StandardTrainingSAEConfig(d_in=d, d_sae=d_sae, l1_coefficient=3e-5)).save_inference_model(
-        directory)
+        directory
+    )
     return directory
 
 
 def measure(store: Path, sae_dir: Path, steps: int) -> dict:
-    out = subprocess.run([sys.executable, "-c", CHILD, str(store), str(sae_dir), str(steps)], check=True,
-                         capture_output=True, text=True)
+    out = subprocess.run(
+        [sys.executable, "-c", CHILD, str(store), str(sae_dir), str(steps)], check=True, capture_output=True, text=True
+    )
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
@@ -87,9 +90,11 @@ def main() -> None:
     print(f"d_in {args.d}, d_sae {args.d_sae}, float16 stores, {args.steps} steps of batch 128, 1 thread")
     for gb, r in results:
         above = r["peak_rss"] - r["start_rss"]
-        print(f"store {gb:g} GiB ({r['rows']:,} rows): start RSS {r['start_rss'] / 2**20:7.0f} MiB, "
-              f"peak {r['peak_rss'] / 2**20:7.0f} MiB, peak above start {above / 2**20:6.0f} MiB "
-              f"({above / base:4.2f}x the {results[0][0]:g} GiB baseline)")
+        print(
+            f"store {gb:g} GiB ({r['rows']:,} rows): start RSS {r['start_rss'] / 2**20:7.0f} MiB, "
+            f"peak {r['peak_rss'] / 2**20:7.0f} MiB, peak above start {above / 2**20:6.0f} MiB "
+            f"({above / base:4.2f}x the {results[0][0]:g} GiB baseline)"
+        )
 
 
 if __name__ == "__main__":

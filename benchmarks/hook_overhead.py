@@ -10,6 +10,7 @@ Shapes: the tiny VLA's decoder (Llama, d_model 128, 4 layers, d_ffn 512, 30 posi
 larger one (d_model 512, 8 layers, d_ffn 2048, 128 positions).
 Run: ``python benchmarks/hook_overhead.py [--repeats 300] [--threads 1]``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -24,16 +25,25 @@ from transformers import LlamaConfig, LlamaForCausalLM
 from interp.adapters import HFCausalLMAdapter, ModelInputs
 from interp.hooks import capture, override_neurons, sites
 
-SHAPES = {"tiny-vla": dict(d_model=128, n_layers=4, d_ffn=512, positions=30, vocab=1024),
-          "larger": dict(d_model=512, n_layers=8, d_ffn=2048, positions=128, vocab=4096)}
-#: The larger shape's forward is ~25x slower; it runs this fraction of the repeats.
+SHAPES = {
+    "tiny-vla": dict(d_model=128, n_layers=4, d_ffn=512, positions=30, vocab=1024),
+    "larger": dict(d_model=512, n_layers=8, d_ffn=2048, positions=128, vocab=4096),
+}
+#: The larger shape's forward is far slower; it runs this fraction of the repeats.
 LARGER_REPEATS = 0.1
 
 
 def build(d_model: int, n_layers: int, d_ffn: int, positions: int, vocab: int) -> tuple[HFCausalLMAdapter, ModelInputs]:
     torch.manual_seed(0)
-    config = LlamaConfig(vocab_size=vocab, hidden_size=d_model, intermediate_size=d_ffn, num_hidden_layers=n_layers,
-                         num_attention_heads=4, num_key_value_heads=4, max_position_embeddings=512)
+    config = LlamaConfig(
+        vocab_size=vocab,
+        hidden_size=d_model,
+        intermediate_size=d_ffn,
+        num_hidden_layers=n_layers,
+        num_attention_heads=4,
+        num_key_value_heads=4,
+        max_position_embeddings=512,
+    )
     adapter = HFCausalLMAdapter(LlamaForCausalLM(config).eval())
     embeds = torch.randn(1, positions, d_model)
     ids = torch.zeros(1, positions, dtype=torch.long)
@@ -80,7 +90,9 @@ def main() -> None:
         base = medians["none"]
         print(f"{name:<9} {shape}, {repeats} repeats: no hooks {base * 1e3:7.3f} ms (baseline)")
         for variant in ("capture", "override"):
-            print(f"{'':<9} {variant:<8} {medians[variant] * 1e3:7.3f} ms   overhead {medians[variant] / base - 1:+6.1%}")
+            print(
+                f"{'':<9} {variant:<8} {medians[variant] * 1e3:7.3f} ms   overhead {medians[variant] / base - 1:+6.1%}"
+            )
 
 
 if __name__ == "__main__":

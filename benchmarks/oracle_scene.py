@@ -19,6 +19,7 @@ reproduce that table's episodes seed for seed (they must: batched episodes equal
 Run: ``python benchmarks/oracle_scene.py MODEL --tasks stove_off,stove_on --episodes 20 --seed 720000
 [--table WORK/LABEL] [--scene truth|mean|perceived] [--robot-constant]``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,9 +30,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from interp.models.tiny_pi05 import load_pi05, pi05_adapter, scene_to_state
+from interp.adapters.tiny_vla import pi05_adapter
+from interp.models.tiny_pi05 import load_pi05, scene_to_state
 from interp.models.train import SceneReader
-from rollouts.runner import make_env, run_episode
+from rollouts.episode import make_env, run_episode
 
 
 class OracleScene:
@@ -64,13 +66,16 @@ class OracleScene:
             return perceived
         if self.scene == "mean":
             return np.zeros_like(perceived)
-        truth = self.reader.read(self.env.model_xml, self.env.get_sim_state()[None],
-                                 np.asarray(observation["robot_states"])[None, 2:5])[0]
+        truth = self.reader.read(
+            self.env.model_xml, self.env.get_sim_state()[None], np.asarray(observation["robot_states"])[None, 2:5]
+        )[0]
         standardised = torch.as_tensor((truth - self.mean) / self.std, dtype=torch.float32)
         return scene_to_state(standardised).double().numpy()
 
 
-def run_cell(policy, task: str, episodes: int, seed: int, scene: str | None, robot_constant: bool = False) -> list[bool]:
+def run_cell(
+    policy, task: str, episodes: int, seed: int, scene: str | None, robot_constant: bool = False
+) -> list[bool]:
     adapter = pi05_adapter(policy)
     actor = OracleScene(adapter, policy, scene, robot_constant) if scene else adapter
     env = make_env("tabletop", task, "", policy.config.image_size, 400)
@@ -92,8 +97,12 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--seed", type=int, default=720000)
     parser.add_argument("--table", type=Path, default=None, help="pi05.sh's WORK/LABEL, to check the perceived runs")
-    parser.add_argument("--scene", choices=("truth", "mean", "perceived"), default="truth",
-                        help="what the scene bins hold: the true object state, the training mean, or the estimate")
+    parser.add_argument(
+        "--scene",
+        choices=("truth", "mean", "perceived"),
+        default="truth",
+        help="what the scene bins hold: the true object state, the training mean, or the estimate",
+    )
     parser.add_argument("--robot-constant", action="store_true", help="hold the robot's own state bins at 0")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -112,9 +121,12 @@ def main() -> None:
             if mismatched:
                 raise SystemExit(f"{task}: perceived episodes {mismatched} differ from {args.table}'s")
         pairs = list(zip(perceived, oracle))
-        print(f"{task:16s} {sum(perceived):>7d}/{args.episodes} {sum(oracle):>5d}/{args.episodes} "
-              f"{sum(a and b for a, b in pairs):>5d} {sum(b and not a for a, b in pairs):>12d} "
-              f"{sum(a and not b for a, b in pairs):>15d}   ({time.time() - started:.0f} s)", flush=True)
+        print(
+            f"{task:16s} {sum(perceived):>7d}/{args.episodes} {sum(oracle):>5d}/{args.episodes} "
+            f"{sum(a and b for a, b in pairs):>5d} {sum(b and not a for a, b in pairs):>12d} "
+            f"{sum(a and not b for a, b in pairs):>15d}   ({time.time() - started:.0f} s)",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ bin-token cross-entropy and, where the model has one, its scene-head loss. One r
 Run: ``python benchmarks/pi05_heldout_loss.py HELDOUT_DEMOS MODEL [MODEL ...] [--frames 1024]``
 (held-out demos: ``vla-steer collect --suite default --seed 5000 --episodes 2 --out heldout/``).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -18,7 +19,12 @@ import numpy as np
 import torch
 
 from interp.models.tiny_pi05 import load_pi05
-from interp.models.train_pi05 import ChunkBatches, flow_matching_loss, knowledge_losses, load_chunk_frames
+from interp.models.train_pi05 import (
+    ChunkBatches,
+    flow_matching_loss,
+    knowledge_losses,
+    load_chunk_frames,
+)
 
 
 def heldout_losses(model_dir: str, demos: str, frames: int, seed: int, batch: int = 64) -> dict[str, float]:

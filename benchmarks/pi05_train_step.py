@@ -13,6 +13,7 @@ Run: ``python benchmarks/pi05_train_step.py DEMOS [--pairs 32x2 32x1] [--workers
 The weights are the freshly initialised policy's (no base LM pretraining): the step's cost does not
 depend on the values, only on the shapes.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,10 +28,17 @@ import torch
 from interp.models.corpus import build_corpus
 from interp.models.data_parallel import Team, run_team
 from interp.models.tiny_pi05 import TinyPI05Policy
-from interp.models.train import _make_optimizer, cpu_settings
+from interp.models.train import _make_optimizer
 from interp.models.train_pi05 import (
-    PI05_PRESETS, ChunkBatches, _schedule, fit_step, load_chunk_frames, pi05_tokenizer, policy_norm,
+    PI05_PRESETS,
+    ChunkBatches,
+    _schedule,
+    fit_step,
+    load_chunk_frames,
+    pi05_tokenizer,
+    policy_norm,
 )
+from vla_steer.threads import cpu_settings
 
 
 def parse_pair(text: str) -> tuple[int, int]:
@@ -45,7 +53,9 @@ def build(demos: str, preset_name: str) -> tuple[TinyPI05Policy, ChunkBatches]:
     preset = PI05_PRESETS[preset_name]
     data = load_chunk_frames(demos, ("agentview", "eye_in_hand"), preset.chunk)
     tokenizer = pi05_tokenizer(build_corpus(0, preset.schedule.corpus_sentences))
-    config = preset.config(len(tokenizer), data.image_size, len(data.scene_names) if preset.schedule.scene_weight else 0)
+    config = preset.config(
+        len(tokenizer), data.image_size, len(data.scene_names) if preset.schedule.scene_weight else 0
+    )
     torch.manual_seed(0)
     policy = TinyPI05Policy(config, tokenizer, policy_norm(data)).train()
     return policy, ChunkBatches(data, policy)
@@ -58,7 +68,7 @@ def time_steps(policy, batches, preset, batch: int, steps: int, seed: int, team:
     sched = torch.optim.lr_scheduler.LambdaLR(opt, _schedule(plan, plan.steps))
     gen = team.generator(seed)
     fit_step(policy, batches, preset, batch, gen, opt, sched, team)
-    team.mean(torch.zeros(1))                             # a barrier: every worker starts the clock together
+    team.mean(torch.zeros(1))  # a barrier: every worker starts the clock together
     start = time.perf_counter()
     for _ in range(steps):
         fit_step(policy, batches, preset, batch, gen, opt, sched, team)
@@ -66,13 +76,15 @@ def time_steps(policy, batches, preset, batch: int, steps: int, seed: int, team:
     return (time.perf_counter() - start) / steps
 
 
-def team_worker(team: Team, demos: str, preset_name: str, batches_asked: list[int], steps: int, rounds: int,
-                out: Path) -> None:
+def team_worker(
+    team: Team, demos: str, preset_name: str, batches_asked: list[int], steps: int, rounds: int, out: Path
+) -> None:
     policy, batches = build(demos, preset_name)
     team.start_in_sync(policy)
     preset = PI05_PRESETS[preset_name]
-    seconds = {b: [time_steps(policy, batches, preset, b, steps, r, team) for r in range(rounds)]
-               for b in batches_asked}
+    seconds = {
+        b: [time_steps(policy, batches, preset, b, steps, r, team) for r in range(rounds)] for b in batches_asked
+    }
     if team.leads:
         out.write_text(json.dumps({str(b): v for b, v in seconds.items()}))
 
@@ -96,24 +108,30 @@ def main() -> None:
         for pair in pairs:
             with cpu_settings(pair[1]):
                 rows[f"{pair[0]} x {pair[1]} threads"][1].append(
-                    time_steps(policy, batches, preset, pair[0], args.steps, round_))
+                    time_steps(policy, batches, preset, pair[0], args.steps, round_)
+                )
     if args.workers:
         with tempfile.TemporaryDirectory() as tmp:
             out = Path(tmp) / "team.json"
-            run_team(team_worker, args.workers, args.demos, args.preset, args.team_batches, args.steps,
-                     args.rounds, out)
+            run_team(
+                team_worker, args.workers, args.demos, args.preset, args.team_batches, args.steps, args.rounds, out
+            )
             for batch, seconds in json.loads(out.read_text()).items():
                 rows[f"{batch} over {args.workers} workers x 1 thread"] = (int(batch), seconds)
     base_name = next(iter(rows))
     base_batch, base_step = rows[base_name][0], float(np.median(rows[base_name][1]))
-    print(f"preset {args.preset}: median of {args.rounds} rounds of {args.steps} steps; "
-          f"baseline {base_name} = {base_step:.3f} s/step")
+    print(
+        f"preset {args.preset}: median of {args.rounds} rounds of {args.steps} steps; "
+        f"baseline {base_name} = {base_step:.3f} s/step"
+    )
     print("| batch x threads (or workers) | s/step | step vs baseline | frames/s | frames/s vs baseline |")
     print("|---|---|---|---|---|")
     for name, (batch, seconds) in rows.items():
         step = float(np.median(seconds))
-        print(f"| {name} | {step:.3f} | {step / base_step:.2f}x | {batch / step:.0f} | "
-              f"{batch / step / (base_batch / base_step):.2f}x |")
+        print(
+            f"| {name} | {step:.3f} | {step / base_step:.2f}x | {batch / step:.0f} | "
+            f"{batch / step / (base_batch / base_step):.2f}x |"
+        )
 
 
 if __name__ == "__main__":

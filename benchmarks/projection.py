@@ -12,6 +12,7 @@ growth during each variant (streamed runs first, so its peak is not hidden by th
 The 7B projection scales the measured per-layer time and the streamed working set to 32 layers.
 Run: ``python benchmarks/projection.py [--skip-openvla] [--repeats 5]``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -50,7 +51,10 @@ class Timer:
         start_rss = rss_bytes()
         begin, begin_cpu = time.perf_counter(), time.process_time()
         self.result = work()
-        self.wall, self.cpu = min(self.wall, time.perf_counter() - begin), min(self.cpu, time.process_time() - begin_cpu)
+        self.wall, self.cpu = (
+            min(self.wall, time.perf_counter() - begin),
+            min(self.cpu, time.process_time() - begin_cpu),
+        )
         if self.peak is None:
             self.peak = max(0, peak_rss_bytes() - start_rss)
 
@@ -68,22 +72,31 @@ def compare(name: str, n: int, width: int, vocab: int, repeats: int) -> dict[str
     rows = min(default_batch_rows(vocab), n)
     print(f"{name}: {n} value vectors x width {width} against vocab {vocab}, top-{TOP_K}, batch {rows} rows")
     for label, timer in (("bare matmul + topk (baseline)", bare), ("streamed stream_topk", streamed)):
-        print(f"  {label:<30} {timer.wall:8.3f} s wall ({n / timer.wall:9.0f} vectors/s)  {timer.cpu:8.3f} s CPU  "
-              f"peak +{timer.peak / GIB:6.3f} GiB")
+        print(
+            f"  {label:<30} {timer.wall:8.3f} s wall ({n / timer.wall:9.0f} vectors/s)  {timer.cpu:8.3f} s CPU  "
+            f"peak +{timer.peak / GIB:6.3f} GiB"
+        )
     same = torch.equal(streamed.result[1], bare.result.indices)
-    print(f"  throughput ratio streamed / baseline: {bare.wall / streamed.wall:.2f}x wall, "
-          f"{bare.cpu / streamed.cpu:.2f}x CPU;  same top-k ids: {same}")
+    print(
+        f"  throughput ratio streamed / baseline: {bare.wall / streamed.wall:.2f}x wall, "
+        f"{bare.cpu / streamed.cpu:.2f}x CPU;  same top-k ids: {same}"
+    )
     return {"streamed_s": streamed.wall, "streamed_mem": streamed.peak, "rows": rows}
 
 
-def project_7b(result: dict[str, float], layers: int = 32, n: int = 11008, width: int = 4096, vocab: int = 32064) -> None:
+def project_7b(
+    result: dict[str, float], layers: int = 32, n: int = 11008, width: int = 4096, vocab: int = 32064
+) -> None:
     logits = result["rows"] * vocab * 4
-    outputs = layers * n * TOP_K * (4 + 8)                  # fp32 logits + int64 ids kept for every neuron
-    weights = vocab * width * 4 + n * width * 4             # the unembedding + one layer's values, fp32
-    print(f"7B projection, {layers} layers streamed: ~{layers * result['streamed_s'] / 60:.1f} min on this machine; "
-          f"working memory {(logits + outputs) / GIB:.2f} GiB (logit batch {logits / GIB:.2f} + top-k {outputs / GIB:.2f}), "
-          f"{(logits + outputs + weights) / GIB:.2f} GiB with the fp32 unembedding and one layer's values "
-          f"(measured peak for one layer +{result['streamed_mem'] / GIB:.2f} GiB)")
+    outputs = layers * n * TOP_K * (4 + 8)  # fp32 logits + int64 ids kept for every neuron
+    weights = vocab * width * 4 + n * width * 4  # the unembedding + one layer's values, fp32
+    print(
+        f"7B projection, {layers} layers streamed: ~{layers * result['streamed_s'] / 60:.1f} min on this machine; "
+        f"working memory {(logits + outputs) / GIB:.2f} GiB "
+        f"(logit batch {logits / GIB:.2f} + top-k {outputs / GIB:.2f}), "
+        f"{(logits + outputs + weights) / GIB:.2f} GiB with the fp32 unembedding and one layer's values "
+        f"(measured peak for one layer +{result['streamed_mem'] / GIB:.2f} GiB)"
+    )
 
 
 def main() -> None:

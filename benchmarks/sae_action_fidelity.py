@@ -9,6 +9,7 @@ unchanged action, and the largest single action change.
 
     .venv/bin/python benchmarks/sae_action_fidelity.py --model M --demos DIR --layer 2 --frames 600 SAE_DIR...
 """
+
 from __future__ import annotations
 
 import argparse
@@ -39,17 +40,22 @@ def main() -> None:
     frames = [every[i] for i in sorted(set(pick))]
     tasks = sorted({f.task for f in frames})
     probe = FidelityProbe(load_adapter(args.model), frames, args.layer, args.positions)
-    print(f"{len(frames)} frames from {len(tasks)} tasks, {len({f.episode for f in frames})} episodes; "
-          f"zero / mean ablation: mean |da| {probe.ablations['zero']['mean_abs_error']:.3g} / "
-          f"{probe.ablations['mean']['mean_abs_error']:.3g}")
+    print(
+        f"{len(frames)} frames from {len(tasks)} tasks, {len({f.episode for f in frames})} episodes; "
+        f"zero / mean ablation: mean |da| {probe.ablations['zero']['mean_abs_error']:.3g} / "
+        f"{probe.ablations['mean']['mean_abs_error']:.3g}"
+    )
     print("| SAE | recovered vs zero | recovered vs mean | frames unchanged | largest |da| |")
     print("|---|---|---|---|---|")
     for item in args.saes:
         name, _, path = item.rpartition("=")
         report = probe.score(load_sae(path))
         sae = report["conditions"]["sae"]
-        print(f"| {name or path} | {report['recovered_vs_zero']:.3f} | {report['recovered_vs_mean']:.3f} | "
-              f"{sae['agreement']:.1%} | {sae['max_abs_error']:.3g} |", flush=True)
+        print(
+            f"| {name or path} | {report['recovered_vs_zero']:.3f} | {report['recovered_vs_mean']:.3f} | "
+            f"{sae['agreement']:.1%} | {sae['max_abs_error']:.3g} |",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

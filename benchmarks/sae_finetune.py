@@ -13,6 +13,7 @@ host sync per step (sae-lens's dead-feature update indexes with a boolean mask e
 
 Run: `python benchmarks/sae_finetune.py [--d 256] [--d-sae 2048] [--rows 16384] [--threads 1]`.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -50,8 +51,11 @@ def sae_lens_trainer(sae_dir: Path, batches, samples: int, lr: float, l1: float)
     sae.cfg.l1_coefficient = l1
     sae.W_dec.requires_grad_(False)
     sae.b_dec.requires_grad_(False)
-    trainer = SAETrainer(SAETrainerConfig(total_training_samples=samples, train_batch_size_samples=128, lr=lr,
-                                          lr_end=lr), sae, data_provider=batches)
+    trainer = SAETrainer(
+        SAETrainerConfig(total_training_samples=samples, train_batch_size_samples=128, lr=lr, lr_end=lr),
+        sae,
+        data_provider=batches,
+    )
     start = time.perf_counter()
     trainer.fit()
     return time.perf_counter() - start
@@ -92,15 +96,18 @@ def main() -> None:
                 sum(len(b) for b in store.iter_batches(128))
                 times["reader"].append(time.perf_counter() - start)
     rate = {k: (store.n_rows if k in ("ours", "reader") else n) / min(v) for k, v in times.items()}
-    print(f"d_in {args.d}, d_sae {args.d_sae}, {args.rows} rows float16, batch 128, {args.threads} torch thread(s), "
-          f"{'cuda' if torch.cuda.is_available() else 'cpu'}; best of {args.repeats}; activations/s")
+    print(
+        f"d_in {args.d}, d_sae {args.d_sae}, {args.rows} rows float16, batch 128, {args.threads} torch thread(s), "
+        f"{'cuda' if torch.cuda.is_available() else 'cpu'}; best of {args.repeats}; activations/s"
+    )
     print(f"sae_lens.SAETrainer, frozen decoder, store reader (baseline): {rate['sae_lens']:10,.0f}")
-    print(f"vla-steer finetune_encoder, store reader:                     {rate['ours']:10,.0f}   "
-          f"ratio {rate['ours'] / rate['sae_lens']:.2f}x")
+    print(
+        f"vla-steer finetune_encoder, store reader:                     {rate['ours']:10,.0f}   "
+        f"ratio {rate['ours'] / rate['sae_lens']:.2f}x"
+    )
     print(f"sae_lens.SAETrainer fed from memory (no reader):              {rate['sae_lens_in_memory']:10,.0f}")
     print(f"store reader alone (no training):                             {rate['reader']:10,.0f}")
-    print(f"reader share of our step time:                                "
-          f"{rate['ours'] / rate['reader']:10.1%}")
+    print(f"reader share of our step time:                                {rate['ours'] / rate['reader']:10.1%}")
     gflops = rate["ours"] * 8 * args.d * args.d_sae / 1e9
     print(f"GEMM rate of our loop (8 * d_in * d_sae FLOPs per activation): {gflops:10.1f} GFLOP/s")
 

@@ -13,6 +13,7 @@ what the action expert could read through attention. A pi0.5 with the perception
 Run: ``python benchmarks/scene_readout.py PI05_DIR HELDOUT_DEMOS [--vla DIR] [--frames 384]``, e.g. after
 ``vla-steer collect --suite default --seed 5000 --episodes 2 --out heldout/`` (seeds the suite never uses).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -23,7 +24,13 @@ import torch
 from interp.models import checkpoint_path
 from interp.models.tiny_pi05 import load_pi05, right_padded
 from interp.models.tiny_vla import TinyVLA
-from interp.models.train_pi05 import ChunkBatches, ChunkFrames, batch_prompts, load_chunk_frames, scene_units
+from interp.models.train_pi05 import (
+    ChunkBatches,
+    ChunkFrames,
+    batch_prompts,
+    load_chunk_frames,
+    scene_units,
+)
 
 
 def pi05_scene_errors(policy, data: ChunkFrames, frames: int, batch: int = 64) -> dict[str, np.ndarray]:
@@ -50,9 +57,14 @@ def pi05_scene_errors(policy, data: ChunkFrames, frames: int, batch: int = 64) -
 def vla_scene_errors(model: TinyVLA, data: ChunkFrames, frames: int) -> np.ndarray:
     """(frames, scene_dim) errors of the tiny VLA's scene head in native units."""
     index = np.random.default_rng(0).choice(len(data.states), min(frames, len(data.states)), replace=False)
-    observations = [{"agentview_image": data.images["agentview"][i].numpy(),
-                     "robot0_eye_in_hand_image": data.images["eye_in_hand"][i].numpy(),
-                     "robot_states": data.states[i]} for i in index]
+    observations = [
+        {
+            "agentview_image": data.images["agentview"][i].numpy(),
+            "robot0_eye_in_hand_image": data.images["eye_in_hand"][i].numpy(),
+            "robot_states": data.states[i],
+        }
+        for i in index
+    ]
     stats = model.norm_stats
     with torch.no_grad():
         images, states = model.prepare_images(observations), model.prepare_states(observations)
@@ -73,12 +85,16 @@ def main() -> None:
     data = load_chunk_frames(args.demos, policy.config.cameras, policy.config.chunk)
     vla = TinyVLA.from_pretrained(args.vla or checkpoint_path()).eval()
     if list(vla.norm_stats.scene_names) != list(data.scene_names):
-        raise SystemExit(f"the tiny VLA's scene variables {vla.norm_stats.scene_names} are not the demos' {data.scene_names}")
+        raise SystemExit(
+            f"the tiny VLA's scene variables {vla.norm_stats.scene_names} are not the demos' {data.scene_names}"
+        )
     errors = {**pi05_scene_errors(policy, data, args.frames), "tiny VLA head": vla_scene_errors(vla, data, args.frames)}
-    rmse = {name: np.sqrt((e ** 2).mean(0)) for name, e in errors.items()}
+    rmse = {name: np.sqrt((e**2).mean(0)) for name, e in errors.items()}
     units = "its training demos'" if "scene_std" in policy.norm else "these frames' own (an older model: approximate)"
-    print(f"{len(data.states)} held-out frames in {args.demos}; {args.frames} drawn; RMSE in native units; "
-          f"the pi0.5's standardisation: {units}")
+    print(
+        f"{len(data.states)} held-out frames in {args.demos}; {args.frames} drawn; RMSE in native units; "
+        f"the pi0.5's standardisation: {units}"
+    )
     print(f"{'variable':18s} {'spread (std)':>12s}" + "".join(f" {name:>15s}" for name in rmse))
     for i, name in enumerate(data.scene_names):
         print(f"{name:18s} {data.scene_state[:, i].std():12.4f}" + "".join(f" {r[i]:15.4f}" for r in rmse.values()))

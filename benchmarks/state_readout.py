@@ -20,6 +20,7 @@ embedding generalises across bins, which is the point: R^2 near 1 is a readable 
 
 Run: ``python benchmarks/state_readout.py PI05_DIR TRAIN_DEMOS HELDOUT_DEMOS [--frames 1536]``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -28,7 +29,12 @@ import numpy as np
 import torch
 
 from interp.models.tiny_pi05 import load_pi05, right_padded
-from interp.models.train_pi05 import ChunkBatches, batch_prompts, load_chunk_frames, number_token_ids
+from interp.models.train_pi05 import (
+    ChunkBatches,
+    batch_prompts,
+    load_chunk_frames,
+    number_token_ids,
+)
 
 #: LIBERO's robot_states: gripper qpos (2), end-effector position (3) and quaternion (4)
 STATE_NAMES = ("grip_l", "grip_r", "eef_x", "eef_y", "eef_z", "quat_w", "quat_x", "quat_y", "quat_z")
@@ -46,8 +52,10 @@ def prefix_residuals(policy, demos: str, frames: int, seed: int, batch: int = 64
     n_state = policy.config.state_dim + (policy.config.scene_dim if model.scene_encoder is not None else 0)
     close = policy.tokenizer(";")["input_ids"][-1]
     captured: list[torch.Tensor] = []
-    hooks = [layer.register_forward_hook(lambda _m, _i, out: captured.append(out[0] if isinstance(out, tuple) else out))
-             for layer in layers]
+    hooks = [
+        layer.register_forward_hook(lambda _m, _i, out: captured.append(out[0] if isinstance(out, tuple) else out))
+        for layer in layers
+    ]
     generator, rows, states, numbers = torch.Generator().manual_seed(seed), [], [], []
     try:
         with torch.no_grad():
@@ -56,19 +64,27 @@ def prefix_residuals(policy, demos: str, frames: int, seed: int, batch: int = 64
                 prompts, _ = batch_prompts(policy, sample)
                 ids = [policy.tokenizer(p)["input_ids"] for p in prompts]
                 tokens, masks = right_padded(ids)
-                embeds, pad, _ = model.embed_prefix(sample["pixels"], torch.ones(sample["pixels"].shape[:2], dtype=torch.bool),
-                                                    tokens, masks)
+                embeds, pad, _ = model.embed_prefix(
+                    sample["pixels"], torch.ones(sample["pixels"].shape[:2], dtype=torch.bool), tokens, masks
+                )
                 captured.clear()
                 model.prefix_pass(embeds, pad)
                 n_image = embeds.shape[1] - tokens.shape[1]
                 own = [_positions(row, close, n_state) for row in ids]
-                numbers.append([[int(policy.tokenizer.convert_ids_to_tokens(row[i])) for i in at[:-1]] for row, at in zip(ids, own)])
+                numbers.append(
+                    [
+                        [int(policy.tokenizer.convert_ids_to_tokens(row[i])) for i in at[:-1]]
+                        for row, at in zip(ids, own)
+                    ]
+                )
                 positions = torch.tensor(own) + n_image
-                stack = torch.stack([embeds, *captured[:len(layers)]])          # [L+1, B, P, w]
+                stack = torch.stack([embeds, *captured[: len(layers)]])  # [L+1, B, P, w]
                 index = positions[None, :, :, None].expand(stack.shape[0], -1, -1, stack.shape[-1])
                 image_mean = stack[:, :, :n_image].mean(2, keepdim=True)
                 rows.append(torch.cat([torch.gather(stack, 2, index), image_mean], 2))
-                targets = [sample["states"], sample["scene"]] if n_state > policy.config.state_dim else [sample["states"]]
+                targets = (
+                    [sample["states"], sample["scene"]] if n_state > policy.config.state_dim else [sample["states"]]
+                )
                 states.append(torch.cat(targets, 1))
     finally:
         for hook in hooks:
@@ -84,8 +100,9 @@ def _positions(ids: list[int], close: int, n_state: int) -> list[int]:
     return [*range(end - n_state, end), len(ids) - 1]
 
 
-def ridge_r2(train_x: np.ndarray, train_y: np.ndarray, test_x: np.ndarray, test_y: np.ndarray,
-             alpha: float = 1.0) -> float:
+def ridge_r2(
+    train_x: np.ndarray, train_y: np.ndarray, test_x: np.ndarray, test_y: np.ndarray, alpha: float = 1.0
+) -> float:
     """Held-out R^2 of a ridge regression (features standardised on the training rows)."""
     mean, std = train_x.mean(0), train_x.std(0) + 1e-8
     a, b = (train_x - mean) / std, (test_x - mean) / std
@@ -117,8 +134,10 @@ def main() -> None:
     fit_x, fit_y, fit_bins, names = prefix_residuals(policy, args.train_demos, args.frames, seed=0)
     test_x, test_y, test_bins, _ = prefix_residuals(policy, args.heldout, args.frames // 3, seed=1)
     neighbours, random_pairs = bin_order(policy)
-    print(f"{args.pi05}: bin-number embeddings, mean cosine of neighbours {neighbours:.3f}, of random pairs "
-          f"{random_pairs:.3f}; {len(fit_y)} fit frames, {len(test_y)} held-out; held-out R^2 of a ridge probe")
+    print(
+        f"{args.pi05}: bin-number embeddings, mean cosine of neighbours {neighbours:.3f}, of random pairs "
+        f"{random_pairs:.3f}; {len(fit_y)} fit frames, {len(test_y)} held-out; held-out R^2 of a ridge probe"
+    )
     layers = ["embed"] + [f"L{i + 1}" for i in range(fit_x.shape[0] - 1)]
     print(f"{'state dim':18s} {'at':5s}" + "".join(f" {name:>7s}" for name in layers))
     for d in range(fit_y.shape[1]):
@@ -126,10 +145,12 @@ def main() -> None:
             print(f"{names[d]:18s} constant on these frames")
             continue
         for where, position in (("own", d), ("last", fit_x.shape[2] - 2), ("image", fit_x.shape[2] - 1)):
-            scores = [ridge_r2(fit_x[k, :, position], fit_y[:, d], test_x[k, :, position], test_y[:, d])
-                      for k in range(fit_x.shape[0])]
+            scores = [
+                ridge_r2(fit_x[k, :, position], fit_y[:, d], test_x[k, :, position], test_y[:, d])
+                for k in range(fit_x.shape[0])
+            ]
             print(f"{names[d]:18s} {where:5s}" + "".join(f" {s:7.3f}" for s in scores))
-        ceiling = ridge_r2(fit_bins[:, d:d + 1], fit_y[:, d], test_bins[:, d:d + 1], test_y[:, d], alpha=1e-6)
+        ceiling = ridge_r2(fit_bins[:, d : d + 1], fit_y[:, d], test_bins[:, d : d + 1], test_y[:, d], alpha=1e-6)
         print(f"{names[d]:18s} {'bin':5s} {ceiling:7.3f}   (the bin number itself: what the channel could carry)")
 
 

@@ -11,6 +11,7 @@
 
 Run: ``python benchmarks/steering_cost.py [--model DIR] [--repeats 200] [--episodes 8 32]``.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -22,12 +23,13 @@ from contextlib import nullcontext
 from pathlib import Path
 
 import torch
-
 from action_latency import observation
+
 from interp.adapters.inspect import load_adapter
+from interp.interventions import NeuronOverride, VectorAdd
 from interp.models import checkpoint_path
-from rollouts.experiment import parse_spec, run_experiment
-from steering.interventions import NeuronOverride, VectorAdd
+from steering.experiment.run import run_experiment
+from steering.experiment.validation import parse_spec
 
 
 def intervention_cost(model: Path, repeats: int) -> dict[str, float]:
@@ -44,7 +46,7 @@ def intervention_cost(model: Path, repeats: int) -> dict[str, float]:
     times: dict[str, list[float]] = {name: [] for name in contexts}
     for _ in range(20):
         adapter.act(obs, instruction)
-    for _ in range(repeats):          # interleaved: load changes hit every variant alike
+    for _ in range(repeats):  # interleaved: load changes hit every variant alike
         for name, make in contexts.items():
             with make():
                 start = time.perf_counter()
@@ -54,9 +56,18 @@ def intervention_cost(model: Path, repeats: int) -> dict[str, float]:
 
 
 def experiment_seconds(model: Path, workers: int, episodes: int) -> float:
-    spec = parse_spec({"name": "bench", "model": str(model), "tasks": ["open_drawer"], "episodes": episodes,
-                       "max_steps": 100, "gifs": 0, "image_size": 64,
-                       "conditions": [{"name": "unsteered", "type": "unsteered"}]})
+    spec = parse_spec(
+        {
+            "name": "bench",
+            "model": str(model),
+            "tasks": ["open_drawer"],
+            "episodes": episodes,
+            "max_steps": 100,
+            "gifs": 0,
+            "image_size": 64,
+            "conditions": [{"name": "unsteered", "type": "unsteered"}],
+        }
+    )
     out = Path(tempfile.mkdtemp(prefix=f"bench_w{workers}_"))
     start = time.perf_counter()
     run_experiment(spec, out, workers=workers, quiet=True)
@@ -83,12 +94,15 @@ def main() -> None:
     print("experiment, open_drawer, 100 max steps, wall seconds including worker start-up")
     for n in (short, long):
         one, two = seconds[1, n], seconds[2, n]
-        print(f"  {n:3d} episodes: 1 worker (baseline) {one:7.2f} s, 2 workers {two:7.2f} s, "
-              f"throughput {one / two:5.2f}x")
+        print(
+            f"  {n:3d} episodes: 1 worker (baseline) {one:7.2f} s, 2 workers {two:7.2f} s, throughput {one / two:5.2f}x"
+        )
     per_episode = {w: (seconds[w, long] - seconds[w, short]) / (long - short) for w in (1, 2)}
-    print(f"  steady state (episodes {short}->{long}): {per_episode[1]:.3f} vs {per_episode[2]:.3f} s per episode, "
-          f"throughput {per_episode[1] / per_episode[2]:5.2f}x (target >= 1.7x); start-up of the 2-worker pool "
-          f"{seconds[2, short] - short * per_episode[2]:.1f} s")
+    print(
+        f"  steady state (episodes {short}->{long}): {per_episode[1]:.3f} vs {per_episode[2]:.3f} s per episode, "
+        f"throughput {per_episode[1] / per_episode[2]:5.2f}x (target >= 1.7x); start-up of the 2-worker pool "
+        f"{seconds[2, short] - short * per_episode[2]:.1f} s"
+    )
 
 
 if __name__ == "__main__":

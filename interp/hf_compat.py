@@ -23,6 +23,7 @@ Rules, for every call of an HF module in the toolkit (decoders, causal LMs, visi
   of per-layer ``(key, value)`` pairs (which it takes back as the next step's cache), so a cache
   reused by reference stays empty there. :func:`cache_length` measures either form.
 """
+
 from __future__ import annotations
 
 import copy
@@ -58,7 +59,7 @@ def _forward_function(module: Any) -> Any:
     forward = getattr(module, "forward", None)
     if forward is None or not callable(forward):
         raise ModelError(f"{type(module).__name__} has no forward method to call")
-    return getattr(forward, "__func__", forward)   # the function, shared by every instance of the class
+    return getattr(forward, "__func__", forward)  # the function, shared by every instance of the class
 
 
 @lru_cache(maxsize=512)
@@ -86,8 +87,10 @@ def cache_argument(module: Any, required: bool = True) -> str | None:
             return name
     if not required:
         return None
-    raise ModelError(f"{type(module).__name__}.forward (transformers {transformers_version()}) takes no KV cache: "
-                     f"it names neither of {', '.join(CACHE_NAMES)} (its parameters: {', '.join(sorted(params))})")
+    raise ModelError(
+        f"{type(module).__name__}.forward (transformers {transformers_version()}) takes no KV cache: "
+        f"it names neither of {', '.join(CACHE_NAMES)} (its parameters: {', '.join(sorted(params))})"
+    )
 
 
 def forward_kwargs(module: Any, **kwargs: Any) -> dict[str, Any]:
@@ -101,7 +104,7 @@ def forward_kwargs(module: Any, **kwargs: Any) -> dict[str, Any]:
     for name, value in kwargs.items():
         if name in CACHE_NAMES:
             target = cache_argument(module, required=value is not None)
-            if target is not None:             # no cache to pass to a forward that takes none: nothing lost
+            if target is not None:  # no cache to pass to a forward that takes none: nothing lost
                 out[target] = value
         elif name in params:
             out[name] = value
@@ -109,7 +112,8 @@ def forward_kwargs(module: Any, **kwargs: Any) -> dict[str, Any]:
             raise ModelError(
                 f"{type(module).__name__}.forward (transformers {transformers_version()}) does not name the "
                 f"keyword {name!r}: it would land in **kwargs and be ignored silently (it names "
-                f"{', '.join(sorted(params))})")
+                f"{', '.join(sorted(params))})"
+            )
     return out
 
 
@@ -127,9 +131,11 @@ def output_cache(output: Any) -> Any:
     for name in CACHE_NAMES:
         if name in names:
             return getattr(output, name)
-    raise ModelError(f"{type(output).__name__} (transformers {transformers_version()}) carries no KV cache: "
-                     f"it has no field {' or '.join(CACHE_NAMES)} (was it called with use_cache=True and "
-                     "return_dict?)")
+    raise ModelError(
+        f"{type(output).__name__} (transformers {transformers_version()}) carries no KV cache: "
+        f"it has no field {' or '.join(CACHE_NAMES)} (was it called with use_cache=True and "
+        "return_dict?)"
+    )
 
 
 def passed_cache(module: Any, kwargs: Mapping[str, Any]) -> Any:
@@ -148,8 +154,10 @@ def cache_length(cache: Any) -> int:
     if isinstance(cache, (tuple, list)):
         first = cache[0] if cache else None
         return 0 if first is None else int(first[0].shape[-2])
-    raise ModelError(f"a KV cache of type {type(cache).__name__} (transformers {transformers_version()}): expected "
-                     "a transformers Cache or a tuple of (key, value) pairs per layer")
+    raise ModelError(
+        f"a KV cache of type {type(cache).__name__} (transformers {transformers_version()}): expected "
+        "a transformers Cache or a tuple of (key, value) pairs per layer"
+    )
 
 
 def map_cache_tensors(value: Any, fn: Any = None) -> Any:
@@ -191,9 +199,13 @@ def state_in_installed_layout(state: Mapping[str, Any], expected: Any) -> dict[s
     def installed(key: str) -> str:
         if key in expected:
             return key
-        other = (key.replace(SIGLIP_WRAPPED, SIGLIP_FLAT, 1) if SIGLIP_WRAPPED in key
-                 else key.replace(SIGLIP_FLAT, SIGLIP_WRAPPED, 1))
+        other = (
+            key.replace(SIGLIP_WRAPPED, SIGLIP_FLAT, 1)
+            if SIGLIP_WRAPPED in key
+            else key.replace(SIGLIP_FLAT, SIGLIP_WRAPPED, 1)
+        )
         return other if other in expected else key
+
     return {installed(key): value for key, value in state.items()}
 
 
@@ -203,11 +215,15 @@ def _gemma_scales_in_forward(decoder: Any) -> bool:
     (``GemmaTextScaledWordEmbedding``, with an ``embed_scale`` buffer) and takes ``inputs_embeds`` as
     they are."""
     config, embedding = getattr(decoder, "config", None), getattr(decoder, "embed_tokens", None)
-    return getattr(config, "model_type", None) == "gemma" and embedding is not None and not hasattr(embedding, "embed_scale")
+    return (
+        getattr(config, "model_type", None) == "gemma"
+        and embedding is not None
+        and not hasattr(embedding, "embed_scale")
+    )
 
 
 def _gemma_scale(decoder: Any, dtype: torch.dtype) -> torch.Tensor:
-    return torch.tensor(decoder.config.hidden_size ** 0.5, dtype=dtype)
+    return torch.tensor(decoder.config.hidden_size**0.5, dtype=dtype)
 
 
 def first_layer_embeds(decoder: Any, embedded: torch.Tensor) -> torch.Tensor:

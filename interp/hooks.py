@@ -63,6 +63,7 @@ Batches (several episodes in one pass, e.g. ``TinyVLAAdapter.act_batch``)
     :class:`RowScope` names (updated by the batching runner before each call), so a batch can mix
     interventions: each acts on its own episodes' rows and leaves the others untouched.
 """
+
 from __future__ import annotations
 
 import functools
@@ -75,8 +76,8 @@ import torch
 from torch import nn
 from torch.utils.hooks import RemovableHandle
 
-from interp.adapters.base import POSITION_KINDS, VLAAdapter, get_path
 from interp.hf_compat import CACHE_NAMES, passed_cache
+from interp.protocol import POSITION_KINDS, VLAAdapter, get_path
 from vla_steer.errors import ModelError, VlaSteerError
 
 SiteKind = Literal["resid", "ffn", "attn"]
@@ -151,8 +152,14 @@ def row_layout(args: tuple, kwargs: Mapping[str, Any], offset: int) -> RowLayout
     """The per-row layout of a batched decoder call, or None when every row's positions are
     ``offset .. offset + t - 1`` and none is padding. A batch-1 pass is always None (positions
     count from its offset, as they always have): rows only need telling apart in a batch."""
-    inputs = next((v for v in (kwargs.get("inputs_embeds"), kwargs.get("input_ids"), args[0] if args else None)
-                   if isinstance(v, torch.Tensor) and v.ndim >= 2), None)
+    inputs = next(
+        (
+            v
+            for v in (kwargs.get("inputs_embeds"), kwargs.get("input_ids"), args[0] if args else None)
+            if isinstance(v, torch.Tensor) and v.ndim >= 2
+        ),
+        None,
+    )
     if inputs is None or inputs.shape[0] == 1:
         return None
     batch, length = int(inputs.shape[0]), int(inputs.shape[1])
@@ -161,7 +168,7 @@ def row_layout(args: tuple, kwargs: Mapping[str, Any], offset: int) -> RowLayout
         return None
     valid = positions = None
     if isinstance(mask, torch.Tensor) and mask.ndim == 2 and mask.shape[1] >= length:
-        current = mask[:, mask.shape[1] - length:].bool()
+        current = mask[:, mask.shape[1] - length :].bool()
         if not bool(current.all()):
             valid = current
     default = torch.arange(offset, offset + length, device=inputs.device)
@@ -202,6 +209,35 @@ def restrict_rows(adapter: VLAAdapter, scope: RowScope) -> Iterator[RowScope]:
         yield scope
     finally:
         setattr(adapter, _SCOPE_ATTRIBUTE, previous)
+
+
+class RowScopedIntervention:
+    """An intervention context that acts only on the rows :meth:`set_rows` names (None: every row).
+
+    Entering it enters the wrapped context under :func:`restrict_rows`, so every hook the wrapped
+    context registers keeps reading this scope; the lockstep runner (:mod:`rollouts.batched`) calls
+    ``set_rows`` before each batched call with the rows that belong to the context's condition."""
+
+    def __init__(self, adapter: VLAAdapter, manager: ContextManager[Any]) -> None:
+        self.adapter, self.manager, self.scope = adapter, manager, RowScope(None)
+
+    def set_rows(self, rows: Sequence[int] | None) -> None:
+        self.scope.set(rows)
+
+    def __enter__(self) -> Any:
+        with restrict_rows(self.adapter, self.scope):
+            return self.manager.__enter__()
+
+    def __exit__(self, *exc: Any) -> Any:
+        return self.manager.__exit__(*exc)
+
+
+def row_scoped(
+    adapter: VLAAdapter, make: Callable[[Any], ContextManager[Any]]
+) -> Callable[[Any], RowScopedIntervention]:
+    """The per-row intervention factory :class:`rollouts.batched.LockstepRunner` takes:
+    ``make(condition)``'s context, acting only on that condition's rows."""
+    return lambda condition: RowScopedIntervention(adapter, make(condition))
 
 
 def _input_length(args: tuple, kwargs: Mapping[str, Any]) -> int | None:
@@ -281,7 +317,7 @@ class StepTracker:
         return _ForwardWrapper(module, self)
 
     def _enter(self, module: nn.Module, args: tuple, kwargs: dict) -> None:
-        if self.current is not None:   # a pass module called inside another pass: the same pass
+        if self.current is not None:  # a pass module called inside another pass: the same pass
             self._depth += 1
             return
         offset = past_length(args, kwargs, module)
@@ -339,8 +375,10 @@ class PositionResolver:
         self.adapter = adapter
         if isinstance(spec, str):
             if spec not in NAMED_POSITIONS:
-                raise HookError(f"unknown positions {spec!r}; expected one of: {', '.join(NAMED_POSITIONS)}"
-                                " or an explicit mask / index list")
+                raise HookError(
+                    f"unknown positions {spec!r}; expected one of: {', '.join(NAMED_POSITIONS)}"
+                    " or an explicit mask / index list"
+                )
             self.name, self.explicit = spec, None
         else:
             self.name, self.explicit = None, _explicit_positions(spec)
@@ -354,20 +392,39 @@ class PositionResolver:
             self._cache = (key, self._resolve(info, length))
         return self._cache[1]
 
-    def groups(self, info: StepInfo, layout: RowLayout | None, batch: int, length: int,
-               scope: RowScope | None = None, by_position: bool = True) -> list[tuple[Selection, StepInfo]]:
+    def groups(
+        self,
+        info: StepInfo,
+        layout: RowLayout | None,
+        batch: int,
+        length: int,
+        scope: RowScope | None = None,
+        by_position: bool = True,
+    ) -> list[tuple[Selection, StepInfo]]:
         """(selection, info) per group of rows of one pass, for the rows ``scope`` allows; one
         group with ``info.rows`` None where every row is alike and allowed. ``by_position``: rows
         whose selections agree but whose absolute positions differ are separate groups."""
         scope_rows = None if scope is None or scope.rows is None else scope.rows
-        key = (info.forward_index, length, batch, by_position,
-               None if scope_rows is None else tuple(scope_rows.tolist()))
+        key = (
+            info.forward_index,
+            length,
+            batch,
+            by_position,
+            None if scope_rows is None else tuple(scope_rows.tolist()),
+        )
         if self._groups is None or self._groups[0] != key:
             self._groups = (key, self._group_rows(info, layout, batch, length, scope_rows, by_position))
         return self._groups[1]
 
-    def _group_rows(self, info: StepInfo, layout: RowLayout | None, batch: int, length: int,
-                    scope_rows: torch.Tensor | None, by_position: bool) -> list[tuple[Selection, StepInfo]]:
+    def _group_rows(
+        self,
+        info: StepInfo,
+        layout: RowLayout | None,
+        batch: int,
+        length: int,
+        scope_rows: torch.Tensor | None,
+        by_position: bool,
+    ) -> list[tuple[Selection, StepInfo]]:
         if layout is None and not self._masks_differ(info, batch, length):
             selection = self.select(info, length)
             if selection is None:
@@ -377,9 +434,15 @@ class PositionResolver:
             rows = scope_rows[scope_rows < batch]
             if rows.numel() == 0:
                 return []
-            return [(selection, info if rows.numel() == batch and bool((rows == torch.arange(batch)).all())
-                     else replace(info, rows=rows))]
-        chosen = self._row_masks(info, layout, batch, length)            # bool [B, t]
+            return [
+                (
+                    selection,
+                    info
+                    if rows.numel() == batch and bool((rows == torch.arange(batch)).all())
+                    else replace(info, rows=rows),
+                )
+            ]
+        chosen = self._row_masks(info, layout, batch, length)  # bool [B, t]
         if chosen is None:
             return []
         absolute = _absolute_positions(info, layout, batch, length)
@@ -405,8 +468,9 @@ class PositionResolver:
             if whole and (positions is None or bool((positions == local_t + info.offset).all())):
                 out.append((selection, info))
             else:
-                out.append((selection, replace(info, offset=offset, rows=None if whole else row_t,
-                                               positions=positions)))
+                out.append(
+                    (selection, replace(info, offset=offset, rows=None if whole else row_t, positions=positions))
+                )
         return out
 
     def _masks_differ(self, info: StepInfo, batch: int, length: int) -> bool:
@@ -432,8 +496,10 @@ class PositionResolver:
         mask = self._prefill_mask(length)
         mask = mask.expand(batch, length) if mask.ndim == 1 else mask
         if mask.shape[0] != batch:
-            raise ModelError(f"positions {self.name!r}: the last built inputs hold {mask.shape[0]} rows but this pass "
-                             f"has {batch}; build the batch's inputs (act_batch does) or pass an explicit mask")
+            raise ModelError(
+                f"positions {self.name!r}: the last built inputs hold {mask.shape[0]} rows but this pass "
+                f"has {batch}; build the batch's inputs (act_batch does) or pass an explicit mask"
+            )
         return mask.bool() & valid
 
     def _resolve(self, info: StepInfo, length: int) -> Selection | None:
@@ -447,7 +513,7 @@ class PositionResolver:
         if info.phase == "decode":
             return None  # instruction / image / state positions live in the cache, not in a step
         mask = self._prefill_mask(length)
-        mask = mask[0] if mask.ndim == 2 else mask       # a batch whose rows are alike
+        mask = mask[0] if mask.ndim == 2 else mask  # a batch whose rows are alike
         return _as_selection(mask.nonzero(as_tuple=False).flatten())
 
     def _prefill_mask(self, length: int) -> torch.Tensor:
@@ -460,7 +526,7 @@ class PositionResolver:
             )
         if self.name == "action" and "action" not in inputs.masks:
             return torch.zeros(length, dtype=torch.bool)  # a prompt before decoding holds no action yet
-        return inputs.mask(self.name)                     # [T], or [B, T] for a batch (rows may differ)
+        return inputs.mask(self.name)  # [T], or [B, T] for a batch (rows may differ)
 
 
 def _absolute_positions(info: StepInfo, layout: RowLayout | None, batch: int, length: int) -> torch.Tensor:
@@ -498,8 +564,9 @@ def site_module(adapter: VLAAdapter, site: Site) -> nn.Module:
         module = get_path(block, path)
         if isinstance(module, nn.Module):
             return module
-    raise ModelError(f"block {site.layer} ({type(block).__name__}) has no attention module; "
-                     f"looked for {', '.join(ATTENTION_PATHS)}")
+    raise ModelError(
+        f"block {site.layer} ({type(block).__name__}) has no attention module; looked for {', '.join(ATTENTION_PATHS)}"
+    )
 
 
 def _output_hook(run: Callable[[torch.Tensor], torch.Tensor | None]) -> Callable:
@@ -509,6 +576,7 @@ def _output_hook(run: Callable[[torch.Tensor], torch.Tensor | None]) -> Callable
         if new is None:
             return None
         return (new, *output[1:]) if isinstance(output, tuple) else new
+
     return hook
 
 
@@ -518,6 +586,7 @@ def _input_hook(run: Callable[[torch.Tensor], torch.Tensor | None]) -> Callable:
             raise ModelError(f"{type(module).__name__} was called without a positional input; cannot hook it")
         new = run(args[0])
         return None if new is None else (new, *args[1:])
+
     return hook
 
 
@@ -527,9 +596,14 @@ def _check_phase(phase: str) -> None:
 
 
 @contextmanager
-def hook_sites(adapter: VLAAdapter, site_list: Sequence[Site], callback: SiteCallback,
-               positions: Positions = "all", phase: Phase = "every_step",
-               per_row_positions: bool = True) -> Iterator[StepTracker]:
+def hook_sites(
+    adapter: VLAAdapter,
+    site_list: Sequence[Site],
+    callback: SiteCallback,
+    positions: Positions = "all",
+    phase: Phase = "every_step",
+    per_row_positions: bool = True,
+) -> Iterator[StepTracker]:
     """Call ``callback`` on each site's activation at the selected positions of each pass of the
     chosen phase; its return value (if not None) replaces the activation. The general primitive
     behind :func:`capture` and the interventions. Yields the pass tracker.
@@ -550,22 +624,22 @@ def hook_sites(adapter: VLAAdapter, site_list: Sequence[Site], callback: SiteCal
             if phase == "prefill" and info.phase != "prefill":
                 return None
             batch = int(activation.shape[0]) if activation.ndim >= 3 else 1
-            if batch == 1 and scope is None:          # one row: the selection of the pass, as always
+            if batch == 1 and scope is None:  # one row: the selection of the pass, as always
                 selection = resolver.select(info, int(activation.shape[-2]))
                 return None if selection is None else callback(site, activation, selection, info)
-            groups = resolver.groups(info, tracker.layout, batch, int(activation.shape[-2]), scope,
-                                     per_row_positions)
+            groups = resolver.groups(info, tracker.layout, batch, int(activation.shape[-2]), scope, per_row_positions)
             if len(groups) == 1 and groups[0][1].rows is None:
                 selection, pass_info = groups[0]
                 return callback(site, activation, selection, pass_info)
             out = None
-            for selection, group_info in groups:      # rows that differ: each group on its own rows
+            for selection, group_info in groups:  # rows that differ: each group on its own rows
                 rows = group_info.rows.to(activation.device)
                 new = callback(site, activation.index_select(0, rows), selection, group_info)
                 if new is not None:
                     out = activation.clone() if out is None else out
                     out[rows] = new.to(out.dtype)
             return out
+
         return run
 
     handles: list[RemovableHandle] = []
@@ -584,10 +658,12 @@ def hook_sites(adapter: VLAAdapter, site_list: Sequence[Site], callback: SiteCal
 
 def compose(*managers: ContextManager[Any]) -> ContextManager[list[Any]]:
     """Enter several hook contexts as one (in order); exits them all, in reverse, whatever happens."""
+
     @contextmanager
     def stacked() -> Iterator[list[Any]]:
         with ExitStack() as stack:
             yield [stack.enter_context(manager) for manager in managers]
+
     return stacked()
 
 
@@ -602,7 +678,7 @@ class CaptureRecord:
     info: StepInfo
     positions: torch.Tensor
     value: torch.Tensor
-    rows: torch.Tensor | None = None     # the batch rows ``value`` holds (None: every row of the pass)
+    rows: torch.Tensor | None = None  # the batch rows ``value`` holds (None: every row of the pass)
 
 
 @dataclass
@@ -618,7 +694,9 @@ class Capture:
         """``[N, W]``: every captured position of ``site`` (batch rows, then positions, pass by pass)."""
         records = self.for_site(site)
         if not records:
-            raise HookError(f"nothing was captured at {site}; captured sites: {sorted({str(r.site) for r in self.records})}")
+            raise HookError(
+                f"nothing was captured at {site}; captured sites: {sorted({str(r.site) for r in self.records})}"
+            )
         return torch.cat([r.value.reshape(-1, r.value.shape[-1]) for r in records])
 
     def clear(self) -> None:
@@ -626,9 +704,17 @@ class Capture:
 
 
 @contextmanager
-def capture(adapter: VLAAdapter, site_list: Sequence[Site], positions: Positions = "all",
-            phase: Phase = "prefill", *, device: str | torch.device = "cpu", dtype: torch.dtype | None = None,
-            on_record: Callable[[CaptureRecord], None] | None = None, keep: bool = True) -> Iterator[Capture]:
+def capture(
+    adapter: VLAAdapter,
+    site_list: Sequence[Site],
+    positions: Positions = "all",
+    phase: Phase = "prefill",
+    *,
+    device: str | torch.device = "cpu",
+    dtype: torch.dtype | None = None,
+    on_record: Callable[[CaptureRecord], None] | None = None,
+    keep: bool = True,
+) -> Iterator[Capture]:
     """Copy the activations at ``site_list`` (detached, to ``device`` / ``dtype``) at the selected
     positions of every pass of ``phase``. ``on_record`` is called with each record as it is made;
     ``keep=False`` keeps nothing in the yielded :class:`Capture` (stream to ``on_record`` instead)."""
@@ -649,8 +735,9 @@ def capture(adapter: VLAAdapter, site_list: Sequence[Site], positions: Positions
 # --------------------------------------------------------------------------------------------
 # Interventions
 # --------------------------------------------------------------------------------------------
-def write_positions(activation: torch.Tensor, selection: Selection, value: torch.Tensor | float,
-                    columns: torch.Tensor | None = None) -> torch.Tensor:
+def write_positions(
+    activation: torch.Tensor, selection: Selection, value: torch.Tensor | float, columns: torch.Tensor | None = None
+) -> torch.Tensor:
     """A clone of ``activation`` with ``value`` written at ``selection`` (and ``columns`` of the last axis)."""
     if columns is not None and not isinstance(value, torch.Tensor) and _covers(selection, activation.shape[1]):
         # The common neuron override (every position): one out-of-place kernel, half the cost of
@@ -670,11 +757,17 @@ def write_positions(activation: torch.Tensor, selection: Selection, value: torch
 
 def _covers(selection: Selection, length: int) -> bool:
     """True when ``selection`` is a slice over every position of an axis of ``length``."""
-    return (isinstance(selection, slice) and selection.step in (None, 1) and selection.start in (None, 0)
-            and (selection.stop is None or selection.stop >= length))
+    return (
+        isinstance(selection, slice)
+        and selection.step in (None, 1)
+        and selection.start in (None, 0)
+        and (selection.stop is None or selection.stop >= length)
+    )
 
 
-def _neuron_columns(adapter: VLAAdapter, neurons: Mapping[int, Sequence[int]], group: str | None) -> dict[int, torch.Tensor]:
+def _neuron_columns(
+    adapter: VLAAdapter, neurons: Mapping[int, Sequence[int]], group: str | None
+) -> dict[int, torch.Tensor]:
     d_ffn = adapter.group(group).d_ffn
     columns = {}
     for layer, ids in neurons.items():
@@ -687,17 +780,21 @@ def _neuron_columns(adapter: VLAAdapter, neurons: Mapping[int, Sequence[int]], g
 
 
 @contextmanager
-def override_neurons(adapter: VLAAdapter, neurons: Mapping[int, Sequence[int]], value: float,
-                     positions: Positions = "all", phase: Phase = "every_step",
-                     group: str | None = None) -> Iterator[None]:
+def override_neurons(
+    adapter: VLAAdapter,
+    neurons: Mapping[int, Sequence[int]],
+    value: float,
+    positions: Positions = "all",
+    phase: Phase = "every_step",
+    group: str | None = None,
+) -> Iterator[None]:
     """Set FFN neurons (layer -> neuron ids, at the input of ``down_proj``) to ``value`` (Häon et al.)."""
     columns = _neuron_columns(adapter, neurons, group)
 
     def override(site: Site, activation: torch.Tensor, selection: Selection, info: StepInfo) -> torch.Tensor:
         return write_positions(activation, selection, value, columns[site.layer].to(activation.device))
 
-    with hook_sites(adapter, sites("ffn", sorted(columns), group), override, positions, phase,
-                    per_row_positions=False):
+    with hook_sites(adapter, sites("ffn", sorted(columns), group), override, positions, phase, per_row_positions=False):
         yield
 
 
@@ -706,13 +803,21 @@ def _site_vector(adapter: VLAAdapter, site: Site, vector: torch.Tensor | Sequenc
     group = adapter.group(site.group)
     width = group.d_ffn if site.kind == "ffn" else group.d_model
     if vector.shape != (width,):
-        raise HookError(f"a vector for {site.kind} at layer {site.layer} must have shape ({width},); got {tuple(vector.shape)}")
+        raise HookError(
+            f"a vector for {site.kind} at layer {site.layer} must have shape ({width},); got {tuple(vector.shape)}"
+        )
     return vector
 
 
 @contextmanager
-def add_vector(adapter: VLAAdapter, site: Site, vector: torch.Tensor | Sequence[float], scale: float = 1.0,
-               positions: Positions = "all", phase: Phase = "every_step") -> Iterator[None]:
+def add_vector(
+    adapter: VLAAdapter,
+    site: Site,
+    vector: torch.Tensor | Sequence[float],
+    scale: float = 1.0,
+    positions: Positions = "all",
+    phase: Phase = "every_step",
+) -> Iterator[None]:
     """Add ``scale * vector`` to the activation at ``site`` (activation addition; usually ``resid``)."""
     delta = _site_vector(adapter, site, vector) * scale
 
@@ -728,8 +833,9 @@ Replacement = Union[torch.Tensor, Callable[[torch.Tensor, StepInfo], torch.Tenso
 
 
 @contextmanager
-def replace_activation(adapter: VLAAdapter, site: Site, value: Replacement, positions: Positions = "all",
-                       phase: Phase = "every_step") -> Iterator[None]:
+def replace_activation(
+    adapter: VLAAdapter, site: Site, value: Replacement, positions: Positions = "all", phase: Phase = "every_step"
+) -> Iterator[None]:
     """Replace the activation at the selected positions with ``value``: a tensor broadcastable to
     ``[B, n, W]`` (e.g. ``[W]``, or ``[n, W]`` from another episode), or a function
     ``(selected [B, n, W] (a copy), info) -> [B, n, W]``."""
@@ -749,6 +855,7 @@ def plain_hook(module: nn.Module, edit: Callable[[torch.Tensor], torch.Tensor | 
     """While open, every call of ``module`` hands ``edit`` its output (or, ``on_input``, its first
     input) and uses what ``edit`` returns instead (None: unchanged). No positions, phases or rows:
     the bare mechanism, for checking :func:`capture` / :func:`add_vector` against by hand."""
+
     def swap(value: Any, new: torch.Tensor | None) -> Any:
         if new is None:
             return None
@@ -758,7 +865,8 @@ def plain_hook(module: nn.Module, edit: Callable[[torch.Tensor], torch.Tensor | 
         handle = module.register_forward_pre_hook(lambda m, args: swap(args, edit(args[0])))
     else:
         handle = module.register_forward_hook(
-            lambda m, args, out: swap(out, edit(out[0] if isinstance(out, tuple) else out)))
+            lambda m, args, out: swap(out, edit(out[0] if isinstance(out, tuple) else out))
+        )
     try:
         yield
     finally:

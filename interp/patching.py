@@ -33,6 +33,7 @@ Ratios pool over observations (a ratio of sums: frames whose own gap is tiny do 
 95 % intervals from a percentile bootstrap that resamples groups: the episodes the frames came
 from (frames of one episode are not independent), or each observation where none are given.
 """
+
 from __future__ import annotations
 
 import copy
@@ -46,17 +47,26 @@ from typing import Any
 import numpy as np
 import torch
 
-from interp.adapters.base import POSITION_KINDS, ModelInputs, VLAAdapter
+from interp.activations.frames import demo_frames
 from interp.hooks import Site, capture, hook_sites
+from interp.protocol import POSITION_KINDS, ModelInputs, VLAAdapter
+from rollouts.metrics import cluster_bootstrap_ratio_ci
+from rollouts.tasks import instruction_for
 from vla_steer.errors import VlaSteerError
+from vla_steer.files import provenance, save_figure, write_json_atomic
 
 FORMAT = "vla-steer-patching/1"
 PATCH_JSON, PATCH_PNG = "patching.json", "patching.png"
 #: Site names of the heatmap -> :class:`interp.hooks.Site` kinds.
 PATCH_SITES: dict[str, str] = {"resid": "resid", "attn": "attn", "mlp": "ffn"}
 GROUP_COLUMNS: tuple[str, ...] = ("all", "prefill", *POSITION_KINDS)
-METRICS: tuple[str, ...] = ("logit_recovered", "action_recovered", "translation_recovered", "action_shift",
-                            "logit_diff")
+METRICS: tuple[str, ...] = (
+    "logit_recovered",
+    "action_recovered",
+    "translation_recovered",
+    "action_shift",
+    "logit_diff",
+)
 #: Metrics drawn in the heatmap (the recovered fractions), where the model decodes actions.
 FIGURE_METRICS: tuple[str, ...] = ("logit_recovered", "action_recovered", "translation_recovered")
 
@@ -88,10 +98,10 @@ class ContrastPair:
 @dataclass
 class PatchConfig:
     sites: Sequence[str] = tuple(PATCH_SITES)
-    layers: Sequence[int] | None = None         # None: every layer
-    singles: bool = True                        # one column per position, besides the groups
-    n_tokens: int = 1                           # tokens a text-only model decodes (a VLA: its action)
-    batch_size: int = 512                       # rows per call: observations x columns run at once
+    layers: Sequence[int] | None = None  # None: every layer
+    singles: bool = True  # one column per position, besides the groups
+    n_tokens: int = 1  # tokens a text-only model decodes (a VLA: its action)
+    batch_size: int = 512  # rows per call: observations x columns run at once
     resamples: int = 1000
     seed: int = 0
 
@@ -105,8 +115,10 @@ class PatchConfig:
         if bad or not layers:
             raise PatchingError(f"patching layers {layers}: the model has layers 0..{adapter.n_layers - 1}")
         if self.batch_size < 1 or self.n_tokens < 1 or self.resamples < 1:
-            raise PatchingError(f"batch_size {self.batch_size}, n_tokens {self.n_tokens} and resamples "
-                                f"{self.resamples} must all be at least 1")
+            raise PatchingError(
+                f"batch_size {self.batch_size}, n_tokens {self.n_tokens} and resamples "
+                f"{self.resamples} must all be at least 1"
+            )
         return layers
 
 
@@ -134,11 +146,14 @@ class RowBatch:
         self.batched = decodes_batches(adapter)
         self.acts = bool(adapter.action_token_ids())
         if len({s.instruction for s in self.sides}) != 1 or (len(self.sides) > 1 and not self.batched):
-            raise PatchingError(f"a row batch holds one instruction (and one row unless {adapter.name} "
-                                f"decodes batches); got {len(self.sides)} rows")
+            raise PatchingError(
+                f"a row batch holds one instruction (and one row unless {adapter.name} "
+                f"decodes batches); got {len(self.sides)} rows"
+            )
         if self.batched:
-            self.inputs = adapter.build_batch_inputs([s.instruction for s in self.sides],
-                                                     [s.observation for s in self.sides])
+            self.inputs = adapter.build_batch_inputs(
+                [s.instruction for s in self.sides], [s.observation for s in self.sides]
+            )
         else:
             self.inputs = adapter.build_inputs(self.sides[0].instruction, self.sides[0].observation)
         self.kinds = _kinds(self.inputs)
@@ -167,8 +182,12 @@ class RowBatch:
         out.sides = self.sides * copies
         i = self.inputs
         masks = {k: m.repeat(copies, 1) if m.ndim == 2 else m for k, m in i.masks.items()}
-        out.inputs = ModelInputs(i.inputs_embeds.repeat(copies, 1, 1), i.attention_mask.repeat(copies, 1),
-                                 i.input_ids.repeat(copies, 1), masks)
+        out.inputs = ModelInputs(
+            i.inputs_embeds.repeat(copies, 1, 1),
+            i.attention_mask.repeat(copies, 1),
+            i.input_ids.repeat(copies, 1),
+            masks,
+        )
         return out
 
     def token_text(self, position: int) -> str:
@@ -177,8 +196,9 @@ class RowBatch:
         return self.adapter.describe_token(token).strip() if token >= 0 else ""
 
 
-def row_batches(adapter: VLAAdapter, sides: Sequence[Side], batch_size: int,
-                n_tokens: int = 1) -> Iterator[tuple[list[int], RowBatch]]:
+def row_batches(
+    adapter: VLAAdapter, sides: Sequence[Side], batch_size: int, n_tokens: int = 1
+) -> Iterator[tuple[list[int], RowBatch]]:
     """(indices into ``sides``, their RowBatch), grouping sides by instruction."""
     by_instruction: dict[str, list[int]] = {}
     for index, side in enumerate(sides):
@@ -186,7 +206,7 @@ def row_batches(adapter: VLAAdapter, sides: Sequence[Side], batch_size: int,
     size = batch_size if decodes_batches(adapter) else 1
     for indices in by_instruction.values():
         for start in range(0, len(indices), size):
-            chunk = indices[start:start + size]
+            chunk = indices[start : start + size]
             yield chunk, RowBatch(adapter, [sides[i] for i in chunk], n_tokens)
 
 
@@ -220,15 +240,16 @@ def decode(rows: RowBatch, candidates: torch.Tensor) -> Decoded:
     site = Site("resid", adapter.n_layers - 1)
     with capture(adapter, [site], positions="last", phase="every_step") as cap:
         actions = rows.decode()
-    hidden = torch.cat([record.value for record in cap.for_site(site)], dim=1).float()     # [n, S, d]
+    hidden = torch.cat([record.value for record in cap.for_site(site)], dim=1).float()  # [n, S, d]
     weights = adapter.unembedding()[candidates].float()
     logits = adapter.final_norm()(hidden.to(weights.dtype)).float() @ weights.T
     return Decoded(logits, actions)
 
 
 @torch.no_grad()
-def source_activations(rows: RowBatch, site_list: Sequence[Site], candidates: torch.Tensor
-                       ) -> tuple[Decoded, dict[Site, torch.Tensor]]:
+def source_activations(
+    rows: RowBatch, site_list: Sequence[Site], candidates: torch.Tensor
+) -> tuple[Decoded, dict[Site, torch.Tensor]]:
     """A clean run and its activation at every site and position: ``[n, T + S - 1, W]`` per site."""
     with capture(rows.adapter, site_list, positions="all", phase="every_step") as cap:
         decoded = decode(rows, candidates)
@@ -236,8 +257,9 @@ def source_activations(rows: RowBatch, site_list: Sequence[Site], candidates: to
 
 
 @torch.no_grad()
-def patched(rows: RowBatch, site: Site, columns: Sequence[Sequence[int]], source: torch.Tensor,
-            candidates: torch.Tensor) -> list[Decoded]:
+def patched(
+    rows: RowBatch, site: Site, columns: Sequence[Sequence[int]], source: torch.Tensor, candidates: torch.Tensor
+) -> list[Decoded]:
     """``rows`` run once per column, with the activation at ``site`` and the column's absolute
     positions (prompt positions in the prefill, later ones in their decode step) replaced by
     ``source`` ``[n, T + S - 1, W]``. Where the adapter decodes batches, every column runs in one
@@ -250,14 +272,18 @@ def patched(rows: RowBatch, site: Site, columns: Sequence[Sequence[int]], source
             inside = [p for p in positions if start <= p < start + length]
             if inside:
                 new = activation.clone() if new is None else new
-                new[j * n:(j + 1) * n, torch.as_tensor(inside) - start] = source[:, inside].to(new.dtype)
+                new[j * n : (j + 1) * n, torch.as_tensor(inside) - start] = source[:, inside].to(new.dtype)
         return new
 
     with hook_sites(rows.adapter, [site], patch, positions="all", phase="every_step"):
         decoded = decode(tiled, candidates)
-    return [Decoded(decoded.logits[j * n:(j + 1) * n],
-                    None if decoded.actions is None else decoded.actions[j * n:(j + 1) * n])
-            for j in range(len(columns))]
+    return [
+        Decoded(
+            decoded.logits[j * n : (j + 1) * n],
+            None if decoded.actions is None else decoded.actions[j * n : (j + 1) * n],
+        )
+        for j in range(len(columns))
+    ]
 
 
 def logit_difference(decoded: Decoded, tokens_a: torch.Tensor, tokens_b: torch.Tensor) -> np.ndarray:
@@ -315,7 +341,8 @@ def _column_label(key: ColumnKey, texts: set[str], acts: bool) -> str:
     if key.kind == "state" and key.index == 0:
         return "state"
     return {"instruction": f"w{key.index}", "image": f"img{key.index}", "state": f"state{key.index}"}.get(
-        key.kind, f"pos{key.index}")
+        key.kind, f"pos{key.index}"
+    )
 
 
 def order_columns(keys: Sequence[ColumnKey], first_kinds: Sequence[str]) -> list[ColumnKey]:
@@ -360,7 +387,8 @@ def _check_alike(a: RowBatch, b: RowBatch) -> None:
         raise PatchingError(
             f"A {a.sides[0].instruction!r} and B {b.sides[0].instruction!r} have different position layouts "
             f"(A {counts(a)}, B {counts(b)}); patching needs prompts with the same positions: pick instructions "
-            "with as many tokens")
+            "with as many tokens"
+        )
 
 
 @dataclass
@@ -396,8 +424,12 @@ def _layout(chunks: Sequence[_Chunk], n_steps: int, config: PatchConfig) -> tupl
     return keys, [_column_label(key, texts[key], acts) for key in keys]
 
 
-def patch_contrast(adapter: VLAAdapter, pairs: Sequence[ContrastPair], config: PatchConfig | None = None,
-                   progress: Callable[[int, int], object] | None = None) -> PatchResult:
+def patch_contrast(
+    adapter: VLAAdapter,
+    pairs: Sequence[ContrastPair],
+    config: PatchConfig | None = None,
+    progress: Callable[[int, int], object] | None = None,
+) -> PatchResult:
     """Patch every site, layer and column of ``pairs`` (B runs with A's activation at one place).
     ``progress(done, total)`` is called after each patched run."""
     config = config or PatchConfig()
@@ -426,7 +458,7 @@ def patch_contrast(adapter: VLAAdapter, pairs: Sequence[ContrastPair], config: P
         for (s, name), (l, layer) in _site_layers(config.sites, layers):
             site = site_of[(name, layer)]
             for start in range(0, len(present), width):
-                group = present[start:start + width]
+                group = present[start : start + width]
                 runs = patched(chunk.b, site, [positions[key] for _, key in group], source[site], candidates)
                 for (c, _), run in zip(group, runs):
                     _record_run(result, (s, l, c), chunk.indices, run, clean_a, clean_b)
@@ -443,16 +475,31 @@ def _site_layers(sites: Sequence[str], layers: Sequence[int]) -> Iterator[tuple[
             yield (s, name), (l, layer)
 
 
-def _empty_result(config: PatchConfig, layers: list[int], keys: list[ColumnKey], labels: list[str],
-                  pairs: Sequence[ContrastPair], acts: bool) -> PatchResult:
+def _empty_result(
+    config: PatchConfig,
+    layers: list[int],
+    keys: list[ColumnKey],
+    labels: list[str],
+    pairs: Sequence[ContrastPair],
+    acts: bool,
+) -> PatchResult:
     n, shape = len(pairs), (len(config.sites), len(layers), len(keys))
     clean = {"ld_a": np.full(n, np.nan), "ld_b": np.full(n, np.nan)}
     if acts:
         clean.update(action_a=np.full((n, 7), np.nan), action_b=np.full((n, 7), np.nan))
     groups = [pair.group or str(i) for i, pair in enumerate(pairs)]
     instructions = {"a": sorted({p.a.instruction for p in pairs}), "b": sorted({p.b.instruction for p in pairs})}
-    return PatchResult(list(config.sites), layers, keys, labels, np.full((*shape, n), np.nan),
-                       np.full((*shape, n, 7), np.nan) if acts else None, clean, groups, instructions)
+    return PatchResult(
+        list(config.sites),
+        layers,
+        keys,
+        labels,
+        np.full((*shape, n), np.nan),
+        np.full((*shape, n, 7), np.nan) if acts else None,
+        clean,
+        groups,
+        instructions,
+    )
 
 
 def _record_clean(result: PatchResult, rows: list[int], clean_a: Decoded, clean_b: Decoded) -> None:
@@ -463,8 +510,9 @@ def _record_clean(result: PatchResult, rows: list[int], clean_a: Decoded, clean_
         result.clean["action_b"][rows] = clean_b.actions
 
 
-def _record_run(result: PatchResult, cell: tuple[int, int, int], rows: list[int], run: Decoded,
-                clean_a: Decoded, clean_b: Decoded) -> None:
+def _record_run(
+    result: PatchResult, cell: tuple[int, int, int], rows: list[int], run: Decoded, clean_a: Decoded, clean_b: Decoded
+) -> None:
     result.ld[(*cell, rows)] = logit_difference(run, clean_a.tokens, clean_b.tokens)
     if result.actions is not None:
         result.actions[(*cell, rows)] = run.actions
@@ -473,8 +521,9 @@ def _record_run(result: PatchResult, cell: tuple[int, int, int], rows: list[int]
 # --------------------------------------------------------------------------------------------
 # Statistics
 # --------------------------------------------------------------------------------------------
-def metric_terms(result: PatchResult, metric: str, ld: np.ndarray, actions: np.ndarray | None
-                 ) -> tuple[np.ndarray, np.ndarray] | None:
+def metric_terms(
+    result: PatchResult, metric: str, ld: np.ndarray, actions: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray] | None:
     """Per-observation numerator and denominator of ``metric`` for one cell (None: not defined)."""
     clean = result.clean
     ones = np.ones_like(ld)
@@ -495,8 +544,6 @@ def metric_terms(result: PatchResult, metric: str, ld: np.ndarray, actions: np.n
 
 def pooled(num: np.ndarray, den: np.ndarray, groups: Sequence[str], seed: int, resamples: int) -> dict[str, Any]:
     """``sum(num) / sum(den)`` over the rows where both are finite, with a cluster-bootstrap 95 % interval."""
-    from rollouts.metrics import cluster_bootstrap_ratio_ci
-
     keep = np.isfinite(num) & np.isfinite(den)
     total = float(den[keep].sum())
     if not keep.any() or abs(total) < 1e-12:
@@ -512,8 +559,13 @@ def summarize(result: PatchResult, config: PatchConfig) -> dict[str, Any]:
     for metric in METRICS:
         if result.actions is None and not metric.startswith("logit"):
             continue
-        cells[metric] = {site: [[_cell(result, metric, (s, l, c), config) for c in range(len(result.columns))]
-                                for l in range(len(result.layers))] for s, site in enumerate(result.sites)}
+        cells[metric] = {
+            site: [
+                [_cell(result, metric, (s, l, c), config) for c in range(len(result.columns))]
+                for l in range(len(result.layers))
+            ]
+            for s, site in enumerate(result.sites)
+        }
     return {"cells": cells, "clean": _clean_summary(result, config)}
 
 
@@ -539,23 +591,33 @@ def _clean_summary(result: PatchResult, config: PatchConfig) -> dict[str, Any]:
 # --------------------------------------------------------------------------------------------
 # Files
 # --------------------------------------------------------------------------------------------
-def write_patching(result: PatchResult, config: PatchConfig, out: Path | str,
-                   extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
+def write_patching(
+    result: PatchResult, config: PatchConfig, out: Path | str, extra: Mapping[str, Any] | None = None
+) -> dict[str, Any]:
     """``out/patching.json`` (cells with intervals) and ``out/patching.png`` (the heatmaps)."""
-    from vla_steer.files import provenance, write_json_atomic
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     summary = summarize(result, config)
     report = {
-        "format": FORMAT, "instructions": result.instructions, "observations": len(result.groups),
-        "bootstrap": {"unit": "group", "groups": len(set(result.groups)), "resamples": config.resamples,
-                      "seed": config.seed},
-        "sites": result.sites, "layers": result.layers, "columns": result.labels,
-        "column_keys": [vars(key) for key in result.columns], "seconds": round(result.seconds, 2),
-        **summary, **dict(extra or {}),
-        "provenance": provenance(config={k: (list(v) if isinstance(v, (list, tuple)) else v)
-                                         for k, v in vars(config).items()}),
+        "format": FORMAT,
+        "instructions": result.instructions,
+        "observations": len(result.groups),
+        "bootstrap": {
+            "unit": "group",
+            "groups": len(set(result.groups)),
+            "resamples": config.resamples,
+            "seed": config.seed,
+        },
+        "sites": result.sites,
+        "layers": result.layers,
+        "columns": result.labels,
+        "column_keys": [vars(key) for key in result.columns],
+        "seconds": round(result.seconds, 2),
+        **summary,
+        **dict(extra or {}),
+        "provenance": provenance(
+            config={k: (list(v) if isinstance(v, (list, tuple)) else v) for k, v in vars(config).items()}
+        ),
     }
     write_json_atomic(out / PATCH_JSON, report)
     plot_patching(report, out / PATCH_PNG)
@@ -570,12 +632,14 @@ def plot_patching(report: Mapping[str, Any], path: Path | str) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from vla_steer.files import save_figure
-
     panels = [(m, s) for m in FIGURE_METRICS if m in report["cells"] for s in report["sites"]]
     columns, layers = report["columns"], report["layers"]
-    fig, axes = plt.subplots(len(panels), 1, figsize=(max(6.0, 0.26 * len(columns) + 2), 1.0 + 0.45 * len(layers)
-                                                      * len(panels) + 0.5 * len(panels)), squeeze=False)
+    fig, axes = plt.subplots(
+        len(panels),
+        1,
+        figsize=(max(6.0, 0.26 * len(columns) + 2), 1.0 + 0.45 * len(layers) * len(panels) + 0.5 * len(panels)),
+        squeeze=False,
+    )
     for ax, (metric, site) in zip(axes[:, 0], panels):
         grid = report["cells"][metric][site]
         values = np.array([[np.nan if c["mean"] is None else c["mean"] for c in row] for row in grid])
@@ -588,8 +652,11 @@ def plot_patching(report: Mapping[str, Any], path: Path | str) -> Path:
         ax.set_title(f"{metric} - {site}", fontsize=8)
         fig.colorbar(image, ax=ax, fraction=0.02, pad=0.01)
     a, b = report["instructions"]["a"], report["instructions"]["b"]
-    fig.suptitle(f"patching B {b[0]!r} with A {a[0]!r}{' (+ more)' if len(a) > 1 else ''}; "
-                 f"{report['observations']} observations", fontsize=8)
+    fig.suptitle(
+        f"patching B {b[0]!r} with A {a[0]!r}{' (+ more)' if len(a) > 1 else ''}; "
+        f"{report['observations']} observations",
+        fontsize=8,
+    )
     fig.tight_layout()
     return save_figure(fig, path, dpi=130)
 
@@ -601,20 +668,31 @@ def top_cells(report: Mapping[str, Any], metric: str, count: int = 8) -> list[di
         for l, row in enumerate(grid):
             for c, cell in enumerate(row):
                 if cell["mean"] is not None:
-                    rows.append({"site": site, "layer": report["layers"][l], "column": report["columns"][c],
-                                 "mean": cell["mean"], "ci95": cell["ci95"]})
+                    rows.append(
+                        {
+                            "site": site,
+                            "layer": report["layers"][l],
+                            "column": report["columns"][c],
+                            "mean": cell["mean"],
+                            "ci95": cell["ci95"],
+                        }
+                    )
     return sorted(rows, key=lambda r: -r["mean"])[:count]
 
 
 def format_patching(report: Mapping[str, Any], count: int = 8) -> str:
     """A few lines for the terminal: the clean gap and the cells that recover most of it."""
     clean = report["clean"]
-    lines = [f"{report['observations']} observations, {report['bootstrap']['groups']} bootstrap groups, "
-             f"{report['seconds']:.1f} s"]
+    lines = [
+        f"{report['observations']} observations, {report['bootstrap']['groups']} bootstrap groups, "
+        f"{report['seconds']:.1f} s"
+    ]
     lines.append(f"clean logit diff A {clean['logit_diff_a']['mean']:+.3f}, B {clean['logit_diff_b']['mean']:+.3f}")
     if "action_gap" in clean:
-        lines.append(f"clean |a_A - a_B| {clean['action_gap']['mean']:.4f}; |a[:3]| A {clean['translation_a']['mean']:.4f}"
-                     f", B {clean['translation_b']['mean']:.4f}")
+        lines.append(
+            f"clean |a_A - a_B| {clean['action_gap']['mean']:.4f}; |a[:3]| A {clean['translation_a']['mean']:.4f}"
+            f", B {clean['translation_b']['mean']:.4f}"
+        )
     metric = "translation_recovered" if "translation_recovered" in report["cells"] else "logit_recovered"
     lines.append(f"top cells by {metric}:")
     for row in top_cells(report, metric, count):
@@ -629,27 +707,37 @@ def format_patching(report: Mapping[str, Any], count: int = 8) -> str:
 def _instruction(task: str, text: str | None, style: str | None) -> str:
     if text is not None:
         return text
-    from rollouts.tasks import instruction_for
-
     return instruction_for(task, style or "")
 
 
-def demo_pairs(path: Path | str, a: str | None = None, b: str | None = None, a_style: str | None = None,
-               b_style: str | None = None, stride: int = 10, max_demos: int | None = None) -> list[ContrastPair]:
+def demo_pairs(
+    path: Path | str,
+    a: str | None = None,
+    b: str | None = None,
+    a_style: str | None = None,
+    b_style: str | None = None,
+    stride: int = 10,
+    max_demos: int | None = None,
+) -> list[ContrastPair]:
     """One pair per ``stride``-th frame of the demos at ``path`` (a file or a directory): the same
     observation under A and B, each a literal instruction (``a`` / ``b``) or the frame's task with a
     style (``a_style`` / ``b_style``, e.g. quickly / slowly). The bootstrap group is the episode."""
-    from interp.activations.frames import demo_frames
-
     if (a is None) == (a_style is None) or (b is None) == (b_style is None):
-        raise PatchingError(f"give each side an instruction or a style, not both or neither: a {a!r}, a_style "
-                            f"{a_style!r}, b {b!r}, b_style {b_style!r}")
+        raise PatchingError(
+            f"give each side an instruction or a style, not both or neither: a {a!r}, a_style "
+            f"{a_style!r}, b {b!r}, b_style {b_style!r}"
+        )
     if stride < 1:
         raise PatchingError(f"stride must be at least 1; got {stride}")
     pairs = []
     for frame in demo_frames(path, stride):
         if max_demos is not None and frame.episode >= max_demos:
             break
-        pairs.append(ContrastPair(Side(_instruction(frame.task, a, a_style), frame.observation),
-                                  Side(_instruction(frame.task, b, b_style), frame.observation), f"episode {frame.episode}"))
+        pairs.append(
+            ContrastPair(
+                Side(_instruction(frame.task, a, a_style), frame.observation),
+                Side(_instruction(frame.task, b, b_style), frame.observation),
+                f"episode {frame.episode}",
+            )
+        )
     return pairs

@@ -25,12 +25,13 @@ the score of predicting the mean); a probe whose
 selectivity interval does not exclude 0 is flagged ``selective: false``: what it reaches, it
 reaches by fitting frames, not by reading the label out.
 
-The best probe of each label (largest selectivity) is refit on every frame and saved as a
-steering vectors file (:mod:`steering.vectors`' format, residual space), one method per class
+The best probe of each label (largest selectivity) is refit on every frame and handed to a
+direction sink (the CLI's saves a steering vectors file, residual space), one method per class
 (``probe:<class>``; ``probe`` for a value): the weight's unit direction scaled by the distance
 between the class mean and the rest's along it, so ``VectorAdd`` with scale 1 moves a frame by
 about one class separation.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
@@ -40,13 +41,25 @@ from typing import Any
 
 import numpy as np
 
+from interp.activations.frames import demo_frames
+from interp.hooks import capture, sites
+from interp.patching import Side, row_batches
+from rollouts.datasets import demo_files, open_demos
+from rollouts.tasks import parse_style
 from vla_steer.errors import VlaSteerError
+from vla_steer.files import provenance, save_figure, write_json_atomic
 
 FORMAT = "vla-steer-probes/1"
 PROBES_JSON, PROBES_PNG = "probes.json", "probes.png"
 #: label -> "class" (logistic regression) or "value" (ridge regression)
-LABELS: dict[str, str] = {"speed": "class", "height": "class", "task": "class", "phase": "class",
-                          "progress": "value", "translation": "value"}
+LABELS: dict[str, str] = {
+    "speed": "class",
+    "height": "class",
+    "task": "class",
+    "phase": "class",
+    "progress": "value",
+    "translation": "value",
+}
 PHASES: tuple[str, ...] = ("begin", "middle", "end")
 POOLED_KINDS: tuple[str, ...] = ("instruction", "image", "state", "all")
 
@@ -71,33 +84,32 @@ class ProbeData:
 
 def _episode_info(path: Path | str) -> list[dict[str, Any]]:
     """Per episode (in :func:`interp.activations.frames.demo_frames`' order): style, task, actions."""
-    from interp.activations.frames import demo_files
-    from rollouts.datasets import open_demos
-
     out = []
     for file in demo_files(path):
         with open_demos(file) as demos:
-            out += [{"style": demo.style or "", "task": demo.task or demo.instruction, "actions": demo.actions}
-                    for demo in demos]
+            out += [
+                {"style": demo.style or "", "task": demo.task or demo.instruction, "actions": demo.actions}
+                for demo in demos
+            ]
     return out
 
 
 def frame_labels(info: Mapping[str, Any], step: int) -> dict[str, Any]:
     """Every label of one frame of an episode described by ``info``."""
-    from rollouts.tasks import parse_style
-
     style = parse_style(info["style"])
     length = len(info["actions"])
-    return {"speed": style.speed or "default", "height": style.height or "default", "task": info["task"],
-            "phase": PHASES[min(len(PHASES) - 1, len(PHASES) * step // length)],
-            "progress": step / max(length - 1, 1),
-            "translation": float(np.linalg.norm(info["actions"][step, :3]))}
+    return {
+        "speed": style.speed or "default",
+        "height": style.height or "default",
+        "task": info["task"],
+        "phase": PHASES[min(len(PHASES) - 1, len(PHASES) * step // length)],
+        "progress": step / max(length - 1, 1),
+        "translation": float(np.linalg.norm(info["actions"][step, :3])),
+    }
 
 
 def probe_frames(path: Path | str, stride: int = 5, max_demos: int | None = None) -> tuple[list, list[dict]]:
     """(frames, their labels) of every ``stride``-th step of the demos at ``path``."""
-    from interp.activations.frames import demo_frames
-
     if stride < 1:
         raise ProbeError(f"stride must be at least 1; got {stride}")
     info = _episode_info(path)
@@ -110,14 +122,16 @@ def probe_frames(path: Path | str, stride: int = 5, max_demos: int | None = None
     return frames, labels
 
 
-def pooled_features(adapter: Any, frames: Sequence[Any], layers: Sequence[int], batch_size: int = 64,
-                    progress: Callable[[int, int], object] | None = None) -> tuple[np.ndarray, list[str]]:
+def pooled_features(
+    adapter: Any,
+    frames: Sequence[Any],
+    layers: Sequence[int],
+    batch_size: int = 64,
+    progress: Callable[[int, int], object] | None = None,
+) -> tuple[np.ndarray, list[str]]:
     """``[N, layers, kinds, d]``: each frame's residual after each block, averaged over the prompt
     positions of each kind (and ``all``), from one prefill per batch of frames."""
     import torch
-
-    from interp.hooks import capture, sites
-    from interp.patching import RowBatch, Side, row_batches
 
     sides = [Side(frame.instruction, frame.observation) for frame in frames]
     site_list = sites("resid", layers)
@@ -129,7 +143,7 @@ def pooled_features(adapter: Any, frames: Sequence[Any], layers: Sequence[int], 
             adapter.forward(rows.inputs)
         kinds = kinds or [k for k in POOLED_KINDS if k == "all" or k in rows.kinds]
         stacked = torch.stack([cap.for_site(site)[0].value.float() for site in site_list], dim=1)  # [n, L, T, d]
-        pooled = torch.stack([_pool(stacked, rows.kinds, kind) for kind in kinds], dim=2)       # [n, L, K, d]
+        pooled = torch.stack([_pool(stacked, rows.kinds, kind) for kind in kinds], dim=2)  # [n, L, K, d]
         if out is None:
             out = np.zeros((len(frames), len(site_list), len(kinds), pooled.shape[-1]), dtype=np.float32)
         out[indices] = pooled.numpy()
@@ -185,14 +199,20 @@ def _model(kind: str, strength: float, classifier: str = "ridge") -> Any:
     return make_pipeline(StandardScaler(), head)
 
 
-def held_out(x: np.ndarray, y: np.ndarray, kind: str, folds: list[tuple[np.ndarray, np.ndarray]],
-             strength: float, classifier: str = "ridge") -> tuple[np.ndarray, float]:
+def held_out(
+    x: np.ndarray,
+    y: np.ndarray,
+    kind: str,
+    folds: list[tuple[np.ndarray, np.ndarray]],
+    strength: float,
+    classifier: str = "ridge",
+) -> tuple[np.ndarray, float]:
     """Every frame's held-out prediction (from the fold that left its episode out) and the mean
     training score (accuracy / R^2) over the folds."""
     predictions = np.empty(len(y), dtype=y.dtype)
     train_scores = []
     for train, test in folds:
-        if kind == "class" and len(np.unique(y[train])) < 2:       # one class to learn: predict it
+        if kind == "class" and len(np.unique(y[train])) < 2:  # one class to learn: predict it
             predictions[test], score = y[train][0], 1.0
         else:
             model = _model(kind, strength, classifier).fit(x[train], y[train])
@@ -210,16 +230,19 @@ def score(y: np.ndarray, predictions: np.ndarray, kind: str, rows: np.ndarray | 
     return 1.0 - float(((y[rows] - predictions[rows]) ** 2).sum()) / spread if spread > 0 else float("nan")
 
 
-def episode_bootstrap(statistic: Callable[[np.ndarray], float], episodes: np.ndarray, seed: int = 0,
-                      resamples: int = 1000) -> list[float] | None:
+def episode_bootstrap(
+    statistic: Callable[[np.ndarray], float], episodes: np.ndarray, seed: int = 0, resamples: int = 1000
+) -> list[float] | None:
     """95 % percentile interval of ``statistic(frame indices)`` over resampled episodes."""
     unique = np.unique(episodes)
     if len(unique) < 2:
         return None
     members = [np.flatnonzero(episodes == e) for e in unique]
     rng = np.random.default_rng(seed)
-    values = [statistic(np.concatenate([members[i] for i in rng.integers(0, len(unique), len(unique))]))
-              for _ in range(resamples)]
+    values = [
+        statistic(np.concatenate([members[i] for i in rng.integers(0, len(unique), len(unique))]))
+        for _ in range(resamples)
+    ]
     values = np.asarray(values)[np.isfinite(values)]
     return [float(np.quantile(values, 0.025)), float(np.quantile(values, 0.975))] if len(values) else None
 
@@ -229,14 +252,13 @@ class ProbeConfig:
     labels: Sequence[str] = tuple(LABELS)
     layers: Sequence[int] | None = None
     folds: int = 5
-    strength: float = 1.0             # alpha of the ridge probes, 1/C of the logistic one
-    classifier: str = "ridge"         # for class labels: "ridge" (least squares, fast) or "logistic"
+    strength: float = 1.0  # alpha of the ridge probes, 1/C of the logistic one
+    classifier: str = "ridge"  # for class labels: "ridge" (least squares, fast) or "logistic"
     resamples: int = 1000
     seed: int = 0
 
 
-def probe_cell(x: np.ndarray, y: np.ndarray, episodes: np.ndarray, kind: str,
-               config: ProbeConfig) -> dict[str, Any]:
+def probe_cell(x: np.ndarray, y: np.ndarray, episodes: np.ndarray, kind: str, config: ProbeConfig) -> dict[str, Any]:
     """One probe (one label, layer and position kind): held-out score, control score, selectivity."""
     folds = episode_folds(episodes, config.folds, config.seed)
     control = control_labels(y, episodes, config.seed + 1)
@@ -246,16 +268,22 @@ def probe_cell(x: np.ndarray, y: np.ndarray, episodes: np.ndarray, kind: str,
     def interval(fn: Callable[[np.ndarray], float]) -> list[float] | None:
         return episode_bootstrap(fn, episodes, config.seed, config.resamples)
 
-    def selectivity(rows: np.ndarray) -> float:   # an R^2 below 0 is no better than the mean: floored there
+    def selectivity(rows: np.ndarray) -> float:  # an R^2 below 0 is no better than the mean: floored there
         floor = -np.inf if kind == "class" else 0.0
         return max(score(y, real, kind, rows), floor) - max(score(control, fake, kind, rows), floor)
 
     ci = interval(selectivity)
-    return {"score": score(y, real, kind), "ci95": interval(lambda rows: score(y, real, kind, rows)),
-            "train_score": real_train, "control": score(control, fake, kind),
-            "control_ci95": interval(lambda rows: score(control, fake, kind, rows)), "control_train": fake_train,
-            "selectivity": selectivity(np.arange(len(y))), "selectivity_ci95": ci,
-            "selective": bool(ci is not None and ci[0] > 0)}
+    return {
+        "score": score(y, real, kind),
+        "ci95": interval(lambda rows: score(y, real, kind, rows)),
+        "train_score": real_train,
+        "control": score(control, fake, kind),
+        "control_ci95": interval(lambda rows: score(control, fake, kind, rows)),
+        "control_train": fake_train,
+        "selectivity": selectivity(np.arange(len(y))),
+        "selectivity_ci95": ci,
+        "selective": bool(ci is not None and ci[0] > 0),
+    }
 
 
 def chance(y: np.ndarray, kind: str) -> float:
@@ -265,8 +293,9 @@ def chance(y: np.ndarray, kind: str) -> float:
     return float(np.unique(y, return_counts=True)[1].max() / len(y))
 
 
-def run_probes(data: ProbeData, config: ProbeConfig,
-               progress: Callable[[int, int], object] | None = None) -> dict[str, Any]:
+def run_probes(
+    data: ProbeData, config: ProbeConfig, progress: Callable[[int, int], object] | None = None
+) -> dict[str, Any]:
     """Every label x layer x position kind; labels with a single value are reported, not fit."""
     out: dict[str, Any] = {}
     todo = [(name, l, k) for name in config.labels for l in range(len(data.layers)) for k in range(len(data.kinds))]
@@ -296,8 +325,9 @@ def run_probes(data: ProbeData, config: ProbeConfig,
 # --------------------------------------------------------------------------------------------
 # Directions
 # --------------------------------------------------------------------------------------------
-def probe_directions(x: np.ndarray, y: np.ndarray, kind: str, strength: float,
-                     classifier: str = "ridge") -> dict[str, np.ndarray]:
+def probe_directions(
+    x: np.ndarray, y: np.ndarray, kind: str, strength: float, classifier: str = "ridge"
+) -> dict[str, np.ndarray]:
     """Residual-space directions of a probe refit on every frame: per class (``probe:<class>``),
     or one (``probe``) for a value; unit weight direction x the separation along it."""
     model = _model(kind, strength, classifier).fit(x, y)
@@ -317,31 +347,48 @@ def _scaled(weight: np.ndarray, separation: np.ndarray) -> np.ndarray:
     return unit * float(unit @ separation)
 
 
-def save_direction(data: ProbeData, name: str, entry: Mapping[str, Any], config: ProbeConfig, out: Path,
-                   model: str) -> Path:
-    """The best probe of ``name`` as a steering vectors file ``out/<name>.safetensors``."""
-    from steering.vectors import ConceptVectors, MethodVectors, save_vectors
+#: Where a best probe's directions go: (label, layer, {method: residual direction}, metadata) -> the
+#: file written (``steering.vectors.probe_direction_writer`` saves a steering vectors file).
+DirectionSink = Callable[[str, int, Mapping[str, np.ndarray], Mapping[str, Any]], Path]
 
+
+def best_direction(
+    data: ProbeData, name: str, entry: Mapping[str, Any], config: ProbeConfig, model: str
+) -> tuple[int, dict[str, np.ndarray], dict[str, Any]]:
+    """(layer, {method: residual direction}, metadata) of the best probe of ``name``, refit on every frame."""
     best = entry["best"]
     l, k = data.layers.index(best["layer"]), data.kinds.index(best["positions"])
-    directions = probe_directions(data.features[:, l, k].astype(np.float64), data.labels[name], entry["kind"],
-                                  config.strength, config.classifier)
-    vectors = ConceptVectors(name, int(best["layer"]), {m: MethodVectors(d, "residual") for m, d in directions.items()},
-                             {"source": "probe", "positions": best["positions"], "label": name,
-                              "score": best["score"], "selectivity": best["selectivity"], "model": model})
-    return save_vectors(vectors, out / f"{name}.safetensors")
+    directions = probe_directions(
+        data.features[:, l, k].astype(np.float64), data.labels[name], entry["kind"], config.strength, config.classifier
+    )
+    meta = {
+        "source": "probe",
+        "positions": best["positions"],
+        "label": name,
+        "score": best["score"],
+        "selectivity": best["selectivity"],
+        "model": model,
+    }
+    return int(best["layer"]), directions, meta
 
 
 # --------------------------------------------------------------------------------------------
 # The whole run, files and figure
 # --------------------------------------------------------------------------------------------
-def probe_demos(adapter: Any, demos: Path | str, out: Path | str, config: ProbeConfig, stride: int = 5,
-                max_demos: int | None = None, model: str = "", batch_size: int = 64,
-                progress: Callable[[str, int, int], object] | None = None) -> dict[str, Any]:
-    """Features of the demos' frames, every probe, ``out/probes.json``, ``out/probes.png`` and one
-    direction file per label (its most selective probe)."""
-    from vla_steer.files import provenance, write_json_atomic
-
+def probe_demos(
+    adapter: Any,
+    demos: Path | str,
+    out: Path | str,
+    config: ProbeConfig,
+    stride: int = 5,
+    max_demos: int | None = None,
+    model: str = "",
+    batch_size: int = 64,
+    progress: Callable[[str, int, int], object] | None = None,
+    save_direction: DirectionSink | None = None,
+) -> dict[str, Any]:
+    """Features of the demos' frames, every probe, ``out/probes.json``, ``out/probes.png``, and each
+    label's most selective probe handed to ``save_direction`` (its file recorded as ``direction_file``)."""
     if config.classifier not in CLASSIFIERS:
         raise ProbeError(f"probe classifier {config.classifier!r}: expected one of {', '.join(CLASSIFIERS)}")
     unknown = [name for name in config.labels if name not in LABELS]
@@ -353,21 +400,36 @@ def probe_demos(adapter: Any, demos: Path | str, out: Path | str, config: ProbeC
     frames, labels = probe_frames(demos, stride, max_demos)
     if not frames:
         raise ProbeError(f"{demos}: no frames to probe (stride {stride}, max_demos {max_demos})")
-    tick = (lambda stage: (lambda done, total: progress(stage, done, total))) if progress else (lambda stage: None)
+    tick = (lambda stage: lambda done, total: progress(stage, done, total)) if progress else (lambda stage: None)
     features, kinds = pooled_features(adapter, frames, layers, batch_size, tick("features"))
-    data = ProbeData(features, layers, kinds, np.array([f.episode for f in frames]),
-                     {name: np.array([row[name] for row in labels]) for name in LABELS})
+    data = ProbeData(
+        features,
+        layers,
+        kinds,
+        np.array([f.episode for f in frames]),
+        {name: np.array([row[name] for row in labels]) for name in LABELS},
+    )
     results = run_probes(data, config, tick("probes"))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     for name, entry in results.items():
-        if "best" in entry:
-            entry["direction_file"] = str(save_direction(data, name, entry, config, out, model))
-    report = {"format": FORMAT, "model": model, "demos": str(demos), "frames": len(frames),
-              "episodes": int(len(np.unique(data.episodes))), "layers": layers, "positions": kinds,
-              "labels": results, "provenance": provenance(config={k: (list(v) if isinstance(v, (list, tuple)) else v)
-                                                                   for k, v in vars(config).items()},
-                                                          stride=stride, max_demos=max_demos)}
+        if "best" in entry and save_direction is not None:
+            entry["direction_file"] = str(save_direction(name, *best_direction(data, name, entry, config, model)))
+    report = {
+        "format": FORMAT,
+        "model": model,
+        "demos": str(demos),
+        "frames": len(frames),
+        "episodes": int(len(np.unique(data.episodes))),
+        "layers": layers,
+        "positions": kinds,
+        "labels": results,
+        "provenance": provenance(
+            config={k: (list(v) if isinstance(v, (list, tuple)) else v) for k, v in vars(config).items()},
+            stride=stride,
+            max_demos=max_demos,
+        ),
+    }
     write_json_atomic(out / PROBES_JSON, report)
     plot_probes(report, out / PROBES_PNG)
     return report
@@ -380,8 +442,6 @@ def plot_probes(report: Mapping[str, Any], path: Path | str) -> Path:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from vla_steer.files import save_figure
 
     names = [n for n, e in report["labels"].items() if e["cells"]]
     fig, axes = plt.subplots(1, max(1, len(names)), figsize=(3.2 * max(1, len(names)), 3.0), squeeze=False)
@@ -400,8 +460,9 @@ def plot_probes(report: Mapping[str, Any], path: Path | str) -> Path:
         ax.set_xlabel("layer", fontsize=8)
         ax.set_xticks(report["layers"])
     axes[0][0].legend(fontsize=7, title="solid: probe, dashed: control", title_fontsize=6)
-    fig.suptitle(f"linear probes, held out by episode ({report['frames']} frames, {report['episodes']} episodes)",
-                 fontsize=9)
+    fig.suptitle(
+        f"linear probes, held out by episode ({report['frames']} frames, {report['episodes']} episodes)", fontsize=9
+    )
     fig.tight_layout()
     return save_figure(fig, path)
 
@@ -416,7 +477,9 @@ def format_probes(report: Mapping[str, Any]) -> str:
         b = entry["best"]
         ci = b["selectivity_ci95"]
         span = "" if ci is None else f" [{ci[0]:+.2f}, {ci[1]:+.2f}]"
-        lines.append(f"  {name:<11} best L{b['layer']} {b['positions']:<11} score {b['score']:.2f} (chance "
-                     f"{entry['chance']:.2f}), control {b['control']:.2f}, selectivity {b['selectivity']:+.2f}{span}"
-                     f"{'' if b['selective'] else '  NOT SELECTIVE'}")
+        lines.append(
+            f"  {name:<11} best L{b['layer']} {b['positions']:<11} score {b['score']:.2f} (chance "
+            f"{entry['chance']:.2f}), control {b['control']:.2f}, selectivity {b['selectivity']:+.2f}{span}"
+            f"{'' if b['selective'] else '  NOT SELECTIVE'}"
+        )
     return "\n".join(lines)

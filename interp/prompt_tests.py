@@ -40,6 +40,7 @@ is small the index cannot tell the tasks apart.
 DTW: symmetric step pattern (diagonal steps weigh 2), total cost over ``len(a) + len(b)``: the mean
 distance between matched points, in metres (two equal paths offset by d score d).
 """
+
 from __future__ import annotations
 
 import json
@@ -54,7 +55,13 @@ import numpy as np
 import torch
 
 from interp.hooks import Site, hook_sites
+from rollouts.batched import EnvPool, EpisodeRequest, LockstepRunner
+from rollouts.env import TabletopEnv, task_success
+from rollouts.experts import run_expert
+from rollouts.metrics import bootstrap_mean_ci, mcnemar_exact, wilson_interval
+from rollouts.tasks import get_task, instruction_for
 from vla_steer.errors import VlaSteerError
+from vla_steer.files import provenance, save_figure, write_json_atomic
 
 FORMAT = "vla-steer-prompt-tests/1"
 RESULT_JSON, RESULT_PNG, EPISODES_FILE = "prompt_tests.json", "prompt_tests.png", "episodes.jsonl"
@@ -85,8 +92,6 @@ class Condition:
 
     @property
     def instruction(self) -> str:
-        from rollouts.tasks import instruction_for
-
         if self.prompt == "null":
             return ""
         return instruction_for(self.source if self.prompt == "wrong" else self.scene)
@@ -98,16 +103,14 @@ class PromptTestConfig:
     episodes: int = 20
     seed: int = 0
     max_steps: int = 200
-    prompts: Sequence[str] = ("null", "wrong", "inject")   # "own" always runs: the reference
-    layer: int = 0                                         # inject: after this block
-    positions: str = "instruction"                         # inject: this position kind
+    prompts: Sequence[str] = ("null", "wrong", "inject")  # "own" always runs: the reference
+    layer: int = 0  # inject: after this block
+    positions: str = "instruction"  # inject: this position kind
     batch: int = 16
     resamples: int = 2000
 
     def check(self, n_layers: int) -> None:
         """PromptTestError naming the first bad task, prompt, layer, position kind or size."""
-        from rollouts.tasks import get_task
-
         for task in self.tasks:
             get_task(task)
         if len(set(self.tasks)) != len(self.tasks) or not self.tasks:
@@ -116,14 +119,18 @@ class PromptTestConfig:
         if bad:
             raise PromptTestError(f"prompts {list(self.prompts)}: expected some of {', '.join(PROMPTS)}")
         if {"wrong", "inject"} & set(self.prompts) and len(self.tasks) < 2:
-            raise PromptTestError(f"wrong / inject prompts need a second task to take from; got tasks {list(self.tasks)}")
+            raise PromptTestError(
+                f"wrong / inject prompts need a second task to take from; got tasks {list(self.tasks)}"
+            )
         if not 0 <= self.layer < n_layers:
             raise PromptTestError(f"inject layer {self.layer}: the model has layers 0..{n_layers - 1}")
         if self.positions not in INJECT_POSITIONS:
             raise PromptTestError(f"inject positions {self.positions!r}: expected one of {', '.join(INJECT_POSITIONS)}")
         if min(self.episodes, self.batch, self.max_steps, self.resamples) < 1:
-            raise PromptTestError(f"episodes {self.episodes}, batch {self.batch}, max_steps {self.max_steps} and "
-                                  f"resamples {self.resamples} must all be at least 1")
+            raise PromptTestError(
+                f"episodes {self.episodes}, batch {self.batch}, max_steps {self.max_steps} and "
+                f"resamples {self.resamples} must all be at least 1"
+            )
 
     def conditions(self) -> list[Condition]:
         """Every cell: own and null per scene, wrong / inject from every other task."""
@@ -174,8 +181,6 @@ class PromptedEnv:
         return self._tag(obs), reward, success, truncated, info
 
     def _source_goal(self) -> bool:
-        from rollouts.env import task_success
-
         return task_success(self.env, self.condition.source)
 
     def _tag(self, obs: dict) -> dict:
@@ -197,7 +202,7 @@ class InjectionPolicy:
         self.adapter, self.site, self.positions, self.record = adapter, site, positions, record
         self.image_size = adapter.image_size
         self.recorded: dict[tuple[str, int], dict[int, torch.Tensor]] = {}
-        self.replaced: dict[Condition, tuple[int, int]] = {}    # inject cell -> (positions replaced, selected)
+        self.replaced: dict[Condition, tuple[int, int]] = {}  # inject cell -> (positions replaced, selected)
         self._tags: list[RowTag] = []
 
     def act(self, observation: Mapping[str, Any], instruction: str) -> np.ndarray:
@@ -227,8 +232,8 @@ class InjectionPolicy:
             elif tag.condition.prompt == "inject":
                 new = activation.clone() if new is None else new
                 value = self.source_activation(tag)
-                k = min(len(value), len(local))     # instruction lengths differ: align the last k words
-                new[i, local[len(local) - k:]] = value[len(value) - k:].to(new.dtype)
+                k = min(len(value), len(local))  # instruction lengths differ: align the last k words
+                new[i, local[len(local) - k :]] = value[len(value) - k :].to(new.dtype)
                 self.replaced[tag.condition] = (k, len(local))
         return new
 
@@ -236,8 +241,10 @@ class InjectionPolicy:
         """The source episode's activation at ``tag``'s step (its last step once it has ended)."""
         steps = self.recorded.get((tag.condition.source, tag.seed))
         if not steps:
-            raise PromptTestError(f"no recorded activations of {tag.condition.source!r} at seed {tag.seed}: "
-                                  "run its own-prompt episode first")
+            raise PromptTestError(
+                f"no recorded activations of {tag.condition.source!r} at seed {tag.seed}: "
+                "run its own-prompt episode first"
+            )
         return steps[min(tag.step, max(steps))]
 
 
@@ -247,9 +254,6 @@ class ScenePool:
     condition's :class:`PromptedEnv`; the bare env goes back on release."""
 
     def __init__(self, image_size: int, max_steps: int, goals: dict):
-        from rollouts.batched import EnvPool
-        from rollouts.env import TabletopEnv
-
         self.envs = EnvPool(lambda scene: TabletopEnv(scene, image_size=image_size, max_steps=max_steps))
         self.goals = goals
 
@@ -263,13 +267,17 @@ class ScenePool:
         self.envs.close()
 
 
-def run_conditions(policy: InjectionPolicy, conditions: Sequence[Condition], seeds: Sequence[int],
-                   max_steps: int, batch: int = 16, exact: bool = False,
-                   progress: Callable[[int], object] | None = None) -> list[dict]:
-    """One record per (condition, seed) (``rollouts.runner.episode_record``'s fields, plus the
+def run_conditions(
+    policy: InjectionPolicy,
+    conditions: Sequence[Condition],
+    seeds: Sequence[int],
+    max_steps: int,
+    batch: int = 16,
+    exact: bool = False,
+    progress: Callable[[int], object] | None = None,
+) -> list[dict]:
+    """One record per (condition, seed) (``rollouts.episode.episode_record``'s fields, plus the
     condition, instruction and source-goal watch). ``own`` episodes run first: injections replay them."""
-    from rollouts.batched import EpisodeRequest, LockstepRunner
-
     goals: dict = {}
     records = []
     stages = [[c for c in conditions if c.prompt == "own"], [c for c in conditions if c.prompt != "own"]]
@@ -280,12 +288,18 @@ def run_conditions(policy: InjectionPolicy, conditions: Sequence[Condition], see
                 requests = [EpisodeRequest(seed, c, tag=(c, seed)) for c in stage for seed in seeds]
                 for finished in runner.run(requests):
                     condition, seed = finished.request.tag
-                    records.append({"condition": condition, "instruction": finished.instruction,
-                                    "source_goal": goals.get((condition, seed)), **finished.record})
+                    records.append(
+                        {
+                            "condition": condition,
+                            "instruction": finished.instruction,
+                            "source_goal": goals.get((condition, seed)),
+                            **finished.record,
+                        }
+                    )
                     if progress is not None:
                         progress(1)
     finally:
-        pool.close()                      # a pool the runner is given is the caller's to close
+        pool.close()  # a pool the runner is given is the caller's to close
     return records
 
 
@@ -302,7 +316,7 @@ def dtw_distance(a: np.ndarray, b: np.ndarray) -> float:
     cost = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1)
     total = np.full((n + 1, m + 1), np.inf)
     total[0, 0] = 0.0
-    for k in range(2, n + m + 1):                       # cell (i, j), 1-based, on diagonal i + j = k
+    for k in range(2, n + m + 1):  # cell (i, j), 1-based, on diagonal i + j = k
         i = np.arange(max(1, k - m), min(n, k - 1) + 1)
         j = k - i
         c = cost[i - 1, j - 1]
@@ -319,9 +333,6 @@ def alignment_index(path: np.ndarray, source_ref: np.ndarray, scene_ref: np.ndar
 
 def expert_paths(tasks: Iterable[str], seeds: Sequence[int], max_steps: int) -> dict[tuple[str, int], np.ndarray]:
     """The scripted expert's end-effector path per (task, seed) (no rendering: physics only)."""
-    from rollouts.env import TabletopEnv
-    from rollouts.experts import run_expert
-
     paths = {}
     for task in tasks:
         env = TabletopEnv(task, render_images=False, max_steps=max_steps)
@@ -336,8 +347,11 @@ def expert_paths(tasks: Iterable[str], seeds: Sequence[int], max_steps: int) -> 
 def add_alignment(records: Sequence[dict], experts: Mapping[tuple[str, int], np.ndarray]) -> None:
     """Each record of a wrong / inject cell gets ``alignment`` (expert references) and
     ``alignment_policy`` (the own-prompt episodes' paths); every record gets ``dtw_scene``."""
-    own = {(r["condition"].scene, r["seed"]): np.array(r["eef_positions"]) for r in records
-           if r["condition"].prompt == "own" and r["error"] is None}
+    own = {
+        (r["condition"].scene, r["seed"]): np.array(r["eef_positions"])
+        for r in records
+        if r["condition"].prompt == "own" and r["error"] is None
+    }
     for r in records:
         c, path = r["condition"], np.array(r["eef_positions"])
         if r["error"] is not None or len(path) == 0:
@@ -356,15 +370,11 @@ def add_alignment(records: Sequence[dict], experts: Mapping[tuple[str, int], np.
 # Statistics
 # --------------------------------------------------------------------------------------------
 def _rate(flags: Sequence[bool]) -> dict[str, Any]:
-    from rollouts.metrics import wilson_interval
-
     k, n = int(sum(flags)), len(flags)
     return {"k": k, "n": n, "rate": k / n if n else None, "ci95": list(wilson_interval(k, n)) if n else None}
 
 
 def _mean(values: Sequence[float], seed: int, resamples: int) -> dict[str, Any]:
-    from rollouts.metrics import bootstrap_mean_ci
-
     if not values:
         return {"mean": None, "ci95": None, "n": 0}
     low, high = bootstrap_mean_ci(values, seed, resamples)
@@ -373,15 +383,19 @@ def _mean(values: Sequence[float], seed: int, resamples: int) -> dict[str, Any]:
 
 def summarize_cell(records: Sequence[dict], own: Mapping[int, dict], seed: int = 0, resamples: int = 2000) -> dict:
     """The measures of one cell (module docstring); ``own``: the scene's own-prompt records by seed."""
-    from rollouts.metrics import mcnemar_exact
-
     done = [r for r in records if r["error"] is None]
-    out: dict[str, Any] = {"episodes": len(records), "errors": len(records) - len(done),
-                           "success": _rate([bool(r["success"]) for r in done]),
-                           "dtw_scene": _mean([r["dtw_scene"] for r in done if "dtw_scene" in r], seed, resamples),
-                           "length": _mean([r["length"] for r in done], seed, resamples)}
-    paired = [(bool(r["success"]), bool(own[r["seed"]]["success"])) for r in done
-              if r["seed"] in own and own[r["seed"]]["error"] is None]
+    out: dict[str, Any] = {
+        "episodes": len(records),
+        "errors": len(records) - len(done),
+        "success": _rate([bool(r["success"]) for r in done]),
+        "dtw_scene": _mean([r["dtw_scene"] for r in done if "dtw_scene" in r], seed, resamples),
+        "length": _mean([r["length"] for r in done], seed, resamples),
+    }
+    paired = [
+        (bool(r["success"]), bool(own[r["seed"]]["success"]))
+        for r in done
+        if r["seed"] in own and own[r["seed"]]["error"] is None
+    ]
     if paired and records[0]["condition"].prompt != "own":
         out["vs_own"] = mcnemar_exact([t for t, _ in paired], [c for _, c in paired])
     if records[0]["condition"].source is None:
@@ -403,30 +417,44 @@ def summarize(records: Sequence[dict], config: PromptTestConfig) -> dict[str, di
     for condition in config.conditions():
         rows = [r for r in records if r["condition"] == condition]
         own = {r["seed"]: r for r in records if r["condition"] == Condition(condition.scene, "own")}
-        cells.setdefault(condition.scene, {})[condition.label] = summarize_cell(rows, own, config.seed,
-                                                                                config.resamples)
+        cells.setdefault(condition.scene, {})[condition.label] = summarize_cell(
+            rows, own, config.seed, config.resamples
+        )
     return cells
 
 
 # --------------------------------------------------------------------------------------------
 # The run, its files and its figure
 # --------------------------------------------------------------------------------------------
-def run_prompt_tests(adapter: Any, config: PromptTestConfig, out: Path | str, model: str = "",
-                     progress: Callable[[int], object] | None = None) -> dict:
+def run_prompt_tests(
+    adapter: Any,
+    config: PromptTestConfig,
+    out: Path | str,
+    model: str = "",
+    progress: Callable[[int], object] | None = None,
+) -> dict:
     """Every cell of ``config`` in closed loop; writes ``out/prompt_tests.json``, ``out/prompt_tests.png``
     and ``out/episodes.jsonl`` (one line per episode, with its path and measures)."""
     config.check(adapter.n_layers)
     started = time.perf_counter()
     seeds = list(range(config.seed, config.seed + config.episodes))
-    policy = InjectionPolicy(adapter, Site("resid", config.layer), config.positions,
-                             record="inject" in config.prompts)
+    policy = InjectionPolicy(adapter, Site("resid", config.layer), config.positions, record="inject" in config.prompts)
     records = run_conditions(policy, config.conditions(), seeds, config.max_steps, config.batch, progress=progress)
     add_alignment(records, expert_paths(config.tasks, seeds, config.max_steps))
-    report = {"format": FORMAT, "model": model, "tasks": list(config.tasks), "seeds": [seeds[0], seeds[-1]],
-              "instructions": {c.label if c.prompt != "own" else f"own:{c.scene}": c.instruction
-                               for c in config.conditions() if c.prompt in ("own", "wrong", "null")},
-              "inject": {"site": "resid", "layer": config.layer, "positions": config.positions, "phase": "prefill"},
-              "cells": summarize(records, config), "seconds": round(time.perf_counter() - started, 1)}
+    report = {
+        "format": FORMAT,
+        "model": model,
+        "tasks": list(config.tasks),
+        "seeds": [seeds[0], seeds[-1]],
+        "instructions": {
+            c.label if c.prompt != "own" else f"own:{c.scene}": c.instruction
+            for c in config.conditions()
+            if c.prompt in ("own", "wrong", "null")
+        },
+        "inject": {"site": "resid", "layer": config.layer, "positions": config.positions, "phase": "prefill"},
+        "cells": summarize(records, config),
+        "seconds": round(time.perf_counter() - started, 1),
+    }
     for condition, (k, selected) in policy.replaced.items():
         report["cells"][condition.scene][condition.label]["positions_replaced"] = {"k": k, "of": selected}
     write_prompt_tests(report, records, config, out)
@@ -436,12 +464,11 @@ def run_prompt_tests(adapter: Any, config: PromptTestConfig, out: Path | str, mo
 def write_prompt_tests(report: dict, records: Sequence[dict], config: PromptTestConfig, out: Path | str) -> None:
     from dataclasses import asdict
 
-    from vla_steer.files import provenance, write_json_atomic
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    report["provenance"] = provenance(config={k: list(v) if isinstance(v, (list, tuple)) else v
-                                              for k, v in vars(config).items()})
+    report["provenance"] = provenance(
+        config={k: list(v) if isinstance(v, (list, tuple)) else v for k, v in vars(config).items()}
+    )
     write_json_atomic(out / RESULT_JSON, report)
     lines = []
     for r in records:
@@ -472,27 +499,35 @@ def plot_prompt_tests(report: Mapping[str, Any], path: Path | str) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from vla_steer.files import save_figure
-
-    panels = [("success", "success (scene task)", "viridis"), ("source_goal", "source task's goal reached", "viridis"),
-              ("alignment", "alignment to source (1) vs scene (0)", "RdBu_r")]
+    panels = [
+        ("success", "success (scene task)", "viridis"),
+        ("source_goal", "source task's goal reached", "viridis"),
+        ("alignment", "alignment to source (1) vs scene (0)", "RdBu_r"),
+    ]
     scenes, columns, _ = matrix(report, "success")
-    fig, axes = plt.subplots(len(panels), 1, figsize=(max(6.0, 0.9 * len(columns) + 2.5), 1.6 + 1.2 * len(scenes)
-                                                      * len(panels)), squeeze=False)
+    fig, axes = plt.subplots(
+        len(panels),
+        1,
+        figsize=(max(6.0, 0.9 * len(columns) + 2.5), 1.6 + 1.2 * len(scenes) * len(panels)),
+        squeeze=False,
+    )
     for ax, (measure, title, cmap) in zip(axes[:, 0], panels):
         _, _, values = matrix(report, measure)
         image = ax.imshow(values, cmap=cmap, vmin=0, vmax=1, aspect="auto", interpolation="nearest")
         for (i, j), value in np.ndenumerate(values):
             if not np.isnan(value):
-                dark = abs(value - 0.5) > 0.3 if cmap == "RdBu_r" else value < 0.5     # the colour maps' dark ends
+                dark = abs(value - 0.5) > 0.3 if cmap == "RdBu_r" else value < 0.5  # the colour maps' dark ends
                 ax.text(j, i, f"{value:.2f}", ha="center", va="center", fontsize=7, color="white" if dark else "black")
         ax.set_yticks(range(len(scenes)), scenes, fontsize=7)
         ax.set_xticks(range(len(columns)), columns, rotation=45, ha="right", fontsize=7)
         ax.set_title(title, fontsize=8)
         fig.colorbar(image, ax=ax, fraction=0.02, pad=0.01)
     inject = report["inject"]
-    fig.suptitle(f"prompt tests: rows = scene, columns = prompt; inject = resid L{inject['layer']} "
-                 f"{inject['positions']} (prefill)", fontsize=8)
+    fig.suptitle(
+        f"prompt tests: rows = scene, columns = prompt; inject = resid L{inject['layer']} "
+        f"{inject['positions']} (prefill)",
+        fontsize=8,
+    )
     fig.tight_layout()
     return save_figure(fig, path, dpi=130)
 
@@ -514,14 +549,19 @@ def _fmt_alignment(cell: Mapping[str, Any]) -> str:
 
 def format_prompt_tests(report: Mapping[str, Any]) -> str:
     """A markdown table, one row per cell; "(k of n)": an injection that replaced k of n positions."""
-    lines = ["| scene | prompt | success [95 %] | vs own (paired, McNemar) | source's goal [95 %] | alignment to "
-             "source [95 %] (policy ref.) | closer to source's path |", "|---|---|---|---|---|---|---|"]
+    lines = [
+        "| scene | prompt | success [95 %] | vs own (paired, McNemar) | source's goal [95 %] | alignment to "
+        "source [95 %] (policy ref.) | closer to source's path |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for scene, cells in report["cells"].items():
         for label, cell in cells.items():
             vs, part = cell.get("vs_own"), cell.get("positions_replaced")
             vs_text = "-" if vs is None else f"-{vs['lost']} / +{vs['gained']}, p = {vs['p_mcnemar']:.2g}"
             label += f" ({part['k']} of {part['of']})" if part and part["k"] != part["of"] else ""
             closer = cell["alignment"]["aligned_to_source"] if "alignment" in cell else None
-            lines.append(f"| {scene} | {label} | {_fmt_rate(cell['success'])} | {vs_text} | "
-                         f"{_fmt_rate(cell.get('source_goal'))} | {_fmt_alignment(cell)} | {_fmt_rate(closer)} |")
+            lines.append(
+                f"| {scene} | {label} | {_fmt_rate(cell['success'])} | {vs_text} | "
+                f"{_fmt_rate(cell.get('source_goal'))} | {_fmt_alignment(cell)} | {_fmt_rate(closer)} |"
+            )
     return "\n".join(lines)

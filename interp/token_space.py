@@ -19,6 +19,7 @@ Clusters are saved as YAML (concept, method, parameters, seed, model, and per ne
 ``flat_index``, ``layer``, ``neuron``, ``cosine``, ``tokens``); :func:`load_cluster` also reads
 Häon et al.'s ``dictionaries.yaml`` style (named maps from flat index to a comment).
 """
+
 from __future__ import annotations
 
 import difflib
@@ -32,10 +33,15 @@ from typing import Any
 import numpy as np
 import torch
 
-from interp.adapters.base import VLAAdapter
-from interp.value_vectors import TopTokens, model_summary, project_value_vectors, token_strings
+from interp.protocol import VLAAdapter
+from interp.value_vectors import (
+    TopTokens,
+    model_summary,
+    project_value_vectors,
+    token_strings,
+)
 from vla_steer.errors import ModelError, VlaSteerError
-from vla_steer.files import atomic_path, provenance, save_figure
+from vla_steer.files import provenance, read_text_file, save_figure, write_text_atomic
 
 METHODS: tuple[str, ...] = ("kmeans", "knn", "random")
 DEFAULT_EMBED_TOP_K = 5
@@ -69,8 +75,10 @@ def layer_range(spec: str | Sequence[int], n_layers: int) -> list[int]:
         layers = _parse_layer_list(spec)
     bad = [layer for layer in layers if not 0 <= layer < n_layers]
     if bad or not layers:
-        raise ModelError(f"layers {spec!r}: layer {bad[0] if bad else '(none)'} out of range; "
-                         f"the model has layers 0..{n_layers - 1} (or use full, early, late)")
+        raise ModelError(
+            f"layers {spec!r}: layer {bad[0] if bad else '(none)'} out of range; "
+            f"the model has layers 0..{n_layers - 1} (or use full, early, late)"
+        )
     return layers
 
 
@@ -87,16 +95,17 @@ def _parse_layer_list(spec: str) -> list[int]:
 
 # ---- embeddings ---------------------------------------------------------------------------
 @torch.no_grad()
-def semantic_embeddings(top: TopTokens, input_embedding: torch.Tensor, k: int | None = None,
-                        batch_rows: int = 8192) -> torch.Tensor:
+def semantic_embeddings(
+    top: TopTokens, input_embedding: torch.Tensor, k: int | None = None, batch_rows: int = 8192
+) -> torch.Tensor:
     """``[N, d_model]`` float32: per neuron, softmax(top-k logits) weights over its top-k tokens' embeddings."""
     k = min(k or top.top_k, top.top_k)
     embedding = input_embedding.detach().float().cpu()
     out = torch.empty((len(top), embedding.shape[1]), dtype=torch.float32)
     for start in range(0, len(top), batch_rows):
-        ids = torch.from_numpy(top.token_ids[start:start + batch_rows, :k])
-        weights = torch.softmax(torch.from_numpy(top.logits[start:start + batch_rows, :k]).float(), dim=1)
-        out[start:start + batch_rows] = torch.einsum("nk,nkd->nd", weights, embedding[ids])
+        ids = torch.from_numpy(top.token_ids[start : start + batch_rows, :k])
+        weights = torch.softmax(torch.from_numpy(top.logits[start : start + batch_rows, :k]).float(), dim=1)
+        out[start : start + batch_rows] = torch.einsum("nk,nkd->nd", weights, embedding[ids])
     return out
 
 
@@ -159,12 +168,20 @@ def kmeans_labels(embeddings: torch.Tensor, n_clusters: int, seed: int) -> tuple
     else:
         model = KMeans(n_clusters, random_state=seed, n_init=4)
     labels = model.fit_predict(unit)
-    centroids = model.cluster_centers_ / np.maximum(np.linalg.norm(model.cluster_centers_, axis=1, keepdims=True), 1e-12)
+    centroids = model.cluster_centers_ / np.maximum(
+        np.linalg.norm(model.cluster_centers_, axis=1, keepdims=True), 1e-12
+    )
     return labels.astype(np.int64), centroids
 
 
-def random_neurons(layers: Sequence[int], d_ffn: int, size: int, seed: int,
-                   like: Mapping[int, int] | None = None, exclude: set[int] = frozenset()) -> list[int]:
+def random_neurons(
+    layers: Sequence[int],
+    d_ffn: int,
+    size: int,
+    seed: int,
+    like: Mapping[int, int] | None = None,
+    exclude: set[int] = frozenset(),
+) -> list[int]:
     """Flat indices of random neurons: ``like`` (layer -> count) per layer, else ``size`` over ``layers``."""
     rng = np.random.default_rng(seed)
     if like is not None:
@@ -219,9 +236,17 @@ class NeuronCluster:
         return out
 
     def to_dict(self) -> dict[str, Any]:
-        return {"format": CLUSTER_FORMAT, "concept": self.concept, "method": self.method,
-                "parameters": self.parameters, "seed": self.seed, "model": self.model,
-                "size": self.size, "neurons": [asdict(n) for n in self.neurons], "provenance": self.provenance}
+        return {
+            "format": CLUSTER_FORMAT,
+            "concept": self.concept,
+            "method": self.method,
+            "parameters": self.parameters,
+            "seed": self.seed,
+            "model": self.model,
+            "size": self.size,
+            "neurons": [asdict(n) for n in self.neurons],
+            "provenance": self.provenance,
+        }
 
 
 @dataclass
@@ -238,9 +263,16 @@ class ConceptSearch:
 
 
 def _neurons(rows: np.ndarray, top: TopTokens, cosines: np.ndarray, strings: Mapping[int, str]) -> list[ClusterNeuron]:
-    return [ClusterNeuron(int(top.flat_index[r]), int(top.layer[r]), int(top.neuron[r]),
-                          round(float(cosines[r]), 6), [strings[int(i)] for i in top.token_ids[r]])
-            for r in rows]
+    return [
+        ClusterNeuron(
+            int(top.flat_index[r]),
+            int(top.layer[r]),
+            int(top.neuron[r]),
+            round(float(cosines[r]), 6),
+            [strings[int(i)] for i in top.token_ids[r]],
+        )
+        for r in rows
+    ]
 
 
 def _unit(vector: np.ndarray) -> np.ndarray:
@@ -251,12 +283,22 @@ def _layer_counts(cluster: NeuronCluster) -> dict[int, int]:
     return {layer: len(ids) for layer, ids in cluster.by_layer().items()}
 
 
-def find_cluster(adapter: VLAAdapter, concept: str | Sequence[str] | None, method: str = "knn",
-                 size: int | None = 10, layers: str | Sequence[int] = "full", seed: int = 0,
-                 top_k: int = DEFAULT_EMBED_TOP_K, n_clusters: int = DEFAULT_N_CLUSTERS,
-                 final_norm: bool = False, like: NeuronCluster | None = None, top: TopTokens | None = None,
-                 source: str | Path | None = None, group: str | None = None,
-                 progress: Callable[[str], object] | None = None) -> ConceptSearch:
+def find_cluster(
+    adapter: VLAAdapter,
+    concept: str | Sequence[str] | None,
+    method: str = "knn",
+    size: int | None = 10,
+    layers: str | Sequence[int] = "full",
+    seed: int = 0,
+    top_k: int = DEFAULT_EMBED_TOP_K,
+    n_clusters: int = DEFAULT_N_CLUSTERS,
+    final_norm: bool = False,
+    like: NeuronCluster | None = None,
+    top: TopTokens | None = None,
+    source: str | Path | None = None,
+    group: str | None = None,
+    progress: Callable[[str], object] | None = None,
+) -> ConceptSearch:
     """Choose a concept's neurons by ``method`` (see the module docstring). ``top``: a projection
     to reuse (e.g. :func:`interp.value_vectors.read_top_tokens`); otherwise one is computed.
     ``progress(stage)`` is called as each stage starts (the CLI shows it)."""
@@ -282,22 +324,39 @@ def find_cluster(adapter: VLAAdapter, concept: str | Sequence[str] | None, metho
     cosines = cosine_to(embeddings, concept_vec) if concept_vec is not None else np.full(len(top), np.nan)
     stage(f"{method} selection" + (f" ({n_clusters} clusters)" if method == "kmeans" else ""))
     rows, labels, label = _select_rows(method, embeddings, cosines, concept_vec, top, size, seed, n_clusters, like)
-    parameters = {"size": size, "layers": layers if isinstance(layers, str) else list(layers),
-                  "layer_list": chosen_layers, "top_k": top_k, "final_norm": final_norm,
-                  "concept_words": concept_words(concept) if concept is not None else [],
-                  **({"n_clusters": n_clusters, "concept_cluster": label} if method == "kmeans" else {}),
-                  **({"like": like.concept or like.method} if like is not None else {})}
+    parameters = {
+        "size": size,
+        "layers": layers if isinstance(layers, str) else list(layers),
+        "layer_list": chosen_layers,
+        "top_k": top_k,
+        "final_norm": final_norm,
+        "concept_words": concept_words(concept) if concept is not None else [],
+        **({"n_clusters": n_clusters, "concept_cluster": label} if method == "kmeans" else {}),
+        **({"like": like.concept or like.method} if like is not None else {}),
+    }
     cluster = NeuronCluster(
-        concept=",".join(concept_words(concept)) if concept is not None else None, method=method,
+        concept=",".join(concept_words(concept)) if concept is not None else None,
+        method=method,
         neurons=_neurons(rows, top, cosines, token_strings(adapter, top.token_ids[rows])),
-        model=model_summary(adapter, source, group), parameters=parameters, seed=seed,
-        provenance=provenance(config={"method": method, **parameters}, seed=seed))
+        model=model_summary(adapter, source, group),
+        parameters=parameters,
+        seed=seed,
+        provenance=provenance(config={"method": method, **parameters}, seed=seed),
+    )
     return ConceptSearch(cluster, top, embeddings, cosines, rows, labels, label)
 
 
-def _select_rows(method: str, embeddings: torch.Tensor, cosines: np.ndarray, concept_vec: torch.Tensor | None,
-                 top: TopTokens, size: int | None, seed: int, n_clusters: int,
-                 like: NeuronCluster | None) -> tuple[np.ndarray, np.ndarray | None, int | None]:
+def _select_rows(
+    method: str,
+    embeddings: torch.Tensor,
+    cosines: np.ndarray,
+    concept_vec: torch.Tensor | None,
+    top: TopTokens,
+    size: int | None,
+    seed: int,
+    n_clusters: int,
+    like: NeuronCluster | None,
+) -> tuple[np.ndarray, np.ndarray | None, int | None]:
     """Rows chosen by ``method``, plus k-means labels and the concept's cluster where it ran."""
     if method == "knn":
         if size is None or not 1 <= size <= len(top):
@@ -320,9 +379,15 @@ def random_like(cluster: NeuronCluster, seed: int, d_ffn: int | None = None) -> 
     d_ffn = int(d_ffn or cluster.model["d_ffn"])
     flats = random_neurons([], d_ffn, cluster.size, seed, _layer_counts(cluster), set(cluster.flat_indices))
     neurons = [ClusterNeuron(f, *divmod(f, d_ffn)) for f in flats]
-    return NeuronCluster(None, "random", neurons, dict(cluster.model),
-                         {"size": cluster.size, "like": cluster.concept or cluster.method}, seed,
-                         provenance(config={"method": "random", "like": cluster.concept}, seed=seed))
+    return NeuronCluster(
+        None,
+        "random",
+        neurons,
+        dict(cluster.model),
+        {"size": cluster.size, "like": cluster.concept or cluster.method},
+        seed,
+        provenance(config={"method": "random", "like": cluster.concept}, seed=seed),
+    )
 
 
 # ---- files --------------------------------------------------------------------------------
@@ -331,9 +396,9 @@ def save_cluster(cluster: NeuronCluster, path: Path | str) -> Path:
     import yaml
 
     path = Path(path)
-    with atomic_path(path) as tmp:
-        tmp.write_text(yaml.safe_dump(_plain(cluster.to_dict()), sort_keys=False, allow_unicode=True, width=120))
-    return path
+    return write_text_atomic(
+        path, yaml.safe_dump(_plain(cluster.to_dict()), sort_keys=False, allow_unicode=True, width=120)
+    )
 
 
 def _plain(value: Any) -> Any:
@@ -352,16 +417,18 @@ def _plain(value: Any) -> Any:
 def _read_yaml(path: Path) -> Any:
     import yaml
 
-    if not path.is_file():
-        raise ClusterFileError(f"clusters file not found: {path}")
+    text = read_text_file(
+        path, ClusterFileError, "expected a clusters YAML file", missing=f"clusters file not found: {path}"
+    )
     try:
-        return yaml.safe_load(path.read_text())
-    except (OSError, UnicodeDecodeError, yaml.YAMLError) as err:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as err:
         raise ClusterFileError(f"{path} is not readable YAML: {err}") from err
 
 
-def load_cluster(path: Path | str, adapter: VLAAdapter | None = None, name: str | None = None,
-                 group: str | None = None) -> NeuronCluster:
+def load_cluster(
+    path: Path | str, adapter: VLAAdapter | None = None, name: str | None = None, group: str | None = None
+) -> NeuronCluster:
     """A cluster from our YAML or from a Häon-style ``dictionaries.yaml`` (``name`` picks one of its
     dictionaries; the model's ``d_ffn`` comes from ``adapter``). With ``adapter``, the file must
     match its n_layers and d_ffn."""
@@ -388,17 +455,30 @@ def _from_ours(data: Mapping[str, Any], path: Path) -> NeuronCluster:
     neurons = []
     for i, entry in enumerate(data["neurons"] or []):
         try:
-            neuron = ClusterNeuron(int(entry["flat_index"]), int(entry["layer"]), int(entry["neuron"]),
-                                   None if entry.get("cosine") is None else float(entry["cosine"]),
-                                   [str(t) for t in entry.get("tokens") or []])
+            neuron = ClusterNeuron(
+                int(entry["flat_index"]),
+                int(entry["layer"]),
+                int(entry["neuron"]),
+                None if entry.get("cosine") is None else float(entry["cosine"]),
+                [str(t) for t in entry.get("tokens") or []],
+            )
         except (KeyError, TypeError, ValueError) as err:
             raise ClusterFileError(f"{path}: neurons[{i}] needs integer flat_index, layer, neuron; {err!r}") from err
         if neuron.flat_index != neuron.layer * int(model["d_ffn"]) + neuron.neuron:
-            raise ClusterFileError(f"{path}: neurons[{i}] flat_index {neuron.flat_index} != layer {neuron.layer} "
-                                   f"* d_ffn {model['d_ffn']} + neuron {neuron.neuron}")
+            raise ClusterFileError(
+                f"{path}: neurons[{i}] flat_index {neuron.flat_index} != layer {neuron.layer} "
+                f"* d_ffn {model['d_ffn']} + neuron {neuron.neuron}"
+            )
         neurons.append(neuron)
-    return NeuronCluster(data.get("concept"), str(data["method"]), neurons, dict(model),
-                         dict(data.get("parameters") or {}), data.get("seed"), dict(data.get("provenance") or {}))
+    return NeuronCluster(
+        data.get("concept"),
+        str(data["method"]),
+        neurons,
+        dict(model),
+        dict(data.get("parameters") or {}),
+        data.get("seed"),
+        dict(data.get("provenance") or {}),
+    )
 
 
 def _haon_entries(data: Any, path: Path, name: str | None) -> tuple[str | None, Mapping[Any, Any]]:
@@ -435,19 +515,24 @@ def _from_haon(data: Any, path: Path, name: str | None, adapter: VLAAdapter, gro
     return NeuronCluster(name, "dictionary", neurons, model, {"dictionary": name, "file": str(path)})
 
 
-def check_cluster_model(cluster: NeuronCluster, adapter: VLAAdapter, path: Path | str | None = None,
-                        group: str | None = None) -> None:
+def check_cluster_model(
+    cluster: NeuronCluster, adapter: VLAAdapter, path: Path | str | None = None, group: str | None = None
+) -> None:
     """ClusterFileError when the cluster was made for a model of another shape."""
     spec, where = adapter.group(group), f"{path}" if path is not None else "cluster"
     made = (int(cluster.model["n_layers"]), int(cluster.model["d_ffn"]))
     if made != (spec.n_layers, spec.d_ffn):
-        raise ClusterFileError(f"{where} was made for a model with n_layers {made[0]}, d_ffn {made[1]}; this model "
-                               f"has n_layers {spec.n_layers}, d_ffn {spec.d_ffn}")
+        raise ClusterFileError(
+            f"{where} was made for a model with n_layers {made[0]}, d_ffn {made[1]}; this model "
+            f"has n_layers {spec.n_layers}, d_ffn {spec.d_ffn}"
+        )
     limit = spec.n_layers * spec.d_ffn
     bad = [n.flat_index for n in cluster.neurons if not 0 <= n.flat_index < limit]
     if bad:
-        raise ClusterFileError(f"{where}: flat index {bad[0]} is out of range for a model with {spec.n_layers} "
-                               f"layers x {spec.d_ffn} neurons (0..{limit - 1}): was it made for another model?")
+        raise ClusterFileError(
+            f"{where}: flat index {bad[0]} is out of range for a model with {spec.n_layers} "
+            f"layers x {spec.d_ffn} neurons (0..{limit - 1}): was it made for another model?"
+        )
 
 
 def cluster_summary(cluster: NeuronCluster, tokens: int = 5) -> str:
@@ -461,8 +546,15 @@ def cluster_summary(cluster: NeuronCluster, tokens: int = 5) -> str:
 
 
 # ---- figure -------------------------------------------------------------------------------
-def plot_tsne(search: ConceptSearch, path: Path | str, seed: int = 0, n_clusters: int = DEFAULT_N_CLUSTERS,
-              max_points: int = 2000, max_iter: int = 1000, progress: Callable[[str], object] | None = None) -> Path:
+def plot_tsne(
+    search: ConceptSearch,
+    path: Path | str,
+    seed: int = 0,
+    n_clusters: int = DEFAULT_N_CLUSTERS,
+    max_points: int = 2000,
+    max_iter: int = 1000,
+    progress: Callable[[str], object] | None = None,
+) -> Path:
     """t-SNE of the semantic embeddings coloured by k-means cluster, chosen neurons marked (the
     paper's Figure 2). At most ``max_points`` neurons are drawn (the chosen ones always).
     ``progress(stage)`` is called as each stage starts."""
@@ -484,14 +576,21 @@ def plot_tsne(search: ConceptSearch, path: Path | str, seed: int = 0, n_clusters
     unit = torch.nn.functional.normalize(search.embeddings[rows], dim=1, eps=1e-12).numpy()
     perplexity = float(min(30.0, max(2.0, (len(rows) - 1) / 3)))
     # One OpenMP thread: at <= a few thousand points Barnes-Hut's per-iteration work is smaller than
-    # OpenMP's synchronisation, and on a busy machine extra threads made it 50x slower, not faster.
+    # OpenMP's synchronisation, so on a busy machine extra threads make it slower, not faster.
     with threadpool_limits(limits=1, user_api="openmp"):
         xy = TSNE(2, perplexity=perplexity, init="pca", random_state=seed, max_iter=max_iter).fit_transform(unit)
     chosen = np.isin(rows, search.selected_rows)
     fig, ax = plt.subplots(figsize=(6, 5))
     ax.scatter(xy[:, 0], xy[:, 1], c=labels[rows], cmap="tab20", s=8, alpha=0.7, linewidths=0)
-    ax.scatter(xy[chosen, 0], xy[chosen, 1], facecolors="none", edgecolors="black", s=40, linewidths=1.0,
-               label=f"{search.cluster.concept or 'random'} ({search.cluster.method}, {int(chosen.sum())} neurons)")
+    ax.scatter(
+        xy[chosen, 0],
+        xy[chosen, 1],
+        facecolors="none",
+        edgecolors="black",
+        s=40,
+        linewidths=1.0,
+        label=f"{search.cluster.concept or 'random'} ({search.cluster.method}, {int(chosen.sum())} neurons)",
+    )
     # Two lines: as one line the title is wider than the figure and was cut off at both ends.
     ax.set_title(f"semantic embeddings of FFN value vectors\n({len(rows)} neurons, k-means colours)", fontsize=10)
     ax.set(xticks=[], yticks=[])

@@ -6,13 +6,13 @@ instructions)`` call, and steps each env with its row's action. An episode that 
 truncation, its step limit, or a crash) drops out and the next pending episode takes its place (for
 rows that plan together, at the next planning step), so the batch stays full until the queue runs
 dry; rows are independent, so no episode sees which
-others shared its batch. Each record is :func:`rollouts.runner.run_episode`'s, field for field.
+others shared its batch. Each record is :func:`rollouts.episode.run_episode`'s, field for field.
 
 Conditions. A request may name a ``condition`` (an experiment's grid point): the runner enters
-that condition's intervention once, under :func:`interp.hooks.restrict_rows`, when its first row
-starts, points the condition's :class:`~interp.hooks.RowScope` at its rows before every call, and
-exits it when its last row ends. So one batch may mix tasks, styles and conditions, and steering
-a batch is steering each of its episodes alone.
+that condition's intervention (``intervention(condition)``, a row-scoped context such as
+:func:`interp.hooks.row_scoped` makes) once, when its first row starts, points it at its rows
+before every call (``set_rows``), and exits it when its last row ends. So one batch may mix tasks,
+styles and conditions, and steering a batch is steering each of its episodes alone.
 
 Modes.
   default (``exact=False``) one batched call per step. A row's actions equal its episode run
@@ -28,7 +28,7 @@ Modes.
 
 Policies without ``act_batch`` (the random floor, the scripted expert) are called row by row;
 one with per-episode state (``reset`` or ``bind_env``) gets a shallow copy per row, so that state
-must be (re)assigned in those methods, as :class:`rollouts.runner.RandomPolicy` and
+must be (re)assigned in those methods, as :class:`rollouts.episode.RandomPolicy` and
 :class:`rollouts.experts.ExpertPolicy` do. An adapter that queues planned actions (the lerobot
 adapters' ``n_action_steps``) gives each row its own queue by ``episode_actor()`` instead: a copy
 would record its prefix (``last_inputs``) where the shared adapter's hooks do not read it. Where
@@ -40,6 +40,7 @@ the running rows plan: all rows stay in phase and plan in one call. Nothing in a
 on the step it starts at (its noise comes from its seed), so this only delays starts, by fewer
 than ``n_action_steps`` steps each.
 """
+
 from __future__ import annotations
 
 import copy
@@ -51,7 +52,7 @@ from typing import Any, ContextManager
 
 import numpy as np
 
-from rollouts.runner import begin_episode, episode_record
+from rollouts.episode import begin_episode, episode_record
 from vla_steer.errors import VlaSteerError
 
 
@@ -60,10 +61,10 @@ class EpisodeRequest:
     """One episode to run: its seed, the env kind it runs in, and what the caller needs back."""
 
     seed: int
-    env_key: Hashable                 # rows with one key draw their envs from one pool (task, style)
-    keep_frames: bool = False         # record the agentview frames (for a GIF)
+    env_key: Hashable  # rows with one key draw their envs from one pool (task, style)
+    keep_frames: bool = False  # record the agentview frames (for a GIF)
     condition: Hashable | None = None  # the intervention its rows share (None: unsteered)
-    tag: Any = None                   # handed back with the record (episode index, job)
+    tag: Any = None  # handed back with the record (episode index, job)
 
 
 @dataclass(frozen=True)
@@ -134,7 +135,7 @@ class _Row:
     done: bool = False
     error: str | None = None
     traceback_text: str | None = None
-    condition_failed: bool = False        # its condition's intervention could not be entered
+    condition_failed: bool = False  # its condition's intervention could not be entered
     released: bool = False
 
     def fail(self, exc: BaseException) -> None:
@@ -146,23 +147,30 @@ class _Row:
 class _Condition:
     """One condition's intervention, entered under a row scope while any of its rows runs."""
 
-    def __init__(self, manager: ContextManager[Any], scope: Any):
-        self.manager, self.scope, self.rows = manager, scope, 0
+    def __init__(self, manager: Any):
+        self.manager, self.rows = manager, 0
 
 
 class LockstepRunner:
     """Runs episode requests ``batch`` at a time in lockstep (see the module docstring).
 
     ``make_env(key)`` builds an env for a request's ``env_key`` (or pass a shared ``pool``);
-    ``intervention(condition)`` returns the context manager of a condition (e.g.
-    :func:`rollouts.experiment.condition_context`); entering it may raise VlaSteerError, which is
+    ``intervention(condition)`` returns the row-scoped context of a condition (one with
+    ``set_rows(rows)``: :func:`interp.hooks.row_scoped`); entering it may raise VlaSteerError, which is
     recorded as that episode's error, as the one-episode path does. ``stats`` accumulates the time
     split over every :meth:`run`.
     """
 
-    def __init__(self, policy: Any, make_env: Callable[[Hashable], Any] | None = None, batch: int = 16, *,
-                 exact: bool = False, intervention: Callable[[Hashable], ContextManager[Any]] | None = None,
-                 pool: EnvPool | None = None):
+    def __init__(
+        self,
+        policy: Any,
+        make_env: Callable[[Hashable], Any] | None = None,
+        batch: int = 16,
+        *,
+        exact: bool = False,
+        intervention: Callable[[Hashable], ContextManager[Any]] | None = None,
+        pool: EnvPool | None = None,
+    ):
         if batch < 1:
             raise VlaSteerError(f"batch must be at least 1; got {batch}")
         if pool is None and make_env is None:
@@ -205,7 +213,7 @@ class LockstepRunner:
                     active.remove(row)
                     yield self._finish(row)
         finally:
-            for row in active:                  # abandoned (the caller stopped early): free what they hold
+            for row in active:  # abandoned (the caller stopped early): free what they hold
                 self._release(row)
 
     def _start(self, request: EpisodeRequest) -> _Row:
@@ -214,7 +222,7 @@ class LockstepRunner:
         row = _Row(request, env, policy, getattr(env, "instruction", ""))
         try:
             self._enter_condition(request.condition)
-        except VlaSteerError as err:             # an intervention that cannot be applied
+        except VlaSteerError as err:  # an intervention that cannot be applied
             row.error, row.done, row.condition_failed = f"{type(err).__name__}: {err}", True, True
             return row
         start = time.perf_counter()
@@ -241,7 +249,7 @@ class LockstepRunner:
         actions = self._act(active)
         start = time.perf_counter()
         for row, action in zip(active, actions):
-            if row.done:                          # its policy call raised
+            if row.done:  # its policy call raised
                 continue
             try:
                 action = np.asarray(action, dtype=np.float64).reshape(7)
@@ -265,7 +273,7 @@ class LockstepRunner:
                 try:
                     return list(self.policy.act_batch([r.obs for r in active], [r.instruction for r in active]))
                 except Exception:
-                    pass                          # find the row(s) that raise: each alone, as run_episode would
+                    pass  # find the row(s) that raise: each alone, as run_episode would
             if self.plans_together:
                 self._plan_together(active)
             out: list[Any] = []
@@ -291,19 +299,34 @@ class LockstepRunner:
         self._point_scopes([row.request.condition for row in waiting])
         self.stats.policy_calls += 1
         try:
-            self.policy.plan_together([row.policy for row in waiting], [row.obs for row in waiting],
-                                      [row.instruction for row in waiting])
+            self.policy.plan_together(
+                [row.policy for row in waiting], [row.obs for row in waiting], [row.instruction for row in waiting]
+            )
         except Exception:
             pass
 
     def _finish(self, row: _Row) -> Finished:
         self._release(row)
         if row.condition_failed:
-            record = {"seed": row.request.seed, "success": None, "length": 0, "error": row.error,
-                      "actions": [], "eef_positions": [], "metrics": None}
+            record = {
+                "seed": row.request.seed,
+                "success": None,
+                "length": 0,
+                "error": row.error,
+                "actions": [],
+                "eef_positions": [],
+                "metrics": None,
+            }
         else:
-            record = episode_record(row.request.seed, row.success, row.actions, row.positions, row.error,
-                                    row.traceback_text, row.frames if row.request.keep_frames else None)
+            record = episode_record(
+                row.request.seed,
+                row.success,
+                row.actions,
+                row.positions,
+                row.error,
+                row.traceback_text,
+                row.frames if row.request.keep_frames else None,
+            )
         self.stats.episodes += 1
         return Finished(row.request, record, row.instruction)
 
@@ -321,13 +344,14 @@ class LockstepRunner:
             return
         entry = self._conditions.get(condition)
         if entry is None:
-            from interp.hooks import RowScope, restrict_rows
-
-            scope = RowScope([])
             manager = self.intervention(condition)
-            with restrict_rows(self.policy, scope):
-                manager.__enter__()
-            entry = self._conditions[condition] = _Condition(manager, scope)
+            if not callable(getattr(manager, "set_rows", None)):
+                raise TypeError(
+                    f"the intervention of condition {condition!r} has no set_rows(rows): lockstep rows "
+                    "need a row-scoped context (interp.hooks.row_scoped)"
+                )
+            manager.__enter__()
+            entry = self._conditions[condition] = _Condition(manager)
         entry.rows += 1
 
     def _leave_condition(self, condition: Hashable | None) -> None:
@@ -342,7 +366,7 @@ class LockstepRunner:
     def _point_scopes(self, conditions: list[Hashable | None]) -> None:
         """Each condition's scope names the rows of the coming call that belong to it."""
         for condition, entry in self._conditions.items():
-            entry.scope.set([i for i, c in enumerate(conditions) if c == condition])
+            entry.manager.set_rows([i for i, c in enumerate(conditions) if c == condition])
 
     def close(self) -> None:
         """Exit any condition still entered and close the envs this runner created."""
@@ -359,9 +383,15 @@ class LockstepRunner:
         self.close()
 
 
-def run_lockstep(policy: Any, requests: Iterable[EpisodeRequest], make_env: Callable[[Hashable], Any],
-                 batch: int = 16, *, exact: bool = False,
-                 intervention: Callable[[Hashable], ContextManager[Any]] | None = None) -> list[Finished]:
+def run_lockstep(
+    policy: Any,
+    requests: Iterable[EpisodeRequest],
+    make_env: Callable[[Hashable], Any],
+    batch: int = 16,
+    *,
+    exact: bool = False,
+    intervention: Callable[[Hashable], ContextManager[Any]] | None = None,
+) -> list[Finished]:
     """Every request's :class:`Finished`, in finishing order; the envs are closed at the end."""
     with LockstepRunner(policy, make_env, batch, exact=exact, intervention=intervention) as runner:
         return list(runner.run(requests))

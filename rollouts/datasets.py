@@ -14,6 +14,7 @@ tooling and real LIBERO files load here:
 Our own metadata lives only in attributes whose names start with ``vla_steer_``: LIBERO readers
 ignore unknown attributes, whereas an extra dataset or a renamed key would break them.
 """
+
 from __future__ import annotations
 
 import json
@@ -27,8 +28,9 @@ from typing import Any
 import h5py
 import numpy as np
 
+from rollouts.media import write_gif
 from vla_steer.errors import DatasetError
-from vla_steer.files import atomic_path, toolkit_version
+from vla_steer.files import atomic_path, json_default, toolkit_version
 from vla_steer.interrupts import raise_if_interrupted
 
 # --- schema constants: the exact LIBERO key sets ------------------------------------------------
@@ -38,7 +40,11 @@ LIBERO_DEMO_KEYS: tuple[str, ...] = LIBERO_STEP_DATASETS + ("obs",)
 LIBERO_DEMO_ATTRS: tuple[str, ...] = ("num_samples", "model_file", "init_state")
 LIBERO_IMAGE_KEYS: tuple[str, ...] = ("agentview_rgb", "eye_in_hand_rgb")
 LIBERO_OBS_KEYS: tuple[str, ...] = LIBERO_IMAGE_KEYS + (
-    "ee_pos", "ee_ori", "ee_states", "gripper_states", "joint_states",
+    "ee_pos",
+    "ee_ori",
+    "ee_states",
+    "gripper_states",
+    "joint_states",
 )
 ACTION_DIM = 7
 # Joint-name prefixes of the robot in our scene and in LIBERO's robosuite XML (not task objects).
@@ -51,7 +57,7 @@ VLA_STEER_DEMO_ATTRS: dict[str, str] = {
     "instruction": "vla_steer_instruction",
     "seed": "vla_steer_seed",
     "success": "vla_steer_success",
-    "perturbed": "vla_steer_perturbed",      # (T,) uint8: steps whose action was a recovery-data push
+    "perturbed": "vla_steer_perturbed",  # (T,) uint8: steps whose action was a recovery-data push
 }
 VLA_STEER_DATA_ATTRS: tuple[str, ...] = ("vla_steer_version", "vla_steer_provenance")
 
@@ -80,16 +86,6 @@ def _as_str(value: Any) -> str:
     return str(value)
 
 
-def _json_default(obj: Any) -> Any:
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, Path):
-        return str(obj)
-    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
-
-
 # --- write side ------------------------------------------------------------------------------
 @dataclass
 class EpisodeRecord:
@@ -108,7 +104,7 @@ class EpisodeRecord:
     init_state: np.ndarray
     model_file: str
     obs: dict[str, np.ndarray] = field(default_factory=dict)
-    perturbed: np.ndarray | None = None      # (T,) bool, see rollouts.experts.Perturbation
+    perturbed: np.ndarray | None = None  # (T,) bool, see rollouts.experts.Perturbation
 
 
 def _episode_arrays(rec: EpisodeRecord, index: int, path: Path) -> dict[str, np.ndarray]:
@@ -117,8 +113,12 @@ def _episode_arrays(rec: EpisodeRecord, index: int, path: Path) -> dict[str, np.
     obs_keys = set(rec.obs)
     if obs_keys != set(LIBERO_OBS_KEYS):
         missing, extra = sorted(set(LIBERO_OBS_KEYS) - obs_keys), sorted(obs_keys - set(LIBERO_OBS_KEYS))
-        raise _error(path, where, "obs", f"expected exactly LIBERO's obs keys "
-                     f"{list(LIBERO_OBS_KEYS)}; missing {missing}, unexpected {extra}")
+        raise _error(
+            path,
+            where,
+            "obs",
+            f"expected exactly LIBERO's obs keys {list(LIBERO_OBS_KEYS)}; missing {missing}, unexpected {extra}",
+        )
     arrays = {k: np.asarray(getattr(rec, k)) for k in LIBERO_STEP_DATASETS}
     arrays.update({f"obs/{k}": np.asarray(rec.obs[k]) for k in LIBERO_OBS_KEYS})
     actions = arrays["actions"]
@@ -138,23 +138,34 @@ def _episode_arrays(rec: EpisodeRecord, index: int, path: Path) -> dict[str, np.
         raise _error(path, where, "perturbed", f"expected a ({steps},) step mask, got shape {np.shape(rec.perturbed)}")
     states, init_state = arrays["states"], np.asarray(rec.init_state)
     if states.ndim != 2 or init_state.shape != states.shape[1:]:
-        raise _error(path, where, "init_state", f"expected a 1-D state as wide as 'states' {states.shape}, "
-                     f"got {init_state.shape}")
+        raise _error(
+            path,
+            where,
+            "init_state",
+            f"expected a 1-D state as wide as 'states' {states.shape}, got {init_state.shape}",
+        )
     # h5py stores numpy bool as an HDF5 enum that other tools read awkwardly; LIBERO uses uint8.
     return {k: v.astype(np.uint8) if v.dtype == np.bool_ else v for k, v in arrays.items()}
 
 
-def _write_demo(data: h5py.Group, index: int, rec: EpisodeRecord, arrays: dict[str, np.ndarray],
-                compression: str | None) -> None:
+def _write_demo(
+    data: h5py.Group, index: int, rec: EpisodeRecord, arrays: dict[str, np.ndarray], compression: str | None
+) -> None:
     grp = data.create_group(f"demo_{index}")
     grp.create_group("obs")
     for key, arr in arrays.items():
         if key.removeprefix("obs/") in LIBERO_IMAGE_KEYS:
-            # LIBERO stores robosuite's raw renders (the upright frame turned 180 degrees); one chunk per frame so readers can fetch a frame alone.
-            grp.create_dataset(key, data=np.ascontiguousarray(arr[:, ::-1, ::-1]), chunks=(1, *arr.shape[1:]),
-                               compression=compression, track_times=False)
+            # LIBERO stores robosuite's raw renders (the upright frame turned 180 degrees); one chunk
+            # per frame so readers can fetch a frame alone.
+            grp.create_dataset(
+                key,
+                data=np.ascontiguousarray(arr[:, ::-1, ::-1]),
+                chunks=(1, *arr.shape[1:]),
+                compression=compression,
+                track_times=False,
+            )
         else:
-            grp.create_dataset(key, data=arr, track_times=False)   # no object timestamps in the file
+            grp.create_dataset(key, data=arr, track_times=False)  # no object timestamps in the file
     grp.attrs["num_samples"] = int(arrays["actions"].shape[0])
     grp.attrs["model_file"] = rec.model_file
     grp.attrs["init_state"] = np.asarray(rec.init_state, dtype=np.float64)
@@ -205,15 +216,17 @@ def write_demos(
             if not seeds:
                 raise _error(path, "data", None, "expected at least one episode, the iterable yielded none")
             version = toolkit_version()
-            data.attrs["problem_info"] = json.dumps(dict(problem_info), default=_json_default)
-            data.attrs["env_args"] = json.dumps(dict(env_args), default=_json_default)
+            data.attrs["problem_info"] = json.dumps(dict(problem_info), default=json_default)
+            data.attrs["env_args"] = json.dumps(dict(env_args), default=json_default)
             data.attrs["bddl_file_content"] = bddl_file_content
             data.attrs["num_demos"] = len(seeds)
             data.attrs["total"] = total
             data.attrs["vla_steer_version"] = version
             data.attrs["vla_steer_provenance"] = json.dumps(
                 {"toolkit": "vla-steer", "version": version, "seeds": seeds, **dict(provenance or {})},
-                default=_json_default, sort_keys=True)
+                default=json_default,
+                sort_keys=True,
+            )
     return path
 
 
@@ -362,11 +375,21 @@ class Demo:
         """An observation array exactly as stored (images turned 180 degrees, as LIBERO keeps them)."""
         return self._obs_dataset(key)[()]
 
-    def images(self, camera: str = "agentview_rgb", upright: bool = True,
-               frames: slice | None = None) -> np.ndarray:
+    def images(self, camera: str = "agentview_rgb", upright: bool = True, frames: slice | None = None) -> np.ndarray:
         """(T,H,W,3) uint8 frames of ``camera``; ``frames`` reads only a slice (chunks are per frame)."""
         img = self._image_dataset(camera)[frames if frames is not None else slice(None)]
         return np.ascontiguousarray(img[:, ::-1, ::-1]) if upright else img
+
+    def observations(self, frames: slice | None = None) -> list[dict[str, np.ndarray]]:
+        """The env's observations of the demonstration's steps (all, or the ``frames`` slice), as a
+        policy reads them while acting: upright images (the wrist camera where the file has it), the
+        robot state and its end-effector parts (:func:`env_observation`)."""
+        frames = frames if frames is not None else slice(None)
+        agent = self.images("agentview_rgb", upright=True, frames=frames)
+        has_wrist = "eye_in_hand_rgb" in self.obs_keys
+        wrist = self.images("eye_in_hand_rgb", upright=True, frames=frames) if has_wrist else None
+        states = self.robot_states[frames]
+        return [env_observation(agent[i], None if wrist is None else wrist[i], states[i]) for i in range(len(agent))]
 
     def validate(self) -> None:
         """Eager checks of everything a reader relies on, from metadata only (no image data read)."""
@@ -400,7 +423,8 @@ class DemoFile:
             if not isinstance(self.problem_info.get("language_instruction"), str):
                 raise _error(self.path, "data", "problem_info", "expected JSON with a string 'language_instruction'")
             self.demo_names: list[str] = sorted(
-                (k for k in self._data if _DEMO_NAME.fullmatch(k)), key=lambda k: int(k.split("_")[1]))
+                (k for k in self._data if _DEMO_NAME.fullmatch(k)), key=lambda k: int(k.split("_")[1])
+            )
             for name in self.demo_names:
                 for key in ("actions", "states"):
                     if not isinstance(self._data[name].get(key), h5py.Dataset):
@@ -491,11 +515,10 @@ def validate_demos(path: Path | str) -> list[str]:
 
 
 # --- GIF -------------------------------------------------------------------------------------
-def render_demo_gif(path: Path | str, demo: str | int, out: Path | str, camera: str = "agentview_rgb",
-                    fps: int = 20, scale: int = 2) -> Path:
+def render_demo_gif(
+    path: Path | str, demo: str | int, out: Path | str, camera: str = "agentview_rgb", fps: int = 20, scale: int = 2
+) -> Path:
     """Write an animated GIF of a stored episode's frames (upright), atomically."""
-    from rollouts.media import write_gif
-
     with open_demos(path) as f:
         stored = f.demo(demo)
         frames = stored.images(camera, upright=True)
@@ -504,8 +527,36 @@ def render_demo_gif(path: Path | str, demo: str | int, out: Path | str, camera: 
     return write_gif(frames, out, fps=fps, scale=scale)
 
 
-def env_observation(agent: np.ndarray, wrist: np.ndarray, state: np.ndarray) -> dict[str, np.ndarray]:
-    """The env's observation names; robot_states = gripper qpos 2 + eef pos 3 + eef quat 4."""
+# --- demonstration files and steps as a policy reads them --------------------------------------
+def env_observation(agent: np.ndarray, wrist: np.ndarray | None, state: np.ndarray) -> dict[str, np.ndarray]:
+    """A stored step under the env's observation names (no wrist image where ``wrist`` is None);
+    robot_states = gripper qpos 2 + eef pos 3 + eef quat 4."""
     state = np.asarray(state, dtype=np.float64)
-    return {"agentview_image": agent, "robot0_eye_in_hand_image": wrist, "robot_states": state,
-            "robot0_gripper_qpos": state[:2], "robot0_eef_pos": state[2:5], "robot0_eef_quat": state[5:9]}
+    obs = {
+        "agentview_image": agent,
+        "robot_states": state,
+        "robot0_gripper_qpos": state[:2],
+        "robot0_eef_pos": state[2:5],
+        "robot0_eef_quat": state[5:9],
+    }
+    if wrist is not None:
+        obs["robot0_eye_in_hand_image"] = wrist
+    return obs
+
+
+def demo_files(path: Path | str) -> list[Path]:
+    """A LIBERO-format HDF5 file, or the ``*.hdf5`` / ``*.h5`` files of a directory, sorted."""
+    path = Path(path)
+    if path.is_dir():
+        files = sorted(p for p in path.iterdir() if p.suffix in (".hdf5", ".h5") and p.is_file())
+        if not files:
+            raise _error(
+                path,
+                None,
+                None,
+                "directory holds no .hdf5/.h5 demonstration files (collect some with `vla-steer collect`)",
+            )
+        return files
+    if not path.is_file():
+        raise _error(path, None, None, "not found; expected a LIBERO-format HDF5 file or a directory of them")
+    return [path]

@@ -9,6 +9,7 @@ The controller keeps no hidden state (velocity targets, finger targets come from
 Images are returned upright; LIBERO's files store them turned 180 degrees, which `rollouts.datasets`
 handles on write and read.
 """
+
 from __future__ import annotations
 
 import atexit
@@ -29,9 +30,9 @@ import mujoco  # noqa: E402
 from gymnasium import spaces  # noqa: E402
 
 CONTROL_HZ = 20
-PHYSICS_SUBSTEPS = 25          # 0.002 s timestep x 25 = 0.05 s per control step
-MAX_SPEED = 0.4                # m/s at |a| = 1, i.e. 2 cm per control step
-FINGER_OPEN = 0.04             # finger slide travel (m) when fully open
+PHYSICS_SUBSTEPS = 25  # 0.002 s timestep x 25 = 0.05 s per control step
+MAX_SPEED = 0.4  # m/s at |a| = 1, i.e. 2 cm per control step
+FINGER_OPEN = 0.04  # finger slide travel (m) when fully open
 DEFAULT_MAX_STEPS = 400
 CAMERAS = ("agentview", "robot0_eye_in_hand")
 HOME = np.array([-0.15, 0.0, 0.25])  # gripper_base body position in the XML (slide qpos = offset)
@@ -47,9 +48,16 @@ class TabletopEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
 
-    def __init__(self, task: str = "open_drawer", style: str = "", image_size: int = 128,
-                 cameras: tuple[str, ...] = CAMERAS, render_images: bool = True,
-                 max_steps: int = DEFAULT_MAX_STEPS, render_mode: str | None = "rgb_array"):
+    def __init__(
+        self,
+        task: str = "open_drawer",
+        style: str = "",
+        image_size: int = 128,
+        cameras: tuple[str, ...] = CAMERAS,
+        render_images: bool = True,
+        max_steps: int = DEFAULT_MAX_STEPS,
+        render_mode: str | None = "rgb_array",
+    ):
         self.task = T.get_task(task)
         self.style = T.parse_style(style, task)
         self.instruction = T.instruction_for(task, self.style)
@@ -107,8 +115,8 @@ class TabletopEnv(gym.Env):
         if state.shape != (1 + nq + nv,):
             raise ValueError(f"sim state must have shape ({1 + nq + nv},), got {state.shape}")
         self.data.time = state[0]
-        self.data.qpos[:] = state[1:1 + nq]
-        self.data.qvel[:] = state[1 + nq:]
+        self.data.qpos[:] = state[1 : 1 + nq]
+        self.data.qvel[:] = state[1 + nq :]
         self.data.act[:] = 0
         mujoco.mj_forward(self.model, self.data)
 
@@ -151,9 +159,12 @@ class TabletopEnv(gym.Env):
         return _SUCCESS[self.task.name](self)
 
     def bowl_resting(self) -> bool:
-        bowl_vel = self.data.qvel[self._ids.bowl_qvel:self._ids.bowl_qvel + 3]
-        return (not self.bowl_in_gripper_contact() and float(np.linalg.norm(bowl_vel)) < 0.05
-                and self.body_pos("bowl")[2] < 0.06)
+        bowl_vel = self.data.qvel[self._ids.bowl_qvel : self._ids.bowl_qvel + 3]
+        return (
+            not self.bowl_in_gripper_contact()
+            and float(np.linalg.norm(bowl_vel)) < 0.05
+            and self.body_pos("bowl")[2] < 0.06
+        )
 
     # ----- rendering ---------------------------------------------------------------------------
     def render_camera(self, camera: str) -> np.ndarray:
@@ -190,14 +201,23 @@ class TabletopEnv(gym.Env):
         return obs
 
     def _info(self, success: bool | None = None) -> dict[str, Any]:
-        return {"success": self.is_success() if success is None else success,
-                "instruction": self.instruction, "task": self.task.name, "style": self.style.name,
-                "step": self._steps}
+        return {
+            "success": self.is_success() if success is None else success,
+            "instruction": self.instruction,
+            "task": self.task.name,
+            "style": self.style.name,
+            "step": self._steps,
+        }
 
     def _make_observation_space(self) -> spaces.Dict:
         vec = lambda n: spaces.Box(-np.inf, np.inf, shape=(n,), dtype=np.float64)  # noqa: E731
-        space = {"robot0_eef_pos": vec(3), "robot0_eef_quat": vec(4), "robot0_gripper_qpos": vec(2),
-                 "robot0_joint_pos": vec(3), "robot_states": vec(9)}
+        space = {
+            "robot0_eef_pos": vec(3),
+            "robot0_eef_quat": vec(4),
+            "robot0_gripper_qpos": vec(2),
+            "robot0_joint_pos": vec(3),
+            "robot_states": vec(9),
+        }
         if self.render_images:
             img = spaces.Box(0, 255, shape=(self.image_size, self.image_size, 3), dtype=np.uint8)
             space["agentview_image"] = img
@@ -210,7 +230,7 @@ class TabletopEnv(gym.Env):
         self.data.ctrl[:] = 0
         self.data.ctrl[3], self.data.ctrl[4] = FINGER_OPEN, -FINGER_OPEN
         mujoco.mj_forward(self.model, self.data)
-        mujoco.mj_step(self.model, self.data, nstep=10)   # let objects settle onto the table
+        mujoco.mj_step(self.model, self.data, nstep=10)  # let objects settle onto the table
         self.data.qvel[:] = 0
         self.data.time = 0.0
         mujoco.mj_forward(self.model, self.data)
@@ -228,7 +248,7 @@ _EXIT_HOOK: list[bool] = []
 
 def _track_renderer(env: "TabletopEnv") -> None:
     _OPEN_RENDERERS.add(env)
-    if not _EXIT_HOOK:                    # after mujoco.Renderer(): EGL's own atexit hook exists now
+    if not _EXIT_HOOK:  # after mujoco.Renderer(): EGL's own atexit hook exists now
         atexit.register(close_renderers)
         _EXIT_HOOK.append(True)
 
@@ -275,8 +295,8 @@ def sample_initial_state(env: TabletopEnv, rng: np.random.Generator) -> None:
     for name, xy, z in (("plate", plate, 0.005), ("bowl", bowl, 0.022), ("ketchup", ketchup, 0.04)):
         adr = ids.free_qpos[name]
         yaw = rng.uniform(-np.pi, np.pi)
-        qpos[adr:adr + 3] = (xy[0], xy[1], z)
-        qpos[adr + 3:adr + 7] = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
+        qpos[adr : adr + 3] = (xy[0], xy[1], z)
+        qpos[adr + 3 : adr + 7] = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
 
 
 def _bowl_offset(env: TabletopEnv) -> np.ndarray:
@@ -285,8 +305,7 @@ def _bowl_offset(env: TabletopEnv) -> np.ndarray:
 
 def _bowl_beside(env: TabletopEnv, sign: float) -> bool:
     dx, dy, _ = _bowl_offset(env)
-    return (env.bowl_resting() and T.BESIDE_MIN <= sign * dx <= T.BESIDE_MAX
-            and abs(dy) <= T.BESIDE_LATERAL)
+    return env.bowl_resting() and T.BESIDE_MIN <= sign * dx <= T.BESIDE_MAX and abs(dy) <= T.BESIDE_LATERAL
 
 
 def _bowl_on_plate(env: TabletopEnv) -> bool:
@@ -315,8 +334,9 @@ def register_envs() -> None:
     """Register `vla_steer/Tabletop-v0` with Gymnasium (idempotent; also run by the entry point)."""
     env_id = "vla_steer/Tabletop-v0"
     if env_id not in gym.registry:
-        gym.register(id=env_id, entry_point="rollouts.env:TabletopEnv",
-                     max_episode_steps=None, disable_env_checker=True)
+        gym.register(
+            id=env_id, entry_point="rollouts.env:TabletopEnv", max_episode_steps=None, disable_env_checker=True
+        )
 
 
 register_envs()

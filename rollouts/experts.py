@@ -5,6 +5,7 @@ An expert is a sequence of phases (reach a point, grip, wait); each step it read
 the gripper toward the phase's target at the style's speed. Small action noise and per-episode
 waypoint jitter keep demonstrations from being identical.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -13,12 +14,12 @@ from typing import Callable, Literal
 import numpy as np
 
 from rollouts import tasks as T
-from rollouts.env import MAX_SPEED, CONTROL_HZ, TabletopEnv
+from rollouts.env import CONTROL_HZ, MAX_SPEED, TabletopEnv
 
-STEP_METRES = MAX_SPEED / CONTROL_HZ      # displacement per step at |a| = 1
+STEP_METRES = MAX_SPEED / CONTROL_HZ  # displacement per step at |a| = 1
 SPEED_SCALE = {"slowly": 0.3, "": 0.6, "quickly": 1.0}
 GRIP_WAIT_STEPS = {"slowly": 10, "": 6, "quickly": 4}
-CARRY_HEIGHT = {"low": 0.07, "": 0.15, "high": 0.30}   # grip-site height while carrying the bowl
+CARRY_HEIGHT = {"low": 0.07, "": 0.15, "high": 0.30}  # grip-site height while carrying the bowl
 OPEN, HALF_OPEN, CLOSED = -1.0, 0.0, 1.0
 
 # Geometry the experts rely on (metres / radians), matched to scenes/tabletop_kitchen.xml.
@@ -30,8 +31,8 @@ HANDLE_GRASP_HEIGHT = 0.005
 HANDLE_GRASP_LATERAL = 0.010
 KNOB_PUSH_RADIUS = 0.045
 KNOB_LEVER_Z = 0.055
-KNOB_BEHIND = 0.7          # angle between the finger and the lever while pushing
-KNOB_AHEAD = 0.35          # the push target leads the lever by this angle, so contact force stays up
+KNOB_BEHIND = 0.7  # angle between the finger and the lever while pushing
+KNOB_AHEAD = 0.35  # the push target leads the lever by this angle, so contact force stays up
 BOWL_GRASP_Z = 0.03
 BESIDE_OFFSET = 0.13
 
@@ -42,10 +43,10 @@ Target = Callable[[TabletopEnv], np.ndarray]
 @dataclass
 class Phase:
     name: str
-    target: Target | None          # None: hold still
+    target: Target | None  # None: hold still
     gripper: float
     until: Callable[[TabletopEnv, np.ndarray | None, int], bool]
-    frozen: bool = False           # evaluate the target once, on entering the phase
+    frozen: bool = False  # evaluate the target once, on entering the phase
     max_steps: int = 150
 
 
@@ -59,11 +60,13 @@ def waited(n: int):
 
 def at_grasp_height(height: float, lateral: float):
     """Within ``height`` of the target vertically and ``lateral`` of it in the horizontal plane."""
+
     def check(env, target, steps):
         if target is None:
             return False
         delta = env.eef_pos() - target
         return abs(delta[2]) < height and np.linalg.norm(delta[:2]) < lateral
+
     return check
 
 
@@ -132,7 +135,7 @@ class ScriptedExpert:
     def velocity_towards(self, target: np.ndarray) -> np.ndarray:
         """The expert's translation command towards ``target`` at its speed (with its action noise)."""
         delta = target - self.env.eef_pos()
-        desired = delta / STEP_METRES * 0.7                  # proportional: slow down near the target
+        desired = delta / STEP_METRES * 0.7  # proportional: slow down near the target
         norm = np.linalg.norm(desired)
         if norm > self.speed:
             desired *= self.speed / norm
@@ -149,11 +152,20 @@ def _open_drawer(ex: ScriptedExpert) -> list[Phase]:
     handle = lambda env: env.site_pos("handle_site")  # noqa: E731
     return [
         Phase("approach_handle", lambda env: _above(handle(env), HANDLE_ABOVE), HALF_OPEN, reached(0.012)),
-        Phase("lower_to_handle", handle, HALF_OPEN,
-              either(reached(0.006), at_grasp_height(HANDLE_GRASP_HEIGHT, HANDLE_GRASP_LATERAL))),
+        Phase(
+            "lower_to_handle",
+            handle,
+            HALF_OPEN,
+            either(reached(0.006), at_grasp_height(HANDLE_GRASP_HEIGHT, HANDLE_GRASP_LATERAL)),
+        ),
         Phase("grip_handle", None, CLOSED, waited(ex.wait)),
-        Phase("pull", lambda env: handle(env) + [-0.05, 0.0, 0.0], CLOSED,
-              lambda env, target, steps: env.drawer_qpos() < T.DRAWER_OPEN_BELOW - 0.02, max_steps=200),
+        Phase(
+            "pull",
+            lambda env: handle(env) + [-0.05, 0.0, 0.0],
+            CLOSED,
+            lambda env, target, steps: env.drawer_qpos() < T.DRAWER_OPEN_BELOW - 0.02,
+            max_steps=200,
+        ),
         Phase("release", None, OPEN, waited(ex.wait)),
         Phase("retreat", lambda env: _above(env.eef_pos(), 0.06), OPEN, reached(0.01), frozen=True),
     ]
@@ -164,8 +176,13 @@ def _close_drawer(ex: ScriptedExpert) -> list[Phase]:
     return [
         Phase("approach_front", lambda env: _above(in_front(env), HANDLE_ABOVE), CLOSED, reached(0.012)),
         Phase("lower_in_front", in_front, CLOSED, reached(0.006)),
-        Phase("push", lambda env: env.site_pos("handle_site") + [0.05, 0.0, 0.0], CLOSED,
-              lambda env, target, steps: env.drawer_qpos() > T.DRAWER_CLOSED_ABOVE + 0.005, max_steps=200),
+        Phase(
+            "push",
+            lambda env: env.site_pos("handle_site") + [0.05, 0.0, 0.0],
+            CLOSED,
+            lambda env, target, steps: env.drawer_qpos() > T.DRAWER_CLOSED_ABOVE + 0.005,
+            max_steps=200,
+        ),
         Phase("retreat", lambda env: env.eef_pos() + [-0.05, 0.0, 0.05], CLOSED, reached(0.01), frozen=True),
     ]
 
@@ -173,8 +190,9 @@ def _close_drawer(ex: ScriptedExpert) -> list[Phase]:
 def _knob_point(env: TabletopEnv, angle: float) -> np.ndarray:
     centre = env.knob_center()
     # The lever points along -x at angle 0 and rotates counter-clockwise seen from above.
-    return np.array([centre[0] - KNOB_PUSH_RADIUS * np.cos(angle),
-                     centre[1] - KNOB_PUSH_RADIUS * np.sin(angle), KNOB_LEVER_Z])
+    return np.array(
+        [centre[0] - KNOB_PUSH_RADIUS * np.cos(angle), centre[1] - KNOB_PUSH_RADIUS * np.sin(angle), KNOB_LEVER_Z]
+    )
 
 
 def _turn_knob(ex: ScriptedExpert, direction: float, done: Callable[[TabletopEnv], bool]) -> list[Phase]:
@@ -183,8 +201,13 @@ def _turn_knob(ex: ScriptedExpert, direction: float, done: Callable[[TabletopEnv
     return [
         Phase("approach_knob", lambda env: _above(start(env), 0.07), CLOSED, reached(0.01)),
         Phase("lower_beside_lever", start, CLOSED, reached(0.006)),
-        Phase("push_lever", lambda env: _knob_point(env, env.knob_qpos() + direction * KNOB_AHEAD),
-              CLOSED, lambda env, target, steps: done(env), max_steps=200),
+        Phase(
+            "push_lever",
+            lambda env: _knob_point(env, env.knob_qpos() + direction * KNOB_AHEAD),
+            CLOSED,
+            lambda env, target, steps: done(env),
+            max_steps=200,
+        ),
         Phase("retreat", lambda env: _above(env.eef_pos(), 0.07), CLOSED, reached(0.01), frozen=True),
     ]
 
@@ -232,8 +255,8 @@ class EpisodeResult:
     success: bool
     length: int
     actions: np.ndarray
-    eef_positions: np.ndarray     # (T+1, 3): before the first and after every action
-    perturbed: np.ndarray | None = None   # (T,) bool: steps whose action was a perturbation
+    eef_positions: np.ndarray  # (T+1, 3): before the first and after every action
+    perturbed: np.ndarray | None = None  # (T,) bool: steps whose action was a perturbation
 
 
 # Phases where a push off course is recoverable: free-space reaching and carrying. Perturbing a
@@ -269,13 +292,13 @@ class HandleMiss:
     """
 
     probability: float = 0.8
-    lateral: tuple[float, float] = (0.004, 0.016)   # horizontal miss distance (m), uniform
-    below: tuple[float, float] = (-0.024, 0.003)    # vertical offset from the handle (m), uniform
+    lateral: tuple[float, float] = (0.004, 0.016)  # horizontal miss distance (m), uniform
+    below: tuple[float, float] = (-0.024, 0.003)  # vertical offset from the handle (m), uniform
     behind_share: float = 0.5
-    behind: tuple[float, float] = (0.021, 0.029)    # +x offset of the misses from behind (m), uniform
-    behind_sideways: float = 0.012                  # their |y| offset (m), uniform up to this
-    behind_from: float = 0.06                       # height above the handle they descend from (m)
-    behind_down_to: float = -0.024                  # ... and towards (m); most stop on the bar on the way
+    behind: tuple[float, float] = (0.021, 0.029)  # +x offset of the misses from behind (m), uniform
+    behind_sideways: float = 0.012  # their |y| offset (m), uniform up to this
+    behind_from: float = 0.06  # height above the handle they descend from (m)
+    behind_down_to: float = -0.024  # ... and towards (m); most stop on the bar on the way
     max_steps: int = 40
     phase: str = "lower_to_handle"
     restart_phase: str = "approach_handle"
@@ -288,7 +311,9 @@ class HandleMiss:
             return [over + [0.0, 0.0, self.behind_from], over + [0.0, 0.0, self.behind_down_to]], True
         angle = rng.uniform(0.0, 2.0 * np.pi)
         distance = rng.uniform(*self.lateral)
-        return [handle + np.array([distance * np.cos(angle), distance * np.sin(angle), rng.uniform(*self.below)])], False
+        return [
+            handle + np.array([distance * np.cos(angle), distance * np.sin(angle), rng.uniform(*self.below)])
+        ], False
 
     def plan(self, rng: np.random.Generator, expert: ScriptedExpert) -> MissPlan:
         points, from_behind = self.waypoints(rng, expert.env.site_pos(self.site))
@@ -356,10 +381,10 @@ class Perturbation:
     so a task meets at most the one of its own plan.
     """
 
-    start_probability: float = 0.05      # per eligible step, when no burst is running
+    start_probability: float = 0.05  # per eligible step, when no burst is running
     min_steps: int = 3
     max_steps: int = 8
-    max_down: float = 0.3                # cap on the downward share of a push (keeps off the table)
+    max_down: float = 0.3  # cap on the downward share of a push (keeps off the table)
     misses: tuple[Miss, ...] = (HandleMiss(),)
 
     def push(self, rng: np.random.Generator, speed: float) -> tuple[np.ndarray, int]:
@@ -414,8 +439,9 @@ class _MissRun:
         return np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, CLOSED])
 
 
-def run_expert(env: TabletopEnv, seed: int, on_step: Callable | None = None,
-               perturbation: Perturbation | None = None) -> EpisodeResult:
+def run_expert(
+    env: TabletopEnv, seed: int, on_step: Callable | None = None, perturbation: Perturbation | None = None
+) -> EpisodeResult:
     """One seeded expert episode; `on_step(obs, action)` is called before every env.step.
 
     With a `perturbation`, bursts of pushes replace the expert's action now and then (their own
@@ -425,7 +451,7 @@ def run_expert(env: TabletopEnv, seed: int, on_step: Callable | None = None,
     expert = ScriptedExpert(env, np.random.default_rng([seed, 7]))
     push_rng = np.random.default_rng([seed, 11])
     miss_rng = np.random.default_rng([seed, 17])
-    decided = perturbation is None                 # one miss decision per episode
+    decided = perturbation is None  # one miss decision per episode
     missing: _MissRun | None = None
     actions, positions, pushed, success = [], [env.eef_pos()], [], False
     push, push_left = np.zeros(3), 0
@@ -439,11 +465,16 @@ def run_expert(env: TabletopEnv, seed: int, on_step: Callable | None = None,
             if missing is not None and missing.restarts_plan:
                 expert.restart(missing.miss.restart_phase)
             missing = None
-            action = expert.act()       # keeps the expert's phase machine and counters going
+            action = expert.act()  # keeps the expert's phase machine and counters going
         elif push_left > 0:
             push_left = 0
-        if perturbation is not None and push_left == 0 and missing is None \
-                and expert.phase.startswith(PERTURBABLE_PHASES) and push_rng.random() < perturbation.start_probability:
+        if (
+            perturbation is not None
+            and push_left == 0
+            and missing is None
+            and expert.phase.startswith(PERTURBABLE_PHASES)
+            and push_rng.random() < perturbation.start_probability
+        ):
             push, push_left = perturbation.push(push_rng, expert.speed)
         pushed.append(push_left > 0 or missing is not None)
         if push_left > 0:
@@ -457,8 +488,9 @@ def run_expert(env: TabletopEnv, seed: int, on_step: Callable | None = None,
         positions.append(env.eef_pos())
         if success or truncated:
             break
-    return EpisodeResult(bool(success), len(actions), np.array(actions), np.array(positions),
-                         np.array(pushed, dtype=bool))
+    return EpisodeResult(
+        bool(success), len(actions), np.array(actions), np.array(positions), np.array(pushed, dtype=bool)
+    )
 
 
 class ExpertPolicy:

@@ -9,6 +9,7 @@ renderer is rebuilt without shadows and MSAA.
 
 Env names: `libero:<suite>` with the task given separately, or `libero:<suite>:<task name or index>`.
 """
+
 from __future__ import annotations
 
 import os
@@ -18,10 +19,9 @@ import numpy as np
 
 from vla_steer.errors import UnknownNameError, VlaSteerError
 
-SUITE_MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520,
-                   "libero_90": 400}
+SUITE_MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520, "libero_90": 400}
 NO_OP_STEPS = 10
-NO_OP_ACTION = np.array([0, 0, 0, 0, 0, 0, -1.0])      # LIBERO's warm-up: stand still, gripper open
+NO_OP_ACTION = np.array([0, 0, 0, 0, 0, 0, -1.0])  # LIBERO's warm-up: stand still, gripper open
 
 
 class LiberoUnavailable(VlaSteerError):
@@ -46,7 +46,9 @@ def _libero():
         from libero.libero import benchmark, get_libero_path
         from libero.libero.envs import OffScreenRenderEnv
     except ImportError as err:
-        raise LiberoUnavailable(f"LIBERO scenes need the optional extra: pip install 'vla-steer[libero]' ({err})") from None
+        raise LiberoUnavailable(
+            f"LIBERO scenes need the optional extra: pip install 'vla-steer[libero]' ({err})"
+        ) from None
     return benchmark, get_libero_path, OffScreenRenderEnv
 
 
@@ -114,8 +116,10 @@ class LiberoEnv:
         obs = {k: np.asarray(v) for k, v in raw.items()}
         for camera in ("agentview_image", "robot0_eye_in_hand_image"):
             if camera in obs:
-                obs[camera] = obs[camera][::-1, ::-1].copy()      # robosuite renders rotated by 180 degrees
-        obs["robot_states"] = np.concatenate([obs["robot0_gripper_qpos"], obs["robot0_eef_pos"], obs["robot0_eef_quat"]])
+                obs[camera] = obs[camera][::-1, ::-1].copy()  # robosuite renders rotated by 180 degrees
+        obs["robot_states"] = np.concatenate(
+            [obs["robot0_gripper_qpos"], obs["robot0_eef_pos"], obs["robot0_eef_quat"]]
+        )
         return obs
 
     def eef_pos(self) -> np.ndarray:

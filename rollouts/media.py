@@ -1,4 +1,5 @@
 """Animated GIFs of episodes, for people to look at (render-demo, evaluation runs, reports)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -27,6 +28,7 @@ def write_gif(frames: Sequence[np.ndarray] | np.ndarray, out: Path | str, fps: i
     pil = [Image.fromarray(np.asarray(frame)).resize(size, Image.Resampling.NEAREST) for frame in frames]
     out = Path(out)
     with atomic_path(out) as tmp:
-        pil[0].save(tmp, format="GIF", save_all=True, append_images=pil[1:],
-                    duration=max(10, round(1000 / fps)), loop=0)
+        pil[0].save(
+            tmp, format="GIF", save_all=True, append_images=pil[1:], duration=max(10, round(1000 / fps)), loop=0
+        )
     return out

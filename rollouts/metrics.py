@@ -10,6 +10,7 @@ signed-rank test uses its exact null distribution (ties included) up to 200 nonz
 Every comparison also states its minimum detectable effect (MDE) at 80 % power, two-sided
 alpha 0.05, for its N: what a null result could have found (:data:`MDE_METHODS`).
 """
+
 from __future__ import annotations
 
 import math
@@ -17,7 +18,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-AXES = ("x", "y", "z")
+#: The end effector's position axes (its per-axis displacement metrics).
+POSITION_AXES = ("x", "y", "z")
 
 
 def episode_metrics(eef_positions: np.ndarray, actions: np.ndarray) -> dict[str, float]:
@@ -33,11 +35,11 @@ def episode_metrics(eef_positions: np.ndarray, actions: np.ndarray) -> dict[str,
         "min_height": float(eef_positions[:, 2].min()),
         "path_length": float(np.linalg.norm(steps, axis=1).sum()),
     }
-    for i, axis in enumerate(AXES):
+    for i, axis in enumerate(POSITION_AXES):
         metrics[f"displacement_{axis}_per_step"] = _mean(np.abs(steps[:, i]))
     metrics["net_vertical"] = float(eef_positions[-1, 2] - eef_positions[0, 2])
     carry = carry_peak_height(eef_positions, actions)
-    metrics["peak_carry_height"] = carry if math.isfinite(carry) else None   # null: nothing carried (NaN != NaN)
+    metrics["peak_carry_height"] = carry if math.isfinite(carry) else None  # null: nothing carried (NaN != NaN)
     return metrics
 
 
@@ -59,7 +61,7 @@ def carry_peak_height(eef_positions: np.ndarray, actions: np.ndarray) -> float:
         return math.nan
     reopened = np.flatnonzero((grip < -GRIP_THRESHOLD) & (steps > closes[0]))
     end = reopened[0] if len(reopened) else len(grip)
-    return float(np.asarray(eef_positions, dtype=np.float64)[closes[0] + 1:end + 1, 2].max())
+    return float(np.asarray(eef_positions, dtype=np.float64)[closes[0] + 1 : end + 1, 2].max())
 
 
 def episode_carry_peak(episode: dict) -> float:
@@ -88,8 +90,9 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def bootstrap_mean_ci(values: Sequence[float], seed: int = 0, resamples: int = 2000,
-                      level: float = 0.95) -> tuple[float, float]:
+def bootstrap_mean_ci(
+    values: Sequence[float], seed: int = 0, resamples: int = 2000, level: float = 0.95
+) -> tuple[float, float]:
     """Percentile bootstrap interval of the mean; (nan, nan) for fewer than two values, whose
     every resample is the same (an interval of zero width would read as certainty)."""
     values = np.asarray(values, dtype=np.float64)
@@ -105,10 +108,13 @@ def summarize(episodes: Sequence[dict], seed: int = 0) -> dict:
     """Success with a Wilson interval and bootstrap means; crashed episodes are counted apart."""
     finished = [e for e in episodes if e.get("error") is None]
     successes = sum(bool(e["success"]) for e in finished)
-    summary: dict = {"episodes": len(episodes), "errors": len(episodes) - len(finished),
-                     "successes": successes,
-                     "success_rate": successes / len(finished) if finished else math.nan,
-                     "success_ci95": wilson_interval(successes, len(finished))}
+    summary: dict = {
+        "episodes": len(episodes),
+        "errors": len(episodes) - len(finished),
+        "successes": successes,
+        "success_rate": successes / len(finished) if finished else math.nan,
+        "success_ci95": wilson_interval(successes, len(finished)),
+    }
     for key in ("displacement_per_step", "action_norm_per_step", "peak_height", "length"):
         values = [e["metrics"][key] for e in finished]
         summary[key] = float(np.mean(values)) if values else math.nan
@@ -117,18 +123,18 @@ def summarize(episodes: Sequence[dict], seed: int = 0) -> dict:
 
 
 # ----- paired comparisons between conditions (episode i of each condition shares its seed) --------
-ALPHA = 0.05                 # the level every "significant" flag and report colour uses
-EXACT_WILCOXON_MAX_N = 200   # above this many nonzero differences, the normal approximation
-POWER = 0.80                 # the power every minimum detectable effect is stated at
+ALPHA = 0.05  # the level every "significant" flag and report colour uses
+EXACT_WILCOXON_MAX_N = 200  # above this many nonzero differences, the normal approximation
+POWER = 0.80  # the power every minimum detectable effect is stated at
 #: How each minimum detectable effect is computed (summary.json carries this under "power").
 MDE_METHODS = {
     "displacement": "paired t-test, two-sided alpha 0.05, power 0.80: the true mean paired difference whose "
-                    "noncentral-t power (df N-1, noncentrality delta*sqrt(N)/SD) is 0.80, with SD the "
-                    "observed standard deviation of the N paired differences; relative: over the control mean",
+    "noncentral-t power (df N-1, noncentrality delta*sqrt(N)/SD) is 0.80, with SD the "
+    "observed standard deviation of the N paired differences; relative: over the control mean",
     "success": "two-proportion test, two-sided alpha 0.05, power 0.80, N episodes per condition, by the "
-               "arcsine (Cohen's h) normal approximation at the control's observed success rate: the "
-               "smallest rise and fall of the success rate it detects (None where the rate cannot move "
-               "that way). Conservative for paired seeds, whose outcomes correlate positively",
+    "arcsine (Cohen's h) normal approximation at the control's observed success rate: the "
+    "smallest rise and fall of the success rate it detects (None where the rate cannot move "
+    "that way). Conservative for paired seeds, whose outcomes correlate positively",
 }
 
 
@@ -146,17 +152,18 @@ def paired_mde(sd: float, n: int, alpha: float = ALPHA, power: float = POWER) ->
 
     def shortfall(noncentrality: float) -> float:
         upper = float(stats.nct.sf(critical, df, noncentrality))
-        lower = float(stats.nct.sf(critical, df, -noncentrality))     # P(T < -c), by symmetry
+        lower = float(stats.nct.sf(critical, df, -noncentrality))  # P(T < -c), by symmetry
         return upper + (lower if math.isfinite(lower) else 0.0) - power  # scipy's far tail can read nan
 
     high = 2 * (critical + float(stats.norm.ppf(power))) + 1
-    while shortfall(high) < 0:                # df 1 has heavy tails: widen the bracket until it holds
+    while shortfall(high) < 0:  # df 1 has heavy tails: widen the bracket until it holds
         high *= 2
     return float(optimize.brentq(shortfall, 0.0, high, xtol=1e-10)) * sd / math.sqrt(n)
 
 
-def proportion_mde(p_control: float, n: int, alpha: float = ALPHA,
-                   power: float = POWER) -> tuple[float | None, float | None]:
+def proportion_mde(
+    p_control: float, n: int, alpha: float = ALPHA, power: float = POWER
+) -> tuple[float | None, float | None]:
     """(rise, fall): the smallest increase and decrease of a success rate ``p_control`` that a
     two-sided two-proportion test with ``n`` per group detects at ``power`` (arcsine / Cohen's h
     normal approximation: ``2 asin sqrt(p1) - 2 asin sqrt(p0) = (z_{1-alpha/2} + z_power) sqrt(2/n)``).
@@ -173,8 +180,9 @@ def proportion_mde(p_control: float, n: int, alpha: float = ALPHA,
     return rise, fall
 
 
-def cluster_bootstrap_mean_ci(values: Sequence[float], clusters: Sequence[Any], seed: int = 0,
-                              resamples: int = 2000, level: float = 0.95) -> tuple[float, float]:
+def cluster_bootstrap_mean_ci(
+    values: Sequence[float], clusters: Sequence[Any], seed: int = 0, resamples: int = 2000, level: float = 0.95
+) -> tuple[float, float]:
     """Percentile bootstrap interval of the pooled mean, resampling whole clusters (e.g. the demos
     a set of steps came from) with replacement; each resample's mean is its steps' pooled mean.
 
@@ -185,8 +193,14 @@ def cluster_bootstrap_mean_ci(values: Sequence[float], clusters: Sequence[Any], 
     return cluster_bootstrap_ratio_ci(values, np.ones_like(values), clusters, seed, resamples, level)
 
 
-def cluster_bootstrap_ratio_ci(numerators: Sequence[float], denominators: Sequence[float], clusters: Sequence[Any],
-                               seed: int = 0, resamples: int = 2000, level: float = 0.95) -> tuple[float, float]:
+def cluster_bootstrap_ratio_ci(
+    numerators: Sequence[float],
+    denominators: Sequence[float],
+    clusters: Sequence[Any],
+    seed: int = 0,
+    resamples: int = 2000,
+    level: float = 0.95,
+) -> tuple[float, float]:
     """Percentile bootstrap interval of a pooled ratio ``sum(numerators) / sum(denominators)``,
     resampling whole clusters with replacement (the pooled mean is the ratio with denominators
     of one). Fewer than two clusters give (nan, nan); so does a resample whose denominators sum
@@ -235,15 +249,21 @@ def wilcoxon_signed_rank(differences: Sequence[float]) -> dict:
     d = np.asarray(differences, dtype=np.float64)
     nonzero = d[d != 0]
     n = len(nonzero)
-    out: dict[str, Any] = {"nonzero": n, "zeros": int(len(d) - n), "statistic": math.nan, "p": math.nan,
-                           "method": None, "min_attainable_p": min(1.0, 2.0 ** (1 - n)) if n else math.nan,
-                           "reason": None}
+    out: dict[str, Any] = {
+        "nonzero": n,
+        "zeros": int(len(d) - n),
+        "statistic": math.nan,
+        "p": math.nan,
+        "method": None,
+        "min_attainable_p": min(1.0, 2.0 ** (1 - n)) if n else math.nan,
+        "reason": None,
+    }
     if n == 0:
-        out["reason"] = (f"all {len(d)} differences are zero" if len(d) else "no pairs")
+        out["reason"] = f"all {len(d)} differences are zero" if len(d) else "no pairs"
         return out
     ranks = stats.rankdata(np.abs(nonzero))
     ties = len(np.unique(ranks)) < n
-    out["statistic"] = float(ranks[nonzero > 0].sum())          # W+, the sum of positive ranks
+    out["statistic"] = float(ranks[nonzero > 0].sum())  # W+, the sum of positive ranks
     if n > EXACT_WILCOXON_MAX_N:
         out["p"] = float(stats.wilcoxon(nonzero, method="asymptotic").pvalue)
         out["method"] = "normal approximation"
@@ -252,22 +272,21 @@ def wilcoxon_signed_rank(differences: Sequence[float]) -> dict:
         out["p"] = float(stats.wilcoxon(nonzero, method="exact").pvalue)
         out["method"] = "exact"
         return out
-    doubled = np.rint(2 * ranks).astype(np.int64)               # mid-ranks are multiples of 1/2
+    doubled = np.rint(2 * ranks).astype(np.int64)  # mid-ranks are multiples of 1/2
     null = np.zeros(int(doubled.sum()) + 1)
     null[0] = 1.0
-    for w in doubled:                                           # P(sum) after adding rank w with prob 1/2
+    for w in doubled:  # P(sum) after adding rank w with prob 1/2
         shifted = np.zeros_like(null)
         shifted[w:] = null[:-w]
         null = 0.5 * null + 0.5 * shifted
     observed = int(doubled[nonzero > 0].sum())
-    lower, upper = float(null[:observed + 1].sum()), float(null[observed:].sum())
+    lower, upper = float(null[: observed + 1].sum()), float(null[observed:].sum())
     out["p"] = min(1.0, 2 * min(lower, upper))
     out["method"] = "exact (ties: mid-ranks, conditional)"
     return out
 
 
-def paired_comparison(treated: Sequence[float], control: Sequence[float], seed: int = 0,
-                      resamples: int = 2000) -> dict:
+def paired_comparison(treated: Sequence[float], control: Sequence[float], seed: int = 0, resamples: int = 2000) -> dict:
     """Mean difference with a bootstrap interval over pairs, paired t and Wilcoxon p, Cohen's d_z.
 
     A statistic that the data cannot support is nan, and ``unavailable[key]`` says why: the t-test,
@@ -286,8 +305,12 @@ def paired_comparison(treated: Sequence[float], control: Sequence[float], seed: 
     n = len(diff)
     mean_diff = float(diff.mean()) if n else math.nan
     result: dict[str, Any] = {
-        "n": n, "mean_treated": _mean(t), "mean_control": _mean(c), "mean_difference": mean_diff,
-        "relative_difference": mean_diff / _mean(c) if n and _mean(c) != 0 else math.nan}
+        "n": n,
+        "mean_treated": _mean(t),
+        "mean_control": _mean(c),
+        "mean_difference": mean_diff,
+        "relative_difference": mean_diff / _mean(c) if n and _mean(c) != 0 else math.nan,
+    }
     unavailable: dict[str, str] = {}
     if n < 2:
         why = f"{n} pair{'' if n == 1 else 's'}: needs at least 2"
@@ -313,8 +336,13 @@ def paired_comparison(treated: Sequence[float], control: Sequence[float], seed: 
     result["wilcoxon"] = {k: wilcoxon[k] for k in ("method", "statistic", "nonzero", "zeros", "min_attainable_p")}
     if wilcoxon["reason"]:
         unavailable["p_wilcoxon"] = wilcoxon["reason"]
-    result["test"] = ("paired_t" if not math.isnan(result["p_paired_t"])
-                      else "wilcoxon" if not math.isnan(result["p_wilcoxon"]) else None)
+    result["test"] = (
+        "paired_t"
+        if not math.isnan(result["p_paired_t"])
+        else "wilcoxon"
+        if not math.isnan(result["p_wilcoxon"])
+        else None
+    )
     result["unavailable"] = unavailable
     result["significant"] = supports_difference(result)
     return result
@@ -323,7 +351,7 @@ def paired_comparison(treated: Sequence[float], control: Sequence[float], seed: 
 def supports_difference(comparison: dict, alpha: float = ALPHA) -> bool:
     """True when a paired comparison's stated test and its interval both support a difference:
     the test named by ``test`` gives p < alpha, and the interval is defined and excludes zero."""
-    test = comparison.get("test", "paired_t")            # summaries written before `test` existed: t
+    test = comparison.get("test", "paired_t")  # summaries written before `test` existed: t
     p = {"paired_t": comparison.get("p_paired_t"), "wilcoxon": comparison.get("p_wilcoxon")}.get(test)
     ci = comparison.get("difference_ci95") or (math.nan, math.nan)
     if not finite(p) or not all(finite(v) for v in ci):
@@ -344,10 +372,16 @@ def mcnemar_exact(treated: Sequence[bool], control: Sequence[bool]) -> dict:
     gained, lost = int((t & ~c).sum()), int((~t & c).sum())
     p = float(stats.binomtest(gained, gained + lost, 0.5).pvalue) if gained + lost else 1.0
     rise, fall = proportion_mde(float(c.mean()) if len(c) else math.nan, len(c))
-    return {"n": len(t), "success_treated": float(t.mean()) if len(t) else math.nan,
-            "success_control": float(c.mean()) if len(c) else math.nan,
-            "gained": gained, "lost": lost, "p_mcnemar": p,
-            "mde80_rise": rise, "mde80_fall": fall}
+    return {
+        "n": len(t),
+        "success_treated": float(t.mean()) if len(t) else math.nan,
+        "success_control": float(c.mean()) if len(c) else math.nan,
+        "gained": gained,
+        "lost": lost,
+        "p_mcnemar": p,
+        "mde80_rise": rise,
+        "mde80_fall": fall,
+    }
 
 
 def length_controlled_displacement(positions_a: np.ndarray, positions_b: np.ndarray) -> tuple[float, float]:
@@ -359,7 +393,7 @@ def length_controlled_displacement(positions_a: np.ndarray, positions_b: np.ndar
     steps = min(len(positions_a), len(positions_b)) - 1
     if steps < 1:
         return 0.0, 0.0
-    per_step = lambda p: float(np.linalg.norm(np.diff(np.asarray(p)[:steps + 1], axis=0), axis=1).mean())  # noqa: E731
+    per_step = lambda p: float(np.linalg.norm(np.diff(np.asarray(p)[: steps + 1], axis=0), axis=1).mean())  # noqa: E731
     return per_step(positions_a), per_step(positions_b)
 
 
@@ -376,7 +410,8 @@ def matched_random_controls(points: Mapping[str, tuple[str, str, Mapping[str, An
     without ``matched_to`` controls every neurons point with the same clusters file, alpha, size,
     positions and phase (the random set then has that file's per-layer counts). Every neurons
     point is listed, with [] where the run has no matched control. More than one id means the
-    match is ambiguous (``rollouts.experiment`` refuses such specs)."""
+    match is ambiguous (``steering.experiment.validation`` refuses such specs)."""
+
     def key(params: Mapping[str, Any]) -> tuple:
         return tuple(params.get(k, _MATCH_DEFAULTS.get(k)) for k in _MATCH_KEYS)
 
@@ -405,28 +440,40 @@ def summarize_experiment(episodes: Sequence[dict], seed: int = 0) -> dict:
     ``baseline_kind`` is "unsteered" or "matched_random"; each neurons condition lists its
     ``matched_controls`` (empty: none in this run)."""
     by_point: dict[str, list[dict]] = {}
-    for e in sorted(episodes, key=_episode_order):   # arrival order (workers, batches) must not move a bootstrap
+    for e in sorted(episodes, key=_episode_order):  # arrival order (workers, batches) must not move a bootstrap
         by_point.setdefault(e["condition"], []).append(e)
-    controls = matched_random_controls({p: (eps[0].get("condition_name", p.split("@")[0]), eps[0]["condition_type"],
-                                            eps[0]["params"]) for p, eps in by_point.items()})
+    controls = matched_random_controls(
+        {
+            p: (eps[0].get("condition_name", p.split("@")[0]), eps[0]["condition_type"], eps[0]["params"])
+            for p, eps in by_point.items()
+        }
+    )
     conditions = {}
     for point, eps in by_point.items():
         tasks = sorted({e["task"] for e in eps})
-        conditions[point] = {"type": eps[0]["condition_type"], "params": eps[0]["params"],
-                             **summarize(eps, seed),
-                             "per_task": {t: summarize([e for e in eps if e["task"] == t], seed) for t in tasks}}
+        conditions[point] = {
+            "type": eps[0]["condition_type"],
+            "params": eps[0]["params"],
+            **summarize(eps, seed),
+            "per_task": {t: summarize([e for e in eps if e["task"] == t], seed) for t in tasks},
+        }
         if point in controls:
             conditions[point]["matched_controls"] = controls[point]
     comparisons = []
     for point, eps in by_point.items():
         if point != "unsteered" and "unsteered" in by_point:
-            comparisons.append({**_compare(point, "unsteered", eps, by_point["unsteered"], seed),
-                                "baseline_kind": "unsteered"})
+            comparisons.append(
+                {**_compare(point, "unsteered", eps, by_point["unsteered"], seed), "baseline_kind": "unsteered"}
+            )
         for baseline in controls.get(point, []):
-            comparisons.append({**_compare(point, baseline, eps, by_point[baseline], seed),
-                                "baseline_kind": "matched_random"})
-    return {"conditions": conditions, "comparisons": comparisons,
-            "power": {"level": POWER, "alpha": ALPHA, "methods": dict(MDE_METHODS)}}
+            comparisons.append(
+                {**_compare(point, baseline, eps, by_point[baseline], seed), "baseline_kind": "matched_random"}
+            )
+    return {
+        "conditions": conditions,
+        "comparisons": comparisons,
+        "power": {"level": POWER, "alpha": ALPHA, "methods": dict(MDE_METHODS)},
+    }
 
 
 def _episode_order(episode: dict) -> tuple:
@@ -438,19 +485,26 @@ def _compare(point: str, baseline: str, treated: list[dict], control: list[dict]
     control_by_key = {key(e): e for e in control if e.get("error") is None}
     pairs = [(e, control_by_key[key(e)]) for e in treated if e.get("error") is None and key(e) in control_by_key]
     disp = [(a["metrics"]["displacement_per_step"], b["metrics"]["displacement_per_step"]) for a, b in pairs]
-    controlled = [length_controlled_displacement(np.array(a["eef_positions"]), np.array(b["eef_positions"]))
-                  for a, b in pairs]
+    controlled = [
+        length_controlled_displacement(np.array(a["eef_positions"]), np.array(b["eef_positions"])) for a, b in pairs
+    ]
     result = {"condition": point, "baseline": baseline, "pairs": len(pairs)}
     if pairs:
         result["displacement_per_step"] = paired_comparison(*zip(*disp), seed=seed)
         result["displacement_length_controlled"] = paired_comparison(*zip(*controlled), seed=seed)
         result["vertical_per_step"] = paired_comparison(
             [a["metrics"]["displacement_z_per_step"] for a, _ in pairs],
-            [b["metrics"]["displacement_z_per_step"] for _, b in pairs], seed=seed)
-        result["peak_height"] = paired_comparison([a["metrics"]["peak_height"] for a, _ in pairs],
-                                                  [b["metrics"]["peak_height"] for _, b in pairs], seed=seed)
-        carried = [(a, b) for a, b in ((episode_carry_peak(a), episode_carry_peak(b)) for a, b in pairs)
-                   if math.isfinite(a) and math.isfinite(b)]
+            [b["metrics"]["displacement_z_per_step"] for _, b in pairs],
+            seed=seed,
+        )
+        result["peak_height"] = paired_comparison(
+            [a["metrics"]["peak_height"] for a, _ in pairs], [b["metrics"]["peak_height"] for _, b in pairs], seed=seed
+        )
+        carried = [
+            (a, b)
+            for a, b in ((episode_carry_peak(a), episode_carry_peak(b)) for a, b in pairs)
+            if math.isfinite(a) and math.isfinite(b)
+        ]
         result["peak_carry_height"] = paired_comparison(*zip(*carried), seed=seed) if carried else None
         result["success"] = mcnemar_exact([a["success"] for a, _ in pairs], [b["success"] for _, b in pairs])
     return result

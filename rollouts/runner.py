@@ -1,12 +1,7 @@
 """Closed-loop evaluation: seeded episodes of any policy in the tabletop env.
 
-A policy is anything with `act(observation, instruction) -> 7-D action` (every adapter of
-`interp.adapters`, the random baseline below, the scripted expert); an optional `reset()` is
-called before each episode, then an optional `seed_episode(seed)` (stochastic policies: the
-lerobot adapters draw their flow noise from it; the tiny VLA forgets the last episode's action, its
-decoding guess), an optional `bind_env(env, seed)` after the env's
-reset (for policies that read the simulator), and an optional `image_size` attribute sets the cameras' resolution. Episode i uses seed
-`seed + i`, so two policies evaluated with the same seed start from the same states.
+A policy is what :mod:`rollouts.episode` describes. Episode i uses seed `seed + i`, so two policies
+evaluated with the same seed start from the same states.
 
 Results stream into `episodes.jsonl` (one line per finished episode, flushed), so an interrupted
 run resumes where it stopped; a crashed episode is recorded with its error and counted apart.
@@ -17,21 +12,33 @@ style, image size, max steps, seed); a resume with anything else there is refuse
 batched policy call per control step where the policy has ``act_batch``); the batch size is an
 execution setting, like the number of workers, and a resume may change it.
 """
+
 from __future__ import annotations
 
-import traceback
 from collections.abc import Callable
 from contextlib import closing, nullcontext
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, ContextManager, Iterator, Protocol
+from typing import Any, ContextManager, Iterator
 
 import numpy as np
 
 from rollouts import tasks as T
-from rollouts.metrics import episode_metrics, summarize
-from vla_steer.files import (WEIGHT_SUFFIXES, JsonlLog, check_or_write_identity, clear_run, run_lock,
-                            toolkit_version, tree_sha256, write_json_atomic)
+from rollouts.batched import EnvPool, EpisodeRequest, LockstepRunner
+from rollouts.episode import Policy, make_env, run_episode
+from rollouts.media import write_gif
+from rollouts.metrics import summarize
+from vla_steer.errors import ModelError
+from vla_steer.files import (
+    WEIGHT_SUFFIXES,
+    JsonlLog,
+    check_or_write_identity,
+    clear_run,
+    run_lock,
+    toolkit_version,
+    tree_sha256,
+    write_json_atomic,
+)
 
 EPISODES_FILE = "episodes.jsonl"
 CONFIG_FILE = "config.json"
@@ -44,111 +51,35 @@ BUILTIN_MODELS = ("random", "expert")
 NOT_WEIGHTS = ("golden.safetensors",)
 
 
-class Policy(Protocol):
-    def act(self, observation: dict[str, np.ndarray], instruction: str) -> np.ndarray: ...
-
-
-class RandomPolicy:
-    """Uniform random actions: the floor any trained policy must clear."""
-
-    def __init__(self, seed: int = 0):
-        self.seed, self.rng = seed, np.random.default_rng(seed)
-
-    def bind_env(self, env, seed: int) -> None:
-        # Reseed per episode: the same episode gets the same actions in any worker, in any order.
-        self.rng = np.random.default_rng([self.seed, seed])
-
-    def act(self, observation: dict[str, np.ndarray], instruction: str) -> np.ndarray:
-        return self.rng.uniform(-1.0, 1.0, size=7)
-
-
 @dataclass(frozen=True)
 class EvalConfig:
     task: str
     style: str = ""
     episodes: int = 50
     seed: int = 0
-    max_steps: int | None = 400   # None: the env's own (LIBERO: per suite)
+    max_steps: int | None = 400  # None: the env's own (LIBERO: per suite)
     image_size: int = 128
-    gifs: int = 0                 # save a GIF of the first `gifs` episodes
-    env: str = "tabletop"         # or "libero:<suite>[:<task>]"
+    gifs: int = 0  # save a GIF of the first `gifs` episodes
+    env: str = "tabletop"  # or "libero:<suite>[:<task>]"
 
     def __post_init__(self) -> None:
         if self.env == "tabletop":
             T.parse_style(self.style, self.task)
 
 
-def make_env(env: str, task: str, style: str = "", image_size: int = 128, max_steps: int | None = None):
-    """The embedded tabletop scene, or a real LIBERO task (optional extra)."""
-    if env == "tabletop":
-        from rollouts.env import DEFAULT_MAX_STEPS, TabletopEnv
-
-        return TabletopEnv(task, style, image_size=image_size, max_steps=max_steps or DEFAULT_MAX_STEPS)
-    from rollouts.libero import LiberoEnv, parse_env_name
-
-    suite, libero_task = parse_env_name(env, task)
-    return LiberoEnv(suite, libero_task, image_size=image_size, max_steps=max_steps)
-
-
-def begin_episode(policy: Policy, env, seed: int) -> dict[str, Any]:
-    """The episode-start protocol every runner follows; the env's first observation."""
-    if hasattr(policy, "reset"):
-        policy.reset()
-    if hasattr(policy, "seed_episode"):          # stochastic policies: noise from the episode's seed
-        policy.seed_episode(seed)
-    obs, _ = env.reset(seed=seed)
-    if hasattr(policy, "bind_env"):              # privileged policies (the scripted expert)
-        policy.bind_env(env, seed)
-    return obs
-
-
-def run_episode(policy: Policy, env, seed: int, instruction: str, keep_frames: bool = False) -> dict[str, Any]:
-    """One closed-loop episode; exceptions inside it are caught and recorded, never scored."""
-    actions: list[np.ndarray] = []
-    positions: list[np.ndarray] = []
-    frames: list[np.ndarray] = []
-    success, error = False, None
-    try:
-        obs = begin_episode(policy, env, seed)
-        positions.append(env.eef_pos())
-        for _ in range(env.max_steps):
-            if keep_frames:
-                frames.append(obs["agentview_image"])
-            action = np.asarray(policy.act(obs, instruction), dtype=np.float64).reshape(7)
-            obs, _, success, truncated, _ = env.step(action)
-            actions.append(action)
-            positions.append(env.eef_pos())
-            if success or truncated:
-                break
-    except Exception as exc:  # a crash is data about the policy, not a failure of the run
-        error = f"{type(exc).__name__}: {exc}"
-        traceback_text = traceback.format_exc(limit=4)
-    return episode_record(seed, success, actions, positions, error, traceback_text if error else None,
-                          frames if keep_frames else None)
-
-
-def episode_record(seed: int, success: bool, actions: list[np.ndarray], positions: list[np.ndarray],
-                   error: str | None = None, traceback_text: str | None = None,
-                   frames: list[np.ndarray] | None = None) -> dict[str, Any]:
-    """The record of one episode (run_episode's, and the lockstep runner's in rollouts.batched)."""
-    record: dict[str, Any] = {
-        "seed": seed, "success": None if error else bool(success), "length": len(actions), "error": error,
-        "actions": np.round(np.array(actions), 5).tolist(),
-        "eef_positions": np.round(np.array(positions), 5).tolist(),
-        "metrics": episode_metrics(np.array(positions).reshape(-1, 3), np.array(actions).reshape(-1, 7))
-        if len(positions) > 1 else None,
-    }
-    if error:
-        record["traceback"] = traceback_text
-    if frames is not None:
-        record["_frames"] = frames
-    return record
-
-
-def evaluate(policy: Policy, config: EvalConfig, out_dir: Path | str, quiet: bool = False, *,
-             model: str | Path | None = None, overwrite: bool = False, batch: int = 1,
-             exact: bool = False, intervention: Callable[[], ContextManager[Any]] | None = None,
-             intervention_identity: dict | None = None) -> dict:
+def evaluate(
+    policy: Policy,
+    config: EvalConfig,
+    out_dir: Path | str,
+    quiet: bool = False,
+    *,
+    model: str | Path | None = None,
+    overwrite: bool = False,
+    batch: int = 1,
+    exact: bool = False,
+    intervention: Callable[[], ContextManager[Any]] | None = None,
+    intervention_identity: dict | None = None,
+) -> dict:
     """Run `config.episodes` episodes into out_dir (episodes.jsonl, summary.json, gifs/); resumable.
 
     ``model`` names what `policy` was loaded from (a directory, 'random' or 'expert'), so that
@@ -161,10 +92,8 @@ def evaluate(policy: Policy, config: EvalConfig, out_dir: Path | str, quiet: boo
     """
     from tqdm import tqdm
 
-    from rollouts.media import write_gif
-
     out_dir = Path(out_dir)
-    with run_lock(out_dir):     # one writer per run directory
+    with run_lock(out_dir):  # one writer per run directory
         _check_or_write_config(out_dir, config, policy, model, overwrite, intervention_identity)
         log = episode_log(out_dir)
         done = {r["episode"]: r for r in log.resume()}
@@ -177,8 +106,13 @@ def evaluate(policy: Policy, config: EvalConfig, out_dir: Path | str, quiet: boo
                     frames = record.pop("_frames", None)
                     if frames:
                         write_gif(frames, out_dir / "gifs" / f"episode_{i:03d}.gif", fps=20, scale=2)
-                    record = {"episode": i, "task": config.task, "style": config.style,
-                              "instruction": env.instruction, **record}
+                    record = {
+                        "episode": i,
+                        "task": config.task,
+                        "style": config.style,
+                        "instruction": env.instruction,
+                        **record,
+                    }
                     log.append(record)
                     done[i] = record
                     bar.update(1)
@@ -192,9 +126,15 @@ def evaluate(policy: Policy, config: EvalConfig, out_dir: Path | str, quiet: boo
         return summary
 
 
-def _episodes(policy: Policy, env, config: EvalConfig, pending: list[int], batch: int,
-              exact: bool, intervention: Callable[[], ContextManager[Any]] | None = None
-              ) -> Iterator[tuple[int, dict]]:
+def _episodes(
+    policy: Policy,
+    env,
+    config: EvalConfig,
+    pending: list[int],
+    batch: int,
+    exact: bool,
+    intervention: Callable[[], ContextManager[Any]] | None = None,
+) -> Iterator[tuple[int, dict]]:
     """(episode index, record) of each pending episode: one at a time in ``env``, or in lockstep;
     under ``intervention()`` where given."""
     if batch <= 1:
@@ -202,21 +142,41 @@ def _episodes(policy: Policy, env, config: EvalConfig, pending: list[int], batch
             for i in pending:
                 yield i, run_episode(policy, env, config.seed + i, env.instruction, keep_frames=i < config.gifs)
         return
-    from rollouts.batched import EnvPool, EpisodeRequest, LockstepRunner
-
     size = _image_size(policy, config)
     pool = EnvPool(lambda key: make_env(config.env, config.task, config.style, size, config.max_steps))
     pool.add(None, env)
     condition = None if intervention is None else "steer"
-    requests = (EpisodeRequest(config.seed + i, None, keep_frames=i < config.gifs, condition=condition, tag=i)
-                for i in pending)
-    with LockstepRunner(policy, batch=batch, exact=exact, pool=pool,
-                        intervention=None if intervention is None else lambda _: intervention()) as runner:
+    requests = (
+        EpisodeRequest(config.seed + i, None, keep_frames=i < config.gifs, condition=condition, tag=i) for i in pending
+    )
+    with LockstepRunner(
+        policy,
+        batch=batch,
+        exact=exact,
+        pool=pool,
+        intervention=None if intervention is None else lambda _: _EveryRow(intervention()),
+    ) as runner:
         try:
             for finished in runner.run(requests):
                 yield finished.request.tag, finished.record
         finally:
-            pool.close()                  # env included (closing twice is safe)
+            pool.close()  # env included (closing twice is safe)
+
+
+class _EveryRow:
+    """Every row of an evaluation shares its one intervention: the context acts on the whole batch."""
+
+    def __init__(self, manager: ContextManager[Any]) -> None:
+        self.manager = manager
+
+    def set_rows(self, rows: Any) -> None:
+        pass
+
+    def __enter__(self) -> Any:
+        return self.manager.__enter__()
+
+    def __exit__(self, *exc: Any) -> Any:
+        return self.manager.__exit__(*exc)
 
 
 def read_episodes(out_dir: Path | str) -> Iterator[dict]:
@@ -236,8 +196,6 @@ def model_identity(model: str | Path | None, policy: Any = None) -> dict[str, An
     'random' and 'expert' have no files (their seed is recorded with the run); a policy passed
     without a name is recorded by its kind only.
     """
-    from vla_steer.errors import ModelError
-
     if model is None:
         return {"name": _policy_name(policy) if policy is not None else None, "path": None, "weights_sha256": None}
     if str(model) in BUILTIN_MODELS:
@@ -253,13 +211,25 @@ def _image_size(policy: Policy, config: EvalConfig) -> int:
     return getattr(policy, "image_size", config.image_size)
 
 
-def _check_or_write_config(out_dir: Path, config: EvalConfig, policy: Policy, model: str | Path | None = None,
-                           overwrite: bool = False, intervention: dict | None = None) -> None:
+def _check_or_write_config(
+    out_dir: Path,
+    config: EvalConfig,
+    policy: Policy,
+    model: str | Path | None = None,
+    overwrite: bool = False,
+    intervention: dict | None = None,
+) -> None:
     """A run directory belongs to one model, config and intervention (more episodes may be added):
     mixing would corrupt it."""
-    wanted = {"kind": "evaluate", **asdict(config), "image_size": _image_size(policy, config),
-              "policy": _policy_name(policy), "model": model_identity(model, policy), "intervention": intervention,
-              "vla_steer_version": toolkit_version()}
+    wanted = {
+        "kind": "evaluate",
+        **asdict(config),
+        "image_size": _image_size(policy, config),
+        "policy": _policy_name(policy),
+        "model": model_identity(model, policy),
+        "intervention": intervention,
+        "vla_steer_version": toolkit_version(),
+    }
     if overwrite:
         clear_run(out_dir, RUN_FILES)
     check_or_write_identity(out_dir / CONFIG_FILE, wanted, "evaluation", ignore=RESUMABLE_KEYS)

@@ -5,6 +5,7 @@ the MuJoCo state. Styles (speed and, for bowl transport, carrying height) change
 expert moves and appear in the instruction text, so a policy trained on the demos can be told them.
 Pure Python: no MuJoCo import here, so `vla-steer tasks` and the CLI stay instant.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -16,20 +17,20 @@ HEIGHTS = ("low", "high")
 STYLE_WORDS = SPEEDS + HEIGHTS
 
 # Thresholds follow LIBERO's predicates where LIBERO has one (anchors.md section 4).
-DRAWER_OPEN_BELOW = -0.12      # slide qpos (m); negative = pulled toward the robot
+DRAWER_OPEN_BELOW = -0.12  # slide qpos (m); negative = pulled toward the robot
 DRAWER_CLOSED_ABOVE = -0.01
-KNOB_ON_AT = 0.5               # rad
+KNOB_ON_AT = 0.5  # rad
 KNOB_OFF_BELOW = 0.15
-ON_PLATE_RADIUS = 0.04         # bowl centre within this of the plate centre (xy)
-BESIDE_MIN, BESIDE_MAX = 0.08, 0.20   # front/behind: offset along x from the plate centre
-BESIDE_LATERAL = 0.06          # and at most this far sideways
+ON_PLATE_RADIUS = 0.04  # bowl centre within this of the plate centre (xy)
+BESIDE_MIN, BESIDE_MAX = 0.08, 0.20  # front/behind: offset along x from the plate centre
+BESIDE_LATERAL = 0.06  # and at most this far sideways
 
 
 @dataclass(frozen=True)
 class Task:
     name: str
-    instruction: str           # the unmarked instruction
-    family: str                # "drawer", "stove" or "bowl": which objects matter
+    instruction: str  # the unmarked instruction
+    family: str  # "drawer", "stove" or "bowl": which objects matter
     has_height_style: bool = False
 
 
@@ -46,8 +47,11 @@ TASKS: dict[str, Task] = {
     )
 }
 
-CONTRAST_PAIRS = (("open_drawer", "close_drawer"), ("stove_on", "stove_off"),
-                  ("bowl_front_of_plate", "bowl_behind_plate"))
+CONTRAST_PAIRS = (
+    ("open_drawer", "close_drawer"),
+    ("stove_on", "stove_off"),
+    ("bowl_front_of_plate", "bowl_behind_plate"),
+)
 
 
 @dataclass(frozen=True)

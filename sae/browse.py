@@ -1,12 +1,12 @@
 """The SAE feature browser: what each latent of an SAE reads in a VLA, as a static site.
 
 :func:`browse` captures the residuals the SAE was trained on (its ``cfg.json`` metadata names
-``hook_layer`` and ``positions``) over logged demo frames with ``vla-steer activations``' capture
+``hook_layer`` and ``positions``) over logged demonstration frames with ``vla-steer activations``' capture
 code, encodes them, and gathers per feature: how often it fires, its top-activating frames (with
 the instruction token where it peaks), its activation histogram, the vocabulary tokens its
 decoder direction promotes (logit lens through the final norm, ``interp.value_vectors``) and
 the concept word nearest to them (``interp.token_space``), and its causal effect on the action:
-the feature set to +alpha and -alpha (:class:`steering.interventions.SAEFeature`) open-loop on
+the feature set to +alpha and -alpha (:class:`interp.interventions.SAEFeature`) open-loop on
 held-out frames, the mean change per action dimension with a 95 % percentile bootstrap interval
 over frames. :mod:`sae.browse_site` writes the pages.
 
@@ -14,27 +14,55 @@ Episodes are split once: every ``heldout_every``-th episode (ids ``k * n - 1``) 
 the steering test, the rest are browsed (density, examples, histograms), so the frames a feature
 is judged on causally are not the ones its examples were picked from.
 """
+
 from __future__ import annotations
 
 import tempfile
 from collections.abc import Callable, Sequence
 from contextlib import ExitStack
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from interp import activations as A
+from interp.activations import demo_frames
+from interp.adapters.inspect import load_adapter
+from interp.hooks import NAMED_POSITIONS, RowScope, restrict_rows
+from interp.interventions import LoggedStep, SAEFeature, predict_actions
+from interp.protocol import ModelInputs
+from interp.token_space import concept_embedding, cosine_to, semantic_embeddings
+from interp.value_vectors import TopTokens, stream_topk, token_strings
+from rollouts.datasets import demo_files, open_demos
+from rollouts.metrics import cluster_bootstrap_mean_ci
+from sae.browse_site import BrowseData, Feature, write_site
+from sae.io import CFG_FILE, load_sae
 from vla_steer.errors import VlaSteerError
+from vla_steer.files import atomic_dir
 
 if TYPE_CHECKING:
-    from interp.adapters.base import VLAAdapter
+    from interp.protocol import VLAAdapter
     from sae.io import LoadedSAE
 
 #: Concept words a feature is tagged with (the nearest one in token space): the styles and the
 #: objects and verbs of the embedded tasks.
-DEFAULT_CONCEPTS = ("slowly", "quickly", "low", "high", "open", "close", "drawer", "bowl", "plate", "stove",
-                    "on", "off", "front", "behind")
+DEFAULT_CONCEPTS = (
+    "slowly",
+    "quickly",
+    "low",
+    "high",
+    "open",
+    "close",
+    "drawer",
+    "bowl",
+    "plate",
+    "stove",
+    "on",
+    "off",
+    "front",
+    "behind",
+)
 HISTOGRAM_BINS = 24
 #: Rows of one steering forward (conditions x frames): big batches amortise the per-pass overhead.
 STEER_ROWS = 256
@@ -43,28 +71,28 @@ Progress = Callable[[str, int, int], object]
 
 @dataclass(frozen=True)
 class BrowseConfig:
-    pages: int | None = None          # features with a page (the densest live ones); None: every live one
-    examples: int = 8                 # top-activating frames per feature
-    top_tokens: int = 8               # decoder-direction vocabulary tokens per feature
-    stride: int = 1                   # every N-th demo step is captured
-    heldout_every: int = 4            # every N-th episode is held out for steering
-    steer_frames: int = 16            # held-out frames the steering test runs on
-    alpha_scale: float = 1.0          # steer to +/- this times the feature's max activation
+    pages: int | None = None  # features with a page (the densest live ones); None: every live one
+    examples: int = 8  # top-activating frames per feature
+    top_tokens: int = 8  # decoder-direction vocabulary tokens per feature
+    stride: int = 1  # every N-th demonstration step is captured
+    heldout_every: int = 4  # every N-th episode is held out for steering
+    steer_frames: int = 16  # held-out frames the steering test runs on
+    alpha_scale: float = 1.0  # steer to +/- this times the feature's max activation
     concepts: tuple[str, ...] = DEFAULT_CONCEPTS
-    batch_size: int = 64              # rows per batched forward (capture and steering)
+    batch_size: int = 64  # rows per batched forward (capture and steering)
     seed: int = 0
 
 
 @dataclass
 class Captured:
-    """The SAE's latents on its input rows over the demo frames, and where each row comes from."""
+    """The SAE's latents on its input rows over the demonstration frames, and where each row comes from."""
 
-    z: np.ndarray                     # [R, d_sae] float32
-    episode: np.ndarray               # [R] per row
+    z: np.ndarray  # [R, d_sae] float32
+    episode: np.ndarray  # [R] per row
     step: np.ndarray
     position: np.ndarray
     token: np.ndarray
-    instructions: dict[int, str]      # episode -> instruction
+    instructions: dict[int, str]  # episode -> instruction
     tasks: dict[int, str]
 
     def frames(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -73,55 +101,22 @@ class Captured:
         return np.unique(pairs, axis=0, return_inverse=True)
 
 
-@dataclass
-class Feature:
-    index: int
-    token_density: float              # fraction of browsed tokens (rows) where it fires
-    frame_density: float              # fraction of browsed frames where it fires on some token
-    max_act: float
-    decoder_tokens: list[tuple[str, float]]
-    concept: tuple[str, float]        # nearest concept word and its cosine
-    fires_on: list[str] = field(default_factory=list)     # tokens of its highest-activating rows
-    examples: list[dict[str, Any]] = field(default_factory=list)
-    histogram: dict[str, Any] | None = None
-    steering: dict[str, Any] | None = None
-
-    @property
-    def live(self) -> bool:
-        return self.token_density > 0
-
-
-@dataclass
-class BrowseData:
-    features: list[Feature]
-    pages: list[int]                  # indices of the features with a page
-    layer: int
-    positions: str
-    browse_frames: int
-    steer_frames: int
-    steer_episodes: int
-    config: BrowseConfig
-    images: dict[tuple[int, int], np.ndarray] = field(default_factory=dict)   # (episode, step) -> RGB
-
-
 # ---- the SAE against the model -------------------------------------------------------------
 def sae_site(loaded: LoadedSAE, adapter: VLAAdapter) -> tuple[int, str]:
     """``(hook_layer, positions)`` from the SAE's ``cfg.json`` metadata, checked against the model."""
-    from sae.io import CFG_FILE
-
     where = f"{loaded.path / CFG_FILE if loaded.path else 'the SAE config'}"
     meta = loaded.sae.cfg.metadata
     layer, positions = getattr(meta, "hook_layer", None), getattr(meta, "positions", None) or "instruction"
     if loaded.d_in != adapter.d_model:
         raise VlaSteerError(f"{where}: d_in is {loaded.d_in}; expected {adapter.d_model}, the model's d_model")
     if not isinstance(layer, int) or not 0 <= layer < adapter.n_layers:
-        raise VlaSteerError(f"{where}: metadata.hook_layer is {layer!r}; expected a layer of the model, "
-                            f"0..{adapter.n_layers - 1}")
-    from interp.hooks import NAMED_POSITIONS
-
-    if positions not in NAMED_POSITIONS:        # steering (SAEFeature) takes one named position set
-        raise VlaSteerError(f"{where}: metadata.positions is {positions!r}; the browser needs one of "
-                            f"{', '.join(NAMED_POSITIONS)}")
+        raise VlaSteerError(
+            f"{where}: metadata.hook_layer is {layer!r}; expected a layer of the model, 0..{adapter.n_layers - 1}"
+        )
+    if positions not in NAMED_POSITIONS:  # steering (SAEFeature) takes one named position set
+        raise VlaSteerError(
+            f"{where}: metadata.positions is {positions!r}; the browser needs one of {', '.join(NAMED_POSITIONS)}"
+        )
     hook = getattr(meta, "hook_name", None)
     expected = f"{adapter.group().layers_path}.{layer}.output"
     if hook is not None and hook != expected:
@@ -130,35 +125,49 @@ def sae_site(loaded: LoadedSAE, adapter: VLAAdapter) -> tuple[int, str]:
 
 
 # ---- capture and encode ---------------------------------------------------------------------
-def capture(adapter: VLAAdapter, loaded: LoadedSAE, demos: Path, layer: int, positions: str, config: BrowseConfig,
-            progress: Progress | None = None) -> Captured:
-    """The residuals at the SAE's site over every ``stride``-th demo step (the activations
+def capture(
+    adapter: VLAAdapter,
+    loaded: LoadedSAE,
+    demos: Path,
+    layer: int,
+    positions: str,
+    config: BrowseConfig,
+    progress: Progress | None = None,
+) -> Captured:
+    """The residuals at the SAE's site over every ``stride``-th demonstration step (the activations
     command's capture, into a throw-away store), and the SAE's latents on them."""
-    from interp import activations as A
-
     total, texts = frame_count(demos, config.stride), {}
 
-    def frames():  # streamed (a demo set's images need not fit in memory); notes each episode's texts
+    def frames():  # streamed (the demonstrations' images need not fit in memory); notes each episode's texts
         for frame in A.demo_frames(demos, config.stride):
             texts[frame.episode] = (frame.instruction, frame.task)
             yield frame
 
     with tempfile.TemporaryDirectory(prefix="vla-steer-browse-") as tmp:
         store_path = Path(tmp) / "acts.h5"
-        A.collect_activations(adapter, frames(), layer, positions, store_path, batch_size=config.batch_size,
-                              dtype="float32", progress=lambda n: progress and progress("capture", n, total))
+        A.collect_activations(
+            adapter,
+            frames(),
+            layer,
+            positions,
+            store_path,
+            batch_size=config.batch_size,
+            dtype="float32",
+            progress=lambda n: progress and progress("capture", n, total),
+        )
         with A.ActivationStore(store_path) as store:
             acts = store.read(0, store.n_rows)
             index = {name: store.index(name) for name in ("episode", "step", "position", "token")}
-    return Captured(encode(loaded, acts), **index, instructions={e: t[0] for e, t in texts.items()},
-                    tasks={e: t[1] for e, t in texts.items()})
+    return Captured(
+        encode(loaded, acts),
+        **index,
+        instructions={e: t[0] for e, t in texts.items()},
+        tasks={e: t[1] for e, t in texts.items()},
+    )
 
 
 def frame_count(demos: Path, stride: int) -> int:
     """How many frames :func:`interp.activations.demo_frames` yields (lengths only, no images read)."""
-    from interp.activations import demo_files
-    from rollouts.datasets import open_demos
-
     total = 0
     for file in demo_files(demos):
         with open_demos(file) as opened:
@@ -170,7 +179,7 @@ def encode(loaded: LoadedSAE, acts: np.ndarray, rows: int = 4096) -> np.ndarray:
     import torch
 
     with torch.no_grad():
-        parts = [loaded.encode(torch.from_numpy(acts[i:i + rows])).float().numpy() for i in range(0, len(acts), rows)]
+        parts = [loaded.encode(torch.from_numpy(acts[i : i + rows])).float().numpy() for i in range(0, len(acts), rows)]
     return np.concatenate(parts) if parts else np.zeros((0, loaded.d_sae), np.float32)
 
 
@@ -179,8 +188,10 @@ def split_episodes(episodes: np.ndarray, every: int) -> tuple[np.ndarray, np.nda
     held = episodes % every == every - 1
     ids = np.unique(episodes)
     if held.all() or not held.any():
-        raise VlaSteerError(f"{len(ids)} episodes in --demos: the browser needs at least {every} (every "
-                            f"{every}-th is held out for the steering test, --heldout-every)")
+        raise VlaSteerError(
+            f"{len(ids)} episodes in --demos: the browser needs at least {every} (every "
+            f"{every}-th is held out for the steering test, --heldout-every)"
+        )
     return ~held, held
 
 
@@ -202,21 +213,16 @@ def histogram(values: np.ndarray, bins: int = HISTOGRAM_BINS) -> dict[str, Any]:
 def decoder_tokens(loaded: LoadedSAE, adapter: VLAAdapter, k: int) -> tuple[np.ndarray, np.ndarray]:
     """``(token_ids, logits)`` ``[d_sae, k]``: each decoder row through the final norm and the
     unembedding (the logit lens ``vla-steer value-vectors --final-norm`` applies to FFN rows)."""
-    from interp.value_vectors import stream_topk
-
     w_dec = loaded.sae.W_dec.detach().float()
     logits, ids = stream_topk(w_dec, adapter.unembedding().float(), k, transform=adapter.final_norm())
     return ids.numpy(), logits.float().numpy()
 
 
-def concept_tags(adapter: VLAAdapter, ids: np.ndarray, logits: np.ndarray, layer: int,
-                 concepts: Sequence[str]) -> list[tuple[str, float]]:
+def concept_tags(
+    adapter: VLAAdapter, ids: np.ndarray, logits: np.ndarray, layer: int, concepts: Sequence[str]
+) -> list[tuple[str, float]]:
     """Per feature the concept word most cosine-similar to its semantic embedding (softmax-weighted
     input embeddings of its top decoder tokens, as token-space clusters embed FFN neurons)."""
-    import torch
-
-    from interp.token_space import concept_embedding, cosine_to, semantic_embeddings
-    from interp.value_vectors import TopTokens
 
     n = len(ids)
     top = TopTokens(np.full(n, layer), np.arange(n), ids, logits.astype(np.float32), d_ffn=n, final_norm=True)
@@ -226,11 +232,10 @@ def concept_tags(adapter: VLAAdapter, ids: np.ndarray, logits: np.ndarray, layer
     return [(concepts[b], float(cosines[i, b])) for i, b in enumerate(best)]
 
 
-def base_features(captured: Captured, browsed: np.ndarray, adapter: VLAAdapter, loaded: LoadedSAE, layer: int,
-                  config: BrowseConfig) -> list[Feature]:
+def base_features(
+    captured: Captured, browsed: np.ndarray, adapter: VLAAdapter, loaded: LoadedSAE, layer: int, config: BrowseConfig
+) -> list[Feature]:
     """Density, max activation, decoder tokens and concept of every feature (pages come later)."""
-    from interp.value_vectors import token_strings
-
     z = captured.z[browsed]
     keys, inverse = captured.frames(np.flatnonzero(browsed))
     per_frame = frame_max(z, inverse, len(keys))
@@ -238,17 +243,27 @@ def base_features(captured: Captured, browsed: np.ndarray, adapter: VLAAdapter, 
     names = token_strings(adapter, ids)
     concepts = concept_tags(adapter, ids, logits, layer, config.concepts)
     fires = fires_on(z, captured.token[browsed], adapter)
-    return [Feature(f, float((z[:, f] > 0).mean()), float((per_frame[:, f] > 0).mean()), float(z[:, f].max()),
-                    [(names[int(t)], float(v)) for t, v in zip(ids[f], logits[f])], concepts[f], fires[f])
-            for f in range(z.shape[1])]
+    return [
+        Feature(
+            f,
+            float((z[:, f] > 0).mean()),
+            float((per_frame[:, f] > 0).mean()),
+            float(z[:, f].max()),
+            [(names[int(t)], float(v)) for t, v in zip(ids[f], logits[f])],
+            concepts[f],
+            fires[f],
+        )
+        for f in range(z.shape[1])
+    ]
 
 
 def fires_on(z: np.ndarray, tokens: np.ndarray, adapter: VLAAdapter, rows: int = 32, keep: int = 3) -> list[list[str]]:
     """Per feature, the first ``keep`` distinct tokens among its ``rows`` highest-activating rows."""
-    top = np.argsort(-z, axis=0, kind="stable")[:rows]                  # [rows, d_sae]
+    top = np.argsort(-z, axis=0, kind="stable")[:rows]  # [rows, d_sae]
     names = {int(t): adapter.describe_token(int(t)) if t >= 0 else "·" for t in np.unique(tokens)}
-    return [list(dict.fromkeys(names[int(tokens[r])] for r in top[:, f] if z[r, f] > 0))[:keep]
-            for f in range(z.shape[1])]
+    return [
+        list(dict.fromkeys(names[int(tokens[r])] for r in top[:, f] if z[r, f] > 0))[:keep] for f in range(z.shape[1])
+    ]
 
 
 def page_features(features: Sequence[Feature], cap: int | None) -> list[int]:
@@ -257,8 +272,15 @@ def page_features(features: Sequence[Feature], cap: int | None) -> list[int]:
     return sorted(f.index for f in live[:cap])
 
 
-def add_examples(feature: Feature, captured: Captured, rows: np.ndarray, per_frame: np.ndarray, keys: np.ndarray,
-                 adapter: VLAAdapter, n: int) -> None:
+def add_examples(
+    feature: Feature,
+    captured: Captured,
+    rows: np.ndarray,
+    per_frame: np.ndarray,
+    keys: np.ndarray,
+    adapter: VLAAdapter,
+    n: int,
+) -> None:
     """The ``n`` frames where ``feature`` peaks highest, each with its instruction's tokens and
     their activations (the peak token marked), and its histogram over browsed tokens."""
     f = feature.index
@@ -273,10 +295,19 @@ def frame_example(captured: Captured, rows: np.ndarray, key: np.ndarray, f: int,
     mine = rows[(captured.episode[rows] == episode) & (captured.step[rows] == step)]
     mine = mine[np.argsort(captured.position[mine])]
     values = captured.z[mine, f]
-    tokens = [(adapter.describe_token(int(t)) if t >= 0 else "·", float(v)) for t, v in zip(captured.token[mine], values)]
-    return {"episode": episode, "step": step, "task": captured.tasks[episode],
-            "instruction": captured.instructions[episode], "value": float(values.max()),
-            "peak": int(values.argmax()), "position": int(captured.position[mine[values.argmax()]]), "tokens": tokens}
+    tokens = [
+        (adapter.describe_token(int(t)) if t >= 0 else "·", float(v)) for t, v in zip(captured.token[mine], values)
+    ]
+    return {
+        "episode": episode,
+        "step": step,
+        "task": captured.tasks[episode],
+        "instruction": captured.instructions[episode],
+        "value": float(values.max()),
+        "peak": int(values.argmax()),
+        "position": int(captured.position[mine[values.argmax()]]),
+        "tokens": tokens,
+    }
 
 
 # ---- causal effect --------------------------------------------------------------------------
@@ -288,8 +319,6 @@ def steer_keys(captured: Captured, held: np.ndarray, n: int) -> list[tuple[int, 
 
 
 def logged_steps(frames: dict[tuple[int, int], Any], keys: Sequence[tuple[int, int]]) -> list[Any]:
-    from steering.interventions import LoggedStep
-
     return [LoggedStep(str(k[0]), k[1], frames[k].instruction, dict(frames[k].observation)) for k in keys]
 
 
@@ -305,26 +334,25 @@ def batch_runner(adapter: VLAAdapter, steps: Sequence[Any]) -> Callable[[int], n
 
 
 def repeat_rows(inputs: Any, copies: int) -> Any:
-    from interp.adapters.base import ModelInputs
-
     masks = {k: m.repeat(copies, 1) if m.ndim == 2 else m for k, m in inputs.masks.items()}
-    return ModelInputs(inputs.inputs_embeds.repeat(copies, 1, 1), inputs.attention_mask.repeat(copies, 1),
-                       inputs.input_ids.repeat(copies, 1), masks)
+    return ModelInputs(
+        inputs.inputs_embeds.repeat(copies, 1, 1),
+        inputs.attention_mask.repeat(copies, 1),
+        inputs.input_ids.repeat(copies, 1),
+        masks,
+    )
 
 
-def condition_actions(adapter: VLAAdapter, steps: Sequence[Any], conditions: Sequence[Any],
-                      run: Callable[[int], np.ndarray] | None = None) -> np.ndarray:
+def condition_actions(
+    adapter: VLAAdapter, steps: Sequence[Any], conditions: Sequence[Any], run: Callable[[int], np.ndarray] | None = None
+) -> np.ndarray:
     """``[C, N, 7]``: actions on ``steps`` under each intervention (None: unsteered). Batched
     (``run`` from :func:`batch_runner`), all conditions are one batch, each on its own rows (a row
     scope per intervention, as the lockstep runner steers a mixed batch); without ``act_batch``,
     one condition at a time."""
-    from steering.interventions import predict_actions
-
     if not hasattr(adapter, "act_batch"):
         return np.stack([predict_actions(adapter, steps, c) for c in conditions])
     import torch
-
-    from interp.hooks import RowScope, restrict_rows
 
     n, run = len(steps), run or batch_runner(adapter, steps)
     with ExitStack() as stack, torch.no_grad():
@@ -338,46 +366,59 @@ def condition_actions(adapter: VLAAdapter, steps: Sequence[Any], conditions: Seq
 
 def change_interval(change: np.ndarray, seed: int) -> dict[str, list[float]]:
     """Mean change per action dim with a 95 % percentile bootstrap over frames (each its own cluster)."""
-    from rollouts.metrics import cluster_bootstrap_mean_ci
-
     frames = list(range(len(change)))
     ci = [cluster_bootstrap_mean_ci(change[:, d], frames, seed) for d in range(change.shape[1])]
     return {"mean": change.mean(axis=0).tolist(), "low": [lo for lo, _ in ci], "high": [hi for _, hi in ci]}
 
 
-def add_steering(features: Sequence[Feature], adapter: VLAAdapter, loaded: LoadedSAE, layer: int, positions: str,
-                 steps: Sequence[Any], config: BrowseConfig, progress: Progress | None = None) -> None:
+def add_steering(
+    features: Sequence[Feature],
+    adapter: VLAAdapter,
+    loaded: LoadedSAE,
+    layer: int,
+    positions: str,
+    steps: Sequence[Any],
+    config: BrowseConfig,
+    progress: Progress | None = None,
+) -> None:
     """Each feature set to +alpha and -alpha at the SAE's positions (alpha = ``alpha_scale`` x its
     max activation), batched with a few features' conditions per forward."""
-    from steering.interventions import SAEFeature
-
     run = batch_runner(adapter, steps) if hasattr(adapter, "act_batch") else None
     base = condition_actions(adapter, steps, [None], run)[0]
     per_batch = max(1, STEER_ROWS // (2 * len(steps)))
     for start in range(0, len(features), per_batch):
-        chunk = features[start:start + per_batch]
+        chunk = features[start : start + per_batch]
         alphas = [config.alpha_scale * f.max_act for f in chunk]
-        conditions = [SAEFeature(layer, loaded, f.index, sign * a, positions)
-                      for f, a in zip(chunk, alphas) for sign in (1.0, -1.0)]
+        conditions = [
+            SAEFeature(layer, loaded, f.index, sign * a, positions)
+            for f, a in zip(chunk, alphas)
+            for sign in (1.0, -1.0)
+        ]
         actions = condition_actions(adapter, steps, conditions, run)
         for i, (feature, alpha) in enumerate(zip(chunk, alphas)):
-            feature.steering = {"alpha": alpha, "plus": change_interval(actions[2 * i] - base, config.seed),
-                                "minus": change_interval(actions[2 * i + 1] - base, config.seed)}
+            feature.steering = {
+                "alpha": alpha,
+                "plus": change_interval(actions[2 * i] - base, config.seed),
+                "minus": change_interval(actions[2 * i + 1] - base, config.seed),
+            }
         if progress:
             progress("steer", start + len(chunk), len(features))
 
 
 # ---- frames ---------------------------------------------------------------------------------
 def pick_frames(demos: Path, keys: set[tuple[int, int]], stride: int) -> dict[tuple[int, int], Any]:
-    """The demo frames (instruction, observation with the upright agentview image) at ``keys``."""
-    from interp.activations import demo_frames
-
+    """The demonstration frames (instruction, observation with the upright agentview image) at ``keys``."""
     return {(f.episode, f.step): f for f in demo_frames(demos, stride) if (f.episode, f.step) in keys}
 
 
 # ---- the whole thing ------------------------------------------------------------------------
-def browse_data(loaded: LoadedSAE, adapter: VLAAdapter, demos: Path | str, config: BrowseConfig = BrowseConfig(),
-                progress: Progress | None = None) -> BrowseData:
+def browse_data(
+    loaded: LoadedSAE,
+    adapter: VLAAdapter,
+    demos: Path | str,
+    config: BrowseConfig = BrowseConfig(),
+    progress: Progress | None = None,
+) -> BrowseData:
     """Everything the site shows, computed (no files written)."""
     demos = Path(demos)
     layer, positions = sae_site(loaded, adapter)
@@ -396,22 +437,28 @@ def browse_data(loaded: LoadedSAE, adapter: VLAAdapter, demos: Path | str, confi
     steps = logged_steps(frames, held_keys)
     add_steering([features[f] for f in pages], adapter, loaded, layer, positions, steps, config, progress)
     images = {k: frames[k].observation["agentview_image"] for k in shown}
-    return BrowseData(features, pages, layer, positions, len(keys), len(steps), len({e for e, _ in held_keys}),
-                      config, images)
+    return BrowseData(
+        features, pages, layer, positions, len(keys), len(steps), len({e for e, _ in held_keys}), config, images
+    )
 
 
-def browse(sae: Path | str, model: Path | str, demos: Path | str, out: Path | str, config: BrowseConfig = BrowseConfig(),
-           overwrite: bool = False, progress: Progress | None = None, trust_remote_code: bool = False) -> Path:
+def browse(
+    sae: Path | str,
+    model: Path | str,
+    demos: Path | str,
+    out: Path | str,
+    config: BrowseConfig = BrowseConfig(),
+    overwrite: bool = False,
+    progress: Progress | None = None,
+    trust_remote_code: bool = False,
+) -> Path:
     """Write the site for ``sae`` on ``model`` over ``demos`` into ``out``; returns its index page.
     ``out`` must be empty or absent unless ``overwrite`` (then it is replaced whole, atomically)."""
-    from interp.adapters.inspect import load_adapter
-    from sae.browse_site import write_site
-    from sae.io import atomic_dir, load_sae
-
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
-        raise VlaSteerError(f"{out} exists and is not empty; pass --overwrite to replace it (old pages would mix "
-                            "with new ones)")
+        raise VlaSteerError(
+            f"{out} exists and is not empty; pass --overwrite to replace it (old pages would mix with new ones)"
+        )
     if progress:
         progress("load", 0, 1)
     loaded, adapter = load_sae(sae), load_adapter(model, trust_remote_code)

@@ -38,6 +38,7 @@ Normalisation modes (``FinetuneConfig.normalization``); none rescales the frozen
                       so a plain ``sae_lens.SAE.load_from_disk`` takes raw inputs;
                       ``FinetuneResult.sae`` stays unfolded, with ``input_scale`` = ``s``.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -50,7 +51,11 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from interp.activations import ActivationStore
+from sae.io import load_sae, sae_provenance, save_sae, set_normalization
+from sae.train import ARCHITECTURES, K_ARCHITECTURES, new_training_sae, resolve_device
 from vla_steer.errors import ModelError, UnknownNameError
+from vla_steer.files import atomic_dir, provenance, read_json_object, read_optional_json, write_json_atomic
 
 if TYPE_CHECKING:
     import torch
@@ -59,11 +64,18 @@ if TYPE_CHECKING:
     from sae.io import LoadedSAE
 
 #: Our mode -> the SAELens ``normalize_activations`` value the saved SAE carries.
-NORMALIZATIONS: dict[str, str] = {"none": "none", "l2": "constant_norm_rescale",
-                                  "expected_average": "expected_average_only_in"}
+NORMALIZATIONS: dict[str, str] = {
+    "none": "none",
+    "l2": "constant_norm_rescale",
+    "expected_average": "expected_average_only_in",
+}
 #: Mode -> the parameters it keeps frozen.
-MODES: dict[str, tuple[str, ...]] = {"encoder": ("W_dec", "b_dec"), "encoder_bdec": ("W_dec",), "full": (),
-                                     "scratch": ()}
+MODES: dict[str, tuple[str, ...]] = {
+    "encoder": ("W_dec", "b_dec"),
+    "encoder_bdec": ("W_dec",),
+    "full": (),
+    "scratch": (),
+}
 FROZEN = MODES["encoder"]
 CHECKPOINT_FORMAT = "vla-steer-sae-finetune-checkpoint/1"
 #: The paper's L1 coefficient (appendix 8.3): the default where the sparsity term is an L1 penalty.
@@ -100,8 +112,6 @@ class FinetuneConfig:
     k: float | None = None
 
     def validate(self) -> None:
-        from sae.train import ARCHITECTURES
-
         if self.normalization not in NORMALIZATIONS:
             raise UnknownNameError("normalization", self.normalization, list(NORMALIZATIONS))
         if self.mode not in MODES:
@@ -127,8 +137,9 @@ class SparsityCoefficient:
     source: str
 
 
-def sparsity_coefficient(base: LoadedSAE, requested: float | None, flag: str = "--l1",
-                         architecture: str | None = None) -> SparsityCoefficient:
+def sparsity_coefficient(
+    base: LoadedSAE, requested: float | None, flag: str = "--l1", architecture: str | None = None
+) -> SparsityCoefficient:
     """Map ``l1_coefficient`` / ``--l1`` onto ``base``'s own sparsity coefficient.
 
     Given (``requested``): it becomes the architecture's one coefficient (``l1_coefficient`` for
@@ -137,8 +148,6 @@ def sparsity_coefficient(base: LoadedSAE, requested: float | None, flag: str = "
     otherwise the value the base's ``cfg.json`` records in its training details, else
     sae-lens's default. ``flag`` names the option in messages. ``architecture``: the one ``base`` will be
     fine-tuned as, when not its loaded class's (a BatchTopK SAE loads as JumpReLU)."""
-    from sae.train import K_ARCHITECTURES
-
     sae, arch = base.sae, architecture or base.architecture
     terms = [] if arch in K_ARCHITECTURES else list(sae.get_coefficients())
     where = f"base SAE {base.path or '(in memory)'}"
@@ -146,14 +155,18 @@ def sparsity_coefficient(base: LoadedSAE, requested: float | None, flag: str = "
         if requested is not None:
             k = _base_k(base)
             how = f"k = {k} active latents sets its sparsity" if k is not None else "its loss has no sparsity term"
-            raise ModelError(f"{where} is a {arch} SAE: sae-lens trains it with no sparsity coefficient ({how}), so "
-                             f"l1_coefficient / {flag} {requested:g} would be ignored; leave it out")
+            raise ModelError(
+                f"{where} is a {arch} SAE: sae-lens trains it with no sparsity coefficient ({how}), so "
+                f"l1_coefficient / {flag} {requested:g} would be ignored; leave it out"
+            )
         how = "k sets the sparsity" if arch in K_ARCHITECTURES else "no sparsity term"
         return SparsityCoefficient(None, None, None, f"{arch}: {how}")
     if len(terms) > 1:
         if requested is not None:
-            raise ModelError(f"{where} is a {arch} SAE with several loss coefficients ({', '.join(terms)}); "
-                             f"l1_coefficient / {flag} cannot say which one; leave it out")
+            raise ModelError(
+                f"{where} is a {arch} SAE with several loss coefficients ({', '.join(terms)}); "
+                f"l1_coefficient / {flag} cannot say which one; leave it out"
+            )
         return SparsityCoefficient(None, None, None, f"{arch}: its own coefficients {', '.join(terms)}")
     term = terms[0]
     field = f"{term}_coefficient"
@@ -177,10 +190,10 @@ def _recorded_training_detail(base: LoadedSAE, field: str) -> Any:
 
 @dataclass
 class FinetuneResult:
-    sae: Any                      # the trained sae_lens TrainingSAE
-    input_scale: float | None     # expected_average's factor (None otherwise)
+    sae: Any  # the trained sae_lens TrainingSAE
+    input_scale: float | None  # expected_average's factor (None otherwise)
     history: list[dict[str, float]]
-    sparsity: Any                 # log10 firing frequency over the last epoch, [d_sae]
+    sparsity: Any  # log10 firing frequency over the last epoch, [d_sae]
     steps: int
     provenance: dict[str, Any] = field(default_factory=dict)
 
@@ -191,7 +204,7 @@ class _State:
 
     step: int = 0
     epoch: int = 0
-    batch: int = 0                # batches done in the current epoch
+    batch: int = 0  # batches done in the current epoch
     history: list[dict[str, float]] = field(default_factory=list)
 
 
@@ -212,22 +225,26 @@ def prepare_sae(base: LoadedSAE, config: FinetuneConfig, sparsity: SparsityCoeff
     """Freeze the mode's parameters (:data:`MODES`), set the normalisation mode and the sparsity
     coefficient (in the config, so the saved training details say what was used); return the
     names of trained parameters."""
-    from sae.io import set_normalization
-
     sparsity = sparsity or sparsity_coefficient(base, config.l1_coefficient)
 
     sae = base.sae
     if config.normalization == "l2" and hasattr(sae.cfg, "k"):
-        raise ModelError(f"normalization l2 (SAELens constant_norm_rescale) is not supported by sae-lens for training "
-                         f"{sae.cfg.architecture()} SAEs (its auxiliary loss would mix spaces); expected --normalization "
-                         "none or expected_average")
+        raise ModelError(
+            f"normalization l2 (SAELens constant_norm_rescale) is not supported by sae-lens for training "
+            f"{sae.cfg.architecture()} SAEs (its auxiliary loss would mix spaces); expected --normalization "
+            "none or expected_average"
+        )
     current, target = sae.cfg.normalize_activations, NORMALIZATIONS[config.normalization]
     if current not in ("none", target):
-        raise ModelError(f"base SAE {base.path}: normalize_activations is {current!r}; stage 2 starts from an SAE "
-                         f"that takes raw inputs ('none') or already uses {target!r}")
+        raise ModelError(
+            f"base SAE {base.path}: normalize_activations is {current!r}; stage 2 starts from an SAE "
+            f"that takes raw inputs ('none') or already uses {target!r}"
+        )
     if base.input_scale is not None:
-        raise ModelError(f"base SAE {base.path} records an input scale (activation_scaler.json); fold it into the "
-                         "weights before fine-tuning, or start from an SAE that takes raw inputs")
+        raise ModelError(
+            f"base SAE {base.path} records an input scale (activation_scaler.json); fold it into the "
+            "weights before fine-tuning, or start from an SAE that takes raw inputs"
+        )
     set_normalization(sae, target)
     if sparsity.field is not None and hasattr(sae.cfg, sparsity.field):
         setattr(sae.cfg, sparsity.field, sparsity.value)
@@ -244,18 +261,14 @@ def recorded_metadata(path: Path | str | None, key: str) -> Any:
     """``metadata[key]`` as an SAE directory's ``cfg.json`` has it (None when absent or unreadable)."""
     if path is None:
         return None
-    try:
-        meta = json.loads((Path(path) / "cfg.json").read_text()).get("metadata", {})
-    except (OSError, ValueError, AttributeError):
-        return None
+    cfg = read_optional_json(Path(path) / "cfg.json")
+    meta = cfg.get("metadata") if isinstance(cfg, dict) else None
     return meta.get(key) if isinstance(meta, dict) else None
 
 
 def base_training_architecture(base: LoadedSAE) -> str:
     """The architecture ``base`` was trained as: sae-lens records it in ``cfg.json`` metadata
     (``training_architecture``; a BatchTopK SAE loads as JumpReLU), else its loaded class's."""
-    from sae.train import ARCHITECTURES
-
     recorded = recorded_metadata(base.path, "training_architecture")
     return recorded if recorded in ARCHITECTURES else base.architecture
 
@@ -265,21 +278,22 @@ def _base_k(base: LoadedSAE) -> float | None:
     return k if k is not None else _recorded_training_detail(base, "k")
 
 
-def starting_sae(base: LoadedSAE, config: FinetuneConfig, store: ActivationStore, scale: float | None,
-                 device: str) -> LoadedSAE:
+def starting_sae(
+    base: LoadedSAE, config: FinetuneConfig, store: ActivationStore, scale: float | None, device: str
+) -> LoadedSAE:
     """What fine-tuning starts from: ``base`` itself when its architecture and ``k`` are kept (not
     ``scratch``); otherwise a fresh sae-lens training SAE of the chosen architecture and the base's
     width, carrying the base's weights (or, for ``scratch``, its own seeded initialisation with
     ``b_dec`` at the data mean). ``path`` is None for a rebuilt SAE."""
     import torch
 
-    from sae.train import K_ARCHITECTURES, new_training_sae
-
     architecture = config.architecture or base_training_architecture(base)
     if config.k is not None and architecture not in K_ARCHITECTURES:
-        raise ModelError(f"k / --k {config.k:g} is the number of active latents of a topk / batchtopk SAE; the "
-                         f"{architecture} SAE fine-tuned from {base.path or 'the base'} would ignore it: leave it out "
-                         "or pass --architecture topk / batchtopk")
+        raise ModelError(
+            f"k / --k {config.k:g} is the number of active latents of a topk / batchtopk SAE; the "
+            f"{architecture} SAE fine-tuned from {base.path or 'the base'} would ignore it: leave it out "
+            "or pass --architecture topk / batchtopk"
+        )
     keep_k = config.k is None or config.k == getattr(base.sae.cfg, "k", None)
     if config.mode != "scratch" and architecture == base.architecture and keep_k:
         return base
@@ -304,13 +318,16 @@ def _copy_shared_weights(source: Any, target: Any) -> None:
     shared = {n: t for n, t in theirs.items() if n in ours and ours[n].shape == t.shape}
     target.load_state_dict(shared, strict=False)
     if "topk_threshold" in ours and "threshold" in theirs:
-        target.topk_threshold = torch.as_tensor(float(theirs["threshold"].float().mean()),
-                                                dtype=target.topk_threshold.dtype, device=target.topk_threshold.device)
+        target.topk_threshold = torch.as_tensor(
+            float(theirs["threshold"].float().mean()),
+            dtype=target.topk_threshold.dtype,
+            device=target.topk_threshold.device,
+        )
 
 
 def _adam(params: list[torch.Tensor], config: FinetuneConfig) -> torch.optim.Optimizer:
-    """Adam, fused where torch has a fused kernel for the device (the same update; on CPU about
-    4x faster than the per-tensor loop sae-lens's trainer uses, a tenth of a step at d=256)."""
+    """Adam, fused where torch has a fused kernel for the device (the same update as the
+    per-tensor loop sae-lens's trainer uses, in fewer kernel launches)."""
     import torch
 
     betas = (config.adam_beta1, config.adam_beta2)
@@ -324,7 +341,7 @@ def _input_scale(store: ActivationStore, config: FinetuneConfig) -> float | None
     if config.normalization != "expected_average":
         return None
     _, mean_norm = store.mean_and_norm(config.scale_estimate_rows)
-    return store.d_model ** 0.5 / mean_norm
+    return store.d_model**0.5 / mean_norm
 
 
 class _Trainer:
@@ -333,8 +350,6 @@ class _Trainer:
     def __init__(self, base: LoadedSAE, store: ActivationStore, config: FinetuneConfig, device: str):
         import torch
         from sae_lens.training.activation_scaler import ActivationScaler
-
-        from sae.io import sae_provenance
 
         self.store, self.config, self.device = store, config, device
         self.base_record = sae_provenance(base)
@@ -351,9 +366,9 @@ class _Trainer:
         self.coefficients = self._coefficients()
         d_sae = self.sae.cfg.d_sae
         self.counters = {
-            "fired": torch.zeros(d_sae, device=device),          # firings in the current epoch
+            "fired": torch.zeros(d_sae, device=device),  # firings in the current epoch
             "last_epoch_fired": torch.zeros(d_sae, device=device),
-            "since_fired": torch.zeros(d_sae, device=device),    # steps since each feature fired
+            "since_fired": torch.zeros(d_sae, device=device),  # steps since each feature fired
             "window": torch.zeros(4, device=device, dtype=torch.float64),  # mse, l0, loss, batches
         }
         self.decoder_sha256 = tensor_sha256(*(getattr(self.sae, n) for n in self.frozen))
@@ -362,10 +377,14 @@ class _Trainer:
         self.state = _State()
         self.batches_per_epoch = math.ceil(store.n_rows / config.batch_size)
         if config.amp and not device.startswith("cuda"):
-            raise ModelError(f"finetune amp (bf16 autocast, --amp) needs a CUDA device; this run is on {device!r}, "
-                             "where it would be ignored: leave it out or pass --no-amp")
+            raise ModelError(
+                f"finetune amp (bf16 autocast, --amp) needs a CUDA device; this run is on {device!r}, "
+                "where it would be ignored: leave it out or pass --no-amp"
+            )
         use_amp = config.amp if config.amp is not None else device.startswith("cuda")
-        self.autocast = torch.autocast("cuda", dtype=torch.bfloat16) if use_amp and device.startswith("cuda") else nullcontext()
+        self.autocast = (
+            torch.autocast("cuda", dtype=torch.bfloat16) if use_amp and device.startswith("cuda") else nullcontext()
+        )
 
     def _coefficients(self) -> dict[str, float]:
         """The architecture's loss coefficients; its sparsity term takes the resolved value."""
@@ -384,22 +403,34 @@ class _Trainer:
         c = self.counters
         dead = c["since_fired"] > self.config.dead_feature_window
         with self.autocast:
-            out = self.sae.training_forward_pass(TrainStepInput(
-                sae_in=self.scaler(batch.to(self.device, non_blocking=True)), coefficients=self.coefficients,
-                dead_neuron_mask=dead, n_training_steps=self.state.step, is_logging_step=False))
+            out = self.sae.training_forward_pass(
+                TrainStepInput(
+                    sae_in=self.scaler(batch.to(self.device, non_blocking=True)),
+                    coefficients=self.coefficients,
+                    dead_neuron_mask=dead,
+                    n_training_steps=self.state.step,
+                    is_logging_step=False,
+                )
+            )
         out.loss.backward()
         if self.config.max_grad_norm is not None:
             torch.nn.utils.clip_grad_norm_(self.params, self.config.max_grad_norm)
         self.optimizer.step()
-        self.sae.post_optimizer_step()   # sae-lens's constraints (a JumpReLU threshold stays >= 0)
+        self.sae.post_optimizer_step()  # sae-lens's constraints (a JumpReLU threshold stays >= 0)
         self.optimizer.zero_grad(set_to_none=True)
         with torch.no_grad():  # device-side bookkeeping only: no host sync per step
             fired = out.feature_acts > 0
             c["fired"] += fired.sum(0)
             c["since_fired"] += 1
             c["since_fired"].masked_fill_(fired.any(0), 0)
-            c["window"] += torch.stack([out.losses["mse_loss"].detach().double(), fired.sum(-1).double().mean(),
-                                        out.loss.detach().double(), torch.ones((), device=self.device, dtype=torch.float64)])
+            c["window"] += torch.stack(
+                [
+                    out.losses["mse_loss"].detach().double(),
+                    fired.sum(-1).double().mean(),
+                    out.loss.detach().double(),
+                    torch.ones((), device=self.device, dtype=torch.float64),
+                ]
+            )
         self.state.step += 1
         self.state.batch += 1
 
@@ -428,8 +459,9 @@ class _Trainer:
     def check_decoder(self) -> None:
         now = tensor_sha256(*(getattr(self.sae, n) for n in self.frozen))
         if now != self.decoder_sha256:
-            raise AssertionError(f"frozen {', '.join(self.frozen)} changed during fine-tuning "
-                                 f"({self.decoder_sha256[:12]} -> {now[:12]})")
+            raise AssertionError(
+                f"frozen {', '.join(self.frozen)} changed during fine-tuning ({self.decoder_sha256[:12]} -> {now[:12]})"
+            )
 
     # ---- checkpoints ------------------------------------------------------------------------
     def identity(self) -> dict[str, Any]:
@@ -439,32 +471,45 @@ class _Trainer:
             # paths are left out: a moved store or SAE is still the same content
             base = {k: v for k, v in self.base_record.items() if k != "path"}
             store = {k: v for k, v in self.store_record.items() if k != "path"}
-            self._identity = json.loads(json.dumps(
-                {"config": fixed, "base_sae": base, "store": store, "decoder_sha256": self.decoder_sha256}))
+            self._identity = json.loads(
+                json.dumps({"config": fixed, "base_sae": base, "store": store, "decoder_sha256": self.decoder_sha256})
+            )
         return self._identity
 
     def save_checkpoint(self, directory: Path) -> None:
         import torch
         from safetensors.torch import save_file
 
-        from sae.io import atomic_dir
-        from vla_steer.files import write_json_atomic
-
         name = f"step_{self.state.step:09d}"
         opt = self.optimizer.state_dict()
-        optim_tensors = {f"{self.trained[i]}.{k}": v.detach().cpu().contiguous().clone()
-                         for i, st in opt["state"].items() for k, v in st.items()}
+        optim_tensors = {
+            f"{self.trained[i]}.{k}": v.detach().cpu().contiguous().clone()
+            for i, st in opt["state"].items()
+            for k, v in st.items()
+        }
         with atomic_dir(directory / name) as tmp:
-            save_file({n: getattr(self.sae, n).detach().cpu().contiguous() for n in self.trained},
-                      tmp / "trained.safetensors")
+            save_file(
+                {n: getattr(self.sae, n).detach().cpu().contiguous() for n in self.trained}, tmp / "trained.safetensors"
+            )
             save_file(optim_tensors, tmp / "optimizer.safetensors")
-            save_file({k: v.detach().cpu().contiguous() for k, v in self.counters.items()}, tmp / "counters.safetensors")
-            save_file({n: b.detach().cpu().contiguous().clone() for n, b in self.sae.named_buffers()} or
-                      {"none": torch.zeros(0)}, tmp / "buffers.safetensors")  # e.g. a BatchTopK threshold
-            write_json_atomic(tmp / "state.json", {
-                "format": CHECKPOINT_FORMAT, **asdict(self.state), "input_scale": self.scale,
-                "param_groups": opt["param_groups"], "identity": self.identity(),
-            })
+            save_file(
+                {k: v.detach().cpu().contiguous() for k, v in self.counters.items()}, tmp / "counters.safetensors"
+            )
+            save_file(
+                {n: b.detach().cpu().contiguous().clone() for n, b in self.sae.named_buffers()}
+                or {"none": torch.zeros(0)},
+                tmp / "buffers.safetensors",
+            )  # e.g. a BatchTopK threshold
+            write_json_atomic(
+                tmp / "state.json",
+                {
+                    "format": CHECKPOINT_FORMAT,
+                    **asdict(self.state),
+                    "input_scale": self.scale,
+                    "param_groups": opt["param_groups"],
+                    "identity": self.identity(),
+                },
+            )
         write_json_atomic(directory / "latest.json", {"checkpoint": name, "step": self.state.step})
         for old in directory.glob("step_*"):
             if old.name != name:
@@ -478,8 +523,8 @@ class _Trainer:
         pointer = directory / "latest.json"
         if not pointer.is_file():
             return False
-        ckpt = directory / json.loads(pointer.read_text())["checkpoint"]
-        state = json.loads((ckpt / "state.json").read_text())
+        ckpt = directory / read_json_object(pointer)["checkpoint"]
+        state = read_json_object(ckpt / "state.json")
         self._check_identity(ckpt, state)
         trained = load_file(ckpt / "trained.safetensors", device=self.device)
         with torch.no_grad():
@@ -508,8 +553,10 @@ class _Trainer:
         saved, now = state["identity"], self.identity()
         for key in now:
             if saved.get(key) != now[key]:
-                raise ModelError(f"{ckpt}: checkpoint was made with a different {key} ({_diff(saved.get(key), now[key])}); "
-                                 "remove the checkpoint directory or pass --no-resume to start over")
+                raise ModelError(
+                    f"{ckpt}: checkpoint was made with a different {key} ({_diff(saved.get(key), now[key])}); "
+                    "remove the checkpoint directory or pass --no-resume to start over"
+                )
 
 
 def _diff(old: Any, new: Any) -> str:
@@ -542,8 +589,6 @@ def finetune_encoder(
     as an uninterrupted run. ``callback(step, log_entry_or_None)`` runs after every step."""
     from tqdm.auto import tqdm
 
-    from sae.train import resolve_device
-
     config.validate()
     store.require_rows()
     base.require_store_width(store)
@@ -554,28 +599,42 @@ def finetune_encoder(
     if ckpt_dir is not None and resume:
         trainer.load_checkpoint(ckpt_dir)
     total = config.epochs * trainer.batches_per_epoch
-    with tqdm(total=total, initial=min(trainer.state.step, total), desc="finetune SAE encoder", unit="batch",
-              disable=quiet) as bar:
+    with tqdm(
+        total=total, initial=min(trainer.state.step, total), desc="finetune SAE encoder", unit="batch", disable=quiet
+    ) as bar:
         while trainer.state.epoch < config.epochs:
             _run_epoch(trainer, ckpt_dir, bar, callback)
     trainer.check_decoder()
     if ckpt_dir is not None and not config.keep_checkpoints:
         shutil.rmtree(ckpt_dir, ignore_errors=True)
-    record = {"stage": "finetune", "config": asdict(config), "mode": config.mode,
-              "architecture": trainer.sae.cfg.architecture(), "k": getattr(trainer.sae.cfg, "k", None),
-              "frozen": list(trainer.frozen),
-              "base_sae": trainer.base_record, "store": trainer.store_record,
-              "decoder_sha256": trainer.decoder_sha256, "input_scale": trainer.scale,
-              "sparsity_coefficient": asdict(trainer.coefficient)}
-    return FinetuneResult(trainer.sae, trainer.scale, trainer.state.history, trainer.sparsity(), trainer.state.step,
-                          record)
+    record = {
+        "stage": "finetune",
+        "config": asdict(config),
+        "mode": config.mode,
+        "architecture": trainer.sae.cfg.architecture(),
+        "k": getattr(trainer.sae.cfg, "k", None),
+        "frozen": list(trainer.frozen),
+        "base_sae": trainer.base_record,
+        "store": trainer.store_record,
+        "decoder_sha256": trainer.decoder_sha256,
+        "input_scale": trainer.scale,
+        "sparsity_coefficient": asdict(trainer.coefficient),
+    }
+    return FinetuneResult(
+        trainer.sae, trainer.scale, trainer.state.history, trainer.sparsity(), trainer.state.step, record
+    )
 
 
 def _run_epoch(trainer: _Trainer, ckpt_dir: Path | None, bar: Any, callback: StepCallback | None) -> None:
     config, state = trainer.config, trainer.state
-    batches = trainer.store.iter_batches(config.batch_size, seed=config.seed, epoch=state.epoch,
-                                         start_batch=state.batch, buffer_rows=config.buffer_rows,
-                                         device=trainer.device)
+    batches = trainer.store.iter_batches(
+        config.batch_size,
+        seed=config.seed,
+        epoch=state.epoch,
+        start_batch=state.batch,
+        buffer_rows=config.buffer_rows,
+        device=trainer.device,
+    )
     for batch in batches:
         trainer.step(batch)
         entry = trainer.log_window() if state.step % config.log_every == 0 else None
@@ -607,10 +666,6 @@ def finetune(
     SAELens directory at ``out`` (checkpoints in ``out``'s sibling ``<name>.checkpoints`` by
     default). The provenance holds ``command`` (the command line, when given) and the store's own
     provenance (the demo files' digests)."""
-    from interp.activations import ActivationStore
-    from sae.io import load_sae, save_sae
-    from vla_steer.files import provenance
-
     config.validate()
     out = Path(out)
     base = load_sae(sae_dir, training=True)
@@ -619,8 +674,15 @@ def finetune(
         base.require_store_width(store)
         ckpt = Path(checkpoint_dir) if checkpoint_dir is not None else out.with_name(out.name + ".checkpoints")
         result = finetune_encoder(base, store, config, checkpoint_dir=ckpt, resume=resume, quiet=quiet)
-        record = provenance(seed=config.seed, steps=result.steps, history=result.history, command=command,
-                            store_provenance=store.attrs.get("provenance"), **result.provenance)
-        save_sae(result.sae, out, sparsity=result.sparsity, input_scale=result.input_scale, provenance=record,
-                 store=store)
+        record = provenance(
+            seed=config.seed,
+            steps=result.steps,
+            history=result.history,
+            command=command,
+            store_provenance=store.attrs.get("provenance"),
+            **result.provenance,
+        )
+        save_sae(
+            result.sae, out, sparsity=result.sparsity, input_scale=result.input_scale, provenance=record, store=store
+        )
     return result

@@ -11,18 +11,17 @@ keep the factor in ``activation_scaler.json``; :class:`LoadedSAE` still reads an
 
 ``import sae_lens`` is slow (~4 s): it happens inside the functions that need it.
 """
+
 from __future__ import annotations
 
 import json
-import os
-import shutil
-from collections.abc import Iterator, Mapping
-from contextlib import contextmanager
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from vla_steer.errors import ModelError
+from vla_steer.files import atomic_dir, file_sha256, read_json_object, read_optional_json
 
 if TYPE_CHECKING:
     import torch
@@ -56,14 +55,11 @@ def read_sae_config(path: Path | str, training: bool = False) -> dict[str, Any]:
     if not path.is_dir():
         raise SAEFormatError(f"{path}: not a directory; expected a SAELens SAE directory ({CFG_FILE}, {WEIGHTS_FILE})")
     cfg_file = path / CFG_FILE
-    if not cfg_file.is_file():
-        raise SAEFormatError(f"{cfg_file} is missing: a SAELens SAE directory needs {CFG_FILE} and {WEIGHTS_FILE}")
-    try:
-        cfg = json.loads(cfg_file.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise SAEFormatError(f"{cfg_file} is not valid JSON: {err}") from None
-    if not isinstance(cfg, dict):
-        raise SAEFormatError(f"{cfg_file} holds a {type(cfg).__name__}; expected a JSON object")
+    cfg = read_json_object(
+        cfg_file,
+        SAEFormatError,
+        missing=f"{cfg_file} is missing: a SAELens SAE directory needs {CFG_FILE} and {WEIGHTS_FILE}",
+    )
     arch = cfg.get("architecture", "standard")  # pre-6.0 configs have none: SAELens treats them as standard
     valid = known_architectures(training)
     if arch not in valid:
@@ -161,7 +157,9 @@ def load_sae(path: Path | str, *, training: bool = False, device: str = "cpu", d
     try:
         sae = cls.load_from_disk(path, device=device, dtype=dtype)
     except (OSError, ValueError, KeyError, RuntimeError, TypeError) as err:
-        raise SAEFormatError(f"{path}: cannot load as a SAELens {cfg.get('architecture', 'standard')} SAE: {err}") from None
+        raise SAEFormatError(
+            f"{path}: cannot load as a SAELens {cfg.get('architecture', 'standard')} SAE: {err}"
+        ) from None
     return LoadedSAE(sae, path, _input_scale(path, cfg))
 
 
@@ -169,13 +167,13 @@ def _input_scale(path: Path, cfg: Mapping[str, Any]) -> float | None:
     if cfg.get("normalize_activations") != SCALED_MODE:
         return None
     scaler = path / SCALER_FILE
-    try:
-        factor = json.loads(scaler.read_text())["scaling_factor"]
-    except (OSError, ValueError, KeyError, TypeError):
-        factor = None
+    data = read_optional_json(scaler)
+    factor = data.get("scaling_factor") if isinstance(data, dict) else None
     if not isinstance(factor, (int, float)) or factor <= 0:
-        raise SAEFormatError(f"{scaler}: missing or without a positive 'scaling_factor'; {CFG_FILE} says inputs are "
-                             f"scaled ({SCALED_MODE}), so the factor is needed")
+        raise SAEFormatError(
+            f"{scaler}: missing or without a positive 'scaling_factor'; {CFG_FILE} says inputs are "
+            f"scaled ({SCALED_MODE}), so the factor is needed"
+        )
     return float(factor)
 
 
@@ -186,30 +184,17 @@ def set_normalization(sae: SAE, mode: str) -> None:
     sae._setup_activation_normalization()  # SAELens has no public setter; this rebuilds its in/out fns
 
 
-@contextmanager
-def atomic_dir(path: Path | str) -> Iterator[Path]:
-    """Yield a temp directory beside ``path``; it replaces ``path`` only if the body completes
-    (an existing directory stays intact until then)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
-    try:
-        yield tmp
-        old = path.with_name(f".{path.name}.old-{os.getpid()}")
-        if path.exists():
-            os.replace(path, old)
-        os.replace(tmp, path)
-        shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-
-
-def save_sae(sae: SAE, path: Path | str, *, sparsity: torch.Tensor | None = None, input_scale: float | None = None,
-             provenance: Mapping[str, Any] | None = None, model_name: str | None = None,
-             hook_name: str | None = None, store: ActivationStore | None = None) -> Path:
+def save_sae(
+    sae: SAE,
+    path: Path | str,
+    *,
+    sparsity: torch.Tensor | None = None,
+    input_scale: float | None = None,
+    provenance: Mapping[str, Any] | None = None,
+    model_name: str | None = None,
+    hook_name: str | None = None,
+    store: ActivationStore | None = None,
+) -> Path:
     """Write a SAELens directory atomically (a ``*TrainingSAE`` is saved in inference format).
 
     ``provenance`` lands in ``cfg.json`` metadata under :data:`PROVENANCE_KEY`. ``input_scale``
@@ -223,8 +208,8 @@ def save_sae(sae: SAE, path: Path | str, *, sparsity: torch.Tensor | None = None
     ``vla-steer activations --positions``)."""
     import copy
 
-    from safetensors.torch import save_file
     from sae_lens import TrainingSAE
+    from safetensors.torch import save_file
 
     meta = sae.cfg.metadata
     if store is not None:
@@ -253,8 +238,6 @@ def save_sae(sae: SAE, path: Path | str, *, sparsity: torch.Tensor | None = None
 
 def sae_provenance(loaded: LoadedSAE) -> dict[str, Any]:
     """How to identify an SAE input: its path, the weights' content hash, its architecture."""
-    from vla_steer.files import file_sha256
-
     record: dict[str, Any] = {"architecture": loaded.architecture, "d_in": loaded.d_in, "d_sae": loaded.d_sae}
     if loaded.path is not None:
         record.update(path=str(loaded.path), weights_sha256=file_sha256(loaded.path / WEIGHTS_FILE))

@@ -18,6 +18,7 @@ block ``layer``'s output at the chosen positions, per token, during the prefill 
 ``adapter.act`` against the unmodified policy, and against zero- and mean-ablation of the same
 positions.
 """
+
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
@@ -27,11 +28,23 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from interp.activations import (
+    ActivationStore,
+    block_output_hook,
+    block_residuals,
+    demo_frames,
+    select_positions,
+)
+from interp.adapters.inspect import load_adapter
+from sae.io import SAEFormatError, load_sae, sae_provenance
+from vla_steer.errors import VlaSteerError
+from vla_steer.files import provenance, write_json_atomic
+
 if TYPE_CHECKING:
     import torch
 
     from interp.activations import ActivationStore, Frame
-    from interp.adapters.base import VLAAdapter
+    from interp.protocol import VLAAdapter
     from sae.io import LoadedSAE
 
 DENSE_THRESHOLDS = (0.01, 0.1)
@@ -61,21 +74,24 @@ class _Sums:
         self.n += len(x)
         self.err += float(((x - x_hat) ** 2).sum())
         self.centred = c.sum(axis=0) + (0 if self.centred is None else self.centred)
-        self.centred_sq += float((c ** 2).sum())
+        self.centred_sq += float((c**2).sum())
         self.cosine += float((dot / np.maximum(x_norm * hat_norm, 1e-12)).sum())
         self.ratio += float((hat_norm / np.maximum(x_norm, 1e-12)).sum())
-        self.hat_sq += float((hat_norm ** 2).sum())
+        self.hat_sq += float((hat_norm**2).sum())
         self.dot += float(dot.sum())
         self.l0 += float(active.sum())
         self.fired = active.sum(axis=0) + (0 if self.fired is None else self.fired)
 
     def result(self, d: int, thresholds: Sequence[float]) -> dict[str, float]:
-        total_var = self.centred_sq - float((self.centred ** 2).sum()) / self.n
+        total_var = self.centred_sq - float((self.centred**2).sum()) / self.n
         freq = self.fired / self.n
         out = {
-            "rows": self.n, "mse": self.err / (self.n * d), "mse_per_token": self.err / self.n,
+            "rows": self.n,
+            "mse": self.err / (self.n * d),
+            "mse_per_token": self.err / self.n,
             "explained_variance": 1.0 - self.err / total_var if total_var > 0 else float("nan"),
-            "cosine": self.cosine / self.n, "l0": self.l0 / self.n,
+            "cosine": self.cosine / self.n,
+            "l0": self.l0 / self.n,
             "dead_fraction": float((self.fired == 0).mean()),
             "shrinkage": self.ratio / self.n,
             "relative_reconstruction_bias": self.hat_sq / self.dot if self.dot else float("nan"),
@@ -84,8 +100,15 @@ class _Sums:
         return out
 
 
-def evaluate_sae(sae: LoadedSAE, store: ActivationStore, *, batch_size: int = 4096, max_rows: int | None = None,
-                 dense_thresholds: Sequence[float] = DENSE_THRESHOLDS, device: str = "cpu") -> dict[str, float]:
+def evaluate_sae(
+    sae: LoadedSAE,
+    store: ActivationStore,
+    *,
+    batch_size: int = 4096,
+    max_rows: int | None = None,
+    dense_thresholds: Sequence[float] = DENSE_THRESHOLDS,
+    device: str = "cpu",
+) -> dict[str, float]:
     """Reconstruction and sparsity metrics of ``sae`` over (the first ``max_rows`` of) ``store``."""
     import torch
 
@@ -136,9 +159,12 @@ def pca_baseline(store: ActivationStore, ks: Sequence[int], *, max_rows: int | N
     cumulative = np.cumsum(eig) / eig.sum()
     limit = pca_limit(store.d_model, n)
     effective = {int(k): min(max(int(k), 1), limit) for k in ks}
-    return {"rows": n, "max_k": limit,
-            "explained_variance": {k: float(cumulative[k - 1]) for k in sorted(set(effective.values()))},
-            "clipped": {k: e for k, e in effective.items() if e != k}}
+    return {
+        "rows": n,
+        "max_k": limit,
+        "explained_variance": {k: float(cumulative[k - 1]) for k in sorted(set(effective.values()))},
+        "clipped": {k: e for k, e in effective.items() if e != k},
+    }
 
 
 def pca_heldout_curve(fit: ActivationStore, score: ActivationStore, *, max_rows: int | None = None) -> list[float]:
@@ -149,49 +175,68 @@ def pca_heldout_curve(fit: ActivationStore, score: ActivationStore, *, max_rows:
     _, mean_score, cov_score = _moments(score, max_rows)
     vectors = np.linalg.eigh(cov_fit)[1][:, ::-1]
     offset = mean_score - mean_fit
-    around_fit = cov_score + np.outer(offset, offset)      # E[(x - mean_fit)(x - mean_fit)^T] on score
+    around_fit = cov_score + np.outer(offset, offset)  # E[(x - mean_fit)(x - mean_fit)^T] on score
     captured = np.cumsum(np.einsum("dk,de,ek->k", vectors, around_fit, vectors))
     total = float(np.trace(cov_score))
     return [float(1.0 - (np.trace(around_fit) - c) / total) for c in captured]
 
 
-def evaluate(sae_dir: Path | str, acts: Path | str, *, out: Path | str | None = None, max_rows: int | None = None,
-             batch_size: int = 4096, pca: bool = True, fidelity_model: Path | str | None = None,
-             fidelity_demos: Path | str | None = None, fidelity_frames: int = 200,
-             fidelity_stride: int = 5, trust_remote_code: bool = False) -> dict[str, Any]:
+def evaluate(
+    sae_dir: Path | str,
+    acts: Path | str,
+    *,
+    out: Path | str | None = None,
+    max_rows: int | None = None,
+    batch_size: int = 4096,
+    pca: bool = True,
+    fidelity_model: Path | str | None = None,
+    fidelity_demos: Path | str | None = None,
+    fidelity_frames: int = 200,
+    fidelity_stride: int = 5,
+    trust_remote_code: bool = False,
+) -> dict[str, Any]:
     """``vla-steer sae eval``: metrics of an SAE directory on a store, plus the PCA baseline at the
     SAE's L0 (rounded) and at powers of two, and (given a policy and logged demos) action fidelity
     at the store's layer and positions; written as JSON to ``out`` when given."""
-    from interp.activations import ActivationStore
-    from sae.io import load_sae, sae_provenance
-    from vla_steer.files import provenance, write_json_atomic
-
     loaded = load_sae(sae_dir)
-    policy = (fidelity_adapter(loaded, fidelity_model, trust_remote_code)                     # fail early
-              if fidelity_model is not None else None)
+    policy = (
+        fidelity_adapter(loaded, fidelity_model, trust_remote_code)  # fail early
+        if fidelity_model is not None
+        else None
+    )
     with ActivationStore(acts) as store:
         loaded.require_store_width(store)
         metrics = evaluate_sae(loaded, store, batch_size=batch_size, max_rows=max_rows)
         report: dict[str, Any] = {"sae": sae_provenance(loaded), "store": store.fingerprint(), "metrics": metrics}
         if pca:
             l0_k = max(1, round(metrics["l0"]))
-            limit = pca_limit(store.d_model, metrics["rows"])   # PCA has no more components than this
+            limit = pca_limit(store.d_model, metrics["rows"])  # PCA has no more components than this
             matched = min(l0_k, limit)
-            ks = sorted({matched, *(2 ** i for i in range(int(np.log2(limit)) + 1))})
+            ks = sorted({matched, *(2**i for i in range(int(np.log2(limit)) + 1))})
             base = pca_baseline(store, ks, max_rows=max_rows)
             clipped = None
             if matched < l0_k:
-                why = (f"the residual width d_model={store.d_model}" if limit == store.d_model
-                       else f"the {limit} rows evaluated")
+                why = (
+                    f"the residual width d_model={store.d_model}"
+                    if limit == store.d_model
+                    else f"the {limit} rows evaluated"
+                )
                 clipped = f"the SAE's L0 ({l0_k}) exceeds {why}: PCA has {limit} components at most"
-            report["pca"] = {**base, "matched_k": matched, "l0_k": l0_k, "k_clipped": clipped,
-                             "matched_explained_variance": base["explained_variance"][matched]}
+            report["pca"] = {
+                **base,
+                "matched_k": matched,
+                "l0_k": l0_k,
+                "k_clipped": clipped,
+                "matched_explained_variance": base["explained_variance"][matched],
+            }
         layer, positions = int(store.attrs["layer"]), str(store.attrs["positions"])
     if fidelity_model is not None and fidelity_demos is not None:
-        report["action_fidelity"] = _fidelity_on_demos(loaded, policy, fidelity_demos, layer, positions,
-                                                       fidelity_frames, fidelity_stride)
-    report["provenance"] = provenance(max_rows=max_rows, fidelity_model=_str_or_none(fidelity_model),
-                                      fidelity_demos=_str_or_none(fidelity_demos))
+        report["action_fidelity"] = _fidelity_on_demos(
+            loaded, policy, fidelity_demos, layer, positions, fidelity_frames, fidelity_stride
+        )
+    report["provenance"] = provenance(
+        max_rows=max_rows, fidelity_model=_str_or_none(fidelity_model), fidelity_demos=_str_or_none(fidelity_demos)
+    )
     if out is not None:
         write_json_atomic(out, report)
     return report
@@ -205,39 +250,45 @@ def fidelity_adapter(sae: LoadedSAE, model: Path | str | VLAAdapter, trust_remot
     """The policy for action fidelity (a model directory is loaded, its own Python code built only
     with ``trust_remote_code``), checked against the SAE: its
     residual stream must be as wide as the SAE's input. SAEFormatError naming both otherwise."""
-    from sae.io import SAEFormatError
-
     if isinstance(model, (str, Path)):
-        from interp.adapters.inspect import load_adapter
-
         adapter, where = load_adapter(Path(model), trust_remote_code), str(model)
     else:
         adapter, where = model, getattr(model, "name", "the policy")
     if int(adapter.d_model) != sae.d_in:
-        raise SAEFormatError(f"--model {where}: its residual stream is {adapter.d_model} wide but the SAE in "
-                             f"{sae.path or 'memory'} expects d_in={sae.d_in}; expected the model whose activations "
-                             "the SAE was trained on")
+        raise SAEFormatError(
+            f"--model {where}: its residual stream is {adapter.d_model} wide but the SAE in "
+            f"{sae.path or 'memory'} expects d_in={sae.d_in}; expected the model whose activations "
+            "the SAE was trained on"
+        )
     return adapter
 
 
-def _fidelity_on_demos(sae: LoadedSAE, model: Path | str | VLAAdapter, demos: Path | str, layer: int, positions: str,
-                       frames: int, stride: int) -> dict[str, Any]:
+def _fidelity_on_demos(
+    sae: LoadedSAE,
+    model: Path | str | VLAAdapter,
+    demos: Path | str,
+    layer: int,
+    positions: str,
+    frames: int,
+    stride: int,
+) -> dict[str, Any]:
     from itertools import islice
-
-    from interp.activations import demo_frames
-    from sae.io import SAEFormatError
 
     adapter = fidelity_adapter(sae, model)
     if not 0 <= layer < adapter.n_layers:
-        raise SAEFormatError(f"the store's layer {layer} is not a block of the --model ({adapter.n_layers} layers); "
-                             "expected the model the store was collected from")
+        raise SAEFormatError(
+            f"the store's layer {layer} is not a block of the --model ({adapter.n_layers} layers); "
+            "expected the model the store was collected from"
+        )
     return action_fidelity(adapter, sae, islice(demo_frames(demos, stride=stride), frames), layer, positions)
 
 
 def format_report(report: dict[str, Any]) -> str:
     """The eval report as aligned ``name value`` lines."""
-    lines = [f"{name:<30} {value:.6g}" if isinstance(value, float) else f"{name:<30} {value}"
-             for name, value in report["metrics"].items()]
+    lines = [
+        f"{name:<30} {value:.6g}" if isinstance(value, float) else f"{name:<30} {value}"
+        for name, value in report["metrics"].items()
+    ]
     if "pca" in report:
         pca = report["pca"]
         label = f"pca explained variance @k={pca['matched_k']} (L0)"
@@ -250,7 +301,9 @@ def format_report(report: dict[str, Any]) -> str:
         fid = report["action_fidelity"]
         for kind, row in fid["conditions"].items():
             lines.append(f"{'action |a - a_ref| (' + kind + ')':<30} {row['mean_abs_error']:.6g}")
-        lines.append(f"{'action recovered vs zero/mean':<30} {fid['recovered_vs_zero']:.4g} / {fid['recovered_vs_mean']:.4g}")
+        lines.append(
+            f"{'action recovered vs zero/mean':<30} {fid['recovered_vs_zero']:.4g} / {fid['recovered_vs_mean']:.4g}"
+        )
     return "\n".join(lines)
 
 
@@ -275,8 +328,6 @@ def act_with_splice(adapter: VLAAdapter, frame: Frame, layer: int, positions: st
     pass (the full-length forward; later single-token decode steps are left alone)."""
     import torch
 
-    from interp.activations import block_output_hook, select_positions
-
     inputs = adapter.build_inputs(frame.instruction, frame.observation)
     idx, length = select_positions(inputs, positions), inputs.seq_len
 
@@ -295,8 +346,6 @@ def residual_mean(adapter: VLAAdapter, frames: Sequence[Frame], layer: int, posi
     """Mean residual after block ``layer`` over the chosen positions of ``frames``."""
     import torch
 
-    from interp.activations import block_residuals, select_positions
-
     rows = []
     for frame in frames:
         inputs = adapter.build_inputs(frame.instruction, frame.observation)
@@ -304,9 +353,16 @@ def residual_mean(adapter: VLAAdapter, frames: Sequence[Frame], layer: int, posi
     return torch.cat(rows).mean(0)
 
 
-def action_fidelity(adapter: VLAAdapter, sae: LoadedSAE, frames: Iterable[Frame], layer: int,
-                    positions: str = "instruction", *, mean: torch.Tensor | np.ndarray | None = None,
-                    atol: float = 1e-6) -> dict[str, Any]:
+def action_fidelity(
+    adapter: VLAAdapter,
+    sae: LoadedSAE,
+    frames: Iterable[Frame],
+    layer: int,
+    positions: str = "instruction",
+    *,
+    mean: torch.Tensor | np.ndarray | None = None,
+    atol: float = 1e-6,
+) -> dict[str, Any]:
     """Actions with the SAE reconstruction spliced in, against the unmodified policy, on logged
     frames; zero- and mean-ablation of the same positions bracket it.
 
@@ -323,32 +379,58 @@ class FidelityProbe:
     """Action fidelity on fixed frames: the unmodified actions and the zero- and mean-ablation
     conditions are computed once, at construction; :meth:`score` splices one SAE in."""
 
-    def __init__(self, adapter: VLAAdapter, frames: Iterable[Frame], layer: int, positions: str = "instruction", *,
-                 mean: torch.Tensor | np.ndarray | None = None, atol: float = 1e-6):
+    def __init__(
+        self,
+        adapter: VLAAdapter,
+        frames: Iterable[Frame],
+        layer: int,
+        positions: str = "instruction",
+        *,
+        mean: torch.Tensor | np.ndarray | None = None,
+        atol: float = 1e-6,
+    ):
         import torch
 
         self.adapter, self.frames, self.layer, self.positions, self.atol = adapter, list(frames), layer, positions, atol
         if not self.frames:
-            from vla_steer.errors import VlaSteerError
-
             raise VlaSteerError("action_fidelity needs at least one frame (logged observation + instruction)")
-        self.mean = (torch.as_tensor(mean, dtype=torch.float32) if mean is not None
-                     else residual_mean(adapter, self.frames, layer, positions))
-        self.reference = np.stack([np.asarray(adapter.act(f.observation, f.instruction), dtype=np.float64)
-                                   for f in self.frames])
+        self.mean = (
+            torch.as_tensor(mean, dtype=torch.float32)
+            if mean is not None
+            else residual_mean(adapter, self.frames, layer, positions)
+        )
+        self.reference = np.stack(
+            [np.asarray(adapter.act(f.observation, f.instruction), dtype=np.float64) for f in self.frames]
+        )
         self.ablations = {kind: self._condition(_replacement(kind, None, self.mean)) for kind in ("zero", "mean")}
 
     def _condition(self, replace: Any) -> dict[str, float]:
         actions = np.stack([act_with_splice(self.adapter, f, self.layer, self.positions, replace) for f in self.frames])
         diff = np.abs(actions - self.reference)
-        return {"mean_abs_error": float(diff.mean()), "max_abs_error": float(diff.max()),
-                "agreement": float((diff <= self.atol).all(axis=1).mean())}
+        return {
+            "mean_abs_error": float(diff.mean()),
+            "max_abs_error": float(diff.max()),
+            "agreement": float((diff <= self.atol).all(axis=1).mean()),
+        }
 
     def score(self, sae: LoadedSAE) -> dict[str, Any]:
         conditions = {"sae": self._condition(_replacement("sae", sae, self.mean)), **self.ablations}
-        report: dict[str, Any] = {"frames": len(self.frames), "layer": self.layer, "positions": self.positions,
-                                  "conditions": conditions}
+        report: dict[str, Any] = {
+            "frames": len(self.frames),
+            "layer": self.layer,
+            "positions": self.positions,
+            "conditions": conditions,
+        }
         errors = {k: v["mean_abs_error"] for k, v in conditions.items()}
         for ablation in ("zero", "mean"):
-            report[f"recovered_vs_{ablation}"] = 1.0 - errors["sae"] / errors[ablation] if errors[ablation] else float("nan")
+            report[f"recovered_vs_{ablation}"] = (
+                1.0 - errors["sae"] / errors[ablation] if errors[ablation] else float("nan")
+            )
         return report
+
+
+def pca_at(curve: list[float] | None, l0: float) -> float | None:
+    """The PCA curve at k = round(L0), clipped to 1..len(curve) (None without a curve)."""
+    if not curve:
+        return None
+    return curve[min(max(round(l0), 1), len(curve)) - 1]

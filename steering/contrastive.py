@@ -9,6 +9,7 @@ opposite tasks. Each demo's "progress band" is where the selected dim travels fr
 its terminal displacement, padded; a demo whose displacement is negligible falls back to the
 window of largest per-step change. Everything lands in a JSON manifest a person can check.
 """
+
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
@@ -18,8 +19,9 @@ from typing import Sequence
 
 import numpy as np
 
-from rollouts.datasets import ROBOT_JOINT_PREFIXES
+from rollouts.datasets import ROBOT_JOINT_PREFIXES, open_demos
 from vla_steer.errors import VlaSteerError
+from vla_steer.files import provenance, save_figure, write_json_atomic
 
 QPOS_WIDTH = {"free": 7, "ball": 4, "slide": 1, "hinge": 1}
 
@@ -30,12 +32,12 @@ class SegmentationError(VlaSteerError):
 
 @dataclass(frozen=True)
 class SegmentConfig:
-    min_displacement: float = 0.01     # both task means must move at least this much (state units)
+    min_displacement: float = 0.01  # both task means must move at least this much (state units)
     band: tuple[float, float] = (0.05, 0.95)
-    buffer: int = 3                    # steps of padding on each side of the band
-    fallback_window: int = 10          # steps, for demos whose terminal displacement is negligible
+    buffer: int = 3  # steps of padding on each side of the band
+    fallback_window: int = 10  # steps, for demos whose terminal displacement is negligible
     force_dim: int | None = None
-    all_dims: bool = False             # the paper's rule over every state dim
+    all_dims: bool = False  # the paper's rule over every state dim
     top_candidates: int = 8
 
 
@@ -54,10 +56,10 @@ class DemoStates:
 # ----- which state entries are which joint ------------------------------------------------------
 @dataclass(frozen=True)
 class StateEntry:
-    index: int          # column in LIBERO's flattened state [time, qpos, qvel]
+    index: int  # column in LIBERO's flattened state [time, qpos, qvel]
     joint: str
-    kind: str           # "qpos" or "qvel"
-    component: int      # 0.. within the joint (free joint: x y z qw qx qy qz)
+    kind: str  # "qpos" or "qvel"
+    component: int  # 0.. within the joint (free joint: x y z qw qx qy qz)
     joint_type: str
 
     @property
@@ -130,19 +132,23 @@ def state_entries(model_xml: str) -> list[StateEntry]:
     return entries
 
 
-def candidate_dims(state_width: int, model_xml: str | None, all_dims: bool,
-                   robot_prefixes: Sequence[str] = ROBOT_JOINT_PREFIXES) -> tuple[list[int], dict[int, str]]:
+def candidate_dims(
+    state_width: int, model_xml: str | None, all_dims: bool, robot_prefixes: Sequence[str] = ROBOT_JOINT_PREFIXES
+) -> tuple[list[int], dict[int, str]]:
     """State columns to consider, and a readable name for each column we can name."""
     names: dict[int, str] = {}
     if model_xml is not None:
         entries = state_entries(model_xml)
         if 1 + len(entries) != state_width:
-            raise SegmentationError(f"the model XML describes {1 + len(entries)} state columns "
-                                    f"but the demos have {state_width}; is model_file the scene of these demos?")
+            raise SegmentationError(
+                f"the model XML describes {1 + len(entries)} state columns "
+                f"but the demos have {state_width}; is model_file the scene of these demos?"
+            )
         names = {e.index: e.description for e in entries}
         if not all_dims:
-            keep = [e.index for e in entries
-                    if e.kind == "qpos" and not e.joint.lower().startswith(tuple(robot_prefixes))]
+            keep = [
+                e.index for e in entries if e.kind == "qpos" and not e.joint.lower().startswith(tuple(robot_prefixes))
+            ]
             return keep, names
     return list(range(state_width)), names
 
@@ -172,16 +178,24 @@ def select_dim(ranked: list[Candidate], config: SegmentConfig) -> Candidate:
         for cand in ranked:
             if cand.dim == config.force_dim:
                 return cand
-        raise SegmentationError(f"--dim {config.force_dim} is not a candidate state dim "
-                                f"(candidates: {sorted(c.dim for c in ranked)[:20]} ...; try --all-dims)")
+        raise SegmentationError(
+            f"--dim {config.force_dim} is not a candidate state dim "
+            f"(candidates: {sorted(c.dim for c in ranked)[:20]} ...; try --all-dims)"
+        )
     for cand in ranked:
-        if (np.sign(cand.mean_a) != np.sign(cand.mean_b)
-                and min(abs(cand.mean_a), abs(cand.mean_b)) >= config.min_displacement):
+        if (
+            np.sign(cand.mean_a) != np.sign(cand.mean_b)
+            and min(abs(cand.mean_a), abs(cand.mean_b)) >= config.min_displacement
+        ):
             return cand
-    table = "\n".join(f"  dim {c.dim:>4} {c.name:<40} mean A {c.mean_a:+.4f}  mean B {c.mean_b:+.4f}"
-                      for c in ranked[:config.top_candidates])
-    raise SegmentationError("no state dim separates the two demo sets (opposite-sign means, both "
-                            f"|mean| >= {config.min_displacement}); top candidates:\n{table}")
+    table = "\n".join(
+        f"  dim {c.dim:>4} {c.name:<40} mean A {c.mean_a:+.4f}  mean B {c.mean_b:+.4f}"
+        for c in ranked[: config.top_candidates]
+    )
+    raise SegmentationError(
+        "no state dim separates the two demo sets (opposite-sign means, both "
+        f"|mean| >= {config.min_displacement}); top candidates:\n{table}"
+    )
 
 
 def progress_band(axis: np.ndarray, config: SegmentConfig) -> tuple[int, int, str]:
@@ -235,12 +249,27 @@ def segment(a: list[DemoStates], b: list[DemoStates], config: SegmentConfig = Se
     for demo in a + b:
         axis = demo.states[:, chosen.dim]
         start, end, rule = progress_band(axis, config)
-        segments.append(Segment(demo.label, demo.instruction, demo.file, demo.demo, chosen.dim,
-                                start, end, rule, [round(float(v), 6) for v in axis]))
+        segments.append(
+            Segment(
+                demo.label,
+                demo.instruction,
+                demo.file,
+                demo.demo,
+                chosen.dim,
+                start,
+                end,
+                rule,
+                [round(float(v), 6) for v in axis],
+            )
+        )
     return {
-        "a": a[0].label, "b": b[0].label,
-        "dim": chosen.dim, "dim_name": chosen.name, "mean_delta_a": chosen.mean_a, "mean_delta_b": chosen.mean_b,
-        "candidates": [{**asdict(c), "separation": c.separation} for c in ranked[:config.top_candidates]],
+        "a": a[0].label,
+        "b": b[0].label,
+        "dim": chosen.dim,
+        "dim_name": chosen.name,
+        "mean_delta_a": chosen.mean_a,
+        "mean_delta_b": chosen.mean_b,
+        "candidates": [{**asdict(c), "separation": c.separation} for c in ranked[: config.top_candidates]],
         "config": asdict(config),
         "segments": [asdict(s) for s in segments],
     }
@@ -252,14 +281,14 @@ def _check_sets(a: list[DemoStates], b: list[DemoStates]) -> None:
             raise SegmentationError(f"demo set {name} is empty (check the file and the task filter)")
     widths = {d.states.shape[1] for d in a}, {d.states.shape[1] for d in b}
     if len(widths[0] | widths[1]) != 1:
-        raise SegmentationError(f"state widths differ: set A has {sorted(widths[0])} and set B has "
-                                f"{sorted(widths[1])} columns; both sets must come from the same scene")
+        raise SegmentationError(
+            f"state widths differ: set A has {sorted(widths[0])} and set B has "
+            f"{sorted(widths[1])} columns; both sets must come from the same scene"
+        )
 
 
 def load_demo_states(paths: Sequence[Path | str], task: str | None = None) -> list[DemoStates]:
     """Demos of one side of the contrast, optionally only those of one task (mixed files)."""
-    from rollouts.datasets import open_demos
-
     out: list[DemoStates] = []
     for path in paths:
         with open_demos(path) as demos:
@@ -267,22 +296,24 @@ def load_demo_states(paths: Sequence[Path | str], task: str | None = None) -> li
                 label = demo.task or demos.problem_info.get("problem_name") or demos.instruction
                 if task is not None and task not in (demo.task, demo.instruction, label):
                     continue
-                out.append(DemoStates(label, str(path), demo.name, demo.instruction, demo.states,
-                                      demo.model_file))
+                out.append(DemoStates(label, str(path), demo.name, demo.instruction, demo.states, demo.model_file))
     if task is not None and not out:
         raise SegmentationError(f"no demo of task {task!r} in {', '.join(map(str, paths))}")
     return out
 
 
-def segment_files(a: Sequence[Path | str], b: Sequence[Path | str], out: Path | str,
-                  a_task: str | None = None, b_task: str | None = None,
-                  config: SegmentConfig = SegmentConfig(), figure: bool = True) -> dict:
+def segment_files(
+    a: Sequence[Path | str],
+    b: Sequence[Path | str],
+    out: Path | str,
+    a_task: str | None = None,
+    b_task: str | None = None,
+    config: SegmentConfig = SegmentConfig(),
+    figure: bool = True,
+) -> dict:
     """`vla-steer segment`: read both sides, segment, write the manifest (and its figure)."""
-    from vla_steer.files import provenance, write_json_atomic
-
     manifest = segment(load_demo_states(a, a_task), load_demo_states(b, b_task), config)
-    manifest["sources"] = {"a": [str(p) for p in a], "b": [str(p) for p in b],
-                           "a_task": a_task, "b_task": b_task}
+    manifest["sources"] = {"a": [str(p) for p in a], "b": [str(p) for p in b], "a_task": a_task, "b_task": b_task}
     manifest["provenance"] = provenance([*a, *b], config=asdict(config))
     out = Path(out)
     if figure:
@@ -305,13 +336,16 @@ def plot_segments(manifest: dict, out: Path, length: int = 50) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from vla_steer.files import atomic_path
-
     fig, ax = plt.subplots(figsize=(6, 3.6), dpi=120)
     x = np.linspace(0, 1, length)
     for label, colour in ((manifest["a"], "tab:blue"), (manifest["b"], "tab:orange")):
-        curves = np.array([resample(np.array(s["axis"][s["start"]:s["end"] + 1]) - s["axis"][0], length)
-                           for s in manifest["segments"] if s["label"] == label])
+        curves = np.array(
+            [
+                resample(np.array(s["axis"][s["start"] : s["end"] + 1]) - s["axis"][0], length)
+                for s in manifest["segments"]
+                if s["label"] == label
+            ]
+        )
         mean, std = curves.mean(axis=0), curves.std(axis=0)
         ax.plot(x, mean, color=colour, label=f"{label} (n={len(curves)})")
         ax.fill_between(x, mean - std, mean + std, color=colour, alpha=0.25)
@@ -320,7 +354,4 @@ def plot_segments(manifest: dict, out: Path, length: int = 50) -> Path:
     ax.set_title(f"{manifest['a']} vs {manifest['b']}: state dim {manifest['dim']}")
     ax.legend(frameon=False)
     fig.tight_layout()
-    with atomic_path(out) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi="figure")

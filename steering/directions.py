@@ -5,6 +5,7 @@ a direction function turns them into one vector: the mean difference (contrastiv
 addition), the pooled first principal component signed toward A, or the decoder rows of the
 SAE features whose activation differs most.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -31,10 +32,12 @@ def first_principal_component(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def decoded_top_feature(w_dec: np.ndarray, k: int = 1) -> DirectionFn:
     """SAE latents in, the decoder rows of the top-|delta z| feature(s) out (signed by delta z)."""
+
     def direction(za: np.ndarray, zb: np.ndarray) -> np.ndarray:
         delta = mean_difference(za, zb)
         top = np.argsort(-np.abs(delta))[:k]
         return (np.sign(delta[top])[:, None] * w_dec[top]).sum(axis=0)
+
     return direction
 
 
@@ -48,10 +51,10 @@ class Contrast:
     """One concept's samples: per-episode vectors (activations or latents) of its two tasks."""
 
     concept: str
-    a: np.ndarray            # [n_a, d]
-    b: np.ndarray            # [n_b, d]
+    a: np.ndarray  # [n_a, d]
+    b: np.ndarray  # [n_b, d]
     direction_fn: DirectionFn = mean_difference
-    fixed: np.ndarray | None = None   # a direction with no sampling uncertainty (a token cluster)
+    fixed: np.ndarray | None = None  # a direction with no sampling uncertainty (a token cluster)
 
     @property
     def label_invariant(self) -> bool:
@@ -74,7 +77,7 @@ class Contrast:
             return self.fixed
         pooled = np.concatenate([self.a, self.b])
         order = rng.permutation(len(pooled))
-        return self.direction_fn(pooled[order[:len(self.a)]], pooled[order[len(self.a):]])
+        return self.direction_fn(pooled[order[: len(self.a)]], pooled[order[len(self.a) :]])
 
 
 def random_direction(like: np.ndarray, seed: int = 0) -> np.ndarray:

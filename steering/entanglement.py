@@ -12,20 +12,22 @@ warning, and an interval whose resamples all give the same E is flagged degenera
 cannot exceed (e.g. a decoded-SAE shuffled null whose 95th percentile is 1.0: the same top feature
 under any labels) is marked ``uninformative``: its p-value is no evidence either way.
 """
+
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Sequence
-
-import warnings
 
 import numpy as np
 
 from steering.directions import Contrast, abs_cos
+from steering.vectors import load_vectors
 from vla_steer.errors import VlaSteerError
+from vla_steer.files import provenance, save_figure, write_json_atomic
 
-FEW_EPISODES = 5           # per task: below this, a bootstrap over episodes is a rough interval
-LEVEL = 0.05               # a null is uninformative when even E = 1 would have p >= LEVEL
+FEW_EPISODES = 5  # per task: below this, a bootstrap over episodes is a rough interval
+LEVEL = 0.05  # a null is uninformative when even E = 1 would have p >= LEVEL
 
 
 class SmallSampleWarning(UserWarning):
@@ -36,15 +38,18 @@ class EntanglementError(VlaSteerError):
     """Directions that cannot be compared (different widths, unknown concept or method)."""
 
 
-def entanglement(u: Contrast, v: Contrast, bootstrap: int = 1000, seed: int = 0,
-                 null_samples: int = 1000, level: float = 0.95) -> dict:
+def entanglement(
+    u: Contrast, v: Contrast, bootstrap: int = 1000, seed: int = 0, null_samples: int = 1000, level: float = 0.95
+) -> dict:
     """E(u, v) with a bootstrap interval and both nulls (their mean and 95th percentile)."""
     du, dv = u.direction(), v.direction()
     # The directions' width, not the samples': a decoded SAE feature maps latents to the residual.
     width = int(du.shape[-1])
     if dv.shape[-1] != width:
-        raise EntanglementError(f"cannot compare {u.concept!r} (width {width}) with {v.concept!r} "
-                                f"(width {dv.shape[-1]}): directions must live in the same space")
+        raise EntanglementError(
+            f"cannot compare {u.concept!r} (width {width}) with {v.concept!r} "
+            f"(width {dv.shape[-1]}): directions must live in the same space"
+        )
     rng = np.random.default_rng(seed)
     point = abs_cos(du, dv)
     boot = np.array([abs_cos(u.resampled(rng), v.resampled(rng)) for _ in range(bootstrap)])
@@ -57,19 +62,24 @@ def entanglement(u: Contrast, v: Contrast, bootstrap: int = 1000, seed: int = 0,
     ci = [float(np.quantile(boot, tail)), float(np.quantile(boot, 1 - tail))] if bootstrap else None
     ci, ci_status, ci_warning = _interval_status(u, v, ci)
     result = {
-        "pair": [u.concept, v.concept], "E": point,
+        "pair": [u.concept, v.concept],
+        "E": point,
         "ci95": ci,
-        "ci95_status": ci_status,       # ok | few_episodes | too_few_episodes | degenerate | fixed | not_computed
+        "ci95_status": ci_status,  # ok | few_episodes | too_few_episodes | degenerate | fixed | not_computed
         "ci95_warning": ci_warning,
         "episodes": {c.concept: (None if c.fixed is not None else [int(len(c.a)), int(len(c.b))]) for c in (u, v)},
         "null_random": _null_summary(random_null, point),
-        "null_shuffled_labels": shuffled,                 # None: not defined for label-invariant methods
-        "width": width, "bootstrap": bootstrap,
+        "null_shuffled_labels": shuffled,  # None: not defined for label-invariant methods
+        "width": width,
+        "bootstrap": bootstrap,
     }
     for name, null_summary in (("shuffled-label", shuffled), ("random-direction", result["null_random"])):
         if null_summary and null_summary["uninformative"]:
-            warnings.warn(f"entanglement {u.concept}/{v.concept}: the {name} null is uninformative "
-                          f"({null_summary['note']})", SmallSampleWarning, stacklevel=2)
+            warnings.warn(
+                f"entanglement {u.concept}/{v.concept}: the {name} null is uninformative ({null_summary['note']})",
+                SmallSampleWarning,
+                stacklevel=2,
+            )
     if ci_warning:
         warnings.warn(f"entanglement {u.concept}/{v.concept}: {ci_warning}", SmallSampleWarning, stacklevel=2)
     return result
@@ -81,20 +91,35 @@ def _interval_status(u: Contrast, v: Contrast, ci: list[float] | None) -> tuple[
     if ci is None:
         return None, "not_computed", None
     if not sampled:
-        return ci, "fixed", None          # both directions fixed: E has no sampling uncertainty
+        return ci, "fixed", None  # both directions fixed: E has no sampling uncertainty
     counts = {f"{c.concept} {side}": len(x) for c in sampled for side, x in (("A", c.a), ("B", c.b))}
     smallest = min(counts.values())
     detail = ", ".join(f"{k}: {n}" for k, n in counts.items())
     if smallest < 2:
-        return None, "too_few_episodes", (f"no interval: a task has {smallest} episode ({detail} episodes); "
-                                          "resampling needs at least 2 per task")
+        return (
+            None,
+            "too_few_episodes",
+            (f"no interval: a task has {smallest} episode ({detail} episodes); resampling needs at least 2 per task"),
+        )
     if ci[1] - ci[0] <= 1e-12:
-        return ci, "degenerate", (f"degenerate interval [{ci[0]:.3f}, {ci[1]:.3f}]: every bootstrap resample "
-                                  f"gave the same E ({detail} episodes); it shows no sampling uncertainty, "
-                                  "it does not show there is none")
+        return (
+            ci,
+            "degenerate",
+            (
+                f"degenerate interval [{ci[0]:.3f}, {ci[1]:.3f}]: every bootstrap resample "
+                f"gave the same E ({detail} episodes); it shows no sampling uncertainty, "
+                "it does not show there is none"
+            ),
+        )
     if smallest < FEW_EPISODES:
-        return ci, "few_episodes", (f"few episodes ({detail}): the interval resamples fewer than "
-                                    f"{FEW_EPISODES} episodes of a task and is rough")
+        return (
+            ci,
+            "few_episodes",
+            (
+                f"few episodes ({detail}): the interval resamples fewer than "
+                f"{FEW_EPISODES} episodes of a task and is rough"
+            ),
+        )
     return ci, "ok", None
 
 
@@ -113,17 +138,24 @@ def _null_summary(null: np.ndarray, point: float) -> dict:
     min_p = float((1 + at_max) / (1 + len(null)))
     constant = len(null) > 1 and float(np.ptp(null)) <= 1e-12
     if min_p >= LEVEL and at_max:
-        note = (f"{at_max} of its {len(null)} samples ({at_max / len(null):.0%}) are |cos| = 1, so no E can "
-                f"exceed it (smallest attainable p {min_p:.3f})")
+        note = (
+            f"{at_max} of its {len(null)} samples ({at_max / len(null):.0%}) are |cos| = 1, so no E can "
+            f"exceed it (smallest attainable p {min_p:.3f})"
+        )
     elif min_p >= LEVEL:
         note = f"with {len(null)} samples the smallest attainable p is {min_p:.3f}"
     elif constant:
         note = f"every one of its {len(null)} samples is |cos| = {null[0]:.3g}: it does not vary"
     else:
         note = None
-    return {"mean": float(null.mean()), "p95": float(np.quantile(null, 0.95)),
-            "p_value": float((1 + (null >= point).sum()) / (1 + len(null))),
-            "min_attainable_p": min_p, "uninformative": note is not None, "note": note}
+    return {
+        "mean": float(null.mean()),
+        "p95": float(np.quantile(null, 0.95)),
+        "p_value": float((1 + (null >= point).sum()) / (1 + len(null))),
+        "min_attainable_p": min_p,
+        "uninformative": note is not None,
+        "note": note,
+    }
 
 
 def informative_null(score: dict) -> tuple[str, dict] | tuple[None, None]:
@@ -142,8 +174,6 @@ def plot_entanglement(scores: list[dict], out, title: str = "Entanglement |cos| 
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from vla_steer.files import atomic_path
 
     pairs = sorted({" / ".join(s["pair"]) for s in scores})
     methods = sorted({s["method"] for s in scores})
@@ -164,30 +194,44 @@ def plot_entanglement(scores: list[dict], out, title: str = "Entanglement |cos| 
             if null is not None:
                 ax.hlines(null["p95"], x - width / 2, x + width / 2, colors="k", linestyles=":")
             marks = score_marks(s)
-            ax.text(x, s["E"] + 0.02, "\n".join([f"{s['E']:.2f}", *marks]), ha="center", va="bottom",
-                    fontsize=7 if not marks else 5, color="k" if not marks else "#b3261e")
+            ax.text(
+                x,
+                s["E"] + 0.02,
+                "\n".join([f"{s['E']:.2f}", *marks]),
+                ha="center",
+                va="bottom",
+                fontsize=7 if not marks else 5,
+                color="k" if not marks else "#b3261e",
+            )
     ax.set_xticks(range(len(pairs)), pairs)
     ax.set_ylim(0, 1.25)
     ax.set_ylabel("E = |cos(u, v)|")
     ax.set_title(title)
     ax.legend(frameon=False, fontsize=8)
     # Under the axes, not in the y label: three lines of label did not fit the figure's height.
-    fig.text(0.5, 0.01, "dotted: 95th percentile of the shuffled-label null; of the random-direction null\n"
-             "for PCA, clusters, or where the shuffled null is uninformative", ha="center", va="bottom", fontsize=7,
-             color="#444")
+    fig.text(
+        0.5,
+        0.01,
+        "dotted: 95th percentile of the shuffled-label null; of the random-direction null\n"
+        "for PCA, clusters, or where the shuffled null is uninformative",
+        ha="center",
+        va="bottom",
+        fontsize=7,
+        color="#444",
+    )
     fig.tight_layout(rect=(0, 0.07, 1, 1))
-    with atomic_path(out) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi="figure")
 
 
-def entanglement_table(files: Sequence[Path | str], pairs: Sequence[tuple[str, str]], out: Path | str,
-                       bootstrap: int = 1000, seed: int = 0, null_samples: int = 1000) -> dict:
+def entanglement_table(
+    files: Sequence[Path | str],
+    pairs: Sequence[tuple[str, str]],
+    out: Path | str,
+    bootstrap: int = 1000,
+    seed: int = 0,
+    null_samples: int = 1000,
+) -> dict:
     """`vla-steer entanglement`: every pair x every method both concepts have; scores.json + figures."""
-    from vla_steer.files import provenance, write_json_atomic
-    from steering.vectors import load_vectors
-
     concepts = {}
     for path in files:
         vectors = load_vectors(path)
@@ -199,12 +243,20 @@ def entanglement_table(files: Sequence[Path | str], pairs: Sequence[tuple[str, s
                 raise EntanglementError(f"no vectors for concept {name!r}; the files hold {sorted(concepts)}")
         u, v = concepts[u_name], concepts[v_name]
         for method in sorted(set(u.methods) & set(v.methods)):
-            result = entanglement(u.methods[method].contrast(u_name, method), v.methods[method].contrast(v_name, method),
-                                  bootstrap, seed, null_samples)
+            result = entanglement(
+                u.methods[method].contrast(u_name, method),
+                v.methods[method].contrast(v_name, method),
+                bootstrap,
+                seed,
+                null_samples,
+            )
             scores.append({"method": method, "space": u.methods[method].space, **result})
     out = Path(out)
-    table = {"scores": scores, "warnings": score_warnings(scores),
-             "provenance": provenance(list(files), bootstrap=bootstrap, seed=seed)}
+    table = {
+        "scores": scores,
+        "warnings": score_warnings(scores),
+        "provenance": provenance(list(files), bootstrap=bootstrap, seed=seed),
+    }
     write_json_atomic(out / "scores.json", table)
     for space in sorted({s["space"] for s in scores}):
         subset = [s for s in scores if s["space"] == space]
@@ -216,8 +268,7 @@ def entanglement_table(files: Sequence[Path | str], pairs: Sequence[tuple[str, s
 def score_marks(score: dict) -> list[str]:
     """Short flags for what a score's interval and nulls cannot support (the figure writes them
     under the value; the table beside the cells)."""
-    marks = {"degenerate": "CI degenerate", "too_few_episodes": "no CI: <2 episodes",
-             "few_episodes": "few episodes"}
+    marks = {"degenerate": "CI degenerate", "too_few_episodes": "no CI: <2 episodes", "few_episodes": "few episodes"}
     out = [marks[score["ci95_status"]]] if score.get("ci95_status") in marks else []
     if (score.get("null_shuffled_labels") or {}).get("uninformative"):
         out.append("shuffled null uninformative")
@@ -251,16 +302,20 @@ def format_scores(scores: list[dict]) -> str:
     """The markdown table of scores.md. An interval that the episodes cannot support is marked
     (degenerate, too few or few episodes); an uninformative null shows no p-value (it cannot be
     exceeded, so its p is no evidence); notes below the table give each warning in full."""
-    lines = ["| pair | method | space | E | 95% CI | random null p95 | p | shuffled-label null p95 | p |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| pair | method | space | E | 95% CI | random null p95 | p | shuffled-label null p95 | p |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for s in scores:
         ci = s["ci95"]
         status = s.get("ci95_status", "ok")
         ci_text = f"[{ci[0]:.3f}, {ci[1]:.3f}]" if ci else "n/a"
         if status in ("degenerate", "too_few_episodes", "few_episodes"):
             ci_text += f" ({status.replace('_', ' ')})"
-        lines.append(f"| {s['pair'][0]} / {s['pair'][1]} | {s['method']} | {s['space']} | {s['E']:.3f} | "
-                     f"{ci_text} | {_null_cells(s['null_random'])} | {_null_cells(s['null_shuffled_labels'])} |")
+        lines.append(
+            f"| {s['pair'][0]} / {s['pair'][1]} | {s['method']} | {s['space']} | {s['E']:.3f} | "
+            f"{ci_text} | {_null_cells(s['null_random'])} | {_null_cells(s['null_shuffled_labels'])} |"
+        )
     notes = score_warnings(scores)
     if notes:
         lines += ["", "Warnings:", *(f"- {note}" for note in notes)]

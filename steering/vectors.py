@@ -13,6 +13,7 @@ default) and averaged per frame, then per episode. With A the concept's task and
 Per-episode samples are saved with every sampled method, so `steering.entanglement` can bootstrap
 episodes and shuffle labels. Files are safetensors with JSON metadata.
 """
+
 from __future__ import annotations
 
 import json
@@ -22,8 +23,18 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from steering.directions import Contrast, decoded_top_feature, first_principal_component, mean_difference
+from interp.activations.frames import demo_frames
+from interp.hooks import Site, capture
+from rollouts.datasets import open_demos
+from rollouts.tasks import instruction_for
+from steering.directions import (
+    Contrast,
+    decoded_top_feature,
+    first_principal_component,
+    mean_difference,
+)
 from vla_steer.errors import VlaSteerError
+from vla_steer.files import atomic_path, read_json_object
 
 FORMAT = "vla-steer-vectors/1"
 
@@ -37,15 +48,16 @@ class MethodVectors:
     """One method's direction and, where it has them, the per-episode samples it came from."""
 
     direction: np.ndarray
-    space: str                                  # "residual" or "latent"
-    samples_a: np.ndarray | None = None         # [n_a, width]
+    space: str  # "residual" or "latent"
+    samples_a: np.ndarray | None = None  # [n_a, width]
     samples_b: np.ndarray | None = None
-    w_dec: np.ndarray | None = None             # decoded SAE feature: the decoder, to recompute it
+    w_dec: np.ndarray | None = None  # decoded SAE feature: the decoder, to recompute it
 
     def contrast(self, concept: str, method: str) -> Contrast:
         if self.samples_a is None:
-            return Contrast(concept, np.zeros((1, len(self.direction))), np.zeros((1, len(self.direction))),
-                            fixed=self.direction)
+            return Contrast(
+                concept, np.zeros((1, len(self.direction))), np.zeros((1, len(self.direction))), fixed=self.direction
+            )
         fn = {"pca": first_principal_component}.get(method, mean_difference)
         if self.w_dec is not None:
             fn = decoded_top_feature(self.w_dec)
@@ -63,8 +75,6 @@ class ConceptVectors:
 # ----- frames of the segments --------------------------------------------------------------------
 def segment_frames(manifest: Mapping[str, Any], stride: int = 1) -> dict[str, list[list[tuple[str, dict]]]]:
     """{task label: [episode: [(instruction, observation) per frame]]} for the manifest's segments."""
-    from rollouts.datasets import env_observation, open_demos
-
     out: dict[str, list[list[tuple[str, dict]]]] = {}
     by_file: dict[str, list[dict]] = {}
     for seg in manifest["segments"]:
@@ -74,27 +84,25 @@ def segment_frames(manifest: Mapping[str, Any], stride: int = 1) -> dict[str, li
             raise VectorsError(f"manifest segment file not found: {file}")
         with open_demos(file) as demos:
             for seg in segments:
-                demo = demos.demo(seg["demo"])
-                steps = slice(seg["start"], seg["end"] + 1, stride)
-                agent = demo.images("agentview_rgb", upright=True, frames=steps)
-                wrist = demo.images("eye_in_hand_rgb", upright=True, frames=steps)
-                states = demo.robot_states[steps]
-                frames = [(seg["instruction"], env_observation(agent[i], wrist[i], states[i])) for i in range(len(agent))]
-                out.setdefault(seg["label"], []).append(frames)
+                steps = demos.demo(seg["demo"]).observations(slice(seg["start"], seg["end"] + 1, stride))
+                out.setdefault(seg["label"], []).append([(seg["instruction"], obs) for obs in steps])
     return out
 
 
-def episode_residuals(adapter, episodes: list[list[tuple[str, dict]]], layer: int,
-                      positions: str = "instruction", sae_list: Sequence = (),
-                      progress: Callable[[], object] | None = None,
-                      phase: str = "prefill") -> tuple[np.ndarray, list[np.ndarray]]:
+def episode_residuals(
+    adapter,
+    episodes: list[list[tuple[str, dict]]],
+    layer: int,
+    positions: str = "instruction",
+    sae_list: Sequence = (),
+    progress: Callable[[], object] | None = None,
+    phase: str = "prefill",
+) -> tuple[np.ndarray, list[np.ndarray]]:
     """Per-episode mean residual [n_episodes, d] and, per SAE, per-episode mean latents [n, d_sae].
     ``phase="prefill"``: one forward of each frame's prompt; ``"every_step"``: the frame's whole
     decode (``adapter.act``), so ``action`` positions (the fed-back action tokens) are seen too.
     ``progress()`` is called after each frame."""
     import torch
-
-    from interp.hooks import Site, capture
 
     site = Site("resid", layer)
     means, latents = [], [[] for _ in sae_list]
@@ -108,9 +116,11 @@ def episode_residuals(adapter, episodes: list[list[tuple[str, dict]]], layer: in
                 else:
                     adapter.act(observation, instruction)
                 if not cap.records:
-                    raise VectorsError(f"positions {positions!r} select nothing in phase {phase!r} (action "
-                                       "positions exist only in decode steps: use phase every_step)")
-                resid = cap.stack(site).float()                          # [positions, d]
+                    raise VectorsError(
+                        f"positions {positions!r} select nothing in phase {phase!r} (action "
+                        "positions exist only in decode steps: use phase every_step)"
+                    )
+                resid = cap.stack(site).float()  # [positions, d]
                 per_frame.append(resid.mean(0))
                 for i, sae in enumerate(sae_list):
                     per_frame_z[i].append(sae.encode(resid).float().mean(0))
@@ -134,10 +144,20 @@ def cluster_direction(adapter, cluster) -> np.ndarray:
     return total
 
 
-def compute_vectors(adapter, manifest: Mapping[str, Any], concept: str, layer: int, *, positive: str = "a",
-                    saes: Mapping[str, Any] | None = None, cluster=None, positions: str = "instruction",
-                    stride: int = 1, progress: Callable[[int, int], object] | None = None,
-                    phase: str = "prefill") -> ConceptVectors:
+def compute_vectors(
+    adapter,
+    manifest: Mapping[str, Any],
+    concept: str,
+    layer: int,
+    *,
+    positive: str = "a",
+    saes: Mapping[str, Any] | None = None,
+    cluster=None,
+    positions: str = "instruction",
+    stride: int = 1,
+    progress: Callable[[int, int], object] | None = None,
+    phase: str = "prefill",
+) -> ConceptVectors:
     """Every method's direction for `concept` (the manifest's side `positive`, 'a' or 'b'), from
     the residual after block ``layer`` at ``positions`` in passes of ``phase`` (see
     :func:`episode_residuals`). ``progress(done, total)`` counts the segment frames run."""
@@ -150,35 +170,61 @@ def compute_vectors(adapter, manifest: Mapping[str, Any], concept: str, layer: i
     if missing:
         raise VectorsError(f"manifest has no segments for {missing}; it contrasts {sorted(frames)}")
     metadata = {"positive_task": labels[0], "negative_task": labels[1]}
-    return vectors_from_frames(adapter, frames[labels[0]], frames[labels[1]], concept, layer, metadata, saes=saes,
-                               cluster=cluster, positions=positions, stride=stride, progress=progress, phase=phase)
+    return vectors_from_frames(
+        adapter,
+        frames[labels[0]],
+        frames[labels[1]],
+        concept,
+        layer,
+        metadata,
+        saes=saes,
+        cluster=cluster,
+        positions=positions,
+        stride=stride,
+        progress=progress,
+        phase=phase,
+    )
 
 
-def prompt_contrast_vectors(adapter, demos: Sequence[Path | str], a_style: str, b_style: str, concept: str,
-                            layer: int, **options: Any) -> ConceptVectors:
+def prompt_contrast_vectors(
+    adapter, demos: Sequence[Path | str], a_style: str, b_style: str, concept: str, layer: int, **options: Any
+) -> ConceptVectors:
     """Directions from the same observations under two instructions: every ``stride``-th frame of
     ``demos`` with its task's instruction in style A and in style B (e.g. high vs ""). What differs
-    is the instruction alone; a styled-vs-default demo contrast also carries the styled demos' other
+    is the instruction alone; a styled-vs-default demonstration contrast also carries the styled demos' other
     states (a high carry puts the arm higher, which the state token encodes). ``options``: as
     :func:`vectors_from_frames` (positions, stride, phase, saes, progress)."""
-    from interp.activations.frames import demo_frames
-    from rollouts.tasks import instruction_for
-
     episodes: dict[tuple[str, int], list] = {}
     for path in demos:
         for frame in demo_frames(path, options.get("stride", 1)):
             episodes.setdefault((str(path), frame.episode), []).append(frame)
-    sides = [[[(instruction_for(f.task, style), f.observation) for f in frames] for frames in episodes.values()]
-             for style in (a_style, b_style)]
-    metadata = {"positive_task": f"style {a_style or 'default'}", "negative_task": f"style {b_style or 'default'}",
-                "contrast": "prompt"}
+    sides = [
+        [[(instruction_for(f.task, style), f.observation) for f in frames] for frames in episodes.values()]
+        for style in (a_style, b_style)
+    ]
+    metadata = {
+        "positive_task": f"style {a_style or 'default'}",
+        "negative_task": f"style {b_style or 'default'}",
+        "contrast": "prompt",
+    }
     return vectors_from_frames(adapter, sides[0], sides[1], concept, layer, metadata, **options)
 
 
-def vectors_from_frames(adapter, episodes_a: list, episodes_b: list, concept: str, layer: int,
-                        metadata: Mapping[str, Any], *, saes: Mapping[str, Any] | None = None, cluster=None,
-                        positions: str = "instruction", stride: int = 1,
-                        progress: Callable[[int, int], object] | None = None, phase: str = "prefill") -> ConceptVectors:
+def vectors_from_frames(
+    adapter,
+    episodes_a: list,
+    episodes_b: list,
+    concept: str,
+    layer: int,
+    metadata: Mapping[str, Any],
+    *,
+    saes: Mapping[str, Any] | None = None,
+    cluster=None,
+    positions: str = "instruction",
+    stride: int = 1,
+    progress: Callable[[int, int], object] | None = None,
+    phase: str = "prefill",
+) -> ConceptVectors:
     """Every method's direction from two sides' episodes of (instruction, observation) frames."""
     check_sae_widths(adapter, saes or {})
     saes = dict(saes or {})
@@ -189,18 +235,22 @@ def vectors_from_frames(adapter, episodes_a: list, episodes_b: list, concept: st
         if progress is not None:
             progress(done[0], total)
 
-    (res_a, z_a), (res_b, z_b) = (episode_residuals(adapter, side, layer, positions, list(saes.values()), tick, phase)
-                                  for side in (episodes_a, episodes_b))
-    out = ConceptVectors(concept, layer, metadata={**metadata, "positions": positions, "phase": phase,
-                                                   "stride": stride})
+    (res_a, z_a), (res_b, z_b) = (
+        episode_residuals(adapter, side, layer, positions, list(saes.values()), tick, phase)
+        for side in (episodes_a, episodes_b)
+    )
+    out = ConceptVectors(
+        concept, layer, metadata={**metadata, "positions": positions, "phase": phase, "stride": stride}
+    )
     out.methods["residual"] = MethodVectors(mean_difference(res_a, res_b), "residual", res_a, res_b)
     out.methods["pca"] = MethodVectors(first_principal_component(res_a, res_b), "residual", res_a, res_b)
     for i, (name, sae) in enumerate(saes.items()):
         w_dec = sae.sae.W_dec.detach().float().numpy()
         delta = mean_difference(z_a[i], z_b[i])
         out.methods[f"sae:{name}"] = MethodVectors(delta, "latent", z_a[i], z_b[i])
-        out.methods[f"sae:{name}:dec"] = MethodVectors(decoded_top_feature(w_dec)(z_a[i], z_b[i]), "residual",
-                                                       z_a[i], z_b[i], w_dec)
+        out.methods[f"sae:{name}:dec"] = MethodVectors(
+            decoded_top_feature(w_dec)(z_a[i], z_b[i]), "residual", z_a[i], z_b[i], w_dec
+        )
         out.metadata[f"sae:{name}:top_feature"] = int(np.argmax(np.abs(delta)))
     if cluster is not None:
         out.methods["cluster"] = MethodVectors(cluster_direction(adapter, cluster), "residual")
@@ -224,8 +274,10 @@ def check_sae_widths(adapter, saes: Mapping[str, Any]) -> None:
     for name, sae in saes.items():
         if int(sae.d_in) != int(adapter.d_model):
             where = getattr(sae, "path", None) or name
-            raise VectorsError(f"--sae {where}: the SAE has d_in {sae.d_in}; expected {adapter.d_model}, the residual "
-                               "width of the model (was it trained on another model's activations?)")
+            raise VectorsError(
+                f"--sae {where}: the SAE has d_in {sae.d_in}; expected {adapter.d_model}, the residual "
+                "width of the model (was it trained on another model's activations?)"
+            )
 
 
 # ----- files -----------------------------------------------------------------------------------------
@@ -238,17 +290,7 @@ def load_manifest(path: Path | str) -> dict[str, Any]:
     labels ``a`` and ``b`` and a list of ``segments``; VectorsError naming the file otherwise."""
     path = Path(path)
     expected = "expected the JSON manifest written by `vla-steer segment`"
-    if not path.is_file():
-        raise VectorsError(f"manifest not found: {path}; {expected}" if not path.is_dir()
-                           else f"{path}: is a directory; {expected}")
-    try:
-        data = json.loads(path.read_bytes().decode("utf-8"))
-    except UnicodeDecodeError as err:
-        raise VectorsError(f"{path}: a binary file (byte {err.start} is not UTF-8 text); {expected}") from None
-    except json.JSONDecodeError as err:
-        raise VectorsError(f"{path}: not JSON ({err.msg} at line {err.lineno}, column {err.colno}); {expected}") from None
-    if not isinstance(data, dict):
-        raise VectorsError(f"{path}: holds a JSON {type(data).__name__}; {expected} (an object)")
+    data = read_json_object(path, VectorsError, expected, missing=f"manifest not found: {path}; {expected}")
     missing = [key for key in MANIFEST_KEYS if key not in data]
     if missing:
         raise VectorsError(f"{path}: missing key(s) {', '.join(map(repr, missing))}; {expected}")
@@ -264,8 +306,6 @@ def load_manifest(path: Path | str) -> dict[str, Any]:
 def save_vectors(vectors: ConceptVectors, path: Path | str, provenance: Mapping[str, Any] | None = None) -> Path:
     from safetensors.numpy import save_file
 
-    from vla_steer.files import atomic_path
-
     tensors, methods = {}, {}
     for name, mv in vectors.methods.items():
         tensors[f"{name}/direction"] = np.ascontiguousarray(mv.direction, dtype=np.float32)
@@ -274,9 +314,14 @@ def save_vectors(vectors: ConceptVectors, path: Path | str, provenance: Mapping[
             if value is not None:
                 tensors[f"{name}/{key}"] = np.ascontiguousarray(value, dtype=np.float32)
         methods[name] = {"space": mv.space, "width": int(len(mv.direction))}
-    meta = {"format": FORMAT, "concept": vectors.concept, "layer": str(vectors.layer),
-            "methods": json.dumps(methods), "metadata": json.dumps(vectors.metadata, default=str),
-            "provenance": json.dumps(dict(provenance or {}), default=str)}
+    meta = {
+        "format": FORMAT,
+        "concept": vectors.concept,
+        "layer": str(vectors.layer),
+        "methods": json.dumps(methods),
+        "metadata": json.dumps(vectors.metadata, default=str),
+        "provenance": json.dumps(dict(provenance or {}), default=str),
+    }
     path = Path(path)
     with atomic_path(path) as tmp:
         save_file(tensors, str(tmp), metadata=meta)
@@ -299,9 +344,13 @@ def load_vectors(path: Path | str) -> ConceptVectors:
         raise VectorsError(f"{path}: metadata 'format' is {meta.get('format')!r}; expected {FORMAT!r}")
     out = ConceptVectors(meta["concept"], int(meta["layer"]), metadata=json.loads(meta.get("metadata", "{}")))
     for name, info in json.loads(meta["methods"]).items():
-        out.methods[name] = MethodVectors(tensors[f"{name}/direction"].astype(np.float64), info["space"],
-                                          _maybe(tensors, f"{name}/samples_a"), _maybe(tensors, f"{name}/samples_b"),
-                                          _maybe(tensors, f"{name}/w_dec"))
+        out.methods[name] = MethodVectors(
+            tensors[f"{name}/direction"].astype(np.float64),
+            info["space"],
+            _maybe(tensors, f"{name}/samples_a"),
+            _maybe(tensors, f"{name}/samples_b"),
+            _maybe(tensors, f"{name}/w_dec"),
+        )
     return out
 
 
@@ -310,21 +359,39 @@ def _maybe(tensors: Mapping[str, np.ndarray], key: str) -> np.ndarray | None:
     return None if value is None else value.astype(np.float64)
 
 
-def demo_manifest(a: Sequence[Path | str], b: Sequence[Path | str], a_label: str = "a",
-                  b_label: str = "b") -> dict[str, Any]:
-    """A manifest (:func:`load_manifest`'s keys) whose segments are whole demos: every demo of the
+def demo_manifest(
+    a: Sequence[Path | str], b: Sequence[Path | str], a_label: str = "a", b_label: str = "b"
+) -> dict[str, Any]:
+    """A manifest (:func:`load_manifest`'s keys) whose segments are whole demonstrations: every one of the
     files ``a`` labelled ``a_label``, of ``b`` ``b_label``. For contrasts of style rather than task
     (quickly vs default demos of the same tasks), where no state dim separates the two sides."""
-    from rollouts.datasets import open_demos
-
     if a_label == b_label:
         raise VectorsError(f"the two sides need different labels; both are {a_label!r}")
     segments = []
     for label, files in ((a_label, a), (b_label, b)):
         if not files:
-            raise VectorsError(f"no demo files for side {label!r}")
+            raise VectorsError(f"no demonstration files for side {label!r}")
         for file in files:
             with open_demos(file) as demos:
-                segments += [{"file": str(file), "demo": demo.name, "start": 0, "end": len(demo) - 1,
-                              "label": label, "instruction": demo.instruction} for demo in demos]
+                segments += [
+                    {
+                        "file": str(file),
+                        "demo": demo.name,
+                        "start": 0,
+                        "end": len(demo) - 1,
+                        "label": label,
+                        "instruction": demo.instruction,
+                    }
+                    for demo in demos
+                ]
     return {"a": a_label, "b": b_label, "segments": segments, "source": "whole demos"}
+
+
+def probe_direction_writer(out: Path | str) -> Callable[[str, int, Mapping[str, np.ndarray], Mapping[str, Any]], Path]:
+    """A sink for :func:`interp.probes.probe_demos`: each best probe as ``out/<label>.safetensors``."""
+
+    def save(name: str, layer: int, directions: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> Path:
+        methods = {method: MethodVectors(direction, "residual") for method, direction in directions.items()}
+        return save_vectors(ConceptVectors(name, layer, methods, dict(meta)), Path(out) / f"{name}.safetensors")
+
+    return save

@@ -2,13 +2,15 @@
 
 One table of CLI invocations (run in-process through `steering.cli.main`, the console script's
 entry point), each with the fragment its one-line message must contain; then the spec validation
-on its own (a valid spec with every condition kind passes), a run whose every episode crashed, and
-the sharded collection that merges into one file and removes its shards.
+on its own (a valid spec with every condition kind passes), a run whose every episode crashed (exit
+1: the input was fine, the run failed), and the sharded collection that merges into one file and
+removes its shards.
 
 Everything is built once per session on micro sizes: a 2-layer, 32-wide tiny VLA (random weights,
 the shipped tokenizer), vectors and SAEs of its width and of a wrong one, clusters for it and for
 another model, a small activation store.
 """
+
 from __future__ import annotations
 
 import importlib.util
@@ -18,8 +20,6 @@ from types import ModuleType
 
 import numpy as np
 import pytest
-
-from steering.cli import main
 
 TESTS = Path(__file__).resolve().parent
 D_MODEL, N_LAYERS, D_FFN, WRONG = 32, 2, 64, 16
@@ -67,12 +67,15 @@ def fx(tmp_path_factory) -> dict[str, Path]:
         model.save_pretrained(root / "micro")
         for width in (D_MODEL, WRONG):
             torch.manual_seed(0)
-            StandardTrainingSAE(StandardTrainingSAEConfig(d_in=width, d_sae=64, l1_coefficient=1.0)
-                                ).save_inference_model(root / f"sae{width}")
+            StandardTrainingSAE(
+                StandardTrainingSAEConfig(d_in=width, d_sae=64, l1_coefficient=1.0)
+            ).save_inference_model(root / f"sae{width}")
     for width in (D_MODEL, WRONG):
         direction = np.random.default_rng(width).normal(size=width).astype(np.float32)
-        save_vectors(ConceptVectors("open", 1, {"residual": MethodVectors(direction, "residual")}),
-                     root / f"vec{width}.safetensors")
+        save_vectors(
+            ConceptVectors("open", 1, {"residual": MethodVectors(direction, "residual")}),
+            root / f"vec{width}.safetensors",
+        )
     neurons = [ClusterNeuron(layer * D_FFN + n, layer, n, 0.5) for layer, n in ((0, 3), (1, 7))]
     save_cluster(NeuronCluster("fast", "knn", neurons, {"n_layers": N_LAYERS, "d_ffn": D_FFN}), root / "fast.yaml")
     other = [ClusterNeuron(layer * 512 + n, layer, n, 0.5) for layer, n in ((2, 3), (3, 7))]
@@ -81,26 +84,23 @@ def fx(tmp_path_factory) -> dict[str, Path]:
     (root / "manifest.json").write_text(json.dumps({"a": "open_drawer", "b": "stove_on", "segments": []}))
     (root / "notes.txt").write_text("segments: not JSON\n")
     (root / "blob.bin").write_bytes(bytes(range(256)) * 4)
-    (root / "demos.hdf5").write_bytes(b"\x89HDF\r\n\x1a\n")        # an existing file, not a directory
+    (root / "demos.hdf5").write_bytes(b"\x89HDF\r\n\x1a\n")  # an existing file, not a directory
     (root / "corpus.txt").write_text("open the drawer\nturn on the stove\n")
     return {p.stem if p.suffix else p.name: p for p in root.iterdir()}
 
 
 def spec_text(fx: dict[str, Path], conditions: str, **top: object) -> str:
     """A spec on the micro model; ``top`` overrides top-level keys (written as YAML flow values)."""
-    keys = {"model": str(fx["micro"]), "tasks": "[stove_on]", "episodes": 1, "max_steps": 2, "gifs": 0,
-            "image_size": 32, **top}
+    keys = {
+        "model": str(fx["micro"]),
+        "tasks": "[stove_on]",
+        "episodes": 1,
+        "max_steps": 2,
+        "gifs": 0,
+        "image_size": 32,
+        **top,
+    }
     return "".join(f"{k}: {v}\n" for k, v in keys.items()) + f"conditions:\n{conditions}"
-
-
-def run_cli(argv: list[str], capsys) -> tuple[int, str, str]:
-    try:
-        main(argv)
-        code = 0
-    except SystemExit as stop:
-        code = stop.code if isinstance(stop.code, int) else (0 if stop.code is None else 1)
-    out = capsys.readouterr()
-    return code, out.out, out.err
 
 
 def files_under(root: Path) -> set[Path]:
@@ -113,9 +113,11 @@ def files_under(root: Path) -> set[Path]:
 def _ray_auto(monkeypatch) -> None:
     ray = pytest.importorskip("ray", reason="the [ray] extra")
 
-    def no_cluster(*args, **kwargs):   # what ray.init(address="auto") raises with no cluster running
-        raise ConnectionError("Could not find any running Ray instance. Please specify the one to connect to "
-                              "by setting `--address` flag or `RAY_ADDRESS` environment variable.")
+    def no_cluster(*args, **kwargs):  # what ray.init(address="auto") raises with no cluster running
+        raise ConnectionError(
+            "Could not find any running Ray instance. Please specify the one to connect to "
+            "by setting `--address` flag or `RAY_ADDRESS` environment variable."
+        )
 
     monkeypatch.setattr(ray, "init", no_cluster)
     monkeypatch.setattr(ray, "is_initialized", lambda: False)
@@ -134,95 +136,262 @@ RUN = ["experiment", "run", "SPEC", "--out", "WORK/run", "--quiet"]
 
 CASES = [
     # --- experiment specs: types -----------------------------------------------------------------
-    ("episodes-not-int", lambda fx: (RUN, spec_text(fx, UNSTEERED, episodes="two")),
-     "key 'episodes' is 'two'; expected a whole number >= 1"),
-    ("conditions-string", lambda fx: (RUN, spec_text(fx, "").replace("conditions:\n", "conditions: unsteered\n")),
-     "key 'conditions' is 'unsteered'; expected a non-empty list"),
-    ("base-dir-not-a-string", lambda fx: (RUN, spec_text(fx, UNSTEERED, base_dir=3)),
-     "key 'base_dir' is 3; expected the folder the spec's relative paths resolve against"),
-    ("styles-string", lambda fx: (RUN, spec_text(fx, UNSTEERED, styles="quickly")),
-     "key 'styles' is 'quickly'; expected a non-empty list"),
-    ("alpha-string", lambda fx: (RUN, spec_text(fx, f"  - {{name: fast, type: neurons, clusters: {fx['fast']}, "
-                                                    "alpha: fast}\n")),
-     "conditions[0] ('fast') key 'alpha' is 'fast'; expected a number"),
-    ("unknown-type", lambda fx: (RUN, spec_text(fx, "  - {name: x, type: neuron}\n")),
-     "conditions[0] ('x'): unknown type 'neuron'"),
-    ("sae-feature-without-layer", lambda fx: (RUN, spec_text(fx, f"  - {{name: f, type: sae_feature, sae: "
-                                                                 f"{fx['sae32']}, feature: 1, alpha: 3}}\n")),
-     "conditions[0] ('f'): missing key(s) 'layer'"),
-    ("yaml-syntax", lambda fx: (RUN, "model: random\ntasks: [stove_on\nconditions: []\n"),
-     "spec.yaml, line 3, column 11: not valid YAML"),
-    ("binary-spec", lambda fx: (["experiment", "run", str(fx["blob"]), "--out", "WORK/run"], None),
-     "blob.bin: a binary file"),
-    ("spec-not-found", lambda fx: (["experiment", "run", "WORK/nope.yaml", "--out", "WORK/run"], None),
-     "experiment spec not found"),
+    (
+        "episodes-not-int",
+        lambda fx: (RUN, spec_text(fx, UNSTEERED, episodes="two")),
+        "key 'episodes' is 'two'; expected a whole number >= 1",
+    ),
+    (
+        "conditions-string",
+        lambda fx: (RUN, spec_text(fx, "").replace("conditions:\n", "conditions: unsteered\n")),
+        "key 'conditions' is 'unsteered'; expected a non-empty list",
+    ),
+    (
+        "base-dir-not-a-string",
+        lambda fx: (RUN, spec_text(fx, UNSTEERED, base_dir=3)),
+        "key 'base_dir' is 3; expected the folder the spec's relative paths resolve against",
+    ),
+    (
+        "styles-string",
+        lambda fx: (RUN, spec_text(fx, UNSTEERED, styles="quickly")),
+        "key 'styles' is 'quickly'; expected a non-empty list",
+    ),
+    (
+        "alpha-string",
+        lambda fx: (RUN, spec_text(fx, f"  - {{name: fast, type: neurons, clusters: {fx['fast']}, alpha: fast}}\n")),
+        "conditions[0] ('fast') key 'alpha' is 'fast'; expected a number",
+    ),
+    (
+        "unknown-type",
+        lambda fx: (RUN, spec_text(fx, "  - {name: x, type: neuron}\n")),
+        "conditions[0] ('x'): unknown type 'neuron'",
+    ),
+    (
+        "sae-feature-without-layer",
+        lambda fx: (
+            RUN,
+            spec_text(fx, f"  - {{name: f, type: sae_feature, sae: {fx['sae32']}, feature: 1, alpha: 3}}\n"),
+        ),
+        "conditions[0] ('f'): missing key(s) 'layer'",
+    ),
+    (
+        "yaml-syntax",
+        lambda fx: (RUN, "model: random\ntasks: [stove_on\nconditions: []\n"),
+        "spec.yaml, line 3, column 11: not valid YAML",
+    ),
+    (
+        "binary-spec",
+        lambda fx: (["experiment", "run", str(fx["blob"]), "--out", "WORK/run"], None),
+        "blob.bin: a binary file",
+    ),
+    (
+        "spec-not-found",
+        lambda fx: (["experiment", "run", "WORK/nope.yaml", "--out", "WORK/run"], None),
+        "experiment spec not found",
+    ),
     # --- experiment specs: what they point at ----------------------------------------------------
-    ("missing-clusters", lambda fx: (RUN, spec_text(fx, "  - {name: fast, type: neurons, clusters: missing.yaml, "
-                                                        "alpha: 6}\n")),
-     "conditions[0] ('fast') key 'clusters': clusters file not found"),
-    ("clusters-of-another-model", lambda fx: (RUN, spec_text(fx, f"  - {{name: fast, type: neurons, clusters: "
-                                                                 f"{fx['other_model']}, alpha: 6}}\n")),
-     "was made for a model with n_layers 4, d_ffn 512"),
-    ("vector-wrong-width", lambda fx: (RUN, spec_text(fx, f"  - {{name: v, type: vector, vectors: "
-                                                          f"{fx['vec16']}, alpha: 2}}\n")),
-     "method 'residual' is 16 wide; expected 32"),
-    ("vector-layer-out-of-range", lambda fx: (RUN, spec_text(fx, f"  - {{name: v, type: vector, vectors: "
-                                                                 f"{fx['vec32']}, alpha: 2, layer: 9}}\n")),
-     "key 'layer' is 9; expected a block index 0..1"),
-    ("sae-wrong-width", lambda fx: (RUN, spec_text(fx, f"  - {{name: f, type: sae_feature, sae: {fx['sae16']}, "
-                                                       "feature: 1, alpha: 3, layer: 1}\n")),
-     "has d_in 16; expected 32"),
-    ("sae-feature-out-of-range", lambda fx: (RUN, spec_text(fx, f"  - {{name: f, type: sae_feature, sae: "
-                                                                f"{fx['sae32']}, feature: 999, alpha: 3, layer: 1}}\n")),
-     "key 'feature' is 999; expected 0..63"),
-    ("neurons-on-random-model", lambda fx: (RUN, spec_text(fx, f"  - {{name: fast, type: neurons, clusters: "
-                                                               f"{fx['fast']}, alpha: 6}}\n", model="random")),
-     "but key 'model' is 'random'; expected a model directory"),
-    ("missing-model", lambda fx: (RUN, spec_text(fx, UNSTEERED, model="no_such_model")),
-     "key 'model' is 'no_such_model': no model directory at"),
-    ("missing-model-steered", lambda fx: (RUN, spec_text(fx, f"  - {{name: v, type: vector, vectors: {fx['vec32']}, "
-                                                             "alpha: 2}\n", model="no_such_model")),
-     "key 'model': model directory not found"),
+    (
+        "missing-clusters",
+        lambda fx: (RUN, spec_text(fx, "  - {name: fast, type: neurons, clusters: missing.yaml, alpha: 6}\n")),
+        "conditions[0] ('fast') key 'clusters': clusters file not found",
+    ),
+    (
+        "clusters-of-another-model",
+        lambda fx: (
+            RUN,
+            spec_text(fx, f"  - {{name: fast, type: neurons, clusters: {fx['other_model']}, alpha: 6}}\n"),
+        ),
+        "was made for a model with n_layers 4, d_ffn 512",
+    ),
+    (
+        "vector-wrong-width",
+        lambda fx: (RUN, spec_text(fx, f"  - {{name: v, type: vector, vectors: {fx['vec16']}, alpha: 2}}\n")),
+        "method 'residual' is 16 wide; expected 32",
+    ),
+    (
+        "vector-layer-out-of-range",
+        lambda fx: (RUN, spec_text(fx, f"  - {{name: v, type: vector, vectors: {fx['vec32']}, alpha: 2, layer: 9}}\n")),
+        "key 'layer' is 9; expected a block index 0..1",
+    ),
+    (
+        "sae-wrong-width",
+        lambda fx: (
+            RUN,
+            spec_text(fx, f"  - {{name: f, type: sae_feature, sae: {fx['sae16']}, feature: 1, alpha: 3, layer: 1}}\n"),
+        ),
+        "has d_in 16; expected 32",
+    ),
+    (
+        "sae-feature-out-of-range",
+        lambda fx: (
+            RUN,
+            spec_text(
+                fx, f"  - {{name: f, type: sae_feature, sae: {fx['sae32']}, feature: 999, alpha: 3, layer: 1}}\n"
+            ),
+        ),
+        "key 'feature' is 999; expected 0..63",
+    ),
+    (
+        "neurons-on-random-model",
+        lambda fx: (
+            RUN,
+            spec_text(fx, f"  - {{name: fast, type: neurons, clusters: {fx['fast']}, alpha: 6}}\n", model="random"),
+        ),
+        "but key 'model' is 'random'; expected a model directory",
+    ),
+    (
+        "missing-model",
+        lambda fx: (RUN, spec_text(fx, UNSTEERED, model="no_such_model")),
+        "key 'model' is 'no_such_model': no model directory at",
+    ),
+    (
+        "missing-model-steered",
+        lambda fx: (
+            RUN,
+            spec_text(fx, f"  - {{name: v, type: vector, vectors: {fx['vec32']}, alpha: 2}}\n", model="no_such_model"),
+        ),
+        "key 'model': model directory not found",
+    ),
     # --- one-line errors of other commands --------------------------------------------------------
-    ("vectors-sae-wrong-width", lambda fx: (["vectors", str(fx["micro"]), "--manifest", str(fx["manifest"]),
-                                             "--concept", "open", "--layer", "1", "--sae", str(fx["sae16"]),
-                                             "--out", "WORK/v.safetensors", "--quiet"], None),
-     "the SAE has d_in 16; expected 32"),
-    ("vectors-manifest-not-json", lambda fx: (["vectors", str(fx["micro"]), "--manifest", str(fx["notes"]),
-                                               "--concept", "open", "--layer", "1", "--out", "WORK/v.safetensors"],
-                                              None),
-     "notes.txt: not JSON"),
-    ("vectors-manifest-binary", lambda fx: (["vectors", str(fx["micro"]), "--manifest", str(fx["blob"]),
-                                             "--concept", "open", "--layer", "1", "--out", "WORK/v.safetensors"],
-                                            None),
-     "blob.bin: a binary file"),
-    ("sae-eval-model-wrong-width", lambda fx: (["sae", "eval", "--sae", str(fx["sae16"]), "--acts",
-                                                str(fx["store16"]), "--model", str(fx["micro"]), "--demos",
-                                                str(fx["demos"]), "--out", "WORK/eval.json"], None),
-     "its residual stream is 32 wide but the SAE"),
-    ("train-policy-demos-file", lambda fx: (["train-policy", "--demos", str(fx["demos"]), "--out", "WORK/policy",
-                                             "--preset", "micro", "--quiet"], None),
-     "is a file; expected a directory of LIBERO-format .hdf5 demo files"),
-    ("activations-text-on-a-vla", lambda fx: (["activations", str(fx["micro"]), "--out", "WORK/acts.h5",
-                                               "--layer", "1", "--text", str(fx["corpus"]), "--quiet"], None),
-     "needs an observation"),
-    ("prompt-test-layer-out-of-range", lambda fx: (["prompt-test", "--model", str(fx["micro"]), "--out", "WORK/pt",
-                                                    "--layer", "5", "--quiet"], None),
-     "inject layer 5: the model has layers 0..1"),
-    ("prompt-test-unknown-positions", lambda fx: (["prompt-test", "--out", "WORK/pt", "--positions", "action"], None),
-     "inject positions 'action': expected one of instruction, image, state"),
-    ("ray-address-auto-no-cluster", lambda fx: (RUN + ["--executor", "ray", "--address", "auto"],
-                                                spec_text(fx, UNSTEERED, model="random")),
-     "--address auto: no Ray cluster to connect to"),
-    ("ray-address-nothing-listening", lambda fx: (RUN + ["--executor", "ray", "--address",
-                                                         f"127.0.0.1:{_free_port()}"],
-                                                  spec_text(fx, UNSTEERED, model="random")),
-     "no Ray cluster answers at 127.0.0.1:"),
+    (
+        "vectors-sae-wrong-width",
+        lambda fx: (
+            [
+                "vectors",
+                "--model",
+                str(fx["micro"]),
+                "--manifest",
+                str(fx["manifest"]),
+                "--concept",
+                "open",
+                "--layer",
+                "1",
+                "--sae",
+                str(fx["sae16"]),
+                "--out",
+                "WORK/v.safetensors",
+                "--quiet",
+            ],
+            None,
+        ),
+        "the SAE has d_in 16; expected 32",
+    ),
+    (
+        "vectors-manifest-not-json",
+        lambda fx: (
+            [
+                "vectors",
+                "--model",
+                str(fx["micro"]),
+                "--manifest",
+                str(fx["notes"]),
+                "--concept",
+                "open",
+                "--layer",
+                "1",
+                "--out",
+                "WORK/v.safetensors",
+            ],
+            None,
+        ),
+        "notes.txt: not valid JSON",
+    ),
+    (
+        "vectors-manifest-binary",
+        lambda fx: (
+            [
+                "vectors",
+                "--model",
+                str(fx["micro"]),
+                "--manifest",
+                str(fx["blob"]),
+                "--concept",
+                "open",
+                "--layer",
+                "1",
+                "--out",
+                "WORK/v.safetensors",
+            ],
+            None,
+        ),
+        "blob.bin: a binary file",
+    ),
+    (
+        "sae-eval-model-wrong-width",
+        lambda fx: (
+            [
+                "sae",
+                "eval",
+                "--sae",
+                str(fx["sae16"]),
+                "--acts",
+                str(fx["store16"]),
+                "--model",
+                str(fx["micro"]),
+                "--demos",
+                str(fx["demos"]),
+                "--out",
+                "WORK/eval.json",
+            ],
+            None,
+        ),
+        "its residual stream is 32 wide but the SAE",
+    ),
+    (
+        "train-policy-demos-file",
+        lambda fx: (
+            ["train-policy", "--demos", str(fx["demos"]), "--out", "WORK/policy", "--preset", "micro", "--quiet"],
+            None,
+        ),
+        "is a file; expected a directory of LIBERO-format .hdf5 demo files",
+    ),
+    (
+        "activations-text-on-a-vla",
+        lambda fx: (
+            [
+                "activations",
+                "--model",
+                str(fx["micro"]),
+                "--out",
+                "WORK/acts.h5",
+                "--layer",
+                "1",
+                "--text",
+                str(fx["corpus"]),
+                "--quiet",
+            ],
+            None,
+        ),
+        "needs an observation",
+    ),
+    (
+        "prompt-test-layer-out-of-range",
+        lambda fx: (["prompt-test", "--model", str(fx["micro"]), "--out", "WORK/pt", "--layer", "5", "--quiet"], None),
+        "inject layer 5: the model has layers 0..1",
+    ),
+    (
+        "prompt-test-unknown-positions",
+        lambda fx: (["prompt-test", "--out", "WORK/pt", "--positions", "action"], None),
+        "inject positions 'action': expected one of instruction, image, state",
+    ),
+    (
+        "ray-address-auto-no-cluster",
+        lambda fx: (RUN + ["--executor", "ray", "--address", "auto"], spec_text(fx, UNSTEERED, model="random")),
+        "--address auto: no Ray cluster to connect to",
+    ),
+    (
+        "ray-address-nothing-listening",
+        lambda fx: (
+            RUN + ["--executor", "ray", "--address", f"127.0.0.1:{_free_port()}"],
+            spec_text(fx, UNSTEERED, model="random"),
+        ),
+        "no Ray cluster answers at 127.0.0.1:",
+    ),
 ]
 
 
 @pytest.mark.parametrize("build, fragment", [pytest.param(b, f, id=i) for i, b, f in CASES])
-def test_bad_input_is_one_line_exit_2_and_leaves_nothing(build, fragment, fx, tmp_path, capsys, monkeypatch):
+def test_bad_input_is_one_line_exit_2_and_leaves_nothing(build, fragment, fx, tmp_path, cli, monkeypatch):
     argv, spec = build(fx)
     if spec is not None:
         (tmp_path / "spec.yaml").write_text(spec)
@@ -230,7 +399,7 @@ def test_bad_input_is_one_line_exit_2_and_leaves_nothing(build, fragment, fx, tm
         _ray_auto(monkeypatch)
     argv = [str(tmp_path / "spec.yaml") if a == "SPEC" else a.replace("WORK", str(tmp_path)) for a in argv]
     before = files_under(tmp_path)
-    code, out, err = run_cli(argv, capsys)
+    code, out, err = cli(*argv)
     assert code == 2, (code, out, err)
     assert "Traceback" not in out + err
     errors = [line for line in err.splitlines() if line.startswith("error:")]
@@ -241,23 +410,34 @@ def test_bad_input_is_one_line_exit_2_and_leaves_nothing(build, fragment, fx, tm
 
 # ----- the spec validation on its own ------------------------------------------------------------
 def test_a_valid_spec_with_every_condition_kind_passes_validation(fx, tmp_path):
-    from rollouts.experiment import load_spec
-    from rollouts.spec import validate_spec
+    from steering.experiment.validation import load_spec, validate_spec
 
     path = tmp_path / "spec.yaml"
-    path.write_text(spec_text(fx, UNSTEERED + "".join([
-        f"  - {{name: fast, type: neurons, clusters: {fx['fast']}, alpha: [2, 6], sizes: [1, 2]}}\n",
-        "  - {name: random_fast, type: random_neurons, matched_to: fast, seed: 3}\n",
-        f"  - {{name: open, type: vector, vectors: {fx['vec32']}, alpha: 2, positions: instruction}}\n",
-        f"  - {{name: feature, type: sae_feature, sae: {fx['sae32']}, feature: 5, alpha: [1, 4], layer: 1, "
-        "phase: prefill}\n"]), styles="['', quickly]"))
+    path.write_text(
+        spec_text(
+            fx,
+            UNSTEERED
+            + "".join(
+                [
+                    f"  - {{name: fast, type: neurons, clusters: {fx['fast']}, alpha: [2, 6], sizes: [1, 2]}}\n",
+                    "  - {name: random_fast, type: random_neurons, matched_to: fast, seed: 3}\n",
+                    f"  - {{name: open, type: vector, vectors: {fx['vec32']}, alpha: 2, positions: instruction}}\n",
+                    f"  - {{name: feature, type: sae_feature, sae: {fx['sae32']}, feature: 5, alpha: [1, 4], layer: 1, "
+                    "phase: prefill}\n",
+                ]
+            ),
+            styles="['', quickly]",
+        )
+    )
     spec = load_spec(path)
     validate_spec(spec)
     assert len(spec.grid()) == 1 + 4 + 4 + 1 + 2
 
 
 def test_validation_runs_before_the_run_folder_exists(fx, tmp_path):
-    from rollouts.experiment import SpecError, load_spec, run_experiment
+    from steering.experiment.run import run_experiment
+    from steering.experiment.spec import SpecError
+    from steering.experiment.validation import load_spec
 
     path = tmp_path / "spec.yaml"
     path.write_text(spec_text(fx, f"  - {{name: v, type: vector, vectors: {fx['vec16']}, alpha: 2}}\n"))
@@ -266,8 +446,8 @@ def test_validation_runs_before_the_run_folder_exists(fx, tmp_path):
     assert not (tmp_path / "run").exists()
 
 
-def test_a_run_whose_every_episode_crashed_exits_non_zero(fx, tmp_path, capsys, monkeypatch):
-    import rollouts.experiment as E
+def test_a_run_whose_every_episode_crashed_exits_non_zero(fx, tmp_path, cli, monkeypatch):
+    import steering.experiment.run as E
     from vla_steer.errors import VlaSteerError
 
     def cannot_apply(policy, point, spec):
@@ -276,54 +456,8 @@ def test_a_run_whose_every_episode_crashed_exits_non_zero(fx, tmp_path, capsys, 
     monkeypatch.setattr(E, "condition_context", cannot_apply)
     path = tmp_path / "spec.yaml"
     path.write_text(spec_text(fx, f"  - {{name: fast, type: neurons, clusters: {fx['fast']}, alpha: 6}}\n"))
-    code, out, err = run_cli(["experiment", "run", str(path), "--out", str(tmp_path / "run"), "--quiet"], capsys)
-    assert code == 2 and "Traceback" not in err
+    code, out, err = cli("experiment", "run", path, "--out", tmp_path / "run", "--quiet")
+    assert code == 1 and "Traceback" not in err  # the input was fine: the run failed (not 2)
+    assert len([line for line in err.splitlines() if line.startswith("error:")]) == 1
     assert "every episode of" in err and "this intervention cannot be applied here" in err
-    assert (tmp_path / "run" / "summary.json").is_file()       # what was run is kept, and says it crashed
-
-
-# ----- sharded collection: one file, no shards left ----------------------------------------------
-def test_sharded_collection_merges_into_one_file_and_removes_its_shards(tmp_path):
-    import h5py
-
-    from interp.activations import ActivationStore, ShardJob, collect_sharded
-
-    root = tmp_path
-    lm = _sharded_lm(root)
-    (root / "corpus.txt").write_text("\n".join(["the robot opens the drawer", "stove on", "bowl up quickly",
-                                                "plate down", "the drawer closes slowly"]) + "\n")
-    view = ShardJob(str(lm), 1, "all", str(root / "view.h5"), n_shards=2, text=str(root / "corpus.txt"),
-                    dtype="float32", tasks=("text",), provenance_json=json.dumps({"sources": {"c": "1"}}))
-    one = ShardJob(**{**view.__dict__, "out": str(root / "one.h5")})
-    collect_sharded(view, workers=1)                                     # the virtual view, shards kept
-    merged = collect_sharded(one, workers=1, keep_shards=False)
-    assert not one.shard_path(0).parent.exists()
-    with h5py.File(merged, "r") as f:
-        assert not f["activations"].is_virtual
-    with ActivationStore(view.out) as a, ActivationStore(merged) as b:
-        assert b.n_rows == a.n_rows > 0 and b.tasks == a.tasks
-        np.testing.assert_array_equal(b.read(0, b.n_rows), a.read(0, a.n_rows))
-        for field in ("episode", "step", "position", "task", "token"):
-            np.testing.assert_array_equal(b.index(field), a.index(field))
-    stamp = Path(merged).stat().st_mtime_ns
-    assert collect_sharded(one, workers=1, keep_shards=False) == Path(one.out)   # done: nothing rerun
-    assert Path(merged).stat().st_mtime_ns == stamp and not one.shard_path(0).parent.exists()
-
-
-def _sharded_lm(root: Path) -> Path:
-    import torch
-    from tokenizers import Tokenizer, models, pre_tokenizers
-    from transformers import LlamaConfig, LlamaForCausalLM, PreTrainedTokenizerFast
-
-    words = "the robot opens closes drawer stove bowl plate quickly slowly up down on".split()
-    vocab = {w: i for i, w in enumerate(["<unk>", "<s>", "</s>", "<pad>", *words])}
-    backend = Tokenizer(models.WordLevel(vocab, unk_token="<unk>"))
-    backend.pre_tokenizer = pre_tokenizers.Whitespace()
-    tokenizer = PreTrainedTokenizerFast(tokenizer_object=backend, unk_token="<unk>", bos_token="<s>",
-                                        eos_token="</s>", pad_token="<pad>")
-    torch.manual_seed(0)
-    LlamaForCausalLM(LlamaConfig(vocab_size=len(vocab), hidden_size=32, intermediate_size=64, num_hidden_layers=2,
-                                 num_attention_heads=2, num_key_value_heads=2, max_position_embeddings=64)
-                     ).save_pretrained(root / "lm")
-    tokenizer.save_pretrained(root / "lm")
-    return root / "lm"
+    assert (tmp_path / "run" / "summary.json").is_file()  # what was run is kept, and says it crashed

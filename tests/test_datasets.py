@@ -1,4 +1,5 @@
 """LIBERO-format HDF5 read/write: files checked with plain h5py and PIL, not only our own reader."""
+
 from __future__ import annotations
 
 import json
@@ -19,6 +20,7 @@ from rollouts.datasets import (
     VLA_STEER_DATA_ATTRS,
     VLA_STEER_DEMO_ATTRS,
     EpisodeRecord,
+    demo_files,
     open_demos,
     render_demo_gif,
     validate_demos,
@@ -40,10 +42,20 @@ def make_episode(steps: int, seed: int, style: str = "quickly") -> EpisodeRecord
     obs |= {key: rng.normal(size=(steps, width)) for key, width in LOW_DIM_OBS.items()}
     states = rng.normal(size=(steps, STATE_DIM))
     return EpisodeRecord(
-        task="open_drawer", style=style, instruction=f"open the drawer {style}".strip(), seed=seed,
-        success=bool(seed % 2), actions=rng.uniform(-1, 1, (steps, 7)), states=states,
-        robot_states=rng.normal(size=(steps, 9)), rewards=np.zeros(steps), dones=np.arange(steps) == steps - 1,
-        init_state=states[0].copy(), model_file="<mujoco model='tabletop'/>", obs=obs)
+        task="open_drawer",
+        style=style,
+        instruction=f"open the drawer {style}".strip(),
+        seed=seed,
+        success=bool(seed % 2),
+        actions=rng.uniform(-1, 1, (steps, 7)),
+        states=states,
+        robot_states=rng.normal(size=(steps, 9)),
+        rewards=np.zeros(steps),
+        dones=np.arange(steps) == steps - 1,
+        init_state=states[0].copy(),
+        model_file="<mujoco model='tabletop'/>",
+        obs=obs,
+    )
 
 
 def write(path: Path, episodes, **kw) -> Path:
@@ -66,8 +78,15 @@ def write_libero_like(path: Path, n_demos: int = 11, state_dim: int = 77, **over
     with h5py.File(path, "w") as f:
         data = f.create_group("data")
         data.attrs["problem_info"] = overrides.get(
-            "problem_info", json.dumps({"problem_name": "libero_kitchen_tabletop_manipulation",
-                                        "domain_name": "robosuite", "language_instruction": "open the top drawer"}))
+            "problem_info",
+            json.dumps(
+                {
+                    "problem_name": "libero_kitchen_tabletop_manipulation",
+                    "domain_name": "robosuite",
+                    "language_instruction": "open the top drawer",
+                }
+            ),
+        )
         data.attrs["env_args"] = json.dumps({"type": 1, "env_name": "Libero_Kitchen_Tabletop_Manipulation"})
         data.attrs["bddl_file_content"] = "(define (problem LIBERO_Kitchen_Tabletop_Manipulation))"
         for i in range(n_demos):
@@ -155,6 +174,42 @@ def test_streams_from_generator_and_reports_progress(tmp_path: Path) -> None:
     assert len(calls) == 3 and written == [0, 1, 2]
 
 
+def test_observations_are_the_envs_for_the_stored_steps(demo_path: Path, episodes: list[EpisodeRecord]) -> None:
+    """Every reader of demonstration steps gets what the env hands a policy, computed here from the record."""
+    rec = episodes[1]
+    with open_demos(demo_path) as f:
+        steps = f.demo(1).observations(slice(1, None, 3))
+    assert len(steps) == len(range(1, len(rec.actions), 3))
+    for obs, t in zip(steps, range(1, len(rec.actions), 3), strict=True):
+        np.testing.assert_array_equal(obs["agentview_image"], rec.obs["agentview_rgb"][t])
+        np.testing.assert_array_equal(obs["robot0_eye_in_hand_image"], rec.obs["eye_in_hand_rgb"][t])
+        np.testing.assert_array_equal(obs["robot_states"], rec.robot_states[t])
+        np.testing.assert_array_equal(obs["robot0_gripper_qpos"], rec.robot_states[t][:2])
+        np.testing.assert_array_equal(obs["robot0_eef_pos"], rec.robot_states[t][2:5])
+        np.testing.assert_array_equal(obs["robot0_eef_quat"], rec.robot_states[t][5:9])
+
+
+def test_observations_without_a_wrist_camera(tmp_path: Path) -> None:
+    path = write_libero_like(tmp_path / "libero.hdf5", n_demos=1)
+    with h5py.File(path, "a") as f:
+        del f["data/demo_0/obs/eye_in_hand_rgb"]
+    with open_demos(path) as f:
+        (obs,) = f.demo(0).observations(slice(0, 1))
+    assert "robot0_eye_in_hand_image" not in obs and obs["agentview_image"].shape == (8, 8, 3)
+
+
+def test_demo_files_lists_a_file_or_a_directorys_files(tmp_path: Path, demo_path: Path) -> None:
+    assert demo_files(demo_path) == [demo_path]
+    (tmp_path / "b.h5").write_bytes(b"")
+    (tmp_path / "notes.txt").write_text("")
+    assert demo_files(tmp_path) == [tmp_path / "b.h5", demo_path]
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(DatasetError, match="empty: directory holds no .hdf5/.h5"):
+        demo_files(tmp_path / "empty")
+    with pytest.raises(DatasetError, match="nowhere: not found"):
+        demo_files(tmp_path / "nowhere")
+
+
 def test_reads_libero90_like_file(tmp_path: Path) -> None:
     path = write_libero_like(tmp_path / "KITCHEN_SCENE3_open_the_top_drawer_demo.hdf5")
     with open_demos(path) as f:
@@ -231,8 +286,9 @@ def test_unknown_demo_and_obs_key(tmp_path: Path) -> None:
         assert "demo_10" not in msg  # abbreviated
         assert_error(["names.hdf5", "demo index 20"], f.demo, 20)
         demo = f.demo(0)
-        assert_error(["names.hdf5", "data/demo_0", "'obs/wrist_rgb'", "agentview_rgb", "joint_states"],
-                     demo.obs, "wrist_rgb")
+        assert_error(
+            ["names.hdf5", "data/demo_0", "'obs/wrist_rgb'", "agentview_rgb", "joint_states"], demo.obs, "wrist_rgb"
+        )
         assert_error(["'obs/wrist_rgb'"], demo.images, "wrist_rgb")
         assert_error(["'obs/ee_pos'", "uint8"], demo.images, "ee_pos")
     with h5py.File(path, "a") as h:
@@ -255,20 +311,22 @@ def bad(field: str, value) -> EpisodeRecord:
     return rec
 
 
-@pytest.mark.parametrize(("field", "value", "key"), [
-    ("actions", np.zeros((4, 6)), "'actions'"),
-    ("rewards", np.zeros(3), "'rewards'"),
-    ("obs/joint_states", np.zeros((5, 7)), "'obs/joint_states'"),
-    ("obs/agentview_rgb", np.zeros((4, H, W, 3), np.float32), "'obs/agentview_rgb'"),
-    ("obs/eye_in_hand_rgb", np.zeros((4, H, W), np.uint8), "'obs/eye_in_hand_rgb'"),
-    ("obs/ee_pos", None, "'obs'"),
-    ("obs/extra_rgb", np.zeros((4, H, W, 3), np.uint8), "'obs'"),
-    ("init_state", np.zeros(3), "'init_state'"),
-])
+@pytest.mark.parametrize(
+    ("field", "value", "key"),
+    [
+        ("actions", np.zeros((4, 6)), "'actions'"),
+        ("rewards", np.zeros(3), "'rewards'"),
+        ("obs/joint_states", np.zeros((5, 7)), "'obs/joint_states'"),
+        ("obs/agentview_rgb", np.zeros((4, H, W, 3), np.float32), "'obs/agentview_rgb'"),
+        ("obs/eye_in_hand_rgb", np.zeros((4, H, W), np.uint8), "'obs/eye_in_hand_rgb'"),
+        ("obs/ee_pos", None, "'obs'"),
+        ("obs/extra_rgb", np.zeros((4, H, W, 3), np.uint8), "'obs'"),
+        ("init_state", np.zeros(3), "'init_state'"),
+    ],
+)
 def test_write_rejects_invalid_records(tmp_path: Path, field: str, value, key: str) -> None:
     path = tmp_path / "bad.hdf5"
-    assert_error(["bad.hdf5", "episode 1", "data/demo_1", key],
-                 write, path, [make_episode(3, 5), bad(field, value)])
+    assert_error(["bad.hdf5", "episode 1", "data/demo_1", key], write, path, [make_episode(3, 5), bad(field, value)])
     assert list(tmp_path.iterdir()) == []
 
 

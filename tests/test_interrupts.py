@@ -1,4 +1,5 @@
 """A Ctrl-C whose KeyboardInterrupt Python drops (raised inside a destructor) still stops long work."""
+
 from __future__ import annotations
 
 import gc
@@ -17,7 +18,7 @@ class _InterruptedWhileCollected:
 
     def __del__(self) -> None:
         os.kill(os.getpid(), signal.SIGINT)
-        for _ in range(1000):   # backward jumps: the interpreter runs the pending handler here
+        for _ in range(1000):  # backward jumps: the interpreter runs the pending handler here
             pass
 
 
@@ -43,9 +44,9 @@ def _swallow_an_interrupt() -> None:
 
 
 def test_without_the_latch_the_interrupt_is_lost(unraisable) -> None:
-    _swallow_an_interrupt()                  # returns normally: the Ctrl-C is gone
+    _swallow_an_interrupt()  # returns normally: the Ctrl-C is gone
     assert unraisable == [KeyboardInterrupt]
-    raise_if_interrupted()                   # nothing latched, nothing raised
+    raise_if_interrupted()  # nothing latched, nothing raised
 
 
 def test_with_the_latch_the_lost_interrupt_is_raised_at_the_next_check(unraisable) -> None:
@@ -56,7 +57,7 @@ def test_with_the_latch_the_lost_interrupt_is_raised_at_the_next_check(unraisabl
         with pytest.raises(KeyboardInterrupt):
             raise_if_interrupted()
     assert signal.getsignal(signal.SIGINT) is before
-    raise_if_interrupted()                   # closed: a later loop starts clean
+    raise_if_interrupted()  # closed: a later loop starts clean
 
 
 def test_an_ignored_sigint_stays_ignored() -> None:

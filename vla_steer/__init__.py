@@ -1,4 +1,5 @@
-"""Basics every vla-steer package imports downward: errors, atomic files and run identity, executors.
+"""Basics every vla-steer package imports downward: errors, files (atomic writes, JSON, run identity),
+the look of the HTML pages, executors.
 
 Nothing in here imports interp, sae, steering or rollouts, so each of them can depend on it.
 """

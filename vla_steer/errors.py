@@ -1,4 +1,5 @@
 """Errors a user can cause. The CLI prints their message (no traceback) and exits with code 2."""
+
 from __future__ import annotations
 
 

@@ -6,12 +6,14 @@ back unordered, to the caller's process, which alone writes them to disk: so a r
 way whichever executor produced it. Both executors survive a worker that dies mid-item: its items
 are run again by another worker, and items already returned are never repeated.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Iterator
 
 from vla_steer.errors import UnknownNameError, VlaSteerError
+from vla_steer.threads import set_torch_threads
 
 EXECUTORS = ("local", "ray")
 
@@ -45,8 +47,9 @@ class LocalExecutor:
         pending = dict(enumerate(items))
         attempts = {i: 0 for i in pending}
         while pending:
-            with ProcessPoolExecutor(self.workers, mp_context=get_context("spawn"), initializer=_pool_worker_init,
-                                     initargs=(init, init_args)) as pool:
+            with ProcessPoolExecutor(
+                self.workers, mp_context=get_context("spawn"), initializer=_pool_worker_init, initargs=(init, init_args)
+            ) as pool:
                 futures = {pool.submit(fn, item): i for i, item in pending.items()}
                 try:
                     while futures:
@@ -61,8 +64,9 @@ class LocalExecutor:
                     for i in pending:
                         attempts[i] += 1
                         if attempts[i] > self.max_retries:
-                            raise ExecutorError(f"item {pending[i]!r} failed {attempts[i]} times: its worker "
-                                                "process died each time") from None
+                            raise ExecutorError(
+                                f"item {pending[i]!r} failed {attempts[i]} times: its worker process died each time"
+                            ) from None
 
 
 def _pool_worker_init(init: Callable, init_args: tuple) -> None:
@@ -75,13 +79,7 @@ def _pool_worker_init(init: Callable, init_args: tuple) -> None:
     same reason; collection and sweep workers did not)."""
     import sys
 
-    try:
-        import torch
-
-        torch.set_num_threads(1)
-    except ImportError:
-        pass
-
+    set_torch_threads(1)
     if sys.platform.startswith("linux"):
         import ctypes
         import os
@@ -89,7 +87,7 @@ def _pool_worker_init(init: Callable, init_args: tuple) -> None:
 
         PR_SET_PDEATHSIG = 1
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-        if os.getppid() == 1:            # the parent died before the call took effect
+        if os.getppid() == 1:  # the parent died before the call took effect
             os._exit(1)
     init(*init_args)
 
@@ -99,8 +97,8 @@ class RayExecutor:
     """One model-holding Ray actor per worker; actors that die are restarted and their item retried."""
 
     workers: int = 2
-    address: str | None = None       # None: start a local Ray instance with `workers` CPUs
-    num_gpus_per_worker: float | None = None   # None: 1 when the cluster has GPUs, else 0
+    address: str | None = None  # None: start a local Ray instance with `workers` CPUs
+    num_gpus_per_worker: float | None = None  # None: 1 when the cluster has GPUs, else 0
 
     def map_unordered(self, init: Callable, init_args: tuple, fn: Callable, items: Iterable) -> Iterator[Any]:
         import ray
@@ -125,11 +123,12 @@ class RayExecutor:
                 ray.init(address=self.address, log_to_driver=False)
             except (ConnectionError, TimeoutError) as err:
                 reason = " ".join(str(err).split(". ")[0].split())
-                raise ExecutorError(f"--address {self.address}: no Ray cluster to connect to ({reason}); start one "
-                                    "with `ray start --head`, or leave --address out to start a local Ray") from None
+                raise ExecutorError(
+                    f"--address {self.address}: no Ray cluster to connect to ({reason}); start one "
+                    "with `ray start --head`, or leave --address out to start a local Ray"
+                ) from None
         else:
-            ray.init(num_cpus=self.workers, include_dashboard=False, log_to_driver=False,
-                     configure_logging=False)
+            ray.init(num_cpus=self.workers, include_dashboard=False, log_to_driver=False, configure_logging=False)
         return True
 
     def _actors(self, ray, init: Callable, init_args: tuple) -> list:
@@ -141,7 +140,7 @@ class RayExecutor:
 
     def _dispatch(self, ray, actors: list, fn: Callable, items: list) -> Iterator[Any]:
         queue = list(reversed(items))
-        running: dict[Any, Any] = {}                   # object ref -> actor
+        running: dict[Any, Any] = {}  # object ref -> actor
         for actor in actors:
             if queue:
                 running[actor.run.remote(fn, queue.pop())] = actor
@@ -165,9 +164,11 @@ def _probe_ray_address(address: str, timeout: float = 3.0) -> None:
     try:
         socket.create_connection((host, int(port)), timeout=timeout).close()
     except OSError as err:
-        raise ExecutorError(f"--address {address}: no Ray cluster answers at {host}:{port} "
-                            f"({err.strerror or type(err).__name__}); start one with `ray start --head`, "
-                            "or leave --address out to start a local Ray") from None
+        raise ExecutorError(
+            f"--address {address}: no Ray cluster answers at {host}:{port} "
+            f"({err.strerror or type(err).__name__}); start one with `ray start --head`, "
+            "or leave --address out to start a local Ray"
+        ) from None
 
 
 class _RayWorker:

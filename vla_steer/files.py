@@ -1,15 +1,24 @@
-"""Atomic file writes: every artifact appears complete or not at all (DESIGN.md conventions)."""
+"""Files every package writes and reads: atomic writes (every artifact appears complete or not at
+all), JSON both ways, content digests and provenance, run identity, the episode log, the run lock."""
+
 from __future__ import annotations
 
 import fcntl
 import hashlib
 import json
 import os
+import shutil
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator
 
 from vla_steer.errors import RunInUseError, VlaSteerError
+
+
+# ---- atomic writes ----------------------------------------------------------------------------
+def _temp_beside(path: Path, kind: str = "tmp") -> Path:
+    """A hidden name beside ``path``, unique to this process (same directory: the rename is atomic)."""
+    return path.with_name(f".{path.name}.{kind}-{os.getpid()}")
 
 
 @contextmanager
@@ -21,7 +30,7 @@ def atomic_path(path: Path | str) -> Iterator[Path]:
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp = _temp_beside(path)
     try:
         yield tmp
         os.replace(tmp, path)
@@ -30,30 +39,116 @@ def atomic_path(path: Path | str) -> Iterator[Path]:
         raise
 
 
-def save_figure(fig: Any, path: Path | str, dpi: int = 120) -> Path:
-    """Write a matplotlib figure as PNG atomically, then close it."""
+@contextmanager
+def atomic_dir(path: Path | str) -> Iterator[Path]:
+    """Yield a temp directory beside ``path``; it replaces ``path`` only if the body completes
+    (an existing directory stays intact until then)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _temp_beside(path)
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        yield tmp
+        old = _temp_beside(path, "old")
+        if path.exists():
+            os.replace(path, old)
+        os.replace(tmp, path)
+        shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def write_text_atomic(path: Path | str, text: str) -> Path:
+    """Write ``text`` to ``path`` atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+    return Path(path)
+
+
+def save_figure(fig: Any, path: Path | str, dpi: int | str = 120, **savefig: Any) -> Path:
+    """Write a matplotlib figure as PNG atomically, then close it (``savefig``: more of
+    ``Figure.savefig``'s options, e.g. ``bbox_inches``; ``dpi="figure"``: the figure's own)."""
     import matplotlib.pyplot as plt
 
     path = Path(path)
     with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=dpi)
+        fig.savefig(tmp, format="png", dpi=dpi, **savefig)
     plt.close(fig)
     return path
 
 
-def write_json_atomic(path: Path | str, payload: Any, indent: int = 2) -> Path:
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(payload, indent=indent, default=_json_default) + "\n")
-    return Path(path)
-
-
-def _json_default(obj: Any) -> Any:
-    """numpy scalars and arrays, and paths, as plain JSON."""
+# ---- JSON -------------------------------------------------------------------------------------
+def json_default(obj: Any) -> Any:
+    """``json.dumps``'s ``default``: numpy scalars and arrays (and tensors), and paths, as plain JSON."""
     if hasattr(obj, "tolist"):
         return obj.tolist()
     if isinstance(obj, Path):
         return str(obj)
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def write_json_atomic(path: Path | str, payload: Any, indent: int = 2) -> Path:
+    """Write ``payload`` to ``path`` as indented JSON (numpy values and paths as :func:`json_default`), atomically."""
+    return write_text_atomic(path, json.dumps(payload, indent=indent, default=json_default) + "\n")
+
+
+def read_text_file(
+    path: Path | str, error: type[Exception] = VlaSteerError, expected: str = "", missing: str | None = None
+) -> str:
+    """The UTF-8 text of the file ``path``. A directory, a missing or unreadable file and a binary one
+    (a NUL byte, or bytes that are not UTF-8) raise ``error``, its message naming the file and ending
+    in ``expected`` (what the file should be); ``missing`` replaces the whole message of a missing file."""
+    path = Path(path)
+    end = f"; {expected}" if expected else ""
+    if path.is_dir():
+        raise error(f"{path}: is a directory{end}")
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise error(missing or f"{path} is missing{end}") from None
+    except OSError as err:
+        raise error(f"{path}: cannot be read ({err.strerror or err}){end}") from None
+    try:
+        if b"\x00" in data:
+            raise UnicodeDecodeError("utf-8", data, data.index(b"\x00"), data.index(b"\x00") + 1, "NUL byte")
+        return data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise error(f"{path}: a binary file (byte {err.start} is not UTF-8 text){end}") from None
+
+
+def read_json(
+    path: Path | str, error: type[Exception] = VlaSteerError, expected: str = "", missing: str | None = None
+) -> Any:
+    """The JSON value in the file ``path``; ``error`` as :func:`read_text_file` raises it, and where
+    the text is not JSON (naming the line and column)."""
+    text = read_text_file(path, error, expected, missing)
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as err:
+        end = f"; {expected}" if expected else ""
+        raise error(f"{path}: not valid JSON ({err.msg} at line {err.lineno}, column {err.colno}){end}") from None
+
+
+def read_json_object(
+    path: Path | str, error: type[Exception] = VlaSteerError, expected: str = "", missing: str | None = None
+) -> dict[str, Any]:
+    """:func:`read_json` of a file that must hold a JSON object."""
+    value = read_json(path, error, expected, missing)
+    if not isinstance(value, dict):
+        end = f"; {expected}" if expected else ""
+        raise error(f"{path}: holds a JSON {type(value).__name__}, not an object{end}")
+    return value
+
+
+def read_optional_json(path: Path | str) -> Any | None:
+    """The JSON value in ``path``, or None where the file is missing, unreadable or not JSON (for
+    files a reader can do without)."""
+    try:
+        return read_json(path)
+    except VlaSteerError:
+        return None
 
 
 def toolkit_version() -> str:
@@ -76,13 +171,11 @@ def file_sha256(path: Path | str) -> str:
 
 def provenance(sources: list[Path | str] | tuple = (), **extra: Any) -> dict[str, Any]:
     """What every artifact records about how it was made: version, inputs' hashes, config, seed."""
-    return {"vla_steer_version": toolkit_version(),
-            "sources": {str(p): file_sha256(p) for p in sources}, **extra}
+    return {"vla_steer_version": toolkit_version(), "sources": {str(p): file_sha256(p) for p in sources}, **extra}
 
 
 # ---- content digests ------------------------------------------------------------------------
-WEIGHT_SUFFIXES = (".safetensors", ".bin", ".pt", ".pth", ".ckpt", ".npz", ".npy", ".h5", ".msgpack", ".gguf",
-                   ".onnx")
+WEIGHT_SUFFIXES = (".safetensors", ".bin", ".pt", ".pth", ".ckpt", ".npz", ".npy", ".h5", ".msgpack", ".gguf", ".onnx")
 
 
 def tree_sha256(path: Path | str, suffixes: tuple[str, ...] | None = None, exclude: tuple[str, ...] = ()) -> str:
@@ -95,8 +188,7 @@ def tree_sha256(path: Path | str, suffixes: tuple[str, ...] | None = None, exclu
     path = Path(path)
     if path.is_file():
         return file_sha256(path)
-    files = sorted(p for p in path.rglob("*")
-                   if p.is_file() and not p.name.startswith(".") and p.name not in exclude)
+    files = sorted(p for p in path.rglob("*") if p.is_file() and not p.name.startswith(".") and p.name not in exclude)
     if suffixes is not None:
         files = [p for p in files if p.name.endswith(suffixes)] or files
     digest = hashlib.sha256()
@@ -128,16 +220,18 @@ def _flatten(value: Any, prefix: str = "") -> dict[str, Any]:
 def _shown(value: Any, missing: bool = False) -> str:
     if missing:
         return "(not recorded)"
-    text = json.dumps(value, default=_json_default)
+    text = json.dumps(value, default=json_default)
     return text if len(text) <= 100 else text[:97] + "..."
 
 
 def identity_changes(existing: dict, wanted: dict, ignore: tuple[str, ...] = ()) -> list[str]:
     """``key: was OLD, now NEW`` for every (flattened) key whose recorded value differs."""
-    old = _flatten(json.loads(json.dumps(existing, default=_json_default)))
-    new = _flatten(json.loads(json.dumps(wanted, default=_json_default)))
+    old = _flatten(json.loads(json.dumps(existing, default=json_default)))
+    new = _flatten(json.loads(json.dumps(wanted, default=json_default)))
     skip = lambda key: key.split(".")[0].split("[")[0] in ignore  # noqa: E731
-    keys = [k for k in dict.fromkeys([*new, *old]) if not skip(k) and (k not in old or k not in new or old[k] != new[k])]
+    keys = [
+        k for k in dict.fromkeys([*new, *old]) if not skip(k) and (k not in old or k not in new or old[k] != new[k])
+    ]
     return [f"{k} was {_shown(old.get(k), k not in old)}, now {_shown(new.get(k), k not in new)}" for k in keys]
 
 
@@ -147,16 +241,15 @@ def check_or_write_identity(path: Path | str, wanted: dict, what: str, ignore: t
     value. Keys in ``ignore`` (episode counts, GIF counts, the toolkit version) may change."""
     path = Path(path)
     if path.exists():
-        try:
-            existing = json.loads(path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise RunMismatchError(f"{path}: not valid JSON ({err}); pass --overwrite to start over") from None
+        existing = read_json(path, RunMismatchError, "pass --overwrite to start over")
         changes = identity_changes(existing if isinstance(existing, dict) else {}, wanted, ignore)
         if changes:
             more = f" (and {len(changes) - 4} more)" if len(changes) > 4 else ""
-            raise RunMismatchError(f"{path}: this run directory holds a different {what}: "
-                                   f"{'; '.join(changes[:4])}{more}; pass --overwrite to start over, "
-                                   "or use another --out")
+            raise RunMismatchError(
+                f"{path}: this run directory holds a different {what}: "
+                f"{'; '.join(changes[:4])}{more}; pass --overwrite to start over, "
+                "or use another --out"
+            )
         return
     write_json_atomic(path, wanted)
 
@@ -191,8 +284,10 @@ def run_lock(run_dir: Path | str) -> Iterator[None]:
         try:
             fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            raise RunInUseError(f"{run_dir}: another process is writing this run (it holds {RUN_LOCK_FILE}); "
-                                "let it finish or stop it before resuming, or write to another --out") from None
+            raise RunInUseError(
+                f"{run_dir}: another process is writing this run (it holds {RUN_LOCK_FILE}); "
+                "let it finish or stop it before resuming, or write to another --out"
+            ) from None
         yield
 
 
@@ -219,8 +314,9 @@ class JsonlLog:
                 yield json.loads(line)
             except json.JSONDecodeError:
                 if number != len(lines):
-                    raise VlaSteerError(f"{self.path}: line {number} is not valid JSON "
-                                        f"(expected one {self.what} per line)") from None
+                    raise VlaSteerError(
+                        f"{self.path}: line {number} is not valid JSON (expected one {self.what} per line)"
+                    ) from None
 
     def repair_tail(self) -> None:
         if not self.path.exists():
@@ -251,7 +347,7 @@ class JsonlLog:
         return self
 
     def append(self, record: dict) -> None:
-        self._sink.write(json.dumps(record, default=_json_default) + "\n")
+        self._sink.write(json.dumps(record, default=json_default) + "\n")
         self._sink.flush()
 
     def __exit__(self, *exc: object) -> None:

@@ -8,6 +8,7 @@ HDF5), the exception is printed as "Exception ignored in ..." or cleared, and th
 the long loops call :func:`raise_if_interrupted` between units of work (an episode, a file) and
 stop there if the first KeyboardInterrupt was lost.
 """
+
 from __future__ import annotations
 
 import signal
@@ -16,7 +17,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
-_pending = threading.Event()      # set only by the handler, which is installed only while latched
+_pending = threading.Event()  # set only by the handler, which is installed only while latched
 
 
 def _on_sigint(signum: int, frame: Any) -> None:

@@ -1,4 +1,4 @@
-# The closed-loop frontier for speed (issue 13, item 5): every method's "faster" direction swept
+# The closed-loop frontier for speed: every method's "faster" direction swept
 # over alpha (negative = towards slower), on tasks and seeds none of the directions was derived on
 # (they came from close_drawer / stove_off / bowl_front_of_plate demos, seed 100), default-style
 # instructions. build.sh puts this file and the direction files into one work directory and runs it.

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The 15-cell closed-loop table at N = 50 (issue 16, item 4), from the repository root:
+# The 15-cell closed-loop table at N = 50, from the repository root:
 #   bash benchmarks/policy_table/build.sh [WORK_DIR] [MODEL ...]    # default runs/policy_table, tiny-vla-default random expert
 # Every task in the default style, stove_on / bowl_on_plate / open_drawer also quickly and slowly,
 # bowl_on_plate also high and low; 50 episodes per cell from seed 700000 (never used for training:

@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
-# The tiny pi0.5's 13-cell closed-loop table (issue 14, item 2), from the repository root:
+# The tiny pi0.5's 13-cell closed-loop table, from the repository root:
 #   bash benchmarks/policy_table/pi05.sh MODEL [WORK_DIR] [SEED] [EPISODES]   # defaults runs/pi05_table 720000 20
 # Every task in the default style, stove_on / bowl_on_plate / open_drawer also quickly and slowly;
 # two queues of cells side by side, one thread each (`--threads 1`: two processes with torch's
-# default threads on 2 cores spin against each other and run ~20x slower). Then it prints the table
+# default threads on 2 cores spin against each other and run far slower). Then it prints the table
 # (benchmarks/policy_table/table.py). Seeds: the suite's are 10000-270099; 700000 and 710000 were
 # used to choose the acting knobs (RESULTS.md), 720000 for nothing else.
 set -euo pipefail

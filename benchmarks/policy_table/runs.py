@@ -1,8 +1,8 @@
 """Training runs side by side: is a preset better than another, or is it one run's luck?
 
 One table per training run (benchmarks/policy_table/pi05.sh) scores that run; runs of one preset
-on different training seeds differ by far more than the table's own sampling noise (RESULTS.md,
-2026-12-23: 52-101 of 140). This script takes arms of runs, each arm a preset (or weights) and
+on different training seeds can differ by far more than the table's own sampling noise (RESULTS.md
+has measured cases). This script takes arms of runs, each arm a preset (or weights) and
 its runs in training-seed order, all tabled in one WORK_DIR on the same evaluation seeds:
 
     .venv/bin/python benchmarks/policy_table/runs.py WORK_DIR ARM=RUN,RUN,... [ARM=RUN,...]
@@ -13,9 +13,10 @@ preset, not one set of weights), the standard deviation between runs, and how mu
 table's binomial noise explains (the rest is the spread between training runs). For every later
 arm against the first, when both hold runs of the same training seeds in the same order: the
 per-run differences and their mean with a t interval, and an exact McNemar test over all
-episode pairs (same training seed, same evaluation seed), in the default style and over all cells. That test asks whether
-these weights differ from those; only the run-level interval speaks to the presets.
+episode pairs (same training seed, same evaluation seed), in the default style and over all cells.
+That test asks whether these weights differ from those; only the run-level interval speaks to the presets.
 """
+
 from __future__ import annotations
 
 import sys
@@ -23,8 +24,10 @@ from pathlib import Path
 
 import numpy as np
 from scipy import stats
+from table import (
+    episodes,  # the sibling script (this directory is on sys.path when run as a script)
+)
 
-from table import episodes  # the sibling script (this directory is on sys.path when run as a script)
 from rollouts.metrics import mcnemar_exact
 
 
@@ -42,8 +45,11 @@ def speed_ratios(cells: dict[str, list[dict]]) -> dict[str, float]:
         return np.mean([r["metrics"]["displacement_per_step"] for r in records])
 
     tasks = sorted({c.rsplit("_", 1)[0] for c in cells})
-    return {t: mean_disp(cells[f"{t}_quickly"]) / mean_disp(cells[f"{t}_slowly"])
-            for t in tasks if f"{t}_quickly" in cells and f"{t}_slowly" in cells}
+    return {
+        t: mean_disp(cells[f"{t}_quickly"]) / mean_disp(cells[f"{t}_slowly"])
+        for t in tasks
+        if f"{t}_quickly" in cells and f"{t}_slowly" in cells
+    }
 
 
 def default_episodes(cells: dict[str, list[dict]]) -> dict[tuple[str, int], bool]:
@@ -71,16 +77,20 @@ def describe_arm(name: str, runs: dict[str, dict[str, list[dict]]]) -> None:
         good = sum(np.mean([bool(r["success"]) for r in recs]) >= 0.8 for recs in cells.values())
         ratios = ", ".join(f"{t} {v:.2f}x" for t, v in speed_ratios(cells).items())
         successes.append(sum(default.values()))
-        print(f"  {run}: default style {sum(default.values())}/{len(default)}; all {sum(everything)}/{len(everything)}; "
-              f"cells >= 80 %: {good}/{len(cells)}; quickly/slowly {ratios}")
+        print(
+            f"  {run}: default style {sum(default.values())}/{len(default)}; all {sum(everything)}/{len(everything)}; "
+            f"cells >= 80 %: {good}/{len(cells)}; quickly/slowly {ratios}"
+        )
     n = len(default_episodes(next(iter(runs.values()))))
     print(f"  mean default-style successes over {len(runs)} runs (95 % t interval): {mean_interval(successes)} of {n}")
     if len(successes) > 1:
         p = np.mean(successes) / n
         between, binomial = np.std(successes, ddof=1), np.sqrt(n * p * (1 - p))
-        spread = np.sqrt(max(between ** 2 - binomial ** 2, 0.0))
-        print(f"  sd between runs {between:.1f}; the table's binomial noise alone {binomial:.1f}; "
-              f"the training runs' own spread {spread:.1f}")
+        spread = np.sqrt(max(between**2 - binomial**2, 0.0))
+        print(
+            f"  sd between runs {between:.1f}; the table's binomial noise alone {binomial:.1f}; "
+            f"the training runs' own spread {spread:.1f}"
+        )
 
 
 def compare(first: str, other: str, runs_a: dict, runs_b: dict) -> None:
@@ -94,10 +104,14 @@ def compare(first: str, other: str, runs_a: dict, runs_b: dict) -> None:
             control += [a[k] for k in shared]
             treated += [b[k] for k in shared]
         test = mcnemar_exact(treated, control)
-        print(f"\n{other} - {first}, {label}, run by run: {differences}; mean (the presets' difference) "
-              f"{mean_interval(differences)}")
-        print(f"  these weights against those, episode pairs {test['n']}: +{test['gained']} / -{test['lost']}, exact "
-              f"McNemar p = {test['p_mcnemar']:.3g} (blind to the spread between runs: not a test of the presets)")
+        print(
+            f"\n{other} - {first}, {label}, run by run: {differences}; mean (the presets' difference) "
+            f"{mean_interval(differences)}"
+        )
+        print(
+            f"  these weights against those, episode pairs {test['n']}: +{test['gained']} / -{test['lost']}, exact "
+            f"McNemar p = {test['p_mcnemar']:.3g} (blind to the spread between runs: not a test of the presets)"
+        )
 
 
 def main(work: Path, arms: list[str]) -> None:

@@ -6,6 +6,7 @@ a text corpus for a text-only model) and appends the residuals after block ``lay
 chosen positions. The capture goes through :func:`block_output_hook`, the one place here that
 touches module hooks, so it can be swapped for the shared capture API of ``interp.hooks``.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
@@ -19,23 +20,28 @@ import numpy as np
 
 from interp.activations.store import ActivationStoreError
 from interp.activations.writer import ActivationWriter, StoreSpec
+from interp.protocol import POSITION_KINDS
+from interp.protocol import ModelInputs as MI
+from vla_steer.files import provenance
 
 if TYPE_CHECKING:
     import torch
 
     from interp.activations.frames import Frame
-    from interp.adapters.base import ModelInputs, VLAAdapter
+    from interp.protocol import ModelInputs, VLAAdapter
 
 
 @contextmanager
-def block_output_hook(adapter: VLAAdapter, layer: int,
-                      edit: Callable[[torch.Tensor], torch.Tensor | None]) -> Iterator[None]:
+def block_output_hook(
+    adapter: VLAAdapter, layer: int, edit: Callable[[torch.Tensor], torch.Tensor | None]
+) -> Iterator[None]:
     """Call ``edit(hidden)`` on the residual stream after block ``layer`` ([B, T, d]); a tensor
     it returns replaces that output. Removed on exit, even when the body raises.
 
     A bare forward hook, with none of ``interp.hooks``' pass tracking or position resolution: its
     users edit one full-length pass (collection's batched forward; action fidelity's prefill,
     which ``edit`` recognises by its length), where that machinery is not needed."""
+
     def hook(module: Any, args: Any, output: Any) -> Any:
         hidden = output[0] if isinstance(output, tuple) else output
         new = edit(hidden)
@@ -91,24 +97,25 @@ def select_positions(inputs: ModelInputs, positions: str) -> torch.Tensor:
 
 
 def _check_positions(positions: str) -> None:
-    from interp.adapters.base import POSITION_KINDS
-
     if positions in ("all", "last"):
         return
     if not positions or any(kind.strip() not in POSITION_KINDS for kind in positions.split(",")):
-        raise ActivationStoreError(f"positions {positions!r}: expected 'all', 'last' or comma-separated kinds "
-                                   f"from {', '.join(POSITION_KINDS)}")
+        raise ActivationStoreError(
+            f"positions {positions!r}: expected 'all', 'last' or comma-separated kinds from {', '.join(POSITION_KINDS)}"
+        )
 
 
 def _stack(batch: Sequence[ModelInputs]) -> ModelInputs:
     """Inputs of equal layout (same masks) as one batched forward pass."""
     import torch
 
-    from interp.adapters.base import ModelInputs as MI
-
     first = batch[0]
-    return MI(torch.cat([b.inputs_embeds for b in batch]), torch.cat([b.attention_mask for b in batch]),
-              torch.cat([b.input_ids for b in batch]), first.masks)
+    return MI(
+        torch.cat([b.inputs_embeds for b in batch]),
+        torch.cat([b.attention_mask for b in batch]),
+        torch.cat([b.input_ids for b in batch]),
+        first.masks,
+    )
 
 
 def _layout_key(inputs: ModelInputs) -> tuple:
@@ -148,14 +155,15 @@ def collect_activations(
     frame; rerunning the same call finishes the store without duplicates."""
     _check_positions(positions)
     group = adapter.group()
-    spec = StoreSpec(adapter.d_model, dtype, model_name, int(layer),
-                     f"{group.layers_path}.{layer}.output", positions)
+    spec = StoreSpec(adapter.d_model, dtype, model_name, int(layer), f"{group.layers_path}.{layer}.output", positions)
     adapter.block(layer)  # fail on a bad layer before any file is touched
     done = skipped = 0
     created = overwrite or not Path(out).exists()
-    with _empty_store_removed_on_error(Path(out), created), \
-            ActivationWriter(out, spec, provenance=provenance, chunk_rows=chunk_rows, overwrite=overwrite) as writer:
-        for name in tasks:                  # fixed task ids, shared by every shard of a collection
+    with (
+        _empty_store_removed_on_error(Path(out), created),
+        ActivationWriter(out, spec, provenance=provenance, chunk_rows=chunk_rows, overwrite=overwrite) as writer,
+    ):
+        for name in tasks:  # fixed task ids, shared by every shard of a collection
             writer.task_id(name)
         start_rows = writer.n_rows
         pending: dict[tuple, list[tuple[Frame, ModelInputs]]] = {}
@@ -196,14 +204,15 @@ def _empty_store_removed_on_error(path: Path, created: bool) -> Iterator[None]:
         raise
 
 
-def _capture_batch(adapter: VLAAdapter, writer: ActivationWriter, batch: list[tuple[Frame, ModelInputs]],
-                   layer: int, positions: str) -> int:
+def _capture_batch(
+    adapter: VLAAdapter, writer: ActivationWriter, batch: list[tuple[Frame, ModelInputs]], layer: int, positions: str
+) -> int:
     """One batched forward; append every frame's rows in one call (so they commit together)."""
     import torch
 
     inputs = _stack([i for _, i in batch])
     idx = select_positions(batch[0][1], positions)
-    hidden = block_residuals(adapter, inputs, layer)[:, idx]          # [B, P, d]
+    hidden = block_residuals(adapter, inputs, layer)[:, idx]  # [B, P, d]
     n_pos = len(idx)
     frames = [f for f, _ in batch]
     writer.append(
@@ -219,6 +228,4 @@ def _capture_batch(adapter: VLAAdapter, writer: ActivationWriter, batch: list[tu
 
 def collection_provenance(sources: Sequence[Path], **config: Any) -> dict[str, Any]:
     """Provenance of a store: toolkit version, source content hashes, the collection config."""
-    from vla_steer.files import provenance
-
     return provenance(list(sources), config=config)

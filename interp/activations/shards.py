@@ -1,5 +1,6 @@
 """Sharded collection: episodes split across workers (:class:`ShardJob`, :func:`collect_sharded`),
 shard stores merged without a copy (:func:`merge_shards`) or into one store (:func:`consolidate_shards`)."""
+
 from __future__ import annotations
 
 import json
@@ -15,9 +16,18 @@ import numpy as np
 
 from interp.activations.collection import collect_activations
 from interp.activations.frames import demo_frames, text_frames
-from interp.activations.store import ACTS, INDEX_FIELDS, _LIBVER, ActivationStore, _error
+from interp.activations.store import (
+    _LIBVER,
+    ACTS,
+    INDEX_FIELDS,
+    ActivationStore,
+    _error,
+)
 from interp.activations.writer import ActivationWriter, StoreSpec
+from interp.adapters.inspect import load_adapter
+from rollouts.datasets import open_demos
 from vla_steer.errors import VlaSteerError
+from vla_steer.executors import make_executor
 from vla_steer.files import atomic_path
 
 if TYPE_CHECKING:
@@ -40,7 +50,7 @@ class ShardJob:
     dtype: str = "float16"
     tasks: tuple[str, ...] = ()
     provenance_json: str = "{}"
-    trust_remote_code: bool = False     # --trust-remote-code: each worker builds the model with its code
+    trust_remote_code: bool = False  # --trust-remote-code: each worker builds the model with its code
 
     def shard_path(self, k: int) -> Path:
         out = Path(self.out)
@@ -51,8 +61,6 @@ def source_tasks(sources: Sequence[Path], text: bool = False) -> list[str]:
     """The task names of a collection, in a fixed order, so every shard numbers them alike."""
     if text:
         return ["text"]
-    from rollouts.datasets import open_demos
-
     names: set[str] = set()
     for path in sources:
         with open_demos(path) as demos:
@@ -64,24 +72,39 @@ _SHARD_WORKER: dict[str, Any] = {}
 
 
 def _init_shard_worker(job: ShardJob) -> None:
-    from interp.adapters.inspect import load_adapter
-
     _SHARD_WORKER.update(job=job, adapter=load_adapter(Path(job.model), job.trust_remote_code))
 
 
 def _collect_shard(k: int) -> tuple[int, CollectResult]:
     job, adapter = _SHARD_WORKER["job"], _SHARD_WORKER["adapter"]
-    frames = (demo_frames(job.demos, job.stride, shard=(k, job.n_shards)) if job.demos is not None
-              else text_frames(job.text, shard=(k, job.n_shards)))
-    result = collect_activations(adapter, frames, job.layer, job.positions, job.shard_path(k),
-                                 batch_size=job.batch_size, dtype=job.dtype, model_name=job.model,
-                                 provenance={**json.loads(job.provenance_json), "shard": [k, job.n_shards]},
-                                 tasks=job.tasks)
+    frames = (
+        demo_frames(job.demos, job.stride, shard=(k, job.n_shards))
+        if job.demos is not None
+        else text_frames(job.text, shard=(k, job.n_shards))
+    )
+    result = collect_activations(
+        adapter,
+        frames,
+        job.layer,
+        job.positions,
+        job.shard_path(k),
+        batch_size=job.batch_size,
+        dtype=job.dtype,
+        model_name=job.model,
+        provenance={**json.loads(job.provenance_json), "shard": [k, job.n_shards]},
+        tasks=job.tasks,
+    )
     return k, result
 
 
-def collect_sharded(job: ShardJob, executor: str = "local", workers: int = 2, address: str | None = None,
-                    progress: Callable[[int], object] | None = None, keep_shards: bool = True) -> Path:
+def collect_sharded(
+    job: ShardJob,
+    executor: str = "local",
+    workers: int = 2,
+    address: str | None = None,
+    progress: Callable[[int], object] | None = None,
+    keep_shards: bool = True,
+) -> Path:
     """Collect ``job.n_shards`` shard stores in parallel (each resumable), then merge them.
 
     A shard is a whole set of episodes (id % n_shards), so a worker that dies loses only its
@@ -89,14 +112,13 @@ def collect_sharded(job: ShardJob, executor: str = "local", workers: int = 2, ad
     virtual view of the shard stores (no row copied; they must stay beside it). Otherwise the rows
     are copied into one self-contained store and the shard folder is deleted once that store is
     complete; a rerun of the same collection then finds it done."""
-    from vla_steer.executors import make_executor
-
     shard_dir = job.shard_path(0).parent
     if not keep_shards and not shard_dir.exists() and _consolidated_from(Path(job.out), job):
         return Path(job.out)
     paths = {}
     for k, _ in make_executor(executor, workers, address).map_unordered(
-            _init_shard_worker, (job,), _collect_shard, range(job.n_shards)):
+        _init_shard_worker, (job,), _collect_shard, range(job.n_shards)
+    ):
         paths[k] = job.shard_path(k)
         if progress:
             progress(len(paths))
@@ -122,8 +144,11 @@ def _consolidated_from(out: Path, job: ShardJob) -> bool:
     except VlaSteerError:
         return False
     wanted = json.loads(job.provenance_json)
-    return (record.get("shards") == job.n_shards and record.get("complete") is True
-            and all(record.get(k) == wanted.get(k) for k in ("sources", "config")))
+    return (
+        record.get("shards") == job.n_shards
+        and record.get("complete") is True
+        and all(record.get(k) == wanted.get(k) for k in ("sources", "config"))
+    )
 
 
 def consolidate_shards(shards: Sequence[Path], out: Path, provenance: Mapping[str, Any] | None = None) -> Path:
@@ -134,18 +159,29 @@ def consolidate_shards(shards: Sequence[Path], out: Path, provenance: Mapping[st
     try:
         merge_shards(shards, view)
         with ActivationStore(view) as source, atomic_path(out) as tmp:
-            spec = StoreSpec(source.d_model, str(source.dtype), str(source.attrs["model"]), int(source.attrs["layer"]),
-                             str(source.attrs["hook"]), str(source.attrs["positions"]))
-            record = {**dict(provenance or {}), "merged_from": source.attrs["provenance"]["merged_from"],
-                      "complete": True}
+            spec = StoreSpec(
+                source.d_model,
+                str(source.dtype),
+                str(source.attrs["model"]),
+                int(source.attrs["layer"]),
+                str(source.attrs["hook"]),
+                str(source.attrs["positions"]),
+            )
+            record = {
+                **dict(provenance or {}),
+                "merged_from": source.attrs["provenance"]["merged_from"],
+                "complete": True,
+            }
             with ActivationWriter(tmp, spec, provenance=record, chunk_rows=source.chunk_rows, overwrite=True) as writer:
                 for name in source.tasks:
                     writer.task_id(name)
                 step = source.chunk_rows
                 for start in range(0, source.n_rows, step):
                     stop = min(source.n_rows, start + step)
-                    writer.append(source.read(start, stop, check=False),
-                                  **{field: source.index(field, start, stop) for field in INDEX_FIELDS})
+                    writer.append(
+                        source.read(start, stop, check=False),
+                        **{field: source.index(field, start, stop) for field in INDEX_FIELDS},
+                    )
     finally:
         view.unlink(missing_ok=True)
     return out
@@ -160,9 +196,13 @@ def merge_shards(shards: Sequence[Path], out: Path) -> Path:
         for store in stores[1:]:
             for key in ("d_model", "dtype", "model", "layer", "hook", "positions"):
                 if store.attrs[key] != first.attrs[key]:
-                    raise _error(store.path, key, f"shard has {store.attrs[key]!r} but {first.path} has "
-                                 f"{first.attrs[key]!r}; shards of one store must agree")
-            if store.tasks[:len(first.tasks)] != first.tasks[:len(store.tasks)]:
+                    raise _error(
+                        store.path,
+                        key,
+                        f"shard has {store.attrs[key]!r} but {first.path} has "
+                        f"{first.attrs[key]!r}; shards of one store must agree",
+                    )
+            if store.tasks[: len(first.tasks)] != first.tasks[: len(store.tasks)]:
                 raise _error(store.path, "tasks", "task ids differ between shards; collect with a fixed task list")
         tasks = max((s.tasks for s in stores), key=len)
         total = sum(s.n_rows for s in stores)
@@ -172,18 +212,30 @@ def merge_shards(shards: Sequence[Path], out: Path) -> Path:
                 for field in INDEX_FIELDS:
                     _virtual(f, f"index/{field}", stores, (), np.int32, out, f"index/{field}")
                 f.attrs.update({k: v for k, v in first._h5.attrs.items()})
-                f.attrs.update({"n_rows": total, "tasks": json.dumps(tasks), "store_id": uuid.uuid4().hex,
-                                "chunk_rows": first.chunk_rows,
-                                "provenance": json.dumps({"merged_from": [s.fingerprint() for s in stores]},
-                                                         default=str)})
+                f.attrs.update(
+                    {
+                        "n_rows": total,
+                        "tasks": json.dumps(tasks),
+                        "store_id": uuid.uuid4().hex,
+                        "chunk_rows": first.chunk_rows,
+                        "provenance": json.dumps({"merged_from": [s.fingerprint() for s in stores]}, default=str),
+                    }
+                )
         return out
     finally:
         for store in stores:
             store.close()
 
 
-def _virtual(f: h5py.File, name: str, stores: Sequence[ActivationStore], tail: tuple[int, ...], dtype: Any,
-             out: Path, source_name: str = ACTS) -> None:
+def _virtual(
+    f: h5py.File,
+    name: str,
+    stores: Sequence[ActivationStore],
+    tail: tuple[int, ...],
+    dtype: Any,
+    out: Path,
+    source_name: str = ACTS,
+) -> None:
     total = sum(s.n_rows for s in stores)
     layout = h5py.VirtualLayout(shape=(total, *tail), dtype=dtype)
     start = 0
@@ -193,6 +245,6 @@ def _virtual(f: h5py.File, name: str, stores: Sequence[ActivationStore], tail: t
             # Relative paths keep the merged file valid when the folder moves with its shards.
             rel = os.path.relpath(store.path, out.parent)
             source = h5py.VirtualSource(rel, source_name, shape=(store._h5[source_name].shape[0], *tail))
-            layout[start:start + n] = source[:n]
+            layout[start : start + n] = source[:n]
         start += n
     f.create_virtual_dataset(name, layout)

@@ -22,6 +22,7 @@ Reading never loads the whole file: :meth:`ActivationStore.iter_batches` streams
 blocks in a seeded random order into a fixed-size mixing buffer and emits its rows in a random
 order, so memory stays at ``buffer_rows`` rows whatever ``N`` is (10 M x 2048 fp16 = 41 GB).
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -60,8 +61,10 @@ class NonFiniteActivationsError(ActivationStoreError):
     def __init__(self, path: Path | str, rows: np.ndarray, when: str, detail: str = ""):
         self.rows = np.asarray(rows, dtype=np.int64)
         shown = ", ".join(str(r) for r in self.rows[:10]) + (" ..." if len(self.rows) > 10 else "")
-        super().__init__(f"{path}: {len(self.rows)} row(s) with NaN/Inf activations {when} "
-                         f"(rows {shown}){detail}; expected finite values")
+        super().__init__(
+            f"{path}: {len(self.rows)} row(s) with NaN/Inf activations {when} "
+            f"(rows {shown}){detail}; expected finite values"
+        )
 
 
 def _error(path: Path | str, key: str | None, expected: str) -> ActivationStoreError:
@@ -76,7 +79,10 @@ def default_chunk_rows(d_model: int, dtype: str) -> int:
 
 
 #: IEEE layouts: |bits| (sign cleared) >= the all-ones exponent exactly for NaN and Inf.
-_IEEE_BITS = {np.dtype(np.float16): (np.uint16, 0x7FFF, 0x7C00), np.dtype(np.float32): (np.uint32, 0x7FFFFFFF, 0x7F800000)}
+_IEEE_BITS = {
+    np.dtype(np.float16): (np.uint16, 0x7FFF, 0x7C00),
+    np.dtype(np.float32): (np.uint32, 0x7FFFFFFF, 0x7F800000),
+}
 
 
 def _nonfinite_rows(block: np.ndarray) -> np.ndarray:
@@ -137,8 +143,12 @@ class ActivationStore:
 
     @property
     def chunk_rows(self) -> int:
-        chunks = self._acts.chunks          # None for a merged (virtual) store: use its shards' grain
-        return int(chunks[0]) if chunks else int(self.attrs.get("chunk_rows", default_chunk_rows(self.d_model, str(self.dtype))))
+        chunks = self._acts.chunks  # None for a merged (virtual) store: use its shards' grain
+        return (
+            int(chunks[0])
+            if chunks
+            else int(self.attrs.get("chunk_rows", default_chunk_rows(self.d_model, str(self.dtype))))
+        )
 
     @property
     def tasks(self) -> list[str]:
@@ -168,10 +178,18 @@ class ActivationStore:
         n, step = self.n_rows, self.chunk_rows
         for start in sorted({0, max(0, n - step)}):
             digest.update(self.read(start, min(n, start + step), check=False).tobytes())
-        return {"path": str(self.path), "store_id": self.attrs["store_id"], "n_rows": n,
-                "d_model": self.d_model, "dtype": str(self.dtype), "model": self.attrs["model"],
-                "layer": self.attrs["layer"], "hook": self.attrs["hook"],
-                "positions": self.attrs["positions"], "sample_sha256": digest.hexdigest()}
+        return {
+            "path": str(self.path),
+            "store_id": self.attrs["store_id"],
+            "n_rows": n,
+            "d_model": self.d_model,
+            "dtype": str(self.dtype),
+            "model": self.attrs["model"],
+            "layer": self.attrs["layer"],
+            "hook": self.attrs["hook"],
+            "positions": self.attrs["positions"],
+            "sample_sha256": digest.hexdigest(),
+        }
 
     # ---- sequential access ------------------------------------------------------------------
     def read(self, start: int, stop: int, check: bool = True) -> np.ndarray:
@@ -182,7 +200,7 @@ class ActivationStore:
     def read_into(self, out: np.ndarray, start: int, check: bool = True) -> np.ndarray:
         """Fill ``out`` (C-contiguous, the store's dtype) with the rows from ``start`` on."""
         if len(out):
-            self._acts.read_direct(out, np.s_[start: start + len(out)])
+            self._acts.read_direct(out, np.s_[start : start + len(out)])
             if check:
                 self._check(out, start)
         return out
@@ -202,8 +220,9 @@ class ActivationStore:
             return self.chunk_rows * 4
         return max(self.chunk_rows, -(-read_rows // self.chunk_rows) * self.chunk_rows)
 
-    def iter_chunks(self, read_rows: int | None = None, row_range: tuple[int, int] | None = None,
-                    max_rows: int | None = None) -> Iterator[tuple[int, np.ndarray]]:
+    def iter_chunks(
+        self, read_rows: int | None = None, row_range: tuple[int, int] | None = None, max_rows: int | None = None
+    ) -> Iterator[tuple[int, np.ndarray]]:
         """``(first_row, block)`` in file order, each block checked for NaN/Inf."""
         remaining = self.n_rows if max_rows is None else max_rows
         for start, stop in self._blocks(self._read_rows(read_rows), row_range):
@@ -288,8 +307,9 @@ class ActivationStore:
             epoch += 1
 
 
-def _sequential_batches(store: ActivationStore, blocks: list[tuple[int, int]],
-                        batch_size: int) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+def _sequential_batches(
+    store: ActivationStore, blocks: list[tuple[int, int]], batch_size: int
+) -> Iterator[tuple[np.ndarray, np.ndarray]]:
     """File-order batches: blocks are appended to a small carry buffer and sliced off."""
     carry = np.empty((0, store.d_model), dtype=store.dtype)
     for start, stop in blocks:
@@ -302,8 +322,9 @@ def _sequential_batches(store: ActivationStore, blocks: list[tuple[int, int]],
         yield carry, np.arange(len(carry))
 
 
-def _mixed_batches(store: ActivationStore, blocks: list[tuple[int, int]], capacity: int, batch_size: int,
-                   rng: np.random.Generator) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+def _mixed_batches(
+    store: ActivationStore, blocks: list[tuple[int, int]], capacity: int, batch_size: int, rng: np.random.Generator
+) -> Iterator[tuple[np.ndarray, np.ndarray]]:
     """The mixing buffer: yields ``(buffer, rows)`` pairs; the buffer's ``rows`` form one batch.
 
     Blocks, in a random order, are read straight into the buffer (contiguous reads, no scatter)
@@ -316,12 +337,12 @@ def _mixed_batches(store: ActivationStore, blocks: list[tuple[int, int]], capaci
     while order:
         while order and fill + (order[0][1] - order[0][0]) <= capacity:
             start, stop = order.popleft()
-            store.read_into(buffer[fill: fill + stop - start], start)
+            store.read_into(buffer[fill : fill + stop - start], start)
             fill += stop - start
         perm = rng.permutation(fill)
         whole = fill - fill % batch_size if order else fill
         for i in range(0, whole, batch_size):
-            yield buffer, perm[i: min(i + batch_size, whole)]
+            yield buffer, perm[i : min(i + batch_size, whole)]
         buffer[: fill - whole] = buffer[perm[whole:]]  # the remainder (a copy: the slices overlap)
         fill -= whole
 
@@ -370,7 +391,9 @@ def _torch_dtype(dtype: np.dtype) -> torch.dtype:
 
 def _open_h5(path: Path, mode: str) -> h5py.File:
     if not path.is_file():
-        raise _error(path, None, "file not found; expected an activation store (HDF5) written by `vla-steer activations`")
+        raise _error(
+            path, None, "file not found; expected an activation store (HDF5) written by `vla-steer activations`"
+        )
     try:
         return h5py.File(path, mode, libver=_LIBVER) if mode != "r" else h5py.File(path, "r")
     except OSError as exc:

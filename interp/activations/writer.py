@@ -1,5 +1,6 @@
 """Writing stores: :class:`StoreSpec`, the append-only, resumable :class:`ActivationWriter`, and
 store creation (see :mod:`interp.activations.store` for the file layout and commit rule)."""
+
 from __future__ import annotations
 
 import json
@@ -13,12 +14,12 @@ import h5py
 import numpy as np
 
 from interp.activations.store import (
+    _LIBVER,
     ACTS,
     DTYPES,
     INDEX_CHUNK_ROWS,
     INDEX_FIELDS,
     STORE_FORMAT,
-    _LIBVER,
     ActivationStoreError,
     NonFiniteActivationsError,
     _error,
@@ -61,8 +62,15 @@ class ActivationWriter:
     commit are truncated). ``overwrite=True``: start afresh (the old file is replaced only once
     the new, empty store exists)."""
 
-    def __init__(self, path: Path | str, spec: StoreSpec, *, provenance: Mapping[str, Any] | None = None,
-                 chunk_rows: int | None = None, overwrite: bool = False):
+    def __init__(
+        self,
+        path: Path | str,
+        spec: StoreSpec,
+        *,
+        provenance: Mapping[str, Any] | None = None,
+        chunk_rows: int | None = None,
+        overwrite: bool = False,
+    ):
         self.path, self.spec = Path(path), spec
         if overwrite or not self.path.exists():
             _create_store(self.path, spec, provenance or {}, chunk_rows or default_chunk_rows(spec.d_model, spec.dtype))
@@ -81,13 +89,21 @@ class ActivationWriter:
         for key in _MATCH_ATTRS:
             want = getattr(self.spec, key)
             if attrs.get(key) != want:
-                raise _error(self.path, key, f"store has {attrs.get(key)!r} but this run writes {want!r}; "
-                             "pass overwrite (--overwrite) to start a new store")
+                raise _error(
+                    self.path,
+                    key,
+                    f"store has {attrs.get(key)!r} but this run writes {want!r}; "
+                    "pass overwrite (--overwrite) to start a new store",
+                )
         old_sources = (attrs["provenance"] or {}).get("sources")
         new_sources = (provenance or {}).get("sources")
         if old_sources is not None and new_sources is not None and old_sources != new_sources:
-            raise _error(self.path, "provenance", "the source files changed since this store was started; "
-                         "pass overwrite (--overwrite) to start a new store")
+            raise _error(
+                self.path,
+                "provenance",
+                "the source files changed since this store was started; "
+                "pass overwrite (--overwrite) to start a new store",
+            )
         self.n_rows = int(attrs["n_rows"])
         self._tasks: list[str] = list(attrs["tasks"])
         truncated = self._h5[ACTS].shape[0] - self.n_rows
@@ -103,8 +119,8 @@ class ActivationWriter:
         """Sorted unique ``episode << 32 | step`` keys of committed rows, read in slices."""
         keys, step = [], INDEX_CHUNK_ROWS * 16
         for s in range(0, self.n_rows, step):
-            ep = self._h5["index/episode"][s: s + step].astype(np.int64)
-            st = self._h5["index/step"][s: s + step].astype(np.int64)
+            ep = self._h5["index/episode"][s : s + step].astype(np.int64)
+            st = self._h5["index/step"][s : s + step].astype(np.int64)
             keys.append(np.unique((ep << 32) | (st & 0xFFFFFFFF)))
         return np.unique(np.concatenate(keys)) if keys else np.empty(0, np.int64)
 
@@ -143,8 +159,12 @@ class ActivationWriter:
         bad = _nonfinite_rows(block)
         if len(bad):
             frames = sorted({(int(cols["episode"][i]), int(cols["step"][i])) for i in bad})[:5]
-            raise NonFiniteActivationsError(self.path, bad + self.total_rows, "when written",
-                                            f" (episode, step) {frames}; in {self.spec.dtype} (overflow counts)")
+            raise NonFiniteActivationsError(
+                self.path,
+                bad + self.total_rows,
+                "when written",
+                f" (episode, step) {frames}; in {self.spec.dtype} (overflow counts)",
+            )
         self._pending.append((block, cols))
         self._n_pending += len(block)
         if self._n_pending >= self.chunk_rows:
@@ -188,13 +208,29 @@ def _create_store(path: Path, spec: StoreSpec, provenance: Mapping[str, Any], ch
     """An empty store, written to a temp file and renamed into place (never half-created)."""
     with atomic_path(path) as tmp:
         with h5py.File(tmp, "w", libver=_LIBVER) as f:
-            f.create_dataset(ACTS, shape=(0, spec.d_model), maxshape=(None, spec.d_model),
-                             dtype=spec.dtype, chunks=(chunk_rows, spec.d_model))
+            f.create_dataset(
+                ACTS,
+                shape=(0, spec.d_model),
+                maxshape=(None, spec.d_model),
+                dtype=spec.dtype,
+                chunks=(chunk_rows, spec.d_model),
+            )
             for field in INDEX_FIELDS:
-                f.create_dataset(f"index/{field}", shape=(0,), maxshape=(None,), dtype=np.int32,
-                                 chunks=(INDEX_CHUNK_ROWS,))
-            f.attrs.update({
-                "format": STORE_FORMAT, "d_model": spec.d_model, "dtype": spec.dtype, "model": spec.model,
-                "layer": spec.layer, "hook": spec.hook, "positions": spec.positions, "n_rows": 0,
-                "tasks": "[]", "provenance": json.dumps(dict(provenance), default=str), "store_id": uuid.uuid4().hex,
-            })
+                f.create_dataset(
+                    f"index/{field}", shape=(0,), maxshape=(None,), dtype=np.int32, chunks=(INDEX_CHUNK_ROWS,)
+                )
+            f.attrs.update(
+                {
+                    "format": STORE_FORMAT,
+                    "d_model": spec.d_model,
+                    "dtype": spec.dtype,
+                    "model": spec.model,
+                    "layer": spec.layer,
+                    "hook": spec.hook,
+                    "positions": spec.positions,
+                    "n_rows": 0,
+                    "tasks": "[]",
+                    "provenance": json.dumps(dict(provenance), default=str),
+                    "store_id": uuid.uuid4().hex,
+                }
+            )

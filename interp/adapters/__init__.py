@@ -6,7 +6,11 @@
 - ``inspect.load_adapter`` / ``inspect.inspect_model``: build one from a local directory and
   describe it (``vla-steer inspect``); ``inspect.ADAPTER_LOADERS`` is where new families register.
 """
-from interp.adapters.base import (
+
+from interp.adapters.hf_causal_lm import HFCausalLMAdapter
+from interp.adapters.lerobot import PI05Adapter, SmolVLAAdapter
+from interp.adapters.openvla import OpenVLAAdapter
+from interp.protocol import (
     POSITION_KINDS,
     ActionNormStats,
     ActionTokenCodec,
@@ -19,9 +23,6 @@ from interp.adapters.base import (
     resolve_path,
     value_vectors_of,
 )
-from interp.adapters.hf_causal_lm import HFCausalLMAdapter
-from interp.adapters.lerobot import PI05Adapter, SmolVLAAdapter
-from interp.adapters.openvla import OpenVLAAdapter
 
 __all__ = [
     "POSITION_KINDS",

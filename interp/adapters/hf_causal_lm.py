@@ -10,6 +10,7 @@ of Gemma-2B before it became pi0.5). Resolved layouts:
 
 Positions: every token of the text, BOS included, is an ``instruction`` position.
 """
+
 from __future__ import annotations
 
 from collections.abc import Mapping
@@ -17,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from interp.adapters.base import GroupLayout, Segment, VLAAdapter
+from interp.protocol import GroupLayout, Segment, VLAAdapter
 from vla_steer.errors import ModelError
 
 

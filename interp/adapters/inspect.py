@@ -1,4 +1,4 @@
-"""Load an adapter from a local model directory and describe it (``vla-steer inspect MODEL``).
+"""Load an adapter from a local model directory and describe it (``vla-steer inspect --model MODEL``).
 
 Directories are matched against :data:`ADAPTER_LOADERS` in order, fallbacks last. A new model
 family registers here: add an entry (or call :func:`register_loader`) whose ``detect(path)``
@@ -6,23 +6,26 @@ recognises its directories and whose ``load(path)`` returns a :class:`VLAAdapter
 ever downloaded: every load is ``local_files_only``, weights must be safetensors (no pickles),
 and remote code runs only when the caller passes ``trust_remote_code=True``.
 """
+
 from __future__ import annotations
 
 import importlib
 import importlib.util
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from interp.adapters.base import VLAAdapter
+from interp.adapters.hf_causal_lm import HFCausalLMAdapter
+from interp.adapters.remote_code import hf_weights_file, load_openvla
+from interp.models import SHIPPED_CHECKPOINTS, resolve_model
+from interp.protocol import VLAAdapter
 from vla_steer.errors import ModelError
+from vla_steer.files import read_json_object, read_optional_json
 
 #: The file whose presence marks a directory saved by the embedded tiny VLA.
 TINY_VLA_MARKER = "vla_steer_tiny_vla.json"
 #: The module that will hold the tiny VLA's adapter; it must define ``load(path) -> VLAAdapter``.
 TINY_VLA_MODULE = "interp.adapters.tiny_vla"
-SAFETENSORS_FILES = ("model.safetensors", "model.safetensors.index.json")
 TOKENIZER_FILES = ("tokenizer.json", "tokenizer_config.json", "tokenizer.model")
 
 
@@ -41,25 +44,14 @@ class AdapterLoader:
 def read_config(path: Path) -> dict[str, Any]:
     """``path/config.json`` as a dict; ModelError naming the file when missing or malformed."""
     config_file = path / "config.json"
-    if not config_file.is_file():
-        raise ModelError(f"{config_file} is missing: a model directory needs config.json")
-    try:
-        config = json.loads(config_file.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise ModelError(f"{config_file} is not valid JSON: {err}") from err
-    if not isinstance(config, dict):
-        raise ModelError(f"{config_file} holds a {type(config).__name__}; expected a JSON object")
-    return config
+    return read_json_object(
+        config_file, ModelError, missing=f"{config_file} is missing: a model directory needs config.json"
+    )
 
 
 def _config_field(path: Path, key: str) -> Any:
-    config_file = path / "config.json"
-    if not config_file.is_file():
-        return None
-    try:
-        return json.loads(config_file.read_text()).get(key)
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, AttributeError):
-        return None  # the fallback loader reports the malformed file
+    config = read_optional_json(path / "config.json")  # the fallback loader reports a malformed file
+    return config.get(key) if isinstance(config, dict) else None
 
 
 # ---- loaders --------------------------------------------------------------------------------
@@ -76,8 +68,6 @@ def _load_openvla(path: Path, trust_remote_code: bool = False, unnorm_key: str |
             "code the directory ships (its auto_map), so pass --trust-remote-code (Python: trust_remote_code=True) "
             "for a checkpoint you trust, in OpenVLA's environment (transformers 4.40.1, timm 0.9.10)"
         )
-    from interp.adapters.remote_code import load_openvla
-
     return load_openvla(path, read_config(path), trust_remote_code, unnorm_key)
 
 
@@ -90,20 +80,9 @@ def _refuse_lerobot(path: Path, **options: Any) -> VLAAdapter:
     )
 
 
-def _hf_weights_file(path: Path) -> Path:
-    for name in SAFETENSORS_FILES:
-        if (path / name).is_file():
-            return path / name
-    pickled = [n for n in ("pytorch_model.bin", "pytorch_model.bin.index.json") if (path / n).is_file()]
-    note = f" ({pickled[0]} is a pickle and is not loaded)" if pickled else ""
-    raise ModelError(f"{path / SAFETENSORS_FILES[0]} is missing: no safetensors weights in {path}{note}")
-
-
 def _load_hf_causal_lm(path: Path, trust_remote_code: bool = False) -> VLAAdapter:
     from transformers import AutoModelForCausalLM, AutoTokenizer
     from transformers.models.auto.modeling_auto import MODEL_FOR_CAUSAL_LM_MAPPING_NAMES
-
-    from interp.adapters.hf_causal_lm import HFCausalLMAdapter
 
     model_type = read_config(path).get("model_type")
     if model_type not in MODEL_FOR_CAUSAL_LM_MAPPING_NAMES and not trust_remote_code:
@@ -111,7 +90,7 @@ def _load_hf_causal_lm(path: Path, trust_remote_code: bool = False) -> VLAAdapte
             f"{path / 'config.json'}: model_type {model_type!r} is not a causal LM transformers knows "
             "(expected e.g. 'llama', 'gemma', 'qwen2', 'gpt2')"
         )
-    _hf_weights_file(path)
+    hf_weights_file(path)
     try:
         model = AutoModelForCausalLM.from_pretrained(
             path, local_files_only=True, use_safetensors=True, trust_remote_code=trust_remote_code
@@ -131,8 +110,9 @@ ADAPTER_LOADERS: dict[str, AdapterLoader] = {
         lambda p: (p / TINY_VLA_MARKER).is_file(), _load_tiny_vla, f"directories holding {TINY_VLA_MARKER}"
     ),
     "openvla": AdapterLoader(
-        lambda p: _config_field(p, "model_type") == "openvla", _load_openvla,
-        "OpenVLA checkpoints (their remote code, with trust_remote_code only)"
+        lambda p: _config_field(p, "model_type") == "openvla",
+        _load_openvla,
+        "OpenVLA checkpoints (their remote code, with trust_remote_code only)",
     ),
     "lerobot": AdapterLoader(
         lambda p: _config_field(p, "type") in ("pi05", "smolvla"), _refuse_lerobot, "lerobot policies (explains)"
@@ -161,19 +141,20 @@ def load_adapter(path: str | Path, trust_remote_code: bool = False, unnorm_key: 
     """Build the adapter for a local model directory, or a shipped checkpoint by name
     (``tiny-vla-default``, ``base-lm``; see ``vla-steer models``). Never downloads.
     ``unnorm_key``: which dataset's action statistics an OpenVLA checkpoint un-normalises with."""
-    from interp.models import SHIPPED_CHECKPOINTS, resolve_model
-
     path = resolve_model(path)
     if not path.exists():
-        raise ModelError(f"model directory not found: {path} (shipped checkpoints by name: "
-                         f"{', '.join(SHIPPED_CHECKPOINTS)})")
+        raise ModelError(
+            f"model directory not found: {path} (shipped checkpoints by name: {', '.join(SHIPPED_CHECKPOINTS)})"
+        )
     if not path.is_dir():
         raise ModelError(f"{path} is not a directory; expected a model directory with config.json")
     ordered = sorted(ADAPTER_LOADERS.values(), key=lambda loader: loader.fallback)
     loader = next(loader for loader in ordered if loader.detect(path))
     if unnorm_key is not None and loader is not ADAPTER_LOADERS.get("openvla"):
-        raise ModelError(f"--unnorm-key {unnorm_key!r}: {path} is not an OpenVLA checkpoint (config.json "
-                         f"model_type {_config_field(path, 'model_type')!r}); only OpenVLA's norm_stats are keyed")
+        raise ModelError(
+            f"--unnorm-key {unnorm_key!r}: {path} is not an OpenVLA checkpoint (config.json "
+            f"model_type {_config_field(path, 'model_type')!r}); only OpenVLA's norm_stats are keyed"
+        )
     # Only the options given reach the loader, so loaders registered with ``load(path)`` keep working.
     options = {"trust_remote_code": trust_remote_code, "unnorm_key": unnorm_key}
     return loader.load(path, **{name: value for name, value in options.items() if value})
@@ -223,11 +204,11 @@ def describe_adapter(adapter: VLAAdapter) -> str:
     return "\n".join(lines)
 
 
-def inspect_model(model: str | Path | VLAAdapter, trust_remote_code: bool = False, unnorm_key: str | None = None) -> str:
-    """The text ``vla-steer inspect MODEL`` prints, for a directory or an adapter."""
+def inspect_model(
+    model: str | Path | VLAAdapter, trust_remote_code: bool = False, unnorm_key: str | None = None
+) -> str:
+    """The text ``vla-steer inspect --model MODEL`` prints, for a directory or an adapter."""
     if isinstance(model, VLAAdapter):
         return describe_adapter(model)
-    from interp.models import resolve_model
-
     adapter = load_adapter(model, trust_remote_code=trust_remote_code, unnorm_key=unnorm_key)
     return f"source          {resolve_model(model)}\n" + describe_adapter(adapter)

@@ -35,6 +35,7 @@ runs each layer's parts (norms, projections, MLP) itself, so inside ``act`` only
 fire (``resid`` / ``attn`` fire in ``forward`` only). lerobot 0.6.1 declares Python >= 3.12; on
 this Python 3.11 toolkit it imports through :mod:`interp.adapters.lerobot_compat`.
 """
+
 from __future__ import annotations
 
 import inspect
@@ -49,8 +50,21 @@ import numpy as np
 import torch
 from torch import nn
 
-from interp.adapters.base import POSITION_KINDS, GroupLayout, ModelInputs, Segment, VLAAdapter, get_path, module_dtype
 from interp.hf_compat import call_forward
+from interp.models.pi05_prompt import (
+    PI05_STATE_CLOSE,
+    PI05_STATE_OPEN,
+    pi05_prompt,
+)
+from interp.protocol import (
+    POSITION_KINDS,
+    GroupLayout,
+    ModelInputs,
+    Segment,
+    VLAAdapter,
+    get_path,
+    module_dtype,
+)
 from vla_steer.errors import ModelError
 
 Processor = Callable[[Any], Any]
@@ -119,29 +133,34 @@ class LeRobotAdapter(VLAAdapter):
     #: Positions after the language tokens in lerobot's prefix (SmolVLA: one state token).
     TRAILING_STATE = 0
 
-    def _prefix_inputs(self, embeds: torch.Tensor, pad_mask: torch.Tensor, tokens: torch.Tensor,
-                       prompts: list[str | None]) -> ModelInputs:
+    def _prefix_inputs(
+        self, embeds: torch.Tensor, pad_mask: torch.Tensor, tokens: torch.Tensor, prompts: list[str | None]
+    ) -> ModelInputs:
         """ModelInputs for lerobot's prefix ``embeds`` ``[B, T, d]``, one prompt per row (pad positions
         belong to no kind); masks ``[T]`` for one row, ``[B, T]`` for several (rows may differ)."""
         rows, length, n_text = int(embeds.shape[0]), int(embeds.shape[1]), int(tokens.shape[1])
         text_start = length - n_text - self.TRAILING_STATE
         input_ids = torch.full((rows, length), -1, dtype=torch.long)
-        input_ids[:, text_start:text_start + n_text] = tokens.cpu()
-        per_row = [self._row_kinds(pad_mask[row].bool().cpu(), tokens[row].cpu(), text_start, prompt)
-                   for row, prompt in zip(range(rows), prompts)]
+        input_ids[:, text_start : text_start + n_text] = tokens.cpu()
+        per_row = [
+            self._row_kinds(pad_mask[row].bool().cpu(), tokens[row].cpu(), text_start, prompt)
+            for row, prompt in zip(range(rows), prompts)
+        ]
         masks = {}
         for kind in POSITION_KINDS:
             if any(kind in kinds for kinds, _ in per_row):
-                stacked = torch.stack([torch.tensor([k == kind and bool(v) for k, v in zip(kinds, valid)])
-                                       for kinds, valid in per_row])
+                stacked = torch.stack(
+                    [torch.tensor([k == kind and bool(v) for k, v in zip(kinds, valid)]) for kinds, valid in per_row]
+                )
                 masks[kind] = stacked[0] if rows == 1 else stacked
         return ModelInputs(embeds, pad_mask.long(), input_ids, masks)
 
-    def _row_kinds(self, valid: torch.Tensor, tokens: torch.Tensor, text_start: int,
-                   prompt: str | None) -> tuple[list[str | None], torch.Tensor]:
+    def _row_kinds(
+        self, valid: torch.Tensor, tokens: torch.Tensor, text_start: int, prompt: str | None
+    ) -> tuple[list[str | None], torch.Tensor]:
         """One row of the prefix: the kind at each position (pads: None) and its valid mask ``[T]``."""
         n_text = int(tokens.shape[0])
-        text_valid = valid[text_start:text_start + n_text]
+        text_valid = valid[text_start : text_start + n_text]
         kinds: list[str | None] = ["image"] * text_start + [None] * n_text + ["state"] * self.TRAILING_STATE
         text_ids = tokens[text_valid].tolist()
         for index, kind in zip(torch.nonzero(text_valid).flatten().tolist(), self._text_kinds(text_ids, prompt)):
@@ -208,8 +227,9 @@ class LeRobotAdapter(VLAAdapter):
         postprocessor; one ``select_action`` where the policy has no chunk method or executes one step."""
         return self.plan_rows([observation], [instruction])[0]
 
-    def plan_rows(self, observations: Sequence[Mapping[str, Any]], instructions: Sequence[str],
-                  noise: torch.Tensor | None = None) -> list[list[np.ndarray]]:
+    def plan_rows(
+        self, observations: Sequence[Mapping[str, Any]], instructions: Sequence[str], noise: torch.Tensor | None = None
+    ) -> list[list[np.ndarray]]:
         """:meth:`plan` for several rows in one policy call (each row preprocessed alone, then
         concatenated: :func:`collate_rows`), from the initial flow ``noise`` ``[B, chunk, action dim]``
         (lerobot's ``noise`` keyword) or, where None, the noise the policy draws itself."""
@@ -229,11 +249,15 @@ class LeRobotAdapter(VLAAdapter):
         with torch.no_grad(), self._recording_prefix(batch):
             if steps > 1 and callable(chunk_fn):
                 chunk = (chunk_fn(batch) if noise is None else chunk_fn(batch, noise=noise))[:, :steps]
-                return [[self._action_out(chunk[row:row + 1, k]) for k in range(chunk.shape[1])]
-                        for row in range(len(rows))]
+                return [
+                    [self._action_out(chunk[row : row + 1, k]) for k in range(chunk.shape[1])]
+                    for row in range(len(rows))
+                ]
             if len(rows) > 1 or noise is not None:
-                raise ModelError(f"{self.name}: planning rows together needs the policy's predict_action_chunk "
-                                 f"and n_action_steps > 1 (it has {steps}); plan each row alone")
+                raise ModelError(
+                    f"{self.name}: planning rows together needs the policy's predict_action_chunk "
+                    f"and n_action_steps > 1 (it has {steps}); plan each row alone"
+                )
             return [[self._action_out(select(batch))]]
 
     @property
@@ -242,8 +266,11 @@ class LeRobotAdapter(VLAAdapter):
         chunks (``predict_action_chunk``), executes several actions of each, and draws its flow noise
         through ``model.sample_noise``, so each row's noise can be drawn as alone and passed in."""
         model = get_path(self.module, "model")
-        return (self.n_action_steps > 1 and callable(getattr(self.module, "predict_action_chunk", None))
-                and callable(getattr(model, "sample_noise", None)))
+        return (
+            self.n_action_steps > 1
+            and callable(getattr(self.module, "predict_action_chunk", None))
+            and callable(getattr(model, "sample_noise", None))
+        )
 
     def flow_noise(self) -> torch.Tensor:
         """One row's initial flow noise ``[1, chunk_size, max_action_dim]``, drawn from torch's global
@@ -252,8 +279,9 @@ class LeRobotAdapter(VLAAdapter):
         device = next(self.module.parameters()).device
         return model.sample_noise((1, int(config.chunk_size), int(config.max_action_dim)), device)
 
-    def plan_together(self, episodes: Sequence[PlannedActions], observations: Sequence[Mapping[str, Any]],
-                      instructions: Sequence[str]) -> None:
+    def plan_together(
+        self, episodes: Sequence[PlannedActions], observations: Sequence[Mapping[str, Any]], instructions: Sequence[str]
+    ) -> None:
         """Refill the queues of several episodes (:meth:`episode_actor`) in one policy call: each row's
         noise is drawn as its episode alone would draw it (its seed and plan count), so each plans what
         it plans alone, up to float summation order in the batched pass. Nothing changes if it raises."""
@@ -337,8 +365,10 @@ def collate_rows(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
             values = _right_padded(values) if isinstance(first, torch.Tensor) and first.ndim == 2 else values
             shapes = {tuple(v.shape[1:]) for v in values}
             if first.ndim == 0 or len(shapes) > 1:
-                raise ModelError(f"preprocessed key {key!r}: rows of shapes {[tuple(v.shape) for v in values]} do "
-                                 "not concatenate along a leading batch dimension")
+                raise ModelError(
+                    f"preprocessed key {key!r}: rows of shapes {[tuple(v.shape) for v in values]} do "
+                    "not concatenate along a leading batch dimension"
+                )
             batch[key] = torch.cat(values) if isinstance(first, torch.Tensor) else np.concatenate(values)
         elif isinstance(first, (list, tuple)):
             batch[key] = [item for value in values for item in value]
@@ -357,24 +387,6 @@ def _right_padded(values: list[torch.Tensor]) -> list[torch.Tensor]:
 # ---- pi0.5 ----------------------------------------------------------------------------------
 _PG = "model.paligemma_with_expert.paligemma"
 _GEMMA_EXPERT = "model.paligemma_with_expert.gemma_expert.model"
-
-
-def discretize_state(state: np.ndarray, n_bins: int = 256) -> np.ndarray:
-    """pi0.5's text-state bins: a normalised state in [-1, 1] -> integers 0..n_bins-1."""
-    edges = np.linspace(-1.0, 1.0, n_bins + 1)[:-1]
-    return np.digitize(np.asarray(state, dtype=np.float64), bins=edges) - 1
-
-
-PI05_STATE_OPEN, PI05_STATE_CLOSE = ", State: ", ";\nAction: "
-
-
-def pi05_prompt(instruction: str, state: Any = None) -> str:
-    """lerobot's pi0.5 prompt (``Pi05PrepareStateTokenizerProcessorStep``) for a normalised state."""
-    task = instruction.strip().replace("_", " ").replace("\n", " ")
-    if state is None:
-        return f"Task: {task}{PI05_STATE_CLOSE}"
-    bins = " ".join(str(int(b)) for b in discretize_state(np.asarray(state).reshape(-1)))
-    return f"Task: {task}{PI05_STATE_OPEN}{bins}{PI05_STATE_CLOSE}"
 
 
 class PI05Adapter(LeRobotAdapter):
@@ -427,9 +439,11 @@ class PI05Adapter(LeRobotAdapter):
             return [None] * len(token_ids)  # without the tokenizer only image positions are named
         ids, kinds = self._prompt_tokens(prompt)
         if ids != token_ids:
-            raise ModelError(f"{self.name}: this adapter's tokenizer gives {len(ids)} tokens {ids[:8]}... for the "
-                             f"prompt {prompt!r:.60}, the policy's preprocessor {len(token_ids)} tokens "
-                             f"{token_ids[:8]}...; pass the preprocessor's tokenizer as tokenizer=")
+            raise ModelError(
+                f"{self.name}: this adapter's tokenizer gives {len(ids)} tokens {ids[:8]}... for the "
+                f"prompt {prompt!r:.60}, the policy's preprocessor {len(token_ids)} tokens "
+                f"{token_ids[:8]}...; pass the preprocessor's tokenizer as tokenizer="
+            )
         return kinds
 
 

@@ -27,6 +27,7 @@ transformers 5.5.4, torch 2.13.0 CPU on Python 3.11 (``profiles/lerobot-0.6.1.in
 3. :func:`paligemma_tokenizer`: ``make_pi05_pre_post_processors`` hard-codes the hub id
    ``google/paligemma-3b-pt-224``; the patch hands its tokenizer step a tokenizer object instead.
 """
+
 from __future__ import annotations
 
 import functools
@@ -46,22 +47,29 @@ LEROBOT_VERSION = "0.6.1"
 #: module -> (Python 3.12 snippet, Python 3.11 equivalent): lerobot 0.6.1's PEP 695 syntax.
 _PEP695: dict[str, tuple[tuple[str, str], ...]] = {
     "lerobot.utils.io_utils": (
-        ("def deserialize_json_into_object[T: JsonLike](fpath: Path, obj: T) -> T:",
-         "from typing import TypeVar as _TypeVar\nT = _TypeVar('T', bound=JsonLike)\n\n\n"
-         "def deserialize_json_into_object(fpath: Path, obj: T) -> T:"),
+        (
+            "def deserialize_json_into_object[T: JsonLike](fpath: Path, obj: T) -> T:",
+            "from typing import TypeVar as _TypeVar\nT = _TypeVar('T', bound=JsonLike)\n\n\n"
+            "def deserialize_json_into_object(fpath: Path, obj: T) -> T:",
+        ),
     ),
     "lerobot.processor.pipeline": (
-        ("from typing import Any, TypedDict, TypeVar, cast",
-         "from typing import Any, Generic, TypedDict, TypeVar, cast"),
-        ("class DataProcessorPipeline[TInput, TOutput](HubMixin):",
-         "class DataProcessorPipeline(HubMixin, Generic[TInput, TOutput]):"),
+        (
+            "from typing import Any, TypedDict, TypeVar, cast",
+            "from typing import Any, Generic, TypedDict, TypeVar, cast",
+        ),
+        (
+            "class DataProcessorPipeline[TInput, TOutput](HubMixin):",
+            "class DataProcessorPipeline(HubMixin, Generic[TInput, TOutput]):",
+        ),
     ),
     "lerobot.datasets.streaming_dataset": (
         ("from typing import Literal", "from typing import Generic, Literal, TypeVar\n\nT = TypeVar('T')"),
         ("class Backtrackable[T]:", "class Backtrackable(Generic[T]):"),
     ),
     "lerobot.datasets.aggregate": (
-        ("type FeatureDict = ", "FeatureDict = "), ("type ChunkFile = ", "ChunkFile = "),
+        ("type FeatureDict = ", "FeatureDict = "),
+        ("type ChunkFile = ", "ChunkFile = "),
         ("type VideoIndexState = ", "VideoIndexState = "),
     ),
     "lerobot.motors.motors_bus": (("type NameOrID = ", "NameOrID = "), ("type Value = ", "Value = ")),
@@ -78,8 +86,10 @@ class _Pep695Loader(importlib.machinery.SourceFileLoader):
         source = self.get_data(self.path).decode("utf-8")
         for old, new in _PEP695[fullname]:
             if old not in source:
-                raise ModelError(f"{self.path}: expected the Python 3.12 snippet {old!r} of lerobot {LEROBOT_VERSION}; "
-                                 "this lerobot differs, so the rewrite for Python 3.11 does not apply")
+                raise ModelError(
+                    f"{self.path}: expected the Python 3.12 snippet {old!r} of lerobot {LEROBOT_VERSION}; "
+                    "this lerobot differs, so the rewrite for Python 3.11 does not apply"
+                )
             source = source.replace(old, new, 1)
         return compile(source, self.path, "exec", dont_inherit=True)
 
@@ -122,8 +132,16 @@ def _patched(module: Any, **values: Any) -> Iterator[None]:
 
 
 @contextmanager
-def tiny_pi05(width: int = 64, expert_width: int = 32, depth: int = 2, vocab_size: int = 400, head_dim: int = 8,
-              vision_width: int = 32, vision_layers: int = 1, patch_size: int = 14) -> Iterator[None]:
+def tiny_pi05(
+    width: int = 64,
+    expert_width: int = 32,
+    depth: int = 2,
+    vocab_size: int = 400,
+    head_dim: int = 8,
+    vision_width: int = 32,
+    vision_layers: int = 1,
+    patch_size: int = 14,
+) -> Iterator[None]:
     """Inside this block ``PI05Policy(config)`` builds a small model: a ``width``-wide knowledge
     expert and an ``expert_width``-wide action expert, ``depth`` layers each, 8 heads of
     ``head_dim`` (one kv head), a ``vocab_size``-token vocabulary (the image token is the last id)
@@ -131,8 +149,10 @@ def tiny_pi05(width: int = 64, expert_width: int = 32, depth: int = 2, vocab_siz
     install()
     import lerobot.policies.pi05.modeling_pi05 as pi05
 
-    sizes = {"gemma_2b": pi05.GemmaConfig(width, depth, 2 * width, 8, 1, head_dim),
-             "gemma_300m": pi05.GemmaConfig(expert_width, depth, 2 * expert_width, 8, 1, head_dim)}
+    sizes = {
+        "gemma_2b": pi05.GemmaConfig(width, depth, 2 * width, 8, 1, head_dim),
+        "gemma_300m": pi05.GemmaConfig(expert_width, depth, 2 * expert_width, 8, 1, head_dim),
+    }
     real_paligemma, real_expert = pi05.PaliGemmaForConditionalGenerationWithPiGemma, pi05.PiGemmaForCausalLM
 
     def gemma_config(variant: str) -> Any:
@@ -154,8 +174,12 @@ def tiny_pi05(width: int = 64, expert_width: int = 32, depth: int = 2, vocab_siz
         config.vocab_size = vocab_size
         return real_expert(config=config)
 
-    with _patched(pi05, get_gemma_config=gemma_config, PiGemmaForCausalLM=expert,
-                  PaliGemmaForConditionalGenerationWithPiGemma=paligemma):
+    with _patched(
+        pi05,
+        get_gemma_config=gemma_config,
+        PiGemmaForCausalLM=expert,
+        PaliGemmaForConditionalGenerationWithPiGemma=paligemma,
+    ):
         yield
 
 

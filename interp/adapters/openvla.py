@@ -17,6 +17,7 @@ is true. The real checkpoint's remote code needs transformers 4.40 and timm 0.9:
 environment (``load_adapter(path, trust_remote_code=True)``, see interp.adapters.remote_code) or
 hand a module built there to this adapter.
 """
+
 from __future__ import annotations
 
 from collections.abc import Mapping
@@ -26,7 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from interp.adapters.base import (
+from interp.protocol import (
     ActionNormStats,
     ActionTokenCodec,
     GroupLayout,
@@ -101,7 +102,7 @@ class OpenVLAAdapter(VLAAdapter):
         self.append_empty_token = _is_llama_tokenizer(tokenizer) if append_empty_token is None else append_empty_token
         self.image_processor = image_processor or default_pixel_values
         self.image_key = image_key
-        self.image_size = image_size          # the side of the frames blank_observation makes
+        self.image_size = image_size  # the side of the frames blank_observation makes
         self.action_dim = action_dim
         self._vision = self._vision_modules()
 
@@ -114,7 +115,7 @@ class OpenVLAAdapter(VLAAdapter):
         if stats is None:
             return None  # act() will say norm stats are needed; structure analysis works without
         if key is None and len(stats) != 1:
-            self._unchosen_keys = sorted(stats)   # structure analysis needs no stats: act() says to pick one
+            self._unchosen_keys = sorted(stats)  # structure analysis needs no stats: act() says to pick one
             return None
         key = key or next(iter(stats))
         if key not in stats:
@@ -148,9 +149,7 @@ class OpenVLAAdapter(VLAAdapter):
         elif self.image_key in observation:
             pixels = self.image_processor(observation[self.image_key])
         else:
-            raise ModelError(
-                f"observation needs 'pixel_values' or {self.image_key!r}; it has {sorted(observation)}"
-            )
+            raise ModelError(f"observation needs 'pixel_values' or {self.image_key!r}; it has {sorted(observation)}")
         backbone, projector = self._vision
         return projector(backbone(pixels.to(module_dtype(backbone))))
 
@@ -182,8 +181,10 @@ class OpenVLAAdapter(VLAAdapter):
 
     def _stats(self) -> ActionNormStats:
         if self.norm_stats is None and self._unchosen_keys:
-            raise ModelError(f"config.norm_stats has keys {self._unchosen_keys}: pick the dataset whose action "
-                             "statistics un-normalise actions with unnorm_key= (--unnorm-key)")
+            raise ModelError(
+                f"config.norm_stats has keys {self._unchosen_keys}: pick the dataset whose action "
+                "statistics un-normalise actions with unnorm_key= (--unnorm-key)"
+            )
         if self.norm_stats is None:
             raise ModelError("OpenVLA actions need norm stats (q01, q99, mask): pass norm_stats=")
         return self.norm_stats

@@ -7,6 +7,7 @@ Every load is ``local_files_only`` and safetensors-only. The keyword arguments p
 transformers are the ones every version from 4.40.1 to 5.27 accepts (no ``torch_dtype`` /
 ``dtype``: renamed between them), so the model loads in transformers' default dtype.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -15,7 +16,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from interp.adapters.base import VLAAdapter
+from interp.adapters.openvla import OpenVLAAdapter
+from interp.protocol import VLAAdapter
 from vla_steer.errors import ModelError
 
 #: The auto classes an ``auto_map`` may name for the model, in the order they are looked for.
@@ -25,18 +27,34 @@ MODEL_AUTO_CLASSES = ("AutoModelForVision2Seq", "AutoModelForImageTextToText", "
 LOAD_ERRORS = (OSError, ValueError, RuntimeError, KeyError, ImportError, AttributeError, TypeError)
 
 
+SAFETENSORS_FILES = ("model.safetensors", "model.safetensors.index.json")
+
+
+def hf_weights_file(path: Path) -> Path:
+    for name in SAFETENSORS_FILES:
+        if (path / name).is_file():
+            return path / name
+    pickled = [n for n in ("pytorch_model.bin", "pytorch_model.bin.index.json") if (path / n).is_file()]
+    note = f" ({pickled[0]} is a pickle and is not loaded)" if pickled else ""
+    raise ModelError(f"{path / SAFETENSORS_FILES[0]} is missing: no safetensors weights in {path}{note}")
+
+
 def model_auto_map_entry(path: Path, config: dict[str, Any]) -> tuple[str, str]:
     """(auto class name, ``module.Class`` reference) of the model in config.json's ``auto_map``."""
     auto_map = config.get("auto_map")
     example = "{'AutoModelForVision2Seq': 'modeling_prismatic.OpenVLAForActionPrediction'}"
     if not isinstance(auto_map, dict):
-        raise ModelError(f"{path / 'config.json'}: key 'auto_map' is {auto_map!r}; expected an object naming the "
-                         f"model class its code defines, e.g. {example}")
+        raise ModelError(
+            f"{path / 'config.json'}: key 'auto_map' is {auto_map!r}; expected an object naming the "
+            f"model class its code defines, e.g. {example}"
+        )
     for name in MODEL_AUTO_CLASSES:
         if isinstance(auto_map.get(name), str):
             return name, auto_map[name]
-    raise ModelError(f"{path / 'config.json'}: key 'auto_map' has {sorted(auto_map)}; expected one of "
-                     f"{', '.join(MODEL_AUTO_CLASSES)}, e.g. {example}")
+    raise ModelError(
+        f"{path / 'config.json'}: key 'auto_map' has {sorted(auto_map)}; expected one of "
+        f"{', '.join(MODEL_AUTO_CLASSES)}, e.g. {example}"
+    )
 
 
 def model_class(path: Path, config: dict[str, Any], trust_remote_code: bool) -> Any:
@@ -51,17 +69,18 @@ def model_class(path: Path, config: dict[str, Any], trust_remote_code: bool) -> 
         return auto
     from transformers.dynamic_module_utils import get_class_from_dynamic_module
 
-    if not trust_remote_code:               # importing the entry's module runs the directory's code
+    if not trust_remote_code:  # importing the entry's module runs the directory's code
         raise ModelError(f"{path / 'config.json'}: its auto_map code runs only with --trust-remote-code")
     return get_class_from_dynamic_module(reference, str(path), local_files_only=True)
 
 
 def load_remote_model(path: Path, config: dict[str, Any], trust_remote_code: bool) -> torch.nn.Module:
-    from interp.adapters.inspect import _hf_weights_file
-
-    _hf_weights_file(path)                      # safetensors or a one-line refusal, before any code runs
-    return model_class(path, config, trust_remote_code).from_pretrained(
-        path, use_safetensors=True, local_files_only=True, trust_remote_code=trust_remote_code).eval()
+    hf_weights_file(path)  # safetensors or a one-line refusal, before any code runs
+    return (
+        model_class(path, config, trust_remote_code)
+        .from_pretrained(path, use_safetensors=True, local_files_only=True, trust_remote_code=trust_remote_code)
+        .eval()
+    )
 
 
 def pixel_values_from(image_processor: Any):
@@ -80,18 +99,18 @@ def check_unnorm_key(path: Path, config: dict[str, Any], unnorm_key: str | None)
     stats = config.get("norm_stats")
     keys = sorted(stats) if isinstance(stats, dict) else []
     if unnorm_key is not None and unnorm_key not in keys:
-        raise ModelError(f"--unnorm-key {unnorm_key!r}: {path / 'config.json'} key 'norm_stats' has {keys}; "
-                         "expected one of them")
+        raise ModelError(
+            f"--unnorm-key {unnorm_key!r}: {path / 'config.json'} key 'norm_stats' has {keys}; expected one of them"
+        )
 
 
-def load_openvla(path: Path, config: dict[str, Any], trust_remote_code: bool,
-                 unnorm_key: str | None = None) -> VLAAdapter:
+def load_openvla(
+    path: Path, config: dict[str, Any], trust_remote_code: bool, unnorm_key: str | None = None
+) -> VLAAdapter:
     """OpenVLAAdapter over the checkpoint's own model and processor (its tokenizer and image
     transform); ``unnorm_key`` picks the norm_stats entry (needed for acting when there are several).
     ``trust_remote_code`` is the user's flag, handed to transformers as given."""
     from transformers import AutoProcessor
-
-    from interp.adapters.openvla import OpenVLAAdapter
 
     check_unnorm_key(path, config, unnorm_key)
     try:
@@ -100,7 +119,10 @@ def load_openvla(path: Path, config: dict[str, Any], trust_remote_code: bool,
     except ModelError:
         raise
     except LOAD_ERRORS as err:
-        raise ModelError(f"cannot build {path} with its remote code (config.json auto_map): "
-                         f"{type(err).__name__}: {' '.join(str(err).split())}") from err
-    return OpenVLAAdapter(model, processor.tokenizer, unnorm_key=unnorm_key,
-                          image_processor=pixel_values_from(processor.image_processor))
+        raise ModelError(
+            f"cannot build {path} with its remote code (config.json auto_map): "
+            f"{type(err).__name__}: {' '.join(str(err).split())}"
+        ) from err
+    return OpenVLAAdapter(
+        model, processor.tokenizer, unnorm_key=unnorm_key, image_processor=pixel_values_from(processor.image_processor)
+    )

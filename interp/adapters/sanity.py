@@ -16,6 +16,7 @@ A check that does not apply (a text-only model has no image) is reported as skip
 ``cheap=True`` (what ``evaluate`` and ``experiment run`` do before the first episode of any
 non-embedded model) leaves out the hooks check and the projection.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
@@ -25,7 +26,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from interp.adapters.base import ModelInputs, VLAAdapter
+from interp.hooks import Site, capture
+from interp.protocol import ModelInputs, VLAAdapter
+from interp.value_vectors import stream_topk
 from vla_steer.errors import ModelError
 
 INSTRUCTIONS = ("open the top drawer of the cabinet", "put the bowl on the plate")
@@ -38,7 +41,7 @@ EMBEDDED_ADAPTERS = ("tiny_vla",)
 @dataclass(frozen=True)
 class CheckResult:
     name: str
-    status: str           # "ok", "failed" or "skipped"
+    status: str  # "ok", "failed" or "skipped"
     detail: str
 
     def line(self) -> str:
@@ -97,8 +100,11 @@ def check_instruction(adapter: VLAAdapter) -> tuple[bool, str]:
 def _prompt_inputs(adapter: VLAAdapter) -> ModelInputs:
     """The prefill of the first instruction (on a gray frame where the adapter builds one)."""
     observation = adapter.blank_observation(128)
-    return adapter.build_inputs(INSTRUCTIONS[0], observation) if observation is not None \
+    return (
+        adapter.build_inputs(INSTRUCTIONS[0], observation)
+        if observation is not None
         else adapter.build_inputs(INSTRUCTIONS[0])
+    )
 
 
 @torch.no_grad()
@@ -124,8 +130,6 @@ def check_cache(adapter: VLAAdapter) -> tuple[bool, str]:
 
 
 def check_hooks(adapter: VLAAdapter) -> tuple[bool, str]:
-    from interp.hooks import Site, capture
-
     inputs = _prompt_inputs(adapter)
     site = Site("resid", adapter.n_layers - 1)
     with capture(adapter, [site], positions="all", phase="every_step") as cap:
@@ -163,8 +167,6 @@ def check_value_vector_shapes(adapter: VLAAdapter) -> tuple[bool, str]:
 
 def check_value_vectors(adapter: VLAAdapter) -> tuple[bool, str]:
     """The shapes, then the top-5 vocabulary tokens of a few value vectors of the last layer."""
-    from interp.value_vectors import stream_topk
-
     ok, detail = check_value_vector_shapes(adapter)
     if not ok:
         return ok, detail
@@ -172,8 +174,11 @@ def check_value_vectors(adapter: VLAAdapter) -> tuple[bool, str]:
     vectors = adapter.value_vector_matrix(adapter.n_layers - 1)[:PROJECTED_ROWS]
     logits, ids = stream_topk(vectors.to(unembedding.device), unembedding, k=5)
     if list(ids.shape) != [len(vectors), 5] or not bool(torch.isfinite(logits).all()):
-        return False, f"projecting {len(vectors)} value vectors gave ids {list(ids.shape)}, logits finite: " \
-                      f"{bool(torch.isfinite(logits).all())}; expected [{len(vectors)}, 5], finite"
+        return (
+            False,
+            f"projecting {len(vectors)} value vectors gave ids {list(ids.shape)}, logits finite: "
+            f"{bool(torch.isfinite(logits).all())}; expected [{len(vectors)}, 5], finite",
+        )
     return True, f"{detail}; {len(vectors)} of them project onto the vocabulary"
 
 
@@ -193,7 +198,7 @@ def _run_one(name: str, check: Check, adapter: VLAAdapter) -> CheckResult:
         ok, detail = check(adapter)
     except _Skip as skip:
         return CheckResult(name, "skipped", str(skip))
-    except (ModelError, RuntimeError, ValueError, TypeError, IndexError) as err:   # a check that cannot run failed
+    except (ModelError, RuntimeError, ValueError, TypeError, IndexError) as err:  # a check that cannot run failed
         return CheckResult(name, "failed", f"{type(err).__name__}: {' '.join(str(err).split())}")
     return CheckResult(name, "ok" if ok else "failed", detail)
 
@@ -213,6 +218,8 @@ def require_sane(adapter: VLAAdapter, model: str = "") -> SanityReport | None:
     report = run_sanity(adapter, model, cheap=True)
     if report.failed:
         details = "; ".join(f"{r.name}: {r.detail}" for r in report.results if r.status == "failed")
-        raise ModelError(f"{report.model} fails the sanity check ({', '.join(report.failed)}): {details} "
-                         f"(run `vla-steer inspect --sanity {model or 'MODEL'}` for the full report)")
+        raise ModelError(
+            f"{report.model} fails the sanity check ({', '.join(report.failed)}): {details} "
+            f"(run `vla-steer inspect --sanity {model or 'MODEL'}` for the full report)"
+        )
     return report

@@ -6,6 +6,7 @@ Its inputs are built by the model itself (image tokens, `<s>` + instruction, a s
 this adapter hands them over with their position masks and records them as `last_inputs` before
 every prefill, which is what `interp.hooks` needs to resolve named positions inside `act()`.
 """
+
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
@@ -15,14 +16,24 @@ from typing import Any
 import numpy as np
 import torch
 
-from interp.adapters.base import GroupLayout, ModelInputs, Segment, VLAAdapter
+from interp.adapters.hf_causal_lm import HFCausalLMAdapter
+from interp.adapters.lerobot import PI05Adapter
+from interp.models.io import CAMERA_OBS_KEYS, STATE_KEY, read_marker
+from interp.models.tiny_pi05 import TinyPI05Policy, load_pi05
+from interp.models.tiny_vla import TinyVLA, load_base_lm
+from interp.protocol import GroupLayout, ModelInputs, Segment, VLAAdapter
 from vla_steer.errors import ModelError
 
 
 class TinyVLAAdapter(VLAAdapter):
     name = "tiny_vla"
-    LAYOUTS = {"language": GroupLayout(layers=("language_model.model.layers",), down_proj=("mlp.down_proj",),
-                                       final_norm=("language_model.model.norm",))}
+    LAYOUTS = {
+        "language": GroupLayout(
+            layers=("language_model.model.layers",),
+            down_proj=("mlp.down_proj",),
+            final_norm=("language_model.model.norm",),
+        )
+    }
     DECODER = ("language_model.model",)
     INPUT_EMBEDDING = ("language_model.model.embed_tokens",)
     UNEMBEDDING = ("language_model.lm_head",)
@@ -30,9 +41,9 @@ class TinyVLAAdapter(VLAAdapter):
     def __init__(self, model: Any):
         super().__init__(model, model.tokenizer)
         self.model = model
-        self.image_size = int(model.config.image_size)   # the runner renders cameras at this size
+        self.image_size = int(model.config.image_size)  # the runner renders cameras at this size
         self.norm_stats = model.norm_stats
-        self._previous_ids: torch.Tensor | None = None    # the last act's tokens: the next act's guess
+        self._previous_ids: torch.Tensor | None = None  # the last act's tokens: the next act's guess
 
     # ---- tokens ------------------------------------------------------------------------------
     def action_token_ids(self) -> list[int]:
@@ -60,8 +71,12 @@ class TinyVLAAdapter(VLAAdapter):
         if observation is None:
             raise ModelError("the tiny VLA needs an observation (agentview_image, robot_states) with the instruction")
         vla = self.model.build_inputs(observation, instruction)
-        inputs = ModelInputs(vla.inputs_embeds, vla.attention_mask, vla.input_ids,
-                             {k: v for k, v in vla.masks.items() if bool(v.any()) or k == "action"})
+        inputs = ModelInputs(
+            vla.inputs_embeds,
+            vla.attention_mask,
+            vla.input_ids,
+            {k: v for k, v in vla.masks.items() if bool(v.any()) or k == "action"},
+        )
         self.last_inputs = inputs
         return inputs
 
@@ -77,15 +92,15 @@ class TinyVLAAdapter(VLAAdapter):
         return self.model.ids_to_action(ids.numpy())[0]
 
     def seed_episode(self, seed: int) -> None:
-        """At every episode's start (``rollouts.runner.begin_episode``): forget the last episode's
+        """At every episode's start (``rollouts.episode.begin_episode``): forget the last episode's
         action, so an episode's guesses, like its tokens, depend on that episode alone."""
         self._previous_ids = None
 
     def blank_observation(self, level: int) -> dict[str, np.ndarray]:
-        from interp.models.tiny_vla import CAMERA_OBS_KEYS, STATE_KEY
-
         size, state_dim = self.image_size, int(self.model.config.state_dim)
-        frames = {CAMERA_OBS_KEYS[c]: np.full((size, size, 3), level, dtype=np.uint8) for c in self.model.config.cameras}
+        frames = {
+            CAMERA_OBS_KEYS[c]: np.full((size, size, 3), level, dtype=np.uint8) for c in self.model.config.cameras
+        }
         return {**frames, STATE_KEY: np.zeros(state_dim)}
 
     @torch.no_grad()
@@ -97,15 +112,18 @@ class TinyVLAAdapter(VLAAdapter):
         ids = self.model.decode_action_ids(inputs.inputs_embeds, inputs.attention_mask)
         return self.model.ids_to_action(ids.numpy())
 
-    def build_batch_inputs(self, instructions: Sequence[str],
-                           observations: Sequence[Mapping[str, Any]]) -> ModelInputs:
+    def build_batch_inputs(self, instructions: Sequence[str], observations: Sequence[Mapping[str, Any]]) -> ModelInputs:
         """One prefill over a batch of rows, recorded as ``last_inputs`` with ``[B, T]`` masks
         (rows right-padded inside the instruction segment; pads are in no mask)."""
         if len(instructions) != len(observations):
             raise ModelError(f"{len(observations)} observations but {len(instructions)} instructions")
         vla = self.model.build_batch_inputs(observations, instructions)
-        inputs = ModelInputs(vla.inputs_embeds, vla.attention_mask, vla.input_ids,
-                             {k: v for k, v in vla.masks.items() if bool(v.any()) or k == "action"})
+        inputs = ModelInputs(
+            vla.inputs_embeds,
+            vla.attention_mask,
+            vla.input_ids,
+            {k: v for k, v in vla.masks.items() if bool(v.any()) or k == "action"},
+        )
         self.last_inputs = inputs
         return inputs
 
@@ -123,17 +141,18 @@ class TinyVLAAdapter(VLAAdapter):
 
 def load(path: str | Path) -> VLAAdapter:
     """The loader `interp.adapters.inspect.load_adapter` dispatches to for marked directories."""
-    from interp.adapters.hf_causal_lm import HFCausalLMAdapter
-    from interp.models.io import read_marker
-    from interp.models.tiny_vla import TinyVLA, load_base_lm
-
     path = Path(path)
     kind = read_marker(path)["kind"]
     if kind == "tiny_pi05":
-        from interp.models.tiny_pi05 import load_pi05, pi05_adapter
-
         return pi05_adapter(load_pi05(path))
     if kind == "base_lm":
         model, tokenizer = load_base_lm(path)
         return HFCausalLMAdapter(model, tokenizer)
     return TinyVLAAdapter(TinyVLA.from_pretrained(path).eval())
+
+
+def pi05_adapter(policy: TinyPI05Policy):
+    """lerobot's layout adapter on the tiny pi0.5, with its preprocessor and observation conversion."""
+    adapter = PI05Adapter(policy, policy.tokenizer, preprocessor=policy.preprocess, observation_fn=policy.observation)
+    adapter.image_size = policy.config.image_size  # what rollouts render the cameras at
+    return adapter

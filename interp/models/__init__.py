@@ -1,13 +1,17 @@
-"""The embedded tiny VLA: corpus, tokenizer, architecture and two-stage training.
+"""The embedded models: the tiny VLA and the tiny pi0.5, their corpus, tokenizer and training.
 
 Heavy modules (torch, transformers) load on first use of a name, so importing this package is cheap.
 
 - :func:`build_corpus` (corpus), :func:`train_tokenizer`, :class:`ActionBins`,
   :func:`action_to_token_ids`, :func:`token_ids_to_action` (tokenizer)
-- :class:`TinyVLA`, :class:`TinyVLAConfig`, :class:`NormStats`, :func:`load_base_lm` (tiny_vla)
-- :func:`pretrain_base_lm`, :func:`train_policy`, :data:`PRESETS` (train)
-- :data:`SHIPPED_CHECKPOINTS`: the trained default policy and its base LM, shipped as package data.
+- :class:`TinyVLA`, :class:`TinyVLAConfig`, :class:`NormStats`, :func:`load_base_lm` (the
+  ``tiny_vla`` package: configuration, normalization, modeling, io, golden)
+- the ``tiny_pi05`` package (the same files): :class:`~interp.models.tiny_pi05.TinyPI05Policy`,
+  :func:`~interp.models.tiny_pi05.load_pi05`
+- :func:`pretrain_base_lm`, :func:`train_policy`, :data:`PRESETS` (train); ``train_pi05``
+- :data:`SHIPPED_CHECKPOINTS`: the trained default policies and their base LMs, shipped as package data.
 """
+
 from __future__ import annotations
 
 from importlib import import_module, resources
@@ -15,15 +19,27 @@ from pathlib import Path
 from typing import Any
 
 _EXPORTS = {
-    "build_corpus": "corpus", "SYNONYMS": "corpus",
-    "train_tokenizer": "tokenizer", "load_tokenizer": "tokenizer", "ActionBins": "tokenizer",
-    "action_to_token_ids": "tokenizer", "token_ids_to_action": "tokenizer", "InstructionEncoder": "tokenizer",
-    "TinyVLA": "tiny_vla", "TinyVLAConfig": "tiny_vla", "NormStats": "tiny_vla", "VLAInputs": "tiny_vla",
-    "load_base_lm": "tiny_vla", "save_base_lm": "tiny_vla",
-    "pretrain_base_lm": "train", "train_policy": "train", "PRESETS": "train", "Preset": "train",
+    "build_corpus": "corpus",
+    "SYNONYMS": "corpus",
+    "train_tokenizer": "tokenizer",
+    "load_tokenizer": "tokenizer",
+    "ActionBins": "tokenizer",
+    "action_to_token_ids": "tokenizer",
+    "token_ids_to_action": "tokenizer",
+    "InstructionEncoder": "tokenizer",
+    "TinyVLA": "tiny_vla",
+    "TinyVLAConfig": "tiny_vla",
+    "NormStats": "tiny_vla",
+    "VLAInputs": "tiny_vla",
+    "load_base_lm": "tiny_vla",
+    "save_base_lm": "tiny_vla",
+    "pretrain_base_lm": "train",
+    "train_policy": "train",
+    "PRESETS": "train",
+    "Preset": "train",
     "TrainResult": "train",
-    "read_marker": "io", "MARKER_FILE": "io",
-    "run_closed_loop": "closed_loop",
+    "read_marker": "io",
+    "MARKER_FILE": "io",
 }
 
 
@@ -32,7 +48,7 @@ SHIPPED_CHECKPOINTS: dict[str, str] = {
     "tiny-vla-default": "the trained default tiny VLA policy (default preset, seed 0; see TRAINED_BY.md)",
     "base-lm": "the language-pretrained base LM that tiny-vla-default was fine-tuned from",
     "tiny-pi05-default": "the trained tiny pi0.5 (knowledge + action expert; its Gemma base LM in base_lm/; "
-                         "see TRAINED_BY.md)",
+    "see TRAINED_BY.md)",
 }
 
 
@@ -63,8 +79,16 @@ def shipped_checkpoints() -> list[dict[str, Any]]:
             kind = json.loads((path / "vla_steer_tiny_vla.json").read_text()).get("kind")
         except (OSError, ValueError, AttributeError):
             kind = None
-        rows.append({"name": name, "kind": kind, "path": str(path), "exists": path.is_dir() and kind is not None,
-                     "bytes": sum(f.stat().st_size for f in files), "description": description})
+        rows.append(
+            {
+                "name": name,
+                "kind": kind,
+                "path": str(path),
+                "exists": path.is_dir() and kind is not None,
+                "bytes": sum(f.stat().st_size for f in files),
+                "description": description,
+            }
+        )
     return rows
 
 

@@ -7,6 +7,7 @@ corpus is built to give it: every word of a synonym set is substituted into the 
 and the sets appear in the instructions of every task, in descriptions of motions and scenes, and in
 explicit statements of similarity and contrast.
 """
+
 from __future__ import annotations
 
 import random
@@ -40,8 +41,16 @@ SYNONYMS: dict[str, tuple[str, ...]] = {
 
 #: Pairs of concepts that are opposites; the corpus states the contrasts explicitly.
 OPPOSITES: tuple[tuple[str, str], ...] = (
-    ("fast", "slow"), ("fast_adj", "slow_adj"), ("up", "down"), ("raise", "lower"), ("high", "low"),
-    ("open", "closed"), ("on", "off"), ("front", "behind"), ("left", "right"), ("forward", "backward"),
+    ("fast", "slow"),
+    ("fast_adj", "slow_adj"),
+    ("up", "down"),
+    ("raise", "lower"),
+    ("high", "low"),
+    ("open", "closed"),
+    ("on", "off"),
+    ("front", "behind"),
+    ("left", "right"),
+    ("forward", "backward"),
 )
 
 AGENTS = ("the gripper", "the arm", "the robot", "the hand", "the robot arm", "the end effector")
@@ -50,26 +59,65 @@ OBJECTS = ("the bowl", "the plate", "the drawer", "the stove", "the knob", "the 
 
 # Paraphrases of each task's verb phrase, so the instruction meaning is carried by several wordings.
 TASK_PARAPHRASES: dict[str, tuple[str, ...]] = {
-    "open_drawer": ("open the top drawer of the cabinet", "open the drawer", "pull the top drawer open",
-                    "pull out the drawer of the cabinet", "slide the top drawer open"),
-    "close_drawer": ("close the top drawer of the cabinet", "close the drawer", "push the top drawer shut",
-                     "push in the drawer of the cabinet", "slide the top drawer closed"),
-    "stove_on": ("turn on the stove", "switch on the stove", "light the stove", "turn the stove knob on",
-                 "start the burner"),
-    "stove_off": ("turn off the stove", "switch off the stove", "put out the stove",
-                  "turn the stove knob off", "stop the burner"),
-    "bowl_on_plate": ("put the bowl on the plate", "place the bowl on the plate", "set the bowl onto the plate",
-                      "move the bowl on top of the plate"),
-    "bowl_front_of_plate": ("put the bowl in front of the plate", "place the bowl before the plate",
-                            "set the bowl ahead of the plate", "move the bowl to the front of the plate"),
-    "bowl_behind_plate": ("put the bowl behind the plate", "place the bowl behind the plate",
-                          "set the bowl at the back of the plate", "move the bowl to the rear of the plate"),
+    "open_drawer": (
+        "open the top drawer of the cabinet",
+        "open the drawer",
+        "pull the top drawer open",
+        "pull out the drawer of the cabinet",
+        "slide the top drawer open",
+    ),
+    "close_drawer": (
+        "close the top drawer of the cabinet",
+        "close the drawer",
+        "push the top drawer shut",
+        "push in the drawer of the cabinet",
+        "slide the top drawer closed",
+    ),
+    "stove_on": (
+        "turn on the stove",
+        "switch on the stove",
+        "light the stove",
+        "turn the stove knob on",
+        "start the burner",
+    ),
+    "stove_off": (
+        "turn off the stove",
+        "switch off the stove",
+        "put out the stove",
+        "turn the stove knob off",
+        "stop the burner",
+    ),
+    "bowl_on_plate": (
+        "put the bowl on the plate",
+        "place the bowl on the plate",
+        "set the bowl onto the plate",
+        "move the bowl on top of the plate",
+    ),
+    "bowl_front_of_plate": (
+        "put the bowl in front of the plate",
+        "place the bowl before the plate",
+        "set the bowl ahead of the plate",
+        "move the bowl to the front of the plate",
+    ),
+    "bowl_behind_plate": (
+        "put the bowl behind the plate",
+        "place the bowl behind the plate",
+        "set the bowl at the back of the plate",
+        "move the bowl to the rear of the plate",
+    ),
 }
 
 SCENE_STATES: tuple[tuple[str, str], ...] = (
-    ("the drawer", "open"), ("the drawer", "closed"), ("the top drawer", "open"), ("the top drawer", "closed"),
-    ("the stove", "on"), ("the stove", "off"), ("the burner", "on"), ("the burner", "off"),
-    ("the gripper", "open"), ("the gripper", "closed"),
+    ("the drawer", "open"),
+    ("the drawer", "closed"),
+    ("the top drawer", "open"),
+    ("the top drawer", "closed"),
+    ("the stove", "on"),
+    ("the stove", "off"),
+    ("the burner", "on"),
+    ("the burner", "off"),
+    ("the gripper", "open"),
+    ("the gripper", "closed"),
 )
 
 
@@ -168,18 +216,26 @@ def _task_story(rng: random.Random) -> str:
     """A short narrative that ties an instruction to the motion and the resulting scene."""
     task = rng.choice(sorted(TASK_PARAPHRASES))
     concept, adverb = _speed(rng)
-    result = {"open_drawer": "the drawer is open", "close_drawer": "the drawer is closed",
-              "stove_on": "the stove is on", "stove_off": "the stove is off",
-              "bowl_on_plate": "the bowl is on the plate",
-              "bowl_front_of_plate": "the bowl is in front of the plate",
-              "bowl_behind_plate": "the bowl is behind the plate"}[task]
+    result = {
+        "open_drawer": "the drawer is open",
+        "close_drawer": "the drawer is closed",
+        "stove_on": "the stove is on",
+        "stove_off": "the stove is off",
+        "bowl_on_plate": "the bowl is on the plate",
+        "bowl_front_of_plate": "the bowl is in front of the plate",
+        "bowl_behind_plate": "the bowl is behind the plate",
+    }[task]
     agent = rng.choice(AGENTS)
     return f"{rng.choice(TASK_PARAPHRASES[task])} {adverb} . {agent} moves {adverb} and {result}"
 
 
 GENERATORS: tuple[tuple[Callable[[random.Random], str], float], ...] = (
-    (_paraphrased_instruction, 0.25), (_motion, 0.25), (_scene, 0.12), (_similarity, 0.12),
-    (_contrast, 0.1), (_task_story, 0.16),
+    (_paraphrased_instruction, 0.25),
+    (_motion, 0.25),
+    (_scene, 0.12),
+    (_similarity, 0.12),
+    (_contrast, 0.1),
+    (_task_story, 0.16),
 )
 
 
@@ -200,8 +256,14 @@ def build_corpus(seed: int = 0, n_sentences: int = 20_000, exact_repeats: int = 
 def vocabulary_words() -> Sequence[str]:
     """Every word any generator can emit (used to check coverage of the tokenizer)."""
     words: set[str] = set()
-    pieces = [*(w for ws in SYNONYMS.values() for w in ws), *AGENTS, *MOTION_VERBS, *OBJECTS,
-              *(p for ps in TASK_PARAPHRASES.values() for p in ps), *_exact_instructions()]
+    pieces = [
+        *(w for ws in SYNONYMS.values() for w in ws),
+        *AGENTS,
+        *MOTION_VERBS,
+        *OBJECTS,
+        *(p for ps in TASK_PARAPHRASES.values() for p in ps),
+        *_exact_instructions(),
+    ]
     for piece in pieces:
         words.update(piece.replace(",", " , ").split())
     return sorted(words)

@@ -1,19 +1,17 @@
 """Data-parallel training on the CPU's cores: one process per core, gradients averaged by gloo.
 
-Why not torch's threads: the tiny models' steps are made of many small ops, and a second intra-op
-thread makes the tiny pi0.5's step 1.2x faster on the 2 cores here, where a second process on half
-of each batch makes it 1.6x faster than one thread, 1.3x faster than two (benchmarks/RESULTS.md,
-benchmarks/pi05_train_step.py). Every worker holds the whole model, takes its own share of the
-batch (every worker draws the whole batch from the run's one random stream and keeps its rows), and
+Why not torch's threads: the tiny models' steps are made of many small ops, which a second
+intra-op thread speeds up less than a second process on half of each batch does
+(benchmarks/pi05_train_step.py measures both). Every worker holds the whole model, takes its own share
+of the batch (every worker draws the whole batch from the run's one random stream and keeps its rows), and
 after each backward pass all workers average their gradients (one all-reduce of the flattened
 gradients), so every optimiser step sees the whole batch, the one a single process would draw, and the
 workers' weights stay equal bit for bit (checked at the end of a run by :meth:`Team.check_in_sync`).
 
-A :class:`Team` of one (:meth:`Team.solo`) is the plain single-process run: no collective is called
-and the random streams are the ones a single process always used, so old seeds reproduce. Until
-2026-12-24 each worker drew from a stream of its own, so a seed fixed a run only for one worker
-count (the two-process runs of benchmarks/RESULTS.md until then were made so).
+A :class:`Team` of one (:meth:`Team.solo`) is the plain single-process run: no collective is called,
+and its random stream is the one every worker of a larger team draws from (:meth:`Team.generator`).
 """
+
 from __future__ import annotations
 
 import tempfile
@@ -25,6 +23,7 @@ import torch
 from torch import nn
 
 from vla_steer.errors import VlaSteerError
+from vla_steer.threads import set_torch_threads
 
 
 @dataclass(frozen=True)
@@ -46,8 +45,10 @@ class Team:
     def share(self, batch: int, what: str) -> int:
         """This worker's part of a ``batch``-sized step (the parts are equal, so their mean is the batch's)."""
         if batch % self.size:
-            raise VlaSteerError(f"{what} {batch} does not split into {self.size} equal parts (one per worker); "
-                                f"use a multiple of {self.size}")
+            raise VlaSteerError(
+                f"{what} {batch} does not split into {self.size} equal parts (one per worker); "
+                f"use a multiple of {self.size}"
+            )
         return batch // self.size
 
     def generator(self, seed: int) -> torch.Generator:
@@ -59,7 +60,7 @@ class Team:
     def mine(self, values: torch.Tensor) -> torch.Tensor:
         """This worker's rows of a whole batch's ``values`` (dim 0; rank r takes the r-th equal part)."""
         part = self.share(len(values), "batch of draws")
-        return values[self.rank * part:(self.rank + 1) * part]
+        return values[self.rank * part : (self.rank + 1) * part]
 
     def total(self, value: torch.Tensor) -> torch.Tensor:
         """The workers' sum of a (detached) tensor, e.g. a loss's denominator over the whole batch."""
@@ -78,7 +79,7 @@ class Team:
         flat /= self.size
         offset = 0
         for grad in grads:
-            grad.copy_(flat[offset:offset + grad.numel()].view_as(grad))
+            grad.copy_(flat[offset : offset + grad.numel()].view_as(grad))
             offset += grad.numel()
 
     def mean(self, values: torch.Tensor) -> torch.Tensor:
@@ -113,8 +114,9 @@ class Team:
         differs = torch.tensor([float(not torch.equal(mine, lead))])
         dist.all_reduce(differs)
         if differs.item():
-            raise VlaSteerError(f"data-parallel workers' weights diverged ({int(differs.item())} of {self.size} "
-                                "differ from rank 0's)")
+            raise VlaSteerError(
+                f"data-parallel workers' weights diverged ({int(differs.item())} of {self.size} differ from rank 0's)"
+            )
 
 
 def run_team(worker: Callable[..., Any], size: int, *args: Any) -> None:
@@ -133,7 +135,7 @@ def run_team(worker: Callable[..., Any], size: int, *args: Any) -> None:
 def _enter_team(rank: int, size: int, store: str, worker: Callable[..., Any], args: tuple) -> None:
     import torch.distributed as dist
 
-    torch.set_num_threads(1)
+    set_torch_threads(1)
     dist.init_process_group("gloo", init_method=f"file://{store}", rank=rank, world_size=size)
     try:
         worker(Team(rank, size), *args)

@@ -1,5 +1,6 @@
 """File helpers of the tiny VLA and its trainer: JSON that fails naming the file, and the marker
 that says what a saved directory holds. Generic ones (atomic writes, hashes) live in vla_steer.files."""
+
 from __future__ import annotations
 
 import json
@@ -13,6 +14,9 @@ from vla_steer.files import toolkit_version, write_json_atomic
 MARKER_FILE = "vla_steer_tiny_vla.json"
 MARKER_KINDS = ("tiny_vla", "base_lm", "tiny_pi05")
 FORMAT_VERSION = 1
+#: Camera name -> key of the env observation, and the robot-state key: what both embedded models read.
+CAMERA_OBS_KEYS = {"agentview": "agentview_image", "eye_in_hand": "robot0_eye_in_hand_image"}
+STATE_KEY = "robot_states"
 
 
 def read_json(path: Path, what: str = "file") -> Any:
@@ -28,9 +32,15 @@ def read_json(path: Path, what: str = "file") -> Any:
 def write_marker(directory: Path, kind: str, provenance: Mapping[str, Any]) -> None:
     if kind not in MARKER_KINDS:
         raise ValueError(f"marker kind {kind!r} not in {MARKER_KINDS}")
-    write_json_atomic(directory / MARKER_FILE, {"kind": kind, "format_version": FORMAT_VERSION,
-                                         "vla_steer_version": toolkit_version(),
-                                         "provenance": dict(provenance)})
+    write_json_atomic(
+        directory / MARKER_FILE,
+        {
+            "kind": kind,
+            "format_version": FORMAT_VERSION,
+            "vla_steer_version": toolkit_version(),
+            "provenance": dict(provenance),
+        },
+    )
 
 
 def require_saved(directory: str | Path, kind: str, label: str, other: str) -> Path:

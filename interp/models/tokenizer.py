@@ -12,6 +12,7 @@ a normalised value ``x`` in ``[-1, 1]`` gets the digit ``d = np.digitize(x, lins
 LAST id is the most negative bin. Decoding maps bin ``min(b, 254)`` to the centre of the
 ``b``-th of the 255 intervals between the 256 edges (bin 255 only holds x == +1 exactly).
 """
+
 from __future__ import annotations
 
 import json
@@ -44,7 +45,7 @@ class ActionBins:
     n_bins: int = N_ACTION_BINS
     low: float = -1.0
     high: float = 1.0
-    convention: str = "openvla"   # token id = vocab_size - 1 - bin
+    convention: str = "openvla"  # token id = vocab_size - 1 - bin
 
     @property
     def edges(self) -> np.ndarray:
@@ -90,18 +91,26 @@ class ActionBins:
     def to_json(self) -> dict[str, Any]:
         spec = asdict(self)
         spec["token_id_range"] = [self.first_id, self.vocab_size - 1]
-        spec["mapping"] = ("bin b = digitize(x, linspace(low, high, n_bins)) - 1 in 0..n_bins-1; "
-                           "token id = vocab_size - 1 - b; decode: centre of interval min(b, n_bins-2)")
+        spec["mapping"] = (
+            "bin b = digitize(x, linspace(low, high, n_bins)) - 1 in 0..n_bins-1; "
+            "token id = vocab_size - 1 - b; decode: centre of interval min(b, n_bins-2)"
+        )
         return spec
 
     @classmethod
     def from_json(cls, spec: dict[str, Any], source: str = ACTION_BINS_FILE) -> ActionBins:
         try:
-            bins = cls(int(spec["vocab_size"]), int(spec["n_bins"]), float(spec["low"]), float(spec["high"]),
-                       str(spec.get("convention", "openvla")))
+            bins = cls(
+                int(spec["vocab_size"]),
+                int(spec["n_bins"]),
+                float(spec["low"]),
+                float(spec["high"]),
+                str(spec.get("convention", "openvla")),
+            )
         except (KeyError, TypeError, ValueError) as err:
-            raise ModelError(f"{source}: malformed action bin spec ({err!r}); expected vocab_size, n_bins, "
-                             "low, high") from err
+            raise ModelError(
+                f"{source}: malformed action bin spec ({err!r}); expected vocab_size, n_bins, low, high"
+            ) from err
         if bins.convention != "openvla":
             raise ModelError(f"{source}: unknown action bin convention {bins.convention!r}; expected 'openvla'")
         return bins
@@ -150,8 +159,15 @@ def wrap_tokenizer(tok: Any) -> Any:
     from transformers import PreTrainedTokenizerFast
 
     # clean_up_tokenization_spaces: 5.x defaults to False, 4.40 to True (it would glue " ," to ",")
-    return PreTrainedTokenizerFast(tokenizer_object=tok, bos_token=BOS, eos_token=EOS, unk_token=UNK,
-                                   pad_token=PAD, model_max_length=512, clean_up_tokenization_spaces=False)
+    return PreTrainedTokenizerFast(
+        tokenizer_object=tok,
+        bos_token=BOS,
+        eos_token=EOS,
+        unk_token=UNK,
+        pad_token=PAD,
+        model_max_length=512,
+        clean_up_tokenization_spaces=False,
+    )
 
 
 def _check_layout(tokenizer: Any, base_size: int) -> None:
@@ -198,12 +214,16 @@ class InstructionEncoder:
 
     def _encode(self, text: str) -> list[int]:
         encoding = self.tokenizer._tokenizer.encode(text)
-        unknown = [tok for tok, tid in zip(_surface_words(self.tokenizer, text, encoding), encoding.ids)
-                   if tid == self.unk_id and tok not in self._reported]
+        unknown = [
+            tok
+            for tok, tid in zip(_surface_words(self.tokenizer, text, encoding), encoding.ids)
+            if tid == self.unk_id and tok not in self._reported
+        ]
         if unknown:
             self._reported.update(unknown)
-            warnings.warn(f"instruction {text!r}: unknown words {sorted(set(unknown))} map to {UNK}",
-                          UserWarning, stacklevel=3)
+            warnings.warn(
+                f"instruction {text!r}: unknown words {sorted(set(unknown))} map to {UNK}", UserWarning, stacklevel=3
+            )
         return list(encoding.ids)
 
 

@@ -11,15 +11,15 @@ tensors) and the sampler's RNG state go to ``out/checkpoint/``; running ``train_
 the same ``out`` continues from there. No pickles anywhere.
 
 Deterministic whatever else the machine runs: the torch thread count is fixed before the first
-step (``threads=0`` resolves once to :func:`auto_threads`), OpenMP's and MKL's load-based thread
-adjustment is off while training (:func:`cpu_settings`), and the count is recorded in the
-checkpoint and the provenance. A resumed run uses the checkpoint's count: the kernels' work split,
-and so the floating-point sums, depend on it, so a changed count would give other weights.
+step (``threads=0`` resolves once to :func:`vla_steer.threads.auto_threads`), OpenMP's and MKL's
+load-based thread adjustment is off while training (:func:`vla_steer.threads.cpu_settings`), and the
+count is recorded in the checkpoint and the provenance. A resumed run uses the checkpoint's count:
+the kernels' work split, and so the floating-point sums, depend on it, so a changed count would give
+other weights.
 """
+
 from __future__ import annotations
 
-import ctypes
-import functools
 import json
 import math
 import os
@@ -42,11 +42,18 @@ from interp.hf_compat import call_forward
 from interp.models.corpus import build_corpus
 from interp.models.io import MARKER_FILE, read_json, read_marker
 from interp.models.tiny_vla import (
-    CAMERA_DEMO_KEYS, NormStats, TinyVLA, TinyVLAConfig, load_base_lm, save_base_lm,
+    CAMERA_DEMO_KEYS,
+    NormStats,
+    TinyVLA,
+    TinyVLAConfig,
+    load_base_lm,
+    save_base_lm,
 )
 from interp.models.tokenizer import EOS, train_tokenizer
+from rollouts.datasets import ROBOT_JOINT_PREFIXES, open_demos
 from vla_steer.errors import ModelError, UnknownNameError, VlaSteerError
 from vla_steer.files import atomic_path, file_sha256, write_json_atomic
+from vla_steer.threads import cpu_settings, resolve_threads
 
 CHECKPOINT_DIR = "checkpoint"
 BASE_LM_DIR = "base_lm"
@@ -84,34 +91,59 @@ class Preset:
     warmup: int = 100
     weight_decay: float = 0.01
     grad_clip: float = 1.0
-    bin_sigma: float = 2.0          # Gaussian soft targets over neighbouring bins (0 = one-hot)
-    drop_noops: bool = True         # drop idle frames (OpenVLA's LIBERO no-op filter), see noop_mask
-    switch_weight: float = 4.0      # extra sampling weight of frames where the gripper command changes
+    bin_sigma: float = 2.0  # Gaussian soft targets over neighbouring bins (0 = one-hot)
+    drop_noops: bool = True  # drop idle frames (OpenVLA's LIBERO no-op filter), see noop_mask
+    switch_weight: float = 4.0  # extra sampling weight of frames where the gripper command changes
     # action dims binned over the whole [-1, 1] rather than the demos' q01/q99: the translation, so
-    # the "quickly" demos (28-59 % of whose frames lie beyond q99) are not capped at ~63 % speed
+    # the "quickly" demos, many of whose frames lie beyond q99, are not capped below their speed
     full_range_action_dims: tuple[int, ...] = (0, 1, 2)
-    scene_weight: float = 1.0       # weight of the scene-state loss of the perception head (0 = no head)
-    lm_every: int = 8               # co-train the language loss every k steps (0 = never)
+    scene_weight: float = 1.0  # weight of the scene-state loss of the perception head (0 = no head)
+    lm_every: int = 8  # co-train the language loss every k steps (0 = never)
     lm_batch: int = 32
     checkpoint_every: int = 500
-    threads: int = 0                # torch threads, fixed for the run (0 = auto_threads(), resolved once)
+    threads: int = 0  # torch threads, fixed for the run (0 = auto, resolved once)
 
     def model_config(self, vocab_size: int, image_size: int, scene_dim: int = 0) -> TinyVLAConfig:
-        return TinyVLAConfig(vocab_size=vocab_size, scene_dim=scene_dim if self.scene_weight > 0 else 0,
-                             d_model=self.d_model, n_layers=self.n_layers,
-                             n_heads=self.n_heads, n_kv_heads=self.n_heads, d_ffn=self.d_ffn,
-                             image_size=image_size, cameras=self.cameras, image_encoder=self.image_encoder,
-                             image_tokens=self.image_tokens, patch_size=self.patch_size,
-                             encoder_channels=self.encoder_channels)
+        return TinyVLAConfig(
+            vocab_size=vocab_size,
+            scene_dim=scene_dim if self.scene_weight > 0 else 0,
+            d_model=self.d_model,
+            n_layers=self.n_layers,
+            n_heads=self.n_heads,
+            n_kv_heads=self.n_heads,
+            d_ffn=self.d_ffn,
+            image_size=image_size,
+            cameras=self.cameras,
+            image_encoder=self.image_encoder,
+            image_tokens=self.image_tokens,
+            patch_size=self.patch_size,
+            encoder_channels=self.encoder_channels,
+        )
 
 
 PRESETS: dict[str, Preset] = {
-    # Tests: trains from scratch on a few short demos in well under two minutes.
-    "micro": Preset("micro", d_model=64, n_layers=2, n_heads=2, d_ffn=128, cameras=("agentview",),
-                    image_tokens=(4,), encoder_channels=(16, 32), corpus_sentences=2_000,
-                    pretrain_steps=40, pretrain_batch=32, pretrain_block=24, steps=150, batch_size=32,
-                    lr=2e-3, warmup=20, lm_every=0, checkpoint_every=50),
-    # The shipped policy: at most 15 minutes on a 2-core CPU, pretraining included.
+    # Tests: small enough to train from scratch on a few short demos within a test's time.
+    "micro": Preset(
+        "micro",
+        d_model=64,
+        n_layers=2,
+        n_heads=2,
+        d_ffn=128,
+        cameras=("agentview",),
+        image_tokens=(4,),
+        encoder_channels=(16, 32),
+        corpus_sentences=2_000,
+        pretrain_steps=40,
+        pretrain_batch=32,
+        pretrain_block=24,
+        steps=150,
+        batch_size=32,
+        lr=2e-3,
+        warmup=20,
+        lm_every=0,
+        checkpoint_every=50,
+    ),
+    # The shipped policy: sized to train on a 2-core CPU in 15 minutes, pretraining included.
     "default": Preset("default"),
 }
 
@@ -136,104 +168,30 @@ class ThreadCountWarning(UserWarning):
     """A resumed run keeps the checkpoint's thread count, not the one asked for."""
 
 
-def auto_threads() -> int:
-    """What ``threads=0`` means: ``OMP_NUM_THREADS`` when it is a positive integer, else the
-    number of CPUs this process may run on (torch's own default). A property of the machine and
-    its settings, never of its load, so it is the same at every start on the same machine."""
-    env = os.environ.get("OMP_NUM_THREADS", "").strip()
-    if env.isdigit() and int(env) > 0:
-        return int(env)
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:                   # not Linux
-        return os.cpu_count() or 1
-
-
-def resolve_threads(threads: int) -> int:
-    """A concrete thread count: ``threads`` itself, or :func:`auto_threads` for 0."""
-    if threads < 0:
-        raise VlaSteerError(f"threads must be a positive count or 0 (auto), got {threads}")
-    return int(threads) or auto_threads()
-
-
-@contextmanager
-def cpu_settings(threads: int) -> Iterator[int]:
-    """Fix the thread count for the body (0: :func:`auto_threads`) and yield it; flush denormals
-    (tiny gradients otherwise slow CPU matmuls down by 10x).
-
-    A fixed count is not enough on its own: with ``OMP_DYNAMIC=true`` libgomp gives a parallel
-    region fewer threads as the load average rises, and MKL's dynamic mode (on by default) may
-    use fewer than asked; either changes how reductions are split, hence the bits. Intel's
-    reproducibility conditions ask for both off, so they are off in the body and restored after.
-
-    The price of a fixed count on a busy machine: OpenMP threads spin-wait for a descheduled peer.
-    ``OMP_WAIT_POLICY=PASSIVE`` in the environment (read when torch loads) makes them sleep instead,
-    without changing the numbers; ``--threads 1`` avoids the wait altogether.
-    """
-    count = resolve_threads(threads)
-    old_threads, old_flush = torch.get_num_threads(), torch.set_flush_denormal(True)
-    old_dynamic = _set_dynamic_threads(False)
-    torch.set_num_threads(count)
-    try:
-        yield count
-    finally:
-        torch.set_num_threads(old_threads)
-        _set_dynamic_threads(*old_dynamic)
-        torch.set_flush_denormal(False) if not old_flush else None
-
-
-@functools.lru_cache(maxsize=1)
-def _threading_libraries() -> tuple[Any, Any]:
-    """The OpenMP runtime and the MKL that torch runs on, as ctypes handles (None where absent)."""
-    lib = Path(torch.__file__).parent / "lib"
-    found: list[Any] = []
-    for names, symbol in ((sorted(lib.glob("libgomp*.so*")) + sorted(lib.glob("libiomp*.so*")), "omp_set_dynamic"),
-                          ([lib / "libtorch_cpu.so"], "MKL_Set_Dynamic")):   # C API (mkl_set_dynamic: Fortran's)
-        handle = None
-        for candidate in [*names, None]:    # None: symbols already global in the process
-            try:
-                loaded = ctypes.CDLL(str(candidate) if candidate else None)
-            except OSError:
-                continue
-            if hasattr(loaded, symbol):
-                handle = loaded
-                break
-        found.append(handle)
-    return found[0], found[1]
-
-
-def _set_dynamic_threads(omp: bool, mkl: bool | None = None) -> tuple[bool, bool]:
-    """Set OpenMP's and MKL's dynamic thread adjustment (``mkl`` None: as ``omp``); return the
-    previous settings (MKL's from ``MKL_DYNAMIC``, default on: MKL has no getter)."""
-    omp_lib, mkl_lib = _threading_libraries()
-    old_omp = bool(omp_lib.omp_get_dynamic()) if omp_lib is not None else False
-    old_mkl = os.environ.get("MKL_DYNAMIC", "true").strip().lower() not in ("false", "0", "no")
-    if omp_lib is not None:
-        omp_lib.omp_set_dynamic(ctypes.c_int(int(omp)))
-    if mkl_lib is not None:
-        mkl_lib.MKL_Set_Dynamic(ctypes.c_int(int(omp if mkl is None else mkl)))
-    return old_omp, old_mkl
-
-
 def _command_line() -> str:
     return " ".join(shlex.quote(a) for a in [Path(sys.argv[0]).name, *sys.argv[1:]]) if sys.argv else ""
 
 
 def _lr_lambda(preset: Preset, total: int) -> Callable[[int], float]:
     """Linear warmup, then cosine decay to ``min_lr_ratio`` of the peak."""
+
     def factor(step: int) -> float:
         if step < preset.warmup:
             return (step + 1) / preset.warmup
         progress = min(1.0, (step - preset.warmup) / max(1, total - preset.warmup))
         return preset.min_lr_ratio + (1 - preset.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
     return factor
 
 
 def _make_optimizer(model: nn.Module, lr: float, weight_decay: float) -> torch.optim.AdamW:
     decay = [p for p in model.parameters() if p.requires_grad and p.ndim >= 2]
     no_decay = [p for p in model.parameters() if p.requires_grad and p.ndim < 2]
-    return torch.optim.AdamW([{"params": decay, "weight_decay": weight_decay},
-                              {"params": no_decay, "weight_decay": 0.0}], lr=lr, betas=(0.9, 0.95))
+    return torch.optim.AdamW(
+        [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+        lr=lr,
+        betas=(0.9, 0.95),
+    )
 
 
 def _progress(total: int, initial: int, desc: str, quiet: bool):
@@ -250,23 +208,30 @@ class TextBlocks:
         eos = tokenizer.convert_tokens_to_ids(EOS)
         ids: list[int] = []
         for batch_start in range(0, len(sentences), 4096):
-            for enc in tokenizer(list(sentences[batch_start:batch_start + 4096]))["input_ids"]:
+            for enc in tokenizer(list(sentences[batch_start : batch_start + 4096]))["input_ids"]:
                 ids.extend(enc + [eos])
         self.stream = torch.tensor(ids, dtype=torch.long)
         self.block = block
 
     def sample(self, batch: int, generator: torch.Generator) -> torch.Tensor:
         starts = torch.randint(0, len(self.stream) - self.block, (batch,), generator=generator)
-        return torch.stack([self.stream[s:s + self.block] for s in starts.tolist()])
+        return torch.stack([self.stream[s : s + self.block] for s in starts.tolist()])
 
 
 def lm_loss(language_model: nn.Module, ids: torch.Tensor) -> torch.Tensor:
-    logits = call_forward(language_model, input_ids=ids[:, :-1]).logits     # keywords checked: interp.hf_compat
+    logits = call_forward(language_model, input_ids=ids[:, :-1]).logits  # keywords checked: interp.hf_compat
     return F.cross_entropy(logits.reshape(-1, logits.shape[-1]), ids[:, 1:].reshape(-1))
 
 
-def pretrain_base_lm(corpus: Sequence[str] | None, preset: str | Preset, seed: int, out: str | Path,
-                     quiet: bool = False, image_size: int = 64, threads: int | None = None) -> Path:
+def pretrain_base_lm(
+    corpus: Sequence[str] | None,
+    preset: str | Preset,
+    seed: int,
+    out: str | Path,
+    quiet: bool = False,
+    image_size: int = 64,
+    threads: int | None = None,
+) -> Path:
     """Train a tokenizer and the Llama decoder on ``corpus`` (None: generate it from ``seed``);
     save the base LM to ``out`` and return ``out``. ``threads`` (None: the preset's) is fixed
     for the whole stage and recorded in the provenance."""
@@ -283,7 +248,8 @@ def pretrain_base_lm(corpus: Sequence[str] | None, preset: str | Preset, seed: i
         gen = torch.Generator().manual_seed(seed)
         opt = _make_optimizer(model, preset.pretrain_lr, preset.weight_decay)
         sched = torch.optim.lr_scheduler.LambdaLR(
-            opt, _lr_lambda(replace(preset, warmup=max(1, preset.pretrain_steps // 10)), preset.pretrain_steps))
+            opt, _lr_lambda(replace(preset, warmup=max(1, preset.pretrain_steps // 10)), preset.pretrain_steps)
+        )
         start, losses = time.time(), []
         model.train()
         with _progress(preset.pretrain_steps, 0, "pretrain base LM", quiet) as bar:
@@ -297,10 +263,16 @@ def pretrain_base_lm(corpus: Sequence[str] | None, preset: str | Preset, seed: i
                 losses.append(loss.item())
                 bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
                 bar.update()
-    provenance = {"command": _command_line(), "stage": "pretrain_base_lm", "preset": asdict(preset),
-                  "threads": threads, "seed": seed,
-                  "corpus": {"generated": corpus is None, "seed": seed, "sentences": len(sentences)},
-                  "final_loss": float(np.mean(losses[-20:])), "seconds": round(time.time() - start, 1)}
+    provenance = {
+        "command": _command_line(),
+        "stage": "pretrain_base_lm",
+        "preset": asdict(preset),
+        "threads": threads,
+        "seed": seed,
+        "corpus": {"generated": corpus is None, "seed": seed, "sentences": len(sentences)},
+        "final_loss": float(np.mean(losses[-20:])),
+        "seconds": round(time.time() - start, 1),
+    }
     return save_base_lm(model.eval(), tokenizer, out, provenance)
 
 
@@ -309,14 +281,14 @@ def pretrain_base_lm(corpus: Sequence[str] | None, preset: str | Preset, seed: i
 class DemoFrames:
     """Every frame of every demo file in a directory, in memory (uint8 images)."""
 
-    images: dict[str, torch.Tensor]     # camera -> (N, H, W, 3) uint8
-    states: np.ndarray                  # (N, 9) float64 robot_states
-    actions: np.ndarray                 # (N, 7)
-    instruction_index: np.ndarray       # (N,) index into instructions
-    gripper_switch: np.ndarray          # (N,) bool: the gripper command differs from the previous frame's
+    images: dict[str, torch.Tensor]  # camera -> (N, H, W, 3) uint8
+    states: np.ndarray  # (N, 9) float64 robot_states
+    actions: np.ndarray  # (N, 7)
+    instruction_index: np.ndarray  # (N,) index into instructions
+    gripper_switch: np.ndarray  # (N,) bool: the gripper command differs from the previous frame's
     instructions: list[str]
-    files: list[dict[str, Any]]         # provenance: name, sha256, demos, frames
-    scene_state: np.ndarray | None = None   # (N, K) object state from the demos' MuJoCo states
+    files: list[dict[str, Any]]  # provenance: name, sha256, demos, frames
+    scene_state: np.ndarray | None = None  # (N, K) object state from the demos' MuJoCo states
     scene_names: list[str] = field(default_factory=list)
 
     @property
@@ -368,10 +340,8 @@ class SceneReader:
     def _layout(self, model_xml: str) -> tuple[Any, list[str], list[tuple[str, int]]]:
         key = hash(model_xml)
         if key not in self._models:
-            os.environ.setdefault("MUJOCO_GL", "egl")   # as rollouts.env: the first import picks the GL backend
+            os.environ.setdefault("MUJOCO_GL", "egl")  # as rollouts.env: the first import picks the GL backend
             import mujoco
-
-            from rollouts.datasets import ROBOT_JOINT_PREFIXES
 
             model = mujoco.MjModel.from_xml_string(model_xml)
             names, parts = [], []
@@ -384,7 +354,7 @@ class SceneReader:
                     names.append(joint.name)
                     parts.append(("value", int(model.jnt_qposadr[j])))
                 elif int(model.jnt_type[j]) != int(mujoco.mjtJoint.mjJNT_FREE):
-                    continue                                   # ball joints: not in the embedded scene
+                    continue  # ball joints: not in the embedded scene
                 names += [f"{model.body(body).name}.rel_{axis}" for axis in "xyz"]
                 parts.append(("body", body))
             self._models[key] = (model, names, parts)
@@ -398,7 +368,7 @@ class SceneReader:
         data = mujoco.MjData(model)
         out = np.empty((len(states), len(names)))
         for t, row in enumerate(states):
-            data.qpos[:] = row[1:1 + model.nq]
+            data.qpos[:] = row[1 : 1 + model.nq]
             mujoco.mj_kinematics(model, data)
             values: list[float] = []
             for kind, index in parts:
@@ -410,50 +380,88 @@ class SceneReader:
         return out
 
 
+class KeptFrames:
+    """The frames a trainer keeps, gathered demo by demo (:meth:`add`): each camera's upright images,
+    the robot states, the index of the demo's instruction and, while every demo's scene has the same
+    object joints, the scene head's targets (:class:`SceneReader`). Both trainers read demos through it."""
+
+    def __init__(self, cameras: Sequence[str]):
+        self.cameras = tuple(cameras)
+        self.images: dict[str, list[np.ndarray]] = {cam: [] for cam in self.cameras}
+        self.states: list[np.ndarray] = []
+        self.index: list[np.ndarray] = []
+        self.instructions: list[str] = []
+        self.scene: list[np.ndarray] = []
+        self.scene_names: list[str] | None = None
+        self.reader = SceneReader()
+
+    def add(self, demo: Any, keep: np.ndarray) -> None:
+        """The frames of ``demo`` (a :class:`rollouts.datasets.Demo`) where ``keep`` (T,) is True."""
+        if demo.instruction not in self.instructions:
+            self.instructions.append(demo.instruction)
+        for cam in self.cameras:
+            self.images[cam].append(demo.images(CAMERA_DEMO_KEYS[cam], upright=True)[keep])
+        robot = demo.robot_states[keep]
+        self.states.append(robot)
+        self.index.append(np.full(int(keep.sum()), self.instructions.index(demo.instruction)))
+        names = _scene_names(self.reader, demo.model_file)
+        if names and self.scene_names in (None, names):
+            self.scene_names = names
+            self.scene.append(self.reader.read(demo.model_file, demo.states[keep], robot[:, 2:5]))
+        else:
+            self.scene_names = []  # scenes differ or have no model: no scene targets
+
+    def stacked_images(self) -> dict[str, torch.Tensor]:
+        """camera -> (N, H, W, 3) uint8 of every kept frame."""
+        return {cam: torch.from_numpy(np.concatenate(v)) for cam, v in self.images.items()}
+
+    def scene_state(self) -> np.ndarray | None:
+        """(N, K) scene targets of every kept frame; None when some demo's scene gave none or differed."""
+        return np.concatenate(self.scene) if self.scene_names else None
+
+
 def load_demo_frames(demos_dir: str | Path, cameras: Sequence[str], drop_noops: bool = True) -> DemoFrames:
     """Read all frames of all ``*.hdf5`` files in ``demos_dir`` (LIBERO schema), optionally
     without the no-op frames (:func:`noop_mask`), and never the recovery pushes (their actions
     are not the expert's; the frames after them, where the expert corrects, are kept)."""
-    from rollouts.datasets import open_demos
-
     demos_dir = Path(demos_dir)
-    images: dict[str, list[np.ndarray]] = {cam: [] for cam in cameras}
-    states, actions, index, switches, instructions, files = [], [], [], [], [], []
-    scene, reader, scene_names = [], SceneReader(), None
+    kept, actions, switches, files = KeptFrames(cameras), [], [], []
     for path in demo_files(demos_dir):
         frames = dropped = 0
         with open_demos(path) as demo_file:
             for demo in demo_file:
-                if demo.instruction not in instructions:
-                    instructions.append(demo.instruction)
                 acts = demo.actions
                 keep = noop_mask(acts) if drop_noops else np.ones(len(acts), dtype=bool)
                 keep &= ~demo.perturbed
-                for cam in cameras:
-                    images[cam].append(demo.images(CAMERA_DEMO_KEYS[cam], upright=True)[keep])
-                states.append(demo.robot_states[keep])
+                kept.add(demo, keep)
                 actions.append(acts[keep])
-                index.append(np.full(int(keep.sum()), instructions.index(demo.instruction)))
-                kept = acts[keep]
-                switches.append(np.concatenate([[False], kept[1:, 6] != kept[:-1, 6]]))
-                names = _scene_names(reader, demo.model_file)
-                if names and scene_names in (None, names):
-                    scene_names = names
-                    robot = demo.robot_states[keep]
-                    scene.append(reader.read(demo.model_file, demo.states[keep], robot[:, 2:5]))
-                else:
-                    scene_names = []          # scenes differ or have no model: no scene targets
+                switches.append(np.concatenate([[False], acts[keep][1:, 6] != acts[keep][:-1, 6]]))
                 frames += int(keep.sum())
                 dropped += int((~keep).sum())
-            files.append({"file": path.name, "sha256": file_sha256(path), "demos": len(demo_file),
-                          "frames": frames, "noop_frames_dropped": dropped})
-    stacked = {cam: torch.from_numpy(np.concatenate(v)) for cam, v in images.items()}
+            files.append(
+                {
+                    "file": path.name,
+                    "sha256": file_sha256(path),
+                    "demos": len(demo_file),
+                    "frames": frames,
+                    "noop_frames_dropped": dropped,
+                }
+            )
+    stacked = kept.stacked_images()
     sizes = {tuple(v.shape[1:3]) for v in stacked.values()}
     if len(sizes) != 1 or len(next(iter(sizes))) != 2 or next(iter(sizes))[0] != next(iter(sizes))[1]:
         raise VlaSteerError(f"{demos_dir}: demo images must be square and share one size; got {sorted(sizes)}")
-    scene_state = np.concatenate(scene) if scene_names else None
-    return DemoFrames(stacked, np.concatenate(states), np.concatenate(actions), np.concatenate(index),
-                      np.concatenate(switches), instructions, files, scene_state, list(scene_names or []))
+    return DemoFrames(
+        stacked,
+        np.concatenate(kept.states),
+        np.concatenate(actions),
+        np.concatenate(kept.index),
+        np.concatenate(switches),
+        kept.instructions,
+        files,
+        kept.scene_state(),
+        list(kept.scene_names or []),
+    )
 
 
 def _scene_names(reader: SceneReader, model_xml: str | None) -> list[str]:
@@ -484,11 +492,15 @@ class PolicyBatches:
         idx = torch.multinomial(self.weights, batch, replacement=True, generator=generator)
         rows = self.instr_index[idx]
         ids, mask = self.instr_ids[rows], self.instr_mask[rows]
-        width = int(mask.sum(dim=1).max())          # drop pad columns no row of this batch needs
-        images = {cam: frames[idx].permute(0, 3, 1, 2).float().div_(255.0)
-                  for cam, frames in self.data.images.items()}
-        batch = {"images": images, "instr_ids": ids[:, :width], "instr_mask": mask[:, :width],
-                 "states": self.states[idx], "action_ids": self.action_ids[idx]}
+        width = int(mask.sum(dim=1).max())  # drop pad columns no row of this batch needs
+        images = {cam: frames[idx].permute(0, 3, 1, 2).float().div_(255.0) for cam, frames in self.data.images.items()}
+        batch = {
+            "images": images,
+            "instr_ids": ids[:, :width],
+            "instr_mask": mask[:, :width],
+            "states": self.states[idx],
+            "action_ids": self.action_ids[idx],
+        }
         if self.scene is not None:
             batch["scene"] = self.scene[idx]
         return batch
@@ -530,11 +542,17 @@ class TrainResult:
     final_loss: float
     seconds: float
     losses: list[float] = field(default_factory=list)
-    threads: int = 0                    # the torch thread count every step ran with
+    threads: int = 0  # the torch thread count every step ran with
 
 
-def train_policy(demos_dir: str | Path, out: str | Path, preset: str | Preset = "default", seed: int = 0,
-                 base_lm: str | Path | None = None, quiet: bool = False) -> TrainResult:
+def train_policy(
+    demos_dir: str | Path,
+    out: str | Path,
+    preset: str | Preset = "default",
+    seed: int = 0,
+    base_lm: str | Path | None = None,
+    quiet: bool = False,
+) -> TrainResult:
     """Fine-tune the tiny VLA on every demo file in ``demos_dir``; save it to ``out``.
 
     Starts from ``base_lm`` (pretrained first into ``out/base_lm`` when not given); continues from
@@ -550,36 +568,44 @@ def train_policy(demos_dir: str | Path, out: str | Path, preset: str | Preset = 
         model, opt, step, gen, losses = _start_or_resume(out, data, preset, seed, Path(base_lm))
         losses = _fit(model, opt, data, preset, seed, step, gen, losses, out, Path(base_lm), quiet, threads)
     seconds = time.time() - started
-    model.save_pretrained(out, _policy_provenance(preset, seed, data, Path(base_lm), losses, seconds,
-                                                  demos_dir, threads))
+    model.save_pretrained(
+        out, _policy_provenance(preset, seed, data, Path(base_lm), losses, seconds, demos_dir, threads)
+    )
     return TrainResult(out, preset.steps, float(np.mean(losses[-50:])), seconds, losses, threads)
 
 
 def run_threads(out: str | Path, preset: Preset) -> int:
     """The thread count a run in ``out`` trains with: the checkpoint's, when it recorded one (the
-    numbers depend on it), else ``preset.threads`` resolved (0: :func:`auto_threads`)."""
+    numbers depend on it), else ``preset.threads`` resolved (0: :func:`vla_steer.threads.auto_threads`)."""
     state_file = Path(out) / CHECKPOINT_DIR / TRAINER_STATE_FILE
     wanted = resolve_threads(preset.threads)
     if not state_file.is_file():
         return wanted
     recorded = read_json(state_file, "trainer state").get("threads")
     if recorded is None:
-        warnings.warn(f"{state_file} records no thread count (made before counts were recorded): resuming with "
-                      f"{wanted}; the result may differ slightly from an uninterrupted run", ThreadCountWarning,
-                      stacklevel=3)
+        warnings.warn(
+            f"{state_file} records no thread count (made before counts were recorded): resuming with "
+            f"{wanted}; the result may differ slightly from an uninterrupted run",
+            ThreadCountWarning,
+            stacklevel=3,
+        )
         return wanted
     if not isinstance(recorded, int) or recorded < 1:
         raise ModelError(f"{state_file}: 'threads' must be a positive integer, got {recorded!r}")
     if preset.threads and preset.threads != recorded:
-        warnings.warn(f"resuming {state_file.parent} with its recorded {recorded} torch threads, not the "
-                      f"{preset.threads} asked for (a changed count changes the numbers); remove "
-                      f"{state_file.parent} to start over with {preset.threads}", ThreadCountWarning, stacklevel=3)
+        warnings.warn(
+            f"resuming {state_file.parent} with its recorded {recorded} torch threads, not the "
+            f"{preset.threads} asked for (a changed count changes the numbers); remove "
+            f"{state_file.parent} to start over with {preset.threads}",
+            ThreadCountWarning,
+            stacklevel=3,
+        )
     return recorded
 
 
 def _ensure_base_lm(path: Path, preset: Preset, seed: int, quiet: bool, image_size: int, threads: int) -> Path:
     if (path / MARKER_FILE).is_file() and read_marker(path)["kind"] == "base_lm":
-        return path                                     # resumed run: keep the one already trained
+        return path  # resumed run: keep the one already trained
     return pretrain_base_lm(None, preset, seed, path, quiet=quiet, image_size=image_size, threads=threads)
 
 
@@ -589,12 +615,18 @@ def _new_model(data: DemoFrames, preset: Preset, seed: int, base_lm: Path) -> Ti
     config = preset.model_config(len(tokenizer), data.image_size, scene_dim)
     lm_cfg = language_model.config
     if (lm_cfg.hidden_size, lm_cfg.num_hidden_layers, lm_cfg.intermediate_size) != (
-            config.d_model, config.n_layers, config.d_ffn):
-        raise ModelError(f"{base_lm / 'config.json'}: base LM sizes (d {lm_cfg.hidden_size}, layers "
-                         f"{lm_cfg.num_hidden_layers}, ffn {lm_cfg.intermediate_size}) differ from preset "
-                         f"{preset.name!r} (d {config.d_model}, layers {config.n_layers}, ffn {config.d_ffn})")
-    stats = NormStats.from_arrays(data.actions, data.states, source={"files": data.files},
-                                  full_range_dims=preset.full_range_action_dims)
+        config.d_model,
+        config.n_layers,
+        config.d_ffn,
+    ):
+        raise ModelError(
+            f"{base_lm / 'config.json'}: base LM sizes (d {lm_cfg.hidden_size}, layers "
+            f"{lm_cfg.num_hidden_layers}, ffn {lm_cfg.intermediate_size}) differ from preset "
+            f"{preset.name!r} (d {config.d_model}, layers {config.n_layers}, ffn {config.d_ffn})"
+        )
+    stats = NormStats.from_arrays(
+        data.actions, data.states, source={"files": data.files}, full_range_dims=preset.full_range_action_dims
+    )
     if scene_dim:
         stats = stats.with_scene(data.scene_names, data.scene_state)
     with seeded(seed + 1):
@@ -611,8 +643,10 @@ def _start_or_resume(out: Path, data: DemoFrames, preset: Preset, seed: int, bas
         saved = {k: v for k, v in (state.get("preset") or {}).items() if k != "threads"}
         wanted = {k: v for k, v in json.loads(json.dumps(asdict(preset))).items() if k != "threads"}
         if saved != wanted or state.get("seed") != seed:
-            raise ModelError(f"{ckpt / TRAINER_STATE_FILE}: checkpoint was made with another preset or seed; "
-                             f"remove {ckpt} to start over")
+            raise ModelError(
+                f"{ckpt / TRAINER_STATE_FILE}: checkpoint was made with another preset or seed; "
+                f"remove {ckpt} to start over"
+            )
         model = TinyVLA.from_pretrained(ckpt).train()
         opt = _make_optimizer(model, preset.lr, preset.weight_decay)
         _load_optimizer(opt, ckpt / OPTIMIZER_FILE)
@@ -622,16 +656,27 @@ def _start_or_resume(out: Path, data: DemoFrames, preset: Preset, seed: int, bas
     return model, _make_optimizer(model, preset.lr, preset.weight_decay), 0, gen, []
 
 
-def _fit(model: TinyVLA, opt: torch.optim.Optimizer, data: DemoFrames, preset: Preset, seed: int, step: int,
-         gen: torch.Generator, losses: list[float], out: Path, base_lm: Path, quiet: bool,
-         threads: int) -> list[float]:
+def _fit(
+    model: TinyVLA,
+    opt: torch.optim.Optimizer,
+    data: DemoFrames,
+    preset: Preset,
+    seed: int,
+    step: int,
+    gen: torch.Generator,
+    losses: list[float],
+    out: Path,
+    base_lm: Path,
+    quiet: bool,
+    threads: int,
+) -> list[float]:
     batches = PolicyBatches(data, model, preset.switch_weight)
     text = None
     if preset.lm_every:
         text = TextBlocks(build_corpus(seed, preset.corpus_sentences), model.tokenizer, preset.pretrain_block)
     schedule = _lr_lambda(preset, preset.steps)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, schedule)
-    if step:                                             # resumed: put the schedule where it was
+    if step:  # resumed: put the schedule where it was
         sched.last_epoch = step
         for group, base in zip(opt.param_groups, sched.base_lrs):
             group["lr"] = base * schedule(step)
@@ -658,8 +703,17 @@ def _fit(model: TinyVLA, opt: torch.optim.Optimizer, data: DemoFrames, preset: P
 
 
 # ---- checkpoints: model dir + AdamW state and RNG state as safetensors --------------------------
-def _save_checkpoint(ckpt: Path, model: TinyVLA, opt: torch.optim.Optimizer, gen: torch.Generator, step: int,
-                     preset: Preset, seed: int, losses: list[float], threads: int) -> None:
+def _save_checkpoint(
+    ckpt: Path,
+    model: TinyVLA,
+    opt: torch.optim.Optimizer,
+    gen: torch.Generator,
+    step: int,
+    preset: Preset,
+    seed: int,
+    losses: list[float],
+    threads: int,
+) -> None:
     from safetensors.torch import save_file
 
     model.save_pretrained(ckpt, {"stage": "checkpoint", "step": step, "threads": threads})
@@ -672,8 +726,10 @@ def _save_checkpoint(ckpt: Path, model: TinyVLA, opt: torch.optim.Optimizer, gen
                 tensors[f"{index}.{key}"] = value.reshape(1) if key == "step" else value
     with atomic_path(ckpt / OPTIMIZER_FILE) as tmp:
         save_file(tensors, str(tmp))
-    write_json_atomic(ckpt / TRAINER_STATE_FILE, {"step": step, "seed": seed, "preset": asdict(preset),
-                                                  "threads": threads, "losses": losses})
+    write_json_atomic(
+        ckpt / TRAINER_STATE_FILE,
+        {"step": step, "seed": seed, "preset": asdict(preset), "threads": threads, "losses": losses},
+    )
 
 
 def _load_optimizer(opt: torch.optim.Optimizer, path: Path) -> None:
@@ -687,10 +743,14 @@ def _load_optimizer(opt: torch.optim.Optimizer, path: Path) -> None:
             continue
         avg, sq = tensors[f"{index}.exp_avg"], tensors[f"{index}.exp_avg_sq"]
         if avg.shape != param.shape:
-            raise ModelError(f"{path}: optimizer state {index} has shape {tuple(avg.shape)}, "
-                             f"parameter has {tuple(param.shape)}")
-        opt.state[param] = {"step": tensors[f"{index}.step"].reshape(()).clone(), "exp_avg": avg.clone(),
-                            "exp_avg_sq": sq.clone()}
+            raise ModelError(
+                f"{path}: optimizer state {index} has shape {tuple(avg.shape)}, parameter has {tuple(param.shape)}"
+            )
+        opt.state[param] = {
+            "step": tensors[f"{index}.step"].reshape(()).clone(),
+            "exp_avg": avg.clone(),
+            "exp_avg_sq": sq.clone(),
+        }
 
 
 def _load_rng(path: Path) -> torch.Tensor:
@@ -699,12 +759,32 @@ def _load_rng(path: Path) -> torch.Tensor:
     return load_file(str(path))["rng_state"]
 
 
-def _policy_provenance(preset: Preset, seed: int, data: DemoFrames, base_lm: Path, losses: list[float],
-                       seconds: float, demos_dir: Path, threads: int) -> dict[str, Any]:
+def _policy_provenance(
+    preset: Preset,
+    seed: int,
+    data: DemoFrames,
+    base_lm: Path,
+    losses: list[float],
+    seconds: float,
+    demos_dir: Path,
+    threads: int,
+) -> dict[str, Any]:
     base_marker = read_marker(base_lm)
-    return {"command": _command_line(), "stage": "train_policy", "preset": asdict(preset), "threads": threads,
-            "seed": seed, "demos_dir": str(demos_dir), "data_files": data.files, "frames": len(data),
-            "instructions": data.instructions,
-            "base_lm": {"path": str(base_lm), "sha256": file_sha256(base_lm / "model.safetensors"),
-                        "provenance": base_marker.get("provenance", {})},
-            "final_loss": float(np.mean(losses[-50:])) if losses else None, "seconds": round(seconds, 1)}
+    return {
+        "command": _command_line(),
+        "stage": "train_policy",
+        "preset": asdict(preset),
+        "threads": threads,
+        "seed": seed,
+        "demos_dir": str(demos_dir),
+        "data_files": data.files,
+        "frames": len(data),
+        "instructions": data.instructions,
+        "base_lm": {
+            "path": str(base_lm),
+            "sha256": file_sha256(base_lm / "model.safetensors"),
+            "provenance": base_marker.get("provenance", {}),
+        },
+        "final_loss": float(np.mean(losses[-50:])) if losses else None,
+        "seconds": round(seconds, 1),
+    }

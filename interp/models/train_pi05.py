@@ -8,6 +8,7 @@
     insulation) and the knowledge expert on the first action's 7 bin tokens and the scene state,
     both from one prefix pass.
 """
+
 from __future__ import annotations
 
 import math
@@ -21,23 +22,41 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from interp.hf_compat import map_cache_tensors
 from interp.models.corpus import build_corpus
 from interp.models.data_parallel import Team, run_team
+from interp.models.io import read_marker
 from interp.models.tiny_pi05 import (
-    PrefixPass, TinyPI05Config, TinyPI05Policy, map_cache_tensors, right_padded, scene_to_state,
+    PrefixPass,
+    TinyPI05Config,
+    TinyPI05Policy,
+    right_padded,
+    save_pi05,
+    scene_to_state,
 )
+from interp.models.tiny_vla import save_base_lm
 from interp.models.tokenizer import ActionBins, train_tokenizer
 from interp.models.train import (
-    CAMERA_DEMO_KEYS, Preset, SceneReader, TextBlocks, _lr_lambda, _make_optimizer, _progress, _scene_names,
-    cpu_settings, demo_files, lm_loss, noop_mask, seeded,
+    KeptFrames,
+    Preset,
+    TextBlocks,
+    _lr_lambda,
+    _make_optimizer,
+    _progress,
+    demo_files,
+    lm_loss,
+    noop_mask,
+    seeded,
 )
-from vla_steer.errors import VlaSteerError
+from rollouts.datasets import open_demos
+from vla_steer.errors import UnknownNameError, VlaSteerError
 from vla_steer.files import file_sha256
+from vla_steer.threads import cpu_settings
 
 #: Words of pi0.5's prompt and the state-bin numbers, so the word-level tokenizer has them all.
 N_STATE_BINS = 256
 NUMBER_EMBEDDINGS = ("random", "ordered")
-LAST_STEP_DIR = "last_step"          # with weight averaging, the raw weights of the same run go here
+LAST_STEP_DIR = "last_step"  # with weight averaging, the raw weights of the same run go here
 PROMPT_WORDS = "task : , state ; action " + " ".join(str(b) for b in range(N_STATE_BINS))
 
 
@@ -53,13 +72,12 @@ class PI05Preset:
     expert_width: int = 64
     expert_ffn: int = 256
     chunk: int = 8
-    # acting (saved in the model's config): Euler steps, actions executed per chunk, noise scale.
-    # Chosen on seeds 700000.. / 710000.. with the first default run's weights (RESULTS.md): 10 steps,
-    # 4 of 8 actions and half-scale noise beat 5 / 1 / 1.0 there (deterministic noise stalled bowl_behind).
+    # acting (saved in the model's config): Euler steps, actions executed per chunk, noise scale
+    # (chosen by closed-loop evaluation: benchmarks/RESULTS.md)
     denoise_steps: int = 10
     n_action_steps: int = 4
     noise_scale: float = 0.5
-    token_weight: float = 1.0        # knowledge expert: the first action's bin tokens
+    token_weight: float = 1.0  # knowledge expert: the first action's bin tokens
     # flow matching draws (noise, t) this many times per prefix: the prefix pass (vision tower and
     # knowledge expert) is most of a step, the small action expert's extra rows are cheap
     flow_samples: int = 1
@@ -81,51 +99,72 @@ class PI05Preset:
     # (the action expert's gradient does not reach it: knowledge insulation)
     schedule: Preset = field(default_factory=lambda: Preset("pi05", scene_weight=4.0))
     # training processes, one core each (interp.models.data_parallel): the schedule's batches are
-    # split between them (a seed's run is the same for any count, up to float rounding). Two: the default's 3000
-    # steps take ~13 min on the 2 cores, one process on both threads ~20 (RESULTS.md, 2026-12-24)
+    # split between them (a seed's run is the same for any count, up to float rounding); two processes
+    # train faster on 2 cores than one process on both threads (benchmarks/pi05_train_step.py)
     workers: int = 2
 
     def __post_init__(self) -> None:
         if self.workers < 1:
             raise VlaSteerError(f"preset {self.name}: workers {self.workers}; expected 1 or more")
         if self.number_embeddings not in NUMBER_EMBEDDINGS:
-            raise VlaSteerError(f"preset {self.name}: number_embeddings {self.number_embeddings!r}; "
-                                f"expected one of {list(NUMBER_EMBEDDINGS)}")
+            raise VlaSteerError(
+                f"preset {self.name}: number_embeddings {self.number_embeddings!r}; "
+                f"expected one of {list(NUMBER_EMBEDDINGS)}"
+            )
 
     def config(self, vocab_size: int, image_size: int, scene_dim: int) -> TinyPI05Config:
-        return TinyPI05Config(vocab_size=vocab_size, width=self.width, depth=self.depth, ffn=self.ffn,
-                              expert_width=self.expert_width, expert_ffn=self.expert_ffn, image_size=image_size,
-                              scene_dim=scene_dim, scene_in_state=self.scene_in_state and scene_dim > 0,
-                              perception=self.perception,
-                              chunk=self.chunk, denoise_steps=self.denoise_steps,
-                              n_action_steps=self.n_action_steps, noise_scale=self.noise_scale)
+        return TinyPI05Config(
+            vocab_size=vocab_size,
+            width=self.width,
+            depth=self.depth,
+            ffn=self.ffn,
+            expert_width=self.expert_width,
+            expert_ffn=self.expert_ffn,
+            image_size=image_size,
+            scene_dim=scene_dim,
+            scene_in_state=self.scene_in_state and scene_dim > 0,
+            perception=self.perception,
+            chunk=self.chunk,
+            denoise_steps=self.denoise_steps,
+            n_action_steps=self.n_action_steps,
+            noise_scale=self.noise_scale,
+        )
 
 
 PI05_PRESETS = {
     "default": PI05Preset(),
-    # the default for 4500 policy steps: 115 / 107 / 101 of 140 in the default style on training seeds
-    # 0-2 (one process) against the default's 76 / 62 / 92. Seed 0 on two processes (17-19 min on the
-    # 2 cores) is the shipped tiny-pi05-default: 122/140 (RESULTS.md, 2026-12-24)
+    # the default for 4500 policy steps; the shipped tiny-pi05-default is this preset, seed 0, on two
+    # processes (interp/models/checkpoints/TRAINED_BY.md)
     "long": PI05Preset("long", schedule=Preset("pi05-long", steps=4500, scene_weight=4.0)),
-    # 2200 steps (19 min on the 2 cores) with 4 flow draws per prefix and weight averaging: within the
-    # time bar, but 82/140 default-style successes against the default's 101/140 (RESULTS.md)
-    "short": PI05Preset("short", flow_samples=4, ema_decay=0.998,
-                        schedule=Preset("pi05-short", steps=2200, scene_weight=4.0)),
+    # 2200 steps with 4 flow draws per prefix and weight averaging: fewer steps, more flow rows per step
+    "short": PI05Preset(
+        "short", flow_samples=4, ema_decay=0.998, schedule=Preset("pi05-short", steps=2200, scene_weight=4.0)
+    ),
     # the default with its weights averaged (the average does not feed back into training, so the
-    # run's OUT/last_step is the default's own weights for the seed): averaged vs raw, paired per run.
-    # Three runs: no better in the default style, 13-14 of 260 worse over all cells (RESULTS.md)
+    # run's OUT/last_step is the default's own weights for the seed): averaged vs raw, paired per run
     "ema": PI05Preset("ema", ema_decay=0.998),
     "uninsulated": PI05Preset("uninsulated", insulate=False),
-    # the perception path on the vision tower's tokens: 105/140 (RESULTS.md); on keypoints of its own
+    # the perception path on the vision tower's tokens; on keypoints of its own
     "perceive": PI05Preset("perceive", scene_in_state=True),
     "perceive-keypoints": PI05Preset("perceive-keypoints", scene_in_state=True, perception="keypoints"),
-    # and with bin numbers whose embeddings are ordered by value (benchmarks/state_readout.py: random
-    # rows lose most of what the bins carry): 81/140 as without
-    "perceive-keypoints-ordered": PI05Preset("perceive-keypoints-ordered", scene_in_state=True, perception="keypoints",
-                                             number_embeddings="ordered"),
-    "micro": PI05Preset("micro", width=64, depth=2, ffn=128, expert_width=32, expert_ffn=64, chunk=4, denoise_steps=2,
-                        n_action_steps=2, workers=1,
-                        schedule=Preset("pi05-micro", corpus_sentences=2_000, pretrain_steps=20, steps=20, batch_size=8)),
+    # and with bin numbers whose embeddings are ordered by value (benchmarks/state_readout.py measures
+    # how much of what the bins carry random rows lose)
+    "perceive-keypoints-ordered": PI05Preset(
+        "perceive-keypoints-ordered", scene_in_state=True, perception="keypoints", number_embeddings="ordered"
+    ),
+    "micro": PI05Preset(
+        "micro",
+        width=64,
+        depth=2,
+        ffn=128,
+        expert_width=32,
+        expert_ffn=64,
+        chunk=4,
+        denoise_steps=2,
+        n_action_steps=2,
+        workers=1,
+        schedule=Preset("pi05-micro", corpus_sentences=2_000, pretrain_steps=20, steps=20, batch_size=8),
+    ),
 }
 
 
@@ -138,13 +177,13 @@ def ordered_number_rows(count: int, width: int, generator: torch.Generator, peri
     """``[count, width]`` embeddings of the numbers 0..count-1 ordered by value: sine and cosine of the
     number at ``periods`` periods from 4 to 4 * count (geometric; the longest are monotone over the range,
     the shortest tell neighbours apart), mapped into the width by a random orthonormal map. Pretrained
-    LMs' number tokens carry such Fourier features (Zhou et al. 2024, arXiv 2406.03445); the tiny base
+    LMs' number tokens carry such Fourier features (Zhou et al., arXiv 2406.03445); the tiny base
     LM's corpus has no numbers to learn them from."""
     if 2 * periods > width:
         raise VlaSteerError(f"ordered_number_rows: {2 * periods} Fourier features do not fit width {width}")
     lengths = torch.logspace(math.log10(4.0), math.log10(4.0 * count), periods, dtype=torch.float64)
     angles = 2 * math.pi * torch.arange(count, dtype=torch.float64)[:, None] / lengths[None]
-    features = torch.cat([angles.sin(), angles.cos()], dim=1) / math.sqrt(periods)    # unit rows
+    features = torch.cat([angles.sin(), angles.cos()], dim=1) / math.sqrt(periods)  # unit rows
     basis, _ = torch.linalg.qr(torch.randn(width, 2 * periods, generator=generator, dtype=torch.float64))
     return (features @ basis.T).float()
 
@@ -169,8 +208,14 @@ def order_number_embeddings(model: nn.Module, tokenizer: Any, seed: int) -> None
         table[ids] = rows * table[others].norm(dim=1).mean()
 
 
-def pretrain_gemma(sentences: Sequence[str], tokenizer: Any, preset: PI05Preset, seed: int,
-                   quiet: bool = False, team: Team = Team.solo()) -> tuple[nn.Module, float]:
+def pretrain_gemma(
+    sentences: Sequence[str],
+    tokenizer: Any,
+    preset: PI05Preset,
+    seed: int,
+    quiet: bool = False,
+    team: Team = Team.solo(),
+) -> tuple[nn.Module, float]:
     """A ``GemmaForCausalLM`` of the knowledge expert's size trained on ``sentences``; (model, final loss)."""
     from transformers import GemmaForCausalLM
 
@@ -201,8 +246,9 @@ def _schedule(plan: Preset, total: int):
     return _lr_lambda(replace(plan, warmup=max(1, min(plan.warmup, total // 10))), total)
 
 
-def _step(model: nn.Module, opt: torch.optim.Optimizer, sched: Any, loss: torch.Tensor, clip: float,
-          team: Team = Team.solo()) -> None:
+def _step(
+    model: nn.Module, opt: torch.optim.Optimizer, sched: Any, loss: torch.Tensor, clip: float, team: Team = Team.solo()
+) -> None:
     opt.zero_grad(set_to_none=True)
     loss.backward()
     team.average_gradients(model.parameters())
@@ -216,10 +262,10 @@ def _step(model: nn.Module, opt: torch.optim.Optimizer, sched: Any, loss: torch.
 class ChunkFrames:
     """Every kept frame of every demo, with the chunk of actions that follows it in its episode."""
 
-    images: dict[str, torch.Tensor]     # camera -> (N, H, W, 3) uint8
-    states: np.ndarray                  # (N, 9) robot_states
-    chunks: np.ndarray                  # (N, chunk, 7) the frame's action and the next chunk-1
-    chunk_valid: np.ndarray             # (N, chunk) False past the episode's end or on a recovery push
+    images: dict[str, torch.Tensor]  # camera -> (N, H, W, 3) uint8
+    states: np.ndarray  # (N, 9) robot_states
+    chunks: np.ndarray  # (N, chunk, 7) the frame's action and the next chunk-1
+    chunk_valid: np.ndarray  # (N, chunk) False past the episode's end or on a recovery push
     instruction_index: np.ndarray
     instructions: list[str]
     files: list[dict[str, Any]]
@@ -243,39 +289,30 @@ def episode_chunks(actions: np.ndarray, valid: np.ndarray, chunk: int) -> tuple[
 
 def load_chunk_frames(demos_dir: str | Path, cameras: Sequence[str], chunk: int) -> ChunkFrames:
     """The frames the tiny VLA trains on (no no-ops, no recovery pushes), each with its action chunk."""
-    from rollouts.datasets import open_demos
-
-    images: dict[str, list[np.ndarray]] = {cam: [] for cam in cameras}
-    states, chunks, valid, index, instructions, files, scene = [], [], [], [], [], [], []
-    reader, scene_names = SceneReader(), None
+    kept, chunks, valid, files = KeptFrames(cameras), [], [], []
     for path in demo_files(Path(demos_dir)):
         frames = 0
         with open_demos(path) as demo_file:
             for demo in demo_file:
-                if demo.instruction not in instructions:
-                    instructions.append(demo.instruction)
                 acts = demo.actions
                 keep = noop_mask(acts) & ~demo.perturbed
                 windows, ok = episode_chunks(acts, ~demo.perturbed, chunk)
-                for cam in cameras:
-                    images[cam].append(demo.images(CAMERA_DEMO_KEYS[cam], upright=True)[keep])
-                states.append(demo.robot_states[keep])
+                kept.add(demo, keep)
                 chunks.append(windows[keep])
                 valid.append(ok[keep])
-                index.append(np.full(int(keep.sum()), instructions.index(demo.instruction)))
-                names = _scene_names(reader, demo.model_file)
-                if names and scene_names in (None, names):
-                    scene_names = names
-                    scene.append(reader.read(demo.model_file, demo.states[keep], demo.robot_states[keep][:, 2:5]))
-                else:
-                    scene_names = []
                 frames += int(keep.sum())
             files.append({"file": path.name, "sha256": file_sha256(path), "demos": len(demo_file), "frames": frames})
-    if not files:
-        raise VlaSteerError(f"{demos_dir}: no *.hdf5 demo files")
-    return ChunkFrames({cam: torch.from_numpy(np.concatenate(v)) for cam, v in images.items()},
-                       np.concatenate(states), np.concatenate(chunks), np.concatenate(valid), np.concatenate(index),
-                       instructions, files, np.concatenate(scene) if scene_names else None, list(scene_names or []))
+    return ChunkFrames(
+        kept.stacked_images(),
+        np.concatenate(kept.states),
+        np.concatenate(chunks),
+        np.concatenate(valid),
+        np.concatenate(kept.index),
+        kept.instructions,
+        files,
+        kept.scene_state(),
+        list(kept.scene_names or []),
+    )
 
 
 def scene_statistics(scene_state: np.ndarray) -> dict[str, list[float]]:
@@ -285,17 +322,20 @@ def scene_statistics(scene_state: np.ndarray) -> dict[str, list[float]]:
 
 
 def scene_units(policy: TinyPI05Policy, data: ChunkFrames) -> tuple[np.ndarray, np.ndarray]:
-    """(mean, std) of the scene's standardised units: the training demos' (in the policy's norm since
-    2026-12-23), else those of ``data`` (older models: exact on their training demos only)."""
+    """(mean, std) of the scene's standardised units: the training demos' when the policy's norm
+    records them (``scene_mean`` / ``scene_std``), else those of ``data`` (exact only on the demos the
+    policy was trained on)."""
     stats = policy.norm if "scene_std" in policy.norm else scene_statistics(data.scene_state)
     return np.asarray(stats["scene_mean"]), np.asarray(stats["scene_std"])
 
 
 def policy_norm(data: ChunkFrames) -> dict[str, Any]:
     """The normalisation a policy trained on ``data`` saves: the state's q01 / q99 and the scene's units."""
-    return {"state_q01": np.quantile(data.states, 0.01, axis=0).tolist(),
-            "state_q99": np.quantile(data.states, 0.99, axis=0).tolist(),
-            **(scene_statistics(data.scene_state) if data.scene_state is not None else {})}
+    return {
+        "state_q01": np.quantile(data.states, 0.01, axis=0).tolist(),
+        "state_q99": np.quantile(data.states, 0.99, axis=0).tolist(),
+        **(scene_statistics(data.scene_state) if data.scene_state is not None else {}),
+    }
 
 
 class ChunkBatches:
@@ -316,11 +356,14 @@ class ChunkBatches:
         idx = team.mine(torch.randint(0, len(self.data.states), (batch,), generator=generator))
         pixels = torch.stack([self.data.images[cam][idx] for cam in self.policy.config.cameras], dim=1)
         pixels = pixels.permute(0, 1, 4, 2, 3).float() / 127.5 - 1.0
-        out = {"pixels": pixels, "states": torch.as_tensor(self.norm_states[idx.numpy()], dtype=torch.float32),
-               "instructions": [self.data.instructions[self.data.instruction_index[i]] for i in idx.tolist()],
-               "first_ids": self.first_ids[idx],
-               "chunks": torch.as_tensor(self.data.chunks[idx.numpy()], dtype=torch.float32),
-               "chunk_valid": torch.as_tensor(self.data.chunk_valid[idx.numpy()])}
+        out = {
+            "pixels": pixels,
+            "states": torch.as_tensor(self.norm_states[idx.numpy()], dtype=torch.float32),
+            "instructions": [self.data.instructions[self.data.instruction_index[i]] for i in idx.tolist()],
+            "first_ids": self.first_ids[idx],
+            "chunks": torch.as_tensor(self.data.chunks[idx.numpy()], dtype=torch.float32),
+            "chunk_valid": torch.as_tensor(self.data.chunk_valid[idx.numpy()]),
+        }
         if self.scene is not None:
             out["scene"] = self.scene[idx]
         return out
@@ -343,23 +386,26 @@ def batch_prompts(policy: TinyPI05Policy, batch: dict[str, Any]) -> tuple[list[s
     return prompts, losses
 
 
-def knowledge_losses(policy: TinyPI05Policy, batch: dict[str, Any],
-                     insulate: bool = True) -> tuple[dict[str, torch.Tensor], PrefixPass]:
+def knowledge_losses(
+    policy: TinyPI05Policy, batch: dict[str, Any], insulate: bool = True
+) -> tuple[dict[str, torch.Tensor], PrefixPass]:
     """One prefix pass over [images][prompt + the first action's 7 bin tokens] for the knowledge
     expert's own losses (next-token cross-entropy on those tokens, the scene regression from its
     image positions), and the prefix the action expert reads (:func:`insulated_prefix`; with
     ``insulate=False`` its cache keeps its gradient)."""
     model, tokenizer = policy.model, policy.tokenizer
     prompts, losses = batch_prompts(policy, batch)
-    tokens, masks = right_padded([tokenizer(p)["input_ids"] + ids for p, ids in zip(prompts, batch["first_ids"].tolist())])
+    tokens, masks = right_padded(
+        [tokenizer(p)["input_ids"] + ids for p, ids in zip(prompts, batch["first_ids"].tolist())]
+    )
     length = tokens.shape[1]
     img_masks = torch.ones(batch["pixels"].shape[:2], dtype=torch.bool)
     embeds, pad, _ = model.embed_prefix(batch["pixels"], img_masks, tokens, masks)
     prefix = model.prefix_pass(embeds, pad)
     hidden = prefix.hidden
     n_image = embeds.shape[1] - length
-    ends = n_image + masks.sum(1) - 7                      # first action token's position per row
-    where = ends[:, None] + torch.arange(-1, 6)[None]       # the positions that predict the 7 tokens
+    ends = n_image + masks.sum(1) - 7  # first action token's position per row
+    where = ends[:, None] + torch.arange(-1, 6)[None]  # the positions that predict the 7 tokens
     picked = hidden.gather(1, where[..., None].expand(-1, -1, hidden.shape[-1]))
     logits = policy.model.paligemma_with_expert.paligemma.lm_head(picked)
     losses["tokens"] = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), batch["first_ids"].reshape(-1))
@@ -388,6 +434,7 @@ def repeated_prefix(prefix: PrefixPass, times: int) -> PrefixPass:
 
     def repeat(tensor: torch.Tensor) -> torch.Tensor:
         return tensor.repeat_interleave(times, dim=0)
+
     return PrefixPass(map_cache_tensors(prefix.cache, repeat), repeat(prefix.mask), repeat(prefix.hidden))
 
 
@@ -398,8 +445,14 @@ def flow_times(count: int, generator: torch.Generator) -> torch.Tensor:
     return torch.rand(count, generator=generator, dtype=torch.float64).pow(1 / 1.5).float() * 0.999 + 0.001
 
 
-def flow_matching_loss(policy: TinyPI05Policy, batch: dict[str, Any], generator: torch.Generator,
-                       prefix: PrefixPass, samples: int = 1, team: Team = Team.solo()) -> torch.Tensor:
+def flow_matching_loss(
+    policy: TinyPI05Policy,
+    batch: dict[str, Any],
+    generator: torch.Generator,
+    prefix: PrefixPass,
+    samples: int = 1,
+    team: Team = Team.solo(),
+) -> torch.Tensor:
     """pi0's flow matching on the chunk: x_t = t noise + (1 - t) actions, target velocity noise - actions,
     the action expert reading ``prefix`` (insulated: :func:`knowledge_losses`); ``samples`` draws of
     (noise, t) per row. In a team, ``batch`` is this worker's rows: the noise and times are drawn for the
@@ -425,38 +478,45 @@ class PI05TrainResult:
     workers: int = 1
 
 
-def train_pi05(demos_dir: str | Path, out: str | Path, preset: str = "default", seed: int = 0,
-               quiet: bool = False, steps: int | None = None, workers: int | None = None) -> PI05TrainResult:
+def train_pi05(
+    demos_dir: str | Path,
+    out: str | Path,
+    preset: str = "default",
+    seed: int = 0,
+    quiet: bool = False,
+    steps: int | None = None,
+    workers: int | None = None,
+) -> PI05TrainResult:
     """Both stages from scratch; saves the base LM to ``out/base_lm`` and the policy to ``out`` (with
     weight averaging, the average, and the last step's weights to ``out/last_step``). ``workers``
     (default: the preset's) data-parallel processes share each batch, one core each."""
-    from interp.models.io import read_marker
-
     if preset not in PI05_PRESETS:
-        from vla_steer.errors import UnknownNameError
-
         raise UnknownNameError("preset", preset, sorted(PI05_PRESETS))
     settings, out = PI05_PRESETS[preset], Path(out)
     settings = replace(settings, schedule=replace(settings.schedule, steps=steps)) if steps else settings
     settings = replace(settings, workers=settings.workers if workers is None else workers)
     if settings.workers == 1:
         return _train(Team.solo(), demos_dir, out, settings, seed, quiet)
-    team = Team(0, settings.workers)             # refuse an uneven split before any process starts
+    team = Team(0, settings.workers)  # refuse an uneven split before any process starts
     team.share(settings.schedule.batch_size, "batch size")
     team.share(settings.schedule.pretrain_batch, "pretrain batch")
     started = time.time()
     run_team(_train, settings.workers, demos_dir, out, settings, seed, quiet)
     provenance = read_marker(out)["provenance"]
-    return PI05TrainResult(out, settings.schedule.steps, provenance["final_losses"], time.time() - started,
-                           provenance["threads"], settings.workers)
+    return PI05TrainResult(
+        out,
+        settings.schedule.steps,
+        provenance["final_losses"],
+        time.time() - started,
+        provenance["threads"],
+        settings.workers,
+    )
 
 
-def _train(team: Team, demos_dir: str | Path, out: Path, settings: PI05Preset, seed: int,
-           quiet: bool) -> PI05TrainResult | None:
+def _train(
+    team: Team, demos_dir: str | Path, out: Path, settings: PI05Preset, seed: int, quiet: bool
+) -> PI05TrainResult | None:
     """One worker's whole run (the lead's writes the files and returns the result)."""
-    from interp.models.tiny_pi05 import save_pi05
-    from interp.models.tiny_vla import save_base_lm
-
     plan = settings.schedule
     started = time.time()
     with cpu_settings(plan.threads if team.size == 1 else 1) as threads:
@@ -465,8 +525,12 @@ def _train(team: Team, demos_dir: str | Path, out: Path, settings: PI05Preset, s
         tokenizer = pi05_tokenizer(sentences)
         base, base_loss = pretrain_gemma(sentences, tokenizer, settings, seed, quiet, team)
         if team.leads:
-            save_base_lm(base, tokenizer, out / "base_lm", {"stage": "pretrain_gemma", "preset": asdict(settings),
-                                                            "seed": seed, "final_loss": base_loss})
+            save_base_lm(
+                base,
+                tokenizer,
+                out / "base_lm",
+                {"stage": "pretrain_gemma", "preset": asdict(settings), "seed": seed, "final_loss": base_loss},
+            )
         config = settings.config(len(tokenizer), data.image_size, len(data.scene_names) if plan.scene_weight else 0)
         with seeded(seed + 1):
             policy = TinyPI05Policy(config, tokenizer, policy_norm(data))
@@ -477,22 +541,33 @@ def _train(team: Team, demos_dir: str | Path, out: Path, settings: PI05Preset, s
     if not team.leads:
         return None
     seconds = time.time() - started
-    provenance = {"stage": "train_pi05", "preset": asdict(settings), "seed": seed, "threads": threads,
-                  "workers": team.size,
-                  "data_files": data.files, "frames": int(len(data.states)), "seconds": round(seconds, 1),
-                  "final_losses": {k: float(np.mean(v[-50:])) for k, v in losses.items() if v}}
+    provenance = {
+        "stage": "train_pi05",
+        "preset": asdict(settings),
+        "seed": seed,
+        "threads": threads,
+        "workers": team.size,
+        "data_files": data.files,
+        "frames": int(len(data.states)),
+        "seconds": round(seconds, 1),
+        "final_losses": {k: float(np.mean(v[-50:])) for k, v in losses.items() if v},
+    }
     policy.eval()
     if average.average:
         # the last step's weights too, so one run compares averaged and raw weights on paired seeds
         save_pi05(policy, out / LAST_STEP_DIR, {**provenance, "weights": "last step (not averaged)"})
         average.copy_to_model()
-    save_pi05(policy, out, {**provenance, "weights": f"average (decay {settings.ema_decay})"
-                            if average.average else "last step"})
+    save_pi05(
+        policy,
+        out,
+        {**provenance, "weights": f"average (decay {settings.ema_decay})" if average.average else "last step"},
+    )
     return PI05TrainResult(out, plan.steps, provenance["final_losses"], seconds, threads, team.size)
 
 
-def _fit(policy: TinyPI05Policy, batches: ChunkBatches, preset: PI05Preset, seed: int, quiet: bool,
-         team: Team = Team.solo()) -> tuple[dict[str, list[float]], "WeightAverage"]:
+def _fit(
+    policy: TinyPI05Policy, batches: ChunkBatches, preset: PI05Preset, seed: int, quiet: bool, team: Team = Team.solo()
+) -> tuple[dict[str, list[float]], "WeightAverage"]:
     """The policy trained in place (its last step's weights) and the losses (the workers' mean), with
     the weights' average (kept by the lead only: the workers' weights are equal)."""
     plan, gen = preset.schedule, team.generator(seed)
@@ -512,9 +587,16 @@ def _fit(policy: TinyPI05Policy, batches: ChunkBatches, preset: PI05Preset, seed
     return losses, average
 
 
-def fit_step(policy: TinyPI05Policy, batches: ChunkBatches, preset: PI05Preset, batch_size: int,
-             generator: torch.Generator, opt: torch.optim.Optimizer, sched: Any,
-             team: Team = Team.solo()) -> dict[str, torch.Tensor]:
+def fit_step(
+    policy: TinyPI05Policy,
+    batches: ChunkBatches,
+    preset: PI05Preset,
+    batch_size: int,
+    generator: torch.Generator,
+    opt: torch.optim.Optimizer,
+    sched: Any,
+    team: Team = Team.solo(),
+) -> dict[str, torch.Tensor]:
     """One optimiser step on a fresh ``batch_size``-row batch (this worker's rows of it): one prefix pass
     serves both experts' losses (returned, this worker's)."""
     plan = preset.schedule

@@ -1,13 +1,14 @@
 """Small real models and tokenizers for the adapter tests (built locally, nothing downloaded)."""
+
 from __future__ import annotations
 
 import pytest
 import torch
-from torch import nn
 from tokenizers import Tokenizer
 from tokenizers.models import WordLevel
 from tokenizers.pre_tokenizers import Whitespace
 from tokenizers.processors import TemplateProcessing
+from torch import nn
 from transformers import LlamaConfig, LlamaForCausalLM, PreTrainedTokenizerFast
 
 PROMPT_WORDS = (
@@ -34,9 +35,17 @@ def word_tokenizer(size: int, extra_words: tuple[str, ...] = ()) -> PreTrainedTo
 def tiny_llama(vocab_size: int, seed: int = 0, **overrides: int) -> LlamaForCausalLM:
     torch.manual_seed(seed)
     config = LlamaConfig(
-        vocab_size=vocab_size, hidden_size=32, intermediate_size=64, num_hidden_layers=2,
-        num_attention_heads=2, num_key_value_heads=1, max_position_embeddings=256,
-        bos_token_id=1, eos_token_id=2, pad_token_id=0, **overrides,
+        vocab_size=vocab_size,
+        hidden_size=32,
+        intermediate_size=64,
+        num_hidden_layers=2,
+        num_attention_heads=2,
+        num_key_value_heads=1,
+        max_position_embeddings=256,
+        bos_token_id=1,
+        eos_token_id=2,
+        pad_token_id=0,
+        **overrides,
     )
     return LlamaForCausalLM(config).eval()
 
@@ -62,8 +71,9 @@ class OpenVLALike(nn.Module):
         self.language_model = language_model
 
 
-def openvla_like(backbone: nn.Module | None = None, language_model: nn.Module | None = None,
-                 lm_seed: int = 0, seed: int = 3) -> OpenVLALike:
+def openvla_like(
+    backbone: nn.Module | None = None, language_model: nn.Module | None = None, lm_seed: int = 0, seed: int = 3
+) -> OpenVLALike:
     """A small OpenVLA-shaped model: a 32064-id Llama (32000 base ids padded to a multiple of 64,
     as in OpenVLA; ``lm_seed``) whose LM head keeps only the 256 action rows, so greedy tokens are
     action bins, and a backbone and projector drawn from ``seed``."""

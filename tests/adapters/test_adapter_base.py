@@ -1,4 +1,5 @@
 """Path resolution, action-token codec and normalisation (the shared parts of the protocol)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -7,7 +8,14 @@ import torch
 from torch import nn
 from transformers.pytorch_utils import Conv1D
 
-from interp.adapters import ActionNormStats, ActionTokenCodec, ModelInputs, get_path, resolve_path, value_vectors_of
+from interp.adapters import (
+    ActionNormStats,
+    ActionTokenCodec,
+    ModelInputs,
+    get_path,
+    resolve_path,
+    value_vectors_of,
+)
 from vla_steer.errors import ModelError
 
 
@@ -77,8 +85,12 @@ def test_norm_stats_round_trip_and_mask() -> None:
 
 
 def test_model_inputs_mask_names_what_exists() -> None:
-    inputs = ModelInputs(torch.zeros(1, 3, 4), torch.ones(1, 3, dtype=torch.long), torch.zeros(1, 3, dtype=torch.long),
-                         {"instruction": torch.tensor([False, True, True])})
+    inputs = ModelInputs(
+        torch.zeros(1, 3, 4),
+        torch.ones(1, 3, dtype=torch.long),
+        torch.zeros(1, 3, dtype=torch.long),
+        {"instruction": torch.tensor([False, True, True])},
+    )
     assert inputs.positions("instruction").tolist() == [1, 2]
     with pytest.raises(ModelError, match="instruction"):
         inputs.mask("image")

@@ -1,11 +1,18 @@
 """HFCausalLMAdapter on tiny Llama, Gemma, Qwen2 and GPT-2 models of the real classes."""
+
 from __future__ import annotations
 
 import pytest
 import torch
 from torch import nn
 from transformers import (
-    GemmaConfig, GemmaForCausalLM, GPT2Config, GPT2LMHeadModel, LlamaConfig, LlamaForCausalLM, Qwen2Config,
+    GemmaConfig,
+    GemmaForCausalLM,
+    GPT2Config,
+    GPT2LMHeadModel,
+    LlamaConfig,
+    LlamaForCausalLM,
+    Qwen2Config,
     Qwen2ForCausalLM,
 )
 
@@ -13,8 +20,17 @@ from interp.adapters import HFCausalLMAdapter
 from vla_steer.errors import ModelError
 
 VOCAB = 128
-SIZES = dict(vocab_size=VOCAB, hidden_size=32, intermediate_size=64, num_hidden_layers=2,
-             num_attention_heads=2, num_key_value_heads=1, bos_token_id=1, eos_token_id=2, pad_token_id=0)
+SIZES = dict(
+    vocab_size=VOCAB,
+    hidden_size=32,
+    intermediate_size=64,
+    num_hidden_layers=2,
+    num_attention_heads=2,
+    num_key_value_heads=1,
+    bos_token_id=1,
+    eos_token_id=2,
+    pad_token_id=0,
+)
 
 
 def _build(family: str) -> nn.Module:
@@ -25,8 +41,9 @@ def _build(family: str) -> nn.Module:
         return GemmaForCausalLM(GemmaConfig(head_dim=16, **SIZES)).eval()
     if family == "qwen2":
         return Qwen2ForCausalLM(Qwen2Config(**SIZES)).eval()
-    config = GPT2Config(vocab_size=VOCAB, n_embd=32, n_layer=2, n_head=2, n_inner=64, n_positions=64,
-                        bos_token_id=1, eos_token_id=2)
+    config = GPT2Config(
+        vocab_size=VOCAB, n_embd=32, n_layer=2, n_head=2, n_inner=64, n_positions=64, bos_token_id=1, eos_token_id=2
+    )
     return GPT2LMHeadModel(config).eval()
 
 
@@ -95,9 +112,15 @@ def test_greedy_decode_matches_generate(family_adapter, small_tokenizer) -> None
     _, adapter = family_adapter
     ids = torch.tensor([small_tokenizer("pick up the bowl")["input_ids"]])
     with torch.no_grad():
-        generated = adapter.module.generate(ids, attention_mask=torch.ones_like(ids), max_new_tokens=4,
-                                            min_new_tokens=4, do_sample=False, pad_token_id=0)
-    assert adapter.greedy_decode(adapter.build_inputs("pick up the bowl"), 4) == generated[0, ids.shape[1]:].tolist()
+        generated = adapter.module.generate(
+            ids,
+            attention_mask=torch.ones_like(ids),
+            max_new_tokens=4,
+            min_new_tokens=4,
+            do_sample=False,
+            pad_token_id=0,
+        )
+    assert adapter.greedy_decode(adapter.build_inputs("pick up the bowl"), 4) == generated[0, ids.shape[1] :].tolist()
 
 
 def test_text_only_model_cannot_act(family_adapter, small_tokenizer) -> None:

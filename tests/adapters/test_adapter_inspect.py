@@ -1,4 +1,5 @@
 """Loading adapters from local directories, `inspect_model`, and `vla-steer inspect`."""
+
 from __future__ import annotations
 
 import json
@@ -11,7 +12,11 @@ from safetensors.torch import load_file
 
 from interp.adapters import HFCausalLMAdapter, OpenVLAAdapter
 from interp.adapters.inspect import (
-    ADAPTER_LOADERS, AdapterLoader, inspect_model, load_adapter, register_loader,
+    ADAPTER_LOADERS,
+    AdapterLoader,
+    inspect_model,
+    load_adapter,
+    register_loader,
 )
 from vla_steer.errors import ModelError
 
@@ -50,7 +55,10 @@ def test_inspect_an_adapter_shows_action_tokens(make_llama, make_tokenizer) -> N
     root = torch.nn.Module()
     root.language_model = make_llama(32064)
     text = inspect_model(OpenVLAAdapter(root, make_tokenizer(32000)))
-    assert "action tokens   256, ids 31744..31999 (<act bin 255 = +0.996> .. <act bin 0 = -0.996>; OpenVLA's order: the last id is bin 0)" in text
+    assert (
+        "action tokens   256, ids 31744..31999 (<act bin 255 = +0.996> .. <act bin 0 = -0.996>; "
+        "OpenVLA's order: the last id is bin 0)" in text
+    )
     assert "  block         language_model.model.layers.{i}" in text
 
 
@@ -98,12 +106,16 @@ def test_tiny_vla_marker_with_no_kind_names_the_file(tmp_path) -> None:
 
 
 def test_cli_inspect(llama_dir, tmp_path) -> None:
-    done = subprocess.run([str(VLA_STEER), "inspect", str(llama_dir)], capture_output=True, text=True, timeout=120)
+    done = subprocess.run(
+        [str(VLA_STEER), "inspect", "--model", str(llama_dir)], capture_output=True, text=True, timeout=120
+    )
     assert done.returncode == 0, done.stderr
     assert "layer group     language (default): 2 layers, d_model 32, d_ffn 64" in done.stdout
     assert "model.layers.{i}.mlp.down_proj" in done.stdout
     missing = tmp_path / "missing"
     done = subprocess.run([str(VLA_STEER), "inspect", str(missing)], capture_output=True, text=True, timeout=120)
     assert done.returncode == 2
-    assert done.stderr.strip().startswith(f"error: model directory not found: {missing} (shipped checkpoints")
+    deprecation, error = done.stderr.strip().splitlines()  # the old positional spelling still works
+    assert deprecation.startswith("warning: `vla-steer inspect MODEL` is deprecated")
+    assert error.startswith(f"error: model directory not found: {missing} (shipped checkpoints")
     assert "Traceback" not in done.stderr and done.stdout == ""

@@ -1,4 +1,5 @@
 """PI05Adapter and SmolVLAAdapter on small modules assembled in lerobot's attribute layouts."""
+
 from __future__ import annotations
 
 import copy
@@ -14,12 +15,20 @@ from interp.hf_compat import transformers_version
 #: The stand-ins are built from PaliGemma (transformers 4.41) and SmolVLM (4.50) classes.
 NEEDS_TRANSFORMERS = "4.50"
 if Version(transformers_version()) < Version(NEEDS_TRANSFORMERS):
-    pytest.skip(f"lerobot adapter tests need transformers >= {NEEDS_TRANSFORMERS} (PaliGemmaConfig, SmolVLMConfig); "
-                f"this is transformers {transformers_version()}", allow_module_level=True)
+    pytest.skip(
+        f"lerobot adapter tests need transformers >= {NEEDS_TRANSFORMERS} (PaliGemmaConfig, SmolVLMConfig); "
+        f"this is transformers {transformers_version()}",
+        allow_module_level=True,
+    )
 
 from transformers import (  # noqa: E402  (after the version check)
-    AutoModel, GemmaConfig, GemmaForCausalLM, PaliGemmaConfig, PaliGemmaForConditionalGeneration,
-    SmolVLMConfig, SmolVLMForConditionalGeneration,
+    AutoModel,
+    GemmaConfig,
+    GemmaForCausalLM,
+    PaliGemmaConfig,
+    PaliGemmaForConditionalGeneration,
+    SmolVLMConfig,
+    SmolVLMForConditionalGeneration,
 )
 
 from interp.adapters import PI05Adapter, SmolVLAAdapter  # noqa: E402
@@ -27,10 +36,20 @@ from vla_steer.errors import ModelError  # noqa: E402
 
 VOCAB = 400
 DIGITS = tuple(str(i) for i in range(256))
-TEXT = dict(vocab_size=VOCAB, hidden_size=32, intermediate_size=64, num_hidden_layers=2,
-            num_attention_heads=2, num_key_value_heads=1, bos_token_id=1, eos_token_id=2, pad_token_id=0)
-VISION = dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2,
-              image_size=32, patch_size=8)
+TEXT = dict(
+    vocab_size=VOCAB,
+    hidden_size=32,
+    intermediate_size=64,
+    num_hidden_layers=2,
+    num_attention_heads=2,
+    num_key_value_heads=1,
+    bos_token_id=1,
+    eos_token_id=2,
+    pad_token_id=0,
+)
+VISION = dict(
+    hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2, image_size=32, patch_size=8
+)
 STATE = np.array([-1.0, -0.5, 0.0, 0.3, 0.999, 1.0, -0.01, 0.5])
 
 
@@ -62,8 +81,9 @@ class PolicyLike(nn.Module):
 def _pi05_root(with_policy: bool) -> nn.Module:
     torch.manual_seed(0)
     paligemma = PaliGemmaForConditionalGeneration(
-        PaliGemmaConfig(text_config={**TEXT, "head_dim": 16}, vision_config=VISION, projection_dim=32,
-                        image_token_index=VOCAB - 1)
+        PaliGemmaConfig(
+            text_config={**TEXT, "head_dim": 16}, vision_config=VISION, projection_dim=32, image_token_index=VOCAB - 1
+        )
     )
     expert = GemmaForCausalLM(GemmaConfig(**{**TEXT, "hidden_size": 16, "intermediate_size": 48, "head_dim": 16}))
     expert.model.embed_tokens = None  # lerobot drops the action expert's token embedding
@@ -75,8 +95,9 @@ def _pi05_root(with_policy: bool) -> nn.Module:
 def _smolvla_root() -> nn.Module:
     torch.manual_seed(0)
     vlm = SmolVLMForConditionalGeneration(
-        SmolVLMConfig(text_config={**TEXT, "model_type": "llama"}, vision_config=VISION, scale_factor=2,
-                      image_token_id=VOCAB - 1)
+        SmolVLMConfig(
+            text_config={**TEXT, "model_type": "llama"}, vision_config=VISION, scale_factor=2, image_token_id=VOCAB - 1
+        )
     )
     expert_config = copy.deepcopy(vlm.config.text_config)
     expert_config.hidden_size, expert_config.intermediate_size, expert_config.head_dim = 24, 48, 12
@@ -116,10 +137,13 @@ SMOLVLA_PATHS = {
 }
 
 
-@pytest.mark.parametrize("which, paths, widths", [
-    ("pi05", PI05_PATHS, {"knowledge": 32, "action": 16}),
-    ("smolvla", SMOLVLA_PATHS, {"vlm": 32, "expert": 24}),
-])
+@pytest.mark.parametrize(
+    "which, paths, widths",
+    [
+        ("pi05", PI05_PATHS, {"knowledge": 32, "action": 16}),
+        ("smolvla", SMOLVLA_PATHS, {"vlm": 32, "expert": 24}),
+    ],
+)
 def test_both_experts_are_layer_groups(request, which, paths, widths) -> None:
     adapter = request.getfixturevalue(which)
     root = adapter.module
@@ -215,8 +239,12 @@ def test_act_delegates_to_select_action(pi05, smolvla, observation) -> None:
 
 def test_act_with_processors(tokenizer, observation) -> None:
     root = _pi05_root(with_policy=True)
-    adapter = PI05Adapter(root, tokenizer, preprocessor=lambda b: {**b, "state": np.asarray(b["state"]) * 0.5},
-                          postprocessor=lambda a: a * 2.0)
+    adapter = PI05Adapter(
+        root,
+        tokenizer,
+        preprocessor=lambda b: {**b, "state": np.asarray(b["state"]) * 0.5},
+        postprocessor=lambda a: a * 2.0,
+    )
     with torch.no_grad():
         expected = 2.0 * root.select_action({**observation, "state": STATE * 0.5, "task": ["open the drawer"]})
     np.testing.assert_allclose(adapter.act(observation, "open the drawer"), expected[0].numpy(), atol=1e-6)

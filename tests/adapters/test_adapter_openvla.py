@@ -1,4 +1,5 @@
 """OpenVLAAdapter on a small module assembled in OpenVLA's attribute layout."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -43,8 +44,14 @@ def _reference_action(vla: nn.Module, tokenizer, observation, instruction: str) 
     pixels = torch.from_numpy(observation["image"]).permute(2, 0, 1).float().unsqueeze(0) / 255.0
     embed = lm.model.embed_tokens
     with torch.no_grad():
-        seq = torch.cat([embed(torch.tensor([ids[:1]])), vla.projector(vla.vision_backbone(pixels)),
-                         embed(torch.tensor([ids[1:]]))], dim=1)
+        seq = torch.cat(
+            [
+                embed(torch.tensor([ids[:1]])),
+                vla.projector(vla.vision_backbone(pixels)),
+                embed(torch.tensor([ids[1:]])),
+            ],
+            dim=1,
+        )
         tokens = []
         for _ in range(7):
             token = int(lm(inputs_embeds=seq).logits[0, -1].argmax())
@@ -76,7 +83,9 @@ def test_positions_put_the_image_right_after_bos(adapter, vla, vla_tokenizer, ob
     assert set(inputs.masks) == {"image", "instruction"}
     pixels = torch.from_numpy(observation["image"]).permute(2, 0, 1).float().unsqueeze(0) / 255.0
     with torch.no_grad():
-        torch.testing.assert_close(inputs.inputs_embeds[:, 1:1 + N_PATCHES], vla.projector(vla.vision_backbone(pixels)))
+        torch.testing.assert_close(
+            inputs.inputs_embeds[:, 1 : 1 + N_PATCHES], vla.projector(vla.vision_backbone(pixels))
+        )
         logits = adapter.forward(inputs)
         expected = vla.language_model(inputs_embeds=inputs.inputs_embeds).logits
     torch.testing.assert_close(logits, expected, atol=1e-5, rtol=1e-4)
@@ -95,8 +104,9 @@ def test_teacher_forced_action_positions(adapter, observation) -> None:
 def test_structure_and_action_tokens(adapter, vla, vla_tokenizer) -> None:
     assert (adapter.n_layers, adapter.d_model, adapter.d_ffn, adapter.vocab_size) == (2, 32, 64, 32064)
     assert adapter.down_proj(1) is vla.get_submodule("language_model.model.layers.1.mlp.down_proj")
-    torch.testing.assert_close(adapter.value_vector_matrix(0),
-                               vla.language_model.model.layers[0].mlp.down_proj.weight.detach().T)
+    torch.testing.assert_close(
+        adapter.value_vector_matrix(0), vla.language_model.model.layers[0].mlp.down_proj.weight.detach().T
+    )
     assert adapter.unembedding().data_ptr() == vla.language_model.lm_head.weight.data_ptr()
     assert adapter.action_token_ids() == list(ACTION_IDS)
     center_12 = -1.0 + (12 + 0.5) * 2.0 / 255.0

@@ -1,6 +1,7 @@
 """PI05Adapter and SmolVLAAdapter on lerobot 0.6.1's own PI05Policy and SmolVLAPolicy, built at tiny
 sizes with random weights and local tokenizers (nothing downloaded). They run where lerobot is
 installed: `make test-profile-lerobot-0.6.1` (profiles/lerobot-0.6.1.in); elsewhere they skip."""
+
 from __future__ import annotations
 
 import importlib.util
@@ -27,27 +28,40 @@ from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig  # noqa
 from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy  # noqa: E402
 from lerobot.policies.smolvla.processor_smolvla import make_smolvla_pre_post_processors  # noqa: E402
 from transformers import (  # noqa: E402
-    PreTrainedTokenizerFast, SmolVLMConfig, SmolVLMImageProcessor, SmolVLMProcessor,
+    PreTrainedTokenizerFast,
+    SmolVLMConfig,
+    SmolVLMImageProcessor,
+    SmolVLMProcessor,
     SmolVLMVideoProcessor,
 )
 
 from interp.adapters import PI05Adapter, SmolVLAAdapter  # noqa: E402
 from interp.hooks import Site, add_vector, capture  # noqa: E402
-from interp.hooks import plain_hook as manual_hook, recorder as _recorder  # noqa: E402
+from interp.hooks import plain_hook as manual_hook  # noqa: E402
+from interp.hooks import recorder as _recorder  # noqa: E402
 
 VOCAB, CAM, STATE_DIM, ACTION_DIM, CHUNK, STEPS = 400, "observation.images.cam", 6, 7, 4, 3
 TASK = "open the drawer"
-SMOL_SPECIALS = {"fake_image_token": "<fake_token_around_image>", "image_token": "<image>",
-                 "global_image_token": "<global-img>", "end_of_utterance_token": "<end_of_utterance>"}
+SMOL_SPECIALS = {
+    "fake_image_token": "<fake_token_around_image>",
+    "image_token": "<image>",
+    "global_image_token": "<global-img>",
+    "end_of_utterance_token": "<end_of_utterance>",
+}
 FEATURES = dict(
     output_features={"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))},
-    chunk_size=CHUNK, n_action_steps=CHUNK, device="cpu", push_to_hub=False,
+    chunk_size=CHUNK,
+    n_action_steps=CHUNK,
+    device="cpu",
+    push_to_hub=False,
 )
 
 
 def _inputs(size: int) -> dict:
-    return {CAM: PolicyFeature(FeatureType.VISUAL, (3, size, size)),
-            "observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,))}
+    return {
+        CAM: PolicyFeature(FeatureType.VISUAL, (3, size, size)),
+        "observation.state": PolicyFeature(FeatureType.STATE, (STATE_DIM,)),
+    }
 
 
 def _stats(dim: int) -> dict:
@@ -61,8 +75,10 @@ STATS = {"observation.state": _stats(STATE_DIM), "action": _stats(ACTION_DIM)}
 
 def _observation(size: int) -> dict:
     g = torch.Generator().manual_seed(1)
-    return {CAM: torch.rand(3, size, size, generator=g),
-            "observation.state": torch.rand(STATE_DIM, generator=g) * 1.8 - 0.9}
+    return {
+        CAM: torch.rand(3, size, size, generator=g),
+        "observation.state": torch.rand(STATE_DIM, generator=g) * 1.8 - 0.9,
+    }
 
 
 def _tokenizer(make_tokenizer, *extra: str):
@@ -80,7 +96,7 @@ class Built:
         self.observation = _observation(size)
 
     def act(self, task: str = TASK) -> np.ndarray:
-        self.adapter.reset()                     # the adapter's queue of planned actions, and the policy's
+        self.adapter.reset()  # the adapter's queue of planned actions, and the policy's
         torch.manual_seed(0)
         return self.adapter.act(self.observation, task)
 
@@ -90,8 +106,14 @@ class Built:
 
 @pytest.fixture(scope="module")
 def pi05(make_tokenizer) -> Built:
-    config = PI05Config(input_features=_inputs(56), image_resolution=(56, 56), tokenizer_max_length=32,
-                        num_inference_steps=STEPS, dtype="float32", **FEATURES)
+    config = PI05Config(
+        input_features=_inputs(56),
+        image_resolution=(56, 56),
+        tokenizer_max_length=32,
+        num_inference_steps=STEPS,
+        dtype="float32",
+        **FEATURES,
+    )
     torch.manual_seed(0)
     with lerobot_compat.tiny_pi05(width=64, expert_width=32, depth=2, vocab_size=VOCAB, patch_size=14):
         policy = PI05Policy(config)
@@ -105,23 +127,54 @@ def pi05(make_tokenizer) -> Built:
 def smolvla(make_tokenizer, tmp_path_factory) -> Built:
     """SmolVLA needs only a local VLM directory (config, tokenizer, processor) and load_vlm_weights=False."""
     words = _tokenizer(make_tokenizer, *SMOL_SPECIALS.values())
-    tokenizer = PreTrainedTokenizerFast(tokenizer_object=words.backend_tokenizer, bos_token="<s>", eos_token="</s>",
-                                        unk_token="<unk>", pad_token="<pad>", extra_special_tokens=SMOL_SPECIALS)
+    tokenizer = PreTrainedTokenizerFast(
+        tokenizer_object=words.backend_tokenizer,
+        bos_token="<s>",
+        eos_token="</s>",
+        unk_token="<unk>",
+        pad_token="<pad>",
+        extra_special_tokens=SMOL_SPECIALS,
+    )
     vlm_dir = tmp_path_factory.mktemp("smolvlm")
     SmolVLMConfig(
-        text_config=dict(model_type="llama", hidden_size=64, intermediate_size=128, num_hidden_layers=2,
-                         num_attention_heads=4, num_key_value_heads=2, head_dim=16, vocab_size=VOCAB,
-                         pad_token_id=tokenizer.pad_token_id, tie_word_embeddings=False),
-        vision_config=dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2,
-                           image_size=32, patch_size=8),
-        scale_factor=2, image_token_id=tokenizer.convert_tokens_to_ids("<image>"), tie_word_embeddings=False,
+        text_config=dict(
+            model_type="llama",
+            hidden_size=64,
+            intermediate_size=128,
+            num_hidden_layers=2,
+            num_attention_heads=4,
+            num_key_value_heads=2,
+            head_dim=16,
+            vocab_size=VOCAB,
+            pad_token_id=tokenizer.pad_token_id,
+            tie_word_embeddings=False,
+        ),
+        vision_config=dict(
+            hidden_size=32,
+            intermediate_size=64,
+            num_hidden_layers=1,
+            num_attention_heads=2,
+            image_size=32,
+            patch_size=8,
+        ),
+        scale_factor=2,
+        image_token_id=tokenizer.convert_tokens_to_ids("<image>"),
+        tie_word_embeddings=False,
     ).save_pretrained(vlm_dir)
-    image_processor = SmolVLMImageProcessor(do_resize=False, do_image_splitting=False,
-                                            size={"longest_edge": 32}, max_image_size={"longest_edge": 32})
-    SmolVLMProcessor(image_processor=image_processor, tokenizer=tokenizer, video_processor=SmolVLMVideoProcessor(),
-                     image_seq_len=4).save_pretrained(vlm_dir)
-    config = SmolVLAConfig(input_features=_inputs(32), vlm_model_name=str(vlm_dir), load_vlm_weights=False,
-                           resize_imgs_with_padding=(32, 32), num_steps=STEPS, **FEATURES)
+    image_processor = SmolVLMImageProcessor(
+        do_resize=False, do_image_splitting=False, size={"longest_edge": 32}, max_image_size={"longest_edge": 32}
+    )
+    SmolVLMProcessor(
+        image_processor=image_processor, tokenizer=tokenizer, video_processor=SmolVLMVideoProcessor(), image_seq_len=4
+    ).save_pretrained(vlm_dir)
+    config = SmolVLAConfig(
+        input_features=_inputs(32),
+        vlm_model_name=str(vlm_dir),
+        load_vlm_weights=False,
+        resize_imgs_with_padding=(32, 32),
+        num_steps=STEPS,
+        **FEATURES,
+    )
     torch.manual_seed(0)
     policy = SmolVLAPolicy(config)
     pre, post = make_smolvla_pre_post_processors(config, dataset_stats=STATS)
@@ -132,14 +185,12 @@ def _layers(built: Built, group: str) -> torch.nn.ModuleList:
     return built.policy.get_submodule(built.adapter.group(group).layers_path)
 
 
-
-
 def _site_module(built: Built, site: Site) -> torch.nn.Module:
     block = _layers(built, site.group)[site.layer]
     return block.mlp.down_proj if site.kind == "ffn" else block
 
 
-N_IMAGE = {"pi05": (56 // 14) ** 2, "smolvla": (32 // 8) ** 2 // 2 ** 2}  # SigLIP patches; SmolVLM pixel-shuffles by 2
+N_IMAGE = {"pi05": (56 // 14) ** 2, "smolvla": (32 // 8) ** 2 // 2**2}  # SigLIP patches; SmolVLM pixel-shuffles by 2
 
 
 def _expected_positions(which: str, built: Built, kind: str) -> list[int]:
@@ -157,10 +208,14 @@ def _expected_positions(which: str, built: Built, kind: str) -> list[int]:
 
 
 GROUPS = {
-    "pi05": {"knowledge": ("model.paligemma_with_expert.paligemma.model.language_model.layers", 64),
-             "action": ("model.paligemma_with_expert.gemma_expert.model.layers", 32)},
-    "smolvla": {"vlm": ("model.vlm_with_expert.vlm.model.text_model.layers", 64),
-                "expert": ("model.vlm_with_expert.lm_expert.layers", 48)},
+    "pi05": {
+        "knowledge": ("model.paligemma_with_expert.paligemma.model.language_model.layers", 64),
+        "action": ("model.paligemma_with_expert.gemma_expert.model.layers", 32),
+    },
+    "smolvla": {
+        "vlm": ("model.vlm_with_expert.vlm.model.text_model.layers", 64),
+        "expert": ("model.vlm_with_expert.lm_expert.layers", 48),
+    },
 }
 BOTH = pytest.mark.parametrize("which", ["pi05", "smolvla"])
 
@@ -278,7 +333,7 @@ def test_pi05_prefix_is_lerobots(pi05) -> None:
         embeds, pad, _ = policy.model.embed_prefix(images, image_masks, tokens, masks)
         inputs = pi05.adapter.build_inputs(TASK, {"pixel_values": images[0][0], "state": batch["observation.state"][0]})
     torch.testing.assert_close(inputs.inputs_embeds[0], embeds[0][pad[0]])
-    assert inputs.input_ids[0, N_IMAGE["pi05"]:].tolist() == tokens[0][masks[0]].tolist()
+    assert inputs.input_ids[0, N_IMAGE["pi05"] :].tolist() == tokens[0][masks[0]].tolist()
     assert inputs.positions("state").tolist() == _expected_positions("pi05", pi05, "state")
 
 
@@ -307,8 +362,10 @@ def test_capture_at_prefix_positions_inside_act(request, which) -> None:
     built = request.getfixturevalue(which)
     site, kind = PREFIX_SITE[which]
     manual: list[torch.Tensor] = []
-    with capture(built.adapter, [site], positions=kind) as cap, \
-            manual_hook(_site_module(built, site), _recorder(manual), on_input=site.kind == "ffn"):
+    with (
+        capture(built.adapter, [site], positions=kind) as cap,
+        manual_hook(_site_module(built, site), _recorder(manual), on_input=site.kind == "ffn"),
+    ):
         built.act()
     positions = _expected_positions(which, built, kind)
     (record,) = cap.records
@@ -322,16 +379,19 @@ def test_hook_phases_across_the_denoising_loop(request, which) -> None:
     built = request.getfixturevalue(which)
     prefix_site, action_site = PREFIX_SITE[which][0], ACTION_SITE[which]
     manual: list[torch.Tensor] = []
-    with capture(built.adapter, [prefix_site, action_site], positions="all", phase="every_step") as every, \
-            capture(built.adapter, [action_site], positions="action", phase="every_step") as chunk, \
-            capture(built.adapter, [action_site], positions="all", phase="prefill") as prefill_only, \
-            manual_hook(_site_module(built, action_site), _recorder(manual), on_input=action_site.kind == "ffn"):
+    with (
+        capture(built.adapter, [prefix_site, action_site], positions="all", phase="every_step") as every,
+        capture(built.adapter, [action_site], positions="action", phase="every_step") as chunk,
+        capture(built.adapter, [action_site], positions="all", phase="prefill") as prefill_only,
+        manual_hook(_site_module(built, action_site), _recorder(manual), on_input=action_site.kind == "ffn"),
+    ):
         built.act()
     prefix_len = built.adapter.last_inputs.seq_len
     assert [(r.info.phase, r.info.step) for r in every.for_site(prefix_site)] == [("prefill", 0)]
     denoising = every.for_site(action_site)
-    assert [(r.info.phase, r.info.step, r.info.offset) for r in denoising] == \
-        [("decode", k, prefix_len) for k in range(1, STEPS + 1)]
+    assert [(r.info.phase, r.info.step, r.info.offset) for r in denoising] == [
+        ("decode", k, prefix_len) for k in range(1, STEPS + 1)
+    ]
     assert len(manual) == STEPS
     for record, value in zip(denoising, manual):
         torch.testing.assert_close(record.value, value)
@@ -347,11 +407,13 @@ def _shift(positions: list[int] | None, delta: torch.Tensor):
         else:
             new[:, positions] += delta
         return new
+
     return edit
 
 
-@pytest.mark.parametrize("which, where", [("pi05", "prefix"), ("pi05", "action"), ("smolvla", "prefix"),
-                                         ("smolvla", "action")])
+@pytest.mark.parametrize(
+    "which, where", [("pi05", "prefix"), ("pi05", "action"), ("smolvla", "prefix"), ("smolvla", "action")]
+)
 def test_steering_changes_the_action_as_a_manual_hook_does(request, which, where) -> None:
     built = request.getfixturevalue(which)
     if where == "prefix":  # layer 0: the action expert reads each knowledge layer's keys and values, so
@@ -377,8 +439,9 @@ def test_smolvla_runs_its_layers_in_parts(smolvla) -> None:
     """lerobot's SmolVLMWithExpertModel calls each layer's norms, projections and MLP itself, never
     the layer: inside act only ``ffn`` sites fire (docs of interp.adapters.lerobot)."""
     blocks, downs = [], []
-    with manual_hook(smolvla.adapter.block(0), _recorder(blocks)), \
-            manual_hook(smolvla.adapter.down_proj(0), _recorder(downs), on_input=True):
+    with (
+        manual_hook(smolvla.adapter.block(0), _recorder(blocks)),
+        manual_hook(smolvla.adapter.down_proj(0), _recorder(downs), on_input=True),
+    ):
         smolvla.act()
     assert blocks == [] and len(downs) == 1
-

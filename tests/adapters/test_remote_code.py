@@ -1,6 +1,7 @@
 """`--trust-remote-code`: an OpenVLA-shaped checkpoint directory whose config.json ``auto_map`` names
 configuration / modeling / processing files written here (OpenVLA's file and class names), built by
 transformers' own remote-code loader and wrapped in OpenVLAAdapter; without the flag, one line."""
+
 from __future__ import annotations
 
 import inspect
@@ -23,13 +24,17 @@ NORM_STATS = {
     "libero_spatial": {"action": {"q01": [-0.5] * 6 + [0.0], "q99": [0.5] * 6 + [1.0], "mask": [True] * 6 + [False]}},
     "bridge_orig": {"action": {"q01": [-0.1] * 7, "q99": [0.2] * 7, "mask": [True] * 7}},
 }
-AUTO_MAP = {"AutoConfig": "configuration_prismatic.OpenVLAConfig",
-            "AutoModelForVision2Seq": "modeling_prismatic.OpenVLAForActionPrediction"}
-PREPROCESSOR_AUTO_MAP = {"AutoImageProcessor": "processing_prismatic.PrismaticImageProcessor",
-                         "AutoProcessor": "processing_prismatic.PrismaticProcessor"}
+AUTO_MAP = {
+    "AutoConfig": "configuration_prismatic.OpenVLAConfig",
+    "AutoModelForVision2Seq": "modeling_prismatic.OpenVLAForActionPrediction",
+}
+PREPROCESSOR_AUTO_MAP = {
+    "AutoImageProcessor": "processing_prismatic.PrismaticImageProcessor",
+    "AutoProcessor": "processing_prismatic.PrismaticProcessor",
+}
 IMAGE_SIZE = 32
 
-CONFIGURATION = '''
+CONFIGURATION = """
 from transformers import PretrainedConfig
 
 
@@ -40,11 +45,11 @@ class OpenVLAConfig(PretrainedConfig):
         self.text_config = text_config or {}
         self.norm_stats = norm_stats
         super().__init__(**kwargs)
-'''
+"""
 
 # The stand-in's modules in OpenVLA's attribute layout; the backbone is the conftest's PatchBackbone
 # (its source is appended), so the checkpoint's weights are the stand-in's state dict.
-MODELING = '''
+MODELING = """
 import torch
 from torch import nn
 from transformers import LlamaConfig, LlamaForCausalLM, PreTrainedModel
@@ -61,11 +66,11 @@ class OpenVLAForActionPrediction(PreTrainedModel):
         self.projector = nn.Linear(24, config.text_config["hidden_size"])
         self.language_model = LlamaForCausalLM(LlamaConfig(**config.text_config))
         self.post_init()
-'''
+"""
 
 # OpenVLA's processor pair: an image processor taking PIL images (resize, then (x - 0.5) / 0.5) and
 # a ProcessorMixin holding it beside the tokenizer.
-PROCESSING = '''
+PROCESSING = """
 import numpy as np
 from transformers import BatchFeature
 from transformers.image_processing_utils import ImageProcessingMixin
@@ -94,7 +99,7 @@ class PrismaticProcessor(ProcessorMixin):
 
     def __init__(self, image_processor=None, tokenizer=None):
         super().__init__(image_processor, tokenizer)
-'''
+"""
 
 
 @pytest.fixture(scope="module")
@@ -121,12 +126,25 @@ def checkpoint(tmp_path_factory, stand_in, tokenizer, patch_backbone_class) -> P
     (root / "modeling_prismatic.py").write_text(MODELING + "\n\n" + backbone)
     (root / "processing_prismatic.py").write_text(PROCESSING)
     text_config = stand_in.language_model.config.to_dict()
-    _write_json(root / "config.json", {"model_type": "openvla", "auto_map": AUTO_MAP,
-                                       "architectures": ["OpenVLAForActionPrediction"],
-                                       "text_config": text_config, "norm_stats": NORM_STATS})
-    _write_json(root / "preprocessor_config.json", {"auto_map": PREPROCESSOR_AUTO_MAP, "image_size": IMAGE_SIZE,
-                                                    "image_processor_type": "PrismaticImageProcessor",
-                                                    "processor_class": "PrismaticProcessor"})
+    _write_json(
+        root / "config.json",
+        {
+            "model_type": "openvla",
+            "auto_map": AUTO_MAP,
+            "architectures": ["OpenVLAForActionPrediction"],
+            "text_config": text_config,
+            "norm_stats": NORM_STATS,
+        },
+    )
+    _write_json(
+        root / "preprocessor_config.json",
+        {
+            "auto_map": PREPROCESSOR_AUTO_MAP,
+            "image_size": IMAGE_SIZE,
+            "image_processor_type": "PrismaticImageProcessor",
+            "processor_class": "PrismaticProcessor",
+        },
+    )
     tokenizer.save_pretrained(root)
     weights = {name: tensor.contiguous() for name, tensor in stand_in.state_dict().items()}
     save_file(weights, root / "model.safetensors", metadata={"format": "pt"})
@@ -147,7 +165,7 @@ def buildable(checkpoint) -> Path:
         if "orchvision" not in str(err):
             raise
         pytest.skip(f"this transformers needs torchvision for AutoImageProcessor: {str(err).strip()[:80]}")
-    except AttributeError as err:        # 5.27: image processor classes must declare valid_kwargs, OpenVLA's do not
+    except AttributeError as err:  # 5.27: image processor classes must declare valid_kwargs, OpenVLA's do not
         if "valid_kwargs" not in str(err):
             raise
         pytest.skip(f"this transformers needs valid_kwargs on the image processor class: {err}")
@@ -175,7 +193,7 @@ def test_the_directory_is_refused_without_the_flag_in_one_line(checkpoint, capsy
 def test_transformers_builds_it_from_the_code_in_the_directory(remote, checkpoint, stand_in) -> None:
     module = remote.module
     assert type(module).__name__ == "OpenVLAForActionPrediction"
-    assert type(module).__module__.startswith("transformers_modules.")     # imported by the remote-code loader
+    assert type(module).__module__.startswith("transformers_modules.")  # imported by the remote-code loader
     assert Path(inspect.getfile(type(module))).read_text() == (checkpoint / "modeling_prismatic.py").read_text()
     for name, tensor in stand_in.state_dict().items():
         assert module.state_dict()[name].equal(tensor), name
@@ -185,20 +203,22 @@ def test_transformers_builds_it_from_the_code_in_the_directory(remote, checkpoin
 def test_it_acts_as_the_stand_in_does_through_the_checkpoints_processor(remote, stand_in, tokenizer) -> None:
     import torch
 
-    def by_hand(image: np.ndarray) -> torch.Tensor:        # the processor's transform at 32 x 32, in numpy
+    def by_hand(image: np.ndarray) -> torch.Tensor:  # the processor's transform at 32 x 32, in numpy
         return torch.from_numpy((image.astype(np.float32) / 255.0 - 0.5) / 0.5).permute(2, 0, 1).unsqueeze(0)
 
     reference = OpenVLAAdapter(stand_in, tokenizer, NORM_STATS["libero_spatial"]["action"], image_processor=by_hand)
     frame = {"image": np.random.default_rng(1).integers(0, 256, size=(IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8)}
     np.testing.assert_array_equal(remote.act(frame, INSTRUCTIONS[1]), reference.act(frame, INSTRUCTIONS[1]))
-    assert not np.array_equal(remote.act(frame, INSTRUCTIONS[1]),
-                              OpenVLAAdapter(stand_in, tokenizer, NORM_STATS["bridge_orig"]["action"],
-                                             image_processor=by_hand).act(frame, INSTRUCTIONS[1]))
+    assert not np.array_equal(
+        remote.act(frame, INSTRUCTIONS[1]),
+        OpenVLAAdapter(stand_in, tokenizer, NORM_STATS["bridge_orig"]["action"], image_processor=by_hand).act(
+            frame, INSTRUCTIONS[1]
+        ),
+    )
 
 
 def test_inspect_sanity_passes_with_the_flag(checkpoint, buildable, capsys) -> None:
-    code = _exit_code(["inspect", "--sanity", str(checkpoint), "--trust-remote-code", "--unnorm-key",
-                       "libero_spatial"])
+    code = _exit_code(["inspect", "--sanity", str(checkpoint), "--trust-remote-code", "--unnorm-key", "libero_spatial"])
     out = capsys.readouterr().out
     assert code == 0, out
     assert out.splitlines()[-1] == "all checks that apply passed"
@@ -231,7 +251,7 @@ def test_the_sae_commands_that_load_a_policy_take_the_flag_too(checkpoint, build
 
     from sae.metrics import fidelity_adapter
 
-    sae = SimpleNamespace(d_in=remote.d_model, path=None)       # only the width is read before the model loads
+    sae = SimpleNamespace(d_in=remote.d_model, path=None)  # only the width is read before the model loads
     with pytest.raises(ModelError, match="--trust-remote-code"):
         fidelity_adapter(sae, checkpoint)
     assert type(fidelity_adapter(sae, checkpoint, trust_remote_code=True)).__name__ == "OpenVLAAdapter"

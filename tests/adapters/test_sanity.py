@@ -2,6 +2,7 @@
 HF Llama classes: a sound one passes; one whose image path is cut (pixel_values never reach the
 features, what OpenVLA's remote code does on transformers >= 4.50) fails the image check; one whose
 decoder drops its KV cache fails the cache check; `evaluate` refuses the cut one before any episode."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -36,8 +37,16 @@ class PixelBlindBackbone(nn.Module):
 class CacheDroppingLlamaModel(LlamaModel):
     """A Llama decoder that names the KV cache in its signature and then ignores it (and the mask)."""
 
-    def forward(self, input_ids=None, attention_mask=None, position_ids=None, past_key_values=None,
-                inputs_embeds=None, use_cache=None, **kwargs):
+    def forward(
+        self,
+        input_ids=None,
+        attention_mask=None,
+        position_ids=None,
+        past_key_values=None,
+        inputs_embeds=None,
+        use_cache=None,
+        **kwargs,
+    ):
         return super().forward(input_ids=input_ids, inputs_embeds=inputs_embeds, use_cache=use_cache, **kwargs)
 
 
@@ -83,7 +92,7 @@ def test_the_uncached_reference_equals_decoding_with_the_hf_model_itself(sound, 
 def test_the_image_check_fires_when_pixel_values_never_reach_the_model(pixel_blind) -> None:
     black, white = pixel_blind.blank_observation(0), pixel_blind.blank_observation(255)
     assert black["image"].max() == 0 and white["image"].min() == 255
-    torch.testing.assert_close(pixel_blind.image_embeds(black), pixel_blind.image_embeds(white))   # truly cut
+    torch.testing.assert_close(pixel_blind.image_embeds(black), pixel_blind.image_embeds(white))  # truly cut
     np.testing.assert_array_equal(pixel_blind.act(black, INSTRUCTIONS[0]), pixel_blind.act(white, INSTRUCTIONS[0]))
     report = run_sanity(pixel_blind, "pixel-blind")
     assert report.failed == ["image"]
@@ -139,8 +148,20 @@ def test_inspect_sanity_names_the_failed_check_and_exits_2(registered, capsys) -
 
 def test_evaluate_refuses_the_model_before_the_first_episode(registered, tmp_path, capsys) -> None:
     out = tmp_path / "run"
-    code = _exit_code(["evaluate", "--model", str(registered), "--task", "open_drawer", "--episodes", "1",
-                       "--out", str(out), "--quiet"])
+    code = _exit_code(
+        [
+            "evaluate",
+            "--model",
+            str(registered),
+            "--task",
+            "open_drawer",
+            "--episodes",
+            "1",
+            "--out",
+            str(out),
+            "--quiet",
+        ]
+    )
     err = capsys.readouterr().err
     assert code == 2 and "fails the sanity check (image)" in err and "inspect --sanity" in err
     assert not (out / "episodes.jsonl").exists()

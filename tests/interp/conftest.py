@@ -3,6 +3,7 @@
 The tokenizer and Llama builders and the OpenVLA-layout module are the adapter tests' own
 (tests/adapters/conftest.py, loaded by path: conftest helpers are not importable packages).
 """
+
 from __future__ import annotations
 
 import importlib.util
@@ -30,7 +31,7 @@ def _load(name: str, path: Path) -> ModuleType:
 
 
 _ADAPTER_HELPERS = _load("_adapter_test_helpers", ADAPTER_TESTS / "conftest.py")
-_OPENVLA_HELPERS = _load("_openvla_test_helpers", ADAPTER_TESTS / "test_adapter_openvla.py")   # Q01, Q99, MASK
+_OPENVLA_HELPERS = _load("_openvla_test_helpers", ADAPTER_TESTS / "test_adapter_openvla.py")  # Q01, Q99, MASK
 word_tokenizer = _ADAPTER_HELPERS.word_tokenizer
 tiny_llama = _ADAPTER_HELPERS.tiny_llama
 
@@ -41,11 +42,23 @@ def build_family(family: str) -> nn.Module:
     if family == "llama":
         return tiny_llama(VOCAB, seed=1)
     if family == "gemma":
-        return GemmaForCausalLM(GemmaConfig(vocab_size=VOCAB, hidden_size=32, intermediate_size=64,
-                                            num_hidden_layers=2, num_attention_heads=2, num_key_value_heads=1,
-                                            head_dim=16, bos_token_id=1, eos_token_id=2, pad_token_id=0)).eval()
-    config = GPT2Config(vocab_size=VOCAB, n_embd=32, n_layer=2, n_head=2, n_inner=64, n_positions=64,
-                        bos_token_id=1, eos_token_id=2)
+        return GemmaForCausalLM(
+            GemmaConfig(
+                vocab_size=VOCAB,
+                hidden_size=32,
+                intermediate_size=64,
+                num_hidden_layers=2,
+                num_attention_heads=2,
+                num_key_value_heads=1,
+                head_dim=16,
+                bos_token_id=1,
+                eos_token_id=2,
+                pad_token_id=0,
+            )
+        ).eval()
+    config = GPT2Config(
+        vocab_size=VOCAB, n_embd=32, n_layer=2, n_head=2, n_inner=64, n_positions=64, bos_token_id=1, eos_token_id=2
+    )
     return GPT2LMHeadModel(config).eval()
 
 
@@ -92,8 +105,13 @@ def any_adapter(request, concept_tokenizer, openvla_adapter, vla_observation):
 def assert_no_hooks(module: nn.Module) -> None:
     """No forward hook of any kind left on ``module`` or any submodule."""
     for name, sub in module.named_modules():
-        for attr in ("_forward_hooks", "_forward_pre_hooks", "_forward_hooks_with_kwargs",
-                     "_forward_pre_hooks_with_kwargs", "_forward_hooks_always_called"):
+        for attr in (
+            "_forward_hooks",
+            "_forward_pre_hooks",
+            "_forward_hooks_with_kwargs",
+            "_forward_pre_hooks_with_kwargs",
+            "_forward_hooks_always_called",
+        ):
             assert not getattr(sub, attr), f"{name or 'root'}.{attr} still holds hooks"
 
 

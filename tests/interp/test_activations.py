@@ -1,5 +1,6 @@
 """ActivationStore: chunked HDF5, resumable writes, NaN/Inf checks, shuffled out-of-core reads
 (collection from models is tested in tests/sae/test_collect.py, beside the test models)."""
+
 from __future__ import annotations
 
 import hashlib
@@ -23,6 +24,7 @@ from interp.activations import (
     demo_frames,
     text_frames,
 )
+from vla_steer.errors import DatasetError
 
 D = 16
 
@@ -38,9 +40,15 @@ def _write(path, x: np.ndarray, chunk_rows: int = 64, dtype: str = "float32", fr
     spec = StoreSpec(x.shape[1], dtype, "m", 2, "model.layers.2.output", "instruction")
     with ActivationWriter(path, spec, chunk_rows=chunk_rows, overwrite=True) as w:
         for start in range(0, len(x), frame_rows):
-            n = len(x[start:start + frame_rows])
-            w.append(x[start:start + n], episode=start // frame_rows, step=0, position=np.arange(n),
-                     task=w.task_id(f"task{start // 100}"), token=7)
+            n = len(x[start : start + frame_rows])
+            w.append(
+                x[start : start + n],
+                episode=start // frame_rows,
+                step=0,
+                position=np.arange(n),
+                task=w.task_id(f"task{start // 100}"),
+                token=7,
+            )
 
 
 def _sha(path) -> str:
@@ -155,8 +163,10 @@ def _ids(batches) -> np.ndarray:
 
 def test_shuffled_epoch_covers_every_row_exactly_once_and_is_seeded(store_path):
     with ActivationStore(store_path) as store:
+
         def epoch(seed, e, **kw):
             return list(store.iter_batches(128, seed=seed, epoch=e, buffer_rows=512, read_rows=64, **kw))
+
         first = epoch(0, 0)
         ids = _ids(first)
         assert sorted(ids.tolist()) == list(range(3000))
@@ -166,7 +176,7 @@ def test_shuffled_epoch_covers_every_row_exactly_once_and_is_seeded(store_path):
         assert not np.array_equal(_ids(epoch(0, 1)), ids) and not np.array_equal(_ids(epoch(1, 0)), ids)
         # mixed across blocks: a batch draws from many 64-row blocks, not one
         assert len(np.unique(ids[:128] // 64)) > 4
-        np.testing.assert_array_equal(_ids(epoch(0, 0, start_batch=5)), ids[5 * 128:])
+        np.testing.assert_array_equal(_ids(epoch(0, 0, start_batch=5)), ids[5 * 128 :])
         assert [len(b) for b in epoch(0, 0, drop_last=True)] == [128] * 23
         # the values are the rows themselves
         x = _rows(3000)
@@ -194,8 +204,8 @@ def test_reader_memory_is_bounded_by_buffer_and_block_not_file_size(tmp_path):
         _, peak = tracemalloc.get_traced_memory()
         tracemalloc.stop()
     assert count == n
-    file_bytes = n * row_bytes                                  # 10 MiB
-    bound = (buffer_rows + 3 * 256) * row_bytes * 1.5 + 256 * 1024   # buffer + block + batches, slack
+    file_bytes = n * row_bytes  # 10 MiB
+    bound = (buffer_rows + 3 * 256) * row_bytes * 1.5 + 256 * 1024  # buffer + block + batches, slack
     assert peak < bound < file_bytes / 4, (peak, bound, file_bytes)
 
 
@@ -218,6 +228,6 @@ def test_frames_from_a_missing_corpus_or_demo_dir_raise(tmp_path):
     with pytest.raises(ActivationStoreError, match="corpus not found"):
         list(text_frames(tmp_path / "missing.txt"))
     (tmp_path / "empty").mkdir()
-    with pytest.raises(ActivationStoreError, match="no .hdf5"):
+    with pytest.raises(DatasetError, match="no .hdf5"):
         list(demo_frames(tmp_path / "empty"))
     assert Frame(0, 0, "t", "x").observation is None

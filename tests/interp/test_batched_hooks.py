@@ -1,6 +1,7 @@
-"""Hooks on batched passes (issue 16): per-row positions for instructions of different lengths
+"""Hooks on batched passes: per-row positions for instructions of different lengths
 (padding), per-row offsets of the KV-cached decode steps, and interventions scoped to some rows.
 Each batched capture is checked against the same row run alone (batch 1)."""
+
 from __future__ import annotations
 
 from contextlib import ExitStack
@@ -9,7 +10,15 @@ import numpy as np
 import pytest
 import torch
 
-from interp.hooks import RowScope, Site, add_vector, capture, override_neurons, replace_activation, restrict_rows
+from interp.hooks import (
+    RowScope,
+    Site,
+    add_vector,
+    capture,
+    override_neurons,
+    replace_activation,
+    restrict_rows,
+)
 from interp.models import checkpoint_path
 
 #: Tasks and styles whose instructions differ in length, so a batch of them is padded.
@@ -26,7 +35,7 @@ def adapter():
 
 @pytest.fixture(scope="module")
 def batch(adapter):
-    from rollouts.runner import make_env
+    from rollouts.episode import make_env
 
     observations, instructions = [], []
     for seed, (task, style) in enumerate(ROWS):
@@ -35,7 +44,7 @@ def batch(adapter):
         instructions.append(env.instruction)
         env.close()
     lengths = {len(adapter.model.encode_instruction(text)) for text in instructions}
-    assert len(lengths) > 1                                 # the batch really is padded
+    assert len(lengths) > 1  # the batch really is padded
     return observations, instructions
 
 
@@ -63,7 +72,7 @@ def test_batched_capture_equals_each_row_alone(adapter, batch, positions):
         mine, ref = _row_records(together, row), _row_records(alone, 0)
         # the same passes, phases, offsets and absolute positions as in the row's own batch-1 run
         assert [m[:4] for m in mine] == [r[:4] for r in ref]
-        for m, r in zip(mine, ref):            # values up to the image encoders' summation order
+        for m, r in zip(mine, ref):  # values up to the image encoders' summation order
             torch.testing.assert_close(m[4], r[4], atol=1e-4, rtol=1e-4)
 
 
@@ -84,14 +93,16 @@ def test_interventions_scoped_to_rows_leave_the_other_rows_alone(adapter, batch)
     neurons, steered_rows = {1: [3, 5, 7, 11], 3: [2, 40]}, [1, 3]
     scope = RowScope(steered_rows)
     with ExitStack() as stack:
-        with restrict_rows(adapter, scope):                 # contexts ENTERED here keep the scope
+        with restrict_rows(adapter, scope):  # contexts ENTERED here keep the scope
             stack.enter_context(override_neurons(adapter, neurons, 8.0, positions="instruction", phase="prefill"))
             stack.enter_context(add_vector(adapter, SITE, torch.ones(adapter.d_model) * 3.0))
         together = adapter.act_batch(observations, instructions)
-        scope.set([])                                       # a scope read at every call: none now
+        scope.set([])  # a scope read at every call: none now
         unsteered_batch = adapter.act_batch(observations, instructions)
-    with override_neurons(adapter, neurons, 8.0, positions="instruction", phase="prefill"), \
-            add_vector(adapter, SITE, torch.ones(adapter.d_model) * 3.0):
+    with (
+        override_neurons(adapter, neurons, 8.0, positions="instruction", phase="prefill"),
+        add_vector(adapter, SITE, torch.ones(adapter.d_model) * 3.0),
+    ):
         steered = [adapter.act(observations[r], instructions[r]) for r in steered_rows]
     plain = [adapter.act(o, t) for o, t in zip(observations, instructions)]
     for i, row in enumerate(steered_rows):
@@ -99,7 +110,7 @@ def test_interventions_scoped_to_rows_leave_the_other_rows_alone(adapter, batch)
     for row in (0, 2):
         np.testing.assert_allclose(together[row], plain[row], atol=1e-6)
     np.testing.assert_allclose(unsteered_batch, np.stack(plain), atol=1e-6)
-    assert any(not np.allclose(steered[i], plain[row]) for i, row in enumerate(steered_rows))   # it did steer
+    assert any(not np.allclose(steered[i], plain[row]) for i, row in enumerate(steered_rows))  # it did steer
 
 
 @torch.inference_mode()
@@ -117,7 +128,7 @@ def test_replacement_function_sees_each_rows_own_offsets(adapter, batch):
         adapter.act_batch(observations, instructions)
     prompt = adapter.last_inputs.attention_mask.sum(dim=1).tolist()
     steps = sorted({s[0] for s in seen})
-    assert steps == list(range(1, 7))                       # the prompt holds no action: decode steps only
+    assert steps == list(range(1, 7))  # the prompt holds no action: decode steps only
     for step in steps:
         groups = [s for s in seen if s[0] == step]
         assert sorted(r for g in groups for r in g[2]) == list(range(len(ROWS)))

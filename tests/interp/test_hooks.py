@@ -1,5 +1,6 @@
 """interp.hooks: captures against recomputation, interventions against hand edits, phase semantics
 under KV-cache decoding, and hooks that never outlive their context."""
+
 from __future__ import annotations
 
 import pytest
@@ -7,7 +8,15 @@ import torch
 
 from interp.adapters import ModelInputs
 from interp.hooks import (
-    HookError, Site, add_vector, capture, compose, hook_sites, override_neurons, replace_activation, sites,
+    HookError,
+    Site,
+    add_vector,
+    capture,
+    compose,
+    hook_sites,
+    override_neurons,
+    replace_activation,
+    sites,
 )
 from vla_steer.errors import ModelError
 
@@ -107,8 +116,10 @@ def test_add_and_replace_edit_only_the_chosen_positions(llama_adapter) -> None:
     vector = torch.randn(adapter.d_model, generator=torch.Generator().manual_seed(0))
     with capture(adapter, [Site("resid", 0)]) as clean:
         adapter.forward(inputs)
-    with add_vector(adapter, Site("resid", 0), vector, scale=2.0, positions="last"), \
-            capture(adapter, [Site("resid", 0)]) as steered:
+    with (
+        add_vector(adapter, Site("resid", 0), vector, scale=2.0, positions="last"),
+        capture(adapter, [Site("resid", 0)]) as steered,
+    ):
         adapter.forward(inputs)
     expected = clean.stack(Site("resid", 0)).clone()
     expected[-1] += 2.0 * vector
@@ -131,8 +142,11 @@ def test_contexts_compose_in_entry_order(llama_adapter, no_hooks_left) -> None:
     adapter = llama_adapter
     inputs = _inputs(adapter, None)
     site = Site("ffn", 0)
-    with compose(capture(adapter, [site]), override_neurons(adapter, {0: [5]}, 9.0),
-                 capture(adapter, [site])) as (before, _, after):
+    with compose(capture(adapter, [site]), override_neurons(adapter, {0: [5]}, 9.0), capture(adapter, [site])) as (
+        before,
+        _,
+        after,
+    ):
         adapter.forward(inputs)
     assert not torch.all(before.stack(site)[:, 5] == 9.0)
     assert torch.all(after.stack(site)[:, 5] == 9.0)
@@ -144,7 +158,10 @@ def test_no_hook_survives_an_exception(llama_adapter, no_hooks_left, error) -> N
     adapter = llama_adapter
     with pytest.raises(error):
         with capture(adapter, sites("resid", [0, 1]), phase="every_step"):
-            with override_neurons(adapter, {0: [1], 1: [2]}, 3.0), add_vector(adapter, Site("resid", 1), torch.ones(32)):
+            with (
+                override_neurons(adapter, {0: [1], 1: [2]}, 3.0),
+                add_vector(adapter, Site("resid", 1), torch.ones(32)),
+            ):
                 adapter.forward(_inputs(adapter, None))
                 raise error("stop")
     no_hooks_left(adapter.module)
@@ -178,7 +195,8 @@ def test_prefill_and_every_step_under_kv_cache(llama_adapter) -> None:
         tokens = adapter.greedy_decode(prompt, n)
     assert [(r.info.phase, r.info.offset, r.info.step) for r in pre.records] == [("prefill", 0, 0)]
     assert [(r.info.phase, r.info.offset, r.info.step) for r in every.records] == (
-        [("prefill", 0, 0)] + [("decode", length + k, k + 1) for k in range(n - 1)])
+        [("prefill", 0, 0)] + [("decode", length + k, k + 1) for k in range(n - 1)]
+    )
     assert [r.positions.tolist() for r in every.records[1:]] == [[length + k] for k in range(n - 1)]
     assert tokens == _no_cache_decode(adapter, prompt, n)
     with capture(adapter, [site]) as full:  # the same positions, recomputed without a cache
@@ -194,9 +212,14 @@ def test_override_phases_match_no_cache_recomputation(llama_adapter) -> None:
     site = Site("resid", 1)
     calls = {"prefill": 0, "every_step": 0}
     for phase, no_cache_positions in (("every_step", "all"), ("prefill", list(range(prompt.seq_len)))):
-        counter = hook_sites(adapter, [Site("ffn", 0)], lambda *a, p=phase: calls.__setitem__(p, calls[p] + 1), phase=phase)
-        with override_neurons(adapter, neurons, 6.0, phase=phase), counter, \
-                capture(adapter, [site], phase="every_step") as cached:
+        counter = hook_sites(
+            adapter, [Site("ffn", 0)], lambda *a, p=phase: calls.__setitem__(p, calls[p] + 1), phase=phase
+        )
+        with (
+            override_neurons(adapter, neurons, 6.0, phase=phase),
+            counter,
+            capture(adapter, [site], phase="every_step") as cached,
+        ):
             tokens = adapter.greedy_decode(prompt, n)
         with override_neurons(adapter, neurons, 6.0, positions=no_cache_positions), capture(adapter, [site]) as full:
             adapter.forward(_no_cache_inputs(adapter, prompt, tokens[:-1]))
@@ -208,8 +231,10 @@ def test_override_phases_match_no_cache_recomputation(llama_adapter) -> None:
 def test_decode_positions_are_action_positions(llama_adapter) -> None:
     adapter = llama_adapter
     prompt = _inputs(adapter, None)
-    with capture(adapter, [Site("resid", 0)], positions="action", phase="every_step") as actions, \
-            capture(adapter, [Site("resid", 0)], positions="instruction", phase="every_step") as words:
+    with (
+        capture(adapter, [Site("resid", 0)], positions="action", phase="every_step") as actions,
+        capture(adapter, [Site("resid", 0)], positions="instruction", phase="every_step") as words,
+    ):
         adapter.greedy_decode(prompt, 3)
     assert [r.info.phase for r in actions.records] == ["decode", "decode"]  # the prompt has no action yet
     assert [r.info.phase for r in words.records] == ["prefill"]

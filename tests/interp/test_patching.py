@@ -1,6 +1,7 @@
 """Activation patching on the shipped tiny VLA (frames of real demos collected here) and on real HF
 LM classes. The checks are ones a broken patch fails: A's activation everywhere must give A's run
 exactly, B's own must change nothing, and the logits patching reads must be the model's."""
+
 from __future__ import annotations
 
 import json
@@ -11,8 +12,21 @@ import pytest
 import torch
 
 from interp.hooks import Site
-from interp.patching import (ContrastPair, PatchConfig, PatchingError, RowBatch, Side, candidate_ids, decode,
-                             demo_pairs, patch_contrast, patched, source_activations, summarize, write_patching)
+from interp.patching import (
+    ContrastPair,
+    PatchConfig,
+    PatchingError,
+    RowBatch,
+    Side,
+    candidate_ids,
+    decode,
+    demo_pairs,
+    patch_contrast,
+    patched,
+    source_activations,
+    summarize,
+    write_patching,
+)
 
 QUICK, SLOW = "open the top drawer of the cabinet quickly", "open the top drawer of the cabinet slowly"
 
@@ -62,7 +76,7 @@ def test_a_everywhere_is_a_and_b_own_activation_changes_nothing(vla, pairs):
     with_a, with_b = patched(b_rows, site, [every, every], source_a[site], candidates)  # two columns, one batch
     torch.testing.assert_close(with_a.logits, clean_a.logits, atol=1e-4, rtol=1e-4)
     np.testing.assert_array_equal(with_a.actions, clean_a.actions)
-    own, = patched(b_rows, site, [every], source_b[site], candidates)
+    (own,) = patched(b_rows, site, [every], source_b[site], candidates)
     torch.testing.assert_close(own.logits, clean_b.logits, atol=1e-5, rtol=1e-5)
     np.testing.assert_array_equal(own.actions, clean_b.actions)
 
@@ -80,7 +94,7 @@ def test_heatmap_recovers_the_whole_gap_at_every_layer_with_all_positions(vla, p
     result = patch_contrast(vla, pairs, config)
     report = write_patching(result, config, tmp_path)
     columns = report["columns"]
-    for layer in (0, 1):          # the residual stream at every position carries the whole run
+    for layer in (0, 1):  # the residual stream at every position carries the whole run
         for metric in ("logit_recovered", "action_recovered", "translation_recovered"):
             assert _cell(report, metric, "resid", layer, "all", columns)["mean"] == pytest.approx(1.0, abs=1e-3)
     mlp = _cell(report, "logit_recovered", "mlp", 0, "all", columns)["mean"]
@@ -99,19 +113,21 @@ def test_heatmap_recovers_the_whole_gap_at_every_layer_with_all_positions(vla, p
 
 def test_text_models_patch_through_the_protocol(hf_adapter):
     words = ("fast", "slow", "up", "down", "quick", "rapid", "high", "low")
-    pairs = [ContrastPair(Side(f"{x} up {y}"), Side(f"{x} up {z}"), str(i))
-             for i, (x, y, z) in enumerate(zip(words, words[1:], words[2:]))]
+    pairs = [
+        ContrastPair(Side(f"{x} up {y}"), Side(f"{x} up {z}"), str(i))
+        for i, (x, y, z) in enumerate(zip(words, words[1:], words[2:]))
+    ]
     config = PatchConfig(layers=None, singles=True, n_tokens=2, resamples=100)
     result = patch_contrast(hf_adapter, pairs, config)
     summary = summarize(result, config)
-    assert set(summary["cells"]) == {"logit_recovered", "logit_diff"}        # no actions in a text model
+    assert set(summary["cells"]) == {"logit_recovered", "logit_diff"}  # no actions in a text model
     gap = summary["clean"]["logit_diff_a"]["mean"] - summary["clean"]["logit_diff_b"]["mean"]
     assert gap > 0, "A's own tokens must score higher in A's run than B's tokens in B's"
     all_column = result.labels.index("all")
     for layer in range(hf_adapter.n_layers):
         cell = summary["cells"]["logit_recovered"]["resid"][layer][all_column]
         assert cell["mean"] == pytest.approx(1.0, abs=1e-4)
-    for site in ("attn", "mlp"):      # the attention and MLP outputs are hooked (and change the run)
+    for site in ("attn", "mlp"):  # the attention and MLP outputs are hooked (and change the run)
         assert np.isfinite(result.ld[result.sites.index(site)]).all()
     # positions align from the end of each prompt; a word that differs across pairs is named by place
     assert {"<s>", "up", "w-1", "t1"} <= set(result.labels)
@@ -138,25 +154,49 @@ def test_bad_sites_and_layers_name_the_value(llama_adapter):
         patch_contrast(llama_adapter, pair, PatchConfig(layers=(7,)))
 
 
-def test_cli_writes_the_heatmap_and_reports_errors_in_one_line(demos, tmp_path, capsys):
-    from steering.cli import main
-
-    def run(argv: list[str]) -> int:
-        try:
-            main(argv)
-        except SystemExit as done:
-            return int(done.code or 0)
-        return 0
-
+def test_cli_writes_the_heatmap_and_reports_errors_in_one_line(demos, tmp_path, cli):
     out = tmp_path / "patch"
-    assert run(["patch", "tiny-vla-default", "--demos", str(demos), "--a-style", "quickly", "--b-style", "slowly",
-          "--out", str(out), "--sites", "resid", "--layers", "2", "--no-singles", "--stride", "30",
-          "--resamples", "50", "--quiet"]) == 0
+    code, printed, _ = cli(
+        "patch",
+        "tiny-vla-default",
+        "--demos",
+        demos,
+        "--a-style",
+        "quickly",
+        "--b-style",
+        "slowly",
+        "--out",
+        out,
+        "--sites",
+        "resid",
+        "--layers",
+        "2",
+        "--no-singles",
+        "--stride",
+        "30",
+        "--resamples",
+        "50",
+        "--quiet",
+    )
+    assert code == 0
     report = json.loads((out / "patching.json").read_text())
     assert report["columns"] == ["all", "prefill", "instruction", "image", "state", "action"]
     assert report["layers"] == [2] and report["bootstrap"]["groups"] == 2
-    assert not math.isnan(report["seconds"]) and "top cells" in capsys.readouterr().out
-    assert run(["patch", "tiny-vla-default", "--demos", str(demos), "--a", "x", "--a-style", "quickly",
-                "--b-style", "slowly", "--out", str(tmp_path / "bad")]) == 2
-    err = capsys.readouterr().err.strip()
+    assert not math.isnan(report["seconds"]) and "top cells" in printed
+    code, _, err = cli(
+        "patch",
+        "tiny-vla-default",
+        "--demos",
+        demos,
+        "--a",
+        "x",
+        "--a-style",
+        "quickly",
+        "--b-style",
+        "slowly",
+        "--out",
+        tmp_path / "bad",
+    )
+    err = err.strip()
+    assert code == 2
     assert err.startswith("error: give each side an instruction or a style") and "\n" not in err

@@ -1,6 +1,7 @@
 """Linear probes: a label planted linearly in synthetic activations is found while its control task
 stays at chance; splits never share an episode; and on the shipped tiny VLA over real demos
 collected here, the saved direction is a steering vector `VectorAdd` applies."""
+
 from __future__ import annotations
 
 import json
@@ -9,8 +10,15 @@ import numpy as np
 import pytest
 import torch
 
-from interp.probes import (ProbeConfig, ProbeError, control_labels, episode_folds, probe_cell, probe_demos,
-                           probe_directions)
+from interp.probes import (
+    ProbeConfig,
+    ProbeError,
+    control_labels,
+    episode_folds,
+    probe_cell,
+    probe_demos,
+    probe_directions,
+)
 
 
 def _synthetic(planted: float, seed: int = 0, episodes: int = 24, frames: int = 8, width: int = 32):
@@ -20,7 +28,7 @@ def _synthetic(planted: float, seed: int = 0, episodes: int = 24, frames: int = 
     label = np.repeat(rng.permutation(np.arange(episodes) % 2), frames)
     direction = rng.normal(size=width)
     direction /= np.linalg.norm(direction)
-    per_episode = np.repeat(0.5 * rng.normal(size=(episodes, width)), frames, axis=0)   # what makes episodes differ
+    per_episode = np.repeat(0.5 * rng.normal(size=(episodes, width)), frames, axis=0)  # what makes episodes differ
     x = per_episode + 0.3 * rng.normal(size=(len(episode), width)) + planted * np.outer(label * 2 - 1, direction)
     return x, np.where(label == 1, "fast", "slow"), episode, direction
 
@@ -94,15 +102,33 @@ def speed_demos(tmp_path_factory):
 
 def test_probe_command_on_the_shipped_model_writes_a_direction_vectoradd_uses(speed_demos, tmp_path, capsys):
     from interp.adapters.inspect import load_adapter
+    from interp.interventions import VectorAdd, demonstration_steps
     from steering.cli import main
-    from steering.interventions import VectorAdd, demo_steps
     from steering.vectors import load_vectors
 
     out = tmp_path / "probes"
     try:
-        main(["probe", "tiny-vla-default", "--demos", str(speed_demos), "--out", str(out), "--labels",
-              "speed,height,phase", "--layers", "0,3", "--stride", "4", "--folds", "3", "--resamples", "100",
-              "--quiet"])
+        main(
+            [
+                "probe",
+                "tiny-vla-default",
+                "--demos",
+                str(speed_demos),
+                "--out",
+                str(out),
+                "--labels",
+                "speed,height,phase",
+                "--layers",
+                "0,3",
+                "--stride",
+                "4",
+                "--folds",
+                "3",
+                "--resamples",
+                "100",
+                "--quiet",
+            ]
+        )
     except SystemExit as done:
         assert not done.code
     report = json.loads((out / "probes.json").read_text())
@@ -120,7 +146,7 @@ def test_probe_command_on_the_shipped_model_writes_a_direction_vectoradd_uses(sp
     assert vectors.layer == speed["best"]["layer"] and set(vectors.methods) == {"probe:quickly", "probe:slowly"}
     direction = torch.as_tensor(vectors.methods["probe:quickly"].direction, dtype=torch.float32)
     assert direction.shape == (adapter.d_model,) and float(direction.norm()) > 0
-    step = demo_steps(next(speed_demos.glob("*slowly*")), max_demos=1, max_steps=1)[0]
+    step = demonstration_steps(next(speed_demos.glob("*slowly*")), max_demos=1, max_steps=1)[0]
     plain = adapter.act(step.observation, step.instruction)
     with VectorAdd(vectors.layer, direction, 8.0, positions=vectors.metadata["positions"]).apply(adapter):
         steered = adapter.act(step.observation, step.instruction)

@@ -2,6 +2,7 @@
 broken path fails: the words the model embeds must be the prompt's, a self-injection must leave the
 episode bit for bit unsteered, another task's activations must change the actions, and the DTW
 alignment must agree with a plain recursive definition on hand-built paths."""
+
 from __future__ import annotations
 
 import json
@@ -12,8 +13,17 @@ import pytest
 import torch
 
 from interp.hooks import Site
-from interp.prompt_tests import (Condition, InjectionPolicy, PromptedEnv, PromptTestConfig, PromptTestError,
-                                 alignment_index, dtw_distance, run_conditions, run_prompt_tests)
+from interp.prompt_tests import (
+    Condition,
+    InjectionPolicy,
+    PromptedEnv,
+    PromptTestConfig,
+    PromptTestError,
+    alignment_index,
+    dtw_distance,
+    run_conditions,
+    run_prompt_tests,
+)
 from rollouts.tasks import instruction_for
 
 
@@ -32,7 +42,7 @@ def _embedded_words(vla, run):
 
     def hook(module, args):
         ids = args[0]
-        if ids.shape[1] > 1 or not vla.model.bins.is_action_id(int(ids[0, 0])):   # the text, not a fed-back action
+        if ids.shape[1] > 1 or not vla.model.bins.is_action_id(int(ids[0, 0])):  # the text, not a fed-back action
             seen.extend(" ".join(vla.describe_token(int(i)).strip() for i in row[1:]) for row in ids)
 
     handle = vla.model.embed_tokens.register_forward_pre_hook(hook)
@@ -50,12 +60,12 @@ def test_null_and_wrong_prompts_feed_the_model_the_other_instruction(vla):
     for condition in conditions:
         words[condition.prompt] = _embedded_words(vla, lambda: run_conditions(policy, [condition], [3], 2, batch=1))
     assert set(words["wrong"]) == {instruction_for("stove_on")} and len(words["wrong"]) == 2
-    assert set(words["null"]) == {""}                       # <s> alone: no instruction positions
+    assert set(words["null"]) == {""}  # <s> alone: no instruction positions
 
 
 def test_self_injection_is_bit_identical_to_the_unsteered_episode(vla):
     from rollouts.env import TabletopEnv
-    from rollouts.runner import run_episode
+    from rollouts.episode import run_episode
 
     policy = InjectionPolicy(vla, Site("resid", 1), "instruction")
     own, inject = Condition("open_drawer", "own"), Condition("open_drawer", "inject", "open_drawer")
@@ -68,7 +78,7 @@ def test_self_injection_is_bit_identical_to_the_unsteered_episode(vla):
             assert injected["actions"] == plain["actions"] and injected["eef_positions"] == plain["eef_positions"]
     finally:
         env.close()
-    assert policy.replaced[inject] == (7, 7)                 # the hook did write every instruction position
+    assert policy.replaced[inject] == (7, 7)  # the hook did write every instruction position
 
 
 @pytest.mark.parametrize("layer, positions", [(0, "instruction"), (2, "state")])
@@ -109,9 +119,9 @@ def test_dtw_agrees_with_the_plain_recursion_and_hand_built_paths():
         a, b = rng.normal(size=(n, 3)), rng.normal(size=(m, 3))
         assert dtw_distance(a, b) == pytest.approx(_dtw_reference(a, b), rel=1e-12)
     line = np.linspace([0, 0, 0], [0.2, 0, 0], 20)
-    slow = np.repeat(line, 3, axis=0)                       # the same path at a third of the speed
+    slow = np.repeat(line, 3, axis=0)  # the same path at a third of the speed
     assert dtw_distance(line, slow) == pytest.approx(0.0, abs=1e-12)
-    assert dtw_distance(line, line + [0, 0, 0.05]) == pytest.approx(0.05)   # offset d scores d
+    assert dtw_distance(line, line + [0, 0, 0.05]) == pytest.approx(0.05)  # offset d scores d
     to_x, to_y = line, np.linspace([0, 0, 0], [0, 0.2, 0], 20)
     assert alignment_index(slow, to_x, to_y)["index"] == pytest.approx(1.0)
     assert alignment_index(to_y, to_x, to_y)["index"] == pytest.approx(0.0)
@@ -122,8 +132,12 @@ def test_dtw_agrees_with_the_plain_recursion_and_hand_built_paths():
 def test_source_goal_is_checked_only_where_it_does_not_already_hold():
     from rollouts.env import TabletopEnv
 
-    cases = {("close_drawer", "open_drawer"): True, ("stove_on", "close_drawer"): True,
-             ("stove_on", "bowl_on_plate"): False, ("open_drawer", "stove_on"): False}
+    cases = {
+        ("close_drawer", "open_drawer"): True,
+        ("stove_on", "close_drawer"): True,
+        ("stove_on", "bowl_on_plate"): False,
+        ("open_drawer", "stove_on"): False,
+    }
     for (scene, source), holds in cases.items():
         goals = {}
         env = PromptedEnv(TabletopEnv(scene, render_images=False), Condition(scene, "wrong", source), goals)
@@ -132,11 +146,17 @@ def test_source_goal_is_checked_only_where_it_does_not_already_hold():
         assert goals[(Condition(scene, "wrong", source), 4)]["at_reset"] is holds, (scene, source)
 
 
-@pytest.mark.parametrize("change, fragment", [
-    ({"tasks": ["open_drawer", "nope"]}, "'nope'"), ({"prompts": ["odd"]}, "prompts ['odd']"),
-    ({"tasks": ["open_drawer"]}, "need a second task"), ({"layer": 4}, "layer 4: the model has layers 0..3"),
-    ({"positions": "action"}, "positions 'action'"), ({"episodes": 0}, "episodes 0"),
-])
+@pytest.mark.parametrize(
+    "change, fragment",
+    [
+        ({"tasks": ["open_drawer", "nope"]}, "'nope'"),
+        ({"prompts": ["odd"]}, "prompts ['odd']"),
+        ({"tasks": ["open_drawer"]}, "need a second task"),
+        ({"layer": 4}, "layer 4: the model has layers 0..3"),
+        ({"positions": "action"}, "positions 'action'"),
+        ({"episodes": 0}, "episodes 0"),
+    ],
+)
 def test_bad_settings_name_the_value(change, fragment):
     from vla_steer.errors import VlaSteerError
 
@@ -156,7 +176,7 @@ def test_run_writes_the_matrix_json_and_figure(vla, tmp_path):
     assert set(cells) == {"own", "null", "wrong:open_drawer", "inject:open_drawer"}
     assert cells["own"]["success"]["n"] == 2 and "alignment" not in cells["own"]
     assert 0.0 <= cells["wrong:open_drawer"]["alignment"]["mean"] <= 1.0
-    assert cells["inject:open_drawer"]["positions_replaced"] == {"k": 4, "of": 4}   # 7 source words, 4 in the scene
+    assert cells["inject:open_drawer"]["positions_replaced"] == {"k": 4, "of": 4}  # 7 source words, 4 in the scene
     lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
     assert len(lines) == 2 * 8 and (tmp_path / "prompt_tests.png").stat().st_size > 1000
 

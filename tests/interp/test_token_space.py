@@ -1,5 +1,6 @@
 """interp.token_space: semantic embeddings, knn / kmeans / random selection, layer ranges, YAML
 round trips, Häon-style dictionaries and the bad-input errors."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -10,8 +11,16 @@ from transformers import LlamaConfig, LlamaForCausalLM
 
 from interp.adapters import HFCausalLMAdapter
 from interp.token_space import (
-    ClusterFileError, ConceptError, concept_embedding, find_cluster, layer_range, load_cluster, plot_tsne,
-    random_like, save_cluster, semantic_embeddings,
+    ClusterFileError,
+    ConceptError,
+    concept_embedding,
+    find_cluster,
+    layer_range,
+    load_cluster,
+    plot_tsne,
+    random_like,
+    save_cluster,
+    semantic_embeddings,
 )
 from interp.value_vectors import all_value_vectors, project_value_vectors
 from vla_steer.errors import ModelError
@@ -28,8 +37,9 @@ def test_semantic_embedding_is_the_softmax_weighted_token_mean(llama_adapter) ->
         expected = sum(w * table[i] for w, i in zip(weights, top.token_ids[row]))
         torch.testing.assert_close(embeds[row], expected.float(), atol=1e-5, rtol=1e-5)
     vocab = adapter.tokenizer.get_vocab()
-    torch.testing.assert_close(concept_embedding(adapter, "fast,quick"),
-                               (table[vocab["fast"]] + table[vocab["quick"]]) / 2)
+    torch.testing.assert_close(
+        concept_embedding(adapter, "fast,quick"), (table[vocab["fast"]] + table[vocab["quick"]]) / 2
+    )
 
 
 def test_knn_takes_the_most_cosine_similar_neurons(llama_adapter) -> None:
@@ -124,11 +134,22 @@ def test_bad_input_errors(llama_adapter, tmp_path) -> None:
     cluster = find_cluster(llama_adapter, "fast", method="knn", size=5).cluster
     path = save_cluster(cluster, tmp_path / "fast.yaml")
     torch.manual_seed(0)
-    wider = HFCausalLMAdapter(LlamaForCausalLM(LlamaConfig(
-        vocab_size=128, hidden_size=32, intermediate_size=96, num_hidden_layers=3, num_attention_heads=2,
-        num_key_value_heads=1)).eval(), llama_adapter.tokenizer)
-    with pytest.raises(ClusterFileError, match="fast.yaml was made for a model with n_layers 2, d_ffn 64.*"
-                                               "n_layers 3, d_ffn 96"):
+    wider = HFCausalLMAdapter(
+        LlamaForCausalLM(
+            LlamaConfig(
+                vocab_size=128,
+                hidden_size=32,
+                intermediate_size=96,
+                num_hidden_layers=3,
+                num_attention_heads=2,
+                num_key_value_heads=1,
+            )
+        ).eval(),
+        llama_adapter.tokenizer,
+    )
+    with pytest.raises(
+        ClusterFileError, match="fast.yaml was made for a model with n_layers 2, d_ffn 64.*n_layers 3, d_ffn 96"
+    ):
         load_cluster(path, wider)
     with pytest.raises(ClusterFileError, match="not found"):
         load_cluster(tmp_path / "missing.yaml")

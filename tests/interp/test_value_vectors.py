@@ -1,5 +1,6 @@
 """interp.value_vectors: flat indexing, streamed top-k against a full matmul, the action-token
 statistic, and the files `vla-steer value-vectors` writes."""
+
 from __future__ import annotations
 
 import json
@@ -9,8 +10,15 @@ import pytest
 import torch
 
 from interp.value_vectors import (
-    TopTokens, action_token_fraction, all_value_vectors, flat_index, project_value_vectors, read_top_tokens,
-    split_flat_index, stream_topk, write_value_vector_report,
+    TopTokens,
+    action_token_fraction,
+    all_value_vectors,
+    flat_index,
+    project_value_vectors,
+    read_top_tokens,
+    split_flat_index,
+    stream_topk,
+    write_value_vector_report,
 )
 from vla_steer.errors import ModelError, VlaSteerError
 
@@ -52,10 +60,12 @@ def test_memory_is_bounded_by_the_batch() -> None:
 
 def test_action_fraction_counts_more_than_half() -> None:
     action = list(range(100, 110))
-    rows = [[100, 101, 102, 103, 104, 1, 2, 3, 4, 5],        # 5 of 10: not dominated
-            [100, 101, 102, 103, 104, 105, 2, 3, 4, 5],      # 6 of 10: dominated
-            [1, 2, 3, 4, 5, 6, 7, 8, 9, 10],
-            [100, 101, 102, 103, 104, 105, 106, 107, 108, 109]]
+    rows = [
+        [100, 101, 102, 103, 104, 1, 2, 3, 4, 5],  # 5 of 10: not dominated
+        [100, 101, 102, 103, 104, 105, 2, 3, 4, 5],  # 6 of 10: dominated
+        [1, 2, 3, 4, 5, 6, 7, 8, 9, 10],
+        [100, 101, 102, 103, 104, 105, 106, 107, 108, 109],
+    ]
     top = TopTokens(np.array([0, 0, 1, 1]), np.array([0, 1, 0, 1]), np.array(rows), np.zeros((4, 10), np.float32), 2)
     stats = action_token_fraction(top, action)
     assert [row["fraction"] for row in stats["per_layer"]] == [0.5, 0.5]

@@ -1,5 +1,6 @@
 """Shared fixtures: a small tokenizer, a small random TinyVLA, fake observations, tiny demos, and the
 bug golden outputs guard against (a dropped KV cache)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -18,9 +19,19 @@ def tokenizer():
 
 
 def small_config(vocab_size: int, **kw) -> TinyVLAConfig:
-    args = dict(vocab_size=vocab_size, d_model=32, n_layers=2, n_heads=2, n_kv_heads=2, d_ffn=64,
-                image_size=32, cameras=("agentview", "eye_in_hand"), image_tokens=(4, 2),
-                encoder_channels=(8, 16), scene_dim=3)
+    args = dict(
+        vocab_size=vocab_size,
+        d_model=32,
+        n_layers=2,
+        n_heads=2,
+        n_kv_heads=2,
+        d_ffn=64,
+        image_size=32,
+        cameras=("agentview", "eye_in_hand"),
+        image_tokens=(4, 2),
+        encoder_channels=(8, 16),
+        scene_dim=3,
+    )
     args.update(kw)
     return TinyVLAConfig(**args)
 
@@ -40,9 +51,11 @@ def small_vla(tokenizer) -> TinyVLA:
 
 def fake_obs(seed: int, size: int = 32) -> dict:
     rng = np.random.default_rng(seed)
-    return {"agentview_image": rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
-            "robot0_eye_in_hand_image": rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
-            "robot_states": rng.normal(0, 0.1, 9)}
+    return {
+        "agentview_image": rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
+        "robot0_eye_in_hand_image": rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
+        "robot_states": rng.normal(0, 0.1, 9),
+    }
 
 
 @pytest.fixture(scope="session")

@@ -1,6 +1,7 @@
 """Two data-parallel workers on a linear layer, run as a script by test_data_parallel.py (spawned
 workers must import their function by name, which pytest's importlib mode does not allow for a test
 module). Each worker writes what it saw to OUT/rank{r}.safetensors; the test computes the expected values."""
+
 import sys
 from pathlib import Path
 
@@ -23,7 +24,7 @@ def worker(team: Team, out: Path) -> None:
     model = torch.nn.Linear(3, 2)
     if team.rank:
         with torch.no_grad():
-            model.weight.add_(1.0)             # built differently: start_in_sync must give rank 0's
+            model.weight.add_(1.0)  # built differently: start_in_sync must give rank 0's
     team.start_in_sync(model)
     start = model.weight.detach().clone()
     x, y = batch()
@@ -32,7 +33,7 @@ def worker(team: Team, out: Path) -> None:
     loss.backward()
     team.average_gradients(model.parameters())
     mean_loss = team.mean(loss.detach())
-    team.check_in_sync(model)                  # equal: passes
+    team.check_in_sync(model)  # equal: passes
     if team.rank:
         with torch.no_grad():
             model.bias.add_(1e-6)
@@ -41,8 +42,11 @@ def worker(team: Team, out: Path) -> None:
         error = None
     except VlaSteerError as exc:
         error = str(exc)
-    save_file({"start": start, "weight_grad": model.weight.grad, "bias_grad": model.bias.grad, "loss": mean_loss},
-              str(out / f"rank{team.rank}.safetensors"), metadata={"error": error or ""})
+    save_file(
+        {"start": start, "weight_grad": model.weight.grad, "bias_grad": model.bias.grad, "loss": mean_loss},
+        str(out / f"rank{team.rank}.safetensors"),
+        metadata={"error": error or ""},
+    )
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
 """interp.models.data_parallel: workers' gradients averaged over real gloo processes."""
+
 import subprocess
 import sys
 from pathlib import Path
@@ -30,11 +31,11 @@ def test_two_workers_average_gradients_as_the_whole_batch_does(tmp_path) -> None
     loss = ((model(x) - y) ** 2).mean()
     loss.backward()
     for seen in ranks:
-        assert torch.equal(seen["start"], model.weight.detach())        # rank 1 took rank 0's weights
+        assert torch.equal(seen["start"], model.weight.detach())  # rank 1 took rank 0's weights
         torch.testing.assert_close(seen["weight_grad"], model.weight.grad)
         torch.testing.assert_close(seen["bias_grad"], model.bias.grad)
-        torch.testing.assert_close(seen["loss"], loss.detach())           # equal halves: mean of means
-        assert "diverged" in seen["error"]                               # both ranks see rank 1's drift
+        torch.testing.assert_close(seen["loss"], loss.detach())  # equal halves: mean of means
+        assert "diverged" in seen["error"]  # both ranks see rank 1's drift
     assert torch.equal(ranks[0]["weight_grad"], ranks[1]["weight_grad"])  # bit-equal: weights stay equal
 
 
@@ -53,7 +54,7 @@ def test_workers_share_the_run_stream_and_keep_their_own_rows_of_each_draw() -> 
     first, second = Team(0, 2), Team(1, 2)
     a, b = (torch.rand(8, generator=t.generator(3)) for t in (first, second))
     whole = torch.rand(8, generator=Team.solo().generator(3))
-    assert torch.equal(a, whole) and torch.equal(b, whole)           # one process's draws, in every worker
+    assert torch.equal(a, whole) and torch.equal(b, whole)  # one process's draws, in every worker
     assert torch.equal(torch.cat([first.mine(whole), second.mine(whole)]), whole)
     assert first.mine(whole).shape == (4,) and not second.leads
     assert first.share(32, "batch size") == 16

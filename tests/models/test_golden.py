@@ -1,5 +1,6 @@
 """Golden outputs: saved directories carry inputs and the ids produced at save time; loading
 recomputes them and names the first sample that differs (interp.models.golden)."""
+
 from __future__ import annotations
 
 import json
@@ -13,7 +14,8 @@ from safetensors.numpy import load_file, save_file
 
 from interp import hf_compat
 from interp.models import checkpoint_path
-from interp.models.golden import GOLDEN_FILE, GOLDEN_TENSORS, verify_model_dir, write_model_dir_golden
+from interp.models.golden import GOLDEN_FILE, GOLDEN_TENSORS
+from interp.models.model_dirs import verify_model_dir, write_model_dir_golden
 from interp.models.tiny_vla import TinyVLA, load_base_lm, save_base_lm
 from steering.cli import main
 from vla_steer.errors import ModelError
@@ -35,12 +37,13 @@ def saved_lm(tmp_path_factory, small_vla, tokenizer):
 def copy_of(tmp_path):
     def copy(directory):
         return shutil.copytree(directory, tmp_path / directory.name)
+
     return copy
 
 
 def test_golden_files_hold_the_ids_the_model_gives_its_stored_observations(saved, small_vla):
     record = json.loads((saved / GOLDEN_FILE).read_text())
-    observations = load_file(str(saved / GOLDEN_TENSORS))          # read back with safetensors' numpy API
+    observations = load_file(str(saved / GOLDEN_TENSORS))  # read back with safetensors' numpy API
     assert (saved / GOLDEN_TENSORS).stat().st_size < 64_000
     images = observations["agentview_image"]
     assert images.dtype == np.uint8 and images.shape[1:] == (32, 32, 3)
@@ -70,11 +73,12 @@ def test_load_fires_when_the_cache_argument_is_dropped(saved, cache_dropped):
     assert f"{GOLDEN_FILE}: sample 0 (instruction {first['instruction']!r})" in message
     assert f"not the {first['action_ids']} stored" in message
     assert "call argument is being dropped" in message and "transformers" in message
-    TinyVLA.from_pretrained(saved, verify=False)                    # the check can be skipped knowingly
+    TinyVLA.from_pretrained(saved, verify=False)  # the check can be skipped knowingly
 
 
-def test_saving_refuses_when_cached_decoding_disagrees_with_a_full_forward(tmp_path, small_vla, tokenizer,
-                                                                           cache_dropped):
+def test_saving_refuses_when_cached_decoding_disagrees_with_a_full_forward(
+    tmp_path, small_vla, tokenizer, cache_dropped
+):
     with pytest.raises(ModelError, match="refusing to write golden outputs"):
         small_vla.save_pretrained(tmp_path / "m")
     assert not (tmp_path / "m").exists()
@@ -93,8 +97,10 @@ def test_a_tampered_golden_file_names_the_sample_and_both_ids(saved, copy_of, sm
     got = sample["action_ids"]
     sample["action_ids"] = [_another_action_id(small_vla, got[0]), *got[1:]]
     (broken / GOLDEN_FILE).write_text(json.dumps(record))
-    expected = re.escape(f"sample 2 (instruction {sample['instruction']!r}): KV-cached decoding gives action ids "
-                         f"{got}, not the {sample['action_ids']} stored at save time (1 of 6 samples differ")
+    expected = re.escape(
+        f"sample 2 (instruction {sample['instruction']!r}): KV-cached decoding gives action ids "
+        f"{got}, not the {sample['action_ids']} stored at save time (1 of 6 samples differ"
+    )
     with pytest.raises(ModelError, match=expected):
         TinyVLA.from_pretrained(broken)
 
@@ -127,13 +133,17 @@ def test_base_lm_golden_prompts_and_their_guard(saved_lm, copy_of, cache_dropped
     first = record["samples"][0]
     with pytest.raises(ModelError, match=re.escape(f"sample 0 (prompt {first['prompt']!r}): KV-cached greedy")):
         load_base_lm(saved_lm)
-    monkeypatch.undo()                                             # the cache reaches the decoder again
+    monkeypatch.undo()  # the cache reaches the decoder again
     load_base_lm(saved_lm)
     broken = copy_of(saved_lm)
     first["next_ids"] = [(first["next_ids"][0] + 1) % 300, *first["next_ids"][1:]]
     (broken / GOLDEN_FILE).write_text(json.dumps(record))
-    with pytest.raises(ModelError, match=re.escape(f"sample 0 (prompt {first['prompt']!r})") + ".*" +
-                       re.escape(f"not the {first['next_ids']} stored")):
+    with pytest.raises(
+        ModelError,
+        match=re.escape(f"sample 0 (prompt {first['prompt']!r})")
+        + ".*"
+        + re.escape(f"not the {first['next_ids']} stored"),
+    ):
         load_base_lm(broken)
 
 

@@ -4,6 +4,7 @@ The fake modules stand for the two spellings transformers has used (5.27's ``cac
 ``past_key_values``), so both are exercised whichever release is installed; the Llama tests run
 against the installed one (run them again with another release on PYTHONPATH to check it).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -15,17 +16,23 @@ from torch import nn
 
 from interp import hf_compat
 from interp.hf_compat import (
-    cache_argument, cache_length, call_forward, crop_cache, forward_kwargs, output_cache, passed_cache,
+    cache_argument,
+    cache_length,
+    call_forward,
+    crop_cache,
+    forward_kwargs,
+    output_cache,
+    passed_cache,
 )
 from vla_steer.errors import ModelError
 
 
-class NewDecoder(nn.Module):          # 5.27's spelling
+class NewDecoder(nn.Module):  # 5.27's spelling
     def forward(self, inputs_embeds=None, attention_mask=None, cache=None, use_cache=None, **kwargs: Any):
         return {"cache": cache, "kwargs": kwargs}
 
 
-class OldDecoder(nn.Module):          # 5.5 / 5.23's spelling
+class OldDecoder(nn.Module):  # 5.5 / 5.23's spelling
     def forward(self, inputs_embeds=None, attention_mask=None, past_key_values=None, use_cache=None, **kwargs: Any):
         return {"past_key_values": past_key_values, "kwargs": kwargs}
 
@@ -41,7 +48,7 @@ def test_the_cache_reaches_the_forward_under_its_installed_name(module, name, gi
     marker = object()
     assert cache_argument(module) == name
     out = call_forward(module, inputs_embeds=torch.zeros(1, 2, 4), use_cache=True, **{given: marker})
-    assert out[name] is marker and out["kwargs"] == {}       # not one keyword went to **kwargs
+    assert out[name] is marker and out["kwargs"] == {}  # not one keyword went to **kwargs
     assert passed_cache(module, {name: marker}) is marker
 
 
@@ -59,7 +66,7 @@ def test_cache_twice_or_to_a_forward_without_one():
         forward_kwargs(NewDecoder(), cache=1, past_key_values=1)
     with pytest.raises(ModelError, match="NoCache.*takes no KV cache"):
         forward_kwargs(NoCache(), pixel_values=1, cache=object())
-    assert forward_kwargs(NoCache(), pixel_values=1, cache=None) == {"pixel_values": 1}   # nothing to lose
+    assert forward_kwargs(NoCache(), pixel_values=1, cache=None) == {"pixel_values": 1}  # nothing to lose
 
 
 def test_output_cache_reads_either_field_and_refuses_an_output_without_one():
@@ -86,8 +93,16 @@ def llama():
     from transformers import LlamaConfig, LlamaForCausalLM
 
     torch.manual_seed(0)
-    return LlamaForCausalLM(LlamaConfig(vocab_size=64, hidden_size=32, intermediate_size=64, num_hidden_layers=2,
-                                        num_attention_heads=2, num_key_value_heads=1)).eval()
+    return LlamaForCausalLM(
+        LlamaConfig(
+            vocab_size=64,
+            hidden_size=32,
+            intermediate_size=64,
+            num_hidden_layers=2,
+            num_attention_heads=2,
+            num_key_value_heads=1,
+        )
+    ).eval()
 
 
 def test_installed_llama_decodes_from_the_cache_it_returned(llama):
@@ -103,7 +118,7 @@ def test_installed_llama_decodes_from_the_cache_it_returned(llama):
     assert cache_length(output_cache(step)) == 4
     torch.testing.assert_close(step.last_hidden_state[:, -1], full.last_hidden_state[:, -1], atol=1e-5, rtol=1e-5)
     without_context = call_forward(decoder, input_ids=torch.tensor([[7]]), use_cache=False).last_hidden_state
-    assert not torch.allclose(without_context[:, -1], full.last_hidden_state[:, -1], atol=1e-3)   # context mattered
+    assert not torch.allclose(without_context[:, -1], full.last_hidden_state[:, -1], atol=1e-3)  # context mattered
 
 
 def test_a_cropped_cache_continues_as_the_shorter_prefix_does_and_the_original_is_untouched(llama):
@@ -111,11 +126,14 @@ def test_a_cropped_cache_continues_as_the_shorter_prefix_does_and_the_original_i
     the hidden state of a full forward over the first 3 tokens and 7; the 5-token cache still holds 5."""
     decoder = llama.model
     with torch.no_grad():
-        long = output_cache(call_forward(decoder, input_ids=torch.tensor([[1, 5, 9, 4, 2]]), cache=None, use_cache=True))
+        long = output_cache(
+            call_forward(decoder, input_ids=torch.tensor([[1, 5, 9, 4, 2]]), cache=None, use_cache=True)
+        )
         cropped = crop_cache(long, 3)
         assert cache_length(cropped) == 3 and cache_length(long) == 5
-        step = call_forward(decoder, input_ids=torch.tensor([[7]]), position_ids=torch.tensor([[3]]),
-                            cache=cropped, use_cache=True)
+        step = call_forward(
+            decoder, input_ids=torch.tensor([[7]]), position_ids=torch.tensor([[3]]), cache=cropped, use_cache=True
+        )
         full = call_forward(decoder, input_ids=torch.tensor([[1, 5, 9, 7]]), use_cache=False)
     torch.testing.assert_close(step.last_hidden_state[:, -1], full.last_hidden_state[:, -1], atol=1e-5, rtol=1e-5)
     assert cache_length(long) == 5
@@ -148,19 +166,31 @@ def test_a_gemma_decoder_reads_mixed_embeddings_as_given_under_the_installed_rel
     from interp.hf_compat import decoder_input_embeds, token_embeds
 
     torch.manual_seed(0)
-    config = GemmaConfig(vocab_size=32, hidden_size=16, intermediate_size=32, num_hidden_layers=1, num_attention_heads=2,
-                         num_key_value_heads=1, head_dim=8, hidden_activation="gelu_pytorch_tanh", pad_token_id=0)
+    config = GemmaConfig(
+        vocab_size=32,
+        hidden_size=16,
+        intermediate_size=32,
+        num_hidden_layers=1,
+        num_attention_heads=2,
+        num_key_value_heads=1,
+        head_dim=8,
+        hidden_activation="gelu_pytorch_tanh",
+        pad_token_id=0,
+    )
     decoder = GemmaModel(config).eval()
     ids = torch.tensor([[3, 7, 1, 9]])
     with torch.no_grad():
         own = call_forward(decoder, input_ids=ids).last_hidden_state
-        mixed = call_forward(decoder, inputs_embeds=decoder_input_embeds(decoder, token_embeds(decoder, ids))).last_hidden_state
+        mixed = call_forward(
+            decoder, inputs_embeds=decoder_input_embeds(decoder, token_embeds(decoder, ids))
+        ).last_hidden_state
         torch.testing.assert_close(mixed, own, rtol=1e-5, atol=1e-5)
-        torch.testing.assert_close(token_embeds(decoder, ids), decoder.embed_tokens.weight[ids] * 4.0)   # sqrt(16)
+        torch.testing.assert_close(token_embeds(decoder, ids), decoder.embed_tokens.weight[ids] * 4.0)  # sqrt(16)
         seen = []
 
         def first_layer_input(module, args, kwargs):
             seen.append(args[0] if args else kwargs["hidden_states"])
+
         handle = decoder.layers[0].register_forward_pre_hook(first_layer_input, with_kwargs=True)
         image = torch.randn(1, 4, 16)
         call_forward(decoder, inputs_embeds=decoder_input_embeds(decoder, image))

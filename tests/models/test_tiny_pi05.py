@@ -1,6 +1,7 @@
 """The embedded tiny pi0.5 under lerobot's layout: PI05Adapter finds both experts, captures and steers
 the knowledge expert's prefix inside ``act`` (the action expert reads it through the cache), sees the
 prefix pass and each denoising step as phases, and a trained and saved model loads by its marker."""
+
 from __future__ import annotations
 
 import json
@@ -12,16 +13,27 @@ import pytest
 import torch
 
 from interp.adapters.inspect import load_adapter
+from interp.adapters.tiny_vla import pi05_adapter
+from interp.hf_compat import map_cache_tensors
 from interp.hooks import Site, add_vector, capture, plain_hook, recorder
 from interp.models.corpus import build_corpus
-from interp.models.golden import verify_model_dir, verify_pi05
+from interp.models.model_dirs import verify_model_dir
 from interp.models.tiny_pi05 import (
-    TinyPI05Config, TinyPI05Policy, load_pi05, map_cache_tensors, pi05_adapter, save_pi05,
+    TinyPI05Config,
+    TinyPI05Policy,
+    load_pi05,
+    save_pi05,
 )
 from interp.models.train_pi05 import (
-    WeightAverage, episode_chunks, flow_matching_loss, knowledge_losses, pi05_tokenizer, repeated_prefix,
+    WeightAverage,
+    episode_chunks,
+    flow_matching_loss,
+    knowledge_losses,
+    pi05_tokenizer,
+    repeated_prefix,
 )
 from vla_steer.errors import ModelError, VlaSteerError
+from vla_steer.threads import torch_threads
 
 from .conftest import drop_cache
 
@@ -34,9 +46,21 @@ ACTION = "model.paligemma_with_expert.gemma_expert.model.layers"
 @pytest.fixture(scope="module")
 def policy() -> TinyPI05Policy:
     tokenizer = pi05_tokenizer(build_corpus(seed=1, n_sentences=200))
-    config = TinyPI05Config(vocab_size=len(tokenizer), width=64, depth=2, ffn=128, head_dim=16, expert_width=32,
-                            expert_ffn=64, image_size=32, vision_width=32, vision_depth=1, chunk=CHUNK,
-                            denoise_steps=STEPS, scene_dim=3)
+    config = TinyPI05Config(
+        vocab_size=len(tokenizer),
+        width=64,
+        depth=2,
+        ffn=128,
+        head_dim=16,
+        expert_width=32,
+        expert_ffn=64,
+        image_size=32,
+        vision_width=32,
+        vision_depth=1,
+        chunk=CHUNK,
+        denoise_steps=STEPS,
+        scene_dim=3,
+    )
     torch.manual_seed(0)
     return TinyPI05Policy(config, tokenizer).eval()
 
@@ -44,9 +68,11 @@ def policy() -> TinyPI05Policy:
 @pytest.fixture(scope="module")
 def observation() -> dict:
     rng = np.random.default_rng(0)
-    return {"agentview_image": rng.integers(0, 256, (32, 32, 3), dtype=np.uint8),
-            "robot0_eye_in_hand_image": rng.integers(0, 256, (32, 32, 3), dtype=np.uint8),
-            "robot_states": rng.uniform(-0.9, 0.9, STATE_DIM)}
+    return {
+        "agentview_image": rng.integers(0, 256, (32, 32, 3), dtype=np.uint8),
+        "robot0_eye_in_hand_image": rng.integers(0, 256, (32, 32, 3), dtype=np.uint8),
+        "robot_states": rng.uniform(-0.9, 0.9, STATE_DIM),
+    }
 
 
 def _act(adapter, observation, task: str = TASK) -> np.ndarray:
@@ -60,8 +86,11 @@ def _positions(policy: TinyPI05Policy, observation: dict, kind: str) -> list[int
     head = len(tok(f"Task: {TASK}, State: ")["input_ids"])
     prompt = policy.prompt(TASK, policy.normalize_state(observation["robot_states"]))
     state = list(range(N_IMAGE + head, N_IMAGE + head + STATE_DIM))
-    return state if kind == "state" else [i for i in range(N_IMAGE, N_IMAGE + len(tok(prompt)["input_ids"]))
-                                          if i not in state]
+    return (
+        state
+        if kind == "state"
+        else [i for i in range(N_IMAGE, N_IMAGE + len(tok(prompt)["input_ids"])) if i not in state]
+    )
 
 
 def test_both_experts_are_layer_groups_at_lerobots_paths(policy) -> None:
@@ -88,7 +117,7 @@ def test_capture_at_prefix_positions_inside_act_is_the_forward_pass(policy, obse
     with capture(adapter, [site], positions="state") as cap:
         _act(adapter, observation)
     with plain_hook(policy.get_submodule(f"{KNOWLEDGE}.1"), recorder(manual)), torch.no_grad():
-        adapter.forward(adapter.build_inputs(TASK, observation))       # the knowledge expert alone
+        adapter.forward(adapter.build_inputs(TASK, observation))  # the knowledge expert alone
     (record,) = cap.records
     positions = _positions(policy, observation, "state")
     assert (record.info.phase, record.info.step) == ("prefill", 0)
@@ -99,13 +128,16 @@ def test_capture_at_prefix_positions_inside_act_is_the_forward_pass(policy, obse
 def test_hook_phases_are_the_prefix_pass_and_each_denoising_step(policy, observation) -> None:
     adapter = pi05_adapter(policy)
     prefix_site, action_site = Site("resid", 0, "knowledge"), Site("resid", 1, "action")
-    with capture(adapter, [prefix_site, action_site], positions="all", phase="every_step") as every, \
-            capture(adapter, [action_site], positions="action", phase="every_step") as chunk:
+    with (
+        capture(adapter, [prefix_site, action_site], positions="all", phase="every_step") as every,
+        capture(adapter, [action_site], positions="action", phase="every_step") as chunk,
+    ):
         _act(adapter, observation)
     prefix_len = adapter.last_inputs.seq_len
     assert [(r.info.phase, r.info.step) for r in every.for_site(prefix_site)] == [("prefill", 0)]
-    assert [(r.info.phase, r.info.step) for r in every.for_site(action_site)] == \
-        [("decode", k) for k in range(1, STEPS + 1)]
+    assert [(r.info.phase, r.info.step) for r in every.for_site(action_site)] == [
+        ("decode", k) for k in range(1, STEPS + 1)
+    ]
     assert [r.positions.tolist() for r in chunk.records] == [list(range(prefix_len, prefix_len + CHUNK))] * STEPS
 
 
@@ -137,14 +169,18 @@ def test_the_action_expert_reads_an_insulated_prefix_equal_to_a_prompt_only_pass
     images and the prompt alone, and no gradient of the flow loss may reach the knowledge expert."""
     rng = np.random.default_rng(1)
     prompts = [policy.prompt(task, rng.uniform(-1, 1, STATE_DIM)) for task in (TASK, "turn on the stove quickly")]
-    batch = {"pixels": torch.rand(2, 2, 3, 32, 32) * 2 - 1, "prompts": prompts,
-             "first_ids": torch.randint(4, policy.config.vocab_size, (2, 7))}
+    batch = {
+        "pixels": torch.rand(2, 2, 3, 32, 32) * 2 - 1,
+        "prompts": prompts,
+        "first_ids": torch.randint(4, policy.config.vocab_size, (2, 7)),
+    }
     x_t, t = torch.randn(2, CHUNK, 7), torch.tensor([0.3, 0.8])
     model = policy.model
     with torch.no_grad():
-        tokens, masks = policy.tokenize(prompts)                       # the prompt alone, its own padding
-        alone = model.prefix_pass(*model.embed_prefix(batch["pixels"], torch.ones(2, 2, dtype=torch.bool),
-                                                      tokens, masks)[:2])
+        tokens, masks = policy.tokenize(prompts)  # the prompt alone, its own padding
+        alone = model.prefix_pass(
+            *model.embed_prefix(batch["pixels"], torch.ones(2, 2, dtype=torch.bool), tokens, masks)[:2]
+        )
         expected = model.velocity(alone, x_t, t)
     policy.train()
     try:
@@ -156,7 +192,7 @@ def test_the_action_expert_reads_an_insulated_prefix_equal_to_a_prompt_only_pass
         knowledge = [p.grad for p in model.paligemma_with_expert.paligemma.parameters()]
         assert all(g is None or not g.any() for g in knowledge), "gradient leaked into the knowledge expert"
         assert any(p.grad is not None and p.grad.any() for p in model.paligemma_with_expert.gemma_expert.parameters())
-        losses["tokens"].backward()                                    # the knowledge expert still trains
+        losses["tokens"].backward()  # the knowledge expert still trains
         assert any(g is not None and g.any() for g in (p.grad for p in model.language_model.parameters()))
     finally:
         policy.zero_grad()
@@ -168,8 +204,11 @@ def test_without_insulation_the_action_loss_trains_the_knowledge_expert_on_the_s
     and drops only the stop-gradient: same velocity, gradient now in the knowledge expert; and the
     prefix pass's tensors are untouched by the denoising steps that read them."""
     prompts = [policy.prompt(TASK, np.zeros(STATE_DIM))]
-    batch = {"pixels": torch.rand(1, 2, 3, 32, 32) * 2 - 1, "prompts": prompts,
-             "first_ids": torch.randint(4, policy.config.vocab_size, (1, 7))}
+    batch = {
+        "pixels": torch.rand(1, 2, 3, 32, 32) * 2 - 1,
+        "prompts": prompts,
+        "first_ids": torch.randint(4, policy.config.vocab_size, (1, 7)),
+    }
     x_t, t, model = torch.randn(1, CHUNK, 7), torch.tensor([0.5]), policy.model
     policy.train()
     try:
@@ -206,12 +245,24 @@ def test_several_flow_draws_per_prefix_are_the_loss_of_each_row_repeated(policy)
         x_t, t = torch.randn(6, CHUNK, 7), torch.rand(6)
         velocity = model.velocity(repeated_prefix(prefix, 3), x_t, t)
         for row in range(6):
-            alone = model.prefix_pass(*model.embed_prefix(pixels[row // 3:row // 3 + 1],
-                                                          torch.ones(1, 2, dtype=torch.bool),
-                                                          tokens[row // 3:row // 3 + 1], masks[row // 3:row // 3 + 1])[:2])
-            torch.testing.assert_close(velocity[row:row + 1], model.velocity(alone, x_t[row:row + 1], t[row:row + 1]),
-                                       atol=1e-5, rtol=1e-4)
-        batch = {"chunks": torch.randn(2, CHUNK, 7), "chunk_valid": torch.tensor([[True] * CHUNK, [True, True, False, False]])}
+            alone = model.prefix_pass(
+                *model.embed_prefix(
+                    pixels[row // 3 : row // 3 + 1],
+                    torch.ones(1, 2, dtype=torch.bool),
+                    tokens[row // 3 : row // 3 + 1],
+                    masks[row // 3 : row // 3 + 1],
+                )[:2]
+            )
+            torch.testing.assert_close(
+                velocity[row : row + 1],
+                model.velocity(alone, x_t[row : row + 1], t[row : row + 1]),
+                atol=1e-5,
+                rtol=1e-4,
+            )
+        batch = {
+            "chunks": torch.randn(2, CHUNK, 7),
+            "chunk_valid": torch.tensor([[True] * CHUNK, [True, True, False, False]]),
+        }
         repeated = {key: value.repeat_interleave(3, dim=0) for key, value in batch.items()}
         drawn = flow_matching_loss(policy, batch, torch.Generator().manual_seed(5), prefix, samples=3)
         expected = flow_matching_loss(policy, repeated, torch.Generator().manual_seed(5), repeated_prefix(prefix, 3))
@@ -224,17 +275,20 @@ def test_flow_times_come_from_the_runs_generator_with_pi0s_beta_law() -> None:
     torch.manual_seed(0)
     before = torch.get_rng_state()
     first = flow_times(20_000, torch.Generator().manual_seed(3))
-    torch.manual_seed(1)                                               # another global stream: same times
+    torch.manual_seed(1)  # another global stream: same times
     assert torch.equal(first, flow_times(20_000, torch.Generator().manual_seed(3)))
     torch.manual_seed(0)
     flow_times(10, torch.Generator())
-    assert torch.equal(torch.get_rng_state(), before)                  # the global stream is not drawn from
+    assert torch.equal(torch.get_rng_state(), before)  # the global stream is not drawn from
     beta = torch.distributions.Beta(torch.tensor(1.5), torch.tensor(1.0))
     unscaled = ((first - 0.001) / 0.999).double()
     reference = beta.sample((20_000,)).double()
-    assert abs(unscaled.mean().item() - beta.mean.item()) < 0.01 and abs(unscaled.var().item() - beta.variance.item()) < 0.005
+    assert (
+        abs(unscaled.mean().item() - beta.mean.item()) < 0.01
+        and abs(unscaled.var().item() - beta.variance.item()) < 0.005
+    )
     grid = torch.linspace(0, 1, 101, dtype=torch.float64)
-    ecdf = lambda x: (x[None] <= grid[:, None]).double().mean(1)      # two-sample Kolmogorov-Smirnov distance
+    ecdf = lambda x: (x[None] <= grid[:, None]).double().mean(1)  # two-sample Kolmogorov-Smirnov distance
     assert (ecdf(unscaled) - ecdf(reference)).abs().max().item() < 0.03
 
 
@@ -253,7 +307,7 @@ def test_the_weight_average_is_the_exponential_moving_average_of_the_steps() -> 
         np.testing.assert_allclose(param.detach().numpy(), value, rtol=1e-6)
     untouched = torch.nn.Linear(3, 2)
     before = [p.detach().clone() for p in untouched.parameters()]
-    WeightAverage(untouched, 0.0).copy_to_model()                   # decay 0: the last step's weights stay
+    WeightAverage(untouched, 0.0).copy_to_model()  # decay 0: the last step's weights stay
     assert all(torch.equal(a, b) for a, b in zip(before, untouched.parameters()))
 
 
@@ -283,11 +337,13 @@ def test_a_policy_saved_under_the_other_siglip_layout_loads_and_reproduces(polic
     weights = tmp_path / "pi05" / "model.safetensors"
     state = load_file(str(weights))
     wrapped = any(SIGLIP_WRAPPED in key for key in state)
-    other = {(key.replace(SIGLIP_WRAPPED, SIGLIP_FLAT) if wrapped else key.replace(SIGLIP_FLAT, SIGLIP_WRAPPED)): value
-             for key, value in state.items()}
-    assert sum(key not in state for key in other) >= 10          # every vision weight renamed
+    other = {
+        (key.replace(SIGLIP_WRAPPED, SIGLIP_FLAT) if wrapped else key.replace(SIGLIP_FLAT, SIGLIP_WRAPPED)): value
+        for key, value in state.items()
+    }
+    assert sum(key not in state for key in other) >= 10  # every vision weight renamed
     save_file(other, str(weights))
-    loaded = load_adapter(tmp_path / "pi05")                      # golden chunks recomputed on load
+    loaded = load_adapter(tmp_path / "pi05")  # golden chunks recomputed on load
     np.testing.assert_allclose(_act(loaded, observation), _act(pi05_adapter(policy), observation), rtol=0, atol=0)
     broken = {key.replace("patch_embedding", "patch_embeding"): value for key, value in other.items()}
     save_file(broken, str(weights))
@@ -303,12 +359,8 @@ def test_golden_chunks_hold_across_thread_counts_and_catch_a_dropped_cache(polic
     record = json.loads((tmp_path / "pi05" / "golden.json").read_text())
     assert record["kind"] == "tiny_pi05" and len(record["samples"]) == 6
     assert len({tuple(s["prompt_ids"]) for s in record["samples"]}) > 1
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with torch_threads(1):
         load_pi05(tmp_path / "pi05")
-    finally:
-        torch.set_num_threads(threads)
     drop_cache(monkeypatch)
     with pytest.raises(ModelError, match=r"golden.json: sample 0 .*action chunk differs from the stored one by up to"):
         load_pi05(tmp_path / "pi05")
@@ -344,18 +396,25 @@ def test_micro_training_writes_a_policy_and_its_gemma_base_lm(micro_demos, tmp_p
 
     demos = micro_demos
     result = train_pi05(demos, tmp_path / "pi05", "micro", seed=0, quiet=True)
-    monkeypatch.setitem(module.PI05_PRESETS, "micro-ema", replace(PI05_PRESETS["micro"], name="micro-ema", ema_decay=0.9))
+    monkeypatch.setitem(
+        module.PI05_PRESETS, "micro-ema", replace(PI05_PRESETS["micro"], name="micro-ema", ema_decay=0.9)
+    )
     again = train_pi05(demos, tmp_path / "again", "micro-ema", seed=0, quiet=True)
     from safetensors.torch import load_file
 
-    weights, repeat = load_file(tmp_path / "pi05" / "model.safetensors"), load_file(tmp_path / "again" / LAST_STEP_DIR / "model.safetensors")
+    weights, repeat = (
+        load_file(tmp_path / "pi05" / "model.safetensors"),
+        load_file(tmp_path / "again" / LAST_STEP_DIR / "model.safetensors"),
+    )
     assert weights.keys() == repeat.keys() and all(torch.equal(weights[k], repeat[k]) for k in weights)
     assert again.final_losses == result.final_losses
     averaged = load_file(tmp_path / "again" / "model.safetensors")
     assert not torch.equal(averaged["model.action_out_proj.weight"], weights["model.action_out_proj.weight"])
-    assert not (tmp_path / "pi05" / LAST_STEP_DIR).exists()               # nothing to pair without averaging
-    load_adapter(tmp_path / "again" / LAST_STEP_DIR)                    # loads, its golden chunks re-checked
-    assert set(result.final_losses) == {"flow", "tokens", "scene"} and all(np.isfinite(list(result.final_losses.values())))
+    assert not (tmp_path / "pi05" / LAST_STEP_DIR).exists()  # nothing to pair without averaging
+    load_adapter(tmp_path / "again" / LAST_STEP_DIR)  # loads, its golden chunks re-checked
+    assert set(result.final_losses) == {"flow", "tokens", "scene"} and all(
+        np.isfinite(list(result.final_losses.values()))
+    )
     # the scene targets' standardisation is saved with the policy (the readout's native units)
     from interp.models.train_pi05 import load_chunk_frames
 
@@ -364,10 +423,13 @@ def test_micro_training_writes_a_policy_and_its_gemma_base_lm(micro_demos, tmp_p
     np.testing.assert_allclose(norm["scene_mean"], scene.mean(0), atol=1e-12)
     np.testing.assert_allclose(norm["scene_std"], np.where(scene.std(0) > 1e-6, scene.std(0), 1.0), atol=1e-12)
     adapter = load_adapter(tmp_path / "pi05")
-    env_obs = {"agentview_image": np.zeros((32, 32, 3), np.uint8),
-               "robot0_eye_in_hand_image": np.zeros((32, 32, 3), np.uint8), "robot_states": np.zeros(STATE_DIM)}
+    env_obs = {
+        "agentview_image": np.zeros((32, 32, 3), np.uint8),
+        "robot0_eye_in_hand_image": np.zeros((32, 32, 3), np.uint8),
+        "robot_states": np.zeros(STATE_DIM),
+    }
     assert adapter.act(env_obs, TASK).shape == (7,)
-    base = load_adapter(tmp_path / "pi05" / "base_lm")                  # golden prompts re-checked on load
+    base = load_adapter(tmp_path / "pi05" / "base_lm")  # golden prompts re-checked on load
     assert type(base.module).__name__ == "GemmaForCausalLM"
     assert adapter.module.model.language_model.embed_tokens.weight.shape == base.module.model.embed_tokens.weight.shape
 
@@ -375,15 +437,17 @@ def test_micro_training_writes_a_policy_and_its_gemma_base_lm(micro_demos, tmp_p
 def test_two_workers_train_the_one_process_run_on_shared_batches(micro_demos, tmp_path) -> None:
     """Data-parallel training (two processes, each half of every batch): the workers end with equal
     weights (checked inside the run), a seed fixes the run, it is the one-process run of that seed up
-    to float rounding (both stages: each worker keeps its rows of the run's draws; with a stream of
-    its own per worker, as until 2026-12-24, weights differed by 0.06), and the saved policy and base LM load."""
+    to float rounding (both stages: each worker keeps its rows of the run's draws, so no worker has a
+    random stream of its own), and the saved policy and base LM load."""
     from safetensors.torch import load_file
 
     from interp.models.io import read_marker
     from interp.models.train_pi05 import train_pi05
 
-    runs = [train_pi05(micro_demos, tmp_path / name, "micro", seed=0, quiet=True, workers=w)
-            for name, w in (("a", 2), ("b", 2), ("solo", 1))]
+    runs = [
+        train_pi05(micro_demos, tmp_path / name, "micro", seed=0, quiet=True, workers=w)
+        for name, w in (("a", 2), ("b", 2), ("solo", 1))
+    ]
     first, second, solo = (load_file(tmp_path / name / "model.safetensors") for name in ("a", "b", "solo"))
     assert all(torch.equal(first[k], second[k]) for k in first)
     assert runs[0].final_losses == runs[1].final_losses and runs[0].workers == 2
@@ -393,7 +457,7 @@ def test_two_workers_train_the_one_process_run_on_shared_batches(micro_demos, tm
     assert max((lead[k] - alone[k]).abs().max().item() for k in lead) < 1e-4
     provenance = read_marker(tmp_path / "a")["provenance"]
     assert provenance["workers"] == 2 and provenance["threads"] == 1
-    load_adapter(tmp_path / "a"), load_adapter(tmp_path / "a" / "base_lm")     # golden outputs re-checked
+    load_adapter(tmp_path / "a"), load_adapter(tmp_path / "a" / "base_lm")  # golden outputs re-checked
     with pytest.raises(VlaSteerError, match="batch size 8 does not split into 3"):
         train_pi05(micro_demos, tmp_path / "uneven", "micro", seed=0, quiet=True, workers=3)
     assert not (tmp_path / "uneven").exists()
@@ -416,7 +480,7 @@ def test_every_preset_splits_its_batches_between_its_workers() -> None:
 def test_a_closed_loop_episode_runs_at_the_models_image_size(policy) -> None:
     """The rollout runner renders at the adapter's image_size and acts through select_action."""
     from rollouts.env import TabletopEnv
-    from rollouts.runner import run_episode
+    from rollouts.episode import run_episode
 
     adapter = pi05_adapter(policy)
     env = TabletopEnv("stove_on", image_size=adapter.image_size, max_steps=3)
@@ -449,7 +513,7 @@ def test_executing_part_of_each_chunk_is_lerobots_action_queue(chunked, observat
     expected = [chunked.select_action(batch)[0].numpy() for _ in range(5)]
     assert len(cap.records) == 2
     np.testing.assert_allclose(np.array(acted), np.array(expected), rtol=0, atol=0)
-    assert np.abs(acted[1] - acted[0]).max() > 1e-4            # a chunk's actions are not one action repeated
+    assert np.abs(acted[1] - acted[0]).max() > 1e-4  # a chunk's actions are not one action repeated
 
 
 def test_episodes_in_a_lockstep_batch_keep_their_own_plans_and_noise(chunked) -> None:
@@ -458,7 +522,7 @@ def test_episodes_in_a_lockstep_batch_keep_their_own_plans_and_noise(chunked) ->
     ran before or beside it."""
     from rollouts.batched import EpisodeRequest, run_lockstep
     from rollouts.env import TabletopEnv
-    from rollouts.runner import run_episode
+    from rollouts.episode import run_episode
 
     adapter = pi05_adapter(chunked)
 
@@ -468,7 +532,7 @@ def test_episodes_in_a_lockstep_batch_keep_their_own_plans_and_noise(chunked) ->
     requests = [EpisodeRequest(5 + i, ("stove_on", "open_drawer", "stove_on")[i], tag=i) for i in range(3)]
     torch.manual_seed(123)
     batched = {f.request.tag: f.record for f in run_lockstep(adapter, requests, make_env, batch=3)}
-    for request in reversed(requests):                     # another order, another global generator state
+    for request in reversed(requests):  # another order, another global generator state
         env = make_env(request.env_key)
         try:
             alone = run_episode(adapter, env, request.seed, env.instruction)
@@ -476,14 +540,15 @@ def test_episodes_in_a_lockstep_batch_keep_their_own_plans_and_noise(chunked) ->
             env.close()
         assert alone["error"] is None and alone["length"] == 7
         np.testing.assert_allclose(alone["actions"], batched[request.tag]["actions"], rtol=0, atol=1e-5)
-    assert batched[0]["actions"] != batched[2]["actions"]      # same task, other seed: other noise and start
+    assert batched[0]["actions"] != batched[2]["actions"]  # same task, other seed: other noise and start
 
 
 def _prefill_rows(adapter) -> tuple[list[int], object]:
     """The batch size of every knowledge-expert prefix pass, recorded by a hook of torch's own."""
     sizes: list[int] = []
     handle = adapter.module.get_submodule(KNOWLEDGE.rsplit(".", 1)[0]).register_forward_pre_hook(
-        lambda module, args, kwargs: sizes.append(int(kwargs["inputs_embeds"].shape[0])), with_kwargs=True)
+        lambda module, args, kwargs: sizes.append(int(kwargs["inputs_embeds"].shape[0])), with_kwargs=True
+    )
     return sizes, handle
 
 
@@ -495,8 +560,9 @@ def test_episodes_that_plan_together_plan_as_alone_and_keep_their_own_positions(
 
     adapter, site = pi05_adapter(chunked), Site("resid", 0, "knowledge")
     rng = np.random.default_rng(3)
-    observations = [observation] + [{**observation, "robot_states": rng.uniform(-0.9, 0.9, STATE_DIM)}
-                                    for _ in range(2)]
+    observations = [observation] + [
+        {**observation, "robot_states": rng.uniform(-0.9, 0.9, STATE_DIM)} for _ in range(2)
+    ]
     tasks = [TASK, "turn on the stove", "put the bowl on the plate"]
     vector = torch.randn(64, generator=torch.Generator().manual_seed(5)) * 4.0
 
@@ -513,7 +579,7 @@ def test_episodes_that_plan_together_plan_as_alone_and_keep_their_own_positions(
     for episode, obs, task in zip(episodes(), observations, tasks):
         with add_vector(adapter, site, vector, positions="state", phase="prefill"):
             steered.append(episode.act(obs, task))
-    assert len({m.numel() for m in masks}) == 3                       # three prompt lengths
+    assert len({m.numel() for m in masks}) == 3  # three prompt lengths
 
     sizes, handle = _prefill_rows(adapter)
     try:
@@ -529,10 +595,10 @@ def test_episodes_that_plan_together_plan_as_alone_and_keep_their_own_positions(
         mixed = [e.act(o, t) for e, o, t in zip(second, observations, tasks)]
     finally:
         handle.remove()
-    assert sizes == [3, 3]                                            # one pass per plan_together, no row alone
+    assert sizes == [3, 3]  # one pass per plan_together, no row alone
     np.testing.assert_allclose(np.array(planned), np.array(alone), rtol=0, atol=1e-5)
     for row, mask in enumerate(masks):
-        assert batch_masks[row, :mask.numel()].tolist() == mask.tolist() and not batch_masks[row, mask.numel():].any()
+        assert batch_masks[row, : mask.numel()].tolist() == mask.tolist() and not batch_masks[row, mask.numel() :].any()
     np.testing.assert_allclose(mixed[1], steered[1], rtol=0, atol=1e-5)
     assert np.abs(steered[1] - alone[1][0]).max() > 1e-3
     for row in (0, 2):
@@ -547,7 +613,7 @@ def test_lockstep_rows_plan_in_one_call_where_queues_run_out_together(chunked) -
     tasks = ("stove_on", "open_drawer", "bowl_on_plate")
     requests = [EpisodeRequest(20 + i, tasks[i], tag=i) for i in range(3)]
     sizes = _exact_and_default_lockstep(pi05_adapter(chunked), requests, 3, dict.fromkeys(tasks, 7))
-    assert sizes == {True: [1] * 9, False: [3] * 3}                      # 7 steps, 3 actions per plan
+    assert sizes == {True: [1] * 9, False: [3] * 3}  # 7 steps, 3 actions per plan
 
 
 def _exact_and_default_lockstep(adapter, requests, batch: int, limits: dict[str, int]) -> dict[bool, list[int]]:
@@ -584,7 +650,7 @@ def test_a_freed_row_starts_when_the_others_plan_so_rows_stay_in_phase(chunked) 
 
     requests = [EpisodeRequest(30 + i, task, tag=i) for i, task in enumerate(["stove_on", "open_drawer"] * 2)]
     sizes = _exact_and_default_lockstep(pi05_adapter(chunked), requests, 2, {"stove_on": 5, "open_drawer": 7})
-    assert sizes[False] == [2, 2, 2, 2, 1, 1]        # steps 0, 3, 6, 9 both rows; 12, 15 the last alone
+    assert sizes[False] == [2, 2, 2, 2, 1, 1]  # steps 0, 3, 6, 9 both rows; 12, 15 the last alone
 
 
 def test_noise_scale_zero_denoises_one_deterministic_chunk(policy, observation) -> None:
@@ -603,7 +669,9 @@ def test_noise_scale_zero_denoises_one_deterministic_chunk(policy, observation) 
 def perceiving(request, policy) -> TinyPI05Policy:
     """The perception path: the scene estimate from the cameras and the state rides in the prompt."""
     torch.manual_seed(1)
-    return TinyPI05Policy(replace(policy.config, scene_in_state=True, perception=request.param), policy.tokenizer).eval()
+    return TinyPI05Policy(
+        replace(policy.config, scene_in_state=True, perception=request.param), policy.tokenizer
+    ).eval()
 
 
 def _vision_tower(policy: TinyPI05Policy):
@@ -629,12 +697,14 @@ def test_the_perception_paths_estimate_rides_in_the_prompts_state_when_acting_an
             estimate = model.scene_encoder(embeds[:, :N_IMAGE], states)
         else:
             keypoints = model.scene_encoder
-            estimate = keypoints.head(torch.cat([keypoints.encoders[i]((pixels[:, i] + 1) / 2) for i in range(2)], 1),
-                                      states)
+            estimate = keypoints.head(
+                torch.cat([keypoints.encoders[i]((pixels[:, i] + 1) / 2) for i in range(2)], 1), states
+            )
     assert converted["state"].shape == (STATE_DIM + 3,)
     np.testing.assert_array_equal(converted["state"][:STATE_DIM], robot)
-    np.testing.assert_allclose(converted["state"][STATE_DIM:], np.clip(estimate[0].numpy() / SCENE_SPAN, -1, 1),
-                               rtol=0, atol=1e-6)
+    np.testing.assert_allclose(
+        converted["state"][STATE_DIM:], np.clip(estimate[0].numpy() / SCENE_SPAN, -1, 1), rtol=0, atol=1e-6
+    )
     adapter = pi05_adapter(perceiving)
     with capture(adapter, [Site("resid", 0, "knowledge")], positions="state") as cap:
         _act(adapter, observation)
@@ -657,10 +727,11 @@ def test_the_perception_paths_estimate_rides_in_the_prompts_state_when_acting_an
 
 def test_a_saved_perceiving_policy_reloads_and_reproduces_its_golden_chunks(perceiving, observation, tmp_path):
     save_pi05(perceiving, tmp_path / "pi05")
-    loaded = load_pi05(tmp_path / "pi05")                     # golden chunks recomputed through the estimate
+    loaded = load_pi05(tmp_path / "pi05")  # golden chunks recomputed through the estimate
     assert loaded.config.scene_in_state and loaded.model.scene_encoder is not None
-    np.testing.assert_allclose(_act(pi05_adapter(loaded), observation), _act(pi05_adapter(perceiving), observation),
-                               rtol=0, atol=0)
+    np.testing.assert_allclose(
+        _act(pi05_adapter(loaded), observation), _act(pi05_adapter(perceiving), observation), rtol=0, atol=0
+    )
     with pytest.raises(ModelError, match="scene_in_state needs scene_dim > 0"):
         replace(perceiving.config, scene_dim=0)
 
@@ -681,7 +752,7 @@ def test_ordered_number_rows_carry_the_value_to_numbers_never_fitted() -> None:
     values = np.arange(256) / 255.0
     assert _ridge_r2(rows, values) > 0.99
     control = torch.randn(256, 64, generator=torch.Generator().manual_seed(0)).double().numpy()
-    assert _ridge_r2(control, values) < 0.5                    # random rows (the default's) carry nothing between
+    assert _ridge_r2(control, values) < 0.5  # random rows (the default's) carry nothing between
     np.testing.assert_allclose(np.linalg.norm(rows, axis=1), 1.0, atol=1e-6)
     with pytest.raises(Exception, match="do not fit width 16"):
         ordered_number_rows(256, 16, torch.Generator())
@@ -698,10 +769,10 @@ def test_ordering_the_number_embeddings_rewrites_the_bin_numbers_rows_only(polic
     before = model.get_input_embeddings().weight.detach().clone()
     order_number_embeddings(model, tokenizer, seed=0)
     after = model.get_input_embeddings().weight.detach()
-    numbers = [tokenizer(str(b))["input_ids"][-1] for b in range(256)]       # through the tokenizer, as prompts are
+    numbers = [tokenizer(str(b))["input_ids"][-1] for b in range(256)]  # through the tokenizer, as prompts are
     others = sorted(set(range(len(after))) - set(numbers))
     assert torch.equal(after[others], before[others])
-    assert torch.equal(model.lm_head.weight, model.get_input_embeddings().weight)       # tied: one table
+    assert torch.equal(model.lm_head.weight, model.get_input_embeddings().weight)  # tied: one table
     norms = after[numbers].norm(dim=1)
     torch.testing.assert_close(norms, torch.full_like(norms, before[others].norm(dim=1).mean().item()))
     assert _ridge_r2(after[numbers].double().numpy(), np.arange(256) / 255.0) > 0.99

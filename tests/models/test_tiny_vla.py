@@ -1,4 +1,5 @@
 """TinyVLA: module layout, position masks, KV-cache decoding, persistence and its errors."""
+
 from __future__ import annotations
 
 import json
@@ -28,7 +29,7 @@ def test_llama_layout_and_untied_head(small_vla):
 
 def test_position_masks_count_each_segment(small_vla, tokenizer):
     cfg = small_vla.config
-    n_words = len(tokenizer(INSTR)["input_ids"]) - 1              # without <s>
+    n_words = len(tokenizer(INSTR)["input_ids"]) - 1  # without <s>
     action = np.array([0.3, -0.2, 0.9, 0, 0, 0, 1.0])
     inputs = small_vla.build_inputs(fake_obs(0), INSTR, action)
     counts = {k: int(v.sum()) for k, v in inputs.masks.items()}
@@ -36,7 +37,7 @@ def test_position_masks_count_each_segment(small_vla, tokenizer):
     seq = inputs.inputs_embeds.shape[1]
     assert seq == cfg.n_image_tokens + 1 + n_words + 1 + 7
     covered = torch.stack(list(inputs.masks.values())).sum(0)
-    assert covered.max() == 1 and int((covered == 0).sum()) == 1   # disjoint; only <s> is in none
+    assert covered.max() == 1 and int((covered == 0).sum()) == 1  # disjoint; only <s> is in none
     assert inputs.input_ids[0, cfg.n_image_tokens] == tokenizer.bos_token_id
     ids = inputs.input_ids[0]
     assert torch.all(ids[inputs.masks["image"]] == -1) and torch.all(ids[inputs.masks["state"]] == -1)
@@ -106,10 +107,10 @@ def test_jacobi_decode_gives_the_loops_tokens_in_fewer_passes_and_steps_aside_fo
         embeds, mask, _, _ = model._prefix_for([obs], [env.instruction])
         loop = model.decode_action_ids(embeds, mask, speculate=False)
         del passes[:]
-        assert torch.equal(model.decode_action_ids(embeds, mask), loop)        # guess: standing still
+        assert torch.equal(model.decode_action_ids(embeds, mask), loop)  # guess: standing still
         unguessed.append(len(passes))
         del passes[:]
-        action = adapter.act(obs, env.instruction)                             # guess: its previous action
+        action = adapter.act(obs, env.instruction)  # guess: its previous action
         np.testing.assert_array_equal(action, model.ids_to_action(loop.numpy())[0])
         assert passes[0] == embeds.shape[1] + 6 and len(passes) <= 7
         guessed.append(len(passes))
@@ -118,12 +119,12 @@ def test_jacobi_decode_gives_the_loops_tokens_in_fewer_passes_and_steps_aside_fo
     env.close()
     assert np.mean(guessed) <= 3.0 and np.mean(unguessed) < 7, (guessed, unguessed)
     instructions = [env.instruction, "turn off the stove quickly", "put the bowl on the plate"] * 4
-    embeds, mask, _, _ = model._prefix_for(frames, instructions)       # rows of different lengths: padding
+    embeds, mask, _, _ = model._prefix_for(frames, instructions)  # rows of different lengths: padding
     assert not bool(mask.all())
     del passes[:]
     batched = model.decode_action_ids(embeds, mask)
     assert len(passes) == 7, "a batch decodes one token per pass"
-    assert torch.equal(model._decode_jacobi(embeds, mask), batched)     # the Jacobi decoder handles batches too
+    assert torch.equal(model._decode_jacobi(embeds, mask), batched)  # the Jacobi decoder handles batches too
 
     del passes[:]
     with capture(adapter, [Site("resid", 1)], positions="last", phase="every_step") as cap:
@@ -155,9 +156,10 @@ def test_save_load_round_trip_gives_identical_predictions(tmp_path, small_vla):
     assert sorted(p.name for p in (tmp_path / "m").iterdir() if p.suffix in (".bin", ".pt", ".pkl")) == []
     loaded = TinyVLA.from_pretrained(tmp_path / "m")
     for seed in range(3):
-        np.testing.assert_array_equal(loaded.predict_action(fake_obs(seed), INSTR),
-                                      small_vla.predict_action(fake_obs(seed), INSTR))
-    weights = load_file(str(tmp_path / "m" / "model.safetensors"))         # read back with safetensors
+        np.testing.assert_array_equal(
+            loaded.predict_action(fake_obs(seed), INSTR), small_vla.predict_action(fake_obs(seed), INSTR)
+        )
+    weights = load_file(str(tmp_path / "m" / "model.safetensors"))  # read back with safetensors
     assert torch.equal(weights["language_model.lm_head.weight"], small_vla.language_model.lm_head.weight)
     marker = json.loads((tmp_path / "m" / "vla_steer_tiny_vla.json").read_text())
     assert marker["kind"] == "tiny_vla" and marker["provenance"]["seed"] == 0
@@ -179,13 +181,16 @@ def test_missing_file_error_names_the_file(tmp_path, saved_dir, missing):
         TinyVLA.from_pretrained(broken)
 
 
-@pytest.mark.parametrize("file,edit", [
-    ("config.json", lambda d: d.update(vocab_size=d["vocab_size"] + 1)),
-    ("config.json", lambda d: d.update(d_model=48)),
-    ("norm_stats.json", lambda d: d["action"].update(q01=[0.0] * 6)),
-    ("norm_stats.json", lambda d: d["scene"].update(mean=[0.0])),
-    ("action_bins.json", lambda d: d.update(vocab_size=7)),
-])
+@pytest.mark.parametrize(
+    "file,edit",
+    [
+        ("config.json", lambda d: d.update(vocab_size=d["vocab_size"] + 1)),
+        ("config.json", lambda d: d.update(d_model=48)),
+        ("norm_stats.json", lambda d: d["action"].update(q01=[0.0] * 6)),
+        ("norm_stats.json", lambda d: d["scene"].update(mean=[0.0])),
+        ("action_bins.json", lambda d: d.update(vocab_size=7)),
+    ],
+)
 def test_inconsistent_files_raise_model_error_naming_the_file(tmp_path, saved_dir, file, edit):
     broken = tmp_path / "broken"
     shutil.copytree(saved_dir, broken)
@@ -221,8 +226,10 @@ def test_hooks_see_prefill_then_decode_steps_through_the_adapter(small_vla):
 
     adapter, obs = TinyVLAAdapter(small_vla), fake_obs(3)
     site = Site("resid", 1)
-    with capture(adapter, [site], positions="all", phase="every_step") as every, \
-            capture(adapter, [site], positions="instruction", phase="every_step") as words:
+    with (
+        capture(adapter, [site], positions="all", phase="every_step") as every,
+        capture(adapter, [site], positions="instruction", phase="every_step") as words,
+    ):
         action = adapter.act(obs, "open the drawer quickly")
     phases = [(r.info.phase, r.info.step) for r in every.records]
     assert phases == [("prefill", 0)] + [("decode", k) for k in range(1, 7)]
@@ -230,8 +237,9 @@ def test_hooks_see_prefill_then_decode_steps_through_the_adapter(small_vla):
     assert [r.info.offset for r in every.records[1:]] == list(range(prefix, prefix + 6))
     assert [r.info.phase for r in words.records] == ["prefill"]
     # A prefill-only vector at the instruction positions changes the prefill, not the KV-cached steps.
-    with add_vector(adapter, site, torch.ones(small_vla.config.d_model) * 5.0, positions="instruction",
-                    phase="prefill"):
+    with add_vector(
+        adapter, site, torch.ones(small_vla.config.d_model) * 5.0, positions="instruction", phase="prefill"
+    ):
         steered = adapter.act(obs, "open the drawer quickly")
     assert steered.shape == action.shape == (7,)
 
@@ -252,3 +260,9 @@ def test_full_range_dims_span_the_action_space_so_fast_actions_survive():
     fast = np.array([0.95, -0.9, 0.8, 0.0, 0.0, 0.0, 1.0])
     np.testing.assert_allclose(full.unnormalize_action(full.normalize_action(fast))[:3], fast[:3], atol=1e-12)
     assert np.all(np.abs(quantile.unnormalize_action(quantile.normalize_action(fast))[:3]) < 0.61)
+
+
+def test_every_image_encoder_the_config_accepts_has_a_class():
+    from interp.models.tiny_vla import ENCODERS, IMAGE_ENCODERS
+
+    assert sorted(ENCODERS) == sorted(IMAGE_ENCODERS)

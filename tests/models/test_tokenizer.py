@@ -1,4 +1,5 @@
 """Tokenizer layout, action-bin mapping and unknown-word handling."""
+
 from __future__ import annotations
 
 import warnings
@@ -8,7 +9,13 @@ import pytest
 
 from interp.models.corpus import SYNONYMS, build_corpus, vocabulary_words
 from interp.models.tokenizer import (
-    N_ACTION_BINS, SPECIAL_TOKENS, UNK, ActionBins, InstructionEncoder, action_to_token_ids, load_tokenizer,
+    N_ACTION_BINS,
+    SPECIAL_TOKENS,
+    UNK,
+    ActionBins,
+    InstructionEncoder,
+    action_to_token_ids,
+    load_tokenizer,
     token_ids_to_action,
 )
 from rollouts.tasks import TASKS, instruction_for, styles_for
@@ -42,8 +49,11 @@ def test_text_round_trip(tokenizer):
     ids = tokenizer(text)["input_ids"]
     assert ids[0] == tokenizer.bos_token_id and UNK not in tokenizer.convert_ids_to_tokens(ids)
     assert tokenizer.decode(ids, skip_special_tokens=True) == "put the bowl on the plate quickly , lifting it high"
-    assert all(tokenizer.convert_tokens_to_ids(w) != tokenizer.unk_token_id
-               for w in vocabulary_words() if w in {t for s in build_corpus(0, 500) for t in s.split()})
+    assert all(
+        tokenizer.convert_tokens_to_ids(w) != tokenizer.unk_token_id
+        for w in vocabulary_words()
+        if w in {t for s in build_corpus(0, 500) for t in s.split()}
+    )
 
 
 def test_action_ids_match_an_independent_digitisation(tokenizer):
@@ -55,16 +65,16 @@ def test_action_ids_match_an_independent_digitisation(tokenizer):
     digit = np.where(clipped >= 1.0, 256, np.floor((clipped + 1) / (2 / 255) + 1e-12).astype(int) + 1)
     np.testing.assert_array_equal(ids, size - digit)
     assert ids.min() >= size - 256 and ids.max() <= size - 1
-    assert action_to_token_ids(np.array([-1.0]), size)[0] == size - 1      # most negative -> last id
+    assert action_to_token_ids(np.array([-1.0]), size)[0] == size - 1  # most negative -> last id
     decoded = token_ids_to_action(ids, size)
     inside = np.abs(x) < 1
-    assert np.all(np.abs(decoded[inside] - x[inside]) <= 1 / 255 + 1e-9)      # within half a bin
-    below = x < 1                       # bin 255 holds only x == +1 and decodes to bin 254's centre
+    assert np.all(np.abs(decoded[inside] - x[inside]) <= 1 / 255 + 1e-9)  # within half a bin
+    below = x < 1  # bin 255 holds only x == +1 and decodes to bin 254's centre
     np.testing.assert_array_equal(action_to_token_ids(decoded[below], size), ids[below])
 
 
 def test_action_bins_agree_with_the_openvla_codec(tokenizer):
-    base = pytest.importorskip("interp.adapters.base")
+    base = pytest.importorskip("interp.protocol")
     size, x = len(tokenizer), np.random.default_rng(0).uniform(-1, 1, 500)
     codec, bins = base.ActionTokenCodec(vocab_end=size), ActionBins(size)
     np.testing.assert_array_equal(codec.encode(x), bins.encode(x))

@@ -1,10 +1,10 @@
 """Both training stages on the micro preset: the loss falls, outputs load, resuming is exact."""
+
 from __future__ import annotations
 
 import dataclasses
 import hashlib
 import json
-import os
 import subprocess
 import sys
 import time
@@ -15,8 +15,8 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from interp.models.train import PRESETS, get_preset, train_policy
 from interp.models.tiny_vla import TinyVLA, load_base_lm
+from interp.models.train import PRESETS, get_preset, train_policy
 from vla_steer.errors import UnknownNameError
 
 
@@ -37,10 +37,10 @@ def test_outputs_load_and_carry_provenance(micro_run, tiny_demos):
     marker = json.loads((micro_run.out / "vla_steer_tiny_vla.json").read_text())
     prov = marker["provenance"]
     assert marker["kind"] == "tiny_vla" and prov["seed"] == 0 and prov["preset"]["name"] == "micro"
-    from interp.models.train import auto_threads
+    from vla_steer.threads import auto_threads
 
     base_prov = json.loads((micro_run.out / "base_lm" / "vla_steer_tiny_vla.json").read_text())["provenance"]
-    assert prov["threads"] == base_prov["threads"] == micro_run.threads == auto_threads()   # 'auto', resolved
+    assert prov["threads"] == base_prov["threads"] == micro_run.threads == auto_threads()  # 'auto', resolved
     for entry in prov["data_files"]:
         digest = hashlib.sha256((tiny_demos / entry["file"]).read_bytes()).hexdigest()
         assert entry["sha256"] == digest
@@ -61,9 +61,11 @@ def _obs_from_demo(demos_dir):
 
     with open_demos(sorted(demos_dir.glob("*.hdf5"))[0]) as f:
         demo = next(iter(f))
-        return {"agentview_image": demo.images("agentview_rgb")[0],
-                "robot0_eye_in_hand_image": demo.images("eye_in_hand_rgb")[0],
-                "robot_states": demo.robot_states[0]}
+        return {
+            "agentview_image": demo.images("agentview_rgb")[0],
+            "robot0_eye_in_hand_image": demo.images("eye_in_hand_rgb")[0],
+            "robot_states": demo.robot_states[0],
+        }
 
 
 @contextmanager
@@ -71,7 +73,7 @@ def busy_cores(n: int):
     """``n`` processes spinning at full speed beside the test: a loaded machine."""
     spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
     try:
-        time.sleep(0.5)                              # let them get going
+        time.sleep(0.5)  # let them get going
         yield
     finally:
         for proc in spinners:
@@ -86,7 +88,8 @@ def test_resumed_training_equals_uninterrupted_on_a_loaded_machine(micro_run, ti
     resume, and 1- and 2-thread steps round differently: the weights differed.)"""
     import shutil
 
-    from interp.models.train import ThreadCountWarning, auto_threads
+    from interp.models.train import ThreadCountWarning
+    from vla_steer.threads import auto_threads
 
     preset = dataclasses.replace(get_preset("micro"), steps=30, checkpoint_every=15, lm_every=4)
     base = micro_run.out / "base_lm"
@@ -101,10 +104,11 @@ def test_resumed_training_equals_uninterrupted_on_a_loaded_machine(micro_run, ti
         shutil.copytree(ckpt, tmp_path / "c" / "checkpoint")
         resumed = train_policy(tiny_demos, tmp_path / "b", preset, seed=1, base_lm=base, quiet=True)
         other = dataclasses.replace(preset, threads=first.threads + 1)
-        with pytest.warns(ThreadCountWarning, match=f"recorded {first.threads} torch threads, not the "
-                                                    f"{first.threads + 1} asked for"):
+        with pytest.warns(
+            ThreadCountWarning, match=f"recorded {first.threads} torch threads, not the {first.threads + 1} asked for"
+        ):
             kept = train_policy(tiny_demos, tmp_path / "c", other, seed=1, base_lm=base, quiet=True)
-    assert resumed.losses == first.losses == kept.losses     # steps 16..30 recomputed after the resume
+    assert resumed.losses == first.losses == kept.losses  # steps 16..30 recomputed after the resume
     assert resumed.threads == kept.threads == first.threads
     a = load_file(str(tmp_path / "a" / "model.safetensors"))
     for run in ("b", "c"):
@@ -113,32 +117,6 @@ def test_resumed_training_equals_uninterrupted_on_a_loaded_machine(micro_run, ti
         assert [k for k in a if not torch.equal(a[k], b[k])] == [], run
     prov = json.loads((tmp_path / "c" / "vla_steer_tiny_vla.json").read_text())["provenance"]
     assert prov["threads"] == first.threads and prov["preset"]["threads"] == first.threads + 1
-
-
-def test_thread_settings_are_fixed_while_training_and_restored_after(monkeypatch):
-    """cpu_settings resolves 'auto' to a number, pins it, turns OpenMP's load-based thread
-    adjustment (OMP_DYNAMIC) and MKL's dynamic mode off, and restores all of it on exit."""
-    from interp.models.train import _set_dynamic_threads, _threading_libraries, auto_threads, cpu_settings
-
-    monkeypatch.setenv("OMP_NUM_THREADS", "3")
-    assert auto_threads() == 3
-    monkeypatch.delenv("OMP_NUM_THREADS")
-    assert auto_threads() == len(os.sched_getaffinity(0))
-    omp, _ = _threading_libraries()
-    before_threads, before_dynamic = torch.get_num_threads(), _set_dynamic_threads(True)
-    try:
-        with cpu_settings(0) as count:
-            assert count == auto_threads() == torch.get_num_threads()
-            if omp is not None:
-                assert omp.omp_get_dynamic() == 0
-        assert torch.get_num_threads() == before_threads
-        if omp is not None:
-            assert omp.omp_get_dynamic() == 1
-        with cpu_settings(1) as count:
-            assert count == torch.get_num_threads() == 1
-    finally:
-        _set_dynamic_threads(*before_dynamic)
-        torch.set_num_threads(before_threads)
 
 
 def test_unknown_preset_lists_the_valid_ones():
@@ -150,11 +128,11 @@ def test_noop_mask_drops_idle_repeats_only():
     from interp.models.train import noop_mask
 
     a = np.zeros((6, 7))
-    a[0, :3] = 0.5                       # move, gripper half open
-    a[1, 6] = 1.0                        # still, but the gripper command changes: kept
-    a[2, 6] = a[3, 6] = 1.0              # still, same command: no-ops
+    a[0, :3] = 0.5  # move, gripper half open
+    a[1, 6] = 1.0  # still, but the gripper command changes: kept
+    a[2, 6] = a[3, 6] = 1.0  # still, same command: no-ops
     a[4, :3], a[4, 6] = (-0.5, 0, 0), 1.0
-    a[5, 6] = -1.0                       # gripper opens: kept
+    a[5, 6] = -1.0  # gripper opens: kept
     assert noop_mask(a).tolist() == [True, True, False, False, True, True]
 
 
@@ -181,10 +159,9 @@ def test_demo_frames_match_the_files_read_with_h5py(tiny_demos):
 def test_scene_targets_match_the_env(tiny_demos):
     """The scene head's targets, computed from demo states through the stored MJCF, equal the
     env's own accessors after restoring the same state."""
+    from interp.models.train import SceneReader
     from rollouts.datasets import open_demos
     from rollouts.env import TabletopEnv
-
-    from interp.models.train import SceneReader
 
     reader = SceneReader()
     with open_demos(sorted(tiny_demos.glob("*.hdf5"))[0]) as f:
@@ -226,7 +203,7 @@ def _approach(act, task: str, seed: int, steps: int = 60) -> float:
 def test_micro_policy_beats_random_in_closed_loop(micro_run):
     """Trained for seconds on 8 demos, the micro policy still heads for the knob or the handle
     that its instruction names, on initial states it never saw; uniform random actions do not."""
-    from rollouts.runner import RandomPolicy
+    from rollouts.episode import RandomPolicy
 
     model = TinyVLA.from_pretrained(micro_run.out)
     random_policy = RandomPolicy(0)
@@ -245,9 +222,25 @@ def test_cli_overrides_steps_and_pins_threads(micro_run, tiny_demos, tmp_path):
     from steering.cli import app
 
     out = tmp_path / "pinned"
-    result = CliRunner().invoke(app, ["train-policy", "--demos", str(tiny_demos), "--out", str(out), "--preset",
-                                      "micro", "--steps", "3", "--threads", "1", "--base-lm",
-                                      str(micro_run.out / "base_lm"), "--quiet"])
+    result = CliRunner().invoke(
+        app,
+        [
+            "train-policy",
+            "--demos",
+            str(tiny_demos),
+            "--out",
+            str(out),
+            "--preset",
+            "micro",
+            "--steps",
+            "3",
+            "--threads",
+            "1",
+            "--base-lm",
+            str(micro_run.out / "base_lm"),
+            "--quiet",
+        ],
+    )
     assert result.exit_code == 0, result.output
     preset = json.loads((out / "vla_steer_tiny_vla.json").read_text())["provenance"]["preset"]
     assert preset["steps"] == 3 and preset["threads"] == 1 and preset["name"] == "micro"

@@ -1,9 +1,10 @@
-"""Lockstep batched rollouts (issue 16): an episode's actions and outcome are the same alone or in a
+"""Lockstep batched rollouts: an episode's actions and outcome are the same alone or in a
 batch of 16 with other tasks and conditions, and steering a batch is steering each episode alone.
 
 Exact mode is bitwise the one-episode loop. The default mode (one batched call per step) agrees up
 to the image encoders' float summation order: an episode may leave the alone trajectory only at an
 action-bin near-tie (its first differing action is one bin away), never by a row mix-up."""
+
 from __future__ import annotations
 
 import json
@@ -13,11 +14,12 @@ import numpy as np
 import pytest
 import torch
 
-from interp.hooks import Site, add_vector, override_neurons
+from interp.hooks import Site, add_vector, override_neurons, row_scoped
 from interp.models import checkpoint_path
 from rollouts.batched import EpisodeRequest, LockstepRunner, run_lockstep
+from rollouts.episode import RandomPolicy, make_env, run_episode
 from rollouts.experts import ExpertPolicy
-from rollouts.runner import EvalConfig, RandomPolicy, evaluate, make_env, read_episodes, run_episode
+from rollouts.runner import EvalConfig, evaluate, read_episodes
 
 STEPS = 5
 KEYS = (("open_drawer", ""), ("stove_on", "slowly"), ("bowl_on_plate", "high"), ("close_drawer", ""))
@@ -38,10 +40,12 @@ def _intervention(adapter):
         if condition == "vector":
             return add_vector(adapter, Site("resid", 2), torch.linspace(-4, 4, adapter.d_model))
         if condition == "prefill":
-            return add_vector(adapter, Site("resid", 1), torch.ones(adapter.d_model) * 3.0, positions="instruction",
-                              phase="prefill")
+            return add_vector(
+                adapter, Site("resid", 1), torch.ones(adapter.d_model) * 3.0, positions="instruction", phase="prefill"
+            )
         return nullcontext()
-    return make
+
+    return row_scoped(adapter, make)
 
 
 def _make_env(adapter):
@@ -69,13 +73,14 @@ def alone(adapter, requests):
 
 
 def test_exact_mode_is_the_one_episode_loop_bit_for_bit(adapter, requests, alone):
-    finished = run_lockstep(adapter, requests, _make_env(adapter), batch=16, exact=True,
-                            intervention=_intervention(adapter))
+    finished = run_lockstep(
+        adapter, requests, _make_env(adapter), batch=16, exact=True, intervention=_intervention(adapter)
+    )
     assert sorted(f.request.tag for f in finished) == list(range(16))
     for f in finished:
         assert f.record == alone[f.request.tag], f.request
     unsteered = {r.seed: alone[r.tag]["actions"] for r in requests if r.condition is None}
-    for condition in CONDITIONS[1:]:        # each intervention changes what the robot does
+    for condition in CONDITIONS[1:]:  # each intervention changes what the robot does
         assert any(alone[r.tag]["actions"] != unsteered[r.seed] for r in requests if r.condition == condition)
 
 
@@ -83,7 +88,7 @@ def test_default_mode_one_call_per_step_leaves_alone_only_at_a_near_tie(adapter,
     runner = LockstepRunner(adapter, _make_env(adapter), batch=16, intervention=_intervention(adapter))
     with runner:
         finished = list(runner.run(requests))
-    assert runner.batched and runner.stats.policy_calls == STEPS       # one batched call per control step
+    assert runner.batched and runner.stats.policy_calls == STEPS  # one batched call per control step
     identical = 0
     for f in finished:
         mine, ref = f.record, alone[f.request.tag]
@@ -92,7 +97,7 @@ def test_default_mode_one_call_per_step_leaves_alone_only_at_a_near_tie(adapter,
             continue
         first = next(t for t, (a, b) in enumerate(zip(mine["actions"], ref["actions"])) if a != b)
         bins = adapter.action_tokens(np.array([mine["actions"][first], ref["actions"][first]]))
-        assert np.abs(bins[0] - bins[1]).max() <= 1, (f.request, first)       # a near-tie, not a row mix-up
+        assert np.abs(bins[0] - bins[1]).max() <= 1, (f.request, first)  # a near-tie, not a row mix-up
     assert identical >= 12, identical
 
 
@@ -105,14 +110,14 @@ def test_rows_drop_out_and_are_refilled_without_changing_the_others(adapter):
     runner = LockstepRunner(adapter, make, batch=3, exact=True)
     with runner:
         finished = list(runner.run(requests))
-    assert [f.request.tag for f in finished][:4] == [0, 2, 1, 3]            # in the order their limits end
+    assert [f.request.tag for f in finished][:4] == [0, 2, 1, 3]  # in the order their limits end
     for f in finished:
         env = make(f.request.env_key)
         try:
             assert f.record == run_episode(adapter, env, f.request.seed, env.instruction)
         finally:
             env.close()
-    assert len(runner.pool.all) <= 4                                        # envs are reused, not one per episode
+    assert len(runner.pool.all) <= 4  # envs are reused, not one per episode
 
 
 class ExplodingPolicy(RandomPolicy):
@@ -122,13 +127,15 @@ class ExplodingPolicy(RandomPolicy):
         return super().act(observation, instruction)
 
 
-@pytest.mark.parametrize("policy", [RandomPolicy(3), ExpertPolicy(image_size=32), ExplodingPolicy(5)],
-                         ids=["random", "expert", "crashing"])
+@pytest.mark.parametrize(
+    "policy", [RandomPolicy(3), ExpertPolicy(image_size=32), ExplodingPolicy(5)], ids=["random", "expert", "crashing"]
+)
 def test_evaluate_batched_writes_the_same_episodes(tmp_path, policy):
     config = EvalConfig("stove_on", episodes=5, seed=11, max_steps=40, image_size=32, gifs=1)
     one = evaluate(policy, config, tmp_path / "one", quiet=True)
     four = evaluate(policy, config, tmp_path / "four", quiet=True, batch=4)
-    def by_episode(run):          # a traceback names the frames it passed through: the loops differ there
+
+    def by_episode(run):  # a traceback names the frames it passed through: the loops differ there
         episodes = sorted(read_episodes(tmp_path / run), key=lambda e: e["episode"])
         tracebacks = [e.pop("traceback", None) for e in episodes]
         assert all(t is None or "policy exploded" in t for t in tracebacks)
@@ -142,11 +149,22 @@ def test_evaluate_batched_writes_the_same_episodes(tmp_path, policy):
 def test_experiment_batches_compose_with_workers(tmp_path):
     """workers x batch: 2 spawned workers, each running lockstep batches of 3, write the records a
     one-episode run writes (the scripted expert: no model to load)."""
-    from rollouts.experiment import parse_spec, run_experiment
+    from steering.experiment.run import run_experiment
+    from steering.experiment.validation import parse_spec
 
-    spec = parse_spec({"name": "b", "model": "expert", "tasks": ["stove_on", "close_drawer"], "episodes": 4,
-                       "seed": 2, "max_steps": 30, "image_size": 32, "gifs": 1,
-                       "conditions": [{"name": "unsteered", "type": "unsteered"}]})
+    spec = parse_spec(
+        {
+            "name": "b",
+            "model": "expert",
+            "tasks": ["stove_on", "close_drawer"],
+            "episodes": 4,
+            "seed": 2,
+            "max_steps": 30,
+            "image_size": 32,
+            "gifs": 1,
+            "conditions": [{"name": "unsteered", "type": "unsteered"}],
+        }
+    )
     run_experiment(spec, tmp_path / "one", workers=1, quiet=True)
     run_experiment(spec, tmp_path / "batched", workers=2, quiet=True, batch=3)
     run_experiment(spec, tmp_path / "inproc", workers=1, quiet=True, batch=3)
@@ -155,24 +173,43 @@ def test_experiment_batches_compose_with_workers(tmp_path):
     assert len(reference) == 8
     for run in ("batched", "inproc"):
         assert sorted(read_episodes(tmp_path / run), key=key) == reference
-        assert json.loads((tmp_path / run / "summary.json").read_text()) == \
-            json.loads((tmp_path / "one" / "summary.json").read_text())
+        assert json.loads((tmp_path / run / "summary.json").read_text()) == json.loads(
+            (tmp_path / "one" / "summary.json").read_text()
+        )
 
 
 def test_experiment_conditions_in_one_batch_equal_each_alone(tmp_path, adapter):
     """A spec's vector condition and unsteered in one lockstep batch (exact mode) give the records
     of the one-episode path, condition by condition."""
-    from rollouts.experiment import parse_spec, run_experiment
+    from steering.experiment.run import run_experiment
+    from steering.experiment.validation import parse_spec
     from steering.vectors import ConceptVectors, MethodVectors, save_vectors
 
     direction = np.random.default_rng(0).normal(size=adapter.d_model).astype(np.float32)
-    save_vectors(ConceptVectors("open", 2, {"residual": MethodVectors(direction, "residual")}),
-                 tmp_path / "open.safetensors")
-    raw = {"name": "mixed", "model": str(checkpoint_path()), "tasks": ["stove_on", "open_drawer"], "episodes": 2,
-           "seed": 5, "max_steps": 4, "image_size": 64, "gifs": 0,
-           "conditions": [{"name": "unsteered", "type": "unsteered"},
-                          {"name": "open_vector", "type": "vector", "vectors": str(tmp_path / "open.safetensors"),
-                           "method": "residual", "alpha": [4.0], "layer": 2}]}
+    save_vectors(
+        ConceptVectors("open", 2, {"residual": MethodVectors(direction, "residual")}), tmp_path / "open.safetensors"
+    )
+    raw = {
+        "name": "mixed",
+        "model": str(checkpoint_path()),
+        "tasks": ["stove_on", "open_drawer"],
+        "episodes": 2,
+        "seed": 5,
+        "max_steps": 4,
+        "image_size": 64,
+        "gifs": 0,
+        "conditions": [
+            {"name": "unsteered", "type": "unsteered"},
+            {
+                "name": "open_vector",
+                "type": "vector",
+                "vectors": str(tmp_path / "open.safetensors"),
+                "method": "residual",
+                "alpha": [4.0],
+                "layer": 2,
+            },
+        ],
+    }
     spec = parse_spec(raw, tmp_path / "spec.yaml")
     run_experiment(spec, tmp_path / "one", quiet=True)
     run_experiment(spec, tmp_path / "batch", quiet=True, batch=8, exact=True)
@@ -187,8 +224,25 @@ def test_cli_batch_option(tmp_path):
 
     from steering.cli import app
 
-    result = CliRunner().invoke(app, ["evaluate", "--model", "random", "--task", "stove_off", "--episodes", "3",
-                                      "--max-steps", "6", "--batch", "2", "--out", str(tmp_path / "run"), "--quiet"])
+    result = CliRunner().invoke(
+        app,
+        [
+            "evaluate",
+            "--model",
+            "random",
+            "--task",
+            "stove_off",
+            "--episodes",
+            "3",
+            "--max-steps",
+            "6",
+            "--batch",
+            "2",
+            "--out",
+            str(tmp_path / "run"),
+            "--quiet",
+        ],
+    )
     assert result.exit_code == 0, result.output
     assert sorted(e["episode"] for e in read_episodes(tmp_path / "run")) == [0, 1, 2]
 
@@ -203,9 +257,25 @@ def test_cli_threads_option_sets_the_processs_torch_threads(tmp_path):
     before = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
-        result = CliRunner().invoke(app, ["evaluate", "--model", "random", "--task", "stove_on", "--episodes", "1",
-                                          "--max-steps", "3", "--threads", "1", "--out", str(tmp_path / "run"),
-                                          "--quiet"])
+        result = CliRunner().invoke(
+            app,
+            [
+                "evaluate",
+                "--model",
+                "random",
+                "--task",
+                "stove_on",
+                "--episodes",
+                "1",
+                "--max-steps",
+                "3",
+                "--threads",
+                "1",
+                "--out",
+                str(tmp_path / "run"),
+                "--quiet",
+            ],
+        )
         assert result.exit_code == 0, result.output
         assert torch.get_num_threads() == 1
     finally:

@@ -1,5 +1,6 @@
 """Runs end clean: no MuJoCo EGL renderer outlives the EGL display, so no process prints
 `Exception ignored in ... Renderer.__del__ ... EGLError` at exit."""
+
 from __future__ import annotations
 
 import json
@@ -32,17 +33,55 @@ def _cli(*args: str) -> list[str]:
 
 def test_cli_commands_end_without_egl_tracebacks(tmp_path):
     """collect, evaluate and an in-process (workers=1) experiment, each in its own process."""
-    spec = {"name": "clean", "model": "random", "tasks": ["stove_on"], "episodes": 1, "seed": 0,
-            "max_steps": 3, "image_size": 32, "gifs": 0,
-            "conditions": [{"name": "unsteered", "type": "unsteered"}]}
-    (tmp_path / "spec.yaml").write_text(json.dumps(spec))        # JSON is YAML
+    spec = {
+        "name": "clean",
+        "model": "random",
+        "tasks": ["stove_on"],
+        "episodes": 1,
+        "seed": 0,
+        "max_steps": 3,
+        "image_size": 32,
+        "gifs": 0,
+        "conditions": [{"name": "unsteered", "type": "unsteered"}],
+    }
+    (tmp_path / "spec.yaml").write_text(json.dumps(spec))  # JSON is YAML
     commands = {
-        "collect": ["collect", "--out", str(tmp_path / "demo.hdf5"), "--task", "stove_on", "--episodes", "1",
-                    "--image-size", "32", "--quiet"],
-        "evaluate": ["evaluate", "--model", "random", "--task", "stove_on", "--episodes", "1", "--max-steps", "3",
-                     "--out", str(tmp_path / "eval"), "--quiet"],
-        "experiment": ["experiment", "run", str(tmp_path / "spec.yaml"), "--out", str(tmp_path / "exp"),
-                       "--workers", "1", "--quiet"],
+        "collect": [
+            "collect",
+            "--out",
+            str(tmp_path / "demo.hdf5"),
+            "--task",
+            "stove_on",
+            "--episodes",
+            "1",
+            "--image-size",
+            "32",
+            "--quiet",
+        ],
+        "evaluate": [
+            "evaluate",
+            "--model",
+            "random",
+            "--task",
+            "stove_on",
+            "--episodes",
+            "1",
+            "--max-steps",
+            "3",
+            "--out",
+            str(tmp_path / "eval"),
+            "--quiet",
+        ],
+        "experiment": [
+            "experiment",
+            "run",
+            str(tmp_path / "spec.yaml"),
+            "--out",
+            str(tmp_path / "exp"),
+            "--workers",
+            "1",
+            "--quiet",
+        ],
     }
     for name, args in commands.items():
         _assert_clean(_run(_cli(*args), tmp_path), name)
@@ -91,13 +130,13 @@ def test_close_renderers_closes_every_open_env_and_close_is_idempotent():
         assert close_renderers() >= 1
         assert env._renderer is None
         assert close_renderers() == 0
-        obs, _ = env.reset(seed=0)                   # rendering again opens a new renderer
+        obs, _ = env.reset(seed=0)  # rendering again opens a new renderer
         assert obs["agentview_image"].shape == (32, 32, 3) and env._renderer is not None
     finally:
         env.close()
         env.close()
         other.close()
-    with TabletopEnv("stove_on", image_size=32) as scoped:   # gymnasium's context manager closes it
+    with TabletopEnv("stove_on", image_size=32) as scoped:  # gymnasium's context manager closes it
         scoped.reset(seed=0)
         assert scoped._renderer is not None
     assert scoped._renderer is None

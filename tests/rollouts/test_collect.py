@@ -1,4 +1,5 @@
 """`vla-steer collect` writes LIBERO's schema; stored states replay to the stored images."""
+
 import signal
 import subprocess
 import sys
@@ -9,7 +10,12 @@ import h5py
 import numpy as np
 import pytest
 
-from rollouts.datasets import LIBERO_DEMO_ATTRS, LIBERO_DEMO_KEYS, LIBERO_OBS_KEYS, open_demos
+from rollouts.datasets import (
+    LIBERO_DEMO_ATTRS,
+    LIBERO_DEMO_KEYS,
+    LIBERO_OBS_KEYS,
+    open_demos,
+)
 from rollouts.env import TabletopEnv
 
 CLI = [sys.executable, "-m", "steering.cli"]
@@ -25,8 +31,22 @@ def run_cli(*args: str, check: bool = True) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def collected(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("demos") / "stove_on_quickly.hdf5"
-    run_cli("collect", "--task", "stove_on", "--style", "quickly", "--episodes", "3", "--seed", "0",
-            "--image-size", "48", "--out", str(out), "--quiet")
+    run_cli(
+        "collect",
+        "--task",
+        "stove_on",
+        "--style",
+        "quickly",
+        "--episodes",
+        "3",
+        "--seed",
+        "0",
+        "--image-size",
+        "48",
+        "--out",
+        str(out),
+        "--quiet",
+    )
     return out
 
 
@@ -78,18 +98,21 @@ def test_replaying_actions_from_init_state_reproduces_the_episode(collected):
         states = demo.states
         for t, action in enumerate(demo.actions):
             *_, success, _, _ = env.step(action)
-            if t + 1 < len(states):                  # states[t] is the state before action t
+            if t + 1 < len(states):  # states[t] is the state before action t
                 np.testing.assert_allclose(env.get_sim_state(), states[t + 1], atol=1e-9)
         assert success and demo.success
 
 
-@pytest.mark.parametrize("args, expected", [
-    (["--task", "fly_away"], "unknown task 'fly_away'"),
-    (["--task", "open_drawer", "--style", "fast"], "unknown style 'fast'"),
-    (["--task", "open_drawer", "--style", "high"], "unknown style for task 'open_drawer' 'high'"),
-    (["--suite", "huge"], "unknown suite 'huge'"),
-    (["--suite", "default", "--expert-version", "2"], "unknown expert version '2'"),
-])
+@pytest.mark.parametrize(
+    "args, expected",
+    [
+        (["--task", "fly_away"], "unknown task 'fly_away'"),
+        (["--task", "open_drawer", "--style", "fast"], "unknown style 'fast'"),
+        (["--task", "open_drawer", "--style", "high"], "unknown style for task 'open_drawer' 'high'"),
+        (["--suite", "huge"], "unknown suite 'huge'"),
+        (["--suite", "default", "--expert-version", "2"], "unknown expert version '2'"),
+    ],
+)
 def test_bad_names_exit_2_with_the_valid_names(tmp_path, args, expected):
     proc = run_cli("collect", *args, "--out", str(tmp_path / "x.hdf5"), check=False)
     assert proc.returncode == 2
@@ -100,15 +123,31 @@ def test_bad_names_exit_2_with_the_valid_names(tmp_path, args, expected):
 
 def test_interrupted_collection_leaves_no_file_that_reads_as_complete(tmp_path):
     out = tmp_path / "open.hdf5"
-    proc = subprocess.Popen([*CLI, "collect", "--task", "open_drawer", "--style", "slowly",
-                             "--episodes", "200", "--image-size", "32", "--out", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            # A shell may start us with SIGINT ignored; the child must see Ctrl-C.
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    proc = subprocess.Popen(
+        [
+            *CLI,
+            "collect",
+            "--task",
+            "open_drawer",
+            "--style",
+            "slowly",
+            "--episodes",
+            "200",
+            "--image-size",
+            "32",
+            "--out",
+            str(out),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        # A shell may start us with SIGINT ignored; the child must see Ctrl-C.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and not any(p.name.startswith(".open.hdf5.tmp") for p in tmp_path.iterdir()):
         time.sleep(0.2)
-    time.sleep(1.0)                               # a few episodes into the temporary file
+    time.sleep(1.0)  # a few episodes into the temporary file
     proc.send_signal(signal.SIGINT)
     _, stderr = proc.communicate(timeout=60)
     assert proc.returncode != 0
@@ -138,8 +177,22 @@ def test_recovery_pushes_are_marked_replay_exactly_and_stay_out_of_training(tmp_
     from rollouts.experts import Perturbation, run_expert
 
     out = tmp_path / "open_drawer_default.hdf5"
-    run_cli("collect", "--task", "open_drawer", "--episodes", "2", "--seed", "3", "--image-size", "32",
-            "--perturb", "1", "--out", str(out), "--quiet")
+    run_cli(
+        "collect",
+        "--task",
+        "open_drawer",
+        "--episodes",
+        "2",
+        "--seed",
+        "3",
+        "--image-size",
+        "32",
+        "--perturb",
+        "1",
+        "--out",
+        str(out),
+        "--quiet",
+    )
     env = TabletopEnv("open_drawer", render_images=False)
     kept = 0
     with h5py.File(out, "r") as f:
@@ -160,4 +213,3 @@ def test_recovery_pushes_are_marked_replay_exactly_and_stay_out_of_training(tmp_
             kept += int((noop_mask(actions) & ~mask).sum())
     env.close()
     assert len(load_demo_frames(tmp_path, ("agentview",)).actions) == kept
-

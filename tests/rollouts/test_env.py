@@ -1,4 +1,5 @@
 """The tabletop env: LIBERO observations, exact state round-trips, seeded resets, task-valid starts."""
+
 import gymnasium as gym
 import mujoco
 import numpy as np
@@ -37,7 +38,7 @@ def test_sim_state_is_time_qpos_qvel_and_restores_exactly(env):
     model = mujoco.MjModel.from_xml_path(str(scene_path()))  # widths from MuJoCo itself
     assert state.shape == (1 + model.nq + model.nv,)
     assert state[0] == pytest.approx(env.data.time)
-    np.testing.assert_array_equal(state[1:1 + model.nq], env.data.qpos)
+    np.testing.assert_array_equal(state[1 : 1 + model.nq], env.data.qpos)
 
     actions = [np.array([0.5, 0.1, -0.2, 0, 0, 0, -1.0]), np.array([-0.2, 0.4, 0.3, 0, 0, 0, 0.5])] * 4
     first = [env.step(a)[0]["robot0_eef_pos"] for a in actions]
@@ -68,8 +69,8 @@ def test_initial_states_make_each_task_meaningful(task):
         if task == "stove_off":
             assert env.knob_qpos() >= T.KNOB_ON_AT
         bowl, plate = env.body_pos("bowl"), env.body_pos("plate")
-        assert np.hypot(*(bowl - plate)[:2]) > 0.1          # bowl starts off the plate
-        assert 0.0 < bowl[2] < 0.03                          # resting on the table
+        assert np.hypot(*(bowl - plate)[:2]) > 0.1  # bowl starts off the plate
+        assert 0.0 < bowl[2] < 0.03  # resting on the table
 
 
 def test_translation_is_a_velocity_and_rotation_dims_are_ignored(env):
@@ -90,10 +91,10 @@ def test_translation_is_a_velocity_and_rotation_dims_are_ignored(env):
 def test_gripper_sign_follows_libero(env):
     env.reset(seed=0)
     for _ in range(10):
-        env.step(np.array([0, 0, 0, 0, 0, 0, 1.0]))          # +1 closes
+        env.step(np.array([0, 0, 0, 0, 0, 0, 1.0]))  # +1 closes
     closed = env.gripper_qpos()
     for _ in range(10):
-        env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))         # -1 opens
+        env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))  # -1 opens
     opened = env.gripper_qpos()
     assert abs(closed[0]) < 0.005 and opened[0] > 0.035 and opened[1] < -0.035
 

@@ -1,4 +1,5 @@
 """Scripted experts succeed from randomised starts, and their styles change how they move."""
+
 from pathlib import Path
 
 import numpy as np
@@ -26,8 +27,12 @@ def test_expert_succeeds_on_a_handful_of_seeds(task):
 def test_fast_style_moves_much_more_per_step_than_slow():
     ratios = []
     for task in ("open_drawer", "bowl_on_plate"):
-        fast = [displacement_per_step(run_expert(TabletopEnv(task, "quickly", render_images=False), s)) for s in range(3)]
-        slow = [displacement_per_step(run_expert(TabletopEnv(task, "slowly", render_images=False), s)) for s in range(3)]
+        fast = [
+            displacement_per_step(run_expert(TabletopEnv(task, "quickly", render_images=False), s)) for s in range(3)
+        ]
+        slow = [
+            displacement_per_step(run_expert(TabletopEnv(task, "slowly", render_images=False), s)) for s in range(3)
+        ]
         ratios.append(np.mean(fast) / np.mean(slow))
     assert min(ratios) >= 1.8, ratios
 
@@ -70,7 +75,7 @@ def test_handle_miss_acts_out_a_policy_mistake_and_the_expert_recovers():
         assert result.success
         marked = np.flatnonzero(result.perturbed)
         assert len(marked) and np.all(np.diff(marked) == 1), "one contiguous miss"
-        end = result.eef_positions[marked[-1] + 1] - handle                 # where the miss left the gripper
+        end = result.eef_positions[marked[-1] + 1] - handle  # where the miss left the gripper
         assert 0.0 <= np.linalg.norm(end[:2]) <= miss.lateral[1] + 0.006
         assert miss.below[0] - 0.006 <= end[2] <= 0.03
         close = int(np.flatnonzero(result.actions[:, 6] > 0.5)[0])
@@ -94,10 +99,10 @@ def test_a_miss_from_behind_stalls_on_the_bar_and_the_expert_lifts_off_and_start
         end = result.eef_positions[marked[-1] + 1] - handle
         assert end[0] > 0.012, "the miss comes down behind the handle (+x)"
         if end[2] < 0.02:
-            continue                                # it slipped past the bar: no stall to recover from
+            continue  # it slipped past the bar: no stall to recover from
         stalled += 1
         close = int(np.flatnonzero(result.actions[:, 6] > 0.5)[0])
-        climb = result.eef_positions[marked[-1] + 1:close + 1, 2] - handle[2]
+        climb = result.eef_positions[marked[-1] + 1 : close + 1, 2] - handle[2]
         assert climb.max() > HANDLE_ABOVE - 0.015, "started over from the approach point"
     assert stalled >= 2, "most misses from behind end with a finger on the bar"
 
@@ -116,14 +121,16 @@ def test_a_knob_miss_lands_on_the_cap_and_the_expert_lifts_off_and_starts_over(t
     from rollouts.experts import KNOB_LEVER_Z, KnobMiss
 
     on_cap = 0
-    for centre, result in _episodes_with_a_miss(KnobMiss(probability=1.0), range(6), task, lambda env: env.knob_center()):
+    for centre, result in _episodes_with_a_miss(
+        KnobMiss(probability=1.0), range(6), task, lambda env: env.knob_center()
+    ):
         assert result.success
         marked = _one_marked_run(result)
         end = result.eef_positions[marked[-1] + 1]
         assert np.linalg.norm(end[:2] - centre[:2]) < KnobMiss().distance[1] + 0.008
         on_cap += end[2] > KNOB_LEVER_Z + 0.025
-        after = result.eef_positions[marked[-1] + 1:, 2]
-        lowest_after_climb = after[int(np.argmax(after)):].min()
+        after = result.eef_positions[marked[-1] + 1 :, 2]
+        lowest_after_climb = after[int(np.argmax(after)) :].min()
         assert after.max() > KNOB_LEVER_Z + 0.055, "started over from the approach point"
         assert lowest_after_climb < KNOB_LEVER_Z + 0.01, "then came down to the lever"
     assert on_cap >= 4, "most knob misses end with the fingers on the cap"
@@ -140,13 +147,13 @@ def test_a_bowl_miss_closes_beside_the_bowl_and_the_expert_opens_climbs_and_gras
         marked = _one_marked_run(result)
         end = result.eef_positions[marked[-1] + 1]
         assert miss.distance[0] - 0.012 < np.linalg.norm(end[:2] - bowl[:2]) < miss.distance[1] + 0.012
-        assert np.all(result.actions[marked[-miss.close_steps:], 6] > 0.5), "closes where the miss ended"
+        assert np.all(result.actions[marked[-miss.close_steps :], 6] > 0.5), "closes where the miss ended"
         assert result.actions[marked[-1] + 1, 6] == OPEN, "the expert opens first"
         if not result.success:
             continue
         succeeded += 1
-        grasp = marked[-1] + 1 + int(np.flatnonzero(result.actions[marked[-1] + 1:, 6] > 0.5)[0])
-        assert result.eef_positions[marked[-1] + 1:grasp, 2].max() > 0.11, "climbed back to its approach"
+        grasp = marked[-1] + 1 + int(np.flatnonzero(result.actions[marked[-1] + 1 :, 6] > 0.5)[0])
+        assert result.eef_positions[marked[-1] + 1 : grasp, 2].max() > 0.11, "climbed back to its approach"
         assert abs(result.eef_positions[grasp, 2] - BOWL_GRASP_Z) < 0.01
     assert succeeded >= 3
 
@@ -161,7 +168,9 @@ def test_expert_version_3_still_collects_its_episodes_and_4_adds_only_the_knob_a
         return CollectJob(task, "", 1, 0, Path("unused.hdf5"), perturb_fraction=1.0, expert_version=version)
 
     def episode(task, version, seed):
-        return run_expert(TabletopEnv(task, render_images=False), seed, perturbation=job(task, version).perturbation_for(seed))
+        return run_expert(
+            TabletopEnv(task, render_images=False), seed, perturbation=job(task, version).perturbation_for(seed)
+        )
 
     np.testing.assert_array_equal(episode("open_drawer", 3, 2).actions, episode("open_drawer", 4, 2).actions)
     assert [type(m) for m in job("stove_off", 3).perturbation_for(0).misses] == [HandleMiss]

@@ -2,6 +2,7 @@
 direction swept over alpha, alpha 0 included (a no-op, so its point must sit exactly at (0, 1)),
 and a same-norm random direction. Effects and success retained are recomputed from the episodes'
 end-effector paths and outcomes, independently of rollouts.metrics."""
+
 import json
 
 import numpy as np
@@ -9,11 +10,17 @@ import pytest
 import yaml
 from PIL import Image
 
-from rollouts.experiment import load_spec, run_experiment
-from rollouts.frontier import frontier_markdown, frontier_points, has_sweep, run_frontier
-from rollouts.report import build_report, markdown_report
 from rollouts.runner import read_episodes
 from steering.cli import app
+from steering.experiment.frontier import (
+    frontier_markdown,
+    frontier_points,
+    has_sweep,
+    run_frontier,
+)
+from steering.experiment.report import build_report, markdown_report
+from steering.experiment.run import run_experiment
+from steering.experiment.validation import load_spec
 from vla_steer.errors import VlaSteerError
 
 PRESET = "steering/presets/tiny-vla-default/faster.safetensors"
@@ -27,11 +34,20 @@ def run(tmp_path_factory):
     root = tmp_path_factory.mktemp("frontier")
     vectors = str(Path(PRESET).resolve())
     site = {"vectors": vectors, "method": "residual", "layer": 0, "positions": "instruction", "phase": "prefill"}
-    spec = {"name": "frontier-test", "model": "tiny-vla-default", "tasks": ["stove_on"], "episodes": 2, "seed": 40,
-            "max_steps": 30, "gifs": 0,
-            "conditions": [{"name": "unsteered", "type": "unsteered"},
-                           {"name": "faster", "type": "vector", "alpha": ALPHAS, **site},
-                           {"name": "random", "type": "random_vector", "alpha": [6.0], "seed": 1, **site}]}
+    spec = {
+        "name": "frontier-test",
+        "model": "tiny-vla-default",
+        "tasks": ["stove_on"],
+        "episodes": 2,
+        "seed": 40,
+        "max_steps": 30,
+        "gifs": 0,
+        "conditions": [
+            {"name": "unsteered", "type": "unsteered"},
+            {"name": "faster", "type": "vector", "alpha": ALPHAS, **site},
+            {"name": "random", "type": "random_vector", "alpha": [6.0], "seed": 1, **site},
+        ],
+    }
     (root / "spec.yaml").write_text(yaml.safe_dump(spec))
     run_experiment(load_spec(root / "spec.yaml"), root / "run", workers=1, batch=16, quiet=True)
     return root / "run"
@@ -51,14 +67,19 @@ def test_points_match_the_episodes(run):
         treated = [e for e in episodes if e["condition"] == name]
         base = [_displacement_per_step(control[e["episode"]]) for e in treated]
         diffs = [_displacement_per_step(e) - b for e, b in zip(treated, base)]
-        assert point.effect == pytest.approx(100 * np.mean(diffs) / np.mean(base), rel=1e-3, abs=1e-2)   # paths are stored rounded
+        assert point.effect == pytest.approx(
+            100 * np.mean(diffs) / np.mean(base), rel=1e-3, abs=1e-2
+        )  # paths are stored rounded
         wins = sum(e["success"] for e in treated)
-        assert point.success_retained == pytest.approx(wins / sum(control[e["episode"]]["success"] for e in treated)
-                                                       if any(c["success"] for c in control.values()) else np.nan,
-                                                       nan_ok=True)
+        assert point.success_retained == pytest.approx(
+            wins / sum(control[e["episode"]]["success"] for e in treated)
+            if any(c["success"] for c in control.values())
+            else np.nan,
+            nan_ok=True,
+        )
         assert point.control == (name.startswith("random"))
     assert points["faster@alpha=0.0"].effect == 0.0 and not points["faster@alpha=0.0"].significant
-    assert points["faster@alpha=6.0"].effect != 0.0          # the direction moves the robot at all
+    assert points["faster@alpha=6.0"].effect != 0.0  # the direction moves the robot at all
 
 
 def test_cli_writes_figure_table_and_json(run):
@@ -71,7 +92,7 @@ def test_cli_writes_figure_table_and_json(run):
     saved = json.loads((run / "frontier.json").read_text())
     assert [p["alpha"] for p in saved["points"] if p["method"] == "faster"] == ALPHAS
     with Image.open(run / "frontier.png") as image:
-        assert image.size[0] > 500 and len(set(image.convert("L").getdata())) > 10   # a drawn figure
+        assert image.size[0] > 500 and len(set(image.convert("L").getdata())) > 10  # a drawn figure
     assert frontier_markdown(run / "frontier.json").splitlines()[0].startswith("| method |")
     one = CliRunner().invoke(app, ["frontier", str(run), "--task", "stove_on"])
     assert one.exit_code == 0 and (run / "frontier_stove_on.png").is_file()
@@ -84,8 +105,8 @@ def test_report_has_a_frontier_section(run):
     assert has_sweep(list(read_episodes(run)))
     text = build_report(run).read_text()
     assert "Frontier: target effect vs success retained" in text
-    assert text.count("faster</td>") >= len(ALPHAS)           # a row per alpha (stove_on: no carry table)
-    assert "faster@alpha=0.0" in markdown_report(run)          # a no-op point (all differences 0) renders too
+    assert text.count("faster</td>") >= len(ALPHAS)  # a row per alpha (stove_on: no carry table)
+    assert "faster@alpha=0.0" in markdown_report(run)  # a no-op point (all differences 0) renders too
 
 
 def test_a_run_without_unsteered_is_refused(run):

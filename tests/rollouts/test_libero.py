@@ -1,11 +1,12 @@
 """Real LIBERO-90 scene through the optional extra: official init states, no-op warm-up, metrics."""
+
 import numpy as np
 import pytest
 
 pytest.importorskip("libero.libero", reason="the [libero] extra is installed by make test")
 
+from rollouts.episode import RandomPolicy, run_episode
 from rollouts.libero import NO_OP_STEPS, LiberoEnv, parse_env_name  # noqa: E402
-from rollouts.runner import RandomPolicy, run_episode  # noqa: E402
 from vla_steer.errors import UnknownNameError  # noqa: E402
 
 DRAWER_TASK = "KITCHEN_SCENE1_open_the_top_drawer_of_the_cabinet"
@@ -44,8 +45,8 @@ def test_tiny_vla_with_a_neuron_override_drives_the_libero_scene(env):
     """The issue's smoke test: the shipped tiny VLA through the adapter protocol, a Häon-style
     override hook attached, 20 steps of a real LIBERO-90 drawer task, metrics recorded."""
     from interp.adapters.inspect import load_adapter
+    from interp.interventions import NeuronOverride
     from interp.models import checkpoint_path
-    from steering.interventions import NeuronOverride
 
     adapter = load_adapter(checkpoint_path())
     d_ffn = adapter.group(None).d_ffn
@@ -56,7 +57,7 @@ def test_tiny_vla_with_a_neuron_override_drives_the_libero_scene(env):
     for record in (plain, steered):
         assert record["error"] is None and record["length"] == 20
         assert record["metrics"]["displacement_per_step"] > 0 and len(record["eef_positions"]) == 21
-    assert not np.allclose(plain["actions"], steered["actions"])      # the hook acted
+    assert not np.allclose(plain["actions"], steered["actions"])  # the hook acted
 
 
 def test_env_names_and_unknown_tasks():

@@ -1,6 +1,7 @@
-"""Matched random-neuron controls (issue 17, section 3): each neuron condition gets its own random
+"""Matched random-neuron controls: each neuron condition gets its own random
 set with its per-layer counts and alpha, the spec can say which condition a control is matched to,
 ambiguity is refused, and every report row names its control and says what the condition was."""
+
 from __future__ import annotations
 
 import re
@@ -8,10 +9,22 @@ import re
 import numpy as np
 import pytest
 
-from interp.token_space import ClusterNeuron, NeuronCluster, load_cluster, random_like, save_cluster
-from rollouts.experiment import SpecError, parse_spec
-from rollouts.metrics import episode_metrics, matched_random_controls, paired_comparison, summarize_experiment
-from rollouts.report import _summary_table, describe_condition
+from interp.token_space import (
+    ClusterNeuron,
+    NeuronCluster,
+    load_cluster,
+    random_like,
+    save_cluster,
+)
+from rollouts.metrics import (
+    episode_metrics,
+    matched_random_controls,
+    paired_comparison,
+    summarize_experiment,
+)
+from steering.experiment.report import _summary_table, describe_condition
+from steering.experiment.spec import SpecError
+from steering.experiment.validation import parse_spec
 
 MODEL = {"n_layers": 4, "d_ffn": 512}
 
@@ -21,8 +34,9 @@ def cluster(concept: str, layers: dict[int, int], start: int = 0) -> NeuronClust
     for layer, count in layers.items():
         for i in range(count):
             neuron = offset + i
-            neurons.append(ClusterNeuron(layer * 512 + neuron, layer, neuron, round(1.0 - 0.01 * len(neurons), 3),
-                                         [concept]))
+            neurons.append(
+                ClusterNeuron(layer * 512 + neuron, layer, neuron, round(1.0 - 0.01 * len(neurons), 3), [concept])
+            )
         offset += count
     return NeuronCluster(concept, "knn", neurons, dict(MODEL))
 
@@ -35,11 +49,20 @@ def clusters(tmp_path):
 
 
 def spec_with(conditions: list[dict], where) -> object:
-    return parse_spec({"model": "expert", "tasks": ["stove_on"], "episodes": 2,
-                       "conditions": [{"name": "unsteered", "type": "unsteered"},
-                                      {"name": "fast", "type": "neurons", "clusters": "fast.yaml", "alpha": [6.0]},
-                                      {"name": "slow", "type": "neurons", "clusters": "slow.yaml", "alpha": [6.0]},
-                                      *conditions]}, where / "spec.yaml")
+    return parse_spec(
+        {
+            "model": "expert",
+            "tasks": ["stove_on"],
+            "episodes": 2,
+            "conditions": [
+                {"name": "unsteered", "type": "unsteered"},
+                {"name": "fast", "type": "neurons", "clusters": "fast.yaml", "alpha": [6.0]},
+                {"name": "slow", "type": "neurons", "clusters": "slow.yaml", "alpha": [6.0]},
+                *conditions,
+            ],
+        },
+        where / "spec.yaml",
+    )
 
 
 def grid_controls(spec) -> dict[str, list[str]]:
@@ -47,10 +70,17 @@ def grid_controls(spec) -> dict[str, list[str]]:
 
 
 def test_matched_to_gives_each_neuron_condition_its_own_control(clusters):
-    spec = spec_with([{"name": "random_fast", "type": "random_neurons", "matched_to": "fast", "seed": 3},
-                      {"name": "random_slow", "type": "random_neurons", "matched_to": "slow", "seed": 3}], clusters)
-    assert grid_controls(spec) == {"fast@alpha=6.0": ["random_fast@alpha=6.0"],
-                                   "slow@alpha=6.0": ["random_slow@alpha=6.0"]}
+    spec = spec_with(
+        [
+            {"name": "random_fast", "type": "random_neurons", "matched_to": "fast", "seed": 3},
+            {"name": "random_slow", "type": "random_neurons", "matched_to": "slow", "seed": 3},
+        ],
+        clusters,
+    )
+    assert grid_controls(spec) == {
+        "fast@alpha=6.0": ["random_fast@alpha=6.0"],
+        "slow@alpha=6.0": ["random_slow@alpha=6.0"],
+    }
     points = {p.id: p for p in spec.grid()}
     for name, concept in (("random_fast", "fast"), ("random_slow", "slow")):
         point = points[f"{name}@alpha=6.0"]
@@ -69,60 +99,97 @@ def test_the_old_demo_control_matches_fast_only(clusters):
     assert grid_controls(spec) == {"fast@alpha=6.0": ["random@alpha=6.0"], "slow@alpha=6.0": []}
 
 
-@pytest.mark.parametrize("condition, message", [
-    ({"name": "r", "type": "random_neurons", "matched_to": "fastt"}, "matched_to 'fastt' must name a neurons condition; "
-                                                                    "the spec's neurons conditions: fast, slow"),
-    ({"name": "r", "type": "random_neurons", "matched_to": "unsteered"}, "must name a neurons condition"),
-    ({"name": "r", "type": "random_neurons", "matched_to": "fast", "alpha": [6.0]}, "remove 'alpha'"),
-])
+@pytest.mark.parametrize(
+    "condition, message",
+    [
+        (
+            {"name": "r", "type": "random_neurons", "matched_to": "fastt"},
+            "matched_to 'fastt' must name a neurons condition; the spec's neurons conditions: fast, slow",
+        ),
+        ({"name": "r", "type": "random_neurons", "matched_to": "unsteered"}, "must name a neurons condition"),
+        ({"name": "r", "type": "random_neurons", "matched_to": "fast", "alpha": [6.0]}, "remove 'alpha'"),
+    ],
+)
 def test_matched_to_errors_name_the_condition_and_the_fix(clusters, condition, message):
     with pytest.raises(SpecError, match=re.escape(message)):
         spec_with([condition], clusters)
 
 
 def test_two_controls_for_one_condition_are_refused(clusters):
-    with pytest.raises(SpecError, match=r"'fast@alpha=6.0' has 2 matched random controls \(r1@alpha=6.0, "
-                                        r"r2@alpha=6.0\)"):
-        spec_with([{"name": "r1", "type": "random_neurons", "matched_to": "fast", "seed": 1},
-                   {"name": "r2", "type": "random_neurons", "clusters": "fast.yaml", "alpha": [6.0], "seed": 2}],
-                  clusters)
+    with pytest.raises(
+        SpecError,
+        match=r"'fast@alpha=6.0' has 2 matched random controls \(r1@alpha=6.0, "
+        r"r2@alpha=6.0\)",
+    ):
+        spec_with(
+            [
+                {"name": "r1", "type": "random_neurons", "matched_to": "fast", "seed": 1},
+                {"name": "r2", "type": "random_neurons", "clusters": "fast.yaml", "alpha": [6.0], "seed": 2},
+            ],
+            clusters,
+        )
 
 
 # ----- summaries and the report ------------------------------------------------------------------------
 def episode(point: str, kind: str, params: dict, i: int, speed: float) -> dict:
     steps = 20
     eef = np.outer(np.arange(steps + 1) * speed, [1.0, 0.0, 0.0]) + [0.0, 0.0, 0.2]
-    return {"condition": point, "condition_name": point.split("@")[0], "condition_type": kind, "params": params,
-            "task": "stove_on", "style": "", "episode": i, "success": True, "error": None,
-            "eef_positions": eef.tolist(), "metrics": episode_metrics(eef, np.zeros((steps, 7)))}
+    return {
+        "condition": point,
+        "condition_name": point.split("@")[0],
+        "condition_type": kind,
+        "params": params,
+        "task": "stove_on",
+        "style": "",
+        "episode": i,
+        "success": True,
+        "error": None,
+        "eef_positions": eef.tolist(),
+        "metrics": episode_metrics(eef, np.zeros((steps, 7))),
+    }
 
 
 def run_records(speeds: dict[str, list[float]]) -> list[dict]:
-    kinds = {"unsteered": ("unsteered", {}),
-             "fast@alpha=6.0": ("neurons", {"clusters": "fast.yaml", "alpha": 6.0}),
-             "slow@alpha=6.0": ("neurons", {"clusters": "slow.yaml", "alpha": 6.0}),
-             "random_fast@alpha=6.0": ("random_neurons", {"clusters": "fast.yaml", "alpha": 6.0, "seed": 0,
-                                                          "matched_to": "fast"}),
-             "random_slow@alpha=6.0": ("random_neurons", {"clusters": "slow.yaml", "alpha": 6.0, "seed": 0,
-                                                          "matched_to": "slow"})}
-    return [episode(point, *kinds[point], i, speed) for point, values in speeds.items() for i, speed in enumerate(values)]
+    kinds = {
+        "unsteered": ("unsteered", {}),
+        "fast@alpha=6.0": ("neurons", {"clusters": "fast.yaml", "alpha": 6.0}),
+        "slow@alpha=6.0": ("neurons", {"clusters": "slow.yaml", "alpha": 6.0}),
+        "random_fast@alpha=6.0": (
+            "random_neurons",
+            {"clusters": "fast.yaml", "alpha": 6.0, "seed": 0, "matched_to": "fast"},
+        ),
+        "random_slow@alpha=6.0": (
+            "random_neurons",
+            {"clusters": "slow.yaml", "alpha": 6.0, "seed": 0, "matched_to": "slow"},
+        ),
+    }
+    return [
+        episode(point, *kinds[point], i, speed) for point, values in speeds.items() for i, speed in enumerate(values)
+    ]
 
 
-SPEEDS = {"unsteered": [0.010, 0.011, 0.009, 0.012], "fast@alpha=6.0": [0.006, 0.008, 0.005, 0.007],
-          "slow@alpha=6.0": [0.007, 0.009, 0.008, 0.006], "random_fast@alpha=6.0": [0.011, 0.010, 0.010, 0.012],
-          "random_slow@alpha=6.0": [0.004, 0.006, 0.005, 0.004]}
+SPEEDS = {
+    "unsteered": [0.010, 0.011, 0.009, 0.012],
+    "fast@alpha=6.0": [0.006, 0.008, 0.005, 0.007],
+    "slow@alpha=6.0": [0.007, 0.009, 0.008, 0.006],
+    "random_fast@alpha=6.0": [0.011, 0.010, 0.010, 0.012],
+    "random_slow@alpha=6.0": [0.004, 0.006, 0.005, 0.004],
+}
 
 
 def test_summary_compares_each_neuron_condition_with_its_own_control():
     summary = summarize_experiment(run_records(SPEEDS))
-    against = {(c["condition"], c["baseline"]): c for c in summary["comparisons"] if c["baseline_kind"] == "matched_random"}
+    against = {
+        (c["condition"], c["baseline"]): c for c in summary["comparisons"] if c["baseline_kind"] == "matched_random"
+    }
     assert sorted(against) == [("fast@alpha=6.0", "random_fast@alpha=6.0"), ("slow@alpha=6.0", "random_slow@alpha=6.0")]
     assert summary["conditions"]["slow@alpha=6.0"]["matched_controls"] == ["random_slow@alpha=6.0"]
     # The numbers are slow's pairs against random_slow's (by hand), not against random_fast's.
     got = against[("slow@alpha=6.0", "random_slow@alpha=6.0")]["displacement_per_step"]
     expected = paired_comparison(SPEEDS["slow@alpha=6.0"], SPEEDS["random_slow@alpha=6.0"])
-    assert got["mean_difference"] == pytest.approx(np.mean(np.subtract(SPEEDS["slow@alpha=6.0"],
-                                                                       SPEEDS["random_slow@alpha=6.0"])))
+    assert got["mean_difference"] == pytest.approx(
+        np.mean(np.subtract(SPEEDS["slow@alpha=6.0"], SPEEDS["random_slow@alpha=6.0"]))
+    )
     assert got["p_paired_t"] == pytest.approx(expected["p_paired_t"])
 
 
@@ -167,13 +234,19 @@ def test_a_cell_is_coloured_when_test_and_interval_agree():
 def test_describe_vector_and_sae_conditions(tmp_path):
     from steering.vectors import ConceptVectors, MethodVectors, save_vectors
 
-    save_vectors(ConceptVectors("open", 2, {"residual": MethodVectors(np.ones(8, np.float32), "residual")}),
-                 tmp_path / "open.safetensors")
-    text = re.sub("<.*?>", "", describe_condition("vector", {"vectors": "open.safetensors", "method": "residual",
-                                                             "alpha": 2.0}, tmp_path))
+    save_vectors(
+        ConceptVectors("open", 2, {"residual": MethodVectors(np.ones(8, np.float32), "residual")}),
+        tmp_path / "open.safetensors",
+    )
+    text = re.sub(
+        "<.*?>",
+        "",
+        describe_condition("vector", {"vectors": "open.safetensors", "method": "residual", "alpha": 2.0}, tmp_path),
+    )
     assert text == "vectors open.safetensors · concept 'open' · method residual · layer 2 · alpha 2.0"
-    sae = re.sub("<.*?>", "", describe_condition("sae_feature", {"sae": "saes/vla_ft", "feature": 5, "value": 40.0,
-                                                                 "layer": 2}))
+    sae = re.sub(
+        "<.*?>", "", describe_condition("sae_feature", {"sae": "saes/vla_ft", "feature": 5, "value": 40.0, "layer": 2})
+    )
     assert sae == "SAE vla_ft · feature 5 set to 40.0 · after block 2"
     missing = re.sub("<.*?>", "", describe_condition("neurons", {"clusters": "gone.yaml", "alpha": 4}, tmp_path))
     assert missing == "clusters gone.yaml · alpha 4"

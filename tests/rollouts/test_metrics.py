@@ -1,14 +1,21 @@
 """Statistics: Wilson, bootstrap, paired tests and length control, each checked another way."""
+
 import numpy as np
 import pytest
 
-from rollouts.metrics import (bootstrap_mean_ci, episode_metrics, length_controlled_displacement, mcnemar_exact,
-                              paired_comparison, wilson_interval)
+from rollouts.metrics import (
+    bootstrap_mean_ci,
+    episode_metrics,
+    length_controlled_displacement,
+    mcnemar_exact,
+    paired_comparison,
+    wilson_interval,
+)
 
 
 def test_wilson_interval_matches_the_closed_form_at_known_points():
     low, high = wilson_interval(0, 10)
-    assert low == 0.0 and high == pytest.approx(0.2775, abs=1e-4)      # textbook value
+    assert low == 0.0 and high == pytest.approx(0.2775, abs=1e-4)  # textbook value
     low, high = wilson_interval(8, 10)
     assert (low, high) == (pytest.approx(0.4902, abs=1e-4), pytest.approx(0.9433, abs=1e-4))
 
@@ -26,7 +33,7 @@ def test_paired_comparison_against_scipy_and_by_hand():
 
     rng = np.random.default_rng(1)
     control = rng.normal(10, 2, 30)
-    treated = control + rng.normal(1.0, 0.5, 30)                    # a paired +1 effect
+    treated = control + rng.normal(1.0, 0.5, 30)  # a paired +1 effect
     r = paired_comparison(treated, control)
     diff = treated - control
     assert r["mean_difference"] == pytest.approx(diff.mean())
@@ -63,10 +70,10 @@ def test_carry_peak_height_is_the_highest_point_between_grasp_and_release():
     path = np.array([[0.0, 0.0, h] for h in z])
     actions = np.zeros((len(grip), 7))
     actions[:, 6] = grip
-    assert carry_peak_height(path, actions) == 0.22                    # not 0.30 (start) nor 0.25 (after release)
+    assert carry_peak_height(path, actions) == 0.22  # not 0.30 (start) nor 0.25 (after release)
     assert episode_metrics(path, actions)["peak_height"] == 0.30
-    actions[:, 6] = 1.0                                                # closed from the start: nothing carried
+    actions[:, 6] = 1.0  # closed from the start: nothing carried
     assert math.isnan(carry_peak_height(path, actions))
     assert episode_metrics(path, actions)["peak_carry_height"] is None  # JSON null, so records compare equal
-    actions[:, 6] = -1.0                                               # never closed
+    actions[:, 6] = -1.0  # never closed
     assert math.isnan(carry_peak_height(path, actions))

@@ -1,5 +1,6 @@
-"""Minimum detectable effects at 80 % power (issue 16, item 3), each checked another way: by
+"""Minimum detectable effects at 80 % power, each checked another way: by
 simulating the test it stands for, and by the large-N normal closed form."""
+
 from __future__ import annotations
 
 import math
@@ -8,10 +9,18 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from rollouts.metrics import (ALPHA, MDE_METHODS, POWER, mcnemar_exact, paired_comparison, paired_mde,
-                              proportion_mde, summarize_experiment)
+from rollouts.metrics import (
+    ALPHA,
+    MDE_METHODS,
+    POWER,
+    mcnemar_exact,
+    paired_comparison,
+    paired_mde,
+    proportion_mde,
+    summarize_experiment,
+)
 
-Z = stats.norm.ppf(1 - ALPHA / 2) + stats.norm.ppf(POWER)       # 2.80: the normal-approximation multiplier
+Z = stats.norm.ppf(1 - ALPHA / 2) + stats.norm.ppf(POWER)  # 2.80: the normal-approximation multiplier
 
 
 @pytest.mark.parametrize("n", [4, 12, 30])
@@ -29,7 +38,7 @@ def test_paired_mde_gives_80_percent_power_in_simulated_paired_t_tests(n):
 def test_paired_mde_matches_the_normal_closed_form_at_large_n_and_scales_with_sd():
     assert paired_mde(1.0, 5000) == pytest.approx(Z / math.sqrt(5000), rel=2e-3)
     assert paired_mde(2.0, 30) == pytest.approx(2 * paired_mde(1.0, 30), rel=1e-9)
-    assert paired_mde(1.0, 30) > Z / math.sqrt(30)              # small N: the t distribution costs power
+    assert paired_mde(1.0, 30) > Z / math.sqrt(30)  # small N: the t distribution costs power
     assert math.isnan(paired_mde(1.0, 1)) and math.isnan(paired_mde(0.0, 10)) and math.isnan(paired_mde(math.nan, 10))
     assert paired_mde(1.0, 2) > paired_mde(1.0, 3) > paired_mde(1.0, 10)
 
@@ -54,35 +63,52 @@ def test_success_mde_agrees_with_the_unpooled_normal_power_formula_and_its_bound
         rise, fall = proportion_mde(p0, n)
         for p1 in (p0 + rise, p0 - fall):
             pbar = (p0 + p1) / 2
-            power = stats.norm.cdf((abs(p1 - p0) - stats.norm.ppf(1 - ALPHA / 2) * math.sqrt(2 * pbar * (1 - pbar) / n))
-                                   / math.sqrt((p0 * (1 - p0) + p1 * (1 - p1)) / n))
+            power = stats.norm.cdf(
+                (abs(p1 - p0) - stats.norm.ppf(1 - ALPHA / 2) * math.sqrt(2 * pbar * (1 - pbar) / n))
+                / math.sqrt((p0 * (1 - p0) + p1 * (1 - p1)) / n)
+            )
             assert power == pytest.approx(POWER, abs=0.015), (p0, p1)
-    rise, fall = proportion_mde(1.0, 30)            # all succeed: only a fall can be detected
+    rise, fall = proportion_mde(1.0, 30)  # all succeed: only a fall can be detected
     assert rise is None and 0 < fall < 0.2
     rise, fall = proportion_mde(0.0, 30)
     assert fall is None and 0 < rise < 0.2
     assert proportion_mde(0.5, 0) == (None, None)
-    assert proportion_mde(0.5, 120)[0] == pytest.approx(proportion_mde(0.5, 30)[0] / 2, rel=0.1)   # ~ 1/sqrt(N)
+    assert proportion_mde(0.5, 120)[0] == pytest.approx(proportion_mde(0.5, 30)[0] / 2, rel=0.1)  # ~ 1/sqrt(N)
 
 
 def _record(condition, episode, speed, success):
     positions = np.cumsum(np.full((9, 3), speed / math.sqrt(3)), axis=0)
-    return {"condition": condition, "condition_name": condition.split("@")[0],
-            "condition_type": "unsteered" if condition == "unsteered" else "vector", "params": {}, "task": "stove_on",
-            "style": "", "episode": episode, "error": None, "success": success, "eef_positions": positions.tolist(),
-            "metrics": {"displacement_per_step": speed, "displacement_z_per_step": speed / 3,
-                        "action_norm_per_step": speed, "peak_height": 0.2, "length": 8}}
+    return {
+        "condition": condition,
+        "condition_name": condition.split("@")[0],
+        "condition_type": "unsteered" if condition == "unsteered" else "vector",
+        "params": {},
+        "task": "stove_on",
+        "style": "",
+        "episode": episode,
+        "error": None,
+        "success": success,
+        "eef_positions": positions.tolist(),
+        "metrics": {
+            "displacement_per_step": speed,
+            "displacement_z_per_step": speed / 3,
+            "action_norm_per_step": speed,
+            "peak_height": 0.2,
+            "length": 8,
+        },
+    }
 
 
 def test_summary_and_report_rows_state_the_mde_of_each_comparison():
-    from rollouts.report import _comparison_html, markdown_rows
+    from steering.experiment.report import _comparison_html, markdown_rows
 
     rng = np.random.default_rng(1)
     n = 30
     base, steered = rng.normal(0.010, 0.002, n), rng.normal(0.009, 0.002, n)
     won, lost = rng.random(n) < 0.8, rng.random(n) < 0.6
-    episodes = ([_record("unsteered", i, base[i], bool(won[i])) for i in range(n)]
-                + [_record("v@alpha=2.0", i, steered[i], bool(lost[i])) for i in range(n)])
+    episodes = [_record("unsteered", i, base[i], bool(won[i])) for i in range(n)] + [
+        _record("v@alpha=2.0", i, steered[i], bool(lost[i])) for i in range(n)
+    ]
     summary = summarize_experiment(episodes)
     assert summary["power"] == {"level": POWER, "alpha": ALPHA, "methods": MDE_METHODS}
     comp = summary["comparisons"][0]
@@ -99,7 +125,7 @@ def test_summary_and_report_rows_state_the_mde_of_each_comparison():
 
 
 def test_mde_is_unavailable_with_its_reason_where_the_sd_is():
-    r = paired_comparison([2, 3, 4], [1, 2, 3])              # zero variance of the differences
+    r = paired_comparison([2, 3, 4], [1, 2, 3])  # zero variance of the differences
     assert math.isnan(r["mde80"]) and "zero variance" in r["unavailable"]["mde80"]
     one = paired_comparison([2.0], [1.0])
     assert math.isnan(one["mde80"]) and "1 pair" in one["unavailable"]["mde80"]

@@ -1,4 +1,5 @@
 """The HTML report opens in a real headless Chromium: every image loads, no console errors."""
+
 import os
 import shutil
 from pathlib import Path
@@ -6,21 +7,30 @@ from pathlib import Path
 import pytest
 import yaml
 
-from rollouts.experiment import load_spec, run_experiment
-from rollouts.report import build_report
+from steering.experiment.report import build_report
+from steering.experiment.run import run_experiment
+from steering.experiment.validation import load_spec
+from steering.screenshot import browser_tab, page_images
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 # Set VLA_STEER_SCREENSHOT=path to keep the screenshot. The README's picture is the demo's report,
-# drawn by `python -m rollouts.screenshot runs/demo/experiment` (rollouts/screenshot.py).
+# drawn by `python -m steering.screenshot runs/demo/experiment` (steering/screenshot.py).
 SCREENSHOT = os.environ.get("VLA_STEER_SCREENSHOT")
 
 
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
     root = tmp_path_factory.mktemp("report")
-    spec = {"name": "report-test", "model": "expert", "tasks": ["stove_on", "bowl_on_plate"], "episodes": 2,
-            "max_steps": 150, "gifs": 1, "image_size": 48,
-            "conditions": [{"name": "unsteered", "type": "unsteered"}]}
+    spec = {
+        "name": "report-test",
+        "model": "expert",
+        "tasks": ["stove_on", "bowl_on_plate"],
+        "episodes": 2,
+        "max_steps": 150,
+        "gifs": 1,
+        "image_size": 48,
+        "conditions": [{"name": "unsteered", "type": "unsteered"}],
+    }
     (root / "spec.yaml").write_text(yaml.safe_dump(spec))
     run_experiment(load_spec(root / "spec.yaml"), root / "run", workers=1, quiet=True)
     return build_report(root / "run")
@@ -29,30 +39,18 @@ def report(tmp_path_factory):
 def test_report_is_self_contained(report):
     text = report.read_text()
     assert "<table>" in text and "data:image/png;base64," in text and "data:image/gif;base64," in text
-    assert "src='http" not in text and 'src="http' not in text       # nothing fetched from anywhere
+    assert "src='http" not in text and 'src="http' not in text  # nothing fetched from anywhere
 
 
 def test_report_renders_in_headless_chromium(report, tmp_path):
     assert CHROMIUM, "Debian's chromium is required (make test installs it)"
-    from playwright.sync_api import sync_playwright
-
-    errors: list[str] = []
-    with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=[
-            "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-            "--disable-background-networking", "--disable-component-update", "--disable-sync"])
-        page = browser.new_page(viewport={"width": 1280, "height": 900})
-        page.on("console", lambda msg: errors.append(msg.text) if msg.type == "error" else None)
-        page.on("pageerror", lambda exc: errors.append(str(exc)))
-        page.goto(report.as_uri())
-        page.wait_for_load_state("load")
-        images = page.evaluate("() => Array.from(document.images).map(i => [i.alt, i.complete, i.naturalWidth])")
+    with browser_tab(report, height=900) as (tab, errors):
+        images = page_images(tab)
         assert len(images) >= 4
         broken = [alt for alt, complete, width in images if not complete or width == 0]
         assert not broken, f"images that did not load: {broken}"
-        assert page.locator("h1").inner_text().startswith("vla-steer experiment")
-        page.screenshot(path=str(tmp_path / "report.png"), full_page=False)
-        browser.close()
+        assert tab.locator("h1").inner_text().startswith("vla-steer experiment")
+        tab.screenshot(path=str(tmp_path / "report.png"), full_page=False)
     assert not errors, errors
     assert (tmp_path / "report.png").stat().st_size > 10_000
     if SCREENSHOT:

@@ -1,11 +1,13 @@
 """Closed-loop evaluation: episodes.jsonl, metrics recomputed independently, crashes, resume."""
+
 import json
 
 import numpy as np
 import pytest
 
+from rollouts.episode import RandomPolicy
 from rollouts.experts import ExpertPolicy
-from rollouts.runner import EvalConfig, RandomPolicy, evaluate, read_episodes
+from rollouts.runner import EvalConfig, evaluate, read_episodes
 from vla_steer.errors import VlaSteerError
 
 
@@ -26,7 +28,7 @@ def test_random_policy_episodes_and_metrics_recomputed(tmp_path):
         assert ep["episode"] == i and ep["seed"] == 3 + i and ep["error"] is None
         assert ep["instruction"] == "open the top drawer of the cabinet quickly"
         pos = np.array(ep["eef_positions"])
-        assert ep["length"] == len(ep["actions"]) == len(pos) - 1 == 25   # random never opens it
+        assert ep["length"] == len(ep["actions"]) == len(pos) - 1 == 25  # random never opens it
         steps = [np.sqrt(((b - a) ** 2).sum()) for a, b in zip(pos[:-1], pos[1:])]
         assert ep["metrics"]["displacement_per_step"] == pytest.approx(np.mean(steps), abs=1e-5)
         assert ep["metrics"]["peak_height"] == pytest.approx(pos[:, 2].max(), abs=1e-5)
@@ -39,7 +41,7 @@ def test_successful_policy_is_scored_as_success(tmp_path):
     summary = evaluate(ExpertPolicy(image_size=32), EvalConfig("stove_on", episodes=3, seed=0), tmp_path, quiet=True)
     assert summary["successes"] == 3 and summary["success_rate"] == 1.0
     low, high = summary["success_ci95"]
-    assert 0.3 < low < 0.5 and high == 1.0                       # Wilson, not a degenerate [1, 1]
+    assert 0.3 < low < 0.5 and high == 1.0  # Wilson, not a degenerate [1, 1]
 
 
 def test_crashed_episodes_are_recorded_and_counted_apart(tmp_path):
@@ -55,7 +57,7 @@ def test_resume_adds_only_missing_episodes_and_refuses_a_different_config(tmp_pa
     evaluate(RandomPolicy(0), EvalConfig("stove_on", episodes=2, max_steps=5), tmp_path, quiet=True)
     first = (tmp_path / "episodes.jsonl").read_text().splitlines()
     with open(tmp_path / "episodes.jsonl", "a") as f:
-        f.write('{"episode": 2, "tor')                            # killed mid-write
+        f.write('{"episode": 2, "tor')  # killed mid-write
     evaluate(RandomPolicy(0), EvalConfig("stove_on", episodes=4, max_steps=5), tmp_path, quiet=True)
     episodes = list(read_episodes(tmp_path))
     assert sorted(e["episode"] for e in episodes) == [0, 1, 2, 3]

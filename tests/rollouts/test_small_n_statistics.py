@@ -1,5 +1,6 @@
-"""Statistics that hold at small N (issue 17, section 3): each expected value computed another way
+"""Statistics that hold at small N: each expected value computed another way
 (scipy's distributions, a hand enumeration of sign flips or of bootstrap resamples)."""
+
 from __future__ import annotations
 
 import itertools
@@ -9,8 +10,12 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from rollouts.metrics import (cluster_bootstrap_mean_ci, paired_comparison, supports_difference,
-                              wilcoxon_signed_rank)
+from rollouts.metrics import (
+    cluster_bootstrap_mean_ci,
+    paired_comparison,
+    supports_difference,
+    wilcoxon_signed_rank,
+)
 
 
 def signflip_p(differences) -> float:
@@ -26,7 +31,7 @@ def signflip_p(differences) -> float:
 
 def test_one_pair_reports_no_t_test_no_effect_size_no_interval_and_is_not_significant():
     r = paired_comparison([2], [1])
-    assert math.isnan(r["p_paired_t"]) and math.isnan(r["cohens_dz"])        # today: p = 0, d_z = inf
+    assert math.isnan(r["p_paired_t"]) and math.isnan(r["cohens_dz"])  # today: p = 0, d_z = inf
     assert all(math.isnan(v) for v in r["difference_ci95"])
     assert "1 pair" in r["unavailable"]["p_paired_t"] and "at least 2" in r["unavailable"]["cohens_dz"]
     # One nonzero difference: + and - are equally likely under H0, so the exact two-sided p is 1.
@@ -35,12 +40,14 @@ def test_one_pair_reports_no_t_test_no_effect_size_no_interval_and_is_not_signif
 
 
 def test_zero_variance_of_differences_is_not_a_certain_effect():
-    treated, control = [2, 3, 4, 5, 6, 7], [1, 2, 3, 4, 5, 6]          # every difference is +1
+    treated, control = [2, 3, 4, 5, 6, 7], [1, 2, 3, 4, 5, 6]  # every difference is +1
     r = paired_comparison(treated, control)
-    assert math.isnan(r["p_paired_t"]) and math.isnan(r["cohens_dz"]) and "zero variance" in r["unavailable"]["p_paired_t"]
+    assert (
+        math.isnan(r["p_paired_t"]) and math.isnan(r["cohens_dz"]) and "zero variance" in r["unavailable"]["p_paired_t"]
+    )
     # Only the all-plus and all-minus sign patterns are as extreme: p = 2 / 2^6 (ties: mid-ranks).
-    assert r["p_wilcoxon"] == pytest.approx(2 / 2 ** 6) == signflip_p(np.ones(6))
-    assert r["test"] == "wilcoxon" and r["significant"] is False      # no interval: nothing to colour
+    assert r["p_wilcoxon"] == pytest.approx(2 / 2**6) == signflip_p(np.ones(6))
+    assert r["test"] == "wilcoxon" and r["significant"] is False  # no interval: nothing to colour
     # Rounding is not variance: 0.3 - 0.1 and 0.5 - 0.3 differ in the last bit only.
     rounded = paired_comparison([0.3, 0.5, 0.7], [0.1, 0.3, 0.5])
     assert math.isnan(rounded["p_paired_t"]) and "zero variance" in rounded["unavailable"]["cohens_dz"]
@@ -52,18 +59,21 @@ def test_all_zero_differences():
     assert r["test"] is None and r["significant"] is False
 
 
-@pytest.mark.parametrize("differences", [
-    [0.8, -0.3, 1.7, 2.2, -1.1, 0.45, 1.3, 2.9],             # distinct, no zeros: scipy's exact is valid
-    [1.0, 1.0, -1.0, 2.0, 2.0, 3.0, -3.0, 4.0, 0.5],        # ties
-    [0.0, 0.0, 1.5, -0.5, 2.5, 1.5, 3.0],                   # zeros (dropped) and ties
-])
+@pytest.mark.parametrize(
+    "differences",
+    [
+        [0.8, -0.3, 1.7, 2.2, -1.1, 0.45, 1.3, 2.9],  # distinct, no zeros: scipy's exact is valid
+        [1.0, 1.0, -1.0, 2.0, 2.0, 3.0, -3.0, 4.0, 0.5],  # ties
+        [0.0, 0.0, 1.5, -0.5, 2.5, 1.5, 3.0],  # zeros (dropped) and ties
+    ],
+)
 def test_wilcoxon_is_exact_at_small_n_ties_and_zeros_included(differences):
     w = wilcoxon_signed_rank(differences)
     assert w["p"] == pytest.approx(signflip_p(differences), abs=1e-12)
     d = np.asarray(differences)
     assert w["zeros"] == int((d == 0).sum()) and w["nonzero"] == int((d != 0).sum())
     assert w["min_attainable_p"] == pytest.approx(2.0 ** (1 - w["nonzero"]))
-    if w["method"] == "exact":                                       # no ties: scipy's exact distribution
+    if w["method"] == "exact":  # no ties: scipy's exact distribution
         assert w["p"] == pytest.approx(stats.wilcoxon(d[d != 0], method="exact").pvalue)
     else:
         assert "ties" in w["method"]
@@ -106,7 +116,7 @@ def test_cluster_bootstrap_resamples_demos_not_steps():
     expected = 2 * 1.96 * demo_means.std(ddof=0) / math.sqrt(groups)
     assert high - low == pytest.approx(expected, rel=0.08)
     assert low < values.mean() < high
-    step_low, step_high = cluster_bootstrap_mean_ci(values, np.arange(len(values)), seed=1)   # steps as units
+    step_low, step_high = cluster_bootstrap_mean_ci(values, np.arange(len(values)), seed=1)  # steps as units
     assert (step_high - step_low) < (high - low) / 2
 
 

@@ -1,4 +1,5 @@
 """Small stores and SAEs for the SAE tests (everything built locally, CI-sized)."""
+
 from __future__ import annotations
 
 from contextlib import contextmanager
@@ -41,7 +42,7 @@ def write_store(path, x: np.ndarray, dtype: str = "float32", model: str = "tiny"
     spec = StoreSpec(x.shape[1], dtype, model, 1, "model.layers.1.output", "instruction")
     with ActivationWriter(path, spec, chunk_rows=chunk_rows, overwrite=True) as w:
         for start in range(0, len(x), 16):
-            w.append(x[start:start + 16], episode=start // 16, step=0, position=np.arange(len(x[start:start + 16])))
+            w.append(x[start : start + 16], episode=start // 16, step=0, position=np.arange(len(x[start : start + 16])))
     return path
 
 
@@ -88,12 +89,18 @@ def base_sae_dir(tmp_path_factory, base_store):
 def other_bases(tmp_path_factory):
     """A JumpReLU SAE (sparsity term l0, recorded l0_coefficient 2.0) and a TopK SAE (no sparsity
     coefficient), initialised and saved by sae-lens itself."""
-    from sae_lens import JumpReLUTrainingSAE, JumpReLUTrainingSAEConfig, TopKTrainingSAE, TopKTrainingSAEConfig
+    from sae_lens import (
+        JumpReLUTrainingSAE,
+        JumpReLUTrainingSAEConfig,
+        TopKTrainingSAE,
+        TopKTrainingSAEConfig,
+    )
 
     root = tmp_path_factory.mktemp("archs")
     torch.manual_seed(0)
     JumpReLUTrainingSAE(JumpReLUTrainingSAEConfig(d_in=32, d_sae=64, l0_coefficient=2.0)).save_inference_model(
-        root / "jumprelu")
+        root / "jumprelu"
+    )
     TopKTrainingSAE(TopKTrainingSAEConfig(d_in=32, d_sae=64, k=4)).save_inference_model(root / "topk")
     return root
 
@@ -125,9 +132,19 @@ def tiny_llama(vocab: int, layers: int = 3):
     from transformers import LlamaConfig, LlamaForCausalLM
 
     torch.manual_seed(0)
-    return LlamaForCausalLM(LlamaConfig(vocab_size=vocab, hidden_size=32, intermediate_size=64,
-                                        num_hidden_layers=layers, num_attention_heads=2, num_key_value_heads=1,
-                                        bos_token_id=1, eos_token_id=2, pad_token_id=0)).eval()
+    return LlamaForCausalLM(
+        LlamaConfig(
+            vocab_size=vocab,
+            hidden_size=32,
+            intermediate_size=64,
+            num_hidden_layers=layers,
+            num_attention_heads=2,
+            num_key_value_heads=1,
+            bos_token_id=1,
+            eos_token_id=2,
+            pad_token_id=0,
+        )
+    ).eval()
 
 
 class PatchBackbone(torch.nn.Module):
@@ -182,13 +199,28 @@ def demo_file(path, instructions: list[str], steps: int = 3, size: int = 16, see
         obs = {k: rng.standard_normal((steps, 3)) for k in LIBERO_OBS_KEYS}
         for camera in ("agentview_rgb", "eye_in_hand_rgb"):
             obs[camera] = rng.integers(0, 256, (steps, size, size, 3), dtype=np.uint8)
-        return EpisodeRecord(task=instruction.split()[0], style="", instruction=instruction, seed=i, success=True,
-                             actions=np.zeros((steps, 7)), states=np.zeros((steps, 5)),
-                             robot_states=np.zeros((steps, 9)), rewards=np.zeros(steps), dones=np.zeros(steps),
-                             init_state=np.zeros(5), model_file="<mujoco/>", obs=obs)
+        return EpisodeRecord(
+            task=instruction.split()[0],
+            style="",
+            instruction=instruction,
+            seed=i,
+            success=True,
+            actions=np.zeros((steps, 7)),
+            states=np.zeros((steps, 5)),
+            robot_states=np.zeros((steps, 9)),
+            rewards=np.zeros(steps),
+            dones=np.zeros(steps),
+            init_state=np.zeros(5),
+            model_file="<mujoco/>",
+            obs=obs,
+        )
 
-    write_demos(path, (record(i, s) for i, s in enumerate(instructions)), env_args={},
-                problem_info={"language_instruction": instructions[0]})
+    write_demos(
+        path,
+        (record(i, s) for i, s in enumerate(instructions)),
+        env_args={},
+        problem_info={"language_instruction": instructions[0]},
+    )
     return path
 
 

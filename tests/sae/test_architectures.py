@@ -1,5 +1,6 @@
-"""Issue 15, items 1: sae-lens's four architectures for stage 1 and fine-tuning, and the four
+"""sae-lens's four architectures for stage 1 and fine-tuning, and the four
 fine-tuning modes; every result read back with sae_lens's own loader."""
+
 from __future__ import annotations
 
 import json
@@ -20,8 +21,12 @@ from .conftest import D_IN, one_thread
 D_SAE = 64
 #: What sae_lens's loader builds from the saved cfg.json (BatchTopK is saved as JumpReLU).
 SAVED_AS = {"standard": "standard", "topk": "topk", "batchtopk": "jumprelu", "jumprelu": "jumprelu"}
-STAGE1 = {"standard": dict(l1_coefficient=1.0), "topk": dict(k=4), "batchtopk": dict(k=4),
-          "jumprelu": dict(l1_coefficient=0.1)}
+STAGE1 = {
+    "standard": dict(l1_coefficient=1.0),
+    "topk": dict(k=4),
+    "batchtopk": dict(k=4),
+    "jumprelu": dict(l1_coefficient=0.1),
+}
 FAST = dict(epochs=1, batch_size=128, lr=1e-3, log_every=2)
 #: What each mode must keep bit-identical (written out here, not read from sae.finetune.MODES).
 FROZEN = {"encoder": ("W_dec", "b_dec"), "encoder_bdec": ("W_dec",), "full": (), "scratch": ()}
@@ -29,8 +34,9 @@ FROZEN = {"encoder": ("W_dec", "b_dec"), "encoder_bdec": ("W_dec",), "full": (),
 
 @pytest.fixture(scope="module")
 def small_vla_store(tmp_path_factory, make_store, make_codes):
-    return make_store(tmp_path_factory.mktemp("vla") / "vla.h5", make_codes(512, seed=3, offset=3.0) * 1.5,
-                      model="tiny-vla")
+    return make_store(
+        tmp_path_factory.mktemp("vla") / "vla.h5", make_codes(512, seed=3, offset=3.0) * 1.5, model="tiny-vla"
+    )
 
 
 @pytest.fixture(scope="module")
@@ -39,9 +45,14 @@ def bases(tmp_path_factory, make_store, make_codes):
     root = tmp_path_factory.mktemp("stage1")
     store = make_store(root / "base.h5", make_codes(1024, seed=0), model="base-lm")
     with one_thread():
-        return {arch: pretrain(store, root / arch, PretrainConfig(d_sae=D_SAE, architecture=arch, epochs=1,
-                                                                  batch_size=128, lr=3e-3, **STAGE1[arch]))
-                for arch in ARCHITECTURES}
+        return {
+            arch: pretrain(
+                store,
+                root / arch,
+                PretrainConfig(d_sae=D_SAE, architecture=arch, epochs=1, batch_size=128, lr=3e-3, **STAGE1[arch]),
+            )
+            for arch in ARCHITECTURES
+        }
 
 
 def _sae_lens_load(path):
@@ -64,25 +75,29 @@ def _params(sae) -> dict[str, torch.Tensor]:
 
 @pytest.mark.parametrize("mode", list(FROZEN))
 @pytest.mark.parametrize("arch", ARCHITECTURES)
-def test_each_architecture_and_mode_trains_keeps_its_frozen_parts_and_round_trips(tmp_path, bases, small_vla_store,
-                                                                                   arch, mode):
+def test_each_architecture_and_mode_trains_keeps_its_frozen_parts_and_round_trips(
+    tmp_path, bases, small_vla_store, arch, mode
+):
     start = load_sae(bases[arch], training=True)
     before = _params(start.sae)
     out = tmp_path / "ft"
     result = finetune(bases[arch], small_vla_store, out, FinetuneConfig(**FAST, mode=mode), quiet=True)
     after = _params(result.sae)
-    assert result.sae.cfg.architecture() == arch           # a BatchTopK base fine-tunes as BatchTopK
+    assert result.sae.cfg.architecture() == arch  # a BatchTopK base fine-tunes as BatchTopK
     assert result.provenance["frozen"] == list(FROZEN[mode]) and result.provenance["mode"] == mode
     for name in ("W_enc", "b_enc", "W_dec", "b_dec"):
         if name in FROZEN[mode]:
-            assert torch.equal(after[name], before[name]), name            # bit for bit
+            assert torch.equal(after[name], before[name]), name  # bit for bit
         else:
-            assert not torch.equal(after[name], before[name]), name        # trained (or, scratch, re-initialised)
+            assert not torch.equal(after[name], before[name]), name  # trained (or, scratch, re-initialised)
     if arch in ("standard", "jumprelu") and FROZEN[mode]:
-        saved, base_file = load_file(str(out / "sae_weights.safetensors")), load_file(str(bases[arch] / "sae_weights.safetensors"))
+        saved, base_file = (
+            load_file(str(out / "sae_weights.safetensors")),
+            load_file(str(bases[arch] / "sae_weights.safetensors")),
+        )
         for name in FROZEN[mode]:
             assert saved[name].tobytes() == base_file[name].tobytes(), name  # and in the saved file
-    plain = _sae_lens_load(out)                                             # sae_lens's own loader
+    plain = _sae_lens_load(out)  # sae_lens's own loader
     assert plain.cfg.architecture() == SAVED_AS[arch]
     cfg = json.loads((out / "cfg.json").read_text())
     assert cfg["metadata"]["vla_steer"]["mode"] == mode and cfg["metadata"]["vla_steer"]["frozen"] == list(FROZEN[mode])
@@ -91,7 +106,7 @@ def test_each_architecture_and_mode_trains_keeps_its_frozen_parts_and_round_trip
     with torch.no_grad():
         ours, feats = LoadedSAE(result.sae, None, result.input_scale).reconstruct(x)
         theirs = plain(x)
-    if arch == "batchtopk":   # saved as JumpReLU with the learnt threshold: a per-latent cut, not a batch top-k
+    if arch == "batchtopk":  # saved as JumpReLU with the learnt threshold: a per-latent cut, not a batch top-k
         assert (plain.encode(x) > 0).sum(-1).float().mean() > 0
     else:
         torch.testing.assert_close(theirs, ours, rtol=1e-4, atol=1e-4)
@@ -114,8 +129,13 @@ def test_topk_gives_exactly_k_active_latents(tmp_path, bases, small_vla_store):
 def test_another_architecture_starts_from_the_base_dictionary(tmp_path, bases, small_vla_store):
     """A standard (ReLU + L1) stage-1 SAE fine-tuned as TopK with its text decoder frozen."""
     base = load_sae(bases["standard"], training=True)
-    result = finetune(bases["standard"], small_vla_store, tmp_path / "as_topk",
-                      FinetuneConfig(**FAST, architecture="topk", k=4), quiet=True)
+    result = finetune(
+        bases["standard"],
+        small_vla_store,
+        tmp_path / "as_topk",
+        FinetuneConfig(**FAST, architecture="topk", k=4),
+        quiet=True,
+    )
     assert result.sae.cfg.architecture() == "topk" and result.sae.cfg.k == 4
     assert torch.equal(result.sae.W_dec, base.sae.W_dec) and torch.equal(result.sae.b_dec, base.sae.b_dec)
     assert _sae_lens_load(tmp_path / "as_topk").cfg.architecture() == "topk"
@@ -132,10 +152,17 @@ def test_batchtopk_resume_restores_its_threshold(tmp_path, bases, small_vla_stor
 
         ckpt = tmp_path / "ckpt"
         with pytest.raises(KeyboardInterrupt):
-            finetune_encoder(load_sae(bases["batchtopk"], training=True), store, config, checkpoint_dir=ckpt,
-                             callback=stop, quiet=True)
-        resumed = finetune_encoder(load_sae(bases["batchtopk"], training=True), store, config, checkpoint_dir=ckpt,
-                                   quiet=True)
+            finetune_encoder(
+                load_sae(bases["batchtopk"], training=True),
+                store,
+                config,
+                checkpoint_dir=ckpt,
+                callback=stop,
+                quiet=True,
+            )
+        resumed = finetune_encoder(
+            load_sae(bases["batchtopk"], training=True), store, config, checkpoint_dir=ckpt, quiet=True
+        )
     assert float(straight.sae.topk_threshold) > 0
     assert torch.equal(resumed.sae.topk_threshold, straight.sae.topk_threshold)
     for name in ("W_enc", "b_enc", "W_dec", "b_dec"):
@@ -155,8 +182,21 @@ def test_bad_mode_architecture_or_k_fail_clearly(tmp_path, bases, small_vla_stor
         finetune(bases["topk"], small_vla_store, tmp_path / "d", FinetuneConfig(**FAST, k=2.5), quiet=True)
     capsys.readouterr()
     with pytest.raises(SystemExit) as done:
-        main(["sae", "finetune", "--sae", str(bases["standard"]), "--acts", str(small_vla_store), "--out",
-              str(tmp_path / "e"), "--architecture", "gated2", "--quiet"])
+        main(
+            [
+                "sae",
+                "finetune",
+                "--sae",
+                str(bases["standard"]),
+                "--acts",
+                str(small_vla_store),
+                "--out",
+                str(tmp_path / "e"),
+                "--architecture",
+                "gated2",
+                "--quiet",
+            ]
+        )
     err = capsys.readouterr().err.strip()
     assert done.value.code == 2 and len(err.splitlines()) == 1 and "unknown architecture 'gated2'" in err
     assert not any(p.name in "abcde" for p in tmp_path.iterdir())
@@ -167,16 +207,38 @@ def test_cli_finetune_mode_architecture_k(tmp_path, bases, small_vla_store, caps
 
     out = tmp_path / "cli"
     with pytest.raises(SystemExit) as done:
-        main(["sae", "finetune", "--sae", str(bases["jumprelu"]), "--acts", str(small_vla_store), "--out", str(out),
-              "--epochs", "1", "--mode", "encoder_bdec", "--architecture", "batchtopk", "--k", "5",
-              "--dead-feature-window", "7", "--quiet"])
+        main(
+            [
+                "sae",
+                "finetune",
+                "--sae",
+                str(bases["jumprelu"]),
+                "--acts",
+                str(small_vla_store),
+                "--out",
+                str(out),
+                "--epochs",
+                "1",
+                "--mode",
+                "encoder_bdec",
+                "--architecture",
+                "batchtopk",
+                "--k",
+                "5",
+                "--dead-feature-window",
+                "7",
+                "--quiet",
+            ]
+        )
     assert done.value.code in (0, None)
     cfg = json.loads((out / "cfg.json").read_text())
     assert cfg["architecture"] == "jumprelu" and cfg["metadata"]["training_architecture"] == "batchtopk"
     assert cfg["metadata"]["vla_steer"]["config"]["k"] == 5 and cfg["metadata"]["vla_steer"]["frozen"] == ["W_dec"]
     assert cfg["metadata"]["vla_steer"]["config"]["dead_feature_window"] == 7
     assert np.isfinite(load_file(str(out / "sae_weights.safetensors"))["threshold"]).all()
-    meta = cfg["metadata"]     # what the store says it holds: layer and `vla-steer activations --positions`
-    assert meta["hook_layer"] == 1 and meta["positions"] == "instruction" and meta["hook_name"] == "model.layers.1.output"
+    meta = cfg["metadata"]  # what the store says it holds: layer and `vla-steer activations --positions`
+    assert (
+        meta["hook_layer"] == 1 and meta["positions"] == "instruction" and meta["hook_name"] == "model.layers.1.output"
+    )
     assert meta["vla_steer"]["command"].startswith("vla-steer") and meta["vla_steer"]["store"]["sample_sha256"]
     assert _sae_lens_load(out).cfg.metadata.hook_name == "model.layers.1.output"

@@ -2,6 +2,7 @@
 Debian's headless Chromium: the index loads cleanly, its search filters rows as the feature data
 says it should, a feature page's images load, and the activations it shows are the SAE
 encoder's on residuals captured again here."""
+
 from __future__ import annotations
 
 import json
@@ -31,7 +32,7 @@ def demos(tmp_path_factory):
 
 
 def exit_code(main, args: list[str]) -> int:
-    with pytest.raises(SystemExit) as exit_info:     # typer exits, also on success
+    with pytest.raises(SystemExit) as exit_info:  # typer exits, also on success
         main(args)
     return exit_info.value.code
 
@@ -41,9 +42,35 @@ def site(demos, tmp_path_factory):
     from steering.cli import main
 
     out = tmp_path_factory.mktemp("browse") / "site"
-    assert exit_code(main, ["sae", "browse", "--sae", str(SHIPPED_SAE), "--model", "tiny-vla-default", "--demos", str(demos),
-          "--out", str(out), "--pages", "3", "--examples", str(EXAMPLES), "--stride", str(STRIDE),
-          "--heldout-every", str(HELDOUT_EVERY), "--steer-frames", "6", "--quiet"]) == 0
+    assert (
+        exit_code(
+            main,
+            [
+                "sae",
+                "browse",
+                "--sae",
+                str(SHIPPED_SAE),
+                "--model",
+                "tiny-vla-default",
+                "--demos",
+                str(demos),
+                "--out",
+                str(out),
+                "--pages",
+                "3",
+                "--examples",
+                str(EXAMPLES),
+                "--stride",
+                str(STRIDE),
+                "--heldout-every",
+                str(HELDOUT_EVERY),
+                "--steer-frames",
+                "6",
+                "--quiet",
+            ],
+        )
+        == 0
+    )
     return out
 
 
@@ -53,12 +80,15 @@ def data(site):
 
 
 def visible_rows(tab) -> list[int]:
-    return tab.evaluate("() => Array.from(document.querySelectorAll('#features tbody tr'))"
-                        ".filter(r => !r.hidden).map(r => Number(r.dataset.index))")
+    return tab.evaluate(
+        "() => Array.from(document.querySelectorAll('#features tbody tr'))"
+        ".filter(r => !r.hidden).map(r => Number(r.dataset.index))"
+    )
 
 
 def expected_matches(features: list[dict], term: str) -> list[int]:
     """The search rule (see sae.browse_site), applied here to the feature data."""
+
     def words(f):
         texts = [t for t, _ in f["decoder_tokens"]] + f["fires_on"] + [f["concept"][0]]
         return {w for text in texts for w in re.findall(r"[a-z]+", text.lower())}
@@ -67,7 +97,7 @@ def expected_matches(features: list[dict], term: str) -> list[int]:
 
 
 def test_index_loads_and_search_filters(site, data):
-    from rollouts.screenshot import browser_tab
+    from steering.screenshot import browser_tab
 
     features = data["features"]
     with browser_tab(site / "index.html") as (tab, errors):
@@ -117,7 +147,7 @@ def test_feature_page_images_load_and_show_the_encoders_top_activations(site, da
 
     from interp import activations as A
     from interp.adapters.inspect import load_adapter
-    from rollouts.screenshot import browser_tab, page_images
+    from steering.screenshot import browser_tab, page_images
 
     store = tmp_path / "acts.h5"
     A.collect_activations(load_adapter(MODEL), A.demo_frames(demos, STRIDE), 2, "instruction", store, dtype="float32")
@@ -130,7 +160,9 @@ def test_feature_page_images_load_and_show_the_encoders_top_activations(site, da
             tab.goto(page.as_uri())
             tab.wait_for_load_state("load")
             images = page_images(tab)
-            shown = tab.evaluate("() => Array.from(document.querySelectorAll('.act')).map(e => Number(e.dataset.value))")
+            shown = tab.evaluate(
+                "() => Array.from(document.querySelectorAll('.act')).map(e => Number(e.dataset.value))"
+            )
             assert len(images) == len(shown) > 0 and all(ok and width > 0 for _, ok, width in images), images
             want = expected[:, feature][expected[:, feature] > 0]
             np.testing.assert_allclose(shown, want, rtol=1e-4)
@@ -143,9 +175,9 @@ def test_batched_steering_equals_each_condition_alone(demos):
     what that intervention alone gives."""
     from interp.activations import demo_frames
     from interp.adapters.inspect import load_adapter
+    from interp.interventions import SAEFeature, predict_actions
     from sae.browse import condition_actions, logged_steps
     from sae.io import load_sae
-    from steering.interventions import SAEFeature, predict_actions
 
     adapter, sae = load_adapter(MODEL), load_sae(SHIPPED_SAE)
     frames = {(f.episode, f.step): f for f in demo_frames(demos, 20)}
@@ -154,7 +186,7 @@ def test_batched_steering_equals_each_condition_alone(demos):
     batched = condition_actions(adapter, steps, [None, *conditions])
     for c, condition in enumerate([None, *conditions]):
         np.testing.assert_allclose(batched[c], predict_actions(adapter, steps, condition), atol=1e-6)
-    assert np.abs(batched[1:] - batched[0]).max() > 0          # the features do move the action
+    assert np.abs(batched[1:] - batched[0]).max() > 0  # the features do move the action
 
 
 def test_refuses_an_sae_for_another_layer_and_a_non_empty_out(tmp_path, demos, capsys):
@@ -173,7 +205,9 @@ def test_refuses_an_sae_for_another_layer_and_a_non_empty_out(tmp_path, demos, c
     from sae_lens import TopKTrainingSAE, TopKTrainingSAEConfig
 
     TopKTrainingSAE(TopKTrainingSAEConfig(d_in=64, d_sae=16, k=4)).save_inference_model(tmp_path / "narrow")
-    assert exit_code(main, [*args[:2], "--sae", str(tmp_path / "narrow"), *args[4:], "--out", str(tmp_path / "site")]) == 2
+    assert (
+        exit_code(main, [*args[:2], "--sae", str(tmp_path / "narrow"), *args[4:], "--out", str(tmp_path / "site")]) == 2
+    )
     message = capsys.readouterr().err
     assert "d_in is 64; expected 128" in message and "narrow/cfg.json" in message
     (tmp_path / "full").mkdir()

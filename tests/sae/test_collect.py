@@ -1,15 +1,28 @@
 """collect_activations: residuals of real (small) models into a store, checked against HF's own
 hidden states; interrupted collection resumes without duplicates; the CLI command."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import torch
 
-from interp.activations import ActivationStore, collect_activations, demo_frames, text_frames
+from interp.activations import (
+    ActivationStore,
+    collect_activations,
+    demo_frames,
+    text_frames,
+)
 
-LINES = ["open the drawer", "", "close the drawer quickly", "pick up the bowl", "open the drawer slowly",
-         "pick up bowl", "close the drawer"]
+LINES = [
+    "open the drawer",
+    "",
+    "close the drawer quickly",
+    "pick up the bowl",
+    "open the drawer slowly",
+    "pick up bowl",
+    "close the drawer",
+]
 
 
 @pytest.fixture
@@ -28,8 +41,9 @@ def _sorted_rows(path) -> tuple[np.ndarray, np.ndarray]:
 
 def test_text_collection_matches_hf_hidden_states(tmp_path, corpus, text_adapter):
     out = tmp_path / "base.h5"
-    result = collect_activations(text_adapter, text_frames(corpus), 1, "instruction", out, batch_size=3,
-                                 dtype="float32", model_name="tiny-llama")
+    result = collect_activations(
+        text_adapter, text_frames(corpus), 1, "instruction", out, batch_size=3, dtype="float32", model_name="tiny-llama"
+    )
     expected, expected_keys = [], []
     for line_no, line in enumerate(LINES):
         if not line:
@@ -66,7 +80,7 @@ def test_interrupted_collection_resumes_to_the_uninterrupted_store(tmp_path, cor
         assert 0 < store.n_rows < reference.n_rows
     assert run(part, text_frames(corpus)).skipped_frames > 0
     (k_full, r_full), (k_part, r_part) = _sorted_rows(full), _sorted_rows(part)
-    np.testing.assert_array_equal(k_part, k_full)   # the same rows, none twice
+    np.testing.assert_array_equal(k_part, k_full)  # the same rows, none twice
     np.testing.assert_allclose(r_part, r_full, atol=1e-5)
 
 
@@ -84,37 +98,39 @@ def test_demo_collection_on_an_openvla_layout_model(tmp_path, demos_dir, vla_ada
     with ActivationStore(out) as store:
         assert store.dtype == np.float16 and store.tasks == ["open", "close", "pick"]
         rows = (store.index("episode") == 1) & (store.index("step") == 1)
-        np.testing.assert_allclose(store.read(0, store.n_rows)[rows].astype(np.float32), hidden[keep].numpy(),
-                                   atol=2e-3, rtol=2e-3)
+        np.testing.assert_allclose(
+            store.read(0, store.n_rows)[rows].astype(np.float32), hidden[keep].numpy(), atol=2e-3, rtol=2e-3
+        )
         assert (store.index("token")[rows] == -1).sum() == int(inputs.mask("image").sum()) == 4  # 16x16 px, 8x8 patches
         assert set(store.index("task")[rows]) == {1}
 
 
-def _cli(args: list[str]) -> int:
-    """Run ``vla-steer`` in-process (as the console script would) and return its exit code."""
-    from steering.cli import main
-
-    try:
-        main(args)
-    except SystemExit as done:
-        return int(done.code or 0)
-    return 0
-
-
-def test_cli_activations_from_a_saved_text_model(tmp_path, corpus, text_adapter, capsys):
+def test_cli_activations_from_a_saved_text_model(tmp_path, corpus, text_adapter, cli):
     model_dir = tmp_path / "base_lm"
     text_adapter.module.save_pretrained(model_dir)
     text_adapter.tokenizer.save_pretrained(model_dir)
     out = tmp_path / "acts" / "base_l1.h5"
-    assert _cli(["activations", str(model_dir), "--text", str(corpus), "--layer", "1", "--positions", "instruction",
-                 "--out", str(out), "--quiet"]) == 0
+    assert (
+        cli(
+            "activations",
+            model_dir,
+            "--text",
+            corpus,
+            "--layer",
+            "1",
+            "--positions",
+            "instruction",
+            "--out",
+            out,
+            "--quiet",
+        ).code
+        == 0
+    )
     with ActivationStore(out) as store:
         assert store.n_rows == sum(len(text_adapter.tokenizer(line)["input_ids"]) for line in LINES if line)
         assert str(corpus) in store.attrs["provenance"]["sources"]
-    capsys.readouterr()
-    code = _cli(["activations", str(model_dir), "--text", str(corpus), "--demos", str(tmp_path), "--layer", "1",
-                 "--out", str(out)])
-    assert code == 2 and capsys.readouterr().err.strip() == "error: give exactly one of --demos PATH or --text FILE"
+    code, _, err = cli("activations", model_dir, "--text", corpus, "--demos", tmp_path, "--layer", "1", "--out", out)
+    assert code == 2 and err.strip() == "error: give exactly one of --demos PATH or --text FILE"
 
 
 def test_unknown_positions_fail_before_any_file_is_written(tmp_path, corpus, text_adapter):

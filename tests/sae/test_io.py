@@ -1,5 +1,6 @@
 """SAELens directories: stage-1 output loads in sae_lens and computes the published formulas;
 bad directories fail clearly; saving is atomic."""
+
 from __future__ import annotations
 
 import json
@@ -24,7 +25,7 @@ def test_stage1_directory_loads_in_sae_lens_and_matches_the_formulas(base_sae_di
         x = torch.from_numpy(store.read(0, 512))
         assert sae.cfg.metadata.model_name == "base-lm" and sae.cfg.metadata.hook_name == store.attrs["hook"]
         assert sae.cfg.metadata["vla_steer"]["store"]["store_id"] == store.attrs["store_id"]
-    w = load_file(str(base_sae_dir / "sae_weights.safetensors"))   # read with another library
+    w = load_file(str(base_sae_dir / "sae_weights.safetensors"))  # read with another library
     f = np.maximum((x.numpy() - w["b_dec"]) @ w["W_enc"] + w["b_enc"], 0.0)
     x_hat = f @ w["W_dec"] + w["b_dec"]
     with torch.no_grad():
@@ -33,14 +34,17 @@ def test_stage1_directory_loads_in_sae_lens_and_matches_the_formulas(base_sae_di
     explained = 1 - ((x.numpy() - x_hat) ** 2).sum() / ((x.numpy() - x.numpy().mean(0)) ** 2).sum()
     assert explained > 0.5 and 0 < (f > 0).sum(1).mean() < 64  # it learnt something, and sparsely
     sparsity = load_file(str(base_sae_dir / "sparsity.safetensors"))["sparsity"]
-    assert sparsity.shape == (128,) and (sparsity <= 0).all()      # log10 of a frequency
+    assert sparsity.shape == (128,) and (sparsity <= 0).all()  # log10 of a frequency
 
 
 def test_topk_stage1_keeps_k_latents(tmp_path, base_store):
     from sae.train import PretrainConfig, pretrain
 
-    out = pretrain(base_store, tmp_path / "topk", PretrainConfig(d_sae=64, architecture="topk", k=4, epochs=1,
-                                                                 batch_size=256, normalization="none"))
+    out = pretrain(
+        base_store,
+        tmp_path / "topk",
+        PretrainConfig(d_sae=64, architecture="topk", k=4, epochs=1, batch_size=256, normalization="none"),
+    )
     loaded = load_sae(out)
     assert loaded.architecture == "topk"
     with ActivationStore(base_store) as store, torch.no_grad():
@@ -51,8 +55,10 @@ def test_topk_stage1_keeps_k_latents(tmp_path, base_store):
 def test_pretrain_refuses_a_hyperparameter_its_architecture_would_ignore(tmp_path, base_store, capsys):
     from steering.cli import main
 
-    for args, fragment in ((["--architecture", "topk", "--l1", "1"], "topk SAEs have no L1 coefficient"),
-                           (["--k", "4"], "a standard SAE would ignore it")):
+    for args, fragment in (
+        (["--architecture", "topk", "--l1", "1"], "topk SAEs have no L1 coefficient"),
+        (["--k", "4"], "a standard SAE would ignore it"),
+    ):
         with pytest.raises(SystemExit) as done:
             main(["sae", "pretrain", "--acts", str(base_store), "--out", str(tmp_path / "never"), *args])
         err = capsys.readouterr().err.strip()
@@ -75,7 +81,9 @@ def test_bad_directories_fail_with_the_file_and_what_was_expected(tmp_path, base
     unknown = _copy(base_sae_dir, tmp_path / "unknown")
     cfg = json.loads((unknown / "cfg.json").read_text())
     (unknown / "cfg.json").write_text(json.dumps({**cfg, "architecture": "wavelet"}))
-    with pytest.raises(SAEFormatError, match=r"architecture 'wavelet' is not one that sae-lens knows; expected one of.*standard"):
+    with pytest.raises(
+        SAEFormatError, match=r"architecture 'wavelet' is not one that sae-lens knows; expected one of.*standard"
+    ):
         load_sae(unknown)
     transcoder = _copy(base_sae_dir, tmp_path / "transcoder")
     (transcoder / "cfg.json").write_text(json.dumps({**cfg, "architecture": "transcoder"}))

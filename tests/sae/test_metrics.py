@@ -1,5 +1,6 @@
 """SAE metrics against direct numpy computation, the PCA baseline against an SVD, action
 fidelity on an OpenVLA-layout model, and `vla-steer sae eval`."""
+
 from __future__ import annotations
 
 import json
@@ -8,7 +9,13 @@ import numpy as np
 import pytest
 import torch
 
-from interp.activations import ActivationStore, Frame, block_output_hook, demo_frames, select_positions
+from interp.activations import (
+    ActivationStore,
+    Frame,
+    block_output_hook,
+    demo_frames,
+    select_positions,
+)
 from sae.io import LoadedSAE, load_sae
 from sae.metrics import action_fidelity, evaluate, evaluate_sae, pca_baseline
 
@@ -16,7 +23,7 @@ from sae.metrics import action_fidelity, evaluate, evaluate_sae, pca_baseline
 def test_metrics_match_a_direct_computation(base_sae_dir, vla_store, vla_data):
     loaded = load_sae(base_sae_dir)
     with ActivationStore(vla_store) as store:
-        m = evaluate_sae(loaded, store, batch_size=300)       # blocks that do not divide the rows
+        m = evaluate_sae(loaded, store, batch_size=300)  # blocks that do not divide the rows
     x = vla_data.astype(np.float64)
     with torch.no_grad():
         x_hat_t, f_t = loaded.reconstruct(torch.from_numpy(vla_data))
@@ -33,7 +40,7 @@ def test_metrics_match_a_direct_computation(base_sae_dir, vla_store, vla_data):
     assert m["dead_fraction"] == pytest.approx((freq == 0).mean())
     assert m["dense_fraction@0.1"] == pytest.approx((freq > 0.1).mean())
     assert m["shrinkage"] == pytest.approx((np.linalg.norm(x_hat, axis=1) / np.linalg.norm(x, axis=1)).mean(), rel=1e-5)
-    assert m["relative_reconstruction_bias"] == pytest.approx((x_hat ** 2).sum() / (x * x_hat).sum(), rel=1e-5)
+    assert m["relative_reconstruction_bias"] == pytest.approx((x_hat**2).sum() / (x * x_hat).sum(), rel=1e-5)
 
 
 def test_pca_baseline_matches_svd(vla_store, vla_data):
@@ -57,7 +64,7 @@ def test_eval_command_prints_and_writes_json(tmp_path, base_sae_dir, vla_store, 
     printed = capsys.readouterr().out
     assert f"{report['metrics']['explained_variance']:.6g}" in printed and "pca explained variance" in printed
     l0_k = max(1, round(report["metrics"]["l0"]))
-    assert report["pca"]["l0_k"] == l0_k and report["pca"]["matched_k"] == min(l0_k, 32)   # a 32-wide store
+    assert report["pca"]["l0_k"] == l0_k and report["pca"]["matched_k"] == min(l0_k, 32)  # a 32-wide store
     again = json.loads(json.dumps(evaluate(base_sae_dir, vla_store)))
     assert report == again | {"provenance": report["provenance"]}
 
@@ -139,8 +146,9 @@ def test_pca_k_is_clipped_to_the_width_and_the_rows_and_the_output_says_so(tmp_p
 
     rng = np.random.default_rng(0)
     x = (rng.standard_normal((300, 8)) @ rng.standard_normal((8, 8))).astype(np.float32)
-    sae_dir = save_sae(_sae(torch.randn(8, 32), torch.full((32,), 100.0), torch.randn(32, 8), torch.zeros(8)).sae,
-                       tmp_path / "dense")
+    sae_dir = save_sae(
+        _sae(torch.randn(8, 32), torch.full((32,), 100.0), torch.randn(32, 8), torch.zeros(8)).sae, tmp_path / "dense"
+    )
     assert SAE.load_from_disk(sae_dir).cfg.d_sae == 32
     for rows, limit, why in ((300, 8, "the residual width d_model=8"), (5, 5, "the 5 rows evaluated")):
         store = make_store(tmp_path / f"x{rows}.h5", x[:rows])

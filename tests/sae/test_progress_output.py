@@ -1,5 +1,6 @@
 """What `sae pretrain` and `sae sweep` print: final metrics (checked against a reconstruction computed
 with sae_lens itself) and a point counter."""
+
 from __future__ import annotations
 
 import json
@@ -8,25 +9,29 @@ import numpy as np
 import pytest
 
 
-def cli(*args: str) -> int:
-    from steering.cli import main
-
-    try:
-        main(list(args))
-    except SystemExit as done:
-        return int(done.code or 0)
-    return 0
-
-
-def test_pretrain_prints_and_records_its_final_metrics(tmp_path, base_store, capsys):
+def test_pretrain_prints_and_records_its_final_metrics(tmp_path, base_store, cli):
     import h5py
     import torch
     from sae_lens import SAE
 
     out = tmp_path / "base"
-    assert cli("sae", "pretrain", "--acts", str(base_store), "--d-sae", "64", "--out", str(out), "--epochs", "1",
-               "--l1", "1", "--lr", "3e-3") == 0
-    printed = capsys.readouterr().out
+    code, printed, _ = cli(
+        "sae",
+        "pretrain",
+        "--acts",
+        str(base_store),
+        "--d-sae",
+        "64",
+        "--out",
+        str(out),
+        "--epochs",
+        "1",
+        "--l1",
+        "1",
+        "--lr",
+        "3e-3",
+    )
+    assert code == 0
     record = json.loads((out / "training_metrics.json").read_text())
     m = record["metrics"]
     # the same numbers from the saved file, read back by sae_lens, on the store read by h5py
@@ -47,17 +52,30 @@ def test_pretrain_prints_and_records_its_final_metrics(tmp_path, base_store, cap
     assert f"L0 {m['l0']:.1f}" in line and "in-sample" in line
 
 
-def test_sweep_counts_its_points(tmp_path, base_sae_dir, vla_store, capsys):
-    assert cli("sae", "sweep", "--sae", str(base_sae_dir), "--acts", str(vla_store), "--out", str(tmp_path / "sw"),
-               "--lrs", "1e-3,3e-3", "--l1s", "3e-5", "--norms", "none", "--batch-size", "512") == 0
-    err = capsys.readouterr().err
-    assert "sae sweep: 100%" in err and "2/2 [" in err, err[-500:]
-    assert "mse " in err and "L0 " in err                          # the last finished point's numbers
+def test_sweep_counts_its_points(tmp_path, base_sae_dir, vla_store, cli):
+    sweep = (
+        "sae",
+        "sweep",
+        "--sae",
+        base_sae_dir,
+        "--acts",
+        vla_store,
+        "--out",
+        tmp_path / "sw",
+        "--lrs",
+        "1e-3,3e-3",
+        "--l1s",
+        "3e-5",
+        "--norms",
+        "none",
+        "--batch-size",
+        "512",
+    )
+    code, _, err = cli(*sweep)
+    assert code == 0 and "sae sweep: 100%" in err and "2/2 [" in err, err[-500:]
+    assert "mse " in err and "L0 " in err  # the last finished point's numbers
     # a resume starts the counter at the finished points
-    assert cli("sae", "sweep", "--sae", str(base_sae_dir), "--acts", str(vla_store), "--out", str(tmp_path / "sw"),
-               "--lrs", "1e-3,3e-3", "--l1s", "3e-5", "--norms", "none", "--batch-size", "512") == 0
-    captured = capsys.readouterr()
-    assert "2/2 [" in captured.err and "0 points run, 2 already done" in captured.out
-    assert cli("sae", "sweep", "--sae", str(base_sae_dir), "--acts", str(vla_store), "--out", str(tmp_path / "sw"),
-               "--lrs", "1e-3,3e-3", "--l1s", "3e-5", "--norms", "none", "--batch-size", "512", "--quiet") == 0
-    assert "sae sweep" not in capsys.readouterr().err
+    captured = cli(*sweep)
+    assert captured.code == 0 and "2/2 [" in captured.err and "0 points run, 2 already done" in captured.out
+    quiet = cli(*sweep, "--quiet")
+    assert quiet.code == 0 and "sae sweep" not in quiet.err

@@ -1,5 +1,6 @@
-"""The SAE shipped beside the tiny VLA (issue 15): SAELens format, read by sae_lens itself, and
+"""The SAE shipped beside the tiny VLA: SAELens format, read by sae_lens itself, and
 its metadata names the layer, positions and provenance it was trained with."""
+
 from __future__ import annotations
 
 import json
@@ -26,4 +27,4 @@ def test_shipped_sae_loads_with_sae_lens_and_says_where_it_reads():
     with torch.no_grad():
         z = sae.encode(torch.randn(5, sae.cfg.d_in))
     assert ((z > 0).sum(-1) <= 32).all()
-    assert sum(p.stat().st_size for p in SHIPPED.iterdir()) < 3_000_000     # a few MB at most
+    assert sum(p.stat().st_size for p in SHIPPED.iterdir()) < 3_000_000  # a few MB at most

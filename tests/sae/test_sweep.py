@@ -1,4 +1,5 @@
 """The lr x L1 x normalisation sweep: tables, figures, resumability; and the `sae` CLI chain."""
+
 from __future__ import annotations
 
 import csv
@@ -18,15 +19,23 @@ def test_pareto_front():
 
 
 def test_sweep_writes_tables_and_figures_and_skips_finished_points(tmp_path, base_sae_dir, vla_store):
-    config = SweepConfig(lrs=(1e-4, 1e-3), l1s=(3e-5,), normalizations=("none", "expected_average"),
-                         base=FinetuneConfig(epochs=1, batch_size=256, log_every=2))
+    config = SweepConfig(
+        lrs=(1e-4, 1e-3),
+        l1s=(3e-5,),
+        normalizations=("none", "expected_average"),
+        base=FinetuneConfig(epochs=1, batch_size=256, log_every=2),
+    )
     out = tmp_path / "sweep"
     first = run_sweep(base_sae_dir, vla_store, out, config, quiet=True)
     assert len(first.ran) == 4 and not first.skipped
     with open(out / "results.csv") as f:
         rows = list(csv.DictReader(f))
-    assert [r["name"] for r in rows] == ["lr0.0001_l13e-05_none", "lr0.001_l13e-05_none",
-                                         "lr0.0001_l13e-05_expected_average", "lr0.001_l13e-05_expected_average"]
+    assert [r["name"] for r in rows] == [
+        "lr0.0001_l13e-05_none",
+        "lr0.001_l13e-05_none",
+        "lr0.0001_l13e-05_expected_average",
+        "lr0.001_l13e-05_expected_average",
+    ]
     point = json.loads((out / "points" / rows[1]["name"] / "result.json").read_text())
     assert float(rows[1]["mse"]) == pytest.approx(point["metrics"]["mse"])
     assert point["history"][-1]["step"] == 8 and point["config"]["lr"] == 1e-3
@@ -43,37 +52,58 @@ def test_sweep_writes_tables_and_figures_and_skips_finished_points(tmp_path, bas
     assert again.ran == [rows[0]["name"]] and len(again.skipped) == 3
     for path, mtime in stamp.items():
         if rows[0]["name"] not in str(path):
-            assert path.stat().st_mtime_ns == mtime      # finished points were not rerun
+            assert path.stat().st_mtime_ns == mtime  # finished points were not rerun
     assert again.rows[1] == first.rows[1]
 
 
-def test_sae_cli_pretrain_finetune_eval_sweep(tmp_path, base_store, vla_store, capsys):
+def test_sae_cli_pretrain_finetune_eval_sweep(tmp_path, base_store, vla_store, cli):
     from sae_lens import SAE
 
-    from steering.cli import main
-
-    def cli(*args: str) -> int:
-        try:
-            main(list(args))
-        except SystemExit as done:
-            return int(done.code or 0)
-        return 0
-
     base, ft = tmp_path / "saes" / "base", tmp_path / "saes" / "ft"
-    assert cli("sae", "pretrain", "--acts", str(base_store), "--d-sae", "64", "--out", str(base), "--epochs", "1",
-               "--l1", "1", "--lr", "3e-3") == 0
-    assert cli("sae", "finetune", "--sae", str(base), "--acts", str(vla_store), "--out", str(ft), "--epochs", "1",
-               "--quiet") == 0
-    assert SAE.load_from_disk(ft).cfg.d_sae == 64 and "after 16 steps" in capsys.readouterr().out
-    assert cli("sae", "eval", "--sae", str(ft), "--acts", str(vla_store), "--no-pca") == 0
+    pretrained = cli(
+        "sae",
+        "pretrain",
+        "--acts",
+        base_store,
+        "--d-sae",
+        "64",
+        "--out",
+        base,
+        "--epochs",
+        "1",
+        "--l1",
+        "1",
+        "--lr",
+        "3e-3",
+    )
+    tuned = cli("sae", "finetune", "--sae", base, "--acts", vla_store, "--out", ft, "--epochs", "1", "--quiet")
+    assert pretrained.code == tuned.code == 0
+    assert SAE.load_from_disk(ft).cfg.d_sae == 64 and "after 16 steps" in pretrained.out + tuned.out
+    assert cli("sae", "eval", "--sae", ft, "--acts", vla_store, "--no-pca").code == 0
     assert "explained_variance" in json.loads((ft / "eval.json").read_text())["metrics"]
-    assert cli("sae", "sweep", "--sae", str(base), "--acts", str(vla_store), "--out", str(tmp_path / "sw"),
-               "--lrs", "1e-3", "--l1s", "3e-5", "--norms", "l2", "--batch-size", "512", "--quiet") == 0
-    assert "1 points run" in capsys.readouterr().out
-    capsys.readouterr()
-    assert cli("sae", "finetune", "--sae", str(tmp_path), "--acts", str(vla_store), "--out", str(ft)) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.startswith("error: ") and "cfg.json is missing" in err and len(err.splitlines()) == 1
+    swept = cli(
+        "sae",
+        "sweep",
+        "--sae",
+        base,
+        "--acts",
+        vla_store,
+        "--out",
+        tmp_path / "sw",
+        "--lrs",
+        "1e-3",
+        "--l1s",
+        "3e-5",
+        "--norms",
+        "l2",
+        "--batch-size",
+        "512",
+        "--quiet",
+    )
+    assert swept.code == 0 and "1 points run" in swept.out
+    code, _, err = cli("sae", "finetune", "--sae", tmp_path, "--acts", vla_store, "--out", ft)
+    err = err.strip()
+    assert code == 2 and err.startswith("error: ") and "cfg.json is missing" in err and len(err.splitlines()) == 1
 
 
 def test_the_l1_axis_is_the_base_architectures_own_coefficient(tmp_path, other_bases, vla_store, capsys):
@@ -91,16 +121,40 @@ def test_the_l1_axis_is_the_base_architectures_own_coefficient(tmp_path, other_b
     with pytest.raises(ModelError, match=r"jumprelu SAE: the sweep's L1 axis sets its l0_coefficient.*--l1s"):
         run_sweep(other_bases / "jumprelu", vla_store, tmp_path / "jr", SweepConfig(**grid), quiet=True)
     assert not (tmp_path / "topk2").exists() and not (tmp_path / "jr").exists()
-    jumprelu = run_sweep(other_bases / "jumprelu", vla_store, tmp_path / "jr", SweepConfig(**grid, l1s=(0.5,)),
-                         quiet=True)
+    jumprelu = run_sweep(
+        other_bases / "jumprelu", vla_store, tmp_path / "jr", SweepConfig(**grid, l1s=(0.5,)), quiet=True
+    )
     point = json.loads((tmp_path / "jr" / "points" / "lr0.001_l00.5_none" / "result.json").read_text())
     assert jumprelu.ran == ["lr0.001_l00.5_none"]
     assert point["sparsity_coefficient"]["field"] == "l0_coefficient" and point["sparsity_coefficient"]["value"] == 0.5
     capsys.readouterr()
     with pytest.raises(SystemExit) as done:
-        main(["sae", "sweep", "--sae", str(other_bases / "topk"), "--acts", str(vla_store), "--eval-acts",
-              str(vla_store), "--out", str(tmp_path / "cli"), "--lrs", "1e-3", "--l1s", "1e-5,1e-4", "--norms", "none",
-              "--quiet"])
+        main(
+            [
+                "sae",
+                "sweep",
+                "--sae",
+                str(other_bases / "topk"),
+                "--acts",
+                str(vla_store),
+                "--eval-acts",
+                str(vla_store),
+                "--out",
+                str(tmp_path / "cli"),
+                "--lrs",
+                "1e-3",
+                "--l1s",
+                "1e-5,1e-4",
+                "--norms",
+                "none",
+                "--quiet",
+            ]
+        )
     err = capsys.readouterr().err.strip()
-    assert done.value.code == 2 and len(err.splitlines()) == 1 and "topk SAE" in err and "--l1s 1e-05 would be ignored" in err
+    assert (
+        done.value.code == 2
+        and len(err.splitlines()) == 1
+        and "topk SAE" in err
+        and "--l1s 1e-05 would be ignored" in err
+    )
     assert not (tmp_path / "cli").exists()

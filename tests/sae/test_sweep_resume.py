@@ -1,5 +1,6 @@
 """`sae sweep` resumes only points made from the same base SAE and stores (by digest), and says
-when it scores on the training store (issue 17, section 1)."""
+when it scores on the training store."""
+
 from __future__ import annotations
 
 import json
@@ -12,14 +13,15 @@ from sae.finetune import FinetuneConfig
 from sae.sweep import TRAINING_STORE, SweepConfig, run_sweep
 from vla_steer.errors import VlaSteerError
 
-ONE_POINT = SweepConfig(lrs=(1e-3,), l1s=(3e-5,), normalizations=("none",),
-                        base=FinetuneConfig(epochs=1, batch_size=512, log_every=2))
+ONE_POINT = SweepConfig(
+    lrs=(1e-3,), l1s=(3e-5,), normalizations=("none",), base=FinetuneConfig(epochs=1, batch_size=512, log_every=2)
+)
 
 
 def test_resume_refuses_another_store_or_base_sae(tmp_path, base_sae_dir, vla_store, vla_data, make_store):
     out = tmp_path / "sweep"
     first = run_sweep(base_sae_dir, vla_store, out, ONE_POINT, quiet=True)
-    again = run_sweep(base_sae_dir, vla_store, out, ONE_POINT, quiet=True)     # same inputs: skipped
+    again = run_sweep(base_sae_dir, vla_store, out, ONE_POINT, quiet=True)  # same inputs: skipped
     assert first.ran and not again.ran and again.skipped == first.ran
     other_store = make_store(tmp_path / "other.h5", (vla_data * 0.5).astype(np.float32), model="tiny-vla")
     with pytest.raises(VlaSteerError, match=r"other inputs: inputs\.store\.(store_id|sample_sha256) was"):
@@ -46,15 +48,32 @@ def test_resume_refuses_another_store_or_base_sae(tmp_path, base_sae_dir, vla_st
 
     held_out = run_sweep(base_sae_dir, vla_store, tmp_path / "held", ONE_POINT, quiet=True, eval_acts=other_store)
     assert held_out.scored_on.startswith("held-out store")
-    with pytest.raises(VlaSteerError, match=r"inputs\.eval_store"):      # scored elsewhere before
+    with pytest.raises(VlaSteerError, match=r"inputs\.eval_store"):  # scored elsewhere before
         run_sweep(base_sae_dir, vla_store, tmp_path / "held", ONE_POINT, quiet=True)
 
 
 def test_cli_warns_when_scoring_on_the_training_store(tmp_path, base_sae_dir, vla_store, capsys):
     from steering.cli import main
 
-    args = ["sae", "sweep", "--sae", str(base_sae_dir), "--acts", str(vla_store), "--out", str(tmp_path / "sw"),
-            "--lrs", "1e-3", "--l1s", "3e-5", "--norms", "none", "--batch-size", "512", "--quiet"]
+    args = [
+        "sae",
+        "sweep",
+        "--sae",
+        str(base_sae_dir),
+        "--acts",
+        str(vla_store),
+        "--out",
+        str(tmp_path / "sw"),
+        "--lrs",
+        "1e-3",
+        "--l1s",
+        "3e-5",
+        "--norms",
+        "none",
+        "--batch-size",
+        "512",
+        "--quiet",
+    ]
     with pytest.raises(SystemExit) as done:
         main(args)
     assert done.value.code in (0, None)

@@ -1,5 +1,6 @@
 """Fixtures for the steering tests: the interp tests' small models (tests/interp/conftest.py) and
 the dataset tests' episode builder (tests/test_datasets.py), both loaded by path."""
+
 from __future__ import annotations
 
 import importlib.util

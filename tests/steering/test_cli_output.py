@@ -1,6 +1,7 @@
 """What a newcomer meets at the command line: shipped checkpoints by name from any directory,
 `vla-steer models`, help texts that keep their brackets, action-bin labels that agree with the
 tokenizer, stage progress for `clusters`, and figure titles that fit their figures."""
+
 from __future__ import annotations
 
 import json
@@ -37,27 +38,64 @@ def test_models_lists_the_shipped_checkpoints_with_path_and_size(tmp_path):
 def test_a_shipped_name_works_from_any_directory(tmp_path):
     from interp.models import checkpoint_path
 
-    done = run_cli("inspect", "tiny-vla-default", cwd=tmp_path)
+    done = run_cli("inspect", "--model", "tiny-vla-default", cwd=tmp_path)
     assert done.returncode == 0, done.stderr
     assert done.stdout.splitlines()[0] == f"source          {checkpoint_path('tiny-vla-default')}"
-    done = run_cli("evaluate", "--model", "tiny-vla-default", "--task", "stove_on", "--episodes", "1",
-                   "--max-steps", "2", "--out", "run", "--quiet", cwd=tmp_path)
+    done = run_cli(
+        "evaluate",
+        "--model",
+        "tiny-vla-default",
+        "--task",
+        "stove_on",
+        "--episodes",
+        "1",
+        "--max-steps",
+        "2",
+        "--out",
+        "run",
+        "--quiet",
+        cwd=tmp_path,
+    )
     assert done.returncode == 0, done.stderr
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     assert Path(config["model"]["path"]) == checkpoint_path("tiny-vla-default").resolve()
     # a folder of that name in the working directory takes precedence; a wrong name says what exists
+    done = run_cli("inspect", "--model", "tiny-vla-defualt", cwd=tmp_path)
+    assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1
+    assert "shipped checkpoints by name: tiny-vla-default, base-lm, tiny-pi05-default" in done.stderr
+    # the deprecated spelling, the model as the first argument, still works: one warning line first
     done = run_cli("inspect", "tiny-vla-defualt", cwd=tmp_path)
-    assert done.returncode == 2 and "shipped checkpoints by name: tiny-vla-default, base-lm, tiny-pi05-default" in done.stderr
+    assert done.returncode == 2 and done.stderr.splitlines()[0].startswith("warning: `vla-steer inspect MODEL` is")
+    assert done.stderr.splitlines()[1].startswith("error: model directory not found: tiny-vla-defualt")
 
 
 def test_the_shipped_tiny_pi05_closes_the_drawer_by_name(tmp_path):
     """The shipped tiny pi0.5 through its lerobot-layout adapter, by name: two close_drawer episodes
-    (its surest cell: 20/20 on the seeds 720000.. and 730000.., benchmarks/RESULTS.md) both succeed."""
+    (its surest cell in benchmarks/RESULTS.md) both succeed."""
     from interp.models import checkpoint_path
 
-    done = run_cli("evaluate", "--model", "tiny-pi05-default", "--task", "close_drawer", "--episodes", "2",
-                   "--seed", "720000", "--max-steps", "200", "--batch", "2", "--threads", "1", "--out", "run",
-                   "--quiet", cwd=tmp_path, timeout=600)
+    done = run_cli(
+        "evaluate",
+        "--model",
+        "tiny-pi05-default",
+        "--task",
+        "close_drawer",
+        "--episodes",
+        "2",
+        "--seed",
+        "720000",
+        "--max-steps",
+        "200",
+        "--batch",
+        "2",
+        "--threads",
+        "1",
+        "--out",
+        "run",
+        "--quiet",
+        cwd=tmp_path,
+        timeout=600,
+    )
     assert done.returncode == 0, done.stderr
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["episodes"] == 2 and summary["successes"] == 2, summary
@@ -67,7 +105,7 @@ def test_the_shipped_tiny_pi05_closes_the_drawer_by_name(tmp_path):
 
 def test_resolve_model_and_spec_paths(tmp_path):
     from interp.models import checkpoint_path, resolve_model
-    from rollouts.experiment import ExperimentSpec
+    from steering.experiment.spec import ExperimentSpec
 
     assert resolve_model("base-lm") == checkpoint_path("base-lm")
     assert resolve_model("not-a-model") == Path("not-a-model")
@@ -83,10 +121,8 @@ def test_resolve_model_and_spec_paths(tmp_path):
 
 # ----- help texts ---------------------------------------------------------------------------------------
 def _commands(group, prefix=()):
-    import click
-
     for name, command in group.commands.items():
-        if isinstance(command, click.Group):
+        if hasattr(command, "commands"):  # a group (typer's own click classes)
             yield from _commands(command, (*prefix, name))
         else:
             yield (*prefix, name), command
@@ -101,7 +137,7 @@ def test_every_help_text_keeps_its_brackets():
 
     root = typer.main.get_command(app)
     runner = CliRunner()
-    squash = lambda text: re.sub(r"[\s│╭╮╰╯─]+", "", text)      # noqa: E731  (box drawing and wrapping)
+    squash = lambda text: re.sub(r"[\s│╭╮╰╯─]+", "", text)  # noqa: E731  (box drawing and wrapping)
     checked = 0
     for path, command in _commands(root):
         texts = [p.help for p in command.params if getattr(p, "help", None) and "[" in p.help]
@@ -127,15 +163,16 @@ def test_action_bin_labels_are_the_tokenizers_bins():
     ids = list(adapter.action_token_ids())
     assert len(ids) == 256
     for token_id in (ids[0], ids[1], ids[127], ids[-2], ids[-1]):
-        name = tokenizer.convert_ids_to_tokens(token_id)               # <act_255> ... <act_000>
+        name = tokenizer.convert_ids_to_tokens(token_id)  # <act_255> ... <act_000>
         label = adapter.describe_token(token_id)
         number, value = re.fullmatch(r"<act bin (\d+) = ([+-]\d\.\d{3})>", label).groups()
         assert int(number) == int(re.fullmatch(r"<act_(\d{3})>", name)[1]), (token_id, name, label)
         assert float(value) == pytest.approx(float(bins.decode(np.array([token_id]))[0]), abs=5e-4)
-    assert adapter.describe_token(ids[0]).startswith("<act bin 255 = ")    # the first id is the top bin
-    assert adapter.describe_token(ids[-1]).startswith("<act bin 0 = ")     # the last id is bin 0
-    assert "(<act bin 255 = +0.996> .. <act bin 0 = -0.996>; OpenVLA's order: the last id is bin 0)" in \
-        inspect_model("tiny-vla-default")
+    assert adapter.describe_token(ids[0]).startswith("<act bin 255 = ")  # the first id is the top bin
+    assert adapter.describe_token(ids[-1]).startswith("<act bin 0 = ")  # the last id is bin 0
+    assert "(<act bin 255 = +0.996> .. <act bin 0 = -0.996>; OpenVLA's order: the last id is bin 0)" in inspect_model(
+        "tiny-vla-default"
+    )
 
 
 def test_openvla_bin_labels_follow_openvla_digits(openvla_adapter):
@@ -149,16 +186,36 @@ def test_openvla_bin_labels_follow_openvla_digits(openvla_adapter):
 
 # ----- clusters: stage progress ----------------------------------------------------------------------------
 def test_clusters_shows_its_stages_and_quiet_hides_them(llama_dir, tmp_path):
-    done = run_cli("clusters", str(llama_dir), "--concept", "fast", "--size", "4", "--out", "c/fast.yaml", cwd=tmp_path)
+    done = run_cli(
+        "clusters", "--model", str(llama_dir), "--concept", "fast", "--size", "4", "--out", "c/fast.yaml", cwd=tmp_path
+    )
     assert done.returncode == 0, done.stderr
     stages = re.split(r"[\r\n]+", done.stderr)
-    for expected in ("clusters: loading", "clusters: projecting the value vectors of 2 layers",
-                     "clusters: semantic embeddings of 128 neurons", "clusters: knn selection",
-                     "clusters: k-means colours", "clusters: t-SNE of 128 neurons", "clusters: done"):
+    for expected in (
+        "clusters: loading",
+        "clusters: projecting the value vectors of 2 layers",
+        "clusters: semantic embeddings of 128 neurons",
+        "clusters: knn selection",
+        "clusters: k-means colours",
+        "clusters: t-SNE of 128 neurons",
+        "clusters: done",
+    ):
         assert any(line.startswith(expected) for line in stages), (expected, stages)
     assert "wrote 4 neurons" in done.stdout and (tmp_path / "c" / "fast.tsne.png").is_file()
-    quiet = run_cli("clusters", str(llama_dir), "--concept", "fast", "--size", "4", "--out", "q.yaml",
-                    "--no-figure", "--quiet", cwd=tmp_path)
+    quiet = run_cli(
+        "clusters",
+        "--model",
+        str(llama_dir),
+        "--concept",
+        "fast",
+        "--size",
+        "4",
+        "--out",
+        "q.yaml",
+        "--no-figure",
+        "--quiet",
+        cwd=tmp_path,
+    )
     assert quiet.returncode == 0 and "clusters:" not in quiet.stderr, quiet.stderr
 
 
@@ -201,7 +258,11 @@ def test_tsne_and_value_vector_titles_fit_their_figures(checked_figures, llama_a
 
     search = find_cluster(llama_adapter, "fast", "knn", size=4)
     plot_tsne(search, tmp_path / "tsne.png", max_iter=250)
-    stats = {"per_layer": [{"layer": i, "fraction": f} for i, f in enumerate((0.42, 0.44, 0.46, 0.53))],
-             "overall_fraction": 0.46, "top_k": 10, "threshold": 0.5}
+    stats = {
+        "per_layer": [{"layer": i, "fraction": f} for i, f in enumerate((0.42, 0.44, 0.46, 0.53))],
+        "overall_fraction": 0.46,
+        "top_k": 10,
+        "threshold": 0.5,
+    }
     plot_action_fraction(stats, tmp_path / "fraction.png")
     assert checked_figures == ["tsne.png", "fraction.png"]

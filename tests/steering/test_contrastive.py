@@ -1,4 +1,5 @@
 """Contrastive segmentation: the separating dim, its joint name, progress bands, fallbacks, errors."""
+
 import json
 import subprocess
 import sys
@@ -10,8 +11,15 @@ import pytest
 
 from rollouts.collect import CollectJob, collect
 from rollouts.env import scene_path
-from steering.contrastive import (DemoStates, SegmentationError, SegmentConfig, joints_in_qpos_order,
-                                  progress_band, segment, segment_files)
+from steering.contrastive import (
+    DemoStates,
+    SegmentationError,
+    SegmentConfig,
+    joints_in_qpos_order,
+    progress_band,
+    segment,
+    segment_files,
+)
 
 
 @pytest.fixture(scope="module")
@@ -33,12 +41,13 @@ def test_qpos_order_from_xml_text_matches_mujoco():
     np.testing.assert_array_equal(addresses, model.jnt_qposadr)
 
 
-@pytest.mark.parametrize("a, b, joint", [("open_drawer", "close_drawer", "top_drawer_slide"),
-                                         ("stove_on", "stove_off", "stove_knob_hinge")])
+@pytest.mark.parametrize(
+    "a, b, joint", [("open_drawer", "close_drawer", "top_drawer_slide"), ("stove_on", "stove_off", "stove_knob_hinge")]
+)
 def test_finds_the_articulated_joint_in_our_scene(scene_demos, tmp_path, a, b, joint):
     manifest = segment_files([scene_demos[a]], [scene_demos[b]], tmp_path / "m.json")
     model = mujoco.MjModel.from_xml_path(str(scene_path()))
-    expected_column = 1 + model.jnt_qposadr[model.joint(joint).id]      # +1 for the time column
+    expected_column = 1 + model.jnt_qposadr[model.joint(joint).id]  # +1 for the time column
     assert manifest["dim"] == expected_column and manifest["dim_name"].startswith(joint)
     assert np.sign(manifest["mean_delta_a"]) != np.sign(manifest["mean_delta_b"])
     on_disk = json.loads((tmp_path / "m.json").read_text())
@@ -66,7 +75,7 @@ def _libero_like_file(path, axes: list[np.ndarray], width: int = 12, dim: int = 
 
 
 def test_known_dim_and_band_on_a_hand_built_libero_file(tmp_path):
-    ramp_up = np.concatenate([np.zeros(10), np.linspace(0, 1.0, 21), np.ones(9)])      # moves in steps 10..30
+    ramp_up = np.concatenate([np.zeros(10), np.linspace(0, 1.0, 21), np.ones(9)])  # moves in steps 10..30
     a = _libero_like_file(tmp_path / "a.hdf5", [ramp_up, ramp_up * 0.9])
     b = _libero_like_file(tmp_path / "b.hdf5", [-ramp_up, -ramp_up * 1.1])
     manifest = segment_files([a], [b], tmp_path / "m.json", config=SegmentConfig(buffer=2), figure=False)
@@ -79,7 +88,7 @@ def test_known_dim_and_band_on_a_hand_built_libero_file(tmp_path):
 def test_velocity_fallback_when_the_terminal_displacement_is_negligible():
     there_and_back = np.concatenate([np.zeros(20), np.linspace(0, 0.5, 6), np.linspace(0.5, 0, 6), np.zeros(20)])
     start, end, rule = progress_band(there_and_back, SegmentConfig(fallback_window=11, buffer=0))
-    assert rule == "max_velocity" and (start, end) == (20, 31)      # the whole excursion, nothing else
+    assert rule == "max_velocity" and (start, end) == (20, 31)  # the whole excursion, nothing else
 
 
 def test_no_separating_dim_shows_the_candidates():
@@ -98,10 +107,36 @@ def test_mismatched_state_widths_are_refused():
 
 def test_segment_cli_with_task_filters_and_errors(scene_demos, tmp_path):
     cli = [sys.executable, "-m", "steering.cli", "segment"]
-    ok = subprocess.run([*cli, "--a", str(scene_demos["stove_on"]), "--b", str(scene_demos["stove_off"]),
-                         "--a-task", "stove_on", "--out", str(tmp_path / "s.json")], capture_output=True, text=True)
+    ok = subprocess.run(
+        [
+            *cli,
+            "--a",
+            str(scene_demos["stove_on"]),
+            "--b",
+            str(scene_demos["stove_off"]),
+            "--a-task",
+            "stove_on",
+            "--out",
+            str(tmp_path / "s.json"),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert ok.returncode == 0 and "stove_knob_hinge" in ok.stdout
-    bad = subprocess.run([*cli, "--a", str(scene_demos["stove_on"]), "--b", str(scene_demos["stove_off"]),
-                          "--a-task", "open_drawer", "--out", str(tmp_path / "t.json")], capture_output=True, text=True)
+    bad = subprocess.run(
+        [
+            *cli,
+            "--a",
+            str(scene_demos["stove_on"]),
+            "--b",
+            str(scene_demos["stove_off"]),
+            "--a-task",
+            "open_drawer",
+            "--out",
+            str(tmp_path / "t.json"),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert bad.returncode == 2 and "no demo of task 'open_drawer'" in bad.stderr
     assert not (tmp_path / "t.json").exists()

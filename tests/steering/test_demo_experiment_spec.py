@@ -1,14 +1,21 @@
-"""The demo's closed-loop experiment (steering.pipeline): each neuron condition has its own matched
-random-neuron control, with that condition's per-layer counts and alpha (issue 17, section 3)."""
+"""The demo's closed-loop experiment (steering.demo.stages): each neuron condition has its own matched
+random-neuron control, with that condition's per-layer counts and alpha."""
+
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
 from interp.models import checkpoint_path
-from interp.token_space import ClusterNeuron, NeuronCluster, load_cluster, random_like, save_cluster
+from interp.token_space import (
+    ClusterNeuron,
+    NeuronCluster,
+    load_cluster,
+    random_like,
+    save_cluster,
+)
 from rollouts.metrics import matched_random_controls
-from steering.pipeline import DemoConfig, experiment_spec
+from steering.demo.stages import DemoConfig, experiment_spec
 from steering.vectors import ConceptVectors, MethodVectors, save_vectors
 
 
@@ -19,8 +26,10 @@ def test_demo_matches_a_random_control_to_each_neuron_condition(tmp_path):
     for concept, layout in layouts.items():
         neurons = [ClusterNeuron(layer * 512 + i, layer, i, 0.5) for layer, n in layout.items() for i in range(n)]
         save_cluster(NeuronCluster(concept, "knn", neurons, model), out / "clusters" / f"{concept}.yaml")
-    save_vectors(ConceptVectors("open", 2, {"residual": MethodVectors(np.ones(128, np.float32), "residual")}),
-                 out / "vectors" / "open.safetensors")
+    save_vectors(
+        ConceptVectors("open", 2, {"residual": MethodVectors(np.ones(128, np.float32), "residual")}),
+        out / "vectors" / "open.safetensors",
+    )
     spec = experiment_spec(DemoConfig(out=out, quick=True), checkpoint_path(), 2)
     grid = {p.id: p for p in spec.grid()}
     controls = matched_random_controls({i: (p.condition, p.type, dict(p.params)) for i, p in grid.items()})
@@ -36,23 +45,29 @@ def test_demo_matches_a_random_control_to_each_neuron_condition(tmp_path):
 
 
 def test_the_demo_steers_the_sparse_sae_feature_the_contrast_ranks_first(tmp_path):
-    """With the shipped checkpoint, the demo adds an SAE-feature condition (issue 15, item 5): the
+    """With the shipped checkpoint, the demo adds an SAE-feature condition: the
     shipped sparse SAE found beside the model by its recorded site, the feature whose latent mean
     differs most between the open and close demos, clamped to 4x its mean on the open side."""
     from sae.io import sae_beside_model
-    from steering.pipeline import SAE_CLAMP_FACTOR
+    from steering.demo.stages import SAE_CLAMP_FACTOR
 
     shipped = checkpoint_path().parent / "tiny-vla-default-saes" / "l2-instruction-topk32"
     assert sae_beside_model(checkpoint_path(), 2) == shipped
-    assert sae_beside_model(checkpoint_path(), 1) is None                     # no SAE trained at layer 1
+    assert sae_beside_model(checkpoint_path(), 1) is None  # no SAE trained at layer 1
     assert sae_beside_model(checkpoint_path(), 2, positions="state") is None
     rng = np.random.default_rng(0)
     z_a, z_b = rng.random((6, 256)), rng.random((6, 256))
-    z_a[:, 77] += 3.0                                                            # the contrast's top feature
+    z_a[:, 77] += 3.0  # the contrast's top feature
     delta = z_a.mean(0) - z_b.mean(0)
-    vectors = ConceptVectors("open", 2, {"residual": MethodVectors(np.ones(128, np.float32), "residual"),
-                                         "sae:sparse": MethodVectors(delta, "latent", z_a, z_b)},
-                             metadata={"sae:sparse:top_feature": int(np.argmax(np.abs(delta)))})
+    vectors = ConceptVectors(
+        "open",
+        2,
+        {
+            "residual": MethodVectors(np.ones(128, np.float32), "residual"),
+            "sae:sparse": MethodVectors(delta, "latent", z_a, z_b),
+        },
+        metadata={"sae:sparse:top_feature": int(np.argmax(np.abs(delta)))},
+    )
     out = tmp_path / "demo"
     save_vectors(vectors, out / "vectors" / "open.safetensors")
     spec = experiment_spec(DemoConfig(out=out, quick=True), checkpoint_path(), 2)

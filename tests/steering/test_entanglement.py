@@ -1,8 +1,14 @@
 """Entanglement: |cos| computed two ways, bootstrap coverage near nominal, nulls, width checks."""
+
 import numpy as np
 import pytest
 
-from steering.directions import Contrast, abs_cos, decoded_top_feature, first_principal_component
+from steering.directions import (
+    Contrast,
+    abs_cos,
+    decoded_top_feature,
+    first_principal_component,
+)
 from steering.entanglement import EntanglementError, entanglement, random_direction_null
 
 
@@ -41,7 +47,7 @@ def test_nulls_separate_a_real_alignment_from_chance():
     u, v = synthetic_contrast(rng, shared, name="open"), synthetic_contrast(rng, shared, name="front")
     result = entanglement(u, v, bootstrap=200, null_samples=300)
     assert result["E"] > result["null_shuffled_labels"]["p95"] and result["null_shuffled_labels"]["p_value"] < 0.01
-    unrelated = synthetic_contrast(rng, rng.normal(size=16) * 0.0, name="none")   # no signal at all
+    unrelated = synthetic_contrast(rng, rng.normal(size=16) * 0.0, name="none")  # no signal at all
     chance = entanglement(u, unrelated, bootstrap=50, null_samples=300)
     assert chance["null_shuffled_labels"]["p_value"] > 0.01
 
@@ -54,7 +60,8 @@ def test_shuffled_label_null_is_left_out_where_labels_cannot_matter():
     pca_u = Contrast("u", u.a, u.b, first_principal_component)
     pca_v = Contrast("v", v.a, v.b, first_principal_component)
     assert abs_cos(pca_u.label_shuffled(rng), pca_v.label_shuffled(rng)) == pytest.approx(
-        abs_cos(pca_u.direction(), pca_v.direction()))
+        abs_cos(pca_u.direction(), pca_v.direction())
+    )
     fixed = Contrast("w", u.a, u.b, fixed=rng.normal(size=8))
     for a, b in ((pca_u, pca_v), (u, fixed)):
         result = entanglement(a, b, bootstrap=20, null_samples=50)
@@ -64,7 +71,7 @@ def test_shuffled_label_null_is_left_out_where_labels_cannot_matter():
 
 def test_random_null_lives_in_the_space_of_the_direction_not_of_the_samples():
     rng = np.random.default_rng(5)
-    w_dec = rng.normal(size=(64, 8))                  # 64 latents decoding into an 8-d residual
+    w_dec = rng.normal(size=(64, 8))  # 64 latents decoding into an 8-d residual
     za, zb = rng.normal(size=(20, 64)) + 1.0, rng.normal(size=(20, 64))
     u = Contrast("u", za, zb, decoded_top_feature(w_dec))
     v = Contrast("v", zb, za + 0.5, decoded_top_feature(w_dec))
@@ -88,10 +95,10 @@ def test_pca_direction_and_decoded_feature():
     axis[2] = 5.0
     c = synthetic_contrast(rng, axis, noise=0.3)
     assert abs_cos(first_principal_component(c.a, c.b), axis) > 0.99
-    assert first_principal_component(c.a, c.b)[2] > 0                 # signed from B toward A
+    assert first_principal_component(c.a, c.b)[2] > 0  # signed from B toward A
     w_dec = rng.normal(size=(6, 4))
     za, zb = np.zeros((5, 6)), np.zeros((5, 6))
-    za[:, 4], zb[:, 4] = 2.0, 0.5                                      # feature 4 separates the tasks
+    za[:, 4], zb[:, 4] = 2.0, 0.5  # feature 4 separates the tasks
     np.testing.assert_allclose(decoded_top_feature(w_dec)(za, zb), w_dec[4])
 
 

@@ -1,5 +1,6 @@
 """Executors: the same spec and seed give identical episodes locally and on Ray, and a worker
 killed mid-episode has its episode rerun elsewhere with nothing finished repeated."""
+
 import json
 import os
 import signal
@@ -8,12 +9,22 @@ from pathlib import Path
 import psutil
 import pytest
 
-from rollouts.experiment import _init_worker, _run_job, jobs_for, parse_spec, run_experiment
-from vla_steer.executors import LocalExecutor, RayExecutor, make_executor
+from steering.experiment.run import _init_worker, _run_job, jobs_for, run_experiment
+from steering.experiment.validation import parse_spec
 from vla_steer.errors import UnknownNameError
+from vla_steer.executors import LocalExecutor, RayExecutor, make_executor
 
-SPEC = {"name": "exec", "model": "random", "tasks": ["stove_on", "open_drawer"], "episodes": 3, "seed": 5,
-        "max_steps": 40, "gifs": 0, "image_size": 32, "conditions": [{"name": "unsteered", "type": "unsteered"}]}
+SPEC = {
+    "name": "exec",
+    "model": "random",
+    "tasks": ["stove_on", "open_drawer"],
+    "episodes": 3,
+    "seed": 5,
+    "max_steps": 40,
+    "gifs": 0,
+    "image_size": 32,
+    "conditions": [{"name": "unsteered", "type": "unsteered"}],
+}
 
 
 def episodes_by_key(run_dir):
@@ -66,8 +77,10 @@ def test_a_worker_killed_mid_run_loses_nothing(executor, request):
     assert killed is not None and sorted(keys) == sorted((j.task, j.episode) for j in jobs)
     assert len(set(keys)) == len(keys)
     # The rerun episode is the same episode: compare with a fresh in-process run of every job.
-    expected = {(r["task"], r["episode"]): r["actions"]
-                for r in LocalExecutor(1).map_unordered(_init_worker, (spec,), _run_job, jobs)}
+    expected = {
+        (r["task"], r["episode"]): r["actions"]
+        for r in LocalExecutor(1).map_unordered(_init_worker, (spec,), _run_job, jobs)
+    }
     assert {(r["task"], r["episode"]): r["actions"] for r in results} == expected
 
 
@@ -91,11 +104,12 @@ def test_pool_workers_die_with_a_killed_parent(tmp_path):
     import time
 
     pids = tmp_path / "pids.txt"
-    script = ("import sys; sys.path[:0] = [{root!r}, {tests!r}]\n"
-              "from vla_steer.executors import LocalExecutor\n"
-              "from test_executors import _sleep_and_report\n"
-              "list(LocalExecutor(2).map_unordered(print, ('worker up',), _sleep_and_report, [{p!r}, {p!r}]))\n"
-              ).format(root=str(Path(__file__).parents[2]), tests=str(Path(__file__).parent), p=str(pids))
+    script = (
+        "import sys; sys.path[:0] = [{root!r}, {tests!r}]\n"
+        "from vla_steer.executors import LocalExecutor\n"
+        "from test_executors import _sleep_and_report\n"
+        "list(LocalExecutor(2).map_unordered(print, ('worker up',), _sleep_and_report, [{p!r}, {p!r}]))\n"
+    ).format(root=str(Path(__file__).parents[2]), tests=str(Path(__file__).parent), p=str(pids))
     parent = subprocess.Popen([sys.executable, "-c", script])
     deadline = time.time() + 60
     while time.time() < deadline and (not pids.exists() or len(pids.read_text().split()) < 2):
@@ -105,8 +119,9 @@ def test_pool_workers_die_with_a_killed_parent(tmp_path):
     parent.kill()
     parent.wait()
     deadline = time.time() + 10
-    while time.time() < deadline and any(psutil.pid_exists(p) and psutil.Process(p).status() != "zombie"
-                                         for p in workers):
+    while time.time() < deadline and any(
+        psutil.pid_exists(p) and psutil.Process(p).status() != "zombie" for p in workers
+    ):
         time.sleep(0.2)
     alive = [p for p in workers if psutil.pid_exists(p) and psutil.Process(p).status() != "zombie"]
     for p in alive:

@@ -1,5 +1,6 @@
-"""steering.interventions: specs applied through the hooks, and the open-loop probe end to end on
+"""interp.interventions, steering.probe_steer: specs applied through the hooks, and the open-loop probe end to end on
 the OpenVLA-layout model with a small LIBERO-format file."""
+
 from __future__ import annotations
 
 import json
@@ -10,12 +11,16 @@ import pytest
 import torch
 
 from interp.hooks import Site, add_vector, capture, override_neurons
+from interp.interventions import (
+    NeuronOverride,
+    VectorAdd,
+    action_bins,
+    apply_interventions,
+)
 from interp.token_space import find_cluster, random_like
 from rollouts.datasets import open_demos
+from steering.probe_steer import SteerProbeConfig, probe_steer
 from vla_steer.errors import VlaSteerError
-from steering.interventions import (
-    NeuronOverride, ProbeConfig, VectorAdd, action_bins, apply_interventions, probe_steer,
-)
 
 
 @torch.no_grad()
@@ -27,8 +32,10 @@ def test_specs_equal_the_hooks_they_stand_for(llama_adapter, no_hooks_left) -> N
     specs = [NeuronOverride(tuple(flat), 4.0, phase="prefill"), VectorAdd(1, vector, scale=0.5, positions="last")]
     with apply_interventions(adapter, specs):
         via_specs = adapter.forward(inputs)
-    with override_neurons(adapter, {0: [3], 1: [10, 11]}, 4.0, phase="prefill"), \
-            add_vector(adapter, Site("resid", 1), vector, 0.5, positions="last"):
+    with (
+        override_neurons(adapter, {0: [3], 1: [10, 11]}, 4.0, phase="prefill"),
+        add_vector(adapter, Site("resid", 1), vector, 0.5, positions="last"),
+    ):
         via_hooks = adapter.forward(inputs)
     torch.testing.assert_close(via_specs, via_hooks)
     assert not torch.allclose(via_specs, adapter.forward(inputs))
@@ -66,7 +73,7 @@ def _observations_one_by_one(path, max_steps: int) -> list[tuple[str, dict]]:
 def test_probe_reports_the_action_shift(openvla_adapter, demo_file, tmp_path) -> None:
     adapter = openvla_adapter
     cluster = find_cluster(adapter, "fast", method="knn", size=10).cluster
-    config = ProbeConfig(alphas=(10.0,), seed=0, max_steps=2)
+    config = SteerProbeConfig(alphas=(10.0,), seed=0, max_steps=2)
     report = probe_steer(adapter, [("fast", cluster)], demo_file, tmp_path, config)
     conditions = report["conditions"]
     assert list(conditions) == ["unsteered", "fast@10", "random(fast)@10"] and report["steps"] == 4
@@ -132,8 +139,8 @@ def test_sae_feature_moves_the_residual_by_the_change_in_the_saes_own_reconstruc
     bare decoder row."""
     from sae_lens import SAE
 
+    from interp.interventions import SAEFeature
     from sae.io import load_sae
-    from steering.interventions import SAEFeature
 
     adapter, layer, k, value = llama_adapter, 1, 2, 5.0
     sae_dir = _l2_sae_dir(tmp_path, adapter.d_model)
@@ -141,21 +148,21 @@ def test_sae_feature_moves_the_residual_by_the_change_in_the_saes_own_reconstruc
     site = Site("resid", layer)
     with capture(adapter, [site]) as cap:
         adapter.forward(inputs)
-    x = cap.stack(site).float()                                   # [positions, d]
+    x = cap.stack(site).float()  # [positions, d]
     with SAEFeature(layer, load_sae(sae_dir), k, value).apply(adapter), capture(adapter, [site]) as cap:
         adapter.forward(inputs)
     moved = cap.stack(site).float() - x
 
-    theirs = SAE.load_from_disk(sae_dir)                          # read back with sae_lens
+    theirs = SAE.load_from_disk(sae_dir)  # read back with sae_lens
     z = theirs.encode(x)
     before = theirs.decode(z)
     z_set = z.clone()
     z_set[:, k] = value
-    theirs.encode(x)                                              # per-token norm of these rows again
+    theirs.encode(x)  # per-token norm of these rows again
     after = theirs.decode(z_set)
     torch.testing.assert_close(moved, after - before, rtol=1e-4, atol=1e-5)
     # the same, written out: (value - z_k) W_dec[k] |x| / sqrt(d)
-    norm = x.norm(dim=1, keepdim=True) / adapter.d_model ** 0.5
-    expected = (value - z[:, k:k + 1]) * theirs.W_dec[k] * norm
+    norm = x.norm(dim=1, keepdim=True) / adapter.d_model**0.5
+    expected = (value - z[:, k : k + 1]) * theirs.W_dec[k] * norm
     torch.testing.assert_close(moved, expected, rtol=1e-4, atol=1e-5)
     assert not torch.allclose(norm, torch.ones_like(norm), rtol=0.1)  # the rescale matters here

@@ -1,7 +1,8 @@
 """`vla-steer demo` end to end on micro sizes: every stage runs, its index page says what the run's
 JSON files say (checked number by number, read back with json / yaml), the page renders in
-headless Chromium, a rerun resumes; and the README's example experiment spec runs for real on the
-files the demo wrote (one episode per condition point)."""
+headless Chromium, a rerun resumes; and the example experiment spec of docs/experiments.md runs for
+real on the files the demo wrote (one episode per condition point)."""
+
 from __future__ import annotations
 
 import json
@@ -14,12 +15,20 @@ import pytest
 import torch
 import yaml
 
-from steering.pipeline import DemoConfig, run_demo
+from steering.demo.stages import DemoConfig, run_demo
 
-README = Path(__file__).resolve().parents[2] / "README.md"
-STAGES = ("collect contrast demos", "value vectors + clusters", "activations (base LM, VLA)",
-          "stage-1 SAE + encoder fine-tune", "segmentation", "steering vectors", "entanglement",
-          "closed-loop experiment", "report")
+GUIDE = Path(__file__).resolve().parents[2] / "docs" / "experiments.md"  # the experiment spec reference
+STAGES = (
+    "collect contrast demos",
+    "value vectors + clusters",
+    "activations (base LM, VLA)",
+    "stage-1 SAE + encoder fine-tune",
+    "segmentation",
+    "steering vectors",
+    "entanglement",
+    "closed-loop experiment",
+    "report",
+)
 
 
 # ----- a micro tiny VLA and its base LM, saved the way train-policy saves them --------------------
@@ -36,13 +45,23 @@ def micro_models(tmp_path_factory) -> tuple[Path, Path]:
     rng = np.random.default_rng(0)
     stats = NormStats.from_arrays(rng.uniform(-0.8, 0.8, (200, 7)), rng.normal(0, 0.1, (200, 9)))
     stats = stats.with_scene(["bowl.x", "bowl.y", "drawer"], rng.normal(0, 0.05, (200, 3)))
-    config = TinyVLAConfig(vocab_size=len(tokenizer), d_model=32, n_layers=2, n_heads=2, n_kv_heads=2, d_ffn=64,
-                           image_size=32, cameras=("agentview", "eye_in_hand"), image_tokens=(4, 2),
-                           encoder_channels=(8, 16), scene_dim=3)
+    config = TinyVLAConfig(
+        vocab_size=len(tokenizer),
+        d_model=32,
+        n_layers=2,
+        n_heads=2,
+        n_kv_heads=2,
+        d_ffn=64,
+        image_size=32,
+        cameras=("agentview", "eye_in_hand"),
+        image_tokens=(4, 2),
+        encoder_channels=(8, 16),
+        scene_dim=3,
+    )
     with torch.random.fork_rng():
         torch.manual_seed(0)
         model = TinyVLA(config, tokenizer, stats)
-        model.language_model.lm_head.weight.data.mul_(30)      # well-separated greedy choices
+        model.language_model.lm_head.weight.data.mul_(30)  # well-separated greedy choices
     model.eval().save_pretrained(root / "vla")
     save_base_lm(model.language_model, tokenizer, root / "base_lm")
     return root / "vla", root / "base_lm"
@@ -50,7 +69,7 @@ def micro_models(tmp_path_factory) -> tuple[Path, Path]:
 
 @pytest.fixture(scope="module")
 def demo_run(micro_models, tmp_path_factory) -> tuple[Path, list[str]]:
-    """The micro demo, written where the README's spec expects it: <root>/runs/demo."""
+    """The micro demo, written where the guide's example spec expects it: <root>/runs/demo."""
     vla, base = micro_models
     out = tmp_path_factory.mktemp("demo_root") / "runs" / "demo"
     lines: list[str] = []
@@ -119,10 +138,22 @@ def test_every_stage_runs_and_writes_its_files(demo_run):
     out, lines = demo_run
     for stage in STAGES:
         assert any(line.startswith(f"[done] {stage}") for line in lines), (stage, lines)
-    for rel in ("demos/open_drawer.hdf5", "value_vectors/action_token_fraction.json", "clusters/fast.yaml",
-                "clusters/tsne_fast.png", "acts/vla.h5", "saes/vla_ft/cfg.json", "saes/eval_vla_ft_on_vla.json",
-                "manifests/open.json", "vectors/open.safetensors", "entanglement/scores.json",
-                "experiment/summary.json", "experiment/report.html", "stage_times.json", "index.html"):
+    for rel in (
+        "demos/open_drawer.hdf5",
+        "value_vectors/action_token_fraction.json",
+        "clusters/fast.yaml",
+        "clusters/tsne_fast.png",
+        "acts/vla.h5",
+        "saes/vla_ft/cfg.json",
+        "saes/eval_vla_ft_on_vla.json",
+        "manifests/open.json",
+        "vectors/open.safetensors",
+        "entanglement/scores.json",
+        "experiment/summary.json",
+        "experiment/report.html",
+        "stage_times.json",
+        "index.html",
+    ):
         assert (out / rel).is_file(), rel
     summary = json.loads((out / "experiment" / "summary.json").read_text())
     assert {"unsteered", "fast@alpha=6.0", "slow@alpha=6.0", "open_vector@alpha=2.0"} <= set(summary["conditions"])
@@ -148,7 +179,7 @@ def test_the_index_page_says_what_the_json_files_say(demo_run):
         if comp["baseline"] == "unsteered":
             rel = comp["displacement_per_step"]["relative_difference"]
             assert page.rows[comp["condition"]][3].startswith(f"{rel * 100:+.1f} %"), comp["condition"]
-        else:   # the matched control is named in its row, with its own comparison
+        else:  # the matched control is named in its row, with its own comparison
             cell = page.rows[comp["condition"]][5]
             assert comp["baseline"] in cell, (comp, cell)
     # the entanglement table: E and intervals of scores.json
@@ -183,13 +214,17 @@ def test_the_index_page_says_what_the_json_files_say(demo_run):
     # every link and image points at a file of the run
     for target in page.links + page.images:
         assert (out / target).exists(), target
-    assert {"clusters/tsne_fast.png", "value_vectors/action_token_fraction.png", "manifests/open.png",
-            "entanglement/entanglement_residual.png"} <= set(page.images)
+    assert {
+        "clusters/tsne_fast.png",
+        "value_vectors/action_token_fraction.png",
+        "manifests/open.png",
+        "entanglement/entanglement_residual.png",
+    } <= set(page.images)
     assert "experiment/report.html" in page.links
 
 
 def test_the_index_page_renders_in_headless_chromium(demo_run, tmp_path):
-    from rollouts.screenshot import screenshot
+    from steering.screenshot import screenshot
 
     out, _ = demo_run
     check = screenshot(out / "index.html", tmp_path / "index.png", full_page=True)
@@ -211,50 +246,47 @@ def test_a_rerun_skips_every_stage_and_keeps_the_stage_times(demo_run, micro_mod
     assert f"({before['closed-loop experiment']:.0f} s)" in page
 
 
-def _cli(*args: str) -> int:
-    """``vla-steer ARGS`` in this process; its exit code."""
-    from steering.cli import main
-
-    try:
-        main(list(args))
-    except SystemExit as done:
-        return int(done.code or 0)
-    return 0
-
-
-def test_vectors_cli_quiet_prints_only_the_output_path(demo_run, micro_models, tmp_path, capsys):
+def test_vectors_cli_quiet_prints_only_the_output_path(demo_run, micro_models, tmp_path, cli):
     out, _ = demo_run
     vla, _ = micro_models
-    args = ["vectors", str(vla), "--manifest", str(out / "manifests" / "open.json"), "--concept", "open",
-            "--layer", "1", "--stride", "4"]
-    assert _cli(*args, "--out", str(tmp_path / "loud.safetensors")) == 0
-    loud = capsys.readouterr()
-    assert "vectors open L1" in loud.err and "residual" in loud.out
-    assert _cli(*args, "--out", str(tmp_path / "quiet.safetensors"), "--quiet") == 0
-    quiet = capsys.readouterr()
-    assert quiet.out.strip() == f"-> {tmp_path / 'quiet.safetensors'}" and quiet.err == ""
+    args = [
+        "vectors",
+        str(vla),
+        "--manifest",
+        str(out / "manifests" / "open.json"),
+        "--concept",
+        "open",
+        "--layer",
+        "1",
+        "--stride",
+        "4",
+    ]
+    loud = cli(*args, "--out", str(tmp_path / "loud.safetensors"))
+    assert loud.code == 0 and "vectors open L1" in loud.err and "residual" in loud.out
+    quiet = cli(*args, "--out", str(tmp_path / "quiet.safetensors"), "--quiet")
+    assert quiet.code == 0 and quiet.out.strip() == f"-> {tmp_path / 'quiet.safetensors'}" and quiet.err == ""
 
 
-# ----- the README's example experiment spec ------------------------------------------------------------
-def _readme_spec() -> dict:
-    text = README.read_text()
+# ----- the example experiment spec and key reference of docs/experiments.md -------------------------------
+def _guide_spec() -> dict:
+    text = GUIDE.read_text()
     block = text.split("<!-- example-spec", 1)[1].split("```yaml\n", 1)[1].split("```", 1)[0]
     return yaml.safe_load(block)
 
 
-def _readme_key_table() -> set[str]:
+def _guide_key_table() -> set[str]:
     """The first column of the table after the spec-keys marker (up to the first blank line)."""
-    lines = README.read_text().split("<!-- spec-keys", 1)[1].splitlines()[1:]
-    table = lines[:lines.index("")]
+    lines = GUIDE.read_text().split("<!-- spec-keys", 1)[1].splitlines()[1:]
+    table = lines[: lines.index("")]
     return {re.match(r"\| `([^`]+)`", line)[1] for line in table if line.startswith("| `")}
 
 
-def test_the_readme_key_reference_names_exactly_the_keys_a_spec_takes():
-    from rollouts.experiment import CONDITION_KEYS, SPEC_KEYS
+def test_the_guide_key_reference_names_exactly_the_keys_a_spec_takes():
+    from steering.experiment.spec import CONDITION_KEYS, SPEC_KEYS
 
-    spec = _readme_spec()
-    assert {c["type"] for c in spec["conditions"]} == set(CONDITION_KEYS)       # every condition kind
-    documented = _readme_key_table()
+    spec = _guide_spec()
+    assert {c["type"] for c in spec["conditions"]} == set(CONDITION_KEYS)  # every condition kind
+    documented = _guide_key_table()
     accepted = set(SPEC_KEYS) | set().union(*CONDITION_KEYS.values())
     assert documented == accepted, (sorted(documented - accepted), sorted(accepted - documented))
     used = set(spec) | set().union(*(set(c) for c in spec["conditions"]))
@@ -262,7 +294,7 @@ def test_the_readme_key_reference_names_exactly_the_keys_a_spec_takes():
 
 
 def _expected_labels(conditions: list[dict]) -> set[str]:
-    """The labels as the README says they are formed: name, '@', grid values in the order alpha, size."""
+    """The labels as docs/experiments.md says they are formed: name, '@', grid values in the order alpha, size."""
     by_name = {c["name"]: c for c in conditions}
     labels = set()
     for c in conditions:
@@ -276,12 +308,12 @@ def _expected_labels(conditions: list[dict]) -> set[str]:
     return labels
 
 
-def test_the_readme_example_spec_runs_one_episode_per_point(demo_run, micro_models, capsys, tmp_path_factory):
+def test_the_guide_example_spec_runs_one_episode_per_point(demo_run, micro_models, cli, tmp_path_factory):
     out, _ = demo_run
     vla, _ = micro_models
-    root = out.parent.parent                   # the spec's folder: its paths are runs/demo/...
-    spec = _readme_spec()
-    for condition in spec["conditions"]:       # files the README names must be files the demo wrote
+    root = out.parent.parent  # the spec's folder: its paths are runs/demo/...
+    spec = _guide_spec()
+    for condition in spec["conditions"]:  # files the guide names must be files the demo wrote
         for key in ("clusters", "vectors", "sae"):
             if key in condition:
                 assert (root / condition[key]).exists(), condition[key]
@@ -294,32 +326,48 @@ def test_the_readme_example_spec_runs_one_episode_per_point(demo_run, micro_mode
         if "feature" in condition:
             condition["feature"] = 3
     (root / "spec.yaml").write_text(yaml.safe_dump(spec, sort_keys=False))
-    assert _cli("steer-spec", "--vectors", str(root / "runs/demo/vectors/open.safetensors"), "--model", str(vla),
-                "--alpha", "2", "--out", str(root / "runs/demo/open_steer.yaml")) == 0   # the spec condition's file
-    assert _cli("experiment", "run", str(root / "spec.yaml"), "--out", str(root / "runs" / "example"),
-                "--quiet") == 0, capsys.readouterr().err
+    assert (
+        cli(
+            "steer-spec",
+            "--vectors",
+            root / "runs/demo/vectors/open.safetensors",
+            "--model",
+            vla,
+            "--alpha",
+            "2",
+            "--out",
+            root / "runs/demo/open_steer.yaml",
+        ).code
+        == 0
+    )  # the spec condition's file
+    run = cli("experiment", "run", root / "spec.yaml", "--out", root / "runs" / "example", "--quiet")
+    assert run.code == 0, run.err
     records = [json.loads(line) for line in (root / "runs" / "example" / "episodes.jsonl").read_text().splitlines()]
     assert {r["condition"] for r in records} == expected
-    assert len(records) == len(expected)                                 # one episode per point
+    assert len(records) == len(expected)  # one episode per point
     assert [r["condition"] for r in records if r["error"] is not None] == []
     assert all(r["length"] == 3 for r in records)
     # the run's spec.json runs the same experiment again, from another folder (its base_dir resolves the paths)
     again = tmp_path_factory.mktemp("again")
-    assert _cli("experiment", "run", str(root / "runs" / "example" / "spec.json"), "--out", str(again / "example"),
-                "--quiet") == 0, capsys.readouterr().err
+    run = cli("experiment", "run", root / "runs" / "example" / "spec.json", "--out", again / "example", "--quiet")
+    assert run.code == 0, run.err
     rerun = [json.loads(line) for line in (again / "example" / "episodes.jsonl").read_text().splitlines()]
     key = lambda r: (r["condition"], r["task"], r["episode"])  # noqa: E731
-    assert [(key(r), r["actions"]) for r in sorted(rerun, key=key)] == \
-        [(key(r), r["actions"]) for r in sorted(records, key=key)]
+    assert [(key(r), r["actions"]) for r in sorted(rerun, key=key)] == [
+        (key(r), r["actions"]) for r in sorted(records, key=key)
+    ]
 
 
 def test_the_old_sae_feature_key_value_still_reads_as_alpha(demo_run, micro_models):
-    from rollouts.experiment import parse_spec
+    from steering.experiment.validation import parse_spec
 
     out, _ = demo_run
     sae = str(out / "saes" / "vla_ft")
-    new = {"model": str(micro_models[0]), "tasks": ["stove_on"],
-           "conditions": [{"name": "f", "type": "sae_feature", "sae": sae, "feature": 1, "layer": 1, "alpha": [3.0]}]}
+    new = {
+        "model": str(micro_models[0]),
+        "tasks": ["stove_on"],
+        "conditions": [{"name": "f", "type": "sae_feature", "sae": sae, "feature": 1, "layer": 1, "alpha": [3.0]}],
+    }
     old = json.loads(json.dumps(new))
     old["conditions"][0]["value"] = old["conditions"][0].pop("alpha")
     with pytest.warns(FutureWarning, match="'value' is deprecated, use 'alpha'"):
@@ -329,7 +377,6 @@ def test_the_old_sae_feature_key_value_still_reads_as_alpha(demo_run, micro_mode
     both["conditions"][0]["value"] = 3.0
     with pytest.raises(Exception, match="gives both 'value' and 'alpha'"):
         parse_spec(both)
-
 
 
 # ----- the same demo on a micro tiny pi0.5 ---------------------------------------------------------
@@ -348,12 +395,24 @@ def micro_pi05(tmp_path_factory) -> Path:
 
     root = tmp_path_factory.mktemp("micro_pi05") / "pi05"
     tokenizer = pi05_tokenizer(build_corpus(seed=0, n_sentences=800))
-    config = TinyPI05Config(vocab_size=len(tokenizer), width=48, depth=3, ffn=96, head_dim=16, expert_width=32,
-                            expert_ffn=64, image_size=32, vision_width=32, vision_depth=1, chunk=4, denoise_steps=2)
+    config = TinyPI05Config(
+        vocab_size=len(tokenizer),
+        width=48,
+        depth=3,
+        ffn=96,
+        head_dim=16,
+        expert_width=32,
+        expert_ffn=64,
+        image_size=32,
+        vision_width=32,
+        vision_depth=1,
+        chunk=4,
+        denoise_steps=2,
+    )
     with torch.random.fork_rng():
         torch.manual_seed(0)
         base = GemmaForCausalLM(config.gemma()).eval()
-        base.model.embed_tokens.weight.data.mul_(30)            # well-separated greedy choices (golden)
+        base.model.embed_tokens.weight.data.mul_(30)  # well-separated greedy choices (golden)
         policy = TinyPI05Policy(replace(config), tokenizer)
     policy.model.language_model.load_state_dict(base.model.state_dict())
     save_base_lm(base, tokenizer, root / "base_lm")
@@ -383,8 +442,8 @@ def test_the_demo_runs_on_a_tiny_pi05_and_steers_it_through_the_prefix(micro_pi0
     summary = json.loads((out / "experiment" / "summary.json").read_text())
     assert not {p: s["errors"] for p, s in summary["conditions"].items() if s["errors"]}
     assert np.abs(np.array(actions["open_vector@alpha=2.0"]) - np.array(actions["unsteered"])).max() > 1e-3
-    from rollouts.runner import make_env, run_episode
     from interp.adapters.inspect import load_adapter
+    from rollouts.episode import make_env, run_episode
 
     adapter = load_adapter(micro_pi05)
     first = episodes[[e["condition"] for e in episodes].index("unsteered")]

@@ -1,5 +1,6 @@
 """`vla-steer site-vectors --sae`: the SAE's latent mean difference at the site, its features ranked
 by it (the contrastive choice of a feature to steer), and the refusal of an SAE trained elsewhere."""
+
 from pathlib import Path
 
 import numpy as np
@@ -17,16 +18,39 @@ SHIPPED_SAE = checkpoint_path().parent / "tiny-vla-default-saes" / "l2-instructi
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("site_demos")
-    return {style or "default": collect(CollectJob("stove_on", style, 1, 3, root / f"{style or 'default'}.hdf5",
-                                                   image_size=64))
-            for style in ("", "quickly")}
+    return {
+        style or "default": collect(
+            CollectJob("stove_on", style, 1, 3, root / f"{style or 'default'}.hdf5", image_size=64)
+        )
+        for style in ("", "quickly")
+    }
 
 
 def _site_vectors(demos: dict[str, Path], out: Path, layer: int):
-    return CliRunner().invoke(app, ["site-vectors", "tiny-vla-default", "--concept", "faster", "--layer", str(layer),
-                                    "--positions", "instruction", "--stride", "8", "--a", str(demos["quickly"]),
-                                    "--b", str(demos["default"]), "--sae", str(SHIPPED_SAE), "--out", str(out),
-                                    "--quiet"])
+    return CliRunner().invoke(
+        app,
+        [
+            "site-vectors",
+            "tiny-vla-default",
+            "--concept",
+            "faster",
+            "--layer",
+            str(layer),
+            "--positions",
+            "instruction",
+            "--stride",
+            "8",
+            "--a",
+            str(demos["quickly"]),
+            "--b",
+            str(demos["default"]),
+            "--sae",
+            str(SHIPPED_SAE),
+            "--out",
+            str(out),
+            "--quiet",
+        ],
+    )
 
 
 def test_the_sae_latent_difference_and_its_top_features(demos, tmp_path):
@@ -52,9 +76,30 @@ def test_an_sae_trained_at_another_layer_is_refused(demos, tmp_path):
 
 
 def _prompt_contrast(demos, out: Path, a_style: str, b_style: str):
-    return CliRunner().invoke(app, ["site-vectors", "tiny-vla-default", "--concept", "faster", "--layer", "0",
-                                    "--positions", "state", "--stride", "8", "--a", str(demos["default"]),
-                                    "--a-style", a_style, "--b-style", b_style, "--out", str(out), "--quiet"])
+    return CliRunner().invoke(
+        app,
+        [
+            "site-vectors",
+            "tiny-vla-default",
+            "--concept",
+            "faster",
+            "--layer",
+            "0",
+            "--positions",
+            "state",
+            "--stride",
+            "8",
+            "--a",
+            str(demos["default"]),
+            "--a-style",
+            a_style,
+            "--b-style",
+            b_style,
+            "--out",
+            str(out),
+            "--quiet",
+        ],
+    )
 
 
 def test_a_prompt_contrast_differs_only_by_the_instruction(demos, tmp_path):
@@ -66,8 +111,22 @@ def test_a_prompt_contrast_differs_only_by_the_instruction(demos, tmp_path):
     vectors = load_vectors(tmp_path / "styled.safetensors")
     residual = vectors.methods["residual"]
     assert vectors.metadata["contrast"] == "prompt" and np.linalg.norm(residual.direction) > 0.1
-    assert len(residual.samples_a) == len(residual.samples_b)          # the same episodes on both sides
-    one = CliRunner().invoke(app, ["site-vectors", "tiny-vla-default", "--concept", "x", "--layer", "0",
-                                   "--a", str(demos["default"]), "--a-style", "quickly", "--out",
-                                   str(tmp_path / "one.safetensors")])
+    assert len(residual.samples_a) == len(residual.samples_b)  # the same episodes on both sides
+    one = CliRunner().invoke(
+        app,
+        [
+            "site-vectors",
+            "tiny-vla-default",
+            "--concept",
+            "x",
+            "--layer",
+            "0",
+            "--a",
+            str(demos["default"]),
+            "--a-style",
+            "quickly",
+            "--out",
+            str(tmp_path / "one.safetensors"),
+        ],
+    )
     assert one.exit_code != 0 and "give both --a-style and --b-style" in str(one.exception)

@@ -1,7 +1,8 @@
-"""Small samples are marked, not hidden (issue 17, section 3): the open-loop probe resamples demos,
+"""Small samples are marked, not hidden: the open-loop probe resamples demos,
 not steps; entanglement intervals from too few episodes and nulls that cannot be exceeded are
 flagged in scores.json, the table and the figure; the demo's experiment matches a random control
 to each neuron condition."""
+
 from __future__ import annotations
 
 import json
@@ -13,9 +14,15 @@ import torch
 
 from interp.token_space import find_cluster
 from steering.directions import Contrast, abs_cos, decoded_top_feature
-from steering.entanglement import (SmallSampleWarning, entanglement, entanglement_table, format_scores,
-                                   informative_null, score_marks)
-from steering.interventions import ProbeConfig, probe_steer
+from steering.entanglement import (
+    SmallSampleWarning,
+    entanglement,
+    entanglement_table,
+    format_scores,
+    informative_null,
+    score_marks,
+)
+from steering.probe_steer import SteerProbeConfig, probe_steer
 
 
 # ----- the open-loop probe --------------------------------------------------------------------------
@@ -26,8 +33,13 @@ def test_probe_intervals_resample_demos(openvla_adapter, demo_file, tmp_path) ->
     resamples are the two demo means (each drawn alone with probability 1/4)."""
     cluster = find_cluster(openvla_adapter, "fast", method="knn", size=10).cluster
     with pytest.warns(UserWarning, match="only 2 demos"):
-        report = probe_steer(openvla_adapter, [("fast", cluster)], demo_file, tmp_path,
-                             ProbeConfig(alphas=(10.0,), seed=0, max_steps=2))
+        report = probe_steer(
+            openvla_adapter,
+            [("fast", cluster)],
+            demo_file,
+            tmp_path,
+            SteerProbeConfig(alphas=(10.0,), seed=0, max_steps=2),
+        )
     assert report["bootstrap"]["unit"] == "demo" and report["bootstrap"]["demos"] == 2
     assert "only 2 demos" in report["bootstrap"]["warning"]
     demos = np.array([d for d, _ in report["logged_steps"]])
@@ -41,7 +53,9 @@ def test_probe_intervals_resample_demos(openvla_adapter, demo_file, tmp_path) ->
     steered = np.linalg.norm(np.array(report["conditions"]["fast@10"]["actions"])[:, :3], axis=1)
     change = steered - base
     means = sorted(change[demos == d].mean() for d in set(demos))
-    assert report["conditions"]["fast@10"]["vs_unsteered"]["delta_pos_norm_change"]["ci95"] == pytest.approx(means, abs=1e-6)
+    assert report["conditions"]["fast@10"]["vs_unsteered"]["delta_pos_norm_change"]["ci95"] == pytest.approx(
+        means, abs=1e-6
+    )
     table = (tmp_path / "probe.txt").read_text()
     assert "2 demos" in table and "bootstrap over demos" in table and "warning: only 2 demos" in table
     assert json.loads((tmp_path / "probe.json").read_text())["bootstrap"]["demos"] == 2
@@ -83,8 +97,11 @@ def decoded_contrasts(rng, n=12):
         z[:, shift] += 1.0
         return z
 
-    return (Contrast("open", latents(1), latents(2), decoded_top_feature(w_dec)),
-            Contrast("front", latents(3), latents(4), decoded_top_feature(w_dec)), w_dec)
+    return (
+        Contrast("open", latents(1), latents(2), decoded_top_feature(w_dec)),
+        Contrast("front", latents(3), latents(4), decoded_top_feature(w_dec)),
+        w_dec,
+    )
 
 
 def test_a_null_that_cannot_be_exceeded_is_uninformative():
@@ -97,7 +114,7 @@ def test_a_null_that_cannot_be_exceeded_is_uninformative():
     with pytest.warns(SmallSampleWarning, match="shuffled-label null is uninformative"):
         result = entanglement(u, v, bootstrap=50, null_samples=200)
     shuffled = result["null_shuffled_labels"]
-    at_one = round(shuffled["min_attainable_p"] * 201) - 1              # (1 + #null at 1) / (1 + N)
+    at_one = round(shuffled["min_attainable_p"] * 201) - 1  # (1 + #null at 1) / (1 + N)
     assert shuffled["uninformative"] and shuffled["p95"] == pytest.approx(1.0) and at_one >= 0.05 * 200
     assert "no E can exceed it" in shuffled["note"]
     assert informative_null(result) == ("null_random", result["null_random"])
@@ -126,11 +143,16 @@ def test_scores_json_table_and_figure_carry_the_marks(tmp_path):
     for c, extra in ((u, one_a), (v, one_b)):
         cv = ConceptVectors(c.concept, 2)
         cv.methods["sae:ft:dec"] = MethodVectors(c.direction(), "residual", c.a, c.b, w_dec)
-        cv.methods["residual"] = MethodVectors(extra[0] - 0.5, "residual", extra, extra - 1.0)   # one episode a task
+        cv.methods["residual"] = MethodVectors(extra[0] - 0.5, "residual", extra, extra - 1.0)  # one episode a task
         save_vectors(cv, tmp_path / "v" / f"{c.concept}.safetensors")
     with pytest.warns(SmallSampleWarning):
-        table = entanglement_table(sorted((tmp_path / "v").glob("*.safetensors")), [("open", "front")],
-                                   tmp_path / "out", bootstrap=50, null_samples=200)
+        table = entanglement_table(
+            sorted((tmp_path / "v").glob("*.safetensors")),
+            [("open", "front")],
+            tmp_path / "out",
+            bootstrap=50,
+            null_samples=200,
+        )
     saved = json.loads((tmp_path / "out" / "scores.json").read_text())
     by_method = {s["method"]: s for s in saved["scores"]}
     assert by_method["sae:ft:dec"]["null_shuffled_labels"]["uninformative"] is True

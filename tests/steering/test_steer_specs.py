@@ -1,5 +1,6 @@
 """Steering spec files: the shipped presets belong to the shipped model, `evaluate --steer` applies
 them in real episodes, experiment conditions read the same files, and errors name file and key."""
+
 from __future__ import annotations
 
 import json
@@ -12,10 +13,10 @@ import numpy as np
 import pytest
 import yaml
 
-from rollouts.experiment import GridPoint, SpecError, parse_spec
-from rollouts.spec import load_steer_spec
 from steering.directions import random_direction
-from steering.steer_specs import check_preset, choose_alpha
+from steering.experiment.spec import SpecError
+from steering.experiment.steer_specs import check_preset, choose_alpha
+from steering.experiment.validation import load_steer_spec, parse_spec
 from steering.vectors import load_vectors
 
 PRESETS = Path(__file__).resolve().parents[2] / "steering" / "presets" / "tiny-vla-default"
@@ -23,8 +24,9 @@ NAMES = ("faster", "slower", "higher")
 
 
 def _cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "steering.cli", *args], capture_output=True, text=True,
-                          cwd=cwd, timeout=600)
+    return subprocess.run(
+        [sys.executable, "-m", "steering.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=600
+    )
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -33,9 +35,8 @@ def test_each_preset_fits_the_model_it_names(name: str) -> None:
     assert check_preset(path) == []
     condition = load_steer_spec(path)
     assert condition["_steer_spec"]["model"] == "tiny-vla-default"
-    assert Path(condition["vectors"]).parent == PRESETS          # its direction file ships beside it
-    assert np.linalg.norm(load_vectors(condition["vectors"]).methods[condition.get("method", "residual")]
-                          .direction) > 0
+    assert Path(condition["vectors"]).parent == PRESETS  # its direction file ships beside it
+    assert np.linalg.norm(load_vectors(condition["vectors"]).methods[condition.get("method", "residual")].direction) > 0
 
 
 def test_a_preset_of_another_checkpoint_is_flagged(tmp_path: Path) -> None:
@@ -56,8 +57,20 @@ def _episode_actions(run: Path) -> np.ndarray:
 
 
 def test_evaluate_steer_changes_actions_in_a_real_episode(tmp_path: Path) -> None:
-    common = ["evaluate", "--model", "tiny-vla-default", "--task", "stove_on", "--episodes", "1", "--seed", "3",
-              "--max-steps", "6", "--quiet"]
+    common = [
+        "evaluate",
+        "--model",
+        "tiny-vla-default",
+        "--task",
+        "stove_on",
+        "--episodes",
+        "1",
+        "--seed",
+        "3",
+        "--max-steps",
+        "6",
+        "--quiet",
+    ]
     plain = _cli(*common, "--out", str(tmp_path / "plain"))
     steered = _cli(*common, "--steer", str(PRESETS / "faster.yaml"), "--out", str(tmp_path / "faster"))
     assert plain.returncode == 0 and steered.returncode == 0, plain.stderr + steered.stderr
@@ -80,17 +93,34 @@ def _bad_spec(tmp_path: Path, **changes) -> Path:
     return path
 
 
-@pytest.mark.parametrize("changes, message", [
-    ({"alpha": "fast"}, "bad.yaml key 'alpha' is 'fast'; expected a number"),
-    ({"positions": "elbow"}, "bad.yaml key 'positions' is 'elbow'; expected one of all, last"),
-    ({"layer": 9}, "bad.yaml key 'layer' is 9; expected a block index 0..3"),
-    ({"alpha": None}, "bad.yaml: missing key(s) 'alpha'"),
-    ({"colour": "red"}, "bad.yaml: unknown key(s) 'colour' for type 'vector'"),
-])
+@pytest.mark.parametrize(
+    "changes, message",
+    [
+        ({"alpha": "fast"}, "bad.yaml key 'alpha' is 'fast'; expected a number"),
+        ({"positions": "elbow"}, "bad.yaml key 'positions' is 'elbow'; expected one of all, last"),
+        ({"layer": 9}, "bad.yaml key 'layer' is 9; expected a block index 0..3"),
+        ({"alpha": None}, "bad.yaml: missing key(s) 'alpha'"),
+        ({"colour": "red"}, "bad.yaml: unknown key(s) 'colour' for type 'vector'"),
+    ],
+)
 def test_a_bad_steering_spec_is_one_line_naming_file_and_key(tmp_path: Path, changes: dict, message: str) -> None:
     spec = _bad_spec(tmp_path, **changes)
-    result = _cli("evaluate", "--model", "tiny-vla-default", "--task", "stove_on", "--episodes", "1",
-                  "--max-steps", "2", "--steer", str(spec), "--out", str(tmp_path / "run"), "--quiet")
+    result = _cli(
+        "evaluate",
+        "--model",
+        "tiny-vla-default",
+        "--task",
+        "stove_on",
+        "--episodes",
+        "1",
+        "--max-steps",
+        "2",
+        "--steer",
+        str(spec),
+        "--out",
+        str(tmp_path / "run"),
+        "--quiet",
+    )
     assert result.returncode == 2
     assert len(result.stderr.strip().splitlines()) == 1 and message in result.stderr, result.stderr
     assert str(spec) in result.stderr
@@ -99,19 +129,24 @@ def test_a_bad_steering_spec_is_one_line_naming_file_and_key(tmp_path: Path, cha
 
 def _experiment(tmp_path: Path, conditions: list) -> Path:
     path = tmp_path / "spec.yaml"
-    path.write_text(yaml.safe_dump({"model": "tiny-vla-default", "tasks": ["stove_on"], "episodes": 1,
-                                    "conditions": conditions}))
+    path.write_text(
+        yaml.safe_dump({"model": "tiny-vla-default", "tasks": ["stove_on"], "episodes": 1, "conditions": conditions})
+    )
     return path
 
 
 def test_experiment_conditions_read_the_same_spec_and_match_a_random_control(tmp_path: Path) -> None:
-    from rollouts.spec import read_spec_file
+    from steering.experiment.validation import read_spec_file
 
     shutil.copytree(PRESETS, tmp_path / "presets")
-    spec_path = _experiment(tmp_path, [
-        {"name": "unsteered", "type": "unsteered"},
-        {"name": "faster", "type": "spec", "file": "presets/faster.yaml", "alpha": [1.0, 2.0]},
-        {"name": "random", "type": "random_vector", "matched_to": "faster", "seed": 4}])
+    spec_path = _experiment(
+        tmp_path,
+        [
+            {"name": "unsteered", "type": "unsteered"},
+            {"name": "faster", "type": "spec", "file": "presets/faster.yaml", "alpha": [1.0, 2.0]},
+            {"name": "random", "type": "random_vector", "matched_to": "faster", "seed": 4},
+        ],
+    )
     spec = parse_spec(read_spec_file(spec_path), spec_path)
     points = {p.id: p for p in spec.grid()}
     assert set(points) == {"unsteered", "faster@alpha=1.0", "faster@alpha=2.0", "random@alpha=1.0", "random@alpha=2.0"}
@@ -134,25 +169,30 @@ def test_random_direction_has_the_norm_and_not_the_direction() -> None:
 def test_a_bad_spec_file_in_an_experiment_names_the_experiment_the_condition_and_the_key(tmp_path: Path) -> None:
     bad = _bad_spec(tmp_path, phase=3)
     spec_path = _experiment(tmp_path, [{"name": "f", "type": "spec", "file": bad.name}])
-    from rollouts.spec import read_spec_file
+    from steering.experiment.validation import read_spec_file
 
     with pytest.raises(SpecError) as err:
         parse_spec(read_spec_file(spec_path), spec_path)
-    assert str(err.value) == (f"{spec_path}: conditions[0] ('f') key 'file': {bad} key 'phase' is 3; "
-                              "expected 'every_step' or 'prefill'")
+    assert str(err.value) == (
+        f"{spec_path}: conditions[0] ('f') key 'file': {bad} key 'phase' is 3; expected 'every_step' or 'prefill'"
+    )
 
 
 def test_choose_alpha_takes_the_goal_reaching_alpha_that_keeps_most_success(tmp_path: Path) -> None:
     def point(alpha, disp, success):
         return {"params": {"alpha": alpha}, "displacement_per_step": disp, "success_rate": success, "episodes": 8}
 
-    conditions = {"unsteered": {"params": {}, "displacement_per_step": 0.010, "success_rate": 1.0, "episodes": 8},
-                  "f@alpha=2.0": point(2.0, 0.012, 1.0), "f@alpha=4.0": point(4.0, 0.0145, 0.875),
-                  "f@alpha=6.0": point(6.0, 0.016, 0.9), "f@alpha=8.0": point(8.0, 0.020, 0.5),
-                  "f@alpha=7.0": point(7.0, 0.017, 0.875)}
+    conditions = {
+        "unsteered": {"params": {}, "displacement_per_step": 0.010, "success_rate": 1.0, "episodes": 8},
+        "f@alpha=2.0": point(2.0, 0.012, 1.0),
+        "f@alpha=4.0": point(4.0, 0.0145, 0.875),
+        "f@alpha=6.0": point(6.0, 0.016, 0.9),
+        "f@alpha=8.0": point(8.0, 0.020, 0.5),
+        "f@alpha=7.0": point(7.0, 0.017, 0.875),
+    }
     (tmp_path / "summary.json").write_text(json.dumps({"conditions": conditions}))
-    assert choose_alpha(tmp_path, "f", "displacement_per_step", 0.4)["alpha"] == 6.0   # 0.9 beats 0.875
+    assert choose_alpha(tmp_path, "f", "displacement_per_step", 0.4)["alpha"] == 6.0  # 0.9 beats 0.875
     assert choose_alpha(tmp_path, "f", "displacement_per_step", 0.4, min_success=0.95)["alpha"] == 2.0
     closest = choose_alpha(tmp_path, "f", "displacement_per_step", 0.8)
     assert closest["alpha"] == 7.0 and "no alpha reached the goal" in closest["reason"]
-    assert choose_alpha(tmp_path, "f", "displacement_per_step", -0.3)["alpha"] == 2.0   # none lowers it: closest
+    assert choose_alpha(tmp_path, "f", "displacement_per_step", -0.3)["alpha"] == 2.0  # none lowers it: closest

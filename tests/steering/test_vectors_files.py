@@ -1,4 +1,5 @@
 """Vectors files round-trip through safetensors, and the entanglement table reads them."""
+
 import json
 
 import numpy as np
@@ -7,7 +8,13 @@ from safetensors import safe_open
 
 from steering.directions import abs_cos
 from steering.entanglement import entanglement_table
-from steering.vectors import ConceptVectors, MethodVectors, VectorsError, load_vectors, save_vectors
+from steering.vectors import (
+    ConceptVectors,
+    MethodVectors,
+    VectorsError,
+    load_vectors,
+    save_vectors,
+)
 
 
 def synthetic(concept, direction, rng, n=20):
@@ -42,7 +49,7 @@ def test_entanglement_table_over_files(tmp_path):
     by_method = {s["method"]: s for s in table["scores"]}
     assert set(by_method) == {"residual", "cluster"}
     assert by_method["cluster"]["E"] == pytest.approx(abs_cos(shared, shared + np.eye(8)[1] * 3))
-    assert by_method["cluster"]["ci95"][0] == by_method["cluster"]["ci95"][1]   # a fixed direction
+    assert by_method["cluster"]["ci95"][0] == by_method["cluster"]["ci95"][1]  # a fixed direction
     assert (tmp_path / "out" / "scores.json").exists() and (tmp_path / "out" / "entanglement_residual.png").exists()
     with pytest.raises(Exception, match="no vectors for concept 'up'"):
         entanglement_table(files, [("open", "up")], tmp_path / "out2", bootstrap=10, null_samples=10)

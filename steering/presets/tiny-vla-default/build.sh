@@ -20,12 +20,12 @@ D=$W/demos
 # 2. directions: mean difference of the residual at one site between styled and default demos
 for pair in faster:quickly slower:slowly; do
   concept=${pair%%:*}; style=${pair##*:}
-  $VS site-vectors tiny-vla-default --concept $concept --layer 0 --positions instruction --phase prefill --stride 4 \
+  $VS site-vectors --model tiny-vla-default --concept $concept --layer 0 --positions instruction --phase prefill --stride 4 \
     --a $D/close_drawer_$style.hdf5 --a $D/stove_off_$style.hdf5 --a $D/bowl_front_of_plate_$style.hdf5 \
     --b $D/close_drawer_default.hdf5 --b $D/stove_off_default.hdf5 --b $D/bowl_front_of_plate_default.hdf5 \
     --out $P/$concept.safetensors --quiet
 done
-$VS site-vectors tiny-vla-default --concept higher --layer 1 --positions state --phase prefill --stride 4 \
+$VS site-vectors --model tiny-vla-default --concept higher --layer 1 --positions state --phase prefill --stride 4 \
   --a $D/bowl_front_of_plate_high.hdf5 --b $D/bowl_front_of_plate_default.hdf5 --out $P/higher.safetensors --quiet
 # 3. alpha sweeps on the derivation tasks (tuning seeds), default-style instructions
 $VS experiment run $P/tune_speed.yaml --out "$W/tune_speed" --batch 16 --workers 1 --quiet

@@ -8,9 +8,9 @@ with 95 % percentile-bootstrap intervals over the pairs (the pair is the unit th
 the two conditions' seed-to-seed correlation is kept). Controls (``random_vector``,
 ``random_neurons``) are drawn as single markers at their alpha; one curve per method, in alpha order.
 """
+
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -18,8 +18,16 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from rollouts.metrics import cluster_bootstrap_ratio_ci, finite, paired_comparison, supports_difference
+from rollouts.metrics import (
+    cluster_bootstrap_ratio_ci,
+    episode_carry_peak,
+    finite,
+    paired_comparison,
+    supports_difference,
+)
+from rollouts.runner import read_episodes
 from vla_steer.errors import VlaSteerError
+from vla_steer.files import read_json_object, save_figure, write_json_atomic
 
 #: metric -> (how the effect is expressed, axis label, scale applied to the paired difference)
 METRICS = {
@@ -36,15 +44,15 @@ class FrontierPoint:
     """One condition point against unsteered on the same seeds."""
 
     point: str
-    method: str                       # the condition's name: one curve per name
+    method: str  # the condition's name: one curve per name
     type: str
     alpha: float | None
     pairs: int
-    effect: float                     # in the metric's unit (% or cm)
+    effect: float  # in the metric's unit (% or cm)
     effect_ci95: tuple[float, float]
-    significant: bool                 # paired test and interval agree (rollouts.metrics.supports_difference)
+    significant: bool  # paired test and interval agree (rollouts.metrics.supports_difference)
     p: float
-    success_retained: float           # steered successes / unsteered successes
+    success_retained: float  # steered successes / unsteered successes
     success_retained_ci95: tuple[float, float]
     control: bool
 
@@ -53,18 +61,21 @@ def _pair_key(episode: dict) -> tuple:
     return episode["task"], episode["style"], episode["episode"]
 
 
-def frontier_points(episodes: Sequence[dict], metric: str = "displacement_per_step", baseline: str = "unsteered",
-                    seed: int = 0) -> list[FrontierPoint]:
+def frontier_points(
+    episodes: Sequence[dict], metric: str = "displacement_per_step", baseline: str = "unsteered", seed: int = 0
+) -> list[FrontierPoint]:
     """Every non-baseline point of a run's episodes, paired with ``baseline`` by (task, style, seed)."""
     if metric not in METRICS:
         raise VlaSteerError(f"--metric {metric!r}: expected one of {', '.join(METRICS)}")
     by_point: dict[str, list[dict]] = {}
-    for e in sorted(episodes, key=_pair_key):          # a fixed order: the bootstrap must not follow arrival
+    for e in sorted(episodes, key=_pair_key):  # a fixed order: the bootstrap must not follow arrival
         if e.get("error") is None:
             by_point.setdefault(e["condition"], []).append(e)
     if baseline not in by_point:
-        raise VlaSteerError(f"the run has no {baseline!r} episodes to compare with; its conditions: "
-                            f"{', '.join(sorted(by_point)) or 'none'}")
+        raise VlaSteerError(
+            f"the run has no {baseline!r} episodes to compare with; its conditions: "
+            f"{', '.join(sorted(by_point)) or 'none'}"
+        )
     control = {_pair_key(e): e for e in by_point.pop(baseline)}
     return [_point(name, eps, control, metric, seed) for name, eps in sorted(by_point.items())]
 
@@ -75,7 +86,7 @@ def _point(name: str, episodes: list[dict], control: dict, metric: str, seed: in
         raise VlaSteerError(f"condition point {name!r} shares no seeds with unsteered: nothing to pair")
     kind, _, scale = METRICS[metric]
     measured = [(_metric(a, metric), _metric(b, metric)) for a, b in pairs]
-    measured = [(a, b) for a, b in measured if finite(a) and finite(b)]   # e.g. no carry: NaN
+    measured = [(a, b) for a, b in measured if finite(a) and finite(b)]  # e.g. no carry: NaN
     if not measured:
         raise VlaSteerError(f"condition point {name!r}: no pair with a finite {metric} (did any episode carry?)")
     comparison = paired_comparison(*zip(*measured), seed=seed)
@@ -84,18 +95,23 @@ def _point(name: str, episodes: list[dict], control: dict, metric: str, seed: in
     retained = sum(treated) / sum(untreated) if sum(untreated) else math.nan
     first = episodes[0]
     return FrontierPoint(
-        point=name, method=first.get("condition_name", name.split("@")[0]), type=first["condition_type"],
-        alpha=_alpha(first["params"]), pairs=len(measured), effect=comparison["mean_difference"] * norm,
-        effect_ci95=tuple(v * norm for v in comparison["difference_ci95"]), significant=supports_difference(comparison),
-        p=comparison["p_paired_t"], success_retained=retained,
+        point=name,
+        method=first.get("condition_name", name.split("@")[0]),
+        type=first["condition_type"],
+        alpha=_alpha(first["params"]),
+        pairs=len(measured),
+        effect=comparison["mean_difference"] * norm,
+        effect_ci95=tuple(v * norm for v in comparison["difference_ci95"]),
+        significant=supports_difference(comparison),
+        p=comparison["p_paired_t"],
+        success_retained=retained,
         success_retained_ci95=cluster_bootstrap_ratio_ci(treated, untreated, range(len(pairs)), seed=seed),
-        control=first["condition_type"] in CONTROL_TYPES)
+        control=first["condition_type"] in CONTROL_TYPES,
+    )
 
 
 def _metric(episode: dict, metric: str) -> float:
     """An episode's metric (the carry peak also for runs recorded before it existed)."""
-    from rollouts.metrics import episode_carry_peak
-
     return episode_carry_peak(episode) if metric == "peak_carry_height" else float(episode["metrics"][metric])
 
 
@@ -104,14 +120,12 @@ def _alpha(params: dict) -> float | None:
     return None if value is None else float(value)
 
 
-def run_frontier(run_dir: Path | str, metric: str = "displacement_per_step",
-                 out: Path | str | None = None, task: str | None = None) -> dict[str, Any]:
+def run_frontier(
+    run_dir: Path | str, metric: str = "displacement_per_step", out: Path | str | None = None, task: str | None = None
+) -> dict[str, Any]:
     """Points, table and figure of an experiment run: ``OUT/frontier.json`` and ``OUT/frontier.png``
     (OUT defaults to the run directory; with ``task``, that task's episodes only, written as
     ``frontier_<task>.json/.png``: pooled tasks can hide opposite effects). Returns the JSON's dict."""
-    from rollouts.runner import read_episodes
-    from vla_steer.files import write_json_atomic
-
     run_dir = Path(run_dir)
     episodes = list(read_episodes(run_dir))
     if not episodes:
@@ -132,7 +146,7 @@ def run_frontier(run_dir: Path | str, metric: str = "displacement_per_step",
 
 def frontier_result(episodes: Sequence[dict], metric: str, run_dir: Path | str, task: str | None = None) -> dict:
     """What frontier.json holds: the run, the metric and its unit, the task (None: pooled), the points."""
-    points = [asdict(p) for p in frontier_points(episodes, metric)]      # checks the metric first
+    points = [asdict(p) for p in frontier_points(episodes, metric)]  # checks the metric first
     return {"run": str(run_dir), "metric": metric, "unit": METRICS[metric][1], "task": task, "points": points}
 
 
@@ -149,9 +163,7 @@ def load_frontier(source: Path | str | dict) -> dict[str, Any]:
         return source
     path = Path(source)
     path = path / FRONTIER_JSON if path.is_dir() else path
-    if not path.is_file():
-        raise VlaSteerError(f"{path}: no frontier result; write one with `vla-steer frontier RUN`")
-    return json.loads(path.read_text())
+    return read_json_object(path, missing=f"{path}: no frontier result; write one with `vla-steer frontier RUN`")
 
 
 def _curves(points: list[dict]) -> dict[str, list[dict]]:
@@ -163,15 +175,7 @@ def _curves(points: list[dict]) -> dict[str, list[dict]]:
 
 def plot_frontier(source: Path | str | dict, png: Path | str) -> Path:
     """:func:`frontier_figure` of a frontier result, written to ``png`` atomically."""
-    import matplotlib.pyplot as plt
-
-    from vla_steer.files import atomic_path
-
-    fig = frontier_figure(load_frontier(source))
-    with atomic_path(Path(png)) as tmp:
-        fig.savefig(tmp, format="png", dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return Path(png)
+    return save_figure(frontier_figure(load_frontier(source)), png, dpi=110, bbox_inches="tight")
 
 
 def frontier_figure(result: dict):
@@ -194,7 +198,7 @@ def frontier_figure(result: dict):
     ax.set_ylabel("success retained (steered / unsteered, same seeds)")
     where = f" ({result['task']})" if result.get("task") else ""
     ax.set_title(f"closed-loop frontier: {Path(result['run']).name}{where}")
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))   # outside: no point hidden
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # outside: no point hidden
     fig.tight_layout()
     return fig
 
@@ -208,20 +212,27 @@ def has_sweep(episodes: Sequence[dict], least: int = 3) -> bool:
     return any(len(a) >= least for a in alphas.values())
 
 
-CONTROL_MARKERS = ("x", "+", "D", "s", "^")     # controls: grey, one marker each
+CONTROL_MARKERS = ("x", "+", "D", "s", "^")  # controls: grey, one marker each
 
 
 def _draw_curve(ax, method: str, points: list[dict], control_marker: str | None = None) -> None:
     x, y = np.array([p["effect"] for p in points]), np.array([p["success_retained"] for p in points])
     xerr = _err(x, [p["effect_ci95"] for p in points])
     yerr = _err(y, [p["success_retained_ci95"] for p in points])
-    style = (dict(color="#777", marker=control_marker, ls="none", mfc="none") if control_marker
-             else dict(marker="o", ls="-"))
+    style = (
+        dict(color="#777", marker=control_marker, ls="none", mfc="none") if control_marker else dict(marker="o", ls="-")
+    )
     line = ax.errorbar(x, y, xerr=xerr, yerr=yerr, capsize=2, lw=1, ms=5, label=method, **style)
     for p, xi, yi in zip(points, x, y):
         if p["alpha"] is not None:
-            ax.annotate(f"{p['alpha']:g}", (xi, yi), textcoords="offset points", xytext=(4, 3), fontsize=6,
-                        color=line[0].get_color())
+            ax.annotate(
+                f"{p['alpha']:g}",
+                (xi, yi),
+                textcoords="offset points",
+                xytext=(4, 3),
+                fontsize=6,
+                color=line[0].get_color(),
+            )
 
 
 def _err(center: np.ndarray, intervals: list) -> np.ndarray:
@@ -229,7 +240,6 @@ def _err(center: np.ndarray, intervals: list) -> np.ndarray:
     lo = np.array([i[0] if i and finite(i[0]) else c for i, c in zip(intervals, center)], dtype=float)
     hi = np.array([i[1] if i and finite(i[1]) else c for i, c in zip(intervals, center)], dtype=float)
     return np.vstack([np.clip(center - lo, 0, None), np.clip(hi - center, 0, None)])
-
 
 
 FRONTIER_HEADER = ("method", "type", "alpha", "pairs", "effect [95 % CI]", "p", "success retained [95 % CI]")
@@ -244,9 +254,20 @@ def frontier_rows(source: Path | str | dict) -> list[tuple[tuple[str, ...], bool
     for method, points in _curves(result["points"]).items():
         for p in points:
             (lo, hi), (slo, shi) = p["effect_ci95"], p["success_retained_ci95"]
-            rows.append(((method, p["type"], _g(p["alpha"]), str(p["pairs"]),
-                          f"{p['effect']:+.1f}{unit} [{_f(lo)}, {_f(hi)}]", _p(p["p"]),
-                          f"{_pct(p['success_retained'])} [{_pct(slo)}, {_pct(shi)}]"), p["significant"]))
+            rows.append(
+                (
+                    (
+                        method,
+                        p["type"],
+                        _g(p["alpha"]),
+                        str(p["pairs"]),
+                        f"{p['effect']:+.1f}{unit} [{_f(lo)}, {_f(hi)}]",
+                        _p(p["p"]),
+                        f"{_pct(p['success_retained'])} [{_pct(slo)}, {_pct(shi)}]",
+                    ),
+                    p["significant"],
+                )
+            )
     return rows
 
 

@@ -32,6 +32,7 @@ paths looked for and what was found instead.
 
 Batch size is 1 throughout: the analyses capture one episode step at a time.
 """
+
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
@@ -43,7 +44,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from interp.hf_compat import call_forward, decoder_input_embeds, first_layer_embeds, output_cache
+from interp.hf_compat import (
+    call_forward,
+    decoder_input_embeds,
+    first_layer_embeds,
+    output_cache,
+)
 from vla_steer.errors import ModelError
 
 #: The position kinds a mask may name. Adapters emit only those that apply to them.
@@ -156,9 +162,7 @@ def value_vectors_of(down_proj: nn.Module) -> torch.Tensor:
         return down_proj.weight.detach().T
     if hasattr(down_proj, "nf") and getattr(down_proj, "weight", None) is not None:  # HF Conv1D
         return down_proj.weight.detach()
-    raise ModelError(
-        f"FFN output projection is a {type(down_proj).__name__}; expected nn.Linear or Conv1D"
-    )
+    raise ModelError(f"FFN output projection is a {type(down_proj).__name__}; expected nn.Linear or Conv1D")
 
 
 # --------------------------------------------------------------------------------------------
@@ -471,8 +475,11 @@ class VLAAdapter(ABC):
     def forward(self, inputs: ModelInputs) -> torch.Tensor:
         """Run the default group's decoder on ``inputs``: logits ``[1, T, vocab_size]``
         (``last_hidden_state @ unembedding().T``; gradients are the caller's choice)."""
-        out = call_forward(self._decoder, inputs_embeds=decoder_input_embeds(self._decoder, inputs.inputs_embeds),
-                           attention_mask=inputs.attention_mask)
+        out = call_forward(
+            self._decoder,
+            inputs_embeds=decoder_input_embeds(self._decoder, inputs.inputs_embeds),
+            attention_mask=inputs.attention_mask,
+        )
         return self._logits(out.last_hidden_state)
 
     @torch.no_grad()
@@ -480,8 +487,12 @@ class VLAAdapter(ABC):
         """Greedy decoding of ``n_tokens`` after ``inputs`` with a KV cache (one prefill pass,
         then one single-token pass per step), as HF ``generate(do_sample=False)`` does. The cache's
         name in the call and in the output is the installed transformers' (:mod:`interp.hf_compat`)."""
-        out = call_forward(self._decoder, inputs_embeds=decoder_input_embeds(self._decoder, inputs.inputs_embeds),
-                           attention_mask=inputs.attention_mask, use_cache=True)
+        out = call_forward(
+            self._decoder,
+            inputs_embeds=decoder_input_embeds(self._decoder, inputs.inputs_embeds),
+            attention_mask=inputs.attention_mask,
+            use_cache=True,
+        )
         mask, tokens = inputs.attention_mask, []
         for step in range(n_tokens):
             next_id = self._logits(out.last_hidden_state[:, -1]).argmax(dim=-1, keepdim=True)
@@ -490,8 +501,9 @@ class VLAAdapter(ABC):
                 break
             mask = torch.cat([mask, torch.ones_like(mask[:, :1])], dim=1)
             step_embeds = decoder_input_embeds(self._decoder, self.embed_tokens(next_id))
-            out = call_forward(self._decoder, inputs_embeds=step_embeds, attention_mask=mask, use_cache=True,
-                               cache=output_cache(out))
+            out = call_forward(
+                self._decoder, inputs_embeds=step_embeds, attention_mask=mask, use_cache=True, cache=output_cache(out)
+            )
         return tokens
 
     # ---- acting -----------------------------------------------------------------------------

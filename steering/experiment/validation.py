@@ -1,6 +1,6 @@
 """Experiment specs and steering spec files, checked whole before the first episode.
 
-Two passes, both raising :class:`rollouts.experiment.SpecError` with one line that names the spec
+Two passes, both raising :class:`steering.experiment.spec.SpecError` with one line that names the spec
 file, the key (``conditions[2] ('fast') key 'alpha'``) and what was expected:
 
 - :func:`read_spec_file` / :func:`check_raw_spec`: the file is text, is YAML (syntax errors give
@@ -14,7 +14,7 @@ file, the key (``conditions[2] ('fast') key 'alpha'``) and what was expected:
   model's layers x FFN width; vectors and SAEs are as wide as its residual stream; layers, SAE
   features and cluster sizes are in range; positions and phases are known names.
 
-:func:`rollouts.experiment.run_experiment` runs :func:`validate_spec` before it creates the run
+:func:`steering.experiment.run.run_experiment` runs :func:`validate_spec` before it creates the run
 directory, so a bad spec leaves nothing behind.
 
 A **steering spec file** (:func:`load_steer_spec`) is one intervention on its own: a YAML mapping
@@ -25,15 +25,33 @@ its direction file, ``layer``, ``positions``, ``phase``, ``alpha``) and, optiona
 (with ``alpha``, ``layer``, ``positions`` or ``phase`` overriding the file's) is that condition.
 Its errors name the spec file and the key (``faster.yaml key 'alpha' is 'x'; expected ...``).
 """
+
 from __future__ import annotations
 
 import itertools
+import warnings
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
-from rollouts import experiment as _experiment
-from rollouts.experiment import CONDITION_KEYS, SPEC_KEYS, ExperimentSpec, SpecError
+from interp.adapters.loader import load_policy
+from interp.hooks import NAMED_POSITIONS, PHASES
+from interp.token_space import load_cluster
+from rollouts import tasks as T
+from rollouts.libero import parse_env_name
+from rollouts.metrics import matched_random_controls
+from rollouts.runner import model_identity
+from sae.io import load_sae
+from steering.experiment.spec import (
+    CONDITION_KEYS,
+    RENAMED_KEYS,
+    SPEC_KEYS,
+    ExperimentSpec,
+    SpecError,
+    resolve_matched_controls,
+)
+from steering.vectors import load_vectors
 from vla_steer.errors import VlaSteerError
+from vla_steer.files import read_text_file
 
 #: Keys a condition of each type must give (the rest have defaults; a random_neurons condition with
 #: ``matched_to`` takes its clusters and alpha from the neurons condition it names).
@@ -54,9 +72,11 @@ MATCHED_CONTROL_TYPES = ("random_neurons", "random_vector")
 STEER_META_KEYS = {"model", "weights_sha256", "description"}
 #: Condition types a steering spec file may hold (a control's matched_to needs an experiment).
 STEER_TYPES = ("vector", "random_vector", "sae_feature", "neurons", "random_neurons")
-_FILE_KINDS = {"clusters": "a clusters YAML (`vla-steer clusters`)",
-               "vectors": "a vectors .safetensors file (`vla-steer vectors`)",
-               "sae": "a SAELens SAE directory (`vla-steer sae finetune`)"}
+_FILE_KINDS = {
+    "clusters": "a clusters YAML (`vla-steer clusters`)",
+    "vectors": "a vectors .safetensors file (`vla-steer vectors`)",
+    "sae": "a SAELens SAE directory (`vla-steer sae finetune`)",
+}
 _SOURCE_ATTR = "_spec_source"
 
 
@@ -66,21 +86,7 @@ def read_spec_file(path: Path | str, what: str = "experiment spec") -> Any:
     import yaml
 
     path = Path(path)
-    if path.is_dir():
-        raise SpecError(f"{path}: is a directory; expected an {what} (a YAML file)")
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise SpecError(f"{what} not found: {path}") from None
-    except OSError as err:
-        raise SpecError(f"{path}: cannot be read ({err.strerror or err}); expected an {what} (YAML)") from None
-    try:
-        if b"\x00" in data:
-            raise UnicodeDecodeError("utf-8", data, data.index(b"\x00"), data.index(b"\x00") + 1, "NUL byte")
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as err:
-        raise SpecError(f"{path}: a binary file (byte {err.start} is not UTF-8 text); "
-                        f"expected an {what} in YAML") from None
+    text = read_text_file(path, SpecError, f"expected an {what} (a YAML file)", missing=f"{what} not found: {path}")
     try:
         return yaml.safe_load(text)
     except yaml.YAMLError as err:
@@ -124,8 +130,9 @@ def check_raw_spec(raw: Any, source: Path | str = "<spec>") -> None:
         raise SpecError(f"{source}: expected a mapping with keys {', '.join(sorted(SPEC_KEYS))}; got {got}")
     unknown = sorted(set(raw) - SPEC_KEYS, key=str)
     if unknown:
-        raise SpecError(f"{source}: unknown key(s) {', '.join(map(repr, unknown))}; "
-                        f"valid keys: {', '.join(sorted(SPEC_KEYS))}")
+        raise SpecError(
+            f"{source}: unknown key(s) {', '.join(map(repr, unknown))}; valid keys: {', '.join(sorted(SPEC_KEYS))}"
+        )
     for key in ("model", "tasks", "conditions"):
         if key not in raw:
             raise SpecError(f"{source}: missing key {key!r}")
@@ -161,8 +168,6 @@ def check_raw_spec(raw: Any, source: Path | str = "<spec>") -> None:
     for i, condition in enumerate(conditions):
         check_raw_condition(condition, i, source)
     if raw.get("env", "tabletop") == "tabletop":
-        from rollouts import tasks as T
-
         for task, style in itertools.product(tasks, raw.get("styles") or [""]):
             try:
                 T.parse_style(style, task)
@@ -175,13 +180,15 @@ def check_raw_condition(condition: Any, index: int, source: Path | str = "<spec>
     """One entry of ``conditions``: a mapping with a known type, its keys and their types."""
     types = ", ".join(CONDITION_KEYS)
     if not isinstance(condition, Mapping):
-        raise SpecError(f"{source}: conditions[{index}] is {_shown(condition)}; expected a mapping with a "
-                        f"'type' (one of {types})")
+        raise SpecError(
+            f"{source}: conditions[{index}] is {_shown(condition)}; expected a mapping with a 'type' (one of {types})"
+        )
     _check_condition_fields(condition, f"{source}: {_label(index, condition)}", CONDITION_KEYS)
 
 
-def _check_condition_fields(condition: Mapping[str, Any], where: str, valid: Mapping[str, set[str]],
-                            extra: set[str] = frozenset()) -> None:
+def _check_condition_fields(
+    condition: Mapping[str, Any], where: str, valid: Mapping[str, set[str]], extra: set[str] = frozenset()
+) -> None:
     """A condition mapping's type, keys and their types; SpecError messages start with ``where``.
     ``valid``: the types allowed there and their keys; ``extra``: other keys allowed beside them."""
     types = ", ".join(valid)
@@ -190,19 +197,22 @@ def _check_condition_fields(condition: Mapping[str, Any], where: str, valid: Map
         raise SpecError(f"{where}: missing key 'type'; expected one of {types}")
     if not isinstance(kind, str) or kind not in valid:
         raise SpecError(f"{where}: unknown type {_shown(kind)}; valid types: {types}")
-    renames = getattr(_experiment, "RENAMED_KEYS", {}).get(kind, {})      # old names still read
+    renames = RENAMED_KEYS.get(kind, {})  # old names still read
     unknown = sorted(set(condition) - valid[kind] - set(renames) - set(extra), key=str)
     if unknown:
-        raise SpecError(f"{where}: unknown key(s) {', '.join(map(repr, unknown))} for type {kind!r}; "
-                        f"valid keys: {', '.join(sorted(valid[kind] | set(extra)))}")
+        raise SpecError(
+            f"{where}: unknown key(s) {', '.join(map(repr, unknown))} for type {kind!r}; "
+            f"valid keys: {', '.join(sorted(valid[kind] | set(extra)))}"
+        )
     condition = {renames.get(k, k): v for k, v in condition.items()}
     required = REQUIRED_KEYS[kind]
     if kind in MATCHED_CONTROL_TYPES and "matched_to" in condition:
         required = ()
     missing = [key for key in required if key not in condition]
     if missing:
-        raise SpecError(f"{where}: missing key(s) {', '.join(map(repr, missing))}; a {kind} condition needs "
-                        f"{', '.join(required)}")
+        raise SpecError(
+            f"{where}: missing key(s) {', '.join(map(repr, missing))}; a {kind} condition needs {', '.join(required)}"
+        )
 
     def bad(key: str, expected: str) -> SpecError:
         return SpecError(f"{where} key {key!r} is {_shown(condition[key])}; expected {expected}")
@@ -217,21 +227,29 @@ def _check_condition_fields(condition: Mapping[str, Any], where: str, valid: Map
         "vectors": (lambda v: isinstance(v, str) and v != "", _FILE_KINDS["vectors"]),
         "sae": (lambda v: isinstance(v, str) and v != "", _FILE_KINDS["sae"]),
         "alpha": (lambda v: axis_ok(v, _is_number), "a number or a non-empty list of numbers"),
-        "sizes": (lambda v: axis_ok(v, lambda s: _is_int(s) and s >= 1),
-                  "a whole number >= 1 or a non-empty list of them"),
+        "sizes": (
+            lambda v: axis_ok(v, lambda s: _is_int(s) and s >= 1),
+            "a whole number >= 1 or a non-empty list of them",
+        ),
         "layer": (lambda v: _is_int(v) and v >= 0, "a block index (a whole number >= 0)"),
         "feature": (lambda v: _is_int(v) and v >= 0, "an SAE feature index (a whole number >= 0)"),
         "seed": (_is_int, "a whole number"),
-        "matched_to": (lambda v: isinstance(v, str) and v != "", "the name of a neurons (random_neurons) or "
-                       "vector (random_vector) condition"),
+        "matched_to": (
+            lambda v: isinstance(v, str) and v != "",
+            "the name of a neurons (random_neurons) or vector (random_vector) condition",
+        ),
         "file": (lambda v: isinstance(v, str) and v != "", "a steering spec file (YAML)"),
         "model": (lambda v: isinstance(v, str) and v != "", "the model directory or shipped name it was derived on"),
         "weights_sha256": (lambda v: isinstance(v, str) and len(v) == 64, "the model's weights digest (64 hex)"),
         "description": (lambda v: isinstance(v, str), "a string"),
         "method": (lambda v: isinstance(v, str) and v != "", "a method name in the vectors file, e.g. 'residual'"),
-        "positions": (lambda v: (isinstance(v, str) and v != "") or (isinstance(v, list) and bool(v) and all(
-            _is_int(p) and p >= 0 for p in v)), "a positions name (all, last, instruction, image, state, action) "
-                                               "or a list of absolute positions"),
+        "positions": (
+            lambda v: (
+                (isinstance(v, str) and v != "")
+                or (isinstance(v, list) and bool(v) and all(_is_int(p) and p >= 0 for p in v))
+            ),
+            "a positions name (all, last, instruction, image, state, action) or a list of absolute positions",
+        ),
         "phase": (lambda v: isinstance(v, str), "'every_step' or 'prefill'"),
     }
     for key, (test, expected) in checks.items():
@@ -256,25 +274,30 @@ def validate_spec(spec: ExperimentSpec, load: Any = None) -> None:
     SpecError naming the spec file, the key and what was expected. Run before any file of the run
     is written."""
     source = spec_source(spec)
-    conditions = getattr(_experiment, "resolve_matched_controls", list)(spec.conditions)
+    conditions = resolve_matched_controls(spec.conditions)
     steered = [(i, c) for i, c in enumerate(conditions) if c.get("type") in STEERED_TYPES]
     _check_env(spec, source)
     if spec.model in ("random", "expert"):
         if steered:
             i, condition = steered[0]
-            raise SpecError(f"{source}: {_label(i, condition)} is a {condition['type']} condition: it steers the "
-                            f"model's internals, but key 'model' is {spec.model!r}; expected a model directory")
+            raise SpecError(
+                f"{source}: {_label(i, condition)} is a {condition['type']} condition: it steers the "
+                f"model's internals, but key 'model' is {spec.model!r}; expected a model directory"
+            )
         return
-    if not steered:                     # nothing to check against the model: leave loading it to the workers
+    if not steered:  # nothing to check against the model: leave loading it to the workers
         path = Path(spec.resolve(spec.model))
         if not path.is_dir():
-            raise SpecError(f"{source}: key 'model' is {spec.model!r}: no model directory at {path}; expected a "
-                            "model directory, a shipped checkpoint's name (`vla-steer models`), 'random' or 'expert'")
+            raise SpecError(
+                f"{source}: key 'model' is {spec.model!r}: no model directory at {path}; expected a "
+                "model directory, a shipped checkpoint's name (`vla-steer models`), 'random' or 'expert'"
+            )
         return
     adapter = _load_model(spec, source, load)
     for i, condition in steered:
-        check_condition_against(adapter, condition, f"{source}: {_label(i, condition)}", spec.resolve,
-                                f"model {spec.model!r}")
+        check_condition_against(
+            adapter, condition, f"{source}: {_label(i, condition)}", spec.resolve, f"model {spec.model!r}"
+        )
 
 
 def _check_env(spec: ExperimentSpec, source: str) -> None:
@@ -282,44 +305,47 @@ def _check_env(spec: ExperimentSpec, source: str) -> None:
         return
     import importlib.util
 
-    from rollouts.libero import parse_env_name
-
     for task in spec.tasks:
         try:
             parse_env_name(spec.env, task)
         except VlaSteerError as err:
             raise SpecError(f"{source}: key 'env': {err}") from None
     if importlib.util.find_spec("libero") is None:
-        raise SpecError(f"{source}: key 'env' is {spec.env!r}: LIBERO scenes need the optional extra "
-                        "(pip install 'vla-steer[libero]'); expected 'tabletop' without it")
+        raise SpecError(
+            f"{source}: key 'env' is {spec.env!r}: LIBERO scenes need the optional extra "
+            "(pip install 'vla-steer[libero]'); expected 'tabletop' without it"
+        )
     if spec.model == "expert":
-        raise SpecError(f"{source}: key 'model' is 'expert': the scripted expert acts only in the tabletop "
-                        f"scene, but key 'env' is {spec.env!r}")
+        raise SpecError(
+            f"{source}: key 'model' is 'expert': the scripted expert acts only in the tabletop "
+            f"scene, but key 'env' is {spec.env!r}"
+        )
 
 
 def _load_model(spec: ExperimentSpec, source: str, load: Any = None):
-    from rollouts.experiment import load_policy
-
     path = spec.resolve(spec.model)
     try:
         return load_policy(path, spec.seed, load)
     except VlaSteerError as err:
         raise SpecError(f"{source}: key 'model': {err}") from None
     except (OSError, ValueError, KeyError) as err:
-        raise SpecError(f"{source}: key 'model': cannot load {path} ({type(err).__name__}: {err}); "
-                        "expected a model directory, 'random' or 'expert'") from None
+        raise SpecError(
+            f"{source}: key 'model': cannot load {path} ({type(err).__name__}: {err}); "
+            "expected a model directory, 'random' or 'expert'"
+        ) from None
 
 
-def check_condition_against(adapter: Any, condition: Mapping[str, Any], where: str,
-                            resolve: Callable[[str], str], model: str) -> None:
+def check_condition_against(
+    adapter: Any, condition: Mapping[str, Any], where: str, resolve: Callable[[str], str], model: str
+) -> None:
     """What a steering condition names (files, layers, widths, features, positions, phase) fits the
     loaded model ``adapter`` (called ``model`` in messages); SpecError starting with ``where``."""
-    from interp.hooks import NAMED_POSITIONS, PHASES
-
     positions, phase = condition.get("positions", "all"), condition.get("phase", "every_step")
     if isinstance(positions, str) and positions not in NAMED_POSITIONS:
-        raise SpecError(f"{where} key 'positions' is {positions!r}; expected one of {', '.join(NAMED_POSITIONS)} "
-                        "or a list of absolute positions")
+        raise SpecError(
+            f"{where} key 'positions' is {positions!r}; expected one of {', '.join(NAMED_POSITIONS)} "
+            "or a list of absolute positions"
+        )
     if phase not in PHASES:
         raise SpecError(f"{where} key 'phase' is {phase!r}; expected one of {', '.join(PHASES)}")
     n_layers, d_model = int(adapter.n_layers), int(adapter.d_model)
@@ -327,8 +353,9 @@ def check_condition_against(adapter: Any, condition: Mapping[str, Any], where: s
 
     def check_layer(layer: int, origin: str) -> None:
         if not 0 <= layer < n_layers:
-            raise SpecError(f"{where} {origin} is {layer}; expected a block index 0..{n_layers - 1} "
-                            f"({model} has {n_layers} layers)")
+            raise SpecError(
+                f"{where} {origin} is {layer}; expected a block index 0..{n_layers - 1} ({model} has {n_layers} layers)"
+            )
 
     def loaded(key: str, load):
         path = resolve(condition[key])
@@ -338,41 +365,44 @@ def check_condition_against(adapter: Any, condition: Mapping[str, Any], where: s
             raise SpecError(f"{where} key {key!r}: {' '.join(str(err).split())}") from None
 
     if kind in ("neurons", "random_neurons"):
-        from interp.token_space import load_cluster
-
         path, cluster = loaded("clusters", lambda p: load_cluster(p, adapter))
         if not cluster.neurons:
             raise SpecError(f"{where} key 'clusters': {path} holds no neurons; expected a non-empty cluster")
         sizes = condition.get("sizes")
-        for size in (sizes if isinstance(sizes, list) else [] if sizes is None else [sizes]):
+        for size in sizes if isinstance(sizes, list) else [] if sizes is None else [sizes]:
             if size > cluster.size:
-                raise SpecError(f"{where} key 'sizes' has {size}; expected at most the {cluster.size} neurons of "
-                                f"{path}")
+                raise SpecError(
+                    f"{where} key 'sizes' has {size}; expected at most the {cluster.size} neurons of {path}"
+                )
     elif kind in ("vector", "random_vector"):
-        from steering.vectors import load_vectors
-
         path, vectors = loaded("vectors", load_vectors)
         method = condition.get("method", "residual")
         usable = [m for m, v in vectors.methods.items() if v.space == "residual"]
         if method not in usable:
-            raise SpecError(f"{where} key 'method' is {method!r}; expected a residual-space method of {path}: "
-                            f"{', '.join(usable) or '(none)'}")
+            raise SpecError(
+                f"{where} key 'method' is {method!r}; expected a residual-space method of {path}: "
+                f"{', '.join(usable) or '(none)'}"
+            )
         width = len(vectors.methods[method].direction)
         if width != d_model:
-            raise SpecError(f"{where} key 'vectors': {path} method {method!r} is {width} wide; expected {d_model}, "
-                            f"the residual width of {model} (were the vectors computed on another model?)")
+            raise SpecError(
+                f"{where} key 'vectors': {path} method {method!r} is {width} wide; expected {d_model}, "
+                f"the residual width of {model} (were the vectors computed on another model?)"
+            )
         layer = condition.get("layer", vectors.layer)
         check_layer(int(layer), "key 'layer'" if "layer" in condition else f"the layer of {path}")
     elif kind == "sae_feature":
-        from sae.io import load_sae
-
         path, sae = loaded("sae", load_sae)
         if sae.d_in != d_model:
-            raise SpecError(f"{where} key 'sae': {path} has d_in {sae.d_in}; expected {d_model}, the residual "
-                            f"width of {model} (was the SAE trained on another model?)")
+            raise SpecError(
+                f"{where} key 'sae': {path} has d_in {sae.d_in}; expected {d_model}, the residual "
+                f"width of {model} (was the SAE trained on another model?)"
+            )
         if condition["feature"] >= sae.d_sae:
-            raise SpecError(f"{where} key 'feature' is {condition['feature']}; expected 0..{sae.d_sae - 1} "
-                            f"({path} has {sae.d_sae} features)")
+            raise SpecError(
+                f"{where} key 'feature' is {condition['feature']}; expected 0..{sae.d_sae - 1} "
+                f"({path} has {sae.d_sae} features)"
+            )
         check_layer(condition["layer"], "key 'layer'")
 
 
@@ -383,8 +413,10 @@ def check_steer_spec(raw: Any, source: Path | str) -> None:
     valid = {kind: CONDITION_KEYS[kind] - {"matched_to"} for kind in STEER_TYPES}
     if not isinstance(raw, Mapping):
         got = "an empty file" if raw is None else f"a {type(raw).__name__} ({_shown(raw)})"
-        raise SpecError(f"{source}: expected a steering spec, a mapping with keys type, alpha, layer, positions, "
-                        f"phase and a direction file; got {got}")
+        raise SpecError(
+            f"{source}: expected a steering spec, a mapping with keys type, alpha, layer, positions, "
+            f"phase and a direction file; got {got}"
+        )
     _check_condition_fields(raw, str(source), valid, STEER_META_KEYS)
 
 
@@ -412,8 +444,9 @@ def load_steer_spec(path: Path | str) -> dict[str, Any]:
 SPEC_OVERRIDES = ("alpha", "layer", "positions", "phase")
 
 
-def inline_spec_condition(condition: Mapping[str, Any], index: int, source: Path | str,
-                          base_dir: Path | str) -> dict[str, Any]:
+def inline_spec_condition(
+    condition: Mapping[str, Any], index: int, source: Path | str, base_dir: Path | str
+) -> dict[str, Any]:
     """An experiment condition ``{type: spec, file: F, ...}`` as the condition ``F`` holds (its name
     the condition's, else F's stem; ``alpha``, ``layer``, ``positions``, ``phase`` overriding F's)."""
     file = Path(condition["file"])
@@ -438,10 +471,102 @@ def check_steer_spec_model(condition: Mapping[str, Any], adapter: Any, model_pat
     if wanted and model_path is not None:
         import warnings
 
-        from rollouts.runner import model_identity
-
         have = model_identity(model_path)["weights_sha256"]
         if have != wanted:
-            warnings.warn(f"{source}: derived on {meta.get('model', 'another model')} (weights_sha256 {wanted[:12]}...); "
-                          f"{model_path} has {str(have)[:12]}...: rerun the recorded command to rederive it",
-                          UserWarning, stacklevel=2)
+            warnings.warn(
+                f"{source}: derived on {meta.get('model', 'another model')} (weights_sha256 {wanted[:12]}...); "
+                f"{model_path} has {str(have)[:12]}...: rerun the recorded command to rederive it",
+                UserWarning,
+                stacklevel=2,
+            )
+
+
+# ----- reading a spec file into an ExperimentSpec ------------------------------------------------
+def load_spec(path: Path | str) -> ExperimentSpec:
+    """Read and type-check a YAML spec (steering.experiment.validation); files it names are checked by validate_spec."""
+    return parse_spec(read_spec_file(path), Path(path))
+
+
+def parse_spec(raw: Any, source: Path | str = "<spec>") -> ExperimentSpec:
+    check_raw_spec(raw, source)  # every key's type, one line naming the file and key
+    tasks = [raw["tasks"]] if isinstance(raw["tasks"], str) else list(raw["tasks"])
+    styles = [s or "" for s in raw.get("styles", [""])]
+    if raw.get("env", "tabletop") == "tabletop":
+        for task, style in itertools.product(tasks, styles):
+            T.parse_style(style, task)
+    conditions = _inline_spec_files(_renamed_keys(raw["conditions"], source), source)
+    spec = ExperimentSpec(
+        model=str(raw["model"]),
+        tasks=tasks,
+        conditions=conditions,
+        env=raw.get("env", "tabletop"),
+        styles=styles,
+        episodes=int(raw.get("episodes", 10)),
+        seed=int(raw.get("seed", 0)),
+        max_steps=int(raw.get("max_steps", 400)),
+        gifs=int(raw.get("gifs", 2)),
+        image_size=raw.get("image_size"),
+        name=raw.get("name", Path(str(source)).stem),
+        base_dir=_base_dir(raw, source),
+    )
+    names = [point.id for point in spec.grid()]
+    duplicates = sorted({n for n in names if names.count(n) > 1})
+    if duplicates:
+        raise SpecError(f"{source}: condition points must be unique, repeated: {', '.join(duplicates)}")
+    _check_matched_controls(spec, source)
+    return set_spec_source(spec, source)
+
+
+def _base_dir(raw: Any, source: Path | str) -> str:
+    """Where the spec's relative paths resolve: its own folder, or ``base_dir`` when it names one
+    (a run's spec.json records the folder of the spec it was run from, so it can be run again)."""
+    folder = Path(str(source)).parent
+    return str(folder / raw["base_dir"]) if raw.get("base_dir") else str(folder)
+
+
+def _inline_spec_files(conditions: Any, source: Path | str) -> Any:
+    """Every ``{type: spec, file: F}`` condition replaced by the condition F holds (relative F
+    against the spec's folder; errors name the spec, the condition and F's key)."""
+    if not isinstance(conditions, list):
+        return conditions
+    base = Path(str(source)).parent
+    return [
+        inline_spec_condition(c, i, source, base) if isinstance(c, dict) and c.get("type") == "spec" else c
+        for i, c in enumerate(conditions)
+    ]
+
+
+def _check_matched_controls(spec: ExperimentSpec, source: Path | str) -> None:
+    """Each neurons point may have at most one matched random control (else which one a report row
+    is compared to would be a guess)."""
+    grid = {point.id: (point.condition, point.type, dict(point.params)) for point in spec.grid()}
+    for point, controls in matched_random_controls(grid).items():
+        if len(controls) > 1:
+            raise SpecError(
+                f"{source}: neurons point {point!r} has {len(controls)} matched random controls "
+                f"({', '.join(controls)}); keep one, or give each random_neurons condition "
+                "'matched_to: <neurons condition>' and a clusters file of its own"
+            )
+
+
+def _renamed_keys(conditions: Any, source: Path | str) -> Any:
+    """The conditions with old key names (:data:`RENAMED_KEYS`) renamed, warning once per key."""
+
+    if not isinstance(conditions, list):
+        return list(conditions) if isinstance(conditions, tuple) else conditions
+    out = []
+    for condition in conditions:
+        renames = RENAMED_KEYS.get(condition.get("type"), {}) if isinstance(condition, dict) else {}
+        for old, new in renames.items():
+            if old in condition:
+                name = condition.get("name", condition.get("type"))
+                if new in condition:
+                    raise SpecError(f"{source}: condition {name!r} gives both {old!r} and {new!r}; keep {new!r}")
+                warnings.warn(
+                    f"{source}: condition {name!r}: key {old!r} is deprecated, use {new!r} (same meaning)",
+                    FutureWarning,
+                    stacklevel=3,
+                )
+                condition = {(new if k == old else k): v for k, v in condition.items()}
+        out.append(condition)
+    return out

@@ -4,12 +4,13 @@ The README's picture of an experiment report is made by this module from the cur
 code, so it cannot drift from what `vla-steer report` writes::
 
     make demo                                    # writes runs/demo/experiment (and its report)
-    .venv/bin/python -m rollouts.screenshot runs/demo/experiment --out rollouts/report_screenshot.png
+    .venv/bin/python -m steering.screenshot runs/demo/experiment --out docs/figures/report_screenshot.png
 
 RUN may be an experiment run directory (its report is rebuilt first, from the current code) or an
 HTML file (e.g. ``runs/demo/index.html``). Needs the ``[dev]`` extra (playwright) and the
 ``chromium`` system package (``make test`` installs both); nothing is downloaded.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -21,12 +22,21 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from steering.experiment.report import build_report
 from vla_steer.errors import VlaSteerError
+from vla_steer.files import atomic_path
 
-README_SCREENSHOT = Path(__file__).resolve().parent / "report_screenshot.png"
+README_SCREENSHOT = Path(__file__).resolve().parents[1] / "docs" / "figures" / "report_screenshot.png"
 DEFAULT_RUN = Path("runs/demo/experiment")
-CHROMIUM_ARGS = ("--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync")
+CHROMIUM_ARGS = (
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+)
 
 
 @dataclass
@@ -45,8 +55,9 @@ class PageCheck:
 def chromium() -> str:
     path = shutil.which("chromium") or shutil.which("chromium-browser")
     if path is None:
-        raise VlaSteerError("chromium not found: install Debian's chromium package (`make test` does), "
-                            "e.g. apt-get install chromium")
+        raise VlaSteerError(
+            "chromium not found: install Debian's chromium package (`make test` does), e.g. apt-get install chromium"
+        )
     return path
 
 
@@ -83,12 +94,11 @@ def page_images(tab: Any) -> list[tuple[str, bool, int]]:
     return [tuple(i) for i in images]
 
 
-def screenshot(page: Path | str, png: Path | str | None = None, width: int = 1280, height: int = 1000,
-               full_page: bool = False) -> PageCheck:
+def screenshot(
+    page: Path | str, png: Path | str | None = None, width: int = 1280, height: int = 1000, full_page: bool = False
+) -> PageCheck:
     """Open ``page`` (an HTML file) in headless Chromium, wait for it to load, and write ``png``
     (the top ``width`` x ``height`` pixels, or the whole page) atomically. Returns what loaded."""
-    from vla_steer.files import atomic_path
-
     with browser_tab(page, width, height) as (tab, errors):
         check = PageCheck(tab.title(), page_images(tab), errors)
         if png is not None:
@@ -102,14 +112,14 @@ def report_screenshot(run: Path | str = DEFAULT_RUN, out: Path | str = README_SC
     screenshot ``run`` itself when it is an HTML file)."""
     run = Path(run)
     if run.is_dir():
-        from rollouts.report import build_report
-
         page = build_report(run)
     elif run.suffix == ".html":
         page = run
     else:
-        raise VlaSteerError(f"{run}: expected an experiment run directory or an HTML file "
-                            "(run `make demo` first for the default, runs/demo/experiment)")
+        raise VlaSteerError(
+            f"{run}: expected an experiment run directory or an HTML file "
+            "(run `make demo` first for the default, runs/demo/experiment)"
+        )
     check = screenshot(page, out, **options)
     if check.broken_images or check.errors:
         raise VlaSteerError(f"{page}: {len(check.broken_images)} images did not load, console errors: {check.errors}")
@@ -117,9 +127,13 @@ def report_screenshot(run: Path | str = DEFAULT_RUN, out: Path | str = README_SC
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m rollouts.screenshot", description=__doc__.split("\n\n")[0])
-    parser.add_argument("run", nargs="?", default=str(DEFAULT_RUN),
-                        help="experiment run directory (its report is rebuilt) or an HTML file (default %(default)s)")
+    parser = argparse.ArgumentParser(prog="python -m steering.screenshot", description=__doc__.split("\n\n")[0])
+    parser.add_argument(
+        "run",
+        nargs="?",
+        default=str(DEFAULT_RUN),
+        help="experiment run directory (its report is rebuilt) or an HTML file (default %(default)s)",
+    )
     parser.add_argument("--out", default=str(README_SCREENSHOT), help="PNG to write (default: the README's)")
     parser.add_argument("--width", type=int, default=1280)
     parser.add_argument("--height", type=int, default=1000)

@@ -5,44 +5,40 @@ The numbers come from `summary.json` / `episodes.jsonl` written by the experimen
 report only arranges them: summary table with paired comparisons, alpha x size heatmaps, bars with
 intervals, per-task breakdown, control-vs-steered GIFs from the same seed, end-effector paths.
 """
+
 from __future__ import annotations
 
 import base64
 import html
 import io
-import json
 import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from rollouts.metrics import finite
+from rollouts.metrics import finite, summarize_experiment, supports_difference
 from rollouts.runner import read_episodes
+from steering.experiment import frontier as F
 from vla_steer.errors import VlaSteerError
+from vla_steer.files import read_json_object, write_text_atomic
+from vla_steer.html import html_page
 
-CSS = """
-body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:2rem auto;max-width:1200px;color:#222}
-h1{font-size:1.6rem;margin-bottom:.2rem} h2{margin-top:2.2rem;border-bottom:1px solid #ddd;padding-bottom:.2rem}
-.meta{color:#666;margin-bottom:1rem} table{border-collapse:collapse;font-size:.86rem;margin:.6rem 0}
-th,td{border-bottom:1px solid #eee;padding:.3rem .6rem;text-align:right} th{background:#f6f6f6}
-td:first-child,th:first-child{text-align:left} .up{color:#0a7d32} .down{color:#b3261e} .ns{color:#888}
-.grid{display:flex;flex-wrap:wrap;gap:1rem} figure{margin:0} figcaption{font-size:.8rem;color:#555;text-align:center}
-img{max-width:100%} .note{font-size:.85rem;color:#555;max-width:60rem}
-td.what{text-align:left;font-size:.8rem;max-width:22rem}
+#: The report's own rules on top of the shared stylesheet: numeric tables, first column left.
+REPORT_CSS = """
+th,td{text-align:right;vertical-align:middle} td:first-child,th:first-child{text-align:left}
+td.what{text-align:left;font-size:.8rem;max-width:22rem} figcaption{text-align:center} .meta{margin-bottom:1rem}
 """
 
 
 def build_report(run_dir: Path | str, out: Path | str | None = None) -> Path:
     """Write `report.html` for a finished (or partial) experiment directory."""
-    from vla_steer.files import atomic_path
-
     run_dir = Path(run_dir)
     episodes = list(read_episodes(run_dir))
     if not episodes:
         raise VlaSteerError(f"{run_dir}: no episodes.jsonl with finished episodes; run the experiment first")
     summary = _load_summary(run_dir, episodes)
-    spec = json.loads((run_dir / "spec.json").read_text()) if (run_dir / "spec.json").exists() else {}
+    spec = _run_spec(run_dir)
     sections = [
         _header(spec, episodes),
         _summary_table(summary, spec),
@@ -52,30 +48,31 @@ def build_report(run_dir: Path | str, out: Path | str | None = None) -> Path:
         _gif_section(run_dir, episodes),
         _trajectory_section(episodes),
     ]
-    page = ("<!doctype html><html lang='en'><head><meta charset='utf-8'>"
-            f"<title>vla-steer report: {html.escape(spec.get('name', run_dir.name))}</title>"
-            f"<style>{CSS}</style></head><body>{''.join(sections)}</body></html>")
-    out = Path(out) if out else run_dir / "report.html"
-    with atomic_path(out) as tmp:
-        tmp.write_text(page)
-    return out
+    page = html_page(f"vla-steer report: {spec.get('name', run_dir.name)}", "".join(sections), REPORT_CSS)
+    return write_text_atomic(Path(out) if out else run_dir / "report.html", page)
 
 
 def _load_summary(run_dir: Path, episodes: list[dict]) -> dict:
-    from rollouts.metrics import summarize_experiment
-
     return summarize_experiment(episodes)
+
+
+def _run_spec(run_dir: Path) -> dict:
+    """The run's ``spec.json`` (written by the experiment runner); empty where there is none."""
+    path = run_dir / "spec.json"
+    return read_json_object(path) if path.exists() else {}
 
 
 # ----- sections -------------------------------------------------------------------------------------
 def _header(spec: dict, episodes: list[dict]) -> str:
     tasks = sorted({e["task"] for e in episodes})
     errors = sum(1 for e in episodes if e.get("error"))
-    return (f"<h1>vla-steer experiment: {html.escape(str(spec.get('name', 'experiment')))}</h1>"
-            f"<div class='meta'>model <code>{html.escape(str(spec.get('model', '?')))}</code> · "
-            f"tasks {', '.join(map(html.escape, tasks))} · {len(episodes)} episodes "
-            f"({errors} crashed, counted apart) · seed {spec.get('seed', '?')}: episode i of every "
-            "condition starts from the same state, so comparisons are paired.</div>")
+    return (
+        f"<h1>vla-steer experiment: {html.escape(str(spec.get('name', 'experiment')))}</h1>"
+        f"<div class='meta'>model <code>{html.escape(str(spec.get('model', '?')))}</code> · "
+        f"tasks {', '.join(map(html.escape, tasks))} · {len(episodes)} episodes "
+        f"({errors} crashed, counted apart) · seed {spec.get('seed', '?')}: episode i of every "
+        "condition starts from the same state, so comparisons are paired.</div>"
+    )
 
 
 def _fmt_ci(value: float, ci: Any, scale: float = 1.0, digits: int = 2) -> str:
@@ -99,8 +96,6 @@ def _comparison_html(comp: dict) -> tuple[str, str]:
     when the stated test (paired t, else exact Wilcoxon) gives p < 0.05 and the bootstrap interval
     excludes zero (rollouts.metrics.supports_difference); statistics the data cannot give read
     n/a, with the reason as the cell's tooltip and in small print."""
-    from rollouts.metrics import supports_difference
-
     d = comp["displacement_per_step"]
     cls = ("up" if d["mean_difference"] > 0 else "down") if supports_difference(d) else "ns"
     rel = d["relative_difference"]
@@ -110,13 +105,18 @@ def _comparison_html(comp: dict) -> tuple[str, str]:
     parts.append(f"({d['mean_difference'] * 1000:+.2f} mm {interval})")
     p_t, p_w, dz = d.get("p_paired_t"), d.get("p_wilcoxon"), d.get("cohens_dz")
     parts.append(f"p<sub>t</sub>={p_t:.3g}" if finite(p_t) else "p<sub>t</sub> n/a")
-    exact = "" if ((d.get("wilcoxon") or {}).get("method") or "exact").startswith("exact") else " approx."  # None: no test
+    exact = (
+        "" if ((d.get("wilcoxon") or {}).get("method") or "exact").startswith("exact") else " approx."
+    )  # None: no test
     parts.append(f"p<sub>W</sub>={p_w:.3g}{exact}" if finite(p_w) else "p<sub>W</sub> n/a")
     parts.append(f"d={dz:.2f}" if finite(dz) else "d n/a")
     mde, mde_rel = d.get("mde80"), d.get("mde80_relative")
-    if "mde80" in d:                       # summaries written before the power statement have none
-        parts.append(f"MDE<sub>80</sub> &plusmn;{mde * 1000:.2f} mm"
-                     + (f" ({mde_rel:.1%})" if finite(mde_rel) else "") if finite(mde) else "MDE<sub>80</sub> n/a")
+    if "mde80" in d:  # summaries written before the power statement have none
+        parts.append(
+            f"MDE<sub>80</sub> &plusmn;{mde * 1000:.2f} mm" + (f" ({mde_rel:.1%})" if finite(mde_rel) else "")
+            if finite(mde)
+            else "MDE<sub>80</sub> n/a"
+        )
     reasons = sorted(set((d.get("unavailable") or {}).values()))
     text = " ".join(parts)
     success_mde = _success_mde_text(comp.get("success"))
@@ -132,8 +132,11 @@ def _success_mde_text(m: dict | None) -> str:
     if not m or ("mde80_rise" not in m and "mde80_fall" not in m):
         return ""
     fall, rise = _number(m.get("mde80_fall")), _number(m.get("mde80_rise"))
-    return (f"-{fall * 100:.0f} pp" if fall is not None else "no fall") + " / " + (
-        f"+{rise * 100:.0f} pp" if rise is not None else "no rise")
+    return (
+        (f"-{fall * 100:.0f} pp" if fall is not None else "no fall")
+        + " / "
+        + (f"+{rise * 100:.0f} pp" if rise is not None else "no rise")
+    )
 
 
 def _comparison_cell(comp: dict | None) -> str:
@@ -160,14 +163,14 @@ def _control_cell(point: str, s: dict, comps: list[dict]) -> str:
     return "<td>" + "<br>".join(lines) + "</td>"
 
 
-
 def _summary_table(summary: dict, spec: dict | None = None) -> str:
     spec = spec or {}
     vs_unsteered = {c["condition"]: c for c in summary["comparisons"] if c["baseline"] == "unsteered"}
     vs_random: dict[str, list[dict]] = {}
     for c in summary["comparisons"]:
         kind = c.get("baseline_kind") or (
-            "matched_random" if summary["conditions"].get(c["baseline"], {}).get("type") == "random_neurons" else "")
+            "matched_random" if summary["conditions"].get(c["baseline"], {}).get("type") == "random_neurons" else ""
+        )
         if kind == "matched_random":
             vs_random.setdefault(c["condition"], []).append(c)
     controlled: dict[str, list[str]] = {}
@@ -177,34 +180,43 @@ def _summary_table(summary: dict, spec: dict | None = None) -> str:
     rows = []
     for point, s in sorted(summary["conditions"].items(), key=lambda kv: _order(kv[0], kv[1])):
         length_ctrl = vs_unsteered.get(point, {}).get("displacement_length_controlled")
-        lc = (f"{length_ctrl['relative_difference']:+.1%}" if length_ctrl and finite(
-            length_ctrl["relative_difference"]) else "–")
-        what = describe_condition(s["type"], s.get("params") or {}, spec.get("base_dir", "."),
-                                  controls_for=", ".join(controlled.get(point, [])) or None)
+        lc = (
+            f"{length_ctrl['relative_difference']:+.1%}"
+            if length_ctrl and finite(length_ctrl["relative_difference"])
+            else "–"
+        )
+        what = describe_condition(
+            s["type"],
+            s.get("params") or {},
+            spec.get("base_dir", "."),
+            controls_for=", ".join(controlled.get(point, [])) or None,
+        )
         rows.append(
             f"<tr><td>{html.escape(point)}</td><td class='what'>{what}</td><td>{s['type']}</td>"
             f"<td>{s['successes']}/{s['episodes'] - s['errors']} = {_success_text(s)}</td>"
             f"<td>{_fmt_ci(s['displacement_per_step'], s['displacement_per_step_ci95'], 1000)}</td>"
             f"{_comparison_cell(vs_unsteered.get(point))}{_control_cell(point, s, vs_random.get(point, []))}"
-            f"<td>{lc}</td><td>{s['length']:.0f}</td><td>{s['errors']}</td></tr>")
-    return ("<h2>Summary</h2><p class='note'>Success with 95 % Wilson intervals; displacement = mean "
-            "end-effector path per step (mm) with bootstrap 95 % intervals. Differences are paired by seed: "
-            "relative change, mean difference [bootstrap 95 % over pairs], paired t-test p<sub>t</sub>, "
-            "Wilcoxon signed-rank p<sub>W</sub> (exact null distribution; zero differences dropped), "
-            "Cohen's d<sub>z</sub>. A statistic reads n/a, with the reason, where the pairs cannot give it "
-            "(fewer than 2 pairs, or differences without variance). Green/red only where the stated test "
-            "(paired t, else Wilcoxon) gives p &lt; 0.05 and the interval excludes zero. Each neurons row is "
-            "compared to its own matched random-neuron control (same per-layer counts, alpha and size), "
-            "named in the cell. Length-controlled: both episodes of a pair truncated to the shorter one. "
-            "MDE<sub>80</sub>: the smallest true effect each comparison detects with 80 % power at its N "
-            "(two-sided alpha 0.05), i.e. what a null result could have found: displacement by the paired "
-            "t-test's noncentral t with the observed SD of the differences (and relative to the control "
-            "mean); success as the smallest fall / rise of the control's rate a two-proportion test of N "
-            "episodes per condition detects (arcsine approximation; conservative for paired seeds).</p>"
-            "<table><tr><th>condition</th><th>what it is</th><th>type</th><th>success</th>"
-            "<th>displacement/step (mm)</th><th>vs unsteered</th><th>vs matched random neurons</th>"
-            "<th>length-controlled vs unsteered</th><th>mean length</th><th>crashed</th></tr>"
-            + "".join(rows) + "</table>")
+            f"<td>{lc}</td><td>{s['length']:.0f}</td><td>{s['errors']}</td></tr>"
+        )
+    return (
+        "<h2>Summary</h2><p class='note'>Success with 95 % Wilson intervals; displacement = mean "
+        "end-effector path per step (mm) with bootstrap 95 % intervals. Differences are paired by seed: "
+        "relative change, mean difference [bootstrap 95 % over pairs], paired t-test p<sub>t</sub>, "
+        "Wilcoxon signed-rank p<sub>W</sub> (exact null distribution; zero differences dropped), "
+        "Cohen's d<sub>z</sub>. A statistic reads n/a, with the reason, where the pairs cannot give it "
+        "(fewer than 2 pairs, or differences without variance). Green/red only where the stated test "
+        "(paired t, else Wilcoxon) gives p &lt; 0.05 and the interval excludes zero. Each neurons row is "
+        "compared to its own matched random-neuron control (same per-layer counts, alpha and size), "
+        "named in the cell. Length-controlled: both episodes of a pair truncated to the shorter one. "
+        "MDE<sub>80</sub>: the smallest true effect each comparison detects with 80 % power at its N "
+        "(two-sided alpha 0.05), i.e. what a null result could have found: displacement by the paired "
+        "t-test's noncentral t with the observed SD of the differences (and relative to the control "
+        "mean); success as the smallest fall / rise of the control's rate a two-proportion test of N "
+        "episodes per condition detects (arcsine approximation; conservative for paired seeds).</p>"
+        "<table><tr><th>condition</th><th>what it is</th><th>type</th><th>success</th>"
+        "<th>displacement/step (mm)</th><th>vs unsteered</th><th>vs matched random neurons</th>"
+        "<th>length-controlled vs unsteered</th><th>mean length</th><th>crashed</th></tr>" + "".join(rows) + "</table>"
+    )
 
 
 def describe_condition(kind: str, params: dict, base_dir: str | Path = ".", controls_for: str | None = None) -> str:
@@ -212,6 +224,7 @@ def describe_condition(kind: str, params: dict, base_dir: str | Path = ".", cont
     vectors file and method, SAE feature, layer, alpha. Files are read where they can be (paths
     relative to the spec's folder ``base_dir``); ``controls_for``: the neurons point a random control
     is matched to."""
+
     def file_label(value: Any) -> str:
         text = str(value)
         return f"<code title='{html.escape(text)}'>{html.escape(Path(text).name or text)}</code>"
@@ -219,8 +232,10 @@ def describe_condition(kind: str, params: dict, base_dir: str | Path = ".", cont
     def where() -> list[str]:
         out = []
         if params.get("positions", "all") != "all" or params.get("phase", "every_step") != "every_step":
-            out.append(f"positions {html.escape(str(params.get('positions', 'all')))}, "
-                       f"{html.escape(str(params.get('phase', 'every_step')))}")
+            out.append(
+                f"positions {html.escape(str(params.get('positions', 'all')))}, "
+                f"{html.escape(str(params.get('phase', 'every_step')))}"
+            )
         return out
 
     if kind == "unsteered":
@@ -228,21 +243,31 @@ def describe_condition(kind: str, params: dict, base_dir: str | Path = ".", cont
     if kind in ("neurons", "random_neurons"):
         clusters = params.get("clusters")
         info = _cluster_info(clusters, base_dir, params.get("size")) if clusters else None
-        counts = (", ".join(f"L{layer}: {n}" for layer, n in info["layers"].items()) if info else "")
+        counts = ", ".join(f"L{layer}: {n}" for layer, n in info["layers"].items()) if info else ""
         if kind == "neurons":
             parts = [f"clusters {file_label(clusters)}"]
             if info:
                 concept = html.escape(str(info["concept"]))
-                parts.append(f"concept '{concept}' ({html.escape(str(info['method']))}), "
-                             f"{info['selected']} neurons ({counts})"
-                             + (f", the {info['selected']} most concept-similar of {info['total']}"
-                                if params.get("size") is not None else ""))
+                parts.append(
+                    f"concept '{concept}' ({html.escape(str(info['method']))}), "
+                    f"{info['selected']} neurons ({counts})"
+                    + (
+                        f", the {info['selected']} most concept-similar of {info['total']}"
+                        if params.get("size") is not None
+                        else ""
+                    )
+                )
         else:
             target = params.get("matched_to")
-            parts = [f"random neurons (seed {params.get('seed', 0)}) with the per-layer counts of "
-                     f"{file_label(clusters)}" + (f" ({counts})" if counts else "")]
-            parts.append(f"matched to <b>{html.escape(str(controls_for or target))}</b>" if (controls_for or target)
-                         else "matched to no neurons condition of this run")
+            parts = [
+                f"random neurons (seed {params.get('seed', 0)}) with the per-layer counts of "
+                f"{file_label(clusters)}" + (f" ({counts})" if counts else "")
+            ]
+            parts.append(
+                f"matched to <b>{html.escape(str(controls_for or target))}</b>"
+                if (controls_for or target)
+                else "matched to no neurons condition of this run"
+            )
         parts.append(f"alpha {params.get('alpha')}")
         return " · ".join(parts + where())
     if kind in ("vector", "random_vector"):
@@ -254,12 +279,21 @@ def describe_condition(kind: str, params: dict, base_dir: str | Path = ".", cont
         if meta:
             parts.append(f"concept '{html.escape(str(meta['concept']))}'")
         layer = params.get("layer", meta["layer"] if meta else "?")
-        parts += [f"method {html.escape(str(params.get('method', 'residual')))}", f"layer {layer}",
-                  f"alpha {params.get('alpha')}"]
+        parts += [
+            f"method {html.escape(str(params.get('method', 'residual')))}",
+            f"layer {layer}",
+            f"alpha {params.get('alpha')}",
+        ]
         return " · ".join(parts + where())
     if kind == "sae_feature":
-        return " · ".join([f"SAE {file_label(params.get('sae'))}", f"feature {params.get('feature')} set to "
-                           f"{params.get('alpha', params.get('value'))}", f"after block {params.get('layer')}"] + where())
+        return " · ".join(
+            [
+                f"SAE {file_label(params.get('sae'))}",
+                f"feature {params.get('feature')} set to {params.get('alpha', params.get('value'))}",
+                f"after block {params.get('layer')}",
+            ]
+            + where()
+        )
     return html.escape(", ".join(f"{k}={v}" for k, v in sorted(params.items())))
 
 
@@ -276,15 +310,20 @@ def _cluster_info(path: Any, base_dir: str | Path, size: Any = None) -> dict | N
     try:
         data = yaml.safe_load(_resolve(path, base_dir).read_text())
         neurons = list(data["neurons"] or [])
-    except Exception:                     # a missing or foreign file: the row still names it
+    except Exception:  # a missing or foreign file: the row still names it
         return None
     ranked = sorted(neurons, key=lambda n: -(n.get("cosine") if n.get("cosine") is not None else 0.0))
-    chosen = ranked[:int(size)] if size is not None else neurons
+    chosen = ranked[: int(size)] if size is not None else neurons
     layers: dict[int, int] = {}
     for n in sorted(chosen, key=lambda n: int(n["layer"])):
         layers[int(n["layer"])] = layers.get(int(n["layer"]), 0) + 1
-    return {"concept": data.get("concept") or data.get("method"), "method": data.get("method"),
-            "selected": len(chosen), "total": len(neurons), "layers": layers}
+    return {
+        "concept": data.get("concept") or data.get("method"),
+        "method": data.get("method"),
+        "selected": len(chosen),
+        "total": len(neurons),
+        "layers": layers,
+    }
 
 
 def _vectors_info(path: Any, base_dir: str | Path) -> dict | None:
@@ -294,7 +333,7 @@ def _vectors_info(path: Any, base_dir: str | Path) -> dict | None:
         with safe_open(str(_resolve(path, base_dir)), framework="numpy") as f:
             meta = f.metadata() or {}
         return {"concept": meta["concept"], "layer": meta["layer"]}
-    except Exception:                     # a missing or foreign file: the row still names it
+    except Exception:  # a missing or foreign file: the row still names it
         return None
 
 
@@ -308,9 +347,13 @@ def _order(point: str, s: dict) -> tuple:
 
 
 def _figures_section(summary: dict, episodes: list[dict]) -> str:
-    figures = [_figure(_bars(summary, "displacement_per_step", 1000, "displacement per step (mm)"),
-                       "Displacement per step, 95 % intervals"),
-               _figure(_bars(summary, "success_rate", 100, "success (%)"), "Success rate, 95 % Wilson intervals")]
+    figures = [
+        _figure(
+            _bars(summary, "displacement_per_step", 1000, "displacement per step (mm)"),
+            "Displacement per step, 95 % intervals",
+        ),
+        _figure(_bars(summary, "success_rate", 100, "success (%)"), "Success rate, 95 % Wilson intervals"),
+    ]
     for name in sorted({e["condition_name"] for e in episodes if e["condition_type"] in ("neurons", "random_neurons")}):
         heat = _heatmap(summary, name)
         if heat:
@@ -319,34 +362,43 @@ def _figures_section(summary: dict, episodes: list[dict]) -> str:
 
 
 def _frontier_section(run_dir: Path, episodes: list[dict]) -> str:
-    """Target effect vs success retained per method (rollouts.frontier), for runs that sweep alpha."""
-    from rollouts import frontier as F
-
+    """Target effect vs success retained per method (steering.experiment.frontier), for runs that sweep alpha."""
     if not F.has_sweep(episodes):
         return ""
     blocks = []
     for metric in ("displacement_per_step", "peak_carry_height"):
         try:
             result = F.frontier_result(episodes, metric, run_dir)
-        except VlaSteerError:          # no unsteered, or no carry (e.g. stove and drawer tasks only)
+        except VlaSteerError:  # no unsteered, or no carry (e.g. stove and drawer tasks only)
             continue
         head = "".join(f"<th>{html.escape(h)}</th>" for h in F.FRONTIER_HEADER)
-        body = "".join("<tr>" + "".join(f"<td class='{'up' if sig and i == 4 else ''}'>{html.escape(c)}</td>"
-                                        for i, c in enumerate(cells)) + "</tr>"
-                       for cells, sig in F.frontier_rows(result))
-        blocks.append(_figure(_png(F.frontier_figure(result)), f"Frontier: {result['unit']} vs success retained")
-                      + f"<table><tr>{head}</tr>{body}</table>")
+        body = "".join(
+            "<tr>"
+            + "".join(
+                f"<td class='{'up' if sig and i == 4 else ''}'>{html.escape(c)}</td>" for i, c in enumerate(cells)
+            )
+            + "</tr>"
+            for cells, sig in F.frontier_rows(result)
+        )
+        blocks.append(
+            _figure(_png(F.frontier_figure(result)), f"Frontier: {result['unit']} vs success retained")
+            + f"<table><tr>{head}</tr>{body}</table>"
+        )
     if not blocks:
         return ""
-    return ("<h2>Frontier: target effect vs success retained</h2><p class='note'>Each point is one condition "
-            "at one alpha against unsteered on the same seeds; 95 % bootstrap intervals over the pairs on both "
-            "axes; controls (random direction of the same norm at the same site, random neurons) as grey crosses. "
-            "Highlighted: the paired test and its interval agree on a difference.</p>" + "".join(blocks))
+    return (
+        "<h2>Frontier: target effect vs success retained</h2><p class='note'>Each point is one condition "
+        "at one alpha against unsteered on the same seeds; 95 % bootstrap intervals over the pairs on both "
+        "axes; controls (random direction of the same norm at the same site, random neurons) as grey crosses. "
+        "Highlighted: the paired test and its interval agree on a difference.</p>" + "".join(blocks)
+    )
 
 
 def _figure(png: bytes, caption: str) -> str:
-    return (f"<figure><img alt='{html.escape(caption)}' src='data:image/png;base64,"
-            f"{base64.b64encode(png).decode()}'><figcaption>{html.escape(caption)}</figcaption></figure>")
+    return (
+        f"<figure><img alt='{html.escape(caption)}' src='data:image/png;base64,"
+        f"{base64.b64encode(png).decode()}'><figcaption>{html.escape(caption)}</figcaption></figure>"
+    )
 
 
 def _plt():
@@ -382,8 +434,11 @@ def _bars(summary: dict, key: str, scale: float, label: str) -> bytes:
 
 
 def _heatmap(summary: dict, name: str) -> bytes | None:
-    cells = {(s["params"].get("alpha"), s["params"].get("size")): s["displacement_per_step"] * 1000
-             for p, s in summary["conditions"].items() if p.split("@")[0] == name}
+    cells = {
+        (s["params"].get("alpha"), s["params"].get("size")): s["displacement_per_step"] * 1000
+        for p, s in summary["conditions"].items()
+        if p.split("@")[0] == name
+    }
     alphas = sorted({a for a, _ in cells if a is not None})
     sizes = sorted({n for _, n in cells if n is not None}, key=lambda x: (x is None, x))
     if len(alphas) < 2 and len(sizes) < 2:
@@ -411,11 +466,16 @@ def _per_task_table(summary: dict) -> str:
         cells = []
         for t in tasks:
             per = s["per_task"].get(t)
-            cells.append("<td>–</td>" if per is None else
-                         f"<td>{per['success_rate']:.0%} · {per['displacement_per_step'] * 1000:.1f} mm</td>")
+            cells.append(
+                "<td>–</td>"
+                if per is None
+                else f"<td>{per['success_rate']:.0%} · {per['displacement_per_step'] * 1000:.1f} mm</td>"
+            )
         rows.append(f"<tr><td>{html.escape(point)}</td>{''.join(cells)}</tr>")
-    return ("<h2>Per task</h2><p class='note'>success · displacement per step</p>"
-            f"<table><tr><th>condition</th>{head}</tr>{''.join(rows)}</table>")
+    return (
+        "<h2>Per task</h2><p class='note'>success · displacement per step</p>"
+        f"<table><tr><th>condition</th>{head}</tr>{''.join(rows)}</table>"
+    )
 
 
 def _gif_section(run_dir: Path, episodes: list[dict]) -> str:
@@ -429,9 +489,12 @@ def _gif_section(run_dir: Path, episodes: list[dict]) -> str:
             figures = "".join(
                 f"<figure><img alt='{html.escape(p.parent.name)}' src='data:image/gif;base64,"
                 f"{base64.b64encode(p.read_bytes()).decode()}'><figcaption>{html.escape(p.parent.name)}</figcaption></figure>"
-                for p in sorted(siblings, key=lambda p: (p.parent.name != "unsteered", p.parent.name)))
-            blocks.append(f"<h3>{html.escape(task)}, {html.escape(path.stem.split('_')[-1])}: same seed</h3>"
-                          f"<div class='grid'>{figures}</div>")
+                for p in sorted(siblings, key=lambda p: (p.parent.name != "unsteered", p.parent.name))
+            )
+            blocks.append(
+                f"<h3>{html.escape(task)}, {html.escape(path.stem.split('_')[-1])}: same seed</h3>"
+                f"<div class='grid'>{figures}</div>"
+            )
     return "<h2>Control and steered, side by side</h2>" + "".join(blocks) if blocks else ""
 
 
@@ -460,21 +523,25 @@ def _trajectory_section(episodes: list[dict]) -> str:
 
 
 # ----- markdown: the headline table of README / RESULTS, regenerable from a run ----------------------
-MARKDOWN_COLUMNS = ("condition", "success (95 % CI)", "displacement per step [95 % CI]", "vs unsteered (paired)",
-                    "success vs unsteered (McNemar)", "vs matched random neurons")
+MARKDOWN_COLUMNS = (
+    "condition",
+    "success (95 % CI)",
+    "displacement per step [95 % CI]",
+    "vs unsteered (paired)",
+    "success vs unsteered (McNemar)",
+    "vs matched random neurons",
+)
 
 
 def load_run_summary(run_dir: Path | str) -> tuple[dict, list[dict]]:
     """summary.json when it covers every finished episode, else recomputed from episodes.jsonl."""
-    from rollouts.metrics import summarize_experiment
-
     run_dir = Path(run_dir)
     episodes = list(read_episodes(run_dir))
     if not episodes:
         raise VlaSteerError(f"{run_dir}: no episodes.jsonl with finished episodes; run the experiment first")
     path = run_dir / "summary.json"
     if path.is_file():
-        summary = json.loads(path.read_text())
+        summary = read_json_object(path)
         if sum(s.get("episodes", 0) for s in summary.get("conditions", {}).values()) == len(episodes):
             return summary, episodes
     return summarize_experiment(episodes), episodes
@@ -521,7 +588,7 @@ def _md_paired(comp: dict | None) -> str:
         text += f" [{low / control * 100:+.1f}, {high / control * 100:+.1f}]"
     dz = _number(d.get("cohens_dz"))
     text = f"{text}, p = {_md_p(d.get('p_paired_t'))}, d_z = {'n/a' if dz is None else f'{dz:.2f}'}"
-    if "mde80" in d:                       # summaries written before the power statement have none
+    if "mde80" in d:  # summaries written before the power statement have none
         rel = _number(d.get("mde80_relative"))
         text += f"; MDE80 {'n/a' if rel is None else f'±{rel * 100:.1f} %'}"
         success = _success_mde_text((comp or {}).get("success"))
@@ -549,11 +616,16 @@ def markdown_rows(summary: dict) -> list[dict[str, str]]:
         vs_unsteered = next((c for c in comps if c["baseline"] == "unsteered"), None)
         controls = [c for c in comps if conditions.get(c["baseline"], {}).get("type") == "random_neurons"]
         random_cell = "; ".join(f"{c['baseline']}: {_md_paired(c)}" for c in controls) or "-"
-        rows.append({"condition": point, "success (95 % CI)": _md_success(s),
-                     "displacement per step [95 % CI]": _md_displacement(s),
-                     "vs unsteered (paired)": _md_paired(vs_unsteered),
-                     "success vs unsteered (McNemar)": _md_mcnemar(vs_unsteered),
-                     "vs matched random neurons": random_cell})
+        rows.append(
+            {
+                "condition": point,
+                "success (95 % CI)": _md_success(s),
+                "displacement per step [95 % CI]": _md_displacement(s),
+                "vs unsteered (paired)": _md_paired(vs_unsteered),
+                "success vs unsteered (McNemar)": _md_mcnemar(vs_unsteered),
+                "vs matched random neurons": random_cell,
+            }
+        )
     return rows
 
 
@@ -561,19 +633,23 @@ def markdown_report(run_dir: Path | str) -> str:
     """The headline table (the one README and RESULTS.md show) of an experiment run, as markdown."""
     run_dir = Path(run_dir)
     summary, episodes = load_run_summary(run_dir)
-    spec = json.loads((run_dir / "spec.json").read_text()) if (run_dir / "spec.json").exists() else {}
+    spec = _run_spec(run_dir)
     tasks = sorted({e["task"] for e in episodes})
     per_point = max((s["episodes"] for s in summary["conditions"].values()), default=0)
-    lines = [f"Experiment `{spec.get('name', run_dir.name)}`: model `{spec.get('model', '?')}`, tasks "
-             f"{', '.join(tasks)}, {per_point} paired episodes per condition (seed {spec.get('seed', '?')}). "
-             "Success: Wilson 95 % interval; displacement: bootstrap 95 % interval; paired columns: relative "
-             "change [bootstrap 95 % interval of the mean paired difference, relative to the control mean], "
-             "paired t-test p, Cohen's d_z, and MDE80: the smallest relative change of displacement (paired "
-             "t, observed SD of the differences) and the smallest fall / rise of success in percentage points "
-             "(two-proportion, arcsine approximation) detectable with 80 % power at this N, two-sided alpha "
-             "0.05; McNemar: pairs lost and gained against unsteered, exact p; the "
-             "matched random-neuron column names the control each row is compared to.", "",
-             "| " + " | ".join(MARKDOWN_COLUMNS) + " |", "|" + "---|" * len(MARKDOWN_COLUMNS)]
+    lines = [
+        f"Experiment `{spec.get('name', run_dir.name)}`: model `{spec.get('model', '?')}`, tasks "
+        f"{', '.join(tasks)}, {per_point} paired episodes per condition (seed {spec.get('seed', '?')}). "
+        "Success: Wilson 95 % interval; displacement: bootstrap 95 % interval; paired columns: relative "
+        "change [bootstrap 95 % interval of the mean paired difference, relative to the control mean], "
+        "paired t-test p, Cohen's d_z, and MDE80: the smallest relative change of displacement (paired "
+        "t, observed SD of the differences) and the smallest fall / rise of success in percentage points "
+        "(two-proportion, arcsine approximation) detectable with 80 % power at this N, two-sided alpha "
+        "0.05; McNemar: pairs lost and gained against unsteered, exact p; the "
+        "matched random-neuron column names the control each row is compared to.",
+        "",
+        "| " + " | ".join(MARKDOWN_COLUMNS) + " |",
+        "|" + "---|" * len(MARKDOWN_COLUMNS),
+    ]
     for row in markdown_rows(summary):
         lines.append("| " + " | ".join(row[c].replace("|", "\\|") for c in MARKDOWN_COLUMNS) + " |")
     return "\n".join(lines) + "\n"
@@ -581,10 +657,7 @@ def markdown_report(run_dir: Path | str) -> str:
 
 def build_markdown(run_dir: Path | str, out: Path | str | None = None) -> str:
     """The markdown report; also written (atomically) to ``out`` when given."""
-    from vla_steer.files import atomic_path
-
     text = markdown_report(run_dir)
     if out is not None:
-        with atomic_path(out) as tmp:
-            tmp.write_text(text)
+        write_text_atomic(out, text)
     return text

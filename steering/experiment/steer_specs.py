@@ -1,6 +1,6 @@
 """Steering spec files: write one for a direction, pick its alpha off a tuning sweep, check a preset.
 
-A steering spec file (read by :func:`rollouts.spec.load_steer_spec`; ``vla-steer evaluate --steer``,
+A steering spec file (read by :func:`steering.experiment.validation.load_steer_spec`; ``vla-steer evaluate --steer``,
 experiment conditions ``{type: spec, file: ...}``) names one intervention: its ``type``, the
 direction file, ``method``, ``layer``, ``positions``, ``phase`` and ``alpha``, and the ``model`` it
 was derived on with that model's ``weights_sha256``, so a preset that belongs to another checkpoint
@@ -13,6 +13,7 @@ change of displacement per step, or metres of peak height) the one that keeps th
 (ties: the smallest |alpha|); when none reaches the goal, the one closest to it. The rule and the
 numbers it saw are written into the spec.
 """
+
 from __future__ import annotations
 
 import json
@@ -20,7 +21,13 @@ import math
 from pathlib import Path
 from typing import Any
 
+from interp.adapters.inspect import load_adapter
+from interp.models import resolve_model
+from rollouts.runner import model_identity
+from steering.experiment.validation import load_steer_spec
+from steering.vectors import load_vectors
 from vla_steer.errors import VlaSteerError
+from vla_steer.files import read_json_object, write_text_atomic
 
 #: Metrics an alpha can be chosen on, and whether their goal is a relative change.
 METRICS = {"displacement_per_step": True, "peak_height": False}
@@ -31,31 +38,40 @@ def _effect(point: dict[str, Any], base: dict[str, Any], metric: str) -> float:
     return change / base[metric] if METRICS[metric] else change
 
 
-def choose_alpha(run: Path | str, condition: str, metric: str, goal: float,
-                 min_success: float = 0.8) -> dict[str, Any]:
+def choose_alpha(run: Path | str, condition: str, metric: str, goal: float, min_success: float = 0.8) -> dict[str, Any]:
     """{alpha, reason, sweep}: the alpha of ``condition`` in experiment ``run`` chosen by the rule
     of the module docstring; ``sweep`` lists every alpha's effect and success ratio."""
     if metric not in METRICS:
         raise VlaSteerError(f"--metric {metric!r}: expected one of {', '.join(METRICS)}")
     path = Path(run) / "summary.json"
-    if not path.is_file():
-        raise VlaSteerError(f"{path} not found: expected a finished `vla-steer experiment run` directory")
-    conditions = json.loads(path.read_text())["conditions"]
+    conditions = read_json_object(
+        path, missing=f"{path} not found: expected a finished `vla-steer experiment run` directory"
+    ).get("conditions", {})
     base = conditions.get("unsteered")
     points = {p: s for p, s in conditions.items() if p.split("@")[0] == condition and "alpha" in s["params"]}
     if base is None or not points:
-        raise VlaSteerError(f"{path}: needs an 'unsteered' condition and a swept condition {condition!r}; it has "
-                            f"{', '.join(sorted(conditions))}")
+        raise VlaSteerError(
+            f"{path}: needs an 'unsteered' condition and a swept condition {condition!r}; it has "
+            f"{', '.join(sorted(conditions))}"
+        )
     sweep = []
-    for point, s in points.items():
+    for s in points.values():
         ratio = s["success_rate"] / base["success_rate"] if base["success_rate"] > 0 else math.nan
-        sweep.append({"alpha": float(s["params"]["alpha"]), "effect": round(_effect(s, base, metric), 4),
-                      "success_ratio": round(ratio, 3), "episodes": s["episodes"]})
+        sweep.append(
+            {
+                "alpha": float(s["params"]["alpha"]),
+                "effect": round(_effect(s, base, metric), 4),
+                "success_ratio": round(ratio, 3),
+                "episodes": s["episodes"],
+            }
+        )
     sweep.sort(key=lambda r: abs(r["alpha"]))
     kept = [r for r in sweep if r["success_ratio"] >= min_success]
     if not kept:
-        raise VlaSteerError(f"{path}: no alpha of {condition!r} keeps success >= {min_success:.0%} of unsteered's "
-                            f"({[(r['alpha'], r['success_ratio']) for r in sweep]})")
+        raise VlaSteerError(
+            f"{path}: no alpha of {condition!r} keeps success >= {min_success:.0%} of unsteered's "
+            f"({[(r['alpha'], r['success_ratio']) for r in sweep]})"
+        )
     sign = 1.0 if goal >= 0 else -1.0
     reached = [r for r in kept if sign * r["effect"] >= sign * goal]
     if reached:
@@ -63,23 +79,29 @@ def choose_alpha(run: Path | str, condition: str, metric: str, goal: float,
         how = "of the alphas reaching the goal, the one keeping the most success"
     else:
         chosen, how = max(kept, key=lambda r: sign * r["effect"]), "no alpha reached the goal: the closest"
-    reason = (f"{how} on {path.parent} ({metric} {chosen['effect']:+.3g} vs goal {goal:+g}, success "
-              f"{chosen['success_ratio']:.0%} of unsteered's, min {min_success:.0%})")
+    reason = (
+        f"{how} on {path.parent} ({metric} {chosen['effect']:+.3g} vs goal {goal:+g}, success "
+        f"{chosen['success_ratio']:.0%} of unsteered's, min {min_success:.0%})"
+    )
     return {"alpha": chosen["alpha"], "reason": reason, "sweep": sweep}
 
 
-def write_steer_spec(out: Path | str, vectors: Path | str, model: str, alpha: float, *, method: str = "residual",
-                     positions: str | None = None, phase: str = "every_step", command: str | None = None,
-                     choice: dict[str, Any] | None = None) -> Path:
+def write_steer_spec(
+    out: Path | str,
+    vectors: Path | str,
+    model: str,
+    alpha: float,
+    *,
+    method: str = "residual",
+    positions: str | None = None,
+    phase: str = "every_step",
+    command: str | None = None,
+    choice: dict[str, Any] | None = None,
+) -> Path:
     """A steering spec YAML for ``vectors`` (stored relative to ``out``'s folder) on ``model``."""
     import os
 
     import yaml
-
-    from interp.models import resolve_model
-    from rollouts.runner import model_identity
-    from steering.vectors import load_vectors
-    from vla_steer.files import atomic_path
 
     out, vectors = Path(out), Path(vectors)
     loaded = load_vectors(vectors)
@@ -88,26 +110,26 @@ def write_steer_spec(out: Path | str, vectors: Path | str, model: str, alpha: fl
     notes = [f"Written by: {command}"] if command else []
     if choice is not None:
         notes.append(f"alpha: {choice['reason']}; sweep {json.dumps(choice['sweep'])}")
-    spec = {"type": "vector", "vectors": os.path.relpath(vectors.resolve(), out.resolve().parent), "method": method,
-            "layer": int(loaded.layer), "positions": positions or loaded.metadata.get("positions", "all"),
-            "phase": phase, "alpha": float(alpha), "model": model,
-            "weights_sha256": model_identity(resolve_model(model))["weights_sha256"],
-            "description": "\n".join(notes)}
+    spec = {
+        "type": "vector",
+        "vectors": os.path.relpath(vectors.resolve(), out.resolve().parent),
+        "method": method,
+        "layer": int(loaded.layer),
+        "positions": positions or loaded.metadata.get("positions", "all"),
+        "phase": phase,
+        "alpha": float(alpha),
+        "model": model,
+        "weights_sha256": model_identity(resolve_model(model))["weights_sha256"],
+        "description": "\n".join(notes),
+    }
     out.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_path(out) as tmp:
-        Path(tmp).write_text(yaml.safe_dump(spec, sort_keys=False, width=100))
-    return out
+    return write_text_atomic(out, yaml.safe_dump(spec, sort_keys=False, width=100))
 
 
 def check_preset(path: Path | str) -> list[str]:
     """What does not fit between a steering spec and the model it names: the direction's width vs
     the model's d_model, its layer vs the model's layer count, the recorded digest vs the model's
     weights. [] when it fits."""
-    from interp.models import resolve_model
-    from rollouts.runner import model_identity
-    from rollouts.spec import load_steer_spec
-    from steering.vectors import load_vectors
-
     condition = load_steer_spec(path)
     meta = condition["_steer_spec"]
     if "model" not in meta:
@@ -123,21 +145,23 @@ def check_preset(path: Path | str) -> list[str]:
     if not 0 <= layer < int(config["n_layers"]):
         problems.append(f"{path}: layer {layer} outside the {config['n_layers']} layers of {model}")
     digest = model_identity(model)["weights_sha256"]
-    for where, recorded in (("spec", meta.get("weights_sha256")), ("direction file", vectors.metadata.get(
-            "weights_sha256"))):
+    for where, recorded in (
+        ("spec", meta.get("weights_sha256")),
+        ("direction file", vectors.metadata.get("weights_sha256")),
+    ):
         if recorded != digest:
-            problems.append(f"{path}: the {where} records weights_sha256 {recorded}, {model} has {digest}: rerun "
-                            "the recorded command (PROVENANCE.md) and reship the preset")
+            problems.append(
+                f"{path}: the {where} records weights_sha256 {recorded}, {model} has {digest}: rerun "
+                "the recorded command (PROVENANCE.md) and reship the preset"
+            )
     return problems
 
 
 def _widths(model: Path) -> dict[str, int]:
     """{d_model, n_layers} of a model directory: its config.json, else the loaded adapter's."""
     config_file = model / "config.json"
-    config = json.loads(config_file.read_text()) if config_file.is_file() else {}
+    config = read_json_object(config_file) if config_file.is_file() else {}
     if "d_model" in config and "n_layers" in config:
         return {"d_model": int(config["d_model"]), "n_layers": int(config["n_layers"])}
-    from interp.adapters.inspect import load_adapter
-
     adapter = load_adapter(model)
     return {"d_model": int(adapter.d_model), "n_layers": int(adapter.n_layers)}

@@ -1,0 +1,193 @@
+"""Interventions as specs that :mod:`interp.hooks` applies, and actions predicted on logged steps.
+
+``NeuronOverride(neurons, alpha)`` is Häon et al.'s steering: the chosen FFN neurons (flat indices,
+``layer * d_ffn + neuron``) are set to ``alpha`` at the input of ``down_proj``, at every position
+and every forward pass by default (their OpenVLA hook, which under KV-cache decoding also hits each
+action-token step); ``phase="prefill"`` is their pi0-FAST variant. ``VectorAdd`` adds a vector to
+an activation (the residual stream by default). ``SAEFeature`` sets one feature of a loaded SAE.
+A spec's ``apply(adapter)`` is a context manager; :func:`apply_interventions` composes several.
+:func:`demonstration_steps` / :func:`predict_actions` replay demonstration frames through a policy.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from contextlib import nullcontext
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, ContextManager, Protocol
+
+import numpy as np
+import torch
+
+from interp.hooks import (
+    Phase,
+    Positions,
+    Site,
+    add_vector,
+    compose,
+    override_neurons,
+    replace_activation,
+)
+from interp.protocol import ActionNormStats, VLAAdapter
+from interp.token_space import NeuronCluster
+from rollouts.datasets import open_demos
+from vla_steer.errors import VlaSteerError
+
+#: The 7-D action's dimensions, in order: end-effector translation, rotation, gripper.
+ACTION_AXES: tuple[str, ...] = ("x", "y", "z", "roll", "pitch", "yaw", "gripper")
+
+
+class Intervention(Protocol):
+    def apply(self, adapter: VLAAdapter) -> ContextManager[Any]: ...
+
+
+@dataclass(frozen=True)
+class NeuronOverride:
+    """Set FFN neurons (flat indices) to ``alpha`` at ``positions`` in passes of ``phase``."""
+
+    neurons: tuple[int, ...]
+    alpha: float
+    positions: Positions = "all"
+    phase: Phase = "every_step"
+    group: str | None = None
+
+    @classmethod
+    def from_cluster(
+        cls,
+        cluster: NeuronCluster,
+        alpha: float,
+        positions: Positions = "all",
+        phase: Phase = "every_step",
+        group: str | None = None,
+    ) -> NeuronOverride:
+        return cls(tuple(cluster.flat_indices), float(alpha), positions, phase, group)
+
+    def by_layer(self, d_ffn: int) -> dict[int, list[int]]:
+        out: dict[int, list[int]] = {}
+        for flat in self.neurons:
+            layer, neuron = divmod(int(flat), d_ffn)
+            out.setdefault(layer, []).append(neuron)
+        return out
+
+    def apply(self, adapter: VLAAdapter) -> ContextManager[None]:
+        spec = adapter.group(self.group)
+        bad = [f for f in self.neurons if not 0 <= f < spec.n_layers * spec.d_ffn]
+        if bad:
+            raise VlaSteerError(
+                f"neuron flat index {bad[0]} out of range: the model has {spec.n_layers} layers x {spec.d_ffn} neurons"
+            )
+        return override_neurons(adapter, self.by_layer(spec.d_ffn), self.alpha, self.positions, self.phase, self.group)
+
+
+@dataclass(frozen=True)
+class VectorAdd:
+    """Add ``scale * vector`` to the activation at ``site`` of ``layer`` (default the residual stream)."""
+
+    layer: int
+    vector: torch.Tensor | Sequence[float]
+    scale: float = 1.0
+    site: str = "resid"
+    positions: Positions = "all"
+    phase: Phase = "every_step"
+    group: str | None = None
+
+    def apply(self, adapter: VLAAdapter) -> ContextManager[None]:
+        return add_vector(
+            adapter, Site(self.site, self.layer, self.group), self.vector, self.scale, self.positions, self.phase
+        )
+
+
+@dataclass(frozen=True)
+class SAEFeature:
+    """Set SAE feature ``feature`` to ``value`` in the residual stream after block ``layer``.
+
+    The residual x is moved by decode(z') - decode(z), z = encode(x), z' = z with z'_k = value:
+    exactly the change in the SAE's own reconstruction, including its per-token rescale (for
+    ``constant_norm_rescale``, ``(value - z_k) * W_dec[k] * |x| / sqrt(d_in)``), while x's
+    reconstruction error is kept (so value = z_k is a no-op)."""
+
+    layer: int
+    sae: Any  # sae.io.LoadedSAE
+    feature: int
+    value: float
+    positions: Positions = "all"
+    phase: Phase = "every_step"
+    group: str | None = None
+
+    def apply(self, adapter: VLAAdapter) -> ContextManager[None]:
+        if not 0 <= self.feature < self.sae.d_sae:
+            raise VlaSteerError(f"SAE feature {self.feature} out of range: the SAE has {self.sae.d_sae} features")
+        sae_device = self.sae.sae.W_dec.device
+
+        def set_feature(selected: torch.Tensor, info: Any) -> torch.Tensor:
+            with torch.no_grad():
+                step = self.sae.feature_change(selected.to(sae_device, torch.float32), self.feature, self.value)
+            return selected + step.to(selected.device, selected.dtype)
+
+        return replace_activation(
+            adapter, Site("resid", self.layer, self.group), set_feature, self.positions, self.phase
+        )
+
+
+def apply_interventions(adapter: VLAAdapter, specs: Sequence[Intervention]) -> ContextManager[Any]:
+    """All ``specs`` at once (entered in order, removed together)."""
+    return compose(*(spec.apply(adapter) for spec in specs))
+
+
+# ---- observations from logged demonstrations -----------------------------------------------
+@dataclass(frozen=True)
+class LoggedStep:
+    demo: str
+    step: int
+    instruction: str
+    observation: dict[str, np.ndarray]
+
+
+def demonstration_steps(
+    path: Path | str, stride: int = 1, max_demos: int | None = None, max_steps: int | None = None
+) -> list[LoggedStep]:
+    """The env's observations (:meth:`rollouts.datasets.Demo.observations`) of every ``stride``-th
+    of the first ``max_steps`` steps of the first ``max_demos`` demonstrations in ``path``."""
+    if stride < 1:
+        raise VlaSteerError(f"stride must be at least 1; got {stride}")
+    out: list[LoggedStep] = []
+    with open_demos(path) as demos:
+        for index, demo in enumerate(demos):
+            if max_demos is not None and index >= max_demos:
+                break
+            frames = slice(0, max_steps, stride)
+            out += [
+                LoggedStep(demo.name, t, demo.instruction, obs)
+                for t, obs in zip(range(len(demo))[frames], demo.observations(frames))
+            ]
+    return out
+
+
+def predict_actions(
+    adapter: VLAAdapter,
+    steps: Sequence[LoggedStep],
+    intervention: Intervention | None = None,
+    progress: Callable[[], object] | None = None,
+) -> np.ndarray:
+    """``[N, 7]``: ``adapter.act`` on each logged step, under ``intervention`` if given."""
+    actions = []
+    with intervention.apply(adapter) if intervention is not None else nullcontext(), torch.no_grad():
+        for step in steps:
+            actions.append(np.asarray(adapter.act(step.observation, step.instruction), dtype=np.float64))
+            if progress is not None:
+                progress()
+    return np.stack(actions)
+
+
+def action_bins(adapter: VLAAdapter, actions: np.ndarray) -> np.ndarray | None:
+    """Action-bin token ids ``[N, 7]`` of predicted actions, re-encoded with the adapter's codec
+    (an ``action_tokens(actions)`` method where the adapter has one; else OpenVLA-style
+    ``action_codec`` + ``norm_stats``); None where the adapter has neither."""
+    encode = getattr(adapter, "action_tokens", None)
+    if callable(encode):
+        return np.asarray(encode(actions), dtype=np.int64)
+    stats = getattr(adapter, "norm_stats", None)
+    if adapter.action_codec is None or not isinstance(stats, ActionNormStats):
+        return None
+    return np.asarray(adapter.action_codec.encode(stats.normalize(actions)), dtype=np.int64)

@@ -1,0 +1,111 @@
+"""Steering experiments: the `experiment` group (run), and what is read off a run (report, frontier)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from . import options as O
+from .running import check_crashes, holds_episodes, prepare_run, removed_on_error
+
+PANEL = "Experiments"
+app = O.Commands(help="Steering experiments: conditions x tasks x paired seeds.", no_args_is_help=True)
+results = O.Commands()
+
+
+@app.command("run")
+def experiment_run_command(
+    spec: Annotated[Path, typer.Argument(help="Experiment spec (YAML).")],
+    out: Annotated[Path, O.out("Run directory (episodes.jsonl, summary.json, gifs/).")],
+    workers: O.Workers = 1,
+    executor: O.Executor = "local",
+    address: O.Address = None,
+    overwrite: O.Overwrite = False,
+    batch: O.Batch = 1,
+    quiet: O.Quiet = False,
+    trust_remote_code: O.TrustRemoteCode = False,
+    unnorm_key: O.UnnormKey = None,
+) -> None:
+    """Run (or resume) an experiment; finished episodes are never repeated.
+
+    A resume must match OUT's config.json (model, weights, conditions). Each worker holds one model
+    and runs --batch episodes (any tasks and conditions) in lockstep. A condition whose every episode
+    crashed is named on stderr; a run whose every episode crashed exits 1."""
+    from interp.adapters.inspect import LoadOptions
+    from steering.experiment.run import run_experiment
+    from steering.experiment.validation import load_spec
+
+    loaded = load_spec(spec)
+    model = None if loaded.model in ("random", "expert") else loaded.resolve(loaded.model)
+    prepare_run(out, overwrite, reads=[spec, model], delete=False)  # run_experiment deletes OUT after its checks
+    with removed_on_error(out, keep=holds_episodes):
+        summary = run_experiment(
+            loaded,
+            out,
+            workers=workers,
+            quiet=quiet,
+            executor=executor,
+            address=address,
+            overwrite=overwrite,
+            batch=batch,
+            load=LoadOptions(trust_remote_code, unnorm_key),
+        )
+    for point, s in summary["conditions"].items():
+        typer.echo(
+            f"{point:<32} success {s['success_rate']:.0%}  displacement/step "
+            f"{s['displacement_per_step'] * 1000:.2f} mm  ({s['episodes']} episodes, {s['errors']} crashed)"
+        )
+    typer.echo(f"-> {out}/summary.json; `vla-steer report {out}` for the HTML report")
+    check_crashes(out, summary.get("conditions", {}))
+
+
+@results.command("report", rich_help_panel=PANEL)
+def report_command(
+    run: Annotated[Path, typer.Argument(help="Experiment run directory.")],
+    out: Annotated[
+        Optional[Path], O.out("HTML file (default RUN/report.html); with --markdown, also write the table there.")
+    ] = None,
+    markdown: Annotated[
+        bool,
+        typer.Option(
+            "--markdown",
+            help="Print the headline table (success with intervals, "
+            "displacement, paired and McNemar columns) as markdown.",
+        ),
+    ] = False,
+) -> None:
+    """Write one self-contained HTML report of an experiment (or, --markdown, its headline table)."""
+    if markdown:
+        from steering.experiment.report import build_markdown
+
+        typer.echo(build_markdown(run, out), nl=False)
+        return
+    from steering.experiment.report import build_report
+
+    typer.echo(f"wrote {build_report(run, out)}")
+
+
+@results.command("frontier", rich_help_panel=PANEL)
+def frontier_command(
+    run: Annotated[Path, typer.Argument(help="Experiment run directory with unsteered and alpha-swept conditions.")],
+    metric: Annotated[
+        str, typer.Option("--metric", help="displacement_per_step (relative change) or peak_height (change in cm).")
+    ] = "displacement_per_step",
+    out: Annotated[Optional[Path], O.out("Directory for frontier.json and frontier.png (default: RUN).")] = None,
+    task: Annotated[
+        Optional[str], typer.Option("--task", help="One task's episodes only (frontier_TASK.json/.png).")
+    ] = None,
+) -> None:
+    """Target effect vs success retained, per method and alpha, paired with unsteered: figure, JSON, markdown table."""
+    from steering.experiment.frontier import (
+        frontier_files,
+        frontier_markdown,
+        run_frontier,
+    )
+
+    result = run_frontier(run, metric, out, task)
+    typer.echo(frontier_markdown(result))
+    where = out or run
+    typer.echo("wrote " + " and ".join(str(where / name) for name in frontier_files(task)))

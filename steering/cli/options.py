@@ -1,0 +1,176 @@
+"""The options many commands share, as ``typing.Annotated`` types: one name, one help text and
+one set of limits for each, so ``--quiet`` or ``--workers`` mean the same in every command.
+
+A command's own default goes in its signature (``workers: Workers = 1``). ``--out`` names a
+different thing in each command, so :func:`out` takes that command's help text. The model is
+``--model`` everywhere; commands that took it as their first argument still do, through
+:data:`OldModelArgument` and :func:`the_model`, with a one-line deprecation warning
+(:class:`DeprecatedSpelling`).
+
+Only typer (with its click) and the standard library are imported here (``vla-steer --help`` stays instant).
+"""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+from typing import Annotated, Any, Optional
+
+import typer
+from typer.core import TyperArgument, TyperCommand
+
+
+# ----- the command class ------------------------------------------------------------------------------
+class _Command(TyperCommand):
+    """A command whose usage line leaves out its hidden (deprecated) arguments."""
+
+    def collect_usage_pieces(self, ctx: typer.Context) -> list[str]:
+        pieces = [self.options_metavar] if self.options_metavar else []
+        for param in self.get_params(ctx):
+            if not (isinstance(param, TyperArgument) and param.hidden):
+                pieces.extend(param.get_usage_pieces(ctx))
+        return pieces
+
+
+class Commands(typer.Typer):
+    """A group of commands (merged into `vla-steer` or named, like `sae`) made with :class:`_Command`."""
+
+    def command(self, *args: Any, **kwargs: Any) -> Any:
+        kwargs.setdefault("cls", _Command)
+        return super().command(*args, **kwargs)
+
+
+# ----- the model ------------------------------------------------------------------------------------
+_MODEL = "Model directory, or a shipped checkpoint's name (`vla-steer models`)."
+
+#: ``--model`` of a command that needs one (given here or, deprecated, as the first argument).
+Model = Annotated[Optional[str], typer.Option("--model", help=_MODEL + " Required.", show_default=False)]
+#: ``--model`` where a command needs one and never took it as an argument.
+RequiredModel = Annotated[str, typer.Option("--model", help=_MODEL)]
+#: ``--model`` of a command that runs without one or has a default.
+OptionalModel = Annotated[Optional[str], typer.Option("--model", help=_MODEL)]
+#: ``evaluate``'s ``--model``: also the two baselines that are not models.
+PolicyModel = Annotated[
+    str, typer.Option("--model", help=_MODEL + " Or 'random' (the floor) or 'expert' (the scripted expert).")
+]
+#: The first argument that used to name the model; hidden, still read.
+OldModelArgument = Annotated[Optional[str], typer.Argument(hidden=True, metavar="MODEL", show_default=False)]
+
+
+class DeprecatedSpelling(FutureWarning):
+    """An old spelling of an option or argument: it still works; the message says what to write."""
+
+
+def deprecated(message: str) -> None:
+    """One line on stderr under `vla-steer` (``warning: ...``); recorded where warnings are recorded."""
+    warnings.warn(message, DeprecatedSpelling, stacklevel=3)
+
+
+class _MissingModel(typer.BadParameter):
+    def format_message(self) -> str:
+        return "Missing option '--model'."
+
+
+def the_model(option: Optional[str], argument: Optional[str], command: str) -> str:
+    """The model a command was given: ``--model``, or the deprecated first argument (with a
+    :class:`DeprecatedSpelling` warning); neither, or both, is a usage error (exit 2)."""
+    if option is not None and argument is not None:
+        raise typer.BadParameter(
+            f"the model is given twice ({argument!r} as an argument): give --model only", param_hint="'--model'"
+        )
+    if argument is not None:
+        deprecated(f"`vla-steer {command} MODEL` is deprecated: write `vla-steer {command} --model {argument}`")
+        return argument
+    if option is None:
+        raise _MissingModel("", param_hint="'--model'")
+    return option
+
+
+# ----- where results go ---------------------------------------------------------------------------------
+def out(help: str) -> Any:
+    """The ``--out`` option, with what this command writes there."""
+    return typer.Option("--out", help=help)
+
+
+Overwrite = Annotated[
+    bool,
+    typer.Option(
+        "--overwrite",
+        help="Delete what OUT holds and start over (refused when OUT "
+        "holds a file the command reads). Without it, a command that resumes "
+        "keeps what OUT holds of a run with the same settings; anything else in "
+        "OUT stops it (exit 2).",
+    ),
+]
+
+
+# ----- progress -----------------------------------------------------------------------------------------
+def _no_progress_bars(ctx: typer.Context, quiet: bool) -> bool:
+    if quiet and not ctx.resilient_parsing:
+        from .running import hide_progress_bars
+
+        ctx.call_on_close(hide_progress_bars())
+    return quiet
+
+
+Quiet = Annotated[
+    bool,
+    typer.Option(
+        "--quiet", help="No progress bars or stage lines (stderr), the libraries' included.", callback=_no_progress_bars
+    ),
+]
+
+
+# ----- how the work is spread ------------------------------------------------------------------------------
+Workers = Annotated[
+    Optional[int], typer.Option("--workers", min=1, help="Worker processes (1: the work runs in this process).")
+]
+Executor = Annotated[str, typer.Option("--executor", help="Where workers run: local (a process pool) or ray.")]
+Address = Annotated[
+    Optional[str],
+    typer.Option(
+        "--address", help="With --executor ray: the cluster, 'auto' or host:port (none: a local Ray is started)."
+    ),
+]
+Batch = Annotated[
+    int,
+    typer.Option(
+        "--batch", min=1, help="Closed-loop episodes each worker runs in lockstep, one batched policy call per step."
+    ),
+]
+Threads = Annotated[
+    Optional[int],
+    typer.Option(
+        "--threads",
+        min=1,
+        help="Torch threads of this process (where no "
+        "default is shown: torch's, one per core). Give 1 when several "
+        "processes share the CPU.",
+    ),
+]
+Seed = Annotated[int, typer.Option("--seed", help="Seed of every random choice: the same seed gives the same numbers.")]
+
+
+# ----- loading models that ship code -----------------------------------------------------------------------
+TrustRemoteCode = Annotated[
+    bool,
+    typer.Option(
+        "--trust-remote-code",
+        help="Build a model directory that ships its own Python code (config.json auto_map, "
+        "e.g. an OpenVLA checkpoint) by running that code: only for a checkpoint you trust. Off: such a directory is "
+        "refused.",
+    ),
+]
+UnnormKey = Annotated[
+    Optional[str],
+    typer.Option(
+        "--unnorm-key",
+        help="OpenVLA: the dataset in config.json's norm_stats whose action statistics un-normalise "
+        "actions (needed to act when it has several).",
+    ),
+]
+
+
+def as_path(value: Optional[str]) -> Optional[Path]:
+    """A model given as text, as the path type the library functions take (None stays None)."""
+    return None if value is None else Path(value)

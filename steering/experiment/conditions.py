@@ -1,0 +1,132 @@
+"""The intervention each experiment condition stands for, and steering spec files as interventions.
+
+A grid point (:class:`steering.experiment.spec.GridPoint`) of type neurons, random_neurons, vector,
+random_vector or sae_feature names files (a clusters YAML, a vectors file, an SAE directory); they
+are read here and turned into the :mod:`interp.interventions` that hooks apply.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from contextlib import nullcontext
+from pathlib import Path
+from typing import Any, ContextManager
+
+import numpy as np
+import torch
+
+from interp.interventions import NeuronOverride, SAEFeature, VectorAdd
+from interp.protocol import VLAAdapter
+from interp.token_space import load_cluster, random_like
+from sae.io import load_sae
+from steering.directions import random_direction
+from steering.experiment.spec import (
+    ExperimentSpec,
+    GridPoint,
+    SpecError,
+    expand_condition,
+)
+from steering.experiment.validation import (
+    STEER_FILE_KEYS,
+    check_steer_spec_model,
+    load_steer_spec,
+)
+from steering.vectors import load_vectors
+from vla_steer.errors import VlaSteerError
+from vla_steer.files import tree_sha256
+
+
+def condition_context(policy: Any, point: GridPoint, spec: ExperimentSpec):
+    """The intervention a grid point stands for, as a context manager around one episode."""
+
+    if point.type == "unsteered":
+        return nullcontext()
+    return condition_intervention(policy, point, spec.resolve)
+
+
+_POINT_NEEDS = {
+    "neurons": ("clusters", "alpha"),
+    "random_neurons": ("clusters", "alpha"),
+    "vector": ("vectors", "alpha"),
+    "random_vector": ("vectors", "alpha"),
+    "sae_feature": ("sae", "feature", "alpha", "layer"),
+}
+
+
+def condition_intervention(adapter: VLAAdapter, point: Any, resolve: Callable[[str], str]) -> ContextManager[Any]:
+    """The intervention an experiment grid point names (types: neurons, random_neurons, vector,
+    random_vector, sae_feature); relative paths go through ``resolve``."""
+    kind = point.type
+    positions, phase = point.param("positions", "all"), point.param("phase", "every_step")
+    missing = [key for key in _POINT_NEEDS.get(kind, ()) if point.param(key) is None]
+    if missing:  # steering.experiment.validation.validate_spec reports these before any episode
+        raise VlaSteerError(f"condition {point.condition!r} ({kind}) lacks {', '.join(map(repr, missing))}")
+    if kind in ("neurons", "random_neurons"):
+        cluster = load_cluster(resolve(point.param("clusters")), adapter)
+        size = point.param("size")
+        if size is not None:  # the N members most similar to the concept
+            ranked = sorted(cluster.neurons, key=lambda n: -(n.cosine if n.cosine is not None else 0.0))
+            cluster = type(cluster)(
+                cluster.concept,
+                cluster.method,
+                ranked[: int(size)],
+                cluster.model,
+                cluster.parameters,
+                cluster.seed,
+                cluster.provenance,
+            )
+        if kind == "random_neurons":
+            cluster = random_like(cluster, int(point.param("seed", 0)))
+        return NeuronOverride.from_cluster(cluster, float(point.param("alpha")), positions, phase).apply(adapter)
+    if kind in ("vector", "random_vector"):
+        layer, direction = point_direction(point, resolve)
+        if kind == "random_vector":
+            direction = random_direction(direction, int(point.param("seed", 0)))
+        return VectorAdd(
+            layer,
+            torch.as_tensor(direction, dtype=torch.float32),
+            float(point.param("alpha")),
+            "resid",
+            positions,
+            phase,
+        ).apply(adapter)
+    if kind == "sae_feature":
+        sae = load_sae(resolve(point.param("sae")))
+        return SAEFeature(
+            int(point.param("layer")), sae, int(point.param("feature")), float(point.param("alpha")), positions, phase
+        ).apply(adapter)
+    raise VlaSteerError(f"condition type {kind!r} has no intervention")
+
+
+def point_direction(point: Any, resolve: Callable[[str], str]) -> tuple[int, np.ndarray]:
+    """(layer, residual-space direction) of a vector grid point: its vectors file's ``method``
+    (default residual) at its ``layer`` (default the file's)."""
+    vectors = load_vectors(resolve(point.param("vectors")))
+    method = point.param("method", "residual")
+    if method not in vectors.methods or vectors.methods[method].space != "residual":
+        usable = [m for m, v in vectors.methods.items() if v.space == "residual"]
+        raise VlaSteerError(
+            f"vectors method {method!r} is not a residual-space direction in "
+            f"{point.param('vectors')}; choose one of {usable}"
+        )
+    return int(point.param("layer", vectors.layer)), vectors.methods[method].direction
+
+
+def load_steer_intervention(
+    path: Path | str, adapter: VLAAdapter, model_path: str | None = None
+) -> tuple[Callable[[], ContextManager[Any]], dict[str, Any]]:
+    """A steering spec file (:func:`steering.experiment.validation.load_steer_spec`) checked against ``adapter``:
+    (a factory of its intervention context, the identity a run records: the spec's file, its
+    condition and the digests of the files it names). SpecError naming the file and key."""
+    condition = load_steer_spec(path)
+    if isinstance(condition.get("alpha"), list):
+        raise SpecError(
+            f"{path} key 'alpha' is {condition['alpha']!r}; expected one number (a list of alphas is a "
+            "sweep: give the file to an experiment condition {type: spec, file: ...})"
+        )
+    check_steer_spec_model(condition, adapter, model_path)
+    meta = condition.pop("_steer_spec")
+    (point,) = expand_condition(condition)
+    files = {condition[k]: tree_sha256(Path(condition[k])) for k in STEER_FILE_KEYS if k in condition}
+    identity = {"steer_spec": meta["file"], "condition": condition, "files": files}
+    return (lambda: condition_intervention(adapter, point, str)), identity
