@@ -216,6 +216,26 @@ for r in rows:
     print(f"{r[0]:<36} {r[1]:>8}  {r[2]}")""",
     ),
     (
+        "md",
+        "The same seed under every condition: episode 0's gripper path (side view), one line per condition.",
+    ),
+    (
+        "code",
+        """import json
+import matplotlib.pyplot as plt
+import numpy as np
+episodes = [json.loads(line) for line in open(WORK / "experiment" / "episodes.jsonl")]
+fig, ax = plt.subplots(figsize=(5.5, 4))
+for e in sorted(episodes, key=lambda e: e["condition"]):
+    if e["episode"] == 0 and e["eef_positions"]:
+        path = np.array(e["eef_positions"])
+        ax.plot(path[:, 0], path[:, 2], label=f"{e['condition']} ({len(path) - 1} steps)")
+ax.set_xlabel("x (m)"); ax.set_ylabel("z (m)"); ax.legend(fontsize=7)
+ax.set_title(f"episode 0 (seed {spec.seed}) of {spec.tasks[0]} under each condition", fontsize=9)
+fig.tight_layout(); fig.savefig(WORK / "paths.png", dpi=110); plt.close(fig)
+display(Image(filename=str(WORK / "paths.png")))""",
+    ),
+    (
         "code",
         """from steering.experiment.report import build_report
 report = build_report(WORK / "experiment")

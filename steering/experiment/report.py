@@ -66,9 +66,10 @@ def _run_spec(run_dir: Path) -> dict:
 def _header(spec: dict, episodes: list[dict]) -> str:
     tasks = sorted({e["task"] for e in episodes})
     errors = sum(1 for e in episodes if e.get("error"))
+    model = str(spec.get("model", "?"))  # the name shown, the full path on hover
     return (
         f"<h1>vla-steer experiment: {html.escape(str(spec.get('name', 'experiment')))}</h1>"
-        f"<div class='meta'>model <code>{html.escape(str(spec.get('model', '?')))}</code> · "
+        f"<div class='meta'>model <code title='{html.escape(model)}'>{html.escape(Path(model).name or model)}</code> · "
         f"tasks {', '.join(map(html.escape, tasks))} · {len(episodes)} episodes "
         f"({errors} crashed, counted apart) · seed {spec.get('seed', '?')}: episode i of every "
         "condition starts from the same state, so comparisons are paired.</div>"
