@@ -18,25 +18,21 @@ import torch
 
 from interp.adapters.hf_causal_lm import HFCausalLMAdapter
 from interp.adapters.lerobot import PI05Adapter
+from interp.adapters.openvla import OpenVLAAdapter
 from interp.models.io import CAMERA_OBS_KEYS, STATE_KEY, read_marker
 from interp.models.tiny_pi05 import TinyPI05Policy, load_pi05
 from interp.models.tiny_vla import TinyVLA, load_base_lm
-from interp.protocol import GroupLayout, ModelInputs, Segment, VLAAdapter
+from interp.protocol import ModelInputs, Segment, VLAAdapter
 from vla_steer.errors import ModelError
 
 
 class TinyVLAAdapter(VLAAdapter):
     name = "tiny_vla"
-    LAYOUTS = {
-        "language": GroupLayout(
-            layers=("language_model.model.layers",),
-            down_proj=("mlp.down_proj",),
-            final_norm=("language_model.model.norm",),
-        )
-    }
-    DECODER = ("language_model.model",)
-    INPUT_EMBEDDING = ("language_model.model.embed_tokens",)
-    UNEMBEDDING = ("language_model.lm_head",)
+    # the tiny VLA is built under OpenVLA's module paths, so both resolve the same layout
+    LAYOUTS = OpenVLAAdapter.LAYOUTS
+    DECODER = OpenVLAAdapter.DECODER
+    INPUT_EMBEDDING = OpenVLAAdapter.INPUT_EMBEDDING
+    UNEMBEDDING = OpenVLAAdapter.UNEMBEDDING
 
     def __init__(self, model: Any):
         super().__init__(model, model.tokenizer)
@@ -71,14 +67,8 @@ class TinyVLAAdapter(VLAAdapter):
         if observation is None:
             raise ModelError("the tiny VLA needs an observation (agentview_image, robot_states) with the instruction")
         vla = self.model.build_inputs(observation, instruction)
-        inputs = ModelInputs(
-            vla.inputs_embeds,
-            vla.attention_mask,
-            vla.input_ids,
-            {k: v for k, v in vla.masks.items() if bool(v.any()) or k == "action"},
-        )
-        self.last_inputs = inputs
-        return inputs
+        self.last_inputs = _model_inputs(vla)
+        return self.last_inputs
 
     # ---- acting ------------------------------------------------------------------------------
     @torch.no_grad()
@@ -118,14 +108,8 @@ class TinyVLAAdapter(VLAAdapter):
         if len(instructions) != len(observations):
             raise ModelError(f"{len(observations)} observations but {len(instructions)} instructions")
         vla = self.model.build_batch_inputs(observations, instructions)
-        inputs = ModelInputs(
-            vla.inputs_embeds,
-            vla.attention_mask,
-            vla.input_ids,
-            {k: v for k, v in vla.masks.items() if bool(v.any()) or k == "action"},
-        )
-        self.last_inputs = inputs
-        return inputs
+        self.last_inputs = _model_inputs(vla)
+        return self.last_inputs
 
     @torch.no_grad()
     def act_batch(self, observations: Sequence[Mapping[str, Any]], instructions: Sequence[str]) -> np.ndarray:
@@ -156,3 +140,10 @@ def pi05_adapter(policy: TinyPI05Policy):
     adapter = PI05Adapter(policy, policy.tokenizer, preprocessor=policy.preprocess, observation_fn=policy.observation)
     adapter.image_size = policy.config.image_size  # what rollouts render the cameras at
     return adapter
+
+
+def _model_inputs(vla: Any) -> ModelInputs:
+    """The protocol's inputs of a tiny-VLA pass; position kinds with no tokens are left out (the
+    action mask always stays: decoding appends to it)."""
+    masks = {k: v for k, v in vla.masks.items() if bool(v.any()) or k == "action"}
+    return ModelInputs(vla.inputs_embeds, vla.attention_mask, vla.input_ids, masks)

@@ -14,6 +14,8 @@ and its random stream is the one every worker of a larger team draws from (:meth
 
 from __future__ import annotations
 
+import os
+import sys
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -142,3 +144,8 @@ def _enter_team(rank: int, size: int, store: str, worker: Callable[..., Any], ar
         dist.barrier()
     finally:
         dist.destroy_process_group()
+    # Done: leave without the interpreter's teardown, where a C++ static destructor can meet a gloo
+    # thread still winding down and abort the process (SIGABRT) after its work was finished.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
