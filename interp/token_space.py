@@ -41,7 +41,7 @@ from interp.value_vectors import (
     token_strings,
 )
 from vla_steer.errors import ModelError, VlaSteerError
-from vla_steer.files import provenance, read_text_file, save_figure, write_text_atomic
+from vla_steer.files import parse_yaml, provenance, read_text_file, save_figure, write_text_atomic
 
 METHODS: tuple[str, ...] = ("kmeans", "knn", "random")
 DEFAULT_EMBED_TOP_K = 5
@@ -415,15 +415,10 @@ def _plain(value: Any) -> Any:
 
 
 def _read_yaml(path: Path) -> Any:
-    import yaml
-
     text = read_text_file(
         path, ClusterFileError, "expected a clusters YAML file", missing=f"clusters file not found: {path}"
     )
-    try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError as err:
-        raise ClusterFileError(f"{path} is not readable YAML: {err}") from err
+    return parse_yaml(text, path, ClusterFileError)
 
 
 def load_cluster(

@@ -20,6 +20,8 @@ import numpy as np
 from rollouts.env import DEFAULT_MAX_STEPS, TabletopEnv
 from rollouts.libero import LiberoEnv, parse_env_name
 from rollouts.metrics import episode_metrics
+from rollouts.tasks import parse_style
+from vla_steer.errors import VlaSteerError
 
 
 class Policy(Protocol):
@@ -38,6 +40,22 @@ class RandomPolicy:
 
     def act(self, observation: dict[str, np.ndarray], instruction: str) -> np.ndarray:
         return self.rng.uniform(-1.0, 1.0, size=7)
+
+
+def check_env(env: str, task: str, style: str = "") -> None:
+    """What :func:`make_env` would refuse (the env name, the task, the style), checked without building
+    the scene; a LIBERO env also needs its optional extra installed."""
+    if env == "tabletop":
+        parse_style(style, task)
+        return
+    import importlib.util
+
+    parse_env_name(env, task)
+    if importlib.util.find_spec("libero") is None:
+        raise VlaSteerError(
+            f"env {env!r}: LIBERO scenes need the optional extra (pip install 'vla-steer[libero]'); "
+            "expected 'tabletop' without it"
+        )
 
 
 def make_env(env: str, task: str, style: str = "", image_size: int = 128, max_steps: int | None = None):

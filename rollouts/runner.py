@@ -90,14 +90,36 @@ def evaluate(
     ``intervention()`` (e.g. a steering spec's, ``vla-steer evaluate --steer``) returns the context
     every episode runs inside; ``intervention_identity`` is what config.json records of it.
     """
+    out_dir = Path(out_dir)
+    # the env first: its errors (env name, task, style) come before anything is written into out_dir
+    env = make_env(config.env, config.task, config.style, _image_size(policy, config), config.max_steps)
+    try:
+        return _evaluate_into(
+            env, policy, config, out_dir, quiet, model, overwrite, batch, exact, intervention, intervention_identity
+        )
+    finally:
+        env.close()
+
+
+def _evaluate_into(
+    env,
+    policy: Policy,
+    config: EvalConfig,
+    out_dir: Path,
+    quiet: bool,
+    model: str | Path | None,
+    overwrite: bool,
+    batch: int,
+    exact: bool,
+    intervention: Callable[[], ContextManager[Any]] | None,
+    intervention_identity: dict | None,
+) -> dict:
     from tqdm import tqdm
 
-    out_dir = Path(out_dir)
     with run_lock(out_dir):  # one writer per run directory
         _check_or_write_config(out_dir, config, policy, model, overwrite, intervention_identity)
         log = episode_log(out_dir)
         done = {r["episode"]: r for r in log.resume()}
-        env = make_env(config.env, config.task, config.style, _image_size(policy, config), config.max_steps)
         bar = tqdm(total=config.episodes, initial=len(done), desc=f"evaluate {config.task}", unit="ep", disable=quiet)
         try:
             pending = [i for i in range(config.episodes) if i not in done]
@@ -119,7 +141,6 @@ def evaluate(
                     bar.set_postfix(success=f"{np.mean([bool(r['success']) for r in done.values()]):.2f}")
         finally:
             bar.close()
-            env.close()
         summary = summarize([done[i] for i in sorted(done)], seed=config.seed)
         summary.update({"task": config.task, "style": config.style, "env": config.env})
         write_json_atomic(out_dir / "summary.json", summary)

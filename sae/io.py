@@ -15,6 +15,7 @@ keep the factor in ``activation_scaler.json``; :class:`LoadedSAE` still reads an
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -148,7 +149,9 @@ class LoadedSAE:
 
 
 def load_sae(path: Path | str, *, training: bool = False, device: str = "cpu", dtype: str | None = None) -> LoadedSAE:
-    """Load a SAELens directory (inference class, or its ``*TrainingSAE`` when ``training``)."""
+    """Load a SAELens directory (inference class, or its ``*TrainingSAE`` when ``training``); a
+    weight holding nan or inf is refused (SAEFormatError naming it)."""
+    import torch
     from sae_lens import SAE, TrainingSAE
 
     path = Path(path)
@@ -160,6 +163,12 @@ def load_sae(path: Path | str, *, training: bool = False, device: str = "cpu", d
         raise SAEFormatError(
             f"{path}: cannot load as a SAELens {cfg.get('architecture', 'standard')} SAE: {err}"
         ) from None
+    for name, tensor in sae.state_dict().items():
+        if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+            raise SAEFormatError(
+                f"{path}: weight {name!r} holds {int((~torch.isfinite(tensor)).sum())} non-finite value(s) "
+                "(nan or inf); expected finite numbers"
+            )
     return LoadedSAE(sae, path, _input_scale(path, cfg))
 
 
@@ -169,7 +178,7 @@ def _input_scale(path: Path, cfg: Mapping[str, Any]) -> float | None:
     scaler = path / SCALER_FILE
     data = read_optional_json(scaler)
     factor = data.get("scaling_factor") if isinstance(data, dict) else None
-    if not isinstance(factor, (int, float)) or factor <= 0:
+    if not isinstance(factor, (int, float)) or not math.isfinite(factor) or factor <= 0:
         raise SAEFormatError(
             f"{scaler}: missing or without a positive 'scaling_factor'; {CFG_FILE} says inputs are "
             f"scaled ({SCALED_MODE}), so the factor is needed"

@@ -340,6 +340,12 @@ def load_vectors(path: Path | str) -> ConceptVectors:
             tensors = {key: f.get_tensor(key) for key in f.keys()}
     except Exception as err:  # safetensors raises its own error types for a bad header
         raise VectorsError(f"{path}: not a safetensors vectors file ({err})") from None
+    for key, tensor in tensors.items():
+        if np.issubdtype(tensor.dtype, np.floating) and not np.isfinite(tensor).all():
+            raise VectorsError(
+                f"{path}: tensor {key!r} holds {int((~np.isfinite(tensor)).sum())} non-finite value(s) "
+                "(nan or inf); expected finite numbers"
+            )
     if meta.get("format") != FORMAT:
         raise VectorsError(f"{path}: metadata 'format' is {meta.get('format')!r}; expected {FORMAT!r}")
     out = ConceptVectors(meta["concept"], int(meta["layer"]), metadata=json.loads(meta.get("metadata", "{}")))

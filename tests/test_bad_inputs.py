@@ -13,8 +13,10 @@ another model, a small activation store.
 
 from __future__ import annotations
 
+import hashlib
 import importlib.util
 import json
+import shutil
 from pathlib import Path
 from types import ModuleType
 
@@ -49,6 +51,7 @@ def fx(tmp_path_factory) -> dict[str, Path]:
     """Valid inputs for the micro model and inputs of the wrong width, all in one session folder."""
     import torch
     from sae_lens import StandardTrainingSAE, StandardTrainingSAEConfig
+    from safetensors.numpy import load_file, save_file
 
     from interp.models import checkpoint_path
     from interp.models.tiny_vla import NormStats, TinyVLA
@@ -80,6 +83,17 @@ def fx(tmp_path_factory) -> dict[str, Path]:
     save_cluster(NeuronCluster("fast", "knn", neurons, {"n_layers": N_LAYERS, "d_ffn": D_FFN}), root / "fast.yaml")
     other = [ClusterNeuron(layer * 512 + n, layer, n, 0.5) for layer, n in ((2, 3), (3, 7))]
     save_cluster(NeuronCluster("fast", "knn", other, {"n_layers": 4, "d_ffn": 512}), root / "other_model.yaml")
+    broken = np.random.default_rng(1).normal(size=D_MODEL).astype(np.float32)
+    broken[3] = np.nan
+    save_vectors(
+        ConceptVectors("open", 1, {"residual": MethodVectors(broken, "residual")}), root / "vec_nan.safetensors"
+    )
+    shutil.copytree(root / f"sae{D_MODEL}", root / "sae_inf")
+    weights = load_file(root / "sae_inf" / "sae_weights.safetensors")
+    weights["W_dec"][0, 0] = np.inf
+    save_file(weights, root / "sae_inf" / "sae_weights.safetensors")
+    clusters = (root / "fast.yaml").read_text()
+    (root / "dup_clusters.yaml").write_text(clusters + clusters.splitlines()[0] + "\n")
     _sae.write_store(root / f"store{WRONG}.h5", rng.normal(size=(64, WRONG)).astype(np.float32))
     (root / "manifest.json").write_text(json.dumps({"a": "open_drawer", "b": "stove_on", "segments": []}))
     (root / "notes.txt").write_text("segments: not JSON\n")
@@ -134,12 +148,28 @@ def _free_port() -> int:
 UNSTEERED = "  - {name: unsteered, type: unsteered}\n"
 RUN = ["experiment", "run", "SPEC", "--out", "WORK/run", "--quiet"]
 
+
+def _evaluate(fx, *more: str) -> list[str]:
+    """``evaluate`` on the micro model for one short episode into WORK/r, with ``more`` options."""
+    return ["evaluate", "--model", str(fx["micro"]), "--task", "stove_on", "--episodes", "1", "--max-steps", "2",
+            "--out", "WORK/r", "--quiet", *more]  # fmt: skip
+
+
+def _steer_spec(fx, alpha: str = "2", extra: str = "") -> str:
+    return f"type: vector\nvectors: {fx['vec32']}\nlayer: 1\nalpha: {alpha}\n{extra}"
+
+
 CASES = [
     # --- experiment specs: types -----------------------------------------------------------------
     (
         "episodes-not-int",
         lambda fx: (RUN, spec_text(fx, UNSTEERED, episodes="two")),
         "key 'episodes' is 'two'; expected a whole number >= 1",
+    ),
+    (
+        "seed-negative",
+        lambda fx: (RUN, spec_text(fx, UNSTEERED, seed=-5)),
+        "key 'seed' is -5; expected a whole number >= 0",
     ),
     (
         "conditions-string",
@@ -159,7 +189,7 @@ CASES = [
     (
         "alpha-string",
         lambda fx: (RUN, spec_text(fx, f"  - {{name: fast, type: neurons, clusters: {fx['fast']}, alpha: fast}}\n")),
-        "conditions[0] ('fast') key 'alpha' is 'fast'; expected a number",
+        "conditions[0] ('fast') key 'alpha' is 'fast'; expected a finite number",
     ),
     (
         "unknown-type",
@@ -251,6 +281,132 @@ CASES = [
             spec_text(fx, f"  - {{name: v, type: vector, vectors: {fx['vec32']}, alpha: 2}}\n", model="no_such_model"),
         ),
         "key 'model': model directory not found",
+    ),
+    # --- numbers that are not finite, wherever a number is read --------------------------------------
+    (
+        "spec-alpha-nan",
+        lambda fx: (RUN, spec_text(fx, f"  - {{name: v, type: vector, vectors: {fx['vec32']}, alpha: .nan}}\n")),
+        "conditions[0] ('v') key 'alpha' is nan; expected a finite number",
+    ),
+    (
+        "spec-alpha-inf-in-a-list",
+        lambda fx: (RUN, spec_text(fx, f"  - {{name: v, type: vector, vectors: {fx['vec32']}, alpha: [1, .inf]}}\n")),
+        "key 'alpha' is [1, inf]; expected a finite number",
+    ),
+    (
+        "steer-spec-alpha-nan",
+        lambda fx: (_evaluate(fx, "--steer", "SPEC"), _steer_spec(fx, ".nan")),
+        "spec.yaml key 'alpha' is nan; expected a finite number",
+    ),
+    (
+        "steer-spec-alpha-minus-inf",
+        lambda fx: (_evaluate(fx, "--steer", "SPEC"), _steer_spec(fx, "-.inf")),
+        "spec.yaml key 'alpha' is -inf; expected a finite number",
+    ),
+    (
+        "vectors-file-holds-nan",
+        lambda fx: (RUN, spec_text(fx, f"  - {{name: v, type: vector, vectors: {fx['vec_nan']}, alpha: 2}}\n")),
+        "vec_nan.safetensors: tensor 'residual/direction' holds 1 non-finite value(s)",
+    ),
+    (
+        "sae-weights-hold-inf",
+        lambda fx: (
+            RUN,
+            spec_text(
+                fx, f"  - {{name: f, type: sae_feature, sae: {fx['sae_inf']}, feature: 1, alpha: 3, layer: 1}}\n"
+            ),
+        ),
+        "sae_inf: weight 'W_dec' holds 1 non-finite value(s)",
+    ),
+    (
+        "cli-float-nan",
+        lambda fx: (["collect", "--task", "stove_on", "--perturb", "nan", "--out", "WORK/x.hdf5", "--quiet"], None),
+        "--perturb is nan; expected a finite number",
+    ),
+    (
+        "cli-float-inf",
+        lambda fx: (
+            [
+                "sae",
+                "browse",
+                "--sae",
+                str(fx["sae32"]),
+                "--model",
+                str(fx["micro"]),
+                "--demos",
+                str(fx["demos"]),
+                "--out",
+                "WORK/site",
+                "--alpha-scale",
+                "inf",
+                "--quiet",
+            ],  # fmt: skip
+            None,
+        ),
+        "--alpha-scale is inf; expected a finite number",
+    ),
+    (
+        "cli-comma-separated-nan",
+        lambda fx: (
+            [
+                "sae",
+                "sweep",
+                "--sae",
+                str(fx["sae16"]),
+                "--acts",
+                str(fx["store16"]),
+                "--out",
+                "WORK/sweep",
+                "--lrs",
+                "1e-4,nan",
+                "--quiet",
+            ],  # fmt: skip
+            None,
+        ),
+        "--lrs is '1e-4,nan'; expected comma-separated finite numbers",
+    ),
+    # --- a key given twice in any YAML -------------------------------------------------------------
+    (
+        "spec-duplicate-key",
+        lambda fx: (RUN, spec_text(fx, UNSTEERED) + "episodes: 3\n"),
+        "spec.yaml, line 9, column 1: not valid YAML (found duplicate key 'episodes' (first given on line 3))",
+    ),
+    (
+        "spec-duplicate-key-in-a-condition",
+        lambda fx: (RUN, spec_text(fx, "  - {name: u, type: unsteered, name: v}\n")),
+        "spec.yaml, line 8, column 32: not valid YAML (found duplicate key 'name' (first given on line 8))",
+    ),
+    (
+        "steer-spec-duplicate-key",
+        lambda fx: (_evaluate(fx, "--steer", "SPEC"), _steer_spec(fx, "2", "alpha: 4\n")),
+        "spec.yaml, line 5, column 1: not valid YAML (found duplicate key 'alpha' (first given on line 4))",
+    ),
+    (
+        "clusters-duplicate-key",
+        lambda fx: (
+            RUN,
+            spec_text(fx, f"  - {{name: fast, type: neurons, clusters: {fx['dup_clusters']}, alpha: 6}}\n"),
+        ),
+        "dup_clusters.yaml, line",
+    ),
+    # --- evaluate's inputs, all checked before its run folder exists -------------------------------
+    (
+        "evaluate-unknown-env",
+        lambda fx: (_evaluate(fx, "--env", "mars"), None),
+        "unknown env 'mars'",
+    ),
+    (
+        "evaluate-unknown-task",
+        lambda fx: (["evaluate", "--model", "random", "--task", "stove_of", "--out", "WORK/r"], None),
+        "unknown task 'stove_of'",
+    ),
+    (
+        "evaluate-unknown-style",
+        lambda fx: (
+            ["evaluate", "--model", "random", "--task", "stove_on", "--style", "fast", "--out", "WORK/r"],
+            None,
+        ),
+        "unknown style 'fast'",
     ),
     # --- one-line errors of other commands --------------------------------------------------------
     (
@@ -461,3 +617,71 @@ def test_a_run_whose_every_episode_crashed_exits_non_zero(fx, tmp_path, cli, mon
     assert len([line for line in err.splitlines() if line.startswith("error:")]) == 1
     assert "every episode of" in err and "this intervention cannot be applied here" in err
     assert (tmp_path / "run" / "summary.json").is_file()  # what was run is kept, and says it crashed
+
+
+# ----- outputs: checked before any work; --overwrite never deletes an input -----------------------
+def digests(root: Path) -> dict[Path, str]:
+    return {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def one_error(err: str) -> str:
+    assert "Traceback" not in err
+    errors = [line for line in err.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1, err
+    return errors[0]
+
+
+@pytest.mark.parametrize("command", ["evaluate", "collect"])
+def test_a_negative_seed_is_refused_before_anything_is_written(command, tmp_path, cli):
+    out = tmp_path / ("r" if command == "evaluate" else "x.hdf5")
+    model = ["--model", "random"] if command == "evaluate" else []
+    code, _, err = cli(command, *model, "--task", "stove_on", "--episodes", "1", "--seed", "-5", "--out", out)
+    assert code == 2 and "--seed" in err and "Traceback" not in err, err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_collect_onto_an_existing_file_needs_overwrite(tmp_path, cli):
+    out = tmp_path / "x.hdf5"
+    collect = ["collect", "--episodes", "1", "--image-size", "16", "--out", out, "--quiet"]
+    assert cli(*collect, "--task", "stove_on").code == 0
+    kept = digests(tmp_path)
+    code, _, err = cli(*collect, "--task", "open_drawer")
+    assert code == 2
+    line = one_error(err)
+    assert str(out) in line and "--overwrite" in line, line
+    assert digests(tmp_path) == kept  # the other task's demonstrations are untouched
+    assert cli(*collect, "--task", "open_drawer", "--overwrite").code == 0
+    import h5py
+
+    with h5py.File(out, "r") as f:
+        assert json.loads(f["data"].attrs["problem_info"])["problem_name"] == "open_drawer"
+
+
+def test_evaluate_refuses_an_unknown_env_before_its_run_folder_exists(tmp_path, cli):
+    run = ["evaluate", "--model", "random", "--task", "stove_on", "--episodes", "1", "--max-steps", "2"]
+    code, _, err = cli(*run, "--env", "mars", "--out", tmp_path / "r", "--quiet")
+    assert code == 2 and "unknown env 'mars'" in one_error(err)
+    assert not (tmp_path / "r").exists()
+    code, _, err = cli(*run, "--out", tmp_path / "r", "--quiet")  # the right command, same folder, no --overwrite
+    assert code == 0, err
+    assert json.loads((tmp_path / "r" / "summary.json").read_text())["episodes"] == 1
+
+
+@pytest.mark.parametrize("relative", [False, True], ids=["absolute", "cwd"])
+def test_overwrite_refuses_an_out_that_holds_the_inputs(relative, fx, tmp_path, cli, monkeypatch):
+    work = tmp_path / "D"
+    shutil.copytree(fx["sae32"], work / "sae")
+    shutil.copy(fx["demos"], work / "demos.hdf5")
+    kept = digests(work)
+    if relative:
+        monkeypatch.chdir(work)
+        paths = ["sae", "demos.hdf5", "."]
+    else:
+        paths = [work / "sae", work / "demos.hdf5", work]
+    sae, demos, out = paths
+    browse = ["sae", "browse", "--sae", sae, "--model", fx["micro"], "--demos", demos, "--quiet"]
+    for target in (out, Path(out) / "..", sae):  # the folder holding the inputs, its parent, an input itself
+        code, _, err = cli(*browse, "--out", target, "--overwrite")
+        assert code == 2
+        assert "--overwrite would delete" in one_error(err) and "choose another --out" in err
+        assert digests(work) == kept

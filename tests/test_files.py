@@ -12,6 +12,7 @@ import pytest
 from vla_steer.errors import ModelError, VlaSteerError
 from vla_steer.files import (
     atomic_dir,
+    parse_yaml,
     read_json,
     read_json_object,
     read_optional_json,
@@ -65,3 +66,14 @@ def test_atomic_dir_replaces_a_directory_only_when_the_body_completes(tmp_path: 
         (tmp / "b.txt").write_text("second")
     assert [p.name for p in target.iterdir()] == ["b.txt"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["site"]  # no temp or old copy left behind
+
+
+def test_parse_yaml_refuses_a_key_given_twice_naming_the_line() -> None:
+    assert parse_yaml("base: &b {x: 1, y: 2}\nc:\n  <<: *b\n  x: 3\n", "ok.yaml")["c"] == {"x": 3, "y": 2}
+    with pytest.raises(VlaSteerError) as err:
+        parse_yaml("a: 1\nb:\n  c: 2\n  c: 3\n", "spec.yaml")
+    assert str(err.value) == (
+        "spec.yaml, line 4, column 3: not valid YAML (found duplicate key 'c' (first given on line 3))"
+    )
+    with pytest.raises(VlaSteerError, match=r"x\.yaml, line 1, column 4: not valid YAML .*python/object"):
+        parse_yaml("a: !!python/object:os.system x\n", "x.yaml")  # the safe loader: no Python tags

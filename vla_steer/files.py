@@ -118,6 +118,50 @@ def read_text_file(
         raise error(f"{path}: a binary file (byte {err.start} is not UTF-8 text){end}") from None
 
 
+def parse_yaml(text: str, path: Path | str, error: type[Exception] = VlaSteerError) -> Any:
+    """The YAML document in ``text`` (read from ``path``), by PyYAML's safe loader (no Python tags),
+    refusing a mapping that gives a key twice (YAML would keep the last silently). A syntax error or
+    a duplicate key raises ``error`` naming the file, line and column: ``spec.yaml, line 3, column 5:
+    not valid YAML (found duplicate key 'alpha' ...)``."""
+    import yaml
+
+    try:
+        return yaml.load(text, Loader=_strict_yaml_loader())
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f", line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        parts = [getattr(err, "context", None), getattr(err, "problem", None)]
+        problem = " ".join(("; ".join(p for p in parts if p) or str(err)).split())
+        raise error(f"{path}{where}: not valid YAML ({problem})") from None
+
+
+def _strict_yaml_loader() -> type:
+    import yaml
+
+    class StrictLoader(yaml.SafeLoader):
+        def construct_mapping(self, node: Any, deep: bool = False) -> dict:
+            if isinstance(node, yaml.MappingNode):
+                seen: dict[Any, Any] = {}
+                for key_node, _ in node.value:
+                    if key_node.tag == "tag:yaml.org,2002:merge":  # `<<:` merges; explicit keys override it
+                        continue
+                    key = self.construct_object(key_node, deep=True)
+                    try:
+                        first = seen.setdefault(key, key_node)
+                    except TypeError:  # an unhashable key: the base class says so
+                        continue
+                    if first is not key_node:
+                        raise yaml.constructor.ConstructorError(
+                            None,
+                            None,
+                            f"found duplicate key {key!r} (first given on line {first.start_mark.line + 1})",
+                            key_node.start_mark,
+                        )
+            return super().construct_mapping(node, deep)
+
+    return StrictLoader
+
+
 def read_json(
     path: Path | str, error: type[Exception] = VlaSteerError, expected: str = "", missing: str | None = None
 ) -> Any:

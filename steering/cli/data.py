@@ -8,6 +8,7 @@ from typing import Annotated, Optional
 import typer
 
 from . import options as O
+from .running import prepare_run
 
 PANEL = "Scene and data"
 app = O.Commands()
@@ -62,9 +63,9 @@ def collect_command(
 ) -> None:
     """Collect scripted-expert demonstrations in LIBERO's HDF5 schema.
 
-    One task writes one file (replaced as a whole). --suite writes a folder, one file per task and
-    style (in --workers processes), and resumes it: a file collected with the same settings is kept;
-    --overwrite collects every file again."""
+    One task writes one file; an existing one is replaced (as a whole) only with --overwrite. --suite
+    writes a folder, one file per task and style (in --workers processes), and resumes it: a file
+    collected with the same settings is kept; --overwrite collects every file again."""
     from tqdm import tqdm
 
     from rollouts import collect as C
@@ -87,6 +88,7 @@ def collect_command(
         return
     if task is None:
         raise UnknownNameError("task (give --task NAME or --suite default)", "", sorted(TASKS))
+    prepare_run(out, overwrite, resumable=False, delete=False)  # the file is replaced atomically when done
     episodes = 50 if episodes is None else episodes
     job = C.CollectJob(task, style, episodes, seed, out, image_size or 128, perturb or 0.0, expert_version)
     with tqdm(total=episodes, desc=f"collect {task}", unit="ep", disable=quiet) as bar:

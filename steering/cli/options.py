@@ -12,7 +12,9 @@ Only typer (with its click) and the standard library are imported here (``vla-st
 
 from __future__ import annotations
 
+import math
 import warnings
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Annotated, Any, Optional
 
@@ -22,7 +24,14 @@ from typer.core import TyperArgument, TyperCommand
 
 # ----- the command class ------------------------------------------------------------------------------
 class _Command(TyperCommand):
-    """A command whose usage line leaves out its hidden (deprecated) arguments."""
+    """A command whose usage line leaves out its hidden (deprecated) arguments, and which refuses a
+    non-finite number (``nan``, ``inf``) in any of its float options, before its range check (nan
+    passes ``min``/``max`` comparisons) and before it runs."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        for param in self.params:
+            param.process_value = _finite_numbers(param, param.process_value)
 
     def collect_usage_pieces(self, ctx: typer.Context) -> list[str]:
         pieces = [self.options_metavar] if self.options_metavar else []
@@ -30,6 +39,45 @@ class _Command(TyperCommand):
             if not (isinstance(param, TyperArgument) and param.hidden):
                 pieces.extend(param.get_usage_pieces(ctx))
         return pieces
+
+
+def _finite_numbers(param: Any, process: Callable[[Any, Any], Any]) -> Callable[[Any, Any], Any]:
+    """``param.process_value`` that refuses a non-finite float: in the value it returns, or in the text
+    given when it refuses the value (a range check says 'nan' is out of range, not what is wrong)."""
+
+    def refuse(values: Iterator[float]) -> None:
+        bad = next((v for v in values if not math.isfinite(v)), None)
+        if bad is not None:
+            from vla_steer.errors import VlaSteerError
+
+            flag = param.opts[0] if getattr(param, "opts", None) else param.human_readable_name
+            raise VlaSteerError(f"{flag} is {bad}; expected a finite number")
+
+    def process_value(ctx: Any, value: Any) -> Any:
+        try:
+            result = process(ctx, value)
+        except Exception:
+            refuse(_floats(value, parse=True))
+            raise
+        refuse(_floats(result))
+        return result
+
+    return process_value
+
+
+def _floats(value: Any, parse: bool = False) -> Iterator[float]:
+    """The floats in an option's value (a float, or a tuple or list of them: repeated or paired
+    options); ``parse``: also the text that reads as a float."""
+    if isinstance(value, float):
+        yield value
+    elif isinstance(value, str) and parse:
+        try:
+            yield float(value)
+        except ValueError:
+            pass
+    elif isinstance(value, (tuple, list)):
+        for item in value:
+            yield from _floats(item, parse)
 
 
 class Commands(typer.Typer):
@@ -148,7 +196,9 @@ Threads = Annotated[
         "processes share the CPU.",
     ),
 ]
-Seed = Annotated[int, typer.Option("--seed", help="Seed of every random choice: the same seed gives the same numbers.")]
+Seed = Annotated[
+    int, typer.Option("--seed", min=0, help="Seed of every random choice: the same seed gives the same numbers.")
+]
 
 
 # ----- loading models that ship code -----------------------------------------------------------------------

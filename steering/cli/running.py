@@ -113,7 +113,8 @@ def prepare_run(
         return
     if not resumable and _holds_anything(Path(out)):
         raise VlaSteerError(
-            f"{out} exists and is not empty; this command cannot resume a run: pass --overwrite "
+            f"{out} exists{' and is not empty' if Path(out).is_dir() else ''}; this command cannot resume a run: "
+            "pass --overwrite "
             "to replace it, or choose another --out"
         )
 

@@ -297,28 +297,33 @@ def sae_sweep_command(
     from sae.sweep import FidelitySpec, SweepConfig, run_sweep
     from vla_steer.errors import VlaSteerError
 
-    def floats(text: str) -> tuple[float, ...]:
+    def floats(text: str, flag: str) -> tuple[float, ...]:
+        import math
+
         try:
-            return tuple(float(v) for v in text.split(","))
+            values = tuple(float(v) for v in text.split(","))
         except ValueError:
-            raise VlaSteerError(f"expected comma-separated numbers, got {text!r}") from None
+            raise VlaSteerError(f"{flag} is {text!r}; expected comma-separated numbers") from None
+        if not all(math.isfinite(v) for v in values):
+            raise VlaSteerError(f"{flag} is {text!r}; expected comma-separated finite numbers")
+        return values
 
     if (model is None) != (demos is None):
         raise VlaSteerError("action fidelity needs both --model and --demos")
     base = _finetune_config(
         1e-4, batch_size, None, "none", epochs, seed, None, None, 0, dead_feature_window=dead_feature_window
     )
-    grid_l1s = None if l1s is None else floats(l1s)  # None: the base architecture's default axis
+    grid_l1s = None if l1s is None else floats(l1s, "--l1s")  # None: the base architecture's default axis
     fidelity = None if model is None else FidelitySpec(str(model), str(demos), frames, stride, trust_remote_code)
     config = SweepConfig(
-        floats(lrs),
+        floats(lrs, "--lrs"),
         grid_l1s,
         tuple(n.strip() for n in norms.split(",")),
         base,
         eval_max_rows,
         keep_saes,
         modes=tuple(m.strip() for m in modes.split(",")),
-        ks=None if ks is None else floats(ks),
+        ks=None if ks is None else floats(ks, "--ks"),
         fidelity=fidelity,
     )
     prepare_run(out, overwrite, reads=[sae, acts, eval_acts, O.as_path(model), demos])

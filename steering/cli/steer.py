@@ -372,10 +372,12 @@ def evaluate_command(
 
     from interp.adapters.inspect import LoadOptions
     from interp.adapters.loader import load_policy
+    from rollouts.episode import check_env
 
     if task is None and env.count(":") < 2:
         raise VlaSteerError("name the task: --task NAME (see `vla-steer tasks`), or --env libero:<suite>:<task>")
     task = task or env.split(":", 2)[2]
+    check_env(env, task, style)  # the env, task and style before the model loads or OUT is touched
     config = EvalConfig(task, style, episodes, seed, max_steps, gifs=gifs, env=env)
     if model not in ("random", "expert"):
         from interp.models import resolve_model

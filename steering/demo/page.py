@@ -11,7 +11,7 @@ from steering.entanglement import score_marks
 from steering.experiment.report import MARKDOWN_COLUMNS, markdown_rows
 from steering.vectors import load_vectors
 from vla_steer.errors import VlaSteerError
-from vla_steer.files import read_json, read_optional_json, write_text_atomic
+from vla_steer.files import parse_yaml, read_json, read_optional_json, write_text_atomic
 from vla_steer.html import esc, html_page
 
 #: The demo's contrast pairs: (concept, task it names, the opposite task).
@@ -272,11 +272,10 @@ def _value_vectors_sentence(out: Path) -> str:
 
 
 def _clusters_sentence(out: Path) -> str:
-    import yaml
-
     parts = []
     for concept in ("fast", "slow", "up"):
-        data = yaml.safe_load((out / "clusters" / f"{concept}.yaml").read_text())
+        path = out / "clusters" / f"{concept}.yaml"
+        data = parse_yaml(path.read_text(), path)
         counts: dict[int, int] = {}
         for n in data["neurons"]:
             counts[n["layer"]] = counts.get(n["layer"], 0) + 1

@@ -21,7 +21,7 @@ from rollouts.metrics import finite, summarize_experiment, supports_difference
 from rollouts.runner import read_episodes
 from steering.experiment import frontier as F
 from vla_steer.errors import VlaSteerError
-from vla_steer.files import read_json_object, write_text_atomic
+from vla_steer.files import parse_yaml, read_json_object, write_text_atomic
 from vla_steer.html import html_page
 
 #: The report's own rules on top of the shared stylesheet: numeric tables, first column left.
@@ -306,10 +306,9 @@ def _resolve(path: Any, base_dir: str | Path) -> Path:
 def _cluster_info(path: Any, base_dir: str | Path, size: Any = None) -> dict | None:
     """Concept, method and per-layer counts of a clusters file (our YAML), over its ``size`` most
     concept-similar members where a size is given (the experiment's selection); None if unreadable."""
-    import yaml
-
     try:
-        data = yaml.safe_load(_resolve(path, base_dir).read_text())
+        resolved = _resolve(path, base_dir)
+        data = parse_yaml(resolved.read_text(), resolved)
         neurons = list(data["neurons"] or [])
     except Exception:  # a missing or foreign file: the row still names it
         return None

@@ -29,6 +29,7 @@ Its errors name the spec file and the key (``faster.yaml key 'alpha' is 'x'; exp
 from __future__ import annotations
 
 import itertools
+import math
 import warnings
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -51,7 +52,7 @@ from steering.experiment.spec import (
 )
 from steering.vectors import load_vectors
 from vla_steer.errors import VlaSteerError
-from vla_steer.files import read_text_file
+from vla_steer.files import parse_yaml, read_text_file
 
 #: Keys a condition of each type must give (the rest have defaults; a random_neurons condition with
 #: ``matched_to`` takes its clusters and alpha from the neurons condition it names).
@@ -82,26 +83,11 @@ _SOURCE_ATTR = "_spec_source"
 
 # ----- the file ----------------------------------------------------------------------------------
 def read_spec_file(path: Path | str, what: str = "experiment spec") -> Any:
-    """The YAML document in ``path``; SpecError when it is missing, binary or not YAML."""
-    import yaml
-
+    """The YAML document in ``path``; SpecError when it is missing, binary or not YAML (a key given
+    twice in one mapping included)."""
     path = Path(path)
     text = read_text_file(path, SpecError, f"expected an {what} (a YAML file)", missing=f"{what} not found: {path}")
-    try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError as err:
-        raise SpecError(f"{path}{_yaml_where(err)}: not valid YAML ({_yaml_problem(err)})") from None
-
-
-def _yaml_where(err: Exception) -> str:
-    mark = getattr(err, "problem_mark", None)
-    return f", line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
-
-
-def _yaml_problem(err: Exception) -> str:
-    parts = [getattr(err, "context", None), getattr(err, "problem", None)]
-    text = "; ".join(p for p in parts if p) or str(err)
-    return " ".join(text.split())
+    return parse_yaml(text, path, SpecError)
 
 
 # ----- types, before anything is loaded ----------------------------------------------------------
@@ -110,7 +96,8 @@ def _is_int(value: Any) -> bool:
 
 
 def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
+    """A finite int or float (YAML's ``.nan`` and ``.inf`` are floats, and are refused)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def _shown(value: Any) -> str:
@@ -153,7 +140,7 @@ def check_raw_spec(raw: Any, source: Path | str = "<spec>") -> None:
         styles = raw["styles"]
         if not isinstance(styles, list) or not styles or not all(s is None or isinstance(s, str) for s in styles):
             raise bad("styles", "a non-empty list of styles, e.g. ['', 'quickly'] ('' is the default style)")
-    for key, low in (("episodes", 1), ("max_steps", 1), ("gifs", 0), ("seed", None), ("image_size", 16)):
+    for key, low in (("episodes", 1), ("max_steps", 1), ("gifs", 0), ("seed", 0), ("image_size", 16)):
         if key not in raw or (key == "image_size" and raw[key] is None):
             continue
         if not _is_int(raw[key]) or (low is not None and raw[key] < low):
@@ -226,14 +213,14 @@ def _check_condition_fields(
         "clusters": (lambda v: isinstance(v, str) and v != "", _FILE_KINDS["clusters"]),
         "vectors": (lambda v: isinstance(v, str) and v != "", _FILE_KINDS["vectors"]),
         "sae": (lambda v: isinstance(v, str) and v != "", _FILE_KINDS["sae"]),
-        "alpha": (lambda v: axis_ok(v, _is_number), "a number or a non-empty list of numbers"),
+        "alpha": (lambda v: axis_ok(v, _is_number), "a finite number or a non-empty list of finite numbers"),
         "sizes": (
             lambda v: axis_ok(v, lambda s: _is_int(s) and s >= 1),
             "a whole number >= 1 or a non-empty list of them",
         ),
         "layer": (lambda v: _is_int(v) and v >= 0, "a block index (a whole number >= 0)"),
         "feature": (lambda v: _is_int(v) and v >= 0, "an SAE feature index (a whole number >= 0)"),
-        "seed": (_is_int, "a whole number"),
+        "seed": (lambda v: _is_int(v) and v >= 0, "a whole number >= 0"),
         "matched_to": (
             lambda v: isinstance(v, str) and v != "",
             "the name of a neurons (random_neurons) or vector (random_vector) condition",

@@ -96,7 +96,7 @@ def _bad_spec(tmp_path: Path, **changes) -> Path:
 @pytest.mark.parametrize(
     "changes, message",
     [
-        ({"alpha": "fast"}, "bad.yaml key 'alpha' is 'fast'; expected a number"),
+        ({"alpha": "fast"}, "bad.yaml key 'alpha' is 'fast'; expected a finite number"),
         ({"positions": "elbow"}, "bad.yaml key 'positions' is 'elbow'; expected one of all, last"),
         ({"layer": 9}, "bad.yaml key 'layer' is 9; expected a block index 0..3"),
         ({"alpha": None}, "bad.yaml: missing key(s) 'alpha'"),
