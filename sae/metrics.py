@@ -36,8 +36,8 @@ from interp.activations import (
     select_positions,
 )
 from interp.adapters.inspect import load_adapter
-from sae.io import SAEFormatError, load_sae, sae_provenance
-from vla_steer.errors import VlaSteerError
+from sae.io import SAEFormatError, load_sae, sae_provenance, sae_site
+from vla_steer.errors import VlaSteerError, refuse_mismatch
 from vla_steer.files import provenance, write_json_atomic
 
 if TYPE_CHECKING:
@@ -194,11 +194,23 @@ def evaluate(
     fidelity_frames: int = 200,
     fidelity_stride: int = 5,
     trust_remote_code: bool = False,
+    allow_mismatch: bool = False,
 ) -> dict[str, Any]:
     """``vla-steer sae eval``: metrics of an SAE directory on a store, plus the PCA baseline at the
     SAE's L0 (rounded) and at powers of two, and (given a policy and logged demos) action fidelity
-    at the store's layer and positions; written as JSON to ``out`` when given."""
+    at the store's layer and positions; written as JSON to ``out`` when given. A store captured at
+    another layer than the SAE's recorded ``hook_layer`` is refused unless ``allow_mismatch`` (then
+    the report records it)."""
     loaded = load_sae(sae_dir)
+    with ActivationStore(acts) as store:
+        trained, captured = sae_site(sae_dir)["hook_layer"], store.attrs.get("layer")
+    if trained is not None and captured is not None and int(captured) != int(trained):
+        refuse_mismatch(
+            f"--sae {sae_dir}",
+            f"hook_layer {trained} (the layer it was trained at)",
+            f"--acts {acts} was captured at layer {int(captured)}",
+            allow_mismatch,
+        )
     policy = (
         fidelity_adapter(loaded, fidelity_model, trust_remote_code)  # fail early
         if fidelity_model is not None
@@ -208,6 +220,8 @@ def evaluate(
         loaded.require_store_width(store)
         metrics = evaluate_sae(loaded, store, batch_size=batch_size, max_rows=max_rows)
         report: dict[str, Any] = {"sae": sae_provenance(loaded), "store": store.fingerprint(), "metrics": metrics}
+        if allow_mismatch:
+            report["allow_mismatch"] = True
         if pca:
             l0_k = max(1, round(metrics["l0"]))
             limit = pca_limit(store.d_model, metrics["rows"])  # PCA has no more components than this

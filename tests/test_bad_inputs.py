@@ -182,6 +182,11 @@ CASES = [
         "key 'base_dir' is 3; expected the folder the spec's relative paths resolve against",
     ),
     (
+        "base-dir-missing",
+        lambda fx: (RUN, spec_text(fx, UNSTEERED, base_dir="nowhere")),
+        "spec.yaml: key 'base_dir' is 'nowhere': no folder at",
+    ),
+    (
         "styles-string",
         lambda fx: (RUN, spec_text(fx, UNSTEERED, styles="quickly")),
         "key 'styles' is 'quickly'; expected a non-empty list",
@@ -685,3 +690,165 @@ def test_overwrite_refuses_an_out_that_holds_the_inputs(relative, fx, tmp_path, 
         assert code == 2
         assert "--overwrite would delete" in one_error(err) and "choose another --out" in err
         assert digests(work) == kept
+
+
+# ----- artifacts used where they were not made: refused, unless --allow-mismatch (recorded) --------
+FOREIGN_DIGEST = "ab" * 32
+
+
+@pytest.fixture(scope="session")
+def foreign(fx, tmp_path_factory) -> dict[str, Path]:
+    """Artifacts that fit the micro model's widths but record another origin: an SAE trained at layer
+    0, a store of its width captured at layer 1, a steering spec and a vectors file of another model."""
+    import yaml
+
+    from steering.vectors import ConceptVectors, MethodVectors, save_vectors
+
+    root = tmp_path_factory.mktemp("foreign")
+    shutil.copytree(fx[f"sae{D_MODEL}"], root / "sae_l0")
+    cfg = json.loads((root / "sae_l0" / "cfg.json").read_text())
+    cfg["metadata"] = {**(cfg.get("metadata") or {}), "hook_layer": 0, "positions": "instruction"}
+    (root / "sae_l0" / "cfg.json").write_text(json.dumps(cfg))
+    _sae.write_store(root / "store_l1.h5", np.random.default_rng(2).normal(size=(64, D_MODEL)).astype(np.float32))
+    steer = {"type": "vector", "vectors": str(fx["vec32"]), "layer": 1, "alpha": 2.0}
+    (root / "preset.yaml").write_text(yaml.safe_dump({**steer, "model": "other", "weights_sha256": FOREIGN_DIGEST}))
+    direction = np.random.default_rng(3).normal(size=D_MODEL).astype(np.float32)
+    save_vectors(
+        ConceptVectors(
+            "open",
+            1,
+            {"residual": MethodVectors(direction, "residual")},
+            {"model": "other", "weights_sha256": FOREIGN_DIGEST},
+        ),
+        root / "vec_other.safetensors",
+    )
+    return {p.stem if p.suffix else p.name: p for p in root.iterdir()}
+
+
+def _mismatch_cases(fx, foreign, work: Path) -> dict[str, tuple[list, str]]:
+    """name -> (argv without --allow-mismatch, the message fragment)."""
+    sae_at_1 = f"  - {{name: f, type: sae_feature, sae: {foreign['sae_l0']}, feature: 1, alpha: 3, layer: 1}}\n"
+    preset = f"  - {{name: s, type: spec, file: {foreign['preset']}}}\n"
+    (work / "sae_spec.yaml").write_text(spec_text(fx, sae_at_1))
+    (work / "preset_spec.yaml").write_text(spec_text(fx, preset))
+    sae_on_state = sae_at_1.replace("layer: 1", "layer: 0, positions: state")
+    (work / "sae_positions_spec.yaml").write_text(spec_text(fx, sae_on_state))
+    run = ["--out", work / "run", "--quiet"]
+    return {
+        "experiment-sae-at-another-layer": (
+            ["experiment", "run", work / "sae_spec.yaml", *run],
+            "records hook_layer 0 (the layer it was trained at), but key 'layer' is 1",
+        ),
+        "experiment-sae-on-other-positions": (
+            ["experiment", "run", work / "sae_positions_spec.yaml", *run],
+            "records positions 'instruction' (the tokens it was trained on), but key 'positions' is 'state'",
+        ),
+        "sae-eval-store-of-another-layer": (
+            ["sae", "eval", "--sae", foreign["sae_l0"], "--acts", foreign["store_l1"], "--out", work / "eval.json"],
+            "was captured at layer 1",
+        ),
+        "experiment-preset-of-another-model": (
+            ["experiment", "run", work / "preset_spec.yaml", *run],
+            "key 'file': " + str(foreign["preset"].resolve()) + " records model 'other'",
+        ),
+        "evaluate-preset-of-another-model": (
+            [a.replace("WORK", str(work)) for a in _evaluate(fx, "--steer", str(foreign["preset"]))],
+            "records model 'other'",
+        ),
+        "steer-spec-vectors-of-another-model": (
+            [
+                "steer-spec",
+                "--vectors",
+                foreign["vec_other"],
+                "--model",
+                fx["micro"],
+                "--alpha",
+                "2",
+                "--out",
+                work / "s.yaml",
+            ],  # fmt: skip
+            f"--vectors {foreign['vec_other']} records model 'other' (weights_sha256 {FOREIGN_DIGEST[:12]}...)",
+        ),
+    }
+
+
+MISMATCHES = [
+    "experiment-sae-at-another-layer",
+    "experiment-sae-on-other-positions",
+    "sae-eval-store-of-another-layer",
+    "experiment-preset-of-another-model",
+    "evaluate-preset-of-another-model",
+    "steer-spec-vectors-of-another-model",
+]
+
+
+@pytest.mark.parametrize("name", MISMATCHES)
+def test_an_artifact_used_where_it_was_not_made_is_refused(name, fx, foreign, tmp_path, cli):
+    argv, fragment = _mismatch_cases(fx, foreign, tmp_path)[name]
+    inputs = {**digests(foreign["sae_l0"].parent), **digests(fx["micro"].parent)}
+    before = files_under(tmp_path)
+    code, out, err = cli(*argv)
+    assert code == 2, (code, out, err)
+    line = one_error(err)
+    assert fragment in line and "pass --allow-mismatch to use it anyway" in line, line
+    assert files_under(tmp_path) == before, f"left behind: {sorted(files_under(tmp_path) - before)}"
+    assert {**digests(foreign["sae_l0"].parent), **digests(fx["micro"].parent)} == inputs
+
+
+@pytest.mark.parametrize("name", MISMATCHES)
+def test_allow_mismatch_uses_it_and_the_output_records_it(name, fx, foreign, tmp_path, cli):
+    argv, _ = _mismatch_cases(fx, foreign, tmp_path)[name]
+    with pytest.warns(UserWarning, match="used anyway: --allow-mismatch"):
+        code, out, err = cli(*argv, "--allow-mismatch")
+    assert code == 0, (code, out, err)
+    assert "Traceback" not in err
+    if name.startswith("experiment"):
+        assert json.loads((tmp_path / "run" / "config.json").read_text())["allow_mismatch"] is True
+    elif name.startswith("evaluate"):
+        config = json.loads((tmp_path / "r" / "config.json").read_text())
+        assert '"allow_mismatch": true' in json.dumps(config)
+    elif name.startswith("sae-eval"):
+        assert json.loads((tmp_path / "eval.json").read_text())["allow_mismatch"] is True
+    else:
+        import yaml
+
+        written = yaml.safe_load((tmp_path / "s.yaml").read_text())
+        assert "--allow-mismatch" in written["description"]
+
+
+# ----- a run with fewer episodes than it promises ----------------------------------------------------
+def test_report_on_an_incomplete_run_says_so_and_exits_1(tmp_path, cli):
+    spec = tmp_path / "spec.yaml"
+    spec.write_text("model: random\ntasks: [stove_on]\nepisodes: 2\nmax_steps: 2\ngifs: 0\nimage_size: 32\n"
+                    "conditions:\n" + UNSTEERED)  # fmt: skip
+    assert cli("experiment", "run", spec, "--out", tmp_path / "run", "--quiet").code == 0
+    complete = cli("report", tmp_path / "run")
+    assert complete.code == 0 and "warning:" not in complete.err, complete
+    assert "Incomplete run" not in (tmp_path / "run" / "report.html").read_text()
+    log = tmp_path / "run" / "episodes.jsonl"
+    log.write_text(log.read_text().splitlines(keepends=True)[0])  # the first of the 2 episodes
+    kept = digests(tmp_path / "run")
+    kept.pop(tmp_path / "run" / "report.html")
+    code, out, err = cli("report", tmp_path / "run")
+    assert code == 1, (code, out, err)
+    assert "Traceback" not in err
+    warnings_ = [line for line in err.splitlines() if line.startswith("warning:")]
+    assert len(warnings_) == 1 and "is incomplete: 1 of 2 episodes" in warnings_[0], err
+    assert "Incomplete run" in (tmp_path / "run" / "report.html").read_text()
+    after = digests(tmp_path / "run")
+    after.pop(tmp_path / "run" / "report.html")
+    assert after == kept
+    assert cli("report", tmp_path / "run", "--markdown").code == 1
+
+
+# ----- base_dir applies to spec files too --------------------------------------------------------------
+def test_base_dir_resolves_spec_condition_files(fx, tmp_path):
+    from steering.experiment.validation import load_spec
+
+    (tmp_path / "specs").mkdir()
+    (tmp_path / "assets").mkdir()
+    (tmp_path / "assets" / "open.yaml").write_text(_steer_spec(fx))
+    spec = tmp_path / "specs" / "spec.yaml"
+    spec.write_text(spec_text(fx, "  - {name: s, type: spec, file: open.yaml}\n", base_dir="../assets"))
+    (condition,) = load_spec(spec).conditions
+    assert condition["vectors"] == str(fx["vec32"]) and condition["name"] == "s"

@@ -25,3 +25,22 @@ class ModelError(VlaSteerError):
 
 class RunInUseError(VlaSteerError):
     """A run directory another process is writing (its episode log is locked)."""
+
+
+#: The one flag that lets an artifact be used where it was not made (its recorded layer or model
+#: differs from what the use asks); the output's config records that it was given.
+ALLOW_MISMATCH = "--allow-mismatch"
+
+
+def refuse_mismatch(
+    where: str, recorded: str, asked: str, allow_mismatch: bool, error: type[VlaSteerError] = VlaSteerError
+) -> None:
+    """Refuse (``error``) an artifact ``where`` whose ``recorded`` identity differs from what its use
+    ``asked``, unless ``allow_mismatch``: then warn once and go on."""
+    message = f"{where} records {recorded}, but {asked}"
+    if allow_mismatch:
+        import warnings
+
+        warnings.warn(f"{message} (used anyway: {ALLOW_MISMATCH})", UserWarning, stacklevel=3)
+        return
+    raise error(f"{message}; expected the same (pass {ALLOW_MISMATCH} to use it anyway)")

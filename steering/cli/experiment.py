@@ -27,6 +27,7 @@ def experiment_run_command(
     quiet: O.Quiet = False,
     trust_remote_code: O.TrustRemoteCode = False,
     unnorm_key: O.UnnormKey = None,
+    allow_mismatch: O.AllowMismatch = False,
 ) -> None:
     """Run (or resume) an experiment; finished episodes are never repeated.
 
@@ -51,6 +52,7 @@ def experiment_run_command(
             overwrite=overwrite,
             batch=batch,
             load=LoadOptions(trust_remote_code, unnorm_key),
+            allow_mismatch=allow_mismatch,
         )
     for point, s in summary["conditions"].items():
         typer.echo(
@@ -76,15 +78,24 @@ def report_command(
         ),
     ] = False,
 ) -> None:
-    """Write one self-contained HTML report of an experiment (or, --markdown, its headline table)."""
+    """Write one self-contained HTML report of an experiment (or, --markdown, its headline table).
+
+    A run with fewer episodes than its spec promises is reported (the page says it is incomplete),
+    with one warning line, and exits 1."""
+    from steering.experiment.report import incomplete
+
     if markdown:
         from steering.experiment.report import build_markdown
 
         typer.echo(build_markdown(run, out), nl=False)
-        return
-    from steering.experiment.report import build_report
+    else:
+        from steering.experiment.report import build_report
 
-    typer.echo(f"wrote {build_report(run, out)}")
+        typer.echo(f"wrote {build_report(run, out)}")
+    partial = incomplete(run)
+    if partial:
+        typer.echo(f"warning: {partial}", err=True)
+        raise typer.Exit(1)
 
 
 @results.command("frontier", rich_help_panel=PANEL)

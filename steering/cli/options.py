@@ -88,6 +88,19 @@ class Commands(typer.Typer):
         return super().command(*args, **kwargs)
 
 
+# ----- artifacts used where they were not made --------------------------------------------------------
+#: ``--allow-mismatch``: use an artifact whose recorded identity (an SAE's layer, a steering spec's or a
+#: direction's model) differs from what the command asks; the run's config.json records that it was given.
+AllowMismatch = Annotated[
+    bool,
+    typer.Option(
+        "--allow-mismatch",
+        help="Use an artifact made elsewhere (an SAE trained at another layer, a direction or steering "
+        "spec derived on another model) instead of refusing it; recorded in the output's config.",
+    ),
+]
+
+
 # ----- the model ------------------------------------------------------------------------------------
 _MODEL = "Model directory, or a shipped checkpoint's name (`vla-steer models`)."
 

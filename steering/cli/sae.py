@@ -222,6 +222,7 @@ def sae_eval_command(
     stride: Annotated[int, typer.Option("--stride", min=1, help="Action fidelity: every N-th logged step.")] = 5,
     quiet: O.Quiet = False,
     trust_remote_code: O.TrustRemoteCode = False,
+    allow_mismatch: O.AllowMismatch = False,
 ) -> None:
     """Reconstruction and sparsity metrics of an SAE on a store, with a PCA baseline.
 
@@ -244,6 +245,7 @@ def sae_eval_command(
         fidelity_frames=frames,
         fidelity_stride=stride,
         trust_remote_code=trust_remote_code,
+        allow_mismatch=allow_mismatch,
     )
     typer.echo(format_report(report))
     typer.echo(f"wrote {target}")

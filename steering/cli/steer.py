@@ -253,6 +253,7 @@ def steer_spec_command(
     condition: Annotated[
         Optional[str], typer.Option("--condition", help="With --tuning: the swept condition's name.")
     ] = None,
+    allow_mismatch: O.AllowMismatch = False,
     metric: Annotated[
         str, typer.Option("--metric", help="With --tuning: displacement_per_step or peak_height.")
     ] = "displacement_per_step",
@@ -294,6 +295,7 @@ def steer_spec_command(
         phase=phase,
         command=command_line(),
         choice=choice,
+        allow_mismatch=allow_mismatch,
     )
     typer.echo(f"alpha {alpha:g}" + (f" ({choice['reason']})" if choice else "") + f" -> {path}")
 
@@ -356,6 +358,7 @@ def evaluate_command(
     trust_remote_code: O.TrustRemoteCode = False,
     unnorm_key: O.UnnormKey = None,
     threads: O.Threads = None,
+    allow_mismatch: O.AllowMismatch = False,
 ) -> None:
     """Run seeded closed-loop episodes of a policy (optionally steered); resumable.
 
@@ -396,7 +399,7 @@ def evaluate_command(
     if steer is not None:
         from steering.experiment.conditions import load_steer_intervention
 
-        intervention, identity = load_steer_intervention(steer, policy, model)
+        intervention, identity = load_steer_intervention(steer, policy, model, allow_mismatch)
     summary = evaluate(
         policy,
         config,

@@ -113,7 +113,7 @@ def point_direction(point: Any, resolve: Callable[[str], str]) -> tuple[int, np.
 
 
 def load_steer_intervention(
-    path: Path | str, adapter: VLAAdapter, model_path: str | None = None
+    path: Path | str, adapter: VLAAdapter, model_path: str | None = None, allow_mismatch: bool = False
 ) -> tuple[Callable[[], ContextManager[Any]], dict[str, Any]]:
     """A steering spec file (:func:`steering.experiment.validation.load_steer_spec`) checked against ``adapter``:
     (a factory of its intervention context, the identity a run records: the spec's file, its
@@ -124,9 +124,11 @@ def load_steer_intervention(
             f"{path} key 'alpha' is {condition['alpha']!r}; expected one number (a list of alphas is a "
             "sweep: give the file to an experiment condition {type: spec, file: ...})"
         )
-    check_steer_spec_model(condition, adapter, model_path)
+    check_steer_spec_model(condition, adapter, model_path, allow_mismatch)
     meta = condition.pop("_steer_spec")
     (point,) = expand_condition(condition)
     files = {condition[k]: tree_sha256(Path(condition[k])) for k in STEER_FILE_KEYS if k in condition}
     identity = {"steer_spec": meta["file"], "condition": condition, "files": files}
+    if allow_mismatch:
+        identity["allow_mismatch"] = True
     return (lambda: condition_intervention(adapter, point, str)), identity

@@ -20,6 +20,7 @@ import numpy as np
 from rollouts.metrics import finite, summarize_experiment, supports_difference
 from rollouts.runner import read_episodes
 from steering.experiment import frontier as F
+from steering.experiment.spec import ExperimentSpec
 from vla_steer.errors import VlaSteerError
 from vla_steer.files import parse_yaml, read_json_object, write_text_atomic
 from vla_steer.html import html_page
@@ -41,6 +42,7 @@ def build_report(run_dir: Path | str, out: Path | str | None = None) -> Path:
     spec = _run_spec(run_dir)
     sections = [
         _header(spec, episodes),
+        _incomplete_notice(run_dir, episodes),
         _summary_table(summary, spec),
         _figures_section(summary, episodes),
         _frontier_section(run_dir, episodes),
@@ -50,6 +52,33 @@ def build_report(run_dir: Path | str, out: Path | str | None = None) -> Path:
     ]
     page = html_page(f"vla-steer report: {spec.get('name', run_dir.name)}", "".join(sections), REPORT_CSS)
     return write_text_atomic(Path(out) if out else run_dir / "report.html", page)
+
+
+def expected_episodes(run_dir: Path | str) -> int | None:
+    """How many episodes the run's spec.json promises (points x tasks x styles x episodes); None
+    where the run folder does not say."""
+    spec = _run_spec(Path(run_dir))
+    try:
+        return len(ExperimentSpec(**spec).grid()) * len(spec["tasks"]) * len(spec["styles"]) * int(spec["episodes"])
+    except (TypeError, KeyError, ValueError, AttributeError):
+        return None
+
+
+def incomplete(run_dir: Path | str) -> str | None:
+    """A sentence saying the run is incomplete (fewer finished episodes than its spec promises);
+    None when it is complete or does not say how many it promises."""
+    expected, done = expected_episodes(run_dir), len(list(read_episodes(Path(run_dir))))
+    if expected is None or done >= expected:
+        return None
+    return (
+        f"{run_dir} is incomplete: {done} of {expected} episodes are in episodes.jsonl; its numbers "
+        "are partial (run `vla-steer experiment run` with the same spec and --out to finish it)"
+    )
+
+
+def _incomplete_notice(run_dir: Path, episodes: list[dict]) -> str:
+    text = incomplete(run_dir)
+    return f"<p class='meta'><strong>Incomplete run.</strong> {html.escape(text)}</p>" if text else ""
 
 
 def _load_summary(run_dir: Path, episodes: list[dict]) -> dict:

@@ -197,6 +197,7 @@ def run_experiment(
     batch: int = 1,
     exact: bool = False,
     load: Any = None,
+    allow_mismatch: bool = False,
 ) -> dict:
     """Run every pending episode on the chosen executor; returns the summary (also summary.json).
 
@@ -208,14 +209,15 @@ def run_experiment(
     mode). ``load``: how the model directory is built (LoadOptions: --trust-remote-code,
     --unnorm-key), in the workers and in the spec's validation. One local worker streams every
     episode as it finishes; otherwise work items of a few batches go to the workers, and an item's
-    episodes are logged when it returns.
+    episodes are logged when it returns. ``allow_mismatch``: use an artifact made elsewhere (an
+    SAE trained at another layer, a steering spec derived on another model); config.json records it.
     """
     from tqdm import tqdm
 
     out_dir = Path(out_dir)
-    validate_spec(spec, load)  # the whole spec, before any file of the run is written
+    validate_spec(spec, load, allow_mismatch)  # the whole spec, before any file of the run is written
     with run_lock(out_dir):  # one writer per run directory
-        _check_or_write_identity(out_dir, spec, overwrite)
+        _check_or_write_identity(out_dir, spec, overwrite, allow_mismatch)
         _check_or_write_spec(out_dir, spec)
         log = episode_log(out_dir)
         todo = pending_jobs(spec, out_dir, log.resume())
@@ -289,8 +291,9 @@ def _save_gif(out_dir: Path, record: dict) -> None:
 CONDITION_FILE_KEYS = ("clusters", "vectors", "sae")
 
 
-def experiment_identity(spec: ExperimentSpec) -> dict:
-    """What an experiment's config.json records and a resume must match (schema in README)."""
+def experiment_identity(spec: ExperimentSpec, allow_mismatch: bool = False) -> dict:
+    """What an experiment's config.json records and a resume must match (schema in README);
+    ``allow_mismatch`` is recorded only when given."""
     files: dict[str, str | None] = {}
     for condition in spec.conditions:
         for key in CONDITION_FILE_KEYS:
@@ -311,13 +314,16 @@ def experiment_identity(spec: ExperimentSpec) -> dict:
         "episodes": spec.episodes,
         "gifs": spec.gifs,
         "vla_steer_version": toolkit_version(),
+        **({"allow_mismatch": True} if allow_mismatch else {}),
     }
 
 
-def _check_or_write_identity(out_dir: Path, spec: ExperimentSpec, overwrite: bool = False) -> None:
+def _check_or_write_identity(
+    out_dir: Path, spec: ExperimentSpec, overwrite: bool = False, allow_mismatch: bool = False
+) -> None:
     """Compare (or write) config.json; ``overwrite`` first deletes the run's files (after the
     identity could be computed, so a spec naming a missing model deletes nothing)."""
-    wanted = experiment_identity(spec)
+    wanted = experiment_identity(spec, allow_mismatch)
     if overwrite:
         clear_run(out_dir, RUN_FILES)
     check_or_write_identity(out_dir / CONFIG_FILE, wanted, "experiment", ignore=RESUMABLE_KEYS)

@@ -26,7 +26,7 @@ from interp.models import resolve_model
 from rollouts.runner import model_identity
 from steering.experiment.validation import load_steer_spec
 from steering.vectors import load_vectors
-from vla_steer.errors import VlaSteerError
+from vla_steer.errors import ALLOW_MISMATCH, VlaSteerError, refuse_mismatch
 from vla_steer.files import read_json_object, write_text_atomic
 
 #: Metrics an alpha can be chosen on, and whether their goal is a relative change.
@@ -97,8 +97,11 @@ def write_steer_spec(
     phase: str = "every_step",
     command: str | None = None,
     choice: dict[str, Any] | None = None,
+    allow_mismatch: bool = False,
 ) -> Path:
-    """A steering spec YAML for ``vectors`` (stored relative to ``out``'s folder) on ``model``."""
+    """A steering spec YAML for ``vectors`` (stored relative to ``out``'s folder) on ``model``. A
+    vectors file whose metadata records another model's ``weights_sha256`` is refused unless
+    ``allow_mismatch`` (then the spec's description says so)."""
     import os
 
     import yaml
@@ -107,7 +110,18 @@ def write_steer_spec(
     loaded = load_vectors(vectors)
     if method not in loaded.methods or loaded.methods[method].space != "residual":
         raise VlaSteerError(f"{vectors}: no residual-space method {method!r}; it has {', '.join(loaded.methods)}")
+    digest = model_identity(resolve_model(model))["weights_sha256"]
+    recorded = loaded.metadata.get("weights_sha256")
+    if recorded and recorded != digest:
+        refuse_mismatch(
+            f"--vectors {vectors}",
+            f"model {loaded.metadata.get('model', '(unnamed)')!r} (weights_sha256 {str(recorded)[:12]}...)",
+            f"--model {model} has weights_sha256 {str(digest)[:12]}...",
+            allow_mismatch,
+        )
     notes = [f"Written by: {command}"] if command else []
+    if allow_mismatch:
+        notes.append(f"{ALLOW_MISMATCH}: the vectors were derived on {loaded.metadata.get('model', 'another model')}")
     if choice is not None:
         notes.append(f"alpha: {choice['reason']}; sweep {json.dumps(choice['sweep'])}")
     spec = {
@@ -119,7 +133,7 @@ def write_steer_spec(
         "phase": phase,
         "alpha": float(alpha),
         "model": model,
-        "weights_sha256": model_identity(resolve_model(model))["weights_sha256"],
+        "weights_sha256": digest,
         "description": "\n".join(notes),
     }
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -41,7 +41,7 @@ from rollouts import tasks as T
 from rollouts.libero import parse_env_name
 from rollouts.metrics import matched_random_controls
 from rollouts.runner import model_identity
-from sae.io import load_sae
+from sae.io import load_sae, sae_site
 from steering.experiment.spec import (
     CONDITION_KEYS,
     RENAMED_KEYS,
@@ -51,7 +51,7 @@ from steering.experiment.spec import (
     resolve_matched_controls,
 )
 from steering.vectors import load_vectors
-from vla_steer.errors import VlaSteerError
+from vla_steer.errors import VlaSteerError, refuse_mismatch
 from vla_steer.files import parse_yaml, read_text_file
 
 #: Keys a condition of each type must give (the rest have defaults; a random_neurons condition with
@@ -79,6 +79,7 @@ _FILE_KINDS = {
     "sae": "a SAELens SAE directory (`vla-steer sae finetune`)",
 }
 _SOURCE_ATTR = "_spec_source"
+_STEER_SPECS_ATTR = "_steer_specs"
 
 
 # ----- the file ----------------------------------------------------------------------------------
@@ -256,10 +257,11 @@ def set_spec_source(spec: ExperimentSpec, source: Path | str) -> ExperimentSpec:
     return spec
 
 
-def validate_spec(spec: ExperimentSpec, load: Any = None) -> None:
+def validate_spec(spec: ExperimentSpec, load: Any = None, allow_mismatch: bool = False) -> None:
     """Load what the spec names and check it against the model (``load``: its LoadOptions);
     SpecError naming the spec file, the key and what was expected. Run before any file of the run
-    is written."""
+    is written. An artifact made elsewhere (an SAE trained at another layer, a steering spec
+    derived on another model) is refused unless ``allow_mismatch``."""
     source = spec_source(spec)
     conditions = resolve_matched_controls(spec.conditions)
     steered = [(i, c) for i, c in enumerate(conditions) if c.get("type") in STEERED_TYPES]
@@ -282,9 +284,11 @@ def validate_spec(spec: ExperimentSpec, load: Any = None) -> None:
         return
     adapter = _load_model(spec, source, load)
     for i, condition in steered:
-        check_condition_against(
-            adapter, condition, f"{source}: {_label(i, condition)}", spec.resolve, f"model {spec.model!r}"
-        )
+        where = f"{source}: {_label(i, condition)}"
+        check_condition_against(adapter, condition, where, spec.resolve, f"model {spec.model!r}", allow_mismatch)
+        meta = getattr(spec, _STEER_SPECS_ATTR, {}).get(i)
+        if meta is not None:
+            check_recorded_model(meta, f"{where} key 'file': {meta['file']}", spec.resolve(spec.model), allow_mismatch)
 
 
 def _check_env(spec: ExperimentSpec, source: str) -> None:
@@ -323,10 +327,17 @@ def _load_model(spec: ExperimentSpec, source: str, load: Any = None):
 
 
 def check_condition_against(
-    adapter: Any, condition: Mapping[str, Any], where: str, resolve: Callable[[str], str], model: str
+    adapter: Any,
+    condition: Mapping[str, Any],
+    where: str,
+    resolve: Callable[[str], str],
+    model: str,
+    allow_mismatch: bool = False,
 ) -> None:
     """What a steering condition names (files, layers, widths, features, positions, phase) fits the
-    loaded model ``adapter`` (called ``model`` in messages); SpecError starting with ``where``."""
+    loaded model ``adapter`` (called ``model`` in messages); SpecError starting with ``where``. An
+    SAE whose cfg.json records another ``hook_layer`` than the condition's ``layer`` (or other
+    ``positions`` than the ones the condition names) is refused unless ``allow_mismatch``."""
     positions, phase = condition.get("positions", "all"), condition.get("phase", "every_step")
     if isinstance(positions, str) and positions not in NAMED_POSITIONS:
         raise SpecError(
@@ -391,6 +402,24 @@ def check_condition_against(
                 f"({path} has {sae.d_sae} features)"
             )
         check_layer(condition["layer"], "key 'layer'")
+        site = sae_site(path)
+        trained, sites = site["hook_layer"], site["positions"]
+        if isinstance(sites, str) and "positions" in condition and condition["positions"] != sites:
+            refuse_mismatch(
+                f"{where} key 'sae': {path}",
+                f"positions {sites!r} (the tokens it was trained on)",
+                f"key 'positions' is {condition['positions']!r}",
+                allow_mismatch,
+                SpecError,
+            )
+        if trained is not None and trained != condition["layer"]:
+            refuse_mismatch(
+                f"{where} key 'sae': {path}",
+                f"hook_layer {trained} (the layer it was trained at)",
+                f"key 'layer' is {condition['layer']}",
+                allow_mismatch,
+                SpecError,
+            )
 
 
 # ----- steering spec files -----------------------------------------------------------------------
@@ -432,40 +461,53 @@ SPEC_OVERRIDES = ("alpha", "layer", "positions", "phase")
 
 
 def inline_spec_condition(
-    condition: Mapping[str, Any], index: int, source: Path | str, base_dir: Path | str
+    condition: Mapping[str, Any], index: int, source: Path | str, base_dir: Path | str, metas: dict | None = None
 ) -> dict[str, Any]:
     """An experiment condition ``{type: spec, file: F, ...}`` as the condition ``F`` holds (its name
-    the condition's, else F's stem; ``alpha``, ``layer``, ``positions``, ``phase`` overriding F's)."""
+    the condition's, else F's stem; ``alpha``, ``layer``, ``positions``, ``phase`` overriding F's).
+    ``metas``, if given, gets F's recorded identity (file, model, digest) under ``index``."""
     file = Path(condition["file"])
     file = file if file.is_absolute() else Path(base_dir) / file
     try:
         inner = load_steer_spec(file)
     except SpecError as err:
         raise SpecError(f"{source}: {_label(index, condition)} key 'file': {err}") from None
-    inner.pop("_steer_spec")
+    meta = inner.pop("_steer_spec")
+    if metas is not None:
+        metas[index] = meta
     overrides = {k: condition[k] for k in SPEC_OVERRIDES if k in condition}
     return {**inner, **overrides, "name": condition.get("name", inner["name"])}
 
 
-def check_steer_spec_model(condition: Mapping[str, Any], adapter: Any, model_path: str | None = None) -> None:
+def check_steer_spec_model(
+    condition: Mapping[str, Any], adapter: Any, model_path: str | None = None, allow_mismatch: bool = False
+) -> None:
     """A loaded steering spec (:func:`load_steer_spec`) fits ``adapter``: its files, layer, widths and
-    positions (SpecError naming the file and key). A spec derived on another checkpoint (its
-    ``weights_sha256`` differs from ``model_path``'s) is warned about, not refused."""
+    positions (SpecError naming the file and key), and the model it records
+    (:func:`check_recorded_model`)."""
     meta = condition.get("_steer_spec", {})
     source = meta.get("file", "<steering spec>")
-    check_condition_against(adapter, condition, source, lambda p: p, f"model {model_path or adapter!r}")
-    wanted = meta.get("weights_sha256")
-    if wanted and model_path is not None:
-        import warnings
+    check_condition_against(adapter, condition, source, lambda p: p, f"model {model_path or adapter!r}", allow_mismatch)
+    if model_path is not None:
+        check_recorded_model(meta, source, model_path, allow_mismatch)
 
-        have = model_identity(model_path)["weights_sha256"]
-        if have != wanted:
-            warnings.warn(
-                f"{source}: derived on {meta.get('model', 'another model')} (weights_sha256 {wanted[:12]}...); "
-                f"{model_path} has {str(have)[:12]}...: rerun the recorded command to rederive it",
-                UserWarning,
-                stacklevel=2,
-            )
+
+def check_recorded_model(meta: Mapping[str, Any], where: str, model_path: str, allow_mismatch: bool = False) -> None:
+    """A steering spec's recorded ``weights_sha256`` (the model it was derived on) is ``model_path``'s;
+    else refused (SpecError starting with ``where``) unless ``allow_mismatch``. The same rule for
+    ``evaluate --steer`` and an experiment's ``{type: spec}`` conditions."""
+    wanted = meta.get("weights_sha256")
+    if not wanted or not Path(model_path).is_dir():
+        return
+    have = model_identity(model_path)["weights_sha256"]
+    if have != wanted:
+        refuse_mismatch(
+            where,
+            f"model {meta.get('model', '(unnamed)')!r} (weights_sha256 {wanted[:12]}...)",
+            f"the model used is {model_path} (weights_sha256 {str(have)[:12]}...)",
+            allow_mismatch,
+            SpecError,
+        )
 
 
 # ----- reading a spec file into an ExperimentSpec ------------------------------------------------
@@ -481,7 +523,9 @@ def parse_spec(raw: Any, source: Path | str = "<spec>") -> ExperimentSpec:
     if raw.get("env", "tabletop") == "tabletop":
         for task, style in itertools.product(tasks, styles):
             T.parse_style(style, task)
-    conditions = _inline_spec_files(_renamed_keys(raw["conditions"], source), source)
+    base_dir = _base_dir(raw, source)
+    metas: dict[int, dict[str, Any]] = {}
+    conditions = _inline_spec_files(_renamed_keys(raw["conditions"], source), source, base_dir, metas)
     spec = ExperimentSpec(
         model=str(raw["model"]),
         tasks=tasks,
@@ -494,8 +538,9 @@ def parse_spec(raw: Any, source: Path | str = "<spec>") -> ExperimentSpec:
         gifs=int(raw.get("gifs", 2)),
         image_size=raw.get("image_size"),
         name=raw.get("name", Path(str(source)).stem),
-        base_dir=_base_dir(raw, source),
+        base_dir=base_dir,
     )
+    setattr(spec, _STEER_SPECS_ATTR, metas)
     names = [point.id for point in spec.grid()]
     duplicates = sorted({n for n in names if names.count(n) > 1})
     if duplicates:
@@ -508,17 +553,25 @@ def _base_dir(raw: Any, source: Path | str) -> str:
     """Where the spec's relative paths resolve: its own folder, or ``base_dir`` when it names one
     (a run's spec.json records the folder of the spec it was run from, so it can be run again)."""
     folder = Path(str(source)).parent
-    return str(folder / raw["base_dir"]) if raw.get("base_dir") else str(folder)
+    if not raw.get("base_dir"):
+        return str(folder)
+    base = folder / raw["base_dir"]
+    if not base.is_dir():
+        raise SpecError(
+            f"{source}: key 'base_dir' is {raw['base_dir']!r}: no folder at {base}; expected the folder "
+            "the spec's relative paths resolve against"
+        )
+    return str(base)
 
 
-def _inline_spec_files(conditions: Any, source: Path | str) -> Any:
+def _inline_spec_files(conditions: Any, source: Path | str, base: str, metas: dict[int, dict[str, Any]]) -> Any:
     """Every ``{type: spec, file: F}`` condition replaced by the condition F holds (relative F
-    against the spec's folder; errors name the spec, the condition and F's key)."""
+    against ``base``, the spec's ``base_dir``; errors name the spec, the condition and F's key);
+    each F's recorded identity goes into ``metas`` under its condition's index."""
     if not isinstance(conditions, list):
         return conditions
-    base = Path(str(source)).parent
     return [
-        inline_spec_condition(c, i, source, base) if isinstance(c, dict) and c.get("type") == "spec" else c
+        inline_spec_condition(c, i, source, base, metas) if isinstance(c, dict) and c.get("type") == "spec" else c
         for i, c in enumerate(conditions)
     ]
 
