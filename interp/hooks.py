@@ -11,6 +11,8 @@ Sites (:class:`Site`)
     ``resid``  the residual stream after block L: the output of ``adapter.block(L)``, ``[B, T, d_model]``
     ``ffn``    the FFN activation: the INPUT of ``adapter.down_proj(L)``, ``[B, T, d_ffn]``
     ``attn``   the attention output of block L (first output of its ``self_attn`` / ``attn`` module)
+    ``keys`` / ``values``  the key / value projections of block L's attention (``k_proj`` / ``v_proj``
+               outputs, before rotary embedding: what a later pass reads from the KV cache)
 
 Phases, under KV-cache decoding
     Each call of ``adapter.decoder`` is one forward pass. A pass whose past length is 0 (no cache,
@@ -25,8 +27,12 @@ Phases, under KV-cache decoding
     in lerobot's pi0.5 / SmolVLA ``select_action`` the prefix pass is the prefill and the k-th
     denoising step of the action expert, which reads the prefix from the cache, decode step k.
     The tiny VLA decodes its 7 action tokens in fewer passes while nothing is hooked on its decoder
-    (speculative decoding, ``TinyVLA._decode_jacobi``); any hook (these contexts register some)
-    gives it back the passes described here: the prefill, then one single-token step per token.
+    (speculative decoding, ``TinyVLA._decode_jacobi``). Hooks of ``phase="prefill"`` (marked
+    ``prefill_only``) keep it, and so do interventions that edit each position from that position
+    alone (``position_wise``: :func:`add_vector`, :func:`override_neurons`): the prefill pass runs
+    alone, then the guessed tokens, as decode steps of several tokens. Any other hook (captures,
+    replacements, anything that reads ``StepInfo.step``) gives it back the passes described here:
+    the prefill, then one single-token step per token.
 
 Positions (which token positions of each pass), in absolute sequence positions
     ``"all"`` / ``"last"``: every / the last position of the pass.
@@ -80,13 +86,15 @@ from interp.hf_compat import CACHE_NAMES, passed_cache
 from interp.protocol import POSITION_KINDS, VLAAdapter, get_path
 from vla_steer.errors import ModelError, VlaSteerError
 
-SiteKind = Literal["resid", "ffn", "attn"]
+SiteKind = Literal["resid", "ffn", "attn", "keys", "values"]
 Phase = Literal["prefill", "every_step"]
 Positions = Union[str, Sequence[int], torch.Tensor]
 #: Index over the position axis: a slice where the positions are contiguous, else a LongTensor.
 Selection = Union[slice, torch.Tensor]
 
-SITE_KINDS: tuple[str, ...] = ("resid", "ffn", "attn")
+SITE_KINDS: tuple[str, ...] = ("resid", "ffn", "attn", "keys", "values")
+#: The projection module of each KV site kind, inside a block's attention module.
+KV_PROJECTIONS: dict[str, str] = {"keys": "k_proj", "values": "v_proj"}
 PHASES: tuple[str, ...] = ("prefill", "every_step")
 NAMED_POSITIONS: tuple[str, ...] = ("all", "last", *POSITION_KINDS)
 #: Candidate names of a block's attention module (Llama/Gemma/Qwen2, GPT-2, others).
@@ -293,6 +301,18 @@ class _ForwardWrapper:
             self.module.forward = self.previous
 
 
+def _passive(method: Callable) -> Callable:
+    """The tracker's hook: it only follows passes, so it edits no pass after a prefill (a decoder whose
+    other hooks are all ``prefill_only`` may speculate, see ``TinyVLA.decode_action_ids``)."""
+
+    @functools.wraps(method)
+    def hook(*args: Any, **kwargs: Any) -> Any:
+        return method(*args, **kwargs)
+
+    hook.prefill_only = True
+    return hook
+
+
 class StepTracker:
     """Follows the calls of ``adapter.decoder`` so hooks inside it know which pass is running."""
 
@@ -305,9 +325,9 @@ class StepTracker:
 
     def attach(self, decoder: nn.Module) -> list[RemovableHandle]:
         return [
-            decoder.register_forward_pre_hook(self._enter, with_kwargs=True),
+            decoder.register_forward_pre_hook(_passive(self._enter), with_kwargs=True),
             # always_call: a pass that raises still ends, so a later out-of-decoder call is not misread
-            decoder.register_forward_hook(self._leave, always_call=True),
+            decoder.register_forward_hook(_passive(self._leave), always_call=True),
         ]
 
     def wrap(self, module: nn.Module) -> _ForwardWrapper:
@@ -554,7 +574,7 @@ SiteCallback = Callable[[Site, torch.Tensor, Selection, StepInfo], Union[torch.T
 
 
 def site_module(adapter: VLAAdapter, site: Site) -> nn.Module:
-    """The module whose output (resid, attn) or input (ffn) is the site's activation."""
+    """The module whose output (resid, attn, keys, values) or input (ffn) is the site's activation."""
     if site.kind == "ffn":
         return adapter.down_proj(site.layer, site.group)
     block = adapter.block(site.layer, site.group)
@@ -563,6 +583,14 @@ def site_module(adapter: VLAAdapter, site: Site) -> nn.Module:
     for path in ATTENTION_PATHS:
         module = get_path(block, path)
         if isinstance(module, nn.Module):
+            if site.kind in KV_PROJECTIONS:
+                projection = get_path(module, KV_PROJECTIONS[site.kind])
+                if not isinstance(projection, nn.Module):
+                    raise ModelError(
+                        f"block {site.layer}'s attention ({type(module).__name__}) has no "
+                        f"{KV_PROJECTIONS[site.kind]}; {site.kind} sites need separate key and value projections"
+                    )
+                return projection
             return module
     raise ModelError(
         f"block {site.layer} ({type(block).__name__}) has no attention module; looked for {', '.join(ATTENTION_PATHS)}"
@@ -603,6 +631,7 @@ def hook_sites(
     positions: Positions = "all",
     phase: Phase = "every_step",
     per_row_positions: bool = True,
+    position_wise: bool = False,
 ) -> Iterator[StepTracker]:
     """Call ``callback`` on each site's activation at the selected positions of each pass of the
     chosen phase; its return value (if not None) replaces the activation. The general primitive
@@ -611,7 +640,10 @@ def hook_sites(
     In a batch whose rows differ the callback is called per group of rows (module docstring);
     ``per_row_positions=False`` groups rows by their local selection only (for callbacks that
     ignore ``info.offset`` / ``info.positions``: fewer calls). Under :func:`restrict_rows`, only
-    the scope's rows."""
+    the scope's rows. ``position_wise``: the callback edits each selected position from that
+    position alone, whatever pass it is in (not ``info.step``, not the pass's length): then a
+    decoder may compute several new tokens in one pass (``TinyVLA.decode_action_ids``), as each
+    token's position is selected and edited all the same ("last" excepted: it names one per pass)."""
     _check_phase(phase)
     resolver = PositionResolver(adapter, positions)
     modules = [(site, site_module(adapter, site)) for site in site_list]  # fail before registering
@@ -648,6 +680,8 @@ def hook_sites(
         handles += [tracker.wrap(module) for module in adapter.direct_pass_modules]
         for site, module in modules:
             hook = _input_hook(runner(site)) if site.kind == "ffn" else _output_hook(runner(site))
+            hook.prefill_only = phase == "prefill"  # a decoder may then speculate past its prefill
+            hook.position_wise = position_wise and not (isinstance(positions, str) and positions == "last")
             register = module.register_forward_pre_hook if site.kind == "ffn" else module.register_forward_hook
             handles.append(register(hook))
         yield tracker
@@ -794,7 +828,8 @@ def override_neurons(
     def override(site: Site, activation: torch.Tensor, selection: Selection, info: StepInfo) -> torch.Tensor:
         return write_positions(activation, selection, value, columns[site.layer].to(activation.device))
 
-    with hook_sites(adapter, sites("ffn", sorted(columns), group), override, positions, phase, per_row_positions=False):
+    ffn_sites = sites("ffn", sorted(columns), group)
+    with hook_sites(adapter, ffn_sites, override, positions, phase, per_row_positions=False, position_wise=True):
         yield
 
 
@@ -825,7 +860,7 @@ def add_vector(
         shifted = activation[:, selection] + delta.to(device=activation.device, dtype=activation.dtype)
         return write_positions(activation, selection, shifted)
 
-    with hook_sites(adapter, [site], add, positions, phase, per_row_positions=False):
+    with hook_sites(adapter, [site], add, positions, phase, per_row_positions=False, position_wise=True):
         yield
 
 

@@ -23,11 +23,15 @@ import torch
 from interp.hooks import (
     Phase,
     Positions,
+    Selection,
     Site,
+    StepInfo,
     add_vector,
     compose,
+    hook_sites,
     override_neurons,
     replace_activation,
+    write_positions,
 )
 from interp.protocol import ActionNormStats, VLAAdapter
 from interp.token_space import NeuronCluster
@@ -40,6 +44,59 @@ ACTION_AXES: tuple[str, ...] = ("x", "y", "z", "roll", "pitch", "yaw", "gripper"
 
 class Intervention(Protocol):
     def apply(self, adapter: VLAAdapter) -> ContextManager[Any]: ...
+
+
+@dataclass(frozen=True)
+class DenoisingWindow:
+    """Where an intervention on a flow-matching action expert acts: the denoising steps (1-based, in
+    the order the policy runs them; None: every step) and the chunk's positions (0-based; None:
+    every position). Each denoising step is a decode pass of :mod:`interp.hooks` whose positions are
+    the chunk's, so step k is ``StepInfo.step == k`` and chunk position j is local index j."""
+
+    steps: tuple[int, ...] | None = None
+    chunk: tuple[int, ...] | None = None
+
+    def narrow(self, selection: Selection, info: StepInfo, length: int) -> Selection | None:
+        """The part of a pass's selection inside the window (None: nothing to do in this pass)."""
+        if self.steps is None and self.chunk is None:
+            return selection
+        if info.phase != "decode" or (self.steps is not None and info.step not in self.steps):
+            return None
+        if self.chunk is None:
+            return selection
+        local = torch.arange(length)[selection]
+        kept = local[torch.isin(local, torch.as_tensor(self.chunk, dtype=torch.long))]
+        return kept if kept.numel() else None
+
+
+def parse_steps(value: Any, n_steps: int | None = None) -> tuple[int, ...] | None:
+    """A spec's ``steps``: ``all`` (None), ``first:K`` (1..K), or a list of steps; VlaSteerError naming
+    the value when it is none of these or (given ``n_steps``) a step outside 1..n_steps."""
+    if value is None or value == "all":
+        return None
+    if isinstance(value, str) and value.startswith("first:") and value[6:].isdigit() and int(value[6:]) >= 1:
+        chosen = tuple(range(1, int(value[6:]) + 1))
+    elif isinstance(value, list) and value and all(isinstance(v, int) and not isinstance(v, bool) for v in value):
+        chosen = tuple(sorted(set(value)))
+    else:
+        raise VlaSteerError(
+            f"steps {value!r}: expected 'all', 'first:K' (the first K denoising steps) or a list of steps (1-based)"
+        )
+    if min(chosen) < 1 or (n_steps is not None and max(chosen) > n_steps):
+        bound = f"1..{n_steps}" if n_steps is not None else ">= 1"
+        raise VlaSteerError(f"steps {value!r}: denoising steps must lie in {bound}")
+    return chosen
+
+
+def _windowed(window: DenoisingWindow | None, callback: Callable) -> Callable:
+    if window is None:
+        return callback
+
+    def run(site: Site, activation: torch.Tensor, selection: Selection, info: StepInfo) -> torch.Tensor | None:
+        narrowed = window.narrow(selection, info, int(activation.shape[1]))
+        return None if narrowed is None else callback(site, activation, narrowed, info)
+
+    return run
 
 
 @dataclass(frozen=True)
@@ -91,10 +148,25 @@ class VectorAdd:
     positions: Positions = "all"
     phase: Phase = "every_step"
     group: str | None = None
+    window: DenoisingWindow | None = None  # an action expert's denoising steps and chunk positions
 
     def apply(self, adapter: VLAAdapter) -> ContextManager[None]:
-        return add_vector(
-            adapter, Site(self.site, self.layer, self.group), self.vector, self.scale, self.positions, self.phase
+        site = Site(self.site, self.layer, self.group)
+        if self.window is None:
+            return add_vector(adapter, site, self.vector, self.scale, self.positions, self.phase)
+        delta = torch.as_tensor(self.vector) * self.scale
+        width = adapter.group(self.group).d_ffn if self.site == "ffn" else adapter.group(self.group).d_model
+        if delta.shape != (width,):
+            raise VlaSteerError(
+                f"a vector for {self.site} at layer {self.layer} must have shape ({width},); got {tuple(delta.shape)}"
+            )
+
+        def add(site_: Site, activation: torch.Tensor, selection: Selection, info: StepInfo) -> torch.Tensor:
+            shifted = activation[:, selection] + delta.to(device=activation.device, dtype=activation.dtype)
+            return write_positions(activation, selection, shifted)
+
+        return hook_sites(
+            adapter, [site], _windowed(self.window, add), self.positions, self.phase, per_row_positions=False
         )
 
 

@@ -624,15 +624,17 @@ def write_patching(
     return report
 
 
-def plot_patching(report: Mapping[str, Any], path: Path | str) -> Path:
+def plot_patching(
+    report: Mapping[str, Any], path: Path | str, metrics: Sequence[str] = FIGURE_METRICS, title: str = ""
+) -> Path:
     """One heatmap (layer x column) per recovered metric and site; a dot marks a 95 % interval
-    that excludes 0."""
+    that excludes 0. ``title`` heads each panel (e.g. the expert it shows)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    panels = [(m, s) for m in FIGURE_METRICS if m in report["cells"] for s in report["sites"]]
+    panels = [(m, s) for m in metrics if m in report["cells"] for s in report["sites"]]
     columns, layers = report["columns"], report["layers"]
     fig, axes = plt.subplots(
         len(panels),
@@ -649,7 +651,7 @@ def plot_patching(report: Mapping[str, Any], path: Path | str) -> Path:
                 ax.plot(c, l, marker=".", color="black", markersize=3)
         ax.set_yticks(range(len(layers)), [f"L{x}" for x in layers], fontsize=7)
         ax.set_xticks(range(len(columns)), columns, rotation=90, fontsize=6)
-        ax.set_title(f"{metric} - {site}", fontsize=8)
+        ax.set_title(f"{title + ': ' if title else ''}{metric} - {site}", fontsize=8)
         fig.colorbar(image, ax=ax, fraction=0.02, pad=0.01)
     a, b = report["instructions"]["a"], report["instructions"]["b"]
     fig.suptitle(
@@ -657,7 +659,7 @@ def plot_patching(report: Mapping[str, Any], path: Path | str) -> Path:
         f"{report['observations']} observations",
         fontsize=8,
     )
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.3 / fig.get_figheight()))  # room for the suptitle
     return save_figure(fig, path, dpi=130)
 
 
@@ -718,10 +720,12 @@ def demo_pairs(
     b_style: str | None = None,
     stride: int = 10,
     max_demos: int | None = None,
-) -> list[ContrastPair]:
+    with_steps: bool = False,
+) -> Any:
     """One pair per ``stride``-th frame of the demos at ``path`` (a file or a directory): the same
     observation under A and B, each a literal instruction (``a`` / ``b``) or the frame's task with a
-    style (``a_style`` / ``b_style``, e.g. quickly / slowly). The bootstrap group is the episode."""
+    style (``a_style`` / ``b_style``, e.g. quickly / slowly). The bootstrap group is the episode.
+    ``with_steps``: (pairs, each pair's (episode, step))."""
     if (a is None) == (a_style is None) or (b is None) == (b_style is None):
         raise PatchingError(
             f"give each side an instruction or a style, not both or neither: a {a!r}, a_style "
@@ -729,10 +733,11 @@ def demo_pairs(
         )
     if stride < 1:
         raise PatchingError(f"stride must be at least 1; got {stride}")
-    pairs = []
+    pairs, where = [], []
     for frame in demo_frames(path, stride):
         if max_demos is not None and frame.episode >= max_demos:
             break
+        where.append((frame.episode, frame.step))
         pairs.append(
             ContrastPair(
                 Side(_instruction(frame.task, a, a_style), frame.observation),
@@ -740,4 +745,4 @@ def demo_pairs(
                 f"episode {frame.episode}",
             )
         )
-    return pairs
+    return (pairs, where) if with_steps else pairs

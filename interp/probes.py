@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from interp.activations.frames import demo_frames
+from interp.flow_patching import converted_observation, expert_groups, frame_noise, plans_chunks
 from interp.hooks import capture, sites
 from interp.patching import Side, row_batches
 from rollouts.datasets import demo_files, open_demos
@@ -151,6 +152,41 @@ def pooled_features(
         if progress is not None:
             progress(done, len(frames))
     return out, kinds
+
+
+#: Pools of the action expert's features: every denoising step, the first, the last (all chunk positions).
+DENOISING_POOLS: tuple[str, ...] = ("all_steps", "first_step", "last_step")
+
+
+def denoising_features(
+    adapter: Any,
+    frames: Sequence[Any],
+    layers: Sequence[int],
+    seed: int = 0,
+    batch_size: int = 64,
+    progress: Callable[[int, int], object] | None = None,
+) -> np.ndarray:
+    """``[N, layers, pools, d]``: each frame's action-expert residual after each block, averaged over
+    the chunk's positions and the denoising steps of each pool (:data:`DENOISING_POOLS`), the chunk
+    sampled from the noise the frame's episode draws in a rollout (seed + episode)."""
+    import torch
+
+    _, action = expert_groups(adapter)
+    site_list = sites("resid", layers, action)
+    out = np.zeros((len(frames), len(site_list), len(DENOISING_POOLS), adapter.group(action).d_model), np.float32)
+    for start in range(0, len(frames), batch_size):
+        batch = frames[start : start + batch_size]
+        noise = torch.cat([frame_noise(adapter, seed + f.episode, f.step) for f in batch])
+        observations = [converted_observation(adapter, f.observation) for f in batch]
+        with torch.no_grad(), capture(adapter, site_list, positions="all", phase="every_step") as cap:
+            adapter.chunk_rows(observations, [f.instruction for f in batch], noise)
+        for l, site in enumerate(site_list):
+            steps = torch.stack([r.value.float().mean(1) for r in cap.for_site(site)], dim=1)  # [n, S, d]
+            pools = torch.stack([steps.mean(1), steps[:, 0], steps[:, -1]], dim=1)
+            out[start : start + len(batch), l] = pools.numpy()
+        if progress is not None:
+            progress(min(start + batch_size, len(frames)), len(frames))
+    return out
 
 
 def _pool(stacked: Any, kinds: Sequence[str], kind: str) -> Any:
@@ -412,9 +448,17 @@ def probe_demos(
     results = run_probes(data, config, tick("probes"))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    for name, entry in results.items():
-        if "best" in entry and save_direction is not None:
-            entry["direction_file"] = str(save_direction(name, *best_direction(data, name, entry, config, model)))
+    _save_directions(data, results, config, model, save_direction)
+    experts = {}
+    if plans_chunks(adapter):  # the action expert too, read during denoising
+        _, action = expert_groups(adapter)
+        n_action = adapter.group(action).n_layers
+        action_layers = [x for x in layers if x < n_action]
+        features = denoising_features(adapter, frames, action_layers, config.seed, batch_size, tick("denoising"))
+        expert_data = ProbeData(features, action_layers, list(DENOISING_POOLS), data.episodes, data.labels)
+        expert_results = run_probes(expert_data, config, tick(f"{action} probes"))
+        _save_directions(expert_data, expert_results, config, model, save_direction, action)
+        experts[action] = {"layers": action_layers, "positions": list(DENOISING_POOLS), "labels": expert_results}
     report = {
         "format": FORMAT,
         "model": model,
@@ -424,6 +468,7 @@ def probe_demos(
         "layers": layers,
         "positions": kinds,
         "labels": results,
+        **({"experts": experts} if experts else {}),
         "provenance": provenance(
             config={k: (list(v) if isinstance(v, (list, tuple)) else v) for k, v in vars(config).items()},
             stride=stride,
@@ -432,10 +477,33 @@ def probe_demos(
     }
     write_json_atomic(out / PROBES_JSON, report)
     plot_probes(report, out / PROBES_PNG)
+    for group, entry in experts.items():
+        plot_probes({**report, **entry}, out / f"probes_{group}.png", f"{group} expert: ")
     return report
 
 
-def plot_probes(report: Mapping[str, Any], path: Path | str) -> Path:
+def _save_directions(
+    data: ProbeData,
+    results: Mapping[str, Any],
+    config: ProbeConfig,
+    model: str,
+    save_direction: DirectionSink | None,
+    expert: str | None = None,
+) -> None:
+    """Each label's best probe handed to ``save_direction`` (an expert's as ``<label>_<expert>``, its
+    metadata naming the expert: the ``expert`` key a vector condition needs there)."""
+    if save_direction is None:
+        return
+    for name, entry in results.items():
+        if "best" in entry:
+            layer, directions, meta = best_direction(data, name, entry, config, model)
+            meta = {**meta, "expert": expert} if expert else meta
+            entry["direction_file"] = str(
+                save_direction(f"{name}_{expert}" if expert else name, layer, directions, meta)
+            )
+
+
+def plot_probes(report: Mapping[str, Any], path: Path | str, title: str = "") -> Path:
     """One panel per label: held-out score by layer per position kind (band: 95 % interval),
     the control task dashed, chance dotted."""
     import matplotlib
@@ -461,16 +529,26 @@ def plot_probes(report: Mapping[str, Any], path: Path | str) -> Path:
         ax.set_xticks(report["layers"])
     axes[0][0].legend(fontsize=7, title="solid: probe, dashed: control", title_fontsize=6)
     fig.suptitle(
-        f"linear probes, held out by episode ({report['frames']} frames, {report['episodes']} episodes)", fontsize=9
+        f"{title}linear probes, held out by episode ({report['frames']} frames, {report['episodes']} episodes)",
+        fontsize=9,
     )
     fig.tight_layout()
     return save_figure(fig, path)
 
 
 def format_probes(report: Mapping[str, Any]) -> str:
-    """One line per label: its best probe (score, control, selectivity with intervals)."""
+    """One line per label: its best probe (score, control, selectivity with intervals), per expert."""
     lines = [f"{report['frames']} frames of {report['episodes']} episodes"]
-    for name, entry in report["labels"].items():
+    lines += _label_lines(report["labels"])
+    for group, entry in report.get("experts", {}).items():
+        lines.append(f"{group} expert (denoising):")
+        lines += _label_lines(entry["labels"])
+    return "\n".join(lines)
+
+
+def _label_lines(labels: Mapping[str, Any]) -> list[str]:
+    lines = []
+    for name, entry in labels.items():
         if "best" not in entry:
             lines.append(f"  {name:<11} skipped: {entry.get('skipped')}")
             continue
@@ -482,4 +560,4 @@ def format_probes(report: Mapping[str, Any]) -> str:
             f"{entry['chance']:.2f}), control {b['control']:.2f}, selectivity {b['selectivity']:+.2f}{span}"
             f"{'' if b['selective'] else '  NOT SELECTIVE'}"
         )
-    return "\n".join(lines)
+    return lines

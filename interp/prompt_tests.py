@@ -9,7 +9,11 @@ Does the policy do what its instruction says, or what the scene suggests? Every 
     ``inject``  the scene's own instruction, with the residual stream after block ``layer`` at one
                 position kind (instruction / image / state) replaced, at every step's prefill, by
                 the activation recorded at the same step of the source task's own episode with the
-                same seed (the source's last step once its episode has ended). Instructions differ
+                same seed (the source's last step once its episode has ended). ``site="kv"``
+                replaces instead the keys and values of every block in ``layers`` at those
+                positions: on a flow-matching policy (pi0.5) the knowledge expert's KV cache that
+                every denoising step of the action expert reads, at each plan (the prefix pass).
+                Instructions differ
                 in length: the last k = min(n_source, n_scene) words are replaced (the cell records
                 k), so a shorter source leaves the scene's first words in place; image and state
                 positions always match one to one
@@ -54,6 +58,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from interp.adapters.lerobot import PlannedActions
 from interp.hooks import Site, hook_sites
 from rollouts.batched import EnvPool, EpisodeRequest, LockstepRunner
 from rollouts.env import TabletopEnv, task_success
@@ -67,6 +72,8 @@ FORMAT = "vla-steer-prompt-tests/1"
 RESULT_JSON, RESULT_PNG, EPISODES_FILE = "prompt_tests.json", "prompt_tests.png", "episodes.jsonl"
 PROMPTS: tuple[str, ...] = ("own", "null", "wrong", "inject")
 INJECT_POSITIONS: tuple[str, ...] = ("instruction", "image", "state")
+#: What an injection replaces: the residual after block ``layer``, or the keys and values of ``layers``.
+INJECT_SITES: tuple[str, ...] = ("resid", "kv")
 #: The observation key through which each row's episode reaches the policy wrapper (stripped before the model).
 ROW_KEY = "_prompt_test_row"
 
@@ -108,6 +115,15 @@ class PromptTestConfig:
     positions: str = "instruction"  # inject: this position kind
     batch: int = 16
     resamples: int = 2000
+    site: str = "resid"  # inject: "resid" (after block ``layer``) or "kv" (keys and values of ``layers``)
+    layers: Sequence[int] | None = None  # inject kv: these blocks (None: every block)
+
+    def inject_sites(self, n_layers: int) -> list[Site]:
+        """The hook sites an injection replaces."""
+        if self.site == "resid":
+            return [Site("resid", self.layer)]
+        chosen = range(n_layers) if self.layers is None else self.layers
+        return [Site(kind, int(layer)) for layer in chosen for kind in ("keys", "values")]
 
     def check(self, n_layers: int) -> None:
         """PromptTestError naming the first bad task, prompt, layer, position kind or size."""
@@ -124,6 +140,11 @@ class PromptTestConfig:
             )
         if not 0 <= self.layer < n_layers:
             raise PromptTestError(f"inject layer {self.layer}: the model has layers 0..{n_layers - 1}")
+        if self.site not in INJECT_SITES:
+            raise PromptTestError(f"inject site {self.site!r}: expected one of {', '.join(INJECT_SITES)}")
+        bad = [x for x in self.layers or [] if not 0 <= x < n_layers]
+        if bad or (self.layers is not None and not self.layers):
+            raise PromptTestError(f"inject layers {self.layers}: the model has layers 0..{n_layers - 1}")
         if self.positions not in INJECT_POSITIONS:
             raise PromptTestError(f"inject positions {self.positions!r}: expected one of {', '.join(INJECT_POSITIONS)}")
         if min(self.episodes, self.batch, self.max_steps, self.resamples) < 1:
@@ -193,29 +214,18 @@ class PromptedEnv:
         self.env.close()
 
 
-class InjectionPolicy:
-    """The adapter, with a hook at one site that knows each row's episode (from its :class:`RowTag`):
-    rows of an ``own`` episode record their activation per step (``recorded[(task, seed)][step]``),
-    rows of an ``inject`` episode get the source's activation of that seed and step."""
+class _InjectionHooks:
+    """Hooks at some sites that know each row's episode (from its :class:`RowTag`): rows of an ``own``
+    episode record their activation per step (``recorded[(site, task, seed)][step]``), rows of an
+    ``inject`` episode get the source's activation of that seed and step."""
 
-    def __init__(self, adapter: Any, site: Site, positions: str, record: bool = True):
-        self.adapter, self.site, self.positions, self.record = adapter, site, positions, record
-        self.image_size = adapter.image_size
-        self.recorded: dict[tuple[str, int], dict[int, torch.Tensor]] = {}
+    def __init__(self, adapter: Any, site: Site | Sequence[Site], positions: str, record: bool = True):
+        self.adapter, self.positions, self.record = adapter, positions, record
+        self.sites = [site] if isinstance(site, Site) else list(site)
+        self.image_size = getattr(adapter, "image_size", None)  # what rollouts render the cameras at
+        self.recorded: dict[tuple[Site, str, int], dict[int, torch.Tensor]] = {}
         self.replaced: dict[Condition, tuple[int, int]] = {}  # inject cell -> (positions replaced, selected)
         self._tags: list[RowTag] = []
-
-    def act(self, observation: Mapping[str, Any], instruction: str) -> np.ndarray:
-        return self.act_batch([observation], [instruction])[0]
-
-    def act_batch(self, observations: Sequence[Mapping[str, Any]], instructions: Sequence[str]) -> np.ndarray:
-        self._tags = [o[ROW_KEY] for o in observations]
-        clean = [{k: v for k, v in o.items() if k != ROW_KEY} for o in observations]
-        active = any(self._hooked(tag) for tag in self._tags)
-        if not active:
-            return np.asarray(self.adapter.act_batch(clean, list(instructions)))
-        with hook_sites(self.adapter, [self.site], self._at_site, positions=self.positions, phase="prefill"):
-            return np.asarray(self.adapter.act_batch(clean, list(instructions)))
 
     def _hooked(self, tag: RowTag) -> bool:
         return tag.condition.prompt == "inject" or (self.record and tag.condition.prompt == "own")
@@ -227,25 +237,85 @@ class InjectionPolicy:
         for i, row in enumerate(rows):
             tag = self._tags[row]
             if tag.condition.prompt == "own" and self.record:
-                key = (tag.condition.scene, tag.seed)
+                key = (site, tag.condition.scene, tag.seed)
                 self.recorded.setdefault(key, {})[tag.step] = activation[i, local].detach().clone()
             elif tag.condition.prompt == "inject":
                 new = activation.clone() if new is None else new
-                value = self.source_activation(tag)
+                value = self.source_activation(tag, site)
                 k = min(len(value), len(local))  # instruction lengths differ: align the last k words
                 new[i, local[len(local) - k :]] = value[len(value) - k :].to(new.dtype)
                 self.replaced[tag.condition] = (k, len(local))
         return new
 
-    def source_activation(self, tag: RowTag) -> torch.Tensor:
-        """The source episode's activation at ``tag``'s step (its last step once it has ended)."""
-        steps = self.recorded.get((tag.condition.source, tag.seed))
+    def source_activation(self, tag: RowTag, site: Site | None = None) -> torch.Tensor:
+        """The source episode's activation at ``tag``'s step: the last it recorded at or before that
+        step (a policy that plans a chunk records only the steps it plans at; an ended episode its last)."""
+        steps = self.recorded.get((site or self.sites[0], tag.condition.source, tag.seed))
         if not steps:
             raise PromptTestError(
                 f"no recorded activations of {tag.condition.source!r} at seed {tag.seed}: "
                 "run its own-prompt episode first"
             )
-        return steps[min(tag.step, max(steps))]
+        return steps[max((s for s in steps if s <= tag.step), default=min(steps))]
+
+
+class InjectionPolicy(_InjectionHooks):
+    """The adapter (one that acts in batches: the tiny VLA) under the injection hooks, for the lockstep runner."""
+
+    def act(self, observation: Mapping[str, Any], instruction: str) -> np.ndarray:
+        return self.act_batch([observation], [instruction])[0]
+
+    def act_batch(self, observations: Sequence[Mapping[str, Any]], instructions: Sequence[str]) -> np.ndarray:
+        self._tags = [o[ROW_KEY] for o in observations]
+        clean = [{k: v for k, v in o.items() if k != ROW_KEY} for o in observations]
+        active = any(self._hooked(tag) for tag in self._tags)
+        if not active:
+            return np.asarray(self.adapter.act_batch(clean, list(instructions)))
+        with hook_sites(self.adapter, self.sites, self._at_site, positions=self.positions, phase="prefill"):
+            return np.asarray(self.adapter.act_batch(clean, list(instructions)))
+
+
+class PlanningInjectionPolicy(_InjectionHooks):
+    """:class:`InjectionPolicy` for a policy that plans chunks with per-episode queues (lerobot's
+    pi0.5 and SmolVLA adapters): each row keeps its own queue (:meth:`episode_actor`), rows whose
+    queues run out plan together, and the hooks act in each plan's prefix pass, where the rows'
+    tags say whose activation to record or inject. The noise is each episode's own, as unhooked."""
+
+    def __init__(self, adapter: Any, site: Site | Sequence[Site], positions: str, record: bool = True):
+        super().__init__(adapter, site, positions, record)
+        self.n_action_steps = adapter.n_action_steps
+
+    @property
+    def can_plan_together(self) -> bool:
+        return bool(self.adapter.can_plan_together)
+
+    def episode_actor(self) -> Any:
+        return PlannedActions(self)
+
+    def flow_noise(self) -> torch.Tensor:
+        return self.adapter.flow_noise()
+
+    def plan(self, observation: Mapping[str, Any], instruction: str) -> list[np.ndarray]:
+        return self._planned([observation], [instruction], None)[0]
+
+    def plan_together(
+        self, episodes: Sequence[Any], observations: Sequence[Mapping[str, Any]], instructions: Sequence[str]
+    ) -> None:
+        noise = torch.cat([episode.draw_noise() for episode in episodes])
+        planned = self._planned(observations, instructions, noise)
+        for episode, actions in zip(episodes, planned):
+            episode.queue.extend(actions)
+            episode.plans += 1
+
+    def _planned(
+        self, observations: Sequence[Mapping[str, Any]], instructions: Sequence[str], noise: torch.Tensor | None
+    ) -> list[list[np.ndarray]]:
+        self._tags = [o[ROW_KEY] for o in observations]
+        clean = [{k: v for k, v in o.items() if k != ROW_KEY} for o in observations]
+        if not any(self._hooked(tag) for tag in self._tags):
+            return self.adapter.plan_rows(clean, list(instructions), noise)
+        with hook_sites(self.adapter, self.sites, self._at_site, positions=self.positions, phase="prefill"):
+            return self.adapter.plan_rows(clean, list(instructions), noise)
 
 
 class ScenePool:
@@ -438,7 +508,8 @@ def run_prompt_tests(
     config.check(adapter.n_layers)
     started = time.perf_counter()
     seeds = list(range(config.seed, config.seed + config.episodes))
-    policy = InjectionPolicy(adapter, Site("resid", config.layer), config.positions, record="inject" in config.prompts)
+    kind = PlanningInjectionPolicy if callable(getattr(adapter, "plan_rows", None)) else InjectionPolicy
+    policy = kind(adapter, config.inject_sites(adapter.n_layers), config.positions, record="inject" in config.prompts)
     records = run_conditions(policy, config.conditions(), seeds, config.max_steps, config.batch, progress=progress)
     add_alignment(records, expert_paths(config.tasks, seeds, config.max_steps))
     report = {
@@ -451,7 +522,13 @@ def run_prompt_tests(
             for c in config.conditions()
             if c.prompt in ("own", "wrong", "null")
         },
-        "inject": {"site": "resid", "layer": config.layer, "positions": config.positions, "phase": "prefill"},
+        "inject": {
+            "site": config.site,
+            "layer": config.layer,
+            "layers": sorted({site.layer for site in policy.sites}),
+            "positions": config.positions,
+            "phase": "prefill",
+        },
         "cells": summarize(records, config),
         "seconds": round(time.perf_counter() - started, 1),
     }
@@ -524,8 +601,8 @@ def plot_prompt_tests(report: Mapping[str, Any], path: Path | str) -> Path:
         fig.colorbar(image, ax=ax, fraction=0.02, pad=0.01)
     inject = report["inject"]
     fig.suptitle(
-        f"prompt tests: rows = scene, columns = prompt; inject = resid L{inject['layer']} "
-        f"{inject['positions']} (prefill)",
+        f"prompt tests: rows = scene, columns = prompt; inject = {inject.get('site', 'resid')} "
+        f"L{','.join(map(str, inject.get('layers', [inject['layer']])))} {inject['positions']} (prefill)",
         fontsize=8,
     )
     fig.tight_layout()

@@ -50,7 +50,7 @@ from interp.hf_compat import (
     first_layer_embeds,
     output_cache,
 )
-from vla_steer.errors import ModelError
+from vla_steer.errors import ModelError, check_prompt_length
 
 #: The position kinds a mask may name. Adapters emit only those that apply to them.
 POSITION_KINDS: tuple[str, ...] = ("instruction", "image", "state", "action")
@@ -465,6 +465,10 @@ class VLAAdapter(ABC):
             kinds += [seg.kind] * seg_ids.shape[1]
         masks = {kind: torch.tensor([k == kind for k in kinds]) for kind in POSITION_KINDS if kind in kinds}
         inputs_embeds = torch.cat(embeds, dim=1)
+        context = getattr(getattr(self.module, "config", None), "max_position_embeddings", None)
+        if isinstance(context, int):
+            prompt = " ".join(self.tokenizer.decode(s.token_ids) for s in segments if s.kind == "instruction")
+            check_prompt_length(inputs_embeds.shape[1], context, prompt, type(self.module).__name__)
         ones = torch.ones(inputs_embeds.shape[:2], dtype=torch.long, device=inputs_embeds.device)
         self.last_inputs = ModelInputs(inputs_embeds, ones, torch.cat(ids, dim=1), masks)
         return self.last_inputs

@@ -421,6 +421,22 @@ def _read_yaml(path: Path) -> Any:
     return parse_yaml(text, path, ClusterFileError)
 
 
+def check_cluster_file(path: Path | str) -> None:
+    """Refuse (ClusterFileError naming the file) what :func:`load_cluster` would refuse without the
+    model, before one loads: our format whole, or every dictionary of a Häon-style file (which one
+    is used is the caller's choice; placing its neurons needs the model's d_ffn, checking them not)."""
+    path = Path(path)
+    data = _read_yaml(path)
+    if isinstance(data, Mapping) and "neurons" in data:
+        _from_ours(data, path)
+    elif isinstance(data, Mapping) and data and not all(isinstance(key, int) for key in data):
+        for name, entries in data.items():
+            if entries:
+                _haon_flat_indices(data, path, str(name))
+    else:
+        _haon_flat_indices(data, path, None)
+
+
 def load_cluster(
     path: Path | str, adapter: VLAAdapter | None = None, name: str | None = None, group: str | None = None
 ) -> NeuronCluster:
@@ -495,15 +511,23 @@ def _haon_entries(data: Any, path: Path, name: str | None) -> tuple[str | None, 
     return name, named[name]
 
 
-def _from_haon(data: Any, path: Path, name: str | None, adapter: VLAAdapter, group: str | None) -> NeuronCluster:
+def _haon_flat_indices(data: Any, path: Path, name: str | None) -> tuple[str | None, dict[int, Any]]:
+    """The chosen dictionary's name and ``{flat_index: comment}``, every key checked an integer."""
     name, entries = _haon_entries(data, path, name)
-    spec = adapter.group(group)
-    neurons = []
+    flat = {}
     for key, comment in entries.items():
         try:
-            flat = int(key)
+            flat[int(key)] = comment
         except (TypeError, ValueError) as err:
             raise ClusterFileError(f"{path}: dictionary {name!r} key {key!r} is not a flat neuron index") from err
+    return name, flat
+
+
+def _from_haon(data: Any, path: Path, name: str | None, adapter: VLAAdapter, group: str | None) -> NeuronCluster:
+    name, entries = _haon_flat_indices(data, path, name)
+    spec = adapter.group(group)
+    neurons = []
+    for flat, comment in entries.items():
         tokens = [str(t) for t in comment] if isinstance(comment, (list, tuple)) else [str(comment)]
         neurons.append(ClusterNeuron(flat, *divmod(flat, spec.d_ffn), None, tokens))
     model = {"source": f"Häon-style dictionary {path}", "n_layers": spec.n_layers, "d_ffn": spec.d_ffn}

@@ -1,12 +1,20 @@
 """Lockstep batched rollouts: B episodes side by side, one batched policy call per control step.
 
 :class:`LockstepRunner` keeps up to ``batch`` episodes running, each in its own env. Every control
-step it gathers the running episodes' observations, makes ONE ``policy.act_batch(observations,
-instructions)`` call, and steps each env with its row's action. An episode that ends (success,
-truncation, its step limit, or a crash) drops out and the next pending episode takes its place (for
-rows that plan together, at the next planning step), so the batch stays full until the queue runs
-dry; rows are independent, so no episode sees which
-others shared its batch. Each record is :func:`rollouts.episode.run_episode`'s, field for field.
+step it gathers the running episodes' observations (of a lane, below), makes ONE
+``policy.act_batch(observations, instructions)`` call, and steps each env with its row's action.
+An episode that ends (success, truncation, its step limit, or a crash) drops out and the next
+pending episode takes its place (for rows that plan together, at the next planning step), so the
+batch stays full until the queue runs dry; rows are independent, so no episode sees which others
+shared its batch. Each record is :func:`rollouts.episode.run_episode`'s, field for field.
+
+Lanes. With ``pipeline`` (the default) the rows form two lanes that take turns: while one lane's
+policy call runs on the caller's thread, the other lane's envs step and render on the env pool's
+threads (:class:`EnvPool` ``threads``; MuJoCo and torch release the GIL), so the cores all work.
+Each lane is a lockstep batch of its own (half the rows, one policy call per step); once the queue
+is empty a lane with several rows more than the other hands it some. A row's record does not
+depend on which lane or batch it ran in, beyond the float summation order below. Rows that plan
+together (below) keep one lane: their steps between plans call no model.
 
 Conditions. A request may name a ``condition`` (an experiment's grid point): the runner enters
 that condition's intervention (``intervention(condition)``, a row-scoped context such as
@@ -47,6 +55,7 @@ import copy
 import time
 import traceback
 from collections.abc import Callable, Hashable, Iterable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, ContextManager
 
@@ -54,6 +63,7 @@ import numpy as np
 
 from rollouts.episode import begin_episode, episode_record
 from vla_steer.errors import VlaSteerError
+from vla_steer.threads import auto_threads
 
 
 @dataclass(frozen=True)
@@ -78,26 +88,82 @@ class Finished:
 
 @dataclass
 class LockstepStats:
-    """Where the time went: ``policy_s`` in policy calls, ``env_s`` in env resets and steps
-    (physics and both cameras' rendering)."""
+    """Where the time went: ``policy_s`` in policy calls, ``env_s`` in env resets and steps (physics
+    and both cameras' rendering; on the env thread where the pool has one, overlapping the policy),
+    ``wait_s`` the policy's thread waiting for envs; ``steps`` row steps run of ``slots`` offered
+    (the rest are idle rows: a lane not full)."""
 
     episodes: int = 0
     steps: int = 0
+    slots: int = 0
     policy_calls: int = 0
     policy_s: float = 0.0
     env_s: float = 0.0
+    wait_s: float = 0.0
 
     def as_dict(self) -> dict[str, float]:
         return dict(vars(self))
 
 
-class EnvPool:
-    """Envs by key, reused across episodes (each is reset at the start of an episode)."""
+class _Inline:
+    """Runs what it is given at once, on the caller's thread; the result as a finished future."""
 
-    def __init__(self, make: Callable[[Hashable], Any]):
+    def submit(self, fn: Callable[..., Any], *args: Any) -> Future:
+        future: Future = Future()
+        try:
+            future.set_result(fn(*args))
+        except BaseException as exc:  # handed to whoever reads the result, as a thread would
+            future.set_exception(exc)
+        return future
+
+    def call(self, fn: Callable[..., Any], *args: Any) -> Any:
+        return self.submit(fn, *args).result()
+
+
+_INLINE = _Inline()
+
+
+def env_threads() -> int:
+    """Env threads of a pipelined run: all cores but one, which the policy keeps (one to eight)."""
+    return max(1, min(8, auto_threads() - 1))
+
+
+def policy_threads() -> int:
+    """Torch threads of a pipelined run's policy: the cores its env threads leave (at least one)."""
+    return max(1, auto_threads() - env_threads())
+
+
+class EnvPool:
+    """Envs by key, reused across episodes (each is reset at the start of an episode).
+
+    ``threads`` > 0: every env call (make, reset, step, render, close) runs on a thread of the pool's
+    own, so that the policy (on the caller's thread) and the physics and rendering overlap (MuJoCo
+    and torch release the GIL). Each env lives on the thread that made it, because a renderer's GL
+    context is current on one thread: call an env only through :meth:`submit` / :meth:`call` with it.
+    New envs go to the threads in turn. An env :meth:`add`-ed from outside lives on the caller's thread."""
+
+    def __init__(self, make: Callable[[Hashable], Any], threads: int = 0):
         self.make = make
         self.free: dict[Hashable, list[Any]] = {}
         self.all: list[Any] = []
+        self._threads = [ThreadPoolExecutor(1, thread_name_prefix=f"envs{i}") for i in range(threads)]
+        self._home: dict[int, Any] = {}  # id(env) -> the thread it lives on
+        self._made = 0
+
+    @property
+    def threaded(self) -> bool:
+        return bool(self._threads)
+
+    def home(self, env: Any) -> Any:
+        """The thread ``env`` lives on (an executor: ``submit(fn, *args)``)."""
+        return self._home.get(id(env), _INLINE)
+
+    def submit(self, env: Any, fn: Callable[..., Any], *args: Any) -> Future:
+        """``fn(*args)`` on ``env``'s thread (here, at once, for an env of the caller's thread), as a future."""
+        return self.home(env).submit(fn, *args)
+
+    def call(self, env: Any, fn: Callable[..., Any], *args: Any) -> Any:
+        return self.submit(env, fn, *args).result()
 
     def add(self, key: Hashable, env: Any) -> None:
         self.free.setdefault(key, []).append(env)
@@ -107,7 +173,10 @@ class EnvPool:
         free = self.free.setdefault(key, [])
         if free:
             return free.pop()
-        env = self.make(key)
+        home = self._threads[self._made % len(self._threads)] if self._threads else _INLINE
+        self._made += 1
+        env = home.submit(self.make, key).result()
+        self._home[id(env)] = home
         self.all.append(env)
         return env
 
@@ -115,10 +184,15 @@ class EnvPool:
         self.free.setdefault(key, []).append(env)
 
     def close(self) -> None:
-        for env in self.all:
-            env.close()
+        envs, self.all = self.all, []
         self.free.clear()
-        self.all.clear()
+        try:
+            for future in [self.submit(env, env.close) for env in envs]:
+                future.result()
+        finally:
+            for thread in self._threads:
+                thread.shutdown(wait=True)
+            self._threads, self._home = [], {}
 
 
 @dataclass
@@ -142,6 +216,16 @@ class _Row:
         self.error = f"{type(exc).__name__}: {exc}"
         self.traceback_text = traceback.format_exc(limit=4)
         self.done = True
+
+
+@dataclass
+class _Lane:
+    """Rows that act together: up to ``size`` of them, at their own lockstep ``step``."""
+
+    size: int
+    rows: list[_Row] = field(default_factory=list)
+    step: int = 0
+    stepping: list[Future] = field(default_factory=list)  # its envs' step, in flight on their threads
 
 
 class _Condition:
@@ -170,6 +254,7 @@ class LockstepRunner:
         exact: bool = False,
         intervention: Callable[[Hashable], ContextManager[Any]] | None = None,
         pool: EnvPool | None = None,
+        pipeline: bool = True,
     ):
         if batch < 1:
             raise VlaSteerError(f"batch must be at least 1; got {batch}")
@@ -177,44 +262,103 @@ class LockstepRunner:
             raise VlaSteerError("LockstepRunner needs make_env or an EnvPool")
         self.policy, self.batch, self.exact = policy, int(batch), bool(exact)
         self.intervention = intervention
-        self.pool, self._own_pool = (pool, False) if pool is not None else (EnvPool(make_env), True)
+        if pool is None:
+            pool = EnvPool(make_env, threads=env_threads() if pipeline and batch > 1 else 0)
+            self._own_pool = True
+        else:
+            self._own_pool = False
+        self.pool = pool
         self.stats = LockstepStats()
         self._conditions: dict[Hashable, _Condition] = {}
         self._stateful = hasattr(policy, "reset") or hasattr(policy, "bind_env")
         self.batched = hasattr(policy, "act_batch") and not self.exact and not self._stateful
+        self._actors = hasattr(policy, "episode_actor")  # rows act with per-episode state of their own
         self.plans_together = not self.exact and bool(getattr(policy, "can_plan_together", False))
         # rows that plan together start only every n_action_steps steps, so they stay in phase
         self.start_every = int(getattr(policy, "n_action_steps", 1)) if self.plans_together else 1
+        # two lanes take turns, one acting while the other's envs step on the pool's threads (a pool of
+        # another kind: envs on this thread, one lane); rows that plan together keep one lane, as their
+        # steps between plans call no model and one plan serves all their rows
+        threaded = bool(getattr(pool, "threaded", False))
+        self.lanes = 2 if pipeline and threaded and batch > 1 and not self.plans_together else 1
+        self._exhausted = False
 
     # ---- the loop -----------------------------------------------------------------------------
     def run(self, requests: Iterable[EpisodeRequest]) -> Iterator[Finished]:
         """One :class:`Finished` per request, in the order episodes finish."""
         queue = iter(requests)
-        active: list[_Row] = []
-        exhausted, step = False, 0
+        sizes = [self.batch // self.lanes + (i < self.batch % self.lanes) for i in range(self.lanes)]
+        lanes = [_Lane(size) for size in sizes]
+        self._exhausted = False
         try:
             while True:
-                step = step if active else 0
-                while not exhausted and len(active) < self.batch and step % self.start_every == 0:
-                    request = next(queue, None)
-                    if request is None:
-                        exhausted = True
-                        break
-                    row = self._start(request)
-                    if row.done:
-                        yield self._finish(row)
-                    else:
-                        active.append(row)
-                if not active:
+                busy = False
+                for lane in lanes:
+                    yield from self._collect(lane)
+                    yield from self._refill(lane, queue)
+                    self._balance(lane, lanes)
+                    if lane.rows:
+                        self._dispatch(lane)
+                        busy = True
+                if not busy:
                     return
-                self._step(active)
-                step += 1
-                for row in [r for r in active if r.done]:
-                    active.remove(row)
-                    yield self._finish(row)
         finally:
-            for row in active:  # abandoned (the caller stopped early): free what they hold
-                self._release(row)
+            for lane in lanes:  # abandoned (the caller stopped early): free what they hold
+                for future in lane.stepping:
+                    future.exception()  # its envs stop stepping before they are released
+                for row in lane.rows:
+                    self._release(row)
+
+    def _collect(self, lane: _Lane) -> Iterator[Finished]:
+        """Wait for the lane's envs to finish their step; its finished rows leave."""
+        if lane.stepping:
+            start = time.perf_counter()
+            for future in lane.stepping:
+                future.result()
+            self.stats.wait_s += time.perf_counter() - start
+            lane.stepping = []
+        for row in [r for r in lane.rows if r.done]:
+            lane.rows.remove(row)
+            yield self._finish(row)
+        if not lane.rows:
+            lane.step = 0
+
+    def _refill(self, lane: _Lane, queue: Iterator[EpisodeRequest]) -> Iterator[Finished]:
+        """Start pending episodes in the lane's free rows (rows that plan together: at planning steps)."""
+        while not self._exhausted and len(lane.rows) < lane.size and lane.step % self.start_every == 0:
+            request = next(queue, None)
+            if request is None:
+                self._exhausted = True
+                return
+            row = self._start(request)
+            if row.done:
+                yield self._finish(row)
+            else:
+                lane.rows.append(row)
+
+    def _balance(self, lane: _Lane, lanes: list[_Lane]) -> None:
+        """Once the queue is empty, a lane holding several rows more than the other hands it some, so
+        the tail's last rows still take turns. Rows that plan together stay in their lane (and phase)."""
+        if not self._exhausted or self.start_every != 1 or len(lanes) < 2:
+            return
+        other = lanes[1] if lane is lanes[0] else lanes[0]
+        while len(lane.rows) >= max(4, len(other.rows) + 2):
+            other.rows.append(lane.rows.pop())  # settled: it acts with the other lane's next call
+
+    def _dispatch(self, lane: _Lane) -> None:
+        """The lane's policy call, then its envs' step on the env thread (the next lane acts meanwhile)."""
+        for row in lane.rows:
+            if row.request.keep_frames:
+                row.frames.append(row.obs["agentview_image"])
+        actions = self._act(lane.rows)
+        by_thread: dict[int, tuple[list[_Row], list[Any]]] = {}
+        for row, action in zip(lane.rows, actions):
+            rows, acts = by_thread.setdefault(id(self._home(row.env)), ([], []))
+            rows.append(row)
+            acts.append(action)
+        lane.stepping = [self._submit(rows[0].env, self._step_envs, rows, acts) for rows, acts in by_thread.values()]
+        lane.step += 1
+        self.stats.slots += lane.size
 
     def _start(self, request: EpisodeRequest) -> _Row:
         env = self.pool.acquire(request.env_key)
@@ -225,15 +369,27 @@ class LockstepRunner:
         except VlaSteerError as err:  # an intervention that cannot be applied
             row.error, row.done, row.condition_failed = f"{type(err).__name__}: {err}", True, True
             return row
+        self._submit(env, self._begin, row).result()
+        return row
+
+    def _home(self, env: Any) -> Any:
+        """The thread ``env`` lives on (a pool of another kind: the caller's)."""
+        home = getattr(self.pool, "home", None)
+        return _INLINE if home is None else home(env)
+
+    def _submit(self, env: Any, fn: Callable[..., Any], *args: Any) -> Future:
+        return self._home(env).submit(fn, *args)
+
+    def _begin(self, row: _Row) -> None:
+        """The episode's start (on the env thread: the env resets and renders there)."""
         start = time.perf_counter()
         try:
-            row.obs = begin_episode(policy, env, request.seed)
-            row.positions.append(env.eef_pos())
-            row.done = env.max_steps <= 0
+            row.obs = begin_episode(row.policy, row.env, row.request.seed)
+            row.positions.append(row.env.eef_pos())
+            row.done = row.env.max_steps <= 0
         except Exception as exc:
             row.fail(exc)
         self.stats.env_s += time.perf_counter() - start
-        return row
 
     def _episode_policy(self) -> Any:
         """What one row acts with: the policy itself, or per-episode state of its own (an adapter's
@@ -242,13 +398,10 @@ class LockstepRunner:
             return self.policy.episode_actor()
         return copy.copy(self.policy) if self._stateful else self.policy
 
-    def _step(self, active: list[_Row]) -> None:
-        for row in active:
-            if row.request.keep_frames:
-                row.frames.append(row.obs["agentview_image"])
-        actions = self._act(active)
+    def _step_envs(self, rows: list[_Row], actions: list[Any]) -> None:
+        """Each row's env steps with its action (on the env thread where the pool has one)."""
         start = time.perf_counter()
-        for row, action in zip(active, actions):
+        for row, action in zip(rows, actions):
             if row.done:  # its policy call raised
                 continue
             try:
@@ -261,7 +414,7 @@ class LockstepRunner:
             except Exception as exc:
                 row.fail(exc)
         self.stats.env_s += time.perf_counter() - start
-        self.stats.steps += len(active)
+        self.stats.steps += len(rows)
 
     def _act(self, active: list[_Row]) -> list[Any]:
         """One action per row (None where the row's policy call raised: the row is marked failed)."""
@@ -271,7 +424,7 @@ class LockstepRunner:
                 self._point_scopes([row.request.condition for row in active])
                 self.stats.policy_calls += 1
                 try:
-                    return list(self.policy.act_batch([r.obs for r in active], [r.instruction for r in active]))
+                    return list(self._act_batch(active))
                 except Exception:
                     pass  # find the row(s) that raise: each alone, as run_episode would
             if self.plans_together:
@@ -288,6 +441,13 @@ class LockstepRunner:
             return out
         finally:
             self.stats.policy_s += time.perf_counter() - start
+
+    def _act_batch(self, active: list[_Row]) -> Any:
+        """One batched call; a policy with episode actors gets each row's (its per-episode state)."""
+        observations, instructions = [r.obs for r in active], [r.instruction for r in active]
+        if self._actors:
+            return self.policy.act_batch(observations, instructions, [r.policy for r in active])
+        return self.policy.act_batch(observations, instructions)
 
     def _plan_together(self, active: list[_Row]) -> None:
         """The rows whose planned actions ran out plan in one policy call (``plan_together``); their acts

@@ -1,4 +1,5 @@
-"""Collect scripted-expert demonstrations into LIBERO-format HDF5 files.
+"""Collect scripted-expert demonstrations into LIBERO-format HDF5 files (or LeRobotDataset v3
+directories, ``fmt="lerobot"``).
 
 One file per (task, style), as LIBERO keeps one file per task. Episode i of a file uses seed
 `seed + i` for both the initial state and the expert's noise, so a file is reproducible.
@@ -17,10 +18,12 @@ from rollouts import tasks as T
 from rollouts.datasets import DatasetError, EpisodeRecord, open_demos, write_demos
 from rollouts.env import TabletopEnv
 from rollouts.experts import perturbation_for_version, run_expert
+from rollouts.lerobot_format import write_lerobot
 from vla_steer.files import RunMismatchError, read_json_object, write_json_atomic
 
 SUITE_EPISODES = 30  # per (task, style) in the default training suite
 SUITE_IMAGE_SIZE = 64  # the tiny VLA's input size; keeps the suite at a few hundred MB
+CONTROL_FREQ = 20  # env steps per second (a v3 dataset's fps)
 SUITE_PERTURB_FRACTION = 0.5  # half the suite's episodes carry recovery pushes (policy training data)
 #: Bumped whenever the scripted experts or their perturbations change what a seed produces, so a
 #: resumed collection never mixes files of two experts. 2: open_drawer's widened grasp region and
@@ -140,14 +143,19 @@ def env_args_for(job: CollectJob) -> dict:
             "task": job.task,
             "style": job.style,
             "image_size": job.image_size,
-            "control_freq": 20,
+            "control_freq": CONTROL_FREQ,
             "camera_names": ["agentview", "robot0_eye_in_hand"],
         },
     }
 
 
-def collect(job: CollectJob, progress: Callable[[], object] | None = None, only_successes: bool = False) -> Path:
-    """Write `job.episodes` expert episodes to `job.out` (atomically)."""
+def collect(
+    job: CollectJob, progress: Callable[[], object] | None = None, only_successes: bool = False, fmt: str = "hdf5"
+) -> Path:
+    """Write `job.episodes` expert episodes to `job.out` (atomically): a LIBERO-format HDF5 file,
+    or with ``fmt="lerobot"`` a LeRobotDataset v3 directory (lossless videos)."""
+    if fmt not in ("hdf5", "lerobot"):
+        raise ValueError(f"fmt must be 'hdf5' or 'lerobot', got {fmt!r}")
     env = TabletopEnv(job.task, job.style, image_size=job.image_size)
 
     def episodes() -> Iterator:
@@ -167,20 +175,17 @@ def collect(job: CollectJob, progress: Callable[[], object] | None = None, only_
             "domain_name": "vla_steer_tabletop",
             "language_instruction": job.instruction,
         }
-        return write_demos(
-            job.out,
-            episodes(),
-            env_args=env_args_for(job),
-            problem_info=problem_info,
-            progress=progress,
-            provenance={
-                "seed": job.seed,
-                "style": job.style,
-                "only_successes": only_successes,
-                "perturb_fraction": job.perturb_fraction,
-                "expert_version": job.expert_version,
-            },
-        )
+        provenance = {
+            "seed": job.seed,
+            "style": job.style,
+            "only_successes": only_successes,
+            "perturb_fraction": job.perturb_fraction,
+            "expert_version": job.expert_version,
+        }
+        args = {"env_args": env_args_for(job), "problem_info": problem_info, "progress": progress}
+        if fmt == "lerobot":
+            return write_lerobot(job.out, episodes(), fps=CONTROL_FREQ, provenance=provenance, **args)
+        return write_demos(job.out, episodes(), provenance=provenance, **args)
     finally:
         env.close()
 

@@ -21,62 +21,41 @@ import json
 import operator
 import re
 from collections.abc import Callable, Iterable, Iterator, Mapping
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import h5py
 import numpy as np
 
+from rollouts.demo_schema import (
+    ACTION_DIM,
+    LIBERO_DATA_ATTRS,  # noqa: F401  (re-exported: readers import the schema from here)
+    LIBERO_DEMO_ATTRS,  # noqa: F401  (re-exported: readers import the schema from here)
+    LIBERO_DEMO_KEYS,  # noqa: F401  (re-exported: readers import the schema from here)
+    LIBERO_IMAGE_KEYS,
+    LIBERO_OBS_KEYS,
+    LIBERO_STEP_DATASETS,
+    ROBOT_JOINT_PREFIXES,  # noqa: F401  (re-exported: readers import the schema from here)
+    VLA_STEER_DATA_ATTRS,  # noqa: F401  (re-exported: readers import the schema from here)
+    VLA_STEER_DEMO_ATTRS,  # noqa: F401  (re-exported: readers import the schema from here)
+    EpisodeRecord,
+    _abbreviate,
+    _error,
+    env_observation,
+)
+from rollouts.lerobot_format import LeRobotDemos, is_dataset_dir, parse_source
 from rollouts.media import write_gif
 from vla_steer.errors import DatasetError
-from vla_steer.files import atomic_path, json_default, toolkit_version
+from vla_steer.files import atomic_path, file_sha256, json_default, toolkit_version, tree_sha256
 from vla_steer.interrupts import raise_if_interrupted
-
-# --- schema constants: the exact LIBERO key sets ------------------------------------------------
-LIBERO_DATA_ATTRS: tuple[str, ...] = ("problem_info", "env_args", "bddl_file_content", "num_demos", "total")
-LIBERO_STEP_DATASETS: tuple[str, ...] = ("actions", "states", "robot_states", "rewards", "dones")
-LIBERO_DEMO_KEYS: tuple[str, ...] = LIBERO_STEP_DATASETS + ("obs",)
-LIBERO_DEMO_ATTRS: tuple[str, ...] = ("num_samples", "model_file", "init_state")
-LIBERO_IMAGE_KEYS: tuple[str, ...] = ("agentview_rgb", "eye_in_hand_rgb")
-LIBERO_OBS_KEYS: tuple[str, ...] = LIBERO_IMAGE_KEYS + (
-    "ee_pos",
-    "ee_ori",
-    "ee_states",
-    "gripper_states",
-    "joint_states",
-)
-ACTION_DIM = 7
-# Joint-name prefixes of the robot in our scene and in LIBERO's robosuite XML (not task objects).
-ROBOT_JOINT_PREFIXES = ("robot", "gripper", "mount")
-
-# EpisodeRecord field -> per-demo attribute name (names LIBERO never uses).
-VLA_STEER_DEMO_ATTRS: dict[str, str] = {
-    "task": "vla_steer_task",
-    "style": "vla_steer_style",
-    "instruction": "vla_steer_instruction",
-    "seed": "vla_steer_seed",
-    "success": "vla_steer_success",
-    "perturbed": "vla_steer_perturbed",  # (T,) uint8: steps whose action was a recovery-data push
-}
-VLA_STEER_DATA_ATTRS: tuple[str, ...] = ("vla_steer_version", "vla_steer_provenance")
 
 # v1.8 object headers store attributes over 64 KiB densely (robosuite/MJCF model_file XML can be
 # larger); capping at v1.10 keeps files readable by HDF5 1.10+ builds that LIBERO setups ship.
 _LIBVER = ("v108", "v110")
 _DEMO_NAME = re.compile(r"demo_(\d+)")
-
-
-def _error(path: Path | str, where: str | None, key: str | None, expected: str) -> DatasetError:
-    """One message format for every dataset error: file, demo, key, then what was expected."""
-    parts = [str(path)] + ([where] if where else []) + ([f"key {key!r}"] if key else [])
-    return DatasetError(": ".join(parts) + ": " + expected)
-
-
-def _abbreviate(names: list[str], limit: int = 8) -> str:
-    if len(names) <= limit:
-        return ", ".join(names) or "(none)"
-    return ", ".join(names[: limit - 2]) + f", ..., {', '.join(names[-2:])} ({len(names)} in all)"
+#: The two formats a demonstrations source can be in (see :func:`source_format`).
+LIBERO_HDF5 = "libero-hdf5"
+LEROBOT_V3 = "lerobot-v3"
 
 
 def _as_str(value: Any) -> str:
@@ -87,26 +66,6 @@ def _as_str(value: Any) -> str:
 
 
 # --- write side ------------------------------------------------------------------------------
-@dataclass
-class EpisodeRecord:
-    """One episode as the env and expert produced it; images upright, as rendered."""
-
-    task: str
-    style: str
-    instruction: str
-    seed: int
-    success: bool
-    actions: np.ndarray
-    states: np.ndarray
-    robot_states: np.ndarray
-    rewards: np.ndarray
-    dones: np.ndarray
-    init_state: np.ndarray
-    model_file: str
-    obs: dict[str, np.ndarray] = field(default_factory=dict)
-    perturbed: np.ndarray | None = None  # (T,) bool, see rollouts.experts.Perturbation
-
-
 def _episode_arrays(rec: EpisodeRecord, index: int, path: Path) -> dict[str, np.ndarray]:
     """Validate one record and return its datasets keyed by path inside the demo group."""
     where = f"episode {index} (data/demo_{index})"
@@ -243,6 +202,20 @@ class Demo:
 
     def __repr__(self) -> str:
         return f"Demo({self.name!r}, T={len(self)}, file={str(self._file.path)!r})"
+
+    @property
+    def episode_index(self) -> int:
+        """N of ``demo_N``: the demo's number in the file."""
+        return int(self.name.split("_")[1])
+
+    def step_key(self, step: int) -> dict[str, Any]:
+        """Where step ``step`` lives in the file: the demo key and the step."""
+        return {"demo": self.name, "step": int(step)}
+
+    @property
+    def state_names(self) -> None:
+        """HDF5 states are MuJoCo's flattened state: ``model_file`` names their columns."""
+        return None
 
     def __len__(self) -> int:
         return int(self._group["actions"].shape[0])
@@ -503,9 +476,31 @@ def _open_h5(path: Path) -> h5py.File:
         raise _error(path, None, None, f"cannot open as HDF5 ({exc})") from None
 
 
-def open_demos(path: Path | str) -> DemoFile:
-    """Open a LIBERO-format file (ours or real LIBERO) for lazy reading."""
-    return DemoFile(path)
+def open_demos(path: Path | str) -> DemoFile | LeRobotDemos:
+    """Open demonstrations for lazy reading: a LIBERO-format file (ours or real LIBERO), or a
+    LeRobotDataset v3 source (``DIR``, ``DIR:FIRST-LAST``, ``...#camera=KEY,...``; see
+    :mod:`rollouts.lerobot_format`), whose episodes answer like :class:`Demo`."""
+    source = parse_source(path)
+    return DemoFile(path) if source is None else LeRobotDemos(source)
+
+
+def source_format(path: Path | str) -> str:
+    """``lerobot-v3`` or ``libero-hdf5``: which reader :func:`open_demos` uses for ``path``."""
+    return LIBERO_HDF5 if parse_source(path) is None else LEROBOT_V3
+
+
+def frame_ref(source: str, fmt: str, episode: int, step: int) -> dict[str, Any]:
+    """Where a frame lives in its source: ``{source, format, episode_index, frame_index}`` in a
+    LeRobotDataset v3, ``{source, format, demo, step}`` (demo key ``demo_N``) in LIBERO HDF5."""
+    if fmt == LEROBOT_V3:
+        return {"source": source, "format": fmt, "episode_index": int(episode), "frame_index": int(step)}
+    return {"source": source, "format": fmt, "demo": f"demo_{int(episode)}", "step": int(step)}
+
+
+def source_sha256(path: Path | str) -> str:
+    """Content hash of a demonstrations source: the HDF5 file, or every file of a v3 dataset."""
+    source = parse_source(path)
+    return file_sha256(path) if source is None else tree_sha256(source.root)
 
 
 def validate_demos(path: Path | str) -> list[str]:
@@ -528,35 +523,30 @@ def render_demo_gif(
 
 
 # --- demonstration files and steps as a policy reads them --------------------------------------
-def env_observation(agent: np.ndarray, wrist: np.ndarray | None, state: np.ndarray) -> dict[str, np.ndarray]:
-    """A stored step under the env's observation names (no wrist image where ``wrist`` is None);
-    robot_states = gripper qpos 2 + eef pos 3 + eef quat 4."""
-    state = np.asarray(state, dtype=np.float64)
-    obs = {
-        "agentview_image": agent,
-        "robot_states": state,
-        "robot0_gripper_qpos": state[:2],
-        "robot0_eef_pos": state[2:5],
-        "robot0_eef_quat": state[5:9],
-    }
-    if wrist is not None:
-        obs["robot0_eye_in_hand_image"] = wrist
-    return obs
-
-
 def demo_files(path: Path | str) -> list[Path]:
-    """A LIBERO-format HDF5 file, or the ``*.hdf5`` / ``*.h5`` files of a directory, sorted."""
+    """The demonstration sources ``path`` names, sorted: a LIBERO-format HDF5 file, a LeRobotDataset
+    v3 source (as given, range and keys included), or a directory's ``*.hdf5`` / ``*.h5`` files,
+    else the v3 datasets among its subdirectories."""
+    if parse_source(path) is not None:
+        return [Path(str(path))]
     path = Path(path)
     if path.is_dir():
         files = sorted(p for p in path.iterdir() if p.suffix in (".hdf5", ".h5") and p.is_file())
+        files = files or sorted(p for p in path.iterdir() if is_dataset_dir(p))
         if not files:
             raise _error(
                 path,
                 None,
                 None,
-                "directory holds no .hdf5/.h5 demonstration files (collect some with `vla-steer collect`)",
+                "directory holds no .hdf5/.h5 demonstration files and no LeRobotDataset v3 directories "
+                "(collect some with `vla-steer collect`)",
             )
         return files
     if not path.is_file():
-        raise _error(path, None, None, "not found; expected a LIBERO-format HDF5 file or a directory of them")
+        raise _error(
+            path,
+            None,
+            None,
+            "not found; expected a LIBERO-format HDF5 file, a LeRobotDataset v3 directory or a directory of them",
+        )
     return [path]

@@ -24,7 +24,7 @@ from typing import Any, ContextManager, Iterator
 import numpy as np
 
 from rollouts import tasks as T
-from rollouts.batched import EnvPool, EpisodeRequest, LockstepRunner
+from rollouts.batched import EnvPool, EpisodeRequest, LockstepRunner, env_threads
 from rollouts.episode import Policy, make_env, run_episode
 from rollouts.media import write_gif
 from rollouts.metrics import summarize
@@ -164,8 +164,11 @@ def _episodes(
                 yield i, run_episode(policy, env, config.seed + i, env.instruction, keep_frames=i < config.gifs)
         return
     size = _image_size(policy, config)
-    pool = EnvPool(lambda key: make_env(config.env, config.task, config.style, size, config.max_steps))
-    pool.add(None, env)
+    pool = EnvPool(
+        lambda key: make_env(config.env, config.task, config.style, size, config.max_steps), threads=env_threads()
+    )
+    # the pool's envs live on its thread (a renderer stays on the thread that made it), so the env
+    # made here, perhaps already rendered on this one, is not lent to it
     condition = None if intervention is None else "steer"
     requests = (
         EpisodeRequest(config.seed + i, None, keep_frames=i < config.gifs, condition=condition, tag=i) for i in pending
@@ -181,7 +184,7 @@ def _episodes(
             for finished in runner.run(requests):
                 yield finished.request.tag, finished.record
         finally:
-            pool.close()  # env included (closing twice is safe)
+            pool.close()
 
 
 class _EveryRow:

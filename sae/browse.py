@@ -20,7 +20,7 @@ from __future__ import annotations
 import tempfile
 from collections.abc import Callable, Sequence
 from contextlib import ExitStack
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -34,7 +34,7 @@ from interp.interventions import LoggedStep, SAEFeature, predict_actions
 from interp.protocol import ModelInputs
 from interp.token_space import concept_embedding, cosine_to, semantic_embeddings
 from interp.value_vectors import TopTokens, stream_topk, token_strings
-from rollouts.datasets import demo_files, open_demos
+from rollouts.datasets import demo_files, frame_ref, open_demos
 from rollouts.metrics import cluster_bootstrap_mean_ci
 from sae.browse_site import BrowseData, Feature, write_site
 from sae.io import CFG_FILE, load_sae
@@ -94,6 +94,13 @@ class Captured:
     token: np.ndarray
     instructions: dict[int, str]  # episode -> instruction
     tasks: dict[int, str]
+    origins: dict[int, dict[str, Any]] = field(default_factory=dict)  # episode -> its source and episode there
+
+    def frame_ref(self, episode: int, step: int) -> dict[str, Any] | None:
+        """Where frame ``(episode, step)`` lives in its source: v3 ``episode_index`` and
+        ``frame_index``, or the HDF5 demo key and ``step`` (:meth:`ActivationStore.frame_ref`)."""
+        origin = self.origins.get(episode)
+        return None if origin is None else frame_ref(origin["source"], origin["format"], origin["episode"], step)
 
     def frames(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(keys [F, 2] (episode, step), inverse [len(rows)])`` of the frames of ``rows``."""
@@ -154,16 +161,34 @@ def capture(
             batch_size=config.batch_size,
             dtype="float32",
             progress=lambda n: progress and progress("capture", n, total),
+            sources=demo_files(demos),
         )
         with A.ActivationStore(store_path) as store:
             acts = store.read(0, store.n_rows)
             index = {name: store.index(name) for name in ("episode", "step", "position", "token")}
+            origins = episode_origins(store, index["episode"])
     return Captured(
         encode(loaded, acts),
         **index,
         instructions={e: t[0] for e, t in texts.items()},
         tasks={e: t[1] for e, t in texts.items()},
+        origins=origins,
     )
+
+
+def episode_origins(store: A.ActivationStore, episodes: np.ndarray) -> dict[int, dict[str, Any]]:
+    """Each episode id's source and episode there, from the store's source columns."""
+    source, source_episode = store.index("source"), store.index("source_episode")
+    ids, first = np.unique(episodes, return_index=True)
+    return {
+        int(e): {
+            "source": store.sources[source[i]]["path"],
+            "format": store.sources[source[i]]["format"],
+            "episode": int(source_episode[i]),
+        }
+        for e, i in zip(ids, first)
+        if source[i] >= 0
+    }
 
 
 def frame_count(demos: Path, stride: int) -> int:
@@ -303,6 +328,7 @@ def frame_example(captured: Captured, rows: np.ndarray, key: np.ndarray, f: int,
         "step": step,
         "task": captured.tasks[episode],
         "instruction": captured.instructions[episode],
+        "frame": captured.frame_ref(episode, step),
         "value": float(values.max()),
         "peak": int(values.argmax()),
         "position": int(captured.position[mine[values.argmax()]]),

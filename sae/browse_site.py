@@ -190,8 +190,21 @@ def example_card(ex: Mapping[str, Any], scale: float) -> str:
         f"<div>activation <span class=act data-value='{ex['value']!r}'>{ex['value']:.4f}</span></div>"
         f"<div class=meta>{esc(ex['task'])}, {esc(alt)}, token position {ex['position']}</div>"
         f"<div style='clear:both'>{token_spans(ex['tokens'], ex['peak'], scale)}</div>"
-        f"<div class=meta>{esc(ex['instruction'])}</div></div>"
+        f"<div class=meta>{esc(ex['instruction'])}</div>{source_line(ex.get('frame'))}</div>"
     )
+
+
+def source_line(ref: Mapping[str, Any] | None) -> str:
+    """The frame's place in its demonstrations: v3 episode_index / frame_index, or the HDF5 demo key
+    and step (none for pages made before sources were recorded)."""
+    if not ref:
+        return ""
+    where = (
+        f"episode_index {ref['episode_index']}, frame_index {ref['frame_index']}"
+        if "episode_index" in ref
+        else f"{ref['demo']}, step {ref['step']}"
+    )
+    return f"<div class='meta source' title='{esc(ref['source'])}'>{esc(Path(ref['source']).name)}: {esc(where)}</div>"
 
 
 def effect_cell(effect: Mapping[str, list[float]], dim: int) -> str:

@@ -22,7 +22,14 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from vla_steer.errors import ModelError
-from vla_steer.files import atomic_dir, file_sha256, read_json_object, read_optional_json
+from vla_steer.files import (
+    atomic_dir,
+    check_finite,
+    check_safetensors,
+    file_sha256,
+    read_json_object,
+    read_optional_json,
+)
 
 if TYPE_CHECKING:
     import torch
@@ -53,6 +60,22 @@ def read_sae_config(path: Path | str, training: bool = False) -> dict[str, Any]:
     """``cfg.json`` of an SAE directory, checked: present, a JSON object, a known architecture
     (one with a training class when ``training``), integer widths, and the weights file."""
     path = Path(path)
+    cfg = check_sae_dir(path)
+    arch = cfg.get("architecture", "standard")  # pre-6.0 configs have none: SAELens treats them as standard
+    valid = known_architectures(training)
+    if arch not in valid:
+        what = "that sae-lens can train (fine-tune)" if training else "that sae-lens knows"
+        raise SAEFormatError(
+            f"{path / CFG_FILE}: architecture {arch!r} is not one {what}; expected one of {', '.join(valid)}"
+        )
+    return cfg
+
+
+def check_sae_dir(path: Path | str) -> dict[str, Any]:
+    """``cfg.json`` of an SAE directory, checked without importing sae-lens or reading the weights:
+    a JSON object with integer widths, and a weights file whose safetensors header is whole (a
+    truncated copy is refused)."""
+    path = Path(path)
     if not path.is_dir():
         raise SAEFormatError(f"{path}: not a directory; expected a SAELens SAE directory ({CFG_FILE}, {WEIGHTS_FILE})")
     cfg_file = path / CFG_FILE
@@ -61,16 +84,12 @@ def read_sae_config(path: Path | str, training: bool = False) -> dict[str, Any]:
         SAEFormatError,
         missing=f"{cfg_file} is missing: a SAELens SAE directory needs {CFG_FILE} and {WEIGHTS_FILE}",
     )
-    arch = cfg.get("architecture", "standard")  # pre-6.0 configs have none: SAELens treats them as standard
-    valid = known_architectures(training)
-    if arch not in valid:
-        what = "that sae-lens can train (fine-tune)" if training else "that sae-lens knows"
-        raise SAEFormatError(f"{cfg_file}: architecture {arch!r} is not one {what}; expected one of {', '.join(valid)}")
     for key in ("d_in", "d_sae"):
-        if not isinstance(cfg.get(key), int) or cfg[key] < 1:
+        if isinstance(cfg.get(key), bool) or not isinstance(cfg.get(key), int) or cfg[key] < 1:
             raise SAEFormatError(f"{cfg_file}: {key!r} is {cfg.get(key)!r}; expected a positive integer")
     if not (path / WEIGHTS_FILE).is_file():
         raise SAEFormatError(f"{path / WEIGHTS_FILE} is missing: the SAE's weights (safetensors)")
+    check_safetensors(path / WEIGHTS_FILE, SAEFormatError, "expected the SAE's weights (safetensors)")
     return cfg
 
 
@@ -151,7 +170,6 @@ class LoadedSAE:
 def load_sae(path: Path | str, *, training: bool = False, device: str = "cpu", dtype: str | None = None) -> LoadedSAE:
     """Load a SAELens directory (inference class, or its ``*TrainingSAE`` when ``training``); a
     weight holding nan or inf is refused (SAEFormatError naming it)."""
-    import torch
     from sae_lens import SAE, TrainingSAE
 
     path = Path(path)
@@ -163,12 +181,7 @@ def load_sae(path: Path | str, *, training: bool = False, device: str = "cpu", d
         raise SAEFormatError(
             f"{path}: cannot load as a SAELens {cfg.get('architecture', 'standard')} SAE: {err}"
         ) from None
-    for name, tensor in sae.state_dict().items():
-        if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
-            raise SAEFormatError(
-                f"{path}: weight {name!r} holds {int((~torch.isfinite(tensor)).sum())} non-finite value(s) "
-                "(nan or inf); expected finite numbers"
-            )
+    check_finite(sae.state_dict(), path, SAEFormatError)
     return LoadedSAE(sae, path, _input_scale(path, cfg))
 
 

@@ -37,7 +37,7 @@ from typing import Any
 from interp.activations import ActivationStore, demo_frames
 from interp.adapters.inspect import load_adapter
 from interp.models import resolve_model
-from rollouts.datasets import demo_files
+from rollouts.datasets import demo_files, source_sha256
 from sae.finetune import (
     MODES,
     NORMALIZATIONS,
@@ -213,7 +213,7 @@ def fidelity_inputs(spec: FidelitySpec) -> dict[str, Any]:
         )
     return {
         "model_weights_sha256": tree_sha256(model, (".safetensors",), exclude=("golden.safetensors",)),
-        "demos_sha256": [file_sha256(f) for f in demo_files(spec.demos)],
+        "demos_sha256": [source_sha256(f) for f in demo_files(spec.demos)],
         "frames": spec.frames,
         "stride": spec.stride,
     }

@@ -51,6 +51,7 @@ class DemoStates:
     instruction: str
     states: np.ndarray
     model_file: str | None = None
+    state_names: list[str] | None = None  # a v3 dataset's state feature names (no scene XML there)
 
 
 # ----- which state entries are which joint ------------------------------------------------------
@@ -243,6 +244,8 @@ def segment(a: list[DemoStates], b: list[DemoStates], config: SegmentConfig = Se
     _check_sets(a, b)
     model_xml = next((d.model_file for d in a + b if d.model_file), None)
     dims, names = candidate_dims(a[0].states.shape[1], model_xml, config.all_dims)
+    if model_xml is None and a[0].state_names:
+        names = dict(enumerate(a[0].state_names))
     ranked = rank_dims(a, b, dims, names)
     chosen = select_dim(ranked, config)
     segments = []
@@ -296,7 +299,11 @@ def load_demo_states(paths: Sequence[Path | str], task: str | None = None) -> li
                 label = demo.task or demos.problem_info.get("problem_name") or demos.instruction
                 if task is not None and task not in (demo.task, demo.instruction, label):
                     continue
-                out.append(DemoStates(label, str(path), demo.name, demo.instruction, demo.states, demo.model_file))
+                out.append(
+                    DemoStates(
+                        label, str(path), demo.name, demo.instruction, demo.states, demo.model_file, demo.state_names
+                    )
+                )
     if task is not None and not out:
         raise SegmentationError(f"no demo of task {task!r} in {', '.join(map(str, paths))}")
     return out

@@ -332,6 +332,8 @@ def load_vectors(path: Path | str) -> ConceptVectors:
     from safetensors import safe_open
 
     path = Path(path)
+    if path.is_dir():
+        raise VectorsError(f"{path} is a directory; expected a vectors file (.safetensors, `vla-steer vectors --out`)")
     if not path.is_file():
         raise VectorsError(f"vectors file not found: {path}")
     try:
@@ -348,15 +350,22 @@ def load_vectors(path: Path | str) -> ConceptVectors:
             )
     if meta.get("format") != FORMAT:
         raise VectorsError(f"{path}: metadata 'format' is {meta.get('format')!r}; expected {FORMAT!r}")
-    out = ConceptVectors(meta["concept"], int(meta["layer"]), metadata=json.loads(meta.get("metadata", "{}")))
-    for name, info in json.loads(meta["methods"]).items():
-        out.methods[name] = MethodVectors(
-            tensors[f"{name}/direction"].astype(np.float64),
-            info["space"],
-            _maybe(tensors, f"{name}/samples_a"),
-            _maybe(tensors, f"{name}/samples_b"),
-            _maybe(tensors, f"{name}/w_dec"),
-        )
+    try:  # metadata another tool wrote, or a damaged file: name what is wrong
+        out = ConceptVectors(meta["concept"], int(meta["layer"]), metadata=json.loads(meta.get("metadata", "{}")))
+        for name, info in json.loads(meta["methods"]).items():
+            out.methods[name] = MethodVectors(
+                tensors[f"{name}/direction"].astype(np.float64),
+                info["space"],
+                _maybe(tensors, f"{name}/samples_a"),
+                _maybe(tensors, f"{name}/samples_b"),
+                _maybe(tensors, f"{name}/w_dec"),
+            )
+    except (KeyError, ValueError, TypeError, AttributeError) as err:
+        what = f"no {err}" if isinstance(err, KeyError) else f"{type(err).__name__}: {err}"
+        raise VectorsError(
+            f"{path}: metadata that is not a vla-steer vectors file's ({what}); expected the keys concept, "
+            "layer, methods (JSON) and metadata (JSON) that save_vectors writes"
+        ) from None
     return out
 
 

@@ -22,6 +22,31 @@ def ray_session():
     ray.shutdown()
 
 
+@pytest.fixture(scope="session")
+def micro_pi05():
+    """``micro_pi05(**fields)``: a micro tiny pi0.5 with random weights (seed 0: width 64, 2 layers, a
+    chunk of 4 denoised in 3 steps, 32 px cameras), its config's ``fields`` replaced."""
+    from dataclasses import replace
+
+    import torch
+
+    from interp.models.corpus import build_corpus
+    from interp.models.tiny_pi05 import TinyPI05Config, TinyPI05Policy
+    from interp.models.train_pi05 import pi05_tokenizer
+
+    tokenizer = pi05_tokenizer(build_corpus(seed=1, n_sentences=200))
+    sizes = dict(width=64, depth=2, ffn=128, head_dim=16, expert_width=32, expert_ffn=64)
+    base = TinyPI05Config(
+        vocab_size=len(tokenizer), **sizes, image_size=32, vision_width=32, vision_depth=1, chunk=4, denoise_steps=3
+    )
+
+    def build(**fields):
+        torch.manual_seed(0)
+        return TinyPI05Policy(replace(base, **fields), tokenizer).eval()
+
+    return build
+
+
 class CliRun(NamedTuple):
     code: int
     out: str

@@ -99,6 +99,7 @@ def fx(tmp_path_factory) -> dict[str, Path]:
     (root / "notes.txt").write_text("segments: not JSON\n")
     (root / "blob.bin").write_bytes(bytes(range(256)) * 4)
     (root / "demos.hdf5").write_bytes(b"\x89HDF\r\n\x1a\n")  # an existing file, not a directory
+    _sae.demo_file(root / "episodes.hdf5", ["open the drawer"], steps=2)  # demos that open: the error is elsewhere
     (root / "corpus.txt").write_text("open the drawer\nturn on the stove\n")
     return {p.stem if p.suffix else p.name: p for p in root.iterdir()}
 
@@ -321,7 +322,7 @@ CASES = [
                 fx, f"  - {{name: f, type: sae_feature, sae: {fx['sae_inf']}, feature: 1, alpha: 3, layer: 1}}\n"
             ),
         ),
-        "sae_inf: weight 'W_dec' holds 1 non-finite value(s)",
+        "sae_inf: tensor 'W_dec' holds 1 non-finite value(s)",
     ),
     (
         "cli-float-nan",
@@ -490,7 +491,7 @@ CASES = [
                 "--model",
                 str(fx["micro"]),
                 "--demos",
-                str(fx["demos"]),
+                str(fx["episodes"]),
                 "--out",
                 "WORK/eval.json",
             ],
@@ -504,7 +505,7 @@ CASES = [
             ["train-policy", "--demos", str(fx["demos"]), "--out", "WORK/policy", "--preset", "micro", "--quiet"],
             None,
         ),
-        "is a file; expected a directory of LIBERO-format .hdf5 demo files",
+        "demos.hdf5: cannot open as HDF5",
     ),
     (
         "activations-text-on-a-vla",
@@ -688,7 +689,8 @@ def test_overwrite_refuses_an_out_that_holds_the_inputs(relative, fx, tmp_path, 
     for target in (out, Path(out) / "..", sae):  # the folder holding the inputs, its parent, an input itself
         code, _, err = cli(*browse, "--out", target, "--overwrite")
         assert code == 2
-        assert "--overwrite would delete" in one_error(err) and "choose another --out" in err
+        refusal = one_error(err)  # the folder holding the inputs, or the working directory itself
+        assert "an input of this command; choose another --out" in refusal or "the working directory" in refusal
         assert digests(work) == kept
 
 

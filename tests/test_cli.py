@@ -190,7 +190,8 @@ def test_overwrite_never_deletes_what_the_command_reads(tmp_path, cli):
     out.mkdir()
     (out / "acts.h5").write_bytes(b"not really a store")
     done = cli("sae", "pretrain", "--acts", out / "acts.h5", "--out", out, "--overwrite")
-    assert done.code == 2 and "--overwrite would delete" in done.err and "acts.h5" in done.err
+    refused = "--overwrite would delete" in done.err or "an input of this command" in done.err  # before any work
+    assert done.code == 2 and refused and "acts.h5" in done.err
     assert (out / "acts.h5").is_file()
 
 
@@ -254,6 +255,7 @@ def test_every_command_that_shows_progress_has_quiet_and_every_run_has_overwrite
         "collect",
         "evaluate",
         "activations",
+        "convert",
         "train-policy",
         "train-pi05",
         "prompt-test",

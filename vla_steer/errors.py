@@ -44,3 +44,14 @@ def refuse_mismatch(
         warnings.warn(f"{message} (used anyway: {ALLOW_MISMATCH})", UserWarning, stacklevel=3)
         return
     raise error(f"{message}; expected the same (pass {ALLOW_MISMATCH} to use it anyway)")
+
+
+def check_prompt_length(positions: int, context: int, instruction: str, model: str) -> None:
+    """Refuse (ModelError) an input of ``positions`` that does not fit ``model``'s ``context`` (the
+    positions it was built for): past it a model runs on without a word and computes nonsense."""
+    if positions > context:
+        words = len(instruction.split())
+        raise ModelError(
+            f"instruction {instruction[:40]!r}... ({words} words) needs {positions} positions but {model} "
+            f"takes at most {context}; expected a shorter instruction"
+        )

@@ -241,6 +241,113 @@ def tree_sha256(path: Path | str, suffixes: tuple[str, ...] | None = None, exclu
     return digest.hexdigest()
 
 
+# ---- what a file's numbers and fields must be ---------------------------------------------------
+#: The largest safetensors header read (the format's own reader allows 100 MB).
+MAX_SAFETENSORS_HEADER = 100_000_000
+
+
+def check_safetensors(path: Path | str, error: type[Exception] = VlaSteerError, expected: str = "") -> dict[str, Any]:
+    """The header of the safetensors file ``path`` (tensor name -> dtype, shape, data_offsets; the
+    ``__metadata__`` strings), read without its tensors. A header that is not JSON, or tensors that
+    run past the end of the file (a truncated copy) or leave part of it uncovered, raise ``error``
+    naming the file; ``expected`` ends the message (what the file should be)."""
+    path = Path(path)
+    end = f"; {expected or 'expected a safetensors file'}"
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            length = int.from_bytes(f.read(8), "little")
+            if size < 8 or not 2 <= length <= min(MAX_SAFETENSORS_HEADER, size - 8):
+                raise error(f"{path}: not a safetensors file (a {size}-byte file, header length {length}){end}")
+            header = json.loads(f.read(length))
+    except FileNotFoundError:
+        raise error(f"{path} is missing{end}") from None
+    except IsADirectoryError:
+        raise error(f"{path}: is a directory{end}") from None
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise error(f"{path}: its safetensors header is not JSON (a damaged file){end}") from None
+    except OSError as err:
+        raise error(f"{path}: cannot be read ({err.strerror or err}){end}") from None
+    if not isinstance(header, dict):
+        raise error(f"{path}: its safetensors header is not a JSON object{end}")
+    spans = [t.get("data_offsets") for k, t in header.items() if k != "__metadata__" and isinstance(t, dict)]
+    if len(spans) != len(header) - ("__metadata__" in header) or not all(
+        isinstance(s, list) and len(s) == 2 and all(isinstance(v, int) for v in s) for s in spans
+    ):
+        raise error(f"{path}: its safetensors header has entries without data_offsets{end}")
+    data = size - 8 - length
+    stored = max((stop for _, stop in spans), default=0)
+    if stored != data:
+        state = "truncated" if stored > data else "longer than its tensors"
+        raise error(f"{path}: {state} (its tensors need {stored} bytes after the header, the file holds {data}){end}")
+    return header
+
+
+def count_nonfinite(tensor: Any) -> int:
+    """How many entries of a float tensor (torch or NumPy) are nan or inf; 0 for other dtypes."""
+    if hasattr(tensor, "is_floating_point"):  # torch, imported only by whoever holds a tensor
+        import torch
+
+        return int((~torch.isfinite(tensor)).sum()) if tensor.is_floating_point() else 0
+    import numpy as np
+
+    array = np.asarray(tensor)
+    return int((~np.isfinite(array)).sum()) if np.issubdtype(array.dtype, np.floating) else 0
+
+
+def check_finite(tensors: Any, where: Path | str, error: type[Exception] = VlaSteerError) -> None:
+    """Refuse (``error`` naming ``where`` and the tensor) a tensor holding nan or inf: ``tensors`` is a
+    mapping of names to tensors (a state dict, a safetensors file's contents)."""
+    for name, tensor in tensors.items():
+        bad = count_nonfinite(tensor)
+        if bad:
+            raise error(
+                f"{where}: tensor {name!r} holds {bad} non-finite value(s) (nan or inf); expected finite numbers"
+            )
+
+
+def check_fields(
+    cls: type, data: Any, source: Path | str, error: type[Exception] = VlaSteerError, zero_ok: tuple[str, ...] = ()
+) -> None:
+    """Check a JSON object read for the dataclass ``cls`` (a model's config.json) against its fields'
+    types before it is built: ``data`` must be an object; an int field takes a whole number (not a
+    bool), >= 1 unless named in ``zero_ok`` (then >= 0); a float field a finite number; a bool
+    field true or false; a str field a string; a ``tuple[X, ...]`` field a list of X. ``error``
+    names ``source``, the key, the value and what was expected."""
+    import dataclasses
+    import math
+    import typing
+
+    if not isinstance(data, dict):
+        raise error(f"{source}: holds a JSON {type(data).__name__}, not an object; expected a {cls.__name__}")
+    hints = typing.get_type_hints(cls)
+
+    def wrong(key: str, value: Any, expected: str) -> Exception:
+        return error(f"{source}: key {key!r} is {value!r}; expected {expected}")
+
+    def check(key: str, value: Any, kind: Any) -> None:
+        origin = typing.get_origin(kind)
+        if origin is tuple:
+            if not isinstance(value, (list, tuple)):
+                raise wrong(key, value, "a list")
+            for item in value:
+                check(key, item, typing.get_args(kind)[0])
+        elif kind is bool and not isinstance(value, bool):
+            raise wrong(key, value, "true or false")
+        elif kind is int and (isinstance(value, bool) or not isinstance(value, int) or value < (key not in zero_ok)):
+            raise wrong(key, value, f"a whole number >= {0 if key in zero_ok else 1}")
+        elif kind is float and (
+            isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value)
+        ):
+            raise wrong(key, value, "a finite number")
+        elif kind is str and not isinstance(value, str):
+            raise wrong(key, value, "a string")
+
+    for field in dataclasses.fields(cls):
+        if field.name in data:
+            check(field.name, data[field.name], hints[field.name])
+
+
 # ---- run directories that resume ---------------------------------------------------------------
 class RunMismatchError(VlaSteerError):
     """A resume into a directory whose recorded identity (model, inputs, settings) differs."""
@@ -349,18 +456,21 @@ class JsonlLog:
         self._sink: Any = None
 
     def read(self) -> Iterator[dict]:
-        """The records; a torn last line is skipped, any other invalid line raises."""
+        """The records; a torn last line is skipped, any other line that is not a JSON object raises
+        (VlaSteerError naming the file and line), as does a file that is not text."""
         if not self.path.exists():
             return
-        lines = self.path.read_text().splitlines()
+        expected = f"expected one {self.what} per line, a JSON object"
+        lines = read_text_file(self.path, expected=expected).splitlines()
         for number, line in enumerate(lines, 1):
             try:
-                yield json.loads(line)
+                record = json.loads(line)
             except json.JSONDecodeError:
-                if number != len(lines):
-                    raise VlaSteerError(
-                        f"{self.path}: line {number} is not valid JSON (expected one {self.what} per line)"
-                    ) from None
+                record = None
+            if isinstance(record, dict):
+                yield record
+            elif number != len(lines):
+                raise VlaSteerError(f"{self.path}: line {number} is not a JSON object ({expected})")
 
     def repair_tail(self) -> None:
         if not self.path.exists():

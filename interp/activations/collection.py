@@ -22,6 +22,7 @@ from interp.activations.store import ActivationStoreError
 from interp.activations.writer import ActivationWriter, StoreSpec
 from interp.protocol import POSITION_KINDS
 from interp.protocol import ModelInputs as MI
+from rollouts.datasets import source_sha256
 from vla_steer.files import provenance
 
 if TYPE_CHECKING:
@@ -146,13 +147,16 @@ def collect_activations(
     overwrite: bool = False,
     progress: Callable[[int], object] | None = None,
     tasks: Sequence[str] = (),
+    sources: Sequence[Path | str] = (),
 ) -> CollectResult:
     """Run ``adapter`` over ``frames`` and append the residuals after block ``layer`` at
     ``positions`` to the store ``out`` (created, or resumed: committed frames are skipped).
 
     Frames are batched ``batch_size`` at a time among those with the same position layout;
     ``progress(n_frames)`` is called after each batch. Interrupted runs keep every committed
-    frame; rerunning the same call finishes the store without duplicates."""
+    frame; rerunning the same call finishes the store without duplicates. ``sources`` (the
+    demonstration sources, in order) fixes their ids in the store's ``sources`` attribute, as
+    ``tasks`` fixes the task ids, so every shard numbers them alike."""
     _check_positions(positions)
     group = adapter.group()
     spec = StoreSpec(adapter.d_model, dtype, model_name, int(layer), f"{group.layers_path}.{layer}.output", positions)
@@ -165,6 +169,8 @@ def collect_activations(
     ):
         for name in tasks:  # fixed task ids, shared by every shard of a collection
             writer.task_id(name)
+        for source in sources:  # fixed source ids likewise
+            writer.source_id(str(source))
         start_rows = writer.n_rows
         pending: dict[tuple, list[tuple[Frame, ModelInputs]]] = {}
         for frame in frames:
@@ -222,10 +228,14 @@ def _capture_batch(
         position=np.tile(idx.numpy(), len(frames)),
         task=np.repeat([writer.task_id(f.task) for f in frames], n_pos),
         token=inputs.input_ids[:, idx].reshape(-1).to(torch.int32).numpy(),
+        source=np.repeat([writer.source_id(f.source) for f in frames], n_pos),
+        source_episode=np.repeat([f.source_episode for f in frames], n_pos),
     )
     return len(frames)
 
 
 def collection_provenance(sources: Sequence[Path], **config: Any) -> dict[str, Any]:
     """Provenance of a store: toolkit version, source content hashes, the collection config."""
-    return provenance(list(sources), config=config)
+    record = provenance(config=config)
+    record["sources"] = {str(p): source_sha256(p) for p in sources}
+    return record

@@ -1,5 +1,5 @@
-"""Frames to capture: :class:`Frame`, and the readers that yield them from LIBERO-format
-demonstrations (:func:`demo_frames`, over the files :func:`rollouts.datasets.demo_files` lists) or a
+"""Frames to capture: :class:`Frame`, and the readers that yield them from demonstrations (LIBERO
+HDF5 or LeRobotDataset v3) (:func:`demo_frames`, over the files :func:`rollouts.datasets.demo_files` lists) or a
 text corpus (:func:`text_frames`)."""
 
 from __future__ import annotations
@@ -22,6 +22,8 @@ class Frame:
     task: str
     instruction: str
     observation: Mapping[str, Any] | None = None
+    source: str = ""  # the demonstrations source (file, or v3 source as given); "" for text
+    source_episode: int = -1  # v3 episode_index, or N of the HDF5 demo key demo_N
 
 
 def demo_frames(path: Path | str, stride: int = 1, shard: tuple[int, int] | None = None) -> Iterator[Frame]:
@@ -36,15 +38,15 @@ def demo_frames(path: Path | str, stride: int = 1, shard: tuple[int, int] | None
         with open_demos(file) as demos:
             for demo in demos:
                 if shard is None or episode % shard[1] == shard[0]:
-                    yield from _demonstration_frames(demo, episode, stride)
+                    yield from _demonstration_frames(demo, episode, stride, str(file))
                 episode += 1
 
 
-def _demonstration_frames(demo: Any, episode: int, stride: int) -> Iterator[Frame]:
+def _demonstration_frames(demo: Any, episode: int, stride: int, source: str) -> Iterator[Frame]:
     steps = slice(0, len(demo), stride)
     task = demo.task or demo.instruction
     for t, obs in zip(range(len(demo))[steps], demo.observations(steps)):
-        yield Frame(episode, t, task, demo.instruction, obs)
+        yield Frame(episode, t, task, demo.instruction, obs, source, demo.episode_index)
 
 
 def text_frames(path: Path | str, shard: tuple[int, int] | None = None) -> Iterator[Frame]:

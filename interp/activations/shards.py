@@ -20,6 +20,7 @@ from interp.activations.store import (
     _LIBVER,
     ACTS,
     INDEX_FIELDS,
+    SOURCE_FIELDS,
     ActivationStore,
     _error,
 )
@@ -51,6 +52,7 @@ class ShardJob:
     tasks: tuple[str, ...] = ()
     provenance_json: str = "{}"
     trust_remote_code: bool = False  # --trust-remote-code: each worker builds the model with its code
+    sources: tuple[str, ...] = ()  # the demonstration sources, in order (their ids in every shard)
 
     def shard_path(self, k: int) -> Path:
         out = Path(self.out)
@@ -93,6 +95,7 @@ def _collect_shard(k: int) -> tuple[int, CollectResult]:
         model_name=job.model,
         provenance={**json.loads(job.provenance_json), "shard": [k, job.n_shards]},
         tasks=job.tasks,
+        sources=job.sources,
     )
     return k, result
 
@@ -175,12 +178,15 @@ def consolidate_shards(shards: Sequence[Path], out: Path, provenance: Mapping[st
             with ActivationWriter(tmp, spec, provenance=record, chunk_rows=source.chunk_rows, overwrite=True) as writer:
                 for name in source.tasks:
                     writer.task_id(name)
+                for where in source.sources:
+                    writer.source_id(where["path"])
+                fields = INDEX_FIELDS + (SOURCE_FIELDS if source.has_frame_refs else ())
                 step = source.chunk_rows
                 for start in range(0, source.n_rows, step):
                     stop = min(source.n_rows, start + step)
                     writer.append(
                         source.read(start, stop, check=False),
-                        **{field: source.index(field, start, stop) for field in INDEX_FIELDS},
+                        **{field: source.index(field, start, stop) for field in fields},
                     )
     finally:
         view.unlink(missing_ok=True)
@@ -204,18 +210,24 @@ def merge_shards(shards: Sequence[Path], out: Path) -> Path:
                     )
             if store.tasks[: len(first.tasks)] != first.tasks[: len(store.tasks)]:
                 raise _error(store.path, "tasks", "task ids differ between shards; collect with a fixed task list")
+            if store.sources[: len(first.sources)] != first.sources[: len(store.sources)]:
+                raise _error(
+                    store.path, "sources", "source ids differ between shards; collect with a fixed source list"
+                )
         tasks = max((s.tasks for s in stores), key=len)
         total = sum(s.n_rows for s in stores)
         with atomic_path(out) as tmp:
             with h5py.File(tmp, "w", libver=_LIBVER) as f:
                 _virtual(f, ACTS, stores, (first.d_model,), first.dtype, out)
-                for field in INDEX_FIELDS:
+                with_refs = all(s.has_frame_refs for s in stores)
+                for field in INDEX_FIELDS + (SOURCE_FIELDS if with_refs else ()):
                     _virtual(f, f"index/{field}", stores, (), np.int32, out, f"index/{field}")
                 f.attrs.update({k: v for k, v in first._h5.attrs.items()})
                 f.attrs.update(
                     {
                         "n_rows": total,
                         "tasks": json.dumps(tasks),
+                        "sources": json.dumps(max((s.sources for s in stores), key=len)),
                         "store_id": uuid.uuid4().hex,
                         "chunk_rows": first.chunk_rows,
                         "provenance": json.dumps({"merged_from": [s.fingerprint() for s in stores]}, default=str),

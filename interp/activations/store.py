@@ -9,8 +9,16 @@ File layout (one HDF5 file, chunked, uncompressed so reads run at disk speed)::
     index/position        [N] int32   token position within the forward pass
     index/task            [N] int32   index into the ``tasks`` attribute
     index/token           [N] int32   token id at that position, -1 where none (image, state)
+    index/source          [N] int32   index into the ``sources`` attribute, -1 where none (text)
+    index/source_episode  [N] int32   the episode in its source: v3 episode_index, or N of the
+                                      HDF5 demo key demo_N (its frame is index/step: v3
+                                      frame_index, HDF5 step)
     attrs                 format, d_model, dtype, model, layer, hook, positions, n_rows,
-                          tasks (JSON list), provenance (JSON), store_id
+                          tasks (JSON list), sources (JSON list of {path, format}),
+                          provenance (JSON), store_id
+
+Stores written before the source columns existed load as before; :meth:`ActivationStore.frame_ref`
+says None for their rows.
 
 Rows ``[0, n_rows)`` are committed: the writer grows the datasets, writes, then sets the
 ``n_rows`` attribute and flushes. Anything past ``n_rows`` is the remains of an interrupted write;
@@ -35,6 +43,7 @@ from typing import TYPE_CHECKING, Any
 import h5py
 import numpy as np
 
+from rollouts.datasets import frame_ref
 from vla_steer.errors import VlaSteerError
 
 if TYPE_CHECKING:
@@ -43,6 +52,8 @@ if TYPE_CHECKING:
 STORE_FORMAT = "vla-steer-activations/1"
 ACTS = "activations"
 INDEX_FIELDS: tuple[str, ...] = ("episode", "step", "position", "task", "token")
+#: Where each row's frame came from (optional: absent from older stores).
+SOURCE_FIELDS: tuple[str, ...] = ("source", "source_episode")
 DTYPES: tuple[str, ...] = ("float16", "float32")
 #: One HDF5 chunk is about this many bytes; reads are whole chunks, so this sets the I/O grain.
 CHUNK_BYTES = 1 << 20
@@ -154,6 +165,28 @@ class ActivationStore:
     def tasks(self) -> list[str]:
         return list(self.attrs["tasks"])
 
+    @property
+    def sources(self) -> list[dict[str, str]]:
+        """The demonstration sources rows point into (``{"path", "format"}``); [] for older stores."""
+        return list(self.attrs.get("sources") or [])
+
+    @property
+    def has_frame_refs(self) -> bool:
+        return all(isinstance(self._h5.get(f"index/{f}"), h5py.Dataset) for f in SOURCE_FIELDS)
+
+    def frame_ref(self, row: int) -> dict[str, Any] | None:
+        """The source frame of ``row``: ``{source, format, episode_index, frame_index}`` for a
+        LeRobotDataset v3, ``{source, format, demo, step}`` for LIBERO HDF5; None where the store
+        has no source columns or the row none (text)."""
+        if not self.has_frame_refs or not 0 <= row < self.n_rows:
+            return None
+        source = int(self._h5["index/source"][row])
+        if source < 0 or source >= len(self.sources):
+            return None
+        episode, step = int(self._h5["index/source_episode"][row]), int(self._h5["index/step"][row])
+        where = self.sources[source]
+        return frame_ref(where["path"], where["format"], episode, step)
+
     def require_rows(self) -> None:
         """Raise unless the store holds at least one committed row."""
         if self.n_rows == 0:
@@ -164,9 +197,11 @@ class ActivationStore:
             raise _error(self.path, "d_model", f"rows are {self.d_model} wide but {what} expects d_in={d_in}")
 
     def index(self, field: str, start: int = 0, stop: int | None = None) -> np.ndarray:
-        """One index array (``episode``, ``step``, ``position``, ``task`` or ``token``), committed rows."""
-        if field not in INDEX_FIELDS:
-            raise _error(self.path, f"index/{field}", f"no such index; expected one of {', '.join(INDEX_FIELDS)}")
+        """One index array (``episode``, ``step``, ``position``, ``task``, ``token``, and where the
+        store has them ``source``, ``source_episode``), committed rows."""
+        fields = INDEX_FIELDS + (SOURCE_FIELDS if self.has_frame_refs else ())
+        if field not in fields:
+            raise _error(self.path, f"index/{field}", f"no such index; expected one of {', '.join(fields)}")
         stop = self.n_rows if stop is None else min(stop, self.n_rows)
         return self._h5["index"][field][start:stop]
 
@@ -410,9 +445,26 @@ def _read_attrs(h5: h5py.File, path: Path) -> dict[str, Any]:
     if missing:
         raise _error(path, f"index/{missing[0]}", "missing index dataset")
     attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in h5.attrs.items()}
-    for key in ("tasks", "provenance"):
-        attrs[key] = json.loads(attrs.get(key, "null"))
-    n = int(attrs.get("n_rows", 0))
+    for key in ("tasks", "provenance", "sources"):
+        try:
+            attrs[key] = json.loads(attrs.get(key, "null"))
+        except (TypeError, ValueError):
+            raise _error(path, key, f"attribute is {attrs.get(key)!r:.60}; expected JSON text") from None
+    _check_numbers(attrs, h5[ACTS].shape[1], path)
+    n = attrs["n_rows"]
     if n > h5[ACTS].shape[0] or any(h5[f"index/{f}"].shape[0] < n for f in INDEX_FIELDS):
         raise _error(path, "n_rows", f"{n} committed rows but the datasets are shorter; the file is damaged")
     return attrs
+
+
+def _check_numbers(attrs: dict[str, Any], width: int, path: Path) -> None:
+    """The attributes a reader computes with: whole numbers in range, a known dtype, the rows' width."""
+    for key, low in (("n_rows", 0), ("d_model", 1), ("layer", -1)):  # layer -1: a store of no one layer
+        value = attrs.get(key, 0 if key == "n_rows" else None)
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise _error(path, key, f"attribute is {value!r}; expected a whole number >= {low}")
+    attrs.setdefault("n_rows", 0)
+    if attrs.get("dtype") not in ("float16", "float32"):
+        raise _error(path, "dtype", f"attribute is {attrs.get('dtype')!r}; expected 'float16' or 'float32'")
+    if width != attrs["d_model"]:
+        raise _error(path, "d_model", f"attribute is {attrs['d_model']} but the rows are {width} wide")

@@ -19,6 +19,7 @@ from interp.activations.store import (
     DTYPES,
     INDEX_CHUNK_ROWS,
     INDEX_FIELDS,
+    SOURCE_FIELDS,
     STORE_FORMAT,
     ActivationStoreError,
     NonFiniteActivationsError,
@@ -28,6 +29,7 @@ from interp.activations.store import (
     _read_attrs,
     default_chunk_rows,
 )
+from rollouts.datasets import source_format
 from vla_steer.files import atomic_path
 
 if TYPE_CHECKING:
@@ -106,14 +108,22 @@ class ActivationWriter:
             )
         self.n_rows = int(attrs["n_rows"])
         self._tasks: list[str] = list(attrs["tasks"])
+        self._sources: list[dict[str, str]] = list(attrs.get("sources") or [])
+        self._add_source_columns()
         truncated = self._h5[ACTS].shape[0] - self.n_rows
         for ds in self._datasets():
             ds.resize(self.n_rows, axis=0)
         self._done = self._committed_frame_keys()
         return truncated
 
+    def _add_source_columns(self) -> None:
+        """A store from before the source columns gets them on resume, -1 for the rows it holds."""
+        for field in SOURCE_FIELDS:
+            if f"index/{field}" not in self._h5:
+                _index_dataset(self._h5, field, self._h5[ACTS].shape[0], fill=-1)
+
     def _datasets(self) -> list[h5py.Dataset]:
-        return [self._h5[ACTS], *(self._h5[f"index/{f}"] for f in INDEX_FIELDS)]
+        return [self._h5[ACTS], *(self._h5[f"index/{f}"] for f in INDEX_FIELDS + SOURCE_FIELDS)]
 
     def _committed_frame_keys(self) -> np.ndarray:
         """Sorted unique ``episode << 32 | step`` keys of committed rows, read in slices."""
@@ -142,14 +152,25 @@ class ActivationWriter:
             self._tasks.append(name)
         return self._tasks.index(name)
 
+    def source_id(self, path: str) -> int:
+        """The id of a demonstration source (file, or v3 source as given); -1 for none (text)."""
+        if not path:
+            return -1
+        paths = [s["path"] for s in self._sources]
+        if path not in paths:
+            self._sources.append({"path": path, "format": source_format(path)})
+            paths.append(path)
+        return paths.index(path)
+
     @property
     def total_rows(self) -> int:
         return self.n_rows + self._n_pending
 
     def append(self, acts: np.ndarray | torch.Tensor, **index: np.ndarray | int) -> None:
         """Queue rows ``[n, d]`` with their index arrays (``episode``, ``step``, ``position``,
-        ``task``, ``token``; scalars broadcast). Rows that are not finite in the store's dtype
-        are rejected (nothing of this call is kept). Commits whole chunks as they fill."""
+        ``task``, ``token``, ``source``, ``source_episode``; scalars broadcast; -1 where not
+        given). Rows that are not finite in the store's dtype are rejected (nothing of this call
+        is kept). Commits whole chunks as they fill."""
         block = np.asarray(acts.detach().float().cpu().numpy() if hasattr(acts, "detach") else acts)
         if block.ndim != 2 or block.shape[1] != self.spec.d_model:
             raise _error(self.path, ACTS, f"append got shape {block.shape}; expected [n, {self.spec.d_model}]")
@@ -171,11 +192,12 @@ class ActivationWriter:
             self.flush()
 
     def _index_columns(self, index: Mapping[str, Any], n: int) -> dict[str, np.ndarray]:
-        unknown = sorted(set(index) - set(INDEX_FIELDS))
+        fields = INDEX_FIELDS + SOURCE_FIELDS
+        unknown = sorted(set(index) - set(fields))
         if unknown:
-            raise _error(self.path, "index", f"unknown field(s) {unknown}; expected {', '.join(INDEX_FIELDS)}")
+            raise _error(self.path, "index", f"unknown field(s) {unknown}; expected {', '.join(fields)}")
         cols = {}
-        for field in INDEX_FIELDS:
+        for field in fields:
             col = np.broadcast_to(np.asarray(index.get(field, -1), dtype=np.int32), (n,))
             cols[field] = col
         return cols
@@ -189,9 +211,10 @@ class ActivationWriter:
         for ds in self._datasets():
             ds.resize(stop, axis=0)
         self._h5[ACTS][start:stop] = block
-        for field in INDEX_FIELDS:
+        for field in INDEX_FIELDS + SOURCE_FIELDS:
             self._h5[f"index/{field}"][start:stop] = np.concatenate([c[field] for _, c in self._pending])
         self._h5.attrs["tasks"] = json.dumps(self._tasks)
+        self._h5.attrs["sources"] = json.dumps(self._sources)
         self._h5.attrs["n_rows"] = stop
         self._h5.flush()
         self.n_rows, self._pending, self._n_pending = stop, [], 0
@@ -215,10 +238,8 @@ def _create_store(path: Path, spec: StoreSpec, provenance: Mapping[str, Any], ch
                 dtype=spec.dtype,
                 chunks=(chunk_rows, spec.d_model),
             )
-            for field in INDEX_FIELDS:
-                f.create_dataset(
-                    f"index/{field}", shape=(0,), maxshape=(None,), dtype=np.int32, chunks=(INDEX_CHUNK_ROWS,)
-                )
+            for field in INDEX_FIELDS + SOURCE_FIELDS:
+                _index_dataset(f, field, 0)
             f.attrs.update(
                 {
                     "format": STORE_FORMAT,
@@ -230,7 +251,19 @@ def _create_store(path: Path, spec: StoreSpec, provenance: Mapping[str, Any], ch
                     "positions": spec.positions,
                     "n_rows": 0,
                     "tasks": "[]",
+                    "sources": "[]",
                     "provenance": json.dumps(dict(provenance), default=str),
                     "store_id": uuid.uuid4().hex,
                 }
             )
+
+
+def _index_dataset(f: h5py.File, field: str, rows: int, fill: int = 0) -> None:
+    f.create_dataset(
+        f"index/{field}",
+        shape=(rows,),
+        maxshape=(None,),
+        dtype=np.int32,
+        chunks=(INDEX_CHUNK_ROWS,),
+        fillvalue=fill,
+    )

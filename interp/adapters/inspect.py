@@ -16,11 +16,11 @@ from pathlib import Path
 from typing import Any, Callable
 
 from interp.adapters.hf_causal_lm import HFCausalLMAdapter
-from interp.adapters.remote_code import hf_weights_file, load_openvla
+from interp.adapters.remote_code import OPENVLA_DOCS, OPENVLA_TRANSFORMERS, hf_weights_file, load_openvla
 from interp.models import SHIPPED_CHECKPOINTS, resolve_model
 from interp.protocol import VLAAdapter
 from vla_steer.errors import ModelError
-from vla_steer.files import read_json_object, read_optional_json
+from vla_steer.files import check_finite, check_safetensors, read_json_object, read_optional_json
 
 #: The file whose presence marks a directory saved by the embedded tiny VLA.
 TINY_VLA_MARKER = "vla_steer_tiny_vla.json"
@@ -54,6 +54,39 @@ def _config_field(path: Path, key: str) -> Any:
     return config.get(key) if isinstance(config, dict) else None
 
 
+def check_model_dir(path: str | Path) -> Path:
+    """A model directory (or a shipped checkpoint's name) checked without building the model: a
+    directory, its config a JSON object (a tiny model's checked field by field), every safetensors
+    file's header whole (a truncated copy is refused). Returns the directory."""
+    from interp.models.tiny_pi05.configuration import CONFIG_FILE as PI05_CONFIG
+    from interp.models.tiny_pi05.configuration import TinyPI05Config
+    from interp.models.tiny_vla.configuration import TinyVLAConfig
+
+    path = _model_directory(path)
+    marker = read_optional_json(path / TINY_VLA_MARKER)
+    kind = marker.get("kind") if isinstance(marker, dict) else None
+    if kind == "tiny_pi05":
+        TinyPI05Config.from_json(read_json_object(path / PI05_CONFIG, ModelError), str(path / PI05_CONFIG))
+    elif kind == "tiny_vla":
+        TinyVLAConfig.from_dict(read_config(path), str(path / "config.json"))
+    elif (path / "config.json").exists() or _loader_for(path).fallback:  # another registered layout may need none
+        read_config(path)
+    for weights in sorted(path.glob("*.safetensors")):
+        check_safetensors(weights, ModelError, "expected the model's weights (safetensors)")
+    return path
+
+
+def _model_directory(path: str | Path) -> Path:
+    path = resolve_model(path)
+    if not path.exists():
+        raise ModelError(
+            f"model directory not found: {path} (shipped checkpoints by name: {', '.join(SHIPPED_CHECKPOINTS)})"
+        )
+    if not path.is_dir():
+        raise ModelError(f"{path} is not a directory; expected a model directory with config.json")
+    return path
+
+
 # ---- loaders --------------------------------------------------------------------------------
 def _load_tiny_vla(path: Path, **options: Any) -> VLAAdapter:
     if importlib.util.find_spec(TINY_VLA_MODULE) is None:
@@ -66,7 +99,8 @@ def _load_openvla(path: Path, trust_remote_code: bool = False, unnorm_key: str |
         raise ModelError(
             f"{path / 'config.json'} is an OpenVLA checkpoint (model_type 'openvla'): building it runs the Python "
             "code the directory ships (its auto_map), so pass --trust-remote-code (Python: trust_remote_code=True) "
-            "for a checkpoint you trust, in OpenVLA's environment (transformers 4.40.1, timm 0.9.10)"
+            f"for a checkpoint you trust, in OpenVLA's environment (transformers {OPENVLA_TRANSFORMERS}, timm 0.9.10: "
+            f"{OPENVLA_DOCS})"
         )
     return load_openvla(path, read_config(path), trust_remote_code, unnorm_key)
 
@@ -81,6 +115,7 @@ def _refuse_lerobot(path: Path, **options: Any) -> VLAAdapter:
 
 
 def _load_hf_causal_lm(path: Path, trust_remote_code: bool = False) -> VLAAdapter:
+    from huggingface_hub.errors import StrictDataclassError
     from transformers import AutoModelForCausalLM, AutoTokenizer
     from transformers.models.auto.modeling_auto import MODEL_FOR_CAUSAL_LM_MAPPING_NAMES
 
@@ -98,8 +133,9 @@ def _load_hf_causal_lm(path: Path, trust_remote_code: bool = False) -> VLAAdapte
         tokenizer = None
         if any((path / name).is_file() for name in TOKENIZER_FILES):
             tokenizer = AutoTokenizer.from_pretrained(path, local_files_only=True, trust_remote_code=trust_remote_code)
-    except (OSError, ValueError, RuntimeError, KeyError) as err:
+    except (OSError, ValueError, RuntimeError, KeyError, TypeError, StrictDataclassError) as err:
         raise ModelError(f"cannot load the model in {path}: {err}") from err
+    check_finite(model.state_dict(), hf_weights_file(path), ModelError)
     return HFCausalLMAdapter(model.eval(), tokenizer)
 
 
@@ -126,10 +162,11 @@ ADAPTER_LOADERS: dict[str, AdapterLoader] = {
 @dataclass(frozen=True)
 class LoadOptions:
     """:func:`load_adapter`'s options, carried to worker processes (``--trust-remote-code``,
-    ``--unnorm-key``)."""
+    ``--unnorm-key``, ``--device``: where the policy runs, see ``interp.adapters.loader``)."""
 
     trust_remote_code: bool = False
     unnorm_key: str | None = None
+    device: str = "cpu"
 
 
 def register_loader(name: str, loader: AdapterLoader) -> None:
@@ -141,15 +178,8 @@ def load_adapter(path: str | Path, trust_remote_code: bool = False, unnorm_key: 
     """Build the adapter for a local model directory, or a shipped checkpoint by name
     (``tiny-vla-default``, ``base-lm``; see ``vla-steer models``). Never downloads.
     ``unnorm_key``: which dataset's action statistics an OpenVLA checkpoint un-normalises with."""
-    path = resolve_model(path)
-    if not path.exists():
-        raise ModelError(
-            f"model directory not found: {path} (shipped checkpoints by name: {', '.join(SHIPPED_CHECKPOINTS)})"
-        )
-    if not path.is_dir():
-        raise ModelError(f"{path} is not a directory; expected a model directory with config.json")
-    ordered = sorted(ADAPTER_LOADERS.values(), key=lambda loader: loader.fallback)
-    loader = next(loader for loader in ordered if loader.detect(path))
+    path = _model_directory(path)
+    loader = _loader_for(path)
     if unnorm_key is not None and loader is not ADAPTER_LOADERS.get("openvla"):
         raise ModelError(
             f"--unnorm-key {unnorm_key!r}: {path} is not an OpenVLA checkpoint (config.json "
@@ -158,6 +188,12 @@ def load_adapter(path: str | Path, trust_remote_code: bool = False, unnorm_key: 
     # Only the options given reach the loader, so loaders registered with ``load(path)`` keep working.
     options = {"trust_remote_code": trust_remote_code, "unnorm_key": unnorm_key}
     return loader.load(path, **{name: value for name, value in options.items() if value})
+
+
+def _loader_for(path: Path) -> AdapterLoader:
+    """The registered loader that owns the directory ``path`` (fallbacks tried last)."""
+    ordered = sorted(ADAPTER_LOADERS.values(), key=lambda loader: loader.fallback)
+    return next(loader for loader in ordered if loader.detect(path))
 
 
 # ---- description ----------------------------------------------------------------------------

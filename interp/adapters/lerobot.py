@@ -241,24 +241,61 @@ class LeRobotAdapter(VLAAdapter):
                 "Python >= 3.12; on 3.11 call interp.adapters.lerobot_compat.install() before importing it) "
                 "and pass it, with its pre/postprocessors, to this adapter"
             )
-        rows = [{**observation, "task": [instruction]} for observation, instruction in zip(observations, instructions)]
-        if self.preprocessor is not None:
-            rows = [self.preprocessor(row) for row in rows]
-        batch = rows[0] if len(rows) == 1 else collate_rows(rows)
+        batch = self._policy_batch(observations, instructions)
         steps, chunk_fn = self.n_action_steps, getattr(self.module, "predict_action_chunk", None)
         with torch.no_grad(), self._recording_prefix(batch):
             if steps > 1 and callable(chunk_fn):
                 chunk = (chunk_fn(batch) if noise is None else chunk_fn(batch, noise=noise))[:, :steps]
                 return [
                     [self._action_out(chunk[row : row + 1, k]) for k in range(chunk.shape[1])]
-                    for row in range(len(rows))
+                    for row in range(len(observations))
                 ]
-            if len(rows) > 1 or noise is not None:
+            if len(observations) > 1 or noise is not None:
                 raise ModelError(
                     f"{self.name}: planning rows together needs the policy's predict_action_chunk "
                     f"and n_action_steps > 1 (it has {steps}); plan each row alone"
                 )
             return [[self._action_out(select(batch))]]
+
+    def _policy_batch(self, observations: Sequence[Mapping[str, Any]], instructions: Sequence[str]) -> Any:
+        """The rows as the policy's batch: each row preprocessed alone, then :func:`collate_rows`."""
+        rows = [{**observation, "task": [instruction]} for observation, instruction in zip(observations, instructions)]
+        if self.preprocessor is not None:
+            rows = [self.preprocessor(row) for row in rows]
+        return rows[0] if len(rows) == 1 else collate_rows(rows)
+
+    def chunk_rows(
+        self, observations: Sequence[Mapping[str, Any]], instructions: Sequence[str], noise: torch.Tensor
+    ) -> torch.Tensor:
+        """The whole denoised chunk ``[B, chunk_size, action dim]`` of each row, from the initial flow
+        ``noise`` given (so two runs that differ only in their hooks or prompts share it), in the
+        policy's own action space (before any postprocessor). Hooks see the passes of :meth:`plan`:
+        the prefix pass, then one decode step per denoising step."""
+        chunk_fn = getattr(self.module, "predict_action_chunk", None)
+        if not callable(chunk_fn):
+            raise ModelError(
+                f"{self.name}: the denoised chunk needs {self.policy_class}.predict_action_chunk(batch, noise=...); "
+                f"{type(self.module).__name__} has none"
+            )
+        batch = self._policy_batch(observations, instructions)
+        with torch.no_grad(), self._recording_prefix(batch):
+            return chunk_fn(batch, noise=noise).detach().float().cpu()
+
+    @property
+    def denoise_steps(self) -> int | None:
+        """Denoising steps per plan: the config's ``num_inference_steps`` (lerobot's; the tiny pi0.5's
+        ``denoise_steps``; SmolVLA's ``num_steps``), None where it names none."""
+        config = getattr(self.module, "config", None)
+        for name in ("num_inference_steps", "denoise_steps", "num_steps"):
+            if isinstance(getattr(config, name, None), int):
+                return int(getattr(config, name))
+        return None
+
+    @property
+    def chunk_size(self) -> int | None:
+        """Actions per planned chunk (the config's ``chunk_size``), None where it names none."""
+        size = getattr(getattr(self.module, "config", None), "chunk_size", None)
+        return int(size) if isinstance(size, int) else None
 
     @property
     def can_plan_together(self) -> bool:

@@ -28,6 +28,23 @@ LOAD_ERRORS = (OSError, ValueError, RuntimeError, KeyError, ImportError, Attribu
 
 
 SAFETENSORS_FILES = ("model.safetensors", "model.safetensors.index.json")
+#: The transformers release OpenVLA's remote code is written for (it pins it), and where the docs say
+#: how to install that environment.
+OPENVLA_TRANSFORMERS = "4.40.1"
+OPENVLA_DOCS = "docs/real-checkpoints.md, section 'OpenVLA'"
+
+
+def environment_hint() -> str:
+    """What to do when OpenVLA's code fails here: a transformers other than the one it needs is installed."""
+    import transformers
+
+    if transformers.__version__ == OPENVLA_TRANSFORMERS:
+        return ""
+    return (
+        f"; OpenVLA's code needs transformers=={OPENVLA_TRANSFORMERS} (with tokenizers 0.19.1, timm 0.9.10), "
+        f"this environment has transformers {transformers.__version__}: install OpenVLA's environment "
+        f"({OPENVLA_DOCS})"
+    )
 
 
 def hf_weights_file(path: Path) -> Path:
@@ -121,7 +138,7 @@ def load_openvla(
     except LOAD_ERRORS as err:
         raise ModelError(
             f"cannot build {path} with its remote code (config.json auto_map): "
-            f"{type(err).__name__}: {' '.join(str(err).split())}"
+            f"{type(err).__name__}: {' '.join(str(err).split())}{environment_hint()}"
         ) from err
     return OpenVLAAdapter(
         model, processor.tokenizer, unnorm_key=unnorm_key, image_processor=pixel_values_from(processor.image_processor)

@@ -57,8 +57,21 @@ class SanityReport:
     def failed(self) -> list[str]:
         return [r.name for r in self.results if r.status == "failed"]
 
+    @property
+    def skipped(self) -> list[str]:
+        return [r.name for r in self.results if r.status == "skipped"]
+
     def text(self) -> str:
-        verdict = f"FAILED: {', '.join(self.failed)}" if self.failed else "all checks that apply passed"
+        ran = len(self.results) - len(self.skipped)
+        if self.failed:
+            verdict = f"FAILED: {', '.join(self.failed)}"
+        elif self.skipped:  # what was not checked is not vouched for: no pass
+            verdict = (
+                f"incomplete, not a pass: {', '.join(self.skipped)} not checked (why above); "
+                f"the {ran} checks that ran passed"
+            )
+        else:
+            verdict = "all checks that apply passed"
         return "\n".join([f"sanity of {self.model}", *(r.line() for r in self.results), verdict])
 
 

@@ -28,6 +28,7 @@ from vla_steer.errors import ModelError
 
 class TinyVLAAdapter(VLAAdapter):
     name = "tiny_vla"
+    places_inputs_on_device = True  # the model puts observations on its weights' device (model.to(...))
     # the tiny VLA is built under OpenVLA's module paths, so both resolve the same layout
     LAYOUTS = OpenVLAAdapter.LAYOUTS
     DECODER = OpenVLAAdapter.DECODER
@@ -39,7 +40,7 @@ class TinyVLAAdapter(VLAAdapter):
         self.model = model
         self.image_size = int(model.config.image_size)  # the runner renders cameras at this size
         self.norm_stats = model.norm_stats
-        self._previous_ids: torch.Tensor | None = None  # the last act's tokens: the next act's guess
+        self._episode = TinyVLAEpisode(self)  # what act() guesses from: this adapter's own episode
 
     # ---- tokens ------------------------------------------------------------------------------
     def action_token_ids(self) -> list[int]:
@@ -71,20 +72,21 @@ class TinyVLAAdapter(VLAAdapter):
         return self.last_inputs
 
     # ---- acting ------------------------------------------------------------------------------
-    @torch.no_grad()
     def act(self, observation: Mapping[str, Any], instruction: str) -> np.ndarray:
         """One prefill over [image][<s> instruction][state], then 7 KV-cached action-token steps
         (with no hook on the decoder, the same tokens in fewer passes, guessed from this episode's
         previous action: :meth:`TinyVLA.decode_action_ids`)."""
-        inputs = self.build_inputs(instruction, observation)
-        ids = self.model.decode_action_ids(inputs.inputs_embeds, inputs.attention_mask, guess=self._previous_ids)
-        self._previous_ids = ids
-        return self.model.ids_to_action(ids.numpy())[0]
+        return self.act_batch([observation], [instruction], [self._episode])[0]
 
     def seed_episode(self, seed: int) -> None:
         """At every episode's start (``rollouts.episode.begin_episode``): forget the last episode's
         action, so an episode's guesses, like its tokens, depend on that episode alone."""
-        self._previous_ids = None
+        self._episode.seed_episode(seed)
+
+    def episode_actor(self) -> TinyVLAEpisode:
+        """One episode's decoding guess over this adapter, for episodes run side by side
+        (``rollouts.batched`` hands them back to :meth:`act_batch`)."""
+        return TinyVLAEpisode(self)
 
     def blank_observation(self, level: int) -> dict[str, np.ndarray]:
         size, state_dim = self.image_size, int(self.model.config.state_dim)
@@ -100,7 +102,7 @@ class TinyVLAAdapter(VLAAdapter):
         images (what activation patching reruns many times). Records ``inputs`` as ``last_inputs``."""
         self.last_inputs = inputs
         ids = self.model.decode_action_ids(inputs.inputs_embeds, inputs.attention_mask)
-        return self.model.ids_to_action(ids.numpy())
+        return self.model.ids_to_action(ids.cpu().numpy())
 
     def build_batch_inputs(self, instructions: Sequence[str], observations: Sequence[Mapping[str, Any]]) -> ModelInputs:
         """One prefill over a batch of rows, recorded as ``last_inputs`` with ``[B, T]`` masks
@@ -112,15 +114,49 @@ class TinyVLAAdapter(VLAAdapter):
         return self.last_inputs
 
     @torch.no_grad()
-    def act_batch(self, observations: Sequence[Mapping[str, Any]], instructions: Sequence[str]) -> np.ndarray:
-        """``(B, 7)`` actions, one per row, from one batched prefill and 7 KV-cached steps for all
-        rows at once (hooks see per-row positions, see :mod:`interp.hooks`). One row is
-        :meth:`act` exactly. Rows agree with their own :meth:`act` up to float summation order:
-        the image encoders' convolutions sum in another order at another batch size (about 1e-7),
-        which can flip an action bin where two bins' logits all but tie."""
+    def act_batch(
+        self,
+        observations: Sequence[Mapping[str, Any]],
+        instructions: Sequence[str],
+        episodes: Sequence[TinyVLAEpisode] | None = None,
+    ) -> np.ndarray:
+        """``(B, 7)`` actions, one per row, from one batched prefill and the action tokens of all rows
+        decoded together (hooks see per-row positions, see :mod:`interp.hooks`). ``episodes`` (one
+        :meth:`episode_actor` per row) supply each row's guess of its tokens, its previous action, and
+        keep this action as the next guess. One row is :meth:`act` exactly. Rows agree with their own
+        :meth:`act` up to float summation order: the image encoders' convolutions sum in another
+        order at another batch size (about 1e-7), which can flip an action bin where two bins'
+        logits all but tie."""
         if len(observations) == 1:
-            return self.act(observations[0], instructions[0])[None]
-        return self.act_inputs(self.build_batch_inputs(list(instructions), list(observations)))
+            inputs = self.build_inputs(instructions[0], observations[0])
+        else:
+            inputs = self.build_batch_inputs(list(instructions), list(observations))
+        guess = None if episodes is None else self._guesses(episodes)
+        ids = self.model.decode_action_ids(inputs.inputs_embeds, inputs.attention_mask, guess=guess)
+        for row, episode in enumerate(episodes or ()):
+            episode.previous_ids = ids[row : row + 1]
+        return self.model.ids_to_action(ids.cpu().numpy())
+
+    def _guesses(self, episodes: Sequence[TinyVLAEpisode]) -> torch.Tensor | None:
+        """(B, 7) token guesses: each row's previous action, standing still where it has none."""
+        if all(e.previous_ids is None for e in episodes):
+            return None
+        still = self.model.zero_motion_ids(1)
+        return torch.cat([e.previous_ids[:, :-1] if e.previous_ids is not None else still for e in episodes])
+
+
+class TinyVLAEpisode:
+    """One episode's decoding guess (its last action's tokens) over a shared :class:`TinyVLAAdapter`."""
+
+    def __init__(self, adapter: TinyVLAAdapter) -> None:
+        self.adapter = adapter
+        self.previous_ids: torch.Tensor | None = None
+
+    def seed_episode(self, seed: int) -> None:
+        self.previous_ids = None  # an episode's guesses depend on that episode alone
+
+    def act(self, observation: Mapping[str, Any], instruction: str) -> np.ndarray:
+        return self.adapter.act_batch([observation], [instruction], [self])[0]
 
 
 def load(path: str | Path) -> VLAAdapter:

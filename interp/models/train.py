@@ -51,6 +51,7 @@ from interp.models.tiny_vla import (
 )
 from interp.models.tokenizer import EOS, train_tokenizer
 from rollouts.datasets import ROBOT_JOINT_PREFIXES, open_demos
+from rollouts.datasets import demo_files as dataset_sources
 from vla_steer.errors import ModelError, UnknownNameError, VlaSteerError
 from vla_steer.files import atomic_path, file_sha256, write_json_atomic
 from vla_steer.threads import cpu_settings, resolve_threads
@@ -300,11 +301,12 @@ class DemoFrames:
 
 
 def demo_files(demos_dir: Path) -> list[Path]:
+    """The directory's ``*.hdf5`` files, else its LeRobotDataset v3 datasets (or the one it is)."""
     if not demos_dir.is_dir():
         raise VlaSteerError(f"demo directory not found: {demos_dir}")
     files = sorted(demos_dir.glob("*.hdf5"))
     if not files:
-        raise VlaSteerError(f"{demos_dir}: no *.hdf5 demo files (collect some with `vla-steer collect`)")
+        return dataset_sources(demos_dir)  # raises DatasetError naming the directory when it holds neither
     return files
 
 

@@ -16,7 +16,7 @@ app = O.Commands()
 
 @app.command("demo", rich_help_panel=PANEL)
 def demo_command(
-    out: Annotated[Path, O.out("Where every stage writes.")] = Path("runs/demo"),
+    out: Annotated[Path, O.out("Where every stage writes.", O.DIR)] = Path("runs/demo"),
     quick: Annotated[bool, typer.Option("--quick", help="Fewer demos, epochs and episodes, one task.")] = False,
     micro: Annotated[
         bool,
@@ -26,7 +26,7 @@ def demo_command(
         ),
     ] = False,
     workers: O.Workers = 2,
-    batch: O.Batch = 16,
+    batch: O.Batch = O.DEFAULT_BATCH,
     model: O.OptionalModel = None,
     base_lm: Annotated[
         Optional[Path],

@@ -18,15 +18,16 @@ results = O.Commands()
 @app.command("run")
 def experiment_run_command(
     spec: Annotated[Path, typer.Argument(help="Experiment spec (YAML).")],
-    out: Annotated[Path, O.out("Run directory (episodes.jsonl, summary.json, gifs/).")],
+    out: Annotated[Path, O.out("Run directory (episodes.jsonl, summary.json, gifs/).", O.DIR)],
     workers: O.Workers = 1,
     executor: O.Executor = "local",
     address: O.Address = None,
     overwrite: O.Overwrite = False,
-    batch: O.Batch = 1,
+    batch: O.Batch = O.DEFAULT_BATCH,
     quiet: O.Quiet = False,
     trust_remote_code: O.TrustRemoteCode = False,
     unnorm_key: O.UnnormKey = None,
+    device: O.Device = "cpu",
     allow_mismatch: O.AllowMismatch = False,
 ) -> None:
     """Run (or resume) an experiment; finished episodes are never repeated.
@@ -51,7 +52,7 @@ def experiment_run_command(
             address=address,
             overwrite=overwrite,
             batch=batch,
-            load=LoadOptions(trust_remote_code, unnorm_key),
+            load=LoadOptions(trust_remote_code, unnorm_key, device),
             allow_mismatch=allow_mismatch,
         )
     for point, s in summary["conditions"].items():
@@ -67,7 +68,8 @@ def experiment_run_command(
 def report_command(
     run: Annotated[Path, typer.Argument(help="Experiment run directory.")],
     out: Annotated[
-        Optional[Path], O.out("HTML file (default RUN/report.html); with --markdown, also write the table there.")
+        Optional[Path],
+        O.out("HTML file (default RUN/report.html); with --markdown, also write the table there.", O.FILE),
     ] = None,
     markdown: Annotated[
         bool,
@@ -104,7 +106,9 @@ def frontier_command(
     metric: Annotated[
         str, typer.Option("--metric", help="displacement_per_step (relative change) or peak_height (change in cm).")
     ] = "displacement_per_step",
-    out: Annotated[Optional[Path], O.out("Directory for frontier.json and frontier.png (default: RUN).")] = None,
+    out: Annotated[
+        Optional[Path], O.out("Directory for frontier.json and frontier.png (default: RUN).", O.DIR, may_be_input=True)
+    ] = None,
     task: Annotated[
         Optional[str], typer.Option("--task", help="One task's episodes only (frontier_TASK.json/.png).")
     ] = None,

@@ -52,7 +52,7 @@ def _set_threads(threads: Optional[int]) -> None:
 def value_vectors_command(
     old_model: O.OldModelArgument = None,
     model: O.Model = None,
-    out: Annotated[Path, O.out("Directory for top_tokens.jsonl/.txt, action_token_fraction.json/.png.")] = ...,
+    out: Annotated[Path, O.out("Directory for top_tokens.jsonl/.txt, action_token_fraction.json/.png.", O.DIR)] = ...,
     top_k: Annotated[int, typer.Option("--top-k", min=1, help="Tokens kept per value vector.")] = 10,
     final_norm: Annotated[
         bool, typer.Option("--final-norm", help="Apply the model's final norm before projecting.")
@@ -86,7 +86,7 @@ def value_vectors_command(
 def clusters_command(
     old_model: O.OldModelArgument = None,
     model: O.Model = None,
-    out: Annotated[Path, O.out("Clusters YAML to write (the t-SNE figure goes beside it).")] = ...,
+    out: Annotated[Path, O.out("Clusters YAML to write (the t-SNE figure goes beside it).", O.FILE)] = ...,
     concept: Annotated[Optional[str], typer.Option("--concept", help="A word, or comma-separated synonyms.")] = None,
     method: Annotated[str, typer.Option("--method", help="knn, kmeans or random.")] = "knn",
     size: Annotated[
@@ -152,14 +152,17 @@ def clusters_command(
     typer.echo(f"wrote {search.cluster.size} neurons to {out}")
 
 
-@app.command("activations", rich_help_panel=PANEL)
+@app.command("activations", rich_help_panel=PANEL, one_of=("demos", "text"))
 def activations_command(
     old_model: O.OldModelArgument = None,
     model: O.Model = None,
-    out: Annotated[Path, O.out("Activation store (HDF5) to create or resume.")] = ...,
+    out: Annotated[Path, O.out("Activation store (HDF5) to create or resume.", O.FILE)] = ...,
     layer: Annotated[int, typer.Option("--layer", help="Capture the residual stream after this block.")] = ...,
     demos: Annotated[
-        Optional[Path], typer.Option("--demos", help="LIBERO-format HDF5 file or directory of them.")
+        Optional[Path],
+        typer.Option(
+            "--demos", help="LIBERO HDF5 file, LeRobotDataset v3 source (DIR, DIR:FIRST-LAST) or a directory of them."
+        ),
     ] = None,
     text: Annotated[
         Optional[Path], typer.Option("--text", help="Text corpus, one sequence per line (text-only model).")
@@ -194,11 +197,8 @@ def activations_command(
 
     from interp import activations as A
     from interp.adapters.inspect import load_adapter
-    from vla_steer.errors import VlaSteerError
 
     model_dir = Path(O.the_model(model, old_model, "activations"))
-    if (demos is None) == (text is None):
-        raise VlaSteerError("give exactly one of --demos PATH or --text FILE")
     prepare_run(out, overwrite, reads=[model_dir, demos, text], delete=False)  # the store is replaced by the writer
     sources = A.demo_files(demos) if demos is not None else [text]
     record = A.collection_provenance(sources, model=str(model_dir), layer=layer, positions=positions, stride=stride)
@@ -217,6 +217,7 @@ def activations_command(
             tuple(A.source_tasks(sources, text is not None)),
             json.dumps(record, default=str),
             trust_remote_code,
+            sources=tuple(str(p) for p in sources) if demos is not None else (),
         )
         shard_dir = job.shard_path(0).parent
         with (
@@ -245,6 +246,7 @@ def activations_command(
             provenance=record,
             overwrite=overwrite,
             progress=lambda n: bar.update(n - bar.n),
+            sources=sources if demos is not None else (),
         )
     typer.echo(
         f"{result.path}: {result.rows} rows x {adapter.d_model} ({result.new_rows} new from {result.frames} "
@@ -256,7 +258,7 @@ def activations_command(
 def patch_command(
     old_model: O.OldModelArgument = None,
     model: O.Model = None,
-    out: Annotated[Path, O.out("Directory for patching.json and patching.png.")] = ...,
+    out: Annotated[Path, O.out("Directory for patching.json and patching.png.", O.DIR)] = ...,
     demos: Annotated[
         Optional[Path],
         typer.Option(
@@ -271,7 +273,13 @@ def patch_command(
         typer.Option("--a-style", help="Instead of --a: each frame's task with this style, e.g. quickly."),
     ] = None,
     b_style: Annotated[Optional[str], typer.Option("--b-style", help="Instead of --b: e.g. slowly.")] = None,
-    sites: Annotated[str, typer.Option("--sites", help="Comma-separated: resid, attn, mlp.")] = "resid,attn,mlp",
+    sites: Annotated[
+        Optional[str],
+        typer.Option(
+            "--sites",
+            help="Comma-separated: resid, attn, mlp; on a pi0.5 also kv (its keys and values). Default: all.",
+        ),
+    ] = None,
     layers: Annotated[Optional[str], typer.Option("--layers", help="Comma-separated layers (default: all).")] = None,
     stride: Annotated[int, typer.Option("--stride", min=1, help="Use every N-th frame of each demo.")] = 10,
     max_demos: Annotated[Optional[int], typer.Option("--max-demos", min=1)] = None,
@@ -297,6 +305,7 @@ def patch_command(
     import torch
 
     from interp.adapters.inspect import load_adapter
+    from interp.flow_patching import plans_chunks
     from interp.patching import (
         PATCH_JSON,
         PATCH_PNG,
@@ -319,16 +328,93 @@ def patch_command(
     else:
         pairs = [ContrastPair(Side(a), Side(b))]
     adapter = load_adapter(model_dir, trust_remote_code, unnorm_key)
+    extra = {"model": str(model_dir), "demos": str(demos) if demos else None, "threads": threads}
+    if plans_chunks(adapter):
+        _patch_flow(
+            adapter,
+            demos,
+            a,
+            b,
+            a_style,
+            b_style,
+            stride,
+            max_demos,
+            out,
+            quiet,
+            extra,
+            sites=sites,
+            layers=layers,
+            singles=singles,
+            batch_size=batch_size,
+            resamples=resamples,
+            seed=seed,
+        )
+        return
     config = PatchConfig(
-        _split_option(sites, "--sites"), _layers_option(layers), singles, tokens, batch_size, resamples, seed
+        _split_option(sites or "resid,attn,mlp", "--sites"),
+        _layers_option(layers),
+        singles,
+        tokens,
+        batch_size,
+        resamples,
+        seed,
     )
     with counting("patch", quiet, unit="cell") as tick:
         result = patch_contrast(adapter, pairs, config, progress=tick)
-    report = write_patching(
-        result, config, out, extra={"model": str(model_dir), "demos": str(demos) if demos else None, "threads": threads}
-    )
+    report = write_patching(result, config, out, extra=extra)
     typer.echo(format_patching(report))
     typer.echo(f"wrote {out / PATCH_JSON} and {out / PATCH_PNG}")
+
+
+def _patch_flow(adapter, demos, a, b, a_style, b_style, stride, max_demos, out, quiet, extra, **options) -> None:
+    """``patch`` on a policy of two experts that samples chunks (pi0.5): both experts, on the chunk."""
+    from interp.flow_patching import (
+        FLOW_SITES,
+        PATCH_ACTION_PNG,
+        FlowPatchConfig,
+        flow_patch_contrast,
+        format_flow_patching,
+        write_flow_patching,
+    )
+    from interp.patching import PATCH_JSON, PATCH_PNG, demo_pairs
+    from vla_steer.errors import VlaSteerError
+
+    if demos is None:
+        raise VlaSteerError(f"{adapter.name} acts on observations: give --demos (one contrast pair per frame)")
+    pairs, where = demo_pairs(demos, a, b, a_style, b_style, stride, max_demos, with_steps=True)
+    config = FlowPatchConfig(
+        _split_option(options["sites"] or ",".join(FLOW_SITES), "--sites"),
+        _layers_option(options["layers"]),
+        options["singles"],
+        options["batch_size"],
+        options["resamples"],
+        options["seed"],
+    )
+    with counting("patch", quiet, unit="run") as tick:
+        result = flow_patch_contrast(adapter, pairs, where, config, progress=tick)
+    report = write_flow_patching(result, config, out, extra=extra)
+    written = _save_flow_directions(result, adapter, out, a or a_style, b or b_style, str(extra["model"]))
+    typer.echo(format_flow_patching(report))
+    typer.echo(
+        f"wrote {out / PATCH_JSON}, {out / PATCH_PNG}, {out / PATCH_ACTION_PNG} and {len(written)} direction files"
+    )
+
+
+def _save_flow_directions(result, adapter, out: Path, a: str, b: str, model: str) -> list[Path]:
+    """One steering vectors file per action-expert layer: A's mean residual minus B's during denoising
+    (``method: residual``; a vector condition with ``expert`` set to that expert applies it)."""
+    from interp.flow_patching import expert_groups
+    from steering.vectors import ConceptVectors, MethodVectors, save_vectors
+
+    _, action = expert_groups(adapter)
+    meta = {"source": "patching", "expert": action, "positions": "action", "a": a, "b": b, "model": model}
+    return [
+        save_vectors(
+            ConceptVectors(f"{a} - {b}", layer, {"residual": MethodVectors(direction, "residual")}, meta),
+            out / f"direction_{action}_L{layer}.safetensors",
+        )
+        for layer, direction in sorted(result.directions.items())
+    ]
 
 
 @app.command("probe", rich_help_panel=PANEL)
@@ -342,7 +428,7 @@ def probe_command(
             help="LIBERO HDF5 file or directory of them (labels from their style / task attributes and steps).",
         ),
     ] = ...,
-    out: Annotated[Path, O.out("Directory for probes.json, probes.png and <label>.safetensors.")] = ...,
+    out: Annotated[Path, O.out("Directory for probes.json, probes.png and <label>.safetensors.", O.DIR)] = ...,
     labels: Annotated[str, typer.Option("--labels", help="Comma-separated labels to probe.")] = (
         "speed,height,task,phase,progress,translation"
     ),
@@ -405,7 +491,7 @@ def probe_command(
 
 @app.command("prompt-test", rich_help_panel=PANEL)
 def prompt_test_command(
-    out: Annotated[Path, O.out("Directory for prompt_tests.json, prompt_tests.png, episodes.jsonl.")],
+    out: Annotated[Path, O.out("Directory for prompt_tests.json, prompt_tests.png, episodes.jsonl.", O.DIR)],
     model: O.OptionalModel = "tiny-vla-default",
     tasks: Annotated[
         str, typer.Option("--tasks", help="Comma-separated scene tasks; each is also the others' source.")
@@ -418,7 +504,18 @@ def prompt_test_command(
     max_steps: Annotated[int, typer.Option("--max-steps", min=1)] = 200,
     layer: Annotated[int, typer.Option("--layer", help="Inject: the residual stream after this block.")] = 0,
     positions: Annotated[str, typer.Option("--positions", help="Inject: instruction, image or state.")] = "instruction",
-    batch: O.Batch = 16,
+    site: Annotated[
+        str,
+        typer.Option(
+            "--site",
+            help="Inject: resid (the residual after --layer) or kv (the keys and values of --kv-layers: "
+            "pi0.5's KV cache, read by every denoising step).",
+        ),
+    ] = "resid",
+    kv_layers: Annotated[
+        Optional[str], typer.Option("--kv-layers", help="Inject kv: comma-separated blocks (default: all).")
+    ] = None,
+    batch: O.Batch = O.DEFAULT_BATCH,
     resamples: Annotated[int, typer.Option("--resamples", min=1, help=_RESAMPLES)] = 2000,
     threads: O.Threads = 1,
     overwrite: O.Overwrite = False,
@@ -426,7 +523,7 @@ def prompt_test_command(
 ) -> None:
     """Null / wrong prompts and cross-task activation injection in closed loop: success and path alignment.
 
-    The model: a tiny VLA. A run cannot resume: a non-empty OUT needs --overwrite."""
+    The model: a tiny VLA or a tiny pi0.5. A run cannot resume: a non-empty OUT needs --overwrite."""
     import torch
 
     from interp.adapters.inspect import load_adapter
@@ -450,6 +547,8 @@ def prompt_test_command(
         positions,
         batch,
         resamples,
+        site,
+        _layers_option(kv_layers),
     )
     config.check(10**6)  # names and sizes before the model loads; the layer after
     prepare_run(out, overwrite, reads=[model_dir], resumable=False)
@@ -468,7 +567,7 @@ def probe_steer_command(
     model: O.Model = None,
     clusters: Annotated[list[Path], typer.Option("--clusters", help="Clusters YAML (repeatable).")] = ...,
     demos: Annotated[Path, typer.Option("--demos", help="LIBERO-format HDF5 of logged observations.")] = ...,
-    out: Annotated[Path, O.out("Directory for probe.json and probe.txt.")] = ...,
+    out: Annotated[Path, O.out("Directory for probe.json and probe.txt.", O.DIR)] = ...,
     alpha: Annotated[list[float], typer.Option("--alpha", help="Override value (repeatable).")] = [6.0],  # noqa: B006
     seed: O.Seed = 0,
     stride: Annotated[int, typer.Option("--stride", min=1, help="Use every N-th logged step.")] = 1,

@@ -97,7 +97,7 @@ def train_policy_command(
     demos: Annotated[
         Path, typer.Option("--demos", help="Directory of LIBERO-format demo files (vla-steer collect --suite).")
     ],
-    out: Annotated[Path, O.out("Model directory (resumes from OUT/checkpoint).")],
+    out: Annotated[Path, O.out("Model directory (resumes from OUT/checkpoint).", O.DIR)],
     preset: Annotated[str, typer.Option("--preset", help="default or micro.")] = "default",
     seed: O.Seed = 0,
     steps: Annotated[
@@ -155,7 +155,7 @@ def train_pi05_command(
     demos: Annotated[
         Path, typer.Option("--demos", help="Directory of LIBERO-format demo files (vla-steer collect --suite).")
     ],
-    out: Annotated[Path, O.out("Model directory (the base LM goes to OUT/base_lm).")],
+    out: Annotated[Path, O.out("Model directory (the base LM goes to OUT/base_lm).", O.DIR)],
     preset: Annotated[
         str,
         typer.Option(

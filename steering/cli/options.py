@@ -28,10 +28,30 @@ class _Command(TyperCommand):
     non-finite number (``nan``, ``inf``) in any of its float options, before its range check (nan
     passes ``min``/``max`` comparisons) and before it runs."""
 
+    #: Parameter names of which exactly one must be given (see :meth:`Commands.command`).
+    one_of: tuple[str, ...] = ()
+
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         for param in self.params:
             param.process_value = _finite_numbers(param, param.process_value)
+
+    def invoke(self, ctx: typer.Context) -> Any:
+        """Check the command's paths (outputs.py) before its body runs: nothing is loaded or written
+        for an input that is not there or an output that cannot be written."""
+        from .outputs import check_paths
+
+        self._check_one_of(ctx.params)  # a usage rule first: which of the inputs to check depends on it
+        outputs = {p.name: _output_kind(p) or (EITHER, False) for p in self.params if p.name == OUTPUT}
+        check_paths(self.params, ctx.params, outputs)
+        return super().invoke(ctx)
+
+    def _check_one_of(self, values: dict[str, Any]) -> None:
+        if self.one_of and sum(values.get(name) is not None for name in self.one_of) != 1:
+            from vla_steer.errors import VlaSteerError
+
+            flags = [p.opts[0] for p in self.params if p.name in self.one_of]
+            raise VlaSteerError(f"give exactly one of {' or '.join(flags)}")
 
     def collect_usage_pieces(self, ctx: typer.Context) -> list[str]:
         pieces = [self.options_metavar] if self.options_metavar else []
@@ -83,9 +103,23 @@ def _floats(value: Any, parse: bool = False) -> Iterator[float]:
 class Commands(typer.Typer):
     """A group of commands (merged into `vla-steer` or named, like `sae`) made with :class:`_Command`."""
 
-    def command(self, *args: Any, **kwargs: Any) -> Any:
-        kwargs.setdefault("cls", _Command)
+    def command(self, *args: Any, one_of: tuple[str, ...] = (), **kwargs: Any) -> Any:
+        """typer's ``command``; ``one_of``: the names of parameters of which exactly one must be given
+        (refused before the command's paths are checked or its body runs)."""
+        kwargs.setdefault("cls", type("Command", (_Command,), {"one_of": tuple(one_of)}) if one_of else _Command)
         return super().command(*args, **kwargs)
+
+
+# ----- numbers ---------------------------------------------------------------------------------------
+def above_zero(value: Optional[float]) -> Optional[float]:
+    """An option's callback refusing a number that is not above 0 (typer's ``min`` admits the bound)."""
+    if value is not None and not value > 0:
+        raise typer.BadParameter(f"{value:g} is not above 0; expected a positive number")
+    return value
+
+
+#: ``--lr`` of a training command (its default goes in the signature).
+LearningRate = Annotated[float, typer.Option("--lr", callback=above_zero, help="Learning rate (above 0).")]
 
 
 # ----- artifacts used where they were not made --------------------------------------------------------
@@ -148,9 +182,31 @@ def the_model(option: Optional[str], argument: Optional[str], command: str) -> s
 
 
 # ----- where results go ---------------------------------------------------------------------------------
-def out(help: str) -> Any:
-    """The ``--out`` option, with what this command writes there."""
-    return typer.Option("--out", help=help)
+#: What an ``--out`` must be (checked before the command runs: steering/cli/outputs.py).
+FILE, DIR, EITHER = "file", "directory", None
+#: The parameter every command writes to (``--out``, or a command's OUT argument).
+OUTPUT = "out"
+
+
+def out(help: str, kind: Any = EITHER, may_be_input: bool = False) -> Any:
+    """The ``--out`` option, with what this command writes there: a ``kind`` of path (FILE, DIR, or
+    a function of the command's values choosing one), checked before the command runs, with the
+    rest of the rule for outputs (writable, not an input, not the working directory);
+    ``may_be_input``: the command writes into a folder it reads (frontier's default)."""
+    option = typer.Option("--out", help=help)
+    option.output_kind = (kind, may_be_input)
+    return option
+
+
+def dir_when(test: Callable[[dict[str, Any]], Any]) -> Callable[[dict[str, Any]], Optional[str]]:
+    """An ``--out`` kind that depends on the command's other values: DIR where ``test(values)``, else FILE."""
+    return lambda values: DIR if test(values) else FILE
+
+
+def _output_kind(param: Any) -> Optional[tuple[Any, bool]]:
+    """``(kind, may_be_input)`` of a parameter made by :func:`out`; None for any other."""
+    info = getattr(getattr(param, "type_descriptor", None), "parameter_info", None)
+    return getattr(info, "output_kind", None)
 
 
 Overwrite = Annotated[
@@ -193,10 +249,15 @@ Address = Annotated[
         "--address", help="With --executor ray: the cluster, 'auto' or host:port (none: a local Ray is started)."
     ),
 ]
+#: Closed-loop episodes in lockstep by default: the fastest setting measured (benchmarks/end_to_end.py).
+DEFAULT_BATCH = 16
 Batch = Annotated[
     int,
     typer.Option(
-        "--batch", min=1, help="Closed-loop episodes each worker runs in lockstep, one batched policy call per step."
+        "--batch",
+        min=1,
+        help="Closed-loop episodes each worker runs in lockstep, in two lanes that take turns (one lane's "
+        "policy call while the other's envs step on a thread of their own); 1: one episode at a time.",
     ),
 ]
 Threads = Annotated[
@@ -204,9 +265,8 @@ Threads = Annotated[
     typer.Option(
         "--threads",
         min=1,
-        help="Torch threads of this process (where no "
-        "default is shown: torch's, one per core). Give 1 when several "
-        "processes share the CPU.",
+        help="Torch threads of this process (where no default is shown: torch's, one per core; "
+        "evaluate --batch > 1: the cores its env threads leave). Give 1 when several processes share the CPU.",
     ),
 ]
 Seed = Annotated[
@@ -222,6 +282,14 @@ TrustRemoteCode = Annotated[
         help="Build a model directory that ships its own Python code (config.json auto_map, "
         "e.g. an OpenVLA checkpoint) by running that code: only for a checkpoint you trust. Off: such a directory is "
         "refused.",
+    ),
+]
+Device = Annotated[
+    str,
+    typer.Option(
+        "--device",
+        help="Where the policy runs: cpu, cuda or cuda:N (the tiny VLA; the envs stay on the CPU, "
+        "stepping beside the policy's calls).",
     ),
 ]
 UnnormKey = Annotated[

@@ -68,7 +68,7 @@ def _finetune_config(
 @app.command("pretrain")
 def sae_pretrain_command(
     acts: Annotated[Path, typer.Option("--acts", help="Activation store of the base LM.")],
-    out: Annotated[Path, O.out("SAELens directory to write.")],
+    out: Annotated[Path, O.out("SAELens directory to write.", O.DIR)],
     d_sae: Annotated[int, typer.Option("--d-sae", min=1)] = 1024,
     architecture: Annotated[
         str,
@@ -84,11 +84,12 @@ def sae_pretrain_command(
         Optional[float],
         typer.Option(
             "--l1",
+            min=0,
             help="Sparsity coefficient: l1_coefficient (standard; "
             "default 5) or l0_coefficient (jumprelu; default 0.5).",
         ),
     ] = None,
-    lr: Annotated[float, typer.Option("--lr")] = 3e-4,
+    lr: O.LearningRate = 3e-4,
     batch_size: Annotated[int, typer.Option("--batch-size", min=1)] = 256,
     epochs: Annotated[int, typer.Option("--epochs", min=1)] = 10,
     normalization: Annotated[
@@ -133,13 +134,14 @@ def sae_pretrain_command(
 def sae_finetune_command(
     sae: Annotated[Path, typer.Option("--sae", help="Base SAELens directory (stage 1, or e.g. Gemma Scope on disk).")],
     acts: Annotated[Path, typer.Option("--acts", help="Activation store of the VLA.")],
-    out: Annotated[Path, O.out("SAELens directory to write (checkpoints go to OUT.checkpoints beside it).")],
-    lr: Annotated[float, typer.Option("--lr")] = 1e-4,
+    out: Annotated[Path, O.out("SAELens directory to write (checkpoints go to OUT.checkpoints beside it).", O.DIR)],
+    lr: O.LearningRate = 1e-4,
     batch_size: Annotated[int, typer.Option("--batch-size", min=1)] = 128,
     l1: Annotated[
         Optional[float],
         typer.Option(
             "--l1",
+            min=0,
             help="The base SAE's sparsity coefficient: l1_coefficient "
             "for standard/gated (default 3e-5), l0_coefficient for jumprelu "
             "(default: the base's); refused for topk (k sets its "
@@ -210,7 +212,7 @@ def sae_finetune_command(
 def sae_eval_command(
     sae: Annotated[Path, typer.Option("--sae", help="SAELens directory.")],
     acts: Annotated[Path, typer.Option("--acts", help="Activation store.")],
-    out: Annotated[Optional[Path], O.out("JSON report (default: <sae>/eval.json).")] = None,
+    out: Annotated[Optional[Path], O.out("JSON report (default: <sae>/eval.json).", O.FILE)] = None,
     max_rows: Annotated[Optional[int], typer.Option("--max-rows", min=1)] = None,
     pca: Annotated[bool, typer.Option("--pca/--no-pca", help="PCA baseline at the SAE's L0.")] = True,
     model: O.OptionalModel = None,
@@ -255,7 +257,7 @@ def sae_eval_command(
 def sae_sweep_command(
     sae: Annotated[Path, typer.Option("--sae", help="Base SAELens directory.")],
     acts: Annotated[Path, typer.Option("--acts", help="Activation store to fine-tune on.")],
-    out: Annotated[Path, O.out("Sweep directory (resumable: finished points are kept).")],
+    out: Annotated[Path, O.out("Sweep directory (resumable: finished points are kept).", O.DIR)],
     lrs: Annotated[str, typer.Option("--lrs")] = "3e-5,1e-4,3e-4",
     l1s: Annotated[
         Optional[str],
@@ -349,7 +351,7 @@ def sae_frontier_command(
     sweeps: Annotated[
         list[Path], typer.Argument(help="Finished `vla-steer sae sweep` directories (one per base SAE).")
     ],
-    out: Annotated[Path, O.out("Directory for frontier.csv / .md / .png.")],
+    out: Annotated[Path, O.out("Directory for frontier.csv / .md / .png.", O.DIR)],
 ) -> None:
     """One frontier over sweeps: L0, explained variance, action fidelity, dead fraction, PCA at k = L0.
 
@@ -373,7 +375,7 @@ def sae_browse_command(
     demos: Annotated[
         Path, typer.Option("--demos", help="LIBERO HDF5 file or directory of them (`vla-steer collect`).")
     ],
-    out: Annotated[Path, O.out("Directory for the static site (index.html).")],
+    out: Annotated[Path, O.out("Directory for the static site (index.html).", O.DIR)],
     pages: Annotated[
         Optional[int],
         typer.Option(
@@ -387,7 +389,10 @@ def sae_browse_command(
     ] = 4,
     steer_frames: Annotated[int, typer.Option("--steer-frames", min=2, help="Held-out frames steered open loop.")] = 16,
     alpha_scale: Annotated[
-        float, typer.Option("--alpha-scale", help="Steer to +/- this x the feature's max activation.")
+        float,
+        typer.Option(
+            "--alpha-scale", callback=O.above_zero, help="Steer to +/- this (above 0) x the feature's max activation."
+        ),
     ] = 1.0,
     overwrite: O.Overwrite = False,
     quiet: O.Quiet = False,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Annotated, Any, Optional
 
@@ -21,7 +22,7 @@ def vectors_command(
     manifest: Annotated[Path, typer.Option("--manifest", help="Segmentation manifest (vla-steer segment).")] = ...,
     concept: Annotated[str, typer.Option("--concept", help="Name of the direction, e.g. 'open'.")] = ...,
     layer: Annotated[int, typer.Option("--layer")] = ...,
-    out: Annotated[Path, O.out("vectors .safetensors file.")] = ...,
+    out: Annotated[Path, O.out("vectors .safetensors file.", O.FILE)] = ...,
     positive: Annotated[
         str, typer.Option("--positive", help="Which side of the manifest is the concept: a or b.")
     ] = "a",
@@ -123,7 +124,7 @@ def site_vectors_command(
     ] = [],  # noqa: B006
     concept: Annotated[str, typer.Option("--concept", help="Name of the direction, e.g. 'faster'.")] = ...,
     layer: Annotated[int, typer.Option("--layer", min=0, help="Residual stream after this block.")] = ...,
-    out: Annotated[Path, O.out("vectors .safetensors file.")] = ...,
+    out: Annotated[Path, O.out("vectors .safetensors file.", O.FILE)] = ...,
     positions: Annotated[
         str, typer.Option("--positions", help="instruction | image | state | action | all | last.")
     ] = "state",
@@ -230,12 +231,12 @@ def site_vectors_command(
         typer.echo(f"{name}: {top_features_line(vectors.methods[name])}")
 
 
-@app.command("steer-spec", rich_help_panel=PANEL)
+@app.command("steer-spec", rich_help_panel=PANEL, one_of=("alpha", "tuning"))
 def steer_spec_command(
-    vectors: Annotated[
+    vectors_file: Annotated[  # one file (entanglement's --vectors also takes a folder)
         Path, typer.Option("--vectors", help="Direction file (vla-steer site-vectors / vectors / probe).")
     ],
-    out: Annotated[Path, O.out("Steering spec YAML to write (the vectors path is stored relative to it).")],
+    out: Annotated[Path, O.out("Steering spec YAML to write (the vectors path is stored relative to it).", O.FILE)],
     model: O.RequiredModel,
     method: Annotated[str, typer.Option("--method", help="Method in the vectors file.")] = "residual",
     positions: Annotated[
@@ -266,7 +267,7 @@ def steer_spec_command(
         ),
     ] = 0.4,
     min_success: Annotated[
-        float, typer.Option("--min-success", help="With --tuning: success kept, as a share of unsteered's.")
+        float, typer.Option("--min-success", min=0, help="With --tuning: success kept, as a share of unsteered's.")
     ] = 0.8,
 ) -> None:
     """Write a steering spec file for a direction, for `evaluate --steer` and experiment conditions.
@@ -277,8 +278,6 @@ def steer_spec_command(
     from steering.experiment.steer_specs import choose_alpha, write_steer_spec
     from vla_steer.errors import VlaSteerError
 
-    if (alpha is None) == (tuning is None):
-        raise VlaSteerError("give exactly one of --alpha or --tuning (with --condition)")
     choice = None
     if tuning is not None:
         if condition is None:
@@ -287,7 +286,7 @@ def steer_spec_command(
         alpha = choice["alpha"]
     path = write_steer_spec(
         out,
-        vectors,
+        vectors_file,
         model,
         alpha,
         method=method,
@@ -307,7 +306,7 @@ def entanglement_command(
         list[str],
         typer.Option("--pairs", help="concept:concept pairs: --pairs open:front open:on (or --pairs repeated)."),
     ],
-    out: Annotated[Path, O.out("Directory for scores.json, scores.md and figures.")],
+    out: Annotated[Path, O.out("Directory for scores.json, scores.md and figures.", O.DIR)],
     more_pairs: Annotated[Optional[list[str]], typer.Argument(hidden=True)] = None,  # after one --pairs
     bootstrap: Annotated[int, typer.Option("--bootstrap", min=0)] = 1000,
     null_samples: Annotated[int, typer.Option("--null-samples", min=1)] = 1000,
@@ -331,7 +330,7 @@ def entanglement_command(
 @app.command("evaluate", rich_help_panel=PANEL)
 def evaluate_command(
     model: O.PolicyModel,
-    out: Annotated[Path, O.out("Run directory: episodes.jsonl, summary.json, gifs/.")],
+    out: Annotated[Path, O.out("Run directory: episodes.jsonl, summary.json, gifs/.", O.DIR)],
     task: Annotated[Optional[str], typer.Option("--task", help="Tabletop task, or a LIBERO task name/index.")] = None,
     style: Annotated[str, typer.Option("--style")] = "",
     episodes: Annotated[int, typer.Option("--episodes", min=1)] = 50,
@@ -344,7 +343,7 @@ def evaluate_command(
         str, typer.Option("--env", help="tabletop, or libero:<suite>[:<task>] (the \\[libero] extra).")
     ] = "tabletop",
     overwrite: O.Overwrite = False,
-    batch: O.Batch = 1,
+    batch: O.Batch = O.DEFAULT_BATCH,
     steer: Annotated[
         Optional[Path],
         typer.Option(
@@ -358,6 +357,7 @@ def evaluate_command(
     trust_remote_code: O.TrustRemoteCode = False,
     unnorm_key: O.UnnormKey = None,
     threads: O.Threads = None,
+    device: O.Device = "cpu",
     allow_mismatch: O.AllowMismatch = False,
 ) -> None:
     """Run seeded closed-loop episodes of a policy (optionally steered); resumable.
@@ -394,23 +394,28 @@ def evaluate_command(
             raise VlaSteerError(f"--steer {steer}: steers a model's internals; --model {model!r} has none")
     prepare_run(out, overwrite, reads=[None if model in ("random", "expert") else model, steer], delete=False)
     # load_policy recomputes a saved model's golden outputs (ModelError, exit 2) before any episode starts
-    policy = load_policy(model, seed, LoadOptions(trust_remote_code, unnorm_key))
+    policy = load_policy(model, seed, LoadOptions(trust_remote_code, unnorm_key, device))
     intervention = identity = None
     if steer is not None:
         from steering.experiment.conditions import load_steer_intervention
 
         intervention, identity = load_steer_intervention(steer, policy, model, allow_mismatch)
-    summary = evaluate(
-        policy,
-        config,
-        out,
-        quiet=quiet,
-        model=model,
-        overwrite=overwrite,
-        batch=batch,
-        intervention=intervention,
-        intervention_identity=identity,
-    )
+    from rollouts.batched import policy_threads
+    from vla_steer.threads import torch_threads
+
+    # batched, the envs step on threads of their own: the policy keeps the cores they leave
+    with torch_threads(policy_threads()) if threads is None and batch > 1 else nullcontext():
+        summary = evaluate(
+            policy,
+            config,
+            out,
+            quiet=quiet,
+            model=model,
+            overwrite=overwrite,
+            batch=batch,
+            intervention=intervention,
+            intervention_identity=identity,
+        )
     low, high = summary["success_ci95"]
     typer.echo(
         f"{task} {style or 'default'}: success {summary['successes']}/{summary['episodes'] - summary['errors']}"

@@ -15,7 +15,7 @@ from typing import Any, ContextManager
 import numpy as np
 import torch
 
-from interp.interventions import NeuronOverride, SAEFeature, VectorAdd
+from interp.interventions import DenoisingWindow, NeuronOverride, SAEFeature, VectorAdd, parse_steps
 from interp.protocol import VLAAdapter
 from interp.token_space import load_cluster, random_like
 from sae.io import load_sae
@@ -86,9 +86,11 @@ def condition_intervention(adapter: VLAAdapter, point: Any, resolve: Callable[[s
             layer,
             torch.as_tensor(direction, dtype=torch.float32),
             float(point.param("alpha")),
-            "resid",
+            VECTOR_SITES[point.param("site", "resid")],
             positions,
             phase,
+            point.param("expert"),
+            denoising_window(point),
         ).apply(adapter)
     if kind == "sae_feature":
         sae = load_sae(resolve(point.param("sae")))
@@ -96,6 +98,18 @@ def condition_intervention(adapter: VLAAdapter, point: Any, resolve: Callable[[s
             int(point.param("layer")), sae, int(point.param("feature")), float(point.param("alpha")), positions, phase
         ).apply(adapter)
     raise VlaSteerError(f"condition type {kind!r} has no intervention")
+
+
+#: A vector condition's ``site`` -> the hook site it adds to (``mlp``: the FFN activation, d_ffn wide).
+VECTOR_SITES = {"resid": "resid", "attn": "attn", "mlp": "ffn"}
+
+
+def denoising_window(point: Any) -> DenoisingWindow | None:
+    """The denoising steps and chunk positions a point's ``steps`` / ``chunk`` name (None: everywhere)."""
+    steps, chunk = parse_steps(point.param("steps")), point.param("chunk")
+    if steps is None and chunk is None:
+        return None
+    return DenoisingWindow(steps, None if chunk is None else tuple(int(j) for j in chunk))
 
 
 def point_direction(point: Any, resolve: Callable[[str], str]) -> tuple[int, np.ndarray]:

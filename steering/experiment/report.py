@@ -32,12 +32,37 @@ td.what{text-align:left;font-size:.8rem;max-width:22rem} figcaption{text-align:c
 """
 
 
+def check_run_dir(run_dir: Path | str, episodes: bool = True) -> None:
+    """Refuse (VlaSteerError naming the file) what is not an `experiment run` folder: a missing
+    folder, another command's run (config.json ``kind``: an evaluate run has no conditions), a
+    config.json, spec.json or summary.json that is not a JSON object, and (``episodes``: for a
+    reader of the episodes) one without a finished episode in episodes.jsonl or with a line there
+    that is not one."""
+    run_dir = Path(run_dir)
+    expected = "expected an `experiment run` folder"
+    if not run_dir.is_dir():
+        raise VlaSteerError(f"{run_dir}: {'not a directory' if run_dir.exists() else 'does not exist'}; {expected}")
+    for name in ("config.json", "spec.json", "summary.json"):
+        if (run_dir / name).exists():
+            read_json_object(run_dir / name, expected=expected)
+    kind = read_json_object(run_dir / "config.json").get("kind") if (run_dir / "config.json").exists() else None
+    if kind not in (None, "experiment"):
+        raise VlaSteerError(
+            f"{run_dir / 'config.json'}: a `vla-steer {kind}` run (kind {kind!r}); {expected} (with conditions)"
+        )
+    if not episodes:
+        return
+    if not (run_dir / "episodes.jsonl").is_file():
+        raise VlaSteerError(f"{run_dir}: no episodes.jsonl; {expected}")
+    if not list(read_episodes(run_dir)):  # every line read: a damaged one is named
+        raise VlaSteerError(f"{run_dir / 'episodes.jsonl'}: no finished episode; {expected} (run the experiment first)")
+
+
 def build_report(run_dir: Path | str, out: Path | str | None = None) -> Path:
     """Write `report.html` for a finished (or partial) experiment directory."""
     run_dir = Path(run_dir)
-    episodes = list(read_episodes(run_dir))
-    if not episodes:
-        raise VlaSteerError(f"{run_dir}: no episodes.jsonl with finished episodes; run the experiment first")
+    check_run_dir(run_dir)
+    episodes = list(read_episodes(run_dir))  # at least one (check_run_dir)
     summary = _load_summary(run_dir, episodes)
     spec = _run_spec(run_dir)
     sections = [
@@ -565,9 +590,8 @@ MARKDOWN_COLUMNS = (
 def load_run_summary(run_dir: Path | str) -> tuple[dict, list[dict]]:
     """summary.json when it covers every finished episode, else recomputed from episodes.jsonl."""
     run_dir = Path(run_dir)
-    episodes = list(read_episodes(run_dir))
-    if not episodes:
-        raise VlaSteerError(f"{run_dir}: no episodes.jsonl with finished episodes; run the experiment first")
+    check_run_dir(run_dir)
+    episodes = list(read_episodes(run_dir))  # at least one (check_run_dir)
     path = run_dir / "summary.json"
     if path.is_file():
         summary = read_json_object(path)

@@ -15,7 +15,7 @@ from typing import Any
 
 from interp.adapters.loader import load_policy
 from interp.hooks import row_scoped
-from rollouts.batched import EnvPool, EpisodeRequest, LockstepRunner
+from rollouts.batched import EnvPool, EpisodeRequest, LockstepRunner, env_threads
 from rollouts.episode import make_env, run_episode
 from rollouts.media import write_gif
 from rollouts.metrics import summarize_experiment
@@ -154,7 +154,7 @@ def _run_lockstep(jobs: list[EpisodeJob], batch: int, exact: bool):
     """Records of ``jobs`` in lockstep batches, as each finishes (the worker's policy, envs reused)."""
     spec, policy = _WORKER["spec"], _WORKER["policy"]
     if "pool" not in _WORKER:
-        _WORKER["pool"] = EnvPool(lambda key: _env_for_batch(spec, policy, *key))
+        _WORKER["pool"] = EnvPool(lambda key: _env_for_batch(spec, policy, *key), threads=env_threads())
     points = {job.point.id: job.point for job in jobs}
     requests = (
         EpisodeRequest(

@@ -30,11 +30,15 @@ SPEC_KEYS = {
     "name",
     "base_dir",
 }
+#: Where in a two-expert policy a vector acts: ``expert`` (the layer group, e.g. pi0.5's knowledge or
+#: action expert), ``site`` (resid, attn or mlp), ``steps`` (denoising steps: all, first:K or a list)
+#: and ``chunk`` (the chunk positions); see interp.interventions.DenoisingWindow.
+EXPERT_KEYS = ("expert", "site", "steps", "chunk")
 CONDITION_KEYS = {
     "unsteered": {"name", "type"},
     "neurons": {"name", "type", "clusters", "alpha", "sizes", "positions", "phase"},
     "random_neurons": {"name", "type", "clusters", "alpha", "sizes", "positions", "phase", "seed", "matched_to"},
-    "vector": {"name", "type", "vectors", "method", "alpha", "layer", "positions", "phase"},
+    "vector": {"name", "type", "vectors", "method", "alpha", "layer", "positions", "phase", *EXPERT_KEYS},
     "sae_feature": {"name", "type", "sae", "feature", "alpha", "layer", "positions", "phase"},
     # a direction of the named vectors' norm, drawn at random (seeded): the same-site control
     "random_vector": {
@@ -48,9 +52,10 @@ CONDITION_KEYS = {
         "phase",
         "seed",
         "matched_to",
+        *EXPERT_KEYS,
     },
     # a steering spec file (steering.experiment.validation.load_steer_spec), read into the condition it holds
-    "spec": {"name", "type", "file", "alpha", "layer", "positions", "phase"},
+    "spec": {"name", "type", "file", "alpha", "layer", "positions", "phase", "steps", "chunk"},
 }
 #: Old key names still read, with a FutureWarning: condition type -> {old: new}.
 RENAMED_KEYS = {"sae_feature": {"value": "alpha"}}
@@ -119,7 +124,7 @@ MATCHED_KEYS = ("clusters", "alpha", "sizes", "positions", "phase")
 #: Per control type: the type it is matched to and the keys it takes from that condition.
 MATCHED_CONTROLS = {
     "random_neurons": ("neurons", MATCHED_KEYS),
-    "random_vector": ("vector", ("vectors", "method", "alpha", "layer", "positions", "phase")),
+    "random_vector": ("vector", ("vectors", "method", "alpha", "layer", "positions", "phase", *EXPERT_KEYS)),
 }
 
 

@@ -24,6 +24,7 @@ from typing import Any
 from interp.adapters.inspect import load_adapter
 from interp.models import resolve_model
 from rollouts.runner import model_identity
+from steering.experiment.report import check_run_dir
 from steering.experiment.validation import load_steer_spec
 from steering.vectors import load_vectors
 from vla_steer.errors import ALLOW_MISMATCH, VlaSteerError, refuse_mismatch
@@ -38,17 +39,28 @@ def _effect(point: dict[str, Any], base: dict[str, Any], metric: str) -> float:
     return change / base[metric] if METRICS[metric] else change
 
 
+def sweep_conditions(run: Path | str) -> dict[str, dict[str, Any]]:
+    """The condition summaries of a finished experiment run (its summary.json), what
+    :func:`choose_alpha` reads; VlaSteerError naming the file where they are missing or malformed."""
+    check_run_dir(run, episodes=False)  # summary.json holds what is read
+    path = Path(run) / "summary.json"
+    conditions = read_json_object(
+        path, missing=f"{path} not found: expected a finished `vla-steer experiment run` directory"
+    ).get("conditions", {})
+    if not isinstance(conditions, dict) or not all(isinstance(s, dict) for s in conditions.values()):
+        raise VlaSteerError(f"{path}: key 'conditions' is not an object of condition summaries")
+    return conditions
+
+
 def choose_alpha(run: Path | str, condition: str, metric: str, goal: float, min_success: float = 0.8) -> dict[str, Any]:
     """{alpha, reason, sweep}: the alpha of ``condition`` in experiment ``run`` chosen by the rule
     of the module docstring; ``sweep`` lists every alpha's effect and success ratio."""
     if metric not in METRICS:
         raise VlaSteerError(f"--metric {metric!r}: expected one of {', '.join(METRICS)}")
+    conditions = sweep_conditions(run)
     path = Path(run) / "summary.json"
-    conditions = read_json_object(
-        path, missing=f"{path} not found: expected a finished `vla-steer experiment run` directory"
-    ).get("conditions", {})
     base = conditions.get("unsteered")
-    points = {p: s for p, s in conditions.items() if p.split("@")[0] == condition and "alpha" in s["params"]}
+    points = {p: s for p, s in conditions.items() if p.split("@")[0] == condition and "alpha" in s.get("params", {})}
     if base is None or not points:
         raise VlaSteerError(
             f"{path}: needs an 'unsteered' condition and a swept condition {condition!r}; it has "

@@ -36,6 +36,7 @@ from typing import Any, Callable, Mapping
 
 from interp.adapters.loader import load_policy
 from interp.hooks import NAMED_POSITIONS, PHASES
+from interp.interventions import parse_steps
 from interp.token_space import load_cluster
 from rollouts import tasks as T
 from rollouts.libero import parse_env_name
@@ -239,10 +240,25 @@ def _check_condition_fields(
             "a positions name (all, last, instruction, image, state, action) or a list of absolute positions",
         ),
         "phase": (lambda v: isinstance(v, str), "'every_step' or 'prefill'"),
+        "expert": (lambda v: isinstance(v, str) and v != "", "a layer group of the model, e.g. 'action' (pi0.5)"),
+        "site": (lambda v: v in VECTOR_SITES, f"one of {', '.join(VECTOR_SITES)}"),
+        "steps": (_steps_ok, "'all', 'first:K' (the first K denoising steps) or a list of steps (whole numbers >= 1)"),
+        "chunk": (
+            lambda v: isinstance(v, list) and bool(v) and all(_is_int(j) and j >= 0 for j in v),
+            "a list of chunk positions (whole numbers >= 0)",
+        ),
     }
     for key, (test, expected) in checks.items():
         if key in condition and not test(condition[key]):
             raise bad(key, expected)
+
+
+def _steps_ok(value: Any) -> bool:
+    try:
+        parse_steps(value)
+    except VlaSteerError:
+        return False
+    return True
 
 
 # ----- what the spec points at -------------------------------------------------------------------
@@ -326,6 +342,32 @@ def _load_model(spec: ExperimentSpec, source: str, load: Any = None):
         ) from None
 
 
+def _check_expert(adapter: Any, condition: Mapping[str, Any], where: str, model: str) -> Any:
+    """The layer group a condition's ``expert`` names (the model's first without one), and its
+    ``steps`` / ``chunk`` only where that group denoises a chunk; SpecError starting with ``where``."""
+    groups = list(adapter.layer_groups)
+    expert = condition.get("expert", groups[0])
+    if expert not in groups:
+        raise SpecError(f"{where} key 'expert' is {expert!r}; expected one of {', '.join(groups)} ({model})")
+    windowed = [key for key in ("steps", "chunk") if key in condition]
+    if windowed:
+        steps, size = getattr(adapter, "denoise_steps", None), getattr(adapter, "chunk_size", None)
+        if expert == groups[0] or steps is None:
+            raise SpecError(
+                f"{where} key {windowed[0]!r}: denoising steps and chunk positions exist only in an action "
+                f"expert that denoises a chunk; expected 'expert' to name it ({', '.join(groups[1:]) or 'none'} "
+                f"in {model})"
+            )
+        try:
+            parse_steps(condition.get("steps"), steps)
+        except VlaSteerError as err:
+            raise SpecError(f"{where} key 'steps': {err} ({model} denoises in {steps} steps)") from None
+        bad = [j for j in condition.get("chunk", []) if size is not None and j >= size]
+        if bad:
+            raise SpecError(f"{where} key 'chunk' has {bad[0]}; expected chunk positions 0..{size - 1} ({model})")
+    return adapter.group(expert)
+
+
 def check_condition_against(
     adapter: Any,
     condition: Mapping[str, Any],
@@ -346,7 +388,10 @@ def check_condition_against(
         )
     if phase not in PHASES:
         raise SpecError(f"{where} key 'phase' is {phase!r}; expected one of {', '.join(PHASES)}")
-    n_layers, d_model = int(adapter.n_layers), int(adapter.d_model)
+    group = _check_expert(adapter, condition, where, model)
+    n_layers, d_model = int(group.n_layers), int(group.d_model)
+    if condition.get("site") == "mlp":
+        d_model = int(group.d_ffn)
     kind = condition["type"]
 
     def check_layer(layer: int, origin: str) -> None:
@@ -457,7 +502,9 @@ def load_steer_spec(path: Path | str) -> dict[str, Any]:
 
 
 #: Keys an experiment's ``{type: spec, file: ...}`` condition may set over its file's.
-SPEC_OVERRIDES = ("alpha", "layer", "positions", "phase")
+SPEC_OVERRIDES = ("alpha", "layer", "positions", "phase", "steps", "chunk")
+#: A vector condition's ``site`` names (steering.experiment.conditions.VECTOR_SITES maps them to hooks).
+VECTOR_SITES = ("resid", "attn", "mlp")
 
 
 def inline_spec_condition(

@@ -445,3 +445,78 @@ def test_smolvla_runs_its_layers_in_parts(smolvla) -> None:
     ):
         smolvla.act()
     assert blocks == [] and len(downs) == 1
+
+
+# ---- both experts of lerobot's PI05Policy: chunks, patching, denoising windows, KV injection ----------
+OTHER_TASK = "close the drawer"  # as many tokens as TASK
+
+
+def _chunk(built: Built, task: str, noise: torch.Tensor) -> np.ndarray:
+    return built.adapter.chunk_rows([built.observation], [task], noise)[0].numpy()
+
+
+def test_pi05_chunk_rows_is_predict_action_chunk_from_the_noise_given(pi05) -> None:
+    noise = torch.randn(1, CHUNK, pi05.policy.config.max_action_dim, generator=torch.Generator().manual_seed(3))
+    expected = pi05.policy.predict_action_chunk(pi05.batch(), noise=noise)[0].numpy()
+    np.testing.assert_allclose(_chunk(pi05, TASK, noise), expected, rtol=0, atol=1e-6)
+    assert pi05.adapter.denoise_steps == STEPS and pi05.adapter.chunk_size == CHUNK
+
+
+def test_pi05_flow_patching_matches_the_clean_runs_and_a_plain_kv_hook(pi05) -> None:
+    from interp.flow_patching import FlowPatchConfig, flow_patch_contrast, frame_noise
+    from interp.patching import ContrastPair, Side
+
+    adapter = pi05.adapter
+    pair = ContrastPair(Side(TASK, pi05.observation), Side(OTHER_TASK, pi05.observation), "episode 0")
+    result = flow_patch_contrast(adapter, [pair], [(0, 0)], FlowPatchConfig(sites=("resid", "kv"), singles=False))
+    action, knowledge = result.experts["action"], result.experts["knowledge"]
+    steps = action["columns"].index("steps")
+    np.testing.assert_allclose(action["chunks"][0, 1, steps, 0], result.chunk_a[0], atol=1e-5)  # last resid: A's
+    attention = _layers(pi05, "knowledge")[0].self_attn
+    noise = frame_noise(adapter, 0, 0)
+    keys, values = [], []
+    with manual_hook(attention.k_proj, _recorder(keys)), manual_hook(attention.v_proj, _recorder(values)):
+        _chunk(pi05, TASK, noise)
+    prefix = keys[0].shape[1]
+    swap = lambda source: lambda out: source[0] if out.shape[1] == prefix else None  # noqa: E731
+    with manual_hook(attention.k_proj, swap(keys)), manual_hook(attention.v_proj, swap(values)):
+        expected = _chunk(pi05, OTHER_TASK, noise)
+    column = knowledge["columns"].index("prefix")
+    np.testing.assert_allclose(knowledge["chunks"][1, 0, column, 0], expected, atol=1e-5)
+    assert np.abs(result.chunk_a - result.chunk_b).max() > 1e-4
+
+
+def test_pi05_a_vector_in_a_denoising_window_acts_there_only(pi05) -> None:
+    from interp.interventions import DenoisingWindow, VectorAdd
+
+    site = ACTION_SITE["pi05"]
+    vector = torch.randn(pi05.adapter.group("action").d_model, generator=torch.Generator().manual_seed(5))
+    noise = torch.randn(1, CHUNK, pi05.policy.config.max_action_dim, generator=torch.Generator().manual_seed(4))
+    with capture(pi05.adapter, [site], positions="all", phase="every_step") as plain:
+        _chunk(pi05, TASK, noise)
+    steer = VectorAdd(site.layer, vector, 2.0, positions="action", group="action", window=DenoisingWindow((2,), (1,)))
+    with steer.apply(pi05.adapter), capture(pi05.adapter, [site], positions="all", phase="every_step") as steered:
+        _chunk(pi05, TASK, noise)
+    before, after = [[r.value[0] for r in cap.records] for cap in (plain, steered)]
+    torch.testing.assert_close(after[0], before[0], rtol=0, atol=0)
+    delta = after[1] - before[1]
+    torch.testing.assert_close(delta[1], 2.0 * vector, rtol=0, atol=1e-5)
+    assert float(delta[[0, 2, 3]].abs().max()) == 0.0
+
+
+def test_pi05_injected_keys_and_values_plan_the_sources_chunk(pi05) -> None:
+    from interp.prompt_tests import ROW_KEY, Condition, PlanningInjectionPolicy, PromptTestConfig, RowTag
+
+    sites = PromptTestConfig(["open_drawer"], site="kv").inject_sites(pi05.adapter.n_layers)
+    policy = PlanningInjectionPolicy(pi05.adapter, sites, "instruction")
+    own = RowTag(Condition("open_drawer", "own"), 0, 0)
+    inject = RowTag(Condition("close_drawer", "inject", "open_drawer"), 0, 0)
+
+    def plan(tag, task):
+        torch.manual_seed(0)
+        return np.stack(policy.plan({**pi05.observation, ROW_KEY: tag}, task))
+
+    recorded = plan(own, TASK)
+    np.testing.assert_allclose(plan(inject, OTHER_TASK), recorded, atol=1e-5)
+    torch.manual_seed(0)
+    assert np.abs(np.stack(pi05.adapter.plan(pi05.observation, OTHER_TASK)) - recorded).max() > 1e-4

@@ -16,10 +16,8 @@ from interp.adapters.inspect import load_adapter
 from interp.adapters.tiny_vla import pi05_adapter
 from interp.hf_compat import map_cache_tensors
 from interp.hooks import Site, add_vector, capture, plain_hook, recorder
-from interp.models.corpus import build_corpus
 from interp.models.model_dirs import verify_model_dir
 from interp.models.tiny_pi05 import (
-    TinyPI05Config,
     TinyPI05Policy,
     load_pi05,
     save_pi05,
@@ -29,7 +27,6 @@ from interp.models.train_pi05 import (
     episode_chunks,
     flow_matching_loss,
     knowledge_losses,
-    pi05_tokenizer,
     repeated_prefix,
 )
 from vla_steer.errors import ModelError, VlaSteerError
@@ -44,25 +41,8 @@ ACTION = "model.paligemma_with_expert.gemma_expert.model.layers"
 
 
 @pytest.fixture(scope="module")
-def policy() -> TinyPI05Policy:
-    tokenizer = pi05_tokenizer(build_corpus(seed=1, n_sentences=200))
-    config = TinyPI05Config(
-        vocab_size=len(tokenizer),
-        width=64,
-        depth=2,
-        ffn=128,
-        head_dim=16,
-        expert_width=32,
-        expert_ffn=64,
-        image_size=32,
-        vision_width=32,
-        vision_depth=1,
-        chunk=CHUNK,
-        denoise_steps=STEPS,
-        scene_dim=3,
-    )
-    torch.manual_seed(0)
-    return TinyPI05Policy(config, tokenizer).eval()
+def policy(micro_pi05) -> TinyPI05Policy:
+    return micro_pi05(scene_dim=3)
 
 
 @pytest.fixture(scope="module")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from contextlib import nullcontext
 
 import numpy as np
 import pytest
@@ -123,14 +124,60 @@ def test_jacobi_decode_gives_the_loops_tokens_in_fewer_passes_and_steps_aside_fo
     assert not bool(mask.all())
     del passes[:]
     batched = model.decode_action_ids(embeds, mask)
-    assert len(passes) == 7, "a batch decodes one token per pass"
-    assert torch.equal(model._decode_jacobi(embeds, mask), batched)  # the Jacobi decoder handles batches too
+    assert passes[0] == embeds.shape[1] + 6, "a batch speculates too (its rows settle together)"
+    assert torch.equal(model.decode_action_ids(embeds, mask, speculate=False), batched)
 
     del passes[:]
     with capture(adapter, [Site("resid", 1)], positions="last", phase="every_step") as cap:
         hooked_action = adapter.act(frames[-1], env.instruction)
     assert len(passes) == 7 and [r.info.step for r in cap.records] == list(range(7))
     np.testing.assert_array_equal(hooked_action, adapter.act(frames[-1], env.instruction))
+
+
+def test_prefill_and_position_wise_interventions_keep_speculation_with_the_prefill_pass_alone(monkeypatch):
+    """A steering vector added at the prefill (the presets' phase), or at every pass, or neurons set at
+    every pass, edit each position from that position alone, so the decoder runs the prefix by itself
+    (the pass the hook acts on, exactly the loop's) and then speculates: the tokens are those of the
+    one-token-per-pass loop under the same hook, in fewer passes; a capture of every pass (it records
+    passes) gives back the loop's seven."""
+    from interp.adapters.tiny_vla import TinyVLAAdapter
+    from interp.hooks import Site, add_vector, capture, override_neurons
+    from interp.models import checkpoint_path
+    from rollouts.env import TabletopEnv
+
+    model = TinyVLA.from_pretrained(checkpoint_path())
+    adapter = TinyVLAAdapter(model)
+    vector = torch.randn(adapter.d_model, generator=torch.Generator().manual_seed(0)) * 3
+    interventions = {
+        "prefill vector": lambda: add_vector(
+            adapter, Site("resid", 0), vector, positions="instruction", phase="prefill"
+        ),
+        "vector at every pass": lambda: add_vector(adapter, Site("resid", 2), vector / 3, positions="all"),
+        "neurons at every pass": lambda: override_neurons(adapter, {1: [3, 5, 7, 11], 2: [40, 41]}, 6.0),
+    }
+    env = TabletopEnv("stove_on", image_size=model.config.image_size)
+    passes = _count_passes(model, monkeypatch)
+    for name, intervention in interventions.items():
+        obs, _ = env.reset(seed=1)
+        adapter.seed_episode(1)
+        counts = []
+        for _ in range(6):
+            with intervention():
+                del passes[:]
+                action = adapter.act(obs, env.instruction)
+                prefix = adapter.last_inputs.seq_len
+                assert passes[0] == prefix and passes[1] == 6, (name, passes)
+                counts.append(len(passes))
+                inputs = adapter.last_inputs
+                loop = model.decode_action_ids(inputs.inputs_embeds, inputs.attention_mask, speculate=False)
+                np.testing.assert_array_equal(action, model.ids_to_action(loop.numpy())[0], err_msg=name)
+                with capture(adapter, [Site("resid", 1)], positions="last", phase="every_step"):
+                    del passes[:]
+                    np.testing.assert_array_equal(adapter.act(obs, env.instruction), action, err_msg=name)
+                    assert passes == [prefix] + [1] * 6
+            obs, *_ = env.step(action)
+        assert np.mean(counts) < 7, (name, counts)
+    env.close()
 
 
 def test_batched_prediction_with_padding_equals_one_by_one(small_vla):
@@ -266,3 +313,30 @@ def test_every_image_encoder_the_config_accepts_has_a_class():
     from interp.models.tiny_vla import ENCODERS, IMAGE_ENCODERS
 
     assert sorted(ENCODERS) == sorted(IMAGE_ENCODERS)
+
+
+def test_the_tiny_vla_acts_on_its_weights_device_and_a_run_names_where_it_runs():
+    """The GPU path with the CPU standing in: under a default device of "meta", every tensor made
+    without naming its device is a meta tensor, so one the batched act made without following the
+    weights (e.g. a bare torch.arange) would meet a CPU tensor and raise. It acts, and the same."""
+    from interp.adapters.inspect import LoadOptions
+    from interp.adapters.loader import load_policy
+    from interp.models import checkpoint_path, resolve_model
+    from rollouts.env import TabletopEnv
+
+    adapter = load_policy(str(checkpoint_path()), 0, LoadOptions(device="cpu"))
+    env = TabletopEnv("stove_on", image_size=adapter.image_size)
+    obs, _ = env.reset(seed=0)
+    env.close()
+    instructions = ["turn on the stove", "turn on the stove quickly", "put the bowl on the plate"]
+    expected = adapter.act_batch([obs] * 3, instructions, [adapter.episode_actor() for _ in range(3)])
+    episodes = [adapter.episode_actor() for _ in range(3)]
+    with torch.device("meta"):
+        for _ in range(2):  # the second act guesses from the first's tokens
+            np.testing.assert_array_equal(adapter.act_batch([obs] * 3, instructions, episodes), expected)
+    with pytest.raises(ModelError, match="no CUDA device") if not torch.cuda.is_available() else nullcontext():
+        load_policy(str(checkpoint_path()), 0, LoadOptions(device="cuda"))
+    with pytest.raises(ModelError, match="not a torch device"):
+        load_policy(str(checkpoint_path()), 0, LoadOptions(device="gpu0"))
+    with pytest.raises(ModelError, match="runs on the CPU only"):
+        load_policy(str(resolve_model("tiny-pi05-default")), 0, LoadOptions(device="meta"))

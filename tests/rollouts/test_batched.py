@@ -88,7 +88,8 @@ def test_default_mode_one_call_per_step_leaves_alone_only_at_a_near_tie(adapter,
     runner = LockstepRunner(adapter, _make_env(adapter), batch=16, intervention=_intervention(adapter))
     with runner:
         finished = list(runner.run(requests))
-    assert runner.batched and runner.stats.policy_calls == STEPS  # one batched call per control step
+    # two lanes of 8 take turns (one acts while the other's envs step): one batched call per lane and step
+    assert runner.batched and runner.lanes == 2 and runner.stats.policy_calls == 2 * STEPS
     identical = 0
     for f in finished:
         mine, ref = f.record, alone[f.request.tag]

@@ -130,7 +130,7 @@ def test_cli_activations_from_a_saved_text_model(tmp_path, corpus, text_adapter,
         assert store.n_rows == sum(len(text_adapter.tokenizer(line)["input_ids"]) for line in LINES if line)
         assert str(corpus) in store.attrs["provenance"]["sources"]
     code, _, err = cli("activations", model_dir, "--text", corpus, "--demos", tmp_path, "--layer", "1", "--out", out)
-    assert code == 2 and err.strip() == "error: give exactly one of --demos PATH or --text FILE"
+    assert code == 2 and err.strip() == "error: give exactly one of --demos or --text"
 
 
 def test_unknown_positions_fail_before_any_file_is_written(tmp_path, corpus, text_adapter):

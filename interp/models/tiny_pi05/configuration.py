@@ -9,6 +9,7 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 from vla_steer.errors import ModelError
+from vla_steer.files import check_fields
 
 CONFIG_FILE = "tiny_pi05.json"
 WEIGHTS_FILE = "model.safetensors"
@@ -112,6 +113,7 @@ class TinyPI05Config:
 
     @classmethod
     def from_json(cls, data: Mapping[str, Any], source: str = CONFIG_FILE) -> TinyPI05Config:
+        check_fields(cls, data, source, ModelError, zero_ok=("scene_dim",))
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown or "vocab_size" not in data:

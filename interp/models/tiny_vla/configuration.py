@@ -10,6 +10,7 @@ from typing import Any
 
 from interp.models.io import CAMERA_OBS_KEYS, MARKER_FILE
 from vla_steer.errors import ModelError
+from vla_steer.files import check_fields
 
 CONFIG_FILE, WEIGHTS_FILE = "config.json", "model.safetensors"
 NORM_STATS_FILE, ACTION_BINS_FILE = "norm_stats.json", "action_bins.json"
@@ -20,6 +21,8 @@ BASE_LM_FILES = (MARKER_FILE, CONFIG_FILE, WEIGHTS_FILE, TOKENIZER_FILE)
 #: Camera name -> key of the LIBERO demo ``obs`` group (the env observation keys: interp.models.io).
 CAMERA_DEMO_KEYS = {"agentview": "agentview_rgb", "eye_in_hand": "eye_in_hand_rgb"}
 POSITION_KINDS = ("image", "instruction", "state", "action")
+#: The config's whole numbers that may be 0 (token ids, optional features); every other one is a size, >= 1.
+ZERO_OK = ("pad_token_id", "bos_token_id", "eos_token_id", "state_fourier", "scene_dim")
 #: The image encoders ``image_encoder`` names (their classes: interp.models.tiny_vla.modeling.ENCODERS).
 IMAGE_ENCODERS = ("keypoints", "grid")
 
@@ -118,6 +121,7 @@ class TinyVLAConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], source: str = CONFIG_FILE) -> TinyVLAConfig:
+        check_fields(cls, data, source, ModelError, zero_ok=ZERO_OK)
         if data.get("model_type") != "tiny_vla":
             raise ModelError(f"{source}: model_type {data.get('model_type')!r}; expected 'tiny_vla'")
         names = {f.name for f in fields(cls)}

@@ -31,7 +31,7 @@ from interp.models.tiny_vla.golden import make_lm_golden, make_policy_golden, ve
 from interp.models.tiny_vla.normalization import NormStats
 from interp.models.tokenizer import ActionBins, load_tokenizer
 from vla_steer.errors import ModelError
-from vla_steer.files import atomic_path, write_json_atomic
+from vla_steer.files import atomic_path, check_finite, write_json_atomic
 
 
 # ---- the tiny VLA -------------------------------------------------------------------------------
@@ -111,6 +111,7 @@ def load_weights(module: nn.Module, path: Path, config_path: Path | None = None)
         state = load_file(str(path))
     except (SafetensorError, OSError) as err:
         raise ModelError(f"{path}: not a readable safetensors file: {err}") from err
+    check_finite(state, path, ModelError)
     expected = module.state_dict()
     state = state_in_installed_layout(state, expected)  # a tiny pi0.5 saved under another release
     # A tied weight (Gemma's lm_head = embed_tokens) is saved once; the others sharing it are not missing.
@@ -152,10 +153,13 @@ def load_base_lm(directory: str | Path, verify: bool = True) -> tuple[nn.Module,
     """(LlamaForCausalLM or GemmaForCausalLM, tokenizer) of a saved base LM; ModelError naming a missing/bad file, and
     (with ``verify``, the default) naming the first golden prompt whose greedy ids changed."""
     import transformers
+    from huggingface_hub.errors import StrictDataclassError
 
     directory = require_saved(directory, "base_lm", "base LM", "a policy: load it with TinyVLA.from_pretrained")
     require_files(directory, BASE_LM_FILES)
     raw = read_json(directory / CONFIG_FILE, "config")
+    if not isinstance(raw, dict):
+        raise ModelError(f"{directory / CONFIG_FILE}: holds a JSON {type(raw).__name__}, not an object")
     # llama: the tiny VLA's; gemma: the tiny pi0.5's knowledge expert before it became a policy
     classes = {"llama": ("LlamaConfig", "LlamaForCausalLM"), "gemma": ("GemmaConfig", "GemmaForCausalLM")}
     if raw.get("model_type") not in classes:
@@ -165,13 +169,16 @@ def load_base_lm(directory: str | Path, verify: bool = True) -> tuple[nn.Module,
         )
     config_class, model_class = (getattr(transformers, name) for name in classes[raw["model_type"]])
     tokenizer = load_tokenizer(directory)
-    config = config_class.from_pretrained(str(directory), local_files_only=True)
-    if config.vocab_size != len(tokenizer):
-        raise ModelError(
-            f"{directory / CONFIG_FILE}: vocab_size {config.vocab_size} but "
-            f"{directory / TOKENIZER_FILE} has {len(tokenizer)} tokens"
-        )
-    model = model_class(config)
+    try:  # transformers checks the fields' types; a negative size fails when the model is built
+        config = config_class.from_pretrained(str(directory), local_files_only=True)
+        if config.vocab_size != len(tokenizer):
+            raise ModelError(
+                f"{directory / CONFIG_FILE}: vocab_size {config.vocab_size} but "
+                f"{directory / TOKENIZER_FILE} has {len(tokenizer)} tokens"
+            )
+        model = model_class(config)
+    except (TypeError, ValueError, RuntimeError, StrictDataclassError) as err:
+        raise ModelError(f"{directory / CONFIG_FILE}: not a valid {config_class.__name__} ({err})") from None
     load_weights(model, directory / WEIGHTS_FILE, directory / CONFIG_FILE)
     if verify:
         verify_lm(model, tokenizer, directory)

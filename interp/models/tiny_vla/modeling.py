@@ -42,7 +42,7 @@ from interp.models.tiny_vla.configuration import POSITION_KINDS, TinyVLAConfig, 
 from interp.models.tiny_vla.io import load_policy, save_policy
 from interp.models.tiny_vla.normalization import NormStats
 from interp.models.tokenizer import ActionBins, InstructionEncoder
-from vla_steer.errors import ModelError
+from vla_steer.errors import ModelError, check_prompt_length
 
 
 # ---- encoders ---------------------------------------------------------------------------------
@@ -229,6 +229,11 @@ class TinyVLA(nn.Module):
 
     # ---- embedding pieces ------------------------------------------------------------------
     @property
+    def device(self) -> torch.device:
+        """Where the weights are (``model.to(device)``); observations are put there as they come in."""
+        return self.embed_tokens.weight.device
+
+    @property
     def embed_tokens(self) -> nn.Embedding:
         return self.language_model.model.embed_tokens
 
@@ -302,31 +307,36 @@ class TinyVLA(nn.Module):
                     f"{[CAMERA_OBS_KEYS[c] for c in self.config.cameras]} and {STATE_KEY!r}"
                 )
             frames = np.stack([np.asarray(obs[key], dtype=np.uint8) for obs in observations])
-            out[cam] = images_to_tensor(frames, self.config.image_size)
+            out[cam] = images_to_tensor(frames, self.config.image_size).to(self.device)
         return out
 
     def prepare_states(self, observations: Sequence[Mapping[str, Any]]) -> torch.Tensor:
         if any(STATE_KEY not in obs for obs in observations):
             raise ModelError(f"observation lacks {STATE_KEY!r} (gripper qpos 2 + eef pos 3 + eef quat 4)")
         states = np.stack([np.asarray(obs[STATE_KEY], dtype=np.float64) for obs in observations])
-        return torch.as_tensor(self.norm_stats.normalize_state(states), dtype=torch.float32)
+        return torch.as_tensor(self.norm_stats.normalize_state(states), dtype=torch.float32, device=self.device)
 
     def prepare_instructions(self, instructions: Sequence[str]) -> tuple[torch.Tensor, torch.Tensor]:
         """Right-padded (B, L) ids ``[<s> words...]`` and their (B, L) mask."""
         encoded = [self.encode_instruction(text) for text in instructions]
+        for text, seq in zip(instructions, encoded):  # image tokens, <s> + words, the state token
+            check_prompt_length(
+                self.config.n_image_tokens + len(seq) + 1, self.config.max_positions, text, "the tiny VLA"
+            )
         width = max(len(ids) for ids in encoded)
-        ids = torch.full((len(encoded), width), self.config.pad_token_id, dtype=torch.long)
-        mask = torch.zeros((len(encoded), width), dtype=torch.long)
+        ids = torch.full((len(encoded), width), self.config.pad_token_id, dtype=torch.long, device="cpu")
+        mask = torch.zeros((len(encoded), width), dtype=torch.long, device="cpu")
         for row, seq in enumerate(encoded):
-            ids[row, : len(seq)] = torch.tensor(seq)
+            ids[row, : len(seq)] = torch.tensor(seq, device="cpu")
             mask[row, : len(seq)] = 1
         return ids, mask
 
     def _prefix_for(self, observations: Sequence[Mapping[str, Any]], instructions: Sequence[str]):
         if len(observations) != len(instructions):
             raise ModelError(f"{len(observations)} observations but {len(instructions)} instructions")
-        ids, mask = self.prepare_instructions(instructions)
-        embeds, attn = self.prefix(self.prepare_images(observations), ids, mask, self.prepare_states(observations))
+        ids, mask = self.prepare_instructions(instructions)  # on the CPU: the positions' bookkeeping
+        images, states = self.prepare_images(observations), self.prepare_states(observations)
+        embeds, attn = self.prefix(images, ids.to(self.device), mask.to(self.device), states)
         return embeds, attn, ids, mask
 
     # ---- inputs for analysis -----------------------------------------------------------------
@@ -342,15 +352,19 @@ class TinyVLA(nn.Module):
         embeds, attn, ids, _ = self._prefix_for([observation], [instruction])
         cfg = self.config
         n_img, n_text = cfg.n_image_tokens, ids.shape[1]
-        token_ids = torch.cat([torch.full((1, n_img), -1), ids, torch.full((1, 1), -1)], dim=1)
+        token_ids = torch.cat(
+            [torch.full((1, n_img), -1, device="cpu"), ids, torch.full((1, 1), -1, device="cpu")], dim=1
+        )
         kinds = ["image"] * n_img + ["bos"] + ["instruction"] * (n_text - 1) + ["state"]
         if action is not None:
-            act_ids = torch.as_tensor(self.action_to_ids(np.asarray(action)[None]), dtype=torch.long)
+            act_ids = torch.as_tensor(
+                self.action_to_ids(np.asarray(action)[None]), dtype=torch.long, device=self.device
+            )
             embeds = torch.cat([embeds, self.embed_tokens(act_ids)], dim=1)
             attn = torch.cat([attn, torch.ones_like(act_ids)], dim=1)
-            token_ids = torch.cat([token_ids, act_ids], dim=1)
+            token_ids = torch.cat([token_ids, act_ids.cpu()], dim=1)
             kinds += ["action"] * cfg.action_dim
-        masks = {kind: torch.tensor([k == kind for k in kinds]) for kind in POSITION_KINDS}
+        masks = {kind: torch.tensor([k == kind for k in kinds], device="cpu") for kind in POSITION_KINDS}
         return VLAInputs(embeds, attn, self.positions(attn), token_ids, masks)
 
     def build_batch_inputs(self, observations: Sequence[Mapping[str, Any]], instructions: Sequence[str]) -> VLAInputs:
@@ -362,8 +376,12 @@ class TinyVLA(nn.Module):
         :meth:`build_inputs` (shifted past the pads only in the padded tensor's index)."""
         embeds, attn, ids, instr_mask = self._prefix_for(observations, instructions)
         batch, n_img, width = ids.shape[0], self.config.n_image_tokens, ids.shape[1]
-        token_ids = torch.cat([torch.full((batch, n_img), -1), ids, torch.full((batch, 1), -1)], dim=1)
-        masks = {kind: torch.zeros(batch, token_ids.shape[1], dtype=torch.bool) for kind in POSITION_KINDS}
+        token_ids = torch.cat(
+            [torch.full((batch, n_img), -1, device="cpu"), ids, torch.full((batch, 1), -1, device="cpu")], dim=1
+        )
+        masks = {
+            kind: torch.zeros(batch, token_ids.shape[1], dtype=torch.bool, device="cpu") for kind in POSITION_KINDS
+        }
         masks["image"][:, :n_img] = True
         masks["instruction"][:, n_img + 1 : n_img + width] = instr_mask[:, 1:].bool()
         masks["state"][:, -1] = True
@@ -410,15 +428,17 @@ class TinyVLA(nn.Module):
 
         With ``use_cache`` one prefill pass then one single-token pass per token (the Llama KV
         cache); without, every step recomputes the whole sequence (the reference for tests).
-        With ``speculate`` (and the cache), a single row whose decoder has no hook on it gets the same
-        greedy tokens from fewer passes (:meth:`_decode_jacobi`; ``guess``, e.g. the episode's previous
-        action tokens ``(1, 7)``, only changes how many). A hooked decoder always gets the
-        passes above, which is what the hooks' phases and positions describe; so does a batch: its
-        rows share every pass, so the slowest row sets the count, and a batch pass costs arithmetic
-        more than overhead (timings: benchmarks/batched_rollouts.py).
+        With ``speculate`` (and the cache), a decoder with no hook on it gets the same greedy tokens
+        from fewer passes (:meth:`_decode_jacobi`; ``guess``, e.g. each row's previous action tokens
+        ``(B, 7)``, only changes how many; a batch's rows settle together). A decoder whose hooks all
+        act on the prefill only (``phase="prefill"``: the steering presets) or edit each position
+        from that position alone (vectors added, neurons set) gets its prefill pass alone, as the
+        loop does, then the same speculation. Any other hook gets the passes above, which is what
+        the hooks' phases and positions describe.
         """
-        if use_cache and speculate and embeds.shape[0] == 1 and not hooked(self.language_model.model):
-            return self._decode_jacobi(embeds, mask, guess)
+        decoder = self.language_model.model
+        if use_cache and speculate and not hooked(decoder, past_prefill=True):
+            return self._decode_jacobi(embeds, mask, guess, prefill_alone=hooked(decoder))
         positions = self.positions(mask)
         out = self._decoder_pass(embeds, mask, positions, None, use_cache)
         tokens: list[torch.Tensor] = []
@@ -438,13 +458,18 @@ class TinyVLA(nn.Module):
         return torch.cat(tokens, dim=1)
 
     def _decode_jacobi(
-        self, embeds: torch.Tensor, mask: torch.Tensor, guess: torch.Tensor | None = None
+        self,
+        embeds: torch.Tensor,
+        mask: torch.Tensor,
+        guess: torch.Tensor | None = None,
+        prefill_alone: bool = False,
     ) -> torch.Tensor:
         """Greedy decoding by Jacobi iteration (speculative decoding that drafts from a guess and
         from itself): the tokens of :meth:`decode_action_ids`'s loop in 1 to 7 passes, the fewer the
         more of the guess is right (in closed loop the previous action's tokens are a good guess).
 
-        The first pass runs the prefix and the guessed action tokens together; each pass's greedy
+        The first pass runs the prefix and the guessed action tokens together (``prefill_alone``: the
+        prefix first, on its own, then the guess from its cache); each pass's greedy
         token at the first unsettled position is right (everything before it is), and every later
         token whose guess agreed with what the pass chose before it is right too. The next pass
         drops the cache past the last settled token and re-feeds the pass's own later choices as
@@ -458,15 +483,28 @@ class TinyVLA(nn.Module):
         batch, prefix = embeds.shape[0], embeds.shape[1]
         positions = self.positions(mask)
         after = positions[:, -1:] + 1
-        guess = self._zero_motion_ids(batch) if guess is None else guess[:, : n - 1]  # positions 0 .. n-2
-        out = self._decoder_pass(
-            torch.cat([embeds, self.embed_tokens(guess)], dim=1),
-            torch.cat([mask, torch.ones_like(guess)], dim=1),
-            torch.cat([positions, after + torch.arange(n - 1)], dim=1),
-            None,
-            True,
-        )
-        chosen = self._action_ids(out.last_hidden_state[:, prefix - 1 :])  # positions 0 .. n-1
+        guess = self.zero_motion_ids(batch) if guess is None else guess[:, : n - 1]  # positions 0 .. n-2
+        if prefill_alone:  # the prefix's pass is the loop's prefill; the guess then goes on from its cache
+            first = self._decoder_pass(embeds, mask, positions, None, True)
+            head = self._action_ids(first.last_hidden_state[:, -1:])  # position 0, settled
+            guess = torch.cat([head, guess[:, 1:]], dim=1)
+            out = self._decoder_pass(
+                self.embed_tokens(guess),
+                torch.cat([mask, torch.ones_like(guess)], dim=1),
+                after + torch.arange(n - 1, device=after.device),
+                output_cache(first),
+                True,
+            )
+            chosen = torch.cat([head, self._action_ids(out.last_hidden_state)], dim=1)  # positions 0 .. n-1
+        else:
+            out = self._decoder_pass(
+                torch.cat([embeds, self.embed_tokens(guess)], dim=1),
+                torch.cat([mask, torch.ones_like(guess)], dim=1),
+                torch.cat([positions, after + torch.arange(n - 1, device=after.device)], dim=1),
+                None,
+                True,
+            )
+            chosen = self._action_ids(out.last_hidden_state[:, prefix - 1 :])  # positions 0 .. n-1
         settled = chosen.new_empty((batch, 0))
         while True:
             agree = int((chosen[:, :-1] == guess).all(dim=0).long().cumprod(dim=0).sum())
@@ -478,17 +516,17 @@ class TinyVLA(nn.Module):
             feed = torch.cat([settled[:, -1:], guess], dim=1)  # from position done - 1
             out = self._decoder_pass(
                 self.embed_tokens(feed),
-                torch.cat([mask, torch.ones(batch, done + guess.shape[1], dtype=mask.dtype)], 1),
-                after + (done - 1) + torch.arange(feed.shape[1]),
+                torch.cat([mask, torch.ones(batch, done + guess.shape[1], dtype=mask.dtype, device=mask.device)], 1),
+                after + (done - 1) + torch.arange(feed.shape[1], device=after.device),
                 crop_cache(output_cache(out), prefix + done - 1),
                 True,
             )
             chosen = self._action_ids(out.last_hidden_state)  # positions done .. n-1
 
-    def _zero_motion_ids(self, batch: int) -> torch.Tensor:
+    def zero_motion_ids(self, batch: int) -> torch.Tensor:
         """The action tokens of standing still (all but the last dimension), as the Jacobi guess."""
         still = self.action_to_ids(np.zeros((1, self.config.action_dim)))[:, :-1]
-        return torch.as_tensor(still, dtype=torch.long).expand(batch, -1)
+        return torch.as_tensor(still, dtype=torch.long, device=self.device).expand(batch, -1)
 
     def _decoder_pass(
         self, embeds: torch.Tensor, mask: torch.Tensor, positions: torch.Tensor, cache: Any, use_cache: bool
@@ -523,7 +561,7 @@ class TinyVLA(nn.Module):
         """Batched: one raw 7-D action per (observation, instruction); (B, 7) float64."""
         embeds, mask, _, _ = self._prefix_for(observations, instructions)
         ids = self.decode_action_ids(embeds, mask, use_cache=use_cache, speculate=speculate, guess=guess)
-        return self.ids_to_action(ids.numpy())
+        return self.ids_to_action(ids.cpu().numpy())
 
     def predict_action(self, observation: Mapping[str, Any], instruction: str) -> np.ndarray:
         """One raw 7-D LIBERO action for an env observation and an instruction."""
@@ -556,14 +594,25 @@ class TinyVLA(nn.Module):
         return load_policy(directory, cls, verify)
 
 
-def hooked(module: nn.Module) -> bool:
+def hooked(module: nn.Module, past_prefill: bool = False) -> bool:
     """Whether any forward hook (or a wrapped ``forward``: :mod:`interp.hooks`' pass tracker) is on
-    ``module`` or below it, or a global module hook is registered."""
+    ``module`` or below it, or a global module hook is registered. ``past_prefill``: only hooks that
+    need decode passes of one token count (not those marked ``prefill_only`` or ``position_wise``,
+    as :func:`interp.hooks.hook_sites` marks its hooks of ``phase="prefill"``, its position-wise
+    interventions and its pass tracker)."""
     from torch.nn.modules import module as torch_module
 
     if torch_module._global_forward_hooks or torch_module._global_forward_pre_hooks:
         return True
-    return any(m._forward_hooks or m._forward_pre_hooks or "forward" in vars(m) for m in module.modules())
+
+    def counts(hook: Any) -> bool:
+        marked = getattr(hook, "prefill_only", False) or getattr(hook, "position_wise", False)
+        return not (past_prefill and marked)
+
+    return any(
+        any(map(counts, (*m._forward_hooks.values(), *m._forward_pre_hooks.values()))) or "forward" in vars(m)
+        for m in module.modules()
+    )
 
 
 def images_to_tensor(frames: np.ndarray, size: int) -> torch.Tensor:
