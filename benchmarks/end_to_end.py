@@ -21,7 +21,7 @@ policy's thread waiting for envs (batched: the envs step on their own thread mea
 (row slots offered but not run, as a share) and writing the run's files.
 
 Run: ``python benchmarks/end_to_end.py [--only evaluate steered conditions] [--episodes 8]
-[--rounds 2] [--demo runs/demo] [--extra '--workers 2'] [--profile]``.
+[--rounds 2] [--demo runs/demo [--demo-episodes 10]] [--extra '--workers 2'] [--profile]``.
 """
 
 from __future__ import annotations
@@ -83,11 +83,21 @@ def workloads(folder: Path, args: argparse.Namespace) -> dict[str, callable]:
         ],
     }
     if args.demo:
-        spec = Path(args.demo) / "experiment" / "spec.json"
-        if not spec.is_file():
-            sys.exit(f"--demo {args.demo}: no experiment/spec.json there (make demo writes it)")
+        spec = demo_spec(Path(args.demo), folder, args.demo_episodes)
         out["demo"] = lambda run: [*CLI, "experiment", "run", str(spec), "--out", str(run), "--quiet"]
     return {name: make for name, make in out.items() if not args.only or name in args.only}
+
+
+def demo_spec(demo: Path, folder: Path, episodes: int | None) -> Path:
+    """The demo's experiment spec (``make demo`` writes it), with ``episodes`` per cell where given."""
+    path = demo / "experiment" / "spec.json"
+    if not path.is_file():
+        sys.exit(f"--demo {demo}: no experiment/spec.json there (make demo writes it)")
+    spec = json.loads(path.read_text())
+    spec["episodes"] = episodes or spec["episodes"]
+    copy = folder / "demo_spec.json"
+    copy.write_text(json.dumps(spec))
+    return copy
 
 
 def timed(command: list[str]) -> float:
@@ -215,7 +225,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=8, help="episodes per condition of 'conditions'")
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--demo", help="a demo directory (make demo): adds its experiment")
-    parser.add_argument("--extra", nargs="*", default=[], help="more settings, e.g. '--workers 2'")
+    parser.add_argument("--demo-episodes", type=int, help="episodes per cell of the demo's experiment (its own: 30)")
+    parser.add_argument("--extra", nargs="*", default=[], help="more settings, e.g. '--workers 2' (experiments)")
     parser.add_argument("--profile", action="store_true", help="where the evaluate workload's time goes")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="end_to_end") as tmp:

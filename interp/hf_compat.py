@@ -244,3 +244,15 @@ def decoder_input_embeds(decoder: Any, embeds: torch.Tensor) -> torch.Tensor:
     the tiny pi0.5's image tokens and noisy action chunk were scaled by sqrt(width) under 4.40 only
     and its text was not, so the same weights computed another policy there."""
     return embeds / _gemma_scale(decoder, embeds.dtype) if _gemma_scales_in_forward(decoder) else embeds
+
+
+def config_errors() -> tuple[type[BaseException], ...]:
+    """What building a transformers config or model from a bad config.json raises, every release:
+    newer huggingface_hub releases validate configs as strict dataclasses (``StrictDataclassError``);
+    older ones (the transformers 4.40 profile) have no such class."""
+    errors: tuple[type[BaseException], ...] = (OSError, ValueError, RuntimeError, KeyError, TypeError)
+    try:
+        from huggingface_hub.errors import StrictDataclassError
+    except ImportError:
+        return errors
+    return (*errors, StrictDataclassError)

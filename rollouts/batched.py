@@ -8,13 +8,14 @@ pending episode takes its place (for rows that plan together, at the next planni
 batch stays full until the queue runs dry; rows are independent, so no episode sees which others
 shared its batch. Each record is :func:`rollouts.episode.run_episode`'s, field for field.
 
-Lanes. With ``pipeline`` (the default) the rows form two lanes that take turns: while one lane's
-policy call runs on the caller's thread, the other lane's envs step and render on the env pool's
-threads (:class:`EnvPool` ``threads``; MuJoCo and torch release the GIL), so the cores all work.
-Each lane is a lockstep batch of its own (half the rows, one policy call per step); once the queue
-is empty a lane with several rows more than the other hands it some. A row's record does not
-depend on which lane or batch it ran in, beyond the float summation order below. Rows that plan
-together (below) keep one lane: their steps between plans call no model.
+Lanes. With ``pipeline`` (the default) and a pool with env threads (:class:`EnvPool` ``threads``;
+:func:`env_threads`: none on fewer than three cores) the rows form two lanes that take turns: while
+one lane's policy call runs on the caller's thread, the other lane's envs step and render on the
+pool's threads (MuJoCo and torch release the GIL). Each lane is a lockstep batch of its own (half
+the rows, one policy call per step); once the queue is empty a lane with several rows more than
+the other hands it some. A row's record does not depend on which lane or batch it ran in, beyond
+the float summation order below. Rows that plan together (below) keep one lane: their steps
+between plans call no model.
 
 Conditions. A request may name a ``condition`` (an experiment's grid point): the runner enters
 that condition's intervention (``intervention(condition)``, a row-scoped context such as
@@ -124,13 +125,16 @@ _INLINE = _Inline()
 
 
 def env_threads() -> int:
-    """Env threads of a pipelined run: all cores but one, which the policy keeps (one to eight)."""
-    return max(1, min(8, auto_threads() - 1))
+    """Env threads of a batched run: half the cores (at most eight), the policy keeping the rest; none
+    on fewer than three cores, where the policy's two torch threads beat one thread beside an env
+    thread (benchmarks/end_to_end.py): then the envs step on the caller's thread, in one lane."""
+    cores = auto_threads()
+    return 0 if cores < 3 else min(8, cores // 2)
 
 
-def policy_threads() -> int:
-    """Torch threads of a pipelined run's policy: the cores its env threads leave (at least one)."""
-    return max(1, auto_threads() - env_threads())
+def policy_threads(processes: int = 1) -> int:
+    """Torch threads of each of ``processes`` batched workers' policies: the cores the env threads leave."""
+    return max(1, (auto_threads() - env_threads() * processes) // processes)
 
 
 class EnvPool:

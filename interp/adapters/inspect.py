@@ -17,6 +17,7 @@ from typing import Any, Callable
 
 from interp.adapters.hf_causal_lm import HFCausalLMAdapter
 from interp.adapters.remote_code import OPENVLA_DOCS, OPENVLA_TRANSFORMERS, hf_weights_file, load_openvla
+from interp.hf_compat import config_errors
 from interp.models import SHIPPED_CHECKPOINTS, resolve_model
 from interp.protocol import VLAAdapter
 from vla_steer.errors import ModelError
@@ -115,7 +116,6 @@ def _refuse_lerobot(path: Path, **options: Any) -> VLAAdapter:
 
 
 def _load_hf_causal_lm(path: Path, trust_remote_code: bool = False) -> VLAAdapter:
-    from huggingface_hub.errors import StrictDataclassError
     from transformers import AutoModelForCausalLM, AutoTokenizer
     from transformers.models.auto.modeling_auto import MODEL_FOR_CAUSAL_LM_MAPPING_NAMES
 
@@ -133,7 +133,7 @@ def _load_hf_causal_lm(path: Path, trust_remote_code: bool = False) -> VLAAdapte
         tokenizer = None
         if any((path / name).is_file() for name in TOKENIZER_FILES):
             tokenizer = AutoTokenizer.from_pretrained(path, local_files_only=True, trust_remote_code=trust_remote_code)
-    except (OSError, ValueError, RuntimeError, KeyError, TypeError, StrictDataclassError) as err:
+    except config_errors() as err:
         raise ModelError(f"cannot load the model in {path}: {err}") from err
     check_finite(model.state_dict(), hf_weights_file(path), ModelError)
     return HFCausalLMAdapter(model.eval(), tokenizer)

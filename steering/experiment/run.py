@@ -15,7 +15,7 @@ from typing import Any
 
 from interp.adapters.loader import load_policy
 from interp.hooks import row_scoped
-from rollouts.batched import EnvPool, EpisodeRequest, LockstepRunner, env_threads
+from rollouts.batched import EnvPool, EpisodeRequest, LockstepRunner, env_threads, policy_threads
 from rollouts.episode import make_env, run_episode
 from rollouts.media import write_gif
 from rollouts.metrics import summarize_experiment
@@ -81,20 +81,20 @@ def pending_jobs(spec: ExperimentSpec, out_dir: Path, finished: list[dict] | Non
 _WORKER: dict[str, Any] = {}
 
 
-def _init_worker(spec: ExperimentSpec, load: Any = None) -> None:
+def _init_worker(spec: ExperimentSpec, load: Any = None, threads: int = 1) -> None:
     import os
 
     os.environ.setdefault("MUJOCO_GL", "egl")
-    _one_torch_thread()
+    set_torch_threads(threads)
     _WORKER["spec"] = spec
     _WORKER["policy"] = load_policy(spec.resolve(spec.model), spec.seed, load)
     _WORKER["envs"] = {}
 
 
-def _one_torch_thread() -> None:
-    """Batch-1 policies gain nothing from intra-op threads, and several workers (plus MuJoCo's
-    renderer) oversubscribe the cores badly; one thread per worker is the fast setting."""
-    set_torch_threads(1)
+def _worker_threads(batch: int, workers: int) -> int:
+    """Torch threads per worker: one for batch-1 episodes (they gain nothing from intra-op threads,
+    and several workers oversubscribe the cores badly); batched, the cores its env threads leave."""
+    return 1 if batch <= 1 else policy_threads(workers)
 
 
 def _run_job(job: EpisodeJob) -> dict:
@@ -248,15 +248,17 @@ def _records(
 ):
     """Every pending job's record, as the executor returns them (one at a time, or in lockstep)."""
     if batch <= 1:
-        yield from make_executor(executor, workers, address).map_unordered(_init_worker, (spec, load), _run_job, todo)
+        yield from make_executor(executor, workers, address).map_unordered(
+            _init_worker, (spec, load, 1), _run_job, todo
+        )
         return
     if executor == "local" and workers <= 1 and todo:
-        _init_worker(spec, load)
+        _init_worker(spec, load, _worker_threads(batch, 1))
         yield from _run_lockstep(todo, batch, exact)
         return
     items = _batch_items(todo, batch, workers, exact)
     for records in make_executor(executor, workers, address).map_unordered(
-        _init_worker, (spec, load), _run_batch_item, items
+        _init_worker, (spec, load, _worker_threads(batch, workers)), _run_batch_item, items
     ):
         yield from records
 

@@ -16,7 +16,7 @@ import torch
 
 from interp.hooks import Site, add_vector, override_neurons, row_scoped
 from interp.models import checkpoint_path
-from rollouts.batched import EpisodeRequest, LockstepRunner, run_lockstep
+from rollouts.batched import EnvPool, EpisodeRequest, LockstepRunner, run_lockstep
 from rollouts.episode import RandomPolicy, make_env, run_episode
 from rollouts.experts import ExpertPolicy
 from rollouts.runner import EvalConfig, evaluate, read_episodes
@@ -85,9 +85,11 @@ def test_exact_mode_is_the_one_episode_loop_bit_for_bit(adapter, requests, alone
 
 
 def test_default_mode_one_call_per_step_leaves_alone_only_at_a_near_tie(adapter, requests, alone):
-    runner = LockstepRunner(adapter, _make_env(adapter), batch=16, intervention=_intervention(adapter))
+    pool = EnvPool(_make_env(adapter), threads=1)  # an env thread: two lanes, whatever the machine's cores
+    runner = LockstepRunner(adapter, batch=16, intervention=_intervention(adapter), pool=pool)
     with runner:
         finished = list(runner.run(requests))
+    pool.close()
     # two lanes of 8 take turns (one acts while the other's envs step): one batched call per lane and step
     assert runner.batched and runner.lanes == 2 and runner.stats.policy_calls == 2 * STEPS
     identical = 0

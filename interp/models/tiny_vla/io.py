@@ -14,7 +14,7 @@ from typing import Any
 
 from torch import nn
 
-from interp.hf_compat import state_in_installed_layout
+from interp.hf_compat import config_errors, state_in_installed_layout
 from interp.models.golden import write_golden
 from interp.models.io import read_json, require_files, require_saved, write_marker
 from interp.models.tiny_vla.configuration import (
@@ -153,7 +153,6 @@ def load_base_lm(directory: str | Path, verify: bool = True) -> tuple[nn.Module,
     """(LlamaForCausalLM or GemmaForCausalLM, tokenizer) of a saved base LM; ModelError naming a missing/bad file, and
     (with ``verify``, the default) naming the first golden prompt whose greedy ids changed."""
     import transformers
-    from huggingface_hub.errors import StrictDataclassError
 
     directory = require_saved(directory, "base_lm", "base LM", "a policy: load it with TinyVLA.from_pretrained")
     require_files(directory, BASE_LM_FILES)
@@ -177,7 +176,7 @@ def load_base_lm(directory: str | Path, verify: bool = True) -> tuple[nn.Module,
                 f"{directory / TOKENIZER_FILE} has {len(tokenizer)} tokens"
             )
         model = model_class(config)
-    except (TypeError, ValueError, RuntimeError, StrictDataclassError) as err:
+    except config_errors() as err:
         raise ModelError(f"{directory / CONFIG_FILE}: not a valid {config_class.__name__} ({err})") from None
     load_weights(model, directory / WEIGHTS_FILE, directory / CONFIG_FILE)
     if verify:
