@@ -117,9 +117,6 @@ class _Inline:
             future.set_exception(exc)
         return future
 
-    def call(self, fn: Callable[..., Any], *args: Any) -> Any:
-        return self.submit(fn, *args).result()
-
 
 _INLINE = _Inline()
 
@@ -143,7 +140,7 @@ class EnvPool:
     ``threads`` > 0: every env call (make, reset, step, render, close) runs on a thread of the pool's
     own, so that the policy (on the caller's thread) and the physics and rendering overlap (MuJoCo
     and torch release the GIL). Each env lives on the thread that made it, because a renderer's GL
-    context is current on one thread: call an env only through :meth:`submit` / :meth:`call` with it.
+    context is current on one thread: call an env only through :meth:`submit` with it.
     New envs go to the threads in turn. An env :meth:`add`-ed from outside lives on the caller's thread."""
 
     def __init__(self, make: Callable[[Hashable], Any], threads: int = 0):
@@ -165,9 +162,6 @@ class EnvPool:
     def submit(self, env: Any, fn: Callable[..., Any], *args: Any) -> Future:
         """``fn(*args)`` on ``env``'s thread (here, at once, for an env of the caller's thread), as a future."""
         return self.home(env).submit(fn, *args)
-
-    def call(self, env: Any, fn: Callable[..., Any], *args: Any) -> Any:
-        return self.submit(env, fn, *args).result()
 
     def add(self, key: Hashable, env: Any) -> None:
         self.free.setdefault(key, []).append(env)

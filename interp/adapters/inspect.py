@@ -19,6 +19,9 @@ from interp.adapters.hf_causal_lm import HFCausalLMAdapter
 from interp.adapters.remote_code import OPENVLA_DOCS, OPENVLA_TRANSFORMERS, hf_weights_file, load_openvla
 from interp.hf_compat import config_errors
 from interp.models import SHIPPED_CHECKPOINTS, resolve_model
+from interp.models.tiny_pi05.configuration import CONFIG_FILE as PI05_CONFIG
+from interp.models.tiny_pi05.configuration import TinyPI05Config
+from interp.models.tiny_vla.configuration import TinyVLAConfig
 from interp.protocol import VLAAdapter
 from vla_steer.errors import ModelError
 from vla_steer.files import check_finite, check_safetensors, read_json_object, read_optional_json
@@ -59,10 +62,6 @@ def check_model_dir(path: str | Path) -> Path:
     """A model directory (or a shipped checkpoint's name) checked without building the model: a
     directory, its config a JSON object (a tiny model's checked field by field), every safetensors
     file's header whole (a truncated copy is refused). Returns the directory."""
-    from interp.models.tiny_pi05.configuration import CONFIG_FILE as PI05_CONFIG
-    from interp.models.tiny_pi05.configuration import TinyPI05Config
-    from interp.models.tiny_vla.configuration import TinyVLAConfig
-
     path = _model_directory(path)
     marker = read_optional_json(path / TINY_VLA_MARKER)
     kind = marker.get("kind") if isinstance(marker, dict) else None
