@@ -94,6 +94,22 @@ def page_images(tab: Any) -> list[tuple[str, bool, int]]:
     return [tuple(i) for i in images]
 
 
+def capture(tab: Any, path: Path | str, full_page: bool = False, attempts: int = 3) -> None:
+    """Write ``tab``'s pixels to ``path`` as PNG. A headless Chromium without a GPU can miss the
+    compositor frame a capture waits for when the machine is busy ("Unable to capture
+    screenshot"); that capture is tried again after a pause, up to ``attempts`` times."""
+    from playwright.sync_api import Error as PlaywrightError
+
+    for attempt in range(1, attempts + 1):
+        try:
+            tab.screenshot(path=str(path), type="png", full_page=full_page)
+            return
+        except PlaywrightError as error:
+            if "Unable to capture screenshot" not in str(error) or attempt == attempts:
+                raise
+            tab.wait_for_timeout(500 * attempt)
+
+
 def screenshot(
     page: Path | str, png: Path | str | None = None, width: int = 1280, height: int = 1000, full_page: bool = False
 ) -> PageCheck:
@@ -103,7 +119,7 @@ def screenshot(
         check = PageCheck(tab.title(), page_images(tab), errors)
         if png is not None:
             with atomic_path(Path(png)) as tmp:
-                tab.screenshot(path=str(tmp), type="png", full_page=full_page)
+                capture(tab, tmp, full_page)
     return check
 
 

@@ -10,7 +10,7 @@ import yaml
 from steering.experiment.report import build_report
 from steering.experiment.run import run_experiment
 from steering.experiment.validation import load_spec
-from steering.screenshot import browser_tab, page_images
+from steering.screenshot import browser_tab, capture, page_images
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 # Set VLA_STEER_SCREENSHOT=path to keep the screenshot. The README's picture is the demo's report,
@@ -50,8 +50,40 @@ def test_report_renders_in_headless_chromium(report, tmp_path):
         broken = [alt for alt, complete, width in images if not complete or width == 0]
         assert not broken, f"images that did not load: {broken}"
         assert tab.locator("h1").inner_text().startswith("vla-steer experiment")
-        tab.screenshot(path=str(tmp_path / "report.png"), full_page=False)
+        capture(tab, tmp_path / "report.png")
     assert not errors, errors
     assert (tmp_path / "report.png").stat().st_size > 10_000
     if SCREENSHOT:
         Path(SCREENSHOT).write_bytes((tmp_path / "report.png").read_bytes())
+
+
+class _TabThatMissesFrames:
+    """Raises Chromium's missed-frame error ``misses`` times, then writes the file."""
+
+    def __init__(self, misses, message="Page.screenshot: Protocol error: Unable to capture screenshot"):
+        self.misses, self.message, self.pauses = misses, message, []
+
+    def screenshot(self, path, type, full_page):
+        from playwright.sync_api import Error
+
+        if self.misses:
+            self.misses -= 1
+            raise Error(self.message)
+        Path(path).write_bytes(b"png")
+
+    def wait_for_timeout(self, ms):
+        self.pauses.append(ms)
+
+
+def test_a_missed_compositor_frame_is_captured_again_and_other_errors_are_not(tmp_path):
+    from playwright.sync_api import Error
+
+    tab = _TabThatMissesFrames(misses=2)
+    capture(tab, tmp_path / "a.png")
+    assert (tmp_path / "a.png").read_bytes() == b"png" and tab.pauses == [500, 1000]
+    with pytest.raises(Error, match="Unable to capture"):
+        capture(_TabThatMissesFrames(misses=3), tmp_path / "b.png")
+    other = _TabThatMissesFrames(misses=1, message="Target page, context or browser has been closed")
+    with pytest.raises(Error, match="closed"):
+        capture(other, tmp_path / "c.png")
+    assert other.pauses == []
