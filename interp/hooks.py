@@ -224,10 +224,13 @@ class RowScopedIntervention:
 
     Entering it enters the wrapped context under :func:`restrict_rows`, so every hook the wrapped
     context registers keeps reading this scope; the lockstep runner (:mod:`rollouts.batched`) calls
-    ``set_rows`` before each batched call with the rows that belong to the context's condition."""
+    ``set_rows`` before each batched call with the rows that belong to the context's condition.
+    The wrapped context's episode hooks (:mod:`rollouts.episode`), where it has them, are its own."""
 
     def __init__(self, adapter: VLAAdapter, manager: ContextManager[Any]) -> None:
         self.adapter, self.manager, self.scope = adapter, manager, RowScope(None)
+        if callable(getattr(manager, "observe", None)):  # a context that watches its episodes
+            self.observe, self.bind_rows, self.end_episode = manager.observe, manager.bind_rows, manager.end_episode
 
     def set_rows(self, rows: Sequence[int] | None) -> None:
         self.scope.set(rows)

@@ -4,14 +4,16 @@
 ``layer * d_ffn + neuron``) are set to ``alpha`` at the input of ``down_proj``, at every position
 and every forward pass by default (their OpenVLA hook, which under KV-cache decoding also hits each
 action-token step); ``phase="prefill"`` is their pi0-FAST variant. ``VectorAdd`` adds a vector to
-an activation (the residual stream by default). ``SAEFeature`` sets one feature of a loaded SAE.
+an activation (the residual stream by default); ``FeedbackVectorAdd`` adds it with a strength set
+per episode and step by a controller that watches the episode. ``SAEFeature`` sets one feature of
+a loaded SAE.
 A spec's ``apply(adapter)`` is a context manager; :func:`apply_interventions` composes several.
 :func:`demonstration_steps` / :func:`predict_actions` replay demonstration frames through a policy.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Hashable, Mapping, Sequence
 from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +28,7 @@ from interp.hooks import (
     Selection,
     Site,
     StepInfo,
+    _site_vector,
     add_vector,
     compose,
     hook_sites,
@@ -154,12 +157,7 @@ class VectorAdd:
         site = Site(self.site, self.layer, self.group)
         if self.window is None:
             return add_vector(adapter, site, self.vector, self.scale, self.positions, self.phase)
-        delta = torch.as_tensor(self.vector) * self.scale
-        width = adapter.group(self.group).d_ffn if self.site == "ffn" else adapter.group(self.group).d_model
-        if delta.shape != (width,):
-            raise VlaSteerError(
-                f"a vector for {self.site} at layer {self.layer} must have shape ({width},); got {tuple(delta.shape)}"
-            )
+        delta = _site_vector(adapter, site, self.vector) * self.scale
 
         def add(site_: Site, activation: torch.Tensor, selection: Selection, info: StepInfo) -> torch.Tensor:
             shifted = activation[:, selection] + delta.to(device=activation.device, dtype=activation.dtype)
@@ -168,6 +166,101 @@ class VectorAdd:
         return hook_sites(
             adapter, [site], _windowed(self.window, add), self.positions, self.phase, per_row_positions=False
         )
+
+
+class Controller(Protocol):
+    """Sets one episode's steering strength, step by step, from what it observes."""
+
+    def update(self, observation: Mapping[str, Any]) -> float: ...
+
+
+@dataclass(frozen=True)
+class FeedbackVectorAdd:
+    """Add ``alpha * vector`` where each episode's ``alpha`` is set before each of its steps by its own
+    controller (``controller()`` makes one per episode) from the observation of that step.
+
+    ``apply`` gives a context with the episode hooks of :mod:`rollouts.episode` (``observe``,
+    ``bind_rows``, ``end_episode``), which both episode loops call; each batch row gets its episode's
+    alpha, a row the loop named no episode for gets none, and the record gains ``alphas`` (one per
+    step). An alpha is constant through a policy call, so the edit is position-wise (each position
+    from that position alone) and the tiny VLA keeps its speculative decoding, exact as under
+    :class:`VectorAdd`. Otherwise as :class:`VectorAdd`."""
+
+    layer: int
+    vector: torch.Tensor | Sequence[float]
+    controller: Callable[[], Controller]
+    site: str = "resid"
+    positions: Positions = "all"
+    phase: Phase = "every_step"
+    group: str | None = None
+    window: DenoisingWindow | None = None
+
+    def apply(self, adapter: VLAAdapter) -> FeedbackSteering:
+        site = Site(self.site, self.layer, self.group)
+        return FeedbackSteering(adapter, self, site, _site_vector(adapter, site, self.vector))
+
+
+class FeedbackSteering:
+    """The context of a :class:`FeedbackVectorAdd`: its hooks while entered, and each episode's
+    controller and alphas (dropped at the episode's end, or on exit)."""
+
+    def __init__(self, adapter: VLAAdapter, spec: FeedbackVectorAdd, site: Site, vector: torch.Tensor) -> None:
+        self.adapter, self.spec, self.site, self.vector = adapter, spec, site, vector.to(torch.float32)
+        self._controllers: dict[Hashable, Controller] = {}
+        self._alphas: dict[Hashable, list[float]] = {}
+        self._row_episodes: dict[int, Hashable] = {}
+        self._hooks: ContextManager[Any] | None = None
+
+    # ---- episode hooks (rollouts.episode) --------------------------------------------------
+    def observe(self, episode: Hashable, observation: Mapping[str, Any]) -> None:
+        """The controller of ``episode`` sets its alpha for the coming step."""
+        if episode not in self._controllers:
+            self._controllers[episode] = self.spec.controller()
+        self._alphas.setdefault(episode, []).append(float(self._controllers[episode].update(observation)))
+
+    def bind_rows(self, rows: Mapping[int, Hashable]) -> None:
+        """Which episode each row of the coming policy call holds."""
+        self._row_episodes = dict(rows)
+
+    def end_episode(self, episode: Hashable) -> dict[str, Any]:
+        """What the episode's record adds: ``alphas``, the strength of each of its steps."""
+        self._controllers.pop(episode, None)
+        return {"alphas": [round(a, 6) for a in self._alphas.pop(episode, [])]}
+
+    def alpha_of_row(self, row: int) -> float:
+        """The alpha of the coming call's batch row ``row`` (0 where no episode, or no step, is known)."""
+        alphas = self._alphas.get(self._row_episodes.get(row), None)
+        return alphas[-1] if alphas else 0.0
+
+    # ---- the hooks -------------------------------------------------------------------------
+    def _add(self, site: Site, activation: torch.Tensor, selection: Selection, info: StepInfo) -> torch.Tensor | None:
+        rows = range(activation.shape[0]) if info.rows is None else info.rows.tolist()
+        alphas = torch.tensor([self.alpha_of_row(int(r)) for r in rows], dtype=torch.float32)
+        if not bool(alphas.any()):
+            return None  # nothing to add: the pass is left exactly as it was
+        delta = (alphas[:, None] * self.vector[None, :]).to(device=activation.device, dtype=activation.dtype)
+        return write_positions(activation, selection, activation[:, selection] + delta[:, None, :])
+
+    def __enter__(self) -> FeedbackSteering:
+        spec = self.spec
+        self._hooks = hook_sites(
+            self.adapter,
+            [self.site],
+            _windowed(spec.window, self._add),
+            spec.positions,
+            spec.phase,
+            per_row_positions=False,
+            position_wise=True,
+        )
+        self._hooks.__enter__()
+        return self
+
+    def __exit__(self, *exc: Any) -> Any:
+        hooks, self._hooks = self._hooks, None
+        self._controllers.clear()
+        self._alphas.clear()
+        self._row_episodes = {}
+        return hooks.__exit__(*exc) if hooks is not None else None
 
 
 @dataclass(frozen=True)

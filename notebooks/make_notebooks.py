@@ -311,6 +311,44 @@ display(Image(filename=str(WORK / "patching" / "patching.png")))""",
     ),
     (
         "md",
+        "## The same question on pi0.5's two experts\n\nThe shipped tiny pi0.5 (`tiny-pi05-default`) "
+        "acts differently: a knowledge expert reads image, instruction and state once per plan (the "
+        "prefix pass), and a flow-matching action expert denoises a chunk of actions while attending to "
+        "the knowledge expert's keys and values. So patching here measures the **denoised chunk** "
+        "(translation speed, height, gripper) with each frame's flow noise held fixed across its clean, "
+        "corrupt and patched runs, on the same quickly / slowly frames. Beside the tiny VLA's map above: "
+        "first the knowledge expert per layer x position group (`kv` is the keys and values of a "
+        "block: exactly what the action expert reads of it), then the action expert per layer x "
+        "denoising step and chunk position.",
+    ),
+    (
+        "code",
+        """from interp.flow_patching import FlowPatchConfig, flow_patch_contrast, format_flow_patching
+from interp.flow_patching import write_flow_patching
+pi05 = load_adapter(checkpoint_path("tiny-pi05-default"))
+flow_pairs, frames_at = demo_pairs(demos / "open_drawer_default.hdf5", a_style="quickly", b_style="slowly",
+                                   stride=40 if QUICK else 16, max_demos=1 if QUICK else None, with_steps=True)
+flow_config = FlowPatchConfig(sites=("kv",) if QUICK else ("resid", "kv"), singles=False,
+                              resamples=100 if QUICK else 1000)
+flow = write_flow_patching(flow_patch_contrast(pi05, flow_pairs, frames_at, flow_config), flow_config,
+                           WORK / "patching_pi05")
+print(format_flow_patching(flow))
+display(Image(filename=str(WORK / "patching_pi05" / "patching.png")),
+        Image(filename=str(WORK / "patching_pi05" / "patching_action.png")))""",
+    ),
+    (
+        "md",
+        "What to look for: on pi0.5 the speed word's **keys and values at knowledge layer 1** carry the "
+        "gap into the action expert, while the prefix residual from block 1 on recovers nothing (the "
+        "action expert never reads it); in the action expert, the residual over all denoising steps "
+        "together carries it at every layer, and almost none of it at any single step. So a speed vector "
+        "belongs in the action expert, at every denoising step (the shipped "
+        "`steering/presets/tiny-pi05-default` specs), "
+        "not in the prefix residual where the tiny VLA's sits. `benchmarks/RESULTS.md` has the full "
+        "map (single positions, attention and MLP, the height and open / close contrasts).",
+    ),
+    (
+        "md",
         "## Probes: speed style per layer and position kind\n\nRidge probes on the residual stream "
         "(mean over each position kind), held out by episode; the control task permutes the labels of "
         "whole episodes, so a probe that only memorises frames scores the same on it (selectivity ~ 0).",

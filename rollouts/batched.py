@@ -21,7 +21,11 @@ Conditions. A request may name a ``condition`` (an experiment's grid point): the
 that condition's intervention (``intervention(condition)``, a row-scoped context such as
 :func:`interp.hooks.row_scoped` makes) once, when its first row starts, points it at its rows
 before every call (``set_rows``), and exits it when its last row ends. So one batch may mix tasks,
-styles and conditions, and steering a batch is steering each of its episodes alone.
+styles and conditions, and steering a batch is steering each of its episodes alone. A condition
+whose context has episode hooks (:mod:`rollouts.episode`: ``observe``) sees each of its rows'
+observations once per step, before the step's policy call, is told before every call which of its
+rows holds which episode (``bind_rows``), and adds to each finished record (``end_episode``), as
+in the one-episode loop.
 
 Modes.
   default (``exact=False``) one batched call per step. A row's actions equal its episode run
@@ -53,6 +57,7 @@ than ``n_action_steps`` steps each.
 from __future__ import annotations
 
 import copy
+import itertools
 import time
 import traceback
 from collections.abc import Callable, Hashable, Iterable, Iterator
@@ -62,7 +67,7 @@ from typing import Any, ContextManager
 
 import numpy as np
 
-from rollouts.episode import begin_episode, episode_record
+from rollouts.episode import begin_episode, episode_hooks, episode_record
 from vla_steer.errors import VlaSteerError
 from vla_steer.threads import auto_threads
 
@@ -199,6 +204,7 @@ class _Row:
     env: Any
     policy: Any
     instruction: str = ""
+    key: int = 0  # names its episode to its condition's episode hooks
     obs: Any = None
     actions: list = field(default_factory=list)
     positions: list = field(default_factory=list)
@@ -231,6 +237,7 @@ class _Condition:
 
     def __init__(self, manager: Any):
         self.manager, self.rows = manager, 0
+        self.hooks = episode_hooks(manager)  # None: it does not watch its episodes
 
 
 class LockstepRunner:
@@ -272,6 +279,7 @@ class LockstepRunner:
         self.batched = hasattr(policy, "act_batch") and not self.exact and not self._stateful
         self._actors = hasattr(policy, "episode_actor")  # rows act with per-episode state of their own
         self.plans_together = not self.exact and bool(getattr(policy, "can_plan_together", False))
+        self._episode_keys = itertools.count()
         # rows that plan together start only every n_action_steps steps, so they stay in phase
         self.start_every = int(getattr(policy, "n_action_steps", 1)) if self.plans_together else 1
         # two lanes take turns, one acting while the other's envs step on the pool's threads (a pool of
@@ -348,6 +356,7 @@ class LockstepRunner:
         for row in lane.rows:
             if row.request.keep_frames:
                 row.frames.append(row.obs["agentview_image"])
+        self._observe(lane.rows)
         actions = self._act(lane.rows)
         by_thread: dict[int, tuple[list[_Row], list[Any]]] = {}
         for row, action in zip(lane.rows, actions):
@@ -361,7 +370,7 @@ class LockstepRunner:
     def _start(self, request: EpisodeRequest) -> _Row:
         env = self.pool.acquire(request.env_key)
         policy = self._episode_policy()
-        row = _Row(request, env, policy, getattr(env, "instruction", ""))
+        row = _Row(request, env, policy, getattr(env, "instruction", ""), key=next(self._episode_keys))
         try:
             self._enter_condition(request.condition)
         except VlaSteerError as err:  # an intervention that cannot be applied
@@ -419,7 +428,7 @@ class LockstepRunner:
         start = time.perf_counter()
         try:
             if self.batched:
-                self._point_scopes([row.request.condition for row in active])
+                self._point_scopes(active)
                 self.stats.policy_calls += 1
                 try:
                     return list(self._act_batch(active))
@@ -429,7 +438,7 @@ class LockstepRunner:
                 self._plan_together(active)
             out: list[Any] = []
             for row in active:
-                self._point_scopes([row.request.condition])
+                self._point_scopes([row])
                 self.stats.policy_calls += 1
                 try:
                     out.append(row.policy.act(row.obs, row.instruction))
@@ -454,7 +463,7 @@ class LockstepRunner:
         waiting = [row for row in active if not row.done and row.policy.needs_plan]
         if len(waiting) < 2:
             return
-        self._point_scopes([row.request.condition for row in waiting])
+        self._point_scopes(waiting)
         self.stats.policy_calls += 1
         try:
             self.policy.plan_together(
@@ -464,6 +473,7 @@ class LockstepRunner:
             pass
 
     def _finish(self, row: _Row) -> Finished:
+        extras = self._end_episode(row)
         self._release(row)
         if row.condition_failed:
             record = {
@@ -485,6 +495,7 @@ class LockstepRunner:
                 row.traceback_text,
                 row.frames if row.request.keep_frames else None,
             )
+            record.update(extras)
         self.stats.episodes += 1
         return Finished(row.request, record, row.instruction)
 
@@ -521,10 +532,33 @@ class LockstepRunner:
             del self._conditions[condition]
             entry.manager.__exit__(None, None, None)
 
-    def _point_scopes(self, conditions: list[Hashable | None]) -> None:
-        """Each condition's scope names the rows of the coming call that belong to it."""
+    def _point_scopes(self, rows: list[_Row]) -> None:
+        """Each condition's scope names the rows of the coming call that belong to it (one that watches
+        its episodes also learns which of those rows holds which episode)."""
         for condition, entry in self._conditions.items():
-            entry.manager.set_rows([i for i, c in enumerate(conditions) if c == condition])
+            mine = [i for i, row in enumerate(rows) if row.request.condition == condition]
+            entry.manager.set_rows(mine)
+            if entry.hooks is not None:
+                entry.hooks.bind_rows({i: rows[i].key for i in mine})
+
+    def _observe(self, rows: list[_Row]) -> None:
+        """Conditions that watch their episodes see each of their rows' observation, before the step's
+        policy call; a hook that raises fails that row, as a policy call would."""
+        for row in rows:
+            entry = self._conditions.get(row.request.condition) if row.request.condition is not None else None
+            if entry is None or entry.hooks is None or row.done:
+                continue
+            try:
+                entry.hooks.observe(row.key, row.obs)
+            except Exception as exc:
+                row.fail(exc)
+
+    def _end_episode(self, row: _Row) -> dict:
+        """What the row's condition adds to its record (its episode hooks' ``end_episode``)."""
+        entry = self._conditions.get(row.request.condition) if row.request.condition is not None else None
+        if entry is None or entry.hooks is None or row.condition_failed or row.released:
+            return {}
+        return dict(entry.hooks.end_episode(row.key))
 
     def close(self) -> None:
         """Exit any condition still entered and close the envs this runner created."""

@@ -8,6 +8,15 @@ decoding guess), an optional `bind_env(env, seed)` after the env's reset (for po
 the simulator), and an optional `image_size` attribute sets the cameras' resolution.
 :func:`run_episode` and the lockstep runner (:mod:`rollouts.batched`) both start episodes with
 :func:`begin_episode` and record them with :func:`episode_record`.
+
+Episode hooks. A condition's context (an intervention) may watch its episodes: if it has
+``observe(episode, observation)`` both loops call it once per control step of each of its
+episodes, with the observation the policy is about to act on, and before each policy call
+``bind_rows({batch_row: episode})`` says which row of the coming call holds which episode (the
+one-episode loop: row 0). When the episode ends, ``end_episode(episode)`` returns what its record
+adds (e.g. the steering strength of each step) and forgets it. ``episode`` is a key that names
+one episode for its whole life. The hooks are duck-typed (:func:`episode_hooks`): this layer knows
+nothing of what watches.
 """
 
 from __future__ import annotations
@@ -78,18 +87,32 @@ def begin_episode(policy: Policy, env, seed: int) -> dict[str, Any]:
     return obs
 
 
-def run_episode(policy: Policy, env, seed: int, instruction: str, keep_frames: bool = False) -> dict[str, Any]:
-    """One closed-loop episode; exceptions inside it are caught and recorded, never scored."""
+def episode_hooks(context: Any) -> Any | None:
+    """``context`` where it has the episode hooks (``observe``, ``bind_rows``, ``end_episode``: the
+    module docstring), else None."""
+    return context if callable(getattr(context, "observe", None)) else None
+
+
+def run_episode(
+    policy: Policy, env, seed: int, instruction: str, keep_frames: bool = False, observer: Any = None
+) -> dict[str, Any]:
+    """One closed-loop episode; exceptions inside it are caught and recorded, never scored.
+    ``observer``: the context it runs in, whose episode hooks (module docstring) are called."""
     actions: list[np.ndarray] = []
     positions: list[np.ndarray] = []
     frames: list[np.ndarray] = []
     success, error = False, None
+    hooks = episode_hooks(observer)
     try:
         obs = begin_episode(policy, env, seed)
         positions.append(env.eef_pos())
+        if hooks is not None:
+            hooks.bind_rows({0: seed})  # one episode at a time: its seed names it
         for _ in range(env.max_steps):
             if keep_frames:
                 frames.append(obs["agentview_image"])
+            if hooks is not None:
+                hooks.observe(seed, obs)
             action = np.asarray(policy.act(obs, instruction), dtype=np.float64).reshape(7)
             obs, _, success, truncated, _ = env.step(action)
             actions.append(action)
@@ -99,9 +122,12 @@ def run_episode(policy: Policy, env, seed: int, instruction: str, keep_frames: b
     except Exception as exc:  # a crash is data about the policy, not a failure of the run
         error = f"{type(exc).__name__}: {exc}"
         traceback_text = traceback.format_exc(limit=4)
-    return episode_record(
+    record = episode_record(
         seed, success, actions, positions, error, traceback_text if error else None, frames if keep_frames else None
     )
+    if hooks is not None:
+        record.update(hooks.end_episode(seed))
+    return record
 
 
 def episode_record(

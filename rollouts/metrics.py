@@ -115,8 +115,9 @@ def summarize(episodes: Sequence[dict], seed: int = 0) -> dict:
         "success_rate": successes / len(finished) if finished else math.nan,
         "success_ci95": wilson_interval(successes, len(finished)),
     }
-    for key in ("displacement_per_step", "action_norm_per_step", "peak_height", "length"):
-        values = [e["metrics"][key] for e in finished]
+    for key in ("displacement_per_step", "action_norm_per_step", "peak_height", "length", "peak_carry_height"):
+        # peak_carry_height is null where nothing was carried: its mean is over the episodes that carried
+        values = [e["metrics"][key] for e in finished if e["metrics"].get(key) is not None]
         summary[key] = float(np.mean(values)) if values else math.nan
         summary[f"{key}_ci95"] = bootstrap_mean_ci(values, seed)
     return summary

@@ -25,7 +25,7 @@ import numpy as np
 
 from rollouts import tasks as T
 from rollouts.batched import EnvPool, EpisodeRequest, LockstepRunner, env_threads
-from rollouts.episode import Policy, make_env, run_episode
+from rollouts.episode import Policy, episode_hooks, make_env, run_episode
 from rollouts.media import write_gif
 from rollouts.metrics import summarize
 from vla_steer.errors import ModelError
@@ -159,9 +159,11 @@ def _episodes(
     """(episode index, record) of each pending episode: one at a time in ``env``, or in lockstep;
     under ``intervention()`` where given."""
     if batch <= 1:
-        with intervention() if intervention is not None else nullcontext():
+        context = intervention() if intervention is not None else nullcontext()
+        with context:
             for i in pending:
-                yield i, run_episode(policy, env, config.seed + i, env.instruction, keep_frames=i < config.gifs)
+                seed, frames = config.seed + i, i < config.gifs
+                yield i, run_episode(policy, env, seed, env.instruction, keep_frames=frames, observer=context)
         return
     size = _image_size(policy, config)
     pool = EnvPool(
@@ -188,10 +190,14 @@ def _episodes(
 
 
 class _EveryRow:
-    """Every row of an evaluation shares its one intervention: the context acts on the whole batch."""
+    """Every row of an evaluation shares its one intervention: the context acts on the whole batch.
+    Its episode hooks (rollouts.episode), where it has them, are the context's own."""
 
     def __init__(self, manager: ContextManager[Any]) -> None:
         self.manager = manager
+        hooks = episode_hooks(manager)
+        if hooks is not None:
+            self.observe, self.bind_rows, self.end_episode = hooks.observe, hooks.bind_rows, hooks.end_episode
 
     def set_rows(self, rows: Any) -> None:
         pass

@@ -97,21 +97,30 @@ def episode_residuals(
     sae_list: Sequence = (),
     progress: Callable[[], object] | None = None,
     phase: str = "prefill",
+    expert: str | None = None,
 ) -> tuple[np.ndarray, list[np.ndarray]]:
     """Per-episode mean residual [n_episodes, d] and, per SAE, per-episode mean latents [n, d_sae].
     ``phase="prefill"``: one forward of each frame's prompt; ``"every_step"``: the frame's whole
     decode (``adapter.act``), so ``action`` positions (the fed-back action tokens) are seen too.
+    ``expert``: a flow policy's action expert (see :func:`denoising_expert`): the residual of each
+    frame's chunk, every denoising step and chunk position, from the same flow noise on both sides
+    of a contrast (frame k of episode e draws the noise of plan k of a rollout seeded e).
     ``progress()`` is called after each frame."""
     import torch
 
-    site = Site("resid", layer)
+    denoising = denoising_expert(adapter, expert)
+    site = Site("resid", layer, expert)
+    if denoising:
+        positions, phase = "all", "every_step"
     means, latents = [], [[] for _ in sae_list]
     with torch.no_grad(), capture(adapter, [site], positions=positions, phase=phase) as cap:
-        for frames in episodes:
+        for e, frames in enumerate(episodes):
             per_frame, per_frame_z = [], [[] for _ in sae_list]
-            for instruction, observation in frames:
+            for k, (instruction, observation) in enumerate(frames):
                 cap.clear()
-                if phase == "prefill":
+                if denoising:
+                    _denoise(adapter, instruction, observation, e, k)
+                elif phase == "prefill":
                     adapter.forward(adapter.build_inputs(instruction, observation))
                 else:
                     adapter.act(observation, instruction)
@@ -130,6 +139,34 @@ def episode_residuals(
             for i in range(len(sae_list)):
                 latents[i].append(torch.stack(per_frame_z[i]).mean(0).numpy())
     return np.array(means), [np.array(z) for z in latents]
+
+
+def denoising_expert(adapter, expert: str | None) -> bool:
+    """Whether ``expert`` names ``adapter``'s action expert (its residual exists only while a chunk
+    is denoised); VectorsError naming the expert when the adapter has no such layer group."""
+    from interp.flow_patching import expert_groups, plans_chunks
+
+    if expert is None:
+        return False
+    expert_stack(adapter, expert)
+    return plans_chunks(adapter) and expert == expert_groups(adapter)[1]
+
+
+def expert_stack(adapter, expert: str) -> Any:
+    """The layer group ``expert`` of ``adapter`` (its ``n_layers``, ``d_model``); VectorsError listing
+    the adapter's groups when it has no such group."""
+    groups = list(getattr(adapter, "layer_groups", {}) or {})
+    if expert not in groups:
+        raise VectorsError(f"expert {expert!r}: {adapter.name} has layer groups {', '.join(groups) or 'none'}")
+    return adapter.group(expert)
+
+
+def _denoise(adapter, instruction: str, observation: Any, episode: int, frame: int) -> None:
+    """One chunk of ``observation`` denoised from the noise of plan ``frame`` of a rollout seeded ``episode``."""
+    from interp.flow_patching import converted_observation, frame_noise
+
+    noise = frame_noise(adapter, episode, frame * max(int(adapter.n_action_steps), 1))
+    adapter.chunk_rows([converted_observation(adapter, observation)], [instruction], noise)
 
 
 def cluster_direction(adapter, cluster) -> np.ndarray:
@@ -157,6 +194,7 @@ def compute_vectors(
     stride: int = 1,
     progress: Callable[[int, int], object] | None = None,
     phase: str = "prefill",
+    expert: str | None = None,
 ) -> ConceptVectors:
     """Every method's direction for `concept` (the manifest's side `positive`, 'a' or 'b'), from
     the residual after block ``layer`` at ``positions`` in passes of ``phase`` (see
@@ -183,6 +221,7 @@ def compute_vectors(
         stride=stride,
         progress=progress,
         phase=phase,
+        expert=expert,
     )
 
 
@@ -224,8 +263,10 @@ def vectors_from_frames(
     stride: int = 1,
     progress: Callable[[int, int], object] | None = None,
     phase: str = "prefill",
+    expert: str | None = None,
 ) -> ConceptVectors:
-    """Every method's direction from two sides' episodes of (instruction, observation) frames."""
+    """Every method's direction from two sides' episodes of (instruction, observation) frames, at
+    the residual of ``expert`` (a layer group; None: the model's main stack)."""
     check_sae_widths(adapter, saes or {})
     saes = dict(saes or {})
     total, done = sum(len(episode) for side in (episodes_a, episodes_b) for episode in side), [0]
@@ -236,12 +277,15 @@ def vectors_from_frames(
             progress(done[0], total)
 
     (res_a, z_a), (res_b, z_b) = (
-        episode_residuals(adapter, side, layer, positions, list(saes.values()), tick, phase)
+        episode_residuals(adapter, side, layer, positions, list(saes.values()), tick, phase, expert)
         for side in (episodes_a, episodes_b)
     )
-    out = ConceptVectors(
-        concept, layer, metadata={**metadata, "positions": positions, "phase": phase, "stride": stride}
-    )
+    site = {"positions": positions, "phase": phase}
+    if denoising_expert(adapter, expert):  # the spec keys that put the direction back where it was read
+        site = {"positions": "all", "phase": "every_step", "expert": expert, "steps": "all"}
+    elif expert is not None:
+        site["expert"] = expert
+    out = ConceptVectors(concept, layer, metadata={**metadata, **site, "stride": stride})
     out.methods["residual"] = MethodVectors(mean_difference(res_a, res_b), "residual", res_a, res_b)
     out.methods["pca"] = MethodVectors(first_principal_component(res_a, res_b), "residual", res_a, res_b)
     for i, (name, sae) in enumerate(saes.items()):

@@ -79,6 +79,14 @@ def report_command(
             "displacement, paired and McNemar columns) as markdown.",
         ),
     ] = False,
+    per_task: Annotated[
+        Optional[str],
+        typer.Option(
+            "--per-task",
+            help="With --markdown: also each condition against unsteered task by task on this metric "
+            "(displacement_per_step or peak_carry_height), with success on the same seeds.",
+        ),
+    ] = None,
 ) -> None:
     """Write one self-contained HTML report of an experiment (or, --markdown, its headline table).
 
@@ -89,7 +97,7 @@ def report_command(
     if markdown:
         from steering.experiment.report import build_markdown
 
-        typer.echo(build_markdown(run, out), nl=False)
+        typer.echo(build_markdown(run, out, per_task), nl=False)
     else:
         from steering.experiment.report import build_report
 

@@ -160,6 +160,15 @@ def site_vectors_command(
             help="... and in this one as side B ('default': no style word). Same observations on both sides.",
         ),
     ] = None,
+    expert: Annotated[
+        Optional[str],
+        typer.Option(
+            "--expert",
+            help="A layer group of a two-expert policy (`vla-steer inspect` lists them), e.g. pi0.5's "
+            "action expert: its residual during denoising, every step and chunk position, from the same "
+            "flow noise on both sides. Default: the model's main stack.",
+        ),
+    ] = None,
     quiet: O.Quiet = False,
     trust_remote_code: O.TrustRemoteCode = False,
 ) -> None:
@@ -176,6 +185,7 @@ def site_vectors_command(
     from steering.vectors import (
         compute_vectors,
         demo_manifest,
+        expert_stack,
         prompt_contrast_vectors,
         save_vectors,
         top_features_line,
@@ -197,11 +207,19 @@ def site_vectors_command(
     manifest = None if prompt_contrast else demo_manifest(a, b, concept, f"not-{concept}")
     path = resolve_model(model)
     adapter = load_adapter(path, trust_remote_code)
-    if layer >= adapter.n_layers:
-        raise VlaSteerError(f"--layer {layer}: {model} has layers 0..{adapter.n_layers - 1}")
+    stack = adapter if expert is None else expert_stack(adapter, expert)
+    if layer >= stack.n_layers:
+        raise VlaSteerError(
+            f"--layer {layer}: {model}{'' if expert is None else ' ' + expert} has layers 0..{stack.n_layers - 1}"
+        )
     with counting(f"site-vectors {concept} L{layer} {positions}", quiet, unit="frame") as tick:
         options: dict[str, Any] = dict(
-            positions=positions, stride=stride, progress=tick, phase=phase, saes=_site_saes(sae, layer, positions)
+            positions=positions,
+            stride=stride,
+            progress=tick,
+            phase=phase,
+            saes=_site_saes(sae, layer, positions),
+            expert=expert,
         )
         vectors = (
             prompt_contrast_vectors(adapter, [*a, *b], _style(a_style), _style(b_style), concept, layer, **options)
@@ -223,8 +241,10 @@ def site_vectors_command(
             [*a, *b], model=model, layer=layer, positions=positions, phase=phase, stride=stride, command=command_line()
         ),
     )
+    where = vectors.metadata
     typer.echo(
-        f"{concept}: L{layer} {positions} ({phase}), |mean difference| "
+        f"{concept}: {where.get('expert', '') + ' ' if 'expert' in where else ''}L{layer} {where['positions']} "
+        f"({where['phase']}), |mean difference| "
         f"{float((vectors.methods['residual'].direction ** 2).sum() ** 0.5):.3f} -> {out}"
     )
     for name in (m for m in vectors.methods if m.startswith("sae:") and not m.endswith(":dec")):
@@ -256,7 +276,7 @@ def steer_spec_command(
     ] = None,
     allow_mismatch: O.AllowMismatch = False,
     metric: Annotated[
-        str, typer.Option("--metric", help="With --tuning: displacement_per_step or peak_height.")
+        str, typer.Option("--metric", help="With --tuning: displacement_per_step, peak_height or peak_carry_height.")
     ] = "displacement_per_step",
     goal: Annotated[
         float,

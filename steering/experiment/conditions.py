@@ -1,8 +1,9 @@
 """The intervention each experiment condition stands for, and steering spec files as interventions.
 
 A grid point (:class:`steering.experiment.spec.GridPoint`) of type neurons, random_neurons, vector,
-random_vector or sae_feature names files (a clusters YAML, a vectors file, an SAE directory); they
-are read here and turned into the :mod:`interp.interventions` that hooks apply.
+random_vector, other_vector, feedback_vector or sae_feature names files (a clusters YAML, a vectors
+file, an SAE directory); they are read here and turned into the :mod:`interp.interventions` that
+hooks apply.
 """
 
 from __future__ import annotations
@@ -15,12 +16,20 @@ from typing import Any, ContextManager
 import numpy as np
 import torch
 
-from interp.interventions import DenoisingWindow, NeuronOverride, SAEFeature, VectorAdd, parse_steps
+from interp.interventions import (
+    DenoisingWindow,
+    FeedbackVectorAdd,
+    NeuronOverride,
+    SAEFeature,
+    VectorAdd,
+    parse_steps,
+)
 from interp.protocol import VLAAdapter
 from interp.token_space import load_cluster, random_like
 from sae.io import load_sae
 from steering.directions import random_direction
 from steering.experiment.spec import (
+    FEEDBACK_KEYS,
     ExperimentSpec,
     GridPoint,
     SpecError,
@@ -31,6 +40,7 @@ from steering.experiment.validation import (
     check_steer_spec_model,
     load_steer_spec,
 )
+from steering.feedback import SpeedFeedback
 from steering.vectors import load_vectors
 from vla_steer.errors import VlaSteerError
 from vla_steer.files import tree_sha256
@@ -49,13 +59,15 @@ _POINT_NEEDS = {
     "random_neurons": ("clusters", "alpha"),
     "vector": ("vectors", "alpha"),
     "random_vector": ("vectors", "alpha"),
+    "other_vector": ("vectors", "norm_of", "alpha"),
     "sae_feature": ("sae", "feature", "alpha", "layer"),
+    "feedback_vector": ("vectors", "reference", "target_ratio", "alpha_max"),
 }
 
 
 def condition_intervention(adapter: VLAAdapter, point: Any, resolve: Callable[[str], str]) -> ContextManager[Any]:
     """The intervention an experiment grid point names (types: neurons, random_neurons, vector,
-    random_vector, sae_feature); relative paths go through ``resolve``."""
+    random_vector, other_vector, feedback_vector, sae_feature); relative paths go through ``resolve``."""
     kind = point.type
     positions, phase = point.param("positions", "all"), point.param("phase", "every_step")
     missing = [key for key in _POINT_NEEDS.get(kind, ()) if point.param(key) is None]
@@ -78,14 +90,20 @@ def condition_intervention(adapter: VLAAdapter, point: Any, resolve: Callable[[s
         if kind == "random_neurons":
             cluster = random_like(cluster, int(point.param("seed", 0)))
         return NeuronOverride.from_cluster(cluster, float(point.param("alpha")), positions, phase).apply(adapter)
-    if kind in ("vector", "random_vector"):
+    if kind in ("vector", "random_vector", "other_vector", "feedback_vector"):
         layer, direction = point_direction(point, resolve)
         if kind == "random_vector":
             direction = random_direction(direction, int(point.param("seed", 0)))
-        return VectorAdd(
+        if kind == "other_vector":
+            layer, direction = norm_matched(point, direction, resolve)
+        if kind == "feedback_vector":  # the strength: a controller that sets alpha from each step's speed
+            add, strength = FeedbackVectorAdd, speed_feedback(point).controller
+        else:
+            add, strength = VectorAdd, float(point.param("alpha"))
+        return add(
             layer,
             torch.as_tensor(direction, dtype=torch.float32),
-            float(point.param("alpha")),
+            strength,
             VECTOR_SITES[point.param("site", "resid")],
             positions,
             phase,
@@ -104,6 +122,12 @@ def condition_intervention(adapter: VLAAdapter, point: Any, resolve: Callable[[s
 VECTOR_SITES = {"resid": "resid", "attn": "attn", "mlp": "ffn"}
 
 
+def speed_feedback(point: Any) -> SpeedFeedback:
+    """A feedback_vector point's controller settings (its keys of FEEDBACK_KEYS; the rest default)."""
+    given = {key: point.param(key) for key in FEEDBACK_KEYS if point.param(key) is not None}
+    return SpeedFeedback(**{key: int(v) if key == "window" else float(v) for key, v in given.items()})
+
+
 def denoising_window(point: Any) -> DenoisingWindow | None:
     """The denoising steps and chunk positions a point's ``steps`` / ``chunk`` name (None: everywhere)."""
     steps, chunk = parse_steps(point.param("steps")), point.param("chunk")
@@ -112,18 +136,30 @@ def denoising_window(point: Any) -> DenoisingWindow | None:
     return DenoisingWindow(steps, None if chunk is None else tuple(int(j) for j in chunk))
 
 
-def point_direction(point: Any, resolve: Callable[[str], str]) -> tuple[int, np.ndarray]:
+def point_direction(
+    point: Any, resolve: Callable[[str], str], key: str = "vectors", method_key: str = "method"
+) -> tuple[int, np.ndarray]:
     """(layer, residual-space direction) of a vector grid point: its vectors file's ``method``
-    (default residual) at its ``layer`` (default the file's)."""
-    vectors = load_vectors(resolve(point.param("vectors")))
-    method = point.param("method", "residual")
+    (default residual) at its ``layer`` (default the file's); ``key`` / ``method_key`` name
+    another file and method of the point (an other_vector's ``norm_of``)."""
+    vectors = load_vectors(resolve(point.param(key)))
+    method = point.param(method_key, "residual")
     if method not in vectors.methods or vectors.methods[method].space != "residual":
         usable = [m for m, v in vectors.methods.items() if v.space == "residual"]
         raise VlaSteerError(
-            f"vectors method {method!r} is not a residual-space direction in "
-            f"{point.param('vectors')}; choose one of {usable}"
+            f"vectors method {method!r} is not a residual-space direction in {point.param(key)}; choose one of {usable}"
         )
     return int(point.param("layer", vectors.layer)), vectors.methods[method].direction
+
+
+def norm_matched(point: Any, direction: np.ndarray, resolve: Callable[[str], str]) -> tuple[int, np.ndarray]:
+    """An other_vector point's (layer, direction): ``direction`` scaled to the norm of its ``norm_of``
+    direction, at that direction's layer unless the point names one."""
+    layer, target = point_direction(point, resolve, "norm_of", "norm_method")
+    norm = float(np.linalg.norm(direction))
+    if norm == 0.0:
+        raise VlaSteerError(f"condition {point.condition!r}: {point.param('vectors')} holds a zero direction")
+    return layer, direction * (float(np.linalg.norm(target)) / norm)
 
 
 def load_steer_intervention(

@@ -35,7 +35,7 @@ METRICS = {
     "peak_height": ("absolute", "peak height (episode maximum) vs unsteered (cm)", 100.0),
     "peak_carry_height": ("absolute", "peak carry height vs unsteered (cm)", 100.0),
 }
-CONTROL_TYPES = ("random_vector", "random_neurons")
+CONTROL_TYPES = ("random_vector", "random_neurons", "other_vector")
 FRONTIER_JSON, FRONTIER_PNG = "frontier.json", "frontier.png"
 
 

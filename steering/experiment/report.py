@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from rollouts.metrics import finite, summarize_experiment, supports_difference
+from rollouts.metrics import finite, paired_comparison, summarize_experiment, supports_difference
 from rollouts.runner import read_episodes
 from steering.experiment import frontier as F
 from steering.experiment.spec import ExperimentSpec
@@ -325,12 +325,14 @@ def describe_condition(kind: str, params: dict, base_dir: str | Path = ".", cont
             )
         parts.append(f"alpha {params.get('alpha')}")
         return " · ".join(parts + where())
-    if kind in ("vector", "random_vector"):
+    if kind in ("vector", "random_vector", "other_vector"):
         vectors = params.get("vectors")
         meta = _vectors_info(vectors, base_dir) if vectors else None
         parts = [f"vectors {file_label(vectors)}"]
         if kind == "random_vector":
             parts = [f"random direction (seed {params.get('seed', 0)}) of the norm of {file_label(vectors)}"]
+        if kind == "other_vector":
+            parts = [f"direction of {file_label(vectors)} at the norm of {file_label(params.get('norm_of'))}"]
         if meta:
             parts.append(f"concept '{html.escape(str(meta['concept']))}'")
         layer = params.get("layer", meta["layer"] if meta else "?")
@@ -392,7 +394,7 @@ def _vectors_info(path: Any, base_dir: str | Path) -> dict | None:
 
 
 #: Condition types in table order (their figure colours C0, C1, ...).
-CONDITION_TYPES = ("unsteered", "neurons", "random_neurons", "vector", "sae_feature", "random_vector")
+CONDITION_TYPES = ("unsteered", "neurons", "random_neurons", "vector", "sae_feature", "random_vector", "other_vector")
 
 
 def _order(point: str, s: dict) -> tuple:
@@ -708,9 +710,66 @@ def markdown_report(run_dir: Path | str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def build_markdown(run_dir: Path | str, out: Path | str | None = None) -> str:
-    """The markdown report; also written (atomically) to ``out`` when given."""
+#: Per-task metrics: how the paired effect is shown (relative to unsteered, or in centimetres).
+PER_TASK_METRICS = {"displacement_per_step": "relative", "peak_carry_height": "cm"}
+
+
+def per_task_markdown(run_dir: Path | str, metric: str = "displacement_per_step") -> str:
+    """Each condition against unsteered task by task, as markdown: the paired effect on ``metric``
+    [its bootstrap 95 % interval] and success against unsteered's on the same seeds. What a preset
+    that must hold on every task is read by; pairs where either side has no value (nothing carried)
+    are left out of that task's effect."""
+    if metric not in PER_TASK_METRICS:
+        raise VlaSteerError(f"--per-task {metric!r}: expected one of {', '.join(PER_TASK_METRICS)}")
+    summary, episodes = load_run_summary(run_dir)
+    by_point: dict[str, dict[tuple, dict]] = {}
+    for e in episodes:
+        if e.get("error") is None:
+            by_point.setdefault(e["condition"], {})[(e["task"], e["style"], e["episode"])] = e
+    base = by_point.get("unsteered")
+    if base is None:
+        raise VlaSteerError(f"{run_dir}: per-task effects need an 'unsteered' condition; it has {sorted(by_point)}")
+    tasks = sorted({key[0] for key in base})
+    lines = [
+        f"Per task, against unsteered on the same seeds: {metric} "
+        + ("relative change" if PER_TASK_METRICS[metric] == "relative" else "change in cm")
+        + " [bootstrap 95 % interval of the paired difference]; success steered / unsteered.",
+        "",
+        "| condition | " + " | ".join(tasks) + " | all |",
+        "|" + "---|" * (len(tasks) + 2),
+    ]
+    points = [p for p, _ in sorted(summary["conditions"].items(), key=lambda kv: _order(kv[0], kv[1]))]
+    for point in (p for p in points if p != "unsteered" and p in by_point):
+        pairs = [(e, base[key]) for key, e in by_point[point].items() if key in base]
+        cells = [_task_effect([(a, b) for a, b in pairs if a["task"] == t], metric) for t in tasks]
+        lines.append(f"| {point} | " + " | ".join(cells + [_task_effect(pairs, metric)]) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _task_effect(pairs: list[tuple[dict, dict]], metric: str) -> str:
+    """One cell of :func:`per_task_markdown`: effect [interval], steered / unsteered successes."""
+    success = f"{sum(bool(a['success']) for a, _ in pairs)}/{sum(bool(b['success']) for _, b in pairs)}"
+    values = [(a["metrics"].get(metric), b["metrics"].get(metric)) for a, b in pairs]
+    values = [(x, y) for x, y in values if x is not None and y is not None]
+    if not values:
+        return f"- · {success}"
+    comp = paired_comparison(*zip(*values))
+    low, high = (_number(c) for c in comp["difference_ci95"])
+    if PER_TASK_METRICS[metric] == "relative":
+        control = _number(comp["mean_control"]) or math.nan
+        scale, unit = 100.0 / control, " %"
+    else:
+        scale, unit = 100.0, " cm"
+    interval = "" if low is None or high is None else f" [{low * scale:+.1f}, {high * scale:+.1f}]"
+    return f"{comp['mean_difference'] * scale:+.1f}{unit}{interval} · {success}"
+
+
+def build_markdown(run_dir: Path | str, out: Path | str | None = None, per_task: str | None = None) -> str:
+    """The markdown report (and, with ``per_task`` naming a metric, its per-task table); also
+    written (atomically) to ``out`` when given."""
     text = markdown_report(run_dir)
+    if per_task is not None:
+        text += "\n" + per_task_markdown(run_dir, per_task)
     if out is not None:
         write_text_atomic(out, text)
     return text

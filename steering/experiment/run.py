@@ -102,8 +102,9 @@ def _run_job(job: EpisodeJob) -> dict:
     env = _env_for(spec, policy, job.task, job.style)
     keep_frames = job.episode < spec.gifs
     try:
-        with condition_context(policy, job.point, spec):
-            record = run_episode(policy, env, job.seed, env.instruction, keep_frames=keep_frames)
+        context = condition_context(policy, job.point, spec)
+        with context:  # a feedback condition watches the episode through it (rollouts.episode's hooks)
+            record = run_episode(policy, env, job.seed, env.instruction, keep_frames=keep_frames, observer=context)
     except VlaSteerError as err:  # an intervention that cannot be applied
         record = {
             "seed": job.seed,

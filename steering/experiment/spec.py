@@ -34,6 +34,9 @@ SPEC_KEYS = {
 #: action expert), ``site`` (resid, attn or mlp), ``steps`` (denoising steps: all, first:K or a list)
 #: and ``chunk`` (the chunk positions); see interp.interventions.DenoisingWindow.
 EXPERT_KEYS = ("expert", "site", "steps", "chunk")
+#: A feedback_vector's controller (steering.feedback.SpeedFeedback): the speed it holds, as a ratio of
+#: the unsteered ``reference`` (metres per step), its gains, its clamp and its measuring window.
+FEEDBACK_KEYS = ("reference", "target_ratio", "alpha_max", "kp", "ki", "kd", "window", "alpha_init")
 CONDITION_KEYS = {
     "unsteered": {"name", "type"},
     "neurons": {"name", "type", "clusters", "alpha", "sizes", "positions", "phase"},
@@ -54,8 +57,48 @@ CONDITION_KEYS = {
         "matched_to",
         *EXPERT_KEYS,
     },
+    # another concept's direction at a vector condition's site, scaled to that condition's norm: the
+    # different-concept control (is the effect the concept's, or any push of that size there?)
+    "other_vector": {
+        "name",
+        "type",
+        "vectors",
+        "method",
+        "norm_of",
+        "norm_method",
+        "alpha",
+        "layer",
+        "positions",
+        "phase",
+        "matched_to",
+        *EXPERT_KEYS,
+    },
+    # a vector whose alpha a controller sets each step from the episode's speed (steering.feedback)
+    "feedback_vector": {
+        "name",
+        "type",
+        "vectors",
+        "method",
+        "layer",
+        "positions",
+        "phase",
+        *EXPERT_KEYS,
+        *FEEDBACK_KEYS,
+    },
     # a steering spec file (steering.experiment.validation.load_steer_spec), read into the condition it holds
-    "spec": {"name", "type", "file", "alpha", "layer", "positions", "phase", "steps", "chunk"},
+    "spec": {
+        "name",
+        "type",
+        "file",
+        "alpha",
+        "layer",
+        "positions",
+        "phase",
+        "steps",
+        "chunk",
+        "reference",
+        "target_ratio",
+    },
 }
 #: Old key names still read, with a FutureWarning: condition type -> {old: new}.
 RENAMED_KEYS = {"sae_feature": {"value": "alpha"}}
@@ -75,9 +118,8 @@ class GridPoint:
 
     @property
     def id(self) -> str:
-        if not self.params:
-            return self.condition
-        return self.condition + "@" + ",".join(f"{k}={v}" for k, v in self.params if k in _GRID_KEYS)
+        grid = [f"{k}={v}" for k, v in self.params if k in _GRID_KEYS]
+        return self.condition + "@" + ",".join(grid) if grid else self.condition  # feedback_vector: no grid
 
     def param(self, key: str, default: Any = None) -> Any:
         return dict(self.params).get(key, default)
@@ -121,19 +163,26 @@ class ExperimentSpec:
 # ----- matched random controls (rollouts.metrics.matched_random_controls pairs neuron ones) ---------
 #: What a `random_neurons` condition with `matched_to: X` takes from neurons condition X.
 MATCHED_KEYS = ("clusters", "alpha", "sizes", "positions", "phase")
+#: Where a vector condition acts and how strongly: what its controls take from it.
+_VECTOR_SITE_KEYS = ("alpha", "layer", "positions", "phase", *EXPERT_KEYS)
 #: Per control type: the type it is matched to and the keys it takes from that condition.
 MATCHED_CONTROLS = {
     "random_neurons": ("neurons", MATCHED_KEYS),
-    "random_vector": ("vector", ("vectors", "method", "alpha", "layer", "positions", "phase", *EXPERT_KEYS)),
+    "random_vector": ("vector", ("vectors", "method", *_VECTOR_SITE_KEYS)),
+    "other_vector": ("vector", (*_VECTOR_SITE_KEYS, "norm_of", "norm_method")),
 }
+#: Keys a control takes from its target under another name: the other_vector's norm comes from the
+#: target's direction, while its own ``vectors`` and ``method`` name the other concept's.
+MATCHED_RENAMES = {"other_vector": {"vectors": "norm_of", "method": "norm_method"}}
 
 
 def resolve_matched_controls(conditions: list) -> list:
     """Conditions with every ``random_neurons`` + ``matched_to: X`` given X's clusters file,
     alpha, sizes, positions and phase: one random set per point of X, with X's per-layer counts
-    (its own ``seed``); and every ``random_vector`` + ``matched_to: X`` given vector condition X's
+    (its own ``seed``); every ``random_vector`` + ``matched_to: X`` given vector condition X's
     vectors file, method, alpha, layer, positions and phase (a random direction of X's norm at X's
-    site). The spec as written is kept; this is what its grid expands."""
+    site); and every ``other_vector`` + ``matched_to: X`` X's site and alpha, and X's direction as
+    ``norm_of``. The spec as written is kept; this is what its grid expands."""
     named: dict[str, list[dict]] = {}
     for condition in conditions:
         if isinstance(condition, dict):
@@ -161,7 +210,8 @@ def resolve_matched_controls(conditions: list) -> list:
                     f"condition {name!r}: matched_to {target!r} takes {', '.join(keys)} from "
                     f"{target!r}; remove {', '.join(map(repr, given))}"
                 )
-            condition = {**condition, **{k: found[0][k] for k in keys if k in found[0]}}
+            target_keys = {MATCHED_RENAMES.get(kind, {}).get(k, k): v for k, v in found[0].items()}
+            condition = {**condition, **{k: target_keys[k] for k in keys if k in target_keys}}
         out.append(condition)
     return out
 

@@ -26,12 +26,12 @@ from interp.models import resolve_model
 from rollouts.runner import model_identity
 from steering.experiment.report import check_run_dir
 from steering.experiment.validation import load_steer_spec
-from steering.vectors import load_vectors
+from steering.vectors import expert_stack, load_vectors
 from vla_steer.errors import ALLOW_MISMATCH, VlaSteerError, refuse_mismatch
 from vla_steer.files import read_json_object, write_text_atomic
 
 #: Metrics an alpha can be chosen on, and whether their goal is a relative change.
-METRICS = {"displacement_per_step": True, "peak_height": False}
+METRICS = {"displacement_per_step": True, "peak_height": False, "peak_carry_height": False}
 
 
 def _effect(point: dict[str, Any], base: dict[str, Any], metric: str) -> float:
@@ -141,6 +141,8 @@ def write_steer_spec(
         "vectors": os.path.relpath(vectors.resolve(), out.resolve().parent),
         "method": method,
         "layer": int(loaded.layer),
+        # a direction read in one expert's denoising passes goes back there (site-vectors --expert)
+        **{key: loaded.metadata[key] for key in ("expert", "steps") if key in loaded.metadata},
         "positions": positions or loaded.metadata.get("positions", "all"),
         "phase": phase,
         "alpha": float(alpha),
@@ -161,7 +163,7 @@ def check_preset(path: Path | str) -> list[str]:
     if "model" not in meta:
         return [f"{path}: names no model"]
     model = resolve_model(meta["model"])
-    config = _widths(model)
+    config = _widths(model, condition.get("expert"))
     vectors = load_vectors(condition["vectors"])
     direction = vectors.methods[condition.get("method", "residual")].direction
     layer = int(condition.get("layer", vectors.layer))
@@ -183,11 +185,13 @@ def check_preset(path: Path | str) -> list[str]:
     return problems
 
 
-def _widths(model: Path) -> dict[str, int]:
-    """{d_model, n_layers} of a model directory: its config.json, else the loaded adapter's."""
+def _widths(model: Path, expert: str | None = None) -> dict[str, int]:
+    """{d_model, n_layers} of a model directory (of its layer group ``expert`` where one is named):
+    its config.json, else the loaded adapter's."""
     config_file = model / "config.json"
-    config = read_json_object(config_file) if config_file.is_file() else {}
+    config = read_json_object(config_file) if config_file.is_file() and expert is None else {}
     if "d_model" in config and "n_layers" in config:
         return {"d_model": int(config["d_model"]), "n_layers": int(config["n_layers"])}
     adapter = load_adapter(model)
-    return {"d_model": int(adapter.d_model), "n_layers": int(adapter.n_layers)}
+    stack = adapter if expert is None else expert_stack(adapter, expert)
+    return {"d_model": int(stack.d_model), "n_layers": int(stack.n_layers)}

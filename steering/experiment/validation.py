@@ -64,16 +64,26 @@ REQUIRED_KEYS: dict[str, tuple[str, ...]] = {
     "vector": ("vectors", "alpha"),
     "sae_feature": ("sae", "feature", "alpha", "layer"),
     "random_vector": ("vectors", "alpha"),
+    "other_vector": ("vectors", "norm_of", "alpha"),
+    "feedback_vector": ("vectors", "reference", "target_ratio", "alpha_max"),
     "spec": ("file",),
 }
 #: Condition types that steer the model's internals (they need a model directory).
-STEERED_TYPES = ("neurons", "random_neurons", "vector", "sae_feature", "random_vector")
-#: Control types whose ``matched_to`` supplies the required keys.
-MATCHED_CONTROL_TYPES = ("random_neurons", "random_vector")
+STEERED_TYPES = (
+    "neurons",
+    "random_neurons",
+    "vector",
+    "sae_feature",
+    "random_vector",
+    "other_vector",
+    "feedback_vector",
+)
+#: Control types whose ``matched_to`` supplies the required keys, and what they still need themselves.
+MATCHED_CONTROL_TYPES = {"random_neurons": (), "random_vector": (), "other_vector": ("vectors",)}
 #: Keys of a steering spec file besides its condition's: what it belongs to, and a note.
 STEER_META_KEYS = {"model", "weights_sha256", "description"}
 #: Condition types a steering spec file may hold (a control's matched_to needs an experiment).
-STEER_TYPES = ("vector", "random_vector", "sae_feature", "neurons", "random_neurons")
+STEER_TYPES = ("vector", "random_vector", "sae_feature", "neurons", "random_neurons", "feedback_vector")
 _FILE_KINDS = {
     "clusters": "a clusters YAML (`vla-steer clusters`)",
     "vectors": "a vectors .safetensors file (`vla-steer vectors`)",
@@ -196,7 +206,7 @@ def _check_condition_fields(
     condition = {renames.get(k, k): v for k, v in condition.items()}
     required = REQUIRED_KEYS[kind]
     if kind in MATCHED_CONTROL_TYPES and "matched_to" in condition:
-        required = ()
+        required = MATCHED_CONTROL_TYPES[kind]
     missing = [key for key in required if key not in condition]
     if missing:
         raise SpecError(
@@ -214,6 +224,8 @@ def _check_condition_fields(
         "name": (lambda v: isinstance(v, str) and v != "", "a non-empty string"),
         "clusters": (lambda v: isinstance(v, str) and v != "", _FILE_KINDS["clusters"]),
         "vectors": (lambda v: isinstance(v, str) and v != "", _FILE_KINDS["vectors"]),
+        "norm_of": (lambda v: isinstance(v, str) and v != "", _FILE_KINDS["vectors"]),
+        "norm_method": (lambda v: isinstance(v, str) and v != "", "a method name in the norm_of file"),
         "sae": (lambda v: isinstance(v, str) and v != "", _FILE_KINDS["sae"]),
         "alpha": (lambda v: axis_ok(v, _is_number), "a finite number or a non-empty list of finite numbers"),
         "sizes": (
@@ -225,7 +237,7 @@ def _check_condition_fields(
         "seed": (lambda v: _is_int(v) and v >= 0, "a whole number >= 0"),
         "matched_to": (
             lambda v: isinstance(v, str) and v != "",
-            "the name of a neurons (random_neurons) or vector (random_vector) condition",
+            "the name of a neurons (random_neurons) or vector (random_vector, other_vector) condition",
         ),
         "file": (lambda v: isinstance(v, str) and v != "", "a steering spec file (YAML)"),
         "model": (lambda v: isinstance(v, str) and v != "", "the model directory or shipped name it was derived on"),
@@ -247,10 +259,32 @@ def _check_condition_fields(
             lambda v: isinstance(v, list) and bool(v) and all(_is_int(j) and j >= 0 for j in v),
             "a list of chunk positions (whole numbers >= 0)",
         ),
+        **FEEDBACK_CHECKS,
     }
     for key, (test, expected) in checks.items():
         if key in condition and not test(condition[key]):
             raise bad(key, expected)
+    if kind == "feedback_vector" and abs(condition.get("alpha_init", 0.0)) > condition["alpha_max"]:
+        raise bad("alpha_init", f"a number within +-alpha_max ({condition['alpha_max']})")
+
+
+#: The keys of a feedback_vector's controller (steering.feedback) and what each must hold.
+FEEDBACK_CHECKS: dict[str, tuple[Callable[[Any], bool], str]] = {
+    "reference": (
+        lambda v: _is_number(v) and v > 0,
+        "the unsteered displacement per step in metres, > 0 (displacement_per_step of an unsteered run)",
+    ),
+    "target_ratio": (
+        lambda v: _is_number(v) and v > 0,
+        "the target speed as a ratio of 'reference', > 0 (1.4: 40 % faster)",
+    ),
+    "alpha_max": (lambda v: _is_number(v) and v >= 0, "the largest |alpha| the controller may set, a number >= 0"),
+    "kp": (lambda v: _is_number(v) and v > 0, "a proportional gain > 0"),
+    "ki": (lambda v: _is_number(v) and v >= 0, "an integral gain >= 0 (0: none)"),
+    "kd": (lambda v: _is_number(v) and v >= 0, "a derivative gain >= 0 (0: none)"),
+    "window": (lambda v: _is_int(v) and v >= 1, "the steps the speed is averaged over, a whole number >= 1"),
+    "alpha_init": (_is_number, "the alpha before the window fills, a finite number"),
+}
 
 
 def _steps_ok(value: Any) -> bool:
@@ -417,21 +451,28 @@ def check_condition_against(
                 raise SpecError(
                     f"{where} key 'sizes' has {size}; expected at most the {cluster.size} neurons of {path}"
                 )
-    elif kind in ("vector", "random_vector"):
-        path, vectors = loaded("vectors", load_vectors)
-        method = condition.get("method", "residual")
-        usable = [m for m, v in vectors.methods.items() if v.space == "residual"]
-        if method not in usable:
-            raise SpecError(
-                f"{where} key 'method' is {method!r}; expected a residual-space method of {path}: "
-                f"{', '.join(usable) or '(none)'}"
-            )
-        width = len(vectors.methods[method].direction)
-        if width != d_model:
-            raise SpecError(
-                f"{where} key 'vectors': {path} method {method!r} is {width} wide; expected {d_model}, "
-                f"the residual width of {model} (were the vectors computed on another model?)"
-            )
+    elif kind in ("vector", "random_vector", "other_vector", "feedback_vector"):
+
+        def direction_file(key: str, method_key: str) -> tuple[str, Any]:
+            path, vectors = loaded(key, load_vectors)
+            method = condition.get(method_key, "residual")
+            usable = [m for m, v in vectors.methods.items() if v.space == "residual"]
+            if method not in usable:
+                raise SpecError(
+                    f"{where} key {method_key!r} is {method!r}; expected a residual-space method of {path}: "
+                    f"{', '.join(usable) or '(none)'}"
+                )
+            width = len(vectors.methods[method].direction)
+            if width != d_model:
+                raise SpecError(
+                    f"{where} key {key!r}: {path} method {method!r} is {width} wide; expected {d_model}, "
+                    f"the residual width of {model} (were the vectors computed on another model?)"
+                )
+            return path, vectors
+
+        path, vectors = direction_file("vectors", "method")
+        if kind == "other_vector":  # its layer defaults to the direction whose norm it takes
+            path, vectors = direction_file("norm_of", "norm_method")
         layer = condition.get("layer", vectors.layer)
         check_layer(int(layer), "key 'layer'" if "layer" in condition else f"the layer of {path}")
     elif kind == "sae_feature":
@@ -502,7 +543,7 @@ def load_steer_spec(path: Path | str) -> dict[str, Any]:
 
 
 #: Keys an experiment's ``{type: spec, file: ...}`` condition may set over its file's.
-SPEC_OVERRIDES = ("alpha", "layer", "positions", "phase", "steps", "chunk")
+SPEC_OVERRIDES = ("alpha", "layer", "positions", "phase", "steps", "chunk", "reference", "target_ratio")
 #: A vector condition's ``site`` names (steering.experiment.conditions.VECTOR_SITES maps them to hooks).
 VECTOR_SITES = ("resid", "attn", "mlp")
 

@@ -520,3 +520,20 @@ def test_pi05_injected_keys_and_values_plan_the_sources_chunk(pi05) -> None:
     np.testing.assert_allclose(plan(inject, OTHER_TASK), recorded, atol=1e-5)
     torch.manual_seed(0)
     assert np.abs(np.stack(pi05.adapter.plan(pi05.observation, OTHER_TASK)) - recorded).max() > 1e-4
+
+
+def test_pi05_action_expert_directions_share_the_noise_of_both_sides(pi05) -> None:
+    from interp.flow_patching import frame_noise, prepare_frame
+    from interp.patching import ContrastPair, Side
+    from steering.vectors import vectors_from_frames
+
+    adapter = pi05.adapter
+    frames = lambda task: [[(task, pi05.observation)]]  # noqa: E731  one episode of one frame
+    same = vectors_from_frames(adapter, frames(TASK), frames(TASK), "none", 1, {}, expert="action")
+    assert not np.any(same.methods["residual"].direction)  # the same noise: identical runs
+    vectors = vectors_from_frames(adapter, frames(TASK), frames(OTHER_TASK), "task", 1, {}, expert="action")
+    site = Site("resid", 1, "action")
+    pair = ContrastPair(Side(TASK, pi05.observation), Side(OTHER_TASK, pi05.observation))
+    expected = prepare_frame(adapter, pair, frame_noise(adapter, 0, 0), [site]).difference[site].numpy()
+    np.testing.assert_allclose(vectors.methods["residual"].direction, expected, rtol=1e-4, atol=1e-6)
+    assert vectors.metadata["expert"] == "action" and expected.shape == (adapter.group("action").d_model,)

@@ -87,3 +87,48 @@ def test_a_missed_compositor_frame_is_captured_again_and_other_errors_are_not(tm
     with pytest.raises(Error, match="closed"):
         capture(other, tmp_path / "c.png")
     assert other.pauses == []
+
+
+def test_the_per_task_table_pairs_each_task_with_unsteered_on_the_same_seeds(report, tmp_path):
+    import json
+
+    from steering.experiment.report import per_task_markdown
+
+    run = tmp_path / "run"
+    shutil.copytree(report.parent, run)
+    episodes = [json.loads(line) for line in (run / "episodes.jsonl").read_text().splitlines()]
+    steered = []
+    for e in episodes:  # stove_on 1.5x as fast, bowl_on_plate unchanged, one stove_on episode lost
+        scale = 1.5 if e["task"] == "stove_on" else 1.0
+        metrics = {**e["metrics"], "displacement_per_step": e["metrics"]["displacement_per_step"] * scale}
+        lost = e["task"] == "stove_on" and e["episode"] == 0
+        steered.append(
+            {
+                **e,
+                "condition": "faster",
+                "condition_name": "faster",
+                "condition_type": "vector",
+                "metrics": metrics,
+                "success": False if lost else e["success"],
+            }
+        )
+    (run / "episodes.jsonl").write_text("".join(json.dumps(e) + "\n" for e in episodes + steered))
+    (run / "summary.json").unlink()
+    table = per_task_markdown(run)
+    row = next(line for line in table.splitlines() if line.startswith("| faster |"))
+    cells = [c.strip() for c in row.strip("|").split("|")][1:]
+    header = next(line for line in table.splitlines() if line.startswith("| condition |"))
+    tasks = [c.strip() for c in header.strip("|").split("|")][1:]
+    by_task = dict(zip(tasks, cells))
+
+    def wins(task: str, steered_side: bool = False) -> int:
+        return sum(
+            bool(e["success"]) and not (steered_side and e["episode"] == 0) for e in episodes if e["task"] == task
+        )
+
+    assert by_task["stove_on"].startswith("+50.0 % [")  # the mean difference is half the control mean
+    assert by_task["stove_on"].endswith(f"· {wins('stove_on', True)}/{wins('stove_on')}")
+    assert by_task["bowl_on_plate"].startswith("+0.0 %")
+    assert by_task["bowl_on_plate"].endswith(f"· {wins('bowl_on_plate')}/{wins('bowl_on_plate')}")
+    with pytest.raises(Exception, match="expected one of displacement_per_step, peak_carry_height"):
+        per_task_markdown(run, "speed")

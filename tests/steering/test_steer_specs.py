@@ -29,13 +29,19 @@ def _cli(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
     )
 
 
-@pytest.mark.parametrize("name", NAMES)
-def test_each_preset_fits_the_model_it_names(name: str) -> None:
-    path = PRESETS / f"{name}.yaml"
+#: The shipped presets per model (tiny-pi05-default ships no `higher`: PROVENANCE.md says why).
+SHIPPED = [(model, name) for model in ("tiny-vla-default", "tiny-pi05-default") for name in NAMES]
+SHIPPED.remove(("tiny-pi05-default", "higher"))
+
+
+@pytest.mark.parametrize("model, name", SHIPPED)
+def test_each_preset_fits_the_model_it_names(model: str, name: str) -> None:
+    folder = PRESETS.parent / model
+    path = folder / f"{name}.yaml"
     assert check_preset(path) == []
     condition = load_steer_spec(path)
-    assert condition["_steer_spec"]["model"] == "tiny-vla-default"
-    assert Path(condition["vectors"]).parent == PRESETS  # its direction file ships beside it
+    assert condition["_steer_spec"]["model"] == model
+    assert Path(condition["vectors"]).parent == folder  # its direction file ships beside it
     assert np.linalg.norm(load_vectors(condition["vectors"]).methods[condition.get("method", "residual")].direction) > 0
 
 
@@ -158,6 +164,54 @@ def test_experiment_conditions_read_the_same_spec_and_match_a_random_control(tmp
     assert faster.type == "vector" and random.type == "random_vector"
 
 
+def test_an_other_concept_control_acts_at_the_site_and_norm_of_its_target(tmp_path: Path) -> None:
+    from steering.experiment.conditions import norm_matched, point_direction
+    from steering.experiment.validation import read_spec_file
+
+    shutil.copytree(PRESETS, tmp_path / "presets")
+    spec_path = _experiment(
+        tmp_path,
+        [
+            {"name": "unsteered", "type": "unsteered"},
+            {"name": "faster", "type": "spec", "file": "presets/faster.yaml"},
+            {
+                "name": "height_there",
+                "type": "other_vector",
+                "vectors": "presets/higher.safetensors",
+                "matched_to": "faster",
+            },
+        ],
+    )
+    spec = parse_spec(read_spec_file(spec_path), spec_path)
+    points = {p.condition: p for p in spec.grid()}
+    faster, other = points["faster"], points["height_there"]
+    assert other.type == "other_vector" and other.param("norm_of") == faster.param("vectors")
+    for key in ("alpha", "layer", "positions", "phase"):
+        assert other.param(key) == faster.param(key)
+    layer, direction = norm_matched(other, point_direction(other, spec.resolve)[1], spec.resolve)
+    target = load_vectors(tmp_path / "presets" / "faster.safetensors").methods["residual"].direction
+    higher = load_vectors(tmp_path / "presets" / "higher.safetensors")
+    assert layer == faster.param("layer") != higher.layer  # the target's site, not the file's own layer
+    assert np.isclose(np.linalg.norm(direction), np.linalg.norm(target))
+    cosine = direction @ higher.methods["residual"].direction
+    assert np.isclose(cosine, np.linalg.norm(direction) * np.linalg.norm(higher.methods["residual"].direction))
+
+
+def test_an_other_concept_control_needs_its_target_or_a_norm(tmp_path: Path) -> None:
+    from steering.experiment.validation import read_spec_file
+
+    shutil.copytree(PRESETS, tmp_path / "presets")
+    lone = {"name": "o", "type": "other_vector", "vectors": "presets/higher.safetensors", "alpha": 1.0}
+    spec_path = _experiment(tmp_path, [lone])
+    with pytest.raises(SpecError, match="missing key\\(s\\) 'norm_of'"):
+        parse_spec(read_spec_file(spec_path), spec_path)
+    spec_path = _experiment(
+        tmp_path, [{"name": "f", "type": "spec", "file": "presets/faster.yaml"}, {**lone, "matched_to": "f"}]
+    )
+    with pytest.raises(SpecError, match="takes .* from 'f'; remove 'alpha'"):
+        parse_spec(read_spec_file(spec_path), spec_path)
+
+
 def test_random_direction_has_the_norm_and_not_the_direction() -> None:
     like = np.arange(1.0, 129.0)
     a, b = random_direction(like, 0), random_direction(like, 1)
@@ -196,3 +250,16 @@ def test_choose_alpha_takes_the_goal_reaching_alpha_that_keeps_most_success(tmp_
     closest = choose_alpha(tmp_path, "f", "displacement_per_step", 0.8)
     assert closest["alpha"] == 7.0 and "no alpha reached the goal" in closest["reason"]
     assert choose_alpha(tmp_path, "f", "displacement_per_step", -0.3)["alpha"] == 2.0  # none lowers it: closest
+
+
+EXPERIMENTS = sorted(p for p in PRESETS.parent.glob("*/*.yaml") if "conditions" in yaml.safe_load(p.read_text()))
+
+
+@pytest.mark.parametrize("path", EXPERIMENTS, ids=lambda p: f"{p.parent.name}/{p.name}")
+def test_the_shipped_tuning_and_held_out_specs_parse_and_name_files_that_ship(path: Path) -> None:
+    from steering.experiment.validation import read_spec_file
+
+    spec = parse_spec(read_spec_file(path), path)
+    assert spec.model == path.parent.name
+    named = {p.param(k) for p in spec.grid() for k in ("vectors", "norm_of") if p.param(k)}
+    assert named and all(Path(spec.resolve(f)).is_file() for f in named), named

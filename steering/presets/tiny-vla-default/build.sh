@@ -37,3 +37,10 @@ $VS steer-spec --vectors $P/slower.safetensors --model tiny-vla-default --phase 
   --tuning "$W/tune_speed" --condition slower --metric displacement_per_step --goal -0.3
 $VS steer-spec --vectors $P/higher.safetensors --model tiny-vla-default --phase prefill --out $P/higher.yaml \
   --tuning "$W/tune_height" --condition higher --metric peak_height --goal 0.05
+# 5. the other-concept controls of the held-out runs: each concept's direction at the other's site
+$VS site-vectors --model tiny-vla-default --concept higher_at_speed_site --layer 0 --positions instruction --phase prefill \
+  --stride 4 --a $D/bowl_front_of_plate_high.hdf5 --b $D/bowl_front_of_plate_default.hdf5 --out $P/higher_L0.safetensors --quiet
+$VS site-vectors --model tiny-vla-default --concept faster_at_height_site --layer 1 --positions state --phase prefill --stride 4 \
+  --a $D/close_drawer_quickly.hdf5 --a $D/stove_off_quickly.hdf5 --a $D/bowl_front_of_plate_quickly.hdf5 \
+  --b $D/close_drawer_default.hdf5 --b $D/stove_off_default.hdf5 --b $D/bowl_front_of_plate_default.hdf5 \
+  --out $P/faster_L1.safetensors --quiet
