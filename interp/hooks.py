@@ -836,7 +836,7 @@ def override_neurons(
         yield
 
 
-def _site_vector(adapter: VLAAdapter, site: Site, vector: torch.Tensor | Sequence[float]) -> torch.Tensor:
+def site_vector(adapter: VLAAdapter, site: Site, vector: torch.Tensor | Sequence[float]) -> torch.Tensor:
     vector = torch.as_tensor(vector)
     group = adapter.group(site.group)
     width = group.d_ffn if site.kind == "ffn" else group.d_model
@@ -857,7 +857,7 @@ def add_vector(
     phase: Phase = "every_step",
 ) -> Iterator[None]:
     """Add ``scale * vector`` to the activation at ``site`` (activation addition; usually ``resid``)."""
-    delta = _site_vector(adapter, site, vector) * scale
+    delta = site_vector(adapter, site, vector) * scale
 
     def add(site_: Site, activation: torch.Tensor, selection: Selection, info: StepInfo) -> torch.Tensor:
         shifted = activation[:, selection] + delta.to(device=activation.device, dtype=activation.dtype)

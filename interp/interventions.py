@@ -28,12 +28,12 @@ from interp.hooks import (
     Selection,
     Site,
     StepInfo,
-    _site_vector,
     add_vector,
     compose,
     hook_sites,
     override_neurons,
     replace_activation,
+    site_vector,
     write_positions,
 )
 from interp.protocol import ActionNormStats, VLAAdapter
@@ -157,7 +157,7 @@ class VectorAdd:
         site = Site(self.site, self.layer, self.group)
         if self.window is None:
             return add_vector(adapter, site, self.vector, self.scale, self.positions, self.phase)
-        delta = _site_vector(adapter, site, self.vector) * self.scale
+        delta = site_vector(adapter, site, self.vector) * self.scale
 
         def add(site_: Site, activation: torch.Tensor, selection: Selection, info: StepInfo) -> torch.Tensor:
             shifted = activation[:, selection] + delta.to(device=activation.device, dtype=activation.dtype)
@@ -197,7 +197,7 @@ class FeedbackVectorAdd:
 
     def apply(self, adapter: VLAAdapter) -> FeedbackSteering:
         site = Site(self.site, self.layer, self.group)
-        return FeedbackSteering(adapter, self, site, _site_vector(adapter, site, self.vector))
+        return FeedbackSteering(adapter, self, site, site_vector(adapter, site, self.vector))
 
 
 class FeedbackSteering:

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from rollouts.datasets import LEROBOT_V3, open_demos, source_format, write_demos
-from rollouts.demo_schema import LIBERO_IMAGE_KEYS, LIBERO_OBS_KEYS, EpisodeRecord, _error
+from rollouts.demo_schema import LIBERO_IMAGE_KEYS, LIBERO_OBS_KEYS, EpisodeRecord, dataset_error
 from rollouts.lerobot_format import write_lerobot
 
 FORMATS = ("hdf5", "lerobot")
@@ -26,7 +26,7 @@ def demo_record(demo: Any, source: Path | str) -> EpisodeRecord:
     writer took."""
     missing = [k for k in LIBERO_OBS_KEYS if k not in demo.obs_keys]
     if missing:
-        raise _error(
+        raise dataset_error(
             source,
             demo.name,
             missing[0],
@@ -63,7 +63,7 @@ def convert(
     ``hdf5`` / ``lerobot``), atomically."""
     to = to or ("hdf5" if source_format(source) == LEROBOT_V3 else "lerobot")
     if to not in FORMATS:
-        raise _error(out, None, "format", f"is {to!r}; expected one of {list(FORMATS)}")
+        raise dataset_error(out, None, "format", f"is {to!r}; expected one of {list(FORMATS)}")
     with open_demos(source) as demos:
         env_args, problem_info = demos.env_args, dict(demos.problem_info)
         problem_info.setdefault("language_instruction", demos.instruction)

@@ -29,18 +29,12 @@ import numpy as np
 
 from rollouts.demo_schema import (
     ACTION_DIM,
-    LIBERO_DATA_ATTRS,  # noqa: F401  (re-exported: readers import the schema from here)
-    LIBERO_DEMO_ATTRS,  # noqa: F401  (re-exported: readers import the schema from here)
-    LIBERO_DEMO_KEYS,  # noqa: F401  (re-exported: readers import the schema from here)
     LIBERO_IMAGE_KEYS,
     LIBERO_OBS_KEYS,
     LIBERO_STEP_DATASETS,
-    ROBOT_JOINT_PREFIXES,  # noqa: F401  (re-exported: readers import the schema from here)
-    VLA_STEER_DATA_ATTRS,  # noqa: F401  (re-exported: readers import the schema from here)
-    VLA_STEER_DEMO_ATTRS,  # noqa: F401  (re-exported: readers import the schema from here)
     EpisodeRecord,
-    _abbreviate,
-    _error,
+    abbreviate,
+    dataset_error,
     env_observation,
 )
 from rollouts.lerobot_format import LeRobotDemos, is_dataset_dir, parse_source
@@ -72,7 +66,7 @@ def _episode_arrays(rec: EpisodeRecord, index: int, path: Path) -> dict[str, np.
     obs_keys = set(rec.obs)
     if obs_keys != set(LIBERO_OBS_KEYS):
         missing, extra = sorted(set(LIBERO_OBS_KEYS) - obs_keys), sorted(obs_keys - set(LIBERO_OBS_KEYS))
-        raise _error(
+        raise dataset_error(
             path,
             where,
             "obs",
@@ -82,22 +76,28 @@ def _episode_arrays(rec: EpisodeRecord, index: int, path: Path) -> dict[str, np.
     arrays.update({f"obs/{k}": np.asarray(rec.obs[k]) for k in LIBERO_OBS_KEYS})
     actions = arrays["actions"]
     if actions.ndim != 2 or actions.shape[1] != ACTION_DIM or actions.shape[0] == 0:
-        raise _error(path, where, "actions", f"expected shape (T>0, {ACTION_DIM}), got {actions.shape}")
+        raise dataset_error(path, where, "actions", f"expected shape (T>0, {ACTION_DIM}), got {actions.shape}")
     steps = actions.shape[0]
     for key, arr in arrays.items():
         if arr.ndim == 0 or arr.shape[0] != steps:
-            raise _error(path, where, key, f"expected {steps} steps (the length of 'actions'), got shape {arr.shape}")
+            raise dataset_error(
+                path, where, key, f"expected {steps} steps (the length of 'actions'), got shape {arr.shape}"
+            )
         if not (np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_):
-            raise _error(path, where, key, f"expected a numeric array, got dtype {arr.dtype}")
+            raise dataset_error(path, where, key, f"expected a numeric array, got dtype {arr.dtype}")
     for cam in LIBERO_IMAGE_KEYS:
         img = arrays[f"obs/{cam}"]
         if img.dtype != np.uint8 or img.ndim != 4 or img.shape[-1] != 3:
-            raise _error(path, where, f"obs/{cam}", f"expected (T,H,W,3) uint8 images, got {img.dtype} {img.shape}")
+            raise dataset_error(
+                path, where, f"obs/{cam}", f"expected (T,H,W,3) uint8 images, got {img.dtype} {img.shape}"
+            )
     if rec.perturbed is not None and np.shape(rec.perturbed) != (steps,):
-        raise _error(path, where, "perturbed", f"expected a ({steps},) step mask, got shape {np.shape(rec.perturbed)}")
+        raise dataset_error(
+            path, where, "perturbed", f"expected a ({steps},) step mask, got shape {np.shape(rec.perturbed)}"
+        )
     states, init_state = arrays["states"], np.asarray(rec.init_state)
     if states.ndim != 2 or init_state.shape != states.shape[1:]:
-        raise _error(
+        raise dataset_error(
             path,
             where,
             "init_state",
@@ -159,7 +159,7 @@ def write_demos(
     """
     path = Path(path)
     if "language_instruction" not in problem_info:
-        raise _error(path, "data", "problem_info", "expected a mapping with 'language_instruction'")
+        raise dataset_error(path, "data", "problem_info", "expected a mapping with 'language_instruction'")
     with atomic_path(path) as tmp:
         with h5py.File(tmp, "w", libver=_LIBVER) as f:
             data = f.create_group("data")
@@ -173,7 +173,7 @@ def write_demos(
                     progress()
                 raise_if_interrupted()
             if not seeds:
-                raise _error(path, "data", None, "expected at least one episode, the iterable yielded none")
+                raise dataset_error(path, "data", None, "expected at least one episode, the iterable yielded none")
             version = toolkit_version()
             data.attrs["problem_info"] = json.dumps(dict(problem_info), default=json_default)
             data.attrs["env_args"] = json.dumps(dict(env_args), default=json_default)
@@ -221,13 +221,13 @@ class Demo:
         return int(self._group["actions"].shape[0])
 
     def _fail(self, key: str | None, expected: str) -> DatasetError:
-        return _error(self._file.path, self._where, key, expected)
+        return dataset_error(self._file.path, self._where, key, expected)
 
     def _dataset(self, key: str) -> h5py.Dataset:
         node = self._group.get(key)
         if not isinstance(node, h5py.Dataset):
             present = sorted(k for k in self._group if isinstance(self._group[k], h5py.Dataset))
-            raise self._fail(key, f"missing; datasets present: {_abbreviate(present)}")
+            raise self._fail(key, f"missing; datasets present: {abbreviate(present)}")
         return node
 
     def _obs_group(self) -> h5py.Group | None:
@@ -335,7 +335,7 @@ class Demo:
     def _obs_dataset(self, key: str) -> h5py.Dataset:
         obs = self._obs_group()
         if obs is None or not isinstance(obs.get(key), h5py.Dataset):
-            raise self._fail(f"obs/{key}", f"missing; obs keys present: {_abbreviate(self.obs_keys)}")
+            raise self._fail(f"obs/{key}", f"missing; obs keys present: {abbreviate(self.obs_keys)}")
         return obs[key]
 
     def _image_dataset(self, camera: str) -> h5py.Dataset:
@@ -391,17 +391,21 @@ class DemoFile:
         try:
             self._data = self._h5.get("data")
             if not isinstance(self._data, h5py.Group):
-                raise _error(self.path, None, "data", f"missing group; top-level keys: {_abbreviate(sorted(self._h5))}")
+                raise dataset_error(
+                    self.path, None, "data", f"missing group; top-level keys: {abbreviate(sorted(self._h5))}"
+                )
             self.problem_info: dict[str, Any] = self._json_attr("problem_info", required=True)
             if not isinstance(self.problem_info.get("language_instruction"), str):
-                raise _error(self.path, "data", "problem_info", "expected JSON with a string 'language_instruction'")
+                raise dataset_error(
+                    self.path, "data", "problem_info", "expected JSON with a string 'language_instruction'"
+                )
             self.demo_names: list[str] = sorted(
                 (k for k in self._data if _DEMO_NAME.fullmatch(k)), key=lambda k: int(k.split("_")[1])
             )
             for name in self.demo_names:
                 for key in ("actions", "states"):
                     if not isinstance(self._data[name].get(key), h5py.Dataset):
-                        raise _error(self.path, f"data/{name}", key, "missing dataset (required for reading)")
+                        raise dataset_error(self.path, f"data/{name}", key, "missing dataset (required for reading)")
         except BaseException:
             self._h5.close()
             raise
@@ -410,14 +414,14 @@ class DemoFile:
         raw = self._data.attrs.get(name)
         if raw is None:
             if required:
-                raise _error(self.path, "data", name, "missing attribute; expected a JSON object")
+                raise dataset_error(self.path, "data", name, "missing attribute; expected a JSON object")
             return {}
         try:
             value = json.loads(_as_str(raw))
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise _error(self.path, "data", name, f"expected valid JSON ({exc})") from None
+            raise dataset_error(self.path, "data", name, f"expected valid JSON ({exc})") from None
         if not isinstance(value, dict):
-            raise _error(self.path, "data", name, f"expected a JSON object, got {type(value).__name__}")
+            raise dataset_error(self.path, "data", name, f"expected a JSON object, got {type(value).__name__}")
         return value
 
     @property
@@ -457,7 +461,7 @@ class DemoFile:
             if -len(self) <= index < len(self):
                 return Demo(self, self.demo_names[index])
         where = f"data/{name}" if isinstance(name_or_index, str) else f"demo index {index}"
-        raise _error(self.path, where, None, f"no such demo; valid demos: {_abbreviate(self.demo_names)}")
+        raise dataset_error(self.path, where, None, f"no such demo; valid demos: {abbreviate(self.demo_names)}")
 
     def validate(self) -> list[str]:
         for demo in self:
@@ -467,13 +471,13 @@ class DemoFile:
 
 def _open_h5(path: Path) -> h5py.File:
     if not path.exists():
-        raise _error(path, None, None, "file does not exist; expected a LIBERO-format HDF5 file")
+        raise dataset_error(path, None, None, "file does not exist; expected a LIBERO-format HDF5 file")
     if not path.is_file() or not h5py.is_hdf5(path):
-        raise _error(path, None, None, "not an HDF5 file; expected a LIBERO-format HDF5 file")
+        raise dataset_error(path, None, None, "not an HDF5 file; expected a LIBERO-format HDF5 file")
     try:
         return h5py.File(path, "r")
     except OSError as exc:
-        raise _error(path, None, None, f"cannot open as HDF5 ({exc})") from None
+        raise dataset_error(path, None, None, f"cannot open as HDF5 ({exc})") from None
 
 
 def open_demos(path: Path | str) -> DemoFile | LeRobotDemos:
@@ -534,7 +538,7 @@ def demo_files(path: Path | str) -> list[Path]:
         files = sorted(p for p in path.iterdir() if p.suffix in (".hdf5", ".h5") and p.is_file())
         files = files or sorted(p for p in path.iterdir() if is_dataset_dir(p))
         if not files:
-            raise _error(
+            raise dataset_error(
                 path,
                 None,
                 None,
@@ -543,7 +547,7 @@ def demo_files(path: Path | str) -> list[Path]:
             )
         return files
     if not path.is_file():
-        raise _error(
+        raise dataset_error(
             path,
             None,
             None,

@@ -40,13 +40,13 @@ VLA_STEER_DEMO_ATTRS: dict[str, str] = {
 VLA_STEER_DATA_ATTRS: tuple[str, ...] = ("vla_steer_version", "vla_steer_provenance")
 
 
-def _error(path: Path | str, where: str | None, key: str | None, expected: str) -> DatasetError:
+def dataset_error(path: Path | str, where: str | None, key: str | None, expected: str) -> DatasetError:
     """One message format for every dataset error: file, demo, key, then what was expected."""
     parts = [str(path)] + ([where] if where else []) + ([f"key {key!r}"] if key else [])
     return DatasetError(": ".join(parts) + ": " + expected)
 
 
-def _abbreviate(names: list[str], limit: int = 8) -> str:
+def abbreviate(names: list[str], limit: int = 8) -> str:
     if len(names) <= limit:
         return ", ".join(names) or "(none)"
     return ", ".join(names[: limit - 2]) + f", ..., {', '.join(names[-2:])} ({len(names)} in all)"

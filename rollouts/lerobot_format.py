@@ -48,7 +48,7 @@ from typing import Any
 
 import numpy as np
 
-from rollouts.demo_schema import LIBERO_OBS_KEYS, EpisodeRecord, _abbreviate, _error, env_observation
+from rollouts.demo_schema import LIBERO_OBS_KEYS, EpisodeRecord, abbreviate, dataset_error, env_observation
 from vla_steer.errors import DatasetError
 from vla_steer.files import atomic_dir, json_default, toolkit_version
 from vla_steer.interrupts import raise_if_interrupted
@@ -134,19 +134,23 @@ def parse_source(path: Path | str) -> LeRobotSource | None:
         keys = dict(item.split("=", 1) for item in tail.split(","))
         unknown = sorted(set(keys) - set(MAPPABLE_KEYS))
         if unknown:
-            raise _error(head, None, None, f"unknown key name(s) {unknown} after '#'; expected {list(MAPPABLE_KEYS)}")
+            raise dataset_error(
+                head, None, None, f"unknown key name(s) {unknown} after '#'; expected {list(MAPPABLE_KEYS)}"
+            )
         text = head
     first = last = None
     if not Path(text).exists() and (match := _RANGE.fullmatch(text)):
         text, first = match["root"], int(match["first"])
         last = int(match["last"]) if match["last"] is not None else first
         if last < first:
-            raise _error(text, None, None, f"episode range {first}-{last}: expected FIRST <= LAST")
+            raise dataset_error(text, None, None, f"episode range {first}-{last}: expected FIRST <= LAST")
     root = Path(text)
     if is_dataset_dir(root):
         return LeRobotSource(root, first, last, keys)
     if keys or first is not None:
-        raise _error(root, None, None, f"not a LeRobotDataset v3 directory (no {INFO_PATH}); expected DIR[:FIRST-LAST]")
+        raise dataset_error(
+            root, None, None, f"not a LeRobotDataset v3 directory (no {INFO_PATH}); expected DIR[:FIRST-LAST]"
+        )
     return None
 
 
@@ -154,7 +158,7 @@ def with_keys(source: Path | str, keys: Mapping[str, str]) -> str:
     """``source`` with feature-key overrides added (those already given in it are replaced)."""
     parsed = parse_source(source)
     if parsed is None:
-        raise _error(source, None, None, "feature keys apply only to a LeRobotDataset v3 directory")
+        raise dataset_error(source, None, None, "feature keys apply only to a LeRobotDataset v3 directory")
     return str(LeRobotSource(parsed.root, parsed.first, parsed.last, {**parsed.keys, **keys}))
 
 
@@ -165,7 +169,7 @@ def _read_table(path: Path, columns: list[str] | None = None, filters: Any = Non
     try:
         return pq.read_table(path, columns=columns, filters=filters)
     except (OSError, ValueError, KeyError) as exc:
-        raise _error(path, None, None, f"cannot read as parquet ({exc})") from None
+        raise dataset_error(path, None, None, f"cannot read as parquet ({exc})") from None
 
 
 def _json_object(path: Path) -> dict[str, Any]:
@@ -174,9 +178,9 @@ def _json_object(path: Path) -> dict[str, Any]:
     try:
         value = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise _error(path, None, None, f"cannot read as JSON ({exc})") from None
+        raise dataset_error(path, None, None, f"cannot read as JSON ({exc})") from None
     if not isinstance(value, dict):
-        raise _error(path, None, None, f"holds a JSON {type(value).__name__}; expected an object")
+        raise dataset_error(path, None, None, f"holds a JSON {type(value).__name__}; expected an object")
     return value
 
 
@@ -215,10 +219,12 @@ class LeRobotDemos:
         info = _json_object(path)
         version = str(info.get("codebase_version", ""))
         if not version.startswith("v3"):
-            raise _error(path, None, "codebase_version", f"is {version!r}; expected a LeRobotDataset v3 ('v3.0')")
+            raise dataset_error(
+                path, None, "codebase_version", f"is {version!r}; expected a LeRobotDataset v3 ('v3.0')"
+            )
         for key in ("fps", "features"):
             if key not in info:
-                raise _error(path, None, key, "missing; expected LeRobotDataset v3's info.json")
+                raise dataset_error(path, None, key, "missing; expected LeRobotDataset v3's info.json")
         return info
 
     def _cameras(self) -> list[str]:
@@ -238,27 +244,29 @@ class LeRobotDemos:
             key = keys[role]
             if key is None or key not in self.features:
                 kind = cameras if role == "camera" else [k for k in self.features if k not in cameras]
-                raise _error(
+                raise dataset_error(
                     info,
                     "features",
                     key,
                     f"no {role} feature; name it with '#{role}=KEY' after the dataset directory "
-                    f"(features: {_abbreviate(sorted(kind))})",
+                    f"(features: {abbreviate(sorted(kind))})",
                 )
         for role in ("camera", "wrist"):
             key = keys[role]
             if key is not None and key not in cameras:
-                raise _error(info, "features", key, f"is not a video or image feature; cameras: {_abbreviate(cameras)}")
+                raise dataset_error(
+                    info, "features", key, f"is not a video or image feature; cameras: {abbreviate(cameras)}"
+                )
         return keys
 
     def _read_tasks(self) -> dict[int, str]:
         path = self.root / TASKS_PATH
         if not path.is_file():
-            raise _error(path, None, None, "missing; expected the v3 tasks table")
+            raise dataset_error(path, None, None, "missing; expected the v3 tasks table")
         table = _read_table(path)
         names = [n for n in ("task", "__index_level_0__") if n in table.column_names]
         if "task_index" not in table.column_names or not names:
-            raise _error(path, None, None, f"expected columns task and task_index, got {table.column_names}")
+            raise dataset_error(path, None, None, f"expected columns task and task_index, got {table.column_names}")
         return dict(zip(table.column("task_index").to_pylist(), table.column(names[0]).to_pylist(), strict=True))
 
     def _read_sidecar(self) -> dict[str, Any]:
@@ -268,7 +276,7 @@ class LeRobotDemos:
     def _read_episodes(self) -> dict[int, dict[str, Any]]:
         files = sorted((self.root / "meta" / "episodes").glob("*/*.parquet"))
         if not files:
-            raise _error(
+            raise dataset_error(
                 self.root / "meta" / "episodes", None, None, "holds no parquet files; expected v3 episode metadata"
             )
         rows: dict[int, dict[str, Any]] = {}
@@ -282,7 +290,7 @@ class LeRobotDemos:
             wanted = range(self.source.first, self.source.last + 1)
             missing = [i for i in wanted if i not in episodes]
             if missing:
-                raise _error(
+                raise dataset_error(
                     self.root,
                     None,
                     None,
@@ -355,7 +363,9 @@ class LeRobotDemos:
             return LeRobotEpisode(self, int(name_or_index.split("_")[1]))
         if not isinstance(name_or_index, str) and -len(self) <= int(name_or_index) < len(self):
             return LeRobotEpisode(self, list(self._episodes)[int(name_or_index)])
-        raise _error(self.path, None, None, f"no episode {name_or_index!r}; episodes: {_abbreviate(self.demo_names)}")
+        raise dataset_error(
+            self.path, None, None, f"no episode {name_or_index!r}; episodes: {abbreviate(self.demo_names)}"
+        )
 
     def validate(self) -> list[str]:
         for episode in self:
@@ -389,7 +399,7 @@ class LeRobotEpisode:
         return self._length
 
     def _fail(self, key: str | None, expected: str) -> DatasetError:
-        return _error(self.dataset.path, f"episode {self.episode_index}", key, expected)
+        return dataset_error(self.dataset.path, f"episode {self.episode_index}", key, expected)
 
     def step_key(self, step: int) -> dict[str, int]:
         """Where frame ``step`` lives in the dataset: its episode_index and frame_index."""
@@ -449,7 +459,7 @@ class LeRobotEpisode:
         """One data column of this episode's frames, in frame order (read once, then kept)."""
         if key not in self._columns:
             if key not in self.dataset.features and key not in FRAME_COLUMNS:
-                raise self._fail(key, f"no such feature; features: {_abbreviate(sorted(self.dataset.features))}")
+                raise self._fail(key, f"no such feature; features: {abbreviate(sorted(self.dataset.features))}")
             self._columns.update(self._read_columns([key]))
         return self._columns[key]
 
@@ -458,7 +468,7 @@ class LeRobotEpisode:
         columns = sorted({*keys, "frame_index", "episode_index"})
         table = _read_table(file, columns=columns, filters=[("episode_index", "=", self.episode_index)])
         if table.num_rows != len(self):
-            raise _error(
+            raise dataset_error(
                 file,
                 f"episode {self.episode_index}",
                 None,
@@ -509,7 +519,7 @@ class LeRobotEpisode:
         if key in ("agentview_rgb", "eye_in_hand_rgb"):
             return self.images(key, upright=False)
         if LIBERO_OBS_PREFIX + key not in self.dataset.features:
-            raise self._fail(key, f"missing; observation keys: {_abbreviate(self.obs_keys)}")
+            raise self._fail(key, f"missing; observation keys: {abbreviate(self.obs_keys)}")
         return self.column(LIBERO_OBS_PREFIX + key)
 
     def _camera_key(self, camera: str) -> str:
@@ -517,7 +527,7 @@ class LeRobotEpisode:
             camera, camera
         )
         if key is None or key not in self.dataset.features:
-            raise self._fail(camera, f"no such camera; cameras: {_abbreviate(self.dataset._cameras())}")
+            raise self._fail(camera, f"no such camera; cameras: {abbreviate(self.dataset._cameras())}")
         return key
 
     def images(self, camera: str = "agentview_rgb", upright: bool = True, frames: slice | None = None) -> np.ndarray:
@@ -601,10 +611,10 @@ def decode_frames(path: Path, times: list[float], fps: float) -> np.ndarray:
                 if slot < len(times) and abs(times[slot] - t) < tolerance:
                     found[slot] = frame.to_ndarray(format="rgb24")
     except (av.error.FFmpegError, OSError) as exc:
-        raise _error(path, None, None, f"cannot decode as video ({exc})") from None
+        raise dataset_error(path, None, None, f"cannot decode as video ({exc})") from None
     missing = [times[i] for i in range(len(times)) if i not in found]
     if missing:
-        raise _error(path, None, None, f"no frame at {len(missing)} timestamp(s), first {missing[0]:.4f} s")
+        raise dataset_error(path, None, None, f"no frame at {len(missing)} timestamp(s), first {missing[0]:.4f} s")
     return np.stack([found[i] for i in range(len(times))])
 
 
@@ -964,7 +974,7 @@ def write_lerobot(
     (see the module docstring)."""
     root = Path(root)
     if codec not in CODECS:
-        raise _error(root, None, "codec", f"is {codec!r}; expected one of {sorted(CODECS)}")
+        raise dataset_error(root, None, "codec", f"is {codec!r}; expected one of {sorted(CODECS)}")
     with atomic_dir(root) as tmp:
         writer = _Writer(tmp, int(fps), codec)
         try:
@@ -976,7 +986,7 @@ def write_lerobot(
                     progress()
                 raise_if_interrupted()
             if not seeds:
-                raise _error(root, None, None, "expected at least one episode, the iterable yielded none")
+                raise dataset_error(root, None, None, "expected at least one episode, the iterable yielded none")
             version = toolkit_version()
             writer.finish(
                 {

@@ -19,7 +19,8 @@ from typing import Sequence
 
 import numpy as np
 
-from rollouts.datasets import ROBOT_JOINT_PREFIXES, open_demos
+from rollouts.datasets import open_demos
+from rollouts.demo_schema import ROBOT_JOINT_PREFIXES
 from vla_steer.errors import VlaSteerError
 from vla_steer.files import provenance, save_figure, write_json_atomic
 

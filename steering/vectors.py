@@ -24,6 +24,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from interp.activations.frames import demo_frames
+from interp.flow_patching import converted_observation, expert_groups, frame_noise, plans_chunks
 from interp.hooks import Site, capture
 from rollouts.datasets import open_demos
 from rollouts.tasks import instruction_for
@@ -144,8 +145,6 @@ def episode_residuals(
 def denoising_expert(adapter, expert: str | None) -> bool:
     """Whether ``expert`` names ``adapter``'s action expert (its residual exists only while a chunk
     is denoised); VectorsError naming the expert when the adapter has no such layer group."""
-    from interp.flow_patching import expert_groups, plans_chunks
-
     if expert is None:
         return False
     expert_stack(adapter, expert)
@@ -163,8 +162,6 @@ def expert_stack(adapter, expert: str) -> Any:
 
 def _denoise(adapter, instruction: str, observation: Any, episode: int, frame: int) -> None:
     """One chunk of ``observation`` denoised from the noise of plan ``frame`` of a rollout seeded ``episode``."""
-    from interp.flow_patching import converted_observation, frame_noise
-
     noise = frame_noise(adapter, episode, frame * max(int(adapter.n_action_steps), 1))
     adapter.chunk_rows([converted_observation(adapter, observation)], [instruction], noise)
 

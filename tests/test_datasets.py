@@ -12,19 +12,21 @@ import pytest
 from PIL import Image
 
 from rollouts.datasets import (
-    LIBERO_DATA_ATTRS,
-    LIBERO_DEMO_ATTRS,
-    LIBERO_DEMO_KEYS,
     LIBERO_IMAGE_KEYS,
     LIBERO_OBS_KEYS,
-    VLA_STEER_DATA_ATTRS,
-    VLA_STEER_DEMO_ATTRS,
     EpisodeRecord,
     demo_files,
     open_demos,
     render_demo_gif,
     validate_demos,
     write_demos,
+)
+from rollouts.demo_schema import (
+    LIBERO_DATA_ATTRS,
+    LIBERO_DEMO_ATTRS,
+    LIBERO_DEMO_KEYS,
+    VLA_STEER_DATA_ATTRS,
+    VLA_STEER_DEMO_ATTRS,
 )
 from vla_steer.errors import DatasetError
 

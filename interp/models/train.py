@@ -50,8 +50,9 @@ from interp.models.tiny_vla import (
     save_base_lm,
 )
 from interp.models.tokenizer import EOS, train_tokenizer
-from rollouts.datasets import ROBOT_JOINT_PREFIXES, open_demos
 from rollouts.datasets import demo_files as dataset_sources
+from rollouts.datasets import open_demos
+from rollouts.demo_schema import ROBOT_JOINT_PREFIXES
 from vla_steer.errors import ModelError, UnknownNameError, VlaSteerError
 from vla_steer.files import atomic_path, file_sha256, write_json_atomic
 from vla_steer.threads import cpu_settings, resolve_threads

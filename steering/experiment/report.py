@@ -684,10 +684,11 @@ def markdown_rows(summary: dict) -> list[dict[str, str]]:
     return rows
 
 
-def markdown_report(run_dir: Path | str) -> str:
-    """The headline table (the one README and RESULTS.md show) of an experiment run, as markdown."""
+def markdown_report(run_dir: Path | str, loaded: tuple[dict, list[dict]] | None = None) -> str:
+    """The headline table (the one README and RESULTS.md show) of an experiment run, as markdown;
+    ``loaded``: the run's :func:`load_run_summary`, where the caller has it."""
     run_dir = Path(run_dir)
-    summary, episodes = load_run_summary(run_dir)
+    summary, episodes = loaded or load_run_summary(run_dir)
     spec = _run_spec(run_dir)
     tasks = sorted({e["task"] for e in episodes})
     per_point = max((s["episodes"] for s in summary["conditions"].values()), default=0)
@@ -714,14 +715,15 @@ def markdown_report(run_dir: Path | str) -> str:
 PER_TASK_METRICS = {"displacement_per_step": "relative", "peak_carry_height": "cm"}
 
 
-def per_task_markdown(run_dir: Path | str, metric: str = "displacement_per_step") -> str:
+def per_task_markdown(
+    run_dir: Path | str, metric: str = "displacement_per_step", loaded: tuple[dict, list[dict]] | None = None
+) -> str:
     """Each condition against unsteered task by task, as markdown: the paired effect on ``metric``
     [its bootstrap 95 % interval] and success against unsteered's on the same seeds. What a preset
     that must hold on every task is read by; pairs where either side has no value (nothing carried)
-    are left out of that task's effect."""
-    if metric not in PER_TASK_METRICS:
-        raise VlaSteerError(f"--per-task {metric!r}: expected one of {', '.join(PER_TASK_METRICS)}")
-    summary, episodes = load_run_summary(run_dir)
+    are left out of that task's effect. ``loaded``: as for :func:`markdown_report`."""
+    _check_per_task_metric(metric)
+    summary, episodes = loaded or load_run_summary(run_dir)
     by_point: dict[str, dict[tuple, dict]] = {}
     for e in episodes:
         if e.get("error") is None:
@@ -746,6 +748,11 @@ def per_task_markdown(run_dir: Path | str, metric: str = "displacement_per_step"
     return "\n".join(lines) + "\n"
 
 
+def _check_per_task_metric(metric: str) -> None:
+    if metric not in PER_TASK_METRICS:
+        raise VlaSteerError(f"--per-task {metric!r}: expected one of {', '.join(PER_TASK_METRICS)}")
+
+
 def _task_effect(pairs: list[tuple[dict, dict]], metric: str) -> str:
     """One cell of :func:`per_task_markdown`: effect [interval], steered / unsteered successes."""
     success = f"{sum(bool(a['success']) for a, _ in pairs)}/{sum(bool(b['success']) for _, b in pairs)}"
@@ -767,9 +774,12 @@ def _task_effect(pairs: list[tuple[dict, dict]], metric: str) -> str:
 def build_markdown(run_dir: Path | str, out: Path | str | None = None, per_task: str | None = None) -> str:
     """The markdown report (and, with ``per_task`` naming a metric, its per-task table); also
     written (atomically) to ``out`` when given."""
-    text = markdown_report(run_dir)
     if per_task is not None:
-        text += "\n" + per_task_markdown(run_dir, per_task)
+        _check_per_task_metric(per_task)  # before the run is read
+    loaded = load_run_summary(run_dir)
+    text = markdown_report(run_dir, loaded)
+    if per_task is not None:
+        text += "\n" + per_task_markdown(run_dir, per_task, loaded)
     if out is not None:
         write_text_atomic(out, text)
     return text

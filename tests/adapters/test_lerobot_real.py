@@ -36,9 +36,14 @@ from transformers import (  # noqa: E402
 )
 
 from interp.adapters import PI05Adapter, SmolVLAAdapter  # noqa: E402
+from interp.flow_patching import FlowPatchConfig, flow_patch_contrast, frame_noise, prepare_frame  # noqa: E402
 from interp.hooks import Site, add_vector, capture  # noqa: E402
 from interp.hooks import plain_hook as manual_hook  # noqa: E402
 from interp.hooks import recorder as _recorder  # noqa: E402
+from interp.interventions import DenoisingWindow, VectorAdd  # noqa: E402
+from interp.patching import ContrastPair, Side  # noqa: E402
+from interp.prompt_tests import ROW_KEY, Condition, PlanningInjectionPolicy, PromptTestConfig, RowTag  # noqa: E402
+from steering.vectors import vectors_from_frames  # noqa: E402
 
 VOCAB, CAM, STATE_DIM, ACTION_DIM, CHUNK, STEPS = 400, "observation.images.cam", 6, 7, 4, 3
 TASK = "open the drawer"
@@ -463,8 +468,6 @@ def test_pi05_chunk_rows_is_predict_action_chunk_from_the_noise_given(pi05) -> N
 
 
 def test_pi05_flow_patching_matches_the_clean_runs_and_a_plain_kv_hook(pi05) -> None:
-    from interp.flow_patching import FlowPatchConfig, flow_patch_contrast, frame_noise
-    from interp.patching import ContrastPair, Side
 
     adapter = pi05.adapter
     pair = ContrastPair(Side(TASK, pi05.observation), Side(OTHER_TASK, pi05.observation), "episode 0")
@@ -487,7 +490,6 @@ def test_pi05_flow_patching_matches_the_clean_runs_and_a_plain_kv_hook(pi05) -> 
 
 
 def test_pi05_a_vector_in_a_denoising_window_acts_there_only(pi05) -> None:
-    from interp.interventions import DenoisingWindow, VectorAdd
 
     site = ACTION_SITE["pi05"]
     vector = torch.randn(pi05.adapter.group("action").d_model, generator=torch.Generator().manual_seed(5))
@@ -505,7 +507,6 @@ def test_pi05_a_vector_in_a_denoising_window_acts_there_only(pi05) -> None:
 
 
 def test_pi05_injected_keys_and_values_plan_the_sources_chunk(pi05) -> None:
-    from interp.prompt_tests import ROW_KEY, Condition, PlanningInjectionPolicy, PromptTestConfig, RowTag
 
     sites = PromptTestConfig(["open_drawer"], site="kv").inject_sites(pi05.adapter.n_layers)
     policy = PlanningInjectionPolicy(pi05.adapter, sites, "instruction")
@@ -523,10 +524,6 @@ def test_pi05_injected_keys_and_values_plan_the_sources_chunk(pi05) -> None:
 
 
 def test_pi05_action_expert_directions_share_the_noise_of_both_sides(pi05) -> None:
-    from interp.flow_patching import frame_noise, prepare_frame
-    from interp.patching import ContrastPair, Side
-    from steering.vectors import vectors_from_frames
-
     adapter = pi05.adapter
     frames = lambda task: [[(task, pi05.observation)]]  # noqa: E731  one episode of one frame
     same = vectors_from_frames(adapter, frames(TASK), frames(TASK), "none", 1, {}, expert="action")

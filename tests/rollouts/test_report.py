@@ -1,5 +1,6 @@
 """The HTML report opens in a real headless Chromium: every image loads, no console errors."""
 
+import json
 import os
 import shutil
 from pathlib import Path
@@ -7,7 +8,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from steering.experiment.report import build_report
+from steering.experiment.report import build_report, per_task_markdown
 from steering.experiment.run import run_experiment
 from steering.experiment.validation import load_spec
 from steering.screenshot import browser_tab, capture, page_images
@@ -90,10 +91,6 @@ def test_a_missed_compositor_frame_is_captured_again_and_other_errors_are_not(tm
 
 
 def test_the_per_task_table_pairs_each_task_with_unsteered_on_the_same_seeds(report, tmp_path):
-    import json
-
-    from steering.experiment.report import per_task_markdown
-
     run = tmp_path / "run"
     shutil.copytree(report.parent, run)
     episodes = [json.loads(line) for line in (run / "episodes.jsonl").read_text().splitlines()]

@@ -14,6 +14,7 @@ import yaml
 from interp.adapters.tiny_vla import pi05_adapter
 from interp.flow_patching import frame_noise, prepare_frame
 from interp.hooks import Site
+from interp.models.tiny_pi05.golden import pi05_observations
 from interp.patching import ContrastPair, Side
 from rollouts.collect import CollectJob, collect
 from steering.experiment.steer_specs import check_preset
@@ -27,28 +28,26 @@ def adapter(micro_pi05):
     return pi05_adapter(micro_pi05(n_action_steps=2))
 
 
-def _observation(seed: int) -> dict:
-    rng = np.random.default_rng(seed)
-    return {
-        "agentview_image": rng.integers(0, 256, (32, 32, 3), dtype=np.uint8),
-        "robot0_eye_in_hand_image": rng.integers(0, 256, (32, 32, 3), dtype=np.uint8),
-        "robot_states": rng.uniform(-0.9, 0.9, 9),
-    }
+@pytest.fixture(scope="module")
+def observations(micro_pi05):
+    return pi05_observations(micro_pi05(), n=4, seed=3)  # frame k of episode e: observations[2 * e + k]
 
 
-def _episodes(instruction: str) -> list:
-    return [[(instruction, _observation(10 * e + k)) for k in range(2)] for e in range(2)]
+def _episodes(instruction: str, observations: list) -> list:
+    return [[(instruction, observations[2 * e + k]) for k in range(2)] for e in range(2)]
 
 
-def test_the_action_expert_direction_is_the_patching_difference_of_the_same_frames_and_noise(adapter):
-    vectors = vectors_from_frames(adapter, _episodes(A), _episodes(B), "faster", 1, {}, expert="action")
+def test_the_action_expert_direction_is_the_patching_difference_of_the_same_frames_and_noise(adapter, observations):
+    vectors = vectors_from_frames(
+        adapter, _episodes(A, observations), _episodes(B, observations), "faster", 1, {}, expert="action"
+    )
     site = Site("resid", 1, "action")
     per_episode = []
     for e in range(2):
         frames = []
         for k in range(2):
             noise = frame_noise(adapter, e, k * adapter.n_action_steps)  # plan k of a rollout seeded e
-            pair = ContrastPair(Side(A, _observation(10 * e + k)), Side(B, _observation(10 * e + k)))
+            pair = ContrastPair(Side(A, observations[2 * e + k]), Side(B, observations[2 * e + k]))
             frames.append(prepare_frame(adapter, pair, noise, [site]).difference[site])
         per_episode.append(torch.stack(frames).mean(0))
     expected = torch.stack(per_episode).mean(0).numpy()
@@ -58,14 +57,16 @@ def test_the_action_expert_direction_is_the_patching_difference_of_the_same_fram
     assert vectors.metadata | {"expert": "action", "steps": "all", "phase": "every_step"} == vectors.metadata
 
 
-def test_identical_sides_give_exactly_zero_because_the_noise_is_shared(adapter):
-    vectors = vectors_from_frames(adapter, _episodes(A), _episodes(A), "none", 0, {}, expert="action")
+def test_identical_sides_give_exactly_zero_because_the_noise_is_shared(adapter, observations):
+    same = _episodes(A, observations)
+    vectors = vectors_from_frames(adapter, same, same, "none", 0, {}, expert="action")
     assert not np.any(vectors.methods["residual"].direction)
 
 
-def test_an_unknown_expert_is_named(adapter):
+def test_an_unknown_expert_is_named(adapter, observations):
     with pytest.raises(VectorsError, match="expert 'vision'.*layer groups knowledge, action"):
-        vectors_from_frames(adapter, _episodes(A), _episodes(B), "x", 0, {}, expert="vision")
+        frames = _episodes(A, observations)
+        vectors_from_frames(adapter, frames, frames, "x", 0, {}, expert="vision")
 
 
 def test_site_vectors_to_steer_spec_on_the_shipped_pi05(tmp_path: Path, cli) -> None:

@@ -9,13 +9,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import yaml
 
+from interp.adapters.inspect import load_adapter
 from interp.hooks import Site, capture, row_scoped
 from interp.interventions import FeedbackVectorAdd
 from interp.models import checkpoint_path
 from rollouts.batched import EpisodeRequest, LockstepRunner, run_lockstep
 from rollouts.episode import make_env, run_episode
-from rollouts.runner import read_episodes
+from rollouts.runner import EvalConfig, evaluate, read_episodes
+from steering.experiment.conditions import condition_intervention, load_steer_intervention
 from steering.experiment.run import run_experiment
 from steering.experiment.spec import SpecError
 from steering.experiment.validation import load_steer_spec, parse_spec
@@ -29,7 +32,6 @@ STEPS = 40
 
 @pytest.fixture(scope="module")
 def adapter():
-    from interp.adapters.inspect import load_adapter
 
     return load_adapter(checkpoint_path())
 
@@ -234,7 +236,6 @@ def test_a_feedback_condition_runs_alike_in_both_loops_and_at_zero_is_unsteered(
 def test_the_batched_default_mode_steers_each_row_as_alone(tmp_path: Path, adapter) -> None:
     """One batched call per step (not exact mode): each row's alphas and actions are its episode's
     alone, up to the image encoders' float summation order (a near-tie may part them)."""
-    from steering.experiment.conditions import condition_intervention
 
     spec = _spec(tmp_path, [_feedback()])
     (point,) = spec.grid()
@@ -278,7 +279,6 @@ def test_a_bad_feedback_key_is_refused_naming_it(tmp_path: Path, changes: dict, 
 
 
 def test_a_steering_spec_file_may_hold_a_feedback_condition(tmp_path: Path) -> None:
-    import yaml
 
     good = {k: v for k, v in _feedback().items() if k != "name"}
     (tmp_path / "fb.yaml").write_text(yaml.safe_dump(good))
@@ -289,8 +289,6 @@ def test_a_steering_spec_file_may_hold_a_feedback_condition(tmp_path: Path) -> N
 
 
 def test_evaluate_runs_the_shipped_feedback_preset_alike_one_by_one_and_batched(tmp_path: Path, adapter) -> None:
-    from rollouts.runner import EvalConfig, evaluate
-    from steering.experiment.conditions import load_steer_intervention
 
     intervention, identity = load_steer_intervention(PRESETS / "feedback_speed.yaml", adapter, str(checkpoint_path()))
     config = EvalConfig(task="stove_on", episodes=2, seed=30000, max_steps=15, gifs=0)

@@ -14,9 +14,10 @@ import pytest
 import yaml
 
 from steering.directions import random_direction
+from steering.experiment.conditions import norm_matched, point_direction
 from steering.experiment.spec import SpecError
 from steering.experiment.steer_specs import check_preset, choose_alpha
-from steering.experiment.validation import load_steer_spec, parse_spec
+from steering.experiment.validation import load_steer_spec, parse_spec, read_spec_file
 from steering.vectors import load_vectors
 
 PRESETS = Path(__file__).resolve().parents[2] / "steering" / "presets" / "tiny-vla-default"
@@ -142,7 +143,6 @@ def _experiment(tmp_path: Path, conditions: list) -> Path:
 
 
 def test_experiment_conditions_read_the_same_spec_and_match_a_random_control(tmp_path: Path) -> None:
-    from steering.experiment.validation import read_spec_file
 
     shutil.copytree(PRESETS, tmp_path / "presets")
     spec_path = _experiment(
@@ -165,8 +165,6 @@ def test_experiment_conditions_read_the_same_spec_and_match_a_random_control(tmp
 
 
 def test_an_other_concept_control_acts_at_the_site_and_norm_of_its_target(tmp_path: Path) -> None:
-    from steering.experiment.conditions import norm_matched, point_direction
-    from steering.experiment.validation import read_spec_file
 
     shutil.copytree(PRESETS, tmp_path / "presets")
     spec_path = _experiment(
@@ -198,7 +196,6 @@ def test_an_other_concept_control_acts_at_the_site_and_norm_of_its_target(tmp_pa
 
 
 def test_an_other_concept_control_needs_its_target_or_a_norm(tmp_path: Path) -> None:
-    from steering.experiment.validation import read_spec_file
 
     shutil.copytree(PRESETS, tmp_path / "presets")
     lone = {"name": "o", "type": "other_vector", "vectors": "presets/higher.safetensors", "alpha": 1.0}
@@ -223,7 +220,6 @@ def test_random_direction_has_the_norm_and_not_the_direction() -> None:
 def test_a_bad_spec_file_in_an_experiment_names_the_experiment_the_condition_and_the_key(tmp_path: Path) -> None:
     bad = _bad_spec(tmp_path, phase=3)
     spec_path = _experiment(tmp_path, [{"name": "f", "type": "spec", "file": bad.name}])
-    from steering.experiment.validation import read_spec_file
 
     with pytest.raises(SpecError) as err:
         parse_spec(read_spec_file(spec_path), spec_path)
@@ -257,7 +253,6 @@ EXPERIMENTS = sorted(p for p in PRESETS.parent.glob("*/*.yaml") if "conditions" 
 
 @pytest.mark.parametrize("path", EXPERIMENTS, ids=lambda p: f"{p.parent.name}/{p.name}")
 def test_the_shipped_tuning_and_held_out_specs_parse_and_name_files_that_ship(path: Path) -> None:
-    from steering.experiment.validation import read_spec_file
 
     spec = parse_spec(read_spec_file(path), path)
     assert spec.model == path.parent.name
