@@ -10,12 +10,8 @@ import h5py
 import numpy as np
 import pytest
 
-from rollouts.datasets import (
-    LIBERO_DEMO_ATTRS,
-    LIBERO_DEMO_KEYS,
-    LIBERO_OBS_KEYS,
-    open_demos,
-)
+from rollouts.datasets import LIBERO_OBS_KEYS, open_demos
+from rollouts.demo_schema import LIBERO_DEMO_ATTRS, LIBERO_DEMO_KEYS
 from rollouts.env import TabletopEnv
 
 CLI = [sys.executable, "-m", "steering.cli"]
