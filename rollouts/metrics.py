@@ -18,6 +18,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from rollouts.multiple_tests import TestFamily, apply_family
+
 #: The end effector's position axes (its per-axis displacement metrics).
 POSITION_AXES = ("x", "y", "z")
 
@@ -434,12 +436,13 @@ def matched_random_controls(points: Mapping[str, tuple[str, str, Mapping[str, An
     return out
 
 
-def summarize_experiment(episodes: Sequence[dict], seed: int = 0) -> dict:
+def summarize_experiment(episodes: Sequence[dict], seed: int = 0, family: TestFamily | None = None) -> dict:
     """Per-condition statistics, per-task breakdowns, and paired comparisons of every condition
     against `unsteered` and of every neurons condition against its matched random-neuron control
     (same per-layer counts, alpha and size; :func:`matched_random_controls`). Each comparison's
     ``baseline_kind`` is "unsteered" or "matched_random"; each neurons condition lists its
-    ``matched_controls`` (empty: none in this run)."""
+    ``matched_controls`` (empty: none in this run). The tests of ``family`` (default: every
+    comparison's displacement and success, Holm) get adjusted p-values; ``family`` records it."""
     by_point: dict[str, list[dict]] = {}
     for e in sorted(episodes, key=_episode_order):  # arrival order (workers, batches) must not move a bootstrap
         by_point.setdefault(e["condition"], []).append(e)
@@ -473,6 +476,7 @@ def summarize_experiment(episodes: Sequence[dict], seed: int = 0) -> dict:
     return {
         "conditions": conditions,
         "comparisons": comparisons,
+        "family": apply_family(comparisons, family or TestFamily()),
         "power": {"level": POWER, "alpha": ALPHA, "methods": dict(MDE_METHODS)},
     }
 

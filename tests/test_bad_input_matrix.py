@@ -166,6 +166,8 @@ def valid(tmp_path_factory) -> dict[str, Path]:
     (root / "top_tokens" / TOP_TOKENS_FILE).write_text(json.dumps(row) + "\n")
     (root / "sweep").mkdir()
     (root / "sweep" / "points.json").write_text("{}")
+    (root / "study").mkdir()
+    shutil.copytree(root / "run", root / "study" / "comparison")
     return {p.stem: p for p in root.iterdir()}
 
 
@@ -175,7 +177,7 @@ KINDS = {
     "demos": "demos", "a": "demos", "b": "demos", "source": "demos", "acts": "acts", "eval_acts": "acts",
     "sae": "sae", "vectors": "vec", "vectors_file": "vec", "manifest": "manifest", "clusters": "clusters",
     "like": "clusters", "steer": "steer", "spec": "spec", "text": "corpus", "run": "run", "tuning": "run",
-    "top_tokens": "top_tokens", "sweeps": "sweep", "model": None, "base_lm": None,
+    "top_tokens": "top_tokens", "sweeps": "sweep", "studies": "study", "model": None, "base_lm": None,
 }  # fmt: skip
 
 

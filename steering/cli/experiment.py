@@ -132,3 +132,17 @@ def frontier_command(
     typer.echo(frontier_markdown(result))
     where = out or run
     typer.echo("wrote " + " and ".join(str(where / name) for name in frontier_files(task)))
+
+
+@results.command("findings", rich_help_panel=PANEL)
+def findings_command(
+    studies: Annotated[
+        list[Path],
+        typer.Argument(help="Study directories, one per model: comparison/ (required), prompt/ and eval/ (optional)."),
+    ],
+    out: Annotated[Path, O.out("Markdown page to write (e.g. docs/findings.md).", O.FILE)],
+) -> None:
+    """The findings page: every method's frontier, collateral at matched effect, geometry beside function."""
+    from steering.experiment.findings import write_findings
+
+    typer.echo(f"wrote {write_findings(studies, out)}")

@@ -146,6 +146,12 @@ def _run(path: Path) -> None:
     check_run_dir(path)
 
 
+def _study(path: Path) -> None:
+    from steering.experiment.findings import check_study
+
+    check_study(path)
+
+
 def _tuning(path: Path) -> None:
     from steering.experiment.steer_specs import sweep_conditions
 
@@ -187,6 +193,7 @@ INPUT_KINDS: dict[str, Callable[[Path], None]] = {
     "tuning": _tuning,
     "top_tokens": _top_tokens,
     "sweeps": _folder,
+    "studies": _study,
     "model": _model,
     "base_lm": _model,
 }

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from rollouts.multiple_tests import family_sentence
 from steering.entanglement import score_marks
 from steering.experiment.report import MARKDOWN_COLUMNS, markdown_rows
 from steering.vectors import load_vectors
@@ -135,11 +136,11 @@ def _experiment_sentence(summary: dict) -> str:
             if isinstance(rel, (int, float)) and rel == rel
             else comp["condition"]
         )
-        (moved if d.get("significant") else unmoved).append(text)
+        (moved if _significant(d) else unmoved).append(text)
     if moved:
         parts.append(
-            "Against unsteered, displacement per step changes significantly (paired test and "
-            f"interval agree) under {', '.join(moved)}."
+            "Against unsteered, displacement per step changes significantly (the paired test after "
+            f"the family's correction, and the interval, agree) under {', '.join(moved)}."
         )
     if unmoved:
         parts.append(f"No significant change under {', '.join(unmoved)}.")
@@ -150,12 +151,18 @@ def _experiment_sentence(summary: dict) -> str:
             change = f"{rel * 100:+.1f} %" if isinstance(rel, (int, float)) and rel == rel else "n/a"
             parts.append(
                 f"{comp['condition']} vs its matched random neurons ({comp['baseline']}): {change}, "
-                f"{'significant' if d.get('significant') else 'not significant'}."
+                f"{'significant' if _significant(d) else 'not significant'}."
             )
     crashed = sum(s["errors"] for s in conditions.values())
     if crashed:
         parts.append(f"{crashed} episodes crashed and are counted apart.")
+    parts.append(family_sentence(summary.get("family")))
     return esc(" ".join(parts))
+
+
+def _significant(comparison: dict) -> bool:
+    """Significant after the summary's family correction (before it, for summaries without one)."""
+    return bool(comparison.get("significant_adjusted", comparison.get("significant")))
 
 
 #: The entanglement methods the index page shows (all of them are in entanglement/scores.md).

@@ -19,12 +19,14 @@ from typing import Any, Sequence
 import numpy as np
 
 from rollouts.metrics import (
+    ALPHA,
     cluster_bootstrap_ratio_ci,
     episode_carry_peak,
     finite,
     paired_comparison,
     supports_difference,
 )
+from rollouts.multiple_tests import CORRECTIONS, adjust_p_values
 from rollouts.runner import read_episodes
 from vla_steer.errors import VlaSteerError
 from vla_steer.files import read_json_object, save_figure, write_json_atomic
@@ -50,11 +52,16 @@ class FrontierPoint:
     pairs: int
     effect: float  # in the metric's unit (% or cm)
     effect_ci95: tuple[float, float]
-    significant: bool  # paired test and interval agree (rollouts.metrics.supports_difference)
+    significant: bool  # the adjusted p < 0.05 and the interval excludes zero
     p: float
     success_retained: float  # steered successes / unsteered successes
     success_retained_ci95: tuple[float, float]
     control: bool
+    p_adjusted: float = math.nan  # Holm across the frontier's points (FRONTIER_CORRECTION)
+
+
+#: The frontier's points are one family of tests on its target metric, corrected together.
+FRONTIER_CORRECTION = "holm"
 
 
 def _pair_key(episode: dict) -> tuple:
@@ -77,7 +84,11 @@ def frontier_points(
             f"{', '.join(sorted(by_point)) or 'none'}"
         )
     control = {_pair_key(e): e for e in by_point.pop(baseline)}
-    return [_point(name, eps, control, metric, seed) for name, eps in sorted(by_point.items())]
+    points = [_point(name, eps, control, metric, seed) for name, eps in sorted(by_point.items())]
+    for point, p_adjusted in zip(points, adjust_p_values([p.p for p in points], FRONTIER_CORRECTION)):
+        point.p_adjusted = p_adjusted
+        point.significant = point.significant and p_adjusted < ALPHA
+    return points
 
 
 def _point(name: str, episodes: list[dict], control: dict, metric: str, seed: int) -> FrontierPoint:
@@ -187,6 +198,13 @@ def frontier_figure(result: dict):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(9.5, 5.5))
+    draw_frontier(ax, result)
+    fig.tight_layout()
+    return fig
+
+
+def draw_frontier(ax, result: dict, title: str | None = None) -> None:
+    """:func:`frontier_figure`'s drawing, into ``ax`` (one panel of a larger figure)."""
     ax.axvline(0, color="#bbb", lw=0.8)
     ax.axhline(1, color="#bbb", lw=0.8)
     ax.axhline(0.8, color="#d99", lw=0.8, ls="--", label="80 % of unsteered's success")
@@ -197,10 +215,8 @@ def frontier_figure(result: dict):
     ax.set_xlabel(result["unit"])
     ax.set_ylabel("success retained (steered / unsteered, same seeds)")
     where = f" ({result['task']})" if result.get("task") else ""
-    ax.set_title(f"closed-loop frontier: {Path(result['run']).name}{where}")
+    ax.set_title(title or f"closed-loop frontier: {Path(result['run']).name}{where}")
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # outside: no point hidden
-    fig.tight_layout()
-    return fig
 
 
 def has_sweep(episodes: Sequence[dict], least: int = 3) -> bool:
@@ -242,7 +258,7 @@ def _err(center: np.ndarray, intervals: list) -> np.ndarray:
     return np.vstack([np.clip(center - lo, 0, None), np.clip(hi - center, 0, None)])
 
 
-FRONTIER_HEADER = ("method", "type", "alpha", "pairs", "effect [95 % CI]", "p", "success retained [95 % CI]")
+FRONTIER_HEADER = ("method", "type", "alpha", "pairs", "effect [95 % CI]", "p", "p_adj", "success retained [95 % CI]")
 
 
 def frontier_rows(source: Path | str | dict) -> list[tuple[tuple[str, ...], bool]]:
@@ -263,6 +279,7 @@ def frontier_rows(source: Path | str | dict) -> list[tuple[tuple[str, ...], bool
                         str(p["pairs"]),
                         f"{p['effect']:+.1f}{unit} [{_f(lo)}, {_f(hi)}]",
                         _p(p["p"]),
+                        _p(p.get("p_adjusted")),  # frontiers written before the correction have none
                         f"{_pct(p['success_retained'])} [{_pct(slo)}, {_pct(shi)}]",
                     ),
                     p["significant"],
@@ -272,9 +289,16 @@ def frontier_rows(source: Path | str | dict) -> list[tuple[tuple[str, ...], bool
 
 
 def frontier_markdown(source: Path | str | dict) -> str:
-    """The frontier as a markdown table; significant effects in bold."""
-    lines = ["| " + " | ".join(FRONTIER_HEADER) + " |", "|" + "---|" * len(FRONTIER_HEADER)]
-    for cells, significant in frontier_rows(source):
+    """The frontier as a markdown table; significant effects (after the correction) in bold."""
+    result = load_frontier(source)
+    lines = [
+        f"Paired t-test p; p_adj: {CORRECTIONS[FRONTIER_CORRECTION]} across the {len(result['points'])} points "
+        f"of this frontier; bold: p_adj < {ALPHA:g} and the interval excludes zero.",
+        "",
+        "| " + " | ".join(FRONTIER_HEADER) + " |",
+        "|" + "---|" * len(FRONTIER_HEADER),
+    ]
+    for cells, significant in frontier_rows(result):
         cells = list(cells)
         if significant:
             cells[4] = "**" + cells[4].replace(" [", "** [", 1)

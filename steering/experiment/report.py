@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from rollouts.metrics import finite, paired_comparison, summarize_experiment, supports_difference
+from rollouts.multiple_tests import TestFamily, family_from_mapping, family_sentence
 from rollouts.runner import read_episodes
 from steering.experiment import frontier as F
 from steering.experiment.spec import ExperimentSpec
@@ -107,7 +108,12 @@ def _incomplete_notice(run_dir: Path, episodes: list[dict]) -> str:
 
 
 def _load_summary(run_dir: Path, episodes: list[dict]) -> dict:
-    return summarize_experiment(episodes)
+    return summarize_experiment(episodes, family=_run_family(run_dir))
+
+
+def _run_family(run_dir: Path) -> TestFamily:
+    """The family of tests the run's spec declared (the default family where it declared none)."""
+    return family_from_mapping(_run_spec(run_dir).get("family"))
 
 
 def _run_spec(run_dir: Path) -> dict:
@@ -148,11 +154,12 @@ def _success_text(s: dict) -> str:
 
 def _comparison_html(comp: dict) -> tuple[str, str]:
     """(css class, cell text) of one paired comparison's displacement difference. Coloured only
-    when the stated test (paired t, else exact Wilcoxon) gives p < 0.05 and the bootstrap interval
-    excludes zero (rollouts.metrics.supports_difference); statistics the data cannot give read
-    n/a, with the reason as the cell's tooltip and in small print."""
+    when the stated test (paired t, else exact Wilcoxon) gives p < 0.05 after the family's
+    correction (``p_adj``; the raw p where the summary has none) and the bootstrap interval
+    excludes zero; statistics the data cannot give read n/a, with the reason in small print."""
     d = comp["displacement_per_step"]
-    cls = ("up" if d["mean_difference"] > 0 else "down") if supports_difference(d) else "ns"
+    supported = d["significant_adjusted"] if "significant_adjusted" in d else supports_difference(d)
+    cls = ("up" if d["mean_difference"] > 0 else "down") if supported else "ns"
     rel = d["relative_difference"]
     parts = [f"{rel:+.1%}" if finite(rel) else "–"]
     low, high = d.get("difference_ci95") or (math.nan, math.nan)
@@ -164,6 +171,8 @@ def _comparison_html(comp: dict) -> tuple[str, str]:
         "" if ((d.get("wilcoxon") or {}).get("method") or "exact").startswith("exact") else " approx."
     )  # None: no test
     parts.append(f"p<sub>W</sub>={p_w:.3g}{exact}" if finite(p_w) else "p<sub>W</sub> n/a")
+    if "p_adjusted" in d:
+        parts.append(f"p<sub>adj</sub>={d['p_adjusted']:.3g}")
     parts.append(f"d={dz:.2f}" if finite(dz) else "d n/a")
     mde, mde_rel = d.get("mde80"), d.get("mde80_relative")
     if "mde80" in d:  # summaries written before the power statement have none
@@ -260,7 +269,9 @@ def _summary_table(summary: dict, spec: dict | None = None) -> str:
         "Wilcoxon signed-rank p<sub>W</sub> (exact null distribution; zero differences dropped), "
         "Cohen's d<sub>z</sub>. A statistic reads n/a, with the reason, where the pairs cannot give it "
         "(fewer than 2 pairs, or differences without variance). Green/red only where the stated test "
-        "(paired t, else Wilcoxon) gives p &lt; 0.05 and the interval excludes zero. Each neurons row is "
+        "(paired t, else Wilcoxon) gives p<sub>adj</sub> &lt; 0.05 and the interval excludes zero. "
+        + html.escape(family_sentence(summary.get("family")))
+        + " Each neurons row is "
         "compared to its own matched random-neuron control (same per-layer counts, alpha and size), "
         "named in the cell. Length-controlled: both episodes of a pair truncated to the shorter one. "
         "MDE<sub>80</sub>: the smallest true effect each comparison detects with 80 % power at its N "
@@ -446,7 +457,8 @@ def _frontier_section(run_dir: Path, episodes: list[dict]) -> str:
         "<h2>Frontier: target effect vs success retained</h2><p class='note'>Each point is one condition "
         "at one alpha against unsteered on the same seeds; 95 % bootstrap intervals over the pairs on both "
         "axes; controls (random direction of the same norm at the same site, random neurons) as grey crosses. "
-        "Highlighted: the paired test and its interval agree on a difference.</p>" + "".join(blocks)
+        f"Highlighted: p<sub>adj</sub> &lt; 0.05 ({F.CORRECTIONS[F.FRONTIER_CORRECTION]} across each frontier's "
+        "points) and the interval excludes zero.</p>" + "".join(blocks)
     )
 
 
@@ -597,9 +609,10 @@ def load_run_summary(run_dir: Path | str) -> tuple[dict, list[dict]]:
     path = run_dir / "summary.json"
     if path.is_file():
         summary = read_json_object(path)
-        if sum(s.get("episodes", 0) for s in summary.get("conditions", {}).values()) == len(episodes):
+        complete = sum(s.get("episodes", 0) for s in summary.get("conditions", {}).values()) == len(episodes)
+        if complete and "family" in summary:
             return summary, episodes
-    return summarize_experiment(episodes), episodes
+    return summarize_experiment(episodes, family=_run_family(run_dir)), episodes
 
 
 def _number(value: Any) -> float | None:
@@ -642,7 +655,7 @@ def _md_paired(comp: dict | None) -> str:
     if control and low is not None and high is not None:
         text += f" [{low / control * 100:+.1f}, {high / control * 100:+.1f}]"
     dz = _number(d.get("cohens_dz"))
-    text = f"{text}, p = {_md_p(d.get('p_paired_t'))}, d_z = {'n/a' if dz is None else f'{dz:.2f}'}"
+    text = f"{text}, p = {_md_p(d.get('p_paired_t'))}{_md_adjusted(d)}, d_z = {'n/a' if dz is None else f'{dz:.2f}'}"
     if "mde80" in d:  # summaries written before the power statement have none
         rel = _number(d.get("mde80_relative"))
         text += f"; MDE80 {'n/a' if rel is None else f'±{rel * 100:.1f} %'}"
@@ -656,7 +669,14 @@ def _md_mcnemar(comp: dict | None) -> str:
     m = (comp or {}).get("success")
     if not m:
         return "-"
-    return f"{m['lost']} lost, {m['gained']} gained, p = {_md_p(m.get('p_mcnemar'))}"
+    return f"{m['lost']} lost, {m['gained']} gained, p = {_md_p(m.get('p_mcnemar'))}{_md_adjusted(m)}"
+
+
+def _md_adjusted(result: dict) -> str:
+    """', p_adj = X' (the family's corrected p, starred when it rejects); '' where none was adjusted."""
+    if "p_adjusted" not in result:
+        return ""
+    return f", p_adj = {_md_p(result['p_adjusted'])}{'*' if result.get('significant_adjusted') else ''}"
 
 
 def markdown_rows(summary: dict) -> list[dict[str, str]]:
@@ -701,7 +721,9 @@ def markdown_report(run_dir: Path | str, loaded: tuple[dict, list[dict]] | None 
         "t, observed SD of the differences) and the smallest fall / rise of success in percentage points "
         "(two-proportion, arcsine approximation) detectable with 80 % power at this N, two-sided alpha "
         "0.05; McNemar: pairs lost and gained against unsteered, exact p; the "
-        "matched random-neuron column names the control each row is compared to.",
+        "matched random-neuron column names the control each row is compared to. "
+        + family_sentence(summary.get("family"))
+        + " A star marks a test rejected after correction.",
         "",
         "| " + " | ".join(MARKDOWN_COLUMNS) + " |",
         "|" + "---|" * len(MARKDOWN_COLUMNS),
@@ -735,7 +757,8 @@ def per_task_markdown(
     lines = [
         f"Per task, against unsteered on the same seeds: {metric} "
         + ("relative change" if PER_TASK_METRICS[metric] == "relative" else "change in cm")
-        + " [bootstrap 95 % interval of the paired difference]; success steered / unsteered.",
+        + " [bootstrap 95 % interval of the paired difference]; success steered / unsteered. "
+        "Per-task intervals are descriptive: not corrected for multiple comparisons.",
         "",
         "| condition | " + " | ".join(tasks) + " | all |",
         "|" + "---|" * (len(tasks) + 2),

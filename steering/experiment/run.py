@@ -19,6 +19,7 @@ from rollouts.batched import EnvPool, EpisodeRequest, LockstepRunner, env_thread
 from rollouts.episode import make_env, run_episode
 from rollouts.media import write_gif
 from rollouts.metrics import summarize_experiment
+from rollouts.multiple_tests import family_from_mapping
 from rollouts.runner import (
     CONFIG_FILE,
     RESUMABLE_KEYS,
@@ -234,7 +235,7 @@ def run_experiment(
         finally:
             bar.close()
             _close_worker()  # workers=1 ran in this process: close its envs' renderers
-        return write_summary(out_dir)
+        return write_summary(out_dir, spec.family)
 
 
 def _records(
@@ -264,8 +265,9 @@ def _records(
         yield from records
 
 
-def write_summary(out_dir: Path | str) -> dict:
-    summary = summarize_experiment(list(read_episodes(out_dir)))
+def write_summary(out_dir: Path | str, family: dict | None = None) -> dict:
+    """summary.json of a run's episodes, its p-values adjusted across ``family`` (the spec's)."""
+    summary = summarize_experiment(list(read_episodes(out_dir)), family=family_from_mapping(family))
     write_json_atomic(Path(out_dir) / "summary.json", summary)
     return summary
 
@@ -340,6 +342,7 @@ def _check_or_write_spec(out_dir: Path, spec: ExperimentSpec) -> None:
         existing = {
             k: v for k, v in read_json_object(path, SpecError).items() if k not in ("episodes", "gifs", "base_dir")
         }
+        existing.setdefault("family", None)  # written before specs declared a family
         if existing != wanted:
             changed = sorted(k for k in set(existing) | set(wanted) if existing.get(k) != wanted.get(k))
             raise SpecError(

@@ -27,6 +27,7 @@ SPEC_KEYS = {
     "conditions",
     "gifs",
     "image_size",
+    "family",
     "name",
     "base_dir",
 }
@@ -141,6 +142,7 @@ class ExperimentSpec:
     gifs: int = 2
     image_size: int | None = None
     name: str = "experiment"
+    family: dict | None = None  # the tests corrected together (rollouts.multiple_tests); None: the default
     base_dir: str = "."  # relative paths in the spec resolve against the spec's folder
 
     def grid(self) -> list[GridPoint]:

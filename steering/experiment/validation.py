@@ -41,6 +41,7 @@ from interp.token_space import load_cluster
 from rollouts import tasks as T
 from rollouts.libero import parse_env_name
 from rollouts.metrics import matched_random_controls
+from rollouts.multiple_tests import BASELINE_KINDS, CORRECTIONS, FAMILY_METRICS
 from rollouts.runner import model_identity
 from sae.io import load_sae, sae_site
 from steering.experiment.spec import (
@@ -161,6 +162,8 @@ def check_raw_spec(raw: Any, source: Path | str = "<spec>") -> None:
         raise bad("name", "a non-empty string")
     if "base_dir" in raw and (not isinstance(raw["base_dir"], str) or not raw["base_dir"]):
         raise bad("base_dir", "the folder the spec's relative paths resolve against")
+    if raw.get("family") is not None:  # a run's spec.json records null: the default family
+        _check_family(raw["family"], source)
     conditions = raw["conditions"]
     if not isinstance(conditions, list) or not conditions:
         raise bad("conditions", "a non-empty list of condition mappings, e.g. [{name: unsteered, type: unsteered}]")
@@ -173,6 +176,32 @@ def check_raw_spec(raw: Any, source: Path | str = "<spec>") -> None:
             except VlaSteerError as err:
                 key = "tasks" if task not in T.TASKS else "styles"
                 raise SpecError(f"{source}: key {key!r}: {err}") from None
+
+
+FAMILY_KEYS = {"metrics", "baselines", "correction", "alpha"}
+
+
+def _check_family(family: Any, source: Path | str) -> None:
+    """The spec's ``family``: which comparisons' measures are corrected together, and how."""
+    where = f"{source}: key 'family'"
+    if not isinstance(family, Mapping):
+        raise SpecError(f"{where} is {_shown(family)}; expected a mapping with keys {', '.join(sorted(FAMILY_KEYS))}")
+    unknown = sorted(set(family) - FAMILY_KEYS, key=str)
+    if unknown:
+        raise SpecError(
+            f"{where}: unknown key(s) {', '.join(map(repr, unknown))}; valid: {', '.join(sorted(FAMILY_KEYS))}"
+        )
+    for key, allowed in (("metrics", FAMILY_METRICS), ("baselines", BASELINE_KINDS)):
+        value = family.get(key, [allowed[0]])
+        if not isinstance(value, list) or not value or any(v not in allowed for v in value):
+            raise SpecError(f"{where}.{key} is {_shown(value)}; expected a non-empty list of {', '.join(allowed)}")
+    if family.get("correction", "holm") not in CORRECTIONS:
+        raise SpecError(
+            f"{where}.correction is {_shown(family['correction'])}; expected one of {', '.join(CORRECTIONS)}"
+        )
+    alpha = family.get("alpha", 0.05)
+    if not _is_number(alpha) or not 0 < alpha < 1:
+        raise SpecError(f"{where}.alpha is {_shown(alpha)}; expected a level between 0 and 1, e.g. 0.05")
 
 
 def check_raw_condition(condition: Any, index: int, source: Path | str = "<spec>") -> None:
@@ -626,6 +655,7 @@ def parse_spec(raw: Any, source: Path | str = "<spec>") -> ExperimentSpec:
         gifs=int(raw.get("gifs", 2)),
         image_size=raw.get("image_size"),
         name=raw.get("name", Path(str(source)).stem),
+        family=dict(raw["family"]) if raw.get("family") is not None else None,
         base_dir=base_dir,
     )
     setattr(spec, _STEER_SPECS_ATTR, metas)

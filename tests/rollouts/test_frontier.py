@@ -4,6 +4,7 @@ and a same-norm random direction. Effects and success retained are recomputed fr
 end-effector paths and outcomes, independently of rollouts.metrics."""
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -53,6 +54,30 @@ def run(tmp_path_factory):
     return root / "run"
 
 
+def test_summary_and_tables_state_the_correction(run):
+    """The run's spec declares no family: the default one (displacement and success of every
+    comparison, Holm) is recorded, and each adjusted p equals Holm's computed from the raw ones."""
+    summary = json.loads((run / "summary.json").read_text())
+    family = summary["family"]
+    assert family["correction"] == "holm" and not family["declared"]
+    tests = [(c, m) for c in summary["comparisons"] for m in ("displacement_per_step", "success")]
+    assert family["tests"] == len(tests) == 2 * len(summary["comparisons"])
+    tested_by = {"paired_t": "p_paired_t", "wilcoxon": "p_wilcoxon"}  # the test each comparison states
+    raw = [c[m]["p_mcnemar"] if m == "success" else c[m].get(tested_by.get(c[m]["test"]), math.nan) for c, m in tests]
+    raw = [p if math.isfinite(p) else 1.0 for p in raw]
+    m = len(raw)
+    order = sorted(range(m), key=lambda i: raw[i])
+    expected, running = {}, 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (m - rank) * raw[i]))
+        expected[i] = running
+    assert [c[name]["p_adjusted"] for c, name in tests] == pytest.approx([expected[i] for i in range(m)])
+    table = markdown_report(run)
+    assert "Holm step-down" in table and "p_adj = " in table
+    points = json.loads((run / "frontier.json").read_text())["points"] if (run / "frontier.json").exists() else None
+    assert points is None or all("p_adjusted" in p for p in points)
+
+
 def _displacement_per_step(episode: dict) -> float:
     path = np.asarray(episode["eef_positions"], dtype=np.float64)
     return float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum() / len(episode["actions"]))
@@ -93,7 +118,8 @@ def test_cli_writes_figure_table_and_json(run):
     assert [p["alpha"] for p in saved["points"] if p["method"] == "faster"] == ALPHAS
     with Image.open(run / "frontier.png") as image:
         assert image.size[0] > 500 and len(set(image.convert("L").getdata())) > 10  # a drawn figure
-    assert frontier_markdown(run / "frontier.json").splitlines()[0].startswith("| method |")
+    table = frontier_markdown(run / "frontier.json").splitlines()
+    assert "Holm" in table[0] and table[2].startswith("| method |")
     one = CliRunner().invoke(app, ["frontier", str(run), "--task", "stove_on"])
     assert one.exit_code == 0 and (run / "frontier_stove_on.png").is_file()
     assert json.loads((run / "frontier_stove_on.json").read_text())["points"] == saved["points"]  # one task here

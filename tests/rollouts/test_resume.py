@@ -393,9 +393,11 @@ def test_report_markdown_is_the_headline_table_with_summary_numbers(tmp_path, cl
         assert numbers[0] == pytest.approx(d["relative_difference"] * 100, abs=0.051)
         assert numbers[1:3] == pytest.approx([c / d["mean_control"] * 100 for c in d["difference_ci95"]], abs=0.051)
         assert numbers[3] == pytest.approx(d["p_paired_t"], rel=0.05)
-        assert numbers[4] == pytest.approx(d["cohens_dz"], abs=0.005)
+        assert numbers[4] == pytest.approx(d["p_adjusted"], rel=0.05)  # the family's correction
+        assert numbers[5] == pytest.approx(d["cohens_dz"], abs=0.005)
         assert mcnemar.startswith(f"{m['lost']} lost, {m['gained']} gained, p = ")
-        assert float(mcnemar.rsplit("= ", 1)[1]) == pytest.approx(m["p_mcnemar"], rel=0.05)
+        p_raw, p_adjusted = re.findall(r"= ([\d.e+-]+)", mcnemar)
+        assert (float(p_raw), float(p_adjusted)) == pytest.approx((m["p_mcnemar"], m["p_adjusted"]), rel=0.05)
         if point == "fast@alpha=6.0":  # names the matched control it is compared to
             r = comps[(point, "random@alpha=6.0")]["displacement_per_step"]
             assert vs_random.startswith(f"random@alpha=6.0: {r['relative_difference'] * 100:+.1f} %")

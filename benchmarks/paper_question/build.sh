@@ -1,0 +1,64 @@
+#!/usr/bin/env bash
+# The paper's open question: does its encoder-only SAE (a dictionary pretrained on the base LM,
+# decoder frozen, encoder fine-tuned on VLA residuals) steer more cleanly than the raw residual
+# direction, a fully fine-tuned SAE and one trained from scratch, at the site where the speed word
+# is read (benchmarks/RESULTS.md, activation patching: the tiny VLA after block 1, the tiny pi0.5's
+# knowledge expert after block 0, instruction positions)? From the repository root:
+#   bash benchmarks/paper_question/build.sh MODEL [WORK_DIR]   # tiny-vla-default | tiny-pi05-default
+# Every direction comes from the presets' derivation demos (close_drawer, stove_off,
+# bowl_front_of_plate, seed 100, every style; steering/presets/tiny-vla-default/build.sh step 1
+# collects them: scripted-expert data, the same for both models); the comparison runs on stove_on,
+# bowl_on_plate and open_drawer, seeds 50000.. (held out).
+set -euo pipefail
+M=${1:?"usage: build.sh tiny-vla-default|tiny-pi05-default [WORK_DIR]"}
+W=${2:-runs/paper-question/$M}
+VS=${VLA_STEER:-.venv/bin/vla-steer}
+PY=${PYTHON:-.venv/bin/python}
+D=${DEMOS:-runs/presets-tiny-vla-default/demos}
+SEEDS=${SAE_SEEDS:-"0 1 2"}
+case $M in
+  tiny-vla-default) L=1; BASE=base-lm ;;
+  tiny-pi05-default) L=0; BASE=interp/models/checkpoints/tiny-pi05-default/base_lm ;;
+  *) echo "$M: expected tiny-vla-default or tiny-pi05-default" >&2; exit 2 ;;
+esac
+[ -d "$D" ] || { echo "$D: no demos; run steering/presets/tiny-vla-default/build.sh first (step 1 collects them)" >&2; exit 2; }
+mkdir -p "$W/acts" "$W/saes" "$W/eval"
+# 1. residuals: the base LM on its text corpus (every position), the VLA on the derivation demos
+#    (instruction positions), and a held-out store for the evaluation (two demos of every task)
+[ -f "$W/corpus.txt" ] || $PY -c "from interp.models import build_corpus; print('\n'.join(build_corpus(seed=1, n_sentences=1500)))" > "$W/corpus.txt"
+$VS activations --model $BASE --text "$W/corpus.txt" --layer $L --positions all --dtype float32 --out "$W/acts/base.h5" --quiet
+$VS activations --model $M --demos "$D" --layer $L --positions instruction --stride 8 --dtype float32 --out "$W/acts/vla.h5" --quiet
+[ -d "$W/heldout_demos" ] || $VS collect --suite default --episodes 2 --seed 5000 --image-size 64 --quiet --out "$W/heldout_demos"
+$VS activations --model $M --demos "$W/heldout_demos" --layer $L --positions instruction --stride 8 --dtype float32 --out "$W/acts/heldout.h5" --quiet
+# 2. three SAE seeds: a TopK SAE (k 32, 256 latents) pretrained on the base LM, then fine-tuned
+#    three ways on the VLA's residuals: encoder only (the paper's), every parameter, from scratch
+for s in $SEEDS; do
+  [ -f "$W/saes/base_s$s/cfg.json" ] || $VS sae pretrain --acts "$W/acts/base.h5" --out "$W/saes/base_s$s" \
+    --d-sae 256 --architecture topk --k 32 --epochs 4 --seed $s --quiet
+  for mode in encoder full scratch; do
+    [ -f "$W/saes/${mode}_s$s/cfg.json" ] || $VS sae finetune --sae "$W/saes/base_s$s" --acts "$W/acts/vla.h5" \
+      --out "$W/saes/${mode}_s$s" --mode $mode --k 32 --lr 1e-3 --epochs 10 --batch-size 256 --dead-feature-window 20 --seed $s --quiet
+    [ -f "$W/eval/${mode}_s$s.json" ] || $VS sae eval --sae "$W/saes/${mode}_s$s" --acts "$W/acts/heldout.h5" \
+      --model $M --demos "$W/heldout_demos" --frames 200 --stride 5 --out "$W/eval/${mode}_s$s.json" --quiet
+  done
+done
+# 3. directions at the site, quickly - default on the derivation demos: the residual mean
+#    difference, and each seed-0 SAE's latent difference (its top feature, decoded direction)
+SPEED=(--a "$D/close_drawer_quickly.hdf5" --a "$D/stove_off_quickly.hdf5" --a "$D/bowl_front_of_plate_quickly.hdf5"
+       --b "$D/close_drawer_default.hdf5" --b "$D/stove_off_default.hdf5" --b "$D/bowl_front_of_plate_default.hdf5")
+$VS site-vectors --model $M --concept faster --layer $L --positions instruction --phase prefill --stride 4 "${SPEED[@]}" \
+  --sae "$W/saes/encoder_s0" --sae "$W/saes/full_s0" --sae "$W/saes/scratch_s0" --out "$W/faster.safetensors" --quiet
+# the other concept at the same site: the height direction (high - default), the off-target control
+$VS site-vectors --model $M --concept higher --layer $L --positions instruction --phase prefill --stride 4 \
+  --a "$D/bowl_front_of_plate_high.hdf5" --b "$D/bowl_front_of_plate_default.hdf5" --out "$W/higher.safetensors" --quiet
+# the token-space baseline (Häon et al.): the "fast" cluster of FFN neurons by their top tokens; and
+# the speed-style probe's direction at the site's layer (its most selective position kind there)
+$VS clusters --model $M --concept fast,quickly,rapidly,swiftly --method knn --size 20 --no-figure --quiet --out "$W/fast.yaml"
+$VS probe --model $M --demos "$D" --labels speed --layers $L --out "$W/probe" --quiet
+# 4. the pre-registered spec (methods, alphas and the family of tests, written before any episode)
+$PY benchmarks/paper_question/write_spec.py "$W" $M
+$VS experiment run "$W/comparison.yaml" --out "$W/comparison" --workers 2 --batch 32 --quiet
+$VS experiment run "$W/prompt.yaml" --out "$W/prompt" --workers 2 --batch 32 --quiet
+# 5. the frontier and the findings page
+$VS frontier "$W/comparison" --out "$W/comparison" > "$W/comparison/frontier.md"
+$VS findings "$W" --out "$W/findings.md"   # docs/findings.md: vla-steer findings STUDY... --out docs/findings.md

@@ -1,0 +1,523 @@
+"""The findings page: the paper's open question answered from closed-loop runs, every number read
+from the runs (``vla-steer findings``).
+
+Inputs: a comparison run (every method's direction for one concept at one site, swept over alpha,
+beside same-site nulls, with a declared family of tests), optionally the prompt reference run (the
+same tasks and seeds, unsteered, the style word in the instruction) and the SAE evaluations
+(``vla-steer sae eval`` JSON files named ``<mode>_s<seed>.json``). Per method and alpha: the target
+effect and success retained (steering.experiment.frontier), the off-target change (peak carry
+height) and the path deviation from the paired unsteered episode (DTW of the end-effector paths);
+then each method's frontier read at matched target effects, and the geometry (|cos| with the other
+concept's direction) beside the function (the off-target change at matched effect)."""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from interp.prompt_tests import dtw_distance
+from rollouts.metrics import bootstrap_mean_ci, finite, summarize_experiment
+from rollouts.multiple_tests import family_from_mapping, family_sentence
+from rollouts.runner import read_episodes
+from sae.io import load_sae
+from steering.directions import abs_cos
+from steering.experiment.frontier import draw_frontier, frontier_points, frontier_result
+from steering.experiment.report import check_run_dir
+from steering.vectors import load_vectors
+from vla_steer.errors import VlaSteerError
+from vla_steer.files import read_json_object, save_figure, write_text_atomic
+
+#: The target effects (relative speed change, %) each frontier is read at.
+MATCHED_EFFECTS = (20.0, 40.0, -30.0)
+EVAL_NAME = re.compile(r"^(?P<mode>[a-z_]+)_s(?P<seed>\d+)\.json$")
+
+
+@dataclass
+class MethodPoint:
+    """One condition point against unsteered on the same seeds."""
+
+    point: str
+    method: str
+    type: str
+    alpha: float | None
+    pairs: int
+    effect: float  # %
+    effect_ci: tuple[float, float]
+    p_adjusted: float | None  # the declared family's (None: not in it, e.g. the prompt reference)
+    significant: bool
+    success_retained: float
+    success_ci: tuple[float, float]
+    height_cm: float  # peak carry height change (cm); nan where no pair carried
+    height_ci: tuple[float, float]
+    dtw_mm: float  # mean DTW distance from the paired unsteered path (mm)
+    dtw_ci: tuple[float, float]
+    control: bool
+
+
+# ----- reading the runs ---------------------------------------------------------------------------
+def _episodes(run: Path) -> list[dict]:
+    check_run_dir(run)
+    return [e for e in read_episodes(run) if e.get("error") is None]
+
+
+def _prompt_episodes(prompt_run: Path) -> list[dict]:
+    """The prompt run's episodes as conditions of their own ('prompt: quickly'), their style cleared
+    so they pair with the comparison's unsteered episodes on (task, seed)."""
+    out = []
+    for e in _episodes(prompt_run):
+        out.append({**e, "condition": f"prompt: {e['style']}", "condition_name": f"prompt: {e['style']}", "style": ""})
+    return out
+
+
+def _key(e: dict) -> tuple:
+    return e["task"], e["style"], e["episode"]
+
+
+def _path_deviation(treated: list[dict], control: dict[tuple, dict]) -> list[float]:
+    """Per pair: DTW between the steered and the unsteered end-effector path, in mm."""
+    return [
+        1000 * dtw_distance(np.asarray(e["eef_positions"]), np.asarray(control[_key(e)]["eef_positions"]))
+        for e in treated
+        if _key(e) in control
+    ]
+
+
+def method_points(comparison_run: Path, prompt_run: Path | None = None) -> tuple[list[MethodPoint], dict]:
+    """Every point of the comparison (and prompt reference) run, and the comparison's summary (its
+    comparisons adjusted across the spec's declared family)."""
+    episodes = _episodes(comparison_run)
+    spec = read_json_object(comparison_run / "spec.json") if (comparison_run / "spec.json").exists() else {}
+    summary = summarize_experiment(episodes, family=family_from_mapping(spec.get("family")))
+    prompt = _prompt_episodes(prompt_run) if prompt_run else []
+    by_point: dict[str, list[dict]] = {}
+    for e in episodes + prompt:
+        by_point.setdefault(e["condition"], []).append(e)
+    control = {_key(e): e for e in by_point.get("unsteered", [])}
+    if not control:
+        raise VlaSteerError(f"{comparison_run}: no unsteered episodes to pair with")
+    vs_unsteered = {c["condition"]: c for c in summary["comparisons"] if c["baseline"] == "unsteered"}
+    points = []
+    for f in frontier_points(episodes + prompt, "displacement_per_step"):
+        comp = vs_unsteered.get(f.point, {})
+        speed, carry = comp.get("displacement_per_step") or {}, comp.get("peak_carry_height") or {}
+        dtw = _path_deviation(by_point[f.point], control)
+        points.append(
+            MethodPoint(
+                point=f.point,
+                method=f.method,
+                type=f.type,
+                alpha=f.alpha,
+                pairs=f.pairs,
+                effect=f.effect,
+                effect_ci=f.effect_ci95,
+                p_adjusted=speed.get("p_adjusted"),
+                # the prompt reference is not in the family: its own frontier correction decides
+                significant=bool(speed["significant_adjusted"]) if "p_adjusted" in speed else f.significant,
+                success_retained=f.success_retained,
+                success_ci=f.success_retained_ci95,
+                height_cm=100 * carry.get("mean_difference", math.nan),
+                height_ci=tuple(100 * v for v in carry.get("difference_ci95", (math.nan, math.nan))),
+                dtw_mm=float(np.mean(dtw)) if dtw else math.nan,
+                dtw_ci=bootstrap_mean_ci(dtw),
+                control=f.control,
+            )
+        )
+    return points, summary
+
+
+# ----- reading a frontier at a matched effect -------------------------------------------------------
+def at_effect(points: Sequence[MethodPoint], target: float) -> dict[str, Any] | None:
+    """A method's success retained, height change and path deviation at ``target`` % effect, linearly
+    interpolated between two neighbouring alphas whose effects bracket it (where several pairs do, the
+    one reached with the smaller push), each interval's bounds interpolated alike; None where no two
+    neighbouring alphas bracket the target."""
+    ordered = sorted(points, key=lambda p: p.alpha if p.alpha is not None else 0.0)
+    brackets = [
+        (low, high)
+        for low, high in zip(ordered, ordered[1:])
+        if min(low.effect, high.effect) <= target <= max(low.effect, high.effect)
+    ]
+    if not brackets:
+        return None
+    low, high = min(brackets, key=lambda pair: max(abs(pair[0].alpha or 0.0), abs(pair[1].alpha or 0.0)))
+    w = 0.0 if high.effect == low.effect else (target - low.effect) / (high.effect - low.effect)
+
+    def mix(a: float, b: float) -> float:
+        return a + w * (b - a)
+
+    def mix_ci(a: Sequence[float], b: Sequence[float]) -> tuple[float, float]:
+        return mix(a[0], b[0]), mix(a[1], b[1])
+
+    return {
+        "between": (low.point, high.point),
+        "success_retained": mix(low.success_retained, high.success_retained),
+        "success_ci": mix_ci(low.success_ci, high.success_ci),
+        "height_cm": mix(low.height_cm, high.height_cm),
+        "height_ci": mix_ci(low.height_ci, high.height_ci),
+        "dtw_mm": mix(low.dtw_mm, high.dtw_mm),
+        "dtw_ci": mix_ci(low.dtw_ci, high.dtw_ci),
+    }
+
+
+def curves(points: Sequence[MethodPoint]) -> dict[str, list[MethodPoint]]:
+    """The steering methods' points (controls and the prompt reference left out), by method."""
+    out: dict[str, list[MethodPoint]] = {}
+    for p in points:
+        if not p.control and not p.method.startswith("prompt: "):
+            out.setdefault(p.method, []).append(p)
+    return out
+
+
+# ----- geometry: each method's direction against the other concept's --------------------------------
+def direction_cosines(comparison_run: Path) -> dict[str, float]:
+    """|cos| between each steering method's residual-space direction and the other concept's (the
+    ``other_vector`` condition's vectors): vectors by their method, SAE features by their decoder row."""
+    spec = read_json_object(comparison_run / "spec.json")
+    base = Path(spec.get("base_dir", "."))
+    conditions = spec.get("conditions", [])
+    other = next((c for c in conditions if c.get("type") == "other_vector"), None)
+    if other is None:
+        return {}
+    reference = load_vectors(base / other["vectors"]).methods[other.get("method", "residual")].direction
+    out = {}
+    for c in conditions:
+        if c.get("type") == "vector":
+            direction = load_vectors(base / c["vectors"]).methods[c.get("method", "residual")].direction
+        elif c.get("type") == "sae_feature":
+            direction = load_sae(base / c["sae"]).sae.W_dec[int(c["feature"])].detach().float().numpy()
+        else:
+            continue
+        out[c["name"]] = abs_cos(np.asarray(direction), np.asarray(reference))
+    return out
+
+
+# ----- SAE quality across seeds --------------------------------------------------------------------
+def sae_quality(eval_dir: Path) -> dict[str, dict[str, list[float]]]:
+    """{mode: {measure: [one value per seed]}} from ``<mode>_s<seed>.json`` evaluations."""
+    out: dict[str, dict[str, list[float]]] = {}
+    files = sorted(p for p in Path(eval_dir).glob("*.json") if EVAL_NAME.match(p.name))
+    if not files:
+        raise VlaSteerError(f"{eval_dir}: no SAE evaluations named <mode>_s<seed>.json (`vla-steer sae eval --out`)")
+    for path in files:
+        data = read_json_object(path)
+        mode = EVAL_NAME.match(path.name)["mode"]
+        m, fidelity = data["metrics"], data.get("action_fidelity") or {}
+        row = out.setdefault(mode, {})
+        for name, value in (
+            ("explained variance", m["explained_variance"]),
+            ("PCA at the same k", (data.get("pca") or {}).get("matched_explained_variance", math.nan)),
+            ("L0", m["l0"]),
+            ("dead share", m["dead_fraction"]),
+            ("action fidelity (vs mean ablation)", fidelity.get("recovered_vs_mean", math.nan)),
+        ):
+            row.setdefault(name, []).append(float(value))
+    return out
+
+
+# ----- the page --------------------------------------------------------------------------------------
+def _ci(value: float, ci: Sequence[float], fmt: str = "{:+.1f}") -> str:
+    if not finite(value):
+        return "n/a"
+    text = fmt.format(value)
+    return text + (f" [{fmt.format(ci[0])}, {fmt.format(ci[1])}]" if all(finite(v) for v in ci) else "")
+
+
+def _pct(value: float, ci: Sequence[float]) -> str:
+    return _ci(100 * value, [100 * v for v in ci], "{:.0f}") + " %" if finite(value) else "n/a"
+
+
+def _p(value: Any) -> str:
+    return f"{value:.2g}" if finite(value) else "-"
+
+
+def _spread(values: list[float], fmt: str = "{:.3f}") -> str:
+    values = [v for v in values if finite(v)]
+    if not values:
+        return "n/a"
+    mean = fmt.format(float(np.mean(values)))
+    return mean if len(values) == 1 else f"{mean} [{fmt.format(min(values))}, {fmt.format(max(values))}]"
+
+
+def _points_table(points: Sequence[MethodPoint]) -> list[str]:
+    lines = [
+        "| method | alpha | pairs | speed change [95 % CI] | p_adj | success retained [95 % CI] "
+        "| carry height change, cm [95 % CI] | path deviation (DTW), mm [95 % CI] |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for p in sorted(points, key=lambda p: (p.control, p.method.startswith("prompt"), p.method, p.alpha or 0.0)):
+        effect = _ci(p.effect, p.effect_ci) + " %"
+        effect = f"**{effect}**" if p.significant else effect
+        alpha = "" if p.alpha is None else f"{p.alpha:g}"
+        lines.append(
+            f"| {p.method} | {alpha} | {p.pairs} | {effect} | {_p(p.p_adjusted)} | "
+            f"{_pct(p.success_retained, p.success_ci)} | {_ci(p.height_cm, p.height_ci)} | "
+            f"{_ci(p.dtw_mm, p.dtw_ci, '{:.1f}')} |"
+        )
+    return lines
+
+
+def _matched_table(points: Sequence[MethodPoint]) -> tuple[list[str], dict[tuple[str, float], dict | None]]:
+    lines = [
+        "| method | target | success retained [95 % CI] | carry height change, cm | path deviation (DTW), mm |",
+        "|---|---|---|---|---|",
+    ]
+    read: dict[tuple[str, float], dict | None] = {}
+    by_method = curves(points)
+    for method, pts in sorted(by_method.items()):
+        for target in MATCHED_EFFECTS:
+            r = read[(method, target)] = at_effect(pts, target)
+            if r is None:
+                low, high = min(p.effect for p in pts), max(p.effect for p in pts)
+                lines.append(
+                    f"| {method} | {target:+.0f} % | not reached (its points span {low:+.1f} to {high:+.1f} %) | | |"
+                )
+                continue
+            lines.append(
+                f"| {method} | {target:+.0f} % | {_pct(r['success_retained'], r['success_ci'])} | "
+                f"{_ci(r['height_cm'], r['height_ci'])} | {_ci(r['dtw_mm'], r['dtw_ci'], '{:.1f}')} |"
+            )
+    return lines, read
+
+
+def _answers(points: Sequence[MethodPoint], read: dict, cosines: dict[str, float]) -> list[str]:
+    """The verdicts, each a rule applied to the tables above (no number typed by hand)."""
+    by_method = curves(points)
+    lines = []
+    for target in MATCHED_EFFECTS:
+        reached = {m: r for (m, t), r in read.items() if t == target and r is not None}
+        missed = sorted(m for m in by_method if read.get((m, target)) is None)
+        if not reached:
+            lines.append(f"- **{target:+.0f} % speed**: no method's frontier reaches it.")
+            continue
+        if len(reached) == 1:
+            (only,) = reached
+            lines.append(
+                f"- **{target:+.0f} % speed**: only {only} reaches it ({100 * reached[only]['success_retained']:.0f} % "
+                f"of success retained; not {', '.join(missed)}): no other method's collateral to compare."
+            )
+            continue
+        best = max(reached, key=lambda m: reached[m]["success_retained"])
+        # a difference between two methods is claimed only where their intervals do not overlap
+        clearly_worse = sorted(
+            m for m, r in reached.items() if m != best and r["success_ci"][1] < reached[best]["success_ci"][0]
+        )
+        text = (
+            f"- **{target:+.0f} % speed**: reached by {', '.join(sorted(reached))}"
+            + (f" (not by {', '.join(missed)})" if missed else "")
+            + f". Most success retained: {best} ({100 * reached[best]['success_retained']:.0f} %)"
+        )
+        text += (
+            f"; clearly worse (intervals apart): {', '.join(clearly_worse)}."
+            if clearly_worse
+            else "; the intervals of the others overlap it: no method is shown cleaner."
+        )
+        lines.append(text)
+    lines.append(_efficacy_line(by_method))
+    for p in points:
+        if p.method.startswith("prompt: "):
+            lines.append(
+                f"- **The instruction itself** ({p.method}): {_ci(p.effect, p.effect_ci)} % speed, "
+                f"{100 * p.success_retained:.0f} % of success retained: the reference a steering result is "
+                "read against."
+            )
+    if cosines:
+        lines.append(_geometry_line(read, cosines))
+    return lines
+
+
+def _efficacy_line(by_method: dict[str, list[MethodPoint]]) -> str:
+    """Per method, its largest speed-up that the declared family's correction keeps (the intended
+    direction: positive alpha makes the robot faster), or that it has none."""
+    parts = []
+    for method, pts in sorted(by_method.items()):
+        ups = [p for p in pts if p.significant and p.effect > 0 and (p.alpha or 0) > 0]
+        if ups:
+            best = max(ups, key=lambda p: p.effect)
+            parts.append(
+                f"{method} {best.effect:+.1f} % at alpha {best.alpha:g} "
+                f"({100 * best.success_retained:.0f} % of success)"
+            )
+        else:
+            parts.append(f"{method} none")
+    return "- **Steering efficacy**, the largest speed-up kept after the correction: " + "; ".join(parts) + "."
+
+
+#: Methods needed at one matched effect before geometry can be said to predict function (a rank
+#: correlation over fewer points says nothing).
+MIN_METHODS_FOR_PREDICTION = 3
+
+
+def _geometry_line(read: dict, cosines: dict[str, float]) -> str:
+    """|cos| with the other concept beside the off-target change at the first matched effect, and
+    whether the methods that reach it are enough to test whether one predicts the other."""
+    target = MATCHED_EFFECTS[0]
+    text = "- **Geometry against function**: |cos| with the other concept's direction " + ", ".join(
+        f"{m} {c:.2f}" for m, c in sorted(cosines.items())
+    )
+    reached = {m: r for (m, t), r in read.items() if t == target and r is not None and m in cosines}
+    if reached:
+        text += f"; carry-height change at {target:+.0f} % speed: " + ", ".join(
+            f"{m} {_ci(r['height_cm'], r['height_ci'])} cm" for m, r in sorted(reached.items())
+        )
+    if len(reached) < MIN_METHODS_FOR_PREDICTION:
+        return text + (
+            f". {len(reached)} method(s) reach {target:+.0f} %: too few to test whether the geometric score "
+            "predicts the functional one."
+        )
+    from scipy import stats
+
+    names = sorted(reached)
+    rho = stats.spearmanr([cosines[m] for m in names], [abs(reached[m]["height_cm"]) for m in names]).statistic
+    return text + f". Rank correlation of |cos| with |height change| over these {len(names)} methods: {rho:+.2f}."
+
+
+#: A study directory's parts (benchmarks/paper_question/build.sh writes them).
+COMPARISON, PROMPT, EVALS = "comparison", "prompt", "eval"
+
+
+def check_study(study: Path | str) -> None:
+    """Refuse (VlaSteerError naming the folder) what is not a study directory: a folder whose
+    ``comparison/`` is an experiment run (``prompt/`` and ``eval/`` are optional)."""
+    study = Path(study)
+    if not study.is_dir():
+        raise VlaSteerError(f"{study}: not a directory; expected a study directory (comparison/, prompt/, eval/)")
+    if not (study / COMPARISON).is_dir():
+        raise VlaSteerError(
+            f"{study}: no {COMPARISON}/ run; expected a study directory of benchmarks/paper_question/build.sh"
+        )
+    check_run_dir(study / COMPARISON)
+    if (study / PROMPT).exists():
+        check_run_dir(study / PROMPT)
+
+
+def model_section(study: Path) -> tuple[list[str], list[str]]:
+    """(the section of one model's study directory, its answer lines)."""
+    comparison_run = study / COMPARISON
+    prompt_run = study / PROMPT if (study / PROMPT).is_dir() else None
+    points, summary = method_points(comparison_run, prompt_run)
+    config = read_json_object(comparison_run / "config.json") if (comparison_run / "config.json").exists() else {}
+    spec = read_json_object(comparison_run / "spec.json")
+    model = config.get("model") or {}
+    name = model.get("name") or spec.get("model", study.name)
+    site = next((c for c in spec.get("conditions", []) if c.get("type") == "vector"), {})
+    pairs = max((p.pairs for p in points), default=0)
+    lines = [
+        f"## {name}",
+        "",
+        f"- Weights `{(model.get('weights_sha256') or '?')[:12]}`; site: the residual after block "
+        f"{site.get('layer', '?')}, {site.get('positions', '?')} positions, {site.get('phase', '?')}.",
+        f"- Held-out tasks {', '.join(spec.get('tasks', []))}; seeds from {spec.get('seed', '?')}, up to "
+        f"{pairs} pairs per point (paired by task and seed with unsteered), "
+        f"{spec.get('max_steps', '?')} steps at most.",
+        "- " + family_sentence(summary.get("family")) + " Bold speed changes are rejected after it; the "
+        "prompt reference is not in the family.",
+    ]
+    if (study / EVALS).is_dir():
+        quality = sae_quality(study / EVALS)
+        measures = list(next(iter(quality.values())))
+        lines += [
+            "",
+            "### The SAEs (held-out residuals of every task; mean [min, max] over seeds)",
+            "",
+            "| mode | seeds | " + " | ".join(measures) + " |",
+            "|---|---|" + "---|" * len(measures),
+        ]
+        for mode, row in sorted(quality.items()):
+            seeds = len(next(iter(row.values())))
+            cells = [_spread(row[m], "{:.1f}" if m == "L0" else "{:.3f}") for m in measures]
+            lines.append(f"| {mode} | {seeds} | " + " | ".join(cells) + " |")
+    matched, read = _matched_table(points)
+    lines += ["", "### Every point", "", *_points_table(points)]
+    lines += ["", "### Collateral at matched effect", "", *matched]
+    answers = [f"**{name}**", "", *_answers(points, read, direction_cosines(comparison_run))]
+    return lines, answers
+
+
+def findings_markdown(studies: Sequence[Path | str]) -> str:
+    """The page: the question, what every number means, one section per model's study directory
+    (``comparison/``, optionally ``prompt/`` and ``eval/``), and the answers."""
+    studies = [Path(s) for s in studies]
+    if not studies:
+        raise VlaSteerError("findings: name at least one study directory (comparison/, prompt/, eval/)")
+    sections, answers = [], []
+    for study in studies:
+        check_study(study)
+        section, answer = model_section(study)
+        sections += ["", *section]
+        answers += ["", *answer]
+    lines = [
+        "# Findings: do VLA-fine-tuned SAE features steer more cleanly than raw directions?",
+        "",
+        f"Generated by `vla-steer findings {' '.join(str(s) for s in studies)} --out FILE` from the runs "
+        "(`benchmarks/paper_question/build.sh MODEL` makes each study); no number on this page is typed by hand.",
+        "",
+        "The paper behind this toolkit measured geometry only (cosine similarity between concept "
+        "directions) and left open whether its encoder-only SAE (a dictionary pretrained on the base "
+        "language model, decoder frozen, encoder fine-tuned on VLA residuals) steers a policy, and whether "
+        "it steers more cleanly than raw directions. Its two hypotheses: SAE features are more "
+        "disentangled (lower |cos| between concepts), and they steer more efficiently. Here every method "
+        "steers one concept (speed, the instruction's 'quickly') at the site where patching finds it read, "
+        "in closed loop, at the same pushes (alpha times the residual direction's norm), and its collateral "
+        "is read at matched effect.",
+        "",
+        "How to read the tables: speed change is the relative change of displacement per step against "
+        "unsteered on the same seeds (bootstrap 95 % interval over pairs); success retained is steered over "
+        "unsteered successes on the same seeds; carry height is the paired change of the peak height while "
+        "carrying (bowl tasks only); path deviation is the DTW distance between the steered and the paired "
+        "unsteered end-effector path. At matched effect, each method's frontier is read at the same speed "
+        "change, interpolated between two neighbouring alphas that bracket it (the interval bounds interpolated "
+        "alike, an approximation); a method whose points never reach the target says so. Alpha is each "
+        "condition's own value (an SAE feature's clamp value, a cluster's override value); every direction's "
+        "alphas give the same pushes in the residual stream.",
+        *sections,
+        "",
+        "## The answer",
+        *answers,
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def figure_path(out: Path | str) -> Path:
+    """Where the page's frontier figure goes: ``figures/<page stem>_frontier.png`` beside the page."""
+    out = Path(out)
+    return out.parent / "figures" / f"{out.stem}_frontier.png"
+
+
+def frontier_panels(studies: Sequence[Path], png: Path) -> Path:
+    """One frontier panel per study (speed change against success retained, the prompt reference
+    among the curves), side by side."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(studies), figsize=(9.5 * len(studies), 5.5), squeeze=False)
+    for ax, study in zip(axes[0], studies):
+        prompt = study / PROMPT
+        episodes = _episodes(study / COMPARISON) + (_prompt_episodes(prompt) if prompt.is_dir() else [])
+        result = frontier_result(episodes, "displacement_per_step", study / COMPARISON)
+        draw_frontier(ax, result, title=f"{_model_name(study)}: speed frontier")
+    fig.tight_layout()
+    return save_figure(fig, png, dpi=90, bbox_inches="tight")
+
+
+def _model_name(study: Path) -> str:
+    config = study / COMPARISON / "config.json"
+    model = read_json_object(config).get("model") or {} if config.exists() else {}
+    return model.get("name") or study.name
+
+
+def write_findings(studies: Sequence[Path | str], out: Path | str) -> Path:
+    """The page (and its frontier figure, :func:`figure_path`), written atomically."""
+    studies = [Path(s) for s in studies]
+    text = findings_markdown(studies)
+    png = frontier_panels(studies, figure_path(out))
+    relative = png.relative_to(Path(out).parent).as_posix()
+    text = text.replace("\n## ", f"\n![each model's speed frontier]({relative})\n\n## ", 1)
+    write_text_atomic(out, text)
+    return Path(out)

@@ -1,0 +1,177 @@
+"""The findings page from real (small) runs: every point's numbers are the frontier's and the
+summary's, a zero push reads as no change and no path deviation, the matched-effect read-out is a
+linear interpolation, and the SAE table is the evaluations' mean and range."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from PIL import Image
+
+from steering.experiment.findings import MethodPoint, at_effect, findings_markdown, method_points, sae_quality
+from steering.experiment.frontier import frontier_points
+from steering.experiment.run import run_experiment
+from steering.experiment.validation import load_spec
+
+PRESETS = Path("steering/presets/tiny-vla-default").resolve()
+SAE = Path("interp/models/checkpoints/tiny-vla-default-saes/l2-instruction-topk32").resolve()
+COMMON = {
+    "model": "tiny-vla-default",
+    "tasks": ["bowl_on_plate"],
+    "episodes": 2,
+    "seed": 60,
+    "max_steps": 40,
+    "gifs": 0,
+}
+SITE = {"layer": 0, "positions": "instruction", "phase": "prefill"}
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("findings")
+    faster = str(PRESETS / "faster.safetensors")
+    comparison = {
+        "name": "findings-test",
+        **COMMON,
+        "family": {"metrics": ["displacement_per_step", "success"], "baselines": ["unsteered"], "correction": "holm"},
+        "conditions": [
+            {"name": "unsteered", "type": "unsteered"},
+            {
+                "name": "residual",
+                "type": "vector",
+                "vectors": faster,
+                "method": "residual",
+                "alpha": [0.0, 3.0, 6.0],
+                **SITE,
+            },
+            {
+                "name": "sae",
+                "type": "sae_feature",
+                "sae": str(SAE),
+                "feature": 254,
+                "alpha": [4.0],
+                "layer": 2,
+                "positions": "instruction",
+                "phase": "prefill",
+            },
+            {"name": "random", "type": "random_vector", "vectors": faster, "alpha": [6.0], "seed": 1, **SITE},
+            {
+                "name": "height",
+                "type": "other_vector",
+                "vectors": str(PRESETS / "higher_L0.safetensors"),
+                "norm_of": faster,
+                "alpha": [6.0],
+                **SITE,
+            },
+        ],
+    }
+    prompt = {
+        "name": "findings-prompt",
+        **COMMON,
+        "styles": ["quickly"],
+        "conditions": [{"name": "unsteered", "type": "unsteered"}],
+    }
+    for name, spec in (("comparison", comparison), ("prompt", prompt)):
+        (root / f"{name}.yaml").write_text(yaml.safe_dump(spec))
+        run_experiment(load_spec(root / f"{name}.yaml"), root / name, workers=1, batch=16, quiet=True)
+    return root  # a study directory: comparison/ and prompt/
+
+
+def test_points_are_the_frontier_and_the_declared_family(runs):
+    points, summary = method_points(runs / "comparison", runs / "prompt")
+    by_name = {p.point: p for p in points}
+    assert (
+        "prompt: quickly" in by_name and by_name["prompt: quickly"].p_adjusted is None
+    )  # a reference, not in the family
+    frontier = {
+        f.point: f for f in frontier_points([json.loads(line) for line in (runs / "comparison/episodes.jsonl").open()])
+    }
+    adjusted = {c["condition"]: c["displacement_per_step"]["p_adjusted"] for c in summary["comparisons"]}
+    assert summary["family"]["declared"] and summary["family"]["tests"] == 2 * len(frontier)
+    for name, f in frontier.items():
+        assert by_name[name].effect == pytest.approx(f.effect)
+        assert by_name[name].success_retained == pytest.approx(f.success_retained, nan_ok=True)
+        assert by_name[name].p_adjusted == pytest.approx(adjusted[name])
+    zero = by_name["residual@alpha=0.0"]  # no push: the unsteered episodes exactly
+    assert zero.effect == pytest.approx(0.0, abs=1e-9) and zero.dtw_mm == pytest.approx(0.0, abs=1e-9)
+    assert by_name["residual@alpha=6.0"].dtw_mm > 0
+
+
+def test_page_states_the_correction_and_every_point(runs, tmp_path):
+    from typer.testing import CliRunner
+
+    from steering.cli import app
+
+    result = CliRunner().invoke(app, ["findings", str(runs), "--out", str(tmp_path / "findings.md")])
+    assert result.exit_code == 0, result.output
+    page = (tmp_path / "findings.md").read_text()
+    figure = "![each model's speed frontier](figures/findings_frontier.png)\n\n"
+    assert figure in page and page.replace(figure, "") == findings_markdown([runs]) and "## tiny-vla-default" in page
+    with Image.open(tmp_path / "figures" / "findings_frontier.png") as image:
+        assert image.size[0] > 500 and len(set(image.convert("L").getdata())) > 10  # a drawn figure
+    assert "Holm step-down" in page and "declared in the spec" in page
+    for method in ("| residual | 6 |", "| sae | 4 |", "| random | 6 |", "| height | 6 |", "| prompt: quickly |"):
+        assert method in page
+    assert "## Collateral at matched effect" in page and "## The answer" in page
+    assert "|cos| with the other concept's direction" in page  # residual and SAE row against the height direction
+    missing = CliRunner().invoke(app, ["findings", str(tmp_path), "--out", str(tmp_path / "f.md")])
+    assert missing.exit_code != 0 and "no comparison/ run" in str(missing.exception)
+
+
+def point(effect: float, success: float, height: float, dtw: float) -> MethodPoint:
+    return MethodPoint(
+        point=f"m@{effect}",
+        method="m",
+        type="vector",
+        alpha=effect,
+        pairs=30,
+        effect=effect,
+        effect_ci=(effect - 1, effect + 1),
+        p_adjusted=0.01,
+        significant=True,
+        success_retained=success,
+        success_ci=(success - 0.1, success + 0.1),
+        height_cm=height,
+        height_ci=(height - 1, height + 1),
+        dtw_mm=dtw,
+        dtw_ci=(dtw - 2, dtw + 2),
+        control=False,
+    )
+
+
+def test_matched_effect_is_a_linear_interpolation():
+    points = [point(50.0, 0.5, 3.0, 30.0), point(-10.0, 1.0, 0.0, 5.0), point(10.0, 0.9, 1.0, 10.0)]
+    effects, success, height, dtw = (np.array(v) for v in ([-10, 10, 50], [1.0, 0.9, 0.5], [0, 1, 3], [5, 10, 30]))
+    for target in (-10.0, 0.0, 20.0, 40.0):
+        read = at_effect(points, target)
+        assert read["success_retained"] == pytest.approx(np.interp(target, effects, success))
+        assert read["height_cm"] == pytest.approx(np.interp(target, effects, height))
+        assert read["dtw_mm"] == pytest.approx(np.interp(target, effects, dtw))
+        assert read["success_ci"][0] == pytest.approx(np.interp(target, effects, success - 0.1))
+    assert at_effect(points, 60.0) is None and at_effect(points, -30.0) is None
+    # not monotone in alpha: the bracket of neighbouring alphas reached with the smaller push is read
+    bent = [point(0.0, 1.0, 0.0, 0.0), point(10.0, 0.8, 1.0, 4.0), point(20.0, 0.2, 2.0, 8.0)]
+    bent[1].effect, bent[2].effect = 30.0, 10.0  # alpha 10 overshoots to +30 %, alpha 20 falls back to +10 %
+    read = at_effect(bent, 20.0)
+    assert read["between"] == (bent[0].point, bent[1].point)
+    assert read["success_retained"] == pytest.approx(np.interp(20.0, [0.0, 30.0], [1.0, 0.8]))
+
+
+def test_sae_table_is_mean_and_range_over_seeds(tmp_path):
+    values = {0: 0.7, 1: 0.8, 2: 0.9}
+    for seed, ev in values.items():
+        data = {
+            "metrics": {"explained_variance": ev, "l0": 32.0, "dead_fraction": 0.1 * seed},
+            "pca": {"matched_explained_variance": 0.99},
+            "action_fidelity": {"recovered_vs_mean": 0.5 + seed / 10},
+        }
+        (tmp_path / f"encoder_s{seed}.json").write_text(json.dumps(data))
+    (tmp_path / "notes.json").write_text("{}")  # not an evaluation: ignored
+    quality = sae_quality(tmp_path)["encoder"]
+    assert quality["explained variance"] == pytest.approx(list(values.values()))
+    assert np.mean(quality["dead share"]) == pytest.approx(0.1) and not any(math.isnan(v) for v in quality["L0"])
