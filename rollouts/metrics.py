@@ -18,7 +18,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from rollouts.multiple_tests import TestFamily, apply_family
+from rollouts.multiple_tests import TestFamily, apply_family, interval_excludes_zero, test_p_value
 
 #: The end effector's position axes (its per-axis displacement metrics).
 POSITION_AXES = ("x", "y", "z")
@@ -354,12 +354,8 @@ def paired_comparison(treated: Sequence[float], control: Sequence[float], seed: 
 def supports_difference(comparison: dict, alpha: float = ALPHA) -> bool:
     """True when a paired comparison's stated test and its interval both support a difference:
     the test named by ``test`` gives p < alpha, and the interval is defined and excludes zero."""
-    test = comparison.get("test", "paired_t")  # summaries written before `test` existed: t
-    p = {"paired_t": comparison.get("p_paired_t"), "wilcoxon": comparison.get("p_wilcoxon")}.get(test)
-    ci = comparison.get("difference_ci95") or (math.nan, math.nan)
-    if not finite(p) or not all(finite(v) for v in ci):
-        return False
-    return p < alpha and (ci[0] > 0 or ci[1] < 0)
+    p = test_p_value(comparison, "displacement_per_step")  # any paired measure: the test it names
+    return finite(p) and p < alpha and interval_excludes_zero(comparison)
 
 
 def finite(value: Any) -> bool:

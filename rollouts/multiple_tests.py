@@ -108,14 +108,16 @@ def adjust_p_values(p_values: Sequence[float], correction: str) -> list[float]:
 
 def test_p_value(result: dict, metric: str) -> float:
     """The p-value a comparison's measure is tested by: McNemar's for success, else the paired test
-    the comparison names (paired t where defined, else Wilcoxon)."""
+    the comparison names (paired t where defined, else Wilcoxon; summaries written before ``test``
+    existed: t)."""
     if metric == "success":
         return result.get("p_mcnemar", math.nan)
     test = result.get("test", "paired_t")
     return {"paired_t": result.get("p_paired_t"), "wilcoxon": result.get("p_wilcoxon")}.get(test, math.nan)
 
 
-def _interval_excludes_zero(result: dict) -> bool:
+def interval_excludes_zero(result: dict) -> bool:
+    """Whether a paired comparison's bootstrap interval is defined and excludes zero."""
     low, high = result.get("difference_ci95") or (math.nan, math.nan)
     finite = all(isinstance(v, (int, float)) and math.isfinite(v) for v in (low, high))
     return finite and (low > 0 or high < 0)
@@ -139,7 +141,7 @@ def apply_family(comparisons: list[dict], family: TestFamily) -> dict:
         if not result:
             continue  # the measure has no pairs (e.g. no episode carried the bowl): p = 1 in the family
         result["p_adjusted"] = p
-        result["significant_adjusted"] = p < family.alpha and (metric == "success" or _interval_excludes_zero(result))
+        result["significant_adjusted"] = p < family.alpha and (metric == "success" or interval_excludes_zero(result))
         rejected += result["significant_adjusted"]
     out = FamilyResult(
         correction=family.correction,

@@ -21,13 +21,13 @@ from typing import Any, Sequence
 import numpy as np
 
 from interp.prompt_tests import dtw_distance
-from rollouts.metrics import bootstrap_mean_ci, finite, summarize_experiment
-from rollouts.multiple_tests import family_from_mapping, family_sentence
+from rollouts.metrics import bootstrap_mean_ci, finite
+from rollouts.multiple_tests import family_sentence
 from rollouts.runner import read_episodes
 from sae.io import load_sae
 from steering.directions import abs_cos
-from steering.experiment.frontier import draw_frontier, frontier_points, frontier_result
-from steering.experiment.report import check_run_dir
+from steering.experiment.frontier import FrontierPoint, draw_frontier, frontier_points, pair_key, result_of
+from steering.experiment.report import check_run_dir, load_run_summary
 from steering.vectors import load_vectors
 from vla_steer.errors import VlaSteerError
 from vla_steer.files import read_json_object, save_figure, write_text_atomic
@@ -59,50 +59,91 @@ class MethodPoint:
     control: bool
 
 
-# ----- reading the runs ---------------------------------------------------------------------------
-def _episodes(run: Path) -> list[dict]:
-    check_run_dir(run)
-    return [e for e in read_episodes(run) if e.get("error") is None]
+# ----- reading a study ------------------------------------------------------------------------------
+#: A study directory's parts (benchmarks/paper_question/build.sh writes them).
+COMPARISON, PROMPT, EVALS = "comparison", "prompt", "eval"
+
+
+def check_study(study: Path | str) -> None:
+    """Refuse (VlaSteerError naming the folder) what is not a study directory: a folder whose
+    ``comparison/`` is an experiment run (``prompt/`` and ``eval/`` are optional)."""
+    study = Path(study)
+    if not study.is_dir():
+        raise VlaSteerError(f"{study}: not a directory; expected a study directory (comparison/, prompt/, eval/)")
+    if not (study / COMPARISON).is_dir():
+        raise VlaSteerError(
+            f"{study}: no {COMPARISON}/ run; expected a study directory of benchmarks/paper_question/build.sh"
+        )
+    check_run_dir(study / COMPARISON)
+    if (study / PROMPT).exists():
+        check_run_dir(study / PROMPT)
+
+
+@dataclass
+class Study:
+    """One model's study, read once: the comparison run's spec, model identity, summary (adjusted
+    across its declared family) and finished episodes, the prompt run's episodes as conditions of
+    their own, and the frontier of both against the comparison's unsteered episodes."""
+
+    path: Path
+    spec: dict
+    model: dict
+    summary: dict
+    episodes: list[dict]
+    frontier: list[FrontierPoint]
+
+    @property
+    def name(self) -> str:
+        return self.model.get("name") or self.spec.get("model") or self.path.name
+
+
+def load_study(study: Path | str) -> Study:
+    study = Path(study)
+    check_study(study)
+    run = study / COMPARISON
+    summary, episodes = load_run_summary(run)
+    episodes = [e for e in episodes if e.get("error") is None]
+    if (study / PROMPT).is_dir():
+        episodes += _prompt_episodes(study / PROMPT)
+    config = read_json_object(run / "config.json") if (run / "config.json").exists() else {}
+    return Study(
+        path=study,
+        spec=read_json_object(run / "spec.json") if (run / "spec.json").exists() else {},
+        model=config.get("model") or {},
+        summary=summary,
+        episodes=episodes,
+        frontier=frontier_points(episodes, "displacement_per_step"),
+    )
 
 
 def _prompt_episodes(prompt_run: Path) -> list[dict]:
     """The prompt run's episodes as conditions of their own ('prompt: quickly'), their style cleared
     so they pair with the comparison's unsteered episodes on (task, seed)."""
-    out = []
-    for e in _episodes(prompt_run):
-        out.append({**e, "condition": f"prompt: {e['style']}", "condition_name": f"prompt: {e['style']}", "style": ""})
-    return out
-
-
-def _key(e: dict) -> tuple:
-    return e["task"], e["style"], e["episode"]
+    return [
+        {**e, "condition": f"prompt: {e['style']}", "condition_name": f"prompt: {e['style']}", "style": ""}
+        for e in read_episodes(prompt_run)
+        if e.get("error") is None
+    ]
 
 
 def _path_deviation(treated: list[dict], control: dict[tuple, dict]) -> list[float]:
     """Per pair: DTW between the steered and the unsteered end-effector path, in mm."""
     return [
-        1000 * dtw_distance(np.asarray(e["eef_positions"]), np.asarray(control[_key(e)]["eef_positions"]))
+        1000 * dtw_distance(np.asarray(e["eef_positions"]), np.asarray(control[pair_key(e)]["eef_positions"]))
         for e in treated
-        if _key(e) in control
+        if pair_key(e) in control
     ]
 
 
-def method_points(comparison_run: Path, prompt_run: Path | None = None) -> tuple[list[MethodPoint], dict]:
-    """Every point of the comparison (and prompt reference) run, and the comparison's summary (its
-    comparisons adjusted across the spec's declared family)."""
-    episodes = _episodes(comparison_run)
-    spec = read_json_object(comparison_run / "spec.json") if (comparison_run / "spec.json").exists() else {}
-    summary = summarize_experiment(episodes, family=family_from_mapping(spec.get("family")))
-    prompt = _prompt_episodes(prompt_run) if prompt_run else []
+def method_points(study: Study) -> tuple[list[MethodPoint], dict]:
+    """Every point of the study's frontier with its collateral, and the comparison's summary."""
     by_point: dict[str, list[dict]] = {}
-    for e in episodes + prompt:
+    for e in study.episodes:
         by_point.setdefault(e["condition"], []).append(e)
-    control = {_key(e): e for e in by_point.get("unsteered", [])}
-    if not control:
-        raise VlaSteerError(f"{comparison_run}: no unsteered episodes to pair with")
-    vs_unsteered = {c["condition"]: c for c in summary["comparisons"] if c["baseline"] == "unsteered"}
+    control = {pair_key(e): e for e in by_point.get("unsteered", [])}
+    vs_unsteered = {c["condition"]: c for c in study.summary["comparisons"] if c["baseline"] == "unsteered"}
     points = []
-    for f in frontier_points(episodes + prompt, "displacement_per_step"):
+    for f in study.frontier:
         comp = vs_unsteered.get(f.point, {})
         speed, carry = comp.get("displacement_per_step") or {}, comp.get("peak_carry_height") or {}
         dtw = _path_deviation(by_point[f.point], control)
@@ -127,7 +168,7 @@ def method_points(comparison_run: Path, prompt_run: Path | None = None) -> tuple
                 control=f.control,
             )
         )
-    return points, summary
+    return points, study.summary
 
 
 # ----- reading a frontier at a matched effect -------------------------------------------------------
@@ -174,10 +215,10 @@ def curves(points: Sequence[MethodPoint]) -> dict[str, list[MethodPoint]]:
 
 
 # ----- geometry: each method's direction against the other concept's --------------------------------
-def direction_cosines(comparison_run: Path) -> dict[str, float]:
+def direction_cosines(spec: dict) -> dict[str, float]:
     """|cos| between each steering method's residual-space direction and the other concept's (the
-    ``other_vector`` condition's vectors): vectors by their method, SAE features by their decoder row."""
-    spec = read_json_object(comparison_run / "spec.json")
+    ``other_vector`` condition's vectors) in a run's ``spec``: vectors by their method, SAE features by
+    their decoder row."""
     base = Path(spec.get("base_dir", "."))
     conditions = spec.get("conditions", [])
     other = next((c for c in conditions if c.get("type") == "other_vector"), None)
@@ -376,34 +417,26 @@ def _geometry_line(read: dict, cosines: dict[str, float]) -> str:
     return text + f". Rank correlation of |cos| with |height change| over these {len(names)} methods: {rho:+.2f}."
 
 
-#: A study directory's parts (benchmarks/paper_question/build.sh writes them).
-COMPARISON, PROMPT, EVALS = "comparison", "prompt", "eval"
+def _sae_table(eval_dir: Path) -> list[str]:
+    quality = sae_quality(eval_dir)
+    measures = list(next(iter(quality.values())))
+    lines = [
+        "### The SAEs (held-out residuals of every task; mean [min, max] over seeds)",
+        "",
+        "| mode | seeds | " + " | ".join(measures) + " |",
+        "|---|---|" + "---|" * len(measures),
+    ]
+    for mode, row in sorted(quality.items()):
+        seeds = len(next(iter(row.values())))
+        cells = [_spread(row[m], "{:.1f}" if m == "L0" else "{:.3f}") for m in measures]
+        lines.append(f"| {mode} | {seeds} | " + " | ".join(cells) + " |")
+    return lines
 
 
-def check_study(study: Path | str) -> None:
-    """Refuse (VlaSteerError naming the folder) what is not a study directory: a folder whose
-    ``comparison/`` is an experiment run (``prompt/`` and ``eval/`` are optional)."""
-    study = Path(study)
-    if not study.is_dir():
-        raise VlaSteerError(f"{study}: not a directory; expected a study directory (comparison/, prompt/, eval/)")
-    if not (study / COMPARISON).is_dir():
-        raise VlaSteerError(
-            f"{study}: no {COMPARISON}/ run; expected a study directory of benchmarks/paper_question/build.sh"
-        )
-    check_run_dir(study / COMPARISON)
-    if (study / PROMPT).exists():
-        check_run_dir(study / PROMPT)
-
-
-def model_section(study: Path) -> tuple[list[str], list[str]]:
-    """(the section of one model's study directory, its answer lines)."""
-    comparison_run = study / COMPARISON
-    prompt_run = study / PROMPT if (study / PROMPT).is_dir() else None
-    points, summary = method_points(comparison_run, prompt_run)
-    config = read_json_object(comparison_run / "config.json") if (comparison_run / "config.json").exists() else {}
-    spec = read_json_object(comparison_run / "spec.json")
-    model = config.get("model") or {}
-    name = model.get("name") or spec.get("model", study.name)
+def model_section(study: Study) -> tuple[list[str], list[str]]:
+    """(the section of one model's study, its answer lines)."""
+    points, summary = method_points(study)
+    spec, model, name = study.spec, study.model, study.name
     site = next((c for c in spec.get("conditions", []) if c.get("type") == "vector"), {})
     pairs = max((p.pairs for p in points), default=0)
     lines = [
@@ -417,43 +450,35 @@ def model_section(study: Path) -> tuple[list[str], list[str]]:
         "- " + family_sentence(summary.get("family")) + " Bold speed changes are rejected after it; the "
         "prompt reference is not in the family.",
     ]
-    if (study / EVALS).is_dir():
-        quality = sae_quality(study / EVALS)
-        measures = list(next(iter(quality.values())))
-        lines += [
-            "",
-            "### The SAEs (held-out residuals of every task; mean [min, max] over seeds)",
-            "",
-            "| mode | seeds | " + " | ".join(measures) + " |",
-            "|---|---|" + "---|" * len(measures),
-        ]
-        for mode, row in sorted(quality.items()):
-            seeds = len(next(iter(row.values())))
-            cells = [_spread(row[m], "{:.1f}" if m == "L0" else "{:.3f}") for m in measures]
-            lines.append(f"| {mode} | {seeds} | " + " | ".join(cells) + " |")
+    if (study.path / EVALS).is_dir():
+        lines += ["", *_sae_table(study.path / EVALS)]
     matched, read = _matched_table(points)
     lines += ["", "### Every point", "", *_points_table(points)]
     lines += ["", "### Collateral at matched effect", "", *matched]
-    answers = [f"**{name}**", "", *_answers(points, read, direction_cosines(comparison_run))]
+    answers = [f"**{name}**", "", *_answers(points, read, direction_cosines(spec))]
     return lines, answers
 
 
-def findings_markdown(studies: Sequence[Path | str]) -> str:
-    """The page: the question, what every number means, one section per model's study directory
-    (``comparison/``, optionally ``prompt/`` and ``eval/``), and the answers."""
-    studies = [Path(s) for s in studies]
+def load_studies(studies: Sequence[Path | str | Study]) -> list[Study]:
+    """Each study read once (one already read is kept as it is)."""
     if not studies:
         raise VlaSteerError("findings: name at least one study directory (comparison/, prompt/, eval/)")
+    return [s if isinstance(s, Study) else load_study(s) for s in studies]
+
+
+def findings_markdown(studies: Sequence[Path | str | Study]) -> str:
+    """The page: the question, what every number means, one section per model's study directory
+    (``comparison/``, optionally ``prompt/`` and ``eval/``), and the answers."""
+    loaded = load_studies(studies)
     sections, answers = [], []
-    for study in studies:
-        check_study(study)
+    for study in loaded:
         section, answer = model_section(study)
         sections += ["", *section]
         answers += ["", *answer]
     lines = [
         "# Findings: do VLA-fine-tuned SAE features steer more cleanly than raw directions?",
         "",
-        f"Generated by `vla-steer findings {' '.join(str(s) for s in studies)} --out FILE` from the runs "
+        f"Generated by `vla-steer findings {' '.join(str(s.path) for s in loaded)} --out FILE` from the runs "
         "(`benchmarks/paper_question/build.sh MODEL` makes each study); no number on this page is typed by hand.",
         "",
         "The paper behind this toolkit measured geometry only (cosine similarity between concept "
@@ -488,7 +513,7 @@ def figure_path(out: Path | str) -> Path:
     return out.parent / "figures" / f"{out.stem}_frontier.png"
 
 
-def frontier_panels(studies: Sequence[Path], png: Path) -> Path:
+def frontier_panels(studies: Sequence[Study], png: Path) -> Path:
     """One frontier panel per study (speed change against success retained, the prompt reference
     among the curves), side by side."""
     import matplotlib
@@ -498,25 +523,17 @@ def frontier_panels(studies: Sequence[Path], png: Path) -> Path:
 
     fig, axes = plt.subplots(1, len(studies), figsize=(9.5 * len(studies), 5.5), squeeze=False)
     for ax, study in zip(axes[0], studies):
-        prompt = study / PROMPT
-        episodes = _episodes(study / COMPARISON) + (_prompt_episodes(prompt) if prompt.is_dir() else [])
-        result = frontier_result(episodes, "displacement_per_step", study / COMPARISON)
-        draw_frontier(ax, result, title=f"{_model_name(study)}: speed frontier")
+        result = result_of(study.frontier, "displacement_per_step", study.path / COMPARISON)
+        draw_frontier(ax, result, title=f"{study.name}: speed frontier")
     fig.tight_layout()
     return save_figure(fig, png, dpi=90, bbox_inches="tight")
 
 
-def _model_name(study: Path) -> str:
-    config = study / COMPARISON / "config.json"
-    model = read_json_object(config).get("model") or {} if config.exists() else {}
-    return model.get("name") or study.name
-
-
 def write_findings(studies: Sequence[Path | str], out: Path | str) -> Path:
     """The page (and its frontier figure, :func:`figure_path`), written atomically."""
-    studies = [Path(s) for s in studies]
-    text = findings_markdown(studies)
-    png = frontier_panels(studies, figure_path(out))
+    loaded = load_studies(studies)
+    text = findings_markdown(loaded)
+    png = frontier_panels(loaded, figure_path(out))
     relative = png.relative_to(Path(out).parent).as_posix()
     text = text.replace("\n## ", f"\n![each model's speed frontier]({relative})\n\n## ", 1)
     write_text_atomic(out, text)

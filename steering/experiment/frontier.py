@@ -64,7 +64,8 @@ class FrontierPoint:
 FRONTIER_CORRECTION = "holm"
 
 
-def _pair_key(episode: dict) -> tuple:
+def pair_key(episode: dict) -> tuple:
+    """What pairs a steered episode with its unsteered twin: the task, the style and the seed's episode."""
     return episode["task"], episode["style"], episode["episode"]
 
 
@@ -75,7 +76,7 @@ def frontier_points(
     if metric not in METRICS:
         raise VlaSteerError(f"--metric {metric!r}: expected one of {', '.join(METRICS)}")
     by_point: dict[str, list[dict]] = {}
-    for e in sorted(episodes, key=_pair_key):  # a fixed order: the bootstrap must not follow arrival
+    for e in sorted(episodes, key=pair_key):  # a fixed order: the bootstrap must not follow arrival
         if e.get("error") is None:
             by_point.setdefault(e["condition"], []).append(e)
     if baseline not in by_point:
@@ -83,7 +84,7 @@ def frontier_points(
             f"the run has no {baseline!r} episodes to compare with; its conditions: "
             f"{', '.join(sorted(by_point)) or 'none'}"
         )
-    control = {_pair_key(e): e for e in by_point.pop(baseline)}
+    control = {pair_key(e): e for e in by_point.pop(baseline)}
     points = [_point(name, eps, control, metric, seed) for name, eps in sorted(by_point.items())]
     for point, p_adjusted in zip(points, adjust_p_values([p.p for p in points], FRONTIER_CORRECTION)):
         point.p_adjusted = p_adjusted
@@ -92,7 +93,7 @@ def frontier_points(
 
 
 def _point(name: str, episodes: list[dict], control: dict, metric: str, seed: int) -> FrontierPoint:
-    pairs = [(e, control[_pair_key(e)]) for e in episodes if _pair_key(e) in control]
+    pairs = [(e, control[pair_key(e)]) for e in episodes if pair_key(e) in control]
     if not pairs:
         raise VlaSteerError(f"condition point {name!r} shares no seeds with unsteered: nothing to pair")
     kind, _, scale = METRICS[metric]
@@ -157,8 +158,18 @@ def run_frontier(
 
 def frontier_result(episodes: Sequence[dict], metric: str, run_dir: Path | str, task: str | None = None) -> dict:
     """What frontier.json holds: the run, the metric and its unit, the task (None: pooled), the points."""
-    points = [asdict(p) for p in frontier_points(episodes, metric)]  # checks the metric first
-    return {"run": str(run_dir), "metric": metric, "unit": METRICS[metric][1], "task": task, "points": points}
+    return result_of(frontier_points(episodes, metric), metric, run_dir, task)  # checks the metric first
+
+
+def result_of(points: Sequence[FrontierPoint], metric: str, run_dir: Path | str, task: str | None = None) -> dict:
+    """frontier.json's dict of points already computed."""
+    return {
+        "run": str(run_dir),
+        "metric": metric,
+        "unit": METRICS[metric][1],
+        "task": task,
+        "points": [asdict(p) for p in points],
+    }
 
 
 def frontier_files(task: str | None = None) -> tuple[str, str]:

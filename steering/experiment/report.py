@@ -64,8 +64,8 @@ def build_report(run_dir: Path | str, out: Path | str | None = None) -> Path:
     run_dir = Path(run_dir)
     check_run_dir(run_dir)
     episodes = list(read_episodes(run_dir))  # at least one (check_run_dir)
-    summary = _load_summary(run_dir, episodes)
     spec = _run_spec(run_dir)
+    summary = summarize_experiment(episodes, family=family_from_mapping(spec.get("family")))
     sections = [
         _header(spec, episodes),
         _incomplete_notice(run_dir, episodes),
@@ -105,10 +105,6 @@ def incomplete(run_dir: Path | str) -> str | None:
 def _incomplete_notice(run_dir: Path, episodes: list[dict]) -> str:
     text = incomplete(run_dir)
     return f"<p class='meta'><strong>Incomplete run.</strong> {html.escape(text)}</p>" if text else ""
-
-
-def _load_summary(run_dir: Path, episodes: list[dict]) -> dict:
-    return summarize_experiment(episodes, family=_run_family(run_dir))
 
 
 def _run_family(run_dir: Path) -> TestFamily:

@@ -4,13 +4,16 @@ spec's `family` key validated before any episode."""
 
 from __future__ import annotations
 
+import json
 import math
+from dataclasses import asdict
 
 import numpy as np
 import pytest
 from scipy import stats
 
 from rollouts.multiple_tests import TestFamily, adjust_p_values, apply_family, family_from_mapping
+from steering.experiment.run import _check_or_write_spec
 from steering.experiment.spec import SpecError
 from steering.experiment.validation import parse_spec
 
@@ -106,11 +109,6 @@ def test_bad_family_is_named(family, named):
 
 
 def test_a_run_recorded_before_families_resumes_and_a_changed_family_is_refused(tmp_path):
-    import json
-    from dataclasses import asdict
-
-    from steering.experiment.run import _check_or_write_spec
-
     spec = parse_spec(SPEC)
     old = {k: v for k, v in asdict(spec).items() if k != "family"}  # spec.json as written before `family`
     (tmp_path / "spec.json").write_text(json.dumps(old))

@@ -12,8 +12,17 @@ import numpy as np
 import pytest
 import yaml
 from PIL import Image
+from typer.testing import CliRunner
 
-from steering.experiment.findings import MethodPoint, at_effect, findings_markdown, method_points, sae_quality
+from steering.cli import app
+from steering.experiment.findings import (
+    MethodPoint,
+    at_effect,
+    findings_markdown,
+    load_study,
+    method_points,
+    sae_quality,
+)
 from steering.experiment.frontier import frontier_points
 from steering.experiment.run import run_experiment
 from steering.experiment.validation import load_spec
@@ -83,7 +92,7 @@ def runs(tmp_path_factory):
 
 
 def test_points_are_the_frontier_and_the_declared_family(runs):
-    points, summary = method_points(runs / "comparison", runs / "prompt")
+    points, summary = method_points(load_study(runs))
     by_name = {p.point: p for p in points}
     assert (
         "prompt: quickly" in by_name and by_name["prompt: quickly"].p_adjusted is None
@@ -103,10 +112,6 @@ def test_points_are_the_frontier_and_the_declared_family(runs):
 
 
 def test_page_states_the_correction_and_every_point(runs, tmp_path):
-    from typer.testing import CliRunner
-
-    from steering.cli import app
-
     result = CliRunner().invoke(app, ["findings", str(runs), "--out", str(tmp_path / "findings.md")])
     assert result.exit_code == 0, result.output
     page = (tmp_path / "findings.md").read_text()
