@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from interp.denoising import converted_observation, expert_groups, frame_noise, plans_chunks
 from interp.hooks import Site, capture, hook_sites
 from interp.patching import (
     PATCH_JSON,
@@ -64,17 +65,6 @@ PREFIX_GROUPS: tuple[str, ...] = ("prefix", "image", "instruction", "state")
 #: Sites of both experts: the patching sites, and ``kv``, the keys and values of block L together
 #: (in the knowledge expert's prefix pass: exactly what the action expert reads of layer L).
 FLOW_SITES: dict[str, tuple[str, ...]] = {**{k: (v,) for k, v in PATCH_SITES.items()}, "kv": ("keys", "values")}
-
-
-def plans_chunks(adapter: VLAAdapter) -> bool:
-    """Whether ``adapter`` samples whole chunks from given noise with a second (action) expert."""
-    return callable(getattr(adapter, "chunk_rows", None)) and len(adapter.layer_groups) >= 2
-
-
-def expert_groups(adapter: VLAAdapter) -> tuple[str, str]:
-    """(the knowledge expert's layer group, the action expert's): the adapter's first two groups."""
-    names = list(adapter.layer_groups)
-    return names[0], names[1]
 
 
 @dataclass
@@ -107,15 +97,6 @@ class FlowPatchConfig:
 # --------------------------------------------------------------------------------------------
 # One frame: the clean runs and the sources
 # --------------------------------------------------------------------------------------------
-def frame_noise(adapter: VLAAdapter, episode_seed: int, step: int) -> torch.Tensor:
-    """The initial flow noise ``[1, chunk, dim]`` of the plan that acts at ``step`` of an episode
-    seeded ``episode_seed`` (what its rollout draws: the plan count is step // n_action_steps)."""
-    actor = adapter.episode_actor()
-    actor.seed_episode(int(episode_seed))
-    actor.plans = int(step) // max(int(adapter.n_action_steps), 1)
-    return actor.draw_noise()
-
-
 @dataclass
 class _Frame:
     """One contrast pair ready to patch: converted observations, noise, the clean chunks and A's
@@ -132,12 +113,6 @@ class _Frame:
     words: dict[int, str] = field(default_factory=dict)  # B's instruction positions -> "B's token>A's"
     source: dict[Site, Any] = field(default_factory=dict)
     difference: dict[Site, torch.Tensor] = field(default_factory=dict)
-
-
-def converted_observation(adapter: VLAAdapter, observation: Any) -> Any:
-    """An env observation as the policy reads it (the adapter's ``observation_fn``), converted once."""
-    convert = getattr(adapter, "observation_fn", None)
-    return convert(observation) if callable(convert) and observation is not None else observation
 
 
 @torch.no_grad()

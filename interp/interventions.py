@@ -32,7 +32,6 @@ from interp.hooks import (
     compose,
     hook_sites,
     override_neurons,
-    replace_activation,
     site_vector,
     write_positions,
 )
@@ -270,7 +269,8 @@ class SAEFeature:
     The residual x is moved by decode(z') - decode(z), z = encode(x), z' = z with z'_k = value:
     exactly the change in the SAE's own reconstruction, including its per-token rescale (for
     ``constant_norm_rescale``, ``(value - z_k) * W_dec[k] * |x| / sqrt(d_in)``), while x's
-    reconstruction error is kept (so value = z_k is a no-op)."""
+    reconstruction error is kept (so value = z_k is a no-op). ``group`` / ``window``: another layer
+    group (pi0.5's action expert) and its denoising steps and chunk positions, as for :class:`VectorAdd`."""
 
     layer: int
     sae: Any  # sae.io.LoadedSAE
@@ -279,20 +279,21 @@ class SAEFeature:
     positions: Positions = "all"
     phase: Phase = "every_step"
     group: str | None = None
+    window: DenoisingWindow | None = None
 
     def apply(self, adapter: VLAAdapter) -> ContextManager[None]:
         if not 0 <= self.feature < self.sae.d_sae:
             raise VlaSteerError(f"SAE feature {self.feature} out of range: the SAE has {self.sae.d_sae} features")
         sae_device = self.sae.sae.W_dec.device
 
-        def set_feature(selected: torch.Tensor, info: Any) -> torch.Tensor:
+        def set_feature(site: Site, activation: torch.Tensor, selection: Selection, info: StepInfo) -> torch.Tensor:
+            selected = activation[:, selection]
             with torch.no_grad():
                 step = self.sae.feature_change(selected.to(sae_device, torch.float32), self.feature, self.value)
-            return selected + step.to(selected.device, selected.dtype)
+            return write_positions(activation, selection, selected + step.to(selected.device, selected.dtype))
 
-        return replace_activation(
-            adapter, Site("resid", self.layer, self.group), set_feature, self.positions, self.phase
-        )
+        site = Site("resid", self.layer, self.group)
+        return hook_sites(adapter, [site], _windowed(self.window, set_feature), self.positions, self.phase)
 
 
 def apply_interventions(adapter: VLAAdapter, specs: Sequence[Intervention]) -> ContextManager[Any]:

@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from interp.activations.frames import demo_frames
-from interp.flow_patching import converted_observation, expert_groups, frame_noise, plans_chunks
+from interp.denoising import converted_observation, expert_groups, frame_noise, plans_chunks
 from interp.hooks import capture, sites
 from interp.patching import Side, row_batches
 from rollouts.datasets import demo_files, open_demos

@@ -94,10 +94,11 @@ def check_sae_dir(path: Path | str) -> dict[str, Any]:
 
 
 def sae_site(path: Path | str) -> dict[str, Any]:
-    """Where an SAE was trained, from its ``cfg.json`` metadata: ``hook_layer`` and ``positions``
-    (None where the file does not say, e.g. an SAE from another tool)."""
+    """Where an SAE was trained, from its ``cfg.json`` metadata: ``hook_layer``, ``positions`` and
+    ``hook_name`` (the module path, which names the layer group; None where the file does not say,
+    e.g. an SAE from another tool)."""
     meta = read_sae_config(path).get("metadata") or {}
-    return {"hook_layer": meta.get("hook_layer"), "positions": meta.get("positions")}
+    return {key: meta.get(key) for key in ("hook_layer", "positions", "hook_name")}
 
 
 def sae_beside_model(model_dir: Path | str, layer: int, positions: str = "instruction") -> Path | None:
@@ -106,7 +107,8 @@ def sae_beside_model(model_dir: Path | str, layer: int, positions: str = "instru
     model_dir = Path(model_dir)
     folder = model_dir.parent / f"{model_dir.name}-saes"
     for path in sorted(folder.glob(f"*/{CFG_FILE}")) if folder.is_dir() else []:
-        if sae_site(path.parent) == {"hook_layer": layer, "positions": positions}:
+        site = sae_site(path.parent)
+        if (site["hook_layer"], site["positions"]) == (layer, positions):
             return path.parent
     return None
 

@@ -204,6 +204,7 @@ def evaluate(
     loaded = load_sae(sae_dir)
     with ActivationStore(acts) as store:
         trained, captured = sae_site(sae_dir)["hook_layer"], store.attrs.get("layer")
+        hook = str(store.attrs.get("hook", ""))
     if trained is not None and captured is not None and int(captured) != int(trained):
         refuse_mismatch(
             f"--sae {sae_dir}",
@@ -216,6 +217,12 @@ def evaluate(
         if fidelity_model is not None
         else None
     )
+    if policy is not None and hook and not hook.startswith(f"{policy.group().layers_path}."):
+        raise SAEFormatError(
+            f"--acts {acts} was captured at {hook!r}, not in {getattr(policy, 'name', 'the policy')}'s main "
+            f"stack ({policy.group().layers_path}); action fidelity splices the SAE into that stack only: "
+            "evaluate this SAE without --model"
+        )
     with ActivationStore(acts) as store:
         loaded.require_store_width(store)
         metrics = evaluate_sae(loaded, store, batch_size=batch_size, max_rows=max_rows)

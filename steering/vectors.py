@@ -24,7 +24,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from interp.activations.frames import demo_frames
-from interp.flow_patching import converted_observation, expert_groups, frame_noise, plans_chunks
+from interp.denoising import denoise_frame, is_action_expert
 from interp.hooks import Site, capture
 from rollouts.datasets import open_demos
 from rollouts.tasks import instruction_for
@@ -120,7 +120,8 @@ def episode_residuals(
             for k, (instruction, observation) in enumerate(frames):
                 cap.clear()
                 if denoising:
-                    _denoise(adapter, instruction, observation, e, k)
+                    # frame k draws the noise of plan k of a rollout seeded e
+                    denoise_frame(adapter, instruction, observation, e, k * max(int(adapter.n_action_steps), 1))
                 elif phase == "prefill":
                     adapter.forward(adapter.build_inputs(instruction, observation))
                 else:
@@ -145,10 +146,9 @@ def episode_residuals(
 def denoising_expert(adapter, expert: str | None) -> bool:
     """Whether ``expert`` names ``adapter``'s action expert (its residual exists only while a chunk
     is denoised); VectorsError naming the expert when the adapter has no such layer group."""
-    if expert is None:
-        return False
-    expert_stack(adapter, expert)
-    return plans_chunks(adapter) and expert == expert_groups(adapter)[1]
+    if expert is not None:
+        expert_stack(adapter, expert)
+    return is_action_expert(adapter, expert)
 
 
 def expert_stack(adapter, expert: str) -> Any:
@@ -158,12 +158,6 @@ def expert_stack(adapter, expert: str) -> Any:
     if expert not in groups:
         raise VectorsError(f"expert {expert!r}: {adapter.name} has layer groups {', '.join(groups) or 'none'}")
     return adapter.group(expert)
-
-
-def _denoise(adapter, instruction: str, observation: Any, episode: int, frame: int) -> None:
-    """One chunk of ``observation`` denoised from the noise of plan ``frame`` of a rollout seeded ``episode``."""
-    noise = frame_noise(adapter, episode, frame * max(int(adapter.n_action_steps), 1))
-    adapter.chunk_rows([converted_observation(adapter, observation)], [instruction], noise)
 
 
 def cluster_direction(adapter, cluster) -> np.ndarray:
@@ -198,7 +192,7 @@ def compute_vectors(
     :func:`episode_residuals`). ``progress(done, total)`` counts the segment frames run."""
     if positive not in ("a", "b"):
         raise VectorsError(f"positive side must be 'a' or 'b', got {positive!r}")
-    check_sae_widths(adapter, saes or {})
+    check_sae_widths(adapter, saes or {}, expert)
     labels = (manifest["a"], manifest["b"]) if positive == "a" else (manifest["b"], manifest["a"])
     frames = segment_frames(manifest, stride)
     missing = [label for label in labels if label not in frames]
@@ -264,7 +258,7 @@ def vectors_from_frames(
 ) -> ConceptVectors:
     """Every method's direction from two sides' episodes of (instruction, observation) frames, at
     the residual of ``expert`` (a layer group; None: the model's main stack)."""
-    check_sae_widths(adapter, saes or {})
+    check_sae_widths(adapter, saes or {}, expert)
     saes = dict(saes or {})
     total, done = sum(len(episode) for side in (episodes_a, episodes_b) for episode in side), [0]
 
@@ -310,14 +304,17 @@ def top_features_line(latent: MethodVectors, k: int = 5) -> str:
     return "top features by mean difference " + ", ".join(f"{i} ({d:+.3f})" for i, d in top_features(latent, k))
 
 
-def check_sae_widths(adapter, saes: Mapping[str, Any]) -> None:
-    """VectorsError naming the first SAE whose d_in is not the model's residual width."""
+def check_sae_widths(adapter, saes: Mapping[str, Any], expert: str | None = None) -> None:
+    """VectorsError naming the first SAE whose d_in is not the residual width of the model (of its
+    layer group ``expert``, when given)."""
+    width = int(adapter.d_model if expert is None else expert_stack(adapter, expert).d_model)
     for name, sae in saes.items():
-        if int(sae.d_in) != int(adapter.d_model):
+        if int(sae.d_in) != width:
             where = getattr(sae, "path", None) or name
             raise VectorsError(
-                f"--sae {where}: the SAE has d_in {sae.d_in}; expected {adapter.d_model}, the residual "
-                "width of the model (was it trained on another model's activations?)"
+                f"--sae {where}: the SAE has d_in {sae.d_in}; expected {width}, the residual "
+                f"width of the model{'' if expert is None else ' ' + expert + ' expert'} "
+                "(was it trained on another model's activations?)"
             )
 
 

@@ -3,32 +3,67 @@
 # decoder frozen, encoder fine-tuned on VLA residuals) steer more cleanly than the raw residual
 # direction, a fully fine-tuned SAE and one trained from scratch, at the site where the speed word
 # is read (benchmarks/RESULTS.md, activation patching: the tiny VLA after block 1, the tiny pi0.5's
-# knowledge expert after block 0, instruction positions)? From the repository root:
-#   bash benchmarks/paper_question/build.sh MODEL [WORK_DIR]   # tiny-vla-default | tiny-pi05-default
+# knowledge expert after block 0, instruction positions)? And, on the tiny pi0.5, at the site its
+# speed presets act on: the action expert after block 1, every denoising step, where no base-LM
+# dictionary exists (an SAE trained from scratch on its residuals only). From the repository root:
+#   bash benchmarks/paper_question/build.sh STUDY [WORK_DIR]   # tiny-vla-default | tiny-pi05-default | tiny-pi05-action
 # Every direction comes from the presets' derivation demos (close_drawer, stove_off,
 # bowl_front_of_plate, seed 100, every style; steering/presets/tiny-vla-default/build.sh step 1
 # collects them: scripted-expert data, the same for both models); the comparison runs on stove_on,
 # bowl_on_plate and open_drawer, seeds 50000.. (held out).
 set -euo pipefail
-M=${1:?"usage: build.sh tiny-vla-default|tiny-pi05-default [WORK_DIR]"}
-W=${2:-runs/paper-question/$M}
+STUDY=${1:?"usage: build.sh tiny-vla-default|tiny-pi05-default|tiny-pi05-action [WORK_DIR]"}
+W=${2:-runs/paper-question/$STUDY}
 VS=${VLA_STEER:-.venv/bin/vla-steer}
 PY=${PYTHON:-.venv/bin/python}
 D=${DEMOS:-runs/presets-tiny-vla-default/demos}
 SEEDS=${SAE_SEEDS:-"0 1 2"}
-case $M in
+M=$STUDY
+case $STUDY in
   tiny-vla-default) L=1; BASE=base-lm ;;
   tiny-pi05-default) L=0; BASE=interp/models/checkpoints/tiny-pi05-default/base_lm ;;
-  *) echo "$M: expected tiny-vla-default or tiny-pi05-default" >&2; exit 2 ;;
+  tiny-pi05-action) M=tiny-pi05-default; L=1 ;;
+  *) echo "$STUDY: expected tiny-vla-default, tiny-pi05-default or tiny-pi05-action" >&2; exit 2 ;;
 esac
 [ -d "$D" ] || { echo "$D: no demos; run steering/presets/tiny-vla-default/build.sh first (step 1 collects them)" >&2; exit 2; }
 mkdir -p "$W/acts" "$W/saes" "$W/eval"
+[ -d "$W/heldout_demos" ] || $VS collect --suite default --episodes 2 --seed 5000 --image-size 64 --quiet --out "$W/heldout_demos"
+# the two runs every study ends with: the pre-registered comparison and the prompt reference, then the page
+finish() {
+  $VS experiment run "$W/comparison.yaml" --out "$W/comparison" --workers 2 --batch 32 --quiet
+  $VS experiment run "$W/prompt.yaml" --out "$W/prompt" --workers 2 --batch 32 --quiet
+  $VS frontier "$W/comparison" --out "$W/comparison" > "$W/comparison/frontier.md"
+  $VS findings "$W" --out "$W/findings.md"   # docs/findings.md: vla-steer findings STUDY... --out docs/findings.md
+}
+if [ "$STUDY" = tiny-pi05-action ]; then
+  # 1. the action expert's residual during denoising (every step and chunk position, each frame's
+  #    chunk from the noise its rollout would draw): the derivation demos, and the held-out store
+  A=(--model $M --layer $L --expert action --positions all --dtype float32 --quiet)
+  $VS activations "${A[@]}" --demos "$D" --stride 16 --out "$W/acts/vla.h5"
+  $VS activations "${A[@]}" --demos "$W/heldout_demos" --stride 16 --out "$W/acts/heldout.h5"
+  # 2. three seeds of a TopK SAE (k 32, 256 latents) trained from scratch on those residuals
+  for s in $SEEDS; do
+    [ -f "$W/saes/scratch_s$s/cfg.json" ] || $VS sae pretrain --acts "$W/acts/vla.h5" --out "$W/saes/scratch_s$s" \
+      --d-sae 256 --architecture topk --k 32 --epochs 10 --seed $s --quiet
+    [ -f "$W/eval/scratch_s$s.json" ] || $VS sae eval --sae "$W/saes/scratch_s$s" --acts "$W/acts/heldout.h5" \
+      --out "$W/eval/scratch_s$s.json" --quiet
+  done
+  # 3. the presets' directions (the same frames and noise under "quickly" / "high" and the default
+  #    instruction), with the seed-0 SAE's latent difference (its top feature, decoded direction)
+  DEFAULT=(--a "$D/close_drawer_default.hdf5" --a "$D/stove_off_default.hdf5" --a "$D/bowl_front_of_plate_default.hdf5")
+  S=(--model $M --layer $L --expert action --b-style default --stride 10 --quiet)
+  $VS site-vectors "${S[@]}" --concept faster --a-style quickly "${DEFAULT[@]}" --sae "$W/saes/scratch_s0" --out "$W/faster.safetensors"
+  $VS site-vectors "${S[@]}" --concept higher --a-style high --a "$D/bowl_front_of_plate_default.hdf5" --out "$W/higher.safetensors"
+  # 4. the pre-registered spec, the runs, the page
+  $PY benchmarks/paper_question/write_spec.py "$W" $STUDY
+  finish
+  exit 0
+fi
 # 1. residuals: the base LM on its text corpus (every position), the VLA on the derivation demos
 #    (instruction positions), and a held-out store for the evaluation (two demos of every task)
 [ -f "$W/corpus.txt" ] || $PY -c "from interp.models import build_corpus; print('\n'.join(build_corpus(seed=1, n_sentences=1500)))" > "$W/corpus.txt"
 $VS activations --model $BASE --text "$W/corpus.txt" --layer $L --positions all --dtype float32 --out "$W/acts/base.h5" --quiet
 $VS activations --model $M --demos "$D" --layer $L --positions instruction --stride 8 --dtype float32 --out "$W/acts/vla.h5" --quiet
-[ -d "$W/heldout_demos" ] || $VS collect --suite default --episodes 2 --seed 5000 --image-size 64 --quiet --out "$W/heldout_demos"
 $VS activations --model $M --demos "$W/heldout_demos" --layer $L --positions instruction --stride 8 --dtype float32 --out "$W/acts/heldout.h5" --quiet
 # 2. three SAE seeds: a TopK SAE (k 32, 256 latents) pretrained on the base LM, then fine-tuned
 #    three ways on the VLA's residuals: encoder only (the paper's), every parameter, from scratch
@@ -56,9 +91,5 @@ $VS site-vectors --model $M --concept higher --layer $L --positions instruction 
 $VS clusters --model $M --concept fast,quickly,rapidly,swiftly --method knn --size 20 --no-figure --quiet --out "$W/fast.yaml"
 $VS probe --model $M --demos "$D" --labels speed --layers $L --out "$W/probe" --quiet
 # 4. the pre-registered spec (methods, alphas and the family of tests, written before any episode)
-$PY benchmarks/paper_question/write_spec.py "$W" $M
-$VS experiment run "$W/comparison.yaml" --out "$W/comparison" --workers 2 --batch 32 --quiet
-$VS experiment run "$W/prompt.yaml" --out "$W/prompt" --workers 2 --batch 32 --quiet
-# 5. the frontier and the findings page
-$VS frontier "$W/comparison" --out "$W/comparison" > "$W/comparison/frontier.md"
-$VS findings "$W" --out "$W/findings.md"   # docs/findings.md: vla-steer findings STUDY... --out docs/findings.md
+$PY benchmarks/paper_question/write_spec.py "$W" $STUDY
+finish

@@ -20,17 +20,29 @@ import yaml
 from sae.io import load_sae
 from steering.vectors import load_vectors
 
-#: Per model: the residual direction's alphas (every method's pushes are these times its norm; wide
-#: enough for the weak methods' frontiers too), the nulls' alphas, and paired episodes per task. The
-#: tiny pi0.5's episodes take about four times the tiny VLA's, so it runs 12 per task (36 pairs per
-#: point); its grid is narrower because its residual breaks the policy from alpha 9 (a pilot on the
-#: derivation tasks and tuning seeds, not on these).
-PER_MODEL = {
+#: Per study: its model, the residual direction's alphas (every method's pushes are these times its
+#: norm; wide enough for the weak methods' frontiers too), the nulls' alphas, paired episodes per
+#: task, and its SAE modes. The tiny pi0.5's episodes take about four times the tiny VLA's, so it
+#: runs 12 per task (36 pairs per point); its grid is narrower because its residual breaks the policy
+#: from alpha 9 (a pilot on the derivation tasks and tuning seeds, not on these). At its action
+#: expert (tiny-pi05-action) the presets' tuning sweep (tuning seeds, derivation tasks) broke the
+#: policy from alpha 2.5; there is no base-LM dictionary (an SAE from scratch only) and neither a
+#: token-space cluster (the expert has no vocabulary) nor a probe direction.
+STUDIES = {
     "tiny-vla-default": {"alphas": [-6.0, -3.0, 1.0, 2.0, 3.0, 6.0, 9.0], "nulls": [3.0, 9.0], "episodes": 30},
     "tiny-pi05-default": {"alphas": [-4.0, -2.0, 1.0, 2.0, 3.0, 5.0], "nulls": [3.0, 5.0], "episodes": 12},
+    "tiny-pi05-action": {
+        "model": "tiny-pi05-default",
+        "alphas": [-2.0, -1.0, 1.0, 1.5, 2.0, 2.5],
+        "nulls": [2.0],
+        "episodes": 12,
+        "modes": ("scratch",),
+        "token_space": False,
+    },
 }
 #: The token-space baseline's override values (Häon et al. set a cluster's neurons to a constant).
 CLUSTER_ALPHAS = [-6.0, -2.0, 2.0, 6.0, 12.0]
+#: The SAE modes of a study: the paper's encoder-only fine-tune, every parameter, from scratch.
 MODES = ("encoder", "full", "scratch")
 TASKS = ["stove_on", "bowl_on_plate", "open_drawer"]
 COMMON = {"tasks": TASKS, "seed": 50000, "max_steps": 200, "gifs": 0}
@@ -45,9 +57,15 @@ def _round(values: list[float]) -> list[float]:
     return [round(float(v), 3) for v in values]
 
 
-def conditions(work: Path, alphas: list[float], nulls: list[float]) -> list[dict]:
+def read_site(vectors) -> dict:
+    """The spec keys that put a direction back where it was read (an expert's denoising steps too)."""
+    keys = ("positions", "phase", "expert", "steps")
+    return {"layer": vectors.layer, **{key: vectors.metadata[key] for key in keys if key in vectors.metadata}}
+
+
+def conditions(work: Path, alphas: list[float], nulls: list[float], study: dict) -> list[dict]:
     vectors = load_vectors(work / "faster.safetensors")
-    site = {"layer": vectors.layer, "positions": "instruction", "phase": "prefill"}
+    site = read_site(vectors)
     residual_norm = float(np.linalg.norm(vectors.methods["residual"].direction))
     pushes = [a * residual_norm for a in alphas]
     out = [
@@ -61,11 +79,12 @@ def conditions(work: Path, alphas: list[float], nulls: list[float]) -> list[dict
             **site,
         },
     ]
-    for mode in MODES:
+    modes = study.get("modes", MODES)
+    for mode in modes:
         name = f"{mode}_s0"
         feature = int(vectors.metadata[f"sae:{name}:top_feature"])
         sae = load_sae(work / "saes" / name)
-        row_norm = float(sae.sae.W_dec[feature].norm())
+        row_norm = float(sae.sae.W_dec[feature].detach().norm())
         sign = float(np.sign(vectors.methods[f"sae:{name}"].direction[feature]))
         out.append(
             {
@@ -77,31 +96,16 @@ def conditions(work: Path, alphas: list[float], nulls: list[float]) -> list[dict
                 **site,
             }
         )
-    probe = load_vectors(work / "probe" / "speed.safetensors")
-    probe_norm = float(np.linalg.norm(probe.methods["probe:quickly"].direction))
+    if study.get("token_space", True):
+        out += token_space_and_probe(work, pushes)
+    decoded_sae = f"{modes[0]}_s0"  # the paper's SAE where a study has it
+    decoded = vectors.methods[f"sae:{decoded_sae}:dec"].direction
     out.append(
         {
-            "name": "probe",
-            "type": "vector",
-            "vectors": "probe/speed.safetensors",
-            "method": "probe:quickly",
-            "alpha": _round([p / probe_norm for p in pushes]),
-            "layer": probe.layer,
-            "positions": probe.metadata.get("positions", "instruction"),
-            "phase": "prefill",
-        }
-    )
-    out.append({"name": "cluster", "type": "neurons", "clusters": "fast.yaml", "alpha": CLUSTER_ALPHAS})
-    out.append(
-        {"name": "random_neurons", "type": "random_neurons", "clusters": "fast.yaml", "alpha": [12.0], "seed": 1}
-    )
-    decoded = vectors.methods["sae:encoder_s0:dec"].direction
-    out.append(
-        {
-            "name": "sae_encoder_decoded",
+            "name": f"sae_{modes[0]}_decoded",
             "type": "vector",
             "vectors": "faster.safetensors",
-            "method": "sae:encoder_s0:dec",
+            "method": f"sae:{decoded_sae}:dec",
             "alpha": _round([p / float(np.linalg.norm(decoded)) for p in pushes]),
             **site,
         }
@@ -130,14 +134,38 @@ def conditions(work: Path, alphas: list[float], nulls: list[float]) -> list[dict
     return out
 
 
-def main(work: Path, model: str) -> None:
-    settings = PER_MODEL[model]
-    common = {"model": model, **COMMON, "episodes": settings["episodes"]}
+def token_space_and_probe(work: Path, pushes: list[float]) -> list[dict]:
+    """The speed probe's direction at the site's layer, the token-space "fast" cluster and its null."""
+    out = []
+    probe = load_vectors(work / "probe" / "speed.safetensors")
+    probe_norm = float(np.linalg.norm(probe.methods["probe:quickly"].direction))
+    out.append(
+        {
+            "name": "probe",
+            "type": "vector",
+            "vectors": "probe/speed.safetensors",
+            "method": "probe:quickly",
+            "alpha": _round([p / probe_norm for p in pushes]),
+            "layer": probe.layer,
+            "positions": probe.metadata.get("positions", "instruction"),
+            "phase": "prefill",
+        }
+    )
+    out.append({"name": "cluster", "type": "neurons", "clusters": "fast.yaml", "alpha": CLUSTER_ALPHAS})
+    out.append(
+        {"name": "random_neurons", "type": "random_neurons", "clusters": "fast.yaml", "alpha": [12.0], "seed": 1}
+    )
+    return out
+
+
+def main(work: Path, study: str) -> None:
+    settings = STUDIES[study]
+    common = {"model": settings.get("model", study), **COMMON, "episodes": settings["episodes"]}
     comparison = {
         "name": "paper_question",
         **common,
         "family": FAMILY,
-        "conditions": conditions(work, settings["alphas"], settings["nulls"]),
+        "conditions": conditions(work, settings["alphas"], settings["nulls"], settings),
     }
     prompt = {
         "name": "paper_question_prompt",

@@ -20,6 +20,8 @@ import numpy as np
 
 from interp.activations.store import ActivationStoreError
 from interp.activations.writer import ActivationWriter, StoreSpec
+from interp.denoising import denoise_frame, is_action_expert
+from interp.hooks import Site, capture
 from interp.protocol import POSITION_KINDS
 from interp.protocol import ModelInputs as MI
 from rollouts.datasets import source_sha256
@@ -148,6 +150,7 @@ def collect_activations(
     progress: Callable[[int], object] | None = None,
     tasks: Sequence[str] = (),
     sources: Sequence[Path | str] = (),
+    expert: str | None = None,
 ) -> CollectResult:
     """Run ``adapter`` over ``frames`` and append the residuals after block ``layer`` at
     ``positions`` to the store ``out`` (created, or resumed: committed frames are skipped).
@@ -156,11 +159,18 @@ def collect_activations(
     ``progress(n_frames)`` is called after each batch. Interrupted runs keep every committed
     frame; rerunning the same call finishes the store without duplicates. ``sources`` (the
     demonstration sources, in order) fixes their ids in the store's ``sources`` attribute, as
-    ``tasks`` fixes the task ids, so every shard numbers them alike."""
+    ``tasks`` fixes the task ids, so every shard numbers them alike.
+
+    ``expert``: another layer group of the model (default its first). A flow policy's action expert
+    has a residual only while a chunk is denoised: each frame's chunk is denoised from the noise its
+    rollout would draw (:func:`interp.denoising.denoise_frame`, the episode id as the seed), and
+    its rows are every denoising step's chunk positions (``position``: the chunk position;
+    ``positions`` must be ``all``)."""
     _check_positions(positions)
-    group = adapter.group()
-    spec = StoreSpec(adapter.d_model, dtype, model_name, int(layer), f"{group.layers_path}.{layer}.output", positions)
-    adapter.block(layer)  # fail on a bad layer before any file is touched
+    group = adapter.group(expert)
+    denoised = _denoised_expert(adapter, expert, positions)
+    spec = StoreSpec(group.d_model, dtype, model_name, int(layer), f"{group.layers_path}.{layer}.output", positions)
+    adapter.block(layer, expert)  # fail on a bad layer before any file is touched
     done = skipped = 0
     created = overwrite or not Path(out).exists()
     with (
@@ -176,6 +186,11 @@ def collect_activations(
         for frame in frames:
             if writer.has_frame(frame.episode, frame.step):
                 skipped += 1
+                continue
+            if denoised:
+                done += _capture_denoised(adapter, writer, frame, layer, group.name)
+                if progress and done % batch_size == 0:
+                    progress(done + skipped)
                 continue
             inputs = adapter.build_inputs(frame.instruction, frame.observation)
             group_frames = pending.setdefault(_layout_key(inputs), [])
@@ -208,6 +223,44 @@ def _empty_store_removed_on_error(path: Path, created: bool) -> Iterator[None]:
             if empty:
                 path.unlink(missing_ok=True)
         raise
+
+
+def _denoised_expert(adapter: VLAAdapter, expert: str | None, positions: str) -> bool:
+    """Whether ``expert`` is ``adapter``'s action expert (rows from denoising), checking ``positions``."""
+    if not is_action_expert(adapter, expert):
+        return False
+    if positions != "all":
+        raise ActivationStoreError(
+            f"positions {positions!r} with expert {expert!r}: the action expert's residual exists at the "
+            "chunk's positions of each denoising step; expected positions 'all'"
+        )
+    return True
+
+
+def _capture_denoised(adapter: VLAAdapter, writer: ActivationWriter, frame: Frame, layer: int, expert: str) -> int:
+    """One frame's chunk denoised from its rollout's noise; every step's chunk positions appended at once."""
+    import torch
+
+    site = Site("resid", layer, expert)
+    with torch.no_grad(), capture(adapter, [site], positions="all", phase="every_step") as cap:
+        denoise_frame(adapter, frame.instruction, frame.observation, frame.episode, frame.step)
+    records = cap.for_site(site)
+    if not records:
+        raise ActivationStoreError(f"block {layer} of {adapter.name}'s {expert} expert did not run while denoising")
+    hidden = torch.cat([r.value[0] for r in records])  # [steps x chunk, d]
+    chunk = [np.arange(r.value.shape[1]) for r in records]
+    n = len(hidden)
+    writer.append(
+        hidden,
+        episode=np.full(n, frame.episode),
+        step=np.full(n, frame.step),
+        position=np.concatenate(chunk),
+        task=np.full(n, writer.task_id(frame.task)),
+        token=np.full(n, -1, dtype=np.int32),
+        source=np.full(n, writer.source_id(frame.source)),
+        source_episode=np.full(n, frame.source_episode),
+    )
+    return 1
 
 
 def _capture_batch(

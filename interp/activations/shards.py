@@ -53,6 +53,7 @@ class ShardJob:
     provenance_json: str = "{}"
     trust_remote_code: bool = False  # --trust-remote-code: each worker builds the model with its code
     sources: tuple[str, ...] = ()  # the demonstration sources, in order (their ids in every shard)
+    expert: str | None = None  # another layer group than the model's first (pi0.5's action expert)
 
     def shard_path(self, k: int) -> Path:
         out = Path(self.out)
@@ -96,6 +97,7 @@ def _collect_shard(k: int) -> tuple[int, CollectResult]:
         provenance={**json.loads(job.provenance_json), "shard": [k, job.n_shards]},
         tasks=job.tasks,
         sources=job.sources,
+        expert=job.expert,
     )
     return k, result
 

@@ -335,10 +335,25 @@ class ActivationStore:
                 yield sink(buffer, take)
 
     def stream(self, batch_size: int, *, seed: int = 0, start_epoch: int = 0, **kwargs: Any) -> Iterator[torch.Tensor]:
-        """Endless full batches, epoch after epoch (each reshuffled): a data provider for trainers."""
-        epoch = start_epoch
+        """Endless full batches, epoch after epoch (each reshuffled): a data provider for trainers.
+
+        Checked before the first batch: a store with fewer rows than one batch would never yield."""
+        self.require_rows()
+        start, stop = kwargs.get("row_range") or (0, self.n_rows)
+        if stop - start < batch_size:
+            raise _error(
+                self.path,
+                ACTS,
+                f"{stop - start} rows, fewer than one batch of {batch_size}; "
+                "expected at least a batch (collect more rows, or lower the batch size)",
+            )
+        return self._endless_batches(batch_size, seed, start_epoch, kwargs)
+
+    def _endless_batches(
+        self, batch_size: int, seed: int, epoch: int, options: dict[str, Any]
+    ) -> Iterator[torch.Tensor]:
         while True:
-            yield from self.iter_batches(batch_size, seed=seed, epoch=epoch, drop_last=True, **kwargs)
+            yield from self.iter_batches(batch_size, seed=seed, epoch=epoch, drop_last=True, **options)
             epoch += 1
 
 

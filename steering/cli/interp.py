@@ -184,6 +184,16 @@ def activations_command(
             help="With --workers: keep OUT.shards/ and make OUT a view of it (no copy) instead of one file.",
         ),
     ] = False,
+    expert: Annotated[
+        Optional[str],
+        typer.Option(
+            "--expert",
+            help="A layer group of a two-expert policy (`vla-steer inspect` lists them), e.g. pi0.5's "
+            "action expert: each frame's chunk is denoised from the noise its rollout would draw, and "
+            "every denoising step's chunk positions are stored (with --positions all). Default: the "
+            "model's main stack.",
+        ),
+    ] = None,
     quiet: O.Quiet = False,
     trust_remote_code: O.TrustRemoteCode = False,
 ) -> None:
@@ -201,7 +211,10 @@ def activations_command(
     model_dir = Path(O.the_model(model, old_model, "activations"))
     prepare_run(out, overwrite, reads=[model_dir, demos, text], delete=False)  # the store is replaced by the writer
     sources = A.demo_files(demos) if demos is not None else [text]
-    record = A.collection_provenance(sources, model=str(model_dir), layer=layer, positions=positions, stride=stride)
+    where = {"expert": expert} if expert is not None else {}
+    record = A.collection_provenance(
+        sources, model=str(model_dir), layer=layer, positions=positions, stride=stride, **where
+    )
     if workers > 1 or executor != "local":
         job = A.ShardJob(
             str(model_dir),
@@ -218,6 +231,7 @@ def activations_command(
             json.dumps(record, default=str),
             trust_remote_code,
             sources=tuple(str(p) for p in sources) if demos is not None else (),
+            expert=expert,
         )
         shard_dir = job.shard_path(0).parent
         with (
@@ -247,10 +261,11 @@ def activations_command(
             overwrite=overwrite,
             progress=lambda n: bar.update(n - bar.n),
             sources=sources if demos is not None else (),
+            expert=expert,
         )
     typer.echo(
-        f"{result.path}: {result.rows} rows x {adapter.d_model} ({result.new_rows} new from {result.frames} "
-        f"frames, {result.skipped_frames} frames already stored)"
+        f"{result.path}: {result.rows} rows x {adapter.group(expert).d_model} ({result.new_rows} new from "
+        f"{result.frames} frames, {result.skipped_frames} frames already stored)"
     )
 
 
@@ -305,7 +320,7 @@ def patch_command(
     import torch
 
     from interp.adapters.inspect import load_adapter
-    from interp.flow_patching import plans_chunks
+    from interp.denoising import plans_chunks
     from interp.patching import (
         PATCH_JSON,
         PATCH_PNG,
@@ -403,7 +418,7 @@ def _patch_flow(adapter, demos, a, b, a_style, b_style, stride, max_demos, out, 
 def _save_flow_directions(result, adapter, out: Path, a: str, b: str, model: str) -> list[Path]:
     """One steering vectors file per action-expert layer: A's mean residual minus B's during denoising
     (``method: residual``; a vector condition with ``expert`` set to that expert applies it)."""
-    from interp.flow_patching import expert_groups
+    from interp.denoising import expert_groups
     from steering.vectors import ConceptVectors, MethodVectors, save_vectors
 
     _, action = expert_groups(adapter)

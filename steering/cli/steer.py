@@ -87,20 +87,24 @@ def _style(name: Optional[str]) -> str:
     return "" if name in ("default", "", None) else name
 
 
-def _site_saes(paths: list[Path], layer: int, positions: str) -> dict:
-    """The --sae directories, loaded; one trained at another layer or on other positions is refused (its
-    features would be read off a site it never saw)."""
+def _site_saes(paths: list[Path], layer: int, positions: str, hook: str) -> dict:
+    """The --sae directories, loaded; one trained at another layer, on other positions or in another
+    layer group (its hook module ``hook``) is refused (its features would be read off a site it never saw)."""
     from sae.io import load_sae, sae_site
     from vla_steer.errors import VlaSteerError
 
     saes = {}
     for path in paths:
         trained = sae_site(path)
-        if trained.get("hook_layer") not in (None, layer) or trained.get("positions") not in (None, positions):
+        if (
+            trained["hook_layer"] not in (None, layer)
+            or trained["positions"] not in (None, positions)
+            or trained["hook_name"] not in (None, hook)
+        ):
             raise VlaSteerError(
-                f"--sae {path}: trained at layer {trained.get('hook_layer')}, positions "
-                f"{trained.get('positions')!r} (cfg.json metadata); expected --layer {layer} "
-                f"--positions {positions}"
+                f"--sae {path}: trained at layer {trained['hook_layer']}, positions "
+                f"{trained['positions']!r}, hook {trained['hook_name']!r} (cfg.json metadata); expected "
+                f"--layer {layer} --positions {positions}, hook {hook!r}"
             )
         saes[path.name] = load_sae(path)
     return saes
@@ -185,6 +189,7 @@ def site_vectors_command(
     from steering.vectors import (
         compute_vectors,
         demo_manifest,
+        denoising_expert,
         expert_stack,
         prompt_contrast_vectors,
         save_vectors,
@@ -212,13 +217,14 @@ def site_vectors_command(
         raise VlaSteerError(
             f"--layer {layer}: {model}{'' if expert is None else ' ' + expert} has layers 0..{stack.n_layers - 1}"
         )
+    read_positions = "all" if denoising_expert(adapter, expert) else positions  # a chunk: every position
     with counting(f"site-vectors {concept} L{layer} {positions}", quiet, unit="frame") as tick:
         options: dict[str, Any] = dict(
             positions=positions,
             stride=stride,
             progress=tick,
             phase=phase,
-            saes=_site_saes(sae, layer, positions),
+            saes=_site_saes(sae, layer, read_positions, f"{adapter.group(expert).layers_path}.{layer}.output"),
             expert=expert,
         )
         vectors = (

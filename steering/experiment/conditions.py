@@ -113,7 +113,14 @@ def condition_intervention(adapter: VLAAdapter, point: Any, resolve: Callable[[s
     if kind == "sae_feature":
         sae = load_sae(resolve(point.param("sae")))
         return SAEFeature(
-            int(point.param("layer")), sae, int(point.param("feature")), float(point.param("alpha")), positions, phase
+            int(point.param("layer")),
+            sae,
+            int(point.param("feature")),
+            float(point.param("alpha")),
+            positions,
+            phase,
+            point.param("expert"),
+            denoising_window(point),
         ).apply(adapter)
     raise VlaSteerError(f"condition type {kind!r} has no intervention")
 

@@ -43,7 +43,19 @@ CONDITION_KEYS = {
     "neurons": {"name", "type", "clusters", "alpha", "sizes", "positions", "phase"},
     "random_neurons": {"name", "type", "clusters", "alpha", "sizes", "positions", "phase", "seed", "matched_to"},
     "vector": {"name", "type", "vectors", "method", "alpha", "layer", "positions", "phase", *EXPERT_KEYS},
-    "sae_feature": {"name", "type", "sae", "feature", "alpha", "layer", "positions", "phase"},
+    "sae_feature": {
+        "name",
+        "type",
+        "sae",
+        "feature",
+        "alpha",
+        "layer",
+        "positions",
+        "phase",
+        "expert",
+        "steps",
+        "chunk",
+    },
     # a direction of the named vectors' norm, drawn at random (seeded): the same-site control
     "random_vector": {
         "name",

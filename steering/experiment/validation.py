@@ -535,6 +535,15 @@ def check_condition_against(
                 allow_mismatch,
                 SpecError,
             )
+        hook = f"{group.layers_path}.{condition['layer']}.output"
+        if trained == condition["layer"] and site["hook_name"] not in (None, hook):
+            refuse_mismatch(
+                f"{where} key 'sae': {path}",
+                f"hook_name {site['hook_name']!r} (the module it was trained on)",
+                f"the condition's site is {hook!r} (key 'expert': {condition.get('expert', group.name)!r})",
+                allow_mismatch,
+                SpecError,
+            )
 
 
 # ----- steering spec files -----------------------------------------------------------------------

@@ -36,7 +36,8 @@ from transformers import (  # noqa: E402
 )
 
 from interp.adapters import PI05Adapter, SmolVLAAdapter  # noqa: E402
-from interp.flow_patching import FlowPatchConfig, flow_patch_contrast, frame_noise, prepare_frame  # noqa: E402
+from interp.denoising import frame_noise  # noqa: E402
+from interp.flow_patching import FlowPatchConfig, flow_patch_contrast, prepare_frame  # noqa: E402
 from interp.hooks import Site, add_vector, capture  # noqa: E402
 from interp.hooks import plain_hook as manual_hook  # noqa: E402
 from interp.hooks import recorder as _recorder  # noqa: E402

@@ -209,6 +209,23 @@ def test_reader_memory_is_bounded_by_buffer_and_block_not_file_size(tmp_path):
     assert peak < bound < file_bytes / 4, (peak, bound, file_bytes)
 
 
+def test_a_trainers_stream_repeats_epochs_and_refuses_a_store_smaller_than_a_batch(tmp_path):
+    """Full batches only, so 40 rows in batches of 16 give 2 per epoch; with 40 rows a batch of 64
+    would never come, which is said before any batch rather than waited on forever."""
+    path = tmp_path / "small.h5"
+    _write(path, _rows(40))
+    with ActivationStore(path) as store:
+        stream = store.stream(16, seed=1)
+        batches = [next(stream) for _ in range(4)]
+        assert [len(b) for b in batches] == [16] * 4
+        first_epoch = _ids(store.iter_batches(16, seed=1, epoch=0, drop_last=True))
+        np.testing.assert_array_equal(_ids(batches[:2]), first_epoch)
+        with pytest.raises(ActivationStoreError, match=r"small.h5.*40 rows, fewer than one batch of 64"):
+            store.stream(64)
+        with pytest.raises(ActivationStoreError, match="10 rows, fewer than one batch of 16"):
+            store.stream(16, row_range=(0, 10))
+
+
 def test_empty_and_malformed_stores_raise_clear_errors(tmp_path):
     path = tmp_path / "empty.h5"
     ActivationWriter(path, StoreSpec(D, "float32"), overwrite=True).close()

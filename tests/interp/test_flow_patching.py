@@ -9,12 +9,11 @@ import pytest
 import torch
 
 from interp.adapters.tiny_vla import pi05_adapter
+from interp.denoising import converted_observation, frame_noise
 from interp.flow_patching import (
     FlowPatchConfig,
-    converted_observation,
     denoise_columns,
     flow_patch_contrast,
-    frame_noise,
     prefix_columns,
     summarize_flow,
 )

@@ -117,7 +117,7 @@ def test_cli_writes_figure_table_and_json(run):
     saved = json.loads((run / "frontier.json").read_text())
     assert [p["alpha"] for p in saved["points"] if p["method"] == "faster"] == ALPHAS
     with Image.open(run / "frontier.png") as image:
-        assert image.size[0] > 500 and len(set(image.convert("L").getdata())) > 10  # a drawn figure
+        assert image.size[0] > 500 and len(np.unique(np.asarray(image.convert("L")))) > 10  # a drawn figure
     table = frontier_markdown(run / "frontier.json").splitlines()
     assert "Holm" in table[0] and table[2].startswith("| method |")
     one = CliRunner().invoke(app, ["frontier", str(run), "--task", "stove_on"])

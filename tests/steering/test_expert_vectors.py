@@ -12,7 +12,8 @@ import torch
 import yaml
 
 from interp.adapters.tiny_vla import pi05_adapter
-from interp.flow_patching import frame_noise, prepare_frame
+from interp.denoising import frame_noise
+from interp.flow_patching import prepare_frame
 from interp.hooks import Site
 from interp.models.tiny_pi05.golden import pi05_observations
 from interp.patching import ContrastPair, Side

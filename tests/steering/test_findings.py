@@ -17,11 +17,13 @@ from typer.testing import CliRunner
 from steering.cli import app
 from steering.experiment.findings import (
     MethodPoint,
+    Study,
     at_effect,
     findings_markdown,
     load_study,
     method_points,
     sae_quality,
+    site_text,
 )
 from steering.experiment.frontier import frontier_points
 from steering.experiment.run import run_experiment
@@ -118,7 +120,7 @@ def test_page_states_the_correction_and_every_point(runs, tmp_path):
     figure = "![each model's speed frontier](figures/findings_frontier.png)\n\n"
     assert figure in page and page.replace(figure, "") == findings_markdown([runs]) and "## tiny-vla-default" in page
     with Image.open(tmp_path / "figures" / "findings_frontier.png") as image:
-        assert image.size[0] > 500 and len(set(image.convert("L").getdata())) > 10  # a drawn figure
+        assert image.size[0] > 500 and len(np.unique(np.asarray(image.convert("L")))) > 10  # a drawn figure
     assert "Holm step-down" in page and "declared in the spec" in page
     for method in ("| residual | 6 |", "| sae | 4 |", "| random | 6 |", "| height | 6 |", "| prompt: quickly |"):
         assert method in page
@@ -126,6 +128,22 @@ def test_page_states_the_correction_and_every_point(runs, tmp_path):
     assert "|cos| with the other concept's direction" in page  # residual and SAE row against the height direction
     missing = CliRunner().invoke(app, ["findings", str(tmp_path), "--out", str(tmp_path / "f.md")])
     assert missing.exit_code != 0 and "no comparison/ run" in str(missing.exception)
+
+
+def test_a_study_inside_an_expert_is_headed_and_sited_by_it():
+    """Two studies of one model at two sites get two headings; an expert's site names its steps."""
+
+    def study(condition: dict) -> Study:
+        spec = {"conditions": [{"type": "unsteered"}, {"type": "vector", **condition}]}
+        return Study(Path("s"), spec, {"name": "tiny-pi05-default"}, {}, [], [])
+
+    action = study({"layer": 1, "positions": "all", "expert": "action", "steps": "all"})
+    knowledge = study(SITE)
+    assert (action.title, knowledge.title) == ("tiny-pi05-default, action expert", "tiny-pi05-default")
+    assert (
+        site_text(action.site) == "the action expert's residual after block 1, all chunk positions, denoising steps all"
+    )
+    assert site_text(knowledge.site) == "the residual after block 0, instruction positions, prefill"
 
 
 def point(effect: float, success: float, height: float, dtw: float) -> MethodPoint:
