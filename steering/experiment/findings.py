@@ -544,9 +544,12 @@ def frontier_panels(studies: Sequence[Study], png: Path) -> Path:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, len(studies), figsize=(9.5 * len(studies), 5.5), squeeze=False)
-    for ax, study in zip(axes[0], studies):
-        result = result_of(study.frontier, "displacement_per_step", study.path / COMPARISON)
-        draw_frontier(ax, result, title=f"{study.title}: speed frontier")
+    results = [result_of(study.frontier, "displacement_per_step", study.path / COMPARISON) for study in studies]
+    methods = sorted({p["method"] for result in results for p in result["points"] if not p["control"]})
+    palette = plt.get_cmap("tab20").colors
+    colors = {method: palette[i % len(palette)] for i, method in enumerate(methods)}  # one colour per method
+    for ax, study, result in zip(axes[0], studies, results):
+        draw_frontier(ax, result, title=f"{study.title}: speed frontier", colors=colors)
     fig.tight_layout()
     return save_figure(fig, png, dpi=90, bbox_inches="tight")
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -214,15 +214,16 @@ def frontier_figure(result: dict):
     return fig
 
 
-def draw_frontier(ax, result: dict, title: str | None = None) -> None:
-    """:func:`frontier_figure`'s drawing, into ``ax`` (one panel of a larger figure)."""
+def draw_frontier(ax, result: dict, title: str | None = None, colors: Mapping[str, Any] | None = None) -> None:
+    """:func:`frontier_figure`'s drawing, into ``ax`` (one panel of a larger figure); ``colors``:
+    a method's colour by name (panels side by side then draw one method alike)."""
     ax.axvline(0, color="#bbb", lw=0.8)
     ax.axhline(1, color="#bbb", lw=0.8)
     ax.axhline(0.8, color="#d99", lw=0.8, ls="--", label="80 % of unsteered's success")
     ax.plot([0], [1], "ko", label="unsteered")
     controls = iter(CONTROL_MARKERS * len(result["points"]))
     for method, points in _curves(result["points"]).items():
-        _draw_curve(ax, method, points, next(controls) if points[0]["control"] else None)
+        _draw_curve(ax, method, points, next(controls) if points[0]["control"] else None, (colors or {}).get(method))
     ax.set_xlabel(result["unit"])
     ax.set_ylabel("success retained (steered / unsteered, same seeds)")
     where = f" ({result['task']})" if result.get("task") else ""
@@ -242,12 +243,14 @@ def has_sweep(episodes: Sequence[dict], least: int = 3) -> bool:
 CONTROL_MARKERS = ("x", "+", "D", "s", "^")  # controls: grey, one marker each
 
 
-def _draw_curve(ax, method: str, points: list[dict], control_marker: str | None = None) -> None:
+def _draw_curve(ax, method: str, points: list[dict], control_marker: str | None = None, color: Any = None) -> None:
     x, y = np.array([p["effect"] for p in points]), np.array([p["success_retained"] for p in points])
     xerr = _err(x, [p["effect_ci95"] for p in points])
     yerr = _err(y, [p["success_retained_ci95"] for p in points])
     style = (
-        dict(color="#777", marker=control_marker, ls="none", mfc="none") if control_marker else dict(marker="o", ls="-")
+        dict(color="#777", marker=control_marker, ls="none", mfc="none")
+        if control_marker
+        else dict(marker="o", ls="-", color=color)
     )
     line = ax.errorbar(x, y, xerr=xerr, yerr=yerr, capsize=2, lw=1, ms=5, label=method, **style)
     for p, xi, yi in zip(points, x, y):

@@ -25,7 +25,7 @@ from steering.experiment.findings import (
     sae_quality,
     site_text,
 )
-from steering.experiment.frontier import frontier_points
+from steering.experiment.frontier import draw_frontier, frontier_points, result_of
 from steering.experiment.run import run_experiment
 from steering.experiment.validation import load_spec
 
@@ -128,6 +128,29 @@ def test_page_states_the_correction_and_every_point(runs, tmp_path):
     assert "|cos| with the other concept's direction" in page  # residual and SAE row against the height direction
     missing = CliRunner().invoke(app, ["findings", str(tmp_path), "--out", str(tmp_path / "f.md")])
     assert missing.exit_code != 0 and "no comparison/ run" in str(missing.exception)
+
+
+def test_side_by_side_panels_draw_a_method_in_one_colour(runs):
+    """The page's panels share a method's colour, whatever else each panel holds; controls stay grey."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import to_hex
+
+    study = load_study(runs)
+    result = result_of(study.frontier, "displacement_per_step", runs / "comparison")
+    fig, axes = plt.subplots(1, 2)
+    draw_frontier(axes[0], result, colors={"residual": "#123456"})
+    draw_frontier(
+        axes[1], {**result, "points": result["points"][::-1]}, colors={"residual": "#123456", "sae": "#abcdef"}
+    )
+    for ax in axes:
+        handles, labels = ax.get_legend_handles_labels()
+        color = {label: to_hex(h.lines[0].get_color()) for h, label in zip(handles, labels) if hasattr(h, "lines")}
+        assert color["residual"] == "#123456" and color["random"] == "#777777"
+    assert color["sae"] == "#abcdef"
+    plt.close(fig)
 
 
 def test_a_study_inside_an_expert_is_headed_and_sited_by_it():
