@@ -26,6 +26,16 @@ case $STUDY in
   *) echo "$STUDY: expected tiny-vla-default, tiny-pi05-default or tiny-pi05-action" >&2; exit 2 ;;
 esac
 [ -d "$D" ] || { echo "$D: no demos; run steering/presets/tiny-vla-default/build.sh first (step 1 collects them)" >&2; exit 2; }
+# the stores and the probe read the whole directory: it must hold the derivation demos and nothing else
+EXPECTED="bowl_front_of_plate_default.hdf5 bowl_front_of_plate_high.hdf5 bowl_front_of_plate_quickly.hdf5
+bowl_front_of_plate_slowly.hdf5 close_drawer_default.hdf5 close_drawer_quickly.hdf5 close_drawer_slowly.hdf5
+stove_off_default.hdf5 stove_off_quickly.hdf5 stove_off_slowly.hdf5"
+FOUND=$(cd "$D" && LC_ALL=C ls -A | tr '\n' ' ')
+[ "$FOUND" = "$(echo $EXPECTED) " ] || {
+  echo "$D holds: $FOUND" >&2
+  echo "expected exactly the derivation demos (steering/presets/tiny-vla-default/build.sh step 1): $(echo $EXPECTED)" >&2
+  exit 2
+}
 mkdir -p "$W/acts" "$W/saes" "$W/eval"
 [ -d "$W/heldout_demos" ] || $VS collect --suite default --episodes 2 --seed 5000 --image-size 64 --quiet --out "$W/heldout_demos"
 # the two runs every study ends with: the pre-registered comparison and the prompt reference, then the page
