@@ -151,6 +151,11 @@ class LayerGroup:
     def layers(self) -> list[int]:
         return list(range(self.n_layers))
 
+    def residual_hook(self, layer: int) -> str:
+        """The module name of the residual after block ``layer``, as activation stores and SAE
+        cfg.json files record it (``hook_name``): it names the layer group as well as the layer."""
+        return f"{self.layers_path}.{layer}.output"
+
 
 def value_vectors_of(down_proj: nn.Module) -> torch.Tensor:
     """``[d_ffn, d_model]``: row i is what FFN neuron i adds to the residual stream.

@@ -125,7 +125,7 @@ def sae_site(loaded: LoadedSAE, adapter: VLAAdapter) -> tuple[int, str]:
             f"{where}: metadata.positions is {positions!r}; the browser needs one of {', '.join(NAMED_POSITIONS)}"
         )
     hook = getattr(meta, "hook_name", None)
-    expected = f"{adapter.group().layers_path}.{layer}.output"
+    expected = adapter.group().residual_hook(layer)
     if hook is not None and hook != expected:
         raise VlaSteerError(f"{where}: metadata.hook_name is {hook!r}; expected {expected!r} for hook_layer {layer}")
     return layer, str(positions)

@@ -169,7 +169,7 @@ def collect_activations(
     _check_positions(positions)
     group = adapter.group(expert)
     denoised = _denoised_expert(adapter, expert, positions)
-    spec = StoreSpec(group.d_model, dtype, model_name, int(layer), f"{group.layers_path}.{layer}.output", positions)
+    spec = StoreSpec(group.d_model, dtype, model_name, int(layer), group.residual_hook(layer), positions)
     adapter.block(layer, expert)  # fail on a bad layer before any file is touched
     done = skipped = 0
     created = overwrite or not Path(out).exists()
@@ -188,7 +188,8 @@ def collect_activations(
                 skipped += 1
                 continue
             if denoised:
-                done += _capture_denoised(adapter, writer, frame, layer, group.name)
+                _capture_denoised(adapter, writer, frame, layer, group.name)
+                done += 1
                 if progress and done % batch_size == 0:
                     progress(done + skipped)
                 continue
@@ -237,7 +238,7 @@ def _denoised_expert(adapter: VLAAdapter, expert: str | None, positions: str) ->
     return True
 
 
-def _capture_denoised(adapter: VLAAdapter, writer: ActivationWriter, frame: Frame, layer: int, expert: str) -> int:
+def _capture_denoised(adapter: VLAAdapter, writer: ActivationWriter, frame: Frame, layer: int, expert: str) -> None:
     """One frame's chunk denoised from its rollout's noise; every step's chunk positions appended at once."""
     import torch
 
@@ -260,7 +261,6 @@ def _capture_denoised(adapter: VLAAdapter, writer: ActivationWriter, frame: Fram
         source=np.full(n, writer.source_id(frame.source)),
         source_episode=np.full(n, frame.source_episode),
     )
-    return 1
 
 
 def _capture_batch(

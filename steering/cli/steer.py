@@ -224,7 +224,7 @@ def site_vectors_command(
             stride=stride,
             progress=tick,
             phase=phase,
-            saes=_site_saes(sae, layer, read_positions, f"{adapter.group(expert).layers_path}.{layer}.output"),
+            saes=_site_saes(sae, layer, read_positions, adapter.group(expert).residual_hook(layer)),
             expert=expert,
         )
         vectors = (

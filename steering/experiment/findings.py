@@ -236,11 +236,18 @@ def direction_cosines(spec: dict) -> dict[str, float]:
     other = next((c for c in conditions if c.get("type") == "other_vector"), None)
     if other is None:
         return {}
-    reference = load_vectors(base / other["vectors"]).methods[other.get("method", "residual")].direction
+    files: dict[str, Any] = {}  # each vectors file read once, however many conditions name it
+
+    def direction_of(name: str, method: str) -> np.ndarray:
+        if name not in files:
+            files[name] = load_vectors(base / name)
+        return files[name].methods[method].direction
+
+    reference = direction_of(other["vectors"], other.get("method", "residual"))
     out = {}
     for c in conditions:
         if c.get("type") == "vector":
-            direction = load_vectors(base / c["vectors"]).methods[c.get("method", "residual")].direction
+            direction = direction_of(c["vectors"], c.get("method", "residual"))
         elif c.get("type") == "sae_feature":
             direction = load_sae(base / c["sae"]).sae.W_dec[int(c["feature"])].detach().float().numpy()
         else:

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from rollouts.metrics import finite, paired_comparison, summarize_experiment, supports_difference
-from rollouts.multiple_tests import TestFamily, family_from_mapping, family_sentence
+from rollouts.multiple_tests import CORRECTIONS, TestFamily, family_from_mapping, family_sentence
 from rollouts.runner import read_episodes
 from steering.experiment import frontier as F
 from steering.experiment.spec import ExperimentSpec
@@ -453,7 +453,7 @@ def _frontier_section(run_dir: Path, episodes: list[dict]) -> str:
         "<h2>Frontier: target effect vs success retained</h2><p class='note'>Each point is one condition "
         "at one alpha against unsteered on the same seeds; 95 % bootstrap intervals over the pairs on both "
         "axes; controls (random direction of the same norm at the same site, random neurons) as grey crosses. "
-        f"Highlighted: p<sub>adj</sub> &lt; 0.05 ({F.CORRECTIONS[F.FRONTIER_CORRECTION]} across each frontier's "
+        f"Highlighted: p<sub>adj</sub> &lt; 0.05 ({CORRECTIONS[F.FRONTIER_CORRECTION]} across each frontier's "
         "points) and the interval excludes zero.</p>" + "".join(blocks)
     )
 

@@ -535,7 +535,7 @@ def check_condition_against(
                 allow_mismatch,
                 SpecError,
             )
-        hook = f"{group.layers_path}.{condition['layer']}.output"
+        hook = group.residual_hook(condition["layer"])
         if trained == condition["layer"] and site["hook_name"] not in (None, hook):
             refuse_mismatch(
                 f"{where} key 'sae': {path}",
