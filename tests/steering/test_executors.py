@@ -56,7 +56,15 @@ def _ray_workers():
 
 
 def _pool_workers():
-    return [p for p in psutil.Process().children(recursive=True) if "spawn_main" in " ".join(p.cmdline())]
+    return [p for p in psutil.Process().children(recursive=True) if "spawn_main" in _cmdline(p)]
+
+
+def _cmdline(process: psutil.Process) -> str:
+    """A child's command line; "" for one that exited meanwhile (gone, or a zombie not yet reaped)."""
+    try:
+        return " ".join(process.cmdline())
+    except (psutil.NoSuchProcess, psutil.ZombieProcess):
+        return ""
 
 
 @pytest.mark.parametrize("executor", ["local", "ray"])
