@@ -37,7 +37,8 @@ FOUND=$(cd "$D" && LC_ALL=C ls -A | tr '\n' ' ')
   exit 2
 }
 mkdir -p "$W/acts" "$W/saes" "$W/eval"
-[ -d "$W/heldout_demos" ] || $VS collect --suite default --episodes 2 --seed 5000 --image-size 64 --quiet --out "$W/heldout_demos"
+# collect --suite resumes: a file collected with these settings is kept, a missing or partial one redone
+$VS collect --suite default --episodes 2 --seed 5000 --image-size 64 --quiet --out "$W/heldout_demos"
 # the two runs every study ends with: the pre-registered comparison and the prompt reference, then the page
 finish() {
   $VS experiment run "$W/comparison.yaml" --out "$W/comparison" --workers 2 --batch 32 --quiet
