@@ -43,6 +43,8 @@ SPARSITY_FILE = "sparsity.safetensors"
 SCALER_FILE = "activation_scaler.json"
 #: cfg.json metadata key under which vla-steer records provenance.
 PROVENANCE_KEY = "vla_steer"
+#: The cfg.json metadata key of the digest of the weights of the model an SAE's data came from.
+MODEL_DIGEST_KEY = "model_weights_sha256"
 SCALED_MODE = "expected_average_only_in"
 
 
@@ -103,7 +105,8 @@ def sae_site(path: Path | str) -> dict[str, Any]:
 
 def sae_beside_model(model_dir: Path | str, layer: int, positions: str = "instruction") -> Path | None:
     """The SAE shipped beside a checkpoint, in ``<model dir>-saes/<name>/``, that was trained at
-    ``layer`` on ``positions`` (its cfg.json metadata); None if there is none."""
+    ``layer`` on ``positions`` (its cfg.json metadata; where several were, the first by name); None
+    if there is none."""
     model_dir = Path(model_dir)
     folder = model_dir.parent / f"{model_dir.name}-saes"
     for path in sorted(folder.glob(f"*/{CFG_FILE}")) if folder.is_dir() else []:
@@ -229,7 +232,8 @@ def save_sae(
     provenance as ``input_scale_folded``. ``sae`` itself is left unchanged (a copy is folded).
     ``store``: the activation store it was trained on; its model, hook, layer and positions become
     the metadata's ``model_name``, ``hook_name``, ``hook_layer`` and ``positions`` (the value of
-    ``vla-steer activations --positions``)."""
+    ``vla-steer activations --positions``), and the digest of that model's weights, where the store
+    records one, :data:`MODEL_DIGEST_KEY`."""
     import copy
 
     from sae_lens import TrainingSAE
@@ -239,6 +243,8 @@ def save_sae(
     if store is not None:
         model_name, hook_name = model_name or str(store.attrs["model"]), hook_name or str(store.attrs["hook"])
         meta["hook_layer"], meta["positions"] = int(store.attrs["layer"]), str(store.attrs["positions"])
+        # the model the store's rows came from (None where it records none: not a base SAE's model)
+        meta[MODEL_DIGEST_KEY] = ((store.attrs.get("provenance") or {}).get("config") or {}).get("weights_sha256")
     if provenance is not None:
         meta[PROVENANCE_KEY] = json.loads(json.dumps(dict(provenance), default=str))
     if model_name is not None:
@@ -258,6 +264,36 @@ def save_sae(
         if sparsity is not None:
             save_file({"sparsity": sparsity.detach().float().cpu().contiguous()}, tmp / SPARSITY_FILE)
     return Path(path)
+
+
+def ship_sae(sae_dir: Path | str, model_dir: Path | str, out: Path | str) -> Path:
+    """Copy an SAE directory to ``out`` (atomically) as an SAE of ``model_dir``: its cfg.json gains
+    the model's weights digest (:data:`MODEL_DIGEST_KEY`), so it can be checked against the
+    checkpoint it is shipped beside. Refused (SAEFormatError naming the file) where the SAE records
+    another model: another weights digest, or (an SAE from before the digest) another model name."""
+    import shutil
+
+    from rollouts.runner import model_identity
+
+    sae_dir, model = Path(sae_dir), model_identity(model_dir)
+    meta = load_sae(sae_dir).sae.cfg.metadata  # a readable SAELens directory, or its error
+    recorded, name = meta.get(MODEL_DIGEST_KEY), meta.get("model_name")
+    if recorded is not None and recorded != model["weights_sha256"]:
+        raise SAEFormatError(
+            f"{sae_dir / CFG_FILE}: metadata.{MODEL_DIGEST_KEY} is {recorded[:12]}...; {model_dir} has "
+            f"{model['weights_sha256'][:12]}...: the SAE was trained on another model's residuals"
+        )
+    if recorded is None and name is not None and Path(str(name)).name != model["name"]:
+        raise SAEFormatError(
+            f"{sae_dir / CFG_FILE}: metadata.model_name is {name!r}; expected {model['name']!r} ({model_dir})"
+        )
+    with atomic_dir(out) as tmp:
+        for path in sorted(p for p in sae_dir.iterdir() if p.is_file()):
+            shutil.copy2(path, tmp / path.name)
+        cfg = json.loads((tmp / CFG_FILE).read_text())
+        cfg.setdefault("metadata", {})[MODEL_DIGEST_KEY] = model["weights_sha256"]
+        (tmp / CFG_FILE).write_text(json.dumps(cfg))
+    return Path(out)
 
 
 def sae_provenance(loaded: LoadedSAE) -> dict[str, Any]:

@@ -7,6 +7,8 @@
 # speed presets act on: the action expert after block 1, every denoising step, where no base-LM
 # dictionary exists (an SAE trained from scratch on its residuals only). From the repository root:
 #   bash benchmarks/paper_question/build.sh STUDY [WORK_DIR]   # tiny-vla-default | tiny-pi05-default | tiny-pi05-action
+# MODEL=DIR runs a study's recipe on other weights of the same kind (a replication: the tiny VLA
+# retrained with another seed), e.g. MODEL=runs/tiny-vla-seed1 build.sh tiny-vla-default runs/paper-question/seed1
 # Every direction comes from the presets' derivation demos (close_drawer, stove_off,
 # bowl_front_of_plate, seed 100, every style; steering/presets/tiny-vla-default/build.sh step 1
 # collects them: scripted-expert data, the same for both models); the comparison runs on stove_on,
@@ -25,6 +27,7 @@ case $STUDY in
   tiny-pi05-action) M=tiny-pi05-default; L=1 ;;
   *) echo "$STUDY: expected tiny-vla-default, tiny-pi05-default or tiny-pi05-action" >&2; exit 2 ;;
 esac
+M=${MODEL:-$M}
 [ -d "$D" ] || { echo "$D: no demos; run steering/presets/tiny-vla-default/build.sh first (step 1 collects them)" >&2; exit 2; }
 # the stores and the probe read the whole directory: it must hold the derivation demos and nothing else
 EXPECTED="bowl_front_of_plate_default.hdf5 bowl_front_of_plate_high.hdf5 bowl_front_of_plate_quickly.hdf5
@@ -66,7 +69,7 @@ if [ "$STUDY" = tiny-pi05-action ]; then
   $VS site-vectors "${S[@]}" --concept faster --a-style quickly "${DEFAULT[@]}" --sae "$W/saes/scratch_s0" --out "$W/faster.safetensors"
   $VS site-vectors "${S[@]}" --concept higher --a-style high --a "$D/bowl_front_of_plate_default.hdf5" --out "$W/higher.safetensors"
   # 4. the pre-registered spec, the runs, the page
-  $PY benchmarks/paper_question/write_spec.py "$W" $STUDY
+  $PY benchmarks/paper_question/write_spec.py "$W" $STUDY "$M"
   finish
   exit 0
 fi
@@ -102,5 +105,5 @@ $VS site-vectors --model $M --concept higher --layer $L --positions instruction 
 $VS clusters --model $M --concept fast,quickly,rapidly,swiftly --method knn --size 20 --no-figure --quiet --out "$W/fast.yaml"
 $VS probe --model $M --demos "$D" --labels speed --layers $L --out "$W/probe" --quiet
 # 4. the pre-registered spec (methods, alphas and the family of tests, written before any episode)
-$PY benchmarks/paper_question/write_spec.py "$W" $STUDY
+$PY benchmarks/paper_question/write_spec.py "$W" $STUDY "$M"
 finish

@@ -1,4 +1,5 @@
-"""Writes the paper-question experiment's two specs into WORK_DIR, before any episode runs:
+"""Writes the paper-question experiment's two specs into WORK_DIR, before any episode runs
+(``write_spec.py WORK_DIR STUDY [MODEL]``):
 comparison.yaml (every method over five alphas, the two nulls, and the family of tests) and
 prompt.yaml (the instruction itself with the style word: the reference a steering result is read
 against). Reads WORK_DIR/faster.safetensors (`vla-steer site-vectors --sae ...`, build.sh step 3).
@@ -158,9 +159,10 @@ def token_space_and_probe(work: Path, pushes: list[float]) -> list[dict]:
     return out
 
 
-def main(work: Path, study: str) -> None:
+def main(work: Path, study: str, model: str | None = None) -> None:
+    """``model``: the weights the study runs on (default: the study's shipped model)."""
     settings = STUDIES[study]
-    common = {"model": settings.get("model", study), **COMMON, "episodes": settings["episodes"]}
+    common = {"model": model or settings.get("model", study), **COMMON, "episodes": settings["episodes"]}
     comparison = {
         "name": "paper_question",
         **common,
@@ -179,4 +181,4 @@ def main(work: Path, study: str) -> None:
 
 
 if __name__ == "__main__":
-    main(Path(sys.argv[1]), sys.argv[2])
+    main(Path(sys.argv[1]), sys.argv[2], *sys.argv[3:4])

@@ -22,9 +22,11 @@ from interp.activations.store import ActivationStoreError
 from interp.activations.writer import ActivationWriter, StoreSpec
 from interp.denoising import denoise_frame, is_action_expert
 from interp.hooks import Site, capture
+from interp.models import resolve_model
 from interp.protocol import POSITION_KINDS
 from interp.protocol import ModelInputs as MI
 from rollouts.datasets import source_sha256
+from rollouts.runner import model_identity
 from vla_steer.files import provenance
 
 if TYPE_CHECKING:
@@ -288,7 +290,13 @@ def _capture_batch(
 
 
 def collection_provenance(sources: Sequence[Path], **config: Any) -> dict[str, Any]:
-    """Provenance of a store: toolkit version, source content hashes, the collection config."""
+    """Provenance of a store: toolkit version, source content hashes, the collection config, and
+    the digest of the ``model``'s weights (``weights_sha256``, where the model is a directory or a
+    shipped checkpoint's name): what an SAE trained on the store records as its model."""
+    if config.get("model") is not None and "weights_sha256" not in config:
+        path = resolve_model(config["model"])
+        if path.is_dir():
+            config["weights_sha256"] = model_identity(path)["weights_sha256"]
     record = provenance(config=config)
     record["sources"] = {str(p): source_sha256(p) for p in sources}
     return record

@@ -106,6 +106,15 @@ class ActivationWriter:
                 "the source files changed since this store was started; "
                 "pass overwrite (--overwrite) to start a new store",
             )
+        old_weights = ((attrs["provenance"] or {}).get("config") or {}).get("weights_sha256")
+        new_weights = ((provenance or {}).get("config") or {}).get("weights_sha256")
+        if old_weights is not None and new_weights is not None and old_weights != new_weights:
+            raise _error(
+                self.path,
+                "provenance",
+                f"its rows came from model weights {old_weights[:12]}..., this run's model has "
+                f"{new_weights[:12]}...; pass overwrite (--overwrite) to start a new store",
+            )
         self.n_rows = int(attrs["n_rows"])
         self._tasks: list[str] = list(attrs["tasks"])
         self._sources: list[dict[str, str]] = list(attrs.get("sources") or [])

@@ -1,4 +1,4 @@
-"""The `sae` group: SAELens-format sparse autoencoders (pretrain, finetune, eval, sweep, frontier, browse)."""
+"""The `sae` group: SAELens-format sparse autoencoders (pretrain, finetune, eval, sweep, frontier, browse, ship)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,8 @@ from .running import Stages, command_line, prepare_run
 
 PANEL = "Sparse autoencoders"
 app = O.Commands(
-    help="SAELens-format sparse autoencoders: pretrain, finetune, eval, sweep, frontier, browse.", no_args_is_help=True
+    help="SAELens-format sparse autoencoders: pretrain, finetune, eval, sweep, frontier, browse, ship.",
+    no_args_is_help=True,
 )
 
 MODE_HELP = (
@@ -430,3 +431,23 @@ def sae_browse_command(
             sae, model_dir, demos, out, config, overwrite=overwrite, progress=tick, trust_remote_code=trust_remote_code
         )
     typer.echo(f"wrote {index}")
+
+
+@app.command("ship")
+def sae_ship_command(
+    sae: Annotated[Path, typer.Option("--sae", help="SAELens directory.")],
+    model: O.RequiredModel,
+    out: Annotated[Path, O.out("The shipped SAE's directory (e.g. <model dir>-saes/<name>).", O.DIR)],
+    overwrite: O.Overwrite = False,
+) -> None:
+    """Copy an SAE beside the checkpoint it was trained on, its cfg.json stamped with the model's
+    weights digest (an SAE recording another model's digest or name is refused).
+
+    Nothing is retrained: the weights are the same bytes. OUT is replaced as a whole (--overwrite)."""
+    from interp.models import resolve_model
+    from sae.io import MODEL_DIGEST_KEY, ship_sae
+
+    model_dir = resolve_model(model)
+    prepare_run(out, overwrite, reads=[sae, model_dir], resumable=False, delete=False)  # replaced atomically
+    shipped = ship_sae(sae, model_dir, out)
+    typer.echo(f"wrote {shipped} ({MODEL_DIGEST_KEY} of {model_dir})")

@@ -248,9 +248,11 @@ def site_vectors_command(
         ),
     )
     where = vectors.metadata
+    # inside the action expert the read is chosen by denoising steps, not by the decode phase
+    when = f"denoising steps {where['steps']}" if "steps" in where else where["phase"]
     typer.echo(
         f"{concept}: {where.get('expert', '') + ' ' if 'expert' in where else ''}L{layer} {where['positions']} "
-        f"({where['phase']}), |mean difference| "
+        f"({when}), |mean difference| "
         f"{float((vectors.methods['residual'].direction ** 2).sum() ** 0.5):.3f} -> {out}"
     )
     for name in (m for m in vectors.methods if m.startswith("sae:") and not m.endswith(":dec")):

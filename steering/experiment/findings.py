@@ -12,6 +12,7 @@ concept's direction) beside the function (the off-target change at matched effec
 
 from __future__ import annotations
 
+import hashlib
 import math
 import re
 from dataclasses import dataclass
@@ -20,6 +21,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from interp.activations import ActivationStore
 from interp.prompt_tests import dtw_distance
 from rollouts.metrics import bootstrap_mean_ci, finite
 from rollouts.multiple_tests import family_sentence
@@ -61,7 +63,7 @@ class MethodPoint:
 
 # ----- reading a study ------------------------------------------------------------------------------
 #: A study directory's parts (benchmarks/paper_question/build.sh writes them).
-COMPARISON, PROMPT, EVALS = "comparison", "prompt", "eval"
+COMPARISON, PROMPT, EVALS, STORES = "comparison", "prompt", "eval", "acts"
 
 
 def check_study(study: Path | str) -> None:
@@ -183,6 +185,31 @@ def method_points(study: Study) -> tuple[list[MethodPoint], dict]:
     return points, study.summary
 
 
+def sources_digest(sources: dict[str, str]) -> str:
+    """One digest of a store's source files ({path: SHA-256}), by file name and bytes, so that two
+    studies made of the same files in different folders show the same digest. (Two collections of
+    the same demos can differ in bytes: lzf-compressed images are not byte-reproducible.)"""
+    digest = hashlib.sha256()
+    for name, sha in sorted((Path(path).name, sha) for path, sha in sources.items()):
+        digest.update(f"{name}\0{sha}\n".encode())
+    return digest.hexdigest()
+
+
+def inputs_line(acts: Path) -> str | None:
+    """What a study's activation stores (its SAEs' data) were made of: per store, how many source
+    files and their :func:`sources_digest`; None where the study keeps no stores."""
+    parts = []
+    for path in sorted(Path(acts).glob("*.h5")):
+        with ActivationStore(path) as store:
+            sources = (store.attrs.get("provenance") or {}).get("sources") or {}
+        parts.append(f"{path.name} {len(sources)} file(s) `{sources_digest(sources)[:12]}`")
+    if not parts:
+        return None
+    return (
+        "- Inputs (each activation store's source files, digest of their names and SHA-256s): " + ", ".join(parts) + "."
+    )
+
+
 # ----- reading a frontier at a matched effect -------------------------------------------------------
 def at_effect(points: Sequence[MethodPoint], target: float) -> dict[str, Any] | None:
     """A method's success retained, height change and path deviation at ``target`` % effect, linearly
@@ -227,33 +254,57 @@ def curves(points: Sequence[MethodPoint]) -> dict[str, list[MethodPoint]]:
 
 
 # ----- geometry: each method's direction against the other concept's --------------------------------
-def direction_cosines(spec: dict) -> dict[str, float]:
-    """|cos| between each steering method's residual-space direction and the other concept's (the
-    ``other_vector`` condition's vectors) in a run's ``spec``: vectors by their method, SAE features by
-    their decoder row."""
+#: Two methods whose directions have |cos| at least this are one direction (an SAE feature and its
+#: decoded row): a rank correlation counts them once.
+SAME_DIRECTION = 0.99
+
+
+@dataclass
+class Geometry:
+    """Each steering method's residual-space direction and its |cos| with the other concept's."""
+
+    directions: dict[str, np.ndarray]
+    cosines: dict[str, float]
+
+    def distinct(self, names: Sequence[str]) -> list[list[str]]:
+        """``names`` grouped so that a group's directions are one (|cos| >= SAME_DIRECTION with its
+        first member), in name order."""
+        groups: list[list[str]] = []
+        for name in sorted(names):
+            home = next(
+                (g for g in groups if abs_cos(self.directions[g[0]], self.directions[name]) >= SAME_DIRECTION), None
+            )
+            if home is None:
+                groups.append([name])
+            else:
+                home.append(name)
+        return groups
+
+
+def direction_geometry(spec: dict) -> Geometry | None:
+    """The steering methods' directions in a run's ``spec`` (vectors by their method, SAE features by
+    their decoder row) and their |cos| with the other concept's (the ``other_vector`` condition's
+    vectors); None where the spec has no other concept."""
     base = Path(spec.get("base_dir", "."))
     conditions = spec.get("conditions", [])
     other = next((c for c in conditions if c.get("type") == "other_vector"), None)
     if other is None:
-        return {}
+        return None
     files: dict[str, Any] = {}  # each vectors file read once, however many conditions name it
 
     def direction_of(name: str, method: str) -> np.ndarray:
         if name not in files:
             files[name] = load_vectors(base / name)
-        return files[name].methods[method].direction
+        return np.asarray(files[name].methods[method].direction)
 
     reference = direction_of(other["vectors"], other.get("method", "residual"))
-    out = {}
+    directions = {}
     for c in conditions:
         if c.get("type") == "vector":
-            direction = direction_of(c["vectors"], c.get("method", "residual"))
+            directions[c["name"]] = direction_of(c["vectors"], c.get("method", "residual"))
         elif c.get("type") == "sae_feature":
-            direction = load_sae(base / c["sae"]).sae.W_dec[int(c["feature"])].detach().float().numpy()
-        else:
-            continue
-        out[c["name"]] = abs_cos(np.asarray(direction), np.asarray(reference))
-    return out
+            directions[c["name"]] = load_sae(base / c["sae"]).sae.W_dec[int(c["feature"])].detach().float().numpy()
+    return Geometry(directions, {name: abs_cos(d, reference) for name, d in directions.items()})
 
 
 # ----- SAE quality across seeds --------------------------------------------------------------------
@@ -344,7 +395,7 @@ def _matched_table(points: Sequence[MethodPoint]) -> tuple[list[str], dict[tuple
     return lines, read
 
 
-def _answers(points: Sequence[MethodPoint], read: dict, cosines: dict[str, float]) -> list[str]:
+def _answers(points: Sequence[MethodPoint], read: dict, geometry: Geometry | None) -> list[str]:
     """The verdicts, each a rule applied to the tables above (no number typed by hand)."""
     by_method = curves(points)
     lines = []
@@ -385,8 +436,8 @@ def _answers(points: Sequence[MethodPoint], read: dict, cosines: dict[str, float
                 f"{100 * p.success_retained:.0f} % of success retained: the reference a steering result is "
                 "read against."
             )
-    if cosines:
-        lines.append(_geometry_line(read, cosines))
+    if geometry is not None and geometry.cosines:
+        lines.append(_geometry_line(read, geometry))
     return lines
 
 
@@ -407,15 +458,16 @@ def _efficacy_line(by_method: dict[str, list[MethodPoint]]) -> str:
     return "- **Steering efficacy**, the largest speed-up kept after the correction: " + "; ".join(parts) + "."
 
 
-#: Methods needed at one matched effect before geometry can be said to predict function (a rank
-#: correlation over fewer points says nothing).
+#: Distinct directions needed at one matched effect before geometry can be said to predict function
+#: (a rank correlation over fewer points says nothing).
 MIN_METHODS_FOR_PREDICTION = 3
 
 
-def _geometry_line(read: dict, cosines: dict[str, float]) -> str:
+def _geometry_line(read: dict, geometry: Geometry) -> str:
     """|cos| with the other concept beside the off-target change at the first matched effect, and
-    whether the methods that reach it are enough to test whether one predicts the other."""
-    target = MATCHED_EFFECTS[0]
+    whether the distinct directions that reach it are enough to test whether one predicts the other
+    (a method and another along the same direction count once: the first of them by name)."""
+    target, cosines = MATCHED_EFFECTS[0], geometry.cosines
     text = "- **Geometry against function**: |cos| with the other concept's direction " + ", ".join(
         f"{m} {c:.2f}" for m, c in sorted(cosines.items())
     )
@@ -424,16 +476,20 @@ def _geometry_line(read: dict, cosines: dict[str, float]) -> str:
         text += f"; carry-height change at {target:+.0f} % speed: " + ", ".join(
             f"{m} {_ci(r['height_cm'], r['height_ci'])} cm" for m, r in sorted(reached.items())
         )
-    if len(reached) < MIN_METHODS_FOR_PREDICTION:
+    groups = geometry.distinct(list(reached))
+    same = [" and ".join(g) for g in groups if len(g) > 1]
+    if same:
+        text += f" ({'; '.join(same)}: one direction, |cos| >= {SAME_DIRECTION} between them)"
+    if len(groups) < MIN_METHODS_FOR_PREDICTION:
         return text + (
-            f". {len(reached)} method(s) reach {target:+.0f} %: too few to test whether the geometric score "
-            "predicts the functional one."
+            f". {len(groups)} distinct direction(s) reach {target:+.0f} %: too few to test whether the geometric "
+            "score predicts the functional one."
         )
     from scipy import stats
 
-    names = sorted(reached)
+    names = [g[0] for g in groups]
     rho = stats.spearmanr([cosines[m] for m in names], [abs(reached[m]["height_cm"]) for m in names]).statistic
-    return text + f". Rank correlation of |cos| with |height change| over these {len(names)} methods: {rho:+.2f}."
+    return text + f". Rank correlation of |cos| with |height change| over these {len(names)} directions: {rho:+.2f}."
 
 
 def _sae_table(eval_dir: Path) -> list[str]:
@@ -464,9 +520,10 @@ def site_text(site: dict) -> str:
     return f"the residual after block {layer}, {positions} positions, {site.get('phase', '?')}"
 
 
-def model_section(study: Study) -> tuple[list[str], list[str]]:
-    """(the section of one model's study, its answer lines)."""
-    points, summary = method_points(study)
+def model_section(study: Study, points: list[MethodPoint] | None = None) -> tuple[list[str], list[str]]:
+    """(the section of one model's study, its answer lines); ``points``: its method points, where
+    already read."""
+    points, summary = (points, study.summary) if points is not None else method_points(study)
     spec, model, name = study.spec, study.model, study.title
     pairs = max((p.pairs for p in points), default=0)
     lines = [
@@ -476,6 +533,7 @@ def model_section(study: Study) -> tuple[list[str], list[str]]:
         f"- Held-out tasks {', '.join(spec.get('tasks', []))}; seeds from {spec.get('seed', '?')}, up to "
         f"{pairs} pairs per point (paired by task and seed with unsteered), "
         f"{spec.get('max_steps', '?')} steps at most.",
+        *([line] if (line := inputs_line(study.path / STORES)) else []),
         "- " + family_sentence(summary.get("family")) + " Bold speed changes are rejected after it; the "
         "prompt reference is not in the family.",
     ]
@@ -484,8 +542,81 @@ def model_section(study: Study) -> tuple[list[str], list[str]]:
     matched, read = _matched_table(points)
     lines += ["", "### Every point", "", *_points_table(points)]
     lines += ["", "### Collateral at matched effect", "", *matched]
-    answers = [f"**{name}**", "", *_answers(points, read, direction_cosines(spec))]
+    answers = [f"**{name}**", "", *_answers(points, read, direction_geometry(spec))]
     return lines, answers
+
+
+# ----- replication: one recipe on two sets of weights -----------------------------------------------
+def _recipe(study: Study) -> tuple:
+    """What makes two studies one recipe: the site and the conditions (names and how many alphas)."""
+    conditions = tuple(
+        (c["name"], len(c["alpha"]) if isinstance(c.get("alpha"), list) else 1)
+        for c in study.spec.get("conditions", [])
+    )
+    return site_text(study.site), conditions, tuple(study.spec.get("tasks", []))
+
+
+def replication_pairs(studies: Sequence[Study]) -> list[tuple[Study, Study]]:
+    """Pairs of studies that ran one recipe (the same site, conditions and tasks) on other weights,
+    in the order given."""
+    return [
+        (a, b)
+        for i, a in enumerate(studies)
+        for b in studies[i + 1 :]
+        if _recipe(a) == _recipe(b) and a.model.get("weights_sha256") != b.model.get("weights_sha256")
+    ]
+
+
+def _by_push(points: Sequence[MethodPoint]) -> dict[tuple[str, int], MethodPoint]:
+    """Each steering point keyed by its method and the rank of its alpha (the k-th push: a study's
+    alphas give every method the same pushes, so ranks match across weights where values do not)."""
+    out = {}
+    for method, pts in curves(points).items():
+        for rank, p in enumerate(sorted(pts, key=lambda p: p.alpha or 0.0)):
+            out[(method, rank)] = p
+    return out
+
+
+def _overlap(a: Sequence[float], b: Sequence[float]) -> bool:
+    return a[0] <= b[1] and b[0] <= a[1]
+
+
+def replication_section(
+    a: Study, points_a: Sequence[MethodPoint], b: Study, points_b: Sequence[MethodPoint]
+) -> tuple[list[str], str]:
+    """(the table of every point both studies ran, side by side, and the answer line). Two points
+    agree where their speed-change intervals overlap: a lenient rule (overlap does not show them
+    equal), so a disagreement is the finding to read."""
+    first, second = _by_push(points_a), _by_push(points_b)
+    shared = sorted(set(first) & set(second))
+    lines = [
+        f"## Replication: {a.title} and {b.title}",
+        "",
+        f"One recipe on two sets of weights (`{(a.model.get('weights_sha256') or '?')[:12]}`, "
+        f"`{(b.model.get('weights_sha256') or '?')[:12]}`): the same site, methods, pushes, tasks and seeds; "
+        "each method's directions derived on each model. Push k is the k-th alpha of a method in both "
+        "(the values differ where a direction's norm does). Agree: the two speed-change intervals overlap.",
+        "",
+        f"| method | push | alphas | {a.title} speed change | {b.title} speed change | success retained | agree |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    disagree = []
+    for key in shared:
+        p, q = first[key], second[key]
+        agree = _overlap(p.effect_ci, q.effect_ci)
+        if not agree:
+            disagree.append(f"{key[0]} push {key[1] + 1}")
+        lines.append(
+            f"| {key[0]} | {key[1] + 1} | {p.alpha:g} / {q.alpha:g} | {_ci(p.effect, p.effect_ci)} % | "
+            f"{_ci(q.effect, q.effect_ci)} % | {100 * p.success_retained:.0f} / {100 * q.success_retained:.0f} % | "
+            f"{'yes' if agree else '**no**'} |"
+        )
+    answer = (
+        f"- **Replication** ({a.title} against {b.title}): {len(shared) - len(disagree)} of {len(shared)} points "
+        "agree (overlapping speed-change intervals)"
+        + (f"; they disagree at {', '.join(disagree)}." if disagree else ".")
+    )
+    return lines, answer
 
 
 def load_studies(studies: Sequence[Path | str | Study]) -> list[Study]:
@@ -500,10 +631,15 @@ def findings_markdown(studies: Sequence[Path | str | Study]) -> str:
     (``comparison/``, optionally ``prompt/`` and ``eval/``), and the answers."""
     loaded = load_studies(studies)
     sections, answers = [], []
+    points = {id(study): method_points(study)[0] for study in loaded}
     for study in loaded:
-        section, answer = model_section(study)
+        section, answer = model_section(study, points[id(study)])
         sections += ["", *section]
         answers += ["", *answer]
+    for a, b in replication_pairs(loaded):
+        section, answer = replication_section(a, points[id(a)], b, points[id(b)])
+        sections += ["", *section]
+        answers += ["", answer]
     lines = [
         "# Findings: do VLA-fine-tuned SAE features steer more cleanly than raw directions?",
         "",

@@ -53,7 +53,9 @@ def test_the_demo_steers_the_sparse_sae_feature_the_contrast_ranks_first(tmp_pat
 
     shipped = checkpoint_path().parent / "tiny-vla-default-saes" / "l2-instruction-topk32"
     assert sae_beside_model(checkpoint_path(), 2) == shipped
-    assert sae_beside_model(checkpoint_path(), 1) is None  # no SAE trained at layer 1
+    # three SAEs of the paper's question read layer 1: the first by name, the paper's encoder-only one
+    assert sae_beside_model(checkpoint_path(), 1) == shipped.parent / "l1-instruction-topk32-encoder"
+    assert sae_beside_model(checkpoint_path(), 3) is None  # none trained at layer 3
     assert sae_beside_model(checkpoint_path(), 2, positions="state") is None
     rng = np.random.default_rng(0)
     z_a, z_b = rng.random((6, 256)), rng.random((6, 256))

@@ -131,6 +131,7 @@ def test_an_action_expert_sae_from_store_to_closed_loop_on_the_shipped_pi05(tmp_
             "site-vectors", *where, *contrast, "--concept", concept, "--out", tmp_path / f"{concept}.safetensors"
         )
         assert found.code == 0, found.err
+        assert f"{concept}: action L1 all (denoising steps all)" in found.out  # not the decode phase
     feature = load_vectors(tmp_path / "faster.safetensors").metadata["sae:scratch_s0:top_feature"]
     condition = {"name": "feature", "type": "sae_feature", "sae": str(sae_dir), "feature": feature, "alpha": 2.0}
     spec = {"model": model, "tasks": ["stove_off"], "episodes": 1, "max_steps": 4, "seed": 7, "image_size": 64}

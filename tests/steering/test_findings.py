@@ -221,3 +221,97 @@ def test_sae_table_is_mean_and_range_over_seeds(tmp_path):
     quality = sae_quality(tmp_path)["encoder"]
     assert quality["explained variance"] == pytest.approx(list(values.values()))
     assert np.mean(quality["dead share"]) == pytest.approx(0.1) and not any(math.isnan(v) for v in quality["L0"])
+
+
+def test_geometry_counts_a_feature_and_its_decoded_row_as_one_direction():
+    """The rank correlation of |cos| with the off-target change runs over distinct directions: an SAE
+    feature and its decoded direction (the same decoder row) are one point, and two points are too
+    few to test; with three distinct ones it is Spearman's rho of the first of each group."""
+    from scipy import stats
+
+    from steering.experiment.findings import Geometry, _geometry_line
+
+    rng = np.random.default_rng(0)
+    row, residual, probe = (rng.normal(size=16) for _ in range(3))
+    geometry = Geometry(
+        {"residual": residual, "sae": row, "sae_decoded": 2.5 * row},
+        {"residual": 0.04, "sae": 0.19, "sae_decoded": 0.19},
+    )
+    read = {(m, 20.0): {"height_cm": h, "height_ci": (h - 1, h + 1)} for m, h in (("residual", 1.8), ("sae", -3.7))}
+    read[("sae_decoded", 20.0)] = {"height_cm": -3.3, "height_ci": (-4.0, -2.0)}
+    assert geometry.distinct(["sae_decoded", "residual", "sae"]) == [["residual"], ["sae", "sae_decoded"]]
+    line = _geometry_line(read, geometry)
+    assert "sae and sae_decoded: one direction" in line
+    assert "2 distinct direction(s) reach +20 %: too few" in line and "Rank correlation" not in line
+    geometry.directions["probe"], geometry.cosines["probe"] = probe, 0.50
+    read[("probe", 20.0)] = {"height_cm": 0.5, "height_ci": (0.0, 1.0)}
+    expected = stats.spearmanr([0.50, 0.04, 0.19], [0.5, 1.8, 3.7]).statistic
+    assert f"over these 3 directions: {expected:+.2f}." in _geometry_line(read, geometry)
+
+
+def test_inputs_line_names_each_store_and_the_files_it_was_made_of(tmp_path):
+    """Each store's source files, read back from its HDF5 attributes, digested by name and content:
+    the same files in another folder give the same digest, one changed byte another."""
+    import hashlib
+
+    from interp.activations import ActivationWriter, StoreSpec
+    from steering.experiment.findings import inputs_line, sources_digest
+    from vla_steer.files import provenance
+
+    def store(path: Path, sources: list[Path]) -> None:
+        spec = StoreSpec(4, "float32", "tiny", 1, "model.layers.1.output", "instruction")
+        with ActivationWriter(path, spec, overwrite=True, provenance=provenance(sources)) as writer:
+            writer.append(np.ones((2, 4), np.float32), episode=0, step=0, position=np.arange(2))
+
+    for folder in ("a", "b"):
+        (tmp_path / folder).mkdir()
+        for name, text in (("x.hdf5", b"demo x"), ("y.hdf5", b"demo y")):
+            (tmp_path / folder / name).write_bytes(text)
+    (tmp_path / "acts").mkdir()
+    store(tmp_path / "acts" / "vla.h5", [tmp_path / "a" / "x.hdf5", tmp_path / "a" / "y.hdf5"])
+    store(tmp_path / "acts" / "heldout.h5", [tmp_path / "b" / "y.hdf5", tmp_path / "b" / "x.hdf5"])
+    expected = hashlib.sha256(
+        b"".join(
+            f"{n}\0{hashlib.sha256(t).hexdigest()}\n".encode()
+            for n, t in (("x.hdf5", b"demo x"), ("y.hdf5", b"demo y"))
+        )
+    ).hexdigest()
+    line = inputs_line(tmp_path / "acts")
+    assert f"heldout.h5 2 file(s) `{expected[:12]}`, vla.h5 2 file(s) `{expected[:12]}`." in line
+    assert sources_digest({"x.hdf5": "0" * 64}) != sources_digest({"x.hdf5": "1" + "0" * 63})
+    assert inputs_line(tmp_path / "none") is None
+
+
+def test_a_replication_pairs_one_recipe_on_two_weights_point_by_push():
+    """Studies with the same site, conditions and tasks on other weights are paired; their points
+    are matched by the rank of the alpha (push k), and a pair whose intervals do not overlap is
+    named as a disagreement."""
+    from dataclasses import replace
+
+    from steering.experiment.findings import replication_pairs, replication_section
+
+    spec = {
+        "tasks": ["stove_on"],
+        "conditions": [
+            {"name": "unsteered", "type": "unsteered"},
+            {"name": "m", "type": "vector", "alpha": [1, 2], **SITE},
+        ],
+    }
+    a = Study(Path("a"), spec, {"name": "seed0", "weights_sha256": "a" * 64}, {}, [], [])
+    b = Study(Path("b"), spec, {"name": "seed1", "weights_sha256": "b" * 64}, {}, [], [])
+    same = Study(Path("c"), spec, {"name": "seed0 again", "weights_sha256": "a" * 64}, {}, [], [])
+    other_site = Study(
+        Path("d"), {**spec, "tasks": ["open_drawer"]}, {"name": "x", "weights_sha256": "d" * 64}, {}, [], []
+    )
+    pairs = replication_pairs([a, b, same, other_site])
+    assert [(x.name, y.name) for x, y in pairs] == [("seed0", "seed1"), ("seed1", "seed0 again")]
+    points_a = [point(10.0, 1.0, 0.0, 1.0), point(40.0, 0.9, 0.0, 1.0)]
+    points_b = [
+        replace(points_a[0], alpha=3.0, effect=10.5),
+        replace(points_a[1], alpha=6.0, effect=20.0, effect_ci=(18.0, 22.0)),
+    ]
+    lines, answer = replication_section(a, points_a, b, points_b)
+    rows = [line for line in lines if line.startswith("| m |")]
+    assert rows[0].startswith("| m | 1 | 10 / 3 |") and rows[0].endswith("| yes |")
+    assert rows[1].startswith("| m | 2 | 40 / 6 |") and rows[1].endswith("| **no** |")
+    assert answer.endswith("1 of 2 points agree (overlapping speed-change intervals); they disagree at m push 2.")
