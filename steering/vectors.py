@@ -8,6 +8,8 @@ default) and averaged per frame, then per episode. With A the concept's task and
   pca             the top principal component of the pooled episode means, signed toward A
   sae:<name>      per SAE: the latent difference mu_A(z) - mu_B(z) (latent space, d_sae wide) and
   sae:<name>:dec  the decoder row of the feature with the largest |delta z| (residual space)
+  sae:<name>:dec_top<k>  the signed decoder rows of its k largest-|delta z| features, summed
+                  (:func:`add_top_k_decoded`, `site-vectors --sae-top-k K`)
   cluster         the sum of a token-space cluster's value vectors: what its override injects
 
 Per-episode samples are saved with every sampled method, so `steering.entanglement` can bootstrap
@@ -53,6 +55,7 @@ class MethodVectors:
     samples_a: np.ndarray | None = None  # [n_a, width]
     samples_b: np.ndarray | None = None
     w_dec: np.ndarray | None = None  # decoded SAE feature: the decoder, to recompute it
+    top_k: int = 1  # decoded SAE features: how many top-|delta z| decoder rows are added
 
     def contrast(self, concept: str, method: str) -> Contrast:
         if self.samples_a is None:
@@ -61,7 +64,7 @@ class MethodVectors:
             )
         fn = {"pca": first_principal_component}.get(method, mean_difference)
         if self.w_dec is not None:
-            fn = decoded_top_feature(self.w_dec)
+            fn = decoded_top_feature(self.w_dec, self.top_k)
         return Contrast(concept, self.samples_a, self.samples_b, direction_fn=fn)
 
 
@@ -304,6 +307,24 @@ def top_features_line(latent: MethodVectors, k: int = 5) -> str:
     return "top features by mean difference " + ", ".join(f"{i} ({d:+.3f})" for i, d in top_features(latent, k))
 
 
+def add_top_k_decoded(vectors: ConceptVectors, k: int) -> list[str]:
+    """Add, per SAE of ``vectors``, ``sae:<name>:dec_top<k>``: the signed decoder rows of its ``k``
+    features with the largest |latent difference|, summed (the top-k features added together), from
+    the samples and decoder the ``sae:<name>:dec`` method keeps. Returns the names added."""
+    if k < 2:
+        raise VectorsError(f"top-k decoded features: k is {k}; expected 2 or more (k 1 is sae:<name>:dec)")
+    added = []
+    for name, top1 in list(vectors.methods.items()):
+        if not name.endswith(":dec") or top1.w_dec is None or top1.samples_a is None:
+            continue
+        direction = decoded_top_feature(top1.w_dec, k)(top1.samples_a, top1.samples_b)
+        vectors.methods[f"{name}_top{k}"] = MethodVectors(
+            direction, "residual", top1.samples_a, top1.samples_b, top1.w_dec, top_k=k
+        )
+        added.append(f"{name}_top{k}")
+    return added
+
+
 def check_sae_widths(adapter, saes: Mapping[str, Any], expert: str | None = None) -> None:
     """VectorsError naming the first SAE whose d_in is not the residual width of the model (of its
     layer group ``expert``, when given)."""
@@ -352,6 +373,8 @@ def save_vectors(vectors: ConceptVectors, path: Path | str, provenance: Mapping[
             if value is not None:
                 tensors[f"{name}/{key}"] = np.ascontiguousarray(value, dtype=np.float32)
         methods[name] = {"space": mv.space, "width": int(len(mv.direction))}
+        if mv.top_k != 1:
+            methods[name]["top_k"] = int(mv.top_k)
     meta = {
         "format": FORMAT,
         "concept": vectors.concept,
@@ -397,6 +420,7 @@ def load_vectors(path: Path | str) -> ConceptVectors:
                 _maybe(tensors, f"{name}/samples_a"),
                 _maybe(tensors, f"{name}/samples_b"),
                 _maybe(tensors, f"{name}/w_dec"),
+                int(info.get("top_k", 1)),
             )
     except (KeyError, ValueError, TypeError, AttributeError) as err:
         what = f"no {err}" if isinstance(err, KeyError) else f"{type(err).__name__}: {err}"

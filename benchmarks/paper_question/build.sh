@@ -63,10 +63,10 @@ if [ "$STUDY" = tiny-pi05-action ]; then
       --out "$W/eval/scratch_s$s.json" --quiet
   done
   # 3. the presets' directions (the same frames and noise under "quickly" / "high" and the default
-  #    instruction), with the seed-0 SAE's latent difference (its top feature, decoded direction)
+  #    instruction), with the seed-0 SAE's latent difference (its top feature, one and five decoder rows)
   DEFAULT=(--a "$D/close_drawer_default.hdf5" --a "$D/stove_off_default.hdf5" --a "$D/bowl_front_of_plate_default.hdf5")
   S=(--model $M --layer $L --expert action --b-style default --stride 10 --quiet)
-  $VS site-vectors "${S[@]}" --concept faster --a-style quickly "${DEFAULT[@]}" --sae "$W/saes/scratch_s0" --out "$W/faster.safetensors"
+  $VS site-vectors "${S[@]}" --concept faster --a-style quickly "${DEFAULT[@]}" --sae "$W/saes/scratch_s0" --sae-top-k 5 --out "$W/faster.safetensors"
   $VS site-vectors "${S[@]}" --concept higher --a-style high --a "$D/bowl_front_of_plate_default.hdf5" --out "$W/higher.safetensors"
   # 4. the pre-registered spec, the runs, the page
   $PY benchmarks/paper_question/write_spec.py "$W" $STUDY "$M"
@@ -92,11 +92,12 @@ for s in $SEEDS; do
   done
 done
 # 3. directions at the site, quickly - default on the derivation demos: the residual mean
-#    difference, and each seed-0 SAE's latent difference (its top feature, decoded direction)
+#    difference, and each seed-0 SAE's latent difference (its top feature; its top feature's and
+#    its top five features' decoder rows added)
 SPEED=(--a "$D/close_drawer_quickly.hdf5" --a "$D/stove_off_quickly.hdf5" --a "$D/bowl_front_of_plate_quickly.hdf5"
        --b "$D/close_drawer_default.hdf5" --b "$D/stove_off_default.hdf5" --b "$D/bowl_front_of_plate_default.hdf5")
 $VS site-vectors --model $M --concept faster --layer $L --positions instruction --phase prefill --stride 4 "${SPEED[@]}" \
-  --sae "$W/saes/encoder_s0" --sae "$W/saes/full_s0" --sae "$W/saes/scratch_s0" --out "$W/faster.safetensors" --quiet
+  --sae "$W/saes/encoder_s0" --sae "$W/saes/full_s0" --sae "$W/saes/scratch_s0" --sae-top-k 5 --out "$W/faster.safetensors" --quiet
 # the other concept at the same site: the height direction (high - default), the off-target control
 $VS site-vectors --model $M --concept higher --layer $L --positions instruction --phase prefill --stride 4 \
   --a "$D/bowl_front_of_plate_high.hdf5" --b "$D/bowl_front_of_plate_default.hdf5" --out "$W/higher.safetensors" --quiet

@@ -100,17 +100,25 @@ def conditions(work: Path, alphas: list[float], nulls: list[float], study: dict)
     if study.get("token_space", True):
         out += token_space_and_probe(work, pushes)
     decoded_sae = f"{modes[0]}_s0"  # the paper's SAE where a study has it
-    decoded = vectors.methods[f"sae:{decoded_sae}:dec"].direction
-    out.append(
-        {
-            "name": f"sae_{modes[0]}_decoded",
-            "type": "vector",
-            "vectors": "faster.safetensors",
-            "method": f"sae:{decoded_sae}:dec",
-            "alpha": _round([p / float(np.linalg.norm(decoded)) for p in pushes]),
-            **site,
-        }
-    )
+    # its top feature's decoder row added, and (where site-vectors made it) its top-k rows added
+    decoded = [(f"sae_{modes[0]}_decoded", f"sae:{decoded_sae}:dec")]
+    decoded += [
+        (f"sae_{modes[0]}_top{m.rsplit('_top', 1)[1]}_decoded", m)
+        for m in sorted(vectors.methods)
+        if m.startswith(f"sae:{decoded_sae}:dec_top")
+    ]
+    for name, method in decoded:
+        direction = vectors.methods[method].direction
+        out.append(
+            {
+                "name": name,
+                "type": "vector",
+                "vectors": "faster.safetensors",
+                "method": method,
+                "alpha": _round([p / float(np.linalg.norm(direction)) for p in pushes]),
+                **site,
+            }
+        )
     out.append(
         {
             "name": "random",

@@ -148,6 +148,15 @@ def site_vectors_command(
             "top features, the choice for a sae_feature condition.",
         ),
     ] = [],  # noqa: B006
+    sae_top_k: Annotated[
+        Optional[int],
+        typer.Option(
+            "--sae-top-k",
+            min=2,
+            help="With --sae: also sae:<dir name>:dec_top<K>, the decoder rows of its K top features "
+            "(signed, summed): the top-k features added together.",
+        ),
+    ] = None,
     a_style: Annotated[
         Optional[str],
         typer.Option(
@@ -187,6 +196,7 @@ def site_vectors_command(
     from interp.models import resolve_model
     from rollouts.runner import model_identity
     from steering.vectors import (
+        add_top_k_decoded,
         compute_vectors,
         demo_manifest,
         denoising_expert,
@@ -207,6 +217,8 @@ def site_vectors_command(
     prompt_contrast = a_style is not None or b_style is not None
     if prompt_contrast and (a_style is None or b_style is None):
         raise VlaSteerError("give both --a-style and --b-style (a prompt contrast), or neither")
+    if sae_top_k is not None and not sae:
+        raise VlaSteerError("--sae-top-k needs --sae (the SAEs whose top features are added)")
     if not prompt_contrast and not b:
         raise VlaSteerError("--b: give side B's demo files (or --a-style and --b-style for a prompt contrast)")
     manifest = None if prompt_contrast else demo_manifest(a, b, concept, f"not-{concept}")
@@ -232,6 +244,8 @@ def site_vectors_command(
             if prompt_contrast
             else compute_vectors(adapter, manifest, concept, layer, **options)
         )
+    if sae_top_k is not None:
+        add_top_k_decoded(vectors, sae_top_k)
     vectors.metadata.update(
         {
             "model": model,
@@ -255,7 +269,7 @@ def site_vectors_command(
         f"({when}), |mean difference| "
         f"{float((vectors.methods['residual'].direction ** 2).sum() ** 0.5):.3f} -> {out}"
     )
-    for name in (m for m in vectors.methods if m.startswith("sae:") and not m.endswith(":dec")):
+    for name in (m for m, v in vectors.methods.items() if m.startswith("sae:") and v.space == "latent"):
         typer.echo(f"{name}: {top_features_line(vectors.methods[name])}")
 
 

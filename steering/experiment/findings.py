@@ -548,17 +548,13 @@ def model_section(study: Study, points: list[MethodPoint] | None = None) -> tupl
 
 # ----- replication: one recipe on two sets of weights -----------------------------------------------
 def _recipe(study: Study) -> tuple:
-    """What makes two studies one recipe: the site and the conditions (names and how many alphas)."""
-    conditions = tuple(
-        (c["name"], len(c["alpha"]) if isinstance(c.get("alpha"), list) else 1)
-        for c in study.spec.get("conditions", [])
-    )
-    return site_text(study.site), conditions, tuple(study.spec.get("tasks", []))
+    """What makes two studies one recipe: the site and the tasks (their methods are matched by name)."""
+    return site_text(study.site), tuple(study.spec.get("tasks", []))
 
 
 def replication_pairs(studies: Sequence[Study]) -> list[tuple[Study, Study]]:
-    """Pairs of studies that ran one recipe (the same site, conditions and tasks) on other weights,
-    in the order given."""
+    """Pairs of studies that ran one recipe (the same site and tasks) on other weights, in the order
+    given; their shared methods are compared."""
     return [
         (a, b)
         for i, a in enumerate(studies)

@@ -125,7 +125,10 @@ def test_an_action_expert_sae_from_store_to_closed_loop_on_the_shipped_pi05(tmp_
     fit = ["--acts", acts, "--out", sae_dir, "--d-sae", "32", "--epochs", "1", "--batch-size", "32", "--quiet"]
     assert (trained := cli("sae", "pretrain", *fit)).code == 0, trained.err
     # the off-target direction the spec needs: stove_off has no height style, another direction serves
-    for concept, style, extra in (("faster", "quickly", ["--sae", sae_dir]), ("higher", "slowly", [])):
+    for concept, style, extra in (
+        ("faster", "quickly", ["--sae", sae_dir, "--sae-top-k", "2"]),
+        ("higher", "slowly", []),
+    ):
         contrast = ["--a", demos, "--a-style", style, "--b-style", "default", "--stride", "40", "--quiet", *extra]
         found = cli(
             "site-vectors", *where, *contrast, "--concept", concept, "--out", tmp_path / f"{concept}.safetensors"
@@ -149,6 +152,24 @@ def test_an_action_expert_sae_from_store_to_closed_loop_on_the_shipped_pi05(tmp_
     comparison = load_spec(tmp_path / "comparison.yaml")
     validate_spec(comparison)
     by_name = {c["name"]: c for c in comparison.conditions}
-    steering = {"residual", "sae_scratch", "sae_scratch_decoded", "random", "height_direction"}
+    steering = {
+        "residual",
+        "sae_scratch",
+        "sae_scratch_decoded",
+        "sae_scratch_top2_decoded",
+        "random",
+        "height_direction",
+    }
     assert set(by_name) == {"unsteered", *steering}
     assert all(by_name[n]["expert"] == "action" and by_name[n]["layer"] == 1 for n in steering)
+    # the top-2 features' rows added get the residual direction's pushes (alphas rounded to 0.001)
+    vectors, top2 = load_vectors(tmp_path / "faster.safetensors"), by_name["sae_scratch_top2_decoded"]
+    norm = {
+        c: float(np.linalg.norm(vectors.methods[by_name[c]["method"]].direction)) for c in ("residual", top2["name"])
+    }
+    assert top2["method"] == "sae:scratch_s0:dec_top2"
+    np.testing.assert_allclose(
+        np.array(top2["alpha"]) * norm[top2["name"]],
+        np.array(by_name["residual"]["alpha"]) * norm["residual"],
+        atol=0.0006 * norm[top2["name"]],
+    )

@@ -283,9 +283,9 @@ def test_inputs_line_names_each_store_and_the_files_it_was_made_of(tmp_path):
 
 
 def test_a_replication_pairs_one_recipe_on_two_weights_point_by_push():
-    """Studies with the same site, conditions and tasks on other weights are paired; their points
-    are matched by the rank of the alpha (push k), and a pair whose intervals do not overlap is
-    named as a disagreement."""
+    """Studies with the same site and tasks on other weights are paired (one with a method more
+    too); their points are matched by method and the rank of the alpha (push k), and a pair whose
+    intervals do not overlap is named as a disagreement."""
     from dataclasses import replace
 
     from steering.experiment.findings import replication_pairs, replication_section
@@ -299,7 +299,8 @@ def test_a_replication_pairs_one_recipe_on_two_weights_point_by_push():
     }
     a = Study(Path("a"), spec, {"name": "seed0", "weights_sha256": "a" * 64}, {}, [], [])
     b = Study(Path("b"), spec, {"name": "seed1", "weights_sha256": "b" * 64}, {}, [], [])
-    same = Study(Path("c"), spec, {"name": "seed0 again", "weights_sha256": "a" * 64}, {}, [], [])
+    more = {**spec, "conditions": [*spec["conditions"], {"name": "extra", "type": "vector", "alpha": [1], **SITE}]}
+    same = Study(Path("c"), more, {"name": "seed0 again", "weights_sha256": "a" * 64}, {}, [], [])
     other_site = Study(
         Path("d"), {**spec, "tasks": ["open_drawer"]}, {"name": "x", "weights_sha256": "d" * 64}, {}, [], []
     )

@@ -60,3 +60,30 @@ def test_a_file_that_is_not_a_vectors_file(tmp_path):
     bad.write_text("nope")
     with pytest.raises(VectorsError, match="x.safetensors"):
         load_vectors(bad)
+
+
+def test_top_k_decoded_features_are_the_k_largest_latent_differences_rows_added(tmp_path):
+    """sae:<name>:dec_top<k>: the decoder rows of the k features with the largest |mean latent
+    difference|, each signed by its difference, summed; kept through a save and load, and the
+    bootstrap recomputes it with the same k."""
+    from steering.vectors import add_top_k_decoded
+
+    rng = np.random.default_rng(1)
+    w_dec = rng.normal(size=(12, 6))
+    za, zb = rng.random((9, 12)), rng.random((7, 12))
+    za[:, 4] += 2.0  # the largest difference, positive
+    zb[:, 9] += 1.5  # the second, negative
+    za[:, 2] += 1.0  # the third
+    cv = ConceptVectors("faster", 1)
+    cv.methods["sae:s:dec"] = MethodVectors(w_dec[4].copy(), "residual", za, zb, w_dec)
+    cv.methods["residual"] = MethodVectors(np.ones(6), "residual")
+    assert add_top_k_decoded(cv, 3) == ["sae:s:dec_top3"]
+    np.testing.assert_allclose(cv.methods["sae:s:dec_top3"].direction, w_dec[4] - w_dec[9] + w_dec[2])
+    back = load_vectors(save_vectors(cv, tmp_path / "f.safetensors"))
+    top3 = back.methods["sae:s:dec_top3"]
+    assert top3.top_k == 3 and back.methods["sae:s:dec"].top_k == 1
+    np.testing.assert_allclose(
+        top3.contrast("faster", "sae:s:dec_top3").direction_fn(za, zb), w_dec[4] - w_dec[9] + w_dec[2], rtol=1e-5
+    )  # float32 on disk
+    with pytest.raises(VectorsError, match="k is 1; expected 2 or more"):
+        add_top_k_decoded(cv, 1)
