@@ -674,20 +674,28 @@ def figure_path(out: Path | str) -> Path:
     return out.parent / "figures" / f"{out.stem}_frontier.png"
 
 
+#: Frontier panels side by side before the figure wraps to another row.
+PANELS_PER_ROW = 2
+
+
 def frontier_panels(studies: Sequence[Study], png: Path) -> Path:
     """One frontier panel per study (speed change against success retained, the prompt reference
-    among the curves), side by side."""
+    among the curves), PANELS_PER_ROW side by side."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(studies), figsize=(9.5 * len(studies), 5.5), squeeze=False)
+    cols = min(len(studies), PANELS_PER_ROW)
+    rows = -(-len(studies) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(9.5 * cols, 5.5 * rows), squeeze=False)
+    for ax in axes.flat[len(studies) :]:
+        ax.set_visible(False)
     results = [result_of(study.frontier, "displacement_per_step", study.path / COMPARISON) for study in studies]
     methods = sorted({p["method"] for result in results for p in result["points"] if not p["control"]})
     palette = plt.get_cmap("tab20").colors
     colors = {method: palette[i % len(palette)] for i, method in enumerate(methods)}  # one colour per method
-    for ax, study, result in zip(axes[0], studies, results):
+    for ax, study, result in zip(axes.flat, studies, results):
         draw_frontier(ax, result, title=f"{study.title}: speed frontier", colors=colors)
     fig.tight_layout()
     return save_figure(fig, png, dpi=90, bbox_inches="tight")

@@ -316,3 +316,13 @@ def test_a_replication_pairs_one_recipe_on_two_weights_point_by_push():
     assert rows[0].startswith("| m | 1 | 10 / 3 |") and rows[0].endswith("| yes |")
     assert rows[1].startswith("| m | 2 | 40 / 6 |") and rows[1].endswith("| **no** |")
     assert answer.endswith("1 of 2 points agree (overlapping speed-change intervals); they disagree at m push 2.")
+
+
+def test_three_studies_draw_two_panels_a_row(runs, tmp_path):
+    from steering.experiment.findings import PANELS_PER_ROW, frontier_panels
+
+    study = load_study(runs)
+    with Image.open(frontier_panels([study] * 3, tmp_path / "f.png")) as image:
+        width, height = image.size
+    one_row = 3 * 9.5 / 5.5  # what three panels in one row would be
+    assert PANELS_PER_ROW == 2 and width / height < one_row / 2  # two rows of two panels (one left blank)
