@@ -50,20 +50,38 @@ def episode_metrics(eef_positions: np.ndarray, actions: np.ndarray) -> dict[str,
 GRIP_THRESHOLD = 0.5
 
 
-def carry_peak_height(eef_positions: np.ndarray, actions: np.ndarray) -> float:
-    """Highest end-effector z while carrying: from the first step that closes the gripper after an
-    open one until the next opening (or the end). NaN when the episode never closes after opening
-    (tasks run with a closed gripper throughout, or a grasp never tried). ``peak_height`` is the
-    episode maximum, which includes the start pose; this is the transport's peak."""
+def grasp_window(actions: np.ndarray) -> tuple[int, int] | None:
+    """(the first step that closes the gripper after an open one, the next opening or the end); None
+    when the episode never closes after opening (tasks run with a closed gripper throughout, or a
+    grasp never tried)."""
     grip = np.asarray(actions, dtype=np.float64).reshape(-1, 7)[:, 6]
     steps = np.arange(len(grip))
     opened = np.flatnonzero(grip < -GRIP_THRESHOLD)
     closes = np.flatnonzero((grip > GRIP_THRESHOLD) & (steps > opened[0])) if len(opened) else opened
     if not len(closes):
-        return math.nan
+        return None
     reopened = np.flatnonzero((grip < -GRIP_THRESHOLD) & (steps > closes[0]))
-    end = reopened[0] if len(reopened) else len(grip)
-    return float(np.asarray(eef_positions, dtype=np.float64)[closes[0] + 1 : end + 1, 2].max())
+    return int(closes[0]), int(reopened[0]) if len(reopened) else len(grip)
+
+
+def carry_peak_height(eef_positions: np.ndarray, actions: np.ndarray) -> float:
+    """Highest end-effector z while carrying (:func:`grasp_window`); NaN when nothing is grasped.
+    ``peak_height`` is the episode maximum, which includes the start pose; this is the transport's
+    peak."""
+    window = grasp_window(actions)
+    if window is None:
+        return math.nan
+    close, end = window
+    return float(np.asarray(eef_positions, dtype=np.float64)[close + 1 : end + 1, 2].max())
+
+
+def grasp_onset(actions: np.ndarray) -> float:
+    """When the grasp closes, as a share of the episode's steps (0: at once, 1: at its end), so that
+    a faster or slower episode that grasps at the same point of its task reads the same; NaN when
+    nothing is grasped (:func:`grasp_window`)."""
+    window = grasp_window(actions)
+    length = len(np.asarray(actions).reshape(-1, 7))
+    return math.nan if window is None or length == 0 else window[0] / length
 
 
 def episode_carry_peak(episode: dict) -> float:

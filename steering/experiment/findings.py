@@ -23,7 +23,7 @@ import numpy as np
 
 from interp.activations import ActivationStore
 from interp.prompt_tests import dtw_distance
-from rollouts.metrics import bootstrap_mean_ci, finite
+from rollouts.metrics import bootstrap_mean_ci, finite, grasp_onset
 from rollouts.multiple_tests import family_sentence
 from rollouts.runner import read_episodes
 from sae.io import load_sae
@@ -59,6 +59,8 @@ class MethodPoint:
     dtw_mm: float  # mean DTW distance from the paired unsteered path (mm)
     dtw_ci: tuple[float, float]
     control: bool
+    grasp_pp: float = math.nan  # paired change of the grasp onset (share of the episode, points); nan: none
+    grasp_ci: tuple[float, float] = (math.nan, math.nan)
 
 
 # ----- reading a study ------------------------------------------------------------------------------
@@ -149,6 +151,17 @@ def _path_deviation(treated: list[dict], control: dict[tuple, dict]) -> list[flo
     ]
 
 
+def _grasp_shift(treated: list[dict], control: dict[tuple, dict]) -> list[float]:
+    """Per pair where both grasp: the steered minus the unsteered grasp onset, in points of the
+    episode's length (rollouts.metrics.grasp_onset)."""
+    shifts = [
+        100 * (grasp_onset(e["actions"]) - grasp_onset(control[pair_key(e)]["actions"]))
+        for e in treated
+        if pair_key(e) in control and "actions" in e and "actions" in control[pair_key(e)]
+    ]
+    return [v for v in shifts if finite(v)]
+
+
 def method_points(study: Study) -> tuple[list[MethodPoint], dict]:
     """Every point of the study's frontier with its collateral, and the comparison's summary."""
     by_point: dict[str, list[dict]] = {}
@@ -160,7 +173,7 @@ def method_points(study: Study) -> tuple[list[MethodPoint], dict]:
     for f in study.frontier:
         comp = vs_unsteered.get(f.point, {})
         speed, carry = comp.get("displacement_per_step") or {}, comp.get("peak_carry_height") or {}
-        dtw = _path_deviation(by_point[f.point], control)
+        dtw, grasp = _path_deviation(by_point[f.point], control), _grasp_shift(by_point[f.point], control)
         points.append(
             MethodPoint(
                 point=f.point,
@@ -180,6 +193,8 @@ def method_points(study: Study) -> tuple[list[MethodPoint], dict]:
                 dtw_mm=float(np.mean(dtw)) if dtw else math.nan,
                 dtw_ci=bootstrap_mean_ci(dtw),
                 control=f.control,
+                grasp_pp=float(np.mean(grasp)) if grasp else math.nan,
+                grasp_ci=bootstrap_mean_ci(grasp),
             )
         )
     return points, study.summary
@@ -188,7 +203,8 @@ def method_points(study: Study) -> tuple[list[MethodPoint], dict]:
 def sources_digest(sources: dict[str, str]) -> str:
     """One digest of a store's source files ({path: SHA-256}), by file name and bytes, so that two
     studies made of the same files in different folders show the same digest. (Two collections of
-    the same demos can differ in bytes: lzf-compressed images are not byte-reproducible.)"""
+    the same demos can differ in bytes: equal datasets and attributes, differently compressed image
+    chunks.)"""
     digest = hashlib.sha256()
     for name, sha in sorted((Path(path).name, sha) for path, sha in sources.items()):
         digest.update(f"{name}\0{sha}\n".encode())
@@ -241,6 +257,8 @@ def at_effect(points: Sequence[MethodPoint], target: float) -> dict[str, Any] | 
         "height_ci": mix_ci(low.height_ci, high.height_ci),
         "dtw_mm": mix(low.dtw_mm, high.dtw_mm),
         "dtw_ci": mix_ci(low.dtw_ci, high.dtw_ci),
+        "grasp_pp": mix(low.grasp_pp, high.grasp_pp),
+        "grasp_ci": mix_ci(low.grasp_ci, high.grasp_ci),
     }
 
 
@@ -357,8 +375,8 @@ def _spread(values: list[float], fmt: str = "{:.3f}") -> str:
 def _points_table(points: Sequence[MethodPoint]) -> list[str]:
     lines = [
         "| method | alpha | pairs | speed change [95 % CI] | p_adj | success retained [95 % CI] "
-        "| carry height change, cm [95 % CI] | path deviation (DTW), mm [95 % CI] |",
-        "|---|---|---|---|---|---|---|---|",
+        "| carry height change, cm [95 % CI] | path deviation (DTW), mm [95 % CI] | grasp onset change, points |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for p in sorted(points, key=lambda p: (p.control, p.method.startswith("prompt"), p.method, p.alpha or 0.0)):
         effect = _ci(p.effect, p.effect_ci) + " %"
@@ -367,15 +385,16 @@ def _points_table(points: Sequence[MethodPoint]) -> list[str]:
         lines.append(
             f"| {p.method} | {alpha} | {p.pairs} | {effect} | {_p(p.p_adjusted)} | "
             f"{_pct(p.success_retained, p.success_ci)} | {_ci(p.height_cm, p.height_ci)} | "
-            f"{_ci(p.dtw_mm, p.dtw_ci, '{:.1f}')} |"
+            f"{_ci(p.dtw_mm, p.dtw_ci, '{:.1f}')} | {_ci(p.grasp_pp, p.grasp_ci)} |"
         )
     return lines
 
 
 def _matched_table(points: Sequence[MethodPoint]) -> tuple[list[str], dict[tuple[str, float], dict | None]]:
     lines = [
-        "| method | target | success retained [95 % CI] | carry height change, cm | path deviation (DTW), mm |",
-        "|---|---|---|---|---|",
+        "| method | target | success retained [95 % CI] | carry height change, cm | path deviation (DTW), mm "
+        "| grasp onset change, points |",
+        "|---|---|---|---|---|---|",
     ]
     read: dict[tuple[str, float], dict | None] = {}
     by_method = curves(points)
@@ -385,12 +404,13 @@ def _matched_table(points: Sequence[MethodPoint]) -> tuple[list[str], dict[tuple
             if r is None:
                 low, high = min(p.effect for p in pts), max(p.effect for p in pts)
                 lines.append(
-                    f"| {method} | {target:+.0f} % | not reached (its points span {low:+.1f} to {high:+.1f} %) | | |"
+                    f"| {method} | {target:+.0f} % | not reached (its points span {low:+.1f} to {high:+.1f} %) | | | |"
                 )
                 continue
             lines.append(
                 f"| {method} | {target:+.0f} % | {_pct(r['success_retained'], r['success_ci'])} | "
-                f"{_ci(r['height_cm'], r['height_ci'])} | {_ci(r['dtw_mm'], r['dtw_ci'], '{:.1f}')} |"
+                f"{_ci(r['height_cm'], r['height_ci'])} | {_ci(r['dtw_mm'], r['dtw_ci'], '{:.1f}')} | "
+                f"{_ci(r['grasp_pp'], r['grasp_ci'])} |"
             )
     return lines, read
 
@@ -655,11 +675,13 @@ def findings_markdown(studies: Sequence[Path | str | Study]) -> str:
         "unsteered on the same seeds (bootstrap 95 % interval over pairs); success retained is steered over "
         "unsteered successes on the same seeds; carry height is the paired change of the peak height while "
         "carrying (bowl tasks only); path deviation is the DTW distance between the steered and the paired "
-        "unsteered end-effector path. At matched effect, each method's frontier is read at the same speed "
-        "change, interpolated between two neighbouring alphas that bracket it (the interval bounds interpolated "
-        "alike, an approximation); a method whose points never reach the target says so. Alpha is each "
-        "condition's own value (an SAE feature's clamp value, a cluster's override value); every direction's "
-        "alphas give the same pushes in the residual stream.",
+        "unsteered end-effector path; grasp onset change is the paired shift of the step that closes the "
+        "gripper, as a share of each episode's length (points; pairs where both grasp), so a faster episode "
+        "that grasps at the same point of its task reads 0. At matched effect, each method's frontier is read"
+        " at the same speed change, interpolated between two neighbouring alphas that bracket it (the "
+        "interval bounds interpolated alike, an approximation); a method whose points never reach the target "
+        "says so. Alpha is each condition's own value (an SAE feature's clamp value, a cluster's override "
+        "value); every direction's alphas give the same pushes in the residual stream.",
         *sections,
         "",
         "## The answer",

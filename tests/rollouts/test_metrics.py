@@ -77,3 +77,19 @@ def test_carry_peak_height_is_the_highest_point_between_grasp_and_release():
     assert episode_metrics(path, actions)["peak_carry_height"] is None  # JSON null, so records compare equal
     actions[:, 6] = -1.0  # never closed
     assert math.isnan(carry_peak_height(path, actions))
+
+
+def test_grasp_onset_is_the_closing_step_as_a_share_of_the_episode():
+    import math
+
+    from rollouts.metrics import grasp_onset
+
+    actions = np.zeros((10, 7))
+    actions[:, 6] = [-1, -1, -1, 1, 1, 1, 1, 1, -1, -1]  # opens, closes at step 3 of 10
+    assert grasp_onset(actions) == 0.3
+    slower = np.repeat(actions, 2, axis=0)  # the same episode at half speed grasps at the same share
+    assert grasp_onset(slower) == 0.3
+    actions[:, 6] = 0.2  # a half-open command is neither: nothing grasped
+    assert math.isnan(grasp_onset(actions))
+    actions[:, 6] = [1, 1, -1, -1, 0.9, -1, -1, -1, -1, -1]  # closed first does not count; 0.9 closes
+    assert grasp_onset(actions) == 0.4

@@ -111,6 +111,20 @@ def test_points_are_the_frontier_and_the_declared_family(runs):
     zero = by_name["residual@alpha=0.0"]  # no push: the unsteered episodes exactly
     assert zero.effect == pytest.approx(0.0, abs=1e-9) and zero.dtw_mm == pytest.approx(0.0, abs=1e-9)
     assert by_name["residual@alpha=6.0"].dtw_mm > 0
+    # grasp onset: the gripper's first close after an open, as a share of the steps, read here
+    # from the recorded actions directly, paired by task and seed with unsteered
+    episodes = [json.loads(line) for line in (runs / "comparison/episodes.jsonl").open()]
+
+    def onset(actions: list) -> float:
+        grip = [a[6] for a in actions]
+        first_open = next(i for i, g in enumerate(grip) if g < -0.5)
+        return next(i for i, g in enumerate(grip) if i > first_open and g > 0.5) / len(grip)
+
+    control = {(e["task"], e["seed"]): onset(e["actions"]) for e in episodes if e["condition"] == "unsteered"}
+    sixes = [e for e in episodes if e["condition"] == "residual@alpha=6.0"]
+    shift = [100 * (onset(e["actions"]) - control[(e["task"], e["seed"])]) for e in sixes]
+    assert by_name["residual@alpha=6.0"].grasp_pp == pytest.approx(np.mean(shift))
+    assert zero.grasp_pp == pytest.approx(0.0, abs=1e-9)
 
 
 def test_page_states_the_correction_and_every_point(runs, tmp_path):
