@@ -265,6 +265,7 @@ def test_every_command_that_shows_progress_has_quiet_and_every_run_has_overwrite
         "sae finetune",
         "sae sweep",
         "sae browse",
+        "sae ship",
     }
     quiet_free = {
         "tasks",
@@ -277,6 +278,7 @@ def test_every_command_that_shows_progress_has_quiet_and_every_run_has_overwrite
         "frontier",
         "findings",
         "sae frontier",
+        "sae ship",
     }  # they show no progress
 
     def commands(group, ctx, prefix=()):
