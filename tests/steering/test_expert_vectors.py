@@ -103,7 +103,7 @@ def test_site_vectors_to_steer_spec_on_the_shipped_pi05(tmp_path: Path, cli) -> 
         "--quiet",
     )
     assert made.code == 0, made.err
-    assert "faster: action L1 all (every_step)" in made.out
+    assert "faster: action L1 all (denoising steps all)" in made.out  # its steps, not a decode phase
     spec = tmp_path / "faster.yaml"
     written = cli(
         "steer-spec", "--vectors", str(out), "--model", "tiny-pi05-default", "--alpha", "1", "--out", str(spec)
