@@ -30,13 +30,12 @@ from rollouts.media import write_gif
 from rollouts.metrics import summarize
 from vla_steer.errors import ModelError
 from vla_steer.files import (
-    WEIGHT_SUFFIXES,
     JsonlLog,
     check_or_write_identity,
     clear_run,
     run_lock,
     toolkit_version,
-    tree_sha256,
+    weights_sha256,
     write_json_atomic,
 )
 
@@ -47,8 +46,6 @@ RUN_FILES = (EPISODES_FILE, "summary.json", CONFIG_FILE, "spec.json", "report.ht
 #: config.json keys a resume may change: more episodes or GIFs may be added, the toolkit may be newer.
 RESUMABLE_KEYS = ("episodes", "gifs", "vla_steer_version")
 BUILTIN_MODELS = ("random", "expert")
-#: Files with a weights suffix that hold no weights (the golden check's stored inputs).
-NOT_WEIGHTS = ("golden.safetensors",)
 
 
 @dataclass(frozen=True)
@@ -233,8 +230,7 @@ def model_identity(model: str | Path | None, policy: Any = None) -> dict[str, An
     path = Path(model).expanduser().resolve()
     if not path.exists():
         raise ModelError(f"model directory not found: {model}")
-    digest = tree_sha256(path, WEIGHT_SUFFIXES, exclude=NOT_WEIGHTS)
-    return {"name": path.name, "path": str(path), "weights_sha256": digest}
+    return {"name": path.name, "path": str(path), "weights_sha256": weights_sha256(path)}
 
 
 def _image_size(policy: Policy, config: EvalConfig) -> int:

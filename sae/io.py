@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,6 +30,7 @@ from vla_steer.files import (
     file_sha256,
     read_json_object,
     read_optional_json,
+    weights_sha256,
 )
 
 if TYPE_CHECKING:
@@ -244,7 +246,7 @@ def save_sae(
         model_name, hook_name = model_name or str(store.attrs["model"]), hook_name or str(store.attrs["hook"])
         meta["hook_layer"], meta["positions"] = int(store.attrs["layer"]), str(store.attrs["positions"])
         # the model the store's rows came from (None where it records none: not a base SAE's model)
-        meta[MODEL_DIGEST_KEY] = ((store.attrs.get("provenance") or {}).get("config") or {}).get("weights_sha256")
+        meta[MODEL_DIGEST_KEY] = store.weights_sha256
     if provenance is not None:
         meta[PROVENANCE_KEY] = json.loads(json.dumps(dict(provenance), default=str))
     if model_name is not None:
@@ -271,27 +273,26 @@ def ship_sae(sae_dir: Path | str, model_dir: Path | str, out: Path | str) -> Pat
     the model's weights digest (:data:`MODEL_DIGEST_KEY`), so it can be checked against the
     checkpoint it is shipped beside. Refused (SAEFormatError naming the file) where the SAE records
     another model: another weights digest, or (an SAE from before the digest) another model name."""
-    import shutil
-
-    from rollouts.runner import model_identity
-
-    sae_dir, model = Path(sae_dir), model_identity(model_dir)
+    sae_dir, model_dir = Path(sae_dir), Path(model_dir).expanduser().resolve()
+    if not model_dir.is_dir():
+        raise ModelError(f"model directory not found: {model_dir}")
+    weights = weights_sha256(model_dir)
     meta = load_sae(sae_dir).sae.cfg.metadata  # a readable SAELens directory, or its error
     recorded, name = meta.get(MODEL_DIGEST_KEY), meta.get("model_name")
-    if recorded is not None and recorded != model["weights_sha256"]:
+    if recorded is not None and recorded != weights:
         raise SAEFormatError(
             f"{sae_dir / CFG_FILE}: metadata.{MODEL_DIGEST_KEY} is {recorded[:12]}...; {model_dir} has "
-            f"{model['weights_sha256'][:12]}...: the SAE was trained on another model's residuals"
+            f"{weights[:12]}...: the SAE was trained on another model's residuals"
         )
-    if recorded is None and name is not None and Path(str(name)).name != model["name"]:
+    if recorded is None and name is not None and Path(str(name)).name != model_dir.name:
         raise SAEFormatError(
-            f"{sae_dir / CFG_FILE}: metadata.model_name is {name!r}; expected {model['name']!r} ({model_dir})"
+            f"{sae_dir / CFG_FILE}: metadata.model_name is {name!r}; expected {model_dir.name!r} ({model_dir})"
         )
     with atomic_dir(out) as tmp:
         for path in sorted(p for p in sae_dir.iterdir() if p.is_file()):
             shutil.copy2(path, tmp / path.name)
         cfg = json.loads((tmp / CFG_FILE).read_text())
-        cfg.setdefault("metadata", {})[MODEL_DIGEST_KEY] = model["weights_sha256"]
+        cfg.setdefault("metadata", {})[MODEL_DIGEST_KEY] = weights
         (tmp / CFG_FILE).write_text(json.dumps(cfg))
     return Path(out)
 

@@ -10,7 +10,7 @@ import os
 import shutil
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterable, Iterator
 
 from vla_steer.errors import RunInUseError, VlaSteerError
 
@@ -220,6 +220,17 @@ def provenance(sources: list[Path | str] | tuple = (), **extra: Any) -> dict[str
 
 # ---- content digests ------------------------------------------------------------------------
 WEIGHT_SUFFIXES = (".safetensors", ".bin", ".pt", ".pth", ".ckpt", ".npz", ".npy", ".h5", ".msgpack", ".gguf", ".onnx")
+#: Files with a weights suffix that hold no weights (the golden check's stored inputs).
+NOT_WEIGHTS = ("golden.safetensors",)
+
+
+def named_digest(named: Iterable[tuple[str, str]]) -> str:
+    """One SHA-256 over ``(name, digest)`` pairs, in name order: a folder's files by relative name,
+    a store's sources by file name."""
+    digest = hashlib.sha256()
+    for name, sha in sorted(named):
+        digest.update(name.encode() + b"\0" + sha.encode() + b"\n")
+    return digest.hexdigest()
 
 
 def tree_sha256(path: Path | str, suffixes: tuple[str, ...] | None = None, exclude: tuple[str, ...] = ()) -> str:
@@ -235,10 +246,13 @@ def tree_sha256(path: Path | str, suffixes: tuple[str, ...] | None = None, exclu
     files = sorted(p for p in path.rglob("*") if p.is_file() and not p.name.startswith(".") and p.name not in exclude)
     if suffixes is not None:
         files = [p for p in files if p.name.endswith(suffixes)] or files
-    digest = hashlib.sha256()
-    for p in files:
-        digest.update(p.relative_to(path).as_posix().encode() + b"\0" + file_sha256(p).encode() + b"\n")
-    return digest.hexdigest()
+    return named_digest((p.relative_to(path).as_posix(), file_sha256(p)) for p in files)
+
+
+def weights_sha256(model_dir: Path | str) -> str:
+    """A model directory's weights digest: its weight files (golden inputs left out) by relative
+    name and content. What runs, activation stores and shipped SAEs record as the model's identity."""
+    return tree_sha256(model_dir, WEIGHT_SUFFIXES, exclude=NOT_WEIGHTS)
 
 
 # ---- what a file's numbers and fields must be ---------------------------------------------------

@@ -103,8 +103,8 @@ def conditions(work: Path, alphas: list[float], nulls: list[float], study: dict)
     # its top feature's decoder row added, and (where site-vectors made it) its top-k rows added
     decoded = [(f"sae_{modes[0]}_decoded", f"sae:{decoded_sae}:dec")]
     decoded += [
-        (f"sae_{modes[0]}_top{m.rsplit('_top', 1)[1]}_decoded", m)
-        for m in sorted(vectors.methods)
+        (f"sae_{modes[0]}_top{v.top_k}_decoded", m)
+        for m, v in sorted(vectors.methods.items())
         if m.startswith(f"sae:{decoded_sae}:dec_top")
     ]
     for name, method in decoded:

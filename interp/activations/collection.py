@@ -26,8 +26,7 @@ from interp.models import resolve_model
 from interp.protocol import POSITION_KINDS
 from interp.protocol import ModelInputs as MI
 from rollouts.datasets import source_sha256
-from rollouts.runner import model_identity
-from vla_steer.files import provenance
+from vla_steer.files import provenance, weights_sha256
 
 if TYPE_CHECKING:
     import torch
@@ -296,7 +295,7 @@ def collection_provenance(sources: Sequence[Path], **config: Any) -> dict[str, A
     if config.get("model") is not None and "weights_sha256" not in config:
         path = resolve_model(config["model"])
         if path.is_dir():
-            config["weights_sha256"] = model_identity(path)["weights_sha256"]
+            config["weights_sha256"] = weights_sha256(path)
     record = provenance(config=config)
     record["sources"] = {str(p): source_sha256(p) for p in sources}
     return record

@@ -36,7 +36,7 @@ from __future__ import annotations
 import hashlib
 import json
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -111,6 +111,12 @@ def _nonfinite_rows(block: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 # Reading
 # --------------------------------------------------------------------------------------------
+def recorded_weights(provenance: Mapping[str, Any] | None) -> str | None:
+    """The weights digest of the model a store's rows came from, as its provenance records it
+    (``config.weights_sha256``, written at collection); None for a store that records none."""
+    return ((provenance or {}).get("config") or {}).get("weights_sha256")
+
+
 class ActivationStore:
     """Read-only view of a store. Only committed rows (``n_rows``) are visible."""
 
@@ -164,6 +170,11 @@ class ActivationStore:
     @property
     def tasks(self) -> list[str]:
         return list(self.attrs["tasks"])
+
+    @property
+    def weights_sha256(self) -> str | None:
+        """The weights digest of the model the rows came from (:func:`recorded_weights`)."""
+        return recorded_weights(self.attrs.get("provenance"))
 
     @property
     def sources(self) -> list[dict[str, str]]:

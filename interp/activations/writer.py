@@ -28,6 +28,7 @@ from interp.activations.store import (
     _open_h5,
     _read_attrs,
     default_chunk_rows,
+    recorded_weights,
 )
 from rollouts.datasets import source_format
 from vla_steer.files import atomic_path
@@ -106,8 +107,7 @@ class ActivationWriter:
                 "the source files changed since this store was started; "
                 "pass overwrite (--overwrite) to start a new store",
             )
-        old_weights = ((attrs["provenance"] or {}).get("config") or {}).get("weights_sha256")
-        new_weights = ((provenance or {}).get("config") or {}).get("weights_sha256")
+        old_weights, new_weights = recorded_weights(attrs["provenance"]), recorded_weights(provenance)
         if old_weights is not None and new_weights is not None and old_weights != new_weights:
             raise _error(
                 self.path,

@@ -12,7 +12,6 @@ concept's direction) beside the function (the off-target change at matched effec
 
 from __future__ import annotations
 
-import hashlib
 import math
 import re
 from dataclasses import dataclass
@@ -32,7 +31,7 @@ from steering.experiment.frontier import FrontierPoint, draw_frontier, frontier_
 from steering.experiment.report import check_run_dir, load_run_summary
 from steering.vectors import load_vectors
 from vla_steer.errors import VlaSteerError
-from vla_steer.files import read_json_object, save_figure, write_text_atomic
+from vla_steer.files import named_digest, read_json_object, save_figure, write_text_atomic
 
 #: The target effects (relative speed change, %) each frontier is read at.
 MATCHED_EFFECTS = (20.0, 40.0, -30.0)
@@ -205,10 +204,7 @@ def sources_digest(sources: dict[str, str]) -> str:
     studies made of the same files in different folders show the same digest. (Two collections of
     the same demos can differ in bytes: equal datasets and attributes, differently compressed image
     chunks.)"""
-    digest = hashlib.sha256()
-    for name, sha in sorted((Path(path).name, sha) for path, sha in sources.items()):
-        digest.update(f"{name}\0{sha}\n".encode())
-    return digest.hexdigest()
+    return named_digest((Path(path).name, sha) for path, sha in sources.items())
 
 
 def inputs_line(acts: Path) -> str | None:
@@ -540,11 +536,9 @@ def site_text(site: dict) -> str:
     return f"the residual after block {layer}, {positions} positions, {site.get('phase', '?')}"
 
 
-def model_section(study: Study, points: list[MethodPoint] | None = None) -> tuple[list[str], list[str]]:
-    """(the section of one model's study, its answer lines); ``points``: its method points, where
-    already read."""
-    points, summary = (points, study.summary) if points is not None else method_points(study)
-    spec, model, name = study.spec, study.model, study.title
+def model_section(study: Study, points: Sequence[MethodPoint]) -> tuple[list[str], list[str]]:
+    """(the section of one model's study, its answer lines), from its :func:`method_points`."""
+    spec, model, name, summary = study.spec, study.model, study.title, study.summary
     pairs = max((p.pairs for p in points), default=0)
     lines = [
         f"## {name}",

@@ -1,11 +1,14 @@
 """Statistics: Wilson, bootstrap, paired tests and length control, each checked another way."""
 
+import math
+
 import numpy as np
 import pytest
 
 from rollouts.metrics import (
     bootstrap_mean_ci,
     episode_metrics,
+    grasp_onset,
     length_controlled_displacement,
     mcnemar_exact,
     paired_comparison,
@@ -80,10 +83,6 @@ def test_carry_peak_height_is_the_highest_point_between_grasp_and_release():
 
 
 def test_grasp_onset_is_the_closing_step_as_a_share_of_the_episode():
-    import math
-
-    from rollouts.metrics import grasp_onset
-
     actions = np.zeros((10, 7))
     actions[:, 6] = [-1, -1, -1, 1, 1, 1, 1, 1, -1, -1]  # opens, closes at step 3 of 10
     assert grasp_onset(actions) == 0.3

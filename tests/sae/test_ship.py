@@ -11,10 +11,12 @@ from pathlib import Path
 
 import h5py
 import pytest
+from typer.testing import CliRunner
 
 from interp.activations import ActivationStoreError, ActivationWriter, StoreSpec
 from interp.models import checkpoint_path
 from rollouts.collect import CollectJob, collect
+from steering.cli import app
 
 MODEL = "tiny-vla-default"
 
@@ -28,10 +30,6 @@ def weights_digest(model_dir: Path) -> str:
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
-    from typer.testing import CliRunner
-
-    from steering.cli import app
-
     root = tmp_path_factory.mktemp("ship")
     demos = collect(CollectJob("stove_off", "", 1, 1, root / "d.hdf5", image_size=64))
     acts, sae = root / "acts.h5", root / "sae"

@@ -3,6 +3,7 @@ its metadata names the layer, positions and provenance it was trained with."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 
 import torch
@@ -33,8 +34,6 @@ def test_shipped_sae_loads_with_sae_lens_and_says_where_it_reads():
 def _tree_digest(model_dir) -> str:
     """A checkpoint's weights digest recomputed with hashlib: every weights file but the golden
     inputs, by relative name and SHA-256, in name order."""
-    import hashlib
-
     files = sorted(p for p in model_dir.rglob("*.safetensors") if p.is_file() and p.name != "golden.safetensors")
     lines = [f"{p.relative_to(model_dir).as_posix()}\0{hashlib.sha256(p.read_bytes()).hexdigest()}\n" for p in files]
     return hashlib.sha256("".join(lines).encode()).hexdigest()

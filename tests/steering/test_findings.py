@@ -4,8 +4,10 @@ linear interpolation, and the SAE table is the evaluations' mean and range."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -14,20 +16,30 @@ import yaml
 from PIL import Image
 from typer.testing import CliRunner
 
+from interp.activations import ActivationWriter, StoreSpec
 from steering.cli import app
 from steering.experiment.findings import (
+    PANELS_PER_ROW,
+    Geometry,
     MethodPoint,
     Study,
+    _geometry_line,
     at_effect,
     findings_markdown,
+    frontier_panels,
+    inputs_line,
     load_study,
     method_points,
+    replication_pairs,
+    replication_section,
     sae_quality,
     site_text,
+    sources_digest,
 )
 from steering.experiment.frontier import draw_frontier, frontier_points, result_of
 from steering.experiment.run import run_experiment
 from steering.experiment.validation import load_spec
+from vla_steer.files import provenance
 
 PRESETS = Path("steering/presets/tiny-vla-default").resolve()
 SAE = Path("interp/models/checkpoints/tiny-vla-default-saes/l2-instruction-topk32").resolve()
@@ -243,8 +255,6 @@ def test_geometry_counts_a_feature_and_its_decoded_row_as_one_direction():
     few to test; with three distinct ones it is Spearman's rho of the first of each group."""
     from scipy import stats
 
-    from steering.experiment.findings import Geometry, _geometry_line
-
     rng = np.random.default_rng(0)
     row, residual, probe = (rng.normal(size=16) for _ in range(3))
     geometry = Geometry(
@@ -266,11 +276,6 @@ def test_geometry_counts_a_feature_and_its_decoded_row_as_one_direction():
 def test_inputs_line_names_each_store_and_the_files_it_was_made_of(tmp_path):
     """Each store's source files, read back from its HDF5 attributes, digested by name and content:
     the same files in another folder give the same digest, one changed byte another."""
-    import hashlib
-
-    from interp.activations import ActivationWriter, StoreSpec
-    from steering.experiment.findings import inputs_line, sources_digest
-    from vla_steer.files import provenance
 
     def store(path: Path, sources: list[Path]) -> None:
         spec = StoreSpec(4, "float32", "tiny", 1, "model.layers.1.output", "instruction")
@@ -300,10 +305,6 @@ def test_a_replication_pairs_one_recipe_on_two_weights_point_by_push():
     """Studies with the same site and tasks on other weights are paired (one with a method more
     too); their points are matched by method and the rank of the alpha (push k), and a pair whose
     intervals do not overlap is named as a disagreement."""
-    from dataclasses import replace
-
-    from steering.experiment.findings import replication_pairs, replication_section
-
     spec = {
         "tasks": ["stove_on"],
         "conditions": [
@@ -333,8 +334,6 @@ def test_a_replication_pairs_one_recipe_on_two_weights_point_by_push():
 
 
 def test_three_studies_draw_two_panels_a_row(runs, tmp_path):
-    from steering.experiment.findings import PANELS_PER_ROW, frontier_panels
-
     study = load_study(runs)
     with Image.open(frontier_panels([study] * 3, tmp_path / "f.png")) as image:
         width, height = image.size

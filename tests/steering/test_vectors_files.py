@@ -12,6 +12,7 @@ from steering.vectors import (
     ConceptVectors,
     MethodVectors,
     VectorsError,
+    add_top_k_decoded,
     load_vectors,
     save_vectors,
 )
@@ -66,8 +67,6 @@ def test_top_k_decoded_features_are_the_k_largest_latent_differences_rows_added(
     """sae:<name>:dec_top<k>: the decoder rows of the k features with the largest |mean latent
     difference|, each signed by its difference, summed; kept through a save and load, and the
     bootstrap recomputes it with the same k."""
-    from steering.vectors import add_top_k_decoded
-
     rng = np.random.default_rng(1)
     w_dec = rng.normal(size=(12, 6))
     za, zb = rng.random((9, 12)), rng.random((7, 12))
