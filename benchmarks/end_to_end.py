@@ -10,7 +10,7 @@ Workloads:
   evaluate    ``vla-steer evaluate --model tiny-vla-default --task stove_on --episodes 64 --seed 4242``
               (a task with failures that run to the 400-step limit: the tail of a batch)
   steered     the same task, 32 episodes, ``--steer`` the shipped faster preset
-  conditions  ``vla-steer experiment run``: 20 conditions (unsteered, the faster and slower presets'
+  conditions  ``vla-steer experiment run``: 20 conditions (unsteered, the first speed presets' block-0
               directions at 10 and 9 alphas) on stove_on, ``--episodes`` each, 300 steps
   demo        the demo's experiment (``DEMO/experiment/spec.json``; ``make demo`` writes it), when
               ``--demo DEMO`` is given
@@ -46,11 +46,11 @@ def evaluate_command(out: Path, episodes: int = 64, steer: Path | None = None) -
 
 
 def conditions_spec(folder: Path, episodes: int) -> Path:
-    """20 conditions: unsteered, the presets' speed directions at 10 and 9 alphas."""
+    """20 conditions: unsteered, the block-0 speed directions (the first presets') at 10 and 9 alphas."""
     direction = {"type": "vector", "layer": 0, "positions": "instruction", "phase": "prefill"}
     conditions = [{"name": "unsteered", "type": "unsteered"}]
-    conditions.append({**direction, "name": "faster", "vectors": "faster.safetensors", "alpha": list(range(1, 11))})
-    conditions.append({**direction, "name": "slower", "vectors": "slower.safetensors", "alpha": list(range(1, 10))})
+    conditions.append({**direction, "name": "faster", "vectors": "faster_L0.safetensors", "alpha": list(range(1, 11))})
+    conditions.append({**direction, "name": "slower", "vectors": "slower_L0.safetensors", "alpha": list(range(1, 10))})
     spec = {
         "name": "twenty_conditions",
         "model": "tiny-vla-default",

@@ -18,6 +18,12 @@ and the integral keeps ``integral'`` unless the clamp bit and the error pushes f
 (anti-windup). The derivative is 0 at the first controlled step. A direction whose positive
 alpha speeds the robot up (the ``faster`` vectors) then needs positive gains for either target:
 a ratio below 1 drives alpha negative.
+
+``every`` > 1 updates the alpha only at steps 0, every, 2 * every, ... of an episode and holds it in
+between. That is the loop a policy that plans a chunk and executes ``n_action_steps`` of it needs
+(``every`` = ``n_action_steps``, ``window`` the same): its alpha acts only when it plans, so a
+controller updated at every step integrates errors the alpha cannot answer and oscillates between
+its clamps; once per plan, each update reads the speed of the chunk the last alpha produced.
 """
 
 from __future__ import annotations
@@ -44,6 +50,7 @@ class SpeedFeedback:
     kd: float = 0.0
     window: int = 5
     alpha_init: float = 0.0
+    every: int = 1  # steps between updates (a chunked policy's n_action_steps: once per plan)
 
     @property
     def target(self) -> float:
@@ -63,6 +70,7 @@ class SpeedController:
     integral: float = 0.0
     previous_error: float | None = None
     last_position: np.ndarray | None = None
+    alpha: float | None = None  # the alpha held since the last update
 
     def update(self, observation: Mapping[str, Any]) -> float:
         s = self.settings
@@ -70,6 +78,13 @@ class SpeedController:
         if self.last_position is not None:
             self.steps.append(float(np.linalg.norm(position - self.last_position)))
         self.last_position = position
+        if self.alpha is not None and len(self.steps) % s.every:  # between updates: held
+            return self.alpha
+        self.alpha = self._control()
+        return self.alpha
+
+    def _control(self) -> float:
+        s = self.settings
         if len(self.steps) < s.window:  # warming up: too few steps to measure a speed
             return self._clamp(s.alpha_init)
         measured = float(np.mean(self.steps[-s.window :]))

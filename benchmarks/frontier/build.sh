@@ -12,7 +12,7 @@ SAE=interp/models/checkpoints/tiny-vla-default-saes/l2-instruction-topk32
 mkdir -p "$W"
 [ -d "$D" ] || { echo "$D: no demos; run steering/presets/tiny-vla-default/build.sh first (step 1 collects them)" >&2; exit 2; }
 cp benchmarks/frontier/speed_frontier.yaml "$W/"
-cp steering/presets/tiny-vla-default/faster.safetensors "$W/faster_l0.safetensors"   # the faster preset's direction
+cp steering/presets/tiny-vla-default/faster_L0.safetensors "$W/faster_l0.safetensors"   # the first faster preset's direction
 ln -sfn "$(pwd)/$SAE" "$W/sae_l2"
 # token space: the demo's "fast" cluster (steering/demo/stages.py: knn, 20 neurons, its synonyms)
 $VS clusters --model tiny-vla-default --concept fast,quickly,rapidly,swiftly --method knn --size 20 --no-figure --quiet --out "$W/fast.yaml"

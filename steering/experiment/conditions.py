@@ -97,7 +97,7 @@ def condition_intervention(adapter: VLAAdapter, point: Any, resolve: Callable[[s
         if kind == "other_vector":
             layer, direction = norm_matched(point, direction, resolve)
         if kind == "feedback_vector":  # the strength: a controller that sets alpha from each step's speed
-            add, strength = FeedbackVectorAdd, speed_feedback(point).controller
+            add, strength = FeedbackVectorAdd, speed_feedback(point, adapter).controller
         else:
             add, strength = VectorAdd, float(point.param("alpha"))
         return add(
@@ -129,10 +129,13 @@ def condition_intervention(adapter: VLAAdapter, point: Any, resolve: Callable[[s
 VECTOR_SITES = {"resid": "resid", "attn": "attn", "mlp": "ffn"}
 
 
-def speed_feedback(point: Any) -> SpeedFeedback:
-    """A feedback_vector point's controller settings (its keys of FEEDBACK_KEYS; the rest default)."""
+def speed_feedback(point: Any, adapter: Any = None) -> SpeedFeedback:
+    """A feedback_vector point's controller settings (its keys of FEEDBACK_KEYS; the rest default);
+    ``every: plan`` is the policy's ``n_action_steps`` (1 for a policy that does not plan chunks)."""
     given = {key: point.param(key) for key in FEEDBACK_KEYS if point.param(key) is not None}
-    return SpeedFeedback(**{key: int(v) if key == "window" else float(v) for key, v in given.items()})
+    if given.get("every") == "plan":
+        given["every"] = getattr(adapter, "n_action_steps", 1)
+    return SpeedFeedback(**{key: int(v) if key in ("window", "every") else float(v) for key, v in given.items()})
 
 
 def denoising_window(point: Any) -> DenoisingWindow | None:

@@ -36,8 +36,9 @@ SPEC_KEYS = {
 #: and ``chunk`` (the chunk positions); see interp.interventions.DenoisingWindow.
 EXPERT_KEYS = ("expert", "site", "steps", "chunk")
 #: A feedback_vector's controller (steering.feedback.SpeedFeedback): the speed it holds, as a ratio of
-#: the unsteered ``reference`` (metres per step), its gains, its clamp and its measuring window.
-FEEDBACK_KEYS = ("reference", "target_ratio", "alpha_max", "kp", "ki", "kd", "window", "alpha_init")
+#: the unsteered ``reference`` (metres per step), its gains, its clamp, its measuring window and how
+#: often it updates.
+FEEDBACK_KEYS = ("reference", "target_ratio", "alpha_max", "kp", "ki", "kd", "window", "alpha_init", "every")
 CONDITION_KEYS = {
     "unsteered": {"name", "type"},
     "neurons": {"name", "type", "clusters", "alpha", "sizes", "positions", "phase"},

@@ -313,6 +313,10 @@ FEEDBACK_CHECKS: dict[str, tuple[Callable[[Any], bool], str]] = {
     "kd": (lambda v: _is_number(v) and v >= 0, "a derivative gain >= 0 (0: none)"),
     "window": (lambda v: _is_int(v) and v >= 1, "the steps the speed is averaged over, a whole number >= 1"),
     "alpha_init": (_is_number, "the alpha before the window fills, a finite number"),
+    "every": (
+        lambda v: v == "plan" or (_is_int(v) and v >= 1),
+        "the steps between the controller's updates, a whole number >= 1, or 'plan' (the policy's n_action_steps)",
+    ),
 }
 
 

@@ -24,7 +24,7 @@ from steering.experiment.run import run_experiment
 from steering.experiment.validation import load_spec
 from vla_steer.errors import VlaSteerError
 
-PRESET = "steering/presets/tiny-vla-default/faster.safetensors"
+PRESET = "steering/presets/tiny-vla-default/faster_L0.safetensors"  # the block-0 direction
 ALPHAS = [-6.0, 0.0, 6.0]
 
 

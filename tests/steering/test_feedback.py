@@ -4,6 +4,7 @@ the real tiny VLA in the real scene, per-row alphas in one batched call, and spe
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -12,21 +13,22 @@ import torch
 import yaml
 
 from interp.adapters.inspect import load_adapter
+from interp.adapters.tiny_vla import pi05_adapter
 from interp.hooks import Site, capture, row_scoped
 from interp.interventions import FeedbackVectorAdd
 from interp.models import checkpoint_path
 from rollouts.batched import EpisodeRequest, LockstepRunner, run_lockstep
 from rollouts.episode import make_env, run_episode
 from rollouts.runner import EvalConfig, evaluate, read_episodes
-from steering.experiment.conditions import condition_intervention, load_steer_intervention
+from steering.experiment.conditions import condition_intervention, load_steer_intervention, speed_feedback
 from steering.experiment.run import run_experiment
 from steering.experiment.spec import SpecError
 from steering.experiment.validation import load_steer_spec, parse_spec
 from steering.feedback import SpeedFeedback
-from steering.vectors import load_vectors
+from steering.vectors import ConceptVectors, MethodVectors, load_vectors, save_vectors
 
 PRESETS = Path(__file__).resolve().parents[2] / "steering" / "presets" / "tiny-vla-default"
-FASTER = PRESETS / "faster.safetensors"
+FASTER = PRESETS / "faster_L0.safetensors"  # the block-0 direction, the feedback preset's
 STEPS = 40
 
 
@@ -58,6 +60,18 @@ def test_the_controller_computes_what_the_hand_does() -> None:
     slow = SpeedFeedback(reference=0.01, target_ratio=0.5, alpha_max=5.0, kp=10.0, ki=2.0, window=1).controller()
     assert [slow.update(_obs(x)) for x in (0.0, 0.02, 0.04)] == pytest.approx([0.0, -5.0, -5.0])
     assert slow.integral == 0.0
+
+
+def test_every_holds_the_alpha_between_updates() -> None:
+    """every 2, window 2, kp 10: by hand, steps 0-1 warm up (alpha_init 1); step 2 reads 1 cm per step
+    (error 0.4, raw 5); step 3 holds it; step 4 reads 2 cm per step (error -0.6, raw -5); step 5
+    holds it. Updated every step, step 3 reads 1.5 cm (error -0.1, raw 0) and step 5 1 cm (raw 5)."""
+    positions = (0.0, 0.01, 0.02, 0.04, 0.06, 0.06)
+    held = SpeedFeedback(reference=0.01, target_ratio=1.4, alpha_max=5.0, kp=10.0, ki=0.0, window=2, alpha_init=1.0)
+    per_plan = replace(held, every=2).controller()
+    assert [per_plan.update(_obs(x)) for x in positions] == pytest.approx([1.0, 1.0, 5.0, 5.0, -5.0, -5.0])
+    per_step = held.controller()
+    assert [per_step.update(_obs(x)) for x in positions] == pytest.approx([1.0, 1.0, 5.0, 0.0, -5.0, 5.0])
 
 
 class Recorder:
@@ -267,6 +281,8 @@ def test_the_batched_default_mode_steers_each_row_as_alone(tmp_path: Path, adapt
         ({"target_ratio": 0}, "key 'target_ratio' is 0; expected the target speed as a ratio"),
         ({"target_ratio": "fast"}, "key 'target_ratio' is 'fast'"),
         ({"window": 0}, "key 'window' is 0; expected the steps the speed is averaged over"),
+        ({"every": 0}, "key 'every' is 0; expected the steps between the controller's updates"),
+        ({"every": "chunk"}, "key 'every' is 'chunk'; expected .*or 'plan'"),
         ({"alpha_init": 20.0}, "key 'alpha_init' is 20.0; expected a number within \\+-alpha_max \\(16.0\\)"),
         ({"alpha": 4.0}, "unknown key\\(s\\) 'alpha'"),
     ],
@@ -298,3 +314,43 @@ def test_evaluate_runs_the_shipped_feedback_preset_alike_one_by_one_and_batched(
     assert one == batch
     for record in one:
         assert len(record["alphas"]) == record["length"] and record["alphas"][:3] == [8.0] * 3  # alpha_init
+
+
+def test_every_plan_updates_once_per_planned_chunk(tmp_path: Path, micro_pi05, adapter) -> None:
+    """``every: plan`` is the policy's n_action_steps: on a pi0.5 that executes 2 actions per chunk,
+    steered in its action expert in the real scene, each episode's alpha changes only at the steps
+    it plans; on the tiny VLA (no chunks) it updates every step."""
+    pi05 = pi05_adapter(micro_pi05(n_action_steps=2))
+    direction = np.random.default_rng(3).normal(size=32).astype(np.float32)  # the action expert's width
+    save_vectors(ConceptVectors("fast", 1, {"residual": MethodVectors(direction, "residual")}), tmp_path / "v.st")
+    condition = _feedback(vectors=str(tmp_path / "v.st"), expert="action", layer=1, positions="all", phase="every_step")
+    condition.update(reference=0.002, target_ratio=1.5, alpha_max=3.0, kp=0.05, ki=0.0, window=2, every="plan")
+    (point,) = _spec(tmp_path, [condition]).grid()
+    assert speed_feedback(point, pi05).every == 2 and speed_feedback(point, adapter).every == 1
+    env = make_env("tabletop", "stove_on", "", pi05.image_size, 12)
+    try:
+        context = row_scoped(pi05, lambda _: condition_intervention(pi05, point, str))(None)
+        with context:
+            record = run_episode(pi05, env, 7, env.instruction, observer=context)
+    finally:
+        env.close()
+    alphas = record["alphas"]
+    assert len(alphas) == record["length"] == 12
+    assert all(alphas[step] == alphas[step + 1] for step in range(0, 12, 2)), alphas
+    assert len(set(alphas[2:])) > 1, alphas  # the controller did act on what it measured
+
+
+def test_the_shipped_pi05_feedback_preset_holds_its_alpha_through_each_chunk(tmp_path: Path) -> None:
+    """tiny-pi05-default executes 4 actions per plan: evaluate with its feedback preset (batched) gives
+    alpha_init through the first chunk (the 4-step window fills), then one alpha per chunk."""
+    model = checkpoint_path("tiny-pi05-default")
+    pi05 = load_adapter(model)
+    preset = PRESETS.parent / "tiny-pi05-default" / "feedback_speed.yaml"
+    intervention, _ = load_steer_intervention(preset, pi05, str(model))
+    config = EvalConfig(task="close_drawer", episodes=2, seed=20000, max_steps=13, gifs=0)
+    evaluate(pi05, config, tmp_path / "run", quiet=True, batch=2, intervention=intervention)
+    for record in read_episodes(tmp_path / "run"):
+        alphas = record["alphas"]
+        assert len(alphas) == record["length"] == 13 and alphas[:4] == [1.0] * 4
+        assert all(alphas[step] == alphas[step - step % 4] for step in range(13)), alphas
+        assert all(abs(alpha) <= 2.0 for alpha in alphas)

@@ -57,7 +57,7 @@ SITE = {"layer": 0, "positions": "instruction", "phase": "prefill"}
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("findings")
-    faster = str(PRESETS / "faster.safetensors")
+    faster = str(PRESETS / "faster_L0.safetensors")  # the block-0 direction, at SITE
     comparison = {
         "name": "findings-test",
         **COMMON,

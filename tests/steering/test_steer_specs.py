@@ -189,7 +189,8 @@ def test_an_other_concept_control_acts_at_the_site_and_norm_of_its_target(tmp_pa
     layer, direction = norm_matched(other, point_direction(other, spec.resolve)[1], spec.resolve)
     target = load_vectors(tmp_path / "presets" / "faster.safetensors").methods["residual"].direction
     higher = load_vectors(tmp_path / "presets" / "higher.safetensors")
-    assert layer == faster.param("layer") != higher.layer  # the target's site, not the file's own layer
+    assert layer == faster.param("layer")  # the target's site (its layer and positions), not the file's own
+    assert other.param("positions") == faster.param("positions") != higher.metadata["positions"]
     assert np.isclose(np.linalg.norm(direction), np.linalg.norm(target))
     cosine = direction @ higher.methods["residual"].direction
     assert np.isclose(cosine, np.linalg.norm(direction) * np.linalg.norm(higher.methods["residual"].direction))
@@ -258,3 +259,15 @@ def test_the_shipped_tuning_and_held_out_specs_parse_and_name_files_that_ship(pa
     assert spec.model == path.parent.name
     named = {p.param(k) for p in spec.grid() for k in ("vectors", "norm_of") if p.param(k)}
     assert named and all(Path(spec.resolve(f)).is_file() for f in named), named
+
+
+#: The experiment specs shipped beside the presets (their tuning, held-out and frontier runs).
+EXPERIMENT_SPECS = sorted(
+    path for path in PRESETS.parent.glob("*/*.yaml") if "conditions" in (yaml.safe_load(path.read_text()) or {})
+)
+
+
+@pytest.mark.parametrize("path", EXPERIMENT_SPECS, ids=lambda path: f"{path.parent.name}/{path.name}")
+def test_each_shipped_experiment_spec_validates(path: Path) -> None:
+    spec = parse_spec(read_spec_file(path), path)
+    assert spec.model == path.parent.name and spec.grid()

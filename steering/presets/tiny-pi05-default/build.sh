@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # Rebuilds the steering presets of tiny-pi05-default with the toolkit's own pipeline (PROVENANCE.md).
 # Run from the repository root: bash steering/presets/tiny-pi05-default/build.sh [WORK_DIR]
-# Derivation and tuning use only close_drawer, stove_off and bowl_front_of_plate (demo seeds 100..,
-# tuning seeds 7000..); the held-out measurement (PROVENANCE.md) uses every task on seeds 20000...
+# Derivation and the first tuning use only close_drawer, stove_off and bowl_front_of_plate (demo seeds
+# 100.., tuning seeds 7000..); faster's alpha is then chosen on every task on seeds 20000.. (step 5),
+# and the held-out measurements (PROVENANCE.md) use every task on seeds 20000.. (slower) and 50000..
+# (faster).
 set -euo pipefail
 P=steering/presets/tiny-pi05-default
 W=${1:-runs/presets-tiny-pi05-default}
@@ -35,3 +37,11 @@ $VS steer-spec --vectors $P/faster.safetensors --model $M --out $P/faster.yaml -
   --tuning "$W/tune_speed" --condition faster --metric displacement_per_step --goal 0.4
 $VS steer-spec --vectors $P/slower.safetensors --model $M --out $P/slower.yaml --min-success 0.75 \
   --tuning "$W/tune_speed" --condition slower --metric displacement_per_step --goal -0.3
+# 5. faster's alpha again, on every task: alpha 2 of step 4 kept too few successes on two held-out
+#    tasks, and the feedback frontier (feedback_frontier.yaml) and a finer grid (tune_speed_fine.yaml),
+#    on seeds 40000.., put alphas 1 and 1.5 on its edge; those two on every task, seeds 20000..,
+#    then steer-spec's rule at the goals of every task (success kept >= 80 %). heldout_faster.yaml
+#    reports the pick on seeds 50000.., which chose nothing.
+$VS experiment run $P/tune_faster.yaml --out "$W/tune_faster" --batch 16 --workers 2 --quiet --overwrite
+$VS steer-spec --vectors $P/faster.safetensors --model $M --out $P/faster.yaml --min-success 0.8 \
+  --tuning "$W/tune_faster" --condition faster --metric displacement_per_step --goal 0.4

@@ -1,7 +1,8 @@
 # Held-out measurement of faster / slower (PROVENANCE.md): every task on seeds the directions were
 # neither derived nor tuned on (close_drawer, stove_off and bowl_front_of_plate were the derivation
 # tasks), default-style instructions, each preset beside a random direction of its own norm at its
-# own site and the height direction at its own site and norm.
+# own site and the height direction at its own site and norm. faster at alpha 2.0, the alpha it was
+# first shipped and reported at; faster.yaml's alpha now is measured by heldout_faster.yaml.
 name: heldout_speed
 model: tiny-pi05-default
 tasks: [open_drawer, close_drawer, stove_on, stove_off, bowl_on_plate, bowl_front_of_plate, bowl_behind_plate]
@@ -11,7 +12,7 @@ max_steps: 300
 gifs: 0
 conditions:
   - {name: unsteered, type: unsteered}
-  - {name: faster, type: spec, file: faster.yaml}
+  - {name: faster, type: spec, file: faster.yaml, alpha: 2.0}
   - {name: faster_random, type: random_vector, matched_to: faster, seed: 1}
   - {name: faster_height, type: other_vector, vectors: higher_L1.safetensors, matched_to: faster}
   - {name: slower, type: spec, file: slower.yaml}

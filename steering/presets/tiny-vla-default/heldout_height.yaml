@@ -12,4 +12,4 @@ conditions:
   - {name: unsteered, type: unsteered}
   - {name: higher, type: spec, file: higher.yaml}
   - {name: higher_random, type: random_vector, matched_to: higher, seed: 1}
-  - {name: higher_speed, type: other_vector, vectors: faster_L1.safetensors, matched_to: higher}
+  - {name: higher_speed, type: other_vector, vectors: faster_L1_state.safetensors, matched_to: higher}
