@@ -2,8 +2,8 @@
 # Rebuilds the steering presets of tiny-pi05-default with the toolkit's own pipeline (PROVENANCE.md).
 # Run from the repository root: bash steering/presets/tiny-pi05-default/build.sh [WORK_DIR]
 # Derivation and the first tuning use only close_drawer, stove_off and bowl_front_of_plate (demo seeds
-# 100.., tuning seeds 7000..); faster's alpha is then chosen on every task on seeds 20000.. (step 5),
-# and the held-out measurements (PROVENANCE.md) use every task on seeds 20000.. (slower) and 50000..
+# 100.., tuning seeds 7000..); faster's alpha is then chosen on every task on seeds 20000.. (step 5);
+# the held-out measurements (PROVENANCE.md) use every task on seeds 20000.. (slower) and 50000..
 # (faster).
 set -euo pipefail
 P=steering/presets/tiny-pi05-default
