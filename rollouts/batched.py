@@ -67,7 +67,7 @@ from typing import Any, ContextManager
 
 import numpy as np
 
-from rollouts.episode import begin_episode, episode_hooks, episode_record
+from rollouts.episode import begin_episode, episode_hooks, episode_record, read_scene
 from vla_steer.errors import VlaSteerError
 from vla_steer.threads import auto_threads
 
@@ -215,6 +215,7 @@ class _Row:
     traceback_text: str | None = None
     condition_failed: bool = False  # its condition's intervention could not be entered
     released: bool = False
+    scene_start: dict | None = None  # the env's scene read-out after its reset
 
     def fail(self, exc: BaseException) -> None:
         self.error = f"{type(exc).__name__}: {exc}"
@@ -393,6 +394,7 @@ class LockstepRunner:
         try:
             row.obs = begin_episode(row.policy, row.env, row.request.seed)
             row.positions.append(row.env.eef_pos())
+            row.scene_start = read_scene(row.env)
             row.done = row.env.max_steps <= 0
         except Exception as exc:
             row.fail(exc)
@@ -474,6 +476,8 @@ class LockstepRunner:
 
     def _finish(self, row: _Row) -> Finished:
         extras = self._end_episode(row)
+        # the env's last state, read before it goes back to the pool (its steps are over)
+        scene = None if row.scene_start is None else (row.scene_start, read_scene(row.env))
         self._release(row)
         if row.condition_failed:
             record = {
@@ -494,6 +498,7 @@ class LockstepRunner:
                 row.error,
                 row.traceback_text,
                 row.frames if row.request.keep_frames else None,
+                scene,
             )
             record.update(extras)
         self.stats.episodes += 1

@@ -24,6 +24,10 @@ import numpy as np
 from rollouts import tasks as T
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering on CPU-only machines (Mesa)
+# Mesa's software rasterizer renders on the calling thread: for the policy's small frames its helper
+# threads cost more than they save, and they would compete with the policy and the other envs
+# (benchmarks/rasterizer_threads.py)
+os.environ.setdefault("LP_NUM_THREADS", "0")
 
 import gymnasium as gym  # noqa: E402
 import mujoco  # noqa: E402
@@ -136,6 +140,15 @@ class TabletopEnv(gym.Env):
 
     def knob_qpos(self) -> float:
         return float(self.data.qpos[self._ids.knob_qpos])
+
+    def scene_readout(self) -> dict[str, float]:
+        """What the task concepts move, read now: the drawer's slide (m; negative is open), the knob's
+        angle (rad; larger is on) and how far the bowl is in front of the plate (m; negative: behind)."""
+        return {
+            "drawer_slide": round(self.drawer_qpos(), 6),
+            "knob_angle": round(self.knob_qpos(), 6),
+            "bowl_front_of_plate": round(-float(_bowl_offset(self)[0]), 6),
+        }
 
     def body_pos(self, name: str) -> np.ndarray:
         return self.data.xpos[self.model.body(name).id].copy()

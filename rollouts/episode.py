@@ -28,7 +28,7 @@ import numpy as np
 
 from rollouts.env import DEFAULT_MAX_STEPS, TabletopEnv
 from rollouts.libero import LiberoEnv, parse_env_name
-from rollouts.metrics import episode_metrics
+from rollouts.metrics import episode_metrics, scene_metrics
 from rollouts.tasks import parse_style
 from vla_steer.errors import VlaSteerError
 
@@ -87,6 +87,13 @@ def begin_episode(policy: Policy, env, seed: int) -> dict[str, Any]:
     return obs
 
 
+def read_scene(env) -> dict[str, float] | None:
+    """The env's scene read-out (``TabletopEnv.scene_readout``: what the task concepts move), or None
+    for an env without one (a LIBERO scene)."""
+    readout = getattr(env, "scene_readout", None)
+    return None if readout is None else readout()
+
+
 def episode_hooks(context: Any) -> Any | None:
     """``context`` where it has the episode hooks (``observe``, ``bind_rows``, ``end_episode``: the
     module docstring), else None."""
@@ -101,11 +108,12 @@ def run_episode(
     actions: list[np.ndarray] = []
     positions: list[np.ndarray] = []
     frames: list[np.ndarray] = []
-    success, error = False, None
+    success, error, scene = False, None, None
     hooks = episode_hooks(observer)
     try:
         obs = begin_episode(policy, env, seed)
         positions.append(env.eef_pos())
+        scene = read_scene(env)
         if hooks is not None:
             hooks.bind_rows({0: seed})  # one episode at a time: its seed names it
         for _ in range(env.max_steps):
@@ -122,9 +130,9 @@ def run_episode(
     except Exception as exc:  # a crash is data about the policy, not a failure of the run
         error = f"{type(exc).__name__}: {exc}"
         traceback_text = traceback.format_exc(limit=4)
-    record = episode_record(
-        seed, success, actions, positions, error, traceback_text if error else None, frames if keep_frames else None
-    )
+    scene = None if scene is None else (scene, read_scene(env))
+    kept = frames if keep_frames else None
+    record = episode_record(seed, success, actions, positions, error, traceback_text if error else None, kept, scene)
     if hooks is not None:
         record.update(hooks.end_episode(seed))
     return record
@@ -138,8 +146,11 @@ def episode_record(
     error: str | None = None,
     traceback_text: str | None = None,
     frames: list[np.ndarray] | None = None,
+    scene: tuple[dict[str, float], dict[str, float]] | None = None,
 ) -> dict[str, Any]:
-    """The record of one episode (run_episode's, and the lockstep runner's in rollouts.batched)."""
+    """The record of one episode (run_episode's, and the lockstep runner's in rollouts.batched);
+    ``scene``: the env's read-outs at the start and the end (:func:`read_scene`), recorded with the
+    metrics they give (:func:`rollouts.metrics.scene_metrics`)."""
     record: dict[str, Any] = {
         "seed": seed,
         "success": None if error else bool(success),
@@ -151,6 +162,10 @@ def episode_record(
         if len(positions) > 1
         else None,
     }
+    if scene is not None:
+        record["scene"] = {"start": scene[0], "end": scene[1]}
+        if record["metrics"] is not None:
+            record["metrics"].update(scene_metrics(*scene))
     if error:
         record["traceback"] = traceback_text
     if frames is not None:

@@ -96,6 +96,22 @@ def episode_carry_peak(episode: dict) -> float:
     return math.nan
 
 
+#: What the task concepts move over an episode, from its scene read-outs at the start and the end
+#: (``TabletopEnv.scene_readout``): the drawer opened (m), the knob turned towards on (rad), and the
+#: bowl's final place in front of the plate (m; negative: behind).
+SCENE_METRICS = ("drawer_opened", "knob_turned", "bowl_front_of_plate")
+
+
+def scene_metrics(start: Mapping[str, float], end: Mapping[str, float]) -> dict[str, float]:
+    """:data:`SCENE_METRICS` from an episode's first and last scene read-outs (opening slides the
+    drawer towards negative positions)."""
+    return {
+        "drawer_opened": round(float(start["drawer_slide"]) - float(end["drawer_slide"]), 6),
+        "knob_turned": round(float(end["knob_angle"]) - float(start["knob_angle"]), 6),
+        "bowl_front_of_plate": float(end["bowl_front_of_plate"]),
+    }
+
+
 def _mean(values: np.ndarray) -> float:
     return float(values.mean()) if len(values) else 0.0
 
@@ -525,5 +541,9 @@ def _compare(point: str, baseline: str, treated: list[dict], control: list[dict]
             if math.isfinite(a) and math.isfinite(b)
         ]
         result["peak_carry_height"] = paired_comparison(*zip(*carried), seed=seed) if carried else None
+        for name in SCENE_METRICS:  # runs recorded before the scene read-outs have none
+            scene = [(a["metrics"].get(name), b["metrics"].get(name)) for a, b in pairs]
+            scene = [(x, y) for x, y in scene if x is not None and y is not None]
+            result[name] = paired_comparison(*zip(*scene), seed=seed) if scene else None
         result["success"] = mcnemar_exact([a["success"] for a, _ in pairs], [b["success"] for _, b in pairs])
     return result

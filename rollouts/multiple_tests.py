@@ -28,6 +28,9 @@ FAMILY_METRICS = (
     "vertical_per_step",
     "peak_height",
     "peak_carry_height",
+    "drawer_opened",  # the scene read-outs' measures (rollouts.metrics.SCENE_METRICS)
+    "knob_turned",
+    "bowl_front_of_plate",
     "success",
 )
 #: What a comparison is against: unsteered on the same seeds, or a neuron set's matched random control.

@@ -168,6 +168,11 @@ def valid(tmp_path_factory) -> dict[str, Path]:
     (root / "sweep" / "points.json").write_text("{}")
     (root / "study").mkdir()
     shutil.copytree(root / "run", root / "study" / "comparison")
+    (root / "functional").mkdir()  # a run `vla-steer functional` has read (its one episode, its result)
+    shutil.copy(root / "run" / "episodes.jsonl", root / "functional")
+    result = {"run": str(root / "functional"), "episodes": 1, "concepts": ["faster", "open"], "alphas": [1.0]}
+    result |= {"correction": {"method": "holm", "tests": 4}, "cells": [], "normalised": [], "prediction": {}}
+    (root / "functional" / "functional.json").write_text(json.dumps(result))
     return {p.stem: p for p in root.iterdir()}
 
 
@@ -177,7 +182,8 @@ KINDS = {
     "demos": "demos", "a": "demos", "b": "demos", "source": "demos", "acts": "acts", "eval_acts": "acts",
     "sae": "sae", "vectors": "vec", "vectors_file": "vec", "manifest": "manifest", "clusters": "clusters",
     "like": "clusters", "steer": "steer", "spec": "spec", "text": "corpus", "run": "run", "tuning": "run",
-    "top_tokens": "top_tokens", "sweeps": "sweep", "studies": "study", "model": None, "base_lm": None,
+    "top_tokens": "top_tokens", "sweeps": "sweep", "studies": "study", "functional": "functional", "model": None,
+    "base_lm": None,
 }  # fmt: skip
 
 

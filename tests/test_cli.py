@@ -276,6 +276,7 @@ def test_every_command_that_shows_progress_has_quiet_and_every_run_has_overwrite
         "entanglement",
         "report",
         "frontier",
+        "functional",
         "findings",
         "sae frontier",
         "sae ship",

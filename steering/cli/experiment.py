@@ -134,6 +134,36 @@ def frontier_command(
     typer.echo("wrote " + " and ".join(str(where / name) for name in frontier_files(task)))
 
 
+@results.command("functional", rich_help_panel=PANEL)
+def functional_command(
+    run: Annotated[
+        Path,
+        typer.Argument(help="Experiment run: unsteered and vector conditions named faster, higher, open, on, front."),
+    ],
+    out: Annotated[
+        Optional[Path],
+        O.out("Directory for functional.json / .md / .png (default: RUN).", O.DIR, may_be_input=True),
+    ] = None,
+) -> None:
+    """Functional entanglement: steer each concept, the change in every concept's read-out, beside |cos|.
+
+    Each concept is read on the tasks where its read-out can move (speed on every task, the drawer's
+    opening on drawer tasks, the knob's turn on stove tasks, carry height and the bowl's place in front of
+    the plate on bowl tasks), paired by seed with unsteered; the changes are corrected together (Holm),
+    normalised by each read-out's own steering effect, and set beside the directions' |cos|."""
+    from steering.experiment.functional import (
+        FUNCTIONAL_JSON,
+        FUNCTIONAL_MD,
+        FUNCTIONAL_PNG,
+        functional_entanglement,
+        functional_markdown,
+    )
+
+    typer.echo(functional_markdown(functional_entanglement(run, out)))
+    where = out or run
+    typer.echo(f"wrote {where / FUNCTIONAL_JSON}, {where / FUNCTIONAL_MD} and {where / FUNCTIONAL_PNG}")
+
+
 @results.command("findings", rich_help_panel=PANEL)
 def findings_command(
     studies: Annotated[
@@ -141,8 +171,15 @@ def findings_command(
         typer.Argument(help="Study directories, one per model: comparison/ (required), prompt/ and eval/ (optional)."),
     ],
     out: Annotated[Path, O.out("Markdown page to write (e.g. docs/findings.md).", O.FILE)],
+    functional: Annotated[
+        Optional[list[Path]],
+        typer.Option(
+            "--functional",
+            help="A run that `vla-steer functional` has read (its functional.json); repeatable: one section each.",
+        ),
+    ] = None,
 ) -> None:
     """The findings page: every method's frontier, collateral at matched effect, geometry beside function."""
     from steering.experiment.findings import write_findings
 
-    typer.echo(f"wrote {write_findings(studies, out)}")
+    typer.echo(f"wrote {write_findings(studies, out, functional or ())}")

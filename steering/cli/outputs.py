@@ -152,6 +152,12 @@ def _study(path: Path) -> None:
     check_study(path)
 
 
+def _functional(path: Path) -> None:
+    from steering.experiment.functional import load_functional
+
+    load_functional(path)
+
+
 def _tuning(path: Path) -> None:
     from steering.experiment.steer_specs import sweep_conditions
 
@@ -194,6 +200,7 @@ INPUT_KINDS: dict[str, Callable[[Path], None]] = {
     "top_tokens": _top_tokens,
     "sweeps": _folder,
     "studies": _study,
+    "functional": _functional,
     "model": _model,
     "base_lm": _model,
 }

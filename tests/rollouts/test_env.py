@@ -122,3 +122,41 @@ def test_style_words_enter_the_instruction_and_bad_names_list_valid_ones():
             T.parse_style(bad, task)
     with pytest.raises(UnknownNameError, match="open_drawer"):
         TabletopEnv("open_the_door")
+
+
+@pytest.mark.parametrize(
+    "task, metric, lower, upper",
+    [
+        ("open_drawer", "drawer_opened", -T.DRAWER_OPEN_BELOW - 0.004, 1.0),  # from at most 4 mm open, past the line
+        ("close_drawer", "drawer_opened", -1.0, -0.1),  # starts 13-16 cm open, ends shut
+        ("stove_on", "knob_turned", T.KNOB_ON_AT - 0.08, 10.0),  # starts at most 0.08 rad turned
+        ("bowl_front_of_plate", "bowl_front_of_plate", T.BESIDE_MIN, T.BESIDE_MAX),
+        ("bowl_behind_plate", "bowl_front_of_plate", -T.BESIDE_MAX, -T.BESIDE_MIN),
+    ],
+)
+def test_scene_readouts_follow_the_simulator_and_score_what_the_expert_did(task, metric, lower, upper):
+    """The read-outs equal the simulator's joints and bodies read by name through MuJoCo; an episode
+    of the scripted expert records them at its start and end, and the metric its task moves lands
+    where the task's success test says it must."""
+    from rollouts.episode import run_episode
+    from rollouts.experts import ExpertPolicy
+
+    env = TabletopEnv(task, image_size=32)
+    try:
+        record = run_episode(ExpertPolicy(image_size=32), env, 3, env.instruction)
+        end = env.scene_readout()
+        bowl, plate = env.data.body("bowl").xpos, env.data.body("plate").xpos
+        assert end["drawer_slide"] == pytest.approx(env.data.joint("top_drawer_slide").qpos[0], abs=1e-6)
+        assert end["knob_angle"] == pytest.approx(env.data.joint("stove_knob_hinge").qpos[0], abs=1e-6)
+        assert end["bowl_front_of_plate"] == pytest.approx(plate[0] - bowl[0], abs=1e-6)
+    finally:
+        env.close()
+    assert record["success"] and record["scene"]["end"] == end
+    start = record["scene"]["start"]
+    by_hand = {
+        "drawer_opened": start["drawer_slide"] - end["drawer_slide"],
+        "knob_turned": end["knob_angle"] - start["knob_angle"],
+        "bowl_front_of_plate": end["bowl_front_of_plate"],
+    }
+    assert {k: record["metrics"][k] for k in by_hand} == pytest.approx(by_hand, abs=1e-6)
+    assert lower <= record["metrics"][metric] <= upper

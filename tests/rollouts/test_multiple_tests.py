@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from rollouts.multiple_tests import TestFamily, adjust_p_values, apply_family, family_from_mapping
+from rollouts.multiple_tests import FAMILY_METRICS, TestFamily, adjust_p_values, apply_family, family_from_mapping
 from steering.experiment.run import _check_or_write_spec
 from steering.experiment.spec import SpecError
 from steering.experiment.validation import parse_spec
@@ -116,3 +116,44 @@ def test_a_run_recorded_before_families_resumes_and_a_changed_family_is_refused(
     declared = parse_spec({**SPEC, "family": {"correction": "bh"}})
     with pytest.raises(SpecError, match="family"):
         _check_or_write_spec(tmp_path, declared)  # the family is part of the declared experiment
+
+
+def test_a_family_can_hold_the_scene_read_outs_and_the_summary_compares_them_by_seed():
+    """Each scene metric is a paired comparison of an experiment summary (the change by hand), a family
+    may declare it, and a run recorded before the read-outs has none (its measure sits out as untestable)."""
+    from rollouts.metrics import SCENE_METRICS, summarize_experiment
+
+    assert set(SCENE_METRICS) < set(FAMILY_METRICS)
+    rng = np.random.default_rng(0)
+    opened = rng.normal(0.0, 0.01, 12)
+    episodes = []
+    for condition, shift in (("unsteered", 0.0), ("open@alpha=2", 0.05)):
+        for i, base in enumerate(opened):
+            metrics = {"displacement_per_step": 0.01, "peak_height": 0.3, "displacement_z_per_step": 0.002}
+            opened_now = base + (shift + 0.001 * i if shift else 0.0)
+            metrics.update(drawer_opened=opened_now, knob_turned=0.0, bowl_front_of_plate=0.0)
+            episodes.append(
+                {
+                    "condition": condition,
+                    "condition_type": "unsteered" if shift == 0 else "vector",
+                    "params": {},
+                    "task": "close_drawer",
+                    "style": "",
+                    "episode": i,
+                    "seed": i,
+                    "success": True,
+                    "error": None,
+                    "metrics": metrics,
+                    "eef_positions": [[0, 0, 0], [0.01, 0, 0]],
+                    "actions": [[0.0] * 7],
+                }
+            )
+    family = TestFamily(metrics=("drawer_opened",), baselines=("unsteered",), correction="holm")
+    summary = summarize_experiment(episodes, family=family)
+    (compared,) = summary["comparisons"]
+    by_hand = np.mean([0.05 + 0.001 * i for i in range(12)])
+    assert compared["drawer_opened"]["mean_difference"] == pytest.approx(by_hand)
+    assert compared["drawer_opened"]["p_adjusted"] < 0.05 and summary["family"]["tests"] == 1
+    for e in episodes:
+        del e["metrics"]["drawer_opened"]
+    assert summarize_experiment(episodes, family=family)["family"]["untestable"] == 1

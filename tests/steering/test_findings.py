@@ -339,3 +339,23 @@ def test_three_studies_draw_two_panels_a_row(runs, tmp_path):
         width, height = image.size
     one_row = 3 * 9.5 / 5.5  # what three panels in one row would be
     assert PANELS_PER_ROW == 2 and width / height < one_row / 2  # two rows of two panels (one left blank)
+
+
+def test_a_functional_run_adds_its_section_figure_and_answer(runs, functional_run, tmp_path):
+    """`findings --functional RUN` reads the run's functional.json (written by `vla-steer functional`):
+    its section with the run's own figure copied beside the page, and its answer; without the JSON it
+    stops before writing anything."""
+    page = tmp_path / "findings.md"
+    refused = CliRunner().invoke(app, ["findings", str(runs), "--functional", str(functional_run), "--out", str(page)])
+    assert refused.exit_code != 0 and "run `vla-steer functional" in str(refused.exception) and not page.exists()
+    assert CliRunner().invoke(app, ["functional", str(functional_run)]).exit_code == 0
+    done = CliRunner().invoke(app, ["findings", str(runs), "--functional", str(functional_run), "--out", str(page)])
+    assert done.exit_code == 0, done.output
+    text = page.read_text()
+    model = functional_run.name  # the fixture's run records no model
+    heading = f"## Functional entanglement: {model}\n\n![{model}: |cos| beside the interference]"
+    assert heading in text and f"--functional {functional_run}" in text
+    copied = tmp_path / "figures" / f"findings_functional_{model}.png"
+    assert copied.read_bytes() == (functional_run / "functional.png").read_bytes()
+    answers = text.split("## The answer")[1]
+    assert f"**Does |cos| predict functional interference ({model})?**" in answers

@@ -1,0 +1,54 @@
+#!/usr/bin/env bash
+# Functional entanglement: steer each of five concepts (faster, higher, open, on, front) at the site
+# where a model's speed presets act and read every concept's behaviour, beside the directions' |cos|
+# (steering/experiment/functional.py says what is measured and which tests are corrected together).
+# From the repository root:
+#   bash benchmarks/functional_entanglement/build.sh MODEL [WORK_DIR]   # tiny-vla-default | tiny-pi05-default
+# MODEL_DIR=DIR runs the recipe on other weights of the same kind (a replication: the tiny VLA
+# retrained with another seed). Every direction comes from scripted-expert demos on seed 100 (the
+# presets' derivation seed): open, on and front from the demos of their two poles; faster and higher
+# the way the presets' own were made (on the shipped tiny VLA they are those files bit for bit; on the
+# tiny pi0.5 equal to within 2e-7, the float summation order of another thread count).
+# The run uses seeds 50000.., on which no direction was derived.
+set -euo pipefail
+M=${1:?"usage: build.sh tiny-vla-default|tiny-pi05-default [WORK_DIR]"}
+W=${2:-runs/functional-entanglement/$M}
+VS=${VLA_STEER:-.venv/bin/vla-steer}
+WEIGHTS=${MODEL_DIR:-$M}
+D=$W/demos
+case $M in
+  tiny-vla-default) SITE=(--layer 1 --positions instruction --phase prefill --stride 4) ;;
+  tiny-pi05-default) SITE=(--expert action --layer 1 --stride 10) ;;
+  *) echo "$M: expected tiny-vla-default or tiny-pi05-default" >&2; exit 2 ;;
+esac
+mkdir -p "$D" "$W/vectors"
+demo() {  # task style
+  [ -f "$D/${1}_$2.hdf5" ] || { s=$2; [ "$s" = default ] && s=""
+    $VS collect --task "$1" --style "$s" --episodes 8 --seed 100 --image-size 64 --quiet --out "$D/${1}_$2.hdf5"; }
+}
+vectors() {  # concept site-vectors options... (kept on a rerun)
+  local concept=$1; shift
+  [ -f "$W/vectors/$concept.safetensors" ] ||
+    $VS site-vectors --model "$WEIGHTS" --concept "$concept" "${SITE[@]}" "$@" --out "$W/vectors/$concept.safetensors" --quiet
+}
+# 1. demos: each pole of the three task concepts, and the presets' derivation demos
+for task in open_drawer close_drawer stove_on stove_off bowl_front_of_plate bowl_behind_plate; do demo $task default; done
+for task in close_drawer stove_off bowl_front_of_plate; do demo $task quickly; done
+demo bowl_front_of_plate high
+# 2. the directions at the site
+SPEED=(close_drawer stove_off bowl_front_of_plate)
+if [ "$M" = tiny-vla-default ]; then  # demo contrasts: styled minus default demos
+  vectors faster $(printf -- "--a $D/%s_quickly.hdf5 " "${SPEED[@]}") $(printf -- "--b $D/%s_default.hdf5 " "${SPEED[@]}")
+  vectors higher --a "$D/bowl_front_of_plate_high.hdf5" --b "$D/bowl_front_of_plate_default.hdf5"
+else  # prompt contrasts: the same default demos under two instructions
+  vectors faster --a-style quickly --b-style default $(printf -- "--a $D/%s_default.hdf5 " "${SPEED[@]}")
+  vectors higher --a-style high --b-style default --a "$D/bowl_front_of_plate_default.hdf5"
+fi
+for pair in open:open_drawer:close_drawer on:stove_on:stove_off front:bowl_front_of_plate:bowl_behind_plate; do
+  IFS=: read -r concept positive negative <<< "$pair"
+  vectors $concept --a "$D/${positive}_default.hdf5" --b "$D/${negative}_default.hdf5"
+done
+# 3. the run (it resumes where it stopped) and its matrices
+sed "s|^model: .*|model: $WEIGHTS|" benchmarks/functional_entanglement/$M.yaml > "$W/spec.yaml"
+$VS experiment run "$W/spec.yaml" --out "$W/run" --batch 16 --workers 2 --quiet
+$VS functional "$W/run"

@@ -1,0 +1,107 @@
+"""Functional entanglement read off a run: effects on each read-out's own tasks, paired by seed,
+corrected as one family, normalised by the read-out's own effect, beside the directions' |cos|."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import matplotlib.image
+import numpy as np
+import pytest
+
+from steering.experiment.functional import functional_entanglement
+from steering.vectors import load_vectors
+
+
+def _rows(run: Path) -> list[dict]:
+    return [json.loads(line) for line in (run / "episodes.jsonl").read_text().splitlines()]
+
+
+def _paired(run: Path, name: str, metric: str, tasks: tuple[str, ...]) -> np.ndarray:
+    """Steered minus unsteered, by hand, in (task, episode) order."""
+    rows = _rows(run)
+    value = {(r["condition_name"], r["task"], r["episode"]): r["metrics"][metric] for r in rows}
+    keys = sorted((r["task"], r["episode"]) for r in rows if r["condition"] == "unsteered" and r["task"] in tasks)
+    return np.array([value[name, t, e] - value["unsteered", t, e] for t, e in keys])
+
+
+def test_each_read_out_is_read_on_its_own_tasks_and_normalised_by_its_own_effect(functional_run: Path) -> None:
+    run = functional_run
+    result = functional_entanglement(run)
+    cells = {(c["steered"], c["readout"]): c for c in result["cells"]}
+    assert result["concepts"] == ["faster", "higher", "open"] and result["alphas"] == [2.0]
+    assert result["correction"] == {"method": "holm", "tests": 9}
+    significant = {key for key, cell in cells.items() if cell["significant"]}
+    assert significant == {("faster", "faster"), ("higher", "higher"), ("open", "open"), ("higher", "faster")}
+    # speed is read on both tasks, as a share of the unsteered mean; the carry height on the bowl task
+    tasks = ("close_drawer", "bowl_behind_plate")  # the fixture's two
+    episodes = sum(1 for r in _rows(run) if r["condition"] == "unsteered") // len(tasks)
+    speed = _paired(run, "faster", "displacement_per_step", tasks)
+    assert cells["faster", "faster"]["pairs"] == len(speed) == 2 * episodes
+    unsteered = [r["metrics"]["displacement_per_step"] for r in _rows(run) if r["condition"] == "unsteered"]
+    unsteered_mean = np.mean(unsteered)
+    assert cells["faster", "faster"]["effect"] == pytest.approx(100 * speed.mean() / unsteered_mean)
+    carry = _paired(run, "higher", "peak_carry_height", ("bowl_behind_plate",))
+    assert cells["higher", "higher"]["effect"] == pytest.approx(100 * carry.mean())  # cm
+    # the drawer moved under 'higher' only on the bowl task, where the drawer is not read
+    assert cells["higher", "open"]["effect"] == 0.0 and cells["higher", "open"]["pairs"] == episodes
+    ratios = {(n["steered"], n["readout"]): n for n in result["normalised"]}
+    by_hand = _paired(run, "higher", "displacement_per_step", tasks).mean() / speed.mean()
+    assert ratios["higher", "faster"]["value"] == pytest.approx(by_hand)
+    low, high = ratios["higher", "faster"]["ci95"]
+    assert low < 0.5 < high and ratios["faster", "faster"]["value"] == pytest.approx(1.0)
+    # geometry: the files' directions, compared by hand
+    spec = json.loads((run / "spec.json").read_text())
+    files = {c["name"]: Path(spec["base_dir"]) / c["vectors"] for c in spec["conditions"]}
+    directions = {n: load_vectors(f).methods["residual"].direction for n, f in files.items()}
+    for score in result["geometry"]:
+        a, b = (np.asarray(directions[n], dtype=np.float64) for n in score["pair"])
+        assert score["E"] == pytest.approx(abs(a @ b) / np.linalg.norm(a) / np.linalg.norm(b), abs=1e-6)
+    # the files, read back
+    assert json.loads((run / "functional.json").read_text())["correction"]["tests"] == 9
+    assert "holm across 9 tests" in (run / "functional.md").read_text()
+    assert matplotlib.image.imread(run / "functional.png").ndim == 3
+
+
+def test_a_run_without_concepts_or_unsteered_is_refused(functional_run: Path) -> None:
+    run = functional_run
+    from vla_steer.errors import VlaSteerError
+
+    rows = [json.loads(line) for line in (run / "episodes.jsonl").read_text().splitlines()]
+    (run / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows if r["condition"] != "unsteered"))
+    with pytest.raises(VlaSteerError, match="no 'unsteered' episodes"):
+        functional_entanglement(run)
+    (run / "episodes.jsonl").write_text(
+        "".join(json.dumps(r) + "\n" for r in rows if r["condition_name"] in ("unsteered", "faster"))
+    )
+    with pytest.raises(VlaSteerError, match="at least two of faster, higher, open, on, front"):
+        functional_entanglement(run)
+
+
+def test_the_findings_page_answers_from_the_written_result_and_refuses_a_stale_one(functional_run: Path) -> None:
+    run = functional_run
+    """The page's answer is the rule applied to the run's own |cos| and interference (Spearman by
+    hand), and a run that gained an episode since `functional` read it is refused."""
+    from scipy import stats
+
+    from steering.experiment.findings import functional_section
+    from steering.experiment.functional import load_functional
+    from vla_steer.errors import VlaSteerError
+
+    result = functional_entanglement(run)
+    cos = {frozenset(g["pair"]): g["E"] for g in result["geometry"]}
+    cross = [n for n in result["normalised"] if n["steered"] != n["readout"] and np.isfinite(n["value"])]
+    rho, p = stats.spearmanr(
+        [cos[frozenset((n["steered"], n["readout"]))] for n in cross], [abs(n["value"]) for n in cross]
+    )
+    lines, answer = functional_section(load_functional(run))
+    assert lines[0] == f"## Functional entanglement: {run.name}" and "holm across 9 tests" in "\n".join(lines)
+    verdict = "Yes" if rho > 0 and p < 0.05 else "No"
+    assert f"{verdict}: at alpha 2, Spearman {rho:+.2f} (p {p:.2g})" in answer
+    assert f"over the {len(cross)} ordered pairs" in answer
+    assert "The largest: steering higher moves faster's read-out" in answer  # the interference built in
+    with (run / "episodes.jsonl").open("a") as log:
+        log.write((run / "episodes.jsonl").read_text().splitlines()[0] + "\n")
+    with pytest.raises(VlaSteerError, match="rerun `vla-steer functional"):
+        load_functional(run)
