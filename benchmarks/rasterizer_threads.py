@@ -24,16 +24,16 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import numpy as np
+
+from rollouts.env import TabletopEnv  # sets LP_NUM_THREADS only where unset: each child is given its own
+
 ROOT = Path(__file__).resolve().parents[1]
 SETTINGS = {"Mesa default (baseline)": str(len(os.sched_getaffinity(0))), "LP_NUM_THREADS=0": "0"}
 
 
 def measure(size: int, envs: int, threads: int, steps: int) -> float:
     """ms per env step: ``envs`` envs on each of ``threads`` threads, stepped round by round."""
-    import numpy as np
-
-    from rollouts.env import TabletopEnv
-
     pools = [ThreadPoolExecutor(1) for _ in range(threads)]
 
     def make() -> TabletopEnv:

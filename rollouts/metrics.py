@@ -112,6 +112,15 @@ def scene_metrics(start: Mapping[str, float], end: Mapping[str, float]) -> dict[
     }
 
 
+def episode_value(episode: dict, metric: str) -> float:
+    """An episode record's ``metric`` (the carry peak also for runs recorded before it existed); NaN
+    where the record has none (a metric recorded after the run, or nothing carried)."""
+    if metric == "peak_carry_height":
+        return episode_carry_peak(episode)
+    value = (episode.get("metrics") or {}).get(metric)
+    return math.nan if value is None else float(value)
+
+
 def _mean(values: np.ndarray) -> float:
     return float(values.mean()) if len(values) else 0.0
 

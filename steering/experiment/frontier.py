@@ -21,7 +21,7 @@ import numpy as np
 from rollouts.metrics import (
     ALPHA,
     cluster_bootstrap_ratio_ci,
-    episode_carry_peak,
+    episode_value,
     finite,
     paired_comparison,
     supports_difference,
@@ -97,7 +97,7 @@ def _point(name: str, episodes: list[dict], control: dict, metric: str, seed: in
     if not pairs:
         raise VlaSteerError(f"condition point {name!r} shares no seeds with unsteered: nothing to pair")
     kind, _, scale = METRICS[metric]
-    measured = [(_metric(a, metric), _metric(b, metric)) for a, b in pairs]
+    measured = [(episode_value(a, metric), episode_value(b, metric)) for a, b in pairs]
     measured = [(a, b) for a, b in measured if finite(a) and finite(b)]  # e.g. no carry: NaN
     if not measured:
         raise VlaSteerError(f"condition point {name!r}: no pair with a finite {metric} (did any episode carry?)")
@@ -120,11 +120,6 @@ def _point(name: str, episodes: list[dict], control: dict, metric: str, seed: in
         success_retained_ci95=cluster_bootstrap_ratio_ci(treated, untreated, range(len(pairs)), seed=seed),
         control=first["condition_type"] in CONTROL_TYPES,
     )
-
-
-def _metric(episode: dict, metric: str) -> float:
-    """An episode's metric (the carry peak also for runs recorded before it existed)."""
-    return episode_carry_peak(episode) if metric == "peak_carry_height" else float(episode["metrics"][metric])
 
 
 def _alpha(params: dict) -> float | None:

@@ -33,7 +33,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from rollouts.metrics import ALPHA, episode_carry_peak, finite, paired_comparison
+from rollouts.metrics import ALPHA, episode_value, finite, paired_comparison
 from rollouts.multiple_tests import adjust_p_values, test_p_value
 from rollouts.runner import read_episodes
 from steering.entanglement import entanglement
@@ -71,20 +71,13 @@ FUNCTIONAL_JSON, FUNCTIONAL_MD, FUNCTIONAL_PNG = "functional.json", "functional.
 RESAMPLES = 2000
 
 
-def _value(episode: dict, metric: str) -> float:
-    if metric == "peak_carry_height":
-        return episode_carry_peak(episode)
-    value = (episode.get("metrics") or {}).get(metric)
-    return math.nan if value is None else float(value)
-
-
 def _differences(steered: Sequence[dict], control: dict, readout: Readout) -> dict[tuple, tuple[float, float]]:
     """pair key -> (steered, unsteered) read-out, over the read-out's tasks, both finite."""
     out = {}
     for episode in steered:
         key = pair_key(episode)
         if key in control and readout.reads(episode["task"]):
-            pair = (_value(episode, readout.metric), _value(control[key], readout.metric))
+            pair = (episode_value(episode, readout.metric), episode_value(control[key], readout.metric))
             if finite(pair[0]) and finite(pair[1]):
                 out[key] = pair
     return out
@@ -202,7 +195,7 @@ def functional_entanglement(run_dir: Path | str, out: Path | str | None = None, 
         "model": _model_name(run_dir),
         "episodes": len(episodes),
         "concepts": concepts,
-        "site": _site(steered[concepts[0], alphas[0]] if (concepts[0], alphas[0]) in steered else []),
+        "site": _site(next(eps for (name, _), eps in steered.items() if name in concepts)),
         "alphas": alphas,
         "readouts": {c: vars(READOUTS[c]) for c in concepts},
         "correction": {"method": FAMILY_CORRECTION, "tests": len(cells)},
@@ -223,8 +216,8 @@ SITE_KEYS = ("expert", "layer", "positions", "phase", "steps")
 
 
 def _site(episodes: list[dict]) -> dict[str, Any]:
-    """Where the concepts were steered (the first concept condition's site keys)."""
-    params = episodes[0]["params"] if episodes else {}
+    """Where the concepts were steered (a concept condition's site keys)."""
+    params = episodes[0]["params"]
     return {key: params[key] for key in SITE_KEYS if key in params}
 
 
@@ -310,10 +303,10 @@ def functional_markdown(result: dict) -> str:
         f"Read-outs ({units}); rows: the concept steered, columns: the read-out.",
         "",
     ]
+    header = "| steered \\ read-out | " + " | ".join(concepts) + " |"
+    rule = "|---" * (len(concepts) + 1) + "|"
     for alpha in result["alphas"]:
         effects, ratios = _cells_at(result, "cells", alpha), _cells_at(result, "normalised", alpha)
-        header = "| steered \\ read-out | " + " | ".join(concepts) + " |"
-        rule = "|---" * (len(concepts) + 1) + "|"
         lines += [f"**Change at alpha {alpha:g}** (95 % interval)", "", header, rule]
         for a in concepts:
             row = [

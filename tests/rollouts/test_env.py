@@ -7,6 +7,8 @@ import pytest
 
 from rollouts import tasks as T
 from rollouts.env import MAX_SPEED, TabletopEnv, scene_path
+from rollouts.episode import run_episode
+from rollouts.experts import ExpertPolicy
 
 
 @pytest.fixture
@@ -138,9 +140,6 @@ def test_scene_readouts_follow_the_simulator_and_score_what_the_expert_did(task,
     """The read-outs equal the simulator's joints and bodies read by name through MuJoCo; an episode
     of the scripted expert records them at its start and end, and the metric its task moves lands
     where the task's success test says it must."""
-    from rollouts.episode import run_episode
-    from rollouts.experts import ExpertPolicy
-
     env = TabletopEnv(task, image_size=32)
     try:
         record = run_episode(ExpertPolicy(image_size=32), env, 3, env.instruction)

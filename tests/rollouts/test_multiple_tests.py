@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from rollouts.metrics import SCENE_METRICS, summarize_experiment
 from rollouts.multiple_tests import FAMILY_METRICS, TestFamily, adjust_p_values, apply_family, family_from_mapping
 from steering.experiment.run import _check_or_write_spec
 from steering.experiment.spec import SpecError
@@ -121,8 +122,6 @@ def test_a_run_recorded_before_families_resumes_and_a_changed_family_is_refused(
 def test_a_family_can_hold_the_scene_read_outs_and_the_summary_compares_them_by_seed():
     """Each scene metric is a paired comparison of an experiment summary (the change by hand), a family
     may declare it, and a run recorded before the read-outs has none (its measure sits out as untestable)."""
-    from rollouts.metrics import SCENE_METRICS, summarize_experiment
-
     assert set(SCENE_METRICS) < set(FAMILY_METRICS)
     rng = np.random.default_rng(0)
     opened = rng.normal(0.0, 0.01, 12)

@@ -9,9 +9,12 @@ from pathlib import Path
 import matplotlib.image
 import numpy as np
 import pytest
+from scipy import stats
 
-from steering.experiment.functional import functional_entanglement
+from steering.experiment.findings import functional_section
+from steering.experiment.functional import functional_entanglement, load_functional
 from steering.vectors import load_vectors
+from vla_steer.errors import VlaSteerError
 
 
 def _rows(run: Path) -> list[dict]:
@@ -66,8 +69,6 @@ def test_each_read_out_is_read_on_its_own_tasks_and_normalised_by_its_own_effect
 
 def test_a_run_without_concepts_or_unsteered_is_refused(functional_run: Path) -> None:
     run = functional_run
-    from vla_steer.errors import VlaSteerError
-
     rows = [json.loads(line) for line in (run / "episodes.jsonl").read_text().splitlines()]
     (run / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows if r["condition"] != "unsteered"))
     with pytest.raises(VlaSteerError, match="no 'unsteered' episodes"):
@@ -83,12 +84,6 @@ def test_the_findings_page_answers_from_the_written_result_and_refuses_a_stale_o
     run = functional_run
     """The page's answer is the rule applied to the run's own |cos| and interference (Spearman by
     hand), and a run that gained an episode since `functional` read it is refused."""
-    from scipy import stats
-
-    from steering.experiment.findings import functional_section
-    from steering.experiment.functional import load_functional
-    from vla_steer.errors import VlaSteerError
-
     result = functional_entanglement(run)
     cos = {frozenset(g["pair"]): g["E"] for g in result["geometry"]}
     cross = [n for n in result["normalised"] if n["steered"] != n["readout"] and np.isfinite(n["value"])]
