@@ -170,7 +170,8 @@ def valid(tmp_path_factory) -> dict[str, Path]:
     shutil.copytree(root / "run", root / "study" / "comparison")
     (root / "functional").mkdir()  # a run `vla-steer functional` has read (its one episode, its result)
     shutil.copy(root / "run" / "episodes.jsonl", root / "functional")
-    result = {"run": str(root / "functional"), "episodes": 1, "concepts": ["faster", "open"], "alphas": [1.0]}
+    result = {"run": str(root / "functional"), "episodes": 1, "methods": ["residual"], "concepts": ["faster", "open"]}
+    result |= {"concepts_by_method": {"residual": ["faster", "open"]}, "alphas": {"residual": [1.0]}}
     result |= {"correction": {"method": "holm", "tests": 4}, "cells": [], "normalised": [], "prediction": {}}
     (root / "functional" / "functional.json").write_text(json.dumps(result))
     return {p.stem: p for p in root.iterdir()}

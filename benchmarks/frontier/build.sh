@@ -5,6 +5,7 @@
 # seed 100; steering/presets/tiny-vla-default/build.sh step 1 collects them), measured on
 # stove_on, bowl_on_plate and open_drawer, seeds 40000.. (benchmarks/frontier/speed_frontier.yaml).
 set -euo pipefail
+main() {
 W=${1:-runs/frontier}
 VS=${VLA_STEER:-.venv/bin/vla-steer}
 D=${DEMOS:-runs/presets-tiny-vla-default/demos}
@@ -26,3 +27,6 @@ $VS site-vectors --model tiny-vla-default --concept faster_l2 --layer 2 --positi
 $VS experiment run "$W/speed_frontier.yaml" --out "$W/speed" --workers 2 --batch 32
 $VS frontier "$W/speed" --out "$W/speed"
 $VS report "$W/speed"
+}
+# the body runs from a function, so that an edit to this file while it runs cannot change what runs
+main "$@"

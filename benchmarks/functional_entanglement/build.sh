@@ -10,9 +10,17 @@
 # the way the presets' own were made (on the shipped tiny VLA they are those files bit for bit; on the
 # tiny pi0.5 equal to within 2e-7, the float summation order of another thread count).
 # The run uses seeds 50000.., on which no direction was derived.
+# SAE=DIR (an SAELens directory trained at the same site: benchmarks/paper_question/build.sh makes
+# them, the encoder-only fine-tune on the tiny VLA, one from scratch at the tiny pi0.5's action
+# expert) steers the SAE's directions instead: each concept's top feature's decoder row, and its top
+# five's, pushed as hard as the residual direction (benchmarks/functional_entanglement/<model>-sae.yaml);
+# its default WORK_DIR is runs/functional-entanglement/<model>-sae.
 set -euo pipefail
+main() {
 M=${1:?"usage: build.sh tiny-vla-default|tiny-pi05-default [WORK_DIR]"}
-W=${2:-runs/functional-entanglement/$M}
+SPEC=benchmarks/functional_entanglement/$M${SAE:+-sae}.yaml
+W=${2:-runs/functional-entanglement/$M${SAE:+-sae}}
+SAE_OPTIONS=(); [ -n "${SAE:-}" ] && SAE_OPTIONS=(--sae "$SAE" --sae-top-k 5)
 VS=${VLA_STEER:-.venv/bin/vla-steer}
 WEIGHTS=${MODEL_DIR:-$M}
 D=$W/demos
@@ -29,7 +37,7 @@ demo() {  # task style
 vectors() {  # concept site-vectors options... (kept on a rerun)
   local concept=$1; shift
   [ -f "$W/vectors/$concept.safetensors" ] ||
-    $VS site-vectors --model "$WEIGHTS" --concept "$concept" "${SITE[@]}" "$@" --out "$W/vectors/$concept.safetensors" --quiet
+    $VS site-vectors --model "$WEIGHTS" --concept "$concept" "${SITE[@]}" "$@" "${SAE_OPTIONS[@]}" --out "$W/vectors/$concept.safetensors" --quiet
 }
 # 1. demos: each pole of the three task concepts, and the presets' derivation demos
 for task in open_drawer close_drawer stove_on stove_off bowl_front_of_plate bowl_behind_plate; do demo $task default; done
@@ -49,6 +57,9 @@ for pair in open:open_drawer:close_drawer on:stove_on:stove_off front:bowl_front
   vectors $concept --a "$D/${positive}_default.hdf5" --b "$D/${negative}_default.hdf5"
 done
 # 3. the run (it resumes where it stopped) and its matrices
-sed "s|^model: .*|model: $WEIGHTS|" benchmarks/functional_entanglement/$M.yaml > "$W/spec.yaml"
+sed "s|^model: .*|model: $WEIGHTS|" "$SPEC" > "$W/spec.yaml"
 $VS experiment run "$W/spec.yaml" --out "$W/run" --batch 16 --workers 2 --quiet
 $VS functional "$W/run"
+}
+# the body runs from a function, so that an edit to this file while it runs cannot change what runs
+main "$@"

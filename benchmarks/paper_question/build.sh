@@ -14,6 +14,7 @@
 # collects them: scripted-expert data, the same for both models); the comparison runs on stove_on,
 # bowl_on_plate and open_drawer, seeds 50000.. (held out).
 set -euo pipefail
+main() {
 STUDY=${1:?"usage: build.sh tiny-vla-default|tiny-pi05-default|tiny-pi05-action [WORK_DIR]"}
 W=${2:-runs/paper-question/$STUDY}
 VS=${VLA_STEER:-.venv/bin/vla-steer}
@@ -108,3 +109,6 @@ $VS probe --model $M --demos "$D" --labels speed --layers $L --out "$W/probe" --
 # 4. the pre-registered spec (methods, alphas and the family of tests, written before any episode)
 $PY benchmarks/paper_question/write_spec.py "$W" $STUDY "$M"
 finish
+}
+# the body runs from a function, so that an edit to this file while it runs cannot change what runs
+main "$@"

@@ -6,6 +6,7 @@
 # the suite's seeds are 10000-270099; nor for tuning: 100, 5000, 40000, 60000). Then
 #   .venv/bin/python benchmarks/policy_table/table.py WORK_DIR MODEL ...   prints the markdown table.
 set -euo pipefail
+main() {
 W=${1:-runs/policy_table}
 shift || true
 MODELS=("$@")
@@ -23,3 +24,6 @@ for model in "${MODELS[@]}"; do
   done
 done
 .venv/bin/python benchmarks/policy_table/table.py "$W" "${MODELS[@]}"
+}
+# the body runs from a function, so that an edit to this file while it runs cannot change what runs
+main "$@"

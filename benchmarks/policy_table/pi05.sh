@@ -7,6 +7,7 @@
 # (benchmarks/policy_table/table.py). Seeds: the suite's are 10000-270099; 700000 and 710000 were
 # used to choose the acting knobs (RESULTS.md), 720000 for nothing else.
 set -euo pipefail
+main() {
 M=$1; W=${2:-runs/pi05_table}; SEED=${3:-720000}; N=${4:-20}
 VS=${VLA_STEER:-.venv/bin/vla-steer}
 label=$(basename "$M")
@@ -25,3 +26,6 @@ queue bowl_on_plate: bowl_behind_plate: close_drawer: bowl_on_plate:quickly open
   > "$W/$label.queue2.log" 2>&1 &
 wait
 .venv/bin/python benchmarks/policy_table/table.py "$W" "$label"
+}
+# the body runs from a function, so that an edit to this file while it runs cannot change what runs
+main "$@"

@@ -138,7 +138,10 @@ def frontier_command(
 def functional_command(
     run: Annotated[
         Path,
-        typer.Argument(help="Experiment run: unsteered and vector conditions named faster, higher, open, on, front."),
+        typer.Argument(
+            help="Experiment run: unsteered and direction conditions named faster, higher, open, on, front "
+            "(or METHOD:CONCEPT, several methods in one run)."
+        ),
     ],
     out: Annotated[
         Optional[Path],

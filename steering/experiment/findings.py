@@ -29,7 +29,14 @@ from rollouts.runner import read_episodes
 from sae.io import load_sae
 from steering.directions import abs_cos
 from steering.experiment.frontier import FrontierPoint, draw_frontier, frontier_points, pair_key, result_of
-from steering.experiment.functional import FUNCTIONAL_PNG, functional_markdown, load_functional
+from steering.experiment.functional import (
+    FUNCTIONAL_PNG,
+    SUMMARY_HEADER,
+    functional_markdown,
+    load_functional,
+    method_summary,
+    summary_row,
+)
 from steering.experiment.report import check_run_dir, load_run_summary
 from steering.vectors import load_vectors
 from vla_steer.errors import VlaSteerError
@@ -638,13 +645,13 @@ def load_studies(studies: Sequence[Path | str | Study]) -> list[Study]:
     return [s if isinstance(s, Study) else load_study(s) for s in studies]
 
 
-def functional_section(result: dict) -> tuple[list[str], str]:
+def functional_section(result: dict) -> tuple[list[str], list[str]]:
     """A functional-entanglement run's section (its ``functional.json``, :func:`load_functional`) and its
-    answer: whether |cos| ranks the interference, and the largest interference."""
+    answers, one per method: whether |cos| ranks the interference, and the largest interference."""
     run = result["run"]
-    model = _functional_model(result)
+    label = functional_label(result)
     lines = [
-        f"## Functional entanglement: {model}",
+        f"## Functional entanglement: {label}",
         "",
         f"From `{run}` ({result['episodes']} episodes; `benchmarks/functional_entanglement/build.sh` makes the run, "
         "`vla-steer functional` reads it). Each concept's direction is steered at the same site and every "
@@ -652,16 +659,21 @@ def functional_section(result: dict) -> tuple[list[str], str]:
         "",
         *functional_markdown(result).rstrip().splitlines(),
     ]
-    return lines, _functional_answer(result, model)
+    return lines, [_functional_answer(result, label, method) for method in result["methods"]]
 
 
 def _functional_model(result: dict) -> str:
     return result.get("model") or Path(result["run"]).name
 
 
-def _functional_answer(result: dict, model: str) -> str:
-    question = f"- **Does |cos| predict functional interference ({model})?**"
-    ranked = [(float(alpha), p) for alpha, p in result["prediction"].items() if p["pairs"] >= 4]
+def functional_label(result: dict) -> str:
+    """The run's model and its methods (``tiny-vla-default-residual``): its section's and figure's name."""
+    return "-".join([_functional_model(result), *result["methods"]])
+
+
+def _functional_answer(result: dict, label: str, method: str) -> str:
+    question = f"- **Does |cos| predict functional interference ({label}, {method} directions)?**"
+    ranked = [(float(alpha), p) for alpha, p in result["prediction"][method].items() if p["pairs"] >= 4]
     if not ranked:
         return f"{question} Not testable here: fewer than four pairs have a read-out its own direction moves."
     alpha, prediction = max(ranked, key=lambda item: item[0])
@@ -671,17 +683,41 @@ def _functional_answer(result: dict, model: str) -> str:
         f"(p {prediction['p']:.2g}) between |cos| and |interference| over the {prediction['pairs']} ordered pairs "
         "whose read-out its own direction moves (rule: yes when rho > 0 at p < 0.05)."
     )
-    cross = [n for n in result["normalised"] if n["alpha"] == alpha and n["steered"] != n["readout"]]
-    cross = [n for n in cross if finite(n["value"])]
+    cross = [
+        n
+        for n in result["normalised"]
+        if n["method"] == method and n["alpha"] == alpha and n["steered"] != n["readout"] and finite(n["value"])
+    ]
     if cross:
         top = max(cross, key=lambda n: abs(n["value"]))
-        cos = next(g["E"] for g in result["geometry"] if set(g["pair"]) == {top["steered"], top["readout"]})
+        cos = next(g["E"] for g in result["geometry"][method] if set(g["pair"]) == {top["steered"], top["readout"]})
         moved = _ci(top["value"], top["ci95"], "{:+.2f}")
         text += (
             f" The largest: steering {top['steered']} moves {top['readout']}'s read-out by {moved} of "
             f"{top['readout']}'s own effect, where their |cos| is {cos:.2f}."
         )
     return text
+
+
+def methods_compared(results: Sequence[dict]) -> list[str]:
+    """Every functional run's methods side by side (each at its strongest alpha): the answer to which
+    directions steer their own concept with the least interference."""
+    if not results:
+        return []
+    rows = [
+        summary_row({**summary, "method": f"{_functional_model(result)}: {summary['method']}"})
+        for result in results
+        for summary in (method_summary(result, method) for method in result["methods"])
+    ]
+    return [
+        "",
+        "- **Which directions steer their own concept with the least interference?** Each functional run's "
+        "methods at their strongest alpha (counts after each run's correction; the largest off-target "
+        "change as a share of the read-out's own effect by the same method):",
+        "",
+        *SUMMARY_HEADER,
+        *rows,
+    ]
 
 
 def findings_markdown(studies: Sequence[Path | str | Study], functional: Sequence[dict] = ()) -> str:
@@ -702,7 +738,8 @@ def findings_markdown(studies: Sequence[Path | str | Study], functional: Sequenc
     for result in functional:
         section, answer = functional_section(result)
         sections += ["", *section]
-        answers += ["", answer]
+        answers += ["", *answer]
+    answers += methods_compared(functional)
     command = " ".join(str(s.path) for s in loaded) + "".join(f" --functional {r['run']}" for r in functional)
     lines = [
         "# Findings: do VLA-fine-tuned SAE features steer more cleanly than raw directions?",
@@ -721,7 +758,9 @@ def findings_markdown(studies: Sequence[Path | str | Study], functional: Sequenc
         + (
             " The functional-entanglement sections test the paper's reading of |cos| as entanglement: "
             "five concepts' directions are steered at one site and every concept's behaviour is read, so the "
-            "interference a push causes stands beside the geometry of the same directions."
+            "interference a push causes stands beside the geometry of the same directions; a run may steer "
+            "several methods' directions (the residual mean difference, an SAE's decoded features) at the "
+            "same pushes, and the last answer sets them side by side."
             if functional
             else ""
         ),
@@ -782,13 +821,18 @@ def write_findings(studies: Sequence[Path | str], out: Path | str, functional: S
     """The page (its frontier figure, :func:`figure_path`, and each functional run's figure beside it),
     written atomically. The functional runs are read first: a missing or stale result stops it at once."""
     results = [{**load_functional(run), "run": str(run)} for run in functional]
+    labels = [functional_label(result) for result in results]
+    if len(set(labels)) < len(labels):
+        raise VlaSteerError(
+            f"findings --functional: two runs have the same model and methods ({', '.join(labels)}); "
+            "their sections and figures would share a name"
+        )
     loaded = load_studies(studies)
     text = findings_markdown(loaded, results)
     png = frontier_panels(loaded, figure_path(out))
     relative = png.relative_to(Path(out).parent).as_posix()
     text = text.replace("\n## ", f"\n![each model's speed frontier]({relative})\n\n## ", 1)
-    for result in results:
-        model = _functional_model(result)
+    for result, model in zip(results, labels):
         figure = png.parent / f"{Path(out).stem}_functional_{model}.png"
         with atomic_path(figure) as tmp:
             shutil.copyfile(Path(result["run"]) / FUNCTIONAL_PNG, tmp)

@@ -117,3 +117,37 @@ def functional_run(tmp_path: Path) -> Path:
     conditions = [{"name": n, "type": "vector", "vectors": f, "alpha": [2]} for n, f in FUNCTIONAL_FILES.items()]
     (tmp_path / "spec.json").write_text(json.dumps({"base_dir": str(FUNCTIONAL_PRESETS), "conditions": conditions}))
     return tmp_path
+
+
+#: A second method in the same run: (the concept it steers, the file whose direction it takes).
+FUNCTIONAL_ALT = {"alt:faster": ("faster", "slower.safetensors"), "alt:higher": ("higher", "faster.safetensors")}
+
+
+@pytest.fixture
+def functional_methods_run(functional_run: Path) -> Path:
+    """functional_run with a second method, ``alt``, steering faster and higher along other files'
+    directions (other_vector conditions): its faster speeds the robot up as the residual's does, its
+    higher lowers the carry by 4 cm on the bowl task (the wrong way)."""
+    rng = np.random.default_rng(1)
+    rows = [json.loads(line) for line in (functional_run / "episodes.jsonl").read_text().splitlines()]
+    added = []
+    for row in (r for r in rows if r["condition"] == "unsteered"):
+        for name, (concept, file) in FUNCTIONAL_ALT.items():
+            base = row["metrics"]
+            metrics = _steered("faster", row["task"], base, rng) if concept == "faster" else dict(base)
+            if concept == "higher":
+                metrics["displacement_per_step"] = base["displacement_per_step"] * (1 + 0.02 * rng.standard_normal())
+                if base["peak_carry_height"] is not None:
+                    metrics["peak_carry_height"] = base["peak_carry_height"] - 0.04 * (1 + 0.02 * rng.standard_normal())
+            episode = _episode(f"{name}@alpha=2", "unsteered", row["task"], row["episode"], metrics)
+            params = {"alpha": 2, "vectors": file, "norm_of": FUNCTIONAL_FILES[concept], "norm_method": "residual"}
+            added.append({**episode, "condition_name": name, "condition_type": "other_vector", "params": params})
+    with (functional_run / "episodes.jsonl").open("a") as log:
+        log.write("".join(json.dumps(row) + "\n" for row in added))
+    spec = json.loads((functional_run / "spec.json").read_text())
+    spec["conditions"] += [
+        {"name": name, "type": "other_vector", "vectors": file, "norm_of": FUNCTIONAL_FILES[concept], "alpha": [2]}
+        for name, (concept, file) in FUNCTIONAL_ALT.items()
+    ]
+    (functional_run / "spec.json").write_text(json.dumps(spec))
+    return functional_run

@@ -352,10 +352,10 @@ def test_a_functional_run_adds_its_section_figure_and_answer(runs, functional_ru
     done = CliRunner().invoke(app, ["findings", str(runs), "--functional", str(functional_run), "--out", str(page)])
     assert done.exit_code == 0, done.output
     text = page.read_text()
-    model = functional_run.name  # the fixture's run records no model
+    model = f"{functional_run.name}-residual"  # the fixture's run records no model; its one method
     heading = f"## Functional entanglement: {model}\n\n![{model}: |cos| beside the interference]"
     assert heading in text and f"--functional {functional_run}" in text
     copied = tmp_path / "figures" / f"findings_functional_{model}.png"
     assert copied.read_bytes() == (functional_run / "functional.png").read_bytes()
     answers = text.split("## The answer")[1]
-    assert f"**Does |cos| predict functional interference ({model})?**" in answers
+    assert f"**Does |cos| predict functional interference ({model}, residual directions)?**" in answers

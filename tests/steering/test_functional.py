@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from steering.experiment.findings import functional_section
+from steering.experiment.findings import functional_section, methods_compared
 from steering.experiment.functional import functional_entanglement, load_functional
 from steering.vectors import load_vectors
 from vla_steer.errors import VlaSteerError
@@ -33,7 +33,7 @@ def test_each_read_out_is_read_on_its_own_tasks_and_normalised_by_its_own_effect
     run = functional_run
     result = functional_entanglement(run)
     cells = {(c["steered"], c["readout"]): c for c in result["cells"]}
-    assert result["concepts"] == ["faster", "higher", "open"] and result["alphas"] == [2.0]
+    assert result["concepts"] == ["faster", "higher", "open"] and result["alphas"] == {"residual": [2.0]}
     assert result["correction"] == {"method": "holm", "tests": 9}
     significant = {key for key, cell in cells.items() if cell["significant"]}
     assert significant == {("faster", "faster"), ("higher", "higher"), ("open", "open"), ("higher", "faster")}
@@ -58,7 +58,7 @@ def test_each_read_out_is_read_on_its_own_tasks_and_normalised_by_its_own_effect
     spec = json.loads((run / "spec.json").read_text())
     files = {c["name"]: Path(spec["base_dir"]) / c["vectors"] for c in spec["conditions"]}
     directions = {n: load_vectors(f).methods["residual"].direction for n, f in files.items()}
-    for score in result["geometry"]:
+    for score in result["geometry"]["residual"]:
         a, b = (np.asarray(directions[n], dtype=np.float64) for n in score["pair"])
         assert score["E"] == pytest.approx(abs(a @ b) / np.linalg.norm(a) / np.linalg.norm(b), abs=1e-6)
     # the files, read back
@@ -85,13 +85,13 @@ def test_the_findings_page_answers_from_the_written_result_and_refuses_a_stale_o
     """The page's answer is the rule applied to the run's own |cos| and interference (Spearman by
     hand), and a run that gained an episode since `functional` read it is refused."""
     result = functional_entanglement(run)
-    cos = {frozenset(g["pair"]): g["E"] for g in result["geometry"]}
+    cos = {frozenset(g["pair"]): g["E"] for g in result["geometry"]["residual"]}
     cross = [n for n in result["normalised"] if n["steered"] != n["readout"] and np.isfinite(n["value"])]
     rho, p = stats.spearmanr(
         [cos[frozenset((n["steered"], n["readout"]))] for n in cross], [abs(n["value"]) for n in cross]
     )
-    lines, answer = functional_section(load_functional(run))
-    assert lines[0] == f"## Functional entanglement: {run.name}" and "holm across 9 tests" in "\n".join(lines)
+    lines, (answer,) = functional_section(load_functional(run))
+    assert lines[0] == f"## Functional entanglement: {run.name}-residual" and "holm across 9 tests" in "\n".join(lines)
     verdict = "Yes" if rho > 0 and p < 0.05 else "No"
     assert f"{verdict}: at alpha 2, Spearman {rho:+.2f} (p {p:.2g})" in answer
     assert f"over the {len(cross)} ordered pairs" in answer
@@ -100,3 +100,44 @@ def test_the_findings_page_answers_from_the_written_result_and_refuses_a_stale_o
         log.write((run / "episodes.jsonl").read_text().splitlines()[0] + "\n")
     with pytest.raises(VlaSteerError, match="rerun `vla-steer functional"):
         load_functional(run)
+
+
+def test_a_second_method_in_the_run_is_its_own_matrix_in_one_family(functional_methods_run: Path) -> None:
+    """Conditions named <method>:<concept> form their own matrix, normalised by their own method's
+    effects, with |cos| of the directions their spec names; every method's cells are one Holm family."""
+    run = functional_methods_run
+    result = functional_entanglement(run)
+    assert result["methods"] == ["residual", "alt"] and result["concepts_by_method"]["alt"] == ["faster", "higher"]
+    assert result["correction"]["tests"] == 9 + 2 * 3  # residual 3 x 3, alt 2 steered x 3 read-outs
+    cells = {(c["method"], c["steered"], c["readout"]): c for c in result["cells"]}
+    speed = _paired(run, "alt:faster", "displacement_per_step", ("close_drawer", "bowl_behind_plate"))
+    unsteered = np.mean([r["metrics"]["displacement_per_step"] for r in _rows(run) if r["condition"] == "unsteered"])
+    assert cells["alt", "faster", "faster"]["effect"] == pytest.approx(100 * speed.mean() / unsteered)
+    assert cells["alt", "faster", "faster"]["significant"] and cells["alt", "higher", "higher"]["effect"] < -3
+    # alt's ratios divide by alt's own effects (both kept, one the wrong way), never the residual's
+    ratios = {(n["method"], n["steered"], n["readout"]): n for n in result["normalised"]}
+    assert {key[1:] for key in ratios if key[0] == "alt"} == {
+        (a, b) for a in ("faster", "higher") for b in ("faster", "higher")
+    }
+    carry = _paired(run, "alt:higher", "peak_carry_height", ("bowl_behind_plate",)).mean()
+    assert ratios["alt", "faster", "higher"]["value"] == pytest.approx(
+        _paired(run, "alt:faster", "peak_carry_height", ("bowl_behind_plate",)).mean() / carry
+    )
+    by_hand = _paired(run, "alt:higher", "displacement_per_step", ("close_drawer", "bowl_behind_plate")).mean()
+    assert ratios["alt", "higher", "faster"]["value"] == pytest.approx(by_hand / speed.mean())
+    # alt's |cos| is between the files its conditions name (slower's and faster's directions)
+    (score,) = result["geometry"]["alt"]
+    base = Path(json.loads((run / "spec.json").read_text())["base_dir"])
+    a, b = (
+        np.asarray(load_vectors(base / f).methods["residual"].direction, np.float64)
+        for f in ("slower.safetensors", "faster.safetensors")
+    )
+    assert score["E"] == pytest.approx(abs(a @ b) / np.linalg.norm(a) / np.linalg.norm(b), abs=1e-6)
+    text = (run / "functional.md").read_text()
+    assert "### Method: alt" in text and "| alt | 2 | 1 of 2 (faster); the wrong way: higher |" in text
+    lines, answers = functional_section(load_functional(run))
+    assert lines[0] == f"## Functional entanglement: {run.name}-residual-alt" and len(answers) == 2
+    assert "alt directions)?** Not testable here" in answers[1]  # two ordered pairs: too few to rank
+    compared = "\n".join(methods_compared([load_functional(run)]))
+    assert f"| {run.name}: residual | 2 | 3 of 3 (faster, higher, open) |" in compared  # the run records no model
+    assert f"| {run.name}: alt | 2 | 1 of 2 (faster); the wrong way: higher |" in compared

@@ -6,6 +6,7 @@
 # the held-out measurements (PROVENANCE.md) use every task on seeds 20000.. (slower) and 50000..
 # (faster).
 set -euo pipefail
+main() {
 P=steering/presets/tiny-pi05-default
 W=${1:-runs/presets-tiny-pi05-default}
 VS=${VLA_STEER:-.venv/bin/vla-steer}
@@ -45,3 +46,6 @@ $VS steer-spec --vectors $P/slower.safetensors --model $M --out $P/slower.yaml -
 $VS experiment run $P/tune_faster.yaml --out "$W/tune_faster" --batch 16 --workers 2 --quiet --overwrite
 $VS steer-spec --vectors $P/faster.safetensors --model $M --out $P/faster.yaml --min-success 0.8 \
   --tuning "$W/tune_faster" --condition faster --metric displacement_per_step --goal 0.4
+}
+# the body runs from a function, so that an edit to this file while it runs cannot change what runs
+main "$@"

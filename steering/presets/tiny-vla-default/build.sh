@@ -4,6 +4,7 @@
 # Derivation and tuning use only close_drawer, stove_off and bowl_front_of_plate (demo seeds 100..,
 # tuning seeds 7000..); the held-out measurement (PROVENANCE.md) uses other tasks and seeds.
 set -euo pipefail
+main() {
 P=steering/presets/tiny-vla-default
 W=${1:-runs/presets-tiny-vla-default}
 VS=${VLA_STEER:-.venv/bin/vla-steer}
@@ -53,3 +54,6 @@ $VS site-vectors --model tiny-vla-default --concept faster_at_height_site --laye
   --a $D/close_drawer_quickly.hdf5 --a $D/stove_off_quickly.hdf5 --a $D/bowl_front_of_plate_quickly.hdf5 \
   --b $D/close_drawer_default.hdf5 --b $D/stove_off_default.hdf5 --b $D/bowl_front_of_plate_default.hdf5 \
   --out $P/faster_L1_state.safetensors --quiet
+}
+# the body runs from a function, so that an edit to this file while it runs cannot change what runs
+main "$@"
