@@ -48,3 +48,14 @@ def test_a_benchmark_experiment_spec_parses_as_its_script_writes_it(spec: Path, 
     written.write_text((ROOT / spec).read_text().replace("PRESETS/", f"{presets}/"))
     grid = list(parse_spec(read_spec_file(written), written).grid())
     assert grid[0].condition == "unsteered" and len(grid) > 1
+
+
+def test_the_paper_question_script_refuses_an_unknown_size_by_name() -> None:
+    done = subprocess.run(
+        ["bash", "benchmarks/paper_question/build.sh", "tiny-vla-default"],
+        cwd=ROOT,
+        env={"PATH": "/usr/bin:/bin", "SIZE": "huge"},
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 2 and "SIZE=huge: expected full or micro" in done.stderr

@@ -1,5 +1,5 @@
 """Writes the paper-question experiment's two specs into WORK_DIR, before any episode runs
-(``write_spec.py WORK_DIR STUDY [MODEL]``):
+(``write_spec.py WORK_DIR STUDY [MODEL] [--size micro]``):
 comparison.yaml (every method over five alphas, the two nulls, and the family of tests) and
 prompt.yaml (the instruction itself with the style word: the reference a steering result is read
 against). Reads WORK_DIR/faster.safetensors (`vla-steer site-vectors --sae ...`, build.sh step 3).
@@ -12,6 +12,7 @@ change in the SAE's reconstruction) gets clamp values of those pushes over its d
 
 from __future__ import annotations
 
+import argparse
 import sys
 from pathlib import Path
 
@@ -47,6 +48,9 @@ CLUSTER_ALPHAS = [-6.0, -2.0, 2.0, 6.0, 12.0]
 MODES = ("encoder", "full", "scratch")
 TASKS = ["stove_on", "bowl_on_plate", "open_drawer"]
 COMMON = {"tasks": TASKS, "seed": 50000, "max_steps": 200, "gifs": 0}
+#: ``--size micro``: every condition at one episode per task and few steps, for the pipeline's test
+#: (its numbers mean nothing).
+MICRO = {"episodes": 1, "max_steps": 20}
 FAMILY = {
     "metrics": ["displacement_per_step", "peak_carry_height", "success"],
     "baselines": ["unsteered"],
@@ -167,10 +171,12 @@ def token_space_and_probe(work: Path, pushes: list[float]) -> list[dict]:
     return out
 
 
-def main(work: Path, study: str, model: str | None = None) -> None:
+def main(work: Path, study: str, model: str | None = None, size: str = "full") -> None:
     """``model``: the weights the study runs on (default: the study's shipped model)."""
     settings = STUDIES[study]
     common = {"model": model or settings.get("model", study), **COMMON, "episodes": settings["episodes"]}
+    if size == "micro":
+        common |= MICRO
     comparison = {
         "name": "paper_question",
         **common,
@@ -188,5 +194,15 @@ def main(work: Path, study: str, model: str | None = None) -> None:
         print(f"wrote {work / name}")
 
 
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("work", type=Path)
+    parser.add_argument("study", choices=sorted(STUDIES))
+    parser.add_argument("model", nargs="?")
+    parser.add_argument("--size", choices=("full", "micro"), default="full")
+    return parser.parse_args(argv)
+
+
 if __name__ == "__main__":
-    main(Path(sys.argv[1]), sys.argv[2], *sys.argv[3:4])
+    args = parse_args(sys.argv[1:])
+    main(args.work, args.study, args.model, args.size)
