@@ -19,6 +19,12 @@ and the integral keeps ``integral'`` unless the clamp bit and the error pushes f
 alpha speeds the robot up (the ``faster`` vectors) then needs positive gains for either target:
 a ratio below 1 drives alpha negative.
 
+``gate`` > 0 pushes only while the robot moves freely: when the measured speed is below ``gate``
+times ``reference``, the step's alpha is 0 and the controller's state is held. The policy's own slow
+phases (reaching a handle, grasping, pressing) are where a push does the most harm, and a speed
+target reads them as "too slow". With ``kp`` and ``ki`` 0 the controller is a fixed ``alpha_init``
+switched off in those phases.
+
 ``every`` > 1 updates the alpha only at steps 0, every, 2 * every, ... of an episode and holds it in
 between. That is the loop a policy that plans a chunk and executes ``n_action_steps`` of it needs
 (``every`` = ``n_action_steps``, ``window`` the same): its alpha acts only when it plans, so a
@@ -51,6 +57,7 @@ class SpeedFeedback:
     window: int = 5
     alpha_init: float = 0.0
     every: int = 1  # steps between updates (a chunked policy's n_action_steps: once per plan)
+    gate: float = 0.0  # below this ratio of the reference speed, alpha 0 (0: never)
 
     @property
     def target(self) -> float:
@@ -88,6 +95,8 @@ class SpeedController:
         if len(self.steps) < s.window:  # warming up: too few steps to measure a speed
             return self._clamp(s.alpha_init)
         measured = float(np.mean(self.steps[-s.window :]))
+        if measured < s.gate * s.reference:  # the policy's own slow phase: no push, state held
+            return 0.0
         error = s.target_ratio - measured / s.reference
         derivative = 0.0 if self.previous_error is None else error - self.previous_error
         self.previous_error = error

@@ -37,8 +37,8 @@ SPEC_KEYS = {
 EXPERT_KEYS = ("expert", "site", "steps", "chunk")
 #: A feedback_vector's controller (steering.feedback.SpeedFeedback): the speed it holds, as a ratio of
 #: the unsteered ``reference`` (metres per step), its gains, its clamp, its measuring window and how
-#: often it updates.
-FEEDBACK_KEYS = ("reference", "target_ratio", "alpha_max", "kp", "ki", "kd", "window", "alpha_init", "every")
+#: often it updates, and the speed below which it does not push (gate).
+FEEDBACK_KEYS = ("reference", "target_ratio", "alpha_max", "kp", "ki", "kd", "window", "alpha_init", "every", "gate")
 CONDITION_KEYS = {
     "unsteered": {"name", "type"},
     "neurons": {"name", "type", "clusters", "alpha", "sizes", "positions", "phase"},

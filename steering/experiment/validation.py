@@ -308,7 +308,7 @@ FEEDBACK_CHECKS: dict[str, tuple[Callable[[Any], bool], str]] = {
         "the target speed as a ratio of 'reference', > 0 (1.4: 40 % faster)",
     ),
     "alpha_max": (lambda v: _is_number(v) and v >= 0, "the largest |alpha| the controller may set, a number >= 0"),
-    "kp": (lambda v: _is_number(v) and v > 0, "a proportional gain > 0"),
+    "kp": (lambda v: _is_number(v) and v >= 0, "a proportional gain >= 0 (0 with ki 0: a fixed alpha_init)"),
     "ki": (lambda v: _is_number(v) and v >= 0, "an integral gain >= 0 (0: none)"),
     "kd": (lambda v: _is_number(v) and v >= 0, "a derivative gain >= 0 (0: none)"),
     "window": (lambda v: _is_int(v) and v >= 1, "the steps the speed is averaged over, a whole number >= 1"),
@@ -316,6 +316,10 @@ FEEDBACK_CHECKS: dict[str, tuple[Callable[[Any], bool], str]] = {
     "every": (
         lambda v: v == "plan" or (_is_int(v) and v >= 1),
         "the steps between the controller's updates, a whole number >= 1, or 'plan' (the policy's n_action_steps)",
+    ),
+    "gate": (
+        lambda v: _is_number(v) and v >= 0,
+        "the speed, as a ratio of 'reference', below which the alpha is 0, a number >= 0 (0: never)",
     ),
 }
 

@@ -74,6 +74,22 @@ def test_every_holds_the_alpha_between_updates() -> None:
     assert [per_step.update(_obs(x)) for x in positions] == pytest.approx([1.0, 1.0, 5.0, 0.0, -5.0, 5.0])
 
 
+def test_the_gate_switches_the_push_off_while_the_robot_moves_slowly() -> None:
+    """gate 0.5, reference 1 cm per step, window 1. A fixed alpha (kp, ki 0; alpha_init 4): pushed at
+    1 cm per step, off at 0.3 cm, on again at 0.6 cm. Under PID (kp 10, ki 2, target 1.4, alpha_init
+    0), by hand: 1 cm reads error 0.4, raw 4 + 0.8 = 4.8 (integral 0.4); 0.2 cm is gated (alpha 0,
+    the integral kept at 0.4); 1 cm again reads error 0.4, raw 4 + 1.6 = 5.6 (integral 0.8)."""
+    fixed = SpeedFeedback(reference=0.01, target_ratio=1.0, alpha_max=8.0, kp=0.0, ki=0.0, window=1, alpha_init=4.0)
+    controller = replace(fixed, gate=0.5).controller()
+    alphas = [controller.update(_obs(x)) for x in (0.0, 0.01, 0.013, 0.019, 0.029)]
+    assert alphas == pytest.approx([4.0, 4.0, 0.0, 4.0, 4.0])
+    assert [fixed.controller().update(_obs(x)) for x in (0.0, 0.01, 0.013)] == pytest.approx([4.0] * 3)
+    pid = SpeedFeedback(reference=0.01, target_ratio=1.4, alpha_max=8.0, kp=10.0, ki=2.0, window=1, gate=0.5)
+    controller = pid.controller()
+    assert [controller.update(_obs(x)) for x in (0.0, 0.01, 0.012, 0.022)] == pytest.approx([0.0, 4.8, 0.0, 5.6])
+    assert controller.integral == pytest.approx(0.8)
+
+
 class Recorder:
     """A row-scoped context with episode hooks that records what the loop shows it."""
 
@@ -274,7 +290,8 @@ def test_the_batched_default_mode_steers_each_row_as_alone(tmp_path: Path, adapt
     "changes, message",
     [
         ({"gain": 1.0}, "unknown key\\(s\\) 'gain'"),
-        ({"kp": 0.0}, "key 'kp' is 0.0; expected a proportional gain > 0"),
+        ({"kp": -1.0}, "key 'kp' is -1.0; expected a proportional gain >= 0"),
+        ({"gate": -0.5}, "key 'gate' is -0.5; expected the speed, as a ratio of 'reference', below which"),
         ({"ki": -1.0}, "key 'ki' is -1.0; expected an integral gain >= 0"),
         ({"reference": None}, "missing key\\(s\\) 'reference'"),
         ({"reference": -0.004}, "key 'reference' is -0.004; expected the unsteered displacement per step"),
