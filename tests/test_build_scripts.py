@@ -59,3 +59,15 @@ def test_the_paper_question_script_refuses_an_unknown_size_by_name() -> None:
         text=True,
     )
     assert done.returncode == 2 and "SIZE=huge: expected full or micro" in done.stderr
+
+
+def test_the_probe_variant_is_refused_where_it_has_no_spec() -> None:
+    done = subprocess.run(
+        ["bash", "benchmarks/functional_entanglement/build.sh", "tiny-pi05-default", "/nonexistent/work"],
+        cwd=ROOT,
+        env={"PATH": "/usr/bin:/bin", "PROBE": "1"},
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 2 and "tiny-pi05-default-probe.yaml: no such spec" in done.stderr
+    assert not Path("/nonexistent/work").exists()

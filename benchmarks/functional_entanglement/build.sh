@@ -15,11 +15,17 @@
 # expert) steers the SAE's directions instead: each concept's top feature's decoder row, and its top
 # five's, pushed as hard as the residual direction (benchmarks/functional_entanglement/<model>-sae.yaml);
 # its default WORK_DIR is runs/functional-entanglement/<model>-sae.
+# PROBE=1 (tiny-vla-default only) steers linear probes' directions instead: for each concept a probe
+# of its label (speed, height, or the task for open, on, front) on its two poles' demos, the
+# probe's direction towards the positive pole, pushed as hard as the residual direction
+# (benchmarks/functional_entanglement/tiny-vla-default-probe.yaml; WORK_DIR runs/functional-entanglement/<model>-probe).
 set -euo pipefail
 main() {
 M=${1:?"usage: build.sh tiny-vla-default|tiny-pi05-default [WORK_DIR]"}
-SPEC=benchmarks/functional_entanglement/$M${SAE:+-sae}.yaml
-W=${2:-runs/functional-entanglement/$M${SAE:+-sae}}
+VARIANT=${SAE:+-sae}; [ -n "${PROBE:-}" ] && VARIANT=-probe
+[ -n "${PROBE:-}" ] && [ -n "${SAE:-}" ] && { echo "PROBE and SAE: choose one" >&2; exit 2; }
+SPEC=benchmarks/functional_entanglement/$M$VARIANT.yaml
+W=${2:-runs/functional-entanglement/$M$VARIANT}
 SAE_OPTIONS=(); [ -n "${SAE:-}" ] && SAE_OPTIONS=(--sae "$SAE" --sae-top-k 5)
 VS=${VLA_STEER:-.venv/bin/vla-steer}
 WEIGHTS=${MODEL_DIR:-$M}
@@ -29,6 +35,7 @@ case $M in
   tiny-pi05-default) SITE=(--expert action --layer 1 --stride 10) ;;
   *) echo "$M: expected tiny-vla-default or tiny-pi05-default" >&2; exit 2 ;;
 esac
+[ -f "$SPEC" ] || { echo "$SPEC: no such spec (PROBE=1 runs on tiny-vla-default only)" >&2; exit 2; }
 mkdir -p "$D" "$W/vectors"
 demo() {  # task style
   [ -f "$D/${1}_$2.hdf5" ] || { s=$2; [ "$s" = default ] && s=""
@@ -56,6 +63,23 @@ for pair in open:open_drawer:close_drawer on:stove_on:stove_off front:bowl_front
   IFS=: read -r concept positive negative <<< "$pair"
   vectors $concept --a "$D/${positive}_default.hdf5" --b "$D/${negative}_default.hdf5"
 done
+# the probes (PROBE=1): each on a folder of its two poles' demos, at the site's layer
+probe() {  # concept label demo...
+  local concept=$1 label=$2; shift 2
+  [ -f "$W/probes/$concept/$label.safetensors" ] && return
+  mkdir -p "$W/probe_demos/$concept"
+  for f in "$@"; do ln -sf "$(realpath "$D/$f.hdf5")" "$W/probe_demos/$concept/"; done
+  $VS probe --model "$WEIGHTS" --demos "$W/probe_demos/$concept" --labels $label --layers 1 --stride 4 \
+    --out "$W/probes/$concept" --quiet
+}
+if [ -n "${PROBE:-}" ]; then
+  SPEED_DEMOS=(); for task in "${SPEED[@]}"; do SPEED_DEMOS+=("${task}_quickly" "${task}_default"); done
+  probe faster speed "${SPEED_DEMOS[@]}"
+  probe higher height bowl_front_of_plate_high bowl_front_of_plate_default
+  probe open task open_drawer_default close_drawer_default
+  probe on task stove_on_default stove_off_default
+  probe front task bowl_front_of_plate_default bowl_behind_plate_default
+fi
 # 3. the run (it resumes where it stopped) and its matrices
 sed "s|^model: .*|model: $WEIGHTS|" "$SPEC" > "$W/spec.yaml"
 $VS experiment run "$W/spec.yaml" --out "$W/run" --batch 16 --workers 2 --quiet
