@@ -20,10 +20,10 @@ alpha speeds the robot up (the ``faster`` vectors) then needs positive gains for
 a ratio below 1 drives alpha negative.
 
 ``gate`` > 0 pushes only while the robot moves freely: when the measured speed is below ``gate``
-times ``reference``, the step's alpha is 0 and the controller's state is held. The policy's own slow
-phases (reaching a handle, grasping, pressing) are where a push does the most harm, and a speed
-target reads them as "too slow". With ``kp`` and ``ki`` 0 the controller is a fixed ``alpha_init``
-switched off in those phases.
+times ``reference``, the step's alpha is 0 and the controller's state is held. A speed target reads
+the policy's own slow phases (reaching a handle, grasping, pressing) as "too slow" and pushes
+hardest there; the gate keeps the push out of them. With ``kp`` and ``ki`` 0 the controller is a
+fixed ``alpha_init`` switched off in those phases.
 
 ``every`` > 1 updates the alpha only at steps 0, every, 2 * every, ... of an episode and holds it in
 between. That is the loop a policy that plans a chunk and executes ``n_action_steps`` of it needs

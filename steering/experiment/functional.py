@@ -159,17 +159,18 @@ def _alpha_of(episodes: list[dict]) -> float:
 RANDOM_SUFFIX = "_random"
 
 
-def method_and_name(episode: dict) -> tuple[str, str]:
-    """(method, concept or ``<concept>_random``) of a steered episode's condition (module docstring)."""
-    method, _, name = episode["condition_name"].rpartition(":")
-    return method or episode["params"].get("method", "residual"), name
+def method_and_name(name: str, params: dict) -> tuple[str, str]:
+    """(method, concept or ``<concept>_random``) of a condition, from its name and its parameters (a
+    spec's condition, or a steered episode's ``params``; module docstring)."""
+    method, _, concept = name.rpartition(":")
+    return method or params.get("method", "residual"), concept
 
 
 def _steered_points(by_point: dict[str, list[dict]]) -> dict[tuple[str, str, float], list[dict]]:
     """(method, concept or its random null, alpha) -> the point's episodes."""
     out = {}
     for episodes in by_point.values():
-        method, name = method_and_name(episodes[0])
+        method, name = method_and_name(episodes[0]["condition_name"], episodes[0]["params"])
         out[method, name, _alpha_of(episodes)] = episodes
     return out
 
@@ -177,7 +178,7 @@ def _steered_points(by_point: dict[str, list[dict]]) -> dict[tuple[str, str, flo
 def _concepts_by_method(steered: dict, spec: dict) -> dict[str, list[str]]:
     """Each method's steered concepts, in :data:`READOUTS` order; methods in the order the spec
     first names them."""
-    named = [method_and_name({"condition_name": c.get("name", ""), "params": c})[0] for c in spec.get("conditions", [])]
+    named = [method_and_name(c.get("name", ""), c)[0] for c in spec.get("conditions", [])]
     found = {method for method, name, _ in steered if name in READOUTS}
     methods = sorted(found, key=lambda m: named.index(m) if m in named else len(named))
     return {m: [c for c in READOUTS if any(k[:2] == (m, c) for k in steered)] for m in methods}
@@ -223,9 +224,9 @@ def functional_entanglement(run_dir: Path | str, out: Path | str | None = None, 
         if cells.get((method, b, alpha, b), {}).get("significant")
     }
     nulls = {
-        (name[: -len(RANDOM_SUFFIX)], alpha, b): _cell(_differences(eps, control, READOUTS[b]), READOUTS[b], seed)
+        (name.removesuffix(RANDOM_SUFFIX), alpha, b): _cell(_differences(eps, control, READOUTS[b]), READOUTS[b], seed)
         for (_, name, alpha), eps in steered.items()
-        if name.endswith(RANDOM_SUFFIX) and name[: -len(RANDOM_SUFFIX)] in concepts
+        if name.endswith(RANDOM_SUFFIX) and name.removesuffix(RANDOM_SUFFIX) in concepts
         for b in concepts
     }
     geometry = {method: _geometry(spec, method, names, seed) for method, names in by_method.items()}
@@ -309,8 +310,7 @@ def _geometry(spec: dict, method: str, concepts: list[str], seed: int) -> list[d
     for condition in spec.get("conditions", []):
         if "vectors" not in condition or condition.get("type") not in DIRECTION_TYPES:
             continue
-        episode = {"condition_name": condition["name"], "params": condition}
-        got_method, name = method_and_name(episode)
+        got_method, name = method_and_name(condition["name"], condition)
         if got_method == method and name in concepts:
             vectors_method = condition.get("method", "residual")
             directions[name] = (
@@ -451,7 +451,7 @@ def functional_markdown(result: dict) -> str:
 def _method_tables(result: dict, method: str) -> list[str]:
     """A method's change and normalised tables at each of its alphas, with its Spearman line."""
     concepts, steered = result["concepts"], result["concepts_by_method"][method]
-    header = ["| steered \\ read-out | " + " | ".join(concepts) + " |", "|---" * (len(concepts) + 1) + "|"]
+    header = _matrix_header(concepts)
     lines = []
     for alpha in result["alphas"][method]:
         effects, ratios = _cells_at(result, "cells", method, alpha), _cells_at(result, "normalised", method, alpha)
@@ -484,6 +484,11 @@ def _method_tables(result: dict, method: str) -> list[str]:
     return lines
 
 
+def _matrix_header(concepts: list[str]) -> list[str]:
+    """A steered x read-out table's header and rule."""
+    return ["| steered \\ read-out | " + " | ".join(concepts) + " |", "|---" * (len(concepts) + 1) + "|"]
+
+
 def _median(values: list[float]) -> float:
     kept = [v for v in values if finite(v)]
     return float(np.median(kept)) if kept else math.nan
@@ -493,12 +498,7 @@ def _random_table(result: dict) -> list[str]:
     concepts, random = result["concepts"], result["random"]
     if not random:
         return []
-    lines = [
-        "**Random directions at each concept's norm** (outside the family)",
-        "",
-        "| steered \\ read-out | " + " | ".join(concepts) + " |",
-        "|---" * (len(concepts) + 1) + "|",
-    ]
+    lines = ["**Random directions at each concept's norm** (outside the family)", "", *_matrix_header(concepts)]
     for a in concepts:
         got = {c["readout"]: c for c in random if c["steered"] == a}
         if got:
