@@ -1,10 +1,11 @@
 """Episodes per second as users run them: whole `vla-steer` commands at ``--batch 1`` against the
-default batch, start-up included, in one run; then where the time goes.
+defaults (``--batch 16``, a worker process per core), start-up included, in one run; then where
+the time goes.
 
-Baseline (named): each workload's own command with ``--batch 1`` (the one-episode loop), run in the
-same session, in alternating order with the default (``--rounds 2``: A B B A), so a load that
-drifts biases neither; ``--extra`` adds settings (e.g. ``'--workers 2'``, beside the default
-batch). Measured: the wall clock of the command from its start to its exit.
+Baseline (named): each workload's own command with ``--batch 1`` (the one-episode loop, in one
+process), run in the same session, in alternating order with the default (``--rounds 2``: A B B A),
+so a load that drifts biases neither; ``--extra`` adds settings (e.g. ``'--workers 1'``: the
+default batch in one process). Measured: the wall clock of the command from its start to its exit.
 
 Workloads:
   evaluate    ``vla-steer evaluate --model tiny-vla-default --task stove_on --episodes 64 --seed 4242``
@@ -21,7 +22,7 @@ policy's thread waiting for envs (batched: the envs step on their own thread mea
 (row slots offered but not run, as a share) and writing the run's files.
 
 Run: ``python benchmarks/end_to_end.py [--only evaluate steered conditions] [--episodes 8]
-[--rounds 2] [--demo runs/demo [--demo-episodes 10]] [--extra '--workers 2'] [--profile]``.
+[--rounds 2] [--demo runs/demo [--demo-episodes 10]] [--extra '--workers 1'] [--profile]``.
 """
 
 from __future__ import annotations
@@ -226,7 +227,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--demo", help="a demo directory (make demo): adds its experiment")
     parser.add_argument("--demo-episodes", type=int, help="episodes per cell of the demo's experiment (its own: 30)")
-    parser.add_argument("--extra", nargs="*", default=[], help="more settings, e.g. '--workers 2' (experiments)")
+    parser.add_argument("--extra", nargs="*", default=[], help="more settings, e.g. '--workers 1'")
     parser.add_argument("--profile", action="store_true", help="where the evaluate workload's time goes")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="end_to_end") as tmp:

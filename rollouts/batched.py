@@ -126,17 +126,35 @@ class _Inline:
 _INLINE = _Inline()
 
 
-def env_threads() -> int:
-    """Env threads of a batched run: half the cores (at most eight), the policy keeping the rest; none
-    on fewer than three cores, where the policy's two torch threads beat one thread beside an env
-    thread (benchmarks/end_to_end.py): then the envs step on the caller's thread, in one lane."""
-    cores = auto_threads()
+def env_threads(processes: int = 1) -> int:
+    """Env threads of each of ``processes`` batched workers: half its cores (at most eight), the policy
+    keeping the rest; none below three cores a worker, where the policy's two torch threads beat one
+    thread beside an env thread (benchmarks/end_to_end.py): then the envs step on the caller's
+    thread, in one lane."""
+    cores = auto_threads() // max(1, processes)
     return 0 if cores < 3 else min(8, cores // 2)
 
 
 def policy_threads(processes: int = 1) -> int:
     """Torch threads of each of ``processes`` batched workers' policies: the cores the env threads leave."""
-    return max(1, (auto_threads() - env_threads() * processes) // processes)
+    return max(1, auto_threads() // max(1, processes) - env_threads(processes))
+
+
+#: Weights above this size get one worker by default: every worker holds its own copy.
+SMALL_WEIGHTS_BYTES = 1 << 30
+#: Most worker processes a default gives (each holds a model and its envs' renderers).
+MAX_DEFAULT_WORKERS = 8
+
+
+def default_workers(episodes: int, batch: int, weights_bytes: int = 0, device: str = "cpu") -> int:
+    """Worker processes of a run whose ``--workers`` is left out. A batched run on the CPU gets one
+    per core (at most eight) while each still fills a batch: processes step their envs and run their
+    policies side by side without sharing a GIL, and the run's last, part-empty steps run on every
+    core at once instead of one (benchmarks/end_to_end.py). One-episode runs, runs on a GPU (the
+    policy is one device's) and models over ``SMALL_WEIGHTS_BYTES`` (a copy per worker) get one."""
+    if batch <= 1 or device != "cpu" or weights_bytes > SMALL_WEIGHTS_BYTES:
+        return 1
+    return max(1, min(auto_threads(), MAX_DEFAULT_WORKERS, -(-episodes // batch)))
 
 
 class EnvPool:

@@ -9,26 +9,29 @@ run resumes where it stopped; a crashed episode is recorded with its error and c
 style, image size, max steps, seed); a resume with anything else there is refused.
 
 ``evaluate(..., batch=B)`` runs B episodes side by side in lockstep (:mod:`rollouts.batched`: one
-batched policy call per control step where the policy has ``act_batch``); the batch size is an
-execution setting, like the number of workers, and a resume may change it.
+batched policy call per control step where the policy has ``act_batch``); with ``workers``, that in
+each of several processes, which draw the episodes from one queue (:mod:`vla_steer.shared_queue`).
+Batch size and workers are execution settings: a resume may change them.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from contextlib import closing, nullcontext
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any, ContextManager, Iterator
 
 import numpy as np
 
 from rollouts import tasks as T
-from rollouts.batched import EnvPool, EpisodeRequest, LockstepRunner, env_threads
+from rollouts.batched import EnvPool, EpisodeRequest, LockstepRunner, env_threads, policy_threads
 from rollouts.episode import Policy, episode_hooks, make_env, run_episode
 from rollouts.media import write_gif
 from rollouts.metrics import summarize
 from vla_steer.errors import ModelError
+from vla_steer.executors import LocalExecutor
 from vla_steer.files import (
     JsonlLog,
     check_or_write_identity,
@@ -64,6 +67,20 @@ class EvalConfig:
             T.parse_style(self.style, self.task)
 
 
+@dataclass(frozen=True)
+class Workers:
+    """Worker processes of a batched evaluation: how many, and how each builds its own policy.
+
+    ``setup()`` (picklable: a module-level function or a partial of one) returns ``(policy,
+    intervention)``, as the caller built them (``intervention`` None when unsteered); ``preload``
+    names the modules the workers import once, before they fork (:func:`vla_steer.shared_queue.stream`).
+    """
+
+    count: int
+    setup: Callable[[], tuple[Policy, Callable[[], ContextManager[Any]] | None]]
+    preload: tuple[str, ...] = field(default=())
+
+
 def evaluate(
     policy: Policy,
     config: EvalConfig,
@@ -76,6 +93,7 @@ def evaluate(
     exact: bool = False,
     intervention: Callable[[], ContextManager[Any]] | None = None,
     intervention_identity: dict | None = None,
+    workers: Workers | None = None,
 ) -> dict:
     """Run `config.episodes` episodes into out_dir (episodes.jsonl, summary.json, gifs/); resumable.
 
@@ -86,14 +104,15 @@ def evaluate(
     bitwise-reproducible mode); episodes are then logged in the order they finish.
     ``intervention()`` (e.g. a steering spec's, ``vla-steer evaluate --steer``) returns the context
     every episode runs inside; ``intervention_identity`` is what config.json records of it.
+    ``workers`` (batched only): the episodes run in those processes, each with the policy and
+    intervention its ``setup`` builds, the same as ``policy`` and ``intervention``.
     """
     out_dir = Path(out_dir)
     # the env first: its errors (env name, task, style) come before anything is written into out_dir
     env = make_env(config.env, config.task, config.style, _image_size(policy, config), config.max_steps)
     try:
-        return _evaluate_into(
-            env, policy, config, out_dir, quiet, model, overwrite, batch, exact, intervention, intervention_identity
-        )
+        execution = _Execution(batch, exact, intervention, workers)
+        return _evaluate_into(env, policy, config, out_dir, quiet, model, overwrite, execution, intervention_identity)
     finally:
         env.close()
 
@@ -106,9 +125,7 @@ def _evaluate_into(
     quiet: bool,
     model: str | Path | None,
     overwrite: bool,
-    batch: int,
-    exact: bool,
-    intervention: Callable[[], ContextManager[Any]] | None,
+    execution: _Execution,
     intervention_identity: dict | None,
 ) -> dict:
     from tqdm import tqdm
@@ -120,7 +137,7 @@ def _evaluate_into(
         bar = tqdm(total=config.episodes, initial=len(done), desc=f"evaluate {config.task}", unit="ep", disable=quiet)
         try:
             pending = [i for i in range(config.episodes) if i not in done]
-            with log, closing(_episodes(policy, env, config, pending, batch, exact, intervention)) as episodes:
+            with log, closing(_episodes(policy, env, config, pending, execution)) as episodes:
                 for i, record in episodes:
                     frames = record.pop("_frames", None)
                     if frames:
@@ -144,17 +161,22 @@ def _evaluate_into(
         return summary
 
 
+@dataclass(frozen=True)
+class _Execution:
+    """How an evaluation's episodes run: evaluate's arguments of that name."""
+
+    batch: int = 1
+    exact: bool = False
+    intervention: Callable[[], ContextManager[Any]] | None = None
+    workers: Workers | None = None
+
+
 def _episodes(
-    policy: Policy,
-    env,
-    config: EvalConfig,
-    pending: list[int],
-    batch: int,
-    exact: bool,
-    intervention: Callable[[], ContextManager[Any]] | None = None,
+    policy: Policy, env, config: EvalConfig, pending: list[int], execution: _Execution
 ) -> Iterator[tuple[int, dict]]:
-    """(episode index, record) of each pending episode: one at a time in ``env``, or in lockstep;
-    under ``intervention()`` where given."""
+    """(episode index, record) of each pending episode: one at a time in ``env``, or in lockstep
+    (in this process, or in worker processes); under the intervention where given."""
+    batch, exact, intervention, workers = execution.batch, execution.exact, execution.intervention, execution.workers
     if batch <= 1:
         context = intervention() if intervention is not None else nullcontext()
         with context:
@@ -162,15 +184,57 @@ def _episodes(
                 seed, frames = config.seed + i, i < config.gifs
                 yield i, run_episode(policy, env, seed, env.instruction, keep_frames=frames, observer=context)
         return
-    size = _image_size(policy, config)
-    pool = EnvPool(
-        lambda key: make_env(config.env, config.task, config.style, size, config.max_steps), threads=env_threads()
-    )
+    if workers is not None and workers.count > 1:
+        init_args = (workers.setup, config, workers.count)
+        consume = partial(_worker_episodes, batch=batch, exact=exact)
+        yield from LocalExecutor(workers.count).stream(_init_worker, init_args, consume, pending, workers.preload)
+        return
     # the pool's envs live on its thread (a renderer stays on the thread that made it), so the env
     # made here, perhaps already rendered on this one, is not lent to it
+    lockstep = _Lockstep(policy, intervention, config, env_threads())
+    yield from (record for _, record in _lockstep_episodes(((i, i) for i in pending), batch, exact, lockstep))
+
+
+@dataclass(frozen=True)
+class _Lockstep:
+    """What an evaluation's lockstep episodes run with."""
+
+    policy: Policy
+    intervention: Callable[[], ContextManager[Any]] | None
+    config: EvalConfig
+    env_threads: int
+
+
+#: A worker process's :class:`_Lockstep` (its initialiser builds it).
+_WORKER: dict[str, _Lockstep] = {}
+
+
+def _init_worker(setup: Callable, config: EvalConfig, processes: int) -> None:
+    from vla_steer.threads import set_torch_threads
+
+    set_torch_threads(policy_threads(processes))
+    policy, intervention = setup()
+    _WORKER["lockstep"] = _Lockstep(policy, intervention, config, env_threads(processes))
+
+
+def _worker_episodes(drawn: Iterable[tuple[int, int]], batch: int, exact: bool) -> Iterator[tuple[int, Any]]:
+    """A worker's share of an evaluation: the episodes it draws from the run's queue."""
+    yield from _lockstep_episodes(drawn, batch, exact, _WORKER["lockstep"])
+
+
+def _lockstep_episodes(
+    drawn: Iterable[tuple[Any, int]], batch: int, exact: bool, run: _Lockstep
+) -> Iterator[tuple[Any, tuple[int, dict]]]:
+    """``(key, episode index)`` pairs -> ``(key, (episode index, record))`` in lockstep, as each finishes."""
+    policy, intervention, config = run.policy, run.intervention, run.config
+    size = _image_size(policy, config)
+    pool = EnvPool(
+        lambda key: make_env(config.env, config.task, config.style, size, config.max_steps), threads=run.env_threads
+    )
     condition = None if intervention is None else "steer"
     requests = (
-        EpisodeRequest(config.seed + i, None, keep_frames=i < config.gifs, condition=condition, tag=i) for i in pending
+        EpisodeRequest(config.seed + i, None, keep_frames=i < config.gifs, condition=condition, tag=(key, i))
+        for key, i in drawn
     )
     with LockstepRunner(
         policy,
@@ -181,7 +245,8 @@ def _episodes(
     ) as runner:
         try:
             for finished in runner.run(requests):
-                yield finished.request.tag, finished.record
+                key, i = finished.request.tag
+                yield key, (i, finished.record)
         finally:
             pool.close()
 

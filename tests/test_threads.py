@@ -58,3 +58,20 @@ def test_a_negative_count_is_refused():
     assert resolve_threads(4) == 4
     with pytest.raises(VlaSteerError, match="positive count or 0"):
         resolve_threads(-1)
+
+
+def test_a_batched_cpu_run_gets_a_worker_per_core_that_fills_a_batch(monkeypatch):
+    from rollouts.batched import SMALL_WEIGHTS_BYTES, default_workers, env_threads, policy_threads
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "4")
+    assert default_workers(episodes=64, batch=16) == 4  # four cores, four batches' worth
+    assert default_workers(episodes=20, batch=16) == 2  # a second worker still has rows to fill
+    assert default_workers(episodes=64, batch=1) == 1  # the one-episode loop is one process
+    assert default_workers(episodes=64, batch=16, device="cuda") == 1
+    assert default_workers(episodes=64, batch=16, weights_bytes=SMALL_WEIGHTS_BYTES + 1) == 1
+    monkeypatch.setenv("OMP_NUM_THREADS", "32")
+    assert default_workers(episodes=1000, batch=16) == 8  # a copy of the model per worker: at most eight
+    # a worker's threads come from its share of the cores, not the machine's
+    assert env_threads(1) == 8 and policy_threads(1) == 24
+    assert env_threads(8) == 2 and policy_threads(8) == 2
+    assert env_threads(16) == 0 and policy_threads(16) == 2

@@ -5,6 +5,9 @@ initialiser (load the model once per worker), a function of one item, and the it
 back unordered, to the caller's process, which alone writes them to disk: so a run resumes the same
 way whichever executor produced it. Both executors survive a worker that dies mid-item: its items
 are run again by another worker, and items already returned are never repeated.
+
+Lockstep batches use :meth:`LocalExecutor.stream` instead (:mod:`vla_steer.shared_queue`): each
+worker draws from one queue of the whole run, and results stream back as they finish.
 """
 
 from __future__ import annotations
@@ -12,14 +15,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Iterator
 
-from vla_steer.errors import UnknownNameError, VlaSteerError
+from vla_steer import shared_queue
+from vla_steer.errors import UnknownNameError
+from vla_steer.shared_queue import ExecutorError, tie_to_parent
 from vla_steer.threads import set_torch_threads
 
 EXECUTORS = ("local", "ray")
-
-
-class ExecutorError(VlaSteerError):
-    """Parallel work that could not be completed (e.g. an item kept killing its workers)."""
 
 
 @dataclass
@@ -38,6 +39,20 @@ class LocalExecutor:
             yield from map(fn, items)
             return
         yield from self._pool_map(init, init_args, fn, items)
+
+    def stream(
+        self, init: Callable, init_args: tuple, consume: Callable, items: Iterable, preload: Iterable[str] = ()
+    ) -> Iterator[Any]:
+        """``consume`` (an iterator of ``(index, item)`` -> ``(index, result)`` pairs) once per worker,
+        on the items it draws from one shared queue; each result as it comes (shared_queue.stream).
+        One worker runs in this process."""
+        items = list(items)
+        if self.workers <= 1:
+            if items:
+                init(*init_args)
+                yield from (result for _, result in consume(enumerate(items)))
+            return
+        yield from shared_queue.stream(self.workers, init, init_args, consume, items, preload, self.max_retries)
 
     def _pool_map(self, init: Callable, init_args: tuple, fn: Callable, items: list) -> Iterator[Any]:
         from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -70,25 +85,14 @@ class LocalExecutor:
 
 
 def _pool_worker_init(init: Callable, init_args: tuple) -> None:
-    """Tie the worker's life to its parent's (Linux), give it one torch thread, then run the
-    caller's initialiser.
+    """Tie the worker's life to its parent's (shared_queue.tie_to_parent), give it one torch
+    thread, then run the caller's initialiser.
 
-    Without the first, killing a run (`kill`, a CI timeout) leaves its spawned workers computing,
-    and writing, for minutes. Without the second, N workers each take every core's worth of
-    intra-op threads and oversubscribe the machine (the experiment runner pins one thread for the
-    same reason; collection and sweep workers did not)."""
-    import sys
-
+    Without the one thread, N workers each take every core's worth of intra-op threads and
+    oversubscribe the machine (the experiment runner pins one thread for the same reason;
+    collection and sweep workers did not)."""
+    tie_to_parent()
     set_torch_threads(1)
-    if sys.platform.startswith("linux"):
-        import ctypes
-        import os
-        import signal
-
-        PR_SET_PDEATHSIG = 1
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-        if os.getppid() == 1:  # the parent died before the call took effect
-            os._exit(1)
     init(*init_args)
 
 

@@ -255,6 +255,13 @@ def weights_sha256(model_dir: Path | str) -> str:
     return tree_sha256(model_dir, WEIGHT_SUFFIXES, exclude=NOT_WEIGHTS)
 
 
+def weights_bytes(model: Path | str | None) -> int:
+    """The size of a model directory's weight files (0 for None or a name that is not a directory)."""
+    if model is None or not Path(model).is_dir():
+        return 0
+    return sum(p.stat().st_size for p in Path(model).rglob("*") if p.is_file() and p.name.endswith(WEIGHT_SUFFIXES))
+
+
 # ---- what a file's numbers and fields must be ---------------------------------------------------
 #: The largest safetensors header read (the format's own reader allows 100 MB).
 MAX_SAFETENSORS_HEADER = 100_000_000

@@ -19,7 +19,7 @@ results = O.Commands()
 def experiment_run_command(
     spec: Annotated[Path, typer.Argument(help="Experiment spec (YAML).")],
     out: Annotated[Path, O.out("Run directory (episodes.jsonl, summary.json, gifs/).", O.DIR)],
-    workers: O.Workers = 1,
+    workers: O.Workers = None,
     executor: O.Executor = "local",
     address: O.Address = None,
     overwrite: O.Overwrite = False,
@@ -36,12 +36,19 @@ def experiment_run_command(
     and runs --batch episodes (any tasks and conditions) in lockstep. A condition whose every episode
     crashed is named on stderr; a run whose every episode crashed exits 1."""
     from interp.adapters.inspect import LoadOptions
-    from steering.experiment.run import run_experiment
+    from rollouts.batched import default_workers
+    from steering.experiment.run import WORKER_PRELOAD, jobs_for, run_experiment
     from steering.experiment.validation import load_spec
+    from vla_steer.files import weights_bytes
+    from vla_steer.shared_queue import start_server
 
     loaded = load_spec(spec)
     model = None if loaded.model in ("random", "expert") else loaded.resolve(loaded.model)
     prepare_run(out, overwrite, reads=[spec, model], delete=False)  # run_experiment deletes OUT after its checks
+    if workers is None:
+        workers = default_workers(len(jobs_for(loaded)), batch, weights_bytes(model), device)
+    if workers > 1 and batch > 1 and executor == "local":
+        start_server(WORKER_PRELOAD)  # the workers' imports, while this process checks the spec
     with removed_on_error(out, keep=holds_episodes):
         summary = run_experiment(
             loaded,

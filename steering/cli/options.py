@@ -240,7 +240,13 @@ Quiet = Annotated[
 
 # ----- how the work is spread ------------------------------------------------------------------------------
 Workers = Annotated[
-    Optional[int], typer.Option("--workers", min=1, help="Worker processes (1: the work runs in this process).")
+    Optional[int],
+    typer.Option(
+        "--workers",
+        min=1,
+        help="Worker processes (1: the work runs in this process). Where no default is shown: batched on "
+        "the CPU, one per core (at most 8) while each fills a batch; 1 for --batch 1, a GPU, or weights over 1 GiB.",
+    ),
 ]
 Executor = Annotated[str, typer.Option("--executor", help="Where workers run: local (a process pool) or ray.")]
 Address = Annotated[

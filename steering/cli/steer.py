@@ -386,6 +386,7 @@ def evaluate_command(
     ] = "tabletop",
     overwrite: O.Overwrite = False,
     batch: O.Batch = O.DEFAULT_BATCH,
+    workers: O.Workers = None,
     steer: Annotated[
         Optional[Path],
         typer.Option(
@@ -407,17 +408,21 @@ def evaluate_command(
     Episode i starts from seed + i, so runs of two models are paired. A rerun keeps the finished
     episodes when OUT's config.json matches (model, weights, settings). A run whose every episode
     crashed exits 1."""
-    from rollouts.runner import EvalConfig, evaluate
-    from vla_steer.errors import VlaSteerError
-
-    if threads is not None:
-        import torch
-
-        torch.set_num_threads(threads)
+    from functools import partial
 
     from interp.adapters.inspect import LoadOptions
-    from interp.adapters.loader import load_policy
+    from rollouts.batched import default_workers, policy_threads
     from rollouts.episode import check_env
+    from rollouts.runner import EvalConfig, Workers, evaluate
+    from steering.experiment.conditions import steered_policy, steered_policy_setup
+    from steering.experiment.run import WORKER_PRELOAD
+    from vla_steer.errors import VlaSteerError
+    from vla_steer.files import weights_bytes
+    from vla_steer.shared_queue import start_server
+    from vla_steer.threads import set_torch_threads, torch_threads
+
+    if threads is not None:
+        set_torch_threads(threads)
 
     if task is None and env.count(":") < 2:
         raise VlaSteerError("name the task: --task NAME (see `vla-steer tasks`), or --env libero:<suite>:<task>")
@@ -435,16 +440,13 @@ def evaluate_command(
         if model in ("random", "expert"):
             raise VlaSteerError(f"--steer {steer}: steers a model's internals; --model {model!r} has none")
     prepare_run(out, overwrite, reads=[None if model in ("random", "expert") else model, steer], delete=False)
+    load = LoadOptions(trust_remote_code, unnorm_key, device)
+    workers = workers or default_workers(episodes, batch, weights_bytes(model), device)
+    if workers > 1 and batch > 1:
+        start_server(WORKER_PRELOAD)  # the workers' imports, while this process loads the model
     # load_policy recomputes a saved model's golden outputs (ModelError, exit 2) before any episode starts
-    policy = load_policy(model, seed, LoadOptions(trust_remote_code, unnorm_key, device))
-    intervention = identity = None
-    if steer is not None:
-        from steering.experiment.conditions import load_steer_intervention
-
-        intervention, identity = load_steer_intervention(steer, policy, model, allow_mismatch)
-    from rollouts.batched import policy_threads
-    from vla_steer.threads import torch_threads
-
+    policy, intervention, identity = steered_policy(model, seed, load, steer, allow_mismatch)
+    setup = partial(steered_policy_setup, model, seed, load, steer, allow_mismatch)
     # batched, the envs step on threads of their own: the policy keeps the cores they leave
     with torch_threads(policy_threads()) if threads is None and batch > 1 else nullcontext():
         summary = evaluate(
@@ -457,6 +459,7 @@ def evaluate_command(
             batch=batch,
             intervention=intervention,
             intervention_identity=identity,
+            workers=Workers(workers, setup, WORKER_PRELOAD),
         )
     low, high = summary["success_ci95"]
     typer.echo(

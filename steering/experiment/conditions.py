@@ -16,6 +16,7 @@ from typing import Any, ContextManager
 import numpy as np
 import torch
 
+from interp.adapters.loader import load_policy
 from interp.interventions import (
     DenoisingWindow,
     FeedbackVectorAdd,
@@ -192,3 +193,21 @@ def load_steer_intervention(
     if allow_mismatch:
         identity["allow_mismatch"] = True
     return (lambda: condition_intervention(adapter, point, str)), identity
+
+
+def steered_policy(
+    model: str, seed: int = 0, load: Any = None, steer: Path | str | None = None, allow_mismatch: bool = False
+) -> tuple[Any, Callable[[], ContextManager[Any]] | None, dict[str, Any] | None]:
+    """What `vla-steer evaluate` runs, in its own process and in each worker: the policy ``model``
+    loads (``load``: its LoadOptions), and ``steer``'s intervention on it with the identity a run
+    records (both None unsteered)."""
+    policy = load_policy(model, seed, load)
+    if steer is None:
+        return policy, None, None
+    intervention, identity = load_steer_intervention(steer, policy, model, allow_mismatch)
+    return policy, intervention, identity
+
+
+def steered_policy_setup(*args: Any) -> tuple[Any, Callable[[], ContextManager[Any]] | None]:
+    """:func:`steered_policy`'s policy and intervention: a worker's setup (rollouts.runner.Workers)."""
+    return steered_policy(*args)[:2]

@@ -9,7 +9,9 @@ finished (point, task, style, episode) keys are skipped.
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -80,9 +82,16 @@ def pending_jobs(spec: ExperimentSpec, out_dir: Path, finished: list[dict] | Non
 
 
 _WORKER: dict[str, Any] = {}
+#: What the workers of a batched run import once, in the server they fork from (shared_queue): the
+#: runner and the model stacks the shipped models are built on (transformers' take seconds).
+WORKER_PRELOAD = (
+    "steering.experiment.run",
+    "transformers.models.llama.modeling_llama",
+    "transformers.models.gemma.modeling_gemma",
+)
 
 
-def _init_worker(spec: ExperimentSpec, load: Any = None, threads: int = 1) -> None:
+def _init_worker(spec: ExperimentSpec, load: Any = None, threads: int = 1, processes: int = 1) -> None:
     import os
 
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -90,6 +99,7 @@ def _init_worker(spec: ExperimentSpec, load: Any = None, threads: int = 1) -> No
     _WORKER["spec"] = spec
     _WORKER["policy"] = load_policy(spec.resolve(spec.model), spec.seed, load)
     _WORKER["envs"] = {}
+    _WORKER["env_threads"] = env_threads(processes)
 
 
 def _worker_threads(batch: int, workers: int) -> int:
@@ -134,8 +144,8 @@ def _job_record(job: EpisodeJob, instruction: str, record: dict) -> dict:
 
 
 # ----- batched lockstep execution (rollouts.batched): workers x batch ------------------------------
-#: Jobs per work item, in batches: a worker refills its batch from the item's queue, so items are a
-#: few batches long (a batch drains only at an item's end); fewer where workers would go idle.
+#: Jobs per work item on Ray, in batches: a worker refills its batch from the item's queue, so items
+#: are a few batches long (a batch drains only at an item's end); fewer where workers would go idle.
 BATCHES_PER_ITEM = 4
 
 
@@ -147,23 +157,31 @@ def _batch_items(todo: list[EpisodeJob], batch: int, workers: int, exact: bool) 
 
 
 def _run_batch_item(item: tuple) -> list[dict]:
-    """A work item of batched execution: (jobs, batch, exact) -> their records (any order)."""
+    """A work item of batched execution on Ray: (jobs, batch, exact) -> their records (any order)."""
     jobs, batch, exact = item
-    return list(_run_lockstep(jobs, batch, exact))
+    return [record for _, record in _run_lockstep(enumerate(jobs), batch, exact)]
 
 
-def _run_lockstep(jobs: list[EpisodeJob], batch: int, exact: bool):
-    """Records of ``jobs`` in lockstep batches, as each finishes (the worker's policy, envs reused)."""
+def _run_lockstep(jobs: Iterable[tuple[Any, EpisodeJob]], batch: int, exact: bool) -> Iterator[tuple[Any, dict]]:
+    """``(key, job)`` pairs -> ``(key, record)`` in lockstep batches, as each finishes (the worker's
+    policy, envs reused); ``jobs`` (a local worker's: what it draws from the run's queue) is drawn
+    from only as rows free up."""
     spec, policy = _WORKER["spec"], _WORKER["policy"]
     if "pool" not in _WORKER:
-        _WORKER["pool"] = EnvPool(lambda key: _env_for_batch(spec, policy, *key), threads=env_threads())
-    points = {job.point.id: job.point for job in jobs}
-    requests = (
-        EpisodeRequest(
-            job.seed, (job.task, job.style), keep_frames=job.episode < spec.gifs, condition=job.point.id, tag=job
-        )
-        for job in jobs
-    )
+        _WORKER["pool"] = EnvPool(lambda key: _env_for_batch(spec, policy, *key), threads=_WORKER["env_threads"])
+    points: dict[str, GridPoint] = {}
+
+    def requests() -> Iterator[EpisodeRequest]:
+        for key, job in jobs:
+            points[job.point.id] = job.point
+            yield EpisodeRequest(
+                job.seed,
+                (job.task, job.style),
+                keep_frames=job.episode < spec.gifs,
+                condition=job.point.id,
+                tag=(key, job),
+            )
+
     with LockstepRunner(
         policy,
         batch=batch,
@@ -171,8 +189,9 @@ def _run_lockstep(jobs: list[EpisodeJob], batch: int, exact: bool):
         pool=_WORKER["pool"],
         intervention=row_scoped(policy, lambda point_id: condition_context(policy, points[point_id], spec)),
     ) as runner:
-        for finished in runner.run(requests):
-            yield _job_record(finished.request.tag, finished.instruction, finished.record)
+        for finished in runner.run(requests()):
+            key, job = finished.request.tag
+            yield key, _job_record(job, finished.instruction, finished.record)
 
 
 def _env_for_batch(spec: ExperimentSpec, policy: Any, task: str, style: str):
@@ -209,10 +228,11 @@ def run_experiment(
     ``batch`` > 1: each worker runs that many episodes in lockstep (rollouts.batched), of any
     tasks and conditions, one batched policy call per step (``exact``: the bitwise-reproducible
     mode). ``load``: how the model directory is built (LoadOptions: --trust-remote-code,
-    --unnorm-key), in the workers and in the spec's validation. One local worker streams every
-    episode as it finishes; otherwise work items of a few batches go to the workers, and an item's
-    episodes are logged when it returns. ``allow_mismatch``: use an artifact made elsewhere (an
-    SAE trained at another layer, a steering spec derived on another model); config.json records it.
+    --unnorm-key), in the workers and in the spec's validation. Local workers (or the one in this
+    process) log every episode as it finishes, batched ones drawing from the run's one queue; on Ray,
+    work items of a few batches go to the workers, and an item's episodes are logged when it returns.
+    ``allow_mismatch``: use an artifact made elsewhere (an SAE trained at another layer, a steering
+    spec derived on another model); config.json records it.
     """
     from tqdm import tqdm
 
@@ -256,11 +276,15 @@ def _records(
         return
     if executor == "local" and workers <= 1 and todo:
         _init_worker(spec, load, _worker_threads(batch, 1))
-        yield from _run_lockstep(todo, batch, exact)
+        yield from (record for _, record in _run_lockstep(enumerate(todo), batch, exact))
         return
-    items = _batch_items(todo, batch, workers, exact)
+    init_args = (spec, load, _worker_threads(batch, workers), workers)
+    if executor == "local":  # every worker draws from the run's one queue: batches stay full to its end
+        consume = partial(_run_lockstep, batch=batch, exact=exact)
+        yield from make_executor(executor, workers).stream(_init_worker, init_args, consume, todo, WORKER_PRELOAD)
+        return
     for records in make_executor(executor, workers, address).map_unordered(
-        _init_worker, (spec, load, _worker_threads(batch, workers)), _run_batch_item, items
+        _init_worker, init_args, _run_batch_item, _batch_items(todo, batch, workers, exact)
     ):
         yield from records
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 from contextlib import nullcontext
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,7 +20,7 @@ from interp.models import checkpoint_path
 from rollouts.batched import EnvPool, EpisodeRequest, LockstepRunner, run_lockstep
 from rollouts.episode import RandomPolicy, make_env, run_episode
 from rollouts.experts import ExpertPolicy
-from rollouts.runner import EvalConfig, evaluate, read_episodes
+from rollouts.runner import EvalConfig, Workers, evaluate, read_episodes
 
 STEPS = 5
 KEYS = (("open_drawer", ""), ("stove_on", "slowly"), ("bowl_on_plate", "high"), ("close_drawer", ""))
@@ -147,6 +148,42 @@ def test_evaluate_batched_writes_the_same_episodes(tmp_path, policy):
     assert by_episode("four") == by_episode("one")
     assert json.dumps(four, sort_keys=True) == json.dumps(one, sort_keys=True)
     assert (tmp_path / "four" / "gifs" / "episode_000.gif").exists()
+
+
+def _expert_setup():
+    """A worker's policy for the evaluations below (rollouts.runner.Workers)."""
+    return ExpertPolicy(image_size=32), None
+
+
+def test_evaluate_in_workers_writes_the_episodes_of_this_process(tmp_path, monkeypatch):
+    """Two worker processes drawing from one queue (batches of 3 each) write the records and summary
+    of the batched run in this process, and a rerun adds nothing to them."""
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[2]))  # the workers import _expert_setup
+    config = EvalConfig("stove_on", episodes=7, seed=21, max_steps=40, image_size=32, gifs=1)
+    here = evaluate(ExpertPolicy(image_size=32), config, tmp_path / "here", quiet=True, batch=3)
+    workers = Workers(2, _expert_setup)
+    there = evaluate(ExpertPolicy(image_size=32), config, tmp_path / "workers", quiet=True, batch=3, workers=workers)
+    by_episode = lambda run: sorted(read_episodes(tmp_path / run), key=lambda e: e["episode"])  # noqa: E731
+    assert by_episode("workers") == by_episode("here") and len(by_episode("here")) == 7
+    assert json.dumps(there, sort_keys=True) == json.dumps(here, sort_keys=True)
+    assert (tmp_path / "workers" / "gifs" / "episode_000.gif").exists()
+    again = evaluate(ExpertPolicy(image_size=32), config, tmp_path / "workers", quiet=True, batch=3, workers=workers)
+    assert again == there and len(by_episode("workers")) == 7
+
+
+def test_a_steered_evaluate_in_workers_is_the_one_process_run(tmp_path, cli):
+    """`vla-steer evaluate --steer` in two workers writes the episodes one process writes."""
+    preset = Path(__file__).resolve().parents[2] / "steering" / "presets" / "tiny-vla-default" / "faster.yaml"
+    args = ["evaluate", "--model", "tiny-vla-default", "--task", "stove_on", "--episodes", 6, "--max-steps", 12]
+    args += ["--seed", 3, "--batch", 2, "--steer", preset, "--quiet", "--out"]
+    for workers in (1, 2):
+        assert cli(*args, tmp_path / f"w{workers}", "--workers", workers).code == 0
+    records = {w: sorted(read_episodes(tmp_path / f"w{w}"), key=lambda e: e["episode"]) for w in (1, 2)}
+    assert records[1] == records[2] and len(records[1]) == 6
+    unsteered = tmp_path / "unsteered"
+    assert cli(*args[:-4], "--quiet", "--out", unsteered).code == 0
+    plain = sorted(read_episodes(unsteered), key=lambda e: e["episode"])
+    assert [e["actions"] for e in plain] != [e["actions"] for e in records[2]]  # the preset acted
 
 
 def test_experiment_batches_compose_with_workers(tmp_path):

@@ -105,8 +105,16 @@ def _sleep_and_report(path: str) -> None:
     time.sleep(120)
 
 
-def test_pool_workers_die_with_a_killed_parent(tmp_path):
-    """A run killed from outside must not leave its workers computing (and writing) behind it."""
+def _sleep_and_report_drawn(drawn):
+    for _, path in drawn:
+        _sleep_and_report(path)
+        yield
+
+
+@pytest.mark.parametrize("how", ["map_unordered", "stream"])
+def test_pool_workers_die_with_a_killed_parent(tmp_path, how):
+    """A run killed from outside must not leave its workers computing (and writing) behind it,
+    whether spawned by the pool or forked from the shared queue's server."""
     import subprocess
     import sys
     import time
@@ -115,9 +123,17 @@ def test_pool_workers_die_with_a_killed_parent(tmp_path):
     script = (
         "import sys; sys.path[:0] = [{root!r}, {tests!r}]\n"
         "from vla_steer.executors import LocalExecutor\n"
-        "from test_executors import _sleep_and_report\n"
-        "list(LocalExecutor(2).map_unordered(print, ('worker up',), _sleep_and_report, [{p!r}, {p!r}]))\n"
-    ).format(root=str(Path(__file__).parents[2]), tests=str(Path(__file__).parent), p=str(pids))
+        "from test_executors import _sleep_and_report, _sleep_and_report_drawn\n"
+        "if __name__ == '__main__':\n"
+        "    call = {call}\n"
+        "    list(call(print, ('worker up',), {fn}, [{p!r}, {p!r}]))\n"
+    ).format(
+        root=str(Path(__file__).parents[2]),
+        tests=str(Path(__file__).parent),
+        p=str(pids),
+        call=f"LocalExecutor(2).{how}",
+        fn="_sleep_and_report" if how == "map_unordered" else "_sleep_and_report_drawn",
+    )
     parent = subprocess.Popen([sys.executable, "-c", script])
     deadline = time.time() + 60
     while time.time() < deadline and (not pids.exists() or len(pids.read_text().split()) < 2):
