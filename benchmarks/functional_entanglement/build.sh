@@ -19,11 +19,16 @@
 # of its label (speed, height, or the task for open, on, front) on its two poles' demos, the
 # probe's direction towards the positive pole, pushed as hard as the residual direction
 # (benchmarks/functional_entanglement/tiny-vla-default-probe.yaml; WORK_DIR runs/functional-entanglement/<model>-probe).
+# CLUSTERS=1 (tiny-vla-default only) steers the token-space baseline (Häon et al.) instead: each
+# concept's 20 FFN neurons nearest its words in token space, set to a constant
+# (benchmarks/functional_entanglement/tiny-vla-default-clusters.yaml; WORK_DIR
+# runs/functional-entanglement/<model>-clusters); it derives no demos or directions.
 set -euo pipefail
 main() {
 M=${1:?"usage: build.sh tiny-vla-default|tiny-pi05-default [WORK_DIR]"}
-VARIANT=${SAE:+-sae}; [ -n "${PROBE:-}" ] && VARIANT=-probe
-[ -n "${PROBE:-}" ] && [ -n "${SAE:-}" ] && { echo "PROBE and SAE: choose one" >&2; exit 2; }
+VARIANT=${SAE:+-sae}; [ -n "${PROBE:-}" ] && VARIANT=-probe; [ -n "${CLUSTERS:-}" ] && VARIANT=-clusters
+CHOSEN=0; for v in "${SAE:-}" "${PROBE:-}" "${CLUSTERS:-}"; do [ -n "$v" ] && CHOSEN=$((CHOSEN + 1)); done
+[ $CHOSEN -le 1 ] || { echo "SAE, PROBE and CLUSTERS: choose one" >&2; exit 2; }
 SPEC=benchmarks/functional_entanglement/$M$VARIANT.yaml
 W=${2:-runs/functional-entanglement/$M$VARIANT}
 SAE_OPTIONS=(); [ -n "${SAE:-}" ] && SAE_OPTIONS=(--sae "$SAE" --sae-top-k 5)
@@ -35,7 +40,18 @@ case $M in
   tiny-pi05-default) SITE=(--expert action --layer 1 --stride 10) ;;
   *) echo "$M: expected tiny-vla-default or tiny-pi05-default" >&2; exit 2 ;;
 esac
-[ -f "$SPEC" ] || { echo "$SPEC: no such spec (PROBE=1 runs on tiny-vla-default only)" >&2; exit 2; }
+[ -f "$SPEC" ] || { echo "$SPEC: no such spec (PROBE=1 and CLUSTERS=1 run on tiny-vla-default only)" >&2; exit 2; }
+if [ -n "${CLUSTERS:-}" ]; then  # each concept's cluster by its words, then the run
+  mkdir -p "$W/clusters"
+  for pair in faster:fast,quickly,rapidly,swiftly higher:high,up,lift,raise open:open,opened,ajar,pull \
+              on:on,lit,burning,hot front:front,ahead,forward,before; do
+    IFS=: read -r concept words <<< "$pair"
+    [ -f "$W/clusters/$concept.yaml" ] || $VS clusters --model "$WEIGHTS" --concept "$words" --method knn --size 20 \
+      --no-figure --quiet --out "$W/clusters/$concept.yaml"
+  done
+  run_and_read
+  return
+fi
 mkdir -p "$D" "$W/vectors"
 demo() {  # task style
   [ -f "$D/${1}_$2.hdf5" ] || { s=$2; [ "$s" = default ] && s=""
@@ -80,10 +96,13 @@ if [ -n "${PROBE:-}" ]; then
   probe on task stove_on_default stove_off_default
   probe front task bowl_front_of_plate_default bowl_behind_plate_default
 fi
-# 3. the run (it resumes where it stopped) and its matrices
-sed "s|^model: .*|model: $WEIGHTS|" "$SPEC" > "$W/spec.yaml"
-$VS experiment run "$W/spec.yaml" --out "$W/run" --batch 16 --workers 2 --quiet
-$VS functional "$W/run"
+# 3. the run and its matrices
+run_and_read
+}
+run_and_read() {  # the spec beside what it names, the run (it resumes where it stopped), its matrices
+  sed "s|^model: .*|model: $WEIGHTS|" "$SPEC" > "$W/spec.yaml"
+  $VS experiment run "$W/spec.yaml" --out "$W/run" --batch 16 --quiet
+  $VS functional "$W/run"
 }
 # the body runs from a function, so that an edit to this file while it runs cannot change what runs
 main "$@"

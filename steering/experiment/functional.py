@@ -3,7 +3,8 @@ the geometric entanglement |cos(A, B)| of the same directions. The seed paper re
 entanglement but says it does not prove functional interference; this measures the interference.
 
 A run (``vla-steer experiment run``) holds ``unsteered`` and one direction condition (``vector`` or
-``other_vector``) per concept, named by the concept (:data:`READOUTS`), at one or more alphas;
+``other_vector``; or ``neurons``, a token-space cluster set to alpha) per concept, named by the
+concept (:data:`READOUTS`), at one or more alphas;
 episodes are paired with their unsteered twin by task, style and seed. A run may hold several
 methods' directions for the same concepts: a condition named ``<method>:<concept>`` (``sae_top1:open``)
 belongs to that method, a plain ``<concept>`` to its direction's vectors method (``residual`` unless
@@ -31,19 +32,23 @@ across a method's ordered off-diagonal pairs, between |cos(A, B)| and |normalise
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from interp.adapters.inspect import load_adapter
+from interp.token_space import load_cluster
 from rollouts.metrics import ALPHA, episode_value, finite, paired_comparison
 from rollouts.multiple_tests import adjust_p_values, test_p_value
 from rollouts.runner import read_episodes
+from steering.directions import Contrast
 from steering.entanglement import entanglement
 from steering.experiment.frontier import pair_key
-from steering.vectors import load_vectors
+from steering.vectors import cluster_direction, load_vectors
 from vla_steer.errors import VlaSteerError
 from vla_steer.files import read_json_object, save_figure, write_json_atomic, write_text_atomic
 
@@ -306,16 +311,12 @@ def _geometry(spec: dict, method: str, concepts: list[str], seed: int) -> list[d
     """|cos| between every two of a method's concepts' directions (the run's spec.json names their
     files), with its bootstrap interval."""
     base = Path(spec.get("base_dir", "."))
+    model = functools.cache(lambda: load_adapter(_model_path(spec, base)))  # loaded once, for clusters only
     directions = {}
     for condition in spec.get("conditions", []):
-        if "vectors" not in condition or condition.get("type") not in DIRECTION_TYPES:
-            continue
-        got_method, name = method_and_name(condition["name"], condition)
-        if got_method == method and name in concepts:
-            vectors_method = condition.get("method", "residual")
-            directions[name] = (
-                load_vectors(base / condition["vectors"]).methods[vectors_method].contrast(name, vectors_method)
-            )
+        got_method, name = method_and_name(condition.get("name", ""), condition)
+        if condition.get("type") in DIRECTION_TYPES and got_method == method and name in concepts:
+            directions[name] = _contrast(condition, name, base, model)
     scores = []
     for i, a in enumerate(concepts):
         for b in concepts[i + 1 :]:
@@ -324,8 +325,27 @@ def _geometry(spec: dict, method: str, concepts: list[str], seed: int) -> list[d
     return scores
 
 
-#: The condition types whose direction a concept is steered along (what |cos| is taken between).
-DIRECTION_TYPES = ("vector", "other_vector")
+def _model_path(spec: dict, base: Path) -> Path | str:
+    """The spec's model as its run resolved it: a path beside the spec, else as written (a shipped name)."""
+    local = base / spec["model"]
+    return local if local.exists() else spec["model"]
+
+
+def _contrast(condition: dict, name: str, base: Path, model: Callable[[], Any]) -> Contrast:
+    """A condition's direction: its vectors file's, or its cluster's (fixed: no sampling to resample)."""
+    if condition["type"] == "neurons":
+        adapter = model()
+        direction = cluster_direction(adapter, load_cluster(base / condition["clusters"], adapter))
+        empty = np.zeros((1, len(direction)))
+        return Contrast(name, empty, empty, fixed=direction)
+    vectors_method = condition.get("method", "residual")
+    return load_vectors(base / condition["vectors"]).methods[vectors_method].contrast(name, vectors_method)
+
+
+#: The condition types a concept is steered by, whose directions |cos| is taken between: a direction
+#: added (vector, other_vector), or a token-space cluster's neurons set (neurons: the sum of their
+#: value vectors, steering.vectors.cluster_direction).
+DIRECTION_TYPES = ("vector", "other_vector", "neurons")
 
 
 def _cos(geometry: list[dict], a: str, b: str) -> float:

@@ -141,3 +141,54 @@ def test_a_second_method_in_the_run_is_its_own_matrix_in_one_family(functional_m
     compared = "\n".join(methods_compared([load_functional(run)]))
     assert f"| {run.name}: residual | 2 | 3 of 3 (faster, higher, open) |" in compared  # the run records no model
     assert f"| {run.name}: alt | 2 | 1 of 2 (faster); the wrong way: higher |" in compared
+
+
+def test_a_cluster_method_takes_its_geometry_from_its_neurons_value_vectors(functional_run: Path, tmp_path) -> None:
+    """neurons conditions (a token-space cluster set to alpha) named cluster:<concept> are a method of
+    their own; their |cos| is between the sums of the clusters' value vectors, here read straight from
+    the weights file (down_proj's columns)."""
+    from safetensors.numpy import load_file
+
+    from interp.adapters.inspect import load_adapter
+    from interp.models import checkpoint_path
+    from interp.token_space import find_cluster, save_cluster
+
+    adapter = load_adapter("tiny-vla-default")
+    words = {"faster": "fast,quickly", "higher": "high,up"}
+    clusters = {c: find_cluster(adapter, w, size=6).cluster for c, w in words.items()}
+    for concept, cluster in clusters.items():
+        save_cluster(cluster, tmp_path / f"{concept}.yaml")
+    rows = [json.loads(line) for line in (functional_run / "episodes.jsonl").read_text().splitlines()]
+    added = [
+        {**row, "condition": f"cluster:{c}@alpha=6", "condition_name": f"cluster:{c}", "condition_type": "neurons"}
+        | {"params": {"alpha": 6, "clusters": f"{c}.yaml"}}
+        for row in rows
+        if row["condition"] == "unsteered"
+        for c in words
+    ]
+    with (functional_run / "episodes.jsonl").open("a") as log:
+        log.write("".join(json.dumps(row) + "\n" for row in added))
+    spec = json.loads((functional_run / "spec.json").read_text())
+    spec["model"] = "tiny-vla-default"
+    spec["conditions"] += [
+        {"name": f"cluster:{c}", "type": "neurons", "clusters": str(tmp_path / f"{c}.yaml"), "alpha": [6]}
+        for c in words
+    ]
+    (functional_run / "spec.json").write_text(json.dumps(spec))
+    result = functional_entanglement(functional_run)
+    assert result["methods"] == ["residual", "cluster"]
+    assert result["concepts_by_method"]["cluster"] == ["faster", "higher"]
+    weights = load_file(str(checkpoint_path() / "model.safetensors"))
+    d_ffn = adapter.d_ffn
+
+    def written(cluster) -> np.ndarray:
+        total = np.zeros(adapter.d_model)
+        for flat in cluster.flat_indices:
+            layer, neuron = divmod(flat, d_ffn)
+            total += weights[f"language_model.model.layers.{layer}.mlp.down_proj.weight"][:, neuron]
+        return total
+
+    a, b = written(clusters["faster"]), written(clusters["higher"])
+    (score,) = result["geometry"]["cluster"]
+    assert score["E"] == pytest.approx(abs(a @ b) / np.linalg.norm(a) / np.linalg.norm(b), abs=1e-5)
+    assert score["ci95"][0] == pytest.approx(score["ci95"][1])  # a fixed direction: nothing to resample
