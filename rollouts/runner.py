@@ -104,8 +104,8 @@ def evaluate(
     bitwise-reproducible mode); episodes are then logged in the order they finish.
     ``intervention()`` (e.g. a steering spec's, ``vla-steer evaluate --steer``) returns the context
     every episode runs inside; ``intervention_identity`` is what config.json records of it.
-    ``workers`` (batched only): the episodes run in those processes, each with the policy and
-    intervention its ``setup`` builds, the same as ``policy`` and ``intervention``.
+    ``workers``: the episodes run in those processes (lockstep batches of ``batch`` rows), each with
+    the policy and intervention its ``setup`` builds, the same as ``policy`` and ``intervention``.
     """
     out_dir = Path(out_dir)
     # the env first: its errors (env name, task, style) come before anything is written into out_dir
@@ -177,17 +177,17 @@ def _episodes(
     """(episode index, record) of each pending episode: one at a time in ``env``, or in lockstep
     (in this process, or in worker processes); under the intervention where given."""
     batch, exact, intervention, workers = execution.batch, execution.exact, execution.intervention, execution.workers
+    if workers is not None and workers.count > 1:  # lockstep batches of ``batch`` rows (1 included)
+        init_args = (workers.setup, config, workers.count)
+        consume = partial(_worker_episodes, batch=batch, exact=exact)
+        yield from LocalExecutor(workers.count).stream(_init_worker, init_args, consume, pending, workers.preload)
+        return
     if batch <= 1:
         context = intervention() if intervention is not None else nullcontext()
         with context:
             for i in pending:
                 seed, frames = config.seed + i, i < config.gifs
                 yield i, run_episode(policy, env, seed, env.instruction, keep_frames=frames, observer=context)
-        return
-    if workers is not None and workers.count > 1:
-        init_args = (workers.setup, config, workers.count)
-        consume = partial(_worker_episodes, batch=batch, exact=exact)
-        yield from LocalExecutor(workers.count).stream(_init_worker, init_args, consume, pending, workers.preload)
         return
     # the pool's envs live on its thread (a renderer stays on the thread that made it), so the env
     # made here, perhaps already rendered on this one, is not lent to it

@@ -442,7 +442,7 @@ def evaluate_command(
     prepare_run(out, overwrite, reads=[None if model in ("random", "expert") else model, steer], delete=False)
     load = LoadOptions(trust_remote_code, unnorm_key, device)
     workers = workers or default_workers(episodes, batch, weights_bytes(model), device)
-    if workers > 1 and batch > 1:
+    if workers > 1:
         start_server(WORKER_PRELOAD)  # the workers' imports, while this process loads the model
     # load_policy recomputes a saved model's golden outputs (ModelError, exit 2) before any episode starts
     policy, intervention, identity = steered_policy(model, seed, load, steer, allow_mismatch)

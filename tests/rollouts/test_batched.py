@@ -169,6 +169,10 @@ def test_evaluate_in_workers_writes_the_episodes_of_this_process(tmp_path, monke
     assert (tmp_path / "workers" / "gifs" / "episode_000.gif").exists()
     again = evaluate(ExpertPolicy(image_size=32), config, tmp_path / "workers", quiet=True, batch=3, workers=workers)
     assert again == there and len(by_episode("workers")) == 7
+    # --batch 1 in workers: each runs the one-episode loop's episodes, one row at a time
+    alone = evaluate(ExpertPolicy(image_size=32), config, tmp_path / "alone", quiet=True)
+    ones = evaluate(ExpertPolicy(image_size=32), config, tmp_path / "ones", quiet=True, batch=1, workers=workers)
+    assert by_episode("ones") == by_episode("alone") and ones == alone
 
 
 def test_a_steered_evaluate_in_workers_is_the_one_process_run(tmp_path, cli):
