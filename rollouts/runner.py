@@ -41,6 +41,7 @@ from vla_steer.files import (
     weights_sha256,
     write_json_atomic,
 )
+from vla_steer.threads import set_torch_threads
 
 EPISODES_FILE = "episodes.jsonl"
 CONFIG_FILE = "config.json"
@@ -210,8 +211,6 @@ _WORKER: dict[str, _Lockstep] = {}
 
 
 def _init_worker(setup: Callable, config: EvalConfig, processes: int) -> None:
-    from vla_steer.threads import set_torch_threads
-
     set_torch_threads(policy_threads(processes))
     policy, intervention = setup()
     _WORKER["lockstep"] = _Lockstep(policy, intervention, config, env_threads(processes))

@@ -37,6 +37,18 @@ def _fail_on_three(drawn):
         yield index, item
 
 
+class _Unsendable(Exception):
+    def __init__(self):
+        super().__init__("holds a lambda")
+        self.callback = lambda: None  # no pickle can carry it to the caller
+
+
+def _raise_unsendable(drawn):
+    for _ in drawn:
+        raise _Unsendable()
+    yield  # pragma: no cover
+
+
 def _die_at_once(drawn):
     os._exit(3)
     yield from drawn  # pragma: no cover
@@ -65,6 +77,12 @@ def test_a_workers_exception_is_raised_here_with_its_traceback():
         list(LocalExecutor(2).stream(print, ("worker up",), _fail_on_three, range(6)))
     notes = "\n".join(getattr(raised.value, "__notes__", []))
     assert "raised in worker process" in notes and "_fail_on_three" in notes
+
+
+def test_an_exception_that_cannot_be_sent_comes_back_as_its_traceback():
+    with pytest.raises(ExecutorError, match="holds a lambda") as raised:
+        list(LocalExecutor(2).stream(print, ("worker up",), _raise_unsendable, range(4)))
+    assert "_raise_unsendable" in str(raised.value)
 
 
 def test_workers_that_die_before_drawing_are_an_error_not_a_hang():

@@ -6,6 +6,7 @@ import os
 import pytest
 import torch
 
+from rollouts.batched import SMALL_WEIGHTS_BYTES, default_workers, env_threads, policy_threads
 from vla_steer.errors import VlaSteerError
 from vla_steer.threads import (
     auto_threads,
@@ -61,8 +62,6 @@ def test_a_negative_count_is_refused():
 
 
 def test_a_batched_cpu_run_gets_a_worker_per_core_that_fills_a_batch(monkeypatch):
-    from rollouts.batched import SMALL_WEIGHTS_BYTES, default_workers, env_threads, policy_threads
-
     monkeypatch.setenv("OMP_NUM_THREADS", "4")
     assert default_workers(episodes=64, batch=16) == 4  # four cores, four batches' worth
     assert default_workers(episodes=20, batch=16) == 2  # a second worker still has rows to fill

@@ -14,16 +14,23 @@ no computation and opens no GL context, so the workers inherit imported modules 
 
 A worker that dies (killed, out of memory) loses nothing: the round ends, and every item not
 returned runs again in the next one (an item whose worker died more than ``max_retries`` times is
-an error). An exception raised in a worker is raised here, with the worker's traceback as a note.
+an error). An exception raised in a worker is raised here, with the worker's traceback as a note
+(an ExecutorError with that traceback where the exception cannot be sent).
 """
 
 from __future__ import annotations
 
+import ctypes
+import multiprocessing
 import os
-import pickle
 import queue
+import select
+import signal
+import sys
+import threading
 import traceback
 from collections.abc import Callable, Generator, Iterable, Iterator
+from multiprocessing import forkserver
 from typing import Any
 
 from vla_steer.errors import VlaSteerError
@@ -31,6 +38,8 @@ from vla_steer.threads import set_torch_threads
 
 #: Seconds between checks that the workers are alive while no result comes.
 POLL_S = 0.5
+#: What unpickling a message that arrived whole can raise (a class that does not rebuild from its args).
+UNREADABLE = (AttributeError, ImportError, TypeError, EOFError)
 
 
 class ExecutorError(VlaSteerError):
@@ -42,8 +51,6 @@ def start_server(preload: Iterable[str] = ()) -> None:
     while the caller goes on with its own start-up (loading a model, checking a spec)."""
     context = _context(preload)
     if context.get_start_method() == "forkserver":
-        from multiprocessing import forkserver
-
         forkserver.ensure_running()
 
 
@@ -96,6 +103,8 @@ def _round(
         while live:
             try:
                 kind, pid, payload = results.get(timeout=POLL_S)
+            except UNREADABLE as err:
+                raise ExecutorError(f"a message from a worker process could not be read: {err}") from err
             except queue.Empty:
                 dead = [pid for pid in live if processes[pid].exitcode not in (None, 0)]
                 if dead:  # its queue writes may be torn: stop reading, rerun what is not back
@@ -111,8 +120,10 @@ def _round(
                 yield result
             elif kind == "done":
                 live.discard(pid)
-            else:
+            elif kind == "error":
                 raise payload
+            else:  # "failed": the exception itself could not be sent
+                raise ExecutorError(f"worker process {pid} raised:\n{payload}")
         return set()
     finally:
         _stop(processes.values(), jobs, results)
@@ -138,7 +149,10 @@ def _worker(init: Callable, init_args: tuple, consume: Callable, jobs: Any, resu
         for index, result in consume(_drawn(jobs, results, pid)):
             results.put(("result", pid, (index, result)))
     except BaseException as exc:
-        results.put(("error", pid, _transportable(exc, pid)))
+        text = "".join(traceback.format_exception(exc))
+        exc.add_note(f"(raised in worker process {pid})\n{text}")
+        results.put(("error", pid, exc))  # dropped by the queue if it cannot be pickled: the text follows
+        results.put(("failed", pid, text))
     else:
         results.put(("done", pid, None))
     results.close()
@@ -152,17 +166,6 @@ def _drawn(jobs: Any, results: Any, pid: int) -> Iterator[tuple[int, Any]]:
         yield job
 
 
-def _transportable(exc: BaseException, pid: int) -> BaseException:
-    """``exc`` with the worker's traceback as a note; a RuntimeError with its text if it cannot be pickled."""
-    text = "".join(traceback.format_exception(exc))
-    try:
-        exc.add_note(f"(raised in worker process {pid})\n{text}")
-        pickle.loads(pickle.dumps(exc))
-        return exc
-    except Exception:
-        return RuntimeError(f"worker process {pid} raised an exception that cannot be sent back:\n{text}")
-
-
 def tie_to_parent(run_pid: int | None = None) -> None:
     """End this process when the run's process dies (Linux); exit now if it already has.
 
@@ -170,16 +173,11 @@ def tie_to_parent(run_pid: int | None = None) -> None:
     minutes. A spawned worker's parent is the run: the kernel sends it a SIGTERM when that dies. A
     forked worker's parent is the fork server, which lives while any worker does (each holds the
     server's keep-alive pipe), so such a worker watches ``run_pid`` itself, on a thread of its own."""
-    import sys
-
     if not sys.platform.startswith("linux"):
         return
     if run_pid is not None and run_pid != os.getppid():
         _exit_with(run_pid)
         return
-    import ctypes
-    import signal
-
     PR_SET_PDEATHSIG = 1
     ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
     if os.getppid() == 1:  # the parent died before the call took effect
@@ -188,9 +186,6 @@ def tie_to_parent(run_pid: int | None = None) -> None:
 
 def _exit_with(pid: int) -> None:
     """Exit this process as soon as process ``pid`` ends (a pidfd becomes readable then)."""
-    import select
-    import threading
-
     try:
         watched = os.pidfd_open(pid)
     except ProcessLookupError:  # it has already ended
@@ -204,8 +199,6 @@ def _exit_with(pid: int) -> None:
 
 
 def _context(preload: Iterable[str]) -> Any:
-    import multiprocessing
-
     if "forkserver" not in multiprocessing.get_all_start_methods():
         return multiprocessing.get_context("spawn")
     context = multiprocessing.get_context("forkserver")

@@ -48,6 +48,7 @@ from rollouts.runner import read_episodes
 from steering.directions import Contrast
 from steering.entanglement import entanglement
 from steering.experiment.frontier import pair_key
+from steering.experiment.spec import resolve_spec_path
 from steering.vectors import cluster_direction, load_vectors
 from vla_steer.errors import VlaSteerError
 from vla_steer.files import read_json_object, save_figure, write_json_atomic, write_text_atomic
@@ -311,7 +312,7 @@ def _geometry(spec: dict, method: str, concepts: list[str], seed: int) -> list[d
     """|cos| between every two of a method's concepts' directions (the run's spec.json names their
     files), with its bootstrap interval."""
     base = Path(spec.get("base_dir", "."))
-    model = functools.cache(lambda: load_adapter(_model_path(spec, base)))  # loaded once, for clusters only
+    model = functools.cache(lambda: load_adapter(resolve_spec_path(base, spec["model"])))  # for clusters only
     directions = {}
     for condition in spec.get("conditions", []):
         got_method, name = method_and_name(condition.get("name", ""), condition)
@@ -323,12 +324,6 @@ def _geometry(spec: dict, method: str, concepts: list[str], seed: int) -> list[d
             score = entanglement(directions[a], directions[b], bootstrap=1000, seed=seed, null_samples=1000)
             scores.append({"pair": [a, b], "E": score["E"], "ci95": score["ci95"], "null_random": score["null_random"]})
     return scores
-
-
-def _model_path(spec: dict, base: Path) -> Path | str:
-    """The spec's model as its run resolved it: a path beside the spec, else as written (a shipped name)."""
-    local = base / spec["model"]
-    return local if local.exists() else spec["model"]
 
 
 def _contrast(condition: dict, name: str, base: Path, model: Callable[[], Any]) -> Contrast:

@@ -9,6 +9,7 @@ finished (point, task, style, episode) keys are skipped.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass
 from functools import partial
@@ -92,8 +93,6 @@ WORKER_PRELOAD = (
 
 
 def _init_worker(spec: ExperimentSpec, load: Any = None, threads: int = 1, processes: int = 1) -> None:
-    import os
-
     os.environ.setdefault("MUJOCO_GL", "egl")
     set_torch_threads(threads)
     _WORKER["spec"] = spec

@@ -164,15 +164,20 @@ class ExperimentSpec:
         ]
 
     def resolve(self, path: str) -> str:
-        """A path of the spec: absolute as is; relative against the spec's folder; a shipped
-        checkpoint's name (``tiny-vla-default``, ``base-lm``) when no such file is there."""
-        p = Path(path)
-        if p.is_absolute() or path in ("random", "expert"):
-            return str(p)
-        local = Path(self.base_dir) / p
-        if not local.exists() and path in SHIPPED_CHECKPOINTS:
-            return str(checkpoint_path(path))
-        return str(local)
+        """A path of the spec (:func:`resolve_spec_path` against its folder)."""
+        return resolve_spec_path(self.base_dir, path)
+
+
+def resolve_spec_path(base_dir: str | Path, path: str) -> str:
+    """A path a spec names: absolute as is; relative against the spec's folder ``base_dir``; a
+    shipped checkpoint's name (``tiny-vla-default``, ``base-lm``) when no such file is there."""
+    p = Path(path)
+    if p.is_absolute() or path in ("random", "expert"):
+        return str(p)
+    local = Path(base_dir) / p
+    if not local.exists() and path in SHIPPED_CHECKPOINTS:
+        return str(checkpoint_path(path))
+    return str(local)
 
 
 # ----- matched random controls (rollouts.metrics.matched_random_controls pairs neuron ones) ---------

@@ -9,8 +9,12 @@ from pathlib import Path
 import matplotlib.image
 import numpy as np
 import pytest
+from safetensors.numpy import load_file
 from scipy import stats
 
+from interp.adapters.inspect import load_adapter
+from interp.models import checkpoint_path
+from interp.token_space import find_cluster, save_cluster
 from steering.experiment.findings import functional_section, methods_compared
 from steering.experiment.functional import functional_entanglement, load_functional
 from steering.vectors import load_vectors
@@ -147,12 +151,6 @@ def test_a_cluster_method_takes_its_geometry_from_its_neurons_value_vectors(func
     """neurons conditions (a token-space cluster set to alpha) named cluster:<concept> are a method of
     their own; their |cos| is between the sums of the clusters' value vectors, here read straight from
     the weights file (down_proj's columns)."""
-    from safetensors.numpy import load_file
-
-    from interp.adapters.inspect import load_adapter
-    from interp.models import checkpoint_path
-    from interp.token_space import find_cluster, save_cluster
-
     adapter = load_adapter("tiny-vla-default")
     words = {"faster": "fast,quickly", "higher": "high,up"}
     clusters = {c: find_cluster(adapter, w, size=6).cluster for c, w in words.items()}
